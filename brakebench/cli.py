@@ -1,0 +1,63 @@
+"""The ``brakebench`` command line.
+
+Each group of subcommands lives in its own module (``brakebench/cmd_*.py``) exposing
+``register(subparsers)``; every handler returns an exit code. Input errors (any ``ValueError``,
+which all brakebench errors subclass, or ``OSError``) print one line to stderr and exit 2;
+nothing prints a traceback for bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from . import __version__
+
+#: Modules that add subcommands. A module that is not present yet is skipped.
+COMMAND_MODULES = (
+    "brakebench.cmd_analysis",  # fme, analyze, table1, optimize
+    "brakebench.cmd_emulator",  # emulator
+    "brakebench.cmd_run",  # run, timing
+    "brakebench.cmd_serve",  # serve
+)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2 (argparse's default code)
+        self.exit(2, f"brakebench: error: {message}\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="brakebench", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"brakebench {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name in COMMAND_MODULES:
+        try:
+            mod = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        mod.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, OSError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        print(f"brakebench: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

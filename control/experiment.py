@@ -1,0 +1,296 @@
+"""The experiment document: one validated description shared by the CLI, emulator and service.
+
+An experiment names a design, a controller, the virtual walls, a duration and control rate and,
+for the emulator, the operator's hand script and the plant fidelity. It is a JSON object::
+
+    {
+      "name": "wall_following",
+      "design": "after",                      # built-in name, file path, or inline design object
+      "controller": "coercive",               # passive | approximation | coercive
+      "control_rate_hz": 1000,
+      "duration_s": 4.0,
+      "walls": [{"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}],
+      "hand": {
+        "start_m": [0.28, 0.12],
+        "stiffness_n_per_m": 400.0, "damping_ns_per_m": 10.0,
+        "segments": [
+          {"kind": "hold", "duration_s": 0.5},
+          {"kind": "line", "to_m": [0.31, 0.12], "speed_m_per_s": 0.05},
+          {"kind": "follow_wall", "direction": [0.0, -1.0], "speed_m_per_s": 0.05,
+           "duration_s": 3.0, "press_n": [8.0, 0.0]},
+          {"kind": "circle", "center_m": [0.4, 0.0], "radius_m": 0.03,
+           "speed_m_per_s": 0.05, "turns": 1.0}
+        ]
+      },
+      "fidelity": {"level": "rigid", "brake_lag": false, "encoder_quantisation": true,
+                   "sensor_noise": false},
+      "seed": 0
+    }
+
+Every segment may carry ``press_n`` (a constant pressing force added to the impedance pull,
+newtons, [Fx, Fy]). ``follow_wall`` moves the hand target along ``direction`` while pressing.
+Validation raises :class:`ExperimentError` whose message starts with the field path and states
+the allowed range, e.g. ``walls[0].stiffness_n_per_m: must be in [0, 1e8] N/m, got -5``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+from .errors import BrakebenchError
+
+CONTROLLERS = ("passive", "approximation", "coercive")
+FIDELITY_LEVELS = ("kinematic", "rigid")
+SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall")
+
+CONTROL_RATE_RANGE_HZ = (50.0, 5000.0)
+DURATION_RANGE_S = (0.0, 24 * 3600.0)
+STIFFNESS_RANGE_N_PER_M = (0.0, 1e8)
+POSITION_RANGE_M = (-2.0, 2.0)
+SPEED_RANGE_M_PER_S = (0.0, 5.0)
+FORCE_RANGE_N = (-500.0, 500.0)
+HAND_STIFFNESS_RANGE = (0.0, 1e5)
+HAND_DAMPING_RANGE = (0.0, 1e4)
+MAX_WALLS = 16
+MAX_SEGMENTS = 1000
+
+
+class ExperimentError(BrakebenchError):
+    """An experiment document is invalid. ``field`` is the dotted path of the culprit."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.reason = message
+
+
+def _num(d: dict, key: str, path: str, lo: float, hi: float, unit: str = "",
+         default: float | None = None) -> float:
+    if key not in d:
+        if default is None:
+            raise ExperimentError(f"{path}{key}", f"missing; must be in [{lo:g}, {hi:g}] {unit}".rstrip())
+        return default
+    v = d[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
+        raise ExperimentError(f"{path}{key}", f"must be a number in [{lo:g}, {hi:g}] {unit}, got {v!r}".replace("  ", " "))
+    return float(v)
+
+
+def _vec(d: dict, key: str, path: str, lo: float, hi: float, unit: str,
+         default: tuple[float, float] | None = None, nonzero: bool = False) -> tuple[float, float]:
+    if key not in d:
+        if default is None:
+            raise ExperimentError(f"{path}{key}", f"missing; need [x, y] with entries in [{lo:g}, {hi:g}] {unit}")
+        return default
+    v = d[key]
+    ok = (isinstance(v, list | tuple) and len(v) == 2 and all(
+        not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x) and lo <= x <= hi
+        for x in v))
+    if not ok:
+        raise ExperimentError(f"{path}{key}", f"need [x, y] with finite entries in [{lo:g}, {hi:g}] {unit}, got {v!r}")
+    x, y = float(v[0]), float(v[1])
+    if nonzero and math.hypot(x, y) < 1e-9:
+        raise ExperimentError(f"{path}{key}", "must be a non-zero vector")
+    return x, y
+
+
+def _only(d: Any, allowed: set[str], path: str) -> dict:
+    if not isinstance(d, dict):
+        raise ExperimentError(path.rstrip(".") or "experiment", "must be an object")
+    extra = set(d) - allowed
+    if extra:
+        raise ExperimentError(f"{path}{sorted(extra)[0]}", f"unknown field; allowed {sorted(allowed)}")
+    return d
+
+
+@dataclass(frozen=True, slots=True)
+class Wall:
+    """A frictionless half-plane wall. ``normal`` is unit and points out of the wall."""
+
+    point_m: tuple[float, float]
+    normal: tuple[float, float]
+    stiffness_n_per_m: float
+    damping_ns_per_m: float = 0.0
+
+    def penetration_m(self, x: float, y: float) -> float:
+        """Depth inside the wall (>0 inside). Inside is the side opposite the normal."""
+        return -((x - self.point_m[0]) * self.normal[0] + (y - self.point_m[1]) * self.normal[1])
+
+
+def parse_wall(d: Any, path: str = "wall.") -> Wall:
+    d = _only(d, {"point_m", "normal", "stiffness_n_per_m", "damping_ns_per_m", "id"}, path)
+    p = _vec(d, "point_m", path, *POSITION_RANGE_M, "m")
+    n = _vec(d, "normal", path, -1e6, 1e6, "", nonzero=True)
+    norm = math.hypot(*n)
+    k = _num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M, "N/m")
+    c = _num(d, "damping_ns_per_m", path, 0.0, 1e5, "N·s/m", default=0.0)
+    return Wall(point_m=p, normal=(n[0] / norm, n[1] / norm), stiffness_n_per_m=k, damping_ns_per_m=c)
+
+
+@dataclass(frozen=True, slots=True)
+class Segment:
+    kind: str
+    duration_s: float | None = None
+    to_m: tuple[float, float] | None = None
+    center_m: tuple[float, float] | None = None
+    radius_m: float | None = None
+    turns: float | None = None
+    direction: tuple[float, float] | None = None
+    speed_m_per_s: float | None = None
+    press_n: tuple[float, float] = (0.0, 0.0)
+
+
+def parse_segment(d: Any, path: str) -> Segment:
+    d = _only(d, {"kind", "duration_s", "to_m", "center_m", "radius_m", "turns", "direction",
+                  "speed_m_per_s", "press_n"}, path)
+    kind = d.get("kind")
+    if kind not in SEGMENT_KINDS:
+        raise ExperimentError(f"{path}kind", f"must be one of {list(SEGMENT_KINDS)}, got {kind!r}")
+    press = _vec(d, "press_n", path, *FORCE_RANGE_N, "N", default=(0.0, 0.0))
+    if kind == "hold":
+        return Segment(kind, duration_s=_num(d, "duration_s", path, *DURATION_RANGE_S, "s"), press_n=press)
+    if kind == "line":
+        speed = _num(d, "speed_m_per_s", path, *SPEED_RANGE_M_PER_S, "m/s")
+        if speed <= 0:
+            raise ExperimentError(f"{path}speed_m_per_s", "must be > 0 m/s for a line")
+        return Segment(kind, to_m=_vec(d, "to_m", path, *POSITION_RANGE_M, "m"),
+                       speed_m_per_s=speed, press_n=press)
+    if kind == "circle":
+        speed = _num(d, "speed_m_per_s", path, *SPEED_RANGE_M_PER_S, "m/s")
+        if speed <= 0:
+            raise ExperimentError(f"{path}speed_m_per_s", "must be > 0 m/s for a circle")
+        r = _num(d, "radius_m", path, 1e-4, 1.0, "m")
+        return Segment(kind, center_m=_vec(d, "center_m", path, *POSITION_RANGE_M, "m"), radius_m=r,
+                       turns=_num(d, "turns", path, -100.0, 100.0, "", default=1.0),
+                       speed_m_per_s=speed, press_n=press)
+    # follow_wall: move along `direction` at `speed` for `duration_s`, pressing with press_n
+    direction = _vec(d, "direction", path, -1e6, 1e6, "", nonzero=True)
+    norm = math.hypot(*direction)
+    return Segment(kind, direction=(direction[0] / norm, direction[1] / norm),
+                   speed_m_per_s=_num(d, "speed_m_per_s", path, *SPEED_RANGE_M_PER_S, "m/s"),
+                   duration_s=_num(d, "duration_s", path, *DURATION_RANGE_S, "s"), press_n=press)
+
+
+@dataclass(frozen=True, slots=True)
+class HandScript:
+    """The scripted operator: an impedance pulling the handle toward a moving target."""
+
+    start_m: tuple[float, float]
+    stiffness_n_per_m: float = 400.0
+    damping_ns_per_m: float = 10.0
+    segments: tuple[Segment, ...] = ()
+
+    @property
+    def duration_s(self) -> float:
+        """Total scripted time (lines and circles take length/speed)."""
+        t = 0.0
+        pos = self.start_m
+        for s in self.segments:
+            if s.kind == "line":
+                t += math.dist(pos, s.to_m) / s.speed_m_per_s
+                pos = s.to_m
+            elif s.kind == "circle":
+                t += abs(s.turns) * 2 * math.pi * s.radius_m / s.speed_m_per_s
+            elif s.kind == "follow_wall":
+                t += s.duration_s
+                pos = (pos[0] + s.direction[0] * s.speed_m_per_s * s.duration_s,
+                       pos[1] + s.direction[1] * s.speed_m_per_s * s.duration_s)
+            else:
+                t += s.duration_s
+        return t
+
+
+def parse_hand(d: Any, path: str = "hand.") -> HandScript:
+    d = _only(d, {"start_m", "stiffness_n_per_m", "damping_ns_per_m", "segments"}, path)
+    segs = d.get("segments", [])
+    if not isinstance(segs, list) or len(segs) > MAX_SEGMENTS:
+        raise ExperimentError(f"{path}segments", f"need a list of at most {MAX_SEGMENTS} segments")
+    return HandScript(
+        start_m=_vec(d, "start_m", path, *POSITION_RANGE_M, "m"),
+        stiffness_n_per_m=_num(d, "stiffness_n_per_m", path, *HAND_STIFFNESS_RANGE, "N/m", default=400.0),
+        damping_ns_per_m=_num(d, "damping_ns_per_m", path, *HAND_DAMPING_RANGE, "N·s/m", default=10.0),
+        segments=tuple(parse_segment(s, f"{path}segments[{i}].") for i, s in enumerate(segs)),
+    )
+
+
+@dataclass(frozen=True, slots=True)
+class Fidelity:
+    level: str = "rigid"
+    brake_lag: bool = False
+    encoder_quantisation: bool = True
+    sensor_noise: bool = False
+
+
+def parse_fidelity(d: Any, path: str = "fidelity.") -> Fidelity:
+    if isinstance(d, str):
+        d = {"level": d}
+    d = _only(d, {"level", "brake_lag", "encoder_quantisation", "sensor_noise"}, path)
+    level = d.get("level", "rigid")
+    if level not in FIDELITY_LEVELS:
+        raise ExperimentError(f"{path}level", f"must be one of {list(FIDELITY_LEVELS)}, got {level!r}")
+    flags = {}
+    for key in ("brake_lag", "encoder_quantisation", "sensor_noise"):
+        if key in d:
+            if not isinstance(d[key], bool):
+                raise ExperimentError(f"{path}{key}", f"must be true or false, got {d[key]!r}")
+            flags[key] = d[key]
+    return Fidelity(level=level, **flags)
+
+
+@dataclass(frozen=True, slots=True)
+class Experiment:
+    name: str
+    design: str | dict
+    controller: str
+    control_rate_hz: float
+    duration_s: float
+    walls: tuple[Wall, ...] = ()
+    hand: HandScript | None = None
+    fidelity: Fidelity = field(default_factory=Fidelity)
+    seed: int = 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def parse_experiment(d: Any) -> Experiment:
+    """Validate an experiment document (see the module docstring)."""
+    d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
+                  "fidelity", "seed", "description"}, "")
+    name = d.get("name", "experiment")
+    if not isinstance(name, str) or not 0 < len(name) <= 200:
+        raise ExperimentError("name", "must be a string of 1 to 200 characters")
+    design = d.get("design", "after")
+    if not isinstance(design, str | dict):
+        raise ExperimentError("design", "must be a built-in name, a file path or a design object")
+    if isinstance(design, dict):
+        from .design import design_from_dict  # validates lengths and ratios now, not at run time
+
+        try:
+            design_from_dict(design)
+        except ValueError as exc:
+            raise ExperimentError("design", str(exc)) from None
+    controller = d.get("controller", "coercive")
+    if controller not in CONTROLLERS:
+        raise ExperimentError("controller", f"must be one of {list(CONTROLLERS)}, got {controller!r}")
+    walls = d.get("walls", [])
+    if not isinstance(walls, list) or len(walls) > MAX_WALLS:
+        raise ExperimentError("walls", f"need a list of at most {MAX_WALLS} walls")
+    hand = parse_hand(d["hand"]) if d.get("hand") is not None else None
+    seed = d.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
+        raise ExperimentError("seed", f"must be an integer in [0, 2**32), got {seed!r}")
+    default_duration = hand.duration_s if hand is not None and hand.duration_s > 0 else None
+    return Experiment(
+        name=name,
+        design=design,
+        controller=controller,
+        control_rate_hz=_num(d, "control_rate_hz", "", *CONTROL_RATE_RANGE_HZ, "Hz", default=1000.0),
+        duration_s=_num(d, "duration_s", "", *DURATION_RANGE_S, "s", default=default_duration),
+        walls=tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls)),
+        hand=hand,
+        fidelity=parse_fidelity(d.get("fidelity", {})),
+        seed=seed,
+    )

@@ -1,0 +1,277 @@
+"""Kinematics of the brake-actuated 5-bar with tendon coupling (paper §5, Eqs. 10–15).
+
+Geometry adopted by the project (the paper's copy has no figures; see ``docs/mechanism.md``)::
+
+    A = l1 u(θ1),  B = l2 u(θ2),               u(a) = (cos a, sin a), O at the origin
+    C = A + l3 u(θ1 + θ3) = B + l4 u(θ2 + θ4)   (pin joining links 3 and 4: the closure)
+    P = A + l5 u(θ1 + θ3)                       (the handle, on link 3)
+
+θ1, θ2 are absolute angles of links 1 and 2 about the common base axis O; θ3 (θ4) is the angle
+of link 3 (4) relative to link 1 (2). Working mode: the two chains bend to opposite sides.
+``elbow1 = +1`` puts A counter-clockwise of the ray O→P and B clockwise of the ray O→C
+(for l3 = l5 and equal links this is the rhombus O-A-P-B). The other closures are never chosen.
+
+Brakes sit at the base; their shaft angles are (Eqs. 10–11 with k1 = k2 = 1 by default)::
+
+    θB1 = θ1/k1,  θB2 = θ2/k2,  θB3 = θ1 + θ3/k3,  θB4 = θ2 + θ4/k4     i.e.  θB = M Φ
+
+By virtual work the joint torques are τ = Mᵀ τ_B, τ_a = J_Gᵀ τ (Eq. 13) and the handle force is
+F = J⁻ᵀ J_Gᵀ Mᵀ τ_B (Eqs. 14–15): a 2×4 map whose ±columns are the eight reference forces.
+
+Numerics. ``J_G`` has the factor 1/D with D = l3 l4 sin(φ3 − φ4) (links 3 and 4 collinear:
+the parallel singularity), and ``J⁻ᵀ`` the factor 1/det J (reach boundary: the serial
+singularity). We carry the *scaled* matrices J̃ = D·J and J̃_G = D·J_G, which are polynomials in
+sines and cosines and finite everywhere; the force map is then adj(J̃)ᵀ J̃_Gᵀ Mᵀ / det(J̃), the
+D's cancel exactly, and reference-force *directions* need no division at all. Poses where a
+direction is undefined are flagged with :class:`Status` bits, never dropped.
+
+Every function takes arrays with a leading batch axis of N configurations.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+from .design import Design
+
+TWO_PI = 2.0 * np.pi
+#: Relative tolerance below which a determinant counts as exactly singular.
+SINGULAR_RTOL = 1e-12
+
+
+class Status(enum.IntFlag):
+    """Why a configuration is not a valid working-mode pose. 0 means valid."""
+
+    OK = 0
+    NONFINITE = 1  #: NaN or inf in the input
+    UNREACHABLE_CHAIN1 = 2  #: |P| outside [|l1 − l5|, l1 + l5]
+    UNREACHABLE_CHAIN2 = 4  #: |C| outside [|l2 − l4|, l2 + l4]
+    PARALLEL_SINGULAR = 8  #: links 3 and 4 collinear (D = 0)
+    SERIAL_SINGULAR = 16  #: det J = 0 (a chain stretched or folded: reach boundary)
+    DEGENERATE_FORCE = 32  #: a reference force has zero length: its direction is undefined
+
+
+def wrap_angle(a):
+    """Wrap angles to [−π, π)."""
+    return (np.asarray(a, dtype=float) + np.pi) % TWO_PI - np.pi
+
+
+def _u(a):
+    return np.stack([np.cos(a), np.sin(a)], axis=-1)
+
+
+def tendon_matrix(k) -> np.ndarray:
+    """M (4×4) with θB = M Φ, Φ = (θ1, θ2, θ3, θ4) (Eqs. 10–11)."""
+    k1, k2, k3, k4 = (float(v) for v in k)
+    return np.array(
+        [
+            [1.0 / k1, 0.0, 0.0, 0.0],
+            [0.0, 1.0 / k2, 0.0, 0.0],
+            [1.0, 0.0, 1.0 / k3, 0.0],
+            [0.0, 1.0, 0.0, 1.0 / k4],
+        ]
+    )
+
+
+def brake_angles(theta, k) -> np.ndarray:
+    """Brake-shaft angles θB (N×4) from joint angles Φ (N×4)."""
+    return np.asarray(theta, dtype=float) @ tendon_matrix(k).T
+
+
+def joint_angles_from_brakes(theta_b, k) -> np.ndarray:
+    """Invert the tendon map: Φ = M⁻¹ θB (N×4). Exact, M is triangular with k > 0."""
+    tb = np.asarray(theta_b, dtype=float)
+    k1, k2, k3, k4 = (float(v) for v in k)
+    t1 = k1 * tb[..., 0]
+    t2 = k2 * tb[..., 1]
+    t3 = k3 * (tb[..., 2] - t1)  # Eq. (11) for chain 1: θ3 = k3 θB3 − k3 θ1
+    t4 = k4 * (tb[..., 3] - t2)  # Eq. (11): θ4 = k4 θB4 − k4 θ2
+    return np.stack([t1, t2, t3, t4], axis=-1)
+
+
+@dataclass(frozen=True, slots=True)
+class Pose:
+    """Result of inverse kinematics for N handle positions."""
+
+    theta: np.ndarray  #: (N, 4) joint angles Φ [rad], θ1, θ2 absolute, θ3, θ4 relative, wrapped
+    status: np.ndarray  #: (N,) int, a combination of :class:`Status` bits (0 = valid)
+
+    @property
+    def valid(self) -> np.ndarray:
+        return self.status == 0
+
+
+def _circle_angle(dist, l_near, l_far):
+    """Angle at O between O→target and O→elbow, for a chain l_near then l_far. Clipped."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = (l_near**2 + dist**2 - l_far**2) / (2.0 * l_near * dist)
+    bad = ~np.isfinite(c) | (np.abs(c) > 1.0 + 1e-12)
+    return np.arccos(np.clip(np.nan_to_num(c, nan=2.0), -1.0, 1.0)), bad
+
+
+def inverse_kinematics(design: Design, p) -> Pose:
+    """Joint angles of the working mode for handle positions ``p`` (N×2, metres)."""
+    p = np.atleast_2d(np.asarray(p, dtype=float))
+    l1, l2, l3, l4, l5 = design.l_m
+    s = float(design.elbow1)
+    status = np.zeros(p.shape[0], dtype=np.int64)
+    nonfinite = ~np.all(np.isfinite(p), axis=-1)
+    status[nonfinite] |= Status.NONFINITE
+    p = np.where(nonfinite[:, None], 0.0, p)
+
+    r = np.hypot(p[:, 0], p[:, 1])
+    alpha, bad1 = _circle_angle(r, l1, l5)
+    status[bad1 & ~nonfinite] |= Status.UNREACHABLE_CHAIN1
+    th1 = np.arctan2(p[:, 1], p[:, 0]) + s * alpha
+    a = l1 * _u(th1)
+    phi3 = np.arctan2(p[:, 1] - a[:, 1], p[:, 0] - a[:, 0])
+    c = a + l3 * _u(phi3)
+    rc = np.hypot(c[:, 0], c[:, 1])
+    alpha2, bad2 = _circle_angle(rc, l2, l4)
+    status[bad2 & ~nonfinite & ~bad1] |= Status.UNREACHABLE_CHAIN2
+    th2 = np.arctan2(c[:, 1], c[:, 0]) - s * alpha2  # opposite side: the working mode
+    b = l2 * _u(th2)
+    phi4 = np.arctan2(c[:, 1] - b[:, 1], c[:, 0] - b[:, 0])
+    theta = np.stack(
+        [wrap_angle(th1), wrap_angle(th2), wrap_angle(phi3 - th1), wrap_angle(phi4 - th2)], axis=-1
+    )
+    return Pose(theta=theta, status=status)
+
+
+def assembly_sign(design: Design, theta) -> np.ndarray:
+    """Side of the pin C relative to the line A→B: +1 / −1 (0 when links 3, 4 are collinear)."""
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    l1, l2, l3, l4, _ = design.l_m
+    a = l1 * _u(th[:, 0])
+    b = l2 * _u(th[:, 1])
+    c = a + l3 * _u(th[:, 0] + th[:, 2])
+    ab, ac = b - a, c - a
+    return np.sign(ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
+
+
+def forward_kinematics(design: Design, theta12, assembly) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Handle position from the actuated angles (θ1, θ2) (N×2) for a closure ``assembly`` (±1).
+
+    Returns ``(p (N×2), theta (N×4), ok (N,))``; ``ok`` is False where links 1, 2 are placed
+    so that links 3 and 4 cannot close.
+    """
+    t = np.atleast_2d(np.asarray(theta12, dtype=float))
+    l1, l2, l3, l4, l5 = design.l_m
+    a = l1 * _u(t[:, 0])
+    b = l2 * _u(t[:, 1])
+    d = b - a
+    dist = np.hypot(d[:, 0], d[:, 1])
+    # angle at A between A→B and A→C
+    gamma, bad = _circle_angle(dist, l3, l4)
+    base = np.arctan2(d[:, 1], d[:, 0])
+    phi3 = base + np.asarray(assembly, dtype=float) * gamma
+    c = a + l3 * _u(phi3)
+    p = a + l5 * _u(phi3)
+    phi4 = np.arctan2(c[:, 1] - b[:, 1], c[:, 0] - b[:, 0])
+    theta = np.stack(
+        [t[:, 0], t[:, 1], wrap_angle(phi3 - t[:, 0]), wrap_angle(phi4 - t[:, 1])], axis=-1
+    )
+    return p, theta, ~bad
+
+
+def handle_position(design: Design, theta) -> np.ndarray:
+    """P from the full joint vector Φ (N×4) — the serial path through link 1 and link 3."""
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    l1, _, _, _, l5 = design.l_m
+    return l1 * _u(th[:, 0]) + l5 * _u(th[:, 0] + th[:, 2])
+
+
+@dataclass(frozen=True, slots=True)
+class ScaledJacobians:
+    """D, J̃ = D·J (N×2×2) and J̃_G = D·J_G (N×4×2); finite at every pose."""
+
+    D: np.ndarray
+    Jt: np.ndarray
+    JGt: np.ndarray
+
+    @property
+    def J(self) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self.Jt / self.D[:, None, None]
+
+    @property
+    def JG(self) -> np.ndarray:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self.JGt / self.D[:, None, None]
+
+
+def scaled_jacobians(design: Design, theta) -> ScaledJacobians:
+    """The closure's Jacobians, each multiplied by D = l3 l4 sin(φ3 − φ4).
+
+    Closure g(Φ) = l1 u1 + l3 u13 − l2 u2 − l4 u24 = 0 solved for θ̇3, θ̇4 (Eq. 12), and
+    ṗ = l1 e1 θ̇1 + l5 e13 (θ̇1 + θ̇3), with e(a) = (−sin a, cos a).
+    """
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    l1, l2, l3, l4, l5 = design.l_m
+    t1, t2 = th[:, 0], th[:, 1]
+    phi3, phi4 = t1 + th[:, 2], t2 + th[:, 3]
+    s1, c1, s2, c2 = np.sin(t1), np.cos(t1), np.sin(t2), np.cos(t2)
+    s13, c13, s24, c24 = np.sin(phi3), np.cos(phi3), np.sin(phi4), np.cos(phi4)
+    D = l3 * l4 * (s13 * c24 - c13 * s24)
+    # right-hand sides: K [θ̇3 θ̇4]ᵀ = r1 θ̇1 + r2 θ̇2 with K = [l3 e13 | −l4 e24]
+    r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
+    r2x, r2y = -(l2 * s2 + l4 * s24), l2 * c2 + l4 * c24
+    # adj(K) = [[−l4 c24, −l4 s24], [−l3 c13, −l3 s13]]
+    a31 = -l4 * (c24 * r1x + s24 * r1y)
+    a32 = -l4 * (c24 * r2x + s24 * r2y)
+    a41 = -l3 * (c13 * r1x + s13 * r1y)
+    a42 = -l3 * (c13 * r2x + s13 * r2y)
+    n = th.shape[0]
+    JGt = np.zeros((n, 4, 2))
+    JGt[:, 0, 0] = D
+    JGt[:, 1, 1] = D
+    JGt[:, 2, 0], JGt[:, 2, 1] = a31, a32
+    JGt[:, 3, 0], JGt[:, 3, 1] = a41, a42
+    e1x, e1y = -l1 * s1, l1 * c1
+    e13x, e13y = -l5 * s13, l5 * c13
+    Jt = np.empty((n, 2, 2))
+    Jt[:, 0, 0] = D * (e1x + e13x) + e13x * a31
+    Jt[:, 1, 0] = D * (e1y + e13y) + e13y * a31
+    Jt[:, 0, 1] = e13x * a32
+    Jt[:, 1, 1] = e13y * a32
+    return ScaledJacobians(D=D, Jt=Jt, JGt=JGt)
+
+
+@dataclass(frozen=True, slots=True)
+class ForceMap:
+    """The brake-torque → handle-force map F = W τ_B (Eq. 15 with τ = Mᵀ τ_B)."""
+
+    numerator: np.ndarray  #: (N, 2, 4) adj(J̃)ᵀ J̃_Gᵀ Mᵀ — finite everywhere
+    det: np.ndarray  #: (N,) det J̃; W = numerator / det
+    status: np.ndarray  #: (N,) Status bits for singular poses
+
+    @property
+    def W(self) -> np.ndarray:
+        """(N, 2, 4) newtons per newton-metre of brake-shaft torque; inf/NaN where singular."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return self.numerator / self.det[:, None, None]
+
+
+def force_map(design: Design, theta) -> ForceMap:
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    sj = scaled_jacobians(design, th)
+    Jt = sj.Jt
+    # adj(J̃)ᵀ = [[d, −c], [−b, a]] for J̃ = [[a, b], [c, d]]
+    adjT = np.empty_like(Jt)
+    adjT[:, 0, 0] = Jt[:, 1, 1]
+    adjT[:, 0, 1] = -Jt[:, 1, 0]
+    adjT[:, 1, 0] = -Jt[:, 0, 1]
+    adjT[:, 1, 1] = Jt[:, 0, 0]
+    det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
+    MT = tendon_matrix(design.k).T
+    numerator = adjT @ np.swapaxes(sj.JGt, 1, 2) @ MT
+    status = np.zeros(th.shape[0], dtype=np.int64)
+    l1, l2, l3, l4, l5 = design.l_m
+    status[np.abs(sj.D) <= SINGULAR_RTOL * l3 * l4] |= Status.PARALLEL_SINGULAR
+    scale = np.linalg.norm(Jt[:, :, 0], axis=1) * np.linalg.norm(Jt[:, :, 1], axis=1)
+    status[np.abs(det) <= SINGULAR_RTOL * np.maximum(scale, 1e-300)] |= Status.SERIAL_SINGULAR
+    status[~np.all(np.isfinite(th), axis=1)] |= Status.NONFINITE
+    return ForceMap(numerator=numerator, det=det, status=status)
