@@ -19,10 +19,31 @@ from dataclasses import dataclass
 import numpy as np
 
 from .design import Design
-from .kinematics import TWO_PI, Status, force_map, inverse_kinematics
+from .kinematics import (
+    TWO_PI,
+    BrakeColumns,
+    Status,
+    brake_columns,
+    pose_trig,
+    trig_from_theta,
+)
 
 #: Labels of the eight reference forces, in the order used everywhere in brakebench.
 LABELS = ("R1+", "R1-", "R2+", "R2-", "R3+", "R3-", "R4+", "R4-")
+
+
+def _unit_from_columns(bc: BrakeColumns) -> np.ndarray:
+    sign = np.sign(bc.det)
+    norm = np.sqrt(bc.x * bc.x + bc.y * bc.y)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ux = bc.x * sign / norm
+        uy = bc.y * sign / norm
+    ok = np.isfinite(ux) & np.isfinite(uy)
+    ux, uy = np.where(ok, ux, 0.0), np.where(ok, uy, 0.0)
+    out = np.empty((bc.x.shape[1], 8, 2))
+    out[:, 0::2, 0], out[:, 0::2, 1] = ux.T, uy.T
+    out[:, 1::2, 0], out[:, 1::2, 1] = -ux.T, -uy.T
+    return out
 
 
 def unit_reference_forces(design: Design, theta) -> tuple[np.ndarray, np.ndarray]:
@@ -30,22 +51,13 @@ def unit_reference_forces(design: Design, theta) -> tuple[np.ndarray, np.ndarray
 
     Directions only: computed from the division-free numerator of the force map and the sign
     of det J̃, with each brake column scaled by its k_i (> 0) so that k → 0 cannot overflow.
+    A force whose direction is undefined (singular or degenerate pose, flagged) is (0, 0).
     """
-    fm = force_map(design, theta)
-    k = np.asarray(design.k, dtype=float)
-    cols = fm.numerator * k[None, None, :] * np.sign(fm.det)[:, None, None]  # (N, 2, 4)
-    norm = np.hypot(cols[:, 0, :], cols[:, 1, :])  # (N, 4)
-    status = fm.status.copy()
-    ref = np.max(norm, axis=1, keepdims=True)
-    degenerate = np.any(norm <= 1e-12 * ref, axis=1) | (ref[:, 0] == 0)
-    status[degenerate] |= Status.DEGENERATE_FORCE
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = cols / norm[:, None, :]
-    u = np.where(np.isfinite(u), u, 0.0)
-    out = np.empty((u.shape[0], 8, 2))
-    out[:, 0::2, :] = np.swapaxes(u, 1, 2)
-    out[:, 1::2, :] = -np.swapaxes(u, 1, 2)
-    return out, status
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    bc = brake_columns(design, trig_from_theta(th))
+    status = bc.status.copy()
+    status[~np.all(np.isfinite(th), axis=1)] |= Status.NONFINITE
+    return _unit_from_columns(bc), status
 
 
 def reference_angles(unit_forces) -> np.ndarray:
@@ -111,13 +123,63 @@ class PoseFME:
         return self.status == 0
 
 
+def _combine_status(reach: np.ndarray, jac: np.ndarray) -> np.ndarray:
+    # At an unreachable pose the Jacobian flags describe a clipped, fictitious pose: report only
+    # the reachability reason there.
+    return np.where(reach != 0, reach, jac)
+
+
 def fme_at_points(design: Design, points) -> PoseFME:
-    pose = inverse_kinematics(design, points)
-    forces, st = unit_reference_forces(design, pose.theta)
-    status = pose.status | st
-    # Unreachable poses have meaningless Jacobian flags; keep the reachability reason first.
+    """Joint angles, unit reference forces and regions at handle positions (N×2, metres)."""
+    t = pose_trig(design, points)
+    bc = brake_columns(design, t)
+    forces = _unit_from_columns(bc)
+    status = _combine_status(t.status, bc.status)
     regions = regions_from_angles(reference_angles(forces))
-    return PoseFME(theta=pose.theta, status=status, unit_forces=forces, regions=regions)
+    return PoseFME(theta=t.theta(), status=status, unit_forces=forces, regions=regions)
+
+
+@dataclass(frozen=True, slots=True)
+class PointIndices:
+    """Per-point indices from the fast path (no region bookkeeping)."""
+
+    status: np.ndarray  #: (N,) Status bits, 0 = valid
+    P_a: np.ndarray  #: (N,) Σβ² [rad²] (Eq. 6)
+    P_f: np.ndarray  #: (N,) max β [rad] (Eq. 8)
+    beta_min: np.ndarray  #: (N,) min β [rad]
+    reach_excess_m: np.ndarray  #: (N,) distance outside reach [m], 0 where reachable
+
+
+def _sort4(a0, a1, a2, a3):
+    """Sorting network for four rows (5 compare-exchanges, elementwise over N)."""
+    a0, a1 = np.minimum(a0, a1), np.maximum(a0, a1)
+    a2, a3 = np.minimum(a2, a3), np.maximum(a2, a3)
+    a0, a2 = np.minimum(a0, a2), np.maximum(a0, a2)
+    a1, a3 = np.minimum(a1, a3), np.maximum(a1, a3)
+    a1, a2 = np.minimum(a1, a2), np.maximum(a1, a2)
+    return a0, a1, a2, a3
+
+
+def point_indices(design: Design, points) -> PointIndices:
+    """P_a, P_f and min β at each point, without building the regions (the optimiser's path).
+
+    The eight reference forces are ±4 directions, so the set is symmetric under a half turn:
+    the eight gaps are the four gaps between the directions taken modulo π, each twice. Hence
+    P_a = 2 Σ g², P_f = max g, min β = min g, with g from four angles sorted by a network —
+    no sign of det J, no 8-column sort. Equal to :func:`fme_at_points` up to rounding.
+    """
+    t = pose_trig(design, points)
+    bc = brake_columns(design, t)
+    status = _combine_status(t.status, bc.status)
+    a = np.arctan2(bc.y, bc.x)  # (4, N)
+    a = np.where(a < 0.0, a + np.pi, a)  # direction modulo π, in [0, π]
+    s0, s1, s2, s3 = _sort4(a[0], a[1], a[2], a[3])
+    g0, g1, g2, g3 = s1 - s0, s2 - s1, s3 - s2, (s0 + np.pi) - s3
+    P_a = 2.0 * (g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3)
+    P_f = np.maximum(np.maximum(g0, g1), np.maximum(g2, g3))
+    beta_min = np.minimum(np.minimum(g0, g1), np.minimum(g2, g3))
+    return PointIndices(status=status, P_a=P_a, P_f=P_f, beta_min=beta_min,
+                        reach_excess_m=t.reach_excess_m)
 
 
 @dataclass(frozen=True, slots=True)
@@ -135,30 +197,43 @@ class Analysis:
     P_a: np.ndarray  #: (m,) per-point P_a, NaN at invalid points
 
 
-def analyze_points(design: Design, points) -> Analysis:
-    f = fme_at_points(design, points)
-    valid = f.valid
-    P_a, P_f = local_indices(f.regions.beta_rad)
-    P_a = np.where(valid, P_a, np.nan)
-    P_f = np.where(valid, P_f, np.nan)
-    n_valid = int(valid.sum())
+def count_reasons(status: np.ndarray) -> dict[str, int]:
+    """How many points carry each :class:`Status` bit (bits may co-occur at one point)."""
     reasons: dict[str, int] = {}
+    if not status.any():
+        return reasons
     for flag in Status:
         if flag == Status.OK:
             continue
-        c = int(np.count_nonzero(f.status & flag))
+        c = int(np.count_nonzero(status & flag))
         if c:
             reasons[flag.name.lower()] = c
+    return reasons
+
+
+def analyze_points(design: Design, points) -> Analysis:
+    """Table I quantities of ``design`` over handle positions (m×2, metres).
+
+    The means are over the valid points; ``invalid`` (and ``invalid_by_reason``) say how many
+    points were excluded and why — they are never silently dropped.
+    """
+    pi = point_indices(design, points)
+    valid = pi.status == 0
+    n_valid = int(np.count_nonzero(valid))
+    all_valid = n_valid == valid.size
+    P_a = pi.P_a if all_valid else np.where(valid, pi.P_a, np.nan)
+    P_f = pi.P_f if all_valid else np.where(valid, pi.P_f, np.nan)
     if n_valid:
-        gpa, gpf = float(np.mean(P_a[valid])), float(np.mean(P_f[valid]))
-        bmin = float(np.min(f.regions.beta_rad[valid]))
-        bmax = float(np.max(P_f[valid]))
+        pa, pf, bm = (P_a, P_f, pi.beta_min) if all_valid else (
+            pi.P_a[valid], pi.P_f[valid], pi.beta_min[valid])
+        gpa, gpf = float(pa.mean()), float(pf.mean())
+        bmin, bmax = float(bm.min()), float(pf.max())
     else:
         gpa = gpf = bmin = bmax = float("nan")
     return Analysis(
         m=int(valid.size),
         invalid=int(valid.size - n_valid),
-        invalid_by_reason=reasons,
+        invalid_by_reason=count_reasons(pi.status),
         GP_a=gpa,
         GP_f=gpf,
         beta_min_rad=bmin,

@@ -104,41 +104,109 @@ class Pose:
         return self.status == 0
 
 
-def _circle_angle(dist, l_near, l_far):
-    """Angle at O between O→target and O→elbow, for a chain l_near then l_far. Clipped."""
+@dataclass(frozen=True, slots=True)
+class PoseTrig:
+    """A pose as cosines and sines of the absolute link angles θ1, θ2, φ3 = θ1+θ3, φ4 = θ2+θ4.
+
+    This is what the Jacobians need; inverse kinematics produces it without any trigonometric
+    call (law of cosines + rotations), which is most of the analysis' speed.
+    """
+
+    c1: np.ndarray
+    s1: np.ndarray
+    c2: np.ndarray
+    s2: np.ndarray
+    c13: np.ndarray
+    s13: np.ndarray
+    c24: np.ndarray
+    s24: np.ndarray
+    status: np.ndarray  #: (N,) reachability bits (NONFINITE, UNREACHABLE_CHAIN1/2)
+    reach_excess_m: np.ndarray  #: (N,) distance outside the chains' annuli [m], 0 if reachable
+
+    def theta(self) -> np.ndarray:
+        """Φ (N×4) wrapped to [−π, π)."""
+        th1 = np.arctan2(self.s1, self.c1)
+        th2 = np.arctan2(self.s2, self.c2)
+        th3 = np.arctan2(self.s13 * self.c1 - self.c13 * self.s1, self.c13 * self.c1 + self.s13 * self.s1)
+        th4 = np.arctan2(self.s24 * self.c2 - self.c24 * self.s2, self.c24 * self.c2 + self.s24 * self.s2)
+        return wrap_angle(np.stack([th1, th2, th3, th4], axis=-1))
+
+
+def _as_points(p) -> np.ndarray:
+    arr = np.asarray(p, dtype=float)
+    if arr.ndim == 1:
+        arr = arr[None, :]
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise ValueError(f"points: need an (N, 2) array of [x, y] in metres, got shape {arr.shape}")
+    return arr
+
+
+def _unit(x, y):
+    """Normalise (x, y); a zero vector becomes (1, 0) (only reached at flagged poses)."""
+    n = np.sqrt(x * x + y * y)
+    zero = n == 0
+    n = np.where(zero, 1.0, n)
+    return np.where(zero, 1.0, x / n), y / n
+
+
+def _elbow(ux, uy, dist, l_near, l_far, side):
+    """Direction of the first link of a two-link chain reaching a target at ``dist`` along
+    (ux, uy), bent to ``side`` (±1), by the law of cosines. Returns (c, s, bad)."""
     with np.errstate(divide="ignore", invalid="ignore"):
-        c = (l_near**2 + dist**2 - l_far**2) / (2.0 * l_near * dist)
-    bad = ~np.isfinite(c) | (np.abs(c) > 1.0 + 1e-12)
-    return np.arccos(np.clip(np.nan_to_num(c, nan=2.0), -1.0, 1.0)), bad
+        ca = (l_near * l_near + dist * dist - l_far * l_far) / (2.0 * l_near * dist)
+    bad = ~(np.abs(ca) <= 1.0 + 1e-12)  # also catches dist = 0 (inf/NaN)
+    ca = np.clip(np.where(bad & ~np.isfinite(ca), 1.0, ca), -1.0, 1.0)
+    sa = side * np.sqrt(1.0 - ca * ca)
+    return ux * ca - uy * sa, uy * ca + ux * sa, bad
+
+
+def pose_trig(design: Design, p) -> PoseTrig:
+    """Working-mode inverse kinematics for handle positions ``p`` (N×2, metres), as cos/sin.
+
+    Chain 1 (O→A→P, lengths l1, l5) bends to ``elbow1``; the pin C = A + l3 u(φ3) then fixes
+    chain 2 (O→B→C, lengths l2, l4), bent to the opposite side.
+    """
+    p = _as_points(p)
+    l1, l2, l3, l4, l5 = design.l_m
+    side = float(design.elbow1)
+    px, py = p[:, 0], p[:, 1]
+    status = np.zeros(p.shape[0], dtype=np.int64)
+    nonfinite = ~(np.isfinite(px) & np.isfinite(py))
+    if nonfinite.any():
+        status[nonfinite] |= Status.NONFINITE
+        px = np.where(nonfinite, 0.5 * (l1 + l5), px)
+        py = np.where(nonfinite, 0.0, py)
+    r = np.sqrt(px * px + py * py)
+    ux, uy = _unit(px, py)
+    c1, s1, bad1 = _elbow(ux, uy, r, l1, l5, side)
+    c13, s13 = _unit(px - l1 * c1, py - l1 * s1)
+    cx, cy = l1 * c1 + l3 * c13, l1 * s1 + l3 * s13
+    rc = np.sqrt(cx * cx + cy * cy)
+    vx, vy = _unit(cx, cy)
+    c2, s2, bad2 = _elbow(vx, vy, rc, l2, l4, -side)  # opposite side: the working mode
+    c24, s24 = _unit(cx - l2 * c2, cy - l2 * s2)
+    bad1 &= ~nonfinite
+    status[bad1] |= Status.UNREACHABLE_CHAIN1
+    status[bad2 & ~nonfinite & ~bad1] |= Status.UNREACHABLE_CHAIN2
+    excess = (np.maximum(0.0, np.maximum(r - (l1 + l5), abs(l1 - l5) - r))
+              + np.maximum(0.0, np.maximum(rc - (l2 + l4), abs(l2 - l4) - rc)))
+    return PoseTrig(c1, s1, c2, s2, c13, s13, c24, s24, status, excess)
+
+
+def trig_from_theta(theta) -> PoseTrig:
+    """:class:`PoseTrig` of joint vectors Φ (N×4); no reachability information (status 0)."""
+    th = np.atleast_2d(np.asarray(theta, dtype=float))
+    t1, t2 = th[:, 0], th[:, 1]
+    phi3, phi4 = t1 + th[:, 2], t2 + th[:, 3]
+    zero = np.zeros(th.shape[0])
+    return PoseTrig(np.cos(t1), np.sin(t1), np.cos(t2), np.sin(t2), np.cos(phi3), np.sin(phi3),
+                    np.cos(phi4), np.sin(phi4), zero.astype(np.int64), zero)
 
 
 def inverse_kinematics(design: Design, p) -> Pose:
     """Joint angles of the working mode for handle positions ``p`` (N×2, metres)."""
-    p = np.atleast_2d(np.asarray(p, dtype=float))
-    l1, l2, l3, l4, l5 = design.l_m
-    s = float(design.elbow1)
-    status = np.zeros(p.shape[0], dtype=np.int64)
-    nonfinite = ~np.all(np.isfinite(p), axis=-1)
-    status[nonfinite] |= Status.NONFINITE
-    p = np.where(nonfinite[:, None], 0.0, p)
-
-    r = np.hypot(p[:, 0], p[:, 1])
-    alpha, bad1 = _circle_angle(r, l1, l5)
-    status[bad1 & ~nonfinite] |= Status.UNREACHABLE_CHAIN1
-    th1 = np.arctan2(p[:, 1], p[:, 0]) + s * alpha
-    a = l1 * _u(th1)
-    phi3 = np.arctan2(p[:, 1] - a[:, 1], p[:, 0] - a[:, 0])
-    c = a + l3 * _u(phi3)
-    rc = np.hypot(c[:, 0], c[:, 1])
-    alpha2, bad2 = _circle_angle(rc, l2, l4)
-    status[bad2 & ~nonfinite & ~bad1] |= Status.UNREACHABLE_CHAIN2
-    th2 = np.arctan2(c[:, 1], c[:, 0]) - s * alpha2  # opposite side: the working mode
-    b = l2 * _u(th2)
-    phi4 = np.arctan2(c[:, 1] - b[:, 1], c[:, 0] - b[:, 0])
-    theta = np.stack(
-        [wrap_angle(th1), wrap_angle(th2), wrap_angle(phi3 - th1), wrap_angle(phi4 - th2)], axis=-1
-    )
-    return Pose(theta=theta, status=status)
+    t = pose_trig(design, p)
+    return Pose(theta=t.theta(), status=t.status)
 
 
 def assembly_sign(design: Design, theta) -> np.ndarray:
@@ -203,18 +271,14 @@ class ScaledJacobians:
             return self.JGt / self.D[:, None, None]
 
 
-def scaled_jacobians(design: Design, theta) -> ScaledJacobians:
-    """The closure's Jacobians, each multiplied by D = l3 l4 sin(φ3 − φ4).
+def _jacobian_terms(l_m, t: PoseTrig):
+    """Entries of D, J̃_G rows 3–4 and J̃ (all scaled by D), as (N,) arrays.
 
     Closure g(Φ) = l1 u1 + l3 u13 − l2 u2 − l4 u24 = 0 solved for θ̇3, θ̇4 (Eq. 12), and
     ṗ = l1 e1 θ̇1 + l5 e13 (θ̇1 + θ̇3), with e(a) = (−sin a, cos a).
     """
-    th = np.atleast_2d(np.asarray(theta, dtype=float))
-    l1, l2, l3, l4, l5 = design.l_m
-    t1, t2 = th[:, 0], th[:, 1]
-    phi3, phi4 = t1 + th[:, 2], t2 + th[:, 3]
-    s1, c1, s2, c2 = np.sin(t1), np.cos(t1), np.sin(t2), np.cos(t2)
-    s13, c13, s24, c24 = np.sin(phi3), np.cos(phi3), np.sin(phi4), np.cos(phi4)
+    l1, l2, l3, l4, l5 = l_m
+    c1, s1, c2, s2, c13, s13, c24, s24 = t.c1, t.s1, t.c2, t.s2, t.c13, t.s13, t.c24, t.s24
     D = l3 * l4 * (s13 * c24 - c13 * s24)
     # right-hand sides: K [θ̇3 θ̇4]ᵀ = r1 θ̇1 + r2 θ̇2 with K = [l3 e13 | −l4 e24]
     r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
@@ -224,27 +288,79 @@ def scaled_jacobians(design: Design, theta) -> ScaledJacobians:
     a32 = -l4 * (c24 * r2x + s24 * r2y)
     a41 = -l3 * (c13 * r1x + s13 * r1y)
     a42 = -l3 * (c13 * r2x + s13 * r2y)
-    n = th.shape[0]
+    e1x, e1y = -l1 * s1, l1 * c1
+    e13x, e13y = -l5 * s13, l5 * c13
+    j00 = D * (e1x + e13x) + e13x * a31
+    j10 = D * (e1y + e13y) + e13y * a31
+    j01 = e13x * a32
+    j11 = e13y * a32
+    return D, a31, a32, a41, a42, j00, j01, j10, j11
+
+
+def scaled_jacobians(design: Design, theta) -> ScaledJacobians:
+    """The closure's Jacobians, each multiplied by D = l3 l4 sin(φ3 − φ4)."""
+    t = trig_from_theta(theta)
+    D, a31, a32, a41, a42, j00, j01, j10, j11 = _jacobian_terms(design.l_m, t)
+    n = D.shape[0]
     JGt = np.zeros((n, 4, 2))
     JGt[:, 0, 0] = D
     JGt[:, 1, 1] = D
     JGt[:, 2, 0], JGt[:, 2, 1] = a31, a32
     JGt[:, 3, 0], JGt[:, 3, 1] = a41, a42
-    e1x, e1y = -l1 * s1, l1 * c1
-    e13x, e13y = -l5 * s13, l5 * c13
     Jt = np.empty((n, 2, 2))
-    Jt[:, 0, 0] = D * (e1x + e13x) + e13x * a31
-    Jt[:, 1, 0] = D * (e1y + e13y) + e13y * a31
-    Jt[:, 0, 1] = e13x * a32
-    Jt[:, 1, 1] = e13y * a32
+    Jt[:, 0, 0], Jt[:, 0, 1], Jt[:, 1, 0], Jt[:, 1, 1] = j00, j01, j10, j11
     return ScaledJacobians(D=D, Jt=Jt, JGt=JGt)
+
+
+@dataclass(frozen=True, slots=True)
+class BrakeColumns:
+    """The four brake columns of the force map, each multiplied by D²·k_i/det-sign-free.
+
+    ``x[i], y[i]`` (4, N) is k_i · adj(J̃)ᵀ J̃_Gᵀ Mᵀ e_i: parallel to the handle force of brake i
+    alone when ``det > 0``, anti-parallel when ``det < 0``. Scaling by k_i > 0 keeps k → 0 finite
+    (column i of Mᵀ carries 1/k_i).
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    det: np.ndarray  #: (N,) det J̃
+    status: np.ndarray  #: (N,) PARALLEL_SINGULAR / SERIAL_SINGULAR / DEGENERATE_FORCE bits
+
+
+def brake_columns(design: Design, t: PoseTrig) -> BrakeColumns:
+    """Division-free brake columns of F = J⁻ᵀ J_Gᵀ Mᵀ τ_B (Eq. 15) with explicit 2×2/2×4 algebra."""
+    l1, l2, l3, l4, l5 = design.l_m
+    k1, k2, k3, k4 = design.k
+    D, a31, a32, a41, a42, j00, j01, j10, j11 = _jacobian_terms(design.l_m, t)
+    # k_i · (J̃_Gᵀ Mᵀ) e_i: Mᵀ e3 = e1 + e3/k3, Mᵀ e4 = e2 + e4/k4 (the tendon loads joint 1, 2)
+    gx = (D, None, k3 * D + a31, a41)
+    gy = (None, D, a32, k4 * D + a42)
+    n = D.shape[0]
+    x = np.empty((4, n))
+    y = np.empty((4, n))
+    # adj(J̃)ᵀ g = (j11 gx − j10 gy, −j01 gx + j00 gy)
+    x[0], y[0] = j11 * D, -j01 * D
+    x[1], y[1] = -j10 * D, j00 * D
+    for i in (2, 3):
+        x[i] = j11 * gx[i] - j10 * gy[i]
+        y[i] = j00 * gy[i] - j01 * gx[i]
+    det = j00 * j11 - j01 * j10
+    status = np.zeros(n, dtype=np.int64)
+    status[np.abs(D) <= SINGULAR_RTOL * l3 * l4] |= Status.PARALLEL_SINGULAR
+    scale = np.sqrt((j00 * j00 + j10 * j10) * (j01 * j01 + j11 * j11))
+    status[np.abs(det) <= SINGULAR_RTOL * np.maximum(scale, 1e-300)] |= Status.SERIAL_SINGULAR
+    norm2 = x * x + y * y
+    ref2 = norm2.max(axis=0)
+    degenerate = (norm2.min(axis=0) <= 1e-24 * ref2) | (ref2 == 0)
+    status[degenerate] |= Status.DEGENERATE_FORCE
+    return BrakeColumns(x=x, y=y, det=det, status=status)
 
 
 @dataclass(frozen=True, slots=True)
 class ForceMap:
     """The brake-torque → handle-force map F = W τ_B (Eq. 15 with τ = Mᵀ τ_B)."""
 
-    numerator: np.ndarray  #: (N, 2, 4) adj(J̃)ᵀ J̃_Gᵀ Mᵀ — finite everywhere
+    numerator: np.ndarray  #: (N, 2, 4) adj(J̃)ᵀ J̃_Gᵀ Mᵀ — finite wherever k_i > 0
     det: np.ndarray  #: (N,) det J̃; W = numerator / det
     status: np.ndarray  #: (N,) Status bits for singular poses
 
@@ -257,21 +373,10 @@ class ForceMap:
 
 def force_map(design: Design, theta) -> ForceMap:
     th = np.atleast_2d(np.asarray(theta, dtype=float))
-    sj = scaled_jacobians(design, th)
-    Jt = sj.Jt
-    # adj(J̃)ᵀ = [[d, −c], [−b, a]] for J̃ = [[a, b], [c, d]]
-    adjT = np.empty_like(Jt)
-    adjT[:, 0, 0] = Jt[:, 1, 1]
-    adjT[:, 0, 1] = -Jt[:, 1, 0]
-    adjT[:, 1, 0] = -Jt[:, 0, 1]
-    adjT[:, 1, 1] = Jt[:, 0, 0]
-    det = Jt[:, 0, 0] * Jt[:, 1, 1] - Jt[:, 0, 1] * Jt[:, 1, 0]
-    MT = tendon_matrix(design.k).T
-    numerator = adjT @ np.swapaxes(sj.JGt, 1, 2) @ MT
-    status = np.zeros(th.shape[0], dtype=np.int64)
-    l1, l2, l3, l4, l5 = design.l_m
-    status[np.abs(sj.D) <= SINGULAR_RTOL * l3 * l4] |= Status.PARALLEL_SINGULAR
-    scale = np.linalg.norm(Jt[:, :, 0], axis=1) * np.linalg.norm(Jt[:, :, 1], axis=1)
-    status[np.abs(det) <= SINGULAR_RTOL * np.maximum(scale, 1e-300)] |= Status.SERIAL_SINGULAR
+    t = trig_from_theta(th)
+    bc = brake_columns(design, t)
+    k = np.asarray(design.k, dtype=float)
+    numerator = np.stack([bc.x.T, bc.y.T], axis=1) / k[None, None, :]
+    status = bc.status.copy()
     status[~np.all(np.isfinite(th), axis=1)] |= Status.NONFINITE
-    return ForceMap(numerator=numerator, det=det, status=status)
+    return ForceMap(numerator=numerator, det=bc.det, status=status)
