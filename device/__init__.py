@@ -1,0 +1,1 @@
+"""Device layer: the register map (``device.registers``) and the rig interface."""

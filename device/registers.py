@@ -1,0 +1,729 @@
+"""The Modbus register map of the brake rig: the one source of truth for emulator and client.
+
+Every signal has a unit id, a **0-based protocol address** (the number that goes into the
+Modbus PDU; no hidden +1 anywhere), a data type, a word order, a scale, an engineering unit
+and an access mode. All signals are *holding registers* (FC3 read, FC6/FC16 write, FC23
+read/write multiple), so one FC23 per control cycle writes every command and reads every
+input. ``python -m device.registers`` prints the table that is committed as
+``docs/registers.md``.
+
+Public API (stable; the device client and the emulator both use only this)
+--------------------------------------------------------------------------
+Types and constants
+    ``DType`` (INT16, UINT16, INT32, UINT32, FLOAT32; ``.words``), ``WordOrder`` (HIGH_FIRST,
+    LOW_FIRST), ``Access`` (R, W, RW), ``Signal``, ``Span(unit_id, address, count)``,
+    ``RegisterMap``, ``RegisterMapError(ValueError)``, ``CommandBits``, ``StatusBits``,
+    ``FaultBits`` (IntFlag), ``MAP_VERSION``, ``TEST_UNIT_ID``.
+Maps
+    ``DEFAULT_MAP`` - one contiguous process image on unit 1 (plus the test unit).
+    ``SPLIT_MAP``   - the same signals spread over amplifier (unit 1), encoder card (unit 2)
+    and force sensor (unit 3), as a real rig might wire them.
+Pure encode/decode (engineering units <-> 16-bit register words)
+    ``encode_value(signal, value) -> list[int]``, ``decode_value(signal, words) -> int|float``,
+    ``RegisterMap.encode(values: Mapping[name, value]) -> dict[(unit, address), word]``,
+    ``RegisterMap.decode(unit_id, start, words) -> dict[name, value]`` (every signal wholly
+    inside the given words), ``RegisterMap.command_spans()`` / ``input_spans()`` /
+    ``config_spans()`` / ``test_spans()`` (the contiguous blocks to transfer, one per unit),
+    ``pack_command(cmd, regmap) -> dict[unit, (start, words)]``,
+    ``unpack_inputs(blocks, regmap) -> Inputs`` with ``blocks = {unit: (start, words)}``,
+    ``counts_delta(prev, new)`` (wrap-safe difference of int32 counters),
+    ``u32_delta(prev, new)`` (same for the uint32 counters).
+Value objects
+    ``Command(enable, fault_reset, heartbeat, current_a)``, ``Inputs(...)`` (see fields).
+
+Semantics (what the emulator implements and what a client may rely on)
+---------------------------------------------------------------------
+* ``command`` (CommandBits): ENABLE must be set for any current to flow; FAULT_RESET clears
+  latched faults on its rising edge (0 -> 1) provided their cause has gone (a pressed e-stop
+  stays latched). Send FAULT_RESET for one cycle, then clear it.
+* ``heartbeat``: the client changes it (e.g. +1 mod 65536) with every new command. A *valid
+  command* is a write covering ``heartbeat`` whose value differs from the previous one; only a
+  valid command feeds the comms watchdog and, in lockstep, advances the plant. Rewriting the
+  same heartbeat (a retried frame) is harmless: it neither steps nor feeds the watchdog.
+  The inputs echo the heartbeat of the last applied command in ``heartbeat_echo``.
+* Currents are magnitudes (a brake cannot choose its direction), uint16 in mA. A command above
+  the amplifier limit (``Design.limits.brake_current_max_a``) latches OVER_CURRENT and
+  releases all brakes.
+* Comms watchdog: ``watchdog_timeout_ms`` (config, default 50). It arms on the first valid
+  command; if no valid command follows within the timeout, all currents go to zero and
+  WATCHDOG latches until a FAULT_RESET. The watchdog runs on the wall clock in realtime mode;
+  in lockstep mode plant time only moves on commands, so it is off unless the server is
+  started with a lockstep watchdog (then it also uses the wall clock).
+* Lockstep: the control period is the config register ``lockstep_period_us`` (default
+  1000 us, set from the server's start-up config and writable by the client, allowed
+  10..1_000_000 us). Each valid command advances the plant by exactly that period *before*
+  the reply's read part is served: an FC23 (the spec writes before it reads) returns the state
+  at the end of the period driven by the command it carried. ``sample_counter`` counts
+  refreshes of the input image (one per lockstep period; in realtime one per internal plant
+  step). ``plant_time_us`` is plant time in microseconds, uint32, wrapping after ~71.6 min:
+  use ``u32_delta``.
+* Addressing: on each unit, every address from 0 to the last signal's end may be read (unused
+  addresses read 0; reading a ``w`` register returns the last value written). Writing an
+  ``r`` register, or any address past the end, gets Modbus exception 02 (illegal data
+  address); an out-of-range config value gets exception 03 (illegal data value).
+* Encoder counts are int32 on the brake shafts and wrap modulo 2**32: use ``counts_delta``.
+* ``late_steps``: realtime plant steps that ran late (the emulator could not keep up).
+* Test unit (``TEST_UNIT_ID``): fault injection reachable by any Modbus master - reply delay,
+  drop all connections, frozen encoders, amplifier fault, e-stop input. Not on real hardware.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import struct
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+
+MAP_VERSION = 1
+RIG_UNIT_ID = 1
+TEST_UNIT_ID = 100
+
+
+class RegisterMapError(ValueError):
+    """A value cannot be encoded, or a map is inconsistent. Names the signal and the range."""
+
+
+class DType(enum.Enum):
+    INT16 = "int16"
+    UINT16 = "uint16"
+    INT32 = "int32"
+    UINT32 = "uint32"
+    FLOAT32 = "float32"
+
+    @property
+    def words(self) -> int:
+        return 1 if self in (DType.INT16, DType.UINT16) else 2
+
+
+class WordOrder(enum.Enum):
+    """Order of the two 16-bit words of a 32-bit value (bytes inside a word are big-endian)."""
+
+    HIGH_FIRST = "high word first"
+    LOW_FIRST = "low word first"
+
+
+class Access(enum.Enum):
+    R = "r"
+    W = "w"
+    RW = "rw"
+
+
+class CommandBits(enum.IntFlag):
+    ENABLE = 0x0001
+    FAULT_RESET = 0x0002
+
+
+class StatusBits(enum.IntFlag):
+    ENABLED = 0x0001  # amplifier output on (ENABLE set and no fault latched)
+    FAULT = 0x0002  # some fault latched (see ``faults``)
+    ESTOP_INPUT = 0x0004  # e-stop input pressed right now
+    LOCKSTEP = 0x0008  # the emulator runs in lockstep mode
+    WATCHDOG_ARMED = 0x0010  # a valid command has been seen; the watchdog is running
+
+
+class FaultBits(enum.IntFlag):
+    WATCHDOG = 0x0001  # no valid command within watchdog_timeout_ms
+    OVER_CURRENT = 0x0002  # commanded current above the amplifier limit
+    ESTOP = 0x0004  # e-stop pressed (stays latched while pressed)
+    AMPLIFIER = 0x0008  # amplifier hardware fault
+    BAD_CONFIG = 0x0010  # a config register was written out of range (value ignored)
+
+
+_INT_RANGE = {
+    DType.INT16: (-(2**15), 2**15 - 1),
+    DType.UINT16: (0, 2**16 - 1),
+    DType.INT32: (-(2**31), 2**31 - 1),
+    DType.UINT32: (0, 2**32 - 1),
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Signal:
+    """One signal. Engineering value = raw * scale (for float32, scale must be 1)."""
+
+    name: str
+    unit_id: int
+    address: int
+    dtype: DType
+    access: Access
+    scale: float = 1.0
+    unit: str = ""
+    word_order: WordOrder = WordOrder.HIGH_FIRST
+    description: str = ""
+    block: str = "input"  # command | input | config | test
+
+    @property
+    def words(self) -> int:
+        return self.dtype.words
+
+    @property
+    def end(self) -> int:
+        """One past the last address used."""
+        return self.address + self.dtype.words
+
+    @property
+    def range(self) -> tuple[float, float]:
+        """Encodable engineering range."""
+        if self.dtype is DType.FLOAT32:
+            m = struct.unpack(">f", b"\x7f\x7f\xff\xff")[0]
+            return (-m, m)
+        lo, hi = _INT_RANGE[self.dtype]
+        return (lo * self.scale, hi * self.scale)
+
+
+@dataclass(frozen=True, slots=True)
+class Span:
+    """A contiguous run of registers on one unit."""
+
+    unit_id: int
+    address: int
+    count: int
+
+
+def _raw_words(dtype: DType, order: WordOrder, raw: int | float) -> list[int]:
+    if dtype is DType.FLOAT32:
+        b = struct.pack(">f", raw)
+    elif dtype is DType.INT16:
+        return [raw & 0xFFFF]
+    elif dtype is DType.UINT16:
+        return [raw]
+    else:
+        b = struct.pack(">i" if dtype is DType.INT32 else ">I", raw)
+    hi, lo = (b[0] << 8) | b[1], (b[2] << 8) | b[3]
+    return [hi, lo] if order is WordOrder.HIGH_FIRST else [lo, hi]
+
+
+def encode_value(signal: Signal, value: float | int) -> list[int]:
+    """Engineering value -> register words. Raises RegisterMapError if it does not fit."""
+    if isinstance(value, bool):
+        value = int(value)
+    if not isinstance(value, int | float) or (
+        isinstance(value, float) and not math.isfinite(value)
+    ):
+        raise RegisterMapError(f"{signal.name}: need a finite number, got {value!r}")
+    lo, hi = signal.range
+    if signal.dtype is DType.FLOAT32:
+        if not lo <= value <= hi:
+            raise RegisterMapError(
+                f"{signal.name}: must be in [{lo:g}, {hi:g}] {signal.unit}, got {value!r}"
+            )
+        return _raw_words(signal.dtype, signal.word_order, float(value))
+    raw = (
+        int(value)
+        if (signal.scale == 1.0 and isinstance(value, int))
+        else round(value / signal.scale)
+    )
+    rlo, rhi = _INT_RANGE[signal.dtype]
+    if not rlo <= raw <= rhi:
+        raise RegisterMapError(
+            f"{signal.name}: must be in [{lo:g}, {hi:g}] {signal.unit}, got {value!r}".replace(
+                " ,", ","
+            )
+        )
+    return _raw_words(signal.dtype, signal.word_order, raw)
+
+
+def decode_value(signal: Signal, words: Iterable[int]) -> int | float:
+    """Register words -> engineering value (ints stay int when scale is 1)."""
+    w = list(words)
+    if len(w) != signal.words or any(not 0 <= x <= 0xFFFF for x in w):
+        raise RegisterMapError(f"{signal.name}: need {signal.words} words in 0..65535, got {w!r}")
+    if signal.dtype is DType.UINT16:
+        raw: int | float = w[0]
+    elif signal.dtype is DType.INT16:
+        raw = w[0] - 0x10000 if w[0] & 0x8000 else w[0]
+    else:
+        hi, lo = (w[0], w[1]) if signal.word_order is WordOrder.HIGH_FIRST else (w[1], w[0])
+        b = bytes((hi >> 8, hi & 0xFF, lo >> 8, lo & 0xFF))
+        fmt = {DType.INT32: ">i", DType.UINT32: ">I", DType.FLOAT32: ">f"}[signal.dtype]
+        raw = struct.unpack(fmt, b)[0]
+        if signal.dtype is DType.FLOAT32:
+            return raw
+    return raw if signal.scale == 1.0 else raw * signal.scale
+
+
+def counts_delta(prev: int, new: int) -> int:
+    """Wrap-safe difference new - prev of two int32 encoder readings (|true delta| < 2**31)."""
+    return ((new - prev + 2**31) % 2**32) - 2**31
+
+
+def u32_delta(prev: int, new: int) -> int:
+    """Wrap-safe forward difference of two uint32 counters (sample_counter, plant_time_us)."""
+    return (new - prev) % 2**32
+
+
+class RegisterMap:
+    """A set of non-overlapping signals, looked up by name or by (unit, address)."""
+
+    def __init__(self, name: str, signals: Iterable[Signal]):
+        self.name = name
+        self.signals: tuple[Signal, ...] = tuple(
+            sorted(signals, key=lambda s: (s.unit_id, s.address))
+        )
+        self._by_name = {}
+        used: dict[tuple[int, int], str] = {}
+        for s in self.signals:
+            if s.name in self._by_name:
+                raise RegisterMapError(f"{self.name}: signal {s.name} defined twice")
+            if not 0 <= s.unit_id <= 255 or not 0 <= s.address or s.end > 0x10000:
+                raise RegisterMapError(f"{s.name}: unit 0..255 and address 0..65535 required")
+            if s.dtype is DType.FLOAT32 and s.scale != 1.0:
+                raise RegisterMapError(f"{s.name}: float32 signals take scale 1")
+            for a in range(s.address, s.end):
+                if (s.unit_id, a) in used:
+                    raise RegisterMapError(
+                        f"{s.name}: unit {s.unit_id} address {a} already used by "
+                        f"{used[(s.unit_id, a)]}"
+                    )
+                used[(s.unit_id, a)] = s.name
+            self._by_name[s.name] = s
+        self._owner = used
+
+    def __getitem__(self, name: str) -> Signal:
+        try:
+            return self._by_name[name]
+        except KeyError:
+            raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._by_name
+
+    def __iter__(self):
+        return iter(self.signals)
+
+    def owner(self, unit_id: int, address: int) -> str | None:
+        """Name of the signal that occupies (unit, address), or None."""
+        return self._owner.get((unit_id, address))
+
+    @property
+    def unit_ids(self) -> tuple[int, ...]:
+        return tuple(sorted({s.unit_id for s in self.signals}))
+
+    def block(self, block: str) -> tuple[Signal, ...]:
+        return tuple(s for s in self.signals if s.block == block)
+
+    def spans(self, block: str) -> tuple[Span, ...]:
+        """Smallest covering span per unit of the signals of one block (gaps read as 0)."""
+        out = []
+        for u in self.unit_ids:
+            sig = [s for s in self.signals if s.block == block and s.unit_id == u]
+            if sig:
+                start = min(s.address for s in sig)
+                out.append(Span(u, start, max(s.end for s in sig) - start))
+        return tuple(out)
+
+    def command_spans(self) -> tuple[Span, ...]:
+        return self.spans("command")
+
+    def input_spans(self) -> tuple[Span, ...]:
+        return self.spans("input")
+
+    def config_spans(self) -> tuple[Span, ...]:
+        return self.spans("config")
+
+    def test_spans(self) -> tuple[Span, ...]:
+        return self.spans("test")
+
+    def encode(self, values: Mapping[str, float | int]) -> dict[tuple[int, int], int]:
+        """{signal name: engineering value} -> {(unit, address): word}."""
+        out: dict[tuple[int, int], int] = {}
+        for name, v in values.items():
+            s = self[name]
+            for i, w in enumerate(encode_value(s, v)):
+                out[(s.unit_id, s.address + i)] = w
+        return out
+
+    def decode(
+        self, unit_id: int, start: int, words: list[int] | tuple[int, ...]
+    ) -> dict[str, int | float]:
+        """Decode every signal of ``unit_id`` lying wholly inside words[start:start+len]."""
+        end = start + len(words)
+        return {
+            s.name: decode_value(s, words[s.address - start : s.end - start])
+            for s in self.signals
+            if s.unit_id == unit_id and start <= s.address and s.end <= end
+        }
+
+    def to_markdown(self) -> str:
+        lines = [
+            f"### Map `{self.name}`",
+            "",
+            "| unit | address | words | type | word order | scale | unit | access | block "
+            "| signal | description |",
+            "|---:|---:|---:|---|---|---:|---|---|---|---|---|",
+        ]
+        for s in self.signals:
+            order = s.word_order.value if s.words == 2 else ""
+            lines.append(
+                f"| {s.unit_id} | {s.address} | {s.words} | {s.dtype.value} | {order} "
+                f"| {s.scale:g} | {s.unit} | {s.access.value} | {s.block} "
+                f"| `{s.name}` | {s.description} |"
+            )
+        lines.append("")
+        lines.append(
+            "Transfers per cycle: "
+            + "; ".join(
+                f"{blk} "
+                + ", ".join(f"unit {p.unit_id} @{p.address}+{p.count}" for p in self.spans(blk))
+                for blk in ("command", "input")
+                if self.spans(blk)
+            )
+            + "."
+        )
+        return "\n".join(lines) + "\n"
+
+
+# ---------------------------------------------------------------------------------------------
+# Value objects for one cycle
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """What the client writes each cycle."""
+
+    enable: bool
+    heartbeat: int
+    current_a: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    fault_reset: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Inputs:
+    """What the client reads each cycle (decoded to engineering units)."""
+
+    status: StatusBits
+    faults: FaultBits
+    heartbeat_echo: int
+    sample_counter: int
+    plant_time_us: int
+    encoder_counts: tuple[int, int, int, int]
+    force_n: tuple[float, float]
+    current_a: tuple[float, float, float, float]
+    late_steps: int
+
+
+BRAKES = (1, 2, 3, 4)
+
+
+def _signals(units: Mapping[str, tuple[int, int]]) -> list[Signal]:
+    """Build the signal list. ``units`` gives (unit_id, base address) per group."""
+    U16, I32, U32, F32 = DType.UINT16, DType.INT32, DType.UINT32, DType.FLOAT32
+    R, W, RW = Access.R, Access.W, Access.RW
+    out: list[Signal] = []
+
+    u, a = units["command"]
+    out += [
+        Signal(
+            "command",
+            u,
+            a,
+            U16,
+            W,
+            unit="bits",
+            block="command",
+            description="CommandBits: 0x1 ENABLE, 0x2 FAULT_RESET (rising edge)",
+        ),
+        Signal(
+            "heartbeat",
+            u,
+            a + 1,
+            U16,
+            W,
+            block="command",
+            description="change every cycle (+1 mod 65536); a change = a valid command",
+        ),
+    ]
+    out += [
+        Signal(
+            f"brake{i}_current_cmd_a",
+            u,
+            a + 1 + i,
+            U16,
+            W,
+            0.001,
+            "A",
+            block="command",
+            description=f"brake B{i} current magnitude command",
+        )
+        for i in BRAKES
+    ]
+
+    u, a = units["status"]
+    out += [
+        Signal(
+            "status",
+            u,
+            a,
+            U16,
+            R,
+            unit="bits",
+            description="StatusBits: 0x1 ENABLED, 0x2 FAULT, "
+            "0x4 ESTOP_INPUT, 0x8 LOCKSTEP, 0x10 WATCHDOG_ARMED",
+        ),
+        Signal(
+            "faults",
+            u,
+            a + 1,
+            U16,
+            R,
+            unit="bits",
+            description="FaultBits (latched): 0x1 WATCHDOG, "
+            "0x2 OVER_CURRENT, 0x4 ESTOP, 0x8 AMPLIFIER, 0x10 BAD_CONFIG",
+        ),
+        Signal(
+            "heartbeat_echo", u, a + 2, U16, R, description="heartbeat of the last applied command"
+        ),
+        Signal("late_steps", u, a + 3, U32, R, description="realtime plant steps that ran late"),
+        Signal(
+            "sample_counter", u, a + 5, U32, R, description="input image refreshes (wraps mod 2^32)"
+        ),
+        Signal(
+            "plant_time_us",
+            u,
+            a + 7,
+            U32,
+            R,
+            unit="us",
+            description="plant time (wraps after 71.6 min)",
+        ),
+    ]
+    out += [
+        Signal(
+            f"brake{i}_current_a",
+            u,
+            a + 8 + i,
+            U16,
+            R,
+            0.001,
+            "A",
+            description=f"brake B{i} measured current",
+        )
+        for i in BRAKES
+    ]
+
+    u, a = units["encoder"]
+    out += [
+        Signal(
+            f"encoder{i}_counts",
+            u,
+            a + 2 * (i - 1),
+            I32,
+            R,
+            unit="counts",
+            description=f"brake B{i} shaft angle (wraps mod 2^32)",
+        )
+        for i in BRAKES
+    ]
+
+    u, a = units["force"]
+    out += [
+        Signal(
+            "force_x_n",
+            u,
+            a,
+            F32,
+            R,
+            unit="N",
+            description="handle force sensor Fx (hand on handle)",
+        ),
+        Signal("force_y_n", u, a + 2, F32, R, unit="N", description="handle force sensor Fy"),
+    ]
+
+    u, a = units["config"]
+    out += [
+        Signal(
+            "map_version",
+            u,
+            a,
+            U16,
+            R,
+            block="config",
+            description=f"layout version ({MAP_VERSION})",
+        ),
+        Signal(
+            "lockstep_period_us",
+            u,
+            a + 1,
+            U32,
+            RW,
+            unit="us",
+            block="config",
+            description="lockstep: plant time advanced per valid command (10..1000000)",
+        ),
+        Signal(
+            "watchdog_timeout_ms",
+            u,
+            a + 3,
+            U16,
+            RW,
+            unit="ms",
+            block="config",
+            description="comms watchdog timeout (1..60000)",
+        ),
+        Signal(
+            "encoder_counts_per_rev",
+            u,
+            a + 4,
+            U32,
+            R,
+            unit="counts",
+            block="config",
+            description="encoder resolution of the brake shafts",
+        ),
+    ]
+
+    u = TEST_UNIT_ID
+    out += [
+        Signal(
+            "inject_reply_delay_ms",
+            u,
+            0,
+            U16,
+            RW,
+            unit="ms",
+            block="test",
+            description="delay every reply by this much (0 = off)",
+        ),
+        Signal(
+            "inject_drop_connections",
+            u,
+            1,
+            U16,
+            W,
+            block="test",
+            description="write 1: close every client connection after this reply",
+        ),
+        Signal(
+            "inject_freeze_encoders",
+            u,
+            2,
+            U16,
+            RW,
+            unit="bits",
+            block="test",
+            description="bit i-1 set: encoder i stops updating",
+        ),
+        Signal(
+            "inject_amplifier_fault",
+            u,
+            3,
+            U16,
+            RW,
+            block="test",
+            description="1: amplifier reports a hardware fault (latches AMPLIFIER)",
+        ),
+        Signal("inject_estop", u, 4, U16, RW, block="test", description="1: e-stop input pressed"),
+    ]
+    return out
+
+
+# One contiguous process image on unit 1: commands at 0..5, inputs at 16..40, config at 64..69.
+# FC23 per cycle: write unit 1 @0 count 6, read unit 1 @16 count 25.
+DEFAULT_MAP = RegisterMap(
+    "default",
+    _signals(
+        {
+            "command": (RIG_UNIT_ID, 0),
+            "status": (RIG_UNIT_ID, 16),
+            "encoder": (RIG_UNIT_ID, 29),
+            "force": (RIG_UNIT_ID, 37),
+            "config": (RIG_UNIT_ID, 64),
+        }
+    ),
+)
+
+# The same signals wired as a real rig might: amplifier (commands, status, currents, config) on
+# unit 1, encoder card on unit 2, force sensor on unit 3. Three reads + one write per cycle.
+SPLIT_MAP = RegisterMap(
+    "split",
+    _signals(
+        {
+            "command": (1, 0),
+            "status": (1, 16),
+            "encoder": (2, 0),
+            "force": (3, 0),
+            "config": (1, 64),
+        }
+    ),
+)
+
+
+def pack_command(
+    cmd: Command, regmap: RegisterMap = DEFAULT_MAP
+) -> dict[int, tuple[int, list[int]]]:
+    """Command -> {unit: (start address, words)} covering each unit's command span."""
+    bits = (CommandBits.ENABLE if cmd.enable else 0) | (
+        CommandBits.FAULT_RESET if cmd.fault_reset else 0
+    )
+    values: dict[str, float | int] = {
+        "command": int(bits),
+        "heartbeat": int(cmd.heartbeat) & 0xFFFF,
+    }
+    if len(cmd.current_a) != 4:
+        raise RegisterMapError(f"current_a: need 4 brake currents, got {len(cmd.current_a)}")
+    for i, c in zip(BRAKES, cmd.current_a, strict=True):
+        values[f"brake{i}_current_cmd_a"] = c
+    words = regmap.encode(values)
+    out = {}
+    for sp in regmap.command_spans():
+        out[sp.unit_id] = (
+            sp.address,
+            [words.get((sp.unit_id, sp.address + j), 0) for j in range(sp.count)],
+        )
+    return out
+
+
+def unpack_inputs(
+    blocks: Mapping[int, tuple[int, list[int] | tuple[int, ...]]], regmap: RegisterMap = DEFAULT_MAP
+) -> Inputs:
+    """{unit: (start, words)} as read from the input spans -> Inputs."""
+    v: dict[str, int | float] = {}
+    for unit, (start, words) in blocks.items():
+        v.update(regmap.decode(unit, start, list(words)))
+    try:
+        return Inputs(
+            status=StatusBits(int(v["status"])),
+            faults=FaultBits(int(v["faults"])),
+            heartbeat_echo=int(v["heartbeat_echo"]),
+            sample_counter=int(v["sample_counter"]),
+            plant_time_us=int(v["plant_time_us"]),
+            encoder_counts=tuple(int(v[f"encoder{i}_counts"]) for i in BRAKES),  # type: ignore[arg-type]
+            force_n=(float(v["force_x_n"]), float(v["force_y_n"])),
+            current_a=tuple(float(v[f"brake{i}_current_a"]) for i in BRAKES),  # type: ignore[arg-type]
+            late_steps=int(v["late_steps"]),
+        )
+    except KeyError as e:
+        raise RegisterMapError(
+            f"{regmap.name}: input signal {e.args[0]} not in the blocks read"
+        ) from None
+
+
+def markdown() -> str:
+    """The text of docs/registers.md."""
+    doc = (__doc__ or "").split("Semantics", 1)[1].split("\n", 2)[2]
+    parts = [
+        "# Register map",
+        "",
+        "Generated by `python -m device.registers > docs/registers.md` from `device/registers.py`;",
+        "do not edit by hand. Addresses are 0-based protocol addresses (as in the Modbus PDU).",
+        "All signals are holding registers (FC3 / FC6 / FC16 / FC23). Bytes within a word are",
+        "big-endian; 32-bit values state their word order. Engineering value = raw x scale.",
+        "",
+        f"Map version {MAP_VERSION}. Test unit id {TEST_UNIT_ID} (fault injection, emulator only).",
+        "",
+        "## Semantics",
+        "",
+        doc.strip("\n"),
+        "",
+        "## Tables",
+        "",
+        DEFAULT_MAP.to_markdown(),
+        SPLIT_MAP.to_markdown(),
+    ]
+    return "\n".join(parts).rstrip("\n") + "\n"
+
+
+if __name__ == "__main__":
+    sys.stdout.write(markdown())
