@@ -127,8 +127,11 @@ class PoseTrig:
         """Φ (N×4) wrapped to [−π, π)."""
         th1 = np.arctan2(self.s1, self.c1)
         th2 = np.arctan2(self.s2, self.c2)
-        th3 = np.arctan2(self.s13 * self.c1 - self.c13 * self.s1, self.c13 * self.c1 + self.s13 * self.s1)
-        th4 = np.arctan2(self.s24 * self.c2 - self.c24 * self.s2, self.c24 * self.c2 + self.s24 * self.s2)
+        # relative angles from the rotation between absolute directions (no wrap needed)
+        th3 = np.arctan2(self.s13 * self.c1 - self.c13 * self.s1,
+                         self.c13 * self.c1 + self.s13 * self.s1)
+        th4 = np.arctan2(self.s24 * self.c2 - self.c24 * self.s2,
+                         self.c24 * self.c2 + self.s24 * self.s2)
         return wrap_angle(np.stack([th1, th2, th3, th4], axis=-1))
 
 
@@ -220,7 +223,9 @@ def assembly_sign(design: Design, theta) -> np.ndarray:
     return np.sign(ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
 
 
-def forward_kinematics(design: Design, theta12, assembly) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def forward_kinematics(
+    design: Design, theta12, assembly
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Handle position from the actuated angles (θ1, θ2) (N×2) for a closure ``assembly`` (±1).
 
     Returns ``(p (N×2), theta (N×4), ok (N,))``; ``ok`` is False where links 1, 2 are placed
@@ -228,20 +233,19 @@ def forward_kinematics(design: Design, theta12, assembly) -> tuple[np.ndarray, n
     """
     t = np.atleast_2d(np.asarray(theta12, dtype=float))
     l1, l2, l3, l4, l5 = design.l_m
-    a = l1 * _u(t[:, 0])
-    b = l2 * _u(t[:, 1])
-    d = b - a
-    dist = np.hypot(d[:, 0], d[:, 1])
-    # angle at A between A→B and A→C
-    gamma, bad = _circle_angle(dist, l3, l4)
-    base = np.arctan2(d[:, 1], d[:, 0])
-    phi3 = base + np.asarray(assembly, dtype=float) * gamma
-    c = a + l3 * _u(phi3)
-    p = a + l5 * _u(phi3)
-    phi4 = np.arctan2(c[:, 1] - b[:, 1], c[:, 0] - b[:, 0])
-    theta = np.stack(
-        [t[:, 0], t[:, 1], wrap_angle(phi3 - t[:, 0]), wrap_angle(phi4 - t[:, 1])], axis=-1
-    )
+    c1, s1, c2, s2 = np.cos(t[:, 0]), np.sin(t[:, 0]), np.cos(t[:, 1]), np.sin(t[:, 1])
+    ax, ay, bx, by = l1 * c1, l1 * s1, l2 * c2, l2 * s2
+    dist = np.sqrt((bx - ax) ** 2 + (by - ay) ** 2)
+    ux, uy = _unit(bx - ax, by - ay)
+    # link 3 turns from A→B by the angle at A of the triangle A-B-C (law of cosines)
+    side = np.broadcast_to(np.asarray(assembly, dtype=float), dist.shape)
+    c13, s13, bad = _elbow(ux, uy, dist, l3, l4, side)
+    cx, cy = ax + l3 * c13, ay + l3 * s13
+    c24, s24 = _unit(cx - bx, cy - by)
+    p = np.stack([ax + l5 * c13, ay + l5 * s13], axis=-1)
+    tr = PoseTrig(c1, s1, c2, s2, c13, s13, c24, s24, np.zeros(dist.shape, np.int64), 0 * dist)
+    theta = tr.theta()
+    theta[:, :2] = t[:, :2]
     return p, theta, ~bad
 
 
