@@ -14,6 +14,7 @@ reported next to them (see :class:`Analysis`).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -260,3 +261,19 @@ def serial_reference_forces(l1: float, l2: float, theta1, theta2) -> np.ndarray:
         j1 = j1 / np.linalg.norm(j1, axis=-1, keepdims=True)
         j2 = j2 / np.linalg.norm(j2, axis=-1, keepdims=True)
     return np.stack([j1, -j1, j2, -j2], axis=1)
+
+
+def max_beta_histogram(P_f, bin_deg: float = 10.0) -> tuple[np.ndarray, np.ndarray]:
+    """Histogram of the per-point max β (the paper's Fig. 9): (edges_deg, counts).
+
+    Bins of ``bin_deg`` degrees from 0° to 180° (the largest possible region for four
+    directions is π); NaN entries (invalid points) are left out — count them separately.
+    """
+    if not (math.isfinite(bin_deg) and 0 < bin_deg <= 180):
+        raise ValueError(f"bin_deg: must be in (0, 180] degrees, got {bin_deg!r}")
+    v = np.degrees(np.asarray(P_f, dtype=float))
+    v = v[np.isfinite(v)]
+    n = int(math.ceil(180.0 / bin_deg - 1e-9))
+    edges = np.minimum(np.arange(n + 1) * bin_deg, 180.0)
+    counts, _ = np.histogram(v, bins=edges)
+    return edges, counts

@@ -1,0 +1,106 @@
+"""Figures of the passive-FME analysis (matplotlib, Agg backend, PNG files).
+
+* :func:`plot_max_beta_histogram` — the paper's Fig. 9: histogram of max β per point.
+* :func:`plot_reference_force_map` — the paper's Fig. 10: the eight reference forces drawn at
+  a subsample of the working volume, over a colour map of max β per point.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only, never a window; must precede pyplot
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+
+from control.design import Design  # noqa: E402
+from control.fme import LABELS, fme_at_points, max_beta_histogram  # noqa: E402
+
+#: One colour per brake, shared by R_i+ and R_i− (R_i− dashed).
+BRAKE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
+
+
+def plot_max_beta_histogram(P_f_by_design: Mapping[str, np.ndarray], path: str | Path,
+                            bin_deg: float = 10.0, title: str | None = None) -> Path:
+    """Fig. 9 for one or more designs (per-point max β in radians, NaN = invalid)."""
+    path = Path(path)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
+    n = max(len(P_f_by_design), 1)
+    width = bin_deg / (n + 1)
+    for i, (name, pf) in enumerate(P_f_by_design.items()):
+        edges, counts = max_beta_histogram(pf, bin_deg)
+        ax.bar(edges[:-1] + (i + 0.5) * width, counts, width=width, align="edge", label=name)
+    ax.set_xlabel("max β at a point [°]")
+    ax.set_ylabel("number of points")
+    ax.set_xlim(0, 180)
+    ax.set_xticks(np.arange(0, 181, 20))
+    ax.set_title(title or "Histogram of the maximum β (paper Fig. 9)")
+    ax.legend()
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _subsample(points: np.ndarray, n_max: int) -> tuple[np.ndarray, float]:
+    """At most about ``n_max`` points spread evenly over the volume (one per square cell),
+    and the cell size [m]."""
+    span = float(np.ptp(points, axis=0).max()) if points.shape[0] > 1 else 0.0
+    if span == 0.0:
+        return points[:1], 0.05
+    area = float(np.prod(np.maximum(np.ptp(points, axis=0), span / 50)))
+    h = np.sqrt(area / max(n_max, 1))
+    for _ in range(20):
+        cells = np.floor((points - points.min(axis=0)) / h).astype(np.int64)
+        _, first = np.unique(cells, axis=0, return_index=True)
+        if first.size <= n_max:
+            break
+        h *= 1.15
+    return points[np.sort(first)], h
+
+
+def plot_reference_force_map(design: Design, points: np.ndarray, path: str | Path,
+                             n_arrows: int = 60, title: str | None = None) -> Path:
+    """Fig. 10: unit reference forces at up to ``n_arrows`` points, max β as background."""
+    path = Path(path)
+    points = np.asarray(points, dtype=float)
+    full = fme_at_points(design, points)
+    pf_deg = np.where(full.valid, np.degrees(full.regions.beta_rad.max(axis=1)), np.nan)
+    sub, cell_m = _subsample(points, n_arrows)
+    f = fme_at_points(design, sub)
+    length = 0.45 * cell_m
+    fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
+    sc = ax.scatter(points[:, 0], points[:, 1], c=pf_deg, s=3, cmap="viridis", alpha=0.35,
+                    vmin=45, vmax=180 if np.nanmax(pf_deg, initial=0) > 120 else 120)
+    fig.colorbar(sc, ax=ax, label="max β at the point [°]", shrink=0.8)
+    for j in range(8):
+        brake = j // 2
+        ok = f.valid
+        x0, y0 = sub[ok, 0], sub[ok, 1]
+        u = f.unit_forces[ok, j]
+        x1, y1 = x0 + length * u[:, 0], y0 + length * u[:, 1]
+        segs = np.stack([np.stack([x0, x1], 1), np.stack([y0, y1], 1)], axis=2)
+        ax.add_collection(LineCollection(
+            segs, colors=BRAKE_COLOURS[brake], linewidths=1.1,
+            linestyles="solid" if j % 2 == 0 else "dashed",
+            label=f"{LABELS[j]}" if j % 2 == 0 else f"{LABELS[j]} (dashed)"))
+    bad = ~full.valid
+    if bad.any():
+        ax.scatter(points[bad, 0], points[bad, 1], marker="x", c="k", s=10, label="invalid")
+    ax.plot([0], [0], "k^", ms=8, label="base axis O")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title or f"Reference forces of '{design.name}' (paper Fig. 10)")
+    ax.legend(loc="upper left", fontsize=6, ncol=3, framealpha=0.8)
+    ax.autoscale()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
