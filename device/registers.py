@@ -128,7 +128,7 @@ class FaultBits(enum.IntFlag):
     OVER_CURRENT = 0x0002  # commanded current above the amplifier limit
     ESTOP = 0x0004  # e-stop pressed (stays latched while pressed)
     AMPLIFIER = 0x0008  # amplifier hardware fault
-    BAD_CONFIG = 0x0010  # a config register was written out of range (value ignored)
+    BAD_CONFIG = 0x0010  # reserved (out-of-range config writes get exception 03 instead)
 
 
 _INT_RANGE = {
@@ -470,7 +470,7 @@ def _signals(units: Mapping[str, tuple[int, int]]) -> list[Signal]:
             R,
             unit="bits",
             description="FaultBits (latched): 0x1 WATCHDOG, "
-            "0x2 OVER_CURRENT, 0x4 ESTOP, 0x8 AMPLIFIER, 0x10 BAD_CONFIG",
+            "0x2 OVER_CURRENT, 0x4 ESTOP, 0x8 AMPLIFIER, 0x10 reserved",
         ),
         Signal(
             "heartbeat_echo", u, a + 2, U16, R, description="heartbeat of the last applied command"
