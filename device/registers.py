@@ -62,6 +62,9 @@ Semantics (what the emulator implements and what a client may rely on)
   ``r`` register, or any address past the end, gets Modbus exception 02 (illegal data
   address); an out-of-range config value gets exception 03 (illegal data value).
 * Encoder counts are int32 on the brake shafts and wrap modulo 2**32: use ``counts_delta``.
+  They are absolute: count 0 is brake-shaft angle 0, theta_B = counts * 2 pi / counts_per_rev
+  (``encoder_counts_per_rev`` in the config block); joint angles follow from
+  ``control.kinematics.joint_angles_from_brakes``.
 * ``late_steps``: realtime plant steps that ran late (the emulator could not keep up).
 * Test unit (``TEST_UNIT_ID``): fault injection reachable by any Modbus master - reply delay,
   drop all connections, frozen encoders, amplifier fault, e-stop input. Not on real hardware.
