@@ -1,0 +1,127 @@
+"""The FastAPI application: :func:`create_app`.
+
+The ``lifespan`` resolves the token, opens the store (marking runs left ``running`` by a dead
+service as ``interrupted``), spawns the bench process through the client factory (default
+:meth:`runtime.client.BenchClient.spawn`), pushes the saved walls, starts the queue runner and
+the telemetry hub; on shutdown it stops them, and ``BenchClient.close`` releases the brakes,
+closes the logs and ends the child processes.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Callable
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.responses import RedirectResponse
+from fastapi.staticfiles import StaticFiles
+
+from brakebench import __version__
+from control.design import load_design
+
+from . import errors
+from .auth import ControlLock
+from .bench import BenchClientLike, BenchGateway
+from .config import ServiceConfig, resolve_token
+from .routers import analysis, bench, control, experiments, logs, telemetry, walls
+from .runner import QueueRunner
+from .scene import Scene
+from .store import Store
+from .telemetry import TelemetryHub
+from .validation import SceneLimits
+
+log = logging.getLogger("brakebench.service")
+
+ClientFactory = Callable[[ServiceConfig], BenchClientLike]
+
+WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+
+
+def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
+    """The production factory: the real bench process (and emulator) via ``BenchClient``."""
+    from runtime.client import BenchClient
+
+    return BenchClient.spawn(rig=cfg.rig, design=cfg.design, profile=cfg.profile,
+                             emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
+                             rate_hz=cfg.rate_hz)
+
+
+def scene_limits(cfg: ServiceConfig) -> SceneLimits:
+    """The design, and the wall stiffness limit of the profile (or of the design's limits)."""
+    design = load_design(cfg.design)
+    kmax = design.limits.wall_stiffness_max_n_per_m
+    if cfg.profile:
+        try:
+            prof = json.loads(Path(cfg.profile).read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ValueError(f"profile {cfg.profile!r}: cannot read JSON ({exc})") from None
+        lim = prof.get("limits", {}) if isinstance(prof, dict) else {}
+        v = lim.get("wall_stiffness_max_n_per_m") if isinstance(lim, dict) else None
+        if isinstance(v, int | float) and not isinstance(v, bool) and v > 0:
+            kmax = float(v)
+    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax)
+
+
+def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
+               min_free_bytes: int = 50 * 2**20) -> FastAPI:
+    factory = client_factory or spawn_bench
+    limits = scene_limits(cfg)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        cfg.data_dir.mkdir(parents=True, exist_ok=True)
+        app.state.token = resolve_token(cfg.data_dir, cfg.token)
+        store = Store(cfg.data_dir / "brakebench.sqlite3")
+        interrupted = store.recover()
+        if interrupted:
+            log.warning("marked interrupted after restart: %s", ", ".join(interrupted))
+        client = factory(cfg)
+        gw = BenchGateway(client)
+        scene = Scene(store, gw, limits)
+        try:
+            scene.push()
+        except Exception as exc:  # a refusing bench must not stop the service from starting
+            log.warning("could not push the saved walls: %s", exc)
+        runner = QueueRunner(store, gw, scene, limits, cfg.data_dir, min_free_bytes)
+        hub = TelemetryHub(gw, cfg.telemetry_poll_s, cfg.ring_frames)
+        app.state.store, app.state.bench, app.state.scene = store, gw, scene
+        app.state.runner, app.state.hub = runner, hub
+        app.state.interrupted = interrupted
+        runner.start()
+        hub.start()
+        try:
+            yield
+        finally:
+            await hub.stop()
+            runner.shutdown()
+            try:
+                gw.close()  # brakes released, logs closed, child processes gone
+            finally:
+                store.close()
+
+    app = FastAPI(title="brakebench", version=__version__, lifespan=lifespan,
+                  description="Operate a passive-haptics rig: bench state, walls, experiments, "
+                              "telemetry, logs, passive-FME analysis. Mutating requests need "
+                              "`Authorization: Bearer <token>` and the control lease "
+                              "`X-Bench-Lease` (POST /api/control).")
+    app.state.config = cfg
+    app.state.limits = limits
+    app.state.control = ControlLock()
+    app.state.token = cfg.token or ""
+    errors.install(app)
+    for r in (bench, control, walls, experiments, logs, telemetry, analysis):
+        app.include_router(r.router)
+
+    web = cfg.web_dir or WEB_DIR
+    if web.is_dir():
+        app.mount("/ui", StaticFiles(directory=web, html=True), name="web")
+
+        @app.get("/", include_in_schema=False)
+        def root() -> Any:
+            return RedirectResponse("/ui/")
+
+    return app

@@ -1,0 +1,92 @@
+"""The service's one handle on the bench process: a :class:`runtime.client.BenchClient`.
+
+:class:`BenchGateway` serialises calls (the client owns one channel to the bench process),
+keeps the last status for cheap reads, and turns the client's "state does not allow it"
+errors into :class:`BenchRefused` (HTTP 409). Input errors stay ``ValueError`` (HTTP 422).
+The gateway never reaches into the loop: it only calls the client's public methods.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from typing import Any, Protocol
+
+
+class BenchRefused(RuntimeError):
+    """The bench refused a command (wrong state, fault latched, process gone)."""
+
+
+def _bench_error_types() -> tuple[type[BaseException], ...]:
+    types: list[type[BaseException]] = [ConnectionError, EOFError, TimeoutError]
+    try:
+        from runtime.client import BenchError  # the loop engineer's error class
+
+        types.append(BenchError)
+    except ImportError:  # pragma: no cover - runtime not installed yet
+        pass
+    return tuple(types)
+
+
+class BenchClientLike(Protocol):
+    """The bench-process contract (see ``runtime/client.py``)."""
+
+    def status(self) -> dict: ...
+    def arm(self) -> None: ...
+    def disarm(self) -> None: ...
+    def reset_fault(self) -> None: ...
+    def estop(self) -> None: ...
+    def set_walls(self, walls: list[dict]) -> None: ...
+    def start_experiment(self, experiment_id: str, doc: dict) -> None: ...
+    def stop_experiment(self) -> None: ...
+    def wait_experiment(self, timeout_s: float) -> dict | None: ...
+    def telemetry(self, since_seq: int) -> list[dict]: ...
+    def log_files(self, experiment_id: str) -> dict: ...
+    def close(self) -> None: ...
+
+
+class BenchGateway:
+    def __init__(self, client: BenchClientLike):
+        self.client = client
+        self._lock = threading.RLock()
+        self._errors = _bench_error_types() + (BenchRefused,)
+        self._status: dict[str, Any] | None = None
+        self._status_t = 0.0
+
+    def call(self, method: str, *args: Any) -> Any:
+        with self._lock:
+            try:
+                return getattr(self.client, method)(*args)
+            except ValueError:
+                raise
+            except self._errors as exc:
+                raise BenchRefused(str(exc) or type(exc).__name__) from exc
+
+    def status(self, max_age_s: float = 0.0) -> dict[str, Any]:
+        """Bench status; a cached copy no older than ``max_age_s`` when that is > 0."""
+        now = time.monotonic()
+        if max_age_s > 0 and self._status is not None and now - self._status_t <= max_age_s:
+            return self._status
+        st = self.call("status")
+        self._status, self._status_t = st, time.monotonic()
+        return st
+
+    def estop(self) -> None:
+        # Safety first: no waiting behind the lock if another call is stuck on a dead channel;
+        # the client must accept an e-stop from any thread (contract: "at once, from any state").
+        try:
+            self.client.estop()
+        except ValueError:
+            raise
+        except self._errors as exc:
+            raise BenchRefused(str(exc) or type(exc).__name__) from exc
+        self._status = None
+
+    def command(self, method: str, *args: Any) -> Any:
+        out = self.call(method, *args)
+        self._status = None  # the next read sees the new state
+        return out
+
+    def close(self) -> None:
+        with self._lock:
+            self.client.close()

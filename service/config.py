@@ -1,0 +1,63 @@
+"""Service configuration and the access token.
+
+The token is read from (first that applies) the ``token`` argument, the environment variable
+``BRAKEBENCH_TOKEN``, or ``<data_dir>/token``; if none exists a new one is generated and
+written there with mode 0600.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+
+TOKEN_ENV = "BRAKEBENCH_TOKEN"
+TOKEN_FILE = "token"
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceConfig:
+    data_dir: Path
+    rig: str = "emulator"  #: "emulator" or "modbus://HOST:PORT"
+    design: str = "after"
+    profile: str | None = None
+    emulator_mode: str = "realtime"
+    rate_hz: float = 1000.0
+    token: str | None = None  #: None: environment or token file (generated on first start)
+    telemetry_poll_s: float = 0.05  #: how often the service pulls decimated frames from the bench
+    ring_frames: int = 2000  #: frames kept in memory for viewers that connect late
+    web_dir: Path | None = None  #: static page; None = the repo's ``web/`` folder
+
+    def __post_init__(self) -> None:
+        if self.rig != "emulator" and not self.rig.startswith("modbus://"):
+            raise ValueError(f"rig: must be 'emulator' or 'modbus://HOST:PORT', got {self.rig!r}")
+        if self.emulator_mode not in ("realtime", "lockstep"):
+            raise ValueError("emulator_mode: must be realtime or lockstep, "
+                             f"got {self.emulator_mode!r}")
+
+
+def resolve_token(data_dir: Path, token: str | None = None) -> str:
+    """The access token (see module docstring). Creates ``data_dir`` if needed."""
+    if token:
+        return _checked(token, "token")
+    env = os.environ.get(TOKEN_ENV)
+    if env:
+        return _checked(env, TOKEN_ENV)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    path = data_dir / TOKEN_FILE
+    if path.exists():
+        return _checked(path.read_text().strip(), str(path))
+    new = secrets.token_urlsafe(24)
+    # O_EXCL + mode 0600 at creation: the token is never readable by others, not even briefly.
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(new + "\n")
+    return new
+
+
+def _checked(token: str, where: str) -> str:
+    token = token.strip()
+    if len(token) < 8 or not token.isprintable() or " " in token:
+        raise ValueError(f"{where}: the access token must be at least 8 printable characters")
+    return token

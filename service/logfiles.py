@@ -1,0 +1,91 @@
+"""Finding and (when needed) converting an experiment's full-rate log for download.
+
+The bench process writes the log as Arrow IPC stream files under ``logs/<id>/`` and produces
+Parquet and CSV at completion (``BenchClient.log_files``). For a run that did not complete
+(interrupted by a ``kill -9``, faulted) the service converts whatever was flushed, marks the
+result ``complete: false`` and never serves it as complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+KINDS = ("csv", "parquet", "arrow", "meta")
+_EXT = {"csv": (".csv",), "parquet": (".parquet",), "arrow": (".arrows", ".arrow", ".ipc"),
+        "meta": (".json",)}
+
+
+def locate(log_dir: Path, reported: dict[str, Any] | None) -> dict[str, list[Path]]:
+    """Files of each kind: what the bench reported first, then what lies in ``log_dir``."""
+    out: dict[str, list[Path]] = {k: [] for k in KINDS}
+    for key, val in (reported or {}).items():
+        vals = val if isinstance(val, list | tuple) else [val]
+        for v in vals:
+            if not isinstance(v, str | os.PathLike):
+                continue
+            p = Path(v)
+            for kind in KINDS:
+                if kind in key.lower() or p.suffix in _EXT[kind]:
+                    if p.is_file() and p not in out[kind]:
+                        out[kind].append(p)
+                    break
+    if log_dir.is_dir():
+        for p in sorted(log_dir.rglob("*")):
+            if not p.is_file() or p.name.startswith("."):
+                continue
+            for kind in KINDS:
+                ours = p.name.startswith("download")  # the service's own conversions
+                if p.suffix in _EXT[kind] and p not in out[kind] and not ours:
+                    out[kind].append(p)
+    return out
+
+
+def read_stream_tables(paths: list[Path]) -> pa.Table | None:
+    """Every complete batch of the Arrow IPC stream files, in file order; a torn tail is dropped."""
+    batches: list[pa.RecordBatch] = []
+    schema = None
+    for p in paths:
+        try:
+            with pa.OSFile(str(p), "rb") as f:
+                reader = pa.ipc.open_stream(f)
+                schema = schema or reader.schema
+                while True:
+                    try:
+                        batches.append(reader.read_next_batch())
+                    except StopIteration:
+                        break
+        except (pa.ArrowInvalid, OSError):
+            continue  # torn at the end (killed mid-write): keep what was read before
+    if schema is None:
+        return None
+    try:
+        return pa.Table.from_batches(batches, schema=schema)
+    except pa.ArrowInvalid:
+        return pa.Table.from_batches([b for b in batches if b.schema.equals(schema)], schema=schema)
+
+
+def convert(table: pa.Table, kind: str, dest: Path, meta: dict[str, Any]) -> Path:
+    """Write ``table`` as ``kind`` (csv|parquet) atomically (temp file + rename) to ``dest``."""
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".download-", dir=dest.parent)
+    os.close(fd)
+    try:
+        if kind == "parquet":
+            md = dict(table.schema.metadata or {})
+            md[b"brakebench"] = json.dumps(meta, default=str).encode()
+            pq.write_table(table.replace_schema_metadata(md), tmp)
+        else:
+            pacsv.write_csv(table, tmp)
+        os.replace(tmp, dest)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dest

@@ -1,0 +1,73 @@
+"""The bench: state, rig, loop statistics; arm, disarm, reset fault, e-stop."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Depends, Request
+
+from brakebench import __version__
+
+from .. import deps
+from ..auth import require_control, require_token
+from ..bench import BenchGateway
+
+router = APIRouter(prefix="/api", tags=["bench"])
+
+
+@router.get("/bench", summary="Bench state, fault, rig, loop statistics, current experiment")
+def get_bench(bench: deps.BenchDep) -> dict[str, Any]:
+    return bench.status(max_age_s=0.05)
+
+
+@router.get("/bench/rig", summary="Rig connection")
+def get_rig(bench: deps.BenchDep) -> dict[str, Any]:
+    return bench.status(max_age_s=0.05).get("rig") or {}
+
+
+@router.get("/bench/loop", summary="Loop statistics: achieved rate, lateness, overruns")
+def get_loop(bench: deps.BenchDep) -> dict[str, Any]:
+    return bench.status(max_age_s=0.05).get("loop") or {}
+
+
+def _after(bench: BenchGateway, method: str) -> dict[str, Any]:
+    bench.command(method)
+    return bench.status()
+
+
+@router.post("/bench/arm", dependencies=[Depends(require_control)], summary="Arm the bench")
+def arm(bench: deps.BenchDep) -> dict[str, Any]:
+    return _after(bench, "arm")
+
+
+@router.post("/bench/disarm", dependencies=[Depends(require_control)], summary="Disarm")
+def disarm(bench: deps.BenchDep) -> dict[str, Any]:
+    return _after(bench, "disarm")
+
+
+@router.post("/bench/reset-fault", dependencies=[Depends(require_control)],
+             summary="Clear a latched fault (the bench returns to idle)")
+def reset_fault(bench: deps.BenchDep) -> dict[str, Any]:
+    return _after(bench, "reset_fault")
+
+
+@router.post("/bench/estop", dependencies=[Depends(require_token)],
+             summary="E-stop: release the brakes at once, from any state (token only, no lock)")
+def estop(request: Request, bench: deps.BenchDep) -> dict[str, Any]:
+    bench.estop()
+    request.app.state.runner.stop_queue()
+    request.app.state.runner.note = "queue stopped: e-stop"
+    return bench.status()
+
+
+@router.get("/info", summary="Software version, design, profile, limits")
+def info(request: Request) -> dict[str, Any]:
+    cfg = request.app.state.config
+    lim = request.app.state.limits
+    return {
+        "version": __version__,
+        "rig": cfg.rig,
+        "profile": cfg.profile,
+        "design": lim.design.to_dict(),
+        "wall_stiffness_max_n_per_m": lim.wall_stiffness_max_n_per_m,
+    }

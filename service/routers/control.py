@@ -1,0 +1,29 @@
+"""The one-controller lock: take it explicitly, release it, see who holds it."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Request
+
+from ..auth import require_token
+from ..schemas import ControlIn, ControlState, Lease
+
+router = APIRouter(prefix="/api", tags=["control"])
+
+
+@router.get("/control", response_model=ControlState, summary="Who controls the rig")
+def get_control(request: Request) -> ControlState:
+    h = request.app.state.control.holder
+    return ControlState(held=h is not None, client=h and h.client, since=h and h.since)
+
+
+@router.post("/control", response_model=Lease, dependencies=[Depends(require_token)],
+             summary="Take the control lock; send the lease back as X-Bench-Lease")
+def take_control(body: ControlIn, request: Request) -> Lease:
+    h = request.app.state.control.take(body.client, body.force)
+    return Lease(lease=h.lease, client=h.client, since=h.since)
+
+
+@router.delete("/control", status_code=204, dependencies=[Depends(require_token)],
+               summary="Release the lock (with the lease that holds it)")
+def release_control(request: Request) -> None:
+    request.app.state.control.release(request.headers.get("x-bench-lease"))

@@ -1,0 +1,113 @@
+"""Experiments: queue (validated), list, reorder, remove, cancel, run now; the history.
+
+A document is validated when queued (422 naming the field) and again just before it runs.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Body, Depends, Query
+
+from .. import deps
+from ..auth import require_control
+from ..bench import BenchGateway
+from ..schemas import EXPERIMENT_EXAMPLE, Experiment, MoveIn, QueueState
+from ..validation import check_experiment
+
+router = APIRouter(prefix="/api", tags=["experiments"])
+
+DocBody = Body(description="an experiment document (see control.experiment)",
+               examples=[EXPERIMENT_EXAMPLE])
+
+
+def _with_progress(rec: dict[str, Any], bench: BenchGateway) -> dict[str, Any]:
+    if rec["status"] == "running":
+        try:
+            cur = bench.status(max_age_s=0.2).get("experiment") or {}
+        except Exception:  # status is best effort here; the record is the truth
+            cur = {}
+        if cur.get("id") == rec["id"]:
+            rec = {**rec, "progress": cur.get("progress")}
+    return rec
+
+
+@router.post("/experiments/validate", summary="Check a document without queuing it")
+def validate(doc: Annotated[dict[str, Any], DocBody],
+             limits: deps.LimitsDep) -> dict[str, Any]:
+    check_experiment(doc, limits)
+    return {"ok": True}
+
+
+@router.post("/experiments", response_model=Experiment, status_code=201,
+             dependencies=[Depends(require_control)], summary="Queue an experiment")
+def queue_experiment(doc: Annotated[dict[str, Any], DocBody], store: deps.StoreDep,
+                     limits: deps.LimitsDep) -> dict[str, Any]:
+    doc = check_experiment(doc, limits)
+    return store.add(doc, str(doc.get("name", "experiment")))
+
+
+@router.get("/experiments", response_model=list[Experiment],
+            summary="History: finished and running experiments, newest first")
+def history(store: deps.StoreDep, bench: deps.BenchDep,
+            limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict[str, Any]]:
+    return [_with_progress(r, bench) for r in store.history(limit)]
+
+
+@router.get("/experiments/{eid}", response_model=Experiment)
+def get_experiment(eid: str, store: deps.StoreDep,
+                   bench: deps.BenchDep) -> dict[str, Any]:
+    return _with_progress(store.get(eid), bench)
+
+
+@router.delete("/experiments/{eid}", status_code=204, dependencies=[Depends(require_control)],
+               summary="Remove a queued or finished experiment record")
+def remove(eid: str, store: deps.StoreDep) -> None:
+    store.remove(eid)
+
+
+@router.post("/experiments/{eid}/move", response_model=list[Experiment],
+             dependencies=[Depends(require_control)], summary="Reorder: move to a queue index")
+def move(eid: str, body: MoveIn, store: deps.StoreDep) -> list[dict[str, Any]]:
+    return store.move(eid, body.to)
+
+
+@router.post("/experiments/{eid}/cancel", dependencies=[Depends(require_control)],
+             summary="Cancel a queued experiment, or stop a running one as cancelled")
+def cancel(eid: str, runner: deps.RunnerDep) -> dict[str, str]:
+    return {"id": eid, "status": runner.cancel(eid)}
+
+
+@router.post("/experiments/{eid}/run", dependencies=[Depends(require_control)],
+             summary="Run this queued experiment now (arms an idle bench)")
+def run_now(eid: str, runner: deps.RunnerDep) -> dict[str, str]:
+    runner.run_now(eid)
+    return {"id": eid, "status": "starting"}
+
+
+@router.get("/queue", response_model=QueueState, summary="The queue, in running order")
+def get_queue(store: deps.StoreDep, runner: deps.RunnerDep,
+              bench: deps.BenchDep) -> dict[str, Any]:
+    cur = store.running()
+    return {"running": runner.queue_running, "note": runner.note,
+            "current": _with_progress(cur, bench) if cur else None, "items": store.queue()}
+
+
+@router.post("/queue/start", dependencies=[Depends(require_control)],
+             summary="Run the queued experiments one after another")
+def start_queue(runner: deps.RunnerDep) -> dict[str, bool]:
+    runner.start_queue()
+    return {"running": True}
+
+
+@router.post("/queue/stop", dependencies=[Depends(require_control)],
+             summary="Start nothing new (the running experiment finishes)")
+def stop_queue(runner: deps.RunnerDep) -> dict[str, bool]:
+    runner.stop_queue()
+    return {"running": False}
+
+
+@router.post("/experiments/current/stop", dependencies=[Depends(require_control)],
+             summary="Stop the running experiment now (recorded as stopped)")
+def stop_current(runner: deps.RunnerDep) -> dict[str, Any]:
+    return {"id": runner.stop_current()}

@@ -1,0 +1,84 @@
+"""Log download: CSV, Parquet, the raw Arrow stream, and the metadata (document, software
+version, design, profile). Only finished experiments; an incomplete log says so
+(``X-Brakebench-Complete: false`` and ``complete: false`` in the metadata)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, HTTPException, Request
+from fastapi.responses import FileResponse, JSONResponse
+
+from brakebench import __version__
+
+from .. import deps
+from ..bench import BenchGateway, BenchRefused
+from ..logfiles import convert, locate, read_stream_tables
+
+router = APIRouter(prefix="/api/experiments", tags=["logs"])
+
+MEDIA = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet",
+         "arrow": "application/vnd.apache.arrow.stream"}
+
+
+def _meta(request: Request, rec: dict[str, Any], complete: bool, files: dict) -> dict[str, Any]:
+    cfg = request.app.state.config
+    return {
+        "experiment": {k: rec[k] for k in ("id", "name", "status", "reason", "created_at",
+                                           "started_at", "ended_at")},
+        "summary": rec["summary"],
+        "document": rec["doc"],
+        "run_document": rec["run_doc"],
+        "software_version": __version__,
+        "design": request.app.state.limits.design.to_dict(),
+        "profile": cfg.profile,
+        "rig": cfg.rig,
+        "complete": complete,
+        "files": {k: [p.name for p in v] for k, v in files.items()},
+    }
+
+
+def _files(request: Request, eid: str, bench: BenchGateway) -> dict:
+    try:
+        reported = bench.call("log_files", eid)
+    except (BenchRefused, ValueError, KeyError):
+        reported = None  # e.g. a bench process started after a restart does not know this run
+    return locate(request.app.state.config.data_dir / "logs" / eid, reported)
+
+
+@router.get("/{eid}/log.{fmt}",
+            summary="Download the full-rate log: csv, parquet, arrow or meta.json",
+            responses={200: {"content": {m: {} for m in MEDIA.values()}}})
+def download(eid: str, fmt: str, request: Request, store: deps.StoreDep,
+             bench: deps.BenchDep):
+    if fmt not in ("csv", "parquet", "arrow", "meta.json"):
+        raise HTTPException(422, "fmt: must be one of csv, parquet, arrow, meta.json")
+    rec = store.get(eid)
+    if rec["status"] in ("queued", "running"):
+        raise HTTPException(409, f"experiment {eid} is {rec['status']}; its log is not finished")
+    files = _files(request, eid, bench)
+    complete = rec["status"] in ("completed", "stopped", "cancelled") and bool(
+        files["parquet"] or files["csv"])
+    headers = {"X-Brakebench-Complete": "true" if complete else "false"}
+    if fmt == "meta.json":
+        return JSONResponse(_meta(request, rec, complete, files), headers=headers)
+    if fmt == "arrow":
+        if not files["arrow"]:
+            raise HTTPException(404, f"experiment {eid} has no Arrow log")
+        return FileResponse(files["arrow"][0], media_type=MEDIA["arrow"], headers=headers,
+                            filename=f"{eid}.arrows")
+    name = f"{eid}.{fmt}"
+    if complete and files[fmt]:
+        return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers, filename=name)
+    # not produced by the bench (incomplete run, or produced on demand): convert what was flushed
+    table = read_stream_tables(files["arrow"])
+    if table is None:
+        if files[fmt]:
+            return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers, filename=name)
+        raise HTTPException(404, f"experiment {eid} has no log "
+                                 f"({rec['status']}: {rec['reason']})")
+    log_dir = request.app.state.config.data_dir / "logs" / eid
+    dest = log_dir / f"download-{'complete' if complete else 'partial'}.{fmt}"
+    convert(table, fmt, dest, _meta(request, rec, complete, files))
+    return FileResponse(dest, media_type=MEDIA[fmt], headers=headers,
+                        filename=name if complete else f"{eid}.partial.{fmt}")

@@ -1,0 +1,110 @@
+"""Request and response bodies of the API (pydantic, at the edge only).
+
+Experiment documents are free-form JSON objects validated by
+:func:`control.experiment.parse_experiment` (see its docstring for the fields); the models
+here cover the small fixed-shape requests.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class WallIn(Strict):
+    """A frictionless half-plane wall; ``normal`` points out of the wall (normalised here)."""
+
+    point_m: Vec2 = Field(description="a point on the wall surface [x, y] in metres "
+                                      "(in the workspace)")
+    normal: Vec2 = Field(description="outward normal, any non-zero length")
+    stiffness_n_per_m: Finite = Field(ge=0, le=1e8,
+                                      description="≤ the profile's wall_stiffness_max_n_per_m")
+    damping_ns_per_m: Finite = Field(0.0, ge=0, le=1e5)
+
+
+class WallPatch(Strict):
+    """Move (point_m), rotate (normal) or change stiffness/damping of a wall."""
+
+    point_m: Vec2 | None = None
+    normal: Vec2 | None = None
+    stiffness_n_per_m: Finite | None = Field(None, ge=0, le=1e8)
+    damping_ns_per_m: Finite | None = Field(None, ge=0, le=1e5)
+
+
+class Wall(BaseModel):
+    id: str
+    point_m: list[float]
+    normal: list[float]
+    stiffness_n_per_m: float
+    damping_ns_per_m: float
+
+
+class ControlIn(Strict):
+    client: str = Field(min_length=1, max_length=80, description="a name others will see")
+    force: bool = Field(False, description="take the lock from its current holder")
+
+
+class Lease(BaseModel):
+    lease: str
+    client: str
+    since: float
+
+
+class ControlState(BaseModel):
+    held: bool
+    client: str | None = None
+    since: float | None = None
+
+
+class MoveIn(Strict):
+    to: int = Field(ge=0, le=100000, description="new index in the queue (0 = next to run)")
+
+
+class Experiment(BaseModel):
+    id: str
+    name: str
+    status: str = Field(
+        description="queued|running|completed|stopped|faulted|cancelled|interrupted")
+    doc: dict[str, Any]
+    run_doc: dict[str, Any] | None = None
+    position: float | None = None
+    created_at: float
+    started_at: float | None = None
+    ended_at: float | None = None
+    reason: str | None = None
+    summary: dict[str, Any] | None = None
+    progress: float | None = None
+
+
+class QueueState(BaseModel):
+    running: bool
+    note: str | None = None
+    current: Experiment | None = None
+    items: list[Experiment]
+
+
+class FmePoint(Strict):
+    design: str | dict[str, Any] = "after"
+    points_m: Annotated[list[Vec2], Field(min_length=1, max_length=10000)]
+    fd_n: Vec2 | None = None
+
+
+EXPERIMENT_EXAMPLE = {
+    "name": "wall_following",
+    "design": "after",
+    "controller": "coercive",
+    "duration_s": 3.0,
+    "walls": [{"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}],
+    "hand": {"start_m": [0.28, 0.12], "segments": [
+        {"kind": "line", "to_m": [0.31, 0.12], "speed_m_per_s": 0.05},
+        {"kind": "follow_wall", "direction": [0.0, -1.0], "speed_m_per_s": 0.05,
+         "duration_s": 2.0, "press_n": [8.0, 0.0]}]},
+}
