@@ -25,8 +25,12 @@ from control.fme import LABELS, fme_at_points, max_beta_histogram  # noqa: E402
 BRAKE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
 
 
-def plot_max_beta_histogram(P_f_by_design: Mapping[str, np.ndarray], path: str | Path,
-                            bin_deg: float = 10.0, title: str | None = None) -> Path:
+def plot_max_beta_histogram(
+    P_f_by_design: Mapping[str, np.ndarray],
+    path: str | Path,
+    bin_deg: float = 10.0,
+    title: str | None = None,
+) -> Path:
     """Fig. 9 for one or more designs (per-point max β in radians, NaN = invalid)."""
     path = Path(path)
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=110)
@@ -65,8 +69,13 @@ def _subsample(points: np.ndarray, n_max: int) -> tuple[np.ndarray, float]:
     return points[np.sort(first)], h
 
 
-def plot_reference_force_map(design: Design, points: np.ndarray, path: str | Path,
-                             n_arrows: int = 60, title: str | None = None) -> Path:
+def plot_reference_force_map(
+    design: Design,
+    points: np.ndarray,
+    path: str | Path,
+    n_arrows: int = 60,
+    title: str | None = None,
+) -> Path:
     """Fig. 10: unit reference forces at up to ``n_arrows`` points, max β as background."""
     path = Path(path)
     points = np.asarray(points, dtype=float)
@@ -76,8 +85,16 @@ def plot_reference_force_map(design: Design, points: np.ndarray, path: str | Pat
     f = fme_at_points(design, sub)
     length = 0.45 * cell_m
     fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
-    sc = ax.scatter(points[:, 0], points[:, 1], c=pf_deg, s=3, cmap="viridis", alpha=0.35,
-                    vmin=45, vmax=180 if np.nanmax(pf_deg, initial=0) > 120 else 120)
+    sc = ax.scatter(
+        points[:, 0],
+        points[:, 1],
+        c=pf_deg,
+        s=3,
+        cmap="viridis",
+        alpha=0.35,
+        vmin=45,
+        vmax=180 if np.nanmax(pf_deg, initial=0) > 120 else 120,
+    )
     fig.colorbar(sc, ax=ax, label="max β at the point [°]", shrink=0.8)
     for j in range(8):
         brake = j // 2
@@ -86,10 +103,15 @@ def plot_reference_force_map(design: Design, points: np.ndarray, path: str | Pat
         u = f.unit_forces[ok, j]
         x1, y1 = x0 + length * u[:, 0], y0 + length * u[:, 1]
         segs = np.stack([np.stack([x0, x1], 1), np.stack([y0, y1], 1)], axis=2)
-        ax.add_collection(LineCollection(
-            segs, colors=BRAKE_COLOURS[brake], linewidths=1.1,
-            linestyles="solid" if j % 2 == 0 else "dashed",
-            label=f"{LABELS[j]}" if j % 2 == 0 else f"{LABELS[j]} (dashed)"))
+        ax.add_collection(
+            LineCollection(
+                segs,
+                colors=BRAKE_COLOURS[brake],
+                linewidths=1.1,
+                linestyles="solid" if j % 2 == 0 else "dashed",
+                label=f"{LABELS[j]}" if j % 2 == 0 else f"{LABELS[j]} (dashed)",
+            )
+        )
     bad = ~full.valid
     if bad.any():
         ax.scatter(points[bad, 0], points[bad, 1], marker="x", c="k", s=10, label="invalid")

@@ -118,8 +118,9 @@ class Result:
     message: str
 
 
-def design_from_x(x: Sequence[float], l5_m: float, base: Design | None = None,
-                  name: str = "optimized") -> Design:
+def design_from_x(
+    x: Sequence[float], l5_m: float, base: Design | None = None, name: str = "optimized"
+) -> Design:
     """The design of a vector X (Eq. 18). Raises :class:`DesignError` if a length or k ≤ 0."""
     x = [float(v) for v in x]
     l_m = (x[0] * l5_m, x[1] * l5_m, x[2] * l5_m, x[3] * l5_m, l5_m)
@@ -169,12 +170,23 @@ def evaluate(x: Sequence[float], points: np.ndarray, settings: Settings, r: floa
         gpa = gpf = u = float("nan")
         base = 10.0 * (wa * (2 * math.pi) ** 2 / GP_A_IDEAL + wf * 2 * math.pi / GP_F_IDEAL)
     pen = r * viol
-    return Evaluation(total=base + pen, utility=u, penalty=pen, violation=viol,
-                      GP_a=gpa, GP_f=gpf, invalid=m - n_valid)
+    return Evaluation(
+        total=base + pen,
+        utility=u,
+        penalty=pen,
+        violation=viol,
+        GP_a=gpa,
+        GP_f=gpf,
+        invalid=m - n_valid,
+    )
 
 
-def optimize(points: np.ndarray, settings: Settings | None = None, start: Design | None = None,
-             callback: Callable[[Progress], None] | None = None) -> Result:
+def optimize(
+    points: np.ndarray,
+    settings: Settings | None = None,
+    start: Design | None = None,
+    callback: Callable[[Progress], None] | None = None,
+) -> Result:
     """§6: minimise U + exterior penalty with Nelder–Mead, starting from ``start`` (default: the
     paper's all-0.3 m, k3 = k4 = 0.1 design, scaled so that its l5 is ``settings.l5_m``)."""
     s = settings or Settings()
@@ -198,16 +210,32 @@ def optimize(points: np.ndarray, settings: Settings | None = None, start: Design
 
         it = 0
 
-        def cb(intermediate_result, stage=stage, best=best):
+        def cb(xk, stage=stage, best=best):  # scipy's legacy form: called with the best vertex
             nonlocal it
             it += 1
             if callback is not None:
-                callback(Progress(stage=stage, iteration=it, n_eval=n_eval,
-                                  x=np.array(intermediate_result.x), best=best[0]))
+                callback(
+                    Progress(
+                        stage=stage,
+                        iteration=it,
+                        n_eval=n_eval,
+                        x=np.array(xk, dtype=float),
+                        best=best[0],
+                    )
+                )
 
-        res = minimize(f, x, method="Nelder-Mead", callback=cb,
-                       options={"xatol": s.xatol, "fatol": s.fatol, "maxiter": s.maxiter,
-                                "maxfev": 4 * s.maxiter})
+        res = minimize(
+            f,
+            x,
+            method="Nelder-Mead",
+            callback=cb,
+            options={
+                "xatol": s.xatol,
+                "fatol": s.fatol,
+                "maxiter": s.maxiter,
+                "maxfev": 4 * s.maxiter,
+            },
+        )
         x = np.asarray(res.x, dtype=float)
         n_iter += int(res.nit)
         converged = converged and bool(res.success)
@@ -215,6 +243,15 @@ def optimize(points: np.ndarray, settings: Settings | None = None, start: Design
     final = evaluate(x, pts, s, s.penalties[-1])
     first = evaluate(x0, pts, s, s.penalties[-1])
     design = design_from_x(np.maximum(x, 1e-6), s.l5_m, base=start)
-    return Result(design=design, x=x, x0=x0, best=final, start=first,
-                  analysis=analyze_points(design, pts), n_eval=n_eval, n_iter=n_iter,
-                  converged=converged, message="; ".join(messages))
+    return Result(
+        design=design,
+        x=x,
+        x0=x0,
+        best=final,
+        start=first,
+        analysis=analyze_points(design, pts),
+        n_eval=n_eval,
+        n_iter=n_iter,
+        converged=converged,
+        message="; ".join(messages),
+    )
