@@ -1,0 +1,115 @@
+"""Controller 2, ``approximation`` — force approximation in the passive FME (§3.1, Figs. 2, 4).
+
+Eq. (1) leaves each brake one allowed torque sign s_i (from its velocity in slip, from the
+hand torque in stick; see :mod:`control.passive`), hence one available reference force
+R_i = s_i W_i per brake (both ±W_i for a sticking brake nobody pushes). Their non-negative
+combinations are the passive FME of this instant (§5.2: three adjacent regions when all four
+brakes slip).
+
+* F_d inside that cone: displayed exactly by the two available reference forces adjacent to
+  it (F_d = α R̂_a + β R̂_b, α, β ≥ 0) — the "fully displayable region", γ = 0.
+* F_d outside it: displayed by the nearest available reference force, with the magnitude of
+  F_d's projection on it (the least-squares choice); γ is the angle between them (the paper's
+  force approximation angle). At γ ≥ 90° nothing can be shown.
+* F_d in the active region (F_d · v > 0 while the handle moves): nothing is displayed.
+
+Torques are then scaled by one common factor into the brakes' limits.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .passive import (
+    TWO_PI,
+    ZERO4,
+    ControlParams,
+    Decision,
+    active_bits,
+    allowed_signs,
+    angle_between,
+    ccw,
+    displayed,
+    hand_torque,
+    in_pseudo_friction_cone,
+    saturate,
+)
+
+
+def available_forces(wx, wy, signs) -> list[tuple[float, int, int, float]]:
+    """(angle, brake, sign, |W_i|) of each reference force Eq. (1) allows this cycle."""
+    out = []
+    for i in range(4):
+        n = math.hypot(wx[i], wy[i])
+        if not n > 0.0:
+            continue
+        a = math.atan2(wy[i], wx[i])
+        s = signs[i]
+        if s >= 0:
+            out.append((a % TWO_PI, i, 1, n))
+        if s <= 0:
+            out.append(((a + math.pi) % TWO_PI, i, -1, n))
+    out.sort()
+    return out
+
+
+def approximate(wx, wy, signs, fdx: float, fdy: float) -> tuple[list[float], str]:
+    """Torques displaying F_d as well as the available reference forces allow (no limits)."""
+    avail = available_forces(wx, wy, signs)
+    tau = [0.0, 0.0, 0.0, 0.0]
+    if not avail:
+        return tau, "approx"
+    ad = math.atan2(fdy, fdx) % TWO_PI
+    fmag = math.hypot(fdx, fdy)
+    n = len(avail)
+    # the largest angular gap between consecutive available forces; the cone is its complement
+    if n == 1:
+        gap_i, gap = 0, TWO_PI
+    else:
+        gaps = [ccw(avail[j][0], avail[(j + 1) % n][0]) for j in range(n)]
+        gap_i = max(range(n), key=gaps.__getitem__)
+        gap = gaps[gap_i] or TWO_PI  # all forces parallel: the gap is the whole circle
+    lo = avail[gap_i]  # the gap runs counter-clockwise from lo to hi
+    hi = avail[(gap_i + 1) % n]
+    in_gap = gap >= math.pi - 1e-12 and 0.0 < ccw(lo[0], ad) < gap
+    if not in_gap:
+        # F_d lies in the cone: bracket it between two adjacent available forces (gap < π)
+        a = b = avail[0]
+        for j in range(n):
+            a, b = avail[j], avail[(j + 1) % n]
+            if ccw(a[0], ad) < (ccw(a[0], b[0]) or TWO_PI):
+                break
+        ax, ay = math.cos(a[0]), math.sin(a[0])
+        bx, by = math.cos(b[0]), math.sin(b[0])
+        det = ax * by - ay * bx
+        if ccw(a[0], ad) == 0.0 or abs(det) < 1e-12:  # F_d along a itself
+            tau[a[1]] += a[2] * fmag * max(0.0, math.cos(ad - a[0])) / a[3]
+            return tau, "exact"
+        alpha = (fdx * by - fdy * bx) / det
+        beta = (ax * fdy - ay * fdx) / det
+        tau[a[1]] += a[2] * max(alpha, 0.0) / a[3]
+        tau[b[1]] += b[2] * max(beta, 0.0) / b[3]
+        return tau, "exact"
+    # outside the passive FME: the nearest boundary reference force, F_d projected on it
+    r = lo if ccw(lo[0], ad) <= ccw(ad, hi[0]) else hi
+    proj = fmag * math.cos(ad - r[0])
+    if proj > 0.0:
+        tau[r[1]] += r[2] * proj / r[3]
+    return tau, "approx"
+
+
+def approximation_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
+    fdx, fdy = fd
+    tau_h = hand_torque(wx, wy, fh[0], fh[1])
+    signs, slip = allowed_signs(omega, tau_h, p)
+    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
+    if fdx == 0.0 and fdy == 0.0:
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
+    vx, vy = v
+    if math.hypot(vx, vy) > p.handle_speed_eps_m_per_s and fdx * vx + fdy * vy > 0.0:
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "active")
+    tau, mode = approximate(wx, wy, signs, fdx, fdy)
+    tau = saturate(tau, p)
+    dx, dy = displayed(wx, wy, tau)
+    gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
+    return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode)

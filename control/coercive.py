@@ -1,0 +1,82 @@
+"""Controller 3, ``coercive`` — coercive force approximation (§7, Fig. 11; Swanson & Book's SDOF).
+
+In contact, one brake alone displays the wall: brake i applied with the others released makes
+the reference force R_i, and the handle can then only move along Q_i — the path on which shaft
+i stands still, which is perpendicular to R_i. The rule chooses the R_i whose path leads *out*
+of the wall, in the force domain (§7): with φ_d the counter-clockwise angle from the hand force
+F_h to F_d and φ_R the same for a reference force,
+
+* φ_d ≤ π (e.g. moving right in Fig. 11): the available R nearest F_d with φ_R > φ_d;
+* φ_d > π (moving left, as in §8):          the available R nearest F_d with φ_R < φ_d.
+
+"Available" is Eq. (1) as for the other controllers. The chosen brake gets the torque of F_d's
+projection on R (saturated at its limit, which at §8's 1e7 N/m is the usual case). Note: the
+issue text says "locking the other brakes"; the paper (§7) activates *only* the chosen brake —
+locking a second brake would leave the 2-DOF handle no path at all — so the others are released.
+
+Out of contact, or with no usable hand-force direction, or when no reference force meets the
+rule with γ < 90°, it falls back to :func:`control.approximation.approximate`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .approximation import approximate, available_forces
+from .passive import (
+    ZERO4,
+    ControlParams,
+    Decision,
+    active_bits,
+    allowed_signs,
+    angle_between,
+    ccw,
+    displayed,
+    hand_torque,
+    in_pseudo_friction_cone,
+    saturate,
+)
+
+
+def coercive_choice(wx, wy, signs, fd, fh) -> tuple[int, int, float] | None:
+    """(brake, sign, γ) chosen by the φ_R/φ_d rule, or None if no reference force qualifies."""
+    fdx, fdy = fd
+    ah = math.atan2(fh[1], fh[0])
+    ad = math.atan2(fdy, fdx)
+    phi_d = ccw(ah, ad)
+    best = None
+    for a, i, s, _n in available_forces(wx, wy, signs):
+        phi_r = ccw(ah, a)
+        ok = phi_r > phi_d if phi_d <= math.pi else phi_r < phi_d
+        if not ok:
+            continue
+        g = abs(phi_r - phi_d)
+        if best is None or g < best[2]:
+            best = (i, s, g)
+    if best is None or best[2] >= math.pi / 2:
+        return None
+    return best
+
+
+def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
+    fdx, fdy = fd
+    tau_h = hand_torque(wx, wy, fh[0], fh[1])
+    signs, slip = allowed_signs(omega, tau_h, p)
+    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
+    if fdx == 0.0 and fdy == 0.0:
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
+    choice = None
+    if math.hypot(fh[0], fh[1]) >= p.hand_force_eps_n:
+        choice = coercive_choice(wx, wy, signs, fd, fh)
+    if choice is None:
+        tau, mode = approximate(wx, wy, signs, fdx, fdy)
+    else:
+        i, s, g = choice
+        n = math.hypot(wx[i], wy[i])
+        tau = [0.0, 0.0, 0.0, 0.0]
+        tau[i] = s * math.hypot(fdx, fdy) * math.cos(g) / n
+        mode = "coercive"
+    tau = saturate(tau, p)
+    dx, dy = displayed(wx, wy, tau)
+    gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
+    return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode)

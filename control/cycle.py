@@ -1,0 +1,121 @@
+"""One control cycle as a pure function: brake angles in, brake currents and a report out.
+
+    θB → Φ (Eqs. 10–11) → P, W (Eq. 15) → v = J θ̇_a → F_d (scene) → τ (controller)
+       → currents (|τ|/K_t, clamped to the profile's limits)
+
+:func:`compute_cycle` is the plain-float fast path used by the loop; :func:`compute_cycle_numpy`
+does the kinematics with the vectorised :mod:`control.kinematics` functions (N = 1) and exists
+to check and to benchmark the fast path (``bench/bench_loop.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .approximation import approximation_control
+from .coercive import coercive_control
+from .design import Design
+from .experiment import CONTROLLERS, Wall
+from .fastmath import force_map_f, pose_from_brakes
+from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
+from .passive import ZERO4, ControlParams, Decision, passive_control
+from .scene import desired_force
+
+CONTROL_FUNCTIONS = {
+    "passive": passive_control,
+    "approximation": approximation_control,
+    "coercive": coercive_control,
+}
+assert set(CONTROL_FUNCTIONS) == set(CONTROLLERS)
+
+
+@dataclass(frozen=True, slots=True)
+class CycleConfig:
+    design: Design
+    controller: str = "coercive"
+    params: ControlParams = field(default_factory=ControlParams)
+    torque_constant_nm_per_a: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    current_max_a: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+
+    def __post_init__(self) -> None:
+        if self.controller not in CONTROL_FUNCTIONS:
+            raise ValueError(
+                f"controller: must be one of {list(CONTROLLERS)}, got {self.controller!r}")
+
+
+@dataclass(frozen=True, slots=True)
+class CycleResult:
+    p_m: tuple[float, float]
+    v_m_per_s: tuple[float, float]
+    fd_n: tuple[float, float]
+    max_penetration_m: float
+    decision: Decision
+    current_a: tuple[float, float, float, float]
+    ok: bool  #: False: singular pose or non-finite data — the loop must release and fault
+    reason: str = ""
+
+
+def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
+    kt, imax = cfg.torque_constant_nm_per_a, cfg.current_max_a
+    out = []
+    for i in range(4):
+        c = abs(tau[i]) / kt[i]
+        out.append(c if c < imax[i] else imax[i])
+    return tuple(out)
+
+
+_BAD = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
+
+
+def _finish(cfg, walls, p, wx, wy, v, omega, force_n) -> CycleResult:
+    sc = desired_force(walls, p[0], p[1], v[0], v[1])
+    fd = (sc.fx_n, sc.fy_n)
+    dec = CONTROL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v, cfg.params)
+    return CycleResult(p, v, fd, sc.max_penetration_m, dec, _currents(cfg, dec.tau_nm), True)
+
+
+def _finite(xs) -> bool:
+    for x in xs:
+        if not math.isfinite(x):
+            return False
+    return True
+
+
+def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
+                  force_n) -> CycleResult:
+    """The per-cycle math on Python floats (the loop's fast path)."""
+    if not (_finite(theta_b) and _finite(omega_b) and _finite(force_n)):
+        return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+                           "non-finite sensor data or velocity estimate")
+    design = cfg.design
+    pose = pose_from_brakes(design, theta_b)
+    fm = force_map_f(design, pose.theta)
+    if fm.singular:
+        return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+                           "singular pose: the force map is undefined")
+    k1, k2 = design.k[0], design.k[1]
+    v = fm.handle_velocity(k1 * omega_b[0], k2 * omega_b[1])
+    return _finish(cfg, walls, pose.p_m, fm.wx, fm.wy, v, omega_b, force_n)
+
+
+def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
+                        force_n) -> CycleResult:
+    """The same cycle with the kinematics done by the vectorised numpy code (N = 1)."""
+    design = cfg.design
+    tb = np.asarray(theta_b, dtype=float)[None, :]
+    theta = joint_angles_from_brakes(tb, design.k)
+    p = handle_position(design, theta)[0]
+    fm = force_map(design, theta)
+    if fm.status[0] != 0:
+        return CycleResult((float(p[0]), float(p[1])), (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4,
+                           False, "singular pose: the force map is undefined")
+    W = fm.W[0]
+    sj = scaled_jacobians(design, theta)
+    dth = np.array([design.k[0] * omega_b[0], design.k[1] * omega_b[1]])
+    v = (sj.Jt[0] @ dth) / sj.D[0]
+    return _finish(cfg, walls, (float(p[0]), float(p[1])), W[0].tolist(), W[1].tolist(),
+                   (float(v[0]), float(v[1])), omega_b, force_n)

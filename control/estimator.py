@@ -1,0 +1,79 @@
+"""Brake-shaft velocity estimation from encoder angles (the loop's only velocity source).
+
+Encoders give quantised angles; differentiating them is noisy, filtering it adds lag. Three
+configurable estimators (all timed by the plant's own sample time, never the wall clock):
+
+* ``diff`` — backward difference (θ_k − θ_{k−1}) / Δt: no lag beyond half a sample, noisiest;
+* ``window`` — (θ_k − θ_{k−n}) / (t_k − t_{k−n}): averages over n samples, lag ≈ n/2 samples;
+* ``lowpass`` — the backward difference through a first-order low-pass at ``cutoff_hz``
+  (α = 1 − exp(−2π f_c Δt)), lag ≈ 1/(2π f_c).
+
+``bench/bench_loop.py`` measures noise against lag for each. The estimator is a small stateful
+object (one per loop); ``update`` returns None for a sample whose time did not advance.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass
+
+FILTER_KINDS = ("diff", "window", "lowpass")
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityFilter:
+    kind: str = "lowpass"
+    cutoff_hz: float = 150.0  #: for ``lowpass``
+    window: int = 4  #: samples, for ``window``
+
+    def __post_init__(self) -> None:
+        if self.kind not in FILTER_KINDS:
+            raise ValueError(f"velocity_filter.kind: must be one of {list(FILTER_KINDS)}, got {self.kind!r}")
+        if not (math.isfinite(self.cutoff_hz) and 0.1 <= self.cutoff_hz <= 1e4):
+            raise ValueError(f"velocity_filter.cutoff_hz: must be in [0.1, 1e4] Hz, got {self.cutoff_hz!r}")
+        if not 1 <= self.window <= 256:
+            raise ValueError(f"velocity_filter.window: must be in [1, 256] samples, got {self.window!r}")
+
+
+class VelocityEstimator:
+    """Velocities of n channels (rad/s) from angle samples (rad) stamped with plant time (s)."""
+
+    __slots__ = ("cfg", "n", "_hist", "_v", "_last_t")
+
+    def __init__(self, cfg: VelocityFilter | None = None, n: int = 4):
+        self.cfg = cfg or VelocityFilter()
+        self.n = n
+        self.reset()
+
+    def reset(self) -> None:
+        self._hist: deque = deque(maxlen=max(2, self.cfg.window + 1))
+        self._v = [0.0] * self.n
+        self._last_t: float | None = None
+
+    @property
+    def velocity(self) -> list[float]:
+        return list(self._v)
+
+    def update(self, t_s: float, angles) -> list[float] | None:
+        if self._last_t is not None and not t_s > self._last_t:
+            return None  # the plant did not advance: a repeated or stale sample
+        self._last_t = t_s
+        h = self._hist
+        h.append((t_s, tuple(angles)))
+        if len(h) < 2:
+            return list(self._v)
+        kind = self.cfg.kind
+        if kind == "window":
+            t0, a0 = h[0]
+        else:
+            t0, a0 = h[-2]
+        dt = t_s - t0
+        raw = [(a - b) / dt for a, b in zip(h[-1][1], a0)]
+        if kind == "lowpass":
+            alpha = 1.0 - math.exp(-2.0 * math.pi * self.cfg.cutoff_hz * (t_s - h[-2][0]))
+            v = self._v
+            self._v = [vi + alpha * (ri - vi) for vi, ri in zip(v, raw)]
+        else:
+            self._v = raw
+        return list(self._v)

@@ -1,0 +1,95 @@
+"""Plain-float per-cycle kinematics for the control loop (one pose, no numpy).
+
+The vectorised functions in :mod:`control.kinematics` cost tens of microseconds per call on a
+single pose because every numpy operation on a 2×4 array carries ~1 µs of call overhead. The
+loop needs one pose per cycle, so this module repeats the same formulas on Python floats:
+
+* :func:`pose_from_brakes` — Eqs. (10–11) inverted (Φ = M⁻¹ θB) and the handle P on link 3;
+* :func:`force_map_f` — W = J⁻ᵀ J_Gᵀ Mᵀ (Eq. 15 with τ = Mᵀ τ_B), as two rows of four floats,
+  plus the scaled Jacobian J̃ = D·J and D for the handle velocity v = J θ̇_a.
+
+``tests/test_controllers_fastmath.py`` checks both against the vectorised code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .design import Design
+from .kinematics import SINGULAR_RTOL
+
+
+@dataclass(frozen=True, slots=True)
+class FastPose:
+    theta: tuple[float, float, float, float]  #: Φ = (θ1, θ2, θ3, θ4) [rad]
+    p_m: tuple[float, float]  #: handle position P [m]
+
+
+def pose_from_brakes(design: Design, theta_b) -> FastPose:
+    """Joint angles from brake-shaft angles (Eqs. 10–11 inverted) and the handle position."""
+    k1, k2, k3, k4 = design.k
+    l1, _, _, _, l5 = design.l_m
+    tb1, tb2, tb3, tb4 = theta_b
+    t1 = k1 * tb1
+    t2 = k2 * tb2
+    t3 = k3 * (tb3 - t1)
+    t4 = k4 * (tb4 - t2)
+    phi3 = t1 + t3
+    p = (l1 * math.cos(t1) + l5 * math.cos(phi3), l1 * math.sin(t1) + l5 * math.sin(phi3))
+    return FastPose(theta=(t1, t2, t3, t4), p_m=p)
+
+
+@dataclass(frozen=True, slots=True)
+class FastForceMap:
+    """W (rows ``wx``, ``wy``: handle force [N] per N·m on each brake shaft) and J̃, D."""
+
+    wx: tuple[float, float, float, float]
+    wy: tuple[float, float, float, float]
+    jt: tuple[float, float, float, float]  #: J̃ = D·J row-major (a, b, c, d)
+    D: float
+    singular: bool  #: parallel or serial singularity: W is not finite
+
+    def handle_velocity(self, dtheta1: float, dtheta2: float) -> tuple[float, float]:
+        """v = J θ̇_a = J̃ θ̇_a / D (Eq. 14's Jacobian)."""
+        if self.singular:
+            return (math.nan, math.nan)
+        a, b, c, d = self.jt
+        return ((a * dtheta1 + b * dtheta2) / self.D, (c * dtheta1 + d * dtheta2) / self.D)
+
+
+def force_map_f(design: Design, theta) -> FastForceMap:
+    """The formulas of :func:`control.kinematics.scaled_jacobians` and ``force_map`` on floats."""
+    l1, l2, l3, l4, l5 = design.l_m
+    k1, k2, k3, k4 = design.k
+    t1, t2, t3, t4 = theta
+    phi3, phi4 = t1 + t3, t2 + t4
+    s1, c1, s2, c2 = math.sin(t1), math.cos(t1), math.sin(t2), math.cos(t2)
+    s13, c13, s24, c24 = math.sin(phi3), math.cos(phi3), math.sin(phi4), math.cos(phi4)
+    D = l3 * l4 * (s13 * c24 - c13 * s24)
+    r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
+    r2x, r2y = -(l2 * s2 + l4 * s24), l2 * c2 + l4 * c24
+    a31 = -l4 * (c24 * r1x + s24 * r1y)
+    a32 = -l4 * (c24 * r2x + s24 * r2y)
+    a41 = -l3 * (c13 * r1x + s13 * r1y)
+    a42 = -l3 * (c13 * r2x + s13 * r2y)
+    e1x, e1y = -l1 * s1, l1 * c1
+    e13x, e13y = -l5 * s13, l5 * c13
+    a = D * (e1x + e13x) + e13x * a31
+    c = D * (e1y + e13y) + e13y * a31
+    b = e13x * a32
+    d = e13y * a32
+    det = a * d - b * c
+    # adj(J̃)ᵀ = [[d, −c], [−b, a]];  N1 = adj(J̃)ᵀ J̃_Gᵀ with J̃_Gᵀ = [[D, 0, a31, a41], [0, D, a32, a42]]
+    n0x, n1x, n2x, n3x = d * D, -c * D, d * a31 - c * a32, d * a41 - c * a42
+    n0y, n1y, n2y, n3y = -b * D, a * D, -b * a31 + a * a32, -b * a41 + a * a42
+    scale = math.hypot(a, c) * math.hypot(b, d)
+    singular = abs(D) <= SINGULAR_RTOL * l3 * l4 or abs(det) <= SINGULAR_RTOL * max(scale, 1e-300)
+    if singular:
+        nan4 = (math.nan,) * 4
+        return FastForceMap(wx=nan4, wy=nan4, jt=(a, b, c, d), D=D, singular=True)
+    inv = 1.0 / det
+    # · Mᵀ: columns (N1₀/k1, N1₁/k2, N1₀ + N1₂/k3, N1₁ + N1₃/k4)
+    wx = (n0x / k1 * inv, n1x / k2 * inv, (n0x + n2x / k3) * inv, (n1x + n3x / k4) * inv)
+    wy = (n0y / k1 * inv, n1y / k2 * inv, (n0y + n2y / k3) * inv, (n1y + n3y / k4) * inv)
+    return FastForceMap(wx=wx, wy=wy, jt=(a, b, c, d), D=D, singular=False)

@@ -1,0 +1,179 @@
+"""The passive constraint (Eq. 1) and the naive ``passive`` controller.
+
+A brake only produces torque against its shaft's motion: in slip (θ̇ ≠ 0) the torque is
+−sgn(θ̇)|τ_d| or nothing (Eq. 1a); in stick (θ̇ = 0) it can hold against the torque τ_h the
+operator applies, and only that (Eq. 1b). Each brake therefore allows at most one torque sign
+per cycle — :func:`allowed_signs` — and the reference force it can show is R_i = s_i W_i.
+
+The operator's torque on the brake shafts, τ_h, is not unique for the redundant 5-bar (four
+shafts, two handle DOFs). We take the least-norm distribution τ_h = W⁺ F_h (F_h is the hand
+force measured at the handle; W⁺ = Wᵀ(W Wᵀ)⁻¹); for the serial two-link arm this is exactly
+τ_h = Jᵀ F_h, the paper's definition.
+
+Controller 1, ``passive``: the desired force is allocated least-norm, τ_d = W⁺ F_d, and Eq. (1)
+is applied brake by brake — a brake that would have to push is released. The displayed force is
+whatever the surviving brakes make; γ is its angle to F_d.
+
+Everything here is plain floats on one pose: W is given as two rows ``wx``, ``wy`` of four.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from .fme import LABELS
+
+TWO_PI = 2.0 * math.pi
+
+
+@dataclass(frozen=True, slots=True)
+class ControlParams:
+    """Thresholds and limits of one controller instance (SI)."""
+
+    tau_max_nm: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+    #: |θ̇_B| above this is slip (Eq. 1a); below, stick (Eq. 1b). Default ≈ a few encoder
+    #: counts per 10 ms at 40 000 counts/rev.
+    stick_speed_rad_per_s: float = 0.05
+    #: |τ_h| below this (N·m) leaves a sticking brake free to hold either way.
+    hand_torque_eps_nm: float = 1e-3
+    #: |F_h| below this (N) means the hand force has no direction (coercive rule off, no PFC).
+    hand_force_eps_n: float = 0.05
+    #: |v| below this (m/s) counts as "not moving" (stuck time; active-region test off).
+    handle_speed_eps_m_per_s: float = 1e-3
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """What a controller decided for one cycle, and why (the per-cycle report)."""
+
+    tau_nm: tuple[float, float, float, float]  #: signed torque each brake is expected to make
+    fx_n: float  #: displayed force F_disp = W τ (what the brakes show if they behave as expected)
+    fy_n: float
+    gamma_rad: float  #: angle between F_d and F_disp; 0 = exact, NaN when nothing is displayed
+    active: int  #: bit j set ⇔ reference force LABELS[j] is in use
+    slip: tuple[bool, bool, bool, bool]
+    pfc: bool  #: F_h lies in the pseudo friction cone: the region opposite F_d (§3.2, §5.2)
+    mode: str  #: "free" (no F_d) | "exact" | "approx" | "active" | "coercive" | "passive" | "singular"
+
+    @property
+    def active_labels(self) -> list[str]:
+        return [LABELS[j] for j in range(8) if self.active >> j & 1]
+
+
+ZERO4 = (0.0, 0.0, 0.0, 0.0)
+NO_SLIP = (False, False, False, False)
+
+
+def _sgn(x: float) -> int:
+    return (x > 0.0) - (x < 0.0)
+
+
+def ccw(a: float, b: float) -> float:
+    """Counter-clockwise angle from direction a to direction b, in [0, 2π)."""
+    return (b - a) % TWO_PI
+
+
+def pinv_apply(wx, wy, fx: float, fy: float) -> list[float]:
+    """Least-norm τ with W τ = F: τ = Wᵀ (W Wᵀ)⁻¹ F. Zeros if W W ᵀ is singular."""
+    sxx = sum(a * a for a in wx)
+    syy = sum(b * b for b in wy)
+    sxy = sum(a * b for a, b in zip(wx, wy))
+    det = sxx * syy - sxy * sxy
+    if not det > 1e-300 or not math.isfinite(det):
+        return [0.0, 0.0, 0.0, 0.0]
+    ux = (syy * fx - sxy * fy) / det
+    uy = (-sxy * fx + sxx * fy) / det
+    return [wx[i] * ux + wy[i] * uy for i in range(4)]
+
+
+def allowed_signs(omega, tau_h, p: ControlParams) -> tuple[list[int], tuple[bool, ...]]:
+    """Per brake, the only torque sign Eq. (1) allows (+1/−1), or 0 = either (stick, no τ_h)."""
+    signs = [0, 0, 0, 0]
+    slip = [False, False, False, False]
+    eps_w, eps_t = p.stick_speed_rad_per_s, p.hand_torque_eps_nm
+    for i in range(4):
+        w = omega[i]
+        if w > eps_w or w < -eps_w:
+            slip[i] = True
+            signs[i] = -1 if w > 0 else 1  # Eq. (1a): oppose the motion
+        else:
+            t = tau_h[i]
+            if t > eps_t or t < -eps_t:
+                signs[i] = -1 if t > 0 else 1  # Eq. (1b): hold against the hand
+    return signs, tuple(slip)
+
+
+def saturate(tau: list[float], p: ControlParams) -> list[float]:
+    """Scale all torques by one factor so every |τ_i| ≤ τ_max,i: the force keeps its direction."""
+    f = 1.0
+    for t, m in zip(tau, p.tau_max_nm):
+        a = abs(t)
+        if a > m:
+            f = min(f, m / a) if a > 0 else f
+    if f < 1.0:
+        return [t * f for t in tau]
+    return list(tau)
+
+
+def displayed(wx, wy, tau) -> tuple[float, float]:
+    return (wx[0] * tau[0] + wx[1] * tau[1] + wx[2] * tau[2] + wx[3] * tau[3],
+            wy[0] * tau[0] + wy[1] * tau[1] + wy[2] * tau[2] + wy[3] * tau[3])
+
+
+def angle_between(ax: float, ay: float, bx: float, by: float) -> float:
+    na, nb = math.hypot(ax, ay), math.hypot(bx, by)
+    if na == 0.0 or nb == 0.0:
+        return math.nan
+    ax, ay, bx, by = ax / na, ay / na, bx / nb, by / nb
+    return math.atan2(abs(ax * by - ay * bx), ax * bx + ay * by)
+
+
+def active_bits(tau) -> int:
+    bits = 0
+    for i, t in enumerate(tau):
+        if t > 0.0:
+            bits |= 1 << (2 * i)
+        elif t < 0.0:
+            bits |= 1 << (2 * i + 1)
+    return bits
+
+
+def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: float,
+                            p: ControlParams) -> bool:
+    """F_h in the region opposite the one holding F_d (§5.2) ⇔ −F_h is in F_d's region."""
+    if math.hypot(fhx, fhy) < p.hand_force_eps_n or (fdx == 0.0 and fdy == 0.0):
+        return False
+    ang = []
+    for i in range(4):
+        if wx[i] == 0.0 and wy[i] == 0.0:
+            return False
+        a = math.atan2(wy[i], wx[i])
+        ang.append(a)
+        ang.append(a + math.pi)
+    ad = math.atan2(fdy, fdx)
+    ah = math.atan2(-fhy, -fhx)
+    # start of F_d's region: the reference force with the smallest CCW angle up to F_d
+    start = min(ang, key=lambda r: ccw(r, ad))
+    size = min((ccw(start, r) for r in ang if ccw(start, r) > 0.0), default=TWO_PI)
+    return ccw(start, ah) < size
+
+
+def hand_torque(wx, wy, fhx: float, fhy: float) -> list[float]:
+    return pinv_apply(wx, wy, fhx, fhy)
+
+
+def passive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
+    """Controller 1: least-norm allocation of F_d, then Eq. (1) per brake."""
+    fdx, fdy = fd
+    tau_h = hand_torque(wx, wy, fh[0], fh[1])
+    signs, slip = allowed_signs(omega, tau_h, p)
+    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
+    if fdx == 0.0 and fdy == 0.0:
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
+    tau_d = pinv_apply(wx, wy, fdx, fdy)
+    tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs)]
+    tau = saturate(tau, p)
+    dx, dy = displayed(wx, wy, tau)
+    return Decision(tuple(tau), dx, dy, angle_between(fdx, fdy, dx, dy), active_bits(tau), slip,
+                    pfc, "passive")

@@ -1,0 +1,48 @@
+"""The virtual scene: frictionless half-plane walls and the desired handle force F_d.
+
+A wall is a point and a unit normal pointing *out* of the wall (see
+:class:`control.experiment.Wall`). Inside a wall the desired force is the spring along the
+normal, F_d = k·penetration·n (§8: k = 1e7 N/m, no damping, no friction); an optional damper
+adds −c (v·n) n, clipped so that a wall never pulls the handle in. Several walls add up.
+Plain floats: this runs once per control cycle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from .experiment import Wall
+
+
+@dataclass(frozen=True, slots=True)
+class SceneForce:
+    fx_n: float
+    fy_n: float
+    max_penetration_m: float  #: deepest penetration over all walls (≤ 0: outside every wall)
+    in_contact: bool
+
+
+def desired_force(walls: Iterable[Wall], x_m: float, y_m: float,
+                  vx_m_per_s: float = 0.0, vy_m_per_s: float = 0.0) -> SceneForce:
+    fx = fy = 0.0
+    deepest = -float("inf")
+    contact = False
+    for w in walls:
+        nx, ny = w.normal
+        pen = -((x_m - w.point_m[0]) * nx + (y_m - w.point_m[1]) * ny)
+        if pen > deepest:
+            deepest = pen
+        if pen <= 0.0:
+            continue  # touching (pen == 0) displays nothing: the spring is at rest
+        contact = True
+        mag = w.stiffness_n_per_m * pen
+        if w.damping_ns_per_m:
+            mag -= w.damping_ns_per_m * (vx_m_per_s * nx + vy_m_per_s * ny)
+            if mag < 0.0:
+                mag = 0.0  # a damper must not pull the handle into the wall
+        fx += mag * nx
+        fy += mag * ny
+    if deepest == -float("inf"):
+        deepest = 0.0
+    return SceneForce(fx, fy, deepest, contact)

@@ -1,0 +1,165 @@
+"""Device profiles: how one rig is wired and scaled — configuration, not code.
+
+A profile is a JSON file (every field optional; defaults fit the emulator)::
+
+    {
+      "name": "emulator",
+      "register_map": "default",            # "default" (one FC23 image) | "split" (3 units)
+      "unit_ids": {"1": 1},                 # remap the map's unit ids: {"map unit": rig unit}
+      "encoder_counts_per_rev": 40000,      # brake-shaft encoders
+      "encoder_sign": [1, 1, 1, 1],         # +1/−1 per brake
+      "encoder_offset_rad": [0, 0, 0, 0],   # θB = sign·counts·2π/cpr + offset
+      "force_scale": [1.0, 1.0],            # handle force = scale · sensor value
+      "torque_constant_nm_per_a": [1, 1, 1, 1],
+      "current_max_a": [2, 2, 2, 2],        # never command more than this
+      "torque_max_nm": [2, 2, 2, 2],
+      "timeout_s": 0.01,                    # per transaction, no retries
+      "watchdog_timeout_ms": 50             # written to the rig at connect (if it has one)
+    }
+
+Missing electrical limits default to the design's :class:`control.design.Limits`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from .registers import DEFAULT_MAP, SPLIT_MAP, RegisterMap
+
+MAPS = {"default": DEFAULT_MAP, "split": SPLIT_MAP}
+
+
+class ProfileError(ValueError):
+    """A device profile is invalid; the message starts with the field name."""
+
+
+@dataclass(frozen=True, slots=True)
+class DeviceProfile:
+    name: str = "emulator"
+    register_map: str = "default"
+    unit_ids: tuple[tuple[int, int], ...] = ()
+    encoder_counts_per_rev: int = 40000
+    encoder_sign: tuple[int, int, int, int] = (1, 1, 1, 1)
+    encoder_offset_rad: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    force_scale: tuple[float, float] = (1.0, 1.0)
+    torque_constant_nm_per_a: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    current_max_a: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+    torque_max_nm: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+    timeout_s: float = 0.01
+    watchdog_timeout_ms: int = 50
+
+    def regmap(self) -> RegisterMap:
+        base = MAPS[self.register_map]
+        if not self.unit_ids:
+            return base
+        remap = dict(self.unit_ids)
+        return RegisterMap(f"{base.name}+units",
+                           [replace(s, unit_id=remap.get(s.unit_id, s.unit_id)) for s in base])
+
+    @property
+    def effective_torque_max_nm(self) -> tuple[float, float, float, float]:
+        """The smaller of the torque limit and what the current limit allows."""
+        return tuple(min(t, k * i) for t, k, i in zip(
+            self.torque_max_nm, self.torque_constant_nm_per_a, self.current_max_a, strict=True))
+
+    def current_for(self, tau_nm: float, i: int) -> float:
+        """Current magnitude [A] for a torque of magnitude |τ| on brake i, clamped."""
+        c = abs(tau_nm) / self.torque_constant_nm_per_a[i]
+        m = self.current_max_a[i]
+        return c if c < m else m
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["unit_ids"] = {str(a): b for a, b in self.unit_ids}
+        return d
+
+
+def _vec(d: dict, key: str, n: int, default, positive: bool = False) -> tuple:
+    if key not in d:
+        return tuple(default)
+    v = d[key]
+    if isinstance(v, int | float) and not isinstance(v, bool):
+        v = [v] * n
+    if (not isinstance(v, list) or len(v) != n
+            or any(isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x)
+                   for x in v)):
+        raise ProfileError(f"{key}: need a list of {n} finite numbers, got {v!r}")
+    if positive and any(x <= 0 for x in v):
+        raise ProfileError(f"{key}: every entry must be > 0, got {v!r}")
+    return tuple(float(x) for x in v)
+
+
+def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
+    """Validate a profile document. ``limits`` (a Design's Limits) supplies electrical defaults."""
+    if not isinstance(d, dict):
+        raise ProfileError("profile: must be a JSON object")
+    allowed = set(DeviceProfile.__dataclass_fields__) | {"description"}
+    extra = set(d) - allowed
+    if extra:
+        raise ProfileError(f"{sorted(extra)[0]}: unknown field; allowed {sorted(allowed)}")
+    base = DeviceProfile()
+    if limits is not None:
+        base = replace(base, encoder_counts_per_rev=int(limits.encoder_counts_per_rev),
+                       torque_constant_nm_per_a=tuple(limits.brake_torque_constant_nm_per_a),
+                       current_max_a=tuple(limits.brake_current_max_a),
+                       torque_max_nm=tuple(limits.brake_torque_max_nm))
+    rm = d.get("register_map", base.register_map)
+    if rm not in MAPS:
+        raise ProfileError(f"register_map: must be one of {sorted(MAPS)}, got {rm!r}")
+    units = d.get("unit_ids", {})
+    if not isinstance(units, dict):
+        raise ProfileError("unit_ids: must be an object {map unit: rig unit}")
+    pairs = []
+    for a, b in units.items():
+        try:
+            ai, bi = int(a), int(b)
+        except (TypeError, ValueError):
+            raise ProfileError(f"unit_ids.{a}: unit ids must be integers 0..255") from None
+        if not (0 <= ai <= 255 and 0 <= bi <= 255) or isinstance(b, bool):
+            raise ProfileError(f"unit_ids.{a}: unit ids must be integers 0..255, got {b!r}")
+        pairs.append((ai, bi))
+    cpr = d.get("encoder_counts_per_rev", base.encoder_counts_per_rev)
+    if isinstance(cpr, bool) or not isinstance(cpr, int) or not 1 <= cpr <= 2**31:
+        raise ProfileError(f"encoder_counts_per_rev: must be an integer in [1, 2**31], got {cpr!r}")
+    sign = _vec(d, "encoder_sign", 4, base.encoder_sign)
+    if any(s not in (1.0, -1.0) for s in sign):
+        raise ProfileError(f"encoder_sign: entries must be +1 or -1, got {list(sign)}")
+    timeout = d.get("timeout_s", base.timeout_s)
+    if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not 1e-4 <= timeout <= 10:
+        raise ProfileError(f"timeout_s: must be in [0.0001, 10] s, got {timeout!r}")
+    wd = d.get("watchdog_timeout_ms", base.watchdog_timeout_ms)
+    if isinstance(wd, bool) or not isinstance(wd, int) or not 1 <= wd <= 60000:
+        raise ProfileError(f"watchdog_timeout_ms: must be an integer in [1, 60000], got {wd!r}")
+    return DeviceProfile(
+        name=str(d.get("name", base.name)),
+        register_map=rm,
+        unit_ids=tuple(sorted(pairs)),
+        encoder_counts_per_rev=cpr,
+        encoder_sign=tuple(int(s) for s in sign),
+        encoder_offset_rad=_vec(d, "encoder_offset_rad", 4, base.encoder_offset_rad),
+        force_scale=_vec(d, "force_scale", 2, base.force_scale),
+        torque_constant_nm_per_a=_vec(d, "torque_constant_nm_per_a", 4,
+                                      base.torque_constant_nm_per_a, positive=True),
+        current_max_a=_vec(d, "current_max_a", 4, base.current_max_a, positive=True),
+        torque_max_nm=_vec(d, "torque_max_nm", 4, base.torque_max_nm, positive=True),
+        timeout_s=float(timeout),
+        watchdog_timeout_ms=wd,
+    )
+
+
+def load_profile(spec: str | Path | dict | None, limits=None) -> DeviceProfile:
+    """A profile file path, a dict, or None (the defaults, with the design's limits)."""
+    if spec is None:
+        return profile_from_dict({}, limits)
+    if isinstance(spec, dict):
+        return profile_from_dict(spec, limits)
+    p = Path(spec)
+    try:
+        data = json.loads(p.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ProfileError(f"profile {str(spec)!r}: cannot read JSON ({exc})") from None
+    return profile_from_dict(data, limits)
