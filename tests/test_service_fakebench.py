@@ -21,8 +21,7 @@ import pyarrow.parquet as pq
 try:
     from runtime.client import BenchError
 except ImportError:  # the real client is not there yet
-    class BenchError(RuntimeError):
-        pass
+    from service.bench import BenchRefused as BenchError
 
 
 class FakeBench:

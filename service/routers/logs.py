@@ -74,11 +74,13 @@ def download(eid: str, fmt: str, request: Request, store: deps.StoreDep,
     table = read_stream_tables(files["arrow"])
     if table is None:
         if files[fmt]:
-            return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers, filename=name)
+            return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers,
+                                filename=name)
         raise HTTPException(404, f"experiment {eid} has no log "
                                  f"({rec['status']}: {rec['reason']})")
     log_dir = request.app.state.config.data_dir / "logs" / eid
-    dest = log_dir / f"download-{'complete' if complete else 'partial'}.{fmt}"
+    tag = "complete" if complete else "partial"
+    dest = log_dir / f"download-{tag}.{fmt}"
     convert(table, fmt, dest, _meta(request, rec, complete, files))
     return FileResponse(dest, media_type=MEDIA[fmt], headers=headers,
                         filename=name if complete else f"{eid}.partial.{fmt}")

@@ -6,6 +6,7 @@ import asyncio
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi.responses import JSONResponse
 
 from .. import deps
 from ..auth import token_ok
@@ -27,7 +28,11 @@ async def telemetry_ws(ws: WebSocket, token: str | None = Query(None),
     ``{"type": "status", "msg_seq", "status": {...}}``. Needs ``?token=``; ``?hz=`` decimates
     further (the bench sends about 100 Hz)."""
     if not token_ok(ws.app.state.token, token):
-        await ws.close(code=4401, reason="missing or wrong access token")
+        deny = JSONResponse({"detail": "missing or wrong access token (?token=)"}, status_code=401)
+        try:
+            await ws.send_denial_response(deny)  # HTTP 401 instead of the upgrade
+        except RuntimeError:  # server without the denial extension: plain refusal (403)
+            await ws.close(code=4401, reason="missing or wrong access token")
         return
     await ws.accept()
     hub: TelemetryHub = ws.app.state.hub

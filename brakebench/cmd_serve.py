@@ -1,0 +1,75 @@
+"""``brakebench serve``: the bench service and its page (uvicorn on 127.0.0.1 by default).
+
+Prints the page URL (with the access token in its fragment, which browsers never send to a
+server) and the token itself. Ctrl-C stops everything cleanly: the service's lifespan closes
+the bench client, which releases the brakes, closes the logs and ends the child processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("serve", help="run the bench service and the browser page",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; anything else exposes the rig)")
+    p.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
+    p.add_argument("--rig", default="emulator", help="emulator | modbus://HOST:PORT")
+    p.add_argument("--profile", default=None, help="rig profile JSON (limits of the real rig)")
+    p.add_argument("--data-dir", default="data",
+                   help="queue, history, logs, token (default ./data)")
+    p.add_argument("--design", default="after", help="built-in design name or design JSON file")
+    p.add_argument("--emulator-mode", default="realtime", choices=("realtime", "lockstep"),
+                   help=argparse.SUPPRESS)
+    p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from service.app import create_app
+    from service.config import ServiceConfig, resolve_token
+
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
+    data_dir = Path(args.data_dir).resolve()
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        token = resolve_token(data_dir)
+    except OSError as exc:
+        raise OSError(f"--data-dir {args.data_dir}: not usable ({exc.strerror or exc})") from None
+    cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
+                        emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token)
+    app = create_app(cfg)
+    family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((args.host, args.port))
+    except OSError as exc:
+        raise OSError(f"--port {args.port}: cannot bind {args.host} ({exc.strerror})") from None
+    port = sock.getsockname()[1]
+    host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets=None):
+            await super().startup(sockets=sockets)
+            if self.started:
+                print(f"brakebench: serving http://{host}:{port}/ui/#token={token}", flush=True)
+                print(f"brakebench: access token {token} (also in {data_dir / 'token'})",
+                      flush=True)
+                print("brakebench: Ctrl-C stops the bench and the service", flush=True)
+
+    server = Server(uvicorn.Config(app, log_level="warning", lifespan="on", ws="websockets-sansio"))
+    server.run(sockets=[sock])
+    if not server.started:
+        print("brakebench: error: the service did not start (see the messages above)",
+              file=sys.stderr)
+        return 1
+    return 0
