@@ -1,0 +1,737 @@
+"""The control loop thread: read → compute → write against absolute deadlines, and its states.
+
+This is the one module of ``control/`` that touches clocks and threads. Each cycle::
+
+    frame = device.exchange(command computed last cycle)      # one FC23 where the map allows
+    checks (transport error, amplifier fault bits, stale counter, NaN)  → fault
+    θ̇B = estimator(frame);  result = compute_cycle(...)         # pure, plain floats
+    next command = result currents (only when armed/running; zeros otherwise)
+
+Timing (realtime mode): absolute deadlines t_k = t_0 + k T; sleep until ~200 µs before the
+deadline, then spin; a cycle that finds itself past its next deadline skips the missed ones
+(never bursts to catch up). Measured per cycle: wake-up lateness, period, compute, I/O; an
+*overrun* is a period above 1.5 T. Where permitted the thread asks for SCHED_FIFO and holds
+``/dev/cpu_dma_latency`` at 0; :attr:`ControlLoop.realtime` says what it got.
+Lockstep mode (emulator advancing one period per command): while an experiment runs the loop
+does not sleep at all; otherwise it is paced like realtime so an idle bench does not burn CPU.
+
+States (:class:`State`) change only through :data:`TRANSITIONS`; ``fault``/``estop`` go to
+FAULTED from anywhere, and FAULTED leaves only by ``reset`` once the rig reports healthy
+(FAULT_RESET is sent for one cycle, then the fault bits must read 0 on fresh samples).
+Every fault releases the brakes at once (zero currents, ENABLE off; if the link is gone the
+rig's watchdog does it) and latches the reason.
+
+Other threads talk to the loop only through :meth:`ControlLoop.request` (processed at the top
+of the next cycle) and read :meth:`status`, :meth:`telemetry_since`.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import os
+import struct
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
+
+from .cycle import CycleConfig, CycleResult, compute_cycle
+from .estimator import VelocityEstimator, VelocityFilter
+from .experiment import Experiment, Wall
+from .fme import LABELS
+
+
+class State(str, enum.Enum):
+    IDLE = "idle"
+    ARMED = "armed"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    FAULTED = "faulted"
+
+
+S = State
+#: (state, event) → next state. ``fault`` and ``estop`` are accepted in every state (→ FAULTED).
+TRANSITIONS: dict[tuple[State, str], State] = {
+    (S.IDLE, "arm"): S.ARMED,
+    (S.ARMED, "disarm"): S.IDLE,
+    (S.IDLE, "start"): S.RUNNING,  # start arms first: the same checks as "arm"
+    (S.ARMED, "start"): S.RUNNING,
+    (S.RUNNING, "stop"): S.STOPPING,
+    (S.RUNNING, "finish"): S.STOPPING,
+    (S.RUNNING, "disarm"): S.STOPPING,
+    (S.STOPPING, "released"): S.IDLE,
+    (S.FAULTED, "reset"): S.IDLE,
+}
+ANY_STATE_EVENTS = ("fault", "estop")
+
+
+def next_state(state: State, event: str) -> State | None:
+    if event in ANY_STATE_EVENTS:
+        return S.FAULTED
+    return TRANSITIONS.get((state, event))
+
+
+class LoopRefused(RuntimeError):
+    """A request the current state does not allow."""
+
+
+@dataclass(frozen=True, slots=True)
+class LoopConfig:
+    rate_hz: float = 1000.0
+    mode: str = "realtime"  #: realtime | lockstep
+    spin_s: float = 200e-6  #: spin (busy-wait) this long before each deadline
+    realtime: bool = True  #: ask for SCHED_FIFO and cpu_dma_latency (realtime mode only)
+    fifo_priority: int = 50
+    #: consecutive cycles without a new sample before "stale sample counter" (None: by mode)
+    stale_limit_cycles: int | None = None
+    velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
+    telemetry_hz: float = 100.0
+    release_cycles: int = 5  #: zero-current cycles written in STOPPING before IDLE
+    reconnect_interval_s: float = 0.5
+    stats_window: int = 1 << 17  #: cycles kept for timing percentiles
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 10000.0):
+            raise ValueError(f"rate_hz: must be in [10, 10000] Hz, got {self.rate_hz!r}")
+        if self.mode not in ("realtime", "lockstep"):
+            raise ValueError(f"mode: must be realtime or lockstep, got {self.mode!r}")
+
+    @property
+    def stale_limit(self) -> int:
+        if self.stale_limit_cycles is not None:
+            return self.stale_limit_cycles
+        # lockstep: every valid command advances the plant; realtime: allow 5 ms of repeats
+        return 2 if self.mode == "lockstep" else max(5, int(math.ceil(0.005 * self.rate_hz)))
+
+
+class LogSink(Protocol):
+    """Where a running experiment's full-rate rows go (runtime.logwriter implements it)."""
+
+    def begin(self, experiment_id: str, meta: dict) -> str: ...  # returns the log path
+    def row(self, values: tuple) -> None: ...
+    def end(self, summary: dict) -> None: ...
+
+
+#: Columns of a full-rate log row, in order.
+LOG_COLUMNS = (
+    "cycle", "t_s", "state", "theta_b1", "theta_b2", "theta_b3", "theta_b4",
+    "omega_b1", "omega_b2", "omega_b3", "omega_b4", "x_m", "y_m", "vx_m_per_s", "vy_m_per_s",
+    "fhx_n", "fhy_n", "fdx_n", "fdy_n", "fdispx_n", "fdispy_n",
+    "tau1_nm", "tau2_nm", "tau3_nm", "tau4_nm", "i1_a", "i2_a", "i3_a", "i4_a",
+    "gamma_rad", "active", "pfc", "slip_bits", "mode", "penetration_m",
+    "lateness_us", "compute_us", "io_us",
+)
+MODE_CODES = {"free": 0, "exact": 1, "approx": 2, "active": 3, "coercive": 4, "passive": 5,
+              "singular": 6}
+STATE_CODES = {s: i for i, s in enumerate(State)}
+
+
+def try_realtime(priority: int) -> dict[str, Any]:
+    """Ask for SCHED_FIFO (this thread) and /dev/cpu_dma_latency = 0. Reports what it got."""
+    info: dict[str, Any] = {"sched_fifo": False, "cpu_dma_latency": False, "notes": []}
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        info["sched_fifo"] = True
+        info["fifo_priority"] = priority
+    except (OSError, AttributeError, PermissionError) as exc:
+        info["notes"].append(f"SCHED_FIFO refused: {exc}")
+    try:
+        fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+        os.write(fd, struct.pack("i", 0))
+        info["cpu_dma_latency"] = True
+        info["_fd"] = fd  # held open for the loop's lifetime; closing it lifts the request
+    except OSError as exc:
+        info["notes"].append(f"/dev/cpu_dma_latency not held: {exc}")
+    return info
+
+
+class _Request:
+    __slots__ = ("name", "args", "done", "error", "result", "deadline")
+
+    def __init__(self, name: str, args: tuple):
+        self.name, self.args = name, args
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        self.result: Any = None
+        self.deadline: float | None = None
+
+    def finish(self, result: Any = None, error: BaseException | None = None) -> None:
+        self.result, self.error = result, error
+        self.done.set()
+
+
+@dataclass(slots=True)
+class ExperimentRun:
+    """Book-keeping of the experiment in progress (mutable, loop thread only)."""
+
+    experiment_id: str
+    experiment: Experiment
+    t0_s: float | None = None
+    t_s: float = 0.0
+    started_at: float = field(default_factory=time.time)
+    max_gamma_rad: float = 0.0
+    stuck_s: float = 0.0
+    max_penetration_m: float = 0.0
+    distance_along_wall_m: float = 0.0
+    last_tangent_pos: float | None = None
+    cycles: int = 0
+    overruns0: int = 0
+    cycles0: int = 0
+    log_path: str | None = None
+    stop_status: str | None = None
+    stop_reason: str = ""
+    seen: set = field(default_factory=set)  # reference-force labels used
+
+
+class ControlLoop:
+    """The loop thread around :func:`control.cycle.compute_cycle`."""
+
+    def __init__(self, device: Device, cycle: CycleConfig, cfg: LoopConfig | None = None,
+                 walls: Sequence[Wall] = (), sink: LogSink | None = None,
+                 on_experiment_end: Callable[[dict], None] | None = None,
+                 on_experiment_start: Callable[[str, Experiment, float], None] | None = None):
+        self.device = device
+        self.cycle_cfg = cycle
+        self.cfg = cfg or LoopConfig()
+        self.sink = sink
+        self.on_experiment_end = on_experiment_end
+        self.on_experiment_start = on_experiment_start
+        self.state = S.IDLE
+        self.fault: str | None = None
+        self.fault_log: deque = deque(maxlen=100)  # (wall time, state, reason)
+        self.walls: tuple[Wall, ...] = tuple(walls)
+        self.realtime: dict[str, Any] = {"requested": False}
+        self.run: ExperimentRun | None = None
+        self.last_summary: dict | None = None
+        self.summaries: dict[str, dict] = {}
+        self._requests: deque[_Request] = deque()
+        self._pending: list[_Request] = []
+        self._quit = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._est = VelocityEstimator(self.cfg.velocity_filter, n=4)
+        self._hb = 0
+        self._cmd = BrakeCommand(RELEASE, 0, enable=False)
+        self._last_frame: SensorFrame | None = None
+        self._last_counter: int | None = None
+        self._stale_run = 0
+        self._fresh_cycles = 0  # consecutive cycles with a new, healthy sample
+        self._link_ok = False
+        self._next_reconnect = 0.0
+        self._release_left = 0
+        self._reset_pending: _Request | None = None
+        self._reset_cycles = 0
+        self.last_result: CycleResult | None = None
+        # timing statistics (ring buffers, microseconds)
+        n = self.cfg.stats_window
+        self._lat = np.zeros(n)
+        self._per = np.zeros(n)
+        self._cmp = np.zeros(n)
+        self._io = np.zeros(n)
+        self.cycles = 0
+        self.overruns = 0
+        self.missed = 0
+        self.io_errors = 0
+        self._t_start: float | None = None
+        self._seq = 0
+        self._telemetry: deque = deque(maxlen=5000)
+        self._decim = max(1, int(round(self.cfg.rate_hz / self.cfg.telemetry_hz)))
+
+    # ------------------------------------------------------------------ public, any thread
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="brakebench-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        """Release the brakes and end the thread."""
+        self._quit.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def request(self, name: str, *args: Any, timeout_s: float = 5.0) -> Any:
+        """Ask the loop for a transition or a change; returns once the loop has handled it.
+
+        Names: arm, disarm, start (experiment_id, Experiment), stop, reset, estop,
+        set_walls (tuple of Wall). Raises :class:`LoopRefused` if the state does not allow it.
+        """
+        if not self.alive:
+            raise LoopRefused("the control loop is not running")
+        r = _Request(name, args)
+        self._requests.append(r)
+        if not r.done.wait(timeout_s):
+            raise LoopRefused(f"{name}: the loop did not answer within {timeout_s:g} s")
+        if r.error is not None:
+            raise r.error
+        return r.result
+
+    def telemetry_since(self, since_seq: int) -> list[dict]:
+        return [f for f in list(self._telemetry) if f["seq"] > since_seq]
+
+    def timing(self, window: int | None = None) -> dict[str, Any]:
+        """Lateness/period/compute/I-O percentiles (µs) over the last ``window`` cycles."""
+        n = min(self.cycles, self.cfg.stats_window)
+        if window is not None:
+            n = min(n, window)
+        out: dict[str, Any] = {"cycles": self.cycles, "overruns": self.overruns,
+                               "missed_cycles": self.missed, "io_errors": self.io_errors}
+        elapsed = (time.perf_counter() - self._t_start) if self._t_start else 0.0
+        out["achieved_hz"] = self.cycles / elapsed if elapsed > 0 else 0.0
+        if n < 2:
+            for k in ("lateness_us", "period_us", "compute_us", "roundtrip_us"):
+                out[k] = {"p50": None, "p99": None, "p999": None, "max": None}
+            return out
+        idx = (self.cycles - n + np.arange(n)) % self.cfg.stats_window
+        for k, arr in (("lateness_us", self._lat), ("period_us", self._per),
+                       ("compute_us", self._cmp), ("roundtrip_us", self._io)):
+            a = arr[idx]
+            q = np.percentile(a, [50, 99, 99.9])
+            out[k] = {"p50": float(q[0]), "p99": float(q[1]), "p999": float(q[2]),
+                      "max": float(a.max())}
+        per = self._per[idx][1:]
+        out["achieved_hz_window"] = 1e6 / float(per.mean()) if per.size and per.mean() > 0 else 0.0
+        return out
+
+    def status(self) -> dict[str, Any]:
+        t = self.timing(window=int(self.cfg.rate_hz * 10))
+        f = self._last_frame
+        run = self.run
+        exp = None
+        if run is not None:
+            dur = run.experiment.duration_s
+            exp = {"id": run.experiment_id, "t_s": run.t_s,
+                   "progress": min(1.0, run.t_s / dur) if dur > 0 else 0.0}
+        rt = {k: v for k, v in self.realtime.items() if not k.startswith("_")}
+        return {
+            "state": self.state.value,
+            "fault": self.fault,
+            "rig": {"link_ok": self._link_ok, **self.device.info(),
+                    "status_bits": f.status if f else None, "fault_bits": f.faults if f else None,
+                    "sample_counter": f.counter if f else None, "t_s": f.t_s if f else None},
+            "loop": {"achieved_hz": t.get("achieved_hz_window", t["achieved_hz"]),
+                     "lateness_us": {k: t["lateness_us"][k] for k in ("p50", "p99", "p999")},
+                     "overruns": self.overruns, "cycles": self.cycles,
+                     "missed_cycles": self.missed, "rate_hz": self.cfg.rate_hz,
+                     "mode": self.cfg.mode, "controller": self.cycle_cfg.controller},
+            "experiment": exp,
+            "walls": [wall_to_dict(w) for w in self.walls],
+            "realtime": rt,
+            "faults": list(self.fault_log)[-10:],
+        }
+
+    # ------------------------------------------------------------------ loop thread
+    def _run(self) -> None:
+        cfg = self.cfg
+        if cfg.realtime and cfg.mode == "realtime":
+            self.realtime = {"requested": True, **try_realtime(cfg.fifo_priority)}
+        else:
+            self.realtime = {"requested": False, "sched_fifo": False, "cpu_dma_latency": False,
+                             "notes": ["not requested" if cfg.mode == "realtime"
+                                       else "lockstep mode: no real-time scheduling"]}
+        try:
+            self._connect()
+            period = 1.0 / cfg.rate_hz
+            perf = time.perf_counter
+            deadline = perf()
+            self._t_start = deadline
+            prev_wake = None
+            while not self._quit.is_set():
+                free_run = cfg.mode == "lockstep" and self.state is S.RUNNING
+                if free_run:
+                    deadline = perf()
+                else:
+                    wait = deadline - perf() - cfg.spin_s
+                    if wait > 0:
+                        time.sleep(wait)
+                    while perf() < deadline:
+                        pass
+                wake = perf()
+                lateness = wake - deadline
+                self._cycle(wake, lateness, prev_wake)
+                prev_wake = wake
+                deadline += period
+                now = perf()
+                if now > deadline:  # missed one or more deadlines: skip, never burst
+                    skipped = int((now - deadline) // period) + 1
+                    self.missed += skipped
+                    deadline += skipped * period
+        finally:
+            self._shutdown()
+
+    def _connect(self) -> None:
+        try:
+            self.device.connect()
+            self._link_ok = True
+        except (DeviceError, OSError) as exc:
+            self._link_ok = False
+            self._latch(f"cannot connect to the rig: {exc}")
+
+    def _shutdown(self) -> None:
+        try:
+            if self._link_ok:
+                self._hb = (self._hb + 1) & 0xFFFF
+                self.device.write(BrakeCommand(RELEASE, self._hb, enable=False))
+        except (DeviceError, OSError):
+            pass
+        if self.run is not None:
+            self._end_experiment("cancelled", "bench shut down")
+        try:
+            self.device.close()
+        except (DeviceError, OSError):
+            pass
+        fd = self.realtime.get("_fd")
+        if fd is not None:
+            os.close(fd)
+        for r in list(self._requests) + self._pending:
+            r.finish(error=LoopRefused("the control loop stopped"))
+
+    # -- state changes
+    def _latch(self, reason: str) -> None:
+        """Release the brakes and latch FAULTED (the only way into it)."""
+        self._cmd = BrakeCommand(RELEASE, self._cmd.heartbeat, enable=False)
+        if self._link_ok:  # release now, not next cycle (the watchdog covers a dead link)
+            self._hb = (self._hb + 1) & 0xFFFF
+            try:
+                self.device.write(BrakeCommand(RELEASE, self._hb, enable=False))
+            except Exception:  # noqa: BLE001 - the link may have just died; the fault stands
+                pass
+        if self.state is not S.FAULTED:
+            self.fault_log.append((time.time(), self.state.value, reason))
+            self.fault = reason
+        self.state = S.FAULTED
+        if self.run is not None:
+            self._end_experiment("faulted", reason)
+        if self._reset_pending is not None:
+            self._reset_pending.finish(error=LoopRefused(f"reset: rig not healthy ({reason})"))
+            self._reset_pending = None
+
+    def _go(self, event: str) -> None:
+        nxt = next_state(self.state, event)
+        if nxt is None:
+            raise LoopRefused(f"{event}: not allowed in state {self.state.value}"
+                              + (f" (fault: {self.fault})" if self.fault else ""))
+        self.state = nxt
+
+    def _healthy(self, require_zero: bool = True) -> str | None:
+        """Why the rig is not fit to arm, or None."""
+        f = self._last_frame
+        if not self._link_ok or f is None:
+            return "no link to the rig"
+        if self._fresh_cycles < 3:
+            return "no fresh sensor data"
+        if f.faults:
+            return f"rig reports faults 0x{f.faults:x}"
+        if require_zero and any(c != 0.0 for c in self._cmd.current_a):
+            return "brake commands are not zero"
+        return None
+
+    def _handle(self, r: _Request) -> None:
+        name = r.name
+        try:
+            if name == "estop":
+                self._latch("e-stop requested")
+                r.finish()
+            elif name == "set_walls":
+                self.walls = tuple(r.args[0])
+                r.finish()
+            elif name == "reset":
+                if self.state is not S.FAULTED:
+                    raise LoopRefused(f"reset: nothing to reset in state {self.state.value}")
+                if not self._link_ok:
+                    raise LoopRefused("reset: no link to the rig")
+                self._reset_pending = r
+                self._reset_cycles = 0
+                return  # finished a few cycles later, once the rig reads healthy
+            elif name in ("arm", "start"):
+                if self.state is S.IDLE or (name == "start" and self.state is S.ARMED):
+                    why = self._healthy(require_zero=self.state is S.IDLE)
+                    if why is not None:
+                        raise LoopRefused(f"{name}: {why}")
+                if name == "start":
+                    exp_id, exp = r.args
+                    self._go("start")
+                    self._begin_experiment(exp_id, exp)
+                else:
+                    self._go("arm")
+                self._est.reset()
+                r.finish()
+            elif name == "disarm":
+                self._go("disarm")
+                if self.state is S.STOPPING:
+                    self._stop_experiment("stopped", "disarmed")
+                r.finish()
+            elif name == "stop":
+                if self.state is not S.RUNNING:
+                    raise LoopRefused(f"stop: no experiment running (state {self.state.value})")
+                self._go("stop")
+                self._stop_experiment("stopped", "stopped by request")
+                r.finish()
+            elif name == "controller":
+                self.cycle_cfg = replace(self.cycle_cfg, controller=r.args[0])
+                r.finish()
+            else:
+                raise LoopRefused(f"unknown request {name!r}")
+        except LoopRefused as exc:
+            r.finish(error=exc)
+        except Exception as exc:  # a bug must not kill the loop: refuse and keep going
+            r.finish(error=LoopRefused(f"{name}: {type(exc).__name__}: {exc}"))
+
+    # -- experiments
+    def _begin_experiment(self, exp_id: str, exp: Experiment) -> None:
+        self.walls = tuple(exp.walls)
+        self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
+        run = ExperimentRun(exp_id, exp, overruns0=self.overruns, cycles0=self.cycles)
+        if self.sink is not None:
+            run.log_path = self.sink.begin(exp_id, {"experiment": exp.to_dict(),
+                                                    "columns": list(LOG_COLUMNS),
+                                                    "rate_hz": self.cfg.rate_hz,
+                                                    "mode": self.cfg.mode})
+        self.run = run
+        if self.on_experiment_start is not None:
+            f = self._last_frame
+            self.on_experiment_start(exp_id, exp, f.t_s if f else 0.0)
+
+    def _stop_experiment(self, status: str, reason: str) -> None:
+        if self.run is not None:
+            self.run.stop_status, self.run.stop_reason = status, reason
+        self._release_left = self.cfg.release_cycles
+        self._cmd = BrakeCommand(RELEASE, self._cmd.heartbeat, enable=True)
+
+    def _end_experiment(self, status: str, reason: str) -> None:
+        run = self.run
+        if run is None:
+            return
+        self.run = None
+        cycles = self.cycles - run.cycles0
+        dur = run.t_s
+        summary = {
+            "id": run.experiment_id,
+            "status": status,
+            "reason": reason,
+            "started_at": run.started_at,
+            "ended_at": time.time(),
+            "duration_s": dur,
+            "controller": run.experiment.controller,
+            "max_gamma_deg": math.degrees(run.max_gamma_rad),
+            "stuck_s": run.stuck_s,
+            "max_penetration_m": run.max_penetration_m,
+            "distance_along_wall_m": run.distance_along_wall_m,
+            "achieved_rate_hz": cycles / dur if dur > 0 else 0.0,
+            "overruns": self.overruns - run.overruns0,
+            "cycles": cycles,
+            "reference_forces_used": sorted(run.seen, key=LABELS.index),
+            "log_path": run.log_path,
+            "mode": self.cfg.mode,
+        }
+        self.last_summary = summary
+        self.summaries[run.experiment_id] = summary
+        if self.sink is not None:
+            try:
+                self.sink.end(summary)
+            except Exception as exc:  # the log must not take the loop down
+                summary["log_error"] = f"{type(exc).__name__}: {exc}"
+        if self.on_experiment_end is not None:
+            self.on_experiment_end(summary)
+
+    # -- one cycle
+    def _cycle(self, wake: float, lateness: float, prev_wake: float | None) -> None:
+        perf = time.perf_counter
+        while self._requests:
+            self._handle(self._requests.popleft())
+        # the command to send: zero unless armed/running (and never after a fault)
+        self._hb = (self._hb + 1) & 0xFFFF
+        cmd = self._cmd
+        reset_bit = self._reset_pending is not None and self._reset_cycles == 0
+        cmd = BrakeCommand(cmd.current_a, self._hb, cmd.enable, reset_bit)
+        t_io0 = perf()
+        frame = None
+        if not self._link_ok:
+            if wake >= self._next_reconnect:
+                self._next_reconnect = wake + self.cfg.reconnect_interval_s
+                try:
+                    self.device.connect()
+                    self._link_ok = True
+                except (DeviceError, OSError):
+                    pass
+        else:
+            try:
+                frame = self.device.exchange(cmd)
+            except DeviceError as exc:
+                self.io_errors += 1
+                self._link_ok = False
+                self._fresh_cycles = 0
+                try:
+                    self.device.close()
+                except (DeviceError, OSError):
+                    pass
+                self._latch(f"{exc.kind}: {exc}")
+            except Exception as exc:  # pymodbus or decoding surprises: same treatment
+                self.io_errors += 1
+                self._link_ok = False
+                self._fresh_cycles = 0
+                self._latch(f"device error: {type(exc).__name__}: {exc}")
+        t_io1 = perf()
+        result = None
+        if frame is not None:
+            result = self._process(frame)
+        t_c1 = perf()
+        i = self.cycles % self.cfg.stats_window
+        self._lat[i] = lateness * 1e6
+        self._per[i] = (wake - prev_wake) * 1e6 if prev_wake is not None else 1e6 / self.cfg.rate_hz
+        self._io[i] = (t_io1 - t_io0) * 1e6
+        self._cmp[i] = (t_c1 - t_io1) * 1e6
+        if prev_wake is not None and wake - prev_wake > 1.5 / self.cfg.rate_hz and not (
+                self.cfg.mode == "lockstep" and self.state is S.RUNNING):
+            self.overruns += 1
+        self.cycles += 1
+        if frame is not None and result is not None:
+            self._record(frame, result, i)
+
+    def _process(self, frame: SensorFrame) -> CycleResult | None:
+        cfg = self.cfg
+        # freshness: the sample counter must move
+        if self._last_counter is not None and frame.counter == self._last_counter:
+            self._stale_run += 1
+            self._fresh_cycles = 0
+            if self._stale_run >= cfg.stale_limit and self.state is not S.FAULTED:
+                self._latch(f"stale sample counter: no new sample for {self._stale_run} cycles")
+        else:
+            self._stale_run = 0
+            self._fresh_cycles += 1
+        self._last_counter = frame.counter
+        self._last_frame = frame
+        if frame.faults and self.state is not S.FAULTED:
+            self._latch(f"amplifier fault bits 0x{frame.faults:x}")
+        vals = frame.theta_b_rad + frame.force_n
+        if not all(math.isfinite(x) for x in vals) and self.state is not S.FAULTED:
+            self._latch("non-finite sensor data (NaN/inf)")
+            return None
+        if self._stale_run:
+            omega = self._est.velocity
+        else:
+            omega = self._est.update(frame.t_s, frame.theta_b_rad) or self._est.velocity
+        result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n)
+        self.last_result = result
+        # the next command
+        st = self.state
+        if st in (S.ARMED, S.RUNNING):
+            if not result.ok:
+                self._latch(result.reason)
+            else:
+                self._cmd = BrakeCommand(result.current_a, 0, enable=True)
+        elif st is S.STOPPING:
+            self._cmd = BrakeCommand(RELEASE, 0, enable=True)
+            self._release_left -= 1
+            if self._release_left <= 0:
+                run = self.run
+                self._go("released")
+                if run is not None:
+                    self._end_experiment(run.stop_status or "completed", run.stop_reason)
+        elif st is S.FAULTED:
+            self._cmd = BrakeCommand(RELEASE, 0, enable=False)
+            req = self._reset_pending
+            if req is not None:
+                self._reset_cycles += 1
+                if self._reset_cycles >= 3 and self._fresh_cycles >= 2 and not frame.faults:
+                    self._reset_pending = None
+                    self.fault = None
+                    self.state = S.IDLE
+                    req.finish()
+                elif self._reset_cycles > max(10, int(0.05 * cfg.rate_hz)):
+                    self._reset_pending = None
+                    bits = f"0x{frame.faults:x}" if frame.faults else "no fresh samples"
+                    req.finish(error=LoopRefused(f"reset: rig not healthy ({bits})"))
+        else:
+            self._cmd = BrakeCommand(RELEASE, 0, enable=False)
+        # experiment progress
+        run = self.run
+        if run is not None and st is S.RUNNING and result.ok:
+            if run.t0_s is None:
+                run.t0_s = frame.t_s
+            dt = frame.t_s - run.t0_s - run.t_s
+            run.t_s = frame.t_s - run.t0_s
+            self._account(run, result, frame, dt)
+            if run.t_s >= run.experiment.duration_s:
+                self._go("finish")
+                self._stop_experiment("completed", "duration reached")
+        return result
+
+    def _account(self, run: ExperimentRun, r: CycleResult, frame: SensorFrame, dt: float) -> None:
+        d = r.decision
+        run.cycles += 1
+        if d.mode not in ("free", "active") and not math.isnan(d.gamma_rad):
+            if d.gamma_rad > run.max_gamma_rad:
+                run.max_gamma_rad = d.gamma_rad
+        if r.max_penetration_m > run.max_penetration_m:
+            run.max_penetration_m = r.max_penetration_m
+        p = self.cycle_cfg.params
+        speed = math.hypot(*r.v_m_per_s)
+        if (d.pfc and speed < 10 * p.handle_speed_eps_m_per_s
+                and math.hypot(*frame.force_n) >= p.hand_force_eps_n):
+            run.stuck_s += dt
+        if d.active:
+            for j in range(8):
+                if d.active >> j & 1:
+                    run.seen.add(LABELS[j])
+        if self.walls:
+            w = self.walls[0]
+            pos = (r.p_m[0] - w.point_m[0]) * -w.normal[1] + (r.p_m[1] - w.point_m[1]) * w.normal[0]
+            if r.max_penetration_m > -2e-3:  # on or near the wall surface
+                if run.last_tangent_pos is not None:
+                    run.distance_along_wall_m += abs(pos - run.last_tangent_pos)
+                run.last_tangent_pos = pos
+            else:
+                run.last_tangent_pos = None
+
+    def _record(self, frame: SensorFrame, r: CycleResult, i: int) -> None:
+        d = r.decision
+        if self.run is not None and self.sink is not None:
+            om = self._est.velocity
+            slip_bits = sum(1 << j for j in range(4) if d.slip[j])
+            tb = frame.theta_b_rad
+            cur = self._cmd.current_a
+            self.sink.row((
+                self.cycles, frame.t_s, STATE_CODES[self.state], tb[0], tb[1], tb[2], tb[3],
+                om[0], om[1], om[2], om[3], r.p_m[0], r.p_m[1], r.v_m_per_s[0], r.v_m_per_s[1],
+                frame.force_n[0], frame.force_n[1], r.fd_n[0], r.fd_n[1], d.fx_n, d.fy_n,
+                d.tau_nm[0], d.tau_nm[1], d.tau_nm[2], d.tau_nm[3],
+                cur[0], cur[1], cur[2], cur[3], d.gamma_rad, d.active, int(d.pfc), slip_bits,
+                MODE_CODES.get(d.mode, -1), r.max_penetration_m,
+                self._lat[i], self._cmp[i], self._io[i],
+            ))
+        if self.cycles % self._decim == 0:
+            self._seq += 1
+            run = self.run
+            self._telemetry.append({
+                "seq": self._seq,
+                "t_s": frame.t_s,
+                "exp_t_s": run.t_s if run is not None else None,
+                "p_m": list(r.p_m),
+                "v_m_per_s": list(r.v_m_per_s),
+                "theta_rad": list(frame.theta_b_rad),
+                "F_h": list(frame.force_n),
+                "F_d": list(r.fd_n),
+                "F_disp": [d.fx_n, d.fy_n],
+                "gamma_deg": None if math.isnan(d.gamma_rad) else math.degrees(d.gamma_rad),
+                "active": d.active_labels,
+                "pfc": d.pfc,
+                "slip": list(d.slip),
+                "mode": d.mode,
+                "current_a": list(self._cmd.current_a),
+                "penetration_m": r.max_penetration_m,
+                "state": self.state.value,
+            })
+
+
+def wall_to_dict(w: Wall) -> dict:
+    return {"point_m": list(w.point_m), "normal": list(w.normal),
+            "stiffness_n_per_m": w.stiffness_n_per_m, "damping_ns_per_m": w.damping_ns_per_m}

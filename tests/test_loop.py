@@ -1,0 +1,160 @@
+"""The loop shell against the in-memory fake: transitions, faults, experiments (lockstep)."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+from control.cycle import CycleConfig
+from control.design import load_design
+from control.experiment import parse_experiment
+from control.kinematics import brake_angles, inverse_kinematics
+from control.loop import TRANSITIONS, ControlLoop, LoopConfig, LoopRefused, State, next_state
+from device.fake import DEFAULT_FRAME, FakeDevice
+from device.protocol import DeviceDisconnected, DeviceTimeout
+
+DESIGN = load_design("after")
+
+
+def _frame_at(p, force=(2.0, 0.0)):
+    pose = inverse_kinematics(DESIGN, [p])
+    tb = tuple(float(x) for x in brake_angles(pose.theta, DESIGN.k)[0])
+    return DEFAULT_FRAME.__class__(theta_b_rad=tb, force_n=force, status=1, faults=0, counter=0,
+                                   t_s=0.0)
+
+
+def _loop(dev, mode="lockstep", **kw):
+    loop = ControlLoop(dev, CycleConfig(DESIGN, "coercive"),
+                       LoopConfig(rate_hz=1000.0, mode=mode, realtime=False, **kw))
+    loop.start()
+    return loop
+
+
+def _wait(pred, timeout_s=5.0):
+    t = time.monotonic() + timeout_s
+    while time.monotonic() < t:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return False
+
+
+def test_transition_table_is_explicit():
+    assert next_state(State.IDLE, "arm") is State.ARMED
+    assert next_state(State.FAULTED, "arm") is None
+    assert next_state(State.RUNNING, "reset") is None
+    for s in State:
+        assert next_state(s, "fault") is State.FAULTED
+    assert (State.FAULTED, "reset") in TRANSITIONS and TRANSITIONS[(State.FAULTED, "reset")] is State.IDLE
+
+
+def test_arm_needs_fresh_data_and_renders_walls():
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    dev.freeze = True  # no fresh samples: arming is refused
+    loop = _loop(dev, stale_limit_cycles=10**9)
+    try:
+        time.sleep(0.05)
+        with pytest.raises(LoopRefused, match="fresh"):
+            loop.request("arm")
+        dev.freeze = False
+        assert _wait(lambda: loop._fresh_cycles > 5)
+        # idle: every write is zero current with ENABLE off
+        assert all(w.current_a == (0.0,) * 4 and not w.enable for w in dev.writes)
+        from control.experiment import parse_wall
+        loop.request("set_walls", (parse_wall({"point_m": [0.3, 0], "normal": [-1, 0],
+                                               "stiffness_n_per_m": 1e7}),))
+        loop.request("arm")
+        assert loop.state is State.ARMED
+        assert _wait(lambda: any(max(w.current_a) > 0 for w in dev.writes))
+        hb = [w.heartbeat for w in dev.writes[-50:]]
+        assert all(b != a for a, b in zip(hb, hb[1:]))  # every command is a new one
+        loop.request("disarm")
+        n = len(dev.writes)
+        assert _wait(lambda: len(dev.writes) > n + 3)
+        assert dev.writes[-1].current_a == (0.0,) * 4
+        with pytest.raises(LoopRefused, match="not allowed"):
+            loop.request("disarm")
+    finally:
+        loop.stop()
+
+
+@pytest.mark.parametrize("fault", ["timeout", "disconnect", "amplifier", "stale", "nan"])
+def test_faults_release_latch_and_reset(fault):
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    loop = _loop(dev, mode="realtime")
+    try:
+        assert _wait(lambda: loop._fresh_cycles > 5)
+        loop.request("arm")
+        if fault == "timeout":
+            dev.fail_with = DeviceTimeout("unit 1 @16: no reply within 10 ms")
+        elif fault == "disconnect":
+            dev.fail_with = DeviceDisconnected("connection reset")
+        elif fault == "amplifier":
+            dev.faults = 0x8
+        elif fault == "stale":
+            dev.freeze = True
+        else:
+            dev.nan = True
+        assert _wait(lambda: loop.state is State.FAULTED)
+        words = {"timeout": "timeout", "disconnect": "disconnected", "amplifier": "amplifier",
+                 "stale": "stale", "nan": "non-finite"}
+        assert words[fault] in loop.fault
+        n = len(dev.writes)
+        if dev.fail_with is None:
+            assert _wait(lambda: len(dev.writes) > n + 2)
+            assert dev.writes[-1].current_a == (0.0,) * 4 and not dev.writes[-1].enable
+        with pytest.raises(LoopRefused):
+            loop.request("arm")  # latched
+        if fault in ("amplifier",):
+            with pytest.raises(LoopRefused, match="not healthy"):
+                loop.request("reset")
+            assert loop.state is State.FAULTED
+        dev.fail_with, dev.faults, dev.freeze, dev.nan = None, 0, False, False
+        dev.connected = True if fault == "timeout" else dev.connected
+        assert _wait(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
+        loop.request("reset")
+        assert loop.state is State.IDLE and loop.fault is None
+        assert any(w.fault_reset for w in dev.writes[n:])
+        assert loop.fault_log  # the reason is kept
+    finally:
+        loop.stop()
+
+
+def test_estop_from_running_ends_experiment_faulted():
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    loop = _loop(dev, mode="realtime")
+    try:
+        assert _wait(lambda: loop._fresh_cycles > 5)
+        exp = parse_experiment({"controller": "passive", "duration_s": 60.0,
+                                "walls": [{"point_m": [0.3, 0], "normal": [-1, 0],
+                                           "stiffness_n_per_m": 1e7}]})
+        loop.request("start", "e1", exp)
+        assert loop.state is State.RUNNING
+        loop.request("estop")
+        assert loop.state is State.FAULTED and "e-stop" in loop.fault
+        assert loop.last_summary["status"] == "faulted"
+    finally:
+        loop.stop()
+
+
+def test_experiment_runs_to_completion_in_lockstep():
+    dev = FakeDevice(_frame_at((0.3005, 0.05), force=(3.0, -1.0)))
+    loop = _loop(dev)
+    try:
+        assert _wait(lambda: loop._fresh_cycles > 5)
+        exp = parse_experiment({"controller": "coercive", "duration_s": 0.5,
+                                "walls": [{"point_m": [0.3, 0], "normal": [-1, 0],
+                                           "stiffness_n_per_m": 1e7}]})
+        loop.request("start", "e2", exp)
+        assert _wait(lambda: loop.last_summary is not None)
+        s = loop.last_summary
+        assert s["status"] == "completed" and math.isclose(s["duration_s"], 0.5, abs_tol=2e-3)
+        assert s["max_penetration_m"] > 4e-4 and s["reference_forces_used"]
+        assert loop.state is State.IDLE
+        frames = loop.telemetry_since(0)
+        assert frames and frames[-1]["seq"] > frames[0]["seq"]
+        assert loop.telemetry_since(frames[-1]["seq"]) == []
+    finally:
+        loop.stop()
