@@ -102,12 +102,17 @@ def local_indices(beta) -> tuple[np.ndarray, np.ndarray]:
 
 
 def region_containing(regions: Regions, direction_rad) -> np.ndarray:
-    """Index (0..7, into the region arrays) of the region that contains each direction (N,)."""
+    """Index (0..7, into the region arrays) of the region that contains each direction (N,).
+
+    Regions are half-open, [start, start + β): a direction exactly on a reference force belongs
+    to the non-empty region that starts there (empty regions, β = 0, contain nothing).
+    """
     d = np.mod(np.asarray(direction_rad, dtype=float), TWO_PI)
     rel = np.mod(d[:, None] - regions.start_rad, TWO_PI)  # (N, 8): angle past each start
     inside = rel < regions.beta_rad
-    # a direction exactly on a reference force belongs to the region that starts there
-    return np.argmax(inside | (rel == 0), axis=1)
+    # rounding can leave a direction in no region (just past the last end): take the closest
+    return np.where(inside.any(axis=1), np.argmax(inside, axis=1),
+                    np.argmin(rel - regions.beta_rad, axis=1))
 
 
 @dataclass(frozen=True, slots=True)

@@ -3,7 +3,13 @@ import math
 import numpy as np
 
 from control.design import load_design
-from control.fme import analyze_points, local_indices, serial_reference_forces, regions_from_angles, reference_angles
+from control.fme import (
+    analyze_points,
+    local_indices,
+    reference_angles,
+    regions_from_angles,
+    serial_reference_forces,
+)
 from control.workspace import load_workspace
 
 
