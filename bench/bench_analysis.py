@@ -1,0 +1,124 @@
+"""Speed/accuracy of the passive-FME analysis and of the §6 optimisation. Prints tables.
+
+    .venv/bin/python bench/bench_analysis.py [--quick]
+
+1. one GP_a/GP_f evaluation over the table1 volume (3813 points): median time;
+2. GP error against a dense reference (≈ 10⁵ points over the same sector) as the sampling gets
+   coarser, with the time per evaluation;
+3. optimisation time and result against its tolerance.
+
+Timings are wall-clock medians on whatever else the machine is doing: report the load too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from control.design import load_design  # noqa: E402
+from control.fme import analyze_points, fme_at_points  # noqa: E402
+from control.optimize import Settings, optimize  # noqa: E402
+from control.workspace import BUILTIN_WORKSPACES, load_workspace, points_from_spec  # noqa: E402
+
+TARGET_EVAL_MS = 5.0
+TARGET_OPT_S = 15.0
+
+
+def median_time(fn, repeat: int) -> float:
+    fn()  # warm-up
+    ts = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return statistics.median(ts)
+
+
+def sector(n_r: int, n_angle: int):
+    spec = dict(BUILTIN_WORKSPACES["table1"], n_r=n_r, n_angle=n_angle)
+    return points_from_spec(spec)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats and tolerances")
+    args = ap.parse_args()
+    rep = 20 if args.quick else 200
+    print(f"load average (1, 5, 15 min): {', '.join(f'{v:.2f}' for v in os.getloadavg())}; "
+          f"{os.cpu_count()} CPUs")
+
+    _, pts = load_workspace("table1")
+    print("\n## 1. One evaluation over table1 (m = 3813), median of", rep)
+    print("| design | analyze_points [ms] | fme_at_points (all regions) [ms] | target |")
+    print("|---|---|---|---|")
+    eval_ms = {}
+    for name in ("before", "after"):
+        d = load_design(name)
+        t_fast = 1e3 * median_time(lambda d=d: analyze_points(d, pts), rep)
+        t_full = 1e3 * median_time(lambda d=d: fme_at_points(d, pts), max(rep // 4, 5))
+        eval_ms[name] = t_fast
+        ok = "PASS" if t_fast < TARGET_EVAL_MS else "FAIL"
+        print(f"| {name} | {t_fast:.3f} | {t_full:.3f} | < {TARGET_EVAL_MS} ms: {ok} |")
+    d = load_design("after")
+    one = [[0.42, 0.05]]
+    t1 = 1e6 * median_time(lambda: fme_at_points(d, one), rep)
+    print(f"single pose fme_at_points: {t1:.1f} µs (median)")
+
+    print("\n## 2. GP error against a dense reference, same sector (after / before)")
+    n_ref = (317, 317)
+    ref_pts = sector(*n_ref)
+    refs = {n: analyze_points(load_design(n), ref_pts) for n in ("before", "after")}
+    print(f"reference: {n_ref[0]} radii × {n_ref[1]} angles = {ref_pts.shape[0]} points; "
+          + "; ".join(f"{n}: GP_a = {a.GP_a:.5f}, GP_f = {a.GP_f:.5f}" for n, a in refs.items()))
+    print("| n_r × n_angle | m | after ΔGP_a | after ΔGP_f | before ΔGP_a | before ΔGP_f "
+          "| time/eval [ms] |")
+    print("|---|---|---|---|---|---|---|")
+    grids = [(3, 3), (4, 8), (6, 12), (8, 31), (11, 41), (16, 62), (31, 123), (61, 245),
+             (31, 1), (121, 1)]
+    for n_r, n_a in grids:
+        p = sector(n_r, n_a)
+        cells = []
+        for name in ("after", "before"):
+            a = analyze_points(load_design(name), p)
+            r = refs[name]
+            cells += [f"{(a.GP_a - r.GP_a) / r.GP_a:+.2e}", f"{(a.GP_f - r.GP_f) / r.GP_f:+.2e}"]
+        t = 1e3 * median_time(lambda p=p: analyze_points(d, p), max(rep // 4, 5))
+        print(f"| {n_r} × {n_a} | {p.shape[0]} | " + " | ".join(cells) + f" | {t:.3f} |")
+    print("(relative errors; β depends only on |p|, so only n_r matters — see docs/analysis.md)")
+
+    print("\n## 3. Optimisation (table1, weights 1,1, from before) against its tolerance")
+    print("| xatol | fatol | time [s] | evals | l1..l5 [m] | k3, k4 | GP_a | GP_f | min β | max β "
+          "| target |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    tols = [(1e-1, 1e-2), (1e-2, 1e-3), (1e-3, 1e-4), (1e-4, 1e-6)]
+    if args.quick:
+        tols = tols[1:3]
+    for xatol, fatol in tols:
+        runs = []
+        for _ in range(1 if args.quick or xatol != 1e-3 else 3):
+            t = time.perf_counter()
+            res = optimize(pts, Settings(xatol=xatol, fatol=fatol))
+            runs.append((time.perf_counter() - t, res))
+        tmed = statistics.median(r[0] for r in runs)
+        res = runs[-1][1]
+        a = res.analysis
+        ok = "PASS" if tmed < TARGET_OPT_S else "FAIL"
+        print(f"| {xatol:g} | {fatol:g} | {tmed:.2f}{' (median of 3)' if len(runs) > 1 else ''} "
+              f"| {res.n_eval} | {', '.join(f'{v:.3f}' for v in res.design.l_m)} "
+              f"| {res.design.k[2]:.3f}, {res.design.k[3]:.3f} | {a.GP_a:.3f} | {a.GP_f:.3f} "
+              f"| {math.degrees(a.beta_min_rad):.1f}° | {math.degrees(a.beta_max_rad):.1f}° "
+              f"| < {TARGET_OPT_S:g} s: {ok} |")
+    print("\npaper After row: l = 0.300, 0.200, 0.124, 0.291, 0.300 m; k3 = 0.781, k4 = 0.100; "
+          "GP_a 5.310, GP_f 1.035, 21.1°, 79.7°")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
