@@ -475,6 +475,21 @@ class ControlLoop:
                 self._go("stop")
                 self._stop_experiment("stopped", "stopped by request")
                 r.finish()
+            elif name == "swap_device":
+                if self.state not in (S.IDLE, S.FAULTED):
+                    raise LoopRefused(f"swap_device: not allowed in state {self.state.value}")
+                try:
+                    self.device.close()
+                except (DeviceError, OSError):
+                    pass
+                self.device = r.args[0]
+                self._link_ok = False
+                self._next_reconnect = 0.0
+                self._last_counter = None
+                self._fresh_cycles = 0
+                self._stale_run = 0
+                self._est.reset()
+                r.finish()
             elif name == "controller":
                 self.cycle_cfg = replace(self.cycle_cfg, controller=r.args[0])
                 r.finish()
@@ -511,8 +526,9 @@ class ControlLoop:
         if run is None:
             return
         self.run = None
-        cycles = self.cycles - run.cycles0
+        cycles = run.cycles
         dur = run.t_s
+        wall_s = time.time() - run.started_at
         summary = {
             "id": run.experiment_id,
             "status": status,
@@ -525,7 +541,8 @@ class ControlLoop:
             "stuck_s": run.stuck_s,
             "max_penetration_m": run.max_penetration_m,
             "distance_along_wall_m": run.distance_along_wall_m,
-            "achieved_rate_hz": cycles / dur if dur > 0 else 0.0,
+            "achieved_rate_hz": cycles / dur if dur > 0 else 0.0,  # control cycles / plant s
+            "wall_time_s": wall_s,
             "overruns": self.overruns - run.overruns0,
             "cycles": cycles,
             "reference_forces_used": sorted(run.seen, key=LABELS.index),

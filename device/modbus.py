@@ -1,0 +1,209 @@
+"""The rig over Modbus TCP (pymodbus sync client): one FC23 per cycle where the map allows.
+
+* Contiguous image (``DEFAULT_MAP``: commands and inputs on one unit): one FC23 per cycle —
+  write the command block, read the input block, in one round trip (the spec executes the
+  write before the read). Split maps (``SPLIT_MAP``): one FC16 per command span, then one FC3
+  per input span.
+* Short timeout (the profile's ``timeout_s``, a few ms), ``retries=0``: a late reply is a
+  fault, not a reason to stall the loop (pymodbus' defaults block for 12 s). A timeout or a
+  transport error closes the socket, so no late reply can be mistaken for the next one;
+  reconnecting is the caller's business, outside the hot path (the loop does it while
+  faulted).
+* Encoder counts (int32, wrapping) are unwrapped into multi-turn angles with
+  ``counts_delta``; plant time (uint32 µs) with ``u32_delta``. Both restart on ``connect``.
+* The pymodbus client is not thread-safe: one owner thread (the loop's).
+"""
+
+from __future__ import annotations
+
+import math
+from urllib.parse import urlparse
+
+from pymodbus.client import ModbusTcpClient
+from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
+
+from .profile import DeviceProfile
+from .protocol import (
+    BrakeCommand,
+    DeviceDisconnected,
+    DeviceError,
+    DeviceException,
+    DeviceTimeout,
+    SensorFrame,
+)
+from .registers import Command, counts_delta, pack_command, u32_delta, unpack_inputs
+
+TWO_PI = 2.0 * math.pi
+
+
+def parse_rig_url(url: str) -> tuple[str, int]:
+    """``modbus://HOST:PORT`` → (host, port). Raises ValueError naming the field."""
+    u = urlparse(url)
+    if u.scheme != "modbus" or not u.hostname or u.port is None:
+        raise ValueError(f"rig: need modbus://HOST:PORT, got {url!r}")
+    return u.hostname, u.port
+
+
+class ModbusDevice:
+    def __init__(self, host: str, port: int, profile: DeviceProfile | None = None,
+                 timeout_s: float | None = None):
+        self.host, self.port = host, int(port)
+        self.profile = profile or DeviceProfile()
+        self.timeout_s = timeout_s if timeout_s is not None else self.profile.timeout_s
+        self.regmap = self.profile.regmap()
+        self._cmd_spans = self.regmap.command_spans()
+        self._in_spans = self.regmap.input_spans()
+        self.fc23 = (len(self._cmd_spans) == 1 and len(self._in_spans) == 1
+                     and self._cmd_spans[0].unit_id == self._in_spans[0].unit_id)
+        self._client: ModbusTcpClient | None = None
+        self._scale = TWO_PI / self.profile.encoder_counts_per_rev
+        self._reset_unwrap()
+
+    @classmethod
+    def from_url(cls, url: str, profile: DeviceProfile | None = None,
+                 timeout_s: float | None = None) -> ModbusDevice:
+        host, port = parse_rig_url(url)
+        return cls(host, port, profile, timeout_s)
+
+    def _reset_unwrap(self) -> None:
+        self._counts_raw: tuple[int, ...] | None = None
+        self._counts_acc = [0, 0, 0, 0]
+        self._time_raw: int | None = None
+        self._time_us = 0
+
+    # ------------------------------------------------------------------ Device protocol
+    def info(self) -> dict:
+        return {"kind": "modbus", "url": f"modbus://{self.host}:{self.port}",
+                "register_map": self.regmap.name, "fc23": self.fc23,
+                "transactions_per_cycle": 1 if self.fc23 else
+                len(self._cmd_spans) + len(self._in_spans),
+                "timeout_s": self.timeout_s, "profile": self.profile.name}
+
+    def connect(self) -> None:
+        self.close()
+        c = ModbusTcpClient(self.host, port=self.port, timeout=self.timeout_s, retries=0,
+                            reconnect_delay=0)
+        if not c.connect():
+            c.close()
+            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: connection refused")
+        self._client = c
+        self._reset_unwrap()
+        cfg = self.regmap.config_spans()
+        if cfg and "watchdog_timeout_ms" in self.regmap:
+            s = self.regmap["watchdog_timeout_ms"]
+            words = self.regmap.encode({"watchdog_timeout_ms": self.profile.watchdog_timeout_ms})
+            self._call(c.write_registers, s.unit_id, s.address,
+                       address=s.address, values=[words[(s.unit_id, s.address)]],
+                       device_id=s.unit_id)
+        if "encoder_counts_per_rev" in self.regmap:
+            s = self.regmap["encoder_counts_per_rev"]
+            rr = self._call(c.read_holding_registers, s.unit_id, s.address, address=s.address,
+                            count=s.words, device_id=s.unit_id)
+            rig_cpr = self.regmap.decode(s.unit_id, s.address, rr.registers)[s.name]
+            if rig_cpr and rig_cpr != self.profile.encoder_counts_per_rev:
+                self.close()
+                raise DeviceError(
+                    f"encoder_counts_per_rev: the profile says {self.profile.encoder_counts_per_rev}"
+                    f" but the rig reports {rig_cpr} (unit {s.unit_id} @{s.address})")
+
+    def close(self) -> None:
+        c, self._client = self._client, None
+        if c is not None:
+            try:
+                c.close()
+            except Exception:  # noqa: BLE001 - closing a broken socket must not raise
+                pass
+
+    def _call(self, fn, unit: int, address: int, **kw):
+        try:
+            rr = fn(**kw)
+        except ModbusIOException as exc:
+            self.close()
+            raise DeviceTimeout(f"unit {unit} @{address}: no reply within "
+                                f"{self.timeout_s * 1e3:g} ms ({exc})") from None
+        except ConnectionException as exc:
+            self.close()
+            raise DeviceDisconnected(f"unit {unit} @{address}: connection lost ({exc})") from None
+        except ModbusException as exc:
+            self.close()
+            raise DeviceError(f"unit {unit} @{address}: {exc}") from None
+        except OSError as exc:
+            self.close()
+            raise DeviceDisconnected(f"unit {unit} @{address}: {exc}") from None
+        if rr.isError():
+            code = getattr(rr, "exception_code", "?")
+            raise DeviceException(f"unit {unit} @{address}: Modbus exception {code}")
+        return rr
+
+    def _client_or_raise(self) -> ModbusTcpClient:
+        if self._client is None:
+            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
+        return self._client
+
+    def _command_words(self, cmd: BrakeCommand):
+        p = self.profile
+        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i]) for i, c in enumerate(cmd.current_a))
+        return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
+                                    fault_reset=cmd.fault_reset), self.regmap)
+
+    def write(self, cmd: BrakeCommand) -> None:
+        c = self._client_or_raise()
+        for unit, (start, words) in self._command_words(cmd).items():
+            self._call(c.write_registers, unit, start, address=start, values=words,
+                       device_id=unit)
+
+    def read(self) -> SensorFrame:
+        c = self._client_or_raise()
+        blocks = {}
+        for sp in self._in_spans:
+            rr = self._call(c.read_holding_registers, sp.unit_id, sp.address,
+                            address=sp.address, count=sp.count, device_id=sp.unit_id)
+            blocks[sp.unit_id] = (sp.address, rr.registers)
+        return self._frame(blocks)
+
+    def exchange(self, cmd: BrakeCommand) -> SensorFrame:
+        if not self.fc23:
+            self.write(cmd)
+            return self.read()
+        c = self._client_or_raise()
+        ((unit, (start, words)),) = self._command_words(cmd).items()
+        sp = self._in_spans[0]
+        rr = self._call(c.readwrite_registers, unit, sp.address, read_address=sp.address,
+                        read_count=sp.count, write_address=start, values=words, device_id=unit)
+        return self._frame({unit: (sp.address, rr.registers)})
+
+    # ------------------------------------------------------------------ decoding
+    def _frame(self, blocks) -> SensorFrame:
+        try:
+            inp = unpack_inputs(blocks, self.regmap)
+        except ValueError as exc:
+            raise DeviceError(f"cannot decode the input image: {exc}") from None
+        p = self.profile
+        raw = inp.encoder_counts
+        if self._counts_raw is None:
+            self._counts_acc = list(raw)
+        else:
+            acc = self._counts_acc
+            for i in range(4):
+                acc[i] += counts_delta(self._counts_raw[i], raw[i])
+        self._counts_raw = raw
+        if self._time_raw is None:
+            self._time_us = inp.plant_time_us
+        else:
+            self._time_us += u32_delta(self._time_raw, inp.plant_time_us)
+        self._time_raw = inp.plant_time_us
+        sc, sg, off = self._scale, p.encoder_sign, p.encoder_offset_rad
+        acc = self._counts_acc
+        theta = (sg[0] * acc[0] * sc + off[0], sg[1] * acc[1] * sc + off[1],
+                 sg[2] * acc[2] * sc + off[2], sg[3] * acc[3] * sc + off[3])
+        fs = p.force_scale
+        return SensorFrame(
+            theta_b_rad=theta,
+            force_n=(inp.force_n[0] * fs[0], inp.force_n[1] * fs[1]),
+            status=int(inp.status),
+            faults=int(inp.faults),
+            counter=inp.sample_counter,
+            t_s=self._time_us * 1e-6,
+            heartbeat_echo=inp.heartbeat_echo,
+            current_a=inp.current_a,
+        )

@@ -1,0 +1,302 @@
+"""The bench process: device, control-loop thread, command channel, telemetry, log writer.
+
+Started by :meth:`runtime.client.BenchClient.spawn` as ``python -m runtime.benchproc``. It
+reads one JSON line of configuration on stdin, opens a ``multiprocessing.connection``
+listener on 127.0.0.1 (port chosen by the OS, authenticated with the key from the config),
+prints ``{"address": [host, port], "pid": …}`` on stdout and serves requests until told to
+close or until its parent's channel goes away.
+
+The loop has this interpreter to itself apart from the request thread, which only copies
+small dicts: the service's HTTP load lives in another process (FINDINGS: sharing the GIL with
+FastAPI drops a 1 kHz loop to ~812 Hz). ``sys.setswitchinterval`` is lowered so the loop
+thread gets the GIL back within ~0.5 ms when the request thread is busy.
+
+For ``rig = "emulator"`` the process also owns the emulator: an emulator *process* per scene
+(the emulated hand script is part of the plant), restarted when an experiment brings its own
+hand script, in the mode asked for (``lockstep`` or ``realtime``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import sys
+import threading
+import time
+import traceback
+from multiprocessing.connection import Listener
+from pathlib import Path
+from typing import Any
+
+from control.cycle import CycleConfig
+from control.design import Design, design_from_dict, load_design
+from control.experiment import ExperimentError, parse_experiment, parse_wall
+from control.loop import ControlLoop, LoopConfig, LoopRefused, State
+from control.passive import ControlParams
+from device.profile import load_profile
+
+from .logwriter import LogWriter
+from .logwriter import log_files as _log_files
+
+EXPERIMENT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
+
+
+class Refused(Exception):
+    """Sent back to the client as BenchError."""
+
+
+def _load_design(spec: str | dict) -> Design:
+    return design_from_dict(spec) if isinstance(spec, dict) else load_design(spec)
+
+
+class Bench:
+    def __init__(self, cfg: dict):
+        self.cfg = cfg
+        self.data_dir = Path(cfg["data_dir"])
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        self.design_spec = cfg.get("design", "after")
+        self.design = _load_design(self.design_spec)
+        self.profile = load_profile(cfg.get("profile"), self.design.limits)
+        self.rig = cfg.get("rig", "emulator")
+        self.mode = cfg.get("emulator_mode", "realtime") if self.rig == "emulator" else "realtime"
+        if self.rig == "fake":
+            self.mode = cfg.get("emulator_mode", "realtime")
+        self.rate_hz = float(cfg.get("rate_hz", 1000.0))
+        self.emulator = None
+        self.log = LogWriter(self.data_dir)
+        self.last_started: str | None = None
+        device = self._make_device(scene_doc=None)
+        params = ControlParams(tau_max_nm=self.profile.effective_torque_max_nm)
+        cycle = CycleConfig(self.design, cfg.get("controller", "coercive"), params,
+                            self.profile.torque_constant_nm_per_a, self.profile.current_max_a)
+        lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode,
+                          realtime=bool(cfg.get("realtime", True)))
+        self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
+        self.loop.start()
+
+    # -- the rig
+    def _make_device(self, scene_doc: dict | None):
+        if self.rig == "fake":
+            from device.fake import FakeDevice
+
+            from .fakerig import fake_frame_fn
+
+            return FakeDevice(period_s=1.0 / self.rate_hz, frame_fn=fake_frame_fn(self.design))
+        from device.modbus import ModbusDevice
+
+        lockstep = self.mode == "lockstep"
+        # lockstep replies wait on the CPU, not on a deadline: a generous timeout
+        timeout = max(self.profile.timeout_s, 2.0) if lockstep else self.profile.timeout_s
+        if self.rig == "emulator":
+            from .emulatorproc import EmulatorProcess
+
+            if self.emulator is not None:
+                self.emulator.stop()
+            self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
+                                                  self.rate_hz, self.data_dir)
+            return ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
+        return ModbusDevice.from_url(self.rig, self.profile, timeout)
+
+    def _swap_rig(self, scene_doc: dict | None) -> None:
+        """Restart the emulator with a new scene and hand the loop the new device (idle only)."""
+        dev = self._make_device(scene_doc)
+        self.loop.request("swap_device", dev, timeout_s=10.0)
+        t_end = time.monotonic() + 10.0
+        while time.monotonic() < t_end:
+            st = self.loop.status()
+            if st["rig"]["link_ok"] and self.loop._fresh_cycles >= 3:  # noqa: SLF001
+                return
+            time.sleep(0.01)
+        raise Refused("the emulator did not deliver fresh samples within 10 s")
+
+    # -- requests (request thread)
+    def handle(self, method: str, args: tuple, kwargs: dict) -> Any:
+        fn = getattr(self, "rq_" + method, None)
+        if fn is None:
+            raise Refused(f"unknown method {method!r}")
+        return fn(*args, **kwargs)
+
+    def _loop_request(self, name: str, *args: Any, timeout_s: float = 5.0) -> Any:
+        try:
+            return self.loop.request(name, *args, timeout_s=timeout_s)
+        except LoopRefused as exc:
+            raise Refused(str(exc)) from None
+
+    def rq_status(self) -> dict:
+        st = self.loop.status()
+        st["rig"]["kind_requested"] = self.rig
+        st["rig"]["design"] = self.design.name
+        st["rig"]["emulator_mode"] = self.mode if self.rig in ("emulator", "fake") else None
+        if self.emulator is not None:
+            st["rig"]["emulator_pid"] = self.emulator.pid
+        return st
+
+    def rq_timing(self) -> dict:
+        t = self.loop.timing()
+        t["realtime"] = {k: v for k, v in self.loop.realtime.items() if not k.startswith("_")}
+        t["rate_hz"] = self.rate_hz
+        t["device"] = self.loop.device.info()
+        return t
+
+    def rq_arm(self) -> None:
+        self._loop_request("arm")
+
+    def rq_disarm(self) -> None:
+        self._loop_request("disarm")
+
+    def rq_reset_fault(self) -> None:
+        self._loop_request("reset")
+
+    def rq_estop(self) -> None:
+        self._loop_request("estop")
+
+    def rq_set_walls(self, walls: list) -> None:
+        if not isinstance(walls, list):
+            raise ExperimentError("walls", "need a list of wall objects")
+        parsed = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+        self._loop_request("set_walls", parsed)
+
+    def rq_set_controller(self, name: str) -> None:
+        CycleConfig(self.design, name)  # validates
+        self._loop_request("controller", name)
+
+    def rq_start_experiment(self, experiment_id: str, doc: dict) -> None:
+        if not isinstance(experiment_id, str) or not EXPERIMENT_ID.match(experiment_id):
+            raise ExperimentError("experiment_id", "must be 1-100 characters of A-Z a-z 0-9 _ . - "
+                                  f"(not starting with a symbol), got {experiment_id!r}")
+        exp = parse_experiment(doc)
+        if isinstance(doc, dict) and "design" in doc:
+            want = _load_design(doc["design"])
+            if (want.l_m, want.k) != (self.design.l_m, self.design.k):
+                raise ExperimentError("design", f"the bench runs design {self.design.name!r}; "
+                                      f"this experiment needs {want.name!r} (restart the bench "
+                                      "with that design)")
+        if abs(exp.control_rate_hz - self.rate_hz) > 1e-9:
+            raise ExperimentError("control_rate_hz", f"the bench loop runs at {self.rate_hz:g} Hz;"
+                                  f" got {exp.control_rate_hz:g} (restart the bench with that rate)")
+        if (Path(self.data_dir) / "logs" / experiment_id).exists():
+            raise ExperimentError("experiment_id", f"{experiment_id!r} already has a log")
+        st = self.loop.state
+        if st not in (State.IDLE, State.ARMED):
+            raise Refused(f"start_experiment: not allowed in state {st.value}")
+        if self.rig == "emulator" and exp.hand is not None:
+            if st is State.ARMED:
+                self._loop_request("disarm")
+            self._swap_rig(doc)
+        self.last_started = experiment_id
+        self._loop_request("start", experiment_id, exp)
+
+    def rq_stop_experiment(self) -> None:
+        self._loop_request("stop")
+
+    def rq_experiment_summary(self, experiment_id: str | None = None) -> dict | None:
+        eid = experiment_id or self.last_started
+        if eid is None:
+            return None
+        s = self.loop.summaries.get(eid)
+        if s is None:
+            return None
+        if not self.log.wait_idle(0.0):
+            return None  # files are still being written
+        return s
+
+    def rq_log_files(self, experiment_id: str) -> dict:
+        if not isinstance(experiment_id, str) or not EXPERIMENT_ID.match(experiment_id):
+            raise ExperimentError("experiment_id", f"invalid id {experiment_id!r}")
+        d = self.data_dir / "logs" / experiment_id
+        if not d.is_dir():
+            raise ExperimentError("experiment_id", f"no log for {experiment_id!r}")
+        return _log_files(d)
+
+    def rq_telemetry(self, since_seq: int) -> list:
+        return self.loop.telemetry_since(int(since_seq))
+
+    def close(self) -> None:
+        try:
+            if self.loop.alive:
+                try:
+                    self.loop.request("estop", timeout_s=1.0)
+                except LoopRefused:
+                    pass
+            self.loop.stop()
+        finally:
+            self.log.close()
+            if self.emulator is not None:
+                self.emulator.stop()
+
+
+def serve(cfg: dict) -> None:
+    sys.setswitchinterval(0.0005)
+    authkey = bytes.fromhex(cfg["authkey"])
+    listener = Listener(("127.0.0.1", 0), authkey=authkey)
+    bench = None
+    try:
+        bench = Bench(cfg)
+    except Exception as exc:
+        print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
+        listener.close()
+        raise SystemExit(2) from None
+    print(json.dumps({"address": list(listener.address), "pid": os.getpid()}), flush=True)
+    stop = threading.Event()
+
+    def on_term(signum, frame):  # noqa: ARG001
+        stop.set()
+        try:
+            listener.close()
+        except OSError:
+            pass
+
+    signal.signal(signal.SIGTERM, on_term)
+    try:
+        while not stop.is_set():
+            try:
+                conn = listener.accept()
+            except OSError:
+                break
+            if _serve_conn(bench, conn):
+                break
+    finally:
+        bench.close()
+        try:
+            listener.close()
+        except OSError:
+            pass
+
+
+def _serve_conn(bench: Bench, conn) -> bool:
+    """Serve one client connection. Returns True when the client asked the process to close."""
+    with conn:
+        while True:
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                return True  # the owner is gone: shut down (brakes released in close)
+            method, args, kwargs = msg
+            if method == "close":
+                conn.send(("ok", None))
+                return True
+            try:
+                result = bench.handle(method, tuple(args), dict(kwargs))
+                reply = ("ok", result)
+            except ValueError as exc:
+                reply = ("value_error", str(exc))
+            except Refused as exc:
+                reply = ("refused", str(exc))
+            except Exception as exc:  # report, keep serving
+                reply = ("refused", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}")
+            try:
+                conn.send(reply)
+            except (EOFError, OSError):
+                return True
+
+
+def main() -> None:
+    line = sys.stdin.readline()
+    cfg = json.loads(line)
+    serve(cfg)
+
+
+if __name__ == "__main__":
+    main()

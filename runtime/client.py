@@ -1,0 +1,222 @@
+"""``BenchClient``: the only way the service and the CLI talk to the bench process.
+
+    client = BenchClient.spawn(rig="emulator", design="after", emulator_mode="lockstep",
+                               data_dir="data")
+    client.start_experiment("wf-1", json.load(open("examples/wall_following.json")))
+    summary = client.wait_experiment(timeout_s=60)
+    client.close()
+
+The bench process (``python -m runtime.benchproc``) runs the device, the loop thread and the
+log writer; this object holds one authenticated ``multiprocessing.connection`` channel to it
+(127.0.0.1, port chosen by the OS) and is safe to share between threads (calls are
+serialised). Errors: ``ValueError`` for bad input (the message starts with the field name),
+:class:`BenchError` when the state does not allow a request or the process is gone.
+
+The contract (``docs/control.md`` and the brief) is kept stable; additions are marked.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Client
+from pathlib import Path
+from typing import Any
+
+
+class BenchError(RuntimeError):
+    """The bench refused a request (state, latched fault) or its process is gone."""
+
+
+RIG_KINDS = ("emulator", "fake")
+EMULATOR_MODES = ("realtime", "lockstep")
+
+
+def _validate_rig(rig: str) -> None:
+    if rig in RIG_KINDS:
+        return
+    from device.modbus import parse_rig_url
+
+    parse_rig_url(rig)  # ValueError naming "rig"
+
+
+class BenchClient:
+    def __init__(self, proc: subprocess.Popen, address: tuple[str, int], authkey: bytes,
+                 info: dict[str, Any]):
+        self._proc = proc
+        self._lock = threading.RLock()
+        self._conn = Client(tuple(address), authkey=authkey)
+        self.info = info
+        self._closed = False
+
+    @classmethod
+    def spawn(cls, *, rig: str = "emulator", design: str | dict = "after",
+              profile: str | None = None, emulator_mode: str = "realtime",
+              data_dir: str | Path, rate_hz: float = 1000.0, controller: str = "coercive",
+              realtime: bool = True, start_timeout_s: float = 30.0) -> BenchClient:
+        """Start the bench process (and, for ``rig="emulator"``, its emulator process).
+
+        ``controller`` and ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) are additions to
+        the contract with defaults. ``rig="fake"`` is a motionless stand-in rig (tests).
+        """
+        _validate_rig(rig)
+        if emulator_mode not in EMULATOR_MODES:
+            raise ValueError(f"emulator_mode: must be one of {list(EMULATOR_MODES)}, "
+                             f"got {emulator_mode!r}")
+        if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not (
+                50.0 <= rate_hz <= 5000.0):
+            raise ValueError(f"rate_hz: must be in [50, 5000] Hz, got {rate_hz!r}")
+        # fail early, in the caller's process, on a bad design or profile
+        from control.design import design_from_dict, load_design
+        from device.profile import load_profile
+
+        d = design_from_dict(design) if isinstance(design, dict) else load_design(design)
+        load_profile(profile, d.limits)
+        authkey = secrets.token_bytes(16)
+        cfg = {"rig": rig, "design": design, "profile": profile, "emulator_mode": emulator_mode,
+               "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
+               "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex()}
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        proc = subprocess.Popen([sys.executable, "-m", "runtime.benchproc"], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, env=env, text=True)
+        assert proc.stdin is not None and proc.stdout is not None
+        proc.stdin.write(json.dumps(cfg) + "\n")
+        proc.stdin.flush()
+        line = _readline_with_timeout(proc, start_timeout_s)
+        if not line:
+            proc.kill()
+            proc.wait()
+            raise BenchError(f"the bench process did not start (exit code {proc.returncode})")
+        msg = json.loads(line)
+        if "error" in msg:
+            proc.wait(5)
+            raise BenchError(f"the bench process failed to start: {msg['error']}")
+        return cls(proc, tuple(msg["address"]), authkey, {"pid": msg["pid"], **cfg,
+                                                          "authkey": None})
+
+    # ------------------------------------------------------------------ channel
+    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
+        with self._lock:
+            if self._closed:
+                raise BenchError("the bench client is closed")
+            try:
+                self._conn.send((method, args, kwargs))
+                kind, payload = self._conn.recv()
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                raise BenchError(f"the bench process is gone ({type(exc).__name__})") from None
+        if kind == "ok":
+            return payload
+        if kind == "value_error":
+            raise ValueError(payload)
+        raise BenchError(payload)
+
+    @property
+    def pid(self) -> int:
+        return self._proc.pid
+
+    def alive(self) -> bool:
+        return self._proc.poll() is None
+
+    # ------------------------------------------------------------------ the contract
+    def status(self) -> dict:
+        return self._call("status")
+
+    def arm(self) -> None:
+        self._call("arm")
+
+    def disarm(self) -> None:
+        self._call("disarm")
+
+    def reset_fault(self) -> None:
+        self._call("reset_fault")
+
+    def estop(self) -> None:
+        self._call("estop")
+
+    def set_walls(self, walls: list[dict]) -> None:
+        self._call("set_walls", list(walls))
+
+    def start_experiment(self, experiment_id: str, doc: dict) -> None:
+        self._call("start_experiment", experiment_id, doc)
+
+    def stop_experiment(self) -> None:
+        self._call("stop_experiment")
+
+    def wait_experiment(self, timeout_s: float) -> dict | None:
+        """The summary of the most recently started experiment once it has ended (its log
+        files written), or None if that does not happen within ``timeout_s``."""
+        t_end = time.monotonic() + max(0.0, timeout_s)
+        while True:
+            s = self._call("experiment_summary")
+            if s is not None or time.monotonic() >= t_end:
+                return s
+            time.sleep(0.02)
+
+    def telemetry(self, since_seq: int) -> list[dict]:
+        return self._call("telemetry", int(since_seq))
+
+    def log_files(self, experiment_id: str) -> dict:
+        return self._call("log_files", experiment_id)
+
+    # additions (not in the original contract)
+    def timing(self) -> dict:
+        """Full timing statistics of the loop since start (``brakebench timing``)."""
+        return self._call("timing")
+
+    def set_controller(self, name: str) -> None:
+        """Controller used while armed (an experiment sets its own)."""
+        self._call("set_controller", name)
+
+    def close(self) -> None:
+        """Brakes released, logs closed, child processes gone. Idempotent."""
+        with self._lock:
+            if self._closed:
+                return
+            try:
+                self._conn.send(("close", (), {}))
+                self._conn.recv()
+            except (EOFError, OSError):
+                pass
+            self._closed = True
+            try:
+                self._conn.close()
+            except OSError:
+                pass
+        try:
+            self._proc.wait(15)
+        except subprocess.TimeoutExpired:
+            self._proc.terminate()
+            try:
+                self._proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        for f in (self._proc.stdin, self._proc.stdout):
+            if f is not None:
+                f.close()
+
+    def __enter__(self) -> BenchClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> str:
+    out: list[str] = []
+
+    def reader() -> None:
+        assert proc.stdout is not None
+        out.append(proc.stdout.readline())
+
+    t = threading.Thread(target=reader, daemon=True)
+    t.start()
+    t.join(timeout_s)
+    return out[0] if out else ""

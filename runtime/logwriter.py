@@ -1,0 +1,234 @@
+"""Full-rate experiment logs: Arrow IPC stream segments written in batches, then Parquet/CSV.
+
+Layout of one experiment (``data_dir/logs/<experiment_id>/``)::
+
+    meta.json                 experiment document, columns, rate, mode (written at start)
+    telemetry-0000.arrows     Arrow IPC *stream* segments, one record batch per flush (~0.25 s);
+    telemetry-0001.arrows     a new segment every ``segment_rows`` rows
+    summary.json              the experiment summary (written at the end)
+    telemetry.parquet, telemetry.csv   produced at the end, or on demand (:func:`finalize`)
+
+The loop thread only copies a row into a preallocated numpy chunk (:meth:`LogWriter.row`); a
+writer thread turns chunks into record batches and flushes them to the OS. If the process is
+killed, every batch flushed so far stays readable: :func:`read_log` reads each segment batch by
+batch and stops at a truncated tail.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+#: Columns stored as integers (everything else is float64).
+INT_COLUMNS = {"cycle", "state", "active", "pfc", "slip_bits", "mode"}
+CHUNK_ROWS = 2048
+
+
+def _schema(columns) -> pa.Schema:
+    return pa.schema([(c, pa.int64() if c in INT_COLUMNS else pa.float64()) for c in columns])
+
+
+class LogWriter:
+    """A :class:`control.loop.LogSink` writing under ``data_dir/logs``."""
+
+    def __init__(self, data_dir: str | Path, flush_interval_s: float = 0.25,
+                 segment_rows: int = 60_000):
+        self.root = Path(data_dir) / "logs"
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.flush_interval_s = flush_interval_s
+        self.segment_rows = segment_rows
+        self._lock = threading.Lock()
+        self._jobs: deque = deque()  # ("begin", dir, cols) | ("chunk", array) | ("end", summary)
+        self._chunk: np.ndarray | None = None
+        self._n = 0
+        self._ncols = 0
+        self._wake = threading.Event()
+        self._quit = False
+        self._idle = threading.Event()
+        self._idle.set()
+        self._thread = threading.Thread(target=self._run, name="brakebench-log", daemon=True)
+        self._thread.start()
+
+    # -- LogSink (called from the loop thread: cheap)
+    def begin(self, experiment_id: str, meta: dict) -> str:
+        d = self.root / experiment_id
+        cols = list(meta["columns"])
+        self._ncols = len(cols)
+        with self._lock:
+            self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+            self._n = 0
+            self._idle.clear()
+            self._jobs.append(("begin", d, cols, meta))
+        self._wake.set()
+        return str(d)
+
+    def row(self, values: tuple) -> None:
+        with self._lock:
+            c = self._chunk
+            if c is None:
+                return
+            c[self._n] = values
+            self._n += 1
+            if self._n == CHUNK_ROWS:
+                self._jobs.append(("chunk", c))
+                self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+                self._n = 0
+
+    def end(self, summary: dict) -> None:
+        with self._lock:
+            if self._chunk is not None and self._n:
+                self._jobs.append(("chunk", self._chunk[: self._n].copy()))
+            self._chunk = None
+            self._n = 0
+            self._jobs.append(("end", summary))
+        self._wake.set()
+
+    def wait_idle(self, timeout_s: float = 30.0) -> bool:
+        """Block until every finished experiment's files are written (tests, shutdown)."""
+        return self._idle.wait(timeout_s)
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        self.wait_idle(timeout_s)
+        self._quit = True
+        self._wake.set()
+        self._thread.join(timeout_s)
+
+    # -- writer thread
+    def _run(self) -> None:
+        state: dict[str, Any] = {}
+        while True:
+            self._wake.wait(self.flush_interval_s)
+            self._wake.clear()
+            with self._lock:
+                jobs = list(self._jobs)
+                self._jobs.clear()
+                partial = None
+                if self._chunk is not None and self._n:
+                    # flush what the running experiment has so far
+                    partial = self._chunk[: self._n].copy()
+                    self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+                    self._n = 0
+            if partial is not None:
+                jobs.append(("chunk", partial))
+            for job in jobs:
+                try:
+                    self._do(job, state)
+                except Exception as exc:  # keep logging other experiments; report in summary
+                    state["error"] = f"{type(exc).__name__}: {exc}"
+            if not jobs and not state.get("dir"):
+                self._idle.set()
+            if self._quit and not self._jobs:
+                if state.get("writer") is not None:
+                    state["writer"].close()
+                return
+
+    def _do(self, job, state: dict) -> None:
+        kind = job[0]
+        if kind == "begin":
+            _, d, cols, meta = job
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+            state.update(dir=d, cols=cols, schema=_schema(cols), seg=0, seg_rows=0, writer=None,
+                         sink=None, error=None)
+        elif kind == "chunk":
+            if not state.get("dir"):
+                return
+            arr = job[1]
+            if state["writer"] is None or state["seg_rows"] >= self.segment_rows:
+                self._open_segment(state)
+            schema = state["schema"]
+            cols = [pa.array(arr[:, j].astype(np.int64) if f.type == pa.int64() else arr[:, j])
+                    for j, f in enumerate(schema)]
+            state["writer"].write_batch(pa.record_batch(cols, schema=schema))
+            state["sink"].flush()
+            state["seg_rows"] += arr.shape[0]
+        elif kind == "end":
+            summary = job[1]
+            d = state.get("dir")
+            if d is None:
+                return
+            if state.get("writer") is not None:
+                state["writer"].close()
+                state["sink"].close()
+            state["writer"] = None
+            if state.get("error"):
+                summary = {**summary, "log_error": state["error"]}
+            (d / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+            finalize(d)
+            state.clear()
+            self._idle.set()
+
+    def _open_segment(self, state: dict) -> None:
+        if state.get("writer") is not None:
+            state["writer"].close()
+            state["sink"].close()
+            state["seg"] += 1
+        path = state["dir"] / f"telemetry-{state['seg']:04d}.arrows"
+        sink = pa.OSFile(str(path), "wb")
+        state["sink"] = sink
+        state["writer"] = pa.ipc.new_stream(sink, state["schema"])
+        state["seg_rows"] = 0
+
+
+def read_log(log_dir: str | Path) -> pa.Table:
+    """Every batch that reached the disk, over all segments (tolerates a truncated last one)."""
+    d = Path(log_dir)
+    batches = []
+    schema = None
+    for seg in sorted(d.glob("telemetry-*.arrows")):
+        try:
+            with pa.OSFile(str(seg), "rb") as f:
+                reader = pa.ipc.open_stream(f)
+                schema = reader.schema
+                while True:
+                    try:
+                        batches.append(reader.read_next_batch())
+                    except StopIteration:
+                        break
+                    except (pa.ArrowInvalid, OSError):
+                        break  # a batch cut short by a kill: keep what came before
+        except (pa.ArrowInvalid, OSError):
+            continue  # the process died before the segment's schema was flushed
+    if schema is None:
+        meta = d / "meta.json"
+        cols = json.loads(meta.read_text())["columns"] if meta.exists() else []
+        schema = _schema(cols)
+    return pa.Table.from_batches(batches, schema=schema)
+
+
+def finalize(log_dir: str | Path) -> dict[str, str]:
+    """Write telemetry.parquet and telemetry.csv from the stream segments; return the paths."""
+    d = Path(log_dir)
+    table = read_log(d)
+    pq.write_table(table, d / "telemetry.parquet")
+    pacsv.write_csv(table, d / "telemetry.csv")
+    return log_files(d)
+
+
+def log_files(log_dir: str | Path) -> dict[str, Any]:
+    d = Path(log_dir)
+    out: dict[str, Any] = {"dir": str(d),
+                           "arrow": [str(p) for p in sorted(d.glob("telemetry-*.arrows"))]}
+    for key, name in (("parquet", "telemetry.parquet"), ("csv", "telemetry.csv"),
+                      ("meta", "meta.json"), ("summary", "summary.json")):
+        p = d / name
+        out[key] = str(p) if p.exists() else None
+    return out
+
+
+def wait_for_file(path: Path, timeout_s: float) -> bool:
+    t = time.monotonic() + timeout_s
+    while time.monotonic() < t:
+        if path.exists():
+            return True
+        time.sleep(0.02)
+    return path.exists()

@@ -1,0 +1,78 @@
+"""BenchClient ↔ bench process over the real channel (motionless fake rig: no plant needed)."""
+
+from __future__ import annotations
+
+import pyarrow.parquet as pq
+import pytest
+
+from runtime.client import BenchClient, BenchError
+from runtime.logwriter import read_log
+
+WALL = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    c = BenchClient.spawn(rig="fake", emulator_mode="lockstep", realtime=False,
+                          data_dir=tmp_path_factory.mktemp("bench"))
+    yield c
+    c.close()
+    assert not c.alive()
+
+
+def test_status_shape(client):
+    s = client.status()
+    assert s["state"] == "idle" and s["fault"] is None
+    for key in ("achieved_hz", "lateness_us", "overruns", "cycles"):
+        assert key in s["loop"]
+    assert set(s["loop"]["lateness_us"]) == {"p50", "p99", "p999"}
+    assert "sched_fifo" in s["realtime"]
+
+
+def test_bad_input_is_value_error_naming_the_field(client):
+    with pytest.raises(ValueError, match=r"walls\[0\]\.stiffness_n_per_m"):
+        client.set_walls([{**WALL, "stiffness_n_per_m": -1}])
+    with pytest.raises(ValueError, match="experiment_id"):
+        client.start_experiment("../evil", {"duration_s": 1.0})
+    with pytest.raises(ValueError, match="controller"):
+        client.start_experiment("bad-controller", {"controller": "magic", "duration_s": 1.0})
+    with pytest.raises(ValueError, match="rig"):
+        BenchClient.spawn(rig="tcp://x", data_dir="unused")
+
+
+def test_state_refusals_are_bench_errors(client):
+    with pytest.raises(BenchError, match="reset"):
+        client.reset_fault()
+    with pytest.raises(BenchError, match="stop"):
+        client.stop_experiment()
+    client.arm()
+    with pytest.raises(BenchError):
+        client.arm()
+    client.estop()
+    assert client.status()["state"] == "faulted"
+    with pytest.raises(BenchError, match="not allowed"):
+        client.arm()
+    client.reset_fault()
+    assert client.status()["state"] == "idle"
+
+
+def test_experiment_logs_and_summary(client):
+    client.set_walls([WALL])
+    assert client.status()["walls"][0]["stiffness_n_per_m"] == 1e7
+    client.start_experiment("fake-1", {"controller": "approximation", "duration_s": 0.2,
+                                       "walls": [WALL]})
+    s = client.wait_experiment(timeout_s=20)
+    assert s is not None and s["status"] == "completed"
+    for key in ("reason", "started_at", "ended_at", "duration_s", "max_gamma_deg", "stuck_s",
+                "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz", "overruns",
+                "log_path"):
+        assert key in s
+    files = client.log_files("fake-1")
+    table = read_log(files["dir"])
+    assert table.num_rows == pq.read_table(files["parquet"]).num_rows >= 200
+    assert "fdx_n" in table.column_names
+    frames = client.telemetry(0)
+    assert frames and {"seq", "t_s", "p_m", "theta_rad", "F_h", "F_d", "F_disp", "gamma_deg",
+                       "active", "pfc", "state"} <= set(frames[-1])
+    with pytest.raises(ValueError, match="already has a log"):
+        client.start_experiment("fake-1", {"duration_s": 0.2})
