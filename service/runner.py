@@ -2,8 +2,8 @@
 
 For each experiment it (1) validates the stored document again against the bench as it is
 now, (2) fills in the scene's walls when the document names none, (3) checks that the log
-directory is writable and the disk has room, (4) arms the bench if it is idle, (5) starts the
-experiment and (6) polls for the summary. Every end is written to the store with a status
+directory is writable and the disk has room, (4) checks the bench is idle or armed, (5) starts
+the experiment and (6) polls for the summary. Every end is written to the store with a status
 (completed, stopped, faulted with reason, cancelled). The queue does not restart by itself
 after a service restart: a run that was interrupted needs a human to look first.
 """
@@ -11,6 +11,7 @@ after a service restart: a run that was interrupted needs a human to look first.
 from __future__ import annotations
 
 import logging
+import os
 import shutil
 import threading
 import time
@@ -169,9 +170,7 @@ class QueueRunner:
             return  # someone else's run (e.g. the CLI); try again later
         self.store.mark_running(eid, doc)
         self.current = eid
-        try:
-            if st.get("state") == "idle":
-                self.bench.command("arm")
+        try:  # the bench starts an experiment from idle or armed
             self.bench.command("start_experiment", eid, doc)
         except (BenchRefused, ValueError) as exc:
             self.current = None
@@ -182,13 +181,15 @@ class QueueRunner:
         log.info("experiment %s started", eid)
 
     def _disk_problem(self, eid: str) -> str | None:
+        # Probe next to (not inside) logs/<id>/: the bench creates that directory itself and
+        # refuses an id that already has one.
         try:
-            d = self.logs_dir / eid
-            d.mkdir(parents=True, exist_ok=True)
-            probe = d / ".write-probe"
-            probe.write_bytes(b"x")
+            self.logs_dir.mkdir(parents=True, exist_ok=True)
+            probe = self.logs_dir / f".write-probe-{eid}"
+            probe.write_bytes(b"x" * 4096)
+            os.fsync(os.open(probe, os.O_RDONLY))
             probe.unlink()
-            free = shutil.disk_usage(d).free
+            free = shutil.disk_usage(self.logs_dir).free
         except OSError as exc:
             return f"data directory not writable: {exc}"
         if free < self.min_free_bytes:

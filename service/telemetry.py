@@ -3,8 +3,8 @@
 One asyncio task polls ``BenchClient.telemetry(since_seq)`` (in a worker thread: the client
 blocks) and the bench status, keeps a ring of recent frames, and puts every batch into each
 viewer's bounded queue. A slow viewer loses its oldest messages, never slows the others or
-the bench; frames keep the bench's ``seq`` and messages carry their own ``msg_seq``, so a
-viewer can see both kinds of gap.
+the bench; frames keep the bench's ``seq`` and each viewer's messages are numbered
+(``msg_seq``, per viewer), so a viewer can see both kinds of gap.
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ class Viewer:
         self.queue: asyncio.Queue[dict] = asyncio.Queue(VIEWER_QUEUE)
         self.every = max(1, every)
         self.dropped = 0
+        self.sent = 0  # this viewer's message counter: a jump in msg_seq means dropped messages
         self._n = 0  # frames seen, for decimation by count (bench seq steps are not known)
 
     def pick(self, frames: list[dict]) -> list[dict]:
@@ -51,6 +52,8 @@ class Viewer:
         return out
 
     def offer(self, msg: dict) -> None:
+        self.sent += 1
+        msg = {**msg, "msg_seq": self.sent}
         while True:
             try:
                 self.queue.put_nowait(msg)
@@ -101,9 +104,9 @@ class TelemetryHub:
             if kind == "frames":
                 sel = v.pick(payload)
                 if sel:
-                    v.offer({"type": kind, "msg_seq": self.msg_seq, "frames": sel})
+                    v.offer({"type": kind, "frames": sel})
             else:
-                v.offer({"type": kind, "msg_seq": self.msg_seq, "status": payload})
+                v.offer({"type": kind, "status": payload})
 
     async def _run(self) -> None:
         next_status = 0.0

@@ -205,7 +205,6 @@ def test_scene_walls_fill_a_document_without_walls(svc):
                    == "completed" and r)
     assert rec["run_doc"]["walls"][0]["normal"] == [-1.0, 0.0]
     assert "walls" not in rec["doc"]
-    assert "arm" in bench.calls  # run-now armed the idle bench
 
 
 def test_cancel_and_stop_running(svc):
@@ -248,9 +247,8 @@ def test_estop_during_run_faults_it_and_stops_the_queue(svc):
 def test_unwritable_data_dir_faults_the_experiment(svc, tmp_path):
     base, app, bench = svc
     c = controller(base)
-    (tmp_path / "logs").mkdir(exist_ok=True)
     eid = c.post("/api/experiments", json=DOC).json()["id"]
-    (tmp_path / "logs" / eid).write_text("a file where the log directory should be")
+    (tmp_path / "logs").write_text("a file where the log directory should be")
     c.post(f"/api/experiments/{eid}/run")
     rec = wait_for(lambda: (r := c.get(f"/api/experiments/{eid}").json())["status"] != "queued"
                    and r)
@@ -297,7 +295,7 @@ def test_telemetry_websocket(svc):
     frames, msg_seqs, status_seen = asyncio.run(main())
     seqs = [f["seq"] for f in frames]
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
-    assert msg_seqs == sorted(msg_seqs)
+    assert msg_seqs == list(range(1, len(msg_seqs) + 1))  # per viewer, none dropped
     assert status_seen and {"p_m", "theta_rad", "F_h", "F_d", "gamma_deg"} <= set(frames[0])
     r = httpx.get(base + "/api/telemetry/recent?n=5").json()
     assert len(r["frames"]) == 5

@@ -14,14 +14,20 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
+
+from control.design import load_design
+from control.kinematics import inverse_kinematics
 
 try:
     from runtime.client import BenchError
 except ImportError:  # the real client is not there yet
     from service.bench import BenchRefused as BenchError
+
+DESIGN = load_design("after")
 
 
 class FakeBench:
@@ -47,7 +53,8 @@ class FakeBench:
         exp = None
         if self.exp is not None:
             exp = {"id": self.exp["id"], "progress": self.exp["progress"], "t_s": self.exp["t_s"]}
-        return {"state": self.state, "fault": self.fault, "rig": {"kind": "fake", "connected": True},
+        return {"state": self.state, "fault": self.fault,
+                "rig": {"kind": "fake", "connected": True},
                 "loop": {"achieved_hz": 1000.0, "lateness_us": {"p50": 10, "p99": 50, "p999": 90},
                          "overruns": 0, "cycles": self.seq * 10},
                 "experiment": exp, "walls": self.walls, "realtime": {}}
@@ -85,8 +92,10 @@ class FakeBench:
 
     def start_experiment(self, experiment_id: str, doc: dict) -> None:
         self.calls.append("start_experiment")
-        if self.state != "armed":
-            raise BenchError(f"cannot start an experiment while {self.state}")
+        if self.state not in ("idle", "armed"):
+            raise BenchError(f"start_experiment: not allowed in state {self.state}")
+        if (self.data_dir / "logs" / experiment_id).exists():
+            raise ValueError(f"experiment_id: {experiment_id!r} already has a log")
         self.state = "running"
         self.exp = {"id": experiment_id, "doc": doc, "progress": 0.0, "t_s": 0.0, "rows": []}
         self._stop.clear()
@@ -130,7 +139,7 @@ class FakeBench:
         exp = self.exp
         dur = float(exp["doc"].get("duration_s", 1.0))
         d = self.data_dir / "logs" / exp["id"]
-        d.mkdir(parents=True, exist_ok=True)
+        d.mkdir(parents=True)
         schema = pa.schema([("t_s", pa.float64()), ("x_m", pa.float64()), ("y_m", pa.float64()),
                             ("gamma_deg", pa.float64())])
         sink = pa.OSFile(str(d / "telemetry.arrows"), "wb")
@@ -146,7 +155,8 @@ class FakeBench:
                 break
             p = (0.3 + 0.02 * math.sin(t), 0.1 - 0.05 * t)
             frame = {"seq": self.seq, "t_s": t, "p_m": list(p),
-                     "theta_rad": [1.2, -0.9, -1.7, 1.6], "F_h": [5.0, -1.0], "F_d": [-3.0, 0.0],
+                     "theta_rad": inverse_kinematics(DESIGN, np.array([p])).theta[0].tolist(),
+                     "F_h": [5.0, -1.0], "F_d": [-3.0, 0.0],
                      "F_disp": [-2.5, 0.3], "gamma_deg": 10.0 * math.sin(3 * t),
                      "active": "R1+", "pfc": False, "state": "running"}
             with self._lock:

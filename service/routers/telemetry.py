@@ -38,7 +38,7 @@ async def telemetry_ws(ws: WebSocket, token: str | None = Query(None),
     hub: TelemetryHub = ws.app.state.hub
     viewer = hub.subscribe(hz)
     if hub.status is not None:
-        await ws.send_json({"type": "status", "msg_seq": hub.msg_seq, "status": hub.status})
+        viewer.offer({"type": "status", "status": hub.status})
 
     async def drain_incoming() -> None:
         while True:  # notice a close from the client; ignore what it says

@@ -1,0 +1,106 @@
+"""The page in real headless Chromium (Playwright): open it, take control, arm, place a wall,
+run an experiment, see the drawing and the plots move, download the log.
+
+Runs against the test fake of the bench client, or against the real bench process + emulator
+(lockstep) with ``BRAKEBENCH_BROWSER_RIG=real``. Skipped only if /usr/bin/chromium is absent.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from test_service_fakebench import FakeBench
+from test_service_support import TOKEN, running_service
+
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]
+SHOT_DIR = Path(os.environ.get("BRAKEBENCH_SCREENSHOTS", "")) if os.environ.get(
+    "BRAKEBENCH_SCREENSHOTS") else None
+
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not os.path.exists(CHROMIUM),
+                                 reason=f"{CHROMIUM} not installed (apt-get install chromium)")]
+
+
+def _factory():
+    if os.environ.get("BRAKEBENCH_BROWSER_RIG", "fake") == "real":
+        from service.app import spawn_bench
+
+        def real(cfg):
+            from dataclasses import replace
+            return spawn_bench(replace(cfg, emulator_mode="lockstep"))
+        return real
+    return lambda cfg: FakeBench(cfg.data_dir, speed=1.0)
+
+
+def test_page_operates_the_bench(tmp_path):
+    from playwright.sync_api import expect, sync_playwright
+
+    with running_service(tmp_path / "data", _factory()) as (base, app), sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(f"{base}/ui/#token={TOKEN}")
+            expect(page.locator("#st-state")).not_to_have_text("…")
+            assert "token" not in page.url  # the token left the address bar
+            page.click("#btn-control")
+            expect(page.locator("#st-control")).to_have_text("you control the rig")
+            page.click("#btn-arm")
+            expect(page.locator("#st-state")).to_have_text("armed")
+
+            # place a wall at x = 0.30 m, y = 0 (the paper's wall): click in the drawing
+            page.click("#btn-add-wall")
+            box = page.locator("#scene").bounding_box()
+            scale = box["width"] / 600
+            page.mouse.click(box["x"] + (0.30 + 0.30) * 600 * scale,
+                             box["y"] + (0.4667 - 0.0) * 600 * scale)
+            expect(page.locator("#walls tbody tr")).to_have_count(1)
+            walls = page.evaluate("bb.walls")
+            assert abs(walls[0]["point_m"][0] - 0.30) < 0.005
+            assert abs(walls[0]["point_m"][1]) < 0.005
+
+            page.fill("#exp-form input[name=duration_s]", "2.5")
+            page.fill("#exp-form input[name=name]", "browser_run")
+            page.click("#btn-run-now")
+            expect(page.locator("#exp-msg")).to_contain_text("queued")
+            page.wait_for_function("bb.framesReceived > 20", timeout=30000)
+            cx0 = page.get_attribute("#handle", "cx"), page.get_attribute("#handle", "cy")
+            draws0 = page.evaluate("bb.plotDraws")
+            page.wait_for_function("bb.framesReceived > 80", timeout=30000)
+            page.wait_for_timeout(300)
+            cx1 = page.get_attribute("#handle", "cx"), page.get_attribute("#handle", "cy")
+            assert cx1 != cx0, "the handle did not move in the drawing"
+            assert page.evaluate("bb.plotDraws") > draws0, "the plots did not redraw"
+            assert page.locator("#handle-path").count() == 1
+            assert page.evaluate("bb.fme && bb.fme.forces.length") == 8
+            # the plots are not blank
+            ink = page.evaluate("""() => { const c = document.getElementById('plot-gamma');
+                const d = c.getContext('2d').getImageData(40, 14, c.width - 46, c.height - 20).data;
+                let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; }""")
+            assert ink > 50
+            if SHOT_DIR:
+                page.screenshot(path=str(SHOT_DIR / "page_running.png"), full_page=True)
+
+            row = page.locator("#history tbody tr", has_text="browser_run")
+            expect(row).to_contain_text("completed", timeout=60000)
+            with page.expect_download() as dl:
+                row.locator("a.dl-csv").click()
+            path = tmp_path / "log.csv"
+            dl.value.save_as(path)
+            df = pd.read_csv(path)
+            assert len(df) > 10 and "t_s" in df.columns
+            with page.expect_download() as dl:
+                row.locator("a.dl-parquet").click()
+            dl.value.save_as(tmp_path / "log.parquet")
+            assert len(pd.read_parquet(tmp_path / "log.parquet")) == len(df)
+            if SHOT_DIR:
+                page.screenshot(path=str(SHOT_DIR / "page_done.png"), full_page=True)
+            assert errors == [], errors
+        finally:
+            browser.close()
