@@ -60,11 +60,13 @@ def test_kill_9_during_a_run_then_restart(tmp_path):
             w = c.post("/api/walls", json={"point_m": [0.3, 0.0], "normal": [-1, 0],
                                           "stiffness_n_per_m": 1e4}).json()
             run = c.post("/api/experiments", json={"name": "long", "duration_s": 60}).json()["id"]
-            later = [c.post("/api/experiments", json={"name": f"q{i}", "duration_s": 1}).json()["id"]
+            later = [c.post("/api/experiments",
+                            json={"name": f"q{i}", "duration_s": 1}).json()["id"]
                      for i in range(2)]
             c.post(f"/api/experiments/{later[1]}/move", json={"to": 0})
             c.post(f"/api/experiments/{run}/run")
-            wait_for(lambda: (c.get(f"/api/experiments/{run}").json().get("progress") or 0)
+            wait_for(lambda: (c.get(f"/api/experiments/{run}").json().get("progress")
+                              or 0)
                      > 0.01)
             time.sleep(0.3)  # some batches flushed to the Arrow stream
     finally:
