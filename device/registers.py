@@ -21,8 +21,10 @@ Maps
 Pure encode/decode (engineering units <-> 16-bit register words)
     ``encode_value(signal, value) -> list[int]``, ``decode_value(signal, words) -> int|float``,
     ``RegisterMap.encode(values: Mapping[name, value]) -> dict[(unit, address), word]``,
+    ``RegisterMap.encode_into(images: {unit: list of words}, values)`` (in place),
     ``RegisterMap.decode(unit_id, start, words) -> dict[name, value]`` (every signal wholly
-    inside the given words), ``RegisterMap.command_spans()`` / ``input_spans()`` /
+    inside the given words), ``RegisterMap.read_value(name, words, start=0)`` (one signal),
+    ``RegisterMap.command_spans()`` / ``input_spans()`` /
     ``config_spans()`` / ``test_spans()`` (the contiguous blocks to transfer, one per unit),
     ``pack_command(cmd, regmap) -> dict[unit, (start, words)]``,
     ``unpack_inputs(blocks, regmap) -> Inputs`` with ``blocks = {unit: (start, words)}``,
@@ -200,32 +202,7 @@ def _raw_words(dtype: DType, order: WordOrder, raw: int | float) -> list[int]:
 
 def encode_value(signal: Signal, value: float | int) -> list[int]:
     """Engineering value -> register words. Raises RegisterMapError if it does not fit."""
-    if isinstance(value, bool):
-        value = int(value)
-    if not isinstance(value, int | float) or (
-        isinstance(value, float) and not math.isfinite(value)
-    ):
-        raise RegisterMapError(f"{signal.name}: need a finite number, got {value!r}")
-    lo, hi = signal.range
-    if signal.dtype is DType.FLOAT32:
-        if not lo <= value <= hi:
-            raise RegisterMapError(
-                f"{signal.name}: must be in [{lo:g}, {hi:g}] {signal.unit}, got {value!r}"
-            )
-        return _raw_words(signal.dtype, signal.word_order, float(value))
-    raw = (
-        int(value)
-        if (signal.scale == 1.0 and isinstance(value, int))
-        else round(value / signal.scale)
-    )
-    rlo, rhi = _INT_RANGE[signal.dtype]
-    if not rlo <= raw <= rhi:
-        raise RegisterMapError(
-            f"{signal.name}: must be in [{lo:g}, {hi:g}] {signal.unit}, got {value!r}".replace(
-                " ,", ","
-            )
-        )
-    return _raw_words(signal.dtype, signal.word_order, raw)
+    return list(_encode(_make_codec(signal), value))
 
 
 def decode_value(signal: Signal, words: Iterable[int]) -> int | float:
@@ -233,18 +210,7 @@ def decode_value(signal: Signal, words: Iterable[int]) -> int | float:
     w = list(words)
     if len(w) != signal.words or any(not 0 <= x <= 0xFFFF for x in w):
         raise RegisterMapError(f"{signal.name}: need {signal.words} words in 0..65535, got {w!r}")
-    if signal.dtype is DType.UINT16:
-        raw: int | float = w[0]
-    elif signal.dtype is DType.INT16:
-        raw = w[0] - 0x10000 if w[0] & 0x8000 else w[0]
-    else:
-        hi, lo = (w[0], w[1]) if signal.word_order is WordOrder.HIGH_FIRST else (w[1], w[0])
-        b = bytes((hi >> 8, hi & 0xFF, lo >> 8, lo & 0xFF))
-        fmt = {DType.INT32: ">i", DType.UINT32: ">I", DType.FLOAT32: ">f"}[signal.dtype]
-        raw = struct.unpack(fmt, b)[0]
-        if signal.dtype is DType.FLOAT32:
-            return raw
-    return raw if signal.scale == 1.0 else raw * signal.scale
+    return _decode(_make_codec(signal), w)
 
 
 def counts_delta(prev: int, new: int) -> int:
@@ -255,6 +221,69 @@ def counts_delta(prev: int, new: int) -> int:
 def u32_delta(prev: int, new: int) -> int:
     """Wrap-safe forward difference of two uint32 counters (sample_counter, plant_time_us)."""
     return (new - prev) % 2**32
+
+
+_F32 = struct.Struct(">f")
+_HH = struct.Struct(">HH")
+_FLOAT_MAX = 3.4028234663852886e38
+
+
+def _make_codec(s: Signal) -> tuple:
+    """Precomputed (kind, scale, raw_lo, raw_hi, high_first, name, unit) for fast coding.
+
+    kind: 0 = 16-bit integer, 1 = 32-bit integer, 2 = float32.
+    """
+    kind = 2 if s.dtype is DType.FLOAT32 else (0 if s.dtype.words == 1 else 1)
+    lo, hi = _INT_RANGE.get(s.dtype, (0, 0))
+    return (kind, s.scale, lo, hi, s.word_order is WordOrder.HIGH_FIRST, s.name, s.unit)
+
+
+def _range_error(c: tuple, value) -> RegisterMapError:
+    kind, scale, lo, hi = c[:4]
+    elo, ehi = (-_FLOAT_MAX, _FLOAT_MAX) if kind == 2 else (lo * scale, hi * scale)
+    return RegisterMapError(
+        f"{c[5]}: must be in [{elo:g}, {ehi:g}] {c[6]}, got {value!r}".replace(" ,", ",")
+    )
+
+
+def _encode(c: tuple, value) -> tuple[int, ...]:
+    kind, scale, lo, hi, high_first = c[:5]
+    if value.__class__ is bool:
+        value = int(value)
+    if value.__class__ is not int and value.__class__ is not float:
+        if not isinstance(value, int | float):
+            raise RegisterMapError(f"{c[5]}: need a finite number, got {value!r}")
+        value = float(value) if isinstance(value, float) else int(value)
+    if value.__class__ is float and not math.isfinite(value):
+        raise RegisterMapError(f"{c[5]}: need a finite number, got {value!r}")
+    if kind == 2:
+        if not -_FLOAT_MAX <= value <= _FLOAT_MAX:
+            raise _range_error(c, value)
+        w0, w1 = _HH.unpack(_F32.pack(value))
+        return (w0, w1) if high_first else (w1, w0)
+    raw = value if (scale == 1.0 and value.__class__ is int) else round(value / scale)
+    if not lo <= raw <= hi:
+        raise _range_error(c, value)
+    if kind == 0:
+        return (raw & 0xFFFF,)
+    w0, w1 = (raw >> 16) & 0xFFFF, raw & 0xFFFF
+    return (w0, w1) if high_first else (w1, w0)
+
+
+def _decode(c: tuple, words, i: int = 0) -> int | float:
+    kind, scale, lo, hi, high_first = c[:5]
+    if kind == 0:
+        raw = words[i]
+        if lo < 0 and raw & 0x8000:
+            raw -= 0x10000
+    else:
+        w0, w1 = (words[i], words[i + 1]) if high_first else (words[i + 1], words[i])
+        if kind == 2:
+            return _F32.unpack(_HH.pack(w0, w1))[0]
+        raw = (w0 << 16) | w1
+        if lo < 0 and raw & 0x80000000:
+            raw -= 0x100000000
+    return raw if scale == 1.0 else raw * scale
 
 
 class RegisterMap:
@@ -283,6 +312,15 @@ class RegisterMap:
                 used[(s.unit_id, a)] = s.name
             self._by_name[s.name] = s
         self._owner = used
+        self._codec = {s.name: (s.unit_id, s.address, _make_codec(s)) for s in self.signals}
+        self._by_unit = {
+            u: tuple(
+                (s.name, s.address, s.end, self._codec[s.name][2])
+                for s in self.signals
+                if s.unit_id == u
+            )
+            for u in {s.unit_id for s in self.signals}
+        }
 
     def __getitem__(self, name: str) -> Signal:
         try:
@@ -332,11 +370,39 @@ class RegisterMap:
     def encode(self, values: Mapping[str, float | int]) -> dict[tuple[int, int], int]:
         """{signal name: engineering value} -> {(unit, address): word}."""
         out: dict[tuple[int, int], int] = {}
+        codec = self._codec
         for name, v in values.items():
-            s = self[name]
-            for i, w in enumerate(encode_value(s, v)):
-                out[(s.unit_id, s.address + i)] = w
+            try:
+                unit, addr, c = codec[name]
+            except KeyError:
+                raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
+            for i, w in enumerate(_encode(c, v)):
+                out[(unit, addr + i)] = w
         return out
+
+    def encode_into(
+        self, images: Mapping[int, list[int]], values: Mapping[str, float | int]
+    ) -> None:
+        """Like :meth:`encode`, but writes the words into per-unit images (index = address)."""
+        codec = self._codec
+        for name, v in values.items():
+            try:
+                unit, addr, c = codec[name]
+            except KeyError:
+                raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
+            w = _encode(c, v)
+            img = images[unit]
+            img[addr] = w[0]
+            if len(w) == 2:
+                img[addr + 1] = w[1]
+
+    def read_value(self, name: str, words, start: int = 0) -> int | float:
+        """Decode signal ``name`` from a unit's words, ``words[0]`` being address ``start``."""
+        try:
+            _, addr, c = self._codec[name]
+        except KeyError:
+            raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
+        return _decode(c, words, addr - start)
 
     def decode(
         self, unit_id: int, start: int, words: list[int] | tuple[int, ...]
@@ -344,9 +410,9 @@ class RegisterMap:
         """Decode every signal of ``unit_id`` lying wholly inside words[start:start+len]."""
         end = start + len(words)
         return {
-            s.name: decode_value(s, words[s.address - start : s.end - start])
-            for s in self.signals
-            if s.unit_id == unit_id and start <= s.address and s.end <= end
+            name: _decode(c, words, a - start)
+            for name, a, e, c in self._by_unit.get(unit_id, ())
+            if start <= a and e <= end
         }
 
     def to_markdown(self) -> str:

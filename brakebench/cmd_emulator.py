@@ -1,0 +1,22 @@
+"""``brakebench emulator``: serve the plant emulator over Modbus TCP (see emulator.server)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def register(subparsers) -> None:
+    from emulator.server import add_arguments
+
+    p = subparsers.add_parser(
+        "emulator", help="run the plant emulator (Modbus TCP server)",
+        description="Serve the emulated 5-bar brake rig over Modbus TCP; prints where it listens. "
+                    "Register map: docs/registers.md.")
+    add_arguments(p)
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from emulator.server import run_from_args
+
+    return run_from_args(args)

@@ -1,0 +1,9 @@
+"""``python -m emulator``: the same as ``brakebench emulator``."""
+
+from __future__ import annotations
+
+import sys
+
+from .server import main
+
+sys.exit(main())

@@ -1,0 +1,116 @@
+"""The scripted operator's hand: a moving target, an impedance pulling the handle to it, a press.
+
+The hand force on the handle is F = K (x_target - p) + B (v_target - p_dot) + press_n
+(K, B from :class:`control.experiment.HandScript`; press_n from the active segment). Segments
+run one after another from ``start_m``: ``hold`` keeps the target still, ``line`` moves it to
+``to_m`` at ``speed_m_per_s``, ``circle`` runs ``turns`` turns (counter-clockwise for > 0)
+around ``center_m`` starting at the polar angle of the current target (the target is put on
+the circle first, so a script should start on it), ``follow_wall`` moves it along
+``direction`` for ``duration_s`` while pressing (as in the paper's Sec. 8: press along +x,
+move along -y). After the last segment the target holds still and the press is released.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from dataclasses import dataclass
+
+from control.experiment import HandScript
+
+
+@dataclass(frozen=True, slots=True)
+class _Piece:
+    t0: float
+    t1: float
+    kind: str
+    x0: float
+    y0: float
+    vx: float           # line / follow_wall: target velocity
+    vy: float
+    cx: float           # circle centre, radius, start angle, angular rate
+    cy: float
+    r: float
+    phi0: float
+    w: float
+    press: tuple[float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class HandTarget:
+    x_m: float
+    y_m: float
+    vx_m_per_s: float
+    vy_m_per_s: float
+    press_n: tuple[float, float]
+
+
+class HandTrajectory:
+    """Evaluates a :class:`HandScript` at any time (pure; precomputed piece table)."""
+
+    def __init__(self, script: HandScript):
+        self.script = script
+        self.stiffness_n_per_m = script.stiffness_n_per_m
+        self.damping_ns_per_m = script.damping_ns_per_m
+        pieces: list[_Piece] = []
+        t = 0.0
+        x, y = script.start_m
+        for s in script.segments:
+            press = tuple(s.press_n)
+            if s.kind == "hold":
+                d = s.duration_s
+                pieces.append(_Piece(t, t + d, "hold", x, y, 0, 0, 0, 0, 0, 0, 0, press))
+            elif s.kind in ("line", "follow_wall"):
+                if s.kind == "line":
+                    dx, dy = s.to_m[0] - x, s.to_m[1] - y
+                    dist = math.hypot(dx, dy)
+                    d = dist / s.speed_m_per_s
+                    vx, vy = (dx / d, dy / d) if d > 0 else (0.0, 0.0)
+                else:
+                    d = s.duration_s
+                    vx, vy = s.direction[0] * s.speed_m_per_s, s.direction[1] * s.speed_m_per_s
+                pieces.append(_Piece(t, t + d, "line", x, y, vx, vy, 0, 0, 0, 0, 0, press))
+                x, y = x + vx * d, y + vy * d
+                if s.kind == "line":
+                    x, y = s.to_m
+            else:  # circle
+                cx, cy = s.center_m
+                r = s.radius_m
+                phi0 = math.atan2(y - cy, x - cx) if (x, y) != (cx, cy) else 0.0
+                turns = s.turns
+                d = abs(turns) * 2.0 * math.pi * r / s.speed_m_per_s
+                w = math.copysign(s.speed_m_per_s / r, turns)
+                pieces.append(_Piece(t, t + d, "circle", x, y, 0, 0, cx, cy, r, phi0, w, press))
+                phi1 = phi0 + w * d
+                x, y = cx + r * math.cos(phi1), cy + r * math.sin(phi1)
+            t += d
+        self._pieces = tuple(pieces)
+        self._starts = [p.t0 for p in pieces]
+        self.duration_s = t
+        self._end = (x, y)
+
+    def at(self, t_s: float) -> HandTarget:
+        i = bisect.bisect_right(self._starts, t_s) - 1
+        if i < 0 or t_s >= self.duration_s:
+            if i < 0:
+                x, y = self.script.start_m
+                press = self._pieces[0].press if self._pieces else (0.0, 0.0)
+                return HandTarget(x, y, 0.0, 0.0, press)
+            return HandTarget(self._end[0], self._end[1], 0.0, 0.0, (0.0, 0.0))
+        p = self._pieces[i]
+        tau = t_s - p.t0
+        if p.kind == "hold":
+            return HandTarget(p.x0, p.y0, 0.0, 0.0, p.press)
+        if p.kind == "line":
+            return HandTarget(p.x0 + p.vx * tau, p.y0 + p.vy * tau, p.vx, p.vy, p.press)
+        phi = p.phi0 + p.w * tau
+        c, s = math.cos(phi), math.sin(phi)
+        return HandTarget(p.cx + p.r * c, p.cy + p.r * s, -p.r * p.w * s, p.r * p.w * c, p.press)
+
+
+def hand_force(traj: HandTrajectory, target: HandTarget, px: float, py: float,
+               vx: float, vy: float) -> tuple[float, float]:
+    """F = K (x_target - p) + B (v_target - p_dot) + press_n on the handle [N]."""
+    k, b = traj.stiffness_n_per_m, traj.damping_ns_per_m
+    return (k * (target.x_m - px) + b * (target.vx_m_per_s - vx) + target.press_n[0],
+            k * (target.y_m - py) + b * (target.vy_m_per_s - vy) + target.press_n[1])

@@ -1,0 +1,265 @@
+"""The rig as a pure function: ``Plant.step(state, command, dt) -> state``.
+
+Time is passed in, never read from a clock; a :class:`Plant` holds only constants (design,
+hand trajectory, configuration), a :class:`PlantState` is an immutable value, so the same
+seed, script and commands give bit-identical trajectories.
+
+Fidelity (:class:`control.experiment.Fidelity`):
+
+* ``kinematic`` - the handle follows the hand target exactly (inverse kinematics each step);
+  the force sensor reads the press plus the (quasi-static) reaction of the slipping brakes.
+  For FME maps and UI demos; costs one IK per step.
+* ``rigid`` - 2-DOF closed-chain dynamics (:mod:`emulator.dynamics`), brakes with dry friction
+  (:mod:`emulator.friction`), the hand as an impedance (:mod:`emulator.hand`). Options:
+  ``brake_lag`` (first-order lag of the brake torque, ``PlantConfig.brake_time_constant_s``),
+  ``encoder_quantisation`` and ``sensor_noise`` (:mod:`emulator.sensors`).
+
+One rigid step (semi-implicit Euler, all stiff parts implicit):
+
+1. brake torque capacity T_i = min(k_t,i |I_i|, T_max,i), optionally lagged (exact
+   discretisation of the first-order lag);
+2. H = M + dt C + dt (B_h + dt K_h) J^T J (hand impedance implicit, linearised p(q+dt v));
+   v_f = H^-1 (M v + dt J^T (K_h (x_t - p) + B_h v_t + press));
+3. friction: the implicit set-valued solve (default, ``integrator="implicit"``) or explicit
+   Karnopp (``integrator="karnopp"``);
+4. q <- q + dt v; links 3, 4 must still close and both chains stay bent to their working-mode
+   side (mechanical stops at the reach boundary, |sin theta3|, |sin theta4| >= STOP_SIN); else
+   the step is refused and v = 0 (an inelastic stop, counted in ``limit_hits``);
+5. v is rescaled so that 1/2 v^T M v is the same under M(q_new) as under M(q_old): the change
+   of inertia with pose does no work (the role of the Coriolis terms, which are not modelled).
+   With the hand released every step therefore satisfies T_new <= T_old (tested).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from control import kinematics as K
+from control.design import Design
+from control.experiment import Fidelity, HandScript
+
+from . import kin as kn
+from .dynamics import damping_matrix, energy, mass_matrix
+from .friction import _solve2, implicit_friction, karnopp_torques
+from .hand import HandTrajectory
+
+INTEGRATORS = ("implicit", "karnopp")
+DEFAULT_START_M = (0.28, 0.12)
+#: Smallest 1 - |cos| of the closure triangle at A accepted after a step (parallel singularity).
+CLOSURE_MARGIN = 1e-9
+#: Mechanical stops: |sin theta3|, |sin theta4| never drop below this (about 0.06 degrees).
+STOP_SIN = 1e-3
+
+
+@dataclass(frozen=True, slots=True)
+class PlantConfig:
+    fidelity: Fidelity = field(default_factory=Fidelity)
+    integrator: str = "implicit"
+    brake_time_constant_s: float = 0.005
+    karnopp_band_rad_per_s: float = 1e-3
+    force_bias_n: tuple[float, float] = (0.0, 0.0)
+    force_noise_n: float = 0.05          # standard deviation per axis when sensor_noise is on
+    force_resolution_n: float = 0.0      # 0: no force quantisation
+
+    def __post_init__(self) -> None:
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: must be one of {list(INTEGRATORS)}, got {self.integrator!r}")
+        if not self.brake_time_constant_s > 0:
+            raise ValueError("brake_time_constant_s: must be > 0 s")
+
+
+@dataclass(frozen=True, slots=True)
+class PlantCommand:
+    """Amplifier output: the current each brake coil gets [A] (magnitudes)."""
+
+    current_a: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class PlantState:
+    t_s: float
+    q: tuple[float, float]                  # theta1, theta2 [rad]
+    v: tuple[float, float]                  # their rates [rad/s]
+    assembly: float                         # closure branch (+1 / -1), fixed at start
+    kin: kn.Kin                             # kinematics at q
+    torque_nm: tuple[float, float, float, float]   # brake torque capacity now
+    hand_force_n: tuple[float, float]       # force of the hand on the handle
+    omega_b: tuple[float, float, float, float]     # brake-shaft velocities [rad/s]
+    limit_hits: int = 0
+    steps: int = 0
+    bend: tuple[float, float] = (1.0, 1.0)  # signs of sin(theta3), sin(theta4): working mode
+
+    @property
+    def position_m(self) -> tuple[float, float]:
+        return (self.kin.px, self.kin.py)
+
+    @property
+    def theta(self) -> tuple[float, float, float, float]:
+        return (self.q[0], self.q[1], self.kin.theta3, self.kin.theta4)
+
+
+class Plant:
+    """Constants of one emulated rig. Methods are pure."""
+
+    def __init__(self, design: Design, hand: HandScript | None = None,
+                 config: PlantConfig | None = None):
+        self.design = design
+        self.config = config or PlantConfig()
+        self.hand = HandTrajectory(hand) if hand is not None else None
+        lim = design.limits
+        self._kt = lim.brake_torque_constant_nm_per_a
+        self._tmax = lim.brake_torque_max_nm
+        self.kinematic = self.config.fidelity.level == "kinematic"
+        self.lag = self.config.fidelity.brake_lag
+
+    # -- set-up ---------------------------------------------------------------------------
+    def initial_state(self, start_m: tuple[float, float] | None = None) -> PlantState:
+        """At rest at ``start_m`` (default: the hand script's start, else DEFAULT_START_M)."""
+        if start_m is None:
+            start_m = self.hand.script.start_m if self.hand is not None else DEFAULT_START_M
+        pose = K.inverse_kinematics(self.design, np.asarray([start_m], dtype=float))
+        if pose.status[0] != 0:
+            raise ValueError(f"start_m: {tuple(start_m)} m is not a reachable working-mode pose "
+                             f"of design {self.design.name!r} (status {int(pose.status[0])})")
+        th = pose.theta[0]
+        assembly = float(K.assembly_sign(self.design, th[None, :])[0]) or 1.0
+        cl = kn.closure(self.design.l_m, float(th[0]), float(th[1]), assembly)
+        if cl is None:
+            raise ValueError(f"start_m: {tuple(start_m)} m is at the parallel singularity")
+        c13, s13, c24, s24, _ = cl
+        kin = kn.kin_at(self.design, float(th[0]), float(th[1]), c13, s13, c24, s24)
+        bend = (math.copysign(1.0, math.sin(kin.theta3)), math.copysign(1.0, math.sin(kin.theta4)))
+        return PlantState(0.0, (float(th[0]), float(th[1])), (0.0, 0.0), assembly, kin,
+                          (0.0, 0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0, 0.0), bend=bend)
+
+    # -- helpers --------------------------------------------------------------------------
+    def torque_capacity(self, current_a) -> tuple[float, float, float, float]:
+        """Brake torque [N m] for coil currents [A]: proportional, saturating, magnitude only."""
+        return tuple(min(kt * abs(i), tm) for kt, i, tm in zip(self._kt, current_a, self._tmax,
+                                                              strict=True))  # type: ignore[return-value]
+
+    def kinetic_energy(self, state: PlantState) -> float:
+        return energy(mass_matrix(self.design, state.kin), state.v[0], state.v[1])
+
+    def _torques(self, state: PlantState, command: PlantCommand, dt: float):
+        target = self.torque_capacity(command.current_a)
+        if not self.lag:
+            return target
+        alpha = -math.expm1(-dt / self.config.brake_time_constant_s)
+        return tuple(t0 + (t1 - t0) * alpha for t0, t1 in zip(state.torque_nm, target, strict=True))
+
+    # -- the step -------------------------------------------------------------------------
+    def step(self, state: PlantState, command: PlantCommand, dt: float) -> PlantState:
+        if not dt > 0:
+            raise ValueError(f"dt: must be > 0 s, got {dt!r}")
+        if self.kinematic:
+            return self._step_kinematic(state, command, dt)
+        return self._step_rigid(state, command, dt)
+
+    def _step_rigid(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:
+        d = self.design
+        kin = s.kin
+        torque = self._torques(s, command, dt)
+        m = mass_matrix(d, kin)
+        cd = damping_matrix(d, kin)
+        v0, v1 = s.v
+        j00, j01, j10, j11 = kin.j
+        h00, h01, h11 = m[0] + dt * cd[0], m[1] + dt * cd[1], m[2] + dt * cd[2]
+        r0 = m[0] * v0 + m[1] * v1
+        r1 = m[1] * v0 + m[2] * v1
+        t1 = s.t_s + dt
+        if self.hand is not None:
+            tg = self.hand.at(t1)
+            kh, bh = self.hand.stiffness_n_per_m, self.hand.damping_ns_per_m
+            fx = kh * (tg.x_m - kin.px) + bh * tg.vx_m_per_s + tg.press_n[0]
+            fy = kh * (tg.y_m - kin.py) + bh * tg.vy_m_per_s + tg.press_n[1]
+            w = dt * (bh + dt * kh)
+            h00 += w * (j00 * j00 + j10 * j10)
+            h01 += w * (j00 * j01 + j10 * j11)
+            h11 += w * (j01 * j01 + j11 * j11)
+            r0 += dt * (j00 * fx + j10 * fy)
+            r1 += dt * (j01 * fx + j11 * fy)
+        else:
+            kh = bh = fx = fy = 0.0
+        vf = _solve2(h00, h01, h11, r0, r1)
+        a = kin.a
+        if self.config.integrator == "implicit":
+            nv = implicit_friction((h00, h01, h11), vf, a, [dt * t for t in torque])
+        else:
+            tau_ext = []
+            for ax, ay in a:
+                gx, gy = _solve2(h00, h01, h11, ax, ay)
+                tau_ext.append((ax * vf[0] + ay * vf[1]) / (dt * (ax * gx + ay * gy)))
+            tau = karnopp_torques(s.omega_b, torque, tau_ext, self.config.karnopp_band_rad_per_s)
+            gx = sum(ai[0] * ti for ai, ti in zip(a, tau, strict=True))
+            gy = sum(ai[1] * ti for ai, ti in zip(a, tau, strict=True))
+            dv = _solve2(h00, h01, h11, dt * gx, dt * gy)
+            nv = (vf[0] + dv[0], vf[1] + dv[1])
+        # hand force actually applied over the step (implicit: uses the end-of-step velocity)
+        pvx, pvy = j00 * nv[0] + j01 * nv[1], j10 * nv[0] + j11 * nv[1]
+        hand_f = (fx - (bh + dt * kh) * pvx, fy - (bh + dt * kh) * pvy)
+        q0, q1 = s.q[0] + dt * nv[0], s.q[1] + dt * nv[1]
+        cl = kn.closure(d.l_m, q0, q1, s.assembly)
+        hits = s.limit_hits
+        nk = None
+        if cl is not None and cl[4] >= CLOSURE_MARGIN and math.isfinite(q0) and math.isfinite(q1):
+            nk = kn.kin_at(d, q0, q1, *cl[:4])
+            # mechanical stops keep both chains bent to their working-mode side: the handle
+            # cannot pass through the reach boundary into the other working mode
+            if (math.sin(nk.theta3) * s.bend[0] < STOP_SIN
+                    or math.sin(nk.theta4) * s.bend[1] < STOP_SIN):
+                nk = None
+        if nk is None:  # inelastic stop: refuse the move, lose the kinetic energy
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, kin, torque, hand_f,
+                              (0.0, 0.0, 0.0, 0.0), hits + 1, s.steps + 1, s.bend)
+        e_old = energy(m, nv[0], nv[1])
+        e_new = energy(mass_matrix(d, nk), nv[0], nv[1])
+        if e_new > 0.0:
+            scale = math.sqrt(e_old / e_new)
+            nv = (nv[0] * scale, nv[1] * scale)
+        omega = tuple(ax * nv[0] + ay * nv[1] for ax, ay in nk.a)
+        return PlantState(t1, (q0, q1), nv, s.assembly, nk, torque, hand_f, omega,  # type: ignore[arg-type]
+                          hits, s.steps + 1, s.bend)
+
+    def _step_kinematic(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:
+        d = self.design
+        torque = self._torques(s, command, dt)
+        t1 = s.t_s + dt
+        if self.hand is None:
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, s.kin, torque, (0.0, 0.0),
+                              (0.0, 0.0, 0.0, 0.0), s.limit_hits, s.steps + 1, s.bend)
+        tg = self.hand.at(t1)
+        ik = kn.inverse(d, tg.x_m, tg.y_m)
+        if ik is None:  # target out of reach: the handle stops at the last reachable pose
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, s.kin, torque, tg.press_n,
+                              (0.0, 0.0, 0.0, 0.0), s.limit_hits + 1, s.steps + 1, s.bend)
+        th1, th2, c13, s13, c24, s24 = ik
+        # keep theta1, theta2 continuous (IK returns them wrapped)
+        th1 = s.q[0] + math.remainder(th1 - s.q[0], 2 * math.pi)
+        th2 = s.q[1] + math.remainder(th2 - s.q[1], 2 * math.pi)
+        nk = kn.kin_at(d, th1, th2, c13, s13, c24, s24)
+        nv = ((th1 - s.q[0]) / dt, (th2 - s.q[1]) / dt)
+        omega = tuple(ax * nv[0] + ay * nv[1] for ax, ay in nk.a)
+        # quasi-static: the hand supplies the press and balances the slipping brakes (Eq. 1a)
+        gx = gy = 0.0
+        for (ax, ay), w, t in zip(nk.a, omega, torque, strict=True):
+            if w != 0.0:
+                tc = -math.copysign(t, w)
+                gx += ax * tc
+                gy += ay * tc
+        j00, j01, j10, j11 = nk.j
+        det = j00 * j11 - j01 * j10
+        fx, fy = tg.press_n
+        if det != 0.0:  # F_brake = J^-T tau_q; the hand pushes back with -F_brake
+            fx -= (j11 * gx - j10 * gy) / det
+            fy -= (-j01 * gx + j00 * gy) / det
+        return PlantState(t1, (th1, th2), nv, s.assembly, nk, torque, (fx, fy), omega,  # type: ignore[arg-type]
+                          s.limit_hits, s.steps + 1, s.bend)
+
+
+def step(plant: Plant, state: PlantState, command: PlantCommand, dt: float) -> PlantState:
+    """Functional spelling of :meth:`Plant.step`."""
+    return plant.step(state, command, dt)

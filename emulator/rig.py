@@ -1,0 +1,265 @@
+"""The emulated rig behind the registers: plant + amplifier + sensors + fault injection.
+
+:class:`EmulatedRig` answers register reads and writes (addresses and encodings only from
+:mod:`device.registers`) and advances the plant: in ``lockstep`` by one control period per valid
+command, in ``realtime`` up to a wall-clock time given by the caller. It is single-threaded
+(the server calls it from its event loop) and takes the time as an argument.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from dataclasses import dataclass
+
+from control.design import Design
+from device import registers as R
+
+from . import sensors
+from .amplifier import Amplifier
+from .plant import Plant, PlantCommand, PlantConfig, PlantState
+from .scene import Scene
+
+MODES = ("realtime", "lockstep")
+_ENC_NAMES = tuple(f"encoder{i}_counts" for i in R.BRAKES)
+_CUR_NAMES = tuple(f"brake{i}_current_a" for i in R.BRAKES)
+_CMD_NAMES = tuple(f"brake{i}_current_cmd_a" for i in R.BRAKES)
+LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
+WATCHDOG_RANGE_MS = (1, 60000)
+
+
+class ModbusError(Exception):
+    """A request the rig refuses; ``code`` is the Modbus exception code."""
+
+    def __init__(self, code: int, message: str):
+        super().__init__(message)
+        self.code = code
+
+
+ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE, GATEWAY_TARGET = 1, 2, 3, 0x0B
+
+
+@dataclass(frozen=True, slots=True)
+class RigOptions:
+    mode: str = "lockstep"
+    plant_step_s: float | None = None       # None: 0.25 ms realtime, 1 ms lockstep
+    lockstep_period_us: int = 1000
+    watchdog_timeout_ms: int = 50
+    lockstep_watchdog: bool = False         # lockstep: watchdog off unless asked (wall clock)
+    late_threshold_s: float = 0.002
+    regmap: R.RegisterMap = R.DEFAULT_MAP
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"mode: must be one of {list(MODES)}, got {self.mode!r}")
+        if self.plant_step_s is not None and not 1e-7 <= self.plant_step_s <= 0.01:
+            raise ValueError(f"plant_step_s: must be in [1e-7, 0.01] s, got {self.plant_step_s!r}")
+        lo, hi = LOCKSTEP_PERIOD_RANGE_US
+        if not lo <= self.lockstep_period_us <= hi:
+            raise ValueError(f"lockstep_period_us: must be in [{lo}, {hi}] us")
+        lo, hi = WATCHDOG_RANGE_MS
+        if not lo <= self.watchdog_timeout_ms <= hi:
+            raise ValueError(f"watchdog_timeout_ms: must be in [{lo}, {hi}] ms")
+
+    @property
+    def step_s(self) -> float:
+        if self.plant_step_s is not None:
+            return self.plant_step_s
+        return 2.5e-4 if self.mode == "realtime" else 1e-3
+
+
+class EmulatedRig:
+    def __init__(self, design: Design, scene: Scene | None = None, options: RigOptions | None = None,
+                 plant_config: PlantConfig | None = None, now_s: float = 0.0):
+        scene = scene or Scene()
+        self.options = options or RigOptions()
+        self.regmap = self.options.regmap
+        cfg = plant_config or PlantConfig(fidelity=scene.fidelity)
+        self.plant = Plant(design, scene.hand, cfg)
+        self.state: PlantState = self.plant.initial_state()
+        self.rng = random.Random(scene.seed)
+        self.lockstep = self.options.mode == "lockstep"
+        self.amp = Amplifier(design.limits.brake_current_max_a,
+                             self.options.watchdog_timeout_ms / 1000.0,
+                             watchdog=(not self.lockstep) or self.options.lockstep_watchdog)
+        self.lockstep_period_us = self.options.lockstep_period_us
+        self.sample_counter = 0
+        self.late_steps = 0
+        self.t0_wall_s = now_s
+        # register images, one list of words per unit, sized to the last signal's end
+        self.image: dict[int, list[int]] = {
+            u: [0] * max(s.end for s in self.regmap if s.unit_id == u) for u in self.regmap.unit_ids
+        }
+        self._writable = {(s.unit_id, a) for s in self.regmap if s.access is not R.Access.R
+                          for a in range(s.address, s.end)}
+        self._cmd_addrs = {(s.unit_id, a) for s in self.regmap.block("command")
+                           for a in range(s.address, s.end)}
+        self._test_addrs = {(s.unit_id, a) for s in self.regmap.block("test")
+                            for a in range(s.address, s.end)}
+        self._config_names = [s.name for s in self.regmap.block("config")]
+        self.reply_delay_s = 0.0
+        self.drop_requested = False
+        self.frozen_mask = 0
+        self._frozen_counts: list[int] = [0, 0, 0, 0]
+        self._dirty = True
+        self._write_values({
+            "map_version": R.MAP_VERSION,
+            "lockstep_period_us": self.lockstep_period_us,
+            "watchdog_timeout_ms": self.options.watchdog_timeout_ms,
+            "encoder_counts_per_rev": design.limits.encoder_counts_per_rev,
+        })
+
+    # -- register image ---------------------------------------------------------------------
+    def _write_values(self, values) -> None:
+        self.regmap.encode_into(self.image, values)
+
+    def _value(self, name: str):
+        return self.regmap.read_value(name, self.image[self.regmap[name].unit_id])
+
+    def _refresh_inputs(self) -> None:
+        st = self.state
+        counts = list(sensors.encoder_counts(self.plant, st))
+        for i in range(4):
+            if self.frozen_mask >> i & 1:
+                counts[i] = self._frozen_counts[i]
+        self._frozen_counts = counts
+        fx, fy = sensors.force_reading(self.plant, st, self.rng)
+        cur = sensors.brake_currents_a(self.plant, st)
+        wrap = [((c + 2**31) % 2**32) - 2**31 for c in counts]
+        vals = {
+            "status": int(self.amp.status(self.lockstep)),
+            "faults": int(self.amp.faults),
+            "heartbeat_echo": self.amp.last_heartbeat or 0,
+            "late_steps": self.late_steps % 2**32,
+            "sample_counter": self.sample_counter % 2**32,
+            "plant_time_us": round(st.t_s * 1e6) % 2**32,
+            "force_x_n": fx if math.isfinite(fx) else 0.0,
+            "force_y_n": fy if math.isfinite(fy) else 0.0,
+        }
+        for i in range(4):
+            vals[_ENC_NAMES[i]] = wrap[i]
+            vals[_CUR_NAMES[i]] = min(cur[i], 65.535)
+        self._write_values(vals)
+        self._dirty = False
+
+    # -- Modbus-facing API -------------------------------------------------------------------
+    def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:
+        img = self.image.get(unit)
+        if img is None:
+            raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
+        if address + count > len(img):
+            raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{count} past {len(img)}")
+        self.tick(now_s)
+        if self._dirty:
+            self._refresh_inputs()
+        return img[address:address + count]
+
+    def write(self, unit: int, address: int, words, now_s: float) -> None:
+        img = self.image.get(unit)
+        if img is None:
+            raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
+        n = len(words)
+        if address + n > len(img) or any((unit, a) not in self._writable
+                                          for a in range(address, address + n)):
+            raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{n} not writable")
+        old = img[address:address + n]
+        img[address:address + n] = words
+        try:
+            self._check_config()
+        except ModbusError:
+            img[address:address + n] = old
+            raise
+        touched = {(unit, a) for a in range(address, address + n)}
+        if touched & self._test_addrs:
+            self._apply_injection()
+        if touched & self._cmd_addrs:
+            self._command(now_s)
+        self._dirty = True
+
+    def _check_config(self) -> None:
+        period = self._value("lockstep_period_us")
+        lo, hi = LOCKSTEP_PERIOD_RANGE_US
+        if not lo <= period <= hi:
+            raise ModbusError(ILLEGAL_VALUE, f"lockstep_period_us must be in [{lo}, {hi}]")
+        wd = self._value("watchdog_timeout_ms")
+        lo, hi = WATCHDOG_RANGE_MS
+        if not lo <= wd <= hi:
+            raise ModbusError(ILLEGAL_VALUE, f"watchdog_timeout_ms must be in [{lo}, {hi}]")
+        self.lockstep_period_us = int(period)
+        self.amp.watchdog_timeout_s = wd / 1000.0
+
+    def _command(self, now_s: float) -> None:
+        cur = tuple(self._value(n) for n in _CMD_NAMES)
+        res = self.amp.command(self._value("command"), self._value("heartbeat"), cur, now_s)
+        if res.valid and self.lockstep:
+            self._step_period()
+
+    def _apply_injection(self) -> None:
+        self.reply_delay_s = self._value("inject_reply_delay_ms") / 1000.0
+        if self._value("inject_drop_connections"):
+            self.drop_requested = True
+            self._write_values({"inject_drop_connections": 0})
+        self.frozen_mask = self._value("inject_freeze_encoders") & 0xF
+        self.amp.amplifier_fault_input = bool(self._value("inject_amplifier_fault"))
+        self.amp.estop_input = bool(self._value("inject_estop"))
+
+    def inject(self, **kw) -> None:
+        """Python-side fault injection; same effect as writing the test-unit registers.
+
+        Keys: reply_delay_s, drop_connections (bool), freeze_encoders (mask or iterable of
+        brake numbers 1..4), amplifier_fault (bool), estop (bool).
+        """
+        vals = {}
+        for key, v in kw.items():
+            if key == "reply_delay_s":
+                vals["inject_reply_delay_ms"] = round(float(v) * 1000)
+            elif key == "drop_connections":
+                vals["inject_drop_connections"] = int(bool(v))
+            elif key == "freeze_encoders":
+                vals["inject_freeze_encoders"] = v if isinstance(v, int) else sum(1 << (b - 1) for b in v)
+            elif key == "amplifier_fault":
+                vals["inject_amplifier_fault"] = int(bool(v))
+            elif key == "estop":
+                vals["inject_estop"] = int(bool(v))
+            else:
+                raise ValueError(f"inject: unknown fault {key!r}; allowed reply_delay_s, "
+                                 "drop_connections, freeze_encoders, amplifier_fault, estop")
+        self._write_values(vals)
+        self._apply_injection()
+        self._dirty = True
+
+    # -- time ---------------------------------------------------------------------------------
+    def tick(self, now_s: float) -> None:
+        """Watchdog and fault inputs; in realtime also advance the plant to ``now_s``."""
+        self.amp.tick(now_s)
+        if not self.lockstep:
+            self.advance_to(now_s)
+
+    def _plant_step(self, dt: float) -> None:
+        self.state = self.plant.step(self.state, PlantCommand(self.amp.output_a), dt)
+
+    def _step_period(self) -> None:
+        period = self.lockstep_period_us * 1e-6
+        n = max(1, math.ceil(period / self.options.step_s - 1e-9))
+        dt = period / n
+        for _ in range(n):
+            self._plant_step(dt)
+        self.sample_counter += 1
+        self._dirty = True
+
+    def advance_to(self, now_s: float) -> int:
+        """Realtime: run every internal step scheduled up to ``now_s``; returns steps run."""
+        dt = self.options.step_s
+        target = int((now_s - self.t0_wall_s) / dt)
+        ran = 0
+        late_after = self.options.late_threshold_s
+        while self.state.steps < target:
+            k = self.state.steps + 1
+            self._plant_step(dt)
+            if now_s - (self.t0_wall_s + k * dt) > late_after:
+                self.late_steps += 1
+            self.sample_counter += 1
+            ran += 1
+        if ran:
+            self._dirty = True
+        return ran

@@ -1,0 +1,56 @@
+"""A scene: what the emulator must model for one experiment (hand script, fidelity, seed).
+
+A script file is either a whole experiment document (:mod:`control.experiment`) or just its
+``hand`` object (recognised by its ``start_m`` key). The scene enables only what it needs:
+when the document gives no ``fidelity``, a scene with walls gets ``rigid`` (brakes must be able
+to stop the handle) and one without walls ``kinematic`` (the handle just follows the hand,
+enough for FME maps and UI demos).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from control.experiment import (
+    ExperimentError,
+    Fidelity,
+    HandScript,
+    Wall,
+    parse_experiment,
+    parse_fidelity,
+    parse_hand,
+)
+
+
+@dataclass(frozen=True, slots=True)
+class Scene:
+    hand: HandScript | None = None
+    fidelity: Fidelity = field(default_factory=Fidelity)
+    walls: tuple[Wall, ...] = ()
+    seed: int = 0
+    design: str | dict | None = None
+    control_rate_hz: float | None = None
+
+
+def scene_from_dict(doc: Any) -> Scene:
+    if not isinstance(doc, dict):
+        raise ExperimentError("script", "must be a JSON object (an experiment or a hand script)")
+    if "start_m" in doc:
+        return Scene(hand=parse_hand(doc), fidelity=Fidelity(level="kinematic"))
+    exp = parse_experiment(doc)
+    fid = exp.fidelity if "fidelity" in doc else parse_fidelity(
+        {"level": "rigid" if exp.walls else "kinematic"})
+    return Scene(hand=exp.hand, fidelity=fid, walls=exp.walls, seed=exp.seed, design=exp.design,
+                 control_rate_hz=exp.control_rate_hz)
+
+
+def load_scene(path: str | Path) -> Scene:
+    """Read a script file; errors name the file and the field."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise ExperimentError("script", f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    return scene_from_dict(doc)

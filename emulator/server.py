@@ -1,0 +1,339 @@
+"""The emulator as a Modbus TCP server, in-thread for tests or as its own process.
+
+Use from tests and other layers::
+
+    from emulator.server import run_emulator_in_thread, spawn_emulator_process
+
+    with run_emulator_in_thread(design="after", mode="lockstep", script="exp.json") as emu:
+        emu.port                         # bound on 127.0.0.1, port chosen by the OS (port=0)
+        emu.inject(estop=True)           # faults at run time (see EmulatedRig.inject)
+        emu.call(lambda rig: rig.state)  # run a function on the emulator's thread, get result
+    # stopped on exit (or emu.stop())
+
+    with spawn_emulator_process(mode="realtime") as emu:   # a separate Python process
+        emu.port; emu.inject(amplifier_fault=True)         # injection over Modbus (test unit)
+
+Keyword arguments of both (all optional): ``design`` (built-in name, path or Design),
+``mode`` ("realtime" | "lockstep"), ``fidelity`` ("kinematic" | "rigid" | dict | Fidelity;
+default from the script's scene), ``script`` (path, dict, Scene or HandScript), ``seed``,
+``plant_step_s``, ``lockstep_period_us`` (1000), ``watchdog_timeout_ms`` (50),
+``lockstep_watchdog`` (False), ``integrator`` ("implicit" | "karnopp"), ``host``, ``port``.
+In-thread only: ``regmap`` (default DEFAULT_MAP; SPLIT_MAP serves units 1-3).
+
+Realtime mode needs its own process to keep up (the GIL; see FINDINGS): use
+``spawn_emulator_process`` for loop-timing work, ``run_emulator_in_thread`` for lockstep tests.
+The register map and its semantics are in :mod:`device.registers` / ``docs/registers.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from control.design import Design, load_design
+from control.experiment import Fidelity, HandScript, parse_fidelity
+from device import registers as R
+
+from .modbus_tcp import ModbusServerProtocol
+from .plant import INTEGRATORS, PlantConfig
+from .rig import MODES, EmulatedRig, RigOptions
+from .scene import Scene, load_scene, scene_from_dict
+
+
+def _scene(script: Any) -> Scene:
+    if script is None:
+        return Scene()
+    if isinstance(script, Scene):
+        return script
+    if isinstance(script, HandScript):
+        return Scene(hand=script, fidelity=Fidelity(level="kinematic"))
+    if isinstance(script, dict):
+        return scene_from_dict(script)
+    return load_scene(script)
+
+
+def build_rig(design: str | Path | Design | None = None, mode: str = "lockstep", fidelity: Any = None,
+              script: Any = None, seed: int | None = None, plant_step_s: float | None = None,
+              lockstep_period_us: int = 1000, watchdog_timeout_ms: int = 50,
+              lockstep_watchdog: bool = False, integrator: str = "implicit",
+              regmap: R.RegisterMap = R.DEFAULT_MAP, now_s: float | None = None) -> EmulatedRig:
+    scene = _scene(script)
+    if design is None:
+        design = scene.design if scene.design is not None else "after"
+    if isinstance(design, dict):
+        from control.design import design_from_dict
+
+        design = design_from_dict(design)
+    if not isinstance(design, Design):
+        design = load_design(str(design))
+    fid = scene.fidelity if fidelity is None else (
+        fidelity if isinstance(fidelity, Fidelity) else parse_fidelity(fidelity))
+    if seed is not None:
+        scene = Scene(scene.hand, fid, scene.walls, seed, scene.design, scene.control_rate_hz)
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator: must be one of {list(INTEGRATORS)}, got {integrator!r}")
+    opts = RigOptions(mode=mode, plant_step_s=plant_step_s, lockstep_period_us=lockstep_period_us,
+                      watchdog_timeout_ms=watchdog_timeout_ms, lockstep_watchdog=lockstep_watchdog,
+                      regmap=regmap)
+    return EmulatedRig(design, scene, opts, PlantConfig(fidelity=fid, integrator=integrator),
+                       now_s=time.monotonic() if now_s is None else now_s)
+
+
+class EmulatorServer:
+    """A running server on an asyncio loop (create with :func:`start_server`)."""
+
+    def __init__(self, rig: EmulatedRig):
+        self.rig = rig
+        self.connections: set[ModbusServerProtocol] = set()
+        self.server: asyncio.base_events.Server | None = None
+        self._ticker: asyncio.Task | None = None
+        self.host = ""
+        self.port = 0
+
+    def _after_request(self) -> None:
+        if self.rig.drop_requested:
+            self.rig.drop_requested = False
+            for c in list(self.connections):
+                c.close()
+
+    async def start(self, host: str, port: int) -> None:
+        loop = asyncio.get_running_loop()
+        self.server = await loop.create_server(
+            lambda: ModbusServerProtocol(self.rig, self.connections, time.monotonic,
+                                         self._after_request),
+            host, port, reuse_address=True)
+        self.host, self.port = self.server.sockets[0].getsockname()[:2]
+        self._ticker = asyncio.create_task(self._tick())
+
+    async def _tick(self) -> None:
+        # Realtime: the plant follows the wall clock; both modes: watchdog and fault inputs.
+        while True:
+            self.rig.tick(time.monotonic())
+            self._after_request()
+            await asyncio.sleep(0.001)
+
+    async def close(self) -> None:
+        if self._ticker is not None:
+            self._ticker.cancel()
+        for c in list(self.connections):
+            c.close()
+        if self.server is not None:
+            self.server.close()
+            await self.server.wait_closed()
+
+
+async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0) -> EmulatorServer:
+    srv = EmulatorServer(rig)
+    await srv.start(host, port)
+    return srv
+
+
+class EmulatorHandle:
+    """An emulator served from a daemon thread of this process."""
+
+    def __init__(self, rig: EmulatedRig, host: str, port: int):
+        self.rig = rig
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self._server: EmulatorServer | None = None
+        self._thread = threading.Thread(target=self._run, args=(host, port), daemon=True,
+                                        name="brakebench-emulator")
+        self._thread.start()
+        self._ready.wait(10)
+        if self._error is not None:
+            raise self._error
+        self.host, self.port = self._server.host, self._server.port
+
+    def _run(self, host: str, port: int) -> None:
+        asyncio.set_event_loop(self._loop)
+        try:
+            self._server = self._loop.run_until_complete(start_server(self.rig, host, port))
+        except BaseException as exc:  # reported to the constructor
+            self._error = exc
+            self._ready.set()
+            return
+        self._ready.set()
+        self._loop.run_forever()
+        self._loop.run_until_complete(self._server.close())
+        self._loop.close()
+
+    def call(self, fn: Callable[[EmulatedRig], Any], timeout_s: float = 10.0) -> Any:
+        """Run ``fn(rig)`` on the emulator thread and return its result."""
+        async def _do():
+            return fn(self.rig)
+        return asyncio.run_coroutine_threadsafe(_do(), self._loop).result(timeout_s)
+
+    def inject(self, **faults) -> None:
+        self.call(lambda rig: rig.inject(**faults))
+
+    def stop(self) -> None:
+        if self._thread.is_alive():
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(10)
+
+    def __enter__(self) -> EmulatorHandle:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def run_emulator_in_thread(host: str = "127.0.0.1", port: int = 0, **kw) -> EmulatorHandle:
+    return EmulatorHandle(build_rig(**kw), host, port)
+
+
+# -- separate process -------------------------------------------------------------------------
+
+
+def _cli_args(kw: dict[str, Any]) -> list[str]:
+    args: list[str] = []
+    for key, val in kw.items():
+        if val is None:
+            continue
+        if key == "lockstep_watchdog":
+            if val:
+                args.append("--lockstep-watchdog")
+            continue
+        if key == "script" and isinstance(val, dict):
+            raise ValueError("script: pass a file path to spawn_emulator_process")
+        if key == "fidelity" and not isinstance(val, str):
+            raise ValueError("fidelity: pass a level name to spawn_emulator_process")
+        args += [f"--{key.replace('_', '-')}", str(val)]
+    return args
+
+
+class EmulatorProcess:
+    """An emulator in a child process (``python -m emulator``)."""
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, **kw):
+        cmd = [sys.executable, "-m", "emulator", "--host", host, "--port", str(port), *_cli_args(kw)]
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, env=env)
+        line = self.proc.stdout.readline()
+        if "listening on" not in line:
+            err = self.proc.stderr.read() if self.proc.poll() is not None else ""
+            self.stop()
+            raise RuntimeError(f"emulator process did not start: {line.strip()} {err.strip()}")
+        addr = line.split("listening on", 1)[1].split()[0]
+        self.host, port_s = addr.rsplit(":", 1)
+        self.port = int(port_s)
+        self.pid = self.proc.pid
+
+    def inject(self, **faults) -> None:
+        """Fault injection through the test unit's registers (a plain pymodbus client)."""
+        from pymodbus.client import ModbusTcpClient
+
+        words: dict[tuple[int, int], int] = {}
+        names = {"reply_delay_s": "inject_reply_delay_ms", "drop_connections": "inject_drop_connections",
+                 "freeze_encoders": "inject_freeze_encoders", "amplifier_fault": "inject_amplifier_fault",
+                 "estop": "inject_estop"}
+        for key, v in faults.items():
+            if key not in names:
+                raise ValueError(f"inject: unknown fault {key!r}; allowed {sorted(names)}")
+            if key == "reply_delay_s":
+                v = round(float(v) * 1000)
+            elif key == "freeze_encoders" and not isinstance(v, int):
+                v = sum(1 << (b - 1) for b in v)
+            words.update(R.DEFAULT_MAP.encode({names[key]: int(v)}))
+        client = ModbusTcpClient(self.host, port=self.port, timeout=2, retries=0)
+        try:
+            client.connect()
+            for (unit, addr), w in sorted(words.items()):
+                rr = client.write_register(addr, w, device_id=unit)
+                if rr.isError():
+                    raise RuntimeError(f"inject: unit {unit} address {addr}: {rr}")
+        finally:
+            client.close()
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        for f in (self.proc.stdout, self.proc.stderr):
+            if f is not None:
+                f.close()
+
+    def __enter__(self) -> EmulatorProcess:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def spawn_emulator_process(host: str = "127.0.0.1", port: int = 0, **kw) -> EmulatorProcess:
+    return EmulatorProcess(host, port, **kw)
+
+
+# -- command line -----------------------------------------------------------------------------
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=5020, help="TCP port (0: any free port; default 5020)")
+    p.add_argument("--design", default=None, help="built-in design name or design file (default after)")
+    p.add_argument("--mode", choices=MODES, default="realtime")
+    p.add_argument("--fidelity", choices=("kinematic", "rigid"), default=None,
+                   help="plant fidelity (default: the script's, else chosen from the scene)")
+    p.add_argument("--script", default=None, help="experiment document or hand script (JSON)")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--plant-step-s", type=float, default=None,
+                   help="internal plant step (default 0.25 ms realtime, 1 ms lockstep)")
+    p.add_argument("--lockstep-period-us", type=int, default=1000)
+    p.add_argument("--watchdog-timeout-ms", type=int, default=50)
+    p.add_argument("--lockstep-watchdog", action="store_true",
+                   help="run the comms watchdog in lockstep mode too (wall clock)")
+    p.add_argument("--integrator", choices=INTEGRATORS, default="implicit")
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    if not 0 <= args.port <= 65535:
+        raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
+    rig = build_rig(design=args.design, mode=args.mode, fidelity=args.fidelity, script=args.script,
+                    seed=args.seed, plant_step_s=args.plant_step_s,
+                    lockstep_period_us=args.lockstep_period_us,
+                    watchdog_timeout_ms=args.watchdog_timeout_ms,
+                    lockstep_watchdog=args.lockstep_watchdog, integrator=args.integrator)
+
+    async def _main() -> None:
+        srv = await start_server(rig, args.host, args.port)
+        stop = asyncio.Event()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, stop.set)
+        fid = rig.plant.config.fidelity
+        print(f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
+              f"fidelity {fid.level}, design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
+              f"test unit {R.TEST_UNIT_ID}, map docs/registers.md)", flush=True)
+        await stop.wait()
+        await srv.close()
+
+    asyncio.run(_main())
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m emulator", description="brakebench plant emulator")
+    add_arguments(p)
+    args = p.parse_args(argv)
+    try:
+        return run_from_args(args)
+    except (ValueError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
