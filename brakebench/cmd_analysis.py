@@ -250,27 +250,19 @@ def cmd_table1(args: argparse.Namespace) -> int:
     if args.json:
         _dump(doc)
         return 0
-    print(
-        f"Table I on workspace {ws_name} (m = {rows[0]['m']}); paper / ours / relative difference"
-    )
-    head = f"{'':8s}" + "".join(
-        f"{k:>28s}" for k in ("GP_a [rad²]", "GP_f [rad]", "min β [°]", "max β [°]")
-    )
-    print(head)
+    print(f"Table I on workspace {ws_name} (m = {rows[0]['m']})")
+    titles = ("GP_a [rad²]", "GP_f [rad]", "min β [°]", "max β [°]")
+    print(f"{'design':8s}{'':12s}" + "".join(f"{t:>12s}" for t in titles))
+    nds = [3 if k.startswith("GP") else 1 for k in TABLE1_KEYS]
     for r in rows:
-        cells = []
-        for k in TABLE1_KEYS:
-            nd = 3 if k.startswith("GP") else 1
-            rd = r["rel_diff"][k]
-            cells.append(
-                f"{r['paper'][k]:8.{nd}f} {_fmt(r[k], nd):>8s} "
-                f"{'—' if rd is None else f'{100 * rd:+.1f}%':>8s}  "
-            )
-        print(
-            f"{r['design']:8s}"
-            + "".join(f"{c:>28s}" for c in cells)
-            + (f"  ({r['invalid']} invalid)" if r["invalid"] else "")
-        )
+        paper = "".join(f"{r['paper'][k]:12.{nd}f}" for k, nd in zip(TABLE1_KEYS, nds, strict=True))
+        ours = "".join(f"{_fmt(r[k], nd):>12s}" for k, nd in zip(TABLE1_KEYS, nds, strict=True))
+        rel = [r["rel_diff"][k] for k in TABLE1_KEYS]
+        diff = "".join(f"{'—' if v is None else f'{100 * v:+.1f} %':>12s}" for v in rel)
+        invalid = f"   ({r['invalid']} invalid)" if r["invalid"] else ""
+        print(f"{r['design']:8s}{'paper':12s}{paper}")
+        print(f"{'':8s}{'ours':12s}{ours}{invalid}")
+        print(f"{'':8s}{'difference':12s}{diff}")
     for f in doc.get("plots", []):
         print(f"wrote {f}")
     return 0

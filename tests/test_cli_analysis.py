@@ -196,3 +196,13 @@ def test_console_script_error_has_no_traceback(tmp_path):
     )
     assert p.returncode == 2
     assert p.stderr.count("\n") == 1 and "Traceback" not in p.stderr
+
+
+def test_table1_text_side_by_side(capsys):
+    assert main(["table1"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == "Table I on workspace table1 (m = 3813)"
+    paper = [line for line in out if "paper" in line]
+    assert len(paper) == 2 and "7.509" in paper[0] and "112.9" in paper[0]
+    ours = [line.split() for line in out if line.split()[:1] == ["ours"]]
+    assert ours[0][1:5] == ["7.284", "1.586", "4.0", "112.9"]
