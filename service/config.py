@@ -19,7 +19,7 @@ TOKEN_FILE = "token"
 @dataclass(frozen=True, slots=True)
 class ServiceConfig:
     data_dir: Path
-    rig: str = "emulator"  #: "emulator" or "modbus://HOST:PORT"
+    rig: str = "emulator"  #: "emulator", "modbus://HOST:PORT" or "fake" (motionless, tests)
     design: str = "after"
     profile: str | None = None
     emulator_mode: str = "realtime"
@@ -30,7 +30,7 @@ class ServiceConfig:
     web_dir: Path | None = None  #: static page; None = the repo's ``web/`` folder
 
     def __post_init__(self) -> None:
-        if self.rig != "emulator" and not self.rig.startswith("modbus://"):
+        if self.rig not in ("emulator", "fake") and not self.rig.startswith("modbus://"):
             raise ValueError(f"rig: must be 'emulator' or 'modbus://HOST:PORT', got {self.rig!r}")
         if self.emulator_mode not in ("realtime", "lockstep"):
             raise ValueError("emulator_mode: must be realtime or lockstep, "

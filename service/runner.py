@@ -214,6 +214,8 @@ class QueueRunner:
                 reason: str | None) -> None:
         s = dict(summary or {})
         st = status or s.get("status") or "completed"
+        if s.get("log_error") and st != "faulted":  # e.g. disk full while logging
+            st, reason = "faulted", f"log not written: {s['log_error']}"
         if self._cancel == eid:
             st, reason = "cancelled", reason or "cancelled by the operator while running"
         elif self._stopping == eid and st in ("completed", "stopped"):

@@ -19,9 +19,10 @@ _clients: list[httpx.Client] = []  # closed when the service they talk to stops
 
 
 @contextmanager
-def running_service(data_dir: Path, factory, token: str | None = TOKEN, **app_kw):
+def running_service(data_dir: Path, factory, token: str | None = TOKEN, cfg_kw=None, **app_kw):
     """Serve ``create_app`` on 127.0.0.1:<free port>; yields (base_url, app)."""
-    cfg = ServiceConfig(data_dir=Path(data_dir), token=token, telemetry_poll_s=0.02)
+    cfg = ServiceConfig(data_dir=Path(data_dir), token=token, telemetry_poll_s=0.02,
+                        **(cfg_kw or {}))
     app = create_app(cfg, factory, **app_kw)
     sock = socket.socket()
     sock.bind(("127.0.0.1", 0))
