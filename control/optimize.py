@@ -19,7 +19,7 @@ Constraints (Eqs. 19–20; defaults 0.1 ≤ l_i ≤ 0.3 m, 0.1 ≤ k_i ≤ 1.0) 
 working volume enter through an exterior penalty r · (Σ normalised bound violations² + mean
 squared reach shortfall / l5² + fraction of invalid points), minimised by Nelder–Mead
 (scipy) from the all-0.3 m / k = 0.1 start, over an increasing sequence of penalty weights r,
-each stage warm-started from the last. A penalised optimum may sit a hair outside a bound; the
+each stage warm-started from the last (default r = 1e2, 1e4, then 1e4 again as a restart). A penalised optimum may sit a hair outside a bound; the
 final design is reported exactly as found (no silent clipping) together with its violations.
 
 Pure: no I/O and no clock. Progress goes to an optional ``callback(Progress)``.
@@ -63,7 +63,10 @@ class Settings:
     l5_m: float = 0.3
     xatol: float = 1e-3  #: Nelder–Mead simplex size tolerance on X
     fatol: float = 1e-4  #: Nelder–Mead tolerance on U
-    penalties: tuple[float, ...] = (1e2, 1e4)  #: exterior-penalty weights r, one stage each
+    #: exterior-penalty weights r, one Nelder–Mead stage each; the last is repeated once as a
+    #: restart (a converged simplex has collapsed; restarting it finds a better point, see
+    #: docs/analysis.md)
+    penalties: tuple[float, ...] = (1e2, 1e4, 1e4)
     maxiter: int = 4000  #: per stage
 
     def __post_init__(self) -> None:

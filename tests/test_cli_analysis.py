@@ -128,7 +128,7 @@ def test_optimize_progress_goes_to_stderr(capsys, tmp_path, coarse):
         == 0
     )
     cap = capsys.readouterr()
-    assert "[stage 1/2 it    5" in cap.err and "wrote" in cap.out
+    assert "[stage 1/3 it    5" in cap.err and "wrote" in cap.out
 
 
 def _bad_files(tmp_path):
