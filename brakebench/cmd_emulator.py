@@ -9,9 +9,11 @@ def register(subparsers) -> None:
     from emulator.server import add_arguments
 
     p = subparsers.add_parser(
-        "emulator", help="run the plant emulator (Modbus TCP server)",
+        "emulator",
+        help="run the plant emulator (Modbus TCP server)",
         description="Serve the emulated 5-bar brake rig over Modbus TCP; prints where it listens. "
-                    "Register map: docs/registers.md.")
+        "Register map: docs/registers.md.",
+    )
     add_arguments(p)
     p.set_defaults(func=_run)
 

@@ -18,7 +18,7 @@ ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 @dataclass(frozen=True, slots=True)
 class CommandResult:
-    valid: bool           # heartbeat changed: feeds the watchdog, steps a lockstep plant
+    valid: bool  # heartbeat changed: feeds the watchdog, steps a lockstep plant
     reset_done: bool
 
 
@@ -38,7 +38,9 @@ class Amplifier:
 
     def command(self, bits: int, heartbeat: int, current_a, now_s: float) -> CommandResult:
         bits = CommandBits(bits & int(CommandBits.ENABLE | CommandBits.FAULT_RESET))
-        rising_reset = bool(bits & CommandBits.FAULT_RESET) and not (self.bits & CommandBits.FAULT_RESET)
+        rising_reset = bool(bits & CommandBits.FAULT_RESET) and not (
+            self.bits & CommandBits.FAULT_RESET
+        )
         self.bits = bits
         self.current_cmd_a = tuple(float(c) for c in current_a)
         valid = heartbeat != self.last_heartbeat
@@ -65,8 +67,11 @@ class Amplifier:
             self.faults |= FaultBits.ESTOP
         if self.amplifier_fault_input:
             self.faults |= FaultBits.AMPLIFIER
-        if (self.watchdog_enabled and self.armed
-                and now_s - self.last_valid_s > self.watchdog_timeout_s):
+        if (
+            self.watchdog_enabled
+            and self.armed
+            and now_s - self.last_valid_s > self.watchdog_timeout_s
+        ):
             self.faults |= FaultBits.WATCHDOG
 
     @property

@@ -70,9 +70,11 @@ def damping_matrix(design: Design, kin: Kin) -> Sym2:
     c1, c2, c3, c4 = design.plant.joint_viscous_nms_per_rad
     g30, g31 = kin.g3
     g40, g41 = kin.g4
-    return (c1 + c3 * g30 * g30 + c4 * g40 * g40,
-            c3 * g30 * g31 + c4 * g40 * g41,
-            c2 + c3 * g31 * g31 + c4 * g41 * g41)
+    return (
+        c1 + c3 * g30 * g30 + c4 * g40 * g40,
+        c3 * g30 * g31 + c4 * g40 * g41,
+        c2 + c3 * g31 * g31 + c4 * g41 * g41,
+    )
 
 
 def energy(m: Sym2, v0: float, v1: float) -> float:

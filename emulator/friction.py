@@ -53,7 +53,11 @@ def implicit_friction_enumerate(h: tuple[float, float, float], vf: Vec2, a, c) -
     """Exact minimiser of f(v) by evaluating every candidate (the reference solver)."""
     h00, h01, h11 = h
     vfx, vfy = vf
-    active = [(ax, ay, ci) for (ax, ay), ci in zip(a, c, strict=True) if ci > 0.0]
+    active = [
+        (ax, ay, ci)
+        for (ax, ay), ci in zip(a, c, strict=True)
+        if ci > 0.0 and (ax != 0.0 or ay != 0.0)
+    ]
     if not active:
         return vf
     f = _objective(h, vf, active)
@@ -107,7 +111,11 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
     """
     h00, h01, h11 = h
     vfx, vfy = vf
-    active = [(ax, ay, ci) for (ax, ay), ci in zip(a, c, strict=True) if ci > 0.0]
+    active = [
+        (ax, ay, ci)
+        for (ax, ay), ci in zip(a, c, strict=True)
+        if ci > 0.0 and (ax != 0.0 or ay != 0.0)
+    ]
     if not active:
         return vf
     det = h00 * h11 - h01 * h01
@@ -153,6 +161,8 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
         if mag <= 0.0:
             continue
         al = h00 * nx * nx + 2.0 * h01 * nx * ny + h11 * ny * ny
+        if not al > 0.0:
+            continue
         t = math.copysign(mag / al, be)
         vx, vy = t * nx, t * ny
         rx = h00 * (vx - vfx) + h01 * (vy - vfy)
@@ -175,6 +185,8 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
             continue
         ax, ay, ci = active[idx]
         aa = ax * ax + ay * ay
+        if not ci * aa > 0.0:
+            continue
         s_i = -(rx * ax + ry * ay) / (ci * aa)
         # r must be parallel to a_i (true by the 1-D optimality) with |s_i| <= 1
         if abs(s_i) <= 1.0 + 1e-12:

@@ -26,9 +26,9 @@ class _Piece:
     kind: str
     x0: float
     y0: float
-    vx: float           # line / follow_wall: target velocity
+    vx: float  # line / follow_wall: target velocity
     vy: float
-    cx: float           # circle centre, radius, start angle, angular rate
+    cx: float  # circle centre, radius, start angle, angular rate
     cy: float
     r: float
     phi0: float
@@ -108,9 +108,12 @@ class HandTrajectory:
         return HandTarget(p.cx + p.r * c, p.cy + p.r * s, -p.r * p.w * s, p.r * p.w * c, p.press)
 
 
-def hand_force(traj: HandTrajectory, target: HandTarget, px: float, py: float,
-               vx: float, vy: float) -> tuple[float, float]:
+def hand_force(
+    traj: HandTrajectory, target: HandTarget, px: float, py: float, vx: float, vy: float
+) -> tuple[float, float]:
     """F = K (x_target - p) + B (v_target - p_dot) + press_n on the handle [N]."""
     k, b = traj.stiffness_n_per_m, traj.damping_ns_per_m
-    return (k * (target.x_m - px) + b * (target.vx_m_per_s - vx) + target.press_n[0],
-            k * (target.y_m - py) + b * (target.vy_m_per_s - vy) + target.press_n[1])
+    return (
+        k * (target.x_m - px) + b * (target.vx_m_per_s - vx) + target.press_n[0],
+        k * (target.y_m - py) + b * (target.vy_m_per_s - vy) + target.press_n[1],
+    )

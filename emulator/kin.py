@@ -29,7 +29,7 @@ class Kin(NamedTuple):
     theta4: float
     px: float
     py: float
-    ax: float           # pin A (end of link 1)
+    ax: float  # pin A (end of link 1)
     ay: float
     bx: float
     by: float
@@ -37,7 +37,7 @@ class Kin(NamedTuple):
     s13: float
     c24: float
     s24: float
-    D: float            # l3 l4 sin(phi3 - phi4): zero when links 3, 4 are collinear
+    D: float  # l3 l4 sin(phi3 - phi4): zero when links 3, 4 are collinear
     g3: tuple[float, float]
     g4: tuple[float, float]
     j: tuple[float, float, float, float]
@@ -68,8 +68,9 @@ def closure(l_m, theta1: float, theta2: float, assembly: float):
     return c13, s13, cx / n, cy / n, 1.0 - abs(ca)
 
 
-def kin_at(design: Design, theta1: float, theta2: float, c13: float, s13: float,
-           c24: float, s24: float) -> Kin:
+def kin_at(
+    design: Design, theta1: float, theta2: float, c13: float, s13: float, c24: float, s24: float
+) -> Kin:
     """All Jacobian terms at a closed pose (``_jacobian_terms`` of control.kinematics)."""
     l1, l2, l3, l4, l5 = design.l_m
     k1, k2, k3, k4 = design.k
@@ -88,17 +89,39 @@ def kin_at(design: Design, theta1: float, theta2: float, c13: float, s13: float,
     g4 = (a41 * inv, a42 * inv)
     j = (e1x + e13x + e13x * g3[0], e13x * g3[1], e1y + e13y + e13y * g3[0], e13y * g3[1])
     # omega_B = M Phi_dot (Eqs. 10-11): thetaB3 = theta1 + theta3/k3, thetaB4 = theta2 + theta4/k4
-    a = ((1.0 / k1, 0.0), (0.0, 1.0 / k2),
-         (1.0 + g3[0] / k3, g3[1] / k3), (g4[0] / k4, 1.0 + g4[1] / k4))
+    a = (
+        (1.0 / k1, 0.0),
+        (0.0, 1.0 / k2),
+        (1.0 + g3[0] / k3, g3[1] / k3),
+        (g4[0] / k4, 1.0 + g4[1] / k4),
+    )
     theta3 = math.atan2(s13 * c1 - c13 * s1, c13 * c1 + s13 * s1)
     theta4 = math.atan2(s24 * c2 - c24 * s2, c24 * c2 + s24 * s2)
     ax, ay = l1 * c1, l1 * s1
-    return Kin(theta3, theta4, ax + l5 * c13, ay + l5 * s13, ax, ay, l2 * c2, l2 * s2,
-               c13, s13, c24, s24, D, g3, g4, j, a)
+    return Kin(
+        theta3,
+        theta4,
+        ax + l5 * c13,
+        ay + l5 * s13,
+        ax,
+        ay,
+        l2 * c2,
+        l2 * s2,
+        c13,
+        s13,
+        c24,
+        s24,
+        D,
+        g3,
+        g4,
+        j,
+        a,
+    )
 
 
-def brake_angles(design: Design, theta1: float, theta2: float, theta3: float,
-                 theta4: float) -> tuple[float, float, float, float]:
+def brake_angles(
+    design: Design, theta1: float, theta2: float, theta3: float, theta4: float
+) -> tuple[float, float, float, float]:
     """theta_B = M Phi (``control.kinematics.brake_angles`` for one pose)."""
     k1, k2, k3, k4 = design.k
     return (theta1 / k1, theta2 / k2, theta1 + theta3 / k3, theta2 + theta4 / k4)

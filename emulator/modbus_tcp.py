@@ -59,8 +59,12 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
             if len(pdu) < 10:
                 raise ModbusError(ILLEGAL_VALUE, "FC23 length")
             raddr, rcount, waddr, wcount, bc = struct.unpack_from(">HHHHB", pdu, 1)
-            if (not 1 <= rcount <= 125 or not 1 <= wcount <= 121 or bc != 2 * wcount
-                    or len(pdu) != 10 + bc):
+            if (
+                not 1 <= rcount <= 125
+                or not 1 <= wcount <= 121
+                or bc != 2 * wcount
+                or len(pdu) != 10 + bc
+            ):
                 raise ModbusError(ILLEGAL_VALUE, "FC23 count")
             # The spec performs the write before the read: a lockstep plant steps in between.
             rig.write(unit, waddr, list(struct.unpack_from(f">{wcount}H", pdu, 10)), now_s)
@@ -72,8 +76,13 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
 
 
 class ModbusServerProtocol(asyncio.Protocol):
-    def __init__(self, rig: EmulatedRig, registry: set, clock: Callable[[], float],
-                 on_request: Callable[[], None] | None = None):
+    def __init__(
+        self,
+        rig: EmulatedRig,
+        registry: set,
+        clock: Callable[[], float],
+        on_request: Callable[[], None] | None = None,
+    ):
         self.rig = rig
         self.registry = registry
         self.clock = clock
@@ -114,8 +123,8 @@ class ModbusServerProtocol(asyncio.Protocol):
                 return
             if len(buf) < 6 + length:
                 return
-            pdu = bytes(buf[7:6 + length])
-            del buf[:6 + length]
+            pdu = bytes(buf[7 : 6 + length])
+            del buf[: 6 + length]
             now = self.clock()
             resp = handle_pdu(self.rig, unit, pdu, now)
             frame = _MBAP.pack(tid, 0, len(resp) + 1, unit) + resp

@@ -61,12 +61,14 @@ class PlantConfig:
     brake_time_constant_s: float = 0.005
     karnopp_band_rad_per_s: float = 1e-3
     force_bias_n: tuple[float, float] = (0.0, 0.0)
-    force_noise_n: float = 0.05          # standard deviation per axis when sensor_noise is on
-    force_resolution_n: float = 0.0      # 0: no force quantisation
+    force_noise_n: float = 0.05  # standard deviation per axis when sensor_noise is on
+    force_resolution_n: float = 0.0  # 0: no force quantisation
 
     def __post_init__(self) -> None:
         if self.integrator not in INTEGRATORS:
-            raise ValueError(f"integrator: must be one of {list(INTEGRATORS)}, got {self.integrator!r}")
+            raise ValueError(
+                f"integrator: must be one of {list(INTEGRATORS)}, got {self.integrator!r}"
+            )
         if not self.brake_time_constant_s > 0:
             raise ValueError("brake_time_constant_s: must be > 0 s")
 
@@ -81,13 +83,13 @@ class PlantCommand:
 @dataclass(frozen=True, slots=True)
 class PlantState:
     t_s: float
-    q: tuple[float, float]                  # theta1, theta2 [rad]
-    v: tuple[float, float]                  # their rates [rad/s]
-    assembly: float                         # closure branch (+1 / -1), fixed at start
-    kin: kn.Kin                             # kinematics at q
-    torque_nm: tuple[float, float, float, float]   # brake torque capacity now
-    hand_force_n: tuple[float, float]       # force of the hand on the handle
-    omega_b: tuple[float, float, float, float]     # brake-shaft velocities [rad/s]
+    q: tuple[float, float]  # theta1, theta2 [rad]
+    v: tuple[float, float]  # their rates [rad/s]
+    assembly: float  # closure branch (+1 / -1), fixed at start
+    kin: kn.Kin  # kinematics at q
+    torque_nm: tuple[float, float, float, float]  # brake torque capacity now
+    hand_force_n: tuple[float, float]  # force of the hand on the handle
+    omega_b: tuple[float, float, float, float]  # brake-shaft velocities [rad/s]
     limit_hits: int = 0
     steps: int = 0
     bend: tuple[float, float] = (1.0, 1.0)  # signs of sin(theta3), sin(theta4): working mode
@@ -104,8 +106,9 @@ class PlantState:
 class Plant:
     """Constants of one emulated rig. Methods are pure."""
 
-    def __init__(self, design: Design, hand: HandScript | None = None,
-                 config: PlantConfig | None = None):
+    def __init__(
+        self, design: Design, hand: HandScript | None = None, config: PlantConfig | None = None
+    ):
         self.design = design
         self.config = config or PlantConfig()
         self.hand = HandTrajectory(hand) if hand is not None else None
@@ -122,8 +125,10 @@ class Plant:
             start_m = self.hand.script.start_m if self.hand is not None else DEFAULT_START_M
         pose = K.inverse_kinematics(self.design, np.asarray([start_m], dtype=float))
         if pose.status[0] != 0:
-            raise ValueError(f"start_m: {tuple(start_m)} m is not a reachable working-mode pose "
-                             f"of design {self.design.name!r} (status {int(pose.status[0])})")
+            raise ValueError(
+                f"start_m: {tuple(start_m)} m is not a reachable working-mode pose "
+                f"of design {self.design.name!r} (status {int(pose.status[0])})"
+            )
         th = pose.theta[0]
         assembly = float(K.assembly_sign(self.design, th[None, :])[0]) or 1.0
         cl = kn.closure(self.design.l_m, float(th[0]), float(th[1]), assembly)
@@ -132,14 +137,24 @@ class Plant:
         c13, s13, c24, s24, _ = cl
         kin = kn.kin_at(self.design, float(th[0]), float(th[1]), c13, s13, c24, s24)
         bend = (math.copysign(1.0, math.sin(kin.theta3)), math.copysign(1.0, math.sin(kin.theta4)))
-        return PlantState(0.0, (float(th[0]), float(th[1])), (0.0, 0.0), assembly, kin,
-                          (0.0, 0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0, 0.0), bend=bend)
+        return PlantState(
+            0.0,
+            (float(th[0]), float(th[1])),
+            (0.0, 0.0),
+            assembly,
+            kin,
+            (0.0, 0.0, 0.0, 0.0),
+            (0.0, 0.0),
+            (0.0, 0.0, 0.0, 0.0),
+            bend=bend,
+        )
 
     # -- helpers --------------------------------------------------------------------------
     def torque_capacity(self, current_a) -> tuple[float, float, float, float]:
         """Brake torque [N m] for coil currents [A]: proportional, saturating, magnitude only."""
-        return tuple(min(kt * abs(i), tm) for kt, i, tm in zip(self._kt, current_a, self._tmax,
-                                                              strict=True))  # type: ignore[return-value]
+        return tuple(
+            min(kt * abs(i), tm) for kt, i, tm in zip(self._kt, current_a, self._tmax, strict=True)
+        )  # type: ignore[return-value]
 
     def kinetic_energy(self, state: PlantState) -> float:
         return energy(mass_matrix(self.design, state.kin), state.v[0], state.v[1])
@@ -209,33 +224,79 @@ class Plant:
             nk = kn.kin_at(d, q0, q1, *cl[:4])
             # mechanical stops keep both chains bent to their working-mode side: the handle
             # cannot pass through the reach boundary into the other working mode
-            if (math.sin(nk.theta3) * s.bend[0] < STOP_SIN
-                    or math.sin(nk.theta4) * s.bend[1] < STOP_SIN):
+            if (
+                math.sin(nk.theta3) * s.bend[0] < STOP_SIN
+                or math.sin(nk.theta4) * s.bend[1] < STOP_SIN
+            ):
                 nk = None
         if nk is None:  # inelastic stop: refuse the move, lose the kinetic energy
-            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, kin, torque, hand_f,
-                              (0.0, 0.0, 0.0, 0.0), hits + 1, s.steps + 1, s.bend)
+            return PlantState(
+                t1,
+                s.q,
+                (0.0, 0.0),
+                s.assembly,
+                kin,
+                torque,
+                hand_f,
+                (0.0, 0.0, 0.0, 0.0),
+                hits + 1,
+                s.steps + 1,
+                s.bend,
+            )
         e_old = energy(m, nv[0], nv[1])
         e_new = energy(mass_matrix(d, nk), nv[0], nv[1])
         if e_new > 0.0:
             scale = math.sqrt(e_old / e_new)
             nv = (nv[0] * scale, nv[1] * scale)
         omega = tuple(ax * nv[0] + ay * nv[1] for ax, ay in nk.a)
-        return PlantState(t1, (q0, q1), nv, s.assembly, nk, torque, hand_f, omega,  # type: ignore[arg-type]
-                          hits, s.steps + 1, s.bend)
+        return PlantState(
+            t1,
+            (q0, q1),
+            nv,
+            s.assembly,
+            nk,
+            torque,
+            hand_f,
+            omega,  # type: ignore[arg-type]
+            hits,
+            s.steps + 1,
+            s.bend,
+        )
 
     def _step_kinematic(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:
         d = self.design
         torque = self._torques(s, command, dt)
         t1 = s.t_s + dt
         if self.hand is None:
-            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, s.kin, torque, (0.0, 0.0),
-                              (0.0, 0.0, 0.0, 0.0), s.limit_hits, s.steps + 1, s.bend)
+            return PlantState(
+                t1,
+                s.q,
+                (0.0, 0.0),
+                s.assembly,
+                s.kin,
+                torque,
+                (0.0, 0.0),
+                (0.0, 0.0, 0.0, 0.0),
+                s.limit_hits,
+                s.steps + 1,
+                s.bend,
+            )
         tg = self.hand.at(t1)
         ik = kn.inverse(d, tg.x_m, tg.y_m)
         if ik is None:  # target out of reach: the handle stops at the last reachable pose
-            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, s.kin, torque, tg.press_n,
-                              (0.0, 0.0, 0.0, 0.0), s.limit_hits + 1, s.steps + 1, s.bend)
+            return PlantState(
+                t1,
+                s.q,
+                (0.0, 0.0),
+                s.assembly,
+                s.kin,
+                torque,
+                tg.press_n,
+                (0.0, 0.0, 0.0, 0.0),
+                s.limit_hits + 1,
+                s.steps + 1,
+                s.bend,
+            )
         th1, th2, c13, s13, c24, s24 = ik
         # keep theta1, theta2 continuous (IK returns them wrapped)
         th1 = s.q[0] + math.remainder(th1 - s.q[0], 2 * math.pi)
@@ -256,8 +317,19 @@ class Plant:
         if det != 0.0:  # F_brake = J^-T tau_q; the hand pushes back with -F_brake
             fx -= (j11 * gx - j10 * gy) / det
             fy -= (-j01 * gx + j00 * gy) / det
-        return PlantState(t1, (th1, th2), nv, s.assembly, nk, torque, (fx, fy), omega,  # type: ignore[arg-type]
-                          s.limit_hits, s.steps + 1, s.bend)
+        return PlantState(
+            t1,
+            (th1, th2),
+            nv,
+            s.assembly,
+            nk,
+            torque,
+            (fx, fy),
+            omega,  # type: ignore[arg-type]
+            s.limit_hits,
+            s.steps + 1,
+            s.bend,
+        )
 
 
 def step(plant: Plant, state: PlantState, command: PlantCommand, dt: float) -> PlantState:

@@ -42,10 +42,10 @@ ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE, GATEWAY_TARGET = 1, 2, 3, 0x0B
 @dataclass(frozen=True, slots=True)
 class RigOptions:
     mode: str = "lockstep"
-    plant_step_s: float | None = None       # None: 0.25 ms realtime, 1 ms lockstep
+    plant_step_s: float | None = None  # None: 0.25 ms realtime, 1 ms lockstep
     lockstep_period_us: int = 1000
     watchdog_timeout_ms: int = 50
-    lockstep_watchdog: bool = False         # lockstep: watchdog off unless asked (wall clock)
+    lockstep_watchdog: bool = False  # lockstep: watchdog off unless asked (wall clock)
     late_threshold_s: float = 0.002
     regmap: R.RegisterMap = R.DEFAULT_MAP
 
@@ -69,8 +69,14 @@ class RigOptions:
 
 
 class EmulatedRig:
-    def __init__(self, design: Design, scene: Scene | None = None, options: RigOptions | None = None,
-                 plant_config: PlantConfig | None = None, now_s: float = 0.0):
+    def __init__(
+        self,
+        design: Design,
+        scene: Scene | None = None,
+        options: RigOptions | None = None,
+        plant_config: PlantConfig | None = None,
+        now_s: float = 0.0,
+    ):
         scene = scene or Scene()
         self.options = options or RigOptions()
         self.regmap = self.options.regmap
@@ -79,9 +85,11 @@ class EmulatedRig:
         self.state: PlantState = self.plant.initial_state()
         self.rng = random.Random(scene.seed)
         self.lockstep = self.options.mode == "lockstep"
-        self.amp = Amplifier(design.limits.brake_current_max_a,
-                             self.options.watchdog_timeout_ms / 1000.0,
-                             watchdog=(not self.lockstep) or self.options.lockstep_watchdog)
+        self.amp = Amplifier(
+            design.limits.brake_current_max_a,
+            self.options.watchdog_timeout_ms / 1000.0,
+            watchdog=(not self.lockstep) or self.options.lockstep_watchdog,
+        )
         self.lockstep_period_us = self.options.lockstep_period_us
         self.sample_counter = 0
         self.late_steps = 0
@@ -90,24 +98,32 @@ class EmulatedRig:
         self.image: dict[int, list[int]] = {
             u: [0] * max(s.end for s in self.regmap if s.unit_id == u) for u in self.regmap.unit_ids
         }
-        self._writable = {(s.unit_id, a) for s in self.regmap if s.access is not R.Access.R
-                          for a in range(s.address, s.end)}
-        self._cmd_addrs = {(s.unit_id, a) for s in self.regmap.block("command")
-                           for a in range(s.address, s.end)}
-        self._test_addrs = {(s.unit_id, a) for s in self.regmap.block("test")
-                            for a in range(s.address, s.end)}
+        self._writable = {
+            (s.unit_id, a)
+            for s in self.regmap
+            if s.access is not R.Access.R
+            for a in range(s.address, s.end)
+        }
+        self._cmd_addrs = {
+            (s.unit_id, a) for s in self.regmap.block("command") for a in range(s.address, s.end)
+        }
+        self._test_addrs = {
+            (s.unit_id, a) for s in self.regmap.block("test") for a in range(s.address, s.end)
+        }
         self._config_names = [s.name for s in self.regmap.block("config")]
         self.reply_delay_s = 0.0
         self.drop_requested = False
         self.frozen_mask = 0
         self._frozen_counts: list[int] = [0, 0, 0, 0]
         self._dirty = True
-        self._write_values({
-            "map_version": R.MAP_VERSION,
-            "lockstep_period_us": self.lockstep_period_us,
-            "watchdog_timeout_ms": self.options.watchdog_timeout_ms,
-            "encoder_counts_per_rev": design.limits.encoder_counts_per_rev,
-        })
+        self._write_values(
+            {
+                "map_version": R.MAP_VERSION,
+                "lockstep_period_us": self.lockstep_period_us,
+                "watchdog_timeout_ms": self.options.watchdog_timeout_ms,
+                "encoder_counts_per_rev": design.limits.encoder_counts_per_rev,
+            }
+        )
 
     # -- register image ---------------------------------------------------------------------
     def _write_values(self, values) -> None:
@@ -152,22 +168,23 @@ class EmulatedRig:
         self.tick(now_s)
         if self._dirty:
             self._refresh_inputs()
-        return img[address:address + count]
+        return img[address : address + count]
 
     def write(self, unit: int, address: int, words, now_s: float) -> None:
         img = self.image.get(unit)
         if img is None:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         n = len(words)
-        if address + n > len(img) or any((unit, a) not in self._writable
-                                          for a in range(address, address + n)):
+        if address + n > len(img) or any(
+            (unit, a) not in self._writable for a in range(address, address + n)
+        ):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{n} not writable")
-        old = img[address:address + n]
-        img[address:address + n] = words
+        old = img[address : address + n]
+        img[address : address + n] = words
         try:
             self._check_config()
         except ModbusError:
-            img[address:address + n] = old
+            img[address : address + n] = old
             raise
         touched = {(unit, a) for a in range(address, address + n)}
         if touched & self._test_addrs:
@@ -216,14 +233,18 @@ class EmulatedRig:
             elif key == "drop_connections":
                 vals["inject_drop_connections"] = int(bool(v))
             elif key == "freeze_encoders":
-                vals["inject_freeze_encoders"] = v if isinstance(v, int) else sum(1 << (b - 1) for b in v)
+                vals["inject_freeze_encoders"] = (
+                    v if isinstance(v, int) else sum(1 << (b - 1) for b in v)
+                )
             elif key == "amplifier_fault":
                 vals["inject_amplifier_fault"] = int(bool(v))
             elif key == "estop":
                 vals["inject_estop"] = int(bool(v))
             else:
-                raise ValueError(f"inject: unknown fault {key!r}; allowed reply_delay_s, "
-                                 "drop_connections, freeze_encoders, amplifier_fault, estop")
+                raise ValueError(
+                    f"inject: unknown fault {key!r}; allowed reply_delay_s, "
+                    "drop_connections, freeze_encoders, amplifier_fault, estop"
+                )
         self._write_values(vals)
         self._apply_injection()
         self._dirty = True

@@ -41,10 +41,19 @@ def scene_from_dict(doc: Any) -> Scene:
     if "start_m" in doc:
         return Scene(hand=parse_hand(doc), fidelity=Fidelity(level="kinematic"))
     exp = parse_experiment(doc)
-    fid = exp.fidelity if "fidelity" in doc else parse_fidelity(
-        {"level": "rigid" if exp.walls else "kinematic"})
-    return Scene(hand=exp.hand, fidelity=fid, walls=exp.walls, seed=exp.seed, design=exp.design,
-                 control_rate_hz=exp.control_rate_hz)
+    fid = (
+        exp.fidelity
+        if "fidelity" in doc
+        else parse_fidelity({"level": "rigid" if exp.walls else "kinematic"})
+    )
+    return Scene(
+        hand=exp.hand,
+        fidelity=fid,
+        walls=exp.walls,
+        seed=exp.seed,
+        design=exp.design,
+        control_rate_hz=exp.control_rate_hz,
+    )
 
 
 def load_scene(path: str | Path) -> Scene:
@@ -52,5 +61,7 @@ def load_scene(path: str | Path) -> Scene:
     try:
         doc = json.loads(Path(path).read_text())
     except json.JSONDecodeError as exc:
-        raise ExperimentError("script", f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+        raise ExperimentError(
+            "script", f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})"
+        ) from None
     return scene_from_dict(doc)

@@ -41,7 +41,9 @@ def encoder_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, f
     return tuple(c * TWO_PI / cpr for c in encoder_counts(plant, state))  # type: ignore[return-value]
 
 
-def force_reading(plant: Plant, state: PlantState, rng: random.Random | None) -> tuple[float, float]:
+def force_reading(
+    plant: Plant, state: PlantState, rng: random.Random | None
+) -> tuple[float, float]:
     cfg = plant.config
     fx = state.hand_force_n[0] + cfg.force_bias_n[0]
     fy = state.hand_force_n[1] + cfg.force_bias_n[1]

@@ -61,11 +61,20 @@ def _scene(script: Any) -> Scene:
     return load_scene(script)
 
 
-def build_rig(design: str | Path | Design | None = None, mode: str = "lockstep", fidelity: Any = None,
-              script: Any = None, seed: int | None = None, plant_step_s: float | None = None,
-              lockstep_period_us: int = 1000, watchdog_timeout_ms: int = 50,
-              lockstep_watchdog: bool = False, integrator: str = "implicit",
-              regmap: R.RegisterMap = R.DEFAULT_MAP, now_s: float | None = None) -> EmulatedRig:
+def build_rig(
+    design: str | Path | Design | None = None,
+    mode: str = "lockstep",
+    fidelity: Any = None,
+    script: Any = None,
+    seed: int | None = None,
+    plant_step_s: float | None = None,
+    lockstep_period_us: int = 1000,
+    watchdog_timeout_ms: int = 50,
+    lockstep_watchdog: bool = False,
+    integrator: str = "implicit",
+    regmap: R.RegisterMap = R.DEFAULT_MAP,
+    now_s: float | None = None,
+) -> EmulatedRig:
     scene = _scene(script)
     if design is None:
         design = scene.design if scene.design is not None else "after"
@@ -75,17 +84,30 @@ def build_rig(design: str | Path | Design | None = None, mode: str = "lockstep",
         design = design_from_dict(design)
     if not isinstance(design, Design):
         design = load_design(str(design))
-    fid = scene.fidelity if fidelity is None else (
-        fidelity if isinstance(fidelity, Fidelity) else parse_fidelity(fidelity))
+    fid = (
+        scene.fidelity
+        if fidelity is None
+        else (fidelity if isinstance(fidelity, Fidelity) else parse_fidelity(fidelity))
+    )
     if seed is not None:
         scene = Scene(scene.hand, fid, scene.walls, seed, scene.design, scene.control_rate_hz)
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator: must be one of {list(INTEGRATORS)}, got {integrator!r}")
-    opts = RigOptions(mode=mode, plant_step_s=plant_step_s, lockstep_period_us=lockstep_period_us,
-                      watchdog_timeout_ms=watchdog_timeout_ms, lockstep_watchdog=lockstep_watchdog,
-                      regmap=regmap)
-    return EmulatedRig(design, scene, opts, PlantConfig(fidelity=fid, integrator=integrator),
-                       now_s=time.monotonic() if now_s is None else now_s)
+    opts = RigOptions(
+        mode=mode,
+        plant_step_s=plant_step_s,
+        lockstep_period_us=lockstep_period_us,
+        watchdog_timeout_ms=watchdog_timeout_ms,
+        lockstep_watchdog=lockstep_watchdog,
+        regmap=regmap,
+    )
+    return EmulatedRig(
+        design,
+        scene,
+        opts,
+        PlantConfig(fidelity=fid, integrator=integrator),
+        now_s=time.monotonic() if now_s is None else now_s,
+    )
 
 
 class EmulatorServer:
@@ -108,9 +130,13 @@ class EmulatorServer:
     async def start(self, host: str, port: int) -> None:
         loop = asyncio.get_running_loop()
         self.server = await loop.create_server(
-            lambda: ModbusServerProtocol(self.rig, self.connections, time.monotonic,
-                                         self._after_request),
-            host, port, reuse_address=True)
+            lambda: ModbusServerProtocol(
+                self.rig, self.connections, time.monotonic, self._after_request
+            ),
+            host,
+            port,
+            reuse_address=True,
+        )
         self.host, self.port = self.server.sockets[0].getsockname()[:2]
         self._ticker = asyncio.create_task(self._tick())
 
@@ -146,8 +172,9 @@ class EmulatorHandle:
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._server: EmulatorServer | None = None
-        self._thread = threading.Thread(target=self._run, args=(host, port), daemon=True,
-                                        name="brakebench-emulator")
+        self._thread = threading.Thread(
+            target=self._run, args=(host, port), daemon=True, name="brakebench-emulator"
+        )
         self._thread.start()
         self._ready.wait(10)
         if self._error is not None:
@@ -169,8 +196,10 @@ class EmulatorHandle:
 
     def call(self, fn: Callable[[EmulatedRig], Any], timeout_s: float = 10.0) -> Any:
         """Run ``fn(rig)`` on the emulator thread and return its result."""
+
         async def _do():
             return fn(self.rig)
+
         return asyncio.run_coroutine_threadsafe(_do(), self._loop).result(timeout_s)
 
     def inject(self, **faults) -> None:
@@ -216,12 +245,22 @@ class EmulatorProcess:
     """An emulator in a child process (``python -m emulator``)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, **kw):
-        cmd = [sys.executable, "-m", "emulator", "--host", host, "--port", str(port), *_cli_args(kw)]
+        cmd = [
+            sys.executable,
+            "-m",
+            "emulator",
+            "--host",
+            host,
+            "--port",
+            str(port),
+            *_cli_args(kw),
+        ]
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parents[1])
         env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, env=env)
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
+        )
         line = self.proc.stdout.readline()
         if "listening on" not in line:
             err = self.proc.stderr.read() if self.proc.poll() is not None else ""
@@ -237,9 +276,13 @@ class EmulatorProcess:
         from pymodbus.client import ModbusTcpClient
 
         words: dict[tuple[int, int], int] = {}
-        names = {"reply_delay_s": "inject_reply_delay_ms", "drop_connections": "inject_drop_connections",
-                 "freeze_encoders": "inject_freeze_encoders", "amplifier_fault": "inject_amplifier_fault",
-                 "estop": "inject_estop"}
+        names = {
+            "reply_delay_s": "inject_reply_delay_ms",
+            "drop_connections": "inject_drop_connections",
+            "freeze_encoders": "inject_freeze_encoders",
+            "amplifier_fault": "inject_amplifier_fault",
+            "estop": "inject_estop",
+        }
         for key, v in faults.items():
             if key not in names:
                 raise ValueError(f"inject: unknown fault {key!r}; allowed {sorted(names)}")
@@ -286,30 +329,52 @@ def spawn_emulator_process(host: str = "127.0.0.1", port: int = 0, **kw) -> Emul
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=5020, help="TCP port (0: any free port; default 5020)")
-    p.add_argument("--design", default=None, help="built-in design name or design file (default after)")
+    p.add_argument(
+        "--port", type=int, default=5020, help="TCP port (0: any free port; default 5020)"
+    )
+    p.add_argument(
+        "--design", default=None, help="built-in design name or design file (default after)"
+    )
     p.add_argument("--mode", choices=MODES, default="realtime")
-    p.add_argument("--fidelity", choices=("kinematic", "rigid"), default=None,
-                   help="plant fidelity (default: the script's, else chosen from the scene)")
+    p.add_argument(
+        "--fidelity",
+        choices=("kinematic", "rigid"),
+        default=None,
+        help="plant fidelity (default: the script's, else chosen from the scene)",
+    )
     p.add_argument("--script", default=None, help="experiment document or hand script (JSON)")
     p.add_argument("--seed", type=int, default=None)
-    p.add_argument("--plant-step-s", type=float, default=None,
-                   help="internal plant step (default 0.25 ms realtime, 1 ms lockstep)")
+    p.add_argument(
+        "--plant-step-s",
+        type=float,
+        default=None,
+        help="internal plant step (default 0.25 ms realtime, 1 ms lockstep)",
+    )
     p.add_argument("--lockstep-period-us", type=int, default=1000)
     p.add_argument("--watchdog-timeout-ms", type=int, default=50)
-    p.add_argument("--lockstep-watchdog", action="store_true",
-                   help="run the comms watchdog in lockstep mode too (wall clock)")
+    p.add_argument(
+        "--lockstep-watchdog",
+        action="store_true",
+        help="run the comms watchdog in lockstep mode too (wall clock)",
+    )
     p.add_argument("--integrator", choices=INTEGRATORS, default="implicit")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
-    rig = build_rig(design=args.design, mode=args.mode, fidelity=args.fidelity, script=args.script,
-                    seed=args.seed, plant_step_s=args.plant_step_s,
-                    lockstep_period_us=args.lockstep_period_us,
-                    watchdog_timeout_ms=args.watchdog_timeout_ms,
-                    lockstep_watchdog=args.lockstep_watchdog, integrator=args.integrator)
+    rig = build_rig(
+        design=args.design,
+        mode=args.mode,
+        fidelity=args.fidelity,
+        script=args.script,
+        seed=args.seed,
+        plant_step_s=args.plant_step_s,
+        lockstep_period_us=args.lockstep_period_us,
+        watchdog_timeout_ms=args.watchdog_timeout_ms,
+        lockstep_watchdog=args.lockstep_watchdog,
+        integrator=args.integrator,
+    )
 
     async def _main() -> None:
         srv = await start_server(rig, args.host, args.port)
@@ -318,9 +383,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         fid = rig.plant.config.fidelity
-        print(f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
-              f"fidelity {fid.level}, design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
-              f"test unit {R.TEST_UNIT_ID}, map docs/registers.md)", flush=True)
+        print(
+            f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
+            f"fidelity {fid.level}, design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
+            f"test unit {R.TEST_UNIT_ID}, map docs/registers.md)",
+            flush=True,
+        )
         await stop.wait()
         await srv.close()
 

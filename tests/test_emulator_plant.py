@@ -22,14 +22,21 @@ from emulator.plant import Plant, PlantCommand, PlantConfig, PlantState
 
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 POINTS = load_workspace("table1")[1]
-WALL_HAND = parse_hand({
-    "start_m": [0.28, 0.12],
-    "segments": [
-        {"kind": "line", "to_m": [0.31, 0.12], "speed_m_per_s": 0.05},
-        {"kind": "follow_wall", "direction": [0.0, -1.0], "speed_m_per_s": 0.05,
-         "duration_s": 1.0, "press_n": [8.0, 0.0]},
-    ],
-})
+WALL_HAND = parse_hand(
+    {
+        "start_m": [0.28, 0.12],
+        "segments": [
+            {"kind": "line", "to_m": [0.31, 0.12], "speed_m_per_s": 0.05},
+            {
+                "kind": "follow_wall",
+                "direction": [0.0, -1.0],
+                "speed_m_per_s": 0.05,
+                "duration_s": 1.0,
+                "press_n": [8.0, 0.0],
+            },
+        ],
+    }
+)
 MAX_A = (2.0, 2.0, 2.0, 2.0)
 
 
@@ -53,7 +60,9 @@ def test_scalar_kinematics_match_control_kinematics(name: str, idx: int) -> None
     cl = kn.closure(d.l_m, float(th[0]), float(th[1]), asm)
     assert cl is not None
     kin = kn.kin_at(d, float(th[0]), float(th[1]), *cl[:4])
-    assert math.isclose(kin.theta3, th[2], abs_tol=1e-9) and math.isclose(kin.theta4, th[3], abs_tol=1e-9)
+    assert math.isclose(kin.theta3, th[2], abs_tol=1e-9) and math.isclose(
+        kin.theta4, th[3], abs_tol=1e-9
+    )
     assert math.hypot(kin.px - p[0], kin.py - p[1]) < 1e-9
     sj = K.scaled_jacobians(d, th[None, :])
     np.testing.assert_allclose(np.array(kin.j).reshape(2, 2), sj.J[0], rtol=1e-9, atol=1e-12)
@@ -62,7 +71,9 @@ def test_scalar_kinematics_match_control_kinematics(name: str, idx: int) -> None
     # the brake-torque -> handle-force map W of control.kinematics is J^-T A^T
     W = np.linalg.solve(np.array(kin.j).reshape(2, 2).T, np.array(kin.a).T)
     np.testing.assert_allclose(W, K.force_map(d, th[None, :]).W[0], rtol=1e-7, atol=1e-7)
-    np.testing.assert_allclose(kn.brake_angles(d, *th), K.brake_angles(th[None, :], d.k)[0], atol=1e-12)
+    np.testing.assert_allclose(
+        kn.brake_angles(d, *th), K.brake_angles(th[None, :], d.k)[0], atol=1e-12
+    )
 
 
 finite = st.floats(-10.0, 10.0, allow_nan=False)
@@ -99,7 +110,9 @@ def test_implicit_friction_is_the_exact_minimiser(problem, probes) -> None:
 
 def test_all_brakes_stick_exactly() -> None:
     # strong brakes and a modest push: v = 0 exactly
-    v = implicit_friction((1.0, 0.0, 1.0), (0.3, -0.2), [(1, 0), (0, 1), (1, 1), (1, -1)], [5.0] * 4)
+    v = implicit_friction(
+        (1.0, 0.0, 1.0), (0.3, -0.2), [(1, 0), (0, 1), (1, 1), (1, -1)], [5.0] * 4
+    )
     assert v == (0.0, 0.0)
 
 
@@ -130,7 +143,9 @@ def _run(plant: Plant, n: int, dt: float, current, seed: int = 0):
     out = []
     for _ in range(n):
         s = plant.step(s, PlantCommand(current), dt)
-        out.append((s.q, s.v, sensors.encoder_counts(plant, s), sensors.force_reading(plant, s, rng)))
+        out.append(
+            (s.q, s.v, sensors.encoder_counts(plant, s), sensors.force_reading(plant, s, rng))
+        )
     return s, out
 
 
@@ -155,7 +170,9 @@ def test_released_brakes_let_the_hand_lead_and_locked_brakes_hold() -> None:
 
 def test_brake_torque_saturates_and_lags() -> None:
     d = DESIGNS["after"]
-    plant = Plant(d, None, PlantConfig(fidelity=Fidelity(brake_lag=True), brake_time_constant_s=0.01))
+    plant = Plant(
+        d, None, PlantConfig(fidelity=Fidelity(brake_lag=True), brake_time_constant_s=0.01)
+    )
     assert plant.torque_capacity((10.0, 1.0, 0.0, 0.5)) == (2.0, 1.0, 0.0, 0.5)
     s = plant.initial_state()
     for _ in range(10):  # 10 ms = one time constant
@@ -175,9 +192,16 @@ def test_velocity_at_and_near_zero(v: float, integrator: str) -> None:
 
 def test_reach_boundary_and_collinear_links_stay_finite() -> None:
     # the hand drags the handle far out of the workspace: the plant stops at its limits
-    hand = parse_hand({"start_m": [0.28, 0.12], "stiffness_n_per_m": 2000.0, "segments": [
-        {"kind": "line", "to_m": [0.9, 0.6], "speed_m_per_s": 1.0},
-        {"kind": "line", "to_m": [0.0, 0.0], "speed_m_per_s": 1.0}]})
+    hand = parse_hand(
+        {
+            "start_m": [0.28, 0.12],
+            "stiffness_n_per_m": 2000.0,
+            "segments": [
+                {"kind": "line", "to_m": [0.9, 0.6], "speed_m_per_s": 1.0},
+                {"kind": "line", "to_m": [0.0, 0.0], "speed_m_per_s": 1.0},
+            ],
+        }
+    )
     for name in DESIGNS:
         plant = Plant(DESIGNS[name], hand, PlantConfig())
         s = plant.initial_state()
