@@ -19,8 +19,9 @@ Constraints (Eqs. 19–20; defaults 0.1 ≤ l_i ≤ 0.3 m, 0.1 ≤ k_i ≤ 1.0) 
 working volume enter through an exterior penalty r · (Σ normalised bound violations² + mean
 squared reach shortfall / l5² + fraction of invalid points), minimised by Nelder–Mead
 (scipy) from the all-0.3 m / k = 0.1 start, over an increasing sequence of penalty weights r,
-each stage warm-started from the last (default r = 1e2, 1e4, then 1e4 again as a restart). A penalised optimum may sit a hair outside a bound; the
-final design is reported exactly as found (no silent clipping) together with its violations.
+each stage warm-started from the last (default r = 1e2, 1e4, then 1e4 again as a restart).
+A penalised optimum may sit a hair outside a bound; the final design is reported exactly as
+found (no silent clipping) together with its violations.
 
 Pure: no I/O and no clock. Progress goes to an optional ``callback(Progress)``.
 """

@@ -90,7 +90,8 @@ def points_from_spec(spec: dict[str, Any]) -> np.ndarray:
         if verts.shape[0] < 3:
             raise WorkspaceError("vertices_m: a polygon needs at least 3 vertices")
         h = spec.get("spacing_m")
-        if isinstance(h, bool) or not isinstance(h, int | float) or not (math.isfinite(h) and h > 0):
+        if (isinstance(h, bool) or not isinstance(h, int | float)
+                or not (math.isfinite(h) and h > 0)):
             raise WorkspaceError(f"spacing_m: need a finite grid spacing > 0 m, got {h!r}")
         lo, hi = verts.min(axis=0), verts.max(axis=0)
         nx = int(math.floor((hi[0] - lo[0]) / h)) + 1
