@@ -60,13 +60,21 @@ def _subsample(points: np.ndarray, n_max: int) -> tuple[np.ndarray, float]:
         return points[:1], 0.05
     area = float(np.prod(np.maximum(np.ptp(points, axis=0), span / 50)))
     h = np.sqrt(area / max(n_max, 1))
+    lo = points.min(axis=0)
     for _ in range(20):
-        cells = np.floor((points - points.min(axis=0)) / h).astype(np.int64)
-        _, first = np.unique(cells, axis=0, return_index=True)
-        if first.size <= n_max:
+        cells = np.floor((points - lo) / h)
+        # per cell, the point nearest its centre, and only if it is near it: no clustered pairs
+        dist = np.hypot(*((points - lo) / h - cells - 0.5).T)
+        by_dist = np.argsort(dist, kind="stable")
+        _, first = np.unique(cells[by_dist], axis=0, return_index=True)
+        pick = by_dist[first]
+        pick = pick[dist[pick] < 0.35]
+        if 0 < pick.size <= n_max:
             break
         h *= 1.15
-    return points[np.sort(first)], h
+    if pick.size == 0:
+        pick = np.array([0])
+    return points[np.sort(pick)], h
 
 
 def plot_reference_force_map(
