@@ -40,10 +40,13 @@ def _factory():
 def test_page_operates_the_bench(tmp_path):
     from playwright.sync_api import expect, sync_playwright
 
+    expect.set_options(timeout=20_000)  # shared 2-core machines: generous, not a timing assert
+
     with running_service(tmp_path / "data", _factory()) as (base, app), sync_playwright() as pw:
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
+            page.set_default_timeout(30_000)
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(f"{base}/ui/#token={TOKEN}")
