@@ -206,3 +206,14 @@ def test_table1_text_side_by_side(capsys):
     assert len(paper) == 2 and "7.509" in paper[0] and "112.9" in paper[0]
     ours = [line.split() for line in out if line.split()[:1] == ["ours"]]
     assert ours[0][1:5] == ["7.284", "1.586", "4.0", "112.9"]
+
+
+def test_plots_with_invalid_points_do_not_warn(capsys, tmp_path):
+    vol = tmp_path / "mixed.txt"
+    vol.write_text("0.4 0\n2 0\n0.45 0.1\n")
+    only_bad = tmp_path / "bad.txt"
+    only_bad.write_text("5 0\n")
+    for w in (vol, only_bad):
+        assert main(["analyze", "--workspace", str(w), "--plots", str(tmp_path / w.stem)]) == 0
+        assert len(list((tmp_path / w.stem).glob("*.png"))) == 2
+    assert "invalid = 1" in capsys.readouterr().out
