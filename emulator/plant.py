@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -80,8 +81,10 @@ class PlantCommand:
     current_a: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
-class PlantState:
+class PlantState(NamedTuple):
+    """Immutable plant state. A NamedTuple rather than a frozen dataclass: the plant creates
+    one per step and a 13-field frozen dataclass costs ~5 us to build, a quarter of a step."""
+
     t_s: float
     q: tuple[float, float]  # theta1, theta2 [rad]
     v: tuple[float, float]  # their rates [rad/s]
@@ -93,6 +96,7 @@ class PlantState:
     limit_hits: int = 0
     steps: int = 0
     bend: tuple[float, float] = (1.0, 1.0)  # signs of sin(theta3), sin(theta4): working mode
+    m: tuple[float, float, float] | None = None  # M(q) cache (M00, M01, M11); None: recompute
 
     @property
     def position_m(self) -> tuple[float, float]:
@@ -157,7 +161,8 @@ class Plant:
         )  # type: ignore[return-value]
 
     def kinetic_energy(self, state: PlantState) -> float:
-        return energy(mass_matrix(self.design, state.kin), state.v[0], state.v[1])
+        m = state.m if state.m is not None else mass_matrix(self.design, state.kin)
+        return energy(m, state.v[0], state.v[1])
 
     def _torques(self, state: PlantState, command: PlantCommand, dt: float):
         target = self.torque_capacity(command.current_a)
@@ -178,7 +183,7 @@ class Plant:
         d = self.design
         kin = s.kin
         torque = self._torques(s, command, dt)
-        m = mass_matrix(d, kin)
+        m = s.m if s.m is not None else mass_matrix(d, kin)
         cd = damping_matrix(d, kin)
         v0, v1 = s.v
         j00, j01, j10, j11 = kin.j
@@ -242,9 +247,11 @@ class Plant:
                 hits + 1,
                 s.steps + 1,
                 s.bend,
+                m,
             )
         e_old = energy(m, nv[0], nv[1])
-        e_new = energy(mass_matrix(d, nk), nv[0], nv[1])
+        m_new = mass_matrix(d, nk)
+        e_new = energy(m_new, nv[0], nv[1])
         if e_new > 0.0:
             scale = math.sqrt(e_old / e_new)
             nv = (nv[0] * scale, nv[1] * scale)
@@ -261,6 +268,7 @@ class Plant:
             hits,
             s.steps + 1,
             s.bend,
+            m_new,
         )
 
     def _step_kinematic(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:

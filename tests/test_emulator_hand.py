@@ -19,10 +19,20 @@ HAND = {
     "segments": [
         {"kind": "hold", "duration_s": 0.5, "press_n": [1.0, 2.0]},
         {"kind": "line", "to_m": [0.31, 0.12], "speed_m_per_s": 0.05},
-        {"kind": "follow_wall", "direction": [0.0, -2.0], "speed_m_per_s": 0.05,
-         "duration_s": 2.0, "press_n": [8.0, 0.0]},
-        {"kind": "circle", "center_m": [0.31, 0.05], "radius_m": 0.03, "speed_m_per_s": 0.1,
-         "turns": -1.0},
+        {
+            "kind": "follow_wall",
+            "direction": [0.0, -2.0],
+            "speed_m_per_s": 0.05,
+            "duration_s": 2.0,
+            "press_n": [8.0, 0.0],
+        },
+        {
+            "kind": "circle",
+            "center_m": [0.31, 0.05],
+            "radius_m": 0.03,
+            "speed_m_per_s": 0.1,
+            "turns": -1.0,
+        },
     ],
 }
 
@@ -37,7 +47,11 @@ def test_segments_in_order() -> None:
     assert mid.x_m == pytest.approx(0.295) and mid.vx_m_per_s == pytest.approx(0.05)
     wall = tr.at(2.1)  # follow_wall: moving along -y at 0.05 m/s, pressing +x
     assert wall.x_m == pytest.approx(0.31) and wall.y_m == pytest.approx(0.12 - 0.05 * 1.0)
-    assert (wall.vx_m_per_s, wall.vy_m_per_s, wall.press_n) == (0.0, pytest.approx(-0.05), (8.0, 0.0))
+    assert (wall.vx_m_per_s, wall.vy_m_per_s, wall.press_n) == (
+        0.0,
+        pytest.approx(-0.05),
+        (8.0, 0.0),
+    )
     for t in (3.2, 3.5, 4.0):  # clockwise circle (turns < 0) around its centre
         c = tr.at(t)
         assert math.hypot(c.x_m - 0.31, c.y_m - 0.05) == pytest.approx(0.03)
@@ -59,12 +73,18 @@ def test_scene_file_is_experiment_or_hand(tmp_path: Path) -> None:
     hand_file.write_text(json.dumps(HAND))
     sc = load_scene(hand_file)
     assert sc.hand is not None and sc.fidelity.level == "kinematic"
-    exp = {"name": "w", "walls": [{"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7}],
-           "hand": HAND, "seed": 3}
+    exp = {
+        "name": "w",
+        "walls": [{"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7}],
+        "hand": HAND,
+        "seed": 3,
+    }
     exp_file = tmp_path / "exp.json"
     exp_file.write_text(json.dumps(exp))
     sc = load_scene(exp_file)
-    assert sc.fidelity.level == "rigid" and sc.seed == 3 and len(sc.walls) == 1  # walls need dynamics
+    assert (
+        sc.fidelity.level == "rigid" and sc.seed == 3 and len(sc.walls) == 1
+    )  # walls need dynamics
     exp["fidelity"] = "kinematic"
     exp_file.write_text(json.dumps(exp))
     assert load_scene(exp_file).fidelity.level == "kinematic"

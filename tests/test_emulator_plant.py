@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import random
 
@@ -41,7 +40,7 @@ MAX_A = (2.0, 2.0, 2.0, 2.0)
 
 
 def _settled(plant: Plant, state: PlantState, v) -> PlantState:
-    return dataclasses.replace(state, v=tuple(v))
+    return state._replace(v=tuple(v))
 
 
 @settings(max_examples=60, deadline=None)
