@@ -9,6 +9,14 @@ F_h to F_d and φ_R the same for a reference force,
 * φ_d ≤ π (e.g. moving right in Fig. 11): the available R nearest F_d with φ_R > φ_d;
 * φ_d > π (moving left, as in §8):          the available R nearest F_d with φ_R < φ_d.
 
+Why it works: with brake i alone the hand drives the handle along Q_i in the direction q with
+F_h·q > 0, i.e. q at φ_R − 90° for φ_R in (0, π) and at φ_R + 90° for φ_R in (π, 2π); the path
+leaves the wall (q·F_d > 0) iff sin(φ_R − φ_d) > 0, resp. < 0. The paper states the test by
+the half-plane of φ_d; we apply it by the half-plane of φ_R, which is the same whenever R and
+F_d lie on the same side of F_h (the paper's figures) and stays right when the hand pushes
+almost straight into the wall (φ_d ≈ π) and the nearest R is on the other side of F_h — found
+on the §8 script, where the φ_d form picked a path leading *into* the wall.
+
 "Available" is Eq. (1) as for the other controllers. The chosen brake gets the torque of F_d's
 projection on R (saturated at its limit, which at §8's 1e7 N/m is the usual case). Note: the
 issue text says "locking the other brakes"; the paper (§7) activates *only* the chosen brake —
@@ -47,7 +55,7 @@ def coercive_choice(wx, wy, signs, fd, fh) -> tuple[int, int, float] | None:
     best = None
     for a, i, s, _n in available_forces(wx, wy, signs):
         phi_r = ccw(ah, a)
-        ok = phi_r > phi_d if phi_d <= math.pi else phi_r < phi_d
+        ok = phi_r > phi_d if phi_r <= math.pi else phi_r < phi_d
         if not ok:
             continue
         g = abs(phi_r - phi_d)

@@ -20,7 +20,7 @@ from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
 from .experiment import CONTROLLERS, Wall
-from .fastmath import force_map_f, pose_from_brakes
+from .fastmath import closure_error_m, force_map_f, pose_from_brakes
 from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
 from .passive import ZERO4, ControlParams, Decision, passive_control
 from .scene import desired_force
@@ -40,6 +40,8 @@ class CycleConfig:
     params: ControlParams = field(default_factory=ControlParams)
     torque_constant_nm_per_a: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     current_max_a: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+    #: largest loop-closure mismatch of the four encoder readings before the data is refused
+    closure_tol_m: float = 2e-3
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROL_FUNCTIONS:
@@ -93,6 +95,11 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
                            "non-finite sensor data or velocity estimate")
     design = cfg.design
     pose = pose_from_brakes(design, theta_b)
+    err = closure_error_m(design, pose.theta)
+    if err > cfg.closure_tol_m:
+        return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+                           f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
+                           f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)")
     fm = force_map_f(design, pose.theta)
     if fm.singular:
         return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,

@@ -40,6 +40,19 @@ def pose_from_brakes(design: Design, theta_b) -> FastPose:
     return FastPose(theta=(t1, t2, t3, t4), p_m=p)
 
 
+def closure_error_m(design: Design, theta) -> float:
+    """|C from chain 1 − C from chain 2|: zero for a consistent set of four joint angles.
+
+    Four encoders measure a 2-DOF mechanism, so the loop closure is a free consistency check:
+    a frozen or slipping encoder shows up here as soon as the handle moves.
+    """
+    l1, l2, l3, l4, _ = design.l_m
+    t1, t2, t3, t4 = theta
+    cx = l1 * math.cos(t1) + l3 * math.cos(t1 + t3) - l2 * math.cos(t2) - l4 * math.cos(t2 + t4)
+    cy = l1 * math.sin(t1) + l3 * math.sin(t1 + t3) - l2 * math.sin(t2) - l4 * math.sin(t2 + t4)
+    return math.hypot(cx, cy)
+
+
 @dataclass(frozen=True, slots=True)
 class FastForceMap:
     """W (rows ``wx``, ``wy``: handle force [N] per N·m on each brake shaft) and J̃, D."""

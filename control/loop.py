@@ -371,7 +371,7 @@ class ControlLoop:
         try:
             self.device.connect()
             self._link_ok = True
-        except (DeviceError, OSError) as exc:
+        except Exception as exc:  # noqa: BLE001 - any failure to connect is a latched fault
             self._link_ok = False
             self._latch(f"cannot connect to the rig: {exc}")
 
@@ -430,6 +430,8 @@ class ControlLoop:
             return "no fresh sensor data"
         if f.faults:
             return f"rig reports faults 0x{f.faults:x}"
+        if self.last_result is not None and not self.last_result.ok:
+            return self.last_result.reason
         if require_zero and any(c != 0.0 for c in self._cmd.current_a):
             return "brake commands are not zero"
         return None
@@ -577,8 +579,8 @@ class ControlLoop:
                 try:
                     self.device.connect()
                     self._link_ok = True
-                except (DeviceError, OSError):
-                    pass
+                except Exception as exc:  # noqa: BLE001 - keep trying, slowly
+                    self.fault_log.append((time.time(), self.state.value, f"reconnect: {exc}"))
         else:
             try:
                 frame = self.device.exchange(cmd)

@@ -114,7 +114,7 @@ class ModbusDevice:
             except Exception:  # noqa: BLE001 - closing a broken socket must not raise
                 pass
 
-    def _call(self, fn, unit: int, address: int, **kw):
+    def _call(self, fn, unit: int, address: int, /, **kw):
         try:
             rr = fn(**kw)
         except ModbusIOException as exc:
