@@ -25,6 +25,7 @@ def running_service(data_dir: Path, factory, token: str | None = TOKEN, cfg_kw=N
                         **(cfg_kw or {}))
     app = create_app(cfg, factory, **app_kw)
     sock = socket.socket()
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # see brakebench/cmd_serve.py
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws="websockets-sansio",

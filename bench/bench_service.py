@@ -1,0 +1,256 @@
+"""Service benchmark: API latency under 300 req/s while the loop runs, WebSocket delivery with
+1 and 10 viewers, the loop's own figures meanwhile, and log size/throughput of 1 kHz telemetry.
+
+    .venv/bin/python bench/bench_service.py [--seconds 10] [--rig emulator|fake]
+
+Starts ``brakebench serve`` (its own process; the bench process and the emulator are its
+children) on a free loopback port with a scratch data dir, runs one long experiment so the loop
+is busy, and drives the load from this process. Prints Markdown tables. The machine is shared:
+read every figure as one sample of a noisy quantity.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import websockets
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def start_service(data: Path, rig: str) -> tuple[subprocess.Popen, str, str]:
+    p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
+                          "--data-dir", str(data), "--rig", rig],
+                         stdout=subprocess.PIPE, text=True, cwd=ROOT)
+    line = p.stdout.readline()
+    m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
+    if not m:
+        p.kill()
+        raise SystemExit(f"service did not start: {line!r}")
+    return p, m.group(1), m.group(2)
+
+
+def loop_figures(c: httpx.Client) -> dict:
+    return c.get("/api/bench").json()["loop"]
+
+
+def loop_row(name: str, before: dict, after: dict) -> str:
+    lat = after.get("lateness_us") or {}
+    f = (lambda v: "–" if v is None else f"{v:.0f}")
+    return (f"| {name} | {after.get('achieved_hz', 0):.1f} | {f(lat.get('p50'))} | "
+            f"{f(lat.get('p99'))} | {f(lat.get('p999'))} | "
+            f"{after.get('overruns', 0) - before.get('overruns', 0)} | "
+            f"{after.get('missed_cycles', 0) - before.get('missed_cycles', 0)} |")
+
+
+async def api_load(base: str, rate_hz: float, seconds: float, path: str) -> np.ndarray:
+    """Open-loop load: one request every 1/rate_hz s regardless of replies; latencies in ms."""
+    lat: list[float] = []
+    errors = 0
+    async with httpx.AsyncClient(base_url=base, timeout=10,
+                                 limits=httpx.Limits(max_connections=64)) as c:
+        async def one() -> None:
+            nonlocal errors
+            t0 = time.perf_counter()
+            try:
+                r = await c.get(path)
+                r.raise_for_status()
+                lat.append((time.perf_counter() - t0) * 1e3)
+            except httpx.HTTPError:
+                errors += 1
+
+        tasks = []
+        t_start = time.perf_counter()
+        n = int(rate_hz * seconds)
+        for i in range(n):
+            delay = t_start + i / rate_hz - time.perf_counter()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            tasks.append(asyncio.create_task(one()))
+        await asyncio.gather(*tasks)
+        achieved = n / (time.perf_counter() - t_start)
+    return np.array(lat), errors, achieved
+
+
+async def ws_viewers(base: str, token: str, n: int, seconds: float) -> list[dict]:
+    url = base.replace("http", "ws") + f"/api/telemetry?token={token}"
+
+    async def viewer() -> dict:
+        frames, msgs, seq_gaps, msg_gaps, last_seq, last_msg = 0, 0, 0, 0, None, None
+        async with websockets.connect(url, max_size=2**24) as ws:
+            t_end = time.monotonic() + seconds
+            t0 = time.monotonic()
+            while time.monotonic() < t_end:
+                try:
+                    m = json.loads(await asyncio.wait_for(ws.recv(), 1.0))
+                except TimeoutError:
+                    continue
+                msgs += 1
+                if last_msg is not None and m["msg_seq"] != last_msg + 1:
+                    msg_gaps += 1
+                last_msg = m["msg_seq"]
+                if m["type"] == "frames":
+                    for f in m["frames"]:
+                        if last_seq is not None and f["seq"] != last_seq + 1:
+                            seq_gaps += 1
+                        last_seq = f["seq"]
+                    frames += len(m["frames"])
+            dt = time.monotonic() - t0
+        return {"frames_per_s": frames / dt, "msgs_per_s": msgs / dt, "seq_gaps": seq_gaps,
+                "msg_gaps": msg_gaps}
+
+    return await asyncio.gather(*[viewer() for _ in range(n)])
+
+
+def log_writer_throughput(rows: int = 60_000) -> dict:
+    """LogWriter on its own: one minute of 1 kHz rows pushed as fast as possible."""
+    from control.loop import LOG_COLUMNS
+    from runtime.logwriter import LogWriter
+
+    with tempfile.TemporaryDirectory() as d:
+        w = LogWriter(d)
+        w.begin("bench", {"columns": list(LOG_COLUMNS)})
+        row = tuple(float(i) for i in range(len(LOG_COLUMNS)))
+        t0 = time.perf_counter()
+        for _ in range(rows):
+            w.row(row)
+        t_rows = time.perf_counter() - t0
+        w.end({"status": "completed"})
+        w.wait_idle(120)
+        t_all = time.perf_counter() - t0
+        w.close()
+        sizes = {p.suffix: p.stat().st_size for p in (Path(d) / "logs" / "bench").iterdir()
+                 if p.suffix in (".arrows", ".parquet", ".csv")}
+    return {"rows": rows, "row_call_us": 1e6 * t_rows / rows, "rows_per_s_to_disk": rows / t_all,
+            "seconds_incl_parquet_csv": t_all, "sizes": sizes}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="length of each phase")
+    ap.add_argument("--rig", default="emulator", help="emulator (default) or fake")
+    ap.add_argument("--rate", type=float, default=300.0, help="API requests per second")
+    args = ap.parse_args()
+    T = args.seconds
+    with tempfile.TemporaryDirectory() as tmp:
+        data = Path(tmp) / "data"
+        proc, base, token = start_service(data, args.rig)
+        try:
+            c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
+                             timeout=30)
+            c.headers["X-Bench-Lease"] = c.post("/api/control", json={"client": "bench"}).json()[
+                "lease"]
+            c.post("/api/walls", json={"point_m": [0.3, 0.0], "normal": [-1, 0],
+                                       "stiffness_n_per_m": 1e5})
+            total = 6 * T + 10
+            doc = {"name": "bench", "duration_s": total,
+                   "hand": {"start_m": [0.39, 0.0], "segments": [
+                       {"kind": "circle", "center_m": [0.35, 0.0], "radius_m": 0.04,
+                        "speed_m_per_s": 0.05, "turns": total * 0.05 / (2 * np.pi * 0.04)}]}}
+            if args.rig != "emulator":
+                doc.pop("hand")
+            eid = c.post("/api/experiments", json=doc).json()["id"]
+            c.post(f"/api/experiments/{eid}/run").raise_for_status()
+            t_wait = time.monotonic() + 30
+            while c.get(f"/api/experiments/{eid}").json()["status"] != "running":
+                if time.monotonic() > t_wait:
+                    raise SystemExit("the experiment did not start: "
+                                     + json.dumps(c.get(f"/api/experiments/{eid}").json()))
+                time.sleep(0.1)
+            time.sleep(2.0)  # let the loop settle
+            rows = []
+            b = loop_figures(c)
+            time.sleep(T)
+            rows.append(loop_row("loop alone (experiment running)", b, loop_figures(c)))
+            b = loop_figures(c)
+            lat, errors, achieved = asyncio.run(api_load(base, args.rate, T, "/api/bench"))
+            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/bench", b, loop_figures(c)))
+            b = loop_figures(c)
+            lat2, errors2, achieved2 = asyncio.run(api_load(base, args.rate, T, "/api/queue"))
+            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/queue", b, loop_figures(c)))
+            ws = {}
+            for n in (1, 10):
+                b = loop_figures(c)
+                ws[n] = asyncio.run(ws_viewers(base, token, n, T))
+                rows.append(loop_row(f"during {n} WebSocket viewer(s)", b, loop_figures(c)))
+            c.post("/api/experiments/current/stop")
+            t_wait = time.monotonic() + 60
+            while (rec := c.get(f"/api/experiments/{eid}").json())["status"] == "running":
+                if time.monotonic() > t_wait:
+                    break
+                time.sleep(0.2)
+            log_dir = data / "logs" / eid
+            sizes = {p.name: p.stat().st_size for p in log_dir.iterdir() if p.is_file()}
+            n_rows = None
+            pq_file = log_dir / "telemetry.parquet"
+            if pq_file.exists():
+                import pyarrow.parquet as pq
+                n_rows = pq.read_metadata(pq_file).num_rows
+            c.close()
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+            proc.stdout.close()
+    print(f"# bench_service — rig {args.rig}, {T:g} s per phase, {os.cpu_count()} CPUs "
+          "(shared with other engineers: noisy)\n")
+    print("## API latency (open-loop load from a separate process)\n")
+    print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors |")
+    print("|---|---|---|---|---|---|---|")
+    for name, lt, er, ac in (("GET /api/bench", lat, errors, achieved),
+                             ("GET /api/queue (SQLite)", lat2, errors2, achieved2)):
+        print(f"| {name} | {args.rate:.0f} | {ac:.0f} | {np.percentile(lt, 50):.2f} | "
+              f"{np.percentile(lt, 99):.2f} | {lt.max():.1f} | {er} |")
+    print("\n## WebSocket delivery (decimated telemetry)\n")
+    print("| viewers | frames/s per viewer (min / mean) | messages/s | frame seq gaps | "
+          "message gaps |")
+    print("|---|---|---|---|---|")
+    for n, vs in ws.items():
+        fr = [v["frames_per_s"] for v in vs]
+        print(f"| {n} | {min(fr):.1f} / {np.mean(fr):.1f} | "
+              f"{np.mean([v['msgs_per_s'] for v in vs]):.1f} | "
+              f"{sum(v['seq_gaps'] for v in vs)} | {sum(v['msg_gaps'] for v in vs)} |")
+    print("\n## The loop meanwhile (bench status: 10 s window)\n")
+    print("| phase | achieved Hz | lateness p50 µs | p99 µs | p99.9 µs | overruns (+) | "
+          "missed (+) |")
+    print("|---|---|---|---|---|---|---|")
+    print("\n".join(rows))
+    print("\n## Log of the run\n")
+    print(f"experiment {rec['status']}, {n_rows} rows logged")
+    if n_rows:
+        per_min = 60_000 / n_rows
+        print("\n| file | bytes | MiB per minute of 1 kHz telemetry |")
+        print("|---|---|---|")
+        arrows = sum(v for k, v in sizes.items() if k.endswith(".arrows"))
+        for name, v in [("Arrow IPC stream segments", arrows)] + [
+                (k, v) for k, v in sorted(sizes.items()) if k.endswith((".parquet", ".csv"))]:
+            print(f"| {name} | {v} | {v * per_min / 2**20:.2f} |")
+    lw = log_writer_throughput()
+    print("\n## LogWriter alone (60 000 rows = 1 min at 1 kHz, pushed as fast as possible)\n")
+    print("| row() per call µs | rows/s to disk incl. Parquet+CSV | total s | Arrow MiB | "
+          "Parquet MiB | CSV MiB |")
+    print("|---|---|---|---|---|---|")
+    s = lw["sizes"]
+    print(f"| {lw['row_call_us']:.2f} | {lw['rows_per_s_to_disk']:.0f} | "
+          f"{lw['seconds_incl_parquet_csv']:.2f} | {s.get('.arrows', 0) / 2**20:.2f} | "
+          f"{s.get('.parquet', 0) / 2**20:.2f} | {s.get('.csv', 0) / 2**20:.2f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
