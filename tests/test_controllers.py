@@ -170,19 +170,47 @@ def test_passive_releases_brakes_that_would_push():
 def test_coercive_rule_both_directions():
     wx, wy = _wx_wy_axes()
     signs = [0, 0, 0, 0]  # sticking, nobody pushes: all eight forces available
-    # §8-like: wall normal −x, F_d = (−1, 0); hand presses +x and moves −y
-    fd, fh = (-1.0, 0.0), (1.0, -0.3)
+    # §8-like: wall normal −x, F_d = (−1, 0); the hand presses +x and pulls along −y
+    fd, fh = (-1.0, 0.0), (1.0, -1.5)
     i, s, g = coercive_choice(wx, wy, signs, fd, fh)
-    # φ_d > π: need φ_R < φ_d: the nearest force just clockwise... R4+ at 135° (45° from F_d)
+    # φ_d > π and φ_R > π: the nearest R with φ_R < φ_d is R4+ at 135° (45° from F_d)
     assert (i, s) == (3, 1) and math.isclose(math.degrees(g), 45.0)
-    # the path Q_4 (perpendicular to R4+) leaving along −y also leaves the wall (−x)
-    qx, qy = -wy[3], wx[3]  # R rotated +90°: the direction of travel with −y component
-    assert qy < 0 and qx < 0
-    # moving the other way (+y): φ_d < π, choose φ_R > φ_d: R3− at 225°
-    i, s, g = coercive_choice(wx, wy, signs, fd, (1.0, 0.3))
+    # check against the mechanics: with brake 4 alone the handle moves along q ⊥ R4+, on the
+    # side the hand pushes (F_h·q > 0); that path must leave the wall (q·F_d > 0)
+    for qx, qy in ((-wy[3], wx[3]), (wy[3], -wx[3])):
+        if qx * fh[0] + qy * fh[1] > 0:
+            assert qx * fd[0] + qy * fd[1] > 0
+    # the hand pulling along +y instead: R3− at 225° (path at 135°, up and out)
+    i, s, g = coercive_choice(wx, wy, signs, fd, (1.0, 1.5))
     assert (i, s) == (2, -1)
     dec = coercive_control(wx, wy, [0.0] * 4, fd, fh, (0.0, 0.0), P)
     assert dec.mode == "coercive" and dec.active_labels == ["R4+"]
+    # pushing almost straight in: every single-brake path the hand would drive enters the
+    # wall (the φ_d form of the rule would pick R4+, whose path runs up into the wall)
+    assert coercive_choice(wx, wy, signs, fd, (1.0, -0.3)) is None
+    dec = coercive_control(wx, wy, [0.0] * 4, fd, (1.0, -0.3), (0.0, 0.0), P)
+    assert dec.mode != "coercive"
+
+
+@settings(max_examples=300, deadline=None)
+@given(fh_deg=st.floats(0, 360), fd_deg=st.floats(0, 360), p=positions)
+def test_coercive_choice_leads_out_of_the_wall(fh_deg, fd_deg, p):
+    """Whatever is chosen, the single-brake path the hand drives has q·F_d > 0."""
+    d = DESIGNS["after"]
+    got = _pose(d, p)
+    if got is None:
+        return
+    fm = force_map_f(d, got[0].tolist())
+    fh = (math.cos(math.radians(fh_deg)), math.sin(math.radians(fh_deg)))
+    fd = (math.cos(math.radians(fd_deg)), math.sin(math.radians(fd_deg)))
+    ch = coercive_choice(fm.wx, fm.wy, [0, 0, 0, 0], fd, fh)
+    if ch is None:
+        return
+    i, s, _ = ch
+    rx, ry = s * fm.wx[i], s * fm.wy[i]
+    for qx, qy in ((-ry, rx), (ry, -rx)):
+        if qx * fh[0] + qy * fh[1] > 1e-9:
+            assert qx * fd[0] + qy * fd[1] > -1e-9
 
 
 def test_pseudo_friction_cone():
