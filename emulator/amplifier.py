@@ -22,13 +22,24 @@ class CommandResult:
     reset_done: bool
 
 
+_ENABLE = int(CommandBits.ENABLE)
+_RESET = int(CommandBits.FAULT_RESET)
+_F_WATCHDOG = int(FaultBits.WATCHDOG)
+_F_OVER = int(FaultBits.OVER_CURRENT)
+_F_ESTOP = int(FaultBits.ESTOP)
+_F_AMP = int(FaultBits.AMPLIFIER)
+
+
 class Amplifier:
+    """Bits are kept as plain ints (IntFlag arithmetic costs ~1 us per operation and this runs
+    once per command); :attr:`faults` and :meth:`status` return the flag types."""
+
     def __init__(self, current_max_a, watchdog_timeout_s: float = 0.05, watchdog: bool = True):
-        self.current_max_a = tuple(float(c) for c in current_max_a)
+        self.current_max_a = tuple(float(c) + 1e-9 for c in current_max_a)
         self.watchdog_timeout_s = watchdog_timeout_s
         self.watchdog_enabled = watchdog
-        self.faults = FaultBits(0)
-        self.bits = CommandBits(0)
+        self._faults = 0
+        self.bits = 0
         self.current_cmd_a = ZERO4
         self.last_heartbeat: int | None = None
         self.armed = False
@@ -36,61 +47,65 @@ class Amplifier:
         self.estop_input = False
         self.amplifier_fault_input = False
 
+    @property
+    def faults(self) -> FaultBits:
+        return FaultBits(self._faults)
+
     def command(self, bits: int, heartbeat: int, current_a, now_s: float) -> CommandResult:
-        bits = CommandBits(bits & int(CommandBits.ENABLE | CommandBits.FAULT_RESET))
-        rising_reset = bool(bits & CommandBits.FAULT_RESET) and not (
-            self.bits & CommandBits.FAULT_RESET
-        )
+        bits &= _ENABLE | _RESET
+        rising_reset = bool(bits & _RESET) and not self.bits & _RESET
         self.bits = bits
-        self.current_cmd_a = tuple(float(c) for c in current_a)
+        self.current_cmd_a = current_a = tuple(current_a)
         valid = heartbeat != self.last_heartbeat
         self.last_heartbeat = heartbeat
         if valid:
             self.armed = True
             self.last_valid_s = now_s
         if rising_reset:
-            keep = FaultBits(0)
-            if self.estop_input:
-                keep |= FaultBits.ESTOP
-            if self.amplifier_fault_input:
-                keep |= FaultBits.AMPLIFIER
-            self.faults &= keep
+            keep = (_F_ESTOP if self.estop_input else 0) | (
+                _F_AMP if self.amplifier_fault_input else 0
+            )
+            self._faults &= keep
             self.last_valid_s = now_s
-        if any(c > m + 1e-9 for c, m in zip(self.current_cmd_a, self.current_max_a, strict=True)):
+        m = self.current_max_a
+        if current_a[0] > m[0] or current_a[1] > m[1] or current_a[2] > m[2] or current_a[3] > m[3]:
             # A real amplifier trips on an over-current demand; releasing is the safe side.
-            self.faults |= FaultBits.OVER_CURRENT
+            self._faults |= _F_OVER
         self.tick(now_s)
         return CommandResult(valid=valid, reset_done=rising_reset)
 
     def tick(self, now_s: float) -> None:
         if self.estop_input:
-            self.faults |= FaultBits.ESTOP
+            self._faults |= _F_ESTOP
         if self.amplifier_fault_input:
-            self.faults |= FaultBits.AMPLIFIER
+            self._faults |= _F_AMP
         if (
             self.watchdog_enabled
             and self.armed
             and now_s - self.last_valid_s > self.watchdog_timeout_s
         ):
-            self.faults |= FaultBits.WATCHDOG
+            self._faults |= _F_WATCHDOG
 
     @property
     def output_a(self) -> tuple[float, float, float, float]:
         """Coil currents actually driven."""
-        if self.faults or not self.bits & CommandBits.ENABLE:
+        if self._faults or not self.bits & _ENABLE:
             return ZERO4
         return self.current_cmd_a  # type: ignore[return-value]
 
     def status(self, lockstep: bool) -> StatusBits:
-        s = StatusBits(0)
-        if self.bits & CommandBits.ENABLE and not self.faults:
-            s |= StatusBits.ENABLED
-        if self.faults:
-            s |= StatusBits.FAULT
+        return StatusBits(self.status_int(lockstep))
+
+    def status_int(self, lockstep: bool) -> int:
+        s = 0
+        if self.bits & _ENABLE and not self._faults:
+            s |= 0x1  # ENABLED
+        if self._faults:
+            s |= 0x2  # FAULT
         if self.estop_input:
-            s |= StatusBits.ESTOP_INPUT
+            s |= 0x4  # ESTOP_INPUT
         if lockstep:
-            s |= StatusBits.LOCKSTEP
+            s |= 0x8  # LOCKSTEP
         if self.armed:
-            s |= StatusBits.WATCHDOG_ARMED
+            s |= 0x10  # WATCHDOG_ARMED
         return s

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import random
+import struct
 from dataclasses import dataclass
 
 from control.design import Design
@@ -24,6 +25,18 @@ MODES = ("realtime", "lockstep")
 _ENC_NAMES = tuple(f"encoder{i}_counts" for i in R.BRAKES)
 _CUR_NAMES = tuple(f"brake{i}_current_a" for i in R.BRAKES)
 _CMD_NAMES = tuple(f"brake{i}_current_cmd_a" for i in R.BRAKES)
+_INPUT_NAMES = (
+    "status",
+    "faults",
+    "heartbeat_echo",
+    "late_steps",
+    "sample_counter",
+    "plant_time_us",
+    "force_x_n",
+    "force_y_n",
+    *_ENC_NAMES,
+    *_CUR_NAMES,
+)
 LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
 WATCHDOG_RANGE_MS = (1, 60000)
 
@@ -37,6 +50,64 @@ class ModbusError(Exception):
 
 
 ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE, GATEWAY_TARGET = 1, 2, 3, 0x0B
+
+
+class _InputPacker:
+    """Writes a fixed list of signals into the register images with one struct call per unit.
+
+    Equivalent to ``RegisterMap.encode_into`` (the test suite checks both give the same words)
+    but cheaper: the input image is refreshed on every lockstep period. Only maps whose 32-bit
+    signals are high-word-first and whose inputs have no gaps qualify; others use
+    ``encode_into``.
+    """
+
+    _CODES = {
+        R.DType.UINT16: "H",
+        R.DType.INT16: "h",
+        R.DType.UINT32: "I",
+        R.DType.INT32: "i",
+        R.DType.FLOAT32: "f",
+    }
+
+    def __init__(self, regmap: R.RegisterMap, names: tuple[str, ...]):
+        self.names = names
+        self.ok = all(
+            regmap[n].words == 1 or regmap[n].word_order is R.WordOrder.HIGH_FIRST for n in names
+        )
+        self.units = []
+        for u in sorted({regmap[n].unit_id for n in names}):
+            sig = sorted(
+                (regmap[n] for n in names if regmap[n].unit_id == u), key=lambda x: x.address
+            )
+            fmt, pos, order, scales = ">", sig[0].address, [], []
+            for x in sig:
+                if x.address != pos:
+                    self.ok = False  # a gap or an overlap: leave it to encode_into
+                fmt += self._CODES[x.dtype]
+                pos = x.end
+                order.append(names.index(x.name))
+                scales.append(None if x.dtype is R.DType.FLOAT32 or x.scale == 1.0 else x.scale)
+            start = sig[0].address
+            n_words = pos - start
+            self.units.append(
+                (
+                    u,
+                    start,
+                    n_words,
+                    struct.Struct(fmt),
+                    struct.Struct(f">{n_words}H"),
+                    tuple(order),
+                    tuple(scales),
+                )
+            )
+
+    def pack_into(self, images, values) -> None:
+        for u, start, n_words, st, words_st, order, scales in self.units:
+            raw = [
+                values[i] if sc is None else round(values[i] / sc)
+                for i, sc in zip(order, scales, strict=True)
+            ]
+            images[u][start : start + n_words] = words_st.unpack(st.pack(*raw))
 
 
 @dataclass(frozen=True, slots=True)
@@ -116,6 +187,7 @@ class EmulatedRig:
         self.frozen_mask = 0
         self._frozen_counts: list[int] = [0, 0, 0, 0]
         self._dirty = True
+        self._packer = _InputPacker(self.regmap, _INPUT_NAMES)
         self._write_values(
             {
                 "map_version": R.MAP_VERSION,
@@ -142,20 +214,22 @@ class EmulatedRig:
         fx, fy = sensors.force_reading(self.plant, st, self.rng)
         cur = sensors.brake_currents_a(self.plant, st)
         wrap = [((c + 2**31) % 2**32) - 2**31 for c in counts]
-        vals = {
-            "status": int(self.amp.status(self.lockstep)),
-            "faults": int(self.amp.faults),
-            "heartbeat_echo": self.amp.last_heartbeat or 0,
-            "late_steps": self.late_steps % 2**32,
-            "sample_counter": self.sample_counter % 2**32,
-            "plant_time_us": round(st.t_s * 1e6) % 2**32,
-            "force_x_n": fx if math.isfinite(fx) else 0.0,
-            "force_y_n": fy if math.isfinite(fy) else 0.0,
-        }
-        for i in range(4):
-            vals[_ENC_NAMES[i]] = wrap[i]
-            vals[_CUR_NAMES[i]] = min(cur[i], 65.535)
-        self._write_values(vals)
+        vals = [
+            self.amp.status_int(self.lockstep),
+            self.amp._faults,
+            self.amp.last_heartbeat or 0,
+            self.late_steps % 2**32,
+            self.sample_counter % 2**32,
+            round(st.t_s * 1e6) % 2**32,
+            fx if math.isfinite(fx) else 0.0,
+            fy if math.isfinite(fy) else 0.0,
+            *wrap,
+            *(min(c, 65.535) for c in cur),
+        ]
+        if self._packer.ok:
+            self._packer.pack_into(self.image, vals)
+        else:
+            self._write_values(dict(zip(_INPUT_NAMES, vals, strict=True)))
         self._dirty = False
 
     # -- Modbus-facing API -------------------------------------------------------------------

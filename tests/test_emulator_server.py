@@ -333,3 +333,34 @@ def test_cli_prints_where_it_listens_and_rejects_bad_input() -> None:
         timeout=60,
     )
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP], ids=lambda m: m.name)
+def test_fast_input_packer_matches_the_map(regmap) -> None:
+    from emulator.rig import _INPUT_NAMES, _InputPacker
+
+    packer = _InputPacker(regmap, _INPUT_NAMES)
+    assert packer.ok
+    vals = [
+        0x1F,
+        0x5,
+        65535,
+        2**32 - 1,
+        123,
+        2**31 + 5,
+        -2.5,
+        1e-3,
+        -(2**31),
+        2**31 - 1,
+        0,
+        -7,
+        0.0,
+        1.234,
+        2.0,
+        65.535,
+    ]
+    fast = {u: [0] * 80 for u in regmap.unit_ids}
+    slow = {u: [0] * 80 for u in regmap.unit_ids}
+    packer.pack_into(fast, vals)
+    regmap.encode_into(slow, dict(zip(_INPUT_NAMES, vals, strict=True)))
+    assert fast == slow
