@@ -41,6 +41,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
+from device.registers import FaultBits
 
 from .cycle import CycleConfig, CycleResult, compute_cycle
 from .estimator import VelocityEstimator, VelocityFilter
@@ -629,7 +630,7 @@ class ControlLoop:
         self._last_counter = frame.counter
         self._last_frame = frame
         if frame.faults and self.state is not S.FAULTED:
-            self._latch(f"amplifier fault bits 0x{frame.faults:x}")
+            self._latch(f"amplifier fault bits 0x{frame.faults:x} ({fault_names(frame.faults)})")
         vals = frame.theta_b_rad + frame.force_n
         if not all(math.isfinite(x) for x in vals) and self.state is not S.FAULTED:
             self._latch("non-finite sensor data (NaN/inf)")
@@ -749,6 +750,11 @@ class ControlLoop:
                 "penetration_m": r.max_penetration_m,
                 "state": self.state.value,
             })
+
+
+def fault_names(bits: int) -> str:
+    names = [f.name for f in FaultBits if f.value & bits]
+    return "|".join(n for n in names if n) or "unknown"
 
 
 def wall_to_dict(w: Wall) -> dict:

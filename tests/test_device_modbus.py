@@ -1,0 +1,139 @@
+"""ModbusDevice against the emulator over real loopback TCP (lockstep, in-thread server)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from control.design import load_design
+from device.modbus import ModbusDevice, parse_rig_url
+from device.profile import ProfileError, load_profile
+from device.protocol import BrakeCommand, DeviceDisconnected, DeviceException, DeviceTimeout
+from device.registers import SPLIT_MAP, FaultBits
+from emulator.server import run_emulator_in_thread
+
+DESIGN = load_design("after")
+PROFILE = load_profile(None, DESIGN.limits)
+SCRIPT = {"hand": {"start_m": [0.28, 0.12], "segments": [
+    {"kind": "line", "to_m": [0.25, 0.05], "speed_m_per_s": 0.1}]}, "fidelity": "kinematic"}
+
+
+def _cmd(hb, cur=(0.0, 0.0, 0.0, 0.0), **kw):
+    return BrakeCommand(cur, hb, **kw)
+
+
+@pytest.fixture()
+def emu():
+    with run_emulator_in_thread(design="after", mode="lockstep", script=SCRIPT) as e:
+        yield e
+
+
+def test_fc23_exchange_advances_lockstep_and_unwraps(emu):
+    dev = ModbusDevice("127.0.0.1", emu.port, PROFILE, timeout_s=2.0)
+    dev.connect()
+    try:
+        assert dev.fc23 and dev.info()["transactions_per_cycle"] == 1
+        f0 = dev.read()
+        frames = [dev.exchange(_cmd(hb)) for hb in range(1, 51)]
+        assert [f.counter - f0.counter for f in frames] == list(range(1, 51))
+        assert math.isclose(frames[-1].t_s - f0.t_s, 0.050, abs_tol=1e-9)
+        assert frames[-1].heartbeat_echo == 50
+        # a repeated heartbeat is not a new command: the plant does not advance (stale)
+        again = dev.exchange(_cmd(50))
+        assert again.counter == frames[-1].counter
+        # the handle follows the kinematic script: the angles move, consistently with the rig
+        assert frames[-1].theta_b_rad != f0.theta_b_rad
+        assert frames[-1].faults == 0
+    finally:
+        dev.close()
+
+
+def test_split_map_uses_several_transactions():
+    with run_emulator_in_thread(design="after", mode="lockstep", script=SCRIPT,
+                                regmap=SPLIT_MAP) as e:
+        prof = load_profile({"register_map": "split"}, DESIGN.limits)
+        dev = ModbusDevice("127.0.0.1", e.port, prof, timeout_s=2.0)
+        dev.connect()
+        try:
+            assert not dev.fc23 and dev.info()["transactions_per_cycle"] == 4
+            f1 = dev.exchange(_cmd(1, (0.1, 0.2, 0.3, 0.4)))
+            f2 = dev.exchange(_cmd(2, (0.1, 0.2, 0.3, 0.4)))
+            assert f2.counter == f1.counter + 1
+            assert f2.current_a == pytest.approx((0.1, 0.2, 0.3, 0.4), abs=1e-3)
+        finally:
+            dev.close()
+
+
+def test_faults_over_the_wire(emu):
+    dev = ModbusDevice("127.0.0.1", emu.port, PROFILE, timeout_s=0.05)
+    dev.connect()
+    try:
+        dev.exchange(_cmd(1))
+        emu.inject(amplifier_fault=True)
+        f = dev.exchange(_cmd(2))
+        assert f.faults & FaultBits.AMPLIFIER
+        emu.inject(amplifier_fault=False, estop=True)
+        assert dev.exchange(_cmd(3)).faults & FaultBits.ESTOP
+        emu.inject(estop=False)
+        dev.exchange(_cmd(4, fault_reset=True))
+        assert dev.exchange(_cmd(5)).faults == 0
+        # over-current: a command above the amplifier limit latches OVER_CURRENT
+        raw = ModbusDevice("127.0.0.1", emu.port, load_profile({"current_max_a": 100.0}),
+                           timeout_s=0.05)
+        raw.connect()
+        assert raw.exchange(_cmd(6, (5.0, 0, 0, 0))).faults & FaultBits.OVER_CURRENT
+        raw.close()
+        # reply delay beyond the timeout: DeviceTimeout, and the socket is dropped
+        emu.inject(reply_delay_s=0.2)
+        with pytest.raises(DeviceTimeout, match="no reply"):
+            dev.exchange(_cmd(7))
+        with pytest.raises(DeviceDisconnected):
+            dev.exchange(_cmd(8))
+        emu.inject(reply_delay_s=0.0)
+        dev.connect()
+        dev.exchange(_cmd(9))
+        emu.inject(drop_connections=True)
+        with pytest.raises((DeviceDisconnected, DeviceTimeout)):
+            for hb in range(10, 20):
+                dev.exchange(_cmd(hb))
+    finally:
+        dev.close()
+
+
+def test_modbus_exception_names_unit_and_address(emu):
+    prof = load_profile({"unit_ids": {"1": 7}}, DESIGN.limits)  # no unit 7 on the emulator
+    dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=0.5)
+    with pytest.raises(DeviceException, match="unit 7"):
+        dev.connect()
+    dev.close()
+
+
+def test_lost_connection_and_refused():
+    with run_emulator_in_thread(design="after", mode="lockstep", script=SCRIPT) as e:
+        port = e.port
+        dev = ModbusDevice("127.0.0.1", port, PROFILE, timeout_s=0.2)
+        dev.connect()
+        dev.exchange(_cmd(1))
+    with pytest.raises((DeviceDisconnected, DeviceTimeout)):
+        dev.exchange(_cmd(2))
+    with pytest.raises(DeviceDisconnected, match="refused"):
+        dev.connect()
+
+
+def test_profile_validation_and_urls(tmp_path):
+    with pytest.raises(ProfileError, match="register_map"):
+        load_profile({"register_map": "weird"})
+    with pytest.raises(ProfileError, match="encoder_sign"):
+        load_profile({"encoder_sign": [1, 1, 2, 1]})
+    with pytest.raises(ProfileError, match="timeout_s"):
+        load_profile({"timeout_s": 0})
+    with pytest.raises(ProfileError, match="cannot read"):
+        load_profile(str(tmp_path / "missing.json"))
+    p = load_profile({"torque_max_nm": 5.0, "current_max_a": 1.0,
+                      "torque_constant_nm_per_a": [2, 2, 2, 2]})
+    assert p.effective_torque_max_nm == (2.0, 2.0, 2.0, 2.0)
+    assert p.current_for(10.0, 0) == 1.0
+    assert parse_rig_url("modbus://127.0.0.1:5020") == ("127.0.0.1", 5020)
+    with pytest.raises(ValueError, match="rig"):
+        parse_rig_url("modbus://nohost")
