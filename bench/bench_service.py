@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import http.client
 import json
 import os
 import re
@@ -20,6 +21,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -56,32 +58,54 @@ def loop_row(name: str, before: dict, after: dict) -> str:
             f"{after.get('missed_cycles', 0) - before.get('missed_cycles', 0)} |")
 
 
-async def api_load(base: str, rate_hz: float, seconds: float, path: str) -> np.ndarray:
-    """Open-loop load: one request every 1/rate_hz s regardless of replies; latencies in ms."""
+def api_load(base: str, rate_hz: float, seconds: float, path: str,
+             threads: int = 6) -> tuple[np.ndarray, int, float]:
+    """Paced load: ``threads`` keep-alive connections share a schedule of one request every
+    1/rate_hz s. Latency is measured from the *scheduled* send time, so a stalled server shows
+    up in the figures (no coordinated omission). Returns latencies [ms], errors, achieved rate."""
+    host, port = base.replace("http://", "").split(":")
+    n = int(rate_hz * seconds)
+    t_start = time.perf_counter() + 0.2
     lat: list[float] = []
     errors = 0
-    async with httpx.AsyncClient(base_url=base, timeout=10,
-                                 limits=httpx.Limits(max_connections=64)) as c:
-        async def one() -> None:
-            nonlocal errors
-            t0 = time.perf_counter()
-            try:
-                r = await c.get(path)
-                r.raise_for_status()
-                lat.append((time.perf_counter() - t0) * 1e3)
-            except httpx.HTTPError:
-                errors += 1
+    lock = threading.Lock()
+    next_i = [0]
 
-        tasks = []
-        t_start = time.perf_counter()
-        n = int(rate_hz * seconds)
-        for i in range(n):
-            delay = t_start + i / rate_hz - time.perf_counter()
+    def worker() -> None:
+        nonlocal errors
+        conn = http.client.HTTPConnection(host, int(port), timeout=10)
+        while True:
+            with lock:
+                i = next_i[0]
+                next_i[0] += 1
+            if i >= n:
+                break
+            t_sched = t_start + i / rate_hz
+            delay = t_sched - time.perf_counter()
             if delay > 0:
-                await asyncio.sleep(delay)
-            tasks.append(asyncio.create_task(one()))
-        await asyncio.gather(*tasks)
-        achieved = n / (time.perf_counter() - t_start)
+                time.sleep(delay)
+            try:
+                conn.request("GET", path)
+                r = conn.getresponse()
+                r.read()
+                ok = r.status == 200
+            except (OSError, http.client.HTTPException):
+                ok = False
+                conn.close()
+                conn = http.client.HTTPConnection(host, int(port), timeout=10)
+            with lock:
+                if ok:
+                    lat.append((time.perf_counter() - t_sched) * 1e3)
+                else:
+                    errors += 1
+        conn.close()
+
+    ths = [threading.Thread(target=worker) for _ in range(threads)]
+    for t in ths:
+        t.start()
+    for t in ths:
+        t.join()
+    achieved = n / (time.perf_counter() - t_start)
     return np.array(lat), errors, achieved
 
 
@@ -176,10 +200,10 @@ def main() -> int:
             time.sleep(T)
             rows.append(loop_row("loop alone (experiment running)", b, loop_figures(c)))
             b = loop_figures(c)
-            lat, errors, achieved = asyncio.run(api_load(base, args.rate, T, "/api/bench"))
+            lat, errors, achieved = api_load(base, args.rate, T, "/api/bench")
             rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/bench", b, loop_figures(c)))
             b = loop_figures(c)
-            lat2, errors2, achieved2 = asyncio.run(api_load(base, args.rate, T, "/api/queue"))
+            lat2, errors2, achieved2 = api_load(base, args.rate, T, "/api/queue")
             rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/queue", b, loop_figures(c)))
             ws = {}
             for n in (1, 10):
@@ -209,7 +233,7 @@ def main() -> int:
             proc.stdout.close()
     print(f"# bench_service — rig {args.rig}, {T:g} s per phase, {os.cpu_count()} CPUs "
           "(shared with other engineers: noisy)\n")
-    print("## API latency (open-loop load from a separate process)\n")
+    print("## API latency (paced load from a separate process; from scheduled send time)\n")
     print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors |")
     print("|---|---|---|---|---|---|---|")
     for name, lt, er, ac in (("GET /api/bench", lat, errors, achieved),

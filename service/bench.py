@@ -62,6 +62,12 @@ class BenchGateway:
             except self._errors as exc:
                 raise BenchRefused(str(exc) or type(exc).__name__) from exc
 
+    def cached_status(self, max_age_s: float) -> dict[str, Any] | None:
+        st = self._status
+        if st is not None and time.monotonic() - self._status_t <= max_age_s:
+            return st
+        return None
+
     def status(self, max_age_s: float = 0.0) -> dict[str, Any]:
         """Bench status; a cached copy no older than ``max_age_s`` when that is > 0."""
         now = time.monotonic()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
@@ -15,19 +16,28 @@ from ..bench import BenchGateway
 router = APIRouter(prefix="/api", tags=["bench"])
 
 
+async def _status(bench: BenchGateway) -> dict[str, Any]:
+    # Reads are served from a status at most 100 ms old (the telemetry hub refreshes it five
+    # times a second), so many viewers cost the bench process nothing; a command clears it.
+    st = bench.cached_status(max_age_s=0.1)
+    if st is None:
+        st = await asyncio.to_thread(bench.status)
+    return st
+
+
 @router.get("/bench", summary="Bench state, fault, rig, loop statistics, current experiment")
-def get_bench(bench: deps.BenchDep) -> dict[str, Any]:
-    return bench.status(max_age_s=0.05)
+async def get_bench(bench: deps.BenchDep) -> dict[str, Any]:
+    return await _status(bench)
 
 
 @router.get("/bench/rig", summary="Rig connection")
-def get_rig(bench: deps.BenchDep) -> dict[str, Any]:
-    return bench.status(max_age_s=0.05).get("rig") or {}
+async def get_rig(bench: deps.BenchDep) -> dict[str, Any]:
+    return (await _status(bench)).get("rig") or {}
 
 
 @router.get("/bench/loop", summary="Loop statistics: achieved rate, lateness, overruns")
-def get_loop(bench: deps.BenchDep) -> dict[str, Any]:
-    return bench.status(max_age_s=0.05).get("loop") or {}
+async def get_loop(bench: deps.BenchDep) -> dict[str, Any]:
+    return (await _status(bench)).get("loop") or {}
 
 
 def _after(bench: BenchGateway, method: str) -> dict[str, Any]:

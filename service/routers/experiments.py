@@ -23,10 +23,8 @@ DocBody = Body(description="an experiment document (see control.experiment)",
 
 def _with_progress(rec: dict[str, Any], bench: BenchGateway) -> dict[str, Any]:
     if rec["status"] == "running":
-        try:
-            cur = bench.status(max_age_s=0.2).get("experiment") or {}
-        except Exception:  # status is best effort here; the record is the truth
-            cur = {}
+        # progress from the status the telemetry hub refreshes (no call into the bench here)
+        cur = (bench.cached_status(max_age_s=1.0) or {}).get("experiment") or {}
         if cur.get("id") == rec["id"]:
             rec = {**rec, "progress": cur.get("progress")}
     return rec
@@ -49,13 +47,13 @@ def queue_experiment(doc: Annotated[dict[str, Any], DocBody], store: deps.StoreD
 
 @router.get("/experiments", response_model=list[Experiment],
             summary="History: finished and running experiments, newest first")
-def history(store: deps.StoreDep, bench: deps.BenchDep,
+async def history(store: deps.StoreDep, bench: deps.BenchDep,
             limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict[str, Any]]:
     return [_with_progress(r, bench) for r in store.history(limit)]
 
 
 @router.get("/experiments/{eid}", response_model=Experiment)
-def get_experiment(eid: str, store: deps.StoreDep,
+async def get_experiment(eid: str, store: deps.StoreDep,
                    bench: deps.BenchDep) -> dict[str, Any]:
     return _with_progress(store.get(eid), bench)
 
@@ -86,7 +84,7 @@ def run_now(eid: str, runner: deps.RunnerDep) -> dict[str, str]:
 
 
 @router.get("/queue", response_model=QueueState, summary="The queue, in running order")
-def get_queue(store: deps.StoreDep, runner: deps.RunnerDep,
+async def get_queue(store: deps.StoreDep, runner: deps.RunnerDep,
               bench: deps.BenchDep) -> dict[str, Any]:
     cur = store.running()
     return {"running": runner.queue_running, "note": runner.note,
