@@ -65,6 +65,7 @@ class Bench:
             self.mode = cfg.get("emulator_mode", "realtime")
         self.rate_hz = float(cfg.get("rate_hz", 1000.0))
         self.emulator = None
+        self._retired = None
         self.log = LogWriter(self.data_dir)
         self.last_started: str | None = None
         device = self._make_device(scene_doc=None)
@@ -92,17 +93,22 @@ class Bench:
         if self.rig == "emulator":
             from .emulatorproc import EmulatorProcess
 
-            if self.emulator is not None:
-                self.emulator.stop()
+            old = self.emulator
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
                                                   self.rate_hz, self.data_dir)
+            self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
             return ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
         return ModbusDevice.from_url(self.rig, self.profile, timeout)
 
     def _swap_rig(self, scene_doc: dict | None) -> None:
         """Restart the emulator with a new scene and hand the loop the new device (idle only)."""
         dev = self._make_device(scene_doc)
-        self.loop.request("swap_device", dev, timeout_s=10.0)
+        try:
+            self.loop.request("swap_device", dev, timeout_s=10.0)
+        finally:
+            old, self._retired = self._retired, None
+            if old is not None:
+                old.stop()
         t_end = time.monotonic() + 10.0
         while time.monotonic() < t_end:
             st = self.loop.status()
@@ -229,6 +235,9 @@ class Bench:
 
 def serve(cfg: dict) -> None:
     sys.setswitchinterval(0.0005)
+    import logging
+
+    logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # faults are reported, not logged
     authkey = bytes.fromhex(cfg["authkey"])
     listener = Listener(("127.0.0.1", 0), authkey=authkey)
     bench = None

@@ -1,0 +1,225 @@
+"""``brakebench run`` (an experiment, headless) and ``brakebench timing`` (cyclictest-style).
+
+Both drive the bench process through :class:`runtime.client.BenchClient` only.
+
+* ``run EXPERIMENT.json [--design D] [--controller C] [--rig emulator|modbus://HOST:PORT]
+  [--realtime] [--summary-json] [--data-dir DIR]`` — against the emulator in lockstep by
+  default (``--realtime`` for wall-clock time); writes the log under
+  ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON object). Exit 0
+  when the experiment completed, 1 when it faulted or was stopped.
+* ``timing [--rate HZ] [--seconds S] [--http-load RPS] [--json] [--rig …]`` — runs the loop
+  over Modbus TCP against the emulator in realtime mode (its own processes) and reports
+  achieved rate, wake-up lateness p50/p99/p99.9, overruns, FC23 round trip, compute per
+  cycle and the real-time settings obtained. ``--http-load`` adds a FastAPI process answering
+  RPS requests per second while it measures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from control.experiment import CONTROLLERS, parse_experiment
+
+SUMMARY_KEYS = ("status", "reason", "duration_s", "max_gamma_deg", "stuck_s",
+                "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz", "overruns",
+                "log_path")
+
+
+def _clean(v: Any) -> Any:
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: _clean(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_clean(x) for x in v]
+    return v
+
+
+def _load_doc(path: str) -> dict:
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"{path}: an experiment must be a JSON object")
+    return doc
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from runtime.client import BenchError
+
+    try:
+        return _run(args)
+    except BenchError as exc:
+        print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from runtime.client import BenchClient
+
+    doc = _load_doc(args.experiment)
+    if args.design:
+        doc["design"] = args.design
+    if args.controller:
+        doc["controller"] = args.controller
+    exp = parse_experiment(doc)  # one-line error naming the field, before any process starts
+    design = doc.get("design", "after")
+    data_dir = Path(args.data_dir) if args.data_dir else Path("data")
+    design_name = design if isinstance(design, str) else design.get("name", "custom")
+    exp_id = f"{exp.name}-{Path(str(design_name)).stem}-{exp.controller}-{time.strftime('%Y%m%dT%H%M%S')}"
+    mode = "realtime" if args.realtime else "lockstep"
+    client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
+                               emulator_mode=mode, data_dir=data_dir,
+                               rate_hz=exp.control_rate_hz, controller=exp.controller,
+                               realtime=args.realtime)
+    try:
+        client.start_experiment(exp_id, doc)
+        # lockstep runs as fast as the CPU allows; allow generously for a shared machine
+        summary = client.wait_experiment(timeout_s=max(60.0, 30.0 * exp.duration_s))
+        if summary is None:
+            client.stop_experiment()
+            summary = client.wait_experiment(timeout_s=30.0) or {
+                "status": "cancelled", "reason": "timed out waiting for the experiment"}
+    finally:
+        client.close()
+    summary = _clean(summary)
+    if args.summary_json:
+        print(json.dumps(summary))
+    else:
+        for k in SUMMARY_KEYS:
+            v = summary.get(k)
+            print(f"{k:>24}: {round(v, 6) if isinstance(v, float) else v}")
+    return 0 if summary.get("status") == "completed" else 1
+
+
+def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
+    p = subprocess.Popen([sys.executable, "-m", "runtime.httpload", "--rps", str(rps),
+                          "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout is not None
+    line = p.stdout.readline()
+    if "port" not in line:
+        p.kill()
+        raise OSError("http load process did not start")
+    return p
+
+
+def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: str = "emulator",
+                   design: str = "after", realtime: bool = True) -> dict:
+    """Run the loop idle (zero currents, every cycle one FC23) and return its timing."""
+    from runtime.client import BenchClient
+
+    with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:
+        client = BenchClient.spawn(rig=rig, design=design, emulator_mode="realtime",
+                                   data_dir=tmp, rate_hz=rate_hz, realtime=realtime)
+        load = None
+        try:
+            time.sleep(1.0)  # let both processes settle
+            if http_rps > 0:
+                load = _start_http_load(http_rps, seconds + 2.0)
+            t0 = client.timing()
+            time.sleep(seconds)
+            t1 = client.timing()
+            st = client.status()
+        finally:
+            client.close()
+            load_result = None
+            if load is not None:
+                out, _ = load.communicate(timeout=60)
+                lines = [ln for ln in out.splitlines() if ln.strip()]
+                load_result = json.loads(lines[-1]) if lines else None
+    cycles = t1["cycles"] - t0["cycles"]
+    return {
+        "rate_hz": rate_hz,
+        "seconds": seconds,
+        "http_load_rps": http_rps,
+        "http_load": load_result,
+        "achieved_hz": t1["achieved_hz_window"] if "achieved_hz_window" in t1 else None,
+        "cycles": cycles,
+        "overruns": t1["overruns"] - t0["overruns"],
+        "overrun_pct": 100.0 * (t1["overruns"] - t0["overruns"]) / max(1, cycles),
+        "missed_cycles": t1["missed_cycles"] - t0["missed_cycles"],
+        "io_errors": t1["io_errors"] - t0["io_errors"],
+        "lateness_us": t1["lateness_us"],
+        "period_us": t1["period_us"],
+        "roundtrip_us": t1["roundtrip_us"],
+        "compute_us": t1["compute_us"],
+        "realtime": t1["realtime"],
+        "device": t1["device"],
+        "state": st["state"],
+        "fault": st["fault"],
+    }
+
+
+def cmd_timing(args: argparse.Namespace) -> int:
+    from runtime.client import BenchError
+
+    try:
+        return _timing(args)
+    except BenchError as exc:
+        print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        return 1
+
+
+def _timing(args: argparse.Namespace) -> int:
+    if not 50 <= args.rate <= 5000:
+        raise ValueError(f"--rate: must be in [50, 5000] Hz, got {args.rate:g}")
+    if not 1 <= args.seconds <= 3600:
+        raise ValueError(f"--seconds: must be in [1, 3600] s, got {args.seconds:g}")
+    if not 0 <= args.http_load <= 5000:
+        raise ValueError(f"--http-load: must be in [0, 5000] req/s, got {args.http_load:g}")
+    r = _clean(measure_timing(args.rate, args.seconds, args.http_load, args.rig, args.design,
+                              not args.no_rt))
+    if args.json:
+        print(json.dumps(r))
+        return 0
+    f = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
+    print(f"loop {args.rate:g} Hz for {args.seconds:g} s, http load {args.http_load:g} req/s"
+          + (f" (achieved {r['http_load']['achieved_rps']:.0f})" if r.get("http_load") else ""))
+    print(f"  achieved_hz   {r['achieved_hz']:.1f}   cycles {r['cycles']}   overruns "
+          f"{r['overruns']} ({r['overrun_pct']:.3f} %)   missed {r['missed_cycles']}"
+          f"   io_errors {r['io_errors']}")
+    for key in ("lateness_us", "roundtrip_us", "compute_us", "period_us"):
+        d = r[key]
+        print(f"  {key:<13} p50 {f(d, 'p50'):>6}  p99 {f(d, 'p99'):>6}  p99.9 {f(d, 'p999'):>6}"
+              f"  max {f(d, 'max'):>6}")
+    rt = r["realtime"]
+    print(f"  realtime: SCHED_FIFO {'yes' if rt.get('sched_fifo') else 'no'}, "
+          f"cpu_dma_latency {'held at 0' if rt.get('cpu_dma_latency') else 'no'}"
+          + ("; " + "; ".join(rt.get("notes", [])) if rt.get("notes") else ""))
+    print(f"  state after: {r['state']}" + (f" (fault: {r['fault']})" if r["fault"] else ""))
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run an experiment headless (emulator in lockstep by default)")
+    p.add_argument("experiment", help="experiment JSON (see control/experiment.py)")
+    p.add_argument("--design", help="built-in design (before, after) or design JSON file")
+    p.add_argument("--controller", choices=CONTROLLERS)
+    p.add_argument("--rig", default="emulator", help="emulator (default) or modbus://HOST:PORT")
+    p.add_argument("--profile", help="device profile JSON (device/profile.py)")
+    p.add_argument("--realtime", action="store_true",
+                   help="emulator in realtime mode, SCHED_FIFO if permitted (default: lockstep)")
+    p.add_argument("--data-dir", help="where logs go (default ./data)")
+    p.add_argument("--summary-json", action="store_true", help="print the summary as one JSON")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("timing", help="loop timing against the emulator (like cyclictest)")
+    p.add_argument("--rate", type=float, default=1000.0, help="loop rate in Hz (default 1000)")
+    p.add_argument("--seconds", type=float, default=10.0, help="measurement time (default 10)")
+    p.add_argument("--http-load", type=float, default=0.0, metavar="RPS",
+                   help="also load a FastAPI process with RPS requests/s")
+    p.add_argument("--rig", default="emulator")
+    p.add_argument("--design", default="after")
+    p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_timing)
