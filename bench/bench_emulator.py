@@ -3,6 +3,7 @@ the three targets. Prints markdown tables (copied into docs/emulator.md).
 
     .venv/bin/python bench/bench_emulator.py            # everything (~5 min on 2 cores)
     .venv/bin/python bench/bench_emulator.py --quick    # no 1 us rows, a 60 s "hour"
+    .venv/bin/python bench/bench_emulator.py --only targets   # one section
 
 The scene is the paper's Sec. 8 wall following: the wall x = 0.3 m (normal -x), the hand moves
 to x = 0.31 m, then presses +x with 8 N while moving along -y at 0.05 m/s. The brakes are driven
@@ -105,6 +106,20 @@ def err_mm(a, b) -> float:
     return 1e3 * max(math.hypot(p[0] - q[0], p[1] - q[1]) for p, q in zip(a, b, strict=True))
 
 
+def stick_drift_mm(cfg: PlantConfig, dt: float, seconds: float = 0.5) -> float:
+    """All brakes at 2 A, the hand presses 4 N along +x: the exact answer is no motion."""
+    hold = {"kind": "hold", "duration_s": seconds, "press_n": [4.0, 0.0]}
+    hand = parse_hand({"start_m": [0.28, 0.12], "stiffness_n_per_m": 400.0,
+                       "damping_ns_per_m": 0.0, "segments": [hold]})
+    plant = Plant(DESIGN, hand, cfg)
+    s = plant.initial_state()
+    x0, y0 = s.position_m
+    cmd = PlantCommand((2.0,) * 4)
+    for _ in range(round(seconds / dt)):
+        s = plant.step(s, cmd, dt)
+    return 1e3 * math.hypot(s.position_m[0] - x0, s.position_m[1] - y0)
+
+
 def speed_accuracy(quick: bool) -> None:
     steps = [1e-5, 1e-4, 2.5e-4, 5e-4, 1e-3] if quick else [1e-6, 1e-5, 1e-4, 2.5e-4, 5e-4, 1e-3]
     ref_dt = steps[0]
@@ -121,10 +136,11 @@ def speed_accuracy(quick: bool) -> None:
         f"implicit, rigid, dt = {ref_dt * 1e6:g} us)\n"
     )
     print(
-        "| dt | integrator | fidelity | real-time factor | wall s per sim s | max error vs ref [mm] "
+        "| dt | integrator | fidelity | simulated [s] | real-time factor | wall s per sim s "
+        "| max error vs ref [mm] | held handle drift [mm] "
         "| max speed [rad/s] | verdict |"
     )
-    print("|---:|---|---|---:|---:|---:|---:|---|")
+    print("|---:|---|---|---:|---:|---:|---:|---:|---:|---|")
     for dt in steps:
         for fname, fid in fids.items():
             for integ in ("implicit", "karnopp"):
@@ -134,8 +150,12 @@ def speed_accuracy(quick: bool) -> None:
                 traj, wall, ok, vmax, _ = run(PlantConfig(fidelity=fid, integrator=integ), dt, sim)
                 e = err_mm(traj, ref[: len(traj)])
                 rtf = sim / wall
+                drift = stick_drift_mm(PlantConfig(fidelity=fid, integrator=integ), dt,
+                                       0.5 if dt >= 1e-5 else 0.05)
                 if not ok or vmax > 100:
                     verdict = "UNSTABLE"
+                elif drift > 0.1:
+                    verdict = "no stick (creeps)"
                 elif e > 5.0:
                     verdict = "inaccurate (> 5 mm)"
                 else:
@@ -144,7 +164,8 @@ def speed_accuracy(quick: bool) -> None:
                     verdict = "reference"
                 label = "-" if fname == "kinematic" else integ
                 print(
-                    f"| {dt * 1e6:g} us | {label} | {fname} | {rtf:.2f}x | {1 / rtf:.3f} | {e:.3f} | "
+                    f"| {dt * 1e6:g} us | {label} | {fname} | {sim:g} | {rtf:.2f}x | {1 / rtf:.3f} "
+                    f"| {e:.3f} | {'-' if fname == 'kinematic' else f'{drift:.3f}'} | "
                     f"{vmax:.3g} | {verdict} |"
                 )
             sys.stdout.flush()
@@ -154,7 +175,7 @@ def components() -> None:
     dt = 1e-3
     base_cfg = PlantConfig(fidelity=Fidelity(level="rigid", encoder_quantisation=False))
     base, *_ = run(base_cfg, dt)
-    print(f"\n### What each component costs and changes (dt = 1 ms, implicit; median of 5 runs)\n")
+    print("\n### What each component costs and changes (dt = 1 ms, implicit; median of 5 runs)\n")
     print("| configuration | real-time factor | change of trajectory vs plain rigid [mm] |")
     print("|---|---:|---:|")
     rows = [
@@ -248,20 +269,11 @@ def extremes(quick: bool) -> None:
             print(f"| q_dot = ({v:g}, {-v:g}) rad/s, {integ} | v after one step {s.v} |")
     # one simulated hour: circles with the brakes released
     hour = 60.0 if quick else 3600.0
-    circle = parse_hand(
-        {
-            "start_m": [0.33, 0.05],
-            "segments": [
-                {
-                    "kind": "circle",
-                    "center_m": [0.3, 0.05],
-                    "radius_m": 0.03,
-                    "speed_m_per_s": 0.1,
-                    "turns": hour * 0.1 / (2 * math.pi * 0.03),
-                }
-            ],
-        }
-    )
+    turns = hour * 0.1 / (2 * math.pi * 0.03)
+    n_seg = math.ceil(turns / 100)  # the schema allows at most 100 turns per segment
+    seg = {"kind": "circle", "center_m": [0.3, 0.05], "radius_m": 0.03, "speed_m_per_s": 0.1,
+           "turns": turns / n_seg}
+    circle = parse_hand({"start_m": [0.33, 0.05], "segments": [seg] * n_seg})
     plant = Plant(DESIGN, circle, PlantConfig())
     s = plant.initial_state()
     errs = []
@@ -436,6 +448,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--realtime-s", type=float, default=10.0)
+    ap.add_argument("--only", choices=("targets", "components", "speed", "extremes"), default=None)
     args = ap.parse_args()
     import json
     import tempfile
@@ -459,16 +472,21 @@ def main() -> None:
                 }
             )
         )
-        print("\n### Targets\n")
-        print("| target | wanted | measured |")
-        print("|---|---|---|")
-        target_plant_alone()
-        server_cost()
-        target_lockstep_modbus(script)
-        target_realtime(script, args.realtime_s)
-    components()
-    speed_accuracy(args.quick)
-    extremes(args.quick)
+        if args.only in (None, "targets"):
+            print("\n### Targets\n")
+            print("| target | wanted | measured |")
+            print("|---|---|---|")
+            target_plant_alone()
+            server_cost()
+            target_lockstep_modbus(script)
+            target_realtime(script, args.realtime_s)
+    if args.only in (None, "components"):
+        components()
+    if args.only in (None, "speed"):
+        speed_accuracy(args.quick)
+    if args.only in (None, "extremes"):
+        extremes(args.quick)
+    print(f"\n(load average {os.getloadavg()[0]:.2f} at the end)")
 
 
 if __name__ == "__main__":
