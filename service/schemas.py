@@ -13,6 +13,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+Coord = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False)]
+Point2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]  #: metres, |x|, |y| <= 2
+Force = Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)]
 
 
 class Strict(BaseModel):
@@ -93,8 +96,8 @@ class QueueState(BaseModel):
 
 class FmePoint(Strict):
     design: str | dict[str, Any] = "after"
-    points_m: Annotated[list[Vec2], Field(min_length=1, max_length=10000)]
-    fd_n: Vec2 | None = None
+    points_m: Annotated[list[Point2], Field(min_length=1, max_length=10000)]
+    fd_n: Annotated[list[Force], Field(min_length=2, max_length=2)] | None = None
 
 
 EXPERIMENT_EXAMPLE = {
