@@ -124,6 +124,17 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         load = None
         try:
             time.sleep(1.0)  # let both processes settle
+            t_end = time.monotonic() + 10.0
+            while time.monotonic() < t_end:  # a slow start may have latched a fault: clear it
+                st = client.status()
+                if st["state"] == "idle" and st["rig"]["link_ok"]:
+                    break
+                if st["state"] == "faulted" and st["rig"]["link_ok"]:
+                    try:
+                        client.reset_fault()
+                    except Exception:  # noqa: BLE001 - retried until the deadline
+                        pass
+                time.sleep(0.1)
             if http_rps > 0:
                 load = _start_http_load(http_rps, seconds + 2.0)
             t0 = client.timing()

@@ -79,17 +79,31 @@ class ModbusDevice:
                 len(self._cmd_spans) + len(self._in_spans),
                 "timeout_s": self.timeout_s, "profile": self.profile.name}
 
-    def connect(self) -> None:
-        self.close()
-        c = ModbusTcpClient(self.host, port=self.port, timeout=self.timeout_s, retries=0,
+    def _open(self, timeout_s: float) -> ModbusTcpClient:
+        c = ModbusTcpClient(self.host, port=self.port, timeout=timeout_s, retries=0,
                             reconnect_delay=0)
         if not c.connect():
             c.close()
             raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: connection refused")
+        return c
+
+    def connect(self, setup_timeout_s: float = 1.0) -> None:
+        """Open the link. Configuration (watchdog, encoder resolution check) goes over a
+        short-lived connection with a patient timeout; the cycle connection gets the short one.
+        """
+        self.close()
+        c = self._open(max(setup_timeout_s, self.timeout_s))
         self._client = c
+        try:
+            self._configure(c)
+        finally:
+            self._client = None
+            c.close()
+        self._client = self._open(self.timeout_s)
         self._reset_unwrap()
-        cfg = self.regmap.config_spans()
-        if cfg and "watchdog_timeout_ms" in self.regmap:
+
+    def _configure(self, c: ModbusTcpClient) -> None:
+        if "watchdog_timeout_ms" in self.regmap:
             s = self.regmap["watchdog_timeout_ms"]
             words = self.regmap.encode({"watchdog_timeout_ms": self.profile.watchdog_timeout_ms})
             self._call(c.write_registers, s.unit_id, s.address,
@@ -101,7 +115,6 @@ class ModbusDevice:
                             count=s.words, device_id=s.unit_id)
             rig_cpr = self.regmap.decode(s.unit_id, s.address, rr.registers)[s.name]
             if rig_cpr and rig_cpr != self.profile.encoder_counts_per_rev:
-                self.close()
                 raise DeviceError(
                     f"encoder_counts_per_rev: the profile says {self.profile.encoder_counts_per_rev}"
                     f" but the rig reports {rig_cpr} (unit {s.unit_id} @{s.address})")

@@ -1,0 +1,75 @@
+"""``brakebench run`` and ``brakebench timing`` through the real bench and emulator processes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pyarrow.parquet as pq
+import pytest
+
+from brakebench.cli import main
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
+
+
+def _short(tmp_path, **over) -> Path:
+    doc = json.loads(EXAMPLE.read_text())
+    doc["hand"]["segments"][2]["duration_s"] = 0.4  # a short follow keeps the test fast
+    doc.update(over)
+    p = tmp_path / "exp.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def test_run_summary_json_and_log(tmp_path, capsys):
+    exp = _short(tmp_path)
+    rc = main(["run", str(exp), "--design", "before", "--controller", "approximation",
+               "--data-dir", str(tmp_path / "data"), "--summary-json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    s = json.loads(out)
+    for k in ("status", "duration_s", "max_gamma_deg", "stuck_s", "max_penetration_m",
+              "distance_along_wall_m", "achieved_rate_hz", "overruns", "log_path"):
+        assert k in s
+    assert s["status"] == "completed" and s["controller"] == "approximation"
+    assert s["max_penetration_m"] > 0
+    table = pq.read_table(Path(s["log_path"]) / "telemetry.parquet")
+    assert table.num_rows == s["cycles"] or table.num_rows >= s["cycles"]
+    assert json.loads((Path(s["log_path"]) / "meta.json").read_text())["experiment"]["design"] == "before"
+
+
+@pytest.mark.parametrize("argv,field", [
+    (["--controller", "magic"], "controller"),
+])
+def test_run_rejects_bad_arguments(tmp_path, argv, field, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["run", str(_short(tmp_path)), *argv])
+    assert e.value.code == 2
+    assert field in capsys.readouterr().err
+
+
+def test_run_bad_documents_one_line_exit_2(tmp_path, capsys):
+    bad = _short(tmp_path, walls=[{"point_m": [0.3, 0], "normal": [-1, 0],
+                                   "stiffness_n_per_m": -5}])
+    assert main(["run", str(bad), "--data-dir", str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "walls[0].stiffness_n_per_m" in err[0]
+    broken = tmp_path / "broken.json"
+    broken.write_text("{nope")
+    assert main(["run", str(broken)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    assert main(["run", str(tmp_path / "missing.json")]) == 2
+    assert main(["run", str(_short(tmp_path)), "--rig", "modbus://nohost"]) == 2
+    assert "rig" in capsys.readouterr().err
+
+
+def test_timing_json_reports_the_contract(capsys):
+    rc = main(["timing", "--seconds", "1", "--json", "--no-rt"])
+    assert rc == 0
+    r = json.loads(capsys.readouterr().out)
+    for k in ("achieved_hz", "lateness_us", "overruns", "roundtrip_us", "compute_us", "realtime"):
+        assert k in r
+    assert set(r["lateness_us"]) >= {"p50", "p99", "p999"}
+    assert r["cycles"] > 0
+    assert main(["timing", "--rate", "1"]) == 2
