@@ -1,0 +1,305 @@
+"""Loop benchmarks: compute per cycle, velocity filters, control rate vs accuracy, timing, §8.
+
+    .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
+    .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | filters |
+                                                          #   rates | timing | wall
+    .venv/bin/python bench/bench_loop.py --only timing --seconds 60
+    .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
+
+Prints markdown tables. Timing figures depend on the machine *and on what else runs on it*:
+on a shared VM they are noisy; run ``brakebench timing`` on an idle machine to judge yours.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy  # noqa: E402
+from control.design import load_design  # noqa: E402
+from control.estimator import VelocityEstimator, VelocityFilter  # noqa: E402
+from control.experiment import parse_experiment, parse_wall  # noqa: E402
+from control.fme import LABELS  # noqa: E402
+from control.kinematics import brake_angles, inverse_kinematics  # noqa: E402
+from control.passive import ControlParams  # noqa: E402
+
+EXAMPLE = ROOT / "examples" / "wall_following.json"
+PAPER_GAMMA_MAX_DEG = 65.8
+
+
+def pct(a, q):
+    return float(np.percentile(np.asarray(a), q))
+
+
+# ------------------------------------------------------------------------------ compute
+def bench_compute(n: int = 20000) -> None:
+    print("\n## Compute per cycle (µs; estimation + FME + controller), one process, shared CPU\n")
+    print("| controller | design | plain-float p50 | p99 | numpy p50 | p99 |")
+    print("|---|---|---:|---:|---:|---:|")
+    rng = random.Random(1)
+    wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7})
+    for dn in ("after", "before"):
+        d = load_design(dn)
+        ys = np.linspace(-0.08, 0.12, 64)
+        pts = np.stack([np.full_like(ys, 0.3005), ys], axis=1)
+        tb = brake_angles(inverse_kinematics(d, pts).theta, d.k).tolist()
+        for ctrl in ("passive", "approximation", "coercive"):
+            cfg = CycleConfig(d, ctrl)
+            res = {}
+            for name, fn, m in (("fast", compute_cycle, n), ("numpy", compute_cycle_numpy, n // 4)):
+                est = VelocityEstimator(VelocityFilter())
+                ts = []
+                pc = time.perf_counter_ns
+                for k in range(m):
+                    th = tb[k % len(tb)]
+                    fh = (3.0 + rng.random(), -1.0 + 2 * rng.random())
+                    t0 = pc()
+                    om = est.update(k * 1e-3, th) or est.velocity
+                    fn(cfg, (wall,), th, om, fh)
+                    ts.append((pc() - t0) / 1e3)
+                res[name] = ts
+            print(f"| {ctrl} | {dn} | {pct(res['fast'], 50):.1f} | {pct(res['fast'], 99):.1f} "
+                  f"| {pct(res['numpy'], 50):.1f} | {pct(res['numpy'], 99):.1f} |")
+
+
+# ------------------------------------------------------------------------------ filters
+def bench_filters() -> None:
+    print("\n## Velocity estimators: noise against lag (1 kHz, 40 000 counts/rev, shaft "
+          "θ = 0.2 sin(2π·2 t) rad)\n")
+    print("| filter | RMS error [rad/s] | noise (RMS of residual after best shift) [rad/s] "
+          "| lag [ms] |")
+    print("|---|---:|---:|---:|")
+    dt, cpr = 1e-3, 40000
+    t = np.arange(0, 4.0, dt)
+    theta = 0.2 * np.sin(2 * np.pi * 2 * t)
+    true_v = 0.2 * 2 * np.pi * 2 * np.cos(2 * np.pi * 2 * t)
+    q = np.round(theta * cpr / (2 * np.pi)) * 2 * np.pi / cpr
+    cases = [("diff", VelocityFilter(kind="diff")),
+             ("window n=4", VelocityFilter(kind="window", window=4)),
+             ("window n=10", VelocityFilter(kind="window", window=10)),
+             ("lowpass 300 Hz", VelocityFilter(kind="lowpass", cutoff_hz=300)),
+             ("lowpass 150 Hz (default)", VelocityFilter(kind="lowpass", cutoff_hz=150)),
+             ("lowpass 50 Hz", VelocityFilter(kind="lowpass", cutoff_hz=50))]
+    for name, f in cases:
+        est = VelocityEstimator(f, n=1)
+        v = np.array([est.update(tk, [qk])[0] for tk, qk in zip(t, q, strict=True)])
+        sl = slice(500, None)
+        rms = float(np.sqrt(np.mean((v[sl] - true_v[sl]) ** 2)))
+        best = min(range(0, 40), key=lambda s: np.mean((v[sl][s:] - true_v[sl][: len(v[sl]) - s]) ** 2))
+        resid = v[sl][best:] - true_v[sl][: len(v[sl]) - best]
+        print(f"| {name} | {rms:.4f} | {float(np.sqrt(np.mean(resid**2))):.4f} | {best * dt * 1e3:.0f} |")
+
+
+# ------------------------------------------------------------------------------ lockstep runs
+class MemorySink:
+    def __init__(self):
+        self.rows = []
+        self.columns = None
+
+    def begin(self, experiment_id, meta):
+        self.columns = meta["columns"]
+        return "memory"
+
+    def row(self, values):
+        self.rows.append(values)
+
+    def end(self, summary):
+        pass
+
+    def table(self):
+        a = np.array(self.rows, dtype=float)
+        return {c: a[:, j] for j, c in enumerate(self.columns)}
+
+
+def run_lockstep(doc: dict, design: str, controller: str, rate_hz: float = 1000.0):
+    """§8 in lockstep against the in-thread emulator; returns (summary, columns)."""
+    from control.loop import ControlLoop, LoopConfig
+    from device.modbus import ModbusDevice
+    from device.profile import load_profile
+    from emulator.server import run_emulator_in_thread
+
+    doc = {**doc, "design": design, "controller": controller, "control_rate_hz": rate_hz}
+    exp = parse_experiment(doc)
+    d = load_design(design)
+    prof = load_profile(None, d.limits)
+    sink = MemorySink()
+    with run_emulator_in_thread(design=design, mode="lockstep", script=doc,
+                                lockstep_period_us=round(1e6 / rate_hz)) as emu:
+        dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=5.0)
+        cyc = CycleConfig(d, controller, ControlParams(tau_max_nm=prof.effective_torque_max_nm),
+                          prof.torque_constant_nm_per_a, prof.current_max_a)
+        loop = ControlLoop(dev, cyc, LoopConfig(rate_hz=rate_hz, mode="lockstep", realtime=False),
+                           sink=sink)
+        loop.start()
+        try:
+            t_end = time.monotonic() + 30
+            while loop._fresh_cycles < 3 and time.monotonic() < t_end:  # noqa: SLF001
+                time.sleep(0.01)
+            loop.request("start", "bench", exp)
+            while loop.last_summary is None:
+                time.sleep(0.05)
+        finally:
+            loop.stop()
+    return loop.last_summary, sink.table()
+
+
+def normal_force_error(cols, normal=(-1.0, 0.0)) -> float:
+    """RMS over in-contact cycles of (hand push into the wall − brakes' push out of it) [N]."""
+    nx, ny = normal
+    inside = cols["penetration_m"] > 0
+    if not inside.any():
+        return float("nan")
+    push_in = -(cols["fhx_n"] * nx + cols["fhy_n"] * ny)
+    push_out = cols["fdispx_n"] * nx + cols["fdispy_n"] * ny
+    return float(np.sqrt(np.mean((push_in[inside] - push_out[inside]) ** 2)))
+
+
+def bench_rates() -> None:
+    doc = json.loads(EXAMPLE.read_text())
+    print("\n## Control rate vs accuracy (§8 script, design after, coercive, lockstep)\n")
+    print("| rate [Hz] | max penetration [mm] | RMS penetration in contact [mm] "
+          "| normal-force error RMS [N] | max γ [°] | stuck [s] |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for rate in (250.0, 500.0, 1000.0, 2000.0):
+        s, cols = run_lockstep(doc, "after", "coercive", rate)
+        pen = cols["penetration_m"]
+        inside = pen > 0
+        rms_pen = float(np.sqrt(np.mean(pen[inside] ** 2))) if inside.any() else 0.0
+        print(f"| {rate:.0f} | {s['max_penetration_m'] * 1e3:.3f} | {rms_pen * 1e3:.3f} "
+              f"| {normal_force_error(cols):.2f} | {s['max_gamma_deg']:.1f} | {s['stuck_s']:.3f} |")
+
+
+# ------------------------------------------------------------------------------ timing
+def bench_timing(seconds: float) -> None:
+    from brakebench.cmd_run import measure_timing
+
+    print(f"\n## Loop timing over Modbus TCP against the realtime emulator ({seconds:g} s each; "
+          "bench and emulator in their own processes; CPU shared with other work)\n")
+    print("| rate | HTTP load | achieved Hz | lateness p50/p99/p99.9 µs | overruns (%) "
+          "| missed | FC23 p50/p99 µs | compute p50/p99 µs | io errors | SCHED_FIFO | dma 0 |")
+    print("|---:|---:|---:|---|---:|---:|---|---|---:|---|---|")
+    for rate in (1000.0, 2000.0):
+        for rps in (0.0, 300.0):
+            r = measure_timing(rate, seconds, rps)
+            lt, rt, ct = r["lateness_us"], r["roundtrip_us"], r["compute_us"]
+            load = f"{rps:.0f}" + (f" ({r['http_load']['achieved_rps']:.0f})"
+                                   if r.get("http_load") else "")
+            print(f"| {rate:.0f} | {load} | {r['achieved_hz']:.1f} | {lt['p50']:.0f}/{lt['p99']:.0f}/"
+                  f"{lt['p999']:.0f} | {r['overruns']} ({r['overrun_pct']:.2f}) | "
+                  f"{r['missed_cycles']} | {rt['p50']:.0f}/{rt['p99']:.0f} | "
+                  f"{ct['p50']:.0f}/{ct['p99']:.0f} | {r['io_errors']} | "
+                  f"{'yes' if r['realtime'].get('sched_fifo') else 'no'} | "
+                  f"{'yes' if r['realtime'].get('cpu_dma_latency') else 'no'} |")
+            sys.stdout.flush()
+
+
+# ------------------------------------------------------------------------------ §8
+def bench_wall(fig_dir: Path | None) -> None:
+    doc = json.loads(EXAMPLE.read_text())
+    print("\n## §8 wall following (examples/wall_following.json, lockstep emulator over TCP)\n")
+    print("| design | controller | max γ [°] (paper 65.8) | stuck in PFC [s] | max penetration "
+          "[mm] | along wall [m] | normal-force error RMS [N] | reference forces used |")
+    print("|---|---|---:|---:|---:|---:|---:|---|")
+    runs = {}
+    for design in ("after", "before"):
+        for ctrl in ("passive", "approximation", "coercive"):
+            s, cols = run_lockstep(doc, design, ctrl)
+            runs[(design, ctrl)] = (s, cols)
+            print(f"| {design} | {ctrl} | {s['max_gamma_deg']:.1f} | {s['stuck_s']:.3f} | "
+                  f"{s['max_penetration_m'] * 1e3:.3f} | {s['distance_along_wall_m']:.3f} | "
+                  f"{normal_force_error(cols):.2f} | {' '.join(s['reference_forces_used'])} |")
+            sys.stdout.flush()
+    if fig_dir is not None:
+        plot_wall(runs, fig_dir)
+
+
+def plot_wall(runs, fig_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig_dir.mkdir(parents=True, exist_ok=True)
+    ctrls = ("passive", "approximation", "coercive")
+    # 1. path
+    fig, axes = plt.subplots(1, 2, figsize=(9, 5), sharey=True)
+    for ax, design in zip(axes, ("after", "before"), strict=True):
+        for ctrl in ctrls:
+            c = runs[(design, ctrl)][1]
+            ax.plot(c["x_m"] * 1e3, c["y_m"] * 1e3, label=ctrl, lw=1)
+        ax.axvline(300, color="k", lw=2, label="wall x = 0.3 m")
+        ax.set_title(f"design {design}")
+        ax.set_xlabel("x [mm]")
+        ax.set_xlim(270, 315)
+    axes[0].set_ylabel("y [mm]")
+    axes[0].legend(fontsize=8)
+    fig.suptitle("§8 handle path (hand presses +x, moves −y)")
+    fig.tight_layout()
+    fig.savefig(fig_dir / "wall_path.png", dpi=110)
+    plt.close(fig)
+    # 2. hand force along the wall, γ, reference force in use, PFC
+    for design in ("after", "before"):
+        fig, axes = plt.subplots(4, 1, figsize=(9, 9), sharex=True)
+        for ctrl in ctrls:
+            c = runs[(design, ctrl)][1]
+            t = c["t_s"] - c["t_s"][0]
+            axes[0].plot(t, c["fhy_n"], lw=0.8, label=ctrl)
+            g = np.degrees(c["gamma_rad"])
+            g[c["penetration_m"] <= 0] = np.nan
+            axes[1].plot(t, g, lw=0.8, label=ctrl)
+            axes[3].plot(t, c["pfc"] * (1 + 0.1 * ctrls.index(ctrl)), lw=0.8, label=ctrl)
+        axes[1].axhline(PAPER_GAMMA_MAX_DEG, color="k", ls="--", lw=0.8, label="paper max 65.8°")
+        c = runs[(design, "coercive")][1]
+        t = c["t_s"] - c["t_s"][0]
+        act = c["active"].astype(int)
+        for j, lab in enumerate(LABELS):
+            on = (act >> j & 1).astype(bool) & (c["penetration_m"] > 0)
+            axes[2].plot(t[on], np.full(on.sum(), j), "|", ms=6)
+        axes[2].set_yticks(range(8), LABELS)
+        axes[0].set_ylabel("F_hy [N]")
+        axes[1].set_ylabel("γ [°] (in contact)")
+        axes[2].set_ylabel("displaying\n(coercive)")
+        axes[3].set_ylabel("F_h in PFC")
+        axes[3].set_xlabel("t [s]")
+        axes[0].legend(fontsize=8)
+        axes[1].legend(fontsize=8)
+        fig.suptitle(f"§8 wall following, design {design}")
+        fig.tight_layout()
+        fig.savefig(fig_dir / f"wall_{design}.png", dpi=110)
+        plt.close(fig)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", choices=("compute", "filters", "rates", "timing", "wall"))
+    ap.add_argument("--seconds", type=float, default=60.0, help="timing: seconds per case")
+    ap.add_argument("--figures", type=Path, default=None, help="wall: write PNGs here")
+    args = ap.parse_args()
+    t0 = time.time()
+    sections = [args.only] if args.only else ["compute", "filters", "rates", "wall", "timing"]
+    for s in sections:
+        if s == "compute":
+            bench_compute()
+        elif s == "filters":
+            bench_filters()
+        elif s == "rates":
+            bench_rates()
+        elif s == "wall":
+            bench_wall(args.figures)
+        else:
+            bench_timing(args.seconds)
+    print(f"\n(total {time.time() - t0:.0f} s)")
+
+
+if __name__ == "__main__":
+    main()
