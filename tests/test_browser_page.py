@@ -1,8 +1,9 @@
 """The page in real headless Chromium (Playwright): open it, take control, arm, place a wall,
 run an experiment, see the drawing and the plots move, download the log.
 
-Runs against the test fake of the bench client, or against the real bench process + emulator
-(lockstep) with ``BRAKEBENCH_BROWSER_RIG=real``. Skipped only if /usr/bin/chromium is absent.
+Runs against the real bench process and the emulator in lockstep;
+``BRAKEBENCH_BROWSER_RIG=fake`` swaps in the test fake of the bench client, for working on the
+page alone. Skipped only if /usr/bin/chromium is absent.
 """
 
 from __future__ import annotations
@@ -27,11 +28,12 @@ pytestmark = [pytest.mark.browser,
 
 
 def _factory():
-    if os.environ.get("BRAKEBENCH_BROWSER_RIG", "fake") == "real":
+    if os.environ.get("BRAKEBENCH_BROWSER_RIG", "real") == "real":
         from service.app import spawn_bench
 
         def real(cfg):
             from dataclasses import replace
+            # lockstep: the plant waits for the loop, so a loaded CI machine cannot fault the link
             return spawn_bench(replace(cfg, emulator_mode="lockstep"))
         return real
     return lambda cfg: FakeBench(cfg.data_dir, speed=1.0)
@@ -68,14 +70,17 @@ def test_page_operates_the_bench(tmp_path):
             assert abs(walls[0]["point_m"][0] - 0.30) < 0.005
             assert abs(walls[0]["point_m"][1]) < 0.005
 
-            page.fill("#exp-form input[name=duration_s]", "2.5")
+            page.fill("#exp-form input[name=duration_s]", "1.5")
             page.fill("#exp-form input[name=name]", "browser_run")
             page.click("#btn-run-now")
             expect(page.locator("#exp-msg")).to_contain_text("queued")
-            page.wait_for_function("bb.framesReceived > 20", timeout=30000)
+            # the real bench streams frames while idle too: wait for the run itself
+            page.wait_for_function("bb.lastFrame && bb.lastFrame.state === 'running'",
+                                   timeout=90_000)
+            n0 = page.evaluate("bb.framesReceived")
             cx0 = page.get_attribute("#handle", "cx"), page.get_attribute("#handle", "cy")
             draws0 = page.evaluate("bb.plotDraws")
-            page.wait_for_function("bb.framesReceived > 80", timeout=30000)
+            page.wait_for_function(f"bb.framesReceived > {n0 + 60}", timeout=60_000)
             page.wait_for_timeout(300)
             cx1 = page.get_attribute("#handle", "cx"), page.get_attribute("#handle", "cy")
             assert cx1 != cx0, "the handle did not move in the drawing"
@@ -83,7 +88,7 @@ def test_page_operates_the_bench(tmp_path):
             assert page.locator("#handle-path").count() == 1
             assert page.evaluate("bb.fme && bb.fme.forces.length") == 8
             # the plots are not blank
-            ink = page.evaluate("""() => { const c = document.getElementById('plot-gamma');
+            ink = page.evaluate("""() => { const c = document.getElementById('plot-fh');
                 const d = c.getContext('2d').getImageData(40, 14, c.width - 46, c.height - 20).data;
                 let n = 0; for (let i = 3; i < d.length; i += 4) if (d[i] > 0) n++; return n; }""")
             assert ink > 50

@@ -2,7 +2,7 @@
 of three experiments runs to completion and the logs open in pandas; e-stop; telemetry.
 
 Runs with the bench process's stand-in rig (``rig="fake"``: the real loop, log writer and
-channel, a motionless device).
+channel, a motionless device) and, for the batch, with the emulator in lockstep.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "wall_following.
 
 @pytest.fixture(params=["fake"])
 def real(request, tmp_path):
+    """The service on the real bench process; ``rig`` fake (default) or emulator (lockstep)."""
     from service.app import spawn_bench
 
     with running_service(tmp_path, spawn_bench, cfg_kw={"rig": request.param,
@@ -30,6 +31,7 @@ def real(request, tmp_path):
         yield b, a
 
 
+@pytest.mark.parametrize("real", ["fake", "emulator"], indirect=True)
 def test_batch_of_three_runs_to_completion_and_logs_open_in_pandas(real, tmp_path):
     base, app = real
     c = controller(base)
