@@ -38,6 +38,10 @@ _INPUT_NAMES = (
     *_CUR_NAMES,
 )
 LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
+#: Realtime: plant steps run before answering a request; the 1 ms ticker runs the rest.
+REQUEST_CATCHUP_STEPS = 8
+#: Realtime: largest plant step used to catch up after falling behind the wall clock.
+CATCHUP_STEP_S = 1e-3
 WATCHDOG_RANGE_MS = (1, 60000)
 
 
@@ -239,7 +243,10 @@ class EmulatedRig:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         if address + count > len(img):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{count} past {len(img)}")
-        self.tick(now_s)
+        # Realtime: catch up a bounded number of steps before answering, the ticker does the
+        # rest: after a host stall a reply must not wait for the whole backlog (clients use
+        # timeouts of a few ms).
+        self.tick(now_s, REQUEST_CATCHUP_STEPS)
         if self._dirty:
             self._refresh_inputs()
         return img[address : address + count]
@@ -324,11 +331,18 @@ class EmulatedRig:
         self._dirty = True
 
     # -- time ---------------------------------------------------------------------------------
-    def tick(self, now_s: float) -> None:
-        """Watchdog and fault inputs; in realtime also advance the plant to ``now_s``."""
+    def tick(self, now_s: float, max_steps: int | None = None) -> None:
+        """Watchdog and fault inputs; in realtime also advance the plant toward ``now_s``."""
         self.amp.tick(now_s)
         if not self.lockstep:
-            self.advance_to(now_s)
+            self.advance_to(now_s, max_steps)
+
+    def tick_backlog(self, now_s: float, max_steps: int) -> bool:
+        """:meth:`tick` with at most ``max_steps`` plant steps; True if steps remain due."""
+        self.tick(now_s, max_steps)
+        if self.lockstep:
+            return False
+        return self.state.t_s + self.options.step_s <= now_s - self.t0_wall_s + 1e-9
 
     def _plant_step(self, dt: float) -> None:
         self.state = self.plant.step(self.state, PlantCommand(self.amp.output_a), dt)
@@ -342,16 +356,24 @@ class EmulatedRig:
         self.sample_counter += 1
         self._dirty = True
 
-    def advance_to(self, now_s: float) -> int:
-        """Realtime: run every internal step scheduled up to ``now_s``; returns steps run."""
+    def advance_to(self, now_s: float, max_steps: int | None = None) -> int:
+        """Realtime: advance plant time toward wall time ``now_s`` (at most ``max_steps`` steps).
+
+        Normally in steps of ``step_s``. A plant that has fallen more than ``late_threshold_s``
+        behind (a host stall, or a CPU too busy for the fine step) catches up in coarser steps
+        of up to ``CATCHUP_STEP_S`` -- the implicit integrator is stable at any step -- so plant
+        time keeps tracking the wall clock and replies stay prompt; every step run late counts
+        in ``late_steps``.
+        """
         dt = self.options.step_s
-        target = int((now_s - self.t0_wall_s) / dt)
-        ran = 0
+        wall = now_s - self.t0_wall_s
         late_after = self.options.late_threshold_s
-        while self.state.steps < target:
-            k = self.state.steps + 1
-            self._plant_step(dt)
-            if now_s - (self.t0_wall_s + k * dt) > late_after:
+        ran = 0
+        while self.state.t_s + dt <= wall + 1e-9 and (max_steps is None or ran < max_steps):
+            behind = wall - self.state.t_s
+            h = dt if behind <= late_after else min(max(dt, behind - late_after), CATCHUP_STEP_S)
+            self._plant_step(h)
+            if wall - self.state.t_s > late_after:
                 self.late_steps += 1
             self.sample_counter += 1
             ran += 1

@@ -142,8 +142,10 @@ class EmulatorServer:
 
     async def _tick(self) -> None:
         # Realtime: the plant follows the wall clock; both modes: watchdog and fault inputs.
+        # Catch-up runs in slices so that requests are served in between after a host stall.
         while True:
-            self.rig.tick(time.monotonic())
+            while self.rig.tick_backlog(time.monotonic(), 16):
+                await asyncio.sleep(0)
             self._after_request()
             await asyncio.sleep(0.001)
 

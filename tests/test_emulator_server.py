@@ -364,3 +364,31 @@ def test_fast_input_packer_matches_the_map(regmap) -> None:
     packer.pack_into(fast, vals)
     regmap.encode_into(slow, dict(zip(_INPUT_NAMES, vals, strict=True)))
     assert fast == slow
+
+
+def test_lockstep_runs_are_bit_identical_over_modbus() -> None:
+    doc = dict(WALL_DOC, fidelity={"level": "rigid", "sensor_noise": True, "brake_lag": True})
+
+    def log(seed: int) -> list[list[int]]:
+        with run_emulator_in_thread(mode="lockstep", script=doc, seed=seed) as emu:
+            c = _client(emu.port)
+            try:
+                out = []
+                for hb in range(1, 150):
+                    cur = (0.3, 0.1, 0.0, 0.2) if hb % 50 < 25 else (0.0,) * 4
+                    _, words = R.pack_command(R.Command(True, hb, cur), MAP)[1]
+                    rr = c.readwrite_registers(
+                        read_address=RSPAN.address,
+                        read_count=RSPAN.count,
+                        write_address=WSPAN.address,
+                        values=words,
+                        device_id=1,
+                    )
+                    out.append(list(rr.registers))
+                return out
+            finally:
+                c.close()
+
+    a, b, other = log(5), log(5), log(6)
+    assert a == b
+    assert a != other  # the seed reaches the force-sensor noise
