@@ -61,6 +61,7 @@ def test_serial_arm_straight_elbow_is_finite():
     assert not np.any(np.isinf(f))
 
 
+@settings(deadline=None)  # shared CPU: no timing asserts
 @given(st.lists(st.floats(-10, 10), min_size=2, max_size=12))
 def test_region_sizes_sum_to_two_pi_and_are_nonnegative(a):
     r = regions_from_angles([a])
