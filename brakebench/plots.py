@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
 from control.design import Design  # noqa: E402
-from control.fme import LABELS, fme_at_points, max_beta_histogram  # noqa: E402
+from control.fme import LABELS, fme_at_points, max_beta_histogram, point_indices  # noqa: E402
 
 #: One colour per brake, shared by R_i+ and R_i− (R_i− dashed).
 BRAKE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
@@ -87,8 +87,9 @@ def plot_reference_force_map(
     """Fig. 10: unit reference forces at up to ``n_arrows`` points, max β as background."""
     path = Path(path)
     points = np.asarray(points, dtype=float)
-    full = fme_at_points(design, points)
-    pf_deg = np.where(full.valid, np.degrees(full.regions.beta_rad.max(axis=1)), np.nan)
+    full = point_indices(design, points)
+    valid = full.status == 0
+    pf_deg = np.where(valid, np.degrees(full.P_f), np.nan)
     sub, cell_m = _subsample(points, n_arrows)
     f = fme_at_points(design, sub)
     length = 0.45 * cell_m
@@ -120,7 +121,7 @@ def plot_reference_force_map(
                 label=f"{LABELS[j]}" if j % 2 == 0 else f"{LABELS[j]} (dashed)",
             )
         )
-    bad = ~full.valid
+    bad = ~valid
     if bad.any():
         ax.scatter(points[bad, 0], points[bad, 1], marker="x", c="k", s=10, label="invalid")
     ax.plot([0], [0], "k^", ms=8, label="base axis O")

@@ -156,6 +156,10 @@ class PointIndices:
     reach_excess_m: np.ndarray  #: (N,) distance outside reach [m], 0 where reachable
 
 
+#: Points per chunk in :func:`point_indices` (~40 temporaries of this many floats each).
+CHUNK_POINTS = 65536
+
+
 def _sort4(a0, a1, a2, a3):
     """Sorting network for four rows (5 compare-exchanges, elementwise over N)."""
     a0, a1 = np.minimum(a0, a1), np.maximum(a0, a1)
@@ -173,7 +177,18 @@ def point_indices(design: Design, points) -> PointIndices:
     the eight gaps are the four gaps between the directions taken modulo π, each twice. Hence
     P_a = 2 Σ g², P_f = max g, min β = min g, with g from four angles sorted by a network —
     no sign of det J, no 8-column sort. Equal to :func:`fme_at_points` up to rounding.
+    Large volumes are processed in chunks of :data:`CHUNK_POINTS` to bound memory.
     """
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim == 2 and pts.shape[0] > CHUNK_POINTS:
+        parts = [_point_indices(design, pts[i:i + CHUNK_POINTS])
+                 for i in range(0, pts.shape[0], CHUNK_POINTS)]
+        return PointIndices(*(np.concatenate([getattr(p, f) for p in parts])
+                              for f in PointIndices.__slots__))
+    return _point_indices(design, pts)
+
+
+def _point_indices(design: Design, points) -> PointIndices:
     t = pose_trig(design, points)
     bc = brake_columns(design, t)
     status = _combine_status(t.status, bc.status)

@@ -228,3 +228,15 @@ def test_singular_pose_is_flagged_in_fme():
     assert not f.valid[0]
     assert f.status[0] & Status.SERIAL_SINGULAR
     assert np.all(np.isfinite(f.unit_forces))
+
+
+def test_point_indices_in_chunks_equal_one_pass(monkeypatch):
+    import control.fme as fme
+
+    d = load_design("after")
+    pts = np.vstack([_points(d, 50, 3), [[9.0, 0.0]]])
+    whole = point_indices(d, pts)
+    monkeypatch.setattr(fme, "CHUNK_POINTS", 7)
+    parts = point_indices(d, pts)
+    for f in ("status", "P_a", "P_f", "beta_min", "reach_excess_m"):
+        assert np.array_equal(getattr(parts, f), getattr(whole, f))
