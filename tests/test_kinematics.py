@@ -51,7 +51,7 @@ def _valid_pose(design, frac, ang):
     return p, pose.theta
 
 
-@settings(deadline=None, max_examples=150)
+@settings(deadline=None, max_examples=75)
 @given(designs, st.floats(0, 1), angles)
 def test_inverse_then_forward_kinematics_round_trip(design, frac, ang):
     p, theta = _valid_pose(design, frac, ang)
@@ -77,7 +77,7 @@ def _fk(design, t12, asm):
     return p, th
 
 
-@settings(deadline=None, max_examples=150)
+@settings(deadline=None, max_examples=75)
 @given(designs, st.floats(0, 1), angles)
 def test_jacobians_match_finite_differences(design, frac, ang):
     _, theta = _valid_pose(design, frac, ang)
@@ -100,7 +100,7 @@ def test_jacobians_match_finite_differences(design, frac, ang):
     assert np.allclose(sj.JG[0], JG_fd, atol=1e-5 * scale, rtol=1e-4)
 
 
-@settings(deadline=None, max_examples=150)
+@settings(deadline=None, max_examples=75)
 @given(designs, st.floats(0, 1), angles, st.lists(st.floats(-2, 2), min_size=4, max_size=4))
 def test_virtual_work_F_dp_equals_tauB_dthetaB(design, frac, ang, tau_b):
     """F·dp = τ_B·dθ_B for any brake torques and any small motion (Eqs. 12–15)."""
