@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import random
 import sys
 import time
@@ -183,21 +182,28 @@ def bench_rates() -> None:
 def bench_timing(seconds: float) -> None:
     from brakebench.cmd_run import measure_timing
 
-    print(f"\n## Loop timing over Modbus TCP against the realtime emulator ({seconds:g} s each; "
-          "bench and emulator in their own processes; CPU shared with other work)\n")
-    print("| rate | HTTP load | achieved Hz | lateness p50/p99/p99.9 µs | overruns (%) "
-          "| missed | FC23 p50/p99 µs | compute p50/p99 µs | io errors | SCHED_FIFO | dma 0 |")
-    print("|---:|---:|---:|---|---:|---:|---|---|---:|---|---|")
-    for rate in (1000.0, 2000.0):
+    print(f"\n## Loop timing over Modbus TCP against the realtime emulator (bench and emulator "
+          f"in their own processes; CPU shared with other work; {seconds:g} s at 1 kHz, "
+          f"{seconds / 2:g} s at 2 kHz)\n")
+    print("| rate | emulator | HTTP load (achieved) | achieved Hz | lateness p50/p99/p99.9 µs "
+          "| overruns (%) | missed | FC23 p50/p99 µs | compute p50/p99 µs "
+          "| io errors (link-down cycles) | SCHED_FIFO | dma 0 |")
+    print("|---:|---|---:|---:|---|---:|---:|---|---|---:|---|---|")
+    cases = [(1000.0, False), (1000.0, True), (2000.0, True)]
+    for rate, fifo in cases:
         for rps in (0.0, 300.0):
-            r = measure_timing(rate, seconds, rps)
+            secs = seconds if rate == 1000.0 else seconds / 2
+            r = measure_timing(rate, secs, rps, plant_step_s=1e-3 if fifo else None,
+                               emulator_fifo=fifo)
             lt, rt, ct = r["lateness_us"], r["roundtrip_us"], r["compute_us"]
             load = f"{rps:.0f}" + (f" ({r['http_load']['achieved_rps']:.0f})"
                                    if r.get("http_load") else "")
-            print(f"| {rate:.0f} | {load} | {r['achieved_hz']:.1f} | {lt['p50']:.0f}/{lt['p99']:.0f}/"
-                  f"{lt['p999']:.0f} | {r['overruns']} ({r['overrun_pct']:.2f}) | "
-                  f"{r['missed_cycles']} | {rt['p50']:.0f}/{rt['p99']:.0f} | "
-                  f"{ct['p50']:.0f}/{ct['p99']:.0f} | {r['io_errors']} | "
+            emu = "FIFO 40, 1 ms step" if fifo else "default (0.25 ms step)"
+            g = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
+            print(f"| {rate:.0f} | {emu} | {load} | {r['achieved_hz']:.1f} | {g(lt, 'p50')}/"
+                  f"{g(lt, 'p99')}/{g(lt, 'p999')} | {r['overruns']} ({r['overrun_pct']:.2f}) | "
+                  f"{r['missed_cycles']} | {g(rt, 'p50')}/{g(rt, 'p99')} | "
+                  f"{g(ct, 'p50')}/{g(ct, 'p99')} | {r['io_errors']} ({r['link_down_cycles']}) | "
                   f"{'yes' if r['realtime'].get('sched_fifo') else 'no'} | "
                   f"{'yes' if r['realtime'].get('cpu_dma_latency') else 'no'} |")
             sys.stdout.flush()
@@ -237,7 +243,7 @@ def plot_wall(runs, fig_dir: Path) -> None:
         for ctrl in ctrls:
             c = runs[(design, ctrl)][1]
             ax.plot(c["x_m"] * 1e3, c["y_m"] * 1e3, label=ctrl, lw=1)
-        ax.axvline(300, color="k", lw=2, label="wall x = 0.3 m")
+        ax.axvline(300, color="0.5", lw=1, zorder=0, label="wall x = 0.3 m")
         ax.set_title(f"design {design}")
         ax.set_xlabel("x [mm]")
         ax.set_xlim(270, 315)
@@ -262,7 +268,7 @@ def plot_wall(runs, fig_dir: Path) -> None:
         c = runs[(design, "coercive")][1]
         t = c["t_s"] - c["t_s"][0]
         act = c["active"].astype(int)
-        for j, lab in enumerate(LABELS):
+        for j in range(len(LABELS)):
             on = (act >> j & 1).astype(bool) & (c["penetration_m"] > 0)
             axes[2].plot(t[on], np.full(on.sum(), j), "|", ms=6)
         axes[2].set_yticks(range(8), LABELS)

@@ -81,7 +81,7 @@ def _run(args: argparse.Namespace) -> int:
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
                                emulator_mode=mode, data_dir=data_dir,
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
-                               realtime=args.realtime)
+                               realtime=args.realtime, scene=doc if args.rig == "emulator" else None)
     try:
         client.start_experiment(exp_id, doc)
         # lockstep runs as fast as the CPU allows; allow generously for a shared machine
@@ -114,13 +114,16 @@ def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
 
 
 def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: str = "emulator",
-                   design: str = "after", realtime: bool = True) -> dict:
+                   design: str = "after", realtime: bool = True,
+                   plant_step_s: float | None = None, emulator_fifo: bool = False) -> dict:
     """Run the loop idle (zero currents, every cycle one FC23) and return its timing."""
     from runtime.client import BenchClient
 
     with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:
+        opts = {"plant_step_s": plant_step_s} if plant_step_s else None
         client = BenchClient.spawn(rig=rig, design=design, emulator_mode="realtime",
-                                   data_dir=tmp, rate_hz=rate_hz, realtime=realtime)
+                                   data_dir=tmp, rate_hz=rate_hz, realtime=realtime,
+                                   emulator_options=opts, emulator_fifo=emulator_fifo)
         load = None
         try:
             time.sleep(1.0)  # let both processes settle
@@ -140,6 +143,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
             t0 = client.timing()
             time.sleep(seconds)
             t1 = client.timing()
+            t1 = client.timing(window=max(2, t1["cycles"] - t0["cycles"]))
             st = client.status()
         finally:
             client.close()
@@ -153,6 +157,8 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         "rate_hz": rate_hz,
         "seconds": seconds,
         "http_load_rps": http_rps,
+        "emulator_plant_step_s": plant_step_s,
+        "emulator_fifo": t1.get("emulator_fifo"),
         "http_load": load_result,
         "achieved_hz": t1["achieved_hz_window"] if "achieved_hz_window" in t1 else None,
         "cycles": cycles,
@@ -160,6 +166,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         "overrun_pct": 100.0 * (t1["overruns"] - t0["overruns"]) / max(1, cycles),
         "missed_cycles": t1["missed_cycles"] - t0["missed_cycles"],
         "io_errors": t1["io_errors"] - t0["io_errors"],
+        "link_down_cycles": t1["link_down_cycles"] - t0["link_down_cycles"],
         "lateness_us": t1["lateness_us"],
         "period_us": t1["period_us"],
         "roundtrip_us": t1["roundtrip_us"],
@@ -189,7 +196,7 @@ def _timing(args: argparse.Namespace) -> int:
     if not 0 <= args.http_load <= 5000:
         raise ValueError(f"--http-load: must be in [0, 5000] req/s, got {args.http_load:g}")
     r = _clean(measure_timing(args.rate, args.seconds, args.http_load, args.rig, args.design,
-                              not args.no_rt))
+                              not args.no_rt, args.plant_step_s, args.emulator_fifo))
     if args.json:
         print(json.dumps(r))
         return 0
@@ -198,7 +205,7 @@ def _timing(args: argparse.Namespace) -> int:
           + (f" (achieved {r['http_load']['achieved_rps']:.0f})" if r.get("http_load") else ""))
     print(f"  achieved_hz   {r['achieved_hz']:.1f}   cycles {r['cycles']}   overruns "
           f"{r['overruns']} ({r['overrun_pct']:.3f} %)   missed {r['missed_cycles']}"
-          f"   io_errors {r['io_errors']}")
+          f"   io_errors {r['io_errors']}   link-down cycles {r['link_down_cycles']}")
     for key in ("lateness_us", "roundtrip_us", "compute_us", "period_us"):
         d = r[key]
         print(f"  {key:<13} p50 {f(d, 'p50'):>6}  p99 {f(d, 'p99'):>6}  p99.9 {f(d, 'p999'):>6}"
@@ -232,5 +239,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="emulator")
     p.add_argument("--design", default="after")
     p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
+    p.add_argument("--emulator-fifo", action="store_true",
+                   help="run the emulator at SCHED_FIFO 40 too (it stands in for hardware)")
+    p.add_argument("--plant-step-s", type=float, default=None,
+                   help="emulator's internal plant step (default: the emulator's, 0.25 ms)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_timing)

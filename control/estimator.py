@@ -69,11 +69,11 @@ class VelocityEstimator:
         else:
             t0, a0 = h[-2]
         dt = t_s - t0
-        raw = [(a - b) / dt for a, b in zip(h[-1][1], a0)]
+        raw = [(a - b) / dt for a, b in zip(h[-1][1], a0, strict=True)]
         if kind == "lowpass":
             alpha = 1.0 - math.exp(-2.0 * math.pi * self.cfg.cutoff_hz * (t_s - h[-2][0]))
             v = self._v
-            self._v = [vi + alpha * (ri - vi) for vi, ri in zip(v, raw)]
+            self._v = [vi + alpha * (ri - vi) for vi, ri in zip(v, raw, strict=True)]
         else:
             self._v = raw
         return list(self._v)

@@ -218,6 +218,7 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._est = VelocityEstimator(self.cfg.velocity_filter, n=4)
         self._hb = 0
+        self._held = False
         self._cmd = BrakeCommand(RELEASE, 0, enable=False)
         self._last_frame: SensorFrame | None = None
         self._last_counter: int | None = None
@@ -239,6 +240,7 @@ class ControlLoop:
         self.overruns = 0
         self.missed = 0
         self.io_errors = 0
+        self.link_down_cycles = 0
         self._t_start: float | None = None
         self._seq = 0
         self._telemetry: deque = deque(maxlen=5000)
@@ -284,7 +286,8 @@ class ControlLoop:
         if window is not None:
             n = min(n, window)
         out: dict[str, Any] = {"cycles": self.cycles, "overruns": self.overruns,
-                               "missed_cycles": self.missed, "io_errors": self.io_errors}
+                               "missed_cycles": self.missed, "io_errors": self.io_errors,
+                               "link_down_cycles": self.link_down_cycles}
         elapsed = (time.perf_counter() - self._t_start) if self._t_start else 0.0
         out["achieved_hz"] = self.cycles / elapsed if elapsed > 0 else 0.0
         if n < 2:
@@ -295,6 +298,10 @@ class ControlLoop:
         for k, arr in (("lateness_us", self._lat), ("period_us", self._per),
                        ("compute_us", self._cmp), ("roundtrip_us", self._io)):
             a = arr[idx]
+            a = a[np.isfinite(a)]
+            if a.size == 0:
+                out[k] = {"p50": None, "p99": None, "p999": None, "max": None}
+                continue
             q = np.percentile(a, [50, 99, 99.9])
             out[k] = {"p50": float(q[0]), "p99": float(q[1]), "p999": float(q[2]),
                       "max": float(a.max())}
@@ -567,8 +574,14 @@ class ControlLoop:
         perf = time.perf_counter
         while self._requests:
             self._handle(self._requests.popleft())
-        # the command to send: zero unless armed/running (and never after a fault)
-        self._hb = (self._hb + 1) & 0xFFFF
+        # the command to send: zero unless armed/running (and never after a fault). In lockstep
+        # an idle bench repeats its heartbeat: a repeated heartbeat is not a valid command, so
+        # the emulated plant (and its hand script) stays frozen until the bench arms or runs.
+        hold = (self.cfg.mode == "lockstep" and self.state in (S.IDLE, S.FAULTED)
+                and self._reset_pending is None)
+        self._held = hold
+        if not hold:
+            self._hb = (self._hb + 1) & 0xFFFF
         cmd = self._cmd
         reset_bit = self._reset_pending is not None and self._reset_cycles == 0
         cmd = BrakeCommand(cmd.current_a, self._hb, cmd.enable, reset_bit)
@@ -607,8 +620,12 @@ class ControlLoop:
         i = self.cycles % self.cfg.stats_window
         self._lat[i] = lateness * 1e6
         self._per[i] = (wake - prev_wake) * 1e6 if prev_wake is not None else 1e6 / self.cfg.rate_hz
-        self._io[i] = (t_io1 - t_io0) * 1e6
-        self._cmp[i] = (t_c1 - t_io1) * 1e6
+        if frame is not None:
+            self._io[i] = (t_io1 - t_io0) * 1e6
+            self._cmp[i] = (t_c1 - t_io1) * 1e6
+        else:  # no transaction this cycle (link down): keep it out of the percentiles
+            self._io[i] = self._cmp[i] = math.nan
+            self.link_down_cycles += 1
         if prev_wake is not None and wake - prev_wake > 1.5 / self.cfg.rate_hz and not (
                 self.cfg.mode == "lockstep" and self.state is S.RUNNING):
             self.overruns += 1
@@ -619,7 +636,10 @@ class ControlLoop:
     def _process(self, frame: SensorFrame) -> CycleResult | None:
         cfg = self.cfg
         # freshness: the sample counter must move
-        if self._last_counter is not None and frame.counter == self._last_counter:
+        if self._held:  # lockstep idle: the plant is frozen on purpose; a good read is fresh
+            self._stale_run = 0
+            self._fresh_cycles += 1
+        elif self._last_counter is not None and frame.counter == self._last_counter:
             self._stale_run += 1
             self._fresh_cycles = 0
             if self._stale_run >= cfg.stale_limit and self.state is not S.FAULTED:

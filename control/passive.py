@@ -78,7 +78,7 @@ def pinv_apply(wx, wy, fx: float, fy: float) -> list[float]:
     """Least-norm τ with W τ = F: τ = Wᵀ (W Wᵀ)⁻¹ F. Zeros if W W ᵀ is singular."""
     sxx = sum(a * a for a in wx)
     syy = sum(b * b for b in wy)
-    sxy = sum(a * b for a, b in zip(wx, wy))
+    sxy = sum(a * b for a, b in zip(wx, wy, strict=True))
     det = sxx * syy - sxy * sxy
     if not det > 1e-300 or not math.isfinite(det):
         return [0.0, 0.0, 0.0, 0.0]
@@ -107,7 +107,7 @@ def allowed_signs(omega, tau_h, p: ControlParams) -> tuple[list[int], tuple[bool
 def saturate(tau: list[float], p: ControlParams) -> list[float]:
     """Scale all torques by one factor so every |τ_i| ≤ τ_max,i: the force keeps its direction."""
     f = 1.0
-    for t, m in zip(tau, p.tau_max_nm):
+    for t, m in zip(tau, p.tau_max_nm, strict=True):
         a = abs(t)
         if a > m:
             f = min(f, m / a) if a > 0 else f
@@ -172,7 +172,7 @@ def passive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     if fdx == 0.0 and fdy == 0.0:
         return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
     tau_d = pinv_apply(wx, wy, fdx, fdy)
-    tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs)]
+    tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs, strict=True)]
     tau = saturate(tau, p)
     dx, dy = displayed(wx, wy, tau)
     return Decision(tuple(tau), dx, dy, angle_between(fdx, fdy, dx, dy), active_bits(tau), slip,

@@ -65,15 +65,22 @@ class Bench:
             self.mode = cfg.get("emulator_mode", "realtime")
         self.rate_hz = float(cfg.get("rate_hz", 1000.0))
         self.emulator = None
+        self.emulator_fifo: bool | str = False
         self._retired = None
         self.log = LogWriter(self.data_dir)
         self.last_started: str | None = None
-        device = self._make_device(scene_doc=None)
+        # lockstep: an emulator started with the first experiment's scene stays frozen while
+        # the bench idles, so that experiment can run on it without a restart
+        self._fresh_scene = cfg.get("scene") if self.mode == "lockstep" else None
+        device = self._make_device(scene_doc=cfg.get("scene"))
         params = ControlParams(tau_max_nm=self.profile.effective_torque_max_nm)
         cycle = CycleConfig(self.design, cfg.get("controller", "coercive"), params,
                             self.profile.torque_constant_nm_per_a, self.profile.current_max_a)
+        fake = self.rig == "fake"  # a stand-in rig: no real-time scheduling, no spinning
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode,
-                          realtime=bool(cfg.get("realtime", True)))
+                          realtime=bool(cfg.get("realtime", True)) and not fake,
+                          spin_s=0.0 if fake else 200e-6,
+                          reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)))
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
         self.loop.start()
 
@@ -95,8 +102,17 @@ class Bench:
 
             old = self.emulator
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
-                                                  self.rate_hz, self.data_dir)
+                                                  self.rate_hz, self.data_dir,
+                                                  self.cfg.get("emulator_options"))
             self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
+            if self.cfg.get("emulator_fifo") and self.mode == "realtime":
+                # the emulator stands in for hardware, which does not queue behind other
+                # processes: give it real-time priority just below the loop's (timing runs)
+                try:
+                    os.sched_setscheduler(self.emulator.pid, os.SCHED_FIFO, os.sched_param(40))
+                    self.emulator_fifo = True
+                except OSError as exc:
+                    self.emulator_fifo = f"refused: {exc}"
             return ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
         return ModbusDevice.from_url(self.rig, self.profile, timeout)
 
@@ -139,11 +155,12 @@ class Bench:
             st["rig"]["emulator_pid"] = self.emulator.pid
         return st
 
-    def rq_timing(self) -> dict:
-        t = self.loop.timing()
+    def rq_timing(self, window: int | None = None) -> dict:
+        t = self.loop.timing(window=window)
         t["realtime"] = {k: v for k, v in self.loop.realtime.items() if not k.startswith("_")}
         t["rate_hz"] = self.rate_hz
         t["device"] = self.loop.device.info()
+        t["emulator_fifo"] = self.emulator_fifo
         return t
 
     def rq_arm(self) -> None:
@@ -188,9 +205,12 @@ class Bench:
         if st not in (State.IDLE, State.ARMED):
             raise Refused(f"start_experiment: not allowed in state {st.value}")
         if self.rig == "emulator" and exp.hand is not None:
-            if st is State.ARMED:
-                self._loop_request("disarm")
-            self._swap_rig(doc)
+            fresh = self._fresh_scene is not None and self._fresh_scene == doc
+            self._fresh_scene = None
+            if not fresh or st is State.ARMED:
+                if st is State.ARMED:
+                    self._loop_request("disarm")
+                self._swap_rig(doc)
         self.last_started = experiment_id
         self._loop_request("start", experiment_id, exp)
 

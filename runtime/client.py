@@ -58,11 +58,19 @@ class BenchClient:
     def spawn(cls, *, rig: str = "emulator", design: str | dict = "after",
               profile: str | None = None, emulator_mode: str = "realtime",
               data_dir: str | Path, rate_hz: float = 1000.0, controller: str = "coercive",
-              realtime: bool = True, start_timeout_s: float = 30.0) -> BenchClient:
+              realtime: bool = True, start_timeout_s: float = 30.0,
+              emulator_options: dict | None = None,
+              emulator_fifo: bool = False, scene: dict | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
-        ``controller`` and ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) are additions to
-        the contract with defaults. ``rig="fake"`` is a motionless stand-in rig (tests).
+        ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
+        ``emulator_options`` (extra keyword arguments of
+        ``emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``) are
+        additions to the contract with defaults, as is ``emulator_fifo`` (realtime emulator at
+        SCHED_FIFO 40, just below the loop — for timing runs). ``rig="fake"`` is a motionless
+        stand-in rig. ``scene`` (an experiment document) starts the emulator with that
+        experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
+        so ``start_experiment`` with the same document needs no emulator restart.
         """
         _validate_rig(rig)
         if emulator_mode not in EMULATOR_MODES:
@@ -80,7 +88,9 @@ class BenchClient:
         authkey = secrets.token_bytes(16)
         cfg = {"rig": rig, "design": design, "profile": profile, "emulator_mode": emulator_mode,
                "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
-               "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex()}
+               "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
+               "emulator_options": dict(emulator_options or {}),
+               "emulator_fifo": bool(emulator_fifo), "scene": scene}
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -166,9 +176,10 @@ class BenchClient:
         return self._call("log_files", experiment_id)
 
     # additions (not in the original contract)
-    def timing(self) -> dict:
-        """Full timing statistics of the loop since start (``brakebench timing``)."""
-        return self._call("timing")
+    def timing(self, window: int | None = None) -> dict:
+        """Timing statistics of the loop over its last ``window`` cycles (all kept cycles by
+        default, up to 2**17) — ``brakebench timing``."""
+        return self._call("timing", window)
 
     def set_controller(self, name: str) -> None:
         """Controller used while armed (an experiment sets its own)."""

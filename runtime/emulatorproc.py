@@ -22,7 +22,7 @@ class EmulatorProcess:
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
-              data_dir: Path) -> EmulatorProcess:
+              data_dir: Path, options: dict | None = None) -> EmulatorProcess:
         from emulator.server import spawn_emulator_process
 
         d = Path(data_dir) / "emulator"
@@ -38,7 +38,8 @@ class EmulatorProcess:
             p.write_text(json.dumps(scene_doc))
             script = str(p)
         h = spawn_emulator_process(design=design, mode=mode, script=script,
-                                   lockstep_period_us=max(10, round(1e6 / rate_hz)))
+                                   lockstep_period_us=max(10, round(1e6 / rate_hz)),
+                                   **(options or {}))
         return cls(h)
 
     def inject(self, **faults) -> None:

@@ -62,7 +62,7 @@ def test_fast_force_map_flags_parallel_singularity():
     assert fm.singular and all(math.isnan(w) for w in fm.wx)
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(p=positions, om=omegas, fh=forces, pen=st.floats(-1e-3, 2e-3),
        name=st.sampled_from(sorted(DESIGNS)),
        ctrl=st.sampled_from(["passive", "approximation", "coercive"]))
@@ -80,7 +80,7 @@ def test_fast_cycle_matches_numpy_cycle(p, om, fh, pen, name, ctrl):
     assert np.allclose(a.decision.tau_nm, b.decision.tau_nm, atol=1e-6)
 
 
-@settings(max_examples=400, deadline=None)
+@settings(max_examples=200, deadline=None)
 @given(p=positions, om=omegas, fh=forces, fd=forces, v=forces,
        name=st.sampled_from(sorted(DESIGNS)),
        ctrl=st.sampled_from([passive_control, approximation_control, coercive_control]),

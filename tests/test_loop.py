@@ -53,7 +53,7 @@ def test_transition_table_is_explicit():
 def test_arm_needs_fresh_data_and_renders_walls():
     dev = FakeDevice(_frame_at((0.3005, 0.05)))
     dev.freeze = True  # no fresh samples: arming is refused
-    loop = _loop(dev, stale_limit_cycles=10**9)
+    loop = _loop(dev, mode="realtime", stale_limit_cycles=10**9)
     try:
         time.sleep(0.05)
         with pytest.raises(LoopRefused, match="fresh"):
@@ -69,7 +69,7 @@ def test_arm_needs_fresh_data_and_renders_walls():
         assert loop.state is State.ARMED
         assert _wait(lambda: any(max(w.current_a) > 0 for w in dev.writes))
         hb = [w.heartbeat for w in dev.writes[-50:]]
-        assert all(b != a for a, b in zip(hb, hb[1:]))  # every command is a new one
+        assert all(b != a for a, b in zip(hb, hb[1:], strict=False))  # every command is a new one
         loop.request("disarm")
         n = len(dev.writes)
         assert _wait(lambda: len(dev.writes) > n + 3)
@@ -135,6 +135,23 @@ def test_estop_from_running_ends_experiment_faulted():
         loop.request("estop")
         assert loop.state is State.FAULTED and "e-stop" in loop.fault
         assert loop.last_summary["status"] == "faulted"
+    finally:
+        loop.stop()
+
+
+def test_lockstep_idle_holds_the_plant_still():
+    """Idle in lockstep: the heartbeat repeats (not a valid command), so the plant is frozen."""
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    loop = _loop(dev)
+    try:
+        assert _wait(lambda: len(dev.writes) > 20)
+        hb = {w.heartbeat for w in dev.writes[5:]}
+        assert len(hb) == 1
+        loop.request("arm")  # held samples are fresh: arming is allowed, and the plant moves
+        n = len(dev.writes)
+        assert _wait(lambda: len(dev.writes) > n + 10)
+        tail = [w.heartbeat for w in dev.writes[n:]]
+        assert len(set(tail)) == len(tail)
     finally:
         loop.stop()
 

@@ -65,7 +65,8 @@ def test_run_bad_documents_one_line_exit_2(tmp_path, capsys):
 
 
 def test_timing_json_reports_the_contract(capsys):
-    rc = main(["timing", "--seconds", "1", "--json", "--no-rt"])
+    # the stand-in rig keeps this a test of the command, not of the machine (see bench_loop)
+    rc = main(["timing", "--seconds", "1", "--json", "--no-rt", "--rig", "fake"])
     assert rc == 0
     r = json.loads(capsys.readouterr().out)
     for k in ("achieved_hz", "lateness_us", "overruns", "roundtrip_us", "compute_us", "realtime"):
