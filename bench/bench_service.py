@@ -33,9 +33,9 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def start_service(data: Path, rig: str) -> tuple[subprocess.Popen, str, str]:
+def start_service(data: Path, rig: str, mode: str) -> tuple[subprocess.Popen, str, str]:
     p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
-                          "--data-dir", str(data), "--rig", rig],
+                          "--data-dir", str(data), "--rig", rig, "--emulator-mode", mode],
                          stdout=subprocess.PIPE, text=True, cwd=ROOT)
     line = p.stdout.readline()
     m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
@@ -46,14 +46,18 @@ def start_service(data: Path, rig: str) -> tuple[subprocess.Popen, str, str]:
 
 
 def loop_figures(c: httpx.Client) -> dict:
-    return c.get("/api/bench").json()["loop"]
+    st = c.get("/api/bench").json()
+    return {**st["loop"], "state": st["state"]}
+
+
+def _us(v: float | None) -> str:
+    return "–" if v is None else f"{v:.0f}"
 
 
 def loop_row(name: str, before: dict, after: dict) -> str:
     lat = after.get("lateness_us") or {}
-    f = (lambda v: "–" if v is None else f"{v:.0f}")
-    return (f"| {name} | {after.get('achieved_hz', 0):.1f} | {f(lat.get('p50'))} | "
-            f"{f(lat.get('p99'))} | {f(lat.get('p999'))} | "
+    return (f"| {name} | {after.get('state')} | {after.get('achieved_hz', 0):.1f} | "
+            f"{_us(lat.get('p50'))} | {_us(lat.get('p99'))} | {_us(lat.get('p999'))} | "
             f"{after.get('overruns', 0) - before.get('overruns', 0)} | "
             f"{after.get('missed_cycles', 0) - before.get('missed_cycles', 0)} |")
 
@@ -167,11 +171,13 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each phase")
     ap.add_argument("--rig", default="emulator", help="emulator (default) or fake")
     ap.add_argument("--rate", type=float, default=300.0, help="API requests per second")
+    ap.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"),
+                    help="emulator mode (default realtime, as make run)")
     args = ap.parse_args()
     T = args.seconds
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
-        proc, base, token = start_service(data, args.rig)
+        proc, base, token = start_service(data, args.rig, args.mode)
         try:
             c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
                              timeout=30)
@@ -187,12 +193,17 @@ def main() -> int:
             if args.rig != "emulator":
                 doc.pop("hand")
             eid = c.post("/api/experiments", json=doc).json()["id"]
+            if c.get("/api/bench").json()["state"] == "faulted":
+                print("note: the bench was faulted at start "
+                      f"({c.get('/api/bench').json()['fault']}); reset", file=sys.stderr)
+                c.post("/api/bench/reset-fault")
             c.post(f"/api/experiments/{eid}/run").raise_for_status()
             t_wait = time.monotonic() + 30
             while c.get(f"/api/experiments/{eid}").json()["status"] != "running":
                 if time.monotonic() > t_wait:
                     raise SystemExit("the experiment did not start: "
-                                     + json.dumps(c.get(f"/api/experiments/{eid}").json()))
+                                     + json.dumps(c.get("/api/queue").json()["note"])
+                                     + " / " + json.dumps(c.get("/api/bench").json()["fault"]))
                 time.sleep(0.1)
             time.sleep(2.0)  # let the loop settle
             rows = []
@@ -201,10 +212,12 @@ def main() -> int:
             rows.append(loop_row("loop alone (experiment running)", b, loop_figures(c)))
             b = loop_figures(c)
             lat, errors, achieved = api_load(base, args.rate, T, "/api/bench")
-            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/bench", b, loop_figures(c)))
+            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/bench", b,
+                                 loop_figures(c)))
             b = loop_figures(c)
             lat2, errors2, achieved2 = api_load(base, args.rate, T, "/api/queue")
-            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/queue", b, loop_figures(c)))
+            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/queue", b,
+                                 loop_figures(c)))
             ws = {}
             for n in (1, 10):
                 b = loop_figures(c)
@@ -231,7 +244,8 @@ def main() -> int:
             except subprocess.TimeoutExpired:
                 proc.kill()
             proc.stdout.close()
-    print(f"# bench_service — rig {args.rig}, {T:g} s per phase, {os.cpu_count()} CPUs "
+    print(f"# bench_service — rig {args.rig} ({args.mode}), {T:g} s per phase, "
+          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} "
           "(shared with other engineers: noisy)\n")
     print("## API latency (paced load from a separate process; from scheduled send time)\n")
     print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors |")
@@ -250,9 +264,9 @@ def main() -> int:
               f"{np.mean([v['msgs_per_s'] for v in vs]):.1f} | "
               f"{sum(v['seq_gaps'] for v in vs)} | {sum(v['msg_gaps'] for v in vs)} |")
     print("\n## The loop meanwhile (bench status: 10 s window)\n")
-    print("| phase | achieved Hz | lateness p50 µs | p99 µs | p99.9 µs | overruns (+) | "
+    print("| phase | state | achieved Hz | lateness p50 µs | p99 µs | p99.9 µs | overruns (+) | "
           "missed (+) |")
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
     print("\n## Log of the run\n")
     print(f"experiment {rec['status']}, {n_rows} rows logged")

@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.app import create_app
+    from service.app import create_app, spawn_bench
     from service.config import ServiceConfig, resolve_token
 
     if not 0 <= args.port <= 65535:
@@ -46,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
         raise OSError(f"--data-dir {args.data_dir}: not usable ({exc.strerror or exc})") from None
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
                         emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token)
-    app = create_app(cfg)
+    app_cfg = cfg
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -59,6 +59,23 @@ def run(args: argparse.Namespace) -> int:
         raise OSError(f"--port {args.port}: cannot bind {args.host} ({exc.strerror})") from None
     port = sock.getsockname()[1]
     host = f"[{args.host}]" if family == socket.AF_INET6 else args.host
+    # Spawn the bench process before the server: a rig that cannot start is one clear line
+    # and a non-zero exit, not a traceback from inside the server's startup.
+    try:
+        client = spawn_bench(cfg)
+    except ValueError:
+        sock.close()
+        raise
+    except Exception as exc:  # BenchError: the bench process did not start
+        print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
+        sock.close()
+        return 1
+    try:
+        app = create_app(app_cfg, lambda _cfg: client)
+    except BaseException:
+        client.close()
+        sock.close()
+        raise
 
     class Server(uvicorn.Server):
         async def startup(self, sockets=None):
@@ -70,7 +87,10 @@ def run(args: argparse.Namespace) -> int:
                 print("brakebench: Ctrl-C stops the bench and the service", flush=True)
 
     server = Server(uvicorn.Config(app, log_level="warning", lifespan="on", ws="websockets-sansio"))
-    server.run(sockets=[sock])
+    try:
+        server.run(sockets=[sock])
+    finally:
+        client.close()  # idempotent; the lifespan has normally closed it already
     if not server.started:
         print("brakebench: error: the service did not start (see the messages above)",
               file=sys.stderr)
