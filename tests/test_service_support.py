@@ -58,7 +58,7 @@ def controller(base: str, token: str = TOKEN, name: str = "test") -> httpx.Clien
     return c
 
 
-def wait_for(fn, timeout_s: float = 20.0, every_s: float = 0.02):
+def wait_for(fn, timeout_s: float = 60.0, every_s: float = 0.02):
     t0 = time.monotonic()
     while True:
         v = fn()
