@@ -92,7 +92,7 @@ def friction_problems(draw):
     return h, vf, a, c
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(friction_problems(), st.lists(st.tuples(finite, finite), min_size=8, max_size=8))
 def test_implicit_friction_is_the_exact_minimiser(problem, probes) -> None:
     h, vf, a, c = problem

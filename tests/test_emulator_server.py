@@ -42,7 +42,8 @@ WALL_DOC = {
 }
 
 
-def _client(port: int, timeout: float = 2.0) -> ModbusTcpClient:
+def _client(port: int, timeout: float = 10.0) -> ModbusTcpClient:
+    # generous: these machines are shared and loaded; no test asserts on timing
     c = ModbusTcpClient("127.0.0.1", port=port, timeout=timeout, retries=0)
     assert c.connect()
     return c
@@ -307,7 +308,7 @@ def test_separate_process_with_network_injection(tmp_path: Path) -> None:
             c.close()
 
 
-def test_cli_prints_where_it_listens_and_rejects_bad_input() -> None:
+def test_cli_prints_where_it_listens() -> None:
     proc = subprocess.Popen(
         [sys.executable, "-m", "brakebench", "emulator", "--port", "0", "--mode", "lockstep"],
         cwd=ROOT,
@@ -325,14 +326,16 @@ def test_cli_prints_where_it_listens_and_rejects_bad_input() -> None:
         proc.terminate()
         proc.wait(10)
         proc.stdout.close()
-    bad = subprocess.run(
-        [sys.executable, "-m", "brakebench", "emulator", "--design", "nope"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(capsys) -> None:
+    from brakebench.cli import main
+
+    assert main(["emulator", "--design", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("brakebench: error:")
+    assert main(["emulator", "--port", "70000"]) == 2
+    assert "--port" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP], ids=lambda m: m.name)
