@@ -2,29 +2,45 @@
 
 The emulated hand script is part of the plant, so an experiment that brings its own ``hand``
 gets a fresh emulator started with that document as its script (written under
-``data_dir/emulator/``). Uses only :func:`emulator.server.spawn_emulator_process`.
+``data_dir/emulator/``). The child is started through the emulator's command line
+(``python -m emulator … --port 0``, which prints ``listening on HOST:PORT``) with
+``PR_SET_PDEATHSIG``, so it dies with the bench process even if that is killed outright.
+Fault injection goes through :meth:`emulator.server.EmulatorProcess.inject`'s register
+writes (the test unit), reused here by address only.
 """
 
 from __future__ import annotations
 
+import ctypes
 import itertools
 import json
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 _counter = itertools.count()
+PR_SET_PDEATHSIG = 1
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
 
 
 class EmulatorProcess:
-    def __init__(self, handle):
-        self._h = handle
-        self.port: int = handle.port
-        self.pid: int = handle.pid
+    def __init__(self, proc: subprocess.Popen, host: str, port: int):
+        self.proc = proc
+        self.host = host
+        self.port = port
+        self.pid = proc.pid
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
               data_dir: Path, options: dict | None = None) -> EmulatorProcess:
-        from emulator.server import spawn_emulator_process
-
         d = Path(data_dir) / "emulator"
         d.mkdir(parents=True, exist_ok=True)
         n = next(_counter)
@@ -32,18 +48,46 @@ class EmulatorProcess:
             p = d / f"design-{n}.json"
             p.write_text(json.dumps(design))
             design = str(p)
-        script = None
+        cmd = [sys.executable, "-m", "emulator", "--host", "127.0.0.1", "--port", "0",
+               "--design", str(design), "--mode", mode,
+               "--lockstep-period-us", str(max(10, round(1e6 / rate_hz)))]
         if scene_doc is not None:
             p = d / f"scene-{n}.json"
             p.write_text(json.dumps(scene_doc))
-            script = str(p)
-        h = spawn_emulator_process(design=design, mode=mode, script=script,
-                                   lockstep_period_us=max(10, round(1e6 / rate_hz)),
-                                   **(options or {}))
-        return cls(h)
+            cmd += ["--script", str(p)]
+        for key, val in (options or {}).items():
+            if val is not None:
+                cmd += [f"--{key.replace('_', '-')}", str(val)]
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parent.parent)
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        log = open(d / f"emulator-{n}.log", "w")  # noqa: SIM115 - closed with the process
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=env,
+                                preexec_fn=_die_with_parent)
+        log.close()
+        assert proc.stdout is not None
+        line = proc.stdout.readline()
+        if "listening on" not in line:
+            proc.kill()
+            proc.wait(5)
+            err = (d / f"emulator-{n}.log").read_text().strip().splitlines()
+            raise OSError(f"emulator did not start: {line.strip() or (err[-1] if err else '?')}")
+        host, port = line.split("listening on", 1)[1].split()[0].rsplit(":", 1)
+        return cls(proc, host, int(port))
 
     def inject(self, **faults) -> None:
-        self._h.inject(**faults)
+        from emulator.server import EmulatorProcess as _Emu
+
+        _Emu.inject(self, **faults)  # uses only self.host / self.port
 
     def stop(self) -> None:
-        self._h.stop()
+        p = self.proc
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        if p.stdout is not None:
+            p.stdout.close()
