@@ -36,7 +36,7 @@ sys.path.insert(0, str(ROOT))
 def start_service(data: Path, rig: str, mode: str) -> tuple[subprocess.Popen, str, str]:
     p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
                           "--data-dir", str(data), "--rig", rig, "--emulator-mode", mode],
-                         stdout=subprocess.PIPE, text=True, cwd=ROOT)
+                         stdout=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
     line = p.stdout.readline()
     m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
     if not m:
@@ -238,11 +238,12 @@ def main() -> int:
                 n_rows = pq.read_metadata(pq_file).num_rows
             c.close()
         finally:
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(signal.SIGTERM)  # the service closes the bench and its children
             try:
                 proc.wait(30)
             except subprocess.TimeoutExpired:
-                proc.kill()
+                os.killpg(proc.pid, signal.SIGKILL)  # its own session: nothing else is hit
+                proc.wait()
             proc.stdout.close()
     print(f"# bench_service — rig {args.rig} ({args.mode}), {T:g} s per phase, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} "

@@ -36,7 +36,7 @@ CHILD = textwrap.dedent("""
 
 def _start(data: Path) -> tuple[subprocess.Popen, str]:
     p = subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), data=str(data))],
-                         stdout=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, text=True, start_new_session=True)
     base = p.stdout.readline().strip()
     assert base.startswith("http://127.0.0.1:"), base
     return p, base
@@ -92,8 +92,12 @@ def test_kill_9_during_a_run_then_restart(tmp_path):
             meta = c.get(f"/api/experiments/{run}/log.meta.json").json()
             assert meta["complete"] is False and meta["experiment"]["status"] == "interrupted"
     finally:
-        p.send_signal(signal.SIGINT)
-        p.wait(20)
+        p.send_signal(signal.SIGTERM)
+        try:
+            p.wait(30)
+        except subprocess.TimeoutExpired:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
         p.stdout.close()
 
 
