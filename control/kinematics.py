@@ -25,6 +25,11 @@ sines and cosines and finite everywhere; the force map is then adj(J̃)ᵀ J̃_G
 D's cancel exactly, and reference-force *directions* need no division at all. Poses where a
 direction is undefined are flagged with :class:`Status` bits, never dropped.
 
+Speed. :func:`pose_trig` solves the inverse kinematics without trigonometric calls (law of
+cosines and rotations give directly the cosines and sines the Jacobians need), and
+:func:`brake_columns` writes the 2×4 map out entry by entry; angles are only formed where a
+caller asks for them (:meth:`PoseTrig.theta`, the passive-FME regions).
+
 Every function takes arrays with a leading batch axis of N configurations.
 """
 
