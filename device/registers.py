@@ -187,19 +187,6 @@ class Span:
     count: int
 
 
-def _raw_words(dtype: DType, order: WordOrder, raw: int | float) -> list[int]:
-    if dtype is DType.FLOAT32:
-        b = struct.pack(">f", raw)
-    elif dtype is DType.INT16:
-        return [raw & 0xFFFF]
-    elif dtype is DType.UINT16:
-        return [raw]
-    else:
-        b = struct.pack(">i" if dtype is DType.INT32 else ">I", raw)
-    hi, lo = (b[0] << 8) | b[1], (b[2] << 8) | b[3]
-    return [hi, lo] if order is WordOrder.HIGH_FIRST else [lo, hi]
-
-
 def encode_value(signal: Signal, value: float | int) -> list[int]:
     """Engineering value -> register words. Raises RegisterMapError if it does not fit."""
     return list(_encode(_make_codec(signal), value))
@@ -476,215 +463,65 @@ class Inputs:
 BRAKES = (1, 2, 3, 4)
 
 
+#: The signal table: (group, offset in the group, name, type, access, scale, unit, block,
+#: description). ``_signals`` places each group at a (unit, base address); "test" is fixed.
+# fmt: off
+_TABLE = (
+    ("command", 0, "command", "uint16", "w", 1.0, "bits", "command",
+     "CommandBits: 0x1 ENABLE, 0x2 FAULT_RESET (rising edge)"),
+    ("command", 1, "heartbeat", "uint16", "w", 1.0, "", "command",
+     "change every cycle (+1 mod 65536); a change = a valid command"),
+    *(("command", 1 + i, f"brake{i}_current_cmd_a", "uint16", "w", 0.001, "A", "command",
+       f"brake B{i} current magnitude command") for i in (1, 2, 3, 4)),
+    ("status", 0, "status", "uint16", "r", 1.0, "bits", "input",
+     "StatusBits: 0x1 ENABLED, 0x2 FAULT, 0x4 ESTOP_INPUT, 0x8 LOCKSTEP, 0x10 WATCHDOG_ARMED"),
+    ("status", 1, "faults", "uint16", "r", 1.0, "bits", "input",
+     "FaultBits (latched): 0x1 WATCHDOG, 0x2 OVER_CURRENT, 0x4 ESTOP, 0x8 AMPLIFIER, "
+     "0x10 reserved"),
+    ("status", 2, "heartbeat_echo", "uint16", "r", 1.0, "", "input",
+     "heartbeat of the last applied command"),
+    ("status", 3, "late_steps", "uint32", "r", 1.0, "", "input",
+     "realtime plant steps that ran late"),
+    ("status", 5, "sample_counter", "uint32", "r", 1.0, "", "input",
+     "input image refreshes (wraps mod 2^32)"),
+    ("status", 7, "plant_time_us", "uint32", "r", 1.0, "us", "input",
+     "plant time (wraps after 71.6 min)"),
+    *(("status", 8 + i, f"brake{i}_current_a", "uint16", "r", 0.001, "A", "input",
+       f"brake B{i} measured current") for i in (1, 2, 3, 4)),
+    *(("encoder", 2 * (i - 1), f"encoder{i}_counts", "int32", "r", 1.0, "counts", "input",
+       f"brake B{i} shaft angle (wraps mod 2^32)") for i in (1, 2, 3, 4)),
+    ("force", 0, "force_x_n", "float32", "r", 1.0, "N", "input",
+     "handle force sensor Fx (hand on handle)"),
+    ("force", 2, "force_y_n", "float32", "r", 1.0, "N", "input", "handle force sensor Fy"),
+    ("config", 0, "map_version", "uint16", "r", 1.0, "", "config",
+     f"layout version ({MAP_VERSION})"),
+    ("config", 1, "lockstep_period_us", "uint32", "rw", 1.0, "us", "config",
+     "lockstep: plant time advanced per valid command (10..1000000)"),
+    ("config", 3, "watchdog_timeout_ms", "uint16", "rw", 1.0, "ms", "config",
+     "comms watchdog timeout (1..60000)"),
+    ("config", 4, "encoder_counts_per_rev", "uint32", "r", 1.0, "counts", "config",
+     "encoder resolution of the brake shafts"),
+    ("test", 0, "inject_reply_delay_ms", "uint16", "rw", 1.0, "ms", "test",
+     "delay every reply by this much (0 = off)"),
+    ("test", 1, "inject_drop_connections", "uint16", "w", 1.0, "", "test",
+     "write 1: close every client connection after this reply"),
+    ("test", 2, "inject_freeze_encoders", "uint16", "rw", 1.0, "bits", "test",
+     "bit i-1 set: encoder i stops updating"),
+    ("test", 3, "inject_amplifier_fault", "uint16", "rw", 1.0, "", "test",
+     "1: amplifier reports a hardware fault (latches AMPLIFIER)"),
+    ("test", 4, "inject_estop", "uint16", "rw", 1.0, "", "test", "1: e-stop input pressed"),
+)
+# fmt: on
+
+
 def _signals(units: Mapping[str, tuple[int, int]]) -> list[Signal]:
     """Build the signal list. ``units`` gives (unit_id, base address) per group."""
-    U16, I32, U32, F32 = DType.UINT16, DType.INT32, DType.UINT32, DType.FLOAT32
-    R, W, RW = Access.R, Access.W, Access.RW
-    out: list[Signal] = []
-
-    u, a = units["command"]
-    out += [
-        Signal(
-            "command",
-            u,
-            a,
-            U16,
-            W,
-            unit="bits",
-            block="command",
-            description="CommandBits: 0x1 ENABLE, 0x2 FAULT_RESET (rising edge)",
-        ),
-        Signal(
-            "heartbeat",
-            u,
-            a + 1,
-            U16,
-            W,
-            block="command",
-            description="change every cycle (+1 mod 65536); a change = a valid command",
-        ),
-    ]
-    out += [
-        Signal(
-            f"brake{i}_current_cmd_a",
-            u,
-            a + 1 + i,
-            U16,
-            W,
-            0.001,
-            "A",
-            block="command",
-            description=f"brake B{i} current magnitude command",
-        )
-        for i in BRAKES
-    ]
-
-    u, a = units["status"]
-    out += [
-        Signal(
-            "status",
-            u,
-            a,
-            U16,
-            R,
-            unit="bits",
-            description="StatusBits: 0x1 ENABLED, 0x2 FAULT, "
-            "0x4 ESTOP_INPUT, 0x8 LOCKSTEP, 0x10 WATCHDOG_ARMED",
-        ),
-        Signal(
-            "faults",
-            u,
-            a + 1,
-            U16,
-            R,
-            unit="bits",
-            description="FaultBits (latched): 0x1 WATCHDOG, "
-            "0x2 OVER_CURRENT, 0x4 ESTOP, 0x8 AMPLIFIER, 0x10 reserved",
-        ),
-        Signal(
-            "heartbeat_echo", u, a + 2, U16, R, description="heartbeat of the last applied command"
-        ),
-        Signal("late_steps", u, a + 3, U32, R, description="realtime plant steps that ran late"),
-        Signal(
-            "sample_counter", u, a + 5, U32, R, description="input image refreshes (wraps mod 2^32)"
-        ),
-        Signal(
-            "plant_time_us",
-            u,
-            a + 7,
-            U32,
-            R,
-            unit="us",
-            description="plant time (wraps after 71.6 min)",
-        ),
-    ]
-    out += [
-        Signal(
-            f"brake{i}_current_a",
-            u,
-            a + 8 + i,
-            U16,
-            R,
-            0.001,
-            "A",
-            description=f"brake B{i} measured current",
-        )
-        for i in BRAKES
-    ]
-
-    u, a = units["encoder"]
-    out += [
-        Signal(
-            f"encoder{i}_counts",
-            u,
-            a + 2 * (i - 1),
-            I32,
-            R,
-            unit="counts",
-            description=f"brake B{i} shaft angle (wraps mod 2^32)",
-        )
-        for i in BRAKES
-    ]
-
-    u, a = units["force"]
-    out += [
-        Signal(
-            "force_x_n",
-            u,
-            a,
-            F32,
-            R,
-            unit="N",
-            description="handle force sensor Fx (hand on handle)",
-        ),
-        Signal("force_y_n", u, a + 2, F32, R, unit="N", description="handle force sensor Fy"),
-    ]
-
-    u, a = units["config"]
-    out += [
-        Signal(
-            "map_version",
-            u,
-            a,
-            U16,
-            R,
-            block="config",
-            description=f"layout version ({MAP_VERSION})",
-        ),
-        Signal(
-            "lockstep_period_us",
-            u,
-            a + 1,
-            U32,
-            RW,
-            unit="us",
-            block="config",
-            description="lockstep: plant time advanced per valid command (10..1000000)",
-        ),
-        Signal(
-            "watchdog_timeout_ms",
-            u,
-            a + 3,
-            U16,
-            RW,
-            unit="ms",
-            block="config",
-            description="comms watchdog timeout (1..60000)",
-        ),
-        Signal(
-            "encoder_counts_per_rev",
-            u,
-            a + 4,
-            U32,
-            R,
-            unit="counts",
-            block="config",
-            description="encoder resolution of the brake shafts",
-        ),
-    ]
-
-    u = TEST_UNIT_ID
-    out += [
-        Signal(
-            "inject_reply_delay_ms",
-            u,
-            0,
-            U16,
-            RW,
-            unit="ms",
-            block="test",
-            description="delay every reply by this much (0 = off)",
-        ),
-        Signal(
-            "inject_drop_connections",
-            u,
-            1,
-            U16,
-            W,
-            block="test",
-            description="write 1: close every client connection after this reply",
-        ),
-        Signal(
-            "inject_freeze_encoders",
-            u,
-            2,
-            U16,
-            RW,
-            unit="bits",
-            block="test",
-            description="bit i-1 set: encoder i stops updating",
-        ),
-        Signal(
-            "inject_amplifier_fault",
-            u,
-            3,
-            U16,
-            RW,
-            block="test",
-            description="1: amplifier reports a hardware fault (latches AMPLIFIER)",
-        ),
-        Signal("inject_estop", u, 4, U16, RW, block="test", description="1: e-stop input pressed"),
-    ]
+    units = {**units, "test": (TEST_UNIT_ID, 0)}
+    out = []
+    for group, off, name, dtype, access, scale, unit, block, desc in _TABLE:
+        u, a = units[group]
+        out.append(Signal(name, u, a + off, DType(dtype), Access(access), scale, unit,
+                          description=desc, block=block))
     return out
 
 
