@@ -237,17 +237,18 @@ def test_reply_delay_and_dropped_connection(lockstep) -> None:
         assert _read(c, "map_version") == R.MAP_VERSION
     finally:
         c.close()
-    with socket.create_connection(("127.0.0.1", lockstep.port), timeout=2) as s:
-        other = socket.create_connection(("127.0.0.1", lockstep.port), timeout=2)
-        s.sendall(struct.pack(">HHHBBHH", 1, 0, 6, 1, 3, 0, 1))
-        assert len(s.recv(64)) == 11
+    read_frame = struct.pack(">HHHBBHH", 1, 0, 6, 1, 3, 0, 1)
+    with (socket.create_connection(("127.0.0.1", lockstep.port), timeout=10) as s,
+          socket.create_connection(("127.0.0.1", lockstep.port), timeout=10) as other):
+        for sock in (s, other):  # one answered request each: both are known to the server
+            sock.sendall(read_frame)
+            assert len(sock.recv(64)) == 11
         # write 1 to inject_drop_connections: the reply still arrives, then every client is cut
         sig = MAP["inject_drop_connections"]
         s.sendall(struct.pack(">HHHBBHH", 2, 0, 6, sig.unit_id, 6, sig.address, 1))
         assert len(s.recv(64)) == 12
         assert s.recv(64) == b""
         assert other.recv(64) == b""
-        other.close()
     c = _client(lockstep.port)  # reconnecting works
     try:
         assert _read(c, "map_version") == R.MAP_VERSION
