@@ -53,9 +53,13 @@ def available_forces(wx, wy, signs) -> list[tuple[float, int, int, float]]:
     return out
 
 
-def approximate(wx, wy, signs, fdx: float, fdy: float) -> tuple[list[float], str]:
-    """Torques displaying F_d as well as the available reference forces allow (no limits)."""
-    avail = available_forces(wx, wy, signs)
+def approximate(wx, wy, signs, fdx: float, fdy: float,
+                avail: list | None = None) -> tuple[list[float], str]:
+    """Torques displaying F_d as well as the available reference forces allow (no limits).
+
+    ``avail`` — :func:`available_forces` of the same W and signs, if already computed."""
+    if avail is None:
+        avail = available_forces(wx, wy, signs)
     tau = [0.0, 0.0, 0.0, 0.0]
     if not avail:
         return tau, "approx"

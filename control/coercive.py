@@ -46,14 +46,15 @@ from .passive import (
 )
 
 
-def coercive_choice(wx, wy, signs, fd, fh) -> tuple[int, int, float] | None:
+def coercive_choice(wx, wy, signs, fd, fh, avail: list | None = None
+                    ) -> tuple[int, int, float] | None:
     """(brake, sign, γ) chosen by the φ_R/φ_d rule, or None if no reference force qualifies."""
     fdx, fdy = fd
     ah = math.atan2(fh[1], fh[0])
     ad = math.atan2(fdy, fdx)
     phi_d = ccw(ah, ad)
     best = None
-    for a, i, s, _n in available_forces(wx, wy, signs):
+    for a, i, s, _n in (avail if avail is not None else available_forces(wx, wy, signs)):
         phi_r = ccw(ah, a)
         ok = phi_r > phi_d if phi_r <= math.pi else phi_r < phi_d
         if not ok:
@@ -74,10 +75,11 @@ def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     if fdx == 0.0 and fdy == 0.0:
         return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
     choice = None
+    avail = available_forces(wx, wy, signs)
     if math.hypot(fh[0], fh[1]) >= p.hand_force_eps_n:
-        choice = coercive_choice(wx, wy, signs, fd, fh)
+        choice = coercive_choice(wx, wy, signs, fd, fh, avail)
     if choice is None:
-        tau, mode = approximate(wx, wy, signs, fdx, fdy)
+        tau, mode = approximate(wx, wy, signs, fdx, fdy, avail)
     else:
         i, s, g = choice
         n = math.hypot(wx[i], wy[i])

@@ -76,15 +76,17 @@ def ccw(a: float, b: float) -> float:
 
 def pinv_apply(wx, wy, fx: float, fy: float) -> list[float]:
     """Least-norm τ with W τ = F: τ = Wᵀ (W Wᵀ)⁻¹ F. Zeros if W W ᵀ is singular."""
-    sxx = sum(a * a for a in wx)
-    syy = sum(b * b for b in wy)
-    sxy = sum(a * b for a, b in zip(wx, wy, strict=True))
+    x0, x1, x2, x3 = wx
+    y0, y1, y2, y3 = wy
+    sxx = x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3
+    syy = y0 * y0 + y1 * y1 + y2 * y2 + y3 * y3
+    sxy = x0 * y0 + x1 * y1 + x2 * y2 + x3 * y3
     det = sxx * syy - sxy * sxy
     if not det > 1e-300 or not math.isfinite(det):
         return [0.0, 0.0, 0.0, 0.0]
     ux = (syy * fx - sxy * fy) / det
     uy = (-sxy * fx + sxx * fy) / det
-    return [wx[i] * ux + wy[i] * uy for i in range(4)]
+    return [x0 * ux + y0 * uy, x1 * ux + y1 * uy, x2 * ux + y2 * uy, x3 * ux + y3 * uy]
 
 
 def allowed_signs(omega, tau_h, p: ControlParams) -> tuple[list[int], tuple[bool, ...]]:
@@ -144,19 +146,27 @@ def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: flo
     """F_h in the region opposite the one holding F_d (§5.2) ⇔ −F_h is in F_d's region."""
     if math.hypot(fhx, fhy) < p.hand_force_eps_n or (fdx == 0.0 and fdy == 0.0):
         return False
-    ang = []
-    for i in range(4):
-        if wx[i] == 0.0 and wy[i] == 0.0:
-            return False
-        a = math.atan2(wy[i], wx[i])
-        ang.append(a)
-        ang.append(a + math.pi)
     ad = math.atan2(fdy, fdx)
-    ah = math.atan2(-fhy, -fhx)
-    # start of F_d's region: the reference force with the smallest CCW angle up to F_d
-    start = min(ang, key=lambda r: ccw(r, ad))
-    size = min((ccw(start, r) for r in ang if ccw(start, r) > 0.0), default=TWO_PI)
-    return ccw(start, ah) < size
+    # start of F_d's region: the reference force with the smallest CCW angle up to F_d;
+    # its size: the smallest positive CCW angle from there to another reference force
+    best_rel, start = TWO_PI, 0.0
+    angles = []
+    for i in range(4):
+        x, y = wx[i], wy[i]
+        if x == 0.0 and y == 0.0:
+            return False
+        a = math.atan2(y, x)
+        for r in (a, a + math.pi):
+            angles.append(r)
+            rel = (ad - r) % TWO_PI
+            if rel < best_rel:
+                best_rel, start = rel, r
+    size = TWO_PI
+    for r in angles:
+        g = (r - start) % TWO_PI
+        if 0.0 < g < size:
+            size = g
+    return (math.atan2(-fhy, -fhx) - start) % TWO_PI < size
 
 
 def hand_torque(wx, wy, fhx: float, fhy: float) -> list[float]:
