@@ -27,7 +27,6 @@ of the next cycle) and read :meth:`status`, :meth:`telemetry_since`.
 
 from __future__ import annotations
 
-import enum
 import math
 import os
 import struct
@@ -41,46 +40,29 @@ from typing import Any, Protocol
 import numpy as np
 
 from device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
-from device.registers import FaultBits
 
 from .cycle import CycleConfig, CycleResult, compute_cycle
 from .estimator import VelocityEstimator, VelocityFilter
 from .experiment import Experiment, Wall
 from .fme import LABELS
-
-
-class State(str, enum.Enum):
-    IDLE = "idle"
-    ARMED = "armed"
-    RUNNING = "running"
-    STOPPING = "stopping"
-    FAULTED = "faulted"
-
+from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabulary
+    ANY_STATE_EVENTS,
+    LOG_COLUMNS,
+    MODE_CODES,
+    STATE_CODES,
+    TRANSITIONS,
+    ExperimentRun,
+    LoopRefused,
+    State,
+    account,
+    fault_names,
+    log_row,
+    next_state,
+    telemetry_frame,
+    wall_to_dict,
+)
 
 S = State
-#: (state, event) → next state. ``fault`` and ``estop`` are accepted in every state (→ FAULTED).
-TRANSITIONS: dict[tuple[State, str], State] = {
-    (S.IDLE, "arm"): S.ARMED,
-    (S.ARMED, "disarm"): S.IDLE,
-    (S.IDLE, "start"): S.RUNNING,  # start arms first: the same checks as "arm"
-    (S.ARMED, "start"): S.RUNNING,
-    (S.RUNNING, "stop"): S.STOPPING,
-    (S.RUNNING, "finish"): S.STOPPING,
-    (S.RUNNING, "disarm"): S.STOPPING,
-    (S.STOPPING, "released"): S.IDLE,
-    (S.FAULTED, "reset"): S.IDLE,
-}
-ANY_STATE_EVENTS = ("fault", "estop")
-
-
-def next_state(state: State, event: str) -> State | None:
-    if event in ANY_STATE_EVENTS:
-        return S.FAULTED
-    return TRANSITIONS.get((state, event))
-
-
-class LoopRefused(RuntimeError):
-    """A request the current state does not allow."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -120,20 +102,6 @@ class LogSink(Protocol):
     def end(self, summary: dict) -> None: ...
 
 
-#: Columns of a full-rate log row, in order.
-LOG_COLUMNS = (
-    "cycle", "t_s", "state", "theta_b1", "theta_b2", "theta_b3", "theta_b4",
-    "omega_b1", "omega_b2", "omega_b3", "omega_b4", "x_m", "y_m", "vx_m_per_s", "vy_m_per_s",
-    "fhx_n", "fhy_n", "fdx_n", "fdy_n", "fdispx_n", "fdispy_n",
-    "tau1_nm", "tau2_nm", "tau3_nm", "tau4_nm", "i1_a", "i2_a", "i3_a", "i4_a",
-    "gamma_rad", "active", "pfc", "slip_bits", "mode", "penetration_m",
-    "lateness_us", "compute_us", "io_us",
-)
-MODE_CODES = {"free": 0, "exact": 1, "approx": 2, "active": 3, "coercive": 4, "passive": 5,
-              "singular": 6}
-STATE_CODES = {s: i for i, s in enumerate(State)}
-
-
 def try_realtime(priority: int) -> dict[str, Any]:
     """Ask for SCHED_FIFO (this thread) and /dev/cpu_dma_latency = 0. Reports what it got."""
     info: dict[str, Any] = {"sched_fifo": False, "cpu_dma_latency": False, "notes": []}
@@ -166,29 +134,6 @@ class _Request:
     def finish(self, result: Any = None, error: BaseException | None = None) -> None:
         self.result, self.error = result, error
         self.done.set()
-
-
-@dataclass(slots=True)
-class ExperimentRun:
-    """Book-keeping of the experiment in progress (mutable, loop thread only)."""
-
-    experiment_id: str
-    experiment: Experiment
-    t0_s: float | None = None
-    t_s: float = 0.0
-    started_at: float = field(default_factory=time.time)
-    max_gamma_rad: float = 0.0
-    stuck_s: float = 0.0
-    max_penetration_m: float = 0.0
-    distance_along_wall_m: float = 0.0
-    last_tangent_pos: float | None = None
-    cycles: int = 0
-    overruns0: int = 0
-    cycles0: int = 0
-    log_path: str | None = None
-    stop_status: str | None = None
-    stop_reason: str = ""
-    seen: set = field(default_factory=set)  # reference-force labels used
 
 
 class ControlLoop:
@@ -699,84 +644,20 @@ class ControlLoop:
                 run.t0_s = frame.t_s
             dt = frame.t_s - run.t0_s - run.t_s
             run.t_s = frame.t_s - run.t0_s
-            self._account(run, result, frame, dt)
+            account(run, result, frame, dt, self.walls, self.cycle_cfg.params)
             if run.t_s >= run.experiment.duration_s:
                 self._go("finish")
                 self._stop_experiment("completed", "duration reached")
         return result
 
-    def _account(self, run: ExperimentRun, r: CycleResult, frame: SensorFrame, dt: float) -> None:
-        d = r.decision
-        run.cycles += 1
-        if d.mode not in ("free", "active") and not math.isnan(d.gamma_rad):
-            if d.gamma_rad > run.max_gamma_rad:
-                run.max_gamma_rad = d.gamma_rad
-        if r.max_penetration_m > run.max_penetration_m:
-            run.max_penetration_m = r.max_penetration_m
-        p = self.cycle_cfg.params
-        speed = math.hypot(*r.v_m_per_s)
-        if (d.pfc and speed < 10 * p.handle_speed_eps_m_per_s
-                and math.hypot(*frame.force_n) >= p.hand_force_eps_n):
-            run.stuck_s += dt
-        if d.active:
-            for j in range(8):
-                if d.active >> j & 1:
-                    run.seen.add(LABELS[j])
-        if self.walls:
-            w = self.walls[0]
-            pos = (r.p_m[0] - w.point_m[0]) * -w.normal[1] + (r.p_m[1] - w.point_m[1]) * w.normal[0]
-            if r.max_penetration_m > -2e-3:  # on or near the wall surface
-                if run.last_tangent_pos is not None:
-                    run.distance_along_wall_m += abs(pos - run.last_tangent_pos)
-                run.last_tangent_pos = pos
-            else:
-                run.last_tangent_pos = None
-
     def _record(self, frame: SensorFrame, r: CycleResult, i: int) -> None:
-        d = r.decision
         if self.run is not None and self.sink is not None:
-            om = self._est.velocity
-            slip_bits = sum(1 << j for j in range(4) if d.slip[j])
-            tb = frame.theta_b_rad
-            cur = self._cmd.current_a
-            self.sink.row((
-                self.cycles, frame.t_s, STATE_CODES[self.state], tb[0], tb[1], tb[2], tb[3],
-                om[0], om[1], om[2], om[3], r.p_m[0], r.p_m[1], r.v_m_per_s[0], r.v_m_per_s[1],
-                frame.force_n[0], frame.force_n[1], r.fd_n[0], r.fd_n[1], d.fx_n, d.fy_n,
-                d.tau_nm[0], d.tau_nm[1], d.tau_nm[2], d.tau_nm[3],
-                cur[0], cur[1], cur[2], cur[3], d.gamma_rad, d.active, int(d.pfc), slip_bits,
-                MODE_CODES.get(d.mode, -1), r.max_penetration_m,
-                self._lat[i], self._cmp[i], self._io[i],
-            ))
+            self.sink.row(log_row(self.cycles, frame, STATE_CODES[self.state], self._est.velocity,
+                                  r, self._cmd.current_a,
+                                  (self._lat[i], self._cmp[i], self._io[i])))
         if self.cycles % self._decim == 0:
             self._seq += 1
             run = self.run
-            self._telemetry.append({
-                "seq": self._seq,
-                "t_s": frame.t_s,
-                "exp_t_s": run.t_s if run is not None else None,
-                "p_m": list(r.p_m),
-                "v_m_per_s": list(r.v_m_per_s),
-                "theta_rad": list(frame.theta_b_rad),
-                "F_h": list(frame.force_n),
-                "F_d": list(r.fd_n),
-                "F_disp": [d.fx_n, d.fy_n],
-                "gamma_deg": None if math.isnan(d.gamma_rad) else math.degrees(d.gamma_rad),
-                "active": d.active_labels,
-                "pfc": d.pfc,
-                "slip": list(d.slip),
-                "mode": d.mode,
-                "current_a": list(self._cmd.current_a),
-                "penetration_m": r.max_penetration_m,
-                "state": self.state.value,
-            })
-
-
-def fault_names(bits: int) -> str:
-    names = [f.name for f in FaultBits if f.value & bits]
-    return "|".join(n for n in names if n) or "unknown"
-
-
-def wall_to_dict(w: Wall) -> dict:
-    return {"point_m": list(w.point_m), "normal": list(w.normal),
-            "stiffness_n_per_m": w.stiffness_n_per_m, "damping_ns_per_m": w.damping_ns_per_m}
+            self._telemetry.append(telemetry_frame(self._seq, frame, r, self._cmd.current_a,
+                                                   self.state.value,
+                                                   run.t_s if run is not None else None))

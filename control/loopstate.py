@@ -1,0 +1,164 @@
+"""The loop's states, transition table, log columns and experiment book-keeping (pure).
+
+Split out of :mod:`control.loop` (which keeps the thread, the clock and the OS calls).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from dataclasses import dataclass, field
+
+from device.registers import FaultBits
+
+from .experiment import Experiment, Wall
+from .fme import LABELS
+
+
+class State(str, enum.Enum):
+    IDLE = "idle"
+    ARMED = "armed"
+    RUNNING = "running"
+    STOPPING = "stopping"
+    FAULTED = "faulted"
+
+
+S = State
+#: (state, event) → next state. ``fault`` and ``estop`` are accepted in every state (→ FAULTED).
+TRANSITIONS: dict[tuple[State, str], State] = {
+    (S.IDLE, "arm"): S.ARMED,
+    (S.ARMED, "disarm"): S.IDLE,
+    (S.IDLE, "start"): S.RUNNING,  # start arms first: the same checks as "arm"
+    (S.ARMED, "start"): S.RUNNING,
+    (S.RUNNING, "stop"): S.STOPPING,
+    (S.RUNNING, "finish"): S.STOPPING,
+    (S.RUNNING, "disarm"): S.STOPPING,
+    (S.STOPPING, "released"): S.IDLE,
+    (S.FAULTED, "reset"): S.IDLE,
+}
+ANY_STATE_EVENTS = ("fault", "estop")
+
+
+def next_state(state: State, event: str) -> State | None:
+    if event in ANY_STATE_EVENTS:
+        return S.FAULTED
+    return TRANSITIONS.get((state, event))
+
+
+class LoopRefused(RuntimeError):
+    """A request the current state does not allow."""
+
+
+#: Columns of a full-rate log row, in order.
+LOG_COLUMNS = (
+    "cycle", "t_s", "state", "theta_b1", "theta_b2", "theta_b3", "theta_b4",
+    "omega_b1", "omega_b2", "omega_b3", "omega_b4", "x_m", "y_m", "vx_m_per_s", "vy_m_per_s",
+    "fhx_n", "fhy_n", "fdx_n", "fdy_n", "fdispx_n", "fdispy_n",
+    "tau1_nm", "tau2_nm", "tau3_nm", "tau4_nm", "i1_a", "i2_a", "i3_a", "i4_a",
+    "gamma_rad", "active", "pfc", "slip_bits", "mode", "penetration_m",
+    "lateness_us", "compute_us", "io_us",
+)
+MODE_CODES = {"free": 0, "exact": 1, "approx": 2, "active": 3, "coercive": 4, "passive": 5,
+              "singular": 6}
+STATE_CODES = {s: i for i, s in enumerate(State)}
+
+
+@dataclass(slots=True)
+class ExperimentRun:
+    """Book-keeping of the experiment in progress (mutable, loop thread only)."""
+
+    experiment_id: str
+    experiment: Experiment
+    t0_s: float | None = None
+    t_s: float = 0.0
+    started_at: float = field(default_factory=time.time)
+    max_gamma_rad: float = 0.0
+    stuck_s: float = 0.0
+    max_penetration_m: float = 0.0
+    distance_along_wall_m: float = 0.0
+    last_tangent_pos: float | None = None
+    cycles: int = 0
+    overruns0: int = 0
+    cycles0: int = 0
+    log_path: str | None = None
+    stop_status: str | None = None
+    stop_reason: str = ""
+    seen: set = field(default_factory=set)  # reference-force labels used
+
+
+def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
+    """Add one running cycle to the experiment's summary figures (pure book-keeping)."""
+    d = r.decision
+    run.cycles += 1
+    if d.mode not in ("free", "active") and not math.isnan(d.gamma_rad):
+        if d.gamma_rad > run.max_gamma_rad:
+            run.max_gamma_rad = d.gamma_rad
+    if r.max_penetration_m > run.max_penetration_m:
+        run.max_penetration_m = r.max_penetration_m
+    speed = math.hypot(*r.v_m_per_s)
+    if (d.pfc and speed < 10 * p.handle_speed_eps_m_per_s
+            and math.hypot(*frame.force_n) >= p.hand_force_eps_n):
+        run.stuck_s += dt  # held in a pseudo friction cone against the hand's push
+    if d.active:
+        for j in range(8):
+            if d.active >> j & 1:
+                run.seen.add(LABELS[j])
+    if walls:
+        w = walls[0]
+        pos = (r.p_m[0] - w.point_m[0]) * -w.normal[1] + (r.p_m[1] - w.point_m[1]) * w.normal[0]
+        if r.max_penetration_m > -2e-3:  # on or near the wall surface
+            if run.last_tangent_pos is not None:
+                run.distance_along_wall_m += abs(pos - run.last_tangent_pos)
+            run.last_tangent_pos = pos
+        else:
+            run.last_tangent_pos = None
+
+
+def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> tuple:
+    """One full-rate row in :data:`LOG_COLUMNS` order."""
+    d = r.decision
+    tb, om, cur = frame.theta_b_rad, omega, current_a
+    slip_bits = sum(1 << j for j in range(4) if d.slip[j])
+    return (
+        cycle, frame.t_s, state_code, tb[0], tb[1], tb[2], tb[3],
+        om[0], om[1], om[2], om[3], r.p_m[0], r.p_m[1], r.v_m_per_s[0], r.v_m_per_s[1],
+        frame.force_n[0], frame.force_n[1], r.fd_n[0], r.fd_n[1], d.fx_n, d.fy_n,
+        d.tau_nm[0], d.tau_nm[1], d.tau_nm[2], d.tau_nm[3],
+        cur[0], cur[1], cur[2], cur[3], d.gamma_rad, d.active, int(d.pfc), slip_bits,
+        MODE_CODES.get(d.mode, -1), r.max_penetration_m, timing[0], timing[1], timing[2],
+    )
+
+
+def telemetry_frame(seq: int, frame, r, current_a, state: str, exp_t_s) -> dict:
+    """One decimated telemetry frame (the BenchClient.telemetry contract)."""
+    d = r.decision
+    return {
+        "seq": seq,
+        "t_s": frame.t_s,
+        "exp_t_s": exp_t_s,
+        "p_m": list(r.p_m),
+        "v_m_per_s": list(r.v_m_per_s),
+        "theta_rad": list(frame.theta_b_rad),
+        "F_h": list(frame.force_n),
+        "F_d": list(r.fd_n),
+        "F_disp": [d.fx_n, d.fy_n],
+        "gamma_deg": None if math.isnan(d.gamma_rad) else math.degrees(d.gamma_rad),
+        "active": d.active_labels,
+        "pfc": d.pfc,
+        "slip": list(d.slip),
+        "mode": d.mode,
+        "current_a": list(current_a),
+        "penetration_m": r.max_penetration_m,
+        "state": state,
+    }
+
+
+def fault_names(bits: int) -> str:
+    names = [f.name for f in FaultBits if f.value & bits]
+    return "|".join(n for n in names if n) or "unknown"
+
+
+def wall_to_dict(w: Wall) -> dict:
+    return {"point_m": list(w.point_m), "normal": list(w.normal),
+            "stiffness_n_per_m": w.stiffness_n_per_m, "damping_ns_per_m": w.damping_ns_per_m}
