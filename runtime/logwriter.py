@@ -58,6 +58,14 @@ class LogWriter:
         self._thread = threading.Thread(target=self._run, name="brakebench-log", daemon=True)
         self._thread.start()
 
+    @staticmethod
+    def _warm_up() -> None:
+        """The first IPC write loads pyarrow machinery (~0.5 s): do it before any experiment."""
+        sch = _schema(["cycle", "t_s"])
+        sink = pa.BufferOutputStream()
+        with pa.ipc.new_stream(sink, sch) as wr:
+            wr.write_batch(pa.record_batch([pa.array([0]), pa.array([0.0])], schema=sch))
+
     # -- LogSink (called from the loop thread: cheap)
     def begin(self, experiment_id: str, meta: dict) -> str:
         d = self.root / experiment_id
@@ -105,6 +113,7 @@ class LogWriter:
     # -- writer thread
     def _run(self) -> None:
         state: dict[str, Any] = {}
+        self._warm_up()
         while True:
             self._wake.wait(self.flush_interval_s)
             self._wake.clear()
