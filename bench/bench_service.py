@@ -199,7 +199,8 @@ def main() -> int:
                 c.post("/api/bench/reset-fault")
             c.post(f"/api/experiments/{eid}/run").raise_for_status()
             t_wait = time.monotonic() + 30
-            while c.get(f"/api/experiments/{eid}").json()["status"] != "running":
+            while (c.get(f"/api/experiments/{eid}").json()["status"] != "running"
+                   or c.get("/api/bench").json()["state"] != "running"):
                 if time.monotonic() > t_wait:
                     raise SystemExit("the experiment did not start: "
                                      + json.dumps(c.get("/api/queue").json()["note"])
@@ -230,6 +231,8 @@ def main() -> int:
                     break
                 time.sleep(0.2)
             log_dir = data / "logs" / eid
+            if not log_dir.is_dir():
+                raise SystemExit(f"no log directory; the experiment record: {json.dumps(rec)}")
             sizes = {p.name: p.stat().st_size for p in log_dir.iterdir() if p.is_file()}
             n_rows = None
             pq_file = log_dir / "telemetry.parquet"

@@ -8,9 +8,13 @@ the bench client, which releases the brakes, closes the logs and ends the child 
 from __future__ import annotations
 
 import argparse
+import os
 import socket
 import sys
 from pathlib import Path
+
+#: niceness of the service process after it has spawned the bench (env BRAKEBENCH_SERVICE_NICE)
+SERVICE_NICE = 10
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -70,6 +74,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         sock.close()
         return 1
+    # The web service is not time-critical; the bench and the emulator (already spawned, so
+    # they keep their own priority) are. On 2 cores under API load this is measurable.
+    try:
+        os.nice(int(os.environ.get("BRAKEBENCH_SERVICE_NICE", SERVICE_NICE)))
+    except (OSError, ValueError):
+        pass
     try:
         app = create_app(app_cfg, lambda _cfg: client)
     except BaseException:
