@@ -48,25 +48,39 @@ def main() -> None:
     while not server.started:
         time.sleep(0.01)
     print(json.dumps({"port": port}), flush=True)
-    period = 1.0 / args.rps
-    n = errors = 0
+    # several paced clients in parallel: one request's latency (e.g. a 40 ms delayed ACK on
+    # loopback) must not cap the rate
+    n_clients = 32
+    counts = [0] * n_clients
+    errors = [0] * n_clients
     t0 = time.perf_counter()
-    nxt = t0
-    with httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
-        while time.perf_counter() - t0 < args.seconds:
-            try:
-                client.get("/api/bench")
-                n += 1
-            except httpx.HTTPError:
-                errors += 1
-            nxt += period
-            d = nxt - time.perf_counter()
-            if d > 0:
-                time.sleep(d)
+
+    def client_loop(j: int) -> None:
+        period = n_clients / args.rps
+        nxt = t0 + j * period / n_clients
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}") as client:
+            while time.perf_counter() - t0 < args.seconds:
+                d = nxt - time.perf_counter()
+                if d > 0:
+                    time.sleep(d)
+                nxt += period
+                try:
+                    client.get("/api/bench")
+                    counts[j] += 1
+                except httpx.HTTPError:
+                    errors[j] += 1
+
+    threads = [threading.Thread(target=client_loop, args=(j,), daemon=True)
+               for j in range(n_clients)]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    n = sum(counts)
     el = time.perf_counter() - t0
     server.should_exit = True
     t.join(5)
-    print(json.dumps({"requests": n, "errors": errors, "achieved_rps": n / el}), flush=True)
+    print(json.dumps({"requests": n, "errors": sum(errors), "achieved_rps": n / el}), flush=True)
 
 
 if __name__ == "__main__":
