@@ -55,6 +55,9 @@ def test_batch_of_three_runs_to_completion_and_logs_open_in_pandas(real, tmp_pat
         assert r.status_code == 200 and r.headers["x-brakebench-complete"] == "true"
         (tmp_path / "x.parquet").write_bytes(r.content)
         df = pd.read_parquet(tmp_path / "x.parquet")
+        import pyarrow.parquet as pq
+        md = json.loads(pq.read_schema(tmp_path / "x.parquet").metadata[b"brakebench"])
+        assert md["document"]["name"] == f"b{i}" and md["software_version"]
         # every control cycle of the run is in the log (1 kHz), plus the few of its ending
         n = 1000 * (0.3 + 0.1 * i)
         assert n - 5 <= len(df) <= n + 50, len(df)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import pyarrow.parquet as pq
 from fastapi import APIRouter, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
 
@@ -68,6 +69,14 @@ def download(eid: str, fmt: str, request: Request, store: deps.StoreDep,
         return FileResponse(files["arrow"][0], media_type=MEDIA["arrow"], headers=headers,
                             filename=f"{eid}.arrows")
     name = f"{eid}.{fmt}"
+    log_dir = request.app.state.config.data_dir / "logs" / eid
+    if complete and fmt == "parquet" and files["parquet"]:
+        # once per run: a copy with the metadata in the Parquet schema (key b"brakebench")
+        dest = log_dir / "download-complete.parquet"
+        if not dest.exists():
+            convert(pq.read_table(files["parquet"][0]), "parquet", dest,
+                    _meta(request, rec, complete, files))
+        return FileResponse(dest, media_type=MEDIA[fmt], headers=headers, filename=name)
     if complete and files[fmt]:
         return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers, filename=name)
     # not produced by the bench (incomplete run, or produced on demand): convert what was flushed
@@ -78,7 +87,6 @@ def download(eid: str, fmt: str, request: Request, store: deps.StoreDep,
                                 filename=name)
         raise HTTPException(404, f"experiment {eid} has no log "
                                  f"({rec['status']}: {rec['reason']})")
-    log_dir = request.app.state.config.data_dir / "logs" / eid
     tag = "complete" if complete else "partial"
     dest = log_dir / f"download-{tag}.{fmt}"
     convert(table, fmt, dest, _meta(request, rec, complete, files))
