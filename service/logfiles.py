@@ -73,15 +73,19 @@ def read_stream_tables(paths: list[Path]) -> pa.Table | None:
 
 
 def convert(table: pa.Table, kind: str, dest: Path, meta: dict[str, Any]) -> Path:
-    """Write ``table`` as ``kind`` (csv|parquet) atomically (temp file + rename) to ``dest``."""
+    """Write ``table`` as ``kind`` (csv|parquet|arrow) to ``dest`` atomically (temp + rename)."""
     dest.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".download-", dir=dest.parent)
     os.close(fd)
     try:
+        md = dict(table.schema.metadata or {})
+        md[b"brakebench"] = json.dumps(meta, default=str).encode()
         if kind == "parquet":
-            md = dict(table.schema.metadata or {})
-            md[b"brakebench"] = json.dumps(meta, default=str).encode()
             pq.write_table(table.replace_schema_metadata(md), tmp)
+        elif kind == "arrow":  # one IPC stream from all segments
+            t = table.replace_schema_metadata(md)
+            with pa.OSFile(tmp, "wb") as f, pa.ipc.new_stream(f, t.schema) as w:
+                w.write_table(t)
         else:
             pacsv.write_csv(table, tmp)
         os.replace(tmp, dest)

@@ -113,3 +113,14 @@ def test_torn_arrow_stream_is_read_up_to_the_last_whole_batch(tmp_path):
     t = read_stream_tables([path])
     assert t is not None and 30 <= t.num_rows < 50
     assert t.column("t_s").to_pylist()[:10] == [0.0] * 10
+    # segments are read in order and joined; the result round-trips as one stream
+    from service.logfiles import convert
+    whole = tmp_path / "y.arrows"
+    with pa.OSFile(str(whole), "wb") as f, pa.ipc.new_stream(f, schema) as w:
+        w.write_batch(pa.record_batch([[9.0] * 3], schema=schema))
+    both = read_stream_tables([path, whole])
+    assert both.num_rows == t.num_rows + 3
+    out = convert(both, "arrow", tmp_path / "out" / "all.arrows", {"k": 1})
+    with pa.OSFile(str(out), "rb") as f:
+        back = pa.ipc.open_stream(f).read_all()
+    assert back.num_rows == both.num_rows and b"brakebench" in back.schema.metadata

@@ -66,7 +66,13 @@ def download(eid: str, fmt: str, request: Request, store: deps.StoreDep,
     if fmt == "arrow":
         if not files["arrow"]:
             raise HTTPException(404, f"experiment {eid} has no Arrow log")
-        return FileResponse(files["arrow"][0], media_type=MEDIA["arrow"], headers=headers,
+        if len(files["arrow"]) == 1:
+            return FileResponse(files["arrow"][0], media_type=MEDIA["arrow"], headers=headers,
+                                filename=f"{eid}.arrows")
+        table = read_stream_tables(files["arrow"])  # several segments: one stream
+        dest = request.app.state.config.data_dir / "logs" / eid / "download-all.arrows"
+        convert(table, "arrow", dest, _meta(request, rec, complete, files))
+        return FileResponse(dest, media_type=MEDIA["arrow"], headers=headers,
                             filename=f"{eid}.arrows")
     name = f"{eid}.{fmt}"
     log_dir = request.app.state.config.data_dir / "logs" / eid
