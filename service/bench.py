@@ -52,6 +52,7 @@ class BenchGateway:
         self._errors = _bench_error_types() + (BenchRefused,)
         self._status: dict[str, Any] | None = None
         self._status_t = 0.0
+        self._refreshing = False
 
     def call(self, method: str, *args: Any) -> Any:
         with self._lock:
@@ -63,9 +64,17 @@ class BenchGateway:
                 raise BenchRefused(str(exc) or type(exc).__name__) from exc
 
     def cached_status(self, max_age_s: float) -> dict[str, Any] | None:
+        """The last status if younger than ``max_age_s``; also (marked ``stale_s``) if older
+        while a refresh is already waiting on the bench (e.g. behind a slow
+        ``start_experiment``): readers then never pile up threads behind the channel."""
         st = self._status
-        if st is not None and time.monotonic() - self._status_t <= max_age_s:
+        if st is None:
+            return None
+        age = time.monotonic() - self._status_t
+        if age <= max_age_s:
             return st
+        if self._refreshing:
+            return {**st, "stale_s": round(age, 3)}
         return None
 
     def status(self, max_age_s: float = 0.0) -> dict[str, Any]:
@@ -73,7 +82,11 @@ class BenchGateway:
         now = time.monotonic()
         if max_age_s > 0 and self._status is not None and now - self._status_t <= max_age_s:
             return self._status
-        st = self.call("status")
+        self._refreshing = True
+        try:
+            st = self.call("status")
+        finally:
+            self._refreshing = False
         self._status, self._status_t = st, time.monotonic()
         return st
 
@@ -86,11 +99,11 @@ class BenchGateway:
             raise
         except self._errors as exc:
             raise BenchRefused(str(exc) or type(exc).__name__) from exc
-        self._status = None
+        self._status_t = -1e9
 
     def command(self, method: str, *args: Any) -> Any:
         out = self.call(method, *args)
-        self._status = None  # the next read sees the new state
+        self._status_t = -1e9  # the next read asks the bench (a stale copy only while it does)
         return out
 
     def close(self) -> None:

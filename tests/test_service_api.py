@@ -337,3 +337,34 @@ def test_token_file_is_private(tmp_path, monkeypatch):
     assert resolve_token(tmp_path / "d") == "from-the-env-123"
     with pytest.raises(ValueError, match="at least 8"):
         resolve_token(tmp_path / "d", "short")
+
+
+def test_status_reads_do_not_pile_up_behind_a_slow_bench():
+    import threading
+
+    from service.bench import BenchGateway
+
+    gate = threading.Event()
+
+    class Slow:
+        n = 0
+
+        def status(self):
+            Slow.n += 1
+            if Slow.n > 1:
+                gate.wait(10)  # e.g. stuck behind a start_experiment that swaps the emulator
+            return {"state": "idle", "n": Slow.n}
+
+    gw = BenchGateway(Slow())
+    assert gw.status()["n"] == 1
+    assert gw.cached_status(10.0)["n"] == 1 and "stale_s" not in gw.cached_status(10.0)
+    gw._status_t -= 1.0  # older than the readers accept
+    assert gw.cached_status(0.1) is None  # nobody is asking the bench: the reader must
+    th = threading.Thread(target=gw.status)
+    th.start()
+    wait_for(lambda: gw._refreshing)
+    st = gw.cached_status(0.1)  # a refresh is waiting: the old copy, marked
+    assert st["n"] == 1 and st["stale_s"] >= 1.0
+    gate.set()
+    th.join(10)
+    assert gw.cached_status(0.1)["n"] == 2
