@@ -53,6 +53,7 @@ class BenchGateway:
         self._status: dict[str, Any] | None = None
         self._status_t = 0.0
         self._refreshing = False
+        self._gen = 0  #: bumped by every command
 
     def call(self, method: str, *args: Any) -> Any:
         with self._lock:
@@ -82,12 +83,14 @@ class BenchGateway:
         now = time.monotonic()
         if max_age_s > 0 and self._status is not None and now - self._status_t <= max_age_s:
             return self._status
+        gen = self._gen
         self._refreshing = True
         try:
             st = self.call("status")
         finally:
             self._refreshing = False
-        self._status, self._status_t = st, time.monotonic()
+        if gen == self._gen:  # a status read before a command must not be kept after it
+            self._status, self._status_t = st, time.monotonic()
         return st
 
     def estop(self) -> None:
@@ -99,11 +102,13 @@ class BenchGateway:
             raise
         except self._errors as exc:
             raise BenchRefused(str(exc) or type(exc).__name__) from exc
-        self._status_t = -1e9
+        self._gen += 1
+        self._status = None
 
     def command(self, method: str, *args: Any) -> Any:
         out = self.call(method, *args)
-        self._status_t = -1e9  # the next read asks the bench (a stale copy only while it does)
+        self._gen += 1
+        self._status = None  # the next read asks the bench: no copy from before the command
         return out
 
     def close(self) -> None:

@@ -224,6 +224,10 @@ class QueueRunner:
             st, reason = "faulted", f"bench reported unknown status {st!r}: {s.get('reason')}"
         self._cancel = self._stopping = None
         self.store.finish(eid, st, reason or s.get("reason"), s or None)
+        try:  # the live scene applies again between experiments
+            self.scene.push()
+        except Exception as exc:
+            log.warning("could not restore the scene's walls after %s: %s", eid, exc)
         if st == "faulted":
             self.stop_queue()
             self.note = f"queue stopped: experiment {eid} faulted ({reason or s.get('reason')})"
