@@ -146,7 +146,6 @@ class QueueRunner:
         try:
             doc = check_experiment(rec["doc"], self.limits)
         except ValueError as exc:
-            self.store.mark_running(eid, rec["doc"])
             self.store.finish(eid, "faulted", f"invalid when about to run: {exc}")
             return
         # (2) the scene's walls apply when the document names none
@@ -155,8 +154,7 @@ class QueueRunner:
         # (3) the log must be writable, or the run faults before the brakes are ever engaged
         problem = self._disk_problem(eid)
         if problem:
-            self.store.mark_running(eid, doc)
-            self.store.finish(eid, "faulted", problem)
+            self.store.finish(eid, "faulted", problem, run_doc=doc)
             self.stop_queue()
             self.note = f"queue stopped: {problem}"
             return

@@ -200,15 +200,17 @@ class Store:
         self._tx(fn)
 
     def finish(self, eid: str, status: str, reason: str | None,
-               summary: dict[str, Any] | None = None) -> None:
+               summary: dict[str, Any] | None = None, run_doc: dict | None = None) -> None:
+        """End an experiment (from queued or running) in one transaction."""
         if status not in FINAL:
             raise ValueError(f"status: must be one of {FINAL}, got {status!r}")
 
         def fn(db):
             db.execute("UPDATE experiments SET status=?, position=NULL, ended_at=?, reason=?, "
-                       "summary=? WHERE id=?",
+                       "summary=?, run_doc=COALESCE(?, run_doc) WHERE id=?",
                        (status, time.time(), reason,
-                        json.dumps(summary, default=str) if summary is not None else None, eid))
+                        json.dumps(summary, default=str) if summary is not None else None,
+                        json.dumps(run_doc) if run_doc is not None else None, eid))
 
         self._tx(fn)
 

@@ -250,8 +250,8 @@ def test_unwritable_data_dir_faults_the_experiment(svc, tmp_path):
     eid = c.post("/api/experiments", json=DOC).json()["id"]
     (tmp_path / "logs").write_text("a file where the log directory should be")
     c.post(f"/api/experiments/{eid}/run")
-    rec = wait_for(lambda: (r := c.get(f"/api/experiments/{eid}").json())["status"] != "queued"
-                   and r)
+    rec = wait_for(lambda: (r := c.get(f"/api/experiments/{eid}").json())["status"]
+                   not in ("queued", "running") and r)
     assert rec["status"] == "faulted" and "not writable" in rec["reason"]
     assert "start_experiment" not in bench.calls  # the brakes were never engaged
     assert c.get(f"/api/experiments/{eid}/log.csv").status_code == 404
@@ -264,7 +264,7 @@ def test_disk_full_faults_the_experiment(tmp_path):
         eid = c.post("/api/experiments", json=DOC).json()["id"]
         c.post(f"/api/experiments/{eid}/run")
         rec = wait_for(lambda: (r := c.get(f"/api/experiments/{eid}").json())["status"]
-                       != "queued" and r)
+                       not in ("queued", "running") and r)
         assert rec["status"] == "faulted" and rec["reason"].startswith("disk full")
 
 

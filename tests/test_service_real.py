@@ -91,7 +91,7 @@ def test_estop_and_bad_input_against_the_real_bench(real):
     bad = c.post("/api/experiments", json=doc).json()["id"]
     c.post(f"/api/experiments/{bad}/run")
     rec = wait_for(lambda: (x := c.get(f"/api/experiments/{bad}").json())["status"]
-                   != "queued" and x)
+                   not in ("queued", "running") and x)
     assert rec["status"] == "faulted" and "control_rate_hz" in rec["reason"]
 
 
