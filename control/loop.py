@@ -222,6 +222,14 @@ class ControlLoop:
             raise r.error
         return r.result
 
+    def estop_nowait(self) -> None:
+        """Queue an e-stop without waiting: the loop latches it at the top of its next cycle.
+
+        Safe to call from a signal handler or any thread (a deque append is atomic), so an
+        e-stop never waits behind another request that is still being served.
+        """
+        self._requests.append(_Request("estop", ()))
+
     def telemetry_since(self, since_seq: int) -> list[dict]:
         return [f for f in list(self._telemetry) if f["seq"] > since_seq]
 

@@ -267,6 +267,10 @@ def serve(cfg: dict) -> None:
         print(json.dumps({"error": f"{type(exc).__name__}: {exc}"}), flush=True)
         listener.close()
         raise SystemExit(2) from None
+    # E-stop out of band: the client signals SIGUSR1, which this (main, request-serving) thread
+    # handles between bytecodes even while it is busy with another request such as an emulator
+    # swap; the loop latches the fault within one period.
+    signal.signal(signal.SIGUSR1, lambda signum, frame: bench.loop.estop_nowait())
     print(json.dumps({"address": list(listener.address), "pid": os.getpid()}), flush=True)
     stop = threading.Event()
 
@@ -322,6 +326,9 @@ def _serve_conn(bench: Bench, conn) -> bool:
 
 
 def main() -> None:
+    # Ctrl-C in a terminal reaches the whole process group; the owner (service or CLI) decides
+    # how to shut down and closes the channel, so the bench ignores SIGINT itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     line = sys.stdin.readline()
     cfg = json.loads(line)
     serve(cfg)

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import signal
 import subprocess
 import sys
 import threading
@@ -148,7 +149,19 @@ class BenchClient:
         self._call("reset_fault")
 
     def estop(self) -> None:
-        self._call("estop")
+        """Release the brakes at once, from any state, even while another call is in progress.
+
+        The request goes out of band (SIGUSR1 to the bench process, see ``runtime.benchproc``);
+        when the channel is free it is also confirmed in band, returning once the loop latched it.
+        """
+        if self._closed or self._proc.poll() is not None:
+            raise BenchError("the bench process is gone")
+        os.kill(self._proc.pid, signal.SIGUSR1)
+        if self._lock.acquire(blocking=False):
+            try:
+                self._call("estop")
+            finally:
+                self._lock.release()
 
     def set_walls(self, walls: list[dict]) -> None:
         self._call("set_walls", list(walls))

@@ -76,3 +76,35 @@ def test_experiment_logs_and_summary(client):
                        "active", "pfc", "state"} <= set(frames[-1])
     with pytest.raises(ValueError, match="already has a log"):
         client.start_experiment("fake-1", {"duration_s": 0.2})
+
+
+def test_estop_does_not_wait_behind_a_call_in_progress(client):
+    """E-stop goes out of band: it must latch even while another caller holds the channel
+    (e.g. a start_experiment that is restarting the emulator)."""
+    import threading
+
+    if client.status()["state"] == "faulted":
+        client.reset_fault()
+    client.arm()
+    holding, release = threading.Event(), threading.Event()
+
+    def busy_caller():
+        with client._lock:  # what a long request in progress does
+            holding.set()
+            release.wait(30)
+
+    busy = threading.Thread(target=busy_caller)
+    busy.start()
+    assert holding.wait(10)
+    stopper = threading.Thread(target=client.estop)
+    stopper.start()
+    stopper.join(10)
+    returned_while_busy = not stopper.is_alive()
+    release.set()
+    busy.join(10)
+    stopper.join(10)
+    assert returned_while_busy, "estop() blocked behind the call in progress"
+    s = client.status()
+    assert s["state"] == "faulted" and "e-stop" in s["fault"]
+    client.reset_fault()
+    assert client.status()["state"] == "idle"
