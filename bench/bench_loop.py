@@ -94,9 +94,11 @@ def bench_filters() -> None:
         v = np.array([est.update(tk, [qk])[0] for tk, qk in zip(t, q, strict=True)])
         sl = slice(500, None)
         rms = float(np.sqrt(np.mean((v[sl] - true_v[sl]) ** 2)))
-        best = min(range(0, 40), key=lambda s: np.mean((v[sl][s:] - true_v[sl][: len(v[sl]) - s]) ** 2))
+        best = min(range(0, 40),
+                   key=lambda s: np.mean((v[sl][s:] - true_v[sl][: len(v[sl]) - s]) ** 2))
         resid = v[sl][best:] - true_v[sl][: len(v[sl]) - best]
-        print(f"| {name} | {rms:.4f} | {float(np.sqrt(np.mean(resid**2))):.4f} | {best * dt * 1e3:.0f} |")
+        print(f"| {name} | {rms:.4f} | {float(np.sqrt(np.mean(resid**2))):.4f}"
+              f" | {best * dt * 1e3:.0f} |")
 
 
 # ------------------------------------------------------------------------------ lockstep runs

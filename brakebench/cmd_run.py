@@ -76,12 +76,14 @@ def _run(args: argparse.Namespace) -> int:
     design = doc.get("design", "after")
     data_dir = Path(args.data_dir) if args.data_dir else Path("data")
     design_name = design if isinstance(design, str) else design.get("name", "custom")
-    exp_id = f"{exp.name}-{Path(str(design_name)).stem}-{exp.controller}-{time.strftime('%Y%m%dT%H%M%S')}"
+    exp_id = (f"{exp.name}-{Path(str(design_name)).stem}-{exp.controller}"
+              f"-{time.strftime('%Y%m%dT%H%M%S')}")
     mode = "realtime" if args.realtime else "lockstep"
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
                                emulator_mode=mode, data_dir=data_dir,
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
-                               realtime=args.realtime, scene=doc if args.rig == "emulator" else None)
+                               realtime=args.realtime,
+                               scene=doc if args.rig == "emulator" else None)
     try:
         client.start_experiment(exp_id, doc)
         # lockstep runs as fast as the CPU allows; allow generously for a shared machine

@@ -29,11 +29,14 @@ class VelocityFilter:
 
     def __post_init__(self) -> None:
         if self.kind not in FILTER_KINDS:
-            raise ValueError(f"velocity_filter.kind: must be one of {list(FILTER_KINDS)}, got {self.kind!r}")
+            raise ValueError(f"velocity_filter.kind: must be one of {list(FILTER_KINDS)},"
+                             f" got {self.kind!r}")
         if not (math.isfinite(self.cutoff_hz) and 0.1 <= self.cutoff_hz <= 1e4):
-            raise ValueError(f"velocity_filter.cutoff_hz: must be in [0.1, 1e4] Hz, got {self.cutoff_hz!r}")
+            raise ValueError(f"velocity_filter.cutoff_hz: must be in [0.1, 1e4] Hz,"
+                             f" got {self.cutoff_hz!r}")
         if not 1 <= self.window <= 256:
-            raise ValueError(f"velocity_filter.window: must be in [1, 256] samples, got {self.window!r}")
+            raise ValueError(f"velocity_filter.window: must be in [1, 256] samples,"
+                             f" got {self.window!r}")
 
 
 class VelocityEstimator:

@@ -70,11 +70,15 @@ def _num(d: dict, key: str, path: str, lo: float, hi: float, unit: str = "",
          default: float | None = None) -> float:
     if key not in d:
         if default is None:
-            raise ExperimentError(f"{path}{key}", f"missing; must be in [{lo:g}, {hi:g}] {unit}".rstrip())
+            raise ExperimentError(f"{path}{key}",
+                                  f"missing; must be in [{lo:g}, {hi:g}] {unit}".rstrip())
         return default
     v = d[key]
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v) or not lo <= v <= hi:
-        raise ExperimentError(f"{path}{key}", f"must be a number in [{lo:g}, {hi:g}] {unit}, got {v!r}".replace("  ", " "))
+    if (isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v)
+            or not lo <= v <= hi):
+        raise ExperimentError(
+            f"{path}{key}",
+            f"must be a number in [{lo:g}, {hi:g}] {unit}, got {v!r}".replace("  ", " "))
     return float(v)
 
 
@@ -82,14 +86,18 @@ def _vec(d: dict, key: str, path: str, lo: float, hi: float, unit: str,
          default: tuple[float, float] | None = None, nonzero: bool = False) -> tuple[float, float]:
     if key not in d:
         if default is None:
-            raise ExperimentError(f"{path}{key}", f"missing; need [x, y] with entries in [{lo:g}, {hi:g}] {unit}")
+            raise ExperimentError(f"{path}{key}",
+                                  f"missing; need [x, y] with entries in [{lo:g}, {hi:g}] {unit}")
         return default
     v = d[key]
     ok = (isinstance(v, list | tuple) and len(v) == 2 and all(
-        not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x) and lo <= x <= hi
+        not isinstance(x, bool) and isinstance(x, int | float) and math.isfinite(x)
+        and lo <= x <= hi
         for x in v))
     if not ok:
-        raise ExperimentError(f"{path}{key}", f"need [x, y] with finite entries in [{lo:g}, {hi:g}] {unit}, got {v!r}")
+        raise ExperimentError(f"{path}{key}",
+                              f"need [x, y] with finite entries in [{lo:g}, {hi:g}] {unit},"
+                              f" got {v!r}")
     x, y = float(v[0]), float(v[1])
     if nonzero and math.hypot(x, y) < 1e-9:
         raise ExperimentError(f"{path}{key}", "must be a non-zero vector")
@@ -101,7 +109,8 @@ def _only(d: Any, allowed: set[str], path: str) -> dict:
         raise ExperimentError(path.rstrip(".") or "experiment", "must be an object")
     extra = set(d) - allowed
     if extra:
-        raise ExperimentError(f"{path}{sorted(extra)[0]}", f"unknown field; allowed {sorted(allowed)}")
+        raise ExperimentError(f"{path}{sorted(extra)[0]}",
+                              f"unknown field; allowed {sorted(allowed)}")
     return d
 
 
@@ -126,7 +135,8 @@ def parse_wall(d: Any, path: str = "wall.") -> Wall:
     norm = math.hypot(*n)
     k = _num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M, "N/m")
     c = _num(d, "damping_ns_per_m", path, 0.0, 1e5, "N·s/m", default=0.0)
-    return Wall(point_m=p, normal=(n[0] / norm, n[1] / norm), stiffness_n_per_m=k, damping_ns_per_m=c)
+    return Wall(point_m=p, normal=(n[0] / norm, n[1] / norm), stiffness_n_per_m=k,
+                damping_ns_per_m=c)
 
 
 @dataclass(frozen=True, slots=True)
@@ -150,7 +160,8 @@ def parse_segment(d: Any, path: str) -> Segment:
         raise ExperimentError(f"{path}kind", f"must be one of {list(SEGMENT_KINDS)}, got {kind!r}")
     press = _vec(d, "press_n", path, *FORCE_RANGE_N, "N", default=(0.0, 0.0))
     if kind == "hold":
-        return Segment(kind, duration_s=_num(d, "duration_s", path, *DURATION_RANGE_S, "s"), press_n=press)
+        return Segment(kind, duration_s=_num(d, "duration_s", path, *DURATION_RANGE_S, "s"),
+                       press_n=press)
     if kind == "line":
         speed = _num(d, "speed_m_per_s", path, *SPEED_RANGE_M_PER_S, "m/s")
         if speed <= 0:
@@ -209,8 +220,10 @@ def parse_hand(d: Any, path: str = "hand.") -> HandScript:
         raise ExperimentError(f"{path}segments", f"need a list of at most {MAX_SEGMENTS} segments")
     return HandScript(
         start_m=_vec(d, "start_m", path, *POSITION_RANGE_M, "m"),
-        stiffness_n_per_m=_num(d, "stiffness_n_per_m", path, *HAND_STIFFNESS_RANGE, "N/m", default=400.0),
-        damping_ns_per_m=_num(d, "damping_ns_per_m", path, *HAND_DAMPING_RANGE, "N·s/m", default=10.0),
+        stiffness_n_per_m=_num(d, "stiffness_n_per_m", path, *HAND_STIFFNESS_RANGE, "N/m",
+                               default=400.0),
+        damping_ns_per_m=_num(d, "damping_ns_per_m", path, *HAND_DAMPING_RANGE, "N·s/m",
+                              default=10.0),
         segments=tuple(parse_segment(s, f"{path}segments[{i}].") for i, s in enumerate(segs)),
     )
 
@@ -229,7 +242,8 @@ def parse_fidelity(d: Any, path: str = "fidelity.") -> Fidelity:
     d = _only(d, {"level", "brake_lag", "encoder_quantisation", "sensor_noise"}, path)
     level = d.get("level", "rigid")
     if level not in FIDELITY_LEVELS:
-        raise ExperimentError(f"{path}level", f"must be one of {list(FIDELITY_LEVELS)}, got {level!r}")
+        raise ExperimentError(f"{path}level",
+                              f"must be one of {list(FIDELITY_LEVELS)}, got {level!r}")
     flags = {}
     for key in ("brake_lag", "encoder_quantisation", "sensor_noise"):
         if key in d:
@@ -274,7 +288,8 @@ def parse_experiment(d: Any) -> Experiment:
             raise ExperimentError("design", str(exc)) from None
     controller = d.get("controller", "coercive")
     if controller not in CONTROLLERS:
-        raise ExperimentError("controller", f"must be one of {list(CONTROLLERS)}, got {controller!r}")
+        raise ExperimentError("controller",
+                              f"must be one of {list(CONTROLLERS)}, got {controller!r}")
     walls = d.get("walls", [])
     if not isinstance(walls, list) or len(walls) > MAX_WALLS:
         raise ExperimentError("walls", f"need a list of at most {MAX_WALLS} walls")
@@ -287,7 +302,8 @@ def parse_experiment(d: Any) -> Experiment:
         name=name,
         design=design,
         controller=controller,
-        control_rate_hz=_num(d, "control_rate_hz", "", *CONTROL_RATE_RANGE_HZ, "Hz", default=1000.0),
+        control_rate_hz=_num(d, "control_rate_hz", "", *CONTROL_RATE_RANGE_HZ, "Hz",
+                             default=1000.0),
         duration_s=_num(d, "duration_s", "", *DURATION_RANGE_S, "s", default=default_duration),
         walls=tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls)),
         hand=hand,

@@ -93,7 +93,8 @@ def force_map_f(design: Design, theta) -> FastForceMap:
     b = e13x * a32
     d = e13y * a32
     det = a * d - b * c
-    # adj(J̃)ᵀ = [[d, −c], [−b, a]];  N1 = adj(J̃)ᵀ J̃_Gᵀ with J̃_Gᵀ = [[D, 0, a31, a41], [0, D, a32, a42]]
+    # adj(J̃)ᵀ = [[d, −c], [−b, a]];  N1 = adj(J̃)ᵀ J̃_Gᵀ
+    # with J̃_Gᵀ = [[D, 0, a31, a41], [0, D, a32, a42]]
     n0x, n1x, n2x, n3x = d * D, -c * D, d * a31 - c * a32, d * a41 - c * a42
     n0y, n1y, n2y, n3y = -b * D, a * D, -b * a31 + a * a32, -b * a41 + a * a42
     scale = math.hypot(a, c) * math.hypot(b, d)

@@ -16,7 +16,7 @@ from .experiment import Experiment, Wall
 from .fme import LABELS
 
 
-class State(str, enum.Enum):
+class State(str, enum.Enum):  # noqa: UP042 -- StrEnum would change str()/format() output
     IDLE = "idle"
     ARMED = "armed"
     RUNNING = "running"

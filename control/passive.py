@@ -54,7 +54,8 @@ class Decision:
     active: int  #: bit j set ⇔ reference force LABELS[j] is in use
     slip: tuple[bool, bool, bool, bool]
     pfc: bool  #: F_h lies in the pseudo friction cone: the region opposite F_d (§3.2, §5.2)
-    mode: str  #: "free" (no F_d) | "exact" | "approx" | "active" | "coercive" | "passive" | "singular"
+    #: "free" (no F_d) | "exact" | "approx" | "active" | "coercive" | "passive" | "singular"
+    mode: str
 
     @property
     def active_labels(self) -> list[str]:

@@ -116,7 +116,8 @@ class ModbusDevice:
             rig_cpr = self.regmap.decode(s.unit_id, s.address, rr.registers)[s.name]
             if rig_cpr and rig_cpr != self.profile.encoder_counts_per_rev:
                 raise DeviceError(
-                    f"encoder_counts_per_rev: the profile says {self.profile.encoder_counts_per_rev}"
+                    "encoder_counts_per_rev: the profile says"
+                    f" {self.profile.encoder_counts_per_rev}"
                     f" but the rig reports {rig_cpr} (unit {s.unit_id} @{s.address})")
 
     def close(self) -> None:
@@ -155,7 +156,8 @@ class ModbusDevice:
 
     def _command_words(self, cmd: BrakeCommand):
         p = self.profile
-        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i]) for i, c in enumerate(cmd.current_a))
+        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i])
+                    for i, c in enumerate(cmd.current_a))
         return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
                                     fault_reset=cmd.fault_reset), self.regmap)
 

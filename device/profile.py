@@ -129,7 +129,8 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
     if any(s not in (1.0, -1.0) for s in sign):
         raise ProfileError(f"encoder_sign: entries must be +1 or -1, got {list(sign)}")
     timeout = d.get("timeout_s", base.timeout_s)
-    if isinstance(timeout, bool) or not isinstance(timeout, int | float) or not 1e-4 <= timeout <= 10:
+    if (isinstance(timeout, bool) or not isinstance(timeout, int | float)
+            or not 1e-4 <= timeout <= 10):
         raise ProfileError(f"timeout_s: must be in [0.0001, 10] s, got {timeout!r}")
     wd = d.get("watchdog_timeout_ms", base.watchdog_timeout_ms)
     if isinstance(wd, bool) or not isinstance(wd, int) or not 1 <= wd <= 60000:

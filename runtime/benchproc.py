@@ -197,8 +197,10 @@ class Bench:
                                       f"this experiment needs {want.name!r} (restart the bench "
                                       "with that design)")
         if abs(exp.control_rate_hz - self.rate_hz) > 1e-9:
-            raise ExperimentError("control_rate_hz", f"the bench loop runs at {self.rate_hz:g} Hz;"
-                                  f" got {exp.control_rate_hz:g} (restart the bench with that rate)")
+            raise ExperimentError("control_rate_hz",
+                                  f"the bench loop runs at {self.rate_hz:g} Hz;"
+                                  f" got {exp.control_rate_hz:g}"
+                                  " (restart the bench with that rate)")
         if (Path(self.data_dir) / "logs" / experiment_id).exists():
             raise ExperimentError("experiment_id", f"{experiment_id!r} already has a log")
         st = self.loop.state

@@ -1,4 +1,5 @@
-"""The pure per-cycle math: fast path against the vectorised code, Eq. (1), the three controllers."""
+"""The pure per-cycle math: fast path against the vectorised code, Eq. (1), the three
+controllers."""
 
 from __future__ import annotations
 

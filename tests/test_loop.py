@@ -47,7 +47,8 @@ def test_transition_table_is_explicit():
     assert next_state(State.RUNNING, "reset") is None
     for s in State:
         assert next_state(s, "fault") is State.FAULTED
-    assert (State.FAULTED, "reset") in TRANSITIONS and TRANSITIONS[(State.FAULTED, "reset")] is State.IDLE
+    assert ((State.FAULTED, "reset") in TRANSITIONS
+            and TRANSITIONS[(State.FAULTED, "reset")] is State.IDLE)
 
 
 def test_arm_needs_fresh_data_and_renders_walls():

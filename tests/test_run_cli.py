@@ -35,8 +35,9 @@ def test_run_summary_json_and_log(tmp_path, capsys):
     assert s["status"] == "completed" and s["controller"] == "approximation"
     assert s["max_penetration_m"] > 0
     table = pq.read_table(Path(s["log_path"]) / "telemetry.parquet")
-    assert table.num_rows == s["cycles"] or table.num_rows >= s["cycles"]
-    assert json.loads((Path(s["log_path"]) / "meta.json").read_text())["experiment"]["design"] == "before"
+    assert table.num_rows >= s["cycles"]
+    meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
+    assert meta["experiment"]["design"] == "before"
 
 
 @pytest.mark.parametrize("argv,field", [

@@ -32,7 +32,8 @@ def test_truncated_segment_keeps_flushed_batches(tmp_path):
     full = read_log(d)
     assert full.num_rows == 1200 and full.column("cycle").to_pylist() == list(range(1200))
     assert pq.read_table(f"{d}/telemetry.parquet").num_rows == 1200
-    assert json.loads((tmp_path / "logs" / "e1" / "summary.json").read_text())["status"] == "completed"
+    summary = json.loads((tmp_path / "logs" / "e1" / "summary.json").read_text())
+    assert summary["status"] == "completed"
     # a kill in the middle of writing the last batch: cut the last segment short
     last = segs[-1]
     data = last.read_bytes()
