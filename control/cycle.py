@@ -59,6 +59,8 @@ class CycleResult:
     current_a: tuple[float, float, float, float]
     ok: bool  #: False: singular pose or non-finite data — the loop must release and fault
     reason: str = ""
+    #: joint angles Φ = (θ1, θ2, θ3, θ4) [rad] from the brake angles (Eqs. 10–11 inverted)
+    theta_rad: tuple[float, float, float, float] = (math.nan,) * 4
 
 
 def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
@@ -73,11 +75,12 @@ def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
 _BAD = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
 
 
-def _finish(cfg, walls, p, wx, wy, v, omega, force_n) -> CycleResult:
+def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta) -> CycleResult:
     sc = desired_force(walls, p[0], p[1], v[0], v[1])
     fd = (sc.fx_n, sc.fy_n)
     dec = CONTROL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v, cfg.params)
-    return CycleResult(p, v, fd, sc.max_penetration_m, dec, _currents(cfg, dec.tau_nm), True)
+    return CycleResult(p, v, fd, sc.max_penetration_m, dec, _currents(cfg, dec.tau_nm), True,
+                       "", theta)
 
 
 def _finite(xs) -> bool:
@@ -99,14 +102,15 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
     if err > cfg.closure_tol_m:
         return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
-                           f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)")
+                           f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
+                           pose.theta)
     fm = force_map_f(design, pose.theta)
     if fm.singular:
         return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
-                           "singular pose: the force map is undefined")
+                           "singular pose: the force map is undefined", pose.theta)
     k1, k2 = design.k[0], design.k[1]
     v = fm.handle_velocity(k1 * omega_b[0], k2 * omega_b[1])
-    return _finish(cfg, walls, pose.p_m, fm.wx, fm.wy, v, omega_b, force_n)
+    return _finish(cfg, walls, pose.p_m, fm.wx, fm.wy, v, omega_b, force_n, pose.theta)
 
 
 def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
@@ -125,4 +129,4 @@ def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_
     dth = np.array([design.k[0] * omega_b[0], design.k[1] * omega_b[1]])
     v = (sj.Jt[0] @ dth) / sj.D[0]
     return _finish(cfg, walls, (float(p[0]), float(p[1])), W[0].tolist(), W[1].tolist(),
-                   (float(v[0]), float(v[1])), omega_b, force_n)
+                   (float(v[0]), float(v[1])), omega_b, force_n, tuple(theta[0].tolist()))

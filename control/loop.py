@@ -185,6 +185,7 @@ class ControlLoop:
         self.overruns = 0
         self.missed = 0
         self.io_errors = 0
+        self.link_error: str | None = None  #: the last failed transaction, for the status
         self.link_down_cycles = 0
         self._t_start: float | None = None
         self._seq = 0
@@ -275,7 +276,8 @@ class ControlLoop:
         return {
             "state": self.state.value,
             "fault": self.fault,
-            "rig": {"link_ok": self._link_ok, **self.device.info(),
+            "rig": {"link_ok": self._link_ok, "last_link_error": self.link_error,
+                    **self.device.info(),
                     "status_bits": f.status if f else None, "fault_bits": f.faults if f else None,
                     "sample_counter": f.counter if f else None, "t_s": f.t_s if f else None},
             "loop": {"achieved_hz": t.get("achieved_hz_window", t["achieved_hz"]),
@@ -356,6 +358,20 @@ class ControlLoop:
             r.finish(error=LoopRefused("the control loop stopped"))
 
     # -- state changes
+    def _link_lost(self, reason: str) -> None:
+        """A failed transaction. While idle the brakes are already released and nothing is
+        commanded, so a lost reply only takes the link down (reconnect outside the hot path,
+        arming needs fresh samples again) and is noted; from any other state it is a fault."""
+        self.io_errors += 1
+        self._link_ok = False
+        self._fresh_cycles = 0
+        self.link_error = reason
+        if self.state is S.IDLE:
+            self.fault_log.append((time.time(), self.state.value,
+                                   f"link lost while idle: {reason}"))
+            return
+        self._latch(reason)
+
     def _latch(self, reason: str) -> None:
         """Release the brakes and latch FAULTED (the only way into it)."""
         self._cmd = BrakeCommand(RELEASE, self._cmd.heartbeat, enable=False)
@@ -552,19 +568,13 @@ class ControlLoop:
             try:
                 frame = self.device.exchange(cmd)
             except DeviceError as exc:
-                self.io_errors += 1
-                self._link_ok = False
-                self._fresh_cycles = 0
                 try:
                     self.device.close()
                 except (DeviceError, OSError):
                     pass
-                self._latch(f"{exc.kind}: {exc}")
+                self._link_lost(f"{exc.kind}: {exc}")
             except Exception as exc:  # pymodbus or decoding surprises: same treatment
-                self.io_errors += 1
-                self._link_ok = False
-                self._fresh_cycles = 0
-                self._latch(f"device error: {type(exc).__name__}: {exc}")
+                self._link_lost(f"device error: {type(exc).__name__}: {exc}")
         t_io1 = perf()
         result = None
         if frame is not None:

@@ -53,6 +53,7 @@ class LoopRefused(RuntimeError):
 #: Columns of a full-rate log row, in order.
 LOG_COLUMNS = (
     "cycle", "t_s", "state", "theta_b1", "theta_b2", "theta_b3", "theta_b4",
+    "theta1", "theta2", "theta3", "theta4",
     "omega_b1", "omega_b2", "omega_b3", "omega_b4", "x_m", "y_m", "vx_m_per_s", "vy_m_per_s",
     "fhx_n", "fhy_n", "fdx_n", "fdy_n", "fdispx_n", "fdispy_n",
     "tau1_nm", "tau2_nm", "tau3_nm", "tau4_nm", "i1_a", "i2_a", "i3_a", "i4_a",
@@ -118,10 +119,10 @@ def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
 def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> tuple:
     """One full-rate row in :data:`LOG_COLUMNS` order."""
     d = r.decision
-    tb, om, cur = frame.theta_b_rad, omega, current_a
+    tb, om, cur, th = frame.theta_b_rad, omega, current_a, r.theta_rad
     slip_bits = sum(1 << j for j in range(4) if d.slip[j])
     return (
-        cycle, frame.t_s, state_code, tb[0], tb[1], tb[2], tb[3],
+        cycle, frame.t_s, state_code, tb[0], tb[1], tb[2], tb[3], th[0], th[1], th[2], th[3],
         om[0], om[1], om[2], om[3], r.p_m[0], r.p_m[1], r.v_m_per_s[0], r.v_m_per_s[1],
         frame.force_n[0], frame.force_n[1], r.fd_n[0], r.fd_n[1], d.fx_n, d.fy_n,
         d.tau_nm[0], d.tau_nm[1], d.tau_nm[2], d.tau_nm[3],
@@ -139,7 +140,8 @@ def telemetry_frame(seq: int, frame, r, current_a, state: str, exp_t_s) -> dict:
         "exp_t_s": exp_t_s,
         "p_m": list(r.p_m),
         "v_m_per_s": list(r.v_m_per_s),
-        "theta_rad": list(frame.theta_b_rad),
+        "theta_rad": list(r.theta_rad),  # joint angles Φ (what the page draws)
+        "theta_b_rad": list(frame.theta_b_rad),  # brake-shaft angles
         "F_h": list(frame.force_n),
         "F_d": list(r.fd_n),
         "F_disp": [d.fx_n, d.fy_n],

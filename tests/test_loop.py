@@ -176,3 +176,26 @@ def test_experiment_runs_to_completion_in_lockstep():
         assert loop.telemetry_since(frames[-1]["seq"]) == []
     finally:
         loop.stop()
+
+
+def test_lost_reply_while_idle_takes_the_link_down_but_latches_nothing():
+    """Idle: brakes released, nothing commanded. A lost reply is noted and the link comes back;
+    it must not leave a freshly started bench faulted (arming still needs fresh samples)."""
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    loop = _loop(dev, mode="realtime")
+    try:
+        assert _wait(lambda: loop._fresh_cycles > 5)
+        dev.fail_with = DeviceTimeout("unit 1 @16: no reply within 10 ms")
+        assert _wait(lambda: not loop._link_ok)
+        assert loop.state is State.IDLE and loop.fault is None
+        assert "timeout" in loop.status()["rig"]["last_link_error"]
+        assert any("link lost while idle" in r for _, _, r in loop.fault_log)
+        with pytest.raises(LoopRefused):
+            loop.request("arm")  # no fresh samples while the link is down
+        dev.fail_with = None
+        dev.connected = True
+        assert _wait(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
+        loop.request("arm")
+        assert loop.state is State.ARMED
+    finally:
+        loop.stop()

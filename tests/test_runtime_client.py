@@ -104,6 +104,11 @@ def test_estop_does_not_wait_behind_a_call_in_progress(client):
     busy.join(10)
     stopper.join(10)
     assert returned_while_busy, "estop() blocked behind the call in progress"
+    import time
+
+    t_end = time.monotonic() + 10  # out of band: latched within a period of the signal arriving
+    while client.status()["state"] != "faulted" and time.monotonic() < t_end:
+        time.sleep(0.01)
     s = client.status()
     assert s["state"] == "faulted" and "e-stop" in s["fault"]
     client.reset_fault()

@@ -1,0 +1,35 @@
+"""The loop reports joint angles Φ (what the page draws and the log stores) next to the
+brake-shaft angles θB it reads: the two must not be confused (θB3 = θ1 + θ3/k3, Eq. 11)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from control.design import load_design
+from control.kinematics import brake_angles, inverse_kinematics
+from control.loopstate import LOG_COLUMNS, log_row, telemetry_frame
+from device.protocol import SensorFrame
+
+
+@pytest.mark.parametrize("name", ["after", "before"])
+@pytest.mark.parametrize("compute", [compute_cycle, compute_cycle_numpy])
+def test_cycle_reports_joint_angles_not_brake_angles(name, compute):
+    design = load_design(name)
+    p = np.array([[0.40, 0.05]])
+    theta = inverse_kinematics(design, p).theta[0]
+    theta_b = tuple(brake_angles(theta[None, :], design.k)[0].tolist())
+    r = compute(CycleConfig(design), (), theta_b, (0.0,) * 4, (0.0, 0.0))
+    assert r.ok
+    assert np.allclose(r.theta_rad, theta, atol=1e-9)
+    assert not np.allclose(r.theta_rad, theta_b)  # k3, k4 != 1: they differ
+    frame = SensorFrame(theta_b, (0.0, 0.0), 0, 0, 1, 0.0)
+    tele = telemetry_frame(1, frame, r, (0.0,) * 4, "idle", None)
+    assert np.allclose(tele["theta_rad"], theta) and tele["theta_b_rad"] == list(theta_b)
+    row = log_row(1, frame, 0, (0.0,) * 4, r, (0.0,) * 4, (0.0, 0.0, 0.0))
+    assert len(row) == len(LOG_COLUMNS)
+    i = LOG_COLUMNS.index("theta1")
+    assert np.allclose(row[i:i + 4], theta)
+    j = LOG_COLUMNS.index("theta_b1")
+    assert row[j:j + 4] == theta_b
