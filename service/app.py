@@ -45,9 +45,15 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
     """The production factory: the real bench process (and emulator) via ``BenchClient``."""
     from runtime.client import BenchClient
 
+    # The emulated rig stands in for hardware, which does not queue behind the host's other
+    # processes: in realtime mode it gets SCHED_FIFO just below the loop (where permitted; the
+    # status says when it was refused). Without it a browser starting up on a 2-core machine
+    # starved the emulator past the amplifier's 50 ms watchdog, and the bench came up faulted.
     return BenchClient.spawn(rig=cfg.rig, design=cfg.design, profile=cfg.profile,
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
-                             rate_hz=cfg.rate_hz)
+                             rate_hz=cfg.rate_hz,
+                             emulator_fifo=cfg.rig == "emulator"
+                             and cfg.emulator_mode == "realtime")
 
 
 def scene_limits(cfg: ServiceConfig) -> SceneLimits:
