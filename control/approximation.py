@@ -33,17 +33,20 @@ from .passive import (
     hand_torque,
     in_pseudo_friction_cone,
     saturate,
+    w_angles,
 )
 
 
-def available_forces(wx, wy, signs) -> list[tuple[float, int, int, float]]:
-    """(angle, brake, sign, |W_i|) of each reference force Eq. (1) allows this cycle."""
+def available_forces(wx, wy, signs, w_dir=None) -> list[tuple[float, int, int, float]]:
+    """(angle, brake, sign, |W_i|) of each reference force Eq. (1) allows this cycle.
+
+    ``w_dir`` — :func:`control.passive.w_angles` of the same W, if already computed."""
     out = []
     for i in range(4):
         n = math.hypot(wx[i], wy[i])
         if not n > 0.0:
             continue
-        a = math.atan2(wy[i], wx[i])
+        a = math.atan2(wy[i], wx[i]) if w_dir is None else w_dir[i]
         s = signs[i]
         if s >= 0:
             out.append((a % TWO_PI, i, 1, n))
@@ -106,13 +109,14 @@ def approximation_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decisio
     fdx, fdy = fd
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
-    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
-    if fdx == 0.0 and fdy == 0.0:
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
+    if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free")
+    w_dir = w_angles(wx, wy)
+    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
     vx, vy = v
     if math.hypot(vx, vy) > p.handle_speed_eps_m_per_s and fdx * vx + fdy * vy > 0.0:
         return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "active")
-    tau, mode = approximate(wx, wy, signs, fdx, fdy)
+    tau, mode = approximate(wx, wy, signs, fdx, fdy, available_forces(wx, wy, signs, w_dir))
     tau = saturate(tau, p)
     dx, dy = displayed(wx, wy, tau)
     gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)

@@ -43,6 +43,7 @@ from .passive import (
     hand_torque,
     in_pseudo_friction_cone,
     saturate,
+    w_angles,
 )
 
 
@@ -71,11 +72,12 @@ def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     fdx, fdy = fd
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
-    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
-    if fdx == 0.0 and fdy == 0.0:
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
+    if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free")
+    w_dir = w_angles(wx, wy)
+    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
     choice = None
-    avail = available_forces(wx, wy, signs)
+    avail = available_forces(wx, wy, signs, w_dir)
     if math.hypot(fh[0], fh[1]) >= p.hand_force_eps_n:
         choice = coercive_choice(wx, wy, signs, fd, fh, avail)
     if choice is None:

@@ -20,10 +20,10 @@ from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
 from .experiment import CONTROLLERS, Wall
-from .fastmath import closure_error_m, force_map_f, pose_from_brakes
+from .fastmath import closure_error_m, force_map_tuple, handle_velocity_f, pose_tuple
 from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
 from .passive import ZERO4, ControlParams, Decision, passive_control
-from .scene import desired_force
+from .scene import desired_force_tuple
 
 CONTROL_FUNCTIONS = {
     "passive": passive_control,
@@ -64,53 +64,54 @@ class CycleResult:
 
 
 def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
-    kt, imax = cfg.torque_constant_nm_per_a, cfg.current_max_a
-    out = []
-    for i in range(4):
-        c = abs(tau[i]) / kt[i]
-        out.append(c if c < imax[i] else imax[i])
-    return tuple(out)
+    """|τ_i| / K_t,i clamped to the current limit, brake by brake."""
+    k0, k1, k2, k3 = cfg.torque_constant_nm_per_a
+    m0, m1, m2, m3 = cfg.current_max_a
+    c0, c1, c2, c3 = abs(tau[0]) / k0, abs(tau[1]) / k1, abs(tau[2]) / k2, abs(tau[3]) / k3
+    return (c0 if c0 < m0 else m0, c1 if c1 < m1 else m1, c2 if c2 < m2 else m2,
+            c3 if c3 < m3 else m3)
 
 
 _BAD = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
 
 
 def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta) -> CycleResult:
-    sc = desired_force(walls, p[0], p[1], v[0], v[1])
-    fd = (sc.fx_n, sc.fy_n)
+    fdx, fdy, pen, _contact = desired_force_tuple(walls, p[0], p[1], v[0], v[1])
+    fd = (fdx, fdy)
     dec = CONTROL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v, cfg.params)
-    return CycleResult(p, v, fd, sc.max_penetration_m, dec, _currents(cfg, dec.tau_nm), True,
-                       "", theta)
+    return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta)
 
 
-def _finite(xs) -> bool:
-    for x in xs:
-        if not math.isfinite(x):
-            return False
+def _finite(*groups) -> bool:
+    isfinite = math.isfinite
+    for xs in groups:
+        for x in xs:
+            if not isfinite(x):
+                return False
     return True
 
 
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
                   force_n) -> CycleResult:
     """The per-cycle math on Python floats (the loop's fast path)."""
-    if not (_finite(theta_b) and _finite(omega_b) and _finite(force_n)):
+    if not _finite(theta_b, omega_b, force_n):
         return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            "non-finite sensor data or velocity estimate")
     design = cfg.design
-    pose = pose_from_brakes(design, theta_b)
-    err = closure_error_m(design, pose.theta)
+    theta, p_m = pose_tuple(design, theta_b)
+    err = closure_error_m(design, theta)
     if err > cfg.closure_tol_m:
-        return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
                            f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
-                           pose.theta)
-    fm = force_map_f(design, pose.theta)
-    if fm.singular:
-        return CycleResult(pose.p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
-                           "singular pose: the force map is undefined", pose.theta)
-    k1, k2 = design.k[0], design.k[1]
-    v = fm.handle_velocity(k1 * omega_b[0], k2 * omega_b[1])
-    return _finish(cfg, walls, pose.p_m, fm.wx, fm.wy, v, omega_b, force_n, pose.theta)
+                           theta)
+    wx, wy, jt, D, singular = force_map_tuple(design, theta)
+    if singular:
+        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+                           "singular pose: the force map is undefined", theta)
+    k = design.k
+    v = handle_velocity_f(jt, D, k[0] * omega_b[0], k[1] * omega_b[1])
+    return _finish(cfg, walls, p_m, wx, wy, v, omega_b, force_n, theta)
 
 
 def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,

@@ -42,7 +42,7 @@ class VelocityFilter:
 class VelocityEstimator:
     """Velocities of n channels (rad/s) from angle samples (rad) stamped with plant time (s)."""
 
-    __slots__ = ("cfg", "n", "_hist", "_v", "_last_t")
+    __slots__ = ("cfg", "n", "_hist", "_v", "_last_t", "_kind", "_wc", "_alpha_dt", "_alpha")
 
     def __init__(self, cfg: VelocityFilter | None = None, n: int = 4):
         self.cfg = cfg or VelocityFilter()
@@ -53,30 +53,40 @@ class VelocityEstimator:
         self._hist: deque = deque(maxlen=max(2, self.cfg.window + 1))
         self._v = [0.0] * self.n
         self._last_t: float | None = None
+        self._kind = self.cfg.kind
+        self._wc = -2.0 * math.pi * self.cfg.cutoff_hz  #: α = 1 − exp(wc Δt)
+        # α depends only on Δt, which is the same every cycle at a fixed rate: keep the last
+        self._alpha_dt: float | None = None
+        self._alpha = 0.0
 
     @property
     def velocity(self) -> list[float]:
         return list(self._v)
 
     def update(self, t_s: float, angles) -> list[float] | None:
-        if self._last_t is not None and not t_s > self._last_t:
+        last_t = self._last_t
+        if last_t is not None and not t_s > last_t:
             return None  # the plant did not advance: a repeated or stale sample
         self._last_t = t_s
         h = self._hist
-        h.append((t_s, tuple(angles)))
+        angles = tuple(angles)
+        h.append((t_s, angles))
         if len(h) < 2:
             return list(self._v)
-        kind = self.cfg.kind
+        kind = self._kind
         if kind == "window":
             t0, a0 = h[0]
         else:
             t0, a0 = h[-2]
         dt = t_s - t0
-        raw = [(a - b) / dt for a, b in zip(h[-1][1], a0, strict=True)]
+        raw = [(a - b) / dt for a, b in zip(angles, a0, strict=True)]
         if kind == "lowpass":
-            alpha = 1.0 - math.exp(-2.0 * math.pi * self.cfg.cutoff_hz * (t_s - h[-2][0]))
-            v = self._v
-            self._v = [vi + alpha * (ri - vi) for vi, ri in zip(v, raw, strict=True)]
-        else:
-            self._v = raw
-        return list(self._v)
+            step = t_s - h[-2][0]
+            if step != self._alpha_dt:
+                self._alpha = 1.0 - math.exp(self._wc * step)
+                self._alpha_dt = step
+            alpha = self._alpha
+            self._v = v = [vi + alpha * (ri - vi) for vi, ri in zip(self._v, raw, strict=True)]
+            return list(v)
+        self._v = raw
+        return list(raw)

@@ -28,6 +28,12 @@ class FastPose:
 
 def pose_from_brakes(design: Design, theta_b) -> FastPose:
     """Joint angles from brake-shaft angles (Eqs. 10–11 inverted) and the handle position."""
+    theta, p = pose_tuple(design, theta_b)
+    return FastPose(theta=theta, p_m=p)
+
+
+def pose_tuple(design: Design, theta_b):
+    """:func:`pose_from_brakes` as a plain ``(theta, p_m)`` pair (the loop's hot path)."""
     k1, k2, k3, k4 = design.k
     l1, _, _, _, l5 = design.l_m
     tb1, tb2, tb3, tb4 = theta_b
@@ -37,7 +43,7 @@ def pose_from_brakes(design: Design, theta_b) -> FastPose:
     t4 = k4 * (tb4 - t2)
     phi3 = t1 + t3
     p = (l1 * math.cos(t1) + l5 * math.cos(phi3), l1 * math.sin(t1) + l5 * math.sin(phi3))
-    return FastPose(theta=(t1, t2, t3, t4), p_m=p)
+    return (t1, t2, t3, t4), p
 
 
 def closure_error_m(design: Design, theta) -> float:
@@ -67,12 +73,23 @@ class FastForceMap:
         """v = J θ̇_a = J̃ θ̇_a / D (Eq. 14's Jacobian)."""
         if self.singular:
             return (math.nan, math.nan)
-        a, b, c, d = self.jt
-        return ((a * dtheta1 + b * dtheta2) / self.D, (c * dtheta1 + d * dtheta2) / self.D)
+        return handle_velocity_f(self.jt, self.D, dtheta1, dtheta2)
+
+
+def handle_velocity_f(jt, D: float, dtheta1: float, dtheta2: float) -> tuple[float, float]:
+    """v = J θ̇_a = J̃ θ̇_a / D for a regular pose."""
+    a, b, c, d = jt
+    return ((a * dtheta1 + b * dtheta2) / D, (c * dtheta1 + d * dtheta2) / D)
 
 
 def force_map_f(design: Design, theta) -> FastForceMap:
     """The formulas of :func:`control.kinematics.scaled_jacobians` and ``force_map`` on floats."""
+    wx, wy, jt, D, singular = force_map_tuple(design, theta)
+    return FastForceMap(wx=wx, wy=wy, jt=jt, D=D, singular=singular)
+
+
+def force_map_tuple(design: Design, theta):
+    """:func:`force_map_f` as a plain ``(wx, wy, jt, D, singular)`` tuple (the hot path)."""
     l1, l2, l3, l4, l5 = design.l_m
     k1, k2, k3, k4 = design.k
     t1, t2, t3, t4 = theta
@@ -101,9 +118,9 @@ def force_map_f(design: Design, theta) -> FastForceMap:
     singular = abs(D) <= SINGULAR_RTOL * l3 * l4 or abs(det) <= SINGULAR_RTOL * max(scale, 1e-300)
     if singular:
         nan4 = (math.nan,) * 4
-        return FastForceMap(wx=nan4, wy=nan4, jt=(a, b, c, d), D=D, singular=True)
+        return nan4, nan4, (a, b, c, d), D, True
     inv = 1.0 / det
     # · Mᵀ: columns (N1₀/k1, N1₁/k2, N1₀ + N1₂/k3, N1₁ + N1₃/k4)
     wx = (n0x / k1 * inv, n1x / k2 * inv, (n0x + n2x / k3) * inv, (n1x + n3x / k4) * inv)
     wy = (n0y / k1 * inv, n1y / k2 * inv, (n0y + n2y / k3) * inv, (n1y + n3y / k4) * inv)
-    return FastForceMap(wx=wx, wy=wy, jt=(a, b, c, d), D=D, singular=False)
+    return wx, wy, (a, b, c, d), D, False

@@ -63,6 +63,22 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
 )
 
 S = State
+#: the zero-current commands the loop sets every idle/stopping/faulted cycle (values are
+#: immutable, so one instance each instead of a new dataclass per cycle)
+_RELEASE_ENABLED = BrakeCommand(RELEASE, 0, enable=True)
+_RELEASE_DISABLED = BrakeCommand(RELEASE, 0, enable=False)
+
+
+def _finite_frame(frame: SensorFrame) -> bool:
+    """All four angles and both force components finite (no NaN/inf)."""
+    isfinite = math.isfinite
+    for x in frame.theta_b_rad:
+        if not isfinite(x):
+            return False
+    for x in frame.force_n:
+        if not isfinite(x):
+            return False
+    return True
 
 
 @dataclass(frozen=True, slots=True)
@@ -614,14 +630,14 @@ class ControlLoop:
         self._last_frame = frame
         if frame.faults and self.state is not S.FAULTED:
             self._latch(f"amplifier fault bits 0x{frame.faults:x} ({fault_names(frame.faults)})")
-        vals = frame.theta_b_rad + frame.force_n
-        if not all(math.isfinite(x) for x in vals) and self.state is not S.FAULTED:
+        if not _finite_frame(frame) and self.state is not S.FAULTED:
             self._latch("non-finite sensor data (NaN/inf)")
             return None
+        est = self._est
         if self._stale_run:
-            omega = self._est.velocity
+            omega = est.velocity
         else:
-            omega = self._est.update(frame.t_s, frame.theta_b_rad) or self._est.velocity
+            omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
         result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n)
         self.last_result = result
         # the next command
@@ -632,7 +648,7 @@ class ControlLoop:
             else:
                 self._cmd = BrakeCommand(result.current_a, 0, enable=True)
         elif st is S.STOPPING:
-            self._cmd = BrakeCommand(RELEASE, 0, enable=True)
+            self._cmd = _RELEASE_ENABLED
             self._release_left -= 1
             if self._release_left <= 0:
                 run = self.run
@@ -640,7 +656,7 @@ class ControlLoop:
                 if run is not None:
                     self._end_experiment(run.stop_status or "completed", run.stop_reason)
         elif st is S.FAULTED:
-            self._cmd = BrakeCommand(RELEASE, 0, enable=False)
+            self._cmd = _RELEASE_DISABLED
             req = self._reset_pending
             if req is not None:
                 self._reset_cycles += 1
@@ -654,7 +670,7 @@ class ControlLoop:
                     bits = f"0x{frame.faults:x}" if frame.faults else "no fresh samples"
                     req.finish(error=LoopRefused(f"reset: rig not healthy ({bits})"))
         else:
-            self._cmd = BrakeCommand(RELEASE, 0, enable=False)
+            self._cmd = _RELEASE_DISABLED
         # experiment progress
         run = self.run
         if run is not None and st is S.RUNNING and result.ok:

@@ -142,9 +142,18 @@ def active_bits(tau) -> int:
     return bits
 
 
+def w_angles(wx, wy) -> tuple[float, float, float, float]:
+    """Direction atan2(W_i) of each brake's reference force +W_i (computed once per cycle and
+    shared by :func:`in_pseudo_friction_cone` and ``approximation.available_forces``)."""
+    atan2 = math.atan2
+    return (atan2(wy[0], wx[0]), atan2(wy[1], wx[1]), atan2(wy[2], wx[2]), atan2(wy[3], wx[3]))
+
+
 def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: float,
-                            p: ControlParams) -> bool:
-    """F_h in the region opposite the one holding F_d (§5.2) ⇔ −F_h is in F_d's region."""
+                            p: ControlParams, w_dir=None) -> bool:
+    """F_h in the region opposite the one holding F_d (§5.2) ⇔ −F_h is in F_d's region.
+
+    ``w_dir`` — :func:`w_angles` of the same W, if already computed."""
     if math.hypot(fhx, fhy) < p.hand_force_eps_n or (fdx == 0.0 and fdy == 0.0):
         return False
     ad = math.atan2(fdy, fdx)
@@ -156,7 +165,7 @@ def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: flo
         x, y = wx[i], wy[i]
         if x == 0.0 and y == 0.0:
             return False
-        a = math.atan2(y, x)
+        a = math.atan2(y, x) if w_dir is None else w_dir[i]
         for r in (a, a + math.pi):
             angles.append(r)
             rel = (ad - r) % TWO_PI
@@ -179,9 +188,9 @@ def passive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     fdx, fdy = fd
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
+    if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free")
     pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
-    if fdx == 0.0 and fdy == 0.0:
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "free")
     tau_d = pinv_apply(wx, wy, fdx, fdy)
     tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs, strict=True)]
     tau = saturate(tau, p)

@@ -25,6 +25,13 @@ class SceneForce:
 
 def desired_force(walls: Iterable[Wall], x_m: float, y_m: float,
                   vx_m_per_s: float = 0.0, vy_m_per_s: float = 0.0) -> SceneForce:
+    return SceneForce(*desired_force_tuple(walls, x_m, y_m, vx_m_per_s, vy_m_per_s))
+
+
+def desired_force_tuple(walls: Iterable[Wall], x_m: float, y_m: float,
+                        vx_m_per_s: float = 0.0, vy_m_per_s: float = 0.0
+                        ) -> tuple[float, float, float, bool]:
+    """:func:`desired_force` as a plain ``(fx, fy, max_penetration, in_contact)`` tuple."""
     fx = fy = 0.0
     deepest = -float("inf")
     contact = False
@@ -45,4 +52,4 @@ def desired_force(walls: Iterable[Wall], x_m: float, y_m: float,
         fy += mag * ny
     if deepest == -float("inf"):
         deepest = 0.0
-    return SceneForce(fx, fy, deepest, contact)
+    return fx, fy, deepest, contact
