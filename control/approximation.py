@@ -73,7 +73,7 @@ def approximate(wx, wy, signs, fdx: float, fdy: float,
     if n == 1:
         gap_i, gap = 0, TWO_PI
     else:
-        gaps = [ccw(avail[j][0], avail[(j + 1) % n][0]) for j in range(n)]
+        gaps = [(avail[(j + 1) % n][0] - avail[j][0]) % TWO_PI for j in range(n)]  # ccw()
         gap_i = max(range(n), key=gaps.__getitem__)
         gap = gaps[gap_i] or TWO_PI  # all forces parallel: the gap is the whole circle
     lo = avail[gap_i]  # the gap runs counter-clockwise from lo to hi

@@ -79,14 +79,15 @@ class VelocityEstimator:
         else:
             t0, a0 = h[-2]
         dt = t_s - t0
-        raw = [(a - b) / dt for a, b in zip(angles, a0, strict=True)]
         if kind == "lowpass":
-            step = t_s - h[-2][0]
-            if step != self._alpha_dt:
-                self._alpha = 1.0 - math.exp(self._wc * step)
-                self._alpha_dt = step
+            if dt != self._alpha_dt:  # here dt is the step since the previous sample
+                self._alpha = 1.0 - math.exp(self._wc * dt)
+                self._alpha_dt = dt
             alpha = self._alpha
-            self._v = v = [vi + alpha * (ri - vi) for vi, ri in zip(self._v, raw, strict=True)]
+            # v += α (raw − v) with raw = (θ_k − θ_{k−1}) / Δt, in one pass
+            self._v = v = [vi + alpha * ((a - b) / dt - vi)
+                           for vi, a, b in zip(self._v, angles, a0, strict=True)]
             return list(v)
+        raw = [(a - b) / dt for a, b in zip(angles, a0, strict=True)]
         self._v = raw
         return list(raw)
