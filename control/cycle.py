@@ -20,7 +20,14 @@ from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
 from .experiment import CONTROLLERS, Wall
-from .fastmath import closure_error_m, force_map_tuple, handle_velocity_f, pose_tuple
+from .fastmath import (
+    closure_error_m,
+    force_map_tuple,
+    handle_f,
+    handle_velocity_f,
+    joint_angles_f,
+    joint_trig,
+)
 from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
 from .passive import ZERO4, ControlParams, Decision, passive_control
 from .scene import desired_force_tuple
@@ -98,14 +105,16 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
         return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            "non-finite sensor data or velocity estimate")
     design = cfg.design
-    theta, p_m = pose_tuple(design, theta_b)
-    err = closure_error_m(design, theta)
+    theta = joint_angles_f(design, theta_b)
+    trig = joint_trig(theta)  # computed once: pose, closure check and force map share it
+    p_m = handle_f(design, trig)
+    err = closure_error_m(design, theta, trig)
     if err > cfg.closure_tol_m:
         return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
                            f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
                            theta)
-    wx, wy, jt, D, singular = force_map_tuple(design, theta)
+    wx, wy, jt, D, singular = force_map_tuple(design, theta, trig)
     if singular:
         return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            "singular pose: the force map is undefined", theta)

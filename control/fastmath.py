@@ -28,34 +28,47 @@ class FastPose:
 
 def pose_from_brakes(design: Design, theta_b) -> FastPose:
     """Joint angles from brake-shaft angles (Eqs. 10–11 inverted) and the handle position."""
-    theta, p = pose_tuple(design, theta_b)
-    return FastPose(theta=theta, p_m=p)
+    theta = joint_angles_f(design, theta_b)
+    return FastPose(theta=theta, p_m=handle_f(design, joint_trig(theta)))
 
 
-def pose_tuple(design: Design, theta_b):
-    """:func:`pose_from_brakes` as a plain ``(theta, p_m)`` pair (the loop's hot path)."""
+def joint_angles_f(design: Design, theta_b) -> tuple[float, float, float, float]:
+    """Φ = M⁻¹ θB (Eqs. 10–11 inverted)."""
     k1, k2, k3, k4 = design.k
-    l1, _, _, _, l5 = design.l_m
     tb1, tb2, tb3, tb4 = theta_b
     t1 = k1 * tb1
     t2 = k2 * tb2
-    t3 = k3 * (tb3 - t1)
-    t4 = k4 * (tb4 - t2)
-    phi3 = t1 + t3
-    p = (l1 * math.cos(t1) + l5 * math.cos(phi3), l1 * math.sin(t1) + l5 * math.sin(phi3))
-    return (t1, t2, t3, t4), p
+    return (t1, t2, k3 * (tb3 - t1), k4 * (tb4 - t2))
 
 
-def closure_error_m(design: Design, theta) -> float:
+def joint_trig(theta) -> tuple[float, float, float, float, float, float, float, float]:
+    """(sin θ1, cos θ1, sin θ2, cos θ2, sin φ3, cos φ3, sin φ4, cos φ4), φ3 = θ1 + θ3,
+    φ4 = θ2 + θ4: the only trigonometry of a cycle, shared by the pose, the loop-closure
+    check and the force map (pass it as ``trig``)."""
+    t1, t2, t3, t4 = theta
+    phi3, phi4 = t1 + t3, t2 + t4
+    sin, cos = math.sin, math.cos
+    return (sin(t1), cos(t1), sin(t2), cos(t2), sin(phi3), cos(phi3), sin(phi4), cos(phi4))
+
+
+def handle_f(design: Design, trig) -> tuple[float, float]:
+    """The handle P on link 3 from :func:`joint_trig`."""
+    l1, l5 = design.l_m[0], design.l_m[4]
+    s1, c1, _, _, s13, c13, _, _ = trig
+    return (l1 * c1 + l5 * c13, l1 * s1 + l5 * s13)
+
+
+def closure_error_m(design: Design, theta, trig=None) -> float:
     """|C from chain 1 − C from chain 2|: zero for a consistent set of four joint angles.
 
     Four encoders measure a 2-DOF mechanism, so the loop closure is a free consistency check:
     a frozen or slipping encoder shows up here as soon as the handle moves.
+    ``trig`` — :func:`joint_trig` of ``theta``, if already computed.
     """
     l1, l2, l3, l4, _ = design.l_m
-    t1, t2, t3, t4 = theta
-    cx = l1 * math.cos(t1) + l3 * math.cos(t1 + t3) - l2 * math.cos(t2) - l4 * math.cos(t2 + t4)
-    cy = l1 * math.sin(t1) + l3 * math.sin(t1 + t3) - l2 * math.sin(t2) - l4 * math.sin(t2 + t4)
+    s1, c1, s2, c2, s13, c13, s24, c24 = joint_trig(theta) if trig is None else trig
+    cx = l1 * c1 + l3 * c13 - l2 * c2 - l4 * c24
+    cy = l1 * s1 + l3 * s13 - l2 * s2 - l4 * s24
     return math.hypot(cx, cy)
 
 
@@ -88,14 +101,13 @@ def force_map_f(design: Design, theta) -> FastForceMap:
     return FastForceMap(wx=wx, wy=wy, jt=jt, D=D, singular=singular)
 
 
-def force_map_tuple(design: Design, theta):
-    """:func:`force_map_f` as a plain ``(wx, wy, jt, D, singular)`` tuple (the hot path)."""
+def force_map_tuple(design: Design, theta, trig=None):
+    """:func:`force_map_f` as a plain ``(wx, wy, jt, D, singular)`` tuple (the hot path).
+
+    ``trig`` — :func:`joint_trig` of ``theta``, if already computed."""
     l1, l2, l3, l4, l5 = design.l_m
     k1, k2, k3, k4 = design.k
-    t1, t2, t3, t4 = theta
-    phi3, phi4 = t1 + t3, t2 + t4
-    s1, c1, s2, c2 = math.sin(t1), math.cos(t1), math.sin(t2), math.cos(t2)
-    s13, c13, s24, c24 = math.sin(phi3), math.cos(phi3), math.sin(phi4), math.cos(phi4)
+    s1, c1, s2, c2, s13, c13, s24, c24 = joint_trig(theta) if trig is None else trig
     D = l3 * l4 * (s13 * c24 - c13 * s24)
     r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
     r2x, r2y = -(l2 * s2 + l4 * s24), l2 * c2 + l4 * c24
