@@ -3,7 +3,8 @@
 Why not pymodbus' server: FINDINGS measured ~80-95 us of server CPU per pymodbus transaction;
 this one does the framing with ``struct`` directly (see ``bench/bench_emulator.py`` for the
 figure on this machine), and it gives the emulator exact control over FC23 ordering (write,
-then plant step, then read), exception replies and injected faults.
+then -- lockstep -- plant step, then read), exception replies and injected faults. Realtime:
+the reply is written first and the plant catch-up runs after it (``EmulatedRig.after_reply``).
 
 Protocol handling: MBAP header with protocol id 0 and a length of 2..254 bytes, else the
 connection is closed (a TCP stream cannot be resynchronised). Unknown function codes get
@@ -114,6 +115,12 @@ class ModbusServerProtocol(asyncio.Protocol):
             self.transport.close()
 
     def data_received(self, data: bytes) -> None:
+        self._serve(data)
+        # Realtime: the plant catch-up runs after the replies are on the wire, not before
+        # (the reply carries the latest completed plant state; see EmulatedRig.read).
+        self.rig.after_reply(self.clock())
+
+    def _serve(self, data: bytes) -> None:
         buf = self.buf
         buf += data
         while len(buf) >= 7:

@@ -38,7 +38,7 @@ _INPUT_NAMES = (
     *_CUR_NAMES,
 )
 LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
-#: Realtime: plant steps run before answering a request; the 1 ms ticker runs the rest.
+#: Realtime: plant steps run right after answering a request; the server's ticker runs the rest.
 REQUEST_CATCHUP_STEPS = 8
 #: Realtime: largest plant step used to catch up after falling behind the wall clock.
 CATCHUP_STEP_S = 1e-3
@@ -186,6 +186,9 @@ class EmulatedRig:
             (s.unit_id, a) for s in self.regmap.block("test") for a in range(s.address, s.end)
         }
         self._config_names = [s.name for s in self.regmap.block("config")]
+        self._config_addrs = {
+            (s.unit_id, a) for s in self.regmap.block("config") for a in range(s.address, s.end)
+        }
         self.reply_delay_s = 0.0
         self.drop_requested = False
         self.frozen_mask = 0
@@ -243,10 +246,12 @@ class EmulatedRig:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         if address + count > len(img):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{count} past {len(img)}")
-        # Realtime: catch up a bounded number of steps before answering, the ticker does the
-        # rest: after a host stall a reply must not wait for the whole backlog (clients use
-        # timeouts of a few ms).
-        self.tick(now_s, REQUEST_CATCHUP_STEPS)
+        # Realtime: no plant steps before answering. The reply is the latest completed plant
+        # state (like an encoder card latching at its own rate); the server catches up after
+        # the reply is written (:meth:`after_reply`) and between requests (its ticker), so the
+        # sample is at most about one plant step (+ scheduling) old. Watchdog first, so a
+        # trip is in this reply.
+        self.amp.tick(now_s)
         if self._dirty:
             self._refresh_inputs()
         return img[address : address + count]
@@ -260,14 +265,15 @@ class EmulatedRig:
             (unit, a) not in self._writable for a in range(address, address + n)
         ):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{n} not writable")
+        touched = {(unit, a) for a in range(address, address + n)}
         old = img[address : address + n]
         img[address : address + n] = words
-        try:
-            self._check_config()
-        except ModbusError:
-            img[address : address + n] = old
-            raise
-        touched = {(unit, a) for a in range(address, address + n)}
+        if not touched.isdisjoint(self._config_addrs):  # the config only changes here
+            try:
+                self._check_config()
+            except ModbusError:
+                img[address : address + n] = old
+                raise
         if touched & self._test_addrs:
             self._apply_injection()
         if touched & self._cmd_addrs:
@@ -336,6 +342,15 @@ class EmulatedRig:
         self.amp.tick(now_s)
         if not self.lockstep:
             self.advance_to(now_s, max_steps)
+
+    def after_reply(self, now_s: float) -> None:
+        """Realtime: the catch-up a reply no longer waits for (at most REQUEST_CATCHUP_STEPS)."""
+        if not self.lockstep:
+            self.tick(now_s, REQUEST_CATCHUP_STEPS)
+
+    def next_step_due_s(self) -> float:
+        """Realtime: the wall time (clock of ``now_s``) at which the next plant step is due."""
+        return self.t0_wall_s + self.state.t_s + self.options.step_s
 
     def tick_backlog(self, now_s: float, max_steps: int) -> bool:
         """:meth:`tick` with at most ``max_steps`` plant steps; True if steps remain due."""

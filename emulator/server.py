@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import os
+import selectors
 import signal
 import subprocess
 import sys
@@ -110,6 +111,24 @@ def build_rig(
     )
 
 
+def new_event_loop() -> asyncio.AbstractEventLoop:
+    """The emulator's asyncio loop, on select(2) rather than epoll.
+
+    Python rounds epoll timeouts up to whole milliseconds; select's have microsecond
+    resolution, which lets the realtime ticker wake when the next plant step is due (every
+    0.25 ms by default) instead of once a millisecond. select's 1024-descriptor limit is no
+    concern for a server with a handful of clients.
+    """
+    return asyncio.SelectorEventLoop(selectors.SelectSelector())
+
+
+#: Realtime ticker: shortest and longest sleep between plant catch-ups (s).
+TICK_MIN_S = 2e-4
+TICK_MAX_S = 1e-3
+#: Ticker catch-up slice (plant steps) between chances to serve a request (~30 us a step).
+TICK_SLICE_STEPS = 2
+
+
 class EmulatorServer:
     """A running server on an asyncio loop (create with :func:`start_server`)."""
 
@@ -143,11 +162,19 @@ class EmulatorServer:
     async def _tick(self) -> None:
         # Realtime: the plant follows the wall clock; both modes: watchdog and fault inputs.
         # Catch-up runs in slices so that requests are served in between after a host stall.
+        # Realtime wakes when the next plant step is due (at most every TICK_MIN_S), so a
+        # reply -- which no longer waits for plant steps -- carries a state about one plant
+        # step old; lockstep only needs the watchdog, once a millisecond.
+        rig = self.rig
         while True:
-            while self.rig.tick_backlog(time.monotonic(), 16):
+            while rig.tick_backlog(time.monotonic(), TICK_SLICE_STEPS):
                 await asyncio.sleep(0)
             self._after_request()
-            await asyncio.sleep(0.001)
+            if rig.lockstep:
+                await asyncio.sleep(TICK_MAX_S)
+            else:
+                wait = rig.next_step_due_s() - time.monotonic()
+                await asyncio.sleep(min(TICK_MAX_S, max(TICK_MIN_S, wait)))
 
     async def close(self) -> None:
         if self._ticker is not None:
@@ -170,7 +197,7 @@ class EmulatorHandle:
 
     def __init__(self, rig: EmulatedRig, host: str, port: int):
         self.rig = rig
-        self._loop = asyncio.new_event_loop()
+        self._loop = new_event_loop()
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._server: EmulatorServer | None = None
@@ -394,7 +421,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         await stop.wait()
         await srv.close()
 
-    asyncio.run(_main())
+    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+        runner.run(_main())
     return 0
 
 
