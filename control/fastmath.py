@@ -101,13 +101,14 @@ def force_map_f(design: Design, theta) -> FastForceMap:
     return FastForceMap(wx=wx, wy=wy, jt=jt, D=D, singular=singular)
 
 
-def force_map_tuple(design: Design, theta, trig=None):
-    """:func:`force_map_f` as a plain ``(wx, wy, jt, D, singular)`` tuple (the hot path).
+def closure_terms(l_m, s1, c1, s2, c2, s13, c13, s24, c24):
+    """D = l3 l4 sin(φ3 − φ4) and D·J_G's rows 3, 4 (a31, a32, a41, a42) on floats.
 
-    ``trig`` — :func:`joint_trig` of ``theta``, if already computed."""
-    l1, l2, l3, l4, l5 = design.l_m
-    k1, k2, k3, k4 = design.k
-    s1, c1, s2, c2, s13, c13, s24, c24 = joint_trig(theta) if trig is None else trig
+    The formulas of :func:`control.kinematics.scaled_jacobians`: the closure solved for
+    θ̇3, θ̇4 (Eq. 12) with adj(K) = [[−l4 c24, −l4 s24], [−l3 c13, −l3 s13]]. Shared by the
+    loop's fast path and the emulator's per-step kinematics (``emulator/kin.py``).
+    """
+    l1, l2, l3, l4, _ = l_m
     D = l3 * l4 * (s13 * c24 - c13 * s24)
     r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
     r2x, r2y = -(l2 * s2 + l4 * s24), l2 * c2 + l4 * c24
@@ -115,6 +116,17 @@ def force_map_tuple(design: Design, theta, trig=None):
     a32 = -l4 * (c24 * r2x + s24 * r2y)
     a41 = -l3 * (c13 * r1x + s13 * r1y)
     a42 = -l3 * (c13 * r2x + s13 * r2y)
+    return D, a31, a32, a41, a42
+
+
+def force_map_tuple(design: Design, theta, trig=None):
+    """:func:`force_map_f` as a plain ``(wx, wy, jt, D, singular)`` tuple (the hot path).
+
+    ``trig`` — :func:`joint_trig` of ``theta``, if already computed."""
+    l1, l2, l3, l4, l5 = design.l_m
+    k1, k2, k3, k4 = design.k
+    s1, c1, s2, c2, s13, c13, s24, c24 = joint_trig(theta) if trig is None else trig
+    D, a31, a32, a41, a42 = closure_terms(design.l_m, s1, c1, s2, c2, s13, c13, s24, c24)
     e1x, e1y = -l1 * s1, l1 * c1
     e13x, e13y = -l5 * s13, l5 * c13
     a = D * (e1x + e13x) + e13x * a31

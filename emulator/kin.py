@@ -15,6 +15,7 @@ import math
 from typing import NamedTuple
 
 from control.design import Design
+from control.fastmath import closure_terms
 
 
 class Kin(NamedTuple):
@@ -75,13 +76,7 @@ def kin_at(
     l1, l2, l3, l4, l5 = design.l_m
     k1, k2, k3, k4 = design.k
     c1, s1, c2, s2 = math.cos(theta1), math.sin(theta1), math.cos(theta2), math.sin(theta2)
-    D = l3 * l4 * (s13 * c24 - c13 * s24)
-    r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
-    r2x, r2y = -(l2 * s2 + l4 * s24), l2 * c2 + l4 * c24
-    a31 = -l4 * (c24 * r1x + s24 * r1y)
-    a32 = -l4 * (c24 * r2x + s24 * r2y)
-    a41 = -l3 * (c13 * r1x + s13 * r1y)
-    a42 = -l3 * (c13 * r2x + s13 * r2y)
+    D, a31, a32, a41, a42 = closure_terms(design.l_m, s1, c1, s2, c2, s13, c13, s24, c24)
     e1x, e1y = -l1 * s1, l1 * c1
     e13x, e13y = -l5 * s13, l5 * c13
     inv = 1.0 / D
