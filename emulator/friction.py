@@ -49,15 +49,20 @@ def _objective(h, vf, active):
     return f
 
 
-def implicit_friction_enumerate(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
-    """Exact minimiser of f(v) by evaluating every candidate (the reference solver)."""
-    h00, h01, h11 = h
-    vfx, vfy = vf
-    active = [
+def _active(a, c) -> list[tuple[float, float, float]]:
+    """The brakes that can act: positive capacity and a non-zero direction a_i."""
+    return [
         (ax, ay, ci)
         for (ax, ay), ci in zip(a, c, strict=True)
         if ci > 0.0 and (ax != 0.0 or ay != 0.0)
     ]
+
+
+def implicit_friction_enumerate(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
+    """Exact minimiser of f(v) by evaluating every candidate (the reference solver)."""
+    h00, h01, h11 = h
+    vfx, vfy = vf
+    active = _active(a, c)
     if not active:
         return vf
     f = _objective(h, vf, active)
@@ -111,11 +116,7 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
     """
     h00, h01, h11 = h
     vfx, vfy = vf
-    active = [
-        (ax, ay, ci)
-        for (ax, ay), ci in zip(a, c, strict=True)
-        if ci > 0.0 and (ax != 0.0 or ay != 0.0)
-    ]
+    active = _active(a, c)
     if not active:
         return vf
     det = h00 * h11 - h01 * h01
