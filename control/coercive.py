@@ -73,7 +73,7 @@ def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
     if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free")
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", tuple(signs))
     w_dir = w_angles(wx, wy)
     pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
     choice = None
@@ -91,4 +91,5 @@ def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     tau = saturate(tau, p)
     dx, dy = displayed(wx, wy, tau)
     gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
-    return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode)
+    return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode,
+                    tuple(signs))

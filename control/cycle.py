@@ -68,6 +68,9 @@ class CycleResult:
     reason: str = ""
     #: joint angles Φ = (θ1, θ2, θ3, θ4) [rad] from the brake angles (Eqs. 10–11 inverted)
     theta_rad: tuple[float, float, float, float] = (math.nan,) * 4
+    #: W = J⁻ᵀ J_Gᵀ Mᵀ as its two rows (wx, wy) [N per N·m]: +W_i is the reference force of
+    #: brake i (None where the pose is singular or the data was refused)
+    w_rows: tuple[tuple[float, ...], tuple[float, ...]] | None = None
 
 
 def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
@@ -86,7 +89,7 @@ def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta) -> CycleResult:
     fdx, fdy, pen, _contact = desired_force_tuple(walls, p[0], p[1], v[0], v[1])
     fd = (fdx, fdy)
     dec = CONTROL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v, cfg.params)
-    return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta)
+    return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta, (wx, wy))
 
 
 def _finite(*groups) -> bool:

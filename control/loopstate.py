@@ -149,6 +149,11 @@ def telemetry_frame(seq: int, frame, r, current_a, state: str, exp_t_s) -> dict:
         "active": d.active_labels,
         "pfc": d.pfc,
         "slip": list(d.slip),
+        # the passive FME of this instant: +W_i's direction per brake and the sign Eq. (1)
+        # allows (+1/−1; 0 = either); the available reference forces are s_i W_i
+        "ref_dir_rad": (None if r.w_rows is None else
+                        [math.atan2(r.w_rows[1][i], r.w_rows[0][i]) for i in range(4)]),
+        "allowed_sign": list(d.signs),
         "mode": d.mode,
         "current_a": list(current_a),
         "penetration_m": r.max_penetration_m,

@@ -56,6 +56,9 @@ class Decision:
     pfc: bool  #: F_h lies in the pseudo friction cone: the region opposite F_d (§3.2, §5.2)
     #: "free" (no F_d) | "exact" | "approx" | "active" | "coercive" | "passive" | "singular"
     mode: str
+    #: per brake, the torque sign Eq. (1) allowed this cycle: +1 or −1 (only that sign), 0
+    #: (either: a sticking brake nobody pushes). The available reference forces are s_i W_i.
+    signs: tuple[int, int, int, int] = (0, 0, 0, 0)
 
     @property
     def active_labels(self) -> list[str]:
@@ -189,11 +192,11 @@ def passive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
     if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free")
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", tuple(signs))
     pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
     tau_d = pinv_apply(wx, wy, fdx, fdy)
     tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs, strict=True)]
     tau = saturate(tau, p)
     dx, dy = displayed(wx, wy, tau)
     return Decision(tuple(tau), dx, dy, angle_between(fdx, fdy, dx, dy), active_bits(tau), slip,
-                    pfc, "passive")
+                    pfc, "passive", tuple(signs))

@@ -33,3 +33,25 @@ def test_cycle_reports_joint_angles_not_brake_angles(name, compute):
     assert np.allclose(row[i:i + 4], theta)
     j = LOG_COLUMNS.index("theta_b1")
     assert row[j:j + 4] == theta_b
+
+
+@pytest.mark.parametrize("name", ["after", "before"])
+def test_telemetry_carries_the_instantaneous_passive_fme(name):
+    """ref_dir_rad is +W_i's direction (R_i+ of control.fme) and allowed_sign is Eq. (1)'s:
+    a slipping brake allows only the sign opposing its motion."""
+    from control.experiment import parse_wall
+    from control.fme import LABELS, reference_angles, unit_reference_forces
+
+    design = load_design(name)
+    theta = inverse_kinematics(design, np.array([[0.3005, 0.02]])).theta[0]
+    theta_b = tuple(brake_angles(theta[None, :], design.k)[0].tolist())
+    wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5})
+    omega = (0.5, -0.5, 0.0, 0.0)  # brakes 1, 2 slip; 3, 4 stick
+    r = compute_cycle(CycleConfig(design, "approximation"), (wall,), theta_b, omega, (0.0, 0.0))
+    tele = telemetry_frame(1, SensorFrame(theta_b, (0.0, 0.0), 0, 0, 1, 0.0), r, (0.0,) * 4,
+                           "running", 0.0)
+    want = reference_angles(unit_reference_forces(design, theta[None, :])[0])[0]
+    got = np.mod(tele["ref_dir_rad"], 2 * np.pi)
+    for i in range(4):
+        assert np.isclose(got[i], want[LABELS.index(f"R{i + 1}+")], atol=1e-9)
+    assert tele["allowed_sign"] == [-1, 1, 0, 0]
