@@ -70,26 +70,33 @@ def approximate(wx, wy, signs, fdx: float, fdy: float,
     fmag = math.hypot(fdx, fdy)
     n = len(avail)
     # the largest angular gap between consecutive available forces; the cone is its complement
+    # (avail is sorted by angle in [0, 2π): only the last gap wraps)
     if n == 1:
         gap_i, gap = 0, TWO_PI
     else:
-        gaps = [(avail[(j + 1) % n][0] - avail[j][0]) % TWO_PI for j in range(n)]  # ccw()
-        gap_i = max(range(n), key=gaps.__getitem__)
-        gap = gaps[gap_i] or TWO_PI  # all forces parallel: the gap is the whole circle
+        gap_i, gap = 0, avail[1][0] - avail[0][0]
+        for j in range(1, n - 1):
+            g = avail[j + 1][0] - avail[j][0]
+            if g > gap:
+                gap_i, gap = j, g
+        g = (avail[0][0] - avail[n - 1][0]) % TWO_PI
+        if g > gap:
+            gap_i, gap = n - 1, g
+        gap = gap or TWO_PI  # all forces parallel: the gap is the whole circle
     lo = avail[gap_i]  # the gap runs counter-clockwise from lo to hi
     hi = avail[(gap_i + 1) % n]
-    in_gap = gap >= math.pi - 1e-12 and 0.0 < ccw(lo[0], ad) < gap
+    in_gap = gap >= math.pi - 1e-12 and 0.0 < (ad - lo[0]) % TWO_PI < gap  # ccw(lo, ad)
     if not in_gap:
         # F_d lies in the cone: bracket it between two adjacent available forces (gap < π)
         a = b = avail[0]
         for j in range(n):
             a, b = avail[j], avail[(j + 1) % n]
-            if ccw(a[0], ad) < (ccw(a[0], b[0]) or TWO_PI):
+            if (ad - a[0]) % TWO_PI < ((b[0] - a[0]) % TWO_PI or TWO_PI):  # ccw(a, ad) < ccw(a, b)
                 break
         ax, ay = math.cos(a[0]), math.sin(a[0])
         bx, by = math.cos(b[0]), math.sin(b[0])
         det = ax * by - ay * bx
-        if ccw(a[0], ad) == 0.0 or abs(det) < 1e-12:  # F_d along a itself
+        if ad == a[0] or abs(det) < 1e-12:  # F_d along a itself
             tau[a[1]] += a[2] * fmag * max(0.0, math.cos(ad - a[0])) / a[3]
             return tau, "exact"
         alpha = (fdx * by - fdy * bx) / det
@@ -110,15 +117,15 @@ def approximation_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decisio
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
     if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", tuple(signs))
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", signs)
     w_dir = w_angles(wx, wy)
     pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
     vx, vy = v
     if math.hypot(vx, vy) > p.handle_speed_eps_m_per_s and fdx * vx + fdy * vy > 0.0:
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "active", tuple(signs))
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "active", signs)
     tau, mode = approximate(wx, wy, signs, fdx, fdy, available_forces(wx, wy, signs, w_dir))
     tau = saturate(tau, p)
     dx, dy = displayed(wx, wy, tau)
     gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
     return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode,
-                    tuple(signs))
+                    signs)

@@ -32,13 +32,13 @@ import math
 
 from .approximation import approximate, available_forces
 from .passive import (
+    TWO_PI,
     ZERO4,
     ControlParams,
     Decision,
     active_bits,
     allowed_signs,
     angle_between,
-    ccw,
     displayed,
     hand_torque,
     in_pseudo_friction_cone,
@@ -52,19 +52,16 @@ def coercive_choice(wx, wy, signs, fd, fh, avail: list | None = None
     """(brake, sign, γ) chosen by the φ_R/φ_d rule, or None if no reference force qualifies."""
     fdx, fdy = fd
     ah = math.atan2(fh[1], fh[0])
-    ad = math.atan2(fdy, fdx)
-    phi_d = ccw(ah, ad)
+    phi_d = (math.atan2(fdy, fdx) - ah) % TWO_PI  # ccw(F_h, F_d)
+    pi = math.pi
     best = None
+    best_g = pi / 2  # a choice must beat γ = 90°
     for a, i, s, _n in (avail if avail is not None else available_forces(wx, wy, signs)):
-        phi_r = ccw(ah, a)
-        ok = phi_r > phi_d if phi_r <= math.pi else phi_r < phi_d
-        if not ok:
-            continue
-        g = abs(phi_r - phi_d)
-        if best is None or g < best[2]:
-            best = (i, s, g)
-    if best is None or best[2] >= math.pi / 2:
-        return None
+        phi_r = (a - ah) % TWO_PI  # ccw(F_h, R)
+        if phi_r > phi_d if phi_r <= pi else phi_r < phi_d:
+            g = phi_r - phi_d if phi_r > phi_d else phi_d - phi_r
+            if g < best_g:
+                best, best_g = (i, s, g), g
     return best
 
 
@@ -73,7 +70,7 @@ def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
     if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", tuple(signs))
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", signs)
     w_dir = w_angles(wx, wy)
     pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
     choice = None
@@ -92,4 +89,4 @@ def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     dx, dy = displayed(wx, wy, tau)
     gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
     return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode,
-                    tuple(signs))
+                    signs)

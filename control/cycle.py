@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -56,8 +57,9 @@ class CycleConfig:
                 f"controller: must be one of {list(CONTROLLERS)}, got {self.controller!r}")
 
 
-@dataclass(frozen=True, slots=True)
-class CycleResult:
+class CycleResult(NamedTuple):
+    """One cycle's outcome (a NamedTuple for the same reason as :class:`Decision`)."""
+
     p_m: tuple[float, float]
     v_m_per_s: tuple[float, float]
     fd_n: tuple[float, float]
@@ -92,13 +94,13 @@ def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta) -> CycleResult:
     return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta, (wx, wy))
 
 
-def _finite(*groups) -> bool:
-    isfinite = math.isfinite
-    for xs in groups:
-        for x in xs:
-            if not isfinite(x):
-                return False
-    return True
+def _finite(theta_b, omega_b, force_n) -> bool:
+    """All ten inputs finite (x·0 is 0 for a finite x and NaN for ±inf or NaN)."""
+    b0, b1, b2, b3 = theta_b
+    w0, w1, w2, w3 = omega_b
+    f0, f1 = force_n
+    return (b0 * 0.0 + b1 * 0.0 + b2 * 0.0 + b3 * 0.0 + w0 * 0.0 + w1 * 0.0 + w2 * 0.0
+            + w3 * 0.0 + f0 * 0.0 + f1 * 0.0) == 0.0
 
 
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from .fme import LABELS
 
@@ -43,9 +44,12 @@ class ControlParams:
     handle_speed_eps_m_per_s: float = 1e-3
 
 
-@dataclass(frozen=True, slots=True)
-class Decision:
-    """What a controller decided for one cycle, and why (the per-cycle report)."""
+class Decision(NamedTuple):
+    """What a controller decided for one cycle, and why (the per-cycle report).
+
+    An immutable NamedTuple rather than a frozen dataclass: one is made every control cycle,
+    and a frozen dataclass's ``__init__`` (one ``object.__setattr__`` per field) costs ~1.1 µs
+    against ~0.3 µs here (``bench/bench_loop.py --only compute``)."""
 
     tau_nm: tuple[float, float, float, float]  #: signed torque each brake is expected to make
     fx_n: float  #: displayed force F_disp = W τ (what the brakes show if they behave as expected)
@@ -93,33 +97,40 @@ def pinv_apply(wx, wy, fx: float, fy: float) -> list[float]:
     return [x0 * ux + y0 * uy, x1 * ux + y1 * uy, x2 * ux + y2 * uy, x3 * ux + y3 * uy]
 
 
-def allowed_signs(omega, tau_h, p: ControlParams) -> tuple[list[int], tuple[bool, ...]]:
+def allowed_signs(omega, tau_h, p: ControlParams) -> tuple[tuple[int, ...], tuple[bool, ...]]:
     """Per brake, the only torque sign Eq. (1) allows (+1/−1), or 0 = either (stick, no τ_h)."""
-    signs = [0, 0, 0, 0]
-    slip = [False, False, False, False]
     eps_w, eps_t = p.stick_speed_rad_per_s, p.hand_torque_eps_nm
+    signs = []
+    slip = []
     for i in range(4):
         w = omega[i]
-        if w > eps_w or w < -eps_w:
-            slip[i] = True
-            signs[i] = -1 if w > 0 else 1  # Eq. (1a): oppose the motion
+        if w > eps_w:
+            slip.append(True)
+            signs.append(-1)  # Eq. (1a): oppose the motion
+        elif w < -eps_w:
+            slip.append(True)
+            signs.append(1)
         else:
+            slip.append(False)
             t = tau_h[i]
-            if t > eps_t or t < -eps_t:
-                signs[i] = -1 if t > 0 else 1  # Eq. (1b): hold against the hand
-    return signs, tuple(slip)
+            signs.append(-1 if t > eps_t else (1 if t < -eps_t else 0))  # Eq. (1b)
+    return tuple(signs), tuple(slip)
 
 
 def saturate(tau: list[float], p: ControlParams) -> list[float]:
-    """Scale all torques by one factor so every |τ_i| ≤ τ_max,i: the force keeps its direction."""
+    """Scale all torques by one factor so every |τ_i| ≤ τ_max,i: the force keeps its direction.
+
+    Returns ``tau`` itself when it is within the limits."""
+    m = p.tau_max_nm
     f = 1.0
-    for t, m in zip(tau, p.tau_max_nm, strict=True):
-        a = abs(t)
-        if a > m:
-            f = min(f, m / a) if a > 0 else f
+    for i in range(4):
+        t = tau[i]
+        a = t if t >= 0.0 else -t
+        if a > m[i] and m[i] < f * a:
+            f = m[i] / a
     if f < 1.0:
         return [t * f for t in tau]
-    return list(tau)
+    return tau
 
 
 def displayed(wx, wy, tau) -> tuple[float, float]:
@@ -136,13 +147,11 @@ def angle_between(ax: float, ay: float, bx: float, by: float) -> float:
 
 
 def active_bits(tau) -> int:
-    bits = 0
-    for i, t in enumerate(tau):
-        if t > 0.0:
-            bits |= 1 << (2 * i)
-        elif t < 0.0:
-            bits |= 1 << (2 * i + 1)
-    return bits
+    t0, t1, t2, t3 = tau
+    return ((1 if t0 > 0.0 else 2 if t0 < 0.0 else 0)
+            | (4 if t1 > 0.0 else 8 if t1 < 0.0 else 0)
+            | (16 if t2 > 0.0 else 32 if t2 < 0.0 else 0)
+            | (64 if t3 > 0.0 else 128 if t3 < 0.0 else 0))
 
 
 def w_angles(wx, wy) -> tuple[float, float, float, float]:
@@ -160,22 +169,21 @@ def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: flo
     if math.hypot(fhx, fhy) < p.hand_force_eps_n or (fdx == 0.0 and fdy == 0.0):
         return False
     ad = math.atan2(fdy, fdx)
+    pi = math.pi
+    for i in range(4):
+        if wx[i] == 0.0 and wy[i] == 0.0:
+            return False
+    a0, a1, a2, a3 = w_angles(wx, wy) if w_dir is None else w_dir
+    rs = (a0, a0 + pi, a1, a1 + pi, a2, a2 + pi, a3, a3 + pi)  # the eight reference forces
     # start of F_d's region: the reference force with the smallest CCW angle up to F_d;
     # its size: the smallest positive CCW angle from there to another reference force
     best_rel, start = TWO_PI, 0.0
-    angles = []
-    for i in range(4):
-        x, y = wx[i], wy[i]
-        if x == 0.0 and y == 0.0:
-            return False
-        a = math.atan2(y, x) if w_dir is None else w_dir[i]
-        for r in (a, a + math.pi):
-            angles.append(r)
-            rel = (ad - r) % TWO_PI
-            if rel < best_rel:
-                best_rel, start = rel, r
+    for r in rs:
+        rel = (ad - r) % TWO_PI
+        if rel < best_rel:
+            best_rel, start = rel, r
     size = TWO_PI
-    for r in angles:
+    for r in rs:
         g = (r - start) % TWO_PI
         if 0.0 < g < size:
             size = g
@@ -192,11 +200,11 @@ def passive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     tau_h = hand_torque(wx, wy, fh[0], fh[1])
     signs, slip = allowed_signs(omega, tau_h, p)
     if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", tuple(signs))
+        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", signs)
     pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
     tau_d = pinv_apply(wx, wy, fdx, fdy)
     tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs, strict=True)]
     tau = saturate(tau, p)
     dx, dy = displayed(wx, wy, tau)
     return Decision(tuple(tau), dx, dy, angle_between(fdx, fdy, dx, dy), active_bits(tau), slip,
-                    pfc, "passive", tuple(signs))
+                    pfc, "passive", signs)

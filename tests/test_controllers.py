@@ -114,9 +114,9 @@ def test_slip_threshold_both_sides():
                                 [1.0, 1.0, 1.0, -1.0], P)
     assert slip == (False, True, True, False)
     # stick: hold against the hand torque (Eq. 1b); slip: oppose the motion (Eq. 1a)
-    assert signs == [-1, -1, 1, 1]
+    assert signs == (-1, -1, 1, 1)
     signs, _ = allowed_signs([0.0] * 4, [0.0, 1e-12, -1e-12, 0.0], P)
-    assert signs == [0, 0, 0, 0]  # nobody pushes: a sticking brake may hold either way
+    assert signs == (0, 0, 0, 0)  # nobody pushes: a sticking brake may hold either way
 
 
 def _wx_wy_axes():
