@@ -58,7 +58,8 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
     fault_names,
     log_row,
     next_state,
-    telemetry_frame,
+    telemetry_dict,
+    telemetry_record,
     wall_to_dict,
 )
 
@@ -248,7 +249,7 @@ class ControlLoop:
         self._requests.append(_Request("estop", ()))
 
     def telemetry_since(self, since_seq: int) -> list[dict]:
-        return [f for f in list(self._telemetry) if f["seq"] > since_seq]
+        return [telemetry_dict(t) for t in list(self._telemetry) if t[0] > since_seq]
 
     def timing(self, window: int | None = None) -> dict[str, Any]:
         """Lateness/period/compute/I-O percentiles (µs) over the last ``window`` cycles."""
@@ -692,6 +693,6 @@ class ControlLoop:
         if self.cycles % self._decim == 0:
             self._seq += 1
             run = self.run
-            self._telemetry.append(telemetry_frame(self._seq, frame, r, self._cmd.current_a,
+            self._telemetry.append(telemetry_record(self._seq, frame, r, self._cmd.current_a,
                                                    self.state.value,
                                                    run.t_s if run is not None else None))

@@ -131,34 +131,52 @@ def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> 
     )
 
 
-def telemetry_frame(seq: int, frame, r, current_a, state: str, exp_t_s) -> dict:
-    """One decimated telemetry frame (the BenchClient.telemetry contract)."""
+def telemetry_record(seq: int, frame, r, current_a, state: str, exp_t_s) -> tuple:
+    """What the loop keeps of one decimated telemetry frame: a flat tuple of numbers, strings
+    and tuples of numbers, which the garbage collector stops tracking. Thousands of these sit
+    in the loop's buffer; as dicts of lists they would be ~13 tracked objects each, and the
+    collector's passes over them pause the loop thread. :func:`telemetry_dict` expands one
+    (on the request thread)."""
     d = r.decision
+    return (seq, frame.t_s, exp_t_s, r.p_m, r.v_m_per_s, r.theta_rad, frame.theta_b_rad,
+            frame.force_n, r.fd_n, d.fx_n, d.fy_n, d.gamma_rad, d.active, d.pfc, d.slip, d.mode,
+            tuple(current_a), r.max_penetration_m, state, r.w_rows, d.signs)
+
+
+def telemetry_dict(rec: tuple) -> dict:
+    """One decimated telemetry frame (the BenchClient.telemetry contract)."""
+    (seq, t_s, exp_t_s, p_m, v, theta, theta_b, force_n, fd, fx, fy, gamma, active, pfc, slip,
+     mode, current_a, pen, state, w_rows, signs) = rec
     return {
         "seq": seq,
-        "t_s": frame.t_s,
+        "t_s": t_s,
         "exp_t_s": exp_t_s,
-        "p_m": list(r.p_m),
-        "v_m_per_s": list(r.v_m_per_s),
-        "theta_rad": list(r.theta_rad),  # joint angles Φ (what the page draws)
-        "theta_b_rad": list(frame.theta_b_rad),  # brake-shaft angles
-        "F_h": list(frame.force_n),
-        "F_d": list(r.fd_n),
-        "F_disp": [d.fx_n, d.fy_n],
-        "gamma_deg": None if math.isnan(d.gamma_rad) else math.degrees(d.gamma_rad),
-        "active": d.active_labels,
-        "pfc": d.pfc,
-        "slip": list(d.slip),
+        "p_m": list(p_m),
+        "v_m_per_s": list(v),
+        "theta_rad": list(theta),  # joint angles Φ (what the page draws)
+        "theta_b_rad": list(theta_b),  # brake-shaft angles
+        "F_h": list(force_n),
+        "F_d": list(fd),
+        "F_disp": [fx, fy],
+        "gamma_deg": None if math.isnan(gamma) else math.degrees(gamma),
+        "active": [LABELS[j] for j in range(8) if active >> j & 1],
+        "pfc": pfc,
+        "slip": list(slip),
+        "mode": mode,
+        "current_a": list(current_a),
+        "penetration_m": pen,
+        "state": state,
         # the passive FME of this instant: +W_i's direction per brake and the sign Eq. (1)
         # allows (+1/−1; 0 = either); the available reference forces are s_i W_i
-        "ref_dir_rad": (None if r.w_rows is None else
-                        [math.atan2(r.w_rows[1][i], r.w_rows[0][i]) for i in range(4)]),
-        "allowed_sign": list(d.signs),
-        "mode": d.mode,
-        "current_a": list(current_a),
-        "penetration_m": r.max_penetration_m,
-        "state": state,
+        "ref_dir_rad": (None if w_rows is None else
+                        [math.atan2(w_rows[1][i], w_rows[0][i]) for i in range(4)]),
+        "allowed_sign": list(signs),
     }
+
+
+def telemetry_frame(seq: int, frame, r, current_a, state: str, exp_t_s) -> dict:
+    """:func:`telemetry_dict` of :func:`telemetry_record`."""
+    return telemetry_dict(telemetry_record(seq, frame, r, current_a, state, exp_t_s))
 
 
 def fault_names(bits: int) -> str:

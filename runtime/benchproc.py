@@ -18,6 +18,7 @@ hand script, in the mode asked for (``lockstep`` or ``realtime``).
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import re
@@ -273,6 +274,11 @@ def serve(cfg: dict) -> None:
     # handles between bytecodes even while it is busy with another request such as an emulator
     # swap; the loop latches the fault within one period.
     signal.signal(signal.SIGUSR1, lambda signum, frame: bench.loop.estop_nowait())
+    # Everything allocated so far (modules, numpy, pyarrow, pymodbus) lives as long as the
+    # process: move it out of the collector's view, so a full collection scans only what
+    # was allocated since, and does not pause the loop thread for milliseconds.
+    gc.collect()
+    gc.freeze()
     print(json.dumps({"address": list(listener.address), "pid": os.getpid()}), flush=True)
     stop = threading.Event()
 
