@@ -191,16 +191,15 @@ def bench_timing(seconds: float) -> None:
           "| overruns (%) | missed | FC23 p50/p99 µs | compute p50/p99 µs "
           "| io errors (link-down cycles) | SCHED_FIFO | dma 0 |")
     print("|---:|---|---:|---:|---|---:|---:|---|---|---:|---|---|")
-    cases = [(1000.0, False), (1000.0, True), (2000.0, True)]
+    cases = [(1000.0, True), (2000.0, True), (1000.0, False)]
     for rate, fifo in cases:
         for rps in (0.0, 300.0):
             secs = seconds if rate == 1000.0 else seconds / 2
-            r = measure_timing(rate, secs, rps, plant_step_s=1e-3 if fifo else None,
-                               emulator_fifo=fifo)
+            r = measure_timing(rate, secs, rps, emulator_fifo=fifo)
             lt, rt, ct = r["lateness_us"], r["roundtrip_us"], r["compute_us"]
             load = f"{rps:.0f}" + (f" ({r['http_load']['achieved_rps']:.0f})"
                                    if r.get("http_load") else "")
-            emu = "FIFO 40, 1 ms step" if fifo else "default (0.25 ms step)"
+            emu = "FIFO 40" if fifo else "SCHED_OTHER (--no-emulator-fifo)"
             g = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
             print(f"| {rate:.0f} | {emu} | {load} | {r['achieved_hz']:.1f} | {g(lt, 'p50')}/"
                   f"{g(lt, 'p99')}/{g(lt, 'p999')} | {r['overruns']} ({r['overrun_pct']:.2f}) | "

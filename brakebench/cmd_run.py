@@ -117,7 +117,8 @@ def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
 
 def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: str = "emulator",
                    design: str = "after", realtime: bool = True,
-                   plant_step_s: float | None = None, emulator_fifo: bool = False) -> dict:
+                   plant_step_s: float | None = None, emulator_fifo: bool = True,
+                   profile: str | None = None) -> dict:
     """Run the loop idle (zero currents, every cycle one FC23) and return its timing."""
     from runtime.client import BenchClient
 
@@ -125,6 +126,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         opts = {"plant_step_s": plant_step_s} if plant_step_s else None
         client = BenchClient.spawn(rig=rig, design=design, emulator_mode="realtime",
                                    data_dir=tmp, rate_hz=rate_hz, realtime=realtime,
+                                   profile=profile,
                                    emulator_options=opts, emulator_fifo=emulator_fifo)
         load = None
         try:
@@ -198,7 +200,8 @@ def _timing(args: argparse.Namespace) -> int:
     if not 0 <= args.http_load <= 5000:
         raise ValueError(f"--http-load: must be in [0, 5000] req/s, got {args.http_load:g}")
     r = _clean(measure_timing(args.rate, args.seconds, args.http_load, args.rig, args.design,
-                              not args.no_rt, args.plant_step_s, args.emulator_fifo))
+                              not args.no_rt, args.plant_step_s, args.emulator_fifo,
+                              args.profile))
     if args.json:
         print(json.dumps(r))
         return 0
@@ -241,9 +244,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="emulator")
     p.add_argument("--design", default="after")
     p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
-    p.add_argument("--emulator-fifo", action="store_true",
-                   help="run the emulator at SCHED_FIFO 40 too (it stands in for hardware)")
+    p.add_argument("--emulator-fifo", action=argparse.BooleanOptionalAction, default=True,
+                   help="run the emulator at SCHED_FIFO 40, just below the loop (default: on; "
+                        "it stands in for hardware, which does not queue behind other programs)")
     p.add_argument("--plant-step-s", type=float, default=None,
                    help="emulator's internal plant step (default: the emulator's, 0.25 ms)")
+    p.add_argument("--profile", help="device profile JSON (device/profile.py)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_timing)
