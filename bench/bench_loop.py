@@ -1,8 +1,8 @@
 """Loop benchmarks: compute per cycle, velocity filters, control rate vs accuracy, timing, §8.
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
-    .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | filters |
-                                                          #   rates | timing | wall
+    .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | wake |
+                                                          #   filters | rates | timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
 
@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import sys
 import time
@@ -69,6 +70,47 @@ def bench_compute(n: int = 20000) -> None:
                 res[name] = ts
             print(f"| {ctrl} | {dn} | {pct(res['fast'], 50):.1f} | {pct(res['fast'], 99):.1f} "
                   f"| {pct(res['numpy'], 50):.1f} | {pct(res['numpy'], 99):.1f} |")
+
+
+def _cpuidle() -> str:
+    try:
+        return Path("/sys/devices/system/cpu/cpuidle/current_driver").read_text().strip()
+    except OSError:
+        return "?"
+
+
+def bench_wake(n: int = 3000) -> None:
+    """The same cycle computed back to back, right after a 0.7 ms sleep, and after a 0.7 ms
+    spin: what a blocking wait (the loop's sleep, a blocking socket read) costs the code that
+    runs right after it."""
+    print("\n## Compute right after waking (µs; coercive, after design, in contact)\n")
+    print(f"cpuidle driver: {_cpuidle()}; CPUs: {os.cpu_count()}; "
+          f"load average {os.getloadavg()[0]:.1f}\n")
+    print("| before each cycle | p50 | p99 |")
+    print("|---|---:|---:|")
+    d = load_design("after")
+    wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7})
+    ys = np.linspace(-0.08, 0.12, 64)
+    pts = np.stack([np.full_like(ys, 0.3005), ys], axis=1)
+    tb = brake_angles(inverse_kinematics(d, pts).theta, d.k).tolist()
+    cfg = CycleConfig(d, "coercive")
+    pc = time.perf_counter
+    for how in ("nothing (back to back)", "time.sleep(0.7 ms)", "spin 0.7 ms"):
+        est = VelocityEstimator(VelocityFilter())
+        ts = []
+        for k in range(n):
+            if how.startswith("time.sleep"):
+                time.sleep(7e-4)
+            elif how.startswith("spin"):
+                t_end = pc() + 7e-4
+                while pc() < t_end:
+                    pass
+            th = tb[k % len(tb)]
+            t0 = pc()
+            om = est.update(k * 1e-3, th) or est.velocity
+            compute_cycle(cfg, (wall,), th, om, (3.5, -0.4))
+            ts.append((pc() - t0) * 1e6)
+        print(f"| {how} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} |")
 
 
 # ------------------------------------------------------------------------------ filters
@@ -288,15 +330,18 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "filters", "rates", "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "wake", "filters", "rates", "timing", "wall"))
     ap.add_argument("--seconds", type=float, default=60.0, help="timing: seconds per case")
     ap.add_argument("--figures", type=Path, default=None, help="wall: write PNGs here")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "filters", "rates", "wall", "timing"]
+    sections = [args.only] if args.only else ["compute", "wake", "filters", "rates", "wall",
+                                              "timing"]
     for s in sections:
         if s == "compute":
             bench_compute()
+        elif s == "wake":
+            bench_wake()
         elif s == "filters":
             bench_filters()
         elif s == "rates":
