@@ -22,6 +22,7 @@ from fastapi.staticfiles import StaticFiles
 
 from brakebench import __version__
 from control.design import load_design
+from web import directory as web_directory
 
 from . import errors
 from .auth import ControlLock
@@ -38,7 +39,7 @@ log = logging.getLogger("brakebench.service")
 
 ClientFactory = Callable[[ServiceConfig], BenchClientLike]
 
-WEB_DIR = Path(__file__).resolve().parent.parent / "web"
+WEB_DIR = web_directory()  # the page: package data of ``web`` (works from a wheel too)
 
 
 def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:

@@ -209,13 +209,15 @@ function arrowPx(g, p, dir, lenPx, cls) {
 
 function forceLen(f) { const m = Math.hypot(f[0], f[1]); return 22 + 14 * Math.log10(1 + m); }
 
-function wedge(g, p, start, beta, rPx, cls) {
+function wedge(g, p, start, beta, rPx, cls, id) {
   const x0 = sx(p[0]), y0 = sy(p[1]);
   const a0 = start, a1 = start + beta;
   const p0 = [x0 + rPx * Math.cos(a0), y0 - rPx * Math.sin(a0)];
   const p1 = [x0 + rPx * Math.cos(a1), y0 - rPx * Math.sin(a1)];
   const large = beta > Math.PI ? 1 : 0;
-  el("path", { d: `M${x0},${y0} L${p0[0]},${p0[1]} A${rPx},${rPx} 0 ${large} 0 ${p1[0]},${p1[1]} Z`, class: cls }, g);
+  const attrs = { d: `M${x0},${y0} L${p0[0]},${p0[1]} A${rPx},${rPx} 0 ${large} 0 ${p1[0]},${p1[1]} Z`, class: cls };
+  if (id) attrs.id = id;
+  el("path", attrs, g);
 }
 
 let drawPending = false;
@@ -258,29 +260,58 @@ function drawAll() {
 function drawForces(P, frame) {
   const g = layers.forces;
   const fme = bb.fme;
-  if (fme && fme.regions && $("chk-forces").checked) {
-    if (fme.fd_region != null) wedge(g, P, fme.regions[fme.fd_region].start_rad, fme.regions[fme.fd_region].beta_rad, 48, "fme");
-    if (fme.pfc_region != null) wedge(g, P, fme.regions[fme.pfc_region].start_rad, fme.regions[fme.pfc_region].beta_rad, 48, "pfc");
-    for (const r of fme.forces) {
-      arrowPx(g, P, r.unit, 58, "ref");
-      const t = el("text", { x: sx(P[0]) + 68 * r.unit[0] - 9, y: sy(P[1]) - 68 * r.unit[1] + 4, class: "ref-label" }, g);
+  // the instant's passive FME from the frame; without one (no telemetry yet) the analysis
+  // endpoint's reference forces at the pose, signs unknown
+  let src = frame;
+  if (!(frame && frame.ref_dir_rad) && fme && fme.forces && fme.forces.length === 8) {
+    src = { ...(frame || {}), ref_dir_rad: [0, 2, 4, 6].map((k) => Math.atan2(fme.forces[k].unit[1], fme.forces[k].unit[0])),
+      allowed_sign: null };
+  }
+  const shapes = bbFme.instantFme(src);
+  bb.instant = shapes;
+  if (shapes.valid && $("chk-forces").checked) {
+    const R = 50;
+    const k = shapes.fme.kind;
+    if (k === "plane") el("circle", { cx: sx(P[0]), cy: sy(P[1]), r: R, class: "fme", id: "fme-area" }, g);
+    else if (k === "cone" || k === "halfplane") wedge(g, P, shapes.fme.start_rad, shapes.fme.size_rad, R, "fme", "fme-area");
+    if (shapes.pfcRegion != null) {
+      const r = shapes.regions[shapes.pfcRegion];
+      wedge(g, P, r.start_rad, r.size_rad, R + 6, shapes.pfc ? "pfc on" : "pfc", "pfc-area");
+    }
+    if (shapes.fdRegion != null) {
+      const r = shapes.regions[shapes.fdRegion];
+      wedge(g, P, r.start_rad, r.size_rad, R + 6, "fd-region", "fd-region");
+    }
+    for (const r of shapes.refs) {
+      const u = [Math.cos(r.angle_rad), Math.sin(r.angle_rad)];
+      const cls = r.available === false ? "ref off" : "ref";
+      arrowPx(g, P, u, 62, cls);
+      const t = el("text", { x: sx(P[0]) + 72 * u[0] - 9, y: sy(P[1]) - 72 * u[1] + 4,
+        class: r.available === false ? "ref-label off" : "ref-label" }, g);
       t.textContent = r.label;
     }
   }
-  if (frame) {
-    if (frame.F_h) arrowPx(g, P, frame.F_h, forceLen(frame.F_h), "fh");
-    if (frame.F_d) arrowPx(g, P, frame.F_d, forceLen(frame.F_d), "fd");
-    if (frame.F_disp) arrowPx(g, P, frame.F_disp, forceLen(frame.F_disp), "fdisp");
+  const a = shapes.arrows;
+  if (a.F_h) arrowPx(g, P, a.F_h, forceLen(a.F_h), "fh");
+  if (a.F_d) arrowPx(g, P, a.F_d, forceLen(a.F_d), "fd");
+  if (a.F_disp) arrowPx(g, P, a.F_disp, forceLen(a.F_disp), "fdisp");
+  const deg = (x) => (x * 180 / Math.PI).toFixed(1);
+  let s = fme ? (fme.valid ? `P_f ${deg(fme.P_f_rad)}°` : `pose: ${fme.flags.join(", ")}`) : "";
+  if (frame && !shapes.valid) s += " · singular pose: no reference forces";
+  if (shapes.fme.kind !== "unknown" && shapes.valid) {
+    const k = shapes.fme.kind;
+    s += ` · passive FME: ${k === "plane" ? "every direction" : k === "cone" || k === "halfplane"
+      ? `${shapes.fmeRegions.length} region${shapes.fmeRegions.length === 1 ? "" : "s"} (${deg(shapes.fme.size_rad)}°)` : k}`;
   }
-  if (fme) {
-    const reg = fme.fd_region != null ? fme.regions[fme.fd_region] : null;
-    let s = fme.valid ? `P_f ${(fme.P_f_rad * 180 / Math.PI).toFixed(1)}°` : `pose: ${fme.flags.join(", ")}`;
-    if (reg) s += ` · F_d in ${reg.from}–${reg.to} (β ${(reg.beta_rad * 180 / Math.PI).toFixed(1)}°)`;
-    if (frame && frame.gamma_deg != null) s += ` · γ ${Number(frame.gamma_deg).toFixed(1)}°`;
-    if (frame && frame.active != null) s += ` · active ${frame.active}`;
-    if (frame && frame.pfc) s += " · F_h in the pseudo friction cone";
-    $("fme-info").textContent = s;
+  if (shapes.fdRegion != null) {
+    const r = shapes.regions[shapes.fdRegion];
+    s += ` · F_d in ${r.from}–${r.to} (β ${deg(r.size_rad)}°)`;
   }
+  if (frame && frame.gamma_deg != null) s += ` · γ ${Number(frame.gamma_deg).toFixed(1)}°`;
+  if (frame && frame.active != null) s += ` · active ${frame.active}`;
+  if (shapes.pfc) s += " · F_h in the pseudo friction cone";
+  $("fme-info").textContent = s;
+  $("fme-info").classList.toggle("pfc-on", shapes.pfc);
 }
 
 let fmeBusy = false, fmeAt = 0;
@@ -503,11 +534,37 @@ async function refreshHistory() {
       `<td>${fmt(s.duration_s != null ? s.duration_s : dur, 2, " s")}</td><td>${fmt(s.max_gamma_deg, 1, "°")}</td>` +
       `<td>${fmt(s.stuck_s, 2, " s")}</td>` +
       (["queued", "cancelled"].includes(e.status) && !e.started_at ? "<td>–</td>" :
-        `<td><a href="${base}.csv" download class="dl-csv">csv</a> <a href="${base}.parquet" download class="dl-parquet">parquet</a> ` +
-        `<a href="${base}.meta.json" download class="dl-meta">meta</a></td>`);
+        `<td><a href="${base}.csv" data-name="${e.id}.csv" class="dl dl-csv">csv</a> ` +
+        `<a href="${base}.parquet" data-name="${e.id}.parquet" class="dl dl-parquet">parquet</a> ` +
+        `<a href="${base}.meta.json" data-name="${e.id}.meta.json" class="dl dl-meta">meta</a></td>`);
     tb.appendChild(tr);
   }
 }
+
+// Log downloads need the access token (Authorization: Bearer, as every other call): fetch with
+// the header and save the blob, so the token never lands in a URL, the history or a server log.
+async function download(a) {
+  const name = a.dataset.name || a.getAttribute("href").split("/").pop();
+  try {
+    const headers = token() ? { Authorization: "Bearer " + token() } : {};
+    const r = await fetch(a.getAttribute("href"), { headers });
+    if (!r.ok) {
+      let body = null; try { body = await r.json(); } catch (e) { body = null; }
+      throw new Error(`${name}: ${errorText(body, r.status)}`);
+    }
+    const url = URL.createObjectURL(await r.blob());
+    const tmp = document.createElement("a");
+    tmp.href = url; tmp.download = name; tmp.style.display = "none";
+    document.body.appendChild(tmp); tmp.click(); tmp.remove();
+    setTimeout(() => URL.revokeObjectURL(url), 60_000);
+  } catch (e) { toast("download failed: " + e.message, true); }
+}
+document.querySelector("#history tbody").addEventListener("click", (ev) => {
+  const a = ev.target.closest("a.dl");
+  if (!a) return;
+  ev.preventDefault();
+  download(a);
+});
 
 function escapeHtml(s) { return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c])); }
 
