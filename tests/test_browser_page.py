@@ -87,6 +87,13 @@ def test_page_operates_the_bench(tmp_path):
             assert page.evaluate("bb.plotDraws") > draws0, "the plots did not redraw"
             assert page.locator("#handle-path").count() == 1
             assert page.evaluate("bb.fme && bb.fme.forces.length") == 8
+            # the instant's passive FME is drawn from the frames (ref_dir_rad, allowed_sign)
+            inst = page.evaluate("""() => { const f = bb.lastFrame, s = bbFme.instantFme(f);
+                return { dirs: f.ref_dir_rad, signs: f.allowed_sign, valid: s.valid,
+                         refs: document.querySelectorAll('#layer-forces line.ref').length,
+                         kind: s.fme.kind }; }""")
+            assert inst["dirs"] is not None and len(inst["signs"]) == 4, inst
+            assert inst["valid"] and inst["refs"] == 8 and inst["kind"] != "unknown", inst
             # the plots are not blank
             ink = page.evaluate("""() => { const c = document.getElementById('plot-fh');
                 const d = c.getContext('2d').getImageData(40, 14, c.width - 46, c.height - 20).data;
@@ -96,6 +103,10 @@ def test_page_operates_the_bench(tmp_path):
                 page.screenshot(path=str(SHOT_DIR / "page_running.png"), full_page=True)
 
             row = page.locator("#history tbody tr", has_text="browser_run")
+            # log downloads carry the access token (the service may require it)
+            log_auth: list[str | None] = []
+            page.on("request", lambda r: log_auth.append(r.headers.get("authorization"))
+                    if "/log." in r.url else None)
             expect(row).to_contain_text("completed", timeout=60000)
             with page.expect_download() as dl:
                 row.locator("a.dl-csv").click()
@@ -107,6 +118,8 @@ def test_page_operates_the_bench(tmp_path):
                 row.locator("a.dl-parquet").click()
             dl.value.save_as(tmp_path / "log.parquet")
             assert len(pd.read_parquet(tmp_path / "log.parquet")) == len(df)
+            assert len(log_auth) == 2 and all(a == f"Bearer {TOKEN}" for a in log_auth), log_auth
+            assert "token" not in row.locator("a.dl-csv").get_attribute("href")
             if SHOT_DIR:
                 page.screenshot(path=str(SHOT_DIR / "page_done.png"), full_page=True)
             assert errors == [], errors

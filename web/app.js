@@ -259,11 +259,12 @@ function drawAll() {
 
 function drawForces(P, frame) {
   const g = layers.forces;
+  g.textContent = "";
   const fme = bb.fme;
-  // the instant's passive FME from the frame; without one (no telemetry yet) the analysis
-  // endpoint's reference forces at the pose, signs unknown
+  // the instant's passive FME from the frame (ref_dir_rad null: a singular pose); without a
+  // frame (no telemetry yet) the analysis endpoint's reference forces at the pose, signs unknown
   let src = frame;
-  if (!(frame && frame.ref_dir_rad) && fme && fme.forces && fme.forces.length === 8) {
+  if (!(frame && frame.ref_dir_rad !== undefined) && fme && fme.forces && fme.forces.length === 8) {
     src = { ...(frame || {}), ref_dir_rad: [0, 2, 4, 6].map((k) => Math.atan2(fme.forces[k].unit[1], fme.forces[k].unit[0])),
       allowed_sign: null };
   }
