@@ -109,60 +109,64 @@ def _launch(profile: Path) -> tuple[subprocess.Popen, str]:
     return proc, found[0]
 
 
+@pytest.mark.timeout(300)  # a cold Firefox start on a loaded 2-core machine; not a timing assert
 def test_page_in_firefox(tmp_path):
     if FIREFOX is None:
         if os.environ.get("CI"):
             pytest.fail("firefox-esr is not installed, and CI is set (.ci/run installs it)")
         pytest.skip("firefox-esr not installed (apt-get install firefox-esr)")
 
-    with running_service(tmp_path / "data", _factory()) as (base, _app):
-        proc, ws_url = _launch(tmp_path / "profile")
-        try:
-            from websockets.sync.client import connect
+    # Firefox first: its start-up (session.new waits for the browser's idle start-up tasks) is
+    # the slow part, and should not compete with the bench process for the CPU
+    proc, ws_url = _launch(tmp_path / "profile")
+    try:
+        from websockets.sync.client import connect
 
-            with connect(ws_url + "/session", open_timeout=30, max_size=None) as ws:
-                _drive(Bidi(ws), base)
-        finally:
+        with connect(ws_url + "/session", open_timeout=60, max_size=None) as ws:
+            bidi = Bidi(ws)
+            caps = bidi.cmd("session.new", {"capabilities": {}}, timeout_s=180)["capabilities"]
+            assert caps["browserName"] == "firefox"
             try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=10)
-            proc.stderr.close()
+                with running_service(tmp_path / "data", _factory()) as (base, _app):
+                    _drive(bidi, base)
+            finally:
+                bidi.cmd("browser.close", timeout_s=30)
+    finally:
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+        proc.stderr.close()
 
 
 def _drive(bidi: Bidi, base: str) -> None:
-    caps = bidi.cmd("session.new", {"capabilities": {}})["capabilities"]
-    assert caps["browserName"] == "firefox"
-    try:
-        bidi.cmd("session.subscribe", {"events": ["log.entryAdded"]})
-        ctx = bidi.cmd("browsingContext.getTree")["contexts"][0]["context"]
-        bidi.cmd("browsingContext.navigate", {"context": ctx, "wait": "complete",
-                                              "url": f"{base}/ui/#token={TOKEN}"})
-        # the mechanism is drawn, and the frames keep coming
-        bidi.wait_for(ctx, "document.getElementById('handle') !== null"
-                           " && document.querySelectorAll('#layer-mech line.link').length")
-        n0 = bidi.wait_for(ctx, "bb.framesReceived")
-        n1 = bidi.wait_for(ctx, f"bb.framesReceived > {n0 + 20} && bb.framesReceived")
-        assert n1 > n0 + 20
-        page = bidi.evaluate(ctx, """(() => { const f = bb.lastFrame, s = bbFme.instantFme(f);
-            return { links: document.querySelectorAll('#layer-mech line.link').length,
-                     refs: document.querySelectorAll('#layer-forces line.ref').length,
-                     labels: document.querySelectorAll('#layer-forces text.ref-label').length,
-                     valid: s.valid, dirs: f.ref_dir_rad, url: location.href,
-                     plots: bb.plotDraws,
-                     state: document.getElementById('st-state').textContent }; })()""")
-        assert page["links"] == 4, page
-        assert page["valid"] and page["dirs"] is not None, page
-        assert page["refs"] == 8 and page["labels"] == 8, page
-        assert page["plots"] > 0 and page["state"] not in ("…", ""), page
-        assert "token" not in page["url"], page  # the token left the address bar
-        # the pure FME function in Firefox's engine: the Fig. 8 case, all four slipping
-        three = bidi.evaluate(ctx, """bbFme.instantFme({ ref_dir_rad: [0, 0.87, 1.75, 2.62],
-            allowed_sign: [1, 1, 1, 1], F_d: [0, 1], F_h: [0, -1] }).fmeRegions.length""")
-        assert three == 3
-        errors = [e["params"] for e in bidi.events
-                  if e.get("method") == "log.entryAdded" and e["params"].get("level") == "error"]
-        assert errors == [], errors
-    finally:
-        bidi.cmd("browser.close", timeout_s=30)
+    bidi.cmd("session.subscribe", {"events": ["log.entryAdded"]})
+    ctx = bidi.cmd("browsingContext.getTree")["contexts"][0]["context"]
+    bidi.cmd("browsingContext.navigate", {"context": ctx, "wait": "complete",
+                                          "url": f"{base}/ui/#token={TOKEN}"})
+    # the mechanism is drawn, and the frames keep coming
+    bidi.wait_for(ctx, "document.getElementById('handle') !== null"
+                       " && document.querySelectorAll('#layer-mech line.link').length")
+    n0 = bidi.wait_for(ctx, "bb.framesReceived")
+    n1 = bidi.wait_for(ctx, f"bb.framesReceived > {n0 + 20} && bb.framesReceived")
+    assert n1 > n0 + 20
+    page = bidi.evaluate(ctx, """(() => { const f = bb.lastFrame, s = bbFme.instantFme(f);
+        return { links: document.querySelectorAll('#layer-mech line.link').length,
+                 refs: document.querySelectorAll('#layer-forces line.ref').length,
+                 labels: document.querySelectorAll('#layer-forces text.ref-label').length,
+                 valid: s.valid, dirs: f.ref_dir_rad, url: location.href,
+                 plots: bb.plotDraws,
+                 state: document.getElementById('st-state').textContent }; })()""")
+    assert page["links"] == 4, page
+    assert page["valid"] and page["dirs"] is not None, page
+    assert page["refs"] == 8 and page["labels"] == 8, page
+    assert page["plots"] > 0 and page["state"] not in ("…", ""), page
+    assert "token" not in page["url"], page  # the token left the address bar
+    # the pure FME function in Firefox's engine: the Fig. 8 case, all four slipping
+    three = bidi.evaluate(ctx, """bbFme.instantFme({ ref_dir_rad: [0, 0.87, 1.75, 2.62],
+        allowed_sign: [1, 1, 1, 1], F_d: [0, 1], F_h: [0, -1] }).fmeRegions.length""")
+    assert three == 3
+    errors = [e["params"] for e in bidi.events
+              if e.get("method") == "log.entryAdded" and e["params"].get("level") == "error"]
+    assert errors == [], errors

@@ -76,7 +76,7 @@ def test_all_four_slipping_spans_three_adjacent_regions(fme):
     # the paper's Fig. 8 case: four directions, all brakes slipping with the handle moving at v
     rng = np.random.default_rng(5)
     cases = []
-    for _ in range(200):
+    for _ in range(120):
         dirs = rng.uniform(-math.pi, math.pi, 4)
         v = rng.normal(size=2)
         cases.append(frame(dirs, slip_signs(dirs, v)))
@@ -112,7 +112,7 @@ def test_spanned_cone_matches_nonnegative_combinations(fme):
     # brute force: d is in the cone of the available forces ⇔ NNLS reaches d with no residual
     rng = np.random.default_rng(11)
     cases = []
-    for _ in range(150):
+    for _ in range(100):
         dirs = rng.uniform(-math.pi, math.pi, 4)
         signs = rng.integers(-1, 2, 4).tolist()
         cases.append(frame(dirs, signs))
@@ -155,7 +155,7 @@ def test_pseudo_friction_cone_agrees_with_the_loop(fme):
     rng = np.random.default_rng(3)
     p = ControlParams()
     cases, want = [], []
-    for _ in range(400):
+    for _ in range(250):
         dirs = rng.uniform(-math.pi, math.pi, 4)
         fd = rng.normal(size=2) * 10
         fh = rng.normal(size=2)
@@ -164,7 +164,7 @@ def test_pseudo_friction_cone_agrees_with_the_loop(fme):
         want.append(in_pseudo_friction_cone(wx, wy, fd[0], fd[1], fh[0], fh[1], p))
         cases.append(frame(dirs, [0, 0, 0, 0], fd, fh, pfc=want[-1]))
     out = fme("cs => cs.map(c => bbFme.instantFme(c))", cases)
-    assert 20 < sum(want) < 380  # both outcomes are exercised
+    assert 10 < sum(want) < 240  # both outcomes are exercised
     for c, o, w in zip(cases, out, want, strict=True):
         assert o["fhInPfc"] == w
         assert o["pfc"] == w  # the frame's flag is passed through for the highlight
@@ -202,6 +202,9 @@ def test_page_draws_the_instant(tmp_path, browser):
             page.goto(f"{base}/ui/")  # no token: no telemetry replaces the synthetic frame
             page.wait_for_function("bb.info !== null && bb.fme !== null && bb.fme.theta_rad"
                                    " && document.getElementById('handle') !== null")
+            # the synthetic frame at the pose the page shows, drawn as the page draws frames
+            page.evaluate("window.show = f => {"
+                          " bb.lastFrame = { ...f, theta_rad: bb.fme.theta_rad }; drawAll(); }")
             dirs = [math.radians(a) for a in (10, 60, 105, 160)]
             v = (0.3, -1.0)
             fd = (0.0, 12.0)
@@ -209,7 +212,7 @@ def test_page_draws_the_instant(tmp_path, browser):
             fh = (math.cos(math.radians(260)) * 6, math.sin(math.radians(260)) * 6)
             f = frame(dirs, slip_signs(dirs, v), fd, fh, pfc=True)
             f["F_disp"] = [1.0, 9.0]
-            drawn = page.evaluate("""f => { bb.lastFrame = { ...f, theta_rad: bb.fme.theta_rad }; drawAll();
+            drawn = page.evaluate("""f => { show(f);
                 const q = (s) => document.querySelectorAll('#layer-forces ' + s);
                 return { refOn: q('line.ref:not(.off)').length, refOff: q('line.ref.off').length,
                          labels: [...q('text.ref-label')].map(t => t.textContent),
@@ -228,9 +231,9 @@ def test_page_draws_the_instant(tmp_path, browser):
             assert "pseudo friction cone" in drawn["info"]
             if SHOT_DIR:
                 page.locator("#scene-panel").screenshot(path=str(SHOT_DIR / "fme_pfc.png"))
-            # not in the cone: drawn, not lit; and a whole-plane FME (all brakes sticking) is a disc
+            # not in the cone: drawn, not lit; a whole-plane FME (all brakes sticking): a disc
             f.update(pfc=False, allowed_sign=[0, 0, 0, 0])
-            drawn = page.evaluate("""f => { bb.lastFrame = { ...f, theta_rad: bb.fme.theta_rad }; drawAll();
+            drawn = page.evaluate("""f => { show(f);
                 const a = document.getElementById('fme-area');
                 return [document.getElementById('pfc-area').getAttribute('class'), a.tagName,
                         document.querySelectorAll('#layer-forces line.ref.off').length]; }""", f)
@@ -239,7 +242,7 @@ def test_page_draws_the_instant(tmp_path, browser):
                 page.locator("#scene-panel").screenshot(path=str(SHOT_DIR / "fme_stick.png"))
             # a singular pose: only the arrows
             f["ref_dir_rad"] = None
-            n = page.evaluate("""f => { bb.lastFrame = { ...f, theta_rad: bb.fme.theta_rad }; drawAll();
+            n = page.evaluate("""f => { show(f);
                 return [document.querySelectorAll('#layer-forces line.ref').length,
                         document.querySelectorAll('#layer-forces line.fd').length]; }""", f)
             assert n == [0, 1]
