@@ -112,6 +112,7 @@ def test_page_operates_the_bench(tmp_path):
                 row.locator("a.dl-csv").click()
             path = tmp_path / "log.csv"
             dl.value.save_as(path)
+            assert dl.value.suggested_filename.endswith(".csv"), dl.value.suggested_filename
             df = pd.read_csv(path)
             assert len(df) > 10 and "t_s" in df.columns
             with page.expect_download() as dl:

@@ -553,9 +553,11 @@ async function download(a) {
       let body = null; try { body = await r.json(); } catch (e) { body = null; }
       throw new Error(`${name}: ${errorText(body, r.status)}`);
     }
+    // the service's file name when it gives one (an interrupted run's log is *.partial.*)
+    const cd = /filename\*=UTF-8''([^;]+)|filename="?([^";]+)"?/i.exec(r.headers.get("Content-Disposition") || "");
     const url = URL.createObjectURL(await r.blob());
     const tmp = document.createElement("a");
-    tmp.href = url; tmp.download = name; tmp.style.display = "none";
+    tmp.href = url; tmp.download = cd ? decodeURIComponent(cd[1] || cd[2]) : name; tmp.style.display = "none";
     document.body.appendChild(tmp); tmp.click(); tmp.remove();
     setTimeout(() => URL.revokeObjectURL(url), 60_000);
   } catch (e) { toast("download failed: " + e.message, true); }
