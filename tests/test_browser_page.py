@@ -94,6 +94,16 @@ def test_page_operates_the_bench(tmp_path):
                          kind: s.fme.kind }; }""")
             assert inst["dirs"] is not None and len(inst["signs"]) == 4, inst
             assert inst["valid"] and inst["refs"] == 8 and inst["kind"] != "unknown", inst
+            # the page's pseudo friction cone is the loop's: on every live frame with F_d and a
+            # hand force (≥ ControlParams.hand_force_eps_n), F_h in it ⇔ the frame's pfc flag
+            pfc = page.evaluate("""() => { let n = 0, bad = [], lit = 0;
+                for (const f of bb.frames) {
+                  if (!f.ref_dir_rad || !f.F_d || !f.F_h) continue;
+                  if (Math.hypot(...f.F_d) === 0 || Math.hypot(...f.F_h) < 0.05) continue;
+                  const s = bbFme.instantFme(f); n++; if (f.pfc) lit++;
+                  if (s.fhInPfc !== f.pfc) bad.push(f.seq);
+                } return { n, lit, bad }; }""")
+            assert pfc["n"] > 10 and pfc["bad"] == [], pfc
             # the plots are not blank
             ink = page.evaluate("""() => { const c = document.getElementById('plot-fh');
                 const d = c.getContext('2d').getImageData(40, 14, c.width - 46, c.height - 20).data;
@@ -101,6 +111,7 @@ def test_page_operates_the_bench(tmp_path):
             assert ink > 50
             if SHOT_DIR:
                 page.screenshot(path=str(SHOT_DIR / "page_running.png"), full_page=True)
+                page.locator("#scene-panel").screenshot(path=str(SHOT_DIR / "scene_running.png"))
 
             row = page.locator("#history tbody tr", has_text="browser_run")
             # log downloads carry the access token (the service may require it)
