@@ -44,13 +44,15 @@ print(json.dumps(out))
 
 
 def _copy_sources(dst: Path) -> None:
-    """pyproject.toml, README.md and the packages it lists, without caches or build output."""
+    """pyproject.toml, its readme and license files and the packages it lists, without caches
+    or build output."""
     meta = tomllib.loads((ROOT / "pyproject.toml").read_text())
     include = meta["tool"]["setuptools"]["packages"]["find"]["include"]
     tops = sorted({p.rstrip("*").split(".")[0] for p in include})
     assert "web" in tops
     dst.mkdir()
-    for f in ("pyproject.toml", "README.md"):
+    project = meta["project"]
+    for f in ["pyproject.toml", project["readme"], *project.get("license-files", [])]:
         shutil.copy2(ROOT / f, dst / f)
     skip = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "build")
     for t in tops:
