@@ -87,6 +87,23 @@ def test_page_operates_the_bench(tmp_path):
             assert page.evaluate("bb.plotDraws") > draws0, "the plots did not redraw"
             assert page.locator("#handle-path").count() == 1
             assert page.evaluate("bb.fme && bb.fme.forces.length") == 8
+            # the instant's passive FME is drawn from the frames (ref_dir_rad, allowed_sign)
+            inst = page.evaluate("""() => { const f = bb.lastFrame, s = bbFme.instantFme(f);
+                return { dirs: f.ref_dir_rad, signs: f.allowed_sign, valid: s.valid,
+                         refs: document.querySelectorAll('#layer-forces line.ref').length,
+                         kind: s.fme.kind }; }""")
+            assert inst["dirs"] is not None and len(inst["signs"]) == 4, inst
+            assert inst["valid"] and inst["refs"] == 8 and inst["kind"] != "unknown", inst
+            # the page's pseudo friction cone is the loop's: on every live frame with F_d and a
+            # hand force (≥ ControlParams.hand_force_eps_n), F_h in it ⇔ the frame's pfc flag
+            pfc = page.evaluate("""() => { let n = 0, bad = [], lit = 0;
+                for (const f of bb.frames) {
+                  if (!f.ref_dir_rad || !f.F_d || !f.F_h) continue;
+                  if (Math.hypot(...f.F_d) === 0 || Math.hypot(...f.F_h) < 0.05) continue;
+                  const s = bbFme.instantFme(f); n++; if (f.pfc) lit++;
+                  if (s.fhInPfc !== f.pfc) bad.push(f.seq);
+                } return { n, lit, bad }; }""")
+            assert pfc["n"] > 10 and pfc["bad"] == [], pfc
             # the plots are not blank
             ink = page.evaluate("""() => { const c = document.getElementById('plot-fh');
                 const d = c.getContext('2d').getImageData(40, 14, c.width - 46, c.height - 20).data;
@@ -94,19 +111,27 @@ def test_page_operates_the_bench(tmp_path):
             assert ink > 50
             if SHOT_DIR:
                 page.screenshot(path=str(SHOT_DIR / "page_running.png"), full_page=True)
+                page.locator("#scene-panel").screenshot(path=str(SHOT_DIR / "scene_running.png"))
 
             row = page.locator("#history tbody tr", has_text="browser_run")
+            # log downloads carry the access token (the service may require it)
+            log_auth: list[str | None] = []
+            page.on("request", lambda r: log_auth.append(r.headers.get("authorization"))
+                    if "/log." in r.url else None)
             expect(row).to_contain_text("completed", timeout=60000)
             with page.expect_download() as dl:
                 row.locator("a.dl-csv").click()
             path = tmp_path / "log.csv"
             dl.value.save_as(path)
+            assert dl.value.suggested_filename.endswith(".csv"), dl.value.suggested_filename
             df = pd.read_csv(path)
             assert len(df) > 10 and "t_s" in df.columns
             with page.expect_download() as dl:
                 row.locator("a.dl-parquet").click()
             dl.value.save_as(tmp_path / "log.parquet")
             assert len(pd.read_parquet(tmp_path / "log.parquet")) == len(df)
+            assert len(log_auth) == 2 and all(a == f"Bearer {TOKEN}" for a in log_auth), log_auth
+            assert "token" not in row.locator("a.dl-csv").get_attribute("href")
             if SHOT_DIR:
                 page.screenshot(path=str(SHOT_DIR / "page_done.png"), full_page=True)
             assert errors == [], errors
