@@ -27,7 +27,7 @@ class ServiceConfig:
     token: str | None = None  #: None: environment or token file (generated on first start)
     telemetry_poll_s: float = 0.05  #: how often the service pulls decimated frames from the bench
     ring_frames: int = 2000  #: frames kept in memory for viewers that connect late
-    web_dir: Path | None = None  #: static page; None = the repo's ``web/`` folder
+    web_dir: Path | None = None  #: static page; None = the installed ``web`` package
 
     def __post_init__(self) -> None:
         if self.rig not in ("emulator", "fake") and not self.rig.startswith("modbus://"):

@@ -28,7 +28,7 @@ SHOT_DIR = Path(os.environ["BRAKEBENCH_SCREENSHOTS"]) if os.environ.get(
     "BRAKEBENCH_SCREENSHOTS") else None
 
 pytestmark = [pytest.mark.browser,
-              pytest.mark.skipif(not os.path.exists(CHROMIUM),
+              pytest.mark.skipif(not os.path.exists(CHROMIUM) and not os.environ.get("CI"),
                                  reason=f"{CHROMIUM} not installed (apt-get install chromium)")]
 
 TWO_PI = 2 * math.pi
