@@ -31,7 +31,12 @@ from .protocol import (
     DeviceTimeout,
     SensorFrame,
 )
-from .registers import Command, counts_delta, pack_command, u32_delta, unpack_inputs
+from .registers import (
+    Command,
+    RegisterMapError,
+    pack_command,
+    unpack_inputs,
+)
 
 TWO_PI = 2.0 * math.pi
 
@@ -57,6 +62,12 @@ class ModbusDevice:
                      and self._cmd_spans[0].unit_id == self._in_spans[0].unit_id)
         self._client: ModbusTcpClient | None = None
         self._scale = TWO_PI / self.profile.encoder_counts_per_rev
+        # Compiled whole-block codecs (device.registers.SpanCodec): one struct call per block.
+        lay = self.regmap._cmd_layout
+        self._cmd_codec = lay[0][2] if lay is not None and len(lay) == 1 else None
+        self._cmd_pick = lay[0][3] if self._cmd_codec is not None else None
+        dec = self.regmap.input_decoder()
+        self._in_dec = dec if dec is not None and dec.single is not None else None
         self._reset_unwrap()
 
     @classmethod
@@ -156,8 +167,19 @@ class ModbusDevice:
 
     def _command_words(self, cmd: BrakeCommand):
         p = self.profile
-        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i])
-                    for i, c in enumerate(cmd.current_a))
+        cur = cmd.current_a
+        codec = self._cmd_codec
+        if codec is not None and len(cur) == 4:
+            m = p.current_max_a
+            c0, c1, c2, c3 = cur
+            # the same clamp as below, unrolled: min(max(float(c), 0.0), limit)
+            vec = ((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
+                   int(cmd.heartbeat) & 0xFFFF,
+                   min(max(float(c0), 0.0), m[0]), min(max(float(c1), 0.0), m[1]),
+                   min(max(float(c2), 0.0), m[2]), min(max(float(c3), 0.0), m[3]))
+            sp = codec.span
+            return {sp.unit_id: (sp.address, codec.encode(self._cmd_pick(vec)))}
+        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i]) for i, c in enumerate(cur))
         return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
                                     fault_reset=cmd.fault_reset), self.regmap)
 
@@ -185,6 +207,8 @@ class ModbusDevice:
         sp = self._in_spans[0]
         rr = self._call(c.readwrite_registers, unit, sp.address, read_address=sp.address,
                         read_count=sp.count, write_address=start, values=words, device_id=unit)
+        if self._in_dec is not None:
+            return self._frame_words(rr.registers)
         return self._frame({unit: (sp.address, rr.registers)})
 
     # ------------------------------------------------------------------ decoding
@@ -193,20 +217,39 @@ class ModbusDevice:
             inp = unpack_inputs(blocks, self.regmap)
         except ValueError as exc:
             raise DeviceError(f"cannot decode the input image: {exc}") from None
+        return self._frame_from(inp.status, inp.faults, inp.heartbeat_echo, inp.sample_counter,
+                                inp.plant_time_us, inp.encoder_counts, inp.force_n,
+                                inp.current_a)
+
+    def _frame_words(self, words) -> SensorFrame:
+        """One-span maps: the input span's words (as read) -> SensorFrame, one struct call."""
+        try:
+            v = self._in_dec.decode_single(words)
+        except RegisterMapError as exc:
+            raise DeviceError(f"cannot decode the input image: {exc}") from None
+        if not self.regmap._in_exact:
+            return self._frame({self._in_dec.single.span.unit_id:
+                                (self._in_dec.single.span.address, words)})
+        # v is the device.registers._IN_CANON vector
+        return self._frame_from(v[0], v[1], v[2], v[3], v[4], (v[5], v[6], v[7], v[8]),
+                                (v[9], v[10]), (v[11], v[12], v[13], v[14]))
+
+    def _frame_from(self, status, faults, heartbeat_echo, counter, time_raw, raw, force,
+                    current_a) -> SensorFrame:
         p = self.profile
-        raw = inp.encoder_counts
         if self._counts_raw is None:
             self._counts_acc = list(raw)
         else:
             acc = self._counts_acc
-            for i in range(4):
-                acc[i] += counts_delta(self._counts_raw[i], raw[i])
+            prev = self._counts_raw
+            for i in range(4):  # counts_delta, inlined: wrap-safe int32 difference
+                acc[i] += ((raw[i] - prev[i] + 0x80000000) & 0xFFFFFFFF) - 0x80000000
         self._counts_raw = raw
         if self._time_raw is None:
-            self._time_us = inp.plant_time_us
+            self._time_us = time_raw
         else:
-            self._time_us += u32_delta(self._time_raw, inp.plant_time_us)
-        self._time_raw = inp.plant_time_us
+            self._time_us += (time_raw - self._time_raw) & 0xFFFFFFFF  # u32_delta
+        self._time_raw = time_raw
         sc, sg, off = self._scale, p.encoder_sign, p.encoder_offset_rad
         acc = self._counts_acc
         theta = (sg[0] * acc[0] * sc + off[0], sg[1] * acc[1] * sc + off[1],
@@ -214,11 +257,11 @@ class ModbusDevice:
         fs = p.force_scale
         return SensorFrame(
             theta_b_rad=theta,
-            force_n=(inp.force_n[0] * fs[0], inp.force_n[1] * fs[1]),
-            status=int(inp.status),
-            faults=int(inp.faults),
-            counter=inp.sample_counter,
+            force_n=(force[0] * fs[0], force[1] * fs[1]),
+            status=int(status),
+            faults=int(faults),
+            counter=counter,
             t_s=self._time_us * 1e-6,
-            heartbeat_echo=inp.heartbeat_echo,
-            current_a=inp.current_a,
+            heartbeat_echo=heartbeat_echo,
+            current_a=current_a,
         )

@@ -28,6 +28,12 @@ Pure encode/decode (engineering units <-> 16-bit register words)
     ``config_spans()`` / ``test_spans()`` (the contiguous blocks to transfer, one per unit),
     ``pack_command(cmd, regmap) -> dict[unit, (start, words)]``,
     ``unpack_inputs(blocks, regmap) -> Inputs`` with ``blocks = {unit: (start, words)}``,
+    ``RegisterMap.span_codec(span, block)`` -> ``device.spancodec.SpanCodec`` (one span
+    compiled to one ``struct.Struct``: ``decode(words)``, ``encode(values)`` for a whole
+    block; bit-identical to the per-signal functions), ``RegisterMap.input_decoder()`` (all
+    input spans at once),
+    ``pack_command_generic`` / ``unpack_inputs_generic`` (the per-signal reference paths),
+    ``float32_words_unchecked(signal, value)`` (NaN/inf words, for fault injection),
     ``counts_delta(prev, new)`` (wrap-safe difference of int32 counters),
     ``u32_delta(prev, new)`` (same for the uint32 counters).
 Value objects
@@ -69,12 +75,18 @@ Semantics (what the emulator implements and what a client may rely on)
   ``control.kinematics.joint_angles_from_brakes``.
 * ``late_steps``: realtime plant steps that ran late (the emulator could not keep up).
 * Test unit (``TEST_UNIT_ID``): fault injection reachable by any Modbus master - reply delay,
-  drop all connections, frozen encoders, amplifier fault, e-stop input. Not on real hardware.
+  drop all connections, frozen encoders, amplifier fault, e-stop input, a frozen input image
+  (``inject_freeze_sample``: the plant and the amplifier keep running, but every input
+  register - sample counter, plant time, encoders, force, currents, status - repeats its last
+  value, so a client sees stale samples), and non-finite force readings
+  (``inject_force_x_nonfinite`` / ``inject_force_y_nonfinite``: the float32 register holds a
+  quiet NaN 0x7FC00000, +inf or -inf). Not on real hardware.
 """
 
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import struct
 import sys
@@ -200,6 +212,20 @@ def decode_value(signal: Signal, words: Iterable[int]) -> int | float:
     return _decode(_make_codec(signal), w)
 
 
+#: Non-finite float32 payloads by code (inject_force_*_nonfinite): quiet NaN, +inf, -inf.
+NONFINITE_F32 = {1: math.nan, 2: math.inf, 3: -math.inf}
+
+
+def float32_words_unchecked(signal: Signal, value: float) -> list[int]:
+    """A float32 signal's words for any float, NaN and inf included (fault injection only:
+    :func:`encode_value` refuses non-finite values). NaN is the quiet NaN 0x7FC00000."""
+    if signal.dtype is not DType.FLOAT32:
+        raise RegisterMapError(f"{signal.name}: not a float32 signal")
+    b = b"\x7f\xc0\x00\x00" if math.isnan(value) else _F32.pack(value)
+    w0, w1 = _HH.unpack(b)
+    return [w0, w1] if signal.word_order is WordOrder.HIGH_FIRST else [w1, w0]
+
+
 def counts_delta(prev: int, new: int) -> int:
     """Wrap-safe difference new - prev of two int32 encoder readings (|true delta| < 2**31)."""
     return ((new - prev + 2**31) % 2**32) - 2**31
@@ -308,6 +334,7 @@ class RegisterMap:
             )
             for u in {s.unit_id for s in self.signals}
         }
+        self._span_codecs: dict = {}
 
     def __getitem__(self, name: str) -> Signal:
         try:
@@ -353,6 +380,41 @@ class RegisterMap:
 
     def test_spans(self) -> tuple[Span, ...]:
         return self.spans("test")
+
+    def span_codec(self, span: Span, block: str):
+        """The compiled codec (``device.spancodec.SpanCodec``) of ``span`` for the signals of
+        ``block`` inside it (cached)."""
+        key = (span, block)
+        c = self._span_codecs.get(key)
+        if c is None:
+            from .spancodec import SpanCodec
+
+            c = self._span_codecs[key] = SpanCodec(self, span, block)
+        return c
+
+    @functools.cached_property
+    def _cmd_layout(self):
+        from .spancodec import command_layout
+
+        return command_layout(self)
+
+    @functools.cached_property
+    def _in_compiled(self):
+        from .spancodec import InputDecoder, input_layout, inputs_exact, inputs_from_vector
+
+        lay = input_layout(self)
+        if lay is None:
+            return None, False, None
+        return InputDecoder(lay), inputs_exact(self), inputs_from_vector
+
+    @property
+    def _in_exact(self) -> bool:
+        return self._in_compiled[1]
+
+    def input_decoder(self):
+        """The compiled decoder (``device.spancodec.InputDecoder``) of the input spans, or None
+        if the map lacks an input signal."""
+        return self._in_compiled[0]
 
     def encode(self, values: Mapping[str, float | int]) -> dict[tuple[int, int], int]:
         """{signal name: engineering value} -> {(unit, address): word}."""
@@ -510,6 +572,12 @@ _TABLE = (
     ("test", 3, "inject_amplifier_fault", "uint16", "rw", 1.0, "", "test",
      "1: amplifier reports a hardware fault (latches AMPLIFIER)"),
     ("test", 4, "inject_estop", "uint16", "rw", 1.0, "", "test", "1: e-stop input pressed"),
+    ("test", 5, "inject_freeze_sample", "uint16", "rw", 1.0, "", "test",
+     "1: the input image stops refreshing (sample counter, plant time, encoders, ... repeat)"),
+    ("test", 6, "inject_force_x_nonfinite", "uint16", "rw", 1.0, "", "test",
+     "force_x_n reads 1: NaN, 2: +inf, 3: -inf (0 = off)"),
+    ("test", 7, "inject_force_y_nonfinite", "uint16", "rw", 1.0, "", "test",
+     "force_y_n reads 1: NaN, 2: +inf, 3: -inf (0 = off)"),
 )
 # fmt: on
 
@@ -560,6 +628,20 @@ def pack_command(
     cmd: Command, regmap: RegisterMap = DEFAULT_MAP
 ) -> dict[int, tuple[int, list[int]]]:
     """Command -> {unit: (start address, words)} covering each unit's command span."""
+    if len(cmd.current_a) != 4:
+        raise RegisterMapError(f"current_a: need 4 brake currents, got {len(cmd.current_a)}")
+    lay = regmap._cmd_layout
+    if lay is not None:
+        vec = ((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
+               int(cmd.heartbeat) & 0xFFFF, *cmd.current_a)
+        return {unit: (start, codec.encode(pick(vec))) for unit, start, codec, pick in lay}
+    return pack_command_generic(cmd, regmap)
+
+
+def pack_command_generic(
+    cmd: Command, regmap: RegisterMap = DEFAULT_MAP
+) -> dict[int, tuple[int, list[int]]]:
+    """:func:`pack_command` signal by signal (the reference the compiled path must match)."""
     bits = (CommandBits.ENABLE if cmd.enable else 0) | (
         CommandBits.FAULT_RESET if cmd.fault_reset else 0
     )
@@ -585,6 +667,18 @@ def unpack_inputs(
     blocks: Mapping[int, tuple[int, list[int] | tuple[int, ...]]], regmap: RegisterMap = DEFAULT_MAP
 ) -> Inputs:
     """{unit: (start, words)} as read from the input spans -> Inputs."""
+    dec, exact, build = regmap._in_compiled
+    if dec is not None:
+        v = dec.decode(blocks)
+        if v is not None:
+            return build(v, exact)
+    return unpack_inputs_generic(blocks, regmap)
+
+
+def unpack_inputs_generic(
+    blocks: Mapping[int, tuple[int, list[int] | tuple[int, ...]]], regmap: RegisterMap = DEFAULT_MAP
+) -> Inputs:
+    """:func:`unpack_inputs` signal by signal (any blocks that cover the input signals)."""
     v: dict[str, int | float] = {}
     for unit, (start, words) in blocks.items():
         v.update(regmap.decode(unit, start, list(words)))

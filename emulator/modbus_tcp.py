@@ -24,6 +24,12 @@ from collections.abc import Callable
 from .rig import ILLEGAL_FUNCTION, ILLEGAL_VALUE, EmulatedRig, ModbusError
 
 _MBAP = struct.Struct(">HHHB")
+_ADDR_COUNT = struct.Struct(">HH")
+_FC23_HEAD = struct.Struct(">HHHHB")
+#: Compiled word and reply formats by register count (struct's own format cache is keyed by
+#: the format string, which would still be built and hashed per request).
+_WORDS = {n: struct.Struct(f">{n}H") for n in range(1, 126)}
+_READ_REPLY = {fc: {n: struct.Struct(f">BB{n}H") for n in range(1, 126)} for fc in (3, 23)}
 
 
 def _exc(fc: int, code: int) -> bytes:
@@ -37,11 +43,11 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
         if fc == 3:
             if len(pdu) != 5:
                 raise ModbusError(ILLEGAL_VALUE, "FC3 length")
-            addr, count = struct.unpack_from(">HH", pdu, 1)
+            addr, count = _ADDR_COUNT.unpack_from(pdu, 1)
             if not 1 <= count <= 125:
                 raise ModbusError(ILLEGAL_VALUE, "FC3 count")
             words = rig.read(unit, addr, count, now_s)
-            return struct.pack(f">BB{count}H", 3, 2 * count, *words)
+            return _READ_REPLY[3][count].pack(3, 2 * count, *words)
         if fc == 6:
             if len(pdu) != 5:
                 raise ModbusError(ILLEGAL_VALUE, "FC6 length")
@@ -54,12 +60,12 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
             addr, count, bc = struct.unpack_from(">HHB", pdu, 1)
             if not 1 <= count <= 123 or bc != 2 * count or len(pdu) != 6 + bc:
                 raise ModbusError(ILLEGAL_VALUE, "FC16 count")
-            rig.write(unit, addr, list(struct.unpack_from(f">{count}H", pdu, 6)), now_s)
+            rig.write(unit, addr, list(_WORDS[count].unpack_from(pdu, 6)), now_s)
             return struct.pack(">BHH", 16, addr, count)
         if fc == 23:
             if len(pdu) < 10:
                 raise ModbusError(ILLEGAL_VALUE, "FC23 length")
-            raddr, rcount, waddr, wcount, bc = struct.unpack_from(">HHHHB", pdu, 1)
+            raddr, rcount, waddr, wcount, bc = _FC23_HEAD.unpack_from(pdu, 1)
             if (
                 not 1 <= rcount <= 125
                 or not 1 <= wcount <= 121
@@ -68,9 +74,9 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
             ):
                 raise ModbusError(ILLEGAL_VALUE, "FC23 count")
             # The spec performs the write before the read: a lockstep plant steps in between.
-            rig.write(unit, waddr, list(struct.unpack_from(f">{wcount}H", pdu, 10)), now_s)
+            rig.write(unit, waddr, list(_WORDS[wcount].unpack_from(pdu, 10)), now_s)
             words = rig.read(unit, raddr, rcount, now_s)
-            return struct.pack(f">BB{rcount}H", 23, 2 * rcount, *words)
+            return _READ_REPLY[23][rcount].pack(23, 2 * rcount, *words)
         raise ModbusError(ILLEGAL_FUNCTION, f"function {fc}")
     except ModbusError as exc:
         return _exc(fc, exc.code)

@@ -9,8 +9,8 @@ command, in ``realtime`` up to a wall-clock time given by the caller. It is sing
 from __future__ import annotations
 
 import math
+import operator
 import random
-import struct
 from dataclasses import dataclass
 
 from control.design import Design
@@ -56,62 +56,82 @@ class ModbusError(Exception):
 ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE, GATEWAY_TARGET = 1, 2, 3, 0x0B
 
 
-class _InputPacker:
-    """Writes a fixed list of signals into the register images with one struct call per unit.
-
-    Equivalent to ``RegisterMap.encode_into`` (the test suite checks both give the same words)
-    but cheaper: the input image is refreshed on every lockstep period. Only maps whose 32-bit
-    signals are high-word-first and whose inputs have no gaps qualify; others use
-    ``encode_into``.
-    """
-
-    _CODES = {
-        R.DType.UINT16: "H",
-        R.DType.INT16: "h",
-        R.DType.UINT32: "I",
-        R.DType.INT32: "i",
-        R.DType.FLOAT32: "f",
-    }
+class _InputImage:
+    """Writes the input signals into the register images with one compiled codec call per
+    input span (``device.spancodec.SpanCodec``; the same words as ``encode_into``, which the
+    test suite checks). Spans whose gaps hold registers of another block are left to
+    ``encode_into``."""
 
     def __init__(self, regmap: R.RegisterMap, names: tuple[str, ...]):
         self.names = names
-        self.ok = all(
-            regmap[n].words == 1 or regmap[n].word_order is R.WordOrder.HIGH_FIRST for n in names
-        )
-        self.units = []
-        for u in sorted({regmap[n].unit_id for n in names}):
-            sig = sorted(
-                (regmap[n] for n in names if regmap[n].unit_id == u), key=lambda x: x.address
-            )
-            fmt, pos, order, scales = ">", sig[0].address, [], []
-            for x in sig:
-                if x.address != pos:
-                    self.ok = False  # a gap or an overlap: leave it to encode_into
-                fmt += self._CODES[x.dtype]
-                pos = x.end
-                order.append(names.index(x.name))
-                scales.append(None if x.dtype is R.DType.FLOAT32 or x.scale == 1.0 else x.scale)
-            start = sig[0].address
-            n_words = pos - start
-            self.units.append(
-                (
-                    u,
-                    start,
-                    n_words,
-                    struct.Struct(fmt),
-                    struct.Struct(f">{n_words}H"),
-                    tuple(order),
-                    tuple(scales),
-                )
-            )
+        self.spans = []
+        self.ok = True
+        covered: list[str] = []
+        for sp in regmap.input_spans():
+            for a in range(sp.address, sp.address + sp.count):
+                o = regmap.owner(sp.unit_id, a)
+                if o is not None and regmap[o].block != "input":
+                    self.ok = False
+            codec = regmap.span_codec(sp, "input")
+            covered += codec.names
+            if not set(codec.names) <= set(names):
+                self.ok = False
+                continue
+            pick = operator.itemgetter(*(names.index(n) for n in codec.names))
+            self.spans.append((sp.unit_id, sp.address, sp.address + sp.count, codec.encode, pick))
+        self.ok = self.ok and sorted(covered) == sorted(names)
 
     def pack_into(self, images, values) -> None:
-        for u, start, n_words, st, words_st, order, scales in self.units:
-            raw = [
-                values[i] if sc is None else round(values[i] / sc)
-                for i, sc in zip(order, scales, strict=True)
-            ]
-            images[u][start : start + n_words] = words_st.unpack(st.pack(*raw))
+        for u, start, end, encode, pick in self.spans:
+            images[u][start:end] = encode(pick(values))
+
+
+INJECT_REGISTERS = {
+    "reply_delay_s": "inject_reply_delay_ms",
+    "drop_connections": "inject_drop_connections",
+    "freeze_encoders": "inject_freeze_encoders",
+    "amplifier_fault": "inject_amplifier_fault",
+    "estop": "inject_estop",
+    "freeze_sample": "inject_freeze_sample",
+    "force_x_nonfinite": "inject_force_x_nonfinite",
+    "force_y_nonfinite": "inject_force_y_nonfinite",
+}
+_NONFINITE_CODES = {"nan": 1, "inf": 2, "+inf": 2, "-inf": 3}
+
+
+def injection_values(kw) -> dict[str, int]:
+    """Fault-injection keywords -> {test-unit register name: value}. Raises ValueError."""
+    vals: dict[str, int] = {}
+    for key, v in kw.items():
+        if key not in INJECT_REGISTERS:
+            raise ValueError(
+                f"inject: unknown fault {key!r}; allowed {', '.join(INJECT_REGISTERS)}")
+        if key == "reply_delay_s":
+            x = float(v)
+            if not 0.0 <= x <= 65.535:
+                raise ValueError(f"inject: reply_delay_s must be in [0, 65.535] s, got {v!r}")
+            code = round(x * 1000)
+        elif key == "freeze_encoders":
+            code = v if isinstance(v, int) else sum(1 << (b - 1) for b in v)
+            if not 0 <= code <= 0xF:
+                raise ValueError(f"inject: freeze_encoders must be a mask 0..15 or brakes 1..4, "
+                                 f"got {v!r}")
+        elif key.endswith("_nonfinite"):
+            if isinstance(v, str):
+                if v.lower() not in _NONFINITE_CODES:
+                    raise ValueError(f"inject: {key} must be one of nan, inf, -inf (or off), "
+                                     f"got {v!r}")
+                code = _NONFINITE_CODES[v.lower()]
+            elif not v:
+                code = 0
+            elif isinstance(v, int) and v in R.NONFINITE_F32:
+                code = v
+            else:
+                raise ValueError(f"inject: {key} must be nan, inf, -inf, 1..3 or off, got {v!r}")
+        else:
+            code = int(bool(v))
+        vals[INJECT_REGISTERS[key]] = code
+    return vals
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,8 +213,23 @@ class EmulatedRig:
         self.drop_requested = False
         self.frozen_mask = 0
         self._frozen_counts: list[int] = [0, 0, 0, 0]
+        self.freeze_sample = False
+        self.force_nonfinite = (0, 0)  # codes of NONFINITE_F32 for Fx, Fy (0 = off)
         self._dirty = True
-        self._packer = _InputPacker(self.regmap, _INPUT_NAMES)
+        self._packer = _InputImage(self.regmap, _INPUT_NAMES)
+        # The command block as one span (one FC23/FC16 per cycle writes exactly it).
+        cmd = self.regmap.command_spans()
+        self._cmd_fast = None
+        if len(cmd) == 1:
+            sp = cmd[0]
+            codec = self.regmap.span_codec(sp, "command")
+            addrs = {(sp.unit_id, a) for a in range(sp.address, sp.address + sp.count)}
+            if (set(_CMD_NAMES) | {"command", "heartbeat"} <= set(codec.names)
+                    and addrs <= self._writable and addrs.isdisjoint(self._config_addrs)
+                    and addrs.isdisjoint(self._test_addrs)):
+                self._cmd_fast = ((sp.unit_id, sp.address, sp.count), codec.decode,
+                                  codec.index("command"), codec.index("heartbeat"),
+                                  operator.itemgetter(*(codec.index(n) for n in _CMD_NAMES)))
         self._write_values(
             {
                 "map_version": R.MAP_VERSION,
@@ -212,6 +247,11 @@ class EmulatedRig:
         return self.regmap.read_value(name, self.image[self.regmap[name].unit_id])
 
     def _refresh_inputs(self) -> None:
+        if self.freeze_sample:
+            # injected: the image stops refreshing (an encoder card / ADC that hangs); the
+            # plant and the amplifier go on, the client sees the same sample again and again
+            self._dirty = False
+            return
         st = self.state
         counts = list(sensors.encoder_counts(self.plant, st))
         for i in range(4):
@@ -237,6 +277,12 @@ class EmulatedRig:
             self._packer.pack_into(self.image, vals)
         else:
             self._write_values(dict(zip(_INPUT_NAMES, vals, strict=True)))
+        if self.force_nonfinite != (0, 0):
+            for name, code in zip(("force_x_n", "force_y_n"), self.force_nonfinite, strict=True):
+                if code:
+                    sig = self.regmap[name]
+                    self.image[sig.unit_id][sig.address : sig.end] = R.float32_words_unchecked(
+                        sig, R.NONFINITE_F32[code])
         self._dirty = False
 
     # -- Modbus-facing API -------------------------------------------------------------------
@@ -261,6 +307,13 @@ class EmulatedRig:
         if img is None:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         n = len(words)
+        fast = self._cmd_fast
+        if fast is not None and fast[0] == (unit, address, n):
+            # the whole command block, nothing else: writable, no config, no injection
+            img[address : address + n] = words
+            self._command_block(words, now_s)
+            self._dirty = True
+            return
         if address + n > len(img) or any(
             (unit, a) not in self._writable for a in range(address, address + n)
         ):
@@ -293,8 +346,20 @@ class EmulatedRig:
         self.amp.watchdog_timeout_s = wd / 1000.0
 
     def _command(self, now_s: float) -> None:
+        fast = self._cmd_fast
+        if fast is not None:
+            (unit, address, n) = fast[0]
+            self._command_block(self.image[unit][address : address + n], now_s)
+            return
         cur = tuple(self._value(n) for n in _CMD_NAMES)
         res = self.amp.command(self._value("command"), self._value("heartbeat"), cur, now_s)
+        if res.valid and self.lockstep:
+            self._step_period()
+
+    def _command_block(self, words, now_s: float) -> None:
+        _, decode, i_cmd, i_hb, pick = self._cmd_fast
+        v = decode(words)
+        res = self.amp.command(v[i_cmd], v[i_hb], pick(v), now_s)
         if res.valid and self.lockstep:
             self._step_period()
 
@@ -306,32 +371,22 @@ class EmulatedRig:
         self.frozen_mask = self._value("inject_freeze_encoders") & 0xF
         self.amp.amplifier_fault_input = bool(self._value("inject_amplifier_fault"))
         self.amp.estop_input = bool(self._value("inject_estop"))
+        if "inject_freeze_sample" in self.regmap:
+            self.freeze_sample = bool(self._value("inject_freeze_sample"))
+            self.force_nonfinite = tuple(
+                c if c in R.NONFINITE_F32 else 0
+                for c in (self._value("inject_force_x_nonfinite"),
+                          self._value("inject_force_y_nonfinite")))
 
     def inject(self, **kw) -> None:
         """Python-side fault injection; same effect as writing the test-unit registers.
 
         Keys: reply_delay_s, drop_connections (bool), freeze_encoders (mask or iterable of
-        brake numbers 1..4), amplifier_fault (bool), estop (bool).
+        brake numbers 1..4), amplifier_fault (bool), estop (bool), freeze_sample (bool: the
+        input image stops refreshing), force_x_nonfinite / force_y_nonfinite ("nan", "inf",
+        "-inf", or a false value for off; also the register codes 0..3).
         """
-        vals = {}
-        for key, v in kw.items():
-            if key == "reply_delay_s":
-                vals["inject_reply_delay_ms"] = round(float(v) * 1000)
-            elif key == "drop_connections":
-                vals["inject_drop_connections"] = int(bool(v))
-            elif key == "freeze_encoders":
-                vals["inject_freeze_encoders"] = (
-                    v if isinstance(v, int) else sum(1 << (b - 1) for b in v)
-                )
-            elif key == "amplifier_fault":
-                vals["inject_amplifier_fault"] = int(bool(v))
-            elif key == "estop":
-                vals["inject_estop"] = int(bool(v))
-            else:
-                raise ValueError(
-                    f"inject: unknown fault {key!r}; allowed reply_delay_s, "
-                    "drop_connections, freeze_encoders, amplifier_fault, estop"
-                )
+        vals = injection_values(kw)
         self._write_values(vals)
         self._apply_injection()
         self._dirty = True

@@ -304,22 +304,9 @@ class EmulatorProcess:
         """Fault injection through the test unit's registers (a plain pymodbus client)."""
         from pymodbus.client import ModbusTcpClient
 
-        words: dict[tuple[int, int], int] = {}
-        names = {
-            "reply_delay_s": "inject_reply_delay_ms",
-            "drop_connections": "inject_drop_connections",
-            "freeze_encoders": "inject_freeze_encoders",
-            "amplifier_fault": "inject_amplifier_fault",
-            "estop": "inject_estop",
-        }
-        for key, v in faults.items():
-            if key not in names:
-                raise ValueError(f"inject: unknown fault {key!r}; allowed {sorted(names)}")
-            if key == "reply_delay_s":
-                v = round(float(v) * 1000)
-            elif key == "freeze_encoders" and not isinstance(v, int):
-                v = sum(1 << (b - 1) for b in v)
-            words.update(R.DEFAULT_MAP.encode({names[key]: int(v)}))
+        from .rig import injection_values
+
+        words = R.DEFAULT_MAP.encode(injection_values(faults))
         client = ModbusTcpClient(self.host, port=self.port, timeout=2, retries=0)
         try:
             client.connect()

@@ -341,9 +341,9 @@ def test_cli_bad_input_is_one_line_and_exit_2(capsys) -> None:
 
 @pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP], ids=lambda m: m.name)
 def test_fast_input_packer_matches_the_map(regmap) -> None:
-    from emulator.rig import _INPUT_NAMES, _InputPacker
+    from emulator.rig import _INPUT_NAMES, _InputImage
 
-    packer = _InputPacker(regmap, _INPUT_NAMES)
+    packer = _InputImage(regmap, _INPUT_NAMES)
     assert packer.ok
     vals = [
         0x1F,
