@@ -11,12 +11,18 @@
   faulted).
 * Encoder counts (int32, wrapping) are unwrapped into multi-turn angles with
   ``counts_delta``; plant time (uint32 µs) with ``u32_delta``. Both restart on ``connect``.
+* ``io_wait`` (profile): ``"block"`` is pymodbus' own receive (``select(2)`` with the
+  timeout); ``"poll"`` uses :class:`PollingTcpClient`, which polls the non-blocking socket
+  until the reply arrives or the timeout passes. pymodbus still frames the reply and matches
+  the transaction; a timeout is the same ``DeviceTimeout``, a peer that closes the same
+  ``DeviceDisconnected``.
 * The pymodbus client is not thread-safe: one owner thread (the loop's).
 """
 
 from __future__ import annotations
 
 import math
+import time
 from urllib.parse import urlparse
 
 from pymodbus.client import ModbusTcpClient
@@ -47,6 +53,46 @@ def parse_rig_url(url: str) -> tuple[str, int]:
     if u.scheme != "modbus" or not u.hostname or u.port is None:
         raise ValueError(f"rig: need modbus://HOST:PORT, got {url!r}")
     return u.hostname, u.port
+
+
+class PollingTcpClient(ModbusTcpClient):
+    """``ModbusTcpClient`` whose receive spins on the non-blocking socket instead of sleeping
+    in ``select(2)``.
+
+    Why: on a KVM guest whose idle vCPUs execute HLT (cpuidle driver ``none``), a thread that
+    blocks for the ~0.3 ms of a round trip wakes onto a cold CPU, and the Python code right
+    after the wake (decoding, the control cycle) runs ~3x slower; holding
+    ``/dev/cpu_dma_latency`` at 0 does not help there. Polling keeps the vCPU busy.
+
+    Only ``recv(None)`` changes, the call pymodbus' sync transaction manager makes: it returns
+    the bytes available as soon as there are any, ``b""`` once ``timeout`` (the client's
+    ``timeout``, as in the blocking version) has passed without data - pymodbus turns that
+    into ``ModbusIOException`` - and a peer that closed the socket raises
+    ``ConnectionException`` through pymodbus' own handler. Other sizes use the base class.
+    """
+
+    def recv(self, size: int | None) -> bytes:
+        sock = self.socket
+        if size is not None or sock is None:
+            return super().recv(size)
+        sock.setblocking(False)
+        clock = time.monotonic
+        start = clock()
+        end = start + (self.comm_params.timeout_connect or 0)
+        receive = sock.recv
+        while True:
+            try:
+                data = receive(4096)
+            except (BlockingIOError, InterruptedError):
+                if clock() >= end:
+                    return b""
+                continue
+            if not data:
+                return self._handle_abrupt_socket_close(size, [], clock() - start)
+            return data
+
+
+CLIENTS = {"block": ModbusTcpClient, "poll": PollingTcpClient}
 
 
 class ModbusDevice:
@@ -88,11 +134,12 @@ class ModbusDevice:
                 "register_map": self.regmap.name, "fc23": self.fc23,
                 "transactions_per_cycle": 1 if self.fc23 else
                 len(self._cmd_spans) + len(self._in_spans),
-                "timeout_s": self.timeout_s, "profile": self.profile.name}
+                "timeout_s": self.timeout_s, "io_wait": self.profile.io_wait,
+                "profile": self.profile.name}
 
-    def _open(self, timeout_s: float) -> ModbusTcpClient:
-        c = ModbusTcpClient(self.host, port=self.port, timeout=timeout_s, retries=0,
-                            reconnect_delay=0)
+    def _open(self, timeout_s: float, io_wait: str = "block") -> ModbusTcpClient:
+        c = CLIENTS[io_wait](self.host, port=self.port, timeout=timeout_s, retries=0,
+                             reconnect_delay=0)
         if not c.connect():
             c.close()
             raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: connection refused")
@@ -110,7 +157,7 @@ class ModbusDevice:
         finally:
             self._client = None
             c.close()
-        self._client = self._open(self.timeout_s)
+        self._client = self._open(self.timeout_s, self.profile.io_wait)
         self._reset_unwrap()
 
     def _configure(self, c: ModbusTcpClient) -> None:

@@ -14,8 +14,15 @@ A profile is a JSON file (every field optional; defaults fit the emulator)::
       "current_max_a": [2, 2, 2, 2],        # never command more than this
       "torque_max_nm": [2, 2, 2, 2],
       "timeout_s": 0.01,                    # per transaction, no retries
-      "watchdog_timeout_ms": 50             # written to the rig at connect (if it has one)
+      "watchdog_timeout_ms": 50,            # written to the rig at connect (if it has one)
+      "io_wait": "block"                    # "block" | "poll": how a reply is waited for
     }
+
+``io_wait``: ``"block"`` waits for each reply in ``select(2)`` (the thread sleeps); ``"poll"``
+polls the non-blocking socket until the reply or ``timeout_s`` (the thread spins; one core
+stays busy for the round trip). On a VM whose idle vCPUs halt, code right after a blocking
+wait runs several times slower than after a spin; see docs/emulator.md ("The client's
+receive wait") for the measured effect. The timeout semantics are the same in both modes.
 
 Missing electrical limits default to the design's :class:`control.design.Limits`.
 """
@@ -31,6 +38,7 @@ from typing import Any
 from .registers import DEFAULT_MAP, SPLIT_MAP, RegisterMap
 
 MAPS = {"default": DEFAULT_MAP, "split": SPLIT_MAP}
+IO_WAITS = ("block", "poll")
 
 
 class ProfileError(ValueError):
@@ -51,6 +59,7 @@ class DeviceProfile:
     torque_max_nm: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
     timeout_s: float = 0.01
     watchdog_timeout_ms: int = 50
+    io_wait: str = "block"
 
     def regmap(self) -> RegisterMap:
         base = MAPS[self.register_map]
@@ -135,6 +144,9 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
     wd = d.get("watchdog_timeout_ms", base.watchdog_timeout_ms)
     if isinstance(wd, bool) or not isinstance(wd, int) or not 1 <= wd <= 60000:
         raise ProfileError(f"watchdog_timeout_ms: must be an integer in [1, 60000], got {wd!r}")
+    io_wait = d.get("io_wait", base.io_wait)
+    if io_wait not in IO_WAITS:
+        raise ProfileError(f"io_wait: must be one of {list(IO_WAITS)}, got {io_wait!r}")
     return DeviceProfile(
         name=str(d.get("name", base.name)),
         register_map=rm,
@@ -149,6 +161,7 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
         torque_max_nm=_vec(d, "torque_max_nm", 4, base.torque_max_nm, positive=True),
         timeout_s=float(timeout),
         watchdog_timeout_ms=wd,
+        io_wait=io_wait,
     )
 
 

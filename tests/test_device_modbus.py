@@ -137,3 +137,54 @@ def test_profile_validation_and_urls(tmp_path):
     assert parse_rig_url("modbus://127.0.0.1:5020") == ("127.0.0.1", 5020)
     with pytest.raises(ValueError, match="rig"):
         parse_rig_url("modbus://nohost")
+
+
+@pytest.mark.parametrize("io_wait", ["block", "poll"])
+def test_io_wait_modes_keep_timeout_and_disconnect_semantics(emu, io_wait):
+    import time
+
+    from device.modbus import PollingTcpClient
+
+    prof = load_profile({"io_wait": io_wait}, DESIGN.limits)
+    dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=0.1)
+    dev.connect()
+    try:
+        assert isinstance(dev._client, PollingTcpClient) is (io_wait == "poll")
+        assert dev.info()["io_wait"] == io_wait
+        frames = [dev.exchange(_cmd(hb, (0.1, 0.0, 0.2, 0.0))) for hb in range(1, 21)]
+        assert [f.counter for f in frames] == list(range(frames[0].counter,
+                                                         frames[0].counter + 20))
+        assert frames[-1].heartbeat_echo == 20
+        assert frames[-1].current_a == pytest.approx((0.1, 0.0, 0.2, 0.0), abs=1e-3)
+        # no reply within timeout_s: DeviceTimeout, never earlier than the timeout
+        emu.inject(reply_delay_s=0.5)
+        t0 = time.monotonic()
+        with pytest.raises(DeviceTimeout, match="no reply within 100 ms"):
+            dev.exchange(_cmd(21))
+        assert time.monotonic() - t0 >= 0.1
+        with pytest.raises(DeviceDisconnected, match="not connected"):  # the socket was dropped
+            dev.exchange(_cmd(22))
+        emu.inject(reply_delay_s=0.0)
+        dev.connect()
+        assert dev.exchange(_cmd(23)).heartbeat_echo == 23
+        # the peer closes the connection: DeviceDisconnected (not a timeout)
+        slow = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=2.0)
+        slow.connect()
+        try:
+            slow.exchange(_cmd(24))
+            emu.inject(drop_connections=True)
+            with pytest.raises(DeviceDisconnected):
+                for hb in range(25, 100):
+                    slow.exchange(_cmd(hb))
+                    time.sleep(0.005)
+        finally:
+            slow.close()
+    finally:
+        dev.close()
+
+
+def test_io_wait_is_validated():
+    with pytest.raises(ProfileError, match=r"io_wait: must be one of \['block', 'poll'\]"):
+        load_profile({"io_wait": "spin"})
+    assert load_profile(None).io_wait == "block"
+    assert load_profile({"io_wait": "poll"}).to_dict()["io_wait"] == "poll"
