@@ -575,9 +575,9 @@ _TABLE = (
     ("test", 5, "inject_freeze_sample", "uint16", "rw", 1.0, "", "test",
      "1: the input image stops refreshing (sample counter, plant time, encoders, ... repeat)"),
     ("test", 6, "inject_force_x_nonfinite", "uint16", "rw", 1.0, "", "test",
-     "force_x_n reads 1: NaN, 2: +inf, 3: -inf (0 = off)"),
+     "force_x_n reads 1: NaN, 2: +inf, 3: -inf (0 and other values: off)"),
     ("test", 7, "inject_force_y_nonfinite", "uint16", "rw", 1.0, "", "test",
-     "force_y_n reads 1: NaN, 2: +inf, 3: -inf (0 = off)"),
+     "force_y_n reads 1: NaN, 2: +inf, 3: -inf (0 and other values: off)"),
 )
 # fmt: on
 

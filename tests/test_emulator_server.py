@@ -223,6 +223,53 @@ def test_fault_injection_over_the_test_unit(lockstep) -> None:
         c.close()
 
 
+def test_frozen_sample_and_nonfinite_force_over_the_test_unit(lockstep) -> None:
+    import math
+
+    c = _client(lockstep.port)
+    try:
+        before = _cycle(c, 1)
+        assert not _write(c, "inject_freeze_sample", 1).isError()
+        frozen = [_cycle(c, hb) for hb in range(2, 40)]
+        # the whole image repeats (counter, time, encoders, echo) while the plant runs on
+        assert {f.sample_counter for f in frozen} == {before.sample_counter}
+        assert {f.plant_time_us for f in frozen} == {before.plant_time_us}
+        assert {f.encoder_counts for f in frozen} == {before.encoder_counts}
+        assert {f.heartbeat_echo for f in frozen} == {before.heartbeat_echo}
+        assert lockstep.call(lambda rig: rig.state.t_s) == pytest.approx(0.039)
+        assert _read(c, "inject_freeze_sample") == 1
+        _write(c, "inject_freeze_sample", 0)
+        live = _cycle(c, 40)
+        assert (live.sample_counter, live.heartbeat_echo) == (40, 40)
+        # non-finite force readings, per channel, as float32 payloads
+        for code, check in ((1, math.isnan), (2, lambda v: v == math.inf),
+                            (3, lambda v: v == -math.inf)):
+            _write(c, "inject_force_x_nonfinite", code)
+            inp = _cycle(c, 40 + code)
+            assert check(inp.force_n[0]) and math.isfinite(inp.force_n[1]), (code, inp.force_n)
+            assert inp.sample_counter == 40 + code  # the rest of the image still refreshes
+        _write(c, "inject_force_x_nonfinite", 0)
+        _write(c, "inject_force_y_nonfinite", 1)
+        inp = _cycle(c, 44)
+        assert math.isfinite(inp.force_n[0]) and math.isnan(inp.force_n[1])
+        f = MAP["force_y_n"]
+        rr = c.read_holding_registers(f.address, count=2, device_id=f.unit_id)
+        assert rr.registers == [0x7FC0, 0x0000]  # a quiet NaN
+        _write(c, "inject_force_y_nonfinite", 0)
+        assert all(math.isfinite(v) for v in _cycle(c, 45).force_n)
+    finally:
+        c.close()
+    # the Python side: same registers, validated keys and values
+    lockstep.inject(freeze_sample=True, force_x_nonfinite="-inf")
+    assert lockstep.call(lambda rig: (rig.freeze_sample, rig.force_nonfinite)) == (True, (3, 0))
+    lockstep.inject(freeze_sample=False, force_x_nonfinite=None)
+    assert lockstep.call(lambda rig: (rig.freeze_sample, rig.force_nonfinite)) == (False, (0, 0))
+    with pytest.raises(ValueError, match="force_y_nonfinite must be"):
+        lockstep.inject(force_y_nonfinite="huge")
+    with pytest.raises(ValueError, match="unknown fault 'nan'"):
+        lockstep.inject(nan=True)
+
+
 def test_reply_delay_and_dropped_connection(lockstep) -> None:
     c = _client(lockstep.port, timeout=0.2)
     try:
@@ -305,6 +352,11 @@ def test_separate_process_with_network_injection(tmp_path: Path) -> None:
             assert _cycle(c, 1).faults == 0
             emu.inject(estop=True)
             assert _cycle(c, 2).faults & R.FaultBits.ESTOP
+            emu.inject(estop=False, force_x_nonfinite="inf")
+            assert _cycle(c, 3).force_n[0] == float("inf")
+            emu.inject(freeze_sample=True)
+            a, b = _cycle(c, 4), _cycle(c, 5)
+            assert a.sample_counter == b.sample_counter
         finally:
             c.close()
 
