@@ -274,7 +274,10 @@ def _encode(c: tuple, value) -> tuple[int, ...]:
             raise _range_error(c, value)
         w0, w1 = _HH.unpack(_F32.pack(value))
         return (w0, w1) if high_first else (w1, w0)
-    raw = value if (scale == 1.0 and value.__class__ is int) else round(value / scale)
+    try:
+        raw = value if (scale == 1.0 and value.__class__ is int) else round(value / scale)
+    except OverflowError:  # a finite value whose raw count overflows a float (1e306 / 0.001)
+        raise _range_error(c, value) from None
     if not lo <= raw <= hi:
         raise _range_error(c, value)
     if kind == 0:

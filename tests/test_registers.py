@@ -163,3 +163,11 @@ def test_committed_doc_is_up_to_date() -> None:
     assert (ROOT / "docs" / "registers.md").read_text() == out, (
         "docs/registers.md is stale: run `python -m device.registers > docs/registers.md`"
     )
+
+
+def test_huge_finite_value_is_a_range_error_not_a_crash() -> None:
+    # 1e306 / 0.001 overflows a float: the codec must still name the signal and the range
+    with pytest.raises(R.RegisterMapError, match=r"brake1_current_cmd_a: must be in \[0, 65.535\]"):
+        R.encode_value(R.DEFAULT_MAP["brake1_current_cmd_a"], 1e306)
+    with pytest.raises(R.RegisterMapError, match="brake1_current_cmd_a"):
+        R.pack_command(R.Command(True, 1, (1e306, 0.0, 0.0, 0.0)))
