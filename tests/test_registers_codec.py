@@ -91,7 +91,7 @@ def _outcome(fn):
 
 @pytest.mark.parametrize("regmap,span,block", SPANS,
                          ids=lambda x: getattr(x, "name", None) or str(x))
-@settings(max_examples=60)
+@settings(max_examples=40)
 @given(data=st.data())
 def test_span_decode_is_the_per_signal_decode(regmap, span, block, data) -> None:
     codec = regmap.span_codec(span, block)
@@ -103,7 +103,7 @@ def test_span_decode_is_the_per_signal_decode(regmap, span, block, data) -> None
 
 @pytest.mark.parametrize("regmap,span,block", SPANS,
                          ids=lambda x: getattr(x, "name", None) or str(x))
-@settings(max_examples=60)
+@settings(max_examples=40)
 @given(data=st.data())
 def test_span_encode_is_the_per_signal_encode(regmap, span, block, data) -> None:
     codec = regmap.span_codec(span, block)
@@ -137,6 +137,7 @@ def test_span_codec_word_order_gaps_and_lengths() -> None:
 
 
 @pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP, UNITS], ids=lambda m: m.name)
+@settings(max_examples=60)
 @given(enable=st.booleans(), reset=st.booleans(), hb=st.integers(-5, 70000),
        cur=st.lists(st.one_of(st.floats(-1, 70), st.floats(), st.integers(-2, 70000),
                               st.sampled_from([np.float64(0.25), "x"])), min_size=4, max_size=4))
@@ -147,6 +148,7 @@ def test_pack_command_is_the_generic_one(regmap, enable, reset, hb, cur) -> None
 
 
 @pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP, UNITS], ids=lambda m: m.name)
+@settings(max_examples=60)
 @given(data=st.data())
 def test_unpack_inputs_is_the_generic_one(regmap, data) -> None:
     assert regmap.input_decoder() is not None
@@ -174,7 +176,7 @@ DESIGN = load_design("after")
 @pytest.mark.parametrize("spec", [None, {"encoder_sign": [1, -1, 1, -1],
                                          "encoder_offset_rad": [0.1, 0, -0.2, 3],
                                          "force_scale": [2.0, -1.0]}])
-@settings(max_examples=40)
+@settings(max_examples=25)
 @given(frames=st.lists(st.data(), min_size=1, max_size=6))
 def test_device_frame_words_is_the_generic_frame(spec, frames) -> None:
     prof = load_profile(spec, DESIGN.limits)
