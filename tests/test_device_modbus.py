@@ -156,14 +156,17 @@ def test_io_wait_modes_keep_timeout_and_disconnect_semantics(emu, io_wait):
                                                          frames[0].counter + 20))
         assert frames[-1].heartbeat_echo == 20
         assert frames[-1].current_a == pytest.approx((0.1, 0.0, 0.2, 0.0), abs=1e-3)
+        # a reply later than the spin but within timeout_s still arrives (poll: via select)
+        emu.inject(reply_delay_s=0.02)
+        assert dev.exchange(_cmd(21, (0.3, 0.0, 0.0, 0.0))).heartbeat_echo == 21
         # no reply within timeout_s: DeviceTimeout, never earlier than the timeout
         emu.inject(reply_delay_s=0.5)
         t0 = time.monotonic()
         with pytest.raises(DeviceTimeout, match="no reply within 100 ms"):
-            dev.exchange(_cmd(21))
+            dev.exchange(_cmd(121))
         assert time.monotonic() - t0 >= 0.1
         with pytest.raises(DeviceDisconnected, match="not connected"):  # the socket was dropped
-            dev.exchange(_cmd(22))
+            dev.exchange(_cmd(122))
         emu.inject(reply_delay_s=0.0)
         dev.connect()
         assert dev.exchange(_cmd(23)).heartbeat_echo == 23
