@@ -9,14 +9,24 @@
   transport error closes the socket, so no late reply can be mistaken for the next one;
   reconnecting is the caller's business, outside the hot path (the loop does it while
   faulted).
+* Register words go through the compiled span codec (:mod:`device.spancodec`): the command
+  block packs and the input image decodes in one ``struct`` call each, bit-identical to the
+  per-signal codec of :mod:`device.registers`.
 * Encoder counts (int32, wrapping) are unwrapped into multi-turn angles with
   ``counts_delta``; plant time (uint32 µs) with ``u32_delta``. Both restart on ``connect``.
+* ``io_wait`` (profile): ``"block"`` is pymodbus' own receive (``select(2)`` with the
+  timeout); ``"poll"`` uses :class:`PollingTcpClient`, which polls the non-blocking socket
+  until the reply arrives or the timeout passes. pymodbus still frames the reply and matches
+  the transaction; a timeout is the same ``DeviceTimeout``, a peer that closes the same
+  ``DeviceDisconnected``.
 * The pymodbus client is not thread-safe: one owner thread (the loop's).
 """
 
 from __future__ import annotations
 
 import math
+import select
+import time
 from urllib.parse import urlparse
 
 from pymodbus.client import ModbusTcpClient
@@ -31,7 +41,12 @@ from .protocol import (
     DeviceTimeout,
     SensorFrame,
 )
-from .registers import Command, counts_delta, pack_command, u32_delta, unpack_inputs
+from .registers import (
+    Command,
+    RegisterMapError,
+    pack_command,
+    unpack_inputs,
+)
 
 TWO_PI = 2.0 * math.pi
 
@@ -42,6 +57,59 @@ def parse_rig_url(url: str) -> tuple[str, int]:
     if u.scheme != "modbus" or not u.hostname or u.port is None:
         raise ValueError(f"rig: need modbus://HOST:PORT, got {url!r}")
     return u.hostname, u.port
+
+
+#: ``io_wait="poll"``: spin at most this long per receive, then wait in ``select(2)``.
+POLL_SPIN_S = 1e-3
+
+
+class PollingTcpClient(ModbusTcpClient):
+    """``ModbusTcpClient`` whose receive spins on the non-blocking socket instead of sleeping
+    in ``select(2)``.
+
+    Why: on a KVM guest whose idle vCPUs execute HLT (cpuidle driver ``none``), a thread that
+    blocks for the ~0.3 ms of a round trip wakes onto a cold CPU, and the Python code right
+    after the wake (decoding, the control cycle) runs ~3x slower; holding
+    ``/dev/cpu_dma_latency`` at 0 does not help there. Polling keeps the vCPU busy.
+
+    The spin is bounded by ``POLL_SPIN_S`` (1 ms, longer than the round trip's p99.9 on this
+    VM): past it the client sleeps in ``select(2)`` for the rest of the timeout. A SCHED_FIFO
+    loop that spun for the whole timeout could starve the very process it waits for when
+    that one shares its CPU (seen: an emulator at a lower real-time priority on a 2-core
+    machine with the other core busy), and a late reply is a lost cycle anyway.
+
+    Only ``recv(None)`` changes, the call pymodbus' sync transaction manager makes: it returns
+    the bytes available as soon as there are any, ``b""`` once ``timeout`` (the client's
+    ``timeout``, as in the blocking version) has passed without data - pymodbus turns that
+    into ``ModbusIOException`` - and a peer that closed the socket raises
+    ``ConnectionException`` through pymodbus' own handler. Other sizes use the base class.
+    """
+
+    def recv(self, size: int | None) -> bytes:
+        sock = self.socket
+        if size is not None or sock is None:
+            return super().recv(size)
+        sock.setblocking(False)
+        clock = time.monotonic
+        start = clock()
+        end = start + (self.comm_params.timeout_connect or 0)
+        spin_end = min(end, start + POLL_SPIN_S)
+        receive = sock.recv
+        while True:
+            try:
+                data = receive(4096)
+            except (BlockingIOError, InterruptedError):
+                now = clock()
+                if now >= spin_end:
+                    if now >= end or not select.select([sock], [], [], end - now)[0]:
+                        return b""
+                continue
+            if not data:
+                return self._handle_abrupt_socket_close(size, [], clock() - start)
+            return data
+
+
+CLIENTS = {"block": ModbusTcpClient, "poll": PollingTcpClient}
 
 
 class ModbusDevice:
@@ -57,6 +125,12 @@ class ModbusDevice:
                      and self._cmd_spans[0].unit_id == self._in_spans[0].unit_id)
         self._client: ModbusTcpClient | None = None
         self._scale = TWO_PI / self.profile.encoder_counts_per_rev
+        # Compiled whole-block codecs (device.registers.SpanCodec): one struct call per block.
+        lay = self.regmap._cmd_layout
+        self._cmd_codec = lay[0][2] if lay is not None and len(lay) == 1 else None
+        self._cmd_pick = lay[0][3] if self._cmd_codec is not None else None
+        dec = self.regmap.input_decoder()
+        self._in_dec = dec if dec is not None and dec.single is not None else None
         self._reset_unwrap()
 
     @classmethod
@@ -77,11 +151,12 @@ class ModbusDevice:
                 "register_map": self.regmap.name, "fc23": self.fc23,
                 "transactions_per_cycle": 1 if self.fc23 else
                 len(self._cmd_spans) + len(self._in_spans),
-                "timeout_s": self.timeout_s, "profile": self.profile.name}
+                "timeout_s": self.timeout_s, "io_wait": self.profile.io_wait,
+                "profile": self.profile.name}
 
-    def _open(self, timeout_s: float) -> ModbusTcpClient:
-        c = ModbusTcpClient(self.host, port=self.port, timeout=timeout_s, retries=0,
-                            reconnect_delay=0)
+    def _open(self, timeout_s: float, io_wait: str = "block") -> ModbusTcpClient:
+        c = CLIENTS[io_wait](self.host, port=self.port, timeout=timeout_s, retries=0,
+                             reconnect_delay=0)
         if not c.connect():
             c.close()
             raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: connection refused")
@@ -99,7 +174,7 @@ class ModbusDevice:
         finally:
             self._client = None
             c.close()
-        self._client = self._open(self.timeout_s)
+        self._client = self._open(self.timeout_s, self.profile.io_wait)
         self._reset_unwrap()
 
     def _configure(self, c: ModbusTcpClient) -> None:
@@ -156,8 +231,19 @@ class ModbusDevice:
 
     def _command_words(self, cmd: BrakeCommand):
         p = self.profile
-        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i])
-                    for i, c in enumerate(cmd.current_a))
+        cur = cmd.current_a
+        codec = self._cmd_codec
+        if codec is not None and len(cur) == 4:
+            m = p.current_max_a
+            c0, c1, c2, c3 = cur
+            # the same clamp as below, unrolled: min(max(float(c), 0.0), limit)
+            vec = ((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
+                   int(cmd.heartbeat) & 0xFFFF,
+                   min(max(float(c0), 0.0), m[0]), min(max(float(c1), 0.0), m[1]),
+                   min(max(float(c2), 0.0), m[2]), min(max(float(c3), 0.0), m[3]))
+            sp = codec.span
+            return {sp.unit_id: (sp.address, codec.encode(self._cmd_pick(vec)))}
+        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i]) for i, c in enumerate(cur))
         return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
                                     fault_reset=cmd.fault_reset), self.regmap)
 
@@ -185,6 +271,8 @@ class ModbusDevice:
         sp = self._in_spans[0]
         rr = self._call(c.readwrite_registers, unit, sp.address, read_address=sp.address,
                         read_count=sp.count, write_address=start, values=words, device_id=unit)
+        if self._in_dec is not None:
+            return self._frame_words(rr.registers)
         return self._frame({unit: (sp.address, rr.registers)})
 
     # ------------------------------------------------------------------ decoding
@@ -193,20 +281,39 @@ class ModbusDevice:
             inp = unpack_inputs(blocks, self.regmap)
         except ValueError as exc:
             raise DeviceError(f"cannot decode the input image: {exc}") from None
+        return self._frame_from(inp.status, inp.faults, inp.heartbeat_echo, inp.sample_counter,
+                                inp.plant_time_us, inp.encoder_counts, inp.force_n,
+                                inp.current_a)
+
+    def _frame_words(self, words) -> SensorFrame:
+        """One-span maps: the input span's words (as read) -> SensorFrame, one struct call."""
+        try:
+            v = self._in_dec.decode_single(words)
+        except RegisterMapError as exc:
+            raise DeviceError(f"cannot decode the input image: {exc}") from None
+        if not self.regmap._in_exact:
+            return self._frame({self._in_dec.single.span.unit_id:
+                                (self._in_dec.single.span.address, words)})
+        # v is the device.registers._IN_CANON vector
+        return self._frame_from(v[0], v[1], v[2], v[3], v[4], (v[5], v[6], v[7], v[8]),
+                                (v[9], v[10]), (v[11], v[12], v[13], v[14]))
+
+    def _frame_from(self, status, faults, heartbeat_echo, counter, time_raw, raw, force,
+                    current_a) -> SensorFrame:
         p = self.profile
-        raw = inp.encoder_counts
         if self._counts_raw is None:
             self._counts_acc = list(raw)
         else:
             acc = self._counts_acc
-            for i in range(4):
-                acc[i] += counts_delta(self._counts_raw[i], raw[i])
+            prev = self._counts_raw
+            for i in range(4):  # counts_delta, inlined: wrap-safe int32 difference
+                acc[i] += ((raw[i] - prev[i] + 0x80000000) & 0xFFFFFFFF) - 0x80000000
         self._counts_raw = raw
         if self._time_raw is None:
-            self._time_us = inp.plant_time_us
+            self._time_us = time_raw
         else:
-            self._time_us += u32_delta(self._time_raw, inp.plant_time_us)
-        self._time_raw = inp.plant_time_us
+            self._time_us += (time_raw - self._time_raw) & 0xFFFFFFFF  # u32_delta
+        self._time_raw = time_raw
         sc, sg, off = self._scale, p.encoder_sign, p.encoder_offset_rad
         acc = self._counts_acc
         theta = (sg[0] * acc[0] * sc + off[0], sg[1] * acc[1] * sc + off[1],
@@ -214,11 +321,11 @@ class ModbusDevice:
         fs = p.force_scale
         return SensorFrame(
             theta_b_rad=theta,
-            force_n=(inp.force_n[0] * fs[0], inp.force_n[1] * fs[1]),
-            status=int(inp.status),
-            faults=int(inp.faults),
-            counter=inp.sample_counter,
+            force_n=(force[0] * fs[0], force[1] * fs[1]),
+            status=int(status),
+            faults=int(faults),
+            counter=counter,
             t_s=self._time_us * 1e-6,
-            heartbeat_echo=inp.heartbeat_echo,
-            current_a=inp.current_a,
+            heartbeat_echo=heartbeat_echo,
+            current_a=current_a,
         )
