@@ -2,12 +2,11 @@
 
 Run: ``.venv/bin/python bench/bench_emulator_io_wait.py [--seconds 20] [--runs 2] [--fifo]``
 
-Each run is ``brakebench timing --rate 1000 --seconds S [--emulator-fifo]`` (the same
-``measure_timing``: the loop at 1 kHz in its own bench process, the emulator in realtime mode
-in another, one FC23 per cycle) with a device profile whose only field is ``io_wait``; the
+Each run is ``brakebench timing --rate 1000 --seconds S [--emulator-fifo] --profile P`` (the
+same ``measure_timing``: the loop at 1 kHz in its own bench process, the emulator in realtime
+mode in another, one FC23 per cycle) with a device profile whose only field is ``io_wait``; the
 modes alternate (block, poll, block, poll, ...) so that a change in machine load hits both.
-``brakebench timing`` has no ``--profile`` flag, so this script hands the profile file to
-``BenchClient.spawn`` itself. Prints one row per run (µs) and the load average before each.
+Prints one row per run (µs) and the load average before each.
 """
 
 from __future__ import annotations
@@ -30,9 +29,7 @@ def main() -> int:
     args = ap.parse_args()
 
     from brakebench import cmd_run
-    from runtime import client as rc
 
-    spawn = rc.BenchClient.spawn.__func__
     tmp = Path(tempfile.mkdtemp(prefix="brakebench-io-wait-"))
     rows = []
     modes = args.modes.split(",")
@@ -43,17 +40,9 @@ def main() -> int:
         for mode in modes:
             prof = tmp / f"{mode}.json"
             prof.write_text(json.dumps({"name": f"emulator-{mode}", "io_wait": mode}))
-
-            def patched(cls, *a, _p=str(prof), **kw):
-                kw["profile"] = _p
-                return spawn(cls, *a, **kw)
-
-            rc.BenchClient.spawn = classmethod(patched)
             load = os.getloadavg()[0]
-            try:
-                r = cmd_run.measure_timing(args.rate, args.seconds, emulator_fifo=args.fifo)
-            finally:
-                rc.BenchClient.spawn = classmethod(spawn)
+            r = cmd_run.measure_timing(args.rate, args.seconds, emulator_fifo=args.fifo,
+                                       profile=str(prof))
             if r.get("device", {}).get("io_wait") not in (None, mode):
                 raise SystemExit(f"profile not applied: {r['device']}")
             rt, cp, la = r["roundtrip_us"], r["compute_us"], r["lateness_us"]
