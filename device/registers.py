@@ -80,7 +80,10 @@ Semantics (what the emulator implements and what a client may rely on)
   register - sample counter, plant time, encoders, force, currents, status - repeats its last
   value, so a client sees stale samples), and non-finite force readings
   (``inject_force_x_nonfinite`` / ``inject_force_y_nonfinite``: the float32 register holds a
-  quiet NaN 0x7FC00000, +inf or -inf). Not on real hardware.
+  quiet NaN 0x7FC00000, +inf or -inf), and Modbus exception replies
+  (``inject_exception_code``: every request to the other units is refused with that code, e.g.
+  4 server device failure, and not executed: commands stop arriving, so the amplifier
+  watchdog releases the brakes). Not on real hardware.
 """
 
 from __future__ import annotations
@@ -581,6 +584,8 @@ _TABLE = (
      "force_x_n reads 1: NaN, 2: +inf, 3: -inf (0 and other values: off)"),
     ("test", 7, "inject_force_y_nonfinite", "uint16", "rw", 1.0, "", "test",
      "force_y_n reads 1: NaN, 2: +inf, 3: -inf (0 and other values: off)"),
+    ("test", 8, "inject_exception_code", "uint16", "rw", 1.0, "", "test",
+     "every request to the other units gets this Modbus exception (1..255; 0 = off)"),
 )
 # fmt: on
 

@@ -21,6 +21,8 @@ import struct
 import time
 from collections.abc import Callable
 
+from device.registers import TEST_UNIT_ID
+
 from .rig import ILLEGAL_FUNCTION, ILLEGAL_VALUE, EmulatedRig, ModbusError
 
 _MBAP = struct.Struct(">HHHB")
@@ -39,6 +41,8 @@ def _exc(fc: int, code: int) -> bytes:
 def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
     """One request PDU -> response PDU (exceptions included). Never raises for bad input."""
     fc = pdu[0]
+    if rig.exception_code and unit != TEST_UNIT_ID:  # injected: refuse, execute nothing
+        return _exc(fc, rig.exception_code)
     try:
         if fc == 3:
             if len(pdu) != 5:

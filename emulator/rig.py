@@ -95,6 +95,7 @@ INJECT_REGISTERS = {
     "freeze_sample": "inject_freeze_sample",
     "force_x_nonfinite": "inject_force_x_nonfinite",
     "force_y_nonfinite": "inject_force_y_nonfinite",
+    "exception_code": "inject_exception_code",
 }
 _NONFINITE_CODES = {"nan": 1, "inf": 2, "+inf": 2, "-inf": 3}
 
@@ -128,6 +129,11 @@ def injection_values(kw) -> dict[str, int]:
                 code = v
             else:
                 raise ValueError(f"inject: {key} must be nan, inf, -inf, 1..3 or off, got {v!r}")
+        elif key == "exception_code":
+            code = int(v)
+            if not 0 <= code <= 255 or code != v:
+                raise ValueError(f"inject: exception_code must be an integer 0..255 (0 = off), "
+                                 f"got {v!r}")
         else:
             code = int(bool(v))
         vals[INJECT_REGISTERS[key]] = code
@@ -215,6 +221,8 @@ class EmulatedRig:
         self._frozen_counts: list[int] = [0, 0, 0, 0]
         self.freeze_sample = False
         self.force_nonfinite = (0, 0)  # codes of NONFINITE_F32 for Fx, Fy (0 = off)
+        #: non-zero: every request to a unit other than the test unit gets this exception
+        self.exception_code = 0
         self._dirty = True
         self._packer = _InputImage(self.regmap, _INPUT_NAMES)
         # The command block as one span (one FC23/FC16 per cycle writes exactly it).
@@ -377,6 +385,8 @@ class EmulatedRig:
                 c if c in R.NONFINITE_F32 else 0
                 for c in (self._value("inject_force_x_nonfinite"),
                           self._value("inject_force_y_nonfinite")))
+        if "inject_exception_code" in self.regmap:
+            self.exception_code = self._value("inject_exception_code") & 0xFF
 
     def inject(self, **kw) -> None:
         """Python-side fault injection; same effect as writing the test-unit registers.
@@ -384,7 +394,9 @@ class EmulatedRig:
         Keys: reply_delay_s, drop_connections (bool), freeze_encoders (mask or iterable of
         brake numbers 1..4), amplifier_fault (bool), estop (bool), freeze_sample (bool: the
         input image stops refreshing), force_x_nonfinite / force_y_nonfinite ("nan", "inf",
-        "-inf", or a false value for off; also the register codes 0..3).
+        "-inf", or a false value for off; also the register codes 0..3), exception_code
+        (0..255: every request to the process units is answered with that Modbus exception and
+        not executed; 0 = off).
         """
         vals = injection_values(kw)
         self._write_values(vals)
