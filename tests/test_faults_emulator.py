@@ -12,33 +12,26 @@ experiment's log must keep its rows.
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
+from loop_support import modbus_loop, wait_until
 
-from control.cycle import CycleConfig
 from control.design import load_design
 from control.experiment import parse_experiment
-from control.loop import ControlLoop, LoopConfig, State
-from control.passive import ControlParams
-from device.modbus import ModbusDevice
-from device.profile import load_profile
+from control.loop import State
 from emulator import sensors
 from emulator.server import run_emulator_in_thread
 from runtime.logwriter import LogWriter, read_log
 
+
+def _wait(pred, timeout_s=30.0):
+    return wait_until(pred, timeout_s)
+
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
 DESIGN = load_design("after")
 
-
-def _wait(pred, timeout_s=30.0):
-    t = time.monotonic() + timeout_s
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def _record_commands(emu) -> list:
@@ -69,18 +62,10 @@ def test_injected_sensor_fault_releases_latches_and_keeps_the_log(tmp_path, faul
     doc = json.loads(EXAMPLE.read_text())
     doc["hand"]["segments"][2]["duration_s"] = 30.0  # still pressing when the fault comes
     exp = parse_experiment(doc)
-    prof = load_profile(None, DESIGN.limits)
     sink = LogWriter(tmp_path)
     with run_emulator_in_thread(design="after", mode="lockstep", script=doc) as emu:
-        dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=2.0)
-        cyc = CycleConfig(DESIGN, "coercive",
-                          ControlParams(tau_max_nm=prof.effective_torque_max_nm),
-                          prof.torque_constant_nm_per_a, prof.current_max_a)
-        loop = ControlLoop(dev, cyc, LoopConfig(mode="lockstep", realtime=False,
-                                                reconnect_interval_s=0.05), sink=sink)
-        loop.start()
+        loop = modbus_loop(emu.port, DESIGN, "coercive", timeout_s=2.0, sink=sink)
         try:
-            assert _wait(lambda: loop._fresh_cycles > 5), loop.fault
             if phase == "armed":
                 loop.request("set_walls", exp.walls)
                 loop.request("arm")

@@ -14,12 +14,11 @@ import time
 from pathlib import Path
 
 import pytest
+from loop_support import modbus_loop, wait_until
 
-from control.cycle import CycleConfig
 from control.design import load_design
 from control.experiment import parse_experiment
-from control.loop import ControlLoop, LoopConfig, State
-from control.passive import ControlParams
+from control.loop import State
 from device.modbus import ModbusDevice
 from device.profile import load_profile
 from device.protocol import BrakeCommand, DeviceException
@@ -27,18 +26,15 @@ from device.registers import FaultBits
 from emulator.server import run_emulator_in_thread
 from runtime.logwriter import LogWriter, read_log
 
+
+def _wait(pred, timeout_s=30.0):
+    return wait_until(pred, timeout_s)
+
+
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
 DESIGN = load_design("after")
 PROFILE = load_profile(None, DESIGN.limits)
 
-
-def _wait(pred, timeout_s=30.0):
-    t = time.monotonic() + timeout_s
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
 
 
 def test_exception_replies_fault_the_running_loop_keep_the_log_and_release(tmp_path):
@@ -47,15 +43,8 @@ def test_exception_replies_fault_the_running_loop_keep_the_log_and_release(tmp_p
     exp = parse_experiment(doc)
     sink = LogWriter(tmp_path)
     with run_emulator_in_thread(design="after", mode="lockstep", script=doc) as emu:
-        dev = ModbusDevice("127.0.0.1", emu.port, PROFILE, timeout_s=2.0)
-        cyc = CycleConfig(DESIGN, "coercive",
-                          ControlParams(tau_max_nm=PROFILE.effective_torque_max_nm),
-                          PROFILE.torque_constant_nm_per_a, PROFILE.current_max_a)
-        loop = ControlLoop(dev, cyc, LoopConfig(mode="lockstep", realtime=False,
-                                                reconnect_interval_s=0.05), sink=sink)
-        loop.start()
+        loop = modbus_loop(emu.port, DESIGN, "coercive", timeout_s=2.0, sink=sink)
         try:
-            assert _wait(lambda: loop._fresh_cycles > 5), loop.fault
             loop.request("start", "x1", exp)
             assert _wait(lambda: max(emu.call(lambda r: r.amp.output_a)) > 0.0), loop.fault
             emu.inject(exception_code=4)

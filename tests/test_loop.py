@@ -6,6 +6,7 @@ import math
 import time
 
 import pytest
+from loop_support import wait_until
 
 from control.cycle import CycleConfig
 from control.design import load_design
@@ -32,14 +33,6 @@ def _loop(dev, mode="lockstep", **kw):
     return loop
 
 
-def _wait(pred, timeout_s=5.0):
-    t = time.monotonic() + timeout_s
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
-
 
 def test_transition_table_is_explicit():
     assert next_state(State.IDLE, "arm") is State.ARMED
@@ -60,7 +53,7 @@ def test_arm_needs_fresh_data_and_renders_walls():
         with pytest.raises(LoopRefused, match="fresh"):
             loop.request("arm")
         dev.freeze = False
-        assert _wait(lambda: loop._fresh_cycles > 5)
+        assert wait_until(lambda: loop._fresh_cycles > 5)
         # idle: every write is zero current with ENABLE off
         assert all(w.current_a == (0.0,) * 4 and not w.enable for w in dev.writes)
         from control.experiment import parse_wall
@@ -68,12 +61,12 @@ def test_arm_needs_fresh_data_and_renders_walls():
                                                "stiffness_n_per_m": 1e7}),))
         loop.request("arm")
         assert loop.state is State.ARMED
-        assert _wait(lambda: any(max(w.current_a) > 0 for w in dev.writes))
+        assert wait_until(lambda: any(max(w.current_a) > 0 for w in dev.writes))
         hb = [w.heartbeat for w in dev.writes[-50:]]
         assert all(b != a for a, b in zip(hb, hb[1:], strict=False))  # every command is a new one
         loop.request("disarm")
         n = len(dev.writes)
-        assert _wait(lambda: len(dev.writes) > n + 3)
+        assert wait_until(lambda: len(dev.writes) > n + 3)
         assert dev.writes[-1].current_a == (0.0,) * 4
         with pytest.raises(LoopRefused, match="not allowed"):
             loop.request("disarm")
@@ -86,7 +79,7 @@ def test_faults_release_latch_and_reset(fault):
     dev = FakeDevice(_frame_at((0.3005, 0.05)))
     loop = _loop(dev, mode="realtime")
     try:
-        assert _wait(lambda: loop._fresh_cycles > 5)
+        assert wait_until(lambda: loop._fresh_cycles > 5)
         loop.request("arm")
         if fault == "timeout":
             dev.fail_with = DeviceTimeout("unit 1 @16: no reply within 10 ms")
@@ -98,13 +91,13 @@ def test_faults_release_latch_and_reset(fault):
             dev.freeze = True
         else:
             dev.nan = True
-        assert _wait(lambda: loop.state is State.FAULTED)
+        assert wait_until(lambda: loop.state is State.FAULTED)
         words = {"timeout": "timeout", "disconnect": "disconnected", "amplifier": "amplifier",
                  "stale": "stale", "nan": "non-finite"}
         assert words[fault] in loop.fault
         n = len(dev.writes)
         if dev.fail_with is None:
-            assert _wait(lambda: len(dev.writes) > n + 2)
+            assert wait_until(lambda: len(dev.writes) > n + 2)
             assert dev.writes[-1].current_a == (0.0,) * 4 and not dev.writes[-1].enable
         with pytest.raises(LoopRefused):
             loop.request("arm")  # latched
@@ -114,7 +107,7 @@ def test_faults_release_latch_and_reset(fault):
             assert loop.state is State.FAULTED
         dev.fail_with, dev.faults, dev.freeze, dev.nan = None, 0, False, False
         dev.connected = True if fault == "timeout" else dev.connected
-        assert _wait(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
+        assert wait_until(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
         loop.request("reset")
         assert loop.state is State.IDLE and loop.fault is None
         assert any(w.fault_reset for w in dev.writes[n:])
@@ -127,7 +120,7 @@ def test_estop_from_running_ends_experiment_faulted():
     dev = FakeDevice(_frame_at((0.3005, 0.05)))
     loop = _loop(dev, mode="realtime")
     try:
-        assert _wait(lambda: loop._fresh_cycles > 5)
+        assert wait_until(lambda: loop._fresh_cycles > 5)
         exp = parse_experiment({"controller": "passive", "duration_s": 60.0,
                                 "walls": [{"point_m": [0.3, 0], "normal": [-1, 0],
                                            "stiffness_n_per_m": 1e7}]})
@@ -145,12 +138,12 @@ def test_lockstep_idle_holds_the_plant_still():
     dev = FakeDevice(_frame_at((0.3005, 0.05)))
     loop = _loop(dev)
     try:
-        assert _wait(lambda: len(dev.writes) > 20)
+        assert wait_until(lambda: len(dev.writes) > 20)
         hb = {w.heartbeat for w in dev.writes[5:]}
         assert len(hb) == 1
         loop.request("arm")  # held samples are fresh: arming is allowed, and the plant moves
         n = len(dev.writes)
-        assert _wait(lambda: len(dev.writes) > n + 10)
+        assert wait_until(lambda: len(dev.writes) > n + 10)
         tail = [w.heartbeat for w in dev.writes[n:]]
         assert len(set(tail)) == len(tail)
     finally:
@@ -161,12 +154,12 @@ def test_experiment_runs_to_completion_in_lockstep():
     dev = FakeDevice(_frame_at((0.3005, 0.05), force=(3.0, -1.0)))
     loop = _loop(dev)
     try:
-        assert _wait(lambda: loop._fresh_cycles > 5)
+        assert wait_until(lambda: loop._fresh_cycles > 5)
         exp = parse_experiment({"controller": "coercive", "duration_s": 0.5,
                                 "walls": [{"point_m": [0.3, 0], "normal": [-1, 0],
                                            "stiffness_n_per_m": 1e7}]})
         loop.request("start", "e2", exp)
-        assert _wait(lambda: loop.last_summary is not None)
+        assert wait_until(lambda: loop.last_summary is not None)
         s = loop.last_summary
         assert s["status"] == "completed" and math.isclose(s["duration_s"], 0.5, abs_tol=2e-3)
         assert s["max_penetration_m"] > 4e-4 and s["reference_forces_used"]
@@ -184,9 +177,9 @@ def test_lost_reply_while_idle_takes_the_link_down_but_latches_nothing():
     dev = FakeDevice(_frame_at((0.3005, 0.05)))
     loop = _loop(dev, mode="realtime")
     try:
-        assert _wait(lambda: loop._fresh_cycles > 5)
+        assert wait_until(lambda: loop._fresh_cycles > 5)
         dev.fail_with = DeviceTimeout("unit 1 @16: no reply within 10 ms")
-        assert _wait(lambda: not loop._link_ok)
+        assert wait_until(lambda: not loop._link_ok)
         assert loop.state is State.IDLE and loop.fault is None
         assert "timeout" in loop.status()["rig"]["last_link_error"]
         assert any("link lost while idle" in r for _, _, r in loop.fault_log)
@@ -194,7 +187,7 @@ def test_lost_reply_while_idle_takes_the_link_down_but_latches_nothing():
             loop.request("arm")  # no fresh samples while the link is down
         dev.fail_with = None
         dev.connected = True
-        assert _wait(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
+        assert wait_until(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
         loop.request("arm")
         assert loop.state is State.ARMED
     finally:

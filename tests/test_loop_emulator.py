@@ -3,17 +3,14 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import pytest
+from loop_support import modbus_loop, wait_until
 
-from control.cycle import CycleConfig
 from control.design import load_design
 from control.experiment import parse_experiment
-from control.loop import ControlLoop, LoopConfig, LoopRefused, State
-from control.passive import ControlParams
-from device.modbus import ModbusDevice
+from control.loop import LoopRefused, State
 from device.profile import load_profile
 from emulator.server import run_emulator_in_thread
 
@@ -25,25 +22,9 @@ MOVING = {"hand": {"start_m": [0.28, 0.12], "segments": [
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
 
 
-def _wait(pred, timeout_s=5.0):
-    t = time.monotonic() + timeout_s
-    while time.monotonic() < t:
-        if pred():
-            return True
-        time.sleep(0.005)
-    return False
-
 
 def _loop(port, design=DESIGN, controller="coercive", timeout_s=0.5):
-    prof = load_profile(None, design.limits)
-    dev = ModbusDevice("127.0.0.1", port, prof, timeout_s=timeout_s)
-    cyc = CycleConfig(design, controller, ControlParams(tau_max_nm=prof.effective_torque_max_nm),
-                      prof.torque_constant_nm_per_a, prof.current_max_a)
-    loop = ControlLoop(dev, cyc, LoopConfig(mode="lockstep", realtime=False,
-                                            reconnect_interval_s=0.05))
-    loop.start()
-    assert _wait(lambda: loop._fresh_cycles > 5), loop.fault
-    return loop
+    return modbus_loop(port, design, controller, timeout_s)
 
 
 @pytest.mark.parametrize("fault,expect", [
@@ -60,7 +41,7 @@ def test_injected_fault_releases_latches_and_resets(fault, expect):
             loop.request("arm")
             value = {"reply_delay_s": 1.0, "freeze_encoders": [3]}.get(fault, True)
             emu.inject(**{fault: value})
-            assert _wait(lambda: loop.state is State.FAULTED), fault
+            assert wait_until(lambda: loop.state is State.FAULTED), fault
             assert expect in loop.fault
             with pytest.raises(LoopRefused):
                 loop.request("arm")
@@ -68,13 +49,13 @@ def test_injected_fault_releases_latches_and_resets(fault, expect):
                 with pytest.raises(LoopRefused, match="not healthy"):
                     loop.request("reset")  # the cause is still there
             # the brakes were released: the rig reports zero output current
-            assert _wait(lambda: loop._last_frame is not None
+            assert wait_until(lambda: loop._last_frame is not None
                          and max(loop._last_frame.current_a) == 0.0)
             emu.inject(**{fault: 0 if fault == "freeze_encoders" else False})
             if fault == "freeze_encoders":
                 # the frozen shaft's count jumped: the pose is consistent again once unfrozen
                 pass
-            assert _wait(lambda: loop._link_ok and loop._fresh_cycles > 3, 5.0)
+            assert wait_until(lambda: loop._link_ok and loop._fresh_cycles > 3, 5.0)
             loop.request("reset")
             assert loop.state is State.IDLE and loop.fault is None
             loop.request("arm")
@@ -89,7 +70,7 @@ def test_lost_emulator_faults_and_reconnect_is_refused_until_it_is_back():
     try:
         loop.request("arm")
         emu.stop()
-        assert _wait(lambda: loop.state is State.FAULTED)
+        assert wait_until(lambda: loop.state is State.FAULTED)
         assert any(w in loop.fault for w in ("disconnected", "timeout"))
         with pytest.raises(LoopRefused, match="no link"):
             loop.request("reset")
@@ -110,7 +91,7 @@ def test_wall_following_runs_end_to_end(design, controller):
         loop = _loop(emu.port, d, controller, timeout_s=2.0)
         try:
             loop.request("start", "wf", exp)
-            assert _wait(lambda: loop.last_summary is not None, 60.0)
+            assert wait_until(lambda: loop.last_summary is not None, 60.0)
             s = loop.last_summary
             assert s["status"] == "completed", s
             assert s["max_penetration_m"] > 0  # the wall was reached
