@@ -70,6 +70,24 @@ _RELEASE_ENABLED = BrakeCommand(RELEASE, 0, enable=True)
 _RELEASE_DISABLED = BrakeCommand(RELEASE, 0, enable=False)
 
 
+#: the window of the loop figures in :meth:`ControlLoop.status` (polled by the service)
+STATUS_WINDOW_S = 2.0
+
+
+def _quantiles(a: np.ndarray) -> tuple[float, float, float]:
+    """p50, p99, p99.9 (nearest rank below) by one ``np.partition``.
+
+    Called on the request thread while the loop thread runs: ``np.percentile`` costs
+    ~130 µs of fixed overhead per call plus the sort and holds the GIL throughout (a 10 000
+    sample window, four arrays: ~1.5 ms per status, measured gaps of up to 4 ms in a
+    competing thread); a partition of a 2 000 sample window takes ~20 µs.
+    """
+    n = a.size
+    ks = [int(q * (n - 1)) for q in (0.5, 0.99, 0.999)]
+    p = np.partition(a, ks)
+    return float(p[ks[0]]), float(p[ks[1]]), float(p[ks[2]])
+
+
 def _finite_frame(frame: SensorFrame) -> bool:
     """All four angles and both force components finite (no NaN/inf)."""
     isfinite = math.isfinite
@@ -273,15 +291,14 @@ class ControlLoop:
             if a.size == 0:
                 out[k] = {"p50": None, "p99": None, "p999": None, "max": None}
                 continue
-            q = np.percentile(a, [50, 99, 99.9])
-            out[k] = {"p50": float(q[0]), "p99": float(q[1]), "p999": float(q[2]),
-                      "max": float(a.max())}
+            q = _quantiles(a)
+            out[k] = {"p50": q[0], "p99": q[1], "p999": q[2], "max": float(a.max())}
         per = self._per[idx][1:]
         out["achieved_hz_window"] = 1e6 / float(per.mean()) if per.size and per.mean() > 0 else 0.0
         return out
 
     def status(self) -> dict[str, Any]:
-        t = self.timing(window=int(self.cfg.rate_hz * 10))
+        t = self.timing(window=int(self.cfg.rate_hz * STATUS_WINDOW_S))
         f = self._last_frame
         run = self.run
         exp = None

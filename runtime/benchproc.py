@@ -52,6 +52,28 @@ def _load_design(spec: str | dict) -> Design:
     return design_from_dict(spec) if isinstance(spec, dict) else load_design(spec)
 
 
+#: SCHED_FIFO priority of the bench process's other threads (request, log writer): below the
+#: emulator (40) and the loop (50), above every ordinary process
+HELPER_FIFO_PRIORITY = 30
+
+
+def helper_threads_realtime() -> dict:
+    """Put this thread (and the threads it starts from now on) at SCHED_FIFO 30.
+
+    The loop thread shares the GIL with the request and log-writer threads. If one of those
+    holds the GIL and is preempted by an ordinary process on a busy CPU, the loop thread waits
+    for the GIL until that thread runs again - an unbounded priority inversion (seen as 50 ms+
+    stalls and comms-watchdog faults while the service was under load). At SCHED_FIFO they run
+    whenever they are runnable, so the GIL comes back within the switch interval.
+    Children started later are reset to SCHED_OTHER (``runtime.emulatorproc``).
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HELPER_FIFO_PRIORITY))
+    except (OSError, AttributeError) as exc:
+        return {"sched_fifo": False, "note": f"helper threads at SCHED_OTHER: {exc}"}
+    return {"sched_fifo": True, "fifo_priority": HELPER_FIFO_PRIORITY}
+
+
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -65,6 +87,10 @@ class Bench:
         if self.rig == "fake":
             self.mode = cfg.get("emulator_mode", "realtime")
         self.rate_hz = float(cfg.get("rate_hz", 1000.0))
+        fake = self.rig == "fake"  # a stand-in rig: no real-time scheduling, no spinning
+        # before any thread is started: the log writer thread inherits this thread's policy
+        self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake
+                          and bool(cfg.get("realtime", True)) else {"sched_fifo": False})
         self.emulator = None
         self.emulator_fifo: bool | str = False
         self._retired = None
@@ -77,7 +103,6 @@ class Bench:
         params = ControlParams(tau_max_nm=self.profile.effective_torque_max_nm)
         cycle = CycleConfig(self.design, cfg.get("controller", "coercive"), params,
                             self.profile.torque_constant_nm_per_a, self.profile.current_max_a)
-        fake = self.rig == "fake"  # a stand-in rig: no real-time scheduling, no spinning
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode,
                           realtime=bool(cfg.get("realtime", True)) and not fake,
                           spin_s=0.0 if fake else 200e-6,
@@ -152,6 +177,7 @@ class Bench:
         st["rig"]["kind_requested"] = self.rig
         st["rig"]["design"] = self.design.name
         st["rig"]["emulator_mode"] = self.mode if self.rig in ("emulator", "fake") else None
+        st["realtime"]["helper_threads"] = self.helper_rt
         if self.emulator is not None:
             st["rig"]["emulator_pid"] = self.emulator.pid
         return st
@@ -159,6 +185,7 @@ class Bench:
     def rq_timing(self, window: int | None = None) -> dict:
         t = self.loop.timing(window=window)
         t["realtime"] = {k: v for k, v in self.loop.realtime.items() if not k.startswith("_")}
+        t["realtime"]["helper_threads"] = self.helper_rt
         t["rate_hz"] = self.rate_hz
         t["device"] = self.loop.device.info()
         t["emulator_fifo"] = self.emulator_fifo
