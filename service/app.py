@@ -28,6 +28,7 @@ from . import errors
 from .auth import ControlLock
 from .bench import BenchClientLike, BenchGateway
 from .config import ServiceConfig, resolve_token
+from .readcache import ReadCache
 from .routers import analysis, bench, control, experiments, logs, telemetry, walls
 from .runner import QueueRunner
 from .scene import Scene
@@ -96,6 +97,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
         runner = QueueRunner(store, gw, scene, limits, cfg.data_dir, min_free_bytes)
         hub = TelemetryHub(gw, cfg.telemetry_poll_s, cfg.ring_frames)
         app.state.store, app.state.bench, app.state.scene = store, gw, scene
+        app.state.cache = ReadCache(store)
         app.state.runner, app.state.hub = runner, hub
         app.state.interrupted = interrupted
         runner.start()

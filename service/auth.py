@@ -3,20 +3,32 @@
 * Every mutating request and the WebSocket need the token: ``Authorization: Bearer <token>``
   (or ``X-Bench-Token``; the WebSocket takes ``?token=`` since browsers cannot set its
   headers). Missing or wrong: 401, and nothing changes. Read-only status is open.
+* Experiment logs are research data: the downloads (``log.csv``, ``.parquet``, ``.arrow``,
+  ``.meta.json`` with the document and summary) need the token too, as a header or as
+  ``?token=`` (a plain link in a browser cannot carry a header). Missing or wrong: 401, and
+  nothing is served. A token in a URL ends up in histories and logs, so mutating requests
+  do not accept it there.
 * Commands additionally need the control lease: a client takes the lock explicitly
   (``POST /api/control``) and sends the lease back as ``X-Bench-Lease``. Without it: 423.
   Another client may take over only by asking explicitly (``force: true``). The e-stop needs
   the token only: anyone allowed on the bench may stop it.
+
+Tokens are compared in constant time (:func:`hmac.compare_digest`), and the first credential
+presented decides (header, then ``X-Bench-Token``, then ``?token=``): a wrong header is not
+rescued by a right query parameter.
 """
 
 from __future__ import annotations
 
+import hmac
 import secrets
 import threading
 import time
 from dataclasses import dataclass
+from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import APIKeyHeader, APIKeyQuery, HTTPAuthorizationCredentials, HTTPBearer
 
 
 @dataclass(frozen=True, slots=True)
@@ -46,35 +58,57 @@ class ControlLock:
 
     def release(self, lease: str | None) -> None:
         with self._lock:
-            if self._holder is not None and lease is not None and secrets.compare_digest(
-                    lease, self._holder.lease):
+            if self._holder is not None and token_ok(self._holder.lease, lease):
                 self._holder = None
 
     def check(self, lease: str | None) -> None:
         h = self._holder
         if h is None:
             raise HTTPException(423, "take the control lock first (POST /api/control)")
-        if lease is None or not secrets.compare_digest(lease, h.lease):
+        if not token_ok(h.lease, lease):
             raise HTTPException(423, f"the rig is controlled by {h.client!r}; watch, or take "
                                      "the lock with POST /api/control and force=true")
 
 
 def token_ok(expected: str, given: str | None) -> bool:
-    return given is not None and secrets.compare_digest(given.encode(), expected.encode())
+    """Constant-time comparison; ``False`` for a missing token or an unset expected one."""
+    return bool(given) and bool(expected) and hmac.compare_digest(
+        given.encode("utf-8", "surrogateescape"), expected.encode("utf-8", "surrogateescape"))
 
 
-def request_token(request: Request) -> str | None:
-    auth = request.headers.get("authorization", "")
-    if auth.lower().startswith("bearer "):
-        return auth[7:].strip()
-    return request.headers.get("x-bench-token")
+# Declared through fastapi.security so the OpenAPI document names the schemes per operation.
+_bearer = HTTPBearer(auto_error=False, scheme_name="bearer",
+                     description="`Authorization: Bearer <token>` (the access token)")
+_header = APIKeyHeader(name="X-Bench-Token", auto_error=False, scheme_name="header",
+                       description="the access token in an `X-Bench-Token` header")
+_query = APIKeyQuery(name="token", auto_error=False, scheme_name="query",
+                     description="the access token as `?token=…` — log downloads only "
+                                 "(plain links cannot carry a header)")
 
 
-def require_token(request: Request) -> None:
-    if not token_ok(request.app.state.token, request_token(request)):
-        raise HTTPException(401, "missing or wrong access token (Authorization: Bearer <token>)",
-                            headers={"WWW-Authenticate": "Bearer"})
+def _unauthorized(how: str) -> HTTPException:
+    return HTTPException(401, f"missing or wrong access token ({how})",
+                         headers={"WWW-Authenticate": "Bearer"})
 
 
-def require_control(request: Request, _: None = Depends(require_token)) -> None:
+Bearer = Annotated[HTTPAuthorizationCredentials | None, Security(_bearer)]
+Header = Annotated[str | None, Security(_header)]
+QueryToken = Annotated[str | None, Security(_query)]
+
+
+async def require_token(request: Request, bearer: Bearer, header: Header) -> None:
+    given = bearer.credentials.strip() if bearer is not None else header
+    if not token_ok(request.app.state.token, given):
+        raise _unauthorized("Authorization: Bearer <token>")
+
+
+async def require_download_token(request: Request, bearer: Bearer, header: Header,
+                                 query: QueryToken) -> None:
+    given = (bearer.credentials.strip() if bearer is not None
+             else header if header is not None else query)
+    if not token_ok(request.app.state.token, given):
+        raise _unauthorized("Authorization: Bearer <token>, or ?token=<token> on a link")
+
+
+async def require_control(request: Request, _: None = Depends(require_token)) -> None:
     request.app.state.control.check(request.headers.get("x-bench-lease"))

@@ -45,11 +45,12 @@ class QueueRunner:
         self._thread = threading.Thread(target=self._main, name="queue-runner", daemon=True)
         # never resume a batch by itself after a restart
         self.store.set_flag("queue_running", "0")
+        self._queue_running = False  # the flag, mirrored: read on every GET /api/queue
 
     # -- control from the API ------------------------------------------------------------------
     @property
     def queue_running(self) -> bool:
-        return self.store.get_flag("queue_running", "0") == "1"
+        return self._queue_running
 
     def start(self) -> None:
         self._thread.start()
@@ -62,11 +63,13 @@ class QueueRunner:
 
     def start_queue(self) -> None:
         self.store.set_flag("queue_running", "1")
+        self._queue_running = True
         self.note = None
         self._wake.set()
 
     def stop_queue(self) -> None:
         """Start nothing new; the running experiment (if any) runs to its end."""
+        self._queue_running = False  # first: the runner must not start one more meanwhile
         self.store.set_flag("queue_running", "0")
 
     def run_now(self, eid: str) -> None:

@@ -4,6 +4,10 @@ One row per experiment; the queue is the set of rows with status ``queued`` orde
 ``position``. Every change is one transaction with ``synchronous=FULL`` in WAL mode, so a
 ``kill -9`` of the service loses nothing that was acknowledged. On open, rows left ``running``
 by a service that died are marked ``interrupted`` (:meth:`Store.recover`).
+
+:attr:`Store.generation` counts committed changes (bumped under the lock, after ``COMMIT``):
+readers that keep encoded copies (:mod:`service.readcache`) rebuild them only when it moves.
+This process is the database's only writer, so the counter sees every change.
 """
 
 from __future__ import annotations
@@ -59,6 +63,13 @@ class Store:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.executescript(_SCHEMA)
+        self._generation = 0
+
+    @property
+    def generation(self) -> int:
+        """Number of committed changes since open; a reader's copy from an older generation is
+        stale."""
+        return self._generation
 
     def close(self) -> None:
         with self._lock:
@@ -74,6 +85,7 @@ class Store:
                 self._db.execute("ROLLBACK")
                 raise
             self._db.execute("COMMIT")
+            self._generation += 1  # still under the lock: a read sees the change and the bump
             return out
 
     @staticmethod

@@ -71,7 +71,7 @@ def estop(request: Request, bench: deps.BenchDep) -> dict[str, Any]:
 
 
 @router.get("/info", summary="Software version, design, profile, limits")
-def info(request: Request) -> dict[str, Any]:
+async def info(request: Request) -> dict[str, Any]:
     cfg = request.app.state.config
     lim = request.app.state.limits
     return {

@@ -11,7 +11,7 @@ router = APIRouter(prefix="/api", tags=["control"])
 
 
 @router.get("/control", response_model=ControlState, summary="Who controls the rig")
-def get_control(request: Request) -> ControlState:
+async def get_control(request: Request) -> ControlState:
     h = request.app.state.control.holder
     return ControlState(held=h is not None, client=h and h.client, since=h and h.since)
 

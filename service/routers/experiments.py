@@ -1,17 +1,19 @@
 """Experiments: queue (validated), list, reorder, remove, cancel, run now; the history.
 
 A document is validated when queued (422 naming the field) and again just before it runs.
+The read endpoints answer from :mod:`service.readcache` (encoded once per store change).
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, Depends, Query
+from fastapi import APIRouter, Body, Depends, Query, Response
 
 from .. import deps
 from ..auth import require_control
 from ..bench import BenchGateway
+from ..readcache import Encoded, queue_body, with_progress
 from ..schemas import EXPERIMENT_EXAMPLE, Experiment, MoveIn, QueueState
 from ..validation import check_experiment
 
@@ -21,13 +23,17 @@ DocBody = Body(description="an experiment document (see control.experiment)",
                examples=[EXPERIMENT_EXAMPLE])
 
 
-def _with_progress(rec: dict[str, Any], bench: BenchGateway) -> dict[str, Any]:
-    if rec["status"] == "running":
-        # progress from the status the telemetry hub refreshes (no call into the bench here)
-        cur = (bench.cached_status(max_age_s=1.0) or {}).get("experiment") or {}
-        if cur.get("id") == rec["id"]:
-            rec = {**rec, "progress": cur.get("progress")}
-    return rec
+def _json(body: bytes) -> Response:
+    return Response(body, media_type="application/json")
+
+
+def _encoded(enc: Encoded, bench: BenchGateway) -> bytes:
+    """The record's JSON; a running one with its progress, from the status the telemetry hub
+    refreshes (no call into the bench here)."""
+    if enc.rec["status"] != "running":
+        return enc.body
+    cur = (bench.cached_status(max_age_s=1.0) or {}).get("experiment") or {}
+    return with_progress(enc, cur.get("progress") if cur.get("id") == enc.rec["id"] else None)
 
 
 @router.post("/experiments/validate", summary="Check a document without queuing it")
@@ -47,48 +53,50 @@ def queue_experiment(doc: Annotated[dict[str, Any], DocBody], store: deps.StoreD
 
 @router.get("/experiments", response_model=list[Experiment],
             summary="History: finished and running experiments, newest first")
-async def history(store: deps.StoreDep, bench: deps.BenchDep,
-            limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> list[dict[str, Any]]:
-    return [_with_progress(r, bench) for r in store.history(limit)]
+async def history(cache: deps.CacheDep, bench: deps.BenchDep,
+                  limit: Annotated[int, Query(ge=1, le=1000)] = 100) -> Response:
+    recs = await cache.history(limit)
+    return _json(b"[" + b",".join(_encoded(e, bench) for e in recs) + b"]")
 
 
-@router.get("/experiments/{eid}", response_model=Experiment)
-async def get_experiment(eid: str, store: deps.StoreDep,
-                   bench: deps.BenchDep) -> dict[str, Any]:
-    return _with_progress(store.get(eid), bench)
+@router.get("/experiments/{eid}", response_model=Experiment,
+            summary="One experiment: status, reason, start/end, summary, progress")
+async def get_experiment(eid: deps.ExperimentId, cache: deps.CacheDep,
+                         bench: deps.BenchDep) -> Response:
+    return _json(_encoded(await cache.record(eid), bench))
 
 
 @router.delete("/experiments/{eid}", status_code=204, dependencies=[Depends(require_control)],
                summary="Remove a queued or finished experiment record")
-def remove(eid: str, store: deps.StoreDep) -> None:
+def remove(eid: deps.ExperimentId, store: deps.StoreDep) -> None:
     store.remove(eid)
 
 
 @router.post("/experiments/{eid}/move", response_model=list[Experiment],
              dependencies=[Depends(require_control)], summary="Reorder: move to a queue index")
-def move(eid: str, body: MoveIn, store: deps.StoreDep) -> list[dict[str, Any]]:
+def move(eid: deps.ExperimentId, body: MoveIn, store: deps.StoreDep) -> list[dict[str, Any]]:
     return store.move(eid, body.to)
 
 
 @router.post("/experiments/{eid}/cancel", dependencies=[Depends(require_control)],
              summary="Cancel a queued experiment, or stop a running one as cancelled")
-def cancel(eid: str, runner: deps.RunnerDep) -> dict[str, str]:
+def cancel(eid: deps.ExperimentId, runner: deps.RunnerDep) -> dict[str, str]:
     return {"id": eid, "status": runner.cancel(eid)}
 
 
 @router.post("/experiments/{eid}/run", dependencies=[Depends(require_control)],
              summary="Run this queued experiment now (arms an idle bench)")
-def run_now(eid: str, runner: deps.RunnerDep) -> dict[str, str]:
+def run_now(eid: deps.ExperimentId, runner: deps.RunnerDep) -> dict[str, str]:
     runner.run_now(eid)
     return {"id": eid, "status": "starting"}
 
 
 @router.get("/queue", response_model=QueueState, summary="The queue, in running order")
-async def get_queue(store: deps.StoreDep, runner: deps.RunnerDep,
-              bench: deps.BenchDep) -> dict[str, Any]:
-    cur = store.running()
-    return {"running": runner.queue_running, "note": runner.note,
-            "current": _with_progress(cur, bench) if cur else None, "items": store.queue()}
+async def get_queue(cache: deps.CacheDep, runner: deps.RunnerDep,
+                    bench: deps.BenchDep) -> Response:
+    cur, items = await cache.queue()
+    return _json(queue_body(runner.queue_running, runner.note,
+                            _encoded(cur, bench) if cur else None, items))
 
 
 @router.post("/queue/start", dependencies=[Depends(require_control)],

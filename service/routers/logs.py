@@ -1,22 +1,29 @@
 """Log download: CSV, Parquet, the raw Arrow stream, and the metadata (document, software
 version, design, profile). Only finished experiments; an incomplete log says so
-(``X-Brakebench-Complete: false`` and ``complete: false`` in the metadata)."""
+(``X-Brakebench-Complete: false`` and ``complete: false`` in the metadata).
+
+Logs are research data: every download needs the access token, as a header or ``?token=``
+(see :mod:`service.auth`); without it 401 before anything is looked up."""
 
 from __future__ import annotations
 
 from typing import Any
 
 import pyarrow.parquet as pq
-from fastapi import APIRouter, HTTPException, Request
+from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
 
 from brakebench import __version__
 
 from .. import deps
+from ..auth import require_download_token
 from ..bench import BenchGateway, BenchRefused
 from ..logfiles import convert, locate, read_stream_tables
 
-router = APIRouter(prefix="/api/experiments", tags=["logs"])
+router = APIRouter(prefix="/api/experiments", tags=["logs"],
+                   dependencies=[Depends(require_download_token)],
+                   responses={401: {"description": "missing or wrong access token"}})
+FORMATS = ("csv", "parquet", "arrow", "meta.json")
 
 MEDIA = {"csv": "text/csv", "parquet": "application/vnd.apache.parquet",
          "arrow": "application/vnd.apache.arrow.stream"}
@@ -48,12 +55,16 @@ def _files(request: Request, eid: str, bench: BenchGateway) -> dict:
 
 
 @router.get("/{eid}/log.{fmt}",
-            summary="Download the full-rate log: csv, parquet, arrow or meta.json",
+            summary="Download the full-rate log: csv, parquet, arrow or meta.json (token)",
+            description="Needs the access token: `Authorization: Bearer <token>` or "
+                        "`?token=<token>` (for a plain link). Missing or wrong: 401, nothing "
+                        "served. Queued or running: 409. An interrupted run's log is what was "
+                        "flushed, served as `*.partial.*` with `X-Brakebench-Complete: false`.",
             responses={200: {"content": {m: {} for m in MEDIA.values()}}})
-def download(eid: str, fmt: str, request: Request, store: deps.StoreDep,
+def download(eid: deps.ExperimentId, fmt: str, request: Request, store: deps.StoreDep,
              bench: deps.BenchDep):
-    if fmt not in ("csv", "parquet", "arrow", "meta.json"):
-        raise HTTPException(422, "fmt: must be one of csv, parquet, arrow, meta.json")
+    if fmt not in FORMATS:
+        raise ValueError(f"fmt: must be one of {', '.join(FORMATS)}, got {fmt[:40]!r}")
     rec = store.get(eid)
     if rec["status"] in ("queued", "running"):
         raise HTTPException(409, f"experiment {eid} is {rec['status']}; its log is not finished")

@@ -20,7 +20,7 @@ def _get(scene: Scene, wall_id: str) -> dict:
 
 
 @router.get("", response_model=list[Wall], summary="Walls of the live scene")
-def list_walls(scene: deps.SceneDep) -> list[dict]:
+async def list_walls(scene: deps.SceneDep) -> list[dict]:
     return scene.walls()
 
 
@@ -31,7 +31,7 @@ def create_wall(body: WallIn, scene: deps.SceneDep) -> dict:
 
 
 @router.get("/{wall_id}", response_model=Wall)
-def get_wall(wall_id: str, scene: deps.SceneDep) -> dict:
+async def get_wall(wall_id: str, scene: deps.SceneDep) -> dict:
     return _get(scene, wall_id)
 
 

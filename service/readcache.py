@@ -1,0 +1,99 @@
+"""Encoded copies of the queue and the history, rebuilt only when the store changes.
+
+``GET /api/queue`` and ``GET /api/experiments`` are polled by every open page. Reading SQLite,
+parsing each row's JSON columns and validating the records with pydantic on every poll cost
+the service process ~1.5 ms (queue) and ~12 ms (history of 100 records with summaries) of CPU
+per request — at 300 req/s more than the niced service gets of a shared core, so requests
+queued up. Here each record is encoded once per :attr:`Store.generation` (the count of
+committed changes) with the same pydantic model the OpenAPI document names; a request joins
+bytes. The running experiment's ``progress`` changes without a store change, so that one
+record is encoded per request.
+
+Durability is unchanged: every change still commits to SQLite first; this is a read-side copy.
+A miss (the first read after a change) reads SQLite in a worker thread, so a commit's fsync
+never stalls the event loop, and a copy built while another commit landed is not kept.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from pydantic import TypeAdapter
+
+from .schemas import Experiment
+from .store import Store
+
+_EXPERIMENT = TypeAdapter(Experiment)
+
+
+def encode_record(rec: dict[str, Any]) -> bytes:
+    """One experiment record as the API sends it (NaN/inf become null, as pydantic does)."""
+    return _EXPERIMENT.dump_json(_EXPERIMENT.validate_python(rec))
+
+
+@dataclass(frozen=True, slots=True)
+class Encoded:
+    """A record and its encoding (``progress`` null)."""
+
+    rec: dict[str, Any]
+    body: bytes
+
+
+def _encode(rec: dict[str, Any]) -> Encoded:
+    return Encoded(rec, encode_record(rec))
+
+
+class ReadCache:
+    def __init__(self, store: Store):
+        self.store = store
+        self._entries: tuple[int, dict[Any, Any]] = (-1, {})
+        self.misses = 0  #: reads that went to SQLite (tests, benchmarks)
+
+    async def _get(self, key: Any, build: Callable[[], Any]) -> Any:
+        gen = self.store.generation
+        cached_gen, entries = self._entries
+        if cached_gen != gen:
+            entries = {}
+            self._entries = (gen, entries)
+        elif key in entries:
+            return entries[key]
+        self.misses += 1
+        value = await asyncio.to_thread(build)
+        if self.store.generation == gen:  # else built during a commit: correct now, not kept
+            entries[key] = value
+        return value
+
+    async def queue(self) -> tuple[Encoded | None, bytes]:
+        """The running record (if any), and the queue's items as one JSON array."""
+
+        def build() -> tuple[Encoded | None, bytes]:
+            cur = self.store.running()
+            items = [encode_record(r) for r in self.store.queue()]
+            return (_encode(cur) if cur else None), b"[" + b",".join(items) + b"]"
+
+        return await self._get("queue", build)
+
+    async def history(self, limit: int) -> list[Encoded]:
+        return await self._get(("history", limit),
+                               lambda: [_encode(r) for r in self.store.history(limit)])
+
+    async def record(self, eid: str) -> Encoded:
+        """One record; :class:`service.store.NotFound` if there is none."""
+        return await self._get(("record", eid), lambda: _encode(self.store.get(eid)))
+
+
+def with_progress(enc: Encoded, progress: float | None) -> bytes:
+    """The record's encoding, with ``progress`` filled in when there is one."""
+    if progress is None:
+        return enc.body
+    return encode_record({**enc.rec, "progress": progress})
+
+
+def queue_body(running: bool, note: str | None, current: bytes | None, items: bytes) -> bytes:
+    """The ``QueueState`` document, fields in the model's order."""
+    return b'{"running":%s,"note":%s,"current":%s,"items":%s}' % (
+        b"true" if running else b"false", json.dumps(note).encode(), current or b"null", items)
