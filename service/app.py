@@ -27,6 +27,7 @@ from web import directory as web_directory
 from . import errors
 from .auth import ControlLock
 from .bench import BenchClientLike, BenchGateway
+from .bodylimit import BodyLimit
 from .config import ServiceConfig, resolve_token
 from .readcache import ReadCache
 from .routers import analysis, bench, control, experiments, logs, telemetry, walls
@@ -71,7 +72,7 @@ def scene_limits(cfg: ServiceConfig) -> SceneLimits:
         v = lim.get("wall_stiffness_max_n_per_m") if isinstance(lim, dict) else None
         if isinstance(v, int | float) and not isinstance(v, bool) and v > 0:
             kmax = float(v)
-    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax)
+    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax, control_rate_hz=cfg.rate_hz)
 
 
 def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
@@ -122,6 +123,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
     app.state.control = ControlLock()
     app.state.token = cfg.token or ""
     errors.install(app)
+    app.add_middleware(BodyLimit)  # 413 for bodies over 2 MiB, before parsing
     for r in (bench, control, walls, experiments, logs, telemetry, analysis):
         app.include_router(r.router)
 

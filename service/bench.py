@@ -8,6 +8,7 @@ The gateway never reaches into the loop: it only calls the client's public metho
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 from typing import Any, Protocol
@@ -54,6 +55,7 @@ class BenchGateway:
         self._status_t = 0.0
         self._refreshing = False
         self._gen = 0  #: bumped by every command
+        self._inflight: tuple[int, asyncio.Future[dict[str, Any]]] | None = None
 
     def call(self, method: str, *args: Any) -> Any:
         with self._lock:
@@ -92,6 +94,20 @@ class BenchGateway:
         if gen == self._gen:  # a status read before a command must not be kept after it
             self._status, self._status_t = st, time.monotonic()
         return st
+
+    async def fresh_status(self) -> dict[str, Any]:
+        """Ask the bench, from the event loop, with at most one question in flight: requests
+        that arrive meanwhile await the same answer. (Each used to start its own worker
+        thread; with the bench slow to answer — e.g. writing a log at the end of a run — a
+        300 req/s poller queued hundreds of them behind the channel and every read stalled
+        for seconds.)"""
+        gen, cur = self._gen, self._inflight
+        if cur is not None and cur[0] == gen and not cur[1].done():
+            fut = cur[1]
+        else:  # none in flight, or asked before a command since: a status from after it
+            fut = asyncio.ensure_future(asyncio.to_thread(self.status))
+            self._inflight = (gen, fut)
+        return await asyncio.shield(fut)  # one caller giving up does not cancel the others'
 
     def estop(self) -> None:
         # Safety first: no waiting behind the lock if another call is stuck on a dead channel;

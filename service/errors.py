@@ -5,17 +5,27 @@ Body shape (the same as FastAPI's own validation errors, plus ``field``)::
     {"detail": [{"loc": ["body", "walls[0].stiffness_n_per_m"], "msg": "...",
                  "type": "value_error"}],
      "field": "walls[0].stiffness_n_per_m"}
+
+FastAPI's own request validation errors (types, ranges, unknown fields of the fixed-shape
+bodies, path and query parameters) get the same ``field``; the offending ``input`` is not
+echoed back (it may be a megabyte), the constraint (``ctx``, e.g. ``{"le": 1000}``) is.
 """
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from control.experiment import ExperimentError
 
 from .bench import BenchRefused
 from .store import Conflict, NotFound
+
+_PARTS = ("body", "query", "path", "header", "cookie")
 
 
 def _field_of(exc: ValueError) -> str:
@@ -26,7 +36,31 @@ def _field_of(exc: ValueError) -> str:
     return head if ":" in msg and " " not in head.strip() else "body"
 
 
+def field_name(loc: tuple | list) -> str:
+    """``("body", "walls", 0, "point_m")`` → ``walls[0].point_m`` (the style of our messages)."""
+    parts = list(loc[1:] if loc and loc[0] in _PARTS else loc)
+    out = ""
+    for p in parts:
+        if isinstance(p, int):
+            out += f"[{p}]"
+        else:
+            out += ("." if out else "") + str(p)
+    return out or (str(loc[0]) if loc else "body")
+
+
+def _plain(v: Any) -> Any:
+    if isinstance(v, bool | int | str) or v is None:
+        return v
+    if isinstance(v, float):
+        return v if math.isfinite(v) else str(v)
+    return str(v)
+
+
+MAX_MSG = 600  #: characters; a message quoting a huge input is cut
+
+
 def unprocessable(field: str, msg: str) -> JSONResponse:
+    field, msg = field[:200], (msg if len(msg) <= MAX_MSG else msg[:MAX_MSG] + " …")
     return JSONResponse(status_code=422, content={
         "detail": [{"loc": ["body", field], "msg": msg, "type": "value_error"}], "field": field})
 
@@ -35,6 +69,19 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ValueError)
     async def _value_error(request: Request, exc: ValueError):
         return unprocessable(_field_of(exc), str(exc))
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError):
+        detail = []
+        for e in exc.errors():
+            item: dict[str, Any] = {"loc": [_plain(p) for p in e.get("loc", ())],
+                                    "msg": str(e.get("msg", "invalid")),
+                                    "type": str(e.get("type", "value_error"))}
+            if isinstance(e.get("ctx"), dict):
+                item["ctx"] = {str(k): _plain(v) for k, v in e["ctx"].items()}
+            detail.append(item)
+        field = field_name(detail[0]["loc"]) if detail else "body"
+        return JSONResponse(status_code=422, content={"detail": detail, "field": field})
 
     @app.exception_handler(BenchRefused)
     async def _refused(request: Request, exc: BenchRefused):

@@ -3,8 +3,10 @@
 Builds on :mod:`control.experiment` (which checks types, finiteness and generic ranges) and
 adds what only the service knows: the stiffness limit of the rig's profile
 (``Design.limits.wall_stiffness_max_n_per_m``), that a wall point lies in the workspace (a
-reachable handle position of the bench's design), and that remote clients may name only
-built-in designs or send a design object, never a file path on the server.
+reachable handle position of the bench's design), that remote clients may name only
+built-in designs or send a design object, never a file path on the server, and that the
+experiment's design and control rate are the bench's (the bench process refuses others at
+start; checking when queued says so at once, naming the field, instead of a faulted run later).
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from control.design import BUILTIN_DESIGNS, Design
+from control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
 from control.experiment import ExperimentError, Wall, parse_experiment, parse_wall
 from control.kinematics import inverse_kinematics
 
@@ -26,6 +28,7 @@ class SceneLimits:
 
     design: Design
     wall_stiffness_max_n_per_m: float
+    control_rate_hz: float | None = None  #: the bench loop's rate; None: not checked
 
 
 def wall_doc(w: Wall, wall_id: str | None = None) -> dict[str, Any]:
@@ -68,6 +71,17 @@ def check_experiment(doc: Any, limits: SceneLimits) -> dict[str, Any]:
         raise ExperimentError("design", f"must be one of {list(BUILTIN_DESIGNS)} or a design "
                               f"object (file paths are not accepted over the API), got {design!r}")
     exp = parse_experiment(doc)
+    want = design_from_dict(design) if isinstance(design, dict) else load_design(design)
+    have = limits.design
+    if (want.l_m, want.k) != (have.l_m, have.k):
+        raise ExperimentError("design", f"must be the bench's design {have.name!r} "
+                              f"(l_m {list(have.l_m)}, k {list(have.k)}), got {want.name!r}; "
+                              "restart the service with --design to run another")
+    rate = limits.control_rate_hz
+    if rate is not None and abs(exp.control_rate_hz - rate) > 1e-9:
+        raise ExperimentError("control_rate_hz", f"must be the bench loop's rate {rate:g} Hz, "
+                              f"got {exp.control_rate_hz:g} (restart the service with "
+                              "--rate-hz to run another)")
     for i, _ in enumerate(exp.walls):
         check_wall(doc["walls"][i], limits, f"walls[{i}].")
     return copy.deepcopy(doc)

@@ -88,6 +88,9 @@ def fme_get(request: Request, x_m: float = Query(..., ge=-2, le=2, allow_inf_nan
             design: str = Query("current", max_length=40),
             fd_x_n: float | None = Query(None, ge=-1e9, le=1e9, allow_inf_nan=False),
             fd_y_n: float | None = Query(None, ge=-1e9, le=1e9, allow_inf_nan=False)) -> dict:
+    if (fd_x_n is None) != (fd_y_n is None):
+        raise ValueError(f"{'fd_y_n' if fd_y_n is None else 'fd_x_n'}: F_d needs both "
+                         "fd_x_n and fd_y_n (N, each in [-1e9, 1e9]), or neither")
     d = _design(request, design)
     fd = np.array([fd_x_n, fd_y_n]) if fd_x_n is not None and fd_y_n is not None else None
     return fme_report(d, np.array([[x_m, y_m]]), fd)[0]

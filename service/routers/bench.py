@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 from typing import Any
 
 from fastapi import APIRouter, Depends, Request
@@ -21,7 +20,7 @@ async def _status(bench: BenchGateway) -> dict[str, Any]:
     # times a second), so many viewers cost the bench process nothing; a command clears it.
     st = bench.cached_status(max_age_s=0.1)
     if st is None:
-        st = await asyncio.to_thread(bench.status)
+        st = await bench.fresh_status()
     return st
 
 
