@@ -60,6 +60,8 @@ MAX_MSG = 600  #: characters; a message quoting a huge input is cut
 
 
 def unprocessable(field: str, msg: str) -> JSONResponse:
+    if not field.strip():  # e.g. a document with a key "" or " "
+        field, msg = "body", f"body: field {field!r}{msg}"
     field, msg = field[:200], (msg if len(msg) <= MAX_MSG else msg[:MAX_MSG] + " …")
     return JSONResponse(status_code=422, content={
         "detail": [{"loc": ["body", field], "msg": msg, "type": "value_error"}], "field": field})

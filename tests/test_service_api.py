@@ -368,3 +368,44 @@ def test_status_reads_do_not_pile_up_behind_a_slow_bench():
     gate.set()
     th.join(10)
     assert gw.cached_status(0.1)["n"] == 2
+
+
+def test_log_downloads_need_the_token_as_header_or_query(svc):
+    base, app, bench = svc
+    c = controller(base)
+    eid = c.post("/api/experiments", json=DOC).json()["id"]
+    c.post(f"/api/experiments/{eid}/run")
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["status"] == "completed")
+    url = f"{base}/api/experiments/{eid}/log"
+    for fmt in ("csv", "parquet", "arrow", "meta.json"):
+        for how in ({}, {"params": {"token": "wrong-token-xyz"}},
+                    {"headers": {"Authorization": "Bearer wrong-token-xyz"}},
+                    {"headers": {"X-Bench-Token": TOKEN[:-1]}}, {"params": {"token": ""}},
+                    # a wrong header is not rescued by a right query parameter
+                    {"headers": {"Authorization": "Bearer nope-nope-nope"},
+                     "params": {"token": TOKEN}}):
+            r = httpx.get(f"{url}.{fmt}", **how)
+            assert r.status_code == 401, (fmt, how, r.text)
+            assert r.headers["www-authenticate"] == "Bearer" and eid not in r.text
+            assert "t_s" not in r.text  # nothing of the log
+        by_header = httpx.get(f"{url}.{fmt}", headers={"Authorization": f"Bearer {TOKEN}"})
+        by_query = httpx.get(f"{url}.{fmt}", params={"token": TOKEN})
+        by_x = httpx.get(f"{url}.{fmt}", headers={"X-Bench-Token": TOKEN})
+        assert by_header.status_code == by_query.status_code == by_x.status_code == 200, fmt
+        if fmt != "meta.json":  # the metadata carries the time it was read
+            assert by_header.content == by_query.content == by_x.content
+    # 401 comes first: an unknown id or format tells a stranger nothing
+    assert httpx.get(f"{base}/api/experiments/nope/log.csv").status_code == 401
+    assert httpx.get(f"{url}.xlsx").status_code == 401
+    assert httpx.get(f"{url}.xlsx", params={"token": TOKEN}).json()["field"] == "fmt"
+    # status stays open; the query token is for downloads only, not for changes
+    assert httpx.get(f"{base}/api/experiments/{eid}").status_code == 200
+    assert httpx.post(f"{base}/api/bench/estop", params={"token": TOKEN}).status_code == 401
+    spec = httpx.get(base + "/openapi.json").json()
+    op = spec["paths"]["/api/experiments/{eid}/log.{fmt}"]["get"]
+    assert {"query": [], "bearer": [], "header": []}.items() <= {
+        k: v for s in op["security"] for k, v in s.items()}.items()
+    assert spec["components"]["securitySchemes"]["query"] == {
+        "type": "apiKey", "in": "query", "name": "token",
+        "description": spec["components"]["securitySchemes"]["query"]["description"]}
+    assert "401" in op["responses"] and "?token=" in op["description"]
