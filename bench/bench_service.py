@@ -1,12 +1,17 @@
 """Service benchmark: API latency under 300 req/s while the loop runs, WebSocket delivery with
 1 and 10 viewers, the loop's own figures meanwhile, and log size/throughput of 1 kHz telemetry.
 
-    .venv/bin/python bench/bench_service.py [--seconds 10] [--rig emulator|fake]
+    .venv/bin/python bench/bench_service.py [--seconds 10] [--rig emulator|fake] [--history 200]
+                                            [--service-root OTHER_CHECKOUT]
 
 Starts ``brakebench serve`` (its own process; the bench process and the emulator are its
-children) on a free loopback port with a scratch data dir, runs one long experiment so the loop
-is busy, and drives the load from this process. Prints Markdown tables. The machine is shared:
-read every figure as one sample of a noisy quantity.
+children) on a free loopback port with a scratch data dir holding a history of ``--history``
+finished experiments with summaries, runs one long experiment so the loop is busy, and drives
+the load from this process. Next to the latencies it gives the service process's CPU time per
+request (from /proc, less its idle rate), which the other engineers' load on a shared machine
+disturbs far less than latency. ``--service-root`` runs the service from another checkout
+(e.g. main) with this script, for an A/B. Prints Markdown tables. The machine is shared: read
+every figure as one sample of a noisy quantity.
 """
 
 from __future__ import annotations
@@ -33,16 +38,59 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def start_service(data: Path, rig: str, mode: str) -> tuple[subprocess.Popen, str, str]:
+def start_service(data: Path, rig: str, mode: str,
+                  root: Path = ROOT) -> tuple[subprocess.Popen, str, str]:
+    env = {**os.environ, "PYTHONPATH": str(root)}
     p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
                           "--data-dir", str(data), "--rig", rig, "--emulator-mode", mode],
-                         stdout=subprocess.PIPE, text=True, cwd=ROOT, start_new_session=True)
+                         stdout=subprocess.PIPE, text=True, cwd=root, start_new_session=True,
+                         env=env)
     line = p.stdout.readline()
     m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
     if not m:
         p.kill()
         raise SystemExit(f"service did not start: {line!r}")
     return p, m.group(1), m.group(2)
+
+
+HAND = {"start_m": [0.39, 0.0], "segments": [
+    {"kind": "circle", "center_m": [0.35, 0.0], "radius_m": 0.04, "speed_m_per_s": 0.05,
+     "turns": 2.0}]}
+
+
+def seed_history(data: Path, n: int) -> None:
+    """``n`` finished experiments with documents and summaries shaped like the loop's."""
+    from service.store import Store
+
+    data.mkdir(parents=True, exist_ok=True)
+    store = Store(data / "brakebench.sqlite3")
+    wall = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e5,
+            "damping_ns_per_m": 0.0}
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        doc = {"name": f"seeded-{i}", "controller": "coercive", "duration_s": 30.0,
+               "hand": HAND, "walls": [wall], "seed": i}
+        rec = store.add(doc, doc["name"])
+        store.mark_running(rec["id"], doc)
+        store.finish(rec["id"], "completed", "duration reached", {
+            "id": rec["id"], "status": "completed", "reason": "duration reached",
+            "started_at": time.time() - 60, "ended_at": time.time() - 30, "duration_s": 30.0,
+            "controller": "coercive", "max_gamma_deg": float(rng.uniform(0, 40)),
+            "stuck_s": float(rng.uniform(0, 2)), "max_penetration_m": float(rng.uniform(0, 0.002)),
+            "distance_along_wall_m": float(rng.uniform(0, 0.2)), "achieved_rate_hz": 999.2,
+            "wall_time_s": 30.1, "overruns": int(rng.integers(0, 50)), "cycles": 30000,
+            "reference_forces_used": ["+W1", "-W2", "+W3", "-W4"],
+            "log_path": f"data/logs/{rec['id']}", "mode": "realtime"})
+    store.close()
+
+
+def cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of a process (Linux /proc), or None."""
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def loop_figures(c: httpx.Client) -> dict:
@@ -173,11 +221,17 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=300.0, help="API requests per second")
     ap.add_argument("--mode", default="realtime", choices=("realtime", "lockstep"),
                     help="emulator mode (default realtime, as make run)")
+    ap.add_argument("--history", type=int, default=200,
+                    help="finished experiments (with summaries) in the history (default 200)")
+    ap.add_argument("--service-root", type=Path, default=ROOT,
+                    help="checkout to run the service from (default: this one)")
     args = ap.parse_args()
     T = args.seconds
+    load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
-        proc, base, token = start_service(data, args.rig, args.mode)
+        seed_history(data, args.history)
+        proc, base, token = start_service(data, args.rig, args.mode, args.service_root.resolve())
         try:
             c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
                              timeout=30)
@@ -185,11 +239,10 @@ def main() -> int:
                 "lease"]
             c.post("/api/walls", json={"point_m": [0.3, 0.0], "normal": [-1, 0],
                                        "stiffness_n_per_m": 1e5})
-            total = 6 * T + 10
+            total = 7 * T + 10
             doc = {"name": "bench", "duration_s": total,
-                   "hand": {"start_m": [0.39, 0.0], "segments": [
-                       {"kind": "circle", "center_m": [0.35, 0.0], "radius_m": 0.04,
-                        "speed_m_per_s": 0.05, "turns": total * 0.05 / (2 * np.pi * 0.04)}]}}
+                   "hand": {**HAND, "segments": [{**HAND["segments"][0],
+                                                  "turns": total * 0.05 / (2 * np.pi * 0.04)}]}}
             if args.rig != "emulator":
                 doc.pop("hand")
             eid = c.post("/api/experiments", json=doc).json()["id"]
@@ -209,16 +262,22 @@ def main() -> int:
             time.sleep(2.0)  # let the loop settle
             rows = []
             b = loop_figures(c)
+            cpu0, t0 = cpu_s(proc.pid), time.monotonic()
             time.sleep(T)
+            cpu1 = cpu_s(proc.pid)
+            idle_cpu = (cpu1 - cpu0) / (time.monotonic() - t0) if cpu0 is not None else None
             rows.append(loop_row("loop alone (experiment running)", b, loop_figures(c)))
-            b = loop_figures(c)
-            lat, errors, achieved = api_load(base, args.rate, T, "/api/bench")
-            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/bench", b,
-                                 loop_figures(c)))
-            b = loop_figures(c)
-            lat2, errors2, achieved2 = api_load(base, args.rate, T, "/api/queue")
-            rows.append(loop_row(f"during {args.rate:.0f} req/s GET /api/queue", b,
-                                 loop_figures(c)))
+            api = []
+            for path in ("/api/bench", "/api/queue", "/api/experiments"):
+                b = loop_figures(c)
+                cpu0, t0 = cpu_s(proc.pid), time.monotonic()
+                lat, errors, achieved = api_load(base, args.rate, T, path)
+                cpu1, dt = cpu_s(proc.pid), time.monotonic() - t0
+                per_req = (None if idle_cpu is None or not len(lat) else
+                           1e3 * (cpu1 - cpu0 - idle_cpu * dt) / (len(lat) + errors))
+                api.append((path, lat, errors, achieved, per_req))
+                rows.append(loop_row(f"during {args.rate:.0f} req/s GET {path}", b,
+                                     loop_figures(c)))
             ws = {}
             for n in (1, 10):
                 b = loop_figures(c)
@@ -249,15 +308,18 @@ def main() -> int:
                 proc.wait()
             proc.stdout.close()
     print(f"# bench_service — rig {args.rig} ({args.mode}), {T:g} s per phase, "
-          f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f} "
-          "(shared with other engineers: noisy)\n")
+          f"{os.cpu_count()} CPUs, load average {load_start:.1f} at the start, "
+          f"{os.getloadavg()[0]:.1f} at the end (shared with other engineers: noisy); "
+          f"service from {args.service_root.resolve().name}, history {args.history}\n")
     print("## API latency (paced load from a separate process; from scheduled send time)\n")
-    print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors |")
-    print("|---|---|---|---|---|---|---|")
-    for name, lt, er, ac in (("GET /api/bench", lat, errors, achieved),
-                             ("GET /api/queue (SQLite)", lat2, errors2, achieved2)):
-        print(f"| {name} | {args.rate:.0f} | {ac:.0f} | {np.percentile(lt, 50):.2f} | "
-              f"{np.percentile(lt, 99):.2f} | {lt.max():.1f} | {er} |")
+    print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors | "
+          "service CPU ms/req |")
+    print("|---|---|---|---|---|---|---|---|")
+    for path, lt, er, ac, per_req in api:
+        lt = lt if len(lt) else np.array([np.nan])
+        print(f"| GET {path} | {args.rate:.0f} | {ac:.0f} | {np.percentile(lt, 50):.2f} | "
+              f"{np.percentile(lt, 99):.2f} | {lt.max():.1f} | {er} | "
+              f"{'–' if per_req is None else f'{per_req:.2f}'} |")
     print("\n## WebSocket delivery (decimated telemetry)\n")
     print("| viewers | frames/s per viewer (min / mean) | messages/s | frame seq gaps | "
           "message gaps |")
