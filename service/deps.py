@@ -2,7 +2,8 @@
 factory given to :func:`service.app.create_app`).
 
 They are ``async``: FastAPI runs a plain ``def`` dependency in its thread pool, and each such
-hop cost ~0.2–0.3 ms of CPU and a GIL hand-over per request for what is an attribute lookup.
+hop cost ~0.15–0.2 ms of CPU per request (measured: an endpoint with three sync
+dependencies 1.0–1.1 ms, with three async ones 0.52–0.55 ms) for what is an attribute lookup.
 """
 
 from __future__ import annotations

@@ -85,14 +85,17 @@ def test_estop_and_bad_input_against_the_real_bench(real):
     assert c.get("/api/bench").json()["state"] == "faulted"
     assert c.post("/api/bench/arm").status_code == 409  # refused while faulted
     assert c.post("/api/bench/reset-fault").json()["state"] == "idle"
-    # the bench's own refusal of a document reaches the history with its reason
+    # a document this bench cannot run is refused when queued, naming the field
     doc = json.loads(EXAMPLE.read_text()) if EXAMPLE.exists() else {"name": "x"}
-    doc["control_rate_hz"] = 500  # valid document, but not this bench's loop rate
+    r = c.post("/api/experiments", json={**doc, "control_rate_hz": 500})
+    assert r.status_code == 422 and r.json()["field"] == "control_rate_hz", r.text
+    # the bench's own refusal at start reaches the history with its reason
     bad = c.post("/api/experiments", json=doc).json()["id"]
+    (app.state.config.data_dir / "logs" / bad).mkdir(parents=True)  # "already has a log"
     c.post(f"/api/experiments/{bad}/run")
     rec = wait_for(lambda: (x := c.get(f"/api/experiments/{bad}").json())["status"]
                    not in ("queued", "running") and x)
-    assert rec["status"] == "faulted" and "control_rate_hz" in rec["reason"]
+    assert rec["status"] == "faulted" and "already has a log" in rec["reason"], rec
 
 
 def test_telemetry_from_the_real_bench(real):
