@@ -117,7 +117,12 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
                   description="Operate a passive-haptics rig: bench state, walls, experiments, "
                               "telemetry, logs, passive-FME analysis. Mutating requests need "
                               "`Authorization: Bearer <token>` and the control lease "
-                              "`X-Bench-Lease` (POST /api/control).")
+                              "`X-Bench-Lease` (POST /api/control). Log downloads "
+                              "(`/api/experiments/{eid}/log.*`, research data) need the token "
+                              "too, as that header or as `?token=<token>` for a plain link; "
+                              "missing or wrong: 401, nothing served. Read-only status is "
+                              "open. Bad input: 422 naming the `field` and the allowed range; "
+                              "bodies over 2 MiB: 413.")
     app.state.config = cfg
     app.state.limits = limits
     app.state.control = ControlLock()
