@@ -47,25 +47,34 @@ def _encode(rec: dict[str, Any]) -> Encoded:
     return Encoded(rec, encode_record(rec))
 
 
+MAX_RECORDS = 512  #: single records kept per generation (an open endpoint: bounded memory)
+
+
 class ReadCache:
     def __init__(self, store: Store):
         self.store = store
         self._entries: tuple[int, dict[Any, Any]] = (-1, {})
         self.misses = 0  #: reads that went to SQLite (tests, benchmarks)
 
-    async def _get(self, key: Any, build: Callable[[], Any]) -> Any:
+    def _current(self) -> tuple[int, dict[Any, Any]]:
         gen = self.store.generation
-        cached_gen, entries = self._entries
-        if cached_gen != gen:
-            entries = {}
-            self._entries = (gen, entries)
-        elif key in entries:
-            return entries[key]
+        if self._entries[0] != gen:
+            self._entries = (gen, {})
+        return self._entries
+
+    async def _build(self, gen: int, entries: dict[Any, Any], key: Any,
+                     build: Callable[[], Any]) -> Any:
         self.misses += 1
         value = await asyncio.to_thread(build)
         if self.store.generation == gen:  # else built during a commit: correct now, not kept
             entries[key] = value
         return value
+
+    async def _get(self, key: Any, build: Callable[[], Any]) -> Any:
+        gen, entries = self._current()
+        if key in entries:
+            return entries[key]
+        return await self._build(gen, entries, key, build)
 
     async def queue(self) -> tuple[Encoded | None, bytes]:
         """The running record (if any), and the queue's items as one JSON array."""
@@ -78,12 +87,27 @@ class ReadCache:
         return await self._get("queue", build)
 
     async def history(self, limit: int) -> list[Encoded]:
-        return await self._get(("history", limit),
-                               lambda: [_encode(r) for r in self.store.history(limit)])
+        """The newest ``limit`` records. One list per generation, of the largest limit asked
+        so far (at least 100), sliced: any number of different limits cost one copy."""
+        gen, entries = self._current()
+        have = entries.get("history")
+        if have is not None and (have[0] >= limit or len(have[1]) < have[0]):
+            return have[1][:limit]
+        n = max(limit, 100, have[0] if have else 0)
+        built = await self._build(gen, entries, "history",
+                                  lambda: (n, [_encode(r) for r in self.store.history(n)]))
+        return built[1][:limit]
 
     async def record(self, eid: str) -> Encoded:
         """One record; :class:`service.store.NotFound` if there is none."""
-        return await self._get(("record", eid), lambda: _encode(self.store.get(eid)))
+        gen, entries = self._current()
+        key = ("record", eid)
+        if key in entries:
+            return entries[key]
+        if sum(1 for k in entries if isinstance(k, tuple)) >= MAX_RECORDS:
+            self.misses += 1  # full: answer without keeping it
+            return await asyncio.to_thread(lambda: _encode(self.store.get(eid)))
+        return await self._build(gen, entries, key, lambda: _encode(self.store.get(eid)))
 
 
 def with_progress(enc: Encoded, progress: float | None) -> bytes:

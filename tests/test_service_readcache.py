@@ -148,3 +148,28 @@ def test_status_refresh_is_single_flight_and_never_from_before_a_command():
         assert a["n"] == 2 and b["n"] == 3  # the later reader asked again, after the command
 
     asyncio.run(main())
+
+
+def test_history_limits_share_one_copy_and_records_are_bounded(store, monkeypatch):
+    import service.readcache as rc
+
+    cache = ReadCache(store)
+    ids = []
+    for i in range(5):
+        ids.append(store.add(EXPERIMENT_EXAMPLE, f"e{i}")["id"])
+        store.mark_running(ids[-1], EXPERIMENT_EXAMPLE)
+        store.finish(ids[-1], "completed", None, SUMMARY)
+
+    async def main():
+        newest = [e.rec["id"] for e in await cache.history(2)]
+        misses = cache.misses
+        for limit in (1, 3, 5, 150, 1000):  # an open endpoint: any limits, one copy
+            got = [e.rec["id"] for e in await cache.history(limit)]
+            assert got == [r["id"] for r in store.history(limit)]
+        assert newest == got[:2] and cache.misses == misses
+        monkeypatch.setattr(rc, "MAX_RECORDS", 2)
+        for eid in ids:
+            assert (await cache.record(eid)).rec["id"] == eid
+        assert sum(1 for k in cache._entries[1] if isinstance(k, tuple)) == 2
+
+    asyncio.run(main())
