@@ -97,10 +97,9 @@ class BenchGateway:
 
     async def fresh_status(self) -> dict[str, Any]:
         """Ask the bench, from the event loop, with at most one question in flight: requests
-        that arrive meanwhile await the same answer. (Each used to start its own worker
-        thread; with the bench slow to answer — e.g. writing a log at the end of a run — a
-        300 req/s poller queued hundreds of them behind the channel and every read stalled
-        for seconds.)"""
+        that arrive meanwhile await the same answer. (Readers that found no fresh copy before
+        a refresh thread had marked itself each started another worker thread; while the
+        bench is slow to answer, each waits on the one channel holding a thread-pool slot.)"""
         gen, cur = self._gen, self._inflight
         if cur is not None and cur[0] == gen and not cur[1].done():
             fut = cur[1]
