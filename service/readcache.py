@@ -1,13 +1,14 @@
 """Encoded copies of the queue and the history, rebuilt only when the store changes.
 
-``GET /api/queue`` and ``GET /api/experiments`` are polled by every open page. Reading SQLite,
-parsing each row's JSON columns and validating the records with pydantic on every poll cost the
-service process ~1.5 ms (queue) and 10–12 ms (history of 100 records with summaries) of CPU per
-request — at 300 req/s 0.45 and ~3 CPU-seconds per second, near or past what the niced service
-gets of two shared cores, so requests queued up. Here each record is encoded once per
-:attr:`Store.generation` (the count of committed changes) with the same pydantic model the
-OpenAPI document names; a request joins bytes. The running experiment's ``progress`` changes
-without a store change, so that one record is encoded per request.
+``GET /api/queue`` and ``GET /api/experiments`` are polled by every open page. A poll cost the
+service process ~1.5 ms of CPU (queue: thread-pool hops for its dependencies, see
+:mod:`service.deps`, three SQLite reads, pydantic validation) and 10–12 ms (history of 100
+records with summaries: mostly parsing their JSON columns and validating them) — at 300 req/s
+0.45 and ~3 CPU-seconds per second, near or past what the niced service gets of two shared
+cores, so requests queued up. Here each record is encoded once per :attr:`Store.generation`
+(the count of committed changes) with the same pydantic model the OpenAPI document names; a
+request joins bytes. The running experiment's ``progress`` changes without a store change, so
+that one record is encoded per request.
 
 Durability is unchanged: every change still commits to SQLite first; this is a read-side copy.
 A miss (the first read after a change) reads SQLite in a worker thread, so a commit's fsync
