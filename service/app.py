@@ -27,7 +27,9 @@ from web import directory as web_directory
 from . import errors
 from .auth import ControlLock
 from .bench import BenchClientLike, BenchGateway
+from .bodylimit import BodyLimit
 from .config import ServiceConfig, resolve_token
+from .readcache import ReadCache
 from .routers import analysis, bench, control, experiments, logs, telemetry, walls
 from .runner import QueueRunner
 from .scene import Scene
@@ -70,7 +72,7 @@ def scene_limits(cfg: ServiceConfig) -> SceneLimits:
         v = lim.get("wall_stiffness_max_n_per_m") if isinstance(lim, dict) else None
         if isinstance(v, int | float) and not isinstance(v, bool) and v > 0:
             kmax = float(v)
-    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax)
+    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax, control_rate_hz=cfg.rate_hz)
 
 
 def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
@@ -96,6 +98,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
         runner = QueueRunner(store, gw, scene, limits, cfg.data_dir, min_free_bytes)
         hub = TelemetryHub(gw, cfg.telemetry_poll_s, cfg.ring_frames)
         app.state.store, app.state.bench, app.state.scene = store, gw, scene
+        app.state.cache = ReadCache(store)
         app.state.runner, app.state.hub = runner, hub
         app.state.interrupted = interrupted
         runner.start()
@@ -114,12 +117,18 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
                   description="Operate a passive-haptics rig: bench state, walls, experiments, "
                               "telemetry, logs, passive-FME analysis. Mutating requests need "
                               "`Authorization: Bearer <token>` and the control lease "
-                              "`X-Bench-Lease` (POST /api/control).")
+                              "`X-Bench-Lease` (POST /api/control). Log downloads "
+                              "(`/api/experiments/{eid}/log.*`, research data) need the token "
+                              "too, as that header or as `?token=<token>` for a plain link; "
+                              "missing or wrong: 401, nothing served. Read-only status is "
+                              "open. Bad input: 422 naming the `field` and the allowed range; "
+                              "bodies over 2 MiB: 413.")
     app.state.config = cfg
     app.state.limits = limits
     app.state.control = ControlLock()
     app.state.token = cfg.token or ""
     errors.install(app)
+    app.add_middleware(BodyLimit)  # 413 for bodies over 2 MiB, before parsing
     for r in (bench, control, walls, experiments, logs, telemetry, analysis):
         app.include_router(r.router)
 
