@@ -95,7 +95,7 @@ def cpu_s(pid: int) -> float | None:
 
 def loop_figures(c: httpx.Client) -> dict:
     st = c.get("/api/bench").json()
-    return {**st["loop"], "state": st["state"]}
+    return {**st["loop"], "state": st["state"], "t": time.monotonic()}
 
 
 def _us(v: float | None) -> str:
@@ -103,10 +103,15 @@ def _us(v: float | None) -> str:
 
 
 def loop_row(name: str, before: dict, after: dict) -> str:
+    """Achieved rate and overruns over the whole phase (cycle counters); lateness percentiles
+    from the bench status (its last few seconds)."""
     lat = after.get("lateness_us") or {}
-    return (f"| {name} | {after.get('state')} | {after.get('achieved_hz', 0):.1f} | "
+    cycles = after.get("cycles", 0) - before.get("cycles", 0)
+    dt = after["t"] - before["t"]
+    over = after.get("overruns", 0) - before.get("overruns", 0)
+    return (f"| {name} | {after.get('state')} | {cycles / dt if dt > 0 else 0:.1f} | "
             f"{_us(lat.get('p50'))} | {_us(lat.get('p99'))} | {_us(lat.get('p999'))} | "
-            f"{after.get('overruns', 0) - before.get('overruns', 0)} | "
+            f"{over} ({100 * over / max(1, cycles):.2f} %) | "
             f"{after.get('missed_cycles', 0) - before.get('missed_cycles', 0)} |")
 
 
@@ -329,8 +334,9 @@ def main() -> int:
         print(f"| {n} | {min(fr):.1f} / {np.mean(fr):.1f} | "
               f"{np.mean([v['msgs_per_s'] for v in vs]):.1f} | "
               f"{sum(v['seq_gaps'] for v in vs)} | {sum(v['msg_gaps'] for v in vs)} |")
-    print("\n## The loop meanwhile (bench status: 10 s window)\n")
-    print("| phase | state | achieved Hz | lateness p50 µs | p99 µs | p99.9 µs | overruns (+) | "
+    print("\n## The loop meanwhile (rate and overruns over each phase; lateness from the bench "
+          "status, its last 2 s)\n")
+    print("| phase | state | achieved Hz | lateness p50 µs | p99 µs | p99.9 µs | overruns (%) | "
           "missed (+) |")
     print("|---|---|---|---|---|---|---|---|")
     print("\n".join(rows))
