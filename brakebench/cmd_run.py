@@ -118,7 +118,7 @@ def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
 def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: str = "emulator",
                    design: str = "after", realtime: bool = True,
                    plant_step_s: float | None = None, emulator_fifo: bool = True,
-                   profile: str | None = None) -> dict:
+                   profile: str | None = None, keep_awake: bool = False) -> dict:
     """Run the loop idle (zero currents, every cycle one FC23) and return its timing."""
     from runtime.client import BenchClient
 
@@ -126,7 +126,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         opts = {"plant_step_s": plant_step_s} if plant_step_s else None
         client = BenchClient.spawn(rig=rig, design=design, emulator_mode="realtime",
                                    data_dir=tmp, rate_hz=rate_hz, realtime=realtime,
-                                   profile=profile,
+                                   profile=profile, keep_awake=keep_awake,
                                    emulator_options=opts, emulator_fifo=emulator_fifo)
         load = None
         try:
@@ -201,7 +201,7 @@ def _timing(args: argparse.Namespace) -> int:
         raise ValueError(f"--http-load: must be in [0, 5000] req/s, got {args.http_load:g}")
     r = _clean(measure_timing(args.rate, args.seconds, args.http_load, args.rig, args.design,
                               not args.no_rt, args.plant_step_s, args.emulator_fifo,
-                              args.profile))
+                              args.profile, args.keep_awake))
     if args.json:
         print(json.dumps(r))
         return 0
@@ -217,7 +217,8 @@ def _timing(args: argparse.Namespace) -> int:
               f"  max {f(d, 'max'):>6}")
     rt = r["realtime"]
     print(f"  realtime: SCHED_FIFO {'yes' if rt.get('sched_fifo') else 'no'}, "
-          f"cpu_dma_latency {'held at 0' if rt.get('cpu_dma_latency') else 'no'}"
+          f"cpu_dma_latency {'held at 0' if rt.get('cpu_dma_latency') else 'no'}, "
+          f"keep-awake {'on' if rt.get('keep_awake') else 'off'}"
           + ("; " + "; ".join(rt.get("notes", [])) if rt.get("notes") else ""))
     print(f"  state after: {r['state']}" + (f" (fault: {r['fault']})" if r["fault"] else ""))
     return 0
@@ -250,5 +251,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--plant-step-s", type=float, default=None,
                    help="emulator's internal plant step (default: the emulator's, 0.25 ms)")
     p.add_argument("--profile", help="device profile JSON (device/profile.py)")
+    p.add_argument("--keep-awake", action="store_true",
+                   help="keep every CPU from halting (a SCHED_IDLE busy loop per CPU, like the "
+                        "kernel's idle=poll): what the machine can do without its idle states")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_timing)

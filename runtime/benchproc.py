@@ -91,6 +91,11 @@ class Bench:
         # before any thread is started: the log writer thread inherits this thread's policy
         self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake
                           and bool(cfg.get("realtime", True)) else {"sched_fifo": False})
+        self.keep_awake = None
+        if cfg.get("keep_awake") and self.mode == "realtime" and not fake:
+            from .keepawake import KeepAwake
+
+            self.keep_awake = KeepAwake()
         self.emulator = None
         self.emulator_fifo: bool | str = False
         self._retired = None
@@ -178,6 +183,7 @@ class Bench:
         st["rig"]["design"] = self.design.name
         st["rig"]["emulator_mode"] = self.mode if self.rig in ("emulator", "fake") else None
         st["realtime"]["helper_threads"] = self.helper_rt
+        st["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         if self.emulator is not None:
             st["rig"]["emulator_pid"] = self.emulator.pid
         return st
@@ -186,6 +192,7 @@ class Bench:
         t = self.loop.timing(window=window)
         t["realtime"] = {k: v for k, v in self.loop.realtime.items() if not k.startswith("_")}
         t["realtime"]["helper_threads"] = self.helper_rt
+        t["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         t["rate_hz"] = self.rate_hz
         t["device"] = self.loop.device.info()
         t["emulator_fifo"] = self.emulator_fifo
@@ -281,6 +288,8 @@ class Bench:
             self.log.close()
             if self.emulator is not None:
                 self.emulator.stop()
+            if self.keep_awake is not None:
+                self.keep_awake.stop()
 
 
 def serve(cfg: dict) -> None:

@@ -61,7 +61,8 @@ class BenchClient:
               data_dir: str | Path, rate_hz: float = 1000.0, controller: str = "coercive",
               realtime: bool = True, start_timeout_s: float = 30.0,
               emulator_options: dict | None = None,
-              emulator_fifo: bool = False, scene: dict | None = None) -> BenchClient:
+              emulator_fifo: bool = False, scene: dict | None = None,
+              keep_awake: bool = False) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -72,6 +73,8 @@ class BenchClient:
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.
+        ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE busy loop
+        per CPU for the bench's lifetime (``runtime.keepawake``; off by default).
         """
         _validate_rig(rig)
         if emulator_mode not in EMULATOR_MODES:
@@ -91,7 +94,8 @@ class BenchClient:
                "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
                "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
                "emulator_options": dict(emulator_options or {}),
-               "emulator_fifo": bool(emulator_fifo), "scene": scene}
+               "emulator_fifo": bool(emulator_fifo), "scene": scene,
+               "keep_awake": bool(keep_awake)}
         env = dict(os.environ)
         root = str(Path(__file__).resolve().parent.parent)
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
