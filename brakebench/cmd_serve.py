@@ -31,6 +31,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--emulator-mode", default="realtime", choices=("realtime", "lockstep"),
                    help=argparse.SUPPRESS)
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
+    p.add_argument("--keep-awake", action="store_true",
+                   help="keep every CPU from halting while the bench runs (a SCHED_IDLE busy "
+                        "loop per CPU; for a dedicated rig computer: docs/control.md)")
     p.set_defaults(func=run)
 
 
@@ -49,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise OSError(f"--data-dir {args.data_dir}: not usable ({exc.strerror or exc})") from None
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
-                        emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token)
+                        emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token,
+                        keep_awake=args.keep_awake)
     app_cfg = cfg
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)

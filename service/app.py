@@ -56,7 +56,7 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
                              rate_hz=cfg.rate_hz,
                              emulator_fifo=cfg.rig == "emulator"
-                             and cfg.emulator_mode == "realtime")
+                             and cfg.emulator_mode == "realtime", keep_awake=cfg.keep_awake)
 
 
 def scene_limits(cfg: ServiceConfig) -> SceneLimits:
