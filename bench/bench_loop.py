@@ -223,7 +223,7 @@ def bench_rates() -> None:
 
 
 # ------------------------------------------------------------------------------ timing
-def bench_timing(seconds: float) -> None:
+def bench_timing(seconds: float, keep_awake: bool = False) -> None:
     from brakebench.cmd_run import measure_timing
 
     print(f"\n## Loop timing over Modbus TCP against the realtime emulator (bench and emulator "
@@ -237,11 +237,12 @@ def bench_timing(seconds: float) -> None:
     for rate, fifo in cases:
         for rps in (0.0, 300.0):
             secs = seconds if rate == 1000.0 else seconds / 2
-            r = measure_timing(rate, secs, rps, emulator_fifo=fifo)
+            r = measure_timing(rate, secs, rps, emulator_fifo=fifo, keep_awake=keep_awake)
             lt, rt, ct = r["lateness_us"], r["roundtrip_us"], r["compute_us"]
             load = f"{rps:.0f}" + (f" ({r['http_load']['achieved_rps']:.0f})"
                                    if r.get("http_load") else "")
-            emu = "FIFO 40" if fifo else "SCHED_OTHER (--no-emulator-fifo)"
+            emu = ("FIFO 40" if fifo else "SCHED_OTHER (--no-emulator-fifo)") + (
+                ", keep-awake" if keep_awake else "")
             g = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
             print(f"| {rate:.0f} | {emu} | {load} | {r['achieved_hz']:.1f} | {g(lt, 'p50')}/"
                   f"{g(lt, 'p99')}/{g(lt, 'p999')} | {r['overruns']} ({r['overrun_pct']:.2f}) | "
@@ -333,6 +334,8 @@ def main() -> None:
     ap.add_argument("--only", choices=("compute", "wake", "filters", "rates", "timing", "wall"))
     ap.add_argument("--seconds", type=float, default=60.0, help="timing: seconds per case")
     ap.add_argument("--figures", type=Path, default=None, help="wall: write PNGs here")
+    ap.add_argument("--keep-awake", action="store_true",
+                    help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
     sections = [args.only] if args.only else ["compute", "wake", "filters", "rates", "wall",
@@ -349,7 +352,7 @@ def main() -> None:
         elif s == "wall":
             bench_wall(args.figures)
         else:
-            bench_timing(args.seconds)
+            bench_timing(args.seconds, args.keep_awake)
     print(f"\n(total {time.time() - t0:.0f} s)")
 
 
