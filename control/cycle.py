@@ -94,13 +94,19 @@ def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta) -> CycleResult:
     return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta, (wx, wy))
 
 
-def _finite(theta_b, omega_b, force_n) -> bool:
-    """All ten inputs finite (x·0 is 0 for a finite x and NaN for ±inf or NaN)."""
+def sensor_finite(theta_b, force_n) -> bool:
+    """All four brake angles and both force components finite (x·0 is 0 for a finite x and
+    NaN for ±inf or NaN)."""
     b0, b1, b2, b3 = theta_b
-    w0, w1, w2, w3 = omega_b
     f0, f1 = force_n
-    return (b0 * 0.0 + b1 * 0.0 + b2 * 0.0 + b3 * 0.0 + w0 * 0.0 + w1 * 0.0 + w2 * 0.0
-            + w3 * 0.0 + f0 * 0.0 + f1 * 0.0) == 0.0
+    return (b0 * 0.0 + b1 * 0.0 + b2 * 0.0 + b3 * 0.0 + f0 * 0.0 + f1 * 0.0) == 0.0
+
+
+def _finite(theta_b, omega_b, force_n) -> bool:
+    """The sensor data and the velocity estimate all finite."""
+    w0, w1, w2, w3 = omega_b
+    return sensor_finite(theta_b, force_n) and (w0 * 0.0 + w1 * 0.0 + w2 * 0.0
+                                                + w3 * 0.0) == 0.0
 
 
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,

@@ -41,7 +41,7 @@ import numpy as np
 
 from device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
 
-from .cycle import CycleConfig, CycleResult, compute_cycle
+from .cycle import CycleConfig, CycleResult, compute_cycle, sensor_finite
 from .estimator import VelocityEstimator, VelocityFilter
 from .experiment import Experiment, Wall
 from .fme import LABELS
@@ -86,18 +86,6 @@ def _quantiles(a: np.ndarray) -> tuple[float, float, float]:
     ks = [int(q * (n - 1)) for q in (0.5, 0.99, 0.999)]
     p = np.partition(a, ks)
     return float(p[ks[0]]), float(p[ks[1]]), float(p[ks[2]])
-
-
-def _finite_frame(frame: SensorFrame) -> bool:
-    """All four angles and both force components finite (no NaN/inf)."""
-    isfinite = math.isfinite
-    for x in frame.theta_b_rad:
-        if not isfinite(x):
-            return False
-    for x in frame.force_n:
-        if not isfinite(x):
-            return False
-    return True
 
 
 @dataclass(frozen=True, slots=True)
@@ -648,7 +636,7 @@ class ControlLoop:
         self._last_frame = frame
         if frame.faults and self.state is not S.FAULTED:
             self._latch(f"amplifier fault bits 0x{frame.faults:x} ({fault_names(frame.faults)})")
-        if not _finite_frame(frame) and self.state is not S.FAULTED:
+        if not sensor_finite(frame.theta_b_rad, frame.force_n) and self.state is not S.FAULTED:
             self._latch("non-finite sensor data (NaN/inf)")
             return None
         est = self._est
