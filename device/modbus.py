@@ -287,13 +287,13 @@ class ModbusDevice:
 
     def _frame_words(self, words) -> SensorFrame:
         """One-span maps: the input span's words (as read) -> SensorFrame, one struct call."""
+        if not self.regmap._in_exact:  # a map the canonical vector does not cover
+            return self._frame({self._in_dec.single.span.unit_id:
+                                (self._in_dec.single.span.address, words)})
         try:
             v = self._in_dec.decode_single(words)
         except RegisterMapError as exc:
             raise DeviceError(f"cannot decode the input image: {exc}") from None
-        if not self.regmap._in_exact:
-            return self._frame({self._in_dec.single.span.unit_id:
-                                (self._in_dec.single.span.address, words)})
         # v is the device.registers._IN_CANON vector
         return self._frame_from(v[0], v[1], v[2], v[3], v[4], (v[5], v[6], v[7], v[8]),
                                 (v[9], v[10]), (v[11], v[12], v[13], v[14]))
