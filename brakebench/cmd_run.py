@@ -54,14 +54,19 @@ def _load_doc(path: str) -> dict:
     return doc
 
 
-def cmd_run(args: argparse.Namespace) -> int:
+def _bench_errors_as_one_line(fn, args: argparse.Namespace) -> int:
+    """Run a subcommand; a BenchError becomes one line on stderr and exit code 1."""
     from runtime.client import BenchError
 
     try:
-        return _run(args)
+        return fn(args)
     except BenchError as exc:
         print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    return _bench_errors_as_one_line(_run, args)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -183,13 +188,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
 
 
 def cmd_timing(args: argparse.Namespace) -> int:
-    from runtime.client import BenchError
-
-    try:
-        return _timing(args)
-    except BenchError as exc:
-        print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
-        return 1
+    return _bench_errors_as_one_line(_timing, args)
 
 
 def _timing(args: argparse.Namespace) -> int:
