@@ -18,7 +18,7 @@ run: $(STAMP)
 	$(VENV)/bin/brakebench serve
 
 test: $(STAMP)
-	$(PY) -m pytest
+	$(VENV)/bin/pytest
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -18,14 +18,11 @@ import os
 import statistics
 import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from control.design import load_design  # noqa: E402
-from control.fme import analyze_points, fme_at_points  # noqa: E402
-from control.optimize import Settings, optimize  # noqa: E402
-from control.workspace import BUILTIN_WORKSPACES, load_workspace, points_from_spec  # noqa: E402
+from brakebench.control.design import load_design
+from brakebench.control.fme import analyze_points, fme_at_points
+from brakebench.control.optimize import Settings, optimize
+from brakebench.control.workspace import BUILTIN_WORKSPACES, load_workspace, points_from_spec
 
 TARGET_EVAL_MS = 5.0
 TARGET_OPT_S = 15.0

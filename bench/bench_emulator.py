@@ -25,13 +25,11 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from control.design import load_design  # noqa: E402
-from control.experiment import Fidelity, parse_hand  # noqa: E402
-from device import registers as R  # noqa: E402
-from emulator import sensors  # noqa: E402
-from emulator.plant import Plant, PlantCommand, PlantConfig, PlantState  # noqa: E402
+from brakebench.control.design import load_design
+from brakebench.control.experiment import Fidelity, parse_hand
+from brakebench.device import registers as R
+from brakebench.emulator import sensors
+from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig, PlantState
 
 DESIGN = load_design("after")
 WALL_X = 0.3
@@ -316,7 +314,7 @@ def _fc23_client(port: int):
 
 
 def target_lockstep_modbus(script: Path) -> None:
-    from emulator.server import spawn_emulator_process
+    from brakebench.emulator.server import spawn_emulator_process
 
     (ws,) = R.DEFAULT_MAP.command_spans()
     (rs,) = R.DEFAULT_MAP.input_spans()
@@ -357,7 +355,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def target_realtime(script: Path, seconds: float) -> None:
-    from emulator.server import spawn_emulator_process
+    from brakebench.emulator.server import spawn_emulator_process
 
     (ws,) = R.DEFAULT_MAP.command_spans()
     (rs,) = R.DEFAULT_MAP.input_spans()
@@ -407,8 +405,8 @@ def target_realtime(script: Path, seconds: float) -> None:
 
 def server_cost() -> None:
     """CPU per FC23 inside the emulator process (no sockets): framing + registers + one period."""
-    from emulator.modbus_tcp import handle_pdu
-    from emulator.server import build_rig
+    from brakebench.emulator.modbus_tcp import handle_pdu
+    from brakebench.emulator.server import build_rig
 
     rig = build_rig(mode="lockstep", script={"hand": HAND_DOC, "fidelity": "rigid"})
     (ws,) = R.DEFAULT_MAP.command_spans()

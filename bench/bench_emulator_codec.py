@@ -5,7 +5,7 @@ Run: ``.venv/bin/python bench/bench_emulator_codec.py [-n 20000] [--repeat 7]``
 Times, in this process and without sockets, what one cycle of the 1 kHz loop spends on
 register words (µs per call, median and min over ``--repeat`` runs of ``-n`` calls):
 
-* ``pack_command`` / ``unpack_inputs`` (``device.registers``, default map), and the
+* ``pack_command`` / ``unpack_inputs`` (``brakebench.device.registers``, default map), and the
   per-signal reference versions ``pack_command_generic`` / ``unpack_inputs_generic``;
 * ``ModbusDevice._command_words`` (clamp + pack) and the decode of one FC23 reply into a
   ``SensorFrame`` (``_frame_words`` where it exists, else ``_frame``);
@@ -41,13 +41,13 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=7, help="runs (default 7)")
     args = ap.parse_args()
 
-    from control.design import load_design
-    from device import registers as R
-    from device.modbus import ModbusDevice
-    from device.profile import load_profile
-    from device.protocol import BrakeCommand
-    from emulator import modbus_tcp
-    from emulator.server import build_rig
+    from brakebench.control.design import load_design
+    from brakebench.device import registers as R
+    from brakebench.device.modbus import ModbusDevice
+    from brakebench.device.profile import load_profile
+    from brakebench.device.protocol import BrakeCommand
+    from brakebench.emulator import modbus_tcp
+    from brakebench.emulator.server import build_rig
 
     design = load_design("after")
     m = R.DEFAULT_MAP

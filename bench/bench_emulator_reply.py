@@ -32,7 +32,7 @@ def serve(argv: list[str]) -> int:
     """Child: the emulator CLI with phase timers; prints the samples (us) on exit."""
     import atexit
 
-    from emulator import modbus_tcp, rig, server
+    from brakebench.emulator import modbus_tcp, rig, server
 
     clock = time.perf_counter
     stats: dict[str, list[float]] = {"pdu": [], "catchup": [], "data_received": [], "age": []}
@@ -90,15 +90,13 @@ def main() -> int:
     ap.add_argument("-n", type=int, default=5000, help="FC23 transactions (default 5000)")
     ap.add_argument("--fifo", action="store_true", help="SCHED_FIFO 40 for both processes")
     args = ap.parse_args()
+    from brakebench.device import registers as R
     from pymodbus.client import ModbusTcpClient
-
-    from device import registers as R
 
     if args.fifo:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(40))
-    env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     cmd = [sys.executable, __file__, "--serve", "--port", "0", "--mode", "realtime"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     port = int(line.split("listening on", 1)[1].split()[0].rsplit(":", 1)[1])
     m = R.DEFAULT_MAP

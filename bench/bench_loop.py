@@ -21,18 +21,15 @@ import time
 from pathlib import Path
 
 import numpy as np
+from brakebench.control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from brakebench.control.design import load_design
+from brakebench.control.estimator import VelocityEstimator, VelocityFilter
+from brakebench.control.experiment import parse_experiment, parse_wall
+from brakebench.control.fme import LABELS
+from brakebench.control.kinematics import brake_angles, inverse_kinematics
+from brakebench.control.passive import ControlParams
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy  # noqa: E402
-from control.design import load_design  # noqa: E402
-from control.estimator import VelocityEstimator, VelocityFilter  # noqa: E402
-from control.experiment import parse_experiment, parse_wall  # noqa: E402
-from control.fme import LABELS  # noqa: E402
-from control.kinematics import brake_angles, inverse_kinematics  # noqa: E402
-from control.passive import ControlParams  # noqa: E402
-
 EXAMPLE = ROOT / "examples" / "wall_following.json"
 PAPER_GAMMA_MAX_DEG = 65.8
 
@@ -166,10 +163,10 @@ class MemorySink:
 
 def run_lockstep(doc: dict, design: str, controller: str, rate_hz: float = 1000.0):
     """§8 in lockstep against the in-thread emulator; returns (summary, columns)."""
-    from control.loop import ControlLoop, LoopConfig
-    from device.modbus import ModbusDevice
-    from device.profile import load_profile
-    from emulator.server import run_emulator_in_thread
+    from brakebench.control.loop import ControlLoop, LoopConfig
+    from brakebench.device.modbus import ModbusDevice
+    from brakebench.device.profile import load_profile
+    from brakebench.emulator.server import run_emulator_in_thread
 
     doc = {**doc, "design": design, "controller": controller, "control_rate_hz": rate_hz}
     exp = parse_experiment(doc)
@@ -224,7 +221,7 @@ def bench_rates() -> None:
 
 # ------------------------------------------------------------------------------ timing
 def bench_timing(seconds: float, keep_awake: bool = False) -> None:
-    from brakebench.cmd_run import measure_timing
+    from brakebench.cli.cmd_run import measure_timing
 
     print(f"\n## Loop timing over Modbus TCP against the realtime emulator (bench and emulator "
           f"in their own processes; CPU shared with other work; {seconds:g} s at 1 kHz, "

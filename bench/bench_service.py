@@ -2,16 +2,16 @@
 1 and 10 viewers, the loop's own figures meanwhile, and log size/throughput of 1 kHz telemetry.
 
     .venv/bin/python bench/bench_service.py [--seconds 10] [--rig emulator|fake] [--history 200]
-                                            [--service-root OTHER_CHECKOUT]
+                                            [--python OTHER_VENV/bin/python]
 
 Starts ``brakebench serve`` (its own process; the bench process and the emulator are its
 children) on a free loopback port with a scratch data dir holding a history of ``--history``
 finished experiments with summaries, runs one long experiment so the loop is busy, and drives
 the load from this process. Next to the latencies it gives the service process's CPU time per
-request (from /proc, less its idle rate), which the other engineers' load on a shared machine
-disturbs far less than latency. ``--service-root`` runs the service from another checkout
-(e.g. main) with this script, for an A/B. Prints Markdown tables. The machine is shared: read
-every figure as one sample of a noisy quantity.
+request (from /proc, less its idle rate), which other load on a shared machine disturbs far less
+than latency. ``--python`` runs the service with another checkout's interpreter (its own
+``.venv/bin/python``, where that checkout is installed) with this script, for an A/B. Prints
+Markdown tables. The machine is shared: read every figure as one sample of a noisy quantity.
 """
 
 from __future__ import annotations
@@ -35,16 +35,13 @@ import numpy as np
 import websockets
 
 ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(ROOT))
 
 
 def start_service(data: Path, rig: str, mode: str,
-                  root: Path = ROOT) -> tuple[subprocess.Popen, str, str]:
-    env = {**os.environ, "PYTHONPATH": str(root)}
-    p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
+                  python: str = sys.executable) -> tuple[subprocess.Popen, str, str]:
+    p = subprocess.Popen([python, "-m", "brakebench", "serve", "--port", "0",
                           "--data-dir", str(data), "--rig", rig, "--emulator-mode", mode],
-                         stdout=subprocess.PIPE, text=True, cwd=root, start_new_session=True,
-                         env=env)
+                         stdout=subprocess.PIPE, text=True, cwd=data.parent, start_new_session=True)
     line = p.stdout.readline()
     m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
     if not m:
@@ -60,7 +57,7 @@ HAND = {"start_m": [0.39, 0.0], "segments": [
 
 def seed_history(data: Path, n: int) -> None:
     """``n`` finished experiments with documents and summaries shaped like the loop's."""
-    from service.store import Store
+    from brakebench.service.store import Store
 
     data.mkdir(parents=True, exist_ok=True)
     store = Store(data / "brakebench.sqlite3")
@@ -198,8 +195,8 @@ async def ws_viewers(base: str, token: str, n: int, seconds: float) -> list[dict
 
 def log_writer_throughput(rows: int = 60_000) -> dict:
     """LogWriter on its own: one minute of 1 kHz rows pushed as fast as possible."""
-    from control.loop import LOG_COLUMNS
-    from runtime.logwriter import LogWriter
+    from brakebench.control.loop import LOG_COLUMNS
+    from brakebench.runtime.logwriter import LogWriter
 
     with tempfile.TemporaryDirectory() as d:
         w = LogWriter(d)
@@ -228,15 +225,15 @@ def main() -> int:
                     help="emulator mode (default realtime, as make run)")
     ap.add_argument("--history", type=int, default=200,
                     help="finished experiments (with summaries) in the history (default 200)")
-    ap.add_argument("--service-root", type=Path, default=ROOT,
-                    help="checkout to run the service from (default: this one)")
+    ap.add_argument("--python", default=sys.executable,
+                    help="interpreter to run the service with (default: this one)")
     args = ap.parse_args()
     T = args.seconds
     load_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
         seed_history(data, args.history)
-        proc, base, token = start_service(data, args.rig, args.mode, args.service_root.resolve())
+        proc, base, token = start_service(data, args.rig, args.mode, args.python)
         try:
             c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
                              timeout=30)
@@ -315,7 +312,7 @@ def main() -> int:
     print(f"# bench_service — rig {args.rig} ({args.mode}), {T:g} s per phase, "
           f"{os.cpu_count()} CPUs, load average {load_start:.1f} at the start, "
           f"{os.getloadavg()[0]:.1f} at the end (shared with other engineers: noisy); "
-          f"service from {args.service_root.resolve().name}, history {args.history}\n")
+          f"service from {args.python}, history {args.history}\n")
     print("## API latency (paced load from a separate process; from scheduled send time)\n")
     print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors | "
           "service CPU ms/req |")

@@ -1,7 +1,7 @@
 """Controller 2, ``approximation`` — force approximation in the passive FME (§3.1, Figs. 2, 4).
 
 Eq. (1) leaves each brake one allowed torque sign s_i (from its velocity in slip, from the
-hand torque in stick; see :mod:`control.passive`), hence one available reference force
+hand torque in stick; see :mod:`brakebench.control.passive`), hence one available reference force
 R_i = s_i W_i per brake (both ±W_i for a sticking brake nobody pushes). Their non-negative
 combinations are the passive FME of this instant (§5.2: three adjacent regions when all four
 brakes slip).
@@ -40,7 +40,7 @@ from .passive import (
 def available_forces(wx, wy, signs, w_dir=None) -> list[tuple[float, int, int, float]]:
     """(angle, brake, sign, |W_i|) of each reference force Eq. (1) allows this cycle.
 
-    ``w_dir`` — :func:`control.passive.w_angles` of the same W, if already computed."""
+    ``w_dir`` — :func:`brakebench.control.passive.w_angles` of the same W, if already computed."""
     out = []
     for i in range(4):
         n = math.hypot(wx[i], wy[i])

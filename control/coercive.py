@@ -23,7 +23,7 @@ issue text says "locking the other brakes"; the paper (§7) activates *only* the
 locking a second brake would leave the 2-DOF handle no path at all — so the others are released.
 
 Out of contact, or with no usable hand-force direction, or when no reference force meets the
-rule with γ < 90°, it falls back to :func:`control.approximation.approximate`.
+rule with γ < 90°, it falls back to :func:`brakebench.control.approximation.approximate`.
 """
 
 from __future__ import annotations

@@ -4,8 +4,8 @@
        → currents (|τ|/K_t, clamped to the profile's limits)
 
 :func:`compute_cycle` is the plain-float fast path used by the loop; :func:`compute_cycle_numpy`
-does the kinematics with the vectorised :mod:`control.kinematics` functions (N = 1) and exists
-to check and to benchmark the fast path (``bench/bench_loop.py``).
+does the kinematics with the vectorised :mod:`brakebench.control.kinematics` functions (N = 1) and
+exists to check and to benchmark the fast path (``bench/bench_loop.py``).
 """
 
 from __future__ import annotations

@@ -10,8 +10,8 @@ A design is a small JSON file::
      "plant": {...}}
 
 Only ``l_m`` and ``k`` are required. ``assembly.elbow1`` picks the working mode (see
-:mod:`control.kinematics`); chain 2 always bends to the opposite side. ``limits`` and ``plant``
-are used by the emulator and the control loop; their defaults are documented in
+:mod:`brakebench.control.kinematics`); chain 2 always bends to the opposite side. ``limits`` and
+``plant`` are used by the emulator and the control loop; their defaults are documented in
 ``docs/mechanism.md``.
 """
 
@@ -176,7 +176,7 @@ def load_design(spec: str | Path) -> Design:
     """A built-in design name (``before``, ``after``) or a path to a JSON design file."""
     s = str(spec)
     if s in BUILTIN_DESIGNS:
-        text = resources.files("control.designs").joinpath(f"{s}.json").read_text()
+        text = resources.files("brakebench.control.designs").joinpath(f"{s}.json").read_text()
         return design_from_dict(json.loads(text), default_name=s)
     p = Path(s)
     if not p.is_file():

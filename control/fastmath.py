@@ -1,7 +1,7 @@
 """Plain-float per-cycle kinematics for the control loop (one pose, no numpy).
 
-The vectorised functions in :mod:`control.kinematics` cost tens of microseconds per call on a
-single pose because every numpy operation on a 2×4 array carries ~1 µs of call overhead. The
+The vectorised functions in :mod:`brakebench.control.kinematics` cost tens of microseconds per call
+on a single pose because every numpy operation on a 2×4 array carries ~1 µs of call overhead. The
 loop needs one pose per cycle, so this module repeats the same formulas on Python floats:
 
 * :func:`pose_from_brakes` — Eqs. (10–11) inverted (Φ = M⁻¹ θB) and the handle P on link 3;
@@ -96,7 +96,8 @@ def handle_velocity_f(jt, D: float, dtheta1: float, dtheta2: float) -> tuple[flo
 
 
 def force_map_f(design: Design, theta) -> FastForceMap:
-    """The formulas of :func:`control.kinematics.scaled_jacobians` and ``force_map`` on floats."""
+    """The formulas of :func:`brakebench.control.kinematics.scaled_jacobians` and ``force_map`` on
+    floats."""
     wx, wy, jt, D, singular = force_map_tuple(design, theta)
     return FastForceMap(wx=wx, wy=wy, jt=jt, D=D, singular=singular)
 
@@ -104,7 +105,7 @@ def force_map_f(design: Design, theta) -> FastForceMap:
 def closure_terms(l_m, s1, c1, s2, c2, s13, c13, s24, c24):
     """D = l3 l4 sin(φ3 − φ4) and D·J_G's rows 3, 4 (a31, a32, a41, a42) on floats.
 
-    The formulas of :func:`control.kinematics.scaled_jacobians`: the closure solved for
+    The formulas of :func:`brakebench.control.kinematics.scaled_jacobians`: the closure solved for
     θ̇3, θ̇4 (Eq. 12) with adj(K) = [[−l4 c24, −l4 s24], [−l3 c13, −l3 s13]]. Shared by the
     loop's fast path and the emulator's per-step kinematics (``emulator/kin.py``).
     """

@@ -38,8 +38,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
-
-from device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
+from brakebench.device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
 
 from .cycle import CycleConfig, CycleResult, compute_cycle, sensor_finite
 from .estimator import VelocityEstimator, VelocityFilter
@@ -160,7 +159,7 @@ class _Request:
 
 
 class ControlLoop:
-    """The loop thread around :func:`control.cycle.compute_cycle`."""
+    """The loop thread around :func:`brakebench.control.cycle.compute_cycle`."""
 
     def __init__(self, device: Device, cycle: CycleConfig, cfg: LoopConfig | None = None,
                  walls: Sequence[Wall] = (), sink: LogSink | None = None,

@@ -1,6 +1,6 @@
 """The loop's states, transition table, log columns and experiment book-keeping (pure).
 
-Split out of :mod:`control.loop` (which keeps the thread, the clock and the OS calls).
+Split out of :mod:`brakebench.control.loop` (which keeps the thread, the clock and the OS calls).
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
-from device.registers import FaultBits
+from brakebench.device.registers import FaultBits
 
 from .experiment import Experiment, Wall
 from .fme import LABELS

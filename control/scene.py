@@ -1,8 +1,8 @@
 """The virtual scene: frictionless half-plane walls and the desired handle force F_d.
 
 A wall is a point and a unit normal pointing *out* of the wall (see
-:class:`control.experiment.Wall`). Inside a wall the desired force is the spring along the
-normal, F_d = k·penetration·n (§8: k = 1e7 N/m, no damping, no friction); an optional damper
+:class:`brakebench.control.experiment.Wall`). Inside a wall the desired force is the spring along
+the normal, F_d = k·penetration·n (§8: k = 1e7 N/m, no damping, no friction); an optional damper
 adds −c (v·n) n, clipped so that a wall never pulls the handle in. Several walls add up.
 Plain floats: this runs once per control cycle.
 """

@@ -1,1 +1,1 @@
-"""Device layer: the register map (``device.registers``) and the rig interface."""
+"""Device layer: the register map (``brakebench.device.registers``) and the rig interface."""

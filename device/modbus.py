@@ -9,9 +9,9 @@
   transport error closes the socket, so no late reply can be mistaken for the next one;
   reconnecting is the caller's business, outside the hot path (the loop does it while
   faulted).
-* Register words go through the compiled span codec (:mod:`device.spancodec`): the command
-  block packs and the input image decodes in one ``struct`` call each, bit-identical to the
-  per-signal codec of :mod:`device.registers`.
+* Register words go through the compiled span codec (:mod:`brakebench.device.spancodec`): the
+  command block packs and the input image decodes in one ``struct`` call each, bit-identical to the
+  per-signal codec of :mod:`brakebench.device.registers`.
 * Encoder counts (int32, wrapping) are unwrapped into multi-turn angles with
   ``counts_delta``; plant time (uint32 µs) with ``u32_delta``. Both restart on ``connect``.
 * ``io_wait`` (profile): ``"block"`` is pymodbus' own receive (``select(2)`` with the

@@ -20,12 +20,12 @@ A profile is a JSON file (every field optional; defaults fit the emulator)::
 
 ``io_wait``: ``"block"`` waits for each reply in ``select(2)`` (the thread sleeps); ``"poll"``
 polls the non-blocking socket until the reply (the thread spins and its core stays busy for
-the round trip; after ``device.modbus.POLL_SPIN_S`` = 1 ms it waits in ``select(2)`` for the
-rest of ``timeout_s``). On a VM whose idle vCPUs halt, code right after a blocking
+the round trip; after ``brakebench.device.modbus.POLL_SPIN_S`` = 1 ms it waits in ``select(2)`` for
+the rest of ``timeout_s``). On a VM whose idle vCPUs halt, code right after a blocking
 wait runs several times slower than after a spin; see docs/emulator.md ("The client's
 receive wait") for the measured effect. The timeout semantics are the same in both modes.
 
-Missing electrical limits default to the design's :class:`control.design.Limits`.
+Missing electrical limits default to the design's :class:`brakebench.control.design.Limits`.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """The rig as the control loop sees it: one small interface, no Modbus in sight.
 
-Implementations: :class:`device.modbus.ModbusDevice` (pymodbus over TCP, one FC23 per cycle
-on a contiguous process image) and :class:`device.fake.FakeDevice` (in memory, records every
-write). The loop, its tests and the bench process use only :class:`Device`.
+Implementations: :class:`brakebench.device.modbus.ModbusDevice` (pymodbus over TCP, one FC23 per
+cycle on a contiguous process image) and :class:`brakebench.device.fake.FakeDevice` (in memory,
+records every write). The loop, its tests and the bench process use only :class:`Device`.
 
 Units: brake-shaft angles in radians (multi-turn, unwrapped from the int32 encoder counts and
 converted with the profile's resolution and signs), handle force in newtons (the force the hand

@@ -1,4 +1,5 @@
-"""Compiled whole-span register codec: the per-cycle fast path of :mod:`device.registers`.
+"""Compiled whole-span register codec: the per-cycle fast path of
+:mod:`brakebench.device.registers`.
 
 A :class:`SpanCodec` compiles the signals of one block inside one contiguous span (say the
 default map's 25-word input image) to a single ``struct.Struct`` - big-endian words, the

@@ -1,4 +1,4 @@
-"""``python -m emulator``: the same as ``brakebench emulator``."""
+"""``python -m brakebench.emulator``: the same as ``brakebench emulator``."""
 
 from __future__ import annotations
 

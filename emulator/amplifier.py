@@ -1,8 +1,8 @@
 """The brake amplifier: command gating, comms watchdog and latched faults.
 
 Time is passed in (seconds, any monotonic origin). Semantics are those documented in
-:mod:`device.registers`: a valid command is one whose heartbeat differs from the previous one;
-FAULT_RESET clears latched faults on its rising edge unless their cause persists (e-stop
+:mod:`brakebench.device.registers`: a valid command is one whose heartbeat differs from the previous
+one; FAULT_RESET clears latched faults on its rising edge unless their cause persists (e-stop
 pressed, injected amplifier fault); the watchdog arms on the first valid command; with any
 fault latched, or ENABLE clear, every coil current is zero.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from device.registers import CommandBits, FaultBits, StatusBits
+from brakebench.device.registers import CommandBits, FaultBits, StatusBits
 
 ZERO4 = (0.0, 0.0, 0.0, 0.0)
 

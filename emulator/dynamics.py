@@ -1,7 +1,7 @@
 """Inertia and damping of the closed chain in the coordinates q = (theta1, theta2).
 
 Kinetic energy T = 1/2 q_dot^T M(q) q_dot with (defaults in ``Design.plant``, see
-:class:`control.design.PlantParams`):
+:class:`brakebench.control.design.PlantParams`):
 
 * links 1, 2: uniform rods pivoting at O (I = m l^2 / 3);
 * link 3: uniform rod from A of length max(l3, l5) (it carries the handle), link 4: rod from B;
@@ -13,12 +13,12 @@ Kinetic energy T = 1/2 q_dot^T M(q) q_dot with (defaults in ``Design.plant``, se
 
 Centrifugal/Coriolis terms are not modelled: at the bench's hand speeds (<= 0.2 m/s) they are
 below 0.1 N. The integrator instead keeps the kinetic energy exact across the change of M(q)
-within a step (see :mod:`emulator.plant`), so the model stays passive.
+within a step (see :mod:`brakebench.emulator.plant`), so the model stays passive.
 """
 
 from __future__ import annotations
 
-from control.design import Design
+from brakebench.control.design import Design
 
 from .kin import Kin
 

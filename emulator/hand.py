@@ -1,9 +1,9 @@
 """The scripted operator's hand: a moving target, an impedance pulling the handle to it, a press.
 
 The hand force on the handle is F = K (x_target - p) + B (v_target - p_dot) + press_n
-(K, B from :class:`control.experiment.HandScript`; press_n from the active segment). Segments
-run one after another from ``start_m``: ``hold`` keeps the target still, ``line`` moves it to
-``to_m`` at ``speed_m_per_s``, ``circle`` runs ``turns`` turns (counter-clockwise for > 0)
+(K, B from :class:`brakebench.control.experiment.HandScript`; press_n from the active segment).
+Segments run one after another from ``start_m``: ``hold`` keeps the target still, ``line`` moves it
+to ``to_m`` at ``speed_m_per_s``, ``circle`` runs ``turns`` turns (counter-clockwise for > 0)
 around ``center_m`` starting at the polar angle of the current target (the target is put on
 the circle first, so a script should start on it), ``follow_wall`` moves it along
 ``direction`` for ``duration_s`` while pressing (as in the paper's Sec. 8: press along +x,
@@ -16,7 +16,7 @@ import bisect
 import math
 from dataclasses import dataclass
 
-from control.experiment import HandScript
+from brakebench.control.experiment import HandScript
 
 
 @dataclass(frozen=True, slots=True)

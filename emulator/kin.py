@@ -1,12 +1,12 @@
 """Scalar (plain-float) evaluation of the 5-bar kinematics for the per-step plant.
 
-The formulas are those of :mod:`control.kinematics` (forward closure by the law of cosines,
-the D-scaled Jacobian terms of ``_jacobian_terms``, the tendon map M of Eqs. 10-11), evaluated
-for *one* configuration with Python floats: a numpy call on a 1-element batch costs ~10 us
+The formulas are those of :mod:`brakebench.control.kinematics` (forward closure by the law of
+cosines, the D-scaled Jacobian terms of ``_jacobian_terms``, the tendon map M of Eqs. 10-11),
+evaluated for *one* configuration with Python floats: a numpy call on a 1-element batch costs ~10 us
 of overhead each, and the plant takes one step every few hundred microseconds. The test
-``tests/test_emulator_plant.py`` checks these against :mod:`control.kinematics` at random poses,
-so the two cannot drift apart. Initialisation (inverse kinematics of the start point) uses
-:mod:`control.kinematics` directly.
+``tests/test_emulator_plant.py`` checks these against :mod:`brakebench.control.kinematics` at random
+poses, so the two cannot drift apart. Initialisation (inverse kinematics of the start point) uses
+:mod:`brakebench.control.kinematics` directly.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from control.design import Design
-from control.fastmath import closure_terms
+from brakebench.control.design import Design
+from brakebench.control.fastmath import closure_terms
 
 
 class Kin(NamedTuple):
@@ -46,7 +46,8 @@ class Kin(NamedTuple):
 
 
 def closure(l_m, theta1: float, theta2: float, assembly: float):
-    """Link-3 direction from the actuated angles (as ``control.kinematics.forward_kinematics``).
+    """Link-3 direction from the actuated angles (as
+    ``brakebench.control.kinematics.forward_kinematics``).
 
     Returns (c13, s13, c24, s24, cos_margin) or None when links 3, 4 cannot close; cos_margin
     is 1 - |cos| of the angle at A of the triangle A-B-C (0 at the parallel singularity).
@@ -117,13 +118,13 @@ def kin_at(
 def brake_angles(
     design: Design, theta1: float, theta2: float, theta3: float, theta4: float
 ) -> tuple[float, float, float, float]:
-    """theta_B = M Phi (``control.kinematics.brake_angles`` for one pose)."""
+    """theta_B = M Phi (``brakebench.control.kinematics.brake_angles`` for one pose)."""
     k1, k2, k3, k4 = design.k
     return (theta1 / k1, theta2 / k2, theta1 + theta3 / k3, theta2 + theta4 / k4)
 
 
 def inverse(design: Design, px: float, py: float):
-    """Working-mode inverse kinematics of one point (``control.kinematics.pose_trig``).
+    """Working-mode inverse kinematics of one point (``brakebench.control.kinematics.pose_trig``).
 
     Returns (theta1, theta2, c13, s13, c24, s24) or None when the point is out of reach.
     """

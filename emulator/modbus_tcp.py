@@ -21,7 +21,7 @@ import struct
 import time
 from collections.abc import Callable
 
-from device.registers import TEST_UNIT_ID
+from brakebench.device.registers import TEST_UNIT_ID
 
 from .rig import ILLEGAL_FUNCTION, ILLEGAL_VALUE, EmulatedRig, ModbusError
 

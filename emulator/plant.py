@@ -4,15 +4,17 @@ Time is passed in, never read from a clock; a :class:`Plant` holds only constant
 hand trajectory, configuration), a :class:`PlantState` is an immutable value, so the same
 seed, script and commands give bit-identical trajectories.
 
-Fidelity (:class:`control.experiment.Fidelity`):
+Fidelity (:class:`brakebench.control.experiment.Fidelity`):
 
 * ``kinematic`` - the handle follows the hand target exactly (inverse kinematics each step);
   the force sensor reads the press plus the (quasi-static) reaction of the slipping brakes.
   For FME maps and UI demos; costs one IK per step.
-* ``rigid`` - 2-DOF closed-chain dynamics (:mod:`emulator.dynamics`), brakes with dry friction
-  (:mod:`emulator.friction`), the hand as an impedance (:mod:`emulator.hand`). Options:
-  ``brake_lag`` (first-order lag of the brake torque, ``PlantConfig.brake_time_constant_s``),
-  ``encoder_quantisation`` and ``sensor_noise`` (:mod:`emulator.sensors`).
+* ``rigid`` - 2-DOF closed-chain dynamics (:mod:`brakebench.emulator.dynamics`), brakes with dry
+  friction (:mod:`brakebench.emulator.friction`), the hand as an impedance
+  (:mod:`brakebench.emulator.hand`).
+  Options: ``brake_lag`` (first-order lag of the brake torque,
+  ``PlantConfig.brake_time_constant_s``), ``encoder_quantisation`` and ``sensor_noise``
+  (:mod:`brakebench.emulator.sensors`).
 
 One rigid step (semi-implicit Euler, all stiff parts implicit):
 
@@ -37,10 +39,9 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numpy as np
-
-from control import kinematics as K
-from control.design import Design
-from control.experiment import Fidelity, HandScript
+from brakebench.control import kinematics as K
+from brakebench.control.design import Design
+from brakebench.control.experiment import Fidelity, HandScript
 
 from . import kin as kn
 from .dynamics import damping_matrix, energy, mass_matrix

@@ -1,9 +1,9 @@
 """The emulated rig behind the registers: plant + amplifier + sensors + fault injection.
 
 :class:`EmulatedRig` answers register reads and writes (addresses and encodings only from
-:mod:`device.registers`) and advances the plant: in ``lockstep`` by one control period per valid
-command, in ``realtime`` up to a wall-clock time given by the caller. It is single-threaded
-(the server calls it from its event loop) and takes the time as an argument.
+:mod:`brakebench.device.registers`) and advances the plant: in ``lockstep`` by one control period
+per valid command, in ``realtime`` up to a wall-clock time given by the caller. It is
+single-threaded (the server calls it from its event loop) and takes the time as an argument.
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import operator
 import random
 from dataclasses import dataclass
 
-from control.design import Design
-from device import registers as R
+from brakebench.control.design import Design
+from brakebench.device import registers as R
 
 from . import sensors
 from .amplifier import Amplifier
@@ -58,8 +58,8 @@ ILLEGAL_FUNCTION, ILLEGAL_ADDRESS, ILLEGAL_VALUE, GATEWAY_TARGET = 1, 2, 3, 0x0B
 
 class _InputImage:
     """Writes the input signals into the register images with one compiled codec call per
-    input span (``device.spancodec.SpanCodec``; the same words as ``encode_into``, which the
-    test suite checks). Spans whose gaps hold registers of another block are left to
+    input span (``brakebench.device.spancodec.SpanCodec``; the same words as ``encode_into``, which
+    the test suite checks). Spans whose gaps hold registers of another block are left to
     ``encode_into``."""
 
     def __init__(self, regmap: R.RegisterMap, names: tuple[str, ...]):

@@ -1,7 +1,7 @@
 """A scene: what the emulator must model for one experiment (hand script, fidelity, seed).
 
-A script file is either a whole experiment document (:mod:`control.experiment`) or just its
-``hand`` object (recognised by its ``start_m`` key). The scene enables only what it needs:
+A script file is either a whole experiment document (:mod:`brakebench.control.experiment`) or just
+its ``hand`` object (recognised by its ``start_m`` key). The scene enables only what it needs:
 when the document gives no ``fidelity``, a scene with walls gets ``rigid`` (brakes must be able
 to stop the handle) and one without walls ``kinematic`` (the handle just follows the hand,
 enough for FME maps and UI demos).
@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from control.experiment import (
+from brakebench.control.experiment import (
     ExperimentError,
     Fidelity,
     HandScript,

@@ -2,7 +2,7 @@
 
 Use from tests and other layers::
 
-    from emulator.server import run_emulator_in_thread, spawn_emulator_process
+    from brakebench.emulator.server import run_emulator_in_thread, spawn_emulator_process
 
     with run_emulator_in_thread(design="after", mode="lockstep", script="exp.json") as emu:
         emu.port                         # bound on 127.0.0.1, port chosen by the OS (port=0)
@@ -22,14 +22,14 @@ In-thread only: ``regmap`` (default DEFAULT_MAP; SPLIT_MAP serves units 1-3).
 
 Realtime mode needs its own process to keep up (the GIL; see FINDINGS): use
 ``spawn_emulator_process`` for loop-timing work, ``run_emulator_in_thread`` for lockstep tests.
-The register map and its semantics are in :mod:`device.registers` / ``docs/registers.md``.
+The register map and its semantics are in :mod:`brakebench.device.registers` /
+``docs/registers.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
-import os
 import selectors
 import signal
 import subprocess
@@ -40,9 +40,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from control.design import Design, load_design
-from control.experiment import Fidelity, HandScript, parse_fidelity
-from device import registers as R
+from brakebench.control.design import Design, load_design
+from brakebench.control.experiment import Fidelity, HandScript, parse_fidelity
+from brakebench.device import registers as R
 
 from .modbus_tcp import ModbusServerProtocol
 from .plant import INTEGRATORS, PlantConfig
@@ -80,7 +80,7 @@ def build_rig(
     if design is None:
         design = scene.design if scene.design is not None else "after"
     if isinstance(design, dict):
-        from control.design import design_from_dict
+        from brakebench.control.design import design_from_dict
 
         design = design_from_dict(design)
     if not isinstance(design, Design):
@@ -271,7 +271,7 @@ def _cli_args(kw: dict[str, Any]) -> list[str]:
 
 
 class EmulatorProcess:
-    """An emulator in a child process (``python -m emulator``)."""
+    """An emulator in a child process (``python -m brakebench.emulator``)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, **kw):
         cmd = [
@@ -284,12 +284,7 @@ class EmulatorProcess:
             str(port),
             *_cli_args(kw),
         ]
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parents[1])
-        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
-        self.proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env
-        )
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
         if "listening on" not in line:
             err = self.proc.stderr.read() if self.proc.poll() is not None else ""
@@ -414,7 +409,8 @@ def run_from_args(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m emulator", description="brakebench plant emulator")
+    p = argparse.ArgumentParser(prog="python -m brakebench.emulator",
+                                description="brakebench plant emulator")
     add_arguments(p)
     args = p.parse_args(argv)
     try:

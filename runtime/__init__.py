@@ -1,4 +1,4 @@
 """The bench process: the control loop in its own interpreter, and the client to drive it.
 
-Use :class:`runtime.client.BenchClient`; everything else is the process's inside.
+Use :class:`brakebench.runtime.client.BenchClient`; everything else is the process's inside.
 """

@@ -1,10 +1,10 @@
 """The bench process: device, control-loop thread, command channel, telemetry, log writer.
 
-Started by :meth:`runtime.client.BenchClient.spawn` as ``python -m runtime.benchproc``. It
-reads one JSON line of configuration on stdin, opens a ``multiprocessing.connection``
-listener on 127.0.0.1 (port chosen by the OS, authenticated with the key from the config),
-prints ``{"address": [host, port], "pid": …}`` on stdout and serves requests until told to
-close or until its parent's channel goes away.
+Started by :meth:`brakebench.runtime.client.BenchClient.spawn` as
+``python -m brakebench.runtime.benchproc``. It reads one JSON line of configuration on stdin,
+opens a ``multiprocessing.connection`` listener on 127.0.0.1 (port chosen by the OS, authenticated
+with the key from the config), prints ``{"address": [host, port], "pid": …}`` on stdout and serves
+requests until told to close or until its parent's channel goes away.
 
 The loop has this interpreter to itself apart from the request thread, which only copies
 small dicts: the service's HTTP load lives in another process (FINDINGS: sharing the GIL with
@@ -31,12 +31,12 @@ from multiprocessing.connection import Listener
 from pathlib import Path
 from typing import Any
 
-from control.cycle import CycleConfig
-from control.design import Design, design_from_dict, load_design
-from control.experiment import ExperimentError, parse_experiment, parse_wall
-from control.loop import ControlLoop, LoopConfig, LoopRefused, State
-from control.passive import ControlParams
-from device.profile import load_profile
+from brakebench.control.cycle import CycleConfig
+from brakebench.control.design import Design, design_from_dict, load_design
+from brakebench.control.experiment import ExperimentError, parse_experiment, parse_wall
+from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
+from brakebench.control.passive import ControlParams
+from brakebench.device.profile import load_profile
 
 from .logwriter import LogWriter
 from .logwriter import log_files as _log_files
@@ -65,7 +65,7 @@ def helper_threads_realtime() -> dict:
     for the GIL until that thread runs again - an unbounded priority inversion (seen as 50 ms+
     stalls and comms-watchdog faults while the service was under load). At SCHED_FIFO they run
     whenever they are runnable, so the GIL comes back within the switch interval.
-    Children started later are reset to SCHED_OTHER (``runtime.emulatorproc``).
+    Children started later are reset to SCHED_OTHER (``brakebench.runtime.emulatorproc``).
     """
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HELPER_FIFO_PRIORITY))
@@ -118,12 +118,12 @@ class Bench:
     # -- the rig
     def _make_device(self, scene_doc: dict | None):
         if self.rig == "fake":
-            from device.fake import FakeDevice
+            from brakebench.device.fake import FakeDevice
 
             from .fakerig import fake_frame_fn
 
             return FakeDevice(period_s=1.0 / self.rate_hz, frame_fn=fake_frame_fn(self.design))
-        from device.modbus import ModbusDevice
+        from brakebench.device.modbus import ModbusDevice
 
         lockstep = self.mode == "lockstep"
         # lockstep replies wait on the CPU, not on a deadline: a generous timeout

@@ -6,8 +6,8 @@
     summary = client.wait_experiment(timeout_s=60)
     client.close()
 
-The bench process (``python -m runtime.benchproc``) runs the device, the loop thread and the
-log writer; this object holds one authenticated ``multiprocessing.connection`` channel to it
+The bench process (``python -m brakebench.runtime.benchproc``) runs the device, the loop thread
+and the log writer; this object holds one authenticated ``multiprocessing.connection`` channel to it
 (127.0.0.1, port chosen by the OS) and is safe to share between threads (calls are
 serialised). Errors: ``ValueError`` for bad input (the message starts with the field name),
 :class:`BenchError` when the state does not allow a request or the process is gone.
@@ -41,7 +41,7 @@ EMULATOR_MODES = ("realtime", "lockstep")
 def _validate_rig(rig: str) -> None:
     if rig in RIG_KINDS:
         return
-    from device.modbus import parse_rig_url
+    from brakebench.device.modbus import parse_rig_url
 
     parse_rig_url(rig)  # ValueError naming "rig"
 
@@ -67,14 +67,14 @@ class BenchClient:
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
         ``emulator_options`` (extra keyword arguments of
-        ``emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``) are
+        ``brakebench.emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``) are
         additions to the contract with defaults, as is ``emulator_fifo`` (realtime emulator at
         SCHED_FIFO 40, just below the loop — for timing runs). ``rig="fake"`` is a motionless
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.
         ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE busy loop
-        per CPU for the bench's lifetime (``runtime.keepawake``; off by default).
+        per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by default).
         """
         _validate_rig(rig)
         if emulator_mode not in EMULATOR_MODES:
@@ -84,8 +84,8 @@ class BenchClient:
                 50.0 <= rate_hz <= 5000.0):
             raise ValueError(f"rate_hz: must be in [50, 5000] Hz, got {rate_hz!r}")
         # fail early, in the caller's process, on a bad design or profile
-        from control.design import design_from_dict, load_design
-        from device.profile import load_profile
+        from brakebench.control.design import design_from_dict, load_design
+        from brakebench.device.profile import load_profile
 
         d = design_from_dict(design) if isinstance(design, dict) else load_design(design)
         load_profile(profile, d.limits)
@@ -96,11 +96,8 @@ class BenchClient:
                "emulator_options": dict(emulator_options or {}),
                "emulator_fifo": bool(emulator_fifo), "scene": scene,
                "keep_awake": bool(keep_awake)}
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        proc = subprocess.Popen([sys.executable, "-m", "runtime.benchproc"], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, env=env, text=True)
+        proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
+                                stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None
         proc.stdin.write(json.dumps(cfg) + "\n")
         proc.stdin.flush()
@@ -155,8 +152,9 @@ class BenchClient:
     def estop(self) -> None:
         """Release the brakes at once, from any state, even while another call is in progress.
 
-        The request goes out of band (SIGUSR1 to the bench process, see ``runtime.benchproc``);
-        when the channel is free it is also confirmed in band, returning once the loop latched it.
+        The request goes out of band (SIGUSR1 to the bench process, see
+        ``brakebench.runtime.benchproc``); when the channel is free it is also confirmed in band,
+        returning once the loop latched it.
         """
         if self._closed or self._proc.poll() is not None:
             raise BenchError("the bench process is gone")

@@ -1,11 +1,11 @@
-"""The bench process's emulator child: one ``python -m emulator`` per scene.
+"""The bench process's emulator child: one ``python -m brakebench.emulator`` per scene.
 
 The emulated hand script is part of the plant, so an experiment that brings its own ``hand``
 gets a fresh emulator started with that document as its script (written under
 ``data_dir/emulator/``). The child is started through the emulator's command line
-(``python -m emulator … --port 0``, which prints ``listening on HOST:PORT``) with
+(``python -m brakebench.emulator … --port 0``, which prints ``listening on HOST:PORT``) with
 ``PR_SET_PDEATHSIG``, so it dies with the bench process even if that is killed outright.
-Fault injection goes through :meth:`emulator.server.EmulatorProcess.inject`'s register
+Fault injection goes through :meth:`brakebench.emulator.server.EmulatorProcess.inject`'s register
 writes (the test unit), reused here by address only.
 """
 
@@ -52,7 +52,7 @@ class EmulatorProcess:
             p = d / f"design-{n}.json"
             p.write_text(json.dumps(design))
             design = str(p)
-        cmd = [sys.executable, "-m", "emulator", "--host", "127.0.0.1", "--port", "0",
+        cmd = [sys.executable, "-m", "brakebench.emulator", "--host", "127.0.0.1", "--port", "0",
                "--design", str(design), "--mode", mode,
                "--lockstep-period-us", str(max(10, round(1e6 / rate_hz)))]
         if scene_doc is not None:
@@ -62,11 +62,8 @@ class EmulatorProcess:
         for key, val in (options or {}).items():
             if val is not None:
                 cmd += [f"--{key.replace('_', '-')}", str(val)]
-        env = dict(os.environ)
-        root = str(Path(__file__).resolve().parent.parent)
-        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         log = open(d / f"emulator-{n}.log", "w")  # noqa: SIM115 - closed with the process
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True, env=env,
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True,
                                 preexec_fn=_die_with_parent)
         log.close()
         assert proc.stdout is not None
@@ -80,7 +77,7 @@ class EmulatorProcess:
         return cls(proc, host, int(port))
 
     def inject(self, **faults) -> None:
-        from emulator.server import EmulatorProcess as _Emu
+        from brakebench.emulator.server import EmulatorProcess as _Emu
 
         _Emu.inject(self, **faults)  # uses only self.host / self.port
 

@@ -7,9 +7,9 @@ plant (the service's and the client's own tests).
 
 from __future__ import annotations
 
-from control.design import Design
-from control.kinematics import brake_angles, inverse_kinematics
-from device.fake import DEFAULT_FRAME
+from brakebench.control.design import Design
+from brakebench.control.kinematics import brake_angles, inverse_kinematics
+from brakebench.device.fake import DEFAULT_FRAME
 
 START_M = (0.28, 0.12)
 

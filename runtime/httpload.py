@@ -1,7 +1,7 @@
 """HTTP load for ``brakebench timing --http-load RPS``: a FastAPI app under uvicorn, hammered.
 
-``python -m runtime.httpload --rps 300 --seconds 60`` serves a small FastAPI app (a status
-endpoint returning a few hundred bytes of JSON, like the service's ``/api/bench``) on
+``python -m brakebench.runtime.httpload --rps 300 --seconds 60`` serves a small FastAPI app (a
+status endpoint returning a few hundred bytes of JSON, like the service's ``/api/bench``) on
 127.0.0.1 and requests it ``rps`` times a second from an httpx client in the same process —
 a busy web server in *another* interpreter than the control loop, as in production. Prints
 one JSON line with the achieved request rate when done.

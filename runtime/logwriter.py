@@ -38,7 +38,7 @@ def _schema(columns) -> pa.Schema:
 
 
 class LogWriter:
-    """A :class:`control.loop.LogSink` writing under ``data_dir/logs``."""
+    """A :class:`brakebench.control.loop.LogSink` writing under ``data_dir/logs``."""
 
     def __init__(self, data_dir: str | Path, flush_interval_s: float = 0.25,
                  segment_rows: int = 60_000):

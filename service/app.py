@@ -2,9 +2,9 @@
 
 The ``lifespan`` resolves the token, opens the store (marking runs left ``running`` by a dead
 service as ``interrupted``), spawns the bench process through the client factory (default
-:meth:`runtime.client.BenchClient.spawn`), pushes the saved walls, starts the queue runner and
-the telemetry hub; on shutdown it stops them, and ``BenchClient.close`` releases the brakes,
-closes the logs and ends the child processes.
+:meth:`brakebench.runtime.client.BenchClient.spawn`), pushes the saved walls, starts the queue
+runner and the telemetry hub; on shutdown it stops them, and ``BenchClient.close`` releases the
+brakes, closes the logs and ends the child processes.
 """
 
 from __future__ import annotations
@@ -16,13 +16,13 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+from brakebench.control.design import load_design
+from brakebench.web import directory as web_directory
 from fastapi import FastAPI
 from fastapi.responses import RedirectResponse
 from fastapi.staticfiles import StaticFiles
 
 from brakebench import __version__
-from control.design import load_design
-from web import directory as web_directory
 
 from . import errors
 from .auth import ControlLock
@@ -46,7 +46,7 @@ WEB_DIR = web_directory()  # the page: package data of ``web`` (works from a whe
 
 def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
     """The production factory: the real bench process (and emulator) via ``BenchClient``."""
-    from runtime.client import BenchClient
+    from brakebench.runtime.client import BenchClient
 
     # The emulated rig stands in for hardware, which does not queue behind the host's other
     # processes: in realtime mode it gets SCHED_FIFO just below the loop (where permitted; the

@@ -1,4 +1,4 @@
-"""The service's one handle on the bench process: a :class:`runtime.client.BenchClient`.
+"""The service's one handle on the bench process: a :class:`brakebench.runtime.client.BenchClient`.
 
 :class:`BenchGateway` serialises calls (the client owns one channel to the bench process),
 keeps the last status for cheap reads, and turns the client's "state does not allow it"
@@ -21,7 +21,7 @@ class BenchRefused(RuntimeError):
 def _bench_error_types() -> tuple[type[BaseException], ...]:
     types: list[type[BaseException]] = [ConnectionError, EOFError, TimeoutError]
     try:
-        from runtime.client import BenchError  # the loop engineer's error class
+        from brakebench.runtime.client import BenchError  # the loop engineer's error class
 
         types.append(BenchError)
     except ImportError:  # pragma: no cover - runtime not installed yet

@@ -28,7 +28,8 @@ class ServiceConfig:
     telemetry_poll_s: float = 0.05  #: how often the service pulls decimated frames from the bench
     ring_frames: int = 2000  #: frames kept in memory for viewers that connect late
     web_dir: Path | None = None  #: static page; None = the installed ``web`` package
-    #: keep the CPUs from halting while the bench runs (``runtime.keepawake``; off by default)
+    #: keep the CPUs from halting while the bench runs (``brakebench.runtime.keepawake``; off by
+    #default)
     keep_awake: bool = False
 
     def __post_init__(self) -> None:

@@ -1,5 +1,5 @@
 """Dependencies the routers ask for; tests swap the objects on ``app.state`` (or the client
-factory given to :func:`service.app.create_app`).
+factory given to :func:`brakebench.service.app.create_app`).
 
 They are ``async``: FastAPI runs a plain ``def`` dependency in its thread pool, and each such
 hop cost ~0.15–0.2 ms of CPU per request (measured: an endpoint with three sync
@@ -20,7 +20,8 @@ from .store import Store
 from .telemetry import TelemetryHub
 from .validation import SceneLimits
 
-#: experiment ids as :func:`service.store.new_id` makes them (e.g. ``20261214-043656-010a95``)
+#: experiment ids as :func:`brakebench.service.store.new_id` makes them (e.g.
+#``20261214-043656-010a95``)
 ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,63}$"
 ExperimentId = Annotated[str, Path(description="an experiment id, as returned when it was "
                                              "queued (letters, digits, '-', '_'; at most 64)",

@@ -16,11 +16,10 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from brakebench.control.experiment import ExperimentError
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
-
-from control.experiment import ExperimentError
 
 from .bench import BenchRefused
 from .store import Conflict, NotFound

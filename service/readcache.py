@@ -2,8 +2,8 @@
 
 ``GET /api/queue`` and ``GET /api/experiments`` are polled by every open page. A poll cost the
 service process ~1.5 ms of CPU (queue: thread-pool hops for its dependencies, see
-:mod:`service.deps`, three SQLite reads, pydantic validation) and 10–12 ms (history of 100
-records with summaries: mostly parsing their JSON columns and validating them) — at 300 req/s
+:mod:`brakebench.service.deps`, three SQLite reads, pydantic validation) and 10–12 ms (history of
+100 records with summaries: mostly parsing their JSON columns and validating them) — at 300 req/s
 0.45 and ~3 CPU-seconds per second, near or past what the niced service gets of two shared
 cores, so requests queued up. Here each record is encoded once per :attr:`Store.generation`
 (the count of committed changes) with the same pydantic model the OpenAPI document names; a
@@ -100,7 +100,7 @@ class ReadCache:
         return built[1][:limit]
 
     async def record(self, eid: str) -> Encoded:
-        """One record; :class:`service.store.NotFound` if there is none."""
+        """One record; :class:`brakebench.service.store.NotFound` if there is none."""
         gen, entries = self._current()
         key = ("record", eid)
         if key in entries:

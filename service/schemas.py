@@ -1,8 +1,8 @@
 """Request and response bodies of the API (pydantic, at the edge only).
 
 Experiment documents are free-form JSON objects validated by
-:func:`control.experiment.parse_experiment` (see its docstring for the fields); the models
-here cover the small fixed-shape requests.
+:func:`brakebench.control.experiment.parse_experiment` (see its docstring for the fields); the
+models here cover the small fixed-shape requests.
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ One row per experiment; the queue is the set of rows with status ``queued`` orde
 by a service that died are marked ``interrupted`` (:meth:`Store.recover`).
 
 :attr:`Store.generation` counts committed changes (bumped under the lock, after ``COMMIT``):
-readers that keep encoded copies (:mod:`service.readcache`) rebuild them only when it moves.
-This process is the database's only writer, so the counter sees every change.
+readers that keep encoded copies (:mod:`brakebench.service.readcache`) rebuild them only when it
+moves. This process is the database's only writer, so the counter sees every change.
 """
 
 from __future__ import annotations

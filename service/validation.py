@@ -1,7 +1,7 @@
 """Validation of walls and experiment documents at the API edge.
 
-Builds on :mod:`control.experiment` (which checks types, finiteness and generic ranges) and
-adds what only the service knows: the stiffness limit of the rig's profile
+Builds on :mod:`brakebench.control.experiment` (which checks types, finiteness and generic ranges)
+and adds what only the service knows: the stiffness limit of the rig's profile
 (``Design.limits.wall_stiffness_max_n_per_m``), that a wall point lies in the workspace (a
 reachable handle position of the bench's design), that remote clients may name only
 built-in designs or send a design object, never a file path on the server, and that the
@@ -16,10 +16,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
-from control.experiment import ExperimentError, Wall, parse_experiment, parse_wall
-from control.kinematics import inverse_kinematics
+from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
+from brakebench.control.experiment import ExperimentError, Wall, parse_experiment, parse_wall
+from brakebench.control.kinematics import inverse_kinematics
 
 
 @dataclass(frozen=True, slots=True)

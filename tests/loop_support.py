@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import time
 
-from control.cycle import CycleConfig
-from control.design import Design
-from control.loop import ControlLoop, LoopConfig
-from control.passive import ControlParams
-from device.modbus import ModbusDevice
-from device.profile import load_profile
+from brakebench.control.cycle import CycleConfig
+from brakebench.control.design import Design
+from brakebench.control.loop import ControlLoop, LoopConfig
+from brakebench.control.passive import ControlParams
+from brakebench.device.modbus import ModbusDevice
+from brakebench.device.profile import load_profile
 
 
 def wait_until(pred, timeout_s: float = 5.0, every_s: float = 0.005) -> bool:

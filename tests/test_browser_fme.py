@@ -14,12 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from brakebench.control.passive import ControlParams, in_pseudo_friction_cone
 from scipy.optimize import nnls
 from test_service_fakebench import FakeBench
 from test_service_support import running_service
 
-import web
-from control.passive import ControlParams, in_pseudo_friction_cone
+from brakebench import web
 
 CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",

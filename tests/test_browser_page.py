@@ -29,7 +29,7 @@ pytestmark = [pytest.mark.browser,
 
 def _factory():
     if os.environ.get("BRAKEBENCH_BROWSER_RIG", "real") == "real":
-        from service.app import spawn_bench
+        from brakebench.service.app import spawn_bench
 
         def real(cfg):
             from dataclasses import replace

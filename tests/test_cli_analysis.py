@@ -102,7 +102,7 @@ def test_optimize_writes_a_loadable_design(capsys, tmp_path, coarse):
     doc = run_json(
         capsys, "optimize", "--workspace", coarse, "--maxiter", "60", "--out", str(out), "--quiet"
     )
-    from control.design import load_design
+    from brakebench.control.design import load_design
 
     d = load_design(out)
     assert list(d.l_m) == doc["l_m"] and d.l_m[4] == 0.3

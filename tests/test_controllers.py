@@ -7,19 +7,28 @@ import math
 
 import numpy as np
 import pytest
+from brakebench.control.approximation import approximate, approximation_control, available_forces
+from brakebench.control.coercive import coercive_choice, coercive_control
+from brakebench.control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from brakebench.control.design import load_design
+from brakebench.control.estimator import VelocityEstimator, VelocityFilter
+from brakebench.control.experiment import parse_wall
+from brakebench.control.fastmath import force_map_f, pose_from_brakes
+from brakebench.control.kinematics import (
+    brake_angles,
+    force_map,
+    handle_position,
+    inverse_kinematics,
+)
+from brakebench.control.passive import (
+    ControlParams,
+    allowed_signs,
+    in_pseudo_friction_cone,
+    passive_control,
+)
+from brakebench.control.scene import desired_force
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from control.approximation import approximate, approximation_control, available_forces
-from control.coercive import coercive_choice, coercive_control
-from control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
-from control.design import load_design
-from control.estimator import VelocityEstimator, VelocityFilter
-from control.experiment import parse_wall
-from control.fastmath import force_map_f, pose_from_brakes
-from control.kinematics import brake_angles, force_map, handle_position, inverse_kinematics
-from control.passive import ControlParams, allowed_signs, in_pseudo_friction_cone, passive_control
-from control.scene import desired_force
 
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 P = ControlParams()

@@ -6,9 +6,8 @@ import json
 import math
 
 import pytest
-
-from control.design import Design, design_from_dict, load_design, save_design
-from control.errors import DesignError
+from brakebench.control.design import Design, design_from_dict, load_design, save_design
+from brakebench.control.errors import DesignError
 
 
 def test_builtin_designs_are_the_papers():

@@ -5,13 +5,17 @@ from __future__ import annotations
 import math
 
 import pytest
-
-from control.design import load_design
-from device.modbus import ModbusDevice, parse_rig_url
-from device.profile import ProfileError, load_profile
-from device.protocol import BrakeCommand, DeviceDisconnected, DeviceException, DeviceTimeout
-from device.registers import SPLIT_MAP, FaultBits
-from emulator.server import run_emulator_in_thread
+from brakebench.control.design import load_design
+from brakebench.device.modbus import ModbusDevice, parse_rig_url
+from brakebench.device.profile import ProfileError, load_profile
+from brakebench.device.protocol import (
+    BrakeCommand,
+    DeviceDisconnected,
+    DeviceException,
+    DeviceTimeout,
+)
+from brakebench.device.registers import SPLIT_MAP, FaultBits
+from brakebench.emulator.server import run_emulator_in_thread
 
 DESIGN = load_design("after")
 PROFILE = load_profile(None, DESIGN.limits)
@@ -143,7 +147,7 @@ def test_profile_validation_and_urls(tmp_path):
 def test_io_wait_modes_keep_timeout_and_disconnect_semantics(emu, io_wait):
     import time
 
-    from device.modbus import PollingTcpClient
+    from brakebench.device.modbus import PollingTcpClient
 
     prof = load_profile({"io_wait": io_wait}, DESIGN.limits)
     dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=0.1)

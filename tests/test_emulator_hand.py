@@ -7,10 +7,9 @@ import math
 from pathlib import Path
 
 import pytest
-
-from control.experiment import ExperimentError, parse_hand
-from emulator.hand import HandTrajectory, hand_force
-from emulator.scene import load_scene
+from brakebench.control.experiment import ExperimentError, parse_hand
+from brakebench.emulator.hand import HandTrajectory, hand_force
+from brakebench.emulator.scene import load_scene
 
 HAND = {
     "start_m": [0.28, 0.12],

@@ -7,17 +7,16 @@ import random
 
 import numpy as np
 import pytest
+from brakebench.control import kinematics as K
+from brakebench.control.design import load_design
+from brakebench.control.experiment import Fidelity, parse_hand
+from brakebench.control.workspace import load_workspace
+from brakebench.emulator import kin as kn
+from brakebench.emulator import sensors
+from brakebench.emulator.friction import _objective, implicit_friction, implicit_friction_enumerate
+from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig, PlantState
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from control import kinematics as K
-from control.design import load_design
-from control.experiment import Fidelity, parse_hand
-from control.workspace import load_workspace
-from emulator import kin as kn
-from emulator import sensors
-from emulator.friction import _objective, implicit_friction, implicit_friction_enumerate
-from emulator.plant import Plant, PlantCommand, PlantConfig, PlantState
 
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 POINTS = load_workspace("table1")[1]

@@ -11,11 +11,10 @@ import time
 from pathlib import Path
 
 import pytest
+from brakebench.device import registers as R
+from brakebench.emulator.server import run_emulator_in_thread, spawn_emulator_process
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusIOException
-
-from device import registers as R
-from emulator.server import run_emulator_in_thread, spawn_emulator_process
 
 ROOT = Path(__file__).resolve().parents[1]
 MAP = R.DEFAULT_MAP
@@ -108,7 +107,7 @@ def test_lockstep_fc23_steps_once_per_new_heartbeat(lockstep) -> None:
         pos = lockstep.call(lambda rig: rig.state.position_m)
         assert abs(pos[0] - 0.31) < 0.01
         # encoders report the plant's brake angles, absolute, in counts of the documented cpr
-        from emulator import sensors
+        from brakebench.emulator import sensors
 
         counts = lockstep.call(lambda rig: sensors.encoder_counts(rig.plant, rig.state))
         assert last.encoder_counts == counts and cpr == 40000
@@ -393,7 +392,7 @@ def test_cli_bad_input_is_one_line_and_exit_2(capsys) -> None:
 
 @pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP], ids=lambda m: m.name)
 def test_fast_input_packer_matches_the_map(regmap) -> None:
-    from emulator.rig import _INPUT_NAMES, _InputImage
+    from brakebench.emulator.rig import _INPUT_NAMES, _InputImage
 
     packer = _InputImage(regmap, _INPUT_NAMES)
     assert packer.ok

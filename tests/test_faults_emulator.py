@@ -1,8 +1,8 @@
 """Stale samples and non-finite sensor data injected by the emulator, seen by the real loop.
 
-``control.loop.ControlLoop`` with ``device.modbus.ModbusDevice`` over loopback TCP against the
-in-thread lockstep emulator (the §8 wall scene, so the brakes carry current), armed or
-running an experiment with a log. The emulator freezes its input image
+``brakebench.control.loop.ControlLoop`` with ``brakebench.device.modbus.ModbusDevice`` over loopback
+TCP against the in-thread lockstep emulator (the §8 wall scene, so the brakes carry current), armed
+or running an experiment with a log. The emulator freezes its input image
 (``inject_freeze_sample``) or serves NaN/inf on a force channel; the loop must latch the
 right fault, the commands it writes from then on must be zero currents with ENABLE off (read
 back from the emulator's amplifier: the frozen image cannot show them), and a running
@@ -15,14 +15,13 @@ import json
 from pathlib import Path
 
 import pytest
+from brakebench.control.design import load_design
+from brakebench.control.experiment import parse_experiment
+from brakebench.control.loop import State
+from brakebench.emulator import sensors
+from brakebench.emulator.server import run_emulator_in_thread
+from brakebench.runtime.logwriter import LogWriter, read_log
 from loop_support import modbus_loop, wait_until
-
-from control.design import load_design
-from control.experiment import parse_experiment
-from control.loop import State
-from emulator import sensors
-from emulator.server import run_emulator_in_thread
-from runtime.logwriter import LogWriter, read_log
 
 
 def _wait(pred, timeout_s=30.0):

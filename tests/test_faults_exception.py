@@ -14,17 +14,16 @@ import time
 from pathlib import Path
 
 import pytest
+from brakebench.control.design import load_design
+from brakebench.control.experiment import parse_experiment
+from brakebench.control.loop import State
+from brakebench.device.modbus import ModbusDevice
+from brakebench.device.profile import load_profile
+from brakebench.device.protocol import BrakeCommand, DeviceException
+from brakebench.device.registers import FaultBits
+from brakebench.emulator.server import run_emulator_in_thread
+from brakebench.runtime.logwriter import LogWriter, read_log
 from loop_support import modbus_loop, wait_until
-
-from control.design import load_design
-from control.experiment import parse_experiment
-from control.loop import State
-from device.modbus import ModbusDevice
-from device.profile import load_profile
-from device.protocol import BrakeCommand, DeviceException
-from device.registers import FaultBits
-from emulator.server import run_emulator_in_thread
-from runtime.logwriter import LogWriter, read_log
 
 
 def _wait(pred, timeout_s=30.0):

@@ -6,11 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
-
-from control.design import Design, load_design
-from control.fme import (
+from brakebench.control.design import Design, load_design
+from brakebench.control.fme import (
     LABELS,
     analyze_points,
     fme_at_points,
@@ -22,8 +19,10 @@ from control.fme import (
     serial_reference_forces,
     unit_reference_forces,
 )
-from control.kinematics import Status, force_map, inverse_kinematics
-from control.workspace import load_workspace
+from brakebench.control.kinematics import Status, force_map, inverse_kinematics
+from brakebench.control.workspace import load_workspace
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 TWO_PI = 2 * math.pi
 designs = st.builds(
@@ -231,7 +230,7 @@ def test_singular_pose_is_flagged_in_fme():
 
 
 def test_point_indices_in_chunks_equal_one_pass(monkeypatch):
-    import control.fme as fme
+    import brakebench.control.fme as fme
 
     d = load_design("after")
     pts = np.vstack([_points(d, 50, 3), [[9.0, 0.0]]])

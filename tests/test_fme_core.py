@@ -1,16 +1,15 @@
 import math
 
 import numpy as np
-
-from control.design import load_design
-from control.fme import (
+from brakebench.control.design import load_design
+from brakebench.control.fme import (
     analyze_points,
     local_indices,
     reference_angles,
     regions_from_angles,
     serial_reference_forces,
 )
-from control.workspace import load_workspace
+from brakebench.control.workspace import load_workspace
 
 
 def test_paper_pa_examples():

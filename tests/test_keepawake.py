@@ -6,8 +6,7 @@ import os
 import time
 
 import pytest
-
-from runtime.client import BenchClient
+from brakebench.runtime.client import BenchClient
 
 
 def _policy(pid: int) -> int | None:

@@ -6,11 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings
-from hypothesis import strategies as st
-
-from control.design import Design, load_design
-from control.kinematics import (
+from brakebench.control.design import Design, load_design
+from brakebench.control.kinematics import (
     Status,
     assembly_sign,
     brake_angles,
@@ -23,6 +20,8 @@ from control.kinematics import (
     tendon_matrix,
     wrap_angle,
 )
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 lengths = st.floats(0.1, 0.3)
 ratios = st.floats(0.05, 1.0)

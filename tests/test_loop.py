@@ -6,15 +6,21 @@ import math
 import time
 
 import pytest
+from brakebench.control.cycle import CycleConfig
+from brakebench.control.design import load_design
+from brakebench.control.experiment import parse_experiment
+from brakebench.control.kinematics import brake_angles, inverse_kinematics
+from brakebench.control.loop import (
+    TRANSITIONS,
+    ControlLoop,
+    LoopConfig,
+    LoopRefused,
+    State,
+    next_state,
+)
+from brakebench.device.fake import DEFAULT_FRAME, FakeDevice
+from brakebench.device.protocol import DeviceDisconnected, DeviceTimeout
 from loop_support import wait_until
-
-from control.cycle import CycleConfig
-from control.design import load_design
-from control.experiment import parse_experiment
-from control.kinematics import brake_angles, inverse_kinematics
-from control.loop import TRANSITIONS, ControlLoop, LoopConfig, LoopRefused, State, next_state
-from device.fake import DEFAULT_FRAME, FakeDevice
-from device.protocol import DeviceDisconnected, DeviceTimeout
 
 DESIGN = load_design("after")
 
@@ -56,7 +62,7 @@ def test_arm_needs_fresh_data_and_renders_walls():
         assert wait_until(lambda: loop._fresh_cycles > 5)
         # idle: every write is zero current with ENABLE off
         assert all(w.current_a == (0.0,) * 4 and not w.enable for w in dev.writes)
-        from control.experiment import parse_wall
+        from brakebench.control.experiment import parse_wall
         loop.request("set_walls", (parse_wall({"point_m": [0.3, 0], "normal": [-1, 0],
                                                "stiffness_n_per_m": 1e7}),))
         loop.request("arm")

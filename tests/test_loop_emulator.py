@@ -6,13 +6,12 @@ import json
 from pathlib import Path
 
 import pytest
+from brakebench.control.design import load_design
+from brakebench.control.experiment import parse_experiment
+from brakebench.control.loop import LoopRefused, State
+from brakebench.device.profile import load_profile
+from brakebench.emulator.server import run_emulator_in_thread
 from loop_support import modbus_loop, wait_until
-
-from control.design import load_design
-from control.experiment import parse_experiment
-from control.loop import LoopRefused, State
-from device.profile import load_profile
-from emulator.server import run_emulator_in_thread
 
 DESIGN = load_design("after")
 PROFILE = load_profile(None, DESIGN.limits)

@@ -6,11 +6,10 @@ import math
 
 import numpy as np
 import pytest
-
-from control.design import load_design
-from control.errors import DesignError
-from control.fme import analyze_points
-from control.optimize import (
+from brakebench.control.design import load_design
+from brakebench.control.errors import DesignError
+from brakebench.control.fme import analyze_points
+from brakebench.control.optimize import (
     GP_A_IDEAL,
     GP_F_IDEAL,
     Bounds,
@@ -20,7 +19,7 @@ from control.optimize import (
     optimize,
     x_from_design,
 )
-from control.workspace import points_from_spec
+from brakebench.control.workspace import points_from_spec
 
 # β depends only on |p| (one base axis: rotating p rotates the whole mechanism), so a few
 # angles suffice; 8 radii over the table1 span keep the test fast.

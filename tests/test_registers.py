@@ -9,10 +9,9 @@ import sys
 from pathlib import Path
 
 import pytest
+from brakebench.device import registers as R
 from hypothesis import given
 from hypothesis import strategies as st
-
-from device import registers as R
 
 ROOT = Path(__file__).resolve().parents[1]
 ALL_SIGNALS = [s for m in (R.DEFAULT_MAP, R.SPLIT_MAP) for s in m]
@@ -154,14 +153,15 @@ def test_unpack_inputs(regmap) -> None:
 
 def test_committed_doc_is_up_to_date() -> None:
     out = subprocess.run(
-        [sys.executable, "-m", "device.registers"],
+        [sys.executable, "-m", "brakebench.device.registers"],
         cwd=ROOT,
         check=True,
         capture_output=True,
         text=True,
     ).stdout
     assert (ROOT / "docs" / "registers.md").read_text() == out, (
-        "docs/registers.md is stale: run `python -m device.registers > docs/registers.md`"
+        "docs/registers.md is stale: "
+        "run `python -m brakebench.device.registers > docs/registers.md`"
     )
 
 

@@ -11,14 +11,13 @@ import struct
 
 import numpy as np
 import pytest
+from brakebench.control.design import load_design
+from brakebench.device import registers as R
+from brakebench.device.modbus import ModbusDevice
+from brakebench.device.profile import load_profile
+from brakebench.device.protocol import BrakeCommand, DeviceError
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from control.design import load_design
-from device import registers as R
-from device.modbus import ModbusDevice
-from device.profile import load_profile
-from device.protocol import BrakeCommand, DeviceError
 
 S, A, D, W = R.Signal, R.Access, R.DType, R.WordOrder
 LOW = W.LOW_FIRST

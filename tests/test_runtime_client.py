@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import pyarrow.parquet as pq
 import pytest
-
-from runtime.client import BenchClient, BenchError
-from runtime.logwriter import read_log
+from brakebench.runtime.client import BenchClient, BenchError
+from brakebench.runtime.logwriter import read_log
 
 WALL = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}
 

@@ -6,9 +6,8 @@ import json
 import time
 
 import pyarrow.parquet as pq
-
-from control.loop import LOG_COLUMNS
-from runtime.logwriter import LogWriter, finalize, read_log
+from brakebench.control.loop import LOG_COLUMNS
+from brakebench.runtime.logwriter import LogWriter, finalize, read_log
 
 
 def _row(k: int) -> tuple:

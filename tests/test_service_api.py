@@ -122,9 +122,9 @@ def test_walls_crud_and_validation(svc):
 def test_profile_stiffness_limit(tmp_path):
     prof = tmp_path / "profile.json"
     prof.write_text(json.dumps({"limits": {"wall_stiffness_max_n_per_m": 1000.0}}))
-    from service.app import scene_limits
-    from service.config import ServiceConfig
-    from service.validation import check_wall
+    from brakebench.service.app import scene_limits
+    from brakebench.service.config import ServiceConfig
+    from brakebench.service.validation import check_wall
     lim = scene_limits(ServiceConfig(data_dir=tmp_path, profile=str(prof)))
     assert lim.wall_stiffness_max_n_per_m == 1000.0
     check_wall({**WALL, "stiffness_n_per_m": 1000.0}, lim)  # at the limit: fine
@@ -327,7 +327,7 @@ def test_analysis_endpoints(svc):
 
 
 def test_token_file_is_private(tmp_path, monkeypatch):
-    from service.config import TOKEN_ENV, resolve_token
+    from brakebench.service.config import TOKEN_ENV, resolve_token
     monkeypatch.delenv(TOKEN_ENV, raising=False)
     t = resolve_token(tmp_path / "d")
     f = tmp_path / "d" / "token"
@@ -342,7 +342,7 @@ def test_token_file_is_private(tmp_path, monkeypatch):
 def test_status_reads_do_not_pile_up_behind_a_slow_bench():
     import threading
 
-    from service.bench import BenchGateway
+    from brakebench.service.bench import BenchGateway
 
     gate = threading.Event()
 

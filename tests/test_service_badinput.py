@@ -7,10 +7,9 @@ import json
 
 import httpx
 import pytest
+from brakebench.service.bodylimit import MAX_BODY_BYTES
 from test_service_fakebench import FakeBench
 from test_service_support import TOKEN, controller, running_service
-
-from service.bodylimit import MAX_BODY_BYTES
 
 DOC = {"name": "short", "duration_s": 0.4}
 JSON = {"content-type": "application/json"}

@@ -1,4 +1,4 @@
-"""A stand-in for ``runtime.client.BenchClient`` for the service's unit tests only.
+"""A stand-in for ``brakebench.runtime.client.BenchClient`` for the service's unit tests only.
 
 It implements the bench-process contract in memory: the state machine (idle → armed →
 running → armed, faulted on e-stop while running), ~100 Hz decimated telemetry while a thread
@@ -18,14 +18,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-
-from control.design import load_design
-from control.kinematics import inverse_kinematics
+from brakebench.control.design import load_design
+from brakebench.control.kinematics import inverse_kinematics
 
 try:
-    from runtime.client import BenchError
+    from brakebench.runtime.client import BenchError
 except ImportError:  # the real client is not there yet
-    from service.bench import BenchRefused as BenchError
+    from brakebench.service.bench import BenchRefused as BenchError
 
 DESIGN = load_design("after")
 

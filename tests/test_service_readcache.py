@@ -9,12 +9,11 @@ import math
 import threading
 
 import pytest
+from brakebench.service.bench import BenchGateway
+from brakebench.service.readcache import ReadCache, queue_body, with_progress
+from brakebench.service.schemas import EXPERIMENT_EXAMPLE, Experiment, QueueState
+from brakebench.service.store import NotFound, Store
 from pydantic import TypeAdapter
-
-from service.bench import BenchGateway
-from service.readcache import ReadCache, queue_body, with_progress
-from service.schemas import EXPERIMENT_EXAMPLE, Experiment, QueueState
-from service.store import NotFound, Store
 
 SUMMARY = {"status": "completed", "max_gamma_deg": 12.5, "stuck_s": float("nan"),
            "max_penetration_m": float("inf"), "reference_forces_used": ["+W1", "-W2"]}
@@ -151,7 +150,7 @@ def test_status_refresh_is_single_flight_and_never_from_before_a_command():
 
 
 def test_history_limits_share_one_copy_and_records_are_bounded(store, monkeypatch):
-    import service.readcache as rc
+    import brakebench.service.readcache as rc
 
     cache = ReadCache(store)
     ids = []

@@ -1,5 +1,5 @@
-"""The service against the real bench process (``runtime.client.BenchClient``): a queued batch
-of three experiments runs to completion and the logs open in pandas; e-stop; telemetry.
+"""The service against the real bench process (``brakebench.runtime.client.BenchClient``): a queued
+batch of three experiments runs to completion and the logs open in pandas; e-stop; telemetry.
 
 Runs with the bench process's stand-in rig (``rig="fake"``: the real loop, log writer and
 channel, a motionless device) and, for the batch, with the emulator in lockstep.
@@ -15,8 +15,6 @@ import pandas as pd
 import pytest
 from test_service_support import TOKEN, controller, running_service, wait_for
 
-pytest.importorskip("runtime.client", reason="runtime/ (issue 4) not installed")
-
 WALL = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e4}
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "wall_following.json"
 
@@ -24,7 +22,7 @@ EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "wall_following.
 @pytest.fixture(params=["fake"])
 def real(request, tmp_path):
     """The service on the real bench process; ``rig`` fake (default) or emulator (lockstep)."""
-    from service.app import spawn_bench
+    from brakebench.service.app import spawn_bench
 
     with running_service(tmp_path, spawn_bench, cfg_kw={"rig": request.param,
                                                         "emulator_mode": "lockstep"}) as (b, a):

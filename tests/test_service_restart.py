@@ -102,7 +102,7 @@ def test_kill_9_during_a_run_then_restart(tmp_path):
 
 
 def test_torn_arrow_stream_is_read_up_to_the_last_whole_batch(tmp_path):
-    from service.logfiles import read_stream_tables
+    from brakebench.service.logfiles import read_stream_tables
     schema = pa.schema([("t_s", pa.float64())])
     path = tmp_path / "x.arrows"
     with pa.OSFile(str(path), "wb") as f, pa.ipc.new_stream(f, schema) as w:
@@ -114,7 +114,7 @@ def test_torn_arrow_stream_is_read_up_to_the_last_whole_batch(tmp_path):
     assert t is not None and 30 <= t.num_rows < 50
     assert t.column("t_s").to_pylist()[:10] == [0.0] * 10
     # segments are read in order and joined; the result round-trips as one stream
-    from service.logfiles import convert
+    from brakebench.service.logfiles import convert
     whole = tmp_path / "y.arrows"
     with pa.OSFile(str(whole), "wb") as f, pa.ipc.new_stream(f, schema) as w:
         w.write_batch(pa.record_batch([[9.0] * 3], schema=schema))

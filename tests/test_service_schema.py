@@ -20,6 +20,8 @@ from pathlib import Path
 import pytest
 
 schemathesis = pytest.importorskip("schemathesis")
+from brakebench.service.app import create_app  # noqa: E402
+from brakebench.service.config import ServiceConfig  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 from schemathesis import GenerationMode  # noqa: E402
 from schemathesis.checks import not_a_server_error  # noqa: E402
@@ -29,9 +31,6 @@ from schemathesis.specs.openapi.checks import (  # noqa: E402
 )
 from test_service_fakebench import FakeBench  # noqa: E402
 from test_service_support import TOKEN, controller, running_service  # noqa: E402
-
-from service.app import create_app  # noqa: E402
-from service.config import ServiceConfig  # noqa: E402
 
 _doc_app = create_app(ServiceConfig(data_dir=Path("unused"), token=TOKEN), lambda cfg: None)
 schema = schemathesis.openapi.from_dict(_doc_app.openapi())

@@ -10,9 +10,8 @@ from pathlib import Path
 
 import httpx
 import uvicorn
-
-from service.app import create_app
-from service.config import ServiceConfig
+from brakebench.service.app import create_app
+from brakebench.service.config import ServiceConfig
 
 TOKEN = "test-token-0123456789"
 _clients: list[httpx.Client] = []  # closed when the service they talk to stops
@@ -25,7 +24,7 @@ def running_service(data_dir: Path, factory, token: str | None = TOKEN, cfg_kw=N
                         **(cfg_kw or {}))
     app = create_app(cfg, factory, **app_kw)
     sock = socket.socket()
-    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # see brakebench/cmd_serve.py
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # see brakebench/cli/cmd_serve.py
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws="websockets-sansio",

@@ -5,12 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
-from control.design import load_design
-from control.kinematics import brake_angles, inverse_kinematics
-from control.loopstate import LOG_COLUMNS, log_row, telemetry_frame
-from device.protocol import SensorFrame
+from brakebench.control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from brakebench.control.design import load_design
+from brakebench.control.kinematics import brake_angles, inverse_kinematics
+from brakebench.control.loopstate import LOG_COLUMNS, log_row, telemetry_frame
+from brakebench.device.protocol import SensorFrame
 
 
 @pytest.mark.parametrize("name", ["after", "before"])
@@ -39,8 +38,8 @@ def test_cycle_reports_joint_angles_not_brake_angles(name, compute):
 def test_telemetry_carries_the_instantaneous_passive_fme(name):
     """ref_dir_rad is +W_i's direction (R_i+ of control.fme) and allowed_sign is Eq. (1)'s:
     a slipping brake allows only the sign opposing its motion."""
-    from control.experiment import parse_wall
-    from control.fme import LABELS, reference_angles, unit_reference_forces
+    from brakebench.control.experiment import parse_wall
+    from brakebench.control.fme import LABELS, reference_angles, unit_reference_forces
 
     design = load_design(name)
     theta = inverse_kinematics(design, np.array([[0.3005, 0.02]])).theta[0]

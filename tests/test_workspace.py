@@ -7,9 +7,8 @@ import math
 
 import numpy as np
 import pytest
-
-from control.errors import WorkspaceError
-from control.workspace import load_workspace, points_from_spec
+from brakebench.control.errors import WorkspaceError
+from brakebench.control.workspace import load_workspace, points_from_spec
 
 
 def test_table1_volume_is_the_documented_polar_sector():

@@ -7,12 +7,11 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
+from brakebench.control.fme import LABELS, fme_at_points, local_indices, region_containing
+from brakebench.control.kinematics import Status, handle_position
+from brakebench.control.workspace import BUILTIN_WORKSPACES, points_from_spec
 from fastapi import APIRouter, Query, Request
-
-from control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
-from control.fme import LABELS, fme_at_points, local_indices, region_containing
-from control.kinematics import Status, handle_position
-from control.workspace import BUILTIN_WORKSPACES, points_from_spec
 
 from ..schemas import FmePoint
 

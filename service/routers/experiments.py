@@ -1,7 +1,7 @@
 """Experiments: queue (validated), list, reorder, remove, cancel, run now; the history.
 
 A document is validated when queued (422 naming the field) and again just before it runs.
-The read endpoints answer from :mod:`service.readcache` (encoded once per store change).
+The read endpoints answer from :mod:`brakebench.service.readcache` (encoded once per store change).
 """
 
 from __future__ import annotations

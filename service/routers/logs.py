@@ -3,7 +3,7 @@ version, design, profile). Only finished experiments; an incomplete log says so
 (``X-Brakebench-Complete: false`` and ``complete: false`` in the metadata).
 
 Logs are research data: every download needs the access token, as a header or ``?token=``
-(see :mod:`service.auth`); without it 401 before anything is looked up."""
+(see :mod:`brakebench.service.auth`); without it 401 before anything is looked up."""
 
 from __future__ import annotations
 

@@ -18,11 +18,17 @@ from typing import Any
 
 import numpy as np
 
-from control.design import load_design, save_design
-from control.fme import LABELS, Analysis, analyze_points, fme_at_points, max_beta_histogram
-from control.kinematics import Status
-from control.optimize import X_LABELS, Bounds, Progress, Settings, optimize
-from control.workspace import load_workspace
+from brakebench.control.design import load_design, save_design
+from brakebench.control.fme import (
+    LABELS,
+    Analysis,
+    analyze_points,
+    fme_at_points,
+    max_beta_histogram,
+)
+from brakebench.control.kinematics import Status
+from brakebench.control.optimize import X_LABELS, Bounds, Progress, Settings, optimize
+from brakebench.control.workspace import load_workspace
 
 #: Table I of the paper (GP_a [rad²], GP_f [rad], min β and max β [°]).
 PAPER_TABLE1 = {

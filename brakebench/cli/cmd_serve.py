@@ -40,8 +40,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import uvicorn
 
-    from service.app import create_app, spawn_bench
-    from service.config import ServiceConfig, resolve_token
+    from brakebench.service.app import create_app, spawn_bench
+    from brakebench.service.config import ServiceConfig, resolve_token
 
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in [0, 65535], got {args.port}")

@@ -1,6 +1,6 @@
 """``brakebench run`` (an experiment, headless) and ``brakebench timing`` (cyclictest-style).
 
-Both drive the bench process through :class:`runtime.client.BenchClient` only.
+Both drive the bench process through :class:`brakebench.runtime.client.BenchClient` only.
 
 * ``run EXPERIMENT.json [--design D] [--controller C] [--rig emulator|modbus://HOST:PORT]
   [--realtime] [--summary-json] [--data-dir DIR]`` — against the emulator in lockstep by
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from control.experiment import CONTROLLERS, parse_experiment
+from brakebench.control.experiment import CONTROLLERS, parse_experiment
 
 SUMMARY_KEYS = ("status", "reason", "duration_s", "max_gamma_deg", "stuck_s",
                 "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz", "overruns",
@@ -56,7 +56,7 @@ def _load_doc(path: str) -> dict:
 
 def _bench_errors_as_one_line(fn, args: argparse.Namespace) -> int:
     """Run a subcommand; a BenchError becomes one line on stderr and exit code 1."""
-    from runtime.client import BenchError
+    from brakebench.runtime.client import BenchError
 
     try:
         return fn(args)
@@ -70,7 +70,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from runtime.client import BenchClient
+    from brakebench.runtime.client import BenchClient
 
     doc = _load_doc(args.experiment)
     if args.design:
@@ -110,7 +110,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
-    p = subprocess.Popen([sys.executable, "-m", "runtime.httpload", "--rps", str(rps),
+    p = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.httpload", "--rps", str(rps),
                           "--seconds", str(seconds)], stdout=subprocess.PIPE, text=True)
     assert p.stdout is not None
     line = p.stdout.readline()
@@ -125,7 +125,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
                    plant_step_s: float | None = None, emulator_fifo: bool = True,
                    profile: str | None = None, keep_awake: bool = False) -> dict:
     """Run the loop idle (zero currents, every cycle one FC23) and return its timing."""
-    from runtime.client import BenchClient
+    from brakebench.runtime.client import BenchClient
 
     with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:
         opts = {"plant_step_s": plant_step_s} if plant_step_s else None

@@ -6,7 +6,7 @@ import argparse
 
 
 def register(subparsers) -> None:
-    from emulator.server import add_arguments
+    from brakebench.emulator.server import add_arguments
 
     p = subparsers.add_parser(
         "emulator",
@@ -19,6 +19,6 @@ def register(subparsers) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from emulator.server import run_from_args
+    from brakebench.emulator.server import run_from_args
 
     return run_from_args(args)

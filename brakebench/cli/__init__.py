@@ -1,6 +1,6 @@
 """The ``brakebench`` command line.
 
-Each group of subcommands lives in its own module (``brakebench/cmd_*.py``) exposing
+Each group of subcommands lives in its own module (``brakebench/cli/cmd_*.py``) exposing
 ``register(subparsers)``; every handler returns an exit code. Input errors (any ``ValueError``,
 which all brakebench errors subclass, or ``OSError``) print one line to stderr and exit 2;
 nothing prints a traceback for bad input.
@@ -12,14 +12,14 @@ import argparse
 import importlib
 import sys
 
-from . import __version__
+from .. import __version__
 
 #: Modules that add subcommands. A module that is not present yet is skipped.
 COMMAND_MODULES = (
-    "brakebench.cmd_analysis",  # fme, analyze, table1, optimize
-    "brakebench.cmd_emulator",  # emulator
-    "brakebench.cmd_run",  # run, timing
-    "brakebench.cmd_serve",  # serve
+    "brakebench.cli.cmd_analysis",  # fme, analyze, table1, optimize
+    "brakebench.cli.cmd_emulator",  # emulator
+    "brakebench.cli.cmd_run",  # run, timing
+    "brakebench.cli.cmd_serve",  # serve
 )
 
 

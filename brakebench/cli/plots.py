@@ -18,8 +18,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
-from control.design import Design  # noqa: E402
-from control.fme import LABELS, fme_at_points, max_beta_histogram, point_indices  # noqa: E402
+from brakebench.control.design import Design  # noqa: E402
+from brakebench.control.fme import LABELS, fme_at_points, max_beta_histogram, point_indices  # noqa: E402
 
 #: One colour per brake, shared by R_i+ and R_i− (R_i− dashed).
 BRAKE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
