@@ -274,16 +274,8 @@ class EmulatorProcess:
     """An emulator in a child process (``python -m brakebench.emulator``)."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, **kw):
-        cmd = [
-            sys.executable,
-            "-m",
-            "emulator",
-            "--host",
-            host,
-            "--port",
-            str(port),
-            *_cli_args(kw),
-        ]
+        cmd = [sys.executable, "-m", "brakebench.emulator", "--host", host, "--port", str(port),
+               *_cli_args(kw)]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         line = self.proc.stdout.readline()
         if "listening on" not in line:

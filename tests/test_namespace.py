@@ -186,3 +186,14 @@ def test_bench_process_starts(tmp_path, monkeypatch):
         assert c.status()["state"] == "idle"
     finally:
         c.close()
+
+
+def test_emulator_process_starts(tmp_path, monkeypatch):
+    """``spawn_emulator_process`` runs ``python -m brakebench.emulator`` (from a neutral cwd, so a
+    source folder named ``emulator`` cannot stand in for the package)."""
+    from brakebench.emulator.server import spawn_emulator_process
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("PYTHONPATH", raising=False)
+    with spawn_emulator_process(mode="lockstep") as emu:
+        assert emu.port > 0
