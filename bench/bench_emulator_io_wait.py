@@ -28,7 +28,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="also print each run's JSON")
     args = ap.parse_args()
 
-    from brakebench import cmd_run
+    from brakebench.cli import cmd_run
 
     tmp = Path(tempfile.mkdtemp(prefix="brakebench-io-wait-"))
     rows = []
