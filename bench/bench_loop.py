@@ -230,15 +230,15 @@ def bench_timing(seconds: float, keep_awake: bool = False) -> None:
           "| overruns (%) | missed | FC23 p50/p99 µs | compute p50/p99 µs "
           "| io errors (link-down cycles) | SCHED_FIFO | dma 0 |")
     print("|---:|---|---:|---:|---|---:|---:|---|---|---:|---|---|")
-    cases = [(1000.0, True), (2000.0, True), (1000.0, False)]
-    for rate, fifo in cases:
+    cases = [(1000.0, "high"), (2000.0, "high"), (1000.0, "fifo"), (1000.0, "normal")]
+    for rate, prio in cases:
         for rps in (0.0, 300.0):
             secs = seconds if rate == 1000.0 else seconds / 2
-            r = measure_timing(rate, secs, rps, emulator_fifo=fifo, keep_awake=keep_awake)
+            r = measure_timing(rate, secs, rps, emulator_priority=prio, keep_awake=keep_awake)
             lt, rt, ct = r["lateness_us"], r["roundtrip_us"], r["compute_us"]
             load = f"{rps:.0f}" + (f" ({r['http_load']['achieved_rps']:.0f})"
                                    if r.get("http_load") else "")
-            emu = ("FIFO 40" if fifo else "SCHED_OTHER (--no-emulator-fifo)") + (
+            emu = {"high": "nice -10", "fifo": "FIFO 40", "normal": "nice 0"}[prio] + (
                 ", keep-awake" if keep_awake else "")
             g = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
             print(f"| {rate:.0f} | {emu} | {load} | {r['achieved_hz']:.1f} | {g(lt, 'p50')}/"

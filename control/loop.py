@@ -7,11 +7,19 @@ This is the one module of ``control/`` that touches clocks and threads. Each cyc
     θ̇B = estimator(frame);  result = compute_cycle(...)         # pure, plain floats
     next command = result currents (only when armed/running; zeros otherwise)
 
-Timing (realtime mode): absolute deadlines t_k = t_0 + k T; sleep until ~200 µs before the
-deadline, then spin; a cycle that finds itself past its next deadline skips the missed ones
-(never bursts to catch up). Measured per cycle: wake-up lateness, period, compute, I/O; an
-*overrun* is a period above 1.5 T. Where permitted the thread asks for SCHED_FIFO and holds
-``/dev/cpu_dma_latency`` at 0; :attr:`ControlLoop.realtime` says what it got.
+Timing (realtime mode): absolute deadlines t_k = t_0 + k T; sleep until shortly before the
+deadline, then spin (the spin adapts to the measured wake-up overshoot of the sleep, between
+``spin_min_s`` and ``spin_s``); a cycle that finds itself past its next deadline skips the
+missed ones (never bursts to catch up). Measured per cycle: wake-up lateness, period, compute,
+I/O; an *overrun* is a period above 1.5 T. A skipped deadline counts in the lateness figures as
+a cycle at least one period late, so a loop that skips cycles cannot report a healthy lateness.
+Where permitted the thread asks for SCHED_FIFO, holds ``/dev/cpu_dma_latency`` at 0 and locks
+the process's memory (``mlockall``); :attr:`ControlLoop.realtime` says what it got.
+
+Rate: the full rate while the brakes may be on (armed, running, stopping, a reset in
+progress); ``idle_rate_hz`` while idle or faulted, when the brakes are released and the loop
+only keeps the display live and the rig's watchdog fed. An idle wait is an event wait that a
+request ends at once, so arming runs at the full rate from the next cycle.
 Lockstep mode (emulator advancing one period per command): while an experiment runs the loop
 does not sleep at all; otherwise it is paced like realtime so an idle bench does not burn CPU.
 
@@ -39,6 +47,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from brakebench.device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
+from brakebench.device.registers import FaultBits, StatusBits
 
 from .cycle import CycleConfig, CycleResult, compute_cycle, sensor_finite
 from .estimator import VelocityEstimator, VelocityFilter
@@ -63,6 +72,12 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
 )
 
 S = State
+_F_WATCHDOG = int(FaultBits.WATCHDOG)
+_ST_ESTOP_INPUT = int(StatusBits.ESTOP_INPUT)
+#: states in which the brakes may carry current: the loop runs at the full rate
+_FAST_STATES = frozenset((S.ARMED, S.RUNNING, S.STOPPING))
+#: sleep overshoots kept for the adaptive spin (a power of two)
+_OVERSHOOT_N = 256
 #: the zero-current commands the loop sets every idle/stopping/faulted cycle (values are
 #: immutable, so one instance each instead of a new dataclass per cycle)
 _RELEASE_ENABLED = BrakeCommand(RELEASE, 0, enable=True)
@@ -91,7 +106,10 @@ def _quantiles(a: np.ndarray) -> tuple[float, float, float]:
 class LoopConfig:
     rate_hz: float = 1000.0
     mode: str = "realtime"  #: realtime | lockstep
-    spin_s: float = 200e-6  #: spin (busy-wait) this long before each deadline
+    spin_s: float = 200e-6  #: longest spin (busy-wait) before each deadline
+    spin_min_s: float = 30e-6  #: shortest spin; between the two it follows the sleep overshoot
+    #: rate while idle or faulted (brakes released); None: the full rate always
+    idle_rate_hz: float | None = 200.0
     realtime: bool = True  #: ask for SCHED_FIFO and cpu_dma_latency (realtime mode only)
     fifo_priority: int = 50
     #: consecutive cycles without a new sample before "stale sample counter" (None: by mode)
@@ -107,6 +125,12 @@ class LoopConfig:
             raise ValueError(f"rate_hz: must be in [10, 10000] Hz, got {self.rate_hz!r}")
         if self.mode not in ("realtime", "lockstep"):
             raise ValueError(f"mode: must be realtime or lockstep, got {self.mode!r}")
+        if self.idle_rate_hz is not None and not (
+                math.isfinite(self.idle_rate_hz) and 50.0 <= self.idle_rate_hz <= self.rate_hz):
+            raise ValueError(f"idle_rate_hz: must be in [50, rate_hz] Hz, got "
+                             f"{self.idle_rate_hz!r}")
+        if not 0.0 <= self.spin_min_s <= self.spin_s <= 1e-3:
+            raise ValueError("spin_min_s, spin_s: need 0 <= spin_min_s <= spin_s <= 1 ms")
 
     @property
     def stale_limit(self) -> int:
@@ -124,9 +148,27 @@ class LogSink(Protocol):
     def end(self, summary: dict) -> None: ...
 
 
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+_PR_SET_TIMERSLACK = 29
+
+
 def try_realtime(priority: int) -> dict[str, Any]:
-    """Ask for SCHED_FIFO (this thread) and /dev/cpu_dma_latency = 0. Reports what it got."""
-    info: dict[str, Any] = {"sched_fifo": False, "cpu_dma_latency": False, "notes": []}
+    """Ask for SCHED_FIFO (this thread), /dev/cpu_dma_latency = 0, the process's memory locked
+    (``mlockall``: no page fault lands in a cycle) and a 1 ns timer slack for this thread (a
+    normal thread's sleeps otherwise end up to 50 µs late). Reports what it got."""
+    info: dict[str, Any] = {"sched_fifo": False, "cpu_dma_latency": False, "mlockall": False,
+                            "notes": []}
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0:
+            info["mlockall"] = True
+        else:
+            info["notes"].append(f"mlockall refused: {os.strerror(ctypes.get_errno())}")
+        libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+    except (OSError, AttributeError) as exc:
+        info["notes"].append(f"mlockall/prctl unavailable: {exc}")
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         info["sched_fifo"] = True
@@ -180,9 +222,11 @@ class ControlLoop:
         self.last_summary: dict | None = None
         self.summaries: dict[str, dict] = {}
         self._requests: deque[_Request] = deque()
+        self._wake = threading.Event()  # set by request(): ends an idle wait at once
         self._pending: list[_Request] = []
         self._quit = threading.Event()
         self._thread: threading.Thread | None = None
+        self.native_id: int | None = None  #: the loop thread's kernel thread id
         self._est = VelocityEstimator(self.cfg.velocity_filter, n=4)
         self._hb = 0
         self._held = False
@@ -203,16 +247,31 @@ class ControlLoop:
         self._per = np.zeros(n)
         self._cmp = np.zeros(n)
         self._io = np.zeros(n)
+        # lateness per deadline, skipped ones included (at least one period each)
+        # (stored negative for a skipped deadline); _dlmark[i]: deadlines recorded before cycle i
+        self._dlat = np.zeros(n)
+        self._dlmark = np.zeros(n, dtype=np.int64)
+        self._ndl = 0
+        self.period_now_s = 1.0 / self.cfg.rate_hz  #: the period in force (idle or full)
+        self.spin_now_s = self.cfg.spin_s  #: the spin in force (adaptive)
         self.cycles = 0
         self.overruns = 0
         self.missed = 0
         self.io_errors = 0
+        self.fault_count = 0  #: faults latched since start
         self.link_error: str | None = None  #: the last failed transaction, for the status
+        # replies: when the last one came, the largest gap between two in this and the last
+        # second (why a watchdog trips, in the words of a refused reset)
+        self._last_reply_t = 0.0
+        self._gap_cur = self._gap_prev = 0.0
+        self._gap_bucket_t = 0.0
         self.link_down_cycles = 0
         self._t_start: float | None = None
         self._seq = 0
         self._telemetry: deque = deque(maxlen=5000)
         self._decim = max(1, int(round(self.cfg.rate_hz / self.cfg.telemetry_hz)))
+        idle_hz = self.cfg.idle_rate_hz or self.cfg.rate_hz
+        self._decim_idle = max(1, int(round(idle_hz / self.cfg.telemetry_hz)))
 
     # ------------------------------------------------------------------ public, any thread
     def start(self) -> None:
@@ -239,6 +298,7 @@ class ControlLoop:
             raise LoopRefused("the control loop is not running")
         r = _Request(name, args)
         self._requests.append(r)
+        self._wake.set()
         if not r.done.wait(timeout_s):
             raise LoopRefused(f"{name}: the loop did not answer within {timeout_s:g} s")
         if r.error is not None:
@@ -252,6 +312,7 @@ class ControlLoop:
         e-stop never waits behind another request that is still being served.
         """
         self._requests.append(_Request("estop", ()))
+        self._wake.set()
 
     def telemetry_since(self, since_seq: int) -> list[dict]:
         return [telemetry_dict(t) for t in list(self._telemetry) if t[0] > since_seq]
@@ -263,17 +324,25 @@ class ControlLoop:
             n = min(n, window)
         out: dict[str, Any] = {"cycles": self.cycles, "overruns": self.overruns,
                                "missed_cycles": self.missed, "io_errors": self.io_errors,
-                               "link_down_cycles": self.link_down_cycles}
+                               "link_down_cycles": self.link_down_cycles,
+                               "fault_count": self.fault_count}
         elapsed = (time.perf_counter() - self._t_start) if self._t_start else 0.0
         out["achieved_hz"] = self.cycles / elapsed if elapsed > 0 else 0.0
+        out["missed_in_window"] = out["deadlines_in_window"] = 0
         if n < 2:
             for k in ("lateness_us", "period_us", "compute_us", "roundtrip_us"):
                 out[k] = {"p50": None, "p99": None, "p999": None, "max": None}
             return out
         idx = (self.cycles - n + np.arange(n)) % self.cfg.stats_window
-        for k, arr in (("lateness_us", self._lat), ("period_us", self._per),
-                       ("compute_us", self._cmp), ("roundtrip_us", self._io)):
-            a = arr[idx]
+        W = self.cfg.stats_window
+        nd = min(W, self._ndl - int(self._dlmark[(self.cycles - n) % W]))
+        didx = (self._ndl - nd + np.arange(nd)) % self.cfg.stats_window
+        missed_w = int(np.count_nonzero(self._dlat[didx] < 0)) if nd else 0
+        out["missed_in_window"] = missed_w
+        out["deadlines_in_window"] = nd
+        for k, arr, ix in (("lateness_us", self._dlat, didx), ("period_us", self._per, idx),
+                           ("compute_us", self._cmp, idx), ("roundtrip_us", self._io, idx)):
+            a = np.abs(arr[ix]) if k == "lateness_us" else arr[ix]
             a = a[np.isfinite(a)]
             if a.size == 0:
                 out[k] = {"p50": None, "p99": None, "p999": None, "max": None}
@@ -283,6 +352,52 @@ class ControlLoop:
         per = self._per[idx][1:]
         out["achieved_hz_window"] = 1e6 / float(per.mean()) if per.size and per.mean() > 0 else 0.0
         return out
+
+    def reset_blocker(self) -> str | None:
+        """Why a fault reset would not clear now, in words (None: nothing known against it)."""
+        now = time.perf_counter()
+        age_ms = (now - self._last_reply_t) * 1e3 if self._last_reply_t else None
+        ago = f"last reply {age_ms:.0f} ms ago" if age_ms is not None else "no reply yet"
+        if not self._link_ok:
+            return f"no link to the rig: {ago}" + (f" ({self.link_error})"
+                                                   if self.link_error else "")
+        f = self._last_frame
+        if f is None:
+            return "no sensor data from the rig yet"
+        if f.status & _ST_ESTOP_INPUT:
+            return "the rig's e-stop input is pressed"
+        wd_ms = self.device.info().get("watchdog_timeout_ms")
+        gap_ms = max(self._gap_prev, self._gap_cur) * 1e3
+        if f.faults & _F_WATCHDOG and wd_ms and gap_ms > wd_ms:
+            return (f"rig watchdog still tripping: the largest gap between replies in the last "
+                    f"second was {gap_ms:.0f} ms (limit {wd_ms} ms); {ago}")
+        if age_ms is not None and wd_ms and age_ms > wd_ms:
+            return f"rig watchdog still tripping: {ago} (limit {wd_ms} ms)"
+        return None
+
+    def health(self, t: dict) -> tuple[str, list[str]]:
+        """``ok`` | ``degraded`` | ``failing`` for the loop figures of :meth:`timing`, with the
+        reasons: so that no healthy figure is shown beside a failing one."""
+        reasons_fail, reasons_deg = [], []
+        period_us = self.period_now_s * 1e6
+        nd = t.get("deadlines_in_window") or 0
+        if nd:
+            pct = 100.0 * t["missed_in_window"] / nd
+            if pct > 0.5:
+                reasons_fail.append(f"{pct:.1f} % of deadlines skipped")
+            elif t["missed_in_window"]:
+                reasons_deg.append(f"{t['missed_in_window']} deadlines skipped")
+        p99 = t["lateness_us"]["p99"]
+        if p99 is not None:
+            if p99 > period_us:
+                reasons_fail.append(f"lateness p99 {p99:.0f} µs > one period")
+            elif p99 > 0.25 * period_us:
+                reasons_deg.append(f"lateness p99 {p99:.0f} µs")
+        if not self._link_ok:
+            reasons_fail.append("no link to the rig")
+        if reasons_fail:
+            return "failing", reasons_fail + reasons_deg
+        return ("degraded" if reasons_deg else "ok"), reasons_deg
 
     def status(self) -> dict[str, Any]:
         t = self.timing(window=int(self.cfg.rate_hz * STATUS_WINDOW_S))
@@ -294,6 +409,7 @@ class ControlLoop:
             exp = {"id": run.experiment_id, "t_s": run.t_s,
                    "progress": min(1.0, run.t_s / dur) if dur > 0 else 0.0}
         rt = {k: v for k, v in self.realtime.items() if not k.startswith("_")}
+        health, reasons = self.health(t)
         return {
             "state": self.state.value,
             "fault": self.fault,
@@ -305,7 +421,13 @@ class ControlLoop:
                      "lateness_us": {k: t["lateness_us"][k] for k in ("p50", "p99", "p999")},
                      "overruns": self.overruns, "cycles": self.cycles,
                      "missed_cycles": self.missed, "rate_hz": self.cfg.rate_hz,
+                     "rate_hz_now": 1.0 / self.period_now_s,
+                     "idle_rate_hz": self.cfg.idle_rate_hz,
+                     "missed_in_window": t["missed_in_window"],
+                     "spin_us": self.spin_now_s * 1e6,
+                     "health": health, "health_reasons": reasons,
                      "mode": self.cfg.mode, "controller": self.cycle_cfg.controller},
+            "reset_blocker": self.reset_blocker() if self.state is S.FAULTED else None,
             "experiment": exp,
             "walls": [wall_to_dict(w) for w in self.walls],
             "realtime": rt,
@@ -315,6 +437,7 @@ class ControlLoop:
     # ------------------------------------------------------------------ loop thread
     def _run(self) -> None:
         cfg = self.cfg
+        self.native_id = threading.get_native_id()
         if cfg.realtime and cfg.mode == "realtime":
             self.realtime = {"requested": True, **try_realtime(cfg.fifo_priority)}
         else:
@@ -323,33 +446,74 @@ class ControlLoop:
                                        else "lockstep mode: no real-time scheduling"]}
         try:
             self._connect()
-            period = 1.0 / cfg.rate_hz
+            full = 1.0 / cfg.rate_hz
+            idle = 1.0 / cfg.idle_rate_hz if cfg.idle_rate_hz else full
             perf = time.perf_counter
+            wake_evt = self._wake
+            over = np.zeros(_OVERSHOOT_N)
+            n_over = 0
+            spin = cfg.spin_s
+            period = full if self._fast() else idle
             deadline = perf()
             self._t_start = deadline
             prev_wake = None
             while not self._quit.is_set():
-                free_run = cfg.mode == "lockstep" and self.state is S.RUNNING
-                if free_run:
-                    deadline = perf()
-                else:
-                    wait = deadline - perf() - cfg.spin_s
+                if cfg.mode == "lockstep" and self.state is S.RUNNING:
+                    deadline = perf()  # free run: the emulator's CPU sets the pace
+                elif period == full:
+                    target = deadline - spin
+                    wait = target - perf()
                     if wait > 0:
                         time.sleep(wait)
+                        over[n_over & (_OVERSHOOT_N - 1)] = perf() - target
+                        n_over += 1
+                        if n_over & (_OVERSHOOT_N - 1) == 0:
+                            spin = self._adapt_spin(over)
                     while perf() < deadline:
                         pass
+                else:  # idle: no spin; a request ends the wait and is served at once
+                    wait = deadline - perf()
+                    if wait > 0 and wake_evt.wait(wait):
+                        deadline = perf()
                 wake = perf()
-                lateness = wake - deadline
-                self._cycle(wake, lateness, prev_wake)
+                self._cycle(wake, wake - deadline, prev_wake, period)
                 prev_wake = wake
+                period = full if self._fast() else idle
+                self.period_now_s = period
                 deadline += period
                 now = perf()
                 if now > deadline:  # missed one or more deadlines: skip, never burst
                     skipped = int((now - deadline) // period) + 1
                     self.missed += skipped
+                    self._skip(skipped, period)
                     deadline += skipped * period
         finally:
             self._shutdown()
+
+    def _fast(self) -> bool:
+        """The full rate is needed: the brakes may carry current, a reset is in progress, or a
+        request waits."""
+        return self.state in _FAST_STATES or self._reset_pending is not None or bool(
+            self._requests)
+
+    def _adapt_spin(self, over: np.ndarray) -> float:
+        """Spin as long as the sleep's p99 wake-up overshoot (+10 µs), within the limits."""
+        cfg = self.cfg
+        k = int(0.99 * (over.size - 1))
+        p99 = float(np.partition(over, k)[k])
+        self.spin_now_s = min(cfg.spin_s, max(cfg.spin_min_s, p99 + 10e-6))
+        return self.spin_now_s
+
+    def _skip(self, skipped: int, period: float) -> None:
+        """Record skipped deadlines: the j-th of k is (k - j) periods late (stored negative)."""
+        W = self.cfg.stats_window
+        k = min(skipped, W)
+        vals = -period * 1e6 * np.arange(k, 0, -1, dtype=float)
+        j = self._ndl % W
+        first = min(k, W - j)
+        self._dlat[j:j + first] = vals[:first]
+        self._dlat[:k - first] = vals[first:]
+        self._ndl += k
 
     def _connect(self) -> None:
         try:
@@ -405,6 +569,7 @@ class ControlLoop:
         if self.state is not S.FAULTED:
             self.fault_log.append((time.time(), self.state.value, reason))
             self.fault = reason
+            self.fault_count += 1
         self.state = S.FAULTED
         if self.run is not None:
             self._end_experiment("faulted", reason)
@@ -447,7 +612,7 @@ class ControlLoop:
                 if self.state is not S.FAULTED:
                     raise LoopRefused(f"reset: nothing to reset in state {self.state.value}")
                 if not self._link_ok:
-                    raise LoopRefused("reset: no link to the rig")
+                    raise LoopRefused(f"reset: {self.reset_blocker()}")
                 self._reset_pending = r
                 self._reset_cycles = 0
                 return  # finished a few cycles later, once the rig reads healthy
@@ -560,8 +725,10 @@ class ControlLoop:
             self.on_experiment_end(summary)
 
     # -- one cycle
-    def _cycle(self, wake: float, lateness: float, prev_wake: float | None) -> None:
+    def _cycle(self, wake: float, lateness: float, prev_wake: float | None,
+               period: float) -> None:
         perf = time.perf_counter
+        self._wake.clear()
         while self._requests:
             self._handle(self._requests.popleft())
         # the command to send: zero unless armed/running (and never after a fault). In lockstep
@@ -599,9 +766,21 @@ class ControlLoop:
         t_io1 = perf()
         result = None
         if frame is not None:
+            last = self._last_reply_t
+            if last:
+                g = t_io1 - last
+                if g > self._gap_cur:
+                    self._gap_cur = g
+                if t_io1 - self._gap_bucket_t > 1.0:
+                    self._gap_prev, self._gap_cur, self._gap_bucket_t = self._gap_cur, 0.0, t_io1
+            self._last_reply_t = t_io1
             result = self._process(frame)
         t_c1 = perf()
-        i = self.cycles % self.cfg.stats_window
+        W = self.cfg.stats_window
+        i = self.cycles % W
+        self._dlmark[i] = self._ndl
+        self._dlat[self._ndl % W] = lateness * 1e6
+        self._ndl += 1
         self._lat[i] = lateness * 1e6
         self._per[i] = (wake - prev_wake) * 1e6 if prev_wake is not None else 1e6 / self.cfg.rate_hz
         if frame is not None:
@@ -610,12 +789,13 @@ class ControlLoop:
         else:  # no transaction this cycle (link down): keep it out of the percentiles
             self._io[i] = self._cmp[i] = math.nan
             self.link_down_cycles += 1
-        if prev_wake is not None and wake - prev_wake > 1.5 / self.cfg.rate_hz and not (
+        if prev_wake is not None and wake - prev_wake > 1.5 * period and not (
                 self.cfg.mode == "lockstep" and self.state is S.RUNNING):
             self.overruns += 1
         self.cycles += 1
         if frame is not None and result is not None:
-            self._record(frame, result, i)
+            self._record(frame, result, i,
+                         self._decim if period * self.cfg.rate_hz < 1.5 else self._decim_idle)
 
     def _process(self, frame: SensorFrame) -> CycleResult | None:
         cfg = self.cfg
@@ -672,8 +852,12 @@ class ControlLoop:
                     req.finish()
                 elif self._reset_cycles > max(10, int(0.05 * cfg.rate_hz)):
                     self._reset_pending = None
-                    bits = f"0x{frame.faults:x}" if frame.faults else "no fresh samples"
-                    req.finish(error=LoopRefused(f"reset: rig not healthy ({bits})"))
+                    bits = (f"0x{frame.faults:x} ({fault_names(frame.faults)})" if frame.faults
+                            else "no fresh samples")
+                    why = self.reset_blocker()
+                    req.finish(error=LoopRefused(
+                        f"reset: rig not healthy: {why}" if why
+                        else f"reset: rig not healthy ({bits})"))
         else:
             self._cmd = _RELEASE_DISABLED
         # experiment progress
@@ -689,12 +873,12 @@ class ControlLoop:
                 self._stop_experiment("completed", "duration reached")
         return result
 
-    def _record(self, frame: SensorFrame, r: CycleResult, i: int) -> None:
+    def _record(self, frame: SensorFrame, r: CycleResult, i: int, decim: int) -> None:
         if self.run is not None and self.sink is not None:
             self.sink.row(log_row(self.cycles, frame, STATE_CODES[self.state], self._est.velocity,
                                   r, self._cmd.current_a,
                                   (self._lat[i], self._cmp[i], self._io[i])))
-        if self.cycles % self._decim == 0:
+        if self.cycles % decim == 0:
             self._seq += 1
             run = self.run
             self._telemetry.append(telemetry_record(self._seq, frame, r, self._cmd.current_a,

@@ -152,6 +152,7 @@ class ModbusDevice:
                 "transactions_per_cycle": 1 if self.fc23 else
                 len(self._cmd_spans) + len(self._in_spans),
                 "timeout_s": self.timeout_s, "io_wait": self.profile.io_wait,
+                "watchdog_timeout_ms": self.profile.watchdog_timeout_ms,
                 "profile": self.profile.name}
 
     def _open(self, timeout_s: float, io_wait: str = "block") -> ModbusTcpClient:

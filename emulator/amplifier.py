@@ -9,6 +9,7 @@ fault latched, or ENABLE clear, every coil current is zero.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from brakebench.device.registers import CommandBits, FaultBits, StatusBits
@@ -73,6 +74,13 @@ class Amplifier:
             self._faults |= _F_OVER
         self.tick(now_s)
         return CommandResult(valid=valid, reset_done=rising_reset)
+
+    def watchdog_due_s(self) -> float:
+        """The time at which the watchdog trips if no valid command arrives first (inf when
+        it is off, not armed, or already tripped)."""
+        if not self.watchdog_enabled or not self.armed or self._faults & _F_WATCHDOG:
+            return math.inf
+        return self.last_valid_s + self.watchdog_timeout_s
 
     def tick(self, now_s: float) -> None:
         if self.estop_input:

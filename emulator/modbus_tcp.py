@@ -4,7 +4,8 @@ Why not pymodbus' server: FINDINGS measured ~80-95 us of server CPU per pymodbus
 this one does the framing with ``struct`` directly (see ``bench/bench_emulator.py`` for the
 figure on this machine), and it gives the emulator exact control over FC23 ordering (write,
 then -- lockstep -- plant step, then read), exception replies and injected faults. Realtime:
-the reply is written first and the plant catch-up runs after it (``EmulatedRig.after_reply``).
+each request first integrates the plant to its arrival time (``EmulatedRig.on_request``), so
+there is no plant work between requests.
 
 Protocol handling: MBAP header with protocol id 0 and a length of 2..254 bytes, else the
 connection is closed (a TCP stream cannot be resynchronised). Unknown function codes get
@@ -41,6 +42,7 @@ def _exc(fc: int, code: int) -> bytes:
 def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
     """One request PDU -> response PDU (exceptions included). Never raises for bad input."""
     fc = pdu[0]
+    rig.on_request(now_s)
     if rig.exception_code and unit != TEST_UNIT_ID:  # injected: refuse, execute nothing
         return _exc(fc, rig.exception_code)
     try:
@@ -126,9 +128,6 @@ class ModbusServerProtocol(asyncio.Protocol):
 
     def data_received(self, data: bytes) -> None:
         self._serve(data)
-        # Realtime: the plant catch-up runs after the replies are on the wire, not before
-        # (the reply carries the latest completed plant state; see EmulatedRig.read).
-        self.rig.after_reply(self.clock())
 
     def _serve(self, data: bytes) -> None:
         buf = self.buf

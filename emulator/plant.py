@@ -173,6 +173,20 @@ class Plant:
         return tuple(t0 + (t1 - t0) * alpha for t0, t1 in zip(state.torque_nm, target, strict=True))
 
     # -- the step -------------------------------------------------------------------------
+    def rest_step(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState | None:
+        """:meth:`step` for a plant with no hand whose handle is at rest, or None otherwise.
+
+        With no hand nothing pushes the handle, so at rest the brakes have nothing to resist
+        and only time and the brake torque (its lag, if modelled) change. Equal, field by field,
+        to what :meth:`step` returns (tested); it costs ~1 us instead of ~30 us, which is what
+        keeps an idle realtime emulator cheap.
+        """
+        if self.hand is not None or s.v[0] != 0.0 or s.v[1] != 0.0:
+            return None
+        return s._replace(t_s=s.t_s + dt, torque_nm=self._torques(s, command, dt),
+                          hand_force_n=(0.0, 0.0), omega_b=(0.0, 0.0, 0.0, 0.0),
+                          v=(0.0, 0.0), steps=s.steps + 1)
+
     def step(self, state: PlantState, command: PlantCommand, dt: float) -> PlantState:
         if not dt > 0:
             raise ValueError(f"dt: must be > 0 s, got {dt!r}")

@@ -2,8 +2,10 @@
 
 :class:`EmulatedRig` answers register reads and writes (addresses and encodings only from
 :mod:`brakebench.device.registers`) and advances the plant: in ``lockstep`` by one control period
-per valid command, in ``realtime`` up to a wall-clock time given by the caller. It is
-single-threaded (the server calls it from its event loop) and takes the time as an argument.
+per valid command, in ``realtime`` on demand: each request first integrates the plant up to its
+arrival time (:meth:`EmulatedRig.on_request`) in the fixed plant step, so the reply carries the
+state at that instant and nothing runs between requests. It is single-threaded (the server calls
+it from its event loop) and takes the time as an argument.
 """
 
 from __future__ import annotations
@@ -38,9 +40,7 @@ _INPUT_NAMES = (
     *_CUR_NAMES,
 )
 LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
-#: Realtime: plant steps run right after answering a request; the server's ticker runs the rest.
-REQUEST_CATCHUP_STEPS = 8
-#: Realtime: largest plant step used to catch up after falling behind the wall clock.
+#: Realtime: largest plant step used to catch up a backlog beyond ``late_threshold_s``.
 CATCHUP_STEP_S = 1e-3
 WATCHDOG_RANGE_MS = (1, 60000)
 
@@ -147,7 +147,10 @@ class RigOptions:
     lockstep_period_us: int = 1000
     watchdog_timeout_ms: int = 50
     lockstep_watchdog: bool = False  # lockstep: watchdog off unless asked (wall clock)
-    late_threshold_s: float = 0.002
+    #: realtime: a backlog (time since the last request) beyond this is caught up in coarser
+    #: steps of up to CATCHUP_STEP_S, counted in ``late_steps``: a stalled client must not make
+    #: the next reply wait for thousands of fine steps. Requests arrive every 1-10 ms.
+    late_threshold_s: float = 0.05
     regmap: R.RegisterMap = R.DEFAULT_MAP
 
     def __post_init__(self) -> None:
@@ -194,6 +197,9 @@ class EmulatedRig:
         self.lockstep_period_us = self.options.lockstep_period_us
         self.sample_counter = 0
         self.late_steps = 0
+        #: plant steps run (both modes): a test reads it to check that no plant work happens
+        #: between requests
+        self.plant_steps = 0
         self.t0_wall_s = now_s
         # register images, one list of words per unit, sized to the last signal's end
         self.image: dict[int, list[int]] = {
@@ -224,6 +230,7 @@ class EmulatedRig:
         #: non-zero: every request to a unit other than the test unit gets this exception
         self.exception_code = 0
         self._dirty = True
+        self._sensed_kin = self._sensed_counts = self._sensed_torque = self._sensed_cur = None
         self._packer = _InputImage(self.regmap, _INPUT_NAMES)
         # The command block as one span (one FC23/FC16 per cycle writes exactly it).
         cmd = self.regmap.command_spans()
@@ -261,13 +268,19 @@ class EmulatedRig:
             self._dirty = False
             return
         st = self.state
-        counts = list(sensors.encoder_counts(self.plant, st))
+        if st.kin is not self._sensed_kin:  # the encoders only change with the pose
+            self._sensed_kin = st.kin
+            self._sensed_counts = sensors.encoder_counts(self.plant, st)
+        counts = list(self._sensed_counts)
         for i in range(4):
             if self.frozen_mask >> i & 1:
                 counts[i] = self._frozen_counts[i]
         self._frozen_counts = counts
         fx, fy = sensors.force_reading(self.plant, st, self.rng)
-        cur = sensors.brake_currents_a(self.plant, st)
+        if st.torque_nm != self._sensed_torque:
+            self._sensed_torque = st.torque_nm
+            self._sensed_cur = sensors.brake_currents_a(self.plant, st)
+        cur = self._sensed_cur
         wrap = [((c + 2**31) % 2**32) - 2**31 for c in counts]
         vals = [
             self.amp.status_int(self.lockstep),
@@ -300,11 +313,8 @@ class EmulatedRig:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         if address + count > len(img):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{count} past {len(img)}")
-        # Realtime: no plant steps before answering. The reply is the latest completed plant
-        # state (like an encoder card latching at its own rate); the server catches up after
-        # the reply is written (:meth:`after_reply`) and between requests (its ticker), so the
-        # sample is at most about one plant step (+ scheduling) old. Watchdog first, so a
-        # trip is in this reply.
+        # The server has run on_request(now_s) first: in realtime the plant is at now_s (to
+        # within one plant step). Watchdog first, so a trip is in this reply.
         self.amp.tick(now_s)
         if self._dirty:
             self._refresh_inputs()
@@ -404,30 +414,25 @@ class EmulatedRig:
         self._dirty = True
 
     # -- time ---------------------------------------------------------------------------------
-    def tick(self, now_s: float, max_steps: int | None = None) -> None:
-        """Watchdog and fault inputs; in realtime also advance the plant toward ``now_s``."""
-        self.amp.tick(now_s)
-        if not self.lockstep:
-            self.advance_to(now_s, max_steps)
-
-    def after_reply(self, now_s: float) -> None:
-        """Realtime: the catch-up a reply no longer waits for (at most REQUEST_CATCHUP_STEPS)."""
-        if not self.lockstep:
-            self.tick(now_s, REQUEST_CATCHUP_STEPS)
-
-    def next_step_due_s(self) -> float:
-        """Realtime: the wall time (clock of ``now_s``) at which the next plant step is due."""
-        return self.t0_wall_s + self.state.t_s + self.options.step_s
-
-    def tick_backlog(self, now_s: float, max_steps: int) -> bool:
-        """:meth:`tick` with at most ``max_steps`` plant steps; True if steps remain due."""
-        self.tick(now_s, max_steps)
+    def on_request(self, now_s: float) -> None:
+        """Before a request is served: realtime integrates the plant up to ``now_s``; both modes
+        update the watchdog and the fault inputs."""
         if self.lockstep:
-            return False
-        return self.state.t_s + self.options.step_s <= now_s - self.t0_wall_s + 1e-9
+            self.amp.tick(now_s)
+        else:
+            self.advance_to(now_s)
+
+    def tick(self, now_s: float) -> None:
+        """Watchdog and fault inputs; in realtime also advance the plant to ``now_s``."""
+        self.on_request(now_s)
 
     def _plant_step(self, dt: float) -> None:
         self.state = self.plant.step(self.state, PlantCommand(self.amp.output_a), dt)
+
+    def _realtime_step(self, dt: float) -> None:
+        cmd = PlantCommand(self.amp.output_a)
+        self.state = self.plant.rest_step(self.state, cmd, dt) or self.plant.step(
+            self.state, cmd, dt)
 
     def _step_period(self) -> None:
         period = self.lockstep_period_us * 1e-6
@@ -435,30 +440,62 @@ class EmulatedRig:
         dt = period / n
         for _ in range(n):
             self._plant_step(dt)
+        self.plant_steps += n
         self.sample_counter += 1
         self._dirty = True
 
     def advance_to(self, now_s: float, max_steps: int | None = None) -> int:
-        """Realtime: advance plant time toward wall time ``now_s`` (at most ``max_steps`` steps).
+        """Realtime: advance plant time toward wall time ``now_s`` (at most ``max_steps`` steps),
+        then update the watchdog and fault inputs at ``now_s``.
 
-        Normally in steps of ``step_s``. A plant that has fallen more than ``late_threshold_s``
-        behind (a host stall, or a CPU too busy for the fine step) catches up in coarser steps
-        of up to ``CATCHUP_STEP_S`` -- the implicit integrator is stable at any step -- so plant
-        time keeps tracking the wall clock and replies stay prompt; every step run late counts
-        in ``late_steps``.
+        In steps of ``step_s``. The amplifier's output only changes on commands (which arrive
+        with requests, after this catch-up) and when the watchdog trips: a trip that falls
+        inside the interval is applied at the first step that starts after it, so the steps
+        after it run with the brakes released, as if a clock had ticked the watchdog. A
+        backlog beyond ``late_threshold_s`` (a client that stalled or stopped) is caught up in
+        coarser steps of up to ``CATCHUP_STEP_S`` -- the implicit integrator is stable at any
+        step -- counted in ``late_steps``.
         """
         dt = self.options.step_s
-        wall = now_s - self.t0_wall_s
+        t0 = self.t0_wall_s
+        wall = now_s - t0
         late_after = self.options.late_threshold_s
+        amp = self.amp
+        trip_at = amp.watchdog_due_s() - t0
         ran = 0
+        plant, s = self.plant, self.state
+        if (plant.hand is None and not plant.lag and s.v[0] == 0.0 and s.v[1] == 0.0
+                and trip_at > wall and wall - s.t_s <= late_after and max_steps is None):
+            # at rest with nothing pushing (see Plant.rest_step) and a constant amplifier
+            # output: every step only advances time; the same additions, one new state
+            t, n = s.t_s, 0
+            while t + dt <= wall + 1e-9:
+                t += dt
+                n += 1
+            if n:
+                self.state = PlantState(t, s.q, (0.0, 0.0), s.assembly, s.kin,
+                                        plant.torque_capacity(amp.output_a), (0.0, 0.0),
+                                        (0.0, 0.0, 0.0, 0.0), s.limit_hits, s.steps + n, s.bend,
+                                        s.m)
+                self.sample_counter += n
+                self.plant_steps += n
+                self._dirty = True
+            amp.tick(now_s)
+            return n
         while self.state.t_s + dt <= wall + 1e-9 and (max_steps is None or ran < max_steps):
-            behind = wall - self.state.t_s
+            t = self.state.t_s
+            if t > trip_at:
+                amp.tick(t0 + t)
+                trip_at = math.inf
+            behind = wall - t
             h = dt if behind <= late_after else min(max(dt, behind - late_after), CATCHUP_STEP_S)
-            self._plant_step(h)
+            self._realtime_step(h)
             if wall - self.state.t_s > late_after:
                 self.late_steps += 1
             self.sample_counter += 1
             ran += 1
+        amp.tick(now_s)
         if ran:
             self._dirty = True
+            self.plant_steps += ran
         return ran

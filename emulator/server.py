@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import math
 import selectors
 import signal
 import subprocess
@@ -112,31 +113,26 @@ def build_rig(
 
 
 def new_event_loop() -> asyncio.AbstractEventLoop:
-    """The emulator's asyncio loop, on select(2) rather than epoll.
-
-    Python rounds epoll timeouts up to whole milliseconds; select's have microsecond
-    resolution, which lets the realtime ticker wake when the next plant step is due (every
-    0.25 ms by default) instead of once a millisecond. select's 1024-descriptor limit is no
-    concern for a server with a handful of clients.
-    """
-    return asyncio.SelectorEventLoop(selectors.SelectSelector())
-
-
-#: Realtime ticker: shortest and longest sleep between plant catch-ups (s).
-TICK_MIN_S = 2e-4
-TICK_MAX_S = 1e-3
-#: Ticker catch-up slice (plant steps) between chances to serve a request (~30 us a step).
-TICK_SLICE_STEPS = 2
+    """The emulator's asyncio loop: the platform's default selector (epoll on Linux, no
+    descriptor limit). Nothing in the emulator runs on a timer except injected reply delays:
+    the plant is integrated on demand, when a request arrives."""
+    return asyncio.SelectorEventLoop(selectors.DefaultSelector())
 
 
 class EmulatorServer:
-    """A running server on an asyncio loop (create with :func:`start_server`)."""
+    """A running server on an asyncio loop (create with :func:`start_server`).
+
+    Nothing runs between requests but the comms watchdog: one timer, due when the watchdog
+    would trip, that checks again when it fires (commands keep moving the due time) and lets
+    the rig catch up to the trip when it is real, so the brakes release on time even when no
+    client asks.
+    """
 
     def __init__(self, rig: EmulatedRig):
         self.rig = rig
         self.connections: set[ModbusServerProtocol] = set()
         self.server: asyncio.base_events.Server | None = None
-        self._ticker: asyncio.Task | None = None
+        self._watchdog: asyncio.TimerHandle | None = None
         self.host = ""
         self.port = 0
 
@@ -145,6 +141,20 @@ class EmulatorServer:
             self.rig.drop_requested = False
             for c in list(self.connections):
                 c.close()
+        if self._watchdog is None:
+            self._arm_watchdog()
+
+    def _arm_watchdog(self) -> None:
+        due = self.rig.amp.watchdog_due_s()  # on time.monotonic, the clock of loop.time()
+        if math.isfinite(due):
+            self._watchdog = asyncio.get_running_loop().call_at(due + 1e-4, self._watchdog_fire)
+
+    def _watchdog_fire(self) -> None:
+        self._watchdog = None
+        now = time.monotonic()
+        if now > self.rig.amp.watchdog_due_s():
+            self.rig.tick(now)  # trips it; a realtime plant is integrated up to now
+        self._arm_watchdog()
 
     async def start(self, host: str, port: int) -> None:
         loop = asyncio.get_running_loop()
@@ -157,28 +167,10 @@ class EmulatorServer:
             reuse_address=True,
         )
         self.host, self.port = self.server.sockets[0].getsockname()[:2]
-        self._ticker = asyncio.create_task(self._tick())
-
-    async def _tick(self) -> None:
-        # Realtime: the plant follows the wall clock; both modes: watchdog and fault inputs.
-        # Catch-up runs in slices so that requests are served in between after a host stall.
-        # Realtime wakes when the next plant step is due (at most every TICK_MIN_S), so a
-        # reply -- which no longer waits for plant steps -- carries a state about one plant
-        # step old; lockstep only needs the watchdog, once a millisecond.
-        rig = self.rig
-        while True:
-            while rig.tick_backlog(time.monotonic(), TICK_SLICE_STEPS):
-                await asyncio.sleep(0)
-            self._after_request()
-            if rig.lockstep:
-                await asyncio.sleep(TICK_MAX_S)
-            else:
-                wait = rig.next_step_due_s() - time.monotonic()
-                await asyncio.sleep(min(TICK_MAX_S, max(TICK_MIN_S, wait)))
 
     async def close(self) -> None:
-        if self._ticker is not None:
-            self._ticker.cancel()
+        if self._watchdog is not None:
+            self._watchdog.cancel()
         for c in list(self.connections):
             c.close()
         if self.server is not None:

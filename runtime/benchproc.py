@@ -38,6 +38,7 @@ from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
 from brakebench.device.profile import load_profile
 
+from .cpustat import THROTTLE_WAIT_MS_PER_S, CpuMeter, rt_budget
 from .logwriter import LogWriter
 from .logwriter import log_files as _log_files
 
@@ -74,6 +75,29 @@ def helper_threads_realtime() -> dict:
     return {"sched_fifo": True, "fifo_priority": HELPER_FIFO_PRIORITY}
 
 
+#: emulator priorities (realtime mode): the emulator stands in for hardware, which does not
+#: queue behind the host's other programs, but it must never starve them. ``high`` (the
+#: service's choice) is an ordinary process at nice -10: the scheduler favours it ~9:1 over a
+#: nice-0 process when both want the CPU, and it cannot take a CPU for good. ``fifo`` puts it
+#: at SCHED_FIFO 40, just below the loop (for timing comparisons only).
+EMULATOR_PRIORITIES = ("normal", "high", "fifo")
+EMULATOR_NICE = -10
+
+
+def set_emulator_priority(pid: int, priority: str) -> dict:
+    """Apply one of :data:`EMULATOR_PRIORITIES` to the emulator process; says what it got."""
+    try:
+        if priority == "fifo":
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(40))
+            return {"policy": "fifo", "fifo_priority": 40}
+        if priority == "high":
+            os.setpriority(os.PRIO_PROCESS, pid, EMULATOR_NICE)
+            return {"policy": "high", "nice": EMULATOR_NICE}
+    except OSError as exc:
+        return {"policy": "normal", "refused": f"{priority}: {exc}"}
+    return {"policy": "normal"}
+
+
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -97,7 +121,7 @@ class Bench:
 
             self.keep_awake = KeepAwake()
         self.emulator = None
-        self.emulator_fifo: bool | str = False
+        self.emulator_priority: dict = {"policy": "normal"}
         self._retired = None
         self.log = LogWriter(self.data_dir)
         self.last_started: str | None = None
@@ -110,9 +134,10 @@ class Bench:
                             self.profile.torque_constant_nm_per_a, self.profile.current_max_a)
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode,
                           realtime=bool(cfg.get("realtime", True)) and not fake,
-                          spin_s=0.0 if fake else 200e-6,
+                          spin_s=0.0 if fake else 200e-6, spin_min_s=0.0 if fake else 30e-6,
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)))
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
+        self.cpu = CpuMeter()
         self.loop.start()
 
     # -- the rig
@@ -136,14 +161,9 @@ class Bench:
                                                   self.rate_hz, self.data_dir,
                                                   self.cfg.get("emulator_options"))
             self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
-            if self.cfg.get("emulator_fifo") and self.mode == "realtime":
-                # the emulator stands in for hardware, which does not queue behind other
-                # processes: give it real-time priority just below the loop's (timing runs)
-                try:
-                    os.sched_setscheduler(self.emulator.pid, os.SCHED_FIFO, os.sched_param(40))
-                    self.emulator_fifo = True
-                except OSError as exc:
-                    self.emulator_fifo = f"refused: {exc}"
+            if self.mode == "realtime":
+                self.emulator_priority = set_emulator_priority(
+                    self.emulator.pid, self.cfg.get("emulator_priority", "normal"))
             return ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
         return ModbusDevice.from_url(self.rig, self.profile, timeout)
 
@@ -186,7 +206,32 @@ class Bench:
         st["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         if self.emulator is not None:
             st["rig"]["emulator_pid"] = self.emulator.pid
+        st["cost"], throttle = self._cost()
+        st["realtime"].update(throttle)
         return st
+
+    def _cost(self) -> tuple[dict, dict]:
+        """CPU of this process and the emulator's (% of one core), the loop thread's run-queue
+        wait and whether it means RT throttling."""
+        pids = {"bench": os.getpid()}
+        if self.emulator is not None:
+            pids["emulator"] = self.emulator.pid
+        c = self.cpu.sample(pids, self.loop.native_id)
+        wait = c["loop_wait_ms_per_s"]
+        fifo = bool(self.loop.realtime.get("sched_fifo"))
+        throttled = bool(fifo and wait is not None and wait > THROTTLE_WAIT_MS_PER_S)
+        note = None
+        if throttled:
+            note = (f"RT throttling: the loop thread (SCHED_FIFO) waited {wait:.0f} ms/s for a "
+                    f"CPU; the kernel's real-time budget is spent")
+        elif wait is not None and wait > THROTTLE_WAIT_MS_PER_S:
+            note = f"the loop thread waited {wait:.0f} ms/s for a CPU (no real-time priority)"
+        cpu = {k: v for k, v in c["cpu_pct"].items()}
+        known = [v for v in cpu.values() if v is not None]
+        cost = {"cpu_pct": cpu, "total_cpu_pct": sum(known) if known else None,
+                "window_s": c["window_s"]}
+        return cost, {"loop_wait_ms_per_s": wait, "throttled": throttled,
+                      "throttle_note": note, "steal_pct": c["steal_pct"], **rt_budget()}
 
     def rq_timing(self, window: int | None = None) -> dict:
         t = self.loop.timing(window=window)
@@ -195,7 +240,7 @@ class Bench:
         t["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         t["rate_hz"] = self.rate_hz
         t["device"] = self.loop.device.info()
-        t["emulator_fifo"] = self.emulator_fifo
+        t["emulator_priority"] = self.emulator_priority
         return t
 
     def rq_arm(self) -> None:

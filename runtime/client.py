@@ -61,15 +61,16 @@ class BenchClient:
               data_dir: str | Path, rate_hz: float = 1000.0, controller: str = "coercive",
               realtime: bool = True, start_timeout_s: float = 30.0,
               emulator_options: dict | None = None,
-              emulator_fifo: bool = False, scene: dict | None = None,
+              emulator_priority: str = "normal", scene: dict | None = None,
               keep_awake: bool = False) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
         ``emulator_options`` (extra keyword arguments of
-        ``brakebench.emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``) are
-        additions to the contract with defaults, as is ``emulator_fifo`` (realtime emulator at
-        SCHED_FIFO 40, just below the loop — for timing runs). ``rig="fake"`` is a motionless
+        ``brakebench.emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``)
+        are additions to the contract with defaults, as is ``emulator_priority`` (a realtime
+        emulator's scheduling: ``normal``, ``high`` = nice -10, ``fifo`` = SCHED_FIFO 40; see
+        ``brakebench.runtime.benchproc.EMULATOR_PRIORITIES``). ``rig="fake"`` is a motionless
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.
@@ -77,6 +78,9 @@ class BenchClient:
         per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by default).
         """
         _validate_rig(rig)
+        if emulator_priority not in ("normal", "high", "fifo"):
+            raise ValueError(f"emulator_priority: must be normal, high or fifo, "
+                             f"got {emulator_priority!r}")
         if emulator_mode not in EMULATOR_MODES:
             raise ValueError(f"emulator_mode: must be one of {list(EMULATOR_MODES)}, "
                              f"got {emulator_mode!r}")
@@ -94,7 +98,7 @@ class BenchClient:
                "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
                "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
                "emulator_options": dict(emulator_options or {}),
-               "emulator_fifo": bool(emulator_fifo), "scene": scene,
+               "emulator_priority": emulator_priority, "scene": scene,
                "keep_awake": bool(keep_awake)}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)

@@ -49,14 +49,12 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
     from brakebench.runtime.client import BenchClient
 
     # The emulated rig stands in for hardware, which does not queue behind the host's other
-    # processes: in realtime mode it gets SCHED_FIFO just below the loop (where permitted; the
-    # status says when it was refused). Without it a browser starting up on a 2-core machine
-    # starved the emulator past the amplifier's 50 ms watchdog, and the bench came up faulted.
+    # processes, yet as a test double it must never starve them: a realtime emulator runs as an
+    # ordinary process at nice -10 ("high"; the status says when that was refused).
     return BenchClient.spawn(rig=cfg.rig, design=cfg.design, profile=cfg.profile,
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
-                             rate_hz=cfg.rate_hz,
-                             emulator_fifo=cfg.rig == "emulator"
-                             and cfg.emulator_mode == "realtime", keep_awake=cfg.keep_awake)
+                             rate_hz=cfg.rate_hz, emulator_priority="high",
+                             keep_awake=cfg.keep_awake)
 
 
 def scene_limits(cfg: ServiceConfig) -> SceneLimits:

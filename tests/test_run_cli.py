@@ -68,10 +68,26 @@ def test_run_bad_documents_one_line_exit_2(tmp_path, capsys):
 def test_timing_json_reports_the_contract(capsys):
     # the stand-in rig keeps this a test of the command, not of the machine (see bench_loop)
     rc = main(["timing", "--seconds", "1", "--json", "--no-rt", "--rig", "fake"])
-    assert rc == 0
     r = json.loads(capsys.readouterr().out)
-    for k in ("achieved_hz", "lateness_us", "overruns", "roundtrip_us", "compute_us", "realtime"):
+    # exit 1 exactly when a target was missed (a shared machine may miss them)
+    assert rc == (1 if r["targets"]["missed"] else 0), r["targets"]
+    assert r["state"] == "armed"  # timing measures an armed loop, at the full rate
+    for k in ("achieved_hz", "lateness_us", "overruns", "roundtrip_us", "compute_us", "realtime",
+              "faults", "cost", "beside"):
         assert k in r
     assert set(r["lateness_us"]) >= {"p50", "p99", "p999"}
     assert r["cycles"] > 0
     assert main(["timing", "--rate", "1"]) == 2
+
+
+def test_timing_verdict_fails_a_faulted_or_slow_run():
+    from brakebench.cli.cmd_run import timing_verdict
+
+    good = {"rate_hz": 1000.0, "achieved_hz": 999.9, "overrun_pct": 0.1, "faults": 0,
+            "state": "idle", "fault": None}
+    assert timing_verdict(good)["missed"] == []
+    faulted = {**good, "faults": 1, "state": "faulted", "fault": "amplifier fault bits 0x1"}
+    assert any("fault" in m for m in timing_verdict(faulted)["missed"])
+    slow = {**good, "achieved_hz": 738.0, "overrun_pct": 28.0}
+    missed = timing_verdict(slow)["missed"]
+    assert any("738.0 Hz" in m for m in missed) and any("overruns" in m for m in missed)

@@ -7,11 +7,13 @@ Both drive the bench process through :class:`brakebench.runtime.client.BenchClie
   default (``--realtime`` for wall-clock time); writes the log under
   ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON object). Exit 0
   when the experiment completed, 1 when it faulted or was stopped.
-* ``timing [--rate HZ] [--seconds S] [--http-load RPS] [--json] [--rig …]`` — runs the loop
-  over Modbus TCP against the emulator in realtime mode (its own processes) and reports
-  achieved rate, wake-up lateness p50/p99/p99.9, overruns, FC23 round trip, compute per
-  cycle and the real-time settings obtained. ``--http-load`` adds a FastAPI process answering
-  RPS requests per second while it measures.
+* ``timing [--rate HZ] [--seconds S] [--http-load RPS] [--beside CMD] [--json] [--rig …]`` —
+  arms the loop (no walls, so zero currents) over Modbus TCP against the emulator in realtime
+  mode (its own processes) and reports achieved rate, wake-up lateness p50/p99/p99.9 (skipped
+  deadlines included), overruns, FC23 round trip, compute per cycle, faults latched, the CPU
+  of the bench processes and the real-time settings obtained. ``--http-load`` adds a FastAPI
+  process answering RPS requests per second, ``--beside`` any command, while it measures.
+  Exit 0 when :data:`TIMING_TARGETS` were met, 1 when not (or when the bench faulted).
 """
 
 from __future__ import annotations
@@ -120,11 +122,64 @@ def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
     return p
 
 
+#: what ``brakebench timing`` holds a run to (exit code 1 when missed): achieved rate at least
+#: this share of the asked rate, overruns at most this share of cycles, no fault
+TIMING_TARGETS = {"min_rate_pct": 99.5, "max_overrun_pct": 0.5}
+
+
+class Beside:
+    """A command run beside a timing measurement (its own process group, ended afterwards) and a
+    probe of the host's responsiveness: the wall time of ``python3 -c pass``, every second."""
+
+    def __init__(self, cmd: str | None):
+        import threading
+
+        self.cmd = cmd
+        self.proc = None
+        if cmd:
+            self.proc = subprocess.Popen(cmd, shell=True, stdout=subprocess.DEVNULL,
+                                         stderr=subprocess.DEVNULL, start_new_session=True)
+        self.probe_s: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._probe, daemon=True, name="probe")
+        self._thread.start()
+
+    def _probe(self) -> None:
+        while not self._stop.wait(1.0):
+            t = time.perf_counter()
+            subprocess.run([sys.executable, "-S", "-c", "pass"], check=False)
+            self.probe_s.append(time.perf_counter() - t)
+
+    def stop(self) -> dict:
+        import os
+        import signal
+
+        self._stop.set()
+        self._thread.join(30)
+        rc = None
+        if self.proc is not None:
+            rc = self.proc.poll()
+            if rc is None:
+                try:
+                    os.killpg(self.proc.pid, signal.SIGTERM)
+                    self.proc.wait(10)
+                except (ProcessLookupError, subprocess.TimeoutExpired):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                    self.proc.wait(10)
+        p = sorted(self.probe_s)
+        return {"command": self.cmd, "exited_early_with": rc,
+                "probe_runs": len(p), "probe_max_s": p[-1] if p else None,
+                "probe_p50_s": p[len(p) // 2] if p else None}
+
+
 def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: str = "emulator",
                    design: str = "after", realtime: bool = True,
-                   plant_step_s: float | None = None, emulator_fifo: bool = True,
-                   profile: str | None = None, keep_awake: bool = False) -> dict:
-    """Run the loop idle (zero currents, every cycle one FC23) and return its timing."""
+                   plant_step_s: float | None = None, emulator_priority: str = "high",
+                   profile: str | None = None, keep_awake: bool = False,
+                   beside: str | None = None, settle_s: float = 1.0) -> dict:
+    """Arm the bench (no walls: zero currents; every cycle one FC23 at the full rate), measure
+    for ``seconds`` while ``beside`` runs, and return the loop's figures, the faults latched
+    meanwhile, the CPU cost of the bench processes and the responsiveness probe."""
     from brakebench.runtime.client import BenchClient
 
     with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:
@@ -132,29 +187,43 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         client = BenchClient.spawn(rig=rig, design=design, emulator_mode="realtime",
                                    data_dir=tmp, rate_hz=rate_hz, realtime=realtime,
                                    profile=profile, keep_awake=keep_awake,
-                                   emulator_options=opts, emulator_fifo=emulator_fifo)
-        load = None
+                                   emulator_options=opts, emulator_priority=emulator_priority)
+        load = side = None
         try:
-            time.sleep(1.0)  # let both processes settle
+            time.sleep(settle_s)  # let both processes settle
             t_end = time.monotonic() + 10.0
-            while time.monotonic() < t_end:  # a slow start may have latched a fault: clear it
+            while True:  # a slow start may have latched a fault: clear it, then arm
                 st = client.status()
-                if st["state"] == "idle" and st["rig"]["link_ok"]:
-                    break
-                if st["state"] == "faulted" and st["rig"]["link_ok"]:
-                    try:
+                try:
+                    if st["state"] == "faulted" and st["rig"]["link_ok"]:
                         client.reset_fault()
-                    except Exception:  # noqa: BLE001 - retried until the deadline
-                        pass
+                    elif st["state"] == "idle" and st["rig"]["link_ok"]:
+                        client.arm()
+                        break
+                except Exception:  # noqa: BLE001 - retried until the deadline
+                    if time.monotonic() > t_end:
+                        raise
+                if time.monotonic() > t_end:
+                    raise ValueError(f"timing: the bench did not become ready to arm within "
+                                     f"10 s (state {st['state']}, fault {st['fault']})")
                 time.sleep(0.1)
+            side = Beside(beside)
             if http_rps > 0:
                 load = _start_http_load(http_rps, seconds + 2.0)
+            faults0 = len(client.status()["faults"])
+            n_faults0 = client.timing()["fault_count"]
             t0 = client.timing()
+            client.status()  # starts the CPU window
             time.sleep(seconds)
+            st = client.status()
             t1 = client.timing()
             t1 = client.timing(window=max(2, t1["cycles"] - t0["cycles"]))
-            st = client.status()
         finally:
+            beside_result = side.stop() if side is not None else None
+            try:
+                client.disarm()
+            except Exception:  # noqa: BLE001 - faulted or gone: nothing to disarm
+                pass
             client.close()
             load_result = None
             if load is not None:
@@ -162,13 +231,15 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
                 lines = [ln for ln in out.splitlines() if ln.strip()]
                 load_result = json.loads(lines[-1]) if lines else None
     cycles = t1["cycles"] - t0["cycles"]
-    return {
+    new_faults = st["faults"][faults0:] if t1["fault_count"] - n_faults0 <= 10 else st["faults"]
+    r = {
         "rate_hz": rate_hz,
         "seconds": seconds,
         "http_load_rps": http_rps,
         "emulator_plant_step_s": plant_step_s,
-        "emulator_fifo": t1.get("emulator_fifo"),
+        "emulator_priority": t1.get("emulator_priority"),
         "http_load": load_result,
+        "beside": beside_result,
         "achieved_hz": t1["achieved_hz_window"] if "achieved_hz_window" in t1 else None,
         "cycles": cycles,
         "overruns": t1["overruns"] - t0["overruns"],
@@ -176,15 +247,37 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         "missed_cycles": t1["missed_cycles"] - t0["missed_cycles"],
         "io_errors": t1["io_errors"] - t0["io_errors"],
         "link_down_cycles": t1["link_down_cycles"] - t0["link_down_cycles"],
+        "faults": t1["fault_count"] - n_faults0,
+        "fault_reasons": [f[2] for f in new_faults],
         "lateness_us": t1["lateness_us"],
         "period_us": t1["period_us"],
         "roundtrip_us": t1["roundtrip_us"],
         "compute_us": t1["compute_us"],
-        "realtime": t1["realtime"],
+        "realtime": {**t1["realtime"], **{k: st["realtime"].get(k) for k in
+                                          ("loop_wait_ms_per_s", "throttled", "steal_pct")}},
+        "cost": st.get("cost"),
         "device": t1["device"],
         "state": st["state"],
         "fault": st["fault"],
     }
+    r["targets"] = timing_verdict(r)
+    return r
+
+
+def timing_verdict(r: dict) -> dict:
+    """Which of :data:`TIMING_TARGETS` a timing result missed (empty ``missed``: all met)."""
+    missed = []
+    if r["achieved_hz"] is None or r["achieved_hz"] < r["rate_hz"] * TIMING_TARGETS[
+            "min_rate_pct"] / 100:
+        missed.append(f"achieved {r['achieved_hz'] or 0:.1f} Hz < "
+                      f"{TIMING_TARGETS['min_rate_pct']:g} % of {r['rate_hz']:g} Hz")
+    if r["overrun_pct"] > TIMING_TARGETS["max_overrun_pct"]:
+        missed.append(f"overruns {r['overrun_pct']:.2f} % > {TIMING_TARGETS['max_overrun_pct']} %")
+    if r["faults"] or r["state"] == "faulted":
+        missed.append(f"{r['faults']} fault(s) latched"
+                      + (f", ended {r['state']} ({r['fault']})" if r["state"] == "faulted"
+                         else ""))
+    return {**TIMING_TARGETS, "missed": missed}
 
 
 def cmd_timing(args: argparse.Namespace) -> int:
@@ -199,28 +292,56 @@ def _timing(args: argparse.Namespace) -> int:
     if not 0 <= args.http_load <= 5000:
         raise ValueError(f"--http-load: must be in [0, 5000] req/s, got {args.http_load:g}")
     r = _clean(measure_timing(args.rate, args.seconds, args.http_load, args.rig, args.design,
-                              not args.no_rt, args.plant_step_s, args.emulator_fifo,
-                              args.profile, args.keep_awake))
+                              not args.no_rt, args.plant_step_s, args.emulator_priority,
+                              args.profile, args.keep_awake, args.beside))
     if args.json:
         print(json.dumps(r))
-        return 0
+    else:
+        print_timing(r)
+    return 1 if r["targets"]["missed"] else 0
+
+
+def print_timing(r: dict) -> None:
     f = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
-    print(f"loop {args.rate:g} Hz for {args.seconds:g} s, http load {args.http_load:g} req/s"
+    print(f"loop {r['rate_hz']:g} Hz armed for {r['seconds']:g} s, http load "
+          f"{r['http_load_rps']:g} req/s"
           + (f" (achieved {r['http_load']['achieved_rps']:.0f})" if r.get("http_load") else ""))
+    b = r.get("beside")
+    if b and b["command"]:
+        print(f"  beside: {b['command']}" + (f" (exited early, code {b['exited_early_with']})"
+                                             if b["exited_early_with"] is not None else ""))
     print(f"  achieved_hz   {r['achieved_hz']:.1f}   cycles {r['cycles']}   overruns "
           f"{r['overruns']} ({r['overrun_pct']:.3f} %)   missed {r['missed_cycles']}"
-          f"   io_errors {r['io_errors']}   link-down cycles {r['link_down_cycles']}")
+          f"   io_errors {r['io_errors']}   link-down cycles {r['link_down_cycles']}"
+          f"   faults {r['faults']}")
     for key in ("lateness_us", "roundtrip_us", "compute_us", "period_us"):
         d = r[key]
         print(f"  {key:<13} p50 {f(d, 'p50'):>6}  p99 {f(d, 'p99'):>6}  p99.9 {f(d, 'p999'):>6}"
               f"  max {f(d, 'max'):>6}")
+    cost = r.get("cost") or {}
+    cpu = cost.get("cpu_pct") or {}
+    if cpu:
+        print("  cpu (% of one core): " + ", ".join(
+            f"{k} {v:.1f}" for k, v in cpu.items() if v is not None)
+            + (f", total {cost['total_cpu_pct']:.1f}" if cost.get("total_cpu_pct") else ""))
+    if b and b["probe_runs"]:
+        print(f"  host: `python -c pass` p50 {b['probe_p50_s']:.3f} s, max {b['probe_max_s']:.3f} s"
+              f" over {b['probe_runs']} runs")
     rt = r["realtime"]
     print(f"  realtime: SCHED_FIFO {'yes' if rt.get('sched_fifo') else 'no'}, "
           f"cpu_dma_latency {'held at 0' if rt.get('cpu_dma_latency') else 'no'}, "
-          f"keep-awake {'on' if rt.get('keep_awake') else 'off'}"
+          f"mlockall {'yes' if rt.get('mlockall') else 'no'}, "
+          f"keep-awake {'on' if rt.get('keep_awake') else 'off'}, "
+          f"emulator {(r.get('emulator_priority') or {}).get('policy', '-')}"
+          + (f"; loop waited {rt['loop_wait_ms_per_s']:.1f} ms/s for a CPU"
+             if rt.get("loop_wait_ms_per_s") is not None else "")
+          + ("; RT THROTTLED" if rt.get("throttled") else "")
           + ("; " + "; ".join(rt.get("notes", [])) if rt.get("notes") else ""))
     print(f"  state after: {r['state']}" + (f" (fault: {r['fault']})" if r["fault"] else ""))
-    return 0
+    for reason in r.get("fault_reasons", [])[:5]:
+        print(f"  fault: {reason}")
+    missed = r["targets"]["missed"]
+    print("  targets: met" if not missed else "  targets MISSED: " + "; ".join(missed))
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -244,9 +365,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="emulator")
     p.add_argument("--design", default="after")
     p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
-    p.add_argument("--emulator-fifo", action=argparse.BooleanOptionalAction, default=True,
-                   help="run the emulator at SCHED_FIFO 40, just below the loop (default: on; "
-                        "it stands in for hardware, which does not queue behind other programs)")
+    p.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="high",
+                   help="the emulator's scheduling: high = nice -10 (default, as `serve`), "
+                        "fifo = SCHED_FIFO 40 just below the loop, normal")
+    p.add_argument("--beside", metavar="CMD",
+                   help="run the shell command CMD beside the measurement (ended afterwards) and "
+                        "probe the host: the wall time of `python -c pass` every second")
     p.add_argument("--plant-step-s", type=float, default=None,
                    help="emulator's internal plant step (default: the emulator's, 0.25 ms)")
     p.add_argument("--profile", help="device profile JSON (device/profile.py)")

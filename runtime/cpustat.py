@@ -1,0 +1,103 @@
+"""What the bench costs and whether the kernel lets it run: CPU time per process and run-queue
+wait of the loop thread, from ``/proc``.
+
+:class:`CpuMeter` turns cumulative counters into rates over the time between two samples (at
+least ``min_window_s`` apart, so a status poll every 100 ms does not measure noise):
+
+* CPU of each process, in % of one core (utime + stime of ``/proc/PID/stat``);
+* the loop thread's run-queue wait (``/proc/self/task/TID/schedstat``, second field), in ms
+  per s. A SCHED_FIFO thread waits on the run queue only behind higher real-time priorities
+  or when the kernel's real-time budget (``sched_rt_runtime_us``) is spent: RT throttling;
+* the host's steal time (``/proc/stat``), the share of time the hypervisor ran something else.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+_CLK_TCK = os.sysconf("SC_CLK_TCK")
+#: run-queue wait of a SCHED_FIFO loop thread above this (ms per s) is reported as throttling
+THROTTLE_WAIT_MS_PER_S = 5.0
+
+
+def process_cpu_s(pid: int) -> float | None:
+    """User + system CPU seconds of ``pid`` (None if it is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            fields = f.read().rsplit(b")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+
+
+def thread_runqueue_wait_s(tid: int) -> float | None:
+    """Seconds thread ``tid`` of this process has spent runnable but not running."""
+    try:
+        with open(f"/proc/self/task/{tid}/schedstat", "rb") as f:
+            return int(f.read().split()[1]) * 1e-9
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def host_steal_s() -> float | None:
+    """Steal time of all CPUs, in seconds (``/proc/stat``)."""
+    try:
+        with open("/proc/stat", "rb") as f:
+            cpu = f.readline().split()
+        return int(cpu[8]) / _CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def rt_budget() -> dict:
+    """The kernel's real-time budget: ``sched_rt_runtime_us`` of ``sched_rt_period_us``."""
+    out = {}
+    for key in ("sched_rt_runtime_us", "sched_rt_period_us"):
+        try:
+            with open(f"/proc/sys/kernel/{key}") as f:
+                out[key] = int(f.read())
+        except (OSError, ValueError):
+            out[key] = None
+    return out
+
+
+class CpuMeter:
+    """Rates over the interval between samples (see the module docstring)."""
+
+    def __init__(self, min_window_s: float = 1.0):
+        self.min_window_s = min_window_s
+        self._t: float | None = None
+        self._prev: dict = {}
+        self.last: dict = {"window_s": None, "cpu_pct": {}, "loop_wait_ms_per_s": None,
+                           "steal_pct": None}
+
+    def sample(self, pids: dict[str, int], loop_tid: int | None) -> dict:
+        """``pids``: {name: pid}. Returns the latest rates (recomputed when the window is
+        long enough, else the previous ones)."""
+        now = time.monotonic()
+        if self._t is not None and now - self._t < self.min_window_s:
+            return self.last
+        cur = {name: process_cpu_s(pid) for name, pid in pids.items()}
+        cur["_wait"] = thread_runqueue_wait_s(loop_tid) if loop_tid else None
+        cur["_steal"] = host_steal_s()
+        if self._t is not None:
+            dt = now - self._t
+            prev = self._prev
+
+            def rate(k: str) -> float | None:
+                a, b = prev.get(k), cur.get(k)
+                return None if a is None or b is None else max(0.0, (b - a) / dt)
+
+            ncpu = os.cpu_count() or 1
+            wait = rate("_wait")
+            steal = rate("_steal")
+            self.last = {
+                "window_s": dt,
+                "cpu_pct": {name: (None if rate(name) is None else 100.0 * rate(name))
+                            for name in pids},
+                "loop_wait_ms_per_s": None if wait is None else 1e3 * wait,
+                "steal_pct": None if steal is None else 100.0 * steal / ncpu,
+            }
+        self._t, self._prev = now, cur
+        return self.last

@@ -1,0 +1,222 @@
+"""What keeps an idle bench cheap and its figures honest, checked without timing asserts:
+
+* the loop steps down to ``idle_rate_hz`` while idle and is at the full rate from the cycle
+  after an arm;
+* a skipped deadline counts in the lateness figures (at least one period late) and in the
+  loop's health;
+* a refused reset says why in words;
+* the realtime emulator does no plant work between requests, and its on-demand catch-up gives
+  the trajectory a step-by-step clock would (the watchdog trip included);
+* the rest step of a plant with no hand equals the full step.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from dataclasses import replace
+
+import pytest
+from brakebench.control.cycle import CycleConfig
+from brakebench.control.design import load_design
+from brakebench.control.experiment import Fidelity
+from brakebench.control.kinematics import brake_angles, inverse_kinematics
+from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
+from brakebench.device import registers as R
+from brakebench.device.fake import DEFAULT_FRAME, FakeDevice
+from brakebench.device.protocol import BrakeCommand
+from brakebench.emulator.modbus_tcp import handle_pdu
+from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig
+from brakebench.emulator.server import build_rig, run_emulator_in_thread
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from loop_support import wait_until
+
+DESIGN = load_design("after")
+HAND_DOC = {"name": "hold", "duration_s": 1.0,
+            "hand": {"start_m": [0.3, 0.05], "stiffness_n_per_m": 400.0,
+                     "segments": [{"kind": "line", "to_m": [0.36, 0.05],
+                                   "speed_m_per_s": 0.1}]}}
+
+
+def _frame():
+    pose = inverse_kinematics(DESIGN, [(0.3, 0.05)])
+    tb = tuple(float(x) for x in brake_angles(pose.theta, DESIGN.k)[0])
+    return replace(DEFAULT_FRAME, theta_b_rad=tb, force_n=(0.0, 0.0))
+
+
+def _loop(dev, **kw):
+    loop = ControlLoop(dev, CycleConfig(DESIGN, "coercive"),
+                       LoopConfig(rate_hz=1000.0, mode="realtime", realtime=False, spin_s=0.0,
+                                  spin_min_s=0.0, **kw))
+    loop.start()
+    return loop
+
+
+# ----------------------------------------------------------------------------------- loop rate
+def test_idle_loop_steps_down_and_arming_goes_to_full_rate_at_once():
+    dev = FakeDevice(_frame())
+    loop = _loop(dev, idle_rate_hz=100.0)
+    try:
+        assert wait_until(lambda: loop._fresh_cycles >= 3)
+        assert loop.status()["loop"]["rate_hz_now"] == pytest.approx(100.0)
+        n0, t0 = dev.reads, time.perf_counter()
+        time.sleep(0.5)
+        n1, t1 = dev.reads, time.perf_counter()
+        # never more than the idle rate allows (a slow host only makes it fewer)
+        assert n1 - n0 <= 100.0 * (t1 - t0) * 1.2 + 3, (n1 - n0, t1 - t0)
+        loop.request("arm")
+        # the request ended the idle wait; the cycle that armed set the full period
+        assert loop.period_now_s == pytest.approx(1e-3)
+        assert loop.status()["loop"]["rate_hz_now"] == pytest.approx(1000.0)
+        loop.request("disarm")
+        assert wait_until(lambda: loop.period_now_s == pytest.approx(1e-2))
+    finally:
+        loop.stop()
+
+
+def test_full_rate_always_without_an_idle_rate():
+    loop = _loop(FakeDevice(_frame()), idle_rate_hz=None)
+    try:
+        assert wait_until(lambda: loop.cycles > 5)
+        assert loop.period_now_s == pytest.approx(1e-3)
+    finally:
+        loop.stop()
+
+
+@pytest.mark.parametrize("bad", [10.0, 5000.0, float("nan")])
+def test_idle_rate_is_validated(bad):
+    with pytest.raises(ValueError, match="idle_rate_hz"):
+        LoopConfig(rate_hz=1000.0, idle_rate_hz=bad)
+
+
+class _StallingDevice(FakeDevice):
+    """Every 50th exchange blocks 20 ms: the loop must skip deadlines."""
+
+    def exchange(self, cmd: BrakeCommand):
+        if self.reads and self.reads % 50 == 0:
+            time.sleep(0.02)
+        return super().exchange(cmd)
+
+
+def test_skipped_deadlines_count_as_late_and_the_loop_is_not_healthy():
+    dev = _StallingDevice(_frame())
+    loop = _loop(dev, idle_rate_hz=None)
+    try:
+        assert wait_until(lambda: loop.missed > 50, timeout_s=20.0)
+        t = loop.timing(window=loop.cycles)
+        # ~19 skipped per 50 run: p99 of lateness over all deadlines is at least one period
+        assert t["missed_in_window"] > 0
+        assert t["lateness_us"]["p99"] >= 1000.0, t["lateness_us"]
+        assert t["lateness_us"]["max"] >= 2000.0
+        st_ = loop.status()["loop"]
+        assert st_["health"] == "failing", st_
+        assert any("skipped" in r for r in st_["health_reasons"])
+    finally:
+        loop.stop()
+
+
+def test_a_refused_reset_says_why_in_words():
+    dev = FakeDevice(_frame())
+    dev.info = lambda: {"kind": "fake", "watchdog_timeout_ms": 50}  # type: ignore[method-assign]
+    loop = _loop(dev, idle_rate_hz=None)
+    try:
+        assert wait_until(lambda: loop._fresh_cycles >= 3)
+        dev.faults = int(R.FaultBits.WATCHDOG)
+        assert wait_until(lambda: loop.state is State.FAULTED)
+        # the rig goes silent for 80 ms, then answers with the bit still latched
+        dev.fail_with = None
+        orig = dev.exchange
+        gap = {"done": False}
+
+        def slow(cmd):
+            if not gap["done"]:
+                gap["done"] = True
+                time.sleep(0.08)
+            return orig(cmd)
+
+        dev.exchange = slow  # type: ignore[method-assign]
+        assert wait_until(lambda: gap["done"] and loop.cycles > 20)
+        blocker = loop.status()["reset_blocker"]
+        assert blocker and "watchdog still tripping" in blocker and "limit 50 ms" in blocker
+        with pytest.raises(LoopRefused, match="watchdog still tripping"):
+            loop.request("reset")
+        dev.faults = 0  # the cause is gone: the reset clears
+        loop.request("reset")
+        assert loop.state is State.IDLE
+    finally:
+        loop.stop()
+
+
+# ------------------------------------------------------------------------------ the emulator
+def _fc23(hb: int, currents=(0, 0, 0, 0), enable=1) -> bytes:
+    return (struct.pack(">BHHHHB", 23, 16, 25, 0, 6, 12)
+            + struct.pack(">6H", enable, hb, *currents))
+
+
+def test_realtime_emulator_does_no_plant_work_between_requests():
+    from pymodbus.client import ModbusTcpClient
+
+    with run_emulator_in_thread(design="after", mode="realtime", script=HAND_DOC) as emu:
+        c = ModbusTcpClient("127.0.0.1", port=emu.port, timeout=2, retries=0)
+        assert c.connect()
+        try:
+            for _ in range(5):  # reads only: the watchdog stays unarmed
+                assert not c.read_holding_registers(16, count=25, device_id=1).isError()
+            steps0 = emu.call(lambda r: r.plant_steps)
+            time.sleep(0.3)
+            assert emu.call(lambda r: r.plant_steps) == steps0  # nothing ran meanwhile
+            t_req = time.monotonic()
+            assert not c.read_holding_registers(16, count=25, device_id=1).isError()
+            steps1, plant_t, t0 = emu.call(lambda r: (r.plant_steps, r.state.t_s, r.t0_wall_s))
+            # the request caught up the 0.3 s (the part beyond late_threshold_s in coarser
+            # steps), to its arrival time
+            assert steps1 - steps0 >= 0.25 / 1e-3
+            assert abs((t0 + plant_t) - t_req) < 0.005
+        finally:
+            c.close()
+
+
+def test_on_demand_catch_up_matches_a_step_by_step_clock_with_the_watchdog_trip():
+    """Commands with currents, then silence: the watchdog trips inside a long catch-up. The
+    on-demand rig (one request at the end) and a rig ticked before every plant step agree."""
+    kw = dict(design="after", mode="realtime", script=HAND_DOC, watchdog_timeout_ms=20,
+              plant_step_s=3e-4, now_s=0.0)
+    lazy, ticked = build_rig(**kw), build_rig(**kw)
+    cur = (300, 300, 300, 300)  # mA
+    for rig in (lazy, ticked):
+        for k in range(1, 11):  # 10 commands, 1 ms apart
+            handle_pdu(rig, 1, _fc23(k, cur), k * 1e-3)
+        assert rig.amp.output_a == (0.3, 0.3, 0.3, 0.3)
+    t_end = 0.055  # a backlog below late_threshold_s (0.05 s): all in the fine step
+    t = 0.01
+    while t < t_end:  # the reference: a clock that ticks every plant step
+        t += 3e-4
+        ticked.tick(min(t, t_end))
+    lazy.on_request(t_end)
+    ticked.on_request(t_end)
+    for rig in (lazy, ticked):
+        assert rig.amp.faults & R.FaultBits.WATCHDOG
+        assert rig.amp.output_a == (0.0, 0.0, 0.0, 0.0)
+    assert lazy.state.t_s == ticked.state.t_s
+    assert lazy.state.q == ticked.state.q
+    assert lazy.state.v == ticked.state.v
+
+
+@settings(max_examples=40)
+@given(level=st.sampled_from(["rigid", "kinematic"]), lag=st.booleans(),
+       cur=st.tuples(*[st.floats(0.0, 2.0)] * 4), dt=st.floats(1e-5, 2e-3),
+       n=st.integers(1, 5))
+def test_rest_step_equals_the_full_step(level, lag, cur, dt, n):
+    plant = Plant(DESIGN, None, PlantConfig(fidelity=Fidelity(level=level, brake_lag=lag)))
+    s = plant.initial_state()
+    cmd = PlantCommand(cur)
+    for _ in range(n):
+        full = plant.step(s, cmd, dt)
+        rest = plant.rest_step(s, cmd, dt)
+        assert rest is not None
+        for name in full._fields:
+            if name == "m":  # a cache of M(q): None means "recompute"
+                continue
+            assert getattr(rest, name) == getattr(full, name), name
+        s = full
