@@ -9,11 +9,17 @@ input. ``python -m brakebench.device.registers`` prints the table that is commit
 
 Public API (stable; the device client and the emulator both use only this)
 --------------------------------------------------------------------------
+This module holds ``RegisterMap``, the signal table, the two maps and the per-cycle
+pack/unpack; it re-exports the rest from the modules below it:
+:mod:`~brakebench.device.signals` (types, bits, value objects) and
+:mod:`~brakebench.device.codec` (per-signal encode/decode).
+
 Types and constants
     ``DType`` (INT16, UINT16, INT32, UINT32, FLOAT32; ``.words``), ``WordOrder`` (HIGH_FIRST,
     LOW_FIRST), ``Access`` (R, W, RW), ``Signal``, ``Span(unit_id, address, count)``,
     ``RegisterMap``, ``RegisterMapError(ValueError)``, ``CommandBits``, ``StatusBits``,
-    ``FaultBits`` (IntFlag), ``MAP_VERSION``, ``TEST_UNIT_ID``.
+    ``FaultBits`` (IntFlag), ``MAP_VERSION``, ``RIG_UNIT_ID``, ``TEST_UNIT_ID``, ``BRAKES``
+    (1..4), ``NONFINITE_F32`` (fault-injection code -> NaN/+inf/-inf).
 Maps
     ``DEFAULT_MAP`` - one contiguous process image on unit 1 (plus the test unit).
     ``SPLIT_MAP``   - the same signals spread over amplifier (unit 1), encoder card (unit 2)
@@ -88,221 +94,47 @@ Semantics (what the emulator implements and what a client may rely on)
 
 from __future__ import annotations
 
-import enum
 import functools
-import math
-import struct
 import sys
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 
-MAP_VERSION = 1
-RIG_UNIT_ID = 1
-TEST_UNIT_ID = 100
+from .codec import (
+    NONFINITE_F32,
+    _decode,
+    _encode,
+    _make_codec,
+    counts_delta,
+    decode_value,
+    encode_value,
+    float32_words_unchecked,
+    u32_delta,
+)
+from .signals import (
+    BRAKES,
+    MAP_VERSION,
+    RIG_UNIT_ID,
+    TEST_UNIT_ID,
+    Access,
+    Command,
+    CommandBits,
+    DType,
+    FaultBits,
+    Inputs,
+    RegisterMapError,
+    Signal,
+    Span,
+    StatusBits,
+    WordOrder,
+)
 
-
-class RegisterMapError(ValueError):
-    """A value cannot be encoded, or a map is inconsistent. Names the signal and the range."""
-
-
-class DType(enum.Enum):
-    INT16 = "int16"
-    UINT16 = "uint16"
-    INT32 = "int32"
-    UINT32 = "uint32"
-    FLOAT32 = "float32"
-
-    @property
-    def words(self) -> int:
-        return 1 if self in (DType.INT16, DType.UINT16) else 2
-
-
-class WordOrder(enum.Enum):
-    """Order of the two 16-bit words of a 32-bit value (bytes inside a word are big-endian)."""
-
-    HIGH_FIRST = "high word first"
-    LOW_FIRST = "low word first"
-
-
-class Access(enum.Enum):
-    R = "r"
-    W = "w"
-    RW = "rw"
-
-
-class CommandBits(enum.IntFlag):
-    ENABLE = 0x0001
-    FAULT_RESET = 0x0002
-
-
-class StatusBits(enum.IntFlag):
-    ENABLED = 0x0001  # amplifier output on (ENABLE set and no fault latched)
-    FAULT = 0x0002  # some fault latched (see ``faults``)
-    ESTOP_INPUT = 0x0004  # e-stop input pressed right now
-    LOCKSTEP = 0x0008  # the emulator runs in lockstep mode
-    WATCHDOG_ARMED = 0x0010  # a valid command has been seen; the watchdog is running
-
-
-class FaultBits(enum.IntFlag):
-    WATCHDOG = 0x0001  # no valid command within watchdog_timeout_ms
-    OVER_CURRENT = 0x0002  # commanded current above the amplifier limit
-    ESTOP = 0x0004  # e-stop pressed (stays latched while pressed)
-    AMPLIFIER = 0x0008  # amplifier hardware fault
-    BAD_CONFIG = 0x0010  # reserved (out-of-range config writes get exception 03 instead)
-
-
-_INT_RANGE = {
-    DType.INT16: (-(2**15), 2**15 - 1),
-    DType.UINT16: (0, 2**16 - 1),
-    DType.INT32: (-(2**31), 2**31 - 1),
-    DType.UINT32: (0, 2**32 - 1),
-}
-
-
-@dataclass(frozen=True, slots=True)
-class Signal:
-    """One signal. Engineering value = raw * scale (for float32, scale must be 1)."""
-
-    name: str
-    unit_id: int
-    address: int
-    dtype: DType
-    access: Access
-    scale: float = 1.0
-    unit: str = ""
-    word_order: WordOrder = WordOrder.HIGH_FIRST
-    description: str = ""
-    block: str = "input"  # command | input | config | test
-
-    @property
-    def words(self) -> int:
-        return self.dtype.words
-
-    @property
-    def end(self) -> int:
-        """One past the last address used."""
-        return self.address + self.dtype.words
-
-    @property
-    def range(self) -> tuple[float, float]:
-        """Encodable engineering range."""
-        if self.dtype is DType.FLOAT32:
-            m = struct.unpack(">f", b"\x7f\x7f\xff\xff")[0]
-            return (-m, m)
-        lo, hi = _INT_RANGE[self.dtype]
-        return (lo * self.scale, hi * self.scale)
-
-
-@dataclass(frozen=True, slots=True)
-class Span:
-    """A contiguous run of registers on one unit."""
-
-    unit_id: int
-    address: int
-    count: int
-
-
-def encode_value(signal: Signal, value: float | int) -> list[int]:
-    """Engineering value -> register words. Raises RegisterMapError if it does not fit."""
-    return list(_encode(_make_codec(signal), value))
-
-
-def decode_value(signal: Signal, words: Iterable[int]) -> int | float:
-    """Register words -> engineering value (ints stay int when scale is 1)."""
-    w = list(words)
-    if len(w) != signal.words or any(not 0 <= x <= 0xFFFF for x in w):
-        raise RegisterMapError(f"{signal.name}: need {signal.words} words in 0..65535, got {w!r}")
-    return _decode(_make_codec(signal), w)
-
-
-#: Non-finite float32 payloads by code (inject_force_*_nonfinite): quiet NaN, +inf, -inf.
-NONFINITE_F32 = {1: math.nan, 2: math.inf, 3: -math.inf}
-
-
-def float32_words_unchecked(signal: Signal, value: float) -> list[int]:
-    """A float32 signal's words for any float, NaN and inf included (fault injection only:
-    :func:`encode_value` refuses non-finite values). NaN is the quiet NaN 0x7FC00000."""
-    if signal.dtype is not DType.FLOAT32:
-        raise RegisterMapError(f"{signal.name}: not a float32 signal")
-    b = b"\x7f\xc0\x00\x00" if math.isnan(value) else _F32.pack(value)
-    w0, w1 = _HH.unpack(b)
-    return [w0, w1] if signal.word_order is WordOrder.HIGH_FIRST else [w1, w0]
-
-
-def counts_delta(prev: int, new: int) -> int:
-    """Wrap-safe difference new - prev of two int32 encoder readings (|true delta| < 2**31)."""
-    return ((new - prev + 2**31) % 2**32) - 2**31
-
-
-def u32_delta(prev: int, new: int) -> int:
-    """Wrap-safe forward difference of two uint32 counters (sample_counter, plant_time_us)."""
-    return (new - prev) % 2**32
-
-
-_F32 = struct.Struct(">f")
-_HH = struct.Struct(">HH")
-_FLOAT_MAX = 3.4028234663852886e38
-
-
-def _make_codec(s: Signal) -> tuple:
-    """Precomputed (kind, scale, raw_lo, raw_hi, high_first, name, unit) for fast coding.
-
-    kind: 0 = 16-bit integer, 1 = 32-bit integer, 2 = float32.
-    """
-    kind = 2 if s.dtype is DType.FLOAT32 else (0 if s.dtype.words == 1 else 1)
-    lo, hi = _INT_RANGE.get(s.dtype, (0, 0))
-    return (kind, s.scale, lo, hi, s.word_order is WordOrder.HIGH_FIRST, s.name, s.unit)
-
-
-def _range_error(c: tuple, value) -> RegisterMapError:
-    kind, scale, lo, hi = c[:4]
-    elo, ehi = (-_FLOAT_MAX, _FLOAT_MAX) if kind == 2 else (lo * scale, hi * scale)
-    return RegisterMapError(
-        f"{c[5]}: must be in [{elo:g}, {ehi:g}] {c[6]}, got {value!r}".replace(" ,", ",")
-    )
-
-
-def _encode(c: tuple, value) -> tuple[int, ...]:
-    kind, scale, lo, hi, high_first = c[:5]
-    if value.__class__ is bool:
-        value = int(value)
-    if value.__class__ is not int and value.__class__ is not float:
-        if not isinstance(value, int | float):
-            raise RegisterMapError(f"{c[5]}: need a finite number, got {value!r}")
-        value = float(value) if isinstance(value, float) else int(value)
-    if value.__class__ is float and not math.isfinite(value):
-        raise RegisterMapError(f"{c[5]}: need a finite number, got {value!r}")
-    if kind == 2:
-        if not -_FLOAT_MAX <= value <= _FLOAT_MAX:
-            raise _range_error(c, value)
-        w0, w1 = _HH.unpack(_F32.pack(value))
-        return (w0, w1) if high_first else (w1, w0)
-    try:
-        raw = value if (scale == 1.0 and value.__class__ is int) else round(value / scale)
-    except OverflowError:  # a finite value whose raw count overflows a float (1e306 / 0.001)
-        raise _range_error(c, value) from None
-    if not lo <= raw <= hi:
-        raise _range_error(c, value)
-    if kind == 0:
-        return (raw & 0xFFFF,)
-    w0, w1 = (raw >> 16) & 0xFFFF, raw & 0xFFFF
-    return (w0, w1) if high_first else (w1, w0)
-
-
-def _decode(c: tuple, words, i: int = 0) -> int | float:
-    kind, scale, lo, hi, high_first = c[:5]
-    if kind == 0:
-        raw = words[i]
-        if lo < 0 and raw & 0x8000:
-            raw -= 0x10000
-    else:
-        w0, w1 = (words[i], words[i + 1]) if high_first else (words[i + 1], words[i])
-        if kind == 2:
-            return _F32.unpack(_HH.pack(w0, w1))[0]
-        raw = (w0 << 16) | w1
-        if lo < 0 and raw & 0x80000000:
-            raw -= 0x100000000
-    return raw if scale == 1.0 else raw * scale
+__all__ = [
+    "BRAKES", "DEFAULT_MAP", "MAP_VERSION", "NONFINITE_F32", "RIG_UNIT_ID", "SPLIT_MAP",
+    "TEST_UNIT_ID", "Access", "Command", "CommandBits", "DType", "FaultBits", "Inputs",
+    "RegisterMap", "RegisterMapError", "Signal", "Span", "StatusBits", "WordOrder",
+    "counts_delta", "decode_value", "encode_value", "float32_words_unchecked", "markdown",
+    "pack_command", "pack_command_generic", "u32_delta", "unpack_inputs",
+    "unpack_inputs_generic",
+]
 
 
 class RegisterMap:
@@ -497,38 +329,6 @@ class RegisterMap:
             + "."
         )
         return "\n".join(lines) + "\n"
-
-
-# ---------------------------------------------------------------------------------------------
-# Value objects for one cycle
-
-
-@dataclass(frozen=True, slots=True)
-class Command:
-    """What the client writes each cycle."""
-
-    enable: bool
-    heartbeat: int
-    current_a: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
-    fault_reset: bool = False
-
-
-@dataclass(frozen=True, slots=True)
-class Inputs:
-    """What the client reads each cycle (decoded to engineering units)."""
-
-    status: StatusBits
-    faults: FaultBits
-    heartbeat_echo: int
-    sample_counter: int
-    plant_time_us: int
-    encoder_counts: tuple[int, int, int, int]
-    force_n: tuple[float, float]
-    current_a: tuple[float, float, float, float]
-    late_steps: int
-
-
-BRAKES = (1, 2, 3, 4)
 
 
 #: The signal table: (group, offset in the group, name, type, access, scale, unit, block,

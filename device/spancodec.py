@@ -9,6 +9,10 @@ instead of one call per signal. :class:`InputDecoder` does all input spans of a 
 into one vector (``IN_CANON`` order), which ``unpack_inputs``, ``ModbusDevice`` and the
 emulator use.
 
+The map is an argument (anything with ``signals``, ``spans``, ``span_codec`` and lookup by
+name, i.e. a ``RegisterMap``), so this module builds only on :mod:`~brakebench.device.signals`
+and :mod:`~brakebench.device.codec`.
+
 Contract: word for word and value for value the same as the per-signal ``encode_value`` /
 ``decode_value`` (tests/test_registers_codec.py checks it with hypothesis over every signal
 and its full range); the per-signal path stays the reference and takes every value the
@@ -20,20 +24,13 @@ from __future__ import annotations
 import operator
 import struct
 from collections.abc import Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING
 
-from .registers import (
-    _FLOAT_MAX,
-    DType,
-    FaultBits,
-    Inputs,
-    RegisterMap,
-    RegisterMapError,
-    Span,
-    StatusBits,
-    WordOrder,
-    _encode,
-    _make_codec,
-)
+from .codec import _FLOAT_MAX, _encode, _make_codec
+from .signals import DType, FaultBits, Inputs, RegisterMapError, Span, StatusBits, WordOrder
+
+if TYPE_CHECKING:
+    from .registers import RegisterMap
 
 _STRUCT_CODES = {
     DType.INT16: "h",

@@ -16,6 +16,7 @@ from brakebench.device import registers as R
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.profile import load_profile
 from brakebench.device.protocol import BrakeCommand, DeviceError
+from brakebench.device.signals import _INT_RANGE
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -73,7 +74,7 @@ def value_for(sig: R.Signal):
                            np.float64(0.5), True, False, 1e300, -1e300])
     if sig.dtype is D.FLOAT32:
         return st.one_of(st.floats(width=32), st.floats(), st.integers(-(10**40), 10**40), odd)
-    lo, hi = R._INT_RANGE[sig.dtype]
+    lo, hi = _INT_RANGE[sig.dtype]
     raw = st.integers(lo - 2, hi + 2)
     eng = raw.map(lambda r: r * sig.scale) if sig.scale != 1.0 else raw
     elo, ehi = lo * sig.scale, hi * sig.scale
