@@ -9,10 +9,11 @@ input. ``python -m brakebench.device.registers`` prints the table that is commit
 
 Public API (stable; the device client and the emulator both use only this)
 --------------------------------------------------------------------------
-This module holds ``RegisterMap``, the signal table, the two maps and the per-cycle
-pack/unpack; it re-exports the rest from the modules below it:
-:mod:`~brakebench.device.signals` (types, bits, value objects) and
-:mod:`~brakebench.device.codec` (per-signal encode/decode).
+This module holds the signal table, the two maps and the per-cycle pack/unpack; it re-exports
+the rest from the modules below it: :mod:`~brakebench.device.signals` (types, bits, value
+objects), :mod:`~brakebench.device.codec` (per-signal encode/decode),
+:mod:`~brakebench.device.regmap` (``RegisterMap``) and :mod:`~brakebench.device.spancodec`
+(compiled whole-span codecs).
 
 Types and constants
     ``DType`` (INT16, UINT16, INT32, UINT32, FLOAT32; ``.words``), ``WordOrder`` (HIGH_FIRST,
@@ -94,21 +95,18 @@ Semantics (what the emulator implements and what a client may rely on)
 
 from __future__ import annotations
 
-import functools
 import sys
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 
 from .codec import (
     NONFINITE_F32,
-    _decode,
-    _encode,
-    _make_codec,
     counts_delta,
     decode_value,
     encode_value,
     float32_words_unchecked,
     u32_delta,
 )
+from .regmap import RegisterMap
 from .signals import (
     BRAKES,
     MAP_VERSION,
@@ -135,200 +133,6 @@ __all__ = [
     "pack_command", "pack_command_generic", "u32_delta", "unpack_inputs",
     "unpack_inputs_generic",
 ]
-
-
-class RegisterMap:
-    """A set of non-overlapping signals, looked up by name or by (unit, address)."""
-
-    def __init__(self, name: str, signals: Iterable[Signal]):
-        self.name = name
-        self.signals: tuple[Signal, ...] = tuple(
-            sorted(signals, key=lambda s: (s.unit_id, s.address))
-        )
-        self._by_name = {}
-        used: dict[tuple[int, int], str] = {}
-        for s in self.signals:
-            if s.name in self._by_name:
-                raise RegisterMapError(f"{self.name}: signal {s.name} defined twice")
-            if not 0 <= s.unit_id <= 255 or not 0 <= s.address or s.end > 0x10000:
-                raise RegisterMapError(f"{s.name}: unit 0..255 and address 0..65535 required")
-            if s.dtype is DType.FLOAT32 and s.scale != 1.0:
-                raise RegisterMapError(f"{s.name}: float32 signals take scale 1")
-            for a in range(s.address, s.end):
-                if (s.unit_id, a) in used:
-                    raise RegisterMapError(
-                        f"{s.name}: unit {s.unit_id} address {a} already used by "
-                        f"{used[(s.unit_id, a)]}"
-                    )
-                used[(s.unit_id, a)] = s.name
-            self._by_name[s.name] = s
-        self._owner = used
-        self._codec = {s.name: (s.unit_id, s.address, _make_codec(s)) for s in self.signals}
-        self._by_unit = {
-            u: tuple(
-                (s.name, s.address, s.end, self._codec[s.name][2])
-                for s in self.signals
-                if s.unit_id == u
-            )
-            for u in {s.unit_id for s in self.signals}
-        }
-        self._span_codecs: dict = {}
-
-    def __getitem__(self, name: str) -> Signal:
-        try:
-            return self._by_name[name]
-        except KeyError:
-            raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
-
-    def __contains__(self, name: str) -> bool:
-        return name in self._by_name
-
-    def __iter__(self):
-        return iter(self.signals)
-
-    def owner(self, unit_id: int, address: int) -> str | None:
-        """Name of the signal that occupies (unit, address), or None."""
-        return self._owner.get((unit_id, address))
-
-    @property
-    def unit_ids(self) -> tuple[int, ...]:
-        return tuple(sorted({s.unit_id for s in self.signals}))
-
-    def block(self, block: str) -> tuple[Signal, ...]:
-        return tuple(s for s in self.signals if s.block == block)
-
-    def spans(self, block: str) -> tuple[Span, ...]:
-        """Smallest covering span per unit of the signals of one block (gaps read as 0)."""
-        out = []
-        for u in self.unit_ids:
-            sig = [s for s in self.signals if s.block == block and s.unit_id == u]
-            if sig:
-                start = min(s.address for s in sig)
-                out.append(Span(u, start, max(s.end for s in sig) - start))
-        return tuple(out)
-
-    def command_spans(self) -> tuple[Span, ...]:
-        return self.spans("command")
-
-    def input_spans(self) -> tuple[Span, ...]:
-        return self.spans("input")
-
-    def config_spans(self) -> tuple[Span, ...]:
-        return self.spans("config")
-
-    def test_spans(self) -> tuple[Span, ...]:
-        return self.spans("test")
-
-    def span_codec(self, span: Span, block: str):
-        """The compiled codec (``brakebench.device.spancodec.SpanCodec``) of ``span`` for the
-        signals of ``block`` inside it (cached)."""
-        key = (span, block)
-        c = self._span_codecs.get(key)
-        if c is None:
-            from .spancodec import SpanCodec
-
-            c = self._span_codecs[key] = SpanCodec(self, span, block)
-        return c
-
-    @functools.cached_property
-    def _cmd_layout(self):
-        from .spancodec import command_layout
-
-        return command_layout(self)
-
-    @functools.cached_property
-    def _in_compiled(self):
-        from .spancodec import InputDecoder, input_layout, inputs_exact, inputs_from_vector
-
-        lay = input_layout(self)
-        if lay is None:
-            return None, False, None
-        return InputDecoder(lay), inputs_exact(self), inputs_from_vector
-
-    @property
-    def _in_exact(self) -> bool:
-        return self._in_compiled[1]
-
-    def input_decoder(self):
-        """The compiled decoder (``brakebench.device.spancodec.InputDecoder``) of the input spans,
-        or None if the map lacks an input signal."""
-        return self._in_compiled[0]
-
-    def encode(self, values: Mapping[str, float | int]) -> dict[tuple[int, int], int]:
-        """{signal name: engineering value} -> {(unit, address): word}."""
-        out: dict[tuple[int, int], int] = {}
-        codec = self._codec
-        for name, v in values.items():
-            try:
-                unit, addr, c = codec[name]
-            except KeyError:
-                raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
-            for i, w in enumerate(_encode(c, v)):
-                out[(unit, addr + i)] = w
-        return out
-
-    def encode_into(
-        self, images: Mapping[int, list[int]], values: Mapping[str, float | int]
-    ) -> None:
-        """Like :meth:`encode`, but writes the words into per-unit images (index = address)."""
-        codec = self._codec
-        for name, v in values.items():
-            try:
-                unit, addr, c = codec[name]
-            except KeyError:
-                raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
-            w = _encode(c, v)
-            img = images[unit]
-            img[addr] = w[0]
-            if len(w) == 2:
-                img[addr + 1] = w[1]
-
-    def read_value(self, name: str, words, start: int = 0) -> int | float:
-        """Decode signal ``name`` from a unit's words, ``words[0]`` being address ``start``."""
-        try:
-            _, addr, c = self._codec[name]
-        except KeyError:
-            raise RegisterMapError(f"{self.name}: no signal named {name!r}") from None
-        return _decode(c, words, addr - start)
-
-    def decode(
-        self, unit_id: int, start: int, words: list[int] | tuple[int, ...]
-    ) -> dict[str, int | float]:
-        """Decode every signal of ``unit_id`` lying wholly inside words[start:start+len]."""
-        end = start + len(words)
-        return {
-            name: _decode(c, words, a - start)
-            for name, a, e, c in self._by_unit.get(unit_id, ())
-            if start <= a and e <= end
-        }
-
-    def to_markdown(self) -> str:
-        lines = [
-            f"### Map `{self.name}`",
-            "",
-            "| unit | address | words | type | word order | scale | unit | access | block "
-            "| signal | description |",
-            "|---:|---:|---:|---|---|---:|---|---|---|---|---|",
-        ]
-        for s in self.signals:
-            order = s.word_order.value if s.words == 2 else ""
-            lines.append(
-                f"| {s.unit_id} | {s.address} | {s.words} | {s.dtype.value} | {order} "
-                f"| {s.scale:g} | {s.unit} | {s.access.value} | {s.block} "
-                f"| `{s.name}` | {s.description} |"
-            )
-        lines.append("")
-        lines.append(
-            "Transfers per cycle: "
-            + "; ".join(
-                f"{blk} "
-                + ", ".join(f"unit {p.unit_id} @{p.address}+{p.count}" for p in self.spans(blk))
-                for blk in ("command", "input")
-                if self.spans(blk)
-            )
-            + "."
-        )
-        return "\n".join(lines) + "\n"
 
 
 #: The signal table: (group, offset in the group, name, type, access, scale, unit, block,

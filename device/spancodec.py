@@ -10,8 +10,9 @@ into one vector (``IN_CANON`` order), which ``unpack_inputs``, ``ModbusDevice`` 
 emulator use.
 
 The map is an argument (anything with ``signals``, ``spans``, ``span_codec`` and lookup by
-name, i.e. a ``RegisterMap``), so this module builds only on :mod:`~brakebench.device.signals`
-and :mod:`~brakebench.device.codec`.
+name, i.e. a :class:`~brakebench.device.regmap.RegisterMap`), so this module builds only on
+:mod:`~brakebench.device.signals` and :mod:`~brakebench.device.codec`, and ``regmap`` imports
+it at module level.
 
 Contract: word for word and value for value the same as the per-signal ``encode_value`` /
 ``decode_value`` (tests/test_registers_codec.py checks it with hypothesis over every signal
@@ -30,7 +31,7 @@ from .codec import _FLOAT_MAX, _encode, _make_codec
 from .signals import DType, FaultBits, Inputs, RegisterMapError, Span, StatusBits, WordOrder
 
 if TYPE_CHECKING:
-    from .registers import RegisterMap
+    from .regmap import RegisterMap
 
 _STRUCT_CODES = {
     DType.INT16: "h",
