@@ -11,7 +11,7 @@
   faulted).
 * Register words go through the compiled span codec (:mod:`brakebench.device.spancodec`): the
   command block packs and the input image decodes in one ``struct`` call each, bit-identical to the
-  per-signal codec of :mod:`brakebench.device.registers`.
+  per-signal codec of :mod:`brakebench.device.codec`.
 * Encoder counts (int32, wrapping) are unwrapped into multi-turn angles with
   ``counts_delta``; plant time (uint32 µs) with ``u32_delta``. Both restart on ``connect``.
 * ``io_wait`` (profile): ``"block"`` is pymodbus' own receive (``select(2)`` with the
@@ -125,7 +125,7 @@ class ModbusDevice:
                      and self._cmd_spans[0].unit_id == self._in_spans[0].unit_id)
         self._client: ModbusTcpClient | None = None
         self._scale = TWO_PI / self.profile.encoder_counts_per_rev
-        # Compiled whole-block codecs (device.registers.SpanCodec): one struct call per block.
+        # Compiled whole-block codecs (device.spancodec.SpanCodec): one struct call per block.
         lay = self.regmap._cmd_layout
         self._cmd_codec = lay[0][2] if lay is not None and len(lay) == 1 else None
         self._cmd_pick = lay[0][3] if self._cmd_codec is not None else None
@@ -294,7 +294,7 @@ class ModbusDevice:
             v = self._in_dec.decode_single(words)
         except RegisterMapError as exc:
             raise DeviceError(f"cannot decode the input image: {exc}") from None
-        # v is the device.registers._IN_CANON vector
+        # v is the device.spancodec.IN_CANON vector
         return self._frame_from(v[0], v[1], v[2], v[3], v[4], (v[5], v[6], v[7], v[8]),
                                 (v[9], v[10]), (v[11], v[12], v[13], v[14]))
 
