@@ -311,7 +311,7 @@ def main() -> int:
             proc.stdout.close()
     print(f"# bench_service — rig {args.rig} ({args.mode}), {T:g} s per phase, "
           f"{os.cpu_count()} CPUs, load average {load_start:.1f} at the start, "
-          f"{os.getloadavg()[0]:.1f} at the end (shared with other engineers: noisy); "
+          f"{os.getloadavg()[0]:.1f} at the end (shared machine: noisy); "
           f"service from {args.python}, history {args.history}\n")
     print("## API latency (paced load from a separate process; from scheduled send time)\n")
     print("| endpoint | offered req/s | achieved req/s | p50 ms | p99 ms | max ms | errors | "

@@ -12,7 +12,7 @@ and the log writer; this object holds one authenticated ``multiprocessing.connec
 serialised). Errors: ``ValueError`` for bad input (the message starts with the field name),
 :class:`BenchError` when the state does not allow a request or the process is gone.
 
-The contract (``docs/control.md`` and the brief) is kept stable; additions are marked.
+The contract (``docs/control.md``, "The bench process") is kept stable; additions are marked.
 """
 
 from __future__ import annotations

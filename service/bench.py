@@ -21,7 +21,7 @@ class BenchRefused(RuntimeError):
 def _bench_error_types() -> tuple[type[BaseException], ...]:
     types: list[type[BaseException]] = [ConnectionError, EOFError, TimeoutError]
     try:
-        from brakebench.runtime.client import BenchError  # the loop engineer's error class
+        from brakebench.runtime.client import BenchError  # the bench process's refusal
 
         types.append(BenchError)
     except ImportError:  # pragma: no cover - runtime not installed yet

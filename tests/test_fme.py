@@ -42,7 +42,7 @@ def _points(design, n=64, seed=0):
 
 
 def test_issue_claim_all_beta_pi_over_2_is_not_the_figure1_pose():
-    """The issue says the Fig. 1 pose (θ1 = 45°, θ2 = 90°, l1 = l2) has all β = π/2. With θ2
+    """A claim that the Fig. 1 pose (θ1 = 45°, θ2 = 90°, l1 = l2) has all β = π/2. With θ2
     relative as in Eq. (3) it has 45°, 135°, 45°, 135° (P_a = 5π²/4); all-π/2 is only the
     hypothetical example given with Eq. (6)."""
     f = serial_reference_forces(1.0, 1.0, math.radians(45), math.radians(90))
