@@ -240,6 +240,7 @@ class ControlLoop:
         self._release_left = 0
         self._reset_pending: _Request | None = None
         self._reset_cycles = 0
+        self._idle_reset = False  # a watchdog trip while idle is being cleared
         self.last_result: CycleResult | None = None
         # timing statistics (ring buffers, microseconds)
         n = self.cfg.stats_window
@@ -740,7 +741,8 @@ class ControlLoop:
         if not hold:
             self._hb = (self._hb + 1) & 0xFFFF
         cmd = self._cmd
-        reset_bit = self._reset_pending is not None and self._reset_cycles == 0
+        reset_bit = (self._reset_pending is not None and self._reset_cycles == 0) or (
+            self._idle_reset and self.cycles & 1 == 0)  # a rising edge every other cycle
         cmd = BrakeCommand(cmd.current_a, self._hb, cmd.enable, reset_bit)
         t_io0 = perf()
         frame = None
@@ -814,7 +816,20 @@ class ControlLoop:
         self._last_counter = frame.counter
         self._last_frame = frame
         if frame.faults and self.state is not S.FAULTED:
-            self._latch(f"amplifier fault bits 0x{frame.faults:x} ({fault_names(frame.faults)})")
+            if frame.faults == _F_WATCHDOG and self.state is S.IDLE:
+                # the link was interrupted while idle: the brakes were released and nothing
+                # was commanded, so the trip is noted and cleared, like the lost link itself
+                if not self._idle_reset:
+                    self.fault_log.append((time.time(), self.state.value,
+                                           "rig watchdog tripped while idle (link interrupted);"
+                                           " cleared with a fault reset"))
+                    self._idle_reset = True
+                self._fresh_cycles = 0
+            else:
+                self._latch(f"amplifier fault bits 0x{frame.faults:x} "
+                            f"({fault_names(frame.faults)})")
+        elif self._idle_reset:
+            self._idle_reset = False
         if not sensor_finite(frame.theta_b_rad, frame.force_n) and self.state is not S.FAULTED:
             self._latch("non-finite sensor data (NaN/inf)")
             return None

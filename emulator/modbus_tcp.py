@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 from brakebench.device.registers import TEST_UNIT_ID
 
+from .priority import thread_cpu_s
 from .rig import ILLEGAL_FUNCTION, ILLEGAL_VALUE, EmulatedRig, ModbusError
 
 _MBAP = struct.Struct(">HHHB")
@@ -95,11 +96,13 @@ class ModbusServerProtocol(asyncio.Protocol):
         registry: set,
         clock: Callable[[], float],
         on_request: Callable[[], None] | None = None,
+        charge: Callable[[float, float], None] | None = None,
     ):
         self.rig = rig
         self.registry = registry
         self.clock = clock
         self.on_request = on_request
+        self.charge = charge  # (cpu seconds, now): the emulator's real-time CPU budget
         self.buf = bytearray()
         self.transport: asyncio.Transport | None = None
         self._pending: list[tuple[float, bytes]] = []
@@ -127,7 +130,13 @@ class ModbusServerProtocol(asyncio.Protocol):
             self.transport.close()
 
     def data_received(self, data: bytes) -> None:
+        charge = self.charge
+        if charge is None:
+            self._serve(data)
+            return
+        c0 = thread_cpu_s()
         self._serve(data)
+        charge(thread_cpu_s() - c0, self.clock())
 
     def _serve(self, data: bytes) -> None:
         buf = self.buf

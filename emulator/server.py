@@ -47,6 +47,7 @@ from brakebench.device import registers as R
 
 from .modbus_tcp import ModbusServerProtocol
 from .plant import INTEGRATORS, PlantConfig
+from .priority import PRIORITIES, Scheduling
 from .rig import MODES, EmulatedRig, RigOptions
 from .scene import Scene, load_scene, scene_from_dict
 
@@ -128,8 +129,9 @@ class EmulatorServer:
     client asks.
     """
 
-    def __init__(self, rig: EmulatedRig):
+    def __init__(self, rig: EmulatedRig, sched: Scheduling | None = None):
         self.rig = rig
+        self.sched = sched
         self.connections: set[ModbusServerProtocol] = set()
         self.server: asyncio.base_events.Server | None = None
         self._watchdog: asyncio.TimerHandle | None = None
@@ -160,7 +162,9 @@ class EmulatorServer:
         loop = asyncio.get_running_loop()
         self.server = await loop.create_server(
             lambda: ModbusServerProtocol(
-                self.rig, self.connections, time.monotonic, self._after_request
+                self.rig, self.connections, time.monotonic, self._after_request,
+                self.sched.charge if self.sched is not None and self.sched.priority == "fifo"
+                else None,
             ),
             host,
             port,
@@ -178,8 +182,9 @@ class EmulatorServer:
             await self.server.wait_closed()
 
 
-async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0) -> EmulatorServer:
-    srv = EmulatorServer(rig)
+async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0,
+                       sched: Scheduling | None = None) -> EmulatorServer:
+    srv = EmulatorServer(rig, sched)
     await srv.start(host, port)
     return srv
 
@@ -353,6 +358,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run the comms watchdog in lockstep mode too (wall clock)",
     )
     p.add_argument("--integrator", choices=INTEGRATORS, default="implicit")
+    p.add_argument("--priority", choices=PRIORITIES, default="normal",
+                   help="scheduling: normal, high (nice -10) or fifo (SCHED_FIFO 40 within a CPU "
+                        "budget of half of every 100 ms); see emulator/priority.py")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -371,8 +379,10 @@ def run_from_args(args: argparse.Namespace) -> int:
         integrator=args.integrator,
     )
 
+    sched = Scheduling(args.priority)
+
     async def _main() -> None:
-        srv = await start_server(rig, args.host, args.port)
+        srv = await start_server(rig, args.host, args.port, sched)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -381,7 +391,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(
             f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
             f"fidelity {fid.level}, design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
-            f"test unit {R.TEST_UNIT_ID}, map docs/registers.md)",
+            f"test unit {R.TEST_UNIT_ID}, map docs/registers.md, priority {sched.priority}"
+            + (f", refused: {sched.refused}" if sched.refused else "") + ")",
             flush=True,
         )
         await stop.wait()

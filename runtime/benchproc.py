@@ -75,29 +75,6 @@ def helper_threads_realtime() -> dict:
     return {"sched_fifo": True, "fifo_priority": HELPER_FIFO_PRIORITY}
 
 
-#: emulator priorities (realtime mode): the emulator stands in for hardware, which does not
-#: queue behind the host's other programs, but it must never starve them. ``high`` (the
-#: service's choice) is an ordinary process at nice -10: the scheduler favours it ~9:1 over a
-#: nice-0 process when both want the CPU, and it cannot take a CPU for good. ``fifo`` puts it
-#: at SCHED_FIFO 40, just below the loop (for timing comparisons only).
-EMULATOR_PRIORITIES = ("normal", "high", "fifo")
-EMULATOR_NICE = -10
-
-
-def set_emulator_priority(pid: int, priority: str) -> dict:
-    """Apply one of :data:`EMULATOR_PRIORITIES` to the emulator process; says what it got."""
-    try:
-        if priority == "fifo":
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(40))
-            return {"policy": "fifo", "fifo_priority": 40}
-        if priority == "high":
-            os.setpriority(os.PRIO_PROCESS, pid, EMULATOR_NICE)
-            return {"policy": "high", "nice": EMULATOR_NICE}
-    except OSError as exc:
-        return {"policy": "normal", "refused": f"{priority}: {exc}"}
-    return {"policy": "normal"}
-
-
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -157,13 +134,14 @@ class Bench:
             from .emulatorproc import EmulatorProcess
 
             old = self.emulator
-            self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
-                                                  self.rate_hz, self.data_dir,
-                                                  self.cfg.get("emulator_options"))
-            self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
+            opts = dict(self.cfg.get("emulator_options") or {})
             if self.mode == "realtime":
-                self.emulator_priority = set_emulator_priority(
-                    self.emulator.pid, self.cfg.get("emulator_priority", "normal"))
+                opts.setdefault("priority", self.cfg.get("emulator_priority", "normal"))
+            self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
+                                                  self.rate_hz, self.data_dir, opts)
+            self.emulator_priority = {"policy": opts.get("priority", "normal"),
+                                      "said": self.emulator.banner}
+            self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
             return ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
         return ModbusDevice.from_url(self.rig, self.profile, timeout)
 

@@ -41,6 +41,7 @@ class EmulatorProcess:
         self.host = host
         self.port = port
         self.pid = proc.pid
+        self.banner = ""  #: the emulator's "listening on ..." line
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
@@ -74,7 +75,9 @@ class EmulatorProcess:
             err = (d / f"emulator-{n}.log").read_text().strip().splitlines()
             raise OSError(f"emulator did not start: {line.strip() or (err[-1] if err else '?')}")
         host, port = line.split("listening on", 1)[1].split()[0].rsplit(":", 1)
-        return cls(proc, host, int(port))
+        emu = cls(proc, host, int(port))
+        emu.banner = line.strip()
+        return emu
 
     def inject(self, **faults) -> None:
         from brakebench.emulator.server import EmulatorProcess as _Emu

@@ -122,6 +122,7 @@ def test_a_refused_reset_says_why_in_words():
     loop = _loop(dev, idle_rate_hz=None)
     try:
         assert wait_until(lambda: loop._fresh_cycles >= 3)
+        loop.request("arm")
         dev.faults = int(R.FaultBits.WATCHDOG)
         assert wait_until(lambda: loop.state is State.FAULTED)
         # the rig goes silent for 80 ms, then answers with the bit still latched
@@ -220,3 +221,24 @@ def test_rest_step_equals_the_full_step(level, lag, cur, dt, n):
                 continue
             assert getattr(rest, name) == getattr(full, name), name
         s = full
+
+
+def test_a_watchdog_trip_while_idle_is_noted_and_cleared_not_latched():
+    dev = FakeDevice(_frame())
+    loop = _loop(dev, idle_rate_hz=None)
+    try:
+        assert wait_until(lambda: loop._fresh_cycles >= 3)
+        dev.faults = int(R.FaultBits.WATCHDOG)
+        assert wait_until(lambda: any(w.fault_reset for w in dev.writes[-20:]))
+        assert loop.state is State.IDLE
+        assert any("watchdog tripped while idle" in f[2] for f in loop.fault_log)
+        with pytest.raises(LoopRefused, match="fresh sensor data|faults"):
+            loop.request("arm")  # not while the rig still reports it
+        dev.faults = 0  # the rig cleared it on the reset edge
+        assert wait_until(lambda: loop._fresh_cycles >= 3)
+        loop.request("arm")
+        assert loop.state is State.ARMED
+        dev.faults = int(R.FaultBits.WATCHDOG)  # armed: a trip latches
+        assert wait_until(lambda: loop.state is State.FAULTED)
+    finally:
+        loop.stop()

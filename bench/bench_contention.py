@@ -1,0 +1,258 @@
+"""What the bench costs, and whether its 1 kHz loop holds beside other work.
+
+    .venv/bin/python bench/bench_contention.py [--seconds 60] [--cost-seconds 20]
+        [--cases quiet,hogs,make-test,second-bench] [--skip-cost] [--json]
+
+**Cost.** Starts ``brakebench serve`` as ``make run`` does (emulated rig in realtime mode,
+nothing armed, nobody at the page) and reads every process of the bench from ``/proc/PID/stat``
+(utime + stime) over ``--cost-seconds``: idle, then with the §8 experiment
+(examples/wall_following.json, lengthened to cover the window) running at 1 kHz. Prints % of
+one core per process and in total.
+
+**Holding.** For each case, ``brakebench timing`` (the loop armed at 1 kHz over Modbus TCP
+against the realtime emulator, its own processes) for ``--seconds``, with beside it:
+
+* ``quiet`` — nothing;
+* ``hogs`` — four CPU hogs at normal priority (``stress-ng --cpu 4`` where installed, else
+  four Python busy loops);
+* ``make-test`` — ``make test`` in a fresh clone of this checkout (its venv made beforehand,
+  so the window covers the test run itself);
+* ``second-bench`` — a second emulated bench, itself armed at 1 kHz (``brakebench timing``).
+
+Meanwhile a probe runs ``python -c pass`` every second and records its wall time. Prints one
+row per case: achieved rate, overruns, faults, lateness (skipped deadlines included), compute,
+FC23 round trip, CPU of the measured bench, the loop thread's run-queue wait, the probe's
+worst wall time and whether the targets (>= 99.5 % of the rate, overruns <= 0.5 %, no fault)
+held. The machine's load average is printed before and after each case.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+from brakebench.runtime.cpustat import process_cpu_s
+
+from brakebench.cli.cmd_run import measure_timing
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLE = ROOT / "examples" / "wall_following.json"
+
+
+def _tree(root: int) -> list[int]:
+    kids: dict[int, list[int]] = {}
+    for p in os.listdir("/proc"):
+        if p.isdigit():
+            try:
+                with open(f"/proc/{p}/stat", "rb") as f:
+                    ppid = int(f.read().rsplit(b")", 1)[1].split()[1])
+            except OSError:
+                continue
+            kids.setdefault(ppid, []).append(int(p))
+    out, i = [root], 0
+    while i < len(out):
+        out += kids.get(out[i], [])
+        i += 1
+    return out
+
+
+def _name(pid: int) -> str:
+    try:
+        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+    except OSError:
+        return "?"
+    text = " ".join(c.decode(errors="replace") for c in cmd)
+    for key, label in (("benchproc", "bench process"), ("brakebench.emulator", "emulator"),
+                       ("serve", "service")):
+        if key in text:
+            return label
+    return Path(cmd[0].decode()).name if cmd and cmd[0] else "?"
+
+
+def cpu_over(root: int, seconds: float) -> list[tuple[str, int, float]]:
+    """(name, pid, % of one core) for every process in root's tree over ``seconds``."""
+    pids = _tree(root)
+    a = {p: process_cpu_s(p) for p in pids}
+    t0 = time.monotonic()
+    time.sleep(seconds)
+    dt = time.monotonic() - t0
+    out = []
+    for p in pids:
+        b = process_cpu_s(p)
+        if a[p] is not None and b is not None:
+            out.append((_name(p), p, 100.0 * (b - a[p]) / dt))
+    return out
+
+
+def start_service(data: Path) -> tuple[subprocess.Popen, str, str]:
+    p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
+                          "--data-dir", str(data)], stdout=subprocess.PIPE, text=True,
+                         cwd=data.parent, start_new_session=True)
+    line = p.stdout.readline()
+    m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
+    if not m:
+        p.kill()
+        raise SystemExit(f"the service did not start: {line!r}")
+    return p, m.group(1), m.group(2)
+
+
+def _wait(pred, timeout_s: float) -> bool:
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.2)
+    return False
+
+
+def bench_cost(seconds: float) -> dict:
+    with tempfile.TemporaryDirectory(prefix="brakebench-cost-") as tmp:
+        proc, base, token = start_service(Path(tmp) / "data")
+        try:
+            c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
+                             timeout=30)
+            if not _wait(lambda: c.get("/api/bench").json()["rig"]["link_ok"], 60):
+                raise SystemExit("the bench did not come up")
+            time.sleep(2.0)
+            idle = cpu_over(proc.pid, seconds)
+            lease = c.post("/api/control", json={"client": "bench_contention"}).json()["lease"]
+            c.headers["X-Bench-Lease"] = lease
+            doc = json.loads(EXAMPLE.read_text())
+            doc["duration_s"] = seconds + 15.0
+            if "hand" in doc:  # the hand script must last as long: hold at its end
+                doc["hand"].setdefault("segments", []).append(
+                    {"kind": "hold", "duration_s": seconds + 15.0})
+            rec = c.post("/api/experiments", json=doc)
+            rec.raise_for_status()
+            eid = rec.json()["id"]
+            c.post(f"/api/experiments/{eid}/run").raise_for_status()
+            if not _wait(lambda: c.get("/api/bench").json()["state"] == "running", 60):
+                raise SystemExit(f"the §8 experiment did not start: {c.get('/api/bench').json()}")
+            time.sleep(2.0)
+            armed = cpu_over(proc.pid, seconds)
+            st = c.get("/api/bench").json()
+            c.post(f"/api/experiments/{eid}/cancel")
+        finally:
+            os.killpg(proc.pid, signal.SIGTERM)
+            proc.wait(30)
+    return {"idle": idle, "armed": armed, "armed_state": st["state"],
+            "armed_rate_hz": st["loop"]["achieved_hz"]}
+
+
+def print_cost(r: dict, seconds: float) -> None:
+    print(f"\n## Cost: `brakebench serve` (emulated rig, realtime), {seconds:g} s per phase\n")
+    print("| process | idle, nothing armed [% of one core] | §8 running at 1 kHz [%] |")
+    print("|---|---:|---:|")
+    order = {"service": 0, "bench process": 1, "emulator": 2}
+    names = sorted({n for n, _, _ in r["idle"] + r["armed"]},
+                   key=lambda n: (order.get(n, 3), n))
+    tot_i = tot_a = 0.0
+    for n in names:
+        i = sum(v for m, _, v in r["idle"] if m == n)
+        a = sum(v for m, _, v in r["armed"] if m == n)
+        tot_i += i
+        tot_a += a
+        print(f"| {n} | {i:.1f} | {a:.1f} |")
+    print(f"| **total** | **{tot_i:.1f}** | **{tot_a:.1f}** |")
+    bench_i = sum(v for m, _, v in r["idle"] if m in ("bench process", "emulator"))
+    bench_a = sum(v for m, _, v in r["armed"] if m in ("bench process", "emulator"))
+    print(f"\nbench process + emulator: idle {bench_i:.1f} % (target <= 10), §8 at 1 kHz "
+          f"{bench_a:.1f} % (target <= 40); loop during §8: {r['armed_rate_hz']:.1f} Hz, "
+          f"state {r['armed_state']}")
+
+
+def _hogs_cmd(n: int) -> str:
+    if shutil.which("stress-ng"):
+        return f"stress-ng --cpu {n} --quiet"
+    loop = "while True: pass"
+    return " & ".join([f"{sys.executable} -c '{loop}'"] * n) + " & wait"
+
+
+def _make_test_clone(tmp: Path) -> str:
+    clone = tmp / "clone"
+    subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
+    print(f"(preparing {clone}: make install, untimed)", flush=True)
+    subprocess.run(["make", "-C", str(clone), "install"], check=True, stdout=subprocess.DEVNULL)
+    return f"make -C {clone} test"
+
+
+def bench_cases(cases: list[str], seconds: float) -> list[tuple[str, dict, tuple, tuple]]:
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="brakebench-contention-") as tmp:
+        for case in cases:
+            if case == "quiet":
+                cmd = None
+            elif case == "hogs":
+                cmd = _hogs_cmd(4)
+            elif case == "make-test":
+                cmd = _make_test_clone(Path(tmp))
+            elif case == "second-bench":
+                cmd = (f"{sys.executable} -m brakebench timing --rate 1000 "
+                       f"--seconds {seconds + 20:g} --json")
+            else:
+                raise SystemExit(f"--cases: unknown case {case!r}")
+            before = os.getloadavg()
+            r = measure_timing(1000.0, seconds, beside=cmd, settle_s=5.0 if cmd else 1.0)
+            rows.append((case, r, before, os.getloadavg()))
+            print(f"({case} done: {r['achieved_hz']:.1f} Hz)", flush=True)
+    return rows
+
+
+def print_cases(rows, seconds: float) -> None:
+    print(f"\n## Holding: the loop armed at 1 kHz for {seconds:g} s beside other work\n")
+    print("| beside | load 1-min before/after | achieved Hz | overruns % | faults | lateness "
+          "p50/p99/p99.9 µs | compute p50/p99 µs | FC23 p50/p99 µs | CPU bench+emulator % "
+          "| loop run-queue wait ms/s | `python -c pass` max s | targets |")
+    print("|---|---|---:|---:|---:|---|---|---|---:|---:|---:|---|")
+    g = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
+    for case, r, before, after in rows:
+        lt, ct, rt = r["lateness_us"], r["compute_us"], r["roundtrip_us"]
+        cost = (r.get("cost") or {}).get("total_cpu_pct")
+        wait = r["realtime"].get("loop_wait_ms_per_s")
+        probe = (r.get("beside") or {}).get("probe_max_s")
+        missed = r["targets"]["missed"]
+        print(f"| {case} | {before[0]:.1f}/{after[0]:.1f} | {r['achieved_hz']:.1f} | "
+              f"{r['overrun_pct']:.2f} | {r['faults']} | {g(lt, 'p50')}/{g(lt, 'p99')}/"
+              f"{g(lt, 'p999')} | {g(ct, 'p50')}/{g(ct, 'p99')} | {g(rt, 'p50')}/{g(rt, 'p99')} "
+              f"| {'-' if cost is None else f'{cost:.1f}'} | "
+              f"{'-' if wait is None else f'{wait:.1f}'} | "
+              f"{'-' if probe is None else f'{probe:.2f}'} | "
+              f"{'met' if not missed else 'MISSED: ' + '; '.join(missed)} |")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0, help="per loaded case (default 60)")
+    ap.add_argument("--cost-seconds", type=float, default=20.0, help="per cost phase (20)")
+    ap.add_argument("--cases", default="quiet,hogs,make-test,second-bench")
+    ap.add_argument("--skip-cost", action="store_true")
+    ap.add_argument("--json", action="store_true", help="also print the raw results")
+    args = ap.parse_args()
+    print(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {os.cpu_count()} CPUs, load "
+          f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    if not args.skip_cost:
+        cost = bench_cost(args.cost_seconds)
+        print_cost(cost, args.cost_seconds)
+        if args.json:
+            print(json.dumps(cost))
+    cases = [c for c in args.cases.split(",") if c]
+    if cases:
+        rows = bench_cases(cases, args.seconds)
+        print_cases(rows, args.seconds)
+        if args.json:
+            print(json.dumps([{"case": c, **r} for c, r, _, _ in rows]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

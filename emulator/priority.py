@@ -1,0 +1,96 @@
+"""The emulator's scheduling: it stands in for hardware, which does not queue behind the host's
+other programs, and as a test double it must never starve them.
+
+Priorities (``--priority``):
+
+* ``normal`` — an ordinary process;
+* ``high`` — an ordinary process at nice -10: the scheduler favours it about 9:1 over a nice-0
+  process when both want a CPU, and cannot be made to give it a CPU for good;
+* ``fifo`` — SCHED_FIFO 40 (just below the bench's loop thread at 50) *with a CPU budget*: the
+  emulator counts the CPU time it spends serving requests and, once it has used
+  ``budget`` of a window of ``window_s`` (default half of every 100 ms), drops to ``high`` for
+  the rest of that window. Served at the rate a control loop asks (one request a period) it
+  never comes near the budget, so it answers without queueing behind other programs; a client
+  that floods it gets at most half a CPU at real-time priority.
+
+The budget costs two ``clock_gettime`` calls per request and a ``sched_setscheduler`` only at
+a demotion or promotion.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+PRIORITIES = ("normal", "high", "fifo")
+FIFO_PRIORITY = 40
+HIGH_NICE = -10
+
+
+def _set_nice(nice: int) -> str | None:
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        return str(exc)
+    return None
+
+
+class Scheduling:
+    """Applies a priority to this process and, for ``fifo``, keeps it within its budget."""
+
+    def __init__(self, priority: str = "normal", budget: float = 0.5, window_s: float = 0.1):
+        if priority not in PRIORITIES:
+            raise ValueError(f"priority: must be one of {list(PRIORITIES)}, got {priority!r}")
+        if not 0.0 < budget <= 1.0:
+            raise ValueError(f"budget: must be in (0, 1], got {budget!r}")
+        if not 0.001 <= window_s <= 10.0:
+            raise ValueError(f"window_s: must be in [0.001, 10] s, got {window_s!r}")
+        self.priority = priority
+        self.budget_s = budget * window_s
+        self.window_s = window_s
+        self.refused: str | None = None
+        self.fifo = False  #: at SCHED_FIFO right now
+        self.demotions = 0  #: windows in which the budget ran out
+        self._window_end = 0.0
+        self._used_s = 0.0
+        if priority in ("high", "fifo"):
+            self.refused = _set_nice(HIGH_NICE)
+        if priority == "fifo":
+            self._promote()
+
+    def _promote(self) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+            self.fifo = True
+        except OSError as exc:
+            self.refused = f"SCHED_FIFO: {exc}"
+            self.priority = "high"
+
+    def _demote(self) -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            return
+        self.fifo = False
+        self.demotions += 1
+
+    def charge(self, cpu_s: float, now_s: float) -> None:
+        """Account ``cpu_s`` of CPU spent on a request at monotonic time ``now_s``."""
+        if self.priority != "fifo":
+            return
+        if now_s >= self._window_end:
+            self._window_end = now_s + self.window_s
+            self._used_s = 0.0
+            if not self.fifo:
+                self._promote()
+        self._used_s += cpu_s
+        if self.fifo and self._used_s > self.budget_s:
+            self._demote()
+
+    def info(self) -> dict:
+        return {"priority": self.priority, "fifo_now": self.fifo, "demotions": self.demotions,
+                "budget_s_per_window": self.budget_s, "window_s": self.window_s,
+                "refused": self.refused}
+
+
+thread_cpu_s = time.thread_time
