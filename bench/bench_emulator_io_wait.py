@@ -24,7 +24,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--runs", type=int, default=2, help="runs per mode (default 2)")
     ap.add_argument("--rate", type=float, default=1000.0)
-    ap.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="high")
+    ap.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="fifo")
     ap.add_argument("--modes", default="block,poll")
     ap.add_argument("--json", action="store_true", help="also print each run's JSON")
     args = ap.parse_args()

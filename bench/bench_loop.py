@@ -230,7 +230,7 @@ def bench_timing(seconds: float, keep_awake: bool = False) -> None:
           "| overruns (%) | missed | FC23 p50/p99 µs | compute p50/p99 µs "
           "| io errors (link-down cycles) | SCHED_FIFO | dma 0 |")
     print("|---:|---|---:|---:|---|---:|---:|---|---|---:|---|---|")
-    cases = [(1000.0, "high"), (2000.0, "high"), (1000.0, "fifo"), (1000.0, "normal")]
+    cases = [(1000.0, "fifo"), (2000.0, "fifo"), (1000.0, "high"), (1000.0, "normal")]
     for rate, prio in cases:
         for rps in (0.0, 300.0):
             secs = seconds if rate == 1000.0 else seconds / 2

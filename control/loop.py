@@ -112,6 +112,9 @@ class LoopConfig:
     idle_rate_hz: float | None = 200.0
     realtime: bool = True  #: ask for SCHED_FIFO and cpu_dma_latency (realtime mode only)
     fifo_priority: int = 50
+    #: pin the loop thread to this CPU (realtime only; None: anywhere). The bench pins the
+    #: emulator to the same CPU: a request then wakes its server without a cross-CPU wake-up
+    cpu: int | None = None
     #: consecutive cycles without a new sample before "stale sample counter" (None: by mode)
     stale_limit_cycles: int | None = None
     velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
@@ -152,12 +155,18 @@ _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
 
 
-def try_realtime(priority: int) -> dict[str, Any]:
+def try_realtime(priority: int, cpu: int | None = None) -> dict[str, Any]:
     """Ask for SCHED_FIFO (this thread), /dev/cpu_dma_latency = 0, the process's memory locked
     (``mlockall``: no page fault lands in a cycle) and a 1 ns timer slack for this thread (a
     normal thread's sleeps otherwise end up to 50 µs late). Reports what it got."""
     info: dict[str, Any] = {"sched_fifo": False, "cpu_dma_latency": False, "mlockall": False,
-                            "notes": []}
+                            "cpu": None, "notes": []}
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})  # pid 0: this thread only
+            info["cpu"] = cpu
+        except (OSError, ValueError) as exc:
+            info["notes"].append(f"CPU {cpu} affinity refused: {exc}")
     try:
         import ctypes
 
@@ -440,7 +449,7 @@ class ControlLoop:
         cfg = self.cfg
         self.native_id = threading.get_native_id()
         if cfg.realtime and cfg.mode == "realtime":
-            self.realtime = {"requested": True, **try_realtime(cfg.fifo_priority)}
+            self.realtime = {"requested": True, **try_realtime(cfg.fifo_priority, cfg.cpu)}
         else:
             self.realtime = {"requested": False, "sched_fifo": False, "cpu_dma_latency": False,
                              "notes": ["not requested" if cfg.mode == "realtime"

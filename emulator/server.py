@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import math
+import os
 import selectors
 import signal
 import subprocess
@@ -358,6 +359,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run the comms watchdog in lockstep mode too (wall clock)",
     )
     p.add_argument("--integrator", choices=INTEGRATORS, default="implicit")
+    p.add_argument("--cpu", type=int, default=None,
+                   help="run on this CPU only (the bench puts it on its loop thread's CPU)")
     p.add_argument("--priority", choices=PRIORITIES, default="normal",
                    help="scheduling: normal, high (nice -10) or fifo (SCHED_FIFO 40 within a CPU "
                         "budget of half of every 100 ms); see emulator/priority.py")
@@ -379,6 +382,11 @@ def run_from_args(args: argparse.Namespace) -> int:
         integrator=args.integrator,
     )
 
+    if args.cpu is not None:
+        try:
+            os.sched_setaffinity(0, {args.cpu})
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"--cpu: cannot run on CPU {args.cpu}: {exc}") from None
     sched = Scheduling(args.priority)
 
     async def _main() -> None:

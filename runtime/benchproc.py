@@ -89,6 +89,9 @@ class Bench:
             self.mode = cfg.get("emulator_mode", "realtime")
         self.rate_hz = float(cfg.get("rate_hz", 1000.0))
         fake = self.rig == "fake"  # a stand-in rig: no real-time scheduling, no spinning
+        rt = self.mode == "realtime" and not fake and bool(cfg.get("realtime", True))
+        #: the CPU of the loop thread and the emulator (the last one this process may use)
+        self.rt_cpu = cfg.get("rt_cpu", max(os.sched_getaffinity(0))) if rt else None
         # before any thread is started: the log writer thread inherits this thread's policy
         self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake
                           and bool(cfg.get("realtime", True)) else {"sched_fifo": False})
@@ -112,7 +115,8 @@ class Bench:
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode,
                           realtime=bool(cfg.get("realtime", True)) and not fake,
                           spin_s=0.0 if fake else 200e-6, spin_min_s=0.0 if fake else 30e-6,
-                          reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)))
+                          reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)),
+                          cpu=self.rt_cpu)
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
         self.cpu = CpuMeter()
         self.loop.start()
@@ -137,6 +141,8 @@ class Bench:
             opts = dict(self.cfg.get("emulator_options") or {})
             if self.mode == "realtime":
                 opts.setdefault("priority", self.cfg.get("emulator_priority", "normal"))
+                if self.rt_cpu is not None:
+                    opts.setdefault("cpu", self.rt_cpu)
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
                                                   self.rate_hz, self.data_dir, opts)
             self.emulator_priority = {"policy": opts.get("priority", "normal"),

@@ -69,8 +69,8 @@ class BenchClient:
         ``emulator_options`` (extra keyword arguments of
         ``brakebench.emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``)
         are additions to the contract with defaults, as is ``emulator_priority`` (a realtime
-        emulator's scheduling: ``normal``, ``high`` = nice -10, ``fifo`` = SCHED_FIFO 40; see
-        ``brakebench.runtime.benchproc.EMULATOR_PRIORITIES``). ``rig="fake"`` is a motionless
+        emulator's scheduling: ``normal``, ``high`` = nice -10, ``fifo`` = SCHED_FIFO 40 within a
+        CPU budget; see ``brakebench.emulator.priority``). ``rig="fake"`` is a motionless
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.

@@ -49,11 +49,11 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
     from brakebench.runtime.client import BenchClient
 
     # The emulated rig stands in for hardware, which does not queue behind the host's other
-    # processes, yet as a test double it must never starve them: a realtime emulator runs as an
-    # ordinary process at nice -10 ("high"; the status says when that was refused).
+    # processes, yet as a test double it must never starve them: a realtime emulator runs at
+    # SCHED_FIFO 40 on the loop thread's CPU within a CPU budget (emulator/priority.py).
     return BenchClient.spawn(rig=cfg.rig, design=cfg.design, profile=cfg.profile,
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
-                             rate_hz=cfg.rate_hz, emulator_priority="high",
+                             rate_hz=cfg.rate_hz, emulator_priority="fifo",
                              keep_awake=cfg.keep_awake)
 
 

@@ -242,3 +242,44 @@ def test_a_watchdog_trip_while_idle_is_noted_and_cleared_not_latched():
         assert wait_until(lambda: loop.state is State.FAULTED)
     finally:
         loop.stop()
+
+
+BUDGET = r"""
+import json, os
+from brakebench.emulator.priority import Scheduling
+s = Scheduling("fifo", budget=0.5, window_s=0.1)
+out = {"refused": s.refused, "start": os.sched_getscheduler(0) == os.SCHED_FIFO}
+s.charge(0.01, 0.0)
+out["under"] = os.sched_getscheduler(0) == os.SCHED_FIFO
+s.charge(0.05, 0.05)  # 60 ms of 100: over half the window
+out["over"] = os.sched_getscheduler(0) == os.SCHED_FIFO
+out["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
+s.charge(0.001, 0.11)  # the next window
+out["next"] = os.sched_getscheduler(0) == os.SCHED_FIFO
+out["demotions"] = s.demotions
+print(json.dumps(out))
+"""
+
+
+def test_fifo_emulator_drops_to_normal_scheduling_when_its_budget_is_spent(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    run = subprocess.run([sys.executable, "-c", BUDGET], capture_output=True, text=True,
+                         timeout=60, cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    out = json.loads(run.stdout)
+    if out["refused"]:
+        pytest.skip(f"SCHED_FIFO not permitted here: {out['refused']}")
+    assert out == {"refused": None, "start": True, "under": True, "over": False, "nice": -10,
+                   "next": True, "demotions": 1}
+
+
+def test_scheduling_is_validated():
+    from brakebench.emulator.priority import Scheduling
+
+    with pytest.raises(ValueError, match="priority"):
+        Scheduling("turbo")
+    with pytest.raises(ValueError, match="budget"):
+        Scheduling("normal", budget=0.0)

@@ -174,7 +174,7 @@ class Beside:
 
 def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: str = "emulator",
                    design: str = "after", realtime: bool = True,
-                   plant_step_s: float | None = None, emulator_priority: str = "high",
+                   plant_step_s: float | None = None, emulator_priority: str = "fifo",
                    profile: str | None = None, keep_awake: bool = False,
                    beside: str | None = None, settle_s: float = 1.0) -> dict:
     """Arm the bench (no walls: zero currents; every cycle one FC23 at the full rate), measure
@@ -365,9 +365,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rig", default="emulator")
     p.add_argument("--design", default="after")
     p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
-    p.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="high",
-                   help="the emulator's scheduling: high = nice -10 (default, as `serve`), "
-                        "fifo = SCHED_FIFO 40 just below the loop, normal")
+    p.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="fifo",
+                   help="the emulator's scheduling: fifo = SCHED_FIFO 40 on the loop's CPU within "
+                        "a CPU budget (default, as `serve`), high = nice -10, normal")
     p.add_argument("--beside", metavar="CMD",
                    help="run the shell command CMD beside the measurement (ended afterwards) and "
                         "probe the host: the wall time of `python -c pass` every second")
