@@ -19,7 +19,11 @@
   until the reply arrives or the timeout passes. pymodbus still frames the reply and matches
   the transaction; a timeout is the same ``DeviceTimeout``, a peer that closes the same
   ``DeviceDisconnected``.
-* The pymodbus client is not thread-safe: one owner thread (the loop's).
+* The cycle's FC23 goes over :class:`brakebench.device.fc23.Fc23Link` (the same frames,
+  packed and checked with one ``struct`` call each, ~5x less CPU than pymodbus' client) when
+  ``cycle_transport="compiled"`` (the default) and ``io_wait`` is ``block``; pymodbus serves
+  the configuration, split maps and single reads and writes.
+* The clients are not thread-safe: one owner thread (the loop's).
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ from urllib.parse import urlparse
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
+from .fc23 import Fc23Link
 from .profile import DeviceProfile
 from .protocol import (
     BrakeCommand,
@@ -114,7 +119,11 @@ CLIENTS = {"block": ModbusTcpClient, "poll": PollingTcpClient}
 
 class ModbusDevice:
     def __init__(self, host: str, port: int, profile: DeviceProfile | None = None,
-                 timeout_s: float | None = None):
+                 timeout_s: float | None = None, cycle_transport: str = "compiled"):
+        if cycle_transport not in ("compiled", "pymodbus"):
+            raise ValueError(f"cycle_transport: must be compiled or pymodbus, "
+                             f"got {cycle_transport!r}")
+        self.cycle_transport = cycle_transport
         self.host, self.port = host, int(port)
         self.profile = profile or DeviceProfile()
         self.timeout_s = timeout_s if timeout_s is not None else self.profile.timeout_s
@@ -124,6 +133,7 @@ class ModbusDevice:
         self.fc23 = (len(self._cmd_spans) == 1 and len(self._in_spans) == 1
                      and self._cmd_spans[0].unit_id == self._in_spans[0].unit_id)
         self._client: ModbusTcpClient | None = None
+        self._link: Fc23Link | None = None
         self._scale = TWO_PI / self.profile.encoder_counts_per_rev
         # Compiled whole-block codecs (device.spancodec.SpanCodec): one struct call per block.
         lay = self.regmap._cmd_layout
@@ -153,6 +163,7 @@ class ModbusDevice:
                 len(self._cmd_spans) + len(self._in_spans),
                 "timeout_s": self.timeout_s, "io_wait": self.profile.io_wait,
                 "watchdog_timeout_ms": self.profile.watchdog_timeout_ms,
+                "cycle_transport": "compiled" if self._link is not None else "pymodbus",
                 "profile": self.profile.name}
 
     def _open(self, timeout_s: float, io_wait: str = "block") -> ModbusTcpClient:
@@ -175,7 +186,14 @@ class ModbusDevice:
         finally:
             self._client = None
             c.close()
-        self._client = self._open(self.timeout_s, self.profile.io_wait)
+        if self.fc23 and self.cycle_transport == "compiled" and self.profile.io_wait == "block":
+            cmd, inp = self._cmd_spans[0], self._in_spans[0]
+            link = Fc23Link(self.host, self.port, cmd.unit_id, inp.address, inp.count,
+                            cmd.address, cmd.count, self.timeout_s)
+            link.connect()
+            self._link = link
+        else:
+            self._client = self._open(self.timeout_s, self.profile.io_wait)
         self._reset_unwrap()
 
     def _configure(self, c: ModbusTcpClient) -> None:
@@ -197,6 +215,9 @@ class ModbusDevice:
                     f" but the rig reports {rig_cpr} (unit {s.unit_id} @{s.address})")
 
     def close(self) -> None:
+        link, self._link = self._link, None
+        if link is not None:
+            link.close()
         c, self._client = self._client, None
         if c is not None:
             try:
@@ -227,7 +248,9 @@ class ModbusDevice:
 
     def _client_or_raise(self) -> ModbusTcpClient:
         if self._client is None:
-            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
+            if self._link is None:
+                raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
+            self._client = self._open(self.timeout_s, self.profile.io_wait)  # single requests
         return self._client
 
     def _command_words(self, cmd: BrakeCommand):
@@ -267,9 +290,20 @@ class ModbusDevice:
         if not self.fc23:
             self.write(cmd)
             return self.read()
-        c = self._client_or_raise()
         ((unit, (start, words)),) = self._command_words(cmd).items()
         sp = self._in_spans[0]
+        link = self._link
+        if link is not None:
+            try:
+                regs = link.transact(words)
+            except DeviceError:
+                if not link.connected:
+                    self.close()
+                raise
+            if self._in_dec is not None:
+                return self._frame_words(regs)
+            return self._frame({unit: (sp.address, regs)})
+        c = self._client_or_raise()
         rr = self._call(c.readwrite_registers, unit, sp.address, read_address=sp.address,
                         read_count=sp.count, write_address=start, values=words, device_id=unit)
         if self._in_dec is not None:

@@ -1,0 +1,119 @@
+"""The cycle's FC23 (read/write multiple registers) over a socket the device owns.
+
+One control cycle is one FC23 transaction on a map whose command and input blocks sit on one
+unit. pymodbus' sync client spends ~120 µs of CPU per transaction here (request and response
+objects, the framer, the transaction manager); the same frame packed with one ``struct`` call
+and the reply checked and unpacked with another costs ~25 µs (``bench/bench_device_fc23.py``).
+The frames are exactly pymodbus' (``tests/test_device_fc23.py`` compares them with its
+``FramerSocket`` and PDU classes); pymodbus stays the implementation for everything else
+(configuration, split maps, single reads and writes).
+
+A reply is accepted only if it carries this request's transaction id, unit, function code and
+byte count; anything else closes the socket (a TCP stream cannot be resynchronised), as does
+a timeout, so a late reply is never taken for the next request's.
+"""
+
+from __future__ import annotations
+
+import socket
+import struct
+
+from .protocol import DeviceDisconnected, DeviceError, DeviceException, DeviceTimeout
+
+_MBAP = struct.Struct(">HHHB")
+_EXC = struct.Struct(">HHHBBB")  # MBAP + function code | 0x80 + exception code
+
+
+class Fc23Link:
+    """FC23 transactions: write ``write_count`` registers at ``write_address``, then read
+    ``read_count`` at ``read_address``, on ``unit``."""
+
+    def __init__(self, host: str, port: int, unit: int, read_address: int, read_count: int,
+                 write_address: int, write_count: int, timeout_s: float):
+        if not 1 <= read_count <= 125 or not 1 <= write_count <= 121:
+            raise ValueError("FC23: read 1..125 and write 1..121 registers")
+        self.host, self.port, self.unit = host, port, unit
+        self.read_address, self.write_address = read_address, write_address
+        self.timeout_s = timeout_s
+        self._sock: socket.socket | None = None
+        self._tid = 0
+        n = write_count
+        # MBAP (tid, protocol 0, length, unit) + FC23 header + the words
+        self._req = struct.Struct(f">HHHBBHHHHB{n}H")
+        self._req_len = 1 + 10 + 2 * n  # unit + PDU
+        self._head = (read_address, read_count, write_address, n, 2 * n)
+        self._reply_len = 7 + 2 + 2 * read_count  # MBAP + fc, byte count + words
+        self._reply_head = struct.Struct(">HHHBBB")
+        self._words = struct.Struct(f">{read_count}H")
+        self._buf = bytearray(self._reply_len)
+        self._view = memoryview(self._buf)
+        self._read_count = read_count
+
+    @property
+    def connected(self) -> bool:
+        return self._sock is not None
+
+    def connect(self) -> None:
+        self.close()
+        try:
+            s = socket.create_connection((self.host, self.port), timeout=max(self.timeout_s, 1.0))
+        except OSError as exc:
+            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: {exc}") from None
+        s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s.settimeout(self.timeout_s)
+        self._sock = s
+
+    def close(self) -> None:
+        s, self._sock = self._sock, None
+        if s is not None:
+            try:
+                s.close()
+            except OSError:
+                pass
+
+    def request_frame(self, tid: int, words) -> bytes:
+        """The request as sent (also what the tests compare with pymodbus' framer)."""
+        return self._req.pack(tid, 0, self._req_len, self.unit, 23, *self._head, *words)
+
+    def transact(self, words) -> tuple[int, ...]:
+        """Send one FC23 with ``words``; the registers read. Raises DeviceError subclasses."""
+        s = self._sock
+        where = f"unit {self.unit} @{self.read_address}"
+        if s is None:
+            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
+        self._tid = tid = (self._tid + 1) & 0xFFFF
+        try:
+            s.sendall(self._req.pack(tid, 0, self._req_len, self.unit, 23, *self._head, *words))
+            got = self._recv_at_least(s, 9)
+            rtid, proto, length, unit, fc, count = self._reply_head.unpack_from(self._buf)
+            if fc == 23 | 0x80:  # an exception reply: MBAP + 2 bytes
+                if rtid != tid or length != 3:
+                    raise DeviceError(f"{where}: malformed exception reply")
+                raise DeviceException(f"{where}: Modbus exception {count}")
+            if (rtid != tid or proto != 0 or unit != self.unit or fc != 23
+                    or count != 2 * self._read_count or length != 3 + count):
+                raise DeviceError(f"{where}: unexpected reply (transaction {rtid}/{tid}, "
+                                  f"unit {unit}, function {fc}, {count} bytes)")
+            if got < self._reply_len:
+                self._recv_at_least(s, self._reply_len, got)
+        except DeviceException:
+            raise  # the link is fine: the rig refused this request
+        except DeviceError:
+            self.close()
+            raise
+        except TimeoutError:
+            self.close()
+            raise DeviceTimeout(f"{where}: no reply within {self.timeout_s * 1e3:g} ms") from None
+        except OSError as exc:
+            self.close()
+            raise DeviceDisconnected(f"{where}: connection lost ({exc})") from None
+        return self._words.unpack_from(self._buf, 9)
+
+    def _recv_at_least(self, s: socket.socket, n: int, got: int = 0) -> int:
+        view = self._view
+        while got < n:
+            k = s.recv_into(view[got:], self._reply_len - got)
+            if k == 0:
+                raise ConnectionResetError("the peer closed the connection")
+            got += k
+        return got

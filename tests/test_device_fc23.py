@@ -1,0 +1,153 @@
+"""The compiled FC23 link sends exactly pymodbus' frames and accepts only the matching reply."""
+
+from __future__ import annotations
+
+import socket
+
+import pytest
+from brakebench.device.fc23 import Fc23Link
+from brakebench.device.protocol import (
+    DeviceDisconnected,
+    DeviceError,
+    DeviceException,
+    DeviceTimeout,
+)
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymodbus.framer import FramerSocket
+from pymodbus.pdu import DecodePDU
+from pymodbus.pdu.register_message import (
+    ReadWriteMultipleRegistersRequest,
+    ReadWriteMultipleRegistersResponse,
+)
+
+word = st.integers(0, 0xFFFF)
+
+
+def _link(read_count=25, write_count=6, unit=1, timeout_s=0.5):
+    link = Fc23Link("127.0.0.1", 1, unit, 16, read_count, 0, write_count, timeout_s)
+    a, b = socket.socketpair()
+    a.settimeout(timeout_s)
+    link._sock = a
+    return link, b
+
+
+def _reply(tid: int, regs, unit=1) -> bytes:
+    r = ReadWriteMultipleRegistersResponse(registers=list(regs), dev_id=unit, transaction_id=tid)
+    return FramerSocket(DecodePDU(True)).buildFrame(r)
+
+
+@settings(max_examples=60)
+@given(tid=word, unit=st.integers(1, 247), raddr=word, waddr=word,
+       rcount=st.integers(1, 125), words=st.lists(word, min_size=1, max_size=121))
+def test_request_frame_is_pymodbus_framers(tid, unit, raddr, waddr, rcount, words):
+    link = Fc23Link("h", 1, unit, raddr, rcount, waddr, len(words), 0.01)
+    req = ReadWriteMultipleRegistersRequest(read_address=raddr, read_count=rcount,
+                                            write_address=waddr, write_registers=words,
+                                            dev_id=unit, transaction_id=tid)
+    assert link.request_frame(tid, words) == FramerSocket(DecodePDU(False)).buildFrame(req)
+
+
+@settings(max_examples=30)
+@given(regs=st.lists(word, min_size=25, max_size=25), words=st.lists(word, min_size=6,
+                                                                     max_size=6))
+def test_transaction_sends_the_frame_and_decodes_pymodbus_reply(regs, words):
+    link, peer = _link()
+    try:
+        peer.sendall(_reply(1, regs))  # the reply may be waiting before the request is read
+        assert link.transact(words) == tuple(regs)
+        sent = peer.recv(4096)
+        assert sent == link.request_frame(1, words)
+    finally:
+        link.close()
+        peer.close()
+
+
+def test_reply_in_pieces_is_reassembled():
+    link, peer = _link()
+    try:
+        frame = _reply(1, range(25))
+        peer.sendall(frame[:5])
+        import threading
+
+        t = threading.Timer(0.05, lambda: peer.sendall(frame[5:]))
+        t.start()
+        assert link.transact([0] * 6) == tuple(range(25))
+        t.join()
+    finally:
+        link.close()
+        peer.close()
+
+
+def test_exception_reply_keeps_the_link():
+    link, peer = _link()
+    try:
+        peer.sendall(bytes.fromhex("000100000003019704"))  # tid 1, unit 1, FC23|0x80, code 4
+        with pytest.raises(DeviceException, match="Modbus exception 4"):
+            link.transact([0] * 6)
+        assert link.connected
+        peer.sendall(_reply(2, range(25)))
+        assert link.transact([0] * 6) == tuple(range(25))
+    finally:
+        link.close()
+        peer.close()
+
+
+@pytest.mark.parametrize("frame", [
+    _reply(7, range(25)),  # another transaction's reply (a late one)
+    _reply(1, range(25), unit=2),  # another unit
+    _reply(1, range(24)),  # the wrong byte count
+])
+def test_a_reply_that_does_not_match_closes_the_link(frame):
+    link, peer = _link()
+    try:
+        peer.sendall(frame)
+        with pytest.raises(DeviceError, match="unexpected reply"):
+            link.transact([0] * 6)
+        assert not link.connected
+    finally:
+        link.close()
+        peer.close()
+
+
+def test_timeout_and_a_closed_peer():
+    link, peer = _link(timeout_s=0.05)
+    with pytest.raises(DeviceTimeout, match="no reply within 50 ms"):
+        link.transact([0] * 6)
+    assert not link.connected
+    with pytest.raises(DeviceDisconnected):
+        link.transact([0] * 6)
+    peer.close()
+    link, peer = _link()
+    peer.close()
+    with pytest.raises(DeviceDisconnected):
+        link.transact([0] * 6)
+    assert not link.connected
+
+
+def test_counts_are_validated():
+    with pytest.raises(ValueError, match="FC23"):
+        Fc23Link("h", 1, 1, 0, 126, 0, 1, 0.01)
+
+
+def test_modbus_device_gives_the_same_frames_over_both_cycle_transports():
+    """Against two identical lockstep emulators: the compiled link and pymodbus' client."""
+    from brakebench.device.modbus import ModbusDevice
+    from brakebench.device.protocol import BrakeCommand
+    from brakebench.emulator.server import run_emulator_in_thread
+
+    doc = {"name": "t", "duration_s": 1.0,
+           "hand": {"start_m": [0.3, 0.05], "segments": [
+               {"kind": "line", "to_m": [0.33, 0.05], "speed_m_per_s": 0.1}]}}
+    frames = {}
+    for transport in ("compiled", "pymodbus"):
+        with run_emulator_in_thread(design="after", mode="lockstep", script=doc) as emu:
+            dev = ModbusDevice("127.0.0.1", emu.port, cycle_transport=transport)
+            dev.connect()
+            try:
+                assert dev.info()["cycle_transport"] == transport
+                frames[transport] = [dev.exchange(BrakeCommand((0.2, 0.0, 0.1, 0.0), hb))
+                                     for hb in range(1, 200)]
+            finally:
+                dev.close()
+    assert frames["compiled"] == frames["pymodbus"]
