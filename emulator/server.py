@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import math
 import os
 import selectors
@@ -388,6 +389,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             raise ValueError(f"--cpu: cannot run on CPU {args.cpu}: {exc}") from None
     sched = Scheduling(args.priority)
+
+    # Everything allocated so far (modules, numpy, the rig) lives as long as the process: out
+    # of the collector's view, a full collection scans only what was allocated since and does
+    # not hold a reply for tens of milliseconds.
+    gc.collect()
+    gc.freeze()
 
     async def _main() -> None:
         srv = await start_server(rig, args.host, args.port, sched)
