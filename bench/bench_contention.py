@@ -146,7 +146,7 @@ def bench_cost(seconds: float) -> dict:
             os.killpg(proc.pid, signal.SIGTERM)
             proc.wait(30)
     return {"idle": idle, "armed": armed, "armed_state": st["state"],
-            "armed_rate_hz": st["loop"]["achieved_hz"]}
+            "armed_rate_hz": st["loop"]["achieved_hz"], "fault": st["fault"]}
 
 
 def print_cost(r: dict, seconds: float) -> None:
@@ -168,7 +168,7 @@ def print_cost(r: dict, seconds: float) -> None:
     bench_a = sum(v for m, _, v in r["armed"] if m in ("bench process", "emulator"))
     print(f"\nbench process + emulator: idle {bench_i:.1f} % (target <= 10), §8 at 1 kHz "
           f"{bench_a:.1f} % (target <= 40); loop during §8: {r['armed_rate_hz']:.1f} Hz, "
-          f"state {r['armed_state']}")
+          f"state {r['armed_state']}" + (f" ({r['fault']})" if r["fault"] else ""))
 
 
 def _hogs_cmd(n: int) -> str:
