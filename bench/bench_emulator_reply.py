@@ -4,10 +4,10 @@ Run: ``.venv/bin/python bench/bench_emulator_reply.py [-n 5000] [--fifo]``
 
 A plain pymodbus sync client sends one FC23 (write the command block, read the input block)
 per millisecond to an emulator child process started with phase timers (perf_counter) around
-the request handling (``pdu``: parse + write + read + encode, the reply path), the realtime
-plant catch-up run while serving a request (``catchup``) and the whole ``data_received``
-callback. ``sample_age`` is wall time minus plant time of the state a reply carries.
-``--fifo`` runs both processes at SCHED_FIFO 40 (needs root), as ``--emulator-fifo`` does.
+the request handling (``pdu``: the realtime plant catch-up to the request's arrival, parse,
+write, read, encode: the reply path), the catch-up alone (``catchup``) and the whole
+``data_received`` callback. ``sample_age`` is wall time minus plant time of the state a reply carries.
+``--fifo`` runs both processes at SCHED_FIFO 40 (needs root).
 """
 
 from __future__ import annotations
@@ -37,14 +37,13 @@ def serve(argv: list[str]) -> int:
     clock = time.perf_counter
     stats: dict[str, list[float]] = {"pdu": [], "catchup": [], "data_received": [], "age": []}
 
-    def wrap_tick(f):
-        def tick(self, now_s, max_steps=None):
+    def wrap_on_request(f):
+        def on_request(self, now_s):
             t = clock()
-            f(self, now_s, max_steps)
-            if max_steps == rig.REQUEST_CATCHUP_STEPS:
-                stats["catchup"].append((clock() - t) * 1e6)
+            f(self, now_s)
+            stats["catchup"].append((clock() - t) * 1e6)
 
-        return tick
+        return on_request
 
     def wrap_read(f):
         def read(self, unit, address, count, now_s):
@@ -71,7 +70,7 @@ def serve(argv: list[str]) -> int:
 
         return data_received
 
-    rig.EmulatedRig.tick = wrap_tick(rig.EmulatedRig.tick)
+    rig.EmulatedRig.on_request = wrap_on_request(rig.EmulatedRig.on_request)
     rig.EmulatedRig.read = wrap_read(rig.EmulatedRig.read)
     modbus_tcp.handle_pdu = wrap_pdu(modbus_tcp.handle_pdu)
     P = modbus_tcp.ModbusServerProtocol

@@ -256,6 +256,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         "realtime": {**t1["realtime"], **{k: st["realtime"].get(k) for k in
                                           ("loop_wait_ms_per_s", "throttled", "steal_pct")}},
         "cost": st.get("cost"),
+        "spin_us": st["loop"].get("spin_us"),
         "device": t1["device"],
         "state": st["state"],
         "fault": st["fault"],
@@ -313,7 +314,8 @@ def print_timing(r: dict) -> None:
     print(f"  achieved_hz   {r['achieved_hz']:.1f}   cycles {r['cycles']}   overruns "
           f"{r['overruns']} ({r['overrun_pct']:.3f} %)   missed {r['missed_cycles']}"
           f"   io_errors {r['io_errors']}   link-down cycles {r['link_down_cycles']}"
-          f"   faults {r['faults']}")
+          f"   faults {r['faults']}"
+          + (f"   spin {r['spin_us']:.0f} µs" if r.get("spin_us") is not None else ""))
     for key in ("lateness_us", "roundtrip_us", "compute_us", "period_us"):
         d = r[key]
         print(f"  {key:<13} p50 {f(d, 'p50'):>6}  p99 {f(d, 'p99'):>6}  p99.9 {f(d, 'p999'):>6}"
