@@ -6,8 +6,8 @@ A plain pymodbus sync client sends one FC23 (write the command block, read the i
 per millisecond to an emulator child process started with phase timers (perf_counter) around
 the request handling (``pdu``: the realtime plant catch-up to the request's arrival, parse,
 write, read, encode: the reply path), the catch-up alone (``catchup``) and the whole
-``data_received`` callback. ``sample_age`` is wall time minus plant time of the state a reply carries.
-``--fifo`` runs both processes at SCHED_FIFO 40 (needs root).
+``data_received`` callback. ``sample_age`` is wall time minus plant time of the state a reply
+carries. ``--fifo`` runs both processes at SCHED_FIFO 40 (needs root).
 """
 
 from __future__ import annotations

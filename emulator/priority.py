@@ -38,7 +38,8 @@ def _set_nice(nice: int) -> str | None:
 class Scheduling:
     """Applies a priority to this process and, for ``fifo``, keeps it within its budget."""
 
-    def __init__(self, priority: str = "normal", budget: float = 0.5, window_s: float = 0.1):
+    def __init__(self, priority: str = "normal", budget: float = 0.5, window_s: float = 0.1,
+                 cpu: int | None = None):
         if priority not in PRIORITIES:
             raise ValueError(f"priority: must be one of {list(PRIORITIES)}, got {priority!r}")
         if not 0.0 < budget <= 1.0:
@@ -46,6 +47,7 @@ class Scheduling:
         if not 0.001 <= window_s <= 10.0:
             raise ValueError(f"window_s: must be in [0.001, 10] s, got {window_s!r}")
         self.priority = priority
+        self.cpu = cpu  #: pinned here while at SCHED_FIFO (anywhere once demoted)
         self.budget_s = budget * window_s
         self.window_s = window_s
         self.refused: str | None = None
@@ -53,10 +55,21 @@ class Scheduling:
         self.demotions = 0  #: windows in which the budget ran out
         self._window_end = 0.0
         self._used_s = 0.0
+        self._all_cpus = os.sched_getaffinity(0)
+        if cpu is not None:
+            os.sched_setaffinity(0, {cpu})  # ValueError/OSError: a CPU this process may not use
         if priority in ("high", "fifo"):
             self.refused = _set_nice(HIGH_NICE)
         if priority == "fifo":
             self._promote()
+
+    def _pin(self, pinned: bool) -> None:
+        if self.cpu is None:
+            return
+        try:
+            os.sched_setaffinity(0, {self.cpu} if pinned else self._all_cpus)
+        except OSError:
+            pass
 
     def _promote(self) -> None:
         try:
@@ -65,6 +78,8 @@ class Scheduling:
         except OSError as exc:
             self.refused = f"SCHED_FIFO: {exc}"
             self.priority = "high"
+            return
+        self._pin(True)
 
     def _demote(self) -> None:
         try:
@@ -73,6 +88,7 @@ class Scheduling:
             return
         self.fifo = False
         self.demotions += 1
+        self._pin(False)  # an ordinary process may take whichever CPU is free
 
     def charge(self, cpu_s: float, now_s: float) -> None:
         """Account ``cpu_s`` of CPU spent on a request at monotonic time ``now_s``."""

@@ -32,7 +32,6 @@ import argparse
 import asyncio
 import gc
 import math
-import os
 import selectors
 import signal
 import subprocess
@@ -383,12 +382,10 @@ def run_from_args(args: argparse.Namespace) -> int:
         integrator=args.integrator,
     )
 
-    if args.cpu is not None:
-        try:
-            os.sched_setaffinity(0, {args.cpu})
-        except (OSError, ValueError) as exc:
-            raise ValueError(f"--cpu: cannot run on CPU {args.cpu}: {exc}") from None
-    sched = Scheduling(args.priority)
+    try:
+        sched = Scheduling(args.priority, cpu=args.cpu)
+    except OSError as exc:
+        raise ValueError(f"--cpu: cannot run on CPU {args.cpu}: {exc}") from None
 
     # Everything allocated so far (modules, numpy, the rig) lives as long as the process: out
     # of the collector's view, a full collection scans only what was allocated since and does

@@ -75,6 +75,34 @@ def helper_threads_realtime() -> dict:
     return {"sched_fifo": True, "fifo_priority": HELPER_FIFO_PRIORITY}
 
 
+_claimed: list = []  # lock files held for the process's lifetime
+
+
+def claim_rt_cpu() -> int:
+    """The CPU for this bench's loop thread and emulator: the highest one no other bench on
+    this machine has claimed (an flock on a file per CPU in the temp directory, released when
+    the process ends, however it ends), else the highest. Two benches on a 2-CPU machine thus
+    take one CPU each instead of stacking their real-time work on one."""
+    import fcntl
+    import tempfile
+
+    cpus = sorted(os.sched_getaffinity(0), reverse=True)
+    for cpu in cpus:
+        path = Path(tempfile.gettempdir()) / f"brakebench-rt-cpu{cpu}.lock"
+        try:
+            f = open(path, "a")  # noqa: SIM115 - held open while the process lives
+        except OSError:
+            continue
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            f.close()
+            continue
+        _claimed.append(f)
+        return cpu
+    return cpus[0]
+
+
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -90,8 +118,8 @@ class Bench:
         self.rate_hz = float(cfg.get("rate_hz", 1000.0))
         fake = self.rig == "fake"  # a stand-in rig: no real-time scheduling, no spinning
         rt = self.mode == "realtime" and not fake and bool(cfg.get("realtime", True))
-        #: the CPU of the loop thread and the emulator (the last one this process may use)
-        self.rt_cpu = cfg.get("rt_cpu", max(os.sched_getaffinity(0))) if rt else None
+        #: the CPU of the loop thread and the emulator
+        self.rt_cpu = cfg.get("rt_cpu", claim_rt_cpu()) if rt else None
         # before any thread is started: the log writer thread inherits this thread's policy
         self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake
                           and bool(cfg.get("realtime", True)) else {"sched_fifo": False})

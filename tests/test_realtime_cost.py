@@ -283,3 +283,35 @@ def test_scheduling_is_validated():
         Scheduling("turbo")
     with pytest.raises(ValueError, match="budget"):
         Scheduling("normal", budget=0.0)
+
+
+CLAIM = r"""
+import sys, time
+from brakebench.runtime.benchproc import claim_rt_cpu
+print(claim_rt_cpu(), flush=True)
+sys.stdin.readline()  # hold the claim until told
+"""
+
+
+def test_two_benches_claim_different_cpus(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    cpus = sorted(os.sched_getaffinity(0), reverse=True)
+    env = {**os.environ, "TMPDIR": str(tmp_path)}  # a private set of claims
+    procs = [subprocess.Popen([sys.executable, "-c", CLAIM], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env) for _ in range(2)]
+    try:
+        got = [int(p.stdout.readline()) for p in procs]
+    finally:
+        for p in procs:
+            p.communicate("\n", timeout=30)
+    if len(cpus) >= 2:
+        assert got == cpus[:2]  # the highest free one each
+    else:
+        assert got == [cpus[0], cpus[0]]  # one CPU: they share it
+    # the claims end with the processes
+    p = subprocess.run([sys.executable, "-c", CLAIM], input="\n", capture_output=True,
+                       text=True, env=env, timeout=30)
+    assert int(p.stdout.split()[0]) == cpus[0]
