@@ -38,7 +38,7 @@ from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
 from brakebench.device.profile import load_profile
 
-from .cpustat import THROTTLE_WAIT_MS_PER_S, CpuMeter, rt_budget
+from .cpustat import THROTTLE_WAIT_MS_PER_S, THROTTLE_WAIT_US_PER_WAKE, CpuMeter, rt_budget
 from .logwriter import LogWriter
 from .logwriter import log_files as _log_files
 
@@ -229,20 +229,24 @@ class Bench:
         if self.emulator is not None:
             pids["emulator"] = self.emulator.pid
         c = self.cpu.sample(pids, self.loop.native_id)
-        wait = c["loop_wait_ms_per_s"]
+        wait, per_wake = c["loop_wait_ms_per_s"], c["loop_wait_us_per_wake"]
         fifo = bool(self.loop.realtime.get("sched_fifo"))
-        throttled = bool(fifo and wait is not None and wait > THROTTLE_WAIT_MS_PER_S)
+        long_waits = (wait is not None and per_wake is not None
+                      and wait > THROTTLE_WAIT_MS_PER_S and per_wake > THROTTLE_WAIT_US_PER_WAKE)
+        throttled = fifo and long_waits
         note = None
         if throttled:
             note = (f"RT throttling: the loop thread (SCHED_FIFO) waited {wait:.0f} ms/s for a "
-                    f"CPU; the kernel's real-time budget is spent")
-        elif wait is not None and wait > THROTTLE_WAIT_MS_PER_S:
+                    f"CPU ({per_wake:.0f} µs per wake-up); the kernel's real-time budget is "
+                    f"spent")
+        elif long_waits:
             note = f"the loop thread waited {wait:.0f} ms/s for a CPU (no real-time priority)"
         cpu = {k: v for k, v in c["cpu_pct"].items()}
         known = [v for v in cpu.values() if v is not None]
         cost = {"cpu_pct": cpu, "total_cpu_pct": sum(known) if known else None,
                 "window_s": c["window_s"]}
-        return cost, {"loop_wait_ms_per_s": wait, "throttled": throttled,
+        return cost, {"loop_wait_ms_per_s": wait, "loop_wait_us_per_wake": per_wake,
+                      "throttled": throttled,
                       "throttle_note": note, "steal_pct": c["steal_pct"], **rt_budget()}
 
     def rq_timing(self, window: int | None = None) -> dict:

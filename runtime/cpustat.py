@@ -5,9 +5,12 @@ wait of the loop thread, from ``/proc``.
 least ``min_window_s`` apart, so a status poll every 100 ms does not measure noise):
 
 * CPU of each process, in % of one core (utime + stime of ``/proc/PID/stat``);
-* the loop thread's run-queue wait (``/proc/self/task/TID/schedstat``, second field), in ms
-  per s. A SCHED_FIFO thread waits on the run queue only behind higher real-time priorities
-  or when the kernel's real-time budget (``sched_rt_runtime_us``) is spent: RT throttling;
+* the loop thread's run-queue wait (``/proc/self/task/TID/schedstat``: time runnable but not
+  running, and the number of times it ran), in ms per s and µs per wake-up. Every wake-up waits
+  a little (tens of µs on a VM); a SCHED_FIFO thread that waits long per wake-up waits behind
+  higher real-time priorities or because the kernel's real-time budget
+  (``sched_rt_runtime_us``) is spent: RT throttling, which stops real-time threads for the rest
+  of each 1 s period (tens of ms at a time);
 * the host's steal time (``/proc/stat``), the share of time the hypervisor ran something else.
 """
 
@@ -17,8 +20,10 @@ import os
 import time
 
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
-#: run-queue wait of a SCHED_FIFO loop thread above this (ms per s) is reported as throttling
-THROTTLE_WAIT_MS_PER_S = 5.0
+#: a SCHED_FIFO loop thread that waited more than this per second, and more than
+#: THROTTLE_WAIT_US_PER_WAKE per wake-up on average, is reported as throttled
+THROTTLE_WAIT_MS_PER_S = 20.0
+THROTTLE_WAIT_US_PER_WAKE = 500.0
 
 
 def process_cpu_s(pid: int) -> float | None:
@@ -31,11 +36,13 @@ def process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _CLK_TCK
 
 
-def thread_runqueue_wait_s(tid: int) -> float | None:
-    """Seconds thread ``tid`` of this process has spent runnable but not running."""
+def thread_runqueue_wait_s(tid: int) -> tuple[float, int] | None:
+    """(seconds thread ``tid`` of this process has spent runnable but not running, the number
+    of times it was put on a CPU)."""
     try:
         with open(f"/proc/self/task/{tid}/schedstat", "rb") as f:
-            return int(f.read().split()[1]) * 1e-9
+            fields = f.read().split()
+        return int(fields[1]) * 1e-9, int(fields[2])
     except (OSError, IndexError, ValueError):
         return None
 
@@ -70,7 +77,7 @@ class CpuMeter:
         self._t: float | None = None
         self._prev: dict = {}
         self.last: dict = {"window_s": None, "cpu_pct": {}, "loop_wait_ms_per_s": None,
-                           "steal_pct": None}
+                           "loop_wait_us_per_wake": None, "steal_pct": None}
 
     def sample(self, pids: dict[str, int], loop_tid: int | None) -> dict:
         """``pids``: {name: pid}. Returns the latest rates (recomputed when the window is
@@ -79,7 +86,8 @@ class CpuMeter:
         if self._t is not None and now - self._t < self.min_window_s:
             return self.last
         cur = {name: process_cpu_s(pid) for name, pid in pids.items()}
-        cur["_wait"] = thread_runqueue_wait_s(loop_tid) if loop_tid else None
+        w = thread_runqueue_wait_s(loop_tid) if loop_tid else None
+        cur["_wait"], cur["_slices"] = (w if w is not None else (None, None))
         cur["_steal"] = host_steal_s()
         if self._t is not None:
             dt = now - self._t
@@ -91,12 +99,15 @@ class CpuMeter:
 
             ncpu = os.cpu_count() or 1
             wait = rate("_wait")
+            slices = rate("_slices")
             steal = rate("_steal")
             self.last = {
                 "window_s": dt,
                 "cpu_pct": {name: (None if rate(name) is None else 100.0 * rate(name))
                             for name in pids},
                 "loop_wait_ms_per_s": None if wait is None else 1e3 * wait,
+                "loop_wait_us_per_wake": (None if wait is None or not slices
+                                          else 1e6 * wait / slices),
                 "steal_pct": None if steal is None else 100.0 * steal / ncpu,
             }
         self._t, self._prev = now, cur

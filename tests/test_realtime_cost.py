@@ -315,3 +315,25 @@ def test_two_benches_claim_different_cpus(tmp_path):
     p = subprocess.run([sys.executable, "-c", CLAIM], input="\n", capture_output=True,
                        text=True, env=env, timeout=30)
     assert int(p.stdout.split()[0]) == cpus[0]
+
+
+def test_cpu_meter_reports_rates_over_its_window():
+    import os
+    import threading
+
+    from brakebench.runtime.cpustat import CpuMeter, rt_budget
+
+    m = CpuMeter(min_window_s=0.2)
+    pids = {"me": os.getpid()}
+    tid = threading.get_native_id()
+    first = m.sample(pids, tid)
+    assert first["window_s"] is None  # one sample is no rate yet
+    t_end = time.perf_counter() + 0.3
+    while time.perf_counter() < t_end:  # busy: this process uses CPU meanwhile
+        pass
+    r = m.sample(pids, tid)
+    assert r["window_s"] >= 0.2
+    assert r["cpu_pct"]["me"] > 10.0
+    assert r["loop_wait_ms_per_s"] is not None and r["loop_wait_ms_per_s"] >= 0.0
+    assert m.sample(pids, tid) is r  # within the window: the same figures
+    assert set(rt_budget()) == {"sched_rt_runtime_us", "sched_rt_period_us"}
