@@ -26,7 +26,8 @@ def _gone(pid: int) -> bool:
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="needs Linux scheduling policies")
 def test_keep_awake_spins_at_sched_idle_per_cpu_and_ends_with_the_bench(tmp_path):
-    c = BenchClient.spawn(rig="emulator", data_dir=tmp_path, keep_awake=True)
+    # realtime=False: the suite runs beside other work and takes no real-time priority
+    c = BenchClient.spawn(rig="emulator", data_dir=tmp_path, keep_awake=True, realtime=False)
     try:
         info = c.status()["realtime"]["keep_awake"]
         assert info["cpus"] == sorted(os.sched_getaffinity(0))
@@ -45,7 +46,7 @@ def test_keep_awake_spins_at_sched_idle_per_cpu_and_ends_with_the_bench(tmp_path
 
 
 def test_keep_awake_is_off_by_default(tmp_path):
-    c = BenchClient.spawn(rig="emulator", data_dir=tmp_path)
+    c = BenchClient.spawn(rig="emulator", data_dir=tmp_path, realtime=False)
     try:
         assert c.status()["realtime"]["keep_awake"] is None
     finally:
