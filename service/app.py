@@ -138,4 +138,8 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
         def root() -> Any:
             return RedirectResponse("/ui/")
 
+        @app.get("/favicon.ico", include_in_schema=False)
+        def favicon() -> Any:  # browsers ask for it at the root, whatever the page links
+            return RedirectResponse("/ui/favicon.svg")
+
     return app

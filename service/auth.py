@@ -47,12 +47,19 @@ class ControlLock:
     def holder(self) -> Holder | None:
         return self._holder
 
-    def take(self, client: str, force: bool = False) -> Holder:
+    def take(self, client: str, force: bool = False, lease: str | None = None) -> Holder:
+        """Take the lock. The holder asking again (by its lease, or by its client name, which
+        only a token holder can send) gets its own lease back: a double click on "Take
+        control" must not lock the page out of itself."""
         with self._lock:
+            h = self._holder
+            if h is not None and (h.client == client or token_ok(h.lease, lease)):
+                return h
             if self._holder is not None and not force:
                 since = time.strftime("%H:%M:%S", time.gmtime(self._holder.since))
                 raise HTTPException(423, f"the rig is controlled by {self._holder.client!r} "
-                                         f"since {since} UTC; send force=true to take over")
+                                         f"since {since} UTC; take over control to use it "
+                                         "(force=true)")
             self._holder = Holder(secrets.token_urlsafe(16), client, time.time())
             return self._holder
 
@@ -64,10 +71,10 @@ class ControlLock:
     def check(self, lease: str | None) -> None:
         h = self._holder
         if h is None:
-            raise HTTPException(423, "take the control lock first (POST /api/control)")
+            raise HTTPException(423, "take control first (POST /api/control)")
         if not token_ok(h.lease, lease):
             raise HTTPException(423, f"the rig is controlled by {h.client!r}; watch, or take "
-                                     "the lock with POST /api/control and force=true")
+                                     "over control (POST /api/control with force=true)")
 
 
 def token_ok(expected: str, given: str | None) -> bool:

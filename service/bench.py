@@ -9,9 +9,12 @@ The gateway never reaches into the loop: it only calls the client's public metho
 from __future__ import annotations
 
 import asyncio
+import os
 import threading
 import time
 from typing import Any, Protocol
+
+from brakebench.runtime.cpustat import CpuMeter
 
 
 class BenchRefused(RuntimeError):
@@ -56,6 +59,18 @@ class BenchGateway:
         self._refreshing = False
         self._gen = 0  #: bumped by every command
         self._inflight: tuple[int, asyncio.Future[dict[str, Any]]] | None = None
+        self._cpu = CpuMeter()  #: this process's CPU, beside the bench's and the emulator's
+
+    def _with_service_cost(self, st: dict[str, Any]) -> dict[str, Any]:
+        """``cost.cpu_pct.service`` (% of one core, over at least a second) added to the bench's
+        figures, and ``cost.total_cpu_pct`` the sum of all three: what the bench costs the host
+        is the service too."""
+        svc = self._cpu.sample({"service": os.getpid()}, None)["cpu_pct"].get("service")
+        cost = dict(st.get("cost") or {})
+        cpu = {**(cost.get("cpu_pct") or {}), "service": svc}
+        known = [v for v in cpu.values() if v is not None]
+        cost["cpu_pct"], cost["total_cpu_pct"] = cpu, (sum(known) if known else None)
+        return {**st, "cost": cost}
 
     def call(self, method: str, *args: Any) -> Any:
         with self._lock:
@@ -88,7 +103,7 @@ class BenchGateway:
         gen = self._gen
         self._refreshing = True
         try:
-            st = self.call("status")
+            st = self._with_service_cost(self.call("status"))
         finally:
             self._refreshing = False
         if gen == self._gen:  # a status read before a command must not be kept after it

@@ -62,6 +62,9 @@ class QueueRunner:
             self._thread.join(timeout_s)
 
     def start_queue(self) -> None:
+        """Run the queue; refused (:class:`Conflict`) while the bench is faulted, where it
+        would stop again at once."""
+        self._refuse_if_faulted()
         self.store.set_flag("queue_running", "1")
         self._queue_running = True
         self.note = None
@@ -72,7 +75,13 @@ class QueueRunner:
         self._queue_running = False  # first: the runner must not start one more meanwhile
         self.store.set_flag("queue_running", "0")
 
+    def _refuse_if_faulted(self) -> None:
+        st = self.bench.cached_status(max_age_s=0.2) or self.bench.status()
+        if st.get("state") == "faulted":
+            raise Conflict(f"the bench is faulted ({st.get('fault')}): reset the fault first")
+
     def run_now(self, eid: str) -> None:
+        self._refuse_if_faulted()  # it would not start: say so now, not in a note later
         with self._lock:
             if self.current is not None:
                 raise Conflict(f"experiment {self.current} is running; stop it first")
@@ -92,10 +101,10 @@ class QueueRunner:
             return "cancelling"
         raise Conflict(f"experiment {eid} is {self.store.get(eid)['status']}; nothing to cancel")
 
-    def stop_current(self) -> str | None:
+    def stop_current(self) -> str:
         eid = self.current
         if eid is None:
-            return None
+            raise Conflict("no experiment is running")
         self._stopping = eid
         self.bench.command("stop_experiment")
         return eid

@@ -28,8 +28,10 @@ class WallIn(Strict):
     point_m: Vec2 = Field(description="a point on the wall surface [x, y] in metres "
                                       "(in the workspace)")
     normal: Vec2 = Field(description="outward normal, any non-zero length")
-    stiffness_n_per_m: Finite = Field(ge=0, le=1e8,
-                                      description="≤ the profile's wall_stiffness_max_n_per_m")
+    stiffness_n_per_m: Finite = Field(gt=0, le=1e8,
+                                      description="> 0 (a wall of zero stiffness is no wall) "
+                                                  "and ≤ the profile's "
+                                                  "wall_stiffness_max_n_per_m")
     damping_ns_per_m: Finite = Field(0.0, ge=0, le=1e5)
 
 
@@ -38,7 +40,7 @@ class WallPatch(Strict):
 
     point_m: Vec2 | None = None
     normal: Vec2 | None = None
-    stiffness_n_per_m: Finite | None = Field(None, ge=0, le=1e8)
+    stiffness_n_per_m: Finite | None = Field(None, gt=0, le=1e8)
     damping_ns_per_m: Finite | None = Field(None, ge=0, le=1e5)
 
 

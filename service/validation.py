@@ -47,9 +47,9 @@ def check_wall(doc: Any, limits: SceneLimits, path: str = "") -> Wall:
     field."""
     w = parse_wall(doc, path)
     kmax = limits.wall_stiffness_max_n_per_m
-    if w.stiffness_n_per_m > kmax:
+    if not 0 < w.stiffness_n_per_m <= kmax:  # zero stiffness: no wall at all
         raise ExperimentError(f"{path}stiffness_n_per_m",
-                              f"must be in [0, {kmax:g}] N/m (the rig profile's limit), "
+                              f"must be in (0, {kmax:g}] N/m (the rig profile's limit), "
                               f"got {w.stiffness_n_per_m:g}")
     pose = inverse_kinematics(limits.design, np.array([w.point_m]))
     if int(pose.status[0]) & 0b111:  # non-finite or unreachable: outside the workspace

@@ -200,8 +200,9 @@ def test_page_draws_the_instant(tmp_path, browser):
         page.on("pageerror", lambda e: errors.append(str(e)))
         try:
             page.goto(f"{base}/ui/")  # no token: no telemetry replaces the synthetic frame
+            # without telemetry the page draws no pose of its own, only the frames it is given
             page.wait_for_function("bb.info !== null && bb.fme !== null && bb.fme.theta_rad"
-                                   " && document.getElementById('handle') !== null")
+                                   " && document.getElementById('no-pose') !== null")
             # the synthetic frame at the pose the page shows, drawn as the page draws frames
             page.evaluate("window.show = f => {"
                           " bb.lastFrame = { ...f, theta_rad: bb.fme.theta_rad }; drawAll(); }")

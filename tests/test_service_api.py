@@ -409,3 +409,72 @@ def test_log_downloads_need_the_token_as_header_or_query(svc):
         "type": "apiKey", "in": "query", "name": "token",
         "description": spec["components"]["securitySchemes"]["query"]["description"]}
     assert "401" in op["responses"] and "?token=" in op["description"]
+
+
+def test_taking_control_twice_is_idempotent_for_the_holder(svc):
+    """A double click on "Take control" sends two POSTs: the second gets the holder's own
+    lease back, never a 423 that locks the page out of itself; another client still gets 423."""
+    base, app, bench = svc
+    h = {"Authorization": f"Bearer {TOKEN}"}
+    a = httpx.post(base + "/api/control", json={"client": "browser-ab12c"}, headers=h).json()
+    again = httpx.post(base + "/api/control", json={"client": "browser-ab12c"}, headers=h)
+    assert again.status_code == 200 and again.json()["lease"] == a["lease"]
+    by_lease = httpx.post(base + "/api/control", json={"client": "renamed"},
+                          headers={**h, "X-Bench-Lease": a["lease"]})
+    assert by_lease.status_code == 200 and by_lease.json()["lease"] == a["lease"]
+    other = httpx.post(base + "/api/control", json={"client": "bob"}, headers=h)
+    assert other.status_code == 423 and "browser-ab12c" in other.json()["detail"]
+    assert httpx.post(base + "/api/bench/arm",
+                      headers={**h, "X-Bench-Lease": a["lease"]}).status_code == 200
+
+
+@pytest.mark.parametrize("k", [0, 0.0, -1, None, "", "abc"])
+def test_a_wall_of_zero_empty_or_text_stiffness_is_refused(svc, k):
+    base, app, bench = svc
+    c = controller(base)
+    r = c.post("/api/walls", json={**WALL, "stiffness_n_per_m": k})
+    assert r.status_code == 422 and r.json()["field"] == "stiffness_n_per_m", r.text
+    w = c.post("/api/walls", json=WALL).json()
+    r = c.patch(f"/api/walls/{w['id']}", json={"stiffness_n_per_m": k})
+    if k is None:  # "no change" in a PATCH
+        assert r.status_code == 200
+    else:
+        assert r.status_code == 422 and r.json()["field"] == "stiffness_n_per_m", r.text
+    assert c.get(f"/api/walls/{w['id']}").json()["stiffness_n_per_m"] == WALL["stiffness_n_per_m"]
+    doc = {**DOC, "walls": [{**WALL, "stiffness_n_per_m": 0}]}
+    r = c.post("/api/experiments/validate", json=doc)
+    assert r.status_code == 422 and "(0, " in r.text, r.text
+
+
+def test_refused_actions_are_refused_not_acknowledged(svc):
+    """Start queue on a faulted bench, run now on a faulted bench and stop with nothing
+    running answer 409 with the reason, not a success the page would toast."""
+    base, app, bench = svc
+    c = controller(base)
+    r = c.post("/api/experiments/current/stop")
+    assert r.status_code == 409 and "no experiment is running" in r.text
+    eid = c.post("/api/experiments", json=DOC).json()["id"]
+    httpx.post(base + "/api/bench/estop", headers={"Authorization": f"Bearer {TOKEN}"})
+    for path in ("/api/queue/start", f"/api/experiments/{eid}/run"):
+        r = c.post(path)
+        assert r.status_code == 409 and "reset the fault" in r.text, (path, r.text)
+    assert c.get("/api/queue").json()["running"] is False
+    assert c.get(f"/api/experiments/{eid}").json()["status"] == "queued"
+
+
+def test_token_check_favicon_and_the_service_cpu(svc):
+    base, app, bench = svc
+    assert httpx.get(base + "/api/token").status_code == 401
+    assert httpx.get(base + "/api/token",
+                     headers={"Authorization": "Bearer wrong"}).status_code == 401
+    assert httpx.get(base + "/api/token",
+                     headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 204
+    r = httpx.get(base + "/favicon.ico", follow_redirects=True)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg")
+    # cost.cpu_pct.service: this process's CPU over a window (two samples at least 1 s apart)
+    st = wait_for(lambda: (s := httpx.get(base + "/api/bench").json())["cost"]["cpu_pct"]
+                  .get("service") is not None and s, timeout_s=30, every_s=0.2)
+    svc_pct = st["cost"]["cpu_pct"]["service"]
+    assert 0 <= svc_pct < 100 * (os.cpu_count() or 1)
+    assert st["cost"]["total_cpu_pct"] == pytest.approx(
+        sum(v for v in st["cost"]["cpu_pct"].values() if v is not None))

@@ -55,24 +55,105 @@ async function api(method, path, body) {
   return data;
 }
 
+// What a refusal means to the person at the page, in their words (the API's own text names
+// endpoints and fields, which is right for a script and wrong for a toast).
+function userText(e) {
+  const m = String(e.message || e).replace(/\s*\((?:POST|GET|PATCH|DELETE) \/api\/[^)]*\)/g, "")
+    .replace(/;?\s*send force=true to take over/, "").replace(/ \(force=true\)/, "");
+  if (e.status === 401) return token() ? "The access token is wrong: paste the right one at the top right"
+    : "Enter the access token at the top right to change anything";
+  if (e.status === 423) {
+    const holder = /controlled by '([^']+)'/.exec(m);
+    return holder ? `${holder[1]} controls the rig: press Take over to use it` : "Press Take control first";
+  }
+  if (e.status == null) return "The service does not answer: " + m;
+  return m.charAt(0).toUpperCase() + m.slice(1);
+}
+
+function dropLease() { bb.lease = null; sessionStorage.removeItem("bb-lease"); }
+
+// A change the user asked for: the toast says what the bench did (okMsg may be a function of
+// the answer), or why it refused; errors are shown here and marked, never left unhandled.
 async function act(method, path, body, okMsg) {
   try {
     const out = await api(method, path, body);
-    if (okMsg) toast(okMsg);
+    const msg = typeof okMsg === "function" ? okMsg(out) : okMsg;
+    if (msg) toast(msg);
     return out;
   } catch (e) {
-    toast(e.message, true);
-    if (e.status === 423) { bb.lease = null; sessionStorage.removeItem("bb-lease"); refreshControl(); }
+    toast(userText(e), true);
+    e.shown = true;
+    if (e.status === 423) { dropLease(); refreshControl().catch(() => {}); }
     throw e;
   }
+}
+
+// Button handlers: one press at a time (the button is disabled until the request is answered,
+// so a double click sends one request), focus leaves the button (Space must not press it again),
+// and a refusal ends as a toast, not as an unhandled rejection.
+const busy = new Set();
+function guarded(btn, fn) {
+  return async (ev) => {
+    if (busy.has(btn)) return;
+    busy.add(btn); btn.disabled = true; btn.blur();
+    try { await fn(ev); } catch (e) { if (!e.shown) toast(userText(e), true); }
+    finally { busy.delete(btn); btn.disabled = false; updateButtons(); }
+  };
+}
+function onClick(id, fn) { const b = typeof id === "string" ? $(id) : id; b.onclick = guarded(b, fn); return b; }
+
+// What applies now: a button that would be refused is disabled (with a title saying why).
+function updateButtons() {
+  const st = (bb.status && bb.status.state) || "idle";
+  const mine = bb.mine === true;
+  const running = st === "running" || st === "stopping";
+  const why = (id, reason) => {
+    const b = $(id);
+    b.disabled = busy.has(b) || reason != null;
+    b.title = reason || b.dataset.title || "";
+  };
+  const ctl = mine ? null : "take control first";
+  why("btn-arm", ctl || (st !== "idle" ? `the bench is ${st}` : null));
+  why("btn-disarm", ctl || (st !== "armed" ? `the bench is ${st}, not armed` : null));
+  why("btn-reset", ctl || (st !== "faulted" ? "no fault is latched" : null));
+  why("btn-stop-exp", ctl || (st !== "running" ? "no experiment is running" : null));
+  why("btn-queue-start", ctl || (st === "faulted" ? "the bench is faulted: reset the fault first"
+    : (bb.queueRunning ? "the queue is running" : null)));
+  why("btn-queue-stop", ctl || (!bb.queueRunning ? "the queue is not running" : null));
+  why("btn-add-wall", ctl);
+  why("btn-queue-add", ctl);
+  why("btn-run-now", ctl || (running ? "an experiment is running" : (st === "faulted"
+    ? "the bench is faulted: reset the fault first" : null)));
+  for (const b of document.querySelectorAll("#queue button.run-now")) b.disabled = !mine || running || st === "faulted";
+  for (const b of document.querySelectorAll("#queue button, #walls button")) if (!mine) b.disabled = true;
+  for (const i of document.querySelectorAll("#walls input")) i.disabled = !mine;
+}
+
+// Polling with one request in flight per poller and back-off while the service fails to
+// answer (doubling up to 30 s), so a slow or dead service is not buried under requests.
+function poll(fn, everyMs) {
+  let delay = everyMs;
+  const tick = async () => {
+    try { await fn(); delay = everyMs; setOnline(true); }
+    catch (e) { delay = Math.min(30_000, delay * 2); if (e.status == null) setOnline(false); }
+    setTimeout(tick, delay);
+  };
+  setTimeout(tick, everyMs);
+}
+function setOnline(ok) {
+  bb.online = ok;
+  $("st-offline").textContent = ok ? "" : "service not answering; retrying";
 }
 
 // ------------------------------------------------------------------------------ control
 async function refreshControl() {
   const c = await api("GET", "/api/control");
-  const mine = bb.lease && c.held && c.client === clientName();
+  const mine = Boolean(bb.lease && c.held && c.client === clientName());
+  if (!mine && bb.lease && !(c.held && c.client === clientName())) dropLease();
+  bb.mine = mine;
   $("st-control").textContent = c.held ? (mine ? "you control the rig" : `controlled by ${c.client}`) : "nobody controls the rig";
   $("btn-control").textContent = mine ? "Release" : (c.held ? "Take over" : "Take control");
+  updateButtons();
 }
 
 function clientName() {
@@ -81,55 +162,127 @@ function clientName() {
   return n;
 }
 
-$("btn-control").onclick = async () => {
+onClick("btn-control", async () => {
   if ($("btn-control").textContent === "Release") {
-    await act("DELETE", "/api/control");
-    bb.lease = null; sessionStorage.removeItem("bb-lease");
+    await act("DELETE", "/api/control", undefined, "released: you watch the rig");
+    dropLease();
   } else {
     const held = $("btn-control").textContent === "Take over";
     if (held && !confirm("Another client controls the rig. Take over?")) return;
     const l = await act("POST", "/api/control", { client: clientName(), force: held }, "you control the rig");
     bb.lease = l.lease; sessionStorage.setItem("bb-lease", l.lease);
   }
-  refreshControl();
-  connectTelemetry();
-};
+  await refreshControl();
+});
 
-$("token").onchange = () => { localStorage.setItem("bb-token", token()); connectTelemetry(); };
+$("token").onchange = () => { localStorage.setItem("bb-token", token()); bb.tokenBad = false; connectTelemetry(); };
 
 // ------------------------------------------------------------------------------- status
+const num = (x) => x != null && isFinite(x);
+const utc = (t) => new Date(t * 1000).toISOString().slice(11, 23);
+
 function showStatus(s) {
+  const prev = bb.status;
   bb.status = s;
   const st = $("st-state");
   st.textContent = s.state; st.className = "state " + s.state;
   $("st-fault").textContent = s.fault ? "fault: " + s.fault : "";
+  $("st-fault").title = s.fault || "";
   const loop = s.loop || {};
-  $("st-rate").textContent = loop.achieved_hz != null ? Number(loop.achieved_hz).toFixed(1) : "–";
+  // The loop idles at loop.idle_rate_hz while idle or faulted: the rate is marked, not a
+  // shortfall. Every loop figure takes the health's colour, so none looks healthy beside a
+  // failing one.
+  const idle = num(loop.rate_hz_now) && num(loop.rate_hz) && loop.rate_hz_now < loop.rate_hz - 1e-6;
+  $("st-rate").textContent = num(loop.achieved_hz) ? Number(loop.achieved_hz).toFixed(idle ? 0 : 1) : "–";
+  $("st-rate-note").textContent = idle ? ` (idle, ${Number(loop.rate_hz).toFixed(0)} Hz when armed)` : "";
   $("st-overruns").textContent = loop.overruns != null ? loop.overruns : "–";
   const late = loop.lateness_us || {};
-  $("st-late").textContent = late.p99 != null ? Number(late.p99).toFixed(0) : "–";
+  $("st-late").textContent = num(late.p99) ? Number(late.p99).toFixed(0) : "–";
+  const health = loop.health || "unknown";
+  const reasons = Array.isArray(loop.health_reasons) ? loop.health_reasons : [];
+  $("st-loop").className = "loop health-" + health;
+  $("st-health").textContent = health === "unknown" ? "" : (reasons.length ? `${health}: ${reasons.join("; ")}` : health);
+  $("st-loop").title = reasons.length ? reasons.join("\n") : `loop health: ${health}`;
+  const cost = s.cost || {};
+  const cpu = cost.cpu_pct || {};
+  $("st-cpu").textContent = num(cost.total_cpu_pct) ? Number(cost.total_cpu_pct).toFixed(0) : "–";
+  $("st-cpu-wrap").title = "CPU, % of one core: " + ["service", "bench", "emulator"].filter((k) => k in cpu)
+    .map((k) => `${k} ${num(cpu[k]) ? Number(cpu[k]).toFixed(1) : "–"}`).join(", ");
+  const rt = s.realtime || {};
+  const thr = rt.throttled ? (rt.throttle_note || "RT throttling") : (rt.throttle_note || "");
+  $("st-throttle").textContent = thr;
+  $("st-throttle").title = thr;
   const rig = s.rig || {};
-  $("st-rig").textContent = rig.kind || rig.url || rig.rig || (rig.connected === false ? "disconnected" : "ok");
+  $("st-rig").textContent = rig.kind || rig.kind_requested || rig.url || rig.rig || (rig.connected === false ? "disconnected" : "ok");
   const e = s.experiment;
   $("st-exp").textContent = e ? `running ${e.id} ${(100 * (e.progress || 0)).toFixed(0)}%` : "";
+  $("st-exp").title = $("st-exp").textContent;
+  if (e && (!prev || !prev.experiment || prev.experiment.id !== e.id)) bb.pathPts = [];  // a trail per run
+  showFaults(s);
+  updateButtons();
 }
 
-for (const [id, path] of [["btn-arm", "arm"], ["btn-disarm", "disarm"], ["btn-reset", "reset-fault"]]) {
-  $(id).onclick = async () => showStatus(await act("POST", "/api/bench/" + path));
+// The fault panel: the latched fault in full, why a reset would fail now, and the bench's
+// timestamped fault list with each fault's causes (the link events in the seconds before it).
+function showFaults(s) {
+  const list = Array.isArray(s.faults) ? s.faults : [];
+  const panel = $("fault-panel");
+  panel.hidden = !(s.state === "faulted" || list.length);
+  $("fault-now").textContent = s.state === "faulted" ? `latched: ${s.fault || "unknown"}` : "no fault latched";
+  $("fault-blocker").textContent = s.state === "faulted" && s.reset_blocker ? `Reset fault would fail now: ${s.reset_blocker}` : "";
+  $("fault-count").textContent = list.length ? `(${list.length})` : "";
+  const key = JSON.stringify(list);
+  if (key === showFaults.key) return;
+  showFaults.key = key;
+  const ol = $("fault-list");
+  ol.textContent = "";
+  const isCause = (r) => /^(link lost while idle|reconnect)/.test(String(r));
+  let causes = [];
+  for (const [t, state, reason] of list) {
+    if (isCause(reason)) { causes.push([t, reason]); continue; }
+    const li = document.createElement("li");
+    li.innerHTML = `<b>${utc(t)} UTC</b> ${escapeHtml(reason)} <span class="small">(while ${escapeHtml(state)})</span>`;
+    const near = causes.filter(([tc]) => t - tc <= 10);
+    if (near.length) {
+      const ul = document.createElement("ul");
+      for (const [tc, r] of near) { const c = document.createElement("li"); c.className = "small"; c.textContent = `after ${utc(tc)}: ${r}`; ul.appendChild(c); }
+      li.appendChild(ul);
+    }
+    causes = [];
+    ol.prepend(li);
+  }
+  for (const [tc, r] of causes) {  // link events with no fault after them (yet)
+    const li = document.createElement("li"); li.className = "small"; li.textContent = `${utc(tc)} UTC ${r}`; ol.prepend(li);
+  }
 }
-$("btn-stop-exp").onclick = () => act("POST", "/api/experiments/current/stop", undefined, "stopping");
-$("btn-estop").onclick = async () => {
+
+for (const [id, path, done] of [["btn-arm", "arm", "armed"], ["btn-disarm", "disarm", "disarmed"],
+  ["btn-reset", "reset-fault", "fault cleared"]]) {
+  onClick(id, async () => showStatus(await act("POST", "/api/bench/" + path, undefined, (s) => `${done}: the bench is ${s.state}`)));
+}
+onClick("btn-stop-exp", () => act("POST", "/api/experiments/current/stop", undefined, (r) => `stopping ${r.id}`));
+
+async function estop() {
   try { showStatus(await api("POST", "/api/bench/estop")); toast("E-STOP: brakes released"); }
-  catch (e) { toast("E-STOP failed: " + e.message, true); }
-};
+  catch (e) { toast("E-STOP failed: " + userText(e), true); }
+}
+onClick("btn-estop", estop);
+// Escape is the keyboard e-stop, from anywhere on the page (also inside a text field).
+document.addEventListener("keydown", (ev) => {
+  if (ev.key === "Escape" && !ev.repeat) { ev.preventDefault(); estop(); }
+});
 
 // ---------------------------------------------------------------------------- telemetry
+let wsRetryMs = 1500;
 function connectTelemetry() {
+  clearTimeout(connectTelemetry.timer);
   if (bb.ws) { bb.ws.onclose = null; bb.ws.close(); bb.ws = null; }
-  if (!token()) { $("telemetry-info").textContent = "enter the access token to see live telemetry"; return; }
+  if (!token()) { $("telemetry-info").textContent = "enter the access token to see live telemetry"; noLiveData(); return; }
   const proto = location.protocol === "https:" ? "wss" : "ws";
   const ws = new WebSocket(`${proto}://${location.host}/api/telemetry?hz=50&token=${encodeURIComponent(token())}`);
   bb.ws = ws;
+  let opened = false;
+  ws.onopen = () => { opened = true; wsRetryMs = 1500; bb.tokenBad = false; $("token").classList.remove("bad"); };
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     if (bb.msgSeq != null && m.msg_seq > bb.msgSeq + 1) bb.gaps += 1;
@@ -137,8 +290,27 @@ function connectTelemetry() {
     if (m.type === "status") showStatus(m.status);
     else if (m.type === "frames") onFrames(m.frames);
   };
-  ws.onclose = () => { bb.ws = null; $("telemetry-info").textContent = "telemetry disconnected; retrying"; setTimeout(connectTelemetry, 1500); };
+  ws.onclose = async () => {
+    bb.ws = null;
+    // A browser does not say why an upgrade was refused: ask whether the token is the reason.
+    if (!opened) {
+      try { await api("GET", "/api/token"); } catch (e) {
+        if (e.status === 401) {
+          bb.tokenBad = true; $("token").classList.add("bad");
+          $("telemetry-info").textContent = "invalid token: the service refused it; paste the right one at the top right";
+          noLiveData();
+          return;  // no retry until the token changes
+        }
+      }
+    }
+    $("telemetry-info").textContent = `telemetry disconnected; retrying in ${(wsRetryMs / 1000).toFixed(1)} s`;
+    connectTelemetry.timer = setTimeout(connectTelemetry, wsRetryMs);
+    wsRetryMs = Math.min(30_000, wsRetryMs * 2);
+  };
 }
+
+// Without telemetry there is no live pose: the drawing shows no mechanism rather than a made-up one.
+function noLiveData() { bb.lastFrame = null; bb.frames = []; bb.pathPts = []; scheduleDraw(); }
 
 function onFrames(frames) {
   for (const f of frames) {
@@ -164,7 +336,7 @@ function el(tag, attrs, parent) {
   return e;
 }
 const layers = {};
-for (const name of ["betamap", "grid", "walls", "path", "forces", "mech", "handles"]) {
+for (const name of ["betamap", "grid", "walls", "path", "mech", "forces", "handles", "notes"]) {
   layers[name] = el("g", { id: "layer-" + name });
 }
 
@@ -173,11 +345,11 @@ function drawGrid() {
   g.textContent = "";
   for (let x = -0.3; x <= 0.7001; x += 0.1) {
     el("line", { x1: sx(x), y1: 0, x2: sx(x), y2: 560, class: "grid" }, g);
-    el("text", { x: sx(x) + 2, y: 556, class: "axis-label" }, g).textContent = `${(x * 1000).toFixed(0)}`;
+    el("text", { x: sx(x) + 2, y: 556, class: "axis-label" }, g).textContent = `${Math.round(x * 1000) || 0}`;
   }
   for (let y = -0.4; y <= 0.4001; y += 0.1) {
     el("line", { x1: 0, y1: sy(y), x2: 600, y2: sy(y), class: "grid" }, g);
-    el("text", { x: 2, y: sy(y) - 2, class: "axis-label" }, g).textContent = `${(y * 1000).toFixed(0)}`;
+    el("text", { x: 2, y: sy(y) - 2, class: "axis-label" }, g).textContent = `${Math.round(y * 1000) || 0}`;
   }
   el("text", { x: 560, y: 12, class: "axis-label" }, g).textContent = "mm";
 }
@@ -223,10 +395,10 @@ function wedge(g, p, start, beta, rPx, cls, id) {
 let drawPending = false;
 function scheduleDraw() { if (!drawPending) { drawPending = true; requestAnimationFrame(drawAll); } }
 
+// The live pose only: from the last telemetry frame, never a stand-in.
 function currentPose() {
   const f = bb.lastFrame;
   if (f && f.theta_rad && f.theta_rad.every((v) => v != null)) return { theta: f.theta_rad, frame: f };
-  if (bb.fme && bb.fme.theta_rad) return { theta: bb.fme.theta_rad, frame: null };
   return null;
 }
 
@@ -253,6 +425,12 @@ function drawAll() {
     el("circle", { cx: sx(j.P[0]), cy: sy(j.P[1]), r: 8, class: "handle", id: "handle" }, layers.mech);
     drawForces(j.P, pose.frame);
     maybeFetchFme(j.P, pose.frame);
+  }
+  layers.notes.textContent = "";
+  if (!pose) {
+    el("text", { x: 300, y: 40, class: "no-pose", "text-anchor": "middle", id: "no-pose" }, layers.notes).textContent =
+      bb.tokenBad ? "invalid token: no live pose" : (token() ? "waiting for telemetry: no live pose yet" : "no live pose: enter the access token");
+    $("fme-info").textContent = "";
   }
   drawPlots();
 }
@@ -287,7 +465,7 @@ function drawForces(P, frame) {
       const u = [Math.cos(r.angle_rad), Math.sin(r.angle_rad)];
       const cls = r.available === false ? "ref off" : "ref";
       arrowPx(g, P, u, 62, cls);
-      const t = el("text", { x: sx(P[0]) + 72 * u[0] - 9, y: sy(P[1]) - 72 * u[1] + 4,
+      const t = el("text", { x: sx(P[0]) + 74 * u[0] - 9, y: sy(P[1]) - 74 * u[1] + 4,
         class: r.available === false ? "ref-label off" : "ref-label" }, g);
       t.textContent = r.label;
     }
@@ -328,35 +506,79 @@ function maybeFetchFme(P, frame) {
 }
 
 // ---------------------------------------------------------------------------------- walls
-function drawWalls() {
+// A wall is drawn across the whole drawing (it is a half-plane); its dot moves it, its arrow
+// rotates it. While a handle is dragged only positions change: the dragged SVG node is kept, so
+// it keeps its pointer capture and its pointerup.
+const WALL_HALF_LEN_M = 2.0, WALL_DEPTH_M = 0.05, WALL_ARROW_M = 0.05;
+const wallHandles = new Map();  // wall id → { normal, anchor, tip }
+
+function wallGeometry(w) {
+  const [px, py] = w.point_m, [nx, ny] = w.normal, t = [-ny, nx], L = WALL_HALF_LEN_M, D = WALL_DEPTH_M;
+  const a = [px + t[0] * L, py + t[1] * L], b = [px - t[0] * L, py - t[1] * L];
+  return { a, b, inside: [a, b, [b[0] - nx * D, b[1] - ny * D], [a[0] - nx * D, a[1] - ny * D]],
+    tip: [px + nx * WALL_ARROW_M, py + ny * WALL_ARROW_M] };
+}
+
+function drawWallShapes() {
   const g = layers.walls;
   g.textContent = "";
-  layers.handles.textContent = "";
   for (const w of bb.walls) {
-    const [px, py] = w.point_m, [nx, ny] = w.normal, t = [-ny, nx], L = 0.35, D = 0.05;
-    const a = [px + t[0] * L, py + t[1] * L], b = [px - t[0] * L, py - t[1] * L];
-    const pts = [a, b, [b[0] - nx * D, b[1] - ny * D], [a[0] - nx * D, a[1] - ny * D]];
-    el("polygon", { points: pts.map((q) => `${sx(q[0])},${sy(q[1])}`).join(" "), class: "wall-inside" }, g);
-    line(g, a, b, "wall-line");
-    const tip = [px + nx * 0.05, py + ny * 0.05];
-    line(layers.handles, w.point_m, tip, "wall-normal");
-    const anchor = el("circle", { cx: sx(px), cy: sy(py), r: 7, class: "wall-anchor", "data-wall": w.id }, layers.handles);
-    const tipEl = el("circle", { cx: sx(tip[0]), cy: sy(tip[1]), r: 6, class: "wall-tip", "data-wall": w.id }, layers.handles);
-    dragMove(anchor, w, "point");
-    dragMove(tipEl, w, "normal");
+    const q = wallGeometry(w);
+    el("polygon", { points: q.inside.map((v) => `${sx(v[0])},${sy(v[1])}`).join(" "), class: "wall-inside" }, g);
+    line(g, q.a, q.b, "wall-line");
   }
+}
+
+function placeHandles(w) {
+  const h = wallHandles.get(w.id), q = wallGeometry(w);
+  h.normal.setAttribute("x1", sx(w.point_m[0])); h.normal.setAttribute("y1", sy(w.point_m[1]));
+  h.normal.setAttribute("x2", sx(q.tip[0])); h.normal.setAttribute("y2", sy(q.tip[1]));
+  h.anchor.setAttribute("cx", sx(w.point_m[0])); h.anchor.setAttribute("cy", sy(w.point_m[1]));
+  h.tip.setAttribute("cx", sx(q.tip[0])); h.tip.setAttribute("cy", sy(q.tip[1]));
+}
+
+function drawWalls() {
+  drawWallShapes();
+  layers.handles.textContent = "";
+  wallHandles.clear();
+  for (const w of bb.walls) {
+    const h = {
+      normal: el("line", { class: "wall-normal" }, layers.handles),
+      anchor: el("circle", { r: 7, class: "wall-anchor", "data-wall": w.id }, layers.handles),
+      tip: el("circle", { r: 6, class: "wall-tip", "data-wall": w.id }, layers.handles),
+    };
+    wallHandles.set(w.id, h);
+    placeHandles(w);
+    dragMove(h.anchor, w, "point");
+    dragMove(h.tip, w, "normal");
+  }
+  const kmax = bb.info ? bb.info.wall_stiffness_max_n_per_m : 1e8;
   const tb = document.querySelector("#walls tbody");
   tb.textContent = "";
   for (const w of bb.walls) {
     const tr = document.createElement("tr");
+    tr.dataset.wall = w.id;
     tr.innerHTML = `<td>${w.id}</td><td>${(w.point_m[0] * 1000).toFixed(1)}, ${(w.point_m[1] * 1000).toFixed(1)}</td>` +
       `<td>${w.normal[0].toFixed(2)}, ${w.normal[1].toFixed(2)}</td>` +
-      `<td><input type="number" step="any" min="0" value="${w.stiffness_n_per_m}" class="stiffness"></td>` +
+      `<td><input type="number" step="any" min="0" max="${kmax}" required value="${w.stiffness_n_per_m}" class="stiffness"></td>` +
       `<td><button type="button" class="del">delete</button></td>`;
-    tr.querySelector(".stiffness").onchange = (ev) => patchWall(w.id, { stiffness_n_per_m: Number(ev.target.value) });
-    tr.querySelector(".del").onclick = async () => { await act("DELETE", `/api/walls/${w.id}`); loadWalls(); };
+    const inp = tr.querySelector(".stiffness");
+    inp.onchange = () => {
+      // refused here, before any request: an empty field reads as 0 in JavaScript
+      const txt = inp.value.trim(), k = Number(txt);
+      if (txt === "" || !isFinite(k) || k <= 0 || k > kmax) {
+        inp.classList.add("bad");
+        toast(`Stiffness: enter a number above 0 and at most ${kmax.toExponential(0)} N/m; kept ${w.stiffness_n_per_m} N/m`, true);
+        inp.value = w.stiffness_n_per_m;
+        return;
+      }
+      inp.classList.remove("bad");
+      patchWall(w.id, { stiffness_n_per_m: k }, `stiffness ${k} N/m`).catch(() => {});
+    };
+    onClick(tr.querySelector(".del"), async () => { await act("DELETE", `/api/walls/${w.id}`, undefined, "wall deleted"); await loadWalls(); });
     tb.appendChild(tr);
   }
+  updateButtons();
 }
 
 function svgPoint(ev) {
@@ -368,6 +590,7 @@ function svgPoint(ev) {
 
 function dragMove(node, wall, what) {
   node.addEventListener("pointerdown", (ev) => {
+    if (!bb.mine) { toast("Press Take control first", true); return; }
     ev.preventDefault(); ev.stopPropagation();
     node.setPointerCapture(ev.pointerId);
     bb.dragging = true;
@@ -379,42 +602,52 @@ function dragMove(node, wall, what) {
         const d = [last[0] - wall.point_m[0], last[1] - wall.point_m[1]], n = Math.hypot(d[0], d[1]);
         if (n > 1e-4) wall.normal = [d[0] / n, d[1] / n];
       }
-      drawWalls();
+      drawWallShapes();
+      placeHandles(wall);
     };
-    const up = async () => {
+    const done = async () => {
       node.removeEventListener("pointermove", move);
-      node.removeEventListener("pointerup", up);
+      node.removeEventListener("pointerup", done);
+      node.removeEventListener("pointercancel", done);
+      node.removeEventListener("lostpointercapture", done);
       bb.dragging = false;
       if (!last) return;
+      last = null;
       const change = what === "point" ? { point_m: wall.point_m } : { normal: wall.normal };
-      try { await patchWall(wall.id, change); } finally { loadWalls(); }
+      try { await patchWall(wall.id, change, what === "point" ? "wall moved" : "wall rotated"); }
+      catch (e) { await loadWalls().catch(() => {}); }  // refused: back to the bench's wall
     };
     node.addEventListener("pointermove", move);
-    node.addEventListener("pointerup", up);
+    node.addEventListener("pointerup", done);
+    node.addEventListener("pointercancel", done);
+    node.addEventListener("lostpointercapture", done);
   });
 }
 
-async function patchWall(id, change) { await act("PATCH", `/api/walls/${id}`, change); loadWalls(); }
+async function patchWall(id, change, okMsg) { await act("PATCH", `/api/walls/${id}`, change, okMsg); await loadWalls(); }
 
-$("btn-add-wall").onclick = () => {
+onClick("btn-add-wall", () => {
   bb.placing = !bb.placing;
   $("btn-add-wall").classList.toggle("active", bb.placing);
   toast(bb.placing ? "click in the drawing to place a wall; drag its dot to move, its arrow to rotate" : "placing cancelled");
-};
+});
 
-svg.addEventListener("pointerdown", async (ev) => {
+svg.addEventListener("pointerdown", (ev) => {
   if (!bb.placing) return;
   const p = svgPoint(ev);
   bb.placing = false;
   $("btn-add-wall").classList.remove("active");
   // the normal points back toward the base by default: the wall faces the operator
   const n = Math.hypot(p[0], p[1]) > 1e-6 ? [-p[0], -p[1]] : [-1, 0];
-  try {
-    await act("POST", "/api/walls", { point_m: p, normal: n, stiffness_n_per_m: 1e4 }, "wall placed");
-  } finally { loadWalls(); }
+  act("POST", "/api/walls", { point_m: p, normal: n, stiffness_n_per_m: 1e4 }, "wall placed")
+    .catch(() => {}).finally(() => loadWalls().catch(() => {}));
 });
 
-async function loadWalls() { bb.walls = await api("GET", "/api/walls"); drawWalls(); }
+async function loadWalls() {
+  const walls = await api("GET", "/api/walls");
+  if (bb.dragging) return;  // the drag's own PATCH reloads them when it ends
+  bb.walls = walls; drawWalls();
+}
 
 // --------------------------------------------------------------------------------- β map
 async function drawBetaMap() {
@@ -437,50 +670,103 @@ async function drawBetaMap() {
     }
   }
 }
-$("chk-betamap").onchange = () => drawBetaMap().catch((e) => toast(e.message, true));
+$("chk-betamap").onchange = () => {
+  $("betamap-legend").hidden = !$("chk-betamap").checked;
+  drawBetaMap().catch((e) => toast(userText(e), true));
+};
 $("chk-forces").onchange = scheduleDraw;
 
 // ---------------------------------------------------------------------------------- plots
+// Each plot: time axis (seconds before the newest frame) and value axis with gridlines and
+// units. The value axis covers the bulk of the samples (2nd–98th percentile, with margin); a
+// spike beyond it (F_d into a stiff wall reaches 10⁴ N) is drawn at the edge, marked, and its
+// extreme is printed, so it does not squash every other trace.
 const PLOTS = [
-  ["plot-fh", (f) => f.F_h, ["x", "y"]],
-  ["plot-fd", (f) => f.F_d, ["x", "y"]],
-  ["plot-fdisp", (f) => f.F_disp, ["x", "y"]],
-  ["plot-gamma", (f) => [f.gamma_deg], ["γ"]],
+  ["plot-fh", (f) => f.F_h, ["x", "y"], "N"],
+  ["plot-fd", (f) => f.F_d, ["x", "y"], "N"],
+  ["plot-fdisp", (f) => f.F_disp, ["x", "y"], "N"],
+  ["plot-gamma", (f) => [f.gamma_deg], ["γ"], "°"],
 ];
 const COLORS = ["#1c7ed6", "#e8590c"];
 
+function niceStep(span, n) {
+  const raw = span / Math.max(1, n), p = Math.pow(10, Math.floor(Math.log10(raw))), m = raw / p;
+  return (m < 1.5 ? 1 : m < 3.5 ? 2 : m < 7.5 ? 5 : 10) * p;
+}
+function fmtTick(v, step) {
+  const d = Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
+  const t = Number(v.toFixed(Math.min(6, d)));
+  return Math.abs(t) >= 1e4 ? t.toExponential(1) : String(t || 0);
+}
+
 function drawPlots() {
   const frames = bb.frames;
-  for (const [id, get, names] of PLOTS) {
-    const c = $(id), ctx = c.getContext("2d"), W = c.width, H = c.height;
+  const dpr = window.devicePixelRatio || 1;
+  bb.plotClip = {};
+  for (const [id, get, names, unit] of PLOTS) {
+    const c = $(id);
+    const cssW = Math.max(200, Math.round(c.clientWidth || 460)), cssH = 130;
+    if (c.width !== Math.round(cssW * dpr)) { c.width = Math.round(cssW * dpr); c.height = Math.round(cssH * dpr); }
+    const ctx = c.getContext("2d"), W = cssW, H = cssH;
+    ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
     ctx.clearRect(0, 0, W, H);
-    ctx.fillStyle = "#495057"; ctx.font = "11px sans-serif";
-    ctx.fillText(c.dataset.title, 6, 12);
-    if (frames.length < 2) continue;
-    let lo = Infinity, hi = -Infinity;
-    for (const f of frames) {
-      const v = get(f);
-      if (!v) continue;
-      for (const x of v) if (x != null && isFinite(x)) { lo = Math.min(lo, x); hi = Math.max(hi, x); }
+    ctx.font = "11px sans-serif";
+    ctx.fillStyle = "#495057"; ctx.fillText(c.dataset.title, 46, 12);
+    const L = 44, R = W - 8, T = 18, B = H - 18;
+    ctx.strokeStyle = "#ced4da"; ctx.strokeRect(L, T, R - L, B - T);
+    const vals = [];
+    for (const f of frames) { const v = get(f); if (v) for (const x of v) if (num(x)) vals.push(x); }
+    if (frames.length < 2 || !vals.length) { ctx.fillStyle = "#adb5bd"; ctx.fillText("no data", L + 6, T + 16); continue; }
+    vals.sort((a, b) => a - b);
+    const q = (p) => vals[Math.min(vals.length - 1, Math.max(0, Math.round(p * (vals.length - 1))))];
+    let lo = q(0.02), hi = q(0.98);
+    const min = vals[0], max = vals[vals.length - 1];
+    const pad = Math.max(1e-6, (hi - lo) * 0.15);
+    lo -= pad; hi += pad;
+    if (min >= lo && max <= hi) { lo = min - pad; hi = max + pad; }
+    if (hi - lo < 1e-6) { hi += 1; lo -= 1; }
+    lo = Math.max(lo, min - pad); hi = Math.min(hi, max + pad);
+    const clipped = min < lo || max > hi;
+    bb.plotClip[id] = clipped ? [min, max] : null;
+    const tEnd = frames[frames.length - 1].t_s, span = Math.max(1, tEnd - frames[0].t_s);
+    const X = (f) => R - (R - L) * (tEnd - f.t_s) / span;
+    const Y = (v) => B - (B - T) * (Math.min(hi, Math.max(lo, v)) - lo) / (hi - lo);
+    // gridlines and tick labels
+    ctx.fillStyle = "#868e96"; ctx.strokeStyle = "#eef0f3";
+    const ys = niceStep(hi - lo, 4);
+    for (let v = Math.ceil(lo / ys) * ys; v <= hi + 1e-12; v += ys) {
+      ctx.beginPath(); ctx.moveTo(L, Y(v)); ctx.lineTo(R, Y(v)); ctx.stroke();
+      ctx.fillText(fmtTick(v, ys), 2, Y(v) + 4);
     }
-    if (!isFinite(lo)) continue;
-    if (hi - lo < 1e-9) { hi += 1; lo -= 1; }
-    const s0 = frames[0].seq, s1 = frames[frames.length - 1].seq, span = Math.max(1, s1 - s0);
-    const X = (f) => 40 + (W - 46) * (f.seq - s0) / span, Y = (v) => H - 6 - (H - 24) * (v - lo) / (hi - lo);
-    ctx.strokeStyle = "#dee2e6"; ctx.beginPath(); ctx.moveTo(40, Y(Math.min(Math.max(0, lo), hi))); ctx.lineTo(W - 6, Y(Math.min(Math.max(0, lo), hi))); ctx.stroke();
-    ctx.fillStyle = "#868e96";
-    ctx.fillText(hi.toPrecision(3), 2, 24); ctx.fillText(lo.toPrecision(3), 2, H - 6);
+    const ts = niceStep(span, 5);
+    for (let t = 0; t <= span + 1e-9; t += ts) {
+      const x = R - (R - L) * t / span;
+      ctx.beginPath(); ctx.moveTo(x, T); ctx.lineTo(x, B); ctx.stroke();
+      ctx.fillText(t === 0 ? "now" : `−${fmtTick(t, ts)}`, x - 10, H - 5);
+    }
+    ctx.fillText(`[${unit}]`, 2, T - 4);
+    ctx.fillText("t [s]", R - 26, T - 4);
+    if (lo < 0 && hi > 0) { ctx.strokeStyle = "#adb5bd"; ctx.beginPath(); ctx.moveTo(L, Y(0)); ctx.lineTo(R, Y(0)); ctx.stroke(); }
     names.forEach((nm, k) => {
-      ctx.strokeStyle = COLORS[k]; ctx.beginPath();
+      ctx.strokeStyle = COLORS[k]; ctx.fillStyle = COLORS[k]; ctx.lineWidth = 1.3; ctx.beginPath();
       let started = false;
+      const marks = [];
       for (const f of frames) {
         const v = get(f);
-        if (!v || v[k] == null) { started = false; continue; }
+        if (!v || !num(v[k])) { started = false; continue; }
+        if (v[k] > hi || v[k] < lo) marks.push([X(f), v[k] > hi ? T : B]);
         if (!started) { ctx.moveTo(X(f), Y(v[k])); started = true; } else ctx.lineTo(X(f), Y(v[k]));
       }
-      ctx.stroke();
-      ctx.fillStyle = COLORS[k]; ctx.fillText(nm, W - 30 + 12 * k, 12);
+      ctx.stroke(); ctx.lineWidth = 1;
+      for (const [mx, my] of marks.filter((m, i) => i % 5 === 0)) {  // clipped: a tick at the edge
+        ctx.beginPath(); ctx.moveTo(mx - 3, my); ctx.lineTo(mx + 3, my); ctx.lineTo(mx, my === T ? my + 5 : my - 5); ctx.fill();
+      }
+      ctx.fillText(nm, R - 28 + 14 * k, 12);
     });
+    if (clipped) {
+      ctx.fillStyle = "#c92a2a";
+      ctx.fillText(`clipped ▲▼: range ${min.toPrecision(3)} … ${max.toPrecision(3)} ${unit}`, L + 150, 12);
+    }
   }
   bb.plotDraws += 1;
 }
@@ -490,6 +776,7 @@ function fmt(x, d, unit) { return x == null ? "–" : Number(x).toFixed(d) + (un
 
 async function refreshQueue() {
   const q = await api("GET", "/api/queue");
+  bb.queueRunning = q.running;
   $("queue-state").textContent = q.running ? "(running)" : "(stopped)";
   $("queue-note").textContent = q.note || "";
   const ol = $("queue");
@@ -502,16 +789,19 @@ async function refreshQueue() {
     const prog = e.status === "running" ? `<progress max="1" value="${e.progress || 0}"></progress> ` : "";
     li.innerHTML = `${prog}<b>${escapeHtml(e.name)}</b> <span class="small">${e.id} ${e.status}</span> `;
     if (e.status === "queued") {
-      for (const [label, fn] of [["↑", () => move(e, -1)], ["↓", () => move(e, 1)],
-        ["run now", () => act("POST", `/api/experiments/${e.id}/run`, undefined, "starting")]]) {
-        const b = document.createElement("button"); b.type = "button"; b.textContent = label; b.onclick = fn; li.appendChild(b);
+      for (const [label, fn, cls] of [["↑", () => move(e, -1), "up"], ["↓", () => move(e, 1), "down"],
+        ["run now", () => act("POST", `/api/experiments/${e.id}/run`, undefined, `starting ${e.name}`).then(refreshQueue), "run-now"]]) {
+        const b = document.createElement("button"); b.type = "button"; b.textContent = label; b.className = cls;
+        onClick(b, fn); li.appendChild(b);
       }
     }
     const c = document.createElement("button"); c.type = "button"; c.textContent = "cancel"; c.className = "cancel";
-    c.onclick = () => act("POST", `/api/experiments/${e.id}/cancel`, undefined, "cancelled");
+    onClick(c, () => act("POST", `/api/experiments/${e.id}/cancel`, undefined,
+      (r) => r.status === "cancelling" ? `stopping ${e.name}; it will be recorded as cancelled` : `${e.name} cancelled`).then(refreshQueue));
     li.appendChild(c);
     ol.appendChild(li);
   });
+  updateButtons();
   function move(e, d) {
     const i = q.items.findIndex((x) => x.id === e.id);
     return act("POST", `/api/experiments/${e.id}/move`, { to: Math.max(0, i + d) }).then(refreshQueue);
@@ -529,10 +819,16 @@ async function refreshHistory() {
     tr.dataset.id = e.id;
     const dur = e.started_at && e.ended_at ? e.ended_at - e.started_at : null;
     const base = `/api/experiments/${e.id}/log`;
+    const doc = e.run_doc || e.doc || {};
+    const design = typeof doc.design === "string" ? doc.design : (doc.design && doc.design.name) || "after";
+    const hand = doc.hand ? (doc.hand.segments || []).map((g) => g.kind).join(", ") || "script" : "no hand script";
+    const asked = num(doc.duration_s) ? ` <span class="small">of ${fmt(doc.duration_s, 1, " s")}</span>` : "";
     tr.innerHTML = `<td><b>${escapeHtml(e.name)}</b><br><span class="small">${e.id}</span></td>` +
+      `<td class="ctl">${escapeHtml(doc.controller || "coercive")}<br><span class="small">${escapeHtml(design)}; ` +
+      `${escapeHtml(hand)}; ${(doc.walls || []).length} wall${(doc.walls || []).length === 1 ? "" : "s"}</span></td>` +
       `<td class="${e.status === "completed" ? "ok" : (e.status === "faulted" || e.status === "interrupted" ? "err" : "")}">${e.status}` +
       `${e.reason ? `<br><span class="small">${escapeHtml(e.reason)}</span>` : ""}</td>` +
-      `<td>${fmt(s.duration_s != null ? s.duration_s : dur, 2, " s")}</td><td>${fmt(s.max_gamma_deg, 1, "°")}</td>` +
+      `<td>${fmt(s.duration_s != null ? s.duration_s : dur, 2, " s")}${asked}</td><td>${fmt(s.max_gamma_deg, 1, "°")}</td>` +
       `<td>${fmt(s.stuck_s, 2, " s")}</td>` +
       (["queued", "cancelled"].includes(e.status) && !e.started_at ? "<td>–</td>" :
         `<td><a href="${base}.csv" data-name="${e.id}.csv" class="dl dl-csv">csv</a> ` +
@@ -560,7 +856,7 @@ async function download(a) {
     tmp.href = url; tmp.download = cd ? decodeURIComponent(cd[1] || cd[2]) : name; tmp.style.display = "none";
     document.body.appendChild(tmp); tmp.click(); tmp.remove();
     setTimeout(() => URL.revokeObjectURL(url), 60_000);
-  } catch (e) { toast("download failed: " + e.message, true); }
+  } catch (e) { toast("download failed: " + userText(e), true); }
 }
 document.querySelector("#history tbody").addEventListener("click", (ev) => {
   const a = ev.target.closest("a.dl");
@@ -571,8 +867,9 @@ document.querySelector("#history tbody").addEventListener("click", (ev) => {
 
 function escapeHtml(s) { return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c])); }
 
-$("btn-queue-start").onclick = () => act("POST", "/api/queue/start", undefined, "queue started").then(refreshQueue);
-$("btn-queue-stop").onclick = () => act("POST", "/api/queue/stop", undefined, "queue stopped").then(refreshQueue);
+onClick("btn-queue-start", () => act("POST", "/api/queue/start", undefined, "queue started: the experiments run one after another").then(refreshQueue));
+onClick("btn-queue-stop", () => act("POST", "/api/queue/stop", undefined,
+  () => (bb.status && bb.status.experiment ? "queue stopped: the running experiment finishes, nothing new starts" : "queue stopped")).then(refreshQueue));
 
 // --------------------------------------------------------------------------------- editor
 function formDoc() {
@@ -614,18 +911,24 @@ function editorDoc() {
 
 async function submit(kind) {
   const msg = $("exp-msg");
+  let queued = null;
   try {
     const doc = editorDoc();
+    msg.className = "small pending";
+    msg.textContent = kind === "validate" ? "validating…" : "queuing…";
     if (kind === "validate") { await api("POST", "/api/experiments/validate", doc); msg.className = "small ok"; msg.textContent = "valid"; return; }
     const e = await api("POST", "/api/experiments", doc);
+    queued = e;
     msg.className = "small ok"; msg.textContent = `queued ${e.id}`;
-    if (kind === "run") await api("POST", `/api/experiments/${e.id}/run`);
-    refreshQueue();
-  } catch (e) { msg.className = "small err"; msg.textContent = e.message; }
+    if (kind === "run") { await api("POST", `/api/experiments/${e.id}/run`); msg.textContent = `queued ${e.id}; starting`; }
+  } catch (e) {
+    msg.className = "small err";
+    msg.textContent = (queued ? `queued ${queued.id}, not started: ` : "") + (e.status === 422 ? e.message : userText(e));
+  } finally { refreshQueue().catch(() => {}); }
 }
-$("btn-validate").onclick = () => submit("validate");
-$("btn-queue-add").onclick = () => submit("queue");
-$("btn-run-now").onclick = () => submit("run");
+onClick("btn-validate", () => submit("validate"));
+onClick("btn-queue-add", () => submit("queue"));
+onClick("btn-run-now", () => submit("run"));
 
 // ---------------------------------------------------------------------------------- start
 async function start() {
@@ -639,9 +942,11 @@ async function start() {
   await Promise.all([loadWalls(), refreshQueue(), refreshHistory(), refreshControl()]);
   connectTelemetry();
   scheduleDraw();
-  setInterval(() => { refreshQueue().catch(() => {}); refreshHistory().catch(() => {}); }, 1000);
-  setInterval(() => { if (!bb.dragging) loadWalls().catch(() => {}); }, 2000);
-  setInterval(() => { refreshControl().catch(() => {}); if (!bb.ws) api("GET", "/api/bench").then(showStatus).catch(() => {}); }, 2000);
+  poll(refreshQueue, 1000);
+  poll(refreshHistory, 1000);
+  poll(() => (bb.dragging ? Promise.resolve() : loadWalls()), 2000);
+  poll(refreshControl, 2000);
+  poll(() => (bb.ws ? Promise.resolve() : api("GET", "/api/bench").then(showStatus)), 2000);
   setInterval(() => { if (!bb.frames.length) scheduleDraw(); }, 500);
 }
-start().catch((e) => toast("cannot reach the service: " + e.message, true));
+start().catch((e) => toast("Cannot reach the service: " + userText(e), true));

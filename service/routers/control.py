@@ -19,8 +19,15 @@ async def get_control(request: Request) -> ControlState:
 @router.post("/control", response_model=Lease, dependencies=[Depends(require_token)],
              summary="Take the control lock; send the lease back as X-Bench-Lease")
 def take_control(body: ControlIn, request: Request) -> Lease:
-    h = request.app.state.control.take(body.client, body.force)
+    h = request.app.state.control.take(body.client, body.force,
+                                       request.headers.get("x-bench-lease"))
     return Lease(lease=h.lease, client=h.client, since=h.since)
+
+
+@router.get("/token", status_code=204, dependencies=[Depends(require_token)],
+            summary="Check the access token: 204 if right, 401 if missing or wrong")
+async def check_token() -> None:
+    """For a page that cannot see why its WebSocket was refused (browsers hide the status)."""
 
 
 @router.delete("/control", status_code=204, dependencies=[Depends(require_token)],

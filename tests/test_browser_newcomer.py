@@ -1,0 +1,379 @@
+"""The page as a newcomer uses it, in real headless Chromium (Playwright), against the real bench
+process with the emulator in lockstep: drag a wall and find it moved on the server, empty a
+stiffness field, double-click Take control, run with Space on a button, press the e-stop key,
+read the loop's health and CPU cost in the status bar and the fault panel; and a page with a
+wrong token, and one without a token.
+
+Every wait is on a condition in the page or on the server, never on a fixed time.
+"""
+
+from __future__ import annotations
+
+import os
+
+import httpx
+import pytest
+from test_browser_page import ARGS, CHROMIUM, SHOT_DIR
+from test_service_support import TOKEN, running_service, wait_for
+
+pytestmark = [pytest.mark.browser,
+              pytest.mark.skipif(not os.path.exists(CHROMIUM) and not os.environ.get("CI"),
+                                 reason=f"{CHROMIUM} not installed (apt-get install chromium)")]
+
+VIEW_X0, VIEW_Y1, PX_PER_M = -0.30, 0.4667, 600  # web/app.js VIEW
+
+
+def _lockstep(cfg):
+    from dataclasses import replace
+
+    from brakebench.service.app import spawn_bench
+    # lockstep: the plant waits for the loop, so a loaded machine cannot fault the link
+    return spawn_bench(replace(cfg, emulator_mode="lockstep"))
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory):
+    with running_service(tmp_path_factory.mktemp("data"), _lockstep) as (base, app):
+        yield base, app
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+def _screen(page, x_m: float, y_m: float) -> tuple[float, float]:
+    box = page.locator("#scene").bounding_box()
+    k = box["width"] / 600 * PX_PER_M
+    return box["x"] + (x_m - VIEW_X0) * k, box["y"] + (VIEW_Y1 - y_m) * k
+
+
+def _api(base: str):
+    return httpx.Client(base_url=base, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=30)
+
+
+class Watched:
+    """A page with its uncaught errors (exceptions and promise rejections), 404s and requests."""
+
+    def __init__(self, browser, base: str, fragment: str = f"#token={TOKEN}"):
+        self.page = browser.new_page(viewport={"width": 1400, "height": 1000})
+        self.page.set_default_timeout(30_000)
+        self.errors: list[str] = []
+        self.missing: list[str] = []
+        self.requests: list[tuple[str, str]] = []
+        self.page.on("pageerror", lambda e: self.errors.append(str(e)))
+        self.page.on("response", lambda r: self.missing.append(r.url) if r.status == 404 else None)
+        self.page.on("request", lambda r: self.requests.append((r.method, r.url)))
+        self.page.goto(f"{base}/ui/{fragment}")
+
+    def count(self, method: str, suffix: str = "") -> int:
+        return sum(1 for m, u in self.requests if m == method and u.split("?")[0].endswith(suffix))
+
+    def take_control(self) -> None:
+        from playwright.sync_api import expect
+
+        page = self.page
+        expect(page.locator("#btn-control")).not_to_have_text("Release")
+        expect(page.locator("#st-control")).not_to_have_text("watching")  # first answer in
+        page.once("dialog", lambda d: d.accept())  # "Take over?" when another page holds it
+        page.click("#btn-control")
+        expect(page.locator("#st-control")).to_have_text("you control the rig")
+
+
+@pytest.fixture
+def watched(service, browser):
+    from playwright.sync_api import expect
+
+    expect.set_options(timeout=30_000)  # shared machines: generous, and a condition, not a time
+    pages: list[Watched] = []
+
+    def make(fragment: str = f"#token={TOKEN}") -> Watched:
+        w = Watched(browser, service[0], fragment)
+        pages.append(w)
+        return w
+    yield make
+    for w in pages:
+        w.page.close()
+
+
+def _idle(api) -> None:
+    """The bench back in idle between tests (a reset after an e-stop, a disarm)."""
+    st = api.get("/api/bench").json()
+    lease = api.post("/api/control", json={"client": "test", "force": True}).json()["lease"]
+    h = {"X-Bench-Lease": lease}
+    if st["state"] == "faulted":
+        api.post("/api/bench/reset-fault", headers=h)
+    elif st["state"] == "armed":
+        api.post("/api/bench/disarm", headers=h)
+    wait_for(lambda: api.get("/api/bench").json()["state"] == "idle", timeout_s=60)
+
+
+def _wall(api, point=(0.30, 0.0)) -> dict:
+    lease = api.post("/api/control", json={"client": "test", "force": True}).json()["lease"]
+    h = {"X-Bench-Lease": lease}
+    for w in api.get("/api/walls").json():
+        api.delete(f"/api/walls/{w['id']}", headers=h)
+    return api.post("/api/walls", headers=h, json={"point_m": list(point), "normal": [-1.0, 0.0],
+                                                   "stiffness_n_per_m": 1e4}).json()
+
+
+def test_double_click_take_control_and_buttons_by_state(service, watched):
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        _idle(api)
+        lease = api.post("/api/control", json={"client": "test", "force": True}).json()["lease"]
+        api.delete("/api/control", headers={"X-Bench-Lease": lease})  # nobody holds the lock
+    w = watched()
+    page = w.page
+    expect(page.locator("#btn-control")).to_have_text("Take control")
+    expect(page.locator("#st-state")).to_have_text("idle")
+    assert not [u for u in w.missing if "favicon" in u], w.missing  # the icon is served
+    page.dblclick("#btn-control")
+    expect(page.locator("#st-control")).to_have_text("you control the rig")
+    expect(page.locator("#btn-control")).to_have_text("Release")
+    assert w.count("POST", "/api/control") == 1  # one press, one request
+    # what does not apply is disabled: nothing to disarm, reset or stop while idle
+    for sel in ("#btn-disarm", "#btn-reset", "#btn-stop-exp", "#btn-queue-stop"):
+        expect(page.locator(sel)).to_be_disabled()
+    page.click("#btn-arm")  # the lease the page holds works: no 423 from its own double click
+    expect(page.locator("#st-state")).to_have_text("armed")
+    expect(page.locator("#btn-disarm")).to_be_enabled()
+    page.click("#btn-disarm")
+    expect(page.locator("#st-state")).to_have_text("idle")
+    assert w.errors == [], w.errors
+
+
+def test_drag_a_wall_moves_it_on_the_server(service, watched):
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        wall = _wall(api)
+        w = watched()
+        page = w.page
+        w.take_control()
+        expect(page.locator("#walls tbody tr")).to_have_count(1)
+        page.mouse.move(*_screen(page, *wall["point_m"]))
+        page.mouse.down()
+        page.mouse.move(*_screen(page, 0.33, 0.05), steps=12)
+        page.mouse.up()
+        moved = wait_for(lambda: (x := api.get(f"/api/walls/{wall['id']}").json())
+                         ["point_m"] != wall["point_m"] and x, timeout_s=30)
+        assert abs(moved["point_m"][0] - 0.33) < 0.003 and abs(moved["point_m"][1] - 0.05) < 0.003
+        assert moved["normal"] == wall["normal"]
+        # the bench runs the moved wall, and the page's drag has ended (refreshes resume)
+        wait_for(lambda: abs(api.get("/api/bench").json()["walls"][0]["point_m"][0] - 0.33)
+                 < 0.003, timeout_s=30)
+        page.wait_for_function("bb.dragging === false")
+        expect(page.locator("#walls tbody tr td").nth(1)).to_contain_text("330")
+        assert w.errors == [], w.errors
+
+
+def test_empty_or_zero_stiffness_is_refused_in_the_page(service, watched):
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        wall = _wall(api)
+        w = watched()
+        page = w.page
+        w.take_control()
+        k = page.locator("#walls input.stiffness")
+        expect(k).to_have_value("10000")
+        for bad in ("", "0"):
+            n_patch = w.count("PATCH")
+            k.fill(bad)
+            k.press("Tab")
+            expect(page.locator("#toast")).to_contain_text("above 0")
+            expect(k).to_have_value("10000")
+            assert w.count("PATCH") == n_patch  # nothing sent
+        assert api.get(f"/api/walls/{wall['id']}").json()["stiffness_n_per_m"] == 1e4
+        k.fill("20000")
+        k.press("Tab")
+        wait_for(lambda: api.get(f"/api/walls/{wall['id']}").json()["stiffness_n_per_m"] == 2e4)
+        assert w.errors == [], w.errors
+
+
+def test_space_runs_one_experiment_and_validating_shows(service, watched):
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        _idle(api)
+        _wall(api)
+        before = len(api.get("/api/experiments").json())
+        w = watched()
+        page = w.page
+        w.take_control()
+        page.fill("#exp-form input[name=duration_s]", "1")
+        page.fill("#exp-form input[name=name]", "space_run")
+        page.click("#btn-form-json")
+        # Space on the focused "Queue and run now" runs one experiment; Space again, none
+        page.focus("#btn-run-now")
+        page.keyboard.press("Space")
+        expect(page.locator("#exp-msg")).to_contain_text("queued")
+        page.keyboard.press("Space")
+        row = page.locator("#history tbody tr", has_text="space_run")
+        expect(row).to_contain_text("completed", timeout=90_000)
+        expect(row.locator("td.ctl")).to_contain_text("coercive")  # History: the controller
+        expect(row).to_contain_text("of 1.0 s")  # and the duration asked for
+        names = [e["name"] for e in api.get("/api/experiments").json()]
+        assert len(names) == before + 1 and names[0] == "space_run", names
+        # a pending validation says so at once (read in the same step as the click)
+        shown = page.evaluate("""() => { document.getElementById('btn-validate').click();
+            return document.getElementById('exp-msg').textContent; }""")
+        assert shown == "validating…", shown
+        expect(page.locator("#exp-msg")).to_have_text("valid")
+        assert w.errors == [], w.errors
+
+
+def test_status_bar_shows_health_and_cpu_of_service_bench_and_emulator(service, watched):
+    base, app = service
+    w = watched()
+    page = w.page
+    page.wait_for_function("document.getElementById('st-cpu').textContent !== '–'")
+    with _api(base) as api:
+        st = api.get("/api/bench").json()
+    assert {"service", "bench", "emulator"} <= set(st["cost"]["cpu_pct"]), st["cost"]
+    health = page.evaluate("bb.status.loop.health")
+    assert health in ("ok", "degraded", "failing")
+    assert page.get_attribute("#st-loop", "class") == f"loop health-{health}"
+    assert page.locator("#st-health").inner_text().startswith(health)
+    assert "service" in page.get_attribute("#st-cpu-wrap", "title")
+    if SHOT_DIR:
+        page.screenshot(path=str(SHOT_DIR / "newcomer_status.png"))
+    assert w.errors == [], w.errors
+
+
+def test_a_refused_click_is_a_toast_in_the_users_words(service, watched):
+    """A click the server refuses (423: a stale lease) ends as a toast saying what to do, not
+    as an uncaught promise rejection; taking over again recovers."""
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        _idle(api)
+    w = watched()
+    page = w.page
+    w.take_control()
+    expect(page.locator("#btn-arm")).to_be_enabled()
+    page.evaluate("bb.lease = 'stale-lease'")
+    page.click("#btn-arm")
+    expect(page.locator("#toast")).to_contain_text("Take")
+    assert "/api/" not in page.locator("#toast").inner_text()
+    expect(page.locator("#btn-control")).to_have_text("Take over")
+    w.take_control()
+    assert w.errors == [], w.errors
+
+
+def test_escape_is_the_estop_key(service, watched):
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        _idle(api)
+        w = watched()
+        page = w.page
+        w.take_control()
+        page.locator("#exp-json").click()  # from inside a text field too
+        page.keyboard.press("Escape")
+        expect(page.locator("#st-state")).to_have_text("faulted")
+        assert "e-stop" in api.get("/api/bench").json()["fault"]
+        # the fault panel names it; what a faulted bench would refuse is disabled
+        expect(page.locator("#fault-panel")).to_be_visible()
+        expect(page.locator("#fault-now")).to_contain_text("e-stop")
+        expect(page.locator("#fault-list li").first).to_contain_text("e-stop")
+        for sel in ("#btn-queue-start", "#btn-run-now", "#btn-arm"):
+            expect(page.locator(sel)).to_be_disabled()
+        if SHOT_DIR:
+            page.screenshot(path=str(SHOT_DIR / "newcomer_faulted.png"), full_page=True)
+        page.click("#btn-reset")
+        expect(page.locator("#st-state")).to_have_text("idle")
+        assert w.errors == [], w.errors
+
+
+def test_wrong_token_says_so_and_stops_retrying(service, browser):
+    from playwright.sync_api import expect
+
+    base, app = service
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    sockets: list[str] = []
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.on("websocket", lambda ws: sockets.append(ws.url))
+    try:
+        page.goto(f"{base}/ui/#token=wrong-token-123")
+        expect(page.locator("#telemetry-info")).to_contain_text("invalid token", timeout=30_000)
+        # the page keeps polling the open status (every 2 s without telemetry): after three more
+        # polls it has still opened no second WebSocket
+        for _ in range(3):
+            page.wait_for_event("request", lambda r: r.url.endswith("/api/bench"), timeout=60_000)
+        assert len(sockets) == 1, sockets
+        # no made-up pose: the drawing says there is none
+        assert page.locator("#handle").count() == 0
+        expect(page.locator("#no-pose")).to_contain_text("invalid token")
+        expect(page.locator("#token")).to_have_class("bad")
+        if SHOT_DIR:
+            page.screenshot(path=str(SHOT_DIR / "wrong_token.png"))
+        assert errors == [], errors
+    finally:
+        page.close()
+
+
+def test_without_a_token_no_pose_and_the_status_bar_never_mixes_health(service, browser):
+    from playwright.sync_api import expect
+
+    base, app = service
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    try:
+        page.goto(f"{base}/ui/")
+        expect(page.locator("#st-state")).not_to_have_text("…")
+        expect(page.locator("#no-pose")).to_contain_text("enter the access token")
+        assert page.locator("#handle").count() == 0
+        # a failing, throttled, idle, faulted bench as the status bar and fault panel show it
+        # (set and read in one synchronous step: no poll can come between)
+        shown = page.evaluate("""() => { showStatus({
+            state: "faulted", fault: "WATCHDOG: rig watchdog expired",
+            reset_blocker: "no link to the rig: last reply 900 ms ago",
+            faults: [[1765880000.0, "idle", "link lost while idle: timeout"],
+                     [1765880000.5, "idle", "WATCHDOG: rig watchdog expired"]],
+            loop: { achieved_hz: 199.6, rate_hz: 1000, rate_hz_now: 200, overruns: 3,
+                    lateness_us: { p50: 10, p99: 1500, p999: 2000 }, health: "failing",
+                    health_reasons: ["28.0 % of deadlines skipped", "no link to the rig"] },
+            cost: { cpu_pct: { service: 3.5, bench: 20.0, emulator: 6.5 }, total_cpu_pct: 30.0 },
+            realtime: { throttled: true, throttle_note: "RT throttling: the loop thread waited" },
+            rig: { kind: "emulator" } });
+            const t = (id) => document.getElementById(id).textContent;
+            const c = (id) => getComputedStyle(document.getElementById(id)).color;
+            return { rate: t("st-rate"), note: t("st-rate-note"), health: t("st-health"),
+                     cls: document.getElementById("st-loop").className, cpu: t("st-cpu"),
+                     thr: t("st-throttle"), blocker: t("fault-blocker"), now: t("fault-now"),
+                     list: [...document.querySelectorAll("#fault-list > li")]
+                       .map(li => li.textContent),
+                     rateColor: c("st-rate"), lateColor: c("st-late"),
+                     cpuTitle: document.getElementById("st-cpu-wrap").title }; }""")
+        assert shown["rate"] == "200" and "idle" in shown["note"], shown
+        assert shown["cls"] == "loop health-failing"
+        assert shown["health"] == "failing: 28.0 % of deadlines skipped; no link to the rig"
+        assert shown["rateColor"] == shown["lateColor"] != "rgb(255, 255, 255)", shown
+        assert shown["cpu"] == "30" and "service 3.5" in shown["cpuTitle"]
+        assert shown["thr"].startswith("RT throttling")
+        assert "no link to the rig" in shown["blocker"] and "WATCHDOG" in shown["now"]
+        assert len(shown["list"]) == 1 and "WATCHDOG" in shown["list"][0]
+        assert "link lost while idle: timeout" in shown["list"][0]  # its cause, under it
+        if SHOT_DIR:
+            page.screenshot(path=str(SHOT_DIR / "status_failing.png"))
+        assert errors == [], errors
+    finally:
+        page.close()
