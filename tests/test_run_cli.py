@@ -91,3 +91,14 @@ def test_timing_verdict_fails_a_faulted_or_slow_run():
     slow = {**good, "achieved_hz": 738.0, "overrun_pct": 28.0}
     missed = timing_verdict(slow)["missed"]
     assert any("738.0 Hz" in m for m in missed) and any("overruns" in m for m in missed)
+
+
+def test_serve_help_names_the_emulator_modes(capsys):
+    """The way to run without real-time demands (lockstep) is in --help, with what each is for."""
+    with pytest.raises(SystemExit) as e:
+        main(["serve", "--help"])
+    assert e.value.code == 0
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--emulator-mode {realtime,lockstep}" in out
+    assert "lockstep" in out.split("--emulator-mode {realtime,lockstep}", 1)[1]
+    assert "shared or loaded computer" in out

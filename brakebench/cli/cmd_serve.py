@@ -29,7 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="queue, history, logs, token (default ./data)")
     p.add_argument("--design", default="after", help="built-in design name or design JSON file")
     p.add_argument("--emulator-mode", default="realtime", choices=("realtime", "lockstep"),
-                   help=argparse.SUPPRESS)
+                   help="with --rig emulator: 'realtime' (default) runs the plant on the wall "
+                        "clock like a rig, and a host too busy to run the loop on time faults "
+                        "the link (WATCHDOG); 'lockstep' advances the plant one control period "
+                        "per command, so the bench never faults for want of CPU: use it on a "
+                        "shared or loaded computer, for demos and tests (the timing figures "
+                        "then say nothing about a rig)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
     p.add_argument("--keep-awake", action="store_true",
                    help="keep every CPU from halting while the bench runs (a SCHED_IDLE busy "
