@@ -128,7 +128,7 @@ def test_profile_stiffness_limit(tmp_path):
     lim = scene_limits(ServiceConfig(data_dir=tmp_path, profile=str(prof)))
     assert lim.wall_stiffness_max_n_per_m == 1000.0
     check_wall({**WALL, "stiffness_n_per_m": 1000.0}, lim)  # at the limit: fine
-    with pytest.raises(ValueError, match=r"stiffness_n_per_m: must be in \[0, 1000\]"):
+    with pytest.raises(ValueError, match=r"stiffness_n_per_m: must be in \(0, 1000\]"):
         check_wall({**WALL, "stiffness_n_per_m": 1000.001}, lim)
 
 

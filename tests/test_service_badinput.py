@@ -48,7 +48,7 @@ CASES = [
                                        b'"stiffness_n_per_m": Infinity}', "headers": JSON},
      422, "stiffness_n_per_m", ["finite"]),
     ("post", "/api/experiments/20261214-000000-abcdef/move", {"json": {"to": -1}}, 422, "to",
-     ["greater than or equal to 0"]),
+     ["greater than 0"]),
     ("post", "/api/experiments/20261214-000000-abcdef/move", {"json": {"to": 1, "x": 2}}, 422,
      "x", ["Extra"]),
     ("post", "/api/experiments/20261214-000000-abcdef/move", {"json": {"to": 1}}, 404, None,
@@ -67,7 +67,7 @@ CASES = [
     ("post", "/api/analysis/fme", {"json": {"points_m": [[0.3, 0]] * 10001}}, 422, "points_m",
      ["10000"]),
     ("patch", "/api/walls/nope", {"json": {"stiffness_n_per_m": -1}}, 422, "stiffness_n_per_m",
-     ["greater than or equal to 0"]),
+     ["greater than 0"]),
 ]
 
 
