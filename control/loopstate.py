@@ -50,19 +50,56 @@ class LoopRefused(RuntimeError):
     """A request the current state does not allow."""
 
 
-#: Columns of a full-rate log row, in order.
-LOG_COLUMNS = (
-    "cycle", "t_s", "state", "theta_b1", "theta_b2", "theta_b3", "theta_b4",
-    "theta1", "theta2", "theta3", "theta4",
-    "omega_b1", "omega_b2", "omega_b3", "omega_b4", "x_m", "y_m", "vx_m_per_s", "vy_m_per_s",
-    "fhx_n", "fhy_n", "fdx_n", "fdy_n", "fdispx_n", "fdispy_n",
-    "tau1_nm", "tau2_nm", "tau3_nm", "tau4_nm", "i1_a", "i2_a", "i3_a", "i4_a",
-    "gamma_rad", "active", "pfc", "slip_bits", "mode", "penetration_m",
-    "lateness_us", "compute_us", "io_us",
+#: The full-rate log's columns, in row order: (name, unit, meaning). SI units; the name carries
+#: the unit where there is one. docs/guide/logs.md lists the same (tests/test_log_dictionary.py).
+LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
+    ("cycle", "", "loop cycle number"),
+    ("t_s", "s", "plant time of the sample (the rig's clock, unwrapped)"),
+    ("state", "code", "bench state (codes: state)"),
+    *((f"theta_b{i}_rad", "rad", f"brake-shaft angle θB{i} (multi-turn)") for i in range(1, 5)),
+    ("theta1_rad", "rad", "joint angle θ1 (absolute)"),
+    ("theta2_rad", "rad", "joint angle θ2 (absolute)"),
+    ("theta3_rad", "rad", "joint angle θ3 (relative to link 1)"),
+    ("theta4_rad", "rad", "joint angle θ4 (relative to link 2)"),
+    *((f"omega_b{i}_rad_per_s", "rad/s", f"estimated velocity of brake shaft {i}")
+      for i in range(1, 5)),
+    ("x_m", "m", "handle position x"),
+    ("y_m", "m", "handle position y"),
+    ("vx_m_per_s", "m/s", "handle velocity x"),
+    ("vy_m_per_s", "m/s", "handle velocity y"),
+    ("fhx_n", "N", "hand force F_h x (force sensor)"),
+    ("fhy_n", "N", "hand force F_h y"),
+    ("fdx_n", "N", "desired force F_d x (the walls)"),
+    ("fdy_n", "N", "desired force F_d y"),
+    ("fdispx_n", "N", "displayed force F_disp x (what the brake torques produce at the handle)"),
+    ("fdispy_n", "N", "displayed force F_disp y"),
+    *((f"tau{i}_nm", "N·m", f"torque of brake {i} chosen by the controller (signed)")
+      for i in range(1, 5)),
+    *((f"i{i}_a", "A", f"current command of brake {i} (magnitude)") for i in range(1, 5)),
+    ("gamma_rad", "rad", "approximation angle γ between F_d and F_disp (NaN when undefined)"),
+    ("active", "bits", "active reference forces (codes: active)"),
+    ("pfc", "0/1", "the hand force lies in the pseudo friction cone (codes: pfc)"),
+    ("slip_bits", "bits", "slipping brakes (codes: slip_bits)"),
+    ("mode", "code", "controller mode of the cycle (codes: mode)"),
+    ("penetration_m", "m", "deepest penetration into any wall (> 0 inside; 0 without walls)"),
+    ("lateness_us", "µs", "this cycle's wake-up lateness"),
+    ("compute_us", "µs", "this cycle's compute time"),
+    ("io_us", "µs", "this cycle's Modbus round trip"),
 )
+#: Columns of a full-rate log row, in order.
+LOG_COLUMNS = tuple(name for name, _, _ in LOG_DICTIONARY)
 MODE_CODES = {"free": 0, "exact": 1, "approx": 2, "active": 3, "coercive": 4, "passive": 5,
               "singular": 6}
 STATE_CODES = {s: i for i, s in enumerate(State)}
+#: What the integer columns hold: code → meaning, or bit → meaning for bit sets. In the docs and
+#: in every downloaded log's metadata (``codes``), so a log file explains itself.
+LOG_CODES: dict[str, dict[str, str]] = {
+    "state": {str(i): s.value for s, i in STATE_CODES.items()},
+    "mode": {str(i): m for m, i in MODE_CODES.items()} | {"-1": "unknown"},
+    "active": {f"bit {j}": LABELS[j] for j in range(8)},
+    "slip_bits": {f"bit {i - 1}": f"brake {i} slips" for i in range(1, 5)},
+    "pfc": {"0": "no", "1": "F_h in the pseudo friction cone"},
+}
 
 
 @dataclass(slots=True)

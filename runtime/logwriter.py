@@ -25,8 +25,10 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
+from brakebench.control.loopstate import LOG_CODES, LOG_DICTIONARY
 
 #: Columns stored as integers (everything else is float64).
 INT_COLUMNS = {"cycle", "state", "active", "pfc", "slip_bits", "mode"}
@@ -214,12 +216,30 @@ def read_log(log_dir: str | Path) -> pa.Table:
     return pa.Table.from_batches(batches, schema=schema)
 
 
+def dictionary_metadata() -> dict[str, Any]:
+    """What a log file says about itself: each column's unit and meaning, and the integer
+    columns' codes (``brakebench.control.loopstate.LOG_DICTIONARY``, ``LOG_CODES``)."""
+    return {"columns": {name: {"unit": unit, "meaning": meaning}
+                        for name, unit, meaning in LOG_DICTIONARY},
+            "codes": LOG_CODES}
+
+
+def without_negative_zero(table: pa.Table) -> pa.Table:
+    """Float columns with -0.0 turned into 0.0 (x + 0.0; NaN stays NaN): a CSV reader sees a
+    sign where there is none otherwise, as in ``-0``. Parquet and Arrow keep the exact bits."""
+    cols = [pc.add(c, 0.0) if pa.types.is_floating(c.type) else c for c in table.columns]
+    return pa.Table.from_arrays(cols, schema=table.schema)
+
+
 def finalize(log_dir: str | Path) -> dict[str, str]:
-    """Write telemetry.parquet and telemetry.csv from the stream segments; return the paths."""
+    """Write telemetry.parquet (with :func:`dictionary_metadata` under the schema key
+    ``brakebench``) and telemetry.csv from the stream segments; return the paths."""
     d = Path(log_dir)
     table = read_log(d)
-    pq.write_table(table, d / "telemetry.parquet")
-    pacsv.write_csv(table, d / "telemetry.csv")
+    md = {**(table.schema.metadata or {}),
+          b"brakebench": json.dumps(dictionary_metadata()).encode()}
+    pq.write_table(table.replace_schema_metadata(md), d / "telemetry.parquet")
+    pacsv.write_csv(without_negative_zero(table), d / "telemetry.csv")
     return log_files(d)
 
 

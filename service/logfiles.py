@@ -17,6 +17,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
+from brakebench.runtime.logwriter import without_negative_zero
 
 KINDS = ("csv", "parquet", "arrow", "meta")
 _EXT = {"csv": (".csv",), "parquet": (".parquet",), "arrow": (".arrows", ".arrow", ".ipc"),
@@ -87,7 +88,7 @@ def convert(table: pa.Table, kind: str, dest: Path, meta: dict[str, Any]) -> Pat
             with pa.OSFile(tmp, "wb") as f, pa.ipc.new_stream(f, t.schema) as w:
                 w.write_table(t)
         else:
-            pacsv.write_csv(table, tmp)
+            pacsv.write_csv(without_negative_zero(table), tmp)
         os.replace(tmp, dest)
     finally:
         if os.path.exists(tmp):

@@ -28,9 +28,9 @@ def test_cycle_reports_joint_angles_not_brake_angles(name, compute):
     assert np.allclose(tele["theta_rad"], theta) and tele["theta_b_rad"] == list(theta_b)
     row = log_row(1, frame, 0, (0.0,) * 4, r, (0.0,) * 4, (0.0, 0.0, 0.0))
     assert len(row) == len(LOG_COLUMNS)
-    i = LOG_COLUMNS.index("theta1")
+    i = LOG_COLUMNS.index("theta1_rad")
     assert np.allclose(row[i:i + 4], theta)
-    j = LOG_COLUMNS.index("theta_b1")
+    j = LOG_COLUMNS.index("theta_b1_rad")
     assert row[j:j + 4] == theta_b
 
 

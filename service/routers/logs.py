@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any
 
 import pyarrow.parquet as pq
+from brakebench.runtime.logwriter import dictionary_metadata
 from fastapi import APIRouter, Depends, HTTPException, Request
 from fastapi.responses import FileResponse, JSONResponse
 
@@ -43,6 +44,7 @@ def _meta(request: Request, rec: dict[str, Any], complete: bool, files: dict) ->
         "rig": cfg.rig,
         "complete": complete,
         "files": {k: [p.name for p in v] for k, v in files.items()},
+        **dictionary_metadata(),  # columns: unit and meaning; codes of the integer columns
     }
 
 
