@@ -108,12 +108,20 @@ class TelemetryHub:
             else:
                 v.offer({"type": kind, "status": payload})
 
+    def _fetch(self, since_seq: int) -> list[dict]:
+        """New frames, JSON-safe (worker thread). The first batch is the bench's whole buffer:
+        cleaning it on the event loop would hold every request behind it."""
+        frames = self.bench.call("telemetry", since_seq)
+        return [_clean(f) for f in frames if int(f.get("seq", -1)) > since_seq]
+
+    def _fetch_status(self) -> dict[str, Any]:
+        return _clean(self.bench.status())
+
     async def _run(self) -> None:
         next_status = 0.0
         while True:
             try:
-                frames = await asyncio.to_thread(self.bench.call, "telemetry", self.last_seq)
-                fresh = [_clean(f) for f in frames if int(f.get("seq", -1)) > self.last_seq]
+                fresh = await asyncio.to_thread(self._fetch, self.last_seq)
                 if fresh:
                     self.last_seq = int(fresh[-1]["seq"])
                     self.frames_in += len(fresh)
@@ -122,8 +130,7 @@ class TelemetryHub:
                 now = time.monotonic()
                 if now >= next_status:
                     next_status = now + self.status_every_s
-                    st = await asyncio.to_thread(self.bench.status)
-                    self.status = _clean(st)
+                    self.status = await asyncio.to_thread(self._fetch_status)
                     self._broadcast("status", self.status)
                 self.error = None
             except asyncio.CancelledError:

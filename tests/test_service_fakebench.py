@@ -27,6 +27,7 @@ except ImportError:  # the real client is not there yet
     from brakebench.service.bench import BenchRefused as BenchError
 
 DESIGN = load_design("after")
+FRAME_S = 0.01  #: simulated time per frame and log row (the bench's ~100 Hz telemetry)
 
 
 class FakeBench:
@@ -143,10 +144,14 @@ class FakeBench:
                             ("gamma_deg", pa.float64())])
         sink = pa.OSFile(str(d / "telemetry.arrows"), "wb")
         writer = pa.ipc.new_stream(sink, schema)
-        t0 = time.monotonic()
         status, reason = "completed", "duration reached"
+        # Simulated time advances by one frame per step, whatever the host's load: a run of
+        # duration_s always makes duration_s / FRAME_S rows and frames (a busy host only makes
+        # it take longer in wall time). ``speed`` paces the steps, it does not size them.
+        step = 0
         while True:
-            t = (time.monotonic() - t0) * self.speed
+            t = step * FRAME_S
+            step += 1
             if self._stop.is_set():
                 status, reason = "stopped", "stop requested"
                 break
@@ -165,7 +170,7 @@ class FakeBench:
             writer.write_batch(pa.record_batch(
                 [[t], [p[0]], [p[1]], [frame["gamma_deg"]]], schema=schema))
             exp["t_s"], exp["progress"] = t, min(1.0, t / dur) if dur else 1.0
-            time.sleep(0.01)
+            self._stop.wait(FRAME_S / self.speed)
         writer.close()
         sink.close()
         if self.state == "faulted":

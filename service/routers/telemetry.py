@@ -16,7 +16,9 @@ router = APIRouter(prefix="/api", tags=["telemetry"])
 
 
 @router.get("/telemetry/recent", summary="The most recent decimated frames (ring buffer)")
-def recent(hub: deps.HubDep, n: Annotated[int, Query(ge=1, le=5000)] = 500) -> dict[str, Any]:
+async def recent(hub: deps.HubDep,
+                 n: Annotated[int, Query(ge=1, le=5000)] = 500) -> dict[str, Any]:
+    # async: a copy of the ring in memory, no worker thread to queue behind
     frames = list(hub.ring)[-n:]
     return {"frames": frames, "last_seq": hub.last_seq}
 
