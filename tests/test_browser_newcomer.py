@@ -377,3 +377,26 @@ def test_without_a_token_no_pose_and_the_status_bar_never_mixes_health(service, 
         assert errors == [], errors
     finally:
         page.close()
+
+
+def test_polling_keeps_one_request_in_flight_while_the_service_hangs(service, watched):
+    """While the service does not answer /api/queue, the page waits for that answer before it
+    asks again (and backs off), instead of piling up a request every second."""
+    w = watched()
+    page = w.page
+    page.wait_for_function("bb.info !== null")
+    hung: list = []
+    page.route("**/api/queue", lambda route: hung.append(route))  # never answered
+    try:
+        # other polls go on meanwhile: three more rounds of /api/control (every 2 s)
+        for _ in range(3):
+            page.wait_for_event("request", lambda r: r.url.endswith("/api/control"),
+                                timeout=60_000)
+        assert len(hung) == 1, len(hung)
+    finally:
+        for r in hung:
+            r.abort()
+        page.unroute("**/api/queue")
+    # a failed poll is retried later, not dropped (the next one goes to the service again)
+    page.wait_for_event("request", lambda r: r.url.endswith("/api/queue"), timeout=60_000)
+    assert w.errors == [], w.errors
