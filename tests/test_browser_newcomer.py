@@ -217,22 +217,26 @@ def test_space_runs_one_experiment_and_validating_shows(service, watched):
         page.fill("#exp-form input[name=duration_s]", "1")
         page.fill("#exp-form input[name=name]", "space_run")
         page.click("#btn-form-json")
-        # Space on the focused "Queue and run now" runs one experiment; Space again, none
+        # Space on the focused "Queue and run now" runs one experiment; Space again, once it
+        # has completed, starts none (the press leaves the button)
         page.focus("#btn-run-now")
         page.keyboard.press("Space")
         expect(page.locator("#exp-msg")).to_contain_text("queued")
-        page.keyboard.press("Space")
         row = page.locator("#history tbody tr", has_text="space_run")
         expect(row).to_contain_text("completed", timeout=90_000)
-        expect(row.locator("td.ctl")).to_contain_text("coercive")  # History: the controller
-        expect(row).to_contain_text("of 1.0 s")  # and the duration asked for
-        names = [e["name"] for e in api.get("/api/experiments").json()]
-        assert len(names) == before + 1 and names[0] == "space_run", names
+        page.keyboard.press("Space")
+        page.evaluate("() => api('GET', '/api/info')")  # answered after anything Space sent
+        assert w.count("POST", "/api/experiments") == 1
         # a pending validation says so at once (read in the same step as the click)
         shown = page.evaluate("""() => { document.getElementById('btn-validate').click();
             return document.getElementById('exp-msg').textContent; }""")
         assert shown == "validating…", shown
         expect(page.locator("#exp-msg")).to_have_text("valid")
+        assert w.count("POST", "/api/experiments") == 1
+        names = [e["name"] for e in api.get("/api/experiments").json()]
+        assert len(names) == before + 1 and names[0] == "space_run", names
+        expect(row.locator("td.ctl")).to_contain_text("coercive")  # History: the controller
+        expect(row).to_contain_text("of 1.0 s")  # and the duration asked for
         assert w.errors == [], w.errors
 
 
