@@ -217,3 +217,30 @@ def test_plots_with_invalid_points_do_not_warn(capsys, tmp_path):
         assert main(["analyze", "--workspace", str(w), "--plots", str(tmp_path / w.stem)]) == 0
         assert len(list((tmp_path / w.stem).glob("*.png"))) == 2
     assert "invalid = 1" in capsys.readouterr().out
+
+
+def test_fig10_legend_beside_the_sector_and_its_own_colour_scale(tmp_path, monkeypatch):
+    """Fig. 10: the legend lies outside the axes (it covered the sector), and the colour bar
+    spans this design's own range of max β (a shared 45–180° scale made `after` one colour)."""
+    import numpy as np
+    from brakebench.control.design import load_design
+    from brakebench.control.workspace import load_workspace
+
+    from brakebench.cli import plots
+
+    figs = []
+    close = plots.plt.close
+    monkeypatch.setattr(plots.plt, "close", lambda fig: figs.append(fig))
+    _, pts = load_workspace("table1")
+    plots.plot_reference_force_map(load_design("after"), pts, tmp_path / "f.png", n_arrows=20)
+    fig = figs[-1]
+    try:
+        fig.canvas.draw()
+        ax = fig.axes[0]
+        assert not fig.legends[0].get_window_extent().overlaps(ax.get_window_extent())
+        sc = ax.collections[0]
+        pf = np.asarray(sc.get_array(), dtype=float)
+        pf = pf[np.isfinite(pf)]
+        assert (sc.norm.vmin, sc.norm.vmax) == tuple(np.percentile(pf, [2, 98]))
+    finally:
+        close(fig)

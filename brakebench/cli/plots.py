@@ -93,7 +93,13 @@ def plot_reference_force_map(
     sub, cell_m = _subsample(points, n_arrows)
     f = fme_at_points(design, sub)
     length = 0.45 * cell_m
-    fig, ax = plt.subplots(figsize=(6.4, 6.0), dpi=110)
+    fig, ax = plt.subplots(figsize=(6.4, 6.8), dpi=110)
+    # The colour scale is this design's own (2nd–98th percentile of its max β): on a scale
+    # shared with a poorer design, a good design's narrow range reads as one flat colour.
+    finite = pf_deg[np.isfinite(pf_deg)]
+    lo, hi = (np.percentile(finite, [2, 98]) if finite.size else (45.0, 180.0))
+    if hi - lo < 1.0:
+        lo, hi = lo - 0.5, hi + 0.5
     sc = ax.scatter(
         points[:, 0],
         points[:, 1],
@@ -101,10 +107,11 @@ def plot_reference_force_map(
         s=3,
         cmap="viridis",
         alpha=0.35,
-        vmin=45,
-        vmax=180 if np.nanmax(pf_deg, initial=0) > 120 else 120,
+        vmin=lo,
+        vmax=hi,
     )
-    fig.colorbar(sc, ax=ax, label="max β at the point [°]", shrink=0.8)
+    fig.colorbar(sc, ax=ax, label=f"max β at the point [°] ({lo:.0f}–{hi:.0f}, this design)",
+                 shrink=0.8)
     for j in range(8):
         brake = j // 2
         ok = f.valid
@@ -129,9 +136,11 @@ def plot_reference_force_map(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
     ax.set_title(title or f"Reference forces of '{design.name}' (paper Fig. 10)")
-    ax.legend(loc="upper left", fontsize=6, ncol=3, framealpha=0.8)
     ax.autoscale()
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
+    # below the axes, never over the sector
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", fontsize=6, ncol=5,
+               framealpha=0.8)
     fig.savefig(path)
     plt.close(fig)
     return path
