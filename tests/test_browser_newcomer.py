@@ -378,6 +378,19 @@ def test_without_a_token_no_pose_and_the_status_bar_never_mixes_health(service, 
         assert "link lost while idle: timeout" in shown["list"][0]  # its cause, under it
         if SHOT_DIR:
             page.screenshot(path=str(SHOT_DIR / "status_failing.png"))
+        # the drawing: no "-0" on an axis; the handle's trail starts afresh per experiment;
+        # the reference-force labels are drawn above the links
+        drawing = page.evaluate("""() => {
+            const labels = [...document.querySelectorAll('#layer-grid text')]
+              .map(t => t.textContent);
+            bb.pathPts = [[0.3, 0], [0.31, 0]];
+            showStatus({ ...bb.status, state: "running",
+                         experiment: { id: "e-next", progress: 0 } });
+            const layers = [...document.querySelectorAll('#scene > g')].map(g => g.id);
+            return { labels, trail: bb.pathPts.length, layers }; }""")
+        assert "-0" not in drawing["labels"] and "0" in drawing["labels"], drawing["labels"]
+        assert drawing["trail"] == 0
+        assert drawing["layers"].index("layer-forces") > drawing["layers"].index("layer-mech")
         assert errors == [], errors
     finally:
         page.close()
@@ -388,7 +401,7 @@ def test_polling_keeps_one_request_in_flight_while_the_service_hangs(service, wa
     asks again (and backs off), instead of piling up a request every second."""
     w = watched()
     page = w.page
-    page.wait_for_function("bb.info !== null")
+    page.wait_for_function("bb.started === true")  # the pollers run
     hung: list = []
     page.route("**/api/queue", lambda route: hung.append(route))  # never answered
     try:
@@ -397,10 +410,14 @@ def test_polling_keeps_one_request_in_flight_while_the_service_hangs(service, wa
             page.wait_for_event("request", lambda r: r.url.endswith("/api/control"),
                                 timeout=60_000)
         assert len(hung) == 1, len(hung)
+        # count the page's next /api/queue requests from here on (in the page: none is missed)
+        page.evaluate("""() => { const f = window.fetch; window.queueAsks = 0;
+            window.fetch = (u, o) => { if (String(u).endsWith('/api/queue')) window.queueAsks++;
+                                       return f(u, o); }; }""")
     finally:
         for r in hung:
             r.abort()
         page.unroute("**/api/queue")
     # a failed poll is retried later, not dropped (the next one goes to the service again)
-    page.wait_for_event("request", lambda r: r.url.endswith("/api/queue"), timeout=60_000)
+    page.wait_for_function("window.queueAsks > 0", timeout=60_000)
     assert w.errors == [], w.errors

@@ -948,5 +948,6 @@ async function start() {
   poll(refreshControl, 2000);
   poll(() => (bb.ws ? Promise.resolve() : api("GET", "/api/bench").then(showStatus)), 2000);
   setInterval(() => { if (!bb.frames.length) scheduleDraw(); }, 500);
+  bb.started = true;
 }
 start().catch((e) => toast("Cannot reach the service: " + userText(e), true));
