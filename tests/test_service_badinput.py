@@ -48,7 +48,7 @@ CASES = [
                                        b'"stiffness_n_per_m": Infinity}', "headers": JSON},
      422, "stiffness_n_per_m", ["finite"]),
     ("post", "/api/experiments/20261214-000000-abcdef/move", {"json": {"to": -1}}, 422, "to",
-     ["greater than 0"]),
+     ["greater than or equal to 0"]),
     ("post", "/api/experiments/20261214-000000-abcdef/move", {"json": {"to": 1, "x": 2}}, 422,
      "x", ["Extra"]),
     ("post", "/api/experiments/20261214-000000-abcdef/move", {"json": {"to": 1}}, 404, None,

@@ -724,8 +724,12 @@ function drawPlots() {
     const pad = Math.max(1e-6, (hi - lo) * 0.15);
     lo -= pad; hi += pad;
     if (min >= lo && max <= hi) { lo = min - pad; hi = max + pad; }
-    if (hi - lo < 1e-6) { hi += 1; lo -= 1; }
     lo = Math.max(lo, min - pad); hi = Math.min(hi, max + pad);
+    // a flat trace gets an axis wide enough for readable ticks (±5 %, at least ±1 unit)
+    if (hi - lo < 1e-3 * Math.max(1, Math.abs(lo), Math.abs(hi))) {
+      const m = (hi + lo) / 2, h = Math.max(1, 0.05 * Math.abs(m));
+      lo = m - h; hi = m + h;
+    }
     const clipped = min < lo || max > hi;
     bb.plotClip[id] = clipped ? [min, max] : null;
     const tEnd = frames[frames.length - 1].t_s, span = Math.max(1, tEnd - frames[0].t_s);
@@ -742,10 +746,9 @@ function drawPlots() {
     for (let t = 0; t <= span + 1e-9; t += ts) {
       const x = R - (R - L) * t / span;
       ctx.beginPath(); ctx.moveTo(x, T); ctx.lineTo(x, B); ctx.stroke();
-      ctx.fillText(t === 0 ? "now" : `−${fmtTick(t, ts)}`, x - 10, H - 5);
+      ctx.fillText(t === 0 ? "now" : `−${fmtTick(t, ts)} s`, x - 12, H - 5);
     }
     ctx.fillText(`[${unit}]`, 2, T - 4);
-    ctx.fillText("t [s]", R - 26, T - 4);
     if (lo < 0 && hi > 0) { ctx.strokeStyle = "#adb5bd"; ctx.beginPath(); ctx.moveTo(L, Y(0)); ctx.lineTo(R, Y(0)); ctx.stroke(); }
     names.forEach((nm, k) => {
       ctx.strokeStyle = COLORS[k]; ctx.fillStyle = COLORS[k]; ctx.lineWidth = 1.3; ctx.beginPath();
