@@ -1,10 +1,11 @@
-"""What three service tests raced on when the host was loaded, each tested without load:
+"""Service behaviour that must not depend on the host's load, tested without load:
 
-* the test fake of the bench sized its runs by wall time, so a starved thread wrote a log of
-  three rows and streamed too few frames for a viewer waiting on 30 (the fake now advances
-  simulated time per step: a run of d seconds always makes d / FRAME_S rows);
-* the telemetry hub made the bench's first batch (its whole frame buffer) JSON-safe on the
-  event loop, holding every request behind it (now in the worker thread that fetched it).
+* the test fake of the bench advances simulated time per step, so a run of d seconds makes
+  d / FRAME_S log rows and frames however starved its thread is (a viewer waiting for 30 frames
+  gets them; a log is never three rows long);
+* the telemetry hub makes frames JSON-safe in the worker thread that fetched them, so the
+  bench's first batch (its whole frame buffer) never holds the event loop and the requests
+  behind it.
 
 A busy host is simulated by a clock that jumps, never by timing asserts.
 """
