@@ -67,7 +67,7 @@ CASES = [
     ("post", "/api/analysis/fme", {"json": {"points_m": [[0.3, 0]] * 10001}}, 422, "points_m",
      ["10000"]),
     ("patch", "/api/walls/nope", {"json": {"stiffness_n_per_m": -1}}, 422, "stiffness_n_per_m",
-     ["greater than or equal to 0"]),
+     ["greater than 0"]),
 ]
 
 
