@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
     .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | wake |
-                                                          #   filters | rates | timing | wall
+                                                          #   filters | rates | convergence |
+                                                          #   timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
 
@@ -161,8 +162,11 @@ class MemorySink:
         return {c: a[:, j] for j, c in enumerate(self.columns)}
 
 
-def run_lockstep(doc: dict, design: str, controller: str, rate_hz: float = 1000.0):
-    """§8 in lockstep against the in-thread emulator; returns (summary, columns)."""
+def run_lockstep(doc: dict, design: str, controller: str, rate_hz: float = 1000.0,
+                 plant_step_s: float | None = None, integrator: str = "implicit"):
+    """§8 in lockstep against the in-thread emulator; returns (summary, columns).
+
+    ``plant_step_s`` None is the emulator's lockstep default: min(period, 1 ms)."""
     from brakebench.control.loop import ControlLoop, LoopConfig
     from brakebench.device.modbus import ModbusDevice
     from brakebench.device.profile import load_profile
@@ -174,7 +178,8 @@ def run_lockstep(doc: dict, design: str, controller: str, rate_hz: float = 1000.
     prof = load_profile(None, d.limits)
     sink = MemorySink()
     with run_emulator_in_thread(design=design, mode="lockstep", script=doc,
-                                lockstep_period_us=round(1e6 / rate_hz)) as emu:
+                                lockstep_period_us=round(1e6 / rate_hz),
+                                plant_step_s=plant_step_s, integrator=integrator) as emu:
         dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=5.0)
         cyc = CycleConfig(d, controller, ControlParams(tau_max_nm=prof.effective_torque_max_nm),
                           prof.torque_constant_nm_per_a, prof.current_max_a)
@@ -204,19 +209,94 @@ def normal_force_error(cols, normal=(-1.0, 0.0)) -> float:
     return float(np.sqrt(np.mean((push_in[inside] - push_out[inside]) ** 2)))
 
 
-def bench_rates() -> None:
+#: the §8 figures: summary key (or derived), column title, decimals, what counts as converged
+FIGURES = (
+    ("max_gamma_deg", "max γ [°]", 1, 0.5),
+    ("stuck_s", "stuck in PFC [s]", 3, 0.01),
+    ("stuck_moving_s", "stuck while moving [s]", 3, 0.01),
+    ("max_penetration_mm", "max penetration [mm]", 3, 0.05),
+    ("distance_along_wall_m", "along wall [m]", 3, 0.002),
+    ("normal_force_error_n", "normal-force error RMS [N]", 2, 0.5),
+)
+#: plant steps of the convergence study, coarse to fine; None = the lockstep default (1 ms)
+CONVERGENCE_STEPS = (None, 1e-4, 5e-5, 2.5e-5)
+
+
+def figures(s: dict, cols) -> dict:
+    """The §8 figures of one run (the summary's, the penetration in mm, the force error)."""
+    return {**s, "max_penetration_mm": s["max_penetration_m"] * 1e3,
+            "normal_force_error_n": normal_force_error(cols)}
+
+
+def timed_run(doc, design, controller, rate_hz=1000.0, plant_step_s=None,
+              integrator="implicit") -> tuple[dict, float]:
+    t = time.perf_counter()
+    s, cols = run_lockstep(doc, design, controller, rate_hz, plant_step_s, integrator)
+    return figures(s, cols), time.perf_counter() - t
+
+
+def _step_label(h) -> str:
+    return "1 ms (default)" if h is None else f"{h:g} s"
+
+
+def bench_convergence(cases=(("after", "coercive"),), steps=CONVERGENCE_STEPS) -> None:
+    """Each §8 figure against the plant step (implicit), with the change between the two finest
+    steps (the reference's own convergence), and against the integrator (Karnopp at the
+    coarsest and the finest step)."""
     doc = json.loads(EXAMPLE.read_text())
-    print("\n## Control rate vs accuracy (§8 script, design after, coercive, lockstep)\n")
+    print("\n## §8 figures against the plant step and the integrator (1 kHz, lockstep)\n")
+    head = " | ".join(f"implicit {_step_label(h)}" for h in steps)
+    print(f"| design | controller | figure | {head} | change between the two finest | "
+          f"karnopp {_step_label(steps[0])} | karnopp {_step_label(steps[-1])} | verdict |")
+    print("|---|---|---|" + "---:|" * (len(steps) + 3) + "---|")
+    for design, ctrl in cases:
+        imp, wall = [], []
+        for h in steps:
+            f, w = timed_run(doc, design, ctrl, 1000.0, h, "implicit")
+            imp.append(f)
+            wall.append(w)
+        kar = [timed_run(doc, design, ctrl, 1000.0, h, "karnopp")[0] for h in (steps[0],
+                                                                            steps[-1])]
+        for key, title, nd, tol in FIGURES:
+            vals = [f[key] for f in imp]
+            change = vals[-1] - vals[-2]
+            spread = max(vals[1:]) - min(vals[1:])
+            if abs(change) <= tol and spread <= 2 * tol:
+                verdict = f"converged (±{tol:g}) from {_step_label(steps[1])}"
+            elif abs(change) <= tol:
+                verdict = f"last step within ±{tol:g}; spread {spread:.{nd}f} below 1 ms"
+            else:
+                verdict = f"NOT converged (spread {spread:.{nd}f} below 1 ms)"
+            print(f"| {design} | {ctrl} | {title} | "
+                  + " | ".join(f"{v:.{nd}f}" for v in vals)
+                  + f" | {change:+.{nd}f} | {kar[0][key]:.{nd}f} | {kar[1][key]:.{nd}f}"
+                  f" | {verdict} |")
+        print(f"| {design} | {ctrl} | wall time per run [s] | "
+              + " | ".join(f"{w:.1f}" for w in wall) + " | | | | |")
+        sys.stdout.flush()
+
+
+def bench_rates(plant_step_s: float = 2.5e-5) -> None:
+    """The control rate alone, at one fixed fine plant step (the plant step alone is
+    :func:`bench_convergence`); the error column is against the 1 kHz run at the same step."""
+    doc = json.loads(EXAMPLE.read_text())
+    print(f"\n## Control rate alone (§8 script, after, coercive, lockstep, plant step "
+          f"{plant_step_s:g} s at every rate)\n")
     print("| rate [Hz] | max penetration [mm] | RMS penetration in contact [mm] "
-          "| normal-force error RMS [N] | max γ [°] | stuck [s] |")
-    print("|---:|---:|---:|---:|---:|---:|")
+          "| normal-force error RMS [N] | max γ [°] | stuck [s] | stuck while moving [s] "
+          "| wall time [s] |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
     for rate in (250.0, 500.0, 1000.0, 2000.0):
-        s, cols = run_lockstep(doc, "after", "coercive", rate)
+        t = time.perf_counter()
+        s, cols = run_lockstep(doc, "after", "coercive", rate, plant_step_s)
+        w = time.perf_counter() - t
         pen = cols["penetration_m"]
         inside = pen > 0
         rms_pen = float(np.sqrt(np.mean(pen[inside] ** 2))) if inside.any() else 0.0
         print(f"| {rate:.0f} | {s['max_penetration_m'] * 1e3:.3f} | {rms_pen * 1e3:.3f} "
-              f"| {normal_force_error(cols):.2f} | {s['max_gamma_deg']:.1f} | {s['stuck_s']:.3f} |")
+              f"| {normal_force_error(cols):.2f} | {s['max_gamma_deg']:.1f} | {s['stuck_s']:.3f} "
+              f"| {s['stuck_moving_s']:.3f} | {w:.1f} |")
+        sys.stdout.flush()
 
 
 # ------------------------------------------------------------------------------ timing
@@ -254,15 +334,17 @@ def bench_timing(seconds: float, keep_awake: bool = False) -> None:
 def bench_wall(fig_dir: Path | None) -> None:
     doc = json.loads(EXAMPLE.read_text())
     print("\n## §8 wall following (examples/wall_following.json, lockstep emulator over TCP)\n")
-    print("| design | controller | max γ [°] (paper 65.8) | stuck in PFC [s] | max penetration "
-          "[mm] | along wall [m] | normal-force error RMS [N] | reference forces used |")
-    print("|---|---|---:|---:|---:|---:|---:|---|")
+    print("| design | controller | max γ [°] (paper 65.8) | stuck in PFC [s] | stuck while "
+          "moving [s] | max penetration [mm] | along wall [m] | normal-force error RMS [N] "
+          "| reference forces used |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---|")
     runs = {}
     for design in ("after", "before"):
         for ctrl in ("passive", "approximation", "coercive"):
             s, cols = run_lockstep(doc, design, ctrl)
             runs[(design, ctrl)] = (s, cols)
             print(f"| {design} | {ctrl} | {s['max_gamma_deg']:.1f} | {s['stuck_s']:.3f} | "
+                  f"{s['stuck_moving_s']:.3f} | "
                   f"{s['max_penetration_m'] * 1e3:.3f} | {s['distance_along_wall_m']:.3f} | "
                   f"{normal_force_error(cols):.2f} | {' '.join(s['reference_forces_used'])} |")
             sys.stdout.flush()
@@ -328,15 +410,20 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "wake", "filters", "rates", "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "wake", "filters", "rates", "convergence",
+                                       "timing", "wall"))
+    ap.add_argument("--all-rows", action="store_true",
+                    help="convergence: all six §8 rows (default: after/coercive only)")
+    ap.add_argument("--rate-plant-step-s", type=float, default=2.5e-5,
+                    help="rates: the fixed plant step (default 2.5e-5 s)")
     ap.add_argument("--seconds", type=float, default=60.0, help="timing: seconds per case")
     ap.add_argument("--figures", type=Path, default=None, help="wall: write PNGs here")
     ap.add_argument("--keep-awake", action="store_true",
                     help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "wake", "filters", "rates", "wall",
-                                              "timing"]
+    sections = [args.only] if args.only else ["compute", "wake", "filters", "rates",
+                                              "convergence", "wall", "timing"]
     for s in sections:
         if s == "compute":
             bench_compute()
@@ -345,7 +432,12 @@ def main() -> None:
         elif s == "filters":
             bench_filters()
         elif s == "rates":
-            bench_rates()
+            bench_rates(args.rate_plant_step_s)
+        elif s == "convergence":
+            cases = ([(d, c) for d in ("after", "before")
+                      for c in ("passive", "approximation", "coercive")] if args.all_rows
+                     else [("after", "coercive")])
+            bench_convergence(cases)
         elif s == "wall":
             bench_wall(args.figures)
         else:

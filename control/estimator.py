@@ -39,6 +39,43 @@ class VelocityFilter:
                              f" got {self.window!r}")
 
 
+    @property
+    def spec(self) -> str:
+        """The ``kind:param`` text form (``diff``, ``window:4``, ``lowpass:150``)."""
+        if self.kind == "diff":
+            return "diff"
+        if self.kind == "window":
+            return f"window:{self.window}"
+        return f"lowpass:{self.cutoff_hz:g}"
+
+
+def parse_velocity_filter(text: str) -> VelocityFilter:
+    """``diff``, ``window:N`` (samples) or ``lowpass:HZ`` (cut-off); ValueError names the field.
+
+    A kind without its parameter takes the default parameter (``lowpass`` = ``lowpass:150``).
+    """
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError("velocity_filter: need diff, window:N or lowpass:HZ, got "
+                         f"{text!r}")
+    kind, _, param = text.strip().partition(":")
+    if kind not in FILTER_KINDS:
+        raise ValueError(f"velocity_filter.kind: must be one of {list(FILTER_KINDS)},"
+                         f" got {kind!r}")
+    if not param:
+        return VelocityFilter(kind=kind)
+    if kind == "diff":
+        raise ValueError(f"velocity_filter: diff takes no parameter, got {text!r}")
+    try:
+        if kind == "window":
+            return VelocityFilter(kind=kind, window=int(param))
+        return VelocityFilter(kind=kind, cutoff_hz=float(param))
+    except ValueError as exc:
+        if "velocity_filter" in str(exc):
+            raise
+        raise ValueError(f"velocity_filter: {kind} needs a number after ':', got "
+                         f"{param!r}") from None
+
+
 class VelocityEstimator:
     """Velocities of n channels (rad/s) from angle samples (rad) stamped with plant time (s)."""
 

@@ -24,8 +24,18 @@ for the emulator, the operator's hand script and the plant fidelity. It is a JSO
       },
       "fidelity": {"level": "rigid", "brake_lag": false, "encoder_quantisation": true,
                    "sensor_noise": false},
-      "seed": 0
+      "seed": 0,
+      "plant_step_s": 1e-4,                   # emulator's internal plant step (default: its own)
+      "integrator": "implicit",               # implicit | karnopp (emulator dry friction)
+      "velocity_filter": "lowpass:150",       # diff | window:N | lowpass:HZ (the default)
+      "accuracy": "reference"                 # preset of the three above: fast|default|reference
     }
+
+With no ``fidelity``, the level is chosen from the scene: ``rigid`` when there are walls (the
+brakes must be able to stop the handle), ``kinematic`` otherwise; the choice is recorded
+(``Experiment.fidelity_source`` = ``"automatic"``). An explicit ``kinematic`` with walls is
+refused: under ``kinematic`` the handle follows the hand target through the brakes, so a wall
+would only be drawn, never displayed, and every §8 figure would be meaningless.
 
 Every segment may carry ``press_n`` (a constant pressing force added to the impedance pull,
 newtons, [Fx, Fy]). ``follow_wall`` moves the hand target along ``direction`` while pressing.
@@ -42,6 +52,21 @@ from typing import Any
 from .errors import BrakebenchError
 
 CONTROLLERS = ("passive", "approximation", "coercive")
+INTEGRATORS = ("implicit", "karnopp")  #: the emulator's dry-friction integrators
+PLANT_STEP_RANGE_S = (1e-7, 1e-2)
+
+#: ``accuracy`` presets: one point on each speed-accuracy trade. A knob the document (or the
+#: command line) sets explicitly wins over the preset. ``default`` leaves every knob at the
+#: emulator's and the loop's defaults (lockstep plant step min(period, 1 ms), realtime 0.25 ms).
+#: ``reference`` is the plant step at which the §8 figures have converged (docs/control.md,
+#: "Convergence"); ``fast`` the coarsest step the lockstep emulator runs (one per period up to
+#: 1 ms) in both modes.
+ACCURACY_PRESETS: dict[str, dict[str, Any]] = {
+    "fast": {"plant_step_s": 1e-3, "integrator": "implicit", "velocity_filter": "lowpass:150"},
+    "default": {},
+    "reference": {"plant_step_s": 1e-5, "integrator": "implicit",
+                  "velocity_filter": "lowpass:150"},
+}
 FIDELITY_LEVELS = ("kinematic", "rigid")
 SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall")
 
@@ -213,6 +238,34 @@ class HandScript:
         return t
 
 
+    def motion_intervals(self) -> tuple[tuple[float, float], ...]:
+        """Script-time intervals [s] in which the target moves (every segment but ``hold``).
+
+        A handle at rest during a hold is where the hand wants it, not stuck: the stuck time
+        that counts only these intervals does not depend on how the handle comes to rest.
+        """
+        out = []
+        t = 0.0
+        pos = self.start_m
+        for s in self.segments:
+            if s.kind == "line":
+                d = math.dist(pos, s.to_m) / s.speed_m_per_s
+                pos = s.to_m
+            elif s.kind == "circle":
+                d = abs(s.turns) * 2 * math.pi * s.radius_m / s.speed_m_per_s
+            elif s.kind == "follow_wall":
+                d = s.duration_s
+                pos = (pos[0] + s.direction[0] * s.speed_m_per_s * s.duration_s,
+                       pos[1] + s.direction[1] * s.speed_m_per_s * s.duration_s)
+            else:
+                t += s.duration_s
+                continue
+            if d > 0 and (s.kind != "follow_wall" or s.speed_m_per_s > 0):
+                out.append((t, t + d))
+            t += d
+        return tuple(out)
+
+
 def parse_hand(d: Any, path: str = "hand.") -> HandScript:
     d = _only(d, {"start_m", "stiffness_n_per_m", "damping_ns_per_m", "segments"}, path)
     segs = d.get("segments", [])
@@ -264,6 +317,12 @@ class Experiment:
     hand: HandScript | None = None
     fidelity: Fidelity = field(default_factory=Fidelity)
     seed: int = 0
+    #: "experiment" when the document gives ``fidelity``, "automatic" when chosen from the scene
+    fidelity_source: str = "experiment"
+    plant_step_s: float | None = None  #: None: the emulator's default
+    integrator: str | None = None  #: None: the emulator's default (implicit)
+    velocity_filter: str | None = None  #: ``kind:param``; None: the loop's (lowpass:150)
+    accuracy: str | None = None  #: the preset the knobs came from (ACCURACY_PRESETS), if any
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -272,7 +331,8 @@ class Experiment:
 def parse_experiment(d: Any) -> Experiment:
     """Validate an experiment document (see the module docstring)."""
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
-                  "fidelity", "seed", "description"}, "")
+                  "fidelity", "seed", "description", "plant_step_s", "integrator",
+                  "velocity_filter", "accuracy"}, "")
     name = d.get("name", "experiment")
     if not isinstance(name, str) or not 0 < len(name) <= 200:
         raise ExperimentError("name", "must be a string of 1 to 200 characters")
@@ -298,6 +358,31 @@ def parse_experiment(d: Any) -> Experiment:
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise ExperimentError("seed", f"must be an integer in [0, 2**32), got {seed!r}")
     default_duration = hand.duration_s if hand is not None and hand.duration_s > 0 else None
+    parsed_walls = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+    if "fidelity" in d:
+        fidelity, fidelity_source = parse_fidelity(d["fidelity"]), "experiment"
+    else:
+        fidelity = Fidelity(level="rigid" if parsed_walls else "kinematic")
+        fidelity_source = "automatic"
+    check_fidelity(fidelity, parsed_walls)
+    accuracy = d.get("accuracy")
+    if accuracy is not None:
+        if accuracy not in ACCURACY_PRESETS:
+            raise ExperimentError("accuracy", f"must be one of {list(ACCURACY_PRESETS)}, got "
+                                  f"{accuracy!r}")
+        d = {**ACCURACY_PRESETS[accuracy], **{k: v for k, v in d.items() if v is not None}}
+    integrator = d.get("integrator")
+    if integrator is not None and integrator not in INTEGRATORS:
+        raise ExperimentError("integrator",
+                              f"must be one of {list(INTEGRATORS)}, got {integrator!r}")
+    vf = d.get("velocity_filter")
+    if vf is not None:
+        from .estimator import parse_velocity_filter
+
+        try:
+            vf = parse_velocity_filter(vf).spec
+        except ValueError as exc:
+            raise ExperimentError("velocity_filter", str(exc).split(": ", 1)[-1]) from None
     return Experiment(
         name=name,
         design=design,
@@ -305,8 +390,24 @@ def parse_experiment(d: Any) -> Experiment:
         control_rate_hz=_num(d, "control_rate_hz", "", *CONTROL_RATE_RANGE_HZ, "Hz",
                              default=1000.0),
         duration_s=_num(d, "duration_s", "", *DURATION_RANGE_S, "s", default=default_duration),
-        walls=tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls)),
+        walls=parsed_walls,
         hand=hand,
-        fidelity=parse_fidelity(d.get("fidelity", {})),
+        fidelity=fidelity,
         seed=seed,
+        fidelity_source=fidelity_source,
+        plant_step_s=(None if d.get("plant_step_s") is None else
+                      _num(d, "plant_step_s", "", *PLANT_STEP_RANGE_S, "s")),
+        integrator=integrator,
+        velocity_filter=vf,
+        accuracy=accuracy,
     )
+
+
+def check_fidelity(fidelity: Fidelity, walls) -> None:
+    """Refuse a scene that needs more than its fidelity: walls under ``kinematic``."""
+    if walls and fidelity.level == "kinematic":
+        raise ExperimentError(
+            "fidelity.level",
+            f"kinematic cannot display walls ({len(walls)} given): the handle follows the hand "
+            "target through the brakes; use rigid, or leave fidelity out (rigid is chosen "
+            "for a scene with walls)")

@@ -15,7 +15,7 @@ reported next to them (see :class:`Analysis`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -129,6 +129,31 @@ class PoseFME:
         return self.status == 0
 
 
+#: Link lengths (largest) outside [2**-SAFE_EXP, 2**SAFE_EXP] m are rescaled before the
+#: direction-only computations: the division-free numerators are degree-8 polynomials in the
+#: lengths, which overflow above ~1e38 m and underflow below ~1e-38 m. β depends only on
+#: length ratios, and a power-of-two scale is exact, so the result is unchanged bit for bit.
+SAFE_EXP = 20
+
+
+def _unit_scale(design: Design, points) -> tuple[Design, np.ndarray, int]:
+    """``design`` and ``points`` times 2**e with the largest length near 1 m (when needed)."""
+    pts = np.asarray(points, dtype=float)
+    e = -math.frexp(max(design.l_m))[1]
+    if abs(e) <= SAFE_EXP:
+        return design, pts, 0
+    scaled = replace(design, l_m=tuple(math.ldexp(v, e) for v in design.l_m))
+    return scaled, np.ldexp(pts, e), e
+
+
+def _mark_nonfinite_nan(status: np.ndarray, *arrays: np.ndarray) -> None:
+    """A NaN/inf input gets NaN indices (flagged NONFINITE), not those of a substitute pose."""
+    bad = (status & Status.NONFINITE) != 0
+    if bad.any():
+        for a in arrays:
+            a[bad] = np.nan
+
+
 def _combine_status(reach: np.ndarray, jac: np.ndarray) -> np.ndarray:
     # At an unreachable pose the Jacobian flags describe a clipped, fictitious pose: report only
     # the reachability reason there.
@@ -136,13 +161,19 @@ def _combine_status(reach: np.ndarray, jac: np.ndarray) -> np.ndarray:
 
 
 def fme_at_points(design: Design, points) -> PoseFME:
-    """Joint angles, unit reference forces and regions at handle positions (N×2, metres)."""
+    """Joint angles, unit reference forces and regions at handle positions (N×2, metres).
+
+    A non-finite point is flagged NONFINITE and its angles, forces and regions are NaN.
+    """
+    design, points, _ = _unit_scale(design, points)
     t = pose_trig(design, points)
     bc = brake_columns(design, t)
     forces = _unit_from_columns(bc)
     status = _combine_status(t.status, bc.status)
     regions = regions_from_angles(reference_angles(forces))
-    return PoseFME(theta=t.theta(), status=status, unit_forces=forces, regions=regions)
+    theta = t.theta()
+    _mark_nonfinite_nan(status, theta, forces, regions.beta_rad, regions.start_rad)
+    return PoseFME(theta=theta, status=status, unit_forces=forces, regions=regions)
 
 
 @dataclass(frozen=True, slots=True)
@@ -189,6 +220,7 @@ def point_indices(design: Design, points) -> PointIndices:
 
 
 def _point_indices(design: Design, points) -> PointIndices:
+    design, points, e = _unit_scale(design, points)
     t = pose_trig(design, points)
     bc = brake_columns(design, t)
     status = _combine_status(t.status, bc.status)
@@ -199,8 +231,10 @@ def _point_indices(design: Design, points) -> PointIndices:
     P_a = 2.0 * (g0 * g0 + g1 * g1 + g2 * g2 + g3 * g3)
     P_f = np.maximum(np.maximum(g0, g1), np.maximum(g2, g3))
     beta_min = np.minimum(np.minimum(g0, g1), np.minimum(g2, g3))
+    _mark_nonfinite_nan(status, P_a, P_f, beta_min)
     return PointIndices(status=status, P_a=P_a, P_f=P_f, beta_min=beta_min,
-                        reach_excess_m=t.reach_excess_m)
+                        reach_excess_m=t.reach_excess_m if e == 0 else np.ldexp(
+                            t.reach_excess_m, -e))
 
 
 @dataclass(frozen=True, slots=True)
@@ -232,13 +266,21 @@ def count_reasons(status: np.ndarray) -> dict[str, int]:
     return reasons
 
 
-def analyze_points(design: Design, points) -> Analysis:
+def analyze_points(design: Design, points, weights=None) -> Analysis:
     """Table I quantities of ``design`` over handle positions (m×2, metres).
 
     The means are over the valid points; ``invalid`` (and ``invalid_by_reason``) say how many
-    points were excluded and why — they are never silently dropped.
+    points were excluded and why — they are never silently dropped. ``weights`` (m,), e.g.
+    quadrature weights from :func:`brakebench.control.workspace.volume_from_spec`, turn the
+    plain mean of Eqs. (7) and (9) into a weighted one (renormalised over the valid points).
     """
     pi = point_indices(design, points)
+    if weights is not None:
+        w = np.asarray(weights, dtype=float)
+        if w.shape != pi.status.shape or not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError(f"weights: need {pi.status.size} finite weights >= 0, got shape "
+                             f"{w.shape}")
+        return _weighted_analysis(pi, w)
     valid = pi.status == 0
     n_valid = int(np.count_nonzero(valid))
     all_valid = n_valid == valid.size
@@ -297,3 +339,21 @@ def max_beta_histogram(P_f, bin_deg: float = 10.0) -> tuple[np.ndarray, np.ndarr
     edges = np.minimum(np.arange(n + 1) * bin_deg, 180.0)
     counts, _ = np.histogram(v, bins=edges)
     return edges, counts
+
+
+def _weighted_analysis(pi: PointIndices, w: np.ndarray) -> Analysis:
+    valid = pi.status == 0
+    n_valid = int(np.count_nonzero(valid))
+    P_a = np.where(valid, pi.P_a, np.nan)
+    P_f = np.where(valid, pi.P_f, np.nan)
+    wv = np.where(valid, w, 0.0)
+    total = float(wv.sum())
+    if n_valid and total > 0:
+        gpa = float(np.dot(wv, np.where(valid, pi.P_a, 0.0)) / total)
+        gpf = float(np.dot(wv, np.where(valid, pi.P_f, 0.0)) / total)
+        bmin, bmax = float(pi.beta_min[valid].min()), float(pi.P_f[valid].max())
+    else:
+        gpa = gpf = bmin = bmax = float("nan")
+    return Analysis(m=int(valid.size), invalid=int(valid.size - n_valid),
+                    invalid_by_reason=count_reasons(pi.status), GP_a=gpa, GP_f=gpf,
+                    beta_min_rad=bmin, beta_max_rad=bmax, P_f=P_f, P_a=P_a)

@@ -193,7 +193,11 @@ def pose_trig(design: Design, p) -> PoseTrig:
     vx, vy = _unit(cx, cy)
     c2, s2, bad2 = _elbow(vx, vy, rc, l2, l4, -side)  # opposite side: the working mode
     c24, s24 = _unit(cx - l2 * c2, cy - l2 * s2)
-    bad1 &= ~nonfinite
+    # The fold |P| = 0 with l1 = l5 is reachable (link 3 folded back onto link 1, A anywhere
+    # on its circle): a serial singularity with an undetermined pose, not an unreachable point.
+    fold = (r == 0.0) & (abs(l1 - l5) <= 1e-12 * max(l1, l5)) & ~nonfinite
+    bad1 &= ~nonfinite & ~fold
+    status[fold] |= Status.SERIAL_SINGULAR
     status[bad1] |= Status.UNREACHABLE_CHAIN1
     status[bad2 & ~nonfinite & ~bad1] |= Status.UNREACHABLE_CHAIN2
     excess = (np.maximum(0.0, np.maximum(r - (l1 + l5), abs(l1 - l5) - r))

@@ -50,7 +50,7 @@ from brakebench.device.protocol import RELEASE, BrakeCommand, Device, DeviceErro
 from brakebench.device.registers import FaultBits, StatusBits
 
 from .cycle import CycleConfig, CycleResult, compute_cycle, sensor_finite
-from .estimator import VelocityEstimator, VelocityFilter
+from .estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
 from .experiment import Experiment, Wall
 from .fme import LABELS
 from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabulary
@@ -399,6 +399,11 @@ class ControlLoop:
             return "failing", reasons_fail + reasons_deg
         return ("degraded" if reasons_deg else "ok"), reasons_deg
 
+    @property
+    def fresh_cycles(self) -> int:
+        """Consecutive cycles with a new, healthy sample (arming needs 3)."""
+        return self._fresh_cycles
+
     def status(self) -> dict[str, Any]:
         t = self.timing(window=int(self.cfg.rate_hz * STATUS_WINDOW_S))
         f = self._last_frame
@@ -622,9 +627,9 @@ class ControlLoop:
                     if why is not None:
                         raise LoopRefused(f"{name}: {why}")
                 if name == "start":
-                    exp_id, exp = r.args
+                    exp_id, exp, *rest = r.args
                     self._go("start")
-                    self._begin_experiment(exp_id, exp)
+                    self._begin_experiment(exp_id, exp, rest[0] if rest else None)
                 else:
                     self._go("arm")
                 self._est.reset()
@@ -666,15 +671,29 @@ class ControlLoop:
             r.finish(error=LoopRefused(f"{name}: {type(exc).__name__}: {exc}"))
 
     # -- experiments
-    def _begin_experiment(self, exp_id: str, exp: Experiment) -> None:
+    def _begin_experiment(self, exp_id: str, exp: Experiment, numerics: dict | None = None
+                          ) -> None:
+        """``numerics``: what the bench resolved for this run (plant step, integrator, fidelity
+        and their sources), recorded in the metadata and the summary."""
         self.walls = tuple(exp.walls)
         self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
+        vf = self.cfg.velocity_filter
+        if exp.velocity_filter is not None:
+            vf = parse_velocity_filter(exp.velocity_filter)
+        if vf != self._est.cfg:  # the start resets the estimator anyway: a new one is the same
+            self._est = VelocityEstimator(vf, n=4)
+        numerics = {**(numerics or {}), "velocity_filter": vf.spec,
+                    "velocity_filter_source": ("experiment" if exp.velocity_filter is not None
+                                               else "bench"),
+                    "control_rate_hz": self.cfg.rate_hz}
         run = ExperimentRun(exp_id, exp, overruns0=self.overruns, cycles0=self.cycles)
+        run.numerics = numerics
         if self.sink is not None:
             run.log_path = self.sink.begin(exp_id, {"experiment": exp.to_dict(),
                                                     "columns": list(LOG_COLUMNS),
                                                     "rate_hz": self.cfg.rate_hz,
-                                                    "mode": self.cfg.mode})
+                                                    "mode": self.cfg.mode,
+                                                    "numerics": numerics})
         self.run = run
         if self.on_experiment_start is not None:
             f = self._last_frame
@@ -704,6 +723,7 @@ class ControlLoop:
             "controller": run.experiment.controller,
             "max_gamma_deg": math.degrees(run.max_gamma_rad),
             "stuck_s": run.stuck_s,
+            "stuck_moving_s": run.stuck_moving_s,
             "max_penetration_m": run.max_penetration_m,
             "distance_along_wall_m": run.distance_along_wall_m,
             "achieved_rate_hz": cycles / dur if dur > 0 else 0.0,  # control cycles / plant s
@@ -713,6 +733,7 @@ class ControlLoop:
             "reference_forces_used": sorted(run.seen, key=LABELS.index),
             "log_path": run.log_path,
             "mode": self.cfg.mode,
+            "numerics": run.numerics,
         }
         self.last_summary = summary
         self.summaries[run.experiment_id] = summary

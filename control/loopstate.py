@@ -86,6 +86,14 @@ class ExperimentRun:
     stop_status: str | None = None
     stop_reason: str = ""
     seen: set = field(default_factory=set)  # reference-force labels used
+    numerics: dict = field(default_factory=dict)  # knobs in force (metadata and summary)
+    #: stuck time counted only while the hand script moves its target (see account)
+    stuck_moving_s: float = 0.0
+    motion: tuple = ()  # the hand script's motion intervals (HandScript.motion_intervals)
+
+    def __post_init__(self) -> None:
+        if self.experiment.hand is not None:
+            self.motion = self.experiment.hand.motion_intervals()
 
 
 def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
@@ -101,6 +109,11 @@ def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
     if (d.pfc and speed < 10 * p.handle_speed_eps_m_per_s
             and math.hypot(*frame.force_n) >= p.hand_force_eps_n):
         run.stuck_s += dt  # held in a pseudo friction cone against the hand's push
+        t = run.t_s
+        for t0, t1 in run.motion:  # ... while the hand tries to move it (not in a hold)
+            if t0 < t <= t1:
+                run.stuck_moving_s += dt
+                break
     if d.active:
         for j in range(8):
             if d.active >> j & 1:

@@ -10,6 +10,21 @@ A volume is described by a small JSON document (or a built-in name)::
 Grids include their ends. ``table1`` is the project's reading of the paper's (unstated) volume:
 the polar sector centred on +x, r ∈ [0.35, 0.50] m in 31 radii × angle ∈ [−61°, +61°] in 123
 angles, m = 3813 points.
+
+**What GP over a volume means** (the optional ``"weights"`` of a grid volume):
+
+* ``"points"`` (default, the paper's Eqs. 7 and 9): the plain mean over the given points.
+  On an end-inclusive grid it over-weights the boundary rows, so as an estimate of the mean
+  over the region its error falls only as 1/n.
+* ``"trapezoid"``: the same points with composite-trapezoid weights along each grid axis (the
+  end rows at half weight): the mean over the region (uniform in the grid's own coordinates —
+  r and angle for ``polar``, x and y for ``rect``), error O(1/n²) where the indices are smooth.
+* ``"gauss"``: Gauss–Legendre nodes and weights (``numpy.polynomial.legendre.leggauss``) with
+  the same number of nodes per axis, inside the same ranges: the same integral mean; the nodes
+  are not the grid's points.
+
+``polygon`` and ``points`` volumes have only ``"points"``. The two definitions differ by the
+boundary weighting (table1: 1.3e-3 relative); both converge to the integral mean.
 """
 
 from __future__ import annotations
@@ -64,27 +79,71 @@ def _point_array(v: Any, key: str) -> np.ndarray:
     return arr
 
 
-def points_from_spec(spec: dict[str, Any]) -> np.ndarray:
-    """Grid points (m, 2) in metres for a volume document."""
+WEIGHTS = ("points", "trapezoid", "gauss")
+
+
+def axis_nodes(lo: float, hi: float, n: int, weights: str = "points"
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Nodes on [lo, hi] and their weights (summing to 1) for one grid axis."""
+    if weights == "gauss":
+        x, w = np.polynomial.legendre.leggauss(n)
+        return lo + (hi - lo) * (x + 1.0) / 2.0, w / 2.0
+    x = np.linspace(lo, hi, n)
+    if weights == "points" or n == 1:
+        return x, np.full(n, 1.0 / n)
+    w = np.full(n, 1.0)
+    w[0] = w[-1] = 0.5  # composite trapezoid on equal spacing
+    return x, w / w.sum()
+
+
+def _weights_kind(spec: dict) -> str:
+    w = spec.get("weights", "points")
+    if w not in WEIGHTS:
+        raise WorkspaceError(f"weights: must be one of {list(WEIGHTS)}, got {w!r}")
+    if w != "points" and spec.get("kind") not in ("polar", "rect"):
+        raise WorkspaceError(f"weights: {w!r} needs a polar or rect grid; a {spec.get('kind')} "
+                             "volume has only 'points'")
+    return w
+
+
+def volume_from_spec(spec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray | None]:
+    """Points (m, 2) and their weights (m,) summing to 1, or None for the plain mean."""
     if not isinstance(spec, dict):
         raise WorkspaceError("workspace: must be a JSON object")
     kind = spec.get("kind")
+    wk = _weights_kind(spec)
     if kind == "polar":
         r0, r1 = _pair(spec, "r_m", positive=True)
         a0, a1 = _pair(spec, "angle_deg")
         nr, na = _count(spec, "n_r"), _count(spec, "n_angle")
         _check_size(nr * na)
-        r = np.linspace(r0, r1, nr)
-        a = np.radians(np.linspace(a0, a1, na))
+        r, wr = axis_nodes(r0, r1, nr, wk)
+        a, wa = axis_nodes(math.radians(a0), math.radians(a1), na, wk)
+        if wk == "points":  # the historical construction, bit for bit
+            a = np.radians(np.linspace(a0, a1, na))
         rr, aa = np.meshgrid(r, a, indexing="ij")
-        return np.stack([(rr * np.cos(aa)).ravel(), (rr * np.sin(aa)).ravel()], axis=1)
+        pts = np.stack([(rr * np.cos(aa)).ravel(), (rr * np.sin(aa)).ravel()], axis=1)
+        return pts, None if wk == "points" else np.outer(wr, wa).ravel()
     if kind == "rect":
         x0, x1 = _pair(spec, "x_m")
         y0, y1 = _pair(spec, "y_m")
         nx, ny = _count(spec, "nx"), _count(spec, "ny")
         _check_size(nx * ny)
-        xx, yy = np.meshgrid(np.linspace(x0, x1, nx), np.linspace(y0, y1, ny), indexing="ij")
-        return np.stack([xx.ravel(), yy.ravel()], axis=1)
+        x, wx = axis_nodes(x0, x1, nx, wk)
+        y, wy = axis_nodes(y0, y1, ny, wk)
+        xx, yy = np.meshgrid(x, y, indexing="ij")
+        pts = np.stack([xx.ravel(), yy.ravel()], axis=1)
+        return pts, None if wk == "points" else np.outer(wx, wy).ravel()
+    return points_from_spec(spec), None
+
+
+def points_from_spec(spec: dict[str, Any]) -> np.ndarray:
+    """Grid points (m, 2) in metres for a volume document (``weights`` placement included)."""
+    if not isinstance(spec, dict):
+        raise WorkspaceError("workspace: must be a JSON object")
+    kind = spec.get("kind")
+    if kind in ("polar", "rect"):
+        return volume_from_spec(spec)[0]
     if kind == "polygon":
         verts = _point_array(spec.get("vertices_m"), "vertices_m")
         if verts.shape[0] < 3:
@@ -116,6 +175,33 @@ def points_from_spec(spec: dict[str, Any]) -> np.ndarray:
 def _check_size(n: int) -> None:
     if n > MAX_POINTS:
         raise WorkspaceError(f"workspace: {n} points exceeds the limit of {MAX_POINTS}")
+
+
+def load_volume(spec: str | Path, weights: str | None = None
+                ) -> tuple[str, np.ndarray, np.ndarray | None]:
+    """:func:`load_workspace` with the volume's weights (None: the plain mean, Eq. 7).
+
+    ``weights`` overrides the document's ``"weights"`` (a grid volume only).
+    """
+    s = str(spec)
+    doc = None
+    if s in BUILTIN_WORKSPACES:
+        doc, name = dict(BUILTIN_WORKSPACES[s]), s
+    elif Path(s).suffix.lower() == ".json" and Path(s).is_file():
+        try:
+            doc = json.loads(Path(s).read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise WorkspaceError(f"workspace {s!r}: cannot read ({exc})") from None
+        name = Path(s).stem
+    if doc is None or not isinstance(doc, dict):
+        if weights not in (None, "points"):
+            raise WorkspaceError(f"weights: {weights!r} needs a polar or rect grid volume")
+        name, pts = load_workspace(spec)
+        return name, pts, None
+    if weights is not None:
+        doc = {**doc, "weights": weights}
+    pts, w = volume_from_spec(doc)
+    return name, pts, w
 
 
 def load_workspace(spec: str | Path) -> tuple[str, np.ndarray]:

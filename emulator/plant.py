@@ -156,7 +156,13 @@ class Plant:
 
     # -- helpers --------------------------------------------------------------------------
     def torque_capacity(self, current_a) -> tuple[float, float, float, float]:
-        """Brake torque [N m] for coil currents [A]: proportional, saturating, magnitude only."""
+        """Brake torque [N m] for coil currents [A]: proportional, saturating, magnitude only.
+
+        A NaN or infinite current is refused: min() would pass a NaN through, and with the
+        brake lag that NaN would stay in the torque state for good.
+        """
+        if not all(map(math.isfinite, current_a)):
+            raise ValueError(f"command.current_a: must be finite amperes, got {current_a!r}")
         return tuple(
             min(kt * abs(i), tm) for kt, i, tm in zip(self._kt, current_a, self._tmax, strict=True)
         )  # type: ignore[return-value]

@@ -20,7 +20,6 @@ from brakebench.control.experiment import (
     HandScript,
     Wall,
     parse_experiment,
-    parse_fidelity,
     parse_hand,
 )
 
@@ -40,15 +39,10 @@ def scene_from_dict(doc: Any) -> Scene:
         raise ExperimentError("script", "must be a JSON object (an experiment or a hand script)")
     if "start_m" in doc:
         return Scene(hand=parse_hand(doc), fidelity=Fidelity(level="kinematic"))
-    exp = parse_experiment(doc)
-    fid = (
-        exp.fidelity
-        if "fidelity" in doc
-        else parse_fidelity({"level": "rigid" if exp.walls else "kinematic"})
-    )
+    exp = parse_experiment(doc)  # resolves an absent fidelity; refuses walls under kinematic
     return Scene(
         hand=exp.hand,
-        fidelity=fid,
+        fidelity=exp.fidelity,
         walls=exp.walls,
         seed=exp.seed,
         design=exp.design,

@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from brakebench.control.design import Design, load_design
-from brakebench.control.experiment import Fidelity, HandScript, parse_fidelity
+from brakebench.control.experiment import Fidelity, HandScript, check_fidelity, parse_fidelity
 from brakebench.device import registers as R
 
 from .modbus_tcp import ModbusServerProtocol
@@ -91,6 +91,7 @@ def build_rig(
         if fidelity is None
         else (fidelity if isinstance(fidelity, Fidelity) else parse_fidelity(fidelity))
     )
+    check_fidelity(fid, scene.walls)  # an override may not drop below what the scene needs
     if seed is not None:
         scene = Scene(scene.hand, fid, scene.walls, seed, scene.design, scene.control_rate_hz)
     if integrator not in INTEGRATORS:

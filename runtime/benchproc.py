@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import os
 import re
 import signal
@@ -27,13 +28,21 @@ import sys
 import threading
 import time
 import traceback
+from dataclasses import asdict
 from multiprocessing.connection import Listener
 from pathlib import Path
 from typing import Any
 
 from brakebench.control.cycle import CycleConfig
 from brakebench.control.design import Design, design_from_dict, load_design
-from brakebench.control.experiment import ExperimentError, parse_experiment, parse_wall
+from brakebench.control.estimator import VelocityFilter, parse_velocity_filter
+from brakebench.control.experiment import (
+    ExperimentError,
+    Fidelity,
+    check_fidelity,
+    parse_experiment,
+    parse_wall,
+)
 from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
 from brakebench.device.profile import load_profile
@@ -98,6 +107,37 @@ def set_emulator_priority(pid: int, priority: str) -> dict:
     return {"policy": "normal"}
 
 
+#: Test hooks that stand in for a slow, loaded host (seconds; unset or 0: off):
+#: the bench process's start (before it reports its address), and the loop's first connect.
+START_DELAY_ENV = "BRAKEBENCH_TEST_START_DELAY_S"
+LINK_DELAY_ENV = "BRAKEBENCH_TEST_LINK_DELAY_S"
+
+
+def _env_delay_s(name: str) -> float:
+    try:
+        return max(0.0, float(os.environ.get(name, "0") or 0))
+    except ValueError:
+        return 0.0
+
+
+def _delay_first_connect(dev):
+    """Apply :data:`LINK_DELAY_ENV` to the device's first connect (runs in the loop thread)."""
+    delay = _env_delay_s(LINK_DELAY_ENV)
+    if delay <= 0:
+        return dev
+    connect = dev.connect
+    first = [True]
+
+    def slow_connect(*args, **kwargs):
+        if first[0]:
+            first[0] = False
+            time.sleep(delay)
+        return connect(*args, **kwargs)
+
+    dev.connect = slow_connect
+    return dev
+
+
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -125,6 +165,8 @@ class Bench:
         self._retired = None
         self.log = LogWriter(self.data_dir)
         self.last_started: str | None = None
+        #: the plant the running emulator models: fidelity, plant step, integrator, sources
+        self.plant_numerics: dict = {}
         # lockstep: an emulator started with the first experiment's scene stays frozen while
         # the bench idles, so that experiment can run on it without a restart
         self._fresh_scene = cfg.get("scene") if self.mode == "lockstep" else None
@@ -132,7 +174,9 @@ class Bench:
         params = ControlParams(tau_max_nm=self.profile.effective_torque_max_nm)
         cycle = CycleConfig(self.design, cfg.get("controller", "coercive"), params,
                             self.profile.torque_constant_nm_per_a, self.profile.current_max_a)
-        lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode,
+        vf = parse_velocity_filter(cfg["velocity_filter"]) if cfg.get(
+            "velocity_filter") else VelocityFilter()
+        lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode, velocity_filter=vf,
                           realtime=bool(cfg.get("realtime", True)) and not fake,
                           spin_s=0.0 if fake else 200e-6, spin_min_s=0.0 if fake else 30e-6,
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)))
@@ -157,15 +201,66 @@ class Bench:
             from .emulatorproc import EmulatorProcess
 
             old = self.emulator
+            options, self.plant_numerics = self._plant_numerics(scene_doc)
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
-                                                  self.rate_hz, self.data_dir,
-                                                  self.cfg.get("emulator_options"))
+                                                  self.rate_hz, self.data_dir, options)
             self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
             if self.mode == "realtime":
                 self.emulator_priority = set_emulator_priority(
                     self.emulator.pid, self.cfg.get("emulator_priority", "normal"))
-            return ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
-        return ModbusDevice.from_url(self.rig, self.profile, timeout)
+            return _delay_first_connect(ModbusDevice("127.0.0.1", self.emulator.port,
+                                                     self.profile, timeout))
+        return _delay_first_connect(ModbusDevice.from_url(self.rig, self.profile, timeout))
+
+    def _plant_numerics(self, scene_doc: dict | None) -> tuple[dict, dict]:
+        """The emulator's options for a scene and what they resolve to, with their sources.
+
+        An experiment's ``plant_step_s`` / ``integrator`` take precedence over the bench's
+        ``emulator_options``; the fidelity is the scene's (chosen from its walls when the
+        document gives none), or the emulator's default ``rigid`` without a scene.
+        """
+        options = dict(self.cfg.get("emulator_options") or {})
+        exp = parse_experiment(scene_doc) if scene_doc is not None else None
+        sources = {}
+        for key in ("plant_step_s", "integrator"):
+            val = getattr(exp, key) if exp is not None else None
+            if val is not None:
+                options[key], sources[key] = val, "experiment"
+            else:
+                sources[key] = "bench" if options.get(key) is not None else "default"
+        step = options.get("plant_step_s")
+        if step is None:
+            step = 2.5e-4 if self.mode == "realtime" else 1e-3
+        info = {"plant_step_s": step, "plant_step_source": sources["plant_step_s"],
+                "integrator": options.get("integrator") or "implicit",
+                "integrator_source": sources["integrator"]}
+        if self.mode == "lockstep":  # the emulator splits each period into equal steps <= step
+            period = max(10, round(1e6 / self.rate_hz)) * 1e-6
+            info["plant_step_effective_s"] = period / max(1, math.ceil(period / step - 1e-9))
+        if exp is not None:
+            info["fidelity"] = asdict(exp.fidelity)
+            info["fidelity_source"] = exp.fidelity_source
+        else:
+            info["fidelity"] = asdict(Fidelity())
+            info["fidelity_source"] = "emulator default (no scene)"
+        return options, info
+
+    def _wait_ready(self, what: str, timeout_s: float | None = None) -> None:
+        """Wait until the loop has a link and fresh samples (what arming and a start need).
+
+        A freshly started emulator answers only once the loop's connect and first exchanges
+        have run, which on a loaded host takes a while after the process is up.
+        """
+        timeout_s = float(self.cfg.get("ready_timeout_s", 10.0)) if timeout_s is None \
+            else timeout_s
+        t_end = time.monotonic() + timeout_s
+        while True:
+            if self.loop.status()["rig"]["link_ok"] and self.loop.fresh_cycles >= 3:
+                return
+            if time.monotonic() >= t_end:
+                raise Refused(f"{what}: timed out after {timeout_s:g} s waiting for the link to "
+                              "the rig and fresh sensor data")
+            time.sleep(0.01)
 
     def _swap_rig(self, scene_doc: dict | None) -> None:
         """Restart the emulator with a new scene and hand the loop the new device (idle only)."""
@@ -176,13 +271,7 @@ class Bench:
             old, self._retired = self._retired, None
             if old is not None:
                 old.stop()
-        t_end = time.monotonic() + 10.0
-        while time.monotonic() < t_end:
-            st = self.loop.status()
-            if st["rig"]["link_ok"] and self.loop._fresh_cycles >= 3:  # noqa: SLF001
-                return
-            time.sleep(0.01)
-        raise Refused("the emulator did not deliver fresh samples within 10 s")
+        self._wait_ready("the new emulator")
 
     # -- requests (request thread)
     def handle(self, method: str, args: tuple, kwargs: dict) -> Any:
@@ -259,6 +348,8 @@ class Bench:
         if not isinstance(walls, list):
             raise ExperimentError("walls", "need a list of wall objects")
         parsed = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+        if parsed and self.rig == "emulator":
+            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), parsed)
         self._loop_request("set_walls", parsed)
 
     def rq_set_controller(self, name: str) -> None:
@@ -293,8 +384,25 @@ class Bench:
                 if st is State.ARMED:
                     self._loop_request("disarm")
                 self._swap_rig(doc)
+        elif self.rig == "emulator":
+            # no hand: the experiment runs on the emulator already up; it must model what the
+            # experiment asks for
+            want, _ = self._plant_numerics(doc)
+            for key in ("plant_step_s", "integrator"):
+                if getattr(exp, key) is not None and want[key] != self.plant_numerics.get(key):
+                    raise ExperimentError(key, f"the emulator runs {key} = "
+                                          f"{self.plant_numerics.get(key)!r}; this experiment "
+                                          f"needs {want[key]!r} (give it a hand script, or "
+                                          "restart the bench with that setting)")
+            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), exp.walls)
+        if self.rig != "fake":
+            # every path waits for the link: a fresh emulator (the scene the bench started
+            # with) or a rig that has just reconnected may not have delivered samples yet
+            self._wait_ready("start_experiment")
         self.last_started = experiment_id
-        self._loop_request("start", experiment_id, exp)
+        numerics = dict(self.plant_numerics) if self.rig == "emulator" else {}
+        numerics["rig"] = self.rig
+        self._loop_request("start", experiment_id, exp, numerics)
 
     def rq_stop_experiment(self) -> None:
         self._loop_request("stop")
@@ -360,6 +468,9 @@ def serve(cfg: dict) -> None:
     # was allocated since, and does not pause the loop thread for milliseconds.
     gc.collect()
     gc.freeze()
+    delay = _env_delay_s(START_DELAY_ENV)
+    if delay:
+        time.sleep(delay)
     print(json.dumps({"address": list(listener.address), "pid": os.getpid()}), flush=True)
     stop = threading.Event()
 

@@ -18,6 +18,7 @@ The contract (``docs/control.md``, "The bench process") is kept stable; addition
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import signal
@@ -105,11 +106,19 @@ class BenchClient:
         assert proc.stdin is not None and proc.stdout is not None
         proc.stdin.write(json.dumps(cfg) + "\n")
         proc.stdin.flush()
-        line = _readline_with_timeout(proc, start_timeout_s)
+        if not (math.isfinite(start_timeout_s) and start_timeout_s > 0):
+            raise ValueError(f"start_timeout_s: must be a number > 0 s, got {start_timeout_s!r}")
+        line, timed_out = _readline_with_timeout(proc, start_timeout_s)
         if not line:
-            proc.kill()
-            proc.wait()
-            raise BenchError(f"the bench process did not start (exit code {proc.returncode})")
+            if timed_out:
+                proc.kill()
+                proc.wait()
+                _close_pipes(proc)
+                raise BenchError(f"timed out after {start_timeout_s:g} s waiting for the bench "
+                                 "process to start (raise the start timeout on a slow host)")
+            rc = proc.wait()
+            _close_pipes(proc)
+            raise BenchError(f"the bench process did not start (exit code {rc})")
         msg = json.loads(line)
         if "error" in msg:
             proc.wait(5)
@@ -239,7 +248,12 @@ class BenchClient:
         self.close()
 
 
-def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> str:
+def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> tuple[str, bool]:
+    """The process's first stdout line, and whether the wait timed out (line "" then).
+
+    On a timeout the reader thread is still blocked in readline: the caller kills the
+    process, which ends that read with EOF, and :func:`_close_pipes` joins the thread.
+    """
     out: list[str] = []
 
     def reader() -> None:
@@ -249,4 +263,20 @@ def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> str:
     t = threading.Thread(target=reader, daemon=True)
     t.start()
     t.join(timeout_s)
-    return out[0] if out else ""
+    proc._brakebench_reader = t  # type: ignore[attr-defined]  # joined by _close_pipes
+    if out:
+        return out[0], False
+    return "", True
+
+
+def _close_pipes(proc: subprocess.Popen) -> None:
+    """Close a dead process's pipes once the reader thread has seen their end."""
+    t = getattr(proc, "_brakebench_reader", None)
+    if t is not None:
+        t.join(5)
+    for f in (proc.stdin, proc.stdout):
+        if f is not None:
+            try:
+                f.close()
+            except OSError:
+                pass

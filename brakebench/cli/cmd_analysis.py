@@ -28,7 +28,7 @@ from brakebench.control.fme import (
 )
 from brakebench.control.kinematics import Status
 from brakebench.control.optimize import X_LABELS, Bounds, Progress, Settings, optimize
-from brakebench.control.workspace import load_workspace
+from brakebench.control.workspace import WEIGHTS, load_volume, load_workspace
 
 #: Table I of the paper (GP_a [rad²], GP_f [rad], min β and max β [°]).
 PAPER_TABLE1 = {
@@ -207,9 +207,11 @@ def _write_plots(plots_dir: str, designs, points, analyses, tag: str) -> list[st
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     design = load_design(args.design)
-    ws_name, points = load_workspace(args.workspace)
-    a = analyze_points(design, points)
-    doc = {"design": design.name, "workspace": ws_name, **analysis_doc(a)}
+    ws_name, points, weights = load_volume(args.workspace, args.gp_weights)
+    a = analyze_points(design, points, weights)
+    doc = {"design": design.name, "workspace": ws_name,
+           "gp_weights": "points" if weights is None else (args.gp_weights or "document"),
+           **analysis_doc(a)}
     if args.plots:
         doc["plots"] = _write_plots(args.plots, [design], points, [a], design.name)
     if args.json:
@@ -237,12 +239,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_table1(args: argparse.Namespace) -> int:
-    ws_name, points = load_workspace(args.workspace)
+    ws_name, points, weights = load_volume(args.workspace, args.gp_weights)
     rows = []
     designs, analyses = [], []
     for name, paper in PAPER_TABLE1.items():
         d = load_design(name)
-        a = analyze_points(d, points)
+        a = analyze_points(d, points, weights)
         designs.append(d)
         analyses.append(a)
         ours = analysis_doc(a)
@@ -250,7 +252,9 @@ def cmd_table1(args: argparse.Namespace) -> int:
             k: (None if ours[k] is None else (ours[k] - paper[k]) / paper[k]) for k in TABLE1_KEYS
         }
         rows.append({"design": name, **ours, "paper": dict(paper), "rel_diff": rel})
-    doc: dict[str, Any] = {"workspace": ws_name, "rows": rows}
+    doc: dict[str, Any] = {"workspace": ws_name, "rows": rows,
+                           "gp_weights": "points" if weights is None else (
+                               args.gp_weights or "document")}
     if args.plots:
         doc["plots"] = _write_plots(args.plots, designs, points, analyses, "table1")
     if args.json:
@@ -378,12 +382,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workspace", default="table1", help="built-in (table1), JSON or x-y file")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR", help="write Fig. 9 / Fig. 10 PNGs into DIR")
+    p.add_argument("--gp-weights", choices=WEIGHTS, default=None,
+                   help="GP over the volume: points = plain mean over the points (the paper's "
+                        "Eq. 7, default), trapezoid / gauss = integral mean with quadrature "
+                        "weights (grid volumes)")
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("table1", help="the paper's Table I next to ours")
     p.add_argument("--workspace", default="table1")
     p.add_argument("--json", action="store_true")
     p.add_argument("--plots", metavar="DIR", help="write Fig. 9 / Fig. 10 PNGs into DIR")
+    p.add_argument("--gp-weights", choices=WEIGHTS, default=None,
+                   help="GP over the volume: points = plain mean over the points (the paper's "
+                        "Eq. 7, default), trapezoid / gauss = integral mean with quadrature "
+                        "weights (grid volumes)")
     p.set_defaults(func=cmd_table1)
 
     p = sub.add_parser("optimize", help="§6 design optimisation (Nelder–Mead)")

@@ -3,10 +3,12 @@
 Both drive the bench process through :class:`brakebench.runtime.client.BenchClient` only.
 
 * ``run EXPERIMENT.json [--design D] [--controller C] [--rig emulator|modbus://HOST:PORT]
-  [--realtime] [--summary-json] [--data-dir DIR]`` — against the emulator in lockstep by
-  default (``--realtime`` for wall-clock time); writes the log under
-  ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON object). Exit 0
-  when the experiment completed, 1 when it faulted or was stopped.
+  [--realtime] [--summary-json] [--data-dir DIR] [--accuracy fast|default|reference]
+  [--plant-step-s S] [--integrator implicit|karnopp] [--fidelity kinematic|rigid]
+  [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]`` —
+  against the emulator in lockstep by default (``--realtime`` for wall-clock time); writes
+  the log under ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON
+  object). Exit 0 when the experiment completed, 1 when it faulted or was stopped.
 * ``timing [--rate HZ] [--seconds S] [--http-load RPS] [--beside CMD] [--json] [--rig …]`` —
   arms the loop (no walls, so zero currents) over Modbus TCP against the emulator in realtime
   mode (its own processes) and reports achieved rate, wake-up lateness p50/p99/p99.9 (skipped
@@ -28,7 +30,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-from brakebench.control.experiment import CONTROLLERS, parse_experiment
+from brakebench.control.experiment import (
+    ACCURACY_PRESETS,
+    CONTROLLERS,
+    FIDELITY_LEVELS,
+    INTEGRATORS,
+    parse_experiment,
+)
 
 SUMMARY_KEYS = ("status", "reason", "duration_s", "max_gamma_deg", "stuck_s",
                 "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz", "overruns",
@@ -79,7 +87,24 @@ def _run(args: argparse.Namespace) -> int:
         doc["design"] = args.design
     if args.controller:
         doc["controller"] = args.controller
+    # every knob the command line sets goes into the document, so that it is validated with
+    # the rest, reaches the bench process and is recorded in the run's metadata
+    for flag, key in (("control_rate_hz", "control_rate_hz"), ("plant_step_s", "plant_step_s"),
+                      ("integrator", "integrator"), ("velocity_filter", "velocity_filter"),
+                      ("accuracy", "accuracy")):
+        if getattr(args, flag, None) is not None:
+            doc[key] = getattr(args, flag)
+    if args.fidelity is not None:
+        fid = doc.get("fidelity")
+        doc["fidelity"] = ({**fid, "level": args.fidelity} if isinstance(fid, dict)
+                           else args.fidelity)
     exp = parse_experiment(doc)  # one-line error naming the field, before any process starts
+    if exp.accuracy is not None:
+        print(f"brakebench: accuracy {exp.accuracy}: plant step "
+              f"{exp.plant_step_s if exp.plant_step_s is not None else 'emulator default'}"
+              f" s, integrator {exp.integrator or 'implicit'}, velocity filter "
+              f"{exp.velocity_filter or 'lowpass:150'} (explicit options win over the preset)",
+              file=sys.stderr)
     design = doc.get("design", "after")
     data_dir = Path(args.data_dir) if args.data_dir else Path("data")
     design_name = design if isinstance(design, str) else design.get("name", "custom")
@@ -90,7 +115,8 @@ def _run(args: argparse.Namespace) -> int:
                                emulator_mode=mode, data_dir=data_dir,
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
                                realtime=args.realtime,
-                               scene=doc if args.rig == "emulator" else None)
+                               scene=doc if args.rig == "emulator" else None,
+                               start_timeout_s=args.start_timeout_s)
     try:
         client.start_experiment(exp_id, doc)
         # lockstep runs as fast as the CPU allows; allow generously for a shared machine
@@ -108,6 +134,8 @@ def _run(args: argparse.Namespace) -> int:
         for k in SUMMARY_KEYS:
             v = summary.get(k)
             print(f"{k:>24}: {round(v, 6) if isinstance(v, float) else v}")
+        for k, v in (summary.get("numerics") or {}).items():
+            print(f"{k:>24}: {v}")
     return 0 if summary.get("status") == "completed" else 1
 
 
@@ -355,6 +383,23 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="emulator in realtime mode, SCHED_FIFO if permitted (default: lockstep)")
     p.add_argument("--data-dir", help="where logs go (default ./data)")
     p.add_argument("--summary-json", action="store_true", help="print the summary as one JSON")
+    p.add_argument("--accuracy", choices=tuple(ACCURACY_PRESETS),
+                   help="preset for plant step, integrator and velocity filter (explicit "
+                        "options win); says what it picked on stderr")
+    p.add_argument("--plant-step-s", type=float, default=None,
+                   help="emulator's internal plant step [s] (default: lockstep min(period, "
+                        "1 ms), realtime 0.25 ms)")
+    p.add_argument("--integrator", choices=INTEGRATORS, default=None,
+                   help="emulator's dry-friction integrator (default implicit)")
+    p.add_argument("--fidelity", choices=FIDELITY_LEVELS, default=None,
+                   help="plant fidelity (default: the experiment's, else rigid with walls and "
+                        "kinematic without; kinematic with walls is refused)")
+    p.add_argument("--control-rate-hz", type=float, default=None,
+                   help="control loop rate (default: the experiment's, else 1000)")
+    p.add_argument("--velocity-filter", default=None, metavar="KIND[:PARAM]",
+                   help="velocity estimator: diff, window:N or lowpass:HZ (default lowpass:150)")
+    p.add_argument("--start-timeout-s", type=float, default=60.0,
+                   help="how long to wait for the bench process to start (default 60)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("timing", help="loop timing against the emulator (like cyclictest)")
