@@ -122,6 +122,9 @@ def speed_accuracy(quick: bool) -> None:
     steps = [1e-5, 1e-4, 2.5e-4, 5e-4, 1e-3] if quick else [1e-6, 1e-5, 1e-4, 2.5e-4, 5e-4, 1e-3]
     ref_dt = steps[0]
     ref, *_ = run(PlantConfig(), ref_dt)
+    # the reference's own convergence: the same run at half its step
+    half, *_ = run(PlantConfig(), ref_dt / 2, DURATION_S if ref_dt >= 1e-5 else 0.2)
+    ref_change_mm = err_mm(half, ref[: len(half)])
     fids = {
         "kinematic": Fidelity(level="kinematic", encoder_quantisation=True),
         "rigid": Fidelity(level="rigid", encoder_quantisation=False),
@@ -131,7 +134,8 @@ def speed_accuracy(quick: bool) -> None:
     }
     print(
         f"\n### Speed and accuracy (Sec. 8 wall scene, {DURATION_S:.1f} s simulated; reference: "
-        f"implicit, rigid, dt = {ref_dt * 1e6:g} us)\n"
+        f"implicit, rigid, dt = {ref_dt * 1e6:g} us; its change at dt = {ref_dt * 5e5:g} us: "
+        f"{ref_change_mm:.4f} mm)\n"
     )
     print(
         "| dt | integrator | fidelity | simulated [s] | real-time factor | wall s per sim s "

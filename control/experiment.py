@@ -58,13 +58,14 @@ PLANT_STEP_RANGE_S = (1e-7, 1e-2)
 #: ``accuracy`` presets: one point on each speed-accuracy trade. A knob the document (or the
 #: command line) sets explicitly wins over the preset. ``default`` leaves every knob at the
 #: emulator's and the loop's defaults (lockstep plant step min(period, 1 ms), realtime 0.25 ms).
-#: ``reference`` is the plant step at which the §8 figures have converged (docs/control.md,
-#: "Convergence"); ``fast`` the coarsest step the lockstep emulator runs (one per period up to
-#: 1 ms) in both modes.
+#: ``reference`` is the finest plant step of the §8 convergence study (docs/control.md, "§8
+#: against the plant step and the integrator"): the figures that converge agree there with the
+#: step above within their tolerance. ``fast`` is the coarsest step the lockstep emulator runs
+#: (one per period up to 1 ms), in realtime mode too.
 ACCURACY_PRESETS: dict[str, dict[str, Any]] = {
     "fast": {"plant_step_s": 1e-3, "integrator": "implicit", "velocity_filter": "lowpass:150"},
     "default": {},
-    "reference": {"plant_step_s": 1e-5, "integrator": "implicit",
+    "reference": {"plant_step_s": 2.5e-5, "integrator": "implicit",
                   "velocity_filter": "lowpass:150"},
 }
 FIDELITY_LEVELS = ("kinematic", "rigid")

@@ -19,7 +19,7 @@ angles, m = 3813 points.
 * ``"trapezoid"``: the same points with composite-trapezoid weights along each grid axis (the
   end rows at half weight): the mean over the region (uniform in the grid's own coordinates —
   r and angle for ``polar``, x and y for ``rect``), error O(1/n²) where the indices are smooth.
-* ``"gauss"``: Gauss–Legendre nodes and weights (``numpy.polynomial.legendre.leggauss``) with
+* ``"gauss"``: Gauss–Legendre nodes and weights (``scipy.special.roots_legendre``) with
   the same number of nodes per axis, inside the same ranges: the same integral mean; the nodes
   are not the grid's points.
 
@@ -86,7 +86,9 @@ def axis_nodes(lo: float, hi: float, n: int, weights: str = "points"
                ) -> tuple[np.ndarray, np.ndarray]:
     """Nodes on [lo, hi] and their weights (summing to 1) for one grid axis."""
     if weights == "gauss":
-        x, w = np.polynomial.legendre.leggauss(n)
+        from scipy.special import roots_legendre  # O(n) for large n (leggauss is O(n²))
+
+        x, w = roots_legendre(n)
         return lo + (hi - lo) * (x + 1.0) / 2.0, w / 2.0
     x = np.linspace(lo, hi, n)
     if weights == "points" or n == 1:
