@@ -192,7 +192,9 @@ def load_volume(spec: str | Path, weights: str | None = None
     elif Path(s).suffix.lower() == ".json" and Path(s).is_file():
         try:
             doc = json.loads(Path(s).read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        except json.JSONDecodeError as exc:
+            raise WorkspaceError(f"workspace {s!r}: malformed JSON ({exc})") from None
+        except (OSError, UnicodeDecodeError) as exc:
             raise WorkspaceError(f"workspace {s!r}: cannot read ({exc})") from None
         name = Path(s).stem
     if doc is None or not isinstance(doc, dict):

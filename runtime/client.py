@@ -63,7 +63,7 @@ class BenchClient:
               realtime: bool = True, start_timeout_s: float = 30.0,
               emulator_options: dict | None = None,
               emulator_priority: str = "normal", scene: dict | None = None,
-              keep_awake: bool = False) -> BenchClient:
+              keep_awake: bool = False, velocity_filter: str | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -75,8 +75,11 @@ class BenchClient:
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.
-        ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE busy loop
-        per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by default).
+        ``velocity_filter`` (``diff``, ``window:N``, ``lowpass:HZ``) is the loop's velocity
+        estimator (default ``lowpass:150``); an experiment's own ``velocity_filter`` wins for
+        its run. ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE
+        busy loop per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by
+        default).
         """
         _validate_rig(rig)
         if emulator_priority not in ("normal", "high", "fifo"):
@@ -94,13 +97,17 @@ class BenchClient:
 
         d = design_from_dict(design) if isinstance(design, dict) else load_design(design)
         load_profile(profile, d.limits)
+        if velocity_filter is not None:
+            from brakebench.control.estimator import parse_velocity_filter
+
+            velocity_filter = parse_velocity_filter(velocity_filter).spec
         authkey = secrets.token_bytes(16)
         cfg = {"rig": rig, "design": design, "profile": profile, "emulator_mode": emulator_mode,
                "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
                "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
                "emulator_options": dict(emulator_options or {}),
                "emulator_priority": emulator_priority, "scene": scene,
-               "keep_awake": bool(keep_awake)}
+               "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None
