@@ -682,9 +682,9 @@ class ControlLoop:
             vf = parse_velocity_filter(exp.velocity_filter)
         if vf != self._est.cfg:  # the start resets the estimator anyway: a new one is the same
             self._est = VelocityEstimator(vf, n=4)
-        numerics = {**(numerics or {}), "velocity_filter": vf.spec,
-                    "velocity_filter_source": ("experiment" if exp.velocity_filter is not None
+        numerics = {"velocity_filter_source": ("experiment" if exp.velocity_filter is not None
                                                else "bench"),
+                    **(numerics or {}), "velocity_filter": vf.spec,
                     "control_rate_hz": self.cfg.rate_hz}
         run = ExperimentRun(exp_id, exp, overruns0=self.overruns, cycles0=self.cycles)
         run.numerics = numerics

@@ -138,6 +138,13 @@ def _delay_first_connect(dev):
     return dev
 
 
+def _knob_source(doc: dict, exp, key: str) -> str:
+    """Where an experiment's knob came from: the document itself or its accuracy preset."""
+    if exp.accuracy is not None and doc.get(key) is None:
+        return f"preset {exp.accuracy}"
+    return "experiment"
+
+
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -225,7 +232,7 @@ class Bench:
         for key in ("plant_step_s", "integrator"):
             val = getattr(exp, key) if exp is not None else None
             if val is not None:
-                options[key], sources[key] = val, "experiment"
+                options[key], sources[key] = val, _knob_source(scene_doc, exp, key)
             else:
                 sources[key] = "bench" if options.get(key) is not None else "default"
         step = options.get("plant_step_s")
@@ -402,6 +409,9 @@ class Bench:
         self.last_started = experiment_id
         numerics = dict(self.plant_numerics) if self.rig == "emulator" else {}
         numerics["rig"] = self.rig
+        numerics["accuracy"] = exp.accuracy
+        numerics["velocity_filter_source"] = (_knob_source(doc, exp, "velocity_filter")
+                                              if exp.velocity_filter is not None else "bench")
         self._loop_request("start", experiment_id, exp, numerics)
 
     def rq_stop_experiment(self) -> None:

@@ -84,8 +84,11 @@ def test_scene_file_is_experiment_or_hand(tmp_path: Path) -> None:
     assert (
         sc.fidelity.level == "rigid" and sc.seed == 3 and len(sc.walls) == 1
     )  # walls need dynamics
-    exp["fidelity"] = "kinematic"
+    exp["fidelity"] = "kinematic"  # walls under kinematic would never be displayed: refused
     exp_file.write_text(json.dumps(exp))
+    with pytest.raises(ExperimentError, match="fidelity.level"):
+        load_scene(exp_file)
+    exp_file.write_text(json.dumps({**exp, "walls": []}))
     assert load_scene(exp_file).fidelity.level == "kinematic"
     bad = dict(HAND, stiffness_n_per_m=-1)
     hand_file.write_text(json.dumps(bad))

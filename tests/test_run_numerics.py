@@ -61,7 +61,11 @@ def test_accuracy_preset_says_what_it_picked_and_explicit_options_win(tmp_path, 
     assert rc == 0
     assert "accuracy fast" in err and "karnopp" in err
     assert s["numerics"]["integrator"] == "karnopp"
+    assert s["numerics"]["integrator_source"] == "experiment"
     assert s["numerics"]["plant_step_s"] == 1e-3
+    assert s["numerics"]["plant_step_source"] == "preset fast"
+    assert s["numerics"]["velocity_filter_source"] == "preset fast"
+    assert s["numerics"]["accuracy"] == "fast"
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
     assert meta["experiment"]["accuracy"] == "fast"
 
