@@ -199,7 +199,7 @@ def pose_trig(design: Design, p) -> PoseTrig:
     bad1 &= ~nonfinite & ~fold
     status[fold] |= Status.SERIAL_SINGULAR
     status[bad1] |= Status.UNREACHABLE_CHAIN1
-    status[bad2 & ~nonfinite & ~bad1] |= Status.UNREACHABLE_CHAIN2
+    status[bad2 & ~nonfinite & ~bad1 & ~fold] |= Status.UNREACHABLE_CHAIN2  # fold: undetermined
     excess = (np.maximum(0.0, np.maximum(r - (l1 + l5), abs(l1 - l5) - r))
               + np.maximum(0.0, np.maximum(rc - (l2 + l4), abs(l2 - l4) - rc)))
     return PoseTrig(c1, s1, c2, s2, c13, s13, c24, s24, status, excess)

@@ -121,7 +121,7 @@ def volume_from_spec(spec: dict[str, Any]) -> tuple[np.ndarray, np.ndarray | Non
         _check_size(nr * na)
         r, wr = axis_nodes(r0, r1, nr, wk)
         a, wa = axis_nodes(math.radians(a0), math.radians(a1), na, wk)
-        if wk == "points":  # the historical construction, bit for bit
+        if wk == "points":  # linspace in degrees, then radians: the points Table I is quoted on
             a = np.radians(np.linspace(a0, a1, na))
         rr, aa = np.meshgrid(r, a, indexing="ij")
         pts = np.stack([(rr * np.cos(aa)).ravel(), (rr * np.sin(aa)).ravel()], axis=1)

@@ -187,7 +187,8 @@ def test_analysis_counts_invalid_points_and_never_drops_them():
     pts = np.array([[0.4, 0.0], [0.45, 0.1], [2.0, 0.0], [0.0, 0.0], [np.nan, 0.0]])
     a = analyze_points(d, pts)
     assert a.m == 5 and a.invalid == 3
-    assert a.invalid_by_reason["unreachable_chain1"] == 2
+    assert a.invalid_by_reason["unreachable_chain1"] == 1  # (2, 0): beyond l1 + l5
+    assert a.invalid_by_reason["serial_singular"] == 1  # (0, 0): the fold, reachable (l1 = l5)
     assert a.invalid_by_reason["nonfinite"] == 1
     assert np.isnan(a.P_f[2:]).all() and np.isfinite(a.P_f[:2]).all()
     ok = analyze_points(d, pts[:2])

@@ -144,7 +144,7 @@ def test_tendon_map_inverse_round_trip(phi, k):
 
 
 def test_reach_boundary_both_sides():
-    d = load_design("before")  # l1 = l5 = 0.3: chain 1 reaches r in (0, 0.6]
+    d = load_design("before")  # l1 = l5 = 0.3: chain 1 reaches r in [0, 0.6]
     eps = 1e-9
     pts = np.array([[0.6 - 1e-6, 0.0], [0.6, 0.0], [0.6 + eps, 0.0], [0.0, 0.0]])
     pose = inverse_kinematics(d, pts)
@@ -154,7 +154,8 @@ def test_reach_boundary_both_sides():
     assert pose.status[1] == 0  # exactly on the boundary: reachable ...
     assert fm.status[1] & Status.SERIAL_SINGULAR  # ... but the chain is stretched: singular
     assert pose.status[2] & Status.UNREACHABLE_CHAIN1
-    assert pose.status[3] & Status.UNREACHABLE_CHAIN1  # the base axis itself
+    # the base axis itself: the fold, reachable but singular (link 1's angle undetermined)
+    assert pose.status[3] == Status.SERIAL_SINGULAR
     assert np.all(np.isfinite(pose.theta))
 
 
