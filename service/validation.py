@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
 from brakebench.control.experiment import ExperimentError, Wall, parse_experiment, parse_wall
-from brakebench.control.kinematics import inverse_kinematics
+from brakebench.control.kinematics import Status, inverse_kinematics
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,11 +52,13 @@ def check_wall(doc: Any, limits: SceneLimits, path: str = "") -> Wall:
                               f"must be in [0, {kmax:g}] N/m (the rig profile's limit), "
                               f"got {w.stiffness_n_per_m:g}")
     pose = inverse_kinematics(limits.design, np.array([w.point_m]))
-    if int(pose.status[0]) & 0b111:  # non-finite or unreachable: outside the workspace
+    # non-finite, unreachable, or the fold on the base axis (reachable, but the pose is
+    # undetermined there, so no brake can display a wall through it)
+    if int(pose.status[0]) & (0b111 | Status.SERIAL_SINGULAR):
         l1, l5 = limits.design.l_m[0], limits.design.l_m[4]
         raise ExperimentError(f"{path}point_m",
                               f"must lie in the workspace of design {limits.design.name!r} "
-                              f"(reachable handle positions, |p| within about "
+                              f"(reachable, non-folded handle positions, |p| within about "
                               f"[{abs(l1 - l5):.3f}, {l1 + l5:.3f}] m), got {list(w.point_m)}")
     return w
 

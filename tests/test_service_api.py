@@ -310,7 +310,7 @@ def test_analysis_endpoints(svc):
     assert r["fd_region"] != r["pfc_region"]
     assert r["joints_m"]["P"] == pytest.approx([0.35, 0.05])
     r = httpx.get(base + "/api/analysis/fme", params={"x_m": 0.0, "y_m": 0.0}).json()
-    assert not r["valid"] and "unreachable_chain1" in r["flags"]
+    assert not r["valid"] and "serial_singular" in r["flags"]  # the fold on the base axis
     for params in ({"x_m": "nan", "y_m": 0}, {"x_m": 3, "y_m": 0}, {"x_m": 0.3},
                    {"x_m": 0.3, "y_m": 0, "design": "../x"}):
         assert httpx.get(base + "/api/analysis/fme", params=params).status_code == 422, params
