@@ -18,6 +18,7 @@ The contract (``docs/control.md``, "The bench process") is kept stable; addition
 from __future__ import annotations
 
 import json
+import math
 import os
 import secrets
 import signal
@@ -62,7 +63,7 @@ class BenchClient:
               realtime: bool = True, start_timeout_s: float = 30.0,
               emulator_options: dict | None = None,
               emulator_priority: str = "normal", scene: dict | None = None,
-              keep_awake: bool = False) -> BenchClient:
+              keep_awake: bool = False, velocity_filter: str | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -74,8 +75,11 @@ class BenchClient:
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.
-        ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE busy loop
-        per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by default).
+        ``velocity_filter`` (``diff``, ``window:N``, ``lowpass:HZ``) is the loop's velocity
+        estimator (default ``lowpass:150``); an experiment's own ``velocity_filter`` wins for
+        its run. ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE
+        busy loop per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by
+        default).
         """
         _validate_rig(rig)
         if emulator_priority not in ("normal", "high", "fifo"):
@@ -93,23 +97,35 @@ class BenchClient:
 
         d = design_from_dict(design) if isinstance(design, dict) else load_design(design)
         load_profile(profile, d.limits)
+        if velocity_filter is not None:
+            from brakebench.control.estimator import parse_velocity_filter
+
+            velocity_filter = parse_velocity_filter(velocity_filter).spec
         authkey = secrets.token_bytes(16)
         cfg = {"rig": rig, "design": design, "profile": profile, "emulator_mode": emulator_mode,
                "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
                "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
                "emulator_options": dict(emulator_options or {}),
                "emulator_priority": emulator_priority, "scene": scene,
-               "keep_awake": bool(keep_awake)}
+               "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None
         proc.stdin.write(json.dumps(cfg) + "\n")
         proc.stdin.flush()
-        line = _readline_with_timeout(proc, start_timeout_s)
+        if not (math.isfinite(start_timeout_s) and start_timeout_s > 0):
+            raise ValueError(f"start_timeout_s: must be a number > 0 s, got {start_timeout_s!r}")
+        line, timed_out = _readline_with_timeout(proc, start_timeout_s)
         if not line:
-            proc.kill()
-            proc.wait()
-            raise BenchError(f"the bench process did not start (exit code {proc.returncode})")
+            if timed_out:
+                proc.kill()
+                proc.wait()
+                _close_pipes(proc)
+                raise BenchError(f"timed out after {start_timeout_s:g} s waiting for the bench "
+                                 "process to start (raise the start timeout on a slow host)")
+            rc = proc.wait()
+            _close_pipes(proc)
+            raise BenchError(f"the bench process did not start (exit code {rc})")
         msg = json.loads(line)
         if "error" in msg:
             proc.wait(5)
@@ -239,7 +255,12 @@ class BenchClient:
         self.close()
 
 
-def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> str:
+def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> tuple[str, bool]:
+    """The process's first stdout line, and whether the wait timed out (line "" then).
+
+    On a timeout the reader thread is still blocked in readline: the caller kills the
+    process, which ends that read with EOF, and :func:`_close_pipes` joins the thread.
+    """
     out: list[str] = []
 
     def reader() -> None:
@@ -249,4 +270,20 @@ def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> str:
     t = threading.Thread(target=reader, daemon=True)
     t.start()
     t.join(timeout_s)
-    return out[0] if out else ""
+    proc._brakebench_reader = t  # type: ignore[attr-defined]  # joined by _close_pipes
+    if out:
+        return out[0], False
+    return "", True
+
+
+def _close_pipes(proc: subprocess.Popen) -> None:
+    """Close a dead process's pipes once the reader thread has seen their end."""
+    t = getattr(proc, "_brakebench_reader", None)
+    if t is not None:
+        t.join(5)
+    for f in (proc.stdin, proc.stdout):
+        if f is not None:
+            try:
+                f.close()
+            except OSError:
+                pass
