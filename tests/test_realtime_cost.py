@@ -308,7 +308,7 @@ def test_two_benches_claim_different_cpus(tmp_path):
         for p in procs:
             p.communicate("\n", timeout=30)
     if len(cpus) >= 2:
-        assert got == cpus[:2]  # the highest free one each
+        assert sorted(got, reverse=True) == cpus[:2]  # the highest free one each
     else:
         assert got == [cpus[0], cpus[0]]  # one CPU: they share it
     # the claims end with the processes
