@@ -117,6 +117,12 @@ class LoopConfig:
     velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
     telemetry_hz: float = 100.0
     release_cycles: int = 5  #: zero-current cycles written in STOPPING before IDLE
+    #: measured current allowed to differ from the command [A]; None: not watched
+    current_tolerance_a: float | None = 0.25
+    #: how long a measured current may disagree with the command before it latches: longer
+    #: than the coil's settling to within the tolerance (a 5 ms first-order lag settles a 2 A
+    #: step to 0.25 A in ~10 ms)
+    current_mismatch_s: float = 0.03
     reconnect_interval_s: float = 0.5
     stats_window: int = 1 << 17  #: cycles kept for timing percentiles
 
@@ -129,6 +135,13 @@ class LoopConfig:
                 math.isfinite(self.idle_rate_hz) and 50.0 <= self.idle_rate_hz <= self.rate_hz):
             raise ValueError(f"idle_rate_hz: must be in [50, rate_hz] Hz, got "
                              f"{self.idle_rate_hz!r}")
+        if self.current_tolerance_a is not None and not (
+                math.isfinite(self.current_tolerance_a) and self.current_tolerance_a > 0):
+            raise ValueError("current_tolerance_a: must be > 0 A, got "
+                             f"{self.current_tolerance_a!r}")
+        if not (math.isfinite(self.current_mismatch_s) and 0 < self.current_mismatch_s <= 1.0):
+            raise ValueError(f"current_mismatch_s: must be in (0, 1] s, got "
+                             f"{self.current_mismatch_s!r}")
         if not 0.0 <= self.spin_min_s <= self.spin_s <= 1e-3:
             raise ValueError("spin_min_s, spin_s: need 0 <= spin_min_s <= spin_s <= 1 ms")
 
@@ -142,6 +155,9 @@ class LoopConfig:
 
 class LogSink(Protocol):
     """Where a running experiment's full-rate rows go (runtime.logwriter implements it)."""
+
+    #: why the sink cannot write any more (e.g. "disk full (…)"), or None; read every cycle
+    error: str | None
 
     def begin(self, experiment_id: str, meta: dict) -> str: ...  # returns the log path
     def row(self, values: tuple) -> None: ...
@@ -238,6 +254,15 @@ class ControlLoop:
         self._link_ok = False
         self._next_reconnect = 0.0
         self._release_left = 0
+        # measured-current watch: consecutive disagreeing cycles and the limits in cycles at
+        # the full and the idle rate (the one in force is set with the period)
+        self._cur_bad = 0
+        tol = self.cfg.current_tolerance_a
+        self._cur_tol = tol if tol is not None else math.inf
+        self._cur_lim_full = max(3, math.ceil(self.cfg.current_mismatch_s * self.cfg.rate_hz))
+        self._cur_lim_idle = max(3, math.ceil(self.cfg.current_mismatch_s
+                                              * (self.cfg.idle_rate_hz or self.cfg.rate_hz)))
+        self._cur_lim = self._cur_lim_idle
         self._reset_pending: _Request | None = None
         self._reset_cycles = 0
         self.last_result: CycleResult | None = None
@@ -478,7 +503,10 @@ class ControlLoop:
                 wake = perf()
                 self._cycle(wake, wake - deadline, prev_wake, period)
                 prev_wake = wake
-                period = full if self._fast() else idle
+                if self._fast():
+                    period, self._cur_lim = full, self._cur_lim_full
+                else:
+                    period, self._cur_lim = idle, self._cur_lim_idle
                 self.period_now_s = period
                 deadline += period
                 now = perf()
@@ -813,6 +841,19 @@ class ControlLoop:
             self._fresh_cycles += 1
         self._last_counter = frame.counter
         self._last_frame = frame
+        # Measured against commanded current, in every state: current the bench did not ask
+        # for (another Modbus master, a stuck amplifier) or a coil that does not follow. The
+        # command compared is the one this reply answers (self._cmd until the next is set).
+        m, c, tol = frame.current_a, self._cmd.current_a, self._cur_tol
+        if (abs(m[0] - c[0]) > tol or abs(m[1] - c[1]) > tol or abs(m[2] - c[2]) > tol
+                or abs(m[3] - c[3]) > tol):
+            self._cur_bad += 1
+            if self._cur_bad >= self._cur_lim and self.state is not S.FAULTED:
+                self._latch(self._current_reason(m, c))
+        else:
+            self._cur_bad = 0
+        if self.run is not None and getattr(self.sink, "error", None) is not None:
+            self._latch(self.sink.error)  # the log cannot be written: stop the run at once
         if frame.faults and self.state is not S.FAULTED:
             self._latch(f"amplifier fault bits 0x{frame.faults:x} ({fault_names(frame.faults)})")
         if not sensor_finite(frame.theta_b_rad, frame.force_n) and self.state is not S.FAULTED:
@@ -872,6 +913,12 @@ class ControlLoop:
                 self._go("finish")
                 self._stop_experiment("completed", "duration reached")
         return result
+
+    def _current_reason(self, m: tuple, c: tuple) -> str:
+        """The latch reason for the brake whose measured current disagrees most."""
+        j = max(range(4), key=lambda k: abs(m[k] - c[k]))
+        return (f"current {m[j]:.2f} A on brake {j + 1} while commanding {c[j]:.3g}"
+                f" (for {self._cur_bad} cycles, tolerance {self._cur_tol:g} A)")
 
     def _record(self, frame: SensorFrame, r: CycleResult, i: int, decim: int) -> None:
         if self.run is not None and self.sink is not None:

@@ -4,7 +4,9 @@
 fixed frame that it re-stamps with a fresh counter and time each read). Faults can be injected
 by setting attributes: ``fail_with`` (an exception raised by the next transactions),
 ``freeze`` (stop advancing the counter), ``faults`` (amplifier fault bits), ``nan`` (NaN
-angles).
+angles), ``extra_current_a`` (current that flows besides the command, e.g. driven by another
+master). The measured currents are those of an ideal amplifier: the last command's currents
+when ENABLE is set and no fault is latched, else zero, plus ``extra_current_a``.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ class FakeDevice:
         self.freeze = False
         self.faults = 0
         self.nan = False
+        self.extra_current_a = (0.0, 0.0, 0.0, 0.0)
         self._n = 0
         self._lock = threading.Lock()
 
@@ -61,9 +64,13 @@ class FakeDevice:
                 self._n += 1
             last = self.writes[-1] if self.writes else None
             f = self.frame_fn(self._n, last) if self.frame_fn else self.frame
-            f = replace(f, counter=self._n, t_s=self._n * self.period_s,
-                        faults=f.faults | self.faults,
-                        heartbeat_echo=last.heartbeat if last else 0)
+            faults = f.faults | self.faults
+            on = last.current_a if last is not None and last.enable and not faults else (
+                0.0, 0.0, 0.0, 0.0)
+            x = self.extra_current_a
+            f = replace(f, counter=self._n, t_s=self._n * self.period_s, faults=faults,
+                        heartbeat_echo=last.heartbeat if last else 0,
+                        current_a=(on[0] + x[0], on[1] + x[1], on[2] + x[2], on[3] + x[3]))
             if self.nan:
                 f = replace(f, theta_b_rad=(math.nan,) * 4)
             return f

@@ -13,11 +13,25 @@ exception 01, bad counts or byte counts 03, addresses outside a unit's image or 
 read-only register 02, unknown unit ids 0B (gateway target failed to respond). Requests on
 one connection are answered in order; an injected reply delay holds back that connection's
 replies only.
+
+Sharing (a rig is driven by one master, not by whoever writes last): the connection whose
+write reached the command registers (ENABLE, heartbeat, currents) is the *commanding master*.
+While it keeps writing (its last write younger than the comms watchdog timeout), a write from
+any other connection to a rig unit is refused with exception 06 (server device busy) and
+counted; reads stay open. A master that closes or falls silent past the watchdog timeout (the
+brakes are released by then) frees the place. The test unit is exempt (fault injection).
+
+Fairness and memory: at most ``max_connections`` connections (later ones are closed on
+accept); each connection serves at most :data:`BATCH` pipelined requests per turn of the event
+loop, then yields to the others; a client that does not read its replies stops being read once
+:data:`WRITE_HIGH_WATER` bytes of replies wait for it (the kernel's buffers then hold back the
+client), so no client can grow the emulator's memory or starve another.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import struct
 import time
 from collections.abc import Callable
@@ -26,6 +40,15 @@ from brakebench.device.registers import TEST_UNIT_ID
 
 from .rig import ILLEGAL_FUNCTION, ILLEGAL_VALUE, EmulatedRig, ModbusError
 
+#: pipelined requests served per connection per turn of the event loop
+BATCH = 16
+#: reply bytes queued for one connection before its requests stop being read
+WRITE_HIGH_WATER = 64 * 1024
+#: request bytes buffered per connection (more than one full turn's worth is never needed)
+READ_HIGH_WATER = 64 * 1024
+#: Modbus exception 06: server device busy (another master commands the rig)
+DEVICE_BUSY = 0x06
+_WRITE_FCS = frozenset((6, 16, 23))
 _MBAP = struct.Struct(">HHHB")
 _ADDR_COUNT = struct.Struct(">HH")
 _FC23_HEAD = struct.Struct(">HHHHB")
@@ -88,6 +111,55 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
         return _exc(fc, exc.code)
 
 
+def _write_span(fc: int, pdu: bytes) -> tuple[int, int] | None:
+    """(first address, count) a write PDU writes, or None if it is malformed."""
+    if fc == 6 and len(pdu) >= 3:
+        return struct.unpack_from(">H", pdu, 1)[0], 1
+    if fc == 16 and len(pdu) >= 5:
+        return struct.unpack_from(">HH", pdu, 1)
+    if fc == 23 and len(pdu) >= 9:
+        return struct.unpack_from(">HH", pdu, 5)
+    return None
+
+
+class Arbiter:
+    """Who commands the rig (see the module docstring): shared by a server's connections."""
+
+    def __init__(self, rig: EmulatedRig, single_master: bool = True):
+        self.rig = rig
+        self.single_master = single_master
+        self.master: object | None = None
+        self.master_t = -math.inf
+        self.refused = 0  #: writes refused from other connections
+        self.takeovers = 0  #: times the place changed hands while a master had held it
+        self._cmd_regs = frozenset(
+            (sg.unit_id, a) for sg in rig.regmap.block("command")
+            for a in range(sg.address, sg.end))
+
+    def allow(self, conn: object, unit: int, fc: int, pdu: bytes, now_s: float) -> bool:
+        if not self.single_master or fc not in _WRITE_FCS or unit == TEST_UNIT_ID:
+            return True
+        live = (self.master is not None and self.master is not conn
+                and now_s - self.master_t <= self.rig.amp.watchdog_timeout_s)
+        span = _write_span(fc, pdu)
+        commands = span is not None and any(
+            (unit, a) in self._cmd_regs for a in range(span[0], span[0] + min(span[1], 125)))
+        if live:
+            self.refused += 1
+            return False
+        if commands:
+            if self.master is not None and self.master is not conn:
+                self.takeovers += 1
+            self.master, self.master_t = conn, now_s
+        elif self.master is conn:
+            self.master_t = now_s
+        return True
+
+    def closed(self, conn: object) -> None:
+        if self.master is conn:
+            self.master = None
+
+
 class ModbusServerProtocol(asyncio.Protocol):
     def __init__(
         self,
@@ -95,19 +167,30 @@ class ModbusServerProtocol(asyncio.Protocol):
         registry: set,
         clock: Callable[[], float],
         on_request: Callable[[], None] | None = None,
+        arbiter: Arbiter | None = None,
+        max_connections: int = 64,
     ):
         self.rig = rig
         self.registry = registry
         self.clock = clock
         self.on_request = on_request
+        self.arbiter = arbiter
+        self.max_connections = max_connections
         self.buf = bytearray()
         self.transport: asyncio.Transport | None = None
         self._pending: list[tuple[float, bytes]] = []
         self._flush_handle: asyncio.TimerHandle | None = None
+        self._write_paused = False
+        self._read_paused = False
+        self._more: asyncio.Handle | None = None
 
     def connection_made(self, transport) -> None:
         self.transport = transport
+        if len(self.registry) >= self.max_connections:
+            transport.abort()  # over the cap: refuse at once (RST), hold no state for it
+            return
         self.registry.add(self)
+        transport.set_write_buffer_limits(high=WRITE_HIGH_WATER)
         sock = transport.get_extra_info("socket")
         if sock is not None:
             import socket
@@ -119,30 +202,76 @@ class ModbusServerProtocol(asyncio.Protocol):
 
     def connection_lost(self, exc) -> None:
         self.registry.discard(self)
+        if self.arbiter is not None:
+            self.arbiter.closed(self)
         if self._flush_handle is not None:
             self._flush_handle.cancel()
+        if self._more is not None:
+            self._more.cancel()
+        self.transport = None
 
     def close(self) -> None:
         if self.transport is not None:
             self.transport.close()
 
-    def data_received(self, data: bytes) -> None:
-        self._serve(data)
+    # -- flow control: a client that does not read its replies is not read either
+    def pause_writing(self) -> None:
+        self._write_paused = True
+        self._update_reading()
 
-    def _serve(self, data: bytes) -> None:
+    def resume_writing(self) -> None:
+        self._write_paused = False
+        self._update_reading()
+        self._continue()
+
+    def _update_reading(self) -> None:
+        t = self.transport
+        if t is None or t.is_closing():
+            return
+        want_pause = self._write_paused or len(self.buf) >= READ_HIGH_WATER
+        if want_pause and not self._read_paused:
+            t.pause_reading()
+            self._read_paused = True
+        elif not want_pause and self._read_paused:
+            t.resume_reading()
+            self._read_paused = False
+
+    def data_received(self, data: bytes) -> None:
+        self.buf += data
+        self._continue()
+
+    def _continue(self) -> None:
+        self._more = None
+        if self.transport is None or self._write_paused:
+            return
+        if self._serve() and self._more is None and self.transport is not None:
+            # more complete requests wait: serve them on a later turn, after the others
+            self._more = asyncio.get_running_loop().call_soon(self._continue)
+        self._update_reading()
+
+    def _serve(self) -> bool:
+        """Serve up to :data:`BATCH` complete requests; True if another one is waiting."""
         buf = self.buf
-        buf += data
+        served = 0
         while len(buf) >= 7:
+            if served >= BATCH or self._write_paused:
+                return len(buf) >= 6 + _MBAP.unpack_from(buf, 0)[2]
+            served += 1
             tid, pid, length, unit = _MBAP.unpack_from(buf, 0)
             if pid != 0 or not 2 <= length <= 254:
                 self.close()
-                return
+                buf.clear()
+                return False
             if len(buf) < 6 + length:
-                return
+                return False
             pdu = bytes(buf[7 : 6 + length])
             del buf[: 6 + length]
             now = self.clock()
-            resp = handle_pdu(self.rig, unit, pdu, now)
+            arb = self.arbiter
+            if arb is not None and not arb.allow(self, unit, pdu[0], pdu, now):
+                resp = _exc(pdu[0], DEVICE_BUSY)  # another master commands the rig
+            else:
+                resp = handle_pdu(self.rig, unit, pdu, now)
             frame = _MBAP.pack(tid, 0, len(resp) + 1, unit) + resp
             delay = self.rig.reply_delay_s
             if delay > 0 or self._pending:
@@ -152,8 +281,9 @@ class ModbusServerProtocol(asyncio.Protocol):
                 self.transport.write(frame)
             if self.on_request is not None:
                 self.on_request()
-            if self.rig.drop_requested:
-                return
+            if self.rig.drop_requested or self.transport is None:
+                return False
+        return False
 
     def _schedule_flush(self) -> None:
         if self._flush_handle is not None or not self._pending:

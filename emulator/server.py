@@ -45,7 +45,7 @@ from brakebench.control.design import Design, load_design
 from brakebench.control.experiment import Fidelity, HandScript, parse_fidelity
 from brakebench.device import registers as R
 
-from .modbus_tcp import ModbusServerProtocol
+from .modbus_tcp import Arbiter, ModbusServerProtocol  # noqa: F401 - Arbiter: re-exported
 from .plant import INTEGRATORS, PlantConfig
 from .rig import MODES, EmulatedRig, RigOptions
 from .scene import Scene, load_scene, scene_from_dict
@@ -128,8 +128,12 @@ class EmulatorServer:
     client asks.
     """
 
-    def __init__(self, rig: EmulatedRig):
+    def __init__(self, rig: EmulatedRig, max_connections: int = 64, single_master: bool = True):
+        if not 1 <= max_connections <= 10000:
+            raise ValueError(f"max_connections: must be in [1, 10000], got {max_connections}")
         self.rig = rig
+        self.max_connections = max_connections
+        self.arbiter = Arbiter(rig, single_master)
         self.connections: set[ModbusServerProtocol] = set()
         self.server: asyncio.base_events.Server | None = None
         self._watchdog: asyncio.TimerHandle | None = None
@@ -160,11 +164,13 @@ class EmulatorServer:
         loop = asyncio.get_running_loop()
         self.server = await loop.create_server(
             lambda: ModbusServerProtocol(
-                self.rig, self.connections, time.monotonic, self._after_request
+                self.rig, self.connections, time.monotonic, self._after_request,
+                self.arbiter, self.max_connections,
             ),
             host,
             port,
             reuse_address=True,
+            backlog=128,
         )
         self.host, self.port = self.server.sockets[0].getsockname()[:2]
 
@@ -178,8 +184,9 @@ class EmulatorServer:
             await self.server.wait_closed()
 
 
-async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0) -> EmulatorServer:
-    srv = EmulatorServer(rig)
+async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0,
+                       max_connections: int = 64, single_master: bool = True) -> EmulatorServer:
+    srv = EmulatorServer(rig, max_connections, single_master)
     await srv.start(host, port)
     return srv
 
@@ -187,8 +194,9 @@ async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0)
 class EmulatorHandle:
     """An emulator served from a daemon thread of this process."""
 
-    def __init__(self, rig: EmulatedRig, host: str, port: int):
+    def __init__(self, rig: EmulatedRig, host: str, port: int, **server_kw):
         self.rig = rig
+        self._server_kw = server_kw
         self._loop = new_event_loop()
         self._ready = threading.Event()
         self._error: BaseException | None = None
@@ -205,7 +213,8 @@ class EmulatorHandle:
     def _run(self, host: str, port: int) -> None:
         asyncio.set_event_loop(self._loop)
         try:
-            self._server = self._loop.run_until_complete(start_server(self.rig, host, port))
+            self._server = self._loop.run_until_complete(
+                start_server(self.rig, host, port, **self._server_kw))
         except BaseException as exc:  # reported to the constructor
             self._error = exc
             self._ready.set()
@@ -226,6 +235,11 @@ class EmulatorHandle:
     def inject(self, **faults) -> None:
         self.call(lambda rig: rig.inject(**faults))
 
+    @property
+    def arbiter(self) -> Arbiter:
+        """Who commands the rig; ``refused`` counts other connections' writes."""
+        return self._server.arbiter
+
     def stop(self) -> None:
         if self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._loop.stop)
@@ -238,8 +252,11 @@ class EmulatorHandle:
         self.stop()
 
 
-def run_emulator_in_thread(host: str = "127.0.0.1", port: int = 0, **kw) -> EmulatorHandle:
-    return EmulatorHandle(build_rig(**kw), host, port)
+def run_emulator_in_thread(host: str = "127.0.0.1", port: int = 0,
+                           max_connections: int = 64, single_master: bool = True,
+                           **kw) -> EmulatorHandle:
+    return EmulatorHandle(build_rig(**kw), host, port, max_connections=max_connections,
+                          single_master=single_master)
 
 
 # -- separate process -------------------------------------------------------------------------
@@ -253,6 +270,10 @@ def _cli_args(kw: dict[str, Any]) -> list[str]:
         if key == "lockstep_watchdog":
             if val:
                 args.append("--lockstep-watchdog")
+            continue
+        if key == "single_master":
+            if not val:
+                args.append("--allow-multiple-masters")
             continue
         if key == "script" and isinstance(val, dict):
             raise ValueError("script: pass a file path to spawn_emulator_process")
@@ -353,6 +374,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run the comms watchdog in lockstep mode too (wall clock)",
     )
     p.add_argument("--integrator", choices=INTEGRATORS, default="implicit")
+    p.add_argument("--max-connections", type=int, default=64,
+                   help="open connections served at once; later ones are closed (default 64)")
+    p.add_argument("--allow-multiple-masters", action="store_true",
+                   help="accept writes from every connection (default: one commanding master; "
+                        "others get exception 06)")
 
 
 def run_from_args(args: argparse.Namespace) -> int:
@@ -372,7 +398,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     )
 
     async def _main() -> None:
-        srv = await start_server(rig, args.host, args.port)
+        srv = await start_server(rig, args.host, args.port, args.max_connections,
+                                 not args.allow_multiple_masters)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -23,11 +23,13 @@ import json
 import os
 import re
 import signal
+import socket
 import sys
 import threading
 import time
 import traceback
-from multiprocessing.connection import Listener
+from multiprocessing import AuthenticationError
+from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +100,13 @@ def set_emulator_priority(pid: int, priority: str) -> dict:
     return {"policy": "normal"}
 
 
+#: emulator supervision: poll interval, failed restarts in a row before giving up, first
+#: back-off (doubled per failure)
+SUPERVISE_POLL_S = 0.1
+SUPERVISE_RETRIES = 5
+SUPERVISE_BACKOFF_S = 0.25
+
+
 class Bench:
     def __init__(self, cfg: dict):
         self.cfg = cfg
@@ -121,6 +130,8 @@ class Bench:
 
             self.keep_awake = KeepAwake()
         self.emulator = None
+        self._rig_lock = threading.RLock()  # emulator swaps: requests and the supervisor
+        self._scene_doc: dict | None = None
         self.emulator_priority: dict = {"policy": "normal"}
         self._retired = None
         self.log = LogWriter(self.data_dir)
@@ -138,7 +149,13 @@ class Bench:
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)))
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
         self.cpu = CpuMeter()
+        self._closing = threading.Event()
+        self.supervisor: dict[str, Any] = {"emulator_restarts": 0, "gave_up": False,
+                                           "events": []}
         self.loop.start()
+        if self.rig == "emulator":
+            threading.Thread(target=self._supervise, name="brakebench-supervisor",
+                             daemon=True).start()
 
     # -- the rig
     def _make_device(self, scene_doc: dict | None):
@@ -150,6 +167,7 @@ class Bench:
             return FakeDevice(period_s=1.0 / self.rate_hz, frame_fn=fake_frame_fn(self.design))
         from brakebench.device.modbus import ModbusDevice
 
+        self._scene_doc = scene_doc
         lockstep = self.mode == "lockstep"
         # lockstep replies wait on the CPU, not on a deadline: a generous timeout
         timeout = max(self.profile.timeout_s, 2.0) if lockstep else self.profile.timeout_s
@@ -169,6 +187,10 @@ class Bench:
 
     def _swap_rig(self, scene_doc: dict | None) -> None:
         """Restart the emulator with a new scene and hand the loop the new device (idle only)."""
+        with self._rig_lock:
+            self._swap_rig_locked(scene_doc)
+
+    def _swap_rig_locked(self, scene_doc: dict | None) -> None:
         dev = self._make_device(scene_doc)
         try:
             self.loop.request("swap_device", dev, timeout_s=10.0)
@@ -183,6 +205,65 @@ class Bench:
                 return
             time.sleep(0.01)
         raise Refused("the emulator did not deliver fresh samples within 10 s")
+
+    # -- supervision of the emulator process
+    def _note(self, text: str) -> None:
+        ev = self.supervisor["events"]
+        ev.append([time.time(), text])
+        del ev[:-10]
+        self.loop.fault_log.append((time.time(), self.loop.state.value, text))
+        print(f"brakebench bench: {text}", file=sys.stderr, flush=True)
+
+    def _supervise(self) -> None:
+        """Restart an emulator process that died (``kill -9``, a crash). The loop has already
+        lost its link (a fault when the brakes could be on; the emulator's currents died with
+        it); a new emulator with the same scene is started and handed to the loop, so a fault
+        reset can clear. Bounded: at most :data:`SUPERVISE_RETRIES` failed restarts in a row,
+        with a doubling back-off; an emulator that stayed up a minute resets the count."""
+        failures = 0
+        up_since = time.monotonic()
+        while not self._closing.wait(SUPERVISE_POLL_S):
+            emu = self.emulator
+            if emu is None or emu.proc.poll() is None:
+                if failures and time.monotonic() - up_since > 60.0:
+                    failures = 0
+                continue
+            code = emu.proc.returncode
+            if failures >= SUPERVISE_RETRIES:
+                if not self.supervisor["gave_up"]:
+                    self.supervisor["gave_up"] = True
+                    self._note(f"emulator process exited (code {code}); gave up after "
+                               f"{failures} failed restarts: restart the bench")
+                continue
+            wait = SUPERVISE_BACKOFF_S * 2 ** failures
+            self._note(f"emulator process exited (code {code}); restarting in {wait:g} s "
+                       f"(attempt {failures + 1} of {SUPERVISE_RETRIES})")
+            if self._closing.wait(wait):
+                return
+            try:
+                self._wait_released()
+                with self._rig_lock:
+                    if self.emulator is not emu:
+                        continue  # replaced meanwhile (a new scene)
+                    self._swap_rig_locked(self._scene_doc)
+            except Exception as exc:  # noqa: BLE001 - count it and back off
+                failures += 1
+                self._note(f"emulator restart failed: {type(exc).__name__}: {exc}")
+                continue
+            failures = 0
+            up_since = time.monotonic()
+            self.supervisor["emulator_restarts"] += 1
+            self._note(f"emulator restarted (pid {self.emulator.pid}); "
+                       "reset the fault to continue")
+
+    def _wait_released(self, timeout_s: float = 5.0) -> None:
+        """The loop leaves a faulted or idle state only by request: wait until it is in one
+        (a lost link latches from any other state within a cycle)."""
+        t_end = time.monotonic() + timeout_s
+        while self.loop.state not in (State.IDLE, State.FAULTED):
+            if time.monotonic() > t_end:
+                raise Refused(f"the loop is still {self.loop.state.value}")
+            time.sleep(0.01)
 
     # -- requests (request thread)
     def handle(self, method: str, args: tuple, kwargs: dict) -> Any:
@@ -206,6 +287,8 @@ class Bench:
         st["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         if self.emulator is not None:
             st["rig"]["emulator_pid"] = self.emulator.pid
+            st["rig"]["emulator_alive"] = self.emulator.proc.poll() is None
+        st["supervisor"] = {**self.supervisor, "events": list(self.supervisor["events"])}
         st["cost"], throttle = self._cost()
         st["realtime"].update(throttle)
         return st
@@ -322,6 +405,7 @@ class Bench:
         return self.loop.telemetry_since(int(since_seq))
 
     def close(self) -> None:
+        self._closing.set()
         try:
             if self.loop.alive:
                 try:
@@ -343,7 +427,7 @@ def serve(cfg: dict) -> None:
 
     logging.getLogger("pymodbus").setLevel(logging.CRITICAL)  # faults are reported, not logged
     authkey = bytes.fromhex(cfg["authkey"])
-    listener = Listener(("127.0.0.1", 0), authkey=authkey)
+    listener = socket.create_server(("127.0.0.1", 0), backlog=8)
     bench = None
     try:
         bench = Bench(cfg)
@@ -360,7 +444,8 @@ def serve(cfg: dict) -> None:
     # was allocated since, and does not pause the loop thread for milliseconds.
     gc.collect()
     gc.freeze()
-    print(json.dumps({"address": list(listener.address), "pid": os.getpid()}), flush=True)
+    print(json.dumps({"address": list(listener.getsockname()[:2]), "pid": os.getpid()}),
+          flush=True)
     stop = threading.Event()
 
     def on_term(signum, frame):  # noqa: ARG001
@@ -374,9 +459,12 @@ def serve(cfg: dict) -> None:
     try:
         while not stop.is_set():
             try:
-                conn = listener.accept()
+                sock, peer = listener.accept()
             except OSError:
                 break
+            conn = _authenticate(sock, authkey, peer)
+            if conn is None:
+                continue  # refused and logged: keep listening for the owner
             if _serve_conn(bench, conn):
                 break
     finally:
@@ -385,6 +473,46 @@ def serve(cfg: dict) -> None:
             listener.close()
         except OSError:
             pass
+
+
+#: how long a connecting client may take over the authentication handshake
+HANDSHAKE_TIMEOUT_S = 5.0
+
+
+def _authenticate(sock: socket.socket, authkey: bytes, peer) -> Connection | None:
+    """The HMAC challenge both ways (as ``multiprocessing.connection.Listener.accept``), or
+    None for a client that fails it, closes early or stalls: the owner must still be able to
+    connect after a wrong-key, connect-and-close or silent connection."""
+    sock.setblocking(True)
+    conn = Connection(sock.detach())
+    # a client that never answers would hold the only accepting thread: cut it off
+    timer = threading.Timer(HANDSHAKE_TIMEOUT_S, _shutdown_fd, (conn.fileno(),))
+    timer.daemon = True
+    timer.start()
+    try:
+        deliver_challenge(conn, authkey)
+        answer_challenge(conn, authkey)
+        return conn
+    except (AuthenticationError, EOFError, OSError) as exc:
+        print(f"brakebench bench: refused a connection from {peer[0]}:{peer[1]} "
+              f"({type(exc).__name__}: {exc or 'closed'})", file=sys.stderr, flush=True)
+        conn.close()
+        return None
+    finally:
+        timer.cancel()
+
+
+def _shutdown_fd(fd: int) -> None:
+    try:
+        s = socket.socket(fileno=os.dup(fd))
+    except OSError:
+        return
+    try:
+        s.shutdown(socket.SHUT_RDWR)  # the blocked read returns EOF
+    except OSError:
+        pass
+    finally:
+        s.close()
 
 
 def _serve_conn(bench: Bench, conn) -> bool:
@@ -418,6 +546,8 @@ def main() -> None:
     # Ctrl-C in a terminal reaches the whole process group; the owner (service or CLI) decides
     # how to shut down and closes the channel, so the bench ignores SIGINT itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # logs, summaries and emulator files are research data of one user: 0600 files, 0700 dirs
+    os.umask(0o077)
     line = sys.stdin.readline()
     cfg = json.loads(line)
     serve(cfg)

@@ -16,6 +16,7 @@ batch and stops at a truncated tail.
 
 from __future__ import annotations
 
+import errno
 import json
 import threading
 import time
@@ -31,6 +32,20 @@ import pyarrow.parquet as pq
 #: Columns stored as integers (everything else is float64).
 INT_COLUMNS = {"cycle", "state", "active", "pfc", "slip_bits", "mode"}
 CHUNK_ROWS = 2048
+#: errnos that mean "no room": the disk or the quota is full, or the file size limit is hit
+_NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
+
+
+def describe_write_error(exc: BaseException) -> str:
+    """``disk full (…)`` when the error means no room (pyarrow keeps the errno only in its
+    message), else ``log write failed (…)``."""
+    msg = f"{type(exc).__name__}: {exc}"
+    no = getattr(exc, "errno", None)
+    text = str(exc).lower()
+    if no in _NO_ROOM or "no space left" in text or "[errno 28]" in text or \
+            "file too large" in text or "disk quota" in text:
+        return f"disk full ({msg})"
+    return f"log write failed ({msg})"
 
 
 def _schema(columns) -> pa.Schema:
@@ -55,6 +70,8 @@ class LogWriter:
         self._quit = False
         self._idle = threading.Event()
         self._idle.set()
+        #: why the running experiment's log cannot be written (the loop faults the run on it)
+        self.error: str | None = None
         self._thread = threading.Thread(target=self._run, name="brakebench-log", daemon=True)
         self._thread.start()
 
@@ -74,6 +91,7 @@ class LogWriter:
         with self._lock:
             self._chunk = np.empty((CHUNK_ROWS, self._ncols))
             self._n = 0
+            self.error = None
             self._idle.clear()
             self._jobs.append(("begin", d, cols, meta))
         self._wake.set()
@@ -132,7 +150,14 @@ class LogWriter:
                 try:
                     self._do(job, state)
                 except Exception as exc:  # keep logging other experiments; report in summary
-                    state["error"] = f"{type(exc).__name__}: {exc}"
+                    why = describe_write_error(exc)
+                    if job[0] == "end":  # the run is over whatever happened to its files
+                        state.clear()
+                        self._idle.set()
+                    else:
+                        state["error"] = why
+                        if state.get("dir"):
+                            self.error = why  # read by the loop: faults the run at once
             if not jobs and not state.get("dir"):
                 self._idle.set()
             if self._quit and not self._jobs:
@@ -144,13 +169,14 @@ class LogWriter:
         kind = job[0]
         if kind == "begin":
             _, d, cols, meta = job
-            d.mkdir(parents=True, exist_ok=True)
-            (d / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+            state.clear()
             state.update(dir=d, cols=cols, schema=_schema(cols), seg=0, seg_rows=0, writer=None,
                          sink=None, error=None)
+            d.mkdir(parents=True, exist_ok=True)
+            (d / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
         elif kind == "chunk":
-            if not state.get("dir"):
-                return
+            if not state.get("dir") or state.get("error"):
+                return  # no room: later rows are dropped, what reached the disk stays readable
             arr = job[1]
             if state["writer"] is None or state["seg_rows"] >= self.segment_rows:
                 self._open_segment(state)
@@ -165,16 +191,22 @@ class LogWriter:
             d = state.get("dir")
             if d is None:
                 return
-            if state.get("writer") is not None:
-                state["writer"].close()
-                state["sink"].close()
-            state["writer"] = None
-            if state.get("error"):
-                summary = {**summary, "log_error": state["error"]}
-            (d / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
-            finalize(d)
-            state.clear()
-            self._idle.set()
+            try:
+                if state.get("writer") is not None:
+                    try:
+                        state["writer"].close()
+                    finally:
+                        state["sink"].close()
+                state["writer"] = None
+                if state.get("error"):
+                    summary = {**summary, "log_error": state["error"]}
+                (d / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+                if not state.get("error"):
+                    finalize(d)  # a full disk has no room for the conversions either: the
+                    # service converts the flushed segments on download (a partial log)
+            finally:
+                state.clear()
+                self._idle.set()
 
     def _open_segment(self, state: dict) -> None:
         if state.get("writer") is not None:

@@ -29,11 +29,14 @@ from .auth import ControlLock
 from .bench import BenchClientLike, BenchGateway
 from .bodylimit import BodyLimit
 from .config import ServiceConfig, resolve_token
+from .heavywork import HeavyWork
+from .hostcheck import HostCheck, allowed_hosts
 from .readcache import ReadCache
 from .routers import analysis, bench, control, experiments, logs, telemetry, walls
 from .runner import QueueRunner
 from .scene import Scene
 from .store import Store
+from .supervisor import BenchSupervisor
 from .telemetry import TelemetryHub
 from .validation import SceneLimits
 
@@ -80,9 +83,13 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
-        cfg.data_dir.mkdir(parents=True, exist_ok=True)
+        cfg.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        try:  # research data of one user (the token, the database, the logs)
+            cfg.data_dir.chmod(0o700)
+        except OSError as exc:
+            log.warning("cannot make %s private: %s", cfg.data_dir, exc)
         app.state.token = resolve_token(cfg.data_dir, cfg.token)
-        store = Store(cfg.data_dir / "brakebench.sqlite3")
+        store = Store(cfg.data_dir / "brakebench.sqlite3")  # created 0600
         interrupted = store.recover()
         if interrupted:
             log.warning("marked interrupted after restart: %s", ", ".join(interrupted))
@@ -99,11 +106,17 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
         app.state.cache = ReadCache(store)
         app.state.runner, app.state.hub = runner, hub
         app.state.interrupted = interrupted
+        app.state.heavy = HeavyWork()
+        sup = BenchSupervisor(gw, lambda: factory(cfg), scene)
+        app.state.supervisor = sup
         runner.start()
         hub.start()
+        sup.start()
         try:
             yield
         finally:
+            sup.stop()
+            app.state.heavy.close()
             await hub.stop()
             runner.shutdown()
             try:
@@ -118,15 +131,20 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
                               "`X-Bench-Lease` (POST /api/control). Log downloads "
                               "(`/api/experiments/{eid}/log.*`, research data) need the token "
                               "too, as that header or as `?token=<token>` for a plain link; "
-                              "missing or wrong: 401, nothing served. Read-only status is "
-                              "open. Bad input: 422 naming the `field` and the allowed range; "
-                              "bodies over 2 MiB: 413.")
+                              "missing or wrong: 401, nothing served. So do recent telemetry "
+                              "and the heavy analysis (`POST /api/analysis/fme`, "
+                              "`/api/analysis/beta-map`). Read-only status is open (to the "
+                              "service's own host names only: other Host headers get 400). "
+                              "Bad input: 422 naming the `field` and the allowed range; "
+                              "bodies over 2 MiB: 413; a full disk: 507.")
     app.state.config = cfg
     app.state.limits = limits
     app.state.control = ControlLock()
     app.state.token = cfg.token or ""
     errors.install(app)
     app.add_middleware(BodyLimit)  # 413 for bodies over 2 MiB, before parsing
+    # outermost: a request for another host name (DNS rebinding) reaches nothing
+    app.add_middleware(HostCheck, hosts=allowed_hosts(cfg.host))
     for r in (bench, control, walls, experiments, logs, telemetry, analysis):
         app.include_router(r.router)
 

@@ -57,9 +57,15 @@ class ControlLock:
             return self._holder
 
     def release(self, lease: str | None) -> None:
+        """Release with the lease that holds the lock; a missing or wrong lease is a 423 (it
+        releases nothing, and the caller must know). Nobody holding it: nothing to do."""
         with self._lock:
-            if self._holder is not None and token_ok(self._holder.lease, lease):
-                self._holder = None
+            if self._holder is None:
+                return
+            if not token_ok(self._holder.lease, lease):
+                raise HTTPException(423, f"the rig is controlled by {self._holder.client!r}; "
+                                         "only the lease that holds the lock releases it")
+            self._holder = None
 
     def check(self, lease: str | None) -> None:
         h = self._holder

@@ -56,6 +56,17 @@ class BenchGateway:
         self._refreshing = False
         self._gen = 0  #: bumped by every command
         self._inflight: tuple[int, asyncio.Future[dict[str, Any]]] | None = None
+        #: sections added to every status: name -> callable returning a dict
+        self.extra_status: dict[str, Any] = {}
+        self.note: str | None = None  #: the supervisor's last word, for errors
+
+    def replace_client(self, client: BenchClientLike) -> BenchClientLike:
+        """Put a new bench client in place of a dead one; returns the old one."""
+        with self._lock:
+            old, self.client = self.client, client
+            self._gen += 1
+            self._status = None
+            return old
 
     def call(self, method: str, *args: Any) -> Any:
         with self._lock:
@@ -64,7 +75,13 @@ class BenchGateway:
             except ValueError:
                 raise
             except self._errors as exc:
-                raise BenchRefused(str(exc) or type(exc).__name__) from exc
+                raise BenchRefused(self._why(exc)) from exc
+
+    def _why(self, exc: BaseException) -> str:
+        msg = str(exc) or type(exc).__name__
+        if self.note and "gone" in msg:
+            msg += f"; {self.note}"
+        return msg
 
     def cached_status(self, max_age_s: float) -> dict[str, Any] | None:
         """The last status if younger than ``max_age_s``; also (marked ``stale_s``) if older
@@ -91,6 +108,8 @@ class BenchGateway:
             st = self.call("status")
         finally:
             self._refreshing = False
+        if self.extra_status:
+            st = {**st, **{k: fn() for k, fn in self.extra_status.items()}}
         if gen == self._gen:  # a status read before a command must not be kept after it
             self._status, self._status_t = st, time.monotonic()
         return st

@@ -31,6 +31,9 @@ class ServiceConfig:
     #: keep the CPUs from halting while the bench runs (``brakebench.runtime.keepawake``; off by
     #default)
     keep_awake: bool = False
+    #: the address the service is bound to: its name is accepted in Host headers besides
+    #: 127.0.0.1, localhost and ::1 (see service/hostcheck.py)
+    host: str = "127.0.0.1"
 
     def __post_init__(self) -> None:
         if self.rig not in ("emulator", "fake") and not self.rig.startswith("modbus://"):

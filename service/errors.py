@@ -13,7 +13,9 @@ echoed back (it may be a megabyte), the constraint (``ctx``, e.g. ``{"le": 1000}
 
 from __future__ import annotations
 
+import errno
 import math
+import sqlite3
 from typing import Any
 
 from brakebench.control.experiment import ExperimentError
@@ -94,4 +96,38 @@ def install(app: FastAPI) -> None:
 
     @app.exception_handler(NotFound)
     async def _not_found(request: Request, exc: NotFound):
-        return JSONResponse(status_code=404, content={"detail": f"no experiment {exc.args[0]!r}"})
+        return JSONResponse(status_code=404,
+                            content={"detail": f"no experiment {short(exc.args[0])}"})
+
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _db_error(request: Request, exc: sqlite3.OperationalError):
+        return _storage_error(exc)
+
+    @app.exception_handler(OSError)
+    async def _os_error(request: Request, exc: OSError):
+        return _storage_error(exc)
+
+
+MAX_ECHO = 60  #: characters of a client-supplied value quoted back in an error
+
+
+def short(value: Any) -> str:
+    """``repr`` of a client-supplied value, cut to :data:`MAX_ECHO` characters."""
+    r = repr(value)
+    return r if len(r) <= MAX_ECHO else r[:MAX_ECHO] + "…"
+
+
+def disk_full(exc: BaseException) -> bool:
+    if isinstance(exc, sqlite3.OperationalError):
+        return "full" in str(exc).lower()  # SQLITE_FULL: "database or disk is full"
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def _storage_error(exc: BaseException) -> JSONResponse:
+    """507 for a full disk (nothing was changed: the store commits before the bench is told),
+    503 for another storage failure; the reason in words, never a bare 500."""
+    if disk_full(exc):
+        return JSONResponse(status_code=507, content={
+            "detail": f"disk full: the change was not saved and not applied ({exc})"})
+    return JSONResponse(status_code=503, content={
+        "detail": f"storage unavailable: the change was not saved ({type(exc).__name__}: {exc})"})

@@ -72,6 +72,22 @@ def read_stream_tables(paths: list[Path]) -> pa.Table | None:
         return pa.Table.from_batches([b for b in batches if b.schema.equals(schema)], schema=schema)
 
 
+def convert_bytes(table: pa.Table, kind: str, meta: dict[str, Any]) -> bytes:
+    """The same as :func:`convert`, in memory (when the disk has no room for a copy)."""
+    md = dict(table.schema.metadata or {})
+    md[b"brakebench"] = json.dumps(meta, default=str).encode()
+    sink = pa.BufferOutputStream()
+    if kind == "parquet":
+        pq.write_table(table.replace_schema_metadata(md), sink)
+    elif kind == "arrow":
+        t = table.replace_schema_metadata(md)
+        with pa.ipc.new_stream(sink, t.schema) as w:
+            w.write_table(t)
+    else:
+        pacsv.write_csv(table, sink)
+    return sink.getvalue().to_pybytes()
+
+
 def convert(table: pa.Table, kind: str, dest: Path, meta: dict[str, Any]) -> Path:
     """Write ``table`` as ``kind`` (csv|parquet|arrow) to ``dest`` atomically (temp + rename)."""
     dest.parent.mkdir(parents=True, exist_ok=True)

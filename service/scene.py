@@ -1,7 +1,9 @@
 """The live scene: the virtual walls shown to the operator outside (and between) experiments.
 
 Walls are resources with ids, persisted in the store so they survive a restart. Every change
-is pushed to the bench with ``set_walls`` (the bench applies it within one control period).
+is saved first and then pushed to the bench with ``set_walls`` (the bench applies it within
+one control period): a change that cannot be saved (a full disk) never reaches the rig, and
+one the bench refuses is taken back out of the store.
 """
 
 from __future__ import annotations
@@ -46,13 +48,17 @@ class Scene:
 
     def _commit(self, walls: dict[str, dict[str, Any]]) -> None:
         old = self._walls
+        self.store.set_flag("walls", json.dumps(walls))  # raises (507) before the bench is told
         self._walls = walls
         try:
             self.push()
         except BaseException:
             self._walls = old
+            try:
+                self.store.set_flag("walls", json.dumps(old))
+            except Exception:  # noqa: BLE001 - the bench refused; its walls are still the old
+                pass
             raise
-        self.store.set_flag("walls", json.dumps(walls))
 
     def create(self, doc: dict[str, Any]) -> dict[str, Any]:
         with self._lock:

@@ -12,6 +12,10 @@ from typing import Annotated, Any
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: a number as control.experiment.parse_wall takes it: a JSON number, never true or "1e5"
+# (the experiment documents go through parse_wall alone; the walls endpoints agree with it)
+StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+StrictVec2 = Annotated[list[StrictFinite], Field(min_length=2, max_length=2)]
 Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 Coord = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False)]
 Point2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]  #: metres, |x|, |y| <= 2
@@ -25,21 +29,21 @@ class Strict(BaseModel):
 class WallIn(Strict):
     """A frictionless half-plane wall; ``normal`` points out of the wall (normalised here)."""
 
-    point_m: Vec2 = Field(description="a point on the wall surface [x, y] in metres "
-                                      "(in the workspace)")
-    normal: Vec2 = Field(description="outward normal, any non-zero length")
-    stiffness_n_per_m: Finite = Field(ge=0, le=1e8,
-                                      description="≤ the profile's wall_stiffness_max_n_per_m")
-    damping_ns_per_m: Finite = Field(0.0, ge=0, le=1e5)
+    point_m: StrictVec2 = Field(description="a point on the wall surface [x, y] in metres "
+                                            "(in the workspace)")
+    normal: StrictVec2 = Field(description="outward normal, any non-zero length")
+    stiffness_n_per_m: StrictFinite = Field(
+        ge=0, le=1e8, description="≤ the profile's wall_stiffness_max_n_per_m")
+    damping_ns_per_m: StrictFinite = Field(0.0, ge=0, le=1e5)
 
 
 class WallPatch(Strict):
     """Move (point_m), rotate (normal) or change stiffness/damping of a wall."""
 
-    point_m: Vec2 | None = None
-    normal: Vec2 | None = None
-    stiffness_n_per_m: Finite | None = Field(None, ge=0, le=1e8)
-    damping_ns_per_m: Finite | None = Field(None, ge=0, le=1e5)
+    point_m: StrictVec2 | None = None
+    normal: StrictVec2 | None = None
+    stiffness_n_per_m: StrictFinite | None = Field(None, ge=0, le=1e8)
+    damping_ns_per_m: StrictFinite | None = Field(None, ge=0, le=1e5)
 
 
 class Wall(BaseModel):

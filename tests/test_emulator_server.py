@@ -170,18 +170,28 @@ def test_modbus_exceptions_never_crash(lockstep) -> None:
         c.close()
 
 
-def test_several_clients_and_reconnect(lockstep) -> None:
+def test_several_clients_one_master_and_reconnect(lockstep) -> None:
+    """The first client to command is the master: a second one may read, but its command
+    writes get exception 06 (device busy) and change nothing; once the master closes, the
+    place is free."""
     a, b = _client(lockstep.port), _client(lockstep.port)
     try:
         _cycle(a, 1)
-        _cycle(b, 2)
-        assert _cycle(a, 3).sample_counter == 3
+        _, words = R.pack_command(R.Command(True, 2, (2.0, 0, 0, 0), False), MAP)[WSPAN.unit_id]
+        rr = b.readwrite_registers(read_address=RSPAN.address, read_count=RSPAN.count,
+                                   write_address=WSPAN.address, values=words,
+                                   device_id=WSPAN.unit_id)
+        assert rr.isError() and rr.exception_code == 6, rr
+        assert _read(b, "sample_counter") == 1  # reads stay open
+        assert lockstep.arbiter.refused == 1
+        assert _cycle(a, 3).sample_counter == 2
     finally:
         a.close()
+    _until(lambda: lockstep.arbiter.master is None)
     b.close()
     c = _client(lockstep.port)
     try:
-        assert _cycle(c, 4).sample_counter == 4
+        assert _cycle(c, 4).sample_counter == 3
     finally:
         c.close()
 

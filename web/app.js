@@ -102,7 +102,12 @@ function showStatus(s) {
   bb.status = s;
   const st = $("st-state");
   st.textContent = s.state; st.className = "state " + s.state;
-  $("st-fault").textContent = s.fault ? "fault: " + s.fault : "";
+  // what the supervisors did (a dead emulator or bench process started again), newest first
+  const events = [...((s.service_supervisor || {}).events || []), ...((s.supervisor || {}).events || [])]
+    .sort((a, b) => b[0] - a[0]);
+  const said = events.length ? " — " + events[0][1] : "";
+  const why = s.fault ? "fault: " + s.fault + (s.reset_blocker ? " (reset blocked: " + s.reset_blocker + ")" : "") : "";
+  $("st-fault").textContent = (why + said).replace(/^ — /, "");
   const loop = s.loop || {};
   $("st-rate").textContent = loop.achieved_hz != null ? Number(loop.achieved_hz).toFixed(1) : "–";
   $("st-overruns").textContent = loop.overruns != null ? loop.overruns : "–";

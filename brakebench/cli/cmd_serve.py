@@ -46,6 +46,8 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
     data_dir = Path(args.data_dir).resolve()
+    # the token, the database and the logs are one user's: 0700 directories, 0600 files
+    os.umask(0o077)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
         token = resolve_token(data_dir)
@@ -53,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise OSError(f"--data-dir {args.data_dir}: not usable ({exc.strerror or exc})") from None
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
                         emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token,
-                        keep_awake=args.keep_awake)
+                        keep_awake=args.keep_awake, host=args.host)
     app_cfg = cfg
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)

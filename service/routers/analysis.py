@@ -1,4 +1,9 @@
-"""Analysis for the page: reference forces and β at a pose, the β map over a volume."""
+"""Analysis for the page: reference forces and β at a pose, the β map over a volume.
+
+One pose (``GET /fme``) is cheap and open like the other reads. Many points (``POST /fme``)
+and the β map cost seconds of CPU: they need the access token and run in the analysis worker
+process with an admission limit (:mod:`brakebench.service.heavywork`), so they never delay
+the e-stop or the page's polls."""
 
 from __future__ import annotations
 
@@ -11,8 +16,9 @@ from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict,
 from brakebench.control.fme import LABELS, fme_at_points, local_indices, region_containing
 from brakebench.control.kinematics import Status, handle_position
 from brakebench.control.workspace import BUILTIN_WORKSPACES, points_from_spec
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, Query, Request, Response
 
+from ..auth import require_token
 from ..schemas import FmePoint
 
 router = APIRouter(prefix="/api/analysis", tags=["analysis"])
@@ -95,11 +101,18 @@ def fme_get(request: Request, x_m: float = Query(..., ge=-2, le=2, allow_inf_nan
     return fme_report(d, np.array([[x_m, y_m]]), fd)[0]
 
 
-@router.post("/fme", summary="The same at many points, for a design given inline")
-def fme_post(body: FmePoint, request: Request) -> list[dict]:
+def _json(body: bytes) -> Response:
+    return Response(body, media_type="application/json")
+
+
+@router.post("/fme", summary="The same at many points, for a design given inline (token)",
+             dependencies=[Depends(require_token)], response_model=list[dict],
+             responses={429: {"description": "analysis busy; retry (Retry-After)"}})
+async def fme_post(body: FmePoint, request: Request) -> Response:
     d = _design(request, body.design)
-    return fme_report(d, np.asarray(body.points_m, dtype=float),
-                      np.asarray(body.fd_n) if body.fd_n else None)
+    return _json(await request.app.state.heavy.run(
+        fme_report, d, np.asarray(body.points_m, dtype=float),
+        np.asarray(body.fd_n) if body.fd_n else None))
 
 
 @lru_cache(maxsize=16)
@@ -119,28 +132,37 @@ def _beta_map(design_key: str, design: Design, x0: float, x1: float, y0: float, 
     }
 
 
-@router.get("/beta-map", summary="Largest region β (P_f) over a rectangle or a built-in volume")
-def beta_map(request: Request, design: str = Query("current", max_length=40),
+def _workspace_map(d: Design, workspace: str) -> dict:
+    pts = points_from_spec(BUILTIN_WORKSPACES[workspace])
+    rep = fme_at_points(d, pts)
+    _, P_f = local_indices(rep.regions.beta_rad)
+    valid = rep.status == 0
+    return {"design": d.name, "workspace": workspace, "points_m": pts.tolist(),
+            "P_f_rad": [float(v) if ok else None for v, ok in zip(P_f, valid, strict=True)],
+            "invalid": int((~valid).sum())}
+
+
+@router.get("/beta-map", summary="Largest region β (P_f) over a rectangle or a built-in volume "
+                                 "(token)",
+            dependencies=[Depends(require_token)], response_model=dict,
+            responses={429: {"description": "analysis busy; retry (Retry-After)"}})
+async def beta_map(request: Request, design: str = Query("current", max_length=40),
              x0_m: float = Query(0.05, ge=-2, le=2, allow_inf_nan=False),
              x1_m: float = Query(0.55, ge=-2, le=2, allow_inf_nan=False),
              y0_m: float = Query(-0.35, ge=-2, le=2, allow_inf_nan=False),
              y1_m: float = Query(0.35, ge=-2, le=2, allow_inf_nan=False),
              nx: int = Query(51, ge=2, le=400), ny: int = Query(71, ge=2, le=400),
-             workspace: str | None = Query(None, max_length=40)) -> dict:
+             workspace: str | None = Query(None, max_length=40)) -> Response:
     d = _design(request, design)
+    heavy = request.app.state.heavy
     if workspace is not None:
         if workspace not in BUILTIN_WORKSPACES:
             raise ValueError(f"workspace: must be one of {list(BUILTIN_WORKSPACES)}, "
-                             f"got {workspace!r}")
-        pts = points_from_spec(BUILTIN_WORKSPACES[workspace])
-        rep = fme_at_points(d, pts)
-        _, P_f = local_indices(rep.regions.beta_rad)
-        valid = rep.status == 0
-        return {"design": d.name, "workspace": workspace, "points_m": pts.tolist(),
-                "P_f_rad": [float(v) if ok else None for v, ok in zip(P_f, valid, strict=True)],
-                "invalid": int((~valid).sum())}
+                             f"got {workspace[:40]!r}")
+        return _json(await heavy.run(_workspace_map, d, workspace))
     if x1_m <= x0_m or y1_m <= y0_m:
         raise ValueError("x1_m: the rectangle needs x0_m < x1_m and y0_m < y1_m")
     if nx * ny > MAX_MAP_POINTS:
         raise ValueError(f"nx: nx*ny must be at most {MAX_MAP_POINTS}, got {nx * ny}")
-    return _beta_map(d.name + repr(d.l_m) + repr(d.k), d, x0_m, x1_m, y0_m, y1_m, nx, ny)
+    return _json(await heavy.run(_beta_map, d.name + repr(d.l_m) + repr(d.k), d, x0_m, x1_m,
+                                 y0_m, y1_m, nx, ny))

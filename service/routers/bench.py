@@ -10,7 +10,7 @@ from brakebench import __version__
 
 from .. import deps
 from ..auth import require_control, require_token
-from ..bench import BenchGateway
+from ..bench import BenchGateway, BenchRefused
 
 router = APIRouter(prefix="/api", tags=["bench"])
 
@@ -20,7 +20,12 @@ async def _status(bench: BenchGateway) -> dict[str, Any]:
     # times a second), so many viewers cost the bench process nothing; a command clears it.
     st = bench.cached_status(max_age_s=0.1)
     if st is None:
-        st = await bench.fresh_status()
+        try:
+            st = await bench.fresh_status()
+        except BenchRefused as exc:  # the bench process is gone: say so, and what is done
+            return {"state": "unavailable", "fault": str(exc), "rig": {}, "loop": {},
+                    "experiment": None, "walls": [], "reset_blocker": None,
+                    **{k: fn() for k, fn in bench.extra_status.items()}}
     return st
 
 

@@ -11,14 +11,14 @@ from typing import Any
 
 import pyarrow.parquet as pq
 from fastapi import APIRouter, Depends, HTTPException, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 
 from brakebench import __version__
 
 from .. import deps
 from ..auth import require_download_token
 from ..bench import BenchGateway, BenchRefused
-from ..logfiles import convert, locate, read_stream_tables
+from ..logfiles import convert, convert_bytes, locate, read_stream_tables
 
 router = APIRouter(prefix="/api/experiments", tags=["logs"],
                    dependencies=[Depends(require_download_token)],
@@ -106,6 +106,12 @@ def download(eid: deps.ExperimentId, fmt: str, request: Request, store: deps.Sto
                                  f"({rec['status']}: {rec['reason']})")
     tag = "complete" if complete else "partial"
     dest = log_dir / f"download-{tag}.{fmt}"
-    convert(table, fmt, dest, _meta(request, rec, complete, files))
-    return FileResponse(dest, media_type=MEDIA[fmt], headers=headers,
-                        filename=name if complete else f"{eid}.partial.{fmt}")
+    filename = name if complete else f"{eid}.partial.{fmt}"
+    meta = _meta(request, rec, complete, files)
+    try:
+        convert(table, fmt, dest, meta)
+    except OSError:  # no room for the converted copy (a full disk): send it from memory
+        body = convert_bytes(table, fmt, meta)
+        return Response(body, media_type=MEDIA[fmt], headers={
+            **headers, "Content-Disposition": f'attachment; filename="{filename}"'})
+    return FileResponse(dest, media_type=MEDIA[fmt], headers=headers, filename=filename)

@@ -5,17 +5,18 @@ from __future__ import annotations
 import asyncio
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 
 from .. import deps
-from ..auth import token_ok
+from ..auth import require_token, token_ok
 from ..telemetry import TelemetryHub
 
 router = APIRouter(prefix="/api", tags=["telemetry"])
 
 
-@router.get("/telemetry/recent", summary="The most recent decimated frames (ring buffer)")
+@router.get("/telemetry/recent", dependencies=[Depends(require_token)],
+            summary="The most recent decimated frames (ring buffer; token, as the WebSocket)")
 def recent(hub: deps.HubDep, n: Annotated[int, Query(ge=1, le=5000)] = 500) -> dict[str, Any]:
     frames = list(hub.ring)[-n:]
     return {"frames": frames, "last_seq": hub.last_seq}

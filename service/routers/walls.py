@@ -6,6 +6,7 @@ from fastapi import APIRouter, Depends, HTTPException
 
 from .. import deps
 from ..auth import require_control
+from ..errors import short
 from ..scene import Scene, WallNotFound
 from ..schemas import Wall, WallIn, WallPatch
 
@@ -16,7 +17,7 @@ def _get(scene: Scene, wall_id: str) -> dict:
     try:
         return scene.get(wall_id)
     except WallNotFound:
-        raise HTTPException(404, f"no wall {wall_id!r}") from None
+        raise HTTPException(404, f"no wall {short(wall_id)}") from None
 
 
 @router.get("", response_model=list[Wall], summary="Walls of the live scene")
