@@ -60,8 +60,10 @@ class EmulatorProcess:
             p.write_text(json.dumps(scene_doc))
             cmd += ["--script", str(p)]
         for key, val in (options or {}).items():
-            if val is not None:
-                cmd += [f"--{key.replace('_', '-')}", str(val)]
+            if val is None or val is False:
+                continue
+            flag = f"--{key.replace('_', '-')}"
+            cmd += [flag] if val is True else [flag, str(val)]  # True: a switch
         log = open(d / f"emulator-{n}.log", "w")  # noqa: SIM115 - closed with the process
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True,
                                 preexec_fn=_die_with_parent)

@@ -297,7 +297,9 @@ def test_telemetry_websocket(svc):
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
     assert msg_seqs == list(range(1, len(msg_seqs) + 1))  # per viewer, none dropped
     assert status_seen and {"p_m", "theta_rad", "F_h", "F_d", "gamma_deg"} <= set(frames[0])
-    r = httpx.get(base + "/api/telemetry/recent?n=5").json()
+    assert httpx.get(base + "/api/telemetry/recent?n=5").status_code == 401  # token, as the WS
+    r = httpx.get(base + "/api/telemetry/recent?n=5",
+                  headers={"Authorization": f"Bearer {TOKEN}"}).json()
     assert len(r["frames"]) == 5
 
 
@@ -314,15 +316,23 @@ def test_analysis_endpoints(svc):
     for params in ({"x_m": "nan", "y_m": 0}, {"x_m": 3, "y_m": 0}, {"x_m": 0.3},
                    {"x_m": 0.3, "y_m": 0, "design": "../x"}):
         assert httpx.get(base + "/api/analysis/fme", params=params).status_code == 422, params
-    m = httpx.get(base + "/api/analysis/beta-map", params={"nx": 5, "ny": 4}).json()
+    # the heavy ones need the token (they run in the analysis worker)
+    assert httpx.get(base + "/api/analysis/beta-map", params={"nx": 5, "ny": 4}
+                     ).status_code == 401
+    assert httpx.post(base + "/api/analysis/fme", json={"points_m": [[0.3, 0.1]]}
+                      ).status_code == 401
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    m = httpx.get(base + "/api/analysis/beta-map", params={"nx": 5, "ny": 4}, headers=auth,
+                  timeout=60).json()
     assert len(m["P_f_rad"]) == 20
-    assert httpx.get(base + "/api/analysis/beta-map",
+    assert httpx.get(base + "/api/analysis/beta-map", headers=auth,
                      params={"nx": 400, "ny": 400}).json()["field"] == "nx"
     r = httpx.post(base + "/api/analysis/fme", json={"design": {"l_m": [0.3] * 5},
-                                                     "points_m": [[0.3, 0.1], [0.35, 0]]})
+                                                     "points_m": [[0.3, 0.1], [0.35, 0]]},
+                   headers=auth, timeout=60)
     assert r.status_code == 200 and len(r.json()) == 2
     r = httpx.post(base + "/api/analysis/fme", json={"design": {"l_m": [0.3] * 4},
-                                                     "points_m": [[0.3, 0.1]]})
+                                                     "points_m": [[0.3, 0.1]]}, headers=auth)
     assert r.status_code == 422 and "l_m" in r.text
 
 

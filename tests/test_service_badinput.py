@@ -120,4 +120,4 @@ def test_non_ascii_credentials_are_401_or_423_not_500(svc):
     assert r.status_code == 423, r.text
     r = httpx.request("DELETE", svc + "/api/control",
                       headers={"Authorization": f"Bearer {TOKEN}", "X-Bench-Lease": b"\xe9"})
-    assert r.status_code == 204 and c.get("/api/control").json()["held"] is True
+    assert r.status_code == 423 and c.get("/api/control").json()["held"] is True

@@ -98,8 +98,9 @@ def test_estop_and_bad_input_against_the_real_bench(real):
 
 def test_telemetry_from_the_real_bench(real):
     base, app = real
-    r = wait_for(lambda: (x := httpx.get(base + "/api/telemetry/recent?n=50").json())["frames"]
-                 and x)
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    r = wait_for(lambda: (x := httpx.get(base + "/api/telemetry/recent?n=50",
+                                         headers=auth).json())["frames"] and x)
     f = r["frames"][-1]
     keys = {"seq", "t_s", "p_m", "theta_rad", "F_h", "F_d", "F_disp", "gamma_deg", "state"}
     assert keys <= set(f)
