@@ -196,6 +196,7 @@ class QueueRunner:
         if free < self.min_free_bytes:
             return (f"disk full: {free / 2**20:.1f} MiB free in the data directory, "
                     f"need at least {self.min_free_bytes / 2**20:.0f} MiB")
+        self.store.keep_reserve()  # room again: the store's reserve comes back
         return None
 
     def _poll_current(self) -> None:

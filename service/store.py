@@ -13,6 +13,7 @@ moves. This process is the database's only writer, so the counter sees every cha
 from __future__ import annotations
 
 import json
+import os
 import secrets
 import sqlite3
 import threading
@@ -54,10 +55,21 @@ def new_id() -> str:
     return time.strftime("%Y%m%d-%H%M%S", time.gmtime()) + "-" + secrets.token_hex(3)
 
 
+#: bytes kept in reserve next to the database: given up when a commit finds the disk full, so
+#: the record of the run that the full disk ended can still be written
+RESERVE_BYTES = 4 * 2**20
+
+
 class Store:
     def __init__(self, path: Path):
         self.path = Path(path)
         self._lock = threading.Lock()
+        # the queue and history are one user's: the file (and SQLite's -wal and -shm, which
+        # take its mode) 0600 from the start
+        os.close(os.open(self.path, os.O_RDWR | os.O_CREAT, 0o600))
+        os.chmod(self.path, 0o600)
+        self.reserve = self.path.with_name(self.path.name + ".reserve")
+        self.keep_reserve()
         self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
         self._db.row_factory = sqlite3.Row
         self._db.execute("PRAGMA journal_mode=WAL")
@@ -76,15 +88,48 @@ class Store:
             self._db.close()
 
     # -- helpers -------------------------------------------------------------------------------
+    def keep_reserve(self) -> bool:
+        """(Re)create the reserve file if it is missing and there is room; True if it exists."""
+        if self.reserve.exists():
+            return True
+        try:
+            fd = os.open(self.reserve, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except OSError:
+            return False
+        try:
+            os.posix_fallocate(fd, 0, RESERVE_BYTES)
+            return True
+        except OSError:
+            os.close(fd)
+            fd = -1
+            self.reserve.unlink(missing_ok=True)
+            return False
+        finally:
+            if fd >= 0:
+                os.close(fd)
+
     def _tx(self, fn):
+        try:
+            return self._tx_once(fn)
+        except sqlite3.OperationalError as exc:
+            # a full disk: give up the reserve once and try again (the change was rolled back)
+            if "full" not in str(exc).lower() or not self.reserve.exists():
+                raise
+            self.reserve.unlink(missing_ok=True)
+            return self._tx_once(fn)
+
+    def _tx_once(self, fn):
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
                 out = fn(self._db)
+                self._db.execute("COMMIT")
             except BaseException:
-                self._db.execute("ROLLBACK")
+                # SQLITE_FULL rolls the transaction back by itself: a second ROLLBACK would
+                # raise "no transaction is active" and hide the real error
+                if self._db.in_transaction:
+                    self._db.execute("ROLLBACK")
                 raise
-            self._db.execute("COMMIT")
             self._generation += 1  # still under the lock: a read sees the change and the bump
             return out
 

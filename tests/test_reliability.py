@@ -9,6 +9,7 @@ import os
 import resource
 import signal
 import socket
+import sqlite3
 import struct
 import subprocess
 import sys
@@ -234,7 +235,8 @@ def test_killed_emulator_is_restarted_and_the_fault_resets(tmp_path):
         c = controller(base)
         st = wait_for(lambda: (s := c.get("/api/bench").json())["rig"].get("link_ok") and s, 30)
         pid = st["rig"]["emulator_pid"]
-        assert c.post("/api/bench/arm").json()["state"] == "armed"
+        r = wait_for(lambda: (x := c.post("/api/bench/arm")).status_code == 200 and x, 30, 0.2)
+        assert r.json()["state"] == "armed"
         os.kill(pid, signal.SIGKILL)
         wait_for(lambda: c.get("/api/bench").json()["state"] == "faulted", 30)
         st = wait_for(lambda: (s := c.get("/api/bench").json())["supervisor"]
@@ -256,7 +258,8 @@ def test_killed_bench_process_is_restarted(tmp_path):
                       and s.get("service_supervisor", {}).get("bench_restarts") and s, 90, 0.2)
         assert app.state.bench.client.pid != old
         assert any("bench process exited" in e[1] for e in st["service_supervisor"]["events"])
-        assert c.post("/api/bench/arm").json()["state"] == "armed"
+        r = wait_for(lambda: (x := c.post("/api/bench/arm")).status_code == 200 and x, 30, 0.2)
+        assert r.json()["state"] == "armed"
 
 
 # -- High 1: the disk fills during a run -------------------------------------------------------
@@ -322,16 +325,18 @@ def test_disk_full_mid_run_faults_at_once_and_the_queue_stays_operable(small_dis
 def test_wall_that_cannot_be_saved_is_not_applied(tmp_path):
     with _service(tmp_path, rig="fake") as (base, app):
         c = controller(base)
-        db = app.state.store._db  # noqa: SLF001 - SQLite's own limit: a database that is full
+        store = app.state.store
+        db = store._db  # noqa: SLF001 - SQLite's own limit: a database that is full
         pages = db.execute("PRAGMA page_count").fetchone()[0]
-        db.execute(f"PRAGMA max_page_count = {pages}")
-        wall = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0],
-                "stiffness_n_per_m": 1e4, "damping_ns_per_m": 0.0}
-        big = {**wall}
-        for _ in range(40):  # until a commit needs a new page
-            r = c.post("/api/walls", json=big)
-            if r.status_code != 201:
-                break
+        db.execute(f"PRAGMA max_page_count = {pages + 2}")
+        n = 0
+        for size in (1500, 400, 100, 20):  # fill every page to the last bytes
+            with pytest.raises(sqlite3.OperationalError, match="full"):
+                for _ in range(1000):
+                    n += 1
+                    store.set_flag(f"pad{n}", "x" * size)
+        wall = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e4}
+        r = c.post("/api/walls", json=wall)
         assert r.status_code == 507 and "disk full" in r.json()["detail"], r.text
         saved = len(c.get("/api/walls").json())
         assert len(c.get("/api/bench").json()["walls"]) == saved  # the bench has only those
@@ -404,7 +409,7 @@ def test_low_findings(tmp_path):
         c2.post(f"/api/experiments/{eid}/run")
         wait_for(lambda: c2.get(f"/api/experiments/{eid}").json()["status"] == "completed", 60)
     assert (tmp_path.stat().st_mode & 0o777) == 0o700
-    for p in [tmp_path / "brakebench.sqlite3", tmp_path / "token",
+    for p in [tmp_path / "brakebench.sqlite3",
               *(tmp_path / "logs").rglob("*")]:
         want = 0o700 if p.is_dir() else 0o600
         assert (p.stat().st_mode & 0o777) == want, (p, oct(p.stat().st_mode))

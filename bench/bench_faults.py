@@ -1,0 +1,269 @@
+"""Faults and kills on the real stack: latch time, time until the measured currents read zero,
+telemetry lost, recovery time.
+
+    .venv/bin/python bench/bench_faults.py [--repeat N]
+
+Runs what ``make run`` runs — the service (uvicorn, in a thread of this process), the bench
+process (loop at SCHED_FIFO where permitted) and the realtime emulator (nice -10) — with the
+§8 wall-following experiment (``examples/wall_following.json``, lengthened) pressing the handle
+into the wall, so that current flows when each fault is injected. Per fault or kill:
+
+* latch: injection → the loop's fault entry (its wall-clock time, from the status);
+* currents zero: injection → the first reply of the emulator (read over Modbus by a
+  separate client, every ~1 ms; reads are open to any client) with all four measured
+  currents at 0 (a killed emulator drives none: "gone");
+* telemetry lost: the longest gap between telemetry frames arriving on the WebSocket around
+  the fault, minus the 10 ms a frame normally takes;
+* recovery: injection → the bench idle again, with the fault cleared and reset (kills: the
+  supervisor's restart included).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import signal
+import socket
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import httpx
+import uvicorn
+import websockets
+from brakebench.device import registers as R
+from brakebench.service.app import create_app, spawn_bench
+from brakebench.service.config import ServiceConfig
+from pymodbus.client import ModbusTcpClient
+
+ROOT = Path(__file__).resolve().parent.parent
+TOKEN = "bench-faults-token-0123"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+(RSPAN,) = R.DEFAULT_MAP.input_spans()
+
+
+def serve(data_dir: Path):
+    cfg = ServiceConfig(data_dir=data_dir, token=TOKEN, telemetry_poll_s=0.01)
+    app = create_app(cfg, None)
+    sock = socket.socket()
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    sock.bind(("127.0.0.1", 0))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", ws="websockets-sansio"))
+    server.install_signal_handlers = lambda: None
+    th = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    th.start()
+    while not server.started:
+        if not th.is_alive():
+            raise SystemExit("the service did not start")
+        time.sleep(0.02)
+    return f"http://127.0.0.1:{sock.getsockname()[1]}", app, server, th
+
+
+class Telemetry(threading.Thread):
+    """Arrival times of telemetry frames (one WebSocket viewer)."""
+
+    def __init__(self, base: str):
+        super().__init__(daemon=True)
+        self.url = base.replace("http", "ws") + f"/api/telemetry?token={TOKEN}"
+        self.arrivals: list[float] = []
+        self.stop = False
+
+    def run(self) -> None:
+        async def main():
+            while not self.stop:
+                try:
+                    async with websockets.connect(self.url) as ws:
+                        while not self.stop:
+                            m = json.loads(await asyncio.wait_for(ws.recv(), 2.0))
+                            if m["type"] == "frames":
+                                t = time.monotonic()
+                                self.arrivals.extend(t for _ in m["frames"])
+                except (OSError, TimeoutError, websockets.exceptions.WebSocketException):
+                    await asyncio.sleep(0.05)
+
+        asyncio.run(main())
+
+    def lost_ms(self, t0: float, t1: float) -> float:
+        a = [t for t in self.arrivals if t0 - 0.1 <= t <= t1]
+        if len(a) < 2:
+            return (t1 - t0) * 1e3
+        gap = max(b - x for x, b in zip(a, a[1:], strict=False))
+        return max(0.0, gap * 1e3 - 10.0)
+
+
+class CurrentWatch(threading.Thread):
+    """Measured currents as the emulator reports them, polled by a second (read-only) client."""
+
+    def __init__(self, port: int):
+        super().__init__(daemon=True)
+        self.port = port
+        self.samples: list[tuple[float, float]] = []  # (t, max measured current)
+        self.stop = False
+
+    def run(self) -> None:
+        c = ModbusTcpClient("127.0.0.1", port=self.port, timeout=0.2, retries=0)
+        while not self.stop:
+            try:
+                if not c.connected and not c.connect():
+                    time.sleep(0.01)
+                    continue
+                rr = c.read_holding_registers(RSPAN.address, count=RSPAN.count,
+                                              device_id=RSPAN.unit_id)
+                if rr.isError():
+                    continue
+                inp = R.unpack_inputs({RSPAN.unit_id: (RSPAN.address, rr.registers)},
+                                      R.DEFAULT_MAP)
+                self.samples.append((time.monotonic(), max(inp.current_a)))
+            except Exception:  # noqa: BLE001 - the emulator may be gone: keep trying
+                c.close()
+                time.sleep(0.01)
+            time.sleep(0.001)
+        c.close()
+
+    def zero_after(self, t0: float) -> float | None:
+        for t, cur in self.samples:
+            if t >= t0 and cur == 0.0:
+                return t
+        return None
+
+
+def emulator_port(c: httpx.Client) -> int:
+    return int(c.get("/api/bench").json()["rig"]["url"].rsplit(":", 1)[1])
+
+
+def inject(port: int, **faults) -> None:
+    from brakebench.emulator.rig import injection_values
+
+    words = R.DEFAULT_MAP.encode(injection_values(faults))
+    cl = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
+    cl.connect()
+    try:
+        for (unit, addr), w in sorted(words.items()):
+            cl.write_register(addr, w, device_id=unit)
+    finally:
+        cl.close()
+
+
+def wait(pred, timeout_s: float, every_s: float = 0.005):
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(every_s)
+    return None
+
+
+FAULTS = [
+    ("e-stop (HTTP)", "estop_http"),
+    ("amplifier fault bit", {"amplifier_fault": True}),
+    ("rig e-stop input", {"estop": True}),
+    ("Modbus exception 04", {"exception_code": 4}),
+    ("frozen sample counter", {"freeze_sample": True}),
+    ("kill -9 emulator", "kill_emulator"),
+    ("kill -9 bench process", "kill_bench"),
+]
+CLEAR = {"amplifier_fault": False, "estop": False, "exception_code": 0, "freeze_sample": False}
+
+
+def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, how) -> dict:
+    c.post("/api/control", json={"client": "bench_faults", "force": True})
+    lease = c.post("/api/control", json={"client": "bench_faults", "force": True}).json()
+    c.headers["X-Bench-Lease"] = lease["lease"]
+    port = emulator_port(c)
+    watch = CurrentWatch(port)
+    watch.start()
+    eid = c.post("/api/experiments", json=doc).json()["id"]
+    c.post(f"/api/experiments/{eid}/run")
+    ok = wait(lambda: any(cur > 0.05 for t, cur in watch.samples[-20:]), 30)
+    row = {"fault": name, "current_at_inject_a": max((x for _, x in watch.samples[-20:]),
+                                                    default=0.0) if ok else 0.0}
+    t_wall, t0 = time.time(), time.monotonic()
+    if how == "estop_http":
+        c.post("/api/bench/estop")
+    elif how == "kill_emulator":
+        os.kill(c.get("/api/bench").json()["rig"]["emulator_pid"], signal.SIGKILL)
+    elif how == "kill_bench":
+        os.kill(app.state.bench.client.pid, signal.SIGKILL)
+    else:
+        inject(port, **how)
+    # latch: the loop's own fault entry (wall time); for a killed bench: its process is gone,
+    # and the rig's watchdog releases the brakes
+    latch = None
+    if how != "kill_bench":
+        st = wait(lambda: (s := c.get("/api/bench").json())["state"] == "faulted" and s, 10)
+        if st:
+            ts = [f[0] for f in st.get("faults", []) if f[0] >= t_wall - 0.01
+                  and not str(f[2]).startswith(("emulator", "link lost", "reconnect"))]
+            latch = (min(ts) - t_wall) * 1e3 if ts else None
+    zero = wait(lambda: watch.zero_after(t0), 10)
+    if isinstance(how, dict):
+        inject(port, **{k: CLEAR[k] for k in how})
+
+    def recovered():
+        s = c.get("/api/bench").json()
+        if s.get("state") == "idle":
+            return True
+        if s.get("state") == "faulted":
+            c.post("/api/bench/reset-fault")
+        return False
+
+    rec = wait(recovered, 90, 0.02)
+    t1 = time.monotonic()
+    watch.stop = True
+    row.update(latch_ms=latch,
+               currents_zero_ms=(zero - t0) * 1e3 if zero else None,
+               telemetry_lost_ms=tel.lost_ms(t0, t1),
+               recovery_ms=(t1 - t0) * 1e3 if rec else None)
+    if how == "kill_emulator":
+        row["currents_zero_ms"] = row["currents_zero_ms"]  # the new emulator's first reply
+    wait(lambda: c.get(f"/api/experiments/{eid}").json()["status"] not in ("queued", "running"),
+         30)
+    c.headers.pop("X-Bench-Lease", None)
+    return row
+
+
+def fmt(v, unit: str = "") -> str:
+    return "–" if v is None else f"{v:.1f}{unit}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=1)
+    args = ap.parse_args()
+    doc = json.loads((ROOT / "examples" / "wall_following.json").read_text())
+    doc["duration_s"] = 30.0
+    with tempfile.TemporaryDirectory(prefix="bench-faults-") as d:
+        base, app, server, th = serve(Path(d))
+        c = httpx.Client(base_url=base, headers=AUTH, timeout=30)
+        tel = Telemetry(base)
+        tel.start()
+        wait(lambda: c.get("/api/bench").json()["rig"].get("link_ok"), 30)
+        print(f"# {time.strftime('%Y-%m-%d %H:%M:%S', time.gmtime())} UTC, load average "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
+        rows = []
+        for _ in range(args.repeat):
+            for name, how in FAULTS:
+                rows.append(one(base, app, c, tel, doc, name, how))
+                print(f"  {name}: {rows[-1]}", file=sys.stderr, flush=True)
+        print("| fault or kill | current at injection A | latch ms | measured currents zero ms "
+              "| telemetry lost ms | recovery ms |")
+        print("|---|---:|---:|---:|---:|---:|")
+        for r in rows:
+            print(f"| {r['fault']} | {r['current_at_inject_a']:.2f} | {fmt(r['latch_ms'])} | "
+                  f"{fmt(r['currents_zero_ms'])} | {fmt(r['telemetry_lost_ms'])} | "
+                  f"{fmt(r['recovery_ms'])} |")
+        print(f"# end {time.strftime('%H:%M:%S', time.gmtime())} UTC, load average "
+              f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        tel.stop = True
+        server.should_exit = True
+        th.join(30)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
