@@ -36,7 +36,7 @@ import httpx
 import uvicorn
 import websockets
 from brakebench.device import registers as R
-from brakebench.service.app import create_app, spawn_bench
+from brakebench.service.app import create_app
 from brakebench.service.config import ServiceConfig
 from pymodbus.client import ModbusTcpClient
 

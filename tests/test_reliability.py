@@ -14,7 +14,6 @@ import struct
 import subprocess
 import sys
 import threading
-import time
 from multiprocessing.connection import Client
 from pathlib import Path
 
