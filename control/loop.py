@@ -599,8 +599,14 @@ class ControlLoop:
             self.fault = reason
             self.fault_count += 1
         self.state = S.FAULTED
-        if self.run is not None:
-            self._end_experiment("faulted", reason)
+        run = self.run
+        if run is not None and run.stop_status != "faulted":
+            if self._link_ok and getattr(self.sink, "error", None) is None:
+                # the log goes on for the release cycles, so it shows the brakes let go
+                run.stop_status, run.stop_reason = "faulted", reason
+                self._release_left = self.cfg.release_cycles
+            else:
+                self._end_experiment("faulted", reason)
         if self._reset_pending is not None:
             self._reset_pending.finish(error=LoopRefused(f"reset: rig not healthy ({reason})"))
             self._reset_pending = None
@@ -641,6 +647,8 @@ class ControlLoop:
                     raise LoopRefused(f"reset: nothing to reset in state {self.state.value}")
                 if not self._link_ok:
                     raise LoopRefused(f"reset: {self.reset_blocker()}")
+                if self.run is not None:
+                    self._end_experiment("faulted", self.run.stop_reason)
                 self._reset_pending = r
                 self._reset_cycles = 0
                 return  # finished a few cycles later, once the rig reads healthy
@@ -793,6 +801,8 @@ class ControlLoop:
                 self._link_lost(f"device error: {type(exc).__name__}: {exc}")
         t_io1 = perf()
         result = None
+        if frame is None and self.run is not None and self.state is S.FAULTED:
+            self._end_experiment("faulted", self.run.stop_reason)  # no rows to log
         if frame is not None:
             last = self._last_reply_t
             if last:
@@ -858,6 +868,8 @@ class ControlLoop:
             self._latch(f"amplifier fault bits 0x{frame.faults:x} ({fault_names(frame.faults)})")
         if not sensor_finite(frame.theta_b_rad, frame.force_n) and self.state is not S.FAULTED:
             self._latch("non-finite sensor data (NaN/inf)")
+            if self.run is not None:  # no row can be computed from this frame
+                self._end_experiment("faulted", self.run.stop_reason)
             return None
         est = self._est
         if self._stale_run:
@@ -883,6 +895,11 @@ class ControlLoop:
                     self._end_experiment(run.stop_status or "completed", run.stop_reason)
         elif st is S.FAULTED:
             self._cmd = _RELEASE_DISABLED
+            run = self.run
+            if run is not None:
+                self._release_left -= 1
+                if self._release_left <= 0:
+                    self._end_experiment("faulted", run.stop_reason)
             req = self._reset_pending
             if req is not None:
                 self._reset_cycles += 1

@@ -90,11 +90,13 @@ def test_injected_sensor_fault_releases_latches_and_keeps_the_log(tmp_path, faul
             assert out == (0.0,) * 4 and cmd_regs == [0.0] * 4
             assert max(measured) == 0.0  # the plant's brakes were released
             if phase == "running":
+                assert _wait(lambda: loop.last_summary is not None)  # after the release rows
                 s = loop.last_summary
                 assert s["status"] == "faulted" and expect in s["reason"]
                 assert sink.wait_idle(30.0)
-                rows = read_log(s["log_path"]).num_rows
-                assert rows > 0 and rows == s["cycles"], (rows, s["cycles"])
+                rows = read_log(s["log_path"]).num_rows  # the running cycles, then the release
+                assert rows > 0 and s["cycles"] <= rows <= s["cycles"] + loop.cfg.release_cycles, (
+                    rows, s["cycles"])
                 saved = json.loads((Path(s["log_path"]) / "summary.json").read_text())
                 assert saved["status"] == "faulted"
             # the cause goes away: a reset brings the bench back to idle

@@ -134,6 +134,8 @@ def test_estop_from_running_ends_experiment_faulted():
         assert loop.state is State.RUNNING
         loop.request("estop")
         assert loop.state is State.FAULTED and "e-stop" in loop.fault
+        # the summary follows the logged release cycles
+        assert wait_until(lambda: loop.last_summary is not None)
         assert loop.last_summary["status"] == "faulted"
     finally:
         loop.stop()
@@ -196,5 +198,96 @@ def test_lost_reply_while_idle_takes_the_link_down_but_latches_nothing():
         assert wait_until(lambda: loop._link_ok and loop._fresh_cycles > 3, 3.0)
         loop.request("arm")
         assert loop.state is State.ARMED
+    finally:
+        loop.stop()
+
+
+@pytest.mark.parametrize("arm", [False, True])
+def test_current_not_commanded_latches_in_every_state(arm):
+    """A measured current the bench did not command (another master, a stuck amplifier) is a
+    latched fault whether idle or armed; at the tolerance exactly it is not."""
+    dev = FakeDevice(_frame_at((0.3005, 0.05), force=(0.0, 0.0)))
+    loop = _loop(dev, mode="realtime", current_tolerance_a=0.25)
+    try:
+        assert wait_until(lambda: loop._fresh_cycles > 5)
+        if arm:
+            loop.request("arm")
+        dev.extra_current_a = (0.0, 0.25, 0.0, 0.0)  # at the tolerance: no fault
+        n = loop.cycles
+        assert wait_until(lambda: loop.cycles > n + 3 * loop._cur_lim)
+        assert loop.state is (State.ARMED if arm else State.IDLE), loop.fault
+        dev.extra_current_a = (0.0, 1.98, 0.0, 0.0)
+        assert wait_until(lambda: loop.state is State.FAULTED)
+        assert loop.fault.startswith("current 1.98 A on brake 2 while commanding 0"), loop.fault
+        assert loop._cur_bad >= loop._cur_lim
+    finally:
+        loop.stop()
+
+
+def test_a_fault_during_a_run_logs_the_release_cycles():
+    class Sink:
+        error = None
+
+        def __init__(self):
+            self.rows, self.ended = [], None
+
+        def begin(self, eid, meta):
+            return "mem"
+
+        def row(self, values):
+            self.rows.append(values)
+
+        def end(self, summary):
+            self.ended = summary
+
+    sink = Sink()
+    dev = FakeDevice(_frame_at((0.3005, 0.05), force=(3.0, -1.0)))
+    loop = ControlLoop(dev, CycleConfig(DESIGN, "coercive"),
+                       LoopConfig(rate_hz=1000.0, mode="lockstep", realtime=False), sink=sink)
+    loop.start()
+    try:
+        assert wait_until(lambda: loop._fresh_cycles > 5)
+        exp = parse_experiment({"duration_s": 5.0, "walls": [
+            {"point_m": [0.3, 0], "normal": [-1, 0], "stiffness_n_per_m": 1e7}]})
+        loop.request("start", "e-f", exp)
+        assert wait_until(lambda: len(sink.rows) > 50)
+        loop.request("estop")
+        assert wait_until(lambda: sink.ended is not None)
+        assert sink.ended["status"] == "faulted" and sink.ended["reason"] == "e-stop requested"
+        from brakebench.control.loop import LOG_COLUMNS, STATE_CODES
+        st, i1 = LOG_COLUMNS.index("state"), LOG_COLUMNS.index("i1_a")
+        tail = [r for r in sink.rows if r[st] == STATE_CODES[State.FAULTED]]
+        assert len(tail) >= loop.cfg.release_cycles - 1
+        assert all(r[i1:i1 + 4] == (0.0, 0.0, 0.0, 0.0) for r in tail)
+    finally:
+        loop.stop()
+
+
+def test_log_that_cannot_be_written_faults_the_run_at_once():
+    class FullSink:
+        error = None
+
+        def begin(self, eid, meta):
+            return "mem"
+
+        def row(self, values):
+            self.error = "disk full (OSError: [Errno 28] No space left on device)"
+
+        def end(self, summary):
+            self.ended = summary
+
+    dev = FakeDevice(_frame_at((0.3005, 0.05), force=(3.0, -1.0)))
+    loop = ControlLoop(dev, CycleConfig(DESIGN, "coercive"),
+                       LoopConfig(rate_hz=1000.0, mode="lockstep", realtime=False),
+                       sink=FullSink())
+    loop.start()
+    try:
+        assert wait_until(lambda: loop._fresh_cycles > 5)
+        loop.request("start", "e-d", parse_experiment({"duration_s": 5.0}))
+        assert wait_until(lambda: loop.state is State.FAULTED)
+        assert loop.fault.startswith("disk full (")
+        assert wait_until(lambda: loop.last_summary is not None)
+        assert loop.last_summary["status"] == "faulted"
+        assert dev.writes[-1].current_a == (0.0, 0.0, 0.0, 0.0)
     finally:
         loop.stop()
