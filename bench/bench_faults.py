@@ -36,7 +36,7 @@ import httpx
 import uvicorn
 import websockets
 from brakebench.device import registers as R
-from brakebench.service.app import create_app
+from brakebench.service.app import create_app, spawn_bench
 from brakebench.service.config import ServiceConfig
 from pymodbus.client import ModbusTcpClient
 
@@ -46,9 +46,19 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 (RSPAN,) = R.DEFAULT_MAP.input_spans()
 
 
-def serve(data_dir: Path):
+def serve(data_dir: Path, realtime: bool = True):
     cfg = ServiceConfig(data_dir=data_dir, token=TOKEN, telemetry_poll_s=0.01)
-    app = create_app(cfg, None)
+
+    def factory(c: ServiceConfig):
+        if realtime:
+            return spawn_bench(c)
+        from brakebench.runtime.client import BenchClient
+
+        return BenchClient.spawn(rig=c.rig, design=c.design, emulator_mode=c.emulator_mode,
+                                 data_dir=c.data_dir, rate_hz=c.rate_hz, realtime=False,
+                                 emulator_priority="high")
+
+    app = create_app(cfg, factory)
     sock = socket.socket()
     sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.bind(("127.0.0.1", 0))
@@ -103,6 +113,7 @@ class CurrentWatch(threading.Thread):
         self.port = port
         self.samples: list[tuple[float, float]] = []  # (t, max measured current)
         self.stop = False
+        self.error: str | None = None
 
     def run(self) -> None:
         c = ModbusTcpClient("127.0.0.1", port=self.port, timeout=0.2, retries=0)
@@ -118,7 +129,8 @@ class CurrentWatch(threading.Thread):
                 inp = R.unpack_inputs({RSPAN.unit_id: (RSPAN.address, rr.registers)},
                                       R.DEFAULT_MAP)
                 self.samples.append((time.monotonic(), max(inp.current_a)))
-            except Exception:  # noqa: BLE001 - the emulator may be gone: keep trying
+            except Exception as exc:  # noqa: BLE001 - the emulator may be gone: keep trying
+                self.error = f"{type(exc).__name__}: {exc}"
                 c.close()
                 time.sleep(0.01)
             time.sleep(0.001)
@@ -171,15 +183,33 @@ CLEAR = {"amplifier_fault": False, "estop": False, "exception_code": 0, "freeze_
 
 
 def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, how) -> dict:
-    c.post("/api/control", json={"client": "bench_faults", "force": True})
     lease = c.post("/api/control", json={"client": "bench_faults", "force": True}).json()
     c.headers["X-Bench-Lease"] = lease["lease"]
-    port = emulator_port(c)
-    watch = CurrentWatch(port)
-    watch.start()
-    eid = c.post("/api/experiments", json=doc).json()["id"]
-    c.post(f"/api/experiments/{eid}/run")
-    ok = wait(lambda: any(cur > 0.05 for t, cur in watch.samples[-20:]), 30)
+    for attempt in range(4):  # a run that faults before current flows is started again
+        r = c.post("/api/experiments", json=doc)
+        if r.status_code != 201:
+            raise SystemExit(f"queue: {r.status_code} {r.text}")
+        eid = r.json()["id"]
+        wait(lambda: c.post("/api/bench/reset-fault").status_code == 200
+             or c.get("/api/bench").json()["state"] == "idle", 30, 0.1)
+        r = c.post(f"/api/experiments/{eid}/run")
+        if r.status_code != 200:
+            raise SystemExit(f"run: {r.status_code} {r.text}")
+        # the experiment brings its hand script: the bench starts an emulator for it
+        wait(lambda: c.get("/api/bench").json()["state"] == "running"
+             or c.get(f"/api/experiments/{eid}").json()["status"] not in ("queued", "running"),  # noqa: B023 - called at once
+             60)
+        port = emulator_port(c)
+        watch = CurrentWatch(port)
+        watch.start()
+        ok = wait(lambda: any(cur > 0.05 for t, cur in watch.samples[-20:]), 30)  # noqa: B023 - called at once
+        if ok and c.get("/api/bench").json()["state"] == "running":
+            break
+        watch.stop = True
+        print(f"  attempt {attempt + 1}: no current flowed: "
+              f"{c.get(f'/api/experiments/{eid}').json()['reason']}", file=sys.stderr)
+        wait(lambda: c.get(f"/api/experiments/{eid}").json()["status"]  # noqa: B023 - called at once
+             not in ("queued", "running"), 30)
     row = {"fault": name, "current_at_inject_a": max((x for _, x in watch.samples[-20:]),
                                                     default=0.0) if ok else 0.0}
     t_wall, t0 = time.time(), time.monotonic()
@@ -219,8 +249,6 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
                currents_zero_ms=(zero - t0) * 1e3 if zero else None,
                telemetry_lost_ms=tel.lost_ms(t0, t1),
                recovery_ms=(t1 - t0) * 1e3 if rec else None)
-    if how == "kill_emulator":
-        row["currents_zero_ms"] = row["currents_zero_ms"]  # the new emulator's first reply
     wait(lambda: c.get(f"/api/experiments/{eid}").json()["status"] not in ("queued", "running"),
          30)
     c.headers.pop("X-Bench-Lease", None)
@@ -234,11 +262,15 @@ def fmt(v, unit: str = "") -> str:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--only", default=None, help="run the faults whose name contains this")
+    ap.add_argument("--no-realtime", action="store_true",
+                    help="the loop without SCHED_FIFO (a smoke test of this script)")
     args = ap.parse_args()
+    faults = [f for f in FAULTS if args.only is None or args.only in f[0]]
     doc = json.loads((ROOT / "examples" / "wall_following.json").read_text())
     doc["duration_s"] = 30.0
     with tempfile.TemporaryDirectory(prefix="bench-faults-") as d:
-        base, app, server, th = serve(Path(d))
+        base, app, server, th = serve(Path(d), not args.no_realtime)
         c = httpx.Client(base_url=base, headers=AUTH, timeout=30)
         tel = Telemetry(base)
         tel.start()
@@ -247,7 +279,7 @@ def main() -> int:
               f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}", flush=True)
         rows = []
         for _ in range(args.repeat):
-            for name, how in FAULTS:
+            for name, how in faults:
                 rows.append(one(base, app, c, tel, doc, name, how))
                 print(f"  {name}: {rows[-1]}", file=sys.stderr, flush=True)
         print("| fault or kill | current at injection A | latch ms | measured currents zero ms "

@@ -113,8 +113,8 @@ def _rss_kib(pid: int) -> int:
     raise AssertionError("no VmRSS")
 
 
-def _fc3_frame(tid: int) -> bytes:
-    return struct.pack(">HHHBBHH", tid & 0xFFFF, 0, 6, R.RIG_UNIT_ID, 3, RSPAN.address, 1)
+def _fc3_frame(tid: int, count: int = 1) -> bytes:
+    return struct.pack(">HHHBBHH", tid & 0xFFFF, 0, 6, RSPAN.unit_id, 3, RSPAN.address, count)
 
 
 def test_emulator_survives_1100_connections_and_serves_others(tmp_path):
@@ -150,43 +150,43 @@ def test_emulator_survives_1100_connections_and_serves_others(tmp_path):
 
 
 def test_pipelining_and_non_reading_clients_neither_starve_others_nor_grow_memory(tmp_path):
+    """A client pipelines reads of the whole input image (each 59-byte reply to a 12-byte
+    request) and never reads the replies. The emulator must stop reading it rather than queue
+    its replies in memory, and go on serving another client."""
     with spawn_emulator_process(mode="realtime") as emu:
         rss0 = _rss_kib(emu.pid)
         hog = socket.create_connection(("127.0.0.1", emu.port))
         hog.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
-        blob = b"".join(_fc3_frame(i) for i in range(20000))  # 240 kB of pipelined reads
-        sent = [0]
-        done = threading.Event()
+        blob = b"".join(_fc3_frame(i, RSPAN.count) for i in range(20000))  # 240 kB
+        sent, blocked = [0], threading.Event()
 
-        def flood():  # sends for ever, never reads its replies
-            hog.settimeout(0.5)
-            while not done.is_set():
-                try:
+        def flood():  # until the emulator stops taking requests, or 60 batches (14 MB) went
+            hog.settimeout(2.0)
+            try:
+                while sent[0] < 60 * len(blob):
                     sent[0] += hog.send(blob)
-                except (TimeoutError, BlockingIOError):
-                    continue
-                except OSError:
-                    return
+            except TimeoutError:
+                blocked.set()
+            except OSError:
+                pass
 
         t = threading.Thread(target=flood, daemon=True)
         t.start()
-        wait_for(lambda: sent[0] > 4 * len(blob), 30)
+        t.join(120)
         c = ModbusTcpClient("127.0.0.1", port=emu.port, timeout=10, retries=0)
         assert c.connect()
         try:
-            for _ in range(50):  # a fair share: each one answered while the hog still floods
+            for _ in range(50):  # served while the hog's backlog is still there
                 assert not c.read_holding_registers(RSPAN.address, count=1,
                                                     device_id=RSPAN.unit_id).isError()
-                assert t.is_alive()
         finally:
             c.close()
-        # the hog's backlog waits in the kernel's socket buffers, not in the emulator
         grew_mib = (_rss_kib(emu.pid) - rss0) / 1024
-        done.set()
-        t.join(10)
         hog.close()
-        assert grew_mib < 16, f"emulator RSS grew {grew_mib:.1f} MiB"
-        assert sent[0] > 8 * len(blob)
+        assert emu.proc.poll() is None
+        assert grew_mib < 16, (f"emulator RSS grew {grew_mib:.1f} MiB after "
+                               f"{sent[0] / 2**20:.1f} MiB of requests")
+        assert blocked.is_set(), "the emulator read everything the client sent"
 
 
 # -- Medium 8: an early connection on the bench channel ----------------------------------------
