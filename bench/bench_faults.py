@@ -255,6 +255,39 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
     return row
 
 
+def estop_under_analysis(base: str, c: httpx.Client, n: int = 20) -> dict:
+    """HTTP e-stop round trips while 8 clients loop on 10⁴-point FME requests (the audit's
+    load): the analysis worker computes one at a time, the others wait or get 429."""
+    pts = [[0.3 + 0.00001 * i, 0.05] for i in range(10000)]
+    stop = threading.Event()
+    codes: list[int] = []
+
+    def loop():
+        with httpx.Client(base_url=base, headers=AUTH, timeout=120) as h:
+            while not stop.is_set():
+                codes.append(h.post("/api/analysis/fme", json={"points_m": pts}).status_code)
+                if codes[-1] == 429:
+                    time.sleep(0.2)
+
+    ts = [threading.Thread(target=loop, daemon=True) for _ in range(8)]
+    for t in ts:
+        t.start()
+    wait(lambda: 200 in codes, 120, 0.05)
+    rtt = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        r = c.post("/api/bench/estop")
+        rtt.append((time.perf_counter() - t0) * 1e3)
+        assert r.status_code == 200, r.text
+        time.sleep(0.25)
+    stop.set()
+    for t in ts:
+        t.join(120)
+    rtt.sort()
+    return {"n": n, "p50": rtt[n // 2], "max": rtt[-1], "ok": codes.count(200),
+            "busy": codes.count(429)}
+
+
 def fmt(v, unit: str = "") -> str:
     return "–" if v is None else f"{v:.1f}{unit}"
 
@@ -289,6 +322,14 @@ def main() -> int:
             print(f"| {r['fault']} | {r['current_at_inject_a']:.2f} | {fmt(r['latch_ms'])} | "
                   f"{fmt(r['currents_zero_ms'])} | {fmt(r['telemetry_lost_ms'])} | "
                   f"{fmt(r['recovery_ms'])} |")
+        if args.only is None:
+            e = estop_under_analysis(base, c)
+            print()
+            print("| HTTP e-stop round trip under 8 loops of 10⁴-point FME | n | p50 ms | max ms "
+                  "| FME answered | FME 429 |")
+            print("|---|---:|---:|---:|---:|---:|")
+            print(f"| POST /api/bench/estop | {e['n']} | {e['p50']:.1f} | {e['max']:.1f} | "
+                  f"{e['ok']} | {e['busy']} |")
         print(f"# end {time.strftime('%H:%M:%S', time.gmtime())} UTC, load average "
               f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         tel.stop = True
