@@ -16,6 +16,7 @@ from brakebench.device.protocol import (
 )
 from brakebench.device.registers import SPLIT_MAP, FaultBits
 from brakebench.emulator.server import run_emulator_in_thread
+from loop_support import wait_until
 
 DESIGN = load_design("after")
 PROFILE = load_profile(None, DESIGN.limits)
@@ -82,12 +83,17 @@ def test_faults_over_the_wire(emu):
         emu.inject(estop=False)
         dev.exchange(_cmd(4, fault_reset=True))
         assert dev.exchange(_cmd(5)).faults == 0
-        # over-current: a command above the amplifier limit latches OVER_CURRENT
+        # over-current: a command above the amplifier limit latches OVER_CURRENT (from a
+        # client of its own, once the first one has let go: one commanding master at a time)
+        dev.close()
+        assert wait_until(lambda: emu.arbiter.master is None)
         raw = ModbusDevice("127.0.0.1", emu.port, load_profile({"current_max_a": 100.0}),
                            timeout_s=0.05)
         raw.connect()
         assert raw.exchange(_cmd(6, (5.0, 0, 0, 0))).faults & FaultBits.OVER_CURRENT
         raw.close()
+        assert wait_until(lambda: emu.arbiter.master is None)
+        dev.connect()
         # reply delay beyond the timeout: DeviceTimeout, and the socket is dropped
         emu.inject(reply_delay_s=0.2)
         with pytest.raises(DeviceTimeout, match="no reply"):
@@ -174,7 +180,10 @@ def test_io_wait_modes_keep_timeout_and_disconnect_semantics(emu, io_wait):
         emu.inject(reply_delay_s=0.0)
         dev.connect()
         assert dev.exchange(_cmd(23)).heartbeat_echo == 23
-        # the peer closes the connection: DeviceDisconnected (not a timeout)
+        # the peer closes the connection: DeviceDisconnected (not a timeout); a client of its
+        # own, once the first has let go (one commanding master at a time)
+        dev.close()
+        assert wait_until(lambda: emu.arbiter.master is None)
         slow = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=2.0)
         slow.connect()
         try:
