@@ -38,7 +38,7 @@ def no_bench(cfg):
     raise AssertionError("the static files need no bench")
 
 app = create_app(ServiceConfig(data_dir=Path(sys.argv[2]), token="t" * 24), no_bench)
-c = TestClient(app)  # no lifespan: the static mount alone
+c = TestClient(app, base_url="http://localhost")  # no lifespan: the static mount alone
 out = {"service": service.__file__, "web": web.__file__, "web_dir": str(WEB_DIR),
        "in_site": all(Path(p).resolve().is_relative_to(site)
                       for p in (service.__file__, web.__file__, WEB_DIR))}
