@@ -185,7 +185,7 @@ CLEAR = {"amplifier_fault": False, "estop": False, "exception_code": 0, "freeze_
 def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, how) -> dict:
     lease = c.post("/api/control", json={"client": "bench_faults", "force": True}).json()
     c.headers["X-Bench-Lease"] = lease["lease"]
-    for attempt in range(4):  # a run that faults before current flows is started again
+    for attempt in range(8):  # a run that faults before current flows is started again
         r = c.post("/api/experiments", json=doc)
         if r.status_code != 201:
             raise SystemExit(f"queue: {r.status_code} {r.text}")
@@ -255,24 +255,36 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
     return row
 
 
+LOAD = """
+import sys, threading, time, httpx
+base, token = sys.argv[1], sys.argv[2]
+pts = [[0.3 + 0.00001 * i, 0.05] for i in range(10000)]
+def loop():
+    with httpx.Client(base_url=base, headers={"Authorization": "Bearer " + token},
+                      timeout=120) as h:
+        while True:
+            r = h.post("/api/analysis/fme", json={"points_m": pts})
+            print(r.status_code, flush=True)
+            if r.status_code == 429:
+                time.sleep(0.2)
+for _ in range(8):
+    threading.Thread(target=loop, daemon=True).start()
+time.sleep(3600)
+"""
+
+
 def estop_under_analysis(base: str, c: httpx.Client, n: int = 20) -> dict:
-    """HTTP e-stop round trips while 8 clients loop on 10⁴-point FME requests (the audit's
-    load): the analysis worker computes one at a time, the others wait or get 429."""
-    pts = [[0.3 + 0.00001 * i, 0.05] for i in range(10000)]
-    stop = threading.Event()
-    codes: list[int] = []
+    """HTTP e-stop round trips while 8 clients (in a process of their own, as the audit's)
+    loop on 10⁴-point FME requests: the analysis worker computes one at a time, the others
+    wait or get 429."""
+    import subprocess
 
-    def loop():
-        with httpx.Client(base_url=base, headers=AUTH, timeout=120) as h:
-            while not stop.is_set():
-                codes.append(h.post("/api/analysis/fme", json={"points_m": pts}).status_code)
-                if codes[-1] == 429:
-                    time.sleep(0.2)
-
-    ts = [threading.Thread(target=loop, daemon=True) for _ in range(8)]
-    for t in ts:
-        t.start()
-    wait(lambda: 200 in codes, 120, 0.05)
+    load = subprocess.Popen([sys.executable, "-c", LOAD, base, TOKEN], stdout=subprocess.PIPE,
+                            text=True)
+    codes: list[str] = []
+    threading.Thread(target=lambda: codes.extend(iter(load.stdout.readline, "")),
+                     daemon=True).start()
+    wait(lambda: any(x.startswith("200") for x in codes), 120, 0.05)
     rtt = []
     for _ in range(n):
         t0 = time.perf_counter()
@@ -280,12 +292,12 @@ def estop_under_analysis(base: str, c: httpx.Client, n: int = 20) -> dict:
         rtt.append((time.perf_counter() - t0) * 1e3)
         assert r.status_code == 200, r.text
         time.sleep(0.25)
-    stop.set()
-    for t in ts:
-        t.join(120)
+    load.kill()
+    load.wait()
     rtt.sort()
-    return {"n": n, "p50": rtt[n // 2], "max": rtt[-1], "ok": codes.count(200),
-            "busy": codes.count(429)}
+    return {"n": n, "p50": rtt[n // 2], "max": rtt[-1],
+            "ok": sum(x.startswith("200") for x in codes),
+            "busy": sum(x.startswith("429") for x in codes)}
 
 
 def fmt(v, unit: str = "") -> str:

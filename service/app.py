@@ -29,7 +29,7 @@ from .auth import ControlLock
 from .bench import BenchClientLike, BenchGateway
 from .bodylimit import BodyLimit
 from .config import ServiceConfig, resolve_token
-from .heavywork import HeavyWork
+from .heavywork import HeavyGate, HeavyWork
 from .hostcheck import HostCheck, allowed_hosts
 from .readcache import ReadCache
 from .routers import analysis, bench, control, experiments, logs, telemetry, walls
@@ -142,6 +142,8 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
     app.state.control = ControlLock()
     app.state.token = cfg.token or ""
     errors.install(app)
+    # heavy analysis: token and admission before its large body is read
+    app.add_middleware(HeavyGate, get_state=lambda: app.state)
     app.add_middleware(BodyLimit)  # 413 for bodies over 2 MiB, before parsing
     # outermost: a request for another host name (DNS rebinding) reaches nothing
     app.add_middleware(HostCheck, hosts=allowed_hosts(cfg.host))
