@@ -11,7 +11,9 @@ into the wall, so that current flows when each fault is injected. Per fault or k
 * latch: injection → the loop's fault entry (its wall-clock time, from the status);
 * currents zero: injection → the first reply of the emulator (read over Modbus by a
   separate client, every ~1 ms; reads are open to any client) with all four measured
-  currents at 0 (a killed emulator drives none: "gone");
+  currents at 0. A fault that stops the rig from answering (exception 04) or freezes its
+  inputs (frozen sample counter) is cleared once the bench has latched, so this includes
+  that; a killed emulator drives no current and answers nothing ("–");
 * telemetry lost: the longest gap between telemetry frames arriving on the WebSocket around
   the fault, minus the 10 ms a frame normally takes;
 * recovery: injection → the bench idle again, with the fault cleared and reset (kills: the
@@ -230,9 +232,11 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
             ts = [f[0] for f in st.get("faults", []) if f[0] >= t_wall - 0.01
                   and not str(f[2]).startswith(("emulator", "link lost", "reconnect"))]
             latch = (min(ts) - t_wall) * 1e3 if ts else None
-    zero = wait(lambda: watch.zero_after(t0), 10)
-    if isinstance(how, dict):
+    if isinstance(how, dict):  # the cause goes away once the bench has latched
         inject(port, **{k: CLEAR[k] for k in how})
+    # a killed emulator drives no current (its process is gone): nothing to read
+    zero = wait(lambda: watch.zero_after(t0), 1.0 if how in ("kill_emulator", "kill_bench")
+                else 10)
 
     def recovered():
         s = c.get("/api/bench").json()
