@@ -100,9 +100,11 @@ class Telemetry(threading.Thread):
         asyncio.run(main())
 
     def lost_ms(self, t0: float, t1: float) -> float:
+        # the frames from 0.1 s before the fault, then the first one after recovery: a feed
+        # that stops at the fault and resumes only after recovery counts in full
         a = [t for t in self.arrivals if t0 - 0.1 <= t <= t1]
-        if len(a) < 2:
-            return (t1 - t0) * 1e3
+        after = [t for t in self.arrivals if t > t1][:1] or [t1]
+        a = (a or [t0]) + after
         gap = max(b - x for x, b in zip(a, a[1:], strict=False))
         return max(0.0, gap * 1e3 - 10.0)
 
@@ -248,6 +250,7 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
 
     rec = wait(recovered, 90, 0.02)
     t1 = time.monotonic()
+    wait(lambda: tel.arrivals and tel.arrivals[-1] > t1, 5)  # the feed is back
     watch.stop = True
     row.update(latch_ms=latch,
                currents_zero_ms=(zero - t0) * 1e3 if zero else None,
