@@ -38,6 +38,7 @@ import httpx
 import uvicorn
 import websockets
 from brakebench.device import registers as R
+from brakebench.emulator.rig import injection_values  # imported before any timing starts
 from brakebench.service.app import create_app, spawn_bench
 from brakebench.service.config import ServiceConfig
 from pymodbus.client import ModbusTcpClient
@@ -152,8 +153,6 @@ def emulator_port(c: httpx.Client) -> int:
 
 
 def inject(port: int, **faults) -> None:
-    from brakebench.emulator.rig import injection_values
-
     words = R.DEFAULT_MAP.encode(injection_values(faults))
     cl = ModbusTcpClient("127.0.0.1", port=port, timeout=2, retries=0)
     cl.connect()
