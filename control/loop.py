@@ -120,6 +120,12 @@ class LoopConfig:
     velocity_filter: VelocityFilter = field(default_factory=VelocityFilter)
     telemetry_hz: float = 100.0
     release_cycles: int = 5  #: zero-current cycles written in STOPPING before IDLE
+    #: measured current allowed to differ from the command [A]; None: not watched
+    current_tolerance_a: float | None = 0.25
+    #: how long a measured current may disagree with the command before it latches: longer
+    #: than the coil's settling to within the tolerance (a 5 ms first-order lag settles a 2 A
+    #: step to 0.25 A in ~10 ms)
+    current_mismatch_s: float = 0.03
     reconnect_interval_s: float = 0.5
     stats_window: int = 1 << 17  #: cycles kept for timing percentiles
 
@@ -132,6 +138,13 @@ class LoopConfig:
                 math.isfinite(self.idle_rate_hz) and 50.0 <= self.idle_rate_hz <= self.rate_hz):
             raise ValueError(f"idle_rate_hz: must be in [50, rate_hz] Hz, got "
                              f"{self.idle_rate_hz!r}")
+        if self.current_tolerance_a is not None and not (
+                math.isfinite(self.current_tolerance_a) and self.current_tolerance_a > 0):
+            raise ValueError("current_tolerance_a: must be > 0 A, got "
+                             f"{self.current_tolerance_a!r}")
+        if not (math.isfinite(self.current_mismatch_s) and 0 < self.current_mismatch_s <= 1.0):
+            raise ValueError(f"current_mismatch_s: must be in (0, 1] s, got "
+                             f"{self.current_mismatch_s!r}")
         if not 0.0 <= self.spin_min_s <= self.spin_s <= 1e-3:
             raise ValueError("spin_min_s, spin_s: need 0 <= spin_min_s <= spin_s <= 1 ms")
 
@@ -145,6 +158,9 @@ class LoopConfig:
 
 class LogSink(Protocol):
     """Where a running experiment's full-rate rows go (runtime.logwriter implements it)."""
+
+    #: why the sink cannot write any more (e.g. "disk full (…)"), or None; read every cycle
+    error: str | None
 
     def begin(self, experiment_id: str, meta: dict) -> str: ...  # returns the log path
     def row(self, values: tuple) -> None: ...
@@ -247,6 +263,15 @@ class ControlLoop:
         self._link_ok = False
         self._next_reconnect = 0.0
         self._release_left = 0
+        # measured-current watch: consecutive disagreeing cycles and the limits in cycles at
+        # the full and the idle rate (the one in force is set with the period)
+        self._cur_bad = 0
+        tol = self.cfg.current_tolerance_a
+        self._cur_tol = tol if tol is not None else math.inf
+        self._cur_lim_full = max(3, math.ceil(self.cfg.current_mismatch_s * self.cfg.rate_hz))
+        self._cur_lim_idle = max(3, math.ceil(self.cfg.current_mismatch_s
+                                              * (self.cfg.idle_rate_hz or self.cfg.rate_hz)))
+        self._cur_lim = self._cur_lim_idle
         self._reset_pending: _Request | None = None
         self._reset_cycles = 0
         self._idle_reset = False  # a watchdog trip while idle is being cleared
@@ -493,7 +518,10 @@ class ControlLoop:
                 wake = perf()
                 self._cycle(wake, wake - deadline, prev_wake, period)
                 prev_wake = wake
-                period = full if self._fast() else idle
+                if self._fast():
+                    period, self._cur_lim = full, self._cur_lim_full
+                else:
+                    period, self._cur_lim = idle, self._cur_lim_idle
                 self.period_now_s = period
                 deadline += period
                 now = perf()
@@ -586,8 +614,14 @@ class ControlLoop:
             self.fault = reason
             self.fault_count += 1
         self.state = S.FAULTED
-        if self.run is not None:
-            self._end_experiment("faulted", reason)
+        run = self.run
+        if run is not None and run.stop_status != "faulted":
+            if self._link_ok and getattr(self.sink, "error", None) is None:
+                # the log goes on for the release cycles, so it shows the brakes let go
+                run.stop_status, run.stop_reason = "faulted", reason
+                self._release_left = self.cfg.release_cycles
+            else:
+                self._end_experiment("faulted", reason)
         if self._reset_pending is not None:
             self._reset_pending.finish(error=LoopRefused(f"reset: rig not healthy ({reason})"))
             self._reset_pending = None
@@ -628,6 +662,8 @@ class ControlLoop:
                     raise LoopRefused(f"reset: nothing to reset in state {self.state.value}")
                 if not self._link_ok:
                     raise LoopRefused(f"reset: {self.reset_blocker()}")
+                if self.run is not None:
+                    self._end_experiment("faulted", self.run.stop_reason)
                 self._reset_pending = r
                 self._reset_cycles = 0
                 return  # finished a few cycles later, once the rig reads healthy
@@ -797,6 +833,8 @@ class ControlLoop:
                 self._link_lost(f"device error: {type(exc).__name__}: {exc}")
         t_io1 = perf()
         result = None
+        if frame is None and self.run is not None and self.state is S.FAULTED:
+            self._end_experiment("faulted", self.run.stop_reason)  # no rows to log
         if frame is not None:
             last = self._last_reply_t
             if last:
@@ -845,6 +883,19 @@ class ControlLoop:
             self._fresh_cycles += 1
         self._last_counter = frame.counter
         self._last_frame = frame
+        # Measured against commanded current, in every state: current the bench did not ask
+        # for (another Modbus master, a stuck amplifier) or a coil that does not follow. The
+        # command compared is the one this reply answers (self._cmd until the next is set).
+        m, c, tol = frame.current_a, self._cmd.current_a, self._cur_tol
+        if (abs(m[0] - c[0]) > tol or abs(m[1] - c[1]) > tol or abs(m[2] - c[2]) > tol
+                or abs(m[3] - c[3]) > tol):
+            self._cur_bad += 1
+            if self._cur_bad >= self._cur_lim and self.state is not S.FAULTED:
+                self._latch(self._current_reason(m, c))
+        else:
+            self._cur_bad = 0
+        if self.run is not None and getattr(self.sink, "error", None) is not None:
+            self._latch(self.sink.error)  # the log cannot be written: stop the run at once
         if frame.faults and self.state is not S.FAULTED:
             if frame.faults == _F_WATCHDOG and self.state is S.IDLE:
                 # the link was interrupted while idle: the brakes were released and nothing
@@ -862,6 +913,8 @@ class ControlLoop:
             self._idle_reset = False
         if not sensor_finite(frame.theta_b_rad, frame.force_n) and self.state is not S.FAULTED:
             self._latch("non-finite sensor data (NaN/inf)")
+            if self.run is not None:  # no row can be computed from this frame
+                self._end_experiment("faulted", self.run.stop_reason)
             return None
         est = self._est
         if self._stale_run:
@@ -887,6 +940,11 @@ class ControlLoop:
                     self._end_experiment(run.stop_status or "completed", run.stop_reason)
         elif st is S.FAULTED:
             self._cmd = _RELEASE_DISABLED
+            run = self.run
+            if run is not None:
+                self._release_left -= 1
+                if self._release_left <= 0:
+                    self._end_experiment("faulted", run.stop_reason)
             req = self._reset_pending
             if req is not None:
                 self._reset_cycles += 1
@@ -917,6 +975,12 @@ class ControlLoop:
                 self._go("finish")
                 self._stop_experiment("completed", "duration reached")
         return result
+
+    def _current_reason(self, m: tuple, c: tuple) -> str:
+        """The latch reason for the brake whose measured current disagrees most."""
+        j = max(range(4), key=lambda k: abs(m[k] - c[k]))
+        return (f"current {m[j]:.2f} A on brake {j + 1} while commanding {c[j]:.3g}"
+                f" (for {self._cur_bad} cycles, tolerance {self._cur_tol:g} A)")
 
     def _record(self, frame: SensorFrame, r: CycleResult, i: int, decim: int) -> None:
         if self.run is not None and self.sink is not None:

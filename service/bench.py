@@ -60,6 +60,9 @@ class BenchGateway:
         self._gen = 0  #: bumped by every command
         self._inflight: tuple[int, asyncio.Future[dict[str, Any]]] | None = None
         self._cpu = CpuMeter()  #: this process's CPU, beside the bench's and the emulator's
+        #: sections added to every status: name -> callable returning a dict
+        self.extra_status: dict[str, Any] = {}
+        self.note: str | None = None  #: the supervisor's last word, for errors
 
     def _with_service_cost(self, st: dict[str, Any]) -> dict[str, Any]:
         """``cost.cpu_pct.service`` (% of one core, over at least a second) added to the bench's
@@ -72,6 +75,14 @@ class BenchGateway:
         cost["cpu_pct"], cost["total_cpu_pct"] = cpu, (sum(known) if known else None)
         return {**st, "cost": cost}
 
+    def replace_client(self, client: BenchClientLike) -> BenchClientLike:
+        """Put a new bench client in place of a dead one; returns the old one."""
+        with self._lock:
+            old, self.client = self.client, client
+            self._gen += 1
+            self._status = None
+            return old
+
     def call(self, method: str, *args: Any) -> Any:
         with self._lock:
             try:
@@ -79,7 +90,13 @@ class BenchGateway:
             except ValueError:
                 raise
             except self._errors as exc:
-                raise BenchRefused(str(exc) or type(exc).__name__) from exc
+                raise BenchRefused(self._why(exc)) from exc
+
+    def _why(self, exc: BaseException) -> str:
+        msg = str(exc) or type(exc).__name__
+        if self.note and "gone" in msg:
+            msg += f"; {self.note}"
+        return msg
 
     def cached_status(self, max_age_s: float) -> dict[str, Any] | None:
         """The last status if younger than ``max_age_s``; also (marked ``stale_s``) if older
@@ -106,6 +123,8 @@ class BenchGateway:
             st = self._with_service_cost(self.call("status"))
         finally:
             self._refreshing = False
+        if self.extra_status:
+            st = {**st, **{k: fn() for k, fn in self.extra_status.items()}}
         if gen == self._gen:  # a status read before a command must not be kept after it
             self._status, self._status_t = st, time.monotonic()
         return st

@@ -186,8 +186,13 @@ function showStatus(s) {
   bb.status = s;
   const st = $("st-state");
   st.textContent = s.state; st.className = "state " + s.state;
-  $("st-fault").textContent = s.fault ? "fault: " + s.fault : "";
-  $("st-fault").title = s.fault || "";
+  // what the supervisors did (a dead emulator or bench process started again), newest first
+  const events = [...((s.service_supervisor || {}).events || []), ...((s.supervisor || {}).events || [])]
+    .sort((a, b) => b[0] - a[0]);
+  const said = events.length ? " — " + events[0][1] : "";
+  const line = ((s.fault ? "fault: " + s.fault : "") + said).replace(/^ — /, "");
+  $("st-fault").textContent = line;
+  $("st-fault").title = line;
   const loop = s.loop || {};
   // The loop idles at loop.idle_rate_hz while idle or faulted: the rate is marked, not a
   // shortfall. Every loop figure takes the health's colour, so none looks healthy beside a
