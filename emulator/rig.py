@@ -429,6 +429,18 @@ class EmulatedRig:
     def _plant_step(self, dt: float) -> None:
         self.state = self.plant.step(self.state, PlantCommand(self.amp.output_a), dt)
 
+    def _tick_released(self, now_s: float) -> None:
+        """The watchdog and fault inputs at ``now_s``; a trip that releases the brakes after the
+        last step shows at once in the brake torque (and so the measured currents) when the
+        plant models no brake lag, as it would in the next step."""
+        amp = self.amp
+        before = amp.output_a
+        amp.tick(now_s)
+        out = amp.output_a
+        if out != before and not self.plant.lag:
+            self.state = self.state._replace(torque_nm=self.plant.torque_capacity(out))
+            self._dirty = True
+
     def _realtime_step(self, dt: float) -> None:
         cmd = PlantCommand(self.amp.output_a)
         self.state = self.plant.rest_step(self.state, cmd, dt) or self.plant.step(
@@ -480,7 +492,7 @@ class EmulatedRig:
                 self.sample_counter += n
                 self.plant_steps += n
                 self._dirty = True
-            amp.tick(now_s)
+            self._tick_released(now_s)
             return n
         while self.state.t_s + dt <= wall + 1e-9 and (max_steps is None or ran < max_steps):
             t = self.state.t_s
@@ -494,7 +506,7 @@ class EmulatedRig:
                 self.late_steps += 1
             self.sample_counter += 1
             ran += 1
-        amp.tick(now_s)
+        self._tick_released(now_s)
         if ran:
             self._dirty = True
             self.plant_steps += ran
