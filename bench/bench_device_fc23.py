@@ -28,7 +28,9 @@ def main() -> int:
     ap.add_argument("--no-rt", action="store_true", help="no SCHED_FIFO, no CPU pinning")
     args = ap.parse_args()
     cpu = max(os.sched_getaffinity(0))
-    emu_cmd = [sys.executable, "-m", "brakebench.emulator", "--port", "0", "--mode", "realtime"]
+    # two connections (one per transport) command it in turn
+    emu_cmd = [sys.executable, "-m", "brakebench.emulator", "--port", "0", "--mode", "realtime",
+               "--allow-multiple-masters"]
     if not args.no_rt:
         os.sched_setaffinity(0, {cpu})
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
