@@ -201,6 +201,7 @@ class EmulatedRig:
         #: between requests
         self.plant_steps = 0
         self.t0_wall_s = now_s
+        self._observed = False  # realtime: no request yet (see advance_to)
         # register images, one list of words per unit, sized to the last signal's end
         self.image: dict[int, list[int]] = {
             u: [0] * max(s.end for s in self.regmap if s.unit_id == u) for u in self.regmap.unit_ids
@@ -469,6 +470,11 @@ class EmulatedRig:
         step -- counted in ``late_steps``.
         """
         dt = self.options.step_s
+        if not self._observed:
+            # the plant's time starts with its first request: the seconds between building the
+            # rig and the first client (process start, the client's connect) are not a backlog
+            self._observed = True
+            self.t0_wall_s = now_s - self.state.t_s
         t0 = self.t0_wall_s
         wall = now_s - t0
         late_after = self.options.late_threshold_s

@@ -159,8 +159,15 @@ SUPERVISE_RETRIES = 5
 SUPERVISE_BACKOFF_S = 0.25
 
 
+#: set (to anything but "" or "0") in the environment: no bench of this process tree takes
+#: real-time priority (the test suite sets it, so it can run beside a bench that does)
+NO_REALTIME_ENV = "BRAKEBENCH_NO_REALTIME"
+
+
 class Bench:
     def __init__(self, cfg: dict):
+        if os.environ.get(NO_REALTIME_ENV, "") not in ("", "0"):
+            cfg = {**cfg, "realtime": False, "emulator_priority": "normal"}
         self.cfg = cfg
         self.data_dir = Path(cfg["data_dir"])
         self.data_dir.mkdir(parents=True, exist_ok=True)
@@ -337,6 +344,8 @@ class Bench:
                     failures = 0
                 continue
             code = emu.proc.returncode
+            if emu is not self.emulator:  # a retired one (a scene swap stopped it): not a death
+                continue
             if failures >= SUPERVISE_RETRIES:
                 if not self.supervisor["gave_up"]:
                     self.supervisor["gave_up"] = True

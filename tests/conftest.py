@@ -1,6 +1,12 @@
 """Suite-wide test settings."""
 
+import os
+
 from hypothesis import HealthCheck, settings
+
+# The suite runs beside other work, a measured bench included: its benches take no real-time
+# priority (runtime/benchproc.py, NO_REALTIME_ENV). Timing belongs in bench/.
+os.environ.setdefault("BRAKEBENCH_NO_REALTIME", "1")
 
 # No timing asserts on these shared machines: hypothesis' per-example deadline is one.
 settings.register_profile(
