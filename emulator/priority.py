@@ -8,10 +8,11 @@ Priorities (``--priority``):
   process when both want a CPU, and cannot be made to give it a CPU for good;
 * ``fifo`` — SCHED_FIFO 40 (just below the bench's loop thread at 50) *with a CPU budget*: the
   emulator counts the CPU time it spends serving requests and, once it has used
-  ``budget`` of a window of ``window_s`` (default half of every 100 ms), drops to ``high`` for
+  ``budget`` of a window of ``window_s`` (default 80 ms of every 100 ms), drops to ``high`` for
   the rest of that window. Served at the rate a control loop asks (one request a period) it
   never comes near the budget, so it answers without queueing behind other programs; a client
-  that floods it gets at most half a CPU at real-time priority.
+  that floods it gets at most 80 % of one CPU at real-time priority (the kernel keeps 5 % of
+  every CPU for ordinary work in any case, and the other CPUs are untouched).
 
 The budget costs two ``clock_gettime`` calls per request and a ``sched_setscheduler`` only at
 a demotion or promotion.
@@ -38,7 +39,7 @@ def _set_nice(nice: int) -> str | None:
 class Scheduling:
     """Applies a priority to this process and, for ``fifo``, keeps it within its budget."""
 
-    def __init__(self, priority: str = "normal", budget: float = 0.5, window_s: float = 0.1,
+    def __init__(self, priority: str = "normal", budget: float = 0.8, window_s: float = 0.1,
                  cpu: int | None = None):
         if priority not in PRIORITIES:
             raise ValueError(f"priority: must be one of {list(PRIORITIES)}, got {priority!r}")

@@ -386,7 +386,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="run on this CPU only (the bench puts it on its loop thread's CPU)")
     p.add_argument("--priority", choices=PRIORITIES, default="normal",
                    help="scheduling: normal, high (nice -10) or fifo (SCHED_FIFO 40 within a CPU "
-                        "budget of half of every 100 ms); see emulator/priority.py")
+                        "budget of 80 ms of every 100 ms); see emulator/priority.py")
     p.add_argument("--max-connections", type=int, default=64,
                    help="open connections served at once; later ones are closed (default 64)")
     p.add_argument("--allow-multiple-masters", action="store_true",
