@@ -1,6 +1,6 @@
 """A small asyncio Modbus TCP server (FC3, FC6, FC16, FC23) in front of an :class:`EmulatedRig`.
 
-Why not pymodbus' server: FINDINGS measured ~80-95 us of server CPU per pymodbus transaction;
+Why not pymodbus' server: it spends ~80-95 us of CPU per transaction on a 2-vCPU VM;
 this one does the framing with ``struct`` directly (see ``bench/bench_emulator.py`` for the
 figure on this machine), and it gives the emulator exact control over FC23 ordering (write,
 then -- lockstep -- plant step, then read), exception replies and injected faults. Realtime:

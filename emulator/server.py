@@ -20,7 +20,8 @@ default from the script's scene), ``script`` (path, dict, Scene or HandScript), 
 ``lockstep_watchdog`` (False), ``integrator`` ("implicit" | "karnopp"), ``host``, ``port``.
 In-thread only: ``regmap`` (default DEFAULT_MAP; SPLIT_MAP serves units 1-3).
 
-Realtime mode needs its own process to keep up (the GIL; see FINDINGS): use
+Realtime mode needs its own process to keep up (a plant sharing the GIL with a busy client
+falls behind): use
 ``spawn_emulator_process`` for loop-timing work, ``run_emulator_in_thread`` for lockstep tests.
 The register map and its semantics are in :mod:`brakebench.device.registers` /
 ``docs/registers.md``.

@@ -7,7 +7,7 @@ with the key from the config), prints ``{"address": [host, port], "pid": …}`` 
 requests until told to close or until its parent's channel goes away.
 
 The loop has this interpreter to itself apart from the request thread, which only copies
-small dicts: the service's HTTP load lives in another process (FINDINGS: sharing the GIL with
+small dicts: the service's HTTP load lives in another process (measured: sharing the GIL with
 FastAPI drops a 1 kHz loop to ~812 Hz). ``sys.setswitchinterval`` is lowered so the loop
 thread gets the GIL back within ~0.5 ms when the request thread is busy.
 

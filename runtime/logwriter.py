@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import errno
 import json
+import os
 import threading
 import time
 from collections import deque
@@ -175,7 +176,7 @@ class LogWriter:
             state.update(dir=d, cols=cols, schema=_schema(cols), seg=0, seg_rows=0, writer=None,
                          sink=None, error=None)
             d.mkdir(parents=True, exist_ok=True)
-            (d / "meta.json").write_text(json.dumps(meta, indent=1, default=str))
+            _write_json(d / "meta.json", meta)
         elif kind == "chunk":
             if not state.get("dir") or state.get("error"):
                 return  # no room: later rows are dropped, what reached the disk stays readable
@@ -202,7 +203,7 @@ class LogWriter:
                 state["writer"] = None
                 if state.get("error"):
                     summary = {**summary, "log_error": state["error"]}
-                (d / "summary.json").write_text(json.dumps(summary, indent=1, default=str))
+                _write_json(d / "summary.json", summary)
                 if not state.get("error"):
                     finalize(d)  # a full disk has no room for the conversions either: the
                     # service converts the flushed segments on download (a partial log)
@@ -220,6 +221,14 @@ class LogWriter:
         state["sink"] = sink
         state["writer"] = pa.ipc.new_stream(sink, state["schema"])
         state["seg_rows"] = 0
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    """Write a small JSON file whole or not at all (a temporary file renamed over it), so a
+    reader on another thread or process never sees half of it."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=str))
+    os.replace(tmp, path)
 
 
 def read_log(log_dir: str | Path) -> pa.Table:

@@ -168,7 +168,11 @@ def test_drag_a_wall_moves_it_on_the_server(service, watched):
         page.mouse.up()
         moved = wait_for(lambda: (x := api.get(f"/api/walls/{wall['id']}").json())
                          ["point_m"] != wall["point_m"] and x, timeout_s=30)
-        assert abs(moved["point_m"][0] - 0.33) < 0.003 and abs(moved["point_m"][1] - 0.05) < 0.003
+        # the wall is the line through its point: the point moved onto the line through the drop
+        # (along the line it may sit anywhere the last pointer event left it)
+        n = wall["normal"]
+        off = (moved["point_m"][0] - 0.33) * n[0] + (moved["point_m"][1] - 0.05) * n[1]
+        assert abs(off) < 0.003 * (n[0] ** 2 + n[1] ** 2) ** 0.5, moved
         assert moved["normal"] == wall["normal"]
         # the bench runs the moved wall, and the page's drag has ended (refreshes resume)
         wait_for(lambda: abs(api.get("/api/bench").json()["walls"][0]["point_m"][0] - 0.33)
