@@ -278,13 +278,13 @@ class ControlLoop:
         self.last_result: CycleResult | None = None
         # timing statistics (ring buffers, microseconds)
         n = self.cfg.stats_window
-        self._lat = np.zeros(n)
         self._per = np.zeros(n)
         self._cmp = np.zeros(n)
         self._io = np.zeros(n)
         # lateness per deadline, skipped ones included (at least one period each)
         # (stored negative for a skipped deadline); _dlmark[i]: deadlines recorded before cycle i
         self._dlat = np.zeros(n)
+        self._lat_us = 0.0  #: this cycle's wake-up lateness (µs)
         self._dlmark = np.zeros(n, dtype=np.int64)
         self._ndl = 0
         self.period_now_s = 1.0 / self.cfg.rate_hz  #: the period in force (idle or full)
@@ -849,9 +849,9 @@ class ControlLoop:
         W = self.cfg.stats_window
         i = self.cycles % W
         self._dlmark[i] = self._ndl
-        self._dlat[self._ndl % W] = lateness * 1e6
+        # the deadline ring holds each run cycle's lateness too (the log row takes it from here)
+        self._lat_us = self._dlat[self._ndl % W] = lateness * 1e6
         self._ndl += 1
-        self._lat[i] = lateness * 1e6
         self._per[i] = (wake - prev_wake) * 1e6 if prev_wake is not None else 1e6 / self.cfg.rate_hz
         if frame is not None:
             self._io[i] = (t_io1 - t_io0) * 1e6
@@ -986,7 +986,7 @@ class ControlLoop:
         if self.run is not None and self.sink is not None:
             self.sink.row(log_row(self.cycles, frame, STATE_CODES[self.state], self._est.velocity,
                                   r, self._cmd.current_a,
-                                  (self._lat[i], self._cmp[i], self._io[i])))
+                                  (self._lat_us, self._cmp[i], self._io[i])))
         if self.cycles % decim == 0:
             self._seq += 1
             run = self.run

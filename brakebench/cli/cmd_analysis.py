@@ -363,6 +363,16 @@ def cmd_optimize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _volume_outputs(p: argparse.ArgumentParser) -> None:
+    """The options ``analyze`` and ``table1`` share: JSON, figures, GP weights."""
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--plots", metavar="DIR", help="write Fig. 9 / Fig. 10 PNGs into DIR")
+    p.add_argument("--gp-weights", choices=WEIGHTS, default=None,
+                   help="GP over the volume: points = plain mean over the points (the paper's "
+                        "Eq. 7, default), trapezoid / gauss = integral mean with quadrature "
+                        "weights (grid volumes)")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fme", help="passive FME at one handle position")
     p.add_argument("--design", default="after", help="built-in name (before, after) or JSON file")
@@ -380,22 +390,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("analyze", help="global indices of a design over a working volume")
     p.add_argument("--design", default="after")
     p.add_argument("--workspace", default="table1", help="built-in (table1), JSON or x-y file")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--plots", metavar="DIR", help="write Fig. 9 / Fig. 10 PNGs into DIR")
-    p.add_argument("--gp-weights", choices=WEIGHTS, default=None,
-                   help="GP over the volume: points = plain mean over the points (the paper's "
-                        "Eq. 7, default), trapezoid / gauss = integral mean with quadrature "
-                        "weights (grid volumes)")
+    _volume_outputs(p)
     p.set_defaults(func=cmd_analyze)
 
     p = sub.add_parser("table1", help="the paper's Table I next to ours")
     p.add_argument("--workspace", default="table1")
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--plots", metavar="DIR", help="write Fig. 9 / Fig. 10 PNGs into DIR")
-    p.add_argument("--gp-weights", choices=WEIGHTS, default=None,
-                   help="GP over the volume: points = plain mean over the points (the paper's "
-                        "Eq. 7, default), trapezoid / gauss = integral mean with quadrature "
-                        "weights (grid volumes)")
+    _volume_outputs(p)
     p.set_defaults(func=cmd_table1)
 
     p = sub.add_parser("optimize", help="§6 design optimisation (Nelder–Mead)")
