@@ -49,6 +49,9 @@ from .friction import _solve2, implicit_friction, karnopp_torques
 from .hand import HandTrajectory
 
 INTEGRATORS = ("implicit", "karnopp")
+#: ``python``: the step below; ``compiled``: the same rigid step compiled with numba
+#: (:mod:`brakebench.emulator.jitplant`; implicit friction only, else the Python step runs).
+ENGINES = ("python", "compiled")
 DEFAULT_START_M = (0.28, 0.12)
 #: Smallest 1 - |cos| of the closure triangle at A accepted after a step (parallel singularity).
 CLOSURE_MARGIN = 1e-9
@@ -65,8 +68,11 @@ class PlantConfig:
     force_bias_n: tuple[float, float] = (0.0, 0.0)
     force_noise_n: float = 0.05  # standard deviation per axis when sensor_noise is on
     force_resolution_n: float = 0.0  # 0: no force quantisation
+    engine: str = "python"
 
     def __post_init__(self) -> None:
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine: must be one of {list(ENGINES)}, got {self.engine!r}")
         if self.integrator not in INTEGRATORS:
             raise ValueError(
                 f"integrator: must be one of {list(INTEGRATORS)}, got {self.integrator!r}"
@@ -122,6 +128,25 @@ class Plant:
         self._tmax = lim.brake_torque_max_nm
         self.kinematic = self.config.fidelity.level == "kinematic"
         self.lag = self.config.fidelity.brake_lag
+        self._jit = None
+        if (self.config.engine == "compiled" and not self.kinematic
+                and self.config.integrator == "implicit"):
+            from . import jitplant
+
+            if not jitplant.available():
+                raise ValueError("engine: 'compiled' needs numba, which is not installed")
+            no_pieces = np.empty((0, jitplant.N_PIECE))
+            pc = no_pieces if self.hand is None else jitplant.pieces(self.hand)
+            self._no_pieces = no_pieces
+            self._jit = (jitplant.advance, jitplant.params(design, self.config, self.hand),
+                         np.empty(jitplant.N_STATE), np.zeros(jitplant.N_INPUT),
+                         np.empty(jitplant.N_OUT), pc)
+        self._jit_last: PlantState | None = None
+
+    @property
+    def engine(self) -> str:
+        """The engine that runs :meth:`step`: ``compiled`` only where it applies."""
+        return "compiled" if self._jit is not None else "python"
 
     # -- set-up ---------------------------------------------------------------------------
     def initial_state(self, start_m: tuple[float, float] | None = None) -> PlantState:
@@ -198,7 +223,59 @@ class Plant:
             raise ValueError(f"dt: must be > 0 s, got {dt!r}")
         if self.kinematic:
             return self._step_kinematic(state, command, dt)
+        if self._jit is not None:
+            return self._advance_compiled(state, command, dt, 1)
         return self._step_rigid(state, command, dt)
+
+    def advance(self, state: PlantState, command: PlantCommand, dt: float, n: int) -> PlantState:
+        """``n`` steps of :meth:`step` with one command: what a realtime catch-up runs.
+
+        The compiled engine does all ``n`` in one call (the hand's target too, for the hand
+        pieces it knows); the Python engine loops over :meth:`step`.
+        """
+        if self._jit is None or n <= 0:
+            for _ in range(n):
+                state = self.step(state, command, dt)
+            return state
+        if not dt > 0:
+            raise ValueError(f"dt: must be > 0 s, got {dt!r}")
+        return self._advance_compiled(state, command, dt, n)
+
+    def _advance_compiled(self, s: PlantState, command: PlantCommand, dt: float, n: int
+                          ) -> PlantState:
+        fn, P, S, inp, out, pc = self._jit
+        if s is not self._jit_last:  # S holds the last state this returned, else pack it
+            m = s.m
+            S[:] = (s.t_s, s.q[0], s.q[1], s.v[0], s.v[1], s.assembly, s.bend[0], s.bend[1],
+                    *s.torque_nm, s.limit_hits, s.steps, 0.0 if m is None else 1.0,
+                    *(m or (0.0, 0.0, 0.0)))
+        inp[0:5] = (dt, *command.current_a)
+        if pc is not None:
+            done = fn(P, S, inp, out, n, pc)
+        else:  # a hand piece the compiled step does not evaluate: its target from Python
+            inp[5:] = (0.0,) * 6
+            done = 0
+            for _ in range(n):
+                if self.hand is not None:
+                    tg = self.hand.at(S[0] + dt)
+                    inp[5:] = (tg.x_m, tg.y_m, tg.vx_m_per_s, tg.vy_m_per_s, *tg.press_n)
+                if fn(P, S, inp, out, 1, self._no_pieces) < 1:
+                    break
+                done += 1
+        if done < n:  # a non-finite current or result: the Python step says what it always did
+            self._jit_last = None
+            for _ in range(n):
+                s = self._step_rigid(s, command, dt)
+            return s
+        o = out.tolist()
+        k = o[21:]
+        kin = kn.Kin(*k[:13], (k[13], k[14]), (k[15], k[16]), (k[17], k[18], k[19], k[20]),
+                     ((k[21], k[22]), (k[23], k[24]), (k[25], k[26]), (k[27], k[28])))
+        st = PlantState(o[1], (o[2], o[3]), (o[4], o[5]), s.assembly, kin,
+                        (o[6], o[7], o[8], o[9]), (o[10], o[11]), (o[12], o[13], o[14], o[15]),
+                        int(o[16]), int(o[17]), s.bend, (o[18], o[19], o[20]))
+        self._jit_last = st
+        return st
 
     def _step_rigid(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:
         d = self.design

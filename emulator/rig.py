@@ -500,12 +500,25 @@ class EmulatedRig:
                 self._dirty = True
             self._tick_released(now_s)
             return n
+        batch = plant.engine == "compiled"
         while self.state.t_s + dt <= wall + 1e-9 and (max_steps is None or ran < max_steps):
             t = self.state.t_s
             if t > trip_at:
                 amp.tick(t0 + t)
                 trip_at = math.inf
             behind = wall - t
+            if batch and behind <= late_after:
+                # the fine steps up to the wall, the watchdog trip or max_steps in one call: the
+                # same steps, start times and command as one at a time
+                k, tt = 1, t + dt
+                while (tt + dt <= wall + 1e-9 and tt <= trip_at
+                       and (max_steps is None or ran + k < max_steps)):
+                    tt += dt
+                    k += 1
+                self.state = plant.advance(self.state, PlantCommand(amp.output_a), dt, k)
+                self.sample_counter += k
+                ran += k
+                continue
             h = dt if behind <= late_after else min(max(dt, behind - late_after), CATCHUP_STEP_S)
             self._realtime_step(h)
             if wall - self.state.t_s > late_after:

@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
+import importlib.util
 import math
 import selectors
 import signal
@@ -52,6 +53,8 @@ from .plant import INTEGRATORS, PlantConfig
 from .priority import PRIORITIES, Scheduling
 from .rig import MODES, EmulatedRig, RigOptions
 from .scene import Scene, load_scene, scene_from_dict
+
+PLANT_ENGINES = ("auto", "python", "compiled")
 
 
 def _scene(script: Any) -> Scene:
@@ -79,6 +82,7 @@ def build_rig(
     integrator: str = "implicit",
     regmap: R.RegisterMap = R.DEFAULT_MAP,
     now_s: float | None = None,
+    plant_engine: str = "auto",
 ) -> EmulatedRig:
     scene = _scene(script)
     if design is None:
@@ -99,6 +103,7 @@ def build_rig(
         scene = Scene(scene.hand, fid, scene.walls, seed, scene.design, scene.control_rate_hz)
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator: must be one of {list(INTEGRATORS)}, got {integrator!r}")
+    engine = resolve_engine(plant_engine, mode, scene.hand is not None and fid.level == "rigid")
     opts = RigOptions(
         mode=mode,
         plant_step_s=plant_step_s,
@@ -111,9 +116,36 @@ def build_rig(
         design,
         scene,
         opts,
-        PlantConfig(fidelity=fid, integrator=integrator),
+        PlantConfig(fidelity=fid, integrator=integrator, engine=engine),
         now_s=time.monotonic() if now_s is None else now_s,
     )
+
+
+def _has_numba() -> bool:
+    return importlib.util.find_spec("numba") is not None
+
+
+def resolve_engine(plant_engine: str, mode: str, moves: bool = True) -> str:
+    """``auto``: the compiled step for a realtime plant that moves (rigid, with a hand) where
+    numba is installed, else the Python step.
+
+    Lockstep keeps the Python step: its logs are bit-identical on every machine, and the
+    compiled step agrees with it only to rounding (:mod:`brakebench.emulator.jitplant`). A
+    plant with no hand never leaves rest, where the Python step costs ~1 us (``rest_step``),
+    so it does not pay for loading numba (about a second at start-up)."""
+    if plant_engine not in PLANT_ENGINES:
+        raise ValueError(f"plant_engine: must be one of {list(PLANT_ENGINES)}, "
+                         f"got {plant_engine!r}")
+    if plant_engine == "auto":
+        plant_engine = ("compiled" if mode == "realtime" and moves and _has_numba()
+                        else "python")
+    elif plant_engine == "compiled" and not _has_numba():
+        raise ValueError("plant_engine: 'compiled' needs numba, which is not installed")
+    if plant_engine == "compiled":
+        from . import jitplant  # imports numba: only here
+
+        jitplant.warm_up()  # compiled (or loaded from numba's cache) before the first request
+    return plant_engine
 
 
 def new_event_loop() -> asyncio.AbstractEventLoop:
@@ -383,6 +415,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run the comms watchdog in lockstep mode too (wall clock)",
     )
     p.add_argument("--integrator", choices=INTEGRATORS, default="implicit")
+    p.add_argument("--plant-engine", choices=PLANT_ENGINES, default="auto",
+                   help="rigid plant step: python, compiled (numba), or auto (default: compiled "
+                        "in realtime where numba is installed, python in lockstep)")
     p.add_argument("--cpu", type=int, default=None,
                    help="run on this CPU only (the bench puts it on its loop thread's CPU)")
     p.add_argument("--priority", choices=PRIORITIES, default="normal",
@@ -409,6 +444,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         watchdog_timeout_ms=args.watchdog_timeout_ms,
         lockstep_watchdog=args.lockstep_watchdog,
         integrator=args.integrator,
+        plant_engine=args.plant_engine,
     )
 
     try:
