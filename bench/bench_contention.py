@@ -94,9 +94,10 @@ def cpu_over(root: int, seconds: float) -> list[tuple[str, int, float]]:
     return out
 
 
-def start_service(data: Path) -> tuple[subprocess.Popen, str, str]:
+def start_service(data: Path, plant_engine: str = "auto") -> tuple[subprocess.Popen, str, str]:
     p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
-                          "--data-dir", str(data)], stdout=subprocess.PIPE, text=True,
+                          "--data-dir", str(data), "--plant-engine", plant_engine],
+                         stdout=subprocess.PIPE, text=True,
                          cwd=data.parent, start_new_session=True)
     line = p.stdout.readline()
     m = re.search(r"(http://[^/]+)/ui/#token=(\S+)", line)
@@ -115,9 +116,9 @@ def _wait(pred, timeout_s: float) -> bool:
     return False
 
 
-def bench_cost(seconds: float) -> dict:
+def bench_cost(seconds: float, plant_engine: str = "auto") -> dict:
     with tempfile.TemporaryDirectory(prefix="brakebench-cost-") as tmp:
-        proc, base, token = start_service(Path(tmp) / "data")
+        proc, base, token = start_service(Path(tmp) / "data", plant_engine)
         try:
             c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
                              timeout=30)
@@ -149,8 +150,9 @@ def bench_cost(seconds: float) -> dict:
             "armed_rate_hz": st["loop"]["achieved_hz"], "fault": st["fault"]}
 
 
-def print_cost(r: dict, seconds: float) -> None:
-    print(f"\n## Cost: `brakebench serve` (emulated rig, realtime), {seconds:g} s per phase\n")
+def print_cost(r: dict, seconds: float, engine: str = "auto") -> None:
+    print(f"\n## Cost: `brakebench serve --plant-engine {engine}` (emulated rig, realtime), "
+          f"{seconds:g} s per phase, load {' '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
     print("| process | idle, nothing armed [% of one core] | §8 running at 1 kHz [%] |")
     print("|---|---:|---:|")
     order = {"service": 0, "bench process": 1, "emulator": 2}
@@ -236,15 +238,19 @@ def main() -> int:
     ap.add_argument("--cost-seconds", type=float, default=20.0, help="per cost phase (20)")
     ap.add_argument("--cases", default="quiet,hogs,make-test,second-bench")
     ap.add_argument("--skip-cost", action="store_true")
+    ap.add_argument("--plant-engines", default="auto",
+                    help="comma-separated emulator plant engines to cost, one after the other "
+                         "(auto, python, compiled; default auto)")
     ap.add_argument("--json", action="store_true", help="also print the raw results")
     args = ap.parse_args()
     print(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {os.cpu_count()} CPUs, load "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if not args.skip_cost:
-        cost = bench_cost(args.cost_seconds)
-        print_cost(cost, args.cost_seconds)
-        if args.json:
-            print(json.dumps(cost))
+        for engine in [e for e in args.plant_engines.split(",") if e]:
+            cost = bench_cost(args.cost_seconds, engine)
+            print_cost(cost, args.cost_seconds, engine)
+            if args.json:
+                print(json.dumps(cost))
     cases = [c for c in args.cases.split(",") if c]
     if cases:
         rows = bench_cases(cases, args.seconds)

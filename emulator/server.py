@@ -468,7 +468,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         fid = rig.plant.config.fidelity
         print(
             f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
-            f"fidelity {fid.level}, design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
+            f"fidelity {fid.level}, plant engine {rig.plant.engine}, "
+            f"design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
             f"test unit {R.TEST_UNIT_ID}, map docs/registers.md, priority {sched.priority}"
             + (f", refused: {sched.refused}" if sched.refused else "") + ")",
             flush=True,

@@ -34,8 +34,13 @@ class ServiceConfig:
     #: the address the service is bound to: its name is accepted in Host headers besides
     #: 127.0.0.1, localhost and ::1 (see service/hostcheck.py)
     host: str = "127.0.0.1"
+    #: the emulator's rigid plant step: auto, python or compiled (``--plant-engine``)
+    plant_engine: str = "auto"
 
     def __post_init__(self) -> None:
+        if self.plant_engine not in ("auto", "python", "compiled"):
+            raise ValueError("plant_engine: must be auto, python or compiled, "
+                             f"got {self.plant_engine!r}")
         if self.rig not in ("emulator", "fake") and not self.rig.startswith("modbus://"):
             raise ValueError(f"rig: must be 'emulator' or 'modbus://HOST:PORT', got {self.rig!r}")
         if self.emulator_mode not in ("realtime", "lockstep"):

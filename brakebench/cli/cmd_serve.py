@@ -36,6 +36,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "shared or loaded computer, for demos and tests (the timing figures "
                         "then say nothing about a rig)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
+    p.add_argument("--plant-engine", default="auto", choices=("auto", "python", "compiled"),
+                   help="with --rig emulator: the plant's rigid step; auto (default) runs it "
+                        "compiled (numba) in realtime mode when the scene moves the handle, and "
+                        "in Python in lockstep mode, whose logs are then bit-identical on "
+                        "every machine")
     p.add_argument("--keep-awake", action="store_true",
                    help="keep every CPU from halting while the bench runs (a SCHED_IDLE busy "
                         "loop per CPU; for a dedicated rig computer: docs/control.md)")
@@ -60,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
         raise OSError(f"--data-dir {args.data_dir}: not usable ({exc.strerror or exc})") from None
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
                         emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token,
-                        keep_awake=args.keep_awake, host=args.host)
+                        keep_awake=args.keep_awake, host=args.host,
+                        plant_engine=args.plant_engine)
     app_cfg = cfg
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
