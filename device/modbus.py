@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 import select
 import time
+from collections.abc import Callable
 from urllib.parse import urlparse
 
 from pymodbus.client import ModbusTcpClient
@@ -142,6 +143,9 @@ class ModbusDevice:
         dec = self.regmap.input_decoder()
         self._in_dec = dec if dec is not None and dec.single is not None else None
         self._reset_unwrap()
+        #: called when a reply times out; its text is added to the DeviceTimeout message (the
+        #: bench process says what its emulator was doing)
+        self.describe_peer: Callable[[], str] | None = None
 
     @classmethod
     def from_url(cls, url: str, profile: DeviceProfile | None = None,
@@ -296,6 +300,11 @@ class ModbusDevice:
         if link is not None:
             try:
                 regs = link.transact(words)
+            except DeviceTimeout as exc:
+                self.close()
+                if self.describe_peer is not None:
+                    raise DeviceTimeout(f"{exc} (peer {self.describe_peer()})") from None
+                raise
             except DeviceError:
                 if not link.connected:
                     self.close()

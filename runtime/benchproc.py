@@ -49,7 +49,13 @@ from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
 from brakebench.device.profile import load_profile
 
-from .cpustat import THROTTLE_WAIT_MS_PER_S, THROTTLE_WAIT_US_PER_WAKE, CpuMeter, rt_budget
+from .cpustat import (
+    THROTTLE_WAIT_MS_PER_S,
+    THROTTLE_WAIT_US_PER_WAKE,
+    CpuMeter,
+    PeerWatch,
+    rt_budget,
+)
 from .logwriter import LogWriter
 from .logwriter import log_files as _log_files
 
@@ -127,6 +133,10 @@ def _env_delay_s(name: str) -> float:
         return 0.0
 
 
+def _peer_describer(peer: PeerWatch):
+    return lambda: "emulator " + peer.describe()
+
+
 def _delay_first_connect(dev):
     """Apply :data:`LINK_DELAY_ENV` to the device's first connect (runs in the loop thread)."""
     delay = _env_delay_s(LINK_DELAY_ENV)
@@ -192,6 +202,7 @@ class Bench:
 
             self.keep_awake = KeepAwake()
         self.emulator = None
+        self.peer: PeerWatch | None = None  #: the emulator, for reply-timeout messages
         self._rig_lock = threading.RLock()  # emulator swaps: requests and the supervisor
         self._scene_doc: dict | None = None
         self.emulator_priority: dict = {"policy": "normal"}
@@ -252,8 +263,10 @@ class Bench:
             self.emulator_priority = {"policy": opts.get("priority", "normal"),
                                       "said": self.emulator.banner}
             self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
-            return _delay_first_connect(ModbusDevice("127.0.0.1", self.emulator.port,
-                                                     self.profile, timeout))
+            dev = ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
+            self.peer = PeerWatch(self.emulator.pid)
+            dev.describe_peer = _peer_describer(self.peer)
+            return _delay_first_connect(dev)
         return _delay_first_connect(ModbusDevice.from_url(self.rig, self.profile, timeout))
 
     def _plant_numerics(self, scene_doc: dict | None) -> tuple[dict, dict]:
@@ -417,6 +430,8 @@ class Bench:
         if self.emulator is not None:
             pids["emulator"] = self.emulator.pid
         c = self.cpu.sample(pids, self.loop.native_id)
+        if self.peer is not None:
+            self.peer.mark()  # a reply timeout says what the emulator did since this poll
         wait, per_wake = c["loop_wait_ms_per_s"], c["loop_wait_us_per_wake"]
         fifo = bool(self.loop.realtime.get("sched_fifo"))
         long_waits = (wait is not None and per_wake is not None
@@ -434,6 +449,8 @@ class Bench:
         cost = {"cpu_pct": cpu, "total_cpu_pct": sum(known) if known else None,
                 "window_s": c["window_s"]}
         return cost, {"loop_wait_ms_per_s": wait, "loop_wait_us_per_wake": per_wake,
+                      "emulator_wait_ms_per_s": c["emulator_wait_ms_per_s"],
+                      "emulator_wait_us_per_wake": c["emulator_wait_us_per_wake"],
                       "throttled": throttled,
                       "throttle_note": note, "steal_pct": c["steal_pct"], **rt_budget()}
 

@@ -11,6 +11,9 @@ least ``min_window_s`` apart, so a status poll every 100 ms does not measure noi
   higher real-time priorities or because the kernel's real-time budget
   (``sched_rt_runtime_us``) is spent: RT throttling, which stops real-time threads for the rest
   of each 1 s period (tens of ms at a time);
+* the same run-queue wait of the emulator's serving thread (its main thread): a reply that
+  came late while the emulator waited for a CPU, or while it was not runnable at all (blocked,
+  or never woken), tell different stories;
 * the host's steal time (``/proc/stat``), the share of time the hypervisor ran something else.
 """
 
@@ -36,11 +39,11 @@ def process_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / _CLK_TCK
 
 
-def thread_runqueue_wait_s(tid: int) -> tuple[float, int] | None:
-    """(seconds thread ``tid`` of this process has spent runnable but not running, the number
-    of times it was put on a CPU)."""
+def thread_runqueue_wait_s(tid: int, pid: str | int = "self") -> tuple[float, int] | None:
+    """(seconds thread ``tid`` of process ``pid`` has spent runnable but not running, the
+    number of times it was put on a CPU)."""
     try:
-        with open(f"/proc/self/task/{tid}/schedstat", "rb") as f:
+        with open(f"/proc/{pid}/task/{tid}/schedstat", "rb") as f:
             fields = f.read().split()
         return int(fields[1]) * 1e-9, int(fields[2])
     except (OSError, IndexError, ValueError):
@@ -77,17 +80,22 @@ class CpuMeter:
         self._t: float | None = None
         self._prev: dict = {}
         self.last: dict = {"window_s": None, "cpu_pct": {}, "loop_wait_ms_per_s": None,
-                           "loop_wait_us_per_wake": None, "steal_pct": None}
+                           "loop_wait_us_per_wake": None, "emulator_wait_ms_per_s": None,
+                           "emulator_wait_us_per_wake": None, "steal_pct": None}
 
     def sample(self, pids: dict[str, int], loop_tid: int | None) -> dict:
-        """``pids``: {name: pid}. Returns the latest rates (recomputed when the window is
-        long enough, else the previous ones)."""
+        """``pids``: {name: pid} (an ``emulator`` among them: its main thread's wait too).
+        Returns the latest rates (recomputed when the window is long enough, else the
+        previous ones)."""
         now = time.monotonic()
         if self._t is not None and now - self._t < self.min_window_s:
             return self.last
         cur = {name: process_cpu_s(pid) for name, pid in pids.items()}
         w = thread_runqueue_wait_s(loop_tid) if loop_tid else None
         cur["_wait"], cur["_slices"] = (w if w is not None else (None, None))
+        emu = pids.get("emulator")
+        w = thread_runqueue_wait_s(emu, emu) if emu else None
+        cur["_ewait"], cur["_eslices"] = (w if w is not None else (None, None))
         cur["_steal"] = host_steal_s()
         if self._t is not None:
             dt = now - self._t
@@ -100,6 +108,8 @@ class CpuMeter:
             ncpu = os.cpu_count() or 1
             wait = rate("_wait")
             slices = rate("_slices")
+            ewait = rate("_ewait")
+            eslices = rate("_eslices")
             steal = rate("_steal")
             self.last = {
                 "window_s": dt,
@@ -108,7 +118,63 @@ class CpuMeter:
                 "loop_wait_ms_per_s": None if wait is None else 1e3 * wait,
                 "loop_wait_us_per_wake": (None if wait is None or not slices
                                           else 1e6 * wait / slices),
+                "emulator_wait_ms_per_s": None if ewait is None else 1e3 * ewait,
+                "emulator_wait_us_per_wake": (None if ewait is None or not eslices
+                                              else 1e6 * ewait / eslices),
                 "steal_pct": None if steal is None else 100.0 * steal / ncpu,
             }
         self._t, self._prev = now, cur
         return self.last
+
+
+_POLICIES = {0: "SCHED_OTHER", 1: "SCHED_FIFO", 2: "SCHED_RR", 3: "SCHED_BATCH", 5: "SCHED_IDLE"}
+_STATES = {"R": "running or runnable", "S": "sleeping", "D": "in uninterruptible sleep (I/O)",
+           "T": "stopped", "t": "stopped (traced)", "Z": "a zombie", "X": "dead"}
+
+
+class PeerWatch:
+    """What another process (the emulator) was doing, for a fault message: its state, policy,
+    CPU, kernel wait channel, and its run-queue wait and CPU since the previous :meth:`mark`.
+
+    A reply that did not come can mean the peer waited for a CPU (run-queue wait), was blocked
+    in the kernel (state D, or S with a wait channel other than its poll), or was never woken.
+    """
+
+    def __init__(self, pid: int):
+        self.pid = pid
+        self._mark: tuple[float, float, float] | None = None
+        self.mark()
+
+    def _read(self) -> tuple[float, float] | None:
+        try:
+            with open(f"/proc/{self.pid}/schedstat", "rb") as f:
+                run_ns, wait_ns, _ = f.read().split()[:3]
+            return int(run_ns) * 1e-9, int(wait_ns) * 1e-9
+        except (OSError, ValueError):
+            return None
+
+    def mark(self) -> None:
+        r = self._read()
+        self._mark = None if r is None else (time.monotonic(), *r)
+
+    def describe(self) -> str:
+        try:
+            with open(f"/proc/{self.pid}/stat", "rb") as f:
+                fields = f.read().rsplit(b")", 1)[1].split()
+            state = fields[0].decode()
+            cpu = int(fields[36])
+            policy = _POLICIES.get(int(fields[38]), fields[38].decode())
+            prio = int(fields[37])
+            with open(f"/proc/{self.pid}/wchan") as f:
+                wchan = f.read().strip() or "-"
+        except (OSError, IndexError, ValueError):
+            return f"pid {self.pid}: gone"
+        pol = f"{policy} {prio}" if policy in ("SCHED_FIFO", "SCHED_RR") else policy
+        out = (f"pid {self.pid}: {_STATES.get(state, state)}, {pol} on CPU {cpu}, "
+               f"wait channel {wchan}")
+        now, m = self._read(), self._mark
+        if now is not None and m is not None:
+            dt = time.monotonic() - m[0]
+            out += (f"; in the last {dt * 1e3:.0f} ms it ran {(now[0] - m[1]) * 1e3:.1f} ms and "
+                    f"waited {(now[1] - m[2]) * 1e3:.1f} ms for a CPU")
+        return out

@@ -204,3 +204,30 @@ def test_io_wait_is_validated():
         load_profile({"io_wait": "spin"})
     assert load_profile(None).io_wait == "block"
     assert load_profile({"io_wait": "poll"}).to_dict()["io_wait"] == "poll"
+
+
+def test_a_reply_timeout_says_what_the_emulator_process_was_doing(tmp_path):
+    """The bench gives its device a peer describer: a timeout names the emulator's state,
+    scheduling, wait channel and its CPU and run-queue wait since the last status poll."""
+    from brakebench.emulator.server import spawn_emulator_process
+    from brakebench.runtime.cpustat import PeerWatch
+
+    with spawn_emulator_process(design="after", mode="realtime") as emu:
+        pid = emu.proc.pid
+        peer = PeerWatch(pid)
+        dev = ModbusDevice("127.0.0.1", emu.port, PROFILE, timeout_s=0.05)
+        dev.describe_peer = lambda: "emulator " + peer.describe()
+        dev.connect()
+        try:
+            dev.exchange(_cmd(1))
+            emu.inject(reply_delay_s=0.3)
+            with pytest.raises(DeviceTimeout) as err:
+                dev.exchange(_cmd(2))
+            msg = str(err.value)
+            assert "no reply within 50 ms" in msg
+            assert f"(peer emulator pid {pid}: " in msg
+            assert "SCHED_OTHER on CPU" in msg and "wait channel" in msg
+            assert "for a CPU" in msg  # run-queue wait since the PeerWatch's mark
+        finally:
+            dev.close()
+    assert peer.describe() == f"pid {pid}: gone"

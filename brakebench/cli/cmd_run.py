@@ -242,7 +242,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
             n_faults0 = client.timing()["fault_count"]
             t0 = client.timing()
             client.status()  # starts the CPU window
-            time.sleep(seconds)
+            windows = _sample_windows(client, seconds)
             st = client.status()
             t1 = client.timing()
             t1 = client.timing(window=max(2, t1["cycles"] - t0["cycles"]))
@@ -284,6 +284,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         "realtime": {**t1["realtime"], **{k: st["realtime"].get(k) for k in
                                           ("loop_wait_ms_per_s", "throttled", "steal_pct")}},
         "cost": st.get("cost"),
+        "windows": windows,
         "spin_us": st["loop"].get("spin_us"),
         "device": t1["device"],
         "state": st["state"],
@@ -291,6 +292,24 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
     }
     r["targets"] = timing_verdict(r)
     return r
+
+
+def _sample_windows(client, seconds: float) -> list[dict]:
+    """The bench's 1 s windows over the run: run-queue waits of the loop thread and of the
+    emulator, and the fault count, so that a fault can be read against what waited when."""
+    out = []
+    t_end = time.monotonic() + seconds
+    while True:
+        left = t_end - time.monotonic()
+        if left <= 0:
+            return out
+        time.sleep(min(1.0, left))
+        st = client.status()
+        rt = st["realtime"]
+        out.append({"t_s": round(seconds - max(0.0, t_end - time.monotonic()), 2),
+                    "loop_wait_ms_per_s": rt.get("loop_wait_ms_per_s"),
+                    "emulator_wait_ms_per_s": rt.get("emulator_wait_ms_per_s"),
+                    "faults": len(st["faults"]), "state": st["state"]})
 
 
 def timing_verdict(r: dict) -> dict:
@@ -367,6 +386,18 @@ def print_timing(r: dict) -> None:
              if rt.get("loop_wait_ms_per_s") is not None else "")
           + ("; RT THROTTLED" if rt.get("throttled") else "")
           + ("; " + "; ".join(rt.get("notes", [])) if rt.get("notes") else ""))
+    ws = r.get("windows") or []
+    ew = [w["emulator_wait_ms_per_s"] for w in ws if w.get("emulator_wait_ms_per_s") is not None]
+    lw = [w["loop_wait_ms_per_s"] for w in ws if w.get("loop_wait_ms_per_s") is not None]
+    if ew or lw:
+        print("  run-queue wait, worst 1 s window: "
+              + (f"loop {max(lw):.1f} ms/s" if lw else "loop -")
+              + (f", emulator {max(ew):.1f} ms/s" if ew else ", emulator -"))
+    for prev, w in zip(ws, ws[1:], strict=False):
+        if w["faults"] > prev["faults"]:
+            print(f"  fault in the window ending at {w['t_s']:.1f} s: run-queue wait loop "
+                  f"{w['loop_wait_ms_per_s'] or 0:.1f} ms/s, emulator "
+                  f"{w['emulator_wait_ms_per_s'] or 0:.1f} ms/s")
     print(f"  state after: {r['state']}" + (f" (fault: {r['fault']})" if r["fault"] else ""))
     for reason in r.get("fault_reasons", [])[:5]:
         print(f"  fault: {reason}")
