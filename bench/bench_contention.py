@@ -94,9 +94,11 @@ def cpu_over(root: int, seconds: float) -> list[tuple[str, int, float]]:
     return out
 
 
-def start_service(data: Path, plant_engine: str = "auto") -> tuple[subprocess.Popen, str, str]:
+def start_service(data: Path, plant_engine: str = "auto", idle_rate_hz: float | None = None
+                  ) -> tuple[subprocess.Popen, str, str]:
+    extra = ["--idle-rate-hz", str(idle_rate_hz)] if idle_rate_hz else []
     p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--port", "0",
-                          "--data-dir", str(data), "--plant-engine", plant_engine],
+                          "--data-dir", str(data), "--plant-engine", plant_engine, *extra],
                          stdout=subprocess.PIPE, text=True,
                          cwd=data.parent, start_new_session=True)
     line = p.stdout.readline()
@@ -116,9 +118,10 @@ def _wait(pred, timeout_s: float) -> bool:
     return False
 
 
-def bench_cost(seconds: float, plant_engine: str = "auto") -> dict:
+def bench_cost(seconds: float, plant_engine: str = "auto", idle_rate_hz: float | None = None
+               ) -> dict:
     with tempfile.TemporaryDirectory(prefix="brakebench-cost-") as tmp:
-        proc, base, token = start_service(Path(tmp) / "data", plant_engine)
+        proc, base, token = start_service(Path(tmp) / "data", plant_engine, idle_rate_hz)
         try:
             c = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"},
                              timeout=30)
@@ -150,8 +153,9 @@ def bench_cost(seconds: float, plant_engine: str = "auto") -> dict:
             "armed_rate_hz": st["loop"]["achieved_hz"], "fault": st["fault"]}
 
 
-def print_cost(r: dict, seconds: float, engine: str = "auto") -> None:
-    print(f"\n## Cost: `brakebench serve --plant-engine {engine}` (emulated rig, realtime), "
+def print_cost(r: dict, seconds: float, engine: str = "auto", idle_rate_hz=None) -> None:
+    rate = f" --idle-rate-hz {idle_rate_hz:g}" if idle_rate_hz else ""
+    print(f"\n## Cost: `brakebench serve --plant-engine {engine}{rate}` (emulated rig, realtime), "
           f"{seconds:g} s per phase, load {' '.join(f'{x:.2f}' for x in os.getloadavg())}\n")
     print("| process | idle, nothing armed [% of one core] | §8 running at 1 kHz [%] |")
     print("|---|---:|---:|")
@@ -238,6 +242,9 @@ def main() -> int:
     ap.add_argument("--cost-seconds", type=float, default=20.0, help="per cost phase (20)")
     ap.add_argument("--cases", default="quiet,hogs,make-test,second-bench")
     ap.add_argument("--skip-cost", action="store_true")
+    ap.add_argument("--idle-rates-hz", default="",
+                    help="comma-separated idle loop rates to cost, one after the other (default: "
+                         "the bench's)")
     ap.add_argument("--plant-engines", default="auto",
                     help="comma-separated emulator plant engines to cost, one after the other "
                          "(auto, python, compiled; default auto)")
@@ -246,9 +253,11 @@ def main() -> int:
     print(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {os.cpu_count()} CPUs, load "
           f"{' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     if not args.skip_cost:
+        rates = [float(x) for x in args.idle_rates_hz.split(",") if x] or [None]
         for engine in [e for e in args.plant_engines.split(",") if e]:
-            cost = bench_cost(args.cost_seconds, engine)
-            print_cost(cost, args.cost_seconds, engine)
+            for rate in rates:
+                cost = bench_cost(args.cost_seconds, engine, rate)
+                print_cost(cost, args.cost_seconds, engine, rate)
             if args.json:
                 print(json.dumps(cost))
     cases = [c for c in args.cases.split(",") if c]

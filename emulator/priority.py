@@ -104,6 +104,14 @@ class Scheduling:
         if self.fifo and self._used_s > self.budget_s:
             self._demote()
 
+    def release(self) -> None:
+        """Give up real-time priority and the CPU pin for good (the emulator is shutting
+        down); later charges change nothing."""
+        if self.fifo:
+            self._demote()
+            self.demotions -= 1  # not a budget overrun
+        self.priority = "normal"
+
     def info(self) -> dict:
         return {"priority": self.priority, "fifo_now": self.fifo, "demotions": self.demotions,
                 "budget_s_per_window": self.budget_s, "window_s": self.window_s,

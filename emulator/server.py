@@ -475,6 +475,7 @@ def run_from_args(args: argparse.Namespace) -> int:
             flush=True,
         )
         await stop.wait()
+        sched.release()  # shut down as an ordinary process: no real-time CPU for the teardown
         await srv.close()
 
     with asyncio.Runner(loop_factory=new_event_loop) as runner:

@@ -63,7 +63,8 @@ class BenchClient:
               realtime: bool = True, start_timeout_s: float = 30.0,
               emulator_options: dict | None = None,
               emulator_priority: str = "normal", scene: dict | None = None,
-              keep_awake: bool = False, velocity_filter: str | None = None) -> BenchClient:
+              keep_awake: bool = False, velocity_filter: str | None = None,
+              idle_rate_hz: float | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -79,7 +80,8 @@ class BenchClient:
         estimator (default ``lowpass:150``); an experiment's own ``velocity_filter`` wins for
         its run. ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE
         busy loop per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by
-        default).
+        default). ``idle_rate_hz`` is the loop's rate while idle or faulted (None: the loop's
+        default, ``LoopConfig.idle_rate_hz``).
         """
         _validate_rig(rig)
         if emulator_priority not in ("normal", "high", "fifo"):
@@ -91,6 +93,10 @@ class BenchClient:
         if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not (
                 50.0 <= rate_hz <= 5000.0):
             raise ValueError(f"rate_hz: must be in [50, 5000] Hz, got {rate_hz!r}")
+        if idle_rate_hz is not None:
+            from brakebench.control.loop import LoopConfig
+
+            LoopConfig(rate_hz=float(rate_hz), idle_rate_hz=idle_rate_hz)  # validates
         # fail early, in the caller's process, on a bad design or profile
         from brakebench.control.design import design_from_dict, load_design
         from brakebench.device.profile import load_profile
@@ -107,7 +113,8 @@ class BenchClient:
                "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
                "emulator_options": dict(emulator_options or {}),
                "emulator_priority": emulator_priority, "scene": scene,
-               "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter}
+               "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
+               "idle_rate_hz": idle_rate_hz}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None

@@ -89,6 +89,14 @@ class EmulatorProcess:
     def stop(self) -> None:
         p = self.proc
         if p.poll() is None:
+            # Its shutdown (interpreter teardown: tens to hundreds of ms of CPU) must not run
+            # at SCHED_FIFO 40 on the loop's CPU, where the emulator that replaces it answers
+            # the loop: an ordinary process, on any CPU, from now on.
+            try:
+                os.sched_setscheduler(p.pid, os.SCHED_OTHER, os.sched_param(0))
+                os.sched_setaffinity(p.pid, os.sched_getaffinity(0))
+            except OSError:
+                pass
             p.send_signal(signal.SIGTERM)
             try:
                 p.wait(5)

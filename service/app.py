@@ -57,7 +57,7 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
     return BenchClient.spawn(rig=cfg.rig, design=cfg.design, profile=cfg.profile,
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
                              rate_hz=cfg.rate_hz, emulator_priority="fifo",
-                             keep_awake=cfg.keep_awake,
+                             keep_awake=cfg.keep_awake, idle_rate_hz=cfg.idle_rate_hz,
                              emulator_options=({"plant_engine": cfg.plant_engine}
                                                if cfg.plant_engine != "auto" else None))
 

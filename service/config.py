@@ -36,6 +36,8 @@ class ServiceConfig:
     host: str = "127.0.0.1"
     #: the emulator's rigid plant step: auto, python or compiled (``--plant-engine``)
     plant_engine: str = "auto"
+    #: the loop's rate while idle or faulted (None: the loop's default)
+    idle_rate_hz: float | None = None
 
     def __post_init__(self) -> None:
         if self.plant_engine not in ("auto", "python", "compiled"):

@@ -65,10 +65,14 @@ class Viewer:
 
 class TelemetryHub:
     def __init__(self, bench: BenchGateway, poll_s: float = 0.05, ring_frames: int = 2000,
-                 status_every_s: float = 0.2):
+                 status_every_s: float = 0.2, unwatched_poll_s: float = 1.0):
         self.bench = bench
         self.poll_s = poll_s
         self.status_every_s = status_every_s
+        #: with no viewer the frames are only kept for one that connects later: fetched in
+        #: larger batches (the bench keeps 50 s of them), and the status as seldom
+        self.unwatched_poll_s = max(poll_s, unwatched_poll_s)
+        self._watched = asyncio.Event()
         self.ring: collections.deque[dict] = collections.deque(maxlen=ring_frames)
         self.viewers: set[Viewer] = set()
         self.last_seq = -1
@@ -93,6 +97,7 @@ class TelemetryHub:
         every = 1 if not hz else max(1, round(100.0 / hz))  # the bench decimates to ~100 Hz
         v = Viewer(every)
         self.viewers.add(v)
+        self._watched.set()  # ends an unwatched wait: the first viewer is served at once
         return v
 
     def unsubscribe(self, v: Viewer) -> None:
@@ -129,7 +134,8 @@ class TelemetryHub:
                     self._broadcast("frames", fresh)
                 now = time.monotonic()
                 if now >= next_status:
-                    next_status = now + self.status_every_s
+                    next_status = now + (self.status_every_s if self.viewers
+                                         else self.unwatched_poll_s)
                     self.status = await asyncio.to_thread(self._fetch_status)
                     self._broadcast("status", self.status)
                 self.error = None
@@ -140,4 +146,12 @@ class TelemetryHub:
                     log.warning("telemetry: %s", exc)
                 self.error = str(exc)
                 await asyncio.sleep(0.5)
-            await asyncio.sleep(self.poll_s)
+            if self.viewers:
+                await asyncio.sleep(self.poll_s)
+            else:
+                self._watched.clear()
+                try:
+                    await asyncio.wait_for(self._watched.wait(), self.unwatched_poll_s)
+                except TimeoutError:
+                    pass
+                next_status = 0.0 if self.viewers else next_status

@@ -257,6 +257,10 @@ out["nice"] = os.getpriority(os.PRIO_PROCESS, 0)
 s.charge(0.001, 0.11)  # the next window
 out["next"] = os.sched_getscheduler(0) == os.SCHED_FIFO
 out["demotions"] = s.demotions
+s.release()  # shutting down: an ordinary process for good
+out["released"] = os.sched_getscheduler(0) == os.SCHED_OTHER
+s.charge(0.001, 0.25)  # a later window does not promote it again
+out["after_release"] = os.sched_getscheduler(0) == os.SCHED_FIFO
 print(json.dumps(out))
 """
 
@@ -273,7 +277,7 @@ def test_fifo_emulator_drops_to_normal_scheduling_when_its_budget_is_spent(tmp_p
     if out["refused"]:
         pytest.skip(f"SCHED_FIFO not permitted here: {out['refused']}")
     assert out == {"refused": None, "start": True, "under": True, "over": False, "nice": -10,
-                   "next": True, "demotions": 1}
+                   "next": True, "demotions": 1, "released": True, "after_release": False}
 
 
 def test_scheduling_is_validated():

@@ -36,6 +36,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "shared or loaded computer, for demos and tests (the timing figures "
                         "then say nothing about a rig)")
     p.add_argument("--rate-hz", type=float, default=1000.0, help="control rate (default 1000)")
+    p.add_argument("--idle-rate-hz", type=float, default=None,
+                   help="the loop's rate while nothing is armed (default 50 Hz; 50 .. rate): "
+                        "higher keeps a wider margin on the rig's 50 ms watchdog, lower costs "
+                        "less CPU")
     p.add_argument("--plant-engine", default="auto", choices=("auto", "python", "compiled"),
                    help="with --rig emulator: the plant's rigid step; auto (default) runs it "
                         "compiled (numba) in realtime mode when the scene moves the handle, and "
@@ -66,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
                         emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token,
                         keep_awake=args.keep_awake, host=args.host,
-                        plant_engine=args.plant_engine)
+                        plant_engine=args.plant_engine, idle_rate_hz=args.idle_rate_hz)
     app_cfg = cfg
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
