@@ -152,6 +152,62 @@ def _knob_source(doc: dict, exp, key: str) -> str:
     return "experiment"
 
 
+def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: str,
+                   rate_hz: float) -> tuple[dict, dict]:
+    """The emulator's options for a scene and what they resolve to, with their sources.
+
+    An experiment's ``plant_step_s`` / ``integrator`` take precedence over the bench's
+    ``emulator_options``; the fidelity is the scene's (chosen from its walls when the
+    document gives none), or the emulator's default ``rigid`` without a scene. Shared by the
+    bench process and the in-process runner (:mod:`brakebench.runtime.inprocess`), so both
+    build the same plant and record the same numerics.
+    """
+    options = dict(emulator_options or {})
+    exp = parse_experiment(scene_doc) if scene_doc is not None else None
+    sources = {}
+    for key in ("plant_step_s", "integrator"):
+        val = getattr(exp, key) if exp is not None else None
+        if val is not None:
+            options[key], sources[key] = val, _knob_source(scene_doc, exp, key)
+        else:
+            sources[key] = "bench" if options.get(key) is not None else "default"
+    step = options.get("plant_step_s")
+    if step is None:
+        step = 2.5e-4 if mode == "realtime" else 1e-3
+    info = {"plant_step_s": step, "plant_step_source": sources["plant_step_s"],
+            "integrator": options.get("integrator") or "implicit",
+            "integrator_source": sources["integrator"]}
+    if mode == "lockstep":  # the emulator splits each period into equal steps <= step
+        period = lockstep_period_us(rate_hz) * 1e-6
+        info["plant_step_effective_s"] = period / max(1, math.ceil(period / step - 1e-9))
+    if exp is not None:
+        info["fidelity"] = asdict(exp.fidelity)
+        info["fidelity_source"] = exp.fidelity_source
+    else:
+        info["fidelity"] = asdict(Fidelity())
+        info["fidelity_source"] = "emulator default (no scene)"
+    return options, info
+
+
+def run_numerics(plant_info: dict, rig: str, doc: dict, exp, transport: str = "modbus"
+                 ) -> dict:
+    """What a run records of its numerics (metadata and summary): the plant's resolved knobs,
+    the rig, the transport between loop and rig (``modbus`` or ``inprocess``), the accuracy
+    preset and where the velocity filter came from."""
+    numerics = dict(plant_info)
+    numerics["rig"] = rig
+    numerics["transport"] = transport
+    numerics["accuracy"] = exp.accuracy
+    numerics["velocity_filter_source"] = (_knob_source(doc, exp, "velocity_filter")
+                                          if exp.velocity_filter is not None else "bench")
+    return numerics
+
+
+def lockstep_period_us(rate_hz: float) -> int:
+    """The lockstep emulator's period for a loop rate (what the bench starts it with)."""
+    return max(10, round(1e6 / rate_hz))
+
+
 #: emulator supervision: poll interval, failed restarts in a row before giving up, first
 #: back-off (doubled per failure)
 SUPERVISE_POLL_S = 0.1
@@ -257,37 +313,8 @@ class Bench:
         return _delay_first_connect(ModbusDevice.from_url(self.rig, self.profile, timeout))
 
     def _plant_numerics(self, scene_doc: dict | None) -> tuple[dict, dict]:
-        """The emulator's options for a scene and what they resolve to, with their sources.
-
-        An experiment's ``plant_step_s`` / ``integrator`` take precedence over the bench's
-        ``emulator_options``; the fidelity is the scene's (chosen from its walls when the
-        document gives none), or the emulator's default ``rigid`` without a scene.
-        """
-        options = dict(self.cfg.get("emulator_options") or {})
-        exp = parse_experiment(scene_doc) if scene_doc is not None else None
-        sources = {}
-        for key in ("plant_step_s", "integrator"):
-            val = getattr(exp, key) if exp is not None else None
-            if val is not None:
-                options[key], sources[key] = val, _knob_source(scene_doc, exp, key)
-            else:
-                sources[key] = "bench" if options.get(key) is not None else "default"
-        step = options.get("plant_step_s")
-        if step is None:
-            step = 2.5e-4 if self.mode == "realtime" else 1e-3
-        info = {"plant_step_s": step, "plant_step_source": sources["plant_step_s"],
-                "integrator": options.get("integrator") or "implicit",
-                "integrator_source": sources["integrator"]}
-        if self.mode == "lockstep":  # the emulator splits each period into equal steps <= step
-            period = max(10, round(1e6 / self.rate_hz)) * 1e-6
-            info["plant_step_effective_s"] = period / max(1, math.ceil(period / step - 1e-9))
-        if exp is not None:
-            info["fidelity"] = asdict(exp.fidelity)
-            info["fidelity_source"] = exp.fidelity_source
-        else:
-            info["fidelity"] = asdict(Fidelity())
-            info["fidelity_source"] = "emulator default (no scene)"
-        return options, info
+        return plant_numerics(self.cfg.get("emulator_options"), scene_doc, self.mode,
+                              self.rate_hz)
 
     def _wait_ready(self, what: str, timeout_s: float | None = None) -> None:
         """Wait until the loop has a link and fresh samples (what arming and a start need).
@@ -515,11 +542,8 @@ class Bench:
             # with) or a rig that has just reconnected may not have delivered samples yet
             self._wait_ready("start_experiment")
         self.last_started = experiment_id
-        numerics = dict(self.plant_numerics) if self.rig == "emulator" else {}
-        numerics["rig"] = self.rig
-        numerics["accuracy"] = exp.accuracy
-        numerics["velocity_filter_source"] = (_knob_source(doc, exp, "velocity_filter")
-                                              if exp.velocity_filter is not None else "bench")
+        numerics = run_numerics(self.plant_numerics if self.rig == "emulator" else {},
+                                self.rig, doc, exp)
         self._loop_request("start", experiment_id, exp, numerics)
 
     def rq_stop_experiment(self) -> None:

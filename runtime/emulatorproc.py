@@ -46,6 +46,8 @@ class EmulatorProcess:
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
               data_dir: Path, options: dict | None = None) -> EmulatorProcess:
+        from .benchproc import lockstep_period_us
+
         d = Path(data_dir) / "emulator"
         d.mkdir(parents=True, exist_ok=True)
         n = next(_counter)
@@ -55,7 +57,7 @@ class EmulatorProcess:
             design = str(p)
         cmd = [sys.executable, "-m", "brakebench.emulator", "--host", "127.0.0.1", "--port", "0",
                "--design", str(design), "--mode", mode,
-               "--lockstep-period-us", str(max(10, round(1e6 / rate_hz)))]
+               "--lockstep-period-us", str(lockstep_period_us(rate_hz))]
         if scene_doc is not None:
             p = d / f"scene-{n}.json"
             p.write_text(json.dumps(scene_doc))

@@ -1,12 +1,15 @@
 """``brakebench run`` (an experiment, headless) and ``brakebench timing`` (cyclictest-style).
 
-Both drive the bench process through :class:`brakebench.runtime.client.BenchClient` only.
+Both drive the bench process through :class:`brakebench.runtime.client.BenchClient`, except
+``run --transport inprocess``, which runs the loop and the lockstep emulator in this process.
 
 * ``run EXPERIMENT.json [--design D] [--controller C] [--rig emulator|modbus://HOST:PORT]
   [--realtime] [--summary-json] [--data-dir DIR] [--accuracy fast|default|reference]
   [--plant-step-s S] [--integrator implicit|karnopp] [--fidelity kinematic|rigid]
-  [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]`` —
-  against the emulator in lockstep by default (``--realtime`` for wall-clock time); writes
+  [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]
+  [--transport modbus|inprocess]`` — against the emulator in lockstep by default
+  (``--realtime`` for wall-clock time; ``--transport inprocess``: loop and plant in this
+  process, :mod:`brakebench.runtime.inprocess`); writes
   the log under ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON
   object). Exit 0 when the experiment completed, 1 when it faulted or was stopped.
 * ``timing [--rate HZ] [--seconds S] [--http-load RPS] [--beside CMD] [--json] [--rig …]`` —
@@ -110,6 +113,16 @@ def _run(args: argparse.Namespace) -> int:
     design_name = design if isinstance(design, str) else design.get("name", "custom")
     exp_id = (f"{exp.name}-{Path(str(design_name)).stem}-{exp.controller}"
               f"-{time.strftime('%Y%m%dT%H%M%S')}")
+    transport = getattr(args, "transport", "modbus")
+    if transport == "inprocess":
+        if args.rig != "emulator" or args.realtime:
+            raise ValueError("--transport: inprocess runs the emulator in lockstep in this "
+                             "process; it needs --rig emulator and no --realtime")
+        from brakebench.runtime.inprocess import run_experiment
+
+        summary = run_experiment(doc, data_dir=data_dir, experiment_id=exp_id,
+                                 profile=args.profile).summary
+        return _print_summary(summary, args)
     mode = "realtime" if args.realtime else "lockstep"
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
                                emulator_mode=mode, data_dir=data_dir,
@@ -127,6 +140,10 @@ def _run(args: argparse.Namespace) -> int:
                 "status": "cancelled", "reason": "timed out waiting for the experiment"}
     finally:
         client.close()
+    return _print_summary(summary, args)
+
+
+def _print_summary(summary: dict, args: argparse.Namespace) -> int:
     summary = _clean(summary)
     if args.summary_json:
         print(json.dumps(summary))
@@ -400,6 +417,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="control loop rate (default: the experiment's, else 1000)")
     p.add_argument("--velocity-filter", default=None, metavar="KIND[:PARAM]",
                    help="velocity estimator: diff, window:N or lowpass:HZ (default lowpass:150)")
+    p.add_argument("--transport", choices=("modbus", "inprocess"), default="modbus",
+                   help="between the loop and the emulator: modbus (default: the bench process "
+                        "and an emulator process over Modbus TCP, as a real rig) or inprocess "
+                        "(lockstep only: the same loop and plant in this process, no socket; "
+                        "the same log bit for bit, faster)")
     p.add_argument("--start-timeout-s", type=float, default=60.0,
                    help="how long to wait for the bench process to start (default 60)")
     p.set_defaults(func=cmd_run)
