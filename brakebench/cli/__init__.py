@@ -20,6 +20,7 @@ COMMAND_MODULES = (
     "brakebench.cli.cmd_emulator",  # emulator
     "brakebench.cli.cmd_run",  # run, timing
     "brakebench.cli.cmd_serve",  # serve
+    "brakebench.cli.cmd_sweep",  # sweep
 )
 
 

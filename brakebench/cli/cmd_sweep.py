@@ -1,0 +1,160 @@
+"""``brakebench sweep SPEC.json``: many lockstep experiments, one table row per point.
+
+* ``sweep SPEC.json [--out DIR] [--workers N | --scheduler tcp://HOST:8786]
+  [--plot SUMMARY:INPUT[,INPUT2]]... [--no-progress] [--json]`` — runs the points of the
+  sweep document (:mod:`brakebench.runtime.sweepspec`) that ``DIR`` does not hold yet, each an
+  in-process lockstep experiment, and writes ``DIR/points.parquet``
+  (:mod:`brakebench.runtime.sweep`); default ``DIR`` is the sweep file's name with ``.sweep``
+  for ``.json``. ``--plot`` draws a summary column against one or two inputs into
+  ``DIR/plot-….png``. Exit 0 when every point ran (completed or faulted: both are results),
+  1 when a point ended in ``error``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import re
+import sys
+from pathlib import Path
+
+import pyarrow as pa
+
+
+def parse_plot(spec: str, table: pa.Table) -> tuple[str, list[str]]:
+    """``SUMMARY:INPUT[,INPUT2]`` → (column, [inputs]); one-line ValueError naming --plot."""
+    y, sep, xs = spec.partition(":")
+    inputs = [x for x in xs.split(",") if x]
+    if not sep or not y or not 1 <= len(inputs) <= 2:
+        raise ValueError(f"--plot: need SUMMARY:INPUT or SUMMARY:INPUT,INPUT2, got {spec!r}")
+    for c in (y, *inputs):
+        if c not in table.column_names:
+            raise ValueError(f"--plot: no column {c!r} in the sweep table; columns: "
+                             f"{', '.join(table.column_names)}")
+    return y, inputs
+
+
+def _axis(values: list) -> tuple[list[float], list[str] | None]:
+    """Numbers as they are; anything else as categories at 0, 1, 2 … (and their labels)."""
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return [float(v) for v in values], None
+    cats = sorted({str(v) for v in values})
+    return [float(cats.index(str(v))) for v in values], cats
+
+
+def plot_sweep(table: pa.Table, y: str, inputs: list[str], path: str | Path) -> Path:
+    """``y`` against one input (points, joined in input order), or two: one line per value of
+    the second when it takes at most 8 values, else a scatter of the two coloured by ``y``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    rows = [r for r in table.to_pylist() if r.get(y) is not None
+            and not (isinstance(r[y], float) and math.isnan(r[y]))]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    x_name = inputs[0]
+    xs, xcats = _axis([r[x_name] for r in rows])
+    ys = [float(r[y]) for r in rows]
+    if len(inputs) == 1:
+        order = sorted(range(len(xs)), key=lambda i: xs[i])
+        ax.plot([xs[i] for i in order], [ys[i] for i in order], "o-", ms=4)
+        ax.set_ylabel(y)
+    else:
+        z_name = inputs[1]
+        zvals = [r[z_name] for r in rows]
+        groups = sorted({json.dumps(v, sort_keys=True) for v in zvals})
+        if len(groups) <= 8:
+            for g in groups:
+                idx = sorted((i for i, v in enumerate(zvals)
+                              if json.dumps(v, sort_keys=True) == g), key=lambda i: xs[i])
+                ax.plot([xs[i] for i in idx], [ys[i] for i in idx], "o-", ms=4,
+                        label=f"{z_name} = {json.loads(g)}")
+            ax.legend(fontsize=8)
+            ax.set_ylabel(y)
+        else:
+            zs, zcats = _axis(zvals)
+            sc = ax.scatter(xs, zs, c=ys, cmap="viridis", s=30)
+            fig.colorbar(sc, ax=ax, label=y)
+            ax.set_ylabel(z_name)
+            if zcats is not None:
+                ax.set_yticks(range(len(zcats)), zcats)
+    if xcats is not None:
+        ax.set_xticks(range(len(xcats)), xcats, rotation=20, fontsize=8)
+    ax.set_xlabel(x_name)
+    ax.set_title(f"{y} over {len(rows)} points", fontsize=10)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_file_name(y: str, inputs: list[str]) -> str:
+    safe = lambda s: re.sub(r"[^A-Za-z0-9_.+-]", "_", s)  # noqa: E731
+    return f"plot-{safe(y)}-vs-{'-'.join(safe(x) for x in inputs)}.png"
+
+
+def default_out(spec_path: str) -> Path:
+    p = Path(spec_path)
+    return p.with_name((p.stem if p.suffix == ".json" else p.name) + ".sweep")
+
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from brakebench.runtime.sweep import rate_figures, run_sweep
+    from brakebench.runtime.sweepspec import load_sweep
+
+    if args.scheduler is not None and args.workers != 1:
+        raise ValueError("--scheduler: the Dask cluster sets the parallelism; leave out "
+                         "--workers")
+    if args.scheduler is not None and not re.match(r"^(tcp|tls|inproc)://[^\s]+$",
+                                                   args.scheduler):
+        raise ValueError(f"--scheduler: need tcp://HOST:PORT, got {args.scheduler!r}")
+    spec = load_sweep(args.spec)
+    out = Path(args.out) if args.out else default_out(args.spec)
+    progress = not args.no_progress and not args.json
+    result = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
+                       progress=progress)
+    plots = []
+    for p in args.plot or []:
+        y, inputs = parse_plot(p, result.table)
+        plots.append(str(plot_sweep(result.table, y, inputs, out / plot_file_name(y, inputs))))
+    statuses = result.table.column("status").to_pylist()
+    counts = {s: statuses.count(s) for s in sorted({str(s) for s in statuses})}
+    figs = rate_figures(result)
+    report = {"table": str(out / "points.parquet"), "points": result.table.num_rows,
+              "ran": result.ran, "skipped": result.skipped, "wall_s": result.wall_s,
+              "points_per_s": figs["points_per_s"] if result.ran else None,
+              "status": counts, "plots": plots}
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(f"sweep: {result.table.num_rows} points in {report['table']} ({result.ran} run "
+              f"in {result.wall_s:.1f} s, {result.skipped} done before); status "
+              + ", ".join(f"{k} {v}" for k, v in counts.items()))
+        for p in plots:
+            print(f"plot: {p}")
+    if counts.get("error"):
+        first = next(r for r in result.table.to_pylist() if r["status"] == "error")
+        print(f"brakebench: {counts['error']} point(s) failed; first: point {first['index']}: "
+              f"{first['reason']}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sweep", help="run a grid or random sample of lockstep experiments "
+                                     "into a Parquet table")
+    p.add_argument("spec", help="sweep document (JSON; see docs/guide/sweeps.md)")
+    p.add_argument("--out", help="output directory (default: SPEC without .json, plus .sweep)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="local worker processes (default 1: in this process)")
+    p.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run the points on this Dask distributed scheduler instead")
+    p.add_argument("--plot", action="append", metavar="SUMMARY:INPUT[,INPUT2]",
+                   help="plot a summary column against one or two inputs (repeatable)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=cmd_sweep)

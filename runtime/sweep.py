@@ -1,0 +1,293 @@
+"""Running a sweep: each point an in-process lockstep experiment, one table row per point.
+
+Output directory (``brakebench sweep SPEC.json --out DIR``)::
+
+    DIR/points.parquet   one row per finished point, in point order (the sweep's result)
+    DIR/points.jsonl     the rows finished since points.parquet was last written (a journal:
+                         a run that is killed keeps what it finished)
+    DIR/sweep.json       the sweep document as run
+
+A row: ``point_id`` (hash of the point's experiment document), ``index`` (its place in the
+sweep), one column per parameter (named by its path), the summary (:data:`SUMMARY_COLUMNS`),
+and ``host_*`` columns that time the host (CPU and wall seconds, worker process id): those
+and ``overruns`` (late cycles of the host) differ between runs, everything else is determined
+by the sweep document.
+
+A re-run reads both files and runs only the points whose id is in neither (points that ended
+in ``error``, a failure of the run itself rather than a result, are run again). Deleting a row
+from points.parquet makes its point run again.
+
+Execution: in this process (``workers=1``), a ``concurrent.futures`` process pool
+(``workers=N``) or a Dask distributed cluster (``scheduler="tcp://HOST:8786"``; Dask does the
+scheduling). The same points give the same table on each (``tests/test_sweep.py``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from .sweepspec import SweepPoint, SweepSpec, expand
+
+#: (column, type) of the summary part of a row
+SUMMARY_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
+    ("status", pa.string()),
+    ("reason", pa.string()),
+    ("duration_s", pa.float64()),
+    ("max_gamma_deg", pa.float64()),
+    ("stuck_s", pa.float64()),
+    ("stuck_moving_s", pa.float64()),
+    ("max_penetration_m", pa.float64()),
+    ("distance_along_wall_m", pa.float64()),
+    ("achieved_rate_hz", pa.float64()),
+    ("cycles", pa.int64()),
+    ("overruns", pa.int64()),
+    ("faults", pa.int64()),
+    ("io_errors", pa.int64()),
+    ("reference_forces_used", pa.string()),
+)
+HOST_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
+    ("host_cpu_s", pa.float64()),
+    ("host_wall_s", pa.float64()),
+    ("host_pid", pa.int64()),
+)
+TABLE = "points.parquet"
+JOURNAL = "points.jsonl"
+
+
+def run_one(task: dict) -> dict:
+    """One point (a picklable task: ``point_id``, ``index``, ``inputs``, ``doc``) → its row.
+    Never raises: a run that fails gives a row with status ``error`` and the reason."""
+    from .inprocess import run_experiment
+
+    row: dict[str, Any] = {"point_id": task["point_id"], "index": task["index"],
+                           **task["inputs"]}
+    t_cpu, t_wall = time.process_time(), time.perf_counter()
+    try:
+        r = run_experiment(task["doc"], experiment_id=f"point-{task['point_id']}")
+        s = r.summary
+        row.update({k: s.get(k) for k, _ in SUMMARY_COLUMNS if k in s})
+        row["reference_forces_used"] = ",".join(s.get("reference_forces_used") or [])
+        row.update(faults=r.loop["faults"], io_errors=r.loop["io_errors"])
+    except Exception as exc:  # noqa: BLE001 - one bad point must not end the sweep
+        row.update(status="error", reason=f"{type(exc).__name__}: {exc}".splitlines()[0])
+    row.update(host_cpu_s=time.process_time() - t_cpu, host_wall_s=time.perf_counter() - t_wall,
+               host_pid=os.getpid())
+    return row
+
+
+def _task(p: SweepPoint) -> dict:
+    return {"point_id": p.point_id, "index": p.index, "inputs": p.inputs, "doc": p.doc}
+
+
+@dataclass
+class SweepResult:
+    table: pa.Table
+    ran: int  #: points run by this call
+    skipped: int  #: points found finished
+    wall_s: float
+    out_dir: Path
+
+
+def read_finished(out_dir: Path) -> dict[str, dict]:
+    """point_id -> row, from points.parquet and the journal (the journal's later rows win)."""
+    rows: dict[str, dict] = {}
+    t = out_dir / TABLE
+    if t.exists():
+        for r in pq.read_table(t).to_pylist():
+            rows[r["point_id"]] = r
+    j = out_dir / JOURNAL
+    if j.exists():
+        for line in j.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by a kill
+            rows[r["point_id"]] = r
+    return rows
+
+
+def _param_type(values: list) -> pa.DataType:
+    vals = [v for v in values if v is not None]
+    if vals and all(isinstance(v, bool) for v in vals):
+        return pa.bool_()
+    if vals and all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+        return pa.int64()
+    if vals and all(isinstance(v, int | float) and not isinstance(v, bool) for v in vals):
+        return pa.float64()
+    if all(isinstance(v, str) for v in vals):
+        return pa.string()
+    return pa.string()  # mixed or structured values: as JSON text
+
+
+def _param_value(v: Any, typ: pa.DataType) -> Any:
+    if v is None:
+        return None
+    if typ == pa.float64():
+        return float(v)
+    if typ == pa.string() and not isinstance(v, str):
+        return json.dumps(v, sort_keys=True)
+    return v
+
+
+def build_table(rows: Iterable[dict], names: list[str]) -> pa.Table:
+    """The sweep table from rows, in point order, with a stable schema."""
+    rows = sorted(rows, key=lambda r: r["index"])
+    cols: dict[str, pa.Array] = {
+        "point_id": pa.array([r["point_id"] for r in rows], pa.string()),
+        "index": pa.array([r["index"] for r in rows], pa.int64()),
+    }
+    for n in names:
+        typ = _param_type([r.get(n) for r in rows])
+        cols[n] = pa.array([_param_value(r.get(n), typ) for r in rows], typ)
+    for n, typ in SUMMARY_COLUMNS + HOST_COLUMNS:
+        vals = [r.get(n) for r in rows]
+        if typ == pa.float64():
+            vals = [None if v is None else float(v) for v in vals]
+        cols[n] = pa.array(vals, typ)
+    return pa.table(cols)
+
+
+def _write_table(out_dir: Path, rows: dict[str, dict], names: list[str],
+                 wanted: set[str]) -> pa.Table:
+    table = build_table([r for pid, r in rows.items() if pid in wanted], names)
+    tmp = out_dir / (TABLE + ".tmp")
+    pq.write_table(table, tmp)
+    os.replace(tmp, out_dir / TABLE)
+    (out_dir / JOURNAL).write_text("")  # every journalled row is in the table now
+    return table
+
+
+def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
+              scheduler: str | None = None, progress: bool = True,
+              max_points: int | None = None,
+              on_row: Callable[[dict], None] | None = None) -> SweepResult:
+    """Run the sweep's unfinished points and write the table (see the module docstring).
+
+    ``max_points`` stops after that many new points (what an interrupted run leaves);
+    ``on_row`` sees each new row as it finishes.
+    """
+    if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 256:
+        raise ValueError(f"workers: must be an integer in [1, 256], got {workers!r}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    points = expand(spec)
+    (out / "sweep.json").write_text(json.dumps(
+        {"source": spec.source, "mode": spec.mode, "seed": spec.seed, "samples": spec.samples,
+         "parameters": spec.names, "points": len(points), "experiment": spec.experiment},
+        indent=1))
+    finished = read_finished(out)
+    wanted = {p.point_id for p in points}
+    todo = [p for p in points
+            if p.point_id not in finished or finished[p.point_id].get("status") == "error"]
+    skipped = len(points) - len(todo)
+    if max_points is not None:
+        todo = todo[:max_points]
+    t0 = time.perf_counter()
+    bar = _bar(len(todo), skipped, progress)
+    ran = 0
+    try:
+        with (out / JOURNAL).open("a") as journal:
+            for row in _execute([_task(p) for p in todo], workers, scheduler):
+                journal.write(json.dumps(row) + "\n")
+                journal.flush()
+                finished[row["point_id"]] = row
+                ran += 1
+                if on_row is not None:
+                    on_row(row)
+                if bar is not None:
+                    bar.update(1)
+                    if row.get("status") != "completed":
+                        bar.set_postfix_str(f"last: {row.get('status')}", refresh=False)
+    finally:
+        if bar is not None:
+            bar.close()
+        table = _write_table(out, finished, spec.names, wanted)
+    return SweepResult(table, ran, skipped, time.perf_counter() - t0, out)
+
+
+def _bar(total: int, skipped: int, progress: bool):
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="pt", desc="sweep", dynamic_ncols=True,
+                postfix=f"{skipped} done before" if skipped else None)
+
+
+def _execute(tasks: list[dict], workers: int, scheduler: str | None):
+    """Rows as they finish, on the chosen executor."""
+    if not tasks:
+        return
+    if scheduler is not None:
+        yield from _on_dask(tasks, scheduler)
+    elif workers == 1:
+        for t in tasks:
+            yield run_one(t)
+    else:
+        import multiprocessing
+
+        # spawn: a fresh interpreter per worker (forking a process with threads is unsafe)
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as ex:
+            futures = [ex.submit(run_one, t) for t in tasks]
+            try:
+                for f in as_completed(futures):
+                    yield f.result()
+            except BaseException:
+                for f in futures:
+                    f.cancel()
+                raise
+
+
+def _on_dask(tasks: list[dict], scheduler: str):
+    try:
+        from dask.distributed import Client
+        from dask.distributed import as_completed as dask_completed
+    except ImportError as exc:  # pragma: no cover - a main dependency
+        raise ValueError(f"--scheduler: dask.distributed is not installed ({exc})") from None
+    try:
+        client = Client(scheduler, timeout="30s")
+    except (OSError, TimeoutError) as exc:
+        raise OSError(f"--scheduler: cannot reach the Dask scheduler at {scheduler} "
+                      f"({type(exc).__name__}: {exc})") from None
+    try:
+        # pure=False: each task is its own point (Dask would merge identical-looking calls)
+        futures = client.map(run_one, tasks, pure=False)
+        try:
+            for f in dask_completed(futures):
+                yield f.result()
+        except BaseException:
+            client.cancel(futures)
+            raise
+    finally:
+        client.close()
+
+
+#: loop figures that count the host's late cycles, not the plant's (paced cycles while stopping)
+HOST_DEPENDENT = ("overruns",)
+
+
+def comparable(table: pa.Table) -> pa.Table:
+    """The table without its ``host_*`` columns and :data:`HOST_DEPENDENT` (what two runs of
+    a sweep must agree on)."""
+    return table.drop_columns([n for n, _ in HOST_COLUMNS] + list(HOST_DEPENDENT))
+
+
+def rate_figures(result: SweepResult) -> dict[str, float]:
+    """Points per second and plant seconds per CPU second over the points this call ran."""
+    t = result.table
+    cpu = [c for c in t.column("host_cpu_s").to_pylist() if c is not None]
+    dur = [d for d in t.column("duration_s").to_pylist() if d is not None]
+    return {"points_per_s": result.ran / result.wall_s if result.wall_s > 0 else math.nan,
+            "plant_s_per_cpu_s": sum(dur) / sum(cpu) if cpu and sum(cpu) > 0 else math.nan}
