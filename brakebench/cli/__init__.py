@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "brakebench.cli.cmd_run",  # run, timing
     "brakebench.cli.cmd_serve",  # serve
     "brakebench.cli.cmd_sweep",  # sweep
+    "brakebench.cli.cmd_logs",  # logs query
 )
 
 
