@@ -20,7 +20,7 @@ import numpy as np
 from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
-from .experiment import CONTROLLERS, Wall
+from .experiment import CONTROLLERS, Guide, Wall
 from .fastmath import (
     closure_error_m,
     force_map_tuple,
@@ -29,16 +29,28 @@ from .fastmath import (
     joint_angles_f,
     joint_trig,
 )
+from .guide import nearest
 from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
 from .passive import ZERO4, ControlParams, Decision, passive_control
+from .pathfollow import pathfollow_control
 from .scene import desired_force_tuple
+from .smooth import smooth_control
 
+#: memoryless controllers: f(wx, wy, omega, fd, fh, v, params) -> Decision
 CONTROL_FUNCTIONS = {
     "passive": passive_control,
     "approximation": approximation_control,
     "coercive": coercive_control,
 }
-assert set(CONTROL_FUNCTIONS) == set(CONTROLLERS)
+#: controllers with a memory or a guide: f(wx, wy, omega, fd, fh, v, params, memory, t_s,
+#: guide, p_m) -> (Decision, memory); ``guide`` is the nearest guide's
+#: :class:`brakebench.control.guide.Nearest` at the handle position ``p_m`` (None without
+#: guides), ``memory`` what the same controller returned last cycle (None at the start)
+STATEFUL_FUNCTIONS = {
+    "smooth": smooth_control,
+    "pathfollow": pathfollow_control,
+}
+assert set(CONTROL_FUNCTIONS) | set(STATEFUL_FUNCTIONS) == set(CONTROLLERS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -52,7 +64,7 @@ class CycleConfig:
     closure_tol_m: float = 2e-3
 
     def __post_init__(self) -> None:
-        if self.controller not in CONTROL_FUNCTIONS:
+        if self.controller not in CONTROLLERS:
             raise ValueError(
                 f"controller: must be one of {list(CONTROLLERS)}, got {self.controller!r}")
 
@@ -73,6 +85,9 @@ class CycleResult(NamedTuple):
     #: W = J⁻ᵀ J_Gᵀ Mᵀ as its two rows (wx, wy) [N per N·m]: +W_i is the reference force of
     #: brake i (None where the pose is singular or the data was refused)
     w_rows: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    #: what a controller with a memory (``smooth``) carries to the next cycle; the loop hands
+    #: it back to :func:`compute_cycle` (None for the memoryless controllers)
+    memory: object = None
 
 
 def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
@@ -87,11 +102,30 @@ def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
 _BAD = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
 
 
-def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta) -> CycleResult:
-    fdx, fdy, pen, _contact = desired_force_tuple(walls, p[0], p[1], v[0], v[1])
+def nearest_guide(shapes, x_m: float, y_m: float):
+    """:func:`brakebench.control.guide.nearest` of the guide nearest the handle (None if none)."""
+    best = None
+    for g in shapes:
+        if type(g) is Guide:
+            n = nearest(g.path, x_m, y_m)
+            if best is None or n.dist_m < best.dist_m:
+                best = n
+    return best
+
+
+def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta, shapes=(), t_s=0.0,
+            memory=None) -> CycleResult:
+    fdx, fdy, pen, _contact = desired_force_tuple(walls, p[0], p[1], v[0], v[1], shapes)
     fd = (fdx, fdy)
-    dec = CONTROL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v, cfg.params)
-    return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta, (wx, wy))
+    f = CONTROL_FUNCTIONS.get(cfg.controller)
+    if f is not None:
+        dec = f(wx, wy, omega, fd, force_n, v, cfg.params)
+    else:
+        guide = nearest_guide(shapes, p[0], p[1]) if cfg.controller == "pathfollow" else None
+        dec, memory = STATEFUL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v,
+                                                         cfg.params, memory, t_s, guide, p)
+    return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta, (wx, wy),
+                       memory)
 
 
 def sensor_finite(theta_b, force_n) -> bool:
@@ -110,8 +144,12 @@ def _finite(theta_b, omega_b, force_n) -> bool:
 
 
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
-                  force_n) -> CycleResult:
-    """The per-cycle math on Python floats (the loop's fast path)."""
+                  force_n, shapes: Sequence[Guide] = (), t_s: float = 0.0,
+                  memory: object = None) -> CycleResult:
+    """The per-cycle math on Python floats (the loop's fast path).
+
+    ``t_s`` (the sample's plant time) and ``memory`` (the last cycle's
+    :attr:`CycleResult.memory`) matter only to a controller with a memory."""
     if not _finite(theta_b, omega_b, force_n):
         return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, _BAD, ZERO4, False,
                            "non-finite sensor data or velocity estimate")
@@ -131,11 +169,12 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
                            "singular pose: the force map is undefined", theta)
     k = design.k
     v = handle_velocity_f(jt, D, k[0] * omega_b[0], k[1] * omega_b[1])
-    return _finish(cfg, walls, p_m, wx, wy, v, omega_b, force_n, theta)
+    return _finish(cfg, walls, p_m, wx, wy, v, omega_b, force_n, theta, shapes, t_s, memory)
 
 
 def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
-                        force_n) -> CycleResult:
+                        force_n, shapes: Sequence[Guide] = (), t_s: float = 0.0,
+                        memory: object = None) -> CycleResult:
     """The same cycle with the kinematics done by the vectorised numpy code (N = 1)."""
     design = cfg.design
     tb = np.asarray(theta_b, dtype=float)[None, :]
@@ -150,4 +189,5 @@ def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_
     dth = np.array([design.k[0] * omega_b[0], design.k[1] * omega_b[1]])
     v = (sj.Jt[0] @ dth) / sj.D[0]
     return _finish(cfg, walls, (float(p[0]), float(p[1])), W[0].tolist(), W[1].tolist(),
-                   (float(v[0]), float(v[1])), omega_b, force_n, tuple(theta[0].tolist()))
+                   (float(v[0]), float(v[1])), omega_b, force_n, tuple(theta[0].tolist()), shapes,
+                   t_s, memory)

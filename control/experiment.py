@@ -6,10 +6,14 @@ for the emulator, the operator's hand script and the plant fidelity. It is a JSO
     {
       "name": "wall_following",
       "design": "after",                      # built-in name, file path, or inline design object
-      "controller": "coercive",               # passive | approximation | coercive
+      "controller": "coercive",               # passive | approximation | coercive | smooth
+                                              # | pathfollow
       "control_rate_hz": 1000,
       "duration_s": 4.0,
       "walls": [{"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}],
+      "shapes": [{"kind": "guide", "band_m": 0.002, "stiffness_n_per_m": 2e4,
+                  "path": {"kind": "arc", "center_m": [0.3, 0.1], "radius_m": 0.05,
+                           "start_rad": 0.0, "end_rad": 3.14}}],
       "hand": {
         "start_m": [0.28, 0.12],
         "stiffness_n_per_m": 400.0, "damping_ns_per_m": 10.0,
@@ -37,6 +41,12 @@ brakes must be able to stop the handle), ``kinematic`` otherwise; the choice is 
 refused: under ``kinematic`` the handle follows the hand target through the brakes, so a wall
 would only be drawn, never displayed, and every §8 figure would be meaningless.
 
+A ``shapes`` entry of kind ``guide`` holds the handle to a path (a ``polyline`` of points or a
+circular ``arc``): inside ``band_m`` of the path F_d = 0, outside it a spring of
+``stiffness_n_per_m`` (and a damper of ``damping_ns_per_m`` on the outward speed) pulls back to
+the band edge along the direction to the nearest path point. Walls and shapes together are at
+most 16 per scene.
+
 Every segment may carry ``press_n`` (a constant pressing force added to the impedance pull,
 newtons, [Fx, Fy]). ``follow_wall`` moves the hand target along ``direction`` while pressing.
 Validation raises :class:`ExperimentError` whose message starts with the field path and states
@@ -50,8 +60,9 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from .errors import BrakebenchError
+from .guide import Arc, Polyline
 
-CONTROLLERS = ("passive", "approximation", "coercive")
+CONTROLLERS = ("passive", "approximation", "coercive", "smooth", "pathfollow")
 INTEGRATORS = ("implicit", "karnopp")  #: the emulator's dry-friction integrators
 PLANT_STEP_RANGE_S = (1e-7, 1e-2)
 
@@ -79,7 +90,10 @@ SPEED_RANGE_M_PER_S = (0.0, 5.0)
 FORCE_RANGE_N = (-500.0, 500.0)
 HAND_STIFFNESS_RANGE = (0.0, 1e5)
 HAND_DAMPING_RANGE = (0.0, 1e4)
-MAX_WALLS = 16
+MAX_WALLS = 16  #: walls and shapes together
+MAX_PATH_POINTS = 64
+BAND_RANGE_M = (0.0, 0.5)
+SHAPE_KINDS = ("guide",)
 MAX_SEGMENTS = 1000
 
 
@@ -163,6 +177,61 @@ def parse_wall(d: Any, path: str = "wall.") -> Wall:
     c = _num(d, "damping_ns_per_m", path, 0.0, 1e5, "N·s/m", default=0.0)
     return Wall(point_m=p, normal=(n[0] / norm, n[1] / norm), stiffness_n_per_m=k,
                 damping_ns_per_m=c)
+
+
+@dataclass(frozen=True, slots=True)
+class Guide:
+    """A path guide: F_d = 0 within ``band_m`` of ``path``, a spring back to the band edge
+    outside it (:func:`brakebench.control.scene.guide_force`)."""
+
+    path: Polyline | Arc
+    band_m: float
+    stiffness_n_per_m: float
+    damping_ns_per_m: float = 0.0
+    kind: str = "guide"
+
+
+def _parse_path(d: Any, path: str) -> Polyline | Arc:
+    kind = d.get("kind") if isinstance(d, dict) else None
+    if kind == "polyline":
+        d = _only(d, {"kind", "points_m"}, path)
+        pts = d.get("points_m")
+        if not isinstance(pts, list) or not 2 <= len(pts) <= MAX_PATH_POINTS:
+            raise ExperimentError(f"{path}points_m",
+                                  f"need a list of 2 to {MAX_PATH_POINTS} points [x, y]")
+        out = tuple(_vec({"p": q}, "p", f"{path}points_m[{i}].", *POSITION_RANGE_M, "m")
+                    for i, q in enumerate(pts))
+        for i in range(len(out) - 1):
+            if math.dist(out[i], out[i + 1]) < 1e-6:
+                raise ExperimentError(f"{path}points_m[{i + 1}]",
+                                      "must differ from the point before it (by >= 1 µm)")
+        return Polyline(out)
+    if kind == "arc":
+        d = _only(d, {"kind", "center_m", "radius_m", "start_rad", "end_rad"}, path)
+        c = _vec(d, "center_m", path, *POSITION_RANGE_M, "m")
+        r = _num(d, "radius_m", path, 1e-3, 1.0, "m")
+        a0 = _num(d, "start_rad", path, -4 * math.pi, 4 * math.pi, "rad")
+        a1 = _num(d, "end_rad", path, -4 * math.pi, 4 * math.pi, "rad")
+        if not 1e-6 <= abs(a1 - a0) <= 2 * math.pi + 1e-12:
+            raise ExperimentError(f"{path}end_rad",
+                                  f"|end_rad - start_rad| must be in (0, 2π], got {a1 - a0:g}")
+        return Arc(c, r, a0, a1)
+    raise ExperimentError(f"{path}kind", f"must be one of ['polyline', 'arc'], got {kind!r}")
+
+
+def parse_shape(d: Any, path: str = "shape.") -> Guide:
+    kind = d.get("kind") if isinstance(d, dict) else None
+    if kind not in SHAPE_KINDS:
+        raise ExperimentError(f"{path}kind", f"must be one of {list(SHAPE_KINDS)}, got {kind!r}")
+    d = _only(d, {"kind", "path", "band_m", "stiffness_n_per_m", "damping_ns_per_m", "id"}, path)
+    if "path" not in d:
+        raise ExperimentError(f"{path}path", "missing; need a polyline or an arc")
+    return Guide(path=_parse_path(d["path"], f"{path}path."),
+                 band_m=_num(d, "band_m", path, *BAND_RANGE_M, "m"),
+                 stiffness_n_per_m=_num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M,
+                                        "N/m"),
+                 damping_ns_per_m=_num(d, "damping_ns_per_m", path, 0.0, 1e5, "N·s/m",
+                                       default=0.0))
 
 
 @dataclass(frozen=True, slots=True)
@@ -324,6 +393,7 @@ class Experiment:
     integrator: str | None = None  #: None: the emulator's default (implicit)
     velocity_filter: str | None = None  #: ``kind:param``; None: the loop's (lowpass:150)
     accuracy: str | None = None  #: the preset the knobs came from (ACCURACY_PRESETS), if any
+    shapes: tuple[Guide, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -333,7 +403,7 @@ def parse_experiment(d: Any) -> Experiment:
     """Validate an experiment document (see the module docstring)."""
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
                   "fidelity", "seed", "description", "plant_step_s", "integrator",
-                  "velocity_filter", "accuracy"}, "")
+                  "velocity_filter", "accuracy", "shapes"}, "")
     name = d.get("name", "experiment")
     if not isinstance(name, str) or not 0 < len(name) <= 200:
         raise ExperimentError("name", "must be a string of 1 to 200 characters")
@@ -354,6 +424,11 @@ def parse_experiment(d: Any) -> Experiment:
     walls = d.get("walls", [])
     if not isinstance(walls, list) or len(walls) > MAX_WALLS:
         raise ExperimentError("walls", f"need a list of at most {MAX_WALLS} walls")
+    shapes = d.get("shapes", [])
+    if not isinstance(shapes, list) or len(walls) + len(shapes) > MAX_WALLS:
+        raise ExperimentError("shapes", f"need a list; walls and shapes together at most "
+                              f"{MAX_WALLS}")
+    parsed_shapes = tuple(parse_shape(s, f"shapes[{i}].") for i, s in enumerate(shapes))
     hand = parse_hand(d["hand"]) if d.get("hand") is not None else None
     seed = d.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
@@ -363,9 +438,9 @@ def parse_experiment(d: Any) -> Experiment:
     if "fidelity" in d:
         fidelity, fidelity_source = parse_fidelity(d["fidelity"]), "experiment"
     else:
-        fidelity = Fidelity(level="rigid" if parsed_walls else "kinematic")
+        fidelity = Fidelity(level="rigid" if parsed_walls or parsed_shapes else "kinematic")
         fidelity_source = "automatic"
-    check_fidelity(fidelity, parsed_walls)
+    check_fidelity(fidelity, parsed_walls + parsed_shapes)
     accuracy = d.get("accuracy")
     if accuracy is not None:
         if accuracy not in ACCURACY_PRESETS:
@@ -401,14 +476,17 @@ def parse_experiment(d: Any) -> Experiment:
         integrator=integrator,
         velocity_filter=vf,
         accuracy=accuracy,
+        shapes=parsed_shapes,
     )
 
 
 def check_fidelity(fidelity: Fidelity, walls) -> None:
-    """Refuse a scene that needs more than its fidelity: walls under ``kinematic``."""
+    """Refuse a scene that needs more than its fidelity: walls (or shapes) under
+    ``kinematic``."""
     if walls and fidelity.level == "kinematic":
         raise ExperimentError(
             "fidelity.level",
-            f"kinematic cannot display walls ({len(walls)} given): the handle follows the hand "
-            "target through the brakes; use rigid, or leave fidelity out (rigid is chosen "
-            "for a scene with walls)")
+            f"kinematic cannot display walls or shapes ({len(walls)} given): the handle "
+            "follows the hand target through the brakes; use rigid, or leave fidelity out "
+            "(rigid is chosen "
+            "for a scene with walls or shapes)")

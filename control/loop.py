@@ -242,6 +242,10 @@ class ControlLoop:
         self.fault: str | None = None
         self.fault_log: deque = deque(maxlen=100)  # (wall time, state, reason)
         self.walls: tuple[Wall, ...] = tuple(walls)
+        #: the experiment's ``shapes`` (guides), in force from its start
+        self.shapes: tuple = ()
+        #: what a controller with a memory carried out of the last cycle (CycleResult.memory)
+        self._ctl_memory: object = None
         self.realtime: dict[str, Any] = {"requested": False}
         self.run: ExperimentRun | None = None
         self.last_summary: dict | None = None
@@ -708,6 +712,7 @@ class ControlLoop:
                 r.finish()
             elif name == "controller":
                 self.cycle_cfg = replace(self.cycle_cfg, controller=r.args[0])
+                self._ctl_memory = None
                 r.finish()
             else:
                 raise LoopRefused(f"unknown request {name!r}")
@@ -722,7 +727,9 @@ class ControlLoop:
         """``numerics``: what the bench resolved for this run (plant step, integrator, fidelity
         and their sources), recorded in the metadata and the summary."""
         self.walls = tuple(exp.walls)
+        self.shapes = tuple(exp.shapes)
         self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
+        self._ctl_memory = None
         vf = self.cfg.velocity_filter
         if exp.velocity_filter is not None:
             vf = parse_velocity_filter(exp.velocity_filter)
@@ -921,7 +928,9 @@ class ControlLoop:
             omega = est.velocity
         else:
             omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
-        result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n)
+        result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n,
+                               self.shapes, frame.t_s, self._ctl_memory)
+        self._ctl_memory = result.memory
         self.last_result = result
         # the next command
         st = self.state

@@ -42,6 +42,17 @@ class ControlParams:
     hand_force_eps_n: float = 0.05
     #: |v| below this (m/s) counts as "not moving" (stuck time; active-region test off).
     handle_speed_eps_m_per_s: float = 1e-3
+    #: ``smooth``: time over which the outgoing torques fade into the incoming ones when the
+    #: reference force in use changes (0: no fade, a plain switch)
+    blend_s: float = 0.010
+    #: ``smooth``: the reference force in use is kept while the coercive rule still holds within
+    #: this angle and no other beats its γ by more than it (0: no hysteresis)
+    hysteresis_rad: float = 0.035
+    #: ``pathfollow``: distance over which the steered direction turns back to the path (the
+    #: velocity field u = σ t − (e / L) n, normalised)
+    converge_m: float = 0.01
+    #: ``pathfollow``: motion within this angle of u is left free (no brake)
+    deadband_rad: float = 0.035
 
 
 class Decision(NamedTuple):

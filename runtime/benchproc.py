@@ -509,7 +509,8 @@ class Bench:
                                           f"{self.plant_numerics.get(key)!r}; this experiment "
                                           f"needs {want[key]!r} (give it a hand script, or "
                                           "restart the bench with that setting)")
-            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), exp.walls)
+            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})),
+                           exp.walls + exp.shapes)
         if self.rig != "fake":
             # every path waits for the link: a fresh emulator (the scene the bench started
             # with) or a rig that has just reconnected may not have delivered samples yet
