@@ -16,9 +16,11 @@ direction u (a velocity field around the guide):
 3. |ε| ≤ ``deadband_rad``: every brake free (nothing displayed).
 4. Otherwise hold the brake whose q_i (oriented along u) turns the motion back across u by the
    least: among the q_i on the other side of u from the motion, the nearest to u; if none is,
-   the one farthest to that side. The held brake gets its full torque τ_max with the sign
-   Eq. (1) allows (against its slip, or against the hand's torque in stick; a sticking brake
-   nobody pushes gets the sign opposing −W_i · F_h, either being allowed).
+   the one nearest u. Brakes that can hold the hand's push across q_i (|F_h · W_i| / |W_i|²
+   ≤ τ_max,i, inertia neglected) come before those that cannot. The held brake gets its full
+   torque τ_max with the sign Eq. (1) allows (against its slip, or against the hand's torque
+   in stick; a sticking brake nobody pushes gets the sign opposing W_i · F_h, either being
+   allowed).
 
 Steering between two q_i on either side of u makes the motion follow u on average (a
 cycle-rate zig-zag). With no guide in the scene the controller is ``coercive``. γ is reported
@@ -86,11 +88,16 @@ def pathfollow_control(wx, wy, omega, fd, fh, v, p: ControlParams, memory=None,
         qx, qy = -wy[i], wx[i]  # ⊥ W_i
         if qx * ux + qy * uy < 0.0:
             qx, qy = -qx, -qy
-        if qx == 0.0 and qy == 0.0:
+        w2 = wx[i] * wx[i] + wy[i] * wy[i]
+        if not w2 > 0.0:
             continue
         delta = math.atan2(ux * qy - uy * qx, ux * qx + uy * qy)  # q_i's angle to u
         d = side * delta  # > 0: on the motion's side of u; ≤ 0: across u
-        key = -d if d <= 0.0 else math.pi + d  # across u and nearest first, then least wrong
+        # the torque that holds the hand's push across q_i: |F_h · W_i| / |W_i|²; a brake
+        # that cannot hold it slips, and the motion is not steered
+        holds = abs(fh[0] * wx[i] + fh[1] * wy[i]) / w2 <= p.tau_max_nm[i]
+        # across u and able to hold, nearest u first; then across u; then the least wrong
+        key = (-d if d <= 0.0 else math.pi + d) + (0.0 if holds else 2.0 * math.pi)
         if key < best_key:
             best_i, best_key = i, key
     tau = [0.0, 0.0, 0.0, 0.0]
