@@ -109,7 +109,7 @@ class LoopConfig:
     spin_s: float = 200e-6  #: longest spin (busy-wait) before each deadline
     spin_min_s: float = 30e-6  #: shortest spin; between the two it follows the sleep overshoot
     #: rate while idle or faulted (brakes released); None: the full rate always
-    idle_rate_hz: float | None = 100.0
+    idle_rate_hz: float | None = 50.0
     realtime: bool = True  #: ask for SCHED_FIFO and cpu_dma_latency (realtime mode only)
     fifo_priority: int = 50
     #: pin the loop thread to this CPU (realtime only; None: anywhere). The bench pins the
