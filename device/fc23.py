@@ -11,14 +11,27 @@ The frames are exactly pymodbus' (``tests/test_device_fc23.py`` compares them wi
 A reply is accepted only if it carries this request's transaction id, unit, function code and
 byte count; anything else closes the socket (a TCP stream cannot be resynchronised), as does
 a timeout, so a late reply is never taken for the next request's.
+
+A timeout that the waiting thread itself noticed late -- the wait ended more than
+:data:`LATE_WAKE_S` after it was due, so this thread (and, on a shared CPU, the emulator that
+answers it) was not running: the host descheduled the virtual CPU, or it was held by higher
+priorities -- first waits :data:`GRACE_S` more. The peer then gets the CPU it did not have,
+and a reply that comes in that grace counts in :attr:`Fc23Link.late_replies` rather than as a
+lost link. A peer that really is silent still times out after ``timeout_s`` plus at most the
+grace.
 """
 
 from __future__ import annotations
 
 import socket
 import struct
+import time
 
 from .protocol import DeviceDisconnected, DeviceError, DeviceException, DeviceTimeout
+
+#: a timeout noticed this much later than due was not the peer's silence alone (see above)
+LATE_WAKE_S = 2e-3
+GRACE_S = 5e-3
 
 _MBAP = struct.Struct(">HHHB")
 _EXC = struct.Struct(">HHHBBB")  # MBAP + function code | 0x80 + exception code
@@ -48,6 +61,8 @@ class Fc23Link:
         self._buf = bytearray(self._reply_len)
         self._view = memoryview(self._buf)
         self._read_count = read_count
+        self.late_replies = 0  #: replies that came in the grace after a late-noticed timeout
+        self._clock = time.perf_counter
 
     @property
     def connected(self) -> bool:
@@ -83,8 +98,14 @@ class Fc23Link:
             raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
         self._tid = tid = (self._tid + 1) & 0xFFFF
         try:
+            t_sent = self._clock()
             s.sendall(self._req.pack(tid, 0, self._req_len, self.unit, 23, *self._head, *words))
-            got = self._recv_at_least(s, 9)
+            try:
+                got = self._recv_at_least(s, 9)
+            except TimeoutError:
+                if self._clock() - t_sent <= self.timeout_s + LATE_WAKE_S:
+                    raise
+                got = self._recv_in_grace(s)
             rtid, proto, length, unit, fc, count = self._reply_head.unpack_from(self._buf)
             if fc == 23 | 0x80:  # an exception reply: MBAP + 2 bytes
                 if rtid != tid or length != 3:
@@ -108,6 +129,15 @@ class Fc23Link:
             self.close()
             raise DeviceDisconnected(f"{where}: connection lost ({exc})") from None
         return self._words.unpack_from(self._buf, 9)
+
+    def _recv_in_grace(self, s: socket.socket) -> int:
+        s.settimeout(GRACE_S)
+        try:
+            got = self._recv_at_least(s, 9)
+        finally:
+            s.settimeout(self.timeout_s)
+        self.late_replies += 1
+        return got
 
     def _recv_at_least(self, s: socket.socket, n: int, got: int = 0) -> int:
         view = self._view

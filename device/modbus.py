@@ -146,6 +146,7 @@ class ModbusDevice:
         #: called when a reply times out; its text is added to the DeviceTimeout message (the
         #: bench process says what its emulator was doing)
         self.describe_peer: Callable[[], str] | None = None
+        self._late_replies_closed = 0
 
     @classmethod
     def from_url(cls, url: str, profile: DeviceProfile | None = None,
@@ -168,6 +169,8 @@ class ModbusDevice:
                 "timeout_s": self.timeout_s, "io_wait": self.profile.io_wait,
                 "watchdog_timeout_ms": self.profile.watchdog_timeout_ms,
                 "cycle_transport": "compiled" if self._link is not None else "pymodbus",
+                "late_replies": self._late_replies_closed + (
+                    self._link.late_replies if self._link is not None else 0),
                 "profile": self.profile.name}
 
     def _open(self, timeout_s: float, io_wait: str = "block") -> ModbusTcpClient:
@@ -221,6 +224,7 @@ class ModbusDevice:
     def close(self) -> None:
         link, self._link = self._link, None
         if link is not None:
+            self._late_replies_closed += link.late_replies
             link.close()
         c, self._client = self._client, None
         if c is not None:
