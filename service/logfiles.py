@@ -42,6 +42,8 @@ def locate(log_dir: Path, reported: dict[str, Any] | None) -> dict[str, list[Pat
         for p in sorted(log_dir.rglob("*")):
             if not p.is_file() or p.name.startswith("."):
                 continue
+            if p.relative_to(log_dir).parts[0] == "report":  # the cached report's figures
+                continue
             for kind in KINDS:
                 ours = p.name.startswith("download")  # the service's own conversions
                 if p.suffix in _EXT[kind] and p not in out[kind] and not ours:

@@ -20,6 +20,8 @@ COMMAND_MODULES = (
     "brakebench.cli.cmd_emulator",  # emulator
     "brakebench.cli.cmd_run",  # run, timing
     "brakebench.cli.cmd_serve",  # serve
+    "brakebench.cli.cmd_report",  # report
+    "brakebench.cli.cmd_replay",  # replay
 )
 
 
