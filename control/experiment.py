@@ -267,8 +267,104 @@ class HandScript:
         return tuple(out)
 
 
-def parse_hand(d: Any, path: str = "hand.") -> HandScript:
-    d = _only(d, {"start_m", "stiffness_n_per_m", "damping_ns_per_m", "segments"}, path)
+HAND_KINDS = ("script", "recorded_force", "recorded_target")
+MAX_RECORDED_SAMPLES = 1_000_000
+
+
+@dataclass(frozen=True, slots=True)
+class RecordedHand:
+    """An operator replayed from a log: samples ``values`` at plant times ``t_s`` [s].
+
+    * ``recorded_force``: ``values`` are the hand force [N] applied open-loop (the sample with
+      the first time stamp at or after the plant time; none after the last sample).
+    * ``recorded_target``: ``values`` are the impedance hand's target [m], linear between
+      samples (its slope the target velocity), pulled with ``stiffness_n_per_m`` and
+      ``damping_ns_per_m`` like a script's hand (no press: it is part of the target).
+
+    ``motion_s`` are the intervals in which the operator tries to move the handle (the source
+    script's, for the stuck time that excludes holds); by default the whole recording.
+    """
+
+    kind: str
+    start_m: tuple[float, float]
+    t_s: tuple[float, ...]
+    values: tuple[tuple[float, float], ...]
+    stiffness_n_per_m: float = 0.0
+    damping_ns_per_m: float = 0.0
+    motion_s: tuple[tuple[float, float], ...] | None = None
+
+    @property
+    def duration_s(self) -> float:
+        return self.t_s[-1]
+
+    def motion_intervals(self) -> tuple[tuple[float, float], ...]:
+        return self.motion_s if self.motion_s is not None else ((0.0, self.t_s[-1]),)
+
+
+def _pairs(d: dict, key: str, path: str, lo: float, hi: float, unit: str, n: int
+           ) -> tuple[tuple[float, float], ...]:
+    import numpy as np
+
+    v = d.get(key)
+    try:
+        a = np.asarray(v, dtype=float)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (n, 2) or not np.isfinite(a).all() or a.min() < lo or \
+            a.max() > hi:
+        raise ExperimentError(f"{path}{key}", f"need {n} [x, y] pairs (one per t_s) with "
+                              f"finite entries in [{lo:g}, {hi:g}] {unit}")
+    return tuple(map(tuple, a.tolist()))
+
+
+def parse_recorded_hand(d: Any, path: str = "hand.") -> RecordedHand:
+    import numpy as np
+
+    kind = d.get("kind")
+    key = "force_n" if kind == "recorded_force" else "target_m"
+    allowed = {"kind", "start_m", "t_s", key, "motion_s"}
+    if kind == "recorded_target":
+        allowed |= {"stiffness_n_per_m", "damping_ns_per_m"}
+    d = _only(d, allowed, path)
+    t = d.get("t_s")
+    try:
+        ta = np.asarray(t, dtype=float)
+    except (TypeError, ValueError):
+        ta = None
+    if (ta is None or ta.ndim != 1 or not 1 <= ta.size <= MAX_RECORDED_SAMPLES
+            or not np.isfinite(ta).all() or ta[0] < 0 or (np.diff(ta) <= 0).any()):
+        raise ExperimentError(f"{path}t_s", f"need 1 to {MAX_RECORDED_SAMPLES} finite, "
+                              "strictly increasing plant times >= 0 s")
+    if kind == "recorded_force":
+        values = _pairs(d, key, path, *FORCE_RANGE_N, "N", ta.size)
+    else:
+        values = _pairs(d, key, path, *POSITION_RANGE_M, "m", ta.size)
+    motion = d.get("motion_s")
+    if motion is not None:
+        if not isinstance(motion, list) or len(motion) > MAX_SEGMENTS:
+            raise ExperimentError(f"{path}motion_s", f"need a list of at most {MAX_SEGMENTS} "
+                                  "[t0, t1] intervals")
+        motion = _pairs(d, "motion_s", path, 0.0, DURATION_RANGE_S[1], "s", len(motion))
+        if any(a > b for a, b in motion):
+            raise ExperimentError(f"{path}motion_s", "each interval needs t0 <= t1")
+    return RecordedHand(
+        kind=kind, start_m=_vec(d, "start_m", path, *POSITION_RANGE_M, "m"),
+        t_s=tuple(ta.tolist()), values=values,
+        stiffness_n_per_m=(_num(d, "stiffness_n_per_m", path, *HAND_STIFFNESS_RANGE, "N/m")
+                           if kind == "recorded_target" else 0.0),
+        damping_ns_per_m=(_num(d, "damping_ns_per_m", path, *HAND_DAMPING_RANGE, "N·s/m",
+                               default=0.0) if kind == "recorded_target" else 0.0),
+        motion_s=motion)
+
+
+def parse_hand(d: Any, path: str = "hand.") -> HandScript | RecordedHand:
+    """A hand: a script (``kind`` absent or ``script``), or a recording (:class:`RecordedHand`)."""
+    kind = d.get("kind", "script") if isinstance(d, dict) else "script"
+    if kind not in HAND_KINDS:
+        raise ExperimentError(f"{path}kind", f"must be one of {list(HAND_KINDS)}, got {kind!r}")
+    if kind != "script":
+        return parse_recorded_hand(d, path)
+    d = _only(d, {"kind", "start_m", "stiffness_n_per_m", "damping_ns_per_m", "segments"}, path)
     segs = d.get("segments", [])
     if not isinstance(segs, list) or len(segs) > MAX_SEGMENTS:
         raise ExperimentError(f"{path}segments", f"need a list of at most {MAX_SEGMENTS} segments")
@@ -315,7 +411,7 @@ class Experiment:
     control_rate_hz: float
     duration_s: float
     walls: tuple[Wall, ...] = ()
-    hand: HandScript | None = None
+    hand: HandScript | RecordedHand | None = None
     fidelity: Fidelity = field(default_factory=Fidelity)
     seed: int = 0
     #: "experiment" when the document gives ``fidelity``, "automatic" when chosen from the scene
@@ -326,7 +422,23 @@ class Experiment:
     accuracy: str | None = None  #: the preset the knobs came from (ACCURACY_PRESETS), if any
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        if isinstance(self.hand, RecordedHand):  # in document form: parse_hand reads it back
+            d["hand"] = recorded_hand_doc(self.hand)
+        return d
+
+
+def recorded_hand_doc(h: RecordedHand) -> dict[str, Any]:
+    """A :class:`RecordedHand` as the experiment document's ``hand`` object."""
+    out: dict[str, Any] = {"kind": h.kind, "start_m": list(h.start_m), "t_s": list(h.t_s),
+                           ("force_n" if h.kind == "recorded_force" else "target_m"):
+                               [list(v) for v in h.values]}
+    if h.kind == "recorded_target":
+        out["stiffness_n_per_m"] = h.stiffness_n_per_m
+        out["damping_ns_per_m"] = h.damping_ns_per_m
+    if h.motion_s is not None:
+        out["motion_s"] = [list(m) for m in h.motion_s]
+    return out
 
 
 def parse_experiment(d: Any) -> Experiment:
@@ -366,6 +478,10 @@ def parse_experiment(d: Any) -> Experiment:
         fidelity = Fidelity(level="rigid" if parsed_walls else "kinematic")
         fidelity_source = "automatic"
     check_fidelity(fidelity, parsed_walls)
+    if isinstance(hand, RecordedHand) and hand.kind == "recorded_force" and \
+            fidelity.level == "kinematic":
+        raise ExperimentError("hand.kind", "recorded_force needs the rigid plant (under "
+                              "kinematic the handle follows a target, and a force has none)")
     accuracy = d.get("accuracy")
     if accuracy is not None:
         if accuracy not in ACCURACY_PRESETS:

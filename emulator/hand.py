@@ -8,6 +8,12 @@ around ``center_m`` starting at the polar angle of the current target (the targe
 the circle first, so a script should start on it), ``follow_wall`` moves it along
 ``direction`` for ``duration_s`` while pressing (as in the paper's Sec. 8: press along +x,
 move along -y). After the last segment the target holds still and the press is released.
+
+A hand replayed from a log (:class:`brakebench.control.experiment.RecordedHand`) has the same
+interface (:func:`trajectory`): ``recorded_force`` is an open-loop hand, K = B = 0 and the
+recorded force as the press, sample and hold (the sample stamped at or after the step's end,
+as the force sensor stamps the force applied over the step before it), released after the
+last sample; ``recorded_target`` moves the impedance hand's target linearly between samples.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import bisect
 import math
 from dataclasses import dataclass
 
-from brakebench.control.experiment import HandScript
+from brakebench.control.experiment import HandScript, RecordedHand
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,3 +123,45 @@ def hand_force(
         k * (target.x_m - px) + b * (target.vx_m_per_s - vx) + target.press_n[0],
         k * (target.y_m - py) + b * (target.vy_m_per_s - vy) + target.press_n[1],
     )
+
+
+class RecordedTrajectory:
+    """A :class:`RecordedHand` evaluated at any time (pure)."""
+
+    def __init__(self, hand: RecordedHand):
+        self.script = hand
+        self.force = hand.kind == "recorded_force"
+        self.stiffness_n_per_m = hand.stiffness_n_per_m
+        self.damping_ns_per_m = hand.damping_ns_per_m
+        self._t = hand.t_s
+        self._v = hand.values
+        self.duration_s = hand.t_s[-1]
+
+    def at(self, t_s: float) -> HandTarget:
+        t, v = self._t, self._v
+        if self.force:
+            # the plant asks at the end of its step, t_s; the log stamps the force applied over
+            # a step with that step's end: the first sample at or after t_s (1 ns of slack
+            # for the summed plant clock)
+            i = bisect.bisect_left(t, t_s - 1e-9)
+            f = v[i] if i < len(t) else (0.0, 0.0)
+            return HandTarget(0.0, 0.0, 0.0, 0.0, f)
+        # the segment ending at or after t_s: at a sample's own time the slope into it (the
+        # backward difference :func:`brakebench.runtime.replay.infer_target` assumes)
+        i = bisect.bisect_left(t, t_s - 1e-9)
+        if i == 0:
+            return HandTarget(v[0][0], v[0][1], 0.0, 0.0, (0.0, 0.0))
+        if i >= len(t):
+            return HandTarget(v[-1][0], v[-1][1], 0.0, 0.0, (0.0, 0.0))
+        t0, t1 = t[i - 1], t[i]
+        (x0, y0), (x1, y1) = v[i - 1], v[i]
+        vx, vy = (x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0)
+        tau = t_s - t0
+        return HandTarget(x0 + vx * tau, y0 + vy * tau, vx, vy, (0.0, 0.0))
+
+
+def trajectory(hand: HandScript | RecordedHand) -> HandTrajectory | RecordedTrajectory:
+    """The trajectory of a script or of a recording."""
+    if isinstance(hand, RecordedHand):
+        return RecordedTrajectory(hand)
+    return HandTrajectory(hand)

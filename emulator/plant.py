@@ -41,12 +41,12 @@ from typing import NamedTuple
 import numpy as np
 from brakebench.control import kinematics as K
 from brakebench.control.design import Design
-from brakebench.control.experiment import Fidelity, HandScript
+from brakebench.control.experiment import Fidelity, HandScript, RecordedHand
 
 from . import kin as kn
 from .dynamics import damping_matrix, energy, mass_matrix
 from .friction import _solve2, implicit_friction, karnopp_torques
-from .hand import HandTrajectory
+from .hand import trajectory
 
 INTEGRATORS = ("implicit", "karnopp")
 DEFAULT_START_M = (0.28, 0.12)
@@ -112,11 +112,12 @@ class Plant:
     """Constants of one emulated rig. Methods are pure."""
 
     def __init__(
-        self, design: Design, hand: HandScript | None = None, config: PlantConfig | None = None
+        self, design: Design, hand: HandScript | RecordedHand | None = None,
+        config: PlantConfig | None = None,
     ):
         self.design = design
         self.config = config or PlantConfig()
-        self.hand = HandTrajectory(hand) if hand is not None else None
+        self.hand = trajectory(hand) if hand is not None else None
         lim = design.limits
         self._kt = lim.brake_torque_constant_nm_per_a
         self._tmax = lim.brake_torque_max_nm
