@@ -166,7 +166,7 @@ def run_lockstep(doc: dict, data_dir: str | Path, experiment_id: str,
     client = BenchClient.spawn(rig="emulator", design=doc.get("design", "after"),
                                emulator_mode="lockstep", data_dir=Path(data_dir),
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
-                               scene=doc, start_timeout_s=start_timeout_s)
+                               realtime=False, scene=doc, start_timeout_s=start_timeout_s)
     try:
         client.start_experiment(experiment_id, doc)
         summary = client.wait_experiment(timeout_s=max(60.0, 30.0 * exp.duration_s))
@@ -205,3 +205,14 @@ def clean(v: Any) -> Any:
     if isinstance(v, list | tuple):
         return [clean(x) for x in v]
     return v
+
+
+def compact_document(doc: dict, rec: dict) -> dict:
+    """The replay's document without its recorded samples (for lists of runs: the full
+    document, samples and all, is in the replay log's ``meta.json``)."""
+    hand = doc.get("hand") or {}
+    if hand.get("kind") in ("recorded_force", "recorded_target"):
+        t = hand.get("t_s") or []
+        hand = {"kind": hand["kind"], "start_m": hand.get("start_m"), "samples": len(t),
+                "t_s_range": [t[0], t[-1]] if t else None, "from": rec.get("of")}
+    return {**doc, "hand": hand}

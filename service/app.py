@@ -32,7 +32,8 @@ from .config import ServiceConfig, resolve_token
 from .heavywork import HeavyGate, HeavyWork
 from .hostcheck import HostCheck, allowed_hosts
 from .readcache import ReadCache
-from .routers import analysis, bench, control, experiments, logs, telemetry, walls
+from .replays import ReplayRunner
+from .routers import analysis, bench, control, experiments, logs, reports, telemetry, walls
 from .runner import QueueRunner
 from .scene import Scene
 from .store import Store
@@ -107,6 +108,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
         app.state.runner, app.state.hub = runner, hub
         app.state.interrupted = interrupted
         app.state.heavy = HeavyWork()
+        app.state.replays = ReplayRunner(store, cfg.data_dir)
         sup = BenchSupervisor(gw, lambda: factory(cfg), scene)
         app.state.supervisor = sup
         runner.start()
@@ -147,7 +149,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
     app.add_middleware(BodyLimit)  # 413 for bodies over 2 MiB, before parsing
     # outermost: a request for another host name (DNS rebinding) reaches nothing
     app.add_middleware(HostCheck, hosts=allowed_hosts(cfg.host))
-    for r in (bench, control, walls, experiments, logs, telemetry, analysis):
+    for r in (bench, control, walls, experiments, logs, reports, telemetry, analysis):
         app.include_router(r.router)
 
     web = cfg.web_dir or WEB_DIR

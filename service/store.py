@@ -170,6 +170,21 @@ class Store:
         self._tx(fn)
         return self.get(eid)
 
+    def add_running(self, doc: dict, name: str) -> dict[str, Any]:
+        """A record that is ``running`` from the start (a replay, run beside the queue): never
+        queued, so the queue runner cannot pick it up."""
+        eid = new_id()
+        now = time.time()
+
+        def fn(db):
+            db.execute(
+                "INSERT INTO experiments (id, name, doc, run_doc, status, created_at, "
+                "started_at) VALUES (?, ?, ?, ?, 'running', ?, ?)",
+                (eid, name, json.dumps(doc), json.dumps(doc), now, now))
+
+        self._tx(fn)
+        return self.get(eid)
+
     def get(self, eid: str) -> dict[str, Any]:
         with self._lock:
             r = self._db.execute("SELECT * FROM experiments WHERE id=?", (eid,)).fetchone()

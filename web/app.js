@@ -829,7 +829,8 @@ async function refreshHistory() {
     const base = `/api/experiments/${e.id}/log`;
     const doc = e.run_doc || e.doc || {};
     const design = typeof doc.design === "string" ? doc.design : (doc.design && doc.design.name) || "after";
-    const hand = doc.hand ? (doc.hand.segments || []).map((g) => g.kind).join(", ") || "script" : "no hand script";
+    const hand = doc.hand ? (doc.hand.kind && doc.hand.kind !== "script" ? doc.hand.kind.replace("_", " ") :
+      (doc.hand.segments || []).map((g) => g.kind).join(", ") || "script") : "no hand script";
     const asked = num(doc.duration_s) ? ` <span class="small">of ${fmt(doc.duration_s, 1, " s")}</span>` : "";
     tr.innerHTML = `<td><b>${escapeHtml(e.name)}</b><br><span class="small">${e.id}</span></td>` +
       `<td class="ctl">${escapeHtml(doc.controller || "coercive")}<br><span class="small">${escapeHtml(design)}; ` +
@@ -841,7 +842,11 @@ async function refreshHistory() {
       (["queued", "cancelled"].includes(e.status) && !e.started_at ? "<td>–</td>" :
         `<td><a href="${base}.csv" data-name="${e.id}.csv" class="dl dl-csv">csv</a> ` +
         `<a href="${base}.parquet" data-name="${e.id}.parquet" class="dl dl-parquet">parquet</a> ` +
-        `<a href="${base}.meta.json" data-name="${e.id}.meta.json" class="dl dl-meta">meta</a></td>`);
+        `<a href="${base}.meta.json" data-name="${e.id}.meta.json" class="dl dl-meta">meta</a></td>`) +
+      (["queued", "cancelled"].includes(e.status) && !e.started_at ? "<td>–</td>" :
+        `<td><button type="button" class="report" data-id="${e.id}">report</button>` +
+        (s.replay ? `<br><span class="small">replay (${escapeHtml(s.replay.mode)}) of ${escapeHtml(s.replay.of)}</span>` : "") + "</td>");
+    if (e.id === bb.reportId) tr.classList.add("selected");
     tb.appendChild(tr);
   }
 }
@@ -867,10 +872,60 @@ async function download(a) {
   } catch (e) { toast("download failed: " + userText(e), true); }
 }
 document.querySelector("#history tbody").addEventListener("click", (ev) => {
+  const b = ev.target.closest("button.report");
+  if (b) { showReport(b.dataset.id); return; }
   const a = ev.target.closest("a.dl");
   if (!a) return;
   ev.preventDefault();
   download(a);
+});
+
+// A run's report: the figures are fetched with the token header (as log downloads) and shown
+// from blob URLs, so the token never lands in an image URL.
+async function showReport(id) {
+  bb.reportId = id;
+  document.querySelectorAll("#history tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === id));
+  const panel = $("report-panel"), figs = $("report-figs");
+  panel.hidden = false;
+  $("report-title").textContent = id;
+  $("report-msg").textContent = "drawing the report…";
+  for (const img of figs.querySelectorAll("img")) URL.revokeObjectURL(img.src);
+  figs.textContent = "";
+  try {
+    const rep = await api("GET", `/api/experiments/${id}/report`);
+    if (bb.reportId !== id) return;
+    const headers = token() ? { Authorization: "Bearer " + token() } : {};
+    for (const f of rep.figures) {
+      const fig = document.createElement("figure");
+      const img = document.createElement("img");
+      img.alt = f.title; img.className = "report-fig"; img.dataset.name = f.name;
+      const cap = document.createElement("figcaption");
+      cap.innerHTML = `${escapeHtml(f.title)} · <a href="${f.url}" data-name="${id}-${f.name}.png" class="dl dl-png">download</a>`;
+      fig.append(img, cap);
+      figs.appendChild(fig);
+      const r = await fetch(f.url, { headers });
+      if (!r.ok) throw new Error(`${f.name}: ${r.status}`);
+      img.src = URL.createObjectURL(await r.blob());
+    }
+    $("report-msg").textContent = `${rep.figures.length} figures${rep.cached ? " (cached)" : ""}`;
+    panel.scrollIntoView({ block: "nearest" });
+  } catch (e) { $("report-msg").textContent = "no report: " + userText(e); }
+}
+$("report-figs").addEventListener("click", (ev) => {
+  const a = ev.target.closest("a.dl");
+  if (!a) return;
+  ev.preventDefault();
+  download(a);
+});
+onClick("btn-report-close", () => { $("report-panel").hidden = true; bb.reportId = null; refreshHistory(); });
+onClick("btn-replay", async () => {
+  const id = bb.reportId;
+  if (!id) return;
+  const body = { mode: $("replay-mode").value, design: $("replay-design").value, controller: $("replay-controller").value };
+  const out = await act("POST", `/api/experiments/${id}/replay`, body,
+    (o) => `replay ${o.id} started: ${o.replay.operator_text}, on ${o.replay.design} / ${o.replay.controller}`);
+  $("report-msg").textContent = `replay ${out.id} of ${id} is running; it appears in History when done`;
+  refreshHistory();
 });
 
 function escapeHtml(s) { return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c])); }

@@ -14,12 +14,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only, never a window
-
-from .figures import FIGURES, report_figures  # noqa: E402
-from .source import load_run, table_files  # noqa: E402
+from .source import table_files
 
 #: bumped when the figures change, so that old cached reports are drawn again
 REPORT_VERSION = 1
@@ -54,6 +49,8 @@ def cached_index(log: str | Path) -> dict[str, Any] | None:
 
 
 def write_figures(figures: dict, out_dir: Path, prefix: str = "") -> list[dict[str, str]]:
+    from .figures import FIGURES
+
     out_dir.mkdir(parents=True, exist_ok=True)
     listed = []
     for name, fig in figures.items():
@@ -71,6 +68,9 @@ def ensure_report(log: str | Path) -> tuple[dict[str, Any], bool]:
     idx = cached_index(log)
     if idx is not None:
         return idx, True
+    from .figures import report_figures
+    from .source import load_run
+
     source = fingerprint(log)
     run = load_run(log)
     d = report_dir(log)
@@ -85,7 +85,16 @@ def ensure_report(log: str | Path) -> tuple[dict[str, Any], bool]:
 
 def side_by_side(logs: list[str | Path], out_dir: str | Path) -> list[Path]:
     """One figure per kind with the runs of ``logs`` side by side; the PNG paths."""
+    from .figures import report_figures
+    from .source import load_run
+
     runs = [load_run(p) for p in logs]
     out = Path(out_dir)
     listed = write_figures(report_figures(runs), out, prefix="compare-")
     return [out / f["file"] for f in listed]
+
+
+def report_index(log: str) -> dict[str, Any]:
+    """:func:`ensure_report` as one JSON-able answer (the service's worker process calls it)."""
+    idx, cached = ensure_report(log)
+    return {**idx, "cached": cached}

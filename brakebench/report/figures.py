@@ -23,12 +23,16 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import matplotlib
 import numpy as np
-from matplotlib.figure import Figure
-from matplotlib.patches import Circle, Polygon
 
-from brakebench.control.fme import LABELS
-from brakebench.control.passive import ControlParams
+matplotlib.use("Agg")  # files only, never a window; before any figure is drawn
+
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.patches import Circle, Polygon  # noqa: E402
+
+from brakebench.control.fme import LABELS  # noqa: E402
+from brakebench.control.passive import ControlParams  # noqa: E402
 
 #: name -> title, in report order
 FIGURES: dict[str, str] = {

@@ -18,8 +18,6 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
-from .figures import Run
-
 LOG_SUFFIXES = (".parquet", ".csv", ".arrows", ".arrow")
 
 
@@ -98,8 +96,10 @@ def run_label(log: Path, meta: dict[str, Any]) -> str:
     return "\n".join(bits)
 
 
-def load_run(log: str | Path, label: str | None = None) -> Run:
-    """A :class:`Run` from a log directory or file (see the module docstring)."""
+def load_run(log: str | Path, label: str | None = None):
+    """A :class:`.figures.Run` from a log directory or file (see the module docstring)."""
+    from .figures import Run
+
     log = Path(log)
     table = read_table(log)
     meta = read_meta(log)
