@@ -73,9 +73,11 @@ def test_figures_of_a_real_run(runs):
     assert len(drawn) == sum(1 for j in range(8) if ((active >> j) & 1).any())
 
     top, speed = figs["intervals"].axes
-    labels = [t.get_text() for t in top.get_yticklabels()]
-    stuck_s = stuck_mask(run).sum() * 1e-3
-    assert labels[0].startswith("F_h in PFC") and labels[1] == f"stuck ({stuck_s:.2f} s)"
+    assert [t.get_text() for t in top.get_yticklabels()] == ["F_h in PFC", "stuck"]
+    dt = np.median(np.diff(run.t_s))
+    stuck_s = stuck_mask(run).sum() * dt
+    pfc_s = (table["pfc"].to_numpy() != 0).sum() * dt
+    assert [t.get_text() for t in top.texts] == [f"in PFC {pfc_s:.2f} s, stuck {stuck_s:.2f} s"]
     assert speed.get_ylabel() == "speed [mm/s]"
 
 
@@ -140,6 +142,10 @@ def test_side_by_side_shares_axes(runs):
     ga, gb = figs["gamma"].axes
     assert ga.get_ylim() == gb.get_ylim() and ga.get_xlim() == gb.get_xlim()
     assert "before" in gb.get_title() and "after" in ga.get_title()
+    ia, ib = figs["intervals"].axes[:2]  # first row: each run's own totals
+    for ax, run in ((ia, a), (ib, b)):
+        dt = np.median(np.diff(run.t_s))  # each sample stands for one period
+        assert ax.texts[0].get_text().endswith(f"stuck {stuck_mask(run).sum() * dt:.2f} s")
     with pytest.raises(ValueError, match="1 to 4"):
         report_figures([a] * 5)
 

@@ -17,7 +17,7 @@ from typing import Any
 from .source import table_files
 
 #: bumped when the figures change, so that old cached reports are drawn again
-REPORT_VERSION = 1
+REPORT_VERSION = 3
 INDEX = "index.json"
 
 
@@ -56,7 +56,7 @@ def write_figures(figures: dict, out_dir: Path, prefix: str = "") -> list[dict[s
     for name, fig in figures.items():
         path = out_dir / f"{prefix}{name}.png"
         tmp = path.with_name(path.name + ".tmp")
-        fig.savefig(tmp, format="png")
+        fig.savefig(tmp, format="png", bbox_inches="tight", pad_inches=0.1)
         os.replace(tmp, path)  # a reader never sees half a PNG
         listed.append({"name": name, "title": FIGURES[name], "file": path.name})
     return listed

@@ -43,9 +43,9 @@ FIGURES: dict[str, str] = {
     "intervals": "Pseudo friction cone and stuck intervals",
 }
 MAX_RUNS = 4
-#: one colour per brake (R_i+ solid, R_i− lighter), as in ``brakebench analyze`` figures
-BRAKE_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:red")
-REF_COLOURS = tuple(c for b in BRAKE_COLOURS for c in (b, b))
+#: one hue per brake, as in ``brakebench analyze`` figures: R_i+ dark, R_i− light (tab20's
+#: pairs: blue, orange, green, red)
+REF_COLOURS = tuple(matplotlib.colormaps["tab20"](j) for j in range(8))
 NEEDED = ("t_s", "x_m", "y_m", "vx_m_per_s", "vy_m_per_s", "fhx_n", "fhy_n", "fdx_n", "fdy_n",
           "fdispx_n", "fdispy_n", "gamma_rad", "active", "pfc")
 
@@ -169,7 +169,8 @@ def _grid(n_rows: int, runs: Sequence[Run], title: str, height: float, sharey: s
 
 def fig_path(runs: Sequence[Run]) -> Figure:
     lim = _path_limits(runs)
-    fig = Figure(figsize=(1.2 + 4.6 * len(runs), 5.6), dpi=110, layout="constrained")
+    fig = Figure(figsize=(1.2 + 4.6 * len(runs), 6.0), dpi=110, layout="constrained")
+    fig.get_layout_engine().set(h_pad=0.08)  # room between the suptitle and the run labels
     axes = fig.subplots(1, len(runs), squeeze=False, sharex=True, sharey=True)[0]
     fig.suptitle(FIGURES["path"])
     for ax, run in zip(axes, runs, strict=True):
@@ -226,6 +227,7 @@ def fig_forces(runs: Sequence[Run]) -> Figure:
 
 def fig_gamma(runs: Sequence[Run]) -> Figure:
     fig, axes = _grid(1, runs, FIGURES["gamma"], 3.8, sharey=True)
+    top = 0.0
     for col, run in enumerate(runs):
         ax, t = axes[0, col], run.t_s
         for i, (a, w) in enumerate(intervals(t, stuck_mask(run))):
@@ -237,11 +239,12 @@ def fig_gamma(runs: Sequence[Run]) -> Figure:
         if finite.size:
             k = int(np.nanargmax(np.where(np.isfinite(g), g, -np.inf)))
             ax.plot(t[k], g[k], "v", color="tab:purple", label=f"max γ {g[k]:.1f}°")
+            top = max(top, float(g[k]))
         ax.set_xlabel("t [s]")
         if col == 0:
             ax.set_ylabel("γ [°]")
-        ax.set_ylim(bottom=0)
         ax.legend(fontsize=7, loc="upper right")
+    axes[0, 0].set_ylim(0, 1.08 * top if top > 0 else 1.0)  # shared: every run's max in view
     return fig
 
 
@@ -274,8 +277,12 @@ def fig_intervals(runs: Sequence[Run]) -> Figure:
         t = run.t_s
         pfc, stuck = run["pfc"] != 0, stuck_mask(run)
         dt = float(np.median(np.diff(t))) if t.size > 1 else 0.0
-        _timeline(axes[0, col], t, [(f"F_h in PFC ({pfc.sum() * dt:.2f} s)", pfc, "tab:orange"),
-                                    (f"stuck ({stuck.sum() * dt:.2f} s)", stuck, "tab:red")])
+        _timeline(axes[0, col], t, [("F_h in PFC", pfc, "tab:orange"),
+                                    ("stuck", stuck, "tab:red")])
+        # per run (the row labels are shared by the runs side by side)
+        axes[0, col].text(0.01, 0.97, f"in PFC {pfc.sum() * dt:.2f} s, stuck "
+                          f"{stuck.sum() * dt:.2f} s", transform=axes[0, col].transAxes,
+                          va="top", fontsize=8, bbox={"fc": "white", "ec": "0.7", "alpha": 0.9})
         speed = np.hypot(run["vx_m_per_s"], run["vy_m_per_s"])
         ax = axes[1, col]
         ax.plot(t, speed * 1e3, lw=0.8, color="k", label="handle speed")

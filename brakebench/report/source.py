@@ -87,13 +87,17 @@ def run_label(log: Path, meta: dict[str, Any]) -> str:
     design = design if isinstance(design, str) else (design or {}).get("name", "custom")
     rid = meta.get("id") or (meta.get("summary") or {}).get("id") or (
         log.name if log.is_dir() else log.parent.name)
-    bits = [str(rid)]
+    rep = meta.get("replay")
+    bits = [f"replay ({rep.get('mode')}) of {_short(str(rep.get('of')))}" if rep
+            else _short(str(rid))]
     if exp:
         bits.append(f"{Path(str(design)).stem} / {exp.get('controller', '?')}")
-    rep = meta.get("replay")
-    if rep:
-        bits.append(f"replay ({rep.get('mode')})")
     return "\n".join(bits)
+
+
+def _short(s: str, n: int = 40) -> str:
+    """At most ``n`` characters: the start and the end of a long id (its time stamp)."""
+    return s if len(s) <= n else s[: n // 2 - 1] + "…" + s[-(n // 2):]
 
 
 def load_run(log: str | Path, label: str | None = None):
