@@ -221,3 +221,26 @@ def test_fig15_before_and_after(tmp_path):
     assert intent["max_gamma_deg"] > src["max_gamma_deg"]
     assert _retarding_n(intent["log_path"]) > _retarding_n(log)
     assert abs(intent["stuck_moving_s"] - src["stuck_moving_s"]) < 0.03
+
+
+def test_a_source_without_a_script_is_inferred_with_the_default_impedance(source):
+    """A run of a person at a real rig has no hand script: intent is inferred (K, B the
+    document defaults), start at the log's first position; asking for the script refuses."""
+    from brakebench.runtime.replay import replay_document
+
+    from brakebench.report.source import read_meta, read_table
+
+    log, _ = source
+    meta, table = read_meta(log), read_table(log)
+    meta = {**meta, "experiment": {k: v for k, v in meta["experiment"].items() if k != "hand"}}
+    doc, rec = replay_document(meta, table, "intent", design="before")
+    assert rec["operator"] == "inferred" and "K = 400 N/m, B = 10 N·s/m" in rec["operator_text"]
+    hand = doc["hand"]
+    assert hand["kind"] == "recorded_target" and "motion_s" not in hand
+    assert hand["start_m"] == [table["x_m"][0].as_py(), table["y_m"][0].as_py()]
+    assert len(hand["target_m"]) == table.num_rows and doc["design"] == "before"
+    parse_experiment(doc)
+    with pytest.raises(ValueError, match="no hand script"):
+        replay_document(meta, table, "intent", intent_from="script")
+    doc, rec = replay_document(meta, table, "force", walls=[])
+    assert doc["walls"] == [] and rec["scene"] == "replaced"
