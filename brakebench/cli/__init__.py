@@ -22,6 +22,8 @@ COMMAND_MODULES = (
     "brakebench.cli.cmd_serve",  # serve
     "brakebench.cli.cmd_sweep",  # sweep
     "brakebench.cli.cmd_logs",  # logs query
+    "brakebench.cli.cmd_report",  # report
+    "brakebench.cli.cmd_replay",  # replay
 )
 
 
