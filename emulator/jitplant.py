@@ -441,6 +441,8 @@ def pieces(traj) -> np.ndarray | None:
     the target after the script (kind 3: still, no press).
     """
     rows = []
+    if not isinstance(getattr(traj, "_pieces", None), tuple):
+        return None  # a recorded hand: its targets come from Python, one step at a time
     for p in traj._pieces:
         kind = PIECE_KINDS.get(p.kind)
         if kind is None:

@@ -177,3 +177,29 @@ def test_realtime_catch_up_in_one_call_lands_the_watchdog_trip_at_its_step() -> 
     assert math.hypot(*a.v) > 0.01  # released, the hand moves the handle
     assert rigs["python"].plant_steps == rigs["compiled"].plant_steps
     assert rigs["python"].sample_counter == rigs["compiled"].sample_counter
+
+
+def test_a_recorded_hand_runs_compiled_with_targets_from_python() -> None:
+    """Replay's recorded hands (force and target) have no piece table: the compiled step takes
+    their targets from Python, one step at a time, and follows the Python step."""
+    from brakebench.control.experiment import parse_hand as ph
+
+    t = [0.001 * i for i in range(1, 401)]
+    for doc in (
+        {"kind": "recorded_force", "start_m": [0.28, 0.12], "t_s": t,
+         "force_n": [[2.0, -1.0 + 0.01 * i] for i in range(400)]},
+        {"kind": "recorded_target", "start_m": [0.28, 0.12], "t_s": t,
+         "stiffness_n_per_m": 300.0,
+         "damping_ns_per_m": 5.0,
+         "target_m": [[0.28 - 0.0001 * i, 0.12 - 0.0001 * i] for i in range(400)]},
+    ):
+        hand = ph(doc)
+        py, cc = _pair(DESIGNS["after"], hand, lag=False)
+        assert jitplant.pieces(cc.hand) is None and cc.engine == "compiled"
+        a = b = py.initial_state((0.28, 0.12))
+        for _ in range(100):
+            for _ in range(4):
+                a = py.step(a, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4)
+            b = cc.advance(b, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4, 4)
+        _close(a, b, TRAJ_REL)
+        assert math.hypot(*a.v) > 0.0
