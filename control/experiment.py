@@ -10,6 +10,8 @@ for the emulator, the operator's hand script and the plant fidelity. It is a JSO
       "control_rate_hz": 1000,
       "duration_s": 4.0,
       "walls": [{"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}],
+      "shapes": [{"kind": "circle", "center_m": [0.4, 0.0], "radius_m": 0.02,
+                  "side": "outside", "stiffness_n_per_m": 1e5}],   # control/shapes.py
       "hand": {
         "start_m": [0.28, 0.12],
         "stiffness_n_per_m": 400.0, "damping_ns_per_m": 10.0,
@@ -80,6 +82,7 @@ FORCE_RANGE_N = (-500.0, 500.0)
 HAND_STIFFNESS_RANGE = (0.0, 1e5)
 HAND_DAMPING_RANGE = (0.0, 1e4)
 MAX_WALLS = 16
+MAX_PRIMITIVES = 16  #: walls and shapes together, per scene
 MAX_SEGMENTS = 1000
 
 
@@ -324,16 +327,27 @@ class Experiment:
     integrator: str | None = None  #: None: the emulator's default (implicit)
     velocity_filter: str | None = None  #: ``kind:param``; None: the loop's (lowpass:150)
     accuracy: str | None = None  #: the preset the knobs came from (ACCURACY_PRESETS), if any
+    #: circles, polygons and guides (:mod:`brakebench.control.shapes`), beside the walls
+    shapes: tuple = ()
+
+    @property
+    def scene(self) -> tuple:
+        """Every primitive of the scene: the walls, then the shapes."""
+        return self.walls + self.shapes
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        from .shapes import shape_doc
+
+        d = asdict(self)
+        d["shapes"] = [shape_doc(s) for s in self.shapes]
+        return d
 
 
 def parse_experiment(d: Any) -> Experiment:
     """Validate an experiment document (see the module docstring)."""
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
                   "fidelity", "seed", "description", "plant_step_s", "integrator",
-                  "velocity_filter", "accuracy"}, "")
+                  "velocity_filter", "accuracy", "shapes"}, "")
     name = d.get("name", "experiment")
     if not isinstance(name, str) or not 0 < len(name) <= 200:
         raise ExperimentError("name", "must be a string of 1 to 200 characters")
@@ -360,12 +374,13 @@ def parse_experiment(d: Any) -> Experiment:
         raise ExperimentError("seed", f"must be an integer in [0, 2**32), got {seed!r}")
     default_duration = hand.duration_s if hand is not None and hand.duration_s > 0 else None
     parsed_walls = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+    parsed_shapes = parse_shapes(d.get("shapes", []), len(parsed_walls))
     if "fidelity" in d:
         fidelity, fidelity_source = parse_fidelity(d["fidelity"]), "experiment"
     else:
-        fidelity = Fidelity(level="rigid" if parsed_walls else "kinematic")
+        fidelity = Fidelity(level="rigid" if parsed_walls or parsed_shapes else "kinematic")
         fidelity_source = "automatic"
-    check_fidelity(fidelity, parsed_walls)
+    check_fidelity(fidelity, parsed_walls + parsed_shapes)
     accuracy = d.get("accuracy")
     if accuracy is not None:
         if accuracy not in ACCURACY_PRESETS:
@@ -401,14 +416,25 @@ def parse_experiment(d: Any) -> Experiment:
         integrator=integrator,
         velocity_filter=vf,
         accuracy=accuracy,
+        shapes=parsed_shapes,
     )
 
 
+def parse_shapes(shapes: Any, n_walls: int = 0, path: str = "shapes") -> tuple:
+    """The ``shapes`` list; with ``n_walls`` walls beside it, at most MAX_PRIMITIVES in all."""
+    from .shapes import parse_shape
+
+    if not isinstance(shapes, list) or len(shapes) + n_walls > MAX_PRIMITIVES:
+        raise ExperimentError(path, f"need a list of shapes; at most {MAX_PRIMITIVES} primitives"
+                              f" per scene counting walls ({n_walls} walls given)")
+    return tuple(parse_shape(s, f"{path}[{i}].") for i, s in enumerate(shapes))
+
+
 def check_fidelity(fidelity: Fidelity, walls) -> None:
-    """Refuse a scene that needs more than its fidelity: walls under ``kinematic``."""
+    """Refuse a scene that needs more than its fidelity: walls or shapes under ``kinematic``."""
     if walls and fidelity.level == "kinematic":
         raise ExperimentError(
             "fidelity.level",
-            f"kinematic cannot display walls ({len(walls)} given): the handle follows the hand "
-            "target through the brakes; use rigid, or leave fidelity out (rigid is chosen "
+            f"kinematic cannot display walls or shapes ({len(walls)} given): the handle follows "
+            "the hand target through the brakes; use rigid, or leave fidelity out (rigid is chosen "
             "for a scene with walls)")

@@ -1,0 +1,331 @@
+"""Scene primitives beyond the half-plane wall: circle, convex polygon, path guide.
+
+Each primitive gives, at the handle (x, y) moving at (vx, vy), the desired force F_d, the
+penetration (> 0 in contact, ≤ 0 free: minus the distance to the surface or band edge) and the
+contact normal n, the direction F_d pushes (unit):
+
+* :class:`Circle` ``outside`` (an obstacle): pen = r − |p − c|, n = (p − c)/|p − c| (out of the
+  disc; at the centre itself +x). ``inside`` (an enclosure): pen = |p − c| − r, n toward the centre.
+* :class:`Polygon` ``inside`` (an enclosure): outside the polygon, pen = |p − q| with q the
+  nearest boundary point (edge or vertex: nearest-feature), n = (q − p)/pen. F_d = k (q − p) is
+  continuous, with Lipschitz constant k, also across vertex regions (the projection onto a convex
+  set is non-expansive).
+* :class:`Polygon` ``outside`` (an obstacle): inside it, let d_i be the depth below edge i's
+  line and φ = min d_i the penetration. The force blends the normals of the edges that are
+  nearly as near as the nearest: w_i = max(0, 2 − d_i/φ), u = Σ w_i n_i / Σ w_i,
+  F_d = k φ u. Far from a vertex only the nearest edge has weight (F_d = k φ n_edge, a wall);
+  crossing the bisector of a vertex the direction turns continuously instead of flipping from
+  one edge normal to the other, so F_d has no jump anywhere inside (|F_d| ≤ k φ).
+* :class:`Guide` (a virtual fixture along a :mod:`brakebench.control.guide` path): with d the
+  distance to the nearest path point q and w the band half-width, pen = d − w; outside the band
+  F_d = k (d − w) (q − p)/d pulls back to the band edge. F_d is continuous where the nearest path
+  point is (the band edge, the outer side of a polyline vertex); on the inner bisector of a
+  polyline vertex, or at an arc's centre, beyond the band, two path points are equally near and
+  the direction of F_d flips.
+
+A damping ``c`` adds −c (v·n) along n, clipped so that no primitive pulls the handle in (as for
+walls). Plain floats; every method runs once per primitive per control cycle.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from .guide import TWO_PI, Arc, Polyline, nearest
+
+SIDES = ("outside", "inside")
+SHAPE_KINDS = ("circle", "polygon", "guide")
+PATH_KINDS = ("polyline", "arc")
+MAX_POLYGON_VERTICES = 16
+MAX_PATH_POINTS = 16
+RADIUS_RANGE_M = (1e-4, 1.0)
+BAND_RANGE_M = (0.0, 0.5)
+ANGLE_RANGE_RAD = (-100.0, 100.0)
+DAMPING_RANGE_NS_PER_M = (0.0, 1e5)
+
+
+def _damped(k_pen: float, c: float, vx: float, vy: float, nx: float, ny: float) -> float:
+    if not c:
+        return k_pen
+    mag = k_pen - c * (vx * nx + vy * ny)
+    return mag if mag > 0.0 else 0.0  # a damper must not pull the handle into the shape
+
+
+@dataclass(frozen=True, slots=True)
+class Circle:
+    center_m: tuple[float, float]
+    radius_m: float
+    side: str  #: "outside": an obstacle (keep out); "inside": an enclosure (keep in)
+    stiffness_n_per_m: float
+    damping_ns_per_m: float = 0.0
+
+    def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
+                ) -> tuple[float, float, float, float, float]:
+        """(fx, fy, penetration, nx, ny); see the module docstring."""
+        dx, dy = x - self.center_m[0], y - self.center_m[1]
+        d = math.sqrt(dx * dx + dy * dy)
+        nx, ny = (dx / d, dy / d) if d > 0.0 else (1.0, 0.0)
+        if self.side == "outside":
+            pen = self.radius_m - d
+        else:
+            pen = d - self.radius_m
+            nx, ny = -nx, -ny
+        if pen <= 0.0:
+            return 0.0, 0.0, pen, nx, ny
+        mag = _damped(self.stiffness_n_per_m * pen, self.damping_ns_per_m, vx, vy, nx, ny)
+        return mag * nx, mag * ny, pen, nx, ny
+
+
+def _edges(vertices) -> tuple[tuple[float, ...], ...]:
+    """(ax, ay, ex, ey, nx, ny, len²) per edge, counter-clockwise, n the outward unit normal."""
+    n = len(vertices)
+    area2 = sum(vertices[i][0] * vertices[(i + 1) % n][1] - vertices[(i + 1) % n][0]
+                * vertices[i][1] for i in range(n))
+    vs = list(vertices) if area2 > 0 else list(reversed(vertices))
+    out = []
+    for i in range(n):
+        ax, ay = vs[i]
+        bx, by = vs[(i + 1) % n]
+        ex, ey = bx - ax, by - ay
+        ln = math.hypot(ex, ey)
+        out.append((ax, ay, ex, ey, ey / ln, -ex / ln, ex * ex + ey * ey))
+    return tuple(out)
+
+
+def _nearest_boundary(edges, x: float, y: float) -> tuple[float, float, float]:
+    """Nearest point (qx, qy) of the polygon's boundary and its squared distance."""
+    best = (0.0, 0.0, math.inf)
+    for ax, ay, ex, ey, _nx, _ny, l2 in edges:
+        t = ((x - ax) * ex + (y - ay) * ey) / l2
+        t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+        qx, qy = ax + t * ex, ay + t * ey
+        d2 = (x - qx) ** 2 + (y - qy) ** 2
+        if d2 < best[2]:
+            best = (qx, qy, d2)
+    return best
+
+
+@dataclass(frozen=True, slots=True)
+class Polygon:
+    vertices_m: tuple[tuple[float, float], ...]  #: convex, 3..16 vertices, either winding
+    side: str  #: "outside": an obstacle; "inside": an enclosure
+    stiffness_n_per_m: float
+    damping_ns_per_m: float = 0.0
+    edges: tuple = field(default=(), compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "edges", _edges(self.vertices_m))
+
+    def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
+                ) -> tuple[float, float, float, float, float]:
+        """(fx, fy, penetration, nx, ny); see the module docstring."""
+        edges = self.edges
+        smax = -math.inf  # largest signed distance to an edge line (> 0: outside)
+        for ax, ay, _ex, _ey, nx, ny, _l2 in edges:
+            s = (x - ax) * nx + (y - ay) * ny
+            if s > smax:
+                smax = s
+        k, c = self.stiffness_n_per_m, self.damping_ns_per_m
+        if smax > 0.0:  # outside the polygon: nearest feature (edge or vertex)
+            qx, qy, d2 = _nearest_boundary(edges, x, y)
+            d = math.sqrt(d2)
+            nx, ny = (x - qx) / d, (y - qy) / d
+            if self.side == "outside":
+                return 0.0, 0.0, -d, nx, ny
+            mag = _damped(k * d, c, vx, vy, -nx, -ny)
+            return -mag * nx, -mag * ny, d, -nx, -ny
+        phi = -smax  # depth below the nearest edge line (>= 0)
+        if self.side == "inside":
+            return 0.0, 0.0, -phi, *_nearest_normal(edges, x, y, inward=True)
+        if phi == 0.0:
+            nx, ny = _nearest_normal(edges, x, y, inward=False)
+            return 0.0, 0.0, 0.0, nx, ny
+        wsum = ux = uy = 0.0
+        for ax, ay, _ex, _ey, nx, ny, _l2 in edges:
+            w = 2.0 + ((x - ax) * nx + (y - ay) * ny) / phi  # 2 − d_i/φ
+            if w > 0.0:
+                wsum += w
+                ux += w * nx
+                uy += w * ny
+        ux /= wsum
+        uy /= wsum
+        un = math.sqrt(ux * ux + uy * uy)
+        if un > 1e-12:
+            nx, ny = ux / un, uy / un
+        else:
+            nx, ny = _nearest_normal(edges, x, y, inward=False)
+        mag = _damped(k * phi, c, vx, vy, nx, ny)
+        return mag * ux, mag * uy, phi, nx, ny
+
+
+def _nearest_normal(edges, x: float, y: float, inward: bool) -> tuple[float, float]:
+    """The normal of the edge whose line is nearest (inside the polygon)."""
+    smax, best = -math.inf, (1.0, 0.0)
+    for ax, ay, _ex, _ey, nx, ny, _l2 in edges:
+        s = (x - ax) * nx + (y - ay) * ny
+        if s > smax:
+            smax, best = s, (nx, ny)
+    return (-best[0], -best[1]) if inward else best
+
+
+@dataclass(frozen=True, slots=True)
+class Guide:
+    path: Polyline | Arc
+    band_m: float  #: half-width of the tolerance band (F_d = 0 inside it)
+    stiffness_n_per_m: float
+    damping_ns_per_m: float = 0.0
+
+    def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
+                ) -> tuple[float, float, float, float, float]:
+        """(fx, fy, penetration, nx, ny): pen = distance beyond the band; n toward the path."""
+        q = nearest(self.path, x, y)
+        d = q.dist_m
+        pen = d - self.band_m
+        if d > 0.0:
+            nx, ny = (q.px_m - x) / d, (q.py_m - y) / d
+        else:
+            nx, ny = -q.ty, q.tx
+        if pen <= 0.0:
+            return 0.0, 0.0, pen, nx, ny
+        mag = _damped(self.stiffness_n_per_m * pen, self.damping_ns_per_m, vx, vy, nx, ny)
+        return mag * nx, mag * ny, pen, nx, ny
+
+
+Shape = Circle | Polygon | Guide
+
+
+# ---------------------------------------------------------------- the experiment document
+
+def path_doc(p: Polyline | Arc) -> dict[str, Any]:
+    if isinstance(p, Arc):
+        return {"kind": "arc", "center_m": list(p.center_m), "radius_m": p.radius_m,
+                "start_rad": p.start_rad, "end_rad": p.end_rad}
+    return {"kind": "polyline", "points_m": [list(q) for q in p.points_m]}
+
+
+def shape_doc(s: Shape) -> dict[str, Any]:
+    """The document form of a primitive (what :func:`parse_shape` reads back)."""
+    tail = {"stiffness_n_per_m": s.stiffness_n_per_m, "damping_ns_per_m": s.damping_ns_per_m}
+    if isinstance(s, Circle):
+        return {"kind": "circle", "center_m": list(s.center_m), "radius_m": s.radius_m,
+                "side": s.side, **tail}
+    if isinstance(s, Polygon):
+        return {"kind": "polygon", "vertices_m": [list(v) for v in s.vertices_m],
+                "side": s.side, **tail}
+    return {"kind": "guide", "path": path_doc(s.path), "band_m": s.band_m, **tail}
+
+
+def _side(d: dict, path: str) -> str:
+    from .experiment import ExperimentError
+
+    side = d.get("side")
+    if side not in SIDES:
+        raise ExperimentError(f"{path}side", f"must be one of {list(SIDES)}, got {side!r}")
+    return side
+
+
+def _points(d: dict, key: str, path: str, lo_n: int, hi_n: int) -> tuple[tuple[float, float], ...]:
+    from .experiment import POSITION_RANGE_M, ExperimentError
+
+    pts = d.get(key)
+    if not isinstance(pts, list) or not lo_n <= len(pts) <= hi_n:
+        raise ExperimentError(f"{path}{key}", f"need a list of {lo_n} to {hi_n} points [x, y] m,"
+                              f" got {pts!r}"[:300])
+    return tuple(_point(p, f"{path}{key}[{i}]", POSITION_RANGE_M) for i, p in enumerate(pts))
+
+
+def _point(p: Any, field_path: str, rng) -> tuple[float, float]:
+    from .experiment import ExperimentError
+
+    ok = (isinstance(p, list | tuple) and len(p) == 2 and all(
+        not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
+        and rng[0] <= v <= rng[1] for v in p))
+    if not ok:
+        raise ExperimentError(field_path, f"need [x, y] with finite entries in "
+                              f"[{rng[0]:g}, {rng[1]:g}] m, got {p!r}")
+    return float(p[0]), float(p[1])
+
+
+def _check_convex(vs, field_path: str) -> None:
+    from .experiment import ExperimentError
+
+    n = len(vs)
+    turning = 0.0
+    sign = 0.0
+    for i in range(n):
+        (ax, ay), (bx, by), (cx, cy) = vs[i], vs[(i + 1) % n], vs[(i + 2) % n]
+        e1x, e1y, e2x, e2y = bx - ax, by - ay, cx - bx, cy - by
+        if math.hypot(e1x, e1y) < 1e-6:
+            raise ExperimentError(f"{field_path}[{(i + 1) % n}]",
+                                  "repeats the previous vertex (need distinct vertices)")
+        cross = e1x * e2y - e1y * e2x
+        if abs(cross) < 1e-12 or (sign and cross * sign < 0):
+            raise ExperimentError(field_path, "must be a strictly convex polygon (every turn the"
+                                  f" same way, no three vertices in a line); vertex {(i + 1) % n}"
+                                  " breaks it")
+        sign = sign or cross
+        turning += math.atan2(cross, e1x * e2x + e1y * e2y)
+    if abs(abs(turning) - TWO_PI) > 1e-6:
+        raise ExperimentError(field_path, "must be a simple convex polygon (it winds "
+                              f"{abs(turning) / TWO_PI:.0f} times)")
+
+
+def parse_path(d: Any, path: str) -> Polyline | Arc:
+    from .experiment import POSITION_RANGE_M, ExperimentError, _num, _only
+
+    if not isinstance(d, dict) or d.get("kind") not in PATH_KINDS:
+        kind = d.get("kind") if isinstance(d, dict) else d
+        raise ExperimentError(f"{path}kind", f"must be one of {list(PATH_KINDS)}, got {kind!r}")
+    if d["kind"] == "polyline":
+        d = _only(d, {"kind", "points_m"}, path)
+        pts = _points(d, "points_m", path, 2, MAX_PATH_POINTS)
+        for i in range(1, len(pts)):
+            if math.dist(pts[i - 1], pts[i]) < 1e-6:
+                raise ExperimentError(f"{path}points_m[{i}]", "repeats the previous point "
+                                      "(consecutive points must be distinct)")
+        return Polyline(pts)
+    d = _only(d, {"kind", "center_m", "radius_m", "start_rad", "end_rad"}, path)
+    c = _point(d.get("center_m"), f"{path}center_m", POSITION_RANGE_M)
+    r = _num(d, "radius_m", path, *RADIUS_RANGE_M, "m")
+    a = _num(d, "start_rad", path, *ANGLE_RANGE_RAD, "rad")
+    b = _num(d, "end_rad", path, *ANGLE_RANGE_RAD, "rad")
+    if not 0.0 < abs(b - a) <= TWO_PI + 1e-12:
+        raise ExperimentError(f"{path}end_rad", f"|end_rad − start_rad| must be in (0, 2π] rad,"
+                              f" got {abs(b - a):g}")
+    return Arc(c, r, a, b)
+
+
+def parse_shape(d: Any, path: str = "shape.") -> Shape:
+    """One primitive of the ``shapes`` list (see docs/experiment.md); errors name the field."""
+    from .experiment import (
+        POSITION_RANGE_M,
+        STIFFNESS_RANGE_N_PER_M,
+        ExperimentError,
+        _num,
+        _only,
+    )
+
+    if not isinstance(d, dict):
+        raise ExperimentError(path.rstrip(".") or "shape", "must be an object")
+    kind = d.get("kind")
+    if kind not in SHAPE_KINDS:
+        raise ExperimentError(f"{path}kind", f"must be one of {list(SHAPE_KINDS)}, got {kind!r}")
+    common = {"kind", "id", "stiffness_n_per_m", "damping_ns_per_m"}
+    keys = {"circle": {"center_m", "radius_m", "side"}, "polygon": {"vertices_m", "side"},
+            "guide": {"path", "band_m"}}[kind]
+    d = _only(d, common | keys, path)
+    k = _num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M, "N/m")
+    c = _num(d, "damping_ns_per_m", path, *DAMPING_RANGE_NS_PER_M, "N·s/m", default=0.0)
+    if kind == "circle":
+        return Circle(_point(d.get("center_m"), f"{path}center_m", POSITION_RANGE_M),
+                      _num(d, "radius_m", path, *RADIUS_RANGE_M, "m"), _side(d, path), k, c)
+    if kind == "polygon":
+        vs = _points(d, "vertices_m", path, 3, MAX_POLYGON_VERTICES)
+        _check_convex(vs, f"{path}vertices_m")
+        return Polygon(vs, _side(d, path), k, c)
+    if "path" not in d:
+        raise ExperimentError(f"{path}path", 'missing; need {"kind": "polyline" | "arc", ...}')
+    return Guide(parse_path(d["path"], f"{path}path."),
+                 _num(d, "band_m", path, *BAND_RANGE_M, "m", default=0.0), k, c)
