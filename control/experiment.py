@@ -71,7 +71,7 @@ ACCURACY_PRESETS: dict[str, dict[str, Any]] = {
                   "velocity_filter": "lowpass:150"},
 }
 FIDELITY_LEVELS = ("kinematic", "rigid")
-SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall")
+SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall", "follow_path")
 
 CONTROL_RATE_RANGE_HZ = (50.0, 5000.0)
 DURATION_RANGE_S = (0.0, 24 * 3600.0)
@@ -179,11 +179,22 @@ class Segment:
     direction: tuple[float, float] | None = None
     speed_m_per_s: float | None = None
     press_n: tuple[float, float] = (0.0, 0.0)
+    path: Any = None  #: follow_path: a control.guide Polyline or Arc
+    press_in_n: float = 0.0  #: circle: press toward the centre (< 0: outward) [N]
+    press_left_n: float = 0.0  #: follow_path: press to the left of the direction of travel [N]
+
+    def length_m(self) -> float:
+        """Distance the target runs in a circle or follow_path segment."""
+        if self.kind == "circle":
+            return abs(self.turns) * 2 * math.pi * self.radius_m
+        from .guide import length_m
+
+        return length_m(self.path)
 
 
 def parse_segment(d: Any, path: str) -> Segment:
     d = _only(d, {"kind", "duration_s", "to_m", "center_m", "radius_m", "turns", "direction",
-                  "speed_m_per_s", "press_n"}, path)
+                  "speed_m_per_s", "press_n", "press_in_n", "press_left_n", "path"}, path)
     kind = d.get("kind")
     if kind not in SEGMENT_KINDS:
         raise ExperimentError(f"{path}kind", f"must be one of {list(SEGMENT_KINDS)}, got {kind!r}")
@@ -204,7 +215,20 @@ def parse_segment(d: Any, path: str) -> Segment:
         r = _num(d, "radius_m", path, 1e-4, 1.0, "m")
         return Segment(kind, center_m=_vec(d, "center_m", path, *POSITION_RANGE_M, "m"), radius_m=r,
                        turns=_num(d, "turns", path, -100.0, 100.0, "", default=1.0),
-                       speed_m_per_s=speed, press_n=press)
+                       speed_m_per_s=speed, press_n=press,
+                       press_in_n=_num(d, "press_in_n", path, *FORCE_RANGE_N, "N", default=0.0))
+    if kind == "follow_path":
+        from .shapes import parse_path
+
+        speed = _num(d, "speed_m_per_s", path, *SPEED_RANGE_M_PER_S, "m/s")
+        if speed <= 0:
+            raise ExperimentError(f"{path}speed_m_per_s", "must be > 0 m/s for follow_path")
+        if "path" not in d:
+            raise ExperimentError(f"{path}path", 'missing; need {"kind": "polyline" | "arc", ...}')
+        return Segment(kind, path=parse_path(d["path"], f"{path}path."), speed_m_per_s=speed,
+                       press_n=press,
+                       press_left_n=_num(d, "press_left_n", path, *FORCE_RANGE_N, "N",
+                                         default=0.0))
     # follow_wall: move along `direction` at `speed` for `duration_s`, pressing with press_n
     direction = _vec(d, "direction", path, -1e6, 1e6, "", nonzero=True)
     norm = math.hypot(*direction)
@@ -232,7 +256,10 @@ class HandScript:
                 t += math.dist(pos, s.to_m) / s.speed_m_per_s
                 pos = s.to_m
             elif s.kind == "circle":
-                t += abs(s.turns) * 2 * math.pi * s.radius_m / s.speed_m_per_s
+                t += s.length_m() / s.speed_m_per_s
+            elif s.kind == "follow_path":
+                t += s.length_m() / s.speed_m_per_s
+                pos = _path_end(s.path)
             elif s.kind == "follow_wall":
                 t += s.duration_s
                 pos = (pos[0] + s.direction[0] * s.speed_m_per_s * s.duration_s,
@@ -256,7 +283,10 @@ class HandScript:
                 d = math.dist(pos, s.to_m) / s.speed_m_per_s
                 pos = s.to_m
             elif s.kind == "circle":
-                d = abs(s.turns) * 2 * math.pi * s.radius_m / s.speed_m_per_s
+                d = s.length_m() / s.speed_m_per_s
+            elif s.kind == "follow_path":
+                d = s.length_m() / s.speed_m_per_s
+                pos = _path_end(s.path)
             elif s.kind == "follow_wall":
                 d = s.duration_s
                 pos = (pos[0] + s.direction[0] * s.speed_m_per_s * s.duration_s,
@@ -268,6 +298,12 @@ class HandScript:
                 out.append((t, t + d))
             t += d
         return tuple(out)
+
+
+def _path_end(p) -> tuple[float, float]:
+    from .guide import length_m, point_at
+
+    return point_at(p, length_m(p))
 
 
 def parse_hand(d: Any, path: str = "hand.") -> HandScript:
@@ -336,10 +372,14 @@ class Experiment:
         return self.walls + self.shapes
 
     def to_dict(self) -> dict[str, Any]:
-        from .shapes import shape_doc
+        from .shapes import path_doc, shape_doc
 
         d = asdict(self)
         d["shapes"] = [shape_doc(s) for s in self.shapes]
+        if self.hand is not None:
+            for seg, sd in zip(self.hand.segments, d["hand"]["segments"], strict=True):
+                if seg.path is not None:
+                    sd["path"] = path_doc(seg.path)
         return d
 
 

@@ -70,6 +70,7 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
     telemetry_record,
     wall_to_dict,
 )
+from .shapes import shape_doc
 
 S = State
 _F_WATCHDOG = int(FaultBits.WATCHDOG)
@@ -242,6 +243,8 @@ class ControlLoop:
         self.fault: str | None = None
         self.fault_log: deque = deque(maxlen=100)  # (wall time, state, reason)
         self.walls: tuple[Wall, ...] = tuple(walls)
+        self.shapes: tuple = ()  #: circles, polygons, guides (control/shapes.py)
+        self.scene: tuple = self.walls  #: walls + shapes, what each cycle renders
         self.realtime: dict[str, Any] = {"requested": False}
         self.run: ExperimentRun | None = None
         self.last_summary: dict | None = None
@@ -327,7 +330,8 @@ class ControlLoop:
         """Ask the loop for a transition or a change; returns once the loop has handled it.
 
         Names: arm, disarm, start (experiment_id, Experiment), stop, reset, estop,
-        set_walls (tuple of Wall). Raises :class:`LoopRefused` if the state does not allow it.
+        set_walls (tuple of Wall), set_shapes (tuple of shapes). Raises :class:`LoopRefused`
+        if the state does not allow it.
         """
         if not self.alive:
             raise LoopRefused("the control loop is not running")
@@ -470,6 +474,7 @@ class ControlLoop:
             "reset_blocker": self.reset_blocker() if self.state is S.FAULTED else None,
             "experiment": exp,
             "walls": [wall_to_dict(w) for w in self.walls],
+            "shapes": [shape_doc(s) for s in self.shapes],
             "realtime": rt,
             "faults": list(self.fault_log)[-10:],
         }
@@ -656,6 +661,11 @@ class ControlLoop:
                 r.finish()
             elif name == "set_walls":
                 self.walls = tuple(r.args[0])
+                self.scene = self.walls + self.shapes
+                r.finish()
+            elif name == "set_shapes":
+                self.shapes = tuple(r.args[0])
+                self.scene = self.walls + self.shapes
                 r.finish()
             elif name == "reset":
                 if self.state is not S.FAULTED:
@@ -722,6 +732,8 @@ class ControlLoop:
         """``numerics``: what the bench resolved for this run (plant step, integrator, fidelity
         and their sources), recorded in the metadata and the summary."""
         self.walls = tuple(exp.walls)
+        self.shapes = tuple(exp.shapes)
+        self.scene = self.walls + self.shapes
         self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
         vf = self.cfg.velocity_filter
         if exp.velocity_filter is not None:
@@ -921,7 +933,7 @@ class ControlLoop:
             omega = est.velocity
         else:
             omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
-        result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n)
+        result = compute_cycle(self.cycle_cfg, self.scene, frame.theta_b_rad, omega, frame.force_n)
         self.last_result = result
         # the next command
         st = self.state

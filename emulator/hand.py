@@ -7,7 +7,11 @@ to ``to_m`` at ``speed_m_per_s``, ``circle`` runs ``turns`` turns (counter-clock
 around ``center_m`` starting at the polar angle of the current target (the target is put on
 the circle first, so a script should start on it), ``follow_wall`` moves it along
 ``direction`` for ``duration_s`` while pressing (as in the paper's Sec. 8: press along +x,
-move along -y). After the last segment the target holds still and the press is released.
+move along -y), ``follow_path`` runs along a polyline or arc (the target is put on the path's
+start first) at ``speed_m_per_s``. A circle's ``press_in_n`` presses toward its centre (tracing
+around an obstacle), a follow_path's ``press_left_n`` to the left of the direction of travel;
+both add to ``press_n``. After the last segment the target holds still and the press is
+released.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import math
 from dataclasses import dataclass
 
 from brakebench.control.experiment import HandScript
+from brakebench.control.guide import length_m, point_at, point_tangent_at
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,6 +39,9 @@ class _Piece:
     phi0: float
     w: float
     press: tuple[float, float]
+    path: object = None  # follow_path: the path and its speed
+    speed: float = 0.0
+    side_n: float = 0.0  # circle: press toward the centre; follow_path: to the left
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,16 +81,23 @@ class HandTrajectory:
                 x, y = x + vx * d, y + vy * d
                 if s.kind == "line":
                     x, y = s.to_m
-            else:  # circle
+            elif s.kind == "circle":
                 cx, cy = s.center_m
                 r = s.radius_m
                 phi0 = math.atan2(y - cy, x - cx) if (x, y) != (cx, cy) else 0.0
                 turns = s.turns
                 d = abs(turns) * 2.0 * math.pi * r / s.speed_m_per_s
                 w = math.copysign(s.speed_m_per_s / r, turns)
-                pieces.append(_Piece(t, t + d, "circle", x, y, 0, 0, cx, cy, r, phi0, w, press))
+                pieces.append(_Piece(t, t + d, "circle", x, y, 0, 0, cx, cy, r, phi0, w, press,
+                                     side_n=s.press_in_n))
                 phi1 = phi0 + w * d
                 x, y = cx + r * math.cos(phi1), cy + r * math.sin(phi1)
+            elif s.kind == "follow_path":
+                d = length_m(s.path) / s.speed_m_per_s
+                x, y = point_at(s.path, 0.0)
+                pieces.append(_Piece(t, t + d, "path", x, y, 0, 0, 0, 0, 0, 0, 0, press,
+                                     path=s.path, speed=s.speed_m_per_s, side_n=s.press_left_n))
+                x, y = point_at(s.path, length_m(s.path))
             t += d
         self._pieces = tuple(pieces)
         self._starts = [p.t0 for p in pieces]
@@ -103,9 +118,14 @@ class HandTrajectory:
             return HandTarget(p.x0, p.y0, 0.0, 0.0, p.press)
         if p.kind == "line":
             return HandTarget(p.x0 + p.vx * tau, p.y0 + p.vy * tau, p.vx, p.vy, p.press)
+        if p.kind == "path":
+            x, y, tx, ty = point_tangent_at(p.path, p.speed * tau)
+            press = (p.press[0] - p.side_n * ty, p.press[1] + p.side_n * tx)
+            return HandTarget(x, y, p.speed * tx, p.speed * ty, press)
         phi = p.phi0 + p.w * tau
         c, s = math.cos(phi), math.sin(phi)
-        return HandTarget(p.cx + p.r * c, p.cy + p.r * s, -p.r * p.w * s, p.r * p.w * c, p.press)
+        press = (p.press[0] - p.side_n * c, p.press[1] - p.side_n * s) if p.side_n else p.press
+        return HandTarget(p.cx + p.r * c, p.cy + p.r * s, -p.r * p.w * s, p.r * p.w * c, press)
 
 
 def hand_force(

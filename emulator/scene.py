@@ -2,9 +2,9 @@
 
 A script file is either a whole experiment document (:mod:`brakebench.control.experiment`) or just
 its ``hand`` object (recognised by its ``start_m`` key). The scene enables only what it needs:
-when the document gives no ``fidelity``, a scene with walls gets ``rigid`` (brakes must be able
-to stop the handle) and one without walls ``kinematic`` (the handle just follows the hand,
-enough for FME maps and UI demos).
+when the document gives no ``fidelity``, a scene with walls or shapes gets ``rigid`` (brakes
+must be able to stop the handle) and one without either ``kinematic`` (the handle just follows
+the hand, enough for FME maps and UI demos).
 """
 
 from __future__ import annotations
@@ -32,6 +32,7 @@ class Scene:
     seed: int = 0
     design: str | dict | None = None
     control_rate_hz: float | None = None
+    shapes: tuple = ()  #: circles, polygons, guides (they need ``rigid`` as walls do)
 
 
 def scene_from_dict(doc: Any) -> Scene:
@@ -47,6 +48,7 @@ def scene_from_dict(doc: Any) -> Scene:
         seed=exp.seed,
         design=exp.design,
         control_rate_hz=exp.control_rate_hz,
+        shapes=exp.shapes,
     )
 
 

@@ -94,9 +94,11 @@ def build_rig(
         if fidelity is None
         else (fidelity if isinstance(fidelity, Fidelity) else parse_fidelity(fidelity))
     )
-    check_fidelity(fid, scene.walls)  # an override may not drop below what the scene needs
+    # an override may not drop below what the scene needs
+    check_fidelity(fid, scene.walls + scene.shapes)
     if seed is not None:
-        scene = Scene(scene.hand, fid, scene.walls, seed, scene.design, scene.control_rate_hz)
+        scene = Scene(scene.hand, fid, scene.walls, seed, scene.design, scene.control_rate_hz,
+                      scene.shapes)
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator: must be one of {list(INTEGRATORS)}, got {integrator!r}")
     opts = RigOptions(

@@ -39,10 +39,12 @@ from brakebench.control.cycle import CycleConfig
 from brakebench.control.design import Design, design_from_dict, load_design
 from brakebench.control.estimator import VelocityFilter, parse_velocity_filter
 from brakebench.control.experiment import (
+    MAX_PRIMITIVES,
     ExperimentError,
     Fidelity,
     check_fidelity,
     parse_experiment,
+    parse_shapes,
     parse_wall,
 )
 from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
@@ -463,9 +465,19 @@ class Bench:
         if not isinstance(walls, list):
             raise ExperimentError("walls", "need a list of wall objects")
         parsed = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+        if len(parsed) + len(self.loop.shapes) > MAX_PRIMITIVES:
+            raise ExperimentError("walls", f"at most {MAX_PRIMITIVES} primitives per scene "
+                                  f"counting shapes ({len(self.loop.shapes)} shapes set)")
         if parsed and self.rig == "emulator":
             check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), parsed)
         self._loop_request("set_walls", parsed)
+
+    def rq_set_shapes(self, shapes: list) -> None:
+        """The scene's circles, polygons and guides (the ``shapes`` list of an experiment)."""
+        parsed = parse_shapes(shapes, len(self.loop.walls))
+        if parsed and self.rig == "emulator":
+            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), parsed)
+        self._loop_request("set_shapes", parsed)
 
     def rq_set_controller(self, name: str) -> None:
         CycleConfig(self.design, name)  # validates
@@ -509,7 +521,7 @@ class Bench:
                                           f"{self.plant_numerics.get(key)!r}; this experiment "
                                           f"needs {want[key]!r} (give it a hand script, or "
                                           "restart the bench with that setting)")
-            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), exp.walls)
+            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), exp.scene)
         if self.rig != "fake":
             # every path waits for the link: a fresh emulator (the scene the bench started
             # with) or a rig that has just reconnected may not have delivered samples yet

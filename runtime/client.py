@@ -188,6 +188,10 @@ class BenchClient:
     def set_walls(self, walls: list[dict]) -> None:
         self._call("set_walls", list(walls))
 
+    def set_shapes(self, shapes: list[dict]) -> None:
+        """Circles, polygons and guides of the live scene (the experiment document's form)."""
+        self._call("set_shapes", list(shapes))
+
     def start_experiment(self, experiment_id: str, doc: dict) -> None:
         self._call("start_experiment", experiment_id, doc)
 

@@ -102,3 +102,29 @@ def test_serve_help_names_the_emulator_modes(capsys):
     assert "--emulator-mode {realtime,lockstep}" in out
     assert "lockstep" in out.split("--emulator-mode {realtime,lockstep}", 1)[1]
     assert "shared or loaded computer" in out
+
+
+def test_run_circle_guide_example_in_lockstep(tmp_path, capsys):
+    """The shapes example runs at 1 kHz in the lockstep emulator; shapes are logged."""
+    doc = json.loads((EXAMPLE.parent / "circle_guide.json").read_text())
+    doc["hand"]["segments"] = doc["hand"]["segments"][:2]  # the guide, once round
+    p = tmp_path / "cg.json"
+    p.write_text(json.dumps(doc))
+    rc = main(["run", str(p), "--data-dir", str(tmp_path / "data"), "--summary-json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    s = json.loads(out)
+    assert s["status"] == "completed" and s["mode"] == "lockstep"
+    table = pq.read_table(Path(s["log_path"]) / "telemetry.parquet").to_pandas()
+    assert len(table) >= s["cycles"] > 3000
+    meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
+    assert [sh["kind"] for sh in meta["experiment"]["shapes"]] == ["circle", "guide"]
+    assert meta["experiment"]["hand"]["segments"][1]["path"]["kind"] == "arc"
+    # the hand presses toward the obstacle: the handle reaches it, and F_d pushes it out
+    import numpy as np
+
+    r = np.hypot(table["x_m"] - 0.32, table["y_m"] - 0.05)
+    fd_out = (table["fdx_n"] * (table["x_m"] - 0.32) + table["fdy_n"] * (table["y_m"] - 0.05))
+    touching = r < 0.02
+    assert touching.any() and (fd_out[touching] > 0).all()
+    assert r.min() > 0.02 - 0.005  # held out of the obstacle within 5 mm

@@ -112,3 +112,22 @@ def test_estop_does_not_wait_behind_a_call_in_progress(client):
     assert s["state"] == "faulted" and "e-stop" in s["fault"]
     client.reset_fault()
     assert client.status()["state"] == "idle"
+
+
+def test_set_shapes_beside_walls(client):
+    circle = {"kind": "circle", "center_m": [0.32, 0.05], "radius_m": 0.02, "side": "outside",
+              "stiffness_n_per_m": 1e5}
+    client.set_walls([WALL])
+    client.set_shapes([circle])
+    s = client.status()
+    assert s["shapes"] == [{**circle, "damping_ns_per_m": 0.0}] and len(s["walls"]) == 1
+    with pytest.raises(ValueError, match=r"shapes\[0\]\.radius_m"):
+        client.set_shapes([{**circle, "radius_m": -1}])
+    with pytest.raises(ValueError, match="16 primitives"):
+        client.set_shapes([circle] * 16)  # 16 shapes + 1 wall
+    with pytest.raises(ValueError, match="16 primitives"):
+        client.set_walls([WALL] * 16)  # 16 walls + 1 shape
+    assert client.status()["shapes"][0]["radius_m"] == 0.02  # refused: the scene is unchanged
+    client.set_shapes([])
+    client.set_walls([])
+    assert client.status()["shapes"] == []
