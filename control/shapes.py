@@ -15,13 +15,20 @@ contact normal n, the direction F_d pushes (unit):
   nearly as near as the nearest: w_i = max(0, 2 − d_i/φ), u = Σ w_i n_i / Σ w_i,
   F_d = k φ u. Far from a vertex only the nearest edge has weight (F_d = k φ n_edge, a wall);
   crossing the bisector of a vertex the direction turns continuously instead of flipping from
-  one edge normal to the other, so F_d has no jump anywhere inside (|F_d| ≤ k φ).
+  one edge normal to the other, so F_d has no jump anywhere inside (|F_d| ≤ k φ). Deep inside,
+  where three edges or more are about as near (a small polygon's centre), their normals may
+  cancel and F_d weakens; at the centre of a regular polygon it vanishes, as a circle's
+  normal is undefined at its centre.
 * :class:`Guide` (a virtual fixture along a :mod:`brakebench.control.guide` path): with d the
   distance to the nearest path point q and w the band half-width, pen = d − w; outside the band
   F_d = k (d − w) (q − p)/d pulls back to the band edge. F_d is continuous where the nearest path
   point is (the band edge, the outer side of a polyline vertex); on the inner bisector of a
   polyline vertex, or at an arc's centre, beyond the band, two path points are equally near and
   the direction of F_d flips.
+
+Out of contact the penetration is minus the distance to the surface (or band edge), except
+that a polygon obstacle farther away than its bounding circle reports minus the distance to
+that circle (cheaper; still ≤ 0).
 
 A damping ``c`` adds −c (v·n) along n, clipped so that no primitive pulls the handle in (as for
 walls). Plain floats; every method runs once per primitive per control cycle.
@@ -94,19 +101,6 @@ def _edges(vertices) -> tuple[tuple[float, ...], ...]:
     return tuple(out)
 
 
-def _nearest_boundary(edges, x: float, y: float) -> tuple[float, float, float]:
-    """Nearest point (qx, qy) of the polygon's boundary and its squared distance."""
-    best = (0.0, 0.0, math.inf)
-    for ax, ay, ex, ey, _nx, _ny, l2 in edges:
-        t = ((x - ax) * ex + (y - ay) * ey) / l2
-        t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-        qx, qy = ax + t * ex, ay + t * ey
-        d2 = (x - qx) ** 2 + (y - qy) ** 2
-        if d2 < best[2]:
-            best = (qx, qy, d2)
-    return best
-
-
 @dataclass(frozen=True, slots=True)
 class Polygon:
     vertices_m: tuple[tuple[float, float], ...]  #: convex, 3..16 vertices, either winding
@@ -114,30 +108,55 @@ class Polygon:
     stiffness_n_per_m: float
     damping_ns_per_m: float = 0.0
     edges: tuple = field(default=(), compare=False, repr=False)
+    bound: tuple = field(default=(), compare=False, repr=False)  #: centroid and circumradius
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "edges", _edges(self.vertices_m))
+        n = len(self.vertices_m)
+        cx = sum(v[0] for v in self.vertices_m) / n
+        cy = sum(v[1] for v in self.vertices_m) / n
+        r = max(math.hypot(v[0] - cx, v[1] - cy) for v in self.vertices_m)
+        object.__setattr__(self, "bound", (cx, cy, r))
 
     def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
                 ) -> tuple[float, float, float, float, float]:
         """(fx, fy, penetration, nx, ny); see the module docstring."""
-        edges = self.edges
-        smax = -math.inf  # largest signed distance to an edge line (> 0: outside)
-        for ax, ay, _ex, _ey, nx, ny, _l2 in edges:
-            s = (x - ax) * nx + (y - ay) * ny
+        obstacle = self.side == "outside"
+        if obstacle:  # far from an obstacle: its bounding circle decides, cheaply
+            bx, by, br = self.bound
+            dx, dy = x - bx, y - by
+            d = math.sqrt(dx * dx + dy * dy)
+            if d > br:
+                return 0.0, 0.0, br - d, dx / d, dy / d
+        # one pass: the largest signed distance to an edge line (> 0: outside the polygon) and,
+        # over the edges whose outer side the handle is on, the nearest boundary point (the
+        # projection on a convex polygon lies on such an edge, or at one of its end points)
+        smax = -math.inf
+        qx = qy = 0.0
+        d2 = math.inf
+        for ax, ay, ex, ey, nx, ny, l2 in self.edges:
+            rx, ry = x - ax, y - ay
+            s = rx * nx + ry * ny
             if s > smax:
                 smax = s
+            if s >= 0.0:
+                t = (rx * ex + ry * ey) / l2
+                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+                px, py = ax + t * ex, ay + t * ey
+                e2 = (x - px) * (x - px) + (y - py) * (y - py)
+                if e2 < d2:
+                    qx, qy, d2 = px, py, e2
         k, c = self.stiffness_n_per_m, self.damping_ns_per_m
         if smax > 0.0:  # outside the polygon: nearest feature (edge or vertex)
-            qx, qy, d2 = _nearest_boundary(edges, x, y)
             d = math.sqrt(d2)
             nx, ny = (x - qx) / d, (y - qy) / d
-            if self.side == "outside":
+            if obstacle:
                 return 0.0, 0.0, -d, nx, ny
             mag = _damped(k * d, c, vx, vy, -nx, -ny)
             return -mag * nx, -mag * ny, d, -nx, -ny
+        edges = self.edges
         phi = -smax  # depth below the nearest edge line (>= 0)
-        if self.side == "inside":
+        if not obstacle:
             return 0.0, 0.0, -phi, *_nearest_normal(edges, x, y, inward=True)
         if phi == 0.0:
             nx, ny = _nearest_normal(edges, x, y, inward=False)
@@ -177,15 +196,44 @@ class Guide:
     stiffness_n_per_m: float
     damping_ns_per_m: float = 0.0
 
+    segments: tuple = field(default=(), compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if isinstance(self.path, Polyline):
+            pts = self.path.points_m
+            segs = []
+            for (ax, ay), (bx, by) in zip(pts, pts[1:], strict=False):
+                ex, ey = bx - ax, by - ay
+                segs.append((ax, ay, ex, ey, 1.0 / (ex * ex + ey * ey)))
+            object.__setattr__(self, "segments", tuple(segs))
+
+    def _nearest_point(self, x: float, y: float) -> tuple[float, float, float, float]:
+        """(qx, qy, distance, segment index or −1 for an arc): guide.nearest's point, cheaper
+        (precomputed segments; ties: the later segment, as guide.nearest)."""
+        if not self.segments:
+            q = nearest(self.path, x, y)
+            return q.px_m, q.py_m, q.dist_m, -1
+        best = math.inf
+        qx = qy = 0.0
+        i_best = 0
+        for i, (ax, ay, ex, ey, inv) in enumerate(self.segments):
+            t = ((x - ax) * ex + (y - ay) * ey) * inv
+            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
+            px, py = ax + t * ex, ay + t * ey
+            d2 = (x - px) * (x - px) + (y - py) * (y - py)
+            if d2 <= best:
+                best, qx, qy, i_best = d2, px, py, i
+        return qx, qy, math.sqrt(best), i_best
+
     def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
                 ) -> tuple[float, float, float, float, float]:
         """(fx, fy, penetration, nx, ny): pen = distance beyond the band; n toward the path."""
-        q = nearest(self.path, x, y)
-        d = q.dist_m
+        qx, qy, d, _i = self._nearest_point(x, y)
         pen = d - self.band_m
         if d > 0.0:
-            nx, ny = (q.px_m - x) / d, (q.py_m - y) / d
+            nx, ny = (qx - x) / d, (qy - y) / d
         else:
+            q = nearest(self.path, x, y)
             nx, ny = -q.ty, q.tx
         if pen <= 0.0:
             return 0.0, 0.0, pen, nx, ny

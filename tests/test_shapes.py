@@ -95,6 +95,8 @@ def test_zero_outside_contact_and_nonzero_inside(s, p):
     if pen <= 0.0:
         assert (fx, fy) == (0.0, 0.0)
     else:
+        if isinstance(s, Polygon) and s.side == "outside" and _active_edges(s, p, pen) > 2:
+            return  # deep among three edges or more, their normals may cancel (docstring)
         assert math.hypot(fx, fy) > 0.0
         # the force pushes along the contact normal it reports
         assert fx * nx + fy * ny > 0.0
@@ -111,6 +113,11 @@ def test_circle_points_out_of_an_obstacle_and_into_an_enclosure(s, p):
     radial = fx * (p[0] - s.center_m[0]) + fy * (p[1] - s.center_m[1])
     assert (radial >= 0.0) if s.side == "outside" else (radial <= 0.0)
     assert math.isclose(math.hypot(fx, fy), K * max(pen, 0.0), rel_tol=1e-9, abs_tol=1e-9)
+
+
+def _active_edges(poly, p, phi):
+    return sum(-((p[0] - ax) * nx + (p[1] - ay) * ny) < 2 * phi
+               for ax, ay, _, _, nx, ny, _ in poly.edges)
 
 
 def _inside(poly, p):
@@ -163,12 +170,21 @@ def test_guide_pulls_back_to_the_band(s, p):
     fx, fy, pen, _, _ = s.contact(*p)
     nr = nearest(s.path, *p)
     assert math.isclose(pen, nr.dist_m - s.band_m, abs_tol=1e-15)
-    if pen > 0:
+    if pen > 1e-12:  # (on the path itself the direction is rounding)
         assert math.isclose(math.hypot(fx, fy), K * pen, rel_tol=1e-9)
         assert fx * (nr.px_m - p[0]) + fy * (nr.py_m - p[1]) > 0.0  # toward the path
         # the handle pulled by F_d/k lands on the band edge
         land = (p[0] + fx / K, p[1] + fy / K)
         assert math.isclose(_dist(land, (nr.px_m, nr.py_m)), s.band_m, abs_tol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(s=guides(), p=point)
+def test_guide_fast_nearest_is_guide_nearest(s, p):
+    qx, qy, d, _ = s._nearest_point(*p)
+    nr = nearest(s.path, *p)
+    assert (qx, qy) == (nr.px_m, nr.py_m) or math.isclose(d, nr.dist_m, abs_tol=1e-15)
+    assert math.isclose(d, nr.dist_m, rel_tol=1e-12, abs_tol=1e-15)
 
 
 # ------------------------------------------------------------------ continuity
