@@ -330,7 +330,8 @@ class ControlLoop:
         """Ask the loop for a transition or a change; returns once the loop has handled it.
 
         Names: arm, disarm, start (experiment_id, Experiment), stop, reset, estop,
-        set_walls (tuple of Wall), set_shapes (tuple of shapes). Raises :class:`LoopRefused`
+        set_walls (tuple of Wall), set_shapes (tuple of shapes), set_scene (walls, shapes).
+        Raises :class:`LoopRefused`
         if the state does not allow it.
         """
         if not self.alive:
@@ -661,6 +662,10 @@ class ControlLoop:
                 r.finish()
             elif name == "set_walls":
                 self.walls = tuple(r.args[0])
+                self.scene = self.walls + self.shapes
+                r.finish()
+            elif name == "set_scene":
+                self.walls, self.shapes = tuple(r.args[0]), tuple(r.args[1])
                 self.scene = self.walls + self.shapes
                 r.finish()
             elif name == "set_shapes":

@@ -472,6 +472,16 @@ class Bench:
             check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), parsed)
         self._loop_request("set_walls", parsed)
 
+    def rq_set_scene(self, walls: list, shapes: list) -> None:
+        """Walls and shapes at once (the service's scene): no count check against the old."""
+        if not isinstance(walls, list):
+            raise ExperimentError("walls", "need a list of wall objects")
+        pw = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+        ps = parse_shapes(shapes, len(pw))
+        if (pw or ps) and self.rig == "emulator":
+            check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), pw + ps)
+        self._loop_request("set_scene", pw, ps)
+
     def rq_set_shapes(self, shapes: list) -> None:
         """The scene's circles, polygons and guides (the ``shapes`` list of an experiment)."""
         parsed = parse_shapes(shapes, len(self.loop.walls))

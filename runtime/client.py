@@ -188,6 +188,10 @@ class BenchClient:
     def set_walls(self, walls: list[dict]) -> None:
         self._call("set_walls", list(walls))
 
+    def set_scene(self, walls: list[dict], shapes: list[dict]) -> None:
+        """Walls and shapes at once: the scene is replaced whole (at most 16 in all)."""
+        self._call("set_scene", list(walls), list(shapes))
+
     def set_shapes(self, shapes: list[dict]) -> None:
         """Circles, polygons and guides of the live scene (the experiment document's form)."""
         self._call("set_shapes", list(shapes))

@@ -2,7 +2,7 @@
 
 The ``lifespan`` resolves the token, opens the store (marking runs left ``running`` by a dead
 service as ``interrupted``), spawns the bench process through the client factory (default
-:meth:`brakebench.runtime.client.BenchClient.spawn`), pushes the saved walls, starts the queue
+:meth:`brakebench.runtime.client.BenchClient.spawn`), pushes the saved scene, starts the queue
 runner and the telemetry hub; on shutdown it stops them, and ``BenchClient.close`` releases the
 brakes, closes the logs and ends the child processes.
 """
@@ -32,7 +32,7 @@ from .config import ServiceConfig, resolve_token
 from .heavywork import HeavyGate, HeavyWork
 from .hostcheck import HostCheck, allowed_hosts
 from .readcache import ReadCache
-from .routers import analysis, bench, control, experiments, logs, telemetry, walls
+from .routers import analysis, bench, control, experiments, logs, shapes, telemetry, walls
 from .runner import QueueRunner
 from .scene import Scene
 from .store import Store
@@ -147,7 +147,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
     app.add_middleware(BodyLimit)  # 413 for bodies over 2 MiB, before parsing
     # outermost: a request for another host name (DNS rebinding) reaches nothing
     app.add_middleware(HostCheck, hosts=allowed_hosts(cfg.host))
-    for r in (bench, control, walls, experiments, logs, telemetry, analysis):
+    for r in (bench, control, walls, shapes, experiments, logs, telemetry, analysis):
         app.include_router(r.router)
 
     web = cfg.web_dir or WEB_DIR

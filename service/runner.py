@@ -1,11 +1,12 @@
 """The queue runner: one thread that starts queued experiments on the bench and records ends.
 
 For each experiment it (1) validates the stored document again against the bench as it is
-now, (2) fills in the scene's walls when the document names none, (3) checks that the log
-directory is writable and the disk has room, (4) checks the bench is idle or armed, (5) starts
-the experiment and (6) polls for the summary. Every end is written to the store with a status
-(completed, stopped, faulted with reason, cancelled). The queue does not restart by itself
-after a service restart: a run that was interrupted needs a human to look first.
+now, (2) fills in the scene's walls and shapes when the document names neither, (3) checks
+that the log directory is writable and the disk has room, (4) checks the bench is idle or
+armed, (5) starts the experiment and (6) polls for the summary. Every end is written to the
+store with a status (completed, stopped, faulted with reason, cancelled). The queue does not
+restart by itself after a service restart: a run that was interrupted needs a human to look
+first.
 """
 
 from __future__ import annotations
@@ -160,9 +161,10 @@ class QueueRunner:
         except ValueError as exc:
             self.store.finish(eid, "faulted", f"invalid when about to run: {exc}")
             return
-        # (2) the scene's walls apply when the document names none
-        if "walls" not in doc:
+        # (2) the scene's walls and shapes apply when the document names neither
+        if "walls" not in doc and "shapes" not in doc:
             doc["walls"] = self.scene.for_bench()
+            doc["shapes"] = self.scene.shapes_for_bench()
         # (3) the log must be writable, or the run faults before the brakes are ever engaged
         problem = self._disk_problem(eid)
         if problem:

@@ -1,4 +1,4 @@
-"""Validation of walls and experiment documents at the API edge.
+"""Validation of walls, shapes and experiment documents at the API edge.
 
 Builds on :mod:`brakebench.control.experiment` (which checks types, finiteness and generic ranges)
 and adds what only the service knows: the stiffness limit of the rig's profile
@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
 from brakebench.control.experiment import ExperimentError, Wall, parse_experiment, parse_wall
+from brakebench.control.guide import Polyline, length_m, point_at
 from brakebench.control.kinematics import Status, inverse_kinematics
+from brakebench.control.shapes import Circle, Polygon, Shape, parse_shape, shape_doc
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,16 +53,61 @@ def check_wall(doc: Any, limits: SceneLimits, path: str = "") -> Wall:
         raise ExperimentError(f"{path}stiffness_n_per_m",
                               f"must be in (0, {kmax:g}] N/m (the rig profile's limit), "
                               f"got {w.stiffness_n_per_m:g}")
-    pose = inverse_kinematics(limits.design, np.array([w.point_m]))
-    # non-finite, unreachable, or the fold on the base axis (reachable, but the pose is
-    # undetermined there, so no brake can display a wall through it)
-    if int(pose.status[0]) & (0b111 | Status.SERIAL_SINGULAR):
-        l1, l5 = limits.design.l_m[0], limits.design.l_m[4]
-        raise ExperimentError(f"{path}point_m",
-                              f"must lie in the workspace of design {limits.design.name!r} "
-                              f"(reachable, non-folded handle positions, |p| within about "
-                              f"[{abs(l1 - l5):.3f}, {l1 + l5:.3f}] m), got {list(w.point_m)}")
+    _check_reachable([w.point_m], f"{path}point_m", limits)
     return w
+
+
+def _check_reachable(points, field: str, limits: SceneLimits, index: bool = False) -> None:
+    pose = inverse_kinematics(limits.design, np.array(points, dtype=float))
+    for i, st in enumerate(pose.status):
+        # non-finite, unreachable, or the fold on the base axis (reachable, but the pose is
+        # undetermined there, so no brake can display a wall through it)
+        if int(st) & (0b111 | Status.SERIAL_SINGULAR):
+            l1, l5 = limits.design.l_m[0], limits.design.l_m[4]
+            raise ExperimentError(f"{field}[{i}]" if index else field,
+                                  f"must lie in the workspace of design {limits.design.name!r} "
+                                  f"(reachable, non-folded handle positions, |p| within about "
+                                  f"[{abs(l1 - l5):.3f}, {l1 + l5:.3f}] m), got "
+                                  f"{[float(v) for v in points[i]]}")
+
+
+def check_shape(doc: Any, limits: SceneLimits, path: str = "") -> Shape:
+    """A validated circle, polygon or guide (:mod:`brakebench.control.shapes`) for this rig:
+    stiffness within the profile's limit, and the points the handle must reach in the
+    workspace (a circle's centre, a polygon's vertex centroid, a guide's points or an arc's
+    end points)."""
+    sh = parse_shape(doc, path)
+    kmax = limits.wall_stiffness_max_n_per_m
+    if not 0 < sh.stiffness_n_per_m <= kmax:
+        raise ExperimentError(f"{path}stiffness_n_per_m",
+                              f"must be in (0, {kmax:g}] N/m (the rig profile's limit), "
+                              f"got {sh.stiffness_n_per_m:g}")
+    if isinstance(sh, Circle):
+        _check_reachable([sh.center_m], f"{path}center_m", limits)
+    elif isinstance(sh, Polygon):
+        cx, cy, _ = sh.bound
+        try:
+            _check_reachable([(cx, cy)], f"{path}vertices_m", limits)
+        except ExperimentError as exc:
+            raise ExperimentError(exc.field, "the polygon's centre (mean of its vertices) "
+                                  + exc.reason) from None
+    elif isinstance(sh.path, Polyline):
+        _check_reachable(list(sh.path.points_m), f"{path}path.points_m", limits, index=True)
+    else:
+        a = sh.path
+        ends = [point_at(a, 0.0), point_at(a, length_m(a))]
+        try:
+            _check_reachable(ends, f"{path}path", limits)
+        except ExperimentError as exc:
+            raise ExperimentError(exc.field, "the arc's end points " + exc.reason) from None
+    return sh
+
+
+def shape_with_id(sh: Shape, shape_id: str | None = None) -> dict[str, Any]:
+    d = shape_doc(sh)
+    if shape_id is not None:
+        d["id"] = shape_id
+    return d
 
 
 def check_experiment(doc: Any, limits: SceneLimits) -> dict[str, Any]:
@@ -85,4 +132,6 @@ def check_experiment(doc: Any, limits: SceneLimits) -> dict[str, Any]:
                               "--rate-hz to run another)")
     for i, _ in enumerate(exp.walls):
         check_wall(doc["walls"][i], limits, f"walls[{i}].")
+    for i, _ in enumerate(exp.shapes):
+        check_shape(doc["shapes"][i], limits, f"shapes[{i}].")
     return copy.deepcopy(doc)

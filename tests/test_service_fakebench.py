@@ -37,6 +37,7 @@ class FakeBench:
         self.state = "idle"
         self.fault: str | None = None
         self.walls: list[dict] = []
+        self.shapes: list[dict] = []
         self.frames: list[dict] = []
         self.seq = 0
         self.summaries: dict[str, dict] = {}
@@ -57,7 +58,8 @@ class FakeBench:
                 "rig": {"kind": "fake", "connected": True},
                 "loop": {"achieved_hz": 1000.0, "lateness_us": {"p50": 10, "p99": 50, "p999": 90},
                          "overruns": 0, "cycles": self.seq * 10},
-                "experiment": exp, "walls": self.walls, "realtime": {}}
+                "experiment": exp, "walls": self.walls, "shapes": self.shapes,
+                "realtime": {}}
 
     def arm(self) -> None:
         self.calls.append("arm")
@@ -89,6 +91,14 @@ class FakeBench:
             if not math.isfinite(w["stiffness_n_per_m"]):
                 raise ValueError("walls[0].stiffness_n_per_m: must be finite")
         self.walls = [dict(w) for w in walls]
+
+    def set_scene(self, walls: list[dict], shapes: list[dict]) -> None:
+        self.set_walls(walls)
+        self.calls.append("set_scene")
+        from brakebench.control.experiment import parse_shapes
+
+        parse_shapes(shapes, len(walls))  # the bench process's checks
+        self.shapes = [dict(s) for s in shapes]
 
     def start_experiment(self, experiment_id: str, doc: dict) -> None:
         self.calls.append("start_experiment")
