@@ -10,7 +10,7 @@ from importlib import resources
 from pathlib import Path
 
 #: the page's files (package data in pyproject.toml lists the same patterns)
-FILES = ("index.html", "app.js", "fme.js", "style.css", "favicon.svg")
+FILES = ("index.html", "app.js", "fme.js", "shapes.js", "style.css", "favicon.svg")
 
 
 def directory() -> Path:

@@ -121,11 +121,12 @@ function updateButtons() {
     : (bb.queueRunning ? "the queue is running" : null)));
   why("btn-queue-stop", ctl || (!bb.queueRunning ? "the queue is not running" : null));
   why("btn-add-wall", ctl);
+  why("btn-add-shape", ctl);
   why("btn-queue-add", ctl);
   why("btn-run-now", ctl || (running ? "an experiment is running" : (st === "faulted"
     ? "the bench is faulted: reset the fault first" : null)));
   for (const b of document.querySelectorAll("#queue button.run-now")) b.disabled = !mine || running || st === "faulted";
-  for (const b of document.querySelectorAll("#queue button, #walls button")) if (!mine) b.disabled = true;
+  for (const b of document.querySelectorAll("#queue button, #walls button, #shapes button")) if (!mine) b.disabled = true;
   for (const i of document.querySelectorAll("#walls input")) i.disabled = !mine;
 }
 
@@ -341,7 +342,7 @@ function el(tag, attrs, parent) {
   return e;
 }
 const layers = {};
-for (const name of ["betamap", "grid", "walls", "path", "mech", "forces", "handles", "notes"]) {
+for (const name of ["betamap", "grid", "walls", "shapes", "path", "mech", "forces", "handles", "shapehandles", "notes"]) {
   layers[name] = el("g", { id: "layer-" + name });
 }
 
@@ -899,7 +900,7 @@ function formDoc() {
     doc.hand = { start_m: [0.39, 0.0], segments: [
       { kind: "circle", center_m: [0.35, 0.0], radius_m: 0.04, speed_m_per_s: 0.1, turns: Math.max(0.1, dur * 0.1 / (2 * Math.PI * 0.04)) }] };
   }
-  if (!f.scene_walls.checked) doc.walls = [];
+  if (!f.scene_walls.checked) { doc.walls = []; doc.shapes = []; }
   return doc;
 }
 
@@ -947,12 +948,13 @@ async function start() {
   drawGrid();
   try { bb.fme = await api("GET", "/api/analysis/fme?x_m=0.35&y_m=0&design=current"); } catch (e) { /* drawn later */ }
   showStatus(await api("GET", "/api/bench"));
-  await Promise.all([loadWalls(), refreshQueue(), refreshHistory(), refreshControl()]);
+  await Promise.all([loadWalls(), loadShapes(), refreshQueue(), refreshHistory(), refreshControl()]);
   connectTelemetry();
   scheduleDraw();
   poll(refreshQueue, 1000);
   poll(refreshHistory, 1000);
   poll(() => (bb.dragging ? Promise.resolve() : loadWalls()), 2000);
+  poll(() => (bb.dragging ? Promise.resolve() : loadShapes()), 2000);
   poll(refreshControl, 2000);
   poll(() => (bb.ws ? Promise.resolve() : api("GET", "/api/bench").then(showStatus)), 2000);
   setInterval(() => { if (!bb.frames.length) scheduleDraw(); }, 500);
