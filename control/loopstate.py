@@ -69,7 +69,7 @@ LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     ("vy_m_per_s", "m/s", "handle velocity y"),
     ("fhx_n", "N", "hand force F_h x (force sensor)"),
     ("fhy_n", "N", "hand force F_h y"),
-    ("fdx_n", "N", "desired force F_d x (the walls)"),
+    ("fdx_n", "N", "desired force F_d x (the scene: walls and shapes)"),
     ("fdy_n", "N", "desired force F_d y"),
     ("fdispx_n", "N", "displayed force F_disp x (what the brake torques produce at the handle)"),
     ("fdispy_n", "N", "displayed force F_disp y"),
@@ -81,7 +81,8 @@ LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     ("pfc", "0/1", "the hand force lies in the pseudo friction cone (codes: pfc)"),
     ("slip_bits", "bits", "slipping brakes (codes: slip_bits)"),
     ("mode", "code", "controller mode of the cycle (codes: mode)"),
-    ("penetration_m", "m", "deepest penetration into any wall (> 0 inside; 0 without walls)"),
+    ("penetration_m", "m", "deepest penetration into any wall or shape (> 0 inside; a guide: "
+     "beyond its band; 0 without any)"),
     ("lateness_us", "µs", "this cycle's wake-up lateness"),
     ("compute_us", "µs", "this cycle's compute time"),
     ("io_us", "µs", "this cycle's Modbus round trip"),
