@@ -131,3 +131,20 @@ def test_set_shapes_beside_walls(client):
     client.set_shapes([])
     client.set_walls([])
     assert client.status()["shapes"] == []
+
+
+def test_set_scene_replaces_walls_and_shapes_at_once(client):
+    circle = {"kind": "circle", "center_m": [0.32, 0.05], "radius_m": 0.02, "side": "inside",
+              "stiffness_n_per_m": 1e5}
+    client.set_scene([], [circle] * 10)
+    with pytest.raises(ValueError, match="16 primitives"):
+        client.set_walls([WALL] * 12)  # beside the 10 shapes: 22
+    client.set_scene([WALL] * 12, [])  # the whole scene at once: 12
+    s = client.status()
+    assert len(s["walls"]) == 12 and s["shapes"] == []
+    with pytest.raises(ValueError, match=r"shapes\[2\]\.side"):
+        client.set_scene([], [circle, circle, {**circle, "side": "left"}])
+    with pytest.raises(ValueError, match="16 primitives"):
+        client.set_scene([WALL] * 8, [circle] * 9)
+    assert len(client.status()["walls"]) == 12  # refused: unchanged
+    client.set_scene([], [])

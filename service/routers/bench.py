@@ -24,7 +24,7 @@ async def _status(bench: BenchGateway) -> dict[str, Any]:
             st = await bench.fresh_status()
         except BenchRefused as exc:  # the bench process is gone: say so, and what is done
             return {"state": "unavailable", "fault": str(exc), "rig": {}, "loop": {},
-                    "experiment": None, "walls": [], "reset_blocker": None,
+                    "experiment": None, "walls": [], "shapes": [], "reset_blocker": None,
                     **{k: fn() for k, fn in bench.extra_status.items()}}
     return st
 
