@@ -213,17 +213,24 @@ class Guide:
         if not self.segments:
             q = nearest(self.path, x, y)
             return q.px_m, q.py_m, q.dist_m, -1
+        segs = self.segments
         best = math.inf
-        qx = qy = 0.0
-        i_best = 0
-        for i, (ax, ay, ex, ey, inv) in enumerate(self.segments):
-            t = ((x - ax) * ex + (y - ay) * ey) * inv
-            t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-            px, py = ax + t * ex, ay + t * ey
-            d2 = (x - px) * (x - px) + (y - py) * (y - py)
+        i_best = i = 0
+        t_best = 0.0
+        for ax, ay, ex, ey, inv in segs:
+            rx, ry = x - ax, y - ay
+            t = (rx * ex + ry * ey) * inv
+            if t < 0.0:
+                t = 0.0
+            elif t > 1.0:
+                t = 1.0
+            dx, dy = rx - t * ex, ry - t * ey
+            d2 = dx * dx + dy * dy
             if d2 <= best:
-                best, qx, qy, i_best = d2, px, py, i
-        return qx, qy, math.sqrt(best), i_best
+                best, i_best, t_best = d2, i, t
+            i += 1
+        ax, ay, ex, ey, _ = segs[i_best]
+        return ax + t_best * ex, ay + t_best * ey, math.sqrt(best), i_best
 
     def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
                 ) -> tuple[float, float, float, float, float]:
