@@ -149,6 +149,9 @@ class Polygon:
         k, c = self.stiffness_n_per_m, self.damping_ns_per_m
         if smax > 0.0:  # outside the polygon: nearest feature (edge or vertex)
             d = math.sqrt(d2)
+            if d == 0.0:  # on the boundary within rounding: touching, no force
+                nx, ny = _nearest_normal(self.edges, x, y, inward=not obstacle)
+                return 0.0, 0.0, 0.0, nx, ny
             nx, ny = (x - qx) / d, (y - qy) / d
             if obstacle:
                 return 0.0, 0.0, -d, nx, ny
@@ -207,16 +210,16 @@ class Guide:
                 segs.append((ax, ay, ex, ey, 1.0 / (ex * ex + ey * ey)))
             object.__setattr__(self, "segments", tuple(segs))
 
-    def _nearest_point(self, x: float, y: float) -> tuple[float, float, float, float]:
-        """(qx, qy, distance, segment index or −1 for an arc): guide.nearest's point, cheaper
-        (precomputed segments; ties: the later segment, as guide.nearest)."""
+    def _nearest_point(self, x: float, y: float) -> tuple[float, float, float, float, float]:
+        """(qx, qy, distance, dx, dy): guide.nearest's point q, cheaper (precomputed segments;
+        ties: the later segment, as guide.nearest), and p − q."""
         if not self.segments:
             q = nearest(self.path, x, y)
-            return q.px_m, q.py_m, q.dist_m, -1
+            return q.px_m, q.py_m, q.dist_m, x - q.px_m, y - q.py_m
         segs = self.segments
         best = math.inf
         i_best = i = 0
-        t_best = 0.0
+        t_best = bx = by = 0.0
         for ax, ay, ex, ey, inv in segs:
             rx, ry = x - ax, y - ay
             t = (rx * ex + ry * ey) * inv
@@ -227,18 +230,18 @@ class Guide:
             dx, dy = rx - t * ex, ry - t * ey
             d2 = dx * dx + dy * dy
             if d2 <= best:
-                best, i_best, t_best = d2, i, t
+                best, i_best, t_best, bx, by = d2, i, t, dx, dy
             i += 1
         ax, ay, ex, ey, _ = segs[i_best]
-        return ax + t_best * ex, ay + t_best * ey, math.sqrt(best), i_best
+        return ax + t_best * ex, ay + t_best * ey, math.sqrt(best), bx, by
 
     def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
                 ) -> tuple[float, float, float, float, float]:
         """(fx, fy, penetration, nx, ny): pen = distance beyond the band; n toward the path."""
-        qx, qy, d, _i = self._nearest_point(x, y)
+        _qx, _qy, d, dx, dy = self._nearest_point(x, y)
         pen = d - self.band_m
-        if d > 0.0:
-            nx, ny = (qx - x) / d, (qy - y) / d
+        if d > 0.0:  # toward the path: −(p − q)/d, from the same numbers as d
+            nx, ny = -dx / d, -dy / d
         else:
             q = nearest(self.path, x, y)
             nx, ny = -q.ty, q.tx

@@ -181,7 +181,8 @@ def test_guide_pulls_back_to_the_band(s, p):
 @settings(max_examples=300, deadline=None)
 @given(s=guides(), p=point)
 def test_guide_fast_nearest_is_guide_nearest(s, p):
-    qx, qy, d, _ = s._nearest_point(*p)
+    qx, qy, d, dx, dy = s._nearest_point(*p)
+    assert math.isclose(math.hypot(dx, dy), d, rel_tol=1e-12, abs_tol=1e-150)  # d² underflows
     nr = nearest(s.path, *p)
     assert (qx, qy) == (nr.px_m, nr.py_m) or math.isclose(d, nr.dist_m, abs_tol=1e-15)
     assert math.isclose(d, nr.dist_m, rel_tol=1e-12, abs_tol=1e-15)
@@ -433,3 +434,23 @@ def test_at_most_sixteen_primitives_counting_walls():
     with pytest.raises(ExperimentError, match="kinematic cannot display"):
         parse_experiment({"duration_s": 1.0, "shapes": [GOOD["circle"]],
                           "fidelity": {"level": "kinematic"}})
+
+
+@pytest.mark.parametrize("side", ["outside", "inside"])
+def test_polygon_on_its_boundary_within_rounding_is_touching(side):
+    """A point on an edge whose signed distance rounds above zero while its projection is the
+    point itself: touching (no force, a unit normal), not a division by zero."""
+    poly = parse_shape({"kind": "polygon", "side": side, "stiffness_n_per_m": K,
+                        "vertices_m": [[0.15, 0.125], [0.103125, 0.1520632938682637],
+                                       [0.103125, 0.0979367061317363]]})
+    hits = 0
+    for i in range(3):
+        ax, ay, ex, ey, *_ = poly.edges[i]
+        for j in range(1, 200):
+            t = j / 200
+            p = (ax + t * ex, ay + t * ey)
+            fx, fy, pen, nx, ny = poly.contact(*p)
+            assert math.isclose(math.hypot(nx, ny), 1.0, rel_tol=1e-9)
+            assert abs(pen) < 1e-15 and math.hypot(fx, fy) <= K * 1e-15
+            hits += 1
+    assert hits == 597
