@@ -20,7 +20,7 @@ import numpy as np
 from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
-from .experiment import CONTROLLERS, Guide, Wall
+from .experiment import CONTROLLERS, Wall
 from .fastmath import (
     closure_error_m,
     force_map_tuple,
@@ -34,6 +34,7 @@ from .kinematics import force_map, handle_position, joint_angles_from_brakes, sc
 from .passive import ZERO4, ControlParams, Decision, passive_control
 from .pathfollow import pathfollow_control
 from .scene import desired_force_tuple
+from .shapes import Guide
 from .smooth import smooth_control
 
 #: memoryless controllers: f(wx, wy, omega, fd, fh, v, params) -> Decision
@@ -115,7 +116,8 @@ def nearest_guide(shapes, x_m: float, y_m: float):
 
 def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta, shapes=(), t_s=0.0,
             memory=None) -> CycleResult:
-    fdx, fdy, pen, _contact = desired_force_tuple(walls, p[0], p[1], v[0], v[1], shapes)
+    fdx, fdy, pen, _contact = desired_force_tuple(walls if not shapes else (*walls, *shapes),
+                                                  p[0], p[1], v[0], v[1])
     fd = (fdx, fdy)
     f = CONTROL_FUNCTIONS.get(cfg.controller)
     if f is not None:

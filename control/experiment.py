@@ -11,9 +11,8 @@ for the emulator, the operator's hand script and the plant fidelity. It is a JSO
       "control_rate_hz": 1000,
       "duration_s": 4.0,
       "walls": [{"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e7}],
-      "shapes": [{"kind": "guide", "band_m": 0.002, "stiffness_n_per_m": 2e4,
-                  "path": {"kind": "arc", "center_m": [0.3, 0.1], "radius_m": 0.05,
-                           "start_rad": 0.0, "end_rad": 3.14}}],
+      "shapes": [{"kind": "circle", "center_m": [0.4, 0.0], "radius_m": 0.02,
+                  "side": "outside", "stiffness_n_per_m": 1e5}],   # control/shapes.py
       "hand": {
         "start_m": [0.28, 0.12],
         "stiffness_n_per_m": 400.0, "damping_ns_per_m": 10.0,
@@ -60,7 +59,6 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from .errors import BrakebenchError
-from .guide import Arc, Polyline
 
 CONTROLLERS = ("passive", "approximation", "coercive", "smooth", "pathfollow")
 INTEGRATORS = ("implicit", "karnopp")  #: the emulator's dry-friction integrators
@@ -80,7 +78,7 @@ ACCURACY_PRESETS: dict[str, dict[str, Any]] = {
                   "velocity_filter": "lowpass:150"},
 }
 FIDELITY_LEVELS = ("kinematic", "rigid")
-SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall")
+SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall", "follow_path")
 
 CONTROL_RATE_RANGE_HZ = (50.0, 5000.0)
 DURATION_RANGE_S = (0.0, 24 * 3600.0)
@@ -90,10 +88,8 @@ SPEED_RANGE_M_PER_S = (0.0, 5.0)
 FORCE_RANGE_N = (-500.0, 500.0)
 HAND_STIFFNESS_RANGE = (0.0, 1e5)
 HAND_DAMPING_RANGE = (0.0, 1e4)
-MAX_WALLS = 16  #: walls and shapes together
-MAX_PATH_POINTS = 64
-BAND_RANGE_M = (0.0, 0.5)
-SHAPE_KINDS = ("guide",)
+MAX_WALLS = 16
+MAX_PRIMITIVES = 16  #: walls and shapes together, per scene
 MAX_SEGMENTS = 1000
 
 
@@ -180,61 +176,6 @@ def parse_wall(d: Any, path: str = "wall.") -> Wall:
 
 
 @dataclass(frozen=True, slots=True)
-class Guide:
-    """A path guide: F_d = 0 within ``band_m`` of ``path``, a spring back to the band edge
-    outside it (:func:`brakebench.control.scene.guide_force`)."""
-
-    path: Polyline | Arc
-    band_m: float
-    stiffness_n_per_m: float
-    damping_ns_per_m: float = 0.0
-    kind: str = "guide"
-
-
-def _parse_path(d: Any, path: str) -> Polyline | Arc:
-    kind = d.get("kind") if isinstance(d, dict) else None
-    if kind == "polyline":
-        d = _only(d, {"kind", "points_m"}, path)
-        pts = d.get("points_m")
-        if not isinstance(pts, list) or not 2 <= len(pts) <= MAX_PATH_POINTS:
-            raise ExperimentError(f"{path}points_m",
-                                  f"need a list of 2 to {MAX_PATH_POINTS} points [x, y]")
-        out = tuple(_vec({"p": q}, "p", f"{path}points_m[{i}].", *POSITION_RANGE_M, "m")
-                    for i, q in enumerate(pts))
-        for i in range(len(out) - 1):
-            if math.dist(out[i], out[i + 1]) < 1e-6:
-                raise ExperimentError(f"{path}points_m[{i + 1}]",
-                                      "must differ from the point before it (by >= 1 µm)")
-        return Polyline(out)
-    if kind == "arc":
-        d = _only(d, {"kind", "center_m", "radius_m", "start_rad", "end_rad"}, path)
-        c = _vec(d, "center_m", path, *POSITION_RANGE_M, "m")
-        r = _num(d, "radius_m", path, 1e-3, 1.0, "m")
-        a0 = _num(d, "start_rad", path, -4 * math.pi, 4 * math.pi, "rad")
-        a1 = _num(d, "end_rad", path, -4 * math.pi, 4 * math.pi, "rad")
-        if not 1e-6 <= abs(a1 - a0) <= 2 * math.pi + 1e-12:
-            raise ExperimentError(f"{path}end_rad",
-                                  f"|end_rad - start_rad| must be in (0, 2π], got {a1 - a0:g}")
-        return Arc(c, r, a0, a1)
-    raise ExperimentError(f"{path}kind", f"must be one of ['polyline', 'arc'], got {kind!r}")
-
-
-def parse_shape(d: Any, path: str = "shape.") -> Guide:
-    kind = d.get("kind") if isinstance(d, dict) else None
-    if kind not in SHAPE_KINDS:
-        raise ExperimentError(f"{path}kind", f"must be one of {list(SHAPE_KINDS)}, got {kind!r}")
-    d = _only(d, {"kind", "path", "band_m", "stiffness_n_per_m", "damping_ns_per_m", "id"}, path)
-    if "path" not in d:
-        raise ExperimentError(f"{path}path", "missing; need a polyline or an arc")
-    return Guide(path=_parse_path(d["path"], f"{path}path."),
-                 band_m=_num(d, "band_m", path, *BAND_RANGE_M, "m"),
-                 stiffness_n_per_m=_num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M,
-                                        "N/m"),
-                 damping_ns_per_m=_num(d, "damping_ns_per_m", path, 0.0, 1e5, "N·s/m",
-                                       default=0.0))
-
-
-@dataclass(frozen=True, slots=True)
 class Segment:
     kind: str
     duration_s: float | None = None
@@ -245,11 +186,22 @@ class Segment:
     direction: tuple[float, float] | None = None
     speed_m_per_s: float | None = None
     press_n: tuple[float, float] = (0.0, 0.0)
+    path: Any = None  #: follow_path: a control.guide Polyline or Arc
+    press_in_n: float = 0.0  #: circle: press toward the centre (< 0: outward) [N]
+    press_left_n: float = 0.0  #: follow_path: press to the left of the direction of travel [N]
+
+    def length_m(self) -> float:
+        """Distance the target runs in a circle or follow_path segment."""
+        if self.kind == "circle":
+            return abs(self.turns) * 2 * math.pi * self.radius_m
+        from .guide import length_m
+
+        return length_m(self.path)
 
 
 def parse_segment(d: Any, path: str) -> Segment:
     d = _only(d, {"kind", "duration_s", "to_m", "center_m", "radius_m", "turns", "direction",
-                  "speed_m_per_s", "press_n"}, path)
+                  "speed_m_per_s", "press_n", "press_in_n", "press_left_n", "path"}, path)
     kind = d.get("kind")
     if kind not in SEGMENT_KINDS:
         raise ExperimentError(f"{path}kind", f"must be one of {list(SEGMENT_KINDS)}, got {kind!r}")
@@ -270,7 +222,20 @@ def parse_segment(d: Any, path: str) -> Segment:
         r = _num(d, "radius_m", path, 1e-4, 1.0, "m")
         return Segment(kind, center_m=_vec(d, "center_m", path, *POSITION_RANGE_M, "m"), radius_m=r,
                        turns=_num(d, "turns", path, -100.0, 100.0, "", default=1.0),
-                       speed_m_per_s=speed, press_n=press)
+                       speed_m_per_s=speed, press_n=press,
+                       press_in_n=_num(d, "press_in_n", path, *FORCE_RANGE_N, "N", default=0.0))
+    if kind == "follow_path":
+        from .shapes import parse_path
+
+        speed = _num(d, "speed_m_per_s", path, *SPEED_RANGE_M_PER_S, "m/s")
+        if speed <= 0:
+            raise ExperimentError(f"{path}speed_m_per_s", "must be > 0 m/s for follow_path")
+        if "path" not in d:
+            raise ExperimentError(f"{path}path", 'missing; need {"kind": "polyline" | "arc", ...}')
+        return Segment(kind, path=parse_path(d["path"], f"{path}path."), speed_m_per_s=speed,
+                       press_n=press,
+                       press_left_n=_num(d, "press_left_n", path, *FORCE_RANGE_N, "N",
+                                         default=0.0))
     # follow_wall: move along `direction` at `speed` for `duration_s`, pressing with press_n
     direction = _vec(d, "direction", path, -1e6, 1e6, "", nonzero=True)
     norm = math.hypot(*direction)
@@ -298,7 +263,10 @@ class HandScript:
                 t += math.dist(pos, s.to_m) / s.speed_m_per_s
                 pos = s.to_m
             elif s.kind == "circle":
-                t += abs(s.turns) * 2 * math.pi * s.radius_m / s.speed_m_per_s
+                t += s.length_m() / s.speed_m_per_s
+            elif s.kind == "follow_path":
+                t += s.length_m() / s.speed_m_per_s
+                pos = _path_end(s.path)
             elif s.kind == "follow_wall":
                 t += s.duration_s
                 pos = (pos[0] + s.direction[0] * s.speed_m_per_s * s.duration_s,
@@ -322,7 +290,10 @@ class HandScript:
                 d = math.dist(pos, s.to_m) / s.speed_m_per_s
                 pos = s.to_m
             elif s.kind == "circle":
-                d = abs(s.turns) * 2 * math.pi * s.radius_m / s.speed_m_per_s
+                d = s.length_m() / s.speed_m_per_s
+            elif s.kind == "follow_path":
+                d = s.length_m() / s.speed_m_per_s
+                pos = _path_end(s.path)
             elif s.kind == "follow_wall":
                 d = s.duration_s
                 pos = (pos[0] + s.direction[0] * s.speed_m_per_s * s.duration_s,
@@ -426,6 +397,12 @@ def parse_recorded_hand(d: Any, path: str = "hand.") -> RecordedHand:
         motion_s=motion)
 
 
+def _path_end(p) -> tuple[float, float]:
+    from .guide import length_m, point_at
+
+    return point_at(p, length_m(p))
+
+
 def parse_hand(d: Any, path: str = "hand.") -> HandScript | RecordedHand:
     """A hand: a script (``kind`` absent or ``script``), or a recording (:class:`RecordedHand`)."""
     kind = d.get("kind", "script") if isinstance(d, dict) else "script"
@@ -489,12 +466,25 @@ class Experiment:
     integrator: str | None = None  #: None: the emulator's default (implicit)
     velocity_filter: str | None = None  #: ``kind:param``; None: the loop's (lowpass:150)
     accuracy: str | None = None  #: the preset the knobs came from (ACCURACY_PRESETS), if any
-    shapes: tuple[Guide, ...] = ()
+    #: circles, polygons and guides (:mod:`brakebench.control.shapes`), beside the walls
+    shapes: tuple = ()
+
+    @property
+    def scene(self) -> tuple:
+        """Every primitive of the scene: the walls, then the shapes."""
+        return self.walls + self.shapes
 
     def to_dict(self) -> dict[str, Any]:
+        from .shapes import path_doc, shape_doc
+
         d = asdict(self)
+        d["shapes"] = [shape_doc(s) for s in self.shapes]
         if isinstance(self.hand, RecordedHand):  # in document form: parse_hand reads it back
             d["hand"] = recorded_hand_doc(self.hand)
+        elif self.hand is not None:
+            for seg, sd in zip(self.hand.segments, d["hand"]["segments"], strict=True):
+                if seg.path is not None:
+                    sd["path"] = path_doc(seg.path)
         return d
 
 
@@ -536,17 +526,13 @@ def parse_experiment(d: Any) -> Experiment:
     walls = d.get("walls", [])
     if not isinstance(walls, list) or len(walls) > MAX_WALLS:
         raise ExperimentError("walls", f"need a list of at most {MAX_WALLS} walls")
-    shapes = d.get("shapes", [])
-    if not isinstance(shapes, list) or len(walls) + len(shapes) > MAX_WALLS:
-        raise ExperimentError("shapes", f"need a list; walls and shapes together at most "
-                              f"{MAX_WALLS}")
-    parsed_shapes = tuple(parse_shape(s, f"shapes[{i}].") for i, s in enumerate(shapes))
     hand = parse_hand(d["hand"]) if d.get("hand") is not None else None
     seed = d.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
         raise ExperimentError("seed", f"must be an integer in [0, 2**32), got {seed!r}")
     default_duration = hand.duration_s if hand is not None and hand.duration_s > 0 else None
     parsed_walls = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
+    parsed_shapes = parse_shapes(d.get("shapes", []), len(parsed_walls))
     if "fidelity" in d:
         fidelity, fidelity_source = parse_fidelity(d["fidelity"]), "experiment"
     else:
@@ -596,13 +582,21 @@ def parse_experiment(d: Any) -> Experiment:
     )
 
 
+def parse_shapes(shapes: Any, n_walls: int = 0, path: str = "shapes") -> tuple:
+    """The ``shapes`` list; with ``n_walls`` walls beside it, at most MAX_PRIMITIVES in all."""
+    from .shapes import parse_shape
+
+    if not isinstance(shapes, list) or len(shapes) + n_walls > MAX_PRIMITIVES:
+        raise ExperimentError(path, f"need a list of shapes; at most {MAX_PRIMITIVES} primitives"
+                              f" per scene counting walls ({n_walls} walls given)")
+    return tuple(parse_shape(s, f"{path}[{i}].") for i, s in enumerate(shapes))
+
+
 def check_fidelity(fidelity: Fidelity, walls) -> None:
-    """Refuse a scene that needs more than its fidelity: walls (or shapes) under
-    ``kinematic``."""
+    """Refuse a scene that needs more than its fidelity: walls or shapes under ``kinematic``."""
     if walls and fidelity.level == "kinematic":
         raise ExperimentError(
             "fidelity.level",
-            f"kinematic cannot display walls or shapes ({len(walls)} given): the handle "
-            "follows the hand target through the brakes; use rigid, or leave fidelity out "
-            "(rigid is chosen "
-            "for a scene with walls or shapes)")
+            f"kinematic cannot display walls or shapes ({len(walls)} given): the handle follows "
+            "the hand target through the brakes; use rigid, or leave fidelity out (rigid is chosen "
+            "for a scene with walls)")

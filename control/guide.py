@@ -1,13 +1,10 @@
-"""Geometry of a path guide (virtual fixture): a polyline or a circular arc, in plain floats.
+"""Geometry of a path guide: a polyline or a circular arc, in plain floats (1 kHz cycle).
 
-The guide's desired force lives in :mod:`brakebench.control.scene`; the path-following
-controller (:mod:`brakebench.control.pathfollow`) steers along :func:`nearest`'s tangent. All of
-it runs once per control cycle, so nothing here allocates more than a small tuple.
-
-* :class:`Polyline` — at least two points, consecutive points distinct. At a vertex the tangent
-  is that of the segment the nearest point lies on (ties: the later segment).
-* :class:`Arc` — centre, radius > 0, start and end angle about the centre; ``end > start`` runs
-  counter-clockwise, ``end < start`` clockwise; ``|end − start| = 2π`` is a closed circle.
+:func:`nearest` gives the nearest path point, the unit tangent there (in the direction of
+increasing arc length s), s itself and the distance. At a polyline vertex the tangent is that of
+the segment the nearest point lies on; where two segments are equally near, the later one wins.
+An arc runs counter-clockwise from ``start_rad`` to ``end_rad`` when end > start, clockwise when
+end < start; |end − start| = 2π is a full, closed circle.
 """
 
 from __future__ import annotations
@@ -29,7 +26,7 @@ class Arc:
     center_m: tuple[float, float]
     radius_m: float  #: > 0
     start_rad: float  #: angle of the start point about the centre
-    end_rad: float  #: end > start: counter-clockwise; end < start: clockwise; |end−start| ≤ 2π
+    end_rad: float  #: angle of the end point (see the module docstring for the direction)
 
 
 class Nearest(NamedTuple):
@@ -49,23 +46,28 @@ def length_m(path: Polyline | Arc) -> float:
 
 
 def _nearest_polyline(pts, x: float, y: float) -> Nearest:
-    best = None
     best_d2 = math.inf
+    best = None
     s0 = 0.0
-    for i in range(len(pts) - 1):
-        ax, ay = pts[i]
-        bx, by = pts[i + 1]
-        dx, dy = bx - ax, by - ay
-        seg2 = dx * dx + dy * dy
+    ax, ay = pts[0]
+    for i in range(1, len(pts)):
+        bx, by = pts[i]
+        ex, ey = bx - ax, by - ay
+        seg2 = ex * ex + ey * ey
         seg = math.sqrt(seg2)
-        u = ((x - ax) * dx + (y - ay) * dy) / seg2
-        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
-        px, py = ax + u * dx, ay + u * dy
-        d2 = (x - px) * (x - px) + (y - py) * (y - py)
-        if d2 <= best_d2:  # <=: a tie (a vertex) goes to the later segment
+        t = ((x - ax) * ex + (y - ay) * ey) / seg2
+        if t < 0.0:
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+        px, py = ax + t * ex, ay + t * ey
+        dx, dy = x - px, y - py
+        d2 = dx * dx + dy * dy
+        if d2 <= best_d2:  # ties: the later segment
             best_d2 = d2
-            best = (px, py, dx / seg, dy / seg, s0 + u * seg)
+            best = (px, py, ex / seg, ey / seg, s0 + t * seg)
         s0 += seg
+        ax, ay = bx, by
     px, py, tx, ty, s = best
     return Nearest(px, py, tx, ty, s, math.sqrt(best_d2))
 
@@ -73,46 +75,52 @@ def _nearest_polyline(pts, x: float, y: float) -> Nearest:
 def _nearest_arc(a: Arc, x: float, y: float) -> Nearest:
     cx, cy = a.center_m
     r = a.radius_m
-    sweep = a.end_rad - a.start_rad
-    direction = 1.0 if sweep >= 0.0 else -1.0
-    span = abs(sweep)
-    rx, ry = x - cx, y - cy
-    phi = math.atan2(ry, rx) if (rx != 0.0 or ry != 0.0) else a.start_rad
-    # the angle travelled from the start to phi, in the arc's own sense, in [0, 2π)
-    u = ((phi - a.start_rad) * direction) % TWO_PI
-    if u > span:  # beyond the end: the nearer end point
-        d_end = u - span
-        d_start = TWO_PI - u
-        u = span if d_end <= d_start else 0.0
-    ang = a.start_rad + direction * u
+    span = a.end_rad - a.start_rad
+    ccw = span >= 0.0
+    span = abs(span)
+    phi = math.atan2(y - cy, x - cx)
+    off = ((phi - a.start_rad) if ccw else (a.start_rad - phi)) % TWO_PI
+    if off > span:  # outside the arc's angular range: the nearer end point
+        xs, ys = cx + r * math.cos(a.start_rad), cy + r * math.sin(a.start_rad)
+        xe, ye = cx + r * math.cos(a.end_rad), cy + r * math.sin(a.end_rad)
+        off = 0.0 if math.hypot(x - xs, y - ys) < math.hypot(x - xe, y - ye) else span
+    ang = a.start_rad + off if ccw else a.start_rad - off
     c, s = math.cos(ang), math.sin(ang)
     px, py = cx + r * c, cy + r * s
-    return Nearest(px, py, -direction * s, direction * c, r * u, math.hypot(x - px, y - py))
+    tx, ty = (-s, c) if ccw else (s, -c)
+    return Nearest(px, py, tx, ty, r * off, math.hypot(x - px, y - py))
 
 
 def nearest(path: Polyline | Arc, x_m: float, y_m: float) -> Nearest:
-    """The point of the path nearest (x, y), its tangent, arc length and distance."""
+    """The path point nearest to (x_m, y_m), its tangent, arc length and distance."""
     if isinstance(path, Arc):
         return _nearest_arc(path, x_m, y_m)
     return _nearest_polyline(path.points_m, x_m, y_m)
 
 
 def point_at(path: Polyline | Arc, s_m: float) -> tuple[float, float]:
-    """The point at arc length ``s_m`` from the start (clipped to [0, length])."""
-    total = length_m(path)
-    s = 0.0 if s_m < 0.0 else (total if s_m > total else s_m)
+    """The path point at arc length ``s_m`` (clipped to [0, length])."""
+    return point_tangent_at(path, s_m)[:2]
+
+
+def point_tangent_at(path: Polyline | Arc, s_m: float) -> tuple[float, float, float, float]:
+    """(x, y, tx, ty) at arc length ``s_m`` (clipped to [0, length])."""
     if isinstance(path, Arc):
-        sweep = path.end_rad - path.start_rad
-        ang = path.start_rad + math.copysign(s / path.radius_m, sweep if sweep else 1.0)
-        return (path.center_m[0] + path.radius_m * math.cos(ang),
-                path.center_m[1] + path.radius_m * math.sin(ang))
+        r = path.radius_m
+        span = path.end_rad - path.start_rad
+        s = min(max(s_m, 0.0), r * abs(span))
+        sign = 1.0 if span >= 0.0 else -1.0
+        ang = path.start_rad + sign * s / r
+        c, sn = math.cos(ang), math.sin(ang)
+        return (path.center_m[0] + r * c, path.center_m[1] + r * sn, -sign * sn, sign * c)
     pts = path.points_m
+    s = max(s_m, 0.0)
     for i in range(len(pts) - 1):
-        seg = math.dist(pts[i], pts[i + 1])
+        (ax, ay), (bx, by) = pts[i], pts[i + 1]
+        seg = math.hypot(bx - ax, by - ay)
+        tx, ty = (bx - ax) / seg, (by - ay) / seg
         if s <= seg or i == len(pts) - 2:
-            f = s / seg if seg > 0.0 else 0.0
-            f = 1.0 if f > 1.0 else f
-            return (pts[i][0] + f * (pts[i + 1][0] - pts[i][0]),
-                    pts[i][1] + f * (pts[i + 1][1] - pts[i][1]))
+            s = min(s, seg)
+            return ax + tx * s, ay + ty * s, tx, ty
         s -= seg
-    return pts[-1]
+    raise ValueError("a polyline needs at least two points")

@@ -70,6 +70,7 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
     telemetry_record,
     wall_to_dict,
 )
+from .shapes import shape_doc
 
 S = State
 _F_WATCHDOG = int(FaultBits.WATCHDOG)
@@ -242,8 +243,8 @@ class ControlLoop:
         self.fault: str | None = None
         self.fault_log: deque = deque(maxlen=100)  # (wall time, state, reason)
         self.walls: tuple[Wall, ...] = tuple(walls)
-        #: the experiment's ``shapes`` (guides), in force from its start
-        self.shapes: tuple = ()
+        self.shapes: tuple = ()  #: circles, polygons, guides (control/shapes.py)
+        self.scene: tuple = self.walls  #: walls + shapes, what each cycle renders
         #: what a controller with a memory carried out of the last cycle (CycleResult.memory)
         self._ctl_memory: object = None
         self.realtime: dict[str, Any] = {"requested": False}
@@ -331,7 +332,9 @@ class ControlLoop:
         """Ask the loop for a transition or a change; returns once the loop has handled it.
 
         Names: arm, disarm, start (experiment_id, Experiment), stop, reset, estop,
-        set_walls (tuple of Wall). Raises :class:`LoopRefused` if the state does not allow it.
+        set_walls (tuple of Wall), set_shapes (tuple of shapes), set_scene (walls, shapes).
+        Raises :class:`LoopRefused`
+        if the state does not allow it.
         """
         if not self.alive:
             raise LoopRefused("the control loop is not running")
@@ -474,6 +477,7 @@ class ControlLoop:
             "reset_blocker": self.reset_blocker() if self.state is S.FAULTED else None,
             "experiment": exp,
             "walls": [wall_to_dict(w) for w in self.walls],
+            "shapes": [shape_doc(s) for s in self.shapes],
             "realtime": rt,
             "faults": list(self.fault_log)[-10:],
         }
@@ -660,6 +664,15 @@ class ControlLoop:
                 r.finish()
             elif name == "set_walls":
                 self.walls = tuple(r.args[0])
+                self.scene = self.walls + self.shapes
+                r.finish()
+            elif name == "set_scene":
+                self.walls, self.shapes = tuple(r.args[0]), tuple(r.args[1])
+                self.scene = self.walls + self.shapes
+                r.finish()
+            elif name == "set_shapes":
+                self.shapes = tuple(r.args[0])
+                self.scene = self.walls + self.shapes
                 r.finish()
             elif name == "reset":
                 if self.state is not S.FAULTED:
@@ -728,6 +741,7 @@ class ControlLoop:
         and their sources), recorded in the metadata and the summary."""
         self.walls = tuple(exp.walls)
         self.shapes = tuple(exp.shapes)
+        self.scene = self.walls + self.shapes
         self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
         self._ctl_memory = None
         vf = self.cfg.velocity_filter

@@ -431,14 +431,15 @@ def warm_up() -> None:
 
 #: Hand-piece kinds the compiled step evaluates itself (``hand.HandTrajectory`` pieces).
 PIECE_KINDS = {"hold": 0.0, "line": 1.0, "circle": 2.0}
-N_PIECE = 14
+N_PIECE = 15
 
 
 def pieces(traj) -> np.ndarray | None:
     """The hand's piece table for :func:`advance`, or None if a piece is of a kind it lacks.
 
-    Rows: t0, t1, kind, x0, y0, vx, vy, cx, cy, r, phi0, w, press x, press y; a last row holds
-    the target after the script (kind 3: still, no press).
+    Rows: t0, t1, kind, x0, y0, vx, vy, cx, cy, r, phi0, w, press x, press y, side press (a
+    circle's press toward its centre); a last row holds the target after the script (kind 3:
+    still, no press). ``follow_path`` pieces have no compiled form (None).
     """
     rows = []
     if not isinstance(getattr(traj, "_pieces", None), tuple):
@@ -448,10 +449,10 @@ def pieces(traj) -> np.ndarray | None:
         if kind is None:
             return None
         rows.append((p.t0, p.t1, kind, p.x0, p.y0, p.vx, p.vy, p.cx, p.cy, p.r, p.phi0, p.w,
-                     p.press[0], p.press[1]))
+                     p.press[0], p.press[1], getattr(p, "side_n", 0.0)))
     ex, ey = traj._end
     rows.append((traj.duration_s, math.inf, 3.0, ex, ey, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                 0.0))
+                 0.0, 0.0))
     return np.array(rows, dtype=np.float64).reshape(-1, N_PIECE)
 
 
@@ -476,6 +477,10 @@ def _target(pc, t, inp):
         r, w = pc[i, 9], pc[i, 11]
         inp[5], inp[6] = pc[i, 7] + r * c, pc[i, 8] + r * s
         inp[7], inp[8] = -r * w * s, r * w * c
+        side = pc[i, 14]
+        if side != 0.0:
+            inp[9], inp[10] = pc[i, 12] - side * c, pc[i, 13] - side * s
+            return
     else:
         inp[5], inp[6] = pc[i, 3], pc[i, 4]
         inp[7], inp[8] = 0.0, 0.0

@@ -35,6 +35,15 @@ CIRCLE_HAND = parse_hand({
                  {"kind": "circle", "center_m": [0.26, 0.1], "radius_m": 0.03,
                   "speed_m_per_s": 0.2, "turns": 1.5, "press_n": [1.0, -2.0]},
                  {"kind": "line", "to_m": [0.3, 0.05], "speed_m_per_s": 0.1}]})
+PRESS_IN_HAND = parse_hand({
+    "start_m": [0.29, 0.1], "stiffness_n_per_m": 300.0, "damping_ns_per_m": 5.0,
+    "segments": [{"kind": "circle", "center_m": [0.26, 0.1], "radius_m": 0.03,
+                  "speed_m_per_s": 0.15, "turns": 1.0, "press_in_n": 3.0}]})
+PATH_HAND = parse_hand({
+    "start_m": [0.28, 0.12], "stiffness_n_per_m": 300.0, "damping_ns_per_m": 5.0,
+    "segments": [{"kind": "follow_path", "speed_m_per_s": 0.1, "press_left_n": 2.0,
+                  "path": {"kind": "polyline", "points_m": [[0.28, 0.12], [0.25, 0.08],
+                                                           [0.3, 0.05]]}}]})
 
 
 def _flat(s: PlantState) -> list[float]:
@@ -103,13 +112,16 @@ def test_one_step_agrees_with_the_python_step(design, lag, hand, x, y, v, cur, d
 
 
 @pytest.mark.parametrize("design", sorted(DESIGNS))
-@pytest.mark.parametrize("hand", ["wall", "circle"])
+@pytest.mark.parametrize("hand", ["wall", "circle", "press_in", "path"])
 def test_batched_trajectory_follows_the_python_trajectory(design: str, hand: str) -> None:
-    """§8's hand (line, follow_wall, hold) and a circle, 2 s in batches of four 0.25 ms steps,
-    with the currents switching between light and saturating every 0.2 s."""
-    h = WALL.hand if hand == "wall" else CIRCLE_HAND
+    """§8's hand (line, follow_wall, hold), a circle, a circle pressed toward its centre and a
+    polyline followed with a side press, 2 s in batches of four 0.25 ms steps, with the
+    currents switching between light and saturating every 0.2 s."""
+    h = {"wall": WALL.hand, "circle": CIRCLE_HAND, "press_in": PRESS_IN_HAND,
+         "path": PATH_HAND}[hand]
     py, cc = _pair(DESIGNS[design], h, lag=True)
-    assert jitplant.pieces(cc.hand) is not None  # every piece evaluated in the compiled call
+    # follow_path has no compiled target (Python gives it); the others are in the piece table
+    assert (jitplant.pieces(cc.hand) is None) == (hand == "path")
     a = b = py.initial_state()
     for i in range(2000):
         cur = (0.6, 0.3, 0.2, 0.5) if (i // 200) % 2 else (0.02, 0.01, 0.0, 0.05)

@@ -13,11 +13,12 @@ import pyarrow.parquet as pq
 import pytest
 from brakebench.control.coercive import coercive_control
 from brakebench.control.cycle import CycleConfig, compute_cycle
-from brakebench.control.experiment import parse_shape, parse_wall
+from brakebench.control.experiment import parse_wall
 from brakebench.control.fastmath import force_map_f
 from brakebench.control.guide import nearest
 from brakebench.control.passive import ControlParams
 from brakebench.control.pathfollow import pathfollow_control, steer_direction
+from brakebench.control.shapes import parse_shape
 from brakebench.control.smooth import SmoothMemory, smooth_control
 from hypothesis import given, settings
 from hypothesis import strategies as st
