@@ -82,8 +82,10 @@ def test_page_places_drags_and_runs_on_shapes(tmp_path):
             for t in (0.25, 0.5, 0.75, 1.0):
                 page.mouse.move(*_screen(page, 0.32 + 0.01 * t, 0.05 + 0.01 * t))
             # mid-drag: the grabbed node is still the one in the drawing, moved with the mouse
+            # (the page handles the moves in its own time: wait for the last one to be drawn)
+            wait_for(lambda: abs(float(grip.get_attribute("cx")) - (0.33 + 0.30) * 600) < 2.0,
+                     timeout_s=20)
             assert grip.evaluate("n => n.isConnected")
-            assert abs(float(grip.get_attribute("cx")) - (0.33 + 0.30) * 600) < 2.0
             page.mouse.up()
             wait_for(lambda: math.dist(shape(0)["center_m"], (0.33, 0.06)) < 2e-3,
                      timeout_s=30)
