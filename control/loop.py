@@ -244,7 +244,6 @@ class ControlLoop:
         self.fault_log: deque = deque(maxlen=100)  # (wall time, state, reason)
         self.walls: tuple[Wall, ...] = tuple(walls)
         self.shapes: tuple = ()  #: circles, polygons, guides (control/shapes.py)
-        self.scene: tuple = self.walls  #: walls + shapes, what each cycle renders
         #: what a controller with a memory carried out of the last cycle (CycleResult.memory)
         self._ctl_memory: object = None
         self.realtime: dict[str, Any] = {"requested": False}
@@ -664,15 +663,12 @@ class ControlLoop:
                 r.finish()
             elif name == "set_walls":
                 self.walls = tuple(r.args[0])
-                self.scene = self.walls + self.shapes
                 r.finish()
             elif name == "set_scene":
                 self.walls, self.shapes = tuple(r.args[0]), tuple(r.args[1])
-                self.scene = self.walls + self.shapes
                 r.finish()
             elif name == "set_shapes":
                 self.shapes = tuple(r.args[0])
-                self.scene = self.walls + self.shapes
                 r.finish()
             elif name == "reset":
                 if self.state is not S.FAULTED:
@@ -741,7 +737,6 @@ class ControlLoop:
         and their sources), recorded in the metadata and the summary."""
         self.walls = tuple(exp.walls)
         self.shapes = tuple(exp.shapes)
-        self.scene = self.walls + self.shapes
         self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
         self._ctl_memory = None
         vf = self.cfg.velocity_filter

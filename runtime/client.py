@@ -219,6 +219,18 @@ class BenchClient:
                 return s
             time.sleep(0.02)
 
+    def run_to_end(self, experiment_id: str, doc: dict, duration_s: float,
+                   what: str = "the experiment") -> dict:
+        """Start ``doc`` and wait for its summary (lockstep runs as fast as the CPU allows:
+        generously, for a shared machine); past that, stop it and return what it says."""
+        self.start_experiment(experiment_id, doc)
+        summary = self.wait_experiment(timeout_s=max(60.0, 30.0 * duration_s))
+        if summary is None:
+            self.stop_experiment()
+            summary = self.wait_experiment(timeout_s=30.0) or {
+                "status": "cancelled", "reason": f"timed out waiting for {what}"}
+        return summary
+
     def telemetry(self, since_seq: int) -> list[dict]:
         return self._call("telemetry", int(since_seq))
 

@@ -168,15 +168,9 @@ def run_lockstep(doc: dict, data_dir: str | Path, experiment_id: str,
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
                                realtime=False, scene=doc, start_timeout_s=start_timeout_s)
     try:
-        client.start_experiment(experiment_id, doc)
-        summary = client.wait_experiment(timeout_s=max(60.0, 30.0 * exp.duration_s))
-        if summary is None:
-            client.stop_experiment()
-            summary = client.wait_experiment(timeout_s=30.0) or {
-                "status": "cancelled", "reason": "timed out waiting for the replay"}
+        return client.run_to_end(experiment_id, doc, exp.duration_s, "the replay")
     finally:
         client.close()
-    return summary
 
 
 def annotate(log_dir: str | Path, rec: dict) -> None:

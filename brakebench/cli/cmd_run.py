@@ -131,13 +131,7 @@ def _run(args: argparse.Namespace) -> int:
                                scene=doc if args.rig == "emulator" else None,
                                start_timeout_s=args.start_timeout_s)
     try:
-        client.start_experiment(exp_id, doc)
-        # lockstep runs as fast as the CPU allows; allow generously for a shared machine
-        summary = client.wait_experiment(timeout_s=max(60.0, 30.0 * exp.duration_s))
-        if summary is None:
-            client.stop_experiment()
-            summary = client.wait_experiment(timeout_s=30.0) or {
-                "status": "cancelled", "reason": "timed out waiting for the experiment"}
+        summary = client.run_to_end(exp_id, doc, exp.duration_s)
     finally:
         client.close()
     return _print_summary(summary, args)
