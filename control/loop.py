@@ -87,6 +87,8 @@ _RELEASE_DISABLED = BrakeCommand(RELEASE, 0, enable=False)
 
 #: the window of the loop figures in :meth:`ControlLoop.status` (polled by the service)
 STATUS_WINDOW_S = 2.0
+#: how long a status read waits for the loop to latch an e-stop queued just before it
+ESTOP_LATCH_WAIT_S = 0.5
 
 
 def _quantiles(a: np.ndarray) -> tuple[float, float, float]:
@@ -251,6 +253,7 @@ class ControlLoop:
         self.last_summary: dict | None = None
         self.summaries: dict[str, dict] = {}
         self._requests: deque[_Request] = deque()
+        self._estop_nowait: _Request | None = None  # the last e-stop queued without waiting
         self._wake = threading.Event()  # set by request(): ends an idle wait at once
         self._pending: list[_Request] = []
         self._quit = threading.Event()
@@ -352,7 +355,9 @@ class ControlLoop:
         Safe to call from a signal handler or any thread (a deque append is atomic), so an
         e-stop never waits behind another request that is still being served.
         """
-        self._requests.append(_Request("estop", ()))
+        r = _Request("estop", ())
+        self._estop_nowait = r
+        self._requests.append(r)
         self._wake.set()
 
     def telemetry_since(self, since_seq: int) -> list[dict]:
@@ -446,6 +451,10 @@ class ControlLoop:
         return self._fresh_cycles
 
     def status(self) -> dict[str, Any]:
+        # a status read after an e-stop shows it: wait (briefly) for the loop to latch it
+        r = self._estop_nowait
+        if r is not None and not r.done.is_set() and self.alive:
+            r.done.wait(ESTOP_LATCH_WAIT_S)
         t = self.timing(window=int(self.cfg.rate_hz * STATUS_WINDOW_S))
         f = self._last_frame
         run = self.run

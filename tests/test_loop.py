@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import threading
 import time
 
 import pytest
@@ -118,6 +119,27 @@ def test_faults_release_latch_and_reset(fault):
         assert loop.state is State.IDLE and loop.fault is None
         assert any(w.fault_reset for w in dev.writes[n:])
         assert loop.fault_log  # the reason is kept
+    finally:
+        loop.stop()
+
+
+def test_status_after_an_out_of_band_estop_shows_it_latched():
+    # The e-stop signal queues the request without waiting; a status read that follows must
+    # not report the state from before it, even while the loop thread is held up (here: in
+    # the device exchange).
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    loop = _loop(dev, mode="realtime")
+    try:
+        assert wait_until(lambda: loop._fresh_cycles > 5)
+        out: list[dict] = []
+        with dev._lock:  # the loop thread blocks in its next exchange
+            loop.estop_nowait()
+            reader = threading.Thread(target=lambda: out.append(loop.status()))
+            reader.start()
+            time.sleep(0.05)
+        reader.join(5)
+        assert out and out[0]["state"] == "faulted", out and out[0]["state"]
+        assert "e-stop" in out[0]["fault"]
     finally:
         loop.stop()
 
