@@ -16,6 +16,8 @@ into the wall, so that current flows when each fault is injected. Per fault or k
   that; a killed emulator drives no current and answers nothing ("–");
 * telemetry lost: the longest gap between telemetry frames arriving on the WebSocket around
   the fault, minus the 10 ms a frame normally takes;
+* reset → idle: from sending the *Reset fault* that the bench accepted (once the cause was
+  gone) to the bench reading idle;
 * recovery: injection → the bench idle again, with the fault cleared and reset (kills: the
   supervisor's restart included).
 """
@@ -239,12 +241,16 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
     zero = wait(lambda: watch.zero_after(t0), 1.0 if how in ("kill_emulator", "kill_bench")
                 else 10)
 
+    reset_sent: list[float] = []  # when the reset that the bench accepted was sent
+
     def recovered():
         s = c.get("/api/bench").json()
         if s.get("state") == "idle":
             return True
         if s.get("state") == "faulted":
-            c.post("/api/bench/reset-fault")
+            t_sent = time.monotonic()
+            if c.post("/api/bench/reset-fault").status_code == 200:
+                reset_sent.append(t_sent)
         return False
 
     rec = wait(recovered, 90, 0.02)
@@ -254,7 +260,8 @@ def one(base: str, app, c: httpx.Client, tel: Telemetry, doc: dict, name: str, h
     row.update(latch_ms=latch,
                currents_zero_ms=(zero - t0) * 1e3 if zero else None,
                telemetry_lost_ms=tel.lost_ms(t0, t1),
-               recovery_ms=(t1 - t0) * 1e3 if rec else None)
+               recovery_ms=(t1 - t0) * 1e3 if rec else None,
+               reset_ms=(t1 - reset_sent[-1]) * 1e3 if rec and reset_sent else None)
     wait(lambda: c.get(f"/api/experiments/{eid}").json()["status"] not in ("queued", "running"),
          30)
     c.headers.pop("X-Bench-Lease", None)
@@ -334,12 +341,12 @@ def main() -> int:
                 rows.append(one(base, app, c, tel, doc, name, how))
                 print(f"  {name}: {rows[-1]}", file=sys.stderr, flush=True)
         print("| fault or kill | current at injection A | latch ms | measured currents zero ms "
-              "| telemetry lost ms | recovery ms |")
-        print("|---|---:|---:|---:|---:|---:|")
+              "| telemetry lost ms | recovery ms | reset → idle ms |")
+        print("|---|---:|---:|---:|---:|---:|---:|")
         for r in rows:
             print(f"| {r['fault']} | {r['current_at_inject_a']:.2f} | {fmt(r['latch_ms'])} | "
                   f"{fmt(r['currents_zero_ms'])} | {fmt(r['telemetry_lost_ms'])} | "
-                  f"{fmt(r['recovery_ms'])} |")
+                  f"{fmt(r['recovery_ms'])} | {fmt(r['reset_ms'])} |")
         if args.only is None:
             e = estop_under_analysis(base, c)
             print()
