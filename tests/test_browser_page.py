@@ -48,7 +48,7 @@ def test_page_operates_the_bench(tmp_path):
         browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         try:
             page = browser.new_page(viewport={"width": 1400, "height": 1000}, accept_downloads=True)
-            page.set_default_timeout(30_000)
+            page.set_default_timeout(120_000)
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(f"{base}/ui/#token={TOKEN}")

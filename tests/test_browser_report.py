@@ -13,6 +13,8 @@ from test_browser_page import ARGS, CHROMIUM, _factory
 from test_service_support import TOKEN, controller, running_service, wait_for
 
 pytestmark = [pytest.mark.browser,
+              # a run, a report of five figures and a replay: minutes beside four CPU hogs
+              pytest.mark.timeout(900),
               pytest.mark.skipif(not __import__("os").path.exists(CHROMIUM) and
                                  not __import__("os").environ.get("CI"),
                                  reason=f"{CHROMIUM} not installed (apt-get install chromium)")]
@@ -21,7 +23,7 @@ pytestmark = [pytest.mark.browser,
 def test_history_shows_a_report_and_replays(tmp_path):
     from playwright.sync_api import expect, sync_playwright
 
-    expect.set_options(timeout=60_000)  # shared 2-core machines: generous, not a timing assert
+    expect.set_options(timeout=300_000)  # shared 2-core machines: generous, not a timing assert
     with running_service(tmp_path / "data", _factory()) as (base, _), sync_playwright() as pw:
         c = controller(base, name="script")
         eid = c.post("/api/experiments", json=short_doc(0.3)).json()["id"]
@@ -43,7 +45,7 @@ def test_history_shows_a_report_and_replays(tmp_path):
             expect(imgs).to_have_count(5)
             page.wait_for_function(
                 "() => [...document.querySelectorAll('#report-figs img.report-fig')]"
-                ".every((i) => i.complete && i.naturalWidth > 0)", timeout=60_000)
+                ".every((i) => i.complete && i.naturalWidth > 0)", timeout=300_000)
             widths = page.eval_on_selector_all("#report-figs img.report-fig",
                                                "els => els.map((i) => i.naturalWidth)")
             assert len(widths) == 5 and min(widths) > 300
@@ -61,7 +63,7 @@ def test_history_shows_a_report_and_replays(tmp_path):
             page.click("#btn-replay")
             expect(page.locator("#report-msg")).to_contain_text("is running")
             linked = page.locator("#history td", has_text=f"replay (force) of {eid}")
-            expect(linked).to_be_visible(timeout=180_000)
+            expect(linked).to_be_visible(timeout=600_000)
             rid = linked.locator("xpath=..").get_attribute("data-id")
             rec = c.get(f"/api/experiments/{rid}").json()
             assert rec["status"] == "completed"
