@@ -22,7 +22,7 @@ coord = st.floats(0.1, 0.5)
 point = st.tuples(coord, st.floats(-0.2, 0.25))
 small = st.floats(-1e-4, 1e-4)
 deltas = st.tuples(small, small)
-sides = st.sampled_from(["outside", "inside"])
+sides = SIDES = st.sampled_from(["outside", "inside"])
 
 
 @st.composite
@@ -317,9 +317,11 @@ reach = st.tuples(st.floats(0.15, 0.42), st.floats(-0.15, 0.25))
 
 
 @st.composite
-def near_shapes(draw, p):
-    """A primitive of each kind whose surface passes near p (so p is often in contact)."""
-    kind = draw(st.sampled_from(["circle", "polygon", "guide"]))
+def near_shapes(draw, p, kinds=("circle", "polygon", "guide"), side=None):
+    """A primitive of each kind whose surface passes near p (so p is often in contact);
+    ``side`` fixes a circle's or polygon's side (None: either)."""
+    kind = draw(st.sampled_from(kinds))
+    sides = st.just(side) if side else SIDES
     off = draw(st.floats(-3e-3, 3e-3))
     ang = draw(st.floats(0, 2 * math.pi))
     r = draw(st.floats(0.01, 0.05))
