@@ -31,7 +31,11 @@ for the emulator, the operator's hand script and the plant fidelity. It is a JSO
       "plant_step_s": 1e-4,                   # emulator's internal plant step (default: its own)
       "integrator": "implicit",               # implicit | karnopp (emulator dry friction)
       "velocity_filter": "lowpass:150",       # diff | window:N | lowpass:HZ (the default)
-      "accuracy": "reference"                 # preset of the three above: fast|default|reference
+      "accuracy": "reference",                # preset of the three above: fast|default|reference
+      "smooth_hysteresis_rad": 0.035,         # smooth and pathfollow settings:
+      "smooth_fade_s": 0.010,                 # control/controller_settings.py
+      "pathfollow_deadband_rad": 0.035,
+      "pathfollow_converge_m": 0.01
     }
 
 With no ``fidelity``, the level is chosen from the scene: ``rigid`` when there are walls (the
@@ -58,7 +62,12 @@ import math
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from .controller_settings import KEYS as SETTING_KEYS
+from .controller_settings import parse_settings
 from .errors import BrakebenchError
+from .passive import ControlParams
+
+_PARAMS = ControlParams()  #: the defaults of the controller settings
 
 CONTROLLERS = ("passive", "approximation", "coercive", "smooth", "pathfollow")
 INTEGRATORS = ("implicit", "karnopp")  #: the emulator's dry-friction integrators
@@ -468,6 +477,11 @@ class Experiment:
     accuracy: str | None = None  #: the preset the knobs came from (ACCURACY_PRESETS), if any
     #: circles, polygons and guides (:mod:`brakebench.control.shapes`), beside the walls
     shapes: tuple = ()
+    #: the ``smooth`` and ``pathfollow`` settings (:mod:`brakebench.control.controller_settings`)
+    smooth_hysteresis_rad: float = _PARAMS.hysteresis_rad
+    smooth_fade_s: float = _PARAMS.blend_s
+    pathfollow_deadband_rad: float = _PARAMS.deadband_rad
+    pathfollow_converge_m: float = _PARAMS.converge_m
 
     @property
     def scene(self) -> tuple:
@@ -505,7 +519,7 @@ def parse_experiment(d: Any) -> Experiment:
     """Validate an experiment document (see the module docstring)."""
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
                   "fidelity", "seed", "description", "plant_step_s", "integrator",
-                  "velocity_filter", "accuracy", "shapes"}, "")
+                  "velocity_filter", "accuracy", "shapes", *SETTING_KEYS}, "")
     name = d.get("name", "experiment")
     if not isinstance(name, str) or not 0 < len(name) <= 200:
         raise ExperimentError("name", "must be a string of 1 to 200 characters")
@@ -579,6 +593,7 @@ def parse_experiment(d: Any) -> Experiment:
         velocity_filter=vf,
         accuracy=accuracy,
         shapes=parsed_shapes,
+        **parse_settings(d),
     )
 
 

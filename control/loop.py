@@ -49,6 +49,7 @@ import numpy as np
 from brakebench.device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
 from brakebench.device.registers import FaultBits, StatusBits
 
+from .controller_settings import apply_settings
 from .cycle import CycleConfig, CycleResult, compute_cycle, sensor_finite
 from .estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
 from .experiment import Experiment, Wall
@@ -737,7 +738,8 @@ class ControlLoop:
         and their sources), recorded in the metadata and the summary."""
         self.walls = tuple(exp.walls)
         self.shapes = tuple(exp.shapes)
-        self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller)
+        self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller,
+                                 params=apply_settings(self.cycle_cfg.params, exp))
         self._ctl_memory = None
         vf = self.cfg.velocity_filter
         if exp.velocity_filter is not None:

@@ -37,6 +37,11 @@ CASES = [
     ("post", "/api/experiments", {"content": b'{"name": "n", "duration_s": 1e400}',
                                   "headers": JSON}, 422, "duration_s", ["[0, 86400]"]),
     ("post", "/api/experiments", {"json": {**DOC, "seed": 10**400}}, 422, "seed", ["2**32"]),
+    ("post", "/api/experiments", {"json": {**DOC, "smooth_fade_s": 5}}, 422, "smooth_fade_s",
+     ["[0, 1] s"]),
+    ("post", "/api/experiments/validate", {"content": b'{"name": "n", "duration_s": 1, '
+                                           b'"pathfollow_deadband_rad": NaN}', "headers": JSON},
+     422, "pathfollow_deadband_rad", ["[0, 1] rad"]),
     ("post", "/api/experiments/validate", {"content": b"null", "headers": JSON}, 422, None, []),
     ("post", "/api/experiments/validate", {"json": {**DOC, "": 1}}, 422, "body",
      ["field ''", "unknown field"]),

@@ -7,11 +7,12 @@ Both drive the bench process through :class:`brakebench.runtime.client.BenchClie
   [--realtime] [--summary-json] [--data-dir DIR] [--accuracy fast|default|reference]
   [--plant-step-s S] [--integrator implicit|karnopp] [--fidelity kinematic|rigid]
   [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]
-  [--transport modbus|inprocess]`` — against the emulator in lockstep by default
-  (``--realtime`` for wall-clock time; ``--transport inprocess``: loop and plant in this
-  process, :mod:`brakebench.runtime.inprocess`); writes
-  the log under ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON
-  object). Exit 0 when the experiment completed, 1 when it faulted or was stopped.
+  [--transport modbus|inprocess] [--smooth-hysteresis-deg DEG] [--smooth-fade-ms MS]
+  [--pathfollow-deadband-deg DEG] [--pathfollow-converge-mm MM]`` — against the emulator in
+  lockstep by default (``--realtime`` for wall-clock time; ``--transport inprocess``: loop and
+  plant in this process, :mod:`brakebench.runtime.inprocess`); writes the log under
+  ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON object).
+  Exit 0 when the experiment completed, 1 when it faulted or was stopped.
 * ``timing [--rate HZ] [--seconds S] [--http-load RPS] [--beside CMD] [--json] [--rig …]`` —
   arms the loop (no walls, so zero currents) over Modbus TCP against the emulator in realtime
   mode (its own processes) and reports achieved rate, wake-up lateness p50/p99/p99.9 (skipped
@@ -33,6 +34,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from brakebench.control.controller_settings import SETTINGS, edge_value_to_doc
 from brakebench.control.experiment import (
     ACCURACY_PRESETS,
     CONTROLLERS,
@@ -97,6 +99,10 @@ def _run(args: argparse.Namespace) -> int:
                       ("accuracy", "accuracy")):
         if getattr(args, flag, None) is not None:
             doc[key] = getattr(args, flag)
+    for s in SETTINGS:  # degrees, ms, mm on the command line; the document's SI value
+        v = getattr(args, s.flag[2:].replace("-", "_"), None)
+        if v is not None:
+            doc[s.key] = edge_value_to_doc(s, v)
     if args.fidelity is not None:
         fid = doc.get("fidelity")
         doc["fidelity"] = ({**fid, "level": args.fidelity} if isinstance(fid, dict)
@@ -442,6 +448,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="control loop rate (default: the experiment's, else 1000)")
     p.add_argument("--velocity-filter", default=None, metavar="KIND[:PARAM]",
                    help="velocity estimator: diff, window:N or lowpass:HZ (default lowpass:150)")
+    for s in SETTINGS:
+        p.add_argument(s.flag, type=float, default=None, metavar=s.edge_unit.upper(),
+                       help=f"{s.help} [{s.edge_unit}] (default: the experiment's "
+                            f"{s.key}, else {s.default * s.edge_per_si:.4g})")
     p.add_argument("--transport", choices=("modbus", "inprocess"), default="modbus",
                    help="between the loop and the emulator: modbus (default: the bench process "
                         "and an emulator process over Modbus TCP, as a real rig) or inprocess "
