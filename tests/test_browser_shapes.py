@@ -1,5 +1,6 @@
 """The page's shapes in real headless Chromium: add a circle and a guide from the form, drag
-them (the server's values follow), see them drawn, run an experiment on them and read its log.
+them (the server's values follow), see them drawn, run an experiment on them and read its log;
+move a polygon whole by its centre grip and an arc guide's ends by theirs.
 
 Runs against the real bench process and the emulator in lockstep (as test_browser_page.py).
 """
@@ -118,6 +119,45 @@ def test_page_places_drags_and_runs_on_shapes(tmp_path):
             assert csv.status_code == 200
             df = pd.read_csv(io.StringIO(csv.text))
             assert len(df) > 1000 and {"fdx_n", "penetration_m"} <= set(df.columns)
+
+            # a polygon moved whole by its centre grip: every vertex shifts, the shape kept
+            # (the run's button scrolled the page: the drawing back into view for the mouse)
+            page.locator("#scene").evaluate("n => n.scrollIntoView({block: 'start'})")
+            _add(page, "polygon-outside", 240, 40, 15, 1e5)
+            expect(page.locator("#shapes tbody tr")).to_have_count(3)
+            poly0 = shape(2)["vertices_m"]
+            c0 = (sum(v[0] for v in poly0) / 4, sum(v[1] for v in poly0) / 4)
+            assert math.dist(c0, (0.24, 0.04)) < 1e-4
+            _drag(page, c0, (c0[0] + 0.01, c0[1] - 0.005))
+            wait_for(lambda: math.dist(shape(2)["vertices_m"][0],
+                                       (poly0[0][0] + 0.01, poly0[0][1] - 0.005)) < 2e-3,
+                     timeout_s=30)
+            poly1 = shape(2)["vertices_m"]
+            shift = (poly1[0][0] - poly0[0][0], poly1[0][1] - poly0[0][1])
+            for a, b in zip(poly0, poly1, strict=True):
+                assert math.isclose(b[0] - a[0], shift[0], abs_tol=1e-9)
+                assert math.isclose(b[1] - a[1], shift[1], abs_tol=1e-9)
+            # an arc guide (the form's: a full turn from 0 rad) with its end dragged a quarter
+            # turn clockwise, then its start a eighth of a turn counter-clockwise
+            _add(page, "guide-arc", 300, -80, 30, 2e4, band_mm=1)
+            expect(page.locator("#shapes tbody tr")).to_have_count(4)
+            arc = shape(3)["path"]
+            assert (arc["start_rad"], arc["end_rad"]) == (0.0, 2 * math.pi)
+            ctr, r = (0.30, -0.08), 0.03
+
+            def on_arc(a):
+                return ctr[0] + r * math.cos(a), ctr[1] + r * math.sin(a)
+
+            _drag(page, on_arc(0.0), on_arc(-math.pi / 2))  # the end grip lies over the start
+            wait_for(lambda: abs(shape(3)["path"]["end_rad"] - 1.5 * math.pi) < 0.05,
+                     timeout_s=30)
+            assert shape(3)["path"]["start_rad"] == 0.0
+            _drag(page, on_arc(0.0), on_arc(math.pi / 4))
+            wait_for(lambda: abs(shape(3)["path"]["start_rad"] - math.pi / 4) < 0.05,
+                     timeout_s=30)
+            arc = shape(3)["path"]
+            assert abs(arc["end_rad"] - 1.5 * math.pi) < 0.05
+            assert arc["radius_m"] == r and arc["center_m"] == list(ctr)
             assert errors == [], errors
         finally:
             browser.close()

@@ -169,3 +169,12 @@ def test_cli_refuses_a_bad_document_setting_naming_the_field(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:  # not a number at all: argparse's one line
         main(["run", str(bad), "--smooth-fade-ms", "ten"])
     assert e.value.code == 2 and "--smooth-fade-ms" in capsys.readouterr().err
+
+
+def test_a_sweep_sets_a_setting_on_a_document_that_gives_none():
+    from brakebench.runtime.sweepspec import expand, parse_sweep
+
+    doc = json.loads(EXAMPLE.read_text())
+    assert "smooth_fade_s" not in doc
+    pts = expand(parse_sweep({"experiment": doc, "parameters": {"smooth_fade_s": [0.0, 0.02]}}))
+    assert [parse_experiment(p.doc).smooth_fade_s for p in pts] == [0.0, 0.02]

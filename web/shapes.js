@@ -51,20 +51,48 @@ function shapeGrips(s) {
     ];
   }
   if (s.kind === "polygon") {
-    return s.vertices_m.map((_, i) => ({ cls: "grip-vertex", at: (v) => v.vertices_m[i],
-      set: (v, q) => { v.vertices_m[i] = q; }, field: "vertices_m" }));
+    // the centre grip (the mean of the vertices) moves the whole polygon, shape kept
+    return [{ cls: "grip-center", at: polygonCentre, field: "vertices_m",
+      set: (v, q) => {
+        const c = polygonCentre(v), dx = q[0] - c[0], dy = q[1] - c[1];
+        v.vertices_m = v.vertices_m.map((p) => [p[0] + dx, p[1] + dy]);
+      } }].concat(s.vertices_m.map((_, i) => ({ cls: "grip-vertex", at: (v) => v.vertices_m[i],
+      set: (v, q) => { v.vertices_m[i] = q; }, field: "vertices_m" })));
   }
   if (s.path.kind === "arc") {
+    const onArc = (v, a) => [v.path.center_m[0] + v.path.radius_m * Math.cos(a),
+      v.path.center_m[1] + v.path.radius_m * Math.sin(a)];
     return [
       { cls: "grip-center", at: (v) => v.path.center_m, set: (v, q) => { v.path.center_m = q; }, field: "path" },
-      { cls: "grip-radius", at: (v) => [v.path.center_m[0] + v.path.radius_m * Math.cos(v.path.start_rad),
-        v.path.center_m[1] + v.path.radius_m * Math.sin(v.path.start_rad)],
-      set: (v, q) => { v.path.radius_m = Math.max(1e-3, Math.hypot(q[0] - v.path.center_m[0], q[1] - v.path.center_m[1])); },
-      field: "path" },
+      // the radius grip at the arc's middle, clear of its two ends
+      { cls: "grip-radius", at: (v) => onArc(v, (v.path.start_rad + v.path.end_rad) / 2),
+        set: (v, q) => { v.path.radius_m = Math.max(1e-3, Math.hypot(q[0] - v.path.center_m[0], q[1] - v.path.center_m[1])); },
+        field: "path" },
+      { cls: "grip-start", at: (v) => onArc(v, v.path.start_rad), set: (v, q) => setArcEnd(v.path, "start_rad", q), field: "path" },
+      { cls: "grip-end", at: (v) => onArc(v, v.path.end_rad), set: (v, q) => setArcEnd(v.path, "end_rad", q), field: "path" },
     ];
   }
   return s.path.points_m.map((_, i) => ({ cls: "grip-point", at: (v) => v.path.points_m[i],
     set: (v, q) => { v.path.points_m[i] = q; }, field: "path" }));
+}
+
+function polygonCentre(v) {
+  const n = v.vertices_m.length;
+  return [v.vertices_m.reduce((a, p) => a + p[0], 0) / n, v.vertices_m.reduce((a, p) => a + p[1], 0) / n];
+}
+
+// Drag one end of an arc to the angle of q about the centre. The angle follows the pointer
+// continuously (the nearest turn to the end's angle), and the arc keeps its sense of
+// rotation with a span in [0.01 rad, 2π] (the server takes (0, 2π]).
+function setArcEnd(p, key, q) {
+  const a = Math.atan2(q[1] - p.center_m[1], q[0] - p.center_m[0]);
+  let d = (a - p[key]) % (2 * Math.PI);
+  if (d > Math.PI) d -= 2 * Math.PI; else if (d <= -Math.PI) d += 2 * Math.PI;
+  const sense = p.end_rad >= p.start_rad ? 1 : -1;
+  const other = key === "end_rad" ? p.start_rad : p.end_rad;
+  const toward = key === "end_rad" ? sense : -sense;  // the sign of (this end − the other)
+  const span = Math.min(2 * Math.PI, Math.max(0.01, toward * (p[key] + d - other)));
+  p[key] = other + toward * span;
 }
 
 function placeShapeHandles(s) {
