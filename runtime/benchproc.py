@@ -188,7 +188,9 @@ def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: 
         step = 2.5e-4 if mode == "realtime" else 1e-3
     info = {"plant_step_s": step, "plant_step_source": sources["plant_step_s"],
             "integrator": options.get("integrator") or "implicit",
-            "integrator_source": sources["integrator"]}
+            "integrator_source": sources["integrator"],
+            "plant_engine": lockstep_engine(options.get("plant_engine"))
+            if mode == "lockstep" else options.get("plant_engine") or "auto"}
     if mode == "lockstep":  # the emulator splits each period into equal steps <= step
         period = lockstep_period_us(rate_hz) * 1e-6
         info["plant_step_effective_s"] = period / max(1, math.ceil(period / step - 1e-9))
@@ -199,6 +201,14 @@ def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: 
         info["fidelity"] = asdict(Fidelity())
         info["fidelity_source"] = "emulator default (no scene)"
     return options, info
+
+
+def lockstep_engine(plant_engine: str | None) -> str:
+    """The plant engine a lockstep emulator runs for ``--plant-engine`` (``auto`` keeps the
+    Python step in lockstep: :func:`brakebench.emulator.server.resolve_engine`)."""
+    if plant_engine not in (None, "auto", "python", "compiled"):
+        raise ValueError(f"plant_engine: must be auto, python or compiled, got {plant_engine!r}")
+    return "compiled" if plant_engine == "compiled" else "python"
 
 
 def run_numerics(plant_info: dict, rig: str, doc: dict, exp, transport: str = "modbus"

@@ -253,7 +253,8 @@ def build_point(doc: dict, *, design: str | dict | Design | None = None,
     rig = build_rig(design=d, mode="lockstep", script=doc,
                     lockstep_period_us=lockstep_period_us(rate),
                     plant_step_s=opts.get("plant_step_s"),
-                    integrator=opts.get("integrator") or "implicit")
+                    integrator=opts.get("integrator") or "implicit",
+                    plant_engine=info["plant_engine"])
     cycle = CycleConfig(d, exp.controller, ControlParams(tau_max_nm=prof.effective_torque_max_nm),
                         prof.torque_constant_nm_per_a, prof.current_max_a)
     vf = parse_velocity_filter(velocity_filter) if velocity_filter else VelocityFilter()

@@ -7,6 +7,7 @@ A sweep is a JSON object::
       "mode": "grid",                          # grid | random
       "samples": 100,                          # random only: how many points
       "seed": 0,                               # random only: the sample's seed
+      "plant_engine": "python",                # python (default) | compiled (numba)
       "parameters": {
         "design": ["before", "after"],                       # a named design
         "design.l3": {"linspace": [0.10, 0.16, 4]},          # l1..l5 [m], k3, k4 of the design
@@ -34,6 +35,9 @@ the keys, the last key varying fastest.
 
 Each point is the experiment document with its values set; its id is a hash of that document
 (:func:`point_id`), so a re-run finds the points it has done, whatever their order.
+``plant_engine``: the emulated plant's step, ``python`` (bit-identical on every machine) or
+``compiled`` (numba: the same formulas, equal to the Python step to rounding, several times
+cheaper); a compiled point has its own id.
 Errors are :class:`SweepSpecError` (a ``ValueError``) whose message starts with the field.
 """
 
@@ -57,6 +61,7 @@ DESIGN_PARAMS = {"design.l1": ("l_m", 0), "design.l2": ("l_m", 1), "design.l3": 
                  "design.k4": ("k", 3)}
 GRID_KINDS = ("linspace", "logspace")
 RANDOM_KINDS = ("uniform", "loguniform", "choice")
+PLANT_ENGINES = ("python", "compiled")
 
 
 class SweepSpecError(ValueError):
@@ -82,6 +87,7 @@ class SweepSpec:
     samples: int | None = None
     seed: int = 0
     source: str | None = None  #: the sweep file, if read from one
+    plant_engine: str = "python"  #: python | compiled
 
     @property
     def names(self) -> list[str]:
@@ -156,10 +162,15 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
     """Validate a sweep document; ``base_dir`` resolves a relative ``experiment`` path."""
     if not isinstance(d, dict):
         raise SweepSpecError("sweep", "must be a JSON object")
-    unknown = set(d) - {"experiment", "mode", "samples", "seed", "parameters", "description"}
+    unknown = set(d) - {"experiment", "mode", "samples", "seed", "parameters", "description",
+                        "plant_engine"}
     if unknown:
         raise SweepSpecError(sorted(unknown)[0], "unknown field; allowed experiment, mode, "
-                             "samples, seed, parameters, description")
+                             "samples, seed, parameters, plant_engine, description")
+    engine = d.get("plant_engine", "python")
+    if engine not in PLANT_ENGINES:
+        raise SweepSpecError("plant_engine", f"must be one of {list(PLANT_ENGINES)}, "
+                             f"got {engine!r}")
     mode = d.get("mode", "grid")
     if mode not in MODES:
         raise SweepSpecError("mode", f"must be one of {list(MODES)}, got {mode!r}")
@@ -208,7 +219,7 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
         if n > MAX_POINTS:
             raise SweepSpecError("parameters", f"the grid has {n} points, more than "
                                  f"{MAX_POINTS}")
-    return SweepSpec(exp, mode, parsed, samples, seed, source)
+    return SweepSpec(exp, mode, parsed, samples, seed, source, engine)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -282,9 +293,11 @@ def apply_inputs(base: dict, inputs: dict) -> dict:
     return doc
 
 
-def point_id(doc: dict) -> str:
-    """A point's identity: the hash of its experiment document (canonical JSON)."""
-    text = json.dumps(doc, sort_keys=True, separators=(",", ":"), allow_nan=False)
+def point_id(doc: dict, plant_engine: str = "python") -> str:
+    """A point's identity: the hash of its experiment document (canonical JSON), and of the
+    plant engine when it is not the Python step."""
+    key = doc if plant_engine == "python" else {"doc": doc, "plant_engine": plant_engine}
+    text = json.dumps(key, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -319,7 +332,7 @@ def expand(spec: SweepSpec) -> list[SweepPoint]:
             raise SweepSpecError(f"parameters.{first}" if len(inputs) == 1 else "parameters",
                                  f"point {i} ({_show(inputs)}) is not a valid experiment: "
                                  f"{exc}") from None
-        points.append(SweepPoint(i, point_id(doc), inputs, doc))
+        points.append(SweepPoint(i, point_id(doc, spec.plant_engine), inputs, doc))
     return points
 
 

@@ -38,11 +38,13 @@ def _doc(follow_s: float | None = None) -> dict:
     return doc
 
 
-def _modbus_run(doc: dict, data_dir: Path, exp_id: str) -> dict:
+def _modbus_run(doc: dict, data_dir: Path, exp_id: str,
+                emulator_options: dict | None = None) -> dict:
     """The experiment through the bench process and its lockstep emulator process."""
     client = BenchClient.spawn(rig="emulator", design=doc["design"], emulator_mode="lockstep",
                                data_dir=data_dir, rate_hz=doc["control_rate_hz"],
-                               controller=doc["controller"], realtime=False, scene=doc)
+                               controller=doc["controller"], realtime=False, scene=doc,
+                               emulator_options=emulator_options)
     try:
         client.start_experiment(exp_id, doc)
         summary = client.wait_experiment(timeout_s=300.0)
@@ -71,6 +73,30 @@ def test_wall_following_inprocess_equals_modbus_bit_for_bit(tmp_path, design, co
     # ones left out, and they do differ between the two runs
     assert set(tcp.column_names) - set(log_bits(tcp)) == set(TIMING_COLUMNS)
     assert tcp.column("io_us").to_pylist() != mem.column("io_us").to_pylist()
+
+
+def test_compiled_plant_inprocess_equals_modbus_compiled_bit_for_bit(tmp_path):
+    """``--plant-engine compiled``: the numba step in the emulator process and in this one give
+    the same log; against the Python step it agrees to rounding and says which engine ran."""
+    doc = {**_doc(1.0), "design": "before", "controller": "coercive"}
+    engine = {"plant_engine": "compiled"}
+    s_tcp = _modbus_run(doc, tmp_path / "tcp", "wf", emulator_options=engine)
+    r = run_experiment(doc, data_dir=tmp_path / "mem", experiment_id="wf", rows=True,
+                       emulator_options=engine)
+    tcp = pq.read_table(tmp_path / "tcp" / "logs" / "wf" / "telemetry.parquet")
+    assert s_tcp["status"] == r.summary["status"] == "completed"
+    assert tcp.num_rows == r.table.num_rows > 1500
+    assert log_bits(tcp) == log_bits(r.table)
+    assert summary_figures(s_tcp) == summary_figures(r.summary)
+    assert s_tcp["numerics"]["plant_engine"] == r.summary["numerics"]["plant_engine"] \
+        == "compiled"
+    py = run_experiment(doc, rows=True)
+    assert py.summary["numerics"]["plant_engine"] == "python"
+    assert py.table.num_rows == r.table.num_rows
+    a, b = (t.column("x_m").to_numpy() for t in (py.table, r.table))
+    # the same formulas: the handle paths agree to far below a micrometre (not promised to
+    # the bit: math.hypot may round differently in numba)
+    assert abs(a - b).max() < 1e-7
 
 
 def test_log_bits_sees_a_one_ulp_change(tmp_path):

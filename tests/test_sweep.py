@@ -84,12 +84,37 @@ def test_random_sample_is_deterministic_for_a_seed_and_changes_with_it():
     ({"seed": -1}, "seed"),
     ({"experiment": {"controller": "magic"}}, "experiment"),
     ({"colour": "red"}, "colour"),
+    ({"plant_engine": "fortran"}, "plant_engine"),
 ])
 def test_bad_specs_name_the_field(over, field):
     with pytest.raises(SweepSpecError) as ei:
         expand(parse_sweep(_spec(**over)))
     assert str(ei.value).startswith(field + ":"), str(ei.value)
     assert "\n" not in str(ei.value)
+
+
+def test_compiled_plant_engine_runs_its_own_points(tmp_path):
+    """``plant_engine: compiled`` gives other point ids (a re-run with the other engine does not
+    take the Python step's rows as its own), runs the numba step and agrees with the Python
+    step to rounding."""
+    base = _spec(parameters={"design": ["before", "after"]})
+    py, jit = parse_sweep(base), parse_sweep({**base, "plant_engine": "compiled"})
+    assert py.plant_engine == "python" and jit.plant_engine == "compiled"
+    ids_py, ids_jit = ([p.point_id for p in expand(s)] for s in (py, jit))
+    assert set(ids_py).isdisjoint(ids_jit)
+    assert ids_py == [p.point_id for p in expand(parse_sweep({**base, "plant_engine": "python"}))]
+    a = run_sweep(py, tmp_path / "s", progress=False)
+    b = run_sweep(jit, tmp_path / "s", progress=False)
+    assert a.ran == b.ran == 2  # the same directory: nothing of the other engine is reused
+    assert json.loads((tmp_path / "s" / "sweep.json").read_text())["plant_engine"] == "compiled"
+    ra = {r["index"]: r for r in a.table.to_pylist()}
+    rb = {r["index"]: r for r in b.table.to_pylist() if r["point_id"] in ids_jit}
+    for i in (0, 1):
+        assert ra[i]["status"] == rb[i]["status"] == "completed"
+        assert ra[i]["cycles"] == rb[i]["cycles"]
+        assert rb[i]["max_gamma_deg"] == pytest.approx(ra[i]["max_gamma_deg"], abs=1e-6)
+        assert rb[i]["max_penetration_m"] == pytest.approx(ra[i]["max_penetration_m"],
+                                                           abs=1e-9)
 
 
 def test_a_random_range_in_a_grid_is_refused_and_loguniform_needs_positive_low():

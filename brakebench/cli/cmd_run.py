@@ -7,7 +7,8 @@ Both drive the bench process through :class:`brakebench.runtime.client.BenchClie
   [--realtime] [--summary-json] [--data-dir DIR] [--accuracy fast|default|reference]
   [--plant-step-s S] [--integrator implicit|karnopp] [--fidelity kinematic|rigid]
   [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]
-  [--transport modbus|inprocess]`` — against the emulator in lockstep by default
+  [--transport modbus|inprocess] [--plant-engine auto|python|compiled]`` — against the
+  emulator in lockstep by default
   (``--realtime`` for wall-clock time; ``--transport inprocess``: loop and plant in this
   process, :mod:`brakebench.runtime.inprocess`); writes
   the log under ``DIR/logs/<id>/`` and prints the summary (``--summary-json``: one JSON
@@ -114,6 +115,8 @@ def _run(args: argparse.Namespace) -> int:
     exp_id = (f"{exp.name}-{Path(str(design_name)).stem}-{exp.controller}"
               f"-{time.strftime('%Y%m%dT%H%M%S')}")
     transport = getattr(args, "transport", "modbus")
+    plant_engine = getattr(args, "plant_engine", None)
+    engine = {"plant_engine": plant_engine} if plant_engine else None
     if transport == "inprocess":
         if args.rig != "emulator" or args.realtime:
             raise ValueError("--transport: inprocess runs the emulator in lockstep in this "
@@ -121,13 +124,14 @@ def _run(args: argparse.Namespace) -> int:
         from brakebench.runtime.inprocess import run_experiment
 
         summary = run_experiment(doc, data_dir=data_dir, experiment_id=exp_id,
-                                 profile=args.profile).summary
+                                 profile=args.profile, emulator_options=engine).summary
         return _print_summary(summary, args)
     mode = "realtime" if args.realtime else "lockstep"
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
                                emulator_mode=mode, data_dir=data_dir,
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
                                realtime=args.realtime,
+                               emulator_options=engine if args.rig == "emulator" else None,
                                scene=doc if args.rig == "emulator" else None,
                                start_timeout_s=args.start_timeout_s)
     try:
@@ -447,6 +451,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "and an emulator process over Modbus TCP, as a real rig) or inprocess "
                         "(lockstep only: the same loop and plant in this process, no socket; "
                         "the same log bit for bit, faster)")
+    p.add_argument("--plant-engine", choices=("auto", "python", "compiled"), default=None,
+                   help="the emulator's rigid plant step (default auto: python in lockstep, "
+                        "bit-identical on every machine; compiled: numba, agrees with python "
+                        "to rounding, faster)")
     p.add_argument("--start-timeout-s", type=float, default=60.0,
                    help="how long to wait for the bench process to start (default 60)")
     p.set_defaults(func=cmd_run)
