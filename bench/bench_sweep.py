@@ -1,13 +1,18 @@
 """Sweep speed: §8 in process and over Modbus TCP, scaling with workers, a 100-point sweep.
 
-    BRAKEBENCH_NO_REALTIME=1 nice -n 0 .venv/bin/python bench/bench_sweep.py
-    .venv/bin/python bench/bench_sweep.py --only single|scaling|sweep --points 100
+    BRAKEBENCH_NO_REALTIME=1 nice -n 10 .venv/bin/python bench/bench_sweep.py
+    .venv/bin/python bench/bench_sweep.py --only single|scaling|sweep|compare --points 100 \
+        [--plant-engine python|compiled] [--no-modbus]
 
 Prints tables: real-time factor (plant seconds per CPU second of every process involved, and
-per wall second), the CPU of each process, the wall time of the same 8 §8 points on 1 and 2
-workers, and a random sweep of §8 variants (points/s, the 1 000-point figure extrapolated
-from it). Lockstep results do not depend on the host; these times do: the load average is
-printed at the start and the end of each table.
+per wall second), the CPU of each process and per simulated control cycle, for the in-process
+coupling as FC23 frames and as values, with the Python and the compiled plant, and over
+Modbus TCP; the wall time of the same 8 §8 points on 1 and 2 workers; a random sweep of §8
+variants (points/s, the 1 000-point figure extrapolated from it); ``compare``: the same
+100-point sweep on a 2-worker process pool and on a 2-worker ``dask.distributed.LocalCluster``
+on loopback, and whether the two tables are identical (summary columns). Lockstep results do
+not depend on the host; these times do (the CPU figures less than the wall ones): the load
+average is printed at the start and the end of each table.
 """
 
 from __future__ import annotations
@@ -37,68 +42,77 @@ def _cpu_s(pid: int) -> float:
     return t.user + t.system
 
 
-def single(repeats: int) -> None:
+def single(repeats: int, modbus: bool = True) -> None:
     from brakebench.runtime.client import BenchClient
-    from brakebench.runtime.inprocess import run_experiment
+    from brakebench.runtime.inprocess import InProcessDevice, build_point, run_point
 
     doc = json.loads(EXAMPLE.read_text())
     print(f"\n§8 (after, coercive, 1 kHz, lockstep), {repeats} runs each, load {load()}")
-    print("| transport | plant s | wall s | real time / wall | CPU s per process | "
-          "real time / CPU (per core) |")
-    print("|---|---:|---:|---:|---|---:|")
-    rows = []
-    for _ in range(repeats):
-        r = run_experiment(doc)
-        d = r.summary["duration_s"]
-        rows.append((d, r.wall_s, {"this process": r.cpu_s}))
-    _print_rows("inprocess", rows)
-    rows = []
-    for _ in range(repeats):
-        with tempfile.TemporaryDirectory() as tmp:
-            c = BenchClient.spawn(rig="emulator", design="after", emulator_mode="lockstep",
-                                  data_dir=tmp, realtime=False, scene=doc)
-            try:
-                st = c.status()
-                pids = {"bench": c.pid, "emulator": st["rig"]["emulator_pid"]}
-                cpu0 = {k: _cpu_s(p) for k, p in pids.items()}
-                t0 = time.perf_counter()
-                c.start_experiment("b", doc)
-                s = c.wait_experiment(600)
-                wall = time.perf_counter() - t0
-                cpu = {k: _cpu_s(p) - cpu0[k] for k, p in pids.items()}
-            finally:
-                c.close()
-        rows.append((s["duration_s"], wall, cpu))
-    _print_rows("modbus (bench + emulator processes)", rows)
+    print("| transport | plant | plant s | wall s | real time / wall | CPU s per process | "
+          "CPU µs per cycle | real time / CPU (per core) |")
+    print("|---|---|---:|---:|---:|---|---:|---:|")
+    for name, frames, engine in (("inprocess, FC23 frames", True, "python"),
+                                 ("inprocess, values", False, "python"),
+                                 ("inprocess, values", False, "compiled")):
+        rows = []
+        for _ in range(repeats):
+            point = build_point(doc, emulator_options={"plant_engine": engine})
+            r = run_point(point, InProcessDevice(point.rig, point.profile, frames=frames))
+            rows.append((r.summary["duration_s"], r.wall_s, {"this process": r.cpu_s},
+                         r.summary["cycles"]))
+        _print_rows(name, engine, rows)
+    for engine in ("python", "compiled") if modbus else ():
+        rows = []
+        for _ in range(repeats):
+            with tempfile.TemporaryDirectory() as tmp:
+                c = BenchClient.spawn(rig="emulator", design="after", emulator_mode="lockstep",
+                                      data_dir=tmp, realtime=False, scene=doc,
+                                      emulator_options={"plant_engine": engine})
+                try:
+                    st = c.status()
+                    pids = {"bench": c.pid, "emulator": st["rig"]["emulator_pid"]}
+                    cpu0 = {k: _cpu_s(p) for k, p in pids.items()}
+                    t0 = time.perf_counter()
+                    c.start_experiment("b", doc)
+                    s = c.wait_experiment(600)
+                    wall = time.perf_counter() - t0
+                    cpu = {k: _cpu_s(p) - cpu0[k] for k, p in pids.items()}
+                finally:
+                    c.close()
+            rows.append((s["duration_s"], wall, cpu, s["cycles"]))
+        _print_rows("modbus (bench + emulator processes)", engine, rows)
     print(f"load at the end {load()}; target in process >= {TARGETS['inprocess_rtf_per_core']:g}x "
           "per core")
 
 
-def _print_rows(name: str, rows) -> None:
+def _print_rows(name: str, engine: str, rows) -> None:
     d = statistics.median(r[0] for r in rows)
     wall = statistics.median(r[1] for r in rows)
     cpus = {k: statistics.median(r[2][k] for r in rows) for k in rows[0][2]}
+    cycles = statistics.median(r[3] for r in rows)
     total = sum(cpus.values())
-    print(f"| {name} | {d:.2f} | {wall:.2f} | {d / wall:.2f}x | "
+    print(f"| {name} | {engine} | {d:.2f} | {wall:.2f} | {d / wall:.2f}x | "
           + ", ".join(f"{k} {v:.2f}" for k, v in cpus.items())
-          + f" | {d / total:.2f}x |")
+          + f" | {total / cycles * 1e6:.0f} | {d / total:.2f}x |")
 
 
-def _spec_points(n_points: int, seed: int) -> dict:
+def _spec_points(n_points: int, seed: int, plant_engine: str = "python") -> dict:
     return {"experiment": str(EXAMPLE), "mode": "random", "samples": n_points, "seed": seed,
+            "plant_engine": plant_engine,
             "parameters": {"design": ["before", "after"],
                            "controller": ["approximation", "coercive"],
                            "walls.0.stiffness_n_per_m": {"loguniform": [1e6, 1e7]},
                            "hand.segments.2.speed_m_per_s": {"uniform": [0.03, 0.06]}}}
 
 
-def _run(spec_doc: dict, workers: int):
+def _run(spec_doc: dict, workers: int, scheduler: str | None = None):
     from brakebench.runtime.sweep import run_sweep
     from brakebench.runtime.sweepspec import parse_sweep
 
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        r = run_sweep(parse_sweep(spec_doc), tmp, workers=workers, progress=False)
+        r = run_sweep(parse_sweep(spec_doc), tmp, workers=workers, scheduler=scheduler,
+                      progress=False)
         wall = time.perf_counter() - t0
     return r, wall
 
@@ -111,9 +125,10 @@ def _cpu_by_pid(table) -> dict[int, float]:
     return out
 
 
-def scaling(points: int) -> None:
-    spec = _spec_points(points, seed=1)
-    print(f"\nScaling: the same {points} §8 points (random variants), load {load()}")
+def scaling(points: int, engine: str) -> None:
+    spec = _spec_points(points, seed=1, plant_engine=engine)
+    print(f"\nScaling: the same {points} §8 points (random variants, {engine} plant), "
+          f"load {load()}")
     print("| workers | wall s | points/s | plant s | CPU s per worker process | speed-up |")
     print("|---:|---:|---:|---:|---|---:|")
     base = None
@@ -128,9 +143,10 @@ def scaling(points: int) -> None:
           "(1 worker runs in this process; 2 start two spawned processes, included)")
 
 
-def sweep(points: int) -> None:
-    spec = _spec_points(points, seed=2)
-    print(f"\nA {points}-point random sweep of §8 on 2 workers, load {load()}")
+def sweep(points: int, engine: str) -> None:
+    spec = _spec_points(points, seed=2, plant_engine=engine)
+    print(f"\nA {points}-point random sweep of §8 on 2 workers ({engine} plant), "
+          f"load {load()}")
     r, wall = _run(spec, 2)
     statuses = r.table.column("status").to_pylist()
     plant = sum(r.table.column("duration_s").to_pylist())
@@ -146,9 +162,46 @@ def sweep(points: int) -> None:
     print(f"load at the end {load()}; target 1 000 points < {TARGETS['sweep_1000_points_s']:g} s")
 
 
+def compare(points: int, engine: str) -> bool:
+    """The same sweep on a 2-worker process pool and a 2-worker Dask LocalCluster."""
+    from brakebench.runtime.sweep import comparable
+    from dask.distributed import LocalCluster
+
+    spec = _spec_points(points, seed=3, plant_engine=engine)
+    print(f"\nThe same {points}-point random sweep of §8 ({engine} plant) on a process pool "
+          f"and on a Dask LocalCluster (loopback), load {load()}")
+    print("| executor | wall s | points/s | CPU s (all points) | CPU s per point | "
+          "plant s per CPU s | status |")
+    print("|---|---:|---:|---:|---:|---:|---|")
+    tables = {}
+    for name in ("process pool, --workers 2", "dask LocalCluster, 2 workers"):
+        if name.startswith("dask"):
+            with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                              host="127.0.0.1", dashboard_address=None) as cluster:
+                r, wall = _run(spec, 1, cluster.scheduler_address)
+        else:
+            r, wall = _run(spec, 2)
+        t = r.table
+        cpu = sum(t.column("host_cpu_s").to_pylist())
+        plant = sum(t.column("duration_s").to_pylist())
+        st = t.column("status").to_pylist()
+        tables[name] = t
+        print(f"| {name} | {wall:.1f} | {points / wall:.2f} | {cpu:.1f} | {cpu / points:.2f} "
+              f"| {plant / cpu:.2f}x | "
+              f"{', '.join(f'{s} {st.count(s)}' for s in sorted(set(st)))} |")
+    a, b = tables.values()
+    same = comparable(a).equals(comparable(b))
+    print(f"tables identical (all but host_* and overruns): {same}; {a.num_rows} rows each; "
+          f"load at the end {load()}")
+    return same
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=("single", "scaling", "sweep"))
+    p.add_argument("--only", choices=("single", "scaling", "sweep", "compare"))
+    p.add_argument("--plant-engine", choices=("python", "compiled"), default="python",
+                   help="the plant step of the sweep points (scaling, sweep, compare)")
+    p.add_argument("--no-modbus", action="store_true", help="single: skip the Modbus rows")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--scaling-points", type=int, default=8)
     p.add_argument("--points", type=int, default=100)
@@ -156,14 +209,17 @@ def main() -> int:
     os.environ.setdefault("BRAKEBENCH_NO_REALTIME", "1")
     print(f"bench_sweep: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
           f"{os.cpu_count()} CPUs, load {Path('/proc/loadavg').read_text().strip()}")
+    ok = True
     if a.only in (None, "single"):
-        single(a.repeats)
+        single(a.repeats, modbus=not a.no_modbus)
     if a.only in (None, "scaling"):
-        scaling(a.scaling_points)
+        scaling(a.scaling_points, a.plant_engine)
     if a.only in (None, "sweep"):
-        sweep(a.points)
+        sweep(a.points, a.plant_engine)
+    if a.only in (None, "compare"):
+        ok = compare(a.points, a.plant_engine)
     sys.stdout.flush()
-    return 0
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

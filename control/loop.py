@@ -232,8 +232,14 @@ class ControlLoop:
     def __init__(self, device: Device, cycle: CycleConfig, cfg: LoopConfig | None = None,
                  walls: Sequence[Wall] = (), sink: LogSink | None = None,
                  on_experiment_end: Callable[[dict], None] | None = None,
-                 on_experiment_start: Callable[[str, Experiment, float], None] | None = None):
+                 on_experiment_start: Callable[[str, Experiment, float], None] | None = None,
+                 compute: Callable[..., CycleResult] = compute_cycle):
+        """``compute``: the per-cycle math, called as :func:`compute_cycle` is (config,
+        walls, brake angles, brake velocities, force, shapes, sample time, memory) and
+        returning a :class:`CycleResult`; another implementation of the same math (a
+        compiled one) plugs in here."""
         self.device = device
+        self.compute = compute
         self.cycle_cfg = cycle
         self.cfg = cfg or LoopConfig()
         self.sink = sink
@@ -937,8 +943,8 @@ class ControlLoop:
             omega = est.velocity
         else:
             omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
-        result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n,
-                               self.shapes, frame.t_s, self._ctl_memory)
+        result = self.compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n,
+                              self.shapes, frame.t_s, self._ctl_memory)
         self._ctl_memory = result.memory
         self.last_result = result
         # the next command

@@ -232,6 +232,8 @@ class EmulatedRig:
         self.exception_code = 0
         self._dirty = True
         self._sensed_kin = self._sensed_counts = self._sensed_torque = self._sensed_cur = None
+        #: input values handed out by exchange_values and not yet in the image
+        self._pending: list | None = None
         self._packer = _InputImage(self.regmap, _INPUT_NAMES)
         # The command block as one span (one FC23/FC16 per cycle writes exactly it).
         cmd = self.regmap.command_spans()
@@ -262,12 +264,9 @@ class EmulatedRig:
     def _value(self, name: str):
         return self.regmap.read_value(name, self.image[self.regmap[name].unit_id])
 
-    def _refresh_inputs(self) -> None:
-        if self.freeze_sample:
-            # injected: the image stops refreshing (an encoder card / ADC that hangs); the
-            # plant and the amplifier go on, the client sees the same sample again and again
-            self._dirty = False
-            return
+    def _input_values(self) -> list:
+        """The input signals of the present state (``_INPUT_NAMES`` order), as the image
+        holds them before encoding (encoder counts wrapped, currents capped)."""
         st = self.state
         if st.kin is not self._sensed_kin:  # the encoders only change with the pose
             self._sensed_kin = st.kin
@@ -282,8 +281,8 @@ class EmulatedRig:
             self._sensed_torque = st.torque_nm
             self._sensed_cur = sensors.brake_currents_a(self.plant, st)
         cur = self._sensed_cur
-        wrap = [((c + 2**31) % 2**32) - 2**31 for c in counts]
-        vals = [
+        c0, c1, c2, c3 = counts
+        return [
             self.amp.status_int(self.lockstep),
             self.amp._faults,
             self.amp.last_heartbeat or 0,
@@ -292,13 +291,27 @@ class EmulatedRig:
             round(st.t_s * 1e6) % 2**32,
             fx if math.isfinite(fx) else 0.0,
             fy if math.isfinite(fy) else 0.0,
-            *wrap,
-            *(min(c, 65.535) for c in cur),
+            ((c0 + 2**31) % 2**32) - 2**31, ((c1 + 2**31) % 2**32) - 2**31,
+            ((c2 + 2**31) % 2**32) - 2**31, ((c3 + 2**31) % 2**32) - 2**31,
+            min(cur[0], 65.535), min(cur[1], 65.535), min(cur[2], 65.535), min(cur[3], 65.535),
         ]
+
+    def _pack_inputs(self, vals) -> None:
+        self._pending = None
         if self._packer.ok:
             self._packer.pack_into(self.image, vals)
         else:
             self._write_values(dict(zip(_INPUT_NAMES, vals, strict=True)))
+
+    def _refresh_inputs(self) -> None:
+        if self.freeze_sample:
+            # injected: the image stops refreshing (an encoder card / ADC that hangs); the
+            # plant and the amplifier go on, the client sees the same sample again and again
+            if self._pending is not None:  # the last sample handed out without the image
+                self._pack_inputs(self._pending)
+            self._dirty = False
+            return
+        self._pack_inputs(self._input_values())
         if self.force_nonfinite != (0, 0):
             for name, code in zip(("force_x_n", "force_y_n"), self.force_nonfinite, strict=True):
                 if code:
@@ -306,6 +319,36 @@ class EmulatedRig:
                     self.image[sig.unit_id][sig.address : sig.end] = R.float32_words_unchecked(
                         sig, R.NONFINITE_F32[code])
         self._dirty = False
+
+    @property
+    def injecting(self) -> bool:
+        """A fault injection that changes what a request does or reads is active."""
+        return bool(self.exception_code or self.freeze_sample or self.frozen_mask
+                    or self.force_nonfinite != (0, 0) or self.reply_delay_s
+                    or self.drop_requested)
+
+    def exchange_values(self, words, bits: int, heartbeat: int, current_a, now_s: float
+                        ) -> list | None:
+        """An FC23 on the command block (``_cmd_fast``) with its values already decoded
+        (``bits``, ``heartbeat``, ``current_a``: what decoding ``words`` gives): the same
+        steps as :func:`brakebench.emulator.modbus_tcp.handle_pdu` (request, write, lockstep
+        period, read), returning the input values of the reply before encoding instead of
+        the words. The image gets them only when a register read needs them (``_pending``).
+        None: an injection started during the period; read the reply's words
+        (:meth:`read`)."""
+        self.on_request(now_s)
+        (unit, address, n) = self._cmd_fast[0]
+        self.image[unit][address : address + n] = words
+        res = self.amp.command(bits, heartbeat, current_a, now_s)
+        if res.valid and self.lockstep:
+            self._step_period()
+        self._dirty = True
+        if self.injecting:
+            return None
+        self.amp.tick(now_s)
+        vals = self._pending = self._input_values()
+        self._dirty = False
+        return vals
 
     # -- Modbus-facing API -------------------------------------------------------------------
     def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:
@@ -319,6 +362,8 @@ class EmulatedRig:
         self.amp.tick(now_s)
         if self._dirty:
             self._refresh_inputs()
+        elif self._pending is not None:
+            self._pack_inputs(self._pending)
         return img[address : address + count]
 
     def write(self, unit: int, address: int, words, now_s: float) -> None:

@@ -22,6 +22,7 @@ which needs its own process.
 
 from __future__ import annotations
 
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -30,13 +31,14 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from brakebench.control.cycle import CycleConfig
+from brakebench.control.cycle import CycleConfig, compute_cycle
 from brakebench.control.design import Design, design_from_dict, load_design
 from brakebench.control.estimator import VelocityFilter, parse_velocity_filter
 from brakebench.control.experiment import parse_experiment
 from brakebench.control.loop import ControlLoop, LoopConfig, State
 from brakebench.control.loopstate import LOG_COLUMNS
 from brakebench.control.passive import ControlParams
+from brakebench.device.codec import _FLOAT_MAX
 from brakebench.device.fc23 import Fc23Link
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.profile import DeviceProfile, load_profile
@@ -47,8 +49,9 @@ from brakebench.device.protocol import (
     DeviceException,
     SensorFrame,
 )
+from brakebench.device.signals import DType
 from brakebench.emulator.modbus_tcp import handle_pdu
-from brakebench.emulator.rig import EmulatedRig
+from brakebench.emulator.rig import EmulatedRig, ModbusError
 
 from .benchproc import lockstep_period_us, plant_numerics, run_numerics
 from .logwriter import INT_COLUMNS, LogWriter
@@ -99,17 +102,115 @@ def _pdu(rig: EmulatedRig, clock, unit: int, pdu: bytes, where: str) -> bytes:
     return resp
 
 
+_F32 = struct.Struct("<f")
+_CMD_LAYOUT = (("command", DType.UINT16), ("heartbeat", DType.UINT16),
+               *((f"brake{i}_current_cmd_a", DType.UINT16) for i in (1, 2, 3, 4)))
+_IN_TYPES = {"status": DType.UINT16, "faults": DType.UINT16, "heartbeat_echo": DType.UINT16,
+             "late_steps": DType.UINT32, "sample_counter": DType.UINT32,
+             "plant_time_us": DType.UINT32, "force_x_n": DType.FLOAT32,
+             "force_y_n": DType.FLOAT32,
+             **{f"encoder{i}_counts": DType.INT32 for i in (1, 2, 3, 4)},
+             **{f"brake{i}_current_a": DType.UINT16 for i in (1, 2, 3, 4)}}
+
+
+def _direct_scales(dev_map, rig: EmulatedRig) -> tuple[tuple, tuple] | None:
+    """The command and current scales when the map is one the value exchange reproduces
+    word for word: the rig's map, its command block one FC23 span of six single-word
+    unsigned registers in :data:`_CMD_LAYOUT` order, every input of the type
+    :data:`_IN_TYPES` says and only the currents scaled. Else None (the word path)."""
+    if tuple(dev_map.signals) != tuple(rig.regmap.signals) or rig._cmd_fast is None \
+            or not rig._packer.ok or not dev_map._in_exact:
+        return None
+    (unit, address, n) = rig._cmd_fast[0]
+    sig = [dev_map[name] for name, _ in _CMD_LAYOUT]
+    if n != len(sig) or any(s.unit_id != unit or s.address != address + j or s.dtype is not t
+                            for j, (s, (_, t)) in enumerate(zip(sig, _CMD_LAYOUT,
+                                                                strict=True))):
+        return None
+    if sig[0].scale != 1.0 or sig[1].scale != 1.0:
+        return None
+    for name, t in _IN_TYPES.items():
+        if name not in dev_map or dev_map[name].dtype is not t or (
+                dev_map[name].scale != 1.0 and not name.startswith("brake")):
+            return None
+    return (tuple(s.scale for s in sig[2:]),
+            tuple(dev_map[f"brake{i}_current_a"].scale for i in (1, 2, 3, 4)))
+
+
 class InProcessDevice(ModbusDevice):
-    """:class:`ModbusDevice` on an :class:`EmulatedRig` in this process: the cycle's FC23
-    through :class:`PduLink`; the configuration, single writes and reads as FC16/FC3 PDUs to
-    the same handler (what pymodbus sends for them)."""
+    """:class:`ModbusDevice` on an :class:`EmulatedRig` in this process.
+
+    The cycle: by default a value exchange (:meth:`EmulatedRig.exchange_values`) that does
+    what encoding the command, the FC23 and decoding the reply do, without the words: the
+    currents rounded to their register's resolution, the forces to float32, the counters as
+    they are. Where a value falls outside what the registers carry (a NaN command, a force
+    beyond float32) or a fault injection is active it takes the word path instead, which
+    raises or reads what the registers give. ``frames=True``: every cycle's FC23 as a PDU
+    through :class:`PduLink`, packed and checked as over TCP. Both give the Modbus path's log
+    bit for bit (``tests/test_inprocess.py``). The configuration, single writes and reads go
+    as FC16/FC3 PDUs to the same handler (what pymodbus sends for them).
+    """
 
     def __init__(self, rig: EmulatedRig, profile: DeviceProfile | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, frames: bool = False):
         super().__init__("inprocess", 0, profile)
         if not self.fc23:
             raise ValueError("profile: the in-process device needs a one-unit map (FC23)")
         self.rig, self.clock = rig, clock
+        self._direct = None if frames else _direct_scales(self.regmap, rig)
+        #: cycles exchanged as values (the rest went as words)
+        self.value_cycles = 0
+
+    def exchange(self, cmd: BrakeCommand) -> SensorFrame:
+        scales = self._direct
+        rig = self.rig
+        cur = cmd.current_a
+        if scales is None or self._link is None or rig.injecting or len(cur) != 4:
+            return super().exchange(cmd)
+        m = self.profile.current_max_a
+        sc = scales[0]
+        try:  # what _command_words encodes and the rig decodes: round(c / scale) * scale
+            k0 = round(min(max(float(cur[0]), 0.0), m[0]) / sc[0])
+            k1 = round(min(max(float(cur[1]), 0.0), m[1]) / sc[1])
+            k2 = round(min(max(float(cur[2]), 0.0), m[2]) / sc[2])
+            k3 = round(min(max(float(cur[3]), 0.0), m[3]) / sc[3])
+        except (ValueError, OverflowError):  # NaN, inf: the codec's error, from the word path
+            return super().exchange(cmd)
+        if not (0 <= k0 <= 0xFFFF and 0 <= k1 <= 0xFFFF and 0 <= k2 <= 0xFFFF
+                and 0 <= k3 <= 0xFFFF):
+            return super().exchange(cmd)
+        bits = (1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0)
+        hb = int(cmd.heartbeat) & 0xFFFF
+        now = self.clock()
+        v = rig.exchange_values((bits, hb, k0, k1, k2, k3), bits, hb,
+                                (k0 * sc[0], k1 * sc[1], k2 * sc[2], k3 * sc[3]), now)
+        if v is not None:
+            st, ft, echo, _late, counter, t_us, fx, fy, e0, e1, e2, e3, c0, c1, c2, c3 = v
+            sc = scales[1]
+            try:
+                if not (-_FLOAT_MAX <= fx <= _FLOAT_MAX and -_FLOAT_MAX <= fy <= _FLOAT_MAX
+                        and st <= 0xFFFF and ft <= 0xFFFF and echo <= 0xFFFF):
+                    raise ValueError
+                fx, fy = _F32.unpack(_F32.pack(fx))[0], _F32.unpack(_F32.pack(fy))[0]
+                k0, k1, k2, k3 = (round(c0 / sc[0]), round(c1 / sc[1]), round(c2 / sc[2]),
+                                  round(c3 / sc[3]))
+                if not (0 <= k0 <= 0xFFFF and 0 <= k1 <= 0xFFFF and 0 <= k2 <= 0xFFFF
+                        and 0 <= k3 <= 0xFFFF):
+                    raise ValueError
+            except (ValueError, OverflowError, TypeError):
+                v = None  # what the registers make of it: the word path below
+            else:
+                self.value_cycles += 1
+                return self._frame_from(st, ft, echo, counter, t_us, (e0, e1, e2, e3),
+                                        (fx, fy), (k0 * sc[0], k1 * sc[1], k2 * sc[2],
+                                                   k3 * sc[3]))
+        inp = self._in_spans[0]
+        try:
+            words = rig.read(inp.unit_id, inp.address, inp.count, now)
+        except ModbusError as exc:
+            raise DeviceException(f"unit {inp.unit_id} @{inp.address}: Modbus exception "
+                                  f"{exc.code}") from None
+        return self._frame_words(words)
 
     def info(self) -> dict:
         return {**super().info(), "kind": "inprocess", "url": "inprocess://emulator",
@@ -126,8 +227,6 @@ class InProcessDevice(ModbusDevice):
         self._reset_unwrap()
 
     def _configure_pdus(self) -> None:
-        import struct
-
         rm, rig, clock = self.regmap, self.rig, self.clock
         if "watchdog_timeout_ms" in rm:
             s = rm["watchdog_timeout_ms"]
@@ -147,8 +246,6 @@ class InProcessDevice(ModbusDevice):
                     f" but the rig reports {rig_cpr} (unit {s.unit_id} @{s.address})")
 
     def write(self, cmd: BrakeCommand) -> None:
-        import struct
-
         if self._link is None:
             raise DeviceDisconnected("inprocess: not connected")
         for unit, (start, words) in self._command_words(cmd).items():
@@ -157,8 +254,6 @@ class InProcessDevice(ModbusDevice):
                  struct.pack(f">BHHB{n}H", 16, start, n, 2 * n, *words), start)
 
     def read(self) -> SensorFrame:
-        import struct
-
         if self._link is None:
             raise DeviceDisconnected("inprocess: not connected")
         blocks = {}
@@ -267,9 +362,12 @@ def build_point(doc: dict, *, design: str | dict | Design | None = None,
 def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
               experiment_id: str | None = None, rows: bool = False,
               transport: str = "inprocess", timeout_s: float | None = None,
-              on_start: Callable[[EmulatedRig], None] | None = None) -> InProcessResult:
+              on_start: Callable[[EmulatedRig], None] | None = None,
+              compute: Callable[..., Any] | None = None) -> InProcessResult:
     """Run ``point`` on ``device`` (default: :class:`InProcessDevice` on its rig) with the
-    control loop, until its summary is in. See :func:`run_experiment`."""
+    control loop, until its summary is in. ``compute``: the loop's per-cycle math (default
+    :func:`brakebench.control.cycle.compute_cycle`; see :class:`ControlLoop`). See
+    :func:`run_experiment`."""
     exp = point.exp
     dev = device if device is not None else InProcessDevice(point.rig, point.profile)
     writer = LogWriter(data_dir) if data_dir is not None else None
@@ -277,7 +375,8 @@ def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
     sink = _Tee(writer, mem) if writer and mem else (writer or mem)
     if experiment_id is None:
         experiment_id = f"{exp.name}-inprocess"
-    loop = ControlLoop(dev, point.cycle, point.loop_config, sink=sink)
+    loop = ControlLoop(dev, point.cycle, point.loop_config, sink=sink,
+                       compute=compute or compute_cycle)
     t_cpu, t_wall = time.process_time(), time.perf_counter()
     loop.start()
     try:
@@ -312,7 +411,8 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
                    experiment_id: str | None = None, rows: bool = False,
                    profile: str | dict | None = None, emulator_options: dict | None = None,
                    velocity_filter: str | None = None, timeout_s: float | None = None,
-                   on_start: Callable[[EmulatedRig], None] | None = None) -> InProcessResult:
+                   on_start: Callable[[EmulatedRig], None] | None = None,
+                   compute: Callable[..., Any] | None = None) -> InProcessResult:
     """Run one experiment document in lockstep, in this process, and return its summary.
 
     ``design`` and ``controller`` override the document's (as ``brakebench run --design``).
@@ -321,11 +421,13 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
     as well, when both). ``on_start(rig)`` runs once the experiment has started. Raises
     ``ValueError`` naming the field for a bad document, ``TimeoutError`` when the run does
     not end within ``timeout_s`` (default: 30 s per experiment second, at least 60 s).
+    ``compute``: another implementation of the loop's per-cycle math (:class:`ControlLoop`).
+    ``emulator_options={"plant_engine": "compiled"}``: the numba plant step.
     """
     point = build_point(doc, design=design, controller=controller, profile=profile,
                         emulator_options=emulator_options, velocity_filter=velocity_filter)
     return run_point(point, data_dir=data_dir, experiment_id=experiment_id, rows=rows,
-                     timeout_s=timeout_s, on_start=on_start)
+                     timeout_s=timeout_s, on_start=on_start, compute=compute)
 
 
 class _Tee:

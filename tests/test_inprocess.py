@@ -99,6 +99,45 @@ def test_compiled_plant_inprocess_equals_modbus_compiled_bit_for_bit(tmp_path):
     assert abs(a - b).max() < 1e-7
 
 
+def test_value_exchange_equals_the_fc23_frames_bit_for_bit():
+    """The default cycle exchanges values with the rig (no words); ``frames=True`` packs and
+    checks every FC23 as over TCP. The same log, and the value path is the one taken."""
+    doc = _doc(0.5)
+    runs = {}
+    for frames in (False, True):
+        point = build_point(doc)
+        dev = InProcessDevice(point.rig, point.profile, frames=frames)
+        runs[frames] = (run_point(point, dev, rows=True), dev.value_cycles)
+    (fast, n_fast), (framed, n_framed) = runs[False], runs[True]
+    assert fast.summary["status"] == framed.summary["status"] == "completed"
+    assert n_framed == 0 and n_fast >= fast.summary["cycles"]
+    assert log_bits(fast.table) == log_bits(framed.table)
+
+
+def test_a_plugged_in_compute_runs_every_cycle_and_drives_the_brakes():
+    from brakebench.control.cycle import compute_cycle
+
+    calls = []
+
+    def same(*args):
+        calls.append(args[6])  # the sample's plant time
+        return compute_cycle(*args)
+
+    def release(*args):
+        return compute_cycle(*args)._replace(current_a=(0.0, 0.0, 0.0, 0.0))
+
+    doc = _doc(0.3)
+    base = run_experiment(doc, rows=True)
+    a = run_experiment(doc, rows=True, compute=same)
+    b = run_experiment(doc, rows=True, compute=release)
+    assert log_bits(a.table) == log_bits(base.table)
+    assert len(calls) >= a.summary["cycles"] and calls == sorted(calls)
+    cur = [f"i{k}_a" for k in (1, 2, 3, 4)]
+    assert sum(float(base.table.column(c).to_numpy().sum()) for c in cur) > 0
+    assert all(not b.table.column(c).to_numpy().any() for c in cur)
+    assert b.summary["max_penetration_m"] > base.summary["max_penetration_m"]
+
+
 def test_log_bits_sees_a_one_ulp_change(tmp_path):
     import numpy as np
     import pyarrow as pa
