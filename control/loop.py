@@ -538,7 +538,9 @@ class ControlLoop:
                 self.period_now_s = period
                 deadline += period
                 now = perf()
-                if now > deadline:  # missed one or more deadlines: skip, never burst
+                if now > deadline and not (cfg.mode == "lockstep" and self.state is S.RUNNING):
+                    # missed one or more deadlines: skip, never burst (a lockstep run has none:
+                    # the plant waits for the loop)
                     skipped = int((now - deadline) // period) + 1
                     self.missed += skipped
                     self._skip(skipped, period)

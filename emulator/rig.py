@@ -496,8 +496,12 @@ class EmulatedRig:
         period = self.lockstep_period_us * 1e-6
         n = max(1, math.ceil(period / self.options.step_s - 1e-9))
         dt = period / n
-        for _ in range(n):
-            self._plant_step(dt)
+        if n > 1 and self.plant.engine == "compiled":
+            # the compiled engine runs the n steps of one command in one call (Plant.advance)
+            self.state = self.plant.advance(self.state, PlantCommand(self.amp.output_a), dt, n)
+        else:
+            for _ in range(n):
+                self._plant_step(dt)
         self.plant_steps += n
         self.sample_counter += 1
         self._dirty = True

@@ -215,3 +215,27 @@ def test_a_recorded_hand_runs_compiled_with_targets_from_python() -> None:
             b = cc.advance(b, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4, 4)
         _close(a, b, TRAJ_REL)
         assert math.hypot(*a.v) > 0.0
+
+
+def test_a_lockstep_period_of_several_compiled_steps_is_one_call_with_the_same_state() -> None:
+    """Lockstep with a plant step below the period: the compiled engine runs the period's
+    steps in one ``Plant.advance`` call; the state is the one its steps one at a time give."""
+    script = str(ROOT / "examples" / "wall_following.json")
+    batched = build_rig(mode="lockstep", script=script, plant_step_s=1e-4,
+                        plant_engine="compiled")
+    single = build_rig(mode="lockstep", script=script, plant_step_s=1e-4,
+                       plant_engine="compiled")
+    calls = []
+    advance = batched.plant.advance
+    batched.plant.advance = lambda *a: calls.append(a[3]) or advance(*a)
+    for rig in (batched, single):
+        rig.amp.command(1, 1, (0.03, 0.01, 0.0, 0.02), 0.0)
+    for _ in range(500):  # through the hold and into the line segment
+        batched._step_period()
+        cmd = PlantCommand(single.amp.output_a)
+        for _ in range(10):
+            single.state = single.plant.step(single.state, cmd, 1e-4)
+        single.plant_steps += 10
+    assert calls == [10] * 500
+    assert batched.state == single.state and batched.plant_steps == single.plant_steps == 5000
+    assert batched.state.kin.px > 0.281  # the hand pulled the handle along its line
