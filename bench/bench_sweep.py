@@ -61,6 +61,12 @@ def single(repeats: int, modbus: bool = True) -> None:
             rows.append((r.summary["duration_s"], r.wall_s, {"this process": r.cpu_s},
                          r.summary["cycles"]))
         _print_rows(name, engine, rows)
+    rows = []
+    for _ in range(repeats):
+        r = _replayed_compute(doc)
+        rows.append((r.summary["duration_s"], r.wall_s, {"this process": r.cpu_s},
+                     r.summary["cycles"]))
+    _print_rows("inprocess, values, control math replayed (the rest's floor)", "compiled", rows)
     for engine in ("python", "compiled") if modbus else ():
         rows = []
         for _ in range(repeats):
@@ -83,6 +89,32 @@ def single(repeats: int, modbus: bool = True) -> None:
         _print_rows("modbus (bench + emulator processes)", engine, rows)
     print(f"load at the end {load()}; target in process >= {TARGETS['inprocess_rtf_per_core']:g}x "
           "per core")
+
+
+def _replayed_compute(doc: dict):
+    """The run with its control math answered from a record of the same run: the same log
+    (lockstep is deterministic), at the cost of everything but the control math."""
+    from brakebench.control.cycle import compute_cycle
+    from brakebench.runtime.inprocess import log_bits, run_experiment
+
+    engine = {"plant_engine": "compiled"}
+    record: dict = {}  # keyed by the cycle's inputs: idle cycles before and after vary in number
+
+    def recording(cfg, walls, theta, omega, force, shapes, t_s, memory):
+        r = compute_cycle(cfg, walls, theta, omega, force, shapes, t_s, memory)
+        record[(t_s, theta, tuple(omega), force)] = r
+        return r
+
+    def replay(cfg, walls, theta, omega, force, shapes, t_s, memory):
+        r = record.get((t_s, theta, tuple(omega), force))
+        return r if r is not None else compute_cycle(cfg, walls, theta, omega, force, shapes,
+                                                     t_s, memory)
+
+    first = run_experiment(doc, emulator_options=engine, compute=recording, rows=True)
+    second = run_experiment(doc, emulator_options=engine, rows=True, compute=replay)
+    if log_bits(first.table) != log_bits(second.table):
+        raise RuntimeError("the replayed run's log differs from the recorded one")
+    return second
 
 
 def _print_rows(name: str, engine: str, rows) -> None:

@@ -199,6 +199,16 @@ def test_run_transport_inprocess_from_the_command_line(tmp_path, capsys):
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
     assert meta["experiment"]["design"] == "before"
     assert (Path(s["log_path"]) / "telemetry.parquet").exists()
+    assert s["numerics"]["plant_engine"] == meta["numerics"]["plant_engine"] == "python"
+    rc = main(["run", str(p), "--transport", "inprocess", "--design", "before",
+               "--plant-engine", "compiled", "--data-dir", str(tmp_path / "data"),
+               "--summary-json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    c = json.loads(out)
+    assert c["status"] == "completed" and c["numerics"]["plant_engine"] == "compiled"
+    assert c["cycles"] == s["cycles"]
+    assert c["max_penetration_m"] == pytest.approx(s["max_penetration_m"], abs=1e-9)
 
 
 def test_run_transport_inprocess_refuses_realtime_and_real_rigs(tmp_path, capsys):
