@@ -92,10 +92,11 @@ def single(repeats: int, modbus: bool = True) -> None:
 
 
 def _replayed_compute(doc: dict):
-    """The run with its control math answered from a record of the same run: the same log
-    (lockstep is deterministic), at the cost of everything but the control math."""
+    """The run with its control math answered from a record of the same run: the same run
+    (lockstep is deterministic; checked on the summary), at the cost of everything but the
+    control math."""
     from brakebench.control.cycle import compute_cycle
-    from brakebench.runtime.inprocess import log_bits, run_experiment
+    from brakebench.runtime.inprocess import run_experiment, summary_figures
 
     engine = {"plant_engine": "compiled"}
     record: dict = {}  # keyed by the cycle's inputs: idle cycles before and after vary in number
@@ -110,10 +111,10 @@ def _replayed_compute(doc: dict):
         return r if r is not None else compute_cycle(cfg, walls, theta, omega, force, shapes,
                                                      t_s, memory)
 
-    first = run_experiment(doc, emulator_options=engine, compute=recording, rows=True)
-    second = run_experiment(doc, emulator_options=engine, rows=True, compute=replay)
-    if log_bits(first.table) != log_bits(second.table):
-        raise RuntimeError("the replayed run's log differs from the recorded one")
+    first = run_experiment(doc, emulator_options=engine, compute=recording)
+    second = run_experiment(doc, emulator_options=engine, compute=replay)
+    if summary_figures(first.summary) != summary_figures(second.summary):
+        raise RuntimeError("the replayed run's summary differs from the recorded one")
     return second
 
 

@@ -250,7 +250,13 @@ class Plant:
             S[:] = (s.t_s, s.q[0], s.q[1], s.v[0], s.v[1], s.assembly, s.bend[0], s.bend[1],
                     *s.torque_nm, s.limit_hits, s.steps, 0.0 if m is None else 1.0,
                     *(m or (0.0, 0.0, 0.0)))
-        inp[0:5] = (dt, *command.current_a)
+        c0, c1, c2, c3 = command.current_a
+        # item by item: a slice assignment from a tuple builds an array first (~4x the cost)
+        inp[0] = dt
+        inp[1] = c0
+        inp[2] = c1
+        inp[3] = c2
+        inp[4] = c3
         if pc is not None:
             done = fn(P, S, inp, out, n, pc)
         else:  # a hand piece the compiled step does not evaluate: its target from Python
