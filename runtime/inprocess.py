@@ -3,10 +3,11 @@
 The same code runs as over Modbus TCP, with the socket taken out:
 
 * the loop is :class:`brakebench.control.loop.ControlLoop` (its thread, states and book-keeping);
-* the device is :class:`brakebench.device.modbus.ModbusDevice` (command packing, input
-  decoding, encoder and clock unwrapping) whose cycle link hands each FC23 frame, as
-  :class:`brakebench.device.fc23.Fc23Link` packs it, to the emulator's PDU handler
-  (:func:`brakebench.emulator.modbus_tcp.handle_pdu`) instead of a TCP connection;
+* the device is :class:`brakebench.device.modbus.ModbusDevice` (current clamping, encoder
+  and clock unwrapping) whose cycle hands the rig the command and takes back its inputs as
+  the values the registers carry (:class:`InProcessDevice`; with ``frames=True`` each FC23
+  frame, as :class:`brakebench.device.fc23.Fc23Link` packs it, goes to the emulator's PDU
+  handler :func:`brakebench.emulator.modbus_tcp.handle_pdu` instead of a TCP connection);
 * the rig is :class:`brakebench.emulator.rig.EmulatedRig`, built by
   :func:`brakebench.emulator.server.build_rig` with the options the bench process gives its
   emulator child (:func:`brakebench.runtime.benchproc.plant_numerics`).
