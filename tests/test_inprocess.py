@@ -38,11 +38,13 @@ def _doc(follow_s: float | None = None) -> dict:
     return doc
 
 
-def _modbus_run(doc: dict, data_dir: Path, exp_id: str) -> dict:
+def _modbus_run(doc: dict, data_dir: Path, exp_id: str,
+                emulator_options: dict | None = None) -> dict:
     """The experiment through the bench process and its lockstep emulator process."""
     client = BenchClient.spawn(rig="emulator", design=doc["design"], emulator_mode="lockstep",
                                data_dir=data_dir, rate_hz=doc["control_rate_hz"],
-                               controller=doc["controller"], realtime=False, scene=doc)
+                               controller=doc["controller"], realtime=False, scene=doc,
+                               emulator_options=emulator_options)
     try:
         client.start_experiment(exp_id, doc)
         summary = client.wait_experiment(timeout_s=300.0)
@@ -71,6 +73,69 @@ def test_wall_following_inprocess_equals_modbus_bit_for_bit(tmp_path, design, co
     # ones left out, and they do differ between the two runs
     assert set(tcp.column_names) - set(log_bits(tcp)) == set(TIMING_COLUMNS)
     assert tcp.column("io_us").to_pylist() != mem.column("io_us").to_pylist()
+
+
+def test_compiled_plant_inprocess_equals_modbus_compiled_bit_for_bit(tmp_path):
+    """``--plant-engine compiled``: the numba step in the emulator process and in this one give
+    the same log; against the Python step it agrees to rounding and says which engine ran."""
+    doc = {**_doc(1.0), "design": "before", "controller": "coercive"}
+    engine = {"plant_engine": "compiled"}
+    s_tcp = _modbus_run(doc, tmp_path / "tcp", "wf", emulator_options=engine)
+    r = run_experiment(doc, data_dir=tmp_path / "mem", experiment_id="wf", rows=True,
+                       emulator_options=engine)
+    tcp = pq.read_table(tmp_path / "tcp" / "logs" / "wf" / "telemetry.parquet")
+    assert s_tcp["status"] == r.summary["status"] == "completed"
+    assert tcp.num_rows == r.table.num_rows > 1500
+    assert log_bits(tcp) == log_bits(r.table)
+    assert summary_figures(s_tcp) == summary_figures(r.summary)
+    assert s_tcp["numerics"]["plant_engine"] == r.summary["numerics"]["plant_engine"] \
+        == "compiled"
+    py = run_experiment(doc, rows=True)
+    assert py.summary["numerics"]["plant_engine"] == "python"
+    assert py.table.num_rows == r.table.num_rows
+    a, b = (t.column("x_m").to_numpy() for t in (py.table, r.table))
+    # the same formulas: the handle paths agree to far below a micrometre (not promised to
+    # the bit: math.hypot may round differently in numba)
+    assert abs(a - b).max() < 1e-7
+
+
+def test_value_exchange_equals_the_fc23_frames_bit_for_bit():
+    """The default cycle exchanges values with the rig (no words); ``frames=True`` packs and
+    checks every FC23 as over TCP. The same log, and the value path is the one taken."""
+    doc = _doc(0.5)
+    runs = {}
+    for frames in (False, True):
+        point = build_point(doc)
+        dev = InProcessDevice(point.rig, point.profile, frames=frames)
+        runs[frames] = (run_point(point, dev, rows=True), dev.value_cycles)
+    (fast, n_fast), (framed, n_framed) = runs[False], runs[True]
+    assert fast.summary["status"] == framed.summary["status"] == "completed"
+    assert n_framed == 0 and n_fast >= fast.summary["cycles"]
+    assert log_bits(fast.table) == log_bits(framed.table)
+
+
+def test_a_plugged_in_compute_runs_every_cycle_and_drives_the_brakes():
+    from brakebench.control.cycle import compute_cycle
+
+    calls = []
+
+    def same(*args):
+        calls.append(args[6])  # the sample's plant time
+        return compute_cycle(*args)
+
+    def release(*args):
+        return compute_cycle(*args)._replace(current_a=(0.0, 0.0, 0.0, 0.0))
+
+    doc = _doc(0.3)
+    base = run_experiment(doc, rows=True)
+    a = run_experiment(doc, rows=True, compute=same)
+    b = run_experiment(doc, rows=True, compute=release)
+    assert log_bits(a.table) == log_bits(base.table)
+    assert len(calls) >= a.summary["cycles"] and calls == sorted(calls)
+    cur = [f"i{k}_a" for k in (1, 2, 3, 4)]
+    assert sum(float(base.table.column(c).to_numpy().sum()) for c in cur) > 0
+    assert all(not b.table.column(c).to_numpy().any() for c in cur)
+    assert b.summary["max_penetration_m"] > base.summary["max_penetration_m"]
 
 
 def test_log_bits_sees_a_one_ulp_change(tmp_path):
@@ -134,6 +199,16 @@ def test_run_transport_inprocess_from_the_command_line(tmp_path, capsys):
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
     assert meta["experiment"]["design"] == "before"
     assert (Path(s["log_path"]) / "telemetry.parquet").exists()
+    assert s["numerics"]["plant_engine"] == meta["numerics"]["plant_engine"] == "python"
+    rc = main(["run", str(p), "--transport", "inprocess", "--design", "before",
+               "--plant-engine", "compiled", "--data-dir", str(tmp_path / "data"),
+               "--summary-json"])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    c = json.loads(out)
+    assert c["status"] == "completed" and c["numerics"]["plant_engine"] == "compiled"
+    assert c["cycles"] == s["cycles"]
+    assert c["max_penetration_m"] == pytest.approx(s["max_penetration_m"], abs=1e-9)
 
 
 def test_run_transport_inprocess_refuses_realtime_and_real_rigs(tmp_path, capsys):
