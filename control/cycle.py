@@ -10,6 +10,7 @@ exists to check and to benchmark the fast path (``bench/bench_loop.py``).
 
 from __future__ import annotations
 
+import importlib.util
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -193,3 +194,23 @@ def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_
     return _finish(cfg, walls, (float(p[0]), float(p[1])), W[0].tolist(), W[1].tolist(),
                    (float(v[0]), float(v[1])), omega_b, force_n, tuple(theta[0].tolist()), shapes,
                    t_s, memory)
+
+
+#: how the loop computes a cycle: ``python`` (:func:`compute_cycle`), ``compiled``
+#: (:mod:`brakebench.control.jitcycle`, numba) or ``auto``
+CYCLE_ENGINES = ("auto", "python", "compiled")
+
+
+def resolve_cycle_engine(cycle_engine: str, mode: str) -> str:
+    """``auto``: the compiled cycle in realtime mode where numba is installed, the Python one
+    in lockstep mode (its logs are then bit-identical on every machine, and §8's results keep
+    their last digit). ``compiled`` needs numba. Looks numba up without importing it."""
+    if cycle_engine not in CYCLE_ENGINES:
+        raise ValueError(f"cycle_engine: must be one of {list(CYCLE_ENGINES)}, "
+                         f"got {cycle_engine!r}")
+    has_numba = importlib.util.find_spec("numba") is not None
+    if cycle_engine == "auto":
+        return "compiled" if mode == "realtime" and has_numba else "python"
+    if cycle_engine == "compiled" and not has_numba:
+        raise ValueError("cycle_engine: 'compiled' needs numba, which is not installed")
+    return cycle_engine

@@ -49,7 +49,13 @@ import numpy as np
 from brakebench.device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
 from brakebench.device.registers import FaultBits, StatusBits
 
-from .cycle import CycleConfig, CycleResult, compute_cycle, sensor_finite
+from .cycle import (
+    CycleConfig,
+    CycleResult,
+    compute_cycle,
+    resolve_cycle_engine,
+    sensor_finite,
+)
 from .estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
 from .experiment import Experiment, Wall
 from .fme import LABELS
@@ -129,6 +135,9 @@ class LoopConfig:
     current_mismatch_s: float = 0.03
     reconnect_interval_s: float = 0.5
     stats_window: int = 1 << 17  #: cycles kept for timing percentiles
+    #: the cycle's code: python, compiled (numba, :mod:`brakebench.control.jitcycle`) or auto
+    #: (compiled in realtime mode, python in lockstep mode, whose logs stay bit-identical)
+    cycle_engine: str = "auto"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 10000.0):
@@ -146,6 +155,7 @@ class LoopConfig:
         if not (math.isfinite(self.current_mismatch_s) and 0 < self.current_mismatch_s <= 1.0):
             raise ValueError(f"current_mismatch_s: must be in (0, 1] s, got "
                              f"{self.current_mismatch_s!r}")
+        resolve_cycle_engine(self.cycle_engine, self.mode)  # validates
         if not 0.0 <= self.spin_min_s <= self.spin_s <= 1e-3:
             raise ValueError("spin_min_s, spin_s: need 0 <= spin_min_s <= spin_s <= 1 ms")
 
@@ -280,6 +290,13 @@ class ControlLoop:
         self._reset_cycles = 0
         self._idle_reset = False  # a watchdog trip while idle is being cleared
         self.last_result: CycleResult | None = None
+        #: "python" or "compiled": which code computes the cycle (LoopConfig.cycle_engine)
+        self.cycle_engine = resolve_cycle_engine(self.cfg.cycle_engine, self.cfg.mode)
+        self._compute = compute_cycle
+        if self.cycle_engine == "compiled":
+            from .jitcycle import cycle_function  # imports numba: only here
+
+            self._compute = cycle_function()  # loaded from numba's cache before the first cycle
         # timing statistics (ring buffers, microseconds)
         n = self.cfg.stats_window
         self._per = np.zeros(n)
@@ -472,7 +489,8 @@ class ControlLoop:
                      "missed_in_window": t["missed_in_window"],
                      "spin_us": self.spin_now_s * 1e6,
                      "health": health, "health_reasons": reasons,
-                     "mode": self.cfg.mode, "controller": self.cycle_cfg.controller},
+                     "mode": self.cfg.mode, "controller": self.cycle_cfg.controller,
+                     "cycle_engine": self.cycle_engine},
             "reset_blocker": self.reset_blocker() if self.state is S.FAULTED else None,
             "experiment": exp,
             "walls": [wall_to_dict(w) for w in self.walls],
@@ -937,7 +955,7 @@ class ControlLoop:
             omega = est.velocity
         else:
             omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
-        result = compute_cycle(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n,
+        result = self._compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n,
                                self.shapes, frame.t_s, self._ctl_memory)
         self._ctl_memory = result.memory
         self.last_result = result

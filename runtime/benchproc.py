@@ -282,7 +282,7 @@ class Bench:
                           realtime=bool(cfg.get("realtime", True)) and not fake,
                           spin_s=0.0 if fake else 200e-6, spin_min_s=0.0 if fake else 30e-6,
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)),
-                          cpu=self.rt_cpu,
+                          cpu=self.rt_cpu, cycle_engine=str(cfg.get("cycle_engine", "auto")),
                           **({"idle_rate_hz": float(cfg["idle_rate_hz"])}
                              if cfg.get("idle_rate_hz") is not None else {}))
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)

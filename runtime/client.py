@@ -64,7 +64,8 @@ class BenchClient:
               emulator_options: dict | None = None,
               emulator_priority: str = "normal", scene: dict | None = None,
               keep_awake: bool = False, velocity_filter: str | None = None,
-              idle_rate_hz: float | None = None) -> BenchClient:
+              idle_rate_hz: float | None = None,
+              cycle_engine: str = "auto") -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -81,7 +82,8 @@ class BenchClient:
         its run. ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE
         busy loop per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by
         default). ``idle_rate_hz`` is the loop's rate while idle or faulted (None: the loop's
-        default, ``LoopConfig.idle_rate_hz``).
+        default, ``LoopConfig.idle_rate_hz``). ``cycle_engine`` (``auto``, ``python``,
+        ``compiled``) is the loop's ``LoopConfig.cycle_engine``.
         """
         _validate_rig(rig)
         if emulator_priority not in ("normal", "high", "fifo"):
@@ -97,6 +99,9 @@ class BenchClient:
             from brakebench.control.loop import LoopConfig
 
             LoopConfig(rate_hz=float(rate_hz), idle_rate_hz=idle_rate_hz)  # validates
+        from brakebench.control.cycle import resolve_cycle_engine
+
+        resolve_cycle_engine(cycle_engine, emulator_mode)  # validates
         # fail early, in the caller's process, on a bad design or profile
         from brakebench.control.design import design_from_dict, load_design
         from brakebench.device.profile import load_profile
@@ -114,7 +119,7 @@ class BenchClient:
                "emulator_options": dict(emulator_options or {}),
                "emulator_priority": emulator_priority, "scene": scene,
                "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
-               "idle_rate_hz": idle_rate_hz}
+               "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None

@@ -69,6 +69,7 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
                              rate_hz=cfg.rate_hz, emulator_priority="fifo",
                              keep_awake=cfg.keep_awake, idle_rate_hz=cfg.idle_rate_hz,
+                             cycle_engine=cfg.cycle_engine,
                              emulator_options=({"plant_engine": cfg.plant_engine}
                                                if cfg.plant_engine != "auto" else None))
 

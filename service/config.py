@@ -38,11 +38,16 @@ class ServiceConfig:
     plant_engine: str = "auto"
     #: the loop's rate while idle or faulted (None: the loop's default)
     idle_rate_hz: float | None = None
+    #: the control cycle's code: auto, python or compiled (``--cycle-engine``)
+    cycle_engine: str = "auto"
 
     def __post_init__(self) -> None:
         if self.plant_engine not in ("auto", "python", "compiled"):
             raise ValueError("plant_engine: must be auto, python or compiled, "
                              f"got {self.plant_engine!r}")
+        if self.cycle_engine not in ("auto", "python", "compiled"):
+            raise ValueError("cycle_engine: must be auto, python or compiled, "
+                             f"got {self.cycle_engine!r}")
         if self.rig not in ("emulator", "fake") and not self.rig.startswith("modbus://"):
             raise ValueError(f"rig: must be 'emulator' or 'modbus://HOST:PORT', got {self.rig!r}")
         if self.emulator_mode not in ("realtime", "lockstep"):

@@ -45,6 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "compiled (numba) in realtime mode when the scene moves the handle, and "
                         "in Python in lockstep mode, whose logs are then bit-identical on "
                         "every machine")
+    p.add_argument("--cycle-engine", default="auto", choices=("auto", "python", "compiled"),
+                   help="the control cycle's code; auto (default) runs it compiled (numba) in "
+                        "realtime mode for the passive, approximation and coercive controllers "
+                        "on walls, and in Python in lockstep mode, whose logs are then "
+                        "bit-identical on every machine (shapes, smooth and pathfollow always "
+                        "run in Python)")
     p.add_argument("--keep-awake", action="store_true",
                    help="keep every CPU from halting while the bench runs (a SCHED_IDLE busy "
                         "loop per CPU; for a dedicated rig computer: docs/control.md)")
@@ -70,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
                         emulator_mode=args.emulator_mode, rate_hz=args.rate_hz, token=token,
                         keep_awake=args.keep_awake, host=args.host,
-                        plant_engine=args.plant_engine, idle_rate_hz=args.idle_rate_hz)
+                        plant_engine=args.plant_engine, idle_rate_hz=args.idle_rate_hz,
+                        cycle_engine=args.cycle_engine)
     app_cfg = cfg
     family = socket.AF_INET6 if ":" in args.host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)

@@ -1,0 +1,284 @@
+"""The compiled cycle (control/jitcycle.py) against the Python cycle it mirrors.
+
+Agreement: every float to ``REL_TOL`` relative (absolute on the quantity's own scale near
+zero), and the same ``ok``, ``reason``, mode, active reference forces, slip, allowed signs and
+pseudo-friction-cone flag. Only ``math.hypot`` differs between the two (CPython's own
+algorithm against the C library's, last bit), so a decision could differ only where a hypot
+lands within one rounding of a threshold (closure tolerance, singular-pose test, hand-force and
+handle-speed eps); the strategies below do not aim there, and none was found.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from brakebench.control import jitcycle
+from brakebench.control.cycle import CycleConfig, compute_cycle, resolve_cycle_engine
+from brakebench.control.design import Design, load_design
+from brakebench.control.experiment import Wall, parse_shapes
+from brakebench.control.kinematics import brake_angles, inverse_kinematics
+from brakebench.control.loop import ControlLoop, LoopConfig
+from brakebench.control.passive import ControlParams
+from brakebench.device.fake import DEFAULT_FRAME, FakeDevice
+from brakebench.runtime.inprocess import build_point, log_bits, run_point, summary_figures
+from hypothesis import event, given, settings
+from hypothesis import strategies as st
+from hypothesis.control import currently_in_test_context
+
+pytestmark = pytest.mark.skipif(not jitcycle.available(), reason="numba not installed")
+
+REL = jitcycle.REL_TOL
+DESIGNS = {n: load_design(n) for n in ("after", "before")}
+CONTROLLERS = ("passive", "approximation", "coercive")
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
+
+# values on and beside every threshold, and the angle-wrap directions
+SPECIAL_OMEGA = (0.0, -0.0, 1e-12, -1e-12, 0.05, -0.05, 0.05000000001, 1e-300)
+omega = st.one_of(st.sampled_from(SPECIAL_OMEGA), st.floats(-20.0, 20.0))
+force = st.one_of(st.sampled_from((0.0, -0.0, 0.05, -0.05, 1e-9, 3.0, -3.0)),
+                  st.floats(-200.0, 200.0))
+unit_dirs = st.sampled_from(((-1.0, 0.0), (-1.0, -0.0), (1.0, 0.0), (0.0, 1.0), (0.0, -1.0),
+                             (math.sqrt(0.5), -math.sqrt(0.5))))
+angle = st.floats(-math.pi, math.pi)
+stiffness = st.one_of(st.sampled_from((1e7, 1e5, 0.0)), st.floats(0.0, 1e7))
+
+
+@st.composite
+def walls(draw, p):
+    """0..3 walls around the handle ``p``: penetrations up to 2 mm (20 kN at 1e7 N/m)."""
+    out = []
+    for _ in range(draw(st.integers(0, 3))):
+        if draw(st.booleans()):
+            nx, ny = draw(unit_dirs)
+        else:
+            a = draw(angle)
+            nx, ny = math.cos(a), math.sin(a)
+        pen = draw(st.one_of(st.sampled_from((0.0, 2e-3, 1e-12)), st.floats(-5e-3, 2e-3)))
+        # the point on the wall's boundary so that the handle is ``pen`` inside
+        out.append(Wall((p[0] + pen * nx, p[1] + pen * ny), (nx, ny), draw(stiffness),
+                        draw(st.one_of(st.just(0.0), st.floats(0.0, 1e3)))))
+    return tuple(out)
+
+
+@st.composite
+def designs(draw):
+    if draw(st.booleans()):
+        return DESIGNS[draw(st.sampled_from(sorted(DESIGNS)))]
+    ls = tuple(draw(st.floats(0.05, 0.5)) for _ in range(5))
+    ks = tuple(draw(st.floats(0.05, 2.0)) for _ in range(4))
+    return Design(l_m=ls, k=ks)
+
+
+@st.composite
+def params(draw):
+    if draw(st.booleans()):
+        return ControlParams()
+    tm = draw(st.floats(1e-3, 20.0))
+    return ControlParams(tau_max_nm=(tm, 2 * tm, 0.5 * tm, tm),
+                         stick_speed_rad_per_s=draw(st.floats(0.0, 0.5)),
+                         hand_torque_eps_nm=draw(st.floats(0.0, 0.1)),
+                         hand_force_eps_n=draw(st.floats(0.0, 1.0)),
+                         handle_speed_eps_m_per_s=draw(st.floats(0.0, 0.01)))
+
+
+def _close(a: float, b: float, scale: float) -> bool:
+    if math.isnan(a) or math.isnan(b):
+        return math.isnan(a) and math.isnan(b)
+    return math.isclose(a, b, rel_tol=REL, abs_tol=REL * scale)
+
+
+def _vec_close(a, b, scale: float) -> bool:
+    return len(a) == len(b) and all(_close(x, y, scale) for x, y in zip(a, b, strict=True))
+
+
+def assert_same(py, jit) -> None:
+    """The compiled result agrees with the Python one (see the module docstring)."""
+    assert (py.ok, py.reason) == (jit.ok, jit.reason)
+    assert _vec_close(py.p_m, jit.p_m, 1.0)
+    assert _vec_close(py.theta_rad, jit.theta_rad, 1.0)
+    assert jit.memory is None
+    if py.w_rows is None:
+        assert jit.w_rows is None
+    else:
+        w = max(abs(x) for row in py.w_rows for x in row)
+        assert _vec_close(py.w_rows[0], jit.w_rows[0], w)
+        assert _vec_close(py.w_rows[1], jit.w_rows[1], w)
+    assert _vec_close(py.v_m_per_s, jit.v_m_per_s, 1.0 + max(map(abs, py.v_m_per_s)))
+    fd = 1.0 + math.hypot(*py.fd_n)
+    assert _vec_close(py.fd_n, jit.fd_n, fd)
+    assert _close(py.max_penetration_m, jit.max_penetration_m, 1.0)
+    a, b = py.decision, jit.decision
+    assert (a.mode, a.active, a.slip, a.pfc, a.signs) == (b.mode, b.active, b.slip, b.pfc,
+                                                          b.signs)
+    tau = 1.0 + max(map(abs, a.tau_nm))
+    assert _vec_close(a.tau_nm, b.tau_nm, tau)
+    assert _vec_close((a.fx_n, a.fy_n), (b.fx_n, b.fy_n), fd)
+    assert _close(a.gamma_rad, b.gamma_rad, math.pi)
+    assert _vec_close(py.current_a, jit.current_a, 1.0 + max(py.current_a))
+
+
+def _both(cfg, ws, tb, om, fh):
+    py = compute_cycle(cfg, ws, tb, om, fh)
+    jit = jitcycle.CompiledCycle()(cfg, ws, tb, om, fh)
+    assert_same(py, jit)
+    if currently_in_test_context():  # what the strategies reach: --hypothesis-show-statistics
+        event(py.decision.mode if py.ok else py.reason.split(":")[0])
+    return py, jit
+
+
+def _brakes(design, p):
+    """Consistent brake angles of the handle position ``p`` (None outside the workspace)."""
+    pose = inverse_kinematics(design, [p])
+    if pose.status[0] != 0:
+        return None
+    return [float(x) for x in brake_angles(pose.theta, design.k)[0]]
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), design=designs(), ctl=st.sampled_from(CONTROLLERS), prm=params(),
+       p=st.tuples(st.floats(0.0, 0.6), st.floats(-0.3, 0.4)),
+       om=st.lists(omega, min_size=4, max_size=4), fh=st.tuples(force, force))
+def test_consistent_poses_agree(data, design, ctl, prm, p, om, fh):
+    """Handle positions in (or near) the workspace, the brake angles an exact rig reads."""
+    tb = _brakes(design, p)
+    if tb is None:
+        return
+    cfg = CycleConfig(design, ctl, prm)
+    py, _ = _both(cfg, data.draw(walls(p)), tb, om, fh)
+    assert py.ok or "singular" in py.reason
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), design=designs(), ctl=st.sampled_from(CONTROLLERS), prm=params(),
+       tb=st.lists(st.floats(-4 * math.pi, 4 * math.pi), min_size=4, max_size=4),
+       om=st.lists(omega, min_size=4, max_size=4), fh=st.tuples(force, force),
+       tol=st.sampled_from((2e-3, 1e3)))
+def test_any_brake_angles_agree(data, design, ctl, prm, tb, om, fh, tol):
+    """Arbitrary readings, wrapped angles included: mostly refused as inconsistent at the
+    default tolerance; with a tolerance of 1 km every reading reaches the force map."""
+    cfg = CycleConfig(design, ctl, prm, closure_tol_m=tol)
+    t1 = design.k[0] * tb[0]
+    p = (design.l_m[0] * math.cos(t1), design.l_m[0] * math.sin(t1))
+    _both(cfg, data.draw(walls(p)), tb, om, fh)
+
+
+@pytest.mark.parametrize("ctl", CONTROLLERS)
+def test_refusals_give_the_same_reasons(ctl):
+    d = DESIGNS["after"]
+    tb = _brakes(d, (0.3005, 0.05))
+    cfg = CycleConfig(d, ctl)
+    for bad in (math.nan, math.inf, -math.inf):
+        for where in range(10):
+            args = [list(tb), [0.0] * 4, [1.0, 0.0]]
+            slot = args[0] if where < 4 else args[1] if where < 8 else args[2]
+            slot[where % 4 if where < 8 else where - 8] = bad
+            py, jit = _both(cfg, (), *args)
+            assert not jit.ok and jit.reason.startswith("non-finite")
+    py, jit = _both(cfg, (), [tb[0], tb[1], tb[2] + 0.5, tb[3]], [0.0] * 4, [1.0, 0.0])
+    assert not jit.ok and jit.reason.startswith("encoders inconsistent")
+    # links 3 and 4 collinear (φ3 = φ4): D = 0 exactly, the parallel singularity
+    th = (0.3, 1.2, 0.5, -0.4)
+    k = d.k
+    tb_sing = [th[0] / k[0], th[1] / k[1], th[2] / k[2] + th[0], th[3] / k[3] + th[1]]
+    py, jit = _both(replace(cfg, closure_tol_m=1e3), (), tb_sing, [0.0] * 4, [1.0, 0.0])
+    assert not jit.ok and jit.reason == "singular pose: the force map is undefined"
+
+
+def _near_singular_brakes(design):
+    """Brake angles of poses ever closer to the workspace's outer boundary (links stretched)."""
+    out = []
+    for r in np.linspace(0.3, 0.6, 400):
+        tb = _brakes(design, (r, 0.05))
+        if tb is not None:
+            out.append(tb)
+    return out[-20:]
+
+
+@pytest.mark.parametrize("ctl", CONTROLLERS)
+@pytest.mark.parametrize("name", sorted(DESIGNS))
+def test_extremes_agree(ctl, name):
+    """Near the boundary singularity, a 1e7 N/m wall pressed 2 mm (20 kN of F_d), zero and
+    tiny velocities, every hand-force direction including the ±π wrap."""
+    d = DESIGNS[name]
+    cfg = CycleConfig(d, ctl)
+    near = _near_singular_brakes(d)
+    assert near
+    seen_modes = set()
+    for tb in near:
+        p = compute_cycle(cfg, (), tb, [0.0] * 4, [0.0, 0.0]).p_m
+        for nx, ny in ((-1.0, 0.0), (-1.0, -0.0), (0.0, 1.0)):
+            wall = Wall((p[0] + 2e-3 * nx, p[1] + 2e-3 * ny), (nx, ny), 1e7)
+            for om in ([0.0] * 4, [1e-12, -1e-12, 0.0, -0.0], [0.05, -0.05, 0.3, -2.0]):
+                for fh in ((-3.0, 0.0), (-3.0, -0.0), (-3.0, 1e-300), (3.0, 0.0), (0.0, 0.0),
+                           (0.0, -5.0)):
+                    py, _ = _both(cfg, (wall,), tb, om, fh)
+                    seen_modes.add(py.decision.mode)
+    assert len(seen_modes) >= (1 if ctl == "passive" else 2)  # more than one branch
+
+
+def test_falls_back_to_python_for_shapes_and_stateful_controllers():
+    d = DESIGNS["after"]
+    tb = _brakes(d, (0.3005, 0.05))
+    cc = jitcycle.CompiledCycle()
+    circle = parse_shapes([{"kind": "circle", "center_m": [0.32, 0.05], "radius_m": 0.02,
+                            "side": "outside", "stiffness_n_per_m": 1e5}], 0)
+    r = cc(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], circle)
+    assert r == compute_cycle(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], circle)
+    r = cc(CycleConfig(d, "smooth"), (), tb, [0.0] * 4, [2.0, 0.0])
+    assert r.memory is not None  # the Python smooth controller ran and left its memory
+    assert (cc.python_calls, cc.compiled_calls) == (2, 0)
+    cc(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0])
+    assert cc.compiled_calls == 1
+
+
+def test_engine_selection():
+    assert resolve_cycle_engine("auto", "realtime") == "compiled"
+    assert resolve_cycle_engine("auto", "lockstep") == "python"
+    assert resolve_cycle_engine("compiled", "lockstep") == "compiled"
+    assert resolve_cycle_engine("python", "realtime") == "python"
+    with pytest.raises(ValueError, match="cycle_engine"):
+        resolve_cycle_engine("cython", "realtime")
+    with pytest.raises(ValueError, match="cycle_engine"):
+        LoopConfig(cycle_engine="fast")
+    frame = DEFAULT_FRAME
+    for mode, engine, want in (("lockstep", "auto", "python"), ("realtime", "auto", "compiled"),
+                               ("realtime", "python", "python"),
+                               ("lockstep", "compiled", "compiled")):
+        loop = ControlLoop(FakeDevice(frame), CycleConfig(DESIGNS["after"]),
+                           LoopConfig(mode=mode, realtime=False, cycle_engine=engine))
+        assert loop.cycle_engine == want
+        assert (loop._compute is compute_cycle) == (want == "python")  # noqa: SLF001
+        assert loop.status()["loop"]["cycle_engine"] == want
+
+
+def _lockstep(engine: str | None, follow_s: float = 0.4):
+    doc = json.loads(EXAMPLE.read_text())
+    doc["hand"]["segments"][2]["duration_s"] = follow_s
+    point = build_point(doc, design="before")
+    if engine is not None:
+        point = replace(point, loop_config=replace(point.loop_config, cycle_engine=engine))
+    return run_point(point, rows=True)
+
+
+def test_lockstep_run_is_bit_identical_with_auto_and_close_compiled():
+    """``auto`` in lockstep is the Python cycle: the §8 rows bit for bit. The compiled cycle
+    forced on the same run follows it to rounding."""
+    auto, py = _lockstep(None), _lockstep("python")
+    assert auto.summary["status"] == py.summary["status"] == "completed"
+    assert auto.table.num_rows > 500
+    assert log_bits(auto.table) == log_bits(py.table)
+    assert summary_figures(auto.summary) == summary_figures(py.summary)
+    jit = _lockstep("compiled")
+    assert jit.table.num_rows == py.table.num_rows
+    st_col = py.table.column("state").to_pylist()
+    assert st_col == jit.table.column("state").to_pylist()
+    assert py.table.column("active").to_pylist() == jit.table.column("active").to_pylist()
+    for col in ("x_m", "y_m", "fdx_n", "tau1_nm", "i1_a", "i2_a", "i3_a", "i4_a", "gamma_rad"):
+        a = np.array(py.table.column(col).to_pylist(), dtype=float)
+        b = np.array(jit.table.column(col).to_pylist(), dtype=float)
+        assert np.allclose(a, b, rtol=1e-6, atol=1e-9, equal_nan=True), col
