@@ -1,9 +1,9 @@
 """Loop benchmarks: compute per cycle, velocity filters, control rate vs accuracy, timing, §8.
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
-    .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | wake |
-                                                          #   filters | rates | convergence |
-                                                          #   timing | wall
+    .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | cycle |
+                                                          #   wake | filters | rates |
+                                                          #   convergence | timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
 
@@ -68,6 +68,87 @@ def bench_compute(n: int = 20000) -> None:
                 res[name] = ts
             print(f"| {ctrl} | {dn} | {pct(res['fast'], 50):.1f} | {pct(res['fast'], 99):.1f} "
                   f"| {pct(res['numpy'], 50):.1f} | {pct(res['numpy'], 99):.1f} |")
+
+
+def _cold(buf: np.ndarray) -> None:
+    """Touch one float per 64-byte line of ``buf``: what the cycle's code and data had in the
+    caches is evicted (to the size of ``buf``)."""
+    buf[::8] += 1.0
+
+
+def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
+    """The cycle alone (no estimator), Python against compiled (control/jitcycle.py), warm and
+    with the caches evicted before each cycle: a compute micro-benchmark on one CPU.
+
+    Timed by the thread's CPU clock (``time.thread_time_ns``): on a shared host a preemption
+    inside a cycle is not the cycle's cost, and the loop thread runs at SCHED_FIFO where none
+    happens; the wall-clock p99 is printed beside it."""
+    from brakebench.control import jitcycle
+
+    print("\n## The cycle, Python against compiled (µs per cycle; after design, §8 wall, "
+          "in contact)\n")
+    print(f"CPUs: {os.cpu_count()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
+          f"; cpuidle driver: {_cpuidle()}\n")
+    if not jitcycle.available():
+        print("numba not installed: nothing to compare")
+        return
+    jitcycle.warm_up()
+    d = load_design("after")
+    walls = (parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7}),)
+    ys = np.linspace(-0.08, 0.12, 64)
+    pts = np.stack([np.full_like(ys, 0.3005), ys], axis=1)
+    tb = brake_angles(inverse_kinematics(d, pts).theta, d.k).tolist()
+    rng = random.Random(1)
+    oms = [[rng.uniform(-0.5, 0.5) for _ in range(4)] for _ in range(64)]
+    fhs = [(3.0 + rng.random(), -1.0 + 2 * rng.random()) for _ in range(64)]
+    l2 = np.zeros(4 * 2**20 // 8)  # 4 MiB: twice this VM's L2
+    llc = np.zeros(48 * 2**20 // 8)  # 48 MiB: more than its 35.8 MiB L3
+    conds = (("back to back", n_warm, None), ("4 MiB touched", n_cold, l2),
+             ("48 MiB touched", n_cold, llc), ("time.sleep(0.7 ms)", n_cold, "sleep"))
+    cpu, wall = time.thread_time_ns, time.perf_counter_ns
+    base = []
+    for _ in range(n_warm):
+        t0 = cpu()
+        base.append((cpu() - t0) / 1e3)
+    print(f"The clock pair itself: p50 {pct(base, 50):.2f} µs, p99 {pct(base, 99):.2f} µs "
+          "(included in every figure).\n")
+    print("| controller | before each cycle | Python CPU p50 | p99 | max | wall p99 "
+          "| compiled CPU p50 | p99 | max | wall p99 | compiled core only CPU p50 | p99 |")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for ctrl in ("passive", "approximation", "coercive"):
+        cfg = CycleConfig(d, ctrl)
+        for cond, n, pre in conds:
+            if ctrl != "coercive" and pre is not None:
+                continue
+            cc = jitcycle.CompiledCycle()
+            cc(cfg, walls, tb[0], oms[0], fhs[0])  # packs cfg and walls once
+            P, W = jitcycle.pack_params(cfg), jitcycle.pack_walls(walls)
+
+            def core_fn(cfg, walls, th, om, fh, P=P, W=W, core=jitcycle.cycle):
+                # the compiled call alone: no CycleResult is made of what it returns
+                core(P, W, th[0], th[1], th[2], th[3], om[0], om[1], om[2], om[3], fh[0], fh[1])
+
+            res = {}
+            for name, fn in (("python", compute_cycle), ("compiled", cc), ("core", core_fn)):
+                ts, ws = [], []
+                for k in range(n):
+                    if isinstance(pre, str):
+                        time.sleep(7e-4)
+                    elif pre is not None:
+                        _cold(pre)
+                    j = k % 64
+                    th, om, fh = tb[j], oms[j], fhs[j]
+                    w0, t0 = wall(), cpu()
+                    fn(cfg, walls, th, om, fh)
+                    t1, w1 = cpu(), wall()
+                    ts.append((t1 - t0) / 1e3)
+                    ws.append((w1 - w0) / 1e3)
+                res[name] = (ts, ws)
+            (py, pyw), (jt, jtw), (co, _) = res["python"], res["compiled"], res["core"]
+            print(f"| {ctrl} | {cond} | {pct(py, 50):.1f} | {pct(py, 99):.1f} | {max(py):.1f} "
+                  f"| {pct(pyw, 99):.1f} | {pct(jt, 50):.1f} | {pct(jt, 99):.1f} "
+                  f"| {max(jt):.1f} | {pct(jtw, 99):.1f} | {pct(co, 50):.1f} "
+                  f"| {pct(co, 99):.1f} |")
 
 
 def _cpuidle() -> str:
@@ -410,8 +491,8 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "wake", "filters", "rates", "convergence",
-                                       "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "cycle", "wake", "filters", "rates",
+                                       "convergence", "timing", "wall"))
     ap.add_argument("--all-rows", action="store_true",
                     help="convergence: all six §8 rows (default: after/coercive only)")
     ap.add_argument("--rate-plant-step-s", type=float, default=2.5e-5,
@@ -422,11 +503,13 @@ def main() -> None:
                     help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "wake", "filters", "rates",
+    sections = [args.only] if args.only else ["compute", "cycle", "wake", "filters", "rates",
                                               "convergence", "wall", "timing"]
     for s in sections:
         if s == "compute":
             bench_compute()
+        elif s == "cycle":
+            bench_cycle()
         elif s == "wake":
             bench_wake()
         elif s == "filters":

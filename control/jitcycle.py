@@ -27,8 +27,9 @@ Array layouts (float64):
   torque eps, hand force eps, handle speed eps, K_t 1..4, current max 1..4, controller code
   (:data:`CONTROLLER_CODES`), SINGULAR_RTOL;
 * ``W`` (n, 6): per wall point x, y, normal x, y, stiffness, damping;
-* ``inp`` (10): θB 1..4, θ̇B 1..4, F_h x, y;
-* ``out`` (:data:`N_OUT`): see the ``O_*`` indices.
+* ``inp`` (10) of :func:`cycle_into`: θB 1..4, θ̇B 1..4, F_h x, y;
+* ``out`` (:data:`N_OUT`) of :func:`cycle_into`: see the ``O_*`` indices; :func:`cycle` returns
+  it as a tuple.
 """
 
 from __future__ import annotations
@@ -333,7 +334,7 @@ def _control(P, wx, wy, omega, fdx, fdy, fhx, fhy, vx, vy, out):
 
 
 @_njit
-def cycle(P, W, inp, out):
+def cycle_into(P, W, inp, out):
     """One :func:`~brakebench.control.cycle.compute_cycle` into ``out`` (status in out[0])."""
     if (inp[0] * 0.0 + inp[1] * 0.0 + inp[2] * 0.0 + inp[3] * 0.0 + inp[8] * 0.0
             + inp[9] * 0.0) != 0.0 or (inp[4] * 0.0 + inp[5] * 0.0 + inp[6] * 0.0
@@ -419,6 +420,26 @@ def cycle(P, W, inp, out):
     out[0] = 0.0
 
 
+@_njit
+def cycle(P, W, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy):
+    """:func:`cycle_into` on θB, θ̇B and F_h as floats, returning ``out`` as a tuple shaped
+    like the fields of a :class:`CycleResult` (what numba boxes in C is what the caller no
+    longer unpacks in Python): status, P, v, F_d, penetration, τ, F_disp x, y, γ, active,
+    slip, pfc, mode code, signs, currents, Φ, W rows x, y, loop-closure error."""
+    inp = np.empty(10)
+    inp[0], inp[1], inp[2], inp[3] = b0, b1, b2, b3
+    inp[4], inp[5], inp[6], inp[7] = w0, w1, w2, w3
+    inp[8], inp[9] = fx, fy
+    o = np.zeros(N_OUT)
+    cycle_into(P, W, inp, o)
+    return (int(o[0]), (o[1], o[2]), (o[3], o[4]), (o[5], o[6]), o[7],
+            (o[8], o[9], o[10], o[11]), o[12], o[13], o[14], int(o[15]),
+            (o[16] != 0.0, o[17] != 0.0, o[18] != 0.0, o[19] != 0.0), o[20] != 0.0, int(o[21]),
+            (int(o[22]), int(o[23]), int(o[24]), int(o[25])), (o[26], o[27], o[28], o[29]),
+            (o[30], o[31], o[32], o[33]), (o[34], o[35], o[36], o[37]),
+            (o[38], o[39], o[40], o[41]), o[42])
+
+
 def pack_params(cfg: CycleConfig) -> np.ndarray:
     """The ``P`` array of a cycle configuration with a memoryless controller."""
     d, p = cfg.design, cfg.params
@@ -458,8 +479,6 @@ class CompiledCycle:
         self._P: np.ndarray | None = None
         self._walls: object = None
         self._W: np.ndarray | None = None
-        self._inp = np.zeros(10)
-        self._out = np.zeros(N_OUT)
         self.compiled_calls = 0
         self.python_calls = 0
 
@@ -481,40 +500,30 @@ class CompiledCycle:
             self.python_calls += 1
             return compute_cycle(cfg, walls, theta_b, omega_b, force_n, shapes, t_s, memory)
         self.compiled_calls += 1
-        inp = self._inp
-        inp[0], inp[1], inp[2], inp[3] = theta_b
-        inp[4], inp[5], inp[6], inp[7] = omega_b
-        inp[8], inp[9] = force_n
-        out = self._out
-        cycle(self._P, W, inp, out)
-        return result_from_out(cfg, out.tolist())
+        b0, b1, b2, b3 = theta_b
+        w0, w1, w2, w3 = omega_b
+        fx, fy = force_n
+        return result_of(cfg, cycle(self._P, W, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy))
 
 
-def result_from_out(cfg: CycleConfig, o: list) -> CycleResult:
-    """The :class:`CycleResult` of one compiled cycle's ``out`` (as a list)."""
-    status = o[0]
-    if status == 3.0:
+def result_of(cfg: CycleConfig, r: tuple) -> CycleResult:
+    """The :class:`CycleResult` of the tuple :func:`cycle` returns."""
+    status = r[0]
+    if status == 0:
+        return CycleResult(r[1], r[2], r[3], r[4],
+                           Decision(r[5], r[6], r[7], r[8], r[9], r[10], r[11], MODES[r[12]],
+                                    r[13]),
+                           r[14], True, "", r[15], (r[16], r[17]), None)
+    if status == 3:
         return CycleResult(_NAN2, _NAN2, _ZERO2, 0.0, _BAD, _ZERO4, False,
                            "non-finite sensor data or velocity estimate")
-    p_m = (o[1], o[2])
-    theta = (o[30], o[31], o[32], o[33])
-    if status == 1.0:
-        err = o[42]
-        return CycleResult(p_m, _ZERO2, _ZERO2, 0.0, _BAD, _ZERO4, False,
-                           f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
+    if status == 1:
+        return CycleResult(r[1], _ZERO2, _ZERO2, 0.0, _BAD, _ZERO4, False,
+                           f"encoders inconsistent: loop-closure error {r[18] * 1e3:.1f} mm "
                            f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
-                           theta)
-    if status == 2.0:
-        return CycleResult(p_m, _ZERO2, _ZERO2, 0.0, _BAD, _ZERO4, False,
-                           "singular pose: the force map is undefined", theta)
-    mode = MODES[int(o[21])]
-    tau = _ZERO4 if mode == "free" or mode == "active" else (o[8], o[9], o[10], o[11])
-    dec = Decision(tau, o[12], o[13], o[14], int(o[15]),
-                   (o[16] != 0.0, o[17] != 0.0, o[18] != 0.0, o[19] != 0.0), o[20] != 0.0, mode,
-                   (int(o[22]), int(o[23]), int(o[24]), int(o[25])))
-    w_rows = ((o[34], o[35], o[36], o[37]), (o[38], o[39], o[40], o[41]))
-    return CycleResult(p_m, (o[3], o[4]), (o[5], o[6]), o[7], dec, (o[26], o[27], o[28], o[29]),
-                       True, "", theta, w_rows, None)
+                           r[15])
+    return CycleResult(r[1], _ZERO2, _ZERO2, 0.0, _BAD, _ZERO4, False,
+                       "singular pose: the force map is undefined", r[15])
 
 
 def cycle_function():
@@ -531,9 +540,7 @@ def warm_up() -> None:
     P[:5] = (0.3, 0.2, 0.124, 0.291, 0.3)
     P[5:9] = 1.0
     P[9], P[18:26] = 1.0, 1.0
-    out = np.zeros(N_OUT)
-    inp = np.array([1.0, 2.0, 0.5, -0.5, 0.1, -0.1, 0.0, 0.0, 1.0, 0.0])
-    cycle(P, np.zeros((1, 6)), inp, out)
+    cycle(P, np.zeros((1, 6)), 1.0, 2.0, 0.5, -0.5, 0.1, -0.1, 0.0, 0.0, 1.0, 0.0)
 
 
 if __name__ == "__main__":  # `python -m brakebench.control.jitcycle`: fill numba's cache
