@@ -59,6 +59,7 @@ MODES = ("free", "exact", "approx", "active", "coercive", "passive")
 
 N_PARAMS = 28
 N_OUT = 43
+N_BUF = 72  #: scratch of cycle_into: W rows (8), then the controller's arrays (64)
 # out: status (0 ok, 1 closure error, 2 singular, 3 non-finite), then the fields below
 O_P, O_V, O_FD, O_PEN, O_TAU, O_DISP, O_GAMMA, O_ACTIVE = 1, 3, 5, 7, 8, 12, 14, 15
 O_SLIP, O_PFC, O_MODE, O_SIGNS, O_CUR, O_THETA, O_WX, O_WY, O_ERR = (
@@ -100,7 +101,7 @@ def _pinv_apply(wx, wy, fx, fy, tau):
 
 @_njit
 def _allowed_signs(omega, tau_h, eps_w, eps_t, signs, slip):
-    """passive.allowed_signs into ``signs`` (int) and ``slip`` (0/1)."""
+    """passive.allowed_signs into ``signs`` (-1, 0, 1) and ``slip`` (0/1), both float arrays."""
     for i in range(4):
         w = omega[i]
         if w > eps_w:
@@ -139,8 +140,8 @@ def _angle_between(ax, ay, bx, by):
 
 
 @_njit
-def _pfc(wx, wy, fdx, fdy, fhx, fhy, eps_f, w_dir):
-    """passive.in_pseudo_friction_cone."""
+def _pfc(wx, wy, fdx, fdy, fhx, fhy, eps_f, w_dir, rs):
+    """passive.in_pseudo_friction_cone (``rs``: room for the eight reference directions)."""
     if math.hypot(fhx, fhy) < eps_f or (fdx == 0.0 and fdy == 0.0):
         return False
     ad = math.atan2(fdy, fdx)
@@ -148,7 +149,6 @@ def _pfc(wx, wy, fdx, fdy, fhx, fhy, eps_f, w_dir):
     for i in range(4):
         if wx[i] == 0.0 and wy[i] == 0.0:
             return False
-    rs = np.empty(8)
     for i in range(4):
         rs[2 * i] = w_dir[i]
         rs[2 * i + 1] = w_dir[i] + pi
@@ -266,39 +266,35 @@ def _coercive_choice(fdx, fdy, fhx, fhy, av, n):
 
 
 @_njit
-def _control(P, wx, wy, omega, fdx, fdy, fhx, fhy, vx, vy, out):
+def _control(P, wx, wy, omega, fdx, fdy, fhx, fhy, vx, vy, out, buf):
     """The controller named by P[26] (passive.passive_control, approximation_control,
-    coercive_control) into ``out``."""
-    tau_h = np.empty(4)
+    coercive_control) into ``out``; ``buf``: zeroed scratch (see :func:`cycle`)."""
+    tau_h, signs, slip, tau = buf[0:4], buf[4:8], buf[8:12], buf[12:16]
+    w_dir, tau_d, rs = buf[16:20], buf[20:24], buf[24:32]
+    av = buf[32:64].reshape((8, 4))
     _pinv_apply(wx, wy, fhx, fhy, tau_h)
-    signs = np.empty(4, dtype=np.int64)
-    slip = np.empty(4, dtype=np.int64)
     _allowed_signs(omega, tau_h, P[14], P[15], signs, slip)
     for i in range(4):
         out[O_SLIP + i] = slip[i]
         out[O_SIGNS + i] = signs[i]
-    tau = np.zeros(4)
     ctl = P[26]
     if fdx == 0.0 and fdy == 0.0:
         mode, pfc, gamma = 0, False, math.nan
         dx = dy = 0.0
     else:
-        w_dir = np.empty(4)
         for i in range(4):
             w_dir[i] = math.atan2(wy[i], wx[i])
-        pfc = _pfc(wx, wy, fdx, fdy, fhx, fhy, P[16], w_dir)
+        pfc = _pfc(wx, wy, fdx, fdy, fhx, fhy, P[16], w_dir, rs)
         if ctl == 0.0:  # passive
-            tau_d = np.empty(4)
             _pinv_apply(wx, wy, fdx, fdy, tau_d)
             for i in range(4):
                 t, s = tau_d[i], signs[i]
-                sg = (1 if t > 0.0 else 0) - (1 if t < 0.0 else 0)
+                sg = (1.0 if t > 0.0 else 0.0) - (1.0 if t < 0.0 else 0.0)
                 tau[i] = t if (s == 0 or sg == s) else 0.0
             mode = 5
         elif ctl == 1.0 and math.hypot(vx, vy) > P[17] and fdx * vx + fdy * vy > 0.0:
             mode = 3  # the active region: nothing displayed
         else:
-            av = np.empty((8, 4))
             n = _available(wx, wy, signs, w_dir, av)
             j = -1
             g = 0.0
@@ -334,8 +330,9 @@ def _control(P, wx, wy, omega, fdx, fdy, fhx, fhy, vx, vy, out):
 
 
 @_njit
-def cycle_into(P, W, inp, out):
-    """One :func:`~brakebench.control.cycle.compute_cycle` into ``out`` (status in out[0])."""
+def cycle_into(P, W, inp, out, buf):
+    """One :func:`~brakebench.control.cycle.compute_cycle` into ``out`` (status in out[0]);
+    ``buf``: zeroed scratch of :data:`N_BUF` floats."""
     if (inp[0] * 0.0 + inp[1] * 0.0 + inp[2] * 0.0 + inp[3] * 0.0 + inp[8] * 0.0
             + inp[9] * 0.0) != 0.0 or (inp[4] * 0.0 + inp[5] * 0.0 + inp[6] * 0.0
                                        + inp[7] * 0.0) != 0.0:
@@ -384,8 +381,7 @@ def cycle_into(P, W, inp, out):
         out[0] = 2.0
         return
     inv = 1.0 / det
-    wx = np.empty(4)
-    wy = np.empty(4)
+    wx, wy = buf[0:4], buf[4:8]
     wx[0], wx[1] = n0x / k1 * inv, n1x / k2 * inv
     wx[2], wx[3] = (n0x + n2x / k3) * inv, (n1x + n3x / k4) * inv
     wy[0], wy[1] = n0y / k1 * inv, n1y / k2 * inv
@@ -416,7 +412,7 @@ def cycle_into(P, W, inp, out):
     if deepest == -math.inf:
         deepest = 0.0
     out[O_FD], out[O_FD + 1], out[O_PEN] = fdx, fdy, deepest
-    _control(P, wx, wy, inp[4:8], fdx, fdy, inp[8], inp[9], vx, vy, out)
+    _control(P, wx, wy, inp[4:8], fdx, fdy, inp[8], inp[9], vx, vy, out, buf[8:])
     out[0] = 0.0
 
 
@@ -426,12 +422,12 @@ def cycle(P, W, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy):
     like the fields of a :class:`CycleResult` (what numba boxes in C is what the caller no
     longer unpacks in Python): status, P, v, F_d, penetration, τ, F_disp x, y, γ, active,
     slip, pfc, mode code, signs, currents, Φ, W rows x, y, loop-closure error."""
-    inp = np.empty(10)
+    mem = np.zeros(N_OUT + 10 + N_BUF)  # one allocation: out, inp and the scratch are views
+    o, inp = mem[:N_OUT], mem[N_OUT:N_OUT + 10]
     inp[0], inp[1], inp[2], inp[3] = b0, b1, b2, b3
     inp[4], inp[5], inp[6], inp[7] = w0, w1, w2, w3
     inp[8], inp[9] = fx, fy
-    o = np.zeros(N_OUT)
-    cycle_into(P, W, inp, o)
+    cycle_into(P, W, inp, o, mem[N_OUT + 10:])
     return (int(o[0]), (o[1], o[2]), (o[3], o[4]), (o[5], o[6]), o[7],
             (o[8], o[9], o[10], o[11]), o[12], o[13], o[14], int(o[15]),
             (o[16] != 0.0, o[17] != 0.0, o[18] != 0.0, o[19] != 0.0), o[20] != 0.0, int(o[21]),
