@@ -282,3 +282,19 @@ def test_lockstep_run_is_bit_identical_with_auto_and_close_compiled():
         a = np.array(py.table.column(col).to_pylist(), dtype=float)
         b = np.array(jit.table.column(col).to_pylist(), dtype=float)
         assert np.allclose(a, b, rtol=1e-6, atol=1e-9, equal_nan=True), col
+
+
+def test_bench_process_and_service_take_the_engine(tmp_path):
+    from brakebench.runtime.client import BenchClient
+    from brakebench.service.config import ServiceConfig
+
+    with pytest.raises(ValueError, match="cycle_engine"):
+        ServiceConfig(data_dir=tmp_path, cycle_engine="fast")
+    with pytest.raises(ValueError, match="cycle_engine"):
+        BenchClient.spawn(rig="fake", data_dir=tmp_path, cycle_engine="fast")
+    c = BenchClient.spawn(rig="fake", emulator_mode="lockstep", realtime=False,
+                          data_dir=tmp_path / "bench", cycle_engine="compiled")
+    try:
+        assert c.status()["loop"]["cycle_engine"] == "compiled"
+    finally:
+        c.close()
