@@ -75,7 +75,9 @@ def available() -> bool:
 def _njit(fn):
     if numba is None:
         return fn
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
+    # The GIL stays held: released for a call of microseconds it would let another thread
+    # take it mid-cycle, and taking it back can wait out that thread's switch interval (5 ms).
+    return numba.njit(cache=True, error_model="numpy")(fn)
 
 
 @_njit
