@@ -122,11 +122,12 @@ def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
                 continue
             cc = jitcycle.CompiledCycle()
             cc(cfg, walls, tb[0], oms[0], fhs[0])  # packs cfg and walls once
-            P, W = jitcycle.pack_params(cfg), jitcycle.pack_walls(walls)
+            P, (W, S, E) = jitcycle.pack_params(cfg), jitcycle.pack_scene(walls, ())
 
-            def core_fn(cfg, walls, th, om, fh, P=P, W=W, core=jitcycle.cycle):
+            def core_fn(cfg, walls, th, om, fh, P=P, W=W, S=S, E=E, core=jitcycle.cycle):
                 # the compiled call alone: no CycleResult is made of what it returns
-                core(P, W, th[0], th[1], th[2], th[3], om[0], om[1], om[2], om[3], fh[0], fh[1])
+                core(P, W, S, E, th[0], th[1], th[2], th[3], om[0], om[1], om[2], om[3], fh[0],
+                     fh[1])
 
             res = {}
             for name, fn in (("python", compute_cycle), ("compiled", cc), ("core", core_fn)):

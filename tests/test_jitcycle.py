@@ -221,18 +221,68 @@ def test_extremes_agree(ctl, name):
     assert len(seen_modes) >= (1 if ctl == "passive" else 2)  # more than one branch
 
 
-def test_falls_back_to_python_for_shapes_and_stateful_controllers():
+@st.composite
+def shapes(draw, p):
+    """0..3 circles and convex polygons near the handle ``p``, either side, the handle inside,
+    outside or on them."""
+    docs = []
+    for _ in range(draw(st.integers(0, 3))):
+        side = draw(st.sampled_from(("outside", "inside")))
+        k = draw(stiffness)
+        c = draw(st.one_of(st.just(0.0), st.floats(0.0, 1e3)))
+        cx = p[0] + draw(st.floats(-0.03, 0.03))
+        cy = p[1] + draw(st.floats(-0.03, 0.03))
+        r = draw(st.floats(1e-3, 0.05))
+        if draw(st.booleans()):
+            docs.append({"kind": "circle", "center_m": [cx, cy], "radius_m": r, "side": side,
+                         "stiffness_n_per_m": k, "damping_ns_per_m": c})
+        else:  # a regular polygon (convex), either winding
+            n = draw(st.integers(3, 8))
+            a0 = draw(angle)
+            sgn = draw(st.sampled_from((1, -1)))
+            vs = [[cx + r * math.cos(a0 + sgn * 2 * math.pi * i / n),
+                   cy + r * math.sin(a0 + sgn * 2 * math.pi * i / n)] for i in range(n)]
+            docs.append({"kind": "polygon", "vertices_m": vs, "side": side,
+                         "stiffness_n_per_m": k, "damping_ns_per_m": c})
+    return parse_shapes(docs, 0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), design=designs(), ctl=st.sampled_from(CONTROLLERS), prm=params(),
+       p=st.tuples(st.floats(0.1, 0.45), st.floats(-0.15, 0.3)),
+       om=st.lists(omega, min_size=4, max_size=4), fh=st.tuples(force, force))
+def test_circles_and_polygons_agree(data, design, ctl, prm, p, om, fh):
+    tb = _brakes(design, p)
+    if tb is None:
+        return
+    cfg = CycleConfig(design, ctl, prm)
+    ws, sh = data.draw(walls(p)), data.draw(shapes(p))
+    py = compute_cycle(cfg, ws, tb, om, fh, sh)
+    cc = jitcycle.CompiledCycle()
+    jit = cc(cfg, ws, tb, om, fh, sh)
+    assert cc.compiled_calls == 1
+    assert_same(py, jit)
+    if currently_in_test_context():
+        event(f"{len(sh)} shapes, {py.decision.mode if py.ok else 'refused'}")
+
+
+def test_falls_back_to_python_for_guides_and_stateful_controllers():
     d = DESIGNS["after"]
     tb = _brakes(d, (0.3005, 0.05))
     cc = jitcycle.CompiledCycle()
-    circle = parse_shapes([{"kind": "circle", "center_m": [0.32, 0.05], "radius_m": 0.02,
-                            "side": "outside", "stiffness_n_per_m": 1e5}], 0)
-    r = cc(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], circle)
-    assert r == compute_cycle(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], circle)
+    guide = parse_shapes([{"kind": "guide", "band_m": 0.001, "stiffness_n_per_m": 1e4,
+                           "path": {"kind": "polyline", "points_m": [[0.28, 0.0], [0.32, 0.1]]}}],
+                         0)
+    r = cc(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], guide)
+    assert r == compute_cycle(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], guide)
     r = cc(CycleConfig(d, "smooth"), (), tb, [0.0] * 4, [2.0, 0.0])
     assert r.memory is not None  # the Python smooth controller ran and left its memory
     assert (cc.python_calls, cc.compiled_calls) == (2, 0)
-    cc(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0])
+    circle = parse_shapes([{"kind": "circle", "center_m": [0.32, 0.05], "radius_m": 0.02,
+                            "side": "outside", "stiffness_n_per_m": 1e5}], 0)
+    assert cc.covers(CycleConfig(d, "coercive"), (), circle)
+    assert not cc.covers(CycleConfig(d, "coercive"), (), guide)
+    cc(CycleConfig(d, "coercive"), (), tb, [0.0] * 4, [2.0, 0.0], circle)
     assert cc.compiled_calls == 1
 
 
