@@ -48,9 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cycle-engine", default="auto", choices=("auto", "python", "compiled"),
                    help="the control cycle's code; auto (default) runs it compiled (numba) in "
                         "realtime mode for the passive, approximation and coercive controllers "
-                        "on walls, and in Python in lockstep mode, whose logs are then "
-                        "bit-identical on every machine (shapes, smooth and pathfollow always "
-                        "run in Python)")
+                        "on walls, circles and polygons, and in Python in lockstep mode, whose "
+                        "logs are then bit-identical on every machine (guides, smooth and "
+                        "pathfollow always run in Python)")
     p.add_argument("--keep-awake", action="store_true",
                    help="keep every CPU from halting while the bench runs (a SCHED_IDLE busy "
                         "loop per CPU; for a dedicated rig computer: docs/control.md)")
