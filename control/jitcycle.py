@@ -100,9 +100,9 @@ _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 class CompiledCycle:
     """``compute_cycle`` with the compiled cycle where it covers the scene and the controller.
 
-    One per caller (it keeps the packed configuration and walls of the last call, and the
-    buffers; not for two threads at once). :attr:`compiled_calls` and :attr:`python_calls`
-    count which path ran."""
+    One per caller (it keeps the packed configuration and scene of the last call, recognised
+    by identity: the loop replaces its walls and shapes tuples, never mutates them).
+    :attr:`compiled_calls` and :attr:`python_calls` count which path ran."""
 
     def __init__(self) -> None:
         if numba is None:
