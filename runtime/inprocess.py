@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from brakebench.control.cycle import CycleConfig, compute_cycle
+from brakebench.control.cycle import CycleConfig
 from brakebench.control.design import Design, design_from_dict, load_design
 from brakebench.control.estimator import VelocityFilter, parse_velocity_filter
 from brakebench.control.experiment import parse_experiment
@@ -377,7 +377,7 @@ def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
     if experiment_id is None:
         experiment_id = f"{exp.name}-inprocess"
     loop = ControlLoop(dev, point.cycle, point.loop_config, sink=sink,
-                       compute=compute or compute_cycle)
+                       compute=compute)
     t_cpu, t_wall = time.process_time(), time.perf_counter()
     loop.start()
     try:

@@ -1,0 +1,187 @@
+"""The control cycle compiled with numba: :func:`brakebench.control.cycle.compute_cycle` for
+the memoryless controllers (``passive``, ``approximation``, ``coercive``) on a scene of walls,
+circles and polygons.
+
+The same formulas, in the same order, as the pure-Python path (the kernels are in
+:mod:`.jitmath`), compiled once per machine (numba's on-disk cache;
+``python -m brakebench.control.jitcycle`` fills it, ``make install`` runs that) and called once
+per cycle. It exists for the cost of a cycle after a wake-up, when the Python cycle's code and
+data must come back through cold caches (figures: docs/control.md, "The compiled cycle").
+
+Not bit-identical to the Python path: ``math.hypot`` is CPython's own correctly-rounded
+algorithm in Python and the C library's in numba, which may differ in the last bit (sin, cos,
+atan2, sqrt and the float ``%`` are the same C functions, or the same algorithm, in both).
+``tests/test_jitcycle.py`` checks agreement to :data:`REL_TOL`. A decision can therefore
+differ only where a quantity computed with ``hypot`` lies within one rounding of its
+threshold: the loop-closure tolerance, the singular-pose test, ``hand_force_eps_n``,
+``handle_speed_eps_m_per_s``. Lockstep runs keep the Python path (their logs are bit-identical
+on every machine); :func:`brakebench.control.cycle.resolve_cycle_engine` chooses.
+
+:class:`CompiledCycle` is a drop-in for ``compute_cycle`` (same arguments, same
+:class:`~brakebench.control.cycle.CycleResult`); it hands a scene with a guide, or a
+controller with a memory (``smooth``, ``pathfollow``), to the Python path.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .cycle import CONTROL_FUNCTIONS, CycleConfig, CycleResult, compute_cycle
+from .experiment import Wall
+from .jitmath import N_PARAMS, available, cycle, numba
+from .kinematics import SINGULAR_RTOL
+from .passive import Decision
+from .shapes import Circle, Polygon
+
+__all__ = ["REL_TOL", "CompiledCycle", "available", "cycle", "cycle_function", "warm_up"]
+
+#: agreement of every float of a compiled cycle with the Python one (relative; absolute on
+#: the scale of the quantity near zero), from ``hypot``'s last-bit difference propagated
+#: through the force map and the controllers
+REL_TOL = 1e-9
+
+CONTROLLER_CODES = {"passive": 0.0, "approximation": 1.0, "coercive": 2.0}
+assert set(CONTROLLER_CODES) == set(CONTROL_FUNCTIONS)
+MODES = ("free", "exact", "approx", "active", "coercive", "passive")
+
+
+def pack_params(cfg: CycleConfig) -> np.ndarray:
+    """The ``P`` array of a cycle configuration with a memoryless controller."""
+    d, p = cfg.design, cfg.params
+    return np.array([*d.l_m, *d.k, cfg.closure_tol_m, *p.tau_max_nm, p.stick_speed_rad_per_s,
+                     p.hand_torque_eps_nm, p.hand_force_eps_n, p.handle_speed_eps_m_per_s,
+                     *cfg.torque_constant_nm_per_a, *cfg.current_max_a,
+                     CONTROLLER_CODES[cfg.controller], SINGULAR_RTOL], dtype=np.float64)
+
+
+def pack_walls(walls) -> np.ndarray | None:
+    """The ``W`` array of a scene's walls (None if an element is not a :class:`Wall`)."""
+    rows = []
+    for w in walls:
+        if type(w) is not Wall:
+            return None
+        rows.append((*w.point_m, *w.normal, w.stiffness_n_per_m, w.damping_ns_per_m))
+    return np.array(rows, dtype=np.float64).reshape(-1, 6)
+
+
+def pack_shapes(shapes) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ``S`` and ``E`` arrays of a scene's circles and polygons (None if it has another
+    shape: a guide)."""
+    rows, edges = [], []
+    for s in shapes:
+        if type(s) is not Circle and type(s) is not Polygon:
+            return None
+        obstacle = 1.0 if s.side == "outside" else 0.0
+        if type(s) is Circle:
+            rows.append((1.0, obstacle, s.stiffness_n_per_m, s.damping_ns_per_m, *s.center_m,
+                         s.radius_m, 0.0, 0.0))
+        elif type(s) is Polygon:
+            rows.append((2.0, obstacle, s.stiffness_n_per_m, s.damping_ns_per_m, len(edges),
+                         len(s.edges), *s.bound))
+            edges.extend(s.edges)
+    return (np.array(rows, dtype=np.float64).reshape(-1, 9),
+            np.array(edges, dtype=np.float64).reshape(-1, 7))
+
+
+def pack_scene(walls, shapes) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """``W``, ``S``, ``E`` of a scene, or None where the compiled cycle does not cover it."""
+    w, s = pack_walls(walls), pack_shapes(shapes)
+    return None if w is None or s is None else (w, *s)
+
+
+_BAD = Decision((0.0,) * 4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
+_NAN2 = (math.nan, math.nan)
+_ZERO2 = (0.0, 0.0)
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
+
+
+class CompiledCycle:
+    """``compute_cycle`` with the compiled cycle where it covers the scene and the controller.
+
+    One per caller (it keeps the packed configuration and scene of the last call, recognised
+    by identity: the loop replaces its walls and shapes tuples, never mutates them).
+    :attr:`compiled_calls` and :attr:`python_calls` count which path ran."""
+
+    def __init__(self) -> None:
+        if numba is None:
+            raise RuntimeError("the compiled cycle needs numba, which is not installed")
+        self._cfg: CycleConfig | None = None
+        self._P: np.ndarray | None = None
+        self._scene: tuple = (None, None)
+        self._packed: tuple | None = None
+        self.compiled_calls = 0
+        self.python_calls = 0
+
+    def covers(self, cfg: CycleConfig, walls, shapes=()) -> bool:
+        """True when the compiled cycle computes this controller on this scene."""
+        return cfg.controller in CONTROLLER_CODES and pack_scene(walls, shapes) is not None
+
+    def __call__(self, cfg: CycleConfig, walls, theta_b, omega_b, force_n, shapes=(),
+                 t_s: float = 0.0, memory: object = None) -> CycleResult:
+        if cfg.controller not in CONTROLLER_CODES:
+            self.python_calls += 1
+            return compute_cycle(cfg, walls, theta_b, omega_b, force_n, shapes, t_s, memory)
+        if cfg is not self._cfg:
+            self._P, self._cfg = pack_params(cfg), cfg
+        sc = self._scene
+        if walls is not sc[0] or shapes is not sc[1]:
+            self._packed, self._scene = pack_scene(walls, shapes), (walls, shapes)
+        packed = self._packed
+        if packed is None:
+            self.python_calls += 1
+            return compute_cycle(cfg, walls, theta_b, omega_b, force_n, shapes, t_s, memory)
+        self.compiled_calls += 1
+        W, S, E = packed
+        b0, b1, b2, b3 = theta_b
+        w0, w1, w2, w3 = omega_b
+        fx, fy = force_n
+        return result_of(cfg, cycle(self._P, W, S, E, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy))
+
+
+def result_of(cfg: CycleConfig, r: tuple) -> CycleResult:
+    """The :class:`CycleResult` of the tuple :func:`cycle` returns."""
+    status = r[0]
+    if status == 0:
+        return CycleResult(r[1], r[2], r[3], r[4],
+                           Decision(r[5], r[6], r[7], r[8], r[9], r[10], r[11], MODES[r[12]],
+                                    r[13]),
+                           r[14], True, "", r[15], (r[16], r[17]), None)
+    if status == 3:
+        return CycleResult(_NAN2, _NAN2, _ZERO2, 0.0, _BAD, _ZERO4, False,
+                           "non-finite sensor data or velocity estimate")
+    if status == 1:
+        return CycleResult(r[1], _ZERO2, _ZERO2, 0.0, _BAD, _ZERO4, False,
+                           f"encoders inconsistent: loop-closure error {r[18] * 1e3:.1f} mm "
+                           f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
+                           r[15])
+    return CycleResult(r[1], _ZERO2, _ZERO2, 0.0, _BAD, _ZERO4, False,
+                       "singular pose: the force map is undefined", r[15])
+
+
+def cycle_function():
+    """A warmed :class:`CompiledCycle` (what the loop calls when the engine is ``compiled``)."""
+    warm_up()
+    return CompiledCycle()
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) :func:`cycle` now, not in the first armed cycle."""
+    if numba is None:
+        return
+    P = np.zeros(N_PARAMS)
+    P[:5] = (0.3, 0.2, 0.124, 0.291, 0.3)
+    P[5:9] = 1.0
+    P[9], P[18:26] = 1.0, 1.0
+    cycle(P, np.zeros((1, 6)), np.zeros((0, 9)), np.zeros((0, 7)), 1.0, 2.0, 0.5, -0.5, 0.1,
+          -0.1, 0.0, 0.0, 1.0, 0.0)
+
+
+if __name__ == "__main__":  # `python -m brakebench.control.jitcycle`: fill numba's cache
+    import time as _time
+
+    _t = _time.perf_counter()
+    warm_up()
+    print(f"brakebench.control.jitcycle: {'compiled' if available() else 'numba not installed'}"
+          f" in {_time.perf_counter() - _t:.1f} s")
