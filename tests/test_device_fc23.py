@@ -156,38 +156,44 @@ def test_modbus_device_gives_the_same_frames_over_both_cycle_transports():
 def test_a_timeout_noticed_late_waits_a_grace_for_the_reply():
     """The waiting thread noticed its timeout late (the clock says 30 ms went by for a 20 ms
     timeout: nobody was running), so the peer gets the grace: a reply in it is a late reply,
-    not a lost link. A timeout noticed on time still closes the link, grace or not."""
-    import threading
+    not a lost link. A timeout noticed on time still closes the link, grace or not.
 
-    from brakebench.device import fc23
-
+    The reply is sent from inside the link's check of the clock after its timeout, so it
+    cannot arrive before the timeout however the host schedules the threads."""
     link, peer = _link(timeout_s=0.02)
     real = link._clock
     calls = []
+    reply_in_grace = [True]
 
     def clock():
         calls.append(1)
-        return real() + (0.03 if len(calls) == 2 else 0.0)  # the check after the timeout
+        if len(calls) == 2:  # the check after the timeout: the peer answers now
+            if reply_in_grace[0]:
+                peer.sendall(_reply(1, range(25)))
+            return real() + 0.03
+        return real()
 
     link._clock = clock
-    t = threading.Timer(0.021 + fc23.GRACE_S / 4, lambda: peer.sendall(_reply(1, range(25))))
-    t.start()
     try:
         assert link.transact([0] * 6) == tuple(range(25))
+        assert link.late_replies == 1 and link.connected
+        # the next timeout is noticed on time: no grace, the link is closed
+        link._clock = real
+        with pytest.raises(DeviceTimeout, match="no reply within 20 ms"):
+            link.transact([0] * 6)
+        assert not link.connected and link.late_replies == 1
     finally:
-        t.join()
-    assert link.late_replies == 1 and link.connected
-    # the next timeout is noticed on time: no grace, the link is closed
-    link._clock = real
-    with pytest.raises(DeviceTimeout, match="no reply within 20 ms"):
-        link.transact([0] * 6)
-    assert not link.connected and link.late_replies == 1
-    peer.close()
+        link.close()
+        peer.close()
     # noticed late, but nothing comes in the grace either: a timeout all the same
     link, peer = _link(timeout_s=0.02)
     calls.clear()
+    reply_in_grace[0] = False
     link._clock = clock
-    with pytest.raises(DeviceTimeout):
-        link.transact([0] * 6)
-    assert link.late_replies == 0 and not link.connected
-    peer.close()
+    try:
+        with pytest.raises(DeviceTimeout):
+            link.transact([0] * 6)
+        assert link.late_replies == 0 and not link.connected
+    finally:
+        link.close()
+        peer.close()
