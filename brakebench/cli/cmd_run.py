@@ -137,6 +137,9 @@ def _run(args: argparse.Namespace) -> int:
                                emulator_mode=mode, data_dir=data_dir,
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
                                realtime=args.realtime,
+                               # as `serve` and `timing`: a realtime emulator at SCHED_FIFO
+                               # within its CPU budget (emulator/priority.py)
+                               emulator_priority="fifo" if args.realtime else "normal",
                                emulator_options=engine if args.rig == "emulator" else None,
                                scene=doc if args.rig == "emulator" else None,
                                start_timeout_s=args.start_timeout_s)
