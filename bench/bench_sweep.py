@@ -2,17 +2,18 @@
 
     BRAKEBENCH_NO_REALTIME=1 nice -n 10 .venv/bin/python bench/bench_sweep.py
     .venv/bin/python bench/bench_sweep.py --only single|scaling|sweep|compare --points 100 \
-        [--plant-engine python|compiled] [--no-modbus]
+        [--plant-engine python|compiled] [--cycle-engine python|compiled] [--no-modbus]
 
 Prints tables: real-time factor (plant seconds per CPU second of every process involved, and
 per wall second), the CPU of each process and per simulated control cycle, for the in-process
-coupling as FC23 frames and as values, with the Python and the compiled plant, and over
-Modbus TCP; the wall time of the same 8 §8 points on 1 and 2 workers; a random sweep of §8
-variants (points/s, the 1 000-point figure extrapolated from it); ``compare``: the same
-100-point sweep on a 2-worker process pool and on a 2-worker ``dask.distributed.LocalCluster``
-on loopback, and whether the two tables are identical (summary columns). Lockstep results do
-not depend on the host; these times do (the CPU figures less than the wall ones): the load
-average is printed at the start and the end of each table.
+coupling as FC23 frames and as values, with the Python and the compiled plant and control
+cycle, and over Modbus TCP; the wall time of the same 8 §8 points on 1 and 2 workers; a
+random sweep of §8 variants (points/s, the 1 000-point figure extrapolated from it);
+``compare``: the same 100-point sweep on a 2-worker process pool and on a 2-worker
+``dask.distributed.LocalCluster`` on loopback, and whether the two tables are identical
+(summary columns). Lockstep results do not depend on the host; these times do (the CPU
+figures less than the wall ones): the load average is printed at the start and the end of
+each table.
 """
 
 from __future__ import annotations
@@ -48,32 +49,39 @@ def single(repeats: int, modbus: bool = True) -> None:
 
     doc = json.loads(EXAMPLE.read_text())
     print(f"\n§8 (after, coercive, 1 kHz, lockstep), {repeats} runs each, load {load()}")
-    print("| transport | plant | plant s | wall s | real time / wall | CPU s per process | "
-          "CPU µs per cycle | real time / CPU (per core) |")
-    print("|---|---|---:|---:|---:|---|---:|---:|")
-    for name, frames, engine in (("inprocess, FC23 frames", True, "python"),
-                                 ("inprocess, values", False, "python"),
-                                 ("inprocess, values", False, "compiled")):
+    print("| transport | plant | cycle | plant s | wall s | real time / wall | "
+          "CPU s per process | CPU µs per cycle | real time / CPU (per core) |")
+    print("|---|---|---|---:|---:|---:|---|---:|---:|")
+    for name, frames, engine, cycle in (("inprocess, FC23 frames", True, "python", "python"),
+                                        ("inprocess, values", False, "python", "python"),
+                                        ("inprocess, values", False, "compiled", "python"),
+                                        ("inprocess, values", False, "compiled", "compiled")):
         rows = []
         for _ in range(repeats):
-            point = build_point(doc, emulator_options={"plant_engine": engine})
+            point = build_point(doc, emulator_options={"plant_engine": engine},
+                                cycle_engine=cycle)
             r = run_point(point, InProcessDevice(point.rig, point.profile, frames=frames))
+            if r.summary["numerics"]["cycle_engine"] != cycle:
+                raise RuntimeError(f"the run says cycle {r.summary['numerics']['cycle_engine']}")
             rows.append((r.summary["duration_s"], r.wall_s, {"this process": r.cpu_s},
                          r.summary["cycles"]))
-        _print_rows(name, engine, rows)
+        _print_rows(name, engine, cycle, rows)
     rows = []
     for _ in range(repeats):
         r = _replayed_compute(doc)
         rows.append((r.summary["duration_s"], r.wall_s, {"this process": r.cpu_s},
                      r.summary["cycles"]))
-    _print_rows("inprocess, values, control math replayed (the rest's floor)", "compiled", rows)
-    for engine in ("python", "compiled") if modbus else ():
+    _print_rows("inprocess, values, control math replayed (the rest's floor)", "compiled",
+                "replayed", rows)
+    for engine, cycle in ((("python", "python"), ("compiled", "python"),
+                           ("compiled", "compiled")) if modbus else ()):
         rows = []
         for _ in range(repeats):
             with tempfile.TemporaryDirectory() as tmp:
                 c = BenchClient.spawn(rig="emulator", design="after", emulator_mode="lockstep",
                                       data_dir=tmp, realtime=False, scene=doc,
-                                      emulator_options={"plant_engine": engine})
+                                      emulator_options={"plant_engine": engine},
+                                      cycle_engine=cycle)
                 try:
                     st = c.status()
                     pids = {"bench": c.pid, "emulator": st["rig"]["emulator_pid"]}
@@ -86,7 +94,7 @@ def single(repeats: int, modbus: bool = True) -> None:
                 finally:
                     c.close()
             rows.append((s["duration_s"], wall, cpu, s["cycles"]))
-        _print_rows("modbus (bench + emulator processes)", engine, rows)
+        _print_rows("modbus (bench + emulator processes)", engine, cycle, rows)
     print(f"load at the end {load()}; target in process >= {TARGETS['inprocess_rtf_per_core']:g}x "
           "per core")
 
@@ -118,20 +126,21 @@ def _replayed_compute(doc: dict):
     return second
 
 
-def _print_rows(name: str, engine: str, rows) -> None:
+def _print_rows(name: str, engine: str, cycle: str, rows) -> None:
     d = statistics.median(r[0] for r in rows)
     wall = statistics.median(r[1] for r in rows)
     cpus = {k: statistics.median(r[2][k] for r in rows) for k in rows[0][2]}
     cycles = statistics.median(r[3] for r in rows)
     total = sum(cpus.values())
-    print(f"| {name} | {engine} | {d:.2f} | {wall:.2f} | {d / wall:.2f}x | "
+    print(f"| {name} | {engine} | {cycle} | {d:.2f} | {wall:.2f} | {d / wall:.2f}x | "
           + ", ".join(f"{k} {v:.2f}" for k, v in cpus.items())
           + f" | {total / cycles * 1e6:.0f} | {d / total:.2f}x |")
 
 
-def _spec_points(n_points: int, seed: int, plant_engine: str = "python") -> dict:
+def _spec_points(n_points: int, seed: int, plant_engine: str = "python",
+                 cycle_engine: str = "python") -> dict:
     return {"experiment": str(EXAMPLE), "mode": "random", "samples": n_points, "seed": seed,
-            "plant_engine": plant_engine,
+            "plant_engine": plant_engine, "cycle_engine": cycle_engine,
             "parameters": {"design": ["before", "after"],
                            "controller": ["approximation", "coercive"],
                            "walls.0.stiffness_n_per_m": {"loguniform": [1e6, 1e7]},
@@ -158,10 +167,10 @@ def _cpu_by_pid(table) -> dict[int, float]:
     return out
 
 
-def scaling(points: int, engine: str) -> None:
-    spec = _spec_points(points, seed=1, plant_engine=engine)
-    print(f"\nScaling: the same {points} §8 points (random variants, {engine} plant), "
-          f"load {load()}")
+def scaling(points: int, engine: str, cycle: str = "python") -> None:
+    spec = _spec_points(points, seed=1, plant_engine=engine, cycle_engine=cycle)
+    print(f"\nScaling: the same {points} §8 points (random variants, {engine} plant, "
+          f"{cycle} cycle), load {load()}")
     print("| workers | wall s | points/s | plant s | CPU s per worker process | speed-up |")
     print("|---:|---:|---:|---:|---|---:|")
     base = None
@@ -176,9 +185,10 @@ def scaling(points: int, engine: str) -> None:
           "(1 worker runs in this process; 2 start two spawned processes, included)")
 
 
-def sweep(points: int, engine: str) -> None:
-    spec = _spec_points(points, seed=2, plant_engine=engine)
-    print(f"\nA {points}-point random sweep of §8 on 2 workers ({engine} plant), "
+def sweep(points: int, engine: str, cycle: str = "python") -> None:
+    spec = _spec_points(points, seed=2, plant_engine=engine, cycle_engine=cycle)
+    print(f"\nA {points}-point random sweep of §8 on 2 workers ({engine} plant, {cycle} "
+          "cycle), "
           f"load {load()}")
     r, wall = _run(spec, 2)
     statuses = r.table.column("status").to_pylist()
@@ -195,14 +205,14 @@ def sweep(points: int, engine: str) -> None:
     print(f"load at the end {load()}; target 1 000 points < {TARGETS['sweep_1000_points_s']:g} s")
 
 
-def compare(points: int, engine: str) -> bool:
+def compare(points: int, engine: str, cycle: str = "python") -> bool:
     """The same sweep on a 2-worker process pool and a 2-worker Dask LocalCluster."""
     from brakebench.runtime.sweep import comparable
     from dask.distributed import LocalCluster
 
-    spec = _spec_points(points, seed=3, plant_engine=engine)
-    print(f"\nThe same {points}-point random sweep of §8 ({engine} plant) on a process pool "
-          f"and on a Dask LocalCluster (loopback), load {load()}")
+    spec = _spec_points(points, seed=3, plant_engine=engine, cycle_engine=cycle)
+    print(f"\nThe same {points}-point random sweep of §8 ({engine} plant, {cycle} cycle) on "
+          f"a process pool and on a Dask LocalCluster (loopback), load {load()}")
     print("| executor | wall s | points/s | CPU s (all points) | CPU s per point | "
           "plant s per CPU s | status |")
     print("|---|---:|---:|---:|---:|---:|---|")
@@ -234,6 +244,8 @@ def main() -> int:
     p.add_argument("--only", choices=("single", "scaling", "sweep", "compare"))
     p.add_argument("--plant-engine", choices=("python", "compiled"), default="python",
                    help="the plant step of the sweep points (scaling, sweep, compare)")
+    p.add_argument("--cycle-engine", choices=("python", "compiled"), default="python",
+                   help="the control cycle of the sweep points (scaling, sweep, compare)")
     p.add_argument("--no-modbus", action="store_true", help="single: skip the Modbus rows")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--scaling-points", type=int, default=8)
@@ -246,11 +258,11 @@ def main() -> int:
     if a.only in (None, "single"):
         single(a.repeats, modbus=not a.no_modbus)
     if a.only in (None, "scaling"):
-        scaling(a.scaling_points, a.plant_engine)
+        scaling(a.scaling_points, a.plant_engine, a.cycle_engine)
     if a.only in (None, "sweep"):
-        sweep(a.points, a.plant_engine)
+        sweep(a.points, a.plant_engine, a.cycle_engine)
     if a.only in (None, "compare"):
-        ok = compare(a.points, a.plant_engine)
+        ok = compare(a.points, a.plant_engine, a.cycle_engine)
     sys.stdout.flush()
     return 0 if ok else 1
 

@@ -768,6 +768,17 @@ class ControlLoop:
             r.finish(error=LoopRefused(f"{name}: {type(exc).__name__}: {exc}"))
 
     # -- experiments
+    def _run_cycle_engine(self) -> str:
+        """Which code computes the cycles of the experiment being started (its scene and
+        controller at the start): the loop's engine, except that the compiled cycle hands a
+        controller with a memory or a scene with a guide to the Python one
+        (:class:`brakebench.control.jitcycle.CompiledCycle`)."""
+        covers = getattr(self._compute, "covers", None)
+        if self.cycle_engine == "compiled" and covers is not None \
+                and not covers(self.cycle_cfg, self.walls, self.shapes):
+            return "python"
+        return self.cycle_engine
+
     def _begin_experiment(self, exp_id: str, exp: Experiment, numerics: dict | None = None
                           ) -> None:
         """``numerics``: what the bench resolved for this run (plant step, integrator, fidelity
@@ -782,10 +793,12 @@ class ControlLoop:
             vf = parse_velocity_filter(exp.velocity_filter)
         if vf != self._est.cfg:  # the start resets the estimator anyway: a new one is the same
             self._est = VelocityEstimator(vf, n=4)
+        # the loop says which code computes the cycles, whatever the caller claims
         numerics = {"velocity_filter_source": ("experiment" if exp.velocity_filter is not None
                                                else "bench"),
                     **(numerics or {}), "velocity_filter": vf.spec,
-                    "control_rate_hz": self.cfg.rate_hz}
+                    "control_rate_hz": self.cfg.rate_hz,
+                    "cycle_engine": self._run_cycle_engine()}
         run = ExperimentRun(exp_id, exp, overruns0=self.overruns, cycles0=self.cycles)
         run.numerics = numerics
         if self.sink is not None:

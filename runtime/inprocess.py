@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from brakebench.control.cycle import CycleConfig
+from brakebench.control.cycle import CycleConfig, resolve_cycle_engine
 from brakebench.control.design import Design, design_from_dict, load_design
 from brakebench.control.estimator import VelocityFilter, parse_velocity_filter
 from brakebench.control.experiment import parse_experiment
@@ -330,10 +330,13 @@ class Point:
 def build_point(doc: dict, *, design: str | dict | Design | None = None,
                 controller: str | None = None, profile: str | dict | None = None,
                 emulator_options: dict | None = None,
-                velocity_filter: str | None = None) -> Point:
+                velocity_filter: str | None = None, cycle_engine: str = "python") -> Point:
     """The rig and the loop's configuration for ``doc``, as the bench process builds them
-    for its emulator child in lockstep. ``design`` / ``controller`` override the document's.
-    Raises ``ValueError`` naming the field for a bad document."""
+    for its emulator child in lockstep. ``design`` / ``controller`` override the document's;
+    ``cycle_engine`` is the loop's :attr:`LoopConfig.cycle_engine` (``python``, ``compiled``
+    or ``auto``, which is ``python`` in lockstep). Raises ``ValueError`` naming the field for
+    a bad document or engine."""
+    resolve_cycle_engine(cycle_engine, "lockstep")  # validates, before the rig is built
     doc = dict(doc)
     if design is not None:
         doc["design"] = design.name if isinstance(design, Design) else design
@@ -356,7 +359,8 @@ def build_point(doc: dict, *, design: str | dict | Design | None = None,
     vf = parse_velocity_filter(velocity_filter) if velocity_filter else VelocityFilter()
     # as the bench process configures its loop for an emulator rig in lockstep
     lcfg = LoopConfig(rate_hz=rate, mode="lockstep", velocity_filter=vf, realtime=False,
-                      spin_s=200e-6, spin_min_s=30e-6, reconnect_interval_s=0.5)
+                      spin_s=200e-6, spin_min_s=30e-6, reconnect_interval_s=0.5,
+                      cycle_engine=cycle_engine)
     return Point(doc, exp, d, prof, rig, cycle, lcfg, info)
 
 
@@ -413,7 +417,8 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
                    profile: str | dict | None = None, emulator_options: dict | None = None,
                    velocity_filter: str | None = None, timeout_s: float | None = None,
                    on_start: Callable[[EmulatedRig], None] | None = None,
-                   compute: Callable[..., Any] | None = None) -> InProcessResult:
+                   compute: Callable[..., Any] | None = None,
+                   cycle_engine: str = "python") -> InProcessResult:
     """Run one experiment document in lockstep, in this process, and return its summary.
 
     ``design`` and ``controller`` override the document's (as ``brakebench run --design``).
@@ -423,10 +428,14 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
     ``ValueError`` naming the field for a bad document, ``TimeoutError`` when the run does
     not end within ``timeout_s`` (default: 30 s per experiment second, at least 60 s).
     ``compute``: another implementation of the loop's per-cycle math (:class:`ControlLoop`).
-    ``emulator_options={"plant_engine": "compiled"}``: the numba plant step.
+    ``emulator_options={"plant_engine": "compiled"}``: the numba plant step;
+    ``cycle_engine="compiled"``: the numba control cycle (:mod:`brakebench.control.jitcycle`;
+    default ``python``, whose logs are bit-identical on every machine).
+    ``summary["numerics"]["cycle_engine"]`` records which computed the run.
     """
     point = build_point(doc, design=design, controller=controller, profile=profile,
-                        emulator_options=emulator_options, velocity_filter=velocity_filter)
+                        emulator_options=emulator_options, velocity_filter=velocity_filter,
+                        cycle_engine=cycle_engine)
     return run_point(point, data_dir=data_dir, experiment_id=experiment_id, rows=rows,
                      timeout_s=timeout_s, on_start=on_start, compute=compute)
 

@@ -76,7 +76,8 @@ def run_one(task: dict) -> dict:
     try:
         engine = task.get("plant_engine", "python")
         r = run_experiment(task["doc"], experiment_id=f"point-{task['point_id']}",
-                           emulator_options={"plant_engine": engine})
+                           emulator_options={"plant_engine": engine},
+                           cycle_engine=task.get("cycle_engine", "python"))
         s = r.summary
         row.update({k: s.get(k) for k, _ in SUMMARY_COLUMNS if k in s})
         row["reference_forces_used"] = ",".join(s.get("reference_forces_used") or [])
@@ -88,9 +89,9 @@ def run_one(task: dict) -> dict:
     return row
 
 
-def _task(p: SweepPoint, plant_engine: str = "python") -> dict:
+def _task(p: SweepPoint, plant_engine: str = "python", cycle_engine: str = "python") -> dict:
     return {"point_id": p.point_id, "index": p.index, "inputs": p.inputs, "doc": p.doc,
-            "plant_engine": plant_engine}
+            "plant_engine": plant_engine, "cycle_engine": cycle_engine}
 
 
 @dataclass
@@ -187,7 +188,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
     points = expand(spec)
     (out / "sweep.json").write_text(json.dumps(
         {"source": spec.source, "mode": spec.mode, "seed": spec.seed, "samples": spec.samples,
-         "plant_engine": spec.plant_engine,
+         "plant_engine": spec.plant_engine, "cycle_engine": spec.cycle_engine,
          "parameters": spec.names, "points": len(points), "experiment": spec.experiment},
         indent=1))
     finished = read_finished(out)
@@ -202,8 +203,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
     ran = 0
     try:
         with (out / JOURNAL).open("a") as journal:
-            for row in _execute([_task(p, spec.plant_engine) for p in todo], workers,
-                                scheduler):
+            for row in _execute([_task(p, spec.plant_engine, spec.cycle_engine)
+                                 for p in todo], workers, scheduler):
                 journal.write(json.dumps(row) + "\n")
                 journal.flush()
                 finished[row["point_id"]] = row

@@ -8,6 +8,7 @@ A sweep is a JSON object::
       "samples": 100,                          # random only: how many points
       "seed": 0,                               # random only: the sample's seed
       "plant_engine": "python",                # python (default) | compiled (numba)
+      "cycle_engine": "python",                # python (default) | compiled (numba)
       "parameters": {
         "design": ["before", "after"],                       # a named design
         "design.l3": {"linspace": [0.10, 0.16, 4]},          # l1..l5 [m], k3, k4 of the design
@@ -37,7 +38,10 @@ Each point is the experiment document with its values set; its id is a hash of t
 (:func:`point_id`), so a re-run finds the points it has done, whatever their order.
 ``plant_engine``: the emulated plant's step, ``python`` (bit-identical on every machine) or
 ``compiled`` (numba: the same formulas, equal to the Python step to rounding, several times
-cheaper); a compiled point has its own id.
+cheaper); a compiled point has its own id. ``cycle_engine``: the control loop's cycle,
+``python`` (bit-identical on every machine) or ``compiled`` (numba,
+:mod:`brakebench.control.jitcycle`: agrees with the Python cycle to ~1e-9 relative, so a
+decision at a threshold may go the other way); a compiled-cycle point has its own id too.
 Errors are :class:`SweepSpecError` (a ``ValueError``) whose message starts with the field.
 """
 
@@ -62,6 +66,7 @@ DESIGN_PARAMS = {"design.l1": ("l_m", 0), "design.l2": ("l_m", 1), "design.l3": 
 GRID_KINDS = ("linspace", "logspace")
 RANDOM_KINDS = ("uniform", "loguniform", "choice")
 PLANT_ENGINES = ("python", "compiled")
+CYCLE_ENGINES = ("python", "compiled")
 
 
 class SweepSpecError(ValueError):
@@ -88,6 +93,7 @@ class SweepSpec:
     seed: int = 0
     source: str | None = None  #: the sweep file, if read from one
     plant_engine: str = "python"  #: python | compiled
+    cycle_engine: str = "python"  #: python | compiled (the control loop's cycle)
 
     @property
     def names(self) -> list[str]:
@@ -163,14 +169,19 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
     if not isinstance(d, dict):
         raise SweepSpecError("sweep", "must be a JSON object")
     unknown = set(d) - {"experiment", "mode", "samples", "seed", "parameters", "description",
-                        "plant_engine"}
+                        "plant_engine", "cycle_engine"}
     if unknown:
         raise SweepSpecError(sorted(unknown)[0], "unknown field; allowed experiment, mode, "
-                             "samples, seed, parameters, plant_engine, description")
+                             "samples, seed, parameters, plant_engine, cycle_engine, "
+                             "description")
     engine = d.get("plant_engine", "python")
     if engine not in PLANT_ENGINES:
         raise SweepSpecError("plant_engine", f"must be one of {list(PLANT_ENGINES)}, "
                              f"got {engine!r}")
+    cycle_engine = d.get("cycle_engine", "python")
+    if cycle_engine not in CYCLE_ENGINES:
+        raise SweepSpecError("cycle_engine", f"must be one of {list(CYCLE_ENGINES)}, "
+                             f"got {cycle_engine!r}")
     mode = d.get("mode", "grid")
     if mode not in MODES:
         raise SweepSpecError("mode", f"must be one of {list(MODES)}, got {mode!r}")
@@ -219,7 +230,7 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
         if n > MAX_POINTS:
             raise SweepSpecError("parameters", f"the grid has {n} points, more than "
                                  f"{MAX_POINTS}")
-    return SweepSpec(exp, mode, parsed, samples, seed, source, engine)
+    return SweepSpec(exp, mode, parsed, samples, seed, source, engine, cycle_engine)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -293,10 +304,15 @@ def apply_inputs(base: dict, inputs: dict) -> dict:
     return doc
 
 
-def point_id(doc: dict, plant_engine: str = "python") -> str:
+def point_id(doc: dict, plant_engine: str = "python", cycle_engine: str = "python") -> str:
     """A point's identity: the hash of its experiment document (canonical JSON), and of the
-    plant engine when it is not the Python step."""
-    key = doc if plant_engine == "python" else {"doc": doc, "plant_engine": plant_engine}
+    plant engine and the cycle engine that are not the Python ones (so the ids of points
+    that run only Python code stay those of their documents)."""
+    key: dict = doc
+    if plant_engine != "python" or cycle_engine != "python":
+        key = {"doc": doc, "plant_engine": plant_engine}
+        if cycle_engine != "python":
+            key["cycle_engine"] = cycle_engine
     text = json.dumps(key, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -332,7 +348,8 @@ def expand(spec: SweepSpec) -> list[SweepPoint]:
             raise SweepSpecError(f"parameters.{first}" if len(inputs) == 1 else "parameters",
                                  f"point {i} ({_show(inputs)}) is not a valid experiment: "
                                  f"{exc}") from None
-        points.append(SweepPoint(i, point_id(doc, spec.plant_engine), inputs, doc))
+        points.append(SweepPoint(i, point_id(doc, spec.plant_engine, spec.cycle_engine),
+                                 inputs, doc))
     return points
 
 

@@ -8,6 +8,7 @@ Both drive the bench process through :class:`brakebench.runtime.client.BenchClie
   [--plant-step-s S] [--integrator implicit|karnopp] [--fidelity kinematic|rigid]
   [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]
   [--transport modbus|inprocess] [--plant-engine auto|python|compiled]
+  [--cycle-engine auto|python|compiled]
   [--smooth-hysteresis-deg DEG] [--smooth-fade-ms MS] [--pathfollow-deadband-deg DEG]
   [--pathfollow-converge-mm MM]`` — against the emulator in lockstep by default
   (``--realtime`` for wall-clock time; ``--transport inprocess``: loop and plant in this
@@ -36,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from brakebench.control.controller_settings import SETTINGS, edge_value_to_doc
+from brakebench.control.cycle import CYCLE_ENGINES
 from brakebench.control.experiment import (
     ACCURACY_PRESETS,
     CONTROLLERS,
@@ -123,6 +125,7 @@ def _run(args: argparse.Namespace) -> int:
     transport = getattr(args, "transport", "modbus")
     plant_engine = getattr(args, "plant_engine", None)
     engine = {"plant_engine": plant_engine} if plant_engine else None
+    cycle_engine = getattr(args, "cycle_engine", None) or "auto"
     if transport == "inprocess":
         if args.rig != "emulator" or args.realtime:
             raise ValueError("--transport: inprocess runs the emulator in lockstep in this "
@@ -130,7 +133,8 @@ def _run(args: argparse.Namespace) -> int:
         from brakebench.runtime.inprocess import run_experiment
 
         summary = run_experiment(doc, data_dir=data_dir, experiment_id=exp_id,
-                                 profile=args.profile, emulator_options=engine).summary
+                                 profile=args.profile, emulator_options=engine,
+                                 cycle_engine=cycle_engine).summary
         return _print_summary(summary, args)
     mode = "realtime" if args.realtime else "lockstep"
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
@@ -142,7 +146,8 @@ def _run(args: argparse.Namespace) -> int:
                                emulator_priority="fifo" if args.realtime else "normal",
                                emulator_options=engine if args.rig == "emulator" else None,
                                scene=doc if args.rig == "emulator" else None,
-                               start_timeout_s=args.start_timeout_s)
+                               start_timeout_s=args.start_timeout_s,
+                               cycle_engine=cycle_engine)
     try:
         summary = client.run_to_end(exp_id, doc, exp.duration_s)
     finally:
@@ -468,6 +473,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the emulator's rigid plant step (default auto: python in lockstep, "
                         "bit-identical on every machine; compiled: numba, agrees with python "
                         "to rounding, faster)")
+    p.add_argument("--cycle-engine", choices=CYCLE_ENGINES, default=None,
+                   help="the loop's control cycle (both transports): auto (default: python in "
+                        "lockstep, bit-identical on every machine; compiled in realtime), "
+                        "python, or compiled (numba, agrees with python to ~1e-9 relative)")
     p.add_argument("--start-timeout-s", type=float, default=60.0,
                    help="how long to wait for the bench process to start (default 60)")
     p.set_defaults(func=cmd_run)
