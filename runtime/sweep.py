@@ -8,10 +8,11 @@ Output directory (``brakebench sweep SPEC.json --out DIR``)::
     DIR/sweep.json       the sweep document as run
 
 A row: ``point_id`` (hash of the point's experiment document), ``index`` (its place in the
-sweep), one column per parameter (named by its path), the summary (:data:`SUMMARY_COLUMNS`),
-and ``host_*`` columns that time the host (CPU and wall seconds, worker process id): those
-and ``overruns`` (late cycles of the host) differ between runs, everything else is determined
-by the sweep document.
+sweep), one column per parameter (named by its path), the summary (:data:`SUMMARY_COLUMNS`,
+with the plant step and the control cycle the run's numerics say ran), and ``host_*``
+columns that time the host (CPU and wall seconds, worker process id): those and
+``overruns`` (late cycles of the host) differ between runs, everything else is determined by
+the sweep document.
 
 A re-run reads both files and runs only the points whose id is in neither (points that ended
 in ``error``, a failure of the run itself rather than a result, are run again). Deleting a row
@@ -55,6 +56,8 @@ SUMMARY_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
     ("faults", pa.int64()),
     ("io_errors", pa.int64()),
     ("reference_forces_used", pa.string()),
+    ("plant_engine", pa.string()),  #: numerics.plant_engine: the plant step that ran
+    ("cycle_engine", pa.string()),  #: numerics.cycle_engine: the control cycle that ran
 )
 HOST_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
     ("host_cpu_s", pa.float64()),
@@ -81,6 +84,9 @@ def run_one(task: dict) -> dict:
         s = r.summary
         row.update({k: s.get(k) for k, _ in SUMMARY_COLUMNS if k in s})
         row["reference_forces_used"] = ",".join(s.get("reference_forces_used") or [])
+        numerics = s.get("numerics") or {}
+        row.update(plant_engine=numerics.get("plant_engine"),
+                   cycle_engine=numerics.get("cycle_engine"))
         row.update(faults=r.loop["faults"], io_errors=r.loop["io_errors"])
     except Exception as exc:  # noqa: BLE001 - one bad point must not end the sweep
         row.update(status="error", reason=f"{type(exc).__name__}: {exc}".splitlines()[0])
