@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from brakebench.control.cycle import compute_cycle
 from brakebench.runtime.inprocess import build_point, log_bits, run_experiment, summary_figures
 from brakebench.runtime.sweep import run_sweep
 from brakebench.runtime.sweepspec import SweepSpecError, expand, parse_sweep, point_id
@@ -65,6 +66,8 @@ def test_the_default_is_the_python_cycle_and_a_bad_engine_names_the_field():
     assert build_point(doc, cycle_engine="compiled").loop_config.cycle_engine == "compiled"
     r = run_experiment(doc)
     assert r.summary["numerics"]["cycle_engine"] == "python"
+    plugged = run_experiment(doc, compute=compute_cycle, cycle_engine="compiled")
+    assert plugged.summary["numerics"]["cycle_engine"] == "plugged-in"  # compute= wins
     for bad in ("fast", "", None):
         with pytest.raises(ValueError, match="^cycle_engine: "):
             run_experiment(doc, cycle_engine=bad)
