@@ -101,7 +101,8 @@ def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
             c3 if c3 < m3 else m3)
 
 
-_BAD = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
+#: the decision of a refused cycle: no brake allowed, nothing commanded
+NO_DECISION = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
 
 
 def nearest_guide(shapes, x_m: float, y_m: float):
@@ -154,21 +155,21 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
     ``t_s`` (the sample's plant time) and ``memory`` (the last cycle's
     :attr:`CycleResult.memory`) matter only to a controller with a memory."""
     if not _finite(theta_b, omega_b, force_n):
-        return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, _BAD, ZERO4, False,
-                           "non-finite sensor data or velocity estimate")
+        return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, NO_DECISION, ZERO4,
+                           False, "non-finite sensor data or velocity estimate")
     design = cfg.design
     theta = joint_angles_f(design, theta_b)
     trig = joint_trig(theta)  # computed once: pose, closure check and force map share it
     p_m = handle_f(design, trig)
     err = closure_error_m(design, theta, trig)
     if err > cfg.closure_tol_m:
-        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, NO_DECISION, ZERO4, False,
                            f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
                            f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
                            theta)
     wx, wy, jt, D, singular = force_map_tuple(design, theta, trig)
     if singular:
-        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4, False,
+        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, NO_DECISION, ZERO4, False,
                            "singular pose: the force map is undefined", theta)
     k = design.k
     v = handle_velocity_f(jt, D, k[0] * omega_b[0], k[1] * omega_b[1])
@@ -185,8 +186,8 @@ def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_
     p = handle_position(design, theta)[0]
     fm = force_map(design, theta)
     if fm.status[0] != 0:
-        return CycleResult((float(p[0]), float(p[1])), (0.0, 0.0), (0.0, 0.0), 0.0, _BAD, ZERO4,
-                           False, "singular pose: the force map is undefined")
+        return CycleResult((float(p[0]), float(p[1])), (0.0, 0.0), (0.0, 0.0), 0.0, NO_DECISION,
+                           ZERO4, False, "singular pose: the force map is undefined")
     W = fm.W[0]
     sj = scaled_jacobians(design, theta)
     dth = np.array([design.k[0] * omega_b[0], design.k[1] * omega_b[1]])

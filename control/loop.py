@@ -51,6 +51,7 @@ from brakebench.device.registers import FaultBits, StatusBits
 
 from .controller_settings import apply_settings
 from .cycle import (
+    NO_DECISION,
     CycleConfig,
     CycleResult,
     compute_cycle,
@@ -96,6 +97,12 @@ _RELEASE_DISABLED = BrakeCommand(RELEASE, 0, enable=False)
 STATUS_WINDOW_S = 2.0
 #: how long a status read waits for the loop to latch an e-stop queued just before it
 ESTOP_LATCH_WAIT_S = 0.5
+
+
+def _failed_result(reason: str) -> CycleResult:
+    """The result of a cycle whose computation raised: not ok, nothing commanded."""
+    nan2 = (math.nan, math.nan)
+    return CycleResult(nan2, nan2, (0.0, 0.0), 0.0, NO_DECISION, RELEASE, False, reason)
 
 
 def _quantiles(a: np.ndarray) -> tuple[float, float, float]:
@@ -558,7 +565,11 @@ class ControlLoop:
                     if wait > 0 and wake_evt.wait(wait):
                         deadline = perf()
                 wake = perf()
-                self._cycle(wake, wake - deadline, prev_wake, period)
+                try:
+                    self._cycle(wake, wake - deadline, prev_wake, period)
+                except Exception as exc:  # noqa: BLE001 - never die with the brakes commanded
+                    self._latch(f"internal error in the control cycle: "
+                                f"{type(exc).__name__}: {exc}")
                 prev_wake = wake
                 if self._fast():
                     period, self._cur_lim = full, self._cur_lim_full
@@ -975,8 +986,11 @@ class ControlLoop:
             omega = est.velocity
         else:
             omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
-        result = self._compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega, frame.force_n,
-                               self.shapes, frame.t_s, self._ctl_memory)
+        try:
+            result = self._compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega,
+                                   frame.force_n, self.shapes, frame.t_s, self._ctl_memory)
+        except Exception as exc:  # noqa: BLE001 - a failing controller releases and faults
+            result = _failed_result(f"control computation failed: {type(exc).__name__}: {exc}")
         self._ctl_memory = result.memory
         self.last_result = result
         # the next command

@@ -313,3 +313,56 @@ def test_log_that_cannot_be_written_faults_the_run_at_once():
         assert dev.writes[-1].current_a == (0.0, 0.0, 0.0, 0.0)
     finally:
         loop.stop()
+
+
+@pytest.mark.parametrize("where", ["compute", "log sink"])
+def test_an_exception_in_the_cycle_releases_latches_and_keeps_the_loop(where):
+    # A controller (a plugged-in compute, the compiled cycle) or a log sink that raises must not
+    # end the loop thread with the brakes commanded: it faults, says why, and can be reset.
+    from brakebench.control.cycle import compute_cycle
+
+    broken = threading.Event()
+
+    def compute(*a):
+        if where == "compute" and broken.is_set():
+            raise RuntimeError("boom")
+        return compute_cycle(*a)
+
+    class Sink:
+        error = None
+
+        def begin(self, experiment_id, meta):
+            return "memory://x"
+
+        def row(self, values):
+            if where == "log sink" and broken.is_set():
+                raise RuntimeError("boom")
+
+        def end(self, summary):
+            pass
+
+    dev = FakeDevice(_frame_at((0.3005, 0.05)))
+    loop = ControlLoop(dev, CycleConfig(DESIGN, "coercive"),
+                       LoopConfig(rate_hz=1000.0, mode="realtime", realtime=False),
+                       sink=Sink(), compute=compute)
+    loop.start()
+    try:
+        assert wait_until(lambda: loop._fresh_cycles > 5)
+        exp = parse_experiment({"controller": "coercive", "duration_s": 60, "walls": [
+            {"point_m": [0.3, 0], "normal": [-1, 0], "stiffness_n_per_m": 1e7}]})
+        loop.request("start", "run-1", exp)
+        assert wait_until(lambda: any(max(w.current_a) > 0 for w in dev.writes))
+        broken.set()
+        assert wait_until(lambda: loop.state is State.FAULTED)
+        assert "boom" in loop.fault and "RuntimeError" in loop.fault
+        n = len(dev.writes)
+        assert wait_until(lambda: len(dev.writes) > n + 3)  # the thread goes on
+        assert loop.alive
+        assert dev.writes[-1].current_a == (0.0,) * 4 and not dev.writes[-1].enable
+        assert wait_until(lambda: "run-1" in loop.summaries)
+        assert loop.summaries["run-1"]["status"] == "faulted"
+        broken.clear()
+        loop.request("reset")
+        assert loop.state is State.IDLE
+    finally:
+        loop.stop()
