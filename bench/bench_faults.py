@@ -4,9 +4,10 @@ telemetry lost, recovery time.
     .venv/bin/python bench/bench_faults.py [--repeat N]
 
 Runs what ``make run`` runs — the service (uvicorn, in a thread of this process), the bench
-process (loop at SCHED_FIFO where permitted) and the realtime emulator (nice -10) — with the
-§8 wall-following experiment (``examples/wall_following.json``, lengthened) pressing the handle
-into the wall, so that current flows when each fault is injected. Per fault or kill:
+process (loop at SCHED_FIFO where permitted) and the realtime emulator (SCHED_FIFO 40 within a
+CPU budget, as ``serve`` starts it) — with the §8 wall-following experiment
+(``examples/wall_following.json``, lengthened) pressing the handle into the wall, so that
+current flows when each fault is injected. Per fault or kill:
 
 * latch: injection → the loop's fault entry (its wall-clock time, from the status);
 * currents zero: injection → the first reply of the emulator (read over Modbus by a

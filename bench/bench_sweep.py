@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -150,6 +151,22 @@ def _run(spec_doc: dict, workers: int, scheduler: str | None = None):
     return r, wall
 
 
+def _run_fresh(spec_doc: dict):
+    """The sweep with ``brakebench sweep --workers 1`` in a new process: (table, wall s)."""
+    import pyarrow.parquet as pq
+
+    with tempfile.TemporaryDirectory() as tmp:
+        spec = Path(tmp) / "spec.json"
+        spec.write_text(json.dumps(spec_doc))
+        out = Path(tmp) / "out"
+        t0 = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "brakebench", "sweep", str(spec), "--out",
+                        str(out), "--workers", "1", "--no-progress"], check=True,
+                       stdout=subprocess.DEVNULL)
+        wall = time.perf_counter() - t0
+        return pq.read_table(out / "points.parquet"), wall
+
+
 def _cpu_by_pid(table) -> dict[int, float]:
     out: dict[int, float] = {}
     for pid, c in zip(table.column("host_pid").to_pylist(), table.column("host_cpu_s").to_pylist(),
@@ -164,16 +181,24 @@ def scaling(points: int, engine: str) -> None:
           f"load {load()}")
     print("| workers | wall s | points/s | plant s | CPU s per worker process | speed-up |")
     print("|---:|---:|---:|---:|---|---:|")
-    base = None
-    for w in (1, 2):
-        r, wall = _run(spec, w)
-        plant = sum(r.table.column("duration_s").to_pylist())
-        cpu = _cpu_by_pid(r.table)
-        base = base or wall
+    fresh = None
+    for w in ("1 (fresh process)", 1, 2):
+        if w == 1:
+            _run(_spec_points(1, seed=9, plant_engine=engine), 1)  # imports and numba, warm
+        if isinstance(w, str):
+            table, wall = _run_fresh(spec)
+        else:
+            r, wall = _run(spec, w)
+            table = r.table
+        plant = sum(table.column("duration_s").to_pylist())
+        cpu = _cpu_by_pid(table)
+        fresh = fresh or wall
         print(f"| {w} | {wall:.1f} | {points / wall:.2f} | {plant:.1f} | "
-              + ", ".join(f"{v:.1f}" for v in cpu.values()) + f" | {base / wall:.2f}x |")
-    print(f"load at the end {load()}; target 1 -> 2 workers >= {TARGETS['scaling_1_to_2']:g}x "
-          "(1 worker runs in this process; 2 start two spawned processes, included)")
+              + ", ".join(f"{v:.1f}" for v in cpu.values()) + f" | {fresh / wall:.2f}x |")
+    print(f"load at the end {load()}; target 1 -> 2 workers >= {TARGETS['scaling_1_to_2']:g}x. "
+          "Speed-up against one fresh process (`brakebench sweep --workers 1` started for it: "
+          "interpreter, imports and numba's cache included, as each of the two spawned "
+          "workers pays); 1: this process, warmed up first")
 
 
 def sweep(points: int, engine: str) -> None:

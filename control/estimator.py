@@ -122,8 +122,18 @@ class VelocityEstimator:
                 self._alpha_dt = dt
             alpha = self._alpha
             # v += α (raw − v) with raw = (θ_k − θ_{k−1}) / Δt, in one pass
-            self._v = v = [vi + alpha * ((a - b) / dt - vi)
-                           for vi, a, b in zip(self._v, angles, a0, strict=True)]
+            v = self._v
+            if len(v) == 4 and len(angles) == 4:  # the rig's four brakes, unrolled
+                v0, v1, v2, v3 = v
+                x0, x1, x2, x3 = angles
+                y0, y1, y2, y3 = a0
+                self._v = v = [v0 + alpha * ((x0 - y0) / dt - v0),
+                               v1 + alpha * ((x1 - y1) / dt - v1),
+                               v2 + alpha * ((x2 - y2) / dt - v2),
+                               v3 + alpha * ((x3 - y3) / dt - v3)]
+            else:
+                self._v = v = [vi + alpha * ((a - b) / dt - vi)
+                               for vi, a, b in zip(v, angles, a0, strict=True)]
             return list(v)
         raw = [(a - b) / dt for a, b in zip(angles, a0, strict=True)]
         self._v = raw

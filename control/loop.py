@@ -860,7 +860,8 @@ class ControlLoop:
     def _cycle(self, wake: float, lateness: float, prev_wake: float | None,
                period: float) -> None:
         perf = time.perf_counter
-        self._wake.clear()
+        if self._wake.is_set():  # clear() takes the event's lock: only when set
+            self._wake.clear()
         while self._requests:
             self._handle(self._requests.popleft())
         # the command to send: zero unless armed/running (and never after a fault). In lockstep

@@ -225,7 +225,7 @@ class EmulatedRig:
         self.reply_delay_s = 0.0
         self.drop_requested = False
         self.frozen_mask = 0
-        self._frozen_counts: list[int] = [0, 0, 0, 0]
+        self._frozen_counts: tuple[int, ...] | list[int] = (0, 0, 0, 0)
         self.freeze_sample = False
         self.force_nonfinite = (0, 0)  # codes of NONFINITE_F32 for Fx, Fy (0 = off)
         #: non-zero: every request to a unit other than the test unit gets this exception
@@ -271,10 +271,13 @@ class EmulatedRig:
         if st.kin is not self._sensed_kin:  # the encoders only change with the pose
             self._sensed_kin = st.kin
             self._sensed_counts = sensors.encoder_counts(self.plant, st)
-        counts = list(self._sensed_counts)
-        for i in range(4):
-            if self.frozen_mask >> i & 1:
-                counts[i] = self._frozen_counts[i]
+        counts = self._sensed_counts
+        mask = self.frozen_mask
+        if mask:
+            counts = list(counts)
+            for i in range(4):
+                if mask >> i & 1:
+                    counts[i] = self._frozen_counts[i]
         self._frozen_counts = counts
         fx, fy = sensors.force_reading(self.plant, st, self.rng)
         if st.torque_nm != self._sensed_torque:

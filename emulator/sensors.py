@@ -30,7 +30,9 @@ def brake_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, flo
 def encoder_counts(plant: Plant, state: PlantState) -> tuple[int, int, int, int]:
     """Absolute counts (unbounded ints; the register map wraps them to int32)."""
     cpr = plant.design.limits.encoder_counts_per_rev
-    return tuple(round(tb * cpr / TWO_PI) for tb in brake_angles_rad(plant, state))  # type: ignore[return-value]
+    b0, b1, b2, b3 = brake_angles_rad(plant, state)
+    return (round(b0 * cpr / TWO_PI), round(b1 * cpr / TWO_PI), round(b2 * cpr / TWO_PI),
+            round(b3 * cpr / TWO_PI))
 
 
 def encoder_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, float, float]:
