@@ -193,7 +193,7 @@ def scaling(points: int, engine: str, cycle: str = "python") -> None:
     fresh = None
     for w in ("1 (fresh process)", 1, 2):
         if w == 1:
-            _run(_spec_points(1, seed=9, plant_engine=engine), 1)  # imports and numba, warm
+            _run(_spec_points(1, seed=9, plant_engine=engine, cycle_engine=cycle), 1)  # warm
         if isinstance(w, str):
             table, wall = _run_fresh(spec)
         else:
@@ -213,8 +213,7 @@ def scaling(points: int, engine: str, cycle: str = "python") -> None:
 def sweep(points: int, engine: str, cycle: str = "python") -> None:
     spec = _spec_points(points, seed=2, plant_engine=engine, cycle_engine=cycle)
     print(f"\nA {points}-point random sweep of §8 on 2 workers ({engine} plant, {cycle} "
-          "cycle), "
-          f"load {load()}")
+          f"cycle), load {load()}")
     r, wall = _run(spec, 2)
     statuses = r.table.column("status").to_pylist()
     plant = sum(r.table.column("duration_s").to_pylist())

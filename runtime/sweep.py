@@ -5,6 +5,9 @@ Output directory (``brakebench sweep SPEC.json --out DIR``)::
     DIR/points.parquet   one row per finished point, in point order (the sweep's result)
     DIR/points.jsonl     the rows finished since points.parquet was last written (a journal:
                          a run that is killed keeps what it finished)
+    DIR/points.other.jsonl  the finished rows of other sweeps run into DIR (another
+                         document, or the same one with another plant or cycle engine): kept,
+                         not in points.parquet, and picked up again by a run that wants them
     DIR/sweep.json       the sweep document as run
 
 A row: ``point_id`` (hash of the point's experiment document), ``index`` (its place in the
@@ -14,7 +17,7 @@ columns that time the host (CPU and wall seconds, worker process id): those and
 ``overruns`` (late cycles of the host) differ between runs, everything else is determined by
 the sweep document.
 
-A re-run reads both files and runs only the points whose id is in neither (points that ended
+A re-run reads the three files and runs only the points whose id is in none (points that ended
 in ``error``, a failure of the run itself rather than a result, are run again). Deleting a row
 from points.parquet makes its point run again.
 
@@ -66,6 +69,7 @@ HOST_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
 )
 TABLE = "points.parquet"
 JOURNAL = "points.jsonl"
+OTHER = "points.other.jsonl"
 
 
 def run_one(task: dict) -> dict:
@@ -110,8 +114,17 @@ class SweepResult:
 
 
 def read_finished(out_dir: Path) -> dict[str, dict]:
-    """point_id -> row, from points.parquet and the journal (the journal's later rows win)."""
+    """point_id -> row, from points.other.jsonl, points.parquet and the journal (later files
+    win)."""
     rows: dict[str, dict] = {}
+    o = out_dir / OTHER
+    if o.exists():
+        for line in o.read_text().splitlines():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            rows[r["point_id"]] = r
     t = out_dir / TABLE
     if t.exists():
         for r in pq.read_table(t).to_pylist():
@@ -168,9 +181,19 @@ def build_table(rows: Iterable[dict], names: list[str]) -> pa.Table:
     return pa.table(cols)
 
 
+def _jsonable(row: dict) -> dict:
+    """A row read back from Parquet, as the journal writes rows (NaN stays NaN)."""
+    return {k: (v.item() if hasattr(v, "item") else v) for k, v in row.items()}
+
+
 def _write_table(out_dir: Path, rows: dict[str, dict], names: list[str],
                  wanted: set[str]) -> pa.Table:
     table = build_table([r for pid, r in rows.items() if pid in wanted], names)
+    others = [r for pid, r in rows.items() if pid not in wanted]
+    if others or (out_dir / OTHER).exists():  # another sweep's rows: kept, never dropped
+        tmp = out_dir / (OTHER + ".tmp")
+        tmp.write_text("".join(json.dumps(_jsonable(r)) + "\n" for r in others))
+        os.replace(tmp, out_dir / OTHER)
     tmp = out_dir / (TABLE + ".tmp")
     pq.write_table(table, tmp)
     os.replace(tmp, out_dir / TABLE)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pyarrow.parquet as pq
 import pytest
-from brakebench.runtime.sweep import JOURNAL, TABLE, comparable, run_sweep
+from brakebench.runtime.sweep import JOURNAL, OTHER, TABLE, comparable, run_sweep
 from brakebench.runtime.sweepspec import SweepSpecError, expand, parse_sweep
 
 from brakebench.cli import main
@@ -115,6 +115,16 @@ def test_compiled_plant_engine_runs_its_own_points(tmp_path):
         assert rb[i]["max_gamma_deg"] == pytest.approx(ra[i]["max_gamma_deg"], abs=1e-6)
         assert rb[i]["max_penetration_m"] == pytest.approx(ra[i]["max_penetration_m"],
                                                            abs=1e-9)
+    # the Python step's rows are kept beside the table, not dropped: running that document
+    # again into the directory runs nothing and gives its table back
+    assert b.table.num_rows == 2 and set(b.table.column("point_id").to_pylist()) == set(ids_jit)
+    kept = [json.loads(line) for line in (tmp_path / "s" / OTHER).read_text().splitlines()]
+    assert sorted(r["point_id"] for r in kept) == sorted(ids_py)
+    again = run_sweep(py, tmp_path / "s", progress=False)
+    assert (again.ran, again.skipped) == (0, 2)
+    assert comparable(again.table).equals(comparable(a.table))
+    kept = [json.loads(line) for line in (tmp_path / "s" / OTHER).read_text().splitlines()]
+    assert sorted(r["point_id"] for r in kept) == sorted(ids_jit)
 
 
 def test_a_random_range_in_a_grid_is_refused_and_loguniform_needs_positive_low():
