@@ -22,8 +22,9 @@ against the realtime emulator, its own processes) for ``--seconds``, with beside
 Meanwhile a probe runs ``python -c pass`` every second and records its wall time. Prints one
 row per case: achieved rate, overruns, faults, lateness (skipped deadlines included), compute,
 FC23 round trip, CPU of the measured bench, the loop thread's run-queue wait, the probe's
-worst wall time and whether the targets (>= 99.5 % of the rate, overruns <= 0.5 %, no fault)
-held. The machine's load average is printed before and after each case.
+worst wall time and whether the targets (>= 99.5 % of the rate, overruns <= 0.5 %, no fault,
+in-loop compute p99 <= 50 µs, ``python -c pass`` <= 0.5 s) held. The machine's load average
+is printed before and after each case.
 """
 
 from __future__ import annotations
@@ -214,6 +215,25 @@ def bench_cases(cases: list[str], seconds: float) -> list[tuple[str, dict, tuple
     return rows
 
 
+#: the holding targets beyond ``brakebench timing``'s (rate, overruns, faults)
+MAX_COMPUTE_P99_US = 50.0
+MAX_PROBE_S = 0.5
+
+
+def holding_missed(r: dict) -> list[str]:
+    """Every holding target a case missed: ``brakebench timing``'s, the in-loop compute p99
+    and the probe's worst ``python -c pass``."""
+    missed = list(r["targets"]["missed"])
+    p99 = (r.get("compute_us") or {}).get("p99")
+    if p99 is None or p99 > MAX_COMPUTE_P99_US:
+        missed.append(f"compute p99 {'-' if p99 is None else f'{p99:.0f}'} µs > "
+                      f"{MAX_COMPUTE_P99_US:g} µs")
+    probe = (r.get("beside") or {}).get("probe_max_s")
+    if probe is not None and probe > MAX_PROBE_S:
+        missed.append(f"`python -c pass` {probe:.2f} s > {MAX_PROBE_S:g} s")
+    return missed
+
+
 def print_cases(rows, seconds: float) -> None:
     print(f"\n## Holding: the loop armed at 1 kHz for {seconds:g} s beside other work\n")
     print("| beside | load 1-min before/after | achieved Hz | overruns % | faults | lateness "
@@ -226,7 +246,7 @@ def print_cases(rows, seconds: float) -> None:
         cost = (r.get("cost") or {}).get("total_cpu_pct")
         wait = r["realtime"].get("loop_wait_ms_per_s")
         probe = (r.get("beside") or {}).get("probe_max_s")
-        missed = r["targets"]["missed"]
+        missed = holding_missed(r)
         print(f"| {case} | {before[0]:.1f}/{after[0]:.1f} | {r['achieved_hz']:.1f} | "
               f"{r['overrun_pct']:.2f} | {r['faults']} | {g(lt, 'p50')}/{g(lt, 'p99')}/"
               f"{g(lt, 'p999')} | {g(ct, 'p50')}/{g(ct, 'p99')} | {g(rt, 'p50')}/{g(rt, 'p99')} "
@@ -265,7 +285,8 @@ def main() -> int:
         rows = bench_cases(cases, args.seconds)
         print_cases(rows, args.seconds)
         if args.json:
-            print(json.dumps([{"case": c, **r} for c, r, _, _ in rows]))
+            print(json.dumps([{"case": c, **r, "holding_missed": holding_missed(r)}
+                              for c, r, _, _ in rows]))
     return 0
 
 
