@@ -203,6 +203,10 @@ def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: 
     return options, info
 
 
+#: the plant engine in the emulator's "listening on ..." line
+_BANNER_ENGINE = re.compile(r"plant engine (\w+)")
+
+
 def lockstep_engine(plant_engine: str | None) -> str:
     """The plant engine a lockstep emulator runs for ``--plant-engine`` (``auto`` keeps the
     Python step in lockstep: :func:`brakebench.emulator.server.resolve_engine`)."""
@@ -330,6 +334,12 @@ class Bench:
                     opts.setdefault("cpu", self.rt_cpu)
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
                                                   self.rate_hz, self.data_dir, opts)
+            said = _BANNER_ENGINE.search(self.emulator.banner)
+            if said and said.group(1) != self.plant_numerics.get("plant_engine"):
+                # what the emulator runs (``auto`` resolved there), not what was asked
+                self.plant_numerics["plant_engine_requested"] = self.plant_numerics.get(
+                    "plant_engine")
+                self.plant_numerics["plant_engine"] = said.group(1)
             self.emulator_priority = {"policy": opts.get("priority", "normal"),
                                       "said": self.emulator.banner}
             self._retired = old  # stopped once the loop has let go of it (see _swap_rig)

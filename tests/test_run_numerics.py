@@ -118,3 +118,16 @@ def test_slow_bench_start_is_reported_as_a_timeout(tmp_path, capsys, monkeypatch
     rc, s, err = _run(tmp_path, capsys, "--start-timeout-s", "2")
     assert rc == 1 and s is None
     assert "timed out after 2 s waiting for the bench process" in err
+
+
+def test_realtime_run_records_the_plant_engine_the_emulator_runs(tmp_path, capsys):
+    # `auto` is resolved by the emulator (compiled for a moving rigid plant where numba is
+    # installed); the run records what it ran and what was asked. Only the start matters here:
+    # a realtime run on a loaded test host may fault on timing, and still records its numerics.
+    pytest.importorskip("numba")
+    rc, s, err = _run(tmp_path, capsys, "--realtime")
+    assert s is not None, err
+    n = s["numerics"]
+    assert n["plant_engine"] == "compiled" and n["plant_engine_requested"] == "auto"
+    meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
+    assert meta["numerics"]["plant_engine"] == "compiled"
