@@ -113,30 +113,27 @@ class SweepResult:
     out_dir: Path
 
 
+def _jsonl_rows(path: Path):
+    """The rows of a JSON-lines file (none if it is missing; a line cut short by a kill is
+    skipped)."""
+    if not path.exists():
+        return
+    for line in path.read_text().splitlines():
+        try:
+            yield json.loads(line)
+        except json.JSONDecodeError:
+            continue
+
+
 def read_finished(out_dir: Path) -> dict[str, dict]:
     """point_id -> row, from points.other.jsonl, points.parquet and the journal (later files
     win)."""
-    rows: dict[str, dict] = {}
-    o = out_dir / OTHER
-    if o.exists():
-        for line in o.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            rows[r["point_id"]] = r
+    rows: dict[str, dict] = {r["point_id"]: r for r in _jsonl_rows(out_dir / OTHER)}
     t = out_dir / TABLE
     if t.exists():
         for r in pq.read_table(t).to_pylist():
             rows[r["point_id"]] = r
-    j = out_dir / JOURNAL
-    if j.exists():
-        for line in j.read_text().splitlines():
-            try:
-                r = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut short by a kill
-            rows[r["point_id"]] = r
+    rows.update((r["point_id"], r) for r in _jsonl_rows(out_dir / JOURNAL))
     return rows
 
 
