@@ -301,6 +301,7 @@ class Bench:
                              if cfg.get("idle_rate_hz") is not None else {}))
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
         self.cpu = CpuMeter()
+        self._status_lock = threading.Lock()  # the CPU meter's windows: one status at a time
         self._closing = threading.Event()
         self.supervisor: dict[str, Any] = {"emulator_restarts": 0, "gave_up": False,
                                            "events": []}
@@ -460,6 +461,10 @@ class Bench:
             raise Refused(str(exc)) from None
 
     def rq_status(self) -> dict:
+        with self._status_lock:
+            return self._status()
+
+    def _status(self) -> dict:
         st = self.loop.status()
         st["rig"]["kind_requested"] = self.rig
         st["rig"]["design"] = self.design.name
@@ -696,6 +701,9 @@ def serve(cfg: dict) -> None:
             conn = _authenticate(sock, authkey, peer)
             if conn is None:
                 continue  # refused and logged: keep listening for the owner
+            # while the owner is served here, its read channel is accepted on another thread
+            threading.Thread(target=_accept_reads, args=(listener, authkey, bench),
+                             name="brakebench-reads", daemon=True).start()
             if _serve_conn(bench, conn):
                 break
     finally:
@@ -746,18 +754,43 @@ def _shutdown_fd(fd: int) -> None:
         s.close()
 
 
-def _serve_conn(bench: Bench, conn) -> bool:
-    """Serve one client connection. Returns True when the client asked the process to close."""
+#: what the read channel serves: reads that never wait for the loop or the rig
+READ_METHODS = frozenset({"status", "telemetry", "timing", "experiment_summary", "log_files"})
+
+
+def _accept_reads(listener: socket.socket, authkey: bytes, bench: Bench) -> None:
+    """Serve the owner's read channel: status, telemetry and the other reads, on their own
+    thread, so that a command that takes seconds (an experiment start that starts an emulator,
+    a reset) does not freeze the page's status and telemetry. One read connection at a time;
+    it needs the same key as the owner's."""
+    while True:
+        try:
+            sock, peer = listener.accept()
+        except OSError:
+            return  # the listener closed: the process is shutting down
+        conn = _authenticate(sock, authkey, peer)
+        if conn is not None:
+            _serve_conn(bench, conn, READ_METHODS)
+
+
+def _serve_conn(bench: Bench, conn, only: frozenset[str] | None = None) -> bool:
+    """Serve one client connection. Returns True when the client asked the process to close
+    (or, for the owner's channel, went away). ``only``: the methods this channel serves (a
+    read channel: its end or a ``close`` on it ends only the channel)."""
     with conn:
         while True:
             try:
                 msg = conn.recv()
             except (EOFError, OSError):
-                return True  # the owner is gone: shut down (brakes released in close)
+                return only is None  # the owner is gone: shut down (brakes released in close)
             method, args, kwargs = msg
             if method == "close":
                 conn.send(("ok", None))
-                return True
+                return only is None
+            if only is not None and method not in only:
+                conn.send(("refused", f"{method}: the read channel serves only "
+                                      f"{', '.join(sorted(only))}"))
+                continue
             try:
                 result = bench.handle(method, tuple(args), dict(kwargs))
                 reply = ("ok", result)

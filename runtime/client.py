@@ -53,6 +53,13 @@ class BenchClient:
         self._proc = proc
         self._lock = threading.RLock()
         self._conn = Client(tuple(address), authkey=authkey)
+        # the read channel: status, telemetry and the other reads go on a second connection,
+        # so a command that takes seconds (a start that starts an emulator) does not hold them
+        self._rlock = threading.Lock()
+        try:
+            self._rconn: Any = Client(tuple(address), authkey=authkey)
+        except (OSError, EOFError):  # a bench process without one: reads share the channel
+            self._rconn = None
         self.info = info
         self._closed = False
 
@@ -161,6 +168,25 @@ class BenchClient:
             raise ValueError(payload)
         raise BenchError(payload)
 
+    def _read(self, method: str, *args: Any) -> Any:
+        """A read (``status``, ``telemetry``, …) on the read channel, or on the command channel
+        when there is none."""
+        if self._rconn is None:
+            return self._call(method, *args)
+        with self._rlock:
+            if self._closed:
+                raise BenchError("the bench client is closed")
+            try:
+                self._rconn.send((method, args, {}))
+                kind, payload = self._rconn.recv()
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                raise BenchError(f"the bench process is gone ({type(exc).__name__})") from None
+        if kind == "ok":
+            return payload
+        if kind == "value_error":
+            raise ValueError(payload)
+        raise BenchError(payload)
+
     @property
     def pid(self) -> int:
         return self._proc.pid
@@ -170,7 +196,7 @@ class BenchClient:
 
     # ------------------------------------------------------------------ the contract
     def status(self) -> dict:
-        return self._call("status")
+        return self._read("status")
 
     def arm(self) -> None:
         self._call("arm")
@@ -219,7 +245,7 @@ class BenchClient:
         files written), or None if that does not happen within ``timeout_s``."""
         t_end = time.monotonic() + max(0.0, timeout_s)
         while True:
-            s = self._call("experiment_summary")
+            s = self._read("experiment_summary")
             if s is not None or time.monotonic() >= t_end:
                 return s
             time.sleep(0.02)
@@ -237,16 +263,16 @@ class BenchClient:
         return summary
 
     def telemetry(self, since_seq: int) -> list[dict]:
-        return self._call("telemetry", int(since_seq))
+        return self._read("telemetry", int(since_seq))
 
     def log_files(self, experiment_id: str) -> dict:
-        return self._call("log_files", experiment_id)
+        return self._read("log_files", experiment_id)
 
     # additions (not in the original contract)
     def timing(self, window: int | None = None) -> dict:
         """Timing statistics of the loop over its last ``window`` cycles (all kept cycles by
         default, up to 2**17) — ``brakebench timing``."""
-        return self._call("timing", window)
+        return self._read("timing", window)
 
     def set_controller(self, name: str) -> None:
         """Controller used while armed (an experiment sets its own)."""
@@ -263,10 +289,12 @@ class BenchClient:
             except (EOFError, OSError):
                 pass
             self._closed = True
-            try:
-                self._conn.close()
-            except OSError:
-                pass
+            for conn in (self._conn, self._rconn):
+                if conn is not None:
+                    try:
+                        conn.close()
+                    except OSError:
+                        pass
         try:
             self._proc.wait(15)
         except subprocess.TimeoutExpired:

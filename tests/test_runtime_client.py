@@ -148,3 +148,47 @@ def test_set_scene_replaces_walls_and_shapes_at_once(client):
         client.set_scene([WALL] * 8, [circle] * 9)
     assert len(client.status()["walls"]) == 12  # refused: unchanged
     client.set_scene([], [])
+
+
+def test_reads_answer_while_a_start_holds_the_command_channel(tmp_path, monkeypatch):
+    """Status, telemetry and timing go on the read channel: a start that starts the
+    experiment's emulator and waits for its link (held here for 4 s by the test hook) does not
+    hold them. Without it, the page froze for the seconds an experiment start takes."""
+    import json
+    import threading
+    from pathlib import Path
+
+    from brakebench.runtime.benchproc import LINK_DELAY_ENV
+
+    monkeypatch.setenv(LINK_DELAY_ENV, "4")
+    doc = json.loads((Path(__file__).resolve().parents[1] / "examples" /
+                      "wall_following.json").read_text())
+    doc["hand"]["segments"][2]["duration_s"] = 0.1
+    with BenchClient.spawn(rig="emulator", emulator_mode="lockstep", realtime=False,
+                           data_dir=tmp_path) as c:
+        import time
+
+        t_end = time.monotonic() + 60
+        while not c.status()["rig"]["link_ok"]:  # the first link, delayed too
+            assert time.monotonic() < t_end, "no link to the first emulator"
+            time.sleep(0.05)
+        pid0 = c.status()["rig"]["emulator_pid"]
+        result: list = []
+        starter = threading.Thread(
+            target=lambda: result.append(c.start_experiment("held-start", doc) or "started"))
+        starter.start()
+        # the experiment's emulator is up (its pid in the status) while the start still waits
+        # for its delayed link: answered on the read channel during the start
+        while c.status()["rig"]["emulator_pid"] == pid0:
+            assert starter.is_alive(), f"the start ended before a status showed it: {result}"
+            time.sleep(0.01)
+        assert starter.is_alive(), "the status waited for the start"
+        assert isinstance(c.telemetry(0), list) and "rate_hz" in c.timing()
+        assert starter.is_alive()
+        with pytest.raises(BenchError, match="read channel serves only"):
+            c._rconn.send(("arm", (), {}))
+            kind, payload = c._rconn.recv()
+            raise BenchError(payload)
+        starter.join(60)
+        assert result == ["started"]
+        assert c.wait_experiment(60)["status"] == "completed"
