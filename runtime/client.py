@@ -188,6 +188,11 @@ class BenchClient:
         raise BenchError(payload)
 
     @property
+    def concurrent_reads(self) -> bool:
+        """True when reads have their own channel (they do not wait behind a command)."""
+        return self._rconn is not None
+
+    @property
     def pid(self) -> int:
         return self._proc.pid
 

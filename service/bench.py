@@ -50,6 +50,11 @@ class BenchClientLike(Protocol):
     def close(self) -> None: ...
 
 
+#: the client calls that may run beside a command in progress, where the client says so
+#: (``concurrent_reads``: :class:`brakebench.runtime.client.BenchClient` has a read channel)
+READS = frozenset({"status", "telemetry", "timing", "log_files", "wait_experiment"})
+
+
 class BenchGateway:
     def __init__(self, client: BenchClientLike):
         self.client = client
@@ -85,13 +90,21 @@ class BenchGateway:
             return old
 
     def call(self, method: str, *args: Any) -> Any:
+        client = self.client
+        if method in READS and getattr(client, "concurrent_reads", False):
+            # the client's read channel: not behind a command in progress (a start that
+            # starts an emulator takes seconds)
+            return self._guarded(client, method, args)
         with self._lock:
-            try:
-                return getattr(self.client, method)(*args)
-            except ValueError:
-                raise
-            except self._errors as exc:
-                raise BenchRefused(self._why(exc)) from exc
+            return self._guarded(self.client, method, args)
+
+    def _guarded(self, client: BenchClientLike, method: str, args: tuple) -> Any:
+        try:
+            return getattr(client, method)(*args)
+        except ValueError:
+            raise
+        except self._errors as exc:
+            raise BenchRefused(self._why(exc)) from exc
 
     def _why(self, exc: BaseException) -> str:
         msg = str(exc) or type(exc).__name__

@@ -380,6 +380,42 @@ def test_status_reads_do_not_pile_up_behind_a_slow_bench():
     assert gw.cached_status(0.1)["n"] == 2
 
 
+def test_reads_do_not_wait_behind_a_command_where_the_client_has_a_read_channel():
+    import threading
+
+    from brakebench.service.bench import BenchGateway
+
+    gate, inside = threading.Event(), threading.Event()
+
+    class Client:
+        def __init__(self, concurrent_reads):
+            self.concurrent_reads = concurrent_reads
+
+        def start_experiment(self, *a):
+            inside.set()
+            gate.wait(10)  # e.g. starting the experiment's emulator
+
+        def status(self):
+            return {"state": "idle"}
+
+    for concurrent, answers in ((True, True), (False, False)):
+        gate.clear()
+        inside.clear()
+        gw = BenchGateway(Client(concurrent))
+        th = threading.Thread(target=gw.command, args=("start_experiment", "x", {}))
+        th.start()
+        assert inside.wait(10)
+        reader = threading.Thread(target=gw.status)
+        reader.start()
+        # with a read channel the status comes while the command is held (10 s: a hang
+        # guard); without one it waits behind the command until the gate opens
+        reader.join(10 if answers else 0.2)
+        assert (not reader.is_alive()) is answers
+        gate.set()
+        th.join(10)
+        reader.join(10)
+
+
 def test_log_downloads_need_the_token_as_header_or_query(svc):
     base, app, bench = svc
     c = controller(base)
