@@ -150,6 +150,11 @@ def _bound_violation(x: np.ndarray, s: Settings) -> float:
     return float(np.sum(vl * vl) + np.sum(vk * vk))
 
 
+def bound_violation(x: Sequence[float], settings: Settings) -> float:
+    """Σ of the squared normalised violations of the bounds (Eqs. 19–20) by X; 0 inside."""
+    return _bound_violation(np.asarray(x, dtype=float), settings)
+
+
 def evaluate(x: Sequence[float], points: np.ndarray, settings: Settings, r: float) -> Evaluation:
     """U(X) + r · violation over the working volume ``points`` (m×2, metres)."""
     x = np.asarray(x, dtype=float)

@@ -264,18 +264,58 @@ def _execute(tasks: list[dict], workers: int, scheduler: str | None):
     """Rows as they finish, on the chosen executor."""
     if not tasks:
         return
-    if scheduler is not None:
-        yield from _on_dask(tasks, scheduler)
-    elif workers == 1:
-        for t in tasks:
-            yield run_one(t)
-    else:
-        import multiprocessing
+    with Executor(workers, scheduler) as ex:
+        yield from ex.rows(tasks)
 
-        # spawn: a fresh interpreter per worker (forking a process with threads is unsafe)
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)), mp_context=ctx) as ex:
-            futures = [ex.submit(run_one, t) for t in tasks]
+
+class Executor:
+    """:func:`run_one` over batches of tasks, on one executor kept open from batch to batch:
+    this process (``workers=1``), a ``spawn`` process pool of ``workers`` (created at the
+    first batch, at most that batch's size) or a Dask client of ``scheduler``. Callers that
+    run many small batches (an optimiser's generations) keep the workers' imports and
+    compiled code warm."""
+
+    def __init__(self, workers: int = 1, scheduler: str | None = None):
+        if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 256:
+            raise ValueError(f"workers: must be an integer in [1, 256], got {workers!r}")
+        self.workers = workers
+        self.scheduler = scheduler
+        self._pool: ProcessPoolExecutor | None = None
+        self._client = None
+
+    def __enter__(self) -> Executor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def rows(self, tasks: list[dict]):
+        """The rows of ``tasks`` as they finish (not in task order)."""
+        if not tasks:
+            return
+        if self.scheduler is not None:
+            yield from self._on_dask(tasks)
+        elif self.workers == 1:
+            for t in tasks:
+                yield run_one(t)
+        else:
+            if self._pool is None:
+                import multiprocessing
+
+                # spawn: a fresh interpreter per worker (forking a process with threads is
+                # unsafe)
+                ctx = multiprocessing.get_context("spawn")
+                self._pool = ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)),
+                                                 mp_context=ctx)
+            futures = [self._pool.submit(run_one, t) for t in tasks]
             try:
                 for f in as_completed(futures):
                     yield f.result()
@@ -284,29 +324,27 @@ def _execute(tasks: list[dict], workers: int, scheduler: str | None):
                     f.cancel()
                 raise
 
-
-def _on_dask(tasks: list[dict], scheduler: str):
-    try:
-        from dask.distributed import Client
-        from dask.distributed import as_completed as dask_completed
-    except ImportError as exc:  # pragma: no cover - a main dependency
-        raise ValueError(f"--scheduler: dask.distributed is not installed ({exc})") from None
-    try:
-        client = Client(scheduler, timeout="30s")
-    except (OSError, TimeoutError) as exc:
-        raise OSError(f"--scheduler: cannot reach the Dask scheduler at {scheduler} "
-                      f"({type(exc).__name__}: {exc})") from None
-    try:
+    def _on_dask(self, tasks: list[dict]):
+        try:
+            from dask.distributed import Client
+            from dask.distributed import as_completed as dask_completed
+        except ImportError as exc:  # pragma: no cover - a main dependency
+            raise ValueError(f"--scheduler: dask.distributed is not installed ({exc})"
+                             ) from None
+        if self._client is None:
+            try:
+                self._client = Client(self.scheduler, timeout="30s")
+            except (OSError, TimeoutError) as exc:
+                raise OSError(f"--scheduler: cannot reach the Dask scheduler at "
+                              f"{self.scheduler} ({type(exc).__name__}: {exc})") from None
         # pure=False: each task is its own point (Dask would merge identical-looking calls)
-        futures = client.map(run_one, tasks, pure=False)
+        futures = self._client.map(run_one, tasks, pure=False)
         try:
             for f in dask_completed(futures):
                 yield f.result()
         except BaseException:
-            client.cancel(futures)
+            self._client.cancel(futures)
             raise
-    finally:
-        client.close()
 
 
 #: loop figures that count the host's late cycles, not the plant's (paced cycles while stopping)

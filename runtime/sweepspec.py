@@ -212,7 +212,7 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
         raise SweepSpecError("parameters", "needs an object of at least one dotted path")
     parsed = tuple(parse_parameter(k, v, mode) for k, v in params.items())
     for p in parsed:
-        _check_path(exp, p.path)
+        check_path(exp, p.path)
     samples = d.get("samples")
     seed = d.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**32:
@@ -247,7 +247,9 @@ def _steps(path: str) -> list[str | int]:
     return [int(s) if s.lstrip("-").isdigit() else s for s in path.split(".")]
 
 
-def _check_path(doc: dict, path: str) -> None:
+def check_path(doc: dict, path: str) -> None:
+    """Raise :class:`SweepSpecError` unless ``path`` (dotted) leads into ``doc`` (see the
+    module docstring)."""
     if path == "design" or path in DESIGN_PARAMS:
         return
     if path.startswith("design."):
