@@ -338,7 +338,8 @@ class SimObjective:
 
 
 def _key(x: Sequence[float]) -> tuple[float, ...]:
-    return tuple(float(v) for v in np.asarray(x, dtype=float).ravel())
+    # rounded to 1e-12: scipy's scaling to [0, 1] and back changes the last bits of a seed
+    return tuple(round(float(v), 12) for v in np.asarray(x, dtype=float).ravel())
 
 
 def de_bounds(s: SimSettings) -> list[tuple[float, float]]:

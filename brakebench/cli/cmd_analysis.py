@@ -30,11 +30,15 @@ from brakebench.control.kinematics import Status
 from brakebench.control.optimize import X_LABELS, Bounds, Progress, Settings, optimize
 from brakebench.control.workspace import WEIGHTS, load_volume, load_workspace
 
+from .cmd_simdesign import add_arguments, check_flags, cmd_simulated
+
 #: Table I of the paper (GP_a [rad²], GP_f [rad], min β and max β [°]).
 PAPER_TABLE1 = {
     "before": {"GP_a": 7.509, "GP_f": 1.614, "beta_min_deg": 4.0, "beta_max_deg": 112.9},
     "after": {"GP_a": 5.310, "GP_f": 1.035, "beta_min_deg": 21.1, "beta_max_deg": 79.7},
 }
+#: the Nelder–Mead flags' defaults (``None`` in the parser: they are for --objective gp only)
+GP_DEFAULTS = {"xatol": 1e-3, "fatol": 1e-4, "maxiter": 4000, "progress_every": 50}
 TABLE1_KEYS = ("GP_a", "GP_f", "beta_min_deg", "beta_max_deg")
 HIST_BIN_DEG = 10.0
 
@@ -282,6 +286,12 @@ def cmd_table1(args: argparse.Namespace) -> int:
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
+    check_flags(args)
+    if args.objective == "simulated":
+        return cmd_simulated(args)
+    for name, default in GP_DEFAULTS.items():
+        if getattr(args, name) is None:
+            setattr(args, name, default)
     ws_name, points = load_workspace(args.workspace)
     start = load_design(args.start)
     lmin, lmax, kmin, kmax = args.bounds
@@ -398,7 +408,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     _volume_outputs(p)
     p.set_defaults(func=cmd_table1)
 
-    p = sub.add_parser("optimize", help="§6 design optimisation (Nelder–Mead)")
+    p = sub.add_parser("optimize", help="design optimisation: §6 indices (Nelder–Mead) or "
+                       "simulated behaviour on hand scripts (differential evolution)")
     p.add_argument("--workspace", default="table1")
     p.add_argument(
         "--weights",
@@ -416,19 +427,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--l5", type=_positive_float, default=0.3, help="fixed l5 [m] (default 0.3)")
     p.add_argument("--start", default="before", help="start design (default before)")
-    p.add_argument("--xatol", type=_positive_float, default=1e-3, help="simplex tolerance on X")
-    p.add_argument("--fatol", type=_positive_float, default=1e-4, help="tolerance on U")
+    p.add_argument("--xatol", type=_positive_float, help="gp: simplex tolerance on X (1e-3)")
+    p.add_argument("--fatol", type=_positive_float, help="gp: tolerance on U (1e-4)")
     p.add_argument(
-        "--maxiter", type=_positive_int, default=4000, help="iterations per penalty stage"
+        "--maxiter", type=_positive_int,
+        help="gp: iterations per penalty stage (4000); simulated: generations (5)",
     )
     p.add_argument("--out", default="optimized.json", help="design file to write")
     p.add_argument(
         "--progress-every",
         type=_positive_int,
-        default=50,
         metavar="N",
-        help="print progress every N iterations (stderr)",
+        help="gp: print progress every N iterations (stderr; 50)",
     )
+    add_arguments(p, _positive_int, _float_list)
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_optimize)
