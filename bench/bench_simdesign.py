@@ -2,10 +2,12 @@
 
 Runs the simulated-objective optimiser (:mod:`brakebench.runtime.simdesign`, seeded with the
 three designs) with a small budget, then prints one table: each design's simulated score, per
-script its stuck time and max γ, and its GP_a, GP_f over the table1 volume (§5).
+script its stuck time and max γ, and its GP_a, GP_f and invalid points over the table1 volume
+(§5). ``--reach volume`` (default) requires a candidate to reach table1 as well as the hand
+paths, as ``brakebench optimize --objective simulated`` does; ``--reach path`` only the paths.
 
     BRAKEBENCH_NO_REALTIME=1 nice -n 10 .venv/bin/python bench/bench_simdesign.py \\
-        --workers 2 --popsize 3 --maxiter 8
+        --workers 2 --popsize 2 --maxiter 6 [--reach path]
 
 A small budget is not a converged optimum: the table says which designs the search found
 better on these scripts, not the best design there is.
@@ -49,6 +51,8 @@ def main() -> int:
     ap.add_argument("--maxiter", type=int, default=8)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scripts", default=None, help="scripts document (default §8 + 2 variants)")
+    ap.add_argument("--reach", choices=("volume", "path"), default="volume",
+                    help="a design must reach table1 and the hand paths, or only the paths")
     args = ap.parse_args()
     os.environ.setdefault("BRAKEBENCH_NO_REALTIME", "1")
     print(f"command: {' '.join([os.path.basename(sys.executable), *sys.argv])}")
@@ -66,7 +70,8 @@ def main() -> int:
               file=sys.stderr, flush=True)
 
     with Executor(args.workers) as ex:
-        obj = SimObjective(scripts, SimSettings(), ex)
+        obj = SimObjective(scripts, SimSettings(), ex,
+                           reach_m=points if args.reach == "volume" else None)
         res = optimize_simulated(obj, seeds=list(designs.values()), maxiter=args.maxiter,
                                  popsize=args.popsize, seed=args.seed, callback=progress)
     wall = time.perf_counter() - t0
@@ -75,13 +80,15 @@ def main() -> int:
     evals["sim-optimum"] = res.best
     print(f"end:     {_now()}   load {_load()}")
     print(f"budget: popsize {args.popsize} ({6 * args.popsize} designs a generation), "
-          f"maxiter {args.maxiter}, seed {args.seed}, {args.workers} workers: "
+          f"maxiter {args.maxiter}, seed {args.seed}, {args.workers} workers, reach "
+          f"{args.reach}: "
           f"{res.n_eval} designs, {res.n_run} lockstep runs, {res.cpu_s:.0f} CPU-s of runs, "
           f"{wall:.0f} s wall")
     print(f"scripts: {', '.join(s.name for s in scripts)}   score = mean over scripts of "
-          "stuck_s/duration + max_gamma_deg/90;  GP over " + ws_name)
+          "stuck_s/duration + max_gamma_deg/90;  GP over " + ws_name + " (invalid: points "
+          "of it the design cannot reach or is singular at)")
     per_script = " | ".join(f"{s.name} stuck [s] | {s.name} max γ [°]" for s in scripts)
-    head = f"| design | score | {per_script} | GP_a | GP_f | l1..l5 [m] | k3, k4 |"
+    head = f"| design | score | {per_script} | GP_a | GP_f | invalid | l1..l5 [m] | k3, k4 |"
     print()
     print(head)
     print("|" + "---|" * (head.count("|") - 1))
@@ -93,8 +100,8 @@ def main() -> int:
             cells += [f"{f.stuck_s:.3f}", f"{f.max_gamma_deg:.1f}"]
         if not ev.scripts:
             cells += ["—", "—"] * len(scripts)
-        cells += [f"{a.GP_a:.3f}", f"{a.GP_f:.3f}", ", ".join(f"{v:.3f}" for v in d.l_m),
-                  ", ".join(f"{v:.3f}" for v in d.k[2:])]
+        cells += [f"{a.GP_a:.3f}", f"{a.GP_f:.3f}", f"{a.invalid}/{a.m}",
+                  ", ".join(f"{v:.3f}" for v in d.l_m), ", ".join(f"{v:.3f}" for v in d.k[2:])]
         print("| " + " | ".join(cells) + " |")
     x = x_from_design(designs["sim-optimum"])
     print(f"\nsim-optimum X = [{', '.join(f'{v:.4f}' for v in x)}]   ({res.message})")

@@ -12,11 +12,12 @@ trade-off. What cannot be scored is penalised, never raised:
 * a script whose run does not complete (a fault, a timeout, an error of the run) or whose
   ``stuck_s`` / ``max_gamma_deg`` is missing scores :func:`fault_score` = 2 (w_stuck + w_gamma)
   for that script, twice the worst a completed run can have on both terms;
-* a design that violates the §6 constraints on the scripts' paths — the bounds (Eqs. 19–20),
-  and reach and validity of every sampled point of every hand target path, measured by the
-  same violation as §6 (:func:`brakebench.control.optimize.evaluate`) — is not run at all and
-  scores :func:`infeasible_score` = 3 (w_stuck + w_gamma) + 100 · violation, worse than any
-  design that runs, with a slope back towards the feasible set.
+* a design that violates the §6 constraints — the bounds (Eqs. 19–20), and reach and
+  validity of every sampled point of every hand target path and, if given, of the §6 working
+  volume (``reach_m``), measured by the same violation as §6
+  (:func:`brakebench.control.optimize.evaluate`) — is not run at all and scores
+  :func:`infeasible_score` = 3 (w_stuck + w_gamma) + 100 · violation, worse than any design
+  that runs, with a slope back towards the feasible set.
 
 The optimiser is scipy's differential evolution (derivative-free, global, a population per
 generation evaluated as one batch on a :class:`brakebench.runtime.sweep.Executor`), over the
@@ -272,12 +273,17 @@ class SimObjective:
     settings: SimSettings = field(default_factory=SimSettings)
     executor: Executor = field(default_factory=Executor)
     on_evaluation: Callable[[SimEvaluation], None] | None = None
+    #: more points (m×2, metres) a design must reach and be valid at, as the scripts' paths:
+    #: the §6 working volume, so that the design still serves the whole volume
+    reach_m: np.ndarray | None = None
     _cache: dict[tuple[float, ...], SimEvaluation] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.scripts:
             raise ValueError("scripts: need at least one")
         pts = [sc.path_m for sc in self.scripts if sc.path_m.size]
+        if self.reach_m is not None and np.size(self.reach_m):
+            pts.append(np.asarray(self.reach_m, dtype=float).reshape(-1, 2))
         self._path = np.concatenate(pts) if pts else np.empty((0, 2))
 
     @property
@@ -285,7 +291,8 @@ class SimObjective:
         return len(self._cache)
 
     def violation(self, x: Sequence[float]) -> float:
-        """The §6 violation of X: bounds, and reach / validity of the scripts' paths."""
+        """The §6 violation of X: bounds, and reach / validity of the scripts' paths (and of
+        :attr:`reach_m`)."""
         if not self._path.size:  # force replays only: no target path to reach
             return bound_violation(x, self.settings.gp_settings())
         return float(evaluate(x, self._path, self.settings.gp_settings(), 1.0).violation)

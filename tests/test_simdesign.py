@@ -89,6 +89,19 @@ def test_a_design_that_cannot_reach_the_path_is_penalised_not_run():
     assert obj.violation([1, 1, 1, 1, 0.1, 0.099]) > 0
 
 
+def test_the_working_volume_can_be_required_as_well():
+    from brakebench.control.workspace import load_workspace
+
+    _, table1 = load_workspace("table1")
+    # short l1, l2: reaches the strip along the wall but not most of table1
+    x = [0.4229, 0.5070, 0.8914, 0.9774, 0.9996, 0.1221]
+    assert SimObjective(short_scripts()).violation(x) == 0
+    vol = SimObjective(short_scripts(), reach_m=table1)
+    assert vol.violation(x) > 0
+    assert vol.violation(x_from_design(load_design("after"))) == 0
+    assert not vol.evaluate_many([x])[0].feasible
+
+
 def test_a_run_that_does_not_complete_scores_the_fault_penalty():
     s = SimSettings()
     ok = {"script": "a", "status": "completed", "duration_s": 1.0, "stuck_s": 0.5,
@@ -161,6 +174,7 @@ def _err(capsys, argv):
     (["--workers", "2"], "--workers"),
     (["--seed", "1"], "--seed"),
     (["--scripts", "x.json"], "--scripts"),
+    (["--reach", "path"], "--reach"),
     (["--objective", "simulated", "--xatol", "1e-3"], "--xatol"),
     (["--objective", "simulated", "--progress-every", "3"], "--progress-every"),
     (["--objective", "simulated", "--workers", "0"], "--workers"),
@@ -213,3 +227,4 @@ def test_cli_simulated_writes_the_design_and_its_figures(capsys, tmp_path):
     assert ps["name"] == "short" and ps["status"] == "completed"
     assert doc["n_eval"] <= 12 and 1 <= doc["n_run"] <= doc["n_eval"] and doc["cpu_s"] > 0
     assert doc["GP_a"] > 0 and doc["GP_f"] > 0 and doc["wall_s"] > 0
+    assert doc["reach"] == "volume" and doc["invalid"] == 0  # it serves all of table1

@@ -32,7 +32,7 @@ from brakebench.runtime.sweep import Executor
 
 #: flags of the simulated objective only, and their defaults there
 SIM_ONLY = {"scripts": None, "workers": 1, "scheduler": None, "popsize": 2, "seed": 0,
-            "sim_weights": (1.0, 1.0)}
+            "sim_weights": (1.0, 1.0), "reach": "volume"}
 DEFAULT_MAXITER = 5
 
 
@@ -110,7 +110,8 @@ def cmd_simulated(args: argparse.Namespace) -> int:
               f"X = [{', '.join(f'{v:.4f}' for v in b.x)}]", file=sys.stderr, flush=True)
 
     with Executor(_opt(args, "workers"), _opt(args, "scheduler")) as ex:
-        obj = SimObjective(scripts, settings, ex)
+        reach = points if _opt(args, "reach") == "volume" else None
+        obj = SimObjective(scripts, settings, ex, reach_m=reach)
         res = optimize_simulated(obj, seeds=seeds, maxiter=maxiter,
                                  popsize=_opt(args, "popsize"), seed=_opt(args, "seed"),
                                  callback=progress)
@@ -122,6 +123,7 @@ def cmd_simulated(args: argparse.Namespace) -> int:
         "objective": "simulated",
         "scripts": [s.name for s in scripts],
         "sim_weights": list(settings.weights),
+        "reach": _opt(args, "reach"),
         "bounds": {"l_m": list(bounds.l_m), "k": list(bounds.k)},
         "l5_m": settings.l5_m,
         "x_labels": list(X_LABELS),
@@ -132,6 +134,7 @@ def cmd_simulated(args: argparse.Namespace) -> int:
         "workspace": ws_name,
         "GP_a": _num(a.GP_a),
         "GP_f": _num(a.GP_f),
+        "invalid": a.invalid,
         "seeds": [evaluation_doc(e, d.name) for e, d in zip(res.seeds, seeds, strict=True)],
         "gp_optimum": {"x": [float(v) for v in x_from_design(gp_design)],
                        "GP_a": _num(gp.analysis.GP_a), "GP_f": _num(gp.analysis.GP_f)},
@@ -156,7 +159,7 @@ def cmd_simulated(args: argparse.Namespace) -> int:
     print("l [m] = " + ", ".join(f"{v:.3f}" for v in design.l_m)
           + "   k = " + ", ".join(f"{v:.3f}" for v in design.k))
     print(f"score = {res.best.score:.4f}   GP_a = {a.GP_a:.4f}   GP_f = {a.GP_f:.4f} "
-          f"over {ws_name}")
+          f"over {ws_name} ({a.invalid} of {a.m} points invalid)")
     for e, d in zip(res.seeds, seeds, strict=True):
         print(f"  seed {d.name:12s} score = {e.score:.4f}")
     print(f"wrote {out}")
@@ -190,3 +193,6 @@ def add_arguments(p: argparse.ArgumentParser, positive_int, float_list) -> None:
     p.add_argument("--popsize", type=positive_int,
                    help="simulated: population = popsize × 6 designs (default 2)")
     p.add_argument("--seed", type=_nonneg_int, help="simulated: random seed (default 0)")
+    p.add_argument("--reach", choices=("volume", "path"),
+                   help="simulated: a design must reach the --workspace volume and the scripts' "
+                        "hand paths (volume, default) or only the paths (path)")
