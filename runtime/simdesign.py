@@ -290,6 +290,11 @@ class SimObjective:
     def n_evaluations(self) -> int:
         return len(self._cache)
 
+    @property
+    def evaluations(self) -> list[SimEvaluation]:
+        """Every design scored so far, in the order scored."""
+        return list(self._cache.values())
+
     def violation(self, x: Sequence[float]) -> float:
         """The §6 violation of X: bounds, and reach / validity of the scripts' paths (and of
         :attr:`reach_m`)."""
@@ -418,7 +423,8 @@ def optimize_simulated(
     gen = 0
     best: list[SimEvaluation] = []
     n_before = objective.n_evaluations
-    runs_before = sum(len(e.scripts) for e in objective._cache.values())
+    runs_before = sum(len(e.scripts) for e in objective.evaluations)
+    cpu_before = sum(e.cpu_s for e in objective.evaluations)
 
     def batch_map(_func, xs) -> list[float]:
         # scipy hands over its wrapper of the objective; the batch runs on the executor instead
@@ -440,7 +446,7 @@ def optimize_simulated(
     )
     seed_evals = tuple(objective.evaluate_many(seed_x)) if seed_x else ()
     top = objective.evaluate_many([res.x])[0]
-    evs = list(objective._cache.values())
+    evs = objective.evaluations
     return SimResult(
         design=objective.design(top.x),
         best=top,
@@ -448,7 +454,7 @@ def optimize_simulated(
         n_eval=objective.n_evaluations - n_before,
         n_run=sum(len(e.scripts) for e in evs) - runs_before,
         generations=int(res.nit),
-        cpu_s=sum(e.cpu_s for e in evs),
+        cpu_s=sum(e.cpu_s for e in evs) - cpu_before,
         wall_s=time.perf_counter() - t0,
         message=str(res.message),
     )
