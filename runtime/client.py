@@ -154,31 +154,22 @@ class BenchClient:
 
     # ------------------------------------------------------------------ channel
     def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        with self._lock:
-            if self._closed:
-                raise BenchError("the bench client is closed")
-            try:
-                self._conn.send((method, args, kwargs))
-                kind, payload = self._conn.recv()
-            except (EOFError, OSError, BrokenPipeError) as exc:
-                raise BenchError(f"the bench process is gone ({type(exc).__name__})") from None
-        if kind == "ok":
-            return payload
-        if kind == "value_error":
-            raise ValueError(payload)
-        raise BenchError(payload)
+        return self._ask(self._conn, self._lock, method, args, kwargs)
 
     def _read(self, method: str, *args: Any) -> Any:
         """A read (``status``, ``telemetry``, …) on the read channel, or on the command channel
         when there is none."""
         if self._rconn is None:
             return self._call(method, *args)
-        with self._rlock:
+        return self._ask(self._rconn, self._rlock, method, args, {})
+
+    def _ask(self, conn: Any, lock: Any, method: str, args: tuple, kwargs: dict) -> Any:
+        with lock:
             if self._closed:
                 raise BenchError("the bench client is closed")
             try:
-                self._rconn.send((method, args, {}))
-                kind, payload = self._rconn.recv()
+                conn.send((method, args, kwargs))
+                kind, payload = conn.recv()
             except (EOFError, OSError, BrokenPipeError) as exc:
                 raise BenchError(f"the bench process is gone ({type(exc).__name__})") from None
         if kind == "ok":

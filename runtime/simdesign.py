@@ -54,7 +54,7 @@ from brakebench.control.optimize import (
 )
 
 from .sweep import Executor
-from .sweepspec import SweepSpecError, apply_inputs, check_path
+from .sweepspec import SweepSpecError, apply_inputs, check_path, read_experiment_file
 
 #: §8 as in examples/wall_following.json (a test keeps the two equal)
 SECTION8: dict[str, Any] = {
@@ -175,13 +175,7 @@ def load_scripts(path: str | Path | None) -> tuple[Script, ...]:
     exp = d.get("experiment", SECTION8)
     if isinstance(exp, str):
         ep = Path(exp) if Path(exp).is_absolute() else p.parent / exp
-        try:
-            exp = json.loads(ep.read_text())
-        except OSError as exc:
-            raise ScriptsError("experiment", f"cannot read {str(ep)!r} ({exc.strerror})"
-                               ) from None
-        except json.JSONDecodeError as exc:
-            raise ScriptsError("experiment", f"{ep}: not valid JSON ({exc.msg})") from None
+        exp = read_experiment_file(ep, ScriptsError)
     if not isinstance(exp, dict):
         raise ScriptsError("experiment", "needs an experiment document (object) or a path")
     return build_scripts(copy.deepcopy(exp), d.get("scripts", {"s8": {}}))
