@@ -301,9 +301,14 @@ def test_disk_full_mid_run_faults_at_once_and_the_queue_stays_operable(small_dis
         assert rec["status"] == "faulted" and rec["reason"].startswith("disk full ("), rec
         st = c.get("/api/bench").json()
         assert st["state"] == "faulted" and "disk full" in st["fault"]
-        # the released brakes: the loop commands zero
-        frames = httpx.get(base + "/api/telemetry/recent?n=5", headers=AUTH).json()["frames"]
-        assert all(max(f["current_a"]) == 0 for f in frames[-2:])
+        # the released brakes: every frame from the faulted loop commands zero (the service's
+        # telemetry ring can trail the status by a poll: wait for a faulted frame in it)
+        def faulted_frames():
+            fr = httpx.get(base + "/api/telemetry/recent?n=50", headers=AUTH).json()["frames"]
+            return [f for f in fr if f["state"] == "faulted"]
+
+        frames = wait_for(faulted_frames, 30)
+        assert all(max(f["current_a"]) == 0 for f in frames), frames[-1]
         # the partial log downloads while the disk is still full
         for fmt in ("csv", "parquet"):
             r = c.get(f"/api/experiments/{eid}/log.{fmt}")
