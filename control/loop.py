@@ -854,7 +854,7 @@ class ControlLoop:
             "wall_time_s": wall_s,
             "overruns": self.overruns - run.overruns0,
             "cycles": cycles,
-            "reference_forces_used": sorted(run.seen, key=LABELS.index),
+            "reference_forces_used": [LABELS[j] for j in range(8) if run.seen_bits >> j & 1],
             "log_path": run.log_path,
             "mode": self.cfg.mode,
             "numerics": run.numerics,

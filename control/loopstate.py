@@ -123,8 +123,7 @@ class ExperimentRun:
     log_path: str | None = None
     stop_status: str | None = None
     stop_reason: str = ""
-    seen: set = field(default_factory=set)  # reference-force labels used
-    seen_bits: int = 0  # the same as a bit mask (bit j: LABELS[j])
+    seen_bits: int = 0  # the reference forces used, as a mask (bit j: LABELS[j])
     numerics: dict = field(default_factory=dict)  # knobs in force (metadata and summary)
     #: stuck time counted only while the hand script moves its target (see account)
     stuck_moving_s: float = 0.0
@@ -153,11 +152,7 @@ def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
             if t0 < t <= t1:
                 run.stuck_moving_s += dt
                 break
-    if d.active & ~run.seen_bits:
-        run.seen_bits |= d.active
-        for j in range(8):
-            if d.active >> j & 1:
-                run.seen.add(LABELS[j])
+    run.seen_bits |= d.active
     if walls:
         w = walls[0]
         pos = (r.p_m[0] - w.point_m[0]) * -w.normal[1] + (r.p_m[1] - w.point_m[1]) * w.normal[0]

@@ -48,6 +48,10 @@ def _validate_rig(rig: str) -> None:
 
 
 class BenchClient:
+    #: reads have their own channel: they do not wait behind a command (the service's gateway
+    #: sends them beside one)
+    concurrent_reads = True
+
     def __init__(self, proc: subprocess.Popen, address: tuple[str, int], authkey: bytes,
                  info: dict[str, Any]):
         self._proc = proc
@@ -56,10 +60,7 @@ class BenchClient:
         # the read channel: status, telemetry and the other reads go on a second connection,
         # so a command that takes seconds (a start that starts an emulator) does not hold them
         self._rlock = threading.Lock()
-        try:
-            self._rconn: Any = Client(tuple(address), authkey=authkey)
-        except (OSError, EOFError):  # a bench process without one: reads share the channel
-            self._rconn = None
+        self._rconn = Client(tuple(address), authkey=authkey)
         self.info = info
         self._closed = False
 
@@ -157,10 +158,7 @@ class BenchClient:
         return self._ask(self._conn, self._lock, method, args, kwargs)
 
     def _read(self, method: str, *args: Any) -> Any:
-        """A read (``status``, ``telemetry``, …) on the read channel, or on the command channel
-        when there is none."""
-        if self._rconn is None:
-            return self._call(method, *args)
+        """A read (``status``, ``telemetry``, …) on the read channel."""
         return self._ask(self._rconn, self._rlock, method, args, {})
 
     def _ask(self, conn: Any, lock: Any, method: str, args: tuple, kwargs: dict) -> Any:
@@ -177,11 +175,6 @@ class BenchClient:
         if kind == "value_error":
             raise ValueError(payload)
         raise BenchError(payload)
-
-    @property
-    def concurrent_reads(self) -> bool:
-        """True when reads have their own channel (they do not wait behind a command)."""
-        return self._rconn is not None
 
     @property
     def pid(self) -> int:
@@ -286,11 +279,10 @@ class BenchClient:
                 pass
             self._closed = True
             for conn in (self._conn, self._rconn):
-                if conn is not None:
-                    try:
-                        conn.close()
-                    except OSError:
-                        pass
+                try:
+                    conn.close()
+                except OSError:
+                    pass
         try:
             self._proc.wait(15)
         except subprocess.TimeoutExpired:

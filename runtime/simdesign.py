@@ -33,7 +33,6 @@ The scripts run with the compiled plant and control cycle by default (~1 CPU-s f
 from __future__ import annotations
 
 import copy
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -54,7 +53,14 @@ from brakebench.control.optimize import (
 )
 
 from .sweep import Executor
-from .sweepspec import SweepSpecError, apply_inputs, check_path, read_experiment_file
+from .sweepspec import (
+    CYCLE_ENGINES,
+    PLANT_ENGINES,
+    SweepSpecError,
+    apply_inputs,
+    check_path,
+    read_json_file,
+)
 
 #: §8 as in examples/wall_following.json (a test keeps the two equal)
 SECTION8: dict[str, Any] = {
@@ -90,7 +96,6 @@ DEFAULT_SCRIPTS: dict[str, dict[str, Any]] = {
     "firm": {"hand.segments.2.press_n.0": 6.0},
 }
 
-PLANT_ENGINES = ("python", "compiled")
 #: samples of each hand target path checked for reach and validity
 PATH_SAMPLES = 101
 INFEASIBLE_SLOPE = 100.0
@@ -159,13 +164,7 @@ def load_scripts(path: str | Path | None) -> tuple[Script, ...]:
     if path is None:
         return default_scripts()
     p = Path(path)
-    try:
-        d = json.loads(p.read_text())
-    except OSError as exc:
-        raise ScriptsError("--scripts", f"cannot read {str(p)!r} ({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
-        raise ScriptsError("--scripts", f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})"
-                           ) from None
+    d = read_json_file(p, "--scripts", ScriptsError)
     if not isinstance(d, dict):
         raise ScriptsError("scripts", "the document must be a JSON object")
     unknown = set(d) - {"experiment", "scripts", "description"}
@@ -175,7 +174,7 @@ def load_scripts(path: str | Path | None) -> tuple[Script, ...]:
     exp = d.get("experiment", SECTION8)
     if isinstance(exp, str):
         ep = Path(exp) if Path(exp).is_absolute() else p.parent / exp
-        exp = read_experiment_file(ep, ScriptsError)
+        exp = read_json_file(ep, "experiment", ScriptsError)
     if not isinstance(exp, dict):
         raise ScriptsError("experiment", "needs an experiment document (object) or a path")
     return build_scripts(copy.deepcopy(exp), d.get("scripts", {"s8": {}}))
@@ -194,9 +193,10 @@ class SimSettings:
         if not all(math.isfinite(w) and w >= 0 for w in (ws, wg)) or ws + wg == 0:
             raise ValueError(f"--sim-weights: need two finite numbers >= 0, not both 0; got "
                              f"{ws},{wg}")
-        for name, e in (("plant_engine", self.plant_engine), ("cycle_engine", self.cycle_engine)):
-            if e not in PLANT_ENGINES:
-                raise ValueError(f"{name}: must be one of {list(PLANT_ENGINES)}, got {e!r}")
+        for name, e, allowed in (("plant_engine", self.plant_engine, PLANT_ENGINES),
+                                 ("cycle_engine", self.cycle_engine, CYCLE_ENGINES)):
+            if e not in allowed:
+                raise ValueError(f"{name}: must be one of {list(allowed)}, got {e!r}")
 
     def gp_settings(self) -> Settings:
         return Settings(bounds=self.bounds, l5_m=self.l5_m)

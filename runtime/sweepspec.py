@@ -75,17 +75,17 @@ class SweepSpecError(ValueError):
         self.field = field
 
 
-def read_experiment_file(p: Path, error: type[SweepSpecError] | None = None) -> Any:
-    """The JSON of an experiment document file; an unreadable or invalid file is ``error``
-    (default :class:`SweepSpecError`) for the field ``experiment``."""
+def read_json_file(p: Path, field: str = "experiment",
+                   error: type[SweepSpecError] | None = None) -> Any:
+    """The JSON of a document file; an unreadable or invalid file is ``error`` (default
+    :class:`SweepSpecError`) naming ``field``."""
     err = error or SweepSpecError
     try:
         return json.loads(p.read_text())
     except OSError as exc:
-        raise err("experiment", f"cannot read {str(p)!r} ({exc.strerror})") from None
+        raise err(field, f"cannot read {str(p)!r} ({exc.strerror})") from None
     except json.JSONDecodeError as exc:
-        raise err("experiment", f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})"
-                  ) from None
+        raise err(field, f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
 
 
 @dataclass(frozen=True)
@@ -203,7 +203,7 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
         p = Path(exp)
         if not p.is_absolute() and base_dir is not None:
             p = Path(base_dir) / p
-        exp = read_experiment_file(p)
+        exp = read_json_file(p)
     if not isinstance(exp, dict):
         raise SweepSpecError("experiment", "needs an experiment document (object) or a path to "
                              "one")

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,8 @@ from brakebench.runtime.simdesign import (
     optimize_simulated,
 )
 from brakebench.runtime.sweep import Executor
+
+from .cmd_sweep import check_executor_flags
 
 #: flags of the simulated objective only, and their defaults there
 SIM_ONLY = {"scripts": None, "workers": 1, "scheduler": None, "popsize": 2, "seed": 0,
@@ -49,12 +50,7 @@ def check_flags(args: argparse.Namespace) -> None:
         if getattr(args, name) is not None:
             flag = "--" + name.replace("_", "-")
             raise ValueError(f"{flag}: only with --objective gp (Nelder–Mead)")
-    if args.scheduler is not None:
-        if args.workers not in (None, 1):
-            raise ValueError("--scheduler: the Dask cluster sets the parallelism; leave out "
-                             "--workers")
-        if not re.match(r"^(tcp|tls|inproc)://[^\s]+$", args.scheduler):
-            raise ValueError(f"--scheduler: need tcp://HOST:PORT, got {args.scheduler!r}")
+    check_executor_flags(args.workers, args.scheduler)
     if args.workers is not None and args.workers > 256:
         raise ValueError(f"--workers: must be in [1, 256], got {args.workers}")
 

@@ -102,16 +102,22 @@ def default_out(spec_path: str) -> Path:
     return p.with_name((p.stem if p.suffix == ".json" else p.name) + ".sweep")
 
 
+def check_executor_flags(workers: int | None, scheduler: str | None) -> None:
+    """``--workers`` / ``--scheduler`` (sweeps and the simulated optimisation): one
+    ``ValueError`` naming the flag."""
+    if scheduler is not None:
+        if workers not in (None, 1):
+            raise ValueError("--scheduler: the Dask cluster sets the parallelism; leave out "
+                             "--workers")
+        if not re.match(r"^(tcp|tls|inproc)://[^\s]+$", scheduler):
+            raise ValueError(f"--scheduler: need tcp://HOST:PORT, got {scheduler!r}")
+
+
 def cmd_sweep(args: argparse.Namespace) -> int:
     from brakebench.runtime.sweep import rate_figures, run_sweep
     from brakebench.runtime.sweepspec import load_sweep
 
-    if args.scheduler is not None and args.workers != 1:
-        raise ValueError("--scheduler: the Dask cluster sets the parallelism; leave out "
-                         "--workers")
-    if args.scheduler is not None and not re.match(r"^(tcp|tls|inproc)://[^\s]+$",
-                                                   args.scheduler):
-        raise ValueError(f"--scheduler: need tcp://HOST:PORT, got {args.scheduler!r}")
+    check_executor_flags(args.workers, args.scheduler)
     spec = load_sweep(args.spec)
     out = Path(args.out) if args.out else default_out(args.spec)
     progress = not args.no_progress and not args.json
