@@ -1,12 +1,14 @@
-"""The cycle's FC23: pymodbus' sync client against the compiled link (device/fc23.py).
+"""The cycle's FC23: pymodbus' sync client against the compiled link (device/fc23.py), and
+the emulator's event loop (uvloop against asyncio's own).
 
     .venv/bin/python bench/bench_device_fc23.py [-n 3000] [--no-rt]
 
-A realtime emulator child (``--priority fifo --cpu C``, as the bench starts it) and this
-process's thread on the same CPU at SCHED_FIFO 50 (``--no-rt``: neither), one
-``ModbusDevice.exchange`` per millisecond, alternating the two cycle transports in blocks of
-500 so that a change in machine load hits both. Prints the client thread's CPU per exchange
-(``time.thread_time``), the round trip p50/p99 and the emulator's CPU per request.
+One realtime emulator child per event loop (``--priority fifo --cpu C``, as the bench starts
+it) and this process's thread on the same CPU at SCHED_FIFO 50 (``--no-rt``: neither), one
+``ModbusDevice.exchange`` per millisecond, alternating the configurations (transport, event
+loop) in blocks of 500 so that a change in machine load hits all. Prints the client thread's
+CPU per exchange (``time.thread_time``), the round trip p50/p99 and the emulator's CPU per
+request (from /proc, in 10 ms ticks).
 """
 
 from __future__ import annotations
@@ -35,19 +37,25 @@ def main() -> int:
         os.sched_setaffinity(0, {cpu})
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
         emu_cmd += ["--priority", "fifo", "--cpu", str(cpu)]
-    emu = subprocess.Popen(emu_cmd, stdout=subprocess.PIPE, text=True)
-    line = emu.stdout.readline()
-    port = int(line.split("listening on", 1)[1].split()[0].rsplit(":", 1)[1])
-    devs = {t: ModbusDevice("127.0.0.1", port, timeout_s=0.05, cycle_transport=t)
-            for t in ("pymodbus", "compiled")}
+    emus, ports = {}, {}
+    for loop in ("uvloop", "asyncio"):
+        emus[loop] = subprocess.Popen(emu_cmd + ["--event-loop", loop], stdout=subprocess.PIPE,
+                                      text=True)
+        line = emus[loop].stdout.readline()
+        ports[loop] = int(line.split("listening on", 1)[1].split()[0].rsplit(":", 1)[1])
+    configs = (("compiled", "uvloop"), ("compiled", "asyncio"), ("pymodbus", "uvloop"),
+               ("pymodbus", "asyncio"))
+    devs = {c: ModbusDevice("127.0.0.1", ports[c[1]], timeout_s=0.05, cycle_transport=c[0])
+            for c in configs}
     for d in devs.values():
         d.connect()
-    stats = {t: {"cpu": 0.0, "emu": 0.0, "n": 0, "rt": []} for t in devs}
+    stats = {c: {"cpu": 0.0, "emu": 0.0, "n": 0, "rt": []} for c in devs}
     hb = 0
     try:
         for _ in range(max(1, args.n // 500)):
             for t, d in devs.items():
                 s = stats[t]
+                emu = emus[t[1]]
                 c0, e0 = time.thread_time(), process_cpu_s(emu.pid)
                 nxt = time.perf_counter()
                 for _ in range(500):
@@ -65,18 +73,19 @@ def main() -> int:
     finally:
         for d in devs.values():
             d.close()
-        emu.terminate()
-        emu.wait(10)
+        for emu in emus.values():
+            emu.terminate()
+            emu.wait(10)
     print(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.2f}, {'no real-time' if args.no_rt else f'FIFO on CPU {cpu}'}")
-    print("\n| cycle transport | client CPU µs/exchange | round trip p50/p99 µs "
-          "| emulator CPU µs/request (10 ms ticks) |")
-    print("|---|---:|---|---:|")
+    print("\n| cycle transport | emulator event loop | client CPU µs/exchange "
+          "| round trip p50/p99 µs | emulator CPU µs/request (10 ms ticks) |")
+    print("|---|---|---:|---|---:|")
     for t, s in stats.items():
         rt = sorted(s["rt"])
         n = s["n"]
-        print(f"| {t} | {s['cpu'] / n * 1e6:.0f} | {rt[n // 2]:.0f}/{rt[int(n * 0.99)]:.0f} "
-              f"| {s['emu'] / n * 1e6:.0f} |")
+        print(f"| {t[0]} | {t[1]} | {s['cpu'] / n * 1e6:.0f} "
+              f"| {rt[n // 2]:.0f}/{rt[int(n * 0.99)]:.0f} | {s['emu'] / n * 1e6:.0f} |")
     return 0
 
 

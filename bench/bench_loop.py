@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
     .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | cycle |
-                                                          #   wake | filters | rates |
+                                                          #   wake | spin | filters | rates |
                                                           #   convergence | timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
@@ -191,6 +191,59 @@ def bench_wake(n: int = 3000) -> None:
             compute_cycle(cfg, (wall,), th, om, (3.5, -0.4))
             ts.append((pc() - t0) * 1e6)
         print(f"| {how} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} |")
+
+
+# ------------------------------------------------------------------------------ spin
+def bench_spin(quantiles=(0.99, 0.9, 0.5), seconds: float = 5.0, repeats: int = 3) -> None:
+    """The loop's wait before each 1 ms deadline alone: sleep to the deadline less the spin,
+    then spin to it, the spin adapted every 256 sleeps by ``ControlLoop._adapt_spin`` at each
+    ``LoopConfig.spin_quantile`` (the loop's own formula and limits), at SCHED_FIFO 50 on the
+    last CPU where permitted. The quantiles take turns, so a change in the host hits all."""
+    import ctypes
+    import types
+
+    from brakebench.control.loop import _OVERSHOOT_N, ControlLoop, LoopConfig
+
+    rt = "SCHED_FIFO 50"
+    try:
+        ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)  # PR_SET_TIMERSLACK 1 ns, as the loop
+        os.sched_setaffinity(0, {max(os.sched_getaffinity(0))})
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (OSError, AttributeError) as exc:
+        rt = f"no real-time ({exc})"
+    print(f"\n## The spin before each deadline ({rt}; {seconds:g} s per run, {repeats} runs "
+          f"per quantile; load average {os.getloadavg()[0]:.1f})\n")
+    print("| spin_quantile | CPU per cycle µs (thread, sleep + spin) | spin µs | "
+          "lateness p50/p99/p99.9 µs |")
+    print("|---:|---|---|---|")
+    pc, n = time.perf_counter, int(seconds * 1000)
+    rows: dict[float, list] = {q: [] for q in quantiles}
+    for _ in range(repeats):
+        for q in quantiles:
+            me = types.SimpleNamespace(cfg=LoopConfig(spin_quantile=q), spin_now_s=0.0)
+            over, k, spin = np.zeros(_OVERSHOOT_N), 0, me.cfg.spin_s
+            lat = np.empty(n)
+            deadline = pc()
+            c0 = time.thread_time()
+            for i in range(n):
+                deadline += 1e-3
+                target = deadline - spin
+                wait = target - pc()
+                if wait > 0:
+                    time.sleep(wait)
+                    over[k & (_OVERSHOOT_N - 1)] = pc() - target
+                    k += 1
+                    if k & (_OVERSHOOT_N - 1) == 0:
+                        spin = ControlLoop._adapt_spin(me, over)
+                while pc() < deadline:
+                    pass
+                lat[i] = pc() - deadline
+            rows[q].append(((time.thread_time() - c0) / n * 1e6, spin * 1e6,
+                            np.percentile(lat, [50, 99, 99.9]) * 1e6))
+    for q, rs in rows.items():
+        print(f"| {q:g} | {', '.join(f'{r[0]:.0f}' for r in rs)} "
+              f"| {', '.join(f'{r[1]:.0f}' for r in rs)} "
+              f"| {'; '.join('/'.join(f'{x:.0f}' for x in r[2]) for r in rs)} |")
 
 
 # ------------------------------------------------------------------------------ filters
@@ -492,7 +545,7 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "cycle", "wake", "filters", "rates",
+    ap.add_argument("--only", choices=("compute", "cycle", "wake", "spin", "filters", "rates",
                                        "convergence", "timing", "wall"))
     ap.add_argument("--all-rows", action="store_true",
                     help="convergence: all six §8 rows (default: after/coercive only)")
@@ -513,6 +566,8 @@ def main() -> None:
             bench_cycle()
         elif s == "wake":
             bench_wake()
+        elif s == "spin":
+            bench_spin()
         elif s == "filters":
             bench_filters()
         elif s == "rates":

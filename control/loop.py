@@ -8,11 +8,12 @@ This is the one module of ``control/`` that touches clocks and threads. Each cyc
     next command = result currents (only when armed/running; zeros otherwise)
 
 Timing (realtime mode): absolute deadlines t_k = t_0 + k T; sleep until shortly before the
-deadline, then spin (the spin adapts to the measured wake-up overshoot of the sleep, between
-``spin_min_s`` and ``spin_s``); a cycle that finds itself past its next deadline skips the
-missed ones (never bursts to catch up). Measured per cycle: wake-up lateness, period, compute,
-I/O; an *overrun* is a period above 1.5 T. A skipped deadline counts in the lateness figures as
-a cycle at least one period late, so a loop that skips cycles cannot report a healthy lateness.
+deadline, then spin (the spin adapts to the measured wake-up overshoot of the sleep: its
+``spin_quantile``, between ``spin_min_s`` and ``spin_s``); a cycle that finds itself past its
+next deadline skips the missed ones (never bursts to catch up). Measured per cycle: wake-up
+lateness, period, compute, I/O; an *overrun* is a period above 1.5 T. A skipped deadline counts
+in the lateness figures as a cycle at least one period late, so a loop that skips cycles cannot
+report a healthy lateness.
 Where permitted the thread asks for SCHED_FIFO, holds ``/dev/cpu_dma_latency`` at 0 and locks
 the process's memory (``mlockall``); :attr:`ControlLoop.realtime` says what it got.
 
@@ -125,6 +126,9 @@ class LoopConfig:
     mode: str = "realtime"  #: realtime | lockstep
     spin_s: float = 200e-6  #: longest spin (busy-wait) before each deadline
     spin_min_s: float = 30e-6  #: shortest spin; between the two it follows the sleep overshoot
+    #: the quantile of the sleep's wake-up overshoot the spin covers (+10 µs); a wake-up later
+    #: than that is late by its excess only. Lower spins less (bench/bench_loop.py --only spin)
+    spin_quantile: float = 0.9
     #: rate while idle or faulted (brakes released); None: the full rate always
     idle_rate_hz: float | None = 50.0
     realtime: bool = True  #: ask for SCHED_FIFO and cpu_dma_latency (realtime mode only)
@@ -168,6 +172,8 @@ class LoopConfig:
         resolve_cycle_engine(self.cycle_engine, self.mode)  # validates
         if not 0.0 <= self.spin_min_s <= self.spin_s <= 1e-3:
             raise ValueError("spin_min_s, spin_s: need 0 <= spin_min_s <= spin_s <= 1 ms")
+        if not 0.0 <= self.spin_quantile <= 1.0:
+            raise ValueError(f"spin_quantile: must be in [0, 1], got {self.spin_quantile!r}")
 
     @property
     def stale_limit(self) -> int:
@@ -595,11 +601,12 @@ class ControlLoop:
             self._requests)
 
     def _adapt_spin(self, over: np.ndarray) -> float:
-        """Spin as long as the sleep's p99 wake-up overshoot (+10 µs), within the limits."""
+        """Spin as long as the sleep's wake-up overshoot at ``spin_quantile`` (+10 µs), within
+        the limits."""
         cfg = self.cfg
-        k = int(0.99 * (over.size - 1))
-        p99 = float(np.partition(over, k)[k])
-        self.spin_now_s = min(cfg.spin_s, max(cfg.spin_min_s, p99 + 10e-6))
+        k = int(cfg.spin_quantile * (over.size - 1))
+        q = float(np.partition(over, k)[k])
+        self.spin_now_s = min(cfg.spin_s, max(cfg.spin_min_s, q + 10e-6))
         return self.spin_now_s
 
     def _skip(self, skipped: int, period: float) -> None:

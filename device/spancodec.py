@@ -46,6 +46,10 @@ class _Slow(Exception):
     """A value the compiled path does not take as is: use the per-signal codec."""
 
 
+def _raise_slow():
+    raise _Slow
+
+
 class SpanCodec:
     """The signals of one block inside one span, compiled to a single ``struct.Struct``.
 
@@ -61,7 +65,7 @@ class SpanCodec:
     """
 
     __slots__ = ("span", "block", "names", "signals", "_codecs", "_words", "_values", "_perm",
-                 "_enc", "_scaled", "_post")
+                 "_enc", "_scaled", "_post", "_fast_encode")
 
     def __init__(self, regmap: RegisterMap, span: Span, block: str):
         end = span.address + span.count
@@ -89,6 +93,33 @@ class SpanCodec:
         self._scaled = tuple((i, s.scale) for i, s in enumerate(sig)
                              if s.dtype is not DType.FLOAT32 and s.scale != 1.0)
         self._post = self.pick_function(range(len(sig))) if self._scaled else None
+        self._fast_encode = self._encode_function()
+
+    def _encode_function(self):
+        """The compiled half of :meth:`encode`: one generated function (values -> words) with
+        the loop over the signals unrolled, each signal's dtype and scale fixed in its source;
+        ``_Slow`` (or the error of ``round``/``struct``) for a value it does not take as is,
+        exactly where the generic loop would (see :meth:`encode`)."""
+        terms = []
+        for i, (f32, sc) in enumerate(self._enc):
+            v = f"v{i}"
+            if f32:  # plain float/int in float32 range (NaN fails the comparison)
+                terms.append(f"({v} if {v}.__class__ in _FI and -_M <= {v} <= _M else _slow())")
+            elif sc == 1.0:  # int/bool as is, float rounded
+                terms.append(f"({v} if {v}.__class__ in _IB else round({v}) "
+                             f"if {v}.__class__ is float else _slow())")
+            else:
+                terms.append(f"(round({v} / {sc!r}) if {v}.__class__ in _FIB else _slow())")
+        names = ", ".join(f"v{i}" for i in range(len(terms)))
+        src = (f"def encode(values):\n"
+               f"    {names}{',' if len(terms) == 1 else ''} = values\n"
+               f"    return _unpack(_pack({', '.join(terms)}))\n")
+        env = {"_FI": (float, int), "_IB": (int, bool), "_FIB": (float, int, bool),
+               "_M": _FLOAT_MAX, "_slow": _raise_slow, "round": round, "float": float,
+               "_pack": self._values.pack, "_unpack": self._words.unpack,
+               "__builtins__": {}}
+        exec(src, env)  # noqa: S102 - source built above from the map's dtypes and scales
+        return env["encode"]
 
     def pick_function(self, indices: Iterable[int]):
         """A compiled ``raw -> tuple`` taking the values ``indices`` (positions in ``names``)
@@ -116,26 +147,17 @@ class SpanCodec:
         return raw if self._post is None else self._post(raw)
 
     def encode(self, values: Sequence[float | int]) -> list[int]:
-        """Values in ``names`` order -> the span's words. Raises RegisterMapError."""
-        raw: list[float | int] = []
-        ap = raw.append
+        """Values in ``names`` order -> the span's words. Raises RegisterMapError.
+
+        Plain ``float``/``int``/``bool`` values go through the generated function of
+        :meth:`_encode_function` (float32 signals take ``float``/``int`` within float32's
+        range; integer signals take ``int``/``bool`` as is and ``float`` rounded after the
+        scale); anything else, and every value out of range, goes to the per-signal codec,
+        which converts it or says what is wrong."""
         try:
             if len(values) != len(self._enc):
                 raise _Slow
-            for v, (f32, sc) in zip(values, self._enc):  # noqa: B905 - lengths checked
-                c = v.__class__
-                if f32:
-                    # the per-signal codec's range check; NaN fails it (comparisons are False)
-                    if (c is not float and c is not int) or not -_FLOAT_MAX <= v <= _FLOAT_MAX:
-                        raise _Slow
-                    ap(v)
-                elif c is float:
-                    ap(round(v / sc))  # NaN -> ValueError, inf -> OverflowError
-                elif c is int or c is bool:
-                    ap(v if sc == 1.0 else round(v / sc))
-                else:
-                    raise _Slow
-            words = self._words.unpack(self._values.pack(*raw))  # range: struct.error
+            words = self._fast_encode(values)  # range: struct.error; NaN/inf: round's errors
         except (_Slow, ValueError, OverflowError, struct.error):
             return self._encode_slow(values)
         return list(words) if self._perm is None else list(self._perm(words))

@@ -59,6 +59,17 @@ _WORDS = {n: struct.Struct(f">{n}H") for n in range(1, 126)}
 _READ_REPLY = {fc: {n: struct.Struct(f">BB{n}H") for n in range(1, 126)} for fc in (3, 23)}
 
 
+def timer_delay_s(loop: asyncio.AbstractEventLoop, wait_s: float) -> float:
+    """The delay to give ``loop.call_later`` so the callback runs no earlier than ``wait_s``
+    from now. uvloop's timers round to whole milliseconds (libuv), so there it is rounded up to
+    the next millisecond; asyncio's own loop keeps the float."""
+    if wait_s <= 0.0:
+        return 0.0
+    if type(loop).__module__.startswith("uvloop"):
+        return math.ceil(wait_s * 1e3) * 1e-3
+    return wait_s
+
+
 def _exc(fc: int, code: int) -> bytes:
     return bytes((fc | 0x80, code))
 
@@ -299,7 +310,7 @@ class ModbusServerProtocol(asyncio.Protocol):
         if self._flush_handle is not None or not self._pending:
             return
         loop = asyncio.get_running_loop()
-        wait = max(0.0, self._pending[0][0] - time.monotonic())
+        wait = timer_delay_s(loop, self._pending[0][0] - time.monotonic())
         self._flush_handle = loop.call_later(wait, self._flush)
 
     def _flush(self) -> None:

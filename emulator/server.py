@@ -48,13 +48,15 @@ from brakebench.control.design import Design, load_design
 from brakebench.control.experiment import Fidelity, HandScript, check_fidelity, parse_fidelity
 from brakebench.device import registers as R
 
-from .modbus_tcp import Arbiter, ModbusServerProtocol  # noqa: F401 - Arbiter: re-exported
+from .modbus_tcp import Arbiter, ModbusServerProtocol, timer_delay_s  # noqa: F401 - Arbiter
 from .plant import INTEGRATORS, PlantConfig
 from .priority import PRIORITIES, Scheduling
 from .rig import MODES, EmulatedRig, RigOptions
 from .scene import Scene, load_scene, scene_from_dict
 
 PLANT_ENGINES = ("auto", "python", "compiled")
+#: the asyncio event loop the server runs on: auto (uvloop where installed), uvloop, asyncio
+EVENT_LOOPS = ("auto", "uvloop", "asyncio")
 
 
 def _scene(script: Any) -> Scene:
@@ -150,11 +152,37 @@ def resolve_engine(plant_engine: str, mode: str, moves: bool = True) -> str:
     return plant_engine
 
 
-def new_event_loop() -> asyncio.AbstractEventLoop:
-    """The emulator's asyncio loop: the platform's default selector (epoll on Linux, no
-    descriptor limit). Nothing in the emulator runs on a timer except injected reply delays:
-    the plant is integrated on demand, when a request arrives."""
+def resolve_event_loop(event_loop: str = "auto") -> str:
+    """The event loop ``event_loop`` names: ``auto`` is uvloop where it is installed (on Linux
+    and macOS it is a dependency), else asyncio's own selector loop."""
+    if event_loop not in EVENT_LOOPS:
+        raise ValueError(f"event_loop: must be one of {list(EVENT_LOOPS)}, got {event_loop!r}")
+    if event_loop == "asyncio":
+        return "asyncio"
+    have = importlib.util.find_spec("uvloop") is not None
+    if event_loop == "uvloop" and not have:
+        raise ValueError("event_loop uvloop: uvloop is not installed (pip install uvloop)")
+    return "uvloop" if have else "asyncio"
+
+
+def new_event_loop(event_loop: str = "auto") -> asyncio.AbstractEventLoop:
+    """The emulator's event loop (:func:`resolve_event_loop`).
+
+    uvloop (libuv) serves a request for about a third of the CPU of asyncio's selector loop
+    (``bench/bench_device_fc23.py`` prints both), and the emulator answers one request per
+    control cycle. asyncio's loop uses the platform's default selector (epoll on Linux, no
+    descriptor limit). Nothing in the emulator runs on a timer except the comms watchdog and
+    injected reply delays: the plant is integrated on demand, when a request arrives."""
+    if resolve_event_loop(event_loop) == "uvloop":
+        import uvloop
+
+        return uvloop.new_event_loop()
     return asyncio.SelectorEventLoop(selectors.DefaultSelector())
+
+
+def event_loop_name(loop: asyncio.AbstractEventLoop) -> str:
+    """``uvloop`` or ``asyncio``: the kind of a running loop."""
+    return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
 
 
 class EmulatorServer:
@@ -189,9 +217,11 @@ class EmulatorServer:
             self._arm_watchdog()
 
     def _arm_watchdog(self) -> None:
-        due = self.rig.amp.watchdog_due_s()  # on time.monotonic, the clock of loop.time()
+        due = self.rig.amp.watchdog_due_s()  # on time.monotonic
         if math.isfinite(due):
-            self._watchdog = asyncio.get_running_loop().call_at(due + 1e-4, self._watchdog_fire)
+            loop = asyncio.get_running_loop()
+            self._watchdog = loop.call_later(
+                timer_delay_s(loop, due + 1e-4 - time.monotonic()), self._watchdog_fire)
 
     def _watchdog_fire(self) -> None:
         self._watchdog = None
@@ -237,10 +267,11 @@ async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0,
 class EmulatorHandle:
     """An emulator served from a daemon thread of this process."""
 
-    def __init__(self, rig: EmulatedRig, host: str, port: int, **server_kw):
+    def __init__(self, rig: EmulatedRig, host: str, port: int, event_loop: str = "auto",
+                 **server_kw):
         self.rig = rig
         self._server_kw = server_kw
-        self._loop = new_event_loop()
+        self._loop = new_event_loop(event_loop)
         self._ready = threading.Event()
         self._error: BaseException | None = None
         self._server: EmulatorServer | None = None
@@ -297,9 +328,9 @@ class EmulatorHandle:
 
 def run_emulator_in_thread(host: str = "127.0.0.1", port: int = 0,
                            max_connections: int = 64, single_master: bool = True,
-                           **kw) -> EmulatorHandle:
-    return EmulatorHandle(build_rig(**kw), host, port, max_connections=max_connections,
-                          single_master=single_master)
+                           event_loop: str = "auto", **kw) -> EmulatorHandle:
+    return EmulatorHandle(build_rig(**kw), host, port, event_loop,
+                          max_connections=max_connections, single_master=single_master)
 
 
 # -- separate process -------------------------------------------------------------------------
@@ -420,6 +451,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant-engine", choices=PLANT_ENGINES, default="auto",
                    help="rigid plant step: python, compiled (numba), or auto (default: compiled "
                         "in realtime where numba is installed, python in lockstep)")
+    p.add_argument("--event-loop", choices=EVENT_LOOPS, default="auto",
+                   help="the server's event loop: uvloop, asyncio, or auto (default: uvloop "
+                        "where installed, about a third of asyncio's CPU per request)")
     p.add_argument("--cpu", type=int, default=None,
                    help="run on this CPU only (the bench puts it on its loop thread's CPU)")
     p.add_argument("--priority", choices=PRIORITIES, default="normal",
@@ -471,6 +505,7 @@ def run_from_args(args: argparse.Namespace) -> int:
         print(
             f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
             f"fidelity {fid.level}, plant engine {rig.plant.engine}, "
+            f"event loop {event_loop_name(loop)}, "
             f"design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
             f"test unit {R.TEST_UNIT_ID}, map docs/registers.md, priority {sched.priority}"
             + (f", refused: {sched.refused}" if sched.refused else "") + ")",
@@ -480,7 +515,8 @@ def run_from_args(args: argparse.Namespace) -> int:
         sched.release()  # shut down as an ordinary process: no real-time CPU for the teardown
         await srv.close()
 
-    with asyncio.Runner(loop_factory=new_event_loop) as runner:
+    kind = resolve_event_loop(args.event_loop)
+    with asyncio.Runner(loop_factory=lambda: new_event_loop(kind)) as runner:
         runner.run(_main())
     return 0
 

@@ -298,7 +298,9 @@ class Bench:
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)),
                           cpu=self.rt_cpu, cycle_engine=str(cfg.get("cycle_engine", "auto")),
                           **({"idle_rate_hz": float(cfg["idle_rate_hz"])}
-                             if cfg.get("idle_rate_hz") is not None else {}))
+                             if cfg.get("idle_rate_hz") is not None else {}),
+                          **({"spin_quantile": float(cfg["spin_quantile"])}
+                             if cfg.get("spin_quantile") is not None else {}))
         self.loop = ControlLoop(device, cycle, lcfg, sink=self.log)
         self.cpu = CpuMeter()
         self._status_lock = threading.Lock()  # the CPU meter's windows: one status at a time

@@ -73,7 +73,7 @@ class BenchClient:
               emulator_priority: str = "normal", scene: dict | None = None,
               keep_awake: bool = False, velocity_filter: str | None = None,
               idle_rate_hz: float | None = None,
-              cycle_engine: str = "auto") -> BenchClient:
+              cycle_engine: str = "auto", spin_quantile: float | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -91,7 +91,8 @@ class BenchClient:
         busy loop per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by
         default). ``idle_rate_hz`` is the loop's rate while idle or faulted (None: the loop's
         default, ``LoopConfig.idle_rate_hz``). ``cycle_engine`` (``auto``, ``python``,
-        ``compiled``) is the loop's ``LoopConfig.cycle_engine``.
+        ``compiled``) is the loop's ``LoopConfig.cycle_engine``, ``spin_quantile`` its
+        ``LoopConfig.spin_quantile`` (None: the default).
         """
         _validate_rig(rig)
         if emulator_priority not in ("normal", "high", "fifo"):
@@ -103,10 +104,12 @@ class BenchClient:
         if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not (
                 50.0 <= rate_hz <= 5000.0):
             raise ValueError(f"rate_hz: must be in [50, 5000] Hz, got {rate_hz!r}")
-        if idle_rate_hz is not None:
+        if idle_rate_hz is not None or spin_quantile is not None:
             from brakebench.control.loop import LoopConfig
 
-            LoopConfig(rate_hz=float(rate_hz), idle_rate_hz=idle_rate_hz)  # validates
+            LoopConfig(rate_hz=float(rate_hz),  # validates
+                       **({"idle_rate_hz": idle_rate_hz} if idle_rate_hz is not None else {}),
+                       **({"spin_quantile": spin_quantile} if spin_quantile is not None else {}))
         from brakebench.control.cycle import resolve_cycle_engine
 
         resolve_cycle_engine(cycle_engine, emulator_mode)  # validates
@@ -127,7 +130,8 @@ class BenchClient:
                "emulator_options": dict(emulator_options or {}),
                "emulator_priority": emulator_priority, "scene": scene,
                "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
-               "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine}
+               "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine,
+               "spin_quantile": spin_quantile}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None

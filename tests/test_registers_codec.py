@@ -216,3 +216,35 @@ def test_nonfinite_float32_words() -> None:
     assert R.float32_words_unchecked(low, -math.inf) == [0, 0xFF80]
     with pytest.raises(R.RegisterMapError, match="not a float32"):
         R.float32_words_unchecked(R.DEFAULT_MAP["status"], math.nan)
+
+
+@pytest.mark.parametrize("regmap,span,block", SPANS,
+                         ids=lambda x: getattr(x, "name", None) or str(x))
+@pytest.mark.parametrize("kind", ["numpy", "bool", "str", "nan", "huge", "none"])
+def test_span_encode_of_values_the_generated_path_does_not_take(regmap, span, block,
+                                                                kind) -> None:
+    """numpy scalars, bools, strings, NaN, out-of-range and None in any one signal: the same
+    words or the same error as the per-signal encode."""
+    import numpy as np
+
+    codec = regmap.span_codec(span, block)
+    base = [0 for _ in codec.signals]
+    for j in range(len(base)):
+        values = list(base)
+        values[j] = {"numpy": np.float64(1.0), "bool": True, "str": "1", "nan": math.nan,
+                     "huge": 1e40, "none": None}[kind]
+
+        def ref(values=values):
+            out = [0] * span.count
+            for s, v in zip(codec.signals, values, strict=True):
+                i = s.address - span.address
+                out[i:i + s.words] = R.encode_value(s, v)
+            return out
+
+        def outcome(fn):
+            try:
+                return ("ok", fn())
+            except (R.RegisterMapError, TypeError, ValueError) as exc:
+                return ("error", type(exc).__name__, str(exc))
+
+        assert outcome(lambda values=values: codec.encode(values)) == outcome(ref)

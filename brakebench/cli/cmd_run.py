@@ -233,7 +233,8 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
                    design: str = "after", realtime: bool = True,
                    plant_step_s: float | None = None, emulator_priority: str = "fifo",
                    profile: str | None = None, keep_awake: bool = False,
-                   beside: str | None = None, settle_s: float = 1.0) -> dict:
+                   beside: str | None = None, settle_s: float = 1.0,
+                   spin_quantile: float | None = None) -> dict:
     """Arm the bench (no walls: zero currents; every cycle one FC23 at the full rate), measure
     for ``seconds`` while ``beside`` runs, and return the loop's figures, the faults latched
     meanwhile, the CPU cost of the bench processes and the responsiveness probe."""
@@ -244,7 +245,8 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         client = BenchClient.spawn(rig=rig, design=design, emulator_mode="realtime",
                                    data_dir=tmp, rate_hz=rate_hz, realtime=realtime,
                                    profile=profile, keep_awake=keep_awake,
-                                   emulator_options=opts, emulator_priority=emulator_priority)
+                                   emulator_options=opts, emulator_priority=emulator_priority,
+                                   spin_quantile=spin_quantile)
         load = side = None
         try:
             time.sleep(settle_s)  # let both processes settle
@@ -368,9 +370,12 @@ def _timing(args: argparse.Namespace) -> int:
         raise ValueError(f"--seconds: must be in [1, 3600] s, got {args.seconds:g}")
     if not 0 <= args.http_load <= 5000:
         raise ValueError(f"--http-load: must be in [0, 5000] req/s, got {args.http_load:g}")
+    if args.spin_quantile is not None and not 0 <= args.spin_quantile <= 1:
+        raise ValueError(f"--spin-quantile: must be in [0, 1], got {args.spin_quantile:g}")
     r = _clean(measure_timing(args.rate, args.seconds, args.http_load, args.rig, args.design,
                               not args.no_rt, args.plant_step_s, args.emulator_priority,
-                              args.profile, args.keep_awake, args.beside))
+                              args.profile, args.keep_awake, args.beside,
+                              spin_quantile=args.spin_quantile))
     if args.json:
         print(json.dumps(r))
     else:
@@ -501,5 +506,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--keep-awake", action="store_true",
                    help="keep every CPU from halting (a SCHED_IDLE busy loop per CPU, like the "
                         "kernel's idle=poll): what the machine can do without its idle states")
+    p.add_argument("--spin-quantile", type=float, default=None, metavar="Q",
+                   help="the quantile of the sleep's wake-up overshoot the loop spins for before "
+                        "each deadline (default 0.9; higher spins longer, for a lower lateness p99 "
+                        "at more CPU)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_timing)
