@@ -68,8 +68,12 @@ class EmulatorProcess:
             flag = f"--{key.replace('_', '-')}"
             cmd += [flag] if val is True else [flag, str(val)]  # True: a switch
         log = open(d / f"emulator-{n}.log", "w")  # noqa: SIM115 - closed with the process
+        # Its own session: a signal to the bench's process group (a terminal's Ctrl-C, a
+        # `kill -- -PGID` of `serve`) is the bench's to handle, which stops the emulator
+        # itself; the emulator ending first would look like a crash to the supervisor. It
+        # still ends with the bench (PR_SET_PDEATHSIG, below).
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True,
-                                preexec_fn=_die_with_parent)
+                                preexec_fn=_die_with_parent, start_new_session=True)
         log.close()
         assert proc.stdout is not None
         line = proc.stdout.readline()
