@@ -195,14 +195,13 @@ def bench_wake(n: int = 3000) -> None:
 
 # ------------------------------------------------------------------------------ spin
 def bench_spin(quantiles=(0.99, 0.9, 0.5), seconds: float = 5.0, repeats: int = 3) -> None:
-    """The loop's wait before each 1 ms deadline alone: sleep to the deadline less the spin,
-    then spin to it, the spin adapted every 256 sleeps by ``ControlLoop._adapt_spin`` at each
-    ``LoopConfig.spin_quantile`` (the loop's own formula and limits), at SCHED_FIFO 50 on the
-    last CPU where permitted. The quantiles take turns, so a change in the host hits all."""
+    """The loop's wait before each 1 ms deadline alone (``control.loop.DeadlineWait``: sleep
+    to the deadline less the spin, then spin to it, the spin adapted every 256 sleeps) at each
+    ``LoopConfig.spin_quantile``, at SCHED_FIFO 50 on the last CPU where permitted. The
+    quantiles take turns, so a change in the host hits all."""
     import ctypes
-    import types
 
-    from brakebench.control.loop import _OVERSHOOT_N, ControlLoop, LoopConfig
+    from brakebench.control.loop import DeadlineWait, LoopConfig
 
     rt = "SCHED_FIFO 50"
     try:
@@ -220,24 +219,15 @@ def bench_spin(quantiles=(0.99, 0.9, 0.5), seconds: float = 5.0, repeats: int = 
     rows: dict[float, list] = {q: [] for q in quantiles}
     for _ in range(repeats):
         for q in quantiles:
-            me = types.SimpleNamespace(cfg=LoopConfig(spin_quantile=q), spin_now_s=0.0)
-            over, k, spin = np.zeros(_OVERSHOOT_N), 0, me.cfg.spin_s
+            wait = DeadlineWait(LoopConfig(spin_quantile=q))
             lat = np.empty(n)
             deadline = pc()
             c0 = time.thread_time()
             for i in range(n):
                 deadline += 1e-3
-                target = deadline - spin
-                wait = target - pc()
-                if wait > 0:
-                    time.sleep(wait)
-                    over[k & (_OVERSHOOT_N - 1)] = pc() - target
-                    k += 1
-                    if k & (_OVERSHOOT_N - 1) == 0:
-                        spin = ControlLoop._adapt_spin(me, over)
-                while pc() < deadline:
-                    pass
+                wait(deadline)
                 lat[i] = pc() - deadline
+            spin = wait.spin_s
             rows[q].append(((time.thread_time() - c0) / n * 1e6, spin * 1e6,
                             np.percentile(lat, [50, 99, 99.9]) * 1e6))
     for q, rs in rows.items():

@@ -252,6 +252,44 @@ class _Request:
         self.done.set()
 
 
+class DeadlineWait:
+    """The wait for a full-rate deadline: sleep until ``spin_s`` before it, then spin to it.
+
+    The spin follows the sleep's wake-up overshoot: every ``_OVERSHOOT_N`` sleeps it becomes
+    the overshoot's ``LoopConfig.spin_quantile`` + 10 µs, within ``[spin_min_s, spin_s]``, so a
+    host whose timers wake promptly costs little spin and a wake-up later than the quantile is
+    late by its excess only. ``bench/bench_loop.py --only spin`` measures it alone."""
+
+    __slots__ = ("_cfg", "_over", "_n", "spin_s")
+
+    def __init__(self, cfg: LoopConfig):
+        self._cfg = cfg
+        self._over = np.zeros(_OVERSHOOT_N)  #: the last sleeps' overshoots [s]
+        self._n = 0
+        self.spin_s = cfg.spin_s  #: the spin in force [s]
+
+    def __call__(self, deadline: float, perf=time.perf_counter, sleep=time.sleep) -> None:
+        target = deadline - self.spin_s
+        wait = target - perf()
+        if wait > 0:
+            sleep(wait)
+            n = self._n
+            self._over[n & (_OVERSHOOT_N - 1)] = perf() - target
+            self._n = n = n + 1
+            if n & (_OVERSHOOT_N - 1) == 0:
+                self.spin_s = self.adapt(self._over)
+        while perf() < deadline:
+            pass
+
+    def adapt(self, over: np.ndarray) -> float:
+        """The spin for these overshoots [s]: their ``spin_quantile`` + 10 µs, within the
+        limits."""
+        cfg = self._cfg
+        k = int(cfg.spin_quantile * (over.size - 1))
+        q = float(np.partition(over, k)[k])
+        return min(cfg.spin_s, max(cfg.spin_min_s, q + 10e-6))
+
+
 class ControlLoop:
     """The loop thread around :func:`brakebench.control.cycle.compute_cycle`."""
 
@@ -333,7 +371,7 @@ class ControlLoop:
         self._dlmark = np.zeros(n, dtype=np.int64)
         self._ndl = 0
         self.period_now_s = 1.0 / self.cfg.rate_hz  #: the period in force (idle or full)
-        self.spin_now_s = self.cfg.spin_s  #: the spin in force (adaptive)
+        self._waiter = DeadlineWait(self.cfg)  #: the full-rate wait and its adaptive spin
         self.cycles = 0
         self.overruns = 0
         self.missed = 0
@@ -517,7 +555,7 @@ class ControlLoop:
                      "rate_hz_now": 1.0 / self.period_now_s,
                      "idle_rate_hz": self.cfg.idle_rate_hz,
                      "missed_in_window": t["missed_in_window"],
-                     "spin_us": self.spin_now_s * 1e6,
+                     "spin_us": self._waiter.spin_s * 1e6,
                      "health": health, "health_reasons": reasons,
                      "mode": self.cfg.mode, "controller": self.cycle_cfg.controller,
                      "cycle_engine": self.cycle_engine},
@@ -545,9 +583,7 @@ class ControlLoop:
             idle = 1.0 / cfg.idle_rate_hz if cfg.idle_rate_hz else full
             perf = time.perf_counter
             wake_evt = self._wake
-            over = np.zeros(_OVERSHOOT_N)
-            n_over = 0
-            spin = cfg.spin_s
+            wait_full = self._waiter
             period = full if self._fast() else idle
             deadline = perf()
             self._t_start = deadline
@@ -556,16 +592,7 @@ class ControlLoop:
                 if cfg.mode == "lockstep" and self.state is S.RUNNING:
                     deadline = perf()  # free run: the emulator's CPU sets the pace
                 elif period == full:
-                    target = deadline - spin
-                    wait = target - perf()
-                    if wait > 0:
-                        time.sleep(wait)
-                        over[n_over & (_OVERSHOOT_N - 1)] = perf() - target
-                        n_over += 1
-                        if n_over & (_OVERSHOOT_N - 1) == 0:
-                            spin = self._adapt_spin(over)
-                    while perf() < deadline:
-                        pass
+                    wait_full(deadline)
                 else:  # idle: no spin; a request ends the wait and is served at once
                     wait = deadline - perf()
                     if wait > 0 and wake_evt.wait(wait):
@@ -599,15 +626,6 @@ class ControlLoop:
         request waits."""
         return self.state in _FAST_STATES or self._reset_pending is not None or bool(
             self._requests)
-
-    def _adapt_spin(self, over: np.ndarray) -> float:
-        """Spin as long as the sleep's wake-up overshoot at ``spin_quantile`` (+10 µs), within
-        the limits."""
-        cfg = self.cfg
-        k = int(cfg.spin_quantile * (over.size - 1))
-        q = float(np.partition(over, k)[k])
-        self.spin_now_s = min(cfg.spin_s, max(cfg.spin_min_s, q + 10e-6))
-        return self.spin_now_s
 
     def _skip(self, skipped: int, period: float) -> None:
         """Record skipped deadlines: the j-th of k is (k - j) periods late (stored negative)."""

@@ -5,7 +5,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
-from types import SimpleNamespace
 
 import pytest
 from brakebench.device import registers as R
@@ -110,13 +109,33 @@ def test_a_bad_event_loop_is_one_line_and_exit_2() -> None:
 
 def test_the_spin_covers_its_quantile_of_the_overshoot() -> None:
     import numpy as np
-    from brakebench.control.loop import ControlLoop, LoopConfig
+    from brakebench.control.loop import DeadlineWait, LoopConfig
 
     over = np.arange(256) * 1e-6  # 0 .. 255 µs
     for q, want_us in ((0.5, 127 + 10), (0.9, 229 + 10), (0.0, 30), (0.99, 200)):
-        me = SimpleNamespace(cfg=LoopConfig(spin_quantile=q), spin_now_s=0.0)
         # + 10 µs, within [spin_min_s 30 µs, spin_s 200 µs]
-        assert ControlLoop._adapt_spin(me, over) == pytest.approx(min(want_us, 200) * 1e-6)
-        assert me.spin_now_s == ControlLoop._adapt_spin(me, over)
+        w = DeadlineWait(LoopConfig(spin_quantile=q))
+        assert w.adapt(over) == pytest.approx(min(want_us, 200) * 1e-6)
     with pytest.raises(ValueError, match="spin_quantile"):
         LoopConfig(spin_quantile=1.5)
+
+
+def test_the_wait_adapts_its_spin_to_the_sleeps_it_measures() -> None:
+    """A fake clock whose sleeps overshoot by 40 µs: after 256 sleeps the spin is 50 µs."""
+    from brakebench.control.loop import DeadlineWait, LoopConfig
+
+    now = [0.0]
+
+    def perf():
+        now[0] += 1e-7  # each reading moves the clock on a little, so the spin ends
+        return now[0]
+
+    def sleep(s):
+        now[0] += s + 40e-6
+
+    w = DeadlineWait(LoopConfig(spin_quantile=0.9))
+    assert w.spin_s == pytest.approx(200e-6)
+    for k in range(1, 257):
+        w(k * 1e-3, perf, sleep)
+        assert now[0] >= k * 1e-3  # never returns before its deadline
+    assert w.spin_s == pytest.approx(50e-6, abs=1e-6)
