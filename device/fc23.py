@@ -15,7 +15,10 @@ a timeout, so a late reply is never taken for the next request's.
 A timeout that the waiting thread itself noticed late -- the wait ended more than
 :data:`LATE_WAKE_S` after it was due, so this thread (and, on a shared CPU, the emulator that
 answers it) was not running: the host descheduled the virtual CPU, or it was held by higher
-priorities -- first waits :data:`GRACE_S` more. The peer then gets the CPU it did not have,
+priorities -- first waits :data:`GRACE_S` more, and so does a timeout while the peer is known
+to be runnable (:attr:`Fc23Link.peer_runnable`: the emulator on this host, in state R -- it
+has the request and wants a CPU: the host took the virtual CPU away and gave it back to this
+thread, the higher priority, first). The peer then gets the CPU it did not have,
 and a reply that comes in that grace counts in :attr:`Fc23Link.late_replies` rather than as a
 lost link. A peer that really is silent still times out after ``timeout_s`` plus at most the
 grace.
@@ -26,6 +29,7 @@ from __future__ import annotations
 import socket
 import struct
 import time
+from collections.abc import Callable
 
 from .protocol import DeviceDisconnected, DeviceError, DeviceException, DeviceTimeout
 
@@ -61,7 +65,9 @@ class Fc23Link:
         self._buf = bytearray(self._reply_len)
         self._view = memoryview(self._buf)
         self._read_count = read_count
-        self.late_replies = 0  #: replies that came in the grace after a late-noticed timeout
+        self.late_replies = 0  #: replies that came in the grace after a timeout
+        #: True while the peer is runnable (a local emulator); None: a peer we cannot see
+        self.peer_runnable: Callable[[], bool] | None = None
         self._clock = time.perf_counter
 
     @property
@@ -103,7 +109,8 @@ class Fc23Link:
             try:
                 got = self._recv_at_least(s, 9)
             except TimeoutError:
-                if self._clock() - t_sent <= self.timeout_s + LATE_WAKE_S:
+                if (self._clock() - t_sent <= self.timeout_s + LATE_WAKE_S
+                        and not (self.peer_runnable is not None and self.peer_runnable())):
                     raise
                 got = self._recv_in_grace(s)
             rtid, proto, length, unit, fc, count = self._reply_head.unpack_from(self._buf)

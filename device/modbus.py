@@ -146,6 +146,9 @@ class ModbusDevice:
         #: called when a reply times out; its text is added to the DeviceTimeout message (the
         #: bench process says what its emulator was doing)
         self.describe_peer: Callable[[], str] | None = None
+        #: True while the peer (a local emulator) is runnable: a reply timeout then waits the
+        #: compiled link's grace first (device/fc23.py)
+        self.peer_runnable: Callable[[], bool] | None = None
         self._late_replies_closed = 0
 
     @classmethod
@@ -197,6 +200,7 @@ class ModbusDevice:
             cmd, inp = self._cmd_spans[0], self._in_spans[0]
             link = Fc23Link(self.host, self.port, cmd.unit_id, inp.address, inp.count,
                             cmd.address, cmd.count, self.timeout_s)
+            link.peer_runnable = self.peer_runnable
             link.connect()
             self._link = link
         else:

@@ -349,6 +349,7 @@ class Bench:
             dev = ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
             self.peer = PeerWatch(self.emulator.pid)
             dev.describe_peer = _peer_describer(self.peer)
+            dev.peer_runnable = self.peer.runnable
             return _delay_first_connect(dev)
         return _delay_first_connect(ModbusDevice.from_url(self.rig, self.profile, timeout))
 

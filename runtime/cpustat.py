@@ -153,6 +153,14 @@ class PeerWatch:
         except (OSError, ValueError):
             return None
 
+    def runnable(self) -> bool:
+        """The peer is running or waits for a CPU (state R): it has work, it is not silent."""
+        try:
+            with open(f"/proc/{self.pid}/stat", "rb") as f:
+                return f.read().rsplit(b")", 1)[1].split()[0] == b"R"
+        except (OSError, IndexError):
+            return False
+
     def mark(self) -> None:
         r = self._read()
         self._mark = None if r is None else (time.monotonic(), *r)

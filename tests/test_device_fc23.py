@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+import time
 
 import pytest
 from brakebench.device.fc23 import Fc23Link
@@ -197,3 +198,56 @@ def test_a_timeout_noticed_late_waits_a_grace_for_the_reply():
     finally:
         link.close()
         peer.close()
+
+
+def test_a_timeout_while_the_peer_is_runnable_waits_the_grace():
+    """A local emulator in state R when the timeout comes (noticed on time) has the request and
+    wants a CPU: the link waits the grace for its reply; a peer that is not runnable gets
+    none. The reply is sent from inside the check, so it cannot come before the timeout."""
+    link, peer = _link(timeout_s=0.02)
+    asked = []
+
+    def runnable_and_answers():
+        asked.append(1)
+        peer.sendall(_reply(1, range(25)))
+        return True
+
+    link.peer_runnable = runnable_and_answers
+    try:
+        assert link.transact([0] * 6) == tuple(range(25))
+        assert asked == [1] and link.late_replies == 1 and link.connected
+        link.peer_runnable = lambda: False  # asleep or gone: the timeout stands
+        with pytest.raises(DeviceTimeout, match="no reply within 20 ms"):
+            link.transact([0] * 6)
+        assert not link.connected and link.late_replies == 1
+    finally:
+        link.close()
+        peer.close()
+    link, peer = _link(timeout_s=0.02)
+    link.peer_runnable = lambda: True  # runnable, but nothing comes in the grace either
+    try:
+        with pytest.raises(DeviceTimeout):
+            link.transact([0] * 6)
+        assert link.late_replies == 0 and not link.connected
+    finally:
+        link.close()
+        peer.close()
+
+
+def test_peer_watch_says_whether_the_peer_is_runnable():
+    import subprocess
+    import sys
+
+    from brakebench.runtime.cpustat import PeerWatch
+
+    spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        time.sleep(0.5)
+        assert PeerWatch(spin.pid).runnable()
+        assert not PeerWatch(sleeper.pid).runnable()
+    finally:
+        for p in (spin, sleeper):
+            p.kill()
+            p.wait(10)
+    assert not PeerWatch(spin.pid).runnable()  # reaped: gone
