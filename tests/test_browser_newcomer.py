@@ -182,6 +182,56 @@ def test_drag_a_wall_moves_it_on_the_server(service, watched):
         assert w.errors == [], w.errors
 
 
+def test_a_stale_control_answer_does_not_drop_the_lease_just_taken(service, watched):
+    """The page polls GET /api/control. An answer to a poll sent before *Take over* (the rig
+    held by another client then) that arrives after the page took the lease must not drop
+    it: the page then said "controlled by test" and refused a drag ("Press Take control
+    first") though the service had given it the lease."""
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        wall = _wall(api)  # "test" holds the rig
+        w = watched()
+        page = w.page
+        expect(page.locator("#st-control")).to_have_text("controlled by test")
+        # hold back the answer to the next poll of GET /api/control (fetched now, delivered
+        # when the test says)
+        page.evaluate("""() => {
+            const orig = window.fetch;
+            let release;
+            const gate = new Promise((r) => { release = r; });
+            window.__release = release;
+            window.__held = 0;
+            window.fetch = (url, opts) => {
+                const get = !opts || !opts.method || opts.method === "GET";
+                if (window.__held === 0 && get && String(url).endsWith("/api/control")) {
+                    window.__held = 1;
+                    return orig(url, opts).then((r) => {
+                        window.__held = 2;
+                        return gate.then(() => r);
+                    });
+                }
+                return orig(url, opts);
+            };
+        }""")
+        page.wait_for_function("window.__held === 2")  # the poll's answer: held by "test"
+        page.once("dialog", lambda d: d.accept())
+        page.click("#btn-control")
+        expect(page.locator("#st-control")).to_have_text("you control the rig")
+        page.evaluate("window.__release()")  # the stale answer arrives now
+        page.wait_for_timeout(300)
+        expect(page.locator("#st-control")).to_have_text("you control the rig")
+        assert page.evaluate("bb.lease") is not None
+        page.mouse.move(*_screen(page, *wall["point_m"]))
+        page.mouse.down()
+        page.mouse.move(*_screen(page, 0.33, 0.05), steps=12)
+        page.mouse.up()
+        wait_for(lambda: api.get(f"/api/walls/{wall['id']}").json()["point_m"]
+                 != wall["point_m"], timeout_s=30)
+        assert w.errors == [], w.errors
+
+
 def test_empty_or_zero_stiffness_is_refused_in_the_page(service, watched):
     from playwright.sync_api import expect
 

@@ -147,8 +147,13 @@ function setOnline(ok) {
 }
 
 // ------------------------------------------------------------------------------ control
+// Answers can arrive out of order (a poll sent before Take control, answered after it): only
+// the answer to the latest request, sent with the lease in force now, is applied.
+let controlAsked = 0;
 async function refreshControl() {
+  const asked = ++controlAsked, lease = bb.lease;
   const c = await api("GET", "/api/control");
+  if (asked !== controlAsked || lease !== bb.lease) return;  // superseded: a later one decides
   const mine = Boolean(bb.lease && c.held && c.client === clientName());
   if (!mine && bb.lease && !(c.held && c.client === clientName())) dropLease();
   bb.mine = mine;
