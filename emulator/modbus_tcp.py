@@ -59,13 +59,17 @@ _WORDS = {n: struct.Struct(f">{n}H") for n in range(1, 126)}
 _READ_REPLY = {fc: {n: struct.Struct(f">BB{n}H") for n in range(1, 126)} for fc in (3, 23)}
 
 
+def is_uvloop(loop: asyncio.AbstractEventLoop) -> bool:
+    return type(loop).__module__.startswith("uvloop")
+
+
 def timer_delay_s(loop: asyncio.AbstractEventLoop, wait_s: float) -> float:
     """The delay to give ``loop.call_later`` so the callback runs no earlier than ``wait_s``
     from now. uvloop's timers round to whole milliseconds (libuv), so there it is rounded up to
     the next millisecond; asyncio's own loop keeps the float."""
     if wait_s <= 0.0:
         return 0.0
-    if type(loop).__module__.startswith("uvloop"):
+    if is_uvloop(loop):
         return math.ceil(wait_s * 1e3) * 1e-3
     return wait_s
 

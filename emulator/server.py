@@ -48,7 +48,12 @@ from brakebench.control.design import Design, load_design
 from brakebench.control.experiment import Fidelity, HandScript, check_fidelity, parse_fidelity
 from brakebench.device import registers as R
 
-from .modbus_tcp import Arbiter, ModbusServerProtocol, timer_delay_s  # noqa: F401 - Arbiter
+from .modbus_tcp import (  # noqa: F401 - Arbiter: re-exported
+    Arbiter,
+    ModbusServerProtocol,
+    is_uvloop,
+    timer_delay_s,
+)
 from .plant import INTEGRATORS, PlantConfig
 from .priority import PRIORITIES, Scheduling
 from .rig import MODES, EmulatedRig, RigOptions
@@ -182,7 +187,7 @@ def new_event_loop(event_loop: str = "auto") -> asyncio.AbstractEventLoop:
 
 def event_loop_name(loop: asyncio.AbstractEventLoop) -> str:
     """``uvloop`` or ``asyncio``: the kind of a running loop."""
-    return "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio"
+    return "uvloop" if is_uvloop(loop) else "asyncio"
 
 
 class EmulatorServer:

@@ -187,10 +187,19 @@ def test_a_timeout_noticed_late_waits_a_grace_for_the_reply():
         link.close()
         peer.close()
     # noticed late, but nothing comes in the grace either: a timeout all the same
+    def late_and_silent(link):
+        calls.clear()
+        reply_in_grace[0] = False
+        link._clock = clock
+
+    _no_reply_in_the_grace(late_and_silent)
+
+
+def _no_reply_in_the_grace(prepare) -> None:
+    """A link that ``prepare(link)`` gives the grace, and no reply in it: a timeout all the
+    same, and the link is closed."""
     link, peer = _link(timeout_s=0.02)
-    calls.clear()
-    reply_in_grace[0] = False
-    link._clock = clock
+    prepare(link)
     try:
         with pytest.raises(DeviceTimeout):
             link.transact([0] * 6)
@@ -223,15 +232,8 @@ def test_a_timeout_while_the_peer_is_runnable_waits_the_grace():
     finally:
         link.close()
         peer.close()
-    link, peer = _link(timeout_s=0.02)
-    link.peer_runnable = lambda: True  # runnable, but nothing comes in the grace either
-    try:
-        with pytest.raises(DeviceTimeout):
-            link.transact([0] * 6)
-        assert link.late_replies == 0 and not link.connected
-    finally:
-        link.close()
-        peer.close()
+    # runnable, but nothing comes in the grace either
+    _no_reply_in_the_grace(lambda link: setattr(link, "peer_runnable", lambda: True))
 
 
 def test_peer_watch_says_whether_the_peer_is_runnable():
