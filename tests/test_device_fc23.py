@@ -180,9 +180,7 @@ def test_a_timeout_noticed_late_waits_a_grace_for_the_reply():
         assert link.late_replies == 1 and link.connected
         # the next timeout is noticed on time: no grace, the link is closed
         link._clock = real
-        with pytest.raises(DeviceTimeout, match="no reply within 20 ms"):
-            link.transact([0] * 6)
-        assert not link.connected and link.late_replies == 1
+        _times_out_without_grace(link)
     finally:
         link.close()
         peer.close()
@@ -193,6 +191,13 @@ def test_a_timeout_noticed_late_waits_a_grace_for_the_reply():
         link._clock = clock
 
     _no_reply_in_the_grace(late_and_silent)
+
+
+def _times_out_without_grace(link) -> None:
+    """After one late reply taken in the grace: a timeout with no grace closes the link."""
+    with pytest.raises(DeviceTimeout, match="no reply within 20 ms"):
+        link.transact([0] * 6)
+    assert not link.connected and link.late_replies == 1
 
 
 def _no_reply_in_the_grace(prepare) -> None:
@@ -226,9 +231,7 @@ def test_a_timeout_while_the_peer_is_runnable_waits_the_grace():
         assert link.transact([0] * 6) == tuple(range(25))
         assert asked == [1] and link.late_replies == 1 and link.connected
         link.peer_runnable = lambda: False  # asleep or gone: the timeout stands
-        with pytest.raises(DeviceTimeout, match="no reply within 20 ms"):
-            link.transact([0] * 6)
-        assert not link.connected and link.late_replies == 1
+        _times_out_without_grace(link)
     finally:
         link.close()
         peer.close()
