@@ -124,6 +124,22 @@ def _wall(api, point=(0.30, 0.0)) -> dict:
                                                    "stiffness_n_per_m": 1e4}).json()
 
 
+def _drag_wall(page, wall, to_m=(0.33, 0.05)) -> dict:
+    """Drag the wall's dot to to_m with the mouse; what the page showed, for a failure's message
+    (the element under the pointer at the press, whether the page held the rig, the toast)."""
+    x, y = _screen(page, *wall["point_m"])
+    page.mouse.move(x, y)
+    seen = page.evaluate("""([x, y]) => { const e = document.elementFromPoint(x, y);
+        return { under: e ? `${e.tagName}.${e.getAttribute("class")}` : null, mine: bb.mine,
+                 dragging: bb.dragging, control: document.getElementById("st-control").textContent }; }""",
+                         [x, y])
+    page.mouse.down()
+    page.mouse.move(*_screen(page, *to_m), steps=12)
+    page.mouse.up()
+    seen["toast"] = page.locator("#toast").inner_text()
+    return seen
+
+
 def test_double_click_take_control_and_buttons_by_state(service, watched):
     from playwright.sync_api import expect
 
@@ -162,12 +178,9 @@ def test_drag_a_wall_moves_it_on_the_server(service, watched):
         page = w.page
         w.take_control()
         expect(page.locator("#walls tbody tr")).to_have_count(1)
-        page.mouse.move(*_screen(page, *wall["point_m"]))
-        page.mouse.down()
-        page.mouse.move(*_screen(page, 0.33, 0.05), steps=12)
-        page.mouse.up()
+        seen = _drag_wall(page, wall)
         moved = wait_for(lambda: (x := api.get(f"/api/walls/{wall['id']}").json())
-                         ["point_m"] != wall["point_m"] and x, timeout_s=30)
+                         ["point_m"] != wall["point_m"] and x, timeout_s=30, what=seen)
         # the wall is the line through its point: the point moved onto the line through the drop
         # (along the line it may sit anywhere the last pointer event left it)
         n = wall["normal"]
@@ -223,12 +236,9 @@ def test_a_stale_control_answer_does_not_drop_the_lease_just_taken(service, watc
         page.wait_for_timeout(300)
         expect(page.locator("#st-control")).to_have_text("you control the rig")
         assert page.evaluate("bb.lease") is not None
-        page.mouse.move(*_screen(page, *wall["point_m"]))
-        page.mouse.down()
-        page.mouse.move(*_screen(page, 0.33, 0.05), steps=12)
-        page.mouse.up()
+        seen = _drag_wall(page, wall)
         wait_for(lambda: api.get(f"/api/walls/{wall['id']}").json()["point_m"]
-                 != wall["point_m"], timeout_s=30)
+                 != wall["point_m"], timeout_s=30, what=seen)
         assert w.errors == [], w.errors
 
 

@@ -57,12 +57,14 @@ def controller(base: str, token: str = TOKEN, name: str = "test") -> httpx.Clien
     return c
 
 
-def wait_for(fn, timeout_s: float = 60.0, every_s: float = 0.02):
+def wait_for(fn, timeout_s: float = 60.0, every_s: float = 0.02, what=None):
+    """fn's first truthy answer; AssertionError after timeout_s (with `what`, if given: what
+    was seen before the wait, for the failure's message)."""
     t0 = time.monotonic()
     while True:
         v = fn()
         if v:
             return v
         if time.monotonic() - t0 > timeout_s:
-            raise AssertionError("condition not met in time")
+            raise AssertionError("condition not met in time" + (f"; seen: {what}" if what else ""))
         time.sleep(every_s)
