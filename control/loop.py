@@ -531,7 +531,8 @@ class ControlLoop:
         r = self._estop_nowait
         if r is not None and not r.done.is_set() and self.alive:
             r.done.wait(ESTOP_LATCH_WAIT_S)
-        t = self.timing(window=int(self.cfg.rate_hz * STATUS_WINDOW_S))
+        # the last STATUS_WINDOW_S at the rate the loop runs now (idle or full)
+        t = self.timing(window=max(2, int(STATUS_WINDOW_S / self.period_now_s)))
         f = self._last_frame
         run = self.run
         exp = None
@@ -603,6 +604,10 @@ class ControlLoop:
                 except Exception as exc:  # noqa: BLE001 - never die with the brakes commanded
                     self._latch(f"internal error in the control cycle: "
                                 f"{type(exc).__name__}: {exc}")
+                if prev_wake is None:
+                    # the first cycle warms up (the first transaction, first calls into the
+                    # compiled cycle): the deadlines count from its end, not as a skip
+                    deadline = perf()
                 prev_wake = wake
                 if self._fast():
                     period, self._cur_lim = full, self._cur_lim_full

@@ -126,16 +126,21 @@ def _wall(api, point=(0.30, 0.0)) -> dict:
 
 def _drag_wall(page, wall, to_m=(0.33, 0.05)) -> dict:
     """Drag the wall's dot to to_m with the mouse; what the page showed, for a failure's message
-    (the element under the pointer at the press, whether the page held the rig, the toast)."""
+    (the element under the pointer at the press, whether the page held the rig, the drawing's
+    place before and after, the toast)."""
+    page.wait_for_function("bb.status !== null")  # the fault panel, if any, is in place
     x, y = _screen(page, *wall["point_m"])
     page.mouse.move(x, y)
     seen = page.evaluate("""([x, y]) => { const e = document.elementFromPoint(x, y);
         return { under: e ? `${e.tagName}.${e.getAttribute("class")}` : null, mine: bb.mine,
-                 dragging: bb.dragging, control: document.getElementById("st-control").textContent }; }""",
-                         [x, y])
+                 scene_top: document.getElementById("scene").getBoundingClientRect().top,
+                 control: document.getElementById("st-control").textContent }; }""", [x, y])
     page.mouse.down()
+    seen["dragging"] = page.evaluate("bb.dragging")
     page.mouse.move(*_screen(page, *to_m), steps=12)
     page.mouse.up()
+    seen["scene_top_after"] = page.evaluate(
+        "document.getElementById('scene').getBoundingClientRect().top")
     seen["toast"] = page.locator("#toast").inner_text()
     return seen
 
@@ -193,6 +198,39 @@ def test_drag_a_wall_moves_it_on_the_server(service, watched):
         page.wait_for_function("bb.dragging === false")
         expect(page.locator("#walls tbody tr td").nth(1)).to_contain_text("330")
         assert w.errors == [], w.errors
+
+
+def test_status_text_never_moves_the_drawing(service, watched):
+    """The status bar keeps one line whatever it says (long health reasons, a throttle note, an
+    experiment's name): a wrapping bar moved the drawing down under the pointer between the aim
+    and the press, and a drag then missed the wall's dot. (The fault panel, below the bar,
+    appears with a fault: that move is meant.)"""
+    w = watched()
+    page = w.page
+    page.wait_for_function("bb.status !== null")
+    seen = page.evaluate("""() => {
+        const r = (id) => document.getElementById(id).getBoundingClientRect();
+        const box = () => ({ bar: r("statusbar").height, scene: r("scene").top });
+        const s = bb.status, before = box(), out = { before };
+        const long = { ...s, state: "armed", faults: [], fault: null,
+            loop: { ...(s.loop || {}), health: "failing", health_reasons: [
+                "28.0 % of deadlines skipped", "lateness p99 1500 µs (> 200 µs)",
+                "no link to the rig", "compute p99 900 µs", "overruns 12.5 %"] },
+            realtime: { throttled: true,
+                        throttle_note: "RT throttling: the loop thread waited ".repeat(3) },
+            experiment: { id: "a-very-long-experiment-name-".repeat(4), progress: 0.5 } };
+        showStatus(long);
+        out.long = box();
+        showStatus({ ...long, state: "faulted",
+                     fault: "amplifier fault bits 0x1 (watchdog) ".repeat(4) });
+        out.faulted = box();
+        out.health = document.getElementById("st-health").textContent;
+        showStatus(s);
+        return out; }""")
+    assert seen["long"] == seen["before"], seen
+    assert seen["faulted"]["bar"] == seen["before"]["bar"], seen
+    assert "overruns 12.5 %" in seen["health"]  # all of it still there (cut only on screen)
+    assert w.errors == [], w.errors
 
 
 def test_a_stale_control_answer_does_not_drop_the_lease_just_taken(service, watched):

@@ -116,6 +116,27 @@ def test_skipped_deadlines_count_as_late_and_the_loop_is_not_healthy():
         loop.stop()
 
 
+class _SlowFirstDevice(FakeDevice):
+    """The first exchange takes 1 s (a first transaction, a first call into compiled code)."""
+
+    def exchange(self, cmd: BrakeCommand):
+        if not self.reads:
+            time.sleep(1.0)
+        return super().exchange(cmd)
+
+
+def test_the_first_cycles_warm_up_is_not_a_skipped_deadline():
+    """A slow first cycle counted ~50 skipped deadlines at 50 Hz idle, and the status said
+    "degraded: 1 deadlines skipped" for the window's length after every start."""
+    loop = _loop(_SlowFirstDevice(_frame()), idle_rate_hz=50.0)
+    try:
+        assert wait_until(lambda: loop.cycles >= 3, timeout_s=20.0)
+        # a skip counted from the first cycle would be ≥ 49 at once; later ones are the host's
+        assert loop.missed < 49, loop.missed
+    finally:
+        loop.stop()
+
+
 def test_a_refused_reset_says_why_in_words():
     dev = FakeDevice(_frame())
     dev.info = lambda: {"kind": "fake", "watchdog_timeout_ms": 50}  # type: ignore[method-assign]

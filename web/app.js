@@ -205,13 +205,15 @@ function showStatus(s) {
   // failing one.
   const idle = num(loop.rate_hz_now) && num(loop.rate_hz) && loop.rate_hz_now < loop.rate_hz - 1e-6;
   $("st-rate").textContent = num(loop.achieved_hz) ? Number(loop.achieved_hz).toFixed(idle ? 0 : 1) : "–";
-  $("st-rate-note").textContent = idle ? ` (idle, ${Number(loop.rate_hz).toFixed(0)} Hz when armed)` : "";
+  $("st-rate-note").textContent = idle ? " (idle)" : "";
+  $("st-rate-note").title = idle ? `the loop idles at this rate: ${Number(loop.rate_hz).toFixed(0)} Hz when armed` : "";
   $("st-overruns").textContent = loop.overruns != null ? loop.overruns : "–";
   const late = loop.lateness_us || {};
   $("st-late").textContent = num(late.p99) ? Number(late.p99).toFixed(0) : "–";
   const health = loop.health || "unknown";
   const reasons = Array.isArray(loop.health_reasons) ? loop.health_reasons : [];
   $("st-loop").className = "loop health-" + health;
+  $("st-health").className = "health health-" + health;
   $("st-health").textContent = health === "unknown" ? "" : (reasons.length ? `${health}: ${reasons.join("; ")}` : health);
   $("st-loop").title = reasons.length ? reasons.join("\n") : `loop health: ${health}`;
   const cost = s.cost || {};
