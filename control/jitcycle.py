@@ -35,7 +35,8 @@ from .kinematics import SINGULAR_RTOL
 from .passive import Decision
 from .shapes import Circle, Polygon
 
-__all__ = ["REL_TOL", "CompiledCycle", "available", "cycle", "cycle_function", "warm_up"]
+__all__ = ["REL_TOL", "CompiledCycle", "available", "cycle", "cycle_function", "entry_point",
+           "warm_up"]
 
 #: agreement of every float of a compiled cycle with the Python one (relative; absolute on
 #: the scale of the quantity near zero), from ``hypot``'s last-bit difference propagated
@@ -108,9 +109,11 @@ class CompiledCycle:
         if numba is None:
             raise RuntimeError("the compiled cycle needs numba, which is not installed")
         self._cfg: CycleConfig | None = None
+        self._walls: object = None
+        self._shapes: object = None
         self._P: np.ndarray | None = None
-        self._scene: tuple = (None, None)
-        self._packed: tuple | None = None
+        self._W = self._S = self._E = None
+        self._call = None  #: what computes the cycle for this configuration and scene
         self.compiled_calls = 0
         self.python_calls = 0
 
@@ -118,36 +121,60 @@ class CompiledCycle:
         """True when the compiled cycle computes this controller on this scene."""
         return cfg.controller in CONTROLLER_CODES and pack_scene(walls, shapes) is not None
 
+    def _prepare(self, cfg: CycleConfig, walls, shapes) -> None:
+        if cfg is not self._cfg:
+            self._cfg = cfg
+            self._P = pack_params(cfg) if cfg.controller in CONTROLLER_CODES else None
+        self._walls, self._shapes = walls, shapes
+        packed = pack_scene(walls, shapes) if self._P is not None else None
+        if packed is None:
+            self._call = None
+            return
+        self._W, self._S, self._E = packed
+        self._call = entry_point(self._P, *packed)
+
     def __call__(self, cfg: CycleConfig, walls, theta_b, omega_b, force_n, shapes=(),
                  t_s: float = 0.0, memory: object = None) -> CycleResult:
-        if cfg.controller not in CONTROLLER_CODES:
-            self.python_calls += 1
-            return compute_cycle(cfg, walls, theta_b, omega_b, force_n, shapes, t_s, memory)
-        if cfg is not self._cfg:
-            self._P, self._cfg = pack_params(cfg), cfg
-        sc = self._scene
-        if walls is not sc[0] or shapes is not sc[1]:
-            self._packed, self._scene = pack_scene(walls, shapes), (walls, shapes)
-        packed = self._packed
-        if packed is None:
+        if cfg is not self._cfg or walls is not self._walls or shapes is not self._shapes:
+            self._prepare(cfg, walls, shapes)
+        call = self._call
+        if call is None:
             self.python_calls += 1
             return compute_cycle(cfg, walls, theta_b, omega_b, force_n, shapes, t_s, memory)
         self.compiled_calls += 1
-        W, S, E = packed
         b0, b1, b2, b3 = theta_b
         w0, w1, w2, w3 = omega_b
         fx, fy = force_n
-        return result_of(cfg, cycle(self._P, W, S, E, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy))
+        return result_of(cfg, call(self._P, self._W, self._S, self._E, b0, b1, b2, b3, w0, w1,
+                                   w2, w3, fx, fy))
+
+
+def entry_point(P, W, S, E):
+    """What to call for :func:`cycle` on these arrays: the compiled overload's own entry point
+    where one matches their types exactly, else the dispatcher (which compiles one).
+
+    The dispatcher looks the overload up from the argument types on every call (~0.6 µs of a
+    cycle); the arrays' types are fixed per scene, so the loop looks it up once. The entry point
+    checks nothing about an array's type (a 2-D array given for a 1-D one would be misread),
+    hence the exact match; its float arguments accept any real number, as the dispatcher's
+    float64 overload does."""
+    sig = tuple(numba.typeof(a) for a in (P, W, S, E)) + (numba.float64,) * 10
+    ov = cycle.overloads.get(sig)
+    return ov.entry_point if ov is not None else cycle
+
+
+_new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
+assert len(CycleResult._fields) == 11 and len(Decision._fields) == 9  # what result_of fills
 
 
 def result_of(cfg: CycleConfig, r: tuple) -> CycleResult:
     """The :class:`CycleResult` of the tuple :func:`cycle` returns."""
     status = r[0]
     if status == 0:
-        return CycleResult(r[1], r[2], r[3], r[4],
-                           Decision(r[5], r[6], r[7], r[8], r[9], r[10], r[11], MODES[r[12]],
-                                    r[13]),
-                           r[14], True, "", r[15], (r[16], r[17]), None)
+        return _new(CycleResult, (r[1], r[2], r[3], r[4],
+                                  _new(Decision, (r[5], r[6], r[7], r[8], r[9], r[10], r[11],
+                                                  MODES[r[12]], r[13])),
+                                  r[14], True, "", r[15], (r[16], r[17]), None))
     if status == 3:
         return CycleResult(_NAN2, _NAN2, _ZERO2, 0.0, _BAD, _ZERO4, False,
                            "non-finite sensor data or velocity estimate")

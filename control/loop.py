@@ -1043,7 +1043,7 @@ class ControlLoop:
             if not result.ok:
                 self._latch(result.reason)
             else:
-                self._cmd = BrakeCommand(result.current_a, 0, enable=True)
+                self._cmd = BrakeCommand(result.current_a, 0, True)
         elif st is S.STOPPING:
             self._cmd = _RELEASE_ENABLED
             self._release_left -= 1

@@ -16,7 +16,7 @@ each names the unit and address involved where there is one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import NamedTuple, Protocol, runtime_checkable
 
 
 class DeviceError(OSError):
@@ -57,9 +57,11 @@ class SensorFrame:
     current_a: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  #: measured currents
 
 
-@dataclass(frozen=True, slots=True)
-class BrakeCommand:
-    """One command: four current magnitudes [A] and the heartbeat that makes it valid."""
+class BrakeCommand(NamedTuple):
+    """One command: four current magnitudes [A] and the heartbeat that makes it valid.
+
+    A NamedTuple (immutable, like a frozen dataclass) because the loop makes two per cycle, and
+    a frozen dataclass takes about twice as long to make (2.3 against 1.3 µs, warm)."""
 
     current_a: tuple[float, float, float, float]
     heartbeat: int

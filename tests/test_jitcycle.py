@@ -348,3 +348,33 @@ def test_bench_process_and_service_take_the_engine(tmp_path):
         assert c.status()["loop"]["cycle_engine"] == "compiled"
     finally:
         c.close()
+
+
+def test_the_entry_point_is_used_only_for_arrays_of_its_exact_types():
+    """:func:`jitcycle.entry_point` skips the dispatcher's per-call type lookup. The entry
+    point checks no array's type, so it is taken only where the arrays match the compiled
+    overload exactly; otherwise the dispatcher runs (and gives the same result)."""
+    jitcycle.warm_up()
+    cfg = CycleConfig(DESIGNS["after"], "coercive")
+    wall = Wall(point_m=(0.3, 0.0), normal=(-1.0, 0.0), stiffness_n_per_m=1e4)
+    P = jitcycle.pack_params(cfg)
+    W, S, E = jitcycle.pack_scene((wall,), ())
+    fast = jitcycle.entry_point(P, W, S, E)
+    assert fast is not jitcycle.cycle  # the compiled overload's own entry point
+    W_strided = np.zeros((1, 12))[:, ::2]  # the same values, not C-contiguous
+    W_strided[:] = W
+    slow = jitcycle.entry_point(P, W_strided, S, E)
+    assert slow is jitcycle.cycle  # the dispatcher
+    args = (1.0, 2.0, 0.5, -0.5, 0.1, -0.2, 0.3, -0.4, 2.0, 0.5)
+    assert fast(P, W, S, E, *args) == slow(P, W_strided, S, E, *args) == jitcycle.cycle(
+        P, W, S, E, *args)
+    # a CompiledCycle takes the entry point and agrees with the Python cycle
+    cc = jitcycle.CompiledCycle()
+    pose = inverse_kinematics(cfg.design, [(0.3005, 0.02)])
+    tb = tuple(float(x) for x in brake_angles(pose.theta, cfg.design.k)[0])
+    r = cc(cfg, (wall,), tb, (0.1, -0.2, 0.3, -0.4), (2.0, 0.5))
+    assert cc._call is not jitcycle.cycle and cc.compiled_calls == 1
+    ref = compute_cycle(cfg, (wall,), tb, (0.1, -0.2, 0.3, -0.4), (2.0, 0.5))
+    assert r.ok and ref.ok and r.decision.mode == ref.decision.mode
+    assert r.current_a == pytest.approx(ref.current_a, rel=REL, abs=1e-12)
+    assert type(r) is type(ref) and type(r.decision) is type(ref.decision)
