@@ -267,8 +267,9 @@ def _execute(tasks: list[dict], workers: int, scheduler: str | None):
 
 class Executor:
     """:func:`run_one` over batches of tasks, on one executor kept open from batch to batch:
-    this process (``workers=1``), a ``spawn`` process pool of ``workers`` (created at the
-    first batch, at most that batch's size) or a Dask client of ``scheduler``. Callers that
+    this process (``workers=1``), a ``spawn`` process pool of up to ``workers`` (created at the
+    first batch; it starts a worker only when no started one is idle, so a small batch starts
+    few) or a Dask client of ``scheduler``. Callers that
     run many small batches (an optimiser's generations) keep the workers' imports and
     compiled code warm."""
 
@@ -310,8 +311,7 @@ class Executor:
                 # spawn: a fresh interpreter per worker (forking a process with threads is
                 # unsafe)
                 ctx = multiprocessing.get_context("spawn")
-                self._pool = ProcessPoolExecutor(max_workers=min(self.workers, len(tasks)),
-                                                 mp_context=ctx)
+                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
             futures = [self._pool.submit(run_one, t) for t in tasks]
             try:
                 for f in as_completed(futures):

@@ -219,3 +219,19 @@ def test_sweep_cli_plots_and_refuses_a_bad_plot(tmp_path, capsys):
                  "--plot", "max_gamma_deg:nope"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "--plot: no column 'nope'" in err
+
+
+def test_a_small_first_batch_does_not_shrink_the_pool_for_later_ones():
+    """The pool was sized by its first batch: a first generation of one task left every later
+    one on a single worker. A task with no experiment fails at once (an error row)."""
+    from brakebench.runtime.sweep import Executor
+
+    def task(i):
+        return {"point_id": f"p{i}", "index": i, "inputs": {}, "doc": {}}
+
+    with Executor(workers=2) as ex:
+        first = list(ex.rows([task(0)]))
+        assert [r["status"] for r in first] == ["error"]
+        assert ex._pool._max_workers == 2
+        later = list(ex.rows([task(i) for i in range(1, 5)]))
+        assert sorted(r["index"] for r in later) == [1, 2, 3, 4]
