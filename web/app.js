@@ -216,6 +216,7 @@ function showStatus(s) {
   $("st-health").className = "health health-" + health;
   $("st-health").textContent = health === "unknown" ? "" : (reasons.length ? `${health}: ${reasons.join("; ")}` : health);
   $("st-loop").title = reasons.length ? reasons.join("\n") : `loop health: ${health}`;
+  $("st-health").title = $("st-loop").title;
   const cost = s.cost || {};
   const cpu = cost.cpu_pct || {};
   $("st-cpu").textContent = num(cost.total_cpu_pct) ? Number(cost.total_cpu_pct).toFixed(0) : "–";
