@@ -153,11 +153,15 @@ class PeerWatch:
         except (OSError, ValueError):
             return None
 
+    def _stat(self) -> list[bytes]:
+        """The fields of /proc/<pid>/stat after the command name (fields[0]: the state)."""
+        with open(f"/proc/{self.pid}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()
+
     def runnable(self) -> bool:
         """The peer is running or waits for a CPU (state R): it has work, it is not silent."""
         try:
-            with open(f"/proc/{self.pid}/stat", "rb") as f:
-                return f.read().rsplit(b")", 1)[1].split()[0] == b"R"
+            return self._stat()[0] == b"R"
         except (OSError, IndexError):
             return False
 
@@ -167,8 +171,7 @@ class PeerWatch:
 
     def describe(self) -> str:
         try:
-            with open(f"/proc/{self.pid}/stat", "rb") as f:
-                fields = f.read().rsplit(b")", 1)[1].split()
+            fields = self._stat()
             state = fields[0].decode()
             cpu = int(fields[36])
             policy = _POLICIES.get(int(fields[38]), fields[38].decode())
