@@ -350,10 +350,19 @@ def test_status_bar_shows_health_and_cpu_of_service_bench_and_emulator(service, 
     with _api(base) as api:
         st = api.get("/api/bench").json()
     assert {"service", "bench", "emulator"} <= set(st["cost"]["cpu_pct"]), st["cost"]
-    health = page.evaluate("bb.status.loop.health")
-    assert health in ("ok", "degraded", "failing")
-    assert page.get_attribute("#st-loop", "class") == f"loop health-{health}"
-    assert page.locator("#st-health").inner_text().startswith(health)
+    # One evaluation reads the status and what the bar shows of it: a status poll (every ~2 s)
+    # lands between two separate reads, and a loaded host's health changes from poll to poll.
+    seen = page.evaluate(
+        """() => ({health: bb.status.loop.health, reasons: bb.status.loop.health_reasons,
+                   loop: document.getElementById('st-loop').className,
+                   badge: document.getElementById('st-health').className,
+                   text: document.getElementById('st-health').textContent})"""
+    )
+    health = seen["health"]
+    assert health in ("ok", "degraded", "failing"), seen
+    assert seen["loop"] == f"loop health-{health}", seen
+    assert seen["badge"] == f"health health-{health}", seen
+    assert seen["text"].startswith(health), seen
     assert "service" in page.get_attribute("#st-cpu-wrap", "title")
     if SHOT_DIR:
         page.screenshot(path=str(SHOT_DIR / "newcomer_status.png"))
