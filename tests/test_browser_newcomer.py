@@ -10,6 +10,7 @@ Every wait is on a condition in the page or on the server, never on a fixed time
 from __future__ import annotations
 
 import os
+import time
 
 import httpx
 import pytest
@@ -270,8 +271,10 @@ def test_a_stale_control_answer_does_not_drop_the_lease_just_taken(service, watc
         page.once("dialog", lambda d: d.accept())
         page.click("#btn-control")
         expect(page.locator("#st-control")).to_have_text("you control the rig")
-        page.evaluate("window.__release()")  # the stale answer arrives now
-        page.wait_for_timeout(300)
+        # the stale answer arrives now; the poller asks again only once it has handled it
+        with page.expect_request(lambda r: r.method == "GET" and r.url.endswith("/api/control"),
+                                 timeout=60_000):
+            page.evaluate("window.__release()")
         expect(page.locator("#st-control")).to_have_text("you control the rig")
         assert page.evaluate("bb.lease") is not None
         seen = _drag_wall(page, wall)
@@ -531,4 +534,57 @@ def test_polling_keeps_one_request_in_flight_while_the_service_hangs(service, wa
         page.unroute("**/api/queue")
     # a failed poll is retried later, not dropped (the next one goes to the service again)
     page.wait_for_function("window.queueAsks > 0", timeout=60_000)
+    assert w.errors == [], w.errors
+
+
+def test_polls_leave_the_history_queue_and_walls_alone_while_nothing_changes(service, watched):
+    """The page polls the queue and History every second and the walls every two. A poll whose
+    answer did not change rebuilds nothing: a rebuilt row takes away the link or button under a
+    press (the click is lost) and the stiffness field being typed in (the focus is lost)."""
+    base, app = service
+    with _api(base) as api:
+        _idle(api)
+        lease = api.post("/api/control", json={"client": "test", "force": True}).json()["lease"]
+        h = {"X-Bench-Lease": lease}
+        api.post("/api/queue/stop", headers=h)
+        _wall(api)
+        done = api.post("/api/experiments", headers=h, json={"name": "kept_done",
+                                                             "duration_s": 0.5}).json()["id"]
+        api.post(f"/api/experiments/{done}/cancel", headers=h).raise_for_status()  # History
+        api.post("/api/experiments", headers=h, json={"name": "kept_queued", "duration_s": 0.5})
+    w = watched()
+    page = w.page
+    w.take_control()  # the stiffness fields are enabled only for the page that holds the rig
+    page.wait_for_function("""() => document.querySelector('#history tbody tr') &&
+        document.querySelector('#queue li') && document.querySelector('#walls tbody tr')""")
+    page.evaluate("""() => document.querySelectorAll('#history tbody tr, #queue li, #walls tbody tr')
+        .forEach((e) => { e.dataset.kept = '1'; })""")
+    builds = page.evaluate("[bb.historyBuilds, bb.queueBuilds]")
+    n = (w.count("GET", "/api/experiments"), w.count("GET", "/api/queue"),
+         w.count("GET", "/api/walls"))
+    page.locator("#walls input.stiffness").first.focus()
+    assert page.evaluate("document.activeElement.className") == "stiffness"
+    # three more polls of each list answered (a poll asks again once it has handled the last);
+    # the page's waits deliver its request events, a plain sleep would not
+    t_end = time.monotonic() + 60
+    while not (w.count("GET", "/api/experiments") >= n[0] + 4
+               and w.count("GET", "/api/queue") >= n[1] + 4
+               and w.count("GET", "/api/walls") >= n[2] + 4):
+        assert time.monotonic() < t_end, f"the polls stopped: {w.requests[-6:]}"
+        page.wait_for_timeout(100)
+    seen = page.evaluate("""() => ({
+        builds: [bb.historyBuilds, bb.queueBuilds],
+        fresh: [...document.querySelectorAll('#history tbody tr, #queue li, #walls tbody tr')]
+          .filter((e) => e.dataset.kept !== '1').map((e) => e.outerHTML.slice(0, 80)),
+        focused: document.activeElement && document.activeElement.className })""")
+    assert seen["builds"] == builds, seen
+    assert seen["fresh"] == [], seen
+    assert seen["focused"] == "stiffness", seen
+    # a change is still shown: the queued experiment cancelled leaves the queue for History
+    with _api(base) as api:
+        lease = api.post("/api/control", json={"client": "test", "force": True}).json()["lease"]
+        for e in api.get("/api/queue").json()["items"]:
+            api.post(f"/api/experiments/{e['id']}/cancel", headers={"X-Bench-Lease": lease})
+    page.wait_for_function("""() => !document.querySelector('#queue li') &&
+        [...document.querySelectorAll('#history tbody tr')].length >= 2""")
     assert w.errors == [], w.errors

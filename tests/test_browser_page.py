@@ -39,6 +39,21 @@ def _factory():
     return lambda cfg: FakeBench(cfg.data_dir, speed=1.0)
 
 
+def click_in_history(page, sel: str) -> None:
+    """Click ``sel`` (an element in History) as a person does; again if no click reached it.
+    The page rebuilds History every second (web/app.js refreshHistory): a rebuild between the
+    press and the release takes the pressed element away, and Chromium then sends no click."""
+    page.evaluate("""(sel) => { window.__want = sel; window.__hit = false;
+        if (!window.__hitSeen) { window.__hitSeen = true; document.addEventListener("click",
+            (e) => { if (e.target.closest(window.__want)) window.__hit = true; }, true); } }""",
+                  sel)
+    for _ in range(10):
+        page.click(sel)
+        if page.evaluate("window.__hit"):
+            return
+    raise AssertionError(f"no click reached {sel}")
+
+
 def test_page_operates_the_bench(tmp_path):
     from playwright.sync_api import expect, sync_playwright
 
@@ -74,18 +89,21 @@ def test_page_operates_the_bench(tmp_path):
             page.fill("#exp-form input[name=name]", "browser_run")
             page.click("#btn-run-now")
             expect(page.locator("#exp-msg")).to_contain_text("queued")
-            # the real bench streams frames while idle too: wait for the run itself
-            page.wait_for_function("bb.lastFrame && bb.lastFrame.state === 'running'",
-                                   timeout=90_000)
-            n0 = page.evaluate("bb.framesReceived")
-            cx0 = page.get_attribute("#handle", "cx"), page.get_attribute("#handle", "cy")
-            draws0 = page.evaluate("bb.plotDraws")
-            page.wait_for_function(f"bb.framesReceived > {n0 + 60}", timeout=60_000)
-            page.wait_for_timeout(300)
-            cx1 = page.get_attribute("#handle", "cx"), page.get_attribute("#handle", "cy")
-            assert cx1 != cx0, "the handle did not move in the drawing"
-            assert page.evaluate("bb.plotDraws") > draws0, "the plots did not redraw"
-            assert page.locator("#handle-path").count() == 1
+            # the real bench streams frames while idle too: wait for the run itself, and take
+            # the handle's place and the counters in the same step (the run lasts 1.5 s: read
+            # later, one by one, they could all fall after it, the handle at rest)
+            at0 = page.wait_for_function("""() => { const h = document.getElementById('handle');
+                return bb.lastFrame && bb.lastFrame.state === 'running' && h
+                  && { n: bb.framesReceived, draws: bb.plotDraws,
+                       cx: h.getAttribute('cx'), cy: h.getAttribute('cy') }; }""",
+                                         timeout=90_000).json_value()
+            page.wait_for_function(f"bb.framesReceived > {at0['n'] + 60}", timeout=60_000)
+            # drawn on the next animation frame: waited for, not a fixed time
+            page.wait_for_function("""(a) => { const h = document.getElementById('handle');
+                return h && (h.getAttribute('cx') !== a.cx || h.getAttribute('cy') !== a.cy); }""",
+                                   arg=at0, timeout=30_000)  # the handle moved in the drawing
+            page.wait_for_function(f"bb.plotDraws > {at0['draws']}", timeout=30_000)  # replotted
+            expect(page.locator("#handle-path")).to_have_count(1)
             assert page.evaluate("bb.fme && bb.fme.forces.length") == 8
             # the instant's passive FME is drawn from the frames (ref_dir_rad, allowed_sign)
             inst = page.evaluate("""() => { const f = bb.lastFrame, s = bbFme.instantFme(f);
@@ -119,15 +137,16 @@ def test_page_operates_the_bench(tmp_path):
             page.on("request", lambda r: log_auth.append(r.headers.get("authorization"))
                     if "/log." in r.url else None)
             expect(row).to_contain_text("completed", timeout=60000)
+            in_row = f"#history tr[data-id='{row.get_attribute('data-id')}']"
             with page.expect_download() as dl:
-                row.locator("a.dl-csv").click()
+                click_in_history(page, f"{in_row} a.dl-csv")
             path = tmp_path / "log.csv"
             dl.value.save_as(path)
             assert dl.value.suggested_filename.endswith(".csv"), dl.value.suggested_filename
             df = pd.read_csv(path)
             assert len(df) > 10 and "t_s" in df.columns
             with page.expect_download() as dl:
-                row.locator("a.dl-parquet").click()
+                click_in_history(page, f"{in_row} a.dl-parquet")
             dl.value.save_as(tmp_path / "log.parquet")
             assert len(pd.read_parquet(tmp_path / "log.parquet")) == len(df)
             assert len(log_auth) == 2 and all(a == f"Bearer {TOKEN}" for a in log_auth), log_auth

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import pytest
 from report_support import short_doc
-from test_browser_page import ARGS, CHROMIUM, _factory
+from test_browser_page import ARGS, CHROMIUM, _factory, click_in_history
 from test_service_support import TOKEN, controller, running_service, wait_for
 
 pytestmark = [pytest.mark.browser,
@@ -40,7 +40,7 @@ def test_history_shows_a_report_and_replays(tmp_path):
             page.goto(f"{base}/ui/#token={TOKEN}")
             row = page.locator(f"#history tr[data-id='{eid}']")
             expect(row).to_be_visible()
-            row.locator("button.report").click()
+            click_in_history(page, f"#history tr[data-id='{eid}'] button.report")
             imgs = page.locator("#report-figs img.report-fig")
             expect(imgs).to_have_count(5)
             page.wait_for_function(

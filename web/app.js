@@ -14,6 +14,7 @@ const PLOT_FRAMES = 1000;  // ~10 s of the bench's ~100 Hz decimated stream
 // State shared with the browser test (window.bb): counters it can watch.
 const bb = window.bb = {
   info: null, status: null, walls: [], frames: [], lastFrame: null, framesReceived: 0,
+  historyBuilds: 0, queueBuilds: 0,  // times the History table and the queue list were built
   gaps: 0, msgSeq: null, pathPts: [], fme: null, plotDraws: 0, placing: false,
   lease: sessionStorage.getItem("bb-lease"), ws: null,
 };
@@ -657,9 +658,16 @@ svg.addEventListener("pointerdown", (ev) => {
     .catch(() => {}).finally(() => loadWalls().catch(() => {}));
 });
 
-async function loadWalls() {
+// The polls redraw a table only when what it shows changed (ifChanged): a rebuilt row takes
+// away the button under a press (Chromium then sends no click) and the field being typed in.
+// Every other caller redraws, e.g. after a refused drag put a wall's handles back.
+async function loadWalls(opts) {
+  const ifChanged = !!(opts && opts.ifChanged === true);  // (.then(fn) passes a result)
   const walls = await api("GET", "/api/walls");
   if (bb.dragging) return;  // the drag's own PATCH reloads them when it ends
+  const key = JSON.stringify([walls, bb.info ? bb.info.wall_stiffness_max_n_per_m : null]);
+  if (ifChanged && key === bb.wallsKey) return;
+  bb.wallsKey = key;
   bb.walls = walls; drawWalls();
 }
 
@@ -791,14 +799,26 @@ function drawPlots() {
 // ---------------------------------------------------------------------------------- queue
 function fmt(x, d, unit) { return x == null ? "–" : Number(x).toFixed(d) + (unit || ""); }
 
-async function refreshQueue() {
+async function refreshQueue(opts) {
+  const ifChanged = !!(opts && opts.ifChanged === true);  // (.then(fn) passes a result)
   const q = await api("GET", "/api/queue");
   bb.queueRunning = q.running;
   $("queue-state").textContent = q.running ? "(running)" : "(stopped)";
   $("queue-note").textContent = q.note || "";
   const ol = $("queue");
-  ol.textContent = "";
   const items = q.current ? [q.current, ...q.items] : q.items;
+  const key = JSON.stringify(items.map((e) => [e.id, e.name, e.status]));
+  if (ifChanged && key === bb.queueKey) {  // the same rows: only a running one's progress moves
+    for (const e of items) {
+      const bar = e.status === "running" && ol.querySelector(`li[data-id="${e.id}"] progress`);
+      if (bar) bar.value = e.progress || 0;
+    }
+    updateButtons();
+    return;
+  }
+  bb.queueKey = key;
+  bb.queueBuilds += 1;
+  ol.textContent = "";
   items.forEach((e) => {
     const li = document.createElement("li");
     li.className = e.status;
@@ -825,12 +845,16 @@ async function refreshQueue() {
   }
 }
 
-async function refreshHistory() {
-  const h = await api("GET", "/api/experiments?limit=30");
+async function refreshHistory(opts) {
+  const ifChanged = !!(opts && opts.ifChanged === true);  // (.then(fn) passes a result)
+  const h = (await api("GET", "/api/experiments?limit=30")).filter((e) => e.status !== "running");
+  const key = JSON.stringify(h);
+  if (ifChanged && key === bb.historyKey) return;
+  bb.historyKey = key;
+  bb.historyBuilds += 1;
   const tb = document.querySelector("#history tbody");
   tb.textContent = "";
   for (const e of h) {
-    if (e.status === "running") continue;
     const s = e.summary || {};
     const tr = document.createElement("tr");
     tr.dataset.id = e.id;
@@ -1014,9 +1038,9 @@ async function start() {
   await Promise.all([loadWalls(), loadShapes(), refreshQueue(), refreshHistory(), refreshControl()]);
   connectTelemetry();
   scheduleDraw();
-  poll(refreshQueue, 1000);
-  poll(refreshHistory, 1000);
-  poll(() => (bb.dragging ? Promise.resolve() : loadWalls()), 2000);
+  poll(() => refreshQueue({ ifChanged: true }), 1000);
+  poll(() => refreshHistory({ ifChanged: true }), 1000);
+  poll(() => (bb.dragging ? Promise.resolve() : loadWalls({ ifChanged: true })), 2000);
   poll(() => (bb.dragging ? Promise.resolve() : loadShapes()), 2000);
   poll(refreshControl, 2000);
   poll(() => (bb.ws ? Promise.resolve() : api("GET", "/api/bench").then(showStatus)), 2000);
