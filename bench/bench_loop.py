@@ -2,8 +2,9 @@
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
     .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | cycle |
-                                                          #   wake | spin | filters | rates |
-                                                          #   convergence | timing | wall
+                                                          #   wake | spin | log | filters |
+                                                          #   rates | convergence | timing |
+                                                          #   wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
 
@@ -150,6 +151,66 @@ def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
                   f"| {pct(pyw, 99):.1f} | {pct(jt, 50):.1f} | {pct(jt, 99):.1f} "
                   f"| {max(jt):.1f} | {pct(jtw, 99):.1f} | {pct(co, 50):.1f} "
                   f"| {pct(co, 99):.1f} |")
+
+
+def bench_log(n: int = 3000) -> None:
+    """The loop's log row, both ways a sink takes it: ``row(log_row(...))`` (the row flattened
+    and stored on the loop thread) against ``row_of(...)`` (the pieces kept, flattened on the
+    writer thread), into a real :class:`~brakebench.runtime.logwriter.LogWriter`; back to back
+    and with a 0.7 ms sleep before each row (the loop sleeps between cycles). CPU per row on
+    the calling thread (``time.thread_time_ns``, the clock pair included) and, from the
+    process's CPU less the caller's, on the writer thread."""
+    import tempfile
+
+    from brakebench.control.loopstate import LOG_COLUMNS, log_row
+    from brakebench.device.protocol import SensorFrame
+    from brakebench.runtime.logwriter import LogWriter
+
+    print("\n## The log row: flattened on the loop thread, or by the writer (µs per row)\n")
+    print(f"CPUs: {os.cpu_count()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
+          "\n")
+    d = load_design("after")
+    cfg = CycleConfig(d, "coercive")
+    walls = (parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5}),)
+    ys = np.linspace(-0.08, 0.12, 64)
+    tb = brake_angles(inverse_kinematics(d, np.stack([np.full_like(ys, 0.3005), ys], 1)).theta,
+                      d.k).tolist()
+    pieces = []
+    for j in range(64):
+        th = tuple(tb[j])
+        r = compute_cycle(cfg, walls, th, (0.01, 0.0, -0.02, 0.01), (3.0, 0.5))
+        pieces.append((SensorFrame(th, (3.0, 0.5), 1, 0, j, 1e-3 * j), r))
+    cpu = time.thread_time_ns
+    print("| sink call | before each row | loop thread CPU p50 | p99 | mean "
+          "| writer thread CPU mean |")
+    print("|---|---|---:|---:|---:|---:|")
+    for how in ("row(log_row(...))", "row_of(...)"):
+        for cond in ("back to back", "time.sleep(0.7 ms)"):
+            with tempfile.TemporaryDirectory() as tmp:
+                w = LogWriter(tmp)
+                w.begin("bench", {"columns": list(LOG_COLUMNS)})
+                ts = []
+                p0, c0 = time.process_time(), time.thread_time()
+                for k in range(n):
+                    if cond != "back to back":
+                        time.sleep(7e-4)
+                    frame, r = pieces[k % 64]
+                    om, cur, tim = [0.01, 0.0, -0.02, 0.01], r.current_a, (1.5, 40.0, 200.0)
+                    t0 = cpu()
+                    if how == "row_of(...)":
+                        w.row_of(k, frame, 3, om, r, cur, tim)
+                    else:
+                        w.row(log_row(k, frame, 3, om, r, cur, tim))
+                    ts.append((cpu() - t0) / 1e3)
+                w.end({"status": "completed"})
+                w.wait_idle(120)
+                p1, c1 = time.process_time(), time.thread_time()
+                w.close()
+            writer = ((p1 - p0) - (c1 - c0)) / n * 1e6  # includes its Parquet/CSV at the end
+            print(f"| {how} | {cond} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} "
+                  f"| {float(np.mean(ts)):.1f} | {writer:.1f} |")
+    print("\nThe writer's column includes what every run costs it (Arrow batches, the Parquet "
+          "and CSV at the end); the difference between the two rows is the flattening.")
 
 
 def _cpuidle() -> str:
@@ -535,8 +596,8 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "cycle", "wake", "spin", "filters", "rates",
-                                       "convergence", "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "cycle", "wake", "spin", "log", "filters",
+                                       "rates", "convergence", "timing", "wall"))
     ap.add_argument("--all-rows", action="store_true",
                     help="convergence: all six §8 rows (default: after/coercive only)")
     ap.add_argument("--rate-plant-step-s", type=float, default=2.5e-5,
@@ -547,7 +608,7 @@ def main() -> None:
                     help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "cycle", "wake", "filters", "rates",
+    sections = [args.only] if args.only else ["compute", "cycle", "wake", "log", "filters", "rates",
                                               "convergence", "wall", "timing"]
     for s in sections:
         if s == "compute":
@@ -558,6 +619,8 @@ def main() -> None:
             bench_wake()
         elif s == "spin":
             bench_spin()
+        elif s == "log":
+            bench_log()
         elif s == "filters":
             bench_filters()
         elif s == "rates":

@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from brakebench.control.loopstate import LOG_CODES, LOG_DICTIONARY
+from brakebench.control.loopstate import LOG_CODES, LOG_DICTIONARY, log_row
 
 #: Columns stored as integers (everything else is float64).
 INT_COLUMNS = {"cycle", "state", "active", "pfc", "slip_bits", "mode"}
@@ -67,6 +67,7 @@ class LogWriter:
         self._lock = threading.Lock()
         self._jobs: deque = deque()  # ("begin", dir, cols) | ("chunk", array) | ("end", summary)
         self._chunk: np.ndarray | None = None
+        self._parts: list[tuple] = []  #: row_of's pieces not yet flattened (in order)
         self._n = 0
         self._ncols = 0
         self._wake = threading.Event()
@@ -93,6 +94,7 @@ class LogWriter:
         self._ncols = len(cols)
         with self._lock:
             self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+            self._parts = []
             self._n = 0
             self.error = None
             self._idle.clear()
@@ -105,6 +107,9 @@ class LogWriter:
             c = self._chunk
             if c is None:
                 return
+            if self._parts:  # rows given both ways keep their order
+                self._jobs.append(("parts", self._parts))
+                self._parts = []
             c[self._n] = values
             self._n += 1
             if self._n == CHUNK_ROWS:
@@ -112,11 +117,31 @@ class LogWriter:
                 self._chunk = np.empty((CHUNK_ROWS, self._ncols))
                 self._n = 0
 
+    def row_of(self, cycle: int, frame, state_code: int, omega, r, current_a, timing) -> None:
+        """The row :func:`~brakebench.control.loopstate.log_row` makes of these, made on the
+        writer thread: the loop thread only keeps the (immutable) pieces. Flattening 42 values
+        and storing them in an array cost the loop ~40 µs a cycle, its code cold after each
+        sleep (``docs/control.md``)."""
+        with self._lock:
+            if self._chunk is None:
+                return
+            if self._n:  # rows given both ways keep their order
+                self._jobs.append(("chunk", self._chunk[: self._n].copy()))
+                self._n = 0
+            parts = self._parts
+            parts.append((cycle, frame, state_code, omega, r, current_a, timing))
+            if len(parts) == CHUNK_ROWS:
+                self._jobs.append(("parts", parts))
+                self._parts = []
+
     def end(self, summary: dict) -> None:
         with self._lock:
             if self._chunk is not None and self._n:
                 self._jobs.append(("chunk", self._chunk[: self._n].copy()))
+            if self._parts:
+                self._jobs.append(("parts", self._parts))
             self._chunk = None
+            self._parts = []
             self._n = 0
             self._jobs.append(("end", summary))
         self._wake.set()
@@ -144,11 +169,14 @@ class LogWriter:
                 partial = None
                 if self._chunk is not None and self._n:
                     # flush what the running experiment has so far
-                    partial = self._chunk[: self._n].copy()
+                    partial = ("chunk", self._chunk[: self._n].copy())
                     self._chunk = np.empty((CHUNK_ROWS, self._ncols))
                     self._n = 0
+                elif self._parts:
+                    partial = ("parts", self._parts)
+                    self._parts = []
             if partial is not None:
-                jobs.append(("chunk", partial))
+                jobs.append(partial)
             for job in jobs:
                 try:
                     self._do(job, state)
@@ -177,10 +205,11 @@ class LogWriter:
                          sink=None, error=None)
             d.mkdir(parents=True, exist_ok=True)
             _write_json(d / "meta.json", meta)
-        elif kind == "chunk":
+        elif kind in ("chunk", "parts"):
             if not state.get("dir") or state.get("error"):
                 return  # no room: later rows are dropped, what reached the disk stays readable
-            arr = job[1]
+            arr = job[1] if kind == "chunk" else np.array([log_row(*p) for p in job[1]],
+                                                          dtype=float)
             if state["writer"] is None or state["seg_rows"] >= self.segment_rows:
                 self._open_segment(state)
             schema = state["schema"]

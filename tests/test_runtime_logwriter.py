@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 
 import pyarrow.parquet as pq
@@ -42,3 +43,45 @@ def test_truncated_segment_keeps_flushed_batches(tmp_path):
     assert cut.column("cycle").to_pylist() == list(range(cut.num_rows))  # a clean prefix
     files = finalize(d)
     assert pq.read_table(files["parquet"]).num_rows == cut.num_rows
+
+
+def test_rows_given_as_pieces_are_the_rows_log_row_makes_in_order(tmp_path):
+    """``row_of`` (the loop's way: the pieces, flattened on the writer thread) stores what
+    ``row(log_row(...))`` stores, in the order given, also when a run mixes the two and when
+    the writer flushes part of a chunk in between."""
+    import numpy as np
+    from brakebench.control.cycle import CycleConfig, compute_cycle
+    from brakebench.control.design import load_design
+    from brakebench.control.kinematics import brake_angles, inverse_kinematics
+    from brakebench.control.loopstate import log_row
+    from brakebench.device.protocol import SensorFrame
+
+    design = load_design("after")
+    cfg = CycleConfig(design)
+    pieces = []
+    for k in range(3000):
+        p = np.array([[0.38 + 1e-5 * k, 0.05]])
+        theta_b = tuple(brake_angles(inverse_kinematics(design, p).theta, design.k)[0].tolist())
+        force = (0.5 * math.sin(k), -2.0 + 1e-3 * k)
+        r = compute_cycle(cfg, (), theta_b, (0.01 * k, 0.0, -0.2, 0.1), force)
+        frame = SensorFrame(theta_b, force, 1, 0, k, 1e-3 * k)
+        pieces.append((k, frame, 3, [0.01 * k, 0.0, -0.2, 0.1], r, (0.1, 0.2, 0.0, 0.3),
+                       (1.5, 40.0 + k, 200.0)))
+    expect = np.array([log_row(*pc) for pc in pieces], dtype=float)
+
+    w = LogWriter(tmp_path, flush_interval_s=0.01)
+    d = w.begin("e1", {"columns": list(LOG_COLUMNS)})
+    for k, pc in enumerate(pieces):
+        if 1000 <= k < 1100:
+            w.row(log_row(*pc))  # the flat way in the middle of the run
+        else:
+            w.row_of(*pc)
+        if k % 700 == 0:
+            time.sleep(0.05)  # the writer flushes a partial chunk here
+    w.end({"status": "completed"})
+    assert w.wait_idle(30)
+    w.close()
+    got = read_log(d)
+    assert got.column("cycle").to_pylist() == list(range(3000))
+    table = np.column_stack([got.column(c).to_numpy().astype(float) for c in LOG_COLUMNS])
+    assert np.array_equal(table, expect, equal_nan=True)
