@@ -558,7 +558,8 @@ def test_polls_leave_the_history_queue_and_walls_alone_while_nothing_changes(ser
     page.wait_for_function("""() => document.querySelector('#history tbody tr') &&
         document.querySelector('#queue li') && document.querySelector('#walls tbody tr')""")
     page.evaluate("""() => document.querySelectorAll(
-        '#history tbody tr, #queue li, #walls tbody tr').forEach((e) => { e.dataset.kept = '1'; })""")
+        '#history tbody tr, #queue li, #walls tbody tr')
+        .forEach((e) => { e.dataset.kept = '1'; })""")
     builds = page.evaluate("[bb.historyBuilds, bb.queueBuilds]")
     n = (w.count("GET", "/api/experiments"), w.count("GET", "/api/queue"),
          w.count("GET", "/api/walls"))
