@@ -154,19 +154,20 @@ def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
 
 
 def bench_log(n: int = 3000) -> None:
-    """The loop's log row, both ways a sink takes it: ``row(log_row(...))`` (the row flattened
-    and stored on the loop thread) against ``row_of(...)`` (the pieces kept, flattened on the
-    writer thread), into a real :class:`~brakebench.runtime.logwriter.LogWriter`; back to back
-    and with a 0.7 ms sleep before each row (the loop sleeps between cycles). CPU per row on
-    the calling thread (``time.thread_time_ns``, the clock pair included) and, from the
-    process's CPU less the caller's, on the writer thread."""
-    import tempfile
+    """The loop's log row on the loop thread: ``log_row`` (flattening the cycle into 42
+    numbers), then the sink's ``row``: :class:`~brakebench.runtime.logwriter.LogWriter` keeps
+    the tuple in a list (the writer thread makes the arrays), against storing it into a
+    preallocated float64 array row under a lock, and against keeping the cycle's pieces
+    unflattened (frame, result, lists: objects the garbage collector tracks). Back to back and
+    with a 0.7 ms sleep before each row (the loop sleeps between cycles); CPU per row on this
+    thread (``time.thread_time_ns``, the clock pair included) and the collector's passes."""
+    import gc
+    import threading
 
-    from brakebench.control.loopstate import LOG_COLUMNS, log_row
+    from brakebench.control.loopstate import log_row
     from brakebench.device.protocol import SensorFrame
-    from brakebench.runtime.logwriter import LogWriter
 
-    print("\n## The log row: flattened on the loop thread, or by the writer (µs per row)\n")
+    print("\n## The log row on the loop thread (µs per row)\n")
     print(f"CPUs: {os.cpu_count()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
           "\n")
     d = load_design("after")
@@ -175,42 +176,50 @@ def bench_log(n: int = 3000) -> None:
     ys = np.linspace(-0.08, 0.12, 64)
     tb = brake_angles(inverse_kinematics(d, np.stack([np.full_like(ys, 0.3005), ys], 1)).theta,
                       d.k).tolist()
-    pieces = []
-    for j in range(64):
-        th = tuple(tb[j])
-        r = compute_cycle(cfg, walls, th, (0.01, 0.0, -0.02, 0.01), (3.0, 0.5))
-        pieces.append((SensorFrame(th, (3.0, 0.5), 1, 0, j, 1e-3 * j), r))
     cpu = time.thread_time_ns
-    print("| sink call | before each row | loop thread CPU p50 | p99 | mean "
-          "| writer thread CPU mean |")
-    print("|---|---|---:|---:|---:|---:|")
-    for how in ("row(log_row(...))", "row_of(...)"):
+    lock = threading.Lock()
+    print("| kept per row | before each row | log_row CPU p50 | storing CPU p50 | p99 "
+          "| together mean | collector passes (gen 0/1/2) |")
+    print("|---|---|---:|---:|---:|---:|---|")
+    for how in ("tuple in a list (LogWriter.row)", "float64 array row", "the pieces"):
         for cond in ("back to back", "time.sleep(0.7 ms)"):
-            with tempfile.TemporaryDirectory() as tmp:
-                w = LogWriter(tmp)
-                w.begin("bench", {"columns": list(LOG_COLUMNS)})
-                ts = []
-                p0, c0 = time.process_time(), time.thread_time()
-                for k in range(n):
-                    if cond != "back to back":
-                        time.sleep(7e-4)
-                    frame, r = pieces[k % 64]
-                    om, cur, tim = [0.01, 0.0, -0.02, 0.01], r.current_a, (1.5, 40.0, 200.0)
-                    t0 = cpu()
-                    if how == "row_of(...)":
-                        w.row_of(k, frame, 3, om, r, cur, tim)
-                    else:
-                        w.row(log_row(k, frame, 3, om, r, cur, tim))
-                    ts.append((cpu() - t0) / 1e3)
-                w.end({"status": "completed"})
-                w.wait_idle(120)
-                p1, c1 = time.process_time(), time.thread_time()
-                w.close()
-            writer = ((p1 - p0) - (c1 - c0)) / n * 1e6  # includes its Parquet/CSV at the end
-            print(f"| {how} | {cond} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} "
-                  f"| {float(np.mean(ts)):.1f} | {writer:.1f} |")
-    print("\nThe writer's column includes what every run costs it (Arrow batches, the Parquet "
-          "and CSV at the end); the difference between the two rows is the flattening.")
+            kept: list = []
+            arr = np.empty((2048, 42))
+            t_flat, t_store = [], []
+            g0 = [g["collections"] for g in gc.get_stats()]
+            for k in range(n):
+                if cond != "back to back":
+                    time.sleep(7e-4)
+                th = tuple(tb[k % 64])
+                # new objects every row, as the loop's cycle makes them
+                r = compute_cycle(cfg, walls, th, (0.01, 0.0, -0.02, 0.01), (3.0, 0.5))
+                frame = SensorFrame(th, (3.0, 0.5), 1, 0, k, 1e-3 * k)
+                om, tim = [0.01, 0.0, -0.02, 0.01], (1.5, 40.0, 200.0)
+                t0 = cpu()
+                if how == "the pieces":
+                    t1 = t0
+                    with lock:
+                        kept.append((k, frame, 3, om, r, r.current_a, tim))
+                else:
+                    row = log_row(k, frame, 3, om, r, r.current_a, tim)
+                    t1 = cpu()
+                    with lock:
+                        if how == "float64 array row":
+                            arr[k % 2048] = row
+                        else:
+                            kept.append(row)
+                t2 = cpu()
+                t_flat.append((t1 - t0) / 1e3)
+                t_store.append((t2 - t1) / 1e3)
+                if len(kept) >= 250:  # the writer takes what there is every 0.25 s
+                    kept = []
+            g1 = [g["collections"] for g in gc.get_stats()]
+            both = np.add(t_flat, t_store)
+            passes = "/".join(str(b - a) for a, b in zip(g0, g1, strict=True))
+            print(f"| {how} | {cond} | {pct(t_flat, 50):.1f} | {pct(t_store, 50):.1f} "
+                  f"| {pct(both, 99):.1f} | {float(np.mean(both)):.1f} | {passes} |")
+    print("\nThe pieces are cheapest to keep but each row keeps ~8 tracked objects alive until "
+          "the writer takes them: the collector runs more often and each pass walks them.")
 
 
 def _cpuidle() -> str:

@@ -192,9 +192,6 @@ class LogSink(Protocol):
     def begin(self, experiment_id: str, meta: dict) -> str: ...  # returns the log path
     def row(self, values: tuple) -> None: ...
     def end(self, summary: dict) -> None: ...
-    # A sink may also offer ``row_of(cycle, frame, state_code, omega, result, current_a,
-    # timing)``: the loop then hands it the pieces of ``log_row``'s arguments (all immutable)
-    # instead of the flat row, and the sink flattens them off the loop thread.
 
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
@@ -1100,16 +1097,10 @@ class ControlLoop:
                 f" (for {self._cur_bad} cycles, tolerance {self._cur_tol:g} A)")
 
     def _record(self, frame: SensorFrame, r: CycleResult, i: int, decim: int) -> None:
-        sink = self.sink
-        if self.run is not None and sink is not None:
-            row_of = getattr(sink, "row_of", None)  # a sink that flattens the row itself
-            if row_of is not None:
-                row_of(self.cycles, frame, STATE_CODES[self.state], self._est.velocity, r,
-                       self._cmd.current_a, (self._lat_us, self._cmp[i], self._io[i]))
-            else:
-                sink.row(log_row(self.cycles, frame, STATE_CODES[self.state],
-                                 self._est.velocity, r, self._cmd.current_a,
-                                 (self._lat_us, self._cmp[i], self._io[i])))
+        if self.run is not None and self.sink is not None:
+            self.sink.row(log_row(self.cycles, frame, STATE_CODES[self.state], self._est.velocity,
+                                  r, self._cmd.current_a,
+                                  (self._lat_us, self._cmp[i], self._io[i])))
         if self.cycles % decim == 0:
             self._seq += 1
             run = self.run

@@ -30,7 +30,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from brakebench.control.loopstate import LOG_CODES, LOG_DICTIONARY, log_row
+from brakebench.control.loopstate import LOG_CODES, LOG_DICTIONARY
 
 #: Columns stored as integers (everything else is float64).
 INT_COLUMNS = {"cycle", "state", "active", "pfc", "slip_bits", "mode"}
@@ -65,11 +65,9 @@ class LogWriter:
         self.flush_interval_s = flush_interval_s
         self.segment_rows = segment_rows
         self._lock = threading.Lock()
-        self._jobs: deque = deque()  # ("begin", dir, cols) | ("chunk", array) | ("end", summary)
-        self._chunk: np.ndarray | None = None
-        self._parts: list[tuple] = []  #: row_of's pieces not yet flattened (in order)
-        self._n = 0
-        self._ncols = 0
+        self._jobs: deque = deque()  # ("begin", dir, cols, meta) | ("rows", [tuple]) | ("end", summary)
+        #: the running experiment's rows not yet handed to the writer thread (None: no run)
+        self._rows: list[tuple] | None = None
         self._wake = threading.Event()
         self._quit = False
         self._idle = threading.Event()
@@ -91,11 +89,8 @@ class LogWriter:
     def begin(self, experiment_id: str, meta: dict) -> str:
         d = self.root / experiment_id
         cols = list(meta["columns"])
-        self._ncols = len(cols)
         with self._lock:
-            self._chunk = np.empty((CHUNK_ROWS, self._ncols))
-            self._parts = []
-            self._n = 0
+            self._rows = []
             self.error = None
             self._idle.clear()
             self._jobs.append(("begin", d, cols, meta))
@@ -103,46 +98,26 @@ class LogWriter:
         return str(d)
 
     def row(self, values: tuple) -> None:
+        """One row (``columns`` order; numbers). Kept as given, in a list: the writer thread
+        makes the arrays. Storing each row into a preallocated array cost the loop thread ~19
+        µs a cycle, numpy's code cold after each sleep (``bench/bench_loop.py --only log``); a
+        tuple of numbers leaves the garbage collector's tracking at its first pass."""
+        if values.__class__ is not tuple:
+            values = tuple(values)  # the caller's list may change after this
         with self._lock:
-            c = self._chunk
-            if c is None:
+            rows = self._rows
+            if rows is None:
                 return
-            if self._parts:  # rows given both ways keep their order
-                self._jobs.append(("parts", self._parts))
-                self._parts = []
-            c[self._n] = values
-            self._n += 1
-            if self._n == CHUNK_ROWS:
-                self._jobs.append(("chunk", c))
-                self._chunk = np.empty((CHUNK_ROWS, self._ncols))
-                self._n = 0
-
-    def row_of(self, cycle: int, frame, state_code: int, omega, r, current_a, timing) -> None:
-        """The row :func:`~brakebench.control.loopstate.log_row` makes of these, made on the
-        writer thread: the loop thread only keeps the (immutable) pieces. Flattening 42 values
-        and storing them in an array cost the loop ~40 µs a cycle, its code cold after each
-        sleep (``docs/control.md``)."""
-        with self._lock:
-            if self._chunk is None:
-                return
-            if self._n:  # rows given both ways keep their order
-                self._jobs.append(("chunk", self._chunk[: self._n].copy()))
-                self._n = 0
-            parts = self._parts
-            parts.append((cycle, frame, state_code, omega, r, current_a, timing))
-            if len(parts) == CHUNK_ROWS:
-                self._jobs.append(("parts", parts))
-                self._parts = []
+            rows.append(values)
+            if len(rows) == CHUNK_ROWS:
+                self._jobs.append(("rows", rows))
+                self._rows = []
 
     def end(self, summary: dict) -> None:
         with self._lock:
-            if self._chunk is not None and self._n:
-                self._jobs.append(("chunk", self._chunk[: self._n].copy()))
-            if self._parts:
-                self._jobs.append(("parts", self._parts))
-            self._chunk = None
-            self._parts = []
-            self._n = 0
+            if self._rows:
+                self._jobs.append(("rows", self._rows))
+            self._rows = None
             self._jobs.append(("end", summary))
         self._wake.set()
 
@@ -167,16 +142,10 @@ class LogWriter:
                 jobs = list(self._jobs)
                 self._jobs.clear()
                 partial = None
-                if self._chunk is not None and self._n:
-                    # flush what the running experiment has so far
-                    partial = ("chunk", self._chunk[: self._n].copy())
-                    self._chunk = np.empty((CHUNK_ROWS, self._ncols))
-                    self._n = 0
-                elif self._parts:
-                    partial = ("parts", self._parts)
-                    self._parts = []
+                if self._rows:  # flush what the running experiment has so far
+                    partial, self._rows = self._rows, []
             if partial is not None:
-                jobs.append(partial)
+                jobs.append(("rows", partial))
             for job in jobs:
                 try:
                     self._do(job, state)
@@ -205,11 +174,15 @@ class LogWriter:
                          sink=None, error=None)
             d.mkdir(parents=True, exist_ok=True)
             _write_json(d / "meta.json", meta)
-        elif kind in ("chunk", "parts"):
+        elif kind == "rows":
             if not state.get("dir") or state.get("error"):
                 return  # no room: later rows are dropped, what reached the disk stays readable
-            arr = job[1] if kind == "chunk" else np.array([log_row(*p) for p in job[1]],
-                                                          dtype=float)
+            rows, ncol = job[1], len(state["cols"])
+            for r in rows:
+                if len(r) != ncol:
+                    raise ValueError(f"a row of {len(r)} values for {ncol} columns "
+                                     f"({', '.join(state['cols'][:3])}, …)")
+            arr = np.array(rows, dtype=float)
             if state["writer"] is None or state["seg_rows"] >= self.segment_rows:
                 self._open_segment(state)
             schema = state["schema"]
