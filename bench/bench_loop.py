@@ -2,9 +2,8 @@
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
     .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | cycle |
-                                                          #   wake | spin | log | filters |
-                                                          #   rates | convergence | timing |
-                                                          #   wall
+                                                          #   wake | spin | filters | rates |
+                                                          #   convergence | timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
 
@@ -151,75 +150,6 @@ def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
                   f"| {pct(pyw, 99):.1f} | {pct(jt, 50):.1f} | {pct(jt, 99):.1f} "
                   f"| {max(jt):.1f} | {pct(jtw, 99):.1f} | {pct(co, 50):.1f} "
                   f"| {pct(co, 99):.1f} |")
-
-
-def bench_log(n: int = 3000) -> None:
-    """The loop's log row on the loop thread: ``log_row`` (flattening the cycle into 42
-    numbers), then the sink's ``row``: :class:`~brakebench.runtime.logwriter.LogWriter` keeps
-    the tuple in a list (the writer thread makes the arrays), against storing it into a
-    preallocated float64 array row under a lock, and against keeping the cycle's pieces
-    unflattened (frame, result, lists: objects the garbage collector tracks). Back to back and
-    with a 0.7 ms sleep before each row (the loop sleeps between cycles); CPU per row on this
-    thread (``time.thread_time_ns``, the clock pair included) and the collector's passes."""
-    import gc
-    import threading
-
-    from brakebench.control.loopstate import log_row
-    from brakebench.device.protocol import SensorFrame
-
-    print("\n## The log row on the loop thread (µs per row)\n")
-    print(f"CPUs: {os.cpu_count()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
-          "\n")
-    d = load_design("after")
-    cfg = CycleConfig(d, "coercive")
-    walls = (parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5}),)
-    ys = np.linspace(-0.08, 0.12, 64)
-    tb = brake_angles(inverse_kinematics(d, np.stack([np.full_like(ys, 0.3005), ys], 1)).theta,
-                      d.k).tolist()
-    cpu = time.thread_time_ns
-    lock = threading.Lock()
-    print("| kept per row | before each row | log_row CPU p50 | storing CPU p50 | p99 "
-          "| together mean | collector passes (gen 0/1/2) |")
-    print("|---|---|---:|---:|---:|---:|---|")
-    for how in ("tuple in a list (LogWriter.row)", "float64 array row", "the pieces"):
-        for cond in ("back to back", "time.sleep(0.7 ms)"):
-            kept: list = []
-            arr = np.empty((2048, 42))
-            t_flat, t_store = [], []
-            g0 = [g["collections"] for g in gc.get_stats()]
-            for k in range(n):
-                if cond != "back to back":
-                    time.sleep(7e-4)
-                th = tuple(tb[k % 64])
-                # new objects every row, as the loop's cycle makes them
-                r = compute_cycle(cfg, walls, th, (0.01, 0.0, -0.02, 0.01), (3.0, 0.5))
-                frame = SensorFrame(th, (3.0, 0.5), 1, 0, k, 1e-3 * k)
-                om, tim = [0.01, 0.0, -0.02, 0.01], (1.5, 40.0, 200.0)
-                t0 = cpu()
-                if how == "the pieces":
-                    t1 = t0
-                    with lock:
-                        kept.append((k, frame, 3, om, r, r.current_a, tim))
-                else:
-                    row = log_row(k, frame, 3, om, r, r.current_a, tim)
-                    t1 = cpu()
-                    with lock:
-                        if how == "float64 array row":
-                            arr[k % 2048] = row
-                        else:
-                            kept.append(row)
-                t2 = cpu()
-                t_flat.append((t1 - t0) / 1e3)
-                t_store.append((t2 - t1) / 1e3)
-                if len(kept) >= 250:  # the writer takes what there is every 0.25 s
-                    kept = []
-            g1 = [g["collections"] for g in gc.get_stats()]
-            both = np.add(t_flat, t_store)
-            passes = "/".join(str(b - a) for a, b in zip(g0, g1, strict=True))
-            print(f"| {how} | {cond} | {pct(t_flat, 50):.1f} | {pct(t_store, 50):.1f} "
-                  f"| {pct(both, 99):.1f} | {float(np.mean(both)):.1f} | {passes} |")
-    print("\nThe pieces are cheapest to keep but each row keeps ~8 tracked objects alive until "
-          "the writer takes them: the collector runs more often and each pass walks them.")
 
 
 def _cpuidle() -> str:
@@ -605,8 +535,8 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "cycle", "wake", "spin", "log", "filters",
-                                       "rates", "convergence", "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "cycle", "wake", "spin", "filters", "rates",
+                                       "convergence", "timing", "wall"))
     ap.add_argument("--all-rows", action="store_true",
                     help="convergence: all six §8 rows (default: after/coercive only)")
     ap.add_argument("--rate-plant-step-s", type=float, default=2.5e-5,
@@ -617,7 +547,7 @@ def main() -> None:
                     help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "cycle", "wake", "log", "filters", "rates",
+    sections = [args.only] if args.only else ["compute", "cycle", "wake", "filters", "rates",
                                               "convergence", "wall", "timing"]
     for s in sections:
         if s == "compute":
@@ -628,8 +558,6 @@ def main() -> None:
             bench_wake()
         elif s == "spin":
             bench_spin()
-        elif s == "log":
-            bench_log()
         elif s == "filters":
             bench_filters()
         elif s == "rates":

@@ -65,9 +65,10 @@ class LogWriter:
         self.flush_interval_s = flush_interval_s
         self.segment_rows = segment_rows
         self._lock = threading.Lock()
-        self._jobs: deque = deque()  # ("begin", dir, cols, meta) | ("rows", [tuple]) | ("end", summary)
-        #: the running experiment's rows not yet handed to the writer thread (None: no run)
-        self._rows: list[tuple] | None = None
+        self._jobs: deque = deque()  # ("begin", dir, cols) | ("chunk", array) | ("end", summary)
+        self._chunk: np.ndarray | None = None
+        self._n = 0
+        self._ncols = 0
         self._wake = threading.Event()
         self._quit = False
         self._idle = threading.Event()
@@ -89,8 +90,10 @@ class LogWriter:
     def begin(self, experiment_id: str, meta: dict) -> str:
         d = self.root / experiment_id
         cols = list(meta["columns"])
+        self._ncols = len(cols)
         with self._lock:
-            self._rows = []
+            self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+            self._n = 0
             self.error = None
             self._idle.clear()
             self._jobs.append(("begin", d, cols, meta))
@@ -98,26 +101,23 @@ class LogWriter:
         return str(d)
 
     def row(self, values: tuple) -> None:
-        """One row (``columns`` order; numbers). Kept as given, in a list: the writer thread
-        makes the arrays. Storing each row into a preallocated array cost the loop thread ~19
-        µs a cycle, numpy's code cold after each sleep (``bench/bench_loop.py --only log``); a
-        tuple of numbers leaves the garbage collector's tracking at its first pass."""
-        if values.__class__ is not tuple:
-            values = tuple(values)  # the caller's list may change after this
         with self._lock:
-            rows = self._rows
-            if rows is None:
+            c = self._chunk
+            if c is None:
                 return
-            rows.append(values)
-            if len(rows) == CHUNK_ROWS:
-                self._jobs.append(("rows", rows))
-                self._rows = []
+            c[self._n] = values
+            self._n += 1
+            if self._n == CHUNK_ROWS:
+                self._jobs.append(("chunk", c))
+                self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+                self._n = 0
 
     def end(self, summary: dict) -> None:
         with self._lock:
-            if self._rows:
-                self._jobs.append(("rows", self._rows))
-            self._rows = None
+            if self._chunk is not None and self._n:
+                self._jobs.append(("chunk", self._chunk[: self._n].copy()))
+            self._chunk = None
+            self._n = 0
             self._jobs.append(("end", summary))
         self._wake.set()
 
@@ -142,10 +142,13 @@ class LogWriter:
                 jobs = list(self._jobs)
                 self._jobs.clear()
                 partial = None
-                if self._rows:  # flush what the running experiment has so far
-                    partial, self._rows = self._rows, []
+                if self._chunk is not None and self._n:
+                    # flush what the running experiment has so far
+                    partial = self._chunk[: self._n].copy()
+                    self._chunk = np.empty((CHUNK_ROWS, self._ncols))
+                    self._n = 0
             if partial is not None:
-                jobs.append(("rows", partial))
+                jobs.append(("chunk", partial))
             for job in jobs:
                 try:
                     self._do(job, state)
@@ -174,15 +177,10 @@ class LogWriter:
                          sink=None, error=None)
             d.mkdir(parents=True, exist_ok=True)
             _write_json(d / "meta.json", meta)
-        elif kind == "rows":
+        elif kind == "chunk":
             if not state.get("dir") or state.get("error"):
                 return  # no room: later rows are dropped, what reached the disk stays readable
-            rows, ncol = job[1], len(state["cols"])
-            for r in rows:
-                if len(r) != ncol:
-                    raise ValueError(f"a row of {len(r)} values for {ncol} columns "
-                                     f"({', '.join(state['cols'][:3])}, …)")
-            arr = np.array(rows, dtype=float)
+            arr = job[1]
             if state["writer"] is None or state["seg_rows"] >= self.segment_rows:
                 self._open_segment(state)
             schema = state["schema"]

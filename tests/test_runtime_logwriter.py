@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import time
 
 import pyarrow.parquet as pq
@@ -43,62 +42,3 @@ def test_truncated_segment_keeps_flushed_batches(tmp_path):
     assert cut.column("cycle").to_pylist() == list(range(cut.num_rows))  # a clean prefix
     files = finalize(d)
     assert pq.read_table(files["parquet"]).num_rows == cut.num_rows
-
-
-def test_rows_reach_the_log_as_given_in_order_and_a_bad_row_fails_the_run_not_the_caller(
-        tmp_path):
-    """Rows are kept as given (the writer thread makes the arrays): the log holds exactly the
-    loop's ``log_row`` rows in order, across partial flushes and whole chunks, and a list
-    changed after ``row`` does not change the row. A row of the wrong length is the writer's
-    error (the loop faults the run on ``error``), never an exception in the calling loop."""
-    import numpy as np
-    from brakebench.control.cycle import CycleConfig, compute_cycle
-    from brakebench.control.design import load_design
-    from brakebench.control.kinematics import brake_angles, inverse_kinematics
-    from brakebench.control.loopstate import log_row
-    from brakebench.device.protocol import SensorFrame
-    from brakebench.runtime.logwriter import CHUNK_ROWS
-
-    design = load_design("after")
-    cfg = CycleConfig(design)
-    n = 2 * CHUNK_ROWS + 500
-    rows = []
-    for k in range(n):
-        p = np.array([[0.38 + 1e-5 * k, 0.05]])
-        theta_b = tuple(brake_angles(inverse_kinematics(design, p).theta, design.k)[0].tolist())
-        force = (0.5 * math.sin(k), -2.0 + 1e-3 * k)
-        r = compute_cycle(cfg, (), theta_b, (0.01 * k, 0.0, -0.2, 0.1), force)
-        frame = SensorFrame(theta_b, force, 1, 0, k, 1e-3 * k)
-        rows.append(log_row(k, frame, 3, [0.01 * k, 0.0, -0.2, 0.1], r, (0.1, 0.2, 0.0, 0.3),
-                            (1.5, np.float64(40.0 + k), 200.0)))
-    expect = np.array(rows, dtype=float)
-
-    w = LogWriter(tmp_path, flush_interval_s=0.01)
-    d = w.begin("e1", {"columns": list(LOG_COLUMNS)})
-    for k, row in enumerate(rows):
-        if k == 10:
-            given = list(row)
-            w.row(given)
-            given[1] = -1.0  # changed after the call: the log keeps what was given
-        else:
-            w.row(row)
-        if k % 700 == 0:
-            time.sleep(0.05)  # the writer flushes a partial chunk here
-    w.end({"status": "completed"})
-    assert w.wait_idle(30)
-    got = read_log(d)
-    assert got.column("cycle").to_pylist() == list(range(n))
-    table = np.column_stack([got.column(c).to_numpy().astype(float) for c in LOG_COLUMNS])
-    assert np.array_equal(table, expect, equal_nan=True)
-
-    d2 = w.begin("e2", {"columns": list(LOG_COLUMNS)})
-    w.row(rows[0])
-    w.row(rows[1][:-1])  # one value short: no exception here
-    t_end = time.monotonic() + 30
-    while w.error is None and time.monotonic() < t_end:
-        time.sleep(0.01)
-    assert w.error is not None and f"a row of {len(LOG_COLUMNS) - 1} values" in w.error, w.error
-    w.end({"status": "faulted"})
-    assert w.wait_idle(30)
-    w.close()
-    assert read_log(d2).num_rows == 0
