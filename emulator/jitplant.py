@@ -426,7 +426,10 @@ def warm_up() -> None:
     S[1], S[2], S[5], S[6], S[7] = 0.5, 2.0, 1.0, 1.0, 1.0
     inp = np.zeros(N_INPUT)
     inp[0] = 1e-4
-    advance(P, S, inp, np.zeros(N_OUT), 1, np.zeros((1, N_PIECE)))
+    out = np.zeros(N_OUT)
+    advance(P, S, inp, out, 1, np.zeros((1, N_PIECE)))
+    catch_up(P, S, inp, out, np.zeros((1, N_PIECE)), 2e-4, math.inf, 0.05, 1e-4, 1e-3,
+             np.empty(N_SAVE), np.empty(N_RES + N_SENSE))
 
 
 #: Hand-piece kinds the compiled step evaluates itself (``hand.HandTrajectory`` pieces).
@@ -507,6 +510,86 @@ def advance(P, S, inp, out, n, pc):
     if n > 0 and out[0] == 1.0:  # refused last step: the kinematics of the kept pose
         _kin(P, S[1], S[2], S[5], out[KIN_AT:])
     return n
+
+
+#: ``res`` of :func:`catch_up`: steps run, of them late, stopped at the watchdog trip,
+#: failed; then :data:`N_SENSE` sensor values (:func:`sense`)
+N_RES = 4
+N_SENSE = 12
+N_SAVE = N_STATE + N_OUT
+
+
+@_njit
+def catch_up(P, S, inp, out, pc, wall, trip_at, late_after, dt, coarse_s, save, res):
+    """:meth:`brakebench.emulator.rig.EmulatedRig.advance_to`'s loop in one call: steps of
+    :func:`rigid_step` from ``S`` while a step of ``dt`` ends by plant time ``wall`` (+1 ns),
+    each of ``dt`` unless the backlog ``wall - t`` exceeds ``late_after``, then of
+    ``min(max(dt, backlog - late_after), coarse_s)`` (counted late when the backlog after it
+    still exceeds ``late_after``); the hand target from ``pc`` as in :func:`advance`.
+
+    Stops before a step that starts after ``trip_at`` (``res[2] = 1``: the caller ticks the
+    watchdog there and calls again with the amplifier's new output). A step with status < 0
+    restores ``S`` and ``out`` to what they held at the call and sets ``res[3] = 1`` (the
+    caller runs its Python loop, which says what it always did). ``res[0]``, ``res[1]``: steps
+    run and of them late; ``res[4:]``: :func:`sense` of the final state."""
+    save[:N_STATE] = S
+    save[N_STATE:] = out
+    ran = 0
+    late = 0
+    res[2] = 0.0
+    res[3] = 0.0
+    while S[0] + dt <= wall + 1e-9:
+        t = S[0]
+        if t > trip_at:
+            res[2] = 1.0
+            break
+        behind = wall - t
+        h = dt if behind <= late_after else min(max(dt, behind - late_after), coarse_s)
+        inp[0] = h
+        if pc.shape[0] > 0:
+            _target(pc, S[0] + h, inp)
+        rigid_step(P, S, inp, out)
+        if out[0] < 0.0:
+            S[:] = save[:N_STATE]
+            out[:] = save[N_STATE:]
+            res[3] = 1.0
+            res[0] = 0.0
+            res[1] = 0.0
+            return
+        S[0] = out[1]
+        S[1], S[2], S[3], S[4] = out[2], out[3], out[4], out[5]
+        S[8], S[9], S[10], S[11] = out[6], out[7], out[8], out[9]
+        S[12], S[13] = out[16], out[17]
+        S[14], S[15], S[16], S[17] = 1.0, out[18], out[19], out[20]
+        if out[0] == 1.0:  # refused: the kinematics of the kept pose (as advance leaves them)
+            _kin(P, S[1], S[2], S[5], out[KIN_AT:])
+        if wall - S[0] > late_after:
+            late += 1
+        ran += 1
+    res[0] = ran
+    res[1] = late
+    sense(P, S, out, res[N_RES:])
+
+
+@_njit
+def sense(P, S, out, sv):
+    """What :mod:`brakebench.emulator.sensors` reads of the state ``S``/``out`` into ``sv``:
+    the brake-shaft angles theta_B = M Phi (4), the hand's force on the handle (2), the coil
+    currents behind the torque (4), plant time; the same operations in the same order as the
+    Python functions, so the same floats."""
+    th1, th2 = S[1], S[2]
+    th3, th4 = out[KIN_AT], out[KIN_AT + 1]
+    sv[0] = th1 / P[5]
+    sv[1] = th2 / P[6]
+    sv[2] = th1 + th3 / P[7]
+    sv[3] = th2 + th4 / P[8]
+    sv[4] = out[10]
+    sv[5] = out[11]
+    for i in range(4):
+        k = P[22 + i]
+        sv[6 + i] = S[8 + i] / k if k > 0 else 0.0
+    sv[10] = S[0]
+    sv[11] = 0.0
 
 
 if __name__ == "__main__":  # `python -m brakebench.emulator.jitplant`: fill numba's cache

@@ -171,6 +171,17 @@ class Arbiter:
             self.master_t = now_s
         return True
 
+    def keep(self, conn: object, now_s: float) -> bool:
+        """:meth:`allow` for a write to the command registers from ``conn`` when ``conn``
+        already commands the rig (or every connection may write): True, and the place is
+        held; False: ask :meth:`allow`."""
+        if not self.single_master:
+            return True
+        if self.master is conn:
+            self.master_t = now_s
+            return True
+        return False
+
     def closed(self, conn: object) -> None:
         if self.master is conn:
             self.master = None
@@ -293,7 +304,13 @@ class ModbusServerProtocol(asyncio.Protocol):
             del buf[: 6 + length]
             now = self.clock()
             arb = self.arbiter
-            if arb is not None and not arb.allow(self, unit, pdu[0], pdu, now):
+            rig = self.rig
+            lane = rig.fc23_lane
+            if (lane is not None and pdu[0] == 23 and unit == lane[0] and len(pdu) == lane[2]
+                    and pdu[1:10] == lane[1] and not rig.injecting
+                    and (arb is None or arb.keep(self, now))):
+                resp = rig.fc23_cycle(pdu, now)  # the cycle's own FC23: handle_pdu's steps
+            elif arb is not None and not arb.allow(self, unit, pdu[0], pdu, now):
                 resp = _exc(pdu[0], DEVICE_BUSY)  # another master commands the rig
             else:
                 resp = handle_pdu(self.rig, unit, pdu, now)

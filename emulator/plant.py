@@ -141,8 +141,13 @@ class Plant:
             self._no_pieces = no_pieces
             self._jit = (jitplant.advance, jitplant.params(design, self.config, self.hand),
                          np.empty(jitplant.N_STATE), np.zeros(jitplant.N_INPUT),
-                         np.empty(jitplant.N_OUT), pc)
+                         np.zeros(jitplant.N_OUT), pc)
+            self._catch_up = jitplant.catch_up
+            self._save = np.empty(jitplant.N_SAVE)
+            self._res = np.zeros(jitplant.N_RES + jitplant.N_SENSE)
         self._jit_last: PlantState | None = None
+        #: the compiled engine knows the hand's targets: :meth:`catch_up` applies
+        self.can_catch_up = self._jit is not None and self._jit[5] is not None
 
     @property
     def engine(self) -> str:
@@ -246,10 +251,7 @@ class Plant:
                           ) -> PlantState:
         fn, P, S, inp, out, pc = self._jit
         if s is not self._jit_last:  # S holds the last state this returned, else pack it
-            m = s.m
-            S[:] = (s.t_s, s.q[0], s.q[1], s.v[0], s.v[1], s.assembly, s.bend[0], s.bend[1],
-                    *s.torque_nm, s.limit_hits, s.steps, 0.0 if m is None else 1.0,
-                    *(m or (0.0, 0.0, 0.0)))
+            self.load(s)
         c0, c1, c2, c3 = command.current_a
         # item by item: a slice assignment from a tuple builds an array first (~4x the cost)
         inp[0] = dt
@@ -274,7 +276,48 @@ class Plant:
             for _ in range(n):
                 s = self._step_rigid(s, command, dt)
             return s
-        o = out.tolist()
+        return self.state_from_out(s)
+
+    # -- the compiled engine's arrays, for a realtime catch-up in one call ------------------
+    def holds(self, s: PlantState) -> bool:
+        """The compiled engine's arrays hold ``s`` (the last state this plant returned)."""
+        return s is self._jit_last
+
+    def load(self, s: PlantState) -> None:
+        """Put ``s`` in the compiled engine's state array."""
+        m = s.m
+        self._jit[2][:] = (s.t_s, s.q[0], s.q[1], s.v[0], s.v[1], s.assembly, s.bend[0],
+                           s.bend[1], *s.torque_nm, s.limit_hits, s.steps,
+                           0.0 if m is None else 1.0, *(m or (0.0, 0.0, 0.0)))
+        self._jit_last = None
+
+    def catch_up(self, current_a, wall_s: float, trip_at_s: float, late_after_s: float,
+                 dt: float, coarse_s: float) -> np.ndarray:
+        """:func:`.jitplant.catch_up` from the state the arrays hold, with the coil currents
+        ``current_a``; returns its ``res`` array (a view, overwritten by the next call). The
+        state it leaves is :meth:`state_from_out` of the state before the call."""
+        _, P, S, inp, out, pc = self._jit
+        c0, c1, c2, c3 = current_a
+        inp[1] = c0
+        inp[2] = c1
+        inp[3] = c2
+        inp[4] = c3
+        res = self._res
+        self._catch_up(P, S, inp, out, pc, wall_s, trip_at_s, late_after_s, dt, coarse_s,
+                       self._save, res)
+        if res[0] != 0.0:
+            self._jit_last = None  # the arrays hold a newer state than any returned
+        return res
+
+    def sensed(self) -> list[float]:
+        """What the last :meth:`catch_up` read off its final state for the sensors
+        (:func:`.jitplant.sense`)."""
+        return self._res[4:].tolist()
+
+    def state_from_out(self, s: PlantState) -> PlantState:
+        """The state the compiled engine's arrays hold after stepping from ``s`` (whose
+        closure branch and working mode it keeps)."""
+        o = self._jit[4].tolist()
         k = o[21:]
         kin = kn.Kin(*k[:13], (k[13], k[14]), (k[15], k[16]), (k[17], k[18], k[19], k[20]),
                      ((k[21], k[22]), (k[23], k[24]), (k[25], k[26]), (k[27], k[28])))

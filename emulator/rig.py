@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import operator
 import random
+import struct
 from dataclasses import dataclass
 
 from brakebench.control.design import Design
@@ -186,7 +187,11 @@ class EmulatedRig:
         self.regmap = self.options.regmap
         cfg = plant_config or PlantConfig(fidelity=scene.fidelity)
         self.plant = Plant(design, scene.hand, cfg)
-        self.state: PlantState = self.plant.initial_state()
+        #: the compiled engine's arrays hold a newer state than ``_state`` (see ``state``)
+        self._stale = False
+        #: the compiled catch-up's sensor values are those of the present state
+        self._sense_ok = False
+        self.state = self.plant.initial_state()
         self.rng = random.Random(scene.seed)
         self.lockstep = self.options.mode == "lockstep"
         self.amp = Amplifier(
@@ -248,6 +253,18 @@ class EmulatedRig:
                 self._cmd_fast = ((sp.unit_id, sp.address, sp.count), codec.decode,
                                   codec.index("command"), codec.index("heartbeat"),
                                   operator.itemgetter(*(codec.index(n) for n in _CMD_NAMES)))
+        #: (unit, the FC23's bytes 1-9, its length) of the cycle's own FC23 -- write exactly
+        #: the command block, read exactly the input image -- that :meth:`fc23_cycle` serves;
+        #: None when the map does not lay them out as one span each
+        self.fc23_lane: tuple[int, bytes, int] | None = None
+        if self._cmd_fast is not None and self._packer.ok and len(self._packer.spans) == 1:
+            (cu, ca, cn) = self._cmd_fast[0]
+            iu, start, end, _, _ = self._packer.spans[0]
+            if iu == cu:
+                self.fc23_lane = (cu, struct.pack(">HHHHB", start, end - start, ca, cn, 2 * cn),
+                                  10 + 2 * cn)
+                self._lane_words = struct.Struct(f">{cn}H")
+                self._lane_reply = struct.Struct(f">BB{end - start}H")
         self._write_values(
             {
                 "map_version": R.MAP_VERSION,
@@ -256,6 +273,21 @@ class EmulatedRig:
                 "encoder_counts_per_rev": design.limits.encoder_counts_per_rev,
             }
         )
+
+    @property
+    def state(self) -> PlantState:
+        """The plant's state now. After a compiled catch-up (``advance_to``) it is built from
+        the compiled engine's arrays when first asked for, not on every request."""
+        if self._stale:
+            self._state = self.plant.state_from_out(self._state)
+            self._stale = False
+        return self._state
+
+    @state.setter
+    def state(self, s: PlantState) -> None:
+        self._state = s
+        self._stale = False
+        self._sense_ok = False
 
     # -- register image ---------------------------------------------------------------------
     def _write_values(self, values) -> None:
@@ -267,11 +299,25 @@ class EmulatedRig:
     def _input_values(self) -> list:
         """The input signals of the present state (``_INPUT_NAMES`` order), as the image
         holds them before encoding (encoder counts wrapped, currents capped)."""
-        st = self.state
-        if st.kin is not self._sensed_kin:  # the encoders only change with the pose
-            self._sensed_kin = st.kin
-            self._sensed_counts = sensors.encoder_counts(self.plant, st)
-        counts = self._sensed_counts
+        if self._sense_ok:  # what the compiled catch-up read off its arrays
+            b0, b1, b2, b3, hfx, hfy, i0, i1, i2, i3, t_s, _ = self.plant.sensed()
+            cpr = self.plant.design.limits.encoder_counts_per_rev
+            counts = sensors.counts_of(cpr, b0, b1, b2, b3)
+            fx, fy = sensors.force_of(self.plant.config, hfx, hfy, self.rng)
+            cur = (i0, i1, i2, i3)
+            self._sensed_kin = self._sensed_torque = None
+        else:
+            st = self.state
+            t_s = st.t_s
+            if st.kin is not self._sensed_kin:  # the encoders only change with the pose
+                self._sensed_kin = st.kin
+                self._sensed_counts = sensors.encoder_counts(self.plant, st)
+            counts = self._sensed_counts
+            fx, fy = sensors.force_reading(self.plant, st, self.rng)
+            if st.torque_nm != self._sensed_torque:
+                self._sensed_torque = st.torque_nm
+                self._sensed_cur = sensors.brake_currents_a(self.plant, st)
+            cur = self._sensed_cur
         mask = self.frozen_mask
         if mask:
             counts = list(counts)
@@ -279,11 +325,6 @@ class EmulatedRig:
                 if mask >> i & 1:
                     counts[i] = self._frozen_counts[i]
         self._frozen_counts = counts
-        fx, fy = sensors.force_reading(self.plant, st, self.rng)
-        if st.torque_nm != self._sensed_torque:
-            self._sensed_torque = st.torque_nm
-            self._sensed_cur = sensors.brake_currents_a(self.plant, st)
-        cur = self._sensed_cur
         c0, c1, c2, c3 = counts
         return [
             self.amp.status_int(self.lockstep),
@@ -291,7 +332,7 @@ class EmulatedRig:
             self.amp.last_heartbeat or 0,
             self.late_steps % 2**32,
             self.sample_counter % 2**32,
-            round(st.t_s * 1e6) % 2**32,
+            round(t_s * 1e6) % 2**32,
             fx if math.isfinite(fx) else 0.0,
             fy if math.isfinite(fy) else 0.0,
             ((c0 + 2**31) % 2**32) - 2**31, ((c1 + 2**31) % 2**32) - 2**31,
@@ -352,6 +393,29 @@ class EmulatedRig:
         vals = self._pending = self._input_values()
         self._dirty = False
         return vals
+
+    def fc23_cycle(self, pdu: bytes, now_s: float) -> bytes:
+        """The response PDU to the cycle's own FC23 (``pdu`` matches :attr:`fc23_lane`) while
+        no injection is active (:attr:`injecting`): the steps of
+        :func:`brakebench.emulator.modbus_tcp.handle_pdu` (request, write, lockstep period,
+        read) and its reply, in fewer calls. The image gets the inputs when a register read
+        needs them (``_pending``)."""
+        self.on_request(now_s)
+        (unit, address, n), decode, i_cmd, i_hb, pick = self._cmd_fast
+        words = self._lane_words.unpack_from(pdu, 10)
+        self.image[unit][address : address + n] = words
+        v = decode(words)
+        if self.amp.command(v[i_cmd], v[i_hb], pick(v), now_s).valid and self.lockstep:
+            self._step_period()
+        iu, start, end, encode, pk = self._packer.spans[0]
+        if self.injecting:  # one started during the period: read as handle_pdu does
+            self._dirty = True
+            return self._lane_reply.pack(23, 2 * (end - start),
+                                         *self.read(iu, start, end - start, now_s))
+        self.amp.tick(now_s)
+        vals = self._pending = self._input_values()
+        self._dirty = False
+        return self._lane_reply.pack(23, 2 * (end - start), *encode(pk(vals)))
 
     # -- Modbus-facing API -------------------------------------------------------------------
     def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:
@@ -495,6 +559,40 @@ class EmulatedRig:
         self.state = self.plant.rest_step(self.state, cmd, dt) or self.plant.step(
             self.state, cmd, dt)
 
+    def _stale_rest(self) -> bool:
+        """A plant with no hand at rest: ``advance_to``'s at-rest shortcut applies."""
+        if self.plant.hand is not None or self.plant.lag:
+            return False
+        v = self.state.v
+        return v[0] == 0.0 and v[1] == 0.0
+
+    def _catch_up_compiled(self, t0: float, wall: float, trip_at: float, dt: float,
+                           late_after: float) -> tuple[int, float, bool]:
+        """``advance_to``'s loop as compiled calls (:meth:`Plant.catch_up`): the same steps,
+        step sizes, watchdog trip and counters. Returns (steps run, the trip time left, done);
+        not done: a step failed, the Python loop goes on from the state reached."""
+        plant, amp = self.plant, self.amp
+        consistent = self._stale or plant.holds(self._state)
+        if not consistent:
+            plant.load(self._state)
+        ran = 0
+        while True:
+            res = plant.catch_up(amp.output_a, wall, trip_at, late_after, dt, CATCHUP_STEP_S)
+            if res[3] != 0.0:
+                self._sense_ok = False
+                return ran, trip_at, False
+            k = int(res[0])
+            if k:
+                self._stale = consistent = True
+                ran += k
+                self.sample_counter += k
+                self.late_steps += int(res[1])
+            if res[2] == 0.0:
+                self._sense_ok = consistent
+                return ran, trip_at, True
+            amp.tick(t0 + res[4 + 10])  # the step's start: plant time, as the Python loop
+            trip_at = math.inf
+
     def _step_period(self) -> None:
         period = self.lockstep_period_us * 1e-6
         n = max(1, math.ceil(period / self.options.step_s - 1e-9))
@@ -533,7 +631,16 @@ class EmulatedRig:
         amp = self.amp
         trip_at = amp.watchdog_due_s() - t0
         ran = 0
-        plant, s = self.plant, self.state
+        plant = self.plant
+        if plant.can_catch_up and max_steps is None and not self._stale_rest():
+            ran, trip_at, done = self._catch_up_compiled(t0, wall, trip_at, dt, late_after)
+            if done:
+                self._tick_released(now_s)
+                if ran:
+                    self._dirty = True
+                    self.plant_steps += ran
+                return ran
+        s = self.state
         if (plant.hand is None and not plant.lag and s.v[0] == 0.0 and s.v[1] == 0.0
                 and trip_at > wall and wall - s.t_s <= late_after and max_steps is None):
             # at rest with nothing pushing (see Plant.rest_step) and a constant amplifier

@@ -29,8 +29,13 @@ def brake_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, flo
 
 def encoder_counts(plant: Plant, state: PlantState) -> tuple[int, int, int, int]:
     """Absolute counts (unbounded ints; the register map wraps them to int32)."""
-    cpr = plant.design.limits.encoder_counts_per_rev
-    b0, b1, b2, b3 = brake_angles_rad(plant, state)
+    return counts_of(plant.design.limits.encoder_counts_per_rev,
+                     *brake_angles_rad(plant, state))
+
+
+def counts_of(cpr: int, b0: float, b1: float, b2: float, b3: float
+              ) -> tuple[int, int, int, int]:
+    """The counts of brake-shaft angles ``b0..b3`` [rad] at ``cpr`` counts per revolution."""
     return (round(b0 * cpr / TWO_PI), round(b1 * cpr / TWO_PI), round(b2 * cpr / TWO_PI),
             round(b3 * cpr / TWO_PI))
 
@@ -46,9 +51,15 @@ def encoder_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, f
 def force_reading(
     plant: Plant, state: PlantState, rng: random.Random | None
 ) -> tuple[float, float]:
-    cfg = plant.config
-    fx = state.hand_force_n[0] + cfg.force_bias_n[0]
-    fy = state.hand_force_n[1] + cfg.force_bias_n[1]
+    return force_of(plant.config, state.hand_force_n[0], state.hand_force_n[1], rng)
+
+
+def force_of(cfg, hand_fx_n: float, hand_fy_n: float, rng: random.Random | None
+             ) -> tuple[float, float]:
+    """The force sensor's reading of the hand's force on the handle (``cfg``: the plant's
+    :class:`~brakebench.emulator.plant.PlantConfig`)."""
+    fx = hand_fx_n + cfg.force_bias_n[0]
+    fy = hand_fy_n + cfg.force_bias_n[1]
     if cfg.fidelity.sensor_noise and rng is not None and cfg.force_noise_n > 0:
         fx += rng.gauss(0.0, cfg.force_noise_n)
         fy += rng.gauss(0.0, cfg.force_noise_n)

@@ -107,8 +107,10 @@ def test_one_step_agrees_with_the_python_step(design, lag, hand, x, y, v, cur, d
     cmd = PlantCommand(cur)
     a, b = py.step(s0, cmd, dt), cc.step(s0, cmd, dt)
     _close(a, b)
-    # and a second step from each one's own result (the compiled side's cached state)
-    _close(py.step(a, cmd, dt), cc.step(b, cmd, dt))
+    # and a second step from each one's own result (the compiled side's cached state): two
+    # starts that differ by rounding, so a trajectory's tolerance (a 5 ms step near a stop
+    # amplified a 1e-12 difference to 5e-9)
+    _close(py.step(a, cmd, dt), cc.step(b, cmd, dt), TRAJ_REL)
 
 
 @pytest.mark.parametrize("design", sorted(DESIGNS))

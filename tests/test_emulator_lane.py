@@ -1,0 +1,202 @@
+"""The realtime emulator's request path in fewer calls: the compiled catch-up
+(``Plant.catch_up``, ``jitplant.catch_up``) against the Python catch-up loop it replaces, and the
+cycle's FC23 lane (``EmulatedRig.fc23_cycle``) against ``handle_pdu``.
+
+Both must be the same computation, not an approximation: replies byte for byte, states field
+for field, counters and faults equal.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from pathlib import Path
+
+import numpy as np
+import pytest
+from brakebench.control.experiment import parse_hand
+from brakebench.device.modbus import ModbusDevice
+from brakebench.device.protocol import BrakeCommand
+from brakebench.device.registers import FaultBits
+from brakebench.emulator import jitplant
+from brakebench.emulator.modbus_tcp import Arbiter, ModbusServerProtocol, handle_pdu
+from brakebench.emulator.server import build_rig
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+pytestmark = pytest.mark.skipif(not jitplant.available(), reason="numba is not installed")
+
+ROOT = Path(__file__).resolve().parents[1]
+WALL_DOC = json.loads((ROOT / "examples" / "wall_following.json").read_text())
+CIRCLE_DOC = {"hand": {
+    "start_m": [0.28, 0.12], "stiffness_n_per_m": 300.0, "damping_ns_per_m": 5.0,
+    "segments": [{"kind": "hold", "duration_s": 0.01},
+                 {"kind": "circle", "center_m": [0.26, 0.1], "radius_m": 0.03,
+                  "speed_m_per_s": 0.2, "turns": 1.5, "press_n": [1.0, -2.0]},
+                 {"kind": "line", "to_m": [0.3, 0.05], "speed_m_per_s": 0.1}]},
+    "fidelity": {"level": "rigid"}}
+SCENES = {"wall_following": WALL_DOC, "circle": CIRCLE_DOC}
+
+
+def _pair(doc: dict, **kw):
+    """Two realtime rigs with the compiled plant: the compiled catch-up, and the Python loop."""
+    fast = build_rig(script=doc, mode="realtime", now_s=0.0, plant_engine="compiled", **kw)
+    ref = build_rig(script=doc, mode="realtime", now_s=0.0, plant_engine="compiled", **kw)
+    assert fast.plant.can_catch_up
+    ref.plant.can_catch_up = False
+    return fast, ref
+
+
+def _same(a, b) -> None:
+    assert a.state == b.state
+    assert (a.sample_counter, a.late_steps, a.plant_steps) == (
+        b.sample_counter, b.late_steps, b.plant_steps)
+    assert a.amp._faults == b.amp._faults
+
+
+#: a request schedule: (gap before it [ms], currents [A], new heartbeat?, fault reset?)
+REQUEST = st.tuples(
+    st.sampled_from([0.25, 0.7, 1.0, 1.0, 1.0, 1.3, 2.0, 12.0, 49.0, 51.0, 80.0, 240.0]),
+    st.tuples(*[st.sampled_from([0.0, 0.05, 0.3, 1.0])] * 4),
+    st.booleans(), st.booleans())
+
+
+@settings(max_examples=40, deadline=None)
+@given(scene=st.sampled_from(sorted(SCENES)), schedule=st.lists(REQUEST, min_size=1,
+                                                                 max_size=60))
+def test_the_compiled_catch_up_is_the_python_loop(scene, schedule) -> None:
+    """Every request: the same states, sensor values, counters and faults, whatever the gaps
+    (fine steps, a backlog past the late threshold caught up in coarse steps, watchdog trips
+    inside a catch-up) and the commands (brakes on and off, a heartbeat that stops, resets)."""
+    fast, ref = _pair(SCENES[scene])
+    t, hb = 0.01, 0
+    for rig in (fast, ref):
+        rig.on_request(t)  # the plant's time starts here
+    for gap_ms, cur, beat, reset in schedule:
+        t += gap_ms * 1e-3
+        hb += beat
+        for rig in (fast, ref):
+            rig.on_request(t)
+            rig.amp.command(1 | (2 if reset else 0), hb & 0xFFFF, cur, t)
+            rig.amp.tick(t)
+        assert fast._input_values() == ref._input_values()
+        _same(fast, ref)
+    assert fast.plant_steps > 0
+
+
+def test_a_catch_up_that_trips_the_watchdog_releases_the_brakes_at_its_step() -> None:
+    """One request, then 120 ms of silence: the trip falls inside the catch-up, which goes on
+    with the brakes released from the step after it, and the backlog past 50 ms runs in coarse
+    steps counted late."""
+    fast, ref = _pair(CIRCLE_DOC)
+    for rig in (fast, ref):
+        rig.on_request(0.0)
+        rig.amp.command(1, 1, (1.0, 1.0, 1.0, 1.0), 0.0)
+        rig.on_request(0.12)
+        assert rig.amp.faults & FaultBits.WATCHDOG
+        assert rig.state.torque_nm == (0.0,) * 4
+        assert rig.late_steps > 0
+    _same(fast, ref)
+    assert fast._input_values() == ref._input_values()
+
+
+def test_a_failed_compiled_step_leaves_the_arrays_as_they_were() -> None:
+    """A non-finite current: the compiled catch-up says so and restores its state and output,
+    and the rig's Python loop takes over (the compiled engine's own fallback)."""
+    fast, ref = _pair(CIRCLE_DOC)
+    plant = fast.plant
+    fast.on_request(0.0)
+    fast.on_request(0.002)
+    _, _, S, _, out, _ = plant._jit
+    s0, o0 = S.copy(), out.copy()
+    res = plant.catch_up((math.nan, 0.0, 0.0, 0.0), 0.003, math.inf, 0.05, 2.5e-4, 1e-3)
+    assert res[3] == 1.0 and res[0] == 0.0
+    assert np.array_equal(S, s0) and np.array_equal(out, o0)
+    ref.on_request(0.0)
+    ref.on_request(0.002)
+    _same(fast, ref)
+
+
+def _frames(n: int, gaps_ms) -> list[tuple[float, bytes]]:
+    """The bench's own FC23 frames (the link's exact bytes), one per request time."""
+    from brakebench.device.fc23 import Fc23Link
+
+    dev = ModbusDevice("127.0.0.1", 1)
+    ((unit, (start, words)),) = dev._command_words(BrakeCommand((0.0,) * 4, 1, True)).items()
+    sp = dev._in_spans[0]
+    link = Fc23Link("x", 1, unit, sp.address, sp.count, start, len(words), 0.01)
+    out, t = [], 0.01
+    for i in range(n):
+        t += gaps_ms[i % len(gaps_ms)] * 1e-3
+        cur = (0.3 if (i // 40) % 2 else 0.0, 0.2, 0.0, 0.05)
+        ((_, (_, w)),) = dev._command_words(BrakeCommand(cur, (i + 1) & 0xFFFF, True)).items()
+        out.append((t, link.request_frame(i & 0xFFFF, w)))
+    return out
+
+
+class _Transport:
+    def __init__(self):
+        self.out: list[bytes] = []
+
+    def write(self, b: bytes) -> None:
+        self.out.append(b)
+
+    def is_closing(self) -> bool:
+        return False
+
+    def set_write_buffer_limits(self, high: int) -> None:
+        pass
+
+    def get_extra_info(self, key: str):
+        return None
+
+    def pause_reading(self) -> None:
+        pass
+
+    def resume_reading(self) -> None:
+        pass
+
+
+def _mbap_split(frame: bytes) -> tuple[int, int, bytes]:
+    tid, _, length, unit = struct.unpack_from(">HHHB", frame, 0)
+    return tid, unit, bytes(frame[7 : 6 + length])
+
+
+@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
+def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str) -> None:
+    """The server's connection takes the lane for the bench's FC23 and gives the replies that
+    ``handle_pdu`` gives, byte for byte; an FC3 read of the image afterwards too. While an
+    injection is active the lane is not taken and the replies still agree."""
+    doc = WALL_DOC
+    lane = build_rig(script=doc, mode=mode, now_s=0.0)
+    ref = build_rig(script=doc, mode=mode, now_s=0.0)
+    assert lane.fc23_lane is not None
+    served = []
+    cycle = lane.fc23_cycle
+    lane.fc23_cycle = lambda pdu, now: served.append(now) or cycle(pdu, now)
+    clock = [0.0]
+    proto = ModbusServerProtocol(lane, set(), lambda: clock[0], None, Arbiter(lane))
+    proto.connection_made(_Transport())
+    frames = _frames(400, [1.0, 1.0, 0.4, 1.6, 1.0, 30.0, 1.0, 1.0])
+    inp = lane.fc23_lane
+    fc3 = struct.pack(">BHH", 3, *struct.unpack_from(">HH", inp[1], 0))
+    for i, (t, frame) in enumerate(frames):
+        if i == 200:
+            for rig in (lane, ref):
+                rig.inject(freeze_sample=True, force_x_nonfinite="nan")
+        if i == 260:
+            for rig in (lane, ref):
+                rig.inject(freeze_sample=False, force_x_nonfinite=False)
+        clock[0] = t
+        proto.data_received(frame)
+        tid, unit, pdu = _mbap_split(frame)
+        expect = handle_pdu(ref, unit, pdu, t)
+        got_tid, got_unit, got = _mbap_split(proto.transport.out[-1])
+        assert (got_tid, got_unit) == (tid, unit)
+        assert got == expect, f"request {i}"
+        if i % 50 == 49:  # the image holds what the lane handed out
+            assert handle_pdu(lane, unit, fc3, t) == handle_pdu(ref, unit, fc3, t)
+    assert 0 < len(served) < len(frames)  # taken, and not while injecting
+    assert lane.state == ref.state
+    assert (lane.sample_counter, lane.plant_steps) == (ref.sample_counter, ref.plant_steps)
