@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from brakebench.control.experiment import parse_hand
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.protocol import BrakeCommand
 from brakebench.device.registers import FaultBits
