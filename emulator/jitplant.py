@@ -512,6 +512,17 @@ def advance(P, S, inp, out, n, pc):
     return n
 
 
+def entry_point(fn, args):
+    """What to call for the compiled function ``fn`` on ``args``: its overload's own entry
+    point where one matches their types exactly, else ``fn`` (numba's dispatcher).
+
+    The dispatcher looks the overload up from the argument types on every call (~0.2 µs an
+    argument); the emulator's arrays keep their types, so it is looked up once. The entry point
+    checks nothing about an array's type, hence the exact match."""
+    ov = fn.overloads.get(tuple(numba.typeof(a) for a in args))
+    return ov.entry_point if ov is not None else fn
+
+
 #: ``res`` of :func:`catch_up`: steps run, of them late, stopped at the watchdog trip,
 #: failed; then :data:`N_SENSE` sensor values (:func:`sense`)
 N_RES = 4

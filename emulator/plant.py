@@ -143,6 +143,8 @@ class Plant:
                          np.empty(jitplant.N_STATE), np.zeros(jitplant.N_INPUT),
                          np.zeros(jitplant.N_OUT), pc)
             self._catch_up = jitplant.catch_up
+            self._catch_up_entry = None
+            self._entry_point = jitplant.entry_point
             self._save = np.empty(jitplant.N_SAVE)
             self._res = np.zeros(jitplant.N_RES + jitplant.N_SENSE)
         self._jit_last: PlantState | None = None
@@ -303,8 +305,14 @@ class Plant:
         inp[3] = c2
         inp[4] = c3
         res = self._res
-        self._catch_up(P, S, inp, out, pc, wall_s, trip_at_s, late_after_s, dt, coarse_s,
-                       self._save, res)
+        if self._catch_up_entry is not None:
+            self._catch_up_entry(P, S, inp, out, pc, wall_s, trip_at_s, late_after_s, dt,
+                                 coarse_s, self._save, res)
+        else:  # the dispatcher once, then the compiled overload's own entry point
+            args = (P, S, inp, out, pc, wall_s, trip_at_s, late_after_s, dt, coarse_s,
+                    self._save, res)
+            self._catch_up(*args)
+            self._catch_up_entry = self._entry_point(self._catch_up, args)
         if res[0] != 0.0:
             self._jit_last = None  # the arrays hold a newer state than any returned
         return res
