@@ -65,7 +65,7 @@ class SpanCodec:
     """
 
     __slots__ = ("span", "block", "names", "signals", "_codecs", "_words", "_values", "_perm",
-                 "_enc", "_scaled", "_post", "_fast_encode")
+                 "_enc", "_scaled", "_post", "_fast_encode", "_fast_bytes")
 
     def __init__(self, regmap: RegisterMap, span: Span, block: str):
         end = span.address + span.count
@@ -94,8 +94,9 @@ class SpanCodec:
                              if s.dtype is not DType.FLOAT32 and s.scale != 1.0)
         self._post = self.pick_function(range(len(sig))) if self._scaled else None
         self._fast_encode = self._encode_function()
+        self._fast_bytes = self._encode_function(to_bytes=True) if self._perm is None else None
 
-    def _encode_function(self):
+    def _encode_function(self, to_bytes: bool = False):
         """The compiled half of :meth:`encode`: one generated function (values -> words) with
         the loop over the signals unrolled, each signal's dtype and scale fixed in its source;
         ``_Slow`` (or the error of ``round``/``struct``) for a value it does not take as is,
@@ -113,7 +114,8 @@ class SpanCodec:
         names = ", ".join(f"v{i}" for i in range(len(terms)))
         src = (f"def encode(values):\n"
                f"    {names}{',' if len(terms) == 1 else ''} = values\n"
-               f"    return _unpack(_pack({', '.join(terms)}))\n")
+               f"    return {'' if to_bytes else '_unpack('}_pack({', '.join(terms)})"
+               f"{'' if to_bytes else ')'}\n")
         env = {"_FI": (float, int), "_IB": (int, bool), "_FIB": (float, int, bool),
                "_M": _FLOAT_MAX, "_slow": _raise_slow, "round": round, "float": float,
                "_pack": self._values.pack, "_unpack": self._words.unpack,
@@ -145,6 +147,25 @@ class SpanCodec:
         """The span's words -> values in ``names`` order (ints stay int when scale is 1)."""
         raw = self.decode_raw(words)
         return raw if self._post is None else self._post(raw)
+
+    def decode_bytes(self, buf, offset: int = 0) -> tuple:
+        """:meth:`decode` of the span's words as they stand in ``buf`` from ``offset``
+        (big-endian, as in a Modbus PDU), without making the words."""
+        if self._perm is not None:
+            return self.decode(self._words.unpack_from(buf, offset))
+        raw = self._values.unpack_from(buf, offset)
+        return raw if self._post is None else self._post(raw)
+
+    def encode_bytes(self, values: Sequence[float | int]) -> bytes:
+        """:meth:`encode` as the words' big-endian bytes (as in a Modbus PDU), without making
+        the words where the generated path takes the values."""
+        fast = self._fast_bytes
+        if fast is not None and len(values) == len(self._enc):
+            try:
+                return fast(values)
+            except (_Slow, ValueError, OverflowError, struct.error):
+                pass
+        return self._words.pack(*self.encode(values))
 
     def encode(self, values: Sequence[float | int]) -> list[int]:
         """Values in ``names`` order -> the span's words. Raises RegisterMapError.

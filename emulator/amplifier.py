@@ -10,15 +10,17 @@ fault latched, or ENABLE clear, every coil current is zero.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from brakebench.device.registers import CommandBits, FaultBits, StatusBits
 
 ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
-class CommandResult:
+class CommandResult(NamedTuple):
+    """A NamedTuple rather than a frozen dataclass: one is made per command, and the frozen
+    dataclass took 1.4-2.2 µs to build against 0.9-1.0 µs (lambda included)."""
+
     valid: bool  # heartbeat changed: feeds the watchdog, steps a lockstep plant
     reset_done: bool
 
@@ -73,7 +75,7 @@ class Amplifier:
             # A real amplifier trips on an over-current demand; releasing is the safe side.
             self._faults |= _F_OVER
         self.tick(now_s)
-        return CommandResult(valid=valid, reset_done=rising_reset)
+        return CommandResult(valid, rising_reset)
 
     def watchdog_due_s(self) -> float:
         """The time at which the watchdog trips if no valid command arrives first (inf when

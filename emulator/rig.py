@@ -265,6 +265,12 @@ class EmulatedRig:
                                   10 + 2 * cn)
                 self._lane_words = struct.Struct(f">{cn}H")
                 self._lane_reply = struct.Struct(f">BB{end - start}H")
+                self._lane_head = bytes((23, 2 * (end - start)))
+                cmd_sp = self.regmap.command_spans()[0]
+                (in_sp,) = (sp for sp in self.regmap.input_spans()
+                            if (sp.unit_id, sp.address, sp.address + sp.count) == (iu, start, end))
+                self._lane_decode = self.regmap.span_codec(cmd_sp, "command").decode_bytes
+                self._lane_encode = self.regmap.span_codec(in_sp, "input").encode_bytes
         self._write_values(
             {
                 "map_version": R.MAP_VERSION,
@@ -401,13 +407,12 @@ class EmulatedRig:
         read) and its reply, in fewer calls. The image gets the inputs when a register read
         needs them (``_pending``)."""
         self.on_request(now_s)
-        (unit, address, n), decode, i_cmd, i_hb, pick = self._cmd_fast
-        words = self._lane_words.unpack_from(pdu, 10)
-        self.image[unit][address : address + n] = words
-        v = decode(words)
+        (unit, address, n), _, i_cmd, i_hb, pick = self._cmd_fast
+        self.image[unit][address : address + n] = self._lane_words.unpack_from(pdu, 10)
+        v = self._lane_decode(pdu, 10)
         if self.amp.command(v[i_cmd], v[i_hb], pick(v), now_s).valid and self.lockstep:
             self._step_period()
-        iu, start, end, encode, pk = self._packer.spans[0]
+        iu, start, end, _, pk = self._packer.spans[0]
         if self.injecting:  # one started during the period: read as handle_pdu does
             self._dirty = True
             return self._lane_reply.pack(23, 2 * (end - start),
@@ -415,7 +420,7 @@ class EmulatedRig:
         self.amp.tick(now_s)
         vals = self._pending = self._input_values()
         self._dirty = False
-        return self._lane_reply.pack(23, 2 * (end - start), *encode(pk(vals)))
+        return self._lane_head + self._lane_encode(pk(vals))
 
     # -- Modbus-facing API -------------------------------------------------------------------
     def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:

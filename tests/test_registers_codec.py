@@ -119,6 +119,22 @@ def test_span_encode_is_the_per_signal_encode(regmap, span, block, data) -> None
     assert _outcome(lambda: codec.encode(values)) == _outcome(ref)
 
 
+@pytest.mark.parametrize("regmap,span,block", SPANS,
+                         ids=lambda x: getattr(x, "name", None) or str(x))
+@settings(max_examples=40)
+@given(data=st.data())
+def test_span_bytes_are_the_words_bytes(regmap, span, block, data) -> None:
+    """decode_bytes / encode_bytes (the emulator's FC23 lane) are decode / encode of the
+    words those bytes hold, errors included."""
+    codec = regmap.span_codec(span, block)
+    words = data.draw(words_for(span.count))
+    buf = b"\x17\x32" + struct.pack(f">{span.count}H", *words)
+    assert same(list(codec.decode_bytes(buf, 2)), list(codec.decode(words)))
+    values = [data.draw(value_for(s)) for s in codec.signals]
+    assert _outcome(lambda: codec.encode_bytes(values)) == _outcome(
+        lambda: struct.pack(f">{span.count}H", *codec.encode(values)))
+
+
 def test_span_codec_word_order_gaps_and_lengths() -> None:
     (sp, sp6) = EXOTIC.spans("input")
     codec = EXOTIC.span_codec(sp, "input")
