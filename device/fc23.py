@@ -57,6 +57,8 @@ class Fc23Link:
         n = write_count
         # MBAP (tid, protocol 0, length, unit) + FC23 header + the words
         self._req = struct.Struct(f">HHHBBHHHHB{n}H")
+        self._req_head = struct.Struct(">HHHBBHHHHB")  # _req without the words
+        self._wbody = struct.Struct(f">{n}H")
         self._req_len = 1 + 10 + 2 * n  # unit + PDU
         self._head = (read_address, read_count, write_address, n, 2 * n)
         self._reply_len = 7 + 2 + 2 * read_count  # MBAP + fc, byte count + words
@@ -98,6 +100,14 @@ class Fc23Link:
 
     def transact(self, words) -> tuple[int, ...]:
         """Send one FC23 with ``words``; the registers read. Raises DeviceError subclasses."""
+        if not self.connected:
+            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
+        return self._words.unpack_from(self.transact_bytes(self._wbody.pack(*words)), 9)
+
+    def transact_bytes(self, body: bytes) -> bytearray:
+        """:meth:`transact` with the words as their big-endian bytes (``body``: ``write_count``
+        words); returns the reply's buffer, the registers read from offset 9 (overwritten by
+        the next transaction)."""
         s = self._sock
         where = f"unit {self.unit} @{self.read_address}"
         if s is None:
@@ -105,7 +115,8 @@ class Fc23Link:
         self._tid = tid = (self._tid + 1) & 0xFFFF
         try:
             t_sent = self._clock()
-            s.sendall(self._req.pack(tid, 0, self._req_len, self.unit, 23, *self._head, *words))
+            s.sendall(self._req_head.pack(tid, 0, self._req_len, self.unit, 23, *self._head)
+                      + body)
             try:
                 got = self._recv_at_least(s, 9)
             except TimeoutError:
@@ -135,7 +146,7 @@ class Fc23Link:
         except OSError as exc:
             self.close()
             raise DeviceDisconnected(f"{where}: connection lost ({exc})") from None
-        return self._words.unpack_from(self._buf, 9)
+        return self._buf
 
     def _recv_in_grace(self, s: socket.socket) -> int:
         s.settimeout(GRACE_S)

@@ -142,6 +142,9 @@ class ModbusDevice:
         self._cmd_pick = lay[0][3] if self._cmd_codec is not None else None
         dec = self.regmap.input_decoder()
         self._in_dec = dec if dec is not None and dec.single is not None else None
+        #: the cycle's FC23 as bytes both ways (exchange): one span each, canonical inputs
+        self._bytes_path = (self._cmd_codec is not None and self._in_dec is not None
+                            and self.regmap._in_exact)
         self._reset_unwrap()
         #: called when a reply times out; its text is added to the DeviceTimeout message (the
         #: bench process says what its emulator was doing)
@@ -265,20 +268,23 @@ class ModbusDevice:
             self._client = self._open(self.timeout_s, self.profile.io_wait)  # single requests
         return self._client
 
+    def _command_vector(self, cmd: BrakeCommand) -> tuple:
+        """The command block's values of ``cmd`` (clamped, in the codec's order)."""
+        m = self.profile.current_max_a
+        c0, c1, c2, c3 = cmd.current_a
+        # the same clamp as _command_words' generic path, unrolled
+        return self._cmd_pick(((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
+                               int(cmd.heartbeat) & 0xFFFF,
+                               min(max(float(c0), 0.0), m[0]), min(max(float(c1), 0.0), m[1]),
+                               min(max(float(c2), 0.0), m[2]), min(max(float(c3), 0.0), m[3])))
+
     def _command_words(self, cmd: BrakeCommand):
         p = self.profile
         cur = cmd.current_a
         codec = self._cmd_codec
         if codec is not None and len(cur) == 4:
-            m = p.current_max_a
-            c0, c1, c2, c3 = cur
-            # the same clamp as below, unrolled: min(max(float(c), 0.0), limit)
-            vec = ((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
-                   int(cmd.heartbeat) & 0xFFFF,
-                   min(max(float(c0), 0.0), m[0]), min(max(float(c1), 0.0), m[1]),
-                   min(max(float(c2), 0.0), m[2]), min(max(float(c3), 0.0), m[3]))
             sp = codec.span
-            return {sp.unit_id: (sp.address, codec.encode(self._cmd_pick(vec)))}
+            return {sp.unit_id: (sp.address, codec.encode(self._command_vector(cmd)))}
         cur = tuple(min(max(float(c), 0.0), p.current_max_a[i]) for i, c in enumerate(cur))
         return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
                                     fault_reset=cmd.fault_reset), self.regmap)
@@ -302,12 +308,17 @@ class ModbusDevice:
         if not self.fc23:
             self.write(cmd)
             return self.read()
-        ((unit, (start, words)),) = self._command_words(cmd).items()
-        sp = self._in_spans[0]
         link = self._link
         if link is not None:
+            # the cycle's path: the command encoded to bytes, the reply decoded from them
+            fast = self._bytes_path and len(cmd.current_a) == 4
             try:
-                regs = link.transact(words)
+                if fast:
+                    buf = link.transact_bytes(self._cmd_codec.encode_bytes(
+                        self._command_vector(cmd)))
+                else:
+                    ((unit, (start, words)),) = self._command_words(cmd).items()
+                    regs = link.transact(words)
             except DeviceTimeout as exc:
                 self.close()
                 if self.describe_peer is not None:
@@ -317,9 +328,18 @@ class ModbusDevice:
                 if not link.connected:
                     self.close()
                 raise
+            if fast:
+                try:
+                    v = self._in_dec.decode_single_bytes(buf, 9)
+                except RegisterMapError as exc:
+                    raise DeviceError(f"cannot decode the input image: {exc}") from None
+                return self._frame_from(v[0], v[1], v[2], v[3], v[4], (v[5], v[6], v[7], v[8]),
+                                        (v[9], v[10]), (v[11], v[12], v[13], v[14]))
             if self._in_dec is not None:
                 return self._frame_words(regs)
-            return self._frame({unit: (sp.address, regs)})
+            return self._frame({unit: (self._in_spans[0].address, regs)})
+        ((unit, (start, words)),) = self._command_words(cmd).items()
+        sp = self._in_spans[0]
         c = self._client_or_raise()
         rr = self._call(c.readwrite_registers, unit, sp.address, read_address=sp.address,
                         read_count=sp.count, write_address=start, values=words, device_id=unit)

@@ -148,6 +148,12 @@ class SpanCodec:
         raw = self.decode_raw(words)
         return raw if self._post is None else self._post(raw)
 
+    def decode_raw_bytes(self, buf, offset: int = 0) -> tuple:
+        """:meth:`decode_raw` of the span's words as they stand in ``buf`` from ``offset``."""
+        if self._perm is not None:
+            return self.decode_raw(self._words.unpack_from(buf, offset))
+        return self._values.unpack_from(buf, offset)
+
     def decode_bytes(self, buf, offset: int = 0) -> tuple:
         """:meth:`decode` of the span's words as they stand in ``buf`` from ``offset``
         (big-endian, as in a Modbus PDU), without making the words."""
@@ -266,6 +272,11 @@ class InputDecoder:
     def decode_single(self, words: Sequence[int]) -> tuple:
         """One-span maps: the span's words -> the ``IN_CANON`` vector, in one pass."""
         return self._single_fn(self.single.decode_raw(words))
+
+    def decode_single_bytes(self, buf, offset: int = 0) -> tuple:
+        """:meth:`decode_single` of the span's words as they stand in ``buf`` from
+        ``offset`` (big-endian, as in a Modbus reply)."""
+        return self._single_fn(self.single.decode_raw_bytes(buf, offset))
 
 
 _STATUS_CACHE: dict[int, StatusBits] = {}

@@ -82,18 +82,18 @@ class PduLink(Fc23Link):
     def close(self) -> None:
         self._open = False
 
-    def transact(self, words) -> tuple[int, ...]:
+    def transact_bytes(self, body: bytes) -> bytearray:
         where = f"unit {self.unit} @{self.read_address}"
         if not self._open:
             raise DeviceDisconnected(f"{where}: not connected")
         self._tid = tid = (self._tid + 1) & 0xFFFF
-        frame = self.request_frame(tid, words)
+        frame = self._req_head.pack(tid, 0, self._req_len, self.unit, 23, *self._head) + body
         resp = handle_pdu(self.rig, self.unit, frame[7:], self.clock())
         if resp[0] == 23 | 0x80:
             raise DeviceException(f"{where}: Modbus exception {resp[1]}")
         if resp[0] != 23 or resp[1] != 2 * self._read_count or len(resp) != 2 + resp[1]:
             raise DeviceError(f"{where}: unexpected reply (function {resp[0]})")
-        return self._words.unpack_from(resp, 2)
+        return bytearray(7) + resp  # the registers from offset 9, as in a TCP reply
 
 
 def _pdu(rig: EmulatedRig, clock, unit: int, pdu: bytes, where: str) -> bytes:

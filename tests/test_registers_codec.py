@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import struct
+from functools import partial
 
 import numpy as np
 import pytest
@@ -206,6 +207,51 @@ def test_device_frame_words_is_the_generic_frame(spec, frames) -> None:
             assert same(getattr(a, f), getattr(b, f)), f
     with pytest.raises(DeviceError, match="cannot decode"):
         fast._frame_words(words[:-1])
+
+
+class _Link:
+    """The compiled link's two entry points, recording what they are given."""
+
+    connected = True
+
+    def __init__(self, reply_words):
+        self.reply, self.sent = reply_words, []
+
+    def transact(self, words):
+        self.sent.append(struct.pack(f">{len(words)}H", *words))
+        return tuple(self.reply)
+
+    def transact_bytes(self, body: bytes) -> bytearray:
+        self.sent.append(bytes(body))
+        return bytearray(9) + struct.pack(f">{len(self.reply)}H", *self.reply)
+
+
+@pytest.mark.parametrize("spec", [None, {"encoder_sign": [1, -1, 1, -1],
+                                         "current_max_a": [1, 2, 0.5, 65],
+                                         "force_scale": [2.0, -1.0]}])
+@settings(max_examples=25)
+@given(steps=st.lists(st.tuples(
+    st.data(), st.booleans(), st.booleans(), st.integers(0, 70000),
+    st.lists(st.one_of(st.floats(-5, 5), st.floats(), st.integers(-3, 10)), min_size=4,
+             max_size=4)), min_size=1, max_size=5))
+def test_device_exchange_in_bytes_is_the_words_exchange(spec, steps) -> None:
+    """The cycle's exchange with the command encoded to bytes and the reply decoded from them
+    sends the same bytes and gives the same frames as the words path, errors included."""
+    prof = load_profile(spec, DESIGN.limits)
+    fast, ref = (ModbusDevice("127.0.0.1", 1, prof) for _ in range(2))
+    assert fast._bytes_path
+    ref._bytes_path = False
+    (sp,) = fast.regmap.input_spans()
+    for data, enable, reset, hb, cur in steps:
+        reply = data.draw(words_for(sp.count))
+        fast._link, ref._link = _Link(reply), _Link(reply)
+        cmd = BrakeCommand(tuple(cur), hb, enable, reset)
+        a, b = _outcome(partial(fast.exchange, cmd)), _outcome(partial(ref.exchange, cmd))
+        assert a[0] == b[0]
+        assert fast._link.sent == ref._link.sent
+        if a[0] == "ok":
+            for f in a[1].__slots__:
+                assert same(getattr(a[1], f), getattr(b[1], f)), f
 
 
 @given(enable=st.booleans(), reset=st.booleans(), hb=st.integers(0, 70000),
