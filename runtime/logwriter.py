@@ -19,6 +19,7 @@ from __future__ import annotations
 import errno
 import json
 import os
+import struct
 import threading
 import time
 from collections import deque
@@ -91,6 +92,10 @@ class LogWriter:
         d = self.root / experiment_id
         cols = list(meta["columns"])
         self._ncols = len(cols)
+        # one C call stores a row's floats in the chunk (numpy's item-by-item assignment cost
+        # 4.4-5.4 µs a row warm, this 2.5-3.6); the same float64 bits
+        self._pack_row = struct.Struct(f"={self._ncols}d").pack_into
+        self._row_bytes = 8 * self._ncols
         with self._lock:
             self._chunk = np.empty((CHUNK_ROWS, self._ncols))
             self._n = 0
@@ -105,7 +110,10 @@ class LogWriter:
             c = self._chunk
             if c is None:
                 return
-            c[self._n] = values
+            try:
+                self._pack_row(c, self._n * self._row_bytes, *values)
+            except (struct.error, TypeError, OverflowError):  # numpy says what is wrong
+                c[self._n] = values
             self._n += 1
             if self._n == CHUNK_ROWS:
                 self._jobs.append(("chunk", c))
