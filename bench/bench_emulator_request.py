@@ -35,29 +35,6 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-class _Transport:
-    def __init__(self):
-        self.out: list[bytes] = []
-
-    def write(self, b: bytes) -> None:
-        self.out.append(b)
-
-    def is_closing(self) -> bool:
-        return False
-
-    def set_write_buffer_limits(self, high: int) -> None:
-        pass
-
-    def get_extra_info(self, key: str):
-        return None
-
-    def pause_reading(self) -> None:
-        pass
-
-    def resume_reading(self) -> None:
-        pass
-
-
 def _requests(n: int) -> list[bytes]:
     from brakebench.device.fc23 import Fc23Link
     from brakebench.device.modbus import ModbusDevice
@@ -76,7 +53,7 @@ def _requests(n: int) -> list[bytes]:
 
 
 def _run(path: str, reqs: list[bytes], warmup: int, sleep_s: float) -> tuple[np.ndarray, str]:
-    from brakebench.emulator.modbus_tcp import Arbiter, ModbusServerProtocol
+    from brakebench.emulator.modbus_tcp import Arbiter, ListTransport, ModbusServerProtocol
     from brakebench.emulator.server import build_rig
 
     doc = json.loads((ROOT / "examples" / "wall_following.json").read_text())
@@ -89,7 +66,7 @@ def _run(path: str, reqs: list[bytes], warmup: int, sleep_s: float) -> tuple[np.
         rig.plant.can_catch_up = False
     clock = [t0]
     proto = ModbusServerProtocol(rig, set(), lambda: clock[0], None, Arbiter(rig))
-    proto.connection_made(_Transport())
+    proto.connection_made(ListTransport())
     cpu = np.empty(len(reqs) - warmup)
     tt, sleep = time.thread_time, time.sleep
     for i, frame in enumerate(reqs):

@@ -342,3 +342,33 @@ class ModbusServerProtocol(asyncio.Protocol):
             if self.transport is not None and not self.transport.is_closing():
                 self.transport.write(frame)
         self._schedule_flush()
+
+
+class ListTransport:
+    """An asyncio transport that keeps what is written to it, in ``out``: drives a
+    :class:`ModbusServerProtocol` in-process, without a socket or an event loop
+    (``bench/bench_emulator_request.py``, the tests)."""
+
+    def __init__(self):
+        self.out: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.out.append(data)
+
+    def is_closing(self) -> bool:
+        return False
+
+    def close(self) -> None:
+        pass
+
+    def set_write_buffer_limits(self, high: int | None = None, low: int | None = None) -> None:
+        pass
+
+    def get_extra_info(self, name: str, default=None):
+        return default
+
+    def pause_reading(self) -> None:
+        pass
+
+    def resume_reading(self) -> None:
+        pass

@@ -19,7 +19,12 @@ from brakebench.device.modbus import ModbusDevice
 from brakebench.device.protocol import BrakeCommand
 from brakebench.device.registers import FaultBits
 from brakebench.emulator import jitplant
-from brakebench.emulator.modbus_tcp import Arbiter, ModbusServerProtocol, handle_pdu
+from brakebench.emulator.modbus_tcp import (
+    Arbiter,
+    ListTransport,
+    ModbusServerProtocol,
+    handle_pdu,
+)
 from brakebench.emulator.server import build_rig
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -134,29 +139,6 @@ def _frames(n: int, gaps_ms) -> list[tuple[float, bytes]]:
     return out
 
 
-class _Transport:
-    def __init__(self):
-        self.out: list[bytes] = []
-
-    def write(self, b: bytes) -> None:
-        self.out.append(b)
-
-    def is_closing(self) -> bool:
-        return False
-
-    def set_write_buffer_limits(self, high: int) -> None:
-        pass
-
-    def get_extra_info(self, key: str):
-        return None
-
-    def pause_reading(self) -> None:
-        pass
-
-    def resume_reading(self) -> None:
-        pass
-
-
 def _mbap_split(frame: bytes) -> tuple[int, int, bytes]:
     tid, _, length, unit = struct.unpack_from(">HHHB", frame, 0)
     return tid, unit, bytes(frame[7 : 6 + length])
@@ -176,7 +158,7 @@ def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str) -> None:
     lane.fc23_cycle = lambda pdu, now: served.append(now) or cycle(pdu, now)
     clock = [0.0]
     proto = ModbusServerProtocol(lane, set(), lambda: clock[0], None, Arbiter(lane))
-    proto.connection_made(_Transport())
+    proto.connection_made(ListTransport())
     frames = _frames(400, [1.0, 1.0, 0.4, 1.6, 1.0, 30.0, 1.0, 1.0])
     inp = lane.fc23_lane
     fc3 = struct.pack(">BHH", 3, *struct.unpack_from(">HH", inp[1], 0))
