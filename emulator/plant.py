@@ -147,6 +147,7 @@ class Plant:
             self._entry_point = jitplant.entry_point
             self._save = np.empty(jitplant.N_SAVE)
             self._res = np.zeros(jitplant.N_RES + jitplant.N_SENSE)
+            self._sense = self._res[jitplant.N_RES:]  # a view: what catch_up's sense wrote
         self._jit_last: PlantState | None = None
         #: the compiled engine knows the hand's targets: :meth:`catch_up` applies
         self.can_catch_up = self._jit is not None and self._jit[5] is not None
@@ -319,8 +320,8 @@ class Plant:
 
     def sensed(self) -> list[float]:
         """What the last :meth:`catch_up` read off its final state for the sensors
-        (:func:`.jitplant.sense`)."""
-        return self._res[4:].tolist()
+        (:func:`.jitplant.sense`: brake-shaft angles, hand force, coil currents, plant time)."""
+        return self._sense.tolist()
 
     def state_from_out(self, s: PlantState) -> PlantState:
         """The state the compiled engine's arrays hold after stepping from ``s`` (whose

@@ -564,7 +564,7 @@ class EmulatedRig:
         self.state = self.plant.rest_step(self.state, cmd, dt) or self.plant.step(
             self.state, cmd, dt)
 
-    def _stale_rest(self) -> bool:
+    def _resting_without_hand(self) -> bool:
         """A plant with no hand at rest: ``advance_to``'s at-rest shortcut applies."""
         if self.plant.hand is not None or self.plant.lag:
             return False
@@ -595,7 +595,7 @@ class EmulatedRig:
             if res[2] == 0.0:
                 self._sense_ok = consistent
                 return ran, trip_at, True
-            amp.tick(t0 + res[4 + 10])  # the step's start: plant time, as the Python loop
+            amp.tick(t0 + plant.sensed()[10])  # at the step's start, as the Python loop
             trip_at = math.inf
 
     def _step_period(self) -> None:
@@ -637,7 +637,7 @@ class EmulatedRig:
         trip_at = amp.watchdog_due_s() - t0
         ran = 0
         plant = self.plant
-        if plant.can_catch_up and max_steps is None and not self._stale_rest():
+        if plant.can_catch_up and max_steps is None and not self._resting_without_hand():
             ran, trip_at, done = self._catch_up_compiled(t0, wall, trip_at, dt, late_after)
             if done:
                 self._tick_released(now_s)
