@@ -157,9 +157,7 @@ class SpanCodec:
     def decode_bytes(self, buf, offset: int = 0) -> tuple:
         """:meth:`decode` of the span's words as they stand in ``buf`` from ``offset``
         (big-endian, as in a Modbus PDU), without making the words."""
-        if self._perm is not None:
-            return self.decode(self._words.unpack_from(buf, offset))
-        raw = self._values.unpack_from(buf, offset)
+        raw = self.decode_raw_bytes(buf, offset)
         return raw if self._post is None else self._post(raw)
 
     def encode_bytes(self, values: Sequence[float | int]) -> bytes:

@@ -526,7 +526,7 @@ def entry_point(fn, args):
 #: ``res`` of :func:`catch_up`: steps run, of them late, stopped at the watchdog trip,
 #: failed; then :data:`N_SENSE` sensor values (:func:`sense`)
 N_RES = 4
-N_SENSE = 12
+N_SENSE = 11
 N_SAVE = N_STATE + N_OUT
 
 
@@ -600,7 +600,6 @@ def sense(P, S, out, sv):
         k = P[22 + i]
         sv[6 + i] = S[8 + i] / k if k > 0 else 0.0
     sv[10] = S[0]
-    sv[11] = 0.0
 
 
 if __name__ == "__main__":  # `python -m brakebench.emulator.jitplant`: fill numba's cache

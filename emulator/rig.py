@@ -306,7 +306,7 @@ class EmulatedRig:
         """The input signals of the present state (``_INPUT_NAMES`` order), as the image
         holds them before encoding (encoder counts wrapped, currents capped)."""
         if self._sense_ok:  # what the compiled catch-up read off its arrays
-            b0, b1, b2, b3, hfx, hfy, i0, i1, i2, i3, t_s, _ = self.plant.sensed()
+            b0, b1, b2, b3, hfx, hfy, i0, i1, i2, i3, t_s = self.plant.sensed()
             cpr = self.plant.design.limits.encoder_counts_per_rev
             counts = sensors.counts_of(cpr, b0, b1, b2, b3)
             fx, fy = sensors.force_of(self.plant.config, hfx, hfy, self.rng)
@@ -417,7 +417,7 @@ class EmulatedRig:
             self._dirty = True
             return self._lane_reply.pack(23, 2 * (end - start),
                                          *self.read(iu, start, end - start, now_s))
-        self.amp.tick(now_s)
+        self.amp.tick(now_s)  # as handle_pdu's read: latches a fault input set in the period
         vals = self._pending = self._input_values()
         self._dirty = False
         return self._lane_head + self._lane_encode(pk(vals))
