@@ -318,6 +318,10 @@ class Plant:
             self._jit_last = None  # the arrays hold a newer state than any returned
         return res
 
+    def sense_array(self) -> np.ndarray:
+        """The array :meth:`sensed` reads (overwritten by every :meth:`catch_up`)."""
+        return self._sense
+
     def sensed(self) -> list[float]:
         """What the last :meth:`catch_up` read off its final state for the sensors
         (:func:`.jitplant.sense`: brake-shaft angles, hand force, coil currents, plant time)."""

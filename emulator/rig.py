@@ -16,10 +16,12 @@ import random
 import struct
 from dataclasses import dataclass
 
+import numpy as np
+
 from brakebench.control.design import Design
 from brakebench.device import registers as R
 
-from . import sensors
+from . import jitreply, sensors
 from .amplifier import Amplifier
 from .plant import Plant, PlantCommand, PlantConfig, PlantState
 from .scene import Scene
@@ -41,6 +43,7 @@ _INPUT_NAMES = (
     *_CUR_NAMES,
 )
 LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
+_DRAW = object()  # _input_values: draw the force sensor's noise
 #: Realtime: largest plant step used to catch up a backlog beyond ``late_threshold_s``.
 CATCHUP_STEP_S = 1e-3
 WATCHDOG_RANGE_MS = (1, 60000)
@@ -257,6 +260,9 @@ class EmulatedRig:
         #: the command block, read exactly the input image -- that :meth:`fc23_cycle` serves;
         #: None when the map does not lay them out as one span each
         self.fc23_lane: tuple[int, bytes, int] | None = None
+        #: (entry point, its arrays, plant config, counts per rev) of the compiled reply
+        #: (:meth:`_reply_compiled`); None without numba or a compiled catch-up
+        self._reply_jit = None
         if self._cmd_fast is not None and self._packer.ok and len(self._packer.spans) == 1:
             (cu, ca, cn) = self._cmd_fast[0]
             iu, start, end, _, _ = self._packer.spans[0]
@@ -270,7 +276,11 @@ class EmulatedRig:
                 (in_sp,) = (sp for sp in self.regmap.input_spans()
                             if (sp.unit_id, sp.address, sp.address + sp.count) == (iu, start, end))
                 self._lane_decode = self.regmap.span_codec(cmd_sp, "command").decode_bytes
-                self._lane_encode = self.regmap.span_codec(in_sp, "input").encode_bytes
+                in_codec = self.regmap.span_codec(in_sp, "input")
+                self._lane_encode = in_codec.encode_bytes
+                self._lane_in_words = struct.Struct(f">{end - start}H")
+                if jitreply.available() and self.plant.can_catch_up:
+                    self._reply_jit = self._reply_function(in_codec)
         self._write_values(
             {
                 "map_version": R.MAP_VERSION,
@@ -279,6 +289,17 @@ class EmulatedRig:
                 "encoder_counts_per_rev": design.limits.encoder_counts_per_rev,
             }
         )
+
+    def _reply_function(self, codec) -> tuple:
+        rows, scales, nbytes = jitreply.layout(codec, _INPUT_NAMES)
+        cfg = self.plant.config
+        cpr = float(self.plant.design.limits.encoder_counts_per_rev)
+        arrays = (self.plant.sense_array(), rows, scales, np.zeros(jitreply.N_VALUES),
+                  np.zeros(4, dtype=np.int64), np.zeros(nbytes, dtype=np.uint8))
+        args = (arrays[0], cpr, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0,
+                *arrays[1:])
+        jitreply.reply(*args)  # compiles (or loads numba's cache) the overload once, here
+        return jitreply.entry_point(jitreply.reply, args), arrays, cfg, cpr
 
     @property
     def state(self) -> PlantState:
@@ -302,14 +323,18 @@ class EmulatedRig:
     def _value(self, name: str):
         return self.regmap.read_value(name, self.image[self.regmap[name].unit_id])
 
-    def _input_values(self) -> list:
+    def _input_values(self, noise=_DRAW) -> list:
         """The input signals of the present state (``_INPUT_NAMES`` order), as the image
-        holds them before encoding (encoder counts wrapped, currents capped)."""
+        holds them before encoding (encoder counts wrapped, currents capped). ``noise``: the
+        force sensor's noise, already drawn for this reading (:func:`.sensors.force_noise`)."""
         if self._sense_ok:  # what the compiled catch-up read off its arrays
             b0, b1, b2, b3, hfx, hfy, i0, i1, i2, i3, t_s = self.plant.sensed()
             cpr = self.plant.design.limits.encoder_counts_per_rev
             counts = sensors.counts_of(cpr, b0, b1, b2, b3)
-            fx, fy = sensors.force_of(self.plant.config, hfx, hfy, self.rng)
+            if noise is _DRAW:
+                fx, fy = sensors.force_of(self.plant.config, hfx, hfy, self.rng)
+            else:
+                fx, fy = sensors.force_with(self.plant.config, hfx, hfy, noise)
             cur = (i0, i1, i2, i3)
             self._sensed_kin = self._sensed_torque = None
         else:
@@ -348,6 +373,10 @@ class EmulatedRig:
 
     def _pack_inputs(self, vals) -> None:
         self._pending = None
+        if vals.__class__ is bytes:  # a reply of _reply_compiled: its words are the image's
+            iu, start, end, _, _ = self._packer.spans[0]
+            self.image[iu][start:end] = self._lane_in_words.unpack_from(vals, 2)
+            return
         if self._packer.ok:
             self._packer.pack_into(self.image, vals)
         else:
@@ -418,9 +447,30 @@ class EmulatedRig:
             return self._lane_reply.pack(23, 2 * (end - start),
                                          *self.read(iu, start, end - start, now_s))
         self.amp.tick(now_s)  # as handle_pdu's read: latches a fault input set in the period
-        vals = self._pending = self._input_values()
         self._dirty = False
+        if self._sense_ok and self._reply_jit is not None:
+            return self._reply_compiled(pk)
+        vals = self._pending = self._input_values()
         return self._lane_head + self._lane_encode(pk(vals))
+
+    def _reply_compiled(self, pk) -> bytes:
+        """:meth:`fc23_cycle`'s reply after a compiled catch-up: the input values and their
+        encoding in one call (:func:`.jitreply.reply`); the Python path, with the same noise,
+        for a value that call does not encode."""
+        fn, args, cfg, cpr = self._reply_jit
+        amp = self.amp
+        noise = sensors.force_noise(cfg, self.rng)
+        gx, gy = (0.0, 0.0) if noise is None else noise
+        self._sensed_kin = self._sensed_torque = None
+        if fn(args[0], cpr, amp.status_int(self.lockstep), amp._faults, amp.last_heartbeat or 0,
+              self.late_steps % 4294967296, self.sample_counter % 4294967296,
+              cfg.force_bias_n[0], cfg.force_bias_n[1], noise is not None, gx, gy,
+              cfg.force_resolution_n, *args[1:]):
+            vals = self._pending = self._input_values(noise)
+            return self._lane_head + self._lane_encode(pk(vals))
+        self._frozen_counts = args[4].tolist()
+        reply = self._pending = self._lane_head + args[5].tobytes()
+        return reply
 
     # -- Modbus-facing API -------------------------------------------------------------------
     def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:

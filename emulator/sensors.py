@@ -58,11 +58,25 @@ def force_of(cfg, hand_fx_n: float, hand_fy_n: float, rng: random.Random | None
              ) -> tuple[float, float]:
     """The force sensor's reading of the hand's force on the handle (``cfg``: the plant's
     :class:`~brakebench.emulator.plant.PlantConfig`)."""
+    return force_with(cfg, hand_fx_n, hand_fy_n, force_noise(cfg, rng))
+
+
+def force_noise(cfg, rng: random.Random | None) -> tuple[float, float] | None:
+    """The force sensor's noise for one reading [N] (x drawn first), or None when it has
+    none."""
+    if cfg.fidelity.sensor_noise and rng is not None and cfg.force_noise_n > 0:
+        return rng.gauss(0.0, cfg.force_noise_n), rng.gauss(0.0, cfg.force_noise_n)
+    return None
+
+
+def force_with(cfg, hand_fx_n: float, hand_fy_n: float, noise: tuple[float, float] | None
+               ) -> tuple[float, float]:
+    """:func:`force_of` with its noise already drawn (:func:`force_noise`)."""
     fx = hand_fx_n + cfg.force_bias_n[0]
     fy = hand_fy_n + cfg.force_bias_n[1]
-    if cfg.fidelity.sensor_noise and rng is not None and cfg.force_noise_n > 0:
-        fx += rng.gauss(0.0, cfg.force_noise_n)
-        fy += rng.gauss(0.0, cfg.force_noise_n)
+    if noise is not None:
+        fx += noise[0]
+        fy += noise[1]
     q = cfg.force_resolution_n
     if q > 0:
         fx, fy = round(fx / q) * q, round(fy / q) * q

@@ -144,15 +144,23 @@ def _mbap_split(frame: bytes) -> tuple[int, int, bytes]:
     return tid, unit, bytes(frame[7 : 6 + length])
 
 
-@pytest.mark.parametrize("mode", ["realtime", "lockstep"])
-def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str) -> None:
+@pytest.mark.parametrize(("mode", "noise"), [("realtime", False), ("realtime", True),
+                                             ("lockstep", False)])
+def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str, noise: bool) -> None:
     """The server's connection takes the lane for the bench's FC23 and gives the replies that
     ``handle_pdu`` gives, byte for byte; an FC3 read of the image afterwards too. While an
-    injection is active the lane is not taken and the replies still agree."""
+    injection is active the lane is not taken and the replies still agree. In realtime the
+    lane's reply is the compiled one (``jitreply.reply``), with the force sensor's noise on
+    or off."""
     doc = WALL_DOC
+    if noise:
+        doc = {**WALL_DOC, "seed": 7, "fidelity": {**WALL_DOC.get("fidelity", {}),
+                                                   "sensor_noise": True}}
     lane = build_rig(script=doc, mode=mode, now_s=0.0)
     ref = build_rig(script=doc, mode=mode, now_s=0.0)
     assert lane.fc23_lane is not None
+    assert (lane._reply_jit is not None) == (mode == "realtime")
+    assert lane.plant.config.fidelity.sensor_noise == noise
     served = []
     cycle = lane.fc23_cycle
     lane.fc23_cycle = lambda pdu, now: served.append(now) or cycle(pdu, now)
@@ -181,3 +189,100 @@ def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str) -> None:
     assert 0 < len(served) < len(frames)  # taken, and not while injecting
     assert lane.state == ref.state
     assert (lane.sample_counter, lane.plant_steps) == (ref.sample_counter, ref.plant_steps)
+
+
+def _low_first_map():
+    """The default map with every 32-bit signal low word first."""
+    from dataclasses import replace
+
+    from brakebench.device import registers as R
+
+    return R.RegisterMap("low-first", [
+        replace(s, word_order=R.WordOrder.LOW_FIRST) if s.words == 2 else s
+        for s in R.DEFAULT_MAP.signals])
+
+
+def _rig_with(low_first: bool, **config):
+    from dataclasses import replace
+
+    from brakebench.device import registers as R
+    from brakebench.emulator.rig import EmulatedRig
+    from brakebench.emulator.server import _scene
+
+    base = build_rig(script=WALL_DOC, mode="realtime", now_s=0.0,
+                     regmap=_low_first_map() if low_first else R.DEFAULT_MAP)
+    scene = _scene({**WALL_DOC, "seed": 3})
+    rig = EmulatedRig(base.plant.design, scene, base.options,
+                      replace(base.plant.config, **config), now_s=0.0)
+    assert rig._reply_jit is not None
+    return rig
+
+
+_RIGS: dict = {}
+ANGLE = st.one_of(st.floats(-1e4, 1e4), st.sampled_from([0.0, -0.0, 1e17, -3e18, math.pi]))
+FORCE = st.one_of(st.floats(-2e4, 2e4), st.sampled_from([1e39, -math.inf, math.nan]))
+CURRENT = st.one_of(st.floats(0.0, 3.0), st.sampled_from([65.535, 65.5354, 70.0, -0.2,
+                                                          math.nan, math.inf]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(angles=st.tuples(*[ANGLE] * 4), force=st.tuples(FORCE, FORCE),
+       currents=st.tuples(*[CURRENT] * 4), t_s=st.floats(0.0, 1e7),
+       sensor=st.sampled_from([(False, (0.0, 0.0), 0.0), (True, (0.0, 0.0), 0.0),
+                               (True, (0.3, -1.25), 0.01), (False, (2.0, 0.0), 0.25)]),
+       low_first=st.booleans(),
+       faults=st.integers(0, 15), bits=st.integers(0, 3), armed=st.booleans(),
+       heartbeat=st.one_of(st.none(), st.integers(0, 65535)),
+       counters=st.tuples(st.integers(0, 2**40), st.integers(0, 2**40)))
+def test_the_compiled_reply_is_the_python_reply(angles, force, currents, t_s, sensor,
+                                                low_first, faults, bits, armed, heartbeat,
+                                                counters) -> None:
+    """``EmulatedRig._reply_compiled`` gives the bytes of the Python reply (``_input_values``
+    encoded by the span codec) for any sensor values, amplifier state and counters -- angles
+    whose counts pass int32 and int64, forces past float32's range and not finite, currents
+    past the register's range and NaN, noise and quantisation on the force, 32-bit words in
+    either order -- or raises what
+    the Python path raises; it draws the same noise and leaves the same frozen counts and
+    image."""
+    from brakebench.device.registers import FaultBits as _F
+    from brakebench.emulator.plant import Fidelity
+
+    noisy, bias, resolution = sensor
+    key = (sensor, low_first)
+    if key not in _RIGS:
+        _RIGS[key] = _rig_with(low_first, fidelity=Fidelity(level="rigid", sensor_noise=noisy),
+                               force_bias_n=bias, force_resolution_n=resolution)
+    rig = _RIGS[key]
+    sv = rig.plant.sense_array()
+    sv[:] = (*angles, *force, *currents, t_s)
+    rig._sense_ok = True
+    amp = rig.amp
+    amp._faults, amp.bits, amp.armed, amp.last_heartbeat = faults & int(~_F(0)), bits, armed, heartbeat
+    rig.late_steps, rig.sample_counter = counters
+    pk = rig._packer.spans[0][4]
+    before = rig.rng.getstate()
+
+    def python_reply():
+        return rig._lane_head + rig._lane_encode(pk(rig._input_values()))
+
+    def outcome(fn):
+        try:
+            return fn(), None
+        except Exception as exc:  # noqa: BLE001 - the same error either way
+            return None, type(exc)
+
+    expect = outcome(python_reply)
+    frozen, drawn = list(rig._frozen_counts), rig.rng.getstate()
+    rig.rng.setstate(before)
+    rig._frozen_counts = (0, 0, 0, 0)
+    got = outcome(lambda: rig._reply_compiled(pk))
+    assert got == expect
+    assert rig.rng.getstate() == drawn
+    if expect[1] is None:
+        assert list(rig._frozen_counts) == frozen
+        iu, start, end, _, _ = rig._packer.spans[0]
+        rig._pack_inputs(rig._pending)  # the image from the compiled reply ...
+        image = rig.image[iu][start:end]
+        rig.rng.setstate(before)
+        rig._pack_inputs(rig._input_values())  # ... is the Python path's
+        assert image == rig.image[iu][start:end]
