@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable
-from dataclasses import replace
 
 from .protocol import BrakeCommand, DeviceDisconnected, SensorFrame
 
@@ -68,11 +67,11 @@ class FakeDevice:
             on = last.current_a if last is not None and last.enable and not faults else (
                 0.0, 0.0, 0.0, 0.0)
             x = self.extra_current_a
-            f = replace(f, counter=self._n, t_s=self._n * self.period_s, faults=faults,
-                        heartbeat_echo=last.heartbeat if last else 0,
-                        current_a=(on[0] + x[0], on[1] + x[1], on[2] + x[2], on[3] + x[3]))
+            f = f._replace(counter=self._n, t_s=self._n * self.period_s, faults=faults,
+                           heartbeat_echo=last.heartbeat if last else 0,
+                           current_a=(on[0] + x[0], on[1] + x[1], on[2] + x[2], on[3] + x[3]))
             if self.nan:
-                f = replace(f, theta_b_rad=(math.nan,) * 4)
+                f = f._replace(theta_b_rad=(math.nan,) * 4)
             return f
 
     def write(self, cmd: BrakeCommand) -> None:

@@ -391,13 +391,6 @@ class ModbusDevice:
         theta = (sg[0] * acc[0] * sc + off[0], sg[1] * acc[1] * sc + off[1],
                  sg[2] * acc[2] * sc + off[2], sg[3] * acc[3] * sc + off[3])
         fs = p.force_scale
-        return SensorFrame(
-            theta_b_rad=theta,
-            force_n=(force[0] * fs[0], force[1] * fs[1]),
-            status=int(status),
-            faults=int(faults),
-            counter=counter,
-            t_s=self._time_us * 1e-6,
-            heartbeat_echo=heartbeat_echo,
-            current_a=current_a,
-        )
+        # theta_b_rad, force_n, status, faults, counter, t_s, heartbeat_echo, current_a
+        return SensorFrame(theta, (force[0] * fs[0], force[1] * fs[1]), int(status), int(faults),
+                           counter, self._time_us * 1e-6, heartbeat_echo, current_a)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
 from brakebench.device.codec import _FLOAT_MAX
 from brakebench.device.signals import DType, WordOrder
 

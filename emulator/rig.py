@@ -17,7 +17,6 @@ import struct
 from dataclasses import dataclass
 
 import numpy as np
-
 from brakebench.control.design import Design
 from brakebench.device import registers as R
 

@@ -244,7 +244,6 @@ def test_the_compiled_reply_is_the_python_reply(angles, force, currents, t_s, se
     either order -- or raises what
     the Python path raises; it draws the same noise and leaves the same frozen counts and
     image."""
-    from brakebench.device.registers import FaultBits as _F
     from brakebench.emulator.plant import Fidelity
 
     noisy, bias, resolution = sensor
@@ -257,7 +256,7 @@ def test_the_compiled_reply_is_the_python_reply(angles, force, currents, t_s, se
     sv[:] = (*angles, *force, *currents, t_s)
     rig._sense_ok = True
     amp = rig.amp
-    amp._faults, amp.bits, amp.armed, amp.last_heartbeat = faults & int(~_F(0)), bits, armed, heartbeat
+    amp._faults, amp.bits, amp.armed, amp.last_heartbeat = faults, bits, armed, heartbeat
     rig.late_steps, rig.sample_counter = counters
     pk = rig._packer.spans[0][4]
     before = rig.rng.getstate()
