@@ -168,7 +168,9 @@ def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> 
     """One full-rate row in :data:`LOG_COLUMNS` order."""
     d = r.decision
     tb, om, cur, th = frame.theta_b_rad, omega, current_a, r.theta_rad
-    slip_bits = sum(1 << j for j in range(4) if d.slip[j])
+    sl = d.slip
+    slip_bits = ((1 if sl[0] else 0) | (2 if sl[1] else 0) | (4 if sl[2] else 0)
+                 | (8 if sl[3] else 0))
     return (
         cycle, frame.t_s, state_code, tb[0], tb[1], tb[2], tb[3], th[0], th[1], th[2], th[3],
         om[0], om[1], om[2], om[3], r.p_m[0], r.p_m[1], r.v_m_per_s[0], r.v_m_per_s[1],
