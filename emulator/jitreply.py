@@ -23,11 +23,11 @@ import math
 
 import numpy as np
 from brakebench.device.codec import _FLOAT_MAX
-from brakebench.device.signals import DType, WordOrder
+from brakebench.device.signals import CommandBits, DType, FaultBits, StatusBits, WordOrder
 
 from .jitplant import _njit, available, entry_point
 
-__all__ = ["available", "entry_point", "layout", "reply"]
+__all__ = ["available", "command_layout", "entry_point", "exchange", "layout", "reply"]
 
 #: dtype codes of the layout
 _CODES = {DType.INT16: 0, DType.UINT16: 1, DType.INT32: 2, DType.UINT32: 3, DType.FLOAT32: 4}
@@ -46,6 +46,119 @@ def layout(codec, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, int]:
         scales.append(float(s.scale))
     return (np.array(rows, dtype=np.int64), np.array(scales, dtype=np.float64),
             2 * codec.span.count)
+
+
+_ENABLE, _RESET = int(CommandBits.ENABLE), int(CommandBits.FAULT_RESET)
+_F_WATCHDOG, _F_OVER = int(FaultBits.WATCHDOG), int(FaultBits.OVER_CURRENT)
+_F_ESTOP, _F_AMP = int(FaultBits.ESTOP), int(FaultBits.AMPLIFIER)
+_S_ENABLED, _S_FAULT = int(StatusBits.ENABLED), int(StatusBits.FAULT)
+_S_ESTOP, _S_LOCKSTEP = int(StatusBits.ESTOP_INPUT), int(StatusBits.LOCKSTEP)
+_S_ARMED = int(StatusBits.WATCHDOG_ARMED)
+
+#: the command's values, in the order :func:`command_layout` indexes them
+CMD_NAMES = ("command", "heartbeat", "brake1_current_cmd_a", "brake2_current_cmd_a",
+             "brake3_current_cmd_a", "brake4_current_cmd_a")
+#: the amplifier's state after :func:`exchange` (``amp``): faults, bits, the four commanded
+#: currents [A], last heartbeat, armed, time of the last valid command [s]
+N_AMP = 9
+
+
+def command_layout(codec) -> tuple[np.ndarray, np.ndarray] | None:
+    """The decoder's tables for the command span's ``codec``: per value of
+    :data:`CMD_NAMES`, (byte offset in the span, dtype code, low word first) and its scale;
+    None unless the codec holds exactly those values, the two words integers as they are and
+    the currents floats (float32, or scaled), as Python's decoding gives them."""
+    if sorted(codec.names) != sorted(CMD_NAMES):
+        return None
+    rows, scales = [], []
+    for name in CMD_NAMES:
+        s = codec.signals[codec.index(name)]
+        as_float = s.dtype is DType.FLOAT32 or s.scale != 1.0
+        if as_float != name.startswith("brake"):
+            return None
+        rows.append((2 * (s.address - codec.span.address), _CODES[s.dtype],
+                     int(s.words == 2 and s.word_order is WordOrder.LOW_FIRST)))
+        scales.append(float(s.scale))
+    return np.array(rows, dtype=np.int64), np.array(scales, dtype=np.float64)
+
+
+@_njit
+def _get(pdu, at, code, low_first):
+    """The raw value of dtype ``code`` at byte ``at`` of ``pdu`` (big-endian words)."""
+    if code <= 1:
+        u = (np.int64(pdu[at]) << 8) | np.int64(pdu[at + 1])
+        return float(u - 65536 if code == 0 and u >= 32768 else u)
+    hi = (np.int64(pdu[at]) << 8) | np.int64(pdu[at + 1])
+    lo = (np.int64(pdu[at + 2]) << 8) | np.int64(pdu[at + 3])
+    if low_first:
+        hi, lo = lo, hi
+    u = (hi << 16) | lo
+    if code == 4:
+        return float(np.array([u], dtype=np.uint32).view(np.float32)[0])
+    return float(u - 4294967296 if code == 2 and u >= 2147483648 else u)
+
+
+@_njit
+def _tick(amp, now, estop, amp_fault, wd_on, wd_timeout):
+    """Amplifier.tick on ``amp``: the fault inputs latch, the watchdog trips."""
+    f = np.int64(amp[0])
+    if estop:
+        f |= _F_ESTOP
+    if amp_fault:
+        f |= _F_AMP
+    if wd_on and amp[7] != 0.0 and now - amp[8] > wd_timeout:
+        f |= _F_WATCHDOG
+    amp[0] = float(f)
+
+
+@_njit
+def exchange(pdu, offset, crow, cscale, now, faults, bits, heartbeat, armed, last_valid,
+             estop, amp_fault, wd_on, wd_timeout, cmax, lockstep, sv, cpr, late, counter,
+             bias_x, bias_y, noisy, gx, gy, resolution, rows, scales, vals, counts, buf, amp):
+    """The cycle's FC23 after a compiled catch-up, from the command to the reply: the command
+    decoded from ``pdu`` (its words from byte ``offset``; tables of :func:`command_layout`),
+    :meth:`.amplifier.Amplifier.command` and the read's :meth:`~.amplifier.Amplifier.tick` on
+    the amplifier's state (``faults`` .. ``last_valid``; ``heartbeat`` -1 for none), then
+    :func:`reply`. The amplifier's new state goes to ``amp`` (:data:`N_AMP`). Returns
+    :func:`reply`'s code (the amplifier's state is final either way)."""
+    v = np.empty(6)
+    for j in range(6):
+        raw = _get(pdu, offset + crow[j, 0], crow[j, 1], crow[j, 2] != 0)
+        v[j] = raw if cscale[j] == 1.0 else raw * cscale[j]
+    b = np.int64(v[0]) & (_ENABLE | _RESET)
+    hb = np.int64(v[1])
+    f = faults
+    rising = (b & _RESET) != 0 and (bits & _RESET) == 0
+    amp[1] = float(b)
+    amp[2], amp[3], amp[4], amp[5] = v[2], v[3], v[4], v[5]
+    amp[6] = float(hb)
+    amp[7] = 1.0 if armed else 0.0
+    amp[8] = last_valid
+    if hb != heartbeat:
+        amp[7] = 1.0
+        amp[8] = now
+    if rising:
+        f &= (_F_ESTOP if estop else 0) | (_F_AMP if amp_fault else 0)
+        amp[8] = now
+    if v[2] > cmax[0] or v[3] > cmax[1] or v[4] > cmax[2] or v[5] > cmax[3]:
+        f |= _F_OVER
+    amp[0] = float(f)
+    _tick(amp, now, estop, amp_fault, wd_on, wd_timeout)  # in command
+    _tick(amp, now, estop, amp_fault, wd_on, wd_timeout)  # the read's
+    f = np.int64(amp[0])
+    status = 0
+    if b & _ENABLE and f == 0:
+        status |= _S_ENABLED
+    if f:
+        status |= _S_FAULT
+    if estop:
+        status |= _S_ESTOP
+    if lockstep:
+        status |= _S_LOCKSTEP
+    if amp[7] != 0.0:
+        status |= _S_ARMED
+    return reply(sv, cpr, float(status), float(f), float(hb), late, counter, bias_x, bias_y,
+                 noisy, gx, gy, resolution, rows, scales, vals, counts, buf)
 
 
 @_njit

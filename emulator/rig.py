@@ -259,9 +259,9 @@ class EmulatedRig:
         #: the command block, read exactly the input image -- that :meth:`fc23_cycle` serves;
         #: None when the map does not lay them out as one span each
         self.fc23_lane: tuple[int, bytes, int] | None = None
-        #: (entry point, its arrays, plant config, counts per rev) of the compiled reply
-        #: (:meth:`_reply_compiled`); None without numba or a compiled catch-up
-        self._reply_jit = None
+        #: (entry point, its arrays, plant config, counts per rev) of the compiled lane
+        #: (:meth:`_lane_compiled`); None without numba, a compiled catch-up or a map it takes
+        self._lane_jit = None
         if self._cmd_fast is not None and self._packer.ok and len(self._packer.spans) == 1:
             (cu, ca, cn) = self._cmd_fast[0]
             iu, start, end, _, _ = self._packer.spans[0]
@@ -279,7 +279,8 @@ class EmulatedRig:
                 self._lane_encode = in_codec.encode_bytes
                 self._lane_in_words = struct.Struct(f">{end - start}H")
                 if jitreply.available() and self.plant.can_catch_up:
-                    self._reply_jit = self._reply_function(in_codec)
+                    self._lane_jit = self._lane_function(in_codec, self.regmap.span_codec(
+                        cmd_sp, "command"))
         self._write_values(
             {
                 "map_version": R.MAP_VERSION,
@@ -289,16 +290,24 @@ class EmulatedRig:
             }
         )
 
-    def _reply_function(self, codec) -> tuple:
-        rows, scales, nbytes = jitreply.layout(codec, _INPUT_NAMES)
-        cfg = self.plant.config
+    def _lane_function(self, in_codec, cmd_codec) -> tuple | None:
+        """The compiled lane (:func:`.jitreply.exchange`) for these codecs: (its entry point,
+        its arrays, the plant's config), or None for a map it does not decode."""
+        cmd = jitreply.command_layout(cmd_codec)
+        if cmd is None:
+            return None
+        rows, scales, nbytes = jitreply.layout(in_codec, _INPUT_NAMES)
+        cmax = np.array(self.amp.current_max_a, dtype=np.float64)
+        #: sense, command tables, current limits, input tables, values, counts, reply, amp
+        arrays = (self.plant.sense_array(), *cmd, cmax, rows, scales,
+                  np.zeros(jitreply.N_VALUES), np.zeros(4, dtype=np.int64),
+                  np.zeros(nbytes, dtype=np.uint8), np.zeros(jitreply.N_AMP))
         cpr = float(self.plant.design.limits.encoder_counts_per_rev)
-        arrays = (self.plant.sense_array(), rows, scales, np.zeros(jitreply.N_VALUES),
-                  np.zeros(4, dtype=np.int64), np.zeros(nbytes, dtype=np.uint8))
-        args = (arrays[0], cpr, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, False, 0.0, 0.0, 0.0,
-                *arrays[1:])
-        jitreply.reply(*args)  # compiles (or loads numba's cache) the overload once, here
-        return jitreply.entry_point(jitreply.reply, args), arrays, cfg, cpr
+        args = (bytes(self.fc23_lane[2]), 10, arrays[1], arrays[2], 0.0, 0, 0, -1, False, 0.0,
+                False, False, True, 0.05, cmax, False, arrays[0], cpr, 0, 0, 0.0, 0.0, False,
+                0.0, 0.0, 0.0, *arrays[4:])
+        jitreply.exchange(*args)  # compiles (or loads numba's cache) the overload once, here
+        return jitreply.entry_point(jitreply.exchange, args), arrays, self.plant.config, cpr
 
     @property
     def state(self) -> PlantState:
@@ -372,7 +381,7 @@ class EmulatedRig:
 
     def _pack_inputs(self, vals) -> None:
         self._pending = None
-        if vals.__class__ is bytes:  # a reply of _reply_compiled: its words are the image's
+        if vals.__class__ is bytes:  # a reply of _lane_compiled: its words are the image's
             iu, start, end, _, _ = self._packer.spans[0]
             self.image[iu][start:end] = self._lane_in_words.unpack_from(vals, 2)
             return
@@ -437,38 +446,46 @@ class EmulatedRig:
         self.on_request(now_s)
         (unit, address, n), _, i_cmd, i_hb, pick = self._cmd_fast
         self.image[unit][address : address + n] = self._lane_words.unpack_from(pdu, 10)
+        iu, start, end, _, pk = self._packer.spans[0]
+        if self._sense_ok and self._lane_jit is not None and not self.lockstep:
+            return self._lane_compiled(pdu, now_s, pk)
         v = self._lane_decode(pdu, 10)
         if self.amp.command(v[i_cmd], v[i_hb], pick(v), now_s).valid and self.lockstep:
             self._step_period()
-        iu, start, end, _, pk = self._packer.spans[0]
         if self.injecting:  # one started during the period: read as handle_pdu does
             self._dirty = True
             return self._lane_reply.pack(23, 2 * (end - start),
                                          *self.read(iu, start, end - start, now_s))
         self.amp.tick(now_s)  # as handle_pdu's read: latches a fault input set in the period
         self._dirty = False
-        if self._sense_ok and self._reply_jit is not None:
-            return self._reply_compiled(pk)
         vals = self._pending = self._input_values()
         return self._lane_head + self._lane_encode(pk(vals))
 
-    def _reply_compiled(self, pk) -> bytes:
-        """:meth:`fc23_cycle`'s reply after a compiled catch-up: the input values and their
-        encoding in one call (:func:`.jitreply.reply`); the Python path, with the same noise,
-        for a value that call does not encode."""
-        fn, args, cfg, cpr = self._reply_jit
+    def _lane_compiled(self, pdu: bytes, now_s: float, pk) -> bytes:
+        """:meth:`fc23_cycle` from the command on, after a compiled catch-up in realtime: the
+        command, the amplifier and the reply in one call (:func:`.jitreply.exchange`); the
+        reply from Python, with the same noise, for a value that call does not encode."""
+        fn, a, cfg, cpr = self._lane_jit
         amp = self.amp
         noise = sensors.force_noise(cfg, self.rng)
         gx, gy = (0.0, 0.0) if noise is None else noise
+        hb = amp.last_heartbeat
+        code = fn(pdu, 10, a[1], a[2], now_s, amp._faults, amp.bits, -1 if hb is None else hb,
+                  amp.armed, amp.last_valid_s, amp.estop_input, amp.amplifier_fault_input,
+                  amp.watchdog_enabled, amp.watchdog_timeout_s, a[3], self.lockstep, a[0], cpr,
+                  self.late_steps % 4294967296, self.sample_counter % 4294967296,
+                  cfg.force_bias_n[0], cfg.force_bias_n[1], noise is not None, gx, gy,
+                  cfg.force_resolution_n, a[4], a[5], a[6], a[7], a[8], a[9])
+        f, bits, c0, c1, c2, c3, hb, armed, last_valid = a[9].tolist()
+        amp._faults, amp.bits, amp.current_cmd_a = int(f), int(bits), (c0, c1, c2, c3)
+        amp.last_heartbeat, amp.armed, amp.last_valid_s = int(hb), armed != 0.0, last_valid
+        self._dirty = False
         self._sensed_kin = self._sensed_torque = None
-        if fn(args[0], cpr, amp.status_int(self.lockstep), amp._faults, amp.last_heartbeat or 0,
-              self.late_steps % 4294967296, self.sample_counter % 4294967296,
-              cfg.force_bias_n[0], cfg.force_bias_n[1], noise is not None, gx, gy,
-              cfg.force_resolution_n, *args[1:]):
+        if code:
             vals = self._pending = self._input_values(noise)
             return self._lane_head + self._lane_encode(pk(vals))
-        self._frozen_counts = args[4].tolist()
-        reply = self._pending = self._lane_head + args[5].tobytes()
+        self._frozen_counts = a[7].tolist()
+        reply = self._pending = self._lane_head + a[8].tobytes()
         return reply
 
     # -- Modbus-facing API -------------------------------------------------------------------

@@ -26,7 +26,7 @@ from brakebench.emulator.modbus_tcp import (
     handle_pdu,
 )
 from brakebench.emulator.server import build_rig
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 pytestmark = pytest.mark.skipif(not jitplant.available(), reason="numba is not installed")
@@ -150,8 +150,8 @@ def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str, noise: bool) -> No
     """The server's connection takes the lane for the bench's FC23 and gives the replies that
     ``handle_pdu`` gives, byte for byte; an FC3 read of the image afterwards too. While an
     injection is active the lane is not taken and the replies still agree. In realtime the
-    lane's reply is the compiled one (``jitreply.reply``), with the force sensor's noise on
-    or off."""
+    lane from the command on is the compiled one (``jitreply.exchange``), with the force
+    sensor's noise on or off."""
     doc = WALL_DOC
     if noise:
         doc = {**WALL_DOC, "seed": 7, "fidelity": {**WALL_DOC.get("fidelity", {}),
@@ -159,7 +159,7 @@ def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str, noise: bool) -> No
     lane = build_rig(script=doc, mode=mode, now_s=0.0)
     ref = build_rig(script=doc, mode=mode, now_s=0.0)
     assert lane.fc23_lane is not None
-    assert (lane._reply_jit is not None) == (mode == "realtime")
+    assert (lane._lane_jit is not None) == (mode == "realtime")
     assert lane.plant.config.fidelity.sensor_noise == noise
     served = []
     cycle = lane.fc23_cycle
@@ -214,7 +214,7 @@ def _rig_with(low_first: bool, **config):
     scene = _scene({**WALL_DOC, "seed": 3})
     rig = EmulatedRig(base.plant.design, scene, base.options,
                       replace(base.plant.config, **config), now_s=0.0)
-    assert rig._reply_jit is not None
+    assert rig._lane_jit is not None
     return rig
 
 
@@ -225,7 +225,11 @@ CURRENT = st.one_of(st.floats(0.0, 3.0), st.sampled_from([65.535, 65.5354, 70.0,
                                                           math.nan, math.inf]))
 
 
-@settings(max_examples=300, deadline=None)
+AMP_KEYS = ("_faults", "bits", "current_cmd_a", "last_heartbeat", "armed", "last_valid_s",
+            "estop_input", "amplifier_fault_input", "watchdog_enabled", "watchdog_timeout_s")
+
+
+@settings(max_examples=400, deadline=None)
 @given(angles=st.tuples(*[ANGLE] * 4), force=st.tuples(FORCE, FORCE),
        currents=st.tuples(*[CURRENT] * 4), t_s=st.floats(0.0, 1e7),
        sensor=st.sampled_from([(False, (0.0, 0.0), 0.0), (True, (0.0, 0.0), 0.0),
@@ -233,17 +237,29 @@ CURRENT = st.one_of(st.floats(0.0, 3.0), st.sampled_from([65.535, 65.5354, 70.0,
        low_first=st.booleans(),
        faults=st.integers(0, 15), bits=st.integers(0, 3), armed=st.booleans(),
        heartbeat=st.one_of(st.none(), st.integers(0, 65535)),
+       inputs=st.tuples(st.booleans(), st.booleans(), st.booleans()),
+       since_valid_s=st.sampled_from([0.0, 0.001, 0.05, 0.0500001, 0.0625, 0.2, -0.01]),
+       timeout_s=st.sampled_from([0.05, 0.0625]), repeat=st.booleans(),
+       command=st.tuples(st.integers(0, 65535), st.integers(0, 65535),
+                         st.tuples(*[st.sampled_from([0, 1, 300, 2999, 3000, 3001, 65535])] * 4)),
        counters=st.tuples(st.integers(0, 2**40), st.integers(0, 2**40)))
-def test_the_compiled_reply_is_the_python_reply(angles, force, currents, t_s, sensor,
-                                                low_first, faults, bits, armed, heartbeat,
-                                                counters) -> None:
-    """``EmulatedRig._reply_compiled`` gives the bytes of the Python reply (``_input_values``
-    encoded by the span codec) for any sensor values, amplifier state and counters -- angles
-    whose counts pass int32 and int64, forces past float32's range and not finite, currents
-    past the register's range and NaN, noise and quantisation on the force, 32-bit words in
-    either order -- or raises what
-    the Python path raises; it draws the same noise and leaves the same frozen counts and
-    image."""
+@example(angles=(0.1, 0.2, 0.3, 0.4), force=(1.0, -2.0), currents=(0.3, 0.0, 0.0, 0.0), t_s=1.0,
+         sensor=(False, (0.0, 0.0), 0.0), low_first=False, faults=0, bits=1, armed=True,
+         heartbeat=7, inputs=(False, False, True), since_valid_s=0.0625, timeout_s=0.0625,
+         repeat=True, command=(1, 0, (300, 0, 0, 0)), counters=(0, 5))  # the timeout exactly
+def test_the_compiled_lane_is_the_python_lane(angles, force, currents, t_s, sensor, low_first,
+                                              faults, bits, armed, heartbeat, inputs,
+                                              since_valid_s, timeout_s, repeat, command,
+                                              counters) -> None:
+    """``EmulatedRig._lane_compiled`` -- the command decoded, ``Amplifier.command``, the read's
+    ``tick`` and the reply, in one call -- gives the Python lane's reply bytes and amplifier
+    state for any sensor values, amplifier state, command and counters: a new or repeated
+    heartbeat, fault reset edges, over-current demands, the e-stop and amplifier-fault inputs,
+    the watchdog before, exactly at and past its timeout, or off; angles whose counts pass
+    int32 and int64, forces past float32's range and not finite, currents past the register's
+    range and NaN, noise and quantisation on the force, 32-bit words in either order. Where
+    the Python reply raises, the compiled lane raises the same. It draws the same noise and
+    leaves the same frozen counts and image."""
     from brakebench.emulator.plant import Fidelity
 
     noisy, bias, resolution = sensor
@@ -255,13 +271,30 @@ def test_the_compiled_reply_is_the_python_reply(angles, force, currents, t_s, se
     sv = rig.plant.sense_array()
     sv[:] = (*angles, *force, *currents, t_s)
     rig._sense_ok = True
+    now = 128.0  # a binary-exact time: 0.0625 s before it is exact too
     amp = rig.amp
+    amp.watchdog_timeout_s = timeout_s
     amp._faults, amp.bits, amp.armed, amp.last_heartbeat = faults, bits, armed, heartbeat
+    amp.estop_input, amp.amplifier_fault_input, amp.watchdog_enabled = inputs
+    amp.last_valid_s = now - since_valid_s
+    amp.current_cmd_a = (0.0, 0.1, 0.2, 0.3)
     rig.late_steps, rig.sample_counter = counters
-    pk = rig._packer.spans[0][4]
-    before = rig.rng.getstate()
+    word, hb, raw = command
+    if repeat and heartbeat is not None:
+        hb = heartbeat  # not a valid command: the watchdog keeps its time
+    cmd_codec = rig.regmap.span_codec(rig.regmap.command_spans()[0], "command")
+    vals = {"command": word, "heartbeat": hb,
+            **{f"brake{i + 1}_current_cmd_a": raw[i] * 0.001 for i in range(4)}}
+    words = cmd_codec.encode([vals[n] for n in cmd_codec.names])
+    pdu = bytes(10) + struct.pack(f">{len(words)}H", *words)
+    (_, i_cmd, i_hb, pick), pk = rig._cmd_fast[1:], rig._packer.spans[0][4]
+    amp_before = {k: getattr(amp, k) for k in AMP_KEYS}
+    rng_before = rig.rng.getstate()
 
-    def python_reply():
+    def python_lane():
+        v = rig._lane_decode(pdu, 10)
+        amp.command(v[i_cmd], v[i_hb], pick(v), now)
+        amp.tick(now)
         return rig._lane_head + rig._lane_encode(pk(rig._input_values()))
 
     def outcome(fn):
@@ -270,18 +303,23 @@ def test_the_compiled_reply_is_the_python_reply(angles, force, currents, t_s, se
         except Exception as exc:  # noqa: BLE001 - the same error either way
             return None, type(exc)
 
-    expect = outcome(python_reply)
+    expect = outcome(python_lane)
+    amp_after = {k: getattr(amp, k) for k in AMP_KEYS}
     frozen, drawn = list(rig._frozen_counts), rig.rng.getstate()
-    rig.rng.setstate(before)
+    for k, v in amp_before.items():
+        setattr(amp, k, v)
+    rig.rng.setstate(rng_before)
     rig._frozen_counts = (0, 0, 0, 0)
-    got = outcome(lambda: rig._reply_compiled(pk))
+    got = outcome(lambda: rig._lane_compiled(pdu, now, pk))
     assert got == expect
+    assert {k: getattr(amp, k) for k in AMP_KEYS} == amp_after
+    assert [type(getattr(amp, k)) for k in AMP_KEYS] == [type(v) for v in amp_after.values()]
     assert rig.rng.getstate() == drawn
     if expect[1] is None:
         assert list(rig._frozen_counts) == frozen
         iu, start, end, _, _ = rig._packer.spans[0]
         rig._pack_inputs(rig._pending)  # the image from the compiled reply ...
         image = rig.image[iu][start:end]
-        rig.rng.setstate(before)
+        rig.rng.setstate(rng_before)
         rig._pack_inputs(rig._input_values())  # ... is the Python path's
         assert image == rig.image[iu][start:end]

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import struct
 import time
-from dataclasses import replace
 
 import pytest
 from brakebench.control.cycle import CycleConfig
@@ -42,7 +41,7 @@ HAND_DOC = {"name": "hold", "duration_s": 1.0,
 def _frame():
     pose = inverse_kinematics(DESIGN, [(0.3, 0.05)])
     tb = tuple(float(x) for x in brake_angles(pose.theta, DESIGN.k)[0])
-    return replace(DEFAULT_FRAME, theta_b_rad=tb, force_n=(0.0, 0.0))
+    return DEFAULT_FRAME._replace(theta_b_rad=tb, force_n=(0.0, 0.0))
 
 
 def _loop(dev, **kw):
