@@ -25,9 +25,9 @@ import numpy as np
 from brakebench.device.codec import _FLOAT_MAX
 from brakebench.device.signals import CommandBits, DType, FaultBits, StatusBits, WordOrder
 
-from .jitplant import _njit, available, entry_point
+from .jitplant import N_RES, N_SAVE, N_STATE, _njit, available, catch_up, entry_point
 
-__all__ = ["available", "command_layout", "entry_point", "exchange", "layout", "reply"]
+__all__ = ["available", "command_layout", "entry_point", "exchange", "lane", "layout", "reply"]
 
 #: dtype codes of the layout
 _CODES = {DType.INT16: 0, DType.UINT16: 1, DType.INT32: 2, DType.UINT32: 3, DType.FLOAT32: 4}
@@ -61,6 +61,7 @@ CMD_NAMES = ("command", "heartbeat", "brake1_current_cmd_a", "brake2_current_cmd
 #: the amplifier's state after :func:`exchange` (``amp``): faults, bits, the four commanded
 #: currents [A], last heartbeat, armed, time of the last valid command [s]
 N_AMP = 9
+N_KEEP = N_SAVE  #: the plant's arrays as :func:`lane` found them
 
 
 def command_layout(codec) -> tuple[np.ndarray, np.ndarray] | None:
@@ -121,20 +122,34 @@ def exchange(pdu, offset, crow, cscale, now, faults, bits, heartbeat, armed, las
     the amplifier's state (``faults`` .. ``last_valid``; ``heartbeat`` -1 for none), then
     :func:`reply`. The amplifier's new state goes to ``amp`` (:data:`N_AMP`). Returns
     :func:`reply`'s code (the amplifier's state is final either way)."""
+    amp[0] = float(faults)
+    amp[1] = float(bits)
+    amp[6] = float(heartbeat)
+    amp[7] = 1.0 if armed else 0.0
+    amp[8] = last_valid
+    return _command_reply(amp, pdu, offset, crow, cscale, now, estop, amp_fault, wd_on,
+                          wd_timeout, cmax, lockstep, sv, cpr, late, counter, bias_x, bias_y,
+                          noisy, gx, gy, resolution, rows, scales, vals, counts, buf)
+
+
+@_njit
+def _command_reply(amp, pdu, offset, crow, cscale, now, estop, amp_fault, wd_on, wd_timeout,
+                   cmax, lockstep, sv, cpr, late, counter, bias_x, bias_y, noisy, gx, gy,
+                   resolution, rows, scales, vals, counts, buf):
+    """:func:`exchange` on the amplifier's state as it stands in ``amp``."""
     v = np.empty(6)
     for j in range(6):
         raw = _get(pdu, offset + crow[j, 0], crow[j, 1], crow[j, 2] != 0)
         v[j] = raw if cscale[j] == 1.0 else raw * cscale[j]
     b = np.int64(v[0]) & (_ENABLE | _RESET)
     hb = np.int64(v[1])
-    f = faults
-    rising = (b & _RESET) != 0 and (bits & _RESET) == 0
+    f = np.int64(amp[0])
+    rising = (b & _RESET) != 0 and (np.int64(amp[1]) & _RESET) == 0
+    valid = hb != np.int64(amp[6])
     amp[1] = float(b)
     amp[2], amp[3], amp[4], amp[5] = v[2], v[3], v[4], v[5]
     amp[6] = float(hb)
-    amp[7] = 1.0 if armed else 0.0
-    amp[8] = last_valid
-    if hb != heartbeat:
+    if valid:
         amp[7] = 1.0
         amp[8] = now
     if rising:
@@ -159,6 +174,74 @@ def exchange(pdu, offset, crow, cscale, now, faults, bits, heartbeat, armed, las
         status |= _S_ARMED
     return reply(sv, cpr, float(status), float(f), float(hb), late, counter, bias_x, bias_y,
                  noisy, gx, gy, resolution, rows, scales, vals, counts, buf)
+
+
+@_njit
+def _drive(amp, inp):
+    """Amplifier.output_a of ``amp`` into the coil currents of ``inp``."""
+    if amp[0] != 0.0 or (np.int64(amp[1]) & _ENABLE) == 0:
+        inp[1], inp[2], inp[3], inp[4] = 0.0, 0.0, 0.0, 0.0
+    else:
+        inp[1], inp[2], inp[3], inp[4] = amp[2], amp[3], amp[4], amp[5]
+
+
+@_njit
+def lane(P, S, inp, out, pc, save, res, keep, wall, late_after, dt, coarse_s, t0, lag, pdu,
+         offset, crow, cscale, now, faults, bits, c0, c1, c2, c3, heartbeat, armed, last_valid,
+         estop, amp_fault, wd_on, wd_timeout, cmax, lockstep, cpr, late, counter, bias_x,
+         bias_y, noisy, gx, gy, resolution, rows, scales, vals, counts, buf, amp):
+    """The whole realtime lane of the cycle's FC23 in one call: ``EmulatedRig.advance_to``'s
+    compiled catch-up to plant time ``wall`` (:func:`.jitplant.catch_up`, the watchdog ticked
+    where it trips, at ``t0`` + the step's start) and its closing tick at ``now``, then
+    :func:`_command_reply`. The amplifier's state goes in as ``faults`` .. ``last_valid``
+    (commanded currents ``c0`` .. ``c3``) and out in ``amp``; ``late``, ``counter``: the
+    rig's counters modulo 2**32 before the catch-up; ``res[0]``, ``res[1]``: steps run and of
+    them late, ``res[4:]`` the sensor values of the final state.
+
+    Returns :func:`reply`'s code (0, or 1: the caller builds the reply), or, with the plant's
+    arrays as they were at the call: 2, a step failed; 3, the closing tick changed the
+    brakes' output and the plant models no lag (the torque changes outside a step). The
+    caller then serves the request in Python from the start."""
+    keep[:N_STATE] = S
+    keep[N_STATE:] = out
+    amp[0] = float(faults)
+    amp[1] = float(bits)
+    amp[2], amp[3], amp[4], amp[5] = c0, c1, c2, c3
+    amp[6] = float(heartbeat)
+    amp[7] = 1.0 if armed else 0.0
+    amp[8] = last_valid
+    trip_at = math.inf  # Amplifier.watchdog_due_s - t0
+    if wd_on and armed and (faults & _F_WATCHDOG) == 0:
+        trip_at = (last_valid + wd_timeout) - t0
+    ran = 0
+    nlate = 0
+    while True:
+        _drive(amp, inp)
+        catch_up(P, S, inp, out, pc, wall, trip_at, late_after, dt, coarse_s, save, res)
+        if res[3] != 0.0:
+            S[:] = keep[:N_STATE]
+            out[:] = keep[N_STATE:]
+            return 2
+        ran += np.int64(res[0])
+        nlate += np.int64(res[1])
+        if res[2] == 0.0:
+            break
+        _tick(amp, t0 + res[N_RES + 10], estop, amp_fault, wd_on, wd_timeout)
+        trip_at = math.inf
+    _drive(amp, inp)
+    b1, b2, b3, b4 = inp[1], inp[2], inp[3], inp[4]
+    _tick(amp, now, estop, amp_fault, wd_on, wd_timeout)
+    _drive(amp, inp)
+    if not lag and (b1 != inp[1] or b2 != inp[2] or b3 != inp[3] or b4 != inp[4]):
+        S[:] = keep[:N_STATE]
+        out[:] = keep[N_STATE:]
+        return 3
+    res[0] = ran
+    res[1] = nlate
+    return _command_reply(amp, pdu, offset, crow, cscale, now, estop, amp_fault, wd_on,
+                          wd_timeout, cmax, lockstep, res[N_RES:], cpr,
+                          (late + nlate) % 4294967296, (counter + ran) % 4294967296, bias_x,
+                          bias_y, noisy, gx, gy, resolution, rows, scales, vals, counts, buf)
 
 
 @_njit

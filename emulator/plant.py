@@ -318,6 +318,17 @@ class Plant:
             self._jit_last = None  # the arrays hold a newer state than any returned
         return res
 
+    def catch_up_arrays(self) -> tuple:
+        """The compiled engine's arrays as :func:`.jitplant.catch_up` takes them: params,
+        state, input, output, hand pieces, save, res."""
+        _, P, S, inp, out, pc = self._jit
+        return P, S, inp, out, pc, self._save, self._res
+
+    def forget_returned(self) -> None:
+        """The arrays have moved past every state returned (a catch-up outside
+        :meth:`catch_up` ran steps)."""
+        self._jit_last = None
+
     def sense_array(self) -> np.ndarray:
         """The array :meth:`sensed` reads (overwritten by every :meth:`catch_up`)."""
         return self._sense

@@ -262,6 +262,7 @@ class EmulatedRig:
         #: (entry point, its arrays, plant config, counts per rev) of the compiled lane
         #: (:meth:`_lane_compiled`); None without numba, a compiled catch-up or a map it takes
         self._lane_jit = None
+        self._lane_lag = bool(self.plant.lag)
         if self._cmd_fast is not None and self._packer.ok and len(self._packer.spans) == 1:
             (cu, ca, cn) = self._cmd_fast[0]
             iu, start, end, _, _ = self._packer.spans[0]
@@ -291,8 +292,9 @@ class EmulatedRig:
         )
 
     def _lane_function(self, in_codec, cmd_codec) -> tuple | None:
-        """The compiled lane (:func:`.jitreply.exchange`) for these codecs: (its entry point,
-        its arrays, the plant's config), or None for a map it does not decode."""
+        """The compiled lane (:func:`.jitreply.exchange`, :func:`.jitreply.lane`) for these
+        codecs: (the two entry points, their arrays, the plant's config, counts per rev), or
+        None for a map it does not decode."""
         cmd = jitreply.command_layout(cmd_codec)
         if cmd is None:
             return None
@@ -303,11 +305,24 @@ class EmulatedRig:
                   np.zeros(jitreply.N_VALUES), np.zeros(4, dtype=np.int64),
                   np.zeros(nbytes, dtype=np.uint8), np.zeros(jitreply.N_AMP))
         cpr = float(self.plant.design.limits.encoder_counts_per_rev)
-        args = (bytes(self.fc23_lane[2]), 10, arrays[1], arrays[2], 0.0, 0, 0, -1, False, 0.0,
-                False, False, True, 0.05, cmax, False, arrays[0], cpr, 0, 0, 0.0, 0.0, False,
-                0.0, 0.0, 0.0, *arrays[4:])
+        pdu = bytes(self.fc23_lane[2])
+        args = (pdu, 10, arrays[1], arrays[2], 0.0, 0, 0, -1, False, 0.0, False, False, True,
+                0.05, cmax, False, arrays[0], cpr, 0, 0, 0.0, 0.0, False, 0.0, 0.0, 0.0,
+                *arrays[4:])
         jitreply.exchange(*args)  # compiles (or loads numba's cache) the overload once, here
-        return jitreply.entry_point(jitreply.exchange, args), arrays, self.plant.config, cpr
+        whole = None
+        plant = self.plant
+        if plant.hand is not None or plant.lag:  # advance_to never takes its at-rest shortcut
+            keep = np.empty(jitreply.N_KEEP)
+            largs = (*plant.catch_up_arrays(), keep, -math.inf, self.options.late_threshold_s,
+                     self.options.step_s, CATCHUP_STEP_S, 0.0, bool(plant.lag), pdu, 10,
+                     arrays[1], arrays[2], 0.0, 0, 0, 0.0, 0.0, 0.0, 0.0, -1, False, 0.0, False,
+                     False, True, 0.05, cmax, False, cpr, 0, 0, 0.0, 0.0, False, 0.0, 0.0, 0.0,
+                     *arrays[4:])
+            jitreply.lane(*largs)  # compiled here too (a wall of -inf: no plant step)
+            whole = (jitreply.entry_point(jitreply.lane, largs), largs[:8])
+        return (jitreply.entry_point(jitreply.exchange, args), arrays, self.plant.config, cpr,
+                whole)
 
     @property
     def state(self) -> PlantState:
@@ -352,7 +367,10 @@ class EmulatedRig:
                 self._sensed_kin = st.kin
                 self._sensed_counts = sensors.encoder_counts(self.plant, st)
             counts = self._sensed_counts
-            fx, fy = sensors.force_reading(self.plant, st, self.rng)
+            if noise is _DRAW:
+                fx, fy = sensors.force_reading(self.plant, st, self.rng)
+            else:
+                fx, fy = sensors.force_with(self.plant.config, *st.hand_force_n, noise)
             if st.torque_nm != self._sensed_torque:
                 self._sensed_torque = st.torque_nm
                 self._sensed_cur = sensors.brake_currents_a(self.plant, st)
@@ -443,11 +461,21 @@ class EmulatedRig:
         :func:`brakebench.emulator.modbus_tcp.handle_pdu` (request, write, lockstep period,
         read) and its reply, in fewer calls. The image gets the inputs when a register read
         needs them (``_pending``)."""
+        lj = self._lane_jit
+        if (lj is not None and lj[4] is not None and self._observed and not self.lockstep
+                and (self._stale or self.plant.holds(self._state))):
+            return self._lane_whole(pdu, now_s)
+        return self._fc23_python(pdu, now_s, _DRAW)
+
+    def _fc23_python(self, pdu: bytes, now_s: float, noise) -> bytes:
+        """:meth:`fc23_cycle` call by call (``noise``: the force sensor's, already drawn, or
+        ``_DRAW``)."""
         self.on_request(now_s)
         (unit, address, n), _, i_cmd, i_hb, pick = self._cmd_fast
         self.image[unit][address : address + n] = self._lane_words.unpack_from(pdu, 10)
         iu, start, end, _, pk = self._packer.spans[0]
-        if self._sense_ok and self._lane_jit is not None and not self.lockstep:
+        if (self._sense_ok and self._lane_jit is not None and not self.lockstep
+                and noise is _DRAW):
             return self._lane_compiled(pdu, now_s, pk)
         v = self._lane_decode(pdu, 10)
         if self.amp.command(v[i_cmd], v[i_hb], pick(v), now_s).valid and self.lockstep:
@@ -458,14 +486,14 @@ class EmulatedRig:
                                          *self.read(iu, start, end - start, now_s))
         self.amp.tick(now_s)  # as handle_pdu's read: latches a fault input set in the period
         self._dirty = False
-        vals = self._pending = self._input_values()
+        vals = self._pending = self._input_values(noise)
         return self._lane_head + self._lane_encode(pk(vals))
 
     def _lane_compiled(self, pdu: bytes, now_s: float, pk) -> bytes:
         """:meth:`fc23_cycle` from the command on, after a compiled catch-up in realtime: the
         command, the amplifier and the reply in one call (:func:`.jitreply.exchange`); the
         reply from Python, with the same noise, for a value that call does not encode."""
-        fn, a, cfg, cpr = self._lane_jit
+        fn, a, cfg, cpr, _ = self._lane_jit
         amp = self.amp
         noise = sensors.force_noise(cfg, self.rng)
         gx, gy = (0.0, 0.0) if noise is None else noise
@@ -476,7 +504,13 @@ class EmulatedRig:
                   self.late_steps % 4294967296, self.sample_counter % 4294967296,
                   cfg.force_bias_n[0], cfg.force_bias_n[1], noise is not None, gx, gy,
                   cfg.force_resolution_n, a[4], a[5], a[6], a[7], a[8], a[9])
+        return self._lane_done(code, a, noise, pk)
+
+    def _lane_done(self, code: int, a: tuple, noise, pk) -> bytes:
+        """The amplifier's state from the compiled lane's array, and its reply (``code`` 0)
+        or the Python reply from the same noise (1)."""
         f, bits, c0, c1, c2, c3, hb, armed, last_valid = a[9].tolist()
+        amp = self.amp
         amp._faults, amp.bits, amp.current_cmd_a = int(f), int(bits), (c0, c1, c2, c3)
         amp.last_heartbeat, amp.armed, amp.last_valid_s = int(hb), armed != 0.0, last_valid
         self._dirty = False
@@ -487,6 +521,44 @@ class EmulatedRig:
         self._frozen_counts = a[7].tolist()
         reply = self._pending = self._lane_head + a[8].tobytes()
         return reply
+
+    def _lane_whole(self, pdu: bytes, now_s: float) -> bytes:
+        """:meth:`fc23_cycle` in realtime with the compiled catch-up, in one call
+        (:func:`.jitreply.lane`): the catch-up, the command, the amplifier and the reply. A
+        request that call leaves alone (a failed step; a watchdog trip that changes the
+        torque outside a step) is served in Python from the start, with the noise drawn."""
+        fn, a, cfg, cpr, (lane, arr) = self._lane_jit
+        amp = self.amp
+        plant = self.plant
+        noise = sensors.force_noise(cfg, self.rng)
+        gx, gy = (0.0, 0.0) if noise is None else noise
+        hb = amp.last_heartbeat
+        c0, c1, c2, c3 = amp.current_cmd_a
+        t0 = self.t0_wall_s
+        opts = self.options
+        code = lane(arr[0], arr[1], arr[2], arr[3], arr[4], arr[5], arr[6], arr[7], now_s - t0,
+                    opts.late_threshold_s, opts.step_s, CATCHUP_STEP_S, t0, self._lane_lag, pdu,
+                    10, a[1], a[2], now_s, amp._faults, amp.bits, c0, c1, c2, c3,
+                    -1 if hb is None else hb, amp.armed, amp.last_valid_s, amp.estop_input,
+                    amp.amplifier_fault_input, amp.watchdog_enabled, amp.watchdog_timeout_s,
+                    a[3], False, cpr, self.late_steps % 4294967296,
+                    self.sample_counter % 4294967296, cfg.force_bias_n[0], cfg.force_bias_n[1],
+                    noise is not None, gx, gy, cfg.force_resolution_n, a[4], a[5], a[6], a[7],
+                    a[8], a[9])
+        if code >= 2:
+            return self._fc23_python(pdu, now_s, noise)
+        res = arr[6]
+        k = int(res[0])
+        if k:
+            self._stale = True
+            plant.forget_returned()
+            self.sample_counter += k
+            self.late_steps += int(res[1])
+            self.plant_steps += k
+        self._sense_ok = True
+        (unit, address, n) = self._cmd_fast[0]
+        self.image[unit][address : address + n] = self._lane_words.unpack_from(pdu, 10)
+        return self._lane_done(code, a, noise, self._packer.spans[0][4])
 
     # -- Modbus-facing API -------------------------------------------------------------------
     def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:

@@ -323,3 +323,92 @@ def test_the_compiled_lane_is_the_python_lane(angles, force, currents, t_s, sens
         rig.rng.setstate(rng_before)
         rig._pack_inputs(rig._input_values())  # ... is the Python path's
         assert image == rig.image[iu][start:end]
+
+
+#: a lane request: (gap before it [ms], currents [A], new heartbeat?, enable?, fault reset?,
+#: a fault input set or cleared before it)
+LANE_REQUEST = st.tuples(
+    st.sampled_from([0.25, 0.7, 1.0, 1.0, 1.0, 1.3, 2.0, 12.0, 49.0, 50.1, 51.0, 80.0, 240.0]),
+    st.tuples(*[st.sampled_from([0.0, 0.05, 0.3, 1.0, 3.5])] * 4),
+    st.booleans(), st.booleans(), st.booleans(),
+    st.sampled_from([None, None, None, ("estop", True), ("estop", False),
+                     ("amplifier_fault", True), ("amplifier_fault", False)]))
+
+
+@settings(max_examples=25, deadline=None)
+@given(scene=st.sampled_from(sorted(SCENES)), noise=st.booleans(),
+       schedule=st.lists(LANE_REQUEST, min_size=1, max_size=60))
+def test_the_whole_compiled_lane_answers_as_handle_pdu(scene, noise, schedule) -> None:
+    """The realtime lane in one compiled call (``jitreply.lane``: catch-up, command, amplifier,
+    reply) against ``handle_pdu`` over any schedule of the bench's FC23: backlogs past the late
+    threshold, watchdog trips inside a catch-up and between its last step and the request
+    (served in Python from the start), heartbeats that stop, resets, over-current demands, the
+    e-stop and amplifier-fault inputs. Replies byte for byte, states, counters and the
+    amplifier's state after every request."""
+    from brakebench.device.fc23 import Fc23Link
+
+    doc = {**SCENES[scene], "seed": 11,
+           "fidelity": {**SCENES[scene].get("fidelity", {}), "sensor_noise": noise}}
+    lane = build_rig(script=doc, mode="realtime", now_s=0.0)
+    ref = build_rig(script=doc, mode="realtime", now_s=0.0)
+    assert lane._lane_jit is not None and lane._lane_jit[4] is not None
+    clock = [0.0]
+    proto = ModbusServerProtocol(lane, set(), lambda: clock[0], None, Arbiter(lane))
+    proto.connection_made(ListTransport())
+    dev = ModbusDevice("127.0.0.1", 1)
+    ((_, (start, words)),) = dev._command_words(BrakeCommand((0.0,) * 4, 1, True)).items()
+    sp = dev._in_spans[0]
+    link = Fc23Link("x", 1, 1, sp.address, sp.count, start, len(words), 0.01)
+    t, hb = 0.01, 0
+    for i, (gap_ms, cur, beat, enable, reset, fault) in enumerate(schedule):
+        t += gap_ms * 1e-3
+        hb += beat
+        if fault is not None:
+            for rig in (lane, ref):
+                rig.inject(**{fault[0]: fault[1]})
+        cmd = BrakeCommand(cur, hb & 0xFFFF, enable, reset)
+        ((unit, (_, w)),) = dev._command_words(cmd).items()
+        frame = link.request_frame(i & 0xFFFF, w)
+        clock[0] = t
+        proto.data_received(frame)
+        _, _, pdu = _mbap_split(frame)
+        expect = handle_pdu(ref, unit, pdu, t)
+        assert _mbap_split(proto.transport.out[-1])[2] == expect, f"request {i}"
+        assert lane.state == ref.state
+        assert (lane.sample_counter, lane.late_steps, lane.plant_steps) == (
+            ref.sample_counter, ref.late_steps, ref.plant_steps)
+        assert {k: getattr(lane.amp, k) for k in AMP_KEYS} == {
+            k: getattr(ref.amp, k) for k in AMP_KEYS}
+
+
+def test_a_lane_request_whose_step_fails_is_served_as_handle_pdu_serves_it() -> None:
+    """A step that fails inside the compiled lane (a NaN coil current) leaves the plant as it
+    was, and the request is served in Python from the start: the same error as
+    ``handle_pdu``, the same state after it."""
+    frames = _frames(30, [1.0])
+    lane = build_rig(script=WALL_DOC, mode="realtime", now_s=0.0)
+    ref = build_rig(script=WALL_DOC, mode="realtime", now_s=0.0)
+    calls = []
+    whole = lane._lane_whole
+    lane._lane_whole = lambda pdu, now: calls.append(now) or whole(pdu, now)
+    outcome = []
+    for i, (t, frame) in enumerate(frames):
+        _, unit, pdu = _mbap_split(frame)
+        if i == 20:
+            for rig in (lane, ref):
+                rig.amp.current_cmd_a = (math.nan, 0.0, 0.0, 0.0)
+        got = []
+        for fn in (lambda: lane.fc23_cycle(pdu, t), lambda: handle_pdu(ref, unit, pdu, t)):
+            try:
+                got.append(("reply", fn()))
+            except Exception as exc:  # noqa: BLE001 - the same error either way
+                got.append(("error", type(exc), str(exc)))
+        assert got[0] == got[1], f"request {i}"
+        outcome.append(got[0][0])
+        if i == 20:
+            break
+    assert outcome[-1] == "error" and outcome.count("error") == 1
+    # the failing request entered the compiled lane, as every one after the first two did
+    # (the plant's time starts; the compiled arrays take the state)
+    assert calls[-1] == frames[20][0] and len(calls) == 19
+    assert lane.state == ref.state
