@@ -398,9 +398,9 @@ def test_a_lane_request_whose_step_fails_is_served_as_handle_pdu_serves_it() -> 
             for rig in (lane, ref):
                 rig.amp.current_cmd_a = (math.nan, 0.0, 0.0, 0.0)
         got = []
-        for fn in (lambda: lane.fc23_cycle(pdu, t), lambda: handle_pdu(ref, unit, pdu, t)):
+        for fn, args in ((lane.fc23_cycle, (pdu, t)), (handle_pdu, (ref, unit, pdu, t))):
             try:
-                got.append(("reply", fn()))
+                got.append(("reply", fn(*args)))
             except Exception as exc:  # noqa: BLE001 - the same error either way
                 got.append(("error", type(exc), str(exc)))
         assert got[0] == got[1], f"request {i}"
