@@ -353,3 +353,26 @@ def reply(sv, cpr, status, faults, heartbeat, late, counter, bias_x, bias_y, noi
         else:
             _put(buf, at, x & 0xFFFFFFFF, 4, low_first)
     return 0
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) :func:`exchange` and :func:`lane` for the default
+    map now: a realtime rig with a hand builds its lane (``EmulatedRig._lane_function``)."""
+    if not available():
+        return
+    from .server import build_rig
+
+    rig = build_rig(mode="realtime", plant_engine="compiled", now_s=0.0, script={
+        "hand": {"start_m": [0.28, 0.12], "segments": [{"kind": "hold", "duration_s": 1.0}]},
+        "fidelity": {"level": "rigid"}})
+    if rig._lane_jit is None or rig._lane_jit[4] is None:
+        raise RuntimeError("jitreply.warm_up: the rig did not build its compiled lane")
+
+
+if __name__ == "__main__":  # `python -m brakebench.emulator.jitreply`: fill numba's cache
+    import time as _time
+
+    _t = _time.perf_counter()
+    warm_up()
+    print(f"brakebench.emulator.jitreply: {'compiled' if available() else 'numba not installed'}"
+          f" in {_time.perf_counter() - _t:.1f} s")

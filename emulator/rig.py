@@ -259,8 +259,11 @@ class EmulatedRig:
         #: the command block, read exactly the input image -- that :meth:`fc23_cycle` serves;
         #: None when the map does not lay them out as one span each
         self.fc23_lane: tuple[int, bytes, int] | None = None
-        #: (entry point, its arrays, plant config, counts per rev) of the compiled lane
-        #: (:meth:`_lane_compiled`); None without numba, a compiled catch-up or a map it takes
+        #: the compiled lane (:meth:`_lane_function`): the entry point from the command on
+        #: (:meth:`_lane_compiled`), its arrays, the plant's config, counts per rev, and the
+        #: whole lane's entry point and plant arrays (:meth:`_lane_whole`; None when
+        #: ``advance_to`` may take its at-rest shortcut); None without numba, a compiled
+        #: catch-up or a map the lane decodes
         self._lane_jit = None
         self._lane_lag = bool(self.plant.lag)
         if self._cmd_fast is not None and self._packer.ok and len(self._packer.spans) == 1:
