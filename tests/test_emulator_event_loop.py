@@ -47,7 +47,9 @@ def test_both_loops_give_the_same_lockstep_frames() -> None:
         with S.run_emulator_in_thread(design="after", mode="lockstep", script=DOC,
                                       event_loop=loop) as emu:
             assert S.event_loop_name(emu._loop) == loop
-            dev = ModbusDevice("127.0.0.1", emu.port)
+            # the frames are compared, not the timing: a stall of the shared host (the
+            # emulator's thread shares this process's GIL) must not end the run
+            dev = ModbusDevice("127.0.0.1", emu.port, timeout_s=1.0)
             dev.connect()
             try:
                 frames[loop] = [dev.exchange(BrakeCommand((0.2, 0.0, 0.1, 0.0), hb))
