@@ -1,20 +1,25 @@
-"""The cycle's reply in one compiled call: the input values of a realtime rig's present state
-and the input span's words, as the reply PDU's bytes.
+"""The realtime lane of the cycle's FC23 as compiled calls, in three layers.
 
-:meth:`brakebench.emulator.rig.EmulatedRig.fc23_cycle` answers the cycle's FC23 after a
-compiled catch-up (:func:`.jitplant.catch_up`), whose final state's sensor values
-(:func:`.jitplant.sense`) are in an array already. In Python the reply is then built value by
-value (``EmulatedRig._input_values``: encoder counts, force reading, currents, counters) and
-encoded (``SpanCodec.encode_bytes``). :func:`reply` does both in one call: the same operations
-on the same floats, and each signal's word(s) as the span codec writes them (big-endian,
-word order, int16/uint16/int32/uint32/float32, scale). ``tests/test_emulator_lane.py`` checks
-the replies byte for byte against the Python path.
+:meth:`brakebench.emulator.rig.EmulatedRig.fc23_cycle` answers the bench's one request per
+cycle. In Python that is the catch-up (``advance_to``), the command decoded and applied
+(``Amplifier.command``, ``tick``), the input values built one by one
+(``EmulatedRig._input_values``) and encoded (``SpanCodec.encode_bytes``). Here:
 
-The force sensor's noise is drawn by the caller from the rig's ``random.Random`` (the same
-draws, in the same order, as :func:`.sensors.force_of`) and passed in. A value the compiled
-encoder does not take (out of its signal's range, not finite) makes :func:`reply` return a
-non-zero code before writing anything; the caller then builds the reply in Python from the
-same noise.
+* :func:`reply`: the input values of a state whose sensor values :func:`.jitplant.sense`
+  wrote, and the input span's words as the reply's bytes (big-endian, either word order,
+  int16/uint16/int32/uint32/float32, scale: the words the span codec writes);
+* :func:`exchange`: from the command on -- the command decoded from the request, the
+  amplifier's command and the read's tick, the status word, then :func:`reply`;
+* :func:`lane`: the whole request -- the compiled catch-up with the watchdog's trip and
+  ``advance_to``'s closing tick, then :func:`exchange`'s steps.
+
+Each is the same operations on the same floats as the Python code;
+``tests/test_emulator_lane.py`` checks replies, states and the amplifier byte for byte and
+field for field. The force sensor's noise is drawn by the caller from the rig's
+``random.Random`` (the same draws, in the same order, as :func:`.sensors.force_of`) and
+passed in. A value the compiled encoder does not take (out of its signal's range, not
+finite) makes :func:`reply` return a non-zero code before writing the reply; the caller then
+builds it in Python from the same noise.
 """
 
 from __future__ import annotations
@@ -26,26 +31,30 @@ from brakebench.device.codec import _FLOAT_MAX
 from brakebench.device.signals import CommandBits, DType, FaultBits, StatusBits, WordOrder
 
 from .jitplant import N_RES, N_SAVE, N_STATE, _njit, available, catch_up, entry_point
+from .sensors import TWO_PI
 
 __all__ = ["available", "command_layout", "entry_point", "exchange", "lane", "layout", "reply"]
 
 #: dtype codes of the layout
 _CODES = {DType.INT16: 0, DType.UINT16: 1, DType.INT32: 2, DType.UINT32: 3, DType.FLOAT32: 4}
 N_VALUES = 16  #: the input values, in ``rig._INPUT_NAMES`` order
-TWO_PI = 2.0 * math.pi  # sensors.TWO_PI (the tests check they are equal)
 
 
 def layout(codec, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, int]:
     """The encoder's tables for ``codec`` (a :class:`~brakebench.device.spancodec.SpanCodec`
     over a span that holds exactly the signals ``names``): per signal, (index in ``names``,
     byte offset in the span, dtype code, low word first) and its scale; and the span's bytes."""
-    rows, scales = [], []
-    for s in codec.signals:
-        rows.append((names.index(s.name), 2 * (s.address - codec.span.address), _CODES[s.dtype],
-                     int(s.words == 2 and s.word_order is WordOrder.LOW_FIRST)))
-        scales.append(float(s.scale))
-    return (np.array(rows, dtype=np.int64), np.array(scales, dtype=np.float64),
+    rows = [(names.index(s.name), *_where(codec, s)) for s in codec.signals]
+    return (np.array(rows, dtype=np.int64),
+            np.array([float(s.scale) for s in codec.signals], dtype=np.float64),
             2 * codec.span.count)
+
+
+def _where(codec, s) -> tuple[int, int, int]:
+    """Signal ``s`` of ``codec``'s span: (byte offset in the span, dtype code, low word
+    first)."""
+    return (2 * (s.address - codec.span.address), _CODES[s.dtype],
+            int(s.words == 2 and s.word_order is WordOrder.LOW_FIRST))
 
 
 _ENABLE, _RESET = int(CommandBits.ENABLE), int(CommandBits.FAULT_RESET)
@@ -71,16 +80,12 @@ def command_layout(codec) -> tuple[np.ndarray, np.ndarray] | None:
     the currents floats (float32, or scaled), as Python's decoding gives them."""
     if sorted(codec.names) != sorted(CMD_NAMES):
         return None
-    rows, scales = [], []
-    for name in CMD_NAMES:
-        s = codec.signals[codec.index(name)]
-        as_float = s.dtype is DType.FLOAT32 or s.scale != 1.0
-        if as_float != name.startswith("brake"):
+    sig = [codec.signals[codec.index(name)] for name in CMD_NAMES]
+    for name, s in zip(CMD_NAMES, sig, strict=True):
+        if (s.dtype is DType.FLOAT32 or s.scale != 1.0) != name.startswith("brake"):
             return None
-        rows.append((2 * (s.address - codec.span.address), _CODES[s.dtype],
-                     int(s.words == 2 and s.word_order is WordOrder.LOW_FIRST)))
-        scales.append(float(s.scale))
-    return np.array(rows, dtype=np.int64), np.array(scales, dtype=np.float64)
+    return (np.array([_where(codec, s) for s in sig], dtype=np.int64),
+            np.array([float(s.scale) for s in sig], dtype=np.float64))
 
 
 @_njit
