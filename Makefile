@@ -12,6 +12,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(PY) -m brakebench.emulator.jitplant
 	$(PY) -m brakebench.emulator.jitreply
+	$(PY) -m brakebench.device.jitcodec
 	$(PY) -m brakebench.control.jitcycle
 	touch $(STAMP)
 

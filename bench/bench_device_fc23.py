@@ -1,12 +1,13 @@
-"""The cycle's FC23: pymodbus' sync client against the compiled link (device/fc23.py), and
-the emulator's event loop (uvloop against asyncio's own).
+"""The cycle's FC23: pymodbus' sync client against the compiled link (device/fc23.py), the
+compiled codec (device/jitcodec.py) against the Python one, and the emulator's event loop
+(uvloop against asyncio's own).
 
     .venv/bin/python bench/bench_device_fc23.py [-n 3000] [--no-rt]
 
 One realtime emulator child per event loop (``--priority fifo --cpu C``, as the bench starts
 it) and this process's thread on the same CPU at SCHED_FIFO 50 (``--no-rt``: neither), one
 ``ModbusDevice.exchange`` per millisecond, alternating the configurations (transport, event
-loop) in blocks of 500 so that a change in machine load hits all. Prints the client thread's
+loop, codec) in blocks of 500 so that a change in machine load hits all. Prints the client thread's
 CPU per exchange (``time.thread_time``), the round trip p50/p99 and the emulator's CPU per
 request (from /proc, in 10 ms ticks).
 """
@@ -43,12 +44,16 @@ def main() -> int:
                                       text=True)
         line = emus[loop].stdout.readline()
         ports[loop] = int(line.split("listening on", 1)[1].split()[0].rsplit(":", 1)[1])
-    configs = (("compiled", "uvloop"), ("compiled", "asyncio"), ("pymodbus", "uvloop"),
-               ("pymodbus", "asyncio"))
+    # (cycle transport, event loop, codec); pymodbus' path decodes its registers in Python
+    configs = (("compiled", "uvloop", "compiled"), ("compiled", "uvloop", "python"),
+               ("compiled", "asyncio", "compiled"), ("pymodbus", "uvloop", "python"),
+               ("pymodbus", "asyncio", "python"))
     devs = {c: ModbusDevice("127.0.0.1", ports[c[1]], timeout_s=0.05, cycle_transport=c[0])
             for c in configs}
-    for d in devs.values():
+    for c, d in devs.items():
         d.connect()
+        if c[2] == "python":
+            d._jit = None
     stats = {c: {"cpu": 0.0, "emu": 0.0, "n": 0, "rt": []} for c in devs}
     hb = 0
     try:
@@ -78,13 +83,13 @@ def main() -> int:
             emu.wait(10)
     print(f"{time.strftime('%Y-%m-%d %H:%M:%S %Z')}, {os.cpu_count()} CPUs, load "
           f"{os.getloadavg()[0]:.2f}, {'no real-time' if args.no_rt else f'FIFO on CPU {cpu}'}")
-    print("\n| cycle transport | emulator event loop | client CPU µs/exchange "
+    print("\n| cycle transport | emulator event loop | codec | client CPU µs/exchange "
           "| round trip p50/p99 µs | emulator CPU µs/request (10 ms ticks) |")
-    print("|---|---|---:|---|---:|")
+    print("|---|---|---|---:|---|---:|")
     for t, s in stats.items():
         rt = sorted(s["rt"])
         n = s["n"]
-        print(f"| {t[0]} | {t[1]} | {s['cpu'] / n * 1e6:.0f} "
+        print(f"| {t[0]} | {t[1]} | {t[2]} | {s['cpu'] / n * 1e6:.0f} "
               f"| {rt[n // 2]:.0f}/{rt[int(n * 0.99)]:.0f} | {s['emu'] / n * 1e6:.0f} |")
     return 0
 

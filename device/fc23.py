@@ -65,6 +65,8 @@ class Fc23Link:
         self._reply_head = struct.Struct(">HHHBBB")
         self._words = struct.Struct(f">{read_count}H")
         self._buf = bytearray(self._reply_len)
+        #: the request :meth:`transact_request` sends: the header, then the words' bytes
+        self.request = bytearray(self._req_head.size + self._wbody.size)
         self._view = memoryview(self._buf)
         self._read_count = read_count
         self.late_replies = 0  #: replies that came in the grace after a timeout
@@ -108,15 +110,38 @@ class Fc23Link:
         """:meth:`transact` with the words as their big-endian bytes (``body``: ``write_count``
         words); returns the reply's buffer, the registers read from offset 9 (overwritten by
         the next transaction)."""
-        s = self._sock
-        where = f"unit {self.unit} @{self.read_address}"
-        if s is None:
+        if self._sock is None:
             raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
         self._tid = tid = (self._tid + 1) & 0xFFFF
+        return self._send(self._req_head.pack(tid, 0, self._req_len, self.unit, 23,
+                                              *self._head) + body, tid)
+
+    @property
+    def body_offset(self) -> int:
+        """Where the words start in :attr:`request`."""
+        return self._req_head.size
+
+    @property
+    def reply_buffer(self) -> bytearray:
+        """The buffer every reply is read into (the registers from offset 9)."""
+        return self._buf
+
+    def transact_request(self) -> bytearray:
+        """:meth:`transact_bytes` with the words already in :attr:`request` from
+        :attr:`body_offset`; this writes the header before them."""
+        if self._sock is None:
+            raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: not connected")
+        self._tid = tid = (self._tid + 1) & 0xFFFF
+        req = self.request
+        self._req_head.pack_into(req, 0, tid, 0, self._req_len, self.unit, 23, *self._head)
+        return self._send(req, tid)
+
+    def _send(self, req, tid: int) -> bytearray:
+        s = self._sock
+        where = f"unit {self.unit} @{self.read_address}"
         try:
             t_sent = self._clock()
-            s.sendall(self._req_head.pack(tid, 0, self._req_len, self.unit, 23, *self._head)
-                      + body)
+            s.sendall(req)
             try:
                 got = self._recv_at_least(s, 9)
             except TimeoutError:

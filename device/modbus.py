@@ -30,10 +30,12 @@ from __future__ import annotations
 
 import math
 import select
+import struct
 import time
 from collections.abc import Callable
 from urllib.parse import urlparse
 
+import numpy as np
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
@@ -53,8 +55,10 @@ from .registers import (
     pack_command,
     unpack_inputs,
 )
+from .spancodec import CMD_CANON, IN_CANON
 
 TWO_PI = 2.0 * math.pi
+_new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
 
 
 def parse_rig_url(url: str) -> tuple[str, int]:
@@ -145,6 +149,16 @@ class ModbusDevice:
         #: the cycle's FC23 as bytes both ways (exchange): one span each, canonical inputs
         self._bytes_path = (self._cmd_codec is not None and self._in_dec is not None
                             and self.regmap._in_exact)
+        #: the bytes path compiled (device.jitcodec), where numba is installed (imported
+        #: here: numba takes ~0.7 s to import, which a process without a device never needs)
+        from . import jitcodec
+
+        self._jit = (jitcodec.DeviceCodec(self._cmd_codec, self._in_dec.single, self.profile,
+                                          CMD_CANON, IN_CANON, self._scale)
+                     if self._bytes_path and jitcodec.available() else None)
+        #: the link whose request and reply buffers the compiled path views (_bind)
+        self._bound: object = None
+        self._req_body = self._reply = None
         self._reset_unwrap()
         #: called when a reply times out; its text is added to the DeviceTimeout message (the
         #: bench process says what its emulator was doing)
@@ -161,6 +175,8 @@ class ModbusDevice:
         return cls(host, port, profile, timeout_s)
 
     def _reset_unwrap(self) -> None:
+        if self._jit is not None:
+            self._jit.reset()
         self._counts_raw: tuple[int, ...] | None = None
         self._counts_acc = [0, 0, 0, 0]
         self._time_raw: int | None = None
@@ -206,6 +222,8 @@ class ModbusDevice:
             link.peer_runnable = self.peer_runnable
             link.connect()
             self._link = link
+            if self._jit is not None:
+                self._jit.prepare(len(link.request) - link.body_offset, len(link.reply_buffer))
         else:
             self._client = self._open(self.timeout_s, self.profile.io_wait)
         self._reset_unwrap()
@@ -302,6 +320,8 @@ class ModbusDevice:
             rr = self._call(c.read_holding_registers, sp.unit_id, sp.address,
                             address=sp.address, count=sp.count, device_id=sp.unit_id)
             blocks[sp.unit_id] = (sp.address, rr.registers)
+        if self._jit is not None:  # one span: every frame unwraps in the compiled state
+            return self._frame_words(rr.registers)
         return self._frame(blocks)
 
     def exchange(self, cmd: BrakeCommand) -> SensorFrame:
@@ -312,8 +332,23 @@ class ModbusDevice:
         if link is not None:
             # the cycle's path: the command encoded to bytes, the reply decoded from them
             fast = self._bytes_path and len(cmd.current_a) == 4
+            jit = self._jit
             try:
-                if fast:
+                if fast and jit is not None:
+                    if link is not self._bound:
+                        self._bind(link)
+                    c0, c1, c2, c3 = cmd.current_a
+                    try:
+                        code = jit.encode((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
+                                          cmd.heartbeat, c0, c1, c2, c3, self._req_body)
+                    except (TypeError, ValueError, OverflowError):  # not numbers numba takes
+                        code = 1
+                    if code == 0:
+                        buf = link.transact_request()
+                    else:  # a value the compiled encoder refuses: Python's codec says why
+                        buf = link.transact_bytes(self._cmd_codec.encode_bytes(
+                            self._command_vector(cmd)))
+                elif fast:
                     buf = link.transact_bytes(self._cmd_codec.encode_bytes(
                         self._command_vector(cmd)))
                 else:
@@ -328,6 +363,8 @@ class ModbusDevice:
                 if not link.connected:
                     self.close()
                 raise
+            if fast and jit is not None:
+                return _new(SensorFrame, jit.decode(self._reply, 9))
             if fast:
                 try:
                     v = self._in_dec.decode_single_bytes(buf, 9)
@@ -347,6 +384,12 @@ class ModbusDevice:
             return self._frame_words(rr.registers)
         return self._frame({unit: (sp.address, rr.registers)})
 
+    def _bind(self, link) -> None:
+        """The compiled path's views of ``link``'s request (the words' bytes) and reply."""
+        self._req_body = np.frombuffer(link.request, dtype=np.uint8)[link.body_offset:]
+        self._reply = np.frombuffer(link.reply_buffer, dtype=np.uint8)
+        self._bound = link
+
     # ------------------------------------------------------------------ decoding
     def _frame(self, blocks) -> SensorFrame:
         try:
@@ -359,6 +402,13 @@ class ModbusDevice:
 
     def _frame_words(self, words) -> SensorFrame:
         """One-span maps: the input span's words (as read) -> SensorFrame, one struct call."""
+        if self._jit is not None:
+            try:
+                b = bytearray(self._in_dec.single._words.pack(*words))
+            except (struct.error, TypeError):
+                b = None  # not words: the Python decoder below says so
+            if b is not None:
+                return _new(SensorFrame, self._jit.decode(np.frombuffer(b, dtype=np.uint8), 0))
         if not self.regmap._in_exact:  # a map the canonical vector does not cover
             return self._frame({self._in_dec.single.span.unit_id:
                                 (self._in_dec.single.span.address, words)})

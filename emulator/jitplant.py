@@ -34,11 +34,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from brakebench.device.jitcodec import _njit, available, entry_point, numba
 
-try:  # numba is optional: without it the Python step runs everywhere
-    import numba
-except ImportError:  # pragma: no cover - exercised on hosts without numba
-    numba = None
+__all__ = ["available", "catch_up", "entry_point", "numba", "rigid_step", "sense"]
 
 N_PARAMS = 35
 N_STATE = 18
@@ -50,16 +48,6 @@ N_OUT = KIN_AT + N_KIN
 #: Mirrors of plant.CLOSURE_MARGIN and plant.STOP_SIN (checked equal by the tests).
 CLOSURE_MARGIN = 1e-9
 STOP_SIN = 1e-3
-
-
-def available() -> bool:
-    return numba is not None
-
-
-def _njit(fn):
-    if numba is None:
-        return fn
-    return numba.njit(cache=True, nogil=True, error_model="numpy")(fn)
 
 
 @_njit
@@ -510,17 +498,6 @@ def advance(P, S, inp, out, n, pc):
     if n > 0 and out[0] == 1.0:  # refused last step: the kinematics of the kept pose
         _kin(P, S[1], S[2], S[5], out[KIN_AT:])
     return n
-
-
-def entry_point(fn, args):
-    """What to call for the compiled function ``fn`` on ``args``: its overload's own entry
-    point where one matches their types exactly, else ``fn`` (numba's dispatcher).
-
-    The dispatcher looks the overload up from the argument types on every call (~0.2 µs an
-    argument); the emulator's arrays keep their types, so it is looked up once. The entry point
-    checks nothing about an array's type, hence the exact match."""
-    ov = fn.overloads.get(tuple(numba.typeof(a) for a in args))
-    return ov.entry_point if ov is not None else fn
 
 
 #: ``res`` of :func:`catch_up`: steps run, of them late, stopped at the watchdog trip,

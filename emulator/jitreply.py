@@ -27,34 +27,15 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from brakebench.device.codec import _FLOAT_MAX
-from brakebench.device.signals import CommandBits, DType, FaultBits, StatusBits, WordOrder
+from brakebench.device.jitcodec import encode_into, get_raw, layout, where
+from brakebench.device.signals import CommandBits, DType, FaultBits, StatusBits
 
 from .jitplant import N_RES, N_SAVE, N_STATE, _njit, available, catch_up, entry_point
 from .sensors import TWO_PI
 
 __all__ = ["available", "command_layout", "entry_point", "exchange", "lane", "layout", "reply"]
 
-#: dtype codes of the layout
-_CODES = {DType.INT16: 0, DType.UINT16: 1, DType.INT32: 2, DType.UINT32: 3, DType.FLOAT32: 4}
 N_VALUES = 16  #: the input values, in ``rig._INPUT_NAMES`` order
-
-
-def layout(codec, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray, int]:
-    """The encoder's tables for ``codec`` (a :class:`~brakebench.device.spancodec.SpanCodec`
-    over a span that holds exactly the signals ``names``): per signal, (index in ``names``,
-    byte offset in the span, dtype code, low word first) and its scale; and the span's bytes."""
-    rows = [(names.index(s.name), *_where(codec, s)) for s in codec.signals]
-    return (np.array(rows, dtype=np.int64),
-            np.array([float(s.scale) for s in codec.signals], dtype=np.float64),
-            2 * codec.span.count)
-
-
-def _where(codec, s) -> tuple[int, int, int]:
-    """Signal ``s`` of ``codec``'s span: (byte offset in the span, dtype code, low word
-    first)."""
-    return (2 * (s.address - codec.span.address), _CODES[s.dtype],
-            int(s.words == 2 and s.word_order is WordOrder.LOW_FIRST))
 
 
 _ENABLE, _RESET = int(CommandBits.ENABLE), int(CommandBits.FAULT_RESET)
@@ -84,24 +65,8 @@ def command_layout(codec) -> tuple[np.ndarray, np.ndarray] | None:
     for name, s in zip(CMD_NAMES, sig, strict=True):
         if (s.dtype is DType.FLOAT32 or s.scale != 1.0) != name.startswith("brake"):
             return None
-    return (np.array([_where(codec, s) for s in sig], dtype=np.int64),
+    return (np.array([where(codec, s) for s in sig], dtype=np.int64),
             np.array([float(s.scale) for s in sig], dtype=np.float64))
-
-
-@_njit
-def _get(pdu, at, code, low_first):
-    """The raw value of dtype ``code`` at byte ``at`` of ``pdu`` (big-endian words)."""
-    if code <= 1:
-        u = (np.int64(pdu[at]) << 8) | np.int64(pdu[at + 1])
-        return float(u - 65536 if code == 0 and u >= 32768 else u)
-    hi = (np.int64(pdu[at]) << 8) | np.int64(pdu[at + 1])
-    lo = (np.int64(pdu[at + 2]) << 8) | np.int64(pdu[at + 3])
-    if low_first:
-        hi, lo = lo, hi
-    u = (hi << 16) | lo
-    if code == 4:
-        return float(np.array([u], dtype=np.uint32).view(np.float32)[0])
-    return float(u - 4294967296 if code == 2 and u >= 2147483648 else u)
 
 
 @_njit
@@ -144,7 +109,7 @@ def _command_reply(amp, pdu, offset, crow, cscale, now, estop, amp_fault, wd_on,
     """:func:`exchange` on the amplifier's state as it stands in ``amp``."""
     v = np.empty(6)
     for j in range(6):
-        raw = _get(pdu, offset + crow[j, 0], crow[j, 1], crow[j, 2] != 0)
+        raw = get_raw(pdu, offset + crow[j, 0], crow[j, 1], crow[j, 2] != 0)
         v[j] = raw if cscale[j] == 1.0 else raw * cscale[j]
     b = np.int64(v[0]) & (_ENABLE | _RESET)
     hb = np.int64(v[1])
@@ -250,23 +215,6 @@ def lane(P, S, inp, out, pc, save, res, keep, wall, late_after, dt, coarse_s, t0
 
 
 @_njit
-def _put(buf, at, u, nbytes, low_first):
-    """The unsigned ``u`` as ``nbytes`` big-endian bytes at ``at`` (a 32-bit value with its
-    low word first if ``low_first``)."""
-    if nbytes == 2:
-        buf[at] = (u >> 8) & 0xFF
-        buf[at + 1] = u & 0xFF
-        return
-    hi, lo = (u >> 16) & 0xFFFF, u & 0xFFFF
-    if low_first:
-        hi, lo = lo, hi
-    buf[at] = hi >> 8
-    buf[at + 1] = hi & 0xFF
-    buf[at + 2] = lo >> 8
-    buf[at + 3] = lo & 0xFF
-
-
-@_njit
 def _whole(x):
     """Python's round(x) as a float: half to even, and 0.0 for -0.5..-0.0 (an int has no
     negative zero)."""
@@ -321,43 +269,7 @@ def reply(sv, cpr, status, faults, heartbeat, late, counter, bias_x, bias_y, noi
         vals[8 + i] = float((k + 2147483648) % 4294967296 - 2147483648)
         cur = sv[6 + i]
         vals[12 + i] = 65.535 if 65.535 < cur else cur  # min(cur, 65.535): NaN stays
-    n = rows.shape[0]
-    for j in range(n):  # check every value first: nothing written unless all encode
-        v = vals[rows[j, 0]]
-        code = rows[j, 2]
-        if code == 4:
-            if not -_FLOAT_MAX <= v <= _FLOAT_MAX:
-                return 1
-        else:
-            x = np.rint(v) if scales[j] == 1.0 else np.rint(v / scales[j])
-            if not math.isfinite(x):
-                return 1
-            if code == 0:
-                lo, hi = -32768.0, 32767.0
-            elif code == 1:
-                lo, hi = 0.0, 65535.0
-            elif code == 2:
-                lo, hi = -2147483648.0, 2147483647.0
-            else:
-                lo, hi = 0.0, 4294967295.0
-            if not lo <= x <= hi:
-                return 1
-    buf[:] = 0
-    for j in range(n):
-        v = vals[rows[j, 0]]
-        at, code, low_first = rows[j, 1], rows[j, 2], rows[j, 3] != 0
-        if code == 4:
-            u = np.int64(np.array([v], dtype=np.float32).view(np.uint32)[0])
-            _put(buf, at, u, 4, low_first)
-            continue
-        x = np.int64(np.rint(v) if scales[j] == 1.0 else np.rint(v / scales[j]))
-        if code == 0:
-            _put(buf, at, x & 0xFFFF, 2, False)
-        elif code == 1:
-            _put(buf, at, x, 2, False)
-        else:
-            _put(buf, at, x & 0xFFFFFFFF, 4, low_first)
-    return 0
+    return encode_into(vals, rows, scales, buf)
 
 
 def warm_up() -> None:

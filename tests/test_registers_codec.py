@@ -214,8 +214,8 @@ class _Link:
 
     connected = True
 
-    def __init__(self, reply_words):
-        self.reply, self.sent = reply_words, []
+    def __init__(self, reply_words, write_count: int = 6):
+        self.reply, self.sent, self.write_count = reply_words, [], write_count
 
     def transact(self, words):
         self.sent.append(struct.pack(f">{len(words)}H", *words))
@@ -223,7 +223,28 @@ class _Link:
 
     def transact_bytes(self, body: bytes) -> bytearray:
         self.sent.append(bytes(body))
-        return bytearray(9) + struct.pack(f">{len(self.reply)}H", *self.reply)
+        self.reply_buffer[9:] = struct.pack(f">{len(self.reply)}H", *self.reply)
+        return self.reply_buffer
+
+    # the compiled path's: the words written into ``request`` from ``body_offset``
+    body_offset = 17
+
+    @property
+    def request(self) -> bytearray:
+        r = self.__dict__.get("_request")
+        if r is None:
+            r = self._request = bytearray(self.body_offset + 2 * self.write_count)
+        return r
+
+    @property
+    def reply_buffer(self) -> bytearray:
+        r = self.__dict__.get("_reply")
+        if r is None:
+            r = self._reply = bytearray(9 + 2 * len(self.reply))
+        return r
+
+    def transact_request(self) -> bytearray:
+        return self.transact_bytes(self.request[self.body_offset:])
 
 
 @pytest.mark.parametrize("spec", [None, {"encoder_sign": [1, -1, 1, -1],
@@ -240,11 +261,12 @@ def test_device_exchange_in_bytes_is_the_words_exchange(spec, steps) -> None:
     prof = load_profile(spec, DESIGN.limits)
     fast, ref = (ModbusDevice("127.0.0.1", 1, prof) for _ in range(2))
     assert fast._bytes_path
-    ref._bytes_path = False
+    ref._bytes_path, ref._jit = False, None  # the words path, decoded in Python
     (sp,) = fast.regmap.input_spans()
     for data, enable, reset, hb, cur in steps:
         reply = data.draw(words_for(sp.count))
-        fast._link, ref._link = _Link(reply), _Link(reply)
+        fast._link = _Link(reply, fast._cmd_codec.span.count)
+        ref._link = _Link(reply)
         cmd = BrakeCommand(tuple(cur), hb, enable, reset)
         a, b = _outcome(partial(fast.exchange, cmd)), _outcome(partial(ref.exchange, cmd))
         assert a[0] == b[0]
