@@ -121,11 +121,6 @@ class Fc23Link:
         """Where the words start in :attr:`request`."""
         return self._req_head.size
 
-    @property
-    def reply_buffer(self) -> bytearray:
-        """The buffer every reply is read into (the registers from offset 9)."""
-        return self._buf
-
     def transact_request(self) -> bytearray:
         """:meth:`transact_bytes` with the words already in :attr:`request` from
         :attr:`body_offset`; this writes the header before them."""

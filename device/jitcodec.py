@@ -266,7 +266,8 @@ class DeviceCodec:
 
     def prepare(self, body_bytes: int, reply_bytes: int) -> None:
         """Compile (or load from numba's cache) and look up both calls now, for a request body
-        and a reply of these sizes, so that the first cycle does not (a load from the cache takes ~0.7 s)."""
+        and a reply of these sizes, so that the first cycle does not (a load from the cache
+        takes ~0.7 s)."""
         if self._enc is None:
             self._enc = _resolve(encode_command, (
                 0, 0, 0.0, 0.0, 0.0, 0.0, self._cmax, self._crow, self._cscale, self._cvals,

@@ -123,6 +123,10 @@ CLIENTS = {"block": ModbusTcpClient, "poll": PollingTcpClient}
 
 
 class ModbusDevice:
+    #: encode and decode the cycle's FC23 with device.jitcodec where it can (a subclass whose
+    #: frames also unwrap elsewhere keeps the Python codec, whose state is its own)
+    compiled_codec = True
+
     def __init__(self, host: str, port: int, profile: DeviceProfile | None = None,
                  timeout_s: float | None = None, cycle_transport: str = "compiled"):
         if cycle_transport not in ("compiled", "pymodbus"):
@@ -150,15 +154,19 @@ class ModbusDevice:
         self._bytes_path = (self._cmd_codec is not None and self._in_dec is not None
                             and self.regmap._in_exact)
         #: the bytes path compiled (device.jitcodec), where numba is installed (imported
-        #: here: numba takes ~0.7 s to import, which a process without a device never needs)
-        from . import jitcodec
+        #: here: numba takes ~0.5 s to import, which a process without a device never needs)
+        self._jit = None
+        if self._bytes_path and self.compiled_codec:
+            from . import jitcodec
 
-        self._jit = (jitcodec.DeviceCodec(self._cmd_codec, self._in_dec.single, self.profile,
-                                          CMD_CANON, IN_CANON, self._scale)
-                     if self._bytes_path and jitcodec.available() else None)
+            if jitcodec.available():
+                self._jit = jitcodec.DeviceCodec(self._cmd_codec, self._in_dec.single,
+                                                 self.profile, CMD_CANON, IN_CANON, self._scale)
         #: the link whose request and reply buffers the compiled path views (_bind)
         self._bound: object = None
-        self._req_body = self._reply = None
+        self._req_body = None
+        self._reply_src: object = None  #: the reply buffer ``_reply`` views
+        self._reply = None
         self._reset_unwrap()
         #: called when a reply times out; its text is added to the DeviceTimeout message (the
         #: bench process says what its emulator was doing)
@@ -208,6 +216,8 @@ class ModbusDevice:
         short-lived connection with a patient timeout; the cycle connection gets the short one.
         """
         self.close()
+        if self._jit is not None:  # before any connection: a compile must not hold one open
+            self._jit.prepare(2 * self._cmd_spans[0].count, 9 + 2 * self._in_spans[0].count)
         c = self._open(max(setup_timeout_s, self.timeout_s))
         self._client = c
         try:
@@ -222,8 +232,6 @@ class ModbusDevice:
             link.peer_runnable = self.peer_runnable
             link.connect()
             self._link = link
-            if self._jit is not None:
-                self._jit.prepare(len(link.request) - link.body_offset, len(link.reply_buffer))
         else:
             self._client = self._open(self.timeout_s, self.profile.io_wait)
         self._reset_unwrap()
@@ -364,6 +372,8 @@ class ModbusDevice:
                     self.close()
                 raise
             if fast and jit is not None:
+                if buf is not self._reply_src:  # a link that reads every reply into one buffer
+                    self._reply_src, self._reply = buf, np.frombuffer(buf, dtype=np.uint8)
                 return _new(SensorFrame, jit.decode(self._reply, 9))
             if fast:
                 try:
@@ -385,9 +395,8 @@ class ModbusDevice:
         return self._frame({unit: (sp.address, rr.registers)})
 
     def _bind(self, link) -> None:
-        """The compiled path's views of ``link``'s request (the words' bytes) and reply."""
+        """The compiled path's view of ``link``'s request, from its words' bytes on."""
         self._req_body = np.frombuffer(link.request, dtype=np.uint8)[link.body_offset:]
-        self._reply = np.frombuffer(link.reply_buffer, dtype=np.uint8)
         self._bound = link
 
     # ------------------------------------------------------------------ decoding

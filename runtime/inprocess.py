@@ -82,6 +82,9 @@ class PduLink(Fc23Link):
     def close(self) -> None:
         self._open = False
 
+    def transact_request(self) -> bytearray:
+        return self.transact_bytes(bytes(self.request[self.body_offset:]))
+
     def transact_bytes(self, body: bytes) -> bytearray:
         where = f"unit {self.unit} @{self.read_address}"
         if not self._open:
@@ -151,6 +154,10 @@ class InProcessDevice(ModbusDevice):
     bit for bit (``tests/test_inprocess.py``). The configuration, single writes and reads go
     as FC16/FC3 PDUs to the same handler (what pymodbus sends for them).
     """
+
+    #: the value exchange unwraps its frames in ``_frame_from``, so its word path keeps the
+    #: Python codec too: one unwrapping state
+    compiled_codec = False
 
     def __init__(self, rig: EmulatedRig, profile: DeviceProfile | None = None,
                  clock: Callable[[], float] = time.monotonic, frames: bool = False):
