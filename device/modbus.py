@@ -162,7 +162,7 @@ class ModbusDevice:
             if jitcodec.available():
                 self._jit = jitcodec.DeviceCodec(self._cmd_codec, self._in_dec.single,
                                                  self.profile, CMD_CANON, IN_CANON, self._scale)
-        #: the link whose request and reply buffers the compiled path views (_bind)
+        #: the link whose request buffer the compiled path writes into (_bind)
         self._bound: object = None
         self._req_body = None
         self._reply_src: object = None  #: the reply buffer ``_reply`` views
