@@ -254,6 +254,9 @@ def print_cases(rows, seconds: float) -> None:
               f"{'-' if wait is None else f'{wait:.1f}'} | "
               f"{'-' if probe is None else f'{probe:.2f}'} | "
               f"{'met' if not missed else 'MISSED: ' + '; '.join(missed)} |")
+    for case, r, _, _ in rows:  # what latched, in words (the table counts them)
+        for reason in r.get("fault_reasons", [])[:5]:
+            print(f"\n{case}: fault: {reason}")
 
 
 def main() -> int:
