@@ -33,6 +33,7 @@ import numpy as np
 
 from .codec import _FLOAT_MAX
 from .signals import DType, WordOrder
+from .spancodec import CMD_CANON, IN_CANON
 
 try:  # numba is optional: without it the Python codec runs everywhere
     import numba
@@ -249,14 +250,15 @@ class DeviceCodec:
     (a uint8 array) and returns 0, or 1 where the Python codec must encode it;
     ``decode(pdu, offset)`` returns the frame's fields (a tuple in ``SensorFrame`` order)."""
 
-    __slots__ = ("_crow", "_cscale", "_cmax", "_cvals", "_irow", "_iscale", "st", "_sign",
-                 "_scale", "_off", "_fs", "_enc", "_dec")
+    __slots__ = ("_crow", "_cscale", "_body_bytes", "_cmax", "_cvals", "_irow", "_iscale",
+                 "_reply_bytes", "st", "_sign", "_scale", "_off", "_fs", "_enc", "_dec")
 
-    def __init__(self, cmd_codec, in_codec, profile, cmd_names, in_names, scale: float):
-        self._crow, self._cscale, _ = layout(cmd_codec, cmd_names)
+    def __init__(self, cmd_codec, in_codec, profile, scale: float):
+        self._crow, self._cscale, self._body_bytes = layout(cmd_codec, CMD_CANON)
         self._cmax = np.array([float(m) for m in profile.current_max_a], dtype=np.float64)
-        self._cvals = np.zeros(len(cmd_names))
-        self._irow, self._iscale = read_layout(in_codec, in_names)
+        self._cvals = np.zeros(len(CMD_CANON))
+        self._irow, self._iscale = read_layout(in_codec, IN_CANON)
+        self._reply_bytes = 9 + 2 * in_codec.span.count  # MBAP, function, byte count, words
         self.st = np.zeros(N_UNWRAP, dtype=np.int64)
         self._sign = np.array([int(s) for s in profile.encoder_sign], dtype=np.int64)
         self._scale = float(scale)
@@ -264,40 +266,33 @@ class DeviceCodec:
         self._fs = np.array([float(f) for f in profile.force_scale], dtype=np.float64)
         self._enc = self._dec = None
 
-    def prepare(self, body_bytes: int, reply_bytes: int) -> None:
-        """Compile (or load from numba's cache) and look up both calls now, for a request body
-        and a reply of these sizes, so that the first cycle does not (a load from the cache
-        takes ~0.7 s)."""
+    def prepare(self) -> None:
+        """Compile (or load from numba's cache) and look up both calls now, so that the first
+        cycle does not (a load from the cache takes ~0.7 s)."""
         if self._enc is None:
             self._enc = _resolve(encode_command, (
                 0, 0, 0.0, 0.0, 0.0, 0.0, self._cmax, self._crow, self._cscale, self._cvals,
-                np.zeros(body_bytes, dtype=np.uint8)), copy=10)
+                np.zeros(self._body_bytes, dtype=np.uint8)), copy=10)
         if self._dec is None:
             self._dec = _resolve(decode_frame, (
-                np.zeros(reply_bytes, dtype=np.uint8), 9, self._irow, self._iscale, self.st,
-                self._sign, self._scale, self._off, self._fs), copy=4)
+                np.zeros(self._reply_bytes, dtype=np.uint8), 9, self._irow, self._iscale,
+                self.st, self._sign, self._scale, self._off, self._fs), copy=4)
 
     def reset(self) -> None:
         """Forget the previous frame (a new connection: the next counts start afresh)."""
         self.st[:] = 0
 
     def encode(self, bits: int, heartbeat: int, c0, c1, c2, c3, body: np.ndarray) -> int:
-        f = self._enc
-        if f is None:
-            f = self._enc = _resolve(encode_command, (
-                0, 0, 0.0, 0.0, 0.0, 0.0, self._cmax, self._crow, self._cscale, self._cvals,
-                body), copy=10)
-        return f(bits, heartbeat, c0, c1, c2, c3, self._cmax, self._crow, self._cscale,
-                 self._cvals, body)
+        if self._enc is None:
+            self.prepare()
+        return self._enc(bits, heartbeat, c0, c1, c2, c3, self._cmax, self._crow,
+                         self._cscale, self._cvals, body)
 
     def decode(self, pdu: np.ndarray, offset: int) -> tuple:
-        f = self._dec
-        if f is None:
-            f = self._dec = _resolve(decode_frame, (
-                pdu, offset, self._irow, self._iscale, self.st, self._sign, self._scale,
-                self._off, self._fs), copy=4)
-        return f(pdu, offset, self._irow, self._iscale, self.st, self._sign, self._scale,
-                 self._off, self._fs)
+        if self._dec is None:
+            self.prepare()
+        return self._dec(pdu, offset, self._irow, self._iscale, self.st, self._sign,
+                         self._scale, self._off, self._fs)
 
 
 def _resolve(fn, args: tuple, copy: int):
@@ -320,9 +315,7 @@ def warm_up() -> None:
     d = ModbusDevice("127.0.0.1", 502)
     if d._jit is None:
         raise RuntimeError("jitcodec.warm_up: the default map has no compiled codec")
-    body = np.zeros(2 * d._cmd_codec.span.count, dtype=np.uint8)
-    d._jit.encode(1, 1, 0.5, 0.0, 1.0, 2.0, body)
-    d._jit.decode(np.zeros(9 + 2 * d._in_dec.single.span.count, dtype=np.uint8), 9)
+    d._jit.prepare()
 
 
 if __name__ == "__main__":  # `python -m brakebench.device.jitcodec`: fill numba's cache

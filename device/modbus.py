@@ -55,7 +55,6 @@ from .registers import (
     pack_command,
     unpack_inputs,
 )
-from .spancodec import CMD_CANON, IN_CANON
 
 TWO_PI = 2.0 * math.pi
 _new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
@@ -161,7 +160,7 @@ class ModbusDevice:
 
             if jitcodec.available():
                 self._jit = jitcodec.DeviceCodec(self._cmd_codec, self._in_dec.single,
-                                                 self.profile, CMD_CANON, IN_CANON, self._scale)
+                                                 self.profile, self._scale)
         #: the link whose request buffer the compiled path writes into (_bind)
         self._bound: object = None
         self._req_body = None
@@ -217,7 +216,7 @@ class ModbusDevice:
         """
         self.close()
         if self._jit is not None:  # before any connection: a compile must not hold one open
-            self._jit.prepare(2 * self._cmd_spans[0].count, 9 + 2 * self._in_spans[0].count)
+            self._jit.prepare()
         c = self._open(max(setup_timeout_s, self.timeout_s))
         self._client = c
         try:
