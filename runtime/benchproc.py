@@ -3,8 +3,8 @@
 Started by :meth:`brakebench.runtime.client.BenchClient.spawn` as
 ``python -m brakebench.runtime.benchproc``. It reads one JSON line of configuration on stdin,
 opens a ``multiprocessing.connection`` listener on 127.0.0.1 (port chosen by the OS, authenticated
-with the key from the config), prints ``{"address": [host, port], "pid": …}`` on stdout and serves
-requests until told to close or until its parent's channel goes away.
+with the key from the config), prints ``{"address": [host, port], "pid": …, "rt_cpu": …}`` on
+stdout and serves requests until told to close or until its parent's channel goes away.
 
 The loop has this interpreter to itself apart from the request thread, which only copies
 small dicts: the service's HTTP load lives in another process (measured: sharing the GIL with
@@ -60,6 +60,7 @@ from .cpustat import (
 )
 from .logwriter import LogWriter
 from .logwriter import log_files as _log_files
+from .rtcpu import claim_rt_cpu, keep_off_rt_cpus, kernel_preemption
 
 EXPERIMENT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
 
@@ -92,34 +93,6 @@ def helper_threads_realtime() -> dict:
     except (OSError, AttributeError) as exc:
         return {"sched_fifo": False, "note": f"helper threads at SCHED_OTHER: {exc}"}
     return {"sched_fifo": True, "fifo_priority": HELPER_FIFO_PRIORITY}
-
-
-_claimed: list = []  # lock files held for the process's lifetime
-
-
-def claim_rt_cpu() -> int:
-    """The CPU for this bench's loop thread and emulator: the highest one no other bench on
-    this machine has claimed (an flock on a file per CPU in the temp directory, released when
-    the process ends, however it ends), else the highest. Two benches on a 2-CPU machine thus
-    take one CPU each instead of stacking their real-time work on one."""
-    import fcntl
-    import tempfile
-
-    cpus = sorted(os.sched_getaffinity(0), reverse=True)
-    for cpu in cpus:
-        path = Path(tempfile.gettempdir()) / f"brakebench-rt-cpu{cpu}.lock"
-        try:
-            f = open(path, "a")  # noqa: SIM115 - held open while the process lives
-        except OSError:
-            continue
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            f.close()
-            continue
-        _claimed.append(f)
-        return cpu
-    return cpus[0]
 
 
 #: Test hooks that stand in for a slow, loaded host (seconds; unset or 0: off):
@@ -265,6 +238,10 @@ class Bench:
         rt = self.mode == "realtime" and not fake and bool(cfg.get("realtime", True))
         #: the CPU of the loop thread and the emulator
         self.rt_cpu = cfg.get("rt_cpu", claim_rt_cpu()) if rt else None
+        # before any thread is started: this thread, the threads it starts (all but the loop,
+        # which pins itself) and the emulator's process keep off the CPUs benches claimed
+        self.cpus = {"loop": self.rt_cpu, **keep_off_rt_cpus(self.rt_cpu)}
+        self.kernel_preemption = kernel_preemption()
         # before any thread is started: the log writer thread inherits this thread's policy
         self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake
                           and bool(cfg.get("realtime", True)) else {"sched_fifo": False})
@@ -473,6 +450,8 @@ class Bench:
         st["rig"]["design"] = self.design.name
         st["rig"]["emulator_mode"] = self.mode if self.rig in ("emulator", "fake") else None
         st["realtime"]["helper_threads"] = self.helper_rt
+        st["realtime"]["cpus"] = self.cpus
+        st["realtime"]["kernel_preemption"] = self.kernel_preemption
         st["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         if self.emulator is not None:
             st["rig"]["emulator_pid"] = self.emulator.pid
@@ -517,6 +496,8 @@ class Bench:
         t = self.loop.timing(window=window)
         t["realtime"] = {k: v for k, v in self.loop.realtime.items() if not k.startswith("_")}
         t["realtime"]["helper_threads"] = self.helper_rt
+        t["realtime"]["cpus"] = self.cpus
+        t["realtime"]["kernel_preemption"] = self.kernel_preemption
         t["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
         t["rate_hz"] = self.rate_hz
         t["device"] = self.loop.device.info()
@@ -683,7 +664,8 @@ def serve(cfg: dict) -> None:
     delay = _env_delay_s(START_DELAY_ENV)
     if delay:
         time.sleep(delay)
-    print(json.dumps({"address": list(listener.getsockname()[:2]), "pid": os.getpid()}),
+    print(json.dumps({"address": list(listener.getsockname()[:2]), "pid": os.getpid(),
+                      "rt_cpu": bench.rt_cpu}),
           flush=True)
     stop = threading.Event()
 

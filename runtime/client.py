@@ -30,6 +30,8 @@ from multiprocessing.connection import Client
 from pathlib import Path
 from typing import Any
 
+from .rtcpu import keep_off_rt_cpus
+
 
 class BenchError(RuntimeError):
     """The bench refused a request (state, latched fault) or its process is gone."""
@@ -154,6 +156,10 @@ class BenchClient:
         if "error" in msg:
             proc.wait(5)
             raise BenchError(f"the bench process failed to start: {msg['error']}")
+        # this process (the service, a CLI command, a notebook) keeps off the loop's CPU, and
+        # off any other bench's (runtime/rtcpu.py: on a kernel without full preemption a
+        # process in a system call there delays the loop's wake-up)
+        keep_off_rt_cpus(msg.get("rt_cpu"), all_threads=True)
         return cls(proc, tuple(msg["address"]), authkey, {"pid": msg["pid"], **cfg,
                                                           "authkey": None})
 

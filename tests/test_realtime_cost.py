@@ -311,7 +311,7 @@ def test_scheduling_is_validated():
 
 CLAIM = r"""
 import sys, time
-from brakebench.runtime.benchproc import claim_rt_cpu
+from brakebench.runtime.rtcpu import claim_rt_cpu
 print(claim_rt_cpu(), flush=True)
 sys.stdin.readline()  # hold the claim until told
 """

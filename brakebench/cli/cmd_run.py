@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -194,17 +195,25 @@ class Beside:
         self.cmd = cmd
         self.proc = None
         if cmd:
+            # on every CPU this process started with, the loop's included, as any program the
+            # user runs: this process itself keeps off the loop's CPU (runtime/rtcpu.py)
+            from brakebench.runtime.rtcpu import STARTED_WITH
+
             self.proc = subprocess.Popen(cmd, shell=True, stdout=subprocess.DEVNULL,
-                                         stderr=subprocess.DEVNULL, start_new_session=True)
+                                         stderr=subprocess.DEVNULL, start_new_session=True,
+                                         preexec_fn=lambda: os.sched_setaffinity(0, STARTED_WITH))
         self.probe_s: list[float] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._probe, daemon=True, name="probe")
         self._thread.start()
 
     def _probe(self) -> None:
+        from brakebench.runtime.rtcpu import STARTED_WITH
+
         while not self._stop.wait(1.0):
             t = time.perf_counter()
-            subprocess.run([sys.executable, "-S", "-c", "pass"], check=False)
+            subprocess.run([sys.executable, "-S", "-c", "pass"], check=False,
+                           preexec_fn=lambda: os.sched_setaffinity(0, STARTED_WITH))
             self.probe_s.append(time.perf_counter() - t)
 
     def stop(self) -> dict:
@@ -420,6 +429,12 @@ def print_timing(r: dict) -> None:
              if rt.get("loop_wait_ms_per_s") is not None else "")
           + ("; RT THROTTLED" if rt.get("throttled") else "")
           + ("; " + "; ".join(rt.get("notes", [])) if rt.get("notes") else ""))
+    cpus, kp = rt.get("cpus") or {}, rt.get("kernel_preemption") or {}
+    if cpus or kp:
+        print(f"  cpus: loop {cpus.get('loop', '-')}, the bench's other threads "
+              f"{','.join(map(str, cpus.get('cpus', []))) or '-'}; kernel preemption "
+              f"{kp.get('model', 'unknown')}" + (f" ({kp['source']})" if kp.get("source") else "")
+              + (f": {kp['note']}" if kp.get("note") else ""))
     ws = r.get("windows") or []
     ew = [w["emulator_wait_ms_per_s"] for w in ws if w.get("emulator_wait_ms_per_s") is not None]
     lw = [w["loop_wait_ms_per_s"] for w in ws if w.get("loop_wait_ms_per_s") is not None]
