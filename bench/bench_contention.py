@@ -238,20 +238,23 @@ def print_cases(rows, seconds: float) -> None:
     print(f"\n## Holding: the loop armed at 1 kHz for {seconds:g} s beside other work\n")
     print("| beside | load 1-min before/after | achieved Hz | overruns % | faults | lateness "
           "p50/p99/p99.9 µs | compute p50/p99 µs | FC23 p50/p99 µs | CPU bench+emulator % "
-          "| loop run-queue wait ms/s | `python -c pass` max s | targets |")
-    print("|---|---|---:|---:|---:|---|---|---|---:|---:|---:|---|")
+          "| loop run-queue wait ms/s | steal on the loop's CPU % | `python -c pass` max s "
+          "| targets |")
+    print("|---|---|---:|---:|---:|---|---|---|---:|---:|---:|---:|---|")
     g = lambda d, k: "-" if d.get(k) is None else f"{d[k]:.0f}"  # noqa: E731
     for case, r, before, after in rows:
         lt, ct, rt = r["lateness_us"], r["compute_us"], r["roundtrip_us"]
         cost = (r.get("cost") or {}).get("total_cpu_pct")
         wait = r["realtime"].get("loop_wait_ms_per_s")
         probe = (r.get("beside") or {}).get("probe_max_s")
+        steal = (r.get("steal_pct") or {}).get("loop_cpu")
         missed = holding_missed(r)
         print(f"| {case} | {before[0]:.1f}/{after[0]:.1f} | {r['achieved_hz']:.1f} | "
               f"{r['overrun_pct']:.2f} | {r['faults']} | {g(lt, 'p50')}/{g(lt, 'p99')}/"
               f"{g(lt, 'p999')} | {g(ct, 'p50')}/{g(ct, 'p99')} | {g(rt, 'p50')}/{g(rt, 'p99')} "
               f"| {'-' if cost is None else f'{cost:.1f}'} | "
               f"{'-' if wait is None else f'{wait:.1f}'} | "
+              f"{'-' if steal is None else f'{steal:.2f}'} | "
               f"{'-' if probe is None else f'{probe:.2f}'} | "
               f"{'met' if not missed else 'MISSED: ' + '; '.join(missed)} |")
     for case, r, _, _ in rows:  # what latched, in words (the table counts them)

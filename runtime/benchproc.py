@@ -210,6 +210,9 @@ def lockstep_period_us(rate_hz: float) -> int:
 #: emulator supervision: poll interval, failed restarts in a row before giving up, first
 #: back-off (doubled per failure)
 SUPERVISE_POLL_S = 0.1
+#: steal on the loop's CPU (% over the status window) from which the status says so in words
+STEAL_NOTE_PCT = 1.0
+
 SUPERVISE_RETRIES = 5
 SUPERVISE_BACKOFF_S = 0.25
 
@@ -238,9 +241,10 @@ class Bench:
         rt = self.mode == "realtime" and not fake and bool(cfg.get("realtime", True))
         #: the CPU of the loop thread and the emulator
         self.rt_cpu = cfg.get("rt_cpu", claim_rt_cpu()) if rt else None
-        # before any thread is started: this thread, the threads it starts (all but the loop,
-        # which pins itself) and the emulator's process keep off the CPUs benches claimed
-        self.cpus = {"loop": self.rt_cpu, **keep_off_rt_cpus(self.rt_cpu)}
+        # before the bench starts its threads: every thread of this process (imports start
+        # some), the threads started from now on (the loop pins itself) and the emulator's
+        # process keep off the CPUs benches claimed, this one's loop CPU included
+        self.cpus = {"loop": self.rt_cpu, **keep_off_rt_cpus(self.rt_cpu, all_threads=True)}
         self.kernel_preemption = kernel_preemption()
         # before any thread is started: the log writer thread inherits this thread's policy
         self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake
@@ -467,7 +471,7 @@ class Bench:
         pids = {"bench": os.getpid()}
         if self.emulator is not None:
             pids["emulator"] = self.emulator.pid
-        c = self.cpu.sample(pids, self.loop.native_id)
+        c = self.cpu.sample(pids, self.loop.native_id, self.rt_cpu)
         if self.peer is not None:
             self.peer.mark()  # a reply timeout says what the emulator did since this poll
         wait, per_wake = c["loop_wait_ms_per_s"], c["loop_wait_us_per_wake"]
@@ -482,6 +486,11 @@ class Bench:
                     f"spent")
         elif long_waits:
             note = f"the loop thread waited {wait:.0f} ms/s for a CPU (no real-time priority)"
+        steal = c["loop_cpu_steal_pct"]
+        if steal is not None and steal >= STEAL_NOTE_PCT:
+            note = ((note + "; ") if note else "") + (
+                f"host steal {steal:.0f} % of the loop's CPU: the hypervisor ran something else"
+                " there, and the loop misses the deadlines that fall in it")
         cpu = {k: v for k, v in c["cpu_pct"].items()}
         known = [v for v in cpu.values() if v is not None]
         cost = {"cpu_pct": cpu, "total_cpu_pct": sum(known) if known else None,
@@ -490,7 +499,8 @@ class Bench:
                       "emulator_wait_ms_per_s": c["emulator_wait_ms_per_s"],
                       "emulator_wait_us_per_wake": c["emulator_wait_us_per_wake"],
                       "throttled": throttled,
-                      "throttle_note": note, "steal_pct": c["steal_pct"], **rt_budget()}
+                      "throttle_note": note, "steal_pct": c["steal_pct"],
+                      "loop_cpu_steal_pct": steal, **rt_budget()}
 
     def rq_timing(self, window: int | None = None) -> dict:
         t = self.loop.timing(window=window)

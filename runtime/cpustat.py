@@ -14,7 +14,8 @@ least ``min_window_s`` apart, so a status poll every 100 ms does not measure noi
 * the same run-queue wait of the emulator's serving thread (its main thread): a reply that
   came late while the emulator waited for a CPU, or while it was not runnable at all (blocked,
   or never woken), tell different stories;
-* the host's steal time (``/proc/stat``), the share of time the hypervisor ran something else.
+* the host's steal time (``/proc/stat``), the share of time the hypervisor ran something else,
+  over all CPUs and on the loop's CPU.
 """
 
 from __future__ import annotations
@@ -60,6 +61,20 @@ def host_steal_s() -> float | None:
         return None
 
 
+def cpu_steal_s(cpu: int) -> float | None:
+    """Steal time of one CPU, in seconds (its ``cpuN`` line of ``/proc/stat``): the time the
+    hypervisor did not run that vCPU although it had work."""
+    tag = f"cpu{cpu} ".encode()
+    try:
+        with open("/proc/stat", "rb") as f:
+            for line in f:
+                if line.startswith(tag):
+                    return int(line.split()[8]) / _CLK_TCK
+    except (OSError, IndexError, ValueError):
+        return None
+    return None
+
+
 def rt_budget() -> dict:
     """The kernel's real-time budget: ``sched_rt_runtime_us`` of ``sched_rt_period_us``."""
     out = {}
@@ -81,12 +96,14 @@ class CpuMeter:
         self._prev: dict = {}
         self.last: dict = {"window_s": None, "cpu_pct": {}, "loop_wait_ms_per_s": None,
                            "loop_wait_us_per_wake": None, "emulator_wait_ms_per_s": None,
-                           "emulator_wait_us_per_wake": None, "steal_pct": None}
+                           "emulator_wait_us_per_wake": None, "steal_pct": None,
+                           "loop_cpu_steal_pct": None}
 
-    def sample(self, pids: dict[str, int], loop_tid: int | None) -> dict:
-        """``pids``: {name: pid} (an ``emulator`` among them: its main thread's wait too).
-        Returns the latest rates (recomputed when the window is long enough, else the
-        previous ones)."""
+    def sample(self, pids: dict[str, int], loop_tid: int | None,
+               loop_cpu: int | None = None) -> dict:
+        """``pids``: {name: pid} (an ``emulator`` among them: its main thread's wait too);
+        ``loop_cpu``: the CPU the loop is pinned to, whose steal is reported apart. Returns the
+        latest rates (recomputed when the window is long enough, else the previous ones)."""
         now = time.monotonic()
         if self._t is not None and now - self._t < self.min_window_s:
             return self.last
@@ -97,6 +114,7 @@ class CpuMeter:
         w = thread_runqueue_wait_s(emu, emu) if emu else None
         cur["_ewait"], cur["_eslices"] = (w if w is not None else (None, None))
         cur["_steal"] = host_steal_s()
+        cur["_lsteal"] = cpu_steal_s(loop_cpu) if loop_cpu is not None else None
         if self._t is not None:
             dt = now - self._t
             prev = self._prev
@@ -111,6 +129,7 @@ class CpuMeter:
             ewait = rate("_ewait")
             eslices = rate("_eslices")
             steal = rate("_steal")
+            lsteal = rate("_lsteal")
             self.last = {
                 "window_s": dt,
                 "cpu_pct": {name: (None if rate(name) is None else 100.0 * rate(name))
@@ -122,6 +141,7 @@ class CpuMeter:
                 "emulator_wait_us_per_wake": (None if ewait is None or not eslices
                                               else 1e6 * ewait / eslices),
                 "steal_pct": None if steal is None else 100.0 * steal / ncpu,
+                "loop_cpu_steal_pct": None if lsteal is None else 100.0 * lsteal,
             }
         self._t, self._prev = now, cur
         return self.last

@@ -56,12 +56,14 @@ def claim_rt_cpu() -> int:
 
 
 def claimed_cpus(cpus: set[int] | None = None) -> set[int]:
-    """The CPUs (of ``cpus``, default: this thread's) that a bench on this machine holds,
+    """The CPUs (of ``cpus``, default: this process's) that a bench on this machine holds,
     this process's own claims included. A probe takes a shared lock for an instant; a bench
     claiming at that instant moves to its next CPU."""
     own = {c for c, _ in _claimed}
     out = set()
-    for cpu in sorted(os.sched_getaffinity(0) if cpus is None else cpus):
+    if cpus is None:
+        cpus = set(STARTED_WITH) | os.sched_getaffinity(0)
+    for cpu in sorted(cpus):
         if cpu in own:
             out.add(cpu)
             continue

@@ -248,6 +248,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
     for ``seconds`` while ``beside`` runs, and return the loop's figures, the faults latched
     meanwhile, the CPU cost of the bench processes and the responsiveness probe."""
     from brakebench.runtime.client import BenchClient
+    from brakebench.runtime.cpustat import cpu_steal_s, host_steal_s
 
     with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:
         opts = {"plant_step_s": plant_step_s} if plant_step_s else None
@@ -281,10 +282,15 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
             faults0 = len(client.status()["faults"])
             n_faults0 = client.timing()["fault_count"]
             t0 = client.timing()
+            loop_cpu = (t0["realtime"].get("cpus") or {}).get("loop")
+            steal0 = (host_steal_s(), cpu_steal_s(loop_cpu) if loop_cpu is not None else None)
+            w0 = time.monotonic()
             client.status()  # starts the CPU window
             windows = _sample_windows(client, seconds)
             st = client.status()
             t1 = client.timing()
+            steal1, w1 = (host_steal_s(), cpu_steal_s(loop_cpu) if loop_cpu is not None
+                          else None), time.monotonic()
             t1 = client.timing(window=max(2, t1["cycles"] - t0["cycles"]))
         finally:
             beside_result = side.stop() if side is not None else None
@@ -324,6 +330,9 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
         "realtime": {**t1["realtime"], **{k: st["realtime"].get(k) for k in
                                           ("loop_wait_ms_per_s", "throttled", "steal_pct")}},
         "cost": st.get("cost"),
+        # the hypervisor's steal over the window, % of the loop's CPU and of all CPUs
+        "steal_pct": {"loop_cpu": _pct(steal0[1], steal1[1], w1 - w0),
+                      "all_cpus": _pct(steal0[0], steal1[0], (w1 - w0) * (os.cpu_count() or 1))},
         "windows": windows,
         "spin_us": st["loop"].get("spin_us"),
         "device": t1["device"],
@@ -332,6 +341,10 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
     }
     r["targets"] = timing_verdict(r)
     return r
+
+
+def _pct(a: float | None, b: float | None, over_s: float) -> float | None:
+    return None if a is None or b is None or over_s <= 0 else 100.0 * (b - a) / over_s
 
 
 def _sample_windows(client, seconds: float) -> list[dict]:
@@ -416,6 +429,11 @@ def print_timing(r: dict) -> None:
         print("  cpu (% of one core): " + ", ".join(
             f"{k} {v:.1f}" for k, v in cpu.items() if v is not None)
             + (f", total {cost['total_cpu_pct']:.1f}" if cost.get("total_cpu_pct") else ""))
+    steal = r.get("steal_pct") or {}
+    if steal.get("all_cpus") is not None:
+        print(f"  host steal: {steal['all_cpus']:.2f} % of all CPUs"
+              + (f", {steal['loop_cpu']:.2f} % of the loop's"
+                 if steal.get("loop_cpu") is not None else ""))
     if b and b["probe_runs"]:
         print(f"  host: `python -c pass` p50 {b['probe_p50_s']:.3f} s, max {b['probe_max_s']:.3f} s"
               f" over {b['probe_runs']} runs")
@@ -452,6 +470,10 @@ def print_timing(r: dict) -> None:
         print(f"  fault: {reason}")
     missed = r["targets"]["missed"]
     print("  targets: met" if not missed else "  targets MISSED: " + "; ".join(missed))
+    ls = (r.get("steal_pct") or {}).get("loop_cpu")
+    if missed and ls is not None and ls >= 0.1:
+        print(f"  (the hypervisor took {ls:.2f} % of the loop's CPU meanwhile: {10 * ls:.0f} ms/s"
+              " in which no cycle could run)")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
