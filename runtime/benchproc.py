@@ -60,7 +60,7 @@ from .cpustat import (
 )
 from .logwriter import LogWriter
 from .logwriter import log_files as _log_files
-from .rtcpu import claim_rt_cpu, keep_off_rt_cpus, kernel_preemption
+from .rtcpu import claim_rt_cpu, keep_off_rt_cpus, kernel_preemption, set_home_cpus
 
 EXPERIMENT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
 
@@ -240,6 +240,11 @@ class Bench:
         fake = self.rig == "fake"  # a stand-in rig: no real-time scheduling, no spinning
         rt = self.mode == "realtime" and not fake and bool(cfg.get("realtime", True))
         #: the CPU of the loop thread and the emulator
+        if cfg.get("cpus"):  # the CPUs of the process that started this one, before it kept off
+            try:
+                set_home_cpus(cfg["cpus"])
+            except (OSError, ValueError):
+                pass
         self.rt_cpu = cfg.get("rt_cpu", claim_rt_cpu()) if rt else None
         # before the bench starts its threads: every thread of this process (imports start
         # some), the threads started from now on (the loop pins itself) and the emulator's

@@ -30,7 +30,7 @@ from multiprocessing.connection import Client
 from pathlib import Path
 from typing import Any
 
-from .rtcpu import keep_off_rt_cpus
+from .rtcpu import home_cpus, keep_off_rt_cpus
 
 
 class BenchError(RuntimeError):
@@ -75,7 +75,8 @@ class BenchClient:
               emulator_priority: str = "normal", scene: dict | None = None,
               keep_awake: bool = False, velocity_filter: str | None = None,
               idle_rate_hz: float | None = None,
-              cycle_engine: str = "auto", spin_quantile: float | None = None) -> BenchClient:
+              cycle_engine: str = "auto", spin_quantile: float | None = None,
+              keep_off: bool = True) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -94,7 +95,10 @@ class BenchClient:
         default). ``idle_rate_hz`` is the loop's rate while idle or faulted (None: the loop's
         default, ``LoopConfig.idle_rate_hz``). ``cycle_engine`` (``auto``, ``python``,
         ``compiled``) is the loop's ``LoopConfig.cycle_engine``, ``spin_quantile`` its
-        ``LoopConfig.spin_quantile`` (None: the default).
+        ``LoopConfig.spin_quantile`` (None: the default). ``keep_off``: once the bench is up,
+        move every thread of this process off the CPU of its loop and of any other bench's
+        (``brakebench.runtime.rtcpu``); the bench itself may use every CPU this process
+        started with.
         """
         _validate_rig(rig)
         if emulator_priority not in ("normal", "high", "fifo"):
@@ -133,7 +137,7 @@ class BenchClient:
                "emulator_priority": emulator_priority, "scene": scene,
                "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
                "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine,
-               "spin_quantile": spin_quantile}
+               "spin_quantile": spin_quantile, "cpus": sorted(home_cpus())}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None
@@ -159,7 +163,8 @@ class BenchClient:
         # this process (the service, a CLI command, a notebook) keeps off the loop's CPU, and
         # off any other bench's (runtime/rtcpu.py: on a kernel without full preemption a
         # process in a system call there delays the loop's wake-up)
-        keep_off_rt_cpus(msg.get("rt_cpu"), all_threads=True)
+        if keep_off:
+            keep_off_rt_cpus(msg.get("rt_cpu"), all_threads=True)
         return cls(proc, tuple(msg["address"]), authkey, {"pid": msg["pid"], **cfg,
                                                           "authkey": None})
 

@@ -8,13 +8,11 @@ preemption model that decides how long a woken real-time thread can wait.
 *Keeping off.* On a kernel without full preemption (``Dynamic Preempt: none`` or ``voluntary``,
 the default of many server and VM kernels), a SCHED_FIFO thread that wakes while an ordinary
 process is inside a system call or a page fault on the same CPU waits until that process leaves
-the kernel: priority does not shorten it. Measured on the development VM (docs/control.md,
-"Measured: keeping the loop's CPU for the loop"): beside ``make test`` on the same CPUs the loop
-waited milliseconds for its CPU and skipped 5-9 % of its deadlines; with that ``make test``
-kept on the other CPU, under 1 %. So every brakebench process that is not a loop (the bench
-process's other threads, the service, the test suite, sweeps) calls :func:`keep_off_rt_cpus`
-and runs on the CPUs no bench has claimed. Other programs on the machine are left alone: to
-keep them off too, boot with ``isolcpus=`` or use a cpuset (``cset shield``).
+the kernel: priority does not shorten it. So every brakebench process that is not a loop (the
+bench process's other threads, the service, the CLI, the test suite, and what they start) calls
+:func:`keep_off_rt_cpus` and runs on the CPUs no bench has claimed (docs/control.md, "The
+real-time core"). Other programs on the machine are left alone: to keep them off too, boot with
+``isolcpus=`` or use a cpuset.
 """
 
 from __future__ import annotations
@@ -27,8 +25,23 @@ import tempfile
 from pathlib import Path
 
 _claimed: list = []  # lock files held for the process's lifetime
-#: the CPUs this process started with, before :func:`keep_off_rt_cpus` moved it
-STARTED_WITH: frozenset[int] = frozenset(os.sched_getaffinity(0))
+#: the CPUs this process may use: those it started with (before :func:`keep_off_rt_cpus`
+#: moved it), or those its starter had (:func:`set_home_cpus`)
+_home: set[int] = set(os.sched_getaffinity(0))
+
+
+def home_cpus() -> set[int]:
+    return set(_home)
+
+
+def set_home_cpus(cpus) -> None:
+    """Use ``cpus`` (those of the process that started this one, before it kept off) from now
+    on, this thread at once: a bench started by a process that keeps off a CPU another bench
+    held can claim that CPU once it is free."""
+    cpus = set(cpus)
+    os.sched_setaffinity(0, cpus)  # ValueError/OSError: not CPUs this process may use
+    _home.clear()
+    _home.update(cpus)
 
 
 def _lock_path(cpu: int) -> Path:
@@ -62,7 +75,7 @@ def claimed_cpus(cpus: set[int] | None = None) -> set[int]:
     own = {c for c, _ in _claimed}
     out = set()
     if cpus is None:
-        cpus = set(STARTED_WITH) | os.sched_getaffinity(0)
+        cpus = home_cpus()
     for cpu in sorted(cpus):
         if cpu in own:
             out.add(cpu)
@@ -92,13 +105,14 @@ def cpus_besides(allowed: set[int], claimed: set[int], own: int | None = None) -
 
 def keep_off_rt_cpus(own: int | None = None, *, all_threads: bool = False) -> dict:
     """Move this thread (``all_threads``: every thread of the process) and the threads and
-    children it starts from now on off the CPUs that benches claimed. ``own``: the CPU of the
-    caller's own bench, which it may fall back to. Returns what it did, for the status."""
-    allowed = set(os.sched_getaffinity(0))
+    children it starts from now on to the CPUs of :func:`home_cpus` that no bench claimed
+    (called again, it follows the claims as they are then). ``own``: the CPU of the caller's
+    own bench, which it may fall back to. Returns what it did, for the status."""
+    allowed = home_cpus()
     claimed = claimed_cpus(allowed)
     cpus = cpus_besides(allowed, claimed, own)
     info = {"cpus": sorted(cpus), "claimed": sorted(claimed)}
-    if cpus == allowed:
+    if not all_threads and cpus == os.sched_getaffinity(0):
         return info
     tids = [0]
     if all_threads:

@@ -37,6 +37,17 @@ ev.set()
 """
 
 
+FOLLOW = r"""
+import json, os, sys
+from brakebench.runtime.rtcpu import keep_off_rt_cpus
+keep_off_rt_cpus(all_threads=True)
+print(json.dumps(sorted(os.sched_getaffinity(0))), flush=True)
+sys.stdin.readline()  # the claim ends meanwhile
+keep_off_rt_cpus(all_threads=True)
+print(json.dumps(sorted(os.sched_getaffinity(0))), flush=True)
+"""
+
+
 def _holders(env: dict, n: int) -> tuple[list[subprocess.Popen], list[int]]:
     procs = [subprocess.Popen([sys.executable, "-c", CLAIM], stdin=subprocess.PIPE,
                               stdout=subprocess.PIPE, text=True, env=env) for _ in range(n)]
@@ -91,6 +102,24 @@ def test_processes_keep_off_the_cpus_benches_claimed(tmp_path):
     finally:
         _release(procs)
     assert _probe(env)["claimed"] == []  # the claim ended with its process
+
+
+def test_keeping_off_follows_the_claims_as_they_end(tmp_path):
+    import json
+
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: nothing to keep off")
+    env = {**os.environ, "TMPDIR": str(tmp_path)}
+    procs, got = _holders(env, 1)
+    p = subprocess.Popen([sys.executable, "-c", FOLLOW], stdin=subprocess.PIPE,
+                         stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert json.loads(p.stdout.readline()) == sorted(set(cpus) - set(got))
+    finally:
+        _release(procs)
+    out, _ = p.communicate("\n", timeout=30)
+    assert json.loads(out) == cpus  # called again, it is back on every CPU it started with
 
 
 def test_with_every_cpu_claimed_a_bench_keeps_to_its_own(tmp_path):
@@ -195,3 +224,26 @@ def test_steal_of_one_cpu():
     s = cpu_steal_s(cpu)
     assert s is None or s >= 0.0
     assert cpu_steal_s(100_000) is None  # no such CPU
+
+
+WIDEN = r"""
+import os, sys
+from brakebench.runtime.rtcpu import claim_rt_cpu, home_cpus, set_home_cpus
+lo = min(os.sched_getaffinity(0))
+os.sched_setaffinity(0, {lo})  # started by a process that kept off the others
+cpus = [int(c) for c in sys.argv[1].split(",")]
+set_home_cpus(cpus)  # the starter's CPUs, as a bench is told them
+print(claim_rt_cpu(), sorted(home_cpus()), flush=True)
+"""
+
+
+def test_a_bench_started_by_a_process_that_kept_off_may_claim_every_cpu(tmp_path):
+    cpus = sorted(os.sched_getaffinity(0))
+    if len(cpus) < 2:
+        pytest.skip("one CPU: nothing to keep off")
+    out = subprocess.run([sys.executable, "-c", WIDEN, ",".join(map(str, cpus))],
+                         capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert out.returncode == 0, out.stderr
+    claimed, home = out.stdout.split(" ", 1)
+    assert int(claimed) == cpus[-1] and home.strip() == str(cpus)

@@ -195,25 +195,17 @@ class Beside:
         self.cmd = cmd
         self.proc = None
         if cmd:
-            # on every CPU this process started with, the loop's included, as any program the
-            # user runs: this process itself keeps off the loop's CPU (runtime/rtcpu.py)
-            from brakebench.runtime.rtcpu import STARTED_WITH
-
             self.proc = subprocess.Popen(cmd, shell=True, stdout=subprocess.DEVNULL,
-                                         stderr=subprocess.DEVNULL, start_new_session=True,
-                                         preexec_fn=lambda: os.sched_setaffinity(0, STARTED_WITH))
+                                         stderr=subprocess.DEVNULL, start_new_session=True)
         self.probe_s: list[float] = []
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._probe, daemon=True, name="probe")
         self._thread.start()
 
     def _probe(self) -> None:
-        from brakebench.runtime.rtcpu import STARTED_WITH
-
         while not self._stop.wait(1.0):
             t = time.perf_counter()
-            subprocess.run([sys.executable, "-S", "-c", "pass"], check=False,
-                           preexec_fn=lambda: os.sched_setaffinity(0, STARTED_WITH))
+            subprocess.run([sys.executable, "-S", "-c", "pass"], check=False)
             self.probe_s.append(time.perf_counter() - t)
 
     def stop(self) -> dict:
@@ -256,7 +248,10 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
                                    data_dir=tmp, rate_hz=rate_hz, realtime=realtime,
                                    profile=profile, keep_awake=keep_awake,
                                    emulator_options=opts, emulator_priority=emulator_priority,
-                                   spin_quantile=spin_quantile)
+                                   spin_quantile=spin_quantile,
+                                   # this process stays where it is, so what runs beside
+                                   # starts where any other program would: on every CPU
+                                   keep_off=False)
         load = side = None
         try:
             time.sleep(settle_s)  # let both processes settle
