@@ -248,8 +248,11 @@ class Bench:
         self.rt_cpu = cfg.get("rt_cpu", claim_rt_cpu()) if rt else None
         # before the bench starts its threads: every thread of this process (imports start
         # some), the threads started from now on (the loop pins itself) and the emulator's
-        # process keep off the CPUs benches claimed, this one's loop CPU included
-        self.cpus = {"loop": self.rt_cpu, **keep_off_rt_cpus(self.rt_cpu, all_threads=True)}
+        # process keep off the CPUs other benches claimed. Not off this one's own: its request
+        # and log threads hold the GIL the loop needs, and on another bench's CPU that bench's
+        # real-time threads would preempt them (a watchdog trip, measured)
+        self.cpus = {"loop": self.rt_cpu, **keep_off_rt_cpus(self.rt_cpu, all_threads=True,
+                                                             include_own=True)}
         self.kernel_preemption = kernel_preemption()
         # before any thread is started: the log writer thread inherits this thread's policy
         self.helper_rt = (helper_threads_realtime() if self.mode == "realtime" and not fake

@@ -94,23 +94,27 @@ def claimed_cpus(cpus: set[int] | None = None) -> set[int]:
     return out
 
 
-def cpus_besides(allowed: set[int], claimed: set[int], own: int | None = None) -> set[int]:
-    """Where a process that is not a loop runs: the allowed CPUs no bench claimed; if every one
-    is claimed, its own bench's CPU (``own``) rather than another bench's; else all of them."""
-    rest = allowed - claimed
+def cpus_besides(allowed: set[int], claimed: set[int], own: int | None = None,
+                 include_own: bool = False) -> set[int]:
+    """Where a process that is not a loop runs: the allowed CPUs no bench claimed
+    (``include_own``: no other bench); if every one is claimed, its own bench's CPU (``own``)
+    rather than another bench's; else all of them."""
+    rest = allowed - (claimed - {own} if include_own else claimed)
     if not rest and own is not None:
         rest = allowed & {own}
     return rest or set(allowed)
 
 
-def keep_off_rt_cpus(own: int | None = None, *, all_threads: bool = False) -> dict:
+def keep_off_rt_cpus(own: int | None = None, *, all_threads: bool = False,
+                     include_own: bool = False) -> dict:
     """Move this thread (``all_threads``: every thread of the process) and the threads and
     children it starts from now on to the CPUs of :func:`home_cpus` that no bench claimed
     (called again, it follows the claims as they are then). ``own``: the CPU of the caller's
-    own bench, which it may fall back to. Returns what it did, for the status."""
+    own bench, which it may fall back to, or (``include_own``) use besides the unclaimed ones.
+    Returns what it did, for the status."""
     allowed = home_cpus()
     claimed = claimed_cpus(allowed)
-    cpus = cpus_besides(allowed, claimed, own)
+    cpus = cpus_besides(allowed, claimed, own, include_own)
     info = {"cpus": sorted(cpus), "claimed": sorted(claimed)}
     if not all_threads and cpus == os.sched_getaffinity(0):
         return info

@@ -68,19 +68,23 @@ def _probe(env: dict, **extra: str) -> dict:
     return json.loads(out.stdout)
 
 
-@pytest.mark.parametrize("allowed, claimed, own, expect", [
-    ({0, 1}, set(), None, {0, 1}),          # nothing claimed: everywhere
-    ({0, 1}, {1}, None, {0}),               # off the loop's CPU
-    ({0, 1}, {1}, 1, {0}),                  # off it even when it is the caller's own bench's
-    ({0, 1}, {0, 1}, 0, {0}),               # all claimed: its own bench's, not the other's
-    ({0, 1}, {0, 1}, None, {0, 1}),         # all claimed, no bench of its own: everywhere
-    ({0}, {0}, 0, {0}),                     # one CPU: it is shared
-    ({0, 1, 2, 3}, {3, 2}, None, {0, 1}),
-    ({0, 1}, {1}, 5, {0}),                  # an own CPU outside the allowed set changes nothing
-    ({2}, {2}, 1, {2}),
+@pytest.mark.parametrize("allowed, claimed, own, include_own, expect", [
+    ({0, 1}, set(), None, False, {0, 1}),        # nothing claimed: everywhere
+    ({0, 1}, {1}, None, False, {0}),             # off the loop's CPU
+    ({0, 1}, {1}, 1, False, {0}),                # off it even when it is its own bench's
+    ({0, 1}, {0, 1}, 0, False, {0}),             # all claimed: its own bench's, not the other's
+    ({0, 1}, {0, 1}, None, False, {0, 1}),       # all claimed, no bench of its own: everywhere
+    ({0}, {0}, 0, False, {0}),                   # one CPU: it is shared
+    ({0, 1, 2, 3}, {3, 2}, None, False, {0, 1}),
+    ({0, 1}, {1}, 5, False, {0}),                # an own CPU outside the allowed set: nothing
+    ({2}, {2}, 1, False, {2}),
+    ({0, 1}, {1}, 1, True, {0, 1}),              # a bench's own threads: its CPU too
+    ({0, 1}, {0, 1}, 1, True, {1}),              # ... but never another bench's
+    ({0, 1, 2}, {1, 2}, 2, True, {0, 2}),
+    ({0, 1}, {0}, None, True, {1}),
 ])
-def test_where_a_process_that_is_not_a_loop_runs(allowed, claimed, own, expect):
-    assert cpus_besides(allowed, claimed, own) == expect
+def test_where_a_process_that_is_not_a_loop_runs(allowed, claimed, own, include_own, expect):
+    assert cpus_besides(allowed, claimed, own, include_own) == expect
 
 
 def test_processes_keep_off_the_cpus_benches_claimed(tmp_path):
