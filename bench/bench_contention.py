@@ -1,7 +1,7 @@
 """What the bench costs, and whether its 1 kHz loop holds beside other work.
 
     .venv/bin/python bench/bench_contention.py [--seconds 60] [--cost-seconds 20]
-        [--cases quiet,hogs,make-test,second-bench] [--skip-cost] [--json]
+        [--cases quiet,hogs,make-test,second-bench] [--skip-cost] [--keep-awake] [--json]
 
 **Cost.** Starts ``brakebench serve`` as ``make run`` does (emulated rig in realtime mode,
 nothing armed, nobody at the page) and reads every process of the bench from ``/proc/PID/stat``
@@ -193,7 +193,8 @@ def _make_test_clone(tmp: Path) -> str:
     return f"make -C {clone} test"
 
 
-def bench_cases(cases: list[str], seconds: float) -> list[tuple[str, dict, tuple, tuple]]:
+def bench_cases(cases: list[str], seconds: float,
+                keep_awake: bool = False) -> list[tuple[str, dict, tuple, tuple]]:
     rows = []
     with tempfile.TemporaryDirectory(prefix="brakebench-contention-") as tmp:
         for case in cases:
@@ -209,7 +210,8 @@ def bench_cases(cases: list[str], seconds: float) -> list[tuple[str, dict, tuple
             else:
                 raise SystemExit(f"--cases: unknown case {case!r}")
             before = os.getloadavg()
-            r = measure_timing(1000.0, seconds, beside=cmd, settle_s=5.0 if cmd else 1.0)
+            r = measure_timing(1000.0, seconds, beside=cmd, settle_s=5.0 if cmd else 1.0,
+                               keep_awake=keep_awake)
             rows.append((case, r, before, os.getloadavg()))
             print(f"({case} done: {r['achieved_hz']:.1f} Hz)", flush=True)
     return rows
@@ -234,8 +236,9 @@ def holding_missed(r: dict) -> list[str]:
     return missed
 
 
-def print_cases(rows, seconds: float) -> None:
-    print(f"\n## Holding: the loop armed at 1 kHz for {seconds:g} s beside other work\n")
+def print_cases(rows, seconds: float, keep_awake: bool = False) -> None:
+    print(f"\n## Holding: the loop armed at 1 kHz for {seconds:g} s beside other work"
+          + (", keep-awake on" if keep_awake else "") + "\n")
     print("| beside | load 1-min before/after | achieved Hz | overruns % | faults | lateness "
           "p50/p99/p99.9 µs | compute p50/p99 µs | FC23 p50/p99 µs | CPU bench+emulator % "
           "| loop run-queue wait ms/s | steal on the loop's CPU % | `python -c pass` max s "
@@ -268,6 +271,9 @@ def main() -> int:
     ap.add_argument("--cost-seconds", type=float, default=20.0, help="per cost phase (20)")
     ap.add_argument("--cases", default="quiet,hogs,make-test,second-bench")
     ap.add_argument("--skip-cost", action="store_true")
+    ap.add_argument("--keep-awake", action="store_true",
+                    help="the measured bench keeps every CPU from halting (brakebench serve "
+                         "--keep-awake): the holding cases only")
     ap.add_argument("--idle-rates-hz", default="",
                     help="comma-separated idle loop rates to cost, one after the other (default: "
                          "the bench's)")
@@ -288,8 +294,8 @@ def main() -> int:
                 print(json.dumps(cost))
     cases = [c for c in args.cases.split(",") if c]
     if cases:
-        rows = bench_cases(cases, args.seconds)
-        print_cases(rows, args.seconds)
+        rows = bench_cases(cases, args.seconds, args.keep_awake)
+        print_cases(rows, args.seconds, args.keep_awake)
         if args.json:
             print(json.dumps([{"case": c, **r, "holding_missed": holding_missed(r)}
                               for c, r, _, _ in rows]))

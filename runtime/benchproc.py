@@ -250,7 +250,8 @@ class Bench:
         # some), the threads started from now on (the loop pins itself) and the emulator's
         # process keep off the CPUs other benches claimed. Not off this one's own: its request
         # and log threads hold the GIL the loop needs, and on another bench's CPU that bench's
-        # real-time threads would preempt them (a watchdog trip, measured)
+        # real-time threads would outrank them (the likely cause of a watchdog trip beside a
+        # second bench: docs/control.md)
         self.cpus = {"loop": self.rt_cpu, **keep_off_rt_cpus(self.rt_cpu, all_threads=True,
                                                              include_own=True)}
         self.kernel_preemption = kernel_preemption()
