@@ -18,8 +18,8 @@ on, a SCHED_IDLE busy loop on the sleeper's CPU, as ``brakebench timing --keep-a
 (``runtime/keepawake.py``), so that the vCPU never halts. The cases alternate, ``--rounds``
 times. Prints one table: lateness percentiles, the wakes more than 0.5 ms late,
 and the hypervisor's steal on the sleeper's CPU over the case (``/proc/stat``), which a
-deadline inside it cannot escape. Needs SCHED_FIFO (root or CAP_SYS_NICE) and two CPUs; run it
-alone, nothing else measuring.
+deadline inside it cannot escape. Needs SCHED_FIFO (root or CAP_SYS_NICE) and two CPUs (without
+them it says so and measures nothing); run it alone, nothing else measuring.
 """
 
 from __future__ import annotations
@@ -114,15 +114,15 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=3, help="alternations (default 3)")
     args = ap.parse_args()
     cpus = sorted(os.sched_getaffinity(0))
-    if len(cpus) < 2:
-        print("bench_placement: error: needs two CPUs", file=sys.stderr)
-        return 2
+    if len(cpus) < 2:  # nothing to measure here: said, and not a failure of `make bench`
+        print("bench_placement: skipped: it needs two CPUs")
+        return 0
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except OSError as exc:
-        print(f"bench_placement: error: SCHED_FIFO refused: {exc}", file=sys.stderr)
-        return 2
+        print(f"bench_placement: skipped: SCHED_FIFO refused ({exc})")
+        return 0
     cpu, other = cpus[-1], cpus[0]
     os.sched_setaffinity(0, {other})  # this process too keeps off the sleeper's CPU
     cases = [("none", None, False), ("none", None, True), ("user", cpu, False),
