@@ -189,7 +189,11 @@ def _make_test_clone(tmp: Path) -> str:
     clone = tmp / "clone"
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True)
     print(f"(preparing {clone}: make install, untimed)", flush=True)
-    subprocess.run(["make", "-C", str(clone), "install"], check=True, stdout=subprocess.DEVNULL)
+    done = subprocess.run(["make", "-C", str(clone), "install"], stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True)
+    if done.returncode:  # its output only when it failed: pip's warnings are not the benchmark's
+        sys.stderr.write(done.stderr)
+        raise SystemExit(f"make install in {clone} failed (exit code {done.returncode})")
     return f"make -C {clone} test"
 
 
