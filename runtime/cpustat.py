@@ -53,18 +53,13 @@ def thread_runqueue_wait_s(tid: int, pid: str | int = "self") -> tuple[float, in
 
 def host_steal_s() -> float | None:
     """Steal time of all CPUs, in seconds (``/proc/stat``)."""
-    try:
-        with open("/proc/stat", "rb") as f:
-            cpu = f.readline().split()
-        return int(cpu[8]) / _CLK_TCK
-    except (OSError, IndexError, ValueError):
-        return None
+    return cpu_steal_s(None)
 
 
-def cpu_steal_s(cpu: int) -> float | None:
-    """Steal time of one CPU, in seconds (its ``cpuN`` line of ``/proc/stat``): the time the
-    hypervisor did not run that vCPU although it had work."""
-    tag = f"cpu{cpu} ".encode()
+def cpu_steal_s(cpu: int | None) -> float | None:
+    """Steal time of one CPU (None: of all), in seconds (its ``cpuN`` line of ``/proc/stat``,
+    or the ``cpu`` line): the time the hypervisor did not run the vCPU although it had work."""
+    tag = b"cpu " if cpu is None else f"cpu{cpu} ".encode()
     try:
         with open("/proc/stat", "rb") as f:
             for line in f:
