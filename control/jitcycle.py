@@ -28,15 +28,16 @@ import math
 
 import numpy as np
 
-from .cycle import CONTROL_FUNCTIONS, CycleConfig, CycleResult, compute_cycle
+from .cycle import CONTROL_FUNCTIONS, CycleConfig, CycleResult, compute_cycle, sensor_finite
+from .estimator import VelocityFilter
 from .experiment import Wall
-from .jitmath import N_PARAMS, available, cycle, numba
+from .jitmath import N_EST, N_PARAMS, X_ADT, X_V, available, cycle, estimate_into, numba, step
 from .kinematics import SINGULAR_RTOL
 from .passive import Decision
 from .shapes import Circle, Polygon
 
-__all__ = ["REL_TOL", "CompiledCycle", "available", "cycle", "cycle_function", "entry_point",
-           "warm_up"]
+__all__ = ["ESTIMATOR_KINDS", "REL_TOL", "CompiledCycle", "CompiledEstimator", "available",
+           "cycle", "cycle_function", "entry_point", "warm_up"]
 
 #: agreement of every float of a compiled cycle with the Python one (relative; absolute on
 #: the scale of the quantity near zero), from ``hypot``'s last-bit difference propagated
@@ -98,6 +99,46 @@ _ZERO2 = (0.0, 0.0)
 _ZERO4 = (0.0, 0.0, 0.0, 0.0)
 
 
+#: the velocity filters :class:`CompiledEstimator` computes (``window`` keeps its history in
+#: Python: :class:`~brakebench.control.estimator.VelocityEstimator`)
+ESTIMATOR_KINDS = ("diff", "lowpass")
+
+
+class CompiledEstimator:
+    """:class:`~brakebench.control.estimator.VelocityEstimator` for four channels and the
+    ``diff`` and ``lowpass`` filters, its state in one float64 array that the compiled step
+    (:meth:`CompiledCycle.step`) updates in place. The same operations in the same order as the
+    Python estimator (``tests/test_jitcycle.py`` checks them bit for bit)."""
+
+    __slots__ = ("cfg", "n", "X")
+
+    def __init__(self, cfg: VelocityFilter | None = None, n: int = 4):
+        self.cfg = cfg or VelocityFilter()
+        if self.cfg.kind not in ESTIMATOR_KINDS or n != 4:
+            raise ValueError(f"CompiledEstimator: four channels and a filter of "
+                             f"{list(ESTIMATOR_KINDS)}, got {n} and {self.cfg.kind!r}")
+        self.n = n
+        self.X = np.zeros(N_EST)
+        self.reset()
+
+    def reset(self) -> None:
+        X = self.X
+        X[:] = 0.0
+        X[0] = 1.0 if self.cfg.kind == "lowpass" else 0.0
+        X[1] = -2.0 * math.pi * self.cfg.cutoff_hz
+        X[X_ADT] = math.nan
+
+    @property
+    def velocity(self) -> list[float]:
+        return self.X[X_V:X_V + 4].tolist()
+
+    def update(self, t_s: float, angles) -> list[float] | None:
+        b0, b1, b2, b3 = angles
+        if not estimate_into(self.X, t_s, b0, b1, b2, b3):
+            return None
+        return self.velocity
+
+
 class CompiledCycle:
     """``compute_cycle`` with the compiled cycle where it covers the scene and the controller.
 
@@ -114,6 +155,7 @@ class CompiledCycle:
         self._P: np.ndarray | None = None
         self._W = self._S = self._E = None
         self._call = None  #: what computes the cycle for this configuration and scene
+        self._step = None  #: the same for :meth:`step`
         self.compiled_calls = 0
         self.python_calls = 0
 
@@ -128,10 +170,11 @@ class CompiledCycle:
         self._walls, self._shapes = walls, shapes
         packed = pack_scene(walls, shapes) if self._P is not None else None
         if packed is None:
-            self._call = None
+            self._call = self._step = None
             return
         self._W, self._S, self._E = packed
         self._call = entry_point(self._P, *packed)
+        self._step = step_entry_point(self._P, *packed)
 
     def __call__(self, cfg: CycleConfig, walls, theta_b, omega_b, force_n, shapes=(),
                  t_s: float = 0.0, memory: object = None) -> CycleResult:
@@ -148,6 +191,29 @@ class CompiledCycle:
         return result_of(cfg, call(self._P, self._W, self._S, self._E, b0, b1, b2, b3, w0, w1,
                                    w2, w3, fx, fy))
 
+    def step(self, cfg: CycleConfig, walls, shapes, est: CompiledEstimator, update: bool,
+             theta_b, force_n, t_s: float, memory: object = None) -> CycleResult | None:
+        """The sensor check, the velocity estimate (``update``: the sample is new) and the
+        cycle in one compiled call where the cycle covers the scene and the controller, else
+        the same in Python. None (the estimator untouched) when the data is not finite, as
+        :func:`~brakebench.control.cycle.sensor_finite` decides."""
+        if cfg is not self._cfg or walls is not self._walls or shapes is not self._shapes:
+            self._prepare(cfg, walls, shapes)
+        fn = self._step
+        if fn is None:
+            if not sensor_finite(theta_b, force_n):
+                return None
+            if update:
+                est.update(t_s, theta_b)
+            self.python_calls += 1
+            return compute_cycle(cfg, walls, theta_b, est.velocity, force_n, shapes, t_s,
+                                 memory)
+        self.compiled_calls += 1
+        b0, b1, b2, b3 = theta_b
+        fx, fy = force_n
+        r = fn(self._P, self._W, self._S, self._E, est.X, update, t_s, b0, b1, b2, b3, fx, fy)
+        return None if r[0] == 4 else result_of(cfg, r)
+
 
 def entry_point(P, W, S, E):
     """What to call for :func:`cycle` on these arrays: the compiled overload's own entry point
@@ -161,6 +227,14 @@ def entry_point(P, W, S, E):
     sig = tuple(numba.typeof(a) for a in (P, W, S, E)) + (numba.float64,) * 10
     ov = cycle.overloads.get(sig)
     return ov.entry_point if ov is not None else cycle
+
+
+def step_entry_point(P, W, S, E):
+    """:func:`entry_point` for :func:`~brakebench.control.jitmath.step`."""
+    sig = (tuple(numba.typeof(a) for a in (P, W, S, E, np.zeros(N_EST))) + (numba.boolean,)
+           + (numba.float64,) * 7)
+    ov = step.overloads.get(sig)
+    return ov.entry_point if ov is not None else step
 
 
 _new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
@@ -201,8 +275,9 @@ def warm_up() -> None:
     P[:5] = (0.3, 0.2, 0.124, 0.291, 0.3)
     P[5:9] = 1.0
     P[9], P[18:26] = 1.0, 1.0
-    cycle(P, np.zeros((1, 6)), np.zeros((0, 9)), np.zeros((0, 7)), 1.0, 2.0, 0.5, -0.5, 0.1,
-          -0.1, 0.0, 0.0, 1.0, 0.0)
+    W, S, E = np.zeros((1, 6)), np.zeros((0, 9)), np.zeros((0, 7))
+    cycle(P, W, S, E, 1.0, 2.0, 0.5, -0.5, 0.1, -0.1, 0.0, 0.0, 1.0, 0.0)
+    step(P, W, S, E, CompiledEstimator().X, True, 0.0, 1.0, 2.0, 0.5, -0.5, 1.0, 0.0)
 
 
 if __name__ == "__main__":  # `python -m brakebench.control.jitcycle`: fill numba's cache

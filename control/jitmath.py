@@ -520,3 +520,73 @@ def cycle(P, W, S, E, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy):
             (int(o[22]), int(o[23]), int(o[24]), int(o[25])), (o[26], o[27], o[28], o[29]),
             (o[30], o[31], o[32], o[33]), (o[34], o[35], o[36], o[37]),
             (o[38], o[39], o[40], o[41]), o[42])
+
+
+# --------------------------------------------------------------------- velocity estimator
+#: ``X`` (:data:`N_EST`) of :func:`estimate_into`, the state of
+#: :class:`brakebench.control.estimator.VelocityEstimator` for ``diff`` and ``lowpass``:
+#: kind (0 diff, 1 lowpass), ω_c = −2π f_c, samples seen (0, 1, 2: at least two), last t,
+#: the last angles (4), the velocities (4), the Δt of α (NaN: none yet), α
+N_EST = 14
+X_KIND, X_WC, X_SEEN, X_T, X_A, X_V, X_ADT, X_ALPHA = 0, 1, 2, 3, 4, 8, 12, 13
+
+
+@_njit
+def estimate_into(X, t_s, b0, b1, b2, b3):
+    """``VelocityEstimator.update`` for ``diff`` and ``lowpass`` on ``X``, in the same order
+    of operations; False for a sample whose time did not advance (the state unchanged)."""
+    seen = X[X_SEEN]
+    if seen > 0.0 and not t_s > X[X_T]:
+        return False
+    t0 = X[X_T]
+    y0, y1, y2, y3 = X[X_A], X[X_A + 1], X[X_A + 2], X[X_A + 3]
+    X[X_T] = t_s
+    X[X_A], X[X_A + 1], X[X_A + 2], X[X_A + 3] = b0, b1, b2, b3
+    if seen == 0.0:
+        X[X_SEEN] = 1.0
+        return True
+    X[X_SEEN] = 2.0
+    dt = t_s - t0
+    if X[X_KIND] == 1.0:
+        if not dt == X[X_ADT]:  # NaN (no α yet) compares unequal, as None does in Python
+            X[X_ALPHA] = 1.0 - math.exp(X[X_WC] * dt)
+            X[X_ADT] = dt
+        alpha = X[X_ALPHA]
+        v0, v1, v2, v3 = X[X_V], X[X_V + 1], X[X_V + 2], X[X_V + 3]
+        X[X_V] = v0 + alpha * ((b0 - y0) / dt - v0)
+        X[X_V + 1] = v1 + alpha * ((b1 - y1) / dt - v1)
+        X[X_V + 2] = v2 + alpha * ((b2 - y2) / dt - v2)
+        X[X_V + 3] = v3 + alpha * ((b3 - y3) / dt - v3)
+    else:
+        X[X_V] = (b0 - y0) / dt
+        X[X_V + 1] = (b1 - y1) / dt
+        X[X_V + 2] = (b2 - y2) / dt
+        X[X_V + 3] = (b3 - y3) / dt
+    return True
+
+
+@_njit
+def step(P, W, S, E, X, update, t_s, b0, b1, b2, b3, fx, fy):
+    """One loop cycle's math in one call: the sensor check, the velocity estimate (when
+    ``update``: the sample is new) and :func:`cycle`. Returns the tuple :func:`cycle` returns
+    with the velocities after it; status 4 (nothing else valid, the estimator untouched)
+    when an angle or a force is not finite."""
+    if (b0 * 0.0 + b1 * 0.0 + b2 * 0.0 + b3 * 0.0 + fx * 0.0 + fy * 0.0) != 0.0:
+        mem = np.zeros(N_OUT)
+        mem[0] = 4.0
+    else:
+        if update:
+            estimate_into(X, t_s, b0, b1, b2, b3)
+        mem = np.zeros(N_OUT + 10 + N_BUF)
+        inp = mem[N_OUT:N_OUT + 10]
+        inp[0], inp[1], inp[2], inp[3] = b0, b1, b2, b3
+        inp[4], inp[5], inp[6], inp[7] = X[X_V], X[X_V + 1], X[X_V + 2], X[X_V + 3]
+        inp[8], inp[9] = fx, fy
+        cycle_into(P, W, S, E, inp, mem[:N_OUT], mem[N_OUT + 10:])
+    o = mem
+    return (int(o[0]), (o[1], o[2]), (o[3], o[4]), (o[5], o[6]), o[7],
+            (o[8], o[9], o[10], o[11]), o[12], o[13], o[14], int(o[15]),
+            (o[16] != 0.0, o[17] != 0.0, o[18] != 0.0, o[19] != 0.0), o[20] != 0.0, int(o[21]),
+            (int(o[22]), int(o[23]), int(o[24]), int(o[25])), (o[26], o[27], o[28], o[29]),
+            (o[30], o[31], o[32], o[33]), (o[34], o[35], o[36], o[37]),
+            (o[38], o[39], o[40], o[41]), o[42], (X[X_V], X[X_V + 1], X[X_V + 2], X[X_V + 3]))

@@ -326,7 +326,6 @@ class ControlLoop:
         self._quit = threading.Event()
         self._thread: threading.Thread | None = None
         self.native_id: int | None = None  #: the loop thread's kernel thread id
-        self._est = VelocityEstimator(self.cfg.velocity_filter, n=4)
         self._hb = 0
         self._held = False
         self._cmd = BrakeCommand(RELEASE, 0, enable=False)
@@ -359,6 +358,10 @@ class ControlLoop:
             from .jitcycle import cycle_function  # imports numba: only here
 
             self._compute = cycle_function()  # loaded from numba's cache before the first cycle
+        #: the sensor check, the velocity estimate and the cycle in one compiled call
+        #: (CompiledCycle.step) while the estimator is a CompiledEstimator; None: in Python
+        self._step: Callable[..., CycleResult | None] | None = None
+        self._est = self._estimator(self.cfg.velocity_filter)
         # timing statistics (ring buffers, microseconds)
         n = self.cfg.stats_window
         self._per = np.zeros(n)
@@ -567,6 +570,18 @@ class ControlLoop:
             "realtime": rt,
             "faults": list(self.fault_log)[-10:],
         }
+
+    def _estimator(self, vf: VelocityFilter):
+        """The velocity estimator for ``vf``: compiled with the compiled cycle where it can be
+        (and :attr:`_step` set to use it), else the Python one."""
+        if self.cycle_engine == "compiled":
+            from .jitcycle import ESTIMATOR_KINDS, CompiledEstimator
+
+            if vf.kind in ESTIMATOR_KINDS:
+                self._step = self._compute.step
+                return CompiledEstimator(vf, n=4)
+        self._step = None
+        return VelocityEstimator(vf, n=4)
 
     # ------------------------------------------------------------------ loop thread
     def _run(self) -> None:
@@ -833,7 +848,7 @@ class ControlLoop:
         if exp.velocity_filter is not None:
             vf = parse_velocity_filter(exp.velocity_filter)
         if vf != self._est.cfg:  # the start resets the estimator anyway: a new one is the same
-            self._est = VelocityEstimator(vf, n=4)
+            self._est = self._estimator(vf)
         # the loop says which code computes the cycles, whatever the caller claims
         numerics = {"velocity_filter_source": ("experiment" if exp.velocity_filter is not None
                                                else "bench"),
@@ -1020,21 +1035,34 @@ class ControlLoop:
                             f"({fault_names(frame.faults)})")
         elif self._idle_reset:
             self._idle_reset = False
-        if not sensor_finite(frame.theta_b_rad, frame.force_n) and self.state is not S.FAULTED:
-            self._latch("non-finite sensor data (NaN/inf)")
-            if self.run is not None:  # no row can be computed from this frame
-                self._end_experiment("faulted", self.run.stop_reason)
-            return None
-        est = self._est
-        if self._stale_run:
-            omega = est.velocity
-        else:
-            omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
-        try:
-            result = self._compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega,
-                                   frame.force_n, self.shapes, frame.t_s, self._ctl_memory)
-        except Exception as exc:  # noqa: BLE001 - a failing controller releases and faults
-            result = _failed_result(f"control computation failed: {type(exc).__name__}: {exc}")
+        step = self._step
+        result = None
+        if step is not None:  # the check, the estimate and the cycle in one compiled call
+            try:
+                result = step(self.cycle_cfg, self.walls, self.shapes, self._est,
+                              not self._stale_run, frame.theta_b_rad, frame.force_n, frame.t_s,
+                              self._ctl_memory)
+            except Exception as exc:  # noqa: BLE001 - a failing controller releases and faults
+                result = _failed_result(f"control computation failed: "
+                                        f"{type(exc).__name__}: {exc}")
+        if result is None:  # the Python path, or a frame that is not finite
+            if self.state is not S.FAULTED and not sensor_finite(frame.theta_b_rad,
+                                                                 frame.force_n):
+                self._latch("non-finite sensor data (NaN/inf)")
+                if self.run is not None:  # no row can be computed from this frame
+                    self._end_experiment("faulted", self.run.stop_reason)
+                return None
+            est = self._est
+            if self._stale_run:
+                omega = est.velocity
+            else:
+                omega = est.update(frame.t_s, frame.theta_b_rad) or est.velocity
+            try:
+                result = self._compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega,
+                                       frame.force_n, self.shapes, frame.t_s, self._ctl_memory)
+            except Exception as exc:  # noqa: BLE001 - a failing controller releases and faults
+                result = _failed_result(f"control computation failed: "
+                                        f"{type(exc).__name__}: {exc}")
         self._ctl_memory = result.memory
         self.last_result = result
         # the next command

@@ -378,3 +378,169 @@ def test_the_entry_point_is_used_only_for_arrays_of_its_exact_types():
     assert r.ok and ref.ok and r.decision.mode == ref.decision.mode
     assert r.current_a == pytest.approx(ref.current_a, rel=REL, abs=1e-12)
     assert type(r) is type(ref) and type(r.decision) is type(ref.decision)
+
+
+# ----------------------------------------------------- the estimator and the step, compiled
+def _bits(v) -> list[int]:
+    return [int(np.float64(x).view(np.int64)) for x in v]
+
+
+# steps of plant time: repeated, backwards, the exact period (α reused), and any
+dts = st.one_of(st.sampled_from((0.0, -1e-3, 1e-3, 2.5e-4)), st.floats(1e-7, 0.02))
+angles4 = st.lists(st.floats(-50.0, 50.0), min_size=4, max_size=4)
+
+
+@settings(max_examples=300, deadline=None)
+@given(kind=st.sampled_from(jitcycle.ESTIMATOR_KINDS),
+       cutoff=st.one_of(st.sampled_from((0.1, 150.0, 1e4)), st.floats(0.1, 1e4)),
+       t0=st.floats(-1e3, 1e3), samples=st.lists(st.tuples(dts, angles4), max_size=12),
+       reset_at=st.integers(0, 12))
+def test_compiled_estimator_is_bit_identical(kind, cutoff, t0, samples, reset_at):
+    """The compiled estimator gives the Python one's velocities bit for bit, sample by sample,
+    and refuses the same samples (a time that did not advance)."""
+    from brakebench.control.estimator import VelocityEstimator, VelocityFilter
+
+    vf = VelocityFilter(kind=kind, cutoff_hz=cutoff)
+    py, jit = VelocityEstimator(vf, n=4), jitcycle.CompiledEstimator(vf, n=4)
+    t = t0
+    for j, (dt, a) in enumerate(samples):
+        if j == reset_at:
+            py.reset()
+            jit.reset()
+        t += dt
+        r_py, r_jit = py.update(t, tuple(a)), jit.update(t, a)
+        assert (r_py is None) == (r_jit is None)
+        if r_py is not None:
+            assert _bits(r_py) == _bits(r_jit)
+        assert _bits(py.velocity) == _bits(jit.velocity)
+        assert all(type(x) is float for x in jit.velocity)
+
+
+def test_compiled_estimator_refuses_what_it_does_not_compute():
+    from brakebench.control.estimator import VelocityFilter
+
+    with pytest.raises(ValueError, match="window"):
+        jitcycle.CompiledEstimator(VelocityFilter(kind="window"))
+    with pytest.raises(ValueError, match="four channels"):
+        jitcycle.CompiledEstimator(VelocityFilter(), n=2)
+
+
+frame_faults = st.sampled_from((None, None, None, None, "nan-angle", "inf-force", "stale"))
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), design=designs(), ctl=st.sampled_from(CONTROLLERS), prm=params(),
+       p=st.tuples(st.floats(0.1, 0.45), st.floats(-0.15, 0.3)),
+       kind=st.sampled_from(jitcycle.ESTIMATOR_KINDS),
+       moves=st.lists(st.tuples(st.floats(-2e-3, 2e-3), st.floats(-2e-3, 2e-3), frame_faults,
+                                st.tuples(force, force)), min_size=1, max_size=6))
+def test_step_agrees_with_the_python_path(data, design, ctl, prm, p, kind, moves):
+    """:meth:`CompiledCycle.step` (the sensor check, the estimate and the cycle in one call)
+    against what the loop does in Python: ``sensor_finite``, ``VelocityEstimator.update``
+    unless the sample is stale, ``compute_cycle``. A frame that is not finite gives None and
+    leaves the estimator as it was."""
+    from brakebench.control.cycle import sensor_finite
+    from brakebench.control.estimator import VelocityEstimator, VelocityFilter
+
+    cfg = CycleConfig(design, ctl, prm)
+    ws = data.draw(walls(p))
+    sh = data.draw(shapes(p))
+    vf = VelocityFilter(kind=kind)
+    est_py, est_jit = VelocityEstimator(vf), jitcycle.CompiledEstimator(vf)
+    cc = jitcycle.CompiledCycle()
+    t = 0.0
+    for j, (dx, dy, fault, fh) in enumerate(moves):
+        tb = _brakes(design, (p[0] + dx, p[1] + dy))
+        if tb is None:
+            continue
+        if fault == "nan-angle":
+            tb[j % 4] = math.nan
+        elif fault == "inf-force":
+            fh = (math.inf, fh[1])
+        update = fault != "stale"
+        t += 1e-3
+        before = est_jit.velocity
+        r = cc.step(cfg, ws, sh, est_jit, update, tuple(tb), fh, t)
+        if not sensor_finite(tb, fh):
+            assert r is None and _bits(est_jit.velocity) == _bits(before)
+            continue
+        if update:
+            est_py.update(t, tuple(tb))
+        assert _bits(est_py.velocity) == _bits(est_jit.velocity)
+        assert_same(compute_cycle(cfg, ws, tb, est_py.velocity, fh, sh), r)
+    assert cc.python_calls == 0
+
+
+def test_step_falls_back_to_python_for_guides_and_stateful_controllers():
+    from brakebench.control.estimator import VelocityFilter
+
+    d = DESIGNS["after"]
+    tb = tuple(_brakes(d, (0.3005, 0.05)))
+    guide = parse_shapes([{"kind": "guide", "band_m": 0.001, "stiffness_n_per_m": 1e4,
+                           "path": {"kind": "polyline", "points_m": [[0.28, 0.0], [0.32, 0.1]]}}],
+                         0)
+    cc = jitcycle.CompiledCycle()
+    est = jitcycle.CompiledEstimator(VelocityFilter(kind="diff"))
+    cfg = CycleConfig(d, "coercive")
+    assert cc.step(cfg, (), guide, est, True, tb, (2.0, 0.0), 0.0) == compute_cycle(
+        cfg, (), tb, [0.0] * 4, (2.0, 0.0), guide)
+    moved = (tb[0] + 1e-3, *tb[1:])
+    r = cc.step(cfg, (), guide, est, True, moved, (2.0, 0.0), 1e-3)
+    assert est.velocity == pytest.approx([1.0, 0.0, 0.0, 0.0])
+    assert r == compute_cycle(cfg, (), moved, est.velocity, (2.0, 0.0), guide)
+    assert cc.step(cfg, (), guide, est, True, (math.nan, *tb[1:]), (2.0, 0.0), 2e-3) is None
+    smooth = cc.step(CycleConfig(d, "smooth"), (), (), est, False, moved, (2.0, 0.0), 2e-3)
+    assert smooth.memory is not None
+    assert (cc.python_calls, cc.compiled_calls) == (3, 0)
+
+
+def _armed_loop(engine: str, vf_spec: str = "lowpass"):
+    from brakebench.control.estimator import parse_velocity_filter
+    from brakebench.control.loop import State
+
+    d = DESIGNS["after"]
+    loop = ControlLoop(FakeDevice(DEFAULT_FRAME), CycleConfig(d, "coercive"),
+                       LoopConfig(mode="realtime", realtime=False, cycle_engine=engine,
+                                  velocity_filter=parse_velocity_filter(vf_spec),
+                                  current_tolerance_a=None),  # the frames carry no currents
+                       walls=(Wall((0.3, 0.0), (-1.0, 0.0), 1e5),))
+    loop.state = State.ARMED
+    return loop
+
+
+def test_the_loop_computes_its_cycle_in_one_compiled_call():
+    """A realtime loop with the compiled engine takes the step for ``lowpass`` and ``diff``,
+    keeps the Python estimator for ``window``, and agrees with the Python loop cycle by cycle:
+    the same states, the same fault (a NaN angle latches it; NaN frames after it go on through
+    the cycle as they do in Python), the same commands and velocities."""
+    from brakebench.control.estimator import VelocityEstimator
+    from brakebench.device.protocol import SensorFrame
+
+    window = _armed_loop("compiled", "window:3")
+    assert window._step is None and type(window._est) is VelocityEstimator  # noqa: SLF001
+    py, jit = _armed_loop("python"), _armed_loop("compiled")
+    assert py._step is None and jit._step is not None  # noqa: SLF001
+    assert type(jit._est) is jitcycle.CompiledEstimator  # noqa: SLF001
+    base = _brakes(DESIGNS["after"], (0.3005, 0.02))
+    frames, counter = [], 0
+    for j in range(40):
+        tb = [base[0] + 2e-4 * j, base[1] - 1e-4 * j, base[2], base[3] + 3e-4 * j]
+        if j in (25, 31):
+            tb[2] = math.nan
+        if j != 12:  # a stale sample: the counter does not move
+            counter += 1
+        frames.append(SensorFrame(tuple(tb), (2.0, -0.5), 1, 0, counter, 1e-3 * j))
+    for f in frames:
+        rp, rj = py._process(f), jit._process(f)  # noqa: SLF001
+        assert (rp is None) == (rj is None)
+        if rp is not None:
+            assert_same(rp, rj)
+        assert (py.state, py.fault) == (jit.state, jit.fault)
+        assert py._cmd.enable == jit._cmd.enable  # noqa: SLF001
+        assert _vec_close(py._cmd.current_a, jit._cmd.current_a, 1.0)  # noqa: SLF001
+        assert _bits(py._est.velocity) == _bits(jit._est.velocity)  # noqa: SLF001
+    assert jit.state.value == "faulted" and "non-finite" in jit.fault
+    assert jit.fault_count == 1
+    # a step per frame, and for the NaN frame after the fault the cycle as well (as in Python)
+    assert jit._compute.compiled_calls == 41  # noqa: SLF001
+    assert jit._compute.python_calls == 0  # noqa: SLF001
