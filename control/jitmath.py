@@ -18,7 +18,9 @@ Array layouts (float64):
 * ``E`` (edges, 7): ``Polygon.edges`` rows (ax, ay, ex, ey, nx, ny, len²);
 * ``inp`` (10) of :func:`cycle_into`: θB 1..4, θ̇B 1..4, F_h x, y;
 * ``out`` (:data:`N_OUT`) of :func:`cycle_into`: see the ``O_*`` indices; :func:`cycle` returns
-  it as a tuple.
+  it as a tuple;
+* ``X`` (:data:`N_EST`): the velocity estimator's state, see the ``X_*`` indices; :func:`step`
+  updates it in place.
 """
 
 from __future__ import annotations

@@ -541,6 +541,7 @@ def test_the_loop_computes_its_cycle_in_one_compiled_call():
         assert _bits(py._est.velocity) == _bits(jit._est.velocity)  # noqa: SLF001
     assert jit.state.value == "faulted" and "non-finite" in jit.fault
     assert jit.fault_count == 1
+    assert jit._compute._step is not jitcycle.step  # noqa: SLF001 - the overload's entry point
     # a step per frame, and for the NaN frame after the fault the cycle as well (as in Python)
     assert jit._compute.compiled_calls == 41  # noqa: SLF001
     assert jit._compute.python_calls == 0  # noqa: SLF001
