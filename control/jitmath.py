@@ -516,6 +516,12 @@ def cycle(P, W, S, E, b0, b1, b2, b3, w0, w1, w2, w3, fx, fy):
     inp[4], inp[5], inp[6], inp[7] = w0, w1, w2, w3
     inp[8], inp[9] = fx, fy
     cycle_into(P, W, S, E, inp, o, mem[N_OUT + 10:])
+    return _boxed(o)
+
+
+@_njit
+def _boxed(o):
+    """``out`` of :func:`cycle_into` as the tuple :func:`cycle` returns."""
     return (int(o[0]), (o[1], o[2]), (o[3], o[4]), (o[5], o[6]), o[7],
             (o[8], o[9], o[10], o[11]), o[12], o[13], o[14], int(o[15]),
             (o[16] != 0.0, o[17] != 0.0, o[18] != 0.0, o[19] != 0.0), o[20] != 0.0, int(o[21]),
@@ -585,10 +591,4 @@ def step(P, W, S, E, X, update, t_s, b0, b1, b2, b3, fx, fy):
         inp[4], inp[5], inp[6], inp[7] = X[X_V], X[X_V + 1], X[X_V + 2], X[X_V + 3]
         inp[8], inp[9] = fx, fy
         cycle_into(P, W, S, E, inp, mem[:N_OUT], mem[N_OUT + 10:])
-    o = mem
-    return (int(o[0]), (o[1], o[2]), (o[3], o[4]), (o[5], o[6]), o[7],
-            (o[8], o[9], o[10], o[11]), o[12], o[13], o[14], int(o[15]),
-            (o[16] != 0.0, o[17] != 0.0, o[18] != 0.0, o[19] != 0.0), o[20] != 0.0, int(o[21]),
-            (int(o[22]), int(o[23]), int(o[24]), int(o[25])), (o[26], o[27], o[28], o[29]),
-            (o[30], o[31], o[32], o[33]), (o[34], o[35], o[36], o[37]),
-            (o[38], o[39], o[40], o[41]), o[42], (X[X_V], X[X_V + 1], X[X_V + 2], X[X_V + 3]))
+    return _boxed(mem) + ((X[X_V], X[X_V + 1], X[X_V + 2], X[X_V + 3]),)
