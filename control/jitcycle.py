@@ -31,7 +31,19 @@ import numpy as np
 from .cycle import CONTROL_FUNCTIONS, CycleConfig, CycleResult, compute_cycle, sensor_finite
 from .estimator import VelocityFilter
 from .experiment import Wall
-from .jitmath import N_EST, N_PARAMS, X_ADT, X_V, available, cycle, estimate_into, numba, step
+from .jitmath import (
+    N_EST,
+    N_PARAMS,
+    X_ADT,
+    X_KIND,
+    X_V,
+    X_WC,
+    available,
+    cycle,
+    estimate_into,
+    numba,
+    step,
+)
 from .kinematics import SINGULAR_RTOL
 from .passive import Decision
 from .shapes import Circle, Polygon
@@ -124,8 +136,8 @@ class CompiledEstimator:
     def reset(self) -> None:
         X = self.X
         X[:] = 0.0
-        X[0] = 1.0 if self.cfg.kind == "lowpass" else 0.0
-        X[1] = -2.0 * math.pi * self.cfg.cutoff_hz
+        X[X_KIND] = 1.0 if self.cfg.kind == "lowpass" else 0.0
+        X[X_WC] = -2.0 * math.pi * self.cfg.cutoff_hz
         X[X_ADT] = math.nan
 
     @property

@@ -106,6 +106,10 @@ def _failed_result(reason: str) -> CycleResult:
     return CycleResult(nan2, nan2, (0.0, 0.0), 0.0, NO_DECISION, RELEASE, False, reason)
 
 
+def _compute_failed(exc: Exception) -> CycleResult:
+    return _failed_result(f"control computation failed: {type(exc).__name__}: {exc}")
+
+
 def _quantiles(a: np.ndarray) -> tuple[float, float, float]:
     """p50, p99, p99.9 (nearest rank below) by one ``np.partition``.
 
@@ -1043,8 +1047,7 @@ class ControlLoop:
                               not self._stale_run, frame.theta_b_rad, frame.force_n, frame.t_s,
                               self._ctl_memory)
             except Exception as exc:  # noqa: BLE001 - a failing controller releases and faults
-                result = _failed_result(f"control computation failed: "
-                                        f"{type(exc).__name__}: {exc}")
+                result = _compute_failed(exc)
         if result is None:  # the Python path, or a frame that is not finite
             if self.state is not S.FAULTED and not sensor_finite(frame.theta_b_rad,
                                                                  frame.force_n):
@@ -1061,8 +1064,7 @@ class ControlLoop:
                 result = self._compute(self.cycle_cfg, self.walls, frame.theta_b_rad, omega,
                                        frame.force_n, self.shapes, frame.t_s, self._ctl_memory)
             except Exception as exc:  # noqa: BLE001 - a failing controller releases and faults
-                result = _failed_result(f"control computation failed: "
-                                        f"{type(exc).__name__}: {exc}")
+                result = _compute_failed(exc)
         self._ctl_memory = result.memory
         self.last_result = result
         # the next command
