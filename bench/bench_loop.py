@@ -2,8 +2,8 @@
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
     .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | cycle |
-                                                          #   wake | spin | filters | rates |
-                                                          #   convergence | timing | wall
+                                                          #   wake | process | spin | filters |
+                                                          #   rates | convergence | timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
 
@@ -191,6 +191,63 @@ def bench_wake(n: int = 3000) -> None:
             compute_cycle(cfg, (wall,), th, om, (3.5, -0.4))
             ts.append((pc() - t0) * 1e6)
         print(f"| {how} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} |")
+
+
+# ------------------------------------------------------------------------------ process
+def bench_process(n: int = 5000) -> None:
+    """The loop's whole per-cycle computation (``ControlLoop._process``: the checks, the
+    velocity estimate, the cycle, the next command) of an armed loop, on recorded frames of a
+    handle moving beside a wall, by engine: Python; the compiled cycle after the estimate in
+    Python (what a ``window`` filter runs; here forced for the default ``lowpass``); the
+    compiled cycle with the estimate in one call (``CompiledCycle.step``, the default). Back to
+    back and after a 0.7 ms sleep."""
+    from brakebench.control.estimator import parse_velocity_filter
+    from brakebench.control.loop import ControlLoop, LoopConfig, State
+    from brakebench.device.fake import FakeDevice
+    from brakebench.device.protocol import SensorFrame
+
+    print("\n## The loop's per-cycle computation, `ControlLoop._process` (µs; armed, coercive, "
+          "after design, a 1e5 N/m wall)\n")
+    print(f"cpuidle driver: {_cpuidle()}; CPUs: {os.cpu_count()}; "
+          f"load average {os.getloadavg()[0]:.1f}\n")
+    print("| engine | velocity filter | before each cycle | p50 | p99 |")
+    print("|---|---|---|---:|---:|")
+    d = load_design("after")
+    wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5})
+    ys = np.linspace(-0.08, 0.12, 500)
+    pts = np.stack([0.3 + 0.002 * np.sin(ys * 40.0), ys], axis=1)
+    tb = brake_angles(inverse_kinematics(d, pts).theta, d.k).tolist()
+    frames = [SensorFrame(tuple(tb[k % len(tb)]), (3.5, -0.4), 1, 0, k + 1, k * 1e-3)
+              for k in range(n)]
+    pc = time.perf_counter
+    vf = "lowpass"
+    for engine, one_call in (("python", False), ("compiled", False), ("compiled", True)):
+        for how in ("back to back", "time.sleep(0.7 ms)"):
+            loop = ControlLoop(FakeDevice(), CycleConfig(d, "coercive"),
+                               LoopConfig(mode="realtime", realtime=False, cycle_engine=engine,
+                                          velocity_filter=parse_velocity_filter(vf),
+                                          current_tolerance_a=None),
+                               walls=(wall,))
+            loop.state = State.ARMED
+            if not one_call:  # the estimate in Python, then the cycle
+                loop._step = None  # noqa: SLF001
+                loop._est = VelocityEstimator(loop.cfg.velocity_filter)  # noqa: SLF001
+            for f in frames[:200]:  # warm-up: imports, the compiled overloads
+                loop._process(f)  # noqa: SLF001
+            loop._est.reset()  # noqa: SLF001
+            loop._last_counter = None  # noqa: SLF001
+            ts = []
+            for f in frames:
+                if how != "back to back":
+                    time.sleep(7e-4)
+                t0 = pc()
+                loop._process(f)  # noqa: SLF001
+                ts.append((pc() - t0) * 1e6)
+            if loop.state is not State.ARMED:
+                raise SystemExit(f"process: the loop left ARMED: {loop.fault}")
+            label = "one call" if loop._step is not None else "separate"  # noqa: SLF001
+            print(f"| {engine} ({label}) | {vf} | {how} | {pct(ts, 50):.1f} | "
+                  f"{pct(ts, 99):.1f} |")
 
 
 # ------------------------------------------------------------------------------ spin
@@ -535,8 +592,8 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "cycle", "wake", "spin", "filters", "rates",
-                                       "convergence", "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "cycle", "wake", "process", "spin", "filters",
+                                       "rates", "convergence", "timing", "wall"))
     ap.add_argument("--all-rows", action="store_true",
                     help="convergence: all six §8 rows (default: after/coercive only)")
     ap.add_argument("--rate-plant-step-s", type=float, default=2.5e-5,
@@ -547,8 +604,8 @@ def main() -> None:
                     help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "cycle", "wake", "filters", "rates",
-                                              "convergence", "wall", "timing"]
+    sections = [args.only] if args.only else ["compute", "cycle", "wake", "process", "filters",
+                                              "rates", "convergence", "wall", "timing"]
     for s in sections:
         if s == "compute":
             bench_compute()
@@ -556,6 +613,8 @@ def main() -> None:
             bench_cycle()
         elif s == "wake":
             bench_wake()
+        elif s == "process":
+            bench_process()
         elif s == "spin":
             bench_spin()
         elif s == "filters":
