@@ -27,7 +27,7 @@ from brakebench.control.passive import (
     passive_control,
 )
 from brakebench.control.scene import desired_force
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
@@ -87,6 +87,13 @@ def test_fast_cycle_matches_numpy_cycle(p, om, fh, pen, name, ctrl):
     b = compute_cycle_numpy(cfg, [wall], got[1].tolist(), om, fh)
     assert a.ok and b.ok
     assert np.allclose(a.p_m, b.p_m, atol=1e-12)
+    # The two round differently, so where F_d·v (a brake can only take power) is zero to within
+    # rounding, e.g. a handle moving exactly along the wall, one may render F_d and the other
+    # refuse it. Such a tie has no right answer; every other case must agree.
+    for r in (a, b):
+        scale = math.hypot(*r.fd_n) * math.hypot(*r.v_m_per_s)
+        assume(abs(r.fd_n[0] * r.v_m_per_s[0] + r.fd_n[1] * r.v_m_per_s[1]) > 1e-12 * scale
+               or scale == 0.0)
     assert np.allclose(a.decision.tau_nm, b.decision.tau_nm, atol=1e-6)
 
 
