@@ -210,8 +210,8 @@ def bench_process(n: int = 5000) -> None:
           "after design, a 1e5 N/m wall)\n")
     print(f"cpuidle driver: {_cpuidle()}; CPUs: {os.cpu_count()}; "
           f"load average {os.getloadavg()[0]:.1f}\n")
-    print("| engine | velocity filter | before each cycle | p50 | p99 |")
-    print("|---|---|---|---:|---:|")
+    print("| engine | before each cycle | p50 | p99 |")
+    print("|---|---|---:|---:|")
     d = load_design("after")
     wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5})
     ys = np.linspace(-0.08, 0.12, 500)
@@ -220,7 +220,7 @@ def bench_process(n: int = 5000) -> None:
     frames = [SensorFrame(tuple(tb[k % len(tb)]), (3.5, -0.4), 1, 0, k + 1, k * 1e-3)
               for k in range(n)]
     pc = time.perf_counter
-    vf = "lowpass"
+    vf = "lowpass"  # the default filter, which the one call computes
     for engine, one_call in (("python", False), ("compiled", False), ("compiled", True)):
         for how in ("back to back", "time.sleep(0.7 ms)"):
             loop = ControlLoop(FakeDevice(), CycleConfig(d, "coercive"),
@@ -245,9 +245,10 @@ def bench_process(n: int = 5000) -> None:
                 ts.append((pc() - t0) * 1e6)
             if loop.state is not State.ARMED:
                 raise SystemExit(f"process: the loop left ARMED: {loop.fault}")
-            label = "one call" if loop._step is not None else "separate"  # noqa: SLF001
-            print(f"| {engine} ({label}) | {vf} | {how} | {pct(ts, 50):.1f} | "
-                  f"{pct(ts, 99):.1f} |")
+            label = {"python": "Python", "compiled": "compiled cycle, Python estimate"}[engine]
+            if loop._step is not None:  # noqa: SLF001
+                label = "one compiled call"
+            print(f"| {label} | {how} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} |")
 
 
 # ------------------------------------------------------------------------------ spin
