@@ -71,12 +71,11 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
     ExperimentRun,
     LoopRefused,
     State,
+    TelemetryCodec,
     account,
     fault_names,
     log_row,
     next_state,
-    telemetry_dict,
-    telemetry_record,
     wall_to_dict,
 )
 from .shapes import shape_doc
@@ -393,7 +392,8 @@ class ControlLoop:
         self.link_down_cycles = 0
         self._t_start: float | None = None
         self._seq = 0
-        self._telemetry: deque = deque(maxlen=5000)
+        self._telemetry: deque[bytes] = deque(maxlen=5000)
+        self._tcodec = TelemetryCodec()
         self._decim = max(1, int(round(self.cfg.rate_hz / self.cfg.telemetry_hz)))
         idle_hz = self.cfg.idle_rate_hz or self.cfg.rate_hz
         self._decim_idle = max(1, int(round(idle_hz / self.cfg.telemetry_hz)))
@@ -444,7 +444,15 @@ class ControlLoop:
         self._wake.set()
 
     def telemetry_since(self, since_seq: int) -> list[dict]:
-        return [telemetry_dict(t) for t in list(self._telemetry) if t[0] > since_seq]
+        """The buffered telemetry frames after ``since_seq``, oldest first."""
+        recs = list(self._telemetry)  # one copy under the GIL; the seqs are consecutive
+        if not recs:
+            return []
+        codec = self._tcodec
+        n = codec.seq(recs[-1]) - since_seq
+        if n <= 0:
+            return []
+        return [codec.unpack(t) for t in (recs[-n:] if n < len(recs) else recs)]
 
     def timing(self, window: int | None = None) -> dict[str, Any]:
         """Lateness/period/compute/I-O percentiles (µs) over the last ``window`` cycles."""
@@ -1134,6 +1142,6 @@ class ControlLoop:
         if self.cycles % decim == 0:
             self._seq += 1
             run = self.run
-            self._telemetry.append(telemetry_record(self._seq, frame, r, self._cmd.current_a,
-                                                   self.state.value,
-                                                   run.t_s if run is not None else None))
+            self._telemetry.append(self._tcodec.pack(self._seq, frame, r, self._cmd.current_a,
+                                                     self.state.value,
+                                                     run.t_s if run is not None else None))

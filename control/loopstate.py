@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import enum
 import math
+import struct
 import time
 from dataclasses import dataclass, field
 
@@ -181,52 +182,93 @@ def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> 
     )
 
 
-def telemetry_record(seq: int, frame, r, current_a, state: str, exp_t_s) -> tuple:
-    """What the loop keeps of one decimated telemetry frame: a flat tuple of numbers, strings
-    and tuples of numbers, which the garbage collector stops tracking. Thousands of these sit
-    in the loop's buffer; as dicts of lists they would be ~13 tracked objects each, and the
-    collector's passes over them pause the loop thread. :func:`telemetry_dict` expands one
-    (on the request thread)."""
-    d = r.decision
-    return (seq, frame.t_s, exp_t_s, r.p_m, r.v_m_per_s, r.theta_rad, frame.theta_b_rad,
-            frame.force_n, r.fd_n, d.fx_n, d.fy_n, d.gamma_rad, d.active, d.pfc, d.slip, d.mode,
-            tuple(current_a), r.max_penetration_m, state, r.w_rows, d.signs)
+#: one decimated telemetry frame in bytes, as unpacked: [0] seq; 34 doubles: [1] t_s, [2]
+#: exp_t_s (NaN: no experiment), [3:5] p_m, [5:7] v, [7:11] theta, [11:15] theta_b, [15:17]
+#: F_h, [17:19] F_d, [19:21] F_disp, [21] gamma, [22:26] current, [26] penetration, [27:31]
+#: and [31:35] the rows of W; [35] active bits, [36] pfc, [37:41] slip, [41] mode code, [42]
+#: state code, [43] W present, [44:48] signs
+_TELEMETRY = struct.Struct("<q34dI?4?HB?4b")
+_NAN8 = (math.nan,) * 8
+_STATE_OF_VALUE = {s.value: i for i, s in enumerate(State)}
+_STATE_VALUES = tuple(s.value for s in State)
 
 
-def telemetry_dict(rec: tuple) -> dict:
-    """One decimated telemetry frame (the BenchClient.telemetry contract)."""
-    (seq, t_s, exp_t_s, p_m, v, theta, theta_b, force_n, fd, fx, fy, gamma, active, pfc, slip,
-     mode, current_a, pen, state, w_rows, signs) = rec
-    return {
-        "seq": seq,
-        "t_s": t_s,
-        "exp_t_s": exp_t_s,
-        "p_m": list(p_m),
-        "v_m_per_s": list(v),
-        "theta_rad": list(theta),  # joint angles Φ (what the page draws)
-        "theta_b_rad": list(theta_b),  # brake-shaft angles
-        "F_h": list(force_n),
-        "F_d": list(fd),
-        "F_disp": [fx, fy],
-        "gamma_deg": None if math.isnan(gamma) else math.degrees(gamma),
-        "active": [LABELS[j] for j in range(8) if active >> j & 1],
-        "pfc": pfc,
-        "slip": list(slip),
-        "mode": mode,
-        "current_a": list(current_a),
-        "penetration_m": pen,
-        "state": state,
-        # the passive FME of this instant: +W_i's direction per brake and the sign Eq. (1)
-        # allows (+1/−1; 0 = either); the available reference forces are s_i W_i
-        "ref_dir_rad": (None if w_rows is None else
-                        [math.atan2(w_rows[1][i], w_rows[0][i]) for i in range(4)]),
-        "allowed_sign": list(signs),
-    }
+class TelemetryCodec:
+    """What the loop keeps of one decimated telemetry frame: its numbers packed into one
+    ``bytes``, an object the garbage collector never tracks.
+
+    Thousands of these sit in the loop's buffer. As tuples (even of numbers only, which the
+    collector stops tracking after its first pass over them) every new frame counted towards
+    the collector's young-generation threshold until the buffer was full, ~50 s at 100 Hz:
+    the loop thread then ran a collection about every 0.5 s, inside a cycle. :meth:`unpack`
+    expands one (on the request thread). Modes beyond :data:`MODE_CODES` get codes as they
+    first appear."""
+
+    def __init__(self) -> None:
+        self._codes: dict[str, int] = dict(MODE_CODES)
+        self._modes: list[str] = [""] * (max(MODE_CODES.values()) + 1)
+        for m, i in MODE_CODES.items():
+            self._modes[i] = m
+
+    def _mode_code(self, mode: str) -> int:
+        code = self._codes.get(mode)
+        if code is None:
+            if len(self._modes) >= 0xFFFF:
+                raise ValueError(f"more than {0xFFFF} distinct controller modes")
+            code = len(self._modes)
+            self._modes.append(mode)  # before the code is published: a reader finds its name
+            self._codes[mode] = code
+        return code
+
+    def pack(self, seq: int, frame, r, current_a, state: str, exp_t_s: float | None) -> bytes:
+        d = r.decision
+        w = r.w_rows
+        w0, w1 = (w[0], w[1]) if w is not None else (_NAN8[:4], _NAN8[:4])
+        return _TELEMETRY.pack(
+            seq, frame.t_s, math.nan if exp_t_s is None else exp_t_s, *r.p_m, *r.v_m_per_s,
+            *r.theta_rad, *frame.theta_b_rad, *frame.force_n, *r.fd_n, d.fx_n, d.fy_n,
+            d.gamma_rad, *current_a, r.max_penetration_m, *w0, *w1, d.active, d.pfc, *d.slip,
+            self._mode_code(d.mode), _STATE_OF_VALUE[state], w is not None, *d.signs)
+
+    @staticmethod
+    def seq(rec: bytes) -> int:
+        return _TELEMETRY.unpack_from(rec)[0]
+
+    def unpack(self, rec: bytes) -> dict:
+        """One decimated telemetry frame (the BenchClient.telemetry contract)."""
+        v = _TELEMETRY.unpack(rec)
+        exp_t_s, gamma, active = v[2], v[21], v[35]
+        return {
+            "seq": v[0],
+            "t_s": v[1],
+            "exp_t_s": None if math.isnan(exp_t_s) else exp_t_s,
+            "p_m": list(v[3:5]),
+            "v_m_per_s": list(v[5:7]),
+            "theta_rad": list(v[7:11]),  # joint angles Φ (what the page draws)
+            "theta_b_rad": list(v[11:15]),  # brake-shaft angles
+            "F_h": list(v[15:17]),
+            "F_d": list(v[17:19]),
+            "F_disp": list(v[19:21]),
+            "gamma_deg": None if math.isnan(gamma) else math.degrees(gamma),
+            "active": [LABELS[j] for j in range(8) if active >> j & 1],
+            "pfc": v[36],
+            "slip": list(v[37:41]),
+            "mode": self._modes[v[41]],
+            "current_a": list(v[22:26]),
+            "penetration_m": v[26],
+            "state": _STATE_VALUES[v[42]],
+            # the passive FME of this instant: +W_i's direction per brake and the sign Eq. (1)
+            # allows (+1/−1; 0 = either); the available reference forces are s_i W_i
+            "ref_dir_rad": ([math.atan2(v[31 + i], v[27 + i]) for i in range(4)] if v[43]
+                            else None),
+            "allowed_sign": list(v[44:48]),
+        }
 
 
 def telemetry_frame(seq: int, frame, r, current_a, state: str, exp_t_s) -> dict:
-    """:func:`telemetry_dict` of :func:`telemetry_record`."""
-    return telemetry_dict(telemetry_record(seq, frame, r, current_a, state, exp_t_s))
+    """One frame through :class:`TelemetryCodec`, packed and expanded."""
+    c = TelemetryCodec()
+    return c.unpack(c.pack(seq, frame, r, current_a, state, exp_t_s))
 
 
 def fault_names(bits: int) -> str:
