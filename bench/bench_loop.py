@@ -2,7 +2,8 @@
 
     .venv/bin/python bench/bench_loop.py                  # everything (≈ 10 min)
     .venv/bin/python bench/bench_loop.py --only compute   # one section: compute | cycle |
-                                                          #   wake | process | spin | filters |
+                                                          #   wake | process | telemetry |
+                                                          #   spin | filters |
                                                           #   rates | convergence | timing | wall
     .venv/bin/python bench/bench_loop.py --only timing --seconds 60
     .venv/bin/python bench/bench_loop.py --only wall --figures docs/figures
@@ -249,6 +250,74 @@ def bench_process(n: int = 5000) -> None:
             if loop._step is not None:  # noqa: SLF001
                 label = "one compiled call"
             print(f"| {label} | {how} | {pct(ts, 50):.1f} | {pct(ts, 99):.1f} |")
+
+
+def bench_telemetry(n: int = 20000) -> None:
+    """The loop's decimated telemetry buffer (a deque of 5 000): what one frame costs to keep
+    and to expand, and how many young-generation collections filling and churning the buffer
+    starts, for the frames as packed bytes (``TelemetryCodec``, as shipped) and as a tuple of
+    the same fields (what the buffer held before). Collections counted with ``gc.callbacks``,
+    the collector's thresholds left as they are; nothing else allocates meanwhile."""
+    import gc
+    import timeit
+    from collections import deque
+
+    from brakebench.control.loopstate import TelemetryCodec
+    from brakebench.device.protocol import SensorFrame
+
+    print(f"\n## The telemetry buffer: {n} frames into a deque of 5 000 (µs, and collections)\n")
+    d = load_design("after")
+    wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5})
+    tb = tuple(brake_angles(inverse_kinematics(d, np.array([[0.3005, 0.02]])).theta,
+                            d.k)[0].tolist())
+    frame = SensorFrame(tb, (3.5, -0.4), 1, 0, 1, 0.0)
+    r = compute_cycle(CycleConfig(d, "coercive"), (wall,), tb, (0.1, -0.1, 0.0, 0.0),
+                      (3.5, -0.4))
+    cur = (0.5, 0.2, 0.0, 0.0)
+    codec = TelemetryCodec()
+
+    def as_tuple(seq, frame, r, current_a, state, exp_t_s):
+        dd = r.decision
+        return (seq, frame.t_s, exp_t_s, r.p_m, r.v_m_per_s, r.theta_rad, frame.theta_b_rad,
+                frame.force_n, r.fd_n, dd.fx_n, dd.fy_n, dd.gamma_rad, dd.active, dd.pfc,
+                dd.slip, dd.mode, tuple(current_a), r.max_penetration_m, state, r.w_rows,
+                dd.signs)
+
+    starts = [0]
+
+    def count(phase, info):
+        if phase == "start" and info["generation"] == 0:
+            starts[0] += 1
+
+    print("| frames kept as | keep one µs | expand one µs | young collections, buffer "
+          f"filling (first 5 000) | young collections, buffer full (next {n - 5000}) |")
+    print("|---|---:|---:|---:|---:|")
+    cfg, tbl = CycleConfig(d, "coercive"), list(tb)
+    for name, keep, expand in (("a tuple of the fields", as_tuple, None),
+                               ("packed bytes", codec.pack, codec.unpack)):
+        t_keep = min(timeit.repeat(lambda keep=keep: keep(1, frame, r, cur, "running", 0.5),
+                                   number=20000, repeat=5)) / 20000 * 1e6
+        exp_s = "n/a"
+        if expand is not None:
+            b = keep(1, frame, r, cur, "running", 0.5)
+            exp_s = "{:.2f}".format(min(timeit.repeat(lambda b=b, e=expand: e(b), number=20000,
+                                                      repeat=5)) / 20000 * 1e6)
+        buf: deque = deque(maxlen=5000)
+        counts = []
+        gc.collect()
+        gc.callbacks.append(count)
+        try:
+            for lo, hi in ((0, 5000), (5000, n)):
+                starts[0] = 0
+                for k in range(lo, hi):  # a new frame and cycle each time, as in the loop
+                    f = SensorFrame(tuple(tbl), (3.5, -0.4), 1, 0, k + 1, k * 1e-3)
+                    rk = compute_cycle(cfg, (wall,), f.theta_b_rad, (0.1, -0.1, 0.0, 0.0),
+                                       f.force_n)
+                    buf.append(keep(k + 1, f, rk, tuple(cur), "running", k * 1e-3))
+                counts.append(starts[0])
+        finally:
+            gc.callbacks.remove(count)
+        print(f"| {name} | {t_keep:.2f} | {exp_s} | {counts[0]} | {counts[1]} |")
 
 
 # ------------------------------------------------------------------------------ spin
@@ -593,8 +662,8 @@ def plot_wall(runs, fig_dir: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--only", choices=("compute", "cycle", "wake", "process", "spin", "filters",
-                                       "rates", "convergence", "timing", "wall"))
+    ap.add_argument("--only", choices=("compute", "cycle", "wake", "process", "telemetry", "spin",
+                                       "filters", "rates", "convergence", "timing", "wall"))
     ap.add_argument("--all-rows", action="store_true",
                     help="convergence: all six §8 rows (default: after/coercive only)")
     ap.add_argument("--rate-plant-step-s", type=float, default=2.5e-5,
@@ -605,8 +674,9 @@ def main() -> None:
                     help="timing: keep the CPUs from halting (brakebench timing --keep-awake)")
     args = ap.parse_args()
     t0 = time.time()
-    sections = [args.only] if args.only else ["compute", "cycle", "wake", "process", "filters",
-                                              "rates", "convergence", "wall", "timing"]
+    sections = [args.only] if args.only else ["compute", "cycle", "wake", "process", "telemetry",
+                                              "filters", "rates", "convergence", "wall",
+                                              "timing"]
     for s in sections:
         if s == "compute":
             bench_compute()
@@ -616,6 +686,8 @@ def main() -> None:
             bench_wake()
         elif s == "process":
             bench_process()
+        elif s == "telemetry":
+            bench_telemetry()
         elif s == "spin":
             bench_spin()
         elif s == "filters":
