@@ -198,11 +198,11 @@ class TelemetryCodec:
     ``bytes``, an object the garbage collector never tracks.
 
     Thousands of these sit in the loop's buffer. As tuples (even of numbers only, which the
-    collector stops tracking after its first pass over them) every new frame counted towards
-    the collector's young-generation threshold until the buffer was full, ~50 s at 100 Hz:
-    the loop thread then ran a collection about every 0.5 s, inside a cycle. :meth:`unpack`
-    expands one (on the request thread). Modes beyond :data:`MODE_CODES` get codes as they
-    first appear."""
+    collector stops tracking after its first pass over them) every new frame would count
+    towards the collector's young-generation threshold until the buffer is full, ~50 s at
+    100 Hz, and the loop thread would run a young collection about every 0.5 s, inside a
+    cycle. :meth:`unpack` expands one (on the request thread). Modes beyond
+    :data:`MODE_CODES` get codes as they first appear."""
 
     def __init__(self) -> None:
         self._codes: dict[str, int] = dict(MODE_CODES)
