@@ -452,7 +452,7 @@ class ControlLoop:
         n = codec.seq(recs[-1]) - since_seq
         if n <= 0:
             return []
-        return [codec.unpack(t) for t in (recs[-n:] if n < len(recs) else recs)]
+        return [codec.unpack(t) for t in recs[-n:]]  # n >= 1; past the oldest: all of them
 
     def timing(self, window: int | None = None) -> dict[str, Any]:
         """Lateness/period/compute/I-O percentiles (µs) over the last ``window`` cycles."""

@@ -188,7 +188,7 @@ def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> 
 #: and [31:35] the rows of W; [35] active bits, [36] pfc, [37:41] slip, [41] mode code, [42]
 #: state code, [43] W present, [44:48] signs
 _TELEMETRY = struct.Struct("<q34dI?4?HB?4b")
-_NAN8 = (math.nan,) * 8
+_NO_W = ((math.nan,) * 4, (math.nan,) * 4)  #: the rows of W where the pose gave none
 _STATE_OF_VALUE = {s.value: i for i, s in enumerate(State)}
 _STATE_VALUES = tuple(s.value for s in State)
 
@@ -223,7 +223,7 @@ class TelemetryCodec:
     def pack(self, seq: int, frame, r, current_a, state: str, exp_t_s: float | None) -> bytes:
         d = r.decision
         w = r.w_rows
-        w0, w1 = (w[0], w[1]) if w is not None else (_NAN8[:4], _NAN8[:4])
+        w0, w1 = w if w is not None else _NO_W
         return _TELEMETRY.pack(
             seq, frame.t_s, math.nan if exp_t_s is None else exp_t_s, *r.p_m, *r.v_m_per_s,
             *r.theta_rad, *frame.theta_b_rad, *frame.force_n, *r.fd_n, d.fx_n, d.fy_n,
