@@ -1,4 +1,4 @@
-"""Issue 14's findings, each reproduced on the real stack: the service under uvicorn, the bench
+"""Reliability under attack, each case reproduced on the real stack: the service under uvicorn, the bench
 process (``BenchClient``), the emulator process over loopback. No timing asserts: every wait
 is on a condition."""
 
