@@ -59,7 +59,7 @@ the allowed range, e.g. ``walls[0].stiffness_n_per_m: must be in [0, 1e8] N/m, g
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 from .controller_settings import KEYS as SETTING_KEYS
@@ -491,9 +491,12 @@ class Experiment:
     def to_dict(self) -> dict[str, Any]:
         from .shapes import path_doc, shape_doc
 
-        d = asdict(self)
+        recorded = isinstance(self.hand, RecordedHand)
+        # asdict copies a recording's 10**6 samples one tuple at a time (seconds, in the loop
+        # thread at a start): the recording goes straight to its document form instead
+        d = asdict(replace(self, hand=None) if recorded else self)
         d["shapes"] = [shape_doc(s) for s in self.shapes]
-        if isinstance(self.hand, RecordedHand):  # in document form: parse_hand reads it back
+        if recorded:  # in document form: parse_hand reads it back
             d["hand"] = recorded_hand_doc(self.hand)
         elif self.hand is not None:
             for seg, sd in zip(self.hand.segments, d["hand"]["segments"], strict=True):

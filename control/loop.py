@@ -240,8 +240,11 @@ def try_realtime(priority: int, cpu: int | None = None) -> dict[str, Any]:
     return info
 
 
+_CLAIM_LOCK = threading.Lock()  #: serialises take-or-cancel of a request (rare, never contended)
+
+
 class _Request:
-    __slots__ = ("name", "args", "done", "error", "result", "deadline")
+    __slots__ = ("name", "args", "done", "error", "result", "deadline", "_claim")
 
     def __init__(self, name: str, args: tuple):
         self.name, self.args = name, args
@@ -249,6 +252,18 @@ class _Request:
         self.error: BaseException | None = None
         self.result: Any = None
         self.deadline: float | None = None
+        #: None: waiting; "taken": the loop is handling it; "cancelled": its waiter gave up,
+        #: so the loop drops it (a start nobody waits for any more never runs)
+        self._claim: str | None = None
+
+    def claim(self, how: str) -> bool:
+        """Mark the request taken (by the loop) or cancelled (by its waiter, on a timeout);
+        False if the other came first."""
+        with _CLAIM_LOCK:
+            if self._claim is not None:
+                return False
+            self._claim = how
+            return True
 
     def finish(self, result: Any = None, error: BaseException | None = None) -> None:
         self.result, self.error = result, error
@@ -427,7 +442,16 @@ class ControlLoop:
         self._requests.append(r)
         self._wake.set()
         if not r.done.wait(timeout_s):
-            raise LoopRefused(f"{name}: the loop did not answer within {timeout_s:g} s")
+            if r.claim("cancelled"):  # not taken yet: it never will be
+                raise LoopRefused(f"{name}: the loop did not answer within {timeout_s:g} s "
+                                  "(not applied)")
+            # the loop is handling it: what it decides stands, so wait for the answer
+            # (a reset waits for the rig, bounded by the same time again)
+            t_end = time.monotonic() + max(timeout_s, 5.0)
+            while not r.done.wait(0.05):
+                if not self.alive or (name == "reset" and time.monotonic() > t_end):
+                    raise LoopRefused(f"{name}: the loop did not answer within "
+                                      f"{timeout_s:g} s")
         if r.error is not None:
             raise r.error
         return r.result
@@ -761,6 +785,8 @@ class ControlLoop:
         return None
 
     def _handle(self, r: _Request) -> None:
+        if not r.claim("taken"):
+            return  # its waiter gave up (LoopRefused "not applied"): drop it
         name = r.name
         try:
             if name == "estop":
@@ -793,7 +819,7 @@ class ControlLoop:
                 if name == "start":
                     exp_id, exp, *rest = r.args
                     self._go("start")
-                    self._begin_experiment(exp_id, exp, rest[0] if rest else None)
+                    self._begin_experiment(exp_id, exp, *rest)
                 else:
                     self._go("arm")
                 self._est.reset()
@@ -847,10 +873,12 @@ class ControlLoop:
             return "python"
         return self.cycle_engine
 
-    def _begin_experiment(self, exp_id: str, exp: Experiment, numerics: dict | None = None
-                          ) -> None:
+    def _begin_experiment(self, exp_id: str, exp: Experiment, numerics: dict | None = None,
+                          exp_doc: dict | None = None) -> None:
         """``numerics``: what the bench resolved for this run (plant step, integrator, fidelity
-        and their sources), recorded in the metadata and the summary."""
+        and their sources), recorded in the metadata and the summary. ``exp_doc``:
+        ``exp.to_dict()`` made by the caller (a recording of 10**6 samples takes a while: not
+        in the loop thread)."""
         self.walls = tuple(exp.walls)
         self.shapes = tuple(exp.shapes)
         self.cycle_cfg = replace(self.cycle_cfg, controller=exp.controller,
@@ -870,7 +898,9 @@ class ControlLoop:
         run = ExperimentRun(exp_id, exp, overruns0=self.overruns, cycles0=self.cycles)
         run.numerics = numerics
         if self.sink is not None:
-            run.log_path = self.sink.begin(exp_id, {"experiment": exp.to_dict(),
+            run.log_path = self.sink.begin(exp_id, {"experiment": (
+                                                        exp_doc if exp_doc is not None
+                                                        else exp.to_dict()),
                                                     "columns": list(LOG_COLUMNS),
                                                     "rate_hz": self.cfg.rate_hz,
                                                     "mode": self.cfg.mode,

@@ -99,6 +99,8 @@ def helper_threads_realtime() -> dict:
 #: the bench process's start (before it reports its address), and the loop's first connect.
 START_DELAY_ENV = "BRAKEBENCH_TEST_START_DELAY_S"
 LINK_DELAY_ENV = "BRAKEBENCH_TEST_LINK_DELAY_S"
+#: tests: how long a start waits for the loop to take it (default 5 s); past it, not applied
+START_REQUEST_TIMEOUT_ENV = "BRAKEBENCH_TEST_START_REQUEST_TIMEOUT_S"
 
 
 def _env_delay_s(name: str) -> float:
@@ -613,7 +615,9 @@ class Bench:
         self.last_started = experiment_id
         numerics = run_numerics(self.plant_numerics if self.rig == "emulator" else {},
                                 self.rig, doc, exp)
-        self._loop_request("start", experiment_id, exp, numerics)
+        # the log's copy of the document is made here, not in the loop thread
+        self._loop_request("start", experiment_id, exp, numerics, exp.to_dict(),
+                           timeout_s=_env_delay_s(START_REQUEST_TIMEOUT_ENV) or 5.0)
 
     def rq_stop_experiment(self) -> None:
         self._loop_request("stop")
