@@ -173,7 +173,10 @@ class LogWriter:
                 self._idle.set()
             if self._quit and not self._jobs:
                 if state.get("writer") is not None:
-                    state["writer"].close()
+                    try:
+                        _close_segment(state)
+                    except Exception:  # noqa: BLE001 - no room: the stream ends at its last batch
+                        _cut_torn_tail(state)
                 return
 
     def _do(self, job, state: dict) -> None:
@@ -194,8 +197,13 @@ class LogWriter:
             schema = state["schema"]
             cols = [pa.array(arr[:, j].astype(np.int64) if f.type == pa.int64() else arr[:, j])
                     for j, f in enumerate(schema)]
-            state["writer"].write_batch(pa.record_batch(cols, schema=schema))
-            state["sink"].flush()
+            try:
+                state["writer"].write_batch(pa.record_batch(cols, schema=schema))
+                state["sink"].flush()
+            except BaseException:
+                _cut_torn_tail(state)
+                raise
+            state["good"] = state["sink"].tell()  # the stream is whole up to here
             state["seg_rows"] += arr.shape[0]
         elif kind == "end":
             summary = job[1]
@@ -205,10 +213,10 @@ class LogWriter:
             try:
                 if state.get("writer") is not None:
                     try:
-                        state["writer"].close()
-                    finally:
-                        state["sink"].close()
-                state["writer"] = None
+                        _close_segment(state)
+                    except Exception as exc:  # no room for the end-of-stream marker
+                        _cut_torn_tail(state)
+                        state["error"] = state.get("error") or describe_write_error(exc)
                 if state.get("error"):
                     summary = {**summary, "log_error": state["error"]}
                 _write_json(d / "summary.json", summary)
@@ -220,23 +228,75 @@ class LogWriter:
                 self._idle.set()
 
     def _open_segment(self, state: dict) -> None:
-        if state.get("writer") is not None:
-            state["writer"].close()
-            state["sink"].close()
-            state["seg"] += 1
-        path = state["dir"] / f"telemetry-{state['seg']:04d}.arrows"
-        sink = pa.OSFile(str(path), "wb")
-        state["sink"] = sink
-        state["writer"] = pa.ipc.new_stream(sink, state["schema"])
+        try:
+            if state.get("writer") is not None:
+                _close_segment(state)
+                state["seg"] += 1
+            path = state["dir"] / f"telemetry-{state['seg']:04d}.arrows"
+            state["path"], state["good"] = path, 0
+            state["sink"] = pa.OSFile(str(path), "wb")
+            state["writer"] = pa.ipc.new_stream(state["sink"], state["schema"])
+            state["good"] = state["sink"].tell()  # the schema: an empty stream
+        except BaseException:
+            _cut_torn_tail(state)
+            raise
         state["seg_rows"] = 0
+
+
+#: an Arrow IPC stream's end-of-stream marker (continuation token, zero length)
+_EOS = b"\xff\xff\xff\xff\x00\x00\x00\x00"
+
+
+def _close_segment(state: dict) -> None:
+    """End the segment's stream (its end-of-stream marker) and close the file."""
+    writer, sink = state["writer"], state["sink"]
+    try:
+        writer.close()
+    finally:
+        sink.close()
+    state["writer"] = state["sink"] = None
+
+
+def _cut_torn_tail(state: dict) -> None:
+    """After a failed write (a full disk): the segment ends at its last whole batch, so that
+    pyarrow's plain stream reader reads it to the end; with an end-of-stream marker when
+    there is room for one (a stream without it reads the same). A segment that has not even
+    its schema is removed. The writer is dropped: the run's later rows are not written."""
+    sink = state.get("sink")
+    state["writer"] = state["sink"] = None
+    if sink is not None:
+        try:
+            sink.close()
+        except Exception:  # noqa: BLE001 - the file is cut below whatever it says
+            pass
+    path, good = state.get("path"), state.get("good", 0)
+    if path is None:
+        return
+    try:
+        if good <= 0:
+            path.unlink(missing_ok=True)
+            return
+        os.truncate(path, good)
+        try:
+            with open(path, "ab") as f:
+                f.write(_EOS)
+        except OSError:
+            os.truncate(path, good)
+    except OSError:
+        pass  # read_log still stops at a torn tail
 
 
 def _write_json(path: Path, obj: Any) -> None:
     """Write a small JSON file whole or not at all (a temporary file renamed over it), so a
-    reader on another thread or process never sees half of it."""
+    reader on another thread or process never sees half of it; a write that fails (a full
+    disk) leaves neither."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=str))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=1, default=str))
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_log(log_dir: str | Path) -> pa.Table:
