@@ -28,6 +28,12 @@ from .errors import DesignError
 
 BUILTIN_DESIGNS = ("before", "after")
 
+#: the stiffest wall or shape [N/m] anything accepts: the default of
+#: ``limits.wall_stiffness_max_n_per_m`` and the top of every stiffness range (an experiment
+#: document's, the API's). A design's limit, or a device profile's, may only lower it; the
+#: bench's control loop refuses anything stiffer (``ControlLoop.check_limits``)
+WALL_STIFFNESS_MAX_N_PER_M = 1e8
+
 
 @dataclass(frozen=True, slots=True)
 class Limits:
@@ -37,7 +43,7 @@ class Limits:
     brake_torque_constant_nm_per_a: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     brake_current_max_a: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
     encoder_counts_per_rev: int = 40000
-    wall_stiffness_max_n_per_m: float = 1e8
+    wall_stiffness_max_n_per_m: float = WALL_STIFFNESS_MAX_N_PER_M
 
 
 @dataclass(frozen=True, slots=True)
@@ -142,6 +148,9 @@ def _sub(cls, name: str, data: Any):
                 raise DesignError(f"{name}.{key}: must be a finite number, got {val!r}")
             if val < 0:
                 raise DesignError(f"{name}.{key}: must be >= 0, got {val!r}")
+            if key == "wall_stiffness_max_n_per_m" and not 0 < val <= WALL_STIFFNESS_MAX_N_PER_M:
+                raise DesignError(f"{name}.{key}: must be in (0, {WALL_STIFFNESS_MAX_N_PER_M:g}] "
+                                  f"N/m, got {val!r}")
             kwargs[key] = float(val)
     return cls(**kwargs)
 

@@ -64,6 +64,7 @@ from typing import Any
 
 from .controller_settings import KEYS as SETTING_KEYS
 from .controller_settings import parse_settings
+from .design import WALL_STIFFNESS_MAX_N_PER_M
 from .errors import BrakebenchError
 from .passive import ControlParams
 
@@ -91,7 +92,7 @@ SEGMENT_KINDS = ("hold", "line", "circle", "follow_wall", "follow_path")
 
 CONTROL_RATE_RANGE_HZ = (50.0, 5000.0)
 DURATION_RANGE_S = (0.0, 24 * 3600.0)
-STIFFNESS_RANGE_N_PER_M = (0.0, 1e8)
+STIFFNESS_RANGE_N_PER_M = (0.0, WALL_STIFFNESS_MAX_N_PER_M)  #: a bench's limit may be lower
 POSITION_RANGE_M = (-2.0, 2.0)
 SPEED_RANGE_M_PER_S = (0.0, 5.0)
 FORCE_RANGE_N = (-500.0, 500.0)
@@ -618,3 +619,14 @@ def check_fidelity(fidelity: Fidelity, walls) -> None:
             f"kinematic cannot display walls or shapes ({len(walls)} given): the handle follows "
             "the hand target through the brakes; use rigid, or leave fidelity out (rigid is chosen "
             "for a scene with walls)")
+
+
+def check_stiffness(k: float, kmax: float, field: str, source: str,
+                    positive: bool = False) -> None:
+    """Refuse a wall's or shape's stiffness ``k`` above ``kmax`` N/m, a bench's limit
+    (``source`` says whose, e.g. "limits.wall_stiffness_max_n_per_m of design 'after'"): the
+    one check the control loop makes at every scene change and start, and the service at its
+    edge (``positive``: zero is refused too, the range is then (0, kmax])."""
+    if k > kmax or (positive and not k > 0):
+        raise ExperimentError(field, f"must be in {'(' if positive else '['}0, {kmax:g}] N/m "
+                              f"({source}), got {k:g}")

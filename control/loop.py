@@ -60,7 +60,7 @@ from .cycle import (
     sensor_finite,
 )
 from .estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
-from .experiment import Experiment, Wall
+from .experiment import Experiment, ExperimentError, Wall, check_stiffness
 from .fme import LABELS
 from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabulary
     ANY_STATE_EVENTS,
@@ -155,6 +155,11 @@ class LoopConfig:
     #: the cycle's code: python, compiled (numba, :mod:`brakebench.control.jitcycle`) or auto
     #: (compiled in realtime mode, python in lockstep mode, whose logs stay bit-identical)
     cycle_engine: str = "auto"
+    #: the stiffest wall or shape [N/m] the loop takes (set_walls, set_shapes, set_scene,
+    #: start); None: the design's ``limits.wall_stiffness_max_n_per_m``, which a lower value
+    #: here (a device profile's) replaces; ``wall_stiffness_source`` names it in a refusal
+    wall_stiffness_max_n_per_m: float | None = None
+    wall_stiffness_source: str = "the loop's wall_stiffness_max_n_per_m"
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 10000.0):
@@ -367,6 +372,13 @@ class ControlLoop:
         self._reset_cycles = 0
         self._idle_reset = False  # a watchdog trip while idle is being cleared
         self.last_result: CycleResult | None = None
+        #: the stiffest wall or shape taken [N/m], and whose limit it is (check_limits)
+        kd = cycle.design.limits.wall_stiffness_max_n_per_m
+        kc = self.cfg.wall_stiffness_max_n_per_m
+        self.wall_stiffness_max_n_per_m, self._kmax_source = (
+            (kc, self.cfg.wall_stiffness_source) if kc is not None and kc < kd else
+            (kd, f"limits.wall_stiffness_max_n_per_m of design {cycle.design.name!r}"))
+        self.check_limits(self.walls)
         #: "python" or "compiled": which code computes the cycle (LoopConfig.cycle_engine)
         self.cycle_engine = resolve_cycle_engine(self.cfg.cycle_engine, self.cfg.mode)
         self._compute = compute_cycle
@@ -434,7 +446,8 @@ class ControlLoop:
         Names: arm, disarm, start (experiment_id, Experiment), stop, reset, estop,
         set_walls (tuple of Wall), set_shapes (tuple of shapes), set_scene (walls, shapes).
         Raises :class:`LoopRefused`
-        if the state does not allow it.
+        if the state does not allow it, :class:`ExperimentError` (a ``ValueError`` naming the
+        field) for a wall or shape above the loop's stiffness limit (:meth:`check_limits`).
         """
         if not self.alive:
             raise LoopRefused("the control loop is not running")
@@ -455,6 +468,16 @@ class ControlLoop:
         if r.error is not None:
             raise r.error
         return r.result
+
+    def check_limits(self, walls: Sequence = (), shapes: Sequence = (),
+                     walls_path: str = "walls", shapes_path: str = "shapes") -> None:
+        """Refuse (:class:`ExperimentError` naming the field and the allowed range) a wall or
+        shape stiffer than the loop's limit. Every scene change and start passes here in the
+        loop thread; callers may check first (any thread: it reads only the configuration)."""
+        kmax, src = self.wall_stiffness_max_n_per_m, self._kmax_source
+        for path, prims in ((walls_path, walls), (shapes_path, shapes)):
+            for i, p in enumerate(prims):
+                check_stiffness(p.stiffness_n_per_m, kmax, f"{path}[{i}].stiffness_n_per_m", src)
 
     def estop_nowait(self) -> None:
         """Queue an e-stop without waiting: the loop latches it at the top of its next cycle.
@@ -793,12 +816,15 @@ class ControlLoop:
                 self._latch("e-stop requested")
                 r.finish()
             elif name == "set_walls":
+                self.check_limits(r.args[0])
                 self.walls = tuple(r.args[0])
                 r.finish()
             elif name == "set_scene":
+                self.check_limits(r.args[0], r.args[1])
                 self.walls, self.shapes = tuple(r.args[0]), tuple(r.args[1])
                 r.finish()
             elif name == "set_shapes":
+                self.check_limits((), r.args[0])
                 self.shapes = tuple(r.args[0])
                 r.finish()
             elif name == "reset":
@@ -818,6 +844,7 @@ class ControlLoop:
                         raise LoopRefused(f"{name}: {why}")
                 if name == "start":
                     exp_id, exp, *rest = r.args
+                    self.check_limits(exp.walls, exp.shapes)
                     self._go("start")
                     self._begin_experiment(exp_id, exp, *rest)
                 else:
@@ -856,7 +883,7 @@ class ControlLoop:
                 r.finish()
             else:
                 raise LoopRefused(f"unknown request {name!r}")
-        except LoopRefused as exc:
+        except (LoopRefused, ExperimentError) as exc:  # a state or a limit: said as it is
             r.finish(error=exc)
         except Exception as exc:  # a bug must not kill the loop: refuse and keep going
             r.finish(error=LoopRefused(f"{name}: {type(exc).__name__}: {exc}"))

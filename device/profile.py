@@ -15,7 +15,8 @@ A profile is a JSON file (every field optional; defaults fit the emulator)::
       "torque_max_nm": [2, 2, 2, 2],
       "timeout_s": 0.01,                    # per transaction, no retries
       "watchdog_timeout_ms": 50,            # written to the rig at connect (if it has one)
-      "io_wait": "block"                    # "block" | "poll": how a reply is waited for
+      "io_wait": "block",                   # "block" | "poll": how a reply is waited for
+      "wall_stiffness_max_n_per_m": 1e8     # the stiffest wall or shape the bench accepts
     }
 
 ``io_wait``: ``"block"`` waits for each reply in ``select(2)`` (the thread sleeps); ``"poll"``
@@ -26,6 +27,8 @@ wait runs several times slower than after a spin; see docs/emulator.md ("The cli
 receive wait") for the measured effect. The timeout semantics are the same in both modes.
 
 Missing electrical limits default to the design's :class:`brakebench.control.design.Limits`.
+``wall_stiffness_max_n_per_m`` may only lower the design's ``limits.wall_stiffness_max_n_per_m``
+(:func:`wall_stiffness_limit` is the bench's limit, which its control loop enforces).
 """
 
 from __future__ import annotations
@@ -61,6 +64,8 @@ class DeviceProfile:
     timeout_s: float = 0.01
     watchdog_timeout_ms: int = 50
     io_wait: str = "block"
+    #: the stiffest wall or shape [N/m] the bench accepts; None: the design's limit
+    wall_stiffness_max_n_per_m: float | None = None
 
     def regmap(self) -> RegisterMap:
         base = MAPS[self.register_map]
@@ -148,6 +153,16 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
     io_wait = d.get("io_wait", base.io_wait)
     if io_wait not in IO_WAITS:
         raise ProfileError(f"io_wait: must be one of {list(IO_WAITS)}, got {io_wait!r}")
+    kmax = d.get("wall_stiffness_max_n_per_m")
+    if limits is None:  # the design's default
+        from brakebench.control.design import Limits
+
+        limits = Limits()
+    ktop = limits.wall_stiffness_max_n_per_m
+    if kmax is not None and (isinstance(kmax, bool) or not isinstance(kmax, int | float)
+                             or not 0 < kmax <= ktop):
+        raise ProfileError(f"wall_stiffness_max_n_per_m: must be in (0, {ktop:g}] N/m (at most "
+                           f"the design's limits.wall_stiffness_max_n_per_m), got {kmax!r}")
     return DeviceProfile(
         name=str(d.get("name", base.name)),
         register_map=rm,
@@ -163,6 +178,7 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
         timeout_s=float(timeout),
         watchdog_timeout_ms=wd,
         io_wait=io_wait,
+        wall_stiffness_max_n_per_m=None if kmax is None else float(kmax),
     )
 
 
@@ -178,3 +194,14 @@ def load_profile(spec: str | Path | dict | None, limits=None) -> DeviceProfile:
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise ProfileError(f"profile {str(spec)!r}: cannot read JSON ({exc})") from None
     return profile_from_dict(data, limits)
+
+
+def wall_stiffness_limit(profile: DeviceProfile, design) -> tuple[float, str]:
+    """The stiffest wall or shape [N/m] a bench with ``profile`` and ``design`` accepts, and
+    whose limit it is (for the refusal's message): the profile's where it sets one (never above
+    the design's), else the design's ``limits.wall_stiffness_max_n_per_m``."""
+    kd = design.limits.wall_stiffness_max_n_per_m
+    kp = profile.wall_stiffness_max_n_per_m
+    if kp is not None and kp < kd:
+        return kp, f"wall_stiffness_max_n_per_m of profile {profile.name!r}"
+    return kd, f"limits.wall_stiffness_max_n_per_m of design {design.name!r}"

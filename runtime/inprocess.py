@@ -42,7 +42,7 @@ from brakebench.control.passive import ControlParams
 from brakebench.device.codec import _FLOAT_MAX
 from brakebench.device.fc23 import Fc23Link
 from brakebench.device.modbus import ModbusDevice
-from brakebench.device.profile import DeviceProfile, load_profile
+from brakebench.device.profile import DeviceProfile, load_profile, wall_stiffness_limit
 from brakebench.device.protocol import (
     BrakeCommand,
     DeviceDisconnected,
@@ -365,9 +365,11 @@ def build_point(doc: dict, *, design: str | dict | Design | None = None,
                         prof.torque_constant_nm_per_a, prof.current_max_a)
     vf = parse_velocity_filter(velocity_filter) if velocity_filter else VelocityFilter()
     # as the bench process configures its loop for an emulator rig in lockstep
+    kmax, ksrc = wall_stiffness_limit(prof, d)
     lcfg = LoopConfig(rate_hz=rate, mode="lockstep", velocity_filter=vf, realtime=False,
                       spin_s=200e-6, spin_min_s=30e-6, reconnect_interval_s=0.5,
-                      cycle_engine=cycle_engine)
+                      cycle_engine=cycle_engine, wall_stiffness_max_n_per_m=kmax,
+                      wall_stiffness_source=ksrc)
     return Point(doc, exp, d, prof, rig, cycle, lcfg, info)
 
 

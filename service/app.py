@@ -9,14 +9,13 @@ brakes, closes the logs and ends the child processes.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Callable
 from contextlib import asynccontextmanager
-from pathlib import Path
 from typing import Any
 
 from brakebench.control.design import load_design
+from brakebench.device.profile import load_profile, wall_stiffness_limit
 from brakebench.web import directory as web_directory
 from fastapi import FastAPI
 from fastapi.responses import RedirectResponse
@@ -75,19 +74,13 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
 
 
 def scene_limits(cfg: ServiceConfig) -> SceneLimits:
-    """The design, and the wall stiffness limit of the profile (or of the design's limits)."""
+    """The design, and the bench's wall stiffness limit: the profile's
+    ``wall_stiffness_max_n_per_m`` where it sets one, else the design's
+    ``limits.wall_stiffness_max_n_per_m`` (the bench's loop enforces the same)."""
     design = load_design(cfg.design)
-    kmax = design.limits.wall_stiffness_max_n_per_m
-    if cfg.profile:
-        try:
-            prof = json.loads(Path(cfg.profile).read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ValueError(f"profile {cfg.profile!r}: cannot read JSON ({exc})") from None
-        lim = prof.get("limits", {}) if isinstance(prof, dict) else {}
-        v = lim.get("wall_stiffness_max_n_per_m") if isinstance(lim, dict) else None
-        if isinstance(v, int | float) and not isinstance(v, bool) and v > 0:
-            kmax = float(v)
-    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax, control_rate_hz=cfg.rate_hz)
+    kmax, source = wall_stiffness_limit(load_profile(cfg.profile, design.limits), design)
+    return SceneLimits(design=design, wall_stiffness_max_n_per_m=kmax, control_rate_hz=cfg.rate_hz,
+                       wall_stiffness_source=source)
 
 
 def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,

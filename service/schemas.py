@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
+from brakebench.control.design import WALL_STIFFNESS_MAX_N_PER_M
 from pydantic import BaseModel, ConfigDict, Field
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
@@ -32,10 +33,11 @@ class WallIn(Strict):
     point_m: StrictVec2 = Field(description="a point on the wall surface [x, y] in metres "
                                             "(in the workspace)")
     normal: StrictVec2 = Field(description="outward normal, any non-zero length")
-    stiffness_n_per_m: StrictFinite = Field(gt=0, le=1e8,
+    stiffness_n_per_m: StrictFinite = Field(gt=0, le=WALL_STIFFNESS_MAX_N_PER_M,
                                             description="> 0 (a wall of zero stiffness is no "
-                                                        "wall) and ≤ the profile's "
-                                                        "wall_stiffness_max_n_per_m")
+                                                        "wall) and ≤ the bench's "
+                                                        "wall_stiffness_max_n_per_m "
+                                                        "(GET /api/info)")
     damping_ns_per_m: StrictFinite = Field(0.0, ge=0, le=1e5)
 
 
@@ -44,7 +46,7 @@ class WallPatch(Strict):
 
     point_m: StrictVec2 | None = None
     normal: StrictVec2 | None = None
-    stiffness_n_per_m: StrictFinite | None = Field(None, gt=0, le=1e8)
+    stiffness_n_per_m: StrictFinite | None = Field(None, gt=0, le=WALL_STIFFNESS_MAX_N_PER_M)
     damping_ns_per_m: StrictFinite | None = Field(None, ge=0, le=1e5)
 
 

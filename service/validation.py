@@ -1,12 +1,14 @@
 """Validation of walls, shapes and experiment documents at the API edge.
 
 Builds on :mod:`brakebench.control.experiment` (which checks types, finiteness and generic ranges)
-and adds what only the service knows: the stiffness limit of the rig's profile
-(``Design.limits.wall_stiffness_max_n_per_m``), that a wall point lies in the workspace (a
-reachable handle position of the bench's design), that remote clients may name only
-built-in designs or send a design object, never a file path on the server, and that the
-experiment's design and control rate are the bench's (the bench process refuses others at
-start; checking when queued says so at once, naming the field, instead of a faulted run later).
+and adds what only the service knows: the bench's stiffness limit (the profile's
+``wall_stiffness_max_n_per_m``, else the design's ``limits.wall_stiffness_max_n_per_m``; the
+bench's loop refuses the same, this says so when a wall is placed or queued), that a wall
+point lies in the workspace (a reachable handle position of the bench's design), that remote
+clients may name only built-in designs or send a design object, never a file path on the
+server, and that the experiment's design and control rate are the bench's (the bench process
+refuses others at start; checking when queued says so at once, naming the field, instead of a
+faulted run later).
 """
 
 from __future__ import annotations
@@ -17,7 +19,13 @@ from typing import Any
 
 import numpy as np
 from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
-from brakebench.control.experiment import ExperimentError, Wall, parse_experiment, parse_wall
+from brakebench.control.experiment import (
+    ExperimentError,
+    Wall,
+    check_stiffness,
+    parse_experiment,
+    parse_wall,
+)
 from brakebench.control.guide import Polyline, length_m, point_at
 from brakebench.control.kinematics import Status, inverse_kinematics
 from brakebench.control.shapes import Circle, Polygon, Shape, parse_shape, shape_doc
@@ -30,6 +38,9 @@ class SceneLimits:
     design: Design
     wall_stiffness_max_n_per_m: float
     control_rate_hz: float | None = None  #: the bench loop's rate; None: not checked
+    #: whose limit ``wall_stiffness_max_n_per_m`` is, for a refusal
+    #: (:func:`brakebench.device.profile.wall_stiffness_limit`)
+    wall_stiffness_source: str = "the bench's limit"
 
 
 def wall_doc(w: Wall, wall_id: str | None = None) -> dict[str, Any]:
@@ -48,11 +59,9 @@ def check_wall(doc: Any, limits: SceneLimits, path: str = "") -> Wall:
     """A validated :class:`Wall` (normal normalised), or :class:`ExperimentError` naming the
     field."""
     w = parse_wall(doc, path)
-    kmax = limits.wall_stiffness_max_n_per_m
-    if not 0 < w.stiffness_n_per_m <= kmax:  # zero stiffness: no wall at all
-        raise ExperimentError(f"{path}stiffness_n_per_m",
-                              f"must be in (0, {kmax:g}] N/m (the rig profile's limit), "
-                              f"got {w.stiffness_n_per_m:g}")
+    # the bench's loop makes the same check (zero stiffness, no wall at all, only here)
+    check_stiffness(w.stiffness_n_per_m, limits.wall_stiffness_max_n_per_m,
+                    f"{path}stiffness_n_per_m", limits.wall_stiffness_source, positive=True)
     _check_reachable([w.point_m], f"{path}point_m", limits)
     return w
 
@@ -77,11 +86,8 @@ def check_shape(doc: Any, limits: SceneLimits, path: str = "") -> Shape:
     workspace (a circle's centre, a polygon's vertex centroid, a guide's points or an arc's
     end points)."""
     sh = parse_shape(doc, path)
-    kmax = limits.wall_stiffness_max_n_per_m
-    if not 0 < sh.stiffness_n_per_m <= kmax:
-        raise ExperimentError(f"{path}stiffness_n_per_m",
-                              f"must be in (0, {kmax:g}] N/m (the rig profile's limit), "
-                              f"got {sh.stiffness_n_per_m:g}")
+    check_stiffness(sh.stiffness_n_per_m, limits.wall_stiffness_max_n_per_m,
+                    f"{path}stiffness_n_per_m", limits.wall_stiffness_source, positive=True)
     if isinstance(sh, Circle):
         _check_reachable([sh.center_m], f"{path}center_m", limits)
     elif isinstance(sh, Polygon):

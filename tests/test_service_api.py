@@ -121,15 +121,20 @@ def test_walls_crud_and_validation(svc):
 
 def test_profile_stiffness_limit(tmp_path):
     prof = tmp_path / "profile.json"
-    prof.write_text(json.dumps({"limits": {"wall_stiffness_max_n_per_m": 1000.0}}))
+    prof.write_text(json.dumps({"wall_stiffness_max_n_per_m": 1000.0}))
     from brakebench.service.app import scene_limits
     from brakebench.service.config import ServiceConfig
     from brakebench.service.validation import check_wall
     lim = scene_limits(ServiceConfig(data_dir=tmp_path, profile=str(prof)))
     assert lim.wall_stiffness_max_n_per_m == 1000.0
     check_wall({**WALL, "stiffness_n_per_m": 1000.0}, lim)  # at the limit: fine
-    with pytest.raises(ValueError, match=r"stiffness_n_per_m: must be in \(0, 1000\]"):
+    with pytest.raises(ValueError, match=r"stiffness_n_per_m: must be in \(0, 1000\] N/m "
+                                         r"\(wall_stiffness_max_n_per_m of profile"):
         check_wall({**WALL, "stiffness_n_per_m": 1000.001}, lim)
+    # the key the service once read, and the bench refused: refused here too, at start
+    prof.write_text(json.dumps({"limits": {"wall_stiffness_max_n_per_m": 1000.0}}))
+    with pytest.raises(ValueError, match="limits: unknown field"):
+        scene_limits(ServiceConfig(data_dir=tmp_path, profile=str(prof)))
 
 
 DOC = {"name": "short", "controller": "coercive", "duration_s": 0.4}
