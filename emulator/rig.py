@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from brakebench.control.design import Design
 from brakebench.device import registers as R
+from brakebench.device.jitcache import compile_notice, stderr_say
 
 from . import jitreply, sensors
 from .amplifier import Amplifier
@@ -312,7 +313,8 @@ class EmulatedRig:
         args = (pdu, 10, arrays[1], arrays[2], 0.0, 0, 0, -1, False, 0.0, False, False, True,
                 0.05, cmax, False, arrays[0], cpr, 0, 0, 0.0, 0.0, False, 0.0, 0.0, 0.0,
                 *arrays[4:])
-        jitreply.exchange(*args)  # compiles (or loads numba's cache) the overload once, here
+        with compile_notice("the reply", (jitreply.exchange,), 2, stderr_say("emulator")):
+            jitreply.exchange(*args)  # compiles (or loads numba's cache) the overload once, here
         whole = None
         plant = self.plant
         if plant.hand is not None or plant.lag:  # advance_to never takes its at-rest shortcut
@@ -322,7 +324,8 @@ class EmulatedRig:
                      arrays[1], arrays[2], 0.0, 0, 0, 0.0, 0.0, 0.0, 0.0, -1, False, 0.0, False,
                      False, True, 0.05, cmax, False, cpr, 0, 0, 0.0, 0.0, False, 0.0, 0.0, 0.0,
                      *arrays[4:])
-            jitreply.lane(*largs)  # compiled here too (a wall of -inf: no plant step)
+            with compile_notice("the reply lane", (jitreply.lane,), 2, stderr_say("emulator")):
+                jitreply.lane(*largs)  # compiled here too (a wall of -inf: no plant step)
             whole = (jitreply.entry_point(jitreply.lane, largs), largs[:8])
         return (jitreply.entry_point(jitreply.exchange, args), arrays, self.plant.config, cpr,
                 whole)

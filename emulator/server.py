@@ -151,9 +151,13 @@ def resolve_engine(plant_engine: str, mode: str, moves: bool = True) -> str:
     elif plant_engine == "compiled" and not _has_numba():
         raise ValueError("plant_engine: 'compiled' needs numba, which is not installed")
     if plant_engine == "compiled":
+        from brakebench.device.jitcache import compile_notice, stderr_say
+
         from . import jitplant  # imports numba: only here
 
-        jitplant.warm_up()  # compiled (or loaded from numba's cache) before the first request
+        with compile_notice("the plant step", (jitplant.advance, jitplant.catch_up), 4,
+                            stderr_say("emulator")):
+            jitplant.warm_up()  # compiled (or loaded from numba's cache) before the first request
     return plant_engine
 
 

@@ -35,7 +35,7 @@ from multiprocessing.connection import Connection, answer_challenge, deliver_cha
 from pathlib import Path
 from typing import Any
 
-from brakebench.control.cycle import CycleConfig
+from brakebench.control.cycle import CycleConfig, resolve_cycle_engine
 from brakebench.control.design import Design, design_from_dict, load_design
 from brakebench.control.estimator import VelocityFilter, parse_velocity_filter
 from brakebench.control.experiment import (
@@ -49,7 +49,8 @@ from brakebench.control.experiment import (
 )
 from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
-from brakebench.device.profile import load_profile
+from brakebench.device.jitcache import compile_notice
+from brakebench.device.profile import load_profile, wall_stiffness_limit
 
 from .cpustat import (
     THROTTLE_WAIT_MS_PER_S,
@@ -108,6 +109,39 @@ def _env_delay_s(name: str) -> float:
         return max(0.0, float(os.environ.get(name, "0") or 0))
     except ValueError:
         return 0.0
+
+
+#: set once the address line is out: nobody reads this process's stdout after it
+_ADDRESS_SENT = threading.Event()
+
+
+def say_compiling(text: str, who: str = "bench") -> None:
+    """A compile notice (:func:`brakebench.device.jitcache.compile_notice`; ``who``: the bench or
+    its emulator, whose notices are passed on): on stderr; and before the address line also on
+    stdout as ``{"note": text, "compiling": bool}``, for :meth:`BenchClient.spawn`, whose start
+    timeout does not run while a compile does."""
+    print(f"brakebench {who}: {text}", file=sys.stderr, flush=True)
+    if not _ADDRESS_SENT.is_set():
+        print(json.dumps({"note": text, "compiling": text.startswith("compiling ")}),
+              flush=True)
+
+
+def _emulator_note(text: str) -> None:
+    say_compiling(text, "emulator")
+
+
+def _warm_codec(dev):
+    """Compile (or load) the device's compiled codec now, in this thread and saying so on a
+    cache miss, rather than in the loop thread's first connect, where the start's wait for
+    fresh samples would count it."""
+    jit = getattr(dev, "_jit", None)  # ModbusDevice: its compiled FC23 codec, where it has one
+    if jit is not None:
+        from brakebench.device import jitcodec
+
+        with compile_notice("the device codec", (jitcodec.encode_command,
+                                                 jitcodec.decode_frame), 2, say_compiling):
+            jit.prepare()
+    return dev
 
 
 def _peer_describer(peer: PeerWatch):
@@ -284,11 +318,20 @@ class Bench:
                             self.profile.torque_constant_nm_per_a, self.profile.current_max_a)
         vf = parse_velocity_filter(cfg["velocity_filter"]) if cfg.get(
             "velocity_filter") else VelocityFilter()
+        kmax, ksrc = wall_stiffness_limit(self.profile, self.design)
+        if resolve_cycle_engine(str(cfg.get("cycle_engine", "auto")), self.mode) == "compiled":
+            from brakebench.control import jitcycle  # imports numba: only here
+
+            # here, not in the loop's constructor, to say so when numba's cache misses
+            with compile_notice("the control cycle", (jitcycle.cycle, jitcycle.step), 4,
+                                say_compiling):
+                jitcycle.warm_up()
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode, velocity_filter=vf,
                           realtime=bool(cfg.get("realtime", True)) and not fake,
                           spin_s=0.0 if fake else 200e-6, spin_min_s=0.0 if fake else 30e-6,
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)),
                           cpu=self.rt_cpu, cycle_engine=str(cfg.get("cycle_engine", "auto")),
+                          wall_stiffness_max_n_per_m=kmax, wall_stiffness_source=ksrc,
                           **({"idle_rate_hz": float(cfg["idle_rate_hz"])}
                              if cfg.get("idle_rate_hz") is not None else {}),
                           **({"spin_quantile": float(cfg["spin_quantile"])}
@@ -328,7 +371,8 @@ class Bench:
                 if self.rt_cpu is not None:
                     opts.setdefault("cpu", self.rt_cpu)
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
-                                                  self.rate_hz, self.data_dir, opts)
+                                                  self.rate_hz, self.data_dir, opts,
+                                                  on_note=_emulator_note)
             said = _BANNER_ENGINE.search(self.emulator.banner)
             if said and said.group(1) != self.plant_numerics.get("plant_engine"):
                 # what the emulator runs (``auto`` resolved there), not what was asked
@@ -342,8 +386,9 @@ class Bench:
             self.peer = PeerWatch(self.emulator.pid)
             dev.describe_peer = _peer_describer(self.peer)
             dev.peer_runnable = self.peer.runnable
-            return _delay_first_connect(dev)
-        return _delay_first_connect(ModbusDevice.from_url(self.rig, self.profile, timeout))
+            return _delay_first_connect(_warm_codec(dev))
+        return _delay_first_connect(_warm_codec(ModbusDevice.from_url(self.rig, self.profile,
+                                                                      timeout)))
 
     def _plant_numerics(self, scene_doc: dict | None) -> tuple[dict, dict]:
         return plant_numerics(self.cfg.get("emulator_options"), scene_doc, self.mode,
@@ -355,7 +400,7 @@ class Bench:
         A freshly started emulator answers only once the loop's connect and first exchanges
         have run, which on a loaded host takes a while after the process is up.
         """
-        timeout_s = float(self.cfg.get("ready_timeout_s", 10.0)) if timeout_s is None \
+        timeout_s = float(self.cfg.get("ready_timeout_s") or 10.0) if timeout_s is None \
             else timeout_s
         t_end = time.monotonic() + timeout_s
         while True:
@@ -574,6 +619,7 @@ class Bench:
             raise ExperimentError("experiment_id", "must be 1-100 characters of A-Z a-z 0-9 _ . - "
                                   f"(not starting with a symbol), got {experiment_id!r}")
         exp = parse_experiment(doc)
+        self.loop.check_limits(exp.walls, exp.shapes)  # the loop checks again; before a swap
         if isinstance(doc, dict) and "design" in doc:
             want = _load_design(doc["design"])
             if (want.l_m, want.k) != (self.design.l_m, self.design.k):
@@ -690,6 +736,7 @@ def serve(cfg: dict) -> None:
     print(json.dumps({"address": list(listener.getsockname()[:2]), "pid": os.getpid(),
                       "rt_cpu": bench.rt_cpu}),
           flush=True)
+    _ADDRESS_SENT.set()
     stop = threading.Event()
 
     def on_term(signum, frame):  # noqa: ARG001

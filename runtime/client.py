@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import queue
 import secrets
 import signal
 import subprocess
@@ -129,6 +130,9 @@ class BenchClient:
             from brakebench.control.estimator import parse_velocity_filter
 
             velocity_filter = parse_velocity_filter(velocity_filter).spec
+        if isinstance(start_timeout_s, bool) or not isinstance(start_timeout_s, int | float) \
+                or not (math.isfinite(start_timeout_s) and start_timeout_s > 0):
+            raise ValueError(f"start_timeout_s: must be a number > 0 s, got {start_timeout_s!r}")
         authkey = secrets.token_bytes(16)
         cfg = {"rig": rig, "design": design, "profile": profile, "emulator_mode": emulator_mode,
                "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
@@ -137,14 +141,14 @@ class BenchClient:
                "emulator_priority": emulator_priority, "scene": scene,
                "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
                "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine,
-               "spin_quantile": spin_quantile, "cpus": sorted(home_cpus())}
+               "spin_quantile": spin_quantile, "cpus": sorted(home_cpus()),
+               # the start's wait for the link and fresh samples (benchproc._wait_ready)
+               "ready_timeout_s": float(start_timeout_s)}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None
         proc.stdin.write(json.dumps(cfg) + "\n")
         proc.stdin.flush()
-        if not (math.isfinite(start_timeout_s) and start_timeout_s > 0):
-            raise ValueError(f"start_timeout_s: must be a number > 0 s, got {start_timeout_s!r}")
         line, timed_out = _readline_with_timeout(proc, start_timeout_s)
         if not line:
             if timed_out:
@@ -318,25 +322,54 @@ class BenchClient:
         self.close()
 
 
-def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> tuple[str, bool]:
-    """The process's first stdout line, and whether the wait timed out (line "" then).
+#: how long one compile the bench reports may take before the start wait gives up anyway
+COMPILE_WAIT_S = 900.0
 
-    On a timeout the reader thread is still blocked in readline: the caller kills the
-    process, which ends that read with EOF, and :func:`_close_pipes` joins the thread.
+
+def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> tuple[str, bool]:
+    """The process's first stdout line other than a compile note, and whether the wait timed
+    out (line "" then).
+
+    The bench reports a compile (numba's cache missed: ``brakebench.device.jitcache``) as
+    ``{"note": …, "compiling": true}`` before its address line, and its end as ``"compiling":
+    false``: the ``timeout_s`` does not run while a compile does (up to
+    :data:`COMPILE_WAIT_S`), and starts afresh after it. On a timeout the reader thread is
+    still blocked in readline: the caller kills the process, which ends that read with EOF,
+    and :func:`_close_pipes` joins the thread.
     """
-    out: list[str] = []
+    lines: queue.Queue[str] = queue.Queue()
 
     def reader() -> None:
         assert proc.stdout is not None
-        out.append(proc.stdout.readline())
+        while True:
+            line = proc.stdout.readline()
+            lines.put(line)
+            if _note(line) is None:
+                return  # the address line, an error or EOF: the pipe is read no further
 
     t = threading.Thread(target=reader, daemon=True)
     t.start()
-    t.join(timeout_s)
     proc._brakebench_reader = t  # type: ignore[attr-defined]  # joined by _close_pipes
-    if out:
-        return out[0], False
-    return "", True
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            return "", True
+        compiling = _note(line)
+        if compiling is None:
+            return line, False
+        deadline = time.monotonic() + (COMPILE_WAIT_S if compiling else timeout_s)
+
+
+def _note(line: str) -> bool | None:
+    """A compile note's ``compiling`` flag, or None for any other line."""
+    if not line.startswith('{"note"'):
+        return None
+    try:
+        return bool(json.loads(line).get("compiling"))
+    except (ValueError, AttributeError):
+        return None
 
 
 def _close_pipes(proc: subprocess.Popen) -> None:

@@ -18,6 +18,8 @@ import os
 import signal
 import subprocess
 import sys
+import threading
+from collections.abc import Callable
 from pathlib import Path
 
 _counter = itertools.count()
@@ -35,6 +37,38 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         pass
 
 
+#: the emulator's stderr lines that :meth:`EmulatorProcess.start` passes on (its compile
+#: notices: brakebench.device.jitcache.compile_notice)
+NOTE_PREFIX = "brakebench emulator: compil"
+
+
+def _banner(proc: subprocess.Popen, log_path: Path, on_note) -> str:
+    """The child's first stdout line ("listening on …", or "" if it died). Meanwhile, its
+    compile notices (stderr, in its log) go to ``on_note`` as they come: a first start on a
+    cold numba cache compiles the plant for seconds before it listens."""
+    if on_note is None:
+        return proc.stdout.readline()
+    out: list[str] = []
+    reader = threading.Thread(target=lambda: out.append(proc.stdout.readline()), daemon=True)
+    reader.start()
+    seen = 0
+    while True:
+        reader.join(0.1)
+        try:
+            text = log_path.read_text(errors="replace")
+        except OSError:
+            text = ""
+        done = not reader.is_alive()
+        lines = text.splitlines(keepends=True)
+        complete = [ln for ln in lines if ln.endswith("\n")]  # a line being written: later
+        for ln in complete[seen:]:
+            if ln.startswith(NOTE_PREFIX):
+                on_note(ln[len("brakebench emulator: "):].strip())
+        seen = len(complete)
+        if done:
+            return out[0] if out else ""
+
+
 class EmulatorProcess:
     def __init__(self, proc: subprocess.Popen, host: str, port: int):
         self.proc = proc
@@ -45,7 +79,9 @@ class EmulatorProcess:
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
-              data_dir: Path, options: dict | None = None) -> EmulatorProcess:
+              data_dir: Path, options: dict | None = None, *,
+              on_note: Callable[[str], None] | None = None) -> EmulatorProcess:
+        """``on_note``: called with each compile notice the child prints before it listens."""
         from .benchproc import lockstep_period_us
 
         d = Path(data_dir) / "emulator"
@@ -76,7 +112,7 @@ class EmulatorProcess:
                                 preexec_fn=_die_with_parent, start_new_session=True)
         log.close()
         assert proc.stdout is not None
-        line = proc.stdout.readline()
+        line = _banner(proc, d / f"emulator-{n}.log", on_note)
         if "listening on" not in line:
             proc.kill()
             proc.wait(5)

@@ -515,7 +515,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "lockstep, bit-identical on every machine; compiled in realtime), "
                         "python, or compiled (numba, agrees with python to ~1e-9 relative)")
     p.add_argument("--start-timeout-s", type=float, default=60.0,
-                   help="how long to wait for the bench process to start (default 60)")
+                   help="how long to wait for the bench process to start, and for its first "
+                        "link and fresh samples (default 60 each; a numba compile on a cold "
+                        "cache does not count)")
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("timing", help="loop timing against the emulator (like cyclictest)")
