@@ -59,6 +59,7 @@ the allowed range, e.g. ``walls[0].stiffness_n_per_m: must be in [0, 1e8] N/m, g
 from __future__ import annotations
 
 import math
+import unicodedata
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -524,9 +525,7 @@ def parse_experiment(d: Any) -> Experiment:
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
                   "fidelity", "seed", "description", "plant_step_s", "integrator",
                   "velocity_filter", "accuracy", "shapes", *SETTING_KEYS}, "")
-    name = d.get("name", "experiment")
-    if not isinstance(name, str) or not 0 < len(name) <= 200:
-        raise ExperimentError("name", "must be a string of 1 to 200 characters")
+    name = check_name(d.get("name", "experiment"))
     design = d.get("design", "after")
     if not isinstance(design, str | dict):
         raise ExperimentError("design", "must be a built-in name, a file path or a design object")
@@ -556,6 +555,28 @@ def parse_experiment(d: Any) -> Experiment:
     else:
         fidelity = Fidelity(level="rigid" if parsed_walls or parsed_shapes else "kinematic")
         fidelity_source = "automatic"
+#: what a name may not contain: control characters (NUL, tab, newline), format characters (the
+#: bidi overrides such as U+202E, the BOM U+FEFF, zero-width ones), surrogates, private-use and
+#: unassigned code points, line and paragraph separators
+_NAME_REFUSED = frozenset({"Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp"})
+
+
+def check_name(value: Any, field: str = "name", max_len: int = 200) -> str:
+    """A name people will read (the page, the history, a log's id): 1 to ``max_len``
+    characters of printable text, any script and emoji included. The one check of the
+    command line and the service."""
+    if not isinstance(value, str) or not 0 < len(value) <= max_len:
+        raise ExperimentError(field, f"must be a string of 1 to {max_len} characters")
+    for i, ch in enumerate(value):
+        if unicodedata.category(ch) in _NAME_REFUSED:
+            raise ExperimentError(field, f"must be printable text; character {i} is "
+                                  f"U+{ord(ch):04X} {unicodedata.name(ch, '(unnamed)')}, a "
+                                  "control or format character")
+    if not value.strip():
+        raise ExperimentError(field, "must not be blank")
+    return value
+
+
     check_fidelity(fidelity, parsed_walls + parsed_shapes)
     if isinstance(hand, RecordedHand) and hand.kind == "recorded_force" and \
             fidelity.level == "kinematic":

@@ -148,10 +148,9 @@ def replay_document(meta: dict, table, mode: str, design: str | dict | None = No
 
 def load_walls(path: str | Path) -> list:
     """``--scene FILE``: the walls of an experiment document or of ``{"walls": [...]}``."""
-    try:
-        d = json.loads(Path(path).read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    from brakebench.control.jsondoc import read_document
+
+    d = read_document(path)
     if not isinstance(d, dict) or not isinstance(d.get("walls"), list):
         raise ValueError(f"{path}: a scene needs a \"walls\" list")
     return d["walls"]

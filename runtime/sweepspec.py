@@ -79,13 +79,15 @@ def read_json_file(p: Path, field: str = "experiment",
                    error: type[SweepSpecError] | None = None) -> Any:
     """The JSON of a document file; an unreadable or invalid file is ``error`` (default
     :class:`SweepSpecError`) naming ``field``."""
+    from brakebench.control.jsondoc import read_document
+
     err = error or SweepSpecError
-    try:
-        return json.loads(p.read_text())
+    try:  # strictly: a duplicate key or a deep nesting is refused too
+        return read_document(p)
     except OSError as exc:
         raise err(field, f"cannot read {str(p)!r} ({exc.strerror})") from None
-    except json.JSONDecodeError as exc:
-        raise err(field, f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    except ValueError as exc:
+        raise err(field, str(exc)) from None
 
 
 @dataclass(frozen=True)
@@ -240,12 +242,13 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
+    from brakebench.control.jsondoc import read_document
+
     p = Path(path)
     try:
-        d = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise SweepSpecError("sweep", f"{p}: not valid JSON ({exc.msg} at line {exc.lineno})"
-                             ) from None
+        d = read_document(p)
+    except ValueError as exc:
+        raise SweepSpecError("sweep", str(exc)) from None
     return parse_sweep(d, p.parent, str(p))
 
 

@@ -79,3 +79,12 @@ def _checked(token: str, where: str) -> str:
     if len(token) < 8 or not token.isprintable() or " " in token:
         raise ValueError(f"{where}: the access token must be at least 8 printable characters")
     return token
+def token_source(data_dir: Path, token: str | None = None) -> str:
+    """Where :func:`resolve_token` found the token, in words (for ``serve``'s banner)."""
+    if token:
+        return "given on start"
+    if os.environ.get(TOKEN_ENV):
+        return f"from the environment variable {TOKEN_ENV}; no token file is written"
+    return f"also in {data_dir / TOKEN_FILE}"
+
+

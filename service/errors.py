@@ -20,8 +20,11 @@ from typing import Any
 
 from brakebench.control.experiment import ExperimentError
 from fastapi import FastAPI, Request
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 
 from .bench import BenchRefused
 from .store import Conflict, NotFound
@@ -68,7 +71,30 @@ def unprocessable(field: str, msg: str) -> JSONResponse:
         "detail": [{"loc": ["body", field], "msg": msg, "type": "value_error"}], "field": field})
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """Every method some route takes at this path (a 405 from the router names only the first
+    route's: ``GET`` for ``/api/walls``, which takes ``POST`` too). Mounted static files say
+    their own; [] then."""
+    scope = request.scope
+    # inside a mount the scope's root_path has grown: match from the application's root
+    base = {**scope, "root_path": scope.get("app_root_path", scope.get("root_path", ""))}
+    routes = [r for r in request.app.router.routes if not isinstance(r, Mount)]
+    return [m for m in _METHODS
+            if any(r.matches({**base, "method": m})[0] is Match.FULL for r in routes)]
+
+
 def install(app: FastAPI) -> None:
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException):
+        if exc.status_code == 405 and (allow := allowed_methods(request)):
+            exc = StarletteHTTPException(405, exc.detail,
+                                         headers={**(exc.headers or {}),
+                                                  "Allow": ", ".join(allow)})
+        return await http_exception_handler(request, exc)
+
     @app.exception_handler(ValueError)
     async def _value_error(request: Request, exc: ValueError):
         return unprocessable(_field_of(exc), str(exc))

@@ -11,6 +11,7 @@ for a WebSocket origin, before any route runs. Plain ASGI, so it costs a header 
 
 from __future__ import annotations
 
+import ipaddress
 import json
 from urllib.parse import urlsplit
 
@@ -25,12 +26,24 @@ def allowed_hosts(bind_host: str | None) -> frozenset[str]:
     return frozenset(hosts)
 
 
-def host_name(value: str) -> str:
-    """``"127.0.0.1:8000"`` → ``127.0.0.1``; ``"[::1]:80"`` → ``::1``; lower case."""
-    v = value.strip().lower()
-    if v.startswith("["):
-        return v[1:v.find("]")] if "]" in v else v
-    return v.rsplit(":", 1)[0] if v.count(":") == 1 else v
+def host_name(value: str) -> str | None:
+    """``"127.0.0.1:8000"`` → ``127.0.0.1``; ``"[::1]:80"`` → ``::1``; lower case. None for what
+    is no Host header (RFC 9110: a host and an optional port, nothing else): user information
+    (``127.0.0.1:80@evil.example``), a path, a query, a port that is no number."""
+    v = value.strip()
+    if not v or any(c in v for c in "@/?#\\ \t"):
+        return None
+    if v.count(":") > 1 and not v.startswith("["):  # a bare IPv6 address, as some clients send
+        try:
+            return ipaddress.IPv6Address(v).compressed
+        except ValueError:
+            return None
+    try:
+        u = urlsplit("//" + v)
+        u.port  # noqa: B018 - raises ValueError for a port that is not a number in range
+    except ValueError:
+        return None
+    return u.hostname or None  # lower case, IPv6 brackets taken off
 
 
 class HostCheck:
@@ -53,10 +66,18 @@ class HostCheck:
                                  f"invalid Host header {(host or '')[:MAX_ECHO]!r}: this "
                                  f"service answers to {', '.join(sorted(self.hosts))}")
         if kind == "websocket" and origin is not None and origin != "null" and (
-                host_name(urlsplit(origin).netloc) not in self.hosts):
+                _origin_host(origin) not in self.hosts):
             return await _refuse(scope, receive, send, 403,
                                  f"WebSocket origin {origin[:MAX_ECHO]!r} is not allowed")
         return await self.app(scope, receive, send)
+
+
+def _origin_host(origin: str) -> str | None:
+    try:
+        netloc = urlsplit(origin).netloc
+    except ValueError:  # e.g. an unclosed "[" in the address
+        return None
+    return host_name(netloc)
 
 
 async def _refuse(scope, receive, send, status: int, detail: str) -> None:

@@ -18,9 +18,10 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 StrictVec2 = Annotated[list[StrictFinite], Field(min_length=2, max_length=2)]
 Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
-Coord = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False)]
+# strict: a JSON number; true, false or "0.3" are no coordinates or forces
+Coord = Annotated[float, Field(strict=True, ge=-2.0, le=2.0, allow_inf_nan=False)]
 Point2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]  #: metres, |x|, |y| <= 2
-Force = Annotated[float, Field(ge=-1e9, le=1e9, allow_inf_nan=False)]
+Force = Annotated[float, Field(strict=True, ge=-1e9, le=1e9, allow_inf_nan=False)]
 
 
 class Strict(BaseModel):
@@ -60,7 +61,7 @@ class Wall(BaseModel):
 
 class ControlIn(Strict):
     client: str = Field(min_length=1, max_length=80, description="a name others will see")
-    force: bool = Field(False, description="take the lock from its current holder")
+    force: bool = Field(False, strict=True, description="take the lock from its current holder")
 
 
 class Lease(BaseModel):
@@ -76,7 +77,8 @@ class ControlState(BaseModel):
 
 
 class MoveIn(Strict):
-    to: int = Field(ge=0, le=100000, description="new index in the queue (0 = next to run)")
+    to: int = Field(ge=0, le=100000, strict=True,
+                    description="new index in the queue (0 = next to run)")
 
 
 class Experiment(BaseModel):

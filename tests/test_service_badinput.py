@@ -108,7 +108,7 @@ def test_huge_bodies_are_413_declared_or_chunked(svc):
     r = c.post("/api/experiments/validate", content=iter([doc[:5], doc[5:]]), headers=JSON)
     assert r.status_code == 200 and r.json() == {"ok": True}
     r = c.post("/api/experiments/validate", content=b"[" * 100_000, headers=JSON)
-    assert r.status_code == 400  # too deep to parse: refused, not a crash
+    assert r.status_code == 422 and r.json()["field"] == "body"  # too deep: refused, no crash
     assert c.get("/api/queue").json()["items"] == []
 
 

@@ -30,6 +30,7 @@ import argparse
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -63,14 +64,24 @@ def _clean(v: Any) -> Any:
 
 
 def _load_doc(path: str) -> dict:
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc.msg} at line {exc.lineno})") from None
+    from brakebench.control.jsondoc import read_document
+
+    doc = read_document(path)  # a duplicate key or a deep nesting: one line (control/jsondoc.py)
     if not isinstance(doc, dict):
         raise ValueError(f"{path}: an experiment must be a JSON object")
     return doc
+
+
+def _log_id(name: str, *parts: str) -> str:
+    """The log's id from the experiment's name (any printable text, control.experiment's
+    check_name, as over the API) and ``parts``: letters, digits, ``_ . -`` only, at most 100
+    characters, starting with a letter or digit (the bench's rule for a log directory)."""
+    def safe(s: str) -> str:
+        return re.sub(r"[^A-Za-z0-9_.-]+", "_", s)
+
+    tail = "-" + "-".join(safe(p) for p in parts)
+    head = safe(name).lstrip("_.-")[:max(1, 100 - len(tail))].rstrip("_.-") or "experiment"
+    return (head + tail)[:100]
 
 
 def _bench_errors_as_one_line(fn, args: argparse.Namespace) -> int:
@@ -121,8 +132,8 @@ def _run(args: argparse.Namespace) -> int:
     design = doc.get("design", "after")
     data_dir = Path(args.data_dir) if args.data_dir else Path("data")
     design_name = design if isinstance(design, str) else design.get("name", "custom")
-    exp_id = (f"{exp.name}-{Path(str(design_name)).stem}-{exp.controller}"
-              f"-{time.strftime('%Y%m%dT%H%M%S')}")
+    exp_id = _log_id(exp.name, Path(str(design_name)).stem, exp.controller,
+                     time.strftime('%Y%m%dT%H%M%S'))
     transport = getattr(args, "transport", "modbus")
     plant_engine = getattr(args, "plant_engine", None)
     engine = {"plant_engine": plant_engine} if plant_engine else None

@@ -120,7 +120,9 @@ def run(args: argparse.Namespace) -> int:
             await super().startup(sockets=sockets)
             if self.started:
                 print(f"brakebench: serving http://{host}:{port}/ui/#token={token}", flush=True)
-                print(f"brakebench: access token {token} (also in {data_dir / 'token'})",
+                from brakebench.service.config import token_source
+
+                print(f"brakebench: access token {token} ({token_source(data_dir)})",
                       flush=True)
                 print("brakebench: Ctrl-C stops the bench and the service", flush=True)
 

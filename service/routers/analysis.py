@@ -18,10 +18,11 @@ from brakebench.control.kinematics import Status, handle_position
 from brakebench.control.workspace import BUILTIN_WORKSPACES, points_from_spec
 from fastapi import APIRouter, Depends, Query, Request, Response
 
+from ..apiroute import ApiRoute
 from ..auth import require_token
 from ..schemas import FmePoint
 
-router = APIRouter(prefix="/api/analysis", tags=["analysis"])
+router = APIRouter(route_class=ApiRoute, prefix="/api/analysis", tags=["analysis"])
 
 MAX_MAP_POINTS = 40_000
 

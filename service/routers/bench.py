@@ -9,10 +9,11 @@ from fastapi import APIRouter, Depends, Request
 from brakebench import __version__
 
 from .. import deps
+from ..apiroute import CONFLICT, ApiRoute
 from ..auth import require_control, require_token
 from ..bench import BenchGateway, BenchRefused
 
-router = APIRouter(prefix="/api", tags=["bench"])
+router = APIRouter(route_class=ApiRoute, prefix="/api", tags=["bench"])
 
 
 async def _status(bench: BenchGateway) -> dict[str, Any]:
@@ -49,23 +50,25 @@ def _after(bench: BenchGateway, method: str) -> dict[str, Any]:
     return bench.status()
 
 
-@router.post("/bench/arm", dependencies=[Depends(require_control)], summary="Arm the bench")
+@router.post("/bench/arm", dependencies=[Depends(require_control)], responses=CONFLICT,
+             summary="Arm the bench")
 def arm(bench: deps.BenchDep) -> dict[str, Any]:
     return _after(bench, "arm")
 
 
-@router.post("/bench/disarm", dependencies=[Depends(require_control)], summary="Disarm")
+@router.post("/bench/disarm", dependencies=[Depends(require_control)], responses=CONFLICT,
+             summary="Disarm")
 def disarm(bench: deps.BenchDep) -> dict[str, Any]:
     return _after(bench, "disarm")
 
 
-@router.post("/bench/reset-fault", dependencies=[Depends(require_control)],
+@router.post("/bench/reset-fault", dependencies=[Depends(require_control)], responses=CONFLICT,
              summary="Clear a latched fault (the bench returns to idle)")
 def reset_fault(bench: deps.BenchDep) -> dict[str, Any]:
     return _after(bench, "reset_fault")
 
 
-@router.post("/bench/estop", dependencies=[Depends(require_token)],
+@router.post("/bench/estop", dependencies=[Depends(require_token)], responses=CONFLICT,
              summary="E-stop: release the brakes at once, from any state (token only, no lock)")
 def estop(request: Request, bench: deps.BenchDep) -> dict[str, Any]:
     bench.estop()

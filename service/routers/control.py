@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Request
 
+from ..apiroute import LOCKED, ApiRoute
 from ..auth import require_token
 from ..schemas import ControlIn, ControlState, Lease
 
-router = APIRouter(prefix="/api", tags=["control"])
+router = APIRouter(route_class=ApiRoute, prefix="/api", tags=["control"])
 
 
 @router.get("/control", response_model=ControlState, summary="Who controls the rig")
@@ -17,6 +18,7 @@ async def get_control(request: Request) -> ControlState:
 
 
 @router.post("/control", response_model=Lease, dependencies=[Depends(require_token)],
+             responses=LOCKED,
              summary="Take the control lock; send the lease back as X-Bench-Lease")
 def take_control(body: ControlIn, request: Request) -> Lease:
     h = request.app.state.control.take(body.client, body.force,
@@ -31,6 +33,6 @@ async def check_token() -> None:
 
 
 @router.delete("/control", status_code=204, dependencies=[Depends(require_token)],
-               summary="Release the lock (with the lease that holds it)")
+               responses=LOCKED, summary="Release the lock (with the lease that holds it)")
 def release_control(request: Request) -> None:
     request.app.state.control.release(request.headers.get("x-bench-lease"))

@@ -11,13 +11,14 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Depends, Query, Response
 
 from .. import deps
+from ..apiroute import CONFLICT, ApiRoute
 from ..auth import require_control
 from ..bench import BenchGateway
 from ..readcache import Encoded, queue_body, with_progress
 from ..schemas import EXPERIMENT_EXAMPLE, Experiment, MoveIn, QueueState
 from ..validation import check_experiment
 
-router = APIRouter(prefix="/api", tags=["experiments"])
+router = APIRouter(route_class=ApiRoute, prefix="/api", tags=["experiments"])
 
 DocBody = Body(description="an experiment document (see control.experiment)",
                examples=[EXPERIMENT_EXAMPLE])
@@ -67,24 +68,28 @@ async def get_experiment(eid: deps.ExperimentId, cache: deps.CacheDep,
 
 
 @router.delete("/experiments/{eid}", status_code=204, dependencies=[Depends(require_control)],
+               responses=CONFLICT,
                summary="Remove a queued or finished experiment record")
 def remove(eid: deps.ExperimentId, store: deps.StoreDep) -> None:
     store.remove(eid)
 
 
 @router.post("/experiments/{eid}/move", response_model=list[Experiment],
-             dependencies=[Depends(require_control)], summary="Reorder: move to a queue index")
+             dependencies=[Depends(require_control)], responses=CONFLICT,
+             summary="Reorder: move to a queue index")
 def move(eid: deps.ExperimentId, body: MoveIn, store: deps.StoreDep) -> list[dict[str, Any]]:
     return store.move(eid, body.to)
 
 
 @router.post("/experiments/{eid}/cancel", dependencies=[Depends(require_control)],
+             responses=CONFLICT,
              summary="Cancel a queued experiment, or stop a running one as cancelled")
 def cancel(eid: deps.ExperimentId, runner: deps.RunnerDep) -> dict[str, str]:
     return {"id": eid, "status": runner.cancel(eid)}
 
 
 @router.post("/experiments/{eid}/run", dependencies=[Depends(require_control)],
+             responses=CONFLICT,
              summary="Run this queued experiment now (arms an idle bench)")
 def run_now(eid: deps.ExperimentId, runner: deps.RunnerDep) -> dict[str, str]:
     runner.run_now(eid)
@@ -99,7 +104,7 @@ async def get_queue(cache: deps.CacheDep, runner: deps.RunnerDep,
                             _encoded(cur, bench) if cur else None, items))
 
 
-@router.post("/queue/start", dependencies=[Depends(require_control)],
+@router.post("/queue/start", dependencies=[Depends(require_control)], responses=CONFLICT,
              summary="Run the queued experiments one after another")
 def start_queue(runner: deps.RunnerDep) -> dict[str, bool]:
     runner.start_queue()
@@ -114,6 +119,7 @@ def stop_queue(runner: deps.RunnerDep) -> dict[str, bool]:
 
 
 @router.post("/experiments/current/stop", dependencies=[Depends(require_control)],
+             responses=CONFLICT,
              summary="Stop the running experiment now (recorded as stopped)")
 def stop_current(runner: deps.RunnerDep) -> dict[str, Any]:
     return {"id": runner.stop_current()}

@@ -17,11 +17,12 @@ from fastapi.responses import FileResponse, JSONResponse, Response
 from brakebench import __version__
 
 from .. import deps
+from ..apiroute import CONFLICT, ApiRoute
 from ..auth import require_download_token
 from ..bench import BenchGateway, BenchRefused
 from ..logfiles import convert, convert_bytes, locate, read_stream_tables
 
-router = APIRouter(prefix="/api/experiments", tags=["logs"],
+router = APIRouter(route_class=ApiRoute, prefix="/api/experiments", tags=["logs"],
                    dependencies=[Depends(require_download_token)],
                    responses={401: {"description": "missing or wrong access token"}})
 FORMATS = ("csv", "parquet", "arrow", "meta.json")
@@ -62,7 +63,7 @@ def _files(request: Request, eid: str, bench: BenchGateway) -> dict:
                         "`?token=<token>` (for a plain link). Missing or wrong: 401, nothing "
                         "served. Queued or running: 409. An interrupted run's log is what was "
                         "flushed, served as `*.partial.*` with `X-Brakebench-Complete: false`.",
-            responses={200: {"content": {m: {} for m in MEDIA.values()}}})
+            responses={**CONFLICT, 200: {"content": {m: {} for m in MEDIA.values()}}})
 def download(eid: deps.ExperimentId, fmt: str, request: Request, store: deps.StoreDep,
              bench: deps.BenchDep):
     if fmt not in FORMATS:

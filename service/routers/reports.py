@@ -24,10 +24,11 @@ from fastapi.responses import FileResponse
 from pydantic import Field
 
 from .. import deps
+from ..apiroute import CONFLICT, ApiRoute
 from ..auth import require_control, require_download_token
 from ..schemas import Strict
 
-router = APIRouter(prefix="/api/experiments", tags=["reports"])
+router = APIRouter(route_class=ApiRoute, prefix="/api/experiments", tags=["reports"])
 TOKEN_401 = {401: {"description": "missing or wrong access token"}}
 FIGURE_NAMES = ("path", "forces", "gamma", "reference", "intervals")
 
@@ -64,7 +65,7 @@ async def _report(eid: str, request: Request, store) -> tuple[dict[str, Any], An
 
 
 @router.get("/{eid}/report", dependencies=[Depends(require_download_token)],
-            responses=TOKEN_401,
+            responses={**TOKEN_401, **CONFLICT},
             summary="The report of a finished experiment: its figures (token)",
             description="Drawn on the first request (a few seconds), then served from the "
                         "cache beside the log. Each figure: `url` (GET it with the token). "
@@ -79,7 +80,7 @@ async def report(eid: deps.ExperimentId, request: Request,
 
 
 @router.get("/{eid}/report/{name}.png", dependencies=[Depends(require_download_token)],
-            responses={**TOKEN_401, 200: {"content": {"image/png": {}}}},
+            responses={**TOKEN_401, **CONFLICT, 200: {"content": {"image/png": {}}}},
             summary="One figure of the report, PNG (token)")
 async def report_png(eid: deps.ExperimentId, name: str, request: Request,
                      store: deps.StoreDep):
@@ -106,6 +107,7 @@ class ReplayIn(Strict):
 
 
 @router.post("/{eid}/replay", status_code=202, dependencies=[Depends(require_control)],
+             responses=CONFLICT,
              summary="Replay a finished run under another design, controller or scene")
 def replay(eid: deps.ExperimentId, body: Annotated[ReplayIn, Body()],
            request: Request, store: deps.StoreDep, bench: deps.BenchDep) -> dict[str, Any]:

@@ -13,11 +13,12 @@ from typing import Any
 from fastapi import APIRouter, Body, Depends, HTTPException
 
 from .. import deps
+from ..apiroute import CONFLICT, ApiRoute
 from ..auth import require_control
 from ..errors import short
 from ..scene import Scene, ShapeNotFound
 
-router = APIRouter(prefix="/api/scene/shapes", tags=["shapes"])
+router = APIRouter(route_class=ApiRoute, prefix="/api/scene/shapes", tags=["shapes"])
 
 EXAMPLE = {"kind": "circle", "center_m": [0.32, 0.05], "radius_m": 0.02, "side": "outside",
            "stiffness_n_per_m": 1e6}
@@ -45,7 +46,7 @@ async def list_shapes(scene: deps.SceneDep) -> list[dict[str, Any]]:
     return scene.shapes()
 
 
-@router.post("", status_code=201, dependencies=[Depends(require_control)],
+@router.post("", status_code=201, dependencies=[Depends(require_control)], responses=CONFLICT,
              summary="Place a circle, polygon or guide (validated; applied within one period)")
 def create_shape(scene: deps.SceneDep, body: Any = ShapeBody) -> dict[str, Any]:
     return scene.create_shape(_object(body))
@@ -56,14 +57,15 @@ async def get_shape(shape_id: str, scene: deps.SceneDep) -> dict[str, Any]:
     return _get(scene, shape_id)
 
 
-@router.patch("/{shape_id}", dependencies=[Depends(require_control)],
+@router.patch("/{shape_id}", dependencies=[Depends(require_control)], responses=CONFLICT,
               summary="Move or reshape a shape, or change its stiffness")
 def patch_shape(shape_id: str, scene: deps.SceneDep, body: Any = ShapeBody) -> dict[str, Any]:
     _get(scene, shape_id)
     return scene.update_shape(shape_id, _object(body))
 
 
-@router.delete("/{shape_id}", status_code=204, dependencies=[Depends(require_control)])
+@router.delete("/{shape_id}", status_code=204, dependencies=[Depends(require_control)],
+               responses=CONFLICT)
 def delete_shape(shape_id: str, scene: deps.SceneDep) -> None:
     _get(scene, shape_id)
     scene.delete_shape(shape_id)

@@ -9,10 +9,11 @@ from fastapi import APIRouter, Depends, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import JSONResponse
 
 from .. import deps
+from ..apiroute import ApiRoute
 from ..auth import require_token, token_ok
 from ..telemetry import TelemetryHub
 
-router = APIRouter(prefix="/api", tags=["telemetry"])
+router = APIRouter(route_class=ApiRoute, prefix="/api", tags=["telemetry"])
 
 
 @router.get("/telemetry/recent", dependencies=[Depends(require_token)],
