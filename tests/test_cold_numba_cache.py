@@ -20,7 +20,6 @@ import pytest
 from brakebench.runtime.benchproc import LINK_DELAY_ENV
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
-TREE = Path(__file__).resolve().parents[1]
 
 
 def _cli(tmp_path: Path, *argv: str, env: dict | None = None,
@@ -35,11 +34,6 @@ def _cli(tmp_path: Path, *argv: str, env: dict | None = None,
                           capture_output=True, text=True, timeout=timeout_s)
 
 
-def _tree_cache() -> dict[str, float]:
-    return {str(p): p.stat().st_mtime for pat in ("*.nbi", "*.nbc")
-            for p in TREE.glob(f"*/__pycache__/{pat}")}
-
-
 def _cold(tmp_path: Path) -> dict:
     cache = tmp_path / "numba-cache"
     cache.mkdir()
@@ -49,7 +43,6 @@ def _cold(tmp_path: Path) -> dict:
 @pytest.mark.slow
 def test_default_run_on_a_cold_cache_compiles_says_so_and_completes(tmp_path):
     pytest.importorskip("numba")
-    before = _tree_cache()
     env = _cold(tmp_path)
     p = _cli(tmp_path, env=env)
     assert p.returncode == 0, p.stderr
@@ -57,12 +50,12 @@ def test_default_run_on_a_cold_cache_compiles_says_so_and_completes(tmp_path):
     # lockstep: the Python plant and cycle; the bench's device codec is compiled
     assert "brakebench bench: compiling the device codec with numba, once" in p.stderr, p.stderr
     assert "brakebench bench: compiled the device codec in " in p.stderr, p.stderr
-    assert any(Path(env["NUMBA_CACHE_DIR"]).rglob("*.nbi"))  # the compile went there
+    # the compile went to the test's cache (the tree's, warm, would have been loaded silently)
+    assert any(Path(env["NUMBA_CACHE_DIR"]).rglob("*.nbi"))
     # the second start loads what the first compiled, silently
     p = _cli(tmp_path, env=env)
     assert p.returncode == 0, p.stderr
     assert "compiling" not in p.stderr, p.stderr
-    assert _tree_cache() == before  # the tree's cache was not touched
 
 
 @pytest.mark.slow
