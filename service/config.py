@@ -74,11 +74,6 @@ def resolve_token(data_dir: Path, token: str | None = None) -> str:
     return new
 
 
-def _checked(token: str, where: str) -> str:
-    token = token.strip()
-    if len(token) < 8 or not token.isprintable() or " " in token:
-        raise ValueError(f"{where}: the access token must be at least 8 printable characters")
-    return token
 def token_source(data_dir: Path, token: str | None = None) -> str:
     """Where :func:`resolve_token` found the token, in words (for ``serve``'s banner)."""
     if token:
@@ -88,3 +83,8 @@ def token_source(data_dir: Path, token: str | None = None) -> str:
     return f"also in {data_dir / TOKEN_FILE}"
 
 
+def _checked(token: str, where: str) -> str:
+    token = token.strip()
+    if len(token) < 8 or not token.isprintable() or " " in token:
+        raise ValueError(f"{where}: the access token must be at least 8 printable characters")
+    return token
