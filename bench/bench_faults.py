@@ -42,7 +42,7 @@ import uvicorn
 import websockets
 from brakebench.device import registers as R
 from brakebench.emulator.rig import injection_values  # imported before any timing starts
-from brakebench.service.app import create_app, spawn_bench
+from brakebench.service.app import create_app
 from brakebench.service.config import ServiceConfig
 from pymodbus.client import ModbusTcpClient
 
@@ -56,13 +56,19 @@ def serve(data_dir: Path, realtime: bool = True):
     cfg = ServiceConfig(data_dir=data_dir, token=TOKEN, telemetry_poll_s=0.01)
 
     def factory(c: ServiceConfig):
-        if realtime:
-            return spawn_bench(c)
         from brakebench.runtime.client import BenchClient
 
+        # the faults are injected over Modbus: the emulator's test unit, off unless asked for
+        if realtime:  # as spawn_bench starts it, with the test unit
+            return BenchClient.spawn(rig=c.rig, design=c.design, profile=c.profile,
+                                     emulator_mode=c.emulator_mode, data_dir=c.data_dir,
+                                     rate_hz=c.rate_hz, emulator_priority="fifo",
+                                     keep_awake=c.keep_awake, idle_rate_hz=c.idle_rate_hz,
+                                     cycle_engine=c.cycle_engine,
+                                     emulator_options={"test_unit": True})
         return BenchClient.spawn(rig=c.rig, design=c.design, emulator_mode=c.emulator_mode,
                                  data_dir=c.data_dir, rate_hz=c.rate_hz, realtime=False,
-                                 emulator_priority="high")
+                                 emulator_priority="high", emulator_options={"test_unit": True})
 
     app = create_app(cfg, factory)
     sock = socket.socket()

@@ -47,7 +47,14 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
-from brakebench.device.protocol import RELEASE, BrakeCommand, Device, DeviceError, SensorFrame
+from brakebench.device.protocol import (
+    RELEASE,
+    BrakeCommand,
+    Device,
+    DeviceError,
+    DeviceException,
+    SensorFrame,
+)
 from brakebench.device.registers import FaultBits, StatusBits
 
 from .controller_settings import apply_settings
@@ -1011,6 +1018,10 @@ class ControlLoop:
                 try:
                     self.device.connect()
                     self._link_ok = True
+                except DeviceException as exc:
+                    # the rig answered and refused (another master holds it, a wrong key): in
+                    # every state a fault, with the brakes released as far as the bench can
+                    self._latch(f"reconnect refused by the rig: {exc}")
                 except Exception as exc:  # noqa: BLE001 - keep trying, slowly
                     self.fault_log.append((time.time(), self.state.value, f"reconnect: {exc}"))
         else:
@@ -1083,8 +1094,10 @@ class ControlLoop:
         if (abs(m[0] - c[0]) > tol or abs(m[1] - c[1]) > tol or abs(m[2] - c[2]) > tol
                 or abs(m[3] - c[3]) > tol):
             self._cur_bad += 1
-            if self._cur_bad >= self._cur_lim and self.state is not S.FAULTED:
-                self._latch(self._current_reason(m, c))
+            if self.state is not S.FAULTED:
+                over = self._over_limit(m)  # above the profile's limit: nobody asked for it
+                if over is not None or self._cur_bad >= self._cur_lim:
+                    self._latch(over or self._current_reason(m, c))
         else:
             self._cur_bad = 0
         if self.run is not None and getattr(self.sink, "error", None) is not None:
@@ -1184,6 +1197,16 @@ class ControlLoop:
                 self._go("finish")
                 self._stop_experiment("completed", "duration reached")
         return result
+
+    def _over_limit(self, m: tuple) -> str | None:
+        """The latch reason when a measured current is above the profile's current limit (by
+        more than the tolerance) on two cycles in a row, else None."""
+        lim, tol = self.cycle_cfg.current_max_a, self._cur_tol
+        for j in range(4):
+            if m[j] > lim[j] + tol and self._cur_bad >= 2:
+                return (f"current {m[j]:.2f} A on brake {j + 1} above the profile's limit "
+                        f"{lim[j]:.3g} A while commanding {self._cmd.current_a[j]:.3g}")
+        return None
 
     def _current_reason(self, m: tuple, c: tuple) -> str:
         """The latch reason for the brake whose measured current disagrees most."""

@@ -23,12 +23,17 @@
   packed and checked with one ``struct`` call each, ~5x less CPU than pymodbus' client) when
   ``cycle_transport="compiled"`` (the default) and ``io_wait`` is ``block``; pymodbus serves
   the configuration, split maps and single reads and writes.
+* ``master_key`` (16 hex digits; default: the environment's ``BRAKEBENCH_RIG_KEY``): written
+  first on every connection the device opens (one FC16 of the four ``master_key`` words), so
+  a rig that names its master by key (the emulator the bench starts) takes this client's
+  commands on each of them - a reconnect included - and nobody else's.
 * The clients are not thread-safe: one owner thread (the loop's).
 """
 
 from __future__ import annotations
 
 import math
+import os
 import select
 import struct
 import time
@@ -57,6 +62,8 @@ from .registers import (
 )
 
 TWO_PI = 2.0 * math.pi
+#: the environment variable with the rig's master key (also the emulator's)
+KEY_ENV = "BRAKEBENCH_RIG_KEY"
 _new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
 
 
@@ -127,10 +134,19 @@ class ModbusDevice:
     compiled_codec = True
 
     def __init__(self, host: str, port: int, profile: DeviceProfile | None = None,
-                 timeout_s: float | None = None, cycle_transport: str = "compiled"):
+                 timeout_s: float | None = None, cycle_transport: str = "compiled",
+                 master_key: str | None = None):
         if cycle_transport not in ("compiled", "pymodbus"):
             raise ValueError(f"cycle_transport: must be compiled or pymodbus, "
                              f"got {cycle_transport!r}")
+        if master_key is None:
+            master_key = os.environ.get(KEY_ENV) or None
+        self._key = None
+        if master_key is not None:
+            try:
+                self._key = list(struct.unpack(">4H", bytes.fromhex(master_key)))
+            except (ValueError, struct.error):
+                raise ValueError("master_key: must be 16 hex digits") from None
         self.cycle_transport = cycle_transport
         self.host, self.port = host, int(port)
         self.profile = profile or DeviceProfile()
@@ -166,6 +182,11 @@ class ModbusDevice:
         self._req_body = None
         self._reply_src: object = None  #: the reply buffer ``_reply`` views
         self._reply = None
+        ks = self.regmap.block("session")
+        self._key_at = (ks[0].unit_id, ks[0].address) if ks else None
+        if self._key is not None and self._key_at is None:
+            raise ValueError(f"master_key: the register map {self.regmap.name!r} has no "
+                             "master_key registers")
         self._reset_unwrap()
         #: called when a reply times out; its text is added to the DeviceTimeout message (the
         #: bench process says what its emulator was doing)
@@ -208,7 +229,55 @@ class ModbusDevice:
         if not c.connect():
             c.close()
             raise DeviceDisconnected(f"modbus://{self.host}:{self.port}: connection refused")
+        if self._key is not None:
+            unit, addr = self._key_at
+            try:
+                self._call(c.write_registers, unit, addr, address=addr, values=self._key,
+                           device_id=unit)
+            except DeviceError as exc:
+                c.close()
+                raise type(exc)(f"master key refused: {exc}") from None
         return c
+
+    def _present_key(self, link: Fc23Link) -> None:
+        """Write the master key on the cycle link's own connection (one FC16, its reply
+        checked), before its first FC23."""
+        unit, addr = self._key_at
+        sock = link._sock  # the link's connection: it is the one that must be the master
+        req = struct.pack(">HHHBBHHB4H", 0, 0, 15, unit, 16, addr, 4, 8, *self._key)
+        where = f"unit {unit} @{addr}: master key"
+        try:
+            sock.settimeout(max(self.timeout_s, 1.0))
+            sock.sendall(req)
+            rep = b""
+            while len(rep) < 9:
+                part = sock.recv(12 - len(rep))
+                if not part:
+                    raise ConnectionResetError("the peer closed the connection")
+                rep += part
+                if len(rep) >= 9 and rep[7] & 0x80:
+                    break
+            if rep[7] == 16 | 0x80:
+                raise DeviceException(f"{where} refused: Modbus exception {rep[8]}")
+            while len(rep) < 12:
+                part = sock.recv(12 - len(rep))
+                if not part:
+                    raise ConnectionResetError("the peer closed the connection")
+                rep += part
+            if rep[7] != 16 or struct.unpack_from(">HH", rep, 8) != (addr, 4):
+                raise DeviceError(f"{where}: unexpected reply {rep.hex()}")
+        except TimeoutError:
+            link.close()
+            raise DeviceTimeout(f"{where}: no reply") from None
+        except OSError as exc:
+            link.close()
+            raise DeviceDisconnected(f"{where}: connection lost ({exc})") from None
+        except DeviceError:
+            link.close()
+            raise
+        finally:
+            if link._sock is not None:
+                link._sock.settimeout(link.timeout_s)
 
     def connect(self, setup_timeout_s: float = 1.0) -> None:
         """Open the link. Configuration (watchdog, encoder resolution check) goes over a
@@ -230,6 +299,8 @@ class ModbusDevice:
                             cmd.address, cmd.count, self.timeout_s)
             link.peer_runnable = self.peer_runnable
             link.connect()
+            if self._key is not None:
+                self._present_key(link)
             self._link = link
         else:
             self._client = self._open(self.timeout_s, self.profile.io_wait)

@@ -148,8 +148,8 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
             or not 1e-4 <= timeout <= 10):
         raise ProfileError(f"timeout_s: must be in [0.0001, 10] s, got {timeout!r}")
     wd = d.get("watchdog_timeout_ms", base.watchdog_timeout_ms)
-    if isinstance(wd, bool) or not isinstance(wd, int) or not 1 <= wd <= 60000:
-        raise ProfileError(f"watchdog_timeout_ms: must be an integer in [1, 60000], got {wd!r}")
+    if isinstance(wd, bool) or not isinstance(wd, int) or not 5 <= wd <= 1000:
+        raise ProfileError(f"watchdog_timeout_ms: must be an integer in [5, 1000], got {wd!r}")
     io_wait = d.get("io_wait", base.io_wait)
     if io_wait not in IO_WAITS:
         raise ProfileError(f"io_wait: must be one of {list(IO_WAITS)}, got {io_wait!r}")

@@ -81,7 +81,21 @@ Semantics (what the emulator implements and what a client may rely on)
   (``encoder_counts_per_rev`` in the config block); joint angles follow from
   ``brakebench.control.kinematics.joint_angles_from_brakes``.
 * ``late_steps``: realtime plant steps that ran late (the emulator could not keep up).
-* Test unit (``TEST_UNIT_ID``): fault injection reachable by any Modbus master - reply delay,
+* Comms watchdog range: 5..1000 ms (a longer timeout would let brakes stay on for that long
+  after their master stopped); outside it, exception 03.
+* One commanding master, named by a key: a server started with a master key (the emulator's
+  ``BRAKEBENCH_RIG_KEY``, 16 hex digits) takes commands and config writes only from the
+  connection that wrote that key, with one FC16 of the four ``master_key`` words (its 8 bytes
+  in order, big-endian words). That connection becomes the master at once, whoever held the
+  place (a bench's reconnect takes over its own rig, however it lost its connection); every
+  other connection's write gets exception 06 (server device busy), a wrong key exception 03
+  and the connection closed. Reads stay open, and the key words read 0. Without a key the first
+  connection that writes the command block is the master while its writes keep coming (within
+  the watchdog timeout). A real rig's gateway can apply the same rule: keep the key, compare
+  it on that FC16, remember the connection.
+* Test unit (``TEST_UNIT_ID``): off unless the emulator is started with ``--test-unit``
+  (``test_unit=True``); off, its id answers exception 0B like any unknown unit. It is fault
+  injection reachable by any Modbus master - reply delay,
   drop all connections, frozen encoders, amplifier fault, e-stop input, a frozen input image
   (``inject_freeze_sample``: the plant and the amplifier keep running, but every input
   register - sample counter, plant time, encoders, force, currents, status - repeats its last
@@ -170,9 +184,11 @@ _TABLE = (
     ("config", 1, "lockstep_period_us", "uint32", "rw", 1.0, "us", "config",
      "lockstep: plant time advanced per valid command (10..1000000)"),
     ("config", 3, "watchdog_timeout_ms", "uint16", "rw", 1.0, "ms", "config",
-     "comms watchdog timeout (1..60000)"),
+     "comms watchdog timeout (5..1000)"),
     ("config", 4, "encoder_counts_per_rev", "uint32", "r", 1.0, "counts", "config",
      "encoder resolution of the brake shafts"),
+    *(("config", 5 + i, f"master_key{i}", "uint16", "w", 1.0, "", "session",
+       f"master key word {i} of 4 (FC16 all four at once; reads 0)") for i in (1, 2, 3, 4)),
     ("test", 0, "inject_reply_delay_ms", "uint16", "rw", 1.0, "ms", "test",
      "delay every reply by this much (0 = off)"),
     ("test", 1, "inject_drop_connections", "uint16", "w", 1.0, "", "test",

@@ -89,7 +89,7 @@ class Signal:
     unit: str = ""
     word_order: WordOrder = WordOrder.HIGH_FIRST
     description: str = ""
-    block: str = "input"  # command | input | config | test
+    block: str = "input"  # command | input | config | session | test
 
     @property
     def words(self) -> int:

@@ -14,18 +14,31 @@ read-only register 02, unknown unit ids 0B (gateway target failed to respond). R
 one connection are answered in order; an injected reply delay holds back that connection's
 replies only.
 
-Sharing (a rig is driven by one master, not by whoever writes last): the connection whose
-write reached the command registers (ENABLE, heartbeat, currents) is the *commanding master*.
-While it keeps writing (its last write younger than the comms watchdog timeout), a write from
-any other connection to a rig unit is refused with exception 06 (server device busy) and
-counted; reads stay open. A master that closes or falls silent past the watchdog timeout (the
-brakes are released by then) frees the place. The test unit is exempt (fault injection).
+Sharing (a rig is driven by one master, not by whoever writes last). With a *master key*
+(:class:`Arbiter` ``key``; the emulator reads it from ``BRAKEBENCH_RIG_KEY``), the masters
+are the connections that wrote that key to the ``master_key`` registers (one FC16 of all four
+words, answered like any FC16 and never stored: the words read 0); a keyed connection commands
+at once, whatever other connection held the place, and keeps it until it closes. A wrong key
+gets exception 03 and the connection is closed. Every write from an unkeyed connection to a
+rig unit is refused with exception 06 (server device busy) and counted. Without a key, the
+connection whose write reached the command registers (ENABLE, heartbeat, currents) is the
+*commanding master*: while it keeps writing (its last write younger than the comms watchdog
+timeout) a write from any other connection to a rig unit is refused the same way; a master
+that closes or falls silent past the watchdog timeout (the brakes are released by then) frees
+the place. Reads stay open to everyone. The test unit (off unless the emulator is started with
+``--test-unit``) is exempt (fault injection).
 
-Fairness and memory: at most ``max_connections`` connections (later ones are closed on
-accept); each connection serves at most :data:`BATCH` pipelined requests per turn of the event
-loop, then yields to the others; a client that does not read its replies stops being read once
-:data:`WRITE_HIGH_WATER` bytes of replies wait for it (the kernel's buffers then hold back the
-client), so no client can grow the emulator's memory or starve another.
+Fairness and memory (:class:`Fairness`): a master's requests are served as they arrive, up to
+:data:`BATCH` pipelined ones per turn of the event loop. Every other connection ("stranger")
+waits in one round-robin queue served one request per turn, so a master's request waits for at
+most one stranger's; the strangers together get at most :data:`STRANGER_SHARE` of each
+:data:`STRANGER_WINDOW_S` of serving time (then they wait for the next window), and a stranger
+buffers at most :data:`STRANGER_READ_HIGH_WATER` bytes of requests (the kernel's buffers hold
+back the rest). At most ``max_connections`` connections: a new one over the cap closes the
+stranger idle the longest (a master is never closed for it), so the bench's reconnect always
+finds a slot; strangers idle for ``idle_timeout_s`` are closed. A client that does not read its
+replies stops being read once :data:`WRITE_HIGH_WATER` bytes of replies wait for it, so no
+client can grow the emulator's memory or starve another.
 """
 
 from __future__ import annotations
@@ -34,6 +47,7 @@ import asyncio
 import math
 import struct
 import time
+from collections import deque
 from collections.abc import Callable
 
 from brakebench.device.registers import TEST_UNIT_ID
@@ -47,8 +61,15 @@ BATCH = 16
 WRITE_HIGH_WATER = 64 * 1024
 #: request bytes buffered per connection (more than one full turn's worth is never needed)
 READ_HIGH_WATER = 64 * 1024
+#: request bytes buffered per stranger (a connection that is not a master)
+STRANGER_READ_HIGH_WATER = 4096
+#: the share of serving time all strangers together may take, per window
+STRANGER_SHARE = 0.25
+STRANGER_WINDOW_S = 0.1
 #: Modbus exception 06: server device busy (another master commands the rig)
 DEVICE_BUSY = 0x06
+#: Modbus exception 03: illegal data value (a wrong master key)
+_ILLEGAL_VALUE = 0x03
 _WRITE_FCS = frozenset((6, 16, 23))
 _MBAP = struct.Struct(">HHHB")
 _ADDR_COUNT = struct.Struct(">HH")
@@ -138,23 +159,80 @@ def _write_span(fc: int, pdu: bytes) -> tuple[int, int] | None:
     return None
 
 
+def key_words(key: str | bytes | None) -> tuple[int, ...] | None:
+    """A master key (16 hex digits, or 8 bytes) as the four ``master_key`` words; None: none.
+    Raises ValueError."""
+    if key is None or key == "":
+        return None
+    if isinstance(key, str):
+        try:
+            key = bytes.fromhex(key)
+        except ValueError:
+            raise ValueError("master key: must be 16 hex digits") from None
+    if len(key) != 8:
+        raise ValueError(f"master key: must be 8 bytes (16 hex digits), got {len(key)}")
+    return struct.unpack(">4H", key)
+
+
 class Arbiter:
     """Who commands the rig (see the module docstring): shared by a server's connections."""
 
-    def __init__(self, rig: EmulatedRig, single_master: bool = True):
+    def __init__(self, rig: EmulatedRig, single_master: bool = True,
+                 key: str | bytes | None = None):
         self.rig = rig
         self.single_master = single_master
+        self.key = key_words(key)
+        #: connections that presented the key (with a key, the masters)
+        self.keyed: set[object] = set()
         self.master: object | None = None
         self.master_t = -math.inf
         self.refused = 0  #: writes refused from other connections
         self.takeovers = 0  #: times the place changed hands while a master had held it
+        self.bad_keys = 0  #: wrong keys presented
         self._cmd_regs = frozenset(
             (sg.unit_id, a) for sg in rig.regmap.block("command")
             for a in range(sg.address, sg.end))
+        ks = rig.regmap.block("session")
+        self.key_span = ((ks[0].unit_id, ks[0].address, len(ks)) if ks else None)
+
+    def is_master(self, conn: object) -> bool:
+        """``conn`` commands the rig (or may: a keyed connection); served first."""
+        if self.key is not None:
+            return conn in self.keyed
+        return conn is self.master
+
+    def claim(self, conn: object, unit: int, pdu: bytes) -> bytes | None:
+        """A write to the ``master_key`` registers: the reply PDU (None: not such a write).
+        ``conn.close()`` is called after a wrong key's reply."""
+        ks = self.key_span
+        if ks is None or pdu[0] not in _WRITE_FCS or unit != ks[0]:
+            return None
+        span = _write_span(pdu[0], pdu)
+        if span is None or span[0] + span[1] <= ks[1] or span[0] >= ks[1] + ks[2]:
+            return None
+        fc = pdu[0]
+        if fc != 16 or span != (ks[1], ks[2]) or len(pdu) != 6 + 2 * ks[2]:
+            return bytes((fc | 0x80, _ILLEGAL_VALUE))  # all four words in one FC16, nothing else
+        if self.key is None:
+            return bytes((fc | 0x80, 0x02))  # no key: the registers are not in use
+        if struct.unpack_from(">4H", pdu, 6) != self.key:
+            self.bad_keys += 1
+            return bytes((fc | 0x80, _ILLEGAL_VALUE))
+        if self.master is not None and self.master is not conn:
+            self.takeovers += 1
+        self.keyed.add(conn)
+        self.master, self.master_t = conn, math.inf
+        return struct.pack(">BHH", 16, span[0], span[1])
 
     def allow(self, conn: object, unit: int, fc: int, pdu: bytes, now_s: float) -> bool:
         if not self.single_master or fc not in _WRITE_FCS or unit == TEST_UNIT_ID:
             return True
+        if self.key is not None:
+            if conn in self.keyed:
+                self.master = conn
+                return True
+            self.refused += 1
+            return False
         live = (self.master is not None and self.master is not conn
                 and now_s - self.master_t <= self.rig.amp.watchdog_timeout_s)
         span = _write_span(fc, pdu)
@@ -177,14 +255,79 @@ class Arbiter:
         held; False: ask :meth:`allow`."""
         if not self.single_master:
             return True
+        if self.key is not None:
+            return conn in self.keyed
         if self.master is conn:
             self.master_t = now_s
             return True
         return False
 
     def closed(self, conn: object) -> None:
+        self.keyed.discard(conn)
         if self.master is conn:
             self.master = None
+            if self.keyed:  # another of the bench's keyed connections
+                self.master = next(iter(self.keyed))
+
+
+class Fairness:
+    """The strangers' queue (see the module docstring): one request per turn of the event
+    loop, round robin, within :data:`STRANGER_SHARE` of each :data:`STRANGER_WINDOW_S`."""
+
+    def __init__(self, share: float = STRANGER_SHARE, window_s: float = STRANGER_WINDOW_S,
+                 clock: Callable[[], float] = time.perf_counter):
+        self.share, self.window_s, self.clock = share, window_s, clock
+        self._queue: deque = deque()
+        self._queued: set = set()
+        self._handle: asyncio.Handle | None = None
+        self._window_t = -math.inf
+        self._used = 0.0
+        self.served = 0  #: strangers' requests served
+        self.deferred = 0  #: times the strangers waited for the next window
+
+    def want(self, conn: ModbusServerProtocol) -> None:
+        if conn not in self._queued:
+            self._queued.add(conn)
+            self._queue.append(conn)
+        if self._handle is None:
+            self._handle = asyncio.get_running_loop().call_soon(self._run)
+
+    def _run(self) -> None:
+        self._handle = None
+        now = self.clock()
+        if now - self._window_t >= self.window_s:
+            self._window_t, self._used = now, 0.0
+        loop = asyncio.get_running_loop()
+        if self._used >= self.share * self.window_s:
+            self.deferred += 1
+            self._handle = loop.call_at(
+                loop.time() + self._window_t + self.window_s - now, self._run)
+            return
+        q = self._queue
+        while q:
+            conn = q.popleft()
+            self._queued.discard(conn)
+            if conn.transport is None or conn._write_paused:
+                continue
+            if conn._protected():  # it presented the key meanwhile: a master from now on
+                loop.call_soon(conn._continue)
+                continue
+            t0 = self.clock()
+            more = conn._serve_counted(1)
+            self._used += self.clock() - t0
+            self.served += 1
+            if more and conn.transport is not None:
+                self._queued.add(conn)
+                q.append(conn)
+            conn._update_reading()
+            break
+        if q:
+            self._handle = loop.call_soon(self._run)
+
+    def close(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
 
 
 class ModbusServerProtocol(asyncio.Protocol):
@@ -197,6 +340,7 @@ class ModbusServerProtocol(asyncio.Protocol):
         arbiter: Arbiter | None = None,
         max_connections: int = 64,
         charge: Callable[[float, float], None] | None = None,
+        fair: Fairness | None = None,
     ):
         self.rig = rig
         self.registry = registry
@@ -205,6 +349,9 @@ class ModbusServerProtocol(asyncio.Protocol):
         self.arbiter = arbiter
         self.max_connections = max_connections
         self.charge = charge  # (cpu seconds, now): the emulator's real-time CPU budget
+        self.fair = fair  # None: every connection is served as a master is
+        self.last_active = clock()  #: when it connected or last sent a request
+        self.closed_for = ""  #: why the server closed it ("evicted", "idle")
         self.buf = bytearray()
         self.transport: asyncio.Transport | None = None
         self._pending: list[tuple[float, bytes]] = []
@@ -213,11 +360,21 @@ class ModbusServerProtocol(asyncio.Protocol):
         self._read_paused = False
         self._more: asyncio.Handle | None = None
 
+    def _protected(self) -> bool:
+        return self.arbiter is not None and self.arbiter.is_master(self)
+
     def connection_made(self, transport) -> None:
         self.transport = transport
         if len(self.registry) >= self.max_connections:
-            transport.abort()  # over the cap: refuse at once (RST), hold no state for it
-            return
+            # over the cap: make room by closing the stranger idle the longest (never a
+            # master), so a master's reconnect always gets in; with none, refuse at once (RST)
+            victims = [c for c in self.registry if not c._protected()]
+            if self.fair is None or not victims:
+                transport.abort()
+                return
+            v = min(victims, key=lambda c: c.last_active)
+            v.closed_for = "evicted"
+            v.abort()
         self.registry.add(self)
         transport.set_write_buffer_limits(high=WRITE_HIGH_WATER)
         sock = transport.get_extra_info("socket")
@@ -243,6 +400,15 @@ class ModbusServerProtocol(asyncio.Protocol):
         if self.transport is not None:
             self.transport.close()
 
+    def abort(self) -> None:
+        """Close at once (RST), with nothing more served; ``connection_lost`` follows."""
+        t = self.transport
+        if t is not None:
+            self.registry.discard(self)
+            if self.arbiter is not None:
+                self.arbiter.closed(self)
+            t.abort()
+
     # -- flow control: a client that does not read its replies is not read either
     def pause_writing(self) -> None:
         self._write_paused = True
@@ -257,7 +423,9 @@ class ModbusServerProtocol(asyncio.Protocol):
         t = self.transport
         if t is None or t.is_closing():
             return
-        want_pause = self._write_paused or len(self.buf) >= READ_HIGH_WATER
+        hw = (READ_HIGH_WATER if self.fair is None or self._protected()
+              else STRANGER_READ_HIGH_WATER)
+        want_pause = self._write_paused or len(self.buf) >= hw
         if want_pause and not self._read_paused:
             t.pause_reading()
             self._read_paused = True
@@ -273,24 +441,33 @@ class ModbusServerProtocol(asyncio.Protocol):
         self._more = None
         if self.transport is None or self._write_paused:
             return
-        charge = self.charge
-        if charge is None:
-            more = self._serve()
-        else:
-            c0 = thread_cpu_s()
-            more = self._serve()
-            charge(thread_cpu_s() - c0, self.clock())
+        if self.fair is not None and not self._protected():
+            if len(self.buf) >= 7:
+                self.fair.want(self)  # a stranger: served from the queue, one at a time
+            self._update_reading()
+            return
+        more = self._serve_counted(BATCH)
         if more and self._more is None and self.transport is not None:
             # more complete requests wait: serve them on a later turn, after the others
             self._more = asyncio.get_running_loop().call_soon(self._continue)
         self._update_reading()
 
-    def _serve(self) -> bool:
-        """Serve up to :data:`BATCH` complete requests; True if another one is waiting."""
+    def _serve_counted(self, limit: int) -> bool:
+        """:meth:`_serve`, its CPU charged to the real-time budget (``charge``)."""
+        charge = self.charge
+        if charge is None:
+            return self._serve(limit)
+        c0 = thread_cpu_s()
+        more = self._serve(limit)
+        charge(thread_cpu_s() - c0, self.clock())
+        return more
+
+    def _serve(self, limit: int = BATCH) -> bool:
+        """Serve up to ``limit`` complete requests; True if another one is waiting."""
         buf = self.buf
         served = 0
         while len(buf) >= 7:
-            if served >= BATCH or self._write_paused:
+            if served >= limit or self._write_paused:
                 return len(buf) >= 6 + _MBAP.unpack_from(buf, 0)[2]
             served += 1
             tid, pid, length, unit = _MBAP.unpack_from(buf, 0)
@@ -303,17 +480,25 @@ class ModbusServerProtocol(asyncio.Protocol):
             pdu = bytes(buf[7 : 6 + length])
             del buf[: 6 + length]
             now = self.clock()
+            self.last_active = now
             arb = self.arbiter
             rig = self.rig
             lane = rig.fc23_lane
+            bad_key = False
             if (lane is not None and pdu[0] == 23 and unit == lane[0] and len(pdu) == lane[2]
                     and pdu[1:10] == lane[1] and not rig.injecting
                     and (arb is None or arb.keep(self, now))):
                 resp = rig.fc23_cycle(pdu, now)  # the cycle's own FC23: handle_pdu's steps
-            elif arb is not None and not arb.allow(self, unit, pdu[0], pdu, now):
-                resp = _exc(pdu[0], DEVICE_BUSY)  # another master commands the rig
             else:
-                resp = handle_pdu(self.rig, unit, pdu, now)
+                resp = None
+                if arb is not None:
+                    bad = arb.bad_keys
+                    resp = arb.claim(self, unit, pdu)  # a write of the master key
+                    bad_key = arb.bad_keys != bad
+                    if resp is None and not arb.allow(self, unit, pdu[0], pdu, now):
+                        resp = _exc(pdu[0], DEVICE_BUSY)  # another master commands the rig
+                if resp is None:
+                    resp = handle_pdu(self.rig, unit, pdu, now)
             frame = _MBAP.pack(tid, 0, len(resp) + 1, unit) + resp
             delay = self.rig.reply_delay_s
             if delay > 0 or self._pending:
@@ -323,6 +508,10 @@ class ModbusServerProtocol(asyncio.Protocol):
                 self.transport.write(frame)
             if self.on_request is not None:
                 self.on_request()
+            if bad_key:  # a wrong key: the reply, then the connection goes
+                self.close()
+                buf.clear()
+                return False
             if self.rig.drop_requested or self.transport is None:
                 return False
         return False

@@ -46,7 +46,9 @@ LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
 _DRAW = object()  # _input_values: draw the force sensor's noise
 #: Realtime: largest plant step used to catch up a backlog beyond ``late_threshold_s``.
 CATCHUP_STEP_S = 1e-3
-WATCHDOG_RANGE_MS = (1, 60000)
+#: the comms watchdog's allowed timeout: longer would let the brakes stay on for that long after
+#: their master stopped (a foreign client could hold them for a minute)
+WATCHDOG_RANGE_MS = (5, 1000)
 
 
 class ModbusError(Exception):
@@ -156,6 +158,9 @@ class RigOptions:
     #: the next reply wait for thousands of fine steps. Requests arrive every 1-10 ms.
     late_threshold_s: float = 0.05
     regmap: R.RegisterMap = R.DEFAULT_MAP
+    #: serve the fault-injection unit over Modbus (off: it answers exception 0B, like an
+    #: unknown unit; :meth:`EmulatedRig.inject` works either way)
+    test_unit: bool = False
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -217,9 +222,11 @@ class EmulatedRig:
         self._writable = {
             (s.unit_id, a)
             for s in self.regmap
-            if s.access is not R.Access.R
+            if s.access is not R.Access.R and s.block != "session"  # the key: modbus_tcp's
             for a in range(s.address, s.end)
         }
+        #: the test unit's id when it is off (``RigOptions.test_unit``), else None
+        self._hidden_unit = None if self.options.test_unit else R.TEST_UNIT_ID
         self._cmd_addrs = {
             (s.unit_id, a) for s in self.regmap.block("command") for a in range(s.address, s.end)
         }
@@ -569,7 +576,7 @@ class EmulatedRig:
     # -- Modbus-facing API -------------------------------------------------------------------
     def read(self, unit: int, address: int, count: int, now_s: float) -> list[int]:
         img = self.image.get(unit)
-        if img is None:
+        if img is None or unit == self._hidden_unit:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         if address + count > len(img):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{count} past {len(img)}")
@@ -584,7 +591,7 @@ class EmulatedRig:
 
     def write(self, unit: int, address: int, words, now_s: float) -> None:
         img = self.image.get(unit)
-        if img is None:
+        if img is None or unit == self._hidden_unit:
             raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         n = len(words)
         fast = self._cmd_fast

@@ -17,7 +17,12 @@ Keyword arguments of both (all optional): ``design`` (built-in name, path or Des
 ``mode`` ("realtime" | "lockstep"), ``fidelity`` ("kinematic" | "rigid" | dict | Fidelity;
 default from the script's scene), ``script`` (path, dict, Scene or HandScript), ``seed``,
 ``plant_step_s``, ``lockstep_period_us`` (1000), ``watchdog_timeout_ms`` (50),
-``lockstep_watchdog`` (False), ``integrator`` ("implicit" | "karnopp"), ``host``, ``port``.
+``lockstep_watchdog`` (False), ``integrator`` ("implicit" | "karnopp"), ``host``, ``port``,
+``test_unit`` (False: the fault-injection unit 100 answers exception 0B over Modbus;
+``inject`` in-thread works either way), ``master_key`` (16 hex digits: only connections that
+write it command the rig; a child process gets it in its environment, ``BRAKEBENCH_RIG_KEY``,
+not on its command line), ``max_connections`` (64), ``idle_timeout_s`` (30: strangers idle
+that long are closed).
 In-thread only: ``regmap`` (default DEFAULT_MAP; SPLIT_MAP serves units 1-3).
 
 Realtime mode needs its own process to keep up (a plant sharing the GIL with a busy client
@@ -34,6 +39,7 @@ import asyncio
 import gc
 import importlib.util
 import math
+import os
 import selectors
 import signal
 import subprocess
@@ -50,8 +56,10 @@ from brakebench.device import registers as R
 
 from .modbus_tcp import (  # noqa: F401 - Arbiter: re-exported
     Arbiter,
+    Fairness,
     ModbusServerProtocol,
     is_uvloop,
+    key_words,
     timer_delay_s,
 )
 from .plant import INTEGRATORS, PlantConfig
@@ -60,6 +68,9 @@ from .rig import MODES, EmulatedRig, RigOptions
 from .scene import Scene, load_scene, scene_from_dict
 
 PLANT_ENGINES = ("auto", "python", "compiled")
+#: the environment variable that carries the master key to an emulator process (and to a
+#: bench whose rig is ``modbus://``): not the command line, which every local user can read
+KEY_ENV = "BRAKEBENCH_RIG_KEY"
 #: the asyncio event loop the server runs on: auto (uvloop where installed), uvloop, asyncio
 EVENT_LOOPS = ("auto", "uvloop", "asyncio")
 
@@ -90,6 +101,7 @@ def build_rig(
     regmap: R.RegisterMap = R.DEFAULT_MAP,
     now_s: float | None = None,
     plant_engine: str = "auto",
+    test_unit: bool = False,
 ) -> EmulatedRig:
     scene = _scene(script)
     if design is None:
@@ -120,6 +132,7 @@ def build_rig(
         watchdog_timeout_ms=watchdog_timeout_ms,
         lockstep_watchdog=lockstep_watchdog,
         regmap=regmap,
+        test_unit=test_unit,
     )
     return EmulatedRig(
         design,
@@ -204,18 +217,36 @@ class EmulatorServer:
     """
 
     def __init__(self, rig: EmulatedRig, max_connections: int = 64, single_master: bool = True,
-                 sched: Scheduling | None = None):
-        if not 1 <= max_connections <= 10000:
-            raise ValueError(f"max_connections: must be in [1, 10000], got {max_connections}")
+                 sched: Scheduling | None = None, master_key: str | bytes | None = None,
+                 idle_timeout_s: float = 30.0):
+        if not 2 <= max_connections <= 10000:
+            raise ValueError(f"max_connections: must be in [2, 10000], got {max_connections}")
+        if not (math.isfinite(idle_timeout_s) and 0.1 <= idle_timeout_s <= 86400):
+            raise ValueError(f"idle_timeout_s: must be in [0.1, 86400] s, got {idle_timeout_s}")
         self.rig = rig
         self.max_connections = max_connections
-        self.arbiter = Arbiter(rig, single_master)
+        self.idle_timeout_s = idle_timeout_s
+        self.arbiter = Arbiter(rig, single_master, master_key)
+        self.fair = Fairness()
         self.sched = sched
         self.connections: set[ModbusServerProtocol] = set()
         self.server: asyncio.base_events.Server | None = None
         self._watchdog: asyncio.TimerHandle | None = None
+        self._sweep: asyncio.TimerHandle | None = None
+        self.idle_closed = 0  #: strangers closed for being idle
         self.host = ""
         self.port = 0
+
+    def _sweep_idle(self) -> None:
+        """Close the strangers idle past ``idle_timeout_s`` (a master is never closed)."""
+        now = time.monotonic()
+        for c in list(self.connections):
+            if now - c.last_active > self.idle_timeout_s and not c._protected():
+                c.closed_for = "idle"
+                c.abort()
+                self.idle_closed += 1
+        self._sweep = asyncio.get_running_loop().call_later(
+            min(1.0, self.idle_timeout_s / 4), self._sweep_idle)
 
     def _after_request(self) -> None:
         if self.rig.drop_requested:
@@ -247,6 +278,7 @@ class EmulatorServer:
                 self.arbiter, self.max_connections,
                 self.sched.charge if self.sched is not None and self.sched.priority == "fifo"
                 else None,
+                self.fair,
             ),
             host,
             port,
@@ -254,10 +286,14 @@ class EmulatorServer:
             backlog=128,
         )
         self.host, self.port = self.server.sockets[0].getsockname()[:2]
+        self._sweep = loop.call_later(min(1.0, self.idle_timeout_s / 4), self._sweep_idle)
 
     async def close(self) -> None:
         if self._watchdog is not None:
             self._watchdog.cancel()
+        if self._sweep is not None:
+            self._sweep.cancel()
+        self.fair.close()
         for c in list(self.connections):
             c.close()
         if self.server is not None:
@@ -267,8 +303,10 @@ class EmulatorServer:
 
 async def start_server(rig: EmulatedRig, host: str = "127.0.0.1", port: int = 0,
                        max_connections: int = 64, single_master: bool = True,
-                       sched: Scheduling | None = None) -> EmulatorServer:
-    srv = EmulatorServer(rig, max_connections, single_master, sched)
+                       sched: Scheduling | None = None, master_key: str | bytes | None = None,
+                       idle_timeout_s: float = 30.0) -> EmulatorServer:
+    srv = EmulatorServer(rig, max_connections, single_master, sched, master_key,
+                         idle_timeout_s)
     await srv.start(host, port)
     return srv
 
@@ -323,6 +361,10 @@ class EmulatorHandle:
         """Who commands the rig; ``refused`` counts other connections' writes."""
         return self._server.arbiter
 
+    @property
+    def server(self) -> EmulatorServer:
+        return self._server
+
     def stop(self) -> None:
         if self._thread.is_alive():
             self._loop.call_soon_threadsafe(self._loop.stop)
@@ -337,9 +379,11 @@ class EmulatorHandle:
 
 def run_emulator_in_thread(host: str = "127.0.0.1", port: int = 0,
                            max_connections: int = 64, single_master: bool = True,
-                           event_loop: str = "auto", **kw) -> EmulatorHandle:
+                           event_loop: str = "auto", master_key: str | None = None,
+                           idle_timeout_s: float = 30.0, **kw) -> EmulatorHandle:
     return EmulatorHandle(build_rig(**kw), host, port, event_loop,
-                          max_connections=max_connections, single_master=single_master)
+                          max_connections=max_connections, single_master=single_master,
+                          master_key=master_key, idle_timeout_s=idle_timeout_s)
 
 
 # -- separate process -------------------------------------------------------------------------
@@ -358,6 +402,12 @@ def _cli_args(kw: dict[str, Any]) -> list[str]:
             if not val:
                 args.append("--allow-multiple-masters")
             continue
+        if key == "test_unit":
+            if val:
+                args.append("--test-unit")
+            continue
+        if key == "master_key":
+            raise ValueError("master_key: goes in the environment (BRAKEBENCH_RIG_KEY)")
         if key == "script" and isinstance(val, dict):
             raise ValueError("script: pass a file path to spawn_emulator_process")
         if key == "fidelity" and not isinstance(val, str):
@@ -369,10 +419,16 @@ def _cli_args(kw: dict[str, Any]) -> list[str]:
 class EmulatorProcess:
     """An emulator in a child process (``python -m brakebench.emulator``)."""
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 0, **kw):
+    def __init__(self, host: str = "127.0.0.1", port: int = 0, master_key: str | None = None,
+                 **kw):
         cmd = [sys.executable, "-m", "brakebench.emulator", "--host", host, "--port", str(port),
                *_cli_args(kw)]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
+        if master_key is not None:
+            key_words(master_key)  # validates
+            env[KEY_ENV] = master_key
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                     text=True, env=env)
         line = self.proc.stdout.readline()
         if "listening on" not in line:
             err = self.proc.stderr.read() if self.proc.poll() is not None else ""
@@ -469,7 +525,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="scheduling: normal, high (nice -10) or fifo (SCHED_FIFO 40 within a CPU "
                         "budget of 80 ms of every 100 ms); see emulator/priority.py")
     p.add_argument("--max-connections", type=int, default=64,
-                   help="open connections served at once; later ones are closed (default 64)")
+                   help="open connections served at once (default 64); one more closes the "
+                        "stranger idle the longest, never a master")
+    p.add_argument("--idle-timeout-s", type=float, default=30.0,
+                   help="close connections that are not a master after this long without a "
+                        "request (default 30)")
+    p.add_argument("--test-unit", action="store_true",
+                   help=f"serve the fault-injection unit {R.TEST_UNIT_ID} (any Modbus client "
+                        "can then drop connections, fake faults, ...); off by default")
     p.add_argument("--allow-multiple-masters", action="store_true",
                    help="accept writes from every connection (default: one commanding master; "
                         "others get exception 06)")
@@ -490,7 +553,13 @@ def run_from_args(args: argparse.Namespace) -> int:
         lockstep_watchdog=args.lockstep_watchdog,
         integrator=args.integrator,
         plant_engine=args.plant_engine,
+        test_unit=args.test_unit,
     )
+    key = os.environ.get(KEY_ENV) or None
+    try:
+        key_words(key)
+    except ValueError as exc:
+        raise ValueError(f"{KEY_ENV}: {exc}") from None
 
     try:
         sched = Scheduling(args.priority, cpu=args.cpu)
@@ -505,7 +574,8 @@ def run_from_args(args: argparse.Namespace) -> int:
 
     async def _main() -> None:
         srv = await start_server(rig, args.host, args.port, args.max_connections,
-                                 not args.allow_multiple_masters, sched)
+                                 not args.allow_multiple_masters, sched, key,
+                                 args.idle_timeout_s)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -516,7 +586,9 @@ def run_from_args(args: argparse.Namespace) -> int:
             f"fidelity {fid.level}, plant engine {rig.plant.engine}, "
             f"event loop {event_loop_name(loop)}, "
             f"design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
-            f"test unit {R.TEST_UNIT_ID}, map docs/registers.md, priority {sched.priority}"
+            f"test unit {R.TEST_UNIT_ID if args.test_unit else 'off'}, "
+            f"master key {'on' if key else 'off'}, "
+            f"map docs/registers.md, priority {sched.priority}"
             + (f", refused: {sched.refused}" if sched.refused else "") + ")",
             flush=True,
         )

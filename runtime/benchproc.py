@@ -23,6 +23,7 @@ import json
 import math
 import os
 import re
+import secrets
 import signal
 import socket
 import sys
@@ -370,8 +371,9 @@ class Bench:
                 opts.setdefault("priority", self.cfg.get("emulator_priority", "normal"))
                 if self.rt_cpu is not None:
                     opts.setdefault("cpu", self.rt_cpu)
+            key = secrets.token_hex(8)  # this emulator commands only for this bench's device
             self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
-                                                  self.rate_hz, self.data_dir, opts,
+                                                  self.rate_hz, self.data_dir, opts, key,
                                                   on_note=_emulator_note)
             said = _BANNER_ENGINE.search(self.emulator.banner)
             if said and said.group(1) != self.plant_numerics.get("plant_engine"):
@@ -382,7 +384,8 @@ class Bench:
             self.emulator_priority = {"policy": opts.get("priority", "normal"),
                                       "said": self.emulator.banner}
             self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
-            dev = ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout)
+            dev = ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout,
+                               master_key=key)
             self.peer = PeerWatch(self.emulator.pid)
             dev.describe_peer = _peer_describer(self.peer)
             dev.peer_runnable = self.peer.runnable

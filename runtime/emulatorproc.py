@@ -23,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 _counter = itertools.count()
+KEY_ENV = "BRAKEBENCH_RIG_KEY"  #: as brakebench.emulator.server.KEY_ENV
 PR_SET_PDEATHSIG = 1
 
 
@@ -79,9 +80,13 @@ class EmulatorProcess:
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
-              data_dir: Path, options: dict | None = None, *,
+              data_dir: Path, options: dict | None = None,
+              master_key: str | None = None, *,
               on_note: Callable[[str], None] | None = None) -> EmulatorProcess:
-        """``on_note``: called with each compile notice the child prints before it listens."""
+        """``master_key`` (16 hex digits): the emulator takes commands only from connections
+        that present it (``brakebench.emulator.modbus_tcp``); it goes to the child in its
+        environment, which only its own user can read, not on its command line.
+        ``on_note``: called with each compile notice the child prints before it listens."""
         from .benchproc import lockstep_period_us
 
         d = Path(data_dir) / "emulator"
@@ -108,8 +113,11 @@ class EmulatorProcess:
         # `kill -- -PGID` of `serve`) is the bench's to handle, which stops the emulator
         # itself; the emulator ending first would look like a crash to the supervisor. It
         # still ends with the bench (PR_SET_PDEATHSIG, below).
+        env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
+        if master_key is not None:
+            env[KEY_ENV] = master_key
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True,
-                                preexec_fn=_die_with_parent, start_new_session=True)
+                                preexec_fn=_die_with_parent, start_new_session=True, env=env)
         log.close()
         assert proc.stdout is not None
         line = _banner(proc, d / f"emulator-{n}.log", on_note)

@@ -212,7 +212,7 @@ def test_a_reply_timeout_says_what_the_emulator_process_was_doing(tmp_path):
     from brakebench.emulator.server import spawn_emulator_process
     from brakebench.runtime.cpustat import PeerWatch
 
-    with spawn_emulator_process(design="after", mode="realtime") as emu:
+    with spawn_emulator_process(design="after", mode="realtime", test_unit=True) as emu:
         pid = emu.proc.pid
         peer = PeerWatch(pid)
         dev = ModbusDevice("127.0.0.1", emu.port, PROFILE, timeout_s=0.05)

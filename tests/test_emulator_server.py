@@ -86,7 +86,7 @@ def _until(pred, timeout_s: float = 10.0, every_s: float = 0.005):
 
 @pytest.fixture
 def lockstep():
-    with run_emulator_in_thread(mode="lockstep", script=WALL_DOC, seed=1) as emu:
+    with run_emulator_in_thread(mode="lockstep", script=WALL_DOC, seed=1, test_unit=True) as emu:
         yield emu
 
 
@@ -355,7 +355,7 @@ def test_split_map_serves_three_units() -> None:
 def test_separate_process_with_network_injection(tmp_path: Path) -> None:
     script = tmp_path / "wall.json"
     script.write_text(json.dumps(WALL_DOC))
-    with spawn_emulator_process(mode="lockstep", script=str(script)) as emu:
+    with spawn_emulator_process(mode="lockstep", script=str(script), test_unit=True) as emu:
         c = _client(emu.port)
         try:
             assert _cycle(c, 1).faults == 0
