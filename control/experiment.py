@@ -520,6 +520,28 @@ def recorded_hand_doc(h: RecordedHand) -> dict[str, Any]:
     return out
 
 
+#: what a name may not contain: control characters (NUL, tab, newline), format characters (the
+#: bidi overrides such as U+202E, the BOM U+FEFF, zero-width ones), surrogates, private-use and
+#: unassigned code points, line and paragraph separators
+_NAME_REFUSED = frozenset({"Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp"})
+
+
+def check_name(value: Any, field: str = "name", max_len: int = 200) -> str:
+    """A name people will read (the page, the history, a log's id): 1 to ``max_len``
+    characters of printable text, any script and emoji included. The one check of the
+    command line and the service."""
+    if not isinstance(value, str) or not 0 < len(value) <= max_len:
+        raise ExperimentError(field, f"must be a string of 1 to {max_len} characters")
+    for i, ch in enumerate(value):
+        if unicodedata.category(ch) in _NAME_REFUSED:
+            raise ExperimentError(field, f"must be printable text; character {i} is "
+                                  f"U+{ord(ch):04X} {unicodedata.name(ch, '(unnamed)')}, a "
+                                  "control or format character")
+    if not value.strip():
+        raise ExperimentError(field, "must not be blank")
+    return value
+
+
 def parse_experiment(d: Any) -> Experiment:
     """Validate an experiment document (see the module docstring)."""
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
@@ -555,28 +577,6 @@ def parse_experiment(d: Any) -> Experiment:
     else:
         fidelity = Fidelity(level="rigid" if parsed_walls or parsed_shapes else "kinematic")
         fidelity_source = "automatic"
-#: what a name may not contain: control characters (NUL, tab, newline), format characters (the
-#: bidi overrides such as U+202E, the BOM U+FEFF, zero-width ones), surrogates, private-use and
-#: unassigned code points, line and paragraph separators
-_NAME_REFUSED = frozenset({"Cc", "Cf", "Cs", "Co", "Cn", "Zl", "Zp"})
-
-
-def check_name(value: Any, field: str = "name", max_len: int = 200) -> str:
-    """A name people will read (the page, the history, a log's id): 1 to ``max_len``
-    characters of printable text, any script and emoji included. The one check of the
-    command line and the service."""
-    if not isinstance(value, str) or not 0 < len(value) <= max_len:
-        raise ExperimentError(field, f"must be a string of 1 to {max_len} characters")
-    for i, ch in enumerate(value):
-        if unicodedata.category(ch) in _NAME_REFUSED:
-            raise ExperimentError(field, f"must be printable text; character {i} is "
-                                  f"U+{ord(ch):04X} {unicodedata.name(ch, '(unnamed)')}, a "
-                                  "control or format character")
-    if not value.strip():
-        raise ExperimentError(field, "must not be blank")
-    return value
-
-
     check_fidelity(fidelity, parsed_walls + parsed_shapes)
     if isinstance(hand, RecordedHand) and hand.kind == "recorded_force" and \
             fidelity.level == "kinematic":
