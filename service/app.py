@@ -1,6 +1,7 @@
 """The FastAPI application: :func:`create_app`.
 
-The ``lifespan`` resolves the token, opens the store (marking runs left ``running`` by a dead
+The ``lifespan`` locks the data directory (one service per directory), resolves the token,
+opens the store (marking runs left ``running`` by a dead
 service as ``interrupted``), spawns the bench process through the client factory (default
 :meth:`brakebench.runtime.client.BenchClient.spawn`), pushes the saved scene, starts the queue
 runner and the telemetry hub; on shutdown it stops them, and ``BenchClient.close`` releases the
@@ -27,7 +28,7 @@ from . import errors
 from .auth import ControlLock
 from .bench import BenchClientLike, BenchGateway
 from .bodylimit import BodyLimit
-from .config import ServiceConfig, resolve_token
+from .config import ServiceConfig, hold_data_dir, resolve_token
 from .heavywork import HeavyGate, HeavyWork
 from .hostcheck import HostCheck, allowed_hosts
 from .readcache import ReadCache
@@ -91,6 +92,16 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         cfg.data_dir.mkdir(mode=0o700, parents=True, exist_ok=True)
+        # one service per data directory (``brakebench serve`` has taken it already)
+        release_dir = hold_data_dir(cfg.data_dir)
+        try:
+            async with _serving(app):
+                yield
+        finally:
+            release_dir()
+
+    @asynccontextmanager
+    async def _serving(app: FastAPI):
         try:  # research data of one user (the token, the database, the logs)
             cfg.data_dir.chmod(0o700)
         except OSError as exc:

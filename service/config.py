@@ -3,17 +3,24 @@
 The token is read from (first that applies) the ``token`` argument, the environment variable
 ``BRAKEBENCH_TOKEN``, or ``<data_dir>/token``; if none exists a new one is generated and
 written there with mode 0600.
+
+One service per data directory: :func:`hold_data_dir` takes an exclusive ``flock`` on
+``<data_dir>/service.lock`` (which then holds the owner's pid) for the service's life.
 """
 
 from __future__ import annotations
 
+import fcntl
 import os
 import secrets
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 TOKEN_ENV = "BRAKEBENCH_TOKEN"
 TOKEN_FILE = "token"
+LOCK_FILE = "service.lock"
 
 
 @dataclass(frozen=True, slots=True)
@@ -88,3 +95,65 @@ def _checked(token: str, where: str) -> str:
     if len(token) < 8 or not token.isprintable() or " " in token:
         raise ValueError(f"{where}: the access token must be at least 8 printable characters")
     return token
+
+
+class DataDirBusy(RuntimeError):
+    """Another process holds the data directory's lock."""
+
+    def __init__(self, data_dir: str, pid: int | None):
+        self.data_dir, self.pid = data_dir, pid
+        who = f"pid {pid}" if pid else "another process"
+        super().__init__(f"--data-dir {data_dir} is in use by another brakebench service "
+                         f"({who}); stop it or choose another directory")
+
+
+_held: dict[str, list[int]] = {}  # real path -> [lock fd, holders in this process]
+_held_lock = threading.Lock()
+
+
+def hold_data_dir(data_dir: Path) -> Callable[[], None]:
+    """Take the data directory's lock (it must exist) before anything in it is touched; returns
+    the function that lets it go. :class:`DataDirBusy` names the holder if another process has
+    it. Within one process the lock is shared (``brakebench serve`` takes it before the app's
+    lifespan takes it again); the lock goes with the last holder, or with the process."""
+    key = os.path.realpath(data_dir)
+    with _held_lock:
+        entry = _held.get(key)
+        if entry is None:
+            # O_CLOEXEC (Python's default): the bench process and the emulator never hold it
+            fd = os.open(os.path.join(key, LOCK_FILE), os.O_RDWR | os.O_CREAT, 0o600)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                pid = _lock_holder(fd)
+                os.close(fd)
+                raise DataDirBusy(key, pid) from None
+            except BaseException:
+                os.close(fd)
+                raise
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+            entry = _held[key] = [fd, 0]
+        entry[1] += 1
+    released = False
+
+    def release() -> None:
+        nonlocal released
+        with _held_lock:
+            if released:
+                return
+            released = True
+            entry[1] -= 1
+            if entry[1] == 0:
+                del _held[key]
+                os.close(entry[0])  # closing the descriptor lets the lock go
+
+    return release
+
+
+def _lock_holder(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None

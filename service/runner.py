@@ -199,7 +199,11 @@ class QueueRunner:
             self.logs_dir.mkdir(parents=True, exist_ok=True)
             probe = self.logs_dir / f".write-probe-{eid}"
             probe.write_bytes(b"x" * 4096)
-            os.fsync(os.open(probe, os.O_RDONLY))
+            fd = os.open(probe, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)  # one descriptor a run leaked here until the service ran out
             probe.unlink()
             free = shutil.disk_usage(self.logs_dir).free
         except OSError as exc:

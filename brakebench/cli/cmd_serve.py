@@ -11,6 +11,7 @@ import argparse
 import os
 import socket
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 #: niceness of the service process after it has spawned the bench (env BRAKEBENCH_SERVICE_NICE)
@@ -61,16 +62,30 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from brakebench.service.app import create_app, spawn_bench
-    from brakebench.service.config import ServiceConfig, resolve_token
+    from brakebench.service.config import DataDirBusy, ServiceConfig, hold_data_dir, resolve_token
+    from brakebench.service.connguard import (
+        connection_cap,
+        guarded_protocol,
+        open_fds,
+        raise_nofile_limit,
+    )
 
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
+    # a service out of descriptors cannot accept the e-stop (service/connguard.py)
+    nofile, _ = raise_nofile_limit()
     data_dir = Path(args.data_dir).resolve()
     # the token, the database and the logs are one user's: 0700 directories, 0600 files
     os.umask(0o077)
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
+        # one service per data directory, locked before anything in it is touched: a second
+        # one would mark the first one's running experiment interrupted
+        hold_data_dir(data_dir)  # held until this process ends
         token = resolve_token(data_dir)
+    except DataDirBusy as exc:
+        print(f"brakebench: error: {exc}", file=sys.stderr)
+        return 1
     except OSError as exc:
         raise OSError(f"--data-dir {args.data_dir}: not usable ({exc.strerror or exc})") from None
     cfg = ServiceConfig(data_dir=data_dir, rig=args.rig, design=args.design, profile=args.profile,
@@ -102,15 +117,28 @@ def run(args: argparse.Namespace) -> int:
         print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         sock.close()
         return 1
+    # A bench that dies is replaced by a new one (service/supervisor.py), spawned on this
+    # thread, started before the service lowers its priority: Linux keeps the nice value per
+    # thread and a child takes its spawning thread's, so every bench runs at the first's.
+    spawner = ThreadPoolExecutor(max_workers=1, thread_name_prefix="bench-spawner")
+    spawner.submit(lambda: None).result()
     # The web service is not time-critical; the bench and the emulator (already spawned, so
     # they keep their own priority) are. On 2 cores under API load this is measurable.
     try:
         os.nice(int(os.environ.get("BRAKEBENCH_SERVICE_NICE", SERVICE_NICE)))
     except (OSError, ValueError):
         pass
+    first = [client]
+
+    def factory(c: ServiceConfig):
+        if first:  # the app's start: the bench spawned above
+            return first.pop()
+        return spawner.submit(spawn_bench, c).result()  # a restart: a new bench process
+
     try:
-        app = create_app(app_cfg, lambda _cfg: client)
+        app = create_app(app_cfg, factory)
     except BaseException:
+        spawner.shutdown(wait=False)
         client.close()
         sock.close()
         raise
@@ -126,10 +154,14 @@ def run(args: argparse.Namespace) -> int:
                       flush=True)
                 print("brakebench: Ctrl-C stops the bench and the service", flush=True)
 
-    server = Server(uvicorn.Config(app, log_level="warning", lifespan="on", ws="websockets-sansio"))
+    # at most `cap` connections, a reserve of descriptors kept, partial headers dropped
+    cap = connection_cap(nofile, open_fds())
+    server = Server(uvicorn.Config(app, log_level="warning", lifespan="on", ws="websockets-sansio",
+                                   http=guarded_protocol(cap)))
     try:
         server.run(sockets=[sock])
     finally:
+        spawner.shutdown(wait=False, cancel_futures=True)
         client.close()  # idempotent; the lifespan has normally closed it already
     if not server.started:
         print("brakebench: error: the service did not start (see the messages above)",
