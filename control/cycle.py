@@ -116,6 +116,18 @@ def nearest_guide(shapes, x_m: float, y_m: float):
     return best
 
 
+def constraint_penetrated(walls, shapes, x_m: float, y_m: float) -> bool:
+    """Whether the handle is inside a wall, circle or polygon of the scene (guides aside)."""
+    for w in walls:
+        nx, ny = w.normal
+        if (x_m - w.point_m[0]) * nx + (y_m - w.point_m[1]) * ny < 0.0:
+            return True
+    for s in shapes:
+        if type(s) is not Guide and s.contact(x_m, y_m)[2] > 0.0:
+            return True
+    return False
+
+
 def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta, shapes=(), t_s=0.0,
             memory=None) -> CycleResult:
     fdx, fdy, pen, _contact = desired_force_tuple(walls if not shapes else (*walls, *shapes),
@@ -125,9 +137,15 @@ def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta, shapes=(), t_s=0.0,
     if f is not None:
         dec = f(wx, wy, omega, fd, force_n, v, cfg.params)
     else:
-        guide = nearest_guide(shapes, p[0], p[1]) if cfg.controller == "pathfollow" else None
-        dec, memory = STATEFUL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v,
-                                                         cfg.params, memory, t_s, guide, p)
+        if cfg.controller == "pathfollow":
+            guide = nearest_guide(shapes, p[0], p[1])
+            # the scene's other primitives keep constraining while a guide is followed
+            held = guide is not None and constraint_penetrated(walls, shapes, p[0], p[1])
+            dec, memory = pathfollow_control(wx, wy, omega, fd, force_n, v, cfg.params, memory,
+                                             t_s, guide, p, constrained=held)
+        else:
+            dec, memory = STATEFUL_FUNCTIONS[cfg.controller](wx, wy, omega, fd, force_n, v,
+                                                             cfg.params, memory, t_s, None, p)
     return CycleResult(p, v, fd, pen, dec, _currents(cfg, dec.tau_nm), True, "", theta, (wx, wy),
                        memory)
 

@@ -23,7 +23,11 @@ direction u (a velocity field around the guide):
    allowed).
 
 Steering between two q_i on either side of u makes the motion follow u on average (a
-cycle-rate zig-zag). With no guide in the scene the controller is ``coercive``. γ is reported
+cycle-rate zig-zag). With no guide in the scene the controller is ``coercive``; so it is in
+every cycle in which the handle is inside a wall, circle or polygon of the scene: the other
+primitives keep constraining while a guide is followed (steering alone would let the hand
+drive the handle through an obstacle, since the held brake's free direction q_i may lead into
+it), and F_d there is the scene's sum as for every controller. γ is reported
 against F_d (the guide's band spring), as for the other controllers; inside the band F_d = 0
 and γ is undefined.
 """
@@ -63,10 +67,13 @@ def steer_direction(guide, x_m: float, y_m: float, v, fh, p: ControlParams
 
 
 def pathfollow_control(wx, wy, omega, fd, fh, v, p: ControlParams, memory=None,
-                       t_s: float = 0.0, guide=None, p_m=(0.0, 0.0)) -> tuple[Decision, None]:
+                       t_s: float = 0.0, guide=None, p_m=(0.0, 0.0), constrained: bool = False
+                       ) -> tuple[Decision, None]:
     """``guide``: the nearest guide's :class:`brakebench.control.guide.Nearest` at the handle
-    position ``p_m`` (None: no guide, the ``coercive`` controller)."""
-    if guide is None:
+    position ``p_m`` (None: no guide, the ``coercive`` controller). ``constrained``: the
+    handle is inside a wall, circle or polygon of the scene; the ``coercive`` controller then
+    displays F_d (every primitive's penalty, the guide's included) instead of steering."""
+    if guide is None or constrained:
         return coercive_control(wx, wy, omega, fd, fh, v, p), None
     fdx, fdy = fd
     tau_h = hand_torque(wx, wy, fh[0], fh[1])

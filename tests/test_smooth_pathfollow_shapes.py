@@ -108,8 +108,9 @@ def test_smooth_on_circles_and_polygons_keeps_eq1_limits_and_its_memory(data, p0
        dead=st.sampled_from([0.0, 0.035, 0.5]))
 def test_pathfollow_on_circles_and_polygons_keeps_eq1_and_limits(data, p0, seq, kind, guide,
                                                                  conv, dead):
-    """With a guide in the scene it steers (at most one brake held, at its full torque); with
-    none it is ``coercive``."""
+    """With a guide in the scene it steers (at most one brake held, at its full torque) while
+    the handle is outside every circle and polygon; inside one, or with no guide, it is
+    ``coercive``."""
     assume(_pose(DESIGN, p0) is not None)
     scene = [data.draw(near_shapes(p0, kinds=(kind[0],), side=kind[1]))
              for _ in range(data.draw(st.integers(1, 3)))]
@@ -119,12 +120,13 @@ def test_pathfollow_on_circles_and_polygons_keeps_eq1_and_limits(data, p0, seq, 
     for r, t, _prev, (cfg, tb, om, fh) in _run("pathfollow", scene, p0, seq, params):
         dec = r.decision
         assert r.memory is None
-        if guide:
+        inside = any(sh.contact(*r.p_m)[2] > 0.0 for sh in scene[:len(scene) - guide])
+        if guide and not inside:
             assert dec.mode in ("pathfollow", "free")
             held = [i for i in range(4) if dec.tau_nm[i] != 0.0]
             assert len(held) <= 1
             for i in held:
                 assert abs(dec.tau_nm[i]) == TAU_MAX[i]
-        else:  # the same inputs through ``coercive`` give the same decision
+        else:  # the same inputs through ``coercive`` give the same decision (issue 31, 3)
             c = compute_cycle(replace(cfg, controller="coercive"), (), tb, om, fh, scene, t)
             assert dec == c.decision and r.current_a == c.current_a
