@@ -538,6 +538,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "others get exception 06)")
 
 
+def reserve_descriptors(n: int) -> int:
+    """Grow this process's descriptor table to ``n`` entries now (at most the soft limit);
+    returns the size asked for.
+
+    The kernel grows the table on demand, doubling it, and in a process with threads each
+    growth waits for an RCU grace period inside the ``accept(2)`` that needed it: measured
+    (``bench/bench_strangers.py``, a stack sample of the emulator in ``D`` state:
+    ``synchronize_rcu_normal`` < ``expand_files`` < ``alloc_fd`` < ``accept4``), more than the
+    10 ms reply timeout when a 65th connection came while the bench was armed. The table
+    never shrinks, so growing it once before serving keeps that wait out of every request."""
+    import resource
+
+    soft, _ = resource.getrlimit(resource.RLIMIT_NOFILE)
+    top = min(n, soft) - 1
+    if top < 3:
+        return 0
+    fd = os.open(os.devnull, os.O_RDONLY)
+    try:
+        os.dup2(fd, top)
+        os.close(top)
+    except OSError:
+        return 0
+    finally:
+        os.close(fd)
+    return top + 1
+
+
 def run_from_args(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
@@ -566,6 +593,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise ValueError(f"--cpu: cannot run on CPU {args.cpu}: {exc}") from None
 
+    # room for every connection (served, over the cap, closing) before the first request
+    reserve_descriptors(2 * args.max_connections + 64)
     # Everything allocated so far (modules, numpy, the rig) lives as long as the process: out
     # of the collector's view, a full collection scans only what was allocated since and does
     # not hold a reply for tens of milliseconds.
