@@ -423,7 +423,7 @@ class EmulatorProcess:
                  **kw):
         cmd = [sys.executable, "-m", "brakebench.emulator", "--host", host, "--port", str(port),
                *_cli_args(kw)]
-        env = {k: v for k, v in os.environ.items() if k != KEY_ENV}
+        env = dict(os.environ)  # with it, a BRAKEBENCH_RIG_KEY the devices here also take
         if master_key is not None:
             key_words(master_key)  # validates
             env[KEY_ENV] = master_key

@@ -301,3 +301,52 @@ def test_the_bench_reconnects_and_keeps_its_share_beside_slot_holders_and_a_pipe
             pipe.join(30)
             for h in holders:
                 h.close()
+
+
+# -- the master key itself ------------------------------------------------------------------
+
+KEY = "0123456789abcdef"
+KEYSIG = MAP.block("session")
+
+
+def test_the_master_key_names_who_commands(tmp_path):
+    """With a key, only a connection that wrote it commands (at once, whoever held the
+    place); an unkeyed write gets 06, a wrong key 03 and the connection closed; the key words
+    read 0. The bench's device presents it on every connection it opens."""
+    import pytest
+    from brakebench.device.modbus import ModbusDevice
+    from brakebench.device.protocol import BrakeCommand, DeviceException
+    from pymodbus.exceptions import ModbusException
+
+    ks = KEYSIG[0]
+    words = list(struct.unpack(">4H", bytes.fromhex(KEY)))
+    with spawn_emulator_process(mode="realtime", master_key=KEY) as emu:
+        stranger, other = _connect(emu.port), _connect(emu.port)
+        try:
+            rr = stranger.write_registers(WSPAN.address, [1, 5, 500, 0, 0, 0],
+                                          device_id=WSPAN.unit_id)
+            assert rr.isError() and rr.exception_code == 6, rr
+            rr = stranger.write_registers(ks.address, [1, 2, 3, 4], device_id=ks.unit_id)
+            assert rr.isError() and rr.exception_code == 3, rr
+            with pytest.raises(ModbusException):  # closed after the wrong key
+                stranger.read_holding_registers(RSPAN.address, count=1, device_id=1)
+            assert not other.write_registers(ks.address, words, device_id=ks.unit_id).isError()
+            rr = other.read_holding_registers(ks.address, count=4, device_id=ks.unit_id)
+            assert rr.registers == [0, 0, 0, 0]
+            assert not other.write_registers(WSPAN.address, [1, 5, 500, 0, 0, 0],
+                                             device_id=WSPAN.unit_id).isError()
+            # the bench's device: with the key it takes over at once, without it is refused
+            dev = ModbusDevice("127.0.0.1", emu.port, timeout_s=2.0, master_key=KEY)
+            dev.connect()
+            try:
+                f = dev.exchange(BrakeCommand((0.0,) * 4, 1, True))
+                f = dev.exchange(BrakeCommand((0.0,) * 4, 2, True))
+                assert f.heartbeat_echo == 2
+            finally:
+                dev.close()
+            bare = ModbusDevice("127.0.0.1", emu.port, timeout_s=2.0)
+            with pytest.raises(DeviceException, match="exception 6"):
+                bare.connect()
+        finally:
+            stranger.close()
+            other.close()
