@@ -76,6 +76,7 @@ class TelemetryHub:
         self.ring: collections.deque[dict] = collections.deque(maxlen=ring_frames)
         self.viewers: set[Viewer] = set()
         self.last_seq = -1
+        self._client: Any = None  #: the bench client last read (a restart brings a new one)
         self.msg_seq = 0
         self.frames_in = 0
         self.status: dict[str, Any] | None = None
@@ -116,6 +117,9 @@ class TelemetryHub:
     def _fetch(self, since_seq: int) -> list[dict]:
         """New frames, JSON-safe (worker thread). The first batch is the bench's whole buffer:
         cleaning it on the event loop would hold every request behind it."""
+        client = self.bench.client
+        if client is not self._client:  # a new bench process: its frames count from 0 again
+            self._client, self.last_seq, since_seq = client, -1, -1
         frames = self.bench.call("telemetry", since_seq)
         return [_clean(f) for f in frames if int(f.get("seq", -1)) > since_seq]
 

@@ -178,6 +178,14 @@ def test_serve_replaces_a_killed_bench_process(tmp_path):
         assert sup["bench_pid"] == new and sup["bench_restarts"] == 1 and not sup["gave_up"]
         assert any(f"restarted (pid {new})" in e[1] for e in sup["events"]), sup["events"]
         assert any(f"pid {old}, code -9" in e[1] for e in sup["events"]), sup["events"]
+        # telemetry goes on from the new bench's first frame (its frames count from 0 again:
+        # the ring's seq steps back once, where the new bench's frames begin)
+        def new_frames():
+            fr = s.c.get("/api/telemetry/recent?n=2000").json()["frames"]
+            seqs = [f["seq"] for f in fr]
+            return any(b < a for a, b in zip(seqs, seqs[1:], strict=False))
+
+        wait_for(new_frames, 60, 0.2)
         # the new bench runs at the first one's priority, not at the service's nice 10
         assert int(_stat(new)[16]) == old_nice
         # and it works: walls are accepted, an experiment runs to its end
