@@ -386,6 +386,9 @@ def parse_recorded_hand(d: Any, path: str = "hand.") -> RecordedHand:
             or not np.isfinite(ta).all() or ta[0] < 0 or (np.diff(ta) <= 0).any()):
         raise ExperimentError(f"{path}t_s", f"need 1 to {MAX_RECORDED_SAMPLES} finite, "
                               "strictly increasing plant times >= 0 s")
+    if not ta[-1] <= DURATION_RANGE_S[1]:
+        raise ExperimentError(f"{path}t_s", f"the recording would last {ta[-1]:.6g} s, more "
+                              f"than the {DURATION_RANGE_S[1]:g} s a hand may last")
     if kind == "recorded_force":
         values = _pairs(d, key, path, *FORCE_RANGE_N, "N", ta.size)
     else:
@@ -425,14 +428,48 @@ def parse_hand(d: Any, path: str = "hand.") -> HandScript | RecordedHand:
     segs = d.get("segments", [])
     if not isinstance(segs, list) or len(segs) > MAX_SEGMENTS:
         raise ExperimentError(f"{path}segments", f"need a list of at most {MAX_SEGMENTS} segments")
-    return HandScript(
+    return check_script_duration(HandScript(
         start_m=_vec(d, "start_m", path, *POSITION_RANGE_M, "m"),
         stiffness_n_per_m=_num(d, "stiffness_n_per_m", path, *HAND_STIFFNESS_RANGE, "N/m",
                                default=400.0),
         damping_ns_per_m=_num(d, "damping_ns_per_m", path, *HAND_DAMPING_RANGE, "N·s/m",
                               default=10.0),
         segments=tuple(parse_segment(s, f"{path}segments[{i}].") for i, s in enumerate(segs)),
-    )
+    ), path)
+
+
+def check_script_duration(script: HandScript, path: str = "hand.") -> HandScript:
+    """Refuse a script whose segments or whole take longer than DURATION_RANGE_S allows: a
+    line, circle or follow_path segment lasts its length over its speed, which a tiny speed
+    makes unbounded (1e-12 m/s over 22 mm: 2.2e10 s). Returns ``script``."""
+    hi = DURATION_RANGE_S[1]
+    pos = script.start_m
+    total = 0.0
+    for i, s in enumerate(script.segments):
+        if s.kind in ("line", "circle", "follow_path"):
+            if s.kind == "line":
+                length, pos = math.dist(pos, s.to_m), s.to_m
+            else:
+                length = s.length_m()
+                if s.kind == "follow_path":
+                    pos = _path_end(s.path)
+            d = length / s.speed_m_per_s
+            if not d <= hi:
+                raise ExperimentError(f"{path}segments[{i}].speed_m_per_s",
+                                      f"the {s.kind} segment of {length:.6g} m at "
+                                      f"{s.speed_m_per_s:g} m/s would take {d:.3g} s, more than "
+                                      f"the {hi:g} s a script may last; need a speed of at "
+                                      f"least {length / hi:.3g} m/s")
+        else:
+            d = s.duration_s
+            if s.kind == "follow_wall":
+                pos = (pos[0] + s.direction[0] * s.speed_m_per_s * d,
+                       pos[1] + s.direction[1] * s.speed_m_per_s * d)
+        total += d
+    if not total <= hi:
+        raise ExperimentError(f"{path}segments", f"the script would take {total:.6g} s in all, "
+                              f"more than the {hi:g} s it may last")
+    return script
 
 
 @dataclass(frozen=True, slots=True)

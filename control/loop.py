@@ -969,6 +969,9 @@ class ControlLoop:
             "max_gamma_deg": math.degrees(run.max_gamma_rad),
             "stuck_s": run.stuck_s,
             "stuck_moving_s": run.stuck_moving_s,
+            "stop_hits": run.stop_hits,
+            "jammed_s": run.jammed_s,
+            "jammed_moving_s": run.jammed_moving_s,
             "max_penetration_m": run.max_penetration_m,
             "distance_along_wall_m": run.distance_along_wall_m,
             "achieved_rate_hz": cycles / dur if dur > 0 else 0.0,  # control cycles / plant s

@@ -129,10 +129,34 @@ class ExperimentRun:
     #: stuck time counted only while the hand script moves its target (see account)
     stuck_moving_s: float = 0.0
     motion: tuple = ()  # the hand script's motion intervals (HandScript.motion_intervals)
+    #: jams (see account): how many, their time, and their time while the script moves
+    stop_hits: int = 0
+    jammed_s: float = 0.0
+    jammed_moving_s: float = 0.0
+    jam_run_s: float = 0.0  # the jam condition's current stretch, and of it while moving
+    jam_run_moving_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.experiment.hand is not None:
             self.motion = self.experiment.hand.motion_intervals()
+
+
+#: a jam: the handle at rest (below 10 handle_speed_eps) while the hand pushes it at least this
+#: hard [N] and every brake current is commanded zero, so that nothing the controller does
+#: holds it: a mechanical stop (the reach boundary, the parallel singularity) or a jammed
+#: mechanism. Counted once it has lasted JAM_MIN_S [s]: a released brake's torque takes a few
+#: milliseconds to go, and the handle a few to start.
+JAM_FORCE_N = 1.0
+JAM_MIN_S = 0.05
+
+
+def _moving(run: ExperimentRun) -> bool:
+    """The hand script moves its target now (not in a hold)."""
+    t = run.t_s
+    for t0, t1 in run.motion:
+        if t0 < t <= t1:
+            return True
+    return False
 
 
 def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
@@ -145,14 +169,27 @@ def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
     if r.max_penetration_m > run.max_penetration_m:
         run.max_penetration_m = r.max_penetration_m
     speed = math.hypot(*r.v_m_per_s)
+    push = math.hypot(*frame.force_n)
     if (d.pfc and speed < 10 * p.handle_speed_eps_m_per_s
-            and math.hypot(*frame.force_n) >= p.hand_force_eps_n):
+            and push >= p.hand_force_eps_n):
         run.stuck_s += dt  # held in a pseudo friction cone against the hand's push
-        t = run.t_s
-        for t0, t1 in run.motion:  # ... while the hand tries to move it (not in a hold)
-            if t0 < t <= t1:
-                run.stuck_moving_s += dt
-                break
+        if _moving(run):  # ... while the hand tries to move it (not in a hold)
+            run.stuck_moving_s += dt
+    c = r.current_a
+    if (speed < 10 * p.handle_speed_eps_m_per_s and push >= JAM_FORCE_N
+            and c[0] == 0.0 and c[1] == 0.0 and c[2] == 0.0 and c[3] == 0.0):
+        moving = dt if _moving(run) else 0.0
+        if run.jam_run_s >= JAM_MIN_S:
+            run.jammed_s += dt
+            run.jammed_moving_s += moving
+        elif run.jam_run_s + dt >= JAM_MIN_S:  # a jam now: its whole stretch counts
+            run.stop_hits += 1
+            run.jammed_s += run.jam_run_s + dt
+            run.jammed_moving_s += run.jam_run_moving_s + moving
+        run.jam_run_s += dt
+        run.jam_run_moving_s += moving
+    elif run.jam_run_s:
+        run.jam_run_s = run.jam_run_moving_s = 0.0
     run.seen_bits |= d.active
     if walls:
         w = walls[0]

@@ -20,7 +20,12 @@ them, so no case analysis of degenerate geometry (parallel a_i, zero c_i) is nee
 Explicit Karnopp (for the benchmark). Friction torques come from the velocity at the *start*
 of the step: outside a band |omega_i| > dv they are -T_i sgn(omega_i); inside it the brake
 holds whatever torque would accelerate its shaft, up to T_i (Karnopp 1985, decoupled per
-brake). Stable only while dt * T_i is small against the shaft's inertia times dv.
+brake). Alone this adds energy whenever the step is not small against the shaft's inertia
+times dv / T_i: a slipping brake's impulse overshoots past rest (its shaft reverses), and the
+decoupled holding torques of several brakes add up past rest. :func:`karnopp_limit` therefore
+scales the friction impulse of a step back to at most the one that brings the motion to rest
+along it (the least kinetic energy on that line), so that friction never adds energy at any
+step; where the impulse does not overshoot (most slip steps) it is unchanged.
 """
 
 from __future__ import annotations
@@ -31,8 +36,36 @@ Vec2 = tuple[float, float]
 
 
 def _solve2(h00: float, h01: float, h11: float, x: float, y: float) -> Vec2:
+    """H^-1 (x, y) for the symmetric 2x2 H; NaNs (never an exception) when H is singular or
+    not finite, which the plant step refuses as a stop (:meth:`Plant._step_rigid`)."""
     det = h00 * h11 - h01 * h01
+    if det == 0.0 or not math.isfinite(det):
+        return (math.nan, math.nan)
     return ((h11 * x - h01 * y) / det, (h00 * y - h01 * x) / det)
+
+
+def solvable(h00: float, h01: float, h11: float) -> bool:
+    """H is finite and positive definite: the step's linear solves are defined."""
+    det = h00 * h11 - h01 * h01
+    return h00 > 0.0 and det > 0.0 and math.isfinite(det) and math.isfinite(h00 + h11)
+
+
+def karnopp_limit(h00: float, h01: float, h11: float, vf: Vec2, dv: Vec2) -> Vec2:
+    """The Karnopp friction impulse ``dv`` (as a velocity change from ``vf``), scaled by the
+    largest alpha in [0, 1] with which the energy 1/2 v^T H v decreases all the way from vf to
+    vf + alpha dv: alpha = min(1, -vf^T H dv / dv^T H dv), 0 when the impulse would speed the
+    motion up. Then 1/2 (vf + alpha dv)^T H (vf + alpha dv) <= 1/2 vf^T H vf."""
+    hx = h00 * dv[0] + h01 * dv[1]
+    hy = h01 * dv[0] + h11 * dv[1]
+    dhd = dv[0] * hx + dv[1] * hy
+    if not dhd > 0.0:
+        return dv
+    alpha = -(vf[0] * hx + vf[1] * hy) / dhd
+    if alpha >= 1.0:
+        return dv
+    if not alpha > 0.0:
+        return (0.0, 0.0)
+    return (alpha * dv[0], alpha * dv[1])
 
 
 def _objective(h, vf, active):

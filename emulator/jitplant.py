@@ -24,7 +24,8 @@ Layout of the arrays (float64), so that one call carries one step:
 * ``out`` (:data:`N_OUT`): status, t1, q0, q1, v0, v1, torque1..4, hand force x, y,
   omega1..4, limit_hits, steps, M00, M01, M11, then the 29 floats of a :class:`.kin.Kin`
   (theta3, theta4, px, py, ax, ay, bx, by, c13, s13, c24, s24, D, g3 (2), g4 (2), j (4),
-  a (8)). status: 0 moved, 1 refused (inelastic stop: the old pose and kinematics stay),
+  a (8)). status: 0 moved, 1 refused (inelastic stop: the old pose and kinematics stay; also
+  where the step's inertia matrix is singular or not finite),
   -1 a non-finite current, -2 a non-finite result (the caller runs the Python step, which
   raises or returns what it always did).
 """
@@ -52,8 +53,18 @@ STOP_SIN = 1e-3
 
 @_njit
 def _solve2(h00, h01, h11, x, y):
+    """friction._solve2: NaNs when H is singular or not finite."""
     det = h00 * h11 - h01 * h01
+    if det == 0.0 or not math.isfinite(det):
+        return math.nan, math.nan
     return (h11 * x - h01 * y) / det, (h00 * y - h01 * x) / det
+
+
+@_njit
+def _solvable(h00, h01, h11):
+    """friction.solvable: H finite and positive definite."""
+    det = h00 * h11 - h01 * h01
+    return h00 > 0.0 and det > 0.0 and math.isfinite(det) and math.isfinite(h00 + h11)
 
 
 @_njit
@@ -341,6 +352,20 @@ def rigid_step(P, S, inp, out):
         r1 += dt * (j01 * fx + j11 * fy)
     else:
         kh = bh = fx = fy = 0.0
+    if not _solvable(h00, h01, h11):  # singular or non-finite inertia: refused, a stop
+        out[0] = 1.0
+        out[1] = t1
+        out[2], out[3], out[4], out[5] = S[1], S[2], 0.0, 0.0
+        for i in range(4):
+            out[6 + i] = torque[i]
+            out[12 + i] = 0.0
+        out[10], out[11] = fx, fy
+        out[16], out[17] = S[12] + 1.0, S[13] + 1.0
+        out[18], out[19], out[20] = m[0], m[1], m[2]
+        for i in range(1, KIN_AT):
+            if not math.isfinite(out[i]):
+                out[0] = -2.0
+        return
     vfx, vfy = _solve2(h00, h01, h11, r0, r1)
     a = np.empty((4, 2))
     c = np.empty(4)

@@ -45,7 +45,7 @@ from brakebench.control.experiment import Fidelity, HandScript, RecordedHand
 
 from . import kin as kn
 from .dynamics import damping_matrix, energy, mass_matrix
-from .friction import _solve2, implicit_friction, karnopp_torques
+from .friction import _solve2, implicit_friction, karnopp_limit, karnopp_torques, solvable
 from .hand import trajectory
 
 INTEGRATORS = ("implicit", "karnopp")
@@ -114,6 +114,54 @@ class PlantState(NamedTuple):
         return (self.q[0], self.q[1], self.kin.theta3, self.kin.theta4)
 
 
+def start_pose(design: Design, start_m) -> tuple[float, float, float, kn.Kin]:
+    """(theta1, theta2, assembly, kinematics) of the working-mode pose at ``start_m``.
+
+    Raises ``ValueError`` naming ``start_m`` when the point is out of reach or when a step
+    could not end there: closer to the parallel singularity than the plant's stop (closure
+    margin 1 - |cos| below :data:`CLOSURE_MARGIN`) or past a mechanical stop (|sin theta3| or
+    |sin theta4| below :data:`STOP_SIN`). There the force map and the inertia are (nearly)
+    singular; the step would divide by (nearly) zero."""
+    x, y = (float(v) for v in start_m)
+    where = f"start_m: ({x!r}, {y!r}) m"
+    pose = K.inverse_kinematics(design, np.asarray([(x, y)], dtype=float))
+    if pose.status[0] != 0:
+        raise ValueError(f"{where} is not a reachable working-mode pose of design "
+                         f"{design.name!r} (status {int(pose.status[0])})")
+    th = pose.theta[0]
+    assembly = float(K.assembly_sign(design, th[None, :])[0]) or 1.0
+    cl = kn.closure(design.l_m, float(th[0]), float(th[1]), assembly)
+    margin = -1.0 if cl is None else cl[4]
+    if not margin >= CLOSURE_MARGIN:
+        raise ValueError(f"{where} is too close to the parallel singularity of design "
+                         f"{design.name!r}: closure margin 1 - |cos| = {max(margin, 0.0):.3g}, "
+                         f"the plant needs at least {CLOSURE_MARGIN:g} (its stop); move the "
+                         "start away from the singularity")
+    c13, s13, c24, s24, _ = cl
+    kin = kn.kin_at(design, float(th[0]), float(th[1]), c13, s13, c24, s24)
+    sin3, sin4 = abs(math.sin(kin.theta3)), abs(math.sin(kin.theta4))
+    if not min(sin3, sin4) >= STOP_SIN:
+        raise ValueError(f"{where} is at a mechanical stop of design {design.name!r} (links "
+                         f"nearly folded: |sin theta3| = {sin3:.3g}, |sin theta4| = {sin4:.3g}, "
+                         f"the plant needs at least {STOP_SIN:g}); move the start inward")
+    return float(th[0]), float(th[1]), assembly, kin
+
+
+def check_start(design: Design | str | dict, start_m, field: str = "hand.start_m") -> None:
+    """:func:`start_pose` as a document check: ``ExperimentError`` naming ``field`` (what the
+    service answers 422 with and ``brakebench run`` prints as one line before any process
+    starts). ``design``: a :class:`Design`, a built-in name or file path, or a design object."""
+    from brakebench.control.design import design_from_dict, load_design
+    from brakebench.control.experiment import ExperimentError
+
+    if not isinstance(design, Design):
+        design = design_from_dict(design) if isinstance(design, dict) else load_design(design)
+    try:
+        start_pose(design, start_m)
+    except ValueError as exc:
+        raise ExperimentError(field, str(exc).split(": ", 1)[-1]) from None
+
+
 class Plant:
     """Constants of one emulated rig. Methods are pure."""
 
@@ -159,23 +207,13 @@ class Plant:
 
     # -- set-up ---------------------------------------------------------------------------
     def initial_state(self, start_m: tuple[float, float] | None = None) -> PlantState:
-        """At rest at ``start_m`` (default: the hand script's start, else DEFAULT_START_M)."""
+        """At rest at ``start_m`` (default: the hand script's start, else DEFAULT_START_M).
+        A start the plant could not step from (:func:`start_pose`) raises ``ValueError``."""
         if start_m is None:
             start_m = self.hand.script.start_m if self.hand is not None else DEFAULT_START_M
-        pose = K.inverse_kinematics(self.design, np.asarray([start_m], dtype=float))
-        if pose.status[0] != 0:
-            raise ValueError(
-                f"start_m: {tuple(start_m)} m is not a reachable working-mode pose "
-                f"of design {self.design.name!r} (status {int(pose.status[0])})"
-            )
-        th = pose.theta[0]
-        assembly = float(K.assembly_sign(self.design, th[None, :])[0]) or 1.0
-        cl = kn.closure(self.design.l_m, float(th[0]), float(th[1]), assembly)
-        if cl is None:
-            raise ValueError(f"start_m: {tuple(start_m)} m is at the parallel singularity")
-        c13, s13, c24, s24, _ = cl
-        kin = kn.kin_at(self.design, float(th[0]), float(th[1]), c13, s13, c24, s24)
+        th0, th1, assembly, kin = start_pose(self.design, start_m)
         bend = (math.copysign(1.0, math.sin(kin.theta3)), math.copysign(1.0, math.sin(kin.theta4)))
+        th = (th0, th1)
         return PlantState(
             0.0,
             (float(th[0]), float(th[1])),
@@ -376,6 +414,9 @@ class Plant:
             r1 += dt * (j01 * fx + j11 * fy)
         else:
             kh = bh = fx = fy = 0.0
+        if not solvable(h00, h01, h11):  # a singular or non-finite inertia: refused, a stop
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, kin, torque, (fx, fy),
+                              (0.0, 0.0, 0.0, 0.0), s.limit_hits + 1, s.steps + 1, s.bend, m)
         vf = _solve2(h00, h01, h11, r0, r1)
         a = kin.a
         if self.config.integrator == "implicit":
@@ -388,7 +429,7 @@ class Plant:
             tau = karnopp_torques(s.omega_b, torque, tau_ext, self.config.karnopp_band_rad_per_s)
             gx = sum(ai[0] * ti for ai, ti in zip(a, tau, strict=True))
             gy = sum(ai[1] * ti for ai, ti in zip(a, tau, strict=True))
-            dv = _solve2(h00, h01, h11, dt * gx, dt * gy)
+            dv = karnopp_limit(h00, h01, h11, vf, _solve2(h00, h01, h11, dt * gx, dt * gy))
             nv = (vf[0] + dv[0], vf[1] + dv[1])
         # hand force actually applied over the step (implicit: uses the end-of-step velocity)
         pvx, pvy = j00 * nv[0] + j01 * nv[1], j10 * nv[0] + j11 * nv[1]

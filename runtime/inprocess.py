@@ -504,6 +504,7 @@ def summary_figures(summary: dict) -> dict[str, Any]:
     """The summary's plant figures (what two transports must agree on): not the wall times
     and not ``overruns``, which count the host's late cycles (paced ones while stopping)."""
     keys = ("status", "reason", "duration_s", "controller", "max_gamma_deg", "stuck_s",
-            "stuck_moving_s", "max_penetration_m", "distance_along_wall_m", "cycles",
+            "stuck_moving_s", "stop_hits", "jammed_s", "jammed_moving_s", "max_penetration_m",
+            "distance_along_wall_m", "cycles",
             "reference_forces_used", "achieved_rate_hz")
     return {k: summary.get(k) for k in keys}

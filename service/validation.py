@@ -140,4 +140,8 @@ def check_experiment(doc: Any, limits: SceneLimits) -> dict[str, Any]:
         check_wall(doc["walls"][i], limits, f"walls[{i}].")
     for i, _ in enumerate(exp.shapes):
         check_shape(doc["shapes"][i], limits, f"shapes[{i}].")
+    if exp.hand is not None:  # a start the emulated plant cannot step from (at a singularity)
+        from brakebench.emulator.plant import check_start
+
+        check_start(have, exp.hand.start_m)
     return copy.deepcopy(doc)

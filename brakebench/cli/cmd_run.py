@@ -48,9 +48,9 @@ from brakebench.control.experiment import (
     parse_experiment,
 )
 
-SUMMARY_KEYS = ("status", "reason", "duration_s", "max_gamma_deg", "stuck_s",
-                "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz", "overruns",
-                "log_path")
+SUMMARY_KEYS = ("status", "reason", "duration_s", "max_gamma_deg", "stuck_s", "jammed_s",
+                "stop_hits", "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz",
+                "overruns", "log_path")
 
 
 def _clean(v: Any) -> Any:
@@ -123,6 +123,10 @@ def _run(args: argparse.Namespace) -> int:
         doc["fidelity"] = ({**fid, "level": args.fidelity} if isinstance(fid, dict)
                            else args.fidelity)
     exp = parse_experiment(doc)  # one-line error naming the field, before any process starts
+    if args.rig == "emulator" and exp.hand is not None:  # a start the plant cannot step from
+        from brakebench.emulator.plant import check_start
+
+        check_start(doc.get("design", "after"), exp.hand.start_m)
     if exp.accuracy is not None:
         print(f"brakebench: accuracy {exp.accuracy}: plant step "
               f"{exp.plant_step_s if exp.plant_step_s is not None else 'emulator default'}"
