@@ -114,7 +114,7 @@ def test_no_controller_lets_an_obstacle_in_while_a_guide_is_active(kind, r, targ
     """An obstacle (10⁶ N/m) with a guide round it, the hand tracing half round the obstacle
     pressing toward it: for every controller the obstacle's penetration stays within its bound,
     twice what the same controller lets in with the obstacle alone plus 3 mm (before the fix
-    pathfollow went 15–23 mm in, to near the obstacle's centre, in most such scenes)."""
+    pathfollow went 10–23 mm in, to near the obstacle's centre, in 30 of 40 such scenes)."""
     cx, cy = CENTRE
     if kind == "circle":
         ob = {"kind": "circle", "center_m": [cx, cy], "radius_m": r, "side": "outside",
