@@ -7,7 +7,7 @@ import functools
 from collections.abc import Iterable, Mapping
 
 from .codec import _decode, _encode, _make_codec
-from .signals import DType, RegisterMapError, Signal, Span
+from .signals import DType, RegisterMapError, Signal, Span, Table
 from .spancodec import (
     InputDecoder,
     SpanCodec,
@@ -19,39 +19,53 @@ from .spancodec import (
 
 
 class RegisterMap:
-    """A set of non-overlapping signals, looked up by name or by (unit, address)."""
+    """A set of non-overlapping signals, looked up by name or by (unit, address).
+
+    Overlaps are checked per (device, table, address); a signal without a device name (the
+    native maps) is placed by its unit id instead.
+    """
 
     def __init__(self, name: str, signals: Iterable[Signal]):
         self.name = name
         self.signals: tuple[Signal, ...] = tuple(
-            sorted(signals, key=lambda s: (s.unit_id, s.address))
+            sorted(signals, key=lambda s: (s.device, s.unit_id, s.table.value, s.address))
         )
         self._by_name = {}
         used: dict[tuple[int, int], str] = {}
+        #: (device name, or the unit id of a signal without one; table; address) -> signal
+        used_at: dict[tuple[str | int, Table, int], str] = {}
         for s in self.signals:
             if s.name in self._by_name:
                 raise RegisterMapError(f"{self.name}: signal {s.name} defined twice")
             if not 0 <= s.unit_id <= 255 or not 0 <= s.address or s.end > 0x10000:
                 raise RegisterMapError(f"{s.name}: unit 0..255 and address 0..65535 required")
-            if s.dtype is DType.FLOAT32 and s.scale != 1.0:
+            if s.dtype is DType.FLOAT32 and s.scale != 1.0 and not s.device:
                 raise RegisterMapError(f"{s.name}: float32 signals take scale 1")
+            if (s.dtype is DType.BOOL) != s.table.is_bits:
+                raise RegisterMapError(f"{s.name}: type {s.dtype.value} does not fit table "
+                                       f"{s.table.value}")
+            where = s.device or s.unit_id
             for a in range(s.address, s.end):
-                if (s.unit_id, a) in used:
+                if (where, s.table, a) in used_at:
+                    at = f"device {s.device}" if s.device else f"unit {s.unit_id}"
                     raise RegisterMapError(
-                        f"{s.name}: unit {s.unit_id} address {a} already used by "
-                        f"{used[(s.unit_id, a)]}"
+                        f"{s.name}: {at} {s.table.value} address {a} already used by "
+                        f"{used_at[(where, s.table, a)]}"
                     )
-                used[(s.unit_id, a)] = s.name
+                used_at[(where, s.table, a)] = s.name
+                if not s.device and s.table is Table.HOLDING:
+                    used[(s.unit_id, a)] = s.name
             self._by_name[s.name] = s
         self._owner = used
+        self._owner_at = used_at
         self._codec = {s.name: (s.unit_id, s.address, _make_codec(s)) for s in self.signals}
         self._by_unit = {
             u: tuple(
                 (s.name, s.address, s.end, self._codec[s.name][2])
                 for s in self.signals
-                if s.unit_id == u
+                if (s.device or s.unit_id) == u and s.table is Table.HOLDING
             )
-            for u in {s.unit_id for s in self.signals}
+            for u in {s.device or s.unit_id for s in self.signals}
         }
         self._span_codecs: dict = {}
 
@@ -68,8 +82,19 @@ class RegisterMap:
         return iter(self.signals)
 
     def owner(self, unit_id: int, address: int) -> str | None:
-        """Name of the signal that occupies (unit, address), or None."""
+        """Name of the holding-register signal without a device name (the native maps' signals)
+        that occupies (unit, address), or None."""
         return self._owner.get((unit_id, address))
+
+    def owner_at(self, device: str | int, table: Table, address: int) -> str | None:
+        """Name of the signal at ``address`` of ``table`` on ``device`` (a device name, or the
+        unit id for signals without one), or None."""
+        return self._owner_at.get((device, table, address))
+
+    @property
+    def device_names(self) -> tuple[str, ...]:
+        """The device names the signals use, sorted (empty for the native maps)."""
+        return tuple(sorted({s.device for s in self.signals if s.device}))
 
     @property
     def unit_ids(self) -> tuple[int, ...]:
@@ -155,6 +180,8 @@ class RegisterMap:
             img[addr] = w[0]
             if len(w) == 2:
                 img[addr + 1] = w[1]
+            elif len(w) > 2:
+                img[addr + 1 : addr + len(w)] = w[1:]
 
     def read_value(self, name: str, words, start: int = 0) -> int | float:
         """Decode signal ``name`` from a unit's words, ``words[0]`` being address ``start``."""
@@ -167,7 +194,8 @@ class RegisterMap:
     def decode(
         self, unit_id: int, start: int, words: list[int] | tuple[int, ...]
     ) -> dict[str, int | float]:
-        """Decode every signal of ``unit_id`` lying wholly inside words[start:start+len]."""
+        """Decode every holding-register signal of ``unit_id`` (a device name for a profile's
+        signals) lying wholly inside words[start:start+len]."""
         end = start + len(words)
         return {
             name: _decode(c, words, a - start)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import enum
 import struct
+import sys
 from dataclasses import dataclass
 
 MAP_VERSION = 1
@@ -27,14 +28,49 @@ class DType(enum.Enum):
     INT32 = "int32"
     UINT32 = "uint32"
     FLOAT32 = "float32"
+    FLOAT64 = "float64"
+    BOOL = "bool"  # a coil or discrete input: one bit (a bool register word would be 0/1)
 
     @property
     def words(self) -> int:
-        return 1 if self in (DType.INT16, DType.UINT16) else 2
+        """Registers (or bits, for BOOL) the type occupies."""
+        if self in (DType.INT16, DType.UINT16, DType.BOOL):
+            return 1
+        return 4 if self is DType.FLOAT64 else 2
+
+    @property
+    def is_float(self) -> bool:
+        return self in (DType.FLOAT32, DType.FLOAT64)
+
+
+class Table(enum.Enum):
+    """The Modbus table a signal lives in."""
+
+    HOLDING = "holding"  # read FC3, write FC6/FC16, both FC23
+    INPUT = "input"  # read FC4 (read-only)
+    COIL = "coil"  # read FC1, write FC5/FC15 (bits)
+    DISCRETE = "discrete"  # read FC2 (read-only bits)
+
+    @property
+    def is_bits(self) -> bool:
+        return self in (Table.COIL, Table.DISCRETE)
+
+    @property
+    def writable(self) -> bool:
+        return self in (Table.HOLDING, Table.COIL)
+
+
+class ByteOrder(enum.Enum):
+    """Order of the two bytes inside every 16-bit word (Modbus is big-endian: BIG)."""
+
+    BIG = "big"
+    SWAPPED = "swapped"
 
 
 class WordOrder(enum.Enum):
-    """Order of the two 16-bit words of a 32-bit value (bytes inside a word are big-endian)."""
+    """Order of the 16-bit words of a 32- or 64-bit value: HIGH_FIRST puts the most significant
+    word at the lowest address; LOW_FIRST reverses the words (a profile's ``high_first`` /
+    ``low_first``; the bytes inside a word are set by :class:`ByteOrder`)."""
 
     HIGH_FIRST = "high word first"
     LOW_FIRST = "low word first"
@@ -78,7 +114,13 @@ _INT_RANGE = {
 
 @dataclass(frozen=True, slots=True)
 class Signal:
-    """One signal. Engineering value = raw * scale (for float32, scale must be 1)."""
+    """One signal. Engineering value = raw * scale + offset.
+
+    The native maps leave the last five fields at their defaults (holding registers, big-endian
+    bytes, no offset, no device name, no bit masks) and keep float32 at scale 1; a profile's
+    signals set ``device`` (the :class:`~brakebench.device.layout.DeviceSpec` name) and may use
+    any table, type, order, scale and offset. ``bits`` holds (meaning, mask) pairs of a bit word.
+    """
 
     name: str
     unit_id: int
@@ -90,10 +132,22 @@ class Signal:
     word_order: WordOrder = WordOrder.HIGH_FIRST
     description: str = ""
     block: str = "input"  # command | input | config | session | test
+    table: Table = Table.HOLDING
+    byte_order: ByteOrder = ByteOrder.BIG
+    offset: float = 0.0
+    device: str = ""
+    bits: tuple[tuple[str, int], ...] = ()
 
     @property
     def words(self) -> int:
         return self.dtype.words
+
+    def bit(self, meaning: str) -> int:
+        """The mask of bit ``meaning`` (0 if the signal has none)."""
+        for k, m in self.bits:
+            if k == meaning:
+                return m
+        return 0
 
     @property
     def end(self) -> int:
@@ -105,9 +159,19 @@ class Signal:
         """Encodable engineering range."""
         if self.dtype is DType.FLOAT32:
             m = struct.unpack(">f", b"\x7f\x7f\xff\xff")[0]
-            return (-m, m)
-        lo, hi = _INT_RANGE[self.dtype]
-        return (lo * self.scale, hi * self.scale)
+            if self.scale == 1.0 and self.offset == 0.0:
+                return (-m, m)
+            lo, hi = -m, m
+        elif self.dtype is DType.FLOAT64:
+            lo, hi = -sys.float_info.max, sys.float_info.max
+        elif self.dtype is DType.BOOL:
+            lo, hi = 0, 1
+        else:
+            lo, hi = _INT_RANGE[self.dtype]
+        if self.offset == 0.0 and self.scale > 0:
+            return (lo * self.scale, hi * self.scale)
+        a, b = lo * self.scale + self.offset, hi * self.scale + self.offset
+        return (min(a, b), max(a, b))
 
 
 @dataclass(frozen=True, slots=True)
