@@ -158,7 +158,7 @@ def create_app(cfg: ServiceConfig, client_factory: ClientFactory | None = None,
                               "bodies over 2 MiB: 413; a full disk: 507.")
     app.state.config = cfg
     app.state.limits = limits
-    app.state.control = ControlLock()
+    app.state.control = ControlLock(cfg.lease_ttl_s)
     app.state.token = cfg.token or ""
     errors.install(app)
     # heavy analysis: token and admission before its large body is read

@@ -26,7 +26,8 @@ LOCK_FILE = "service.lock"
 @dataclass(frozen=True, slots=True)
 class ServiceConfig:
     data_dir: Path
-    rig: str = "emulator"  #: "emulator", "modbus://HOST:PORT" or "fake" (motionless, tests)
+    #: "emulator", "modbus://HOST:PORT", "profile" (a profile's devices) or "fake" (tests)
+    rig: str = "emulator"
     design: str = "after"
     profile: str | None = None
     emulator_mode: str = "realtime"
@@ -47,6 +48,8 @@ class ServiceConfig:
     idle_rate_hz: float | None = None
     #: the control cycle's code: auto, python or compiled (``--cycle-engine``)
     cycle_engine: str = "auto"
+    #: a control lease lapses this long after its last use [s] (service/auth.py LEASE_TTL_S)
+    lease_ttl_s: float = 90.0
 
     def __post_init__(self) -> None:
         if self.plant_engine not in ("auto", "python", "compiled"):
@@ -55,8 +58,9 @@ class ServiceConfig:
         if self.cycle_engine not in ("auto", "python", "compiled"):
             raise ValueError("cycle_engine: must be auto, python or compiled, "
                              f"got {self.cycle_engine!r}")
-        if self.rig not in ("emulator", "fake") and not self.rig.startswith("modbus://"):
-            raise ValueError(f"rig: must be 'emulator' or 'modbus://HOST:PORT', got {self.rig!r}")
+        if self.rig not in ("emulator", "fake", "profile") and not self.rig.startswith("modbus://"):
+            raise ValueError(f"rig: must be 'emulator', 'profile' or 'modbus://HOST:PORT', got "
+                             f"{self.rig!r}")
         if self.emulator_mode not in ("realtime", "lockstep"):
             raise ValueError("emulator_mode: must be realtime or lockstep, "
                              f"got {self.emulator_mode!r}")

@@ -68,12 +68,17 @@ class Lease(BaseModel):
     lease: str
     client: str
     since: float
+    ttl_s: float = Field(description="a lease lapses this long after its last use")
+    expires_in_s: float = Field(description="seconds left unless renewed (POST /api/control "
+                                            "again, or any command sent with the lease)")
 
 
 class ControlState(BaseModel):
     held: bool
     client: str | None = None
     since: float | None = None
+    expires_in_s: float | None = Field(None, description="the lease's seconds left")
+    ttl_s: float | None = Field(None, description="a lease lapses this long after its last use")
 
 
 class MoveIn(Strict):

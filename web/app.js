@@ -155,6 +155,7 @@ async function refreshControl() {
   const asked = ++controlAsked, lease = bb.lease;
   const c = await api("GET", "/api/control");
   if (asked !== controlAsked || lease !== bb.lease) return;  // superseded: a later one decides
+  if (c.ttl_s) bb.leaseTtlS = c.ttl_s;
   const mine = Boolean(bb.lease && c.held && c.client === clientName());
   if (!mine && bb.lease && !(c.held && c.client === clientName())) dropLease();
   bb.mine = mine;
@@ -178,8 +179,46 @@ onClick("btn-control", async () => {
     if (held && !confirm("Another client controls the rig. Take over?")) return;
     const l = await act("POST", "/api/control", { client: clientName(), force: held }, "you control the rig");
     bb.lease = l.lease; sessionStorage.setItem("bb-lease", l.lease);
+    bb.leaseTtlS = l.ttl_s; bb.leaseRenewedAt = performance.now();
   }
   await refreshControl();
+});
+
+// The lease lapses ttl_s after its last use (the service frees a lock nobody renews): the page
+// renews it at a quarter of that, from a timer and from telemetry messages (a background tab's
+// timers may be throttled to once a minute; its WebSocket messages are not).
+function renewDue() {
+  const every = 1000 * Math.max(1, (bb.leaseTtlS || 60) / 4);
+  return bb.lease && bb.mine && !renewLease.busy && performance.now() - (bb.leaseRenewedAt || 0) >= every;
+}
+async function renewLease() {
+  if (!renewDue()) return;
+  renewLease.busy = true;
+  const had = bb.lease;
+  try {
+    const l = await api("POST", "/api/control", { client: clientName(), force: false });
+    if (bb.lease !== had) return;  // released or taken meanwhile: that decides
+    bb.leaseRenewedAt = performance.now(); bb.leaseTtlS = l.ttl_s; bb.leaseRenewals = (bb.leaseRenewals || 0) + 1;
+    if (l.lease !== had) {  // ours had lapsed and this took the free lock anew: give it back
+      await fetch("/api/control", { method: "DELETE", headers: { Authorization: "Bearer " + token(), "X-Bench-Lease": l.lease } });
+      dropLease(); toast("Your control lease lapsed: press Take control to use the rig", true);
+      refreshControl().catch(() => {});
+    }
+  } catch (e) {
+    if (e.status === 423 || e.status === 401) { dropLease(); refreshControl().catch(() => {}); }
+  } finally { renewLease.busy = false; }
+}
+setInterval(() => { renewLease(); }, 1000);
+// Closing (or leaving) the tab gives the lock back where the browser lets a request outlive
+// the page (fetch keepalive; sendBeacon cannot carry the token and lease headers). Where it
+// does not, the lease lapses by itself.
+window.addEventListener("pagehide", () => {
+  if (!bb.lease || !bb.mine) return;
+  try {
+    fetch("/api/control", { method: "DELETE", keepalive: true,
+      headers: { Authorization: "Bearer " + token(), "X-Bench-Lease": bb.lease } });
+  } catch (e) { /* the lease lapses by itself */ }
+  dropLease(); bb.mine = false;
 });
 
 $("token").onchange = () => { localStorage.setItem("bb-token", token()); bb.tokenBad = false; connectTelemetry(); };
@@ -299,6 +338,7 @@ function connectTelemetry() {
   let opened = false;
   ws.onopen = () => { opened = true; wsRetryMs = 1500; bb.tokenBad = false; $("token").classList.remove("bad"); };
   ws.onmessage = (ev) => {
+    if (renewDue()) renewLease();
     const m = JSON.parse(ev.data);
     if (bb.msgSeq != null && m.msg_seq > bb.msgSeq + 1) bb.gaps += 1;
     bb.msgSeq = m.msg_seq;
