@@ -753,28 +753,53 @@ class ControlLoop:
 
     # -- state changes
     def _link_lost(self, reason: str) -> None:
-        """A failed transaction. While idle the brakes are already released and nothing is
-        commanded, so a lost reply only takes the link down (reconnect outside the hot path,
-        arming needs fresh samples again) and is noted; from any other state it is a fault."""
+        """A failed transaction (an exception, a timeout, a value that does not decode, on any
+        unit). Where the brakes may carry current, zero currents and ENABLE off go out at
+        once through whatever of the link still works (:meth:`_release_now`), before anything
+        is closed; then the link is closed (reconnect outside the hot path, arming needs
+        fresh samples again) and the fault latched. While idle the brakes are already released
+        and nothing is commanded, so the loss is only noted."""
         self.io_errors += 1
-        self._link_ok = False
         self._fresh_cycles = 0
         self.link_error = reason
+        why = self._release_now() if self.state in _FAST_STATES else None
+        try:
+            self.device.close()
+        except (DeviceError, OSError):
+            pass
+        self._link_ok = False
         if self.state is S.IDLE:
             self.fault_log.append((time.time(), self.state.value,
                                    f"link lost while idle: {reason}"))
             return
         self._latch(reason)
+        if why is not None:
+            self.fault_log.append((time.time(), self.state.value,
+                                   f"{why}; the rig's watchdog releases the brakes"))
+
+    def _release_now(self) -> str | None:
+        """Zero currents and ENABLE off, written now through whatever of the link still works
+        (the device's ``release`` where it has one: every amplifier it can reach, a unit that
+        refuses or a connection that failed not stopping the others). None: written; else
+        why not."""
+        self._hb = (self._hb + 1) & 0xFFFF
+        cmd = BrakeCommand(RELEASE, self._hb, enable=False)
+        release = getattr(self.device, "release", None)
+        try:
+            if release is not None:
+                return release(cmd)
+            self.device.write(cmd)
+        except Exception as exc:  # noqa: BLE001 - the link may have just died; the fault stands
+            return f"release not written: {type(exc).__name__}: {exc}"
+        return None
 
     def _latch(self, reason: str) -> None:
         """Release the brakes and latch FAULTED (the only way into it)."""
         self._cmd = BrakeCommand(RELEASE, self._cmd.heartbeat, enable=False)
         if self._link_ok:  # release now, not next cycle (the watchdog covers a dead link)
-            self._hb = (self._hb + 1) & 0xFFFF
-            try:
-                self.device.write(BrakeCommand(RELEASE, self._hb, enable=False))
-            except Exception:  # noqa: BLE001 - the link may have just died; the fault stands
-                pass
+            why = self._release_now()
+            if why is not None:
+                self.fault_log.append((time.time(), self.state.value, why))
         if self.state is not S.FAULTED:
             self.fault_log.append((time.time(), self.state.value, reason))
             self.fault = reason
@@ -1030,11 +1055,7 @@ class ControlLoop:
         else:
             try:
                 frame = self.device.exchange(cmd)
-            except DeviceError as exc:
-                try:
-                    self.device.close()
-                except (DeviceError, OSError):
-                    pass
+            except DeviceError as exc:  # _link_lost releases first, then closes
                 self._link_lost(f"{exc.kind}: {exc}")
             except Exception as exc:  # pymodbus or decoding surprises: same treatment
                 self._link_lost(f"device error: {type(exc).__name__}: {exc}")
@@ -1151,10 +1172,15 @@ class ControlLoop:
         # the next command
         st = self.state
         if st in (S.ARMED, S.RUNNING):
+            c0, c1, c2, c3 = c = result.current_a
+            m = self.cycle_cfg.current_max_a
             if not result.ok:
                 self._latch(result.reason)
-            else:
-                self._cmd = BrakeCommand(result.current_a, 0, True)
+            elif (0.0 <= c0 <= m[0] and 0.0 <= c1 <= m[1] and 0.0 <= c2 <= m[2]
+                    and 0.0 <= c3 <= m[3]):  # NaN, ±inf and any current past the limit fail
+                self._cmd = BrakeCommand(c, 0, True)
+            else:  # never sent: refused, never clamped
+                self._latch(self._command_refused(c, m))
         elif st is S.STOPPING:
             self._cmd = _RELEASE_ENABLED
             self._release_left -= 1
@@ -1210,6 +1236,18 @@ class ControlLoop:
                 return (f"current {m[j]:.2f} A on brake {j + 1} above the profile's limit "
                         f"{lim[j]:.3g} A while commanding {self._cmd.current_a[j]:.3g}")
         return None
+
+    @staticmethod
+    def _command_refused(c: tuple, m: tuple) -> str:
+        """The latch reason for a computed current command that is not finite or not within
+        [0, the profile's limit] (the brake's first such current)."""
+        for j in range(4):
+            if not math.isfinite(c[j]):
+                return f"non-finite current command on brake {j + 1}: {c[j]!r} (refused)"
+            if not 0.0 <= c[j] <= m[j]:
+                return (f"current command {c[j]:.6g} A on brake {j + 1} outside [0, "
+                        f"{m[j]:.6g}] A, the profile's limit (refused)")
+        return f"current command {c!r} refused"
 
     def _current_reason(self, m: tuple, c: tuple) -> str:
         """The latch reason for the brake whose measured current disagrees most."""

@@ -8,7 +8,8 @@ counts' and plant time's unwrapping (``_frame_from``): some forty small Python o
 slow after the loop's sleep, when code and data come back through cold caches. Here each
 direction is one call:
 
-* :func:`encode_command`: the command's values clamped as ``_command_vector`` clamps them, and
+* :func:`encode_command`: the command's values clamped as ``_command_vector`` clamps them (a
+  current that is not finite refused, as there), and
   the span's words written as big-endian bytes (int16/uint16/int32/uint32/float32, either
   word order, scale: the words the span codec writes);
 * :func:`decode_frame`: the input span's values read from the reply as the span codec reads
@@ -174,7 +175,11 @@ def encode_into(vals, rows, scales, buf):
 
 @_njit
 def _clamp(c, m):
-    """min(max(c, 0.0), m) with Python's semantics (NaN stays NaN, -0.0 stays -0.0)."""
+    """min(max(c, 0.0), m) with Python's semantics (NaN stays NaN, -0.0 stays -0.0), except
+    that ±inf stays itself: a current that is not finite is refused (:func:`encode_into`
+    returns 1 and the Python codec says why), never clamped to the limit."""
+    if not math.isfinite(c):
+        return c
     x = 0.0 if 0.0 > c else c
     return m if m < x else x
 

@@ -67,6 +67,15 @@ KEY_ENV = "BRAKEBENCH_RIG_KEY"
 _new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
 
 
+def _refuse_nonfinite(cur) -> None:
+    """Raise ``RegisterMapError`` naming the first brake whose current is NaN or ±inf (a
+    command is refused, never clamped to the limit)."""
+    for i, c in enumerate(cur):
+        if not math.isfinite(c):
+            raise RegisterMapError(f"brake{i + 1}_current_cmd_a: need a finite number, "
+                                   f"got {c!r}")
+
+
 def parse_rig_url(url: str) -> tuple[str, int]:
     """``modbus://HOST:PORT`` → (host, port). Raises ValueError naming the field."""
     u = urlparse(url)
@@ -365,14 +374,19 @@ class ModbusDevice:
         return self._client
 
     def _command_vector(self, cmd: BrakeCommand) -> tuple:
-        """The command block's values of ``cmd`` (clamped, in the codec's order)."""
+        """The command block's values of ``cmd`` (clamped, in the codec's order). A current
+        that is not finite (NaN, ±inf) is refused (``RegisterMapError`` naming the brake),
+        never clamped to the limit."""
         m = self.profile.current_max_a
         c0, c1, c2, c3 = cmd.current_a
+        f0, f1, f2, f3 = float(c0), float(c1), float(c2), float(c3)
+        if f0 * 0.0 + f1 * 0.0 + f2 * 0.0 + f3 * 0.0 != 0.0:  # NaN for a NaN or ±inf
+            _refuse_nonfinite((f0, f1, f2, f3))
         # the same clamp as _command_words' generic path, unrolled
         return self._cmd_pick(((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
                                int(cmd.heartbeat) & 0xFFFF,
-                               min(max(float(c0), 0.0), m[0]), min(max(float(c1), 0.0), m[1]),
-                               min(max(float(c2), 0.0), m[2]), min(max(float(c3), 0.0), m[3])))
+                               min(max(f0, 0.0), m[0]), min(max(f1, 0.0), m[1]),
+                               min(max(f2, 0.0), m[2]), min(max(f3, 0.0), m[3])))
 
     def _command_words(self, cmd: BrakeCommand):
         p = self.profile
@@ -381,7 +395,9 @@ class ModbusDevice:
         if codec is not None and len(cur) == 4:
             sp = codec.span
             return {sp.unit_id: (sp.address, codec.encode(self._command_vector(cmd)))}
-        cur = tuple(min(max(float(c), 0.0), p.current_max_a[i]) for i, c in enumerate(cur))
+        cur = tuple(float(c) for c in cur)
+        _refuse_nonfinite(cur)
+        cur = tuple(min(max(c, 0.0), p.current_max_a[i]) for i, c in enumerate(cur))
         return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
                                     fault_reset=cmd.fault_reset), self.regmap)
 
@@ -390,6 +406,38 @@ class ModbusDevice:
         for unit, (start, words) in self._command_words(cmd).items():
             self._call(c.write_registers, unit, start, address=start, values=words,
                        device_id=unit)
+
+    def release(self, cmd: BrakeCommand) -> str | None:
+        """Write ``cmd`` (the loop's zero currents, ENABLE off) to every unit of the command
+        block at once, through whatever still works, before the caller closes anything: the
+        open connection (a failed transaction on another unit - an exception, a value that
+        does not decode - leaves it usable); where no connection is left (a timeout or a lost
+        connection closed it), one new connection with the profile's timeout. A unit that
+        refuses does not stop the write to the others. Returns None when every unit took it,
+        else why not (the rig's watchdog then releases what could not be reached)."""
+        fresh = None
+        try:
+            if self._client is None and self._link is None:
+                c = fresh = self._open(self.timeout_s)
+            else:
+                c = self._client_or_raise()
+        except DeviceError as exc:
+            return f"release not written: {exc}"
+        failed = []
+        try:
+            for unit, (start, words) in self._command_words(cmd).items():
+                try:
+                    self._call(c.write_registers, unit, start, address=start, values=words,
+                               device_id=unit)
+                except DeviceException as exc:  # this unit refused; the connection is fine
+                    failed.append(str(exc))
+                except DeviceError as exc:  # the connection went: nothing more goes through
+                    failed.append(str(exc))
+                    break
+        finally:
+            if fresh is not None:
+                fresh.close()
+        return f"release not written: {'; '.join(failed)}" if failed else None
 
     def read(self) -> SensorFrame:
         c = self._client_or_raise()

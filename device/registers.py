@@ -104,7 +104,8 @@ Semantics (what the emulator implements and what a client may rely on)
   quiet NaN 0x7FC00000, +inf or -inf), and Modbus exception replies
   (``inject_exception_code``: every request to the other units is refused with that code, e.g.
   4 server device failure, and not executed: commands stop arriving, so the amplifier
-  watchdog releases the brakes). Not on real hardware.
+  watchdog releases the brakes; with ``inject_exception_unit`` set, only that unit refuses, as
+  one device of a real rig would). Not on real hardware.
 """
 
 from __future__ import annotations
@@ -206,6 +207,8 @@ _TABLE = (
      "force_y_n reads 1: NaN, 2: +inf, 3: -inf (0 and other values: off)"),
     ("test", 8, "inject_exception_code", "uint16", "rw", 1.0, "", "test",
      "every request to the other units gets this Modbus exception (1..255; 0 = off)"),
+    ("test", 9, "inject_exception_unit", "uint16", "rw", 1.0, "", "test",
+     "only this unit answers inject_exception_code (0 = every unit but the test unit)"),
 )
 # fmt: on
 

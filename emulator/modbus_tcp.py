@@ -103,7 +103,8 @@ def handle_pdu(rig: EmulatedRig, unit: int, pdu: bytes, now_s: float) -> bytes:
     """One request PDU -> response PDU (exceptions included). Never raises for bad input."""
     fc = pdu[0]
     rig.on_request(now_s)
-    if rig.exception_code and unit != TEST_UNIT_ID:  # injected: refuse, execute nothing
+    if (rig.exception_code and unit != TEST_UNIT_ID
+            and rig.exception_unit in (0, unit)):  # injected: refuse, execute nothing
         return _exc(fc, rig.exception_code)
     try:
         if fc == 3:

@@ -102,6 +102,7 @@ INJECT_REGISTERS = {
     "force_x_nonfinite": "inject_force_x_nonfinite",
     "force_y_nonfinite": "inject_force_y_nonfinite",
     "exception_code": "inject_exception_code",
+    "exception_unit": "inject_exception_unit",
 }
 _NONFINITE_CODES = {"nan": 1, "inf": 2, "+inf": 2, "-inf": 3}
 
@@ -139,6 +140,12 @@ def injection_values(kw) -> dict[str, int]:
             code = int(v)
             if not 0 <= code <= 255 or code != v:
                 raise ValueError(f"inject: exception_code must be an integer 0..255 (0 = off), "
+                                 f"got {v!r}")
+        elif key == "exception_unit":
+            code = int(v)
+            if not 0 <= code <= 255 or code != v or code == R.TEST_UNIT_ID:
+                raise ValueError(f"inject: exception_unit must be a unit id 1..255 other than "
+                                 f"the test unit's {R.TEST_UNIT_ID} (0 = every unit), "
                                  f"got {v!r}")
         else:
             code = int(bool(v))
@@ -245,6 +252,8 @@ class EmulatedRig:
         self.force_nonfinite = (0, 0)  # codes of NONFINITE_F32 for Fx, Fy (0 = off)
         #: non-zero: every request to a unit other than the test unit gets this exception
         self.exception_code = 0
+        #: non-zero: only requests to this unit get it (one device of the rig refusing)
+        self.exception_unit = 0
         self._dirty = True
         self._sensed_kin = self._sensed_counts = self._sensed_torque = self._sensed_cur = None
         #: input values handed out by exchange_values and not yet in the image
@@ -666,6 +675,8 @@ class EmulatedRig:
                           self._value("inject_force_y_nonfinite")))
         if "inject_exception_code" in self.regmap:
             self.exception_code = self._value("inject_exception_code") & 0xFF
+        if "inject_exception_unit" in self.regmap:
+            self.exception_unit = self._value("inject_exception_unit") & 0xFF
 
     def inject(self, **kw) -> None:
         """Python-side fault injection; same effect as writing the test-unit registers.
@@ -675,7 +686,8 @@ class EmulatedRig:
         input image stops refreshing), force_x_nonfinite / force_y_nonfinite ("nan", "inf",
         "-inf", or a false value for off; also the register codes 0..3), exception_code
         (0..255: every request to the process units is answered with that Modbus exception and
-        not executed; 0 = off).
+        not executed; 0 = off), exception_unit (a unit id: only that unit answers the exception;
+        0 = every unit).
         """
         vals = injection_values(kw)
         self._write_values(vals)

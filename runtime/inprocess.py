@@ -23,6 +23,7 @@ which needs its own process.
 
 from __future__ import annotations
 
+import math
 import struct
 import time
 from collections.abc import Callable
@@ -178,11 +179,14 @@ class InProcessDevice(ModbusDevice):
         m = self.profile.current_max_a
         sc = scales[0]
         try:  # what _command_words encodes and the rig decodes: round(c / scale) * scale
+            if not (math.isfinite(cur[0]) and math.isfinite(cur[1]) and math.isfinite(cur[2])
+                    and math.isfinite(cur[3])):
+                raise ValueError  # NaN, ±inf: refused by the word path, never clamped
             k0 = round(min(max(float(cur[0]), 0.0), m[0]) / sc[0])
             k1 = round(min(max(float(cur[1]), 0.0), m[1]) / sc[1])
             k2 = round(min(max(float(cur[2]), 0.0), m[2]) / sc[2])
             k3 = round(min(max(float(cur[3]), 0.0), m[3]) / sc[3])
-        except (ValueError, OverflowError):  # NaN, inf: the codec's error, from the word path
+        except (ValueError, OverflowError, TypeError):  # NaN, inf: the word path's error
             return super().exchange(cmd)
         if not (0 <= k0 <= 0xFFFF and 0 <= k1 <= 0xFFFF and 0 <= k2 <= 0xFFFF
                 and 0 <= k3 <= 0xFFFF):
