@@ -638,7 +638,9 @@ class Bench:
             raise ExperimentError("experiment_id", f"{experiment_id!r} already has a log")
         st = self.loop.state
         if st not in (State.IDLE, State.ARMED):
-            raise Refused(f"start_experiment: not allowed in state {st.value}")
+            fault = self.loop.fault if st is State.FAULTED else None
+            raise Refused(f"start_experiment: not allowed in state {st.value}"
+                          + (f" (fault: {fault}; reset it first)" if fault else ""))
         if self.rig == "emulator" and exp.hand is not None:
             fresh = self._fresh_scene is not None and self._fresh_scene == doc
             self._fresh_scene = None
