@@ -536,6 +536,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--allow-multiple-masters", action="store_true",
                    help="accept writes from every connection (default: one commanding master; "
                         "others get exception 06)")
+    p.add_argument("--profile", default=None, metavar="FILE",
+                   help="serve the devices of this rig profile (its devices and signals: "
+                        "ports, units, tables, types, orders) instead of the native map; "
+                        "see docs/emulator.md, 'Serving a profile'")
+    p.add_argument("--free-ports", action="store_true",
+                   help="with --profile: bind free ports instead of the profile's (one line "
+                        "per device says which)")
+    p.add_argument("--lockstep-hold-ms", type=float, default=None,
+                   help="with --profile in lockstep: how long a read waits for the cycle's "
+                        "commands (default: half the device's timeout_s)")
 
 
 def reserve_descriptors(n: int) -> int:
@@ -568,7 +578,27 @@ def reserve_descriptors(n: int) -> int:
 def run_from_args(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         raise ValueError(f"--port: must be in [0, 65535], got {args.port}")
-    rig = build_rig(
+    profile = getattr(args, "profile", None)
+    if profile is None and (getattr(args, "free_ports", False)
+                            or getattr(args, "lockstep_hold_ms", None) is not None):
+        raise ValueError("--free-ports and --lockstep-hold-ms go with --profile")
+    if profile is not None:
+        if args.test_unit:
+            raise ValueError("--test-unit: not served with --profile (inject in-thread)")
+        hold = args.lockstep_hold_ms
+        if hold is not None and not (math.isfinite(hold) and 0.1 <= hold <= 10000):
+            raise ValueError(f"--lockstep-hold-ms: must be in [0.1, 10000] ms, got {hold}")
+        from .profilerig import build_profile_rig
+
+        prig = build_profile_rig(
+            profile, lockstep_hold_s=None if hold is None else hold / 1000.0,
+            design=args.design, mode=args.mode, fidelity=args.fidelity, script=args.script,
+            seed=args.seed, plant_step_s=args.plant_step_s,
+            lockstep_period_us=args.lockstep_period_us,
+            watchdog_timeout_ms=args.watchdog_timeout_ms,
+            lockstep_watchdog=args.lockstep_watchdog, integrator=args.integrator,
+            plant_engine=args.plant_engine)
+    rig = prig.rig if profile is not None else build_rig(
         design=args.design,
         mode=args.mode,
         fidelity=args.fidelity,
@@ -602,6 +632,11 @@ def run_from_args(args: argparse.Namespace) -> int:
     gc.freeze()
 
     async def _main() -> None:
+        if profile is not None:
+            from .profilerig import serve_profile
+
+            await serve_profile(prig, args, sched, event_loop_name)
+            return
         srv = await start_server(rig, args.host, args.port, args.max_connections,
                                  not args.allow_multiple_masters, sched, key,
                                  args.idle_timeout_s)

@@ -3,7 +3,9 @@
 The emulated hand script is part of the plant, so an experiment that brings its own ``hand``
 gets a fresh emulator started with that document as its script (written under
 ``data_dir/emulator/``). The child is started through the emulator's command line
-(``python -m brakebench.emulator … --port 0``, which prints ``listening on HOST:PORT``) with
+(``python -m brakebench.emulator … --port 0``, which prints ``listening on HOST:PORT``; with
+the options ``profile`` and ``free_ports`` it serves that profile's devices and first prints
+one ``device NAME unit U listening on HOST:PORT`` line each, kept in ``devices``) with
 ``PR_SET_PDEATHSIG``, so it dies with the bench process even if that is killed outright.
 Fault injection goes through :meth:`brakebench.emulator.server.EmulatorProcess.inject`'s register
 writes (the test unit), reused here by address only.
@@ -77,6 +79,8 @@ class EmulatorProcess:
         self.port = port
         self.pid = proc.pid
         self.banner = ""  #: the emulator's "listening on ..." line
+        #: serving a profile (option ``profile``): {device name: (host, port)} it bound
+        self.devices: dict[str, tuple[str, int]] = {}
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
@@ -121,6 +125,14 @@ class EmulatorProcess:
         log.close()
         assert proc.stdout is not None
         line = _banner(proc, d / f"emulator-{n}.log", on_note)
+        devices = {}
+        if (options or {}).get("profile"):
+            # serving a profile: one line per device (its port) before the "listening on" one
+            from brakebench.emulator.profilerig import parse_device_line
+
+            while (dev := parse_device_line(line)) is not None:
+                devices[dev[0]] = (dev[2], dev[3])
+                line = proc.stdout.readline()
         if "listening on" not in line:
             proc.kill()
             proc.wait(5)
@@ -129,6 +141,7 @@ class EmulatorProcess:
         host, port = line.split("listening on", 1)[1].split()[0].rsplit(":", 1)
         emu = cls(proc, host, int(port))
         emu.banner = line.strip()
+        emu.devices = devices
         return emu
 
     def inject(self, **faults) -> None:

@@ -1,0 +1,292 @@
+"""The emulator serving a profile's devices (``brakebench emulator --profile``).
+
+The vendor-style split rig of issue 28 (``examples/profiles/vendor_split.json``): an encoder
+card (int32, high word first, at 0x1000, FC3/FC4 only), four brake amplifiers each its own
+device (float32 setpoint at 0x2000, low word first, measured current after it, status word
+0x3000 with a fault bit, control word 0x3001 with enable bit 0 and reset bit 7, a 100 ms
+watchdog each), a force sensor (int16 at 0.01 N per count, FC4 only), no FC23; each on its
+own free port. Talked to with pymodbus' own client, decoded here with ``struct`` (not the
+model's codec), over loopback.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import struct
+import threading
+from pathlib import Path
+
+import pytest
+from brakebench.device.profile import load_profile
+from brakebench.device.signals import WordOrder
+from brakebench.emulator import sensors
+from brakebench.emulator.profilerig import parse_device_line, run_profile_in_thread
+from loop_support import wait_until
+from pymodbus.client import ModbusTcpClient
+
+ROOT = Path(__file__).resolve().parents[1]
+VENDOR = ROOT / "examples" / "profiles" / "vendor_split.json"
+EXAMPLE = ROOT / "examples" / "wall_following.json"
+ENC, CMD, MEAS, STATUS, CONTROL = 0x1000, 0x2000, 0x2002, 0x3000, 0x3001
+ENABLE, RESET, FAULT = 0x0001, 0x0080, 0x0001
+AMPS = ("amp1", "amp2", "amp3", "amp4")
+
+
+def _profile():
+    return load_profile(VENDOR)
+
+
+#: the amplifiers' float32 word order, as the profile declares it
+LOW_FIRST = _profile().layout().regmap["brake1_current_cmd_a"].word_order is WordOrder.LOW_FIRST
+
+
+def _f32(v: float) -> list[int]:
+    w = list(struct.unpack(">HH", struct.pack(">f", v)))
+    return w[::-1] if LOW_FIRST else w
+
+
+def _from_f32(words) -> float:
+    w = list(words)
+    return struct.unpack(">f", struct.pack(">HH", *(w[::-1] if LOW_FIRST else w)))[0]
+
+
+def _counts(words) -> list[int]:
+    return [struct.unpack(">i", struct.pack(">HH", words[k], words[k + 1]))[0]
+            for k in range(0, 8, 2)]
+
+
+class Rig:
+    """One pymodbus client per served device."""
+
+    def __init__(self, emu):
+        self.emu = emu
+        self.c = {n: ModbusTcpClient(h, port=p, timeout=5, retries=0)
+                  for n, (h, p) in emu.addresses.items()}
+        for c in self.c.values():
+            assert c.connect()
+
+    def close(self):
+        for c in self.c.values():
+            c.close()
+
+    def ok(self, rr):
+        assert not rr.isError(), rr
+        return rr
+
+    def encoders(self) -> list[int]:
+        return _counts(self.ok(self.c["encoders"].read_holding_registers(
+            ENC, count=8, device_id=1)).registers)
+
+    def force(self) -> tuple[float, float]:
+        w = self.ok(self.c["force"].read_input_registers(0, count=2, device_id=1)).registers
+        return tuple(struct.unpack(">h", struct.pack(">H", x))[0] * 0.01 for x in w)
+
+    def command(self, amp: str, current_a: float, control: int) -> None:
+        self.ok(self.c[amp].write_registers(CMD, _f32(current_a), device_id=1))
+        self.ok(self.c[amp].write_register(CONTROL, control, device_id=1))
+
+    def measured(self, amp: str) -> float:
+        return _from_f32(self.ok(self.c[amp].read_holding_registers(
+            MEAS, count=2, device_id=1)).registers)
+
+    def status(self, amp: str) -> int:
+        return self.ok(self.c[amp].read_holding_registers(STATUS, count=1,
+                                                          device_id=1)).registers[0]
+
+
+def _serve(**kw):
+    kw.setdefault("design", "after")
+    return run_profile_in_thread(_profile(), **kw)
+
+
+def test_each_device_on_its_own_port_reads_the_declared_types():
+    doc = json.loads(EXAMPLE.read_text())
+    with _serve(mode="lockstep", script=doc, lockstep_hold_s=2.0) as emu:
+        assert len({p for _, p in emu.addresses.values()}) == 6  # six devices, six ports
+        rig = Rig(emu)
+        try:
+            for _ in range(400):  # the hand moves the handle and pushes on it
+                for amp in AMPS:
+                    rig.command(amp, 0.0, 0)
+                counts = rig.encoders()
+                fx, fy = rig.force()
+            plant = emu.call(lambda p: (sensors.encoder_counts(p.rig.plant, p.rig.state),
+                                        p.value("force_x_n"), p.value("force_y_n")))
+            assert counts == list(plant[0])  # int32, high word first, at 0x1000
+            assert len(set(counts)) > 1 and any(abs(c) > 100 for c in counts)
+            # int16 at 0.01 N per count, FC4
+            assert math.isclose(fx, round(plant[1] / 0.01) * 0.01, abs_tol=1e-9)
+            assert math.isclose(fy, round(plant[2] / 0.01) * 0.01, abs_tol=1e-9)
+            assert abs(fx) + abs(fy) > 0.05, (fx, fy)
+        finally:
+            rig.close()
+
+
+def test_a_current_written_with_enable_is_measured_and_without_it_is_not():
+    with _serve(mode="lockstep", lockstep_hold_s=2.0) as emu:
+        rig = Rig(emu)
+        try:
+            for _ in range(20):  # current, no enable: nothing flows
+                for amp in AMPS:
+                    rig.command(amp, 1.25, 0)
+                assert rig.measured("amp3") == 0.0
+            assert emu.call(lambda p: p.bank.output_a) == (0.0,) * 4
+            for _ in range(300):  # with enable (a brake lag, if modelled, settles)
+                for k, amp in enumerate(AMPS):
+                    rig.command(amp, 0.5 + 0.25 * k, ENABLE)
+                got = [rig.measured(a) for a in AMPS]
+            assert got == pytest.approx([0.5, 0.75, 1.0, 1.25], abs=1e-3)
+            # the setpoint reads back as written (float32), the status has no fault
+            for k, amp in enumerate(AMPS):
+                w = rig.ok(rig.c[amp].read_holding_registers(CMD, count=2,
+                                                             device_id=1)).registers
+                assert _from_f32(w) == 0.5 + 0.25 * k
+                assert rig.status(amp) & FAULT == 0
+        finally:
+            rig.close()
+
+
+def test_function_codes_a_device_lacks_get_exception_01_and_bad_requests_02_03():
+    with _serve(mode="lockstep", lockstep_hold_s=0.01) as emu:
+        rig = Rig(emu)
+        try:
+            c = rig.c
+            # no FC23 anywhere
+            rr = c["amp1"].readwrite_registers(read_address=MEAS, read_count=2,
+                                               write_address=CMD, values=_f32(0.1),
+                                               device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr
+            # the encoder card reads only
+            rr = c["encoders"].write_registers(ENC, [0, 0], device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr
+            rr = c["encoders"].write_register(ENC, 0, device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr
+            # the force sensor: FC4 only
+            rr = c["force"].read_holding_registers(0, count=2, device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr
+            # amplifiers list 3, 6, 16: not FC4, not coils
+            rr = c["amp2"].read_input_registers(MEAS, count=2, device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr
+            rr = c["amp2"].read_coils(0, count=1, device_id=1)
+            assert rr.isError() and rr.exception_code == 1, rr
+            # outside a device's signals: 02
+            rr = c["encoders"].read_holding_registers(ENC - 1, count=2, device_id=1)
+            assert rr.isError() and rr.exception_code == 2, rr
+            rr = c["amp1"].read_holding_registers(MEAS, count=3, device_id=1)
+            assert rr.isError() and rr.exception_code == 2, rr
+            rr = c["amp1"].write_registers(MEAS, _f32(1.0), device_id=1)  # read-only
+            assert rr.isError() and rr.exception_code == 2, rr
+            rr = c["amp1"].write_register(CMD, 0, device_id=1)  # half a float32
+            assert rr.isError() and rr.exception_code == 2, rr
+            # a bad value: 03, and nothing applied
+            for bad in (math.nan, math.inf, -0.5):
+                rr = c["amp1"].write_registers(CMD, _f32(bad), device_id=1)
+                assert rr.isError() and rr.exception_code == 3, (bad, rr)
+            assert emu.call(lambda p: p.written["brake1_current_cmd_a"]) == 0
+            # another unit on a device's port: 0B
+            rr = c["force"].read_input_registers(0, count=2, device_id=7)
+            assert rr.isError() and rr.exception_code == 0x0B, rr
+            # the card lists FC4, but its counters are holding registers: no input there
+            rr = c["encoders"].read_input_registers(ENC, count=8, device_id=1)
+            assert rr.isError() and rr.exception_code == 2, rr
+        finally:
+            rig.close()
+
+
+def test_a_stopped_writer_trips_its_own_amplifiers_watchdog_and_fault_reset_clears_it():
+    with _serve(mode="realtime") as emu:
+        rig = Rig(emu)
+        try:
+            for _ in range(5):  # amp2 commanded: its watchdog is armed
+                rig.command("amp2", 0.75, ENABLE)
+            assert emu.call(lambda p: p.bank.output_a[1]) == 0.75
+            assert rig.status("amp2") & FAULT == 0
+            # the writer stops: the 100 ms watchdog releases brake 2 and latches its fault
+            assert wait_until(lambda: rig.status("amp2") & FAULT, 30.0)
+            assert emu.call(lambda p: p.bank.output_a[1]) == 0.0
+            assert wait_until(lambda: rig.measured("amp2") == 0.0, 30.0)
+            # the other amplifiers have their own watchdogs: never commanded, never tripped
+            assert all(rig.status(a) & FAULT == 0 for a in ("amp1", "amp3", "amp4"))
+            # still latched while the writer commands again without a reset
+            rig.command("amp2", 0.75, ENABLE)
+            assert rig.status("amp2") & FAULT
+            assert emu.call(lambda p: p.bank.output_a[1]) == 0.0
+
+            def reset_and_command() -> bool:
+                rig.command("amp2", 0.75, ENABLE | RESET)  # rising reset: fault cleared
+                rig.command("amp2", 0.75, ENABLE)
+                return rig.status("amp2") & FAULT == 0 and emu.call(
+                    lambda p: p.bank.output_a[1]) == 0.75
+            assert wait_until(reset_and_command, 30.0)
+        finally:
+            rig.close()
+
+
+def _scripted_run(order: str) -> list[list[int]]:
+    """A lockstep run of 400 cycles with currents that change by cycle; ``order``: "writes"
+    (every amplifier written, then the encoders read) or "reads" (the encoder read sent
+    first, from another thread, while the amplifiers are written)."""
+    doc = json.loads(EXAMPLE.read_text())
+    out: list[list[int]] = []
+    with _serve(mode="lockstep", script=doc, lockstep_hold_s=10.0) as emu:
+        rig = Rig(emu)
+        jobs: queue.Queue = queue.Queue()
+        done: queue.Queue = queue.Queue()
+
+        def reader():
+            while jobs.get() is not None:
+                done.put(rig.encoders())
+
+        t = threading.Thread(target=reader, daemon=True)
+        t.start()
+        try:
+            for k in range(400):  # the hand holds still for 0.2 s, then moves the handle
+                cur = 0.25 * ((k // 20) % 3)  # braking on and off
+                if order == "reads":
+                    jobs.put(1)
+                for b, amp in enumerate(AMPS):
+                    rig.command(amp, cur if (k + b) % 7 else 0.0, ENABLE)
+                if order == "writes":
+                    out.append(rig.encoders())
+                else:
+                    out.append(done.get(timeout=30))
+        finally:
+            jobs.put(None)
+            t.join(10)
+            rig.close()
+    return out
+
+
+def test_lockstep_is_deterministic_whatever_the_order_the_devices_are_served_in():
+    a = _scripted_run("writes")
+    b = _scripted_run("writes")
+    c = _scripted_run("reads")
+    assert a == b
+    assert a == c  # a read that came before the cycle's writes waited for them
+    assert len({tuple(x) for x in a}) > 10  # the handle moved
+
+
+def test_the_emulator_process_prints_one_line_per_device_with_its_port(tmp_path):
+    from brakebench.runtime.emulatorproc import EmulatorProcess
+
+    emu = EmulatorProcess.start("after", None, "lockstep", 1000.0, tmp_path,
+                                {"profile": str(VENDOR), "free_ports": True})
+    try:
+        assert set(emu.devices) == {"encoders", *AMPS, "force"}
+        assert len({p for _, p in emu.devices.values()}) == 6
+        assert "profile vendor-split" in emu.banner
+        h, p = emu.devices["encoders"]
+        c = ModbusTcpClient(h, port=p, timeout=5, retries=0)
+        assert c.connect()
+        try:
+            rr = c.write_registers(ENC, [0, 0], device_id=1)
+            assert rr.isError() and rr.exception_code == 1
+        finally:
+            c.close()
+    finally:
+        emu.stop()
+    assert parse_device_line("brakebench emulator: device amp1 unit 3 listening on "
+                             "127.0.0.1:5022") == ("amp1", 3, "127.0.0.1", 5022)
+    assert parse_device_line("brakebench emulator: listening on 127.0.0.1:5022 (x)") is None
