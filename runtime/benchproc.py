@@ -53,6 +53,7 @@ from brakebench.control.passive import ControlParams
 from brakebench.device.jitcache import compile_notice
 from brakebench.device.profile import load_profile, wall_stiffness_limit
 
+from .client import _layout_of, check_profile_rig
 from .cpustat import (
     THROTTLE_WAIT_MS_PER_S,
     THROTTLE_WAIT_US_PER_WAKE,
@@ -356,6 +357,9 @@ class Bench:
             from .fakerig import fake_frame_fn
 
             return FakeDevice(period_s=1.0 / self.rate_hz, frame_fn=fake_frame_fn(self.design))
+        layout = _layout_of(self.profile)
+        if layout is not None or self.rig == "profile":
+            return self._make_profile_device(layout, scene_doc)
         from brakebench.device.modbus import ModbusDevice
 
         self._scene_doc = scene_doc
@@ -392,6 +396,15 @@ class Bench:
             return _delay_first_connect(_warm_codec(dev))
         return _delay_first_connect(_warm_codec(ModbusDevice.from_url(self.rig, self.profile,
                                                                       timeout)))
+
+    def _make_profile_device(self, layout, scene_doc: dict | None):
+        """A profile with ``devices``: its devices over Modbus, one connection each, talked to
+        at once (:class:`brakebench.device.multidevice.MultiDevice`)."""
+        check_profile_rig(self.rig, layout is not None, self.profile.name)
+        from brakebench.device.multidevice import MultiDevice
+
+        self._scene_doc = scene_doc
+        return _delay_first_connect(MultiDevice(layout, self.profile))
 
     def _plant_numerics(self, scene_doc: dict | None) -> tuple[dict, dict]:
         return plant_numerics(self.cfg.get("emulator_options"), scene_doc, self.mode,
@@ -666,6 +679,11 @@ class Bench:
         self.last_started = experiment_id
         numerics = run_numerics(self.plant_numerics if self.rig == "emulator" else {},
                                 self.rig, doc, exp)
+        dinfo = self.loop.device.info()
+        if "substitutes" in dinfo:  # a profile's devices: what stands in for what they lack
+            numerics["substitutes"] = dinfo["substitutes"]
+            numerics["devices"] = [{k: d[k] for k in ("name", "url", "unit", "cycle_functions")}
+                                   for d in dinfo["devices"]]
         # the log's copy of the document is made here, not in the loop thread
         self._loop_request("start", experiment_id, exp, numerics, exp.to_dict(),
                            timeout_s=_env_delay_s(START_REQUEST_TIMEOUT_ENV) or 5.0)

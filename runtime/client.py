@@ -38,7 +38,7 @@ class BenchError(RuntimeError):
     """The bench refused a request (state, latched fault) or its process is gone."""
 
 
-RIG_KINDS = ("emulator", "fake")
+RIG_KINDS = ("emulator", "fake", "profile")
 EMULATOR_MODES = ("realtime", "lockstep")
 
 
@@ -48,6 +48,26 @@ def _validate_rig(rig: str) -> None:
     from brakebench.device.modbus import parse_rig_url
 
     parse_rig_url(rig)  # ValueError naming "rig"
+
+
+def _layout_of(profile):
+    """The profile's rig layout (its ``devices``), or None for the built-in maps."""
+    layout = getattr(profile, "layout", None)
+    return layout() if layout is not None else None
+
+
+def check_profile_rig(rig: str, has_devices: bool, profile_name: str) -> None:
+    """A profile with ``devices`` runs with ``--rig profile`` (the devices' own addresses);
+    ``--rig profile`` needs such a profile. Anything else is refused in one line."""
+    if rig == "profile" and not has_devices:
+        raise ValueError(f"rig: profile needs a profile with devices; {profile_name!r} has "
+                         "none (use --rig emulator or modbus://HOST:PORT)")
+    if has_devices and rig == "emulator":
+        raise ValueError(f"rig: emulator cannot serve profile {profile_name!r} with devices "
+                         "yet; use --rig profile (the devices' own addresses)")
+    if has_devices and rig not in ("profile", "emulator"):
+        raise ValueError(f"rig: profile {profile_name!r} names its devices' addresses: use "
+                         f"--rig profile, not {rig!r}")
 
 
 class BenchClient:
@@ -125,7 +145,8 @@ class BenchClient:
         from brakebench.device.profile import load_profile
 
         d = design_from_dict(design) if isinstance(design, dict) else load_design(design)
-        load_profile(profile, d.limits)
+        prof = load_profile(profile, d.limits)
+        check_profile_rig(rig, _layout_of(prof) is not None, prof.name)
         if velocity_filter is not None:
             from brakebench.control.estimator import parse_velocity_filter
 

@@ -433,6 +433,14 @@ def print_timing(r: dict) -> None:
         d = r[key]
         print(f"  {key:<13} p50 {f(d, 'p50'):>6}  p99 {f(d, 'p99'):>6}  p99.9 {f(d, 'p999'):>6}"
               f"  max {f(d, 'max'):>6}")
+    dev = r.get("device") or {}
+    for d in dev.get("devices") or ():  # a profile's devices: the round trip of each
+        rt = d.get("roundtrip_us") or {}
+        print(f"  device {d['name']:<10} {d['url']} unit {d['unit']}: {d['transfers_per_cycle']}"
+              f" transfers/cycle (FC {','.join(map(str, d['cycle_functions']))}), round trip "
+              f"p50 {f(rt, 'p50')} µs  p99 {f(rt, 'p99')} µs")
+    if dev.get("substitutes") is not None:
+        print("  substitutes: " + (", ".join(dev["substitutes"]) or "none"))
     cost = r.get("cost") or {}
     cpu = cost.get("cpu_pct") or {}
     if cpu:
@@ -491,7 +499,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("experiment", help="experiment JSON (see control/experiment.py)")
     p.add_argument("--design", help="built-in design (before, after) or design JSON file")
     p.add_argument("--controller", choices=CONTROLLERS)
-    p.add_argument("--rig", default="emulator", help="emulator (default) or modbus://HOST:PORT")
+    p.add_argument("--rig", default="emulator",
+                   help="emulator (default), modbus://HOST:PORT, or profile (the devices of "
+                        "--profile, at their own addresses)")
     p.add_argument("--profile", help="device profile JSON (device/profile.py)")
     p.add_argument("--realtime", action="store_true",
                    help="emulator in realtime mode, SCHED_FIFO if permitted (default: lockstep)")
@@ -540,7 +550,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=10.0, help="measurement time (default 10)")
     p.add_argument("--http-load", type=float, default=0.0, metavar="RPS",
                    help="also load a FastAPI process with RPS requests/s")
-    p.add_argument("--rig", default="emulator")
+    p.add_argument("--rig", default="emulator",
+                   help="emulator (default), modbus://HOST:PORT, or profile (--profile's devices)")
     p.add_argument("--design", default="after")
     p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
     p.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="fifo",

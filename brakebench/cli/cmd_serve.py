@@ -24,7 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1; anything else exposes the rig)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (0 = any free port)")
-    p.add_argument("--rig", default="emulator", help="emulator | modbus://HOST:PORT")
+    p.add_argument("--rig", default="emulator", help="emulator | modbus://HOST:PORT | profile (the "
+                   "--profile's devices)")
     p.add_argument("--profile", default=None, help="rig profile JSON (limits of the real rig)")
     p.add_argument("--data-dir", default="data",
                    help="queue, history, logs, token (default ./data)")
