@@ -124,7 +124,7 @@ def role_access(role: str, watchdog_signals: Iterable[str] = ()) -> tuple[Access
     if role in CONFIG_ROLES:
         return CONFIG_ROLES[role]
     if role in set(watchdog_signals):
-        return Access.W, "config"
+        return Access.RW, "config"
     return None
 
 

@@ -7,8 +7,13 @@ byte swapping, scale and offset on top; the planner against the rules of docs/pr
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import struct
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 from brakebench.device import registers as R
@@ -20,6 +25,7 @@ from brakebench.device.layout import (
     Transfer,
     build_layout,
 )
+from brakebench.device.profile import load_profile
 from brakebench.device.signals import (
     BRAKES,
     Access,
@@ -312,3 +318,182 @@ def test_fc23_only_where_listed():
     # the vendor rig lists no FC23 anywhere
     assert 23 not in {t.function for p in build_layout("v", *vendor()).plans()
                       for t in p.writes + p.reads}
+
+
+# ---- profiles: parsing, refusals, `brakebench profile check` ------------------------------
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples" / "profiles"
+
+
+def vendor_doc() -> dict:
+    return json.loads((EXAMPLES / "vendor_split.json").read_text())
+
+
+def _sig(doc, name):
+    return next(s for s in doc["signals"] if s["name"] == name)
+
+
+def _dev(doc, name):
+    return next(d for d in doc["devices"] if d["name"] == name)
+
+
+def _edit(fn):
+    doc = vendor_doc()
+    fn(doc)
+    return doc
+
+
+#: (what is wrong, the edit of the vendor profile, the one line expected, from its start)
+REFUSALS = [
+    ("unknown device",
+     lambda d: _sig(d, "force_x_n").update(device="forcee"),
+     "signals.force_x_n.device: unknown device 'forcee'; the devices are encoders, amp1, amp2, "
+     "amp3, amp4, force"),
+    ("unknown role",
+     lambda d: d["signals"].append({"name": "brake5_current_a", "device": "amp1",
+                                    "address": 100, "type": "float32"}),
+     "signals.brake5_current_a.name: unknown role 'brake5_current_a'"),
+    ("duplicate signal",
+     lambda d: d["signals"].append(dict(_sig(d, "encoder1_counts"), address=0)),
+     "signals.encoder1_counts.name: signal 'encoder1_counts' defined twice"),
+    ("overlapping addresses",
+     lambda d: _sig(d, "encoder2_counts").update(address=4097),
+     "signals.encoder2_counts.address: holding 4097 on device encoders overlaps "
+     "encoder1_counts"),
+    ("bool on registers",
+     lambda d: _sig(d, "brake1_status").update(type="bool"),
+     "signals.brake1_status.type: bool does not fit table holding"),
+    ("register type on a coil",
+     lambda d: _sig(d, "brake1_control").update(table="coil"),
+     "signals.brake1_control.type: uint16 does not fit table coil"),
+    ("write role on a read-only table",
+     lambda d: _sig(d, "brake2_current_cmd_a").update(table="input"),
+     "signals.brake2_current_cmd_a.table: brake2_current_cmd_a is written, but table input is "
+     "read-only"),
+    ("write to a device without FC6/FC16",
+     lambda d: _dev(d, "amp3").update(functions=[3]),
+     "devices.amp3.functions: writing brake3_current_cmd_a needs FC6 or FC16; the device "
+     "lists [3]"),
+    ("holding read without FC3",
+     lambda d: _dev(d, "encoders").update(functions=[4]),
+     "devices.encoders.functions: reading encoder1_counts (holding) needs FC3; the device "
+     "lists [4]"),
+    ("input read without FC4",
+     lambda d: _dev(d, "force").update(functions=[3]),
+     "devices.force.functions: reading force_x_n (input) needs FC4; the device lists [3]"),
+    ("required role missing",
+     lambda d: d["signals"].remove(_sig(d, "force_y_n")),
+     "signals: the controllers need force_y_n, and it is missing"),
+    ("bits on a non-bit word",
+     lambda d: _sig(d, "brake1_current_a").update(bits={"fault": 1}),
+     "signals.brake1_current_a.bits: brake1_current_a (float32) is not a bit word"),
+    ("register_map with devices",
+     lambda d: d.update(register_map="split"),
+     "register_map: not with devices"),
+    ("unit_ids with devices",
+     lambda d: d.update(unit_ids={"1": 2}),
+     "unit_ids: not with devices"),
+    ("type that needs an integer",
+     lambda d: _sig(d, "encoder3_counts").update(type="float32"),
+     "signals.encoder3_counts.type: encoder3_counts needs an integer type"),
+    ("control word without its enable bit",
+     lambda d: _sig(d, "brake4_control").update(bits={"fault_reset": 128}),
+     "signals.brake4_control.bits: brake4_control needs the 'enable' bit"),
+    ("unknown field of a device",
+     lambda d: _dev(d, "amp1").update(baud=9600),
+     "devices.amp1.baud: unknown field"),
+    ("watchdog signal that does not exist",
+     lambda d: _dev(d, "amp1").update(watchdog={"timeout_ms": 100, "signal": "wd_ms"}),
+     "devices.amp1.watchdog.signal: no signal named 'wd_ms'"),
+    ("two devices on one host:port and unit",
+     lambda d: _dev(d, "amp2").update(port=5022),
+     "devices.amp2.unit: 127.0.0.1:5022 unit 1 is device amp1 already"),
+    ("a 2-word write without FC16",
+     lambda d: _dev(d, "amp1").update(functions=[3, 6]),
+     "devices.amp1.functions: brake1_current_cmd_a (float32, 2 words) needs FC16"),
+]
+
+
+@pytest.mark.parametrize(("doc", "line"), [(_edit(e), line) for _, e, line in REFUSALS],
+                         ids=[w for w, _, _ in REFUSALS])
+def test_each_refusal_names_the_field(doc, line):
+    with pytest.raises(ProfileError) as exc:
+        load_profile(doc)
+    msg = str(exc.value)
+    assert msg.startswith(line) and "\n" not in msg
+
+
+def test_vendor_example_is_the_issue_rig():
+    p = load_profile(EXAMPLES / "vendor_split.json")
+    lay = p.layout()
+    assert p.register_map == "devices" and len(lay.devices) == 6
+    assert len({(d.host, d.port) for d in lay.devices}) == 6
+    assert all(23 not in d.functions for d in lay.devices)
+    assert lay.device("encoders").functions == {3, 4} and lay.device("force").functions == {4}
+    enc1 = lay.regmap["encoder1_counts"]
+    assert (enc1.address, enc1.dtype, enc1.word_order) == (0x1000, DType.INT32,
+                                                            WordOrder.HIGH_FIRST)
+    for i in BRAKES:
+        d = lay.device(f"amp{i}")
+        assert d.watchdog_timeout_ms == 100 and d.watchdog_signal is None
+        assert lay.regmap[f"brake{i}_current_cmd_a"].address == 0x2000
+        assert lay.regmap[f"brake{i}_current_a"].address == 0x2002
+        assert lay.bits(f"brake{i}_status") == {"fault": 1}
+        assert lay.bits(f"brake{i}_control") == {"enable": 1, "fault_reset": 0x80}
+    fx = lay.regmap["force_x_n"]
+    assert (fx.table, fx.dtype, fx.scale) == (Table.INPUT, DType.INT16, 0.01)
+    assert p.layout() is lay  # one layout per profile, its plans computed once
+    assert load_profile(json.loads(json.dumps(p.to_dict()))) == p  # the JSON form reloads
+
+
+def test_native_example_is_the_default_map():
+    """examples/profiles/native.json describes DEFAULT_MAP's unit 1 signal for signal."""
+    p = load_profile(EXAMPLES / "native.json")
+    m = p.regmap()
+    for s in m:
+        n = R.DEFAULT_MAP[s.name]
+        assert (s.unit_id, s.address, s.dtype, s.scale, s.word_order, s.access, s.block,
+                s.unit) == (n.unit_id, n.address, n.dtype, n.scale, n.word_order, n.access,
+                            n.block, n.unit)
+        assert _make_codec(s)[:5] == _make_codec(n)[:5]
+    assert {s.name for s in m} == {s.name for s in R.DEFAULT_MAP
+                                   if s.unit_id == 1 and s.block != "session"}
+    plan = p.layout().plan("rig")
+    assert plan.requests == 1 and plan.writes[0].function == 23
+    assert p.layout().device("rig").watchdog_signal == "watchdog_timeout_ms"
+    assert load_profile({}).layout() is None and load_profile({}).register_map == "default"
+
+
+def _cli(*args):
+    env = {**os.environ, "BRAKEBENCH_NO_REALTIME": "1"}
+    return subprocess.run([sys.executable, "-m", "brakebench", *args], capture_output=True,
+                          text=True, timeout=120, env=env)
+
+
+@pytest.mark.parametrize("name", ["native.json", "vendor_split.json"])
+def test_profile_check_prints_the_tables(name):
+    r = _cli("profile", "check", str(EXAMPLES / name))
+    assert r.returncode == 0, r.stderr
+    out = r.stdout
+    for head in ("devices", "signals (engineering value", "cycle plan", "substitutes"):
+        assert f"\n{head}" in out
+    if name == "vendor_split.json":
+        assert "18 Modbus requests per cycle" in out
+        assert "force     FC4       read   input    0 (0x0000)      2      force_x_n force_y_n" \
+            in out
+        assert "host_time: no plant_time_us" in out and "FC23 pair" not in out
+    else:
+        assert "1 Modbus requests per cycle" in out and "write (FC23 pair)" in out
+        assert "substitutes: none" in out
+
+
+def test_profile_check_refuses_in_one_line(tmp_path):
+    """Every refusal of the list, through the CLI: exit 2, one line on stderr, no traceback."""
+    for what, edit, line in REFUSALS:
+        f = tmp_path / "p.json"
+        f.write_text(json.dumps(_edit(edit)))
+        r = _cli("profile", "check", str(f))
+        assert r.returncode == 2, (what, r.stdout, r.stderr)
+        assert r.stdout == ""
+        assert r.stderr.startswith(f"brakebench: error: {line}"), (what, r.stderr)
+        assert r.stderr.count("\n") == 1, (what, r.stderr)

@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "brakebench.cli.cmd_logs",  # logs query
     "brakebench.cli.cmd_report",  # report
     "brakebench.cli.cmd_replay",  # replay
+    "brakebench.cli.cmd_profile",  # profile check
     "brakebench.cli.cmd_probe",  # probe
 )
 
