@@ -67,6 +67,7 @@ from .cycle import (
     sensor_finite,
 )
 from .estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
+from .eventlog import EventLog
 from .experiment import Experiment, ExperimentError, Wall, check_stiffness
 from .fme import LABELS
 from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabulary
@@ -340,7 +341,8 @@ class ControlLoop:
         self.on_experiment_start = on_experiment_start
         self.state = S.IDLE
         self.fault: str | None = None
-        self.fault_log: deque = deque(maxlen=100)  # (wall time, state, reason)
+        #: (wall time, state, reason), each with its severity (control/eventlog.py)
+        self.fault_log = EventLog()
         self.walls: tuple[Wall, ...] = tuple(walls)
         self.shapes: tuple = ()  #: circles, polygons, guides (control/shapes.py)
         #: what a controller with a memory carried out of the last cycle (CycleResult.memory)
@@ -634,7 +636,7 @@ class ControlLoop:
             "walls": [wall_to_dict(w) for w in self.walls],
             "shapes": [shape_doc(s) for s in self.shapes],
             "realtime": rt,
-            "faults": list(self.fault_log)[-10:],
+            "faults": self.fault_log.recent(10),  # the kept faults and the last ten events
         }
 
     def _estimator(self, vf: VelocityFilter):
@@ -801,7 +803,7 @@ class ControlLoop:
             if why is not None:
                 self.fault_log.append((time.time(), self.state.value, why))
         if self.state is not S.FAULTED:
-            self.fault_log.append((time.time(), self.state.value, reason))
+            self.fault_log.append((time.time(), self.state.value, reason), "fault")
             self.fault = reason
             self.fault_count += 1
         self.state = S.FAULTED
@@ -1174,13 +1176,16 @@ class ControlLoop:
         if st in (S.ARMED, S.RUNNING):
             c0, c1, c2, c3 = c = result.current_a
             m = self.cycle_cfg.current_max_a
+            t0, t1, t2, t3 = tau = result.decision.tau_nm
             if not result.ok:
                 self._latch(result.reason)
             elif (0.0 <= c0 <= m[0] and 0.0 <= c1 <= m[1] and 0.0 <= c2 <= m[2]
-                    and 0.0 <= c3 <= m[3]):  # NaN, ±inf and any current past the limit fail
+                    and 0.0 <= c3 <= m[3]  # NaN, ±inf and any current past the limit fail
+                    and t0 * 0.0 + t1 * 0.0 + t2 * 0.0 + t3 * 0.0 == 0.0):  # finite torques
                 self._cmd = BrakeCommand(c, 0, True)
-            else:  # never sent: refused, never clamped
-                self._latch(self._command_refused(c, m))
+            else:  # never sent: refused, never clamped (a NaN or ±inf torque would clamp to
+                # the full current limit)
+                self._latch(self._command_refused(c, m, tau))
         elif st is S.STOPPING:
             self._cmd = _RELEASE_ENABLED
             self._release_left -= 1
@@ -1238,15 +1243,18 @@ class ControlLoop:
         return None
 
     @staticmethod
-    def _command_refused(c: tuple, m: tuple) -> str:
+    def _command_refused(c: tuple, m: tuple, tau: tuple) -> str:
         """The latch reason for a computed current command that is not finite or not within
-        [0, the profile's limit] (the brake's first such current)."""
+        [0, the profile's limit], or whose torque is not finite (the first such brake)."""
         for j in range(4):
             if not math.isfinite(c[j]):
                 return f"non-finite current command on brake {j + 1}: {c[j]!r} (refused)"
             if not 0.0 <= c[j] <= m[j]:
                 return (f"current command {c[j]:.6g} A on brake {j + 1} outside [0, "
                         f"{m[j]:.6g}] A, the profile's limit (refused)")
+            if not math.isfinite(tau[j]):
+                return (f"non-finite torque command on brake {j + 1}: {tau[j]!r} "
+                        "(refused, not clamped to the current limit)")
         return f"current command {c!r} refused"
 
     def _current_reason(self, m: tuple, c: tuple) -> str:

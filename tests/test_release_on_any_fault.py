@@ -247,29 +247,40 @@ def test_the_compiled_codec_refuses_a_non_finite_current(bad):
     assert body.encode(1, 5, 0.1, 0.1, 1e6, 0.1, buf) == 0
 
 
-def _fixed_current(value: float, brake: int = 2):
-    """A plugged-in cycle: the real computation, with one brake's current replaced."""
+def _fixed_current(value: float, brake: int = 2, torque: bool = False):
+    """A plugged-in cycle: the real computation, with one brake's current replaced (or its
+    torque, and the current the clamp ``|τ|/K_t`` to the limit makes of it: the limit)."""
 
     def compute(*args):
         r = compute_cycle(*args)
         cur = list(r.current_a)
+        if torque:
+            tau = list(r.decision.tau_nm)
+            tau[brake] = value
+            cur[brake] = args[0].current_max_a[brake]
+            return r._replace(current_a=tuple(cur),
+                              decision=r.decision._replace(tau_nm=tuple(tau)))
         cur[brake] = value
         return r._replace(current_a=tuple(cur))
 
     return compute
 
 
-@pytest.mark.parametrize("value,words", [(math.inf, "non-finite current command on brake 3"),
-                                         (math.nan, "non-finite current command on brake 3"),
-                                         (5.0, "current command 5 A on brake 3 outside")],
-                         ids=("+inf", "nan", "above-limit"))
-def test_the_loop_refuses_a_bad_current_command_naming_the_brake(monkeypatch, value, words):
+@pytest.mark.parametrize("value,torque,words", [
+    (math.inf, False, "non-finite current command on brake 3"),
+    (math.nan, False, "non-finite current command on brake 3"),
+    (5.0, False, "current command 5 A on brake 3 outside"),
+    (math.inf, True, "non-finite torque command on brake 3"),
+    (math.nan, True, "non-finite torque command on brake 3")],
+    ids=("+inf", "nan", "above-limit", "torque+inf", "torque-nan"))
+def test_the_loop_refuses_a_bad_current_command_naming_the_brake(monkeypatch, value, torque,
+                                                                 words):
     prof = load_profile(None, DESIGN.limits)
     (cmd_span,) = prof.regmap().command_spans()
     log = _RequestLog(monkeypatch)
     with run_emulator_in_thread(design="after", mode="lockstep") as emu:
         log.attach(emu)
-        loop = log.loop = _loop(emu.port, prof, compute=_fixed_current(value))
+        loop = log.loop = _loop(emu.port, prof, compute=_fixed_current(value, torque=torque))
         log.on = True
         try:
             loop.request("arm")  # armed: the computed currents are commanded from now on
