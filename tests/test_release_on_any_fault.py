@@ -346,3 +346,25 @@ def test_brakebench_run_against_a_faulted_bench_prints_the_fault(tmp_path):
         "brakebench: error: start_experiment: not allowed in state faulted (fault: "), r.stderr
     assert "Modbus exception 4" in lines[-1], lines[-1]
     assert "Traceback" not in r.stderr
+
+
+def test_the_service_409_for_a_start_while_faulted_names_the_fault(tmp_path):
+    """The service checks before it asks the bench (service/runner.py): run-now and the
+    queue's start answer 409 naming the latched reason (a stand-in bench, faulted)."""
+    from test_service_fakebench import FakeBench
+    from test_service_support import controller, running_service
+
+    reason = "timeout: unit 3 @0: no reply within 5 ms"
+
+    def factory(cfg):
+        b = FakeBench(cfg.data_dir)
+        b.state, b.fault = "faulted", reason
+        return b
+
+    with running_service(tmp_path, factory) as (base, _app):
+        c = controller(base)
+        eid = c.post("/api/experiments", json={"name": "short", "controller": "coercive",
+                                               "duration_s": 0.4}).json()["id"]
+        for r in (c.post(f"/api/experiments/{eid}/run"), c.post("/api/queue/start")):
+            assert r.status_code == 409, r.text
+            assert reason in r.json()["detail"], r.text
