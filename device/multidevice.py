@@ -17,11 +17,12 @@ sensor, each its own Modbus device, none of them speaking brakebench's register 
   status and faults either from the ``status``/``faults`` words or composed from per-brake
   status words (any brake's fault bit: ``StatusBits.FAULT`` and ``FaultBits.AMPLIFIER``).
 * Substitutes for brakebench-only registers a rig lacks (``layout.substitutes``): host time for
-  ``plant_time_us``, a read-success counter for ``sample_counter``, no heartbeat
-  (per-device timeouts and the devices' own watchdogs), no echo check; ``heartbeat_echo`` is
-  checked where the rig has it. Without measured currents the frame carries the commanded
-  ones (``commanded_current`` in :meth:`info`), so the loop's current watch has nothing to
-  compare.
+  ``plant_time_us`` (``cycle_period_s`` given, a lockstep plant's: the good exchanges times
+  that period, ``cycle_time`` in :meth:`info`), a read-success counter for ``sample_counter``,
+  no heartbeat (per-device timeouts and the devices' own watchdogs), no echo check;
+  ``heartbeat_echo`` is checked where the rig has it. Without measured currents the frame
+  carries the commanded ones (``commanded_current`` in :meth:`info`), so the loop's current
+  watch has nothing to compare.
 * **Safety on any rig**: a Modbus exception, a timeout, a lost connection or a bad value
   (non-finite, a wrong heartbeat echo) from ANY device makes the same call write zero current
   and enable off to every amplifier whose connection still works, before anything is closed,
@@ -126,13 +127,16 @@ class MultiDevice:
     """The :class:`Device` of a profile with ``devices``: see the module's docstring."""
 
     def __init__(self, layout, profile: DeviceProfile, timeout_s: float | None = None,
-                 concurrency: str = "threads"):
+                 concurrency: str = "threads", cycle_period_s: float | None = None):
         if concurrency not in CONCURRENCY:
             raise ValueError(f"concurrency: must be one of {list(CONCURRENCY)}, "
                              f"got {concurrency!r}")
         #: ``threads``: every connection at once (the default); ``serial``: one after another
         #: in the calling thread (bench/bench_profile_rig.py measures both)
         self.concurrency = concurrency
+        #: a lockstep plant without plant_time_us: t_s counts its periods (one per good
+        #: exchange), not host time, so a lockstep log does not depend on the host's speed
+        self.cycle_period_s = cycle_period_s
         self.layout = layout
         self.profile = profile
         self.regmap = layout.regmap
@@ -198,6 +202,8 @@ class MultiDevice:
                                  "n": int(a.size)}})
         wds = [d.watchdog_timeout_ms for d in self._specs.values() if d.watchdog_timeout_ms]
         subs = list(self.layout.substitutes)
+        if self.cycle_period_s is not None and "host_time" in subs:
+            subs[subs.index("host_time")] = "cycle_time"
         if not self._measured:
             subs.append("commanded_current")
         return {"kind": "modbus-multi", "profile": self.profile.name,
@@ -595,6 +601,8 @@ class MultiDevice:
                 self._time_us += (tr - self._time_raw) & 0xFFFFFFFF
             self._time_raw = tr
             t_s = self._time_us * 1e-6
+        elif self.cycle_period_s is not None:
+            t_s = self._reads_ok * self.cycle_period_s
         else:
             t_s = time.monotonic() - self._t0
         return SensorFrame(theta, force, status, faults, counter, t_s, echo, current)

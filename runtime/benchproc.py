@@ -30,7 +30,7 @@ import sys
 import threading
 import time
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from multiprocessing import AuthenticationError
 from multiprocessing.connection import Connection, answer_challenge, deliver_challenge
 from pathlib import Path
@@ -51,6 +51,7 @@ from brakebench.control.experiment import (
 from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
 from brakebench.device.jitcache import compile_notice
+from brakebench.device.layout import RigLayout
 from brakebench.device.profile import load_profile, wall_stiffness_limit
 
 from .client import _layout_of, check_profile_rig
@@ -367,27 +368,8 @@ class Bench:
         # lockstep replies wait on the CPU, not on a deadline: a generous timeout
         timeout = max(self.profile.timeout_s, 2.0) if lockstep else self.profile.timeout_s
         if self.rig == "emulator":
-            from .emulatorproc import EmulatorProcess
-
-            old = self.emulator
-            opts, self.plant_numerics = self._plant_numerics(scene_doc)
-            if self.mode == "realtime":
-                opts.setdefault("priority", self.cfg.get("emulator_priority", "normal"))
-                if self.rt_cpu is not None:
-                    opts.setdefault("cpu", self.rt_cpu)
             key = secrets.token_hex(8)  # this emulator commands only for this bench's device
-            self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
-                                                  self.rate_hz, self.data_dir, opts, key,
-                                                  on_note=_emulator_note)
-            said = _BANNER_ENGINE.search(self.emulator.banner)
-            if said and said.group(1) != self.plant_numerics.get("plant_engine"):
-                # what the emulator runs (``auto`` resolved there), not what was asked
-                self.plant_numerics["plant_engine_requested"] = self.plant_numerics.get(
-                    "plant_engine")
-                self.plant_numerics["plant_engine"] = said.group(1)
-            self.emulator_priority = {"policy": opts.get("priority", "normal"),
-                                      "said": self.emulator.banner}
-            self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
+            self._start_emulator(scene_doc, key)
             dev = ModbusDevice("127.0.0.1", self.emulator.port, self.profile, timeout,
                                master_key=key)
             self.peer = PeerWatch(self.emulator.pid)
@@ -397,6 +379,32 @@ class Bench:
         return _delay_first_connect(_warm_codec(ModbusDevice.from_url(self.rig, self.profile,
                                                                       timeout)))
 
+    def _start_emulator(self, scene_doc: dict | None, key: str | None,
+                        extra: dict | None = None) -> None:
+        """Start the emulator process for ``scene_doc`` (``extra``: more of its options); the
+        one it replaces is retired, stopped once the loop has let go of it (see _swap_rig)."""
+        from .emulatorproc import EmulatorProcess
+
+        old = self.emulator
+        opts, self.plant_numerics = self._plant_numerics(scene_doc)
+        opts.update(extra or {})
+        if self.mode == "realtime":
+            opts.setdefault("priority", self.cfg.get("emulator_priority", "normal"))
+            if self.rt_cpu is not None:
+                opts.setdefault("cpu", self.rt_cpu)
+        self.emulator = EmulatorProcess.start(self.design_spec, scene_doc, self.mode,
+                                              self.rate_hz, self.data_dir, opts, key,
+                                              on_note=_emulator_note)
+        said = _BANNER_ENGINE.search(self.emulator.banner)
+        if said and said.group(1) != self.plant_numerics.get("plant_engine"):
+            # what the emulator runs (``auto`` resolved there), not what was asked
+            self.plant_numerics["plant_engine_requested"] = self.plant_numerics.get(
+                "plant_engine")
+            self.plant_numerics["plant_engine"] = said.group(1)
+        self.emulator_priority = {"policy": opts.get("priority", "normal"),
+                                  "said": self.emulator.banner}
+        self._retired = old  # stopped once the loop has let go of it (see _swap_rig)
+
     def _make_profile_device(self, layout, scene_doc: dict | None):
         """A profile with ``devices``: its devices over Modbus, one connection each, talked to
         at once (:class:`brakebench.device.multidevice.MultiDevice`)."""
@@ -404,7 +412,33 @@ class Bench:
         from brakebench.device.multidevice import MultiDevice
 
         self._scene_doc = scene_doc
-        return _delay_first_connect(MultiDevice(layout, self.profile))
+        timeout = period = None  # each device's own timeout; host time
+        if self.rig == "emulator":  # the emulator serves the profile's devices on free ports
+            self._start_emulator(scene_doc, None, {"profile": self._profile_file(),
+                                                   "free_ports": True})
+            bound = self.emulator.devices
+            missing = [d.name for d in layout.devices if d.name not in bound]
+            if missing:
+                raise OSError(f"emulator: did not say where device {missing[0]} listens")
+            layout = RigLayout(layout.name, tuple(
+                replace(d, host=bound[d.name][0], port=bound[d.name][1])
+                for d in layout.devices), layout.regmap, layout.substitutes)
+            self.peer = PeerWatch(self.emulator.pid)
+            if self.mode == "lockstep":  # replies wait on the CPU, not on a deadline
+                timeout = max(self.profile.timeout_s, 2.0)
+                period = lockstep_period_us(self.rate_hz) * 1e-6
+        return _delay_first_connect(MultiDevice(layout, self.profile, timeout,
+                                                cycle_period_s=period))
+
+    def _profile_file(self) -> str:
+        """The profile as a file the emulator can read (a path as given, or a dict written)."""
+        spec = self.cfg.get("profile")
+        if isinstance(spec, dict):
+            p = self.data_dir / "emulator" / "profile.json"
+            p.parent.mkdir(parents=True, exist_ok=True)
+            p.write_text(json.dumps(spec))
+            return str(p)
+        return str(Path(spec).resolve())
 
     def _plant_numerics(self, scene_doc: dict | None) -> tuple[dict, dict]:
         return plant_numerics(self.cfg.get("emulator_options"), scene_doc, self.mode,

@@ -57,17 +57,15 @@ def _layout_of(profile):
 
 
 def check_profile_rig(rig: str, has_devices: bool, profile_name: str) -> None:
-    """A profile with ``devices`` runs with ``--rig profile`` (the devices' own addresses);
-    ``--rig profile`` needs such a profile. Anything else is refused in one line."""
+    """A profile with ``devices`` runs with ``--rig profile`` (the devices' own addresses) or
+    ``--rig emulator`` (the emulator serves those devices on free ports); ``--rig profile``
+    needs such a profile. Anything else is refused in one line."""
     if rig == "profile" and not has_devices:
         raise ValueError(f"rig: profile needs a profile with devices; {profile_name!r} has "
                          "none (use --rig emulator or modbus://HOST:PORT)")
-    if has_devices and rig == "emulator":
-        raise ValueError(f"rig: emulator cannot serve profile {profile_name!r} with devices "
-                         "yet; use --rig profile (the devices' own addresses)")
     if has_devices and rig not in ("profile", "emulator"):
         raise ValueError(f"rig: profile {profile_name!r} names its devices' addresses: use "
-                         f"--rig profile, not {rig!r}")
+                         f"--rig profile (or emulator), not {rig!r}")
 
 
 class BenchClient:
