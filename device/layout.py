@@ -1,6 +1,12 @@
 """A rig described device by device: the devices of a profile, their signals, and the cycle's
 transfers (the plan) each device gets.
 
+API note (against the shared spec): as named there, plus ``ProfileError`` defined here (and
+re-exported by :mod:`~brakebench.device.profile`, the same class), :func:`build_layout`,
+``RigLayout.plan(device)``, ``RigLayout.bits(name)``, ``RigLayout.single_transfer(name, write)``,
+``DevicePlan.requests``, ``Transfer.is_write``; an FC23 request is the pair of transfers
+described below. ``DeviceSpec`` fields have defaults (host 127.0.0.1, unit 1, ...).
+
 The model the multi-device client and the profile-serving emulator share. A profile with
 ``devices`` and ``signals`` (see ``docs/profile.md``) becomes a :class:`RigLayout`:
 

@@ -19,6 +19,11 @@ A profile is a JSON file (every field optional; defaults fit the emulator)::
       "wall_stiffness_max_n_per_m": 1e8     # the stiffest wall or shape the bench accepts
     }
 
+A rig that does not speak brakebench's map is described by ``devices`` and ``signals`` instead
+of ``register_map``/``unit_ids`` (docs/profile.md, "Devices and signals"):
+:meth:`DeviceProfile.layout` is then its :class:`~brakebench.device.layout.RigLayout`, validated
+when the profile is loaded.
+
 ``io_wait``: ``"block"`` waits for each reply in ``select(2)`` (the thread sleeps); ``"poll"``
 polls the non-blocking socket until the reply (the thread spins and its core stays busy for
 the round trip; after ``brakebench.device.modbus.POLL_SPIN_S`` = 1 ms it waits in ``select(2)`` for
