@@ -467,14 +467,23 @@ class Bench:
             self._swap_rig_locked(scene_doc)
 
     def _swap_rig_locked(self, scene_doc: dict | None) -> None:
-        dev = self._make_device(scene_doc)
+        # a planned restart: the link events it causes (the old emulator starved while the new
+        # one starts, refused reconnects) are information in the fault log, not warnings
+        log = self.loop.fault_log
+        log.planned = "emulator restart for the experiment's scene"
         try:
-            self.loop.request("swap_device", dev, timeout_s=10.0)
+            dev = self._make_device(scene_doc)
+            try:
+                self.loop.request("swap_device", dev, timeout_s=10.0)
+            finally:
+                old, self._retired = self._retired, None
+                if old is not None:
+                    old.stop()
+            log.append((time.time(), self.loop.state.value, "emulator restarted for the "
+                        "experiment's scene (planned)"), "info")
+            self._wait_ready("the new emulator")
         finally:
-            old, self._retired = self._retired, None
-            if old is not None:
-                old.stop()
-        self._wait_ready("the new emulator")
+            log.planned = None
 
     # -- supervision of the emulator process
     def _note(self, text: str) -> None:
@@ -566,6 +575,8 @@ class Bench:
         if self.emulator is not None:
             st["rig"]["emulator_pid"] = self.emulator.pid
             st["rig"]["emulator_alive"] = self.emulator.proc.poll() is None
+        #: why the bench interrupts the link on purpose now (e.g. an emulator restart), or None
+        st["rig"]["planned_interruption"] = self.loop.fault_log.planned
         st["supervisor"] = {**self.supervisor, "events": list(self.supervisor["events"])}
         st["cost"], throttle = self._cost()
         st["realtime"].update(throttle)

@@ -276,38 +276,54 @@ function showStatus(s) {
   updateButtons();
 }
 
-// The fault panel: the latched fault in full, why a reset would fail now, and the bench's
-// timestamped fault list with each fault's causes (the link events in the seconds before it).
+// The alarm list, as a lab HMI keeps one: the bench gives every entry a severity (fault: a
+// latched fault; warning: went wrong without latching; info: e.g. the link events of a planned
+// emulator restart) and keeps its faults apart, so events never push a fault out. Faults come
+// first, newest first, each with the events of the seconds before it (its likely causes); then
+// the other events, newest first. The count says what the list shows. The panel is always there,
+// of fixed height: nothing moves when an entry arrives.
 function showFaults(s) {
-  const list = Array.isArray(s.faults) ? s.faults : [];
+  const list = (Array.isArray(s.faults) ? s.faults : []).map(([t, state, reason, sev]) =>
+    ({ t, state, reason, sev: ["fault", "warning", "info"].includes(sev) ? sev : "warning" }));
   const panel = $("fault-panel");
-  panel.hidden = !(s.state === "faulted" || list.length);
+  panel.classList.toggle("has-fault", s.state === "faulted");
   $("fault-now").textContent = s.state === "faulted" ? `latched: ${s.fault || "unknown"}` : "no fault latched";
   $("fault-blocker").textContent = s.state === "faulted" && s.reset_blocker ? `Reset fault would fail now: ${s.reset_blocker}` : "";
-  $("fault-count").textContent = list.length ? `(${list.length})` : "";
   const key = JSON.stringify(list);
   if (key === showFaults.key) return;
   showFaults.key = key;
-  const ol = $("fault-list");
-  ol.textContent = "";
-  const isCause = (r) => /^(link lost while idle|reconnect)/.test(String(r));
-  let causes = [];
-  for (const [t, state, reason] of list) {
-    if (isCause(reason)) { causes.push([t, reason]); continue; }
+  const faults = $("fault-list"), events = $("event-list");
+  faults.textContent = ""; events.textContent = "";
+  const badge = (sev) => `<span class="sev sev-${sev}">${sev}</span>`;
+  const item = (e, cls) => {
     const li = document.createElement("li");
-    li.innerHTML = `<b>${utc(t)} UTC</b> ${escapeHtml(reason)} <span class="small">(while ${escapeHtml(state)})</span>`;
-    const near = causes.filter(([tc]) => t - tc <= 10);
+    li.className = "sev-" + e.sev + (cls ? " " + cls : "");
+    li.innerHTML = `${badge(e.sev)}<b>${utc(e.t)} UTC</b> ${escapeHtml(e.reason)} <span class="small">(while ${escapeHtml(e.state)})</span>`;
+    return li;
+  };
+  let pending = [], nFaults = 0, nEvents = 0;
+  for (const e of list) {  // oldest first
+    if (e.sev !== "fault") { pending.push(e); continue; }
+    const li = item(e);
+    const near = pending.filter((c) => e.t - c.t <= 10);
+    const rest = pending.filter((c) => e.t - c.t > 10);
     if (near.length) {
       const ul = document.createElement("ul");
-      for (const [tc, r] of near) { const c = document.createElement("li"); c.className = "small"; c.textContent = `after ${utc(tc)}: ${r}`; ul.appendChild(c); }
+      for (const c of near) {
+        const ci = document.createElement("li"); ci.className = "small cause sev-" + c.sev;
+        ci.innerHTML = `${badge(c.sev)}after ${utc(c.t)}: ${escapeHtml(c.reason)}`; ul.appendChild(ci);
+      }
       li.appendChild(ul);
     }
-    causes = [];
-    ol.prepend(li);
+    for (const c of rest) events.prepend(item(c));
+    nEvents += pending.length; nFaults += 1;
+    pending = [];
+    faults.prepend(li);
   }
-  for (const [tc, r] of causes) {  // link events with no fault after them (yet)
-    const li = document.createElement("li"); li.className = "small"; li.textContent = `${utc(tc)} UTC ${r}`; ol.prepend(li);
-  }
+  for (const c of pending) events.prepend(item(c));  // events with no fault after them (yet)
+  nEvents += pending.length;
+  const n = (k, w) => `${k} ${w}${k === 1 ? "" : "s"}`;
+  $("fault-count").textContent = `(${n(nFaults, "fault")} · ${n(nEvents, "event")})`;
 }
 
 for (const [id, path, done] of [["btn-arm", "arm", "armed"], ["btn-disarm", "disarm", "disarmed"],
