@@ -497,3 +497,43 @@ def test_profile_check_refuses_in_one_line(tmp_path):
         assert r.stdout == ""
         assert r.stderr.startswith(f"brakebench: error: {line}"), (what, r.stderr)
         assert r.stderr.count("\n") == 1, (what, r.stderr)
+
+
+JSON_VALUES = st.recursive(
+    st.none() | st.booleans() | st.integers(-70000, 70000) | st.floats() | st.text(max_size=12),
+    lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=8), c, max_size=3),
+    max_leaves=6)
+
+
+@given(st.sampled_from(["devices", "signals"]), st.integers(0, 21),
+       st.sampled_from(["name", "device", "table", "address", "type", "word_order",
+                        "byte_order", "scale", "offset", "bits", "port", "unit", "functions",
+                        "watchdog", "timeout_s", "host"]),
+       JSON_VALUES)
+def test_any_bad_value_is_a_profile_error(kind, i, key, value):
+    """Whatever value any field of the vendor profile gets, loading it either works or raises
+    one ProfileError line: never another exception."""
+    doc = vendor_doc()
+    items = doc[kind]
+    items[i % len(items)][key] = value
+    try:
+        p = load_profile(doc)
+    except ProfileError as exc:
+        assert "\n" not in str(exc) and str(exc).split(":", 1)[0]
+    else:
+        assert p.layout() is not None
+
+
+def test_transfer_coding_refuses_missing_values_and_short_reads():
+    lay = load_profile(vendor_doc()).layout()
+    w = lay.plan("amp1").writes[0]
+    with pytest.raises(RegisterMapError, match="no value for brake1_current_cmd_a"):
+        lay.encode_transfer(w, {})
+    r = lay.plan("encoders").reads[0]
+    with pytest.raises(RegisterMapError, match=r"encoders @4096: need 8 words, got 7"):
+        lay.decode_transfer(r, [0] * 7)
+    assert lay.decode_transfer(r, [0xFFFF, 0xFFFF, 0, 5, 1, 0, 0x8000, 0]) == {
+        "encoder1_counts": -1, "encoder2_counts": 5, "encoder3_counts": 65536,
+        "encoder4_counts": -(2**31)}
+    # the amplifiers' floats are low word first: 1.5 A is 0x3FC00000 -> [0x0000, 0x3FC0]
+    assert lay.encode_transfer(w, {"brake1_current_cmd_a": 1.5}) == [0, 0x3FC0]
