@@ -46,6 +46,7 @@ async function api(method, path, body) {
   if (bb.lease) headers["X-Bench-Lease"] = bb.lease;
   if (body !== undefined) headers["Content-Type"] = "application/json";
   const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  heard();  // any answer, a refusal included: the service is there
   let data = null;
   if (r.status !== 204) { try { data = await r.json(); } catch (e) { data = null; } }
   if (!r.ok) {
@@ -108,11 +109,13 @@ function updateButtons() {
   const st = (bb.status && bb.status.state) || "idle";
   const mine = bb.mine === true;
   const running = st === "running" || st === "stopping";
+  const off = bb.online === false ? "the service does not answer" : null;
   const why = (id, reason) => {
     const b = $(id);
-    b.disabled = busy.has(b) || reason != null;
-    b.title = reason || b.dataset.title || "";
+    b.disabled = busy.has(b) || (off || reason) != null;
+    b.title = off || reason || b.dataset.title || "";
   };
+  why("btn-control", null);
   const ctl = mine ? null : "take control first";
   why("btn-arm", ctl || (st !== "idle" ? `the bench is ${st}` : null));
   why("btn-disarm", ctl || (st !== "armed" ? `the bench is ${st}, not armed` : null));
@@ -127,8 +130,9 @@ function updateButtons() {
   why("btn-run-now", ctl || (running ? "an experiment is running" : (st === "faulted"
     ? "the bench is faulted: reset the fault first" : null)));
   for (const b of document.querySelectorAll("#queue button.run-now")) b.disabled = !mine || running || st === "faulted";
-  for (const b of document.querySelectorAll("#queue button, #walls button, #shapes button")) if (!mine) b.disabled = true;
-  for (const i of document.querySelectorAll("#walls input")) i.disabled = !mine;
+  for (const b of document.querySelectorAll("#queue button, #walls button, #shapes button")) if (!mine || off) b.disabled = true;
+  for (const i of document.querySelectorAll("#walls input")) i.disabled = !mine || !!off;
+  for (const b of document.querySelectorAll("#btn-validate, #btn-replay")) { b.disabled = busy.has(b) || !!off; b.title = off || ""; }
 }
 
 // Polling with one request in flight per poller and back-off while the service fails to
@@ -136,16 +140,33 @@ function updateButtons() {
 function poll(fn, everyMs) {
   let delay = everyMs;
   const tick = async () => {
-    try { await fn(); delay = everyMs; setOnline(true); }
+    try { await fn(); delay = everyMs; }
     catch (e) { delay = Math.min(30_000, delay * 2); if (e.status == null) setOnline(false); }
     setTimeout(tick, delay);
   };
   setTimeout(tick, everyMs);
 }
+// Offline: nothing heard from the service (an answer to any request, a telemetry message) for
+// OFFLINE_AFTER_MS, or a request that could not reach it. The status bar's values are then
+// greyed (they are the last known, not the bench's now), the state says "offline", and every
+// control that needs the service is disabled; the E-STOP stays pressable (it tries anyway).
+const OFFLINE_AFTER_MS = 3000;
+bb.online = true; bb.heardAt = performance.now();
+function heard() { bb.heardAt = performance.now(); if (!bb.online) setOnline(true); }
 function setOnline(ok) {
+  const was = bb.online;
   bb.online = ok;
   $("st-offline").textContent = ok ? "" : "service not answering; retrying";
+  document.body.classList.toggle("offline", !ok);
+  const st = $("st-state");
+  if (!ok) { st.textContent = "offline"; st.className = "state offline"; st.title = `last known: ${(bb.status && bb.status.state) || "–"}`; }
+  else if (!was && bb.status) { st.textContent = bb.status.state; st.className = "state " + bb.status.state; st.title = ""; }
+  if (ok !== was) {
+    updateButtons();
+    if (ok && !bb.ws && token() && !bb.tokenBad) connectTelemetry();  // back: no waiting out the back-off
+  }
 }
+setInterval(() => { if (bb.online && performance.now() - bb.heardAt > OFFLINE_AFTER_MS) setOnline(false); }, 500);
 
 // ------------------------------------------------------------------------------ control
 // Answers can arrive out of order (a poll sent before Take control, answered after it): only
@@ -354,6 +375,7 @@ function connectTelemetry() {
   let opened = false;
   ws.onopen = () => { opened = true; wsRetryMs = 1500; bb.tokenBad = false; $("token").classList.remove("bad"); };
   ws.onmessage = (ev) => {
+    heard();
     if (renewDue()) renewLease();
     const m = JSON.parse(ev.data);
     if (bb.msgSeq != null && m.msg_seq > bb.msgSeq + 1) bb.gaps += 1;
