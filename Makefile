@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: run test install lint bench clean
+.PHONY: run test test-fast install lint bench clean
 
 $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -23,6 +23,10 @@ run: $(STAMP)
 
 test: $(STAMP)
 	$(VENV)/bin/pytest
+
+# the unit tests alone (tests/conftest.py UNIT_MODULES): for your own edit-test loop
+test-fast: $(STAMP)
+	$(VENV)/bin/pytest -m "unit and not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
