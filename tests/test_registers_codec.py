@@ -283,6 +283,11 @@ def test_device_command_words_is_the_generic_clamp_and_pack(enable, reset, hb, c
     dev = ModbusDevice("127.0.0.1", 1, load_profile({"current_max_a": [1, 2, 0.5, 65]}))
     cmd = BrakeCommand(tuple(cur), hb, enable, reset)
     limit = dev.profile.current_max_a
+    bad = [i for i, c in enumerate(cur) if not math.isfinite(c)]
+    if bad:  # NaN and ±inf are refused naming the first such brake, never clamped
+        assert _outcome(lambda: dev._command_words(cmd)) == (
+            "error", f"brake{bad[0] + 1}_current_cmd_a: need a finite number, got {cur[bad[0]]!r}")
+        return
     clamped = tuple(min(max(float(c), 0.0), limit[i]) for i, c in enumerate(cur))
     assert _outcome(lambda: dev._command_words(cmd)) == _outcome(
         lambda: R.pack_command_generic(R.Command(enable, hb, clamped, reset), dev.regmap))
