@@ -38,7 +38,9 @@ or command words, heartbeat) has been written since the last advance (a signal w
 second time before that advances the plant first, with the commands written so far). Each read
 transfer (device, table, address, count) returns the sample after the advance that follows the
 sample it last returned: a read that comes before the cycle's writes are complete is held
-until they are (at most ``lockstep_hold_s``, then it gets the present sample). The readings
+until they are (at most ``lockstep_hold_s``; by default :data:`LOCKSTEP_HOLD_S`, and half the
+device's ``timeout_s`` before the plant's first step, so a read-only client is not held up; a
+read that times out gets the present sample and still counts as its cycle's read). The readings
 are then the same whatever the order in which the devices' requests arrive: a client writing
 every command signal once per cycle gets, per cycle, the state after that cycle's commands,
 as the native FC23 (write, step, read) gives. Realtime runs on the wall clock as the native
@@ -98,6 +100,9 @@ _WRAPPING = frozenset({"late_steps", "sample_counter", "plant_time_us", "heartbe
 _ENABLE, _RESET = int(CommandBits.ENABLE), int(CommandBits.FAULT_RESET)
 _READ_TABLE = {1: Table.COIL, 2: Table.DISCRETE, 3: Table.HOLDING, 4: Table.INPUT}
 _READ_MAX = {1: 2000, 2: 2000, 3: 125, 4: 125}
+#: lockstep: how long a read waits at most for the cycle's commands (the bench's lockstep
+#: replies wait up to 2 s: runtime/benchproc.py)
+LOCKSTEP_HOLD_S = 1.0
 #: the line the emulator prints per device before its "listening on" line (parse_device_line)
 DEVICE_LINE = re.compile(
     r"^brakebench emulator: device (?P<name>\S+) unit (?P<unit>\d+) listening on "
@@ -206,6 +211,7 @@ class _Device:
                             or f"brake{i}_current_cmd_a" in names
                             or f"brake{i}_control" in names)
         self.has_heartbeat = "heartbeat" in names
+        #: lockstep, before the plant's first step: how long a read waits for commands
         self.hold_s = max(1e-3, min(0.5, spec.timeout_s / 2))
 
 
@@ -423,7 +429,9 @@ class ProfileRig:
         h.done = True
         if h.timer is not None:
             h.timer.cancel()
-        self._served[h.key] = self.cycle
+        # timed out, it still counts as the read of its cycle: the next read of the key waits
+        # for the advance after the one it waited for (late commands do not shift the samples)
+        self._served[h.key] = max(self.cycle, h.n)
         resp = h.finish()  # the reading now; delivered after the request that released it
         asyncio.get_running_loop().call_soon(h.deliver, resp)
 
@@ -541,7 +549,9 @@ class ProfileRig:
     def hold(self, h: _Hold, dev: _Device, deliver: Callable[[bytes], None]) -> None:
         """Keep ``h`` until the cycle's commands are complete (or its time is up)."""
         h.deliver = deliver
-        wait = self.hold_override_s if self.hold_override_s is not None else dev.hold_s
+        wait = self.hold_override_s
+        if wait is None:  # before the plant's first step: maybe a read-only client
+            wait = LOCKSTEP_HOLD_S if self.cycle else dev.hold_s
         loop = asyncio.get_running_loop()
         h.timer = loop.call_later(timer_delay_s(loop, wait), self._expire, h)
         self._holds.append(h)

@@ -545,7 +545,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "per device says which)")
     p.add_argument("--lockstep-hold-ms", type=float, default=None,
                    help="with --profile in lockstep: how long a read waits for the cycle's "
-                        "commands (default: half the device's timeout_s)")
+                        "commands (default 1000; before the plant's first step half the "
+                        "device's timeout_s)")
 
 
 def reserve_descriptors(n: int) -> int:

@@ -11,6 +11,7 @@ model's codec), over loopback.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import queue
@@ -290,3 +291,73 @@ def test_the_emulator_process_prints_one_line_per_device_with_its_port(tmp_path)
     assert parse_device_line("brakebench emulator: device amp1 unit 3 listening on "
                              "127.0.0.1:5022") == ("amp1", 3, "127.0.0.1", 5022)
     assert parse_device_line("brakebench emulator: listening on 127.0.0.1:5022 (x)") is None
+
+
+def _pointed(layout, addresses):
+    """``layout`` with each device at the address the emulator bound for it."""
+    from brakebench.device.layout import RigLayout
+
+    devs = tuple(dataclasses.replace(d, host=addresses[d.name][0], port=addresses[d.name][1])
+                 for d in layout.devices)
+    return RigLayout(layout.name, devs, layout.regmap, layout.substitutes)
+
+
+def _commands(n: int):
+    from brakebench.device.protocol import BrakeCommand
+
+    for k in range(n):
+        cur = 0.25 * ((k // 20) % 3)  # exact in uint16 mA and in float32
+        yield BrakeCommand((cur, cur, 0.0 if k % 5 else cur, cur), k + 1)
+
+
+def _multidevice_run(path: Path, n: int = 400) -> list:
+    """The project's multi-device client (all devices at once) against the emulator serving
+    ``path``, lockstep, under the wall-following hand."""
+    from brakebench.device.multidevice import MultiDevice
+
+    prof = load_profile(path)
+    with run_profile_in_thread(prof, mode="lockstep", design="after",
+                               script=json.loads(EXAMPLE.read_text())) as emu:
+        dev = MultiDevice(_pointed(prof.layout(), emu.addresses), prof, timeout_s=5.0)
+        dev.connect()
+        try:
+            return [dev.exchange(cmd) for cmd in _commands(n)]
+        finally:
+            dev.close()
+
+
+def _native_run(n: int = 400) -> list:
+    """The native map served natively (FC23 lane) to the native client, the same commands."""
+    from brakebench.device.modbus import ModbusDevice
+    from brakebench.emulator.server import run_emulator_in_thread
+
+    prof = load_profile(None)
+    with run_emulator_in_thread(design="after", mode="lockstep",
+                                script=json.loads(EXAMPLE.read_text())) as emu:
+        dev = ModbusDevice("127.0.0.1", emu.port, prof, timeout_s=5.0)
+        dev.connect()
+        try:
+            return [dev.exchange(cmd) for cmd in _commands(n)]
+        finally:
+            dev.close()
+
+
+def test_the_multidevice_client_drives_both_example_profiles_as_the_native_map_does():
+    """Lockstep over the six-device vendor rig (concurrent connections) is deterministic, and
+    the same plant under the same commands reads the same brake angles as the native map
+    (served natively, and as the native profile through the profile path); the force differs
+    only by the vendor sensor's 0.01 N quantum."""
+    vendor = _multidevice_run(VENDOR)
+    again = _multidevice_run(VENDOR)
+    native_profile = _multidevice_run(ROOT / "examples" / "profiles" / "native.json")
+    native = _native_run()
+    assert [f.theta_b_rad for f in vendor] == [f.theta_b_rad for f in again]
+    assert [f.force_n for f in vendor] == [f.force_n for f in again]
+    assert len({f.theta_b_rad for f in vendor}) > 50  # the handle moved
+    theta = [f.theta_b_rad for f in native]
+    assert [f.theta_b_rad for f in native_profile] == theta
+    assert [f.theta_b_rad for f in vendor] == theta
+    for v, m in zip(vendor, native, strict=True):
+        assert all(abs(a - b) <= 0.005 + 1e-9 for a, b in zip(v.force_n, m.force_n, strict=True))
+    assert [f.current_a for f in vendor] == [f.current_a for f in native]
+    assert all(f.faults == 0 for f in (*vendor, *native_profile))
