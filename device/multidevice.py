@@ -33,6 +33,9 @@ from __future__ import annotations
 
 import math
 import queue
+import select
+import socket
+import struct
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -60,8 +63,45 @@ BRAKES = (1, 2, 3, 4)
 RT_WINDOW = 4096
 #: connect and configuration writes: at least this patient
 SETUP_TIMEOUT_S = 1.0
-CONCURRENCY = ("threads", "serial")
+#: how the connections of one cycle are served (bench/bench_profile_rig.py measures them):
+#: ``select`` - every connection's requests in flight at once from the calling thread, raw
+#: Modbus TCP frames on non-blocking sockets multiplexed in ``select(2)`` (the default);
+#: ``threads`` - a pymodbus client per connection, each in its own worker thread;
+#: ``serial`` - the pymodbus clients one after another (not concurrent: for comparison)
+CONCURRENCY = ("select", "threads", "serial")
 _BIT_WIDTH = {DType.INT16: 16, DType.UINT16: 16, DType.INT32: 32, DType.UINT32: 32}
+_INCOMPLETE = object()
+#: a reply's MBAP header and function code: transaction, protocol, length, unit, function
+_MBAP = struct.Struct(">HHHBB")
+
+
+def _request_frame(tid: int, unit: int, t, words, read) -> bytes:
+    """The Modbus TCP frame of one request (``t`` a transfer; FC23: ``t`` the write, ``read``
+    the read)."""
+    fc = t.function
+    if fc in (1, 2, 3, 4):
+        pdu = struct.pack(">BHH", fc, t.address, t.count)
+    elif fc == 16:
+        n = len(words)
+        pdu = struct.pack(f">BHHB{n}H", 16, t.address, n, 2 * n, *words)
+    elif fc == 6:
+        pdu = struct.pack(">BHH", 6, t.address, words[0])
+    elif fc == 23:
+        n = len(words)
+        pdu = struct.pack(f">BHHHHB{n}H", 23, read.address, read.count, t.address, n, 2 * n,
+                          *words)
+    elif fc == 5:
+        pdu = struct.pack(">BHH", 5, t.address, 0xFF00 if words[0] else 0)
+    elif fc == 15:
+        n = len(words)
+        b = bytearray((n + 7) // 8)
+        for i, w in enumerate(words):
+            if w:
+                b[i >> 3] |= 1 << (i & 7)
+        pdu = struct.pack(">BHHB", 15, t.address, n, len(b)) + bytes(b)
+    else:
+        raise ValueError(f"function {fc}: not a request this client makes")
+    return struct.pack(">HHHB", tid, 0, len(pdu) + 1, unit) + pdu
 
 
 class _Failure(Exception):
@@ -73,7 +113,7 @@ class _Failure(Exception):
         self.connection_ok = connection_ok
 
 
-@dataclass
+@dataclass(eq=False)
 class _Conn:
     """One TCP connection (one host:port) and the plans of the devices behind it."""
 
@@ -81,9 +121,12 @@ class _Conn:
     port: int
     timeout_s: float
     plans: list = field(default_factory=list)
-    client: ModbusTcpClient | None = None
+    client: ModbusTcpClient | None = None  #: threads, serial
+    sock: socket.socket | None = None  #: select
     worker: _Worker | None = None
     ok: bool = False
+    tid: int = 0
+    buf: bytearray = field(default_factory=bytearray)
 
     @property
     def where(self) -> str:
@@ -127,12 +170,11 @@ class MultiDevice:
     """The :class:`Device` of a profile with ``devices``: see the module's docstring."""
 
     def __init__(self, layout, profile: DeviceProfile, timeout_s: float | None = None,
-                 concurrency: str = "threads", cycle_period_s: float | None = None):
+                 concurrency: str = "select", cycle_period_s: float | None = None):
         if concurrency not in CONCURRENCY:
             raise ValueError(f"concurrency: must be one of {list(CONCURRENCY)}, "
                              f"got {concurrency!r}")
-        #: ``threads``: every connection at once (the default); ``serial``: one after another
-        #: in the calling thread (bench/bench_profile_rig.py measures both)
+        #: see :data:`CONCURRENCY`
         self.concurrency = concurrency
         #: a lockstep plant without plant_time_us: t_s counts its periods (one per good
         #: exchange), not host time, so a lockstep log does not depend on the host's speed
@@ -195,7 +237,7 @@ class MultiDevice:
                 "timeout_s": self._conn_of(d.name).timeout_s,
                 "functions": sorted(d.functions),
                 "watchdog_timeout_ms": d.watchdog_timeout_ms,
-                "transfers_per_cycle": len(plan.writes) + len(plan.reads),
+                "transfers_per_cycle": plan.requests,
                 "cycle_functions": sorted({t.function for t in (*plan.writes, *plan.reads)}),
                 "roundtrip_us": {"p50": float(np.percentile(a, 50)) if a.size else None,
                                  "p99": float(np.percentile(a, 99)) if a.size else None,
@@ -209,7 +251,7 @@ class MultiDevice:
         return {"kind": "modbus-multi", "profile": self.profile.name,
                 "layout": self.layout.name, "devices": devices,
                 "connections": [c.where for c in self._conns],
-                "transactions_per_cycle": sum(len(p.writes) + len(p.reads) for p in self._plans),
+                "transactions_per_cycle": sum(p.requests for p in self._plans),
                 "concurrency": self.concurrency, "substitutes": subs,
                 "timeout_s": max(c.timeout_s for c in self._conns),
                 # the loop's reset check: the shortest of the devices' own watchdogs
@@ -219,15 +261,20 @@ class MultiDevice:
 
     def connect(self, setup_timeout_s: float = SETUP_TIMEOUT_S) -> None:
         """Open every connection, write each device's watchdog where the profile names its
-        signal, and start the workers. A failure closes what was opened and raises."""
+        signal, and start the workers (``threads``). A failure closes what was opened and
+        raises."""
         self.close()
+        patient = max(setup_timeout_s, max(c.timeout_s for c in self._conns))
         try:
             for c in self._conns:
-                c.client = self._open(c, max(setup_timeout_s, c.timeout_s))
-                c.ok = True
-                for plan in c.plans:
-                    self._configure(c, plan.device)
-                c.client.comm_params.timeout_connect = c.timeout_s
+                self._open(c, max(setup_timeout_s, c.timeout_s))
+            gens = {c: self._gen_configure(c) for c in self._conns}
+            _, failures = self._serve(gens, timeout_s=patient)
+            if failures:
+                raise failures[0].error
+            for c in self._conns:
+                if c.client is not None:
+                    c.client.comm_params.timeout_connect = c.timeout_s
         except BaseException:
             self.close()
             raise
@@ -242,29 +289,24 @@ class MultiDevice:
             w, c.worker = c.worker, None
             if w is not None:
                 w.stop()
-            cl, c.client = c.client, None
-            c.ok = False
-            if cl is not None:
-                try:
-                    cl.close()
-                except Exception:  # noqa: BLE001 - closing a broken socket must not raise
-                    pass
+            self._drop(c)
+            c.client = c.sock = None
 
     def write(self, cmd: BrakeCommand) -> None:
         """Write ``cmd`` to every device (a release included), all connections at once; a
         failure on one does not stop the others. Raises the first failure."""
         values = self._command_values(cmd)
         self._last_hb = int(cmd.heartbeat) & 0xFFFF
-        self._run_cycle(lambda c: self._writes(c, values), release_on_failure=False)
+        self._run_cycle(lambda c: self._gen_writes(c, values), release_on_failure=False)
 
     def read(self) -> SensorFrame:
-        vals = self._run_cycle(self._reads, release_on_failure=True)
+        vals = self._run_cycle(self._gen_reads, release_on_failure=True)
         return self._frame(vals, None)
 
     def exchange(self, cmd: BrakeCommand) -> SensorFrame:
         values = self._command_values(cmd)
         self._last_hb = int(cmd.heartbeat) & 0xFFFF
-        vals = self._run_cycle(lambda c: self._writes_reads(c, values),
+        vals = self._run_cycle(lambda c: self._gen_exchange(c, values),
                                release_on_failure=True)
         return self._frame(vals, cmd)
 
@@ -274,125 +316,54 @@ class MultiDevice:
 
         Write-only roles on holding registers are read back with FC3 where the device has it;
         others (a coil on a device without FC1) are left out."""
-        out: dict[str, float] = {}
-        for c in self._conns:
-            for plan in c.plans:
-                d = plan.device
-                for s in self.layout.signals_of(d.name):
-                    t = self.layout.single_transfer(s.name)
-                    if t.function not in d.functions:
-                        continue
-                    try:
-                        words = self._transfer(c, d, t, None)
-                    except _Failure as f:
-                        raise f.error from None
-                    out.update(self.layout.decode_transfer(t, words))
-        return out
-
-    # ------------------------------------------------------------------ internals
-    def _conn_of(self, device: str) -> _Conn:
-        for c in self._conns:
-            if any(p.device.name == device for p in c.plans):
-                return c
-        raise KeyError(device)
-
-    def _open(self, c: _Conn, timeout_s: float) -> ModbusTcpClient:
-        cl = ModbusTcpClient(c.host, port=c.port, timeout=timeout_s, retries=0,
-                             reconnect_delay=0)
-        if not cl.connect():
-            cl.close()
-            names = ", ".join(p.device.name for p in c.plans)
-            raise DeviceDisconnected(f"{names} (modbus://{c.where}): connection refused")
-        return cl
-
-    def _configure(self, c: _Conn, d) -> None:
-        """The device's watchdog, where the profile has the host write it."""
-        if d.watchdog_signal is None or d.watchdog_timeout_ms is None:
-            return
-        t = self.layout.single_transfer(d.watchdog_signal, write=True)
-        try:
-            self._transfer(c, d, t, self.layout.encode_transfer(
-                t, {d.watchdog_signal: d.watchdog_timeout_ms}))
-        except _Failure as f:
-            raise type(f.error)(f"watchdog: {f.error}") from None
-
-    def _command_values(self, cmd: BrakeCommand) -> dict[str, float]:
-        m = self.profile.current_max_a
-        cur = cmd.current_a
-        v: dict[str, float] = {}
-        for i, name in enumerate(self._cur_cmd):
-            x = float(cur[i])
-            if not x == x:  # NaN: the loop refuses it before here; never written
-                x = 0.0
-            v[name] = min(max(x, 0.0), m[i])
-        for name in self._controls:
-            b = self._control_bits[name]
-            v[name] = ((b.get("enable", 0) if cmd.enable else 0)
-                       | (b.get("fault_reset", 0) if cmd.fault_reset else 0))
-        if self._heartbeat:
-            v["heartbeat"] = int(cmd.heartbeat) & 0xFFFF
-        return v
-
-    def _run_cycle(self, job_of: Callable[[_Conn], dict], release_on_failure: bool) -> dict:
-        """Run ``job_of(conn)`` on every connection at once; merge their results.
-
-        On a failure anywhere (and ``release_on_failure``): zero current and enable off to
-        every amplifier on a connection that still works, then raise the first failure."""
-        conns = self._conns
-        for c in conns:
-            if c.client is None:
-                raise DeviceDisconnected(f"modbus://{c.where}: not connected")
-        for c in conns:
-            if c.worker is not None:
-                c.worker.submit(lambda c=c: job_of(c))
-        results: list = [None] * len(conns)
-        failures: list[_Failure] = []
-        for i, c in enumerate(conns):
-            try:  # every worker's result is collected, whatever happened to the others
-                results[i] = job_of(c) if c.worker is None else c.worker.result()
-            except _Failure as f:
-                failures.append(f)
-            except Exception as exc:  # noqa: BLE001 - a surprise is a failure like the others
-                names = ", ".join(p.device.name for p in c.plans)
-                failures.append(_Failure(DeviceError(
-                    f"{names} (modbus://{c.where}): {type(exc).__name__}: {exc}"), c.ok))
+        out, failures = self._serve({c: self._gen_probe(c) for c in self._conns})
         if failures:
-            if release_on_failure:
-                self._release_all()
             raise failures[0].error
-        out: dict = {}
-        for r in results:
-            out.update(r)
+        merged: dict[str, float] = {}
+        for c in self._conns:
+            merged.update(out[c])
+        return merged
+
+    # ------------------------------------------------------------------ the jobs
+    # A job is a generator per connection: it yields one request at a time, (device, transfer,
+    # words, the FC23 pair's read or None), is sent the reply (a read's words, bits as 0/1) or
+    # thrown the _Failure, and returns its result. _serve runs the jobs of every connection.
+    def _gen_configure(self, c: _Conn):
+        """The watchdog of each device on ``c`` whose profile has the host write it."""
+        for plan in c.plans:
+            d = plan.device
+            if d.watchdog_signal is None or d.watchdog_timeout_ms is None:
+                continue
+            t = self.layout.single_transfer(d.watchdog_signal, write=True)
+            words = self.layout.encode_transfer(t, {d.watchdog_signal: d.watchdog_timeout_ms})
+            try:
+                yield (d, t, words, None)
+            except _Failure as f:
+                raise _Failure(type(f.error)(f"watchdog: {f.error}"), f.connection_ok) from None
+        return {}
+
+    def _gen_probe(self, c: _Conn):
+        out: dict[str, float] = {}
+        for plan in c.plans:
+            d = plan.device
+            for s in self.layout.signals_of(d.name):
+                t = self.layout.single_transfer(s.name)
+                if t.function not in d.functions:
+                    continue
+                words = yield (d, t, None, None)
+                out.update(self.layout.decode_transfer(t, words))
         return out
 
-    def _release_all(self) -> None:
-        """Zero current, enable off, to every amplifier on a working connection, at once."""
-        hb = ((self._last_hb or 0) + 1) & 0xFFFF  # a new heartbeat: a rig that has one takes it
-        values = self._command_values(BrakeCommand(RELEASE, hb, enable=False))
-        live = [c for c in self._conns if c.ok and c.client is not None
-                and any(p.device.name in self._amp_devices for p in c.plans)]
-        jobs = [c for c in live if c.worker is not None]
-        for c in jobs:  # the workers first, so every connection writes at once
-            c.worker.submit(lambda c=c: self._writes(c, values, amps_only=True))
-        for c in live:
-            if c.worker is None:
-                try:
-                    self._writes(c, values, amps_only=True)
-                except Exception:  # noqa: BLE001 - the failure being raised is the one to report
-                    pass
-        for c in jobs:
-            try:
-                c.worker.result()
-            except Exception:  # noqa: BLE001 - as above
-                pass
-
-    def _writes(self, c: _Conn, values: Mapping[str, float], amps_only: bool = False) -> dict:
+    def _gen_writes(self, c: _Conn, values: Mapping[str, float], amps_only: bool = False):
         first: _Failure | None = None
         for plan in c.plans:
-            if amps_only and plan.device.name not in self._amp_devices:
+            d = plan.device
+            if amps_only and d.name not in self._amp_devices:
                 continue
             try:
-                self._plan_writes(c, plan, values)
+                for t in plan.writes:  # an FC23 pair's write goes with its read (discarded)
+                    yield (d, t, self.layout.encode_transfer(t, values),
+                           plan.reads[0] if t.function == 23 else None)
             except _Failure as f:
                 if not f.connection_ok:
                     raise
@@ -401,13 +372,7 @@ class MultiDevice:
             raise first
         return {}
 
-    def _plan_writes(self, c: _Conn, plan, values: Mapping[str, float]) -> None:
-        d = plan.device
-        for t in plan.writes:  # an FC23 pair's write goes with its read (discarded here)
-            self._transfer(c, d, t, self.layout.encode_transfer(t, values),
-                           plan.reads[0] if t.function == 23 else None)
-
-    def _reads(self, c: _Conn) -> dict:
+    def _gen_reads(self, c: _Conn):
         out: dict = {}
         clock = time.perf_counter
         for plan in c.plans:
@@ -416,11 +381,11 @@ class MultiDevice:
             for t in plan.reads:
                 if t.function == 23:  # a read without its write: FC3
                     t = replace(t, function=3)
-                out.update(self._decode(d, t, self._transfer(c, d, t, None)))
+                out.update(self._decode(d, t, (yield (d, t, None, None))))
             self._note_rt(d.name, clock() - t0)
         return out
 
-    def _writes_reads(self, c: _Conn, values: Mapping[str, float]) -> dict:
+    def _gen_exchange(self, c: _Conn, values: Mapping[str, float]):
         out: dict = {}
         clock = time.perf_counter
         for plan in c.plans:
@@ -430,37 +395,247 @@ class MultiDevice:
                 words = self.layout.encode_transfer(t, values)
                 if t.function == 23:  # the FC23 pair: this write and the first read, one request
                     tr = plan.reads[0]
-                    out.update(self._decode(d, tr, self._transfer(c, d, t, words, tr)))
+                    out.update(self._decode(d, tr, (yield (d, t, words, tr))))
                 else:
-                    self._transfer(c, d, t, words)
+                    yield (d, t, words, None)
             for t in plan.reads:
-                if t.function == 23:
-                    continue
-                out.update(self._decode(d, t, self._transfer(c, d, t, None)))
+                if t.function != 23:
+                    out.update(self._decode(d, t, (yield (d, t, None, None))))
             self._note_rt(d.name, clock() - t0)
         return out
 
-    def _note_rt(self, name: str, dt: float) -> None:
-        n = self._rt_n[name]
-        self._rt[name][n % RT_WINDOW] = dt * 1e6
-        self._rt_n[name] = n + 1
+    # ------------------------------------------------------------------ running the jobs
+    def _run_cycle(self, job_of: Callable[[_Conn], object], release_on_failure: bool) -> dict:
+        """Run ``job_of(conn)`` on every connection at once; merge their results.
 
-    def _decode(self, d, t, words) -> dict:
-        vals = self.layout.decode_transfer(t, words)
-        for name, v in vals.items():
-            if isinstance(v, float) and not math.isfinite(v):
-                s = self.regmap[name]
-                raise _Failure(DeviceError(
-                    f"{d.name} (modbus://{d.host}:{d.port} unit {d.unit}) {s.table.value} "
-                    f"@{s.address}: {name} is {v!r}, not a finite value"), True)
-        return vals
+        On a failure anywhere (and ``release_on_failure``): zero current and enable off to
+        every amplifier on a connection that still works, then raise the first failure."""
+        for c in self._conns:
+            if c.client is None and c.sock is None:
+                raise DeviceDisconnected(f"modbus://{c.where}: not connected")
+        results, failures = self._serve({c: job_of(c) for c in self._conns})
+        if failures:
+            if release_on_failure:
+                self._release_all()
+            raise failures[0].error
+        out: dict = {}
+        for c in self._conns:
+            out.update(results[c])
+        return out
+
+    def _release_all(self) -> None:
+        """Zero current, enable off, to every amplifier on a working connection, at once."""
+        hb = ((self._last_hb or 0) + 1) & 0xFFFF  # a new heartbeat: a rig that has one takes it
+        values = self._command_values(BrakeCommand(RELEASE, hb, enable=False))
+        live = [c for c in self._conns if c.ok
+                and any(p.device.name in self._amp_devices for p in c.plans)]
+        self._serve({c: self._gen_writes(c, values, amps_only=True) for c in live})
+
+    def _serve(self, gens: dict, timeout_s: float | None = None) -> tuple[dict, list]:
+        """Run one job per connection, all at once: ({conn: result}, [failures])."""
+        if self.concurrency == "select":
+            return self._multiplex(gens, timeout_s)
+        results: dict = {}
+        failures: list[_Failure] = []
+        for c, g in gens.items():  # the workers first, so every connection works at once
+            if c.worker is not None:
+                c.worker.submit(lambda c=c, g=g: self._drive(c, g))
+        for c, g in gens.items():
+            try:  # every worker's result is collected, whatever happened to the others
+                results[c] = self._drive(c, g) if c.worker is None else c.worker.result()
+            except _Failure as f:
+                failures.append(f)
+            except Exception as exc:  # noqa: BLE001 - a surprise is a failure like the others
+                failures.append(self._surprise(c, exc))
+        return results, failures
+
+    def _surprise(self, c: _Conn, exc: Exception) -> _Failure:
+        names = ", ".join(p.device.name for p in c.plans)
+        return _Failure(DeviceError(f"{names} (modbus://{c.where}): {type(exc).__name__}: "
+                                    f"{exc}"), c.ok)
+
+    def _drive(self, c: _Conn, gen):
+        """Run one job with the connection's pymodbus client (threads, serial)."""
+        try:
+            req = next(gen)
+            while True:
+                try:
+                    res = self._transfer(c, *req)
+                except _Failure as f:
+                    req = gen.throw(f)
+                    continue
+                req = gen.send(res)
+        except StopIteration as stop:
+            return stop.value
+
+    def _multiplex(self, gens: dict, timeout_s: float | None) -> tuple[dict, list]:
+        """Run one job per connection over raw non-blocking sockets, every connection's
+        request in flight at once, in ``select(2)``: ({conn: result}, [failures])."""
+        results: dict = {}
+        failures: list[_Failure] = []
+        active: dict[int, list] = {}  # fd -> [conn, job, request, deadline]
+        clock = time.monotonic
+
+        def advance(c: _Conn, gen, how: int, arg) -> None:
+            while True:
+                try:
+                    req = next(gen) if how == 0 else gen.send(arg) if how == 1 else gen.throw(arg)
+                except StopIteration as stop:
+                    results[c] = stop.value
+                    return
+                except _Failure as f:
+                    failures.append(f)
+                    return
+                except Exception as exc:  # noqa: BLE001 - as in _serve
+                    failures.append(self._surprise(c, exc))
+                    return
+                try:
+                    self._send(c, req)
+                except _Failure as f:
+                    how, arg = 2, f
+                    continue
+                t = c.timeout_s if timeout_s is None else timeout_s
+                active[c.sock.fileno()] = [c, gen, req, clock() + t]
+                return
+
+        for c, g in gens.items():
+            advance(c, g, 0, None)
+        while active:
+            wait = min(a[3] for a in active.values()) - clock()
+            ready = select.select(list(active), [], [], wait)[0] if wait > 0 else []
+            for fd in ready:
+                c, gen, req, _ = active[fd]
+                try:
+                    res = self._receive(c, req)
+                except _Failure as f:
+                    del active[fd]
+                    advance(c, gen, 2, f)
+                    continue
+                if res is not _INCOMPLETE:
+                    del active[fd]
+                    advance(c, gen, 1, res)
+            now = clock()
+            for fd, (c, gen, req, deadline) in list(active.items()):
+                if now >= deadline:
+                    del active[fd]
+                    self._drop(c)
+                    t = c.timeout_s if timeout_s is None else timeout_s
+                    advance(c, gen, 2, _Failure(DeviceTimeout(
+                        f"{self._where(c, req[0], req[1])}: no reply within {t * 1e3:g} ms"),
+                        False))
+        return results, failures
+
+    # ------------------------------------------------------------------ transports
+    def _conn_of(self, device: str) -> _Conn:
+        for c in self._conns:
+            if any(p.device.name == device for p in c.plans):
+                return c
+        raise KeyError(device)
+
+    @staticmethod
+    def _where(c: _Conn, d, t) -> str:
+        return f"{d.name} (modbus://{c.where} unit {d.unit}) {t.table.value} @{t.address}"
+
+    def _open(self, c: _Conn, timeout_s: float) -> None:
+        names = ", ".join(p.device.name for p in c.plans)
+        if self.concurrency == "select":
+            try:
+                sock = socket.create_connection((c.host, c.port), timeout=timeout_s)
+            except OSError as exc:
+                raise DeviceDisconnected(f"{names} (modbus://{c.where}): cannot connect "
+                                         f"({exc})") from None
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setblocking(False)
+            c.sock, c.ok = sock, True
+            c.buf.clear()
+            return
+        cl = ModbusTcpClient(c.host, port=c.port, timeout=timeout_s, retries=0,
+                             reconnect_delay=0)
+        if not cl.connect():
+            cl.close()
+            raise DeviceDisconnected(f"{names} (modbus://{c.where}): connection refused")
+        c.client, c.ok = cl, True
+
+    def _send(self, c: _Conn, req) -> None:
+        """Send one request as a Modbus TCP frame on ``c``'s non-blocking socket."""
+        d, t, words, read = req
+        sock = c.sock
+        if sock is None or not c.ok:
+            raise _Failure(DeviceDisconnected(f"{self._where(c, d, t)}: not connected"), False)
+        c.tid = (c.tid + 1) & 0xFFFF
+        frame = _request_frame(c.tid, d.unit, t, words, read)
+        try:
+            n = sock.send(frame)  # a request/reply link: the send buffer is empty
+        except OSError as exc:
+            self._drop(c)
+            raise _Failure(DeviceDisconnected(f"{self._where(c, d, t)}: connection lost "
+                                              f"({exc})"), False) from None
+        if n != len(frame):
+            self._drop(c)
+            raise _Failure(DeviceDisconnected(f"{self._where(c, d, t)}: request not sent "
+                                              f"whole ({n} of {len(frame)} bytes)"), False)
+
+    def _receive(self, c: _Conn, req):
+        """What has arrived on ``c``: the reply to ``req`` once it is whole (else
+        _INCOMPLETE); a bad reply raises :class:`_Failure`."""
+        d, t, _, read = req
+        try:
+            data = c.sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return _INCOMPLETE
+        except OSError as exc:
+            self._drop(c)
+            raise _Failure(DeviceDisconnected(f"{self._where(c, d, t)}: connection lost "
+                                              f"({exc})"), False) from None
+        if not data:
+            self._drop(c)
+            raise _Failure(DeviceDisconnected(f"{self._where(c, d, t)}: connection closed by "
+                                              "the device"), False)
+        buf = c.buf
+        buf += data
+        if len(buf) < 9:
+            return _INCOMPLETE
+        tid, proto, length, unit, fc = _MBAP.unpack_from(buf)
+        total = 6 + length
+        if len(buf) < total:
+            return _INCOMPLETE
+        frame = bytes(buf[:total])
+        del buf[:total]
+        where = self._where(c, d, t)
+        if tid != c.tid or proto != 0 or unit != d.unit or buf:
+            self._drop(c)
+            raise _Failure(DeviceError(f"{where}: unexpected reply (transaction {tid}, unit "
+                                       f"{unit}, {len(buf)} bytes more)"), False)
+        if fc == t.function | 0x80:
+            raise _Failure(DeviceException(f"{where}: Modbus exception {frame[8]} to "
+                                           f"function {t.function}"), True)
+        if fc != t.function:
+            self._drop(c)
+            raise _Failure(DeviceError(f"{where}: reply of function {fc} to function "
+                                       f"{t.function}"), False)
+        if fc in (3, 4, 23):
+            n = read.count if fc == 23 else t.count
+            if frame[8] != 2 * n or total != 9 + 2 * n:
+                raise _Failure(DeviceError(f"{where}: {frame[8] // 2} registers in the reply, "
+                                           f"asked for {n}"), True)
+            return list(struct.unpack_from(f">{n}H", frame, 9))
+        if fc in (1, 2):
+            bits = frame[9:9 + frame[8]]
+            if len(bits) * 8 < t.count:
+                raise _Failure(DeviceError(f"{where}: {len(bits) * 8} bits in the reply, asked "
+                                           f"for {t.count}"), True)
+            return [(bits[i >> 3] >> (i & 7)) & 1 for i in range(t.count)]
+        if total < 12 or struct.unpack_from(">H", frame, 8)[0] != t.address:
+            raise _Failure(DeviceError(f"{where}: the write's reply names another address"),
+                           True)
+        return None
 
     def _transfer(self, c: _Conn, d, t, words, read=None):
-        """One Modbus transaction of transfer ``t`` on connection ``c``; a read's words (bits
-        as 0/1); FC23: ``t`` the write, ``read`` the read. A failure raises
-        :class:`_Failure`; a transport failure closes ``c``."""
+        """One Modbus transaction of transfer ``t`` on connection ``c`` with its pymodbus
+        client; a read's words (bits as 0/1); FC23: ``t`` the write, ``read`` the read. A
+        failure raises :class:`_Failure`; a transport failure closes ``c``."""
         cl = c.client
-        where = f"{d.name} (modbus://{c.where} unit {d.unit}) {t.table.value} @{t.address}"
+        where = self._where(c, d, t)
         if cl is None or not c.ok:
             raise _Failure(DeviceDisconnected(f"{where}: not connected"), False)
         fc, unit = t.function, d.unit
@@ -516,16 +691,49 @@ class MultiDevice:
             return [1 if b else 0 for b in rr.bits[:t.count]]
         return None
 
+    def _command_values(self, cmd: BrakeCommand) -> dict[str, float]:
+        m = self.profile.current_max_a
+        cur = cmd.current_a
+        v: dict[str, float] = {}
+        for i, name in enumerate(self._cur_cmd):
+            x = float(cur[i])
+            if not x == x:  # NaN: the loop refuses it before here; never written
+                x = 0.0
+            v[name] = min(max(x, 0.0), m[i])
+        for name in self._controls:
+            b = self._control_bits[name]
+            v[name] = ((b.get("enable", 0) if cmd.enable else 0)
+                       | (b.get("fault_reset", 0) if cmd.fault_reset else 0))
+        if self._heartbeat:
+            v["heartbeat"] = int(cmd.heartbeat) & 0xFFFF
+        return v
+
+    def _note_rt(self, name: str, dt: float) -> None:
+        n = self._rt_n[name]
+        self._rt[name][n % RT_WINDOW] = dt * 1e6
+        self._rt_n[name] = n + 1
+
+    def _decode(self, d, t, words) -> dict:
+        vals = self.layout.decode_transfer(t, words)
+        for name, v in vals.items():
+            if isinstance(v, float) and not math.isfinite(v):
+                s = self.regmap[name]
+                raise _Failure(DeviceError(
+                    f"{d.name} (modbus://{d.host}:{d.port} unit {d.unit}) {s.table.value} "
+                    f"@{s.address}: {name} is {v!r}, not a finite value"), True)
+        return vals
+
     def _drop(self, c: _Conn) -> None:
         """A transport failure: the connection is not used again (no late reply can be taken
         for the next one's); ``close``/``connect`` make a new one."""
         c.ok = False
-        cl = c.client
-        if cl is not None:
-            try:
-                cl.close()
-            except Exception:  # noqa: BLE001
-                pass
+        for x in (c.client, c.sock):
+            if x is not None:
+                try:
+                    x.close()
+                except Exception:  # noqa: BLE001 - closing a broken socket must not raise
+                    pass
+        c.buf.clear()
 
     def _reset_unwrap(self) -> None:
         self._enc_raw: list | None = None

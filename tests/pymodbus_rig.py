@@ -13,6 +13,8 @@ function code) is what the tests use to:
   orders and scale by :func:`brakebench.device.codec.encode_value`) and read back what the
   client wrote (``rig.get(signal)``);
 * answer exception 01 to a function code the device does not list, as a device without it;
+* where a device has brakebench's ``heartbeat``: echo each one written into its
+  ``heartbeat_echo`` and count ``sample_counter`` up (the native map as a pymodbus device);
 * make one device fail: ``rig.fail[device] = 4`` answers every request with exception 4, and
   ``rig.stop_port(port)`` stops one port's server.
 
@@ -95,7 +97,7 @@ class PymodbusRig:
         self.fail: dict[str, int] = {}
         self._regs: dict[tuple[str, str], tuple[int, list[int]]] = {}
         self._pending: dict[tuple[str, str], dict[int, int]] = {}
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._servers: dict[int, ModbusTcpServer] = {}
         self._loop: asyncio.AbstractEventLoop | None = None
         self._thread: threading.Thread | None = None
@@ -118,6 +120,25 @@ class PymodbusRig:
 
     def _action(self, device: str):
         functions = self.devices[device].functions
+        m = self.regmap
+        mine = {s.name: s for s in m if s.device == device}
+        hb = mine.get("heartbeat")
+        echo = mine.get("heartbeat_echo")
+        counter = mine.get("sample_counter")
+
+        def on_heartbeat(address, set_values):
+            """A rig with brakebench's heartbeat: echo it and count a new sample on each
+            write that carries one (what the native map's rig does, minus the plant)."""
+            off = hb.address - address
+            if not 0 <= off < len(set_values):
+                return
+            for s, v in ((echo, set_values[off]),
+                         (counter, None if counter is None else
+                          (decode_value(counter, self.words(counter.name)) + 1) % 2**32)):
+                if s is not None and s.table.value == "holding":
+                    start, regs = self._regs[(device, "holding")]
+                    for i, w in enumerate(encode_value(s, v)):
+                        regs[s.address + i - start] = w
 
         async def action(function_code, start_address, address, count, registers, set_values):
             with self._lock:
@@ -130,6 +151,8 @@ class PymodbusRig:
                     self._regs[key] = (start_address, registers)
                     for a, w in self._pending.pop(key, {}).items():
                         registers[a - start_address] = w
+                if hb is not None and set_values is not None and table == "holding":
+                    on_heartbeat(address, set_values)
                 code = self.fail.get(device)
             if code:
                 return ExcCodes(code)

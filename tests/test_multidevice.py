@@ -62,8 +62,8 @@ def hrig(tmp_path):
         yield r
 
 
-def _device(rig) -> MultiDevice:
-    dev = MultiDevice(rig.layout, rig.profile)
+def _device(rig, concurrency: str = "select") -> MultiDevice:
+    dev = MultiDevice(rig.layout, rig.profile, concurrency=concurrency)
     dev.connect()
     return dev
 
@@ -136,7 +136,8 @@ def test_probe_refuses_a_profile_without_devices(tmp_path):
 
 
 # ------------------------------------------------------------------ the cycle
-def test_exchange_writes_currents_and_bits_and_reads_with_scale(rig):
+@pytest.mark.parametrize("concurrency", ["select", "threads"])
+def test_exchange_writes_currents_and_bits_and_reads_with_scale(rig, concurrency):
     cpr = rig.profile.encoder_counts_per_rev
     rig.set_words("encoder1_counts", _words32(cpr // 4, order(rig, "encoder1_counts")))
     rig.set_words("encoder2_counts", _words32(-cpr // 2, order(rig, "encoder2_counts")))
@@ -145,7 +146,7 @@ def test_exchange_writes_currents_and_bits_and_reads_with_scale(rig):
     for i in BRAKES:
         n = f"brake{i}_current_a"
         rig.set_words(n, _float_words(0.25 * i, order(rig, n)))
-    dev = _device(rig)
+    dev = _device(rig, concurrency)
     try:
         f = dev.exchange(BrakeCommand((0.5, 1.0, 1.5, 0.125), 7, enable=True))
         for i, c in zip(BRAKES, (0.5, 1.0, 1.5, 0.125), strict=True):
@@ -195,8 +196,8 @@ def test_no_fc23_nor_a_code_a_device_lacks(hrig):
 
 
 # ------------------------------------------------------------------ safety on any rig
-def _armed(rig) -> MultiDevice:
-    dev = _device(rig)
+def _armed(rig, concurrency: str = "select") -> MultiDevice:
+    dev = _device(rig, concurrency)
     dev.exchange(BrakeCommand((1.0, 1.25, 1.5, 1.75), 1, enable=True))
     for i in BRAKES:
         assert rig.get(f"brake{i}_current_cmd_a") > 0 and rig.get(f"brake{i}_control") & 1
@@ -211,9 +212,11 @@ def _released(rig, amps) -> None:
         assert not rig.get(f"brake{i}_control") & enable, a
 
 
+@pytest.mark.parametrize("concurrency", ["select", "threads"])
 @pytest.mark.parametrize("failing", ["force", "amp2", "encoders"])
-def test_an_exception_from_one_device_releases_every_other_amplifier(hrig, failing):
-    dev = _armed(hrig)
+def test_an_exception_from_one_device_releases_every_other_amplifier(hrig, failing,
+                                                                     concurrency):
+    dev = _armed(hrig, concurrency)
     try:
         hrig.fail[failing] = 4  # exception 04 (device failure) to everything it is asked
         with pytest.raises(DeviceException) as ei:
@@ -226,8 +229,9 @@ def test_an_exception_from_one_device_releases_every_other_amplifier(hrig, faili
         dev.close()
 
 
-def test_a_stopped_device_releases_every_other_amplifier(hrig):
-    dev = _armed(hrig)
+@pytest.mark.parametrize("concurrency", ["select", "threads"])
+def test_a_stopped_device_releases_every_other_amplifier(hrig, concurrency):
+    dev = _armed(hrig, concurrency)
     try:
         hrig.stop_port(hrig.devices["amp3"].port)
         with pytest.raises((DeviceDisconnected, DeviceTimeout)) as ei:
