@@ -9,7 +9,8 @@ const sx = (x) => (x - VIEW.x0) * VIEW.k;
 const sy = (y) => (VIEW.y1 - y) * VIEW.k;
 const wx = (px) => px / VIEW.k + VIEW.x0;
 const wy = (py) => VIEW.y1 - py / VIEW.k;
-const PLOT_FRAMES = 1000;  // ~10 s of the bench's ~100 Hz decimated stream
+const PLOT_WINDOW_S = 10;   // the live plots: always the last 10 s on the page's own clock
+const PLOT_FRAMES = 3000;   // at most (the stream sends ~50 frames/s)
 
 // State shared with the browser test (window.bb): counters it can watch.
 const bb = window.bb = {
@@ -293,6 +294,7 @@ function showStatus(s) {
   $("st-exp").textContent = e ? `running ${e.id} ${(100 * (e.progress || 0)).toFixed(0)}%` : "";
   $("st-exp").title = $("st-exp").textContent;
   if (e && (!prev || !prev.experiment || prev.experiment.id !== e.id)) bb.pathPts = [];  // a trail per run
+  drawRunScene(s);
   showFaults(s);
   updateButtons();
 }
@@ -405,7 +407,25 @@ function connectTelemetry() {
 // Without telemetry there is no live pose: the drawing shows no mechanism rather than a made-up one.
 function noLiveData() { bb.lastFrame = null; bb.frames = []; bb.pathPts = []; scheduleDraw(); }
 
+// The plots' clock: plant time t_s starts again at 0 with every experiment (and a lockstep plant
+// stands still while idle), so the page gives each frame its own time tc [s], on the page's
+// monotonic clock: the batch ends now, its frames spaced by their t_s steps (a step back or a
+// jump counts as one nominal frame interval), and never before the previous frame's tc.
+const FRAME_STEP_S = 0.02;
+function stampFrames(frames) {
+  const now = performance.now() / 1000, n = frames.length, age = new Array(n).fill(0);
+  for (let i = n - 2; i >= 0; i--) {
+    const d = frames[i + 1].t_s - frames[i].t_s;
+    age[i] = age[i + 1] + (num(d) && d >= 0 && d <= 1 ? d : FRAME_STEP_S);
+  }
+  let prev = bb.clockS != null ? bb.clockS : -Infinity;
+  for (let i = 0; i < n; i++) { frames[i].tc = Math.max(prev, now - age[i]); prev = frames[i].tc; }
+  bb.clockS = prev;
+}
+
 function onFrames(frames) {
+  if (!frames.length) return;
+  stampFrames(frames);
   for (const f of frames) {
     bb.frames.push(f);
     if (f.p_m) {
@@ -413,7 +433,11 @@ function onFrames(frames) {
       if (bb.pathPts.length > 3000) bb.pathPts.splice(0, bb.pathPts.length - 3000);
     }
   }
-  if (bb.frames.length > PLOT_FRAMES) bb.frames.splice(0, bb.frames.length - PLOT_FRAMES);
+  const keepFrom = bb.clockS - PLOT_WINDOW_S - 0.5;
+  let drop = 0;
+  while (drop < bb.frames.length && bb.frames[drop].tc < keepFrom) drop++;
+  drop = Math.max(drop, bb.frames.length - PLOT_FRAMES);
+  if (drop > 0) bb.frames.splice(0, drop);
   bb.framesReceived += frames.length;
   bb.lastFrame = frames[frames.length - 1];
   $("telemetry-info").textContent = `${bb.framesReceived} frames, last seq ${bb.lastFrame.seq}, message gaps ${bb.gaps}`;
@@ -429,7 +453,7 @@ function el(tag, attrs, parent) {
   return e;
 }
 const layers = {};
-for (const name of ["betamap", "grid", "walls", "shapes", "path", "mech", "forces", "handles", "shapehandles", "notes"]) {
+for (const name of ["betamap", "grid", "walls", "shapes", "runscene", "path", "mech", "forces", "handles", "shapehandles", "notes"]) {
   layers[name] = el("g", { id: "layer-" + name });
 }
 
@@ -628,6 +652,37 @@ function placeHandles(w) {
   h.normal.setAttribute("x2", sx(q.tip[0])); h.normal.setAttribute("y2", sy(q.tip[1]));
   h.anchor.setAttribute("cx", sx(w.point_m[0])); h.anchor.setAttribute("cy", sy(w.point_m[1]));
   h.tip.setAttribute("cx", sx(q.tip[0])); h.tip.setAttribute("cy", sy(q.tip[1]));
+}
+
+// The running experiment's own walls and shapes (the loop's, from the status: a document may
+// bring its own instead of the scene's), drawn while it runs, in violet over the scene's: the
+// handle never slides along a wall that is not drawn.
+function drawRunScene(s) {
+  const g = layers.runscene;
+  const walls = s.experiment && Array.isArray(s.walls) ? s.walls : [];
+  const shapes = s.experiment && Array.isArray(s.shapes) ? s.shapes : [];
+  const key = JSON.stringify([walls, shapes]);
+  if (key === drawRunScene.key) return;
+  drawRunScene.key = key;
+  g.textContent = "";
+  for (const w of walls) {
+    if (!Array.isArray(w.point_m) || !Array.isArray(w.normal)) continue;
+    const q = wallGeometry(w);
+    el("polygon", { points: q.inside.map((v) => `${sx(v[0])},${sy(v[1])}`).join(" "), class: "run-inside" }, g);
+    line(g, q.a, q.b, "run-wall");
+  }
+  for (const sh of shapes) {
+    const side = sh.side === "inside" ? "enclosure" : "obstacle";
+    if (sh.kind === "circle") {
+      el("circle", { cx: sx(sh.center_m[0]), cy: sy(sh.center_m[1]), r: sh.radius_m * VIEW.k, class: `run-shape ${side}` }, g);
+    } else if (sh.kind === "polygon") {
+      el("polygon", { points: sh.vertices_m.map((v) => `${sx(v[0])},${sy(v[1])}`).join(" "), class: `run-shape ${side}` }, g);
+    } else if (sh.kind === "guide" && sh.path) {
+      const pts = (sh.path.kind === "arc" ? arcPoints(sh.path, 96) : sh.path.points_m || [])
+        .map((v) => `${sx(v[0])},${sy(v[1])}`).join(" ");
+      el("polyline", { points: pts, class: "run-shape guide" }, g);
+    }
+  }
 }
 
 function drawWalls() {
@@ -832,8 +887,10 @@ function drawPlots() {
     }
     const clipped = min < lo || max > hi;
     bb.plotClip[id] = clipped ? [min, max] : null;
-    const tEnd = frames[frames.length - 1].t_s, span = Math.max(1, tEnd - frames[0].t_s);
-    const X = (f) => R - (R - L) * (tEnd - f.t_s) / span;
+    // a steady window: the last PLOT_WINDOW_S seconds on the page's clock (stampFrames)
+    const tEnd = frames[frames.length - 1].tc, span = PLOT_WINDOW_S;
+    bb.plotWindow = { span, tEnd };
+    const X = (f) => R - (R - L) * (tEnd - f.tc) / span;
     const Y = (v) => B - (B - T) * (Math.min(hi, Math.max(lo, v)) - lo) / (hi - lo);
     // gridlines and tick labels
     ctx.fillStyle = "#868e96"; ctx.strokeStyle = "#eef0f3";
@@ -856,7 +913,7 @@ function drawPlots() {
       const marks = [];
       for (const f of frames) {
         const v = get(f);
-        if (!v || !num(v[k])) { started = false; continue; }
+        if (!v || !num(v[k]) || tEnd - f.tc > span) { started = false; continue; }
         if (v[k] > hi || v[k] < lo) marks.push([X(f), v[k] > hi ? T : B]);
         if (!started) { ctx.moveTo(X(f), Y(v[k])); started = true; } else ctx.lineTo(X(f), Y(v[k]));
       }
