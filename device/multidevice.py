@@ -426,10 +426,25 @@ class MultiDevice:
     def _release_all(self) -> None:
         """Zero current, enable off, to every amplifier on a working connection, at once."""
         hb = ((self._last_hb or 0) + 1) & 0xFFFF  # a new heartbeat: a rig that has one takes it
-        values = self._command_values(BrakeCommand(RELEASE, hb, enable=False))
-        live = [c for c in self._conns if c.ok
-                and any(p.device.name in self._amp_devices for p in c.plans)]
-        self._serve({c: self._gen_writes(c, values, amps_only=True) for c in live})
+        self.release(BrakeCommand(RELEASE, hb, enable=False))
+
+    def release(self, cmd: BrakeCommand) -> str | None:
+        """Zero current and enable off (``cmd``'s heartbeat) to every amplifier whose
+        connection works, all at once; one that refuses or fails does not stop the others.
+        None when every amplifier took it, else which did not and why (the loop's fault
+        log)."""
+        values = self._command_values(BrakeCommand(RELEASE, cmd.heartbeat, enable=False))
+        self._last_hb = int(cmd.heartbeat) & 0xFFFF
+        amps = [c for c in self._conns
+                if any(p.device.name in self._amp_devices for p in c.plans)]
+        live = [c for c in amps if c.ok]
+        _, failures = self._serve({c: self._gen_writes(c, values, amps_only=True)
+                                   for c in live})
+        problems = [f"{', '.join(p.device.name for p in c.plans)}: not connected"
+                    for c in amps if c not in live] + [str(f.error) for f in failures]
+        if not problems:
+            return None
+        return "release not written to " + "; ".join(problems)
 
     def _serve(self, gens: dict, timeout_s: float | None = None) -> tuple[dict, list]:
         """Run one job per connection, all at once: ({conn: result}, [failures])."""

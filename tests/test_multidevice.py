@@ -285,3 +285,39 @@ def test_profile_rig_combinations_refused_in_one_line(tmp_path):
              "--seconds", "1")
     assert r.returncode == 2 and "use --rig profile" in r.stderr
     assert r.stderr.count("\n") == 1
+
+
+@pytest.mark.slow
+def test_bench_against_the_devices_one_fault_releases_and_says_which(hrig, tmp_path):
+    """The bench process with ``--rig profile``: arms against the pymodbus devices, shows the
+    substitutes and the per-device round trips in its status (GET /api/bench/rig), and a
+    fault on the force sensor alone latches naming it, every amplifier released."""
+    from brakebench.runtime.client import BenchClient
+    from loop_support import wait_until
+
+    hrig.rest_at_start_pose()
+    client = BenchClient.spawn(rig="profile", profile=str(hrig.profile_path),
+                               data_dir=tmp_path / "data", realtime=False, rate_hz=200.0)
+    try:
+        def armed():
+            st = client.status()
+            if st["state"] == "idle" and st["rig"]["link_ok"]:
+                try:
+                    client.arm()
+                except Exception:  # noqa: BLE001 - not fresh yet: again
+                    return False
+            return client.status()["state"] == "armed"
+
+        assert wait_until(armed, 60.0, 0.1)
+        assert wait_until(lambda: all(hrig.get(f"brake{i}_control") & 1 for i in BRAKES), 30.0)
+        rig = client.status()["rig"]
+        assert rig["kind"] == "modbus-multi" and "host_time" in rig["substitutes"]
+        assert {d["name"] for d in rig["devices"]} == set(hrig.devices)
+        assert all(d["roundtrip_us"]["p50"] is not None for d in rig["devices"])
+        hrig.fail["force"] = 4
+        assert wait_until(lambda: client.status()["state"] == "faulted", 30.0, 0.02)
+        st = client.status()
+        assert "force" in st["fault"] and "exception 4" in st["fault"], st["fault"]
+        _released(hrig, AMPS)
+    finally:
+        client.close()
