@@ -127,6 +127,23 @@ def test_probe_write_zero_releases_every_amplifier(hrig):
         assert hrig.get(f"brake{i}_control") == 0
 
 
+def test_probe_current_drives_one_brake_then_releases(hrig):
+    r = _cli("probe", "--profile", str(hrig.profile_path), "--current", "2:0.3",
+             "--seconds", "0.3")
+    assert r.returncode == 0, r.stderr
+    assert "held brake 2 at 0.3 A" in r.stdout
+    n = "brake2_current_cmd_a"
+    held = _float_words(0.3, order(hrig, n))
+    sent = [w[3] for w in _seen_writes(hrig, "amp2") if w[1] == hrig.regmap[n].address]
+    assert held in sent  # brake 2 was driven...
+    for a in ("amp1", "amp3", "amp4"):  # ...alone
+        addr = hrig.regmap[f"brake{a[-1]}_current_cmd_a"].address
+        assert all(w[3] == [0, 0] for w in _seen_writes(hrig, a) if w[1] == addr)
+    _released(hrig, AMPS)  # and released after
+    r = _cli("probe", "--profile", str(hrig.profile_path), "--current", "2:99")
+    assert r.returncode == 2 and "current_max_a" in r.stderr
+
+
 def test_probe_refuses_a_profile_without_devices(tmp_path):
     p = tmp_path / "native.json"
     p.write_text(json.dumps({"name": "plain"}))
