@@ -616,6 +616,13 @@ class MultiDevice:
             return _INCOMPLETE
         frame = bytes(buf[:total])
         del buf[:total]
+        if tid == c.tid and fc == t.function and not buf and unit == d.unit and proto == 0:
+            if fc in (3, 4):  # the cycle's reads: the common case first
+                n = t.count
+                if frame[8] == 2 * n and total == 9 + 2 * n:
+                    return list(struct.unpack_from(f">{n}H", frame, 9))
+            elif fc in (6, 16) and total == 12 and frame[8] << 8 | frame[9] == t.address:
+                return None
         where = self._where(c, d, t)
         if tid != c.tid or proto != 0 or unit != d.unit or buf:
             self._drop(c)
