@@ -33,6 +33,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -43,6 +44,9 @@ sys.path.insert(0, str(ROOT))
 VENDOR = ROOT / "examples" / "profiles" / "vendor_split.json"
 NATIVE = ROOT / "examples" / "profiles" / "native.json"
 TICK = os.sysconf("SC_CLK_TCK")
+#: the devices' reply timeout in the loop cases (the profiles say 10 ms; a pymodbus server
+#: that shares two CPUs with the bench misses that now and then, which would fault the run)
+TIMEOUT_S = 0.1
 
 
 def proc_cpu_s(pid: int) -> float:
@@ -54,7 +58,15 @@ def proc_cpu_s(pid: int) -> float:
 class ServedRig:
     """``python -m tests.pymodbus_rig PROFILE`` in a process of its own."""
 
-    def __init__(self, profile: Path, rest_pose: bool = True):
+    def __init__(self, profile: Path, rest_pose: bool = True, timeout_s: float | None = None):
+        if timeout_s is not None:  # a patient client: the pymodbus server shares 2 CPUs
+            doc = json.loads(Path(profile).read_text())
+            for d in doc["devices"]:
+                d["timeout_s"] = timeout_s
+            self._tmp = tempfile.NamedTemporaryFile("w", suffix=".json", delete=False)
+            json.dump(doc, self._tmp)
+            self._tmp.close()
+            profile = Path(self._tmp.name)
         code = ("import json, sys; sys.path.insert(0, 'tests'); from pymodbus_rig import "
                 "PymodbusRig; rig = PymodbusRig(json.load(open(sys.argv[1]))).start(); "
                 + ("rig.rest_at_start_pose(); " if rest_pose else "")
@@ -120,7 +132,7 @@ def bench_loop(seconds: float) -> list[dict]:
              ("native map, 1 device, FC23 (pymodbus)", NATIVE),
              ("native map, FC23, brakebench emulator", None))
     for name, path in cases:
-        rig = ServedRig(path) if path is not None else None
+        rig = ServedRig(path, timeout_s=TIMEOUT_S) if path is not None else None
         try:
             s0 = rig.cpu_s() if rig else None
             w0 = time.monotonic()
@@ -139,7 +151,8 @@ def bench_loop(seconds: float) -> list[dict]:
                      "roundtrip_p50_us": r["roundtrip_us"].get("p50"),
                      "roundtrip_p99_us": r["roundtrip_us"].get("p99"),
                      "bench_cpu_pct": cpu.get("bench"), "server_cpu_pct": server,
-                     "sched_fifo": bool(r["realtime"].get("sched_fifo"))})
+                     "sched_fifo": bool(r["realtime"].get("sched_fifo")),
+                     "fault": r["fault_reasons"][0] if r["fault_reasons"] else ""})
     return rows
 
 
@@ -168,6 +181,8 @@ def main() -> int:
     if args.only in (None, "loop"):
         rows = bench_loop(args.seconds)
         print(f"\n## the loop at 1 kHz, armed, {args.seconds:g} s (`brakebench timing`)\n")
+        print(f"devices' timeout {TIMEOUT_S * 1e3:g} ms; CPU in % of one core (bench: its "
+              "last 1 s window; server: the whole command, its start included)\n")
         print("| case | achieved Hz | overruns % | faults | round trip p50 / p99 µs "
               "| bench CPU % | server CPU % |")
         print("|---|---:|---:|---:|---:|---:|---:|")
@@ -176,6 +191,9 @@ def main() -> int:
                   f"{_f(r['overrun_pct'], '.2f')} | {r['faults']} | "
                   f"{_f(r['roundtrip_p50_us'])} / {_f(r['roundtrip_p99_us'])} | "
                   f"{_f(r['bench_cpu_pct'], '.1f')} | {_f(r['server_cpu_pct'], '.1f')} |")
+        for r in rows:
+            if r["fault"]:
+                print(f"\nfault ({r['case']}): {r['fault']}")
     return 0
 
 
