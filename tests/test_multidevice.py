@@ -338,3 +338,19 @@ def test_bench_against_the_devices_one_fault_releases_and_says_which(hrig, tmp_p
         _released(hrig, AMPS)
     finally:
         client.close()
+
+
+@pytest.mark.slow
+def test_run_with_a_devices_profile_on_the_emulator_records_the_substitutes(tmp_path):
+    """``brakebench run --profile vendor_split.json`` (``--rig emulator``, lockstep): the
+    emulator serves the profile's devices, the bench talks to them, and the run's numerics
+    record the substitutes (plant time from the lockstep periods) and the devices."""
+    r = _cli("run", str(ROOT / "examples" / "wall_following.json"), "--profile", str(VENDOR),
+             "--data-dir", str(tmp_path), "--summary-json", timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["status"] == "completed"
+    num = summary.get("numerics", summary)
+    assert num["substitutes"][0] == "cycle_time" and "read_success" in num["substitutes"]
+    assert [d["name"] for d in num["devices"]] == [
+        "encoders", "amp1", "amp2", "amp3", "amp4", "force"]
