@@ -302,6 +302,10 @@ def test_profile_rig_combinations_refused_in_one_line(tmp_path):
              "--seconds", "1")
     assert r.returncode == 2 and "use --rig profile" in r.stderr
     assert r.stderr.count("\n") == 1
+    r = _cli("run", str(ROOT / "examples" / "wall_following.json"), "--profile", str(vp),
+             "--transport", "inprocess", "--data-dir", str(tmp_path))
+    assert r.returncode == 2 and r.stderr.count("\n") == 1
+    assert "inprocess serves the native register map only" in r.stderr
 
 
 @pytest.mark.slow

@@ -146,6 +146,11 @@ def _run(args: argparse.Namespace) -> int:
         if args.rig != "emulator" or args.realtime:
             raise ValueError("--transport: inprocess runs the emulator in lockstep in this "
                              "process; it needs --rig emulator and no --realtime")
+        from brakebench.device.profile import load_profile
+
+        if args.profile and load_profile(args.profile).layout() is not None:
+            raise ValueError("--transport: inprocess serves the native register map only; a "
+                             "profile with devices runs over Modbus (--transport modbus)")
         from brakebench.runtime.inprocess import run_experiment
 
         summary = run_experiment(doc, data_dir=data_dir, experiment_id=exp_id,
