@@ -67,6 +67,9 @@ def test_plots_keep_a_10_s_window_and_the_runs_own_wall_is_drawn(tmp_path):
             assert first["status"] == "completed", first
             page.wait_for_function("bb.lastFrame && bb.lastFrame.state === 'idle'"
                                    " && bb.lastFrame.t_s > 0.5", timeout=60_000)
+            # and some seconds of them on the page's clock, to be seen before the next run
+            page.wait_for_function("bb.frames[bb.frames.length - 1].tc - bb.frames[0].tc > 3",
+                                   timeout=60_000)
             r = c.post("/api/experiments", json=DOC)
             r.raise_for_status()
             eid = r.json()["id"]
