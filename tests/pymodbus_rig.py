@@ -95,6 +95,8 @@ class PymodbusRig:
         self.requests: dict[str, list] = {n: [] for n in self.devices}
         #: device -> an exception code every request gets (tests set it)
         self.fail: dict[str, int] = {}
+        #: echo heartbeats and count samples (see the module docstring); False: a stuck echo
+        self.echo = True
         self._regs: dict[tuple[str, str], tuple[int, list[int]]] = {}
         self._pending: dict[tuple[str, str], dict[int, int]] = {}
         self._lock = threading.RLock()
@@ -151,7 +153,8 @@ class PymodbusRig:
                     self._regs[key] = (start_address, registers)
                     for a, w in self._pending.pop(key, {}).items():
                         registers[a - start_address] = w
-                if hb is not None and set_values is not None and table == "holding":
+                if (hb is not None and set_values is not None and table == "holding"
+                        and self.echo):
                     on_heartbeat(address, set_values)
                 code = self.fail.get(device)
             if code:

@@ -32,6 +32,7 @@ from pymodbus_rig import PymodbusRig, low_first
 
 ROOT = Path(__file__).resolve().parents[1]
 VENDOR = ROOT / "examples" / "profiles" / "vendor_split.json"
+NATIVE = ROOT / "examples" / "profiles" / "native.json"
 AMPS = ("amp1", "amp2", "amp3", "amp4")
 BRAKES = (1, 2, 3, 4)
 
@@ -270,6 +271,35 @@ def test_a_bad_value_releases_every_amplifier(hrig):
         _released(hrig, AMPS)
     finally:
         dev.close()
+
+
+def test_native_map_as_one_fc23_device_and_its_heartbeat_echo_checked(tmp_path):
+    """examples/profiles/native.json served by pymodbus: one FC23 per cycle (write the
+    command block, read the inputs), the watchdog written at connect, the echo checked: an
+    echo that stops following the heartbeat is a fault that first releases the brakes."""
+    doc = json.loads(NATIVE.read_text())
+    for d in doc["devices"]:
+        d["timeout_s"] = 0.5
+    with PymodbusRig(doc, tmpdir=tmp_path) as rig:
+        dev = _device(rig)
+        try:
+            for k in range(1, 6):
+                f = dev.exchange(BrakeCommand((0.5, 0.25, 0.0, 1.0), k, enable=True))
+                assert f.heartbeat_echo == k and f.counter == k
+            assert rig.get("brake1_current_cmd_a") == pytest.approx(0.5)
+            assert rig.get("command") & 1 and rig.get("heartbeat") == 5
+            assert rig.get("watchdog_timeout_ms") == rig.layout.devices[0].watchdog_timeout_ms
+            assert "no_echo_check" not in dev.info()["substitutes"]
+            rig.echo = False  # the rig stops applying commands: its echo sticks
+            with pytest.raises(DeviceError) as ei:
+                dev.exchange(BrakeCommand((0.5, 0.25, 0.0, 1.0), 7, enable=True))
+            assert "heartbeat_echo" in str(ei.value) and str(ei.value).startswith("rig ")
+            assert rig.get("brake1_current_cmd_a") == 0.0 and rig.get("brake4_current_cmd_a") == 0
+            assert not rig.get("command") & 1
+        finally:
+            dev.close()
+        seen = rig.functions_seen()
+        assert 23 in seen and seen <= {3, 6, 16, 23}
 
 
 # ------------------------------------------------------------------ the bench
