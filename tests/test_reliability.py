@@ -1,6 +1,6 @@
-"""Reliability under attack, each case reproduced on the real stack: the service under uvicorn, the bench
-process (``BenchClient``), the emulator process over loopback. No timing asserts: every wait
-is on a condition."""
+"""Reliability under attack, each case reproduced on the real stack: the service under
+uvicorn, the bench process (``BenchClient``), the emulator process over loopback.
+No timing asserts: every wait is on a condition."""
 
 from __future__ import annotations
 
