@@ -55,7 +55,7 @@ from .protocol import (
     DeviceTimeout,
     SensorFrame,
 )
-from .signals import DType, FaultBits, StatusBits
+from .signals import DType, FaultBits, RegisterMapError, StatusBits
 
 TWO_PI = 2.0 * math.pi
 BRAKES = (1, 2, 3, 4)
@@ -182,7 +182,6 @@ class MultiDevice:
         self.layout = layout
         self.profile = profile
         self.regmap = layout.regmap
-        self._timeout_override = timeout_s
         self._plans = tuple(layout.plans())
         self._specs = {p.device.name: p.device for p in self._plans}
         conns: dict[tuple[str, int], _Conn] = {}
@@ -197,7 +196,6 @@ class MultiDevice:
             c.plans.append(plan)
         self._conns: tuple[_Conn, ...] = tuple(conns.values())
         names = {s.name for s in self.regmap}
-        self._has = names.__contains__
         self._enc = tuple(f"encoder{i}_counts" for i in BRAKES)
         self._enc_mod = tuple(
             (1 << _BIT_WIDTH[self.regmap[n].dtype]) * self.regmap[n].scale
@@ -719,8 +717,8 @@ class MultiDevice:
         v: dict[str, float] = {}
         for i, name in enumerate(self._cur_cmd):
             x = float(cur[i])
-            if not x == x:  # NaN: the loop refuses it before here; never written
-                x = 0.0
+            if not math.isfinite(x):  # refused, never clamped to the limit (as ModbusDevice)
+                raise RegisterMapError(f"{name}: need a finite number, got {x!r}")
             v[name] = min(max(x, 0.0), m[i])
         for name in self._controls:
             b = self._control_bits[name]

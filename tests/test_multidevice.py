@@ -198,6 +198,22 @@ def test_exchange_writes_currents_and_bits_and_reads_with_scale(rig, concurrency
         dev.close()
 
 
+@pytest.mark.parametrize("bad", [math.inf, math.nan, -math.inf])
+def test_a_non_finite_current_is_refused_never_clamped(hrig, bad):
+    from brakebench.device.signals import RegisterMapError
+
+    dev = _device(hrig)
+    try:
+        dev.exchange(BrakeCommand((0.5, 0.5, 0.5, 0.5), 1, enable=True))
+        n = len(_seen_writes(hrig, "amp3"))
+        with pytest.raises(RegisterMapError, match="brake3_current_cmd_a"):
+            dev.exchange(BrakeCommand((0.5, 0.5, bad, 0.5), 2, enable=True))
+        assert len(_seen_writes(hrig, "amp3")) == n  # nothing written
+        assert hrig.get("brake3_current_cmd_a") == 0.5
+    finally:
+        dev.close()
+
+
 def test_no_fc23_nor_a_code_a_device_lacks(hrig):
     dev = _device(hrig)
     try:
