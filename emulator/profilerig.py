@@ -35,7 +35,9 @@ Per device (``docs/emulator.md``, "Serving a profile"):
 Lockstep (no single command transaction): the plant advances one ``lockstep_period_us`` when
 the cycle's commands are complete, i.e. every command signal of the layout (currents, control
 or command words, heartbeat) has been written since the last advance (a signal written a
-second time before that advances the plant first, with the commands written so far). Each read
+second time before that advances the plant first, with the commands written so far; a write
+that repeats the heartbeat, a retried frame, ends the cycle without a plant step, as a native
+FC23 with that heartbeat reads the state unchanged). Each read
 transfer (device, table, address, count) returns the sample after the advance that follows the
 sample it last returned: a read that comes before the cycle's writes are complete is held
 until they are (at most ``lockstep_hold_s``; by default :data:`LOCKSTEP_HOLD_S`, and half the
@@ -265,7 +267,7 @@ class ProfileRig:
         #: the command signals one lockstep cycle writes
         self.cycle_names = frozenset(s.name for s in m if s.block == "command")
         self._written_now: set[str] = set()
-        self.cycle = 0  #: lockstep advances
+        self.cycle = 0  #: lockstep cycles ended (with a plant step, or a repeated heartbeat's)
         self._served: dict[tuple, int] = {}
         self._holds: list[_Hold] = []
         self.hold_override_s = lockstep_hold_s
@@ -371,11 +373,14 @@ class ProfileRig:
                 if not lo <= v <= hi:
                     raise ModbusError(ILLEGAL_VALUE, f"{name}: must be in [{lo}, {hi}] us")
         commands = [nm for nm in vals if nm in self.cycle_names]
-        if (self.lockstep and commands
-                and any(nm in self._written_now for nm in commands)):
-            self._advance()  # a new cycle began before the last one was complete
         hb_changed = ("heartbeat" in vals
                       and int(vals["heartbeat"]) != self.bank.last_heartbeat)
+        # a write that repeats the heartbeat (a retried frame) is applied, but is not a valid
+        # command: it neither completes nor begins a lockstep cycle (as in the native map)
+        counts = "heartbeat" not in vals or hb_changed
+        if (self.lockstep and commands and counts
+                and any(nm in self._written_now for nm in commands)):
+            self._advance()  # a new cycle began before the last one was complete
         self.written.update(vals)
         if dev.spec.watchdog_signal in vals:
             t = vals[dev.spec.watchdog_signal] / 1000.0
@@ -386,7 +391,11 @@ class ProfileRig:
         if not commands:
             return
         self._command(dev, now_s)
-        self._written_now.update(nm for nm in commands if nm != "heartbeat" or hb_changed)
+        if not counts:
+            if self.lockstep:  # the client's cycle, without a plant step (as a native FC23)
+                self._advance(step=False)
+            return
+        self._written_now.update(commands)
         if self.lockstep and self._written_now >= self.cycle_names:
             self._advance()
 
@@ -413,9 +422,12 @@ class ProfileRig:
             self.bank.amps[i].command(bits, hb, cur, now_s)
 
     # -- lockstep ------------------------------------------------------------------------------
-    def _advance(self) -> None:
+    def _advance(self, step: bool = True) -> None:
+        """The end of a lockstep cycle: the plant advances one period (``step``), and the reads
+        that wait for this cycle are answered."""
         self._written_now.clear()
-        self.rig._step_period()
+        if step:
+            self.rig._step_period()
         self.cycle += 1
         if self._holds:
             due = [h for h in self._holds if h.n <= self.cycle]

@@ -16,6 +16,8 @@ import json
 import math
 import queue
 import struct
+import subprocess
+import sys
 import threading
 from pathlib import Path
 
@@ -361,3 +363,66 @@ def test_the_multidevice_client_drives_both_example_profiles_as_the_native_map_d
         assert all(abs(a - b) <= 0.005 + 1e-9 for a, b in zip(v.force_n, m.force_n, strict=True))
     assert [f.current_a for f in vendor] == [f.current_a for f in native]
     assert all(f.faults == 0 for f in (*vendor, *native_profile))
+
+
+def _brakebench_run(tmp_path: Path, name: str, *extra: str) -> tuple[dict, object]:
+    """``brakebench run examples/wall_following.json --rig emulator [extra]`` in lockstep (the
+    default), as its own process; its summary and its log."""
+    from brakebench.runtime.logwriter import read_log
+
+    d = tmp_path / name
+    r = subprocess.run([sys.executable, "-m", "brakebench", "run", str(EXAMPLE), "--rig",
+                        "emulator", "--data-dir", str(d), "--summary-json", *extra],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, (r.stdout[-2000:], r.stderr[-2000:])
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    return summary, read_log(summary["log_path"])
+
+
+def _same_log(a, b) -> list[str]:
+    """The columns where two logs differ (NaN equal to NaN; the host's timing and the loop's
+    own cycle count at the start left out)."""
+    skip = {"lateness_us", "compute_us", "io_us", "cycle"}
+    out = []
+    for c in a.column_names:
+        if c in skip:
+            continue
+        x, y = a[c].to_pylist(), b[c].to_pylist() if c in b.column_names else None
+        if y is None or len(x) != len(y) or any(
+                p != q and not (isinstance(p, float) and isinstance(q, float)
+                                and math.isnan(p) and math.isnan(q))
+                for p, q in zip(x, y, strict=True)):
+            out.append(c)
+    return out
+
+
+@pytest.mark.slow
+def test_brakebench_run_over_the_vendor_profile_completes_close_to_the_native_run(tmp_path):
+    """End to end: the bench starts the emulator serving the profile (free ports), points the
+    multi-device client at them and runs the experiment in lockstep.
+
+    * The native profile (the native map as one FC23 device) through this path writes the same
+      log as the native map served natively: every column but the host's timing.
+    * The vendor rig twice: the same log (deterministic over six concurrent connections).
+    * The vendor rig against the native run: the same plant, but its force sensor quantises
+      to 0.01 N (int16) where the native map carries float32, and its setpoints are float32
+      where the native map has 1 mA steps, so the closed loop drifts apart a little: the
+      summary is compared loosely (same status, duration and stuck time; the distance along
+      the wall within 1 %, the largest gamma within 3 degrees, the largest penetration within
+      1 mm of each other)."""
+    native, native_log = _brakebench_run(tmp_path, "native")
+    native_profile, np_log = _brakebench_run(
+        tmp_path, "native-profile", "--profile", str(ROOT / "examples/profiles/native.json"))
+    vendor, vendor_log = _brakebench_run(tmp_path, "vendor", "--profile", str(VENDOR))
+    again, again_log = _brakebench_run(tmp_path, "vendor-again", "--profile", str(VENDOR))
+    assert native["status"] == native_profile["status"] == vendor["status"] == "completed"
+    assert _same_log(native_log, np_log) == []
+    assert _same_log(vendor_log, again_log) == []
+    assert [d["name"] for d in vendor["numerics"]["devices"]] == ["encoders", *AMPS, "force"]
+    assert vendor["duration_s"] == pytest.approx(native["duration_s"], abs=1e-6)
+    assert vendor["cycles"] == native["cycles"]
+    assert vendor["stuck_s"] == pytest.approx(native["stuck_s"], abs=0.01)
+    assert vendor["distance_along_wall_m"] == pytest.approx(native["distance_along_wall_m"],
+                                                            rel=0.01)
+    assert abs(vendor["max_gamma_deg"] - native["max_gamma_deg"]) < 3.0
+    assert abs(vendor["max_penetration_m"] - native["max_penetration_m"]) < 1e-3
