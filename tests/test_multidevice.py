@@ -404,3 +404,40 @@ def test_run_with_a_devices_profile_on_the_emulator_records_the_substitutes(tmp_
     assert num["substitutes"][0] == "cycle_time" and "read_success" in num["substitutes"]
     assert [d["name"] for d in num["devices"]] == [
         "encoders", "amp1", "amp2", "amp3", "amp4", "force"]
+
+
+@pytest.mark.slow
+def test_serve_with_rig_profile_shows_the_devices(hrig, tmp_path):
+    """``brakebench serve --rig profile``: GET /api/bench/rig names every device with its
+    round trip, and the substitutes."""
+    import httpx
+    from loop_support import wait_until
+    from pymodbus_rig import free_ports
+
+    (port,) = free_ports(1)
+    token = "tok-" + "0123456789abcdef"
+    env = {**os.environ, "BRAKEBENCH_NO_REALTIME": "1", "BRAKEBENCH_TOKEN": token}
+    p = subprocess.Popen([sys.executable, "-m", "brakebench", "serve", "--rig", "profile",
+                          "--profile", str(hrig.profile_path), "--port", str(port),
+                          "--data-dir", str(tmp_path / "data")], env=env, cwd=ROOT,
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    got = {}
+
+    def rig_up():
+        try:
+            r = httpx.get(f"http://127.0.0.1:{port}/api/bench/rig", timeout=5,
+                          headers={"Authorization": f"Bearer {token}"})
+        except httpx.HTTPError:
+            return False
+        got.update(r.json() if r.status_code == 200 else {})
+        return bool(got.get("link_ok")) and all(
+            d["roundtrip_us"]["p50"] is not None for d in got.get("devices", []))
+
+    try:
+        assert wait_until(rig_up, 90.0, 0.2), got
+        assert got["kind"] == "modbus-multi"
+        assert [d["name"] for d in got["devices"]] == [d.name for d in hrig.layout.devices]
+        assert set(got["substitutes"]) >= {"host_time", "read_success", "device_timeouts"}
+    finally:
+        p.terminate()
+        p.communicate(timeout=60)
