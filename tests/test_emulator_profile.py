@@ -426,3 +426,80 @@ def test_brakebench_run_over_the_vendor_profile_completes_close_to_the_native_ru
                                                             rel=0.01)
     assert abs(vendor["max_gamma_deg"] - native["max_gamma_deg"]) < 3.0
     assert abs(vendor["max_penetration_m"] - native["max_penetration_m"]) < 1e-3
+
+
+def _shared_port_profile() -> dict:
+    """The vendor rig on two ports: encoder card (unit 2) and force sensor (unit 3) share one,
+    the four amplifiers (units 11..14) the other; encoders low word first with swapped bytes,
+    the force a float32 input with an offset."""
+    doc = json.loads(VENDOR.read_text())
+    units = {"encoders": 2, "force": 3, "amp1": 11, "amp2": 12, "amp3": 13, "amp4": 14}
+    for d in doc["devices"]:
+        d["unit"] = units[d["name"]]
+        d["port"] = 5101 if d["name"] in ("encoders", "force") else 5102
+    for s in doc["signals"]:
+        if s["name"].startswith("encoder"):
+            s.update(word_order="low_first", byte_order="swapped")
+        if s["name"].startswith("force"):
+            s.update(type="float32", scale=1.0, offset=0.5,
+                     address=2 * int(s["name"] == "force_y_n"))
+    return doc
+
+
+def test_devices_sharing_a_port_are_told_apart_by_unit_in_any_word_and_byte_order():
+    doc = json.loads(EXAMPLE.read_text())
+    prof = load_profile(_shared_port_profile())
+    with run_profile_in_thread(prof, mode="lockstep", design="after", script=doc,
+                               lockstep_hold_s=2.0) as emu:
+        ports = {n: p for n, (_, p) in emu.addresses.items()}
+        assert len(set(ports.values())) == 2
+        assert ports["encoders"] == ports["force"] and ports["amp1"] == ports["amp4"]
+        enc = ModbusTcpClient("127.0.0.1", port=ports["encoders"], timeout=5, retries=0)
+        amps = ModbusTcpClient("127.0.0.1", port=ports["amp1"], timeout=5, retries=0)
+        assert enc.connect() and amps.connect()
+        try:
+            for _ in range(300):
+                for u in (11, 12, 13, 14):
+                    assert not amps.write_registers(CMD, _f32(0.0), device_id=u).isError()
+                    assert not amps.write_register(CONTROL, 0, device_id=u).isError()
+                w = enc.read_holding_registers(ENC, count=8, device_id=2).registers
+                f = enc.read_input_registers(0, count=4, device_id=3).registers
+            plant = emu.call(lambda p: (sensors.encoder_counts(p.rig.plant, p.rig.state),
+                                        p.value("force_x_n"), p.value("force_y_n")))
+
+            def swap(x: int) -> int:
+                return ((x & 0xFF) << 8) | (x >> 8)
+            counts = [struct.unpack(">i", struct.pack(">HH", swap(w[k + 1]), swap(w[k])))[0]
+                      for k in (0, 2, 4, 6)]
+            assert counts == list(plant[0]) and any(abs(c) > 100 for c in counts)
+            force = [struct.unpack(">f", struct.pack(">HH", f[k], f[k + 1]))[0] + 0.5
+                     for k in (0, 2)]
+            assert force == pytest.approx([plant[1], plant[2]], abs=1e-5)
+            # the amplifiers' unit on the encoders' port is not there: 0B
+            rr = enc.read_holding_registers(CMD, count=2, device_id=11)
+            assert rr.isError() and rr.exception_code == 0x0B
+            # each amplifier its own: unit 13's setpoint is brake 3's
+            assert not amps.write_registers(CMD, _f32(0.5), device_id=13).isError()
+            assert emu.call(lambda p: p.written["brake3_current_cmd_a"]) == 0.5
+            assert emu.call(lambda p: p.written["brake2_current_cmd_a"]) == 0.0
+        finally:
+            enc.close()
+            amps.close()
+
+
+def test_an_injected_exception_on_one_device_leaves_the_others_answering():
+    with _serve(mode="lockstep", lockstep_hold_s=0.01) as emu:
+        rig = Rig(emu)
+        try:
+            emu.inject(device="force", exception_code=4)
+            rr = rig.c["force"].read_input_registers(0, count=2, device_id=1)
+            assert rr.isError() and rr.exception_code == 4, rr
+            rig.command("amp1", 0.5, ENABLE)  # the others answer and act
+            assert emu.call(lambda p: p.bank.output_a[0]) == 0.5
+            rig.encoders()
+            emu.inject(device="force", exception_code=0)
+            rig.force()
+            with pytest.raises(ValueError, match="device"):
+                emu.inject(device="nope", exception_code=4)
+        finally:
+            rig.close()
