@@ -441,3 +441,28 @@ def test_serve_with_rig_profile_shows_the_devices(hrig, tmp_path):
     finally:
         p.terminate()
         p.communicate(timeout=60)
+
+
+@pytest.mark.parametrize("concurrency", ["select", "threads"])
+def test_amplifiers_sharing_one_port_by_unit(tmp_path, concurrency):
+    """Four amplifiers behind one gateway (one port, units 1..4): one connection, each
+    device's words at its unit; an exception from one unit releases the other three on that
+    same connection."""
+    doc = vendor_doc()
+    for d in doc["devices"]:
+        if d["name"].startswith("amp"):
+            d["port"], d["unit"] = 5022, int(d["name"][-1])
+    with PymodbusRig(doc, tmpdir=tmp_path) as rig:
+        dev = _device(rig, concurrency)
+        try:
+            assert len(dev.info()["connections"]) == 3
+            dev.exchange(BrakeCommand((0.25, 0.5, 0.75, 1.0), 1, enable=True))
+            for i, c in zip(BRAKES, (0.25, 0.5, 0.75, 1.0), strict=True):
+                assert rig.get(f"brake{i}_current_cmd_a") == c
+            rig.fail["amp2"] = 4
+            with pytest.raises(DeviceException) as ei:
+                dev.exchange(BrakeCommand((0.25, 0.5, 0.75, 1.0), 2, enable=True))
+            assert str(ei.value).startswith("amp2") and "unit 2" in str(ei.value)
+            _released(rig, ("amp1", "amp3", "amp4"))
+        finally:
+            dev.close()
