@@ -327,11 +327,17 @@ class ProfileRig:
         except RegisterMapError:
             return [0] * s.words
 
-    def read_words(self, dev: _Device, table: Table, address: int, count: int) -> list[int]:
+    @staticmethod
+    def check_read(dev: _Device, table: Table, address: int, count: int) -> None:
+        """Exception 02 unless every address lies on the device's signals of ``table`` (or a
+        small gap between two of them)."""
         readable = dev.readable[table]
         if any(a not in readable for a in range(address, address + count)):
             raise ModbusError(ILLEGAL_ADDRESS, f"{dev.name}: {table.value} {address}+{count} "
                                                "outside its signals")
+
+    def read_words(self, dev: _Device, table: Table, address: int, count: int) -> list[int]:
+        self.check_read(dev, table, address, count)
         out = [0] * count
         end = address + count
         seen: set[str] = set()
@@ -484,7 +490,7 @@ class ProfileRig:
             if not 1 <= count <= _READ_MAX[fc]:
                 raise ModbusError(ILLEGAL_VALUE, "count")
             table = _READ_TABLE[fc]
-            self.read_words(dev, table, addr, count)  # 02 now, not after a hold
+            self.check_read(dev, table, addr, count)  # 02 now, not after a hold
 
             def finish() -> bytes:
                 return self._read_reply(dev, fc, table, addr, count)
@@ -528,7 +534,7 @@ class ProfileRig:
             if (not 1 <= rcount <= 125 or not 1 <= wcount <= 121 or bc != 2 * wcount
                     or len(pdu) != 10 + bc):
                 raise ModbusError(ILLEGAL_VALUE, "count")
-            self.read_words(dev, Table.HOLDING, raddr, rcount)  # 02 before the write
+            self.check_read(dev, Table.HOLDING, raddr, rcount)  # 02 before the write
             # write, then (lockstep: once the cycle is complete) read
             self.write_words(dev, Table.HOLDING, waddr,
                              list(struct.unpack_from(f">{wcount}H", pdu, 10)), now_s)

@@ -227,12 +227,15 @@ def test_a_stopped_writer_trips_its_own_amplifiers_watchdog_and_fault_reset_clea
             rig.close()
 
 
-def _scripted_run(order: str) -> list[list[int]]:
+def _scripted_run(order: str, noise: bool = False) -> list:
     """A lockstep run of 400 cycles with currents that change by cycle; ``order``: "writes"
-    (every amplifier written, then the encoders read) or "reads" (the encoder read sent
-    first, from another thread, while the amplifiers are written)."""
+    (every amplifier written, then the encoders and the force read) or "reads" (those reads
+    sent first, from another thread, while the amplifiers are written). ``noise``: the force
+    sensor's noise on (drawn once per plant sample, whatever reads it first)."""
     doc = json.loads(EXAMPLE.read_text())
-    out: list[list[int]] = []
+    if noise:
+        doc["fidelity"] = {"level": "rigid", "sensor_noise": True}
+    out: list = []
     with _serve(mode="lockstep", script=doc, lockstep_hold_s=10.0) as emu:
         rig = Rig(emu)
         jobs: queue.Queue = queue.Queue()
@@ -240,7 +243,7 @@ def _scripted_run(order: str) -> list[list[int]]:
 
         def reader():
             while jobs.get() is not None:
-                done.put(rig.encoders())
+                done.put((rig.force(), rig.encoders()))
 
         t = threading.Thread(target=reader, daemon=True)
         t.start()
@@ -252,7 +255,7 @@ def _scripted_run(order: str) -> list[list[int]]:
                 for b, amp in enumerate(AMPS):
                     rig.command(amp, cur if (k + b) % 7 else 0.0, ENABLE)
                 if order == "writes":
-                    out.append(rig.encoders())
+                    out.append((rig.force(), rig.encoders()))
                 else:
                     out.append(done.get(timeout=30))
         finally:
@@ -268,7 +271,14 @@ def test_lockstep_is_deterministic_whatever_the_order_the_devices_are_served_in(
     c = _scripted_run("reads")
     assert a == b
     assert a == c  # a read that came before the cycle's writes waited for them
-    assert len({tuple(x) for x in a}) > 10  # the handle moved
+    assert len({tuple(enc) for _, enc in a}) > 10  # the handle moved
+
+
+def test_lockstep_sensor_noise_is_drawn_once_per_sample_whatever_the_order():
+    a = _scripted_run("writes", noise=True)
+    c = _scripted_run("reads", noise=True)
+    assert a == c
+    assert len({f for f, _ in a[:150]}) > 20  # the hand holds still: only the noise varies
 
 
 def test_the_emulator_process_prints_one_line_per_device_with_its_port(tmp_path):
