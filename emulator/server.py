@@ -402,9 +402,9 @@ def _cli_args(kw: dict[str, Any]) -> list[str]:
             if not val:
                 args.append("--allow-multiple-masters")
             continue
-        if key == "test_unit":
+        if key in ("test_unit", "free_ports"):
             if val:
-                args.append("--test-unit")
+                args.append(f"--{key.replace('_', '-')}")
             continue
         if key == "master_key":
             raise ValueError("master_key: goes in the environment (BRAKEBENCH_RIG_KEY)")
@@ -430,6 +430,14 @@ class EmulatorProcess:
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                      text=True, env=env)
         line = self.proc.stdout.readline()
+        #: with ``profile``: {device name: (host, port)} from the lines before "listening on"
+        self.devices: dict[str, tuple[str, int]] = {}
+        if kw.get("profile"):
+            from .profilerig import parse_device_line
+
+            while (dev := parse_device_line(line)) is not None:
+                self.devices[dev[0]] = (dev[2], dev[3])
+                line = self.proc.stdout.readline()
         if "listening on" not in line:
             err = self.proc.stderr.read() if self.proc.poll() is not None else ""
             self.stop()

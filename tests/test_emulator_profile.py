@@ -300,6 +300,11 @@ def test_the_emulator_process_prints_one_line_per_device_with_its_port(tmp_path)
             c.close()
     finally:
         emu.stop()
+    from brakebench.emulator.server import spawn_emulator_process
+
+    with spawn_emulator_process(profile=str(VENDOR), free_ports=True, mode="realtime") as e:
+        assert set(e.devices) == {"encoders", *AMPS, "force"}
+        assert e.port == e.devices["encoders"][1]
     assert parse_device_line("brakebench emulator: device amp1 unit 3 listening on "
                              "127.0.0.1:5022") == ("amp1", 3, "127.0.0.1", 5022)
     assert parse_device_line("brakebench emulator: listening on 127.0.0.1:5022 (x)") is None
