@@ -518,3 +518,38 @@ def test_an_injected_exception_on_one_device_leaves_the_others_answering():
                 emu.inject(device="nope", exception_code=4)
         finally:
             rig.close()
+
+
+def test_the_native_profile_takes_fc23_a_heartbeat_and_its_watchdog_signal():
+    """examples/profiles/native.json through the profile path: FC23 (listed) writes the
+    command block and reads the inputs in one request; a repeated heartbeat does not step the
+    plant; the watchdog signal takes 5..1000 ms (else 03) and sets the amplifiers' timeout."""
+    prof = load_profile(ROOT / "examples" / "profiles" / "native.json")
+    with run_profile_in_thread(prof, mode="lockstep", design="after") as emu:
+        (h, p), = set(emu.addresses.values())
+        c = ModbusTcpClient(h, port=p, timeout=5, retries=0)
+        assert c.connect()
+        try:
+            rr = c.write_register(67, 3000, device_id=1)
+            assert rr.isError() and rr.exception_code == 3, rr
+            assert not c.write_register(67, 200, device_id=1).isError()
+            assert emu.call(lambda p: {a.watchdog_timeout_s for a in p.bank.amps}) == {0.2}
+            assert c.read_holding_registers(67, count=1, device_id=1).registers == [200]
+            assert c.read_holding_registers(64, count=1, device_id=1).registers == [1]
+
+            def fc23(hb: int) -> list[int]:
+                rr = c.readwrite_registers(read_address=16, read_count=25, write_address=0,
+                                           values=[ENABLE, hb, 500, 500, 0, 250], device_id=1)
+                assert not rr.isError(), rr
+                return rr.registers
+            first = fc23(7)
+            counter = (first[5] << 16) | first[6]  # sample_counter, uint32 at 21
+            assert counter == 1 and first[2] == 7  # one step; heartbeat_echo
+            again = fc23(7)  # the same heartbeat: a retried frame, no step
+            assert (again[5] << 16) | again[6] == 1
+            later = fc23(8)
+            assert (later[5] << 16) | later[6] == 2
+            assert later[9:13] == [500, 500, 0, 250]  # measured currents, mA
+            assert emu.call(lambda p: p.bank.output_a) == (0.5, 0.5, 0.0, 0.25)
+        finally:
+            c.close()
