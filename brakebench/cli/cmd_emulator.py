@@ -12,7 +12,8 @@ def register(subparsers) -> None:
         "emulator",
         help="run the plant emulator (Modbus TCP server)",
         description="Serve the emulated 5-bar brake rig over Modbus TCP; prints where it listens. "
-        "Register map: docs/registers.md.",
+        "Register map: docs/registers.md; with --profile FILE, that profile's devices instead, "
+        "each on its own port (docs/emulator.md, 'Serving a profile').",
     )
     add_arguments(p)
     p.set_defaults(func=_run)
