@@ -466,3 +466,21 @@ def test_amplifiers_sharing_one_port_by_unit(tmp_path, concurrency):
             _released(rig, ("amp1", "amp3", "amp4"))
         finally:
             dev.close()
+
+
+@pytest.mark.slow
+def test_run_the_wall_experiment_against_the_pymodbus_devices(hrig, tmp_path):
+    """``brakebench run --rig profile`` with §8's document against pymodbus-served devices: the
+    run completes (the handle rests: these devices have no plant), its numerics name the
+    devices and the substitutes, and only the function codes the devices list were sent."""
+    hrig.rest_at_start_pose()
+    r = _cli("run", str(ROOT / "examples" / "wall_following.json"), "--rig", "profile",
+             "--profile", str(hrig.profile_path), "--data-dir", str(tmp_path), "--summary-json",
+             "--control-rate-hz", "200", timeout=300)
+    assert r.returncode == 0, r.stderr
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["status"] == "completed" and summary["cycles"] > 0
+    num = summary["numerics"]
+    assert num["rig"] == "profile" and "host_time" in num["substitutes"]
+    assert [d["name"] for d in num["devices"]] == list(hrig.devices)
+    assert hrig.functions_seen() <= {3, 4, 16}
