@@ -1,4 +1,4 @@
-"""The armed loop's rate beside strangers on the emulator's Modbus port (issue 31, item 6).
+"""The armed loop's rate beside strangers on the emulator's Modbus port.
 
     .venv/bin/python bench/bench_strangers.py [--seconds 10] [--holders 63] [--cases ...]
 

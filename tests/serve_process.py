@@ -1,4 +1,4 @@
-"""``brakebench serve`` as a subprocess for the HTTP tests of issue 31 (items 15 and 17): the
+"""``brakebench serve`` as a subprocess for the HTTP tests: the
 real command on a free port with a temporary data directory, its printed lines kept."""
 
 from __future__ import annotations

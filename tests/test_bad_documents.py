@@ -1,5 +1,5 @@
-"""Bad documents, through the real ``brakebench serve`` and the real ``brakebench run``
-(issue 31, item 15): a key given twice is refused naming the key (it was accepted, the last
+"""Bad documents, through the real ``brakebench serve`` and the real ``brakebench run``:
+a key given twice is refused naming the key (it was accepted, the last
 one winning: a second ``"walls": []`` queued and ran an experiment without its wall), 3 000
 levels of nesting are one line (a 29-line ``RecursionError`` in the command line) and a 422
 over HTTP, and the service and the command line agree on names: one check

@@ -1,4 +1,4 @@
-"""The fault panel as an alarm list (issue 32, item 1): a planned emulator restart is not a
+"""The fault panel as an alarm list: a planned emulator restart is not a
 fault; faults are kept ahead of events, each entry with its severity; the count says what the
 list shows; the panel never moves the drawing.
 

@@ -1,4 +1,4 @@
-"""Control leases that lapse (issue 32, item 4): a lease nobody renews frees the lock; the page
+"""Control leases that lapse: a lease nobody renews frees the lock; the page
 renews its own and gives it back when its tab closes; the docs' curl and Python examples give
 back what they take and work as pasted.
 

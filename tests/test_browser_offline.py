@@ -1,4 +1,4 @@
-"""The page while the service is down (issue 32, item 3): within a few seconds it says offline,
+"""The page while the service is down: within a few seconds it says offline,
 greys the status bar's values (the last known ones) and disables every control that needs the
 service; when the service answers again, the page comes back by itself.
 

@@ -1,4 +1,4 @@
-"""Live plots that hold, and the running document's scene drawn (issue 32, item 2): the plots
+"""Live plots that hold, and the running document's scene drawn: the plots
 span a steady 10 s on the page's own clock, which never jumps back when plant time ``t_s``
 starts again at 0 with an experiment; an experiment that brings its own wall has that wall
 drawn while it runs.

@@ -1,4 +1,4 @@
-"""A first start on a cold numba cache waits for the compile and says so (issue 31, item 14);
+"""A first start on a cold numba cache waits for the compile and says so;
 ``--start-timeout-s`` reaches the start's wait for the link and fresh samples.
 
 Each cold-cache test points ``NUMBA_CACHE_DIR`` at an empty directory of its own: numba then

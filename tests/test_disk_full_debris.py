@@ -1,4 +1,4 @@
-"""What a full disk leaves behind (issue 31, item 16): no ``*.tmp`` file, and log segments
+"""What a full disk leaves behind: no ``*.tmp`` file, and log segments
 that pyarrow's plain stream reader reads to the end, everything written before the failure.
 
 A real tmpfs that really fills (root only; skipped otherwise), the real bench process and a

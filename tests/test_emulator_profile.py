@@ -1,6 +1,6 @@
 """The emulator serving a profile's devices (``brakebench emulator --profile``).
 
-The vendor-style split rig of issue 28 (``examples/profiles/vendor_split.json``): an encoder
+The vendor-style split rig (``examples/profiles/vendor_split.json``): an encoder
 card (int32, high word first, at 0x1000, FC3/FC4 only), four brake amplifiers each its own
 device (float32 setpoint at 0x2000, low word first, measured current after it, status word
 0x3000 with a fault bit, control word 0x3001 with enable bit 0 and reset bit 7, a 100 ms

@@ -1,4 +1,4 @@
-"""Issue 31, items 2 and 6: a stranger on the emulator's Modbus port, and clients that hog it.
+"""A stranger on the emulator's Modbus port, and clients that hog it.
 
 Real stack: the bench process (``BenchClient``) with its emulator process over loopback, and
 raw pymodbus clients (or sockets) as the strangers. No timing asserts: every wait is on a

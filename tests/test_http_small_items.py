@@ -1,4 +1,4 @@
-"""Small HTTP items of issue 31 (item 17), through the real ``brakebench serve``: the banner
+"""Small HTTP items, through the real ``brakebench serve``: the banner
 says where the token came from, a 405 names every method of its path in ``Allow``, the
 OpenAPI document lists the 401, 404 and 409 the routes answer, booleans are no numbers, and a
 Host header with user information is refused."""

@@ -1,4 +1,4 @@
-"""The bench's wall stiffness limit holds on every way in (issue 31, item 9).
+"""The bench's wall stiffness limit holds on every way in.
 
 The limit is the design's ``limits.wall_stiffness_max_n_per_m``, lowered by a device profile's
 ``wall_stiffness_max_n_per_m``; the control loop refuses a stiffer wall or shape wherever a

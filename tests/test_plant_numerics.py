@@ -1,4 +1,4 @@
-"""The plant's numerics and what a run reports of them (issue 31, items 10–13).
+"""The plant's numerics and what a run reports of them.
 
 * 10: every integrator is passive: with the hand released the kinetic energy never rises
   (explicit Karnopp used to, in 987 of 6 000 steps at 1 ms);

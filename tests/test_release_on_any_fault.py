@@ -1,4 +1,4 @@
-"""A fault on ONE device releases the brakes at once, through what still works (issue 28, §6).
+"""A fault on ONE device releases the brakes at once, through what still works.
 
 The split map puts the amplifier (commands, status, currents) on unit 1, the encoder card on
 unit 2 and the force sensor on unit 3, all on one connection. The emulator's

@@ -1,4 +1,4 @@
-"""Primitives keep constraining while another is active (issue 31, item 3).
+"""Primitives keep constraining while another is active.
 
 ``pathfollow`` used to steer by its guide alone: the brake it held left the handle free along a
 direction the hand could drive into an obstacle, and ``brakebench run examples/circle_guide.json

@@ -1,6 +1,6 @@
 """`brakebench serve` itself, as a subprocess: a killed bench process is replaced, partial-header
 connections cannot starve the e-stop, experiments leak no descriptors, and a data directory
-serves one service at a time (issue 31, items 1, 4, 5 and 8).
+serves one service at a time.
 
 Every service here is the real command (`python -m brakebench serve`, lockstep emulator) on a
 free port with a temporary data directory; the tests wait on conditions, never on time.

@@ -127,6 +127,6 @@ def test_pathfollow_on_circles_and_polygons_keeps_eq1_and_limits(data, p0, seq, 
             assert len(held) <= 1
             for i in held:
                 assert abs(dec.tau_nm[i]) == TAU_MAX[i]
-        else:  # the same inputs through ``coercive`` give the same decision (issue 31, 3)
+        else:  # the same inputs through ``coercive`` give the same decision
             c = compute_cycle(replace(cfg, controller="coercive"), (), tb, om, fh, scene, t)
             assert dec == c.decision and r.current_a == c.current_a

@@ -1,4 +1,4 @@
-"""A start is reported as started, or it does not run (issue 31, item 7).
+"""A start is reported as started, or it does not run.
 
 A 10**6-sample ``recorded_force`` hand (the validator's maximum) took the loop thread seconds
 to copy at the start; the bench process stopped waiting for it after 5 s and answered "did not
