@@ -168,6 +168,10 @@ class LoopConfig:
     #: here (a device profile's) replaces; ``wall_stiffness_source`` names it in a refusal
     wall_stiffness_max_n_per_m: float | None = None
     wall_stiffness_source: str = "the loop's wall_stiffness_max_n_per_m"
+    #: the largest measured handle force |F| [N] the brakes may hold against (a device
+    #: profile's ``force_max_n``): above it, while the brakes may be on (armed, running,
+    #: stopping), the loop releases them and latches a fault. None: no limit
+    force_max_n: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 10000.0):
@@ -388,6 +392,8 @@ class ControlLoop:
             (kc, self.cfg.wall_stiffness_source) if kc is not None and kc < kd else
             (kd, f"limits.wall_stiffness_max_n_per_m of design {cycle.design.name!r}"))
         self.check_limits(self.walls)
+        fmax = self.cfg.force_max_n
+        self._force_max2 = math.inf if fmax is None else fmax * fmax  #: [N²], per cycle
         #: "python" or "compiled": which code computes the cycle (LoopConfig.cycle_engine)
         self.cycle_engine = resolve_cycle_engine(self.cfg.cycle_engine, self.cfg.mode)
         self._compute = compute_cycle
@@ -1143,6 +1149,10 @@ class ControlLoop:
                             f"({fault_names(frame.faults)})")
         elif self._idle_reset:
             self._idle_reset = False
+        f0, f1 = frame.force_n
+        if f0 * f0 + f1 * f1 > self._force_max2 and self.state in _FAST_STATES:  # brakes on
+            self._latch(f"handle force {math.hypot(f0, f1):.1f} N above the profile's "
+                        f"force_max_n {self.cfg.force_max_n:g} N")
         step = self._step
         result = None
         if step is not None:  # the check, the estimate and the cycle in one compiled call

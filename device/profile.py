@@ -16,7 +16,8 @@ A profile is a JSON file (every field optional; defaults fit the emulator)::
       "timeout_s": 0.01,                    # per transaction, no retries
       "watchdog_timeout_ms": 50,            # written to the rig at connect (if it has one)
       "io_wait": "block",                   # "block" | "poll": how a reply is waited for
-      "wall_stiffness_max_n_per_m": 1e8     # the stiffest wall or shape the bench accepts
+      "wall_stiffness_max_n_per_m": 1e8,    # the stiffest wall or shape the bench accepts
+      "force_max_n": 200                    # above it the loop releases the brakes and faults
     }
 
 A rig that does not speak brakebench's map is described by ``devices`` and ``signals`` instead
@@ -74,6 +75,9 @@ class DeviceProfile:
     io_wait: str = "block"
     #: the stiffest wall or shape [N/m] the bench accepts; None: the design's limit
     wall_stiffness_max_n_per_m: float | None = None
+    #: the largest handle force [N] the brakes may hold against; above it, while the brakes
+    #: may be on, the loop releases them and latches a fault. None: no such limit
+    force_max_n: float | None = None
     #: the rig's devices and signals (docs/profile.md); empty for the built-in maps
     devices: tuple[DeviceSpec, ...] = ()
     signals: tuple[Signal, ...] = ()
@@ -368,6 +372,10 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
                              or not 0 < kmax <= ktop):
         raise ProfileError(f"wall_stiffness_max_n_per_m: must be in (0, {ktop:g}] N/m (at most "
                            f"the design's limits.wall_stiffness_max_n_per_m), got {kmax!r}")
+    fmax = d.get("force_max_n")
+    if fmax is not None and (isinstance(fmax, bool) or not isinstance(fmax, int | float)
+                             or not 0 < fmax <= 1e5):
+        raise ProfileError(f"force_max_n: must be in (0, 100000] N, got {fmax!r}")
     devices: tuple[DeviceSpec, ...] = ()
     signals: tuple[Signal, ...] = ()
     name = str(d.get("name", base.name))
@@ -393,6 +401,7 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
         watchdog_timeout_ms=wd,
         io_wait=io_wait,
         wall_stiffness_max_n_per_m=None if kmax is None else float(kmax),
+        force_max_n=None if fmax is None else float(fmax),
         devices=devices,
         signals=signals,
     )

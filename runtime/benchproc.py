@@ -335,6 +335,7 @@ class Bench:
                           reconnect_interval_s=float(cfg.get("reconnect_interval_s", 0.5)),
                           cpu=self.rt_cpu, cycle_engine=str(cfg.get("cycle_engine", "auto")),
                           wall_stiffness_max_n_per_m=kmax, wall_stiffness_source=ksrc,
+                          force_max_n=self.profile.force_max_n,
                           **({"idle_rate_hz": float(cfg["idle_rate_hz"])}
                              if cfg.get("idle_rate_hz") is not None else {}),
                           **({"spin_quantile": float(cfg["spin_quantile"])}

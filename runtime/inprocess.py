@@ -373,7 +373,7 @@ def build_point(doc: dict, *, design: str | dict | Design | None = None,
     lcfg = LoopConfig(rate_hz=rate, mode="lockstep", velocity_filter=vf, realtime=False,
                       spin_s=200e-6, spin_min_s=30e-6, reconnect_interval_s=0.5,
                       cycle_engine=cycle_engine, wall_stiffness_max_n_per_m=kmax,
-                      wall_stiffness_source=ksrc)
+                      wall_stiffness_source=ksrc, force_max_n=prof.force_max_n)
     return Point(doc, exp, d, prof, rig, cycle, lcfg, info)
 
 

@@ -1,4 +1,5 @@
-"""The bench's wall stiffness limit holds on every way in.
+"""The bench's wall stiffness limit holds on every way in, and a profile's handle force limit
+releases the brakes.
 
 The limit is the design's ``limits.wall_stiffness_max_n_per_m``, lowered by a device profile's
 ``wall_stiffness_max_n_per_m``; the control loop refuses a stiffer wall or shape wherever a
@@ -116,3 +117,29 @@ def test_service_refuses_above_the_profile_limit_with_422(tmp_path):
         assert r.status_code == 422 and r.json()["field"] == "walls[0].stiffness_n_per_m", r.text
         assert c.post("/api/walls", json=SOFT).status_code == 201
         assert [w["stiffness_n_per_m"] for w in c.get("/api/bench").json()["walls"]] == [1000.0]
+
+
+@pytest.mark.parametrize("bad", [0, -1, True, "100", 1e6])
+def test_a_bad_force_limit_is_refused_naming_the_field(bad):
+    from brakebench.device.profile import ProfileError, load_profile
+
+    with pytest.raises(ProfileError, match=r"^force_max_n: must be in \(0, 100000\] N"):
+        load_profile({"force_max_n": bad})
+
+
+def test_a_handle_force_above_the_profiles_limit_releases_and_faults(tmp_path, capsys):
+    """§8's hand presses about 3 N into the wall: a rig whose profile allows 2 N faults the run
+    (brakes released, the reason names the limit); one that allows 100 N completes it."""
+    def run(limit: float) -> tuple[int, dict]:
+        prof = tmp_path / f"f{limit:g}.json"
+        prof.write_text(json.dumps({"force_max_n": limit}))
+        rc = main(["run", str(EXAMPLE), "--profile", str(prof), "--data-dir",
+                   str(tmp_path / "data"), "--summary-json"])
+        out = capsys.readouterr().out.strip().splitlines()
+        return rc, json.loads(out[-1])
+
+    rc, summary = run(2.0)
+    assert rc == 1 and summary["status"] == "faulted", summary
+    assert "above the profile's force_max_n 2 N" in summary["reason"], summary["reason"]
+    rc, summary = run(100.0)
+    assert rc == 0 and summary["status"] == "completed", summary
