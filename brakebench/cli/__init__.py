@@ -30,8 +30,38 @@ COMMAND_MODULES = (
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._deferred: list = []
+
     def error(self, message: str) -> None:  # one line, exit 2 (argparse's default code)
         self.exit(2, f"brakebench: error: {message}\n")
+
+    def _add_deferred(self) -> None:
+        while self._deferred:
+            self._deferred.pop(0)(self)
+
+    def parse_known_args(self, args=None, namespace=None):
+        self._add_deferred()
+        return super().parse_known_args(args, namespace)
+
+    def format_help(self) -> str:
+        self._add_deferred()
+        return super().format_help()
+
+    def format_usage(self) -> str:
+        self._add_deferred()
+        return super().format_usage()
+
+
+def defer_arguments(parser: argparse.ArgumentParser, add) -> None:
+    """Call ``add(parser)`` when ``parser`` first parses or prints help, not when the command
+    line is built: a subcommand whose options come from a heavy module (the emulator's pull
+    in numba and scipy) costs nothing to the other commands and ``brakebench --help``."""
+    if isinstance(parser, _Parser):
+        parser._deferred.append(add)
+    else:
+        add(parser)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -14,7 +14,7 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -27,10 +27,12 @@ from brakebench.control.fme import (
     max_beta_histogram,
 )
 from brakebench.control.kinematics import Status
-from brakebench.control.optimize import X_LABELS, Bounds, Progress, Settings, optimize
 from brakebench.control.workspace import WEIGHTS, load_volume, load_workspace
 
 from .cmd_simdesign import add_arguments, check_flags, cmd_simulated
+
+if TYPE_CHECKING:  # scipy.optimize is imported when optimize runs, not for brakebench --help
+    from brakebench.control.optimize import Progress
 
 #: Table I of the paper (GP_a [rad²], GP_f [rad], min β and max β [°]).
 PAPER_TABLE1 = {
@@ -286,6 +288,8 @@ def cmd_table1(args: argparse.Namespace) -> int:
 
 
 def cmd_optimize(args: argparse.Namespace) -> int:
+    from brakebench.control.optimize import X_LABELS, Bounds, Settings, optimize
+
     check_flags(args)
     if args.objective == "simulated":
         return cmd_simulated(args)

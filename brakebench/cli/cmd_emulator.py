@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 
 
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    from brakebench.emulator.server import add_arguments  # numba, scipy: when it is parsed
+
+    add_arguments(p)
+
+
 def register(subparsers) -> None:
-    from brakebench.emulator.server import add_arguments
+    from . import defer_arguments
 
     p = subparsers.add_parser(
         "emulator",
@@ -15,7 +21,7 @@ def register(subparsers) -> None:
         "Register map: docs/registers.md; with --profile FILE, that profile's devices instead, "
         "each on its own port (docs/emulator.md, 'Serving a profile').",
     )
-    add_arguments(p)
+    defer_arguments(p, _add_arguments)
     p.set_defaults(func=_run)
 
 

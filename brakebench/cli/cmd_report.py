@@ -17,8 +17,6 @@ import shutil
 import sqlite3
 from pathlib import Path
 
-from brakebench.report.figures import MAX_RUNS
-
 DATA_DIR_ENV = "BRAKEBENCH_DATA_DIR"
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
 
@@ -53,6 +51,7 @@ def resolve_source(src: str, data: Path) -> Path:
 
 def cmd_report(args: argparse.Namespace) -> int:
     from brakebench.report.cache import ensure_report, report_dir, side_by_side
+    from brakebench.report.figures import MAX_RUNS  # matplotlib: only when figures are drawn
 
     if not 1 <= len(args.sources) <= MAX_RUNS:
         raise ValueError(f"report: give 1 to {MAX_RUNS} logs or ids (side by side), got "

@@ -13,23 +13,13 @@ import math
 import sys
 import time
 from pathlib import Path
-from typing import Any
-
-from brakebench.control.design import Design, load_design, save_design
-from brakebench.control.fme import analyze_points
-from brakebench.control.optimize import X_LABELS, Bounds, Settings, optimize, x_from_design
-from brakebench.control.workspace import load_workspace
-from brakebench.runtime.simdesign import (
-    SimEvaluation,
-    SimObjective,
-    SimProgress,
-    SimSettings,
-    load_scripts,
-    optimize_simulated,
-)
-from brakebench.runtime.sweep import Executor
+from typing import TYPE_CHECKING, Any
 
 from .cmd_sweep import check_executor_flags
+
+if TYPE_CHECKING:  # the heavy modules (scipy, the runtime) are imported when a command runs
+    from brakebench.control.design import Design
+    from brakebench.runtime.simdesign import SimEvaluation, SimProgress
 
 #: flags of the simulated objective only, and their defaults there
 SIM_ONLY = {"scripts": None, "workers": 1, "scheduler": None, "popsize": 2, "seed": 0,
@@ -74,6 +64,18 @@ def evaluation_doc(ev: SimEvaluation, name: str | None = None) -> dict[str, Any]
 
 
 def cmd_simulated(args: argparse.Namespace) -> int:
+    from brakebench.control.design import load_design, save_design
+    from brakebench.control.fme import analyze_points
+    from brakebench.control.optimize import X_LABELS, Bounds, Settings, optimize, x_from_design
+    from brakebench.control.workspace import load_workspace
+    from brakebench.runtime.simdesign import (
+        SimObjective,
+        SimSettings,
+        load_scripts,
+        optimize_simulated,
+    )
+    from brakebench.runtime.sweep import Executor
+
     check_flags(args)
     scripts = load_scripts(_opt(args, "scripts"))
     lmin, lmax, kmin, kmax = args.bounds

@@ -18,8 +18,10 @@ import math
 import re
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import pyarrow as pa
+if TYPE_CHECKING:  # pyarrow is imported where a table is read (brakebench --help does not)
+    import pyarrow as pa
 
 
 def parse_plot(spec: str, table: pa.Table) -> tuple[str, list[str]]:
