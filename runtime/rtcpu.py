@@ -105,6 +105,16 @@ def cpus_besides(allowed: set[int], claimed: set[int], own: int | None = None,
     return rest or set(allowed)
 
 
+def free_cpus() -> tuple[set[int], set[int]]:
+    """(the CPUs this process may run on that no bench claimed, the claimed ones): where the
+    processes it starts to share its work (a sweep's pool) run. This process's CPUs are its
+    affinity (already without the claimed CPUs after :func:`keep_off_rt_cpus`); the claimed
+    ones are looked up among those and :func:`home_cpus`."""
+    allowed = set(os.sched_getaffinity(0))
+    claimed = claimed_cpus(allowed | home_cpus())
+    return cpus_besides(allowed, claimed), claimed
+
+
 def keep_off_rt_cpus(own: int | None = None, *, all_threads: bool = False,
                      include_own: bool = False) -> dict:
     """Move this thread (``all_threads``: every thread of the process) and the threads and

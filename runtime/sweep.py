@@ -22,8 +22,9 @@ in ``error``, a failure of the run itself rather than a result, are run again). 
 from points.parquet makes its point run again.
 
 Execution: in this process (``workers=1``), a ``concurrent.futures`` process pool
-(``workers=N``) or a Dask distributed cluster (``scheduler="tcp://HOST:8786"``; Dask does the
-scheduling). The same points give the same table on each (``tests/test_sweep.py``).
+(``workers=N``, at most one per CPU this process may use that no real-time bench holds:
+:meth:`Executor.pool_size`) or a Dask distributed cluster (``scheduler="tcp://HOST:8786"``;
+Dask does the scheduling). The same points give the same table on each (``tests/test_sweep.py``).
 """
 
 from __future__ import annotations
@@ -111,6 +112,7 @@ class SweepResult:
     skipped: int  #: points found finished
     wall_s: float
     out_dir: Path
+    workers: int | None = 1  #: the processes that ran points (the pool's size; None: Dask)
 
 
 def _jsonl_rows(path: Path):
@@ -201,11 +203,13 @@ def _write_table(out_dir: Path, rows: dict[str, dict], names: list[str],
 def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
               scheduler: str | None = None, progress: bool = True,
               max_points: int | None = None,
-              on_row: Callable[[dict], None] | None = None) -> SweepResult:
+              on_row: Callable[[dict], None] | None = None,
+              on_note: Callable[[str], None] | None = None) -> SweepResult:
     """Run the sweep's unfinished points and write the table (see the module docstring).
 
     ``max_points`` stops after that many new points (what an interrupted run leaves);
-    ``on_row`` sees each new row as it finishes.
+    ``on_row`` sees each new row as it finishes; ``on_note`` (default: a line on stderr) is
+    told when the pool runs fewer workers than asked for (:meth:`Executor.pool_size`).
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 256:
         raise ValueError(f"workers: must be an integer in [1, 256], got {workers!r}")
@@ -225,12 +229,14 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
     if max_points is not None:
         todo = todo[:max_points]
     t0 = time.perf_counter()
-    bar = _bar(len(todo), skipped, progress)
-    ran = 0
+    ex = Executor(workers, scheduler, on_note)
+    ran, bar = 0, None
     try:
+        used = ex.start() if todo else workers  # before the bar: a smaller pool says so
+        bar = _bar(len(todo), skipped, progress)
         with (out / JOURNAL).open("a") as journal:
-            for row in _execute([_task(p, spec.plant_engine, spec.cycle_engine)
-                                 for p in todo], workers, scheduler):
+            for row in ex.rows([_task(p, spec.plant_engine, spec.cycle_engine)
+                                for p in todo]):
                 journal.write(json.dumps(row) + "\n")
                 journal.flush()
                 finished[row["point_id"]] = row
@@ -244,8 +250,10 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
     finally:
         if bar is not None:
             bar.close()
+        ex.close()
         table = _write_table(out, finished, spec.names, wanted)
-    return SweepResult(table, ran, skipped, time.perf_counter() - t0, out)
+    return SweepResult(table, ran, skipped, time.perf_counter() - t0, out,
+                       None if scheduler is not None else used)
 
 
 def _bar(total: int, skipped: int, progress: bool):
@@ -257,14 +265,6 @@ def _bar(total: int, skipped: int, progress: bool):
                 postfix=f"{skipped} done before" if skipped else None)
 
 
-def _execute(tasks: list[dict], workers: int, scheduler: str | None):
-    """Rows as they finish, on the chosen executor."""
-    if not tasks:
-        return
-    with Executor(workers, scheduler) as ex:
-        yield from ex.rows(tasks)
-
-
 class Executor:
     """:func:`run_one` over batches of tasks, on one executor kept open from batch to batch:
     this process (``workers=1``), a ``spawn`` process pool of up to ``workers`` (created at the
@@ -273,11 +273,14 @@ class Executor:
     run many small batches (an optimiser's generations) keep the workers' imports and
     compiled code warm."""
 
-    def __init__(self, workers: int = 1, scheduler: str | None = None):
+    def __init__(self, workers: int = 1, scheduler: str | None = None,
+                 on_note: Callable[[str], None] | None = None):
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 256:
             raise ValueError(f"workers: must be an integer in [1, 256], got {workers!r}")
         self.workers = workers
         self.scheduler = scheduler
+        self.on_note = on_note if on_note is not None else _note_to_stderr
+        self.note: str | None = None  #: why the pool has fewer workers than asked for
         self._pool: ProcessPoolExecutor | None = None
         self._client = None
 
@@ -295,6 +298,37 @@ class Executor:
             self._client.close()
             self._client = None
 
+    def pool_size(self) -> int:
+        """The workers of the process pool: ``workers``, but at most one per CPU this
+        process may use that no real-time bench holds (its workers run on those CPUs, the
+        ones this process has: more would share them and take as long). Sets :attr:`note`
+        when that is fewer than asked for."""
+        from .rtcpu import free_cpus
+
+        cpus, claimed = free_cpus()
+        n = min(self.workers, len(cpus))
+        if n < self.workers:
+            held = (f"; {_cpu_list(claimed)} held by a real-time bench" if claimed else "")
+            self.note = (f"--workers {self.workers}: running {n} worker{'s' * (n != 1)}, one "
+                         f"per CPU this process may use ({_cpu_list(cpus)}{held})")
+        return n
+
+    def start(self) -> int:
+        """Start the process pool now (else at the first batch) and say if it is smaller
+        than asked for; the number of workers that run points."""
+        if self.scheduler is not None or self.workers == 1:
+            return self.workers
+        if self._pool is None:
+            import multiprocessing
+
+            n = self.pool_size()
+            if self.note:
+                self.on_note(self.note)
+            # spawn: a fresh interpreter per worker (forking a process with threads is unsafe)
+            ctx = multiprocessing.get_context("spawn")
+            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+        return self._pool._max_workers
+
     def rows(self, tasks: list[dict]):
         """The rows of ``tasks`` as they finish (not in task order)."""
         if not tasks:
@@ -305,13 +339,7 @@ class Executor:
             for t in tasks:
                 yield run_one(t)
         else:
-            if self._pool is None:
-                import multiprocessing
-
-                # spawn: a fresh interpreter per worker (forking a process with threads is
-                # unsafe)
-                ctx = multiprocessing.get_context("spawn")
-                self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=ctx)
+            self.start()
             futures = [self._pool.submit(run_one, t) for t in tasks]
             try:
                 for f in as_completed(futures):
@@ -334,14 +362,32 @@ class Executor:
             except (OSError, TimeoutError) as exc:
                 raise OSError(f"--scheduler: cannot reach the Dask scheduler at "
                               f"{self.scheduler} ({type(exc).__name__}: {exc})") from None
-        # pure=False: each task is its own point (Dask would merge identical-looking calls)
-        futures = self._client.map(run_one, tasks, pure=False)
+        # pure=False: each task is its own point (Dask would merge identical-looking calls).
+        # Only as_completed holds the pending futures, and it lets go of each one it yields:
+        # a future is released when the caller asks for the next row (it has journalled
+        # this one), so the cluster forgets the result and a lost worker does not recompute
+        # points that are done.
+        pending = dask_completed(self._client.map(run_one, tasks, pure=False))
         try:
-            for f in dask_completed(futures):
-                yield f.result()
+            for f in pending:
+                row = f.result()
+                yield row
+                f.release()
+                del f
         except BaseException:
-            self._client.cancel(futures)
+            self._client.cancel(list(pending.futures))
             raise
+
+
+def _note_to_stderr(note: str) -> None:
+    import sys
+
+    print(f"brakebench: {note}", file=sys.stderr, flush=True)
+
+
+def _cpu_list(cpus: set[int]) -> str:
+    c = sorted(cpus)
+    return ("CPU " if len(c) == 1 else "CPUs ") + ", ".join(map(str, c))
 
 
 #: loop figures that count the host's late cycles, not the plant's (paced cycles while stopping)
