@@ -6,15 +6,16 @@
   in-process lockstep experiment, and writes ``DIR/points.parquet``
   (:mod:`brakebench.runtime.sweep`); default ``DIR`` is the sweep file's name with ``.sweep``
   for ``.json``. ``--plot`` draws a summary column against one or two inputs into
-  ``DIR/plot-….png``. Exit 0 when every point ran (completed or faulted: both are results),
-  1 when a point ended in ``error``.
+  ``DIR/plot-….png`` (:func:`brakebench.cli.plots.sweep_figure`: one line per combination of
+  the other parameters, the mean over repeats, a log axis for a logspace parameter). Exit 0
+  when every point ran (completed or faulted: both are results), 1 when a point ended in
+  ``error``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import re
 import sys
 from pathlib import Path
@@ -35,63 +36,6 @@ def parse_plot(spec: str, table: pa.Table) -> tuple[str, list[str]]:
             raise ValueError(f"--plot: no column {c!r} in the sweep table; columns: "
                              f"{', '.join(table.column_names)}")
     return y, inputs
-
-
-def _axis(values: list) -> tuple[list[float], list[str] | None]:
-    """Numbers as they are; anything else as categories at 0, 1, 2 … (and their labels)."""
-    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
-        return [float(v) for v in values], None
-    cats = sorted({str(v) for v in values})
-    return [float(cats.index(str(v))) for v in values], cats
-
-
-def plot_sweep(table: pa.Table, y: str, inputs: list[str], path: str | Path) -> Path:
-    """``y`` against one input (points, joined in input order), or two: one line per value of
-    the second when it takes at most 8 values, else a scatter of the two coloured by ``y``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    rows = [r for r in table.to_pylist() if r.get(y) is not None
-            and not (isinstance(r[y], float) and math.isnan(r[y]))]
-    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
-    x_name = inputs[0]
-    xs, xcats = _axis([r[x_name] for r in rows])
-    ys = [float(r[y]) for r in rows]
-    if len(inputs) == 1:
-        order = sorted(range(len(xs)), key=lambda i: xs[i])
-        ax.plot([xs[i] for i in order], [ys[i] for i in order], "o-", ms=4)
-        ax.set_ylabel(y)
-    else:
-        z_name = inputs[1]
-        zvals = [r[z_name] for r in rows]
-        groups = sorted({json.dumps(v, sort_keys=True) for v in zvals})
-        if len(groups) <= 8:
-            for g in groups:
-                idx = sorted((i for i, v in enumerate(zvals)
-                              if json.dumps(v, sort_keys=True) == g), key=lambda i: xs[i])
-                ax.plot([xs[i] for i in idx], [ys[i] for i in idx], "o-", ms=4,
-                        label=f"{z_name} = {json.loads(g)}")
-            ax.legend(fontsize=8)
-            ax.set_ylabel(y)
-        else:
-            zs, zcats = _axis(zvals)
-            sc = ax.scatter(xs, zs, c=ys, cmap="viridis", s=30)
-            fig.colorbar(sc, ax=ax, label=y)
-            ax.set_ylabel(z_name)
-            if zcats is not None:
-                ax.set_yticks(range(len(zcats)), zcats)
-    if xcats is not None:
-        ax.set_xticks(range(len(xcats)), xcats, rotation=20, fontsize=8)
-    ax.set_xlabel(x_name)
-    ax.set_title(f"{y} over {len(rows)} points", fontsize=10)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
 
 
 def plot_file_name(y: str, inputs: list[str]) -> str:
@@ -128,12 +72,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     plots = []
     for p in args.plot or []:
         y, inputs = parse_plot(p, result.table)
-        plots.append(str(plot_sweep(result.table, y, inputs, out / plot_file_name(y, inputs))))
+        from brakebench.cli.plots import plot_sweep
+
+        log = {q.path for q in spec.parameters if q.kind in ("logspace", "loguniform")}
+        plots.append(str(plot_sweep(result.table, y, inputs, out / plot_file_name(y, inputs),
+                                    parameters=spec.names, log=log)))
     statuses = result.table.column("status").to_pylist()
     counts = {s: statuses.count(s) for s in sorted({str(s) for s in statuses})}
     figs = rate_figures(result)
     report = {"table": str(out / "points.parquet"), "points": result.table.num_rows,
               "ran": result.ran, "skipped": result.skipped, "wall_s": result.wall_s,
+              "workers": result.workers,
               "points_per_s": figs["points_per_s"] if result.ran else None,
               "status": counts, "plots": plots}
     if args.json:

@@ -144,3 +144,126 @@ def plot_reference_force_map(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+# -- a sweep's table (brakebench sweep --plot)
+
+#: parameters that repeat a point rather than change it: their values are averaged over
+REPEAT_PARAMETERS = ("seed",)
+
+
+def _is_repeat(name: str) -> bool:
+    return name in REPEAT_PARAMETERS or name.endswith(tuple("." + r for r in REPEAT_PARAMETERS))
+
+
+def _key(v) -> str:
+    import json
+
+    return json.dumps(v, sort_keys=True)
+
+
+def _positions(values: list) -> tuple[list[float], list[str] | None]:
+    """Numbers as they are; anything else as categories at 0, 1, 2 … (and their labels)."""
+    if all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+        return [float(v) for v in values], None
+    cats = sorted({str(v) for v in values})
+    return [float(cats.index(str(v))) for v in values], cats
+
+
+def sweep_lines(rows: list[dict], y: str, x: str, split: list[str]
+                ) -> list[tuple[dict, np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+    """One line per combination of the ``split`` parameters' values (in sorted order): its
+    values of those parameters, and per distinct ``x`` (sorted by position: the number, or
+    the category's place) the x position, the mean of ``y``, its standard deviation (0 for
+    one row) and the number of rows (repeats: rows that differ in no parameter but a repeat
+    one). ``rows`` have a finite ``y``."""
+    pos = dict(zip((_key(r[x]) for r in rows), _positions([r[x] for r in rows])[0],
+                   strict=True))
+    groups: dict[str, list[dict]] = {}
+    for r in rows:
+        groups.setdefault(_key([r.get(s) for s in split]), []).append(r)
+    lines = []
+    for _, members in sorted(groups.items()):
+        by_x: dict[float, list[float]] = {}
+        for r in members:
+            by_x.setdefault(pos[_key(r[x])], []).append(float(r[y]))
+        xs = np.array(sorted(by_x))
+        vals = [np.array(by_x[v]) for v in xs]
+        mean = np.array([v.mean() for v in vals])
+        sd = np.array([v.std(ddof=1) if v.size > 1 else 0.0 for v in vals])
+        n = np.array([v.size for v in vals])
+        lines.append(({s: members[0].get(s) for s in split}, xs, mean, sd, n))
+    return lines
+
+
+def plot_sweep(table, y: str, inputs: list[str], path: str | Path, *,
+               parameters: list[str] | None = None, log: set[str] | frozenset = frozenset()
+               ) -> Path:
+    """:func:`sweep_figure` into a PNG file."""
+    path = Path(path)
+    fig = sweep_figure(table, y, inputs, parameters=parameters, log=log)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def sweep_figure(table, y: str, inputs: list[str], *, parameters: list[str] | None = None,
+                 log: set[str] | frozenset = frozenset()):
+    """``y`` against ``inputs[0]``: one line per combination of the other parameters (all of
+    ``parameters`` but the x, and but repeat parameters such as ``seed``), each the mean over
+    the repeats at each x, sorted by x, with error bars of ± one standard deviation where a
+    point has repeats. A second input gives each of its values one colour (with at most 8
+    values; with more, a scatter of the two inputs coloured by ``y``). Inputs in ``log`` (a
+    logspace or loguniform parameter) get a logarithmic axis. Rows without a finite ``y``
+    (a fault, an error) are left out."""
+    x = inputs[0]
+    params = list(parameters) if parameters is not None else list(inputs)
+    rows = [r for r in table.to_pylist() if isinstance(r.get(y), int | float)
+            and not isinstance(r.get(y), bool) and np.isfinite(r[y])]
+    fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
+    _, xcats = _positions([r[x] for r in rows])
+    z = inputs[1] if len(inputs) == 2 else None
+    zvals = sorted({_key(r.get(z)) for r in rows}) if z else []
+    if z is not None and len(zvals) > 8:
+        zs, zcats = _positions([r[z] for r in rows])
+        xs, _ = _positions([r[x] for r in rows])
+        sc = ax.scatter(xs, zs, c=[float(r[y]) for r in rows], cmap="viridis", s=30)
+        fig.colorbar(sc, ax=ax, label=y)
+        ax.set_ylabel(z)
+        if zcats is not None:
+            ax.set_yticks(range(len(zcats)), zcats)
+        elif z in log:
+            ax.set_yscale("log")
+        title = f"{y} over {len(rows)} points"
+    else:
+        split = ([z] if z else []) + [p for p in params
+                                      if p not in (x, z) and not _is_repeat(p)]
+        lines = sweep_lines(rows, y, x, split)
+        colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+        styles = ("-", "--", ":", "-.")
+        others: dict[str, int] = {}
+        for values, xs, mean, sd, n in lines:
+            rest = _key([values[s] for s in split if s != z])
+            style = others.setdefault(rest, len(others))
+            colour = (colours[zvals.index(_key(values[z])) % len(colours)] if z
+                      else colours[style % len(colours)])
+            label = ", ".join(f"{k} = {v}" for k, v in values.items()) or None
+            ax.plot(xs, mean, marker="o", ms=4, color=colour,
+                            linestyle=styles[style % len(styles)] if z else "-", label=label)
+            if (n > 1).any():
+                ax.errorbar(xs, mean, yerr=sd, fmt="none", ecolor=colour, capsize=3, lw=1)
+        if any(lb for lb, *_ in lines):
+            ax.legend(fontsize=7)
+        ax.set_ylabel(y)
+        reps = max((int(n.max()) for *_, n in lines), default=0)
+        title = (f"{y} over {len(rows)} points" + (f", mean ± s.d. over up to {reps} repeats"
+                                                    if reps > 1 else ""))
+    if xcats is not None:
+        ax.set_xticks(range(len(xcats)), xcats, rotation=20, fontsize=8)
+    elif x in log:
+        ax.set_xscale("log")
+    ax.set_xlabel(x)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    return fig
