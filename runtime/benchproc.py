@@ -202,7 +202,9 @@ def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: 
             "integrator": options.get("integrator") or "implicit",
             "integrator_source": sources["integrator"],
             "plant_engine": lockstep_engine(options.get("plant_engine"))
-            if mode == "lockstep" else options.get("plant_engine") or "auto"}
+            if mode == "lockstep" else options.get("plant_engine") or "auto",
+            # what was asked; plant_engine is what runs (the emulator resolves ``auto``)
+            "plant_engine_requested": options.get("plant_engine") or "auto"}
     if mode == "lockstep":  # the emulator splits each period into equal steps <= step
         period = lockstep_period_us(rate_hz) * 1e-6
         info["plant_step_effective_s"] = period / max(1, math.ceil(period / step - 1e-9))
@@ -227,17 +229,37 @@ def lockstep_engine(plant_engine: str | None) -> str:
     return "compiled" if plant_engine == "compiled" else "python"
 
 
-def run_numerics(plant_info: dict, rig: str, doc: dict, exp, transport: str = "modbus"
-                 ) -> dict:
+#: the numerics key that records where each document knob came from
+KNOB_SOURCE_KEYS = {"plant_step_s": "plant_step_source", "integrator": "integrator_source",
+                    "velocity_filter": "velocity_filter_source",
+                    "control_rate_hz": "control_rate_hz_source", "fidelity": "fidelity_source",
+                    "accuracy": "accuracy_source"}
+#: the source of a knob given on the command line (``brakebench run --plant-step-s …``)
+COMMAND_LINE = "command line"
+
+
+def run_numerics(plant_info: dict, rig: str, doc: dict, exp, transport: str = "modbus",
+                 sources: dict | None = None) -> dict:
     """What a run records of its numerics (metadata and summary): the plant's resolved knobs,
     the rig, the transport between loop and rig (``modbus`` or ``inprocess``), the accuracy
-    preset and where the velocity filter came from."""
+    preset and where the velocity filter and the control rate came from. ``sources`` names
+    the document keys another layer set (``{"plant_step_s": "command line"}`` for
+    ``brakebench run``): where such a knob would read ``experiment``, it reads that instead."""
     numerics = dict(plant_info)
     numerics["rig"] = rig
     numerics["transport"] = transport
     numerics["accuracy"] = exp.accuracy
+    if exp.accuracy is not None:
+        numerics["accuracy_source"] = "experiment"
     numerics["velocity_filter_source"] = (_knob_source(doc, exp, "velocity_filter")
                                           if exp.velocity_filter is not None else "bench")
+    # the loop runs at the bench's rate; a document that names it must agree (checked at start)
+    numerics["control_rate_hz_source"] = ("experiment" if doc.get("control_rate_hz") is not None
+                                          else "bench")
+    for key, src in (sources or {}).items():
+        name = KNOB_SOURCE_KEYS.get(key)
+        if name is not None and numerics.get(name) == "experiment":
+            numerics[name] = src
     return numerics
 
 
@@ -399,8 +421,6 @@ class Bench:
         said = _BANNER_ENGINE.search(self.emulator.banner)
         if said and said.group(1) != self.plant_numerics.get("plant_engine"):
             # what the emulator runs (``auto`` resolved there), not what was asked
-            self.plant_numerics["plant_engine_requested"] = self.plant_numerics.get(
-                "plant_engine")
             self.plant_numerics["plant_engine"] = said.group(1)
         self.emulator_priority = {"policy": opts.get("priority", "normal"),
                                   "said": self.emulator.banner}
@@ -724,7 +744,7 @@ class Bench:
             self._wait_ready("start_experiment")
         self.last_started = experiment_id
         numerics = run_numerics(self.plant_numerics if self.rig == "emulator" else {},
-                                self.rig, doc, exp)
+                                self.rig, doc, exp, sources=self.cfg.get("knob_sources"))
         dinfo = self.loop.device.info()
         if "substitutes" in dinfo:  # a profile's devices: what stands in for what they lack
             numerics["substitutes"] = dinfo["substitutes"]

@@ -95,7 +95,7 @@ class BenchClient:
               keep_awake: bool = False, velocity_filter: str | None = None,
               idle_rate_hz: float | None = None,
               cycle_engine: str = "auto", spin_quantile: float | None = None,
-              keep_off: bool = True) -> BenchClient:
+              keep_off: bool = True, knob_sources: dict | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -161,6 +161,8 @@ class BenchClient:
                "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
                "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine,
                "spin_quantile": spin_quantile, "cpus": sorted(home_cpus()),
+               # document keys a caller set itself, recorded with that source (run_numerics)
+               "knob_sources": dict(knob_sources or {}),
                # the start's wait for the link and fresh samples (benchproc._wait_ready)
                "ready_timeout_s": float(start_timeout_s)}
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],

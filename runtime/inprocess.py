@@ -381,7 +381,8 @@ def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
               experiment_id: str | None = None, rows: bool = False,
               transport: str = "inprocess", timeout_s: float | None = None,
               on_start: Callable[[EmulatedRig], None] | None = None,
-              compute: Callable[..., Any] | None = None) -> InProcessResult:
+              compute: Callable[..., Any] | None = None,
+              knob_sources: dict | None = None) -> InProcessResult:
     """Run ``point`` on ``device`` (default: :class:`InProcessDevice` on its rig) with the
     control loop, until its summary is in. ``compute``: the loop's per-cycle math (default
     :func:`brakebench.control.cycle.compute_cycle`; see :class:`ControlLoop`). See
@@ -400,7 +401,8 @@ def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
     try:
         _wait(lambda: loop.fresh_cycles >= 3 or loop.state is State.FAULTED, 30.0,
               "the rig gave no fresh samples")
-        numerics = run_numerics(point.plant_info, "emulator", point.doc, exp, transport)
+        numerics = run_numerics(point.plant_info, "emulator", point.doc, exp, transport,
+                                sources=knob_sources)
         loop.request("start", experiment_id, exp, numerics, timeout_s=30.0)
         if on_start is not None:
             on_start(point.rig)
@@ -431,7 +433,8 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
                    velocity_filter: str | None = None, timeout_s: float | None = None,
                    on_start: Callable[[EmulatedRig], None] | None = None,
                    compute: Callable[..., Any] | None = None,
-                   cycle_engine: str = "python") -> InProcessResult:
+                   cycle_engine: str = "python",
+                   knob_sources: dict | None = None) -> InProcessResult:
     """Run one experiment document in lockstep, in this process, and return its summary.
 
     ``design`` and ``controller`` override the document's (as ``brakebench run --design``).
@@ -450,7 +453,8 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
                         emulator_options=emulator_options, velocity_filter=velocity_filter,
                         cycle_engine=cycle_engine)
     return run_point(point, data_dir=data_dir, experiment_id=experiment_id, rows=rows,
-                     timeout_s=timeout_s, on_start=on_start, compute=compute)
+                     timeout_s=timeout_s, on_start=on_start, compute=compute,
+                     knob_sources=knob_sources)
 
 
 class _Tee:

@@ -38,10 +38,11 @@ def test_knobs_from_the_command_line_reach_the_metadata_and_summary(tmp_path, ca
     assert rc == 0 and s["status"] == "completed"
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
     for rec in (meta["numerics"], s["numerics"]):
-        assert rec["plant_step_s"] == 1e-4 and rec["plant_step_source"] == "experiment"
+        assert rec["plant_step_s"] == 1e-4 and rec["plant_step_source"] == "command line"
         assert rec["plant_step_effective_s"] == pytest.approx(1e-4)
-        assert rec["integrator"] == "implicit" and rec["integrator_source"] == "experiment"
+        assert rec["integrator"] == "implicit" and rec["integrator_source"] == "command line"
         assert rec["velocity_filter"] == "lowpass:150"
+        assert rec["velocity_filter_source"] == "command line"
         assert rec["fidelity"]["level"] == "rigid" and rec["control_rate_hz"] == 1000.0
     assert meta["experiment"]["plant_step_s"] == 1e-4
 
@@ -52,7 +53,9 @@ def test_defaults_are_recorded_with_their_source(tmp_path, capsys):
     n = s["numerics"]
     assert n["plant_step_s"] == 1e-3 and n["plant_step_source"] == "default"
     assert n["integrator"] == "implicit" and n["integrator_source"] == "default"
-    assert n["velocity_filter"] == "window:4" and n["velocity_filter_source"] == "experiment"
+    assert n["velocity_filter"] == "window:4" and n["velocity_filter_source"] == "command line"
+    assert n["control_rate_hz"] == 1000.0 and n["control_rate_hz_source"] == "experiment"
+    assert n["plant_engine"] == "python" and n["plant_engine_requested"] == "auto"
     assert "stuck_moving_s" in s
 
 
@@ -61,13 +64,53 @@ def test_accuracy_preset_says_what_it_picked_and_explicit_options_win(tmp_path, 
     assert rc == 0
     assert "accuracy fast" in err and "karnopp" in err
     assert s["numerics"]["integrator"] == "karnopp"
-    assert s["numerics"]["integrator_source"] == "experiment"
+    assert s["numerics"]["integrator_source"] == "command line"
+    assert s["numerics"]["accuracy_source"] == "command line"
     assert s["numerics"]["plant_step_s"] == 1e-3
     assert s["numerics"]["plant_step_source"] == "preset fast"
     assert s["numerics"]["velocity_filter_source"] == "preset fast"
     assert s["numerics"]["accuracy"] == "fast"
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
     assert meta["experiment"]["accuracy"] == "fast"
+
+
+def test_accuracy_default_prints_the_plant_step_it_takes(tmp_path, capsys):
+    rc, s, err = _run(tmp_path, capsys, "--accuracy", "default")
+    assert rc == 0
+    line = next(x for x in err.splitlines() if "accuracy default" in x)
+    assert "emulator default s" not in line
+    assert "plant step 0.001 s (the emulator's lockstep default)" in line
+    assert s["numerics"]["plant_step_s"] == 1e-3
+    assert s["numerics"]["plant_step_source"] == "default"
+
+
+def test_document_knobs_are_experiment_and_command_line_knobs_command_line(tmp_path, capsys):
+    p = _short(tmp_path, control_rate_hz=1000, integrator="implicit", plant_step_s=5e-4)
+    for argv, src in (([], "experiment"), (["--control-rate-hz", "1000", "--integrator",
+                                            "implicit", "--plant-step-s", "5e-4"],
+                                           "command line")):
+        assert main(["run", str(p), "--data-dir", str(tmp_path / "d"), "--summary-json",
+                     *argv]) == 0
+        s = json.loads(capsys.readouterr().out)
+        meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
+        for n in (s["numerics"], meta["numerics"]):
+            assert n["control_rate_hz_source"] == src
+            assert n["integrator_source"] == src and n["plant_step_source"] == src
+
+
+def test_inprocess_records_command_line_sources_too(tmp_path, capsys):
+    rc, s, _ = _run(tmp_path, capsys, "--transport", "inprocess", "--plant-step-s", "5e-4",
+                    "--control-rate-hz", "1000")
+    assert rc == 0
+    n = s["numerics"]
+    assert n["plant_step_source"] == "command line"
+    assert n["control_rate_hz_source"] == "command line"
+    assert n["plant_engine_requested"] == "auto"
+    # without the rate in the document or on the command line, the run takes the bench's
+    p = _short(tmp_path, control_rate_hz=None)
+    assert main(["run", str(p), "--data-dir", str(tmp_path / "d"), "--summary-json",
+                 "--transport", "inprocess"]) == 0
+    assert json.loads(capsys.readouterr().out)["numerics"]["control_rate_hz_source"] == "bench"
 
 
 def test_automatic_fidelity_is_recorded(tmp_path, capsys):

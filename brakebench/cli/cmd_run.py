@@ -109,11 +109,13 @@ def _run(args: argparse.Namespace) -> int:
         doc["controller"] = args.controller
     # every knob the command line sets goes into the document, so that it is validated with
     # the rest, reaches the bench process and is recorded in the run's metadata
+    cli: set[str] = set()  # ... and its numerics name the command line as their source
     for flag, key in (("control_rate_hz", "control_rate_hz"), ("plant_step_s", "plant_step_s"),
                       ("integrator", "integrator"), ("velocity_filter", "velocity_filter"),
                       ("accuracy", "accuracy")):
         if getattr(args, flag, None) is not None:
             doc[key] = getattr(args, flag)
+            cli.add(key)
     for s in SETTINGS:  # degrees, ms, mm on the command line; the document's SI value
         v = getattr(args, s.flag[2:].replace("-", "_"), None)
         if v is not None:
@@ -122,15 +124,21 @@ def _run(args: argparse.Namespace) -> int:
         fid = doc.get("fidelity")
         doc["fidelity"] = ({**fid, "level": args.fidelity} if isinstance(fid, dict)
                            else args.fidelity)
+        cli.add("fidelity")
+    knob_sources = dict.fromkeys(sorted(cli), "command line")
     exp = parse_experiment(doc)  # one-line error naming the field, before any process starts
     if args.rig == "emulator" and exp.hand is not None:  # a start the plant cannot step from
         from brakebench.emulator.plant import check_start
 
         check_start(doc.get("design", "after"), exp.hand.start_m)
     if exp.accuracy is not None:
-        print(f"brakebench: accuracy {exp.accuracy}: plant step "
-              f"{exp.plant_step_s if exp.plant_step_s is not None else 'emulator default'}"
-              f" s, integrator {exp.integrator or 'implicit'}, velocity filter "
+        # the plant step the emulator takes when neither the preset nor an option sets one
+        # (runtime.benchproc.plant_numerics: 0.25 ms in realtime, 1 ms in lockstep)
+        step = (f"{exp.plant_step_s:g} s" if exp.plant_step_s is not None else
+                f"{2.5e-4 if args.realtime else 1e-3:g} s (the emulator's "
+                f"{'realtime' if args.realtime else 'lockstep'} default)")
+        print(f"brakebench: accuracy {exp.accuracy}: plant step {step}, integrator "
+              f"{exp.integrator or 'implicit'}, velocity filter "
               f"{exp.velocity_filter or 'lowpass:150'} (explicit options win over the preset)",
               file=sys.stderr)
     design = doc.get("design", "after")
@@ -155,7 +163,8 @@ def _run(args: argparse.Namespace) -> int:
 
         summary = run_experiment(doc, data_dir=data_dir, experiment_id=exp_id,
                                  profile=args.profile, emulator_options=engine,
-                                 cycle_engine=cycle_engine).summary
+                                 cycle_engine=cycle_engine,
+                                 knob_sources=knob_sources).summary
         return _print_summary(summary, args)
     mode = "realtime" if args.realtime else "lockstep"
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
@@ -168,7 +177,7 @@ def _run(args: argparse.Namespace) -> int:
                                emulator_options=engine if args.rig == "emulator" else None,
                                scene=doc if args.rig == "emulator" else None,
                                start_timeout_s=args.start_timeout_s,
-                               cycle_engine=cycle_engine)
+                               cycle_engine=cycle_engine, knob_sources=knob_sources)
     try:
         summary = client.run_to_end(exp_id, doc, exp.duration_s)
     finally:
