@@ -748,7 +748,7 @@ class ControlLoop:
         except (DeviceError, OSError):
             pass
         if self.run is not None:
-            self._end_experiment("cancelled", "bench shut down")
+            self._end_experiment("stopped", "bench shut down")  # the service's word too
         try:
             self.device.close()
         except (DeviceError, OSError):

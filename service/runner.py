@@ -4,7 +4,8 @@ For each experiment it (1) validates the stored document again against the bench
 now, (2) fills in the scene's walls and shapes when the document names neither, (3) checks
 that the log directory is writable and the disk has room, (4) checks the bench is idle or
 armed, (5) starts the experiment and (6) polls for the summary. Every end is written to the
-store with a status (completed, stopped, faulted with reason, cancelled). The queue does not
+store with a status (completed, stopped, faulted with reason, cancelled: one vocabulary with the
+run's ``summary.json``, docs/api.md "Status words"). The queue does not
 restart by itself after a service restart: a run that was interrupted needs a human to look
 first.
 """
@@ -93,13 +94,14 @@ class QueueRunner:
         self._wake.set()
 
     def cancel(self, eid: str) -> str:
-        """Cancel a queued experiment, or stop a running one and record it as cancelled."""
+        """Cancel a queued experiment (``cancelled``: it never ran), or stop a running one
+        (``stopping``: it ends ``stopped``, as its summary and log say)."""
         if self.store.cancel_queued(eid):
             return "cancelled"
         if self.current == eid:
             self._cancel = eid
             self.bench.command("stop_experiment")
-            return "cancelling"
+            return "stopping"
         raise Conflict(f"experiment {eid} is {self.store.get(eid)['status']}; nothing to cancel")
 
     def stop_current(self) -> str:
@@ -233,10 +235,10 @@ class QueueRunner:
         st = status or s.get("status") or "completed"
         if s.get("log_error") and st != "faulted":  # e.g. disk full while logging
             st, reason = "faulted", f"log not written: {s['log_error']}"
-        if self._cancel == eid:
-            st, reason = "cancelled", reason or "cancelled by the operator while running"
-        elif self._stopping == eid and st in ("completed", "stopped"):
-            st, reason = "stopped", reason or "stopped by the operator"
+        if eid in (self._cancel, self._stopping) and not s:  # no summary: it did not say
+            st, reason = "stopped", reason or "stopped by request"
+        # otherwise the record says what the run's summary (summary.json, logs query) says: a
+        # run stopped or cancelled while running is "stopped", one that ended first its own
         if st not in ("completed", "stopped", "faulted", "cancelled", "interrupted"):
             st, reason = "faulted", f"bench reported unknown status {st!r}: {s.get('reason')}"
         self._cancel = self._stopping = None

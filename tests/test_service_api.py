@@ -221,10 +221,10 @@ def test_cancel_and_stop_running(svc):
     r = c.post(f"/api/experiments/{a}/run")
     assert r.status_code == 409
     wait_for(lambda: (c.get(f"/api/experiments/{a}").json().get("progress") or 0) > 0)
-    assert c.post(f"/api/experiments/{a}/cancel").json()["status"] == "cancelling"
+    assert c.post(f"/api/experiments/{a}/cancel").json()["status"] == "stopping"
     rec = wait_for(lambda: (r := c.get(f"/api/experiments/{a}").json())["status"] != "running"
                    and r)
-    assert rec["status"] == "cancelled" and rec["summary"]["status"] == "stopped"
+    assert rec["status"] == "stopped" and rec["summary"]["status"] == "stopped"
     b = c.post("/api/experiments", json={**DOC, "duration_s": 60}).json()["id"]
     c.post(f"/api/experiments/{b}/run")
     wait_for(lambda: c.get(f"/api/experiments/{b}").json()["status"] == "running")

@@ -969,7 +969,7 @@ async function refreshQueue(opts) {
     }
     const c = document.createElement("button"); c.type = "button"; c.textContent = "cancel"; c.className = "cancel";
     onClick(c, () => act("POST", `/api/experiments/${e.id}/cancel`, undefined,
-      (r) => r.status === "cancelling" ? `stopping ${e.name}; it will be recorded as cancelled` : `${e.name} cancelled`).then(refreshQueue));
+      (r) => r.status === "stopping" ? `stopping ${e.name}; it will be recorded as stopped` : `${e.name} cancelled`).then(refreshQueue));
     li.appendChild(c);
     ol.appendChild(li);
   });

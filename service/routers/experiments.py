@@ -83,7 +83,7 @@ def move(eid: deps.ExperimentId, body: MoveIn, store: deps.StoreDep) -> list[dic
 
 @router.post("/experiments/{eid}/cancel", dependencies=[Depends(require_control)],
              responses=CONFLICT,
-             summary="Cancel a queued experiment, or stop a running one as cancelled")
+             summary="Cancel a queued experiment, or stop a running one (recorded as stopped)")
 def cancel(eid: deps.ExperimentId, runner: deps.RunnerDep) -> dict[str, str]:
     return {"id": eid, "status": runner.cancel(eid)}
 
