@@ -32,11 +32,22 @@ function toast(msg, bad) {
   toast.timer = setTimeout(() => t.classList.remove("show"), 3500);
 }
 
+function fieldOf(loc) {
+  const parts = Array.isArray(loc) ? loc.slice(["body", "query", "path"].includes(loc[0]) ? 1 : 0) : [];
+  const f = parts.reduce((a, p) => (typeof p === "number" ? `${a}[${p}]` : (a ? `${a}.${p}` : String(p))), "");
+  return f || "body";
+}
+
 function errorText(body, status) {
   if (!body) return `HTTP ${status}`;
   if (typeof body.detail === "string") return body.detail;
   if (Array.isArray(body.detail)) {
-    return body.detail.map((d) => d.msg + (d.loc ? ` (${d.loc.slice(1).join(".")})` : "")).join("; ");
+    // "field: message", the field once (our messages start with it; FastAPI's do not) and as
+    // the service spells it: walls[0].point_m; the whole document is "body"
+    return body.detail.map((d) => {
+      const f = fieldOf(d.loc), msg = String(d.msg);
+      return msg.startsWith(f + ":") ? msg : `${f}: ${msg}`;
+    }).join("; ");
   }
   return JSON.stringify(body);
 }
@@ -53,6 +64,7 @@ async function api(method, path, body) {
   if (!r.ok) {
     const err = new Error(errorText(data, r.status));
     err.status = r.status;
+    if (data && typeof data.field === "string") err.field = data.field;
     throw err;
   }
   return data;
@@ -69,7 +81,10 @@ function userText(e) {
     const holder = /controlled by '([^']+)'/.exec(m);
     return holder ? `${holder[1]} controls the rig: press Take over to use it` : "Press Take control first";
   }
+  if (e.local) return m;  // found in the page, nothing was sent
   if (e.status == null) return "The service does not answer: " + m;
+  // a message that starts with a field name keeps it as the service spells it
+  if (e.field && m.startsWith(e.field + ":")) return m;
   return m.charAt(0).toUpperCase() + m.slice(1);
 }
 
@@ -1098,16 +1113,28 @@ onClick("btn-replay", async () => {
 
 function escapeHtml(s) { return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c])); }
 
-onClick("btn-queue-start", () => act("POST", "/api/queue/start", undefined, "queue started: the experiments run one after another").then(refreshQueue));
+onClick("btn-queue-start", async () => {
+  await act("POST", "/api/queue/start");
+  // say what happened: with nothing queued, nothing started (the queue runs what is queued next)
+  const q = await api("GET", "/api/queue");
+  const waiting = (q.items || []).filter((e) => e.status === "queued").length;
+  toast(waiting || q.current ? "queue started: the experiments run one after another"
+    : "the queue is empty: nothing started; experiments queued now run one after another");
+  await refreshQueue();
+});
 onClick("btn-queue-stop", () => act("POST", "/api/queue/stop", undefined,
   () => (bb.status && bb.status.experiment ? "queue stopped: the running experiment finishes, nothing new starts" : "queue stopped")).then(refreshQueue));
 
 // --------------------------------------------------------------------------------- editor
 function formDoc() {
   const f = $("exp-form");
-  const dur = Number(f.duration_s.value);
-  const doc = { name: f.name.value || "experiment", controller: f.controller.value, duration_s: dur,
+  // an emptied duration is left out (the hand script's length, or the service says it is
+  // missing), never sent as 0; the scripts drawn from it take the field's default
+  const durText = f.duration_s.value.trim();
+  const dur = durText === "" ? Number(f.duration_s.defaultValue) : Number(durText);
+  const doc = { name: f.name.value || "experiment", controller: f.controller.value,
     control_rate_hz: Number(f.control_rate_hz.value) };
+  if (durText !== "") doc.duration_s = dur;
   if (bb.info && ["before", "after"].includes(bb.info.design.name)) doc.design = bb.info.design.name;
   const w = bb.walls[0];
   const r3 = (v) => Math.round(v * 1e4) / 1e4;
@@ -1137,7 +1164,11 @@ $("exp-file").onchange = async (ev) => {
 function editorDoc() {
   const txt = $("exp-json").value.trim();
   if (!txt) { const d = formDoc(); $("exp-json").value = JSON.stringify(d, null, 2); return d; }
-  try { return JSON.parse(txt); } catch (e) { throw new Error("document: not valid JSON (" + e.message + ")"); }
+  try { return JSON.parse(txt); } catch (e) {
+    const err = new Error("the document is not valid JSON, nothing was sent: " + e.message);
+    err.local = true;  // a parse error here, not an answer of the service
+    throw err;
+  }
 }
 
 async function submit(kind) {

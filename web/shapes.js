@@ -133,6 +133,17 @@ function drawShapes() {
   }
 }
 
+// The same numbers (to rounding: an arc's end put back at start + 2π), the same structure
+function sameValue(a, b) {
+  if (typeof a === "number" && typeof b === "number") return Math.abs(a - b) <= 1e-12 * Math.max(1, Math.abs(a), Math.abs(b));
+  if (Array.isArray(a) && Array.isArray(b)) return a.length === b.length && a.every((x, i) => sameValue(x, b[i]));
+  if (a && b && typeof a === "object" && typeof b === "object") {
+    const ka = Object.keys(a), kb = Object.keys(b);
+    return ka.length === kb.length && ka.every((k) => sameValue(a[k], b[k]));
+  }
+  return a === b;
+}
+
 function dragShape(node, shape, grip) {
   node.addEventListener("pointerdown", (ev) => {
     if (!bb.mine) { toast("Press Take control first", true); return; }
@@ -140,6 +151,7 @@ function dragShape(node, shape, grip) {
     node.setPointerCapture(ev.pointerId);
     bb.dragging = true;
     let moved = false;
+    const before = JSON.parse(JSON.stringify(shape[grip.field]));
     const move = (e) => {
       grip.set(shape, svgPoint(e));
       moved = true;
@@ -154,6 +166,13 @@ function dragShape(node, shape, grip) {
       bb.dragging = false;
       if (!moved) return;
       moved = false;
+      if (sameValue(shape[grip.field], before)) {  // e.g. a full circle's end: no change
+        const p = shape.path;
+        toast(p && p.kind === "arc" && Math.abs(p.end_rad - p.start_rad) >= 2 * Math.PI - 1e-9
+          ? `${shape.kind} unchanged: the arc is already a full circle (drag its end back to shorten it)`
+          : `${shape.kind} unchanged`);
+        return;
+      }
       try {
         await act("PATCH", `/api/scene/shapes/${shape.id}`, { [grip.field]: shape[grip.field] }, `${shape.kind} changed`);
       } catch (e) { /* refused: back to the server's shape below */ }
