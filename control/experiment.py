@@ -31,7 +31,7 @@ for the emulator, the operator's hand script and the plant fidelity. It is a JSO
       "plant_step_s": 1e-4,                   # emulator's internal plant step (default: its own)
       "integrator": "implicit",               # implicit | karnopp (emulator dry friction)
       "velocity_filter": "lowpass:150",       # diff | window:N | lowpass:HZ (the default)
-      "accuracy": "reference",                # preset of the three above: fast|default|reference
+      "accuracy": "reference",                # preset of the three above: default|reference
       "smooth_hysteresis_rad": 0.035,         # smooth and pathfollow settings:
       "smooth_fade_s": 0.010,                 # control/controller_settings.py
       "pathfollow_deadband_rad": 0.035,
@@ -75,17 +75,17 @@ CONTROLLERS = ("passive", "approximation", "coercive", "smooth", "pathfollow")
 INTEGRATORS = ("implicit", "karnopp")  #: the emulator's dry-friction integrators
 PLANT_STEP_RANGE_S = (1e-7, 1e-2)
 
-#: ``accuracy`` presets: one point on each speed-accuracy trade. A knob the document (or the
-#: command line) sets explicitly wins over the preset. ``default`` leaves every knob at the
-#: emulator's and the loop's defaults (lockstep plant step min(period, 1 ms), realtime 0.25 ms).
-#: ``reference`` is the finest plant step of the §8 convergence study (docs/control.md, "§8
-#: against the plant step and the integrator"): the figures that converge agree there with the
-#: step above within their tolerance. ``fast`` is the coarsest step the lockstep emulator runs
-#: (one per period up to 1 ms), in realtime mode too.
+#: ``accuracy`` presets: two points on the measured speed-accuracy front (docs/control.md, "§8
+#: against the plant step and the integrator", bench/bench_convergence.py). A knob the document
+#: (or the command line) sets explicitly wins over the preset. ``default`` leaves every knob at
+#: the emulator's and the loop's defaults (lockstep plant step min(period, 1 ms), realtime
+#: 0.25 ms). ``reference`` is 0.1 ms, the coarsest step from which every §8 figure that
+#: converges at all has converged; finer steps cost more CPU and move the event-driven maxima
+#: (max γ, max penetration) only within their spread. There is no ``fast``: the lockstep
+#: emulator runs at most one plant step per period, so a coarser preset would be ``default``.
 ACCURACY_PRESETS: dict[str, dict[str, Any]] = {
-    "fast": {"plant_step_s": 1e-3, "integrator": "implicit", "velocity_filter": "lowpass:150"},
     "default": {},
-    "reference": {"plant_step_s": 2.5e-5, "integrator": "implicit",
+    "reference": {"plant_step_s": 1e-4, "integrator": "implicit",
                   "velocity_filter": "lowpass:150"},
 }
 FIDELITY_LEVELS = ("kinematic", "rigid")

@@ -102,8 +102,8 @@ def test_accuracy_presets_fill_only_what_the_document_leaves_open():
         e = parse_experiment({**base, "accuracy": name})
         assert e.accuracy == name
         assert e.plant_step_s == preset.get("plant_step_s")
-    e = parse_experiment({**base, "accuracy": "reference", "plant_step_s": 1e-4})
-    assert e.plant_step_s == 1e-4 and e.integrator == "implicit"
+    e = parse_experiment({**base, "accuracy": "reference", "plant_step_s": 5e-5})
+    assert e.plant_step_s == 5e-5 and e.integrator == "implicit"  # the explicit step wins
     with pytest.raises(ExperimentError, match="accuracy"):
         parse_experiment({**base, "accuracy": "best"})
     with pytest.raises(ExperimentError, match="integrator"):

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from brakebench.control.experiment import ACCURACY_PRESETS
 from brakebench.runtime.benchproc import LINK_DELAY_ENV, START_DELAY_ENV
 
 from brakebench.cli import main
@@ -60,18 +61,39 @@ def test_defaults_are_recorded_with_their_source(tmp_path, capsys):
 
 
 def test_accuracy_preset_says_what_it_picked_and_explicit_options_win(tmp_path, capsys):
-    rc, s, err = _run(tmp_path, capsys, "--accuracy", "fast", "--integrator", "karnopp")
+    rc, s, err = _run(tmp_path, capsys, "--accuracy", "reference", "--integrator", "karnopp")
     assert rc == 0
-    assert "accuracy fast" in err and "karnopp" in err
+    assert "accuracy reference" in err and "karnopp" in err
     assert s["numerics"]["integrator"] == "karnopp"
     assert s["numerics"]["integrator_source"] == "command line"
     assert s["numerics"]["accuracy_source"] == "command line"
-    assert s["numerics"]["plant_step_s"] == 1e-3
-    assert s["numerics"]["plant_step_source"] == "preset fast"
-    assert s["numerics"]["velocity_filter_source"] == "preset fast"
-    assert s["numerics"]["accuracy"] == "fast"
+    assert s["numerics"]["plant_step_s"] == 1e-4
+    assert s["numerics"]["plant_step_source"] == "preset reference"
+    assert s["numerics"]["velocity_filter_source"] == "preset reference"
+    assert s["numerics"]["accuracy"] == "reference"
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
-    assert meta["experiment"]["accuracy"] == "fast"
+    assert meta["experiment"]["accuracy"] == "reference"
+
+
+def test_each_accuracy_preset_runs_its_own_plant_step_in_lockstep(tmp_path, capsys):
+    # two presets that run the same plant step are one setting under two names (the removed
+    # ``fast`` was ``default`` in lockstep at 1 kHz): every preset's effective step differs
+    steps = {}
+    for name in ACCURACY_PRESETS:
+        (tmp_path / name).mkdir()
+        rc, s, _ = _run(tmp_path / name, capsys, "--accuracy", name)
+        assert rc == 0 and s["status"] == "completed"
+        steps[name] = s["numerics"]["plant_step_effective_s"]
+    assert steps == {"default": pytest.approx(1e-3), "reference": pytest.approx(1e-4)}
+
+
+def test_a_removed_accuracy_preset_is_one_line_naming_the_allowed_ones(tmp_path, capsys):
+    p = _short(tmp_path, accuracy="fast")
+    rc = main(["run", str(p), "--data-dir", str(tmp_path / "data")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1
+    assert "accuracy" in err[0] and "['default', 'reference']" in err[0] and "fast" in err[0]
+    assert not (tmp_path / "data" / "logs").exists()
 
 
 def test_accuracy_default_prints_the_plant_step_it_takes(tmp_path, capsys):

@@ -4,7 +4,7 @@ Both drive the bench process through :class:`brakebench.runtime.client.BenchClie
 ``run --transport inprocess``, which runs the loop and the lockstep emulator in this process.
 
 * ``run EXPERIMENT.json [--design D] [--controller C] [--rig emulator|modbus://HOST:PORT]
-  [--realtime] [--summary-json] [--data-dir DIR] [--accuracy fast|default|reference]
+  [--realtime] [--summary-json] [--data-dir DIR] [--accuracy default|reference]
   [--plant-step-s S] [--integrator implicit|karnopp] [--fidelity kinematic|rigid]
   [--control-rate-hz HZ] [--velocity-filter KIND[:PARAM]] [--start-timeout-s S]
   [--transport modbus|inprocess] [--plant-engine auto|python|compiled]
