@@ -340,14 +340,35 @@ def without_negative_zero(table: pa.Table) -> pa.Table:
     return pa.Table.from_arrays(cols, schema=table.schema)
 
 
+#: columns that are NaN where they are undefined (``LOG_DICTIONARY``): NULL in
+#: telemetry.parquet. SQL aggregates skip NULL (``avg`` over a NaN is NaN), and a float
+#: column's Parquet statistics leave NaN out, so an engine that trusts them (DuckDB) finds no
+#: NaN in it: ``isnan(gamma_rad)`` was false on every row.
+UNDEFINED_AS_NULL = ("gamma_rad",)
+
+
+def undefined_as_null(table: pa.Table) -> pa.Table:
+    """``table`` with NULL for NaN in the :data:`UNDEFINED_AS_NULL` columns (a reader that
+    turns NULL into NaN, pandas or ``to_numpy``, sees the same values)."""
+    for name in UNDEFINED_AS_NULL:
+        if name in table.column_names:
+            i = table.column_names.index(name)
+            c = table.column(i)
+            table = table.set_column(i, table.field(i),
+                                     pc.if_else(pc.is_nan(c), pa.scalar(None, c.type), c))
+    return table
+
+
 def finalize(log_dir: str | Path) -> dict[str, str]:
     """Write telemetry.parquet (with :func:`dictionary_metadata` under the schema key
-    ``brakebench``) and telemetry.csv from the stream segments; return the paths."""
+    ``brakebench``; NULL where :data:`UNDEFINED_AS_NULL` columns are NaN) and telemetry.csv
+    from the stream segments; return the paths."""
     d = Path(log_dir)
     table = read_log(d)
     md = {**(table.schema.metadata or {}),
           b"brakebench": json.dumps(dictionary_metadata()).encode()}
-    pq.write_table(table.replace_schema_metadata(md), d / "telemetry.parquet")
+    pq.write_table(undefined_as_null(table).replace_schema_metadata(md),
+                   d / "telemetry.parquet")
     pacsv.write_csv(without_negative_zero(table), d / "telemetry.csv")
     return log_files(d)
 

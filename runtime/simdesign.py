@@ -174,7 +174,8 @@ def load_scripts(path: str | Path | None) -> tuple[Script, ...]:
     exp = d.get("experiment", SECTION8)
     if isinstance(exp, str):
         ep = Path(exp) if Path(exp).is_absolute() else p.parent / exp
-        exp = read_json_file(ep, "experiment", ScriptsError)
+        exp = read_json_file(ep, "experiment", ScriptsError,
+                             None if Path(exp).is_absolute() else f"the scripts file {str(p)!r}")
     if not isinstance(exp, dict):
         raise ScriptsError("experiment", "needs an experiment document (object) or a path")
     return build_scripts(copy.deepcopy(exp), d.get("scripts", {"s8": {}}))

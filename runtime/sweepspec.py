@@ -76,16 +76,21 @@ class SweepSpecError(ValueError):
 
 
 def read_json_file(p: Path, field: str = "experiment",
-                   error: type[SweepSpecError] | None = None) -> Any:
+                   error: type[SweepSpecError] | None = None, named_in: str | None = None
+                   ) -> Any:
     """The JSON of a document file; an unreadable or invalid file is ``error`` (default
-    :class:`SweepSpecError`) naming ``field``."""
+    :class:`SweepSpecError`) naming ``field``. ``named_in``: the file (``"the sweep file
+    'x/s.json'"``) whose relative path ``p`` is, resolved against that file's directory: a
+    file not found says so."""
     from brakebench.control.jsondoc import read_document
 
     err = error or SweepSpecError
     try:  # strictly: a duplicate key or a deep nesting is refused too
         return read_document(p)
     except OSError as exc:
-        raise err(field, f"cannot read {str(p)!r} ({exc.strerror})") from None
+        where = (f"; a relative path is taken from the directory of {named_in}, not the "
+                 f"working directory" if named_in else "")
+        raise err(field, f"cannot read {str(p)!r} ({exc.strerror}){where}") from None
     except ValueError as exc:
         raise err(field, str(exc)) from None
 
@@ -203,9 +208,11 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
     exp = d.get("experiment")
     if isinstance(exp, str):
         p = Path(exp)
+        named_in = None
         if not p.is_absolute() and base_dir is not None:
             p = Path(base_dir) / p
-        exp = read_json_file(p)
+            named_in = f"the sweep file {source!r}" if source else f"{str(base_dir)!r}"
+        exp = read_json_file(p, named_in=named_in)
     if not isinstance(exp, dict):
         raise SweepSpecError("experiment", "needs an experiment document (object) or a path to "
                              "one")
