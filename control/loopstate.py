@@ -77,7 +77,8 @@ LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     *((f"tau{i}_nm", "N·m", f"torque of brake {i} chosen by the controller (signed)")
       for i in range(1, 5)),
     *((f"i{i}_a", "A", f"current command of brake {i} (magnitude)") for i in range(1, 5)),
-    ("gamma_rad", "rad", "approximation angle γ between F_d and F_disp (NaN when undefined)"),
+    ("gamma_rad", "rad", "approximation angle γ between F_d and F_disp (undefined: NULL in "
+     "Parquet, NaN in Arrow and CSV)"),
     ("active", "bits", "active reference forces (codes: active)"),
     ("pfc", "0/1", "the hand force lies in the pseudo friction cone (codes: pfc)"),
     ("slip_bits", "bits", "slipping brakes (codes: slip_bits)"),
