@@ -247,7 +247,8 @@ def sweep_figure(table, y: str, inputs: list[str], *, parameters: list[str] | No
             style = others.setdefault(rest, len(others))
             colour = (colours[zvals.index(_key(values[z])) % len(colours)] if z
                       else colours[style % len(colours)])
-            label = ", ".join(f"{k} = {v}" for k, v in values.items()) or None
+            label = ", ".join(f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}"
+                              for k, v in values.items()) or None
             ax.plot(xs, mean, marker="o", ms=4, color=colour,
                             linestyle=styles[style % len(styles)] if z else "-", label=label)
             if (n > 1).any():
