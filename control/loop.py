@@ -81,6 +81,7 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
     State,
     TelemetryCodec,
     account,
+    clock_note,
     fault_names,
     log_row,
     next_state,
@@ -971,6 +972,7 @@ class ControlLoop:
                                                     "columns": list(LOG_COLUMNS),
                                                     "rate_hz": self.cfg.rate_hz,
                                                     "mode": self.cfg.mode,
+                                                    "clock": clock_note(self.cfg.mode),
                                                     "numerics": numerics})
         self.run = run
         if self.on_experiment_start is not None:
@@ -1277,7 +1279,7 @@ class ControlLoop:
         if self.run is not None and self.sink is not None:
             self.sink.row(log_row(self.cycles, frame, STATE_CODES[self.state], self._est.velocity,
                                   r, self._cmd.current_a,
-                                  (self._lat_us, self._cmp[i], self._io[i])))
+                                  (self._lat_us, self._cmp[i], self._io[i], self._per[i])))
         if self.cycles % decim == 0:
             self._seq += 1
             run = self.run

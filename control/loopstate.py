@@ -55,7 +55,10 @@ class LoopRefused(RuntimeError):
 #: the unit where there is one. docs/guide/logs.md lists the same (tests/test_log_dictionary.py).
 LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     ("cycle", "", "loop cycle number"),
-    ("t_s", "s", "plant time of the sample (the rig's clock, unwrapped)"),
+    ("t_s", "s", "plant time of the sample: the rig's clock (the emulator's plant time), "
+     "unwrapped; in lockstep exactly one control period per row, in realtime the rig's clock "
+     "when it answered, so its steps follow the host's timing (period_us) rounded to the "
+     "plant step; not the host clock"),
     ("state", "code", "bench state (codes: state)"),
     *((f"theta_b{i}_rad", "rad", f"brake-shaft angle θB{i} (multi-turn)") for i in range(1, 5)),
     ("theta1_rad", "rad", "joint angle θ1 (absolute)"),
@@ -88,9 +91,28 @@ LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     ("lateness_us", "µs", "this cycle's wake-up lateness"),
     ("compute_us", "µs", "this cycle's compute time"),
     ("io_us", "µs", "this cycle's Modbus round trip"),
+    ("period_us", "µs", "this cycle's host period: the bench host's monotonic clock from the "
+     "previous cycle's wake-up to this one's"),
 )
 #: Columns of a full-rate log row, in order.
 LOG_COLUMNS = tuple(name for name, _, _ in LOG_DICTIONARY)
+
+
+def clock_note(mode: str) -> dict[str, str]:
+    """What a log's ``meta.json`` says of its two clocks (``clock``), for the loop's mode."""
+    host = ("the bench host's monotonic clock from the previous cycle's wake-up to this one's "
+            "(the loop's period as the host measured it)")
+    if mode == "lockstep":
+        return {"t_s": "plant time: the lockstep emulator advances it by exactly one control "
+                       "period per row, whatever the host does; deterministic",
+                "period_us": host + "; lockstep runs as fast as the host allows, so it is "
+                             "shorter than the control period and not deterministic"}
+    return {"t_s": "the rig's clock when it answered this cycle's exchange (the emulator: its "
+                   "plant time, caught up in plant steps to its own host's monotonic clock at "
+                   "each request; a real rig: its sample clock), unwrapped. A row's step is the "
+                   "time between two answers: about one control period, but it follows the "
+                   "host's scheduling and the plant step, so single steps differ from it",
+            "period_us": host}
 MODE_CODES = {"free": 0, "exact": 1, "approx": 2, "active": 3, "coercive": 4, "passive": 5,
               "singular": 6, "blend": 7, "pathfollow": 8}
 STATE_CODES = {s: i for i, s in enumerate(State)}
@@ -217,6 +239,7 @@ def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> 
         d.tau_nm[0], d.tau_nm[1], d.tau_nm[2], d.tau_nm[3],
         cur[0], cur[1], cur[2], cur[3], d.gamma_rad, d.active, int(d.pfc), slip_bits,
         MODE_CODES.get(d.mode, -1), r.max_penetration_m, timing[0], timing[1], timing[2],
+        timing[3],
     )
 
 

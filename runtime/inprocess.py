@@ -59,7 +59,7 @@ from .benchproc import lockstep_period_us, plant_numerics, run_numerics
 from .logwriter import INT_COLUMNS, LogWriter
 
 #: columns that time the host, not the plant: they differ between any two runs
-TIMING_COLUMNS = ("lateness_us", "compute_us", "io_us")
+TIMING_COLUMNS = ("lateness_us", "compute_us", "io_us", "period_us")
 
 
 class PduLink(Fc23Link):

@@ -19,7 +19,7 @@ from brakebench.cli import main
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "wall_following.json"
 #: columns that time the loop on the wall clock rather than describe the physics
-NOT_PHYSICS = {"cycle", "lateness_us", "compute_us", "io_us"}
+NOT_PHYSICS = {"cycle", "lateness_us", "compute_us", "io_us", "period_us"}
 KEYS = [s.key for s in SETTINGS]
 
 

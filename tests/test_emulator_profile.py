@@ -397,7 +397,7 @@ def _brakebench_run(tmp_path: Path, name: str, *extra: str) -> tuple[dict, objec
 def _same_log(a, b) -> list[str]:
     """The columns where two logs differ (NaN equal to NaN; the host's timing and the loop's
     own cycle count at the start left out)."""
-    skip = {"lateness_us", "compute_us", "io_us", "cycle"}
+    skip = {"lateness_us", "compute_us", "io_us", "period_us", "cycle"}
     out = []
     for c in a.column_names:
         if c in skip:

@@ -24,7 +24,7 @@ UNIT_SUFFIX = {"rad": "_rad", "rad/s": "_rad_per_s", "m": "_m", "m/s": "_m_per_s
 
 
 def test_every_column_with_a_unit_names_it():
-    assert len(set(LOG_COLUMNS)) == len(LOG_COLUMNS) == 42
+    assert len(set(LOG_COLUMNS)) == len(LOG_COLUMNS) == 43
     for name, unit, meaning in LOG_DICTIONARY:
         assert meaning
         if unit in UNIT_SUFFIX:

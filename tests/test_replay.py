@@ -22,7 +22,7 @@ from report_support import EXAMPLE, run_doc, short_doc
 from brakebench.cli import main
 
 #: columns that are not the physics: the loop's global cycle counter and its timing
-NOT_PHYSICS = {"cycle", "lateness_us", "compute_us", "io_us"}
+NOT_PHYSICS = {"cycle", "lateness_us", "compute_us", "io_us", "period_us"}
 
 
 def _doc_with_hand(hand: dict, **over) -> dict:

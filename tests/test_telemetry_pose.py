@@ -26,7 +26,7 @@ def test_cycle_reports_joint_angles_not_brake_angles(name, compute):
     frame = SensorFrame(theta_b, (0.0, 0.0), 0, 0, 1, 0.0)
     tele = telemetry_frame(1, frame, r, (0.0,) * 4, "idle", None)
     assert np.allclose(tele["theta_rad"], theta) and tele["theta_b_rad"] == list(theta_b)
-    row = log_row(1, frame, 0, (0.0,) * 4, r, (0.0,) * 4, (0.0, 0.0, 0.0))
+    row = log_row(1, frame, 0, (0.0,) * 4, r, (0.0,) * 4, (0.0, 0.0, 0.0, 0.0))
     assert len(row) == len(LOG_COLUMNS)
     i = LOG_COLUMNS.index("theta1_rad")
     assert np.allclose(row[i:i + 4], theta)
