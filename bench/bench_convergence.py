@@ -15,12 +15,19 @@ into short invocations); the tables are printed from that file:
   at or below ``--converged-from``, where the continuous figures have settled);
 * which steps lie on the front of CPU cost against the error on the four figures, and where
   the ``accuracy`` presets fall on it.
+
+``--static-scan`` prints instead the coercive rule's γ without dynamics, along the §8 wall
+(docs/analysis.md, "§8's maximum γ against the paper's 65.8°"): F_d along the wall normal, every
+hand-force direction 0–70° off the normal (leaning along −y), Eq. (1)'s signs of a steady slide
+along −y, and the bound over every sign pattern.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -36,6 +43,71 @@ FOUR = (("max_gamma_deg", "max γ [°]", 1), ("max_penetration_mm", "max penetra
         ("stuck_moving_s", "stuck while moving [s]", 3),
         ("distance_along_wall_m", "along wall [m]", 3))
 LOCKSTEP_DEFAULT_STEP_S = 1e-3  #: min(period, 1 ms) at 1 kHz
+PATH_Y_M = (0.12, -0.08)  #: the §8 script's travel along the wall x = 0.3 m
+
+
+def _w(design, p):
+    """The 2×4 force map W at handle position p, or None where p is not a valid pose."""
+    import numpy as np
+    from brakebench.control.kinematics import force_map, inverse_kinematics
+
+    pose = inverse_kinematics(design, np.array([p]))
+    return None if pose.status[0] != 0 else force_map(design, pose.theta).W[0]
+
+
+def _scan(design, xw, ys, hand_deg, sign_sets):
+    """Largest γ [°] of the coercive rule over wall points, hand directions and sign patterns;
+    ``sign_sets(W)`` gives the patterns to try at a point. Returns (γ, y, hand°, label)."""
+    import numpy as np
+    from brakebench.control.coercive import coercive_choice
+
+    best = (0.0, math.nan, math.nan, "")
+    for y in ys:
+        w = _w(design, (xw, y))
+        if w is None:
+            continue
+        for signs in sign_sets(w):
+            for a in hand_deg:
+                fh = (math.cos(math.radians(a)), -math.sin(math.radians(a)))
+                c = coercive_choice(list(w[0]), list(w[1]), signs, (-1.0, 0.0), fh)
+                if c is not None and math.degrees(c[2]) > best[0]:
+                    best = (math.degrees(c[2]), float(y), float(a),
+                            f"R{c[0] + 1}{'+' if c[1] > 0 else '-'}")
+    return best if np.isfinite(best[1]) else None
+
+
+def _slide(w):
+    """Eq. (1a)'s signs while the handle slides along −y: each brake opposes its rotation."""
+    return [tuple(int(-math.copysign(1, o)) if o else 0 for o in w.T @ (0.0, -1.0))]
+
+
+def _every(_w):
+    return itertools.product((-1, 0, 1), repeat=4)
+
+
+def static_scan() -> None:
+    import numpy as np
+    from brakebench.control.design import load_design
+
+    path = np.linspace(*PATH_Y_M, 161)
+    hand = np.arange(0.0, 70.01, 1.0)
+    print("\n| design | wall | hand force off the normal | brake signs | max γ [°] | at y [m], "
+          "hand [°], force |\n|---|---|---|---|---:|---|")
+    for name in DESIGNS:
+        d = load_design(name)
+        for xw in (0.2, 0.25, 0.3, 0.35, 0.4, 0.5):
+            g = _scan(d, xw, path, hand, _slide)
+            print(f"| {name} | x = {xw} m, y {PATH_Y_M[0]}…{PATH_Y_M[1]} m | 0–70° | "
+                  f"steady slide −y | {g[0]:.1f} | {g[1]:.4f}, {g[2]:.0f}, {g[3]} |")
+        h = math.sqrt(0.6 ** 2 - 0.3 ** 2) - 1e-3
+        g = _scan(d, 0.3, np.linspace(h, -h, 161), hand, _slide)
+        print(f"| {name} | x = 0.3 m, the whole reachable line | 0–70° | steady slide −y | "
+              f"{g[0]:.1f} | {g[1]:.4f}, {g[2]:.0f}, {g[3]} |")
+        for a in (50.0, 60.0, 66.0, 70.0):
+            g = _scan(d, 0.3, path[::2], [a], _every)
+            print(f"| {name} | x = 0.3 m, y {PATH_Y_M[0]}…{PATH_Y_M[1]} m | {a:.0f}° | any of "
+                  f"the 81 patterns | {g[0]:.1f} | {g[1]:.4f}, {g[2]:.0f}, {g[3]} |")
+        sys.stdout.flush()
 
 
 def load_runs(path: Path) -> list[dict]:
@@ -105,7 +177,8 @@ def tables(runs: list[dict], controller: str, converged_from: float) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--runs", type=Path, required=True, help="JSON-lines file of runs (appended)")
+    ap.add_argument("--runs", type=Path, help="JSON-lines file of runs (appended; required "
+                    "unless --static-scan)")
     ap.add_argument("--design", choices=DESIGNS, nargs="+", default=list(DESIGNS))
     ap.add_argument("--controller", default="coercive")
     ap.add_argument("--steps", type=float, nargs="+", default=list(STEPS_S))
@@ -113,7 +186,14 @@ def main() -> None:
                     help="the coarsest step counted in the ranges [s] (default 1e-4)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per step; CPU = their minimum")
     ap.add_argument("--table-only", action="store_true")
+    ap.add_argument("--static-scan", action="store_true",
+                    help="the coercive rule's γ along the §8 wall, without dynamics")
     a = ap.parse_args()
+    if a.static_scan:
+        static_scan()
+        return
+    if a.runs is None:
+        ap.error("--runs is required")
     if not a.table_only:
         run_lockstep(json.loads(EXAMPLE.read_text()), a.design[0], a.controller, 1000.0, 1e-3,
                      "implicit")  # warm-up: imports and compilation are not any step's cost
