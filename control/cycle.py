@@ -165,13 +165,27 @@ def _finite(theta_b, omega_b, force_n) -> bool:
                                                 + w3 * 0.0) == 0.0
 
 
+_PLAIN = frozenset((float, int))  #: what the cycle takes as it is
+
+
+def _as_floats(theta_b, omega_b, force_n, t_s):
+    """The cycle's inputs as Python floats (numpy scalars, 0-d arrays, ints)."""
+    return (tuple(float(v) for v in theta_b), tuple(float(v) for v in omega_b),
+            tuple(float(v) for v in force_n), float(t_s))
+
+
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
                   force_n, shapes: Sequence[Guide] = (), t_s: float = 0.0,
                   memory: object = None) -> CycleResult:
     """The per-cycle math on Python floats (the loop's fast path).
 
     ``t_s`` (the sample's plant time) and ``memory`` (the last cycle's
-    :attr:`CycleResult.memory`) matter only to a controller with a memory."""
+    :attr:`CycleResult.memory`) matter only to a controller with a memory. Numpy scalars (an
+    array's elements, float32 too) are taken as the floats they hold, at this entry only: the
+    plain-number path pays four type checks."""
+    if (type(theta_b[0]) not in _PLAIN or type(omega_b[0]) not in _PLAIN
+            or type(force_n[0]) not in _PLAIN or type(t_s) not in _PLAIN):
+        theta_b, omega_b, force_n, t_s = _as_floats(theta_b, omega_b, force_n, t_s)
     if not _finite(theta_b, omega_b, force_n):
         return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, NO_DECISION, ZERO4,
                            False, "non-finite sensor data or velocity estimate")

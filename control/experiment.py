@@ -579,6 +579,20 @@ def check_name(value: Any, field: str = "name", max_len: int = 200) -> str:
     return value
 
 
+def _run_duration(d: dict, default: float | None) -> float:
+    """The experiment's ``duration_s``: more than 0 (a run of no length measures nothing; an
+    emptied field sent as 0 is refused here, not run), at most a day."""
+    hi = DURATION_RANGE_S[1]
+    if "duration_s" not in d and default is None:
+        raise ExperimentError("duration_s", f"missing; must be in (0, {hi:g}] s (or give a hand "
+                              "script of non-zero length)")
+    v = d.get("duration_s", default)
+    if isinstance(v, bool) or not isinstance(v, int | float) or not 0 < v <= hi:  # NaN too
+        raise ExperimentError("duration_s", f"must be a number in (0, {hi:g}] s (leave it out "
+                              f"to run the hand script's length), got {v!r}")
+    return float(v)
+
+
 def parse_experiment(d: Any) -> Experiment:
     """Validate an experiment document (see the module docstring)."""
     d = _only(d, {"name", "design", "controller", "control_rate_hz", "duration_s", "walls", "hand",
@@ -643,7 +657,7 @@ def parse_experiment(d: Any) -> Experiment:
         controller=controller,
         control_rate_hz=_num(d, "control_rate_hz", "", *CONTROL_RATE_RANGE_HZ, "Hz",
                              default=1000.0),
-        duration_s=_num(d, "duration_s", "", *DURATION_RANGE_S, "s", default=default_duration),
+        duration_s=_run_duration(d, default_duration),
         walls=parsed_walls,
         hand=hand,
         fidelity=fidelity,

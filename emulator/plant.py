@@ -125,9 +125,11 @@ def start_pose(design: Design, start_m) -> tuple[float, float, float, kn.Kin]:
     x, y = (float(v) for v in start_m)
     where = f"start_m: ({x!r}, {y!r}) m"
     pose = K.inverse_kinematics(design, np.asarray([(x, y)], dtype=float))
-    if pose.status[0] != 0:
-        raise ValueError(f"{where} is not a reachable working-mode pose of design "
-                         f"{design.name!r} (status {int(pose.status[0])})")
+    if pose.status[0] != 0:  # named with the status words of `fme` and the API: serial_singular
+        st = int(pose.status[0])
+        words = ", ".join(f.name.lower() for f in K.Status if f and st & f)
+        raise ValueError(f"{where} is not a working-mode pose of design {design.name!r}: "
+                         f"{words} (status {st}); the plant cannot start there")
     th = pose.theta[0]
     assembly = float(K.assembly_sign(design, th[None, :])[0]) or 1.0
     cl = kn.closure(design.l_m, float(th[0]), float(th[1]), assembly)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from pathlib import Path
@@ -52,6 +53,21 @@ def _finite_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
     if not math.isfinite(v):
         raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return v
+
+
+#: ``fme --at``: the range of the API's ``/api/analysis/fme`` (and of an experiment's positions)
+AT_RANGE_M = (-2.0, 2.0)
+#: what argparse should take as a (negative) number, not an option: -0.5, -1e-3, -inf, -nan
+_NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*(e[+-]?\d+)?|\.\d+(e[+-]?\d+)?|inf(inity)?|nan)$",
+                              re.IGNORECASE)
+
+
+def _position(text: str) -> float:
+    v = _finite_float(text)
+    if not AT_RANGE_M[0] <= v <= AT_RANGE_M[1]:
+        raise argparse.ArgumentTypeError(
+            f"must be in [{AT_RANGE_M[0]:g}, {AT_RANGE_M[1]:g}] m, got {text!r}")
     return v
 
 
@@ -323,10 +339,15 @@ def cmd_optimize(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    res = optimize(points, settings, start=start, callback=progress)
+    with np.errstate(all="ignore"):  # a hopeless scale (--l5 1e-300) overflows; refused below
+        res = optimize(points, settings, start=start, callback=progress)
     elapsed = time.perf_counter() - t0
     design = res.design
     out = Path(args.out)
+    if res.analysis.invalid == res.analysis.m:  # e.g. --l5 1e-300: no design, no file
+        raise ValueError(f"optimize: no design found: every point of {ws_name} is invalid at the "
+                         f"optimum (l5 = {settings.l5_m:g} m sets the scale of every length); "
+                         f"nothing written to {out}")
     save_design(design, out)
     a = analysis_doc(res.analysis)
     doc = {
@@ -360,12 +381,16 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         f"{res.n_eval} evaluations, {res.n_iter} iterations"
         + ("" if res.converged else f" — NOT converged: {res.message}")
     )
+    # six significant digits: an optimum a hair outside a bound (k4 = 0.0999536 under 0.1) must
+    # not print as the bound; it is reported as found (not clipped), with the excursion named
     print(
         "l [m] = "
-        + ", ".join(f"{v:.3f}" for v in design.l_m)
+        + ", ".join(f"{v:.6g}" for v in design.l_m)
         + "   k = "
-        + ", ".join(f"{v:.3f}" for v in design.k)
+        + ", ".join(f"{v:.6g}" for v in design.k)
     )
+    for note in bound_notes(design, settings):
+        print(f"note: {note}", file=sys.stderr)
     print(
         f"GP_a = {_fmt(a['GP_a'])} (start {_fmt(doc['start_GP_a'])})   GP_f = {_fmt(a['GP_f'])} "
         f"(start {_fmt(doc['start_GP_f'])})   min β = {_fmt(a['beta_min_deg'], 1)}°   "
@@ -375,6 +400,21 @@ def cmd_optimize(args: argparse.Namespace) -> int:
         print(f"warning: constraint violation {res.best.violation:.3g} remains", file=sys.stderr)
     print(f"wrote {out}")
     return 0
+
+
+def bound_notes(design, settings) -> list[str]:
+    """Each length l1..l4 and ratio k3, k4 of the optimum outside its bound (Eqs. 19–20), by
+    how much: the penalised optimum is reported as found, never clipped."""
+    out = []
+    for names, values, (lo, hi), unit in (
+            (("l1", "l2", "l3", "l4"), design.l_m[:4], settings.bounds.l_m, " m"),
+            (("k3", "k4"), design.k[2:], settings.bounds.k, "")):
+        for n, v in zip(names, values, strict=True):
+            if v < lo or v > hi:
+                side, bound = ("below", lo) if v < lo else ("above", hi)
+                out.append(f"{n} = {v:.6g}{unit} lies {abs(v - bound):.2g}{unit} {side} its "
+                           f"bound {bound:g}{unit} (the penalised optimum, not clipped)")
+    return out
 
 
 def _volume_outputs(p: argparse.ArgumentParser) -> None:
@@ -389,11 +429,13 @@ def _volume_outputs(p: argparse.ArgumentParser) -> None:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("fme", help="passive FME at one handle position")
+    # "--at 0 -1e-3" and "--at 0 -inf" are numbers (argparse's own rule knows only -1 and -0.5)
+    p._negative_number_matcher = _NEGATIVE_NUMBER
     p.add_argument("--design", default="after", help="built-in name (before, after) or JSON file")
     p.add_argument(
         "--at",
         nargs=2,
-        type=_finite_float,
+        type=_position,
         required=True,
         metavar=("X", "Y"),
         help="handle position in metres",
