@@ -10,7 +10,9 @@ from __future__ import annotations
 from typing import Annotated, Any
 
 from brakebench.control.design import WALL_STIFFNESS_MAX_N_PER_M
-from pydantic import BaseModel, ConfigDict, Field
+from brakebench.control.experiment import check_name
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic_core import PydanticCustomError
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 #: a number as control.experiment.parse_wall takes it: a JSON number, never true or "1e5"
@@ -22,6 +24,14 @@ Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 Coord = Annotated[float, Field(strict=True, ge=-2.0, le=2.0, allow_inf_nan=False)]
 Point2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]  #: metres, |x|, |y| <= 2
 Force = Annotated[float, Field(strict=True, ge=-1e9, le=1e9, allow_inf_nan=False)]
+
+
+def _client_name(v: str) -> str:
+    """The lock holder's name: control.experiment's check_name (printable, not blank), 1–80."""
+    try:
+        return check_name(v, "client", max_len=80)
+    except ValueError as exc:  # "client: must not be blank", without pydantic's "Value error, "
+        raise PydanticCustomError("value_error", str(exc)) from None
 
 
 class Strict(BaseModel):
@@ -60,7 +70,8 @@ class Wall(BaseModel):
 
 
 class ControlIn(Strict):
-    client: str = Field(min_length=1, max_length=80, description="a name others will see")
+    client: Annotated[str, AfterValidator(_client_name)] = Field(
+        min_length=1, max_length=80, description="a name others will see: printable, not blank")
     force: bool = Field(False, strict=True, description="take the lock from its current holder")
 
 

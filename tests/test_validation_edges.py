@@ -154,3 +154,11 @@ def test_compute_cycle_takes_numpy_scalars():
             rel = 1e-3 if conv is np.float32 else 1e-12  # float32 angles: rounded at 1e-7
             assert np.allclose(got.current_a, ref.current_a, rtol=rel, atol=rel), (ctrl, conv)
             assert all(math.isfinite(v) for v in got.p_m)
+
+
+@pytest.mark.parametrize("client", ["   ", "a\x00b", "\u202e"])
+def test_a_blank_or_unprintable_lock_holder_name_is_refused(serve, client):
+    r = serve.c.post("/api/control", json={"client": client, "force": True})
+    assert r.status_code == 422 and r.json()["field"] == "client", r.text
+    assert r.json()["detail"][0]["msg"].startswith("client: must "), r.text
+    assert serve.c.post("/api/control", json={"client": "browser-1a2b", "force": True}).is_success
