@@ -57,7 +57,10 @@ async function api(method, path, body) {
   if (token()) headers["Authorization"] = "Bearer " + token();
   if (bb.lease) headers["X-Bench-Lease"] = bb.lease;
   if (body !== undefined) headers["Content-Type"] = "application/json";
-  const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  let r;
+  try {
+    r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
+  } catch (e) { e.network = true; throw e; }  // no answer at all (a refusal has a status)
   heard();  // any answer, a refusal included: the service is there
   let data = null;
   if (r.status !== 204) { try { data = await r.json(); } catch (e) { data = null; } }
@@ -82,7 +85,8 @@ function userText(e) {
     return holder ? `${holder[1]} controls the rig: press Take over to use it` : "Press Take control first";
   }
   if (e.local) return m;  // found in the page, nothing was sent
-  if (e.status == null) return "The service does not answer: " + m;
+  if (e.network) return "The service does not answer: " + m;
+  if (e.status == null) return m;  // the page's own (a download's status, a form's field)
   // a message that starts with a field name keeps it as the service spells it
   if (e.field && m.startsWith(e.field + ":")) return m;
   return m.charAt(0).toUpperCase() + m.slice(1);
