@@ -328,7 +328,8 @@ def test_the_master_key_names_who_commands(tmp_path):
             assert rr.isError() and rr.exception_code == 6, rr
             rr = stranger.write_registers(ks.address, [1, 2, 3, 4], device_id=ks.unit_id)
             assert rr.isError() and rr.exception_code == 3, rr
-            with pytest.raises(ModbusException):  # closed after the wrong key
+            # closed after the wrong key: pymodbus says so, or the socket is reset first
+            with pytest.raises((ModbusException, ConnectionError)):
                 stranger.read_holding_registers(RSPAN.address, count=1, device_id=1)
             assert not other.write_registers(ks.address, words, device_id=ks.unit_id).isError()
             rr = other.read_holding_registers(ks.address, count=4, device_id=ks.unit_id)
