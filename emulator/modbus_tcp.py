@@ -463,11 +463,15 @@ class ModbusServerProtocol(asyncio.Protocol):
         charge(thread_cpu_s() - c0, self.clock())
         return more
 
+    #: a subclass holds the connection's later requests back while one is unanswered
+    _held = False
+
     def _serve(self, limit: int = BATCH) -> bool:
-        """Serve up to ``limit`` complete requests; True if another one is waiting."""
+        """Frame and answer (:meth:`_answer`) up to ``limit`` complete requests; True if
+        another one is waiting."""
         buf = self.buf
         served = 0
-        while len(buf) >= 7:
+        while len(buf) >= 7 and not self._held:
             if served >= limit or self._write_paused:
                 return len(buf) >= 6 + _MBAP.unpack_from(buf, 0)[2]
             served += 1
@@ -482,40 +486,45 @@ class ModbusServerProtocol(asyncio.Protocol):
             del buf[: 6 + length]
             now = self.clock()
             self.last_active = now
-            arb = self.arbiter
-            rig = self.rig
-            lane = rig.fc23_lane
-            bad_key = False
-            if (lane is not None and pdu[0] == 23 and unit == lane[0] and len(pdu) == lane[2]
-                    and pdu[1:10] == lane[1] and not rig.injecting
-                    and (arb is None or arb.keep(self, now))):
-                resp = rig.fc23_cycle(pdu, now)  # the cycle's own FC23: handle_pdu's steps
-            else:
-                resp = None
-                if arb is not None:
-                    bad = arb.bad_keys
-                    resp = arb.claim(self, unit, pdu)  # a write of the master key
-                    bad_key = arb.bad_keys != bad
-                    if resp is None and not arb.allow(self, unit, pdu[0], pdu, now):
-                        resp = _exc(pdu[0], DEVICE_BUSY)  # another master commands the rig
-                if resp is None:
-                    resp = handle_pdu(self.rig, unit, pdu, now)
-            frame = _MBAP.pack(tid, 0, len(resp) + 1, unit) + resp
-            delay = self.rig.reply_delay_s
-            if delay > 0 or self._pending:
-                self._pending.append((time.monotonic() + delay, frame))
-                self._schedule_flush()
-            else:
-                self.transport.write(frame)
-            if self.on_request is not None:
-                self.on_request()
-            if bad_key:  # a wrong key: the reply, then the connection goes
-                self.close()
-                buf.clear()
-                return False
-            if self.rig.drop_requested or self.transport is None:
+            if not self._answer(tid, unit, pdu, now):
                 return False
         return False
+
+    def _answer(self, tid: int, unit: int, pdu: bytes, now: float) -> bool:
+        """Answer one request; False stops serving this connection's buffer (closed, or the
+        rig asked to drop its connections)."""
+        arb = self.arbiter
+        rig = self.rig
+        lane = rig.fc23_lane
+        bad_key = False
+        if (lane is not None and pdu[0] == 23 and unit == lane[0] and len(pdu) == lane[2]
+                and pdu[1:10] == lane[1] and not rig.injecting
+                and (arb is None or arb.keep(self, now))):
+            resp = rig.fc23_cycle(pdu, now)  # the cycle's own FC23: handle_pdu's steps
+        else:
+            resp = None
+            if arb is not None:
+                bad = arb.bad_keys
+                resp = arb.claim(self, unit, pdu)  # a write of the master key
+                bad_key = arb.bad_keys != bad
+                if resp is None and not arb.allow(self, unit, pdu[0], pdu, now):
+                    resp = _exc(pdu[0], DEVICE_BUSY)  # another master commands the rig
+            if resp is None:
+                resp = handle_pdu(self.rig, unit, pdu, now)
+        frame = _MBAP.pack(tid, 0, len(resp) + 1, unit) + resp
+        delay = self.rig.reply_delay_s
+        if delay > 0 or self._pending:
+            self._pending.append((time.monotonic() + delay, frame))
+            self._schedule_flush()
+        else:
+            self.transport.write(frame)
+        if self.on_request is not None:
+            self.on_request()
+        if bad_key:  # a wrong key: the reply, then the connection goes
+            self.close()
+            self.buf.clear()
+            return False
+        return not (self.rig.drop_requested or self.transport is None)
 
     def _schedule_flush(self) -> None:
         if self._flush_handle is not None or not self._pending:

@@ -78,7 +78,7 @@ from brakebench.device.signals import (
 )
 
 from .amplifier import Amplifier
-from .modbus_tcp import _MBAP, BATCH, ModbusServerProtocol, timer_delay_s
+from .modbus_tcp import _MBAP, ModbusServerProtocol, timer_delay_s
 from .rig import (
     _INPUT_NAMES,
     GATEWAY_TARGET,
@@ -604,34 +604,17 @@ class ProfileProtocol(ModbusServerProtocol):
         self.units = units
         self._held = False
 
-    def _serve(self, limit: int = BATCH) -> bool:
-        buf = self.buf
-        served = 0
-        while len(buf) >= 7 and not self._held:
-            if served >= limit or self._write_paused:
-                return len(buf) >= 6 + _MBAP.unpack_from(buf, 0)[2]
-            served += 1
-            tid, pid, length, unit = _MBAP.unpack_from(buf, 0)
-            if pid != 0 or not 2 <= length <= 254:
-                self.close()
-                buf.clear()
-                return False
-            if len(buf) < 6 + length:
-                return False
-            pdu = bytes(buf[7 : 6 + length])
-            del buf[: 6 + length]
-            now = self.clock()
-            self.last_active = now
-            dev = self.units.get(unit)
-            resp = self.prig.handle(dev, unit, pdu, now)
-            if resp.__class__ is _Hold:
-                self._held = True
-                self.prig.hold(resp, dev, lambda r, tid=tid, unit=unit: self._resume(tid, unit, r))
-                return False
-            self._send(tid, unit, resp)
-            if self.transport is None:
-                return False
-        return False
+    def _answer(self, tid: int, unit: int, pdu: bytes, now: float) -> bool:
+        """The device's answer (framing and flow control are the base protocol's); a held
+        lockstep read holds this connection's later requests until it is answered."""
+        dev = self.units.get(unit)
+        resp = self.prig.handle(dev, unit, pdu, now)
+        if resp.__class__ is _Hold:
+            self._held = True
+            self.prig.hold(resp, dev, lambda r, tid=tid, unit=unit: self._resume(tid, unit, r))
+            return False
+        self._send(tid, unit, resp)
+        return self.transport is not None
 
     def _send(self, tid: int, unit: int, resp: bytes) -> None:
         if self.transport is not None and not self.transport.is_closing():
