@@ -26,7 +26,7 @@ UNIT_MODULES = frozenset({
     "test_controller_settings", "test_controllers", "test_design", "test_device_jitcodec",
     "test_device_layers", "test_edges", "test_emulator_hand", "test_emulator_jitplant",
     "test_emulator_lane", "test_emulator_plant", "test_eventlog", "test_fme", "test_fme_core",
-    "test_gp_weights", "test_guide", "test_kinematics", "test_log_dictionary", "test_loop",
+    "test_gp_weights", "test_guide", "test_jit", "test_kinematics", "test_log_dictionary", "test_loop",
     "test_optimize", "test_profile_layout", "test_registers", "test_registers_codec",
     "test_runtime_logwriter", "test_service_readcache", "test_shapes", "test_smooth_pathfollow",
     "test_smooth_pathfollow_shapes", "test_telemetry_codec", "test_telemetry_pose",
