@@ -10,6 +10,7 @@ $(STAMP): pyproject.toml Makefile
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m brakebench.jit
 	$(PY) -m brakebench.emulator.jitplant
 	$(PY) -m brakebench.emulator.jitreply
 	$(PY) -m brakebench.device.jitcodec
