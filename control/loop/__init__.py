@@ -57,8 +57,8 @@ from brakebench.device.protocol import (
 )
 from brakebench.device.registers import FaultBits, StatusBits
 
-from .controller_settings import apply_settings
-from .cycle import (
+from ..controller_settings import apply_settings
+from ..cycle import (
     NO_DECISION,
     CycleConfig,
     CycleResult,
@@ -66,11 +66,11 @@ from .cycle import (
     resolve_cycle_engine,
     sensor_finite,
 )
-from .estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
-from .eventlog import EventLog
-from .experiment import Experiment, ExperimentError, Wall, check_stiffness
-from .fme import LABELS
-from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabulary
+from ..estimator import VelocityEstimator, VelocityFilter, parse_velocity_filter
+from ..eventlog import EventLog
+from ..experiment import Experiment, ExperimentError, Wall, check_stiffness
+from ..fme import LABELS
+from ..loopstate import (  # noqa: F401 - re-exported: the loop's public vocabulary
     ANY_STATE_EVENTS,
     LOG_COLUMNS,
     MODE_CODES,
@@ -87,7 +87,7 @@ from .loopstate import (  # noqa: F401 - re-exported: the loop's public vocabula
     next_state,
     wall_to_dict,
 )
-from .shapes import shape_doc
+from ..shapes import shape_doc
 
 S = State
 _F_WATCHDOG = int(FaultBits.WATCHDOG)
@@ -401,7 +401,7 @@ class ControlLoop:
         if compute is not None:
             self._compute, self.cycle_engine = compute, "plugged-in"
         elif self.cycle_engine == "compiled":
-            from .jitcycle import cycle_function  # imports numba: only here
+            from ..jitcycle import cycle_function  # imports numba: only here
 
             self._compute = cycle_function()  # loaded from numba's cache before the first cycle
         #: the sensor check, the velocity estimate and the cycle in one compiled call
@@ -650,7 +650,7 @@ class ControlLoop:
         """The velocity estimator for ``vf``: compiled with the compiled cycle where it can be
         (and :attr:`_step` set to use it), else the Python one."""
         if self.cycle_engine == "compiled":
-            from .jitcycle import ESTIMATOR_KINDS, CompiledEstimator
+            from ..jitcycle import ESTIMATOR_KINDS, CompiledEstimator
 
             if vf.kind in ESTIMATOR_KINDS:
                 self._step = self._compute.step
