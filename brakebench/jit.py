@@ -42,7 +42,9 @@ from types import ModuleType
 
 #: Every kernel module, in dependency order (a callee before its callers). Their sources key
 #: the compiled cache; :func:`warm_up` compiles them in this order.
-KERNEL_MODULES: tuple[str, ...] = ()
+KERNEL_MODULES: tuple[str, ...] = (
+    "brakebench.control.kernels.kin",
+)
 
 ENV_JIT = "BRAKEBENCH_JIT"  #: "0": every kernel runs interpreted in this process
 _FLAG = "__brakebench_interpreted__"

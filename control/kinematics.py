@@ -30,7 +30,10 @@ cosines and rotations give directly the cosines and sines the Jacobians need), a
 :func:`brake_columns` writes the 2×4 map out entry by entry; angles are only formed where a
 caller asks for them (:meth:`PoseTrig.theta`, the passive-FME regions).
 
-Every function takes arrays with a leading batch axis of N configurations.
+Every function takes arrays with a leading batch axis of N configurations. The per-pose
+formulas (tendon map, closure terms, Jacobian, singular tests) are those of the kernel module
+:mod:`brakebench.control.kernels.kin`, evaluated here on arrays (its interpreted module: they
+use only arithmetic, so one call computes every pose).
 """
 
 from __future__ import annotations
@@ -40,11 +43,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from brakebench import jit
+
 from .design import Design
+
+_kin = jit.interpreted("brakebench.control.kernels.kin")
 
 TWO_PI = 2.0 * np.pi
 #: Relative tolerance below which a determinant counts as exactly singular.
-SINGULAR_RTOL = 1e-12
+SINGULAR_RTOL = _kin.SINGULAR_RTOL
 
 
 class Status(enum.IntFlag):
@@ -83,18 +90,18 @@ def tendon_matrix(k) -> np.ndarray:
 
 def brake_angles(theta, k) -> np.ndarray:
     """Brake-shaft angles θB (N×4) from joint angles Φ (N×4)."""
-    return np.asarray(theta, dtype=float) @ tendon_matrix(k).T
+    th = np.asarray(theta, dtype=float)
+    k = tuple(float(v) for v in k)
+    return np.stack(_kin.brake_angles(k, (th[..., 0], th[..., 1], th[..., 2], th[..., 3])),
+                    axis=-1)
 
 
 def joint_angles_from_brakes(theta_b, k) -> np.ndarray:
     """Invert the tendon map: Φ = M⁻¹ θB (N×4). Exact, M is triangular with k > 0."""
     tb = np.asarray(theta_b, dtype=float)
-    k1, k2, k3, k4 = (float(v) for v in k)
-    t1 = k1 * tb[..., 0]
-    t2 = k2 * tb[..., 1]
-    t3 = k3 * (tb[..., 2] - t1)  # Eq. (11) for chain 1: θ3 = k3 θB3 − k3 θ1
-    t4 = k4 * (tb[..., 3] - t2)  # Eq. (11): θ4 = k4 θB4 − k4 θ2
-    return np.stack([t1, t2, t3, t4], axis=-1)
+    k = tuple(float(v) for v in k)
+    return np.stack(_kin.joint_angles(k, (tb[..., 0], tb[..., 1], tb[..., 2], tb[..., 3])),
+                    axis=-1)
 
 
 @dataclass(frozen=True, slots=True)
@@ -290,23 +297,9 @@ def _jacobian_terms(l_m, t: PoseTrig):
     Closure g(Φ) = l1 u1 + l3 u13 − l2 u2 − l4 u24 = 0 solved for θ̇3, θ̇4 (Eq. 12), and
     ṗ = l1 e1 θ̇1 + l5 e13 (θ̇1 + θ̇3), with e(a) = (−sin a, cos a).
     """
-    l1, l2, l3, l4, l5 = l_m
-    c1, s1, c2, s2, c13, s13, c24, s24 = t.c1, t.s1, t.c2, t.s2, t.c13, t.s13, t.c24, t.s24
-    D = l3 * l4 * (s13 * c24 - c13 * s24)
-    # right-hand sides: K [θ̇3 θ̇4]ᵀ = r1 θ̇1 + r2 θ̇2 with K = [l3 e13 | −l4 e24]
-    r1x, r1y = l1 * s1 + l3 * s13, -(l1 * c1 + l3 * c13)
-    r2x, r2y = -(l2 * s2 + l4 * s24), l2 * c2 + l4 * c24
-    # adj(K) = [[−l4 c24, −l4 s24], [−l3 c13, −l3 s13]]
-    a31 = -l4 * (c24 * r1x + s24 * r1y)
-    a32 = -l4 * (c24 * r2x + s24 * r2y)
-    a41 = -l3 * (c13 * r1x + s13 * r1y)
-    a42 = -l3 * (c13 * r2x + s13 * r2y)
-    e1x, e1y = -l1 * s1, l1 * c1
-    e13x, e13y = -l5 * s13, l5 * c13
-    j00 = D * (e1x + e13x) + e13x * a31
-    j10 = D * (e1y + e13y) + e13y * a31
-    j01 = e13x * a32
-    j11 = e13y * a32
+    D, a31, a32, a41, a42 = _kin.closure_terms(l_m, t.s1, t.c1, t.s2, t.c2, t.s13, t.c13,
+                                               t.s24, t.c24)
+    j00, j01, j10, j11 = _kin.jacobian(l_m, t.s1, t.c1, t.s13, t.c13, D, a31, a32)
     return D, a31, a32, a41, a42, j00, j01, j10, j11
 
 
@@ -342,8 +335,7 @@ class BrakeColumns:
 
 def brake_columns(design: Design, t: PoseTrig) -> BrakeColumns:
     """Division-free brake columns of F = J⁻ᵀ J_Gᵀ Mᵀ τ_B (Eq. 15) with explicit 2×2/2×4 algebra."""
-    l1, l2, l3, l4, l5 = design.l_m
-    k1, k2, k3, k4 = design.k
+    _k1, _k2, k3, k4 = design.k
     D, a31, a32, a41, a42, j00, j01, j10, j11 = _jacobian_terms(design.l_m, t)
     # k_i · (J̃_Gᵀ Mᵀ) e_i: Mᵀ e3 = e1 + e3/k3, Mᵀ e4 = e2 + e4/k4 (the tendon loads joint 1, 2)
     gx = (D, None, k3 * D + a31, a41)
@@ -357,11 +349,10 @@ def brake_columns(design: Design, t: PoseTrig) -> BrakeColumns:
     for i in (2, 3):
         x[i] = j11 * gx[i] - j10 * gy[i]
         y[i] = j00 * gy[i] - j01 * gx[i]
-    det = j00 * j11 - j01 * j10
+    det, parallel, serial = _kin.singular(design.l_m, D, j00, j01, j10, j11)
     status = np.zeros(n, dtype=np.int64)
-    status[np.abs(D) <= SINGULAR_RTOL * l3 * l4] |= Status.PARALLEL_SINGULAR
-    scale = np.sqrt((j00 * j00 + j10 * j10) * (j01 * j01 + j11 * j11))
-    status[np.abs(det) <= SINGULAR_RTOL * np.maximum(scale, 1e-300)] |= Status.SERIAL_SINGULAR
+    status[parallel] |= Status.PARALLEL_SINGULAR
+    status[serial] |= Status.SERIAL_SINGULAR
     norm2 = x * x + y * y
     ref2 = norm2.max(axis=0)
     degenerate = (norm2.min(axis=0) <= 1e-24 * ref2) | (ref2 == 0)
