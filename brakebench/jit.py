@@ -43,6 +43,7 @@ from types import ModuleType
 #: Every kernel module, in dependency order (a callee before its callers). Their sources key
 #: the compiled cache; :func:`warm_up` compiles them in this order.
 KERNEL_MODULES: tuple[str, ...] = (
+    "brakebench.device.kernels.codec",
     "brakebench.control.kernels.kin",
 )
 
