@@ -1,7 +1,7 @@
 """A profile's devices served by pymodbus: the client's cost per cycle, and the loop at 1 kHz.
 
 Two parts, each against devices served by pymodbus' own TCP server in a process of its own
-(``python -m tests.pymodbus_rig PROFILE``, ports chosen free):
+(``python -m tests.support.pymodbus_rig PROFILE``, ports chosen free):
 
 1. ``exchange``: back-to-back :meth:`MultiDevice.exchange` calls (no loop) in this process, for
    each way of serving the connections (``select``: raw frames multiplexed in ``select(2)``,
@@ -56,7 +56,7 @@ def proc_cpu_s(pid: int) -> float:
 
 
 class ServedRig:
-    """``python -m tests.pymodbus_rig PROFILE`` in a process of its own."""
+    """``python -m tests.support.pymodbus_rig PROFILE`` in a process of its own."""
 
     def __init__(self, profile: Path, rest_pose: bool = True, timeout_s: float | None = None):
         if timeout_s is not None:  # a patient client: the pymodbus server shares 2 CPUs
@@ -67,7 +67,8 @@ class ServedRig:
             json.dump(doc, self._tmp)
             self._tmp.close()
             profile = Path(self._tmp.name)
-        code = ("import json, sys; sys.path.insert(0, 'tests'); from pymodbus_rig import "
+        code = ("import json, sys; sys.path.insert(0, 'tests'); "
+                "from support.pymodbus_rig import "
                 "PymodbusRig; rig = PymodbusRig(json.load(open(sys.argv[1]))).start(); "
                 + ("rig.rest_at_start_pose(); " if rest_pose else "")
                 + "print(json.dumps({'profile': str(rig.profile_path)}), flush=True); "
