@@ -45,6 +45,10 @@ from types import ModuleType
 KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.device.kernels.codec",
     "brakebench.control.kernels.kin",
+    "brakebench.control.kernels.scene",
+    "brakebench.control.kernels.control",
+    "brakebench.control.kernels.estimator",
+    "brakebench.control.kernels.cycle",
 )
 
 ENV_JIT = "BRAKEBENCH_JIT"  #: "0": every kernel runs interpreted in this process

@@ -18,114 +18,32 @@ Torques are then scaled by one common factor into the brakes' limits.
 
 from __future__ import annotations
 
-import math
+from brakebench import jit
 
-from .passive import (
-    TWO_PI,
-    ZERO4,
-    ControlParams,
-    Decision,
-    active_bits,
-    allowed_signs,
-    angle_between,
-    ccw,
-    displayed,
-    hand_torque,
-    in_pseudo_friction_cone,
-    saturate,
-    w_angles,
-)
+from .passive import ControlParams, Decision, control_decision
+
+_ctl = jit.interpreted("brakebench.control.kernels.control")
+_MODES = _ctl.MODES
 
 
 def available_forces(wx, wy, signs, w_dir=None) -> list[tuple[float, int, int, float]]:
-    """(angle, brake, sign, |W_i|) of each reference force Eq. (1) allows this cycle.
+    """(angle, brake, sign, |W_i|) of each reference force Eq. (1) allows this cycle, sorted.
 
     ``w_dir`` — :func:`brakebench.control.passive.w_angles` of the same W, if already computed."""
-    out = []
-    for i in range(4):
-        n = math.hypot(wx[i], wy[i])
-        if not n > 0.0:
-            continue
-        a = math.atan2(wy[i], wx[i]) if w_dir is None else w_dir[i]
-        s = signs[i]
-        if s >= 0:
-            out.append((a % TWO_PI, i, 1, n))
-        if s <= 0:
-            out.append(((a + math.pi) % TWO_PI, i, -1, n))
-    out.sort()
-    return out
+    return _ctl.available_forces(wx, wy, signs, _ctl.w_angles(wx, wy) if w_dir is None else w_dir)
 
 
 def approximate(wx, wy, signs, fdx: float, fdy: float,
                 avail: list | None = None) -> tuple[list[float], str]:
-    """Torques displaying F_d as well as the available reference forces allow (no limits).
+    """Torques displaying F_d as well as the available reference forces allow (no limits),
+    and the mode ("exact": inside their cone, "approx": by the nearest one).
 
     ``avail`` — :func:`available_forces` of the same W and signs, if already computed."""
-    if avail is None:
-        avail = available_forces(wx, wy, signs)
-    tau = [0.0, 0.0, 0.0, 0.0]
-    if not avail:
-        return tau, "approx"
-    ad = math.atan2(fdy, fdx) % TWO_PI
-    fmag = math.hypot(fdx, fdy)
-    n = len(avail)
-    # the largest angular gap between consecutive available forces; the cone is its complement
-    # (avail is sorted by angle in [0, 2π): only the last gap wraps)
-    if n == 1:
-        gap_i, gap = 0, TWO_PI
-    else:
-        gap_i, gap = 0, avail[1][0] - avail[0][0]
-        for j in range(1, n - 1):
-            g = avail[j + 1][0] - avail[j][0]
-            if g > gap:
-                gap_i, gap = j, g
-        g = (avail[0][0] - avail[n - 1][0]) % TWO_PI
-        if g > gap:
-            gap_i, gap = n - 1, g
-        gap = gap or TWO_PI  # all forces parallel: the gap is the whole circle
-    lo = avail[gap_i]  # the gap runs counter-clockwise from lo to hi
-    hi = avail[(gap_i + 1) % n]
-    in_gap = gap >= math.pi - 1e-12 and 0.0 < (ad - lo[0]) % TWO_PI < gap  # ccw(lo, ad)
-    if not in_gap:
-        # F_d lies in the cone: bracket it between two adjacent available forces (gap < π)
-        a = b = avail[0]
-        for j in range(n):
-            a, b = avail[j], avail[(j + 1) % n]
-            if (ad - a[0]) % TWO_PI < ((b[0] - a[0]) % TWO_PI or TWO_PI):  # ccw(a, ad) < ccw(a, b)
-                break
-        ax, ay = math.cos(a[0]), math.sin(a[0])
-        bx, by = math.cos(b[0]), math.sin(b[0])
-        det = ax * by - ay * bx
-        if ad == a[0] or abs(det) < 1e-12:  # F_d along a itself
-            tau[a[1]] += a[2] * fmag * max(0.0, math.cos(ad - a[0])) / a[3]
-            return tau, "exact"
-        alpha = (fdx * by - fdy * bx) / det
-        beta = (ax * fdy - ay * fdx) / det
-        tau[a[1]] += a[2] * max(alpha, 0.0) / a[3]
-        tau[b[1]] += b[2] * max(beta, 0.0) / b[3]
-        return tau, "exact"
-    # outside the passive FME: the nearest boundary reference force, F_d projected on it
-    r = lo if ccw(lo[0], ad) <= ccw(ad, hi[0]) else hi
-    proj = fmag * math.cos(ad - r[0])
-    if proj > 0.0:
-        tau[r[1]] += r[2] * proj / r[3]
-    return tau, "approx"
+    tau, mode = _ctl.approximate(fdx, fdy, available_forces(wx, wy, signs) if avail is None
+                                 else avail)
+    return list(tau), _MODES[mode]
 
 
 def approximation_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
-    fdx, fdy = fd
-    tau_h = hand_torque(wx, wy, fh[0], fh[1])
-    signs, slip = allowed_signs(omega, tau_h, p)
-    if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", signs)
-    w_dir = w_angles(wx, wy)
-    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
-    vx, vy = v
-    if math.hypot(vx, vy) > p.handle_speed_eps_m_per_s and fdx * vx + fdy * vy > 0.0:
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, "active", signs)
-    tau, mode = approximate(wx, wy, signs, fdx, fdy, available_forces(wx, wy, signs, w_dir))
-    tau = saturate(tau, p)
-    dx, dy = displayed(wx, wy, tau)
-    gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
-    return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode,
-                    signs)
+    """Controller 2: the force approximation (nothing displayed in the active region)."""
+    return control_decision(1, wx, wy, omega, fd, fh, v, p)

@@ -18,9 +18,9 @@ almost straight into the wall (φ_d ≈ π) and the nearest R is on the other si
 on the §8 script, where the φ_d form picked a path leading *into* the wall.
 
 "Available" is Eq. (1) as for the other controllers. The chosen brake gets the torque of F_d's
-projection on R (saturated at its limit, which at §8's 1e7 N/m is the usual case). Note: the
-issue text says "locking the other brakes"; the paper (§7) activates *only* the chosen brake —
-locking a second brake would leave the 2-DOF handle no path at all — so the others are released.
+projection on R (saturated at its limit, which at §8's 1e7 N/m is the usual case). Only the
+chosen brake is applied, as in the paper (§7): locking a second brake as well would leave the
+2-DOF handle no path at all, so the others are released.
 
 Out of contact, or with no usable hand-force direction, or when no reference force meets the
 rule with γ < 90°, it falls back to :func:`brakebench.control.approximation.approximate`.
@@ -28,65 +28,22 @@ rule with γ < 90°, it falls back to :func:`brakebench.control.approximation.ap
 
 from __future__ import annotations
 
-import math
+from brakebench import jit
 
-from .approximation import approximate, available_forces
-from .passive import (
-    TWO_PI,
-    ZERO4,
-    ControlParams,
-    Decision,
-    active_bits,
-    allowed_signs,
-    angle_between,
-    displayed,
-    hand_torque,
-    in_pseudo_friction_cone,
-    saturate,
-    w_angles,
-)
+from .approximation import available_forces
+from .passive import ControlParams, Decision, control_decision
+
+_ctl = jit.interpreted("brakebench.control.kernels.control")
 
 
 def coercive_choice(wx, wy, signs, fd, fh, avail: list | None = None
                     ) -> tuple[int, int, float] | None:
     """(brake, sign, γ) chosen by the φ_R/φ_d rule, or None if no reference force qualifies."""
-    fdx, fdy = fd
-    ah = math.atan2(fh[1], fh[0])
-    phi_d = (math.atan2(fdy, fdx) - ah) % TWO_PI  # ccw(F_h, F_d)
-    pi = math.pi
-    best = None
-    best_g = pi / 2  # a choice must beat γ = 90°
-    for a, i, s, _n in (avail if avail is not None else available_forces(wx, wy, signs)):
-        phi_r = (a - ah) % TWO_PI  # ccw(F_h, R)
-        if phi_r > phi_d if phi_r <= pi else phi_r < phi_d:
-            g = phi_r - phi_d if phi_r > phi_d else phi_d - phi_r
-            if g < best_g:
-                best, best_g = (i, s, g), g
-    return best
+    i, s, g = _ctl.coercive_choice(fd[0], fd[1], fh[0], fh[1], available_forces(
+        wx, wy, signs) if avail is None else avail)
+    return None if i < 0 else (i, s, g)
 
 
 def coercive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
-    fdx, fdy = fd
-    tau_h = hand_torque(wx, wy, fh[0], fh[1])
-    signs, slip = allowed_signs(omega, tau_h, p)
-    if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", signs)
-    w_dir = w_angles(wx, wy)
-    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p, w_dir)
-    choice = None
-    avail = available_forces(wx, wy, signs, w_dir)
-    if math.hypot(fh[0], fh[1]) >= p.hand_force_eps_n:
-        choice = coercive_choice(wx, wy, signs, fd, fh, avail)
-    if choice is None:
-        tau, mode = approximate(wx, wy, signs, fdx, fdy, avail)
-    else:
-        i, s, g = choice
-        n = math.hypot(wx[i], wy[i])
-        tau = [0.0, 0.0, 0.0, 0.0]
-        tau[i] = s * math.hypot(fdx, fdy) * math.cos(g) / n
-        mode = "coercive"
-    tau = saturate(tau, p)
-    dx, dy = displayed(wx, wy, tau)
-    gamma = 0.0 if mode == "exact" else angle_between(fdx, fdy, dx, dy)
-    return Decision(tuple(tau), dx, dy, gamma, active_bits(tau), slip, pfc, mode,
-                    signs)
+    """Controller 3: the coercive rule in contact, else the force approximation."""
+    return control_decision(2, wx, wy, omega, fd, fh, v, p)

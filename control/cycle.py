@@ -3,9 +3,20 @@
     θB → Φ (Eqs. 10–11) → P, W (Eq. 15) → v = J θ̇_a → F_d (scene) → τ (controller)
        → currents (|τ|/K_t, clamped to the profile's limits)
 
-:func:`compute_cycle` is the plain-float fast path used by the loop; :func:`compute_cycle_numpy`
-does the kinematics with the vectorised :mod:`brakebench.control.kinematics` functions (N = 1) and
-exists to check and to benchmark the fast path (``bench/bench_loop.py``).
+The formulas are the kernel modules of :mod:`brakebench.control.kernels`, written once and
+run two ways (:mod:`brakebench.jit`): :func:`compute_cycle` runs them interpreted (the
+``python`` engine), :class:`CompiledCycle` compiled by numba (``compiled``). This module is
+their entry: it packs a configuration and a scene into the tuples (or, compiled, the float64
+arrays) the kernels take, once per configuration and scene, and turns what they return into a
+:class:`CycleResult`. Controllers with a memory (``smooth``, ``pathfollow``) and scenes with a
+guide take the kinematics kernel (:func:`brakebench.control.kernels.cycle.pose`) and finish in
+Python.
+
+The two engines differ only where ``math.hypot`` rounds differently in CPython and in the C
+library numba calls (last bits, in about one call in 800; see
+:mod:`brakebench.control.kernels.control`): a decision can differ only where such a quantity
+lies within one rounding of its threshold. Lockstep runs keep the Python engine (their logs
+are bit-identical on every machine); :func:`resolve_cycle_engine` chooses.
 """
 
 from __future__ import annotations
@@ -18,25 +29,24 @@ from typing import NamedTuple
 
 import numpy as np
 
+from brakebench import jit
+
 from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
-from .experiment import CONTROLLERS, Wall
-from .fastmath import (
-    closure_error_m,
-    force_map_tuple,
-    handle_f,
-    handle_velocity_f,
-    joint_angles_f,
-    joint_trig,
-)
+from .estimator import VelocityFilter
+from .experiment import Wall
 from .guide import nearest
-from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
+from .model.enums import CONTROLLERS, ENGINES
 from .passive import ZERO4, ControlParams, Decision, passive_control
 from .pathfollow import pathfollow_control
 from .scene import desired_force_tuple
-from .shapes import Guide
+from .shapes import Circle, Guide, Polygon
 from .smooth import smooth_control
+
+_K = jit.interpreted("brakebench.control.kernels.cycle")
+_ctl = jit.interpreted("brakebench.control.kernels.control")
+_est = jit.interpreted("brakebench.control.kernels.estimator")
 
 #: memoryless controllers: f(wx, wy, omega, fd, fh, v, params) -> Decision
 CONTROL_FUNCTIONS = {
@@ -53,6 +63,8 @@ STATEFUL_FUNCTIONS = {
     "pathfollow": pathfollow_control,
 }
 assert set(CONTROL_FUNCTIONS) | set(STATEFUL_FUNCTIONS) == set(CONTROLLERS)
+CONTROLLER_CODES = _ctl.CONTROLLER_CODES
+assert set(CONTROLLER_CODES) == set(CONTROL_FUNCTIONS)
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,17 +104,17 @@ class CycleResult(NamedTuple):
     memory: object = None
 
 
-def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
-    """|τ_i| / K_t,i clamped to the current limit, brake by brake."""
-    k0, k1, k2, k3 = cfg.torque_constant_nm_per_a
-    m0, m1, m2, m3 = cfg.current_max_a
-    c0, c1, c2, c3 = abs(tau[0]) / k0, abs(tau[1]) / k1, abs(tau[2]) / k2, abs(tau[3]) / k3
-    return (c0 if c0 < m0 else m0, c1 if c1 < m1 else m1, c2 if c2 < m2 else m2,
-            c3 if c3 < m3 else m3)
-
-
 #: the decision of a refused cycle: no brake allowed, nothing commanded
 NO_DECISION = Decision(ZERO4, 0.0, 0.0, math.nan, 0, (False,) * 4, False, "singular")
+_NAN2 = (math.nan, math.nan)
+_ZERO2 = (0.0, 0.0)
+_NONFINITE = "non-finite sensor data or velocity estimate"
+_SINGULAR = "singular pose: the force map is undefined"
+
+
+def _currents(cfg: CycleConfig, tau) -> tuple[float, float, float, float]:
+    """|τ_i| / K_t,i clamped to the current limit, brake by brake."""
+    return _K.currents(tau, cfg.torque_constant_nm_per_a, cfg.current_max_a)
 
 
 def nearest_guide(shapes, x_m: float, y_m: float):
@@ -130,6 +142,7 @@ def constraint_penetrated(walls, shapes, x_m: float, y_m: float) -> bool:
 
 def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta, shapes=(), t_s=0.0,
             memory=None) -> CycleResult:
+    """The scene and the controller in Python: a guide, or a controller with a memory."""
     fdx, fdy, pen, _contact = desired_force_tuple(walls if not shapes else (*walls, *shapes),
                                                   p[0], p[1], v[0], v[1])
     fd = (fdx, fdy)
@@ -150,19 +163,7 @@ def _finish(cfg, walls, p, wx, wy, v, omega, force_n, theta, shapes=(), t_s=0.0,
                        memory)
 
 
-def sensor_finite(theta_b, force_n) -> bool:
-    """All four brake angles and both force components finite (x·0 is 0 for a finite x and
-    NaN for ±inf or NaN)."""
-    b0, b1, b2, b3 = theta_b
-    f0, f1 = force_n
-    return (b0 * 0.0 + b1 * 0.0 + b2 * 0.0 + b3 * 0.0 + f0 * 0.0 + f1 * 0.0) == 0.0
-
-
-def _finite(theta_b, omega_b, force_n) -> bool:
-    """The sensor data and the velocity estimate all finite."""
-    w0, w1, w2, w3 = omega_b
-    return sensor_finite(theta_b, force_n) and (w0 * 0.0 + w1 * 0.0 + w2 * 0.0
-                                                + w3 * 0.0) == 0.0
+sensor_finite = _K.sensor_finite  #: all four brake angles and both forces finite
 
 
 _PLAIN = frozenset((float, int))  #: what the cycle takes as it is
@@ -174,37 +175,122 @@ def _as_floats(theta_b, omega_b, force_n, t_s):
             tuple(float(v) for v in force_n), float(t_s))
 
 
+# ----------------------------------------------------------------- packing for the kernels
+
+def pack_config(cfg: CycleConfig) -> tuple:
+    """The kernels' ``C`` of a configuration (:mod:`brakebench.control.kernels.cycle`); the
+    controller code is -1 for a controller with a memory."""
+    d, p = cfg.design, cfg.params
+    return (tuple(float(x) for x in d.l_m), tuple(float(x) for x in d.k),
+            float(cfg.closure_tol_m), tuple(p.tau_max_nm), p.stick_speed_rad_per_s,
+            p.hand_torque_eps_nm, p.hand_force_eps_n, p.handle_speed_eps_m_per_s,
+            tuple(cfg.torque_constant_nm_per_a), tuple(cfg.current_max_a),
+            CONTROLLER_CODES.get(cfg.controller, -1))
+
+
+def pack_config_array(cfg: CycleConfig) -> np.ndarray:
+    """``C`` as the float64 array :func:`brakebench.control.kernels.cycle.config_of` reads."""
+    (l_m, k, tol, tau_max, eps_w, eps_t, eps_f, eps_v, kt, imax, code) = pack_config(cfg)
+    P = np.array([*l_m, *k, tol, *tau_max, eps_w, eps_t, eps_f, eps_v, *kt, *imax, code],
+                 dtype=np.float64)
+    assert P.shape == (_K.N_CONFIG,)
+    return P
+
+
+def pack_scene(walls, shapes, arrays: bool = False):
+    """``(W, S, E)`` of a scene (:mod:`brakebench.control.kernels.scene`): tuples of rows, or
+    with ``arrays`` float64 arrays; None where a primitive is not a wall, a circle or a
+    polygon (a guide)."""
+    W, S, E = [], [], []
+    for w in walls:
+        if type(w) is not Wall:
+            return None
+        W.append((*w.point_m, *w.normal, w.stiffness_n_per_m, w.damping_ns_per_m))
+    for s in shapes:
+        if type(s) is Circle:
+            S.append((1.0, 1.0 if s.side == "outside" else 0.0, s.stiffness_n_per_m,
+                      s.damping_ns_per_m, *s.center_m, s.radius_m, 0.0, 0.0))
+        elif type(s) is Polygon:
+            S.append((2.0, 1.0 if s.side == "outside" else 0.0, s.stiffness_n_per_m,
+                      s.damping_ns_per_m, len(E), len(s.edges), *s.bound))
+            E.extend(s.edges)
+        else:
+            return None
+    if arrays:
+        return (np.array(W, dtype=np.float64).reshape(-1, 6),
+                np.array(S, dtype=np.float64).reshape(-1, 9),
+                np.array(E, dtype=np.float64).reshape(-1, 7))
+    return tuple(W), tuple(S), tuple(E)
+
+
+_new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
+assert len(CycleResult._fields) == 11 and len(Decision._fields) == 9  # what result_of fills
+_MODES = _ctl.MODES
+
+
+def result_of(cfg: CycleConfig, r: tuple, memory: object = None) -> CycleResult:
+    """The :class:`CycleResult` of the tuple :func:`brakebench.control.kernels.cycle.cycle`
+    returns."""
+    status = r[0]
+    if status == 0:
+        d = r[5]
+        return _new(CycleResult, (r[1], r[2], r[3], r[4], _new(Decision, (
+            d[0], d[1], d[2], d[3], d[4], d[5], d[6], _MODES[d[7]], d[8])), r[6], True, "",
+            r[7], (r[8], r[9]), memory))
+    return _refused(cfg, status, r[1], r[7], r[10])
+
+
+def _refused(cfg: CycleConfig, status: int, p_m, theta, err: float) -> CycleResult:
+    if status == _K.CLOSURE:
+        return CycleResult(p_m, _ZERO2, _ZERO2, 0.0, NO_DECISION, ZERO4, False,
+                           f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
+                           f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
+                           theta)
+    if status == _K.SINGULAR:
+        return CycleResult(p_m, _ZERO2, _ZERO2, 0.0, NO_DECISION, ZERO4, False, _SINGULAR,
+                           theta)
+    return CycleResult(_NAN2, _NAN2, _ZERO2, 0.0, NO_DECISION, ZERO4, False, _NONFINITE)
+
+
+# one configuration and one scene packed, recognised by identity (the loop replaces its
+# configuration and its walls and shapes tuples, never mutates them; a list is packed anew)
+_last_cfg: tuple = (None, None)
+_last_scene: tuple = (None, None, None)
+
+
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
                   force_n, shapes: Sequence[Guide] = (), t_s: float = 0.0,
                   memory: object = None) -> CycleResult:
-    """The per-cycle math on Python floats (the loop's fast path).
+    """The per-cycle math on Python floats (the ``python`` engine).
 
     ``t_s`` (the sample's plant time) and ``memory`` (the last cycle's
     :attr:`CycleResult.memory`) matter only to a controller with a memory. Numpy scalars (an
     array's elements, float32 too) are taken as the floats they hold, at this entry only: the
     plain-number path pays four type checks."""
+    global _last_cfg, _last_scene
     if (type(theta_b[0]) not in _PLAIN or type(omega_b[0]) not in _PLAIN
             or type(force_n[0]) not in _PLAIN or type(t_s) not in _PLAIN):
         theta_b, omega_b, force_n, t_s = _as_floats(theta_b, omega_b, force_n, t_s)
-    if not _finite(theta_b, omega_b, force_n):
-        return CycleResult((math.nan,) * 2, (math.nan,) * 2, (0.0, 0.0), 0.0, NO_DECISION, ZERO4,
-                           False, "non-finite sensor data or velocity estimate")
-    design = cfg.design
-    theta = joint_angles_f(design, theta_b)
-    trig = joint_trig(theta)  # computed once: pose, closure check and force map share it
-    p_m = handle_f(design, trig)
-    err = closure_error_m(design, theta, trig)
-    if err > cfg.closure_tol_m:
-        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, NO_DECISION, ZERO4, False,
-                           f"encoders inconsistent: loop-closure error {err * 1e3:.1f} mm "
-                           f"(> {cfg.closure_tol_m * 1e3:g} mm; a frozen or slipping encoder?)",
-                           theta)
-    wx, wy, jt, D, singular = force_map_tuple(design, theta, trig)
-    if singular:
-        return CycleResult(p_m, (0.0, 0.0), (0.0, 0.0), 0.0, NO_DECISION, ZERO4, False,
-                           "singular pose: the force map is undefined", theta)
-    k = design.k
-    v = handle_velocity_f(jt, D, k[0] * omega_b[0], k[1] * omega_b[1])
+    last = _last_cfg
+    if last[0] is cfg:
+        C = last[1]
+    else:
+        C = pack_config(cfg)
+        _last_cfg = (cfg, C)
+    sc = _last_scene
+    if sc[0] is walls and sc[1] is shapes:
+        packed = sc[2]
+    else:
+        packed = pack_scene(walls, shapes)
+        if type(walls) is tuple and type(shapes) is tuple:
+            _last_scene = (walls, shapes, packed)
+    if packed is not None and C[10] >= 0:
+        return result_of(cfg, _K.cycle(C, *packed, theta_b, omega_b, force_n), memory)
+    if not _K.finite(theta_b, omega_b, force_n):
+        return _refused(cfg, _K.NONFINITE, _NAN2, None, math.nan)
+    status, p_m, theta, wx, wy, v, err = _K.pose(C[0], C[1], C[2], theta_b, omega_b)
+    if status != 0:
+        return _refused(cfg, status, p_m, theta, err)
     return _finish(cfg, walls, p_m, wx, wy, v, omega_b, force_n, theta, shapes, t_s, memory)
 
 
@@ -212,6 +298,8 @@ def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_
                         force_n, shapes: Sequence[Guide] = (), t_s: float = 0.0,
                         memory: object = None) -> CycleResult:
     """The same cycle with the kinematics done by the vectorised numpy code (N = 1)."""
+    from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
+
     design = cfg.design
     tb = np.asarray(theta_b, dtype=float)[None, :]
     theta = joint_angles_from_brakes(tb, design.k)
@@ -229,9 +317,166 @@ def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_
                    t_s, memory)
 
 
-#: how the loop computes a cycle: ``python`` (:func:`compute_cycle`), ``compiled``
-#: (:mod:`brakebench.control.jitcycle`, numba) or ``auto``
-CYCLE_ENGINES = ("auto", "python", "compiled")
+# ------------------------------------------------------------------------ the compiled engine
+
+#: the velocity filters :class:`CompiledEstimator` computes (``window`` keeps its history in
+#: Python: :class:`~brakebench.control.estimator.VelocityEstimator`)
+ESTIMATOR_KINDS = ("diff", "lowpass")
+
+
+def _kernels():
+    """The compiled kernel module of the cycle (imports numba)."""
+    if not jit.available():
+        raise RuntimeError("the compiled cycle needs numba, which is not installed")
+    return jit.compiled("brakebench.control.kernels.cycle")
+
+
+class CompiledEstimator:
+    """:class:`~brakebench.control.estimator.VelocityEstimator` for four channels and the
+    ``diff`` and ``lowpass`` filters, its state (the kernel's) in one float64 array that the
+    compiled step (:meth:`CompiledCycle.step`) updates in place."""
+
+    __slots__ = ("cfg", "n", "X", "_estimate")
+
+    def __init__(self, cfg: VelocityFilter | None = None, n: int = 4):
+        self.cfg = cfg or VelocityFilter()
+        if self.cfg.kind not in ESTIMATOR_KINDS or n != 4:
+            raise ValueError(f"CompiledEstimator: four channels and a filter of "
+                             f"{list(ESTIMATOR_KINDS)}, got {n} and {self.cfg.kind!r}")
+        self.n = n
+        self._estimate = _kernels().est.estimate
+        self.X = np.zeros(_est.N_STATE)
+        self.reset()
+
+    def reset(self) -> None:
+        self.X[:] = _est.start(self.cfg.kind == "lowpass", self.cfg.cutoff_hz)
+
+    @property
+    def velocity(self) -> list[float]:
+        return self.X[_est.S_V:_est.S_V + 4].tolist()
+
+    def update(self, t_s: float, angles) -> list[float] | None:
+        x, ok = self._estimate(tuple(self.X.tolist()), float(t_s),
+                               tuple(float(a) for a in angles))
+        if not ok:
+            return None
+        self.X[:] = x
+        return self.velocity
+
+
+def _entry(fn, args: tuple):
+    """What to call for the compiled kernel ``fn`` on ``args``: its overload's own entry point
+    where one matches their types exactly, else ``fn`` (the dispatcher, which looks the
+    overload up on every call, ~0.6 µs of a cycle, or compiles one). The entry point checks
+    nothing about an array's type (a 2-D array given for a 1-D one would be misread), hence
+    the exact match."""
+    import numba
+
+    ov = fn.overloads.get(tuple(numba.typeof(a) for a in args))
+    return ov.entry_point if ov is not None else fn
+
+
+class CompiledCycle:
+    """``compute_cycle`` with the compiled kernels where they cover the scene and the
+    controller, else :func:`compute_cycle`.
+
+    One per caller (it keeps the packed configuration and scene of the last call, recognised
+    by identity: the loop replaces its walls and shapes tuples, never mutates them).
+    :attr:`compiled_calls` and :attr:`python_calls` count which path ran."""
+
+    def __init__(self) -> None:
+        self._k = _kernels()
+        self._cfg: CycleConfig | None = None
+        self._walls: object = None
+        self._shapes: object = None
+        self._P: np.ndarray | None = None
+        self._W = self._S = self._E = None
+        self._call = None  #: what computes the cycle for this configuration and scene
+        self._step = None  #: the same for :meth:`step`
+        self.compiled_calls = 0
+        self.python_calls = 0
+
+    def covers(self, cfg: CycleConfig, walls, shapes=()) -> bool:
+        """True when the compiled cycle computes this controller on this scene."""
+        return cfg.controller in CONTROLLER_CODES and pack_scene(walls, shapes) is not None
+
+    def _prepare(self, cfg: CycleConfig, walls, shapes) -> None:
+        if cfg is not self._cfg:
+            self._cfg = cfg
+            self._P = pack_config_array(cfg) if cfg.controller in CONTROLLER_CODES else None
+        self._walls, self._shapes = walls, shapes
+        packed = pack_scene(walls, shapes, arrays=True) if self._P is not None else None
+        if packed is None:
+            self._call = self._step = None
+            return
+        self._W, self._S, self._E = packed
+        arrays = (self._P, *packed)
+        self._call = _entry(self._k.cycle_flat, arrays + (0.0,) * 10)
+        self._step = _entry(self._k.step_flat, arrays + (np.zeros(_est.N_STATE), True)
+                            + (0.0,) * 7)
+
+    def __call__(self, cfg: CycleConfig, walls, theta_b, omega_b, force_n, shapes=(),
+                 t_s: float = 0.0, memory: object = None) -> CycleResult:
+        if cfg is not self._cfg or walls is not self._walls or shapes is not self._shapes:
+            self._prepare(cfg, walls, shapes)
+        call = self._call
+        if call is None:
+            self.python_calls += 1
+            return compute_cycle(cfg, walls, theta_b, omega_b, force_n, shapes, t_s, memory)
+        self.compiled_calls += 1
+        b0, b1, b2, b3 = theta_b
+        w0, w1, w2, w3 = omega_b
+        fx, fy = force_n
+        return result_of(cfg, call(self._P, self._W, self._S, self._E, b0, b1, b2, b3, w0, w1,
+                                   w2, w3, fx, fy), memory)
+
+    def step(self, cfg: CycleConfig, walls, shapes, est, update: bool, theta_b, force_n,
+             t_s: float, memory: object = None) -> CycleResult | None:
+        """The sensor check, the velocity estimate (``update``: the sample is new) and the
+        cycle in one compiled call where the cycle covers the scene and the controller, else
+        the same in Python. None (the estimator untouched) when the data is not finite, as
+        :func:`sensor_finite` decides."""
+        if cfg is not self._cfg or walls is not self._walls or shapes is not self._shapes:
+            self._prepare(cfg, walls, shapes)
+        fn = self._step
+        if fn is None:
+            if not sensor_finite(theta_b, force_n):
+                return None
+            if update:
+                est.update(t_s, theta_b)
+            self.python_calls += 1
+            return compute_cycle(cfg, walls, theta_b, est.velocity, force_n, shapes, t_s,
+                                 memory)
+        self.compiled_calls += 1
+        b0, b1, b2, b3 = theta_b
+        fx, fy = force_n
+        r, _v = fn(self._P, self._W, self._S, self._E, est.X, update, t_s, b0, b1, b2, b3, fx,
+                   fy)
+        return None if r[0] == 4 else result_of(cfg, r, memory)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the compiled cycle's kernels now, not in the first
+    armed cycle."""
+    jit.warm_up([m for m in jit.KERNEL_MODULES if m.startswith("brakebench.control.kernels.")])
+
+
+def compiled_functions() -> list:
+    """The compiled entry points of the cycle (what :func:`brakebench.jit.compile_notice`
+    checks numba's cache for)."""
+    k = _kernels()
+    return [k.cycle_flat, k.step_flat]
+
+
+def cycle_function() -> CompiledCycle:
+    """A warmed :class:`CompiledCycle` (what the loop calls when the engine is ``compiled``)."""
+    warm_up()
+    return CompiledCycle()
+
+
+#: how the loop computes a cycle: ``python`` (:func:`compute_cycle`: the kernels interpreted),
+#: ``compiled`` (:class:`CompiledCycle`: the same kernels through numba) or ``auto``
+CYCLE_ENGINES = ENGINES
 
 
 def resolve_cycle_engine(cycle_engine: str, mode: str) -> str:

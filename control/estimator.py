@@ -18,6 +18,11 @@ import math
 from collections import deque
 from dataclasses import dataclass
 
+from brakebench import jit
+
+_est = jit.interpreted("brakebench.control.kernels.estimator")
+_estimate = _est.estimate
+
 FILTER_KINDS = ("diff", "window", "lowpass")
 
 
@@ -77,9 +82,13 @@ def parse_velocity_filter(text: str) -> VelocityFilter:
 
 
 class VelocityEstimator:
-    """Velocities of n channels (rad/s) from angle samples (rad) stamped with plant time (s)."""
+    """Velocities of n channels (rad/s) from angle samples (rad) stamped with plant time (s).
 
-    __slots__ = ("cfg", "n", "_hist", "_v", "_last_t", "_kind", "_wc", "_alpha_dt", "_alpha")
+    ``diff`` and ``lowpass`` run the kernel :func:`brakebench.control.kernels.estimator.
+    estimate` (four channels at a time: fewer are padded, more are split), ``window`` keeps
+    its history here."""
+
+    __slots__ = ("cfg", "n", "_hist", "_v", "_last_t", "_X")
 
     def __init__(self, cfg: VelocityFilter | None = None, n: int = 4):
         self.cfg = cfg or VelocityFilter()
@@ -90,17 +99,26 @@ class VelocityEstimator:
         self._hist: deque = deque(maxlen=max(2, self.cfg.window + 1))
         self._v = [0.0] * self.n
         self._last_t: float | None = None
-        self._kind = self.cfg.kind
-        self._wc = -2.0 * math.pi * self.cfg.cutoff_hz  #: α = 1 − exp(wc Δt)
-        # α depends only on Δt, which is the same every cycle at a fixed rate: keep the last
-        self._alpha_dt: float | None = None
-        self._alpha = 0.0
+        kind = self.cfg.kind
+        #: the kernel's state per four channels (None: ``window``)
+        self._X = None if kind == "window" else [
+            _est.start(kind == "lowpass", self.cfg.cutoff_hz) for _ in range(0, self.n, 4)]
 
     @property
     def velocity(self) -> list[float]:
         return list(self._v)
 
     def update(self, t_s: float, angles) -> list[float] | None:
+        X = self._X
+        if X is not None:
+            if self.n == 4:
+                x, ok = _estimate(X[0], t_s, angles)
+                if not ok:
+                    return None  # the plant did not advance: a repeated or stale sample
+                X[0] = x
+                self._v = v = [x[8], x[9], x[10], x[11]]
+                return list(v)
+            return self._update_chunks(t_s, tuple(angles))
         last_t = self._last_t
         if last_t is not None and not t_s > last_t:
             return None  # the plant did not advance: a repeated or stale sample
@@ -110,31 +128,24 @@ class VelocityEstimator:
         h.append((t_s, angles))
         if len(h) < 2:
             return list(self._v)
-        kind = self._kind
-        if kind == "window":
-            t0, a0 = h[0]
-        else:
-            t0, a0 = h[-2]
+        t0, a0 = h[0]  # ``window``: over the samples kept
         dt = t_s - t0
-        if kind == "lowpass":
-            if dt != self._alpha_dt:  # here dt is the step since the previous sample
-                self._alpha = 1.0 - math.exp(self._wc * dt)
-                self._alpha_dt = dt
-            alpha = self._alpha
-            # v += α (raw − v) with raw = (θ_k − θ_{k−1}) / Δt, in one pass
-            v = self._v
-            if len(v) == 4 and len(angles) == 4:  # the rig's four brakes, unrolled
-                v0, v1, v2, v3 = v
-                x0, x1, x2, x3 = angles
-                y0, y1, y2, y3 = a0
-                self._v = v = [v0 + alpha * ((x0 - y0) / dt - v0),
-                               v1 + alpha * ((x1 - y1) / dt - v1),
-                               v2 + alpha * ((x2 - y2) / dt - v2),
-                               v3 + alpha * ((x3 - y3) / dt - v3)]
-            else:
-                self._v = v = [vi + alpha * ((a - b) / dt - vi)
-                               for vi, a, b in zip(v, angles, a0, strict=True)]
-            return list(v)
         raw = [(a - b) / dt for a, b in zip(angles, a0, strict=True)]
         self._v = raw
         return list(raw)
+
+    def _update_chunks(self, t_s: float, angles: tuple) -> list[float] | None:
+        """``update`` of n ≠ 4 channels, four at a time (the last four padded with zeros)."""
+        if len(angles) != self.n:
+            raise ValueError(f"need {self.n} angles, got {len(angles)}")
+        X = self._X
+        v: list[float] = []
+        for j in range(len(X)):
+            chunk = (angles[4 * j:4 * j + 4] + (0.0, 0.0, 0.0))[:4]
+            x, ok = _estimate(X[j], t_s, chunk)
+            if not ok:
+                return None
+            X[j] = x
+            v.extend(x[8:12])
+        self._v = v = v[:self.n]
+        return list(v)

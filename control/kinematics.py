@@ -349,10 +349,12 @@ def brake_columns(design: Design, t: PoseTrig) -> BrakeColumns:
     for i in (2, 3):
         x[i] = j11 * gx[i] - j10 * gy[i]
         y[i] = j00 * gy[i] - j01 * gx[i]
-    det, parallel, serial = _kin.singular(design.l_m, D, j00, j01, j10, j11)
+    # kernels.kin.singular for arrays (np.sqrt for math.hypot: equal to rounding)
+    det = j00 * j11 - j01 * j10
     status = np.zeros(n, dtype=np.int64)
-    status[parallel] |= Status.PARALLEL_SINGULAR
-    status[serial] |= Status.SERIAL_SINGULAR
+    status[np.abs(D) <= SINGULAR_RTOL * design.l_m[2] * design.l_m[3]] |= Status.PARALLEL_SINGULAR
+    scale = np.sqrt((j00 * j00 + j10 * j10) * (j01 * j01 + j11 * j11))
+    status[np.abs(det) <= SINGULAR_RTOL * np.maximum(scale, 1e-300)] |= Status.SERIAL_SINGULAR
     norm2 = x * x + y * y
     ref2 = norm2.max(axis=0)
     degenerate = (norm2.min(axis=0) <= 1e-24 * ref2) | (ref2 == 0)

@@ -15,17 +15,23 @@ is applied brake by brake — a brake that would have to push is released. The d
 whatever the surviving brakes make; γ is its angle to F_d.
 
 Everything here is plain floats on one pose: W is given as two rows ``wx``, ``wy`` of four.
+The formulas are the kernels of :mod:`brakebench.control.kernels.control` (one source for the
+Python and the compiled cycle); this module adapts them to :class:`ControlParams` and
+:class:`Decision`.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from brakebench import jit
+
 from .fme import LABELS
 
-TWO_PI = 2.0 * math.pi
+_ctl = jit.interpreted("brakebench.control.kernels.control")
+
+TWO_PI = _ctl.TWO_PI
 
 
 @dataclass(frozen=True, slots=True)
@@ -82,10 +88,13 @@ class Decision(NamedTuple):
 
 ZERO4 = (0.0, 0.0, 0.0, 0.0)
 NO_SLIP = (False, False, False, False)
+_new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
+_MODES = _ctl.MODES
 
 
-def _sgn(x: float) -> int:
-    return (x > 0.0) - (x < 0.0)
+def decision(d: tuple) -> Decision:
+    """The :class:`Decision` of a kernel's decision tuple (its mode a code)."""
+    return _new(Decision, (d[0], d[1], d[2], d[3], d[4], d[5], d[6], _MODES[d[7]], d[8]))
 
 
 def ccw(a: float, b: float) -> float:
@@ -95,81 +104,28 @@ def ccw(a: float, b: float) -> float:
 
 def pinv_apply(wx, wy, fx: float, fy: float) -> list[float]:
     """Least-norm τ with W τ = F: τ = Wᵀ (W Wᵀ)⁻¹ F. Zeros if W W ᵀ is singular."""
-    x0, x1, x2, x3 = wx
-    y0, y1, y2, y3 = wy
-    sxx = x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3
-    syy = y0 * y0 + y1 * y1 + y2 * y2 + y3 * y3
-    sxy = x0 * y0 + x1 * y1 + x2 * y2 + x3 * y3
-    det = sxx * syy - sxy * sxy
-    if not det > 1e-300 or not math.isfinite(det):
-        return [0.0, 0.0, 0.0, 0.0]
-    ux = (syy * fx - sxy * fy) / det
-    uy = (-sxy * fx + sxx * fy) / det
-    return [x0 * ux + y0 * uy, x1 * ux + y1 * uy, x2 * ux + y2 * uy, x3 * ux + y3 * uy]
+    return list(_ctl.pinv_apply(wx, wy, fx, fy))
 
 
 def allowed_signs(omega, tau_h, p: ControlParams) -> tuple[tuple[int, ...], tuple[bool, ...]]:
-    """Per brake, the only torque sign Eq. (1) allows (+1/−1), or 0 = either (stick, no τ_h)."""
-    eps_w, eps_t = p.stick_speed_rad_per_s, p.hand_torque_eps_nm
-    signs = []
-    slip = []
-    for i in range(4):
-        w = omega[i]
-        if w > eps_w:
-            slip.append(True)
-            signs.append(-1)  # Eq. (1a): oppose the motion
-        elif w < -eps_w:
-            slip.append(True)
-            signs.append(1)
-        else:
-            slip.append(False)
-            t = tau_h[i]
-            signs.append(-1 if t > eps_t else (1 if t < -eps_t else 0))  # Eq. (1b)
-    return tuple(signs), tuple(slip)
+    """Per brake the only torque sign Eq. (1) allows (+1/−1), or 0 = either (stick, no τ_h),
+    and whether it slips."""
+    return _ctl.allowed_signs(omega, tau_h, p.stick_speed_rad_per_s, p.hand_torque_eps_nm)
 
 
-def saturate(tau: list[float], p: ControlParams) -> list[float]:
+def saturate(tau, p: ControlParams):
     """Scale all torques by one factor so every |τ_i| ≤ τ_max,i: the force keeps its direction.
 
     Returns ``tau`` itself when it is within the limits."""
-    m = p.tau_max_nm
-    f = 1.0
-    for i in range(4):
-        t = tau[i]
-        a = t if t >= 0.0 else -t
-        if a > m[i] and m[i] < f * a:
-            f = m[i] / a
-    if f < 1.0:
-        return [t * f for t in tau]
-    return tau
+    return _ctl.saturate(tau, p.tau_max_nm)
 
 
-def displayed(wx, wy, tau) -> tuple[float, float]:
-    return (wx[0] * tau[0] + wx[1] * tau[1] + wx[2] * tau[2] + wx[3] * tau[3],
-            wy[0] * tau[0] + wy[1] * tau[1] + wy[2] * tau[2] + wy[3] * tau[3])
-
-
-def angle_between(ax: float, ay: float, bx: float, by: float) -> float:
-    na, nb = math.hypot(ax, ay), math.hypot(bx, by)
-    if na == 0.0 or nb == 0.0:
-        return math.nan
-    ax, ay, bx, by = ax / na, ay / na, bx / nb, by / nb
-    return math.atan2(abs(ax * by - ay * bx), ax * bx + ay * by)
-
-
-def active_bits(tau) -> int:
-    t0, t1, t2, t3 = tau
-    return ((1 if t0 > 0.0 else 2 if t0 < 0.0 else 0)
-            | (4 if t1 > 0.0 else 8 if t1 < 0.0 else 0)
-            | (16 if t2 > 0.0 else 32 if t2 < 0.0 else 0)
-            | (64 if t3 > 0.0 else 128 if t3 < 0.0 else 0))
-
-
-def w_angles(wx, wy) -> tuple[float, float, float, float]:
-    """Direction atan2(W_i) of each brake's reference force +W_i (computed once per cycle and
-    shared by :func:`in_pseudo_friction_cone` and ``approximation.available_forces``)."""
-    atan2 = math.atan2
-    return (atan2(wy[0], wx[0]), atan2(wy[1], wx[1]), atan2(wy[2], wx[2]), atan2(wy[3], wx[3]))
+displayed = _ctl.displayed  #: F_disp = W τ
+angle_between = _ctl.angle_between  #: the angle between two vectors (NaN if one is zero)
+active_bits = _ctl.active_bits  #: bit 2i: +W_i in use, bit 2i + 1: −W_i
+#: direction atan2(W_i) of each brake's reference force +W_i (computed once per cycle and
+#: shared by :func:`in_pseudo_friction_cone` and ``approximation.available_forces``)
+w_angles = _ctl.w_angles
 
 
 def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: float,
@@ -177,45 +133,23 @@ def in_pseudo_friction_cone(wx, wy, fdx: float, fdy: float, fhx: float, fhy: flo
     """F_h in the region opposite the one holding F_d (§5.2) ⇔ −F_h is in F_d's region.
 
     ``w_dir`` — :func:`w_angles` of the same W, if already computed."""
-    if math.hypot(fhx, fhy) < p.hand_force_eps_n or (fdx == 0.0 and fdy == 0.0):
-        return False
-    ad = math.atan2(fdy, fdx)
-    pi = math.pi
-    for i in range(4):
-        if wx[i] == 0.0 and wy[i] == 0.0:
-            return False
-    a0, a1, a2, a3 = w_angles(wx, wy) if w_dir is None else w_dir
-    rs = (a0, a0 + pi, a1, a1 + pi, a2, a2 + pi, a3, a3 + pi)  # the eight reference forces
-    # start of F_d's region: the reference force with the smallest CCW angle up to F_d;
-    # its size: the smallest positive CCW angle from there to another reference force
-    best_rel, start = TWO_PI, 0.0
-    for r in rs:
-        rel = (ad - r) % TWO_PI
-        if rel < best_rel:
-            best_rel, start = rel, r
-    size = TWO_PI
-    for r in rs:
-        g = (r - start) % TWO_PI
-        if 0.0 < g < size:
-            size = g
-    return (math.atan2(-fhy, -fhx) - start) % TWO_PI < size
+    return _ctl.pseudo_friction_cone(wx, wy, fdx, fdy, fhx, fhy, p.hand_force_eps_n,
+                                     w_angles(wx, wy) if w_dir is None else w_dir)
 
 
-def hand_torque(wx, wy, fhx: float, fhy: float) -> list[float]:
-    return pinv_apply(wx, wy, fhx, fhy)
+def hand_torque(wx, wy, fhx: float, fhy: float):
+    """τ_h = W⁺ F_h, the operator's least-norm torque on the brake shafts."""
+    return _ctl.pinv_apply(wx, wy, fhx, fhy)
+
+
+def control_decision(code: int, wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
+    """The :class:`Decision` of the memoryless controller ``code``
+    (:data:`brakebench.control.kernels.control.CONTROLLER_CODES`)."""
+    return decision(_ctl.control(code, wx, wy, omega, fd, fh, v, p.tau_max_nm,
+                                 p.stick_speed_rad_per_s, p.hand_torque_eps_nm,
+                                 p.hand_force_eps_n, p.handle_speed_eps_m_per_s))
 
 
 def passive_control(wx, wy, omega, fd, fh, v, p: ControlParams) -> Decision:
     """Controller 1: least-norm allocation of F_d, then Eq. (1) per brake."""
-    fdx, fdy = fd
-    tau_h = hand_torque(wx, wy, fh[0], fh[1])
-    signs, slip = allowed_signs(omega, tau_h, p)
-    if fdx == 0.0 and fdy == 0.0:  # no F_d: nothing to display, and no cone (pfc is False)
-        return Decision(ZERO4, 0.0, 0.0, math.nan, 0, slip, False, "free", signs)
-    pfc = in_pseudo_friction_cone(wx, wy, fdx, fdy, fh[0], fh[1], p)
-    tau_d = pinv_apply(wx, wy, fdx, fdy)
-    tau = [t if (s == 0 or _sgn(t) == s) else 0.0 for t, s in zip(tau_d, signs, strict=True)]
-    tau = saturate(tau, p)
-    dx, dy = displayed(wx, wy, tau)
-    return Decision(tuple(tau), dx, dy, angle_between(fdx, fdy, dx, dy), active_bits(tau), slip,
-                    pfc, "passive", signs)
+    return control_decision(0, wx, wy, omega, fd, fh, v, p)

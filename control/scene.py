@@ -12,7 +12,10 @@ corner of a room, any opening angle below π); pressed into it, the handle penet
 F_d = k₁ pen₁ n₁ + k₂ pen₂ n₂, each wall pushing along its own normal. The outside corner of
 an obstacle is a vertex of a :class:`~brakebench.control.shapes.Polygon` obstacle. The scene's
 penetration is the deepest of all primitives (≤ 0: free of every one).
-Plain floats: this runs once per control cycle; walls take the inline path below.
+Plain floats. The contact formulas are the kernels of :mod:`brakebench.control.kernels.scene`
+(one source for the Python and the compiled cycle); :func:`desired_force_tuple` adds them up
+for a scene given as objects (the cycle packs a scene without guides into rows once and adds
+them up in :func:`brakebench.control.kernels.scene.scene_force`).
 """
 
 from __future__ import annotations
@@ -21,7 +24,12 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import NamedTuple
 
+from brakebench import jit
+
 from .experiment import Wall
+
+_scene = jit.interpreted("brakebench.control.kernels.scene")
+_wall = _scene.wall_contact
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,7 +70,9 @@ def desired_force_tuple(walls: Iterable[Wall], x_m: float, y_m: float,
                         ) -> tuple[float, float, float, bool]:
     """:func:`desired_force` as a plain ``(fx, fy, max_penetration, in_contact)`` tuple.
 
-    ``walls``: the scene's primitives, walls and shapes in any order."""
+    ``walls``: the scene's primitives, walls and shapes in any order, added up in that order
+    (the cycle's :func:`brakebench.control.kernels.scene.scene_force` takes the walls, then
+    the shapes)."""
     fx = fy = 0.0
     deepest = -float("inf")
     contact = False
@@ -76,20 +86,15 @@ def desired_force_tuple(walls: Iterable[Wall], x_m: float, y_m: float,
                 fx += sfx
                 fy += sfy
             continue
-        nx, ny = w.normal
-        pen = -((x_m - w.point_m[0]) * nx + (y_m - w.point_m[1]) * ny)
+        (px, py), (nx, ny) = w.point_m, w.normal
+        wfx, wfy, pen = _wall(px, py, nx, ny, w.stiffness_n_per_m, w.damping_ns_per_m, x_m, y_m,
+                              vx_m_per_s, vy_m_per_s)
         if pen > deepest:
             deepest = pen
-        if pen <= 0.0:
-            continue  # touching (pen == 0) displays nothing: the spring is at rest
-        contact = True
-        mag = w.stiffness_n_per_m * pen
-        if w.damping_ns_per_m:
-            mag -= w.damping_ns_per_m * (vx_m_per_s * nx + vy_m_per_s * ny)
-            if mag < 0.0:
-                mag = 0.0  # a damper must not pull the handle into the wall
-        fx += mag * nx
-        fy += mag * ny
+        if pen > 0.0:
+            contact = True
+            fx += wfx
+            fy += wfy
     if deepest == -float("inf"):
         deepest = 0.0
     return fx, fy, deepest, contact

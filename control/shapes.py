@@ -40,7 +40,11 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from brakebench import jit
+
 from .guide import TWO_PI, Arc, Polyline, nearest
+
+_scene = jit.interpreted("brakebench.control.kernels.scene")
 
 SIDES = ("outside", "inside")
 SHAPE_KINDS = ("circle", "polygon", "guide")
@@ -53,11 +57,7 @@ ANGLE_RANGE_RAD = (-100.0, 100.0)
 DAMPING_RANGE_NS_PER_M = (0.0, 1e5)
 
 
-def _damped(k_pen: float, c: float, vx: float, vy: float, nx: float, ny: float) -> float:
-    if not c:
-        return k_pen
-    mag = k_pen - c * (vx * nx + vy * ny)
-    return mag if mag > 0.0 else 0.0  # a damper must not pull the handle into the shape
+_damped = _scene.damped  #: k·pen − c (v·n), clipped at 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,18 +71,9 @@ class Circle:
     def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
                 ) -> tuple[float, float, float, float, float]:
         """(fx, fy, penetration, nx, ny); see the module docstring."""
-        dx, dy = x - self.center_m[0], y - self.center_m[1]
-        d = math.sqrt(dx * dx + dy * dy)
-        nx, ny = (dx / d, dy / d) if d > 0.0 else (1.0, 0.0)
-        if self.side == "outside":
-            pen = self.radius_m - d
-        else:
-            pen = d - self.radius_m
-            nx, ny = -nx, -ny
-        if pen <= 0.0:
-            return 0.0, 0.0, pen, nx, ny
-        mag = _damped(self.stiffness_n_per_m * pen, self.damping_ns_per_m, vx, vy, nx, ny)
-        return mag * nx, mag * ny, pen, nx, ny
+        return _scene.circle_contact(self.center_m[0], self.center_m[1], self.radius_m,
+                                     self.side == "outside", self.stiffness_n_per_m,
+                                     self.damping_ns_per_m, x, y, vx, vy)
 
 
 def _edges(vertices) -> tuple[tuple[float, ...], ...]:
@@ -121,75 +112,10 @@ class Polygon:
     def contact(self, x: float, y: float, vx: float = 0.0, vy: float = 0.0
                 ) -> tuple[float, float, float, float, float]:
         """(fx, fy, penetration, nx, ny); see the module docstring."""
-        obstacle = self.side == "outside"
-        if obstacle:  # far from an obstacle: its bounding circle decides, cheaply
-            bx, by, br = self.bound
-            dx, dy = x - bx, y - by
-            d = math.sqrt(dx * dx + dy * dy)
-            if d > br:
-                return 0.0, 0.0, br - d, dx / d, dy / d
-        # one pass: the largest signed distance to an edge line (> 0: outside the polygon) and,
-        # over the edges whose outer side the handle is on, the nearest boundary point (the
-        # projection on a convex polygon lies on such an edge, or at one of its end points)
-        smax = -math.inf
-        qx = qy = 0.0
-        d2 = math.inf
-        for ax, ay, ex, ey, nx, ny, l2 in self.edges:
-            rx, ry = x - ax, y - ay
-            s = rx * nx + ry * ny
-            if s > smax:
-                smax = s
-            if s >= 0.0:
-                t = (rx * ex + ry * ey) / l2
-                t = 0.0 if t < 0.0 else (1.0 if t > 1.0 else t)
-                px, py = ax + t * ex, ay + t * ey
-                e2 = (x - px) * (x - px) + (y - py) * (y - py)
-                if e2 < d2:
-                    qx, qy, d2 = px, py, e2
-        k, c = self.stiffness_n_per_m, self.damping_ns_per_m
-        if smax > 0.0:  # outside the polygon: nearest feature (edge or vertex)
-            d = math.sqrt(d2)
-            if d == 0.0:  # on the boundary within rounding: touching, no force
-                nx, ny = _nearest_normal(self.edges, x, y, inward=not obstacle)
-                return 0.0, 0.0, 0.0, nx, ny
-            nx, ny = (x - qx) / d, (y - qy) / d
-            if obstacle:
-                return 0.0, 0.0, -d, nx, ny
-            mag = _damped(k * d, c, vx, vy, -nx, -ny)
-            return -mag * nx, -mag * ny, d, -nx, -ny
-        edges = self.edges
-        phi = -smax  # depth below the nearest edge line (>= 0)
-        if not obstacle:
-            return 0.0, 0.0, -phi, *_nearest_normal(edges, x, y, inward=True)
-        if phi == 0.0:
-            nx, ny = _nearest_normal(edges, x, y, inward=False)
-            return 0.0, 0.0, 0.0, nx, ny
-        wsum = ux = uy = 0.0
-        for ax, ay, _ex, _ey, nx, ny, _l2 in edges:
-            w = 2.0 + ((x - ax) * nx + (y - ay) * ny) / phi  # 2 − d_i/φ
-            if w > 0.0:
-                wsum += w
-                ux += w * nx
-                uy += w * ny
-        ux /= wsum
-        uy /= wsum
-        un = math.sqrt(ux * ux + uy * uy)
-        if un > 1e-12:
-            nx, ny = ux / un, uy / un
-        else:
-            nx, ny = _nearest_normal(edges, x, y, inward=False)
-        mag = _damped(k * phi, c, vx, vy, nx, ny)
-        return mag * ux, mag * uy, phi, nx, ny
-
-
-def _nearest_normal(edges, x: float, y: float, inward: bool) -> tuple[float, float]:
-    """The normal of the edge whose line is nearest (inside the polygon)."""
-    smax, best = -math.inf, (1.0, 0.0)
-    for ax, ay, _ex, _ey, nx, ny, _l2 in edges:
-        s = (x - ax) * nx + (y - ay) * ny
-        if s > smax:
-            smax, best = s, (nx, ny)
-    return (-best[0], -best[1]) if inward else best
+        bx, by, br = self.bound
+        return _scene.polygon_contact(self.edges, 0, len(self.edges), bx, by, br,
+                                      self.side == "outside", self.stiffness_n_per_m,
+                                      self.damping_ns_per_m, x, y, vx, vy)
 
 
 @dataclass(frozen=True, slots=True)

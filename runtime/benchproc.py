@@ -345,12 +345,12 @@ class Bench:
             "velocity_filter") else VelocityFilter()
         kmax, ksrc = wall_stiffness_limit(self.profile, self.design)
         if resolve_cycle_engine(str(cfg.get("cycle_engine", "auto")), self.mode) == "compiled":
-            from brakebench.control import jitcycle  # imports numba: only here
+            from brakebench.control import cycle as control_cycle
 
             # here, not in the loop's constructor, to say so when numba's cache misses
-            with compile_notice("the control cycle", (jitcycle.cycle, jitcycle.step), 4,
+            with compile_notice("the control cycle", control_cycle.compiled_functions(), 4,
                                 say_compiling):
-                jitcycle.warm_up()
+                control_cycle.warm_up()
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode, velocity_filter=vf,
                           realtime=bool(cfg.get("realtime", True)) and not fake,
                           spin_s=0.0 if fake else 200e-6, spin_min_s=0.0 if fake else 30e-6,

@@ -10,10 +10,11 @@ The formulas of paper §5 (Eqs. 10–15) on the cosines and sines of the absolut
 * the force map W = J⁻ᵀ J_Gᵀ Mᵀ (Eq. 15) as two rows of four (:func:`force_map`).
 
 Users: the control cycle (:mod:`.cycle`), the emulator's plant, and the vectorised analysis
-(:mod:`brakebench.control.kinematics`): :func:`closure_terms`, :func:`jacobian`,
-:func:`singular` and :func:`w_rows` use only ``+ − × /``, comparisons and ``abs``, so the
-interpreted module evaluates them on numpy arrays (one pose per element) as well as on
-floats, with the same rounding element by element.
+(:mod:`brakebench.control.kinematics`): :func:`joint_angles`, :func:`brake_angles`,
+:func:`closure_terms` and :func:`jacobian` use only ``+ − × /``, so the interpreted module
+evaluates them on numpy arrays (one pose per element) as well as on floats, with the same
+rounding element by element. :func:`singular` (``math.hypot``, ``max``) is the one test the
+analysis writes again for arrays (``kinematics.brake_columns``, with ``np.sqrt``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ from brakebench.jit import kernel
 
 #: Relative tolerance below which a determinant counts as exactly singular.
 SINGULAR_RTOL = 1e-12
-_RTOL2 = SINGULAR_RTOL * SINGULAR_RTOL
 
 
 @kernel
@@ -109,13 +109,12 @@ def jacobian(l_m, s1, c1, s13, c13, D, a31, a32):
 
 @kernel
 def singular(l_m, D, j00, j01, j10, j11):
-    """(det J̃, parallel, serial): links 3 and 4 collinear (|D| ≤ rtol·l3·l4), and a chain
-    stretched or folded (|det J̃| ≤ rtol·|J̃ col 1|·|J̃ col 2|, compared squared)."""
-    l3 = l_m[2]
-    l4 = l_m[3]
+    """(det J̃, parallel, serial) of one pose: links 3 and 4 collinear (|D| ≤ rtol·l3·l4), and a
+    chain stretched or folded (|det J̃| ≤ rtol·|J̃ e1|·|J̃ e2|)."""
     det = j00 * j11 - j01 * j10
-    parallel = abs(D) <= SINGULAR_RTOL * l3 * l4
-    serial = det * det <= _RTOL2 * ((j00 * j00 + j10 * j10) * (j01 * j01 + j11 * j11))
+    scale = math.hypot(j00, j10) * math.hypot(j01, j11)
+    parallel = abs(D) <= SINGULAR_RTOL * l_m[2] * l_m[3]
+    serial = abs(det) <= SINGULAR_RTOL * max(scale, 1e-300)
     return det, parallel, serial
 
 
