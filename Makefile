@@ -13,7 +13,6 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m brakebench.jit
 	$(PY) -m brakebench.emulator.jitplant
 	$(PY) -m brakebench.emulator.jitreply
-	$(PY) -m brakebench.device.jitcodec
 	$(PY) -m brakebench.control.jitcycle
 	touch $(STAMP)
 

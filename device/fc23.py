@@ -4,7 +4,7 @@ One control cycle is one FC23 transaction on a map whose command and input block
 unit. pymodbus' sync client spends ~120 µs of CPU per transaction here (request and response
 objects, the framer, the transaction manager); the same frame packed with one ``struct`` call
 and the reply checked and unpacked with another costs ~25 µs (``bench/bench_device_fc23.py``).
-The frames are exactly pymodbus' (``tests/test_device_fc23.py`` compares them with its
+The frames are exactly pymodbus' (``tests/integration/test_device_fc23.py`` compares them with its
 ``FramerSocket`` and PDU classes); pymodbus stays the implementation for everything else
 (configuration, split maps, single reads and writes).
 
@@ -95,6 +95,46 @@ class Fc23Link:
                 s.close()
             except OSError:
                 pass
+
+    def present_key(self, unit: int, addr: int, key, timeout_s: float) -> None:
+        """Write the master ``key`` (four words, at ``addr`` of ``unit``) on this link's own
+        connection (one FC16, its reply checked, waiting up to ``timeout_s``), before its
+        first FC23: the connection that must be the rig's master is this one."""
+        sock = self._sock
+        req = struct.pack(">HHHBBHHB4H", 0, 0, 15, unit, 16, addr, 4, 8, *key)
+        where = f"unit {unit} @{addr}: master key"
+        try:
+            sock.settimeout(timeout_s)
+            sock.sendall(req)
+            rep = b""
+            while len(rep) < 9:
+                part = sock.recv(12 - len(rep))
+                if not part:
+                    raise ConnectionResetError("the peer closed the connection")
+                rep += part
+                if len(rep) >= 9 and rep[7] & 0x80:
+                    break
+            if rep[7] == 16 | 0x80:
+                raise DeviceException(f"{where} refused: Modbus exception {rep[8]}")
+            while len(rep) < 12:
+                part = sock.recv(12 - len(rep))
+                if not part:
+                    raise ConnectionResetError("the peer closed the connection")
+                rep += part
+            if rep[7] != 16 or struct.unpack_from(">HH", rep, 8) != (addr, 4):
+                raise DeviceError(f"{where}: unexpected reply {rep.hex()}")
+        except TimeoutError:
+            self.close()
+            raise DeviceTimeout(f"{where}: no reply") from None
+        except OSError as exc:
+            self.close()
+            raise DeviceDisconnected(f"{where}: connection lost ({exc})") from None
+        except DeviceError:
+            self.close()
+            raise
+        finally:
+            if self._sock is not None:
+                self._sock.settimeout(self.timeout_s)
 
     def request_frame(self, tid: int, words) -> bytes:
         """The request as sent (also what the tests compare with pymodbus' framer)."""

@@ -9,9 +9,9 @@
   transport error closes the socket, so no late reply can be mistaken for the next one;
   reconnecting is the caller's business, outside the hot path (the loop does it while
   faulted).
-* Register words go through the compiled span codec (:mod:`brakebench.device.spancodec`): the
-  command block packs and the input image decodes in one ``struct`` call each, bit-identical to the
-  per-signal codec of :mod:`brakebench.device.codec`.
+* Register words go through the span codec (:mod:`brakebench.device.spancodec`) and the
+  cycle's FC23 through :mod:`brakebench.device.framecodec`: one call each way, the formulas of
+  :mod:`brakebench.device.kernels.codec`.
 * Encoder counts (int32, wrapping) are unwrapped into multi-turn angles with
   ``counts_delta``; plant time (uint32 µs) with ``u32_delta``. Both restart on ``connect``.
 * ``io_wait`` (profile): ``"block"`` is pymodbus' own receive (``select(2)`` with the
@@ -34,17 +34,24 @@ from __future__ import annotations
 
 import math
 import os
-import select
 import struct
-import time
 from collections.abc import Callable
-from urllib.parse import urlparse
 
 import numpy as np
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ConnectionException, ModbusException, ModbusIOException
 
+from brakebench import jit
+
+from . import codec, framecodec
 from .fc23 import Fc23Link
+from .kernels import codec as _kernels
+from .pollclient import (  # noqa: F401 - POLL_SPIN_S, PollingTcpClient: re-exported
+    CLIENTS,
+    POLL_SPIN_S,
+    PollingTcpClient,
+    parse_rig_url,
+)
 from .profile import DeviceProfile
 from .protocol import (
     BrakeCommand,
@@ -65,6 +72,9 @@ TWO_PI = 2.0 * math.pi
 #: the environment variable with the rig's master key (also the emulator's)
 KEY_ENV = "BRAKEBENCH_RIG_KEY"
 _new = tuple.__new__  # a NamedTuple from a tuple without its __new__'s argument handling
+#: the codec's formulas on Python numbers, for the per-cycle Python path
+_k = jit.interpreted(_kernels)
+_clamp, _count_step, _time_step, _angle = _k.clamp, _k.count_step, _k.time_step, _k.angle
 
 
 def _refuse_nonfinite(cur) -> None:
@@ -76,70 +86,11 @@ def _refuse_nonfinite(cur) -> None:
                                    f"got {c!r}")
 
 
-def parse_rig_url(url: str) -> tuple[str, int]:
-    """``modbus://HOST:PORT`` → (host, port). Raises ValueError naming the field."""
-    u = urlparse(url)
-    if u.scheme != "modbus" or not u.hostname or u.port is None:
-        raise ValueError(f"rig: need modbus://HOST:PORT, got {url!r}")
-    return u.hostname, u.port
-
-
-#: ``io_wait="poll"``: spin at most this long per receive, then wait in ``select(2)``.
-POLL_SPIN_S = 1e-3
-
-
-class PollingTcpClient(ModbusTcpClient):
-    """``ModbusTcpClient`` whose receive spins on the non-blocking socket instead of sleeping
-    in ``select(2)``.
-
-    Why: on a KVM guest whose idle vCPUs execute HLT (cpuidle driver ``none``), a thread that
-    blocks for the ~0.3 ms of a round trip wakes onto a cold CPU, and the Python code right
-    after the wake (decoding, the control cycle) runs ~3x slower; holding
-    ``/dev/cpu_dma_latency`` at 0 does not help there. Polling keeps the vCPU busy.
-
-    The spin is bounded by ``POLL_SPIN_S`` (1 ms, longer than the round trip's p99.9 on this
-    VM): past it the client sleeps in ``select(2)`` for the rest of the timeout. A SCHED_FIFO
-    loop that spun for the whole timeout could starve the very process it waits for when
-    that one shares its CPU (seen: an emulator at a lower real-time priority on a 2-core
-    machine with the other core busy), and a late reply is a lost cycle anyway.
-
-    Only ``recv(None)`` changes, the call pymodbus' sync transaction manager makes: it returns
-    the bytes available as soon as there are any, ``b""`` once ``timeout`` (the client's
-    ``timeout``, as in the blocking version) has passed without data - pymodbus turns that
-    into ``ModbusIOException`` - and a peer that closed the socket raises
-    ``ConnectionException`` through pymodbus' own handler. Other sizes use the base class.
-    """
-
-    def recv(self, size: int | None) -> bytes:
-        sock = self.socket
-        if size is not None or sock is None:
-            return super().recv(size)
-        sock.setblocking(False)
-        clock = time.monotonic
-        start = clock()
-        end = start + (self.comm_params.timeout_connect or 0)
-        spin_end = min(end, start + POLL_SPIN_S)
-        receive = sock.recv
-        while True:
-            try:
-                data = receive(4096)
-            except (BlockingIOError, InterruptedError):
-                now = clock()
-                if now >= spin_end:
-                    if now >= end or not select.select([sock], [], [], end - now)[0]:
-                        return b""
-                continue
-            if not data:
-                return self._handle_abrupt_socket_close(size, [], clock() - start)
-            return data
-
-
-CLIENTS = {"block": ModbusTcpClient, "poll": PollingTcpClient}
-
 
 class ModbusDevice:
-    #: encode and decode the cycle's FC23 with device.jitcodec where it can (a subclass whose
-    #: frames also unwrap elsewhere keeps the Python codec, whose state is its own)
+    #: encode and decode the cycle's FC23 with the compiled device.framecodec where it can (a
+    #: subclass whose frames also unwrap elsewhere keeps the Python path, whose state is its
+    #: own)
     compiled_codec = True
 
     def __init__(self, host: str, port: int, profile: DeviceProfile | None = None,
@@ -177,15 +128,11 @@ class ModbusDevice:
         #: the cycle's FC23 as bytes both ways (exchange): one span each, canonical inputs
         self._bytes_path = (self._cmd_codec is not None and self._in_dec is not None
                             and self.regmap._in_exact)
-        #: the bytes path compiled (device.jitcodec), where numba is installed (imported
-        #: here: numba takes ~0.5 s to import, which a process without a device never needs)
+        #: the bytes path compiled (device.framecodec), where numba is installed
         self._jit = None
-        if self._bytes_path and self.compiled_codec:
-            from . import jitcodec
-
-            if jitcodec.available():
-                self._jit = jitcodec.DeviceCodec(self._cmd_codec, self._in_dec.single,
-                                                 self.profile, self._scale)
+        if self._bytes_path and self.compiled_codec and framecodec.available():
+            self._jit = framecodec.DeviceCodec(self._cmd_codec, self._in_dec.single,
+                                               self.profile, self._scale)
         #: the link whose request buffer the compiled path writes into (_bind)
         self._bound: object = None
         self._req_body = None
@@ -248,46 +195,6 @@ class ModbusDevice:
                 raise type(exc)(f"master key refused: {exc}") from None
         return c
 
-    def _present_key(self, link: Fc23Link) -> None:
-        """Write the master key on the cycle link's own connection (one FC16, its reply
-        checked), before its first FC23."""
-        unit, addr = self._key_at
-        sock = link._sock  # the link's connection: it is the one that must be the master
-        req = struct.pack(">HHHBBHHB4H", 0, 0, 15, unit, 16, addr, 4, 8, *self._key)
-        where = f"unit {unit} @{addr}: master key"
-        try:
-            sock.settimeout(max(self.timeout_s, 1.0))
-            sock.sendall(req)
-            rep = b""
-            while len(rep) < 9:
-                part = sock.recv(12 - len(rep))
-                if not part:
-                    raise ConnectionResetError("the peer closed the connection")
-                rep += part
-                if len(rep) >= 9 and rep[7] & 0x80:
-                    break
-            if rep[7] == 16 | 0x80:
-                raise DeviceException(f"{where} refused: Modbus exception {rep[8]}")
-            while len(rep) < 12:
-                part = sock.recv(12 - len(rep))
-                if not part:
-                    raise ConnectionResetError("the peer closed the connection")
-                rep += part
-            if rep[7] != 16 or struct.unpack_from(">HH", rep, 8) != (addr, 4):
-                raise DeviceError(f"{where}: unexpected reply {rep.hex()}")
-        except TimeoutError:
-            link.close()
-            raise DeviceTimeout(f"{where}: no reply") from None
-        except OSError as exc:
-            link.close()
-            raise DeviceDisconnected(f"{where}: connection lost ({exc})") from None
-        except DeviceError:
-            link.close()
-            raise
-        finally:
-            if link._sock is not None:
-                link._sock.settimeout(link.timeout_s)
-
     def connect(self, setup_timeout_s: float = 1.0) -> None:
         """Open the link. Configuration (watchdog, encoder resolution check) goes over a
         short-lived connection with a patient timeout; the cycle connection gets the short one.
@@ -295,6 +202,8 @@ class ModbusDevice:
         self.close()
         if self._jit is not None:  # before any connection: a compile must not hold one open
             self._jit.prepare()
+        else:
+            codec.prepare()
         c = self._open(max(setup_timeout_s, self.timeout_s))
         self._client = c
         try:
@@ -309,7 +218,7 @@ class ModbusDevice:
             link.peer_runnable = self.peer_runnable
             link.connect()
             if self._key is not None:
-                self._present_key(link)
+                link.present_key(*self._key_at, self._key, max(self.timeout_s, 1.0))
             self._link = link
         else:
             self._client = self._open(self.timeout_s, self.profile.io_wait)
@@ -382,11 +291,9 @@ class ModbusDevice:
         f0, f1, f2, f3 = float(c0), float(c1), float(c2), float(c3)
         if f0 * 0.0 + f1 * 0.0 + f2 * 0.0 + f3 * 0.0 != 0.0:  # NaN for a NaN or ±inf
             _refuse_nonfinite((f0, f1, f2, f3))
-        # the same clamp as _command_words' generic path, unrolled
         return self._cmd_pick(((1 if cmd.enable else 0) | (2 if cmd.fault_reset else 0),
-                               int(cmd.heartbeat) & 0xFFFF,
-                               min(max(f0, 0.0), m[0]), min(max(f1, 0.0), m[1]),
-                               min(max(f2, 0.0), m[2]), min(max(f3, 0.0), m[3])))
+                               int(cmd.heartbeat) & 0xFFFF, _clamp(f0, m[0]), _clamp(f1, m[1]),
+                               _clamp(f2, m[2]), _clamp(f3, m[3])))
 
     def _command_words(self, cmd: BrakeCommand):
         p = self.profile
@@ -397,7 +304,7 @@ class ModbusDevice:
             return {sp.unit_id: (sp.address, codec.encode(self._command_vector(cmd)))}
         cur = tuple(float(c) for c in cur)
         _refuse_nonfinite(cur)
-        cur = tuple(min(max(c, 0.0), p.current_max_a[i]) for i, c in enumerate(cur))
+        cur = tuple(_clamp(c, p.current_max_a[i]) for i, c in enumerate(cur))
         return pack_command(Command(enable=cmd.enable, heartbeat=cmd.heartbeat, current_a=cur,
                                     fault_reset=cmd.fault_reset), self.regmap)
 
@@ -551,22 +458,21 @@ class ModbusDevice:
                     current_a) -> SensorFrame:
         p = self.profile
         if self._counts_raw is None:
-            self._counts_acc = list(raw)
+            self._counts_acc = acc = list(raw)
         else:
             acc = self._counts_acc
             prev = self._counts_raw
-            for i in range(4):  # counts_delta, inlined: wrap-safe int32 difference
-                acc[i] += ((raw[i] - prev[i] + 0x80000000) & 0xFFFFFFFF) - 0x80000000
+            for i in range(4):
+                acc[i] = _count_step(acc[i], prev[i], raw[i])
         self._counts_raw = raw
         if self._time_raw is None:
             self._time_us = time_raw
         else:
-            self._time_us += (time_raw - self._time_raw) & 0xFFFFFFFF  # u32_delta
+            self._time_us = _time_step(self._time_us, self._time_raw, time_raw)
         self._time_raw = time_raw
         sc, sg, off = self._scale, p.encoder_sign, p.encoder_offset_rad
-        acc = self._counts_acc
-        theta = (sg[0] * acc[0] * sc + off[0], sg[1] * acc[1] * sc + off[1],
-                 sg[2] * acc[2] * sc + off[2], sg[3] * acc[3] * sc + off[3])
+        theta = (_angle(sg[0], acc[0], sc, off[0]), _angle(sg[1], acc[1], sc, off[1]),
+                 _angle(sg[2], acc[2], sc, off[2]), _angle(sg[3], acc[3], sc, off[3]))
         fs = p.force_scale
         # theta_b_rad, force_n, status, faults, counter, t_s, heartbeat_echo, current_a
         return SensorFrame(theta, (force[0] * fs[0], force[1] * fs[1]), int(status), int(faults),

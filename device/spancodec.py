@@ -1,11 +1,11 @@
-"""Compiled whole-span register codec: the per-cycle fast path of
-:mod:`brakebench.device.registers`.
+"""Whole-span register codec: the signals of one block inside one contiguous span, coded in
+one call, the per-cycle path of :mod:`brakebench.device.registers`.
 
-A :class:`SpanCodec` compiles the signals of one block inside one contiguous span (say the
-default map's 25-word input image) to a single ``struct.Struct`` - big-endian words, the
-map's word orders as a fixed permutation of the words, int16/uint16/int32/uint32/float32,
-scales applied in one compiled expression - so a whole block decodes or encodes in one call
-instead of one call per signal. :class:`InputDecoder` does all input spans of a map at once
+A :class:`SpanCodec` holds the tables of its span (:func:`~.kernels.codec.span_tables`: per
+signal its byte offset, type, word and byte order, scale and offset) and codes a whole block
+with one call of :func:`~.kernels.codec.decode_span` / :func:`~.kernels.codec.encode_span`,
+the formulas of the per-signal codec, so the words are those of ``encode_value`` /
+``decode_value`` by construction. :class:`InputDecoder` does all input spans of a map at once
 into one vector (``IN_CANON`` order), which ``unpack_inputs``, ``ModbusDevice`` and the
 emulator use.
 
@@ -13,59 +13,42 @@ The map is an argument (anything with ``signals``, ``spans``, ``span_codec`` and
 name, i.e. a :class:`~brakebench.device.regmap.RegisterMap`), so this module builds only on
 :mod:`~brakebench.device.signals` and :mod:`~brakebench.device.codec`, and ``regmap`` imports
 it at module level.
-
-Contract: word for word and value for value the same as the per-signal ``encode_value`` /
-``decode_value`` (tests/test_registers_codec.py checks it with hypothesis over every signal
-and its full range); the per-signal path stays the reference and takes every value the
-compiled path does not accept as a plain ``int``/``float``.
 """
 
 from __future__ import annotations
 
 import operator
 import struct
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
-from .codec import _FLOAT_MAX, _encode, _make_codec
-from .signals import DType, FaultBits, Inputs, RegisterMapError, Span, StatusBits, WordOrder
+import numpy as np
+
+from .codec import _encode, _make_codec
+from .kernels import codec as _k
+from .signals import DType, FaultBits, Inputs, RegisterMapError, Span, StatusBits
 
 if TYPE_CHECKING:
     from .regmap import RegisterMap
 
-_STRUCT_CODES = {
-    DType.INT16: "h",
-    DType.UINT16: "H",
-    DType.INT32: "i",
-    DType.UINT32: "I",
-    DType.FLOAT32: "f",
-}
-
-
-class _Slow(Exception):
-    """A value the compiled path does not take as is: use the per-signal codec."""
-
-
-def _raise_slow():
-    raise _Slow
+#: the values the span's tables take as they are (anything else: the per-signal codec)
+_PLAIN = frozenset({float, int, bool})
+_decode_span, _encode_span = _k.decode_span, _k.encode_span
 
 
 class SpanCodec:
-    """The signals of one block inside one span, compiled to a single ``struct.Struct``.
+    """The signals of one block inside one span, coded in one call.
 
     ``decode(words)`` turns the span's words (``words[0]`` = address ``span.address``) into the
-    engineering values of ``names`` in one ``struct`` call (plus one multiply per scaled
-    signal); ``encode(values)`` does the reverse for a whole block, gaps as 0. Word order is a
-    fixed permutation of the words (a low-word-first 32-bit signal swaps its pair), so any
-    map can be expressed. Results are those of the per-signal ``encode_value`` /
-    ``decode_value`` word for word (the test suite checks it over every signal's range);
-    values the compiled path does not take as plain ``int``/``float`` (numpy scalars,
-    strings, NaN, out of range, ...) go to the per-signal codec, which gives the same words
-    or raises the same :class:`RegisterMapError`.
+    engineering values of ``names`` (ints stay int when a signal's scale is 1);
+    ``encode(values)`` does the reverse for a whole block, gaps as 0. Values the tables do
+    not take as plain ``float``/``int``/``bool`` (numpy scalars, strings, NaN, out of range,
+    ...) go to the per-signal codec, which gives the same words or raises the
+    :class:`RegisterMapError` naming the signal.
     """
 
-    __slots__ = ("span", "block", "names", "signals", "_codecs", "_words", "_values", "_perm",
-                 "_enc", "_scaled", "_post", "_fast_encode", "_fast_bytes")
+    __slots__ = ("span", "block", "names", "signals", "_codecs", "_words", "_rows",
+                 "_scales", "_offsets", "_ints", "_n")
 
     def __init__(self, regmap: RegisterMap, span: Span, block: str):
         end = span.address + span.count
@@ -75,117 +58,67 @@ class SpanCodec:
         self.signals = tuple(sig)
         self.names = tuple(s.name for s in sig)
         self._codecs = tuple((s.address - span.address, _make_codec(s)) for s in sig)
-        fmt, pos, perm = [">"], span.address, list(range(span.count))
-        for s in sig:
-            if s.address > pos:
-                fmt.append(f"{2 * (s.address - pos)}x")
-            fmt.append(_STRUCT_CODES[s.dtype])
-            if s.words == 2 and s.word_order is WordOrder.LOW_FIRST:
-                i = s.address - span.address
-                perm[i], perm[i + 1] = i + 1, i
-            pos = s.end
-        if end > pos:
-            fmt.append(f"{2 * (end - pos)}x")
-        self._values = struct.Struct("".join(fmt))
+        self._rows, self._scales, self._offsets = _k.span_tables(span.address, sig)
+        #: Modbus registers are big-endian 16-bit words: the span's words <-> its bytes
         self._words = struct.Struct(f">{span.count}H")
-        self._perm = None if perm == list(range(span.count)) else operator.itemgetter(*perm)
-        self._enc = tuple((s.dtype is DType.FLOAT32, s.scale) for s in sig)
-        self._scaled = tuple((i, s.scale) for i, s in enumerate(sig)
-                             if s.dtype is not DType.FLOAT32 and s.scale != 1.0)
-        self._post = self.pick_function(range(len(sig))) if self._scaled else None
-        self._fast_encode = self._encode_function()
-        self._fast_bytes = self._encode_function(to_bytes=True) if self._perm is None else None
-
-    def _encode_function(self, to_bytes: bool = False):
-        """The compiled half of :meth:`encode`: one generated function (values -> words) with
-        the loop over the signals unrolled, each signal's dtype and scale fixed in its source;
-        ``_Slow`` (or the error of ``round``/``struct``) for a value it does not take as is,
-        exactly where the generic loop would (see :meth:`encode`)."""
-        terms = []
-        for i, (f32, sc) in enumerate(self._enc):
-            v = f"v{i}"
-            if f32:  # plain float/int in float32 range (NaN fails the comparison)
-                terms.append(f"({v} if {v}.__class__ in _FI and -_M <= {v} <= _M else _slow())")
-            elif sc == 1.0:  # int/bool as is, float rounded
-                terms.append(f"({v} if {v}.__class__ in _IB else round({v}) "
-                             f"if {v}.__class__ is float else _slow())")
-            else:
-                terms.append(f"(round({v} / {sc!r}) if {v}.__class__ in _FIB else _slow())")
-        names = ", ".join(f"v{i}" for i in range(len(terms)))
-        src = (f"def encode(values):\n"
-               f"    {names}{',' if len(terms) == 1 else ''} = values\n"
-               f"    return {'' if to_bytes else '_unpack('}_pack({', '.join(terms)})"
-               f"{'' if to_bytes else ')'}\n")
-        env = {"_FI": (float, int), "_IB": (int, bool), "_FIB": (float, int, bool),
-               "_M": _FLOAT_MAX, "_slow": _raise_slow, "round": round, "float": float,
-               "_pack": self._values.pack, "_unpack": self._words.unpack,
-               "__builtins__": {}}
-        exec(src, env)  # noqa: S102 - source built above from the map's dtypes and scales
-        return env["encode"]
-
-    def pick_function(self, indices: Iterable[int]):
-        """A compiled ``raw -> tuple`` taking the values ``indices`` (positions in ``names``)
-        from the raw ``struct`` tuple, scale applied (``raw * scale``, as ``decode_value``)."""
-        sc = dict(self._scaled)
-        parts = [f"v[{i}] * {sc[i]!r}" if i in sc else f"v[{i}]" for i in indices]
-        return eval(f"lambda v: ({', '.join(parts)},)", {"__builtins__": {}})  # noqa: S307
-
-    def decode_raw(self, words: Sequence[int]) -> tuple:
-        """The span's words -> the raw ``struct`` tuple (no scale applied)."""
-        try:
-            w = words if self._perm is None else self._perm(words)
-            return self._values.unpack(self._words.pack(*w))
-        except (struct.error, TypeError, IndexError):
-            raise RegisterMapError(
-                f"unit {self.span.unit_id} @{self.span.address}: need {self.span.count} words "
-                f"in 0..65535, got {list(words)!r}") from None
+        self._ints = tuple(i for i, (_, c) in enumerate(self._codecs) if c[6])
+        self._n = len(sig)
 
     def index(self, name: str) -> int:
         return self.names.index(name)
 
+    def _bad_words(self, words) -> RegisterMapError:
+        return RegisterMapError(
+            f"unit {self.span.unit_id} @{self.span.address}: need {self.span.count} words "
+            f"in 0..65535, got {list(words)!r}")
+
     def decode(self, words: Sequence[int]) -> tuple:
         """The span's words -> values in ``names`` order (ints stay int when scale is 1)."""
-        raw = self.decode_raw(words)
-        return raw if self._post is None else self._post(raw)
-
-    def decode_raw_bytes(self, buf, offset: int = 0) -> tuple:
-        """:meth:`decode_raw` of the span's words as they stand in ``buf`` from ``offset``."""
-        if self._perm is not None:
-            return self.decode_raw(self._words.unpack_from(buf, offset))
-        return self._values.unpack_from(buf, offset)
+        try:
+            b = self._words.pack(*words)
+        except (struct.error, TypeError):
+            raise self._bad_words(words) from None
+        return self.decode_bytes(b)
 
     def decode_bytes(self, buf, offset: int = 0) -> tuple:
         """:meth:`decode` of the span's words as they stand in ``buf`` from ``offset``
         (big-endian, as in a Modbus PDU), without making the words."""
-        raw = self.decode_raw_bytes(buf, offset)
-        return raw if self._post is None else self._post(raw)
+        if len(buf) < offset + 2 * self.span.count:
+            raise self._bad_words(bytes(buf[offset:]))
+        out = np.empty(self._n)  # not shared: the emulator and a device may share a map
+        _decode_span(buf, offset, self._rows, self._scales, self._offsets, out)
+        v = out.tolist()
+        for i in self._ints:
+            v[i] = int(v[i])
+        return tuple(v)
+
+    def _encode_buf(self, values: Sequence[float | int]):
+        """The span's bytes of ``values``, or None where a value is not a plain number the
+        tables take (then the per-signal codec decides)."""
+        if len(values) != self._n or not _PLAIN.issuperset(map(type, values)):
+            return None
+        try:
+            vals = np.array(values, dtype=np.float64)
+        except (OverflowError, ValueError):
+            return None
+        buf = np.empty(2 * self.span.count, dtype=np.uint8)
+        if _encode_span(vals, self._rows, self._scales, self._offsets, buf):
+            return None
+        return buf
 
     def encode_bytes(self, values: Sequence[float | int]) -> bytes:
-        """:meth:`encode` as the words' big-endian bytes (as in a Modbus PDU), without making
-        the words where the generated path takes the values."""
-        fast = self._fast_bytes
-        if fast is not None and len(values) == len(self._enc):
-            try:
-                return fast(values)
-            except (_Slow, ValueError, OverflowError, struct.error):
-                pass
-        return self._words.pack(*self.encode(values))
+        """:meth:`encode` as the words' big-endian bytes (as in a Modbus PDU)."""
+        buf = self._encode_buf(values)
+        if buf is None:
+            return self._words.pack(*self._encode_slow(values))
+        return buf.tobytes()
 
     def encode(self, values: Sequence[float | int]) -> list[int]:
-        """Values in ``names`` order -> the span's words. Raises RegisterMapError.
-
-        Plain ``float``/``int``/``bool`` values go through the generated function of
-        :meth:`_encode_function` (float32 signals take ``float``/``int`` within float32's
-        range; integer signals take ``int``/``bool`` as is and ``float`` rounded after the
-        scale); anything else, and every value out of range, goes to the per-signal codec,
-        which converts it or says what is wrong."""
-        try:
-            if len(values) != len(self._enc):
-                raise _Slow
-            words = self._fast_encode(values)  # range: struct.error; NaN/inf: round's errors
-        except (_Slow, ValueError, OverflowError, struct.error):
+        """Values in ``names`` order -> the span's words. Raises RegisterMapError."""
+        buf = self._encode_buf(values)
+        if buf is None:
             return self._encode_slow(values)
-        return list(words) if self._perm is None else list(self._perm(words))
+        return list(self._words.unpack(buf))
 
     def _encode_slow(self, values: Sequence[float | int]) -> list[int]:
         if len(values) != len(self._codecs):
@@ -195,9 +128,7 @@ class SpanCodec:
         out = [0] * self.span.count
         for (i, c), v in zip(self._codecs, values, strict=True):
             w = _encode(c, v)
-            out[i] = w[0]
-            if len(w) == 2:
-                out[i + 1] = w[1]
+            out[i:i + len(w)] = w
         return out
 
 
@@ -248,13 +179,13 @@ class InputDecoder:
     caller uses the per-signal path.
     """
 
-    __slots__ = ("spans", "_pick", "single", "_single_fn")
+    __slots__ = ("spans", "_pick", "single", "_single_pick")
 
     def __init__(self, layout):
         self.spans, self._pick = layout
         self.single = self.spans[0][3] if len(self.spans) == 1 else None
         if self.single is not None:
-            self._single_fn = self.single.pick_function(self.single.index(n) for n in IN_CANON)
+            self._single_pick = operator.itemgetter(*(self.single.index(n) for n in IN_CANON))
 
     def decode(self, blocks: Mapping[int, tuple[int, Sequence[int]]]) -> tuple | None:
         if len(blocks) != len(self.spans):
@@ -269,12 +200,12 @@ class InputDecoder:
 
     def decode_single(self, words: Sequence[int]) -> tuple:
         """One-span maps: the span's words -> the ``IN_CANON`` vector, in one pass."""
-        return self._single_fn(self.single.decode_raw(words))
+        return self._single_pick(self.single.decode(words))
 
     def decode_single_bytes(self, buf, offset: int = 0) -> tuple:
         """:meth:`decode_single` of the span's words as they stand in ``buf`` from
         ``offset`` (big-endian, as in a Modbus reply)."""
-        return self._single_fn(self.single.decode_raw_bytes(buf, offset))
+        return self._single_pick(self.single.decode_bytes(buf, offset))
 
 
 _STATUS_CACHE: dict[int, StatusBits] = {}

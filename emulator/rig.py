@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from brakebench.control.design import Design
 from brakebench.device import registers as R
-from brakebench.device.jitcache import compile_notice, stderr_say
+from brakebench.jit import compile_notice, stderr_say
 
 from . import jitreply, sensors
 from .amplifier import Amplifier

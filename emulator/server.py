@@ -164,7 +164,7 @@ def resolve_engine(plant_engine: str, mode: str, moves: bool = True) -> str:
     elif plant_engine == "compiled" and not _has_numba():
         raise ValueError("plant_engine: 'compiled' needs numba, which is not installed")
     if plant_engine == "compiled":
-        from brakebench.device.jitcache import compile_notice, stderr_say
+        from brakebench.jit import compile_notice, stderr_say
 
         from . import jitplant  # imports numba: only here
 

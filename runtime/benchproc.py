@@ -50,9 +50,10 @@ from brakebench.control.experiment import (
 )
 from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
 from brakebench.control.passive import ControlParams
-from brakebench.device.jitcache import compile_notice
 from brakebench.device.layout import RigLayout
 from brakebench.device.profile import load_profile, wall_stiffness_limit
+
+from brakebench.jit import compile_notice
 
 from .client import _layout_of, check_profile_rig
 from .cpustat import (
@@ -119,7 +120,7 @@ _ADDRESS_SENT = threading.Event()
 
 
 def say_compiling(text: str, who: str = "bench") -> None:
-    """A compile notice (:func:`brakebench.device.jitcache.compile_notice`; ``who``: the bench or
+    """A compile notice (:func:`brakebench.jit.compile_notice`; ``who``: the bench or
     its emulator, whose notices are passed on): on stderr; and before the address line also on
     stdout as ``{"note": text, "compiling": bool}``, for :meth:`BenchClient.spawn`, whose start
     timeout does not run while a compile does."""
@@ -139,10 +140,10 @@ def _warm_codec(dev):
     fresh samples would count it."""
     jit = getattr(dev, "_jit", None)  # ModbusDevice: its compiled FC23 codec, where it has one
     if jit is not None:
-        from brakebench.device import jitcodec
+        from brakebench.device import framecodec
 
-        with compile_notice("the device codec", (jitcodec.encode_command,
-                                                 jitcodec.decode_frame), 2, say_compiling):
+        with compile_notice("the device codec", framecodec.compiled_functions(), 2,
+                            say_compiling):
             jit.prepare()
     return dev
 

@@ -351,7 +351,7 @@ def _readline_with_timeout(proc: subprocess.Popen, timeout_s: float) -> tuple[st
     """The process's first stdout line other than a compile note, and whether the wait timed
     out (line "" then).
 
-    The bench reports a compile (numba's cache missed: ``brakebench.device.jitcache``) as
+    The bench reports a compile (numba's cache missed: ``brakebench.jit``) as
     ``{"note": …, "compiling": true}`` before its address line, and its end as ``"compiling":
     false``: the ``timeout_s`` does not run while a compile does (up to
     :data:`COMPILE_WAIT_S`), and starts afresh after it. On a timeout the reader thread is

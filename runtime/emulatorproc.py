@@ -41,7 +41,7 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
 
 
 #: the emulator's stderr lines that :meth:`EmulatorProcess.start` passes on (its compile
-#: notices: brakebench.device.jitcache.compile_notice)
+#: notices: brakebench.jit.compile_notice)
 NOTE_PREFIX = "brakebench emulator: compil"
 
 

@@ -25,10 +25,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from brakebench.device.signals import ByteOrder, DType, WordOrder
 
 from brakebench.jit import kernel
-
-from ..signals import ByteOrder, DType, WordOrder
 
 INT16, UINT16, INT32, UINT32, FLOAT32, FLOAT64, BOOL = 0, 1, 2, 3, 4, 5, 6
 #: type code of each DType
@@ -163,12 +162,9 @@ def order(w0, w1, w2, w3, n, low_first, swapped):
 
 
 @kernel
-def encode_words(v, code, scale, offset, low_first, swapped):
-    """Engineering value -> (it encodes, w0, w1, w2, w3): its words in register order (the
-    first :func:`n_words`, the rest 0)."""
-    ok, x = raw_value(v, code, scale, offset)
-    if not ok:
-        return False, np.int64(0), np.int64(0), np.int64(0), np.int64(0)
+def raw_words(x, code, low_first, swapped):
+    """A raw value (any float for the float types: NaN is the quiet NaN) -> its words in
+    register order (the first :func:`n_words`, the rest 0)."""
     hi, lo = raw_bits(x, code)
     n = n_words(code)
     if n == 4:
@@ -177,7 +173,17 @@ def encode_words(v, code, scale, offset, low_first, swapped):
         w0, w1, w2, w3 = lo >> 16, lo & 0xFFFF, np.int64(0), np.int64(0)
     else:
         w0, w1, w2, w3 = lo, np.int64(0), np.int64(0), np.int64(0)
-    w0, w1, w2, w3 = order(w0, w1, w2, w3, n, low_first, swapped)
+    return order(w0, w1, w2, w3, n, low_first, swapped)
+
+
+@kernel
+def encode_words(v, code, scale, offset, low_first, swapped):
+    """Engineering value -> (it encodes, w0, w1, w2, w3): its words in register order (the
+    first :func:`n_words`, the rest 0)."""
+    ok, x = raw_value(v, code, scale, offset)
+    if not ok:
+        return False, np.int64(0), np.int64(0), np.int64(0), np.int64(0)
+    w0, w1, w2, w3 = raw_words(x, code, low_first, swapped)
     return True, w0, w1, w2, w3
 
 

@@ -26,7 +26,7 @@ from brakebench.control.design import load_design
 from brakebench.control.experiment import parse_experiment
 from brakebench.control.loop import ControlLoop, LoopConfig, State
 from brakebench.control.passive import ControlParams
-from brakebench.device import jitcodec
+from brakebench.device import framecodec
 from brakebench.device import registers as R
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.profile import load_profile
@@ -234,7 +234,7 @@ def test_the_python_codec_refuses_a_non_finite_current(map_name, bad):
         dev._command_words(cmd)
 
 
-@pytest.mark.skipif(not jitcodec.available(), reason="numba is not installed")
+@pytest.mark.skipif(not framecodec.available(), reason="numba is not installed")
 @pytest.mark.parametrize("bad", BAD_CURRENTS, ids=("+inf", "-inf", "nan"))
 def test_the_compiled_codec_refuses_a_non_finite_current(bad):
     dev = ModbusDevice("127.0.0.1", 1, load_profile(None, DESIGN.limits))

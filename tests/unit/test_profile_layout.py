@@ -113,17 +113,6 @@ def test_value_to_words_matches_pymodbus(s, data):
         assert decode_value(s, words) == pytest.approx(value, abs=abs(s.scale) * 1e-6)
 
 
-@given(st.sampled_from([DType.INT16, DType.UINT16, DType.INT32, DType.UINT32]),
-       st.sampled_from(list(WordOrder)))
-def test_native_signals_keep_the_fast_path(t, wo):
-    """A signal with the native defaults takes the unchanged fast codec (kinds 0..2)."""
-    s = Signal("n", 1, 0, t, Access.R, 0.001, word_order=wo)
-    assert _make_codec(s)[0] in (0, 1)
-    assert _make_codec(Signal("f", 1, 0, DType.FLOAT32, Access.R))[0] == 2
-    assert _make_codec(Signal("f", 1, 0, DType.FLOAT32, Access.R, 0.5, device="d"))[0] == 3
-    assert _make_codec(Signal("o", 1, 0, t, Access.R, offset=1.0))[0] == 3
-
-
 def test_range_errors_and_bools():
     s = Signal("force_x_n", 1, 0, DType.INT16, Access.R, 0.01, "N", device="d")
     assert encode_value(s, 327.67) == [32767]
@@ -144,12 +133,12 @@ def test_range_errors_and_bools():
 
 
 def test_native_maps_words_unchanged():
-    """The native maps' signals code as before (the same fast tuples, nothing new in them)."""
+    """The native maps' signals are holding registers, big-endian, without offsets or bits, and
+    code as before."""
     for m in (R.DEFAULT_MAP, R.SPLIT_MAP):
         for s in m:
             assert s.table is Table.HOLDING and s.byte_order is ByteOrder.BIG
             assert s.offset == 0.0 and s.device == "" and s.bits == ()
-            assert _make_codec(s)[0] in (0, 1, 2)
     s = R.DEFAULT_MAP["encoder1_counts"]
     assert _encode(_make_codec(s), -2) == (0xFFFF, 0xFFFE)
     assert _decode(_make_codec(s), [0xFFFF, 0xFFFE]) == -2

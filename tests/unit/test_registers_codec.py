@@ -1,4 +1,6 @@
-"""The compiled whole-span codec (device/spancodec.py) against the per-signal reference.
+"""The whole-span codec (device/spancodec.py: one call of the register codec's kernels per
+span) is the per-signal codec (device/codec.py) signal by signal: the tables it builds (byte
+offsets, word orders, gaps, the values it hands to the per-signal path) and the types it gives.
 
 Bit-identical means: the same words, and the same values with the same types (floats compared
 by their bytes, so NaN payloads and -0.0 count), or the same RegisterMapError message.
