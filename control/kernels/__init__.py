@@ -1,1 +1,2 @@
-"""Kernels of brakebench.control: per-cycle formulas written once, in numba-compatible Python (brakebench.jit)."""
+"""Kernels of brakebench.control: the per-cycle formulas written once, in numba-compatible
+Python (:mod:`brakebench.jit`)."""

@@ -30,6 +30,10 @@ kin = jit.link("brakebench.control.kernels.kin", globals())
 scene = jit.link("brakebench.control.kernels.scene", globals())
 ctl = jit.link("brakebench.control.kernels.control", globals())
 est = jit.link("brakebench.control.kernels.estimator", globals())
+# the callees as globals of their own (a module attribute costs a lookup a call interpreted)
+joint_angles, joint_trig, handle = kin.joint_angles, kin.joint_trig, kin.handle
+closure_error, force_map, handle_velocity = kin.closure_error, kin.force_map, kin.handle_velocity
+scene_force, control, estimate = scene.scene_force, ctl.control, est.estimate
 
 OK, CLOSURE, SINGULAR, NONFINITE = 0, 1, 2, 3
 N_CONFIG = 27  #: floats of the packed configuration array of :func:`cycle_flat`
@@ -72,16 +76,16 @@ def pose(l_m, k, closure_tol, theta_b, omega_b):
     """(status, P, Φ, W row x, W row y, v, loop-closure error) of one sample: the joint
     angles, the handle, the loop-closure check, the force map and the handle velocity
     (status 1: the encoders disagree by more than ``closure_tol``; 2: a singular pose)."""
-    theta = kin.joint_angles(k, theta_b)
-    trig = kin.joint_trig(theta)  # computed once: pose, closure check and force map share it
-    p = kin.handle(l_m, trig)
-    err = kin.closure_error(l_m, trig)
+    theta = joint_angles(k, theta_b)
+    trig = joint_trig(theta)  # computed once: pose, closure check and force map share it
+    p = handle(l_m, trig)
+    err = closure_error(l_m, trig)
     if err > closure_tol:
         return CLOSURE, p, theta, NAN4, NAN4, ZERO2, err
-    wx, wy, jt, D, singular = kin.force_map(l_m, k, trig)
+    wx, wy, jt, D, singular = force_map(l_m, k, trig)
     if singular:
         return SINGULAR, p, theta, NAN4, NAN4, ZERO2, err
-    v = kin.handle_velocity(jt, D, k[0] * omega_b[0], k[1] * omega_b[1])
+    v = handle_velocity(jt, D, k[0] * omega_b[0], k[1] * omega_b[1])
     return OK, p, theta, wx, wy, v, err
 
 
@@ -95,9 +99,9 @@ def cycle(C, W, S, E, theta_b, omega_b, force_n):
     status, p, theta, wx, wy, v, err = pose(l_m, k, closure_tol, theta_b, omega_b)
     if status != OK:
         return status, p, ZERO2, ZERO2, 0.0, NO_DECISION, ZERO4, theta, wx, wy, err
-    fdx, fdy, pen, _contact = scene.scene_force(W, S, E, p[0], p[1], v[0], v[1])
+    fdx, fdy, pen, _contact = scene_force(W, S, E, p[0], p[1], v[0], v[1])
     fd = (fdx, fdy)
-    dec = ctl.control(code, wx, wy, omega_b, fd, force_n, v, tau_max, eps_w, eps_t, eps_f,
+    dec = control(code, wx, wy, omega_b, fd, force_n, v, tau_max, eps_w, eps_t, eps_f,
                       eps_v)
     return OK, p, v, fd, pen, dec, currents(dec[0], kt, imax), theta, wx, wy, err
 
@@ -131,7 +135,7 @@ def step_flat(P, W, S, E, X, update, t_s, b0, b1, b2, b3, fx, fy):
     if update:
         Xt = (X[0], X[1], X[2], X[3], X[4], X[5], X[6], X[7], X[8], X[9], X[10], X[11], X[12],
               X[13])
-        Xt, _updated = est.estimate(Xt, t_s, theta_b)
+        Xt, _updated = estimate(Xt, t_s, theta_b)
         for i in range(14):
             X[i] = Xt[i]
     v = (X[8], X[9], X[10], X[11])

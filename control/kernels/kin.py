@@ -5,16 +5,17 @@ The formulas of paper §5 (Eqs. 10–15) on the cosines and sines of the absolut
 
 * the tendon map θB = M Φ and its inverse (Eqs. 10–11);
 * the closure solved for θ̇3, θ̇4 (Eq. 12): D = l3 l4 sin(φ3 − φ4) and D·J_G's rows 3, 4
-  (:func:`closure_terms`), the scaled handle Jacobian J̃ = D·J (:func:`jacobian`), the
-  singular-pose tests (:func:`singular`);
-* the force map W = J⁻ᵀ J_Gᵀ Mᵀ (Eq. 15) as two rows of four (:func:`force_map`).
+  (:func:`closure_terms`), the scaled handle Jacobian J̃ = D·J (:func:`jacobian`);
+* the force map W = J⁻ᵀ J_Gᵀ Mᵀ (Eq. 15) as two rows of four, and the singular-pose tests
+  (:func:`force_map`).
 
 Users: the control cycle (:mod:`.cycle`), the emulator's plant, and the vectorised analysis
 (:mod:`brakebench.control.kinematics`): :func:`joint_angles`, :func:`brake_angles`,
 :func:`closure_terms` and :func:`jacobian` use only ``+ − × /``, so the interpreted module
 evaluates them on numpy arrays (one pose per element) as well as on floats, with the same
-rounding element by element. :func:`singular` (``math.hypot``, ``max``) is the one test the
-analysis writes again for arrays (``kinematics.brake_columns``, with ``np.sqrt``).
+rounding element by element. The singular-pose test of :func:`force_map` (``math.hypot``,
+``max``) is the one the analysis writes again for arrays (``kinematics.brake_columns``, with
+``np.sqrt``), and its force map there is the division-free form of the brake columns.
 """
 
 from __future__ import annotations
@@ -108,43 +109,31 @@ def jacobian(l_m, s1, c1, s13, c13, D, a31, a32):
 
 
 @kernel
-def singular(l_m, D, j00, j01, j10, j11):
-    """(det J̃, parallel, serial) of one pose: links 3 and 4 collinear (|D| ≤ rtol·l3·l4), and a
-    chain stretched or folded (|det J̃| ≤ rtol·|J̃ e1|·|J̃ e2|)."""
-    det = j00 * j11 - j01 * j10
-    scale = math.hypot(j00, j10) * math.hypot(j01, j11)
-    parallel = abs(D) <= SINGULAR_RTOL * l_m[2] * l_m[3]
-    serial = abs(det) <= SINGULAR_RTOL * max(scale, 1e-300)
-    return det, parallel, serial
-
-
-@kernel
-def w_rows(k, D, a31, a32, a41, a42, j00, j01, j10, j11, inv):
-    """W's rows (wx, wy) from :func:`closure_terms` and :func:`jacobian`, ``inv`` = 1/det J̃:
-    adj(J̃)ᵀ J̃_Gᵀ Mᵀ / det with J̃_Gᵀ = [[D, 0, a31, a41], [0, D, a32, a42]] and Mᵀ's columns
-    (e1/k1, e2/k2, e1 + e3/k3, e2 + e4/k4)."""
-    k1, k2, k3, k4 = k
-    a, b, c, d = j00, j01, j10, j11
-    n0x, n1x, n2x, n3x = d * D, -c * D, d * a31 - c * a32, d * a41 - c * a42
-    n0y, n1y, n2y, n3y = -b * D, a * D, -b * a31 + a * a32, -b * a41 + a * a42
-    return ((n0x / k1 * inv, n1x / k2 * inv, (n0x + n2x / k3) * inv, (n1x + n3x / k4) * inv),
-            (n0y / k1 * inv, n1y / k2 * inv, (n0y + n2y / k3) * inv, (n1y + n3y / k4) * inv))
-
-
-@kernel
 def force_map(l_m, k, trig):
     """(wx, wy, jt, D, singular) at a pose given by :func:`joint_trig`: W's rows (handle force
-    [N] per N·m on each brake shaft; NaN where singular), J̃ = D·J row-major and D."""
+    [N] per N·m on each brake shaft; NaN where singular), J̃ = D·J row-major and D.
+
+    W = adj(J̃)ᵀ J̃_Gᵀ Mᵀ / det J̃ with J̃_Gᵀ = [[D, 0, a31, a41], [0, D, a32, a42]] and Mᵀ's
+    columns (e1/k1, e2/k2, e1 + e3/k3, e2 + e4/k4). Singular: links 3 and 4 collinear
+    (|D| ≤ rtol·l3·l4), or a chain stretched or folded (|det J̃| ≤ rtol·|J̃ e1|·|J̃ e2|)."""
+    k1, k2, k3, k4 = k
     s1, c1, s2, c2, s13, c13, s24, c24 = trig
     D, a31, a32, a41, a42 = closure_terms(l_m, s1, c1, s2, c2, s13, c13, s24, c24)
-    j00, j01, j10, j11 = jacobian(l_m, s1, c1, s13, c13, D, a31, a32)
-    det, parallel, serial = singular(l_m, D, j00, j01, j10, j11)
-    jt = (j00, j01, j10, j11)
-    if parallel or serial:
+    a, b, c, d = jacobian(l_m, s1, c1, s13, c13, D, a31, a32)
+    det = a * d - b * c
+    # adj(J̃)ᵀ = [[d, −c], [−b, a]];  N1 = adj(J̃)ᵀ J̃_Gᵀ
+    n0x, n1x, n2x, n3x = d * D, -c * D, d * a31 - c * a32, d * a41 - c * a42
+    n0y, n1y, n2y, n3y = -b * D, a * D, -b * a31 + a * a32, -b * a41 + a * a42
+    scale = math.hypot(a, c) * math.hypot(b, d)
+    if (abs(D) <= SINGULAR_RTOL * l_m[2] * l_m[3]
+            or abs(det) <= SINGULAR_RTOL * max(scale, 1e-300)):
         nan4 = (math.nan, math.nan, math.nan, math.nan)
-        return nan4, nan4, jt, D, True
-    wx, wy = w_rows(k, D, a31, a32, a41, a42, j00, j01, j10, j11, 1.0 / det)
-    return wx, wy, jt, D, False
+        return nan4, nan4, (a, b, c, d), D, True
+    inv = 1.0 / det
+    # · Mᵀ: columns (N1₀/k1, N1₁/k2, N1₀ + N1₂/k3, N1₁ + N1₃/k4)
+    wx = (n0x / k1 * inv, n1x / k2 * inv, (n0x + n2x / k3) * inv, (n1x + n3x / k4) * inv)
+    wy = (n0y / k1 * inv, n1y / k2 * inv, (n0y + n2y / k3) * inv, (n1y + n3y / k4) * inv)
+    return wx, wy, (a, b, c, d), D, False
 
 
 @kernel
