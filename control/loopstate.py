@@ -72,7 +72,8 @@ def apply_transition(state: State, event: str, fault: str | None = None) -> Stat
 
 
 #: The full-rate log's columns, in row order: (name, unit, meaning). SI units; the name carries
-#: the unit where there is one. docs/guide/logs.md lists the same (tests/test_log_dictionary.py).
+#: the unit where there is one. docs/guide/logs.md lists the same
+#: (tests/unit/test_log_dictionary.py).
 LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     ("cycle", "", "loop cycle number"),
     ("t_s", "s", "plant time of the sample: the rig's clock (the emulator's plant time), "

@@ -314,7 +314,6 @@ class _Serve:
         self.err.close()
 
 
-@pytest.mark.slow
 def test_serve_answers_422_for_a_singular_start_and_an_endless_script(tmp_path):
     serve = _Serve(tmp_path / "data")
     try:
