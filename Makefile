@@ -11,7 +11,6 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(PY) -m brakebench.jit
-	$(PY) -m brakebench.emulator.jitplant
 	$(PY) -m brakebench.emulator.jitreply
 	$(PY) -m brakebench.control.jitcycle
 	touch $(STAMP)
@@ -24,9 +23,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/pytest
 
-# the unit tests alone (tests/unit): for your own edit-test loop, under 2 minutes on 2 cores
+# the unit tests alone (tests/conftest.py UNIT_MODULES): for your own edit-test loop
 test-fast: $(STAMP)
-	$(VENV)/bin/pytest tests/unit
+	$(VENV)/bin/pytest -m "unit and not slow"
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

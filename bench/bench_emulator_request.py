@@ -5,7 +5,7 @@ compiled plant, one request per millisecond of plant time.
 Three request paths, each on its own rig with the same request sequence and clock:
 
 * ``lane``: the server as it runs (the cycle's FC23 in one rig call, ``EmulatedRig.fc23_cycle``;
-  the catch-up in one compiled call, ``jitplant.catch_up``);
+  the catch-up in one compiled call, ``kernels.plant.catch_up``);
 * ``handle_pdu``: the lane off (``fc23_lane = None``): the generic ``handle_pdu`` path;
 * ``handle_pdu, Python catch-up``: also the compiled catch-up off (``can_catch_up = False``):
   the catch-up loop in Python, a compiled call per batch of steps.

@@ -49,6 +49,9 @@ KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.control.kernels.control",
     "brakebench.control.kernels.estimator",
     "brakebench.control.kernels.cycle",
+    "brakebench.emulator.kernels.friction",
+    "brakebench.emulator.kernels.hand",
+    "brakebench.emulator.kernels.plant",
 )
 
 ENV_JIT = "BRAKEBENCH_JIT"  #: "0": every kernel runs interpreted in this process
@@ -146,6 +149,19 @@ def engine(module: str | ModuleType, name: str) -> ModuleType:
             raise RuntimeError("the compiled engine needs numba (pip install numba)")
         return compiled(module)
     raise ValueError(f"engine must be 'python' or 'compiled', got {name!r}")
+
+
+def entry_point(fn: Callable, args: tuple) -> Callable:
+    """What to call for the kernel ``fn`` on ``args``: its compiled overload's own entry point
+    where one matches their types exactly, else ``fn``. numba's dispatcher looks the overload
+    up from the argument types on every call (~0.2 µs an argument); arrays that keep their
+    types need it once. The entry point checks nothing about an array's type, hence the exact
+    match."""
+    overloads = getattr(fn, "overloads", None)
+    if overloads is None:  # interpreted
+        return fn
+    ov = overloads.get(tuple(_load_numba().typeof(a) for a in args))
+    return ov.entry_point if ov is not None else fn
 
 
 def source_hash() -> str:

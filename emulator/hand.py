@@ -29,6 +29,12 @@ from dataclasses import dataclass
 from brakebench.control.experiment import HandScript, RecordedHand
 from brakebench.control.guide import length_m, point_at, point_tangent_at
 
+from brakebench.jit import interpreted
+
+#: the target on a piece (:mod:`brakebench.emulator.kernels.hand`), interpreted here
+_k = interpreted("brakebench.emulator.kernels.hand")
+_KINDS = {"hold": _k.HOLD, "line": _k.LINE, "circle": _k.CIRCLE}
+
 
 @dataclass(frozen=True, slots=True)
 class _Piece:
@@ -109,6 +115,12 @@ class HandTrajectory:
         self._starts = [p.t0 for p in pieces]
         self.duration_s = t
         self._end = (x, y)
+        #: each piece as the kernel's row (None for a path), then the still target after them
+        self.rows = tuple(
+            None if p.kind == "path" else
+            (p.t0, p.t1, _KINDS[p.kind], p.x0, p.y0, p.vx, p.vy, p.cx, p.cy, p.r, p.phi0, p.w,
+             p.press[0], p.press[1], p.side_n) for p in pieces
+        ) + ((t, math.inf, _k.STILL, x, y, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0),)
 
     def at(self, t_s: float) -> HandTarget:
         i = bisect.bisect_right(self._starts, t_s) - 1
@@ -118,20 +130,14 @@ class HandTrajectory:
                 press = self._pieces[0].press if self._pieces else (0.0, 0.0)
                 return HandTarget(x, y, 0.0, 0.0, press)
             return HandTarget(self._end[0], self._end[1], 0.0, 0.0, (0.0, 0.0))
-        p = self._pieces[i]
-        tau = t_s - p.t0
-        if p.kind == "hold":
-            return HandTarget(p.x0, p.y0, 0.0, 0.0, p.press)
-        if p.kind == "line":
-            return HandTarget(p.x0 + p.vx * tau, p.y0 + p.vy * tau, p.vx, p.vy, p.press)
-        if p.kind == "path":
-            x, y, tx, ty = point_tangent_at(p.path, p.speed * tau)
+        row = self.rows[i]
+        if row is None:  # a path
+            p = self._pieces[i]
+            x, y, tx, ty = point_tangent_at(p.path, p.speed * (t_s - p.t0))
             press = (p.press[0] - p.side_n * ty, p.press[1] + p.side_n * tx)
             return HandTarget(x, y, p.speed * tx, p.speed * ty, press)
-        phi = p.phi0 + p.w * tau
-        c, s = math.cos(phi), math.sin(phi)
-        press = (p.press[0] - p.side_n * c, p.press[1] - p.side_n * s) if p.side_n else p.press
-        return HandTarget(p.cx + p.r * c, p.cy + p.r * s, -p.r * p.w * s, p.r * p.w * c, press)
+        x, y, vx, vy, fx, fy = _k.piece_target(row, t_s - row[0])
+        return HandTarget(x, y, vx, vy, (fx, fy))
 
 
 def hand_force(

@@ -9,9 +9,10 @@ Fidelity (:class:`brakebench.control.experiment.Fidelity`):
 * ``kinematic`` - the handle follows the hand target exactly (inverse kinematics each step);
   the force sensor reads the press plus the (quasi-static) reaction of the slipping brakes.
   For FME maps and UI demos; costs one IK per step.
-* ``rigid`` - 2-DOF closed-chain dynamics (:mod:`brakebench.emulator.dynamics`), brakes with dry
-  friction (:mod:`brakebench.emulator.friction`), the hand as an impedance
-  (:mod:`brakebench.emulator.hand`).
+* ``rigid`` - 2-DOF closed-chain dynamics, brakes with dry friction
+  (:mod:`brakebench.emulator.kernels.friction`), the hand as an impedance
+  (:mod:`brakebench.emulator.hand`); the step is the kernel
+  :mod:`brakebench.emulator.kernels.plant`, interpreted (``engine="python"``) or compiled.
   Options: ``brake_lag`` (first-order lag of the brake torque,
   ``PlantConfig.brake_time_constant_s``), ``encoder_quantisation`` and ``sensor_noise``
   (:mod:`brakebench.emulator.sensors`).
@@ -30,6 +31,21 @@ One rigid step (semi-implicit Euler, all stiff parts implicit):
 5. v is rescaled so that 1/2 v^T M v is the same under M(q_new) as under M(q_old): the change
    of inertia with pose does no work (the role of the Coriolis terms, which are not modelled).
    With the hand released every step therefore satisfies T_new <= T_old (tested).
+
+Inertia and damping of the closed chain in the coordinates q = (theta1, theta2): kinetic
+energy T = 1/2 q_dot^T M(q) q_dot with (defaults in ``Design.plant``, see
+:class:`brakebench.control.design.PlantParams`):
+
+* links 1, 2: uniform rods pivoting at O (I = m l^2 / 3);
+* link 3: uniform rod from A of length max(l3, l5) (it carries the handle), link 4: rod from B;
+  each contributes m |v_cm|^2 + I_cm phi_dot^2 with phi3_dot = (1, 0) q_dot + J_G row 3;
+* the handle mass at P: m_h J^T J;
+* the four brake rotors on the brake shafts: sum I_Bi a_i a_i^T, with a_i the rows of
+  A = M J_G -- reflected through the tendon ratios, so a rotor behind k4 = 0.1 weighs 100x;
+* joint viscous friction on the four joints Phi: sum c_j g_j g_j^T (g_j rows of J_G).
+
+Centrifugal/Coriolis terms are not modelled: at the bench's hand speeds (<= 0.2 m/s) they are
+below 0.1 N; step 5 keeps the model passive instead.
 """
 
 from __future__ import annotations
@@ -42,21 +58,91 @@ import numpy as np
 from brakebench.control import kinematics as K
 from brakebench.control.design import Design
 from brakebench.control.experiment import Fidelity, HandScript, RecordedHand
+from brakebench.control.model.enums import INTEGRATORS, RESOLVED_ENGINES
 
-from . import kin as kn
-from .dynamics import damping_matrix, energy, mass_matrix
-from .friction import _solve2, implicit_friction, karnopp_limit, karnopp_torques, solvable
+from brakebench import jit
+
 from .hand import trajectory
 
-INTEGRATORS = ("implicit", "karnopp")
+#: the plant step's kernel module: interpreted here, compiled for ``engine="compiled"``
+KERNELS = "brakebench.emulator.kernels.plant"
+_K = jit.interpreted(KERNELS)
+_CK = jit.interpreted("brakebench.control.kernels.kin")
+
 #: ``python``: the step below; ``compiled``: the same rigid step compiled with numba
-#: (:mod:`brakebench.emulator.jitplant`; implicit friction only, else the Python step runs).
-ENGINES = ("python", "compiled")
+#: (:mod:`brakebench.emulator.kernels.plant`; implicit friction only, else the Python step
+#: runs).
+ENGINES = RESOLVED_ENGINES
 DEFAULT_START_M = (0.28, 0.12)
 #: Smallest 1 - |cos| of the closure triangle at A accepted after a step (parallel singularity).
-CLOSURE_MARGIN = 1e-9
+CLOSURE_MARGIN = _K.CLOSURE_MARGIN
 #: Mechanical stops: |sin theta3|, |sin theta4| never drop below this (about 0.06 degrees).
-STOP_SIN = 1e-3
+STOP_SIN = _K.STOP_SIN
+_ZERO4 = (0.0, 0.0, 0.0, 0.0)
+_NO_PRESS = (0.0, 0.0)
+
+
+class Kin(NamedTuple):
+    """Kinematic quantities at one pose q = (theta1, theta2); all plain floats
+    (:func:`brakebench.emulator.kernels.plant.kin_at`).
+
+    ``a`` holds the rows of A = M J_G (4x2): brake-shaft velocity omega_B = A q_dot. ``g3``,
+    ``g4`` are rows 3, 4 of J_G (theta3_dot, theta4_dot per q_dot); ``j`` is J (p_dot = J q_dot)
+    row-major; ``px, py`` the handle; ``ax, ay``, ``bx, by`` the pins A and B.
+    """
+
+    theta3: float
+    theta4: float
+    px: float
+    py: float
+    ax: float  # pin A (end of link 1)
+    ay: float
+    bx: float
+    by: float
+    c13: float
+    s13: float
+    c24: float
+    s24: float
+    D: float  # l3 l4 sin(phi3 - phi4): zero when links 3, 4 are collinear
+    g3: tuple[float, float]
+    g4: tuple[float, float]
+    j: tuple[float, float, float, float]
+    a: tuple[tuple[float, float], ...]
+
+
+_kin = Kin._make
+
+
+def params(design: Design, config: PlantConfig | None = None, hand=None) -> tuple[float, ...]:
+    """The plant's constants as the step kernel takes them (``kernels.plant``: ``params``);
+    ``hand``: its trajectory (:func:`.hand.trajectory`) or None."""
+    lim, pp = design.limits, design.plant
+    config = config or PlantConfig()
+    return tuple(float(v) for v in (
+        *design.l_m, *design.k, *pp.link_mass_kg, pp.handle_mass_kg,
+        *pp.brake_rotor_inertia_kgm2, *pp.joint_viscous_nms_per_rad,
+        *lim.brake_torque_constant_nm_per_a, *lim.brake_torque_max_nm,
+        1.0 if config.fidelity.brake_lag else 0.0, config.brake_time_constant_s,
+        0.0 if hand is None else 1.0,
+        0.0 if hand is None else hand.stiffness_n_per_m,
+        0.0 if hand is None else hand.damping_ns_per_m))
+
+
+def pieces(traj) -> np.ndarray | None:
+    """The hand's piece table for the compiled ``advance`` (the rows of
+    :mod:`brakebench.emulator.kernels.hand`, then the still target after the script), or None
+    for a hand without one: a recorded hand (its targets come from Python, one step at a time)
+    or a script with a ``follow_path`` piece."""
+    rows = getattr(traj, "rows", None)
+    if rows is None or None in rows:
+        return None
+    return np.array(rows, dtype=np.float64).reshape(-1, _K.N_PIECE)
+
+
+def brake_angles(design: Design, theta1: float, theta2: float, theta3: float, theta4: float
+                 ) -> tuple[float, float, float, float]:
+    """theta_B = M Phi (``brakebench.control.kernels.kin.brake_angles``) for one pose."""
+    return _CK.brake_angles(design.k, (theta1, theta2, theta3, theta4))
 
 
 @dataclass(frozen=True, slots=True)
@@ -96,7 +182,7 @@ class PlantState(NamedTuple):
     q: tuple[float, float]  # theta1, theta2 [rad]
     v: tuple[float, float]  # their rates [rad/s]
     assembly: float  # closure branch (+1 / -1), fixed at start
-    kin: kn.Kin  # kinematics at q
+    kin: Kin  # kinematics at q
     torque_nm: tuple[float, float, float, float]  # brake torque capacity now
     hand_force_n: tuple[float, float]  # force of the hand on the handle
     omega_b: tuple[float, float, float, float]  # brake-shaft velocities [rad/s]
@@ -114,7 +200,7 @@ class PlantState(NamedTuple):
         return (self.q[0], self.q[1], self.kin.theta3, self.kin.theta4)
 
 
-def start_pose(design: Design, start_m) -> tuple[float, float, float, kn.Kin]:
+def start_pose(design: Design, start_m) -> tuple[float, float, float, Kin]:
     """(theta1, theta2, assembly, kinematics) of the working-mode pose at ``start_m``.
 
     Raises ``ValueError`` naming ``start_m`` when the point is out of reach or when a step
@@ -132,15 +218,16 @@ def start_pose(design: Design, start_m) -> tuple[float, float, float, kn.Kin]:
                          f"{words} (status {st}); the plant cannot start there")
     th = pose.theta[0]
     assembly = float(K.assembly_sign(design, th[None, :])[0]) or 1.0
-    cl = kn.closure(design.l_m, float(th[0]), float(th[1]), assembly)
-    margin = -1.0 if cl is None else cl[4]
+    P = params(design)
+    cl = _K.closure(P, float(th[0]), float(th[1]), assembly)
+    margin = cl[4]
     if not margin >= CLOSURE_MARGIN:
         raise ValueError(f"{where} is too close to the parallel singularity of design "
                          f"{design.name!r}: closure margin 1 - |cos| = {max(margin, 0.0):.3g}, "
                          f"the plant needs at least {CLOSURE_MARGIN:g} (its stop); move the "
                          "start away from the singularity")
     c13, s13, c24, s24, _ = cl
-    kin = kn.kin_at(design, float(th[0]), float(th[1]), c13, s13, c24, s24)
+    kin = _kin(_K.kin_at(P, float(th[0]), float(th[1]), c13, s13, c24, s24))
     sin3, sin4 = abs(math.sin(kin.theta3)), abs(math.sin(kin.theta4))
     if not min(sin3, sin4) >= STOP_SIN:
         raise ValueError(f"{where} is at a mechanical stop of design {design.name!r} (links "
@@ -179,25 +266,25 @@ class Plant:
         self._tmax = lim.brake_torque_max_nm
         self.kinematic = self.config.fidelity.level == "kinematic"
         self.lag = self.config.fidelity.brake_lag
+        #: the constants as the step kernel takes them (:func:`params`)
+        self._P = params(design, self.config, self.hand)
+        self._karnopp = self.config.integrator == "karnopp"
         self._jit = None
         if (self.config.engine == "compiled" and not self.kinematic
                 and self.config.integrator == "implicit"):
-            from . import jitplant
-
-            if not jitplant.available():
+            if not jit.available():
                 raise ValueError("engine: 'compiled' needs numba, which is not installed")
-            no_pieces = np.empty((0, jitplant.N_PIECE))
-            pc = no_pieces if self.hand is None else jitplant.pieces(self.hand)
+            cc = jit.compiled(KERNELS)
+            no_pieces = np.empty((0, cc.N_PIECE))
+            pc = no_pieces if self.hand is None else pieces(self.hand)
             self._no_pieces = no_pieces
-            self._jit = (jitplant.advance, jitplant.params(design, self.config, self.hand),
-                         np.empty(jitplant.N_STATE), np.zeros(jitplant.N_INPUT),
-                         np.zeros(jitplant.N_OUT), pc)
-            self._catch_up = jitplant.catch_up
+            self._jit = (cc.advance, np.array(self._P, dtype=np.float64),
+                         np.empty(cc.N_STATE), np.zeros(cc.N_INPUT), np.zeros(cc.N_OUT), pc)
+            self._catch_up = cc.catch_up
             self._catch_up_entry = None
-            self._entry_point = jitplant.entry_point
-            self._save = np.empty(jitplant.N_SAVE)
-            self._res = np.zeros(jitplant.N_RES + jitplant.N_SENSE)
-            self._sense = self._res[jitplant.N_RES:]  # a view: what catch_up's sense wrote
+            self._save = np.empty(cc.N_SAVE)
+            self._res = np.zeros(cc.N_RES + cc.N_SENSE)
+            self._sense = self._res[cc.N_RES:]  # a view: what catch_up's sense wrote
         self._jit_last: PlantState | None = None
         #: the compiled engine knows the hand's targets: :meth:`catch_up` applies
         self.can_catch_up = self._jit is not None and self._jit[5] is not None
@@ -237,20 +324,19 @@ class Plant:
         """
         if not all(map(math.isfinite, current_a)):
             raise ValueError(f"command.current_a: must be finite amperes, got {current_a!r}")
-        return tuple(
-            min(kt * abs(i), tm) for kt, i, tm in zip(self._kt, current_a, self._tmax, strict=True)
-        )  # type: ignore[return-value]
+        c0, c1, c2, c3 = current_a
+        return _K.capacity(self._P, c0, c1, c2, c3)
 
     def kinetic_energy(self, state: PlantState) -> float:
-        m = state.m if state.m is not None else mass_matrix(self.design, state.kin)
-        return energy(m, state.v[0], state.v[1])
+        m = state.m if state.m is not None else _K.mass(self._P, state.kin)
+        return _K.energy(m, state.v[0], state.v[1])
 
     def _torques(self, state: PlantState, command: PlantCommand, dt: float):
-        target = self.torque_capacity(command.current_a)
-        if not self.lag:
-            return target
-        alpha = -math.expm1(-dt / self.config.brake_time_constant_s)
-        return tuple(t0 + (t1 - t0) * alpha for t0, t1 in zip(state.torque_nm, target, strict=True))
+        cur = command.current_a
+        if not all(map(math.isfinite, cur)):
+            raise ValueError(f"command.current_a: must be finite amperes, got {cur!r}")
+        c0, c1, c2, c3 = cur
+        return _K.torques(self._P, c0, c1, c2, c3, state.torque_nm, dt)
 
     # -- the step -------------------------------------------------------------------------
     def rest_step(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState | None:
@@ -336,7 +422,7 @@ class Plant:
 
     def catch_up(self, current_a, wall_s: float, trip_at_s: float, late_after_s: float,
                  dt: float, coarse_s: float) -> np.ndarray:
-        """:func:`.jitplant.catch_up` from the state the arrays hold, with the coil currents
+        """:func:`.kernels.plant.catch_up` from the state the arrays hold, with the coil currents
         ``current_a``; returns its ``res`` array (a view, overwritten by the next call). The
         state it leaves is :meth:`state_from_out` of the state before the call."""
         _, P, S, inp, out, pc = self._jit
@@ -353,13 +439,13 @@ class Plant:
             args = (P, S, inp, out, pc, wall_s, trip_at_s, late_after_s, dt, coarse_s,
                     self._save, res)
             self._catch_up(*args)
-            self._catch_up_entry = self._entry_point(self._catch_up, args)
+            self._catch_up_entry = jit.entry_point(self._catch_up, args)
         if res[0] != 0.0:
             self._jit_last = None  # the arrays hold a newer state than any returned
         return res
 
     def catch_up_arrays(self) -> tuple:
-        """The compiled engine's arrays as :func:`.jitplant.catch_up` takes them: params,
+        """The compiled engine's arrays as :func:`.kernels.plant.catch_up` takes them: params,
         state, input, output, hand pieces, save, res."""
         _, P, S, inp, out, pc = self._jit
         return P, S, inp, out, pc, self._save, self._res
@@ -375,7 +461,8 @@ class Plant:
 
     def sensed(self) -> list[float]:
         """What the last :meth:`catch_up` read off its final state for the sensors
-        (:func:`.jitplant.sense`: brake-shaft angles, hand force, coil currents, plant time)."""
+        (:func:`.kernels.plant.sense`: brake-shaft angles, hand force, coil currents, plant
+        time)."""
         return self._sense.tolist()
 
     def state_from_out(self, s: PlantState) -> PlantState:
@@ -383,8 +470,8 @@ class Plant:
         closure branch and working mode it keeps)."""
         o = self._jit[4].tolist()
         k = o[21:]
-        kin = kn.Kin(*k[:13], (k[13], k[14]), (k[15], k[16]), (k[17], k[18], k[19], k[20]),
-                     ((k[21], k[22]), (k[23], k[24]), (k[25], k[26]), (k[27], k[28])))
+        kin = Kin(*k[:13], (k[13], k[14]), (k[15], k[16]), (k[17], k[18], k[19], k[20]),
+                  ((k[21], k[22]), (k[23], k[24]), (k[25], k[26]), (k[27], k[28])))
         st = PlantState(o[1], (o[2], o[3]), (o[4], o[5]), s.assembly, kin,
                         (o[6], o[7], o[8], o[9]), (o[10], o[11]), (o[12], o[13], o[14], o[15]),
                         int(o[16]), int(o[17]), s.bend, (o[18], o[19], o[20]))
@@ -392,99 +479,30 @@ class Plant:
         return st
 
     def _step_rigid(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:
-        d = self.design
-        kin = s.kin
+        """One rigid step: the kernel's :func:`~brakebench.emulator.kernels.plant.rigid_step`
+        (interpreted), the hand's target from Python."""
         torque = self._torques(s, command, dt)
-        m = s.m if s.m is not None else mass_matrix(d, kin)
-        cd = damping_matrix(d, kin)
-        v0, v1 = s.v
-        j00, j01, j10, j11 = kin.j
-        h00, h01, h11 = m[0] + dt * cd[0], m[1] + dt * cd[1], m[2] + dt * cd[2]
-        r0 = m[0] * v0 + m[1] * v1
-        r1 = m[1] * v0 + m[2] * v1
         t1 = s.t_s + dt
+        kin = s.kin
+        m = s.m if s.m is not None else _K.mass(self._P, kin)
+        q0, q1 = s.q
+        v0, v1 = s.v
         if self.hand is not None:
             tg = self.hand.at(t1)
-            kh, bh = self.hand.stiffness_n_per_m, self.hand.damping_ns_per_m
-            fx = kh * (tg.x_m - kin.px) + bh * tg.vx_m_per_s + tg.press_n[0]
-            fy = kh * (tg.y_m - kin.py) + bh * tg.vy_m_per_s + tg.press_n[1]
-            w = dt * (bh + dt * kh)
-            h00 += w * (j00 * j00 + j10 * j10)
-            h01 += w * (j00 * j01 + j10 * j11)
-            h11 += w * (j01 * j01 + j11 * j11)
-            r0 += dt * (j00 * fx + j10 * fy)
-            r1 += dt * (j01 * fx + j11 * fy)
+            st, q0, q1, v0, v1, nk, m, fx, fy, omega = _K.rigid_step(
+                self._P, q0, q1, v0, v1, s.assembly, s.bend[0], s.bend[1], kin, m, torque, dt,
+                tg.x_m, tg.y_m, tg.vx_m_per_s, tg.vy_m_per_s, tg.press_n, self._karnopp,
+                self.config.karnopp_band_rad_per_s, s.omega_b)
         else:
-            kh = bh = fx = fy = 0.0
-        if not solvable(h00, h01, h11):  # a singular or non-finite inertia: refused, a stop
-            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, kin, torque, (fx, fy),
-                              (0.0, 0.0, 0.0, 0.0), s.limit_hits + 1, s.steps + 1, s.bend, m)
-        vf = _solve2(h00, h01, h11, r0, r1)
-        a = kin.a
-        if self.config.integrator == "implicit":
-            nv = implicit_friction((h00, h01, h11), vf, a, [dt * t for t in torque])
-        else:
-            tau_ext = []
-            for ax, ay in a:
-                gx, gy = _solve2(h00, h01, h11, ax, ay)
-                tau_ext.append((ax * vf[0] + ay * vf[1]) / (dt * (ax * gx + ay * gy)))
-            tau = karnopp_torques(s.omega_b, torque, tau_ext, self.config.karnopp_band_rad_per_s)
-            gx = sum(ai[0] * ti for ai, ti in zip(a, tau, strict=True))
-            gy = sum(ai[1] * ti for ai, ti in zip(a, tau, strict=True))
-            dv = karnopp_limit(h00, h01, h11, vf, _solve2(h00, h01, h11, dt * gx, dt * gy))
-            nv = (vf[0] + dv[0], vf[1] + dv[1])
-        # hand force actually applied over the step (implicit: uses the end-of-step velocity)
-        pvx, pvy = j00 * nv[0] + j01 * nv[1], j10 * nv[0] + j11 * nv[1]
-        hand_f = (fx - (bh + dt * kh) * pvx, fy - (bh + dt * kh) * pvy)
-        q0, q1 = s.q[0] + dt * nv[0], s.q[1] + dt * nv[1]
-        cl = kn.closure(d.l_m, q0, q1, s.assembly)
-        hits = s.limit_hits
-        nk = None
-        if cl is not None and cl[4] >= CLOSURE_MARGIN and math.isfinite(q0) and math.isfinite(q1):
-            nk = kn.kin_at(d, q0, q1, *cl[:4])
-            # mechanical stops keep both chains bent to their working-mode side: the handle
-            # cannot pass through the reach boundary into the other working mode
-            if (
-                math.sin(nk.theta3) * s.bend[0] < STOP_SIN
-                or math.sin(nk.theta4) * s.bend[1] < STOP_SIN
-            ):
-                nk = None
-        if nk is None:  # inelastic stop: refuse the move, lose the kinetic energy
-            return PlantState(
-                t1,
-                s.q,
-                (0.0, 0.0),
-                s.assembly,
-                kin,
-                torque,
-                hand_f,
-                (0.0, 0.0, 0.0, 0.0),
-                hits + 1,
-                s.steps + 1,
-                s.bend,
-                m,
-            )
-        e_old = energy(m, nv[0], nv[1])
-        m_new = mass_matrix(d, nk)
-        e_new = energy(m_new, nv[0], nv[1])
-        if e_new > 0.0:
-            scale = math.sqrt(e_old / e_new)
-            nv = (nv[0] * scale, nv[1] * scale)
-        omega = tuple(ax * nv[0] + ay * nv[1] for ax, ay in nk.a)
-        return PlantState(
-            t1,
-            (q0, q1),
-            nv,
-            s.assembly,
-            nk,
-            torque,
-            hand_f,
-            omega,  # type: ignore[arg-type]
-            hits,
-            s.steps + 1,
-            s.bend,
-            m_new,
-        )
+            st, q0, q1, v0, v1, nk, m, fx, fy, omega = _K.rigid_step(
+                self._P, q0, q1, v0, v1, s.assembly, s.bend[0], s.bend[1], kin, m, torque, dt,
+                0.0, 0.0, 0.0, 0.0, _NO_PRESS, self._karnopp,
+                self.config.karnopp_band_rad_per_s, s.omega_b)
+        if st:  # refused: an inelastic stop
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, kin, torque, (fx, fy), _ZERO4,
+                              s.limit_hits + 1, s.steps + 1, s.bend, m)
+        return PlantState(t1, (q0, q1), (v0, v1), s.assembly, _kin(nk), torque, (fx, fy), omega,
+                          s.limit_hits, s.steps + 1, s.bend, m)
 
     def _step_kinematic(self, s: PlantState, command: PlantCommand, dt: float) -> PlantState:
         d = self.design
@@ -505,8 +523,8 @@ class Plant:
                 s.bend,
             )
         tg = self.hand.at(t1)
-        ik = kn.inverse(d, tg.x_m, tg.y_m)
-        if ik is None:  # target out of reach: the handle stops at the last reachable pose
+        ik = _K.inverse(self._P, float(d.elbow1), tg.x_m, tg.y_m)
+        if not ik[0]:  # target out of reach: the handle stops at the last reachable pose
             return PlantState(
                 t1,
                 s.q,
@@ -520,11 +538,11 @@ class Plant:
                 s.steps + 1,
                 s.bend,
             )
-        th1, th2, c13, s13, c24, s24 = ik
+        _, th1, th2, c13, s13, c24, s24 = ik
         # keep theta1, theta2 continuous (IK returns them wrapped)
         th1 = s.q[0] + math.remainder(th1 - s.q[0], 2 * math.pi)
         th2 = s.q[1] + math.remainder(th2 - s.q[1], 2 * math.pi)
-        nk = kn.kin_at(d, th1, th2, c13, s13, c24, s24)
+        nk = _kin(_K.kin_at(self._P, th1, th2, c13, s13, c24, s24))
         nv = ((th1 - s.q[0]) / dt, (th2 - s.q[1]) / dt)
         omega = tuple(ax * nv[0] + ay * nv[1] for ax, ay in nk.a)
         # quasi-static: the hand supplies the press and balances the slipping brakes (Eq. 1a)

@@ -17,8 +17,7 @@ from __future__ import annotations
 import math
 import random
 
-from .kin import brake_angles
-from .plant import Plant, PlantState
+from .plant import Plant, PlantState, brake_angles
 
 TWO_PI = 2.0 * math.pi
 

@@ -32,8 +32,6 @@ import pytest
 from brakebench.control.design import load_design
 from brakebench.control.experiment import ExperimentError, Fidelity, parse_experiment, parse_hand
 from brakebench.control.loopstate import JAM_MIN_S, ExperimentRun, account
-from brakebench.emulator import jitplant
-from brakebench.emulator.friction import _solve2
 from brakebench.emulator.plant import (
     INTEGRATORS,
     Plant,
@@ -45,7 +43,10 @@ from brakebench.emulator.plant import (
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from brakebench import jit
 from brakebench.cli import main
+
+_solve2 = jit.interpreted("brakebench.emulator.kernels.friction").solve2
 
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 #: After's parallel singularity on the x axis (links 3 and 4 collinear)
@@ -112,7 +113,7 @@ def _scan(n: int = 400, step_m: float = 1.5e-11):
 def test_starts_at_the_singularity_are_refused_and_steps_never_raise(engine):
     """±6 nm round After's singularity: each start is refused with a ValueError naming
     start_m, or steps (the handle pushed toward the singularity) without an exception."""
-    if engine == "compiled" and not jitplant.available():
+    if engine == "compiled" and not jit.available():
         pytest.skip("numba is not installed")
     d = DESIGNS["after"]
     refused = 0
@@ -147,7 +148,7 @@ def test_solve2_and_the_step_on_a_singular_inertia():
     positive definite is refused as a stop (v = 0, limit_hits + 1) by both engines."""
     assert all(math.isnan(v) for v in _solve2(1.0, 1.0, 1.0, 1.0, 2.0))
     assert all(math.isnan(v) for v in _solve2(math.inf, 0.0, 1.0, 1.0, 2.0))
-    engines = ["python"] + (["compiled"] if jitplant.available() else [])
+    engines = ["python"] + (["compiled"] if jit.available() else [])
     for engine in engines:
         plant = Plant(DESIGNS["after"], parse_hand({"start_m": [0.3, 0.05], "segments": [
             {"kind": "hold", "duration_s": 1.0}]}), PlantConfig(engine=engine))

@@ -11,12 +11,27 @@ from brakebench.control import kinematics as K
 from brakebench.control.design import load_design
 from brakebench.control.experiment import Fidelity, parse_hand
 from brakebench.control.workspace import load_workspace
-from brakebench.emulator import kin as kn
 from brakebench.emulator import sensors
-from brakebench.emulator.friction import _objective, implicit_friction, implicit_friction_enumerate
-from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig, PlantState
+from brakebench.emulator.plant import (
+    KERNELS,
+    Kin,
+    Plant,
+    PlantCommand,
+    PlantConfig,
+    PlantState,
+    brake_angles,
+    params,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from brakebench import jit
+
+#: the plant step's kernels, interpreted (the Python engine)
+kn = jit.interpreted(KERNELS)
+fr = jit.interpreted("brakebench.emulator.kernels.friction")
+implicit_friction = fr.implicit_friction
+implicit_friction_enumerate = fr.implicit_friction_enumerate
 
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 POINTS = load_workspace("table1")[1]
@@ -48,16 +63,17 @@ def test_scalar_kinematics_match_control_kinematics(name: str, idx: int) -> None
     d = DESIGNS[name]
     p = POINTS[idx]
     pose = K.inverse_kinematics(d, p[None, :])
-    ik = kn.inverse(d, float(p[0]), float(p[1]))
+    P = params(d)
+    ok, *ik = kn.inverse(P, float(d.elbow1), float(p[0]), float(p[1]))
     if pose.status[0] != 0:
         return
-    assert ik is not None
+    assert ok
     th = pose.theta[0]
     assert math.isclose(ik[0], th[0], abs_tol=1e-9) and math.isclose(ik[1], th[1], abs_tol=1e-9)
     asm = float(K.assembly_sign(d, th[None, :])[0])
-    cl = kn.closure(d.l_m, float(th[0]), float(th[1]), asm)
-    assert cl is not None
-    kin = kn.kin_at(d, float(th[0]), float(th[1]), *cl[:4])
+    cl = kn.closure(P, float(th[0]), float(th[1]), asm)
+    assert cl[4] > 0
+    kin = Kin._make(kn.kin_at(P, float(th[0]), float(th[1]), *cl[:4]))
     assert math.isclose(kin.theta3, th[2], abs_tol=1e-9) and math.isclose(
         kin.theta4, th[3], abs_tol=1e-9
     )
@@ -70,7 +86,7 @@ def test_scalar_kinematics_match_control_kinematics(name: str, idx: int) -> None
     W = np.linalg.solve(np.array(kin.j).reshape(2, 2).T, np.array(kin.a).T)
     np.testing.assert_allclose(W, K.force_map(d, th[None, :]).W[0], rtol=1e-7, atol=1e-7)
     np.testing.assert_allclose(
-        kn.brake_angles(d, *th), K.brake_angles(th[None, :], d.k)[0], atol=1e-12
+        brake_angles(d, *th), K.brake_angles(th[None, :], d.k)[0], atol=1e-12
     )
 
 
@@ -97,8 +113,11 @@ def test_implicit_friction_is_the_exact_minimiser(problem, probes) -> None:
     h, vf, a, c = problem
     fast = implicit_friction(h, vf, a, c)
     ref = implicit_friction_enumerate(h, vf, a, c)
-    active = [(ax, ay, ci) for (ax, ay), ci in zip(a, c, strict=True) if ci > 0]
-    f = _objective(h, vf, active)
+    active = fr.active(a, c)
+
+    def f(vx, vy):
+        return fr.objective(h, vf, active, vx, vy)
+
     scale = 1.0 + abs(f(*ref))
     assert f(*fast) <= f(*ref) + 1e-9 * scale
     for dx, dy in probes:  # no point near the solution (or anywhere) does better

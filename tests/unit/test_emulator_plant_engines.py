@@ -1,31 +1,31 @@
-"""The compiled rigid step (emulator/jitplant.py) against the Python step it mirrors.
-
-Agreement is to rounding, not bit for bit (math.hypot differs between CPython and the C
-library in the last bit): per step to REL relative (ABS absolute near zero), over a §8
-trajectory to TRAJ_REL. The rig batches a realtime catch-up into one compiled call; the
-watchdog trip inside a catch-up must still land at its step.
+"""The plant step's two engines: one kernel source (emulator/kernels/plant.py), interpreted
+(``engine="python"``) and compiled with numba (``engine="compiled"``), computes the same
+floats, step by step and over batched trajectories, catch-ups and refusals; which engine runs
+where; CPython's hypot written out for the compiled path.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import sys
 from pathlib import Path
 
 import pytest
 from brakebench.control.design import load_design
 from brakebench.control.experiment import Fidelity, parse_experiment, parse_hand
 from brakebench.device.registers import FaultBits
-from brakebench.emulator import jitplant
-from brakebench.emulator import plant as plant_mod
-from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig, PlantState
+from brakebench.emulator.plant import KERNELS, Plant, PlantCommand, PlantConfig, pieces
 from brakebench.emulator.rig import EmulatedRig, RigOptions
 from brakebench.emulator.scene import Scene
 from brakebench.emulator.server import build_rig, resolve_engine
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-REL, ABS, TRAJ_REL = 1e-9, 1e-12, 1e-6
+from brakebench import jit
+
+pytestmark = pytest.mark.skipif(not jit.available(), reason="numba is not installed")
+
 ROOT = Path(__file__).resolve().parents[2]
 WALL = parse_experiment(json.loads((ROOT / "examples" / "wall_following.json").read_text()))
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
@@ -44,21 +44,18 @@ PATH_HAND = parse_hand({
     "segments": [{"kind": "follow_path", "speed_m_per_s": 0.1, "press_left_n": 2.0,
                   "path": {"kind": "polyline", "points_m": [[0.28, 0.12], [0.25, 0.08],
                                                            [0.3, 0.05]]}}]})
+#: the hand drags the handle out of the workspace: stops at the reach boundary
+FAR_HAND = parse_hand({
+    "start_m": [0.28, 0.12], "stiffness_n_per_m": 2000.0,
+    "segments": [{"kind": "line", "to_m": [0.9, 0.6], "speed_m_per_s": 1.0},
+                 {"kind": "line", "to_m": [0.0, 0.0], "speed_m_per_s": 1.0}]})
+HANDS = {"wall": WALL.hand, "circle": CIRCLE_HAND, "press_in": PRESS_IN_HAND,
+         "path": PATH_HAND, "far": FAR_HAND}
 
 
-def _flat(s: PlantState) -> list[float]:
-    k = s.kin
-    return [s.t_s, *s.q, *s.v, *s.torque_nm, *s.hand_force_n, *s.omega_b, float(s.limit_hits),
-            float(s.steps), *(s.m or ()), k.theta3, k.theta4, k.px, k.py, k.D, *k.j,
-            *(x for row in k.a for x in row)]
-
-
-def _close(a: PlantState, b: PlantState, rel: float = REL) -> None:
-    fa, fb = _flat(a), _flat(b)
-    assert len(fa) == len(fb)
-    for i, (x, y) in enumerate(zip(fa, fb, strict=True)):
-        assert math.isclose(x, y, rel_tol=rel, abs_tol=ABS * (1.0 + abs(x)) if rel == REL
-                            else rel), (i, x, y)
+def _same(a, b) -> None:
+    """Bit for bit: repr tells 0.0 from -0.0 and shows every digit."""
+    assert repr(a) == repr(b)
 
 
 def _pair(design, hand, lag: bool):
@@ -67,9 +64,27 @@ def _pair(design, hand, lag: bool):
             Plant(design, hand, PlantConfig(fidelity=fid, engine="compiled")))
 
 
-def test_constants_and_engine_choice() -> None:
-    assert jitplant.CLOSURE_MARGIN == plant_mod.CLOSURE_MARGIN
-    assert jitplant.STOP_SIN == plant_mod.STOP_SIN
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=300, deadline=None)
+@given(x=st.floats(), y=st.floats() | finite.map(lambda v: v * 1e-300))
+@example(3.0, 4.0)
+@example(5e-324, 1e-310)  # subnormal: divided by the largest value, not scaled
+@example(math.inf, math.nan)
+@example(1e308, 1e308)
+def test_the_compiled_hypot_is_cpythons(x, y) -> None:
+    """The compiled kernels' hypot is CPython's math.hypot, bit for bit (the C library's,
+    which numba would call, rounds differently in the last bit)."""
+    assert sys.version_info[:2] == (3, 11)  # the algorithm written out is 3.11's
+    cc, py = jit.compiled(KERNELS), jit.interpreted(KERNELS)
+    want = math.hypot(x, y)
+    for got in (cc._hypot(x, y), py._hypot(x, y)):
+        assert repr(got) == repr(want)
+    assert py.hypot is math.hypot
+
+
+def test_engine_choice() -> None:
     assert resolve_engine("auto", "lockstep") == "python"
     assert resolve_engine("auto", "realtime", moves=False) == "python"
     assert resolve_engine("auto", "realtime") == "compiled"
@@ -91,13 +106,13 @@ def test_constants_and_engine_choice() -> None:
                                            engine="compiled")).engine == "python"
 
 
-@settings(max_examples=150, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(design=st.sampled_from(sorted(DESIGNS)), lag=st.booleans(), hand=st.booleans(),
        x=st.floats(0.2, 0.34), y=st.floats(-0.1, 0.15),
        v=st.tuples(st.floats(-5, 5), st.floats(-5, 5)),
        cur=st.tuples(*[st.sampled_from([0.0, 1e-9, 0.01, 0.3, 1.0, 2.0, 50.0])] * 4),
        dt=st.sampled_from([1e-5, 1e-4, 2.5e-4, 1e-3, 5e-3]), t=st.floats(0.0, 5.0))
-def test_one_step_agrees_with_the_python_step(design, lag, hand, x, y, v, cur, dt, t) -> None:
+def test_one_step_is_the_same_in_both_engines(design, lag, hand, x, y, v, cur, dt, t) -> None:
     py, cc = _pair(DESIGNS[design], WALL.hand if hand else None, lag)
     try:
         s0 = py.initial_state((x, y))
@@ -106,62 +121,70 @@ def test_one_step_agrees_with_the_python_step(design, lag, hand, x, y, v, cur, d
     s0 = s0._replace(v=v, t_s=t, torque_nm=(0.1, 0.2, 0.0, 0.05))
     cmd = PlantCommand(cur)
     a, b = py.step(s0, cmd, dt), cc.step(s0, cmd, dt)
-    _close(a, b)
-    # and a second step from each one's own result (the compiled side's cached state): two
-    # starts that differ by rounding, so a trajectory's tolerance (a 5 ms step near a stop
-    # amplified a 1e-12 difference to 5e-9)
-    _close(py.step(a, cmd, dt), cc.step(b, cmd, dt), TRAJ_REL)
+    _same(a, b)
+    _same(py.step(a, cmd, dt), cc.step(b, cmd, dt))  # and from the compiled side's arrays
 
 
 @pytest.mark.parametrize("design", sorted(DESIGNS))
-@pytest.mark.parametrize("hand", ["wall", "circle", "press_in", "path"])
-def test_batched_trajectory_follows_the_python_trajectory(design: str, hand: str) -> None:
-    """§8's hand (line, follow_wall, hold), a circle, a circle pressed toward its centre and a
-    polyline followed with a side press, 2 s in batches of four 0.25 ms steps, with the
-    currents switching between light and saturating every 0.2 s."""
-    h = {"wall": WALL.hand, "circle": CIRCLE_HAND, "press_in": PRESS_IN_HAND,
-         "path": PATH_HAND}[hand]
-    py, cc = _pair(DESIGNS[design], h, lag=True)
-    # follow_path has no compiled target (Python gives it); the others are in the piece table
-    assert (jitplant.pieces(cc.hand) is None) == (hand == "path")
+@pytest.mark.parametrize("hand", sorted(HANDS))
+def test_batched_trajectory_is_the_python_trajectory(design: str, hand: str) -> None:
+    """§8's hand (line, follow_wall, hold), a circle, a circle pressed toward its centre, a
+    polyline followed with a side press (its target from Python) and a drag past the reach
+    boundary (stops), 1 s in batches of four 0.25 ms steps, the currents switching between
+    light and saturating every 0.1 s: every batch's state equal."""
+    py, cc = _pair(DESIGNS[design], HANDS[hand], lag=True)
+    assert (pieces(cc.hand) is None) == (hand == "path")
     a = b = py.initial_state()
-    for i in range(2000):
-        cur = (0.6, 0.3, 0.2, 0.5) if (i // 200) % 2 else (0.02, 0.01, 0.0, 0.05)
-        cmd = PlantCommand(cur)
+    moved = 0.0
+    for i in range(1000):
+        cmd = PlantCommand((0.6, 0.3, 0.2, 0.5) if (i // 100) % 2 else (0.02, 0.01, 0.0, 0.05))
         for _ in range(4):
             a = py.step(a, cmd, 2.5e-4)
         b = cc.advance(b, cmd, 2.5e-4, 4)
-        assert a.steps == b.steps and a.limit_hits == b.limit_hits
-    _close(a, b, TRAJ_REL)
-    assert math.hypot(a.kin.px - 0.28, a.kin.py - 0.12) > 0.01  # the handle did move
+        _same(a, b)
+        moved = max(moved, math.hypot(a.kin.px - 0.28, a.kin.py - 0.12))
+    assert moved > 0.01  # the handle did move
+    assert (a.limit_hits > 0) == (hand == "far")
 
 
 def test_stops_and_refusals_match() -> None:
     """A push into the reach boundary is refused (inelastic stop) the same way; a non-finite
     current raises the Python step's error."""
-    d = DESIGNS["after"]
-    py, cc = _pair(d, None, lag=False)
-    s0 = py.initial_state((0.2, 0.0))
-    s0 = s0._replace(v=(-400.0, 400.0))
+    py, cc = _pair(DESIGNS["after"], None, lag=False)
+    s0 = py.initial_state((0.2, 0.0))._replace(v=(-400.0, 400.0))
     a, b = py.step(s0, PlantCommand(), 5e-3), cc.step(s0, PlantCommand(), 5e-3)
-    assert a.limit_hits == 1 and b.limit_hits == 1
-    _close(a, b)
+    assert a.limit_hits == 1
+    _same(a, b)
     with pytest.raises(ValueError, match="current_a"):
         cc.step(s0, PlantCommand((math.nan, 0.0, 0.0, 0.0)), 1e-3)
     with pytest.raises(ValueError, match="current_a"):
         cc.advance(s0, PlantCommand((0.0, math.inf, 0.0, 0.0)), 1e-3, 3)
 
 
-def test_a_hand_piece_without_a_compiled_form_takes_its_target_from_python() -> None:
-    py, cc = _pair(DESIGNS["after"], CIRCLE_HAND, lag=False)
-    fn, P, S, inp, out, _ = cc._jit
-    cc._jit = (fn, P, S, inp, out, None)  # as for a piece kind jitplant does not know
-    a = b = py.initial_state()
-    for _ in range(300):
-        for _ in range(4):
-            a = py.step(a, PlantCommand((0.1, 0.1, 0.0, 0.0)), 2.5e-4)
-        b = cc.advance(b, PlantCommand((0.1, 0.1, 0.0, 0.0)), 2.5e-4, 4)
-    _close(a, b, TRAJ_REL)
+def test_a_hand_without_a_piece_table_takes_its_targets_from_python() -> None:
+    """A circle run as if its pieces had no compiled form, and replay's recorded hands (force
+    and target): the compiled step takes their targets from Python, one step at a time."""
+    t = [0.001 * i for i in range(1, 401)]
+    recorded = [parse_hand(doc) for doc in (
+        {"kind": "recorded_force", "start_m": [0.28, 0.12], "t_s": t,
+         "force_n": [[2.0, -1.0 + 0.01 * i] for i in range(400)]},
+        {"kind": "recorded_target", "start_m": [0.28, 0.12], "t_s": t,
+         "stiffness_n_per_m": 300.0, "damping_ns_per_m": 5.0,
+         "target_m": [[0.28 - 0.0001 * i, 0.12 - 0.0001 * i] for i in range(400)]})]
+    for hand in (CIRCLE_HAND, *recorded):
+        py, cc = _pair(DESIGNS["after"], hand, lag=False)
+        if hand is CIRCLE_HAND:
+            fn, P, S, inp, out, _ = cc._jit
+            cc._jit = (fn, P, S, inp, out, None)
+        else:
+            assert pieces(cc.hand) is None and cc.engine == "compiled"
+        a = b = py.initial_state((0.28, 0.12))
+        for _ in range(100):
+            for _ in range(4):
+                a = py.step(a, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4)
+            b = cc.advance(b, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4, 4)
+        _same(a, b)
+        assert math.hypot(*a.v) > 0.0
 
 
 def _rig(engine: str) -> EmulatedRig:
@@ -180,43 +203,16 @@ def test_realtime_catch_up_in_one_call_lands_the_watchdog_trip_at_its_step() -> 
         rig._tick_released(0.0)
         assert rig.advance_to(0.01) == 40
     assert rigs["python"].state.torque_nm != (0.0,) * 4
-    _close(rigs["python"].state, rigs["compiled"].state, TRAJ_REL)
+    _same(rigs["python"].state, rigs["compiled"].state)
     for rig in rigs.values():
         rig.advance_to(0.058)
         assert rig.amp.faults & FaultBits.WATCHDOG
     a, b = rigs["python"].state, rigs["compiled"].state
-    assert a.steps == b.steps == 232
-    assert a.torque_nm == b.torque_nm == (0.0,) * 4
-    _close(a, b, TRAJ_REL)
+    assert a.steps == 232 and a.torque_nm == (0.0,) * 4
+    _same(a, b)
     assert math.hypot(*a.v) > 0.01  # released, the hand moves the handle
     assert rigs["python"].plant_steps == rigs["compiled"].plant_steps
     assert rigs["python"].sample_counter == rigs["compiled"].sample_counter
-
-
-def test_a_recorded_hand_runs_compiled_with_targets_from_python() -> None:
-    """Replay's recorded hands (force and target) have no piece table: the compiled step takes
-    their targets from Python, one step at a time, and follows the Python step."""
-    from brakebench.control.experiment import parse_hand as ph
-
-    t = [0.001 * i for i in range(1, 401)]
-    for doc in (
-        {"kind": "recorded_force", "start_m": [0.28, 0.12], "t_s": t,
-         "force_n": [[2.0, -1.0 + 0.01 * i] for i in range(400)]},
-        {"kind": "recorded_target", "start_m": [0.28, 0.12], "t_s": t,
-         "stiffness_n_per_m": 300.0,
-         "damping_ns_per_m": 5.0,
-         "target_m": [[0.28 - 0.0001 * i, 0.12 - 0.0001 * i] for i in range(400)]},
-    ):
-        hand = ph(doc)
-        py, cc = _pair(DESIGNS["after"], hand, lag=False)
-        assert jitplant.pieces(cc.hand) is None and cc.engine == "compiled"
-        a = b = py.initial_state((0.28, 0.12))
-        for _ in range(100):
-            for _ in range(4):
-                a = py.step(a, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4)
-            b = cc.advance(b, PlantCommand((0.05, 0.05, 0.0, 0.0)), 2.5e-4, 4)
-        _close(a, b, TRAJ_REL)
-        assert math.hypot(*a.v) > 0.0
 
 
 def test_a_lockstep_period_of_several_compiled_steps_is_one_call_with_the_same_state() -> None:
@@ -233,7 +229,7 @@ def test_a_lockstep_period_of_several_compiled_steps_is_one_call_with_the_same_s
     for rig in (batched, single):
         rig.amp.command(1, 1, (0.03, 0.01, 0.0, 0.02), 0.0)
     for _ in range(500):  # through the hold and into the line segment
-        batched._step_period()
+        batched.step_period()
         cmd = PlantCommand(single.amp.output_a)
         for _ in range(10):
             single.state = single.plant.step(single.state, cmd, 1e-4)

@@ -1,4 +1,4 @@
-"""Dry friction of four brakes on two degrees of freedom.
+"""Dry friction of four brakes on two degrees of freedom (a kernel module, :mod:`brakebench.jit`).
 
 Implicit, set-valued (the default). Over one step the brake impulses lambda_i obey
 Eq. (1): in slip lambda_i = -c_i sgn(omega_i) with c_i = dt * T_i (1a); in stick omega_i = 0 and
@@ -26,31 +26,35 @@ decoupled holding torques of several brakes add up past rest. :func:`karnopp_lim
 scales the friction impulse of a step back to at most the one that brings the motion to rest
 along it (the least kinetic energy on that line), so that friction never adds energy at any
 step; where the impulse does not overshoot (most slip steps) it is unchanged.
-"""
 
-from __future__ import annotations
+Arguments are floats and tuples: ``h`` = (H00, H01, H11), ``vf`` a 2-tuple, ``a`` the four
+rows a_i (2-tuples), ``c`` the four impulse capacities.
+"""
 
 import math
 
-Vec2 = tuple[float, float]
+from brakebench.jit import kernel
 
 
-def _solve2(h00: float, h01: float, h11: float, x: float, y: float) -> Vec2:
+@kernel
+def solve2(h00, h01, h11, x, y):
     """H^-1 (x, y) for the symmetric 2x2 H; NaNs (never an exception) when H is singular or
-    not finite, which the plant step refuses as a stop (:meth:`Plant._step_rigid`)."""
+    not finite, which the plant step refuses as a stop."""
     det = h00 * h11 - h01 * h01
     if det == 0.0 or not math.isfinite(det):
         return (math.nan, math.nan)
     return ((h11 * x - h01 * y) / det, (h00 * y - h01 * x) / det)
 
 
-def solvable(h00: float, h01: float, h11: float) -> bool:
+@kernel
+def solvable(h00, h01, h11):
     """H is finite and positive definite: the step's linear solves are defined."""
     det = h00 * h11 - h01 * h01
     return h00 > 0.0 and det > 0.0 and math.isfinite(det) and math.isfinite(h00 + h11)
 
 
-def karnopp_limit(h00: float, h01: float, h11: float, vf: Vec2, dv: Vec2) -> Vec2:
+@kernel
+def karnopp_limit(h00, h01, h11, vf, dv):
     """The Karnopp friction impulse ``dv`` (as a velocity change from ``vf``), scaled by the
     largest alpha in [0, 1] with which the energy 1/2 v^T H v decreases all the way from vf to
     vf + alpha dv: alpha = min(1, -vf^T H dv / dv^T H dv), 0 when the impulse would speed the
@@ -68,60 +72,80 @@ def karnopp_limit(h00: float, h01: float, h11: float, vf: Vec2, dv: Vec2) -> Vec
     return (alpha * dv[0], alpha * dv[1])
 
 
-def _objective(h, vf, active):
+@kernel
+def _karnopp(w, cap, te, band_rad_per_s):
+    if abs(w) > band_rad_per_s:
+        return -math.copysign(cap, w)
+    return -max(-cap, min(cap, te))
+
+
+@kernel
+def karnopp_torques(omega, torque_cap, tau_ext, band_rad_per_s):
+    """Explicit Karnopp friction torques on the four brake shafts (see the module text)."""
+    return (_karnopp(omega[0], torque_cap[0], tau_ext[0], band_rad_per_s),
+            _karnopp(omega[1], torque_cap[1], tau_ext[1], band_rad_per_s),
+            _karnopp(omega[2], torque_cap[2], tau_ext[2], band_rad_per_s),
+            _karnopp(omega[3], torque_cap[3], tau_ext[3], band_rad_per_s))
+
+
+@kernel
+def active(a, c):
+    """The brakes that can act, as (a_x, a_y, c): positive capacity, a non-zero a_i."""
+    out = []
+    for i in range(len(c)):
+        ax, ay = a[i]
+        ci = c[i]
+        if ci > 0.0 and (ax != 0.0 or ay != 0.0):
+            out.append((ax, ay, ci))
+    return out
+
+
+@kernel
+def objective(h, vf, act, vx, vy):
+    """f(v) of the module text over the brakes ``act`` (:func:`active`)."""
     h00, h01, h11 = h
-    vfx, vfy = vf
-
-    def f(vx: float, vy: float) -> float:
-        dx, dy = vx - vfx, vy - vfy
-        val = 0.5 * (h00 * dx * dx + 2.0 * h01 * dx * dy + h11 * dy * dy)
-        for ax, ay, ci in active:
-            val += ci * abs(ax * vx + ay * vy)
-        return val
-
-    return f
+    dx, dy = vx - vf[0], vy - vf[1]
+    val = 0.5 * (h00 * dx * dx + 2.0 * h01 * dx * dy + h11 * dy * dy)
+    for ax, ay, ci in act:
+        val += ci * abs(ax * vx + ay * vy)
+    return val
 
 
-def _active(a, c) -> list[tuple[float, float, float]]:
-    """The brakes that can act: positive capacity and a non-zero direction a_i."""
-    return [
-        (ax, ay, ci)
-        for (ax, ay), ci in zip(a, c, strict=True)
-        if ci > 0.0 and (ax != 0.0 or ay != 0.0)
-    ]
-
-
-def implicit_friction_enumerate(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
+@kernel
+def implicit_friction_enumerate(h, vf, a, c):
     """Exact minimiser of f(v) by evaluating every candidate (the reference solver)."""
+    return _enumerate(h, vf, active(a, c))
+
+
+@kernel
+def _enumerate(h, vf, act):
     h00, h01, h11 = h
     vfx, vfy = vf
-    active = _active(a, c)
-    if not active:
+    if len(act) == 0:
         return vf
-    f = _objective(h, vf, active)
     best = (0.0, 0.0)
-    best_f = f(0.0, 0.0)
+    best_f = objective(h, vf, act, 0.0, 0.0)
     px = h00 * vfx + h01 * vfy  # p = H v_f
     py = h01 * vfx + h11 * vfy
     # Lines a_i . v = 0: v = t n with n = (-a_y, a_x); f(t) = 1/2 al t^2 - be t + ga |t| + const
-    for ax, ay, _ in active:
+    for ax, ay, _ in act:
         nx, ny = -ay, ax
         al = h00 * nx * nx + 2.0 * h01 * nx * ny + h11 * ny * ny
         if al <= 0.0:
             continue
         be = nx * px + ny * py
         ga = 0.0
-        for bx, by, cj in active:
+        for bx, by, cj in act:
             ga += cj * abs(bx * nx + by * ny)
         mag = abs(be) - ga
         if mag > 0.0:
             t = math.copysign(mag / al, be)
             vx, vy = t * nx, t * ny
-            fv = f(vx, vy)
+            fv = objective(h, vf, act, vx, vy)
             if fv < best_f:
                 best, best_f = (vx, vy), fv
     # Sectors: for a sign pattern s, v = v_f - H^-1 sum_i s_i c_i a_i
-    g = [_solve2(h00, h01, h11, ci * ax, ci * ay) for ax, ay, ci in active]
+    g = [solve2(h00, h01, h11, ci * ax, ci * ay) for ax, ay, ci in act]
     n = len(g)
     for pattern in range(1 << n):
         vx, vy = vfx, vfy
@@ -133,13 +157,14 @@ def implicit_friction_enumerate(h: tuple[float, float, float], vf: Vec2, a, c) -
             else:
                 vx -= gx
                 vy -= gy
-        fv = f(vx, vy)
+        fv = objective(h, vf, act, vx, vy)
         if fv < best_f:
             best, best_f = (vx, vy), fv
     return best
 
 
-def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
+@kernel
+def implicit_friction(h, vf, a, c):
     """Exact minimiser of f(v) above. ``h`` = (H00, H01, H11), ``a`` four 2-vectors, ``c`` >= 0.
 
     Fast paths, each a sufficient optimality (KKT) condition of the convex problem, in the
@@ -149,13 +174,13 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
     """
     h00, h01, h11 = h
     vfx, vfy = vf
-    active = _active(a, c)
-    if not active:
+    act = active(a, c)
+    if len(act) == 0:
         return vf
     det = h00 * h11 - h01 * h01
     # 1. all slip, signs of v_f
     sx = sy = 0.0
-    for ax, ay, ci in active:
+    for ax, ay, ci in act:
         if ax * vfx + ay * vfy >= 0.0:
             sx += ci * ax
             sy += ci * ay
@@ -164,10 +189,12 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
             sy -= ci * ay
     vx = vfx - (h11 * sx - h01 * sy) / det
     vy = vfy - (h00 * sy - h01 * sx) / det
-    for ax, ay, _ in active:
+    slip = True
+    for ax, ay, _ in act:
         if (ax * vx + ay * vy > 0.0) != (ax * vfx + ay * vfy >= 0.0) or ax * vx + ay * vy == 0.0:
+            slip = False
             break
-    else:
+    if slip:
         return (vx, vy)
     # 2. all stick: support-function test on the edge normals (exact if the a_i span R^2)
     px = h00 * vfx + h01 * vfy
@@ -175,12 +202,12 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
     lines = []
     spans = False
     inside = True
-    ax0, ay0 = active[0][0], active[0][1]
-    for ax, ay, _ in active:
+    ax0, ay0 = act[0][0], act[0][1]
+    for ax, ay, _ in act:
         nx, ny = -ay, ax
         be = nx * px + ny * py
         ga = 0.0
-        for bx, by, cj in active:
+        for bx, by, cj in act:
             ga += cj * abs(bx * nx + by * ny)
         lines.append((nx, ny, be, ga))
         if abs(be) > ga:
@@ -190,7 +217,8 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
     if inside and spans:
         return (0.0, 0.0)
     # 3. one brake sticks, the handle slides along its line (no other line parallel to it)
-    for idx, (nx, ny, be, ga) in enumerate(lines):
+    for idx in range(len(lines)):
+        nx, ny, be, ga = lines[idx]
         mag = abs(be) - ga
         if mag <= 0.0:
             continue
@@ -202,9 +230,10 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
         rx = h00 * (vx - vfx) + h01 * (vy - vfy)
         ry = h01 * (vx - vfx) + h11 * (vy - vfy)
         ok = True
-        for jdx, (ax, ay, cj) in enumerate(active):
+        for jdx in range(len(act)):
             if jdx == idx:
                 continue
+            ax, ay, cj = act[jdx]
             w = ax * vx + ay * vy
             if abs(w) <= 1e-12 * (abs(ax) + abs(ay)) * (abs(vx) + abs(vy)):
                 ok = False  # another brake on the same line: leave it to the enumeration
@@ -217,7 +246,7 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
                 ry -= cj * ay
         if not ok:
             continue
-        ax, ay, ci = active[idx]
+        ax, ay, ci = act[idx]
         aa = ax * ax + ay * ay
         if not ci * aa > 0.0:
             continue
@@ -225,15 +254,4 @@ def implicit_friction(h: tuple[float, float, float], vf: Vec2, a, c) -> Vec2:
         # r must be parallel to a_i (true by the 1-D optimality) with |s_i| <= 1
         if abs(s_i) <= 1.0 + 1e-12:
             return (vx, vy)
-    return implicit_friction_enumerate(h, vf, a, c)
-
-
-def karnopp_torques(omega, torque_cap, tau_ext, band_rad_per_s: float):
-    """Explicit Karnopp friction torques on the brake shafts (see module docstring)."""
-    out = []
-    for w, cap, te in zip(omega, torque_cap, tau_ext, strict=True):
-        if abs(w) > band_rad_per_s:
-            out.append(-math.copysign(cap, w))
-        else:
-            out.append(-max(-cap, min(cap, te)))
-    return out
+    return _enumerate(h, vf, act)
