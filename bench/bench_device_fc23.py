@@ -1,5 +1,5 @@
 """The cycle's FC23: pymodbus' sync client against the compiled link (device/fc23.py), the
-compiled codec (device/jitcodec.py) against the Python one, and the emulator's event loop
+compiled codec (device/framecodec.py) against the Python one, and the emulator's event loop
 (uvloop against asyncio's own).
 
     .venv/bin/python bench/bench_device_fc23.py [-n 3000] [--no-rt]
