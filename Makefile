@@ -23,9 +23,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(VENV)/bin/pytest
 
-# the unit tests alone (tests/conftest.py UNIT_MODULES): for your own edit-test loop
+# the unit tests alone (tests/unit): for your own edit-test loop, under 2 minutes on 2 cores
 test-fast: $(STAMP)
-	$(VENV)/bin/pytest -m "unit and not slow"
+	$(VENV)/bin/pytest tests/unit
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

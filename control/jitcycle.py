@@ -11,7 +11,7 @@ data must come back through cold caches (figures: docs/control.md, "The compiled
 Not bit-identical to the Python path: ``math.hypot`` is CPython's own correctly-rounded
 algorithm in Python and the C library's in numba, which may differ in the last bit (sin, cos,
 atan2, sqrt and the float ``%`` are the same C functions, or the same algorithm, in both).
-``tests/test_jitcycle.py`` checks agreement to :data:`REL_TOL`. A decision can therefore
+``tests/integration/test_jitcycle.py`` checks agreement to :data:`REL_TOL`. A decision can therefore
 differ only where a quantity computed with ``hypot`` lies within one rounding of its
 threshold: the loop-closure tolerance, the singular-pose test, ``hand_force_eps_n``,
 ``handle_speed_eps_m_per_s``. Lockstep runs keep the Python path (their logs are bit-identical
@@ -120,7 +120,7 @@ class CompiledEstimator:
     """:class:`~brakebench.control.estimator.VelocityEstimator` for four channels and the
     ``diff`` and ``lowpass`` filters, its state in one float64 array that the compiled step
     (:meth:`CompiledCycle.step`) updates in place. The same operations in the same order as the
-    Python estimator (``tests/test_jitcycle.py`` checks them bit for bit)."""
+    Python estimator (``tests/integration/test_jitcycle.py`` checks them bit for bit)."""
 
     __slots__ = ("cfg", "n", "X")
 

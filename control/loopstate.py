@@ -1,6 +1,7 @@
 """The loop's states, transition table, log columns and experiment book-keeping (pure).
 
-Split out of :mod:`brakebench.control.loop` (which keeps the thread, the clock and the OS calls).
+Split out of :mod:`brakebench.control.loop` (which keeps the thread, the clock and the OS calls);
+every state change of the loop is :func:`apply_transition` of an event.
 """
 
 from __future__ import annotations
@@ -39,9 +40,12 @@ TRANSITIONS: dict[tuple[State, str], State] = {
     (S.FAULTED, "reset"): S.IDLE,
 }
 ANY_STATE_EVENTS = ("fault", "estop")
+#: states in which the brakes may carry current: the loop runs at the full rate
+FAST_STATES = frozenset((S.ARMED, S.RUNNING, S.STOPPING))
 
 
 def next_state(state: State, event: str) -> State | None:
+    """The state ``event`` leads to from ``state`` (:data:`TRANSITIONS`), None if none."""
     if event in ANY_STATE_EVENTS:
         return S.FAULTED
     return TRANSITIONS.get((state, event))
@@ -51,8 +55,25 @@ class LoopRefused(RuntimeError):
     """A request the current state does not allow."""
 
 
+class IllegalTransition(LoopRefused):
+    """An event :data:`TRANSITIONS` has no move for in the current state."""
+
+
+def apply_transition(state: State, event: str, fault: str | None = None) -> State:
+    """The one check of a state change: the state ``event`` leads to from ``state``, or
+    :class:`IllegalTransition` naming both (and ``fault``, the latched reason, if any). The loop
+    changes its state only through this (``ControlLoop._go``); a refused request leaves the
+    state as it was, an illegal internal event faults the loop (an internal error)."""
+    nxt = next_state(state, event)
+    if nxt is None:
+        raise IllegalTransition(f"{event}: not allowed in state {state.value}"
+                                + (f" (fault: {fault})" if fault else ""))
+    return nxt
+
+
 #: The full-rate log's columns, in row order: (name, unit, meaning). SI units; the name carries
-#: the unit where there is one. docs/guide/logs.md lists the same (tests/test_log_dictionary.py).
+#: the unit where there is one. docs/guide/logs.md lists the same
+#: (tests/unit/test_log_dictionary.py).
 LOG_DICTIONARY: tuple[tuple[str, str, str], ...] = (
     ("cycle", "", "loop cycle number"),
     ("t_s", "s", "plant time of the sample: the rig's clock (the emulator's plant time), "

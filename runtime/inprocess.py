@@ -14,8 +14,8 @@ The same code runs as over Modbus TCP, with the socket taken out:
 
 So a lockstep run gives the rows the Modbus path gives, bit for bit, apart from the three
 columns that time the host (``lateness_us``, ``compute_us``, ``io_us``;
-``tests/test_inprocess.py``). Only lockstep: a realtime plant keeps time with the wall clock,
-which needs its own process.
+``tests/integration/test_inprocess.py``). Only lockstep: a realtime plant keeps time with
+the wall clock, which needs its own process.
 
     result = run_experiment(json.load(open("examples/wall_following.json")), design="before")
     result.summary["max_gamma_deg"], result.table      # table: pyarrow.Table when rows=True
@@ -152,8 +152,8 @@ class InProcessDevice(ModbusDevice):
     beyond float32) or a fault injection is active it takes the word path instead, which
     raises or reads what the registers give. ``frames=True``: every cycle's FC23 as a PDU
     through :class:`PduLink`, packed and checked as over TCP. Both give the Modbus path's log
-    bit for bit (``tests/test_inprocess.py``). The configuration, single writes and reads go
-    as FC16/FC3 PDUs to the same handler (what pymodbus sends for them).
+    bit for bit (``tests/integration/test_inprocess.py``). The configuration, single writes and
+    reads go as FC16/FC3 PDUs to the same handler (what pymodbus sends for them).
     """
 
     #: the value exchange unwraps its frames in ``_frame_from``, so its word path keeps the

@@ -24,7 +24,8 @@ from points.parquet makes its point run again.
 Execution: in this process (``workers=1``), a ``concurrent.futures`` process pool
 (``workers=N``, at most one per CPU this process may use that no real-time bench holds:
 :meth:`Executor.pool_size`) or a Dask distributed cluster (``scheduler="tcp://HOST:8786"``;
-Dask does the scheduling). The same points give the same table on each (``tests/test_sweep.py``).
+Dask does the scheduling). The same points give the same table on each
+(``tests/integration/test_sweep.py``).
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """Suite-wide test settings."""
 
 import os
+from pathlib import Path
 
 from brakebench.runtime.rtcpu import keep_off_rt_cpus
 from hypothesis import HealthCheck, settings
@@ -18,25 +19,16 @@ settings.register_profile(
 settings.load_profile("brakebench")
 
 
-#: Modules of pure unit tests: math, codecs, parsers, in-memory loops. ``make test-fast``
-#: runs these (``-m "unit and not slow"``); everything else starts processes, servers or
-#: browsers and runs in ``make test`` only. A module joins this set once none of its tests
-#: spawns a process or binds a socket.
-UNIT_MODULES = frozenset({
-    "test_controller_settings", "test_controllers", "test_design", "test_device_jitcodec",
-    "test_device_layers", "test_edges", "test_emulator_hand", "test_emulator_plant_engines",
-    "test_emulator_lane", "test_emulator_plant", "test_eventlog", "test_fme", "test_fme_core",
-    "test_gp_weights", "test_guide", "test_jit", "test_kinematics", "test_log_dictionary", "test_loop",
-    "test_optimize", "test_profile_layout", "test_registers", "test_registers_codec",
-    "test_runtime_logwriter", "test_service_readcache", "test_shapes", "test_smooth_pathfollow",
-    "test_smooth_pathfollow_shapes", "test_telemetry_codec", "test_telemetry_pose",
-    "test_workspace",
-})
+#: A test's marker is its folder's: ``tests/unit`` (math, codecs, parsers, in-memory loops: no
+#: process, socket or browser; ``make test-fast``), ``tests/integration`` (processes, servers,
+#: sockets), ``tests/browser`` (a real browser). Shared helpers live in ``tests/support``.
+FOLDER_MARKS = ("unit", "integration", "browser")
+TESTS = Path(__file__).resolve().parent
 
 
 def pytest_collection_modifyitems(config, items):
-    import pytest
-
     for item in items:
-        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in UNIT_MODULES:
-            item.add_marker(pytest.mark.unit)
+        path = item.path.resolve()
+        folder = path.relative_to(TESTS).parts[0] if path.is_relative_to(TESTS) else None
+        if folder in FOLDER_MARKS:
+            item.add_marker(folder)

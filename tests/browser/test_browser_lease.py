@@ -116,7 +116,6 @@ def _block(md: Path, lang: str, contains: str) -> str:
     raise AssertionError(f"no {lang} block with {contains!r} in {md}")
 
 
-@pytest.mark.slow
 def test_the_docs_curl_and_python_examples_give_back_the_lock(tmp_path):
     """docs/README.md's curl sequence, then docs/guide/experiments.md's Python batch, as pasted
     (only the address and the token file are this test's), against ``brakebench serve``."""

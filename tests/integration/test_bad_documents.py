@@ -17,8 +17,6 @@ from pathlib import Path
 import pytest
 from support.serve_process import ServeProcess
 
-pytestmark = pytest.mark.slow
-
 WALL = {"point_m": [0.3, 0.0], "normal": [-1.0, 0.0], "stiffness_n_per_m": 1e5}
 JSON = {"content-type": "application/json"}
 DUPLICATE = (b'{"name": "dup", "duration_s": 0.2, "walls": [' + json.dumps(WALL).encode()

@@ -40,7 +40,6 @@ def _cold(tmp_path: Path) -> dict:
     return {"NUMBA_CACHE_DIR": str(cache)}
 
 
-@pytest.mark.slow
 def test_default_run_on_a_cold_cache_compiles_says_so_and_completes(tmp_path):
     pytest.importorskip("numba")
     env = _cold(tmp_path)
@@ -58,7 +57,6 @@ def test_default_run_on_a_cold_cache_compiles_says_so_and_completes(tmp_path):
     assert "compiling" not in p.stderr, p.stderr
 
 
-@pytest.mark.slow
 def test_realtime_start_on_a_cold_cache_does_not_count_the_compile(tmp_path):
     # the emulator's plant step and reply, the device codec and the control cycle compile
     # (about 15 s on the project's idle 2-vCPU host): more than the start timeout, which

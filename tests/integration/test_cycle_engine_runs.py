@@ -91,7 +91,7 @@ def _cli_run(args: list[str], capsys) -> dict:
 def test_modbus_compiled_cycle_equals_inprocess_compiled_cycle_bit_for_bit(tmp_path, capsys):
     """``brakebench run --cycle-engine compiled`` over Modbus TCP (bench and emulator
     processes) and in this process: the same log and summary, as the Python cycle is across
-    transports (tests/test_inprocess.py)."""
+    transports (tests/integration/test_inprocess.py)."""
     doc = {**_doc(1.0), "design": "before", "controller": "coercive"}
     p = tmp_path / "exp.json"
     p.write_text(json.dumps(doc))

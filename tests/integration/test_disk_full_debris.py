@@ -18,8 +18,6 @@ import pytest
 from brakebench.runtime.client import BenchClient
 from brakebench.runtime.logwriter import LogWriter, _write_json, read_log
 
-pytestmark = pytest.mark.slow
-
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.json"
 
 

@@ -411,7 +411,6 @@ def _same_log(a, b) -> list[str]:
     return out
 
 
-@pytest.mark.slow
 def test_brakebench_run_over_the_vendor_profile_completes_close_to_the_native_run(tmp_path):
     """End to end: the bench starts the emulator serving the profile (free ports), points the
     multi-device client at them and runs the experiment in lockstep.

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from brakebench.device import registers as R
+from brakebench.emulator.rig import RigOptions
 from brakebench.emulator.server import run_emulator_in_thread, spawn_emulator_process
 from pymodbus.client import ModbusTcpClient
 from pymodbus.exceptions import ModbusIOException
@@ -330,7 +331,11 @@ def test_realtime_watchdog_releases_and_latches() -> None:
             hb = 2
             inp = _cycle(c, hb, (1.0,) * 4, reset=True)
             assert not inp.faults & R.FaultBits.WATCHDOG
-            assert inp.late_steps >= 0
+            # a client that stalls past the late threshold: the plant catches the backlog up in
+            # coarser steps, counted in late_steps (a loaded host only makes the stall longer)
+            late = inp.late_steps
+            time.sleep(4 * RigOptions().late_threshold_s)
+            assert _cycle(c, hb + 1).late_steps > late
         finally:
             c.close()
 

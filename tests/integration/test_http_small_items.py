@@ -11,8 +11,6 @@ import httpx
 import pytest
 from support.serve_process import TOKEN, ServeProcess
 
-pytestmark = pytest.mark.slow
-
 SAMPLE = {"eid": "20261224-000000-abcdef", "wall_id": "nope", "shape_id": "nope",
           "fmt": "csv", "name": "nope"}
 METHODS = ("GET", "POST", "PUT", "PATCH", "DELETE")

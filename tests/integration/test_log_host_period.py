@@ -9,7 +9,6 @@ import math
 from pathlib import Path
 
 import pyarrow.parquet as pq
-import pytest
 from brakebench.control.loopstate import LOG_DICTIONARY
 from brakebench.runtime.inprocess import TIMING_COLUMNS, log_bits
 
@@ -41,7 +40,6 @@ def test_the_dictionary_says_t_s_is_the_rigs_clock_and_period_us_the_hosts():
     assert "period_us" in TIMING_COLUMNS
 
 
-@pytest.mark.slow
 def test_a_realtime_log_carries_the_host_period_of_every_cycle(tmp_path, capsys):
     # a realtime run on a loaded test host may fault on timing; its log still has its rows
     s, meta, t = _run(tmp_path, capsys, "--realtime")

@@ -320,7 +320,6 @@ def test_native_map_as_one_fc23_device_and_its_heartbeat_echo_checked(tmp_path):
 
 
 # ------------------------------------------------------------------ the bench
-@pytest.mark.slow
 def test_timing_against_the_pymodbus_devices(hrig):
     hrig.rest_at_start_pose()
     r = _cli("timing", "--rig", "profile", "--profile", str(hrig.profile_path),
@@ -355,7 +354,6 @@ def test_profile_rig_combinations_refused_in_one_line(tmp_path):
     assert "inprocess serves the native register map only" in r.stderr
 
 
-@pytest.mark.slow
 def test_bench_against_the_devices_one_fault_releases_and_says_which(hrig, tmp_path):
     """The bench process with ``--rig profile``: arms against the pymodbus devices, shows the
     substitutes and the per-device round trips in its status (GET /api/bench/rig), and a
@@ -391,7 +389,6 @@ def test_bench_against_the_devices_one_fault_releases_and_says_which(hrig, tmp_p
         client.close()
 
 
-@pytest.mark.slow
 def test_run_with_a_devices_profile_on_the_emulator_records_the_substitutes(tmp_path):
     """``brakebench run --profile vendor_split.json`` (``--rig emulator``, lockstep): the
     emulator serves the profile's devices, the bench talks to them, and the run's numerics
@@ -407,7 +404,6 @@ def test_run_with_a_devices_profile_on_the_emulator_records_the_substitutes(tmp_
         "encoders", "amp1", "amp2", "amp3", "amp4", "force"]
 
 
-@pytest.mark.slow
 def test_serve_with_rig_profile_shows_the_devices(hrig, tmp_path):
     """``brakebench serve --rig profile``: GET /api/bench/rig names every device with its
     round trip, and the substitutes."""
@@ -469,7 +465,6 @@ def test_amplifiers_sharing_one_port_by_unit(tmp_path, concurrency):
             dev.close()
 
 
-@pytest.mark.slow
 def test_run_the_wall_experiment_against_the_pymodbus_devices(hrig, tmp_path):
     """``brakebench run --rig profile`` with §8's document against pymodbus-served devices: the
     run completes (the handle rests: these devices have no plant), its numerics name the

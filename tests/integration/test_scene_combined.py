@@ -96,7 +96,6 @@ def _penetration_m(shape_doc: dict, table) -> float:
     return max(s.contact(float(a), float(b))[2] for a, b in zip(x, y, strict=True))
 
 
-@pytest.mark.slow
 # derandomized: the same examples on every run (each is a deterministic lockstep run), so a
 # chaotic closed loop cannot make the suite flaky. The bound's 3 mm is the slack the other
 # controllers need: over 145 random scenes of this kind the largest fraction of the bound used
@@ -146,7 +145,6 @@ def test_no_controller_lets_an_obstacle_in_while_a_guide_is_active(kind, r, targ
 
 # ------------------------------------------------------------------ brakebench run
 
-@pytest.mark.slow
 @pytest.mark.parametrize("design", ["after", "before"])
 def test_pathfollow_circle_guide_example_stays_out_of_the_obstacle(tmp_path, capsys, design):
     """The issue's repro, over the bench and emulator processes (lockstep, Modbus TCP)."""

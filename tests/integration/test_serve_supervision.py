@@ -157,7 +157,6 @@ def _fds(pid: int) -> list[str]:
 
 # -- item 1: a killed bench process is replaced ---------------------------------------------------
 
-@pytest.mark.slow
 def test_serve_replaces_a_killed_bench_process(tmp_path):
     with Serve(tmp_path / "data") as s:
         wait_for(lambda: s.bench()["state"] == "idle", 120, 0.2)
@@ -197,7 +196,6 @@ def test_serve_replaces_a_killed_bench_process(tmp_path):
 
 # -- item 4: partial-header connections cannot starve the e-stop ------------------------------
 
-@pytest.mark.slow
 def test_estop_gets_through_more_partial_header_connections_than_descriptors(tmp_path):
     limit = 256  # soft = hard: the service cannot raise it, its connection cap must hold
     with Serve(tmp_path / "data", nofile=(limit, limit)) as s:
@@ -257,7 +255,6 @@ def test_estop_gets_through_more_partial_header_connections_than_descriptors(tmp
 
 # -- item 5: no descriptor per experiment; the descriptor limit is raised at start ------------
 
-@pytest.mark.slow
 def test_experiments_leak_no_descriptors_and_serve_raises_its_fd_limit(tmp_path):
     hard = resource.getrlimit(resource.RLIMIT_NOFILE)[1]
     want = 4096 if hard == resource.RLIM_INFINITY else min(hard, 4096)
@@ -282,7 +279,6 @@ def test_experiments_leak_no_descriptors_and_serve_raises_its_fd_limit(tmp_path)
 
 # -- item 8: one service per data directory ---------------------------------------------------
 
-@pytest.mark.slow
 def test_a_second_serve_on_the_same_data_dir_is_refused_and_touches_nothing(tmp_path):
     data = tmp_path / "data"
     with Serve(data) as first:
@@ -478,7 +474,6 @@ def test_at_the_cap_the_longest_waiting_connection_makes_room():
         sock.close()
 
 
-@pytest.mark.slow
 def test_a_killed_service_takes_its_bench_down_and_lets_the_data_dir_go(tmp_path):
     """docs/control.md, "When the service cannot be reached": the bench watches its channel to
     the service; a service killed during a run takes the bench (brakes released) and its

@@ -25,8 +25,6 @@ from brakebench.runtime.benchproc import START_REQUEST_TIMEOUT_ENV
 from brakebench.runtime.client import BenchClient, BenchError
 from support.loop import modbus_loop, wait_until
 
-pytestmark = pytest.mark.slow
-
 DESIGN = load_design("after")
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.json"
 

@@ -12,10 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 from support.serve_process import ServeProcess
-
-pytestmark = pytest.mark.slow
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.json"
 

@@ -110,7 +110,7 @@ def _same(a: dict, b: dict) -> bool:
 
 def test_a_setting_changes_the_run_and_is_logged(tmp_path, capsys):
     """``smooth`` with no hysteresis and no fade is ``coercive`` cycle for cycle
-    (tests/test_smooth_pathfollow.py), so the run with both set to 0 from the command line
+    (tests/unit/test_smooth_pathfollow.py), so the run with both set to 0 from the command line
     logs what ``coercive`` logs, and the default ``smooth`` does not: the settings reach the
     loop. The document's own fields do the same as the flags, and the flags win."""
     doc = _short(tmp_path)

@@ -319,7 +319,7 @@ forces = st.tuples(st.floats(-50, 50), st.floats(-50, 50))
        ctrl=st.sampled_from(["passive", "approximation", "coercive"]))
 def test_every_controller_on_every_primitive_is_passive_and_within_limits(data, p, om, fh, ctrl):
     """Eq. (1a) on each primitive: a slipping brake's torque opposes its velocity; |τ| and
-    the currents within their limits (as tests/test_controllers.py checks for walls)."""
+    the currents within their limits (as tests/unit/test_controllers.py checks for walls)."""
     got = pose_angles(DESIGN, p)
     assume(got is not None)
     scene = [data.draw(near_shapes(p)) for _ in range(data.draw(st.integers(1, 3)))]

@@ -2,7 +2,7 @@
 through :func:`brakebench.control.cycle.compute_cycle`, cycle after cycle with the memory fed
 back, every torque is one Eq. (1) allows (no positive work on a slipping brake; in stick only
 against the hand's torque), every torque and current within its limit, and the memory is the
-last cycle's (as tests/test_shapes.py checks the three memoryless controllers)."""
+last cycle's (as tests/unit/test_shapes.py checks the three memoryless controllers)."""
 
 from __future__ import annotations
 
