@@ -226,7 +226,11 @@ def test_steal_of_one_cpu():
 
     cpu = min(os.sched_getaffinity(0))
     s = cpu_steal_s(cpu)
-    assert s is None or s >= 0.0
+    if not os.path.exists("/proc/stat"):
+        assert s is None
+        return
+    # one CPU's steal is part of the whole machine's (read after it: the counters only grow)
+    assert s is not None and 0.0 <= s <= cpu_steal_s(None)
     assert cpu_steal_s(100_000) is None  # no such CPU
 
 
