@@ -24,6 +24,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Any
 
+from .model.validators import num
 from .passive import ControlParams
 
 _DEFAULTS = ControlParams()
@@ -67,9 +68,7 @@ KEYS = tuple(s.key for s in SETTINGS)
 
 def parse_settings(d: dict) -> dict[str, float]:
     """The four fields of document ``d``, validated (defaults for those left out)."""
-    from .experiment import _num  # the document's one number check: finite, in range, named
-
-    return {s.key: _num(d, s.key, "", s.lo, s.hi, s.unit, default=s.default) for s in SETTINGS}
+    return {s.key: num(d, s.key, "", s.lo, s.hi, s.unit, default=s.default) for s in SETTINGS}
 
 
 def apply_settings(params: ControlParams, exp: Any) -> ControlParams:

@@ -35,9 +35,9 @@ from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
 from .estimator import VelocityFilter
-from .experiment import Wall
 from .guide import nearest
 from .model.enums import CONTROLLERS, ENGINES
+from .model.scene import Wall
 from .passive import ZERO4, ControlParams, Decision, passive_control
 from .pathfollow import pathfollow_control
 from .scene import desired_force_tuple
@@ -292,29 +292,6 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
     if status != 0:
         return _refused(cfg, status, p_m, theta, err)
     return _finish(cfg, walls, p_m, wx, wy, v, omega_b, force_n, theta, shapes, t_s, memory)
-
-
-def compute_cycle_numpy(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
-                        force_n, shapes: Sequence[Guide] = (), t_s: float = 0.0,
-                        memory: object = None) -> CycleResult:
-    """The same cycle with the kinematics done by the vectorised numpy code (N = 1)."""
-    from .kinematics import force_map, handle_position, joint_angles_from_brakes, scaled_jacobians
-
-    design = cfg.design
-    tb = np.asarray(theta_b, dtype=float)[None, :]
-    theta = joint_angles_from_brakes(tb, design.k)
-    p = handle_position(design, theta)[0]
-    fm = force_map(design, theta)
-    if fm.status[0] != 0:
-        return CycleResult((float(p[0]), float(p[1])), (0.0, 0.0), (0.0, 0.0), 0.0, NO_DECISION,
-                           ZERO4, False, "singular pose: the force map is undefined")
-    W = fm.W[0]
-    sj = scaled_jacobians(design, theta)
-    dth = np.array([design.k[0] * omega_b[0], design.k[1] * omega_b[1]])
-    v = (sj.Jt[0] @ dth) / sj.D[0]
-    return _finish(cfg, walls, (float(p[0]), float(p[1])), W[0].tolist(), W[1].tolist(),
-                   (float(v[0]), float(v[1])), omega_b, force_n, tuple(theta[0].tolist()), shapes,
-                   t_s, memory)
 
 
 # ------------------------------------------------------------------------ the compiled engine

@@ -25,24 +25,25 @@ from pathlib import Path
 from typing import Any
 
 from .errors import DesignError
+from .model.limits import (
+    BRAKE_CURRENT_MAX_DEFAULT_A,
+    BRAKE_TORQUE_MAX_DEFAULT_NM,
+    WALL_STIFFNESS_MAX_N_PER_M,
+)
 
 BUILTIN_DESIGNS = ("before", "after")
-
-#: the stiffest wall or shape [N/m] anything accepts: the default of
-#: ``limits.wall_stiffness_max_n_per_m`` and the top of every stiffness range (an experiment
-#: document's, the API's). A design's limit, or a device profile's, may only lower it; the
-#: bench's control loop refuses anything stiffer (``ControlLoop.check_limits``)
-WALL_STIFFNESS_MAX_N_PER_M = 1e8
 
 
 @dataclass(frozen=True, slots=True)
 class Limits:
     """Hardware limits a rig (or the emulator) imposes. SI units."""
 
-    brake_torque_max_nm: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+    brake_torque_max_nm: tuple[float, float, float, float] = (BRAKE_TORQUE_MAX_DEFAULT_NM,) * 4
     brake_torque_constant_nm_per_a: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    brake_current_max_a: tuple[float, float, float, float] = (2.0, 2.0, 2.0, 2.0)
+    brake_current_max_a: tuple[float, float, float, float] = (BRAKE_CURRENT_MAX_DEFAULT_A,) * 4
     encoder_counts_per_rev: int = 40000
+    #: the stiffest wall or shape [N/m] this rig takes: at most (and by default)
+    #: control.model.limits.WALL_STIFFNESS_MAX_N_PER_M; the bench's loop refuses anything stiffer
     wall_stiffness_max_n_per_m: float = WALL_STIFFNESS_MAX_N_PER_M
 
 

@@ -13,3 +13,13 @@ class DesignError(BrakebenchError):
 
 class WorkspaceError(BrakebenchError):
     """A working volume description is malformed."""
+
+
+class ExperimentError(BrakebenchError):
+    """A document (an experiment, a wall, a shape, a hand) is invalid. ``field`` is the dotted
+    path of the culprit; the message starts with it and states the allowed range."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(f"{field}: {message}")
+        self.field = field
+        self.reason = message

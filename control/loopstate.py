@@ -359,5 +359,4 @@ def fault_names(bits: int) -> str:
 
 
 def wall_to_dict(w: Wall) -> dict:
-    return {"point_m": list(w.point_m), "normal": list(w.normal),
-            "stiffness_n_per_m": w.stiffness_n_per_m, "damping_ns_per_m": w.damping_ns_per_m}
+    return w.to_doc()  # the one document form of a wall (control/model/scene.py)

@@ -42,19 +42,23 @@ from typing import Any
 
 from brakebench import jit
 
+from .errors import ExperimentError
 from .guide import TWO_PI, Arc, Polyline, nearest
+from .model.enums import PATH_KINDS, SHAPE_KINDS, SIDES
+from .model.limits import (
+    ANGLE_RANGE_RAD,
+    BAND_RANGE_M,
+    DAMPING_RANGE_NS_PER_M,
+    MAX_PATH_POINTS,
+    MAX_POLYGON_VERTICES,
+    POSITION_RANGE_M,
+    RADIUS_RANGE_M,
+    STIFFNESS_RANGE_N_PER_M,
+)
+from .model.validators import num, only
+from .model.validators import point as _point
 
 _scene = jit.interpreted("brakebench.control.kernels.scene")
-
-SIDES = ("outside", "inside")
-SHAPE_KINDS = ("circle", "polygon", "guide")
-PATH_KINDS = ("polyline", "arc")
-MAX_POLYGON_VERTICES = 16
-MAX_PATH_POINTS = 16
-RADIUS_RANGE_M = (1e-4, 1.0)
-BAND_RANGE_M = (0.0, 0.5)
-ANGLE_RANGE_RAD = (-100.0, 100.0)
-DAMPING_RANGE_NS_PER_M = (0.0, 1e5)
 
 
 _damped = _scene.damped  #: k·pen − c (v·n), clipped at 0
@@ -202,8 +206,6 @@ def shape_doc(s: Shape) -> dict[str, Any]:
 
 
 def _side(d: dict, path: str) -> str:
-    from .experiment import ExperimentError
-
     side = d.get("side")
     if side not in SIDES:
         raise ExperimentError(f"{path}side", f"must be one of {list(SIDES)}, got {side!r}")
@@ -211,8 +213,6 @@ def _side(d: dict, path: str) -> str:
 
 
 def _points(d: dict, key: str, path: str, lo_n: int, hi_n: int) -> tuple[tuple[float, float], ...]:
-    from .experiment import POSITION_RANGE_M, ExperimentError
-
     pts = d.get(key)
     if not isinstance(pts, list) or not lo_n <= len(pts) <= hi_n:
         raise ExperimentError(f"{path}{key}", f"need a list of {lo_n} to {hi_n} points [x, y] m,"
@@ -220,21 +220,7 @@ def _points(d: dict, key: str, path: str, lo_n: int, hi_n: int) -> tuple[tuple[f
     return tuple(_point(p, f"{path}{key}[{i}]", POSITION_RANGE_M) for i, p in enumerate(pts))
 
 
-def _point(p: Any, field_path: str, rng) -> tuple[float, float]:
-    from .experiment import ExperimentError
-
-    ok = (isinstance(p, list | tuple) and len(p) == 2 and all(
-        not isinstance(v, bool) and isinstance(v, int | float) and math.isfinite(v)
-        and rng[0] <= v <= rng[1] for v in p))
-    if not ok:
-        raise ExperimentError(field_path, f"need [x, y] with finite entries in "
-                              f"[{rng[0]:g}, {rng[1]:g}] m, got {p!r}")
-    return float(p[0]), float(p[1])
-
-
 def _check_convex(vs, field_path: str) -> None:
-    from .experiment import ExperimentError
-
     n = len(vs)
     turning = 0.0
     sign = 0.0
@@ -257,24 +243,22 @@ def _check_convex(vs, field_path: str) -> None:
 
 
 def parse_path(d: Any, path: str) -> Polyline | Arc:
-    from .experiment import POSITION_RANGE_M, ExperimentError, _num, _only
-
     if not isinstance(d, dict) or d.get("kind") not in PATH_KINDS:
         kind = d.get("kind") if isinstance(d, dict) else d
         raise ExperimentError(f"{path}kind", f"must be one of {list(PATH_KINDS)}, got {kind!r}")
     if d["kind"] == "polyline":
-        d = _only(d, {"kind", "points_m"}, path)
+        d = only(d, {"kind", "points_m"}, path)
         pts = _points(d, "points_m", path, 2, MAX_PATH_POINTS)
         for i in range(1, len(pts)):
             if math.dist(pts[i - 1], pts[i]) < 1e-6:
                 raise ExperimentError(f"{path}points_m[{i}]", "repeats the previous point "
                                       "(consecutive points must be distinct)")
         return Polyline(pts)
-    d = _only(d, {"kind", "center_m", "radius_m", "start_rad", "end_rad"}, path)
+    d = only(d, {"kind", "center_m", "radius_m", "start_rad", "end_rad"}, path)
     c = _point(d.get("center_m"), f"{path}center_m", POSITION_RANGE_M)
-    r = _num(d, "radius_m", path, *RADIUS_RANGE_M, "m")
-    a = _num(d, "start_rad", path, *ANGLE_RANGE_RAD, "rad")
-    b = _num(d, "end_rad", path, *ANGLE_RANGE_RAD, "rad")
+    r = num(d, "radius_m", path, *RADIUS_RANGE_M, "m")
+    a = num(d, "start_rad", path, *ANGLE_RANGE_RAD, "rad")
+    b = num(d, "end_rad", path, *ANGLE_RANGE_RAD, "rad")
     if not 0.0 < abs(b - a) <= TWO_PI + 1e-12:
         raise ExperimentError(f"{path}end_rad", f"|end_rad − start_rad| must be in (0, 2π] rad,"
                               f" got {abs(b - a):g}")
@@ -283,14 +267,6 @@ def parse_path(d: Any, path: str) -> Polyline | Arc:
 
 def parse_shape(d: Any, path: str = "shape.") -> Shape:
     """One primitive of the ``shapes`` list (see docs/experiment.md); errors name the field."""
-    from .experiment import (
-        POSITION_RANGE_M,
-        STIFFNESS_RANGE_N_PER_M,
-        ExperimentError,
-        _num,
-        _only,
-    )
-
     if not isinstance(d, dict):
         raise ExperimentError(path.rstrip(".") or "shape", "must be an object")
     kind = d.get("kind")
@@ -299,12 +275,12 @@ def parse_shape(d: Any, path: str = "shape.") -> Shape:
     common = {"kind", "id", "stiffness_n_per_m", "damping_ns_per_m"}
     keys = {"circle": {"center_m", "radius_m", "side"}, "polygon": {"vertices_m", "side"},
             "guide": {"path", "band_m"}}[kind]
-    d = _only(d, common | keys, path)
-    k = _num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M, "N/m")
-    c = _num(d, "damping_ns_per_m", path, *DAMPING_RANGE_NS_PER_M, "N·s/m", default=0.0)
+    d = only(d, common | keys, path)
+    k = num(d, "stiffness_n_per_m", path, *STIFFNESS_RANGE_N_PER_M, "N/m")
+    c = num(d, "damping_ns_per_m", path, *DAMPING_RANGE_NS_PER_M, "N·s/m", default=0.0)
     if kind == "circle":
         return Circle(_point(d.get("center_m"), f"{path}center_m", POSITION_RANGE_M),
-                      _num(d, "radius_m", path, *RADIUS_RANGE_M, "m"), _side(d, path), k, c)
+                      num(d, "radius_m", path, *RADIUS_RANGE_M, "m"), _side(d, path), k, c)
     if kind == "polygon":
         vs = _points(d, "vertices_m", path, 3, MAX_POLYGON_VERTICES)
         _check_convex(vs, f"{path}vertices_m")
@@ -312,4 +288,4 @@ def parse_shape(d: Any, path: str = "shape.") -> Shape:
     if "path" not in d:
         raise ExperimentError(f"{path}path", 'missing; need {"kind": "polyline" | "arc", ...}')
     return Guide(parse_path(d["path"], f"{path}path."),
-                 _num(d, "band_m", path, *BAND_RANGE_M, "m", default=0.0), k, c)
+                 num(d, "band_m", path, *BAND_RANGE_M, "m", default=0.0), k, c)

@@ -49,6 +49,8 @@ from brakebench.control.experiment import (
     parse_wall,
 )
 from brakebench.control.loop import ControlLoop, LoopConfig, LoopRefused, State
+from brakebench.control.model.enums import ENGINES
+from brakebench.control.model.limits import plant_step_s
 from brakebench.control.passive import ControlParams
 from brakebench.device.layout import RigLayout
 from brakebench.device.profile import load_profile, wall_stiffness_limit
@@ -196,9 +198,7 @@ def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: 
             options[key], sources[key] = val, _knob_source(scene_doc, exp, key)
         else:
             sources[key] = "bench" if options.get(key) is not None else "default"
-    step = options.get("plant_step_s")
-    if step is None:
-        step = 2.5e-4 if mode == "realtime" else 1e-3
+    step = plant_step_s(options.get("plant_step_s"), mode)  # checked, or the mode's default
     info = {"plant_step_s": step, "plant_step_source": sources["plant_step_s"],
             "integrator": options.get("integrator") or "implicit",
             "integrator_source": sources["integrator"],
@@ -225,7 +225,7 @@ _BANNER_ENGINE = re.compile(r"plant engine (\w+)")
 def lockstep_engine(plant_engine: str | None) -> str:
     """The plant engine a lockstep emulator runs for ``--plant-engine`` (``auto`` keeps the
     Python step in lockstep: :func:`brakebench.emulator.server.resolve_engine`)."""
-    if plant_engine not in (None, "auto", "python", "compiled"):
+    if plant_engine is not None and plant_engine not in ENGINES:
         raise ValueError(f"plant_engine: must be auto, python or compiled, got {plant_engine!r}")
     return "compiled" if plant_engine == "compiled" else "python"
 

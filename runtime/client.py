@@ -31,6 +31,9 @@ from multiprocessing.connection import Client
 from pathlib import Path
 from typing import Any
 
+from brakebench.control.model.enums import EMULATOR_MODES, PRIORITIES
+from brakebench.control.model.limits import CONTROL_RATE_RANGE_HZ
+
 from .rtcpu import home_cpus, keep_off_rt_cpus
 
 
@@ -39,7 +42,6 @@ class BenchError(RuntimeError):
 
 
 RIG_KINDS = ("emulator", "fake", "profile")
-EMULATOR_MODES = ("realtime", "lockstep")
 
 
 def _validate_rig(rig: str) -> None:
@@ -120,15 +122,16 @@ class BenchClient:
         started with.
         """
         _validate_rig(rig)
-        if emulator_priority not in ("normal", "high", "fifo"):
+        if emulator_priority not in PRIORITIES:
             raise ValueError(f"emulator_priority: must be normal, high or fifo, "
                              f"got {emulator_priority!r}")
         if emulator_mode not in EMULATOR_MODES:
             raise ValueError(f"emulator_mode: must be one of {list(EMULATOR_MODES)}, "
                              f"got {emulator_mode!r}")
+        lo, hi = CONTROL_RATE_RANGE_HZ
         if isinstance(rate_hz, bool) or not isinstance(rate_hz, int | float) or not (
-                50.0 <= rate_hz <= 5000.0):
-            raise ValueError(f"rate_hz: must be in [50, 5000] Hz, got {rate_hz!r}")
+                lo <= rate_hz <= hi):
+            raise ValueError(f"rate_hz: must be in [{lo:g}, {hi:g}] Hz, got {rate_hz!r}")
         if idle_rate_hz is not None or spin_quantile is not None:
             from brakebench.control.loop import LoopConfig
 

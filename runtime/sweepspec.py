@@ -40,7 +40,7 @@ Each point is the experiment document with its values set; its id is a hash of t
 ``compiled`` (numba: the same formulas, equal to the Python step to rounding, several times
 cheaper); a compiled point has its own id. ``cycle_engine``: the control loop's cycle,
 ``python`` (bit-identical on every machine) or ``compiled`` (numba,
-:mod:`brakebench.control.jitcycle`: agrees with the Python cycle to ~1e-9 relative, so a
+``CompiledCycle``: agrees with the Python cycle to ~1e-9 relative, so a
 decision at a threshold may go the other way); a compiled-cycle point has its own id too.
 Errors are :class:`SweepSpecError` (a ``ValueError``) whose message starts with the field.
 """
@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from brakebench.control.model.enums import RESOLVED_ENGINES
 
 MODES = ("grid", "random")
 MAX_POINTS = 1_000_000
@@ -65,8 +66,7 @@ DESIGN_PARAMS = {"design.l1": ("l_m", 0), "design.l2": ("l_m", 1), "design.l3": 
                  "design.k4": ("k", 3)}
 GRID_KINDS = ("linspace", "logspace")
 RANDOM_KINDS = ("uniform", "loguniform", "choice")
-PLANT_ENGINES = ("python", "compiled")
-CYCLE_ENGINES = ("python", "compiled")
+PLANT_ENGINES = CYCLE_ENGINES = RESOLVED_ENGINES  #: a sweep names the engine that runs
 
 
 class SweepSpecError(ValueError):

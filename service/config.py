@@ -18,6 +18,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from brakebench.control.model.enums import EMULATOR_MODES, ENGINES
+
 TOKEN_ENV = "BRAKEBENCH_TOKEN"
 TOKEN_FILE = "token"
 LOCK_FILE = "service.lock"
@@ -36,7 +38,7 @@ class ServiceConfig:
     telemetry_poll_s: float = 0.05  #: how often the service pulls decimated frames from the bench
     ring_frames: int = 2000  #: frames kept in memory for viewers that connect late
     web_dir: Path | None = None  #: static page; None = the installed ``web`` package
-    #: keep the CPUs from halting while the bench runs (``brakebench.runtime.keepawake``; off by
+    #: keep the CPUs from halting while the bench runs (``brakebench.realtime.keepawake``; off by
     #default)
     keep_awake: bool = False
     #: the address the service is bound to: its name is accepted in Host headers besides
@@ -52,16 +54,16 @@ class ServiceConfig:
     lease_ttl_s: float = 90.0
 
     def __post_init__(self) -> None:
-        if self.plant_engine not in ("auto", "python", "compiled"):
+        if self.plant_engine not in ENGINES:
             raise ValueError("plant_engine: must be auto, python or compiled, "
                              f"got {self.plant_engine!r}")
-        if self.cycle_engine not in ("auto", "python", "compiled"):
+        if self.cycle_engine not in ENGINES:
             raise ValueError("cycle_engine: must be auto, python or compiled, "
                              f"got {self.cycle_engine!r}")
         if self.rig not in ("emulator", "fake", "profile") and not self.rig.startswith("modbus://"):
             raise ValueError(f"rig: must be 'emulator', 'profile' or 'modbus://HOST:PORT', got "
                              f"{self.rig!r}")
-        if self.emulator_mode not in ("realtime", "lockstep"):
+        if self.emulator_mode not in EMULATOR_MODES:
             raise ValueError("emulator_mode: must be realtime or lockstep, "
                              f"got {self.emulator_mode!r}")
 

@@ -15,11 +15,13 @@ import secrets
 import threading
 from typing import Any
 
+from brakebench.control.model.limits import MAX_PRIMITIVES
+
 from .bench import BenchGateway
 from .store import Store
-from .validation import SceneLimits, check_shape, check_wall, shape_with_id, wall_doc
+from .validation import SceneLimits, check_shape, check_wall, shape_with_id
 
-MAX_SCENE_WALLS = 16  #: walls and shapes together (control.experiment.MAX_PRIMITIVES)
+MAX_SCENE_WALLS = MAX_PRIMITIVES  #: walls and shapes together
 
 
 class WallNotFound(KeyError):
@@ -38,8 +40,8 @@ class Scene:
         saved = json.loads(store.get_flag("walls", "{}") or "{}")
         for wid, doc in saved.items():
             try:  # a wall saved under other limits is dropped rather than imposed
-                self._walls[wid] = wall_doc(check_wall({k: v for k, v in doc.items() if k != "id"},
-                                                       limits), wid)
+                self._walls[wid] = check_wall({k: v for k, v in doc.items() if k != "id"},
+                                              limits).to_doc(wid)
             except ValueError:
                 continue
         self._shapes: dict[str, dict[str, Any]] = {}
@@ -96,7 +98,7 @@ class Scene:
             w = check_wall(doc, self.limits)
             wid = "w-" + secrets.token_hex(4)
             walls = dict(self._walls)
-            walls[wid] = wall_doc(w, wid)
+            walls[wid] = w.to_doc(wid)
             self._commit(walls)
             return walls[wid]
 
@@ -111,7 +113,7 @@ class Scene:
             cur.update({k: v for k, v in changes.items() if v is not None})
             w = check_wall(cur, self.limits)
             walls = dict(self._walls)
-            walls[wid] = wall_doc(w, wid)
+            walls[wid] = w.to_doc(wid)
             self._commit(walls)
             return walls[wid]
 

@@ -9,8 +9,14 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from brakebench.control.design import WALL_STIFFNESS_MAX_N_PER_M
-from brakebench.control.experiment import check_name
+from brakebench.control.model.limits import (
+    CLIENT_NAME_MAX_CHARS,
+    DAMPING_RANGE_NS_PER_M,
+    FME_FORCE_RANGE_N,
+    POSITION_RANGE_M,
+    WALL_STIFFNESS_MAX_N_PER_M,
+)
+from brakebench.control.model.validators import check_name
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 from pydantic_core import PydanticCustomError
 
@@ -21,15 +27,20 @@ StrictFinite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 StrictVec2 = Annotated[list[StrictFinite], Field(min_length=2, max_length=2)]
 Vec2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 # strict: a JSON number; true, false or "0.3" are no coordinates or forces
-Coord = Annotated[float, Field(strict=True, ge=-2.0, le=2.0, allow_inf_nan=False)]
+Coord = Annotated[float, Field(strict=True, ge=POSITION_RANGE_M[0], le=POSITION_RANGE_M[1],
+                               allow_inf_nan=False)]
 Point2 = Annotated[list[Coord], Field(min_length=2, max_length=2)]  #: metres, |x|, |y| <= 2
-Force = Annotated[float, Field(strict=True, ge=-1e9, le=1e9, allow_inf_nan=False)]
+Force = Annotated[float, Field(strict=True, ge=FME_FORCE_RANGE_N[0], le=FME_FORCE_RANGE_N[1],
+                               allow_inf_nan=False)]
+#: a wall's damper: the range of control.model.limits (parse_wall's)
+Damping = Annotated[float, Field(strict=True, ge=DAMPING_RANGE_NS_PER_M[0],
+                                 le=DAMPING_RANGE_NS_PER_M[1], allow_inf_nan=False)]
 
 
 def _client_name(v: str) -> str:
-    """The lock holder's name: control.experiment's check_name (printable, not blank), 1–80."""
+    """The lock holder's name: control.model's check_name (printable, not blank), 1–80."""
     try:
-        return check_name(v, "client", max_len=80)
+        return check_name(v, "client", max_len=CLIENT_NAME_MAX_CHARS)
     except ValueError as exc:  # "client: must not be blank", without pydantic's "Value error, "
         raise PydanticCustomError("value_error", str(exc)) from None
 
@@ -49,7 +60,7 @@ class WallIn(Strict):
                                                         "wall) and ≤ the bench's "
                                                         "wall_stiffness_max_n_per_m "
                                                         "(GET /api/info)")
-    damping_ns_per_m: StrictFinite = Field(0.0, ge=0, le=1e5)
+    damping_ns_per_m: Damping = 0.0
 
 
 class WallPatch(Strict):
@@ -58,7 +69,7 @@ class WallPatch(Strict):
     point_m: StrictVec2 | None = None
     normal: StrictVec2 | None = None
     stiffness_n_per_m: StrictFinite | None = Field(None, gt=0, le=WALL_STIFFNESS_MAX_N_PER_M)
-    damping_ns_per_m: StrictFinite | None = Field(None, ge=0, le=1e5)
+    damping_ns_per_m: Damping | None = None
 
 
 class Wall(BaseModel):
@@ -71,7 +82,8 @@ class Wall(BaseModel):
 
 class ControlIn(Strict):
     client: Annotated[str, AfterValidator(_client_name)] = Field(
-        min_length=1, max_length=80, description="a name others will see: printable, not blank")
+        min_length=1, max_length=CLIENT_NAME_MAX_CHARS,
+        description="a name others will see: printable, not blank")
     force: bool = Field(False, strict=True, description="take the lock from its current holder")
 
 

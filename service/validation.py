@@ -19,15 +19,11 @@ from typing import Any
 
 import numpy as np
 from brakebench.control.design import BUILTIN_DESIGNS, Design, design_from_dict, load_design
-from brakebench.control.experiment import (
-    ExperimentError,
-    Wall,
-    check_stiffness,
-    parse_experiment,
-    parse_wall,
-)
+from brakebench.control.experiment import parse_experiment
 from brakebench.control.guide import Polyline, length_m, point_at
 from brakebench.control.kinematics import Status, inverse_kinematics
+from brakebench.control.model.scene import Wall, parse_wall
+from brakebench.control.model.validators import ExperimentError, check_stiffness
 from brakebench.control.shapes import Circle, Polygon, Shape, parse_shape, shape_doc
 
 
@@ -41,18 +37,6 @@ class SceneLimits:
     #: whose limit ``wall_stiffness_max_n_per_m`` is, for a refusal
     #: (:func:`brakebench.device.profile.wall_stiffness_limit`)
     wall_stiffness_source: str = "the bench's limit"
-
-
-def wall_doc(w: Wall, wall_id: str | None = None) -> dict[str, Any]:
-    d: dict[str, Any] = {
-        "point_m": [w.point_m[0], w.point_m[1]],
-        "normal": [w.normal[0], w.normal[1]],
-        "stiffness_n_per_m": w.stiffness_n_per_m,
-        "damping_ns_per_m": w.damping_ns_per_m,
-    }
-    if wall_id is not None:
-        d["id"] = wall_id
-    return d
 
 
 def check_wall(doc: Any, limits: SceneLimits, path: str = "") -> Wall:

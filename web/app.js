@@ -719,7 +719,9 @@ function drawWalls() {
     dragMove(h.anchor, w, "point");
     dragMove(h.tip, w, "normal");
   }
-  const kmax = bb.info ? bb.info.wall_stiffness_max_n_per_m : 1e8;
+  // the bench's limit, from GET /api/info (control/model/limits.py and the profile): no copy
+  // here, and no stiffness is taken before it has loaded
+  const kmax = stiffnessMax();
   const tb = document.querySelector("#walls tbody");
   tb.textContent = "";
   for (const w of bb.walls) {
@@ -727,12 +729,17 @@ function drawWalls() {
     tr.dataset.wall = w.id;
     tr.innerHTML = `<td>${w.id}</td><td>${(w.point_m[0] * 1000).toFixed(1)}, ${(w.point_m[1] * 1000).toFixed(1)}</td>` +
       `<td>${w.normal[0].toFixed(2)}, ${w.normal[1].toFixed(2)}</td>` +
-      `<td><input type="number" step="any" min="0" max="${kmax}" required value="${w.stiffness_n_per_m}" class="stiffness"></td>` +
+      `<td><input type="number" step="any" min="0"${kmax === null ? "" : ` max="${kmax}"`} required value="${w.stiffness_n_per_m}" class="stiffness"></td>` +
       `<td><button type="button" class="del">delete</button></td>`;
     const inp = tr.querySelector(".stiffness");
     inp.onchange = () => {
       // refused here, before any request: an empty field reads as 0 in JavaScript
       const txt = inp.value.trim(), k = Number(txt);
+      if (kmax === null) {
+        toast(`Stiffness: the bench's limits are still loading; kept ${w.stiffness_n_per_m} N/m`, true);
+        inp.value = w.stiffness_n_per_m;
+        return;
+      }
       if (txt === "" || !isFinite(k) || k <= 0 || k > kmax) {
         inp.classList.add("bad");
         toast(`Stiffness: enter a number above 0 and at most ${kmax.toExponential(0)} N/m; kept ${w.stiffness_n_per_m} N/m`, true);
@@ -791,9 +798,16 @@ function dragMove(node, wall, what) {
   });
 }
 
+// the stiffest wall the bench takes [N/m] (GET /api/info's limits), null until they have loaded
+function stiffnessMax() {
+  const lim = bb.info && bb.info.limits;
+  return lim && typeof lim.wall_stiffness_max_n_per_m === "number" ? lim.wall_stiffness_max_n_per_m : null;
+}
+
 async function patchWall(id, change, okMsg) { await act("PATCH", `/api/walls/${id}`, change, okMsg); await loadWalls(); }
 
 onClick("btn-add-wall", () => {
+  if (stiffnessMax() === null) { toast("The bench's limits are still loading; place the wall in a moment", true); return; }
   bb.placing = !bb.placing;
   $("btn-add-wall").classList.toggle("active", bb.placing);
   toast(bb.placing ? "click in the drawing to place a wall; drag its dot to move, its arrow to rotate" : "placing cancelled");
@@ -806,7 +820,7 @@ svg.addEventListener("pointerdown", (ev) => {
   $("btn-add-wall").classList.remove("active");
   // the normal points back toward the base by default: the wall faces the operator
   const n = Math.hypot(p[0], p[1]) > 1e-6 ? [-p[0], -p[1]] : [-1, 0];
-  act("POST", "/api/walls", { point_m: p, normal: n, stiffness_n_per_m: 1e4 }, "wall placed")
+  act("POST", "/api/walls", { point_m: p, normal: n, stiffness_n_per_m: Math.min(1e4, stiffnessMax()) }, "wall placed")
     .catch(() => {}).finally(() => loadWalls().catch(() => {}));
 });
 
@@ -817,7 +831,7 @@ async function loadWalls(opts) {
   const ifChanged = !!(opts && opts.ifChanged === true);  // (.then(fn) passes a result)
   const walls = await api("GET", "/api/walls");
   if (bb.dragging) return;  // the drag's own PATCH reloads them when it ends
-  const key = JSON.stringify([walls, bb.info ? bb.info.wall_stiffness_max_n_per_m : null]);
+  const key = JSON.stringify([walls, stiffnessMax()]);
   if (ifChanged && key === bb.wallsKey) return;
   bb.wallsKey = key;
   bb.walls = walls; drawWalls();
@@ -1197,11 +1211,28 @@ onClick("btn-queue-add", () => submit("queue"));
 onClick("btn-run-now", () => submit("run"));
 
 // ---------------------------------------------------------------------------------- start
+// The forms' ranges, from the bench's limits (GET /api/info: control/model/limits.py)
+function applyLimits() {
+  const lim = bb.info && bb.info.limits;
+  if (!lim) return;
+  const set = (sel, attrs) => {
+    const inp = document.querySelector(sel);
+    if (inp) for (const [k, v] of Object.entries(attrs)) if (typeof v === "number") inp.setAttribute(k, String(v));
+  };
+  set('#shape-form [name="vertices"]', { max: lim.max_polygon_vertices });
+  set('#shape-form [name="stiffness_n_per_m"]', { max: lim.wall_stiffness_max_n_per_m });
+  set('#exp-form [name="duration_s"]', { max: lim.duration_max_s });
+  const rate = lim.control_rate_range_hz || [];
+  set('#exp-form [name="control_rate_hz"]', { min: rate[0], max: rate[1] });
+  set('#exp-form [name="name"]', { maxlength: lim.name_max_chars });
+}
+
 async function start() {
   const m = /token=([^&]+)/.exec(location.hash);
   if (m) { localStorage.setItem("bb-token", decodeURIComponent(m[1])); history.replaceState(null, "", location.pathname); }
   $("token").value = localStorage.getItem("bb-token") || "";
   bb.info = await api("GET", "/api/info");
+  applyLimits();
   drawGrid();
   try { bb.fme = await api("GET", "/api/analysis/fme?x_m=0.35&y_m=0&design=current"); } catch (e) { /* drawn later */ }
   showStatus(await api("GET", "/api/bench"));

@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from brakebench.control.experiment import CONTROLLERS
+from brakebench.control.model.enums import CONTROLLERS
 
 from .cmd_report import data_dir, resolve_source
 

@@ -39,14 +39,17 @@ from pathlib import Path
 from typing import Any
 
 from brakebench.control.controller_settings import SETTINGS, edge_value_to_doc
-from brakebench.control.cycle import CYCLE_ENGINES
-from brakebench.control.experiment import (
-    ACCURACY_PRESETS,
+from brakebench.control.experiment import parse_experiment
+from brakebench.control.model.enums import (
     CONTROLLERS,
+    ENGINES,
     FIDELITY_LEVELS,
     INTEGRATORS,
-    parse_experiment,
+    PRIORITIES,
+    TRANSPORTS,
 )
+from brakebench.control.model.limits import CONTROL_RATE_RANGE_HZ, default_plant_step_s
+from brakebench.control.model.presets import ACCURACY_PRESETS
 
 SUMMARY_KEYS = ("status", "reason", "duration_s", "max_gamma_deg", "stuck_s", "jammed_s",
                 "stop_hits", "max_penetration_m", "distance_along_wall_m", "achieved_rate_hz",
@@ -133,10 +136,9 @@ def _run(args: argparse.Namespace) -> int:
         check_start(doc.get("design", "after"), exp.hand.start_m)
     if exp.accuracy is not None:
         # the plant step the emulator takes when neither the preset nor an option sets one
-        # (runtime.benchproc.plant_numerics: 0.25 ms in realtime, 1 ms in lockstep)
+        mode = "realtime" if args.realtime else "lockstep"
         step = (f"{exp.plant_step_s:g} s" if exp.plant_step_s is not None else
-                f"{2.5e-4 if args.realtime else 1e-3:g} s (the emulator's "
-                f"{'realtime' if args.realtime else 'lockstep'} default)")
+                f"{default_plant_step_s(mode):g} s (the emulator's {mode} default)")
         print(f"brakebench: accuracy {exp.accuracy}: plant step {step}, integrator "
               f"{exp.integrator or 'implicit'}, velocity filter "
               f"{exp.velocity_filter or 'lowpass:150'} (explicit options win over the preset)",
@@ -172,7 +174,7 @@ def _run(args: argparse.Namespace) -> int:
                                rate_hz=exp.control_rate_hz, controller=exp.controller,
                                realtime=args.realtime,
                                # as `serve` and `timing`: a realtime emulator at SCHED_FIFO
-                               # within its CPU budget (emulator/priority.py)
+                               # within its CPU budget (brakebench/realtime/scheduling.py)
                                emulator_priority="fifo" if args.realtime else "normal",
                                emulator_options=engine if args.rig == "emulator" else None,
                                scene=doc if args.rig == "emulator" else None,
@@ -268,8 +270,8 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
     """Arm the bench (no walls: zero currents; every cycle one FC23 at the full rate), measure
     for ``seconds`` while ``beside`` runs, and return the loop's figures, the faults latched
     meanwhile, the CPU cost of the bench processes and the responsiveness probe."""
-    from brakebench.runtime.client import BenchClient
     from brakebench.runtime.cpustat import cpu_steal_s, host_steal_s
+    from brakebench.runtime.client import BenchClient
 
     with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:
         opts = {"plant_step_s": plant_step_s} if plant_step_s else None
@@ -410,8 +412,9 @@ def cmd_timing(args: argparse.Namespace) -> int:
 
 
 def _timing(args: argparse.Namespace) -> int:
-    if not 50 <= args.rate <= 5000:
-        raise ValueError(f"--rate: must be in [50, 5000] Hz, got {args.rate:g}")
+    lo, hi = CONTROL_RATE_RANGE_HZ
+    if not lo <= args.rate <= hi:
+        raise ValueError(f"--rate: must be in [{lo:g}, {hi:g}] Hz, got {args.rate:g}")
     if not 1 <= args.seconds <= 3600:
         raise ValueError(f"--seconds: must be in [1, 3600] s, got {args.seconds:g}")
     if not 0 <= args.http_load <= 5000:
@@ -540,16 +543,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         p.add_argument(s.flag, type=float, default=None, metavar=s.edge_unit.upper(),
                        help=f"{s.help} [{s.edge_unit}] (default: the experiment's "
                             f"{s.key}, else {s.default * s.edge_per_si:.4g})")
-    p.add_argument("--transport", choices=("modbus", "inprocess"), default="modbus",
+    p.add_argument("--transport", choices=TRANSPORTS, default="modbus",
                    help="between the loop and the emulator: modbus (default: the bench process "
                         "and an emulator process over Modbus TCP, as a real rig) or inprocess "
                         "(lockstep only: the same loop and plant in this process, no socket; "
                         "the same log bit for bit, faster)")
-    p.add_argument("--plant-engine", choices=("auto", "python", "compiled"), default=None,
+    p.add_argument("--plant-engine", choices=ENGINES, default=None,
                    help="the emulator's rigid plant step (default auto: python in lockstep, "
                         "bit-identical on every machine; compiled: numba, agrees with python "
                         "to rounding, faster)")
-    p.add_argument("--cycle-engine", choices=CYCLE_ENGINES, default=None,
+    p.add_argument("--cycle-engine", choices=ENGINES, default=None,
                    help="the loop's control cycle (both transports): auto (default: python in "
                         "lockstep, bit-identical on every machine; compiled in realtime), "
                         "python, or compiled (numba, agrees with python to ~1e-9 relative)")
@@ -568,7 +571,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="emulator (default), modbus://HOST:PORT, or profile (--profile's devices)")
     p.add_argument("--design", default="after")
     p.add_argument("--no-rt", action="store_true", help="do not ask for SCHED_FIFO")
-    p.add_argument("--emulator-priority", choices=("normal", "high", "fifo"), default="fifo",
+    p.add_argument("--emulator-priority", choices=PRIORITIES, default="fifo",
                    help="the emulator's scheduling: fifo = SCHED_FIFO 40 on the loop's CPU within "
                         "a CPU budget (default, as `serve`), high = nice -10, normal")
     p.add_argument("--beside", metavar="CMD",

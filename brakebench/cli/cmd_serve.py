@@ -14,6 +14,8 @@ import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
+from brakebench.control.model.enums import EMULATOR_MODES, ENGINES
+
 #: niceness of the service process after it has spawned the bench (env BRAKEBENCH_SERVICE_NICE)
 SERVICE_NICE = 10
 
@@ -30,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data-dir", default="data",
                    help="queue, history, logs, token (default ./data)")
     p.add_argument("--design", default="after", help="built-in design name or design JSON file")
-    p.add_argument("--emulator-mode", default="realtime", choices=("realtime", "lockstep"),
+    p.add_argument("--emulator-mode", default="realtime", choices=EMULATOR_MODES,
                    help="with --rig emulator: 'realtime' (default) runs the plant on the wall "
                         "clock like a rig, and a host too busy to run the loop on time faults "
                         "the link (WATCHDOG); 'lockstep' advances the plant one control period "
@@ -42,12 +44,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the loop's rate while nothing is armed (default 50 Hz; 50 .. rate): "
                         "higher keeps a wider margin on the rig's 50 ms watchdog, lower costs "
                         "less CPU")
-    p.add_argument("--plant-engine", default="auto", choices=("auto", "python", "compiled"),
+    p.add_argument("--plant-engine", default="auto", choices=ENGINES,
                    help="with --rig emulator: the plant's rigid step; auto (default) runs it "
                         "compiled (numba) in realtime mode when the scene moves the handle, and "
                         "in Python in lockstep mode, whose logs are then bit-identical on "
                         "every machine")
-    p.add_argument("--cycle-engine", default="auto", choices=("auto", "python", "compiled"),
+    p.add_argument("--cycle-engine", default="auto", choices=ENGINES,
                    help="the control cycle's code; auto (default) runs it compiled (numba) in "
                         "realtime mode for the passive, approximation and coercive controllers "
                         "on walls, circles and polygons, and in Python in lockstep mode, whose "

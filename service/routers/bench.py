@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from brakebench.control.model.limits import limits_doc
 from fastapi import APIRouter, Depends, Request
 
 from brakebench import __version__
@@ -87,4 +88,8 @@ async def info(request: Request) -> dict[str, Any]:
         "profile": cfg.profile,
         "design": lim.design.to_dict(),
         "wall_stiffness_max_n_per_m": lim.wall_stiffness_max_n_per_m,
+        # every range the page checks input against (control/model/limits.py), with this
+        # bench's stiffness limit and whose it is
+        "limits": {**limits_doc(), "wall_stiffness_max_n_per_m": lim.wall_stiffness_max_n_per_m,
+                   "wall_stiffness_source": lim.wall_stiffness_source},
     }
