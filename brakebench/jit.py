@@ -52,6 +52,9 @@ KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.emulator.kernels.friction",
     "brakebench.emulator.kernels.hand",
     "brakebench.emulator.kernels.plant",
+    "brakebench.emulator.kernels.amplifier",
+    "brakebench.emulator.kernels.sensors",
+    "brakebench.emulator.kernels.reply",
 )
 
 ENV_JIT = "BRAKEBENCH_JIT"  #: "0": every kernel runs interpreted in this process

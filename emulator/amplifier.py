@@ -1,121 +1,147 @@
-"""The brake amplifier: command gating, comms watchdog and latched faults.
+"""The brake amplifier of the emulated rig: the one object that owns its state.
 
-Time is passed in (seconds, any monotonic origin). Semantics are those documented in
-:mod:`brakebench.device.registers`: a valid command is one whose heartbeat differs from the previous
-one; FAULT_RESET clears latched faults on its rising edge unless their cause persists (e-stop
-pressed, injected amplifier fault); the watchdog arms on the first valid command; with any
-fault latched, or ENABLE clear, every coil current is zero.
+The model itself (command gating, comms watchdog, latched faults) is the kernel module
+:mod:`brakebench.emulator.kernels.amplifier`, run here interpreted; the compiled FC23 lane runs
+the same kernels and hands the state back through :meth:`Amplifier.load`. Time is passed in
+(seconds, any monotonic origin).
 """
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
-from brakebench.device.registers import CommandBits, FaultBits, StatusBits
+from brakebench.device.registers import FaultBits, StatusBits
 
-ZERO4 = (0.0, 0.0, 0.0, 0.0)
+from brakebench.jit import interpreted
+
+_k = interpreted("brakebench.emulator.kernels.amplifier")
+_command, _tick, _output, _status, _due = (_k.command, _k.tick, _k.output, _k.status,
+                                           _k.watchdog_due)
 
 
 class CommandResult(NamedTuple):
-    """A NamedTuple rather than a frozen dataclass: one is made per command, and the frozen
-    dataclass took 1.4-2.2 µs to build against 0.9-1.0 µs (lambda included)."""
-
     valid: bool  # heartbeat changed: feeds the watchdog, steps a lockstep plant
     reset_done: bool
 
 
-_ENABLE = int(CommandBits.ENABLE)
-_RESET = int(CommandBits.FAULT_RESET)
-_F_WATCHDOG = int(FaultBits.WATCHDOG)
-_F_OVER = int(FaultBits.OVER_CURRENT)
-_F_ESTOP = int(FaultBits.ESTOP)
-_F_AMP = int(FaultBits.AMPLIFIER)
-
-
 class Amplifier:
-    """Bits are kept as plain ints (IntFlag arithmetic costs ~1 us per operation and this runs
-    once per command); :attr:`faults` and :meth:`status` return the flag types."""
+    """One amplifier driving four brakes. :attr:`state` (the kernels' state tuple) changes
+    only by :meth:`command`, :meth:`tick` and :meth:`load`; :attr:`inputs` by the
+    configuration (``watchdog_timeout_s``) and the fault inputs (``estop_input``,
+    ``amplifier_fault_input``)."""
 
     def __init__(self, current_max_a, watchdog_timeout_s: float = 0.05, watchdog: bool = True):
         self.current_max_a = tuple(float(c) + 1e-9 for c in current_max_a)
-        self.watchdog_timeout_s = watchdog_timeout_s
-        self.watchdog_enabled = watchdog
-        self._faults = 0
-        self.bits = 0
-        self.current_cmd_a = ZERO4
-        self.last_heartbeat: int | None = None
-        self.armed = False
-        self.last_valid_s = 0.0
-        self.estop_input = False
-        self.amplifier_fault_input = False
+        self.state = _k.IDLE
+        self._wd_on = watchdog
+        self._wd_timeout = watchdog_timeout_s
+        self._estop = False
+        self._amp_fault = False
+        self._inputs()
+
+    def _inputs(self) -> None:
+        m0, m1, m2, m3 = self.current_max_a
+        self.inputs = (m0, m1, m2, m3, self._wd_on, self._wd_timeout, self._estop,
+                       self._amp_fault)
+
+    # -- inputs ---------------------------------------------------------------------------------
+    @property
+    def watchdog_enabled(self) -> bool:
+        return self._wd_on
+
+    @watchdog_enabled.setter
+    def watchdog_enabled(self, v: bool) -> None:
+        self._wd_on = v
+        self._inputs()
 
     @property
-    def faults(self) -> FaultBits:
-        return FaultBits(self._faults)
+    def watchdog_timeout_s(self) -> float:
+        return self._wd_timeout
 
+    @watchdog_timeout_s.setter
+    def watchdog_timeout_s(self, v: float) -> None:
+        self._wd_timeout = v
+        self._inputs()
+
+    @property
+    def estop_input(self) -> bool:
+        return self._estop
+
+    @estop_input.setter
+    def estop_input(self, v: bool) -> None:
+        self._estop = v
+        self._inputs()
+
+    @property
+    def amplifier_fault_input(self) -> bool:
+        return self._amp_fault
+
+    @amplifier_fault_input.setter
+    def amplifier_fault_input(self, v: bool) -> None:
+        self._amp_fault = v
+        self._inputs()
+
+    # -- the model --------------------------------------------------------------------------------
     def command(self, bits: int, heartbeat: int, current_a, now_s: float) -> CommandResult:
-        bits &= _ENABLE | _RESET
-        rising_reset = bool(bits & _RESET) and not self.bits & _RESET
-        self.bits = bits
-        self.current_cmd_a = current_a = tuple(current_a)
-        valid = heartbeat != self.last_heartbeat
-        self.last_heartbeat = heartbeat
-        if valid:
-            self.armed = True
-            self.last_valid_s = now_s
-        if rising_reset:
-            keep = (_F_ESTOP if self.estop_input else 0) | (
-                _F_AMP if self.amplifier_fault_input else 0
-            )
-            self._faults &= keep
-            self.last_valid_s = now_s
-        m = self.current_max_a
-        if current_a[0] > m[0] or current_a[1] > m[1] or current_a[2] > m[2] or current_a[3] > m[3]:
-            # A real amplifier trips on an over-current demand; releasing is the safe side.
-            self._faults |= _F_OVER
-        self.tick(now_s)
-        return CommandResult(valid, rising_reset)
+        c0, c1, c2, c3 = current_a
+        self.state, valid, reset = _command(self.state, self.inputs, bits, heartbeat, c0, c1,
+                                            c2, c3, now_s)
+        return CommandResult(valid, reset)
+
+    def tick(self, now_s: float) -> None:
+        self.state = _tick(self.state, self.inputs, now_s)
+
+    def load(self, state: tuple) -> None:
+        """The state the compiled lane computed from :attr:`state` and :attr:`inputs`."""
+        self.state = state
 
     def watchdog_due_s(self) -> float:
         """The time at which the watchdog trips if no valid command arrives first (inf when
         it is off, not armed, or already tripped)."""
-        if not self.watchdog_enabled or not self.armed or self._faults & _F_WATCHDOG:
-            return math.inf
-        return self.last_valid_s + self.watchdog_timeout_s
-
-    def tick(self, now_s: float) -> None:
-        if self.estop_input:
-            self._faults |= _F_ESTOP
-        if self.amplifier_fault_input:
-            self._faults |= _F_AMP
-        if (
-            self.watchdog_enabled
-            and self.armed
-            and now_s - self.last_valid_s > self.watchdog_timeout_s
-        ):
-            self._faults |= _F_WATCHDOG
+        return _due(self.state, self.inputs)
 
     @property
     def output_a(self) -> tuple[float, float, float, float]:
         """Coil currents actually driven."""
-        if self._faults or not self.bits & _ENABLE:
-            return ZERO4
-        return self.current_cmd_a  # type: ignore[return-value]
+        return _output(self.state)
+
+    def status_int(self, lockstep: bool) -> int:
+        return _status(self.state, self.inputs, lockstep)
 
     def status(self, lockstep: bool) -> StatusBits:
         return StatusBits(self.status_int(lockstep))
 
-    def status_int(self, lockstep: bool) -> int:
-        s = 0
-        if self.bits & _ENABLE and not self._faults:
-            s |= 0x1  # ENABLED
-        if self._faults:
-            s |= 0x2  # FAULT
-        if self.estop_input:
-            s |= 0x4  # ESTOP_INPUT
-        if lockstep:
-            s |= 0x8  # LOCKSTEP
-        if self.armed:
-            s |= 0x10  # WATCHDOG_ARMED
-        return s
+    # -- the state, read --------------------------------------------------------------------------
+    @property
+    def fault_bits(self) -> int:
+        return self.state[0]
+
+    @property
+    def faults(self) -> FaultBits:
+        return FaultBits(self.state[0])
+
+    @property
+    def bits(self) -> int:
+        return self.state[1]
+
+    @property
+    def current_cmd_a(self) -> tuple:
+        return self.state[2:6]
+
+    @property
+    def last_heartbeat(self) -> int | None:
+        hb = self.state[6]
+        return None if hb < 0 else hb
+
+    @property
+    def heartbeat_echo(self) -> int:
+        hb = self.state[6]
+        return hb if hb > 0 else 0
+
+    @property
+    def armed(self) -> bool:
+        return self.state[7]
+
+    @property
+    def last_valid_s(self) -> float:
+        return self.state[8]

@@ -49,13 +49,12 @@ as the native FC23 (write, step, read) gives. Realtime runs on the wall clock as
 map does (each request first integrates the plant up to its arrival).
 """
 
+
 from __future__ import annotations
 
 import asyncio
 import math
-import re
 import struct
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -65,7 +64,7 @@ from brakebench.device.codec import (
     encode_value,
     float32_words_unchecked,
 )
-from brakebench.device.layout import MAX_GAP_WORDS, RigLayout
+from brakebench.device.layout import RigLayout
 from brakebench.device.signals import (
     _INT_RANGE,
     BRAKES,
@@ -77,22 +76,20 @@ from brakebench.device.signals import (
     Table,
 )
 
-from .amplifier import Amplifier
-from .modbus_tcp import _MBAP, ModbusServerProtocol, timer_delay_s
-from .rig import (
-    _INPUT_NAMES,
-    GATEWAY_TARGET,
-    ILLEGAL_ADDRESS,
-    ILLEGAL_FUNCTION,
-    ILLEGAL_VALUE,
-    LOCKSTEP_PERIOD_RANGE_US,
-    WATCHDOG_RANGE_MS,
-    EmulatedRig,
-    ModbusError,
+from .errors import GATEWAY_TARGET, ILLEGAL_ADDRESS, ILLEGAL_FUNCTION, ILLEGAL_VALUE, ModbusError
+from .eventloop import timer_delay_s
+from .inputs import INPUT_NAMES
+from .profiledevices import (  # noqa: F401 - the device lines: re-exported
+    DEVICE_LINE,
+    AmplifierBank,
+    ProfileDevice,
+    device_line,
+    parse_device_line,
 )
+from .rig import LOCKSTEP_PERIOD_RANGE_US, WATCHDOG_RANGE_MS, EmulatedRig
 
-_IDX = {n: i for i, n in enumerate(_INPUT_NAMES)}
-#: plant readings by role: index into EmulatedRig._input_values()
+_IDX = {n: i for i, n in enumerate(INPUT_NAMES)}
+#: plant readings by role: index into the rig's input values (EmulatedRig.sample)
 _SAMPLE_ROLES = {n: _IDX[n] for n in (
     "late_steps", "sample_counter", "plant_time_us", "force_x_n", "force_y_n",
     *(f"encoder{i}_counts" for i in BRAKES), *(f"brake{i}_current_a" for i in BRAKES))}
@@ -103,122 +100,12 @@ _ENABLE, _RESET = int(CommandBits.ENABLE), int(CommandBits.FAULT_RESET)
 _READ_TABLE = {1: Table.COIL, 2: Table.DISCRETE, 3: Table.HOLDING, 4: Table.INPUT}
 _READ_MAX = {1: 2000, 2: 2000, 3: 125, 4: 125}
 #: lockstep: how long a read waits at most for the cycle's commands (the bench's lockstep
-#: replies wait up to 2 s: runtime/benchproc.py)
+#: replies wait up to 2 s: runtime/bench/bench.py)
 LOCKSTEP_HOLD_S = 1.0
-#: the line the emulator prints per device before its "listening on" line (parse_device_line)
-DEVICE_LINE = re.compile(
-    r"^brakebench emulator: device (?P<name>\S+) unit (?P<unit>\d+) listening on "
-    r"(?P<host>\S+):(?P<port>\d+)\s*$")
-
-
-def device_line(name: str, unit: int, host: str, port: int) -> str:
-    return f"brakebench emulator: device {name} unit {unit} listening on {host}:{port}"
-
-
-def parse_device_line(line: str) -> tuple[str, int, str, int] | None:
-    """(device name, unit, host, port) of one of the emulator's device lines, else None."""
-    m = DEVICE_LINE.match(line.strip())
-    if m is None:
-        return None
-    return m["name"], int(m["unit"]), m["host"], int(m["port"])
-
-
-class AmplifierBank:
-    """One :class:`Amplifier` per brake, seen by the plant as the native single amplifier:
-    the interface :class:`EmulatedRig`'s time keeping uses (``output_a``, ``tick``,
-    ``watchdog_due_s``, ``status_int``, the fault inputs). Amplifier i drives brake i only."""
-
-    def __init__(self, current_max_a, timeouts_s: tuple[float | None, ...], watchdog: bool):
-        self.amps = tuple(
-            Amplifier(current_max_a, t if t is not None else 0.05,
-                      watchdog=watchdog and t is not None) for t in timeouts_s)
-        self.current_max_a = self.amps[0].current_max_a
-        self.last_heartbeat: int | None = None
-
-    @property
-    def output_a(self) -> tuple[float, float, float, float]:
-        a0, a1, a2, a3 = self.amps
-        return (a0.output_a[0], a1.output_a[1], a2.output_a[2], a3.output_a[3])
-
-    def tick(self, now_s: float) -> None:
-        for a in self.amps:
-            a.tick(now_s)
-
-    def watchdog_due_s(self) -> float:
-        return min(a.watchdog_due_s() for a in self.amps)
-
-    @property
-    def watchdog_timeout_s(self) -> float:
-        return min(a.watchdog_timeout_s for a in self.amps)
-
-    @property
-    def _faults(self) -> int:
-        f = 0
-        for a in self.amps:
-            f |= a._faults
-        return f
-
-    @property
-    def armed(self) -> bool:
-        return any(a.armed for a in self.amps)
-
-    def status_int(self, lockstep: bool) -> int:
-        s = 0
-        for a in self.amps:
-            s |= a.status_int(lockstep)
-        return s
-
-    @property
-    def estop_input(self) -> bool:
-        return self.amps[0].estop_input
-
-    @estop_input.setter
-    def estop_input(self, v: bool) -> None:
-        for a in self.amps:
-            a.estop_input = v
-
-    @property
-    def amplifier_fault_input(self) -> bool:
-        return self.amps[0].amplifier_fault_input
-
-    @amplifier_fault_input.setter
-    def amplifier_fault_input(self, v: bool) -> None:
-        for a in self.amps:
-            a.amplifier_fault_input = v
-
-
-class _Device:
-    """One served device: its signals by table, what may be read and written."""
-
-    def __init__(self, spec, signals: tuple[Signal, ...]):
-        self.spec = spec
-        self.name = spec.name
-        self.unit = spec.unit
-        self.functions = frozenset(spec.functions)
-        self.exception = 0  #: injected: every request to this device gets this exception
-        self.signals = signals
-        self.owner: dict[Table, dict[int, Signal]] = {t: {} for t in Table}
-        self.readable: dict[Table, set[int]] = {t: set() for t in Table}
-        for t in Table:
-            sig = sorted((s for s in signals if s.table is t), key=lambda s: s.address)
-            for k, s in enumerate(sig):
-                for a in range(s.address, s.end):
-                    self.owner[t][a] = s
-                    self.readable[t].add(a)
-                if k and 0 < s.address - sig[k - 1].end <= MAX_GAP_WORDS:
-                    self.readable[t].update(range(sig[k - 1].end, s.address))
-        #: brakes whose amplifier this device commands
-        names = {s.name for s in signals if s.block == "command"}
-        self.brakes = tuple(i - 1 for i in BRAKES if "command" in names
-                            or f"brake{i}_current_cmd_a" in names
-                            or f"brake{i}_control" in names)
-        self.has_heartbeat = "heartbeat" in names
-        #: lockstep, before the plant's first step: how long a read waits for commands
-        self.hold_s = max(1e-3, min(0.5, spec.timeout_s / 2))
 
 
 @dataclass(slots=True)
-class _Hold:
+class Hold:
     """A lockstep read waiting for the cycle's commands (see the module docstring)."""
 
     key: tuple
@@ -239,8 +126,8 @@ class ProfileRig:
         self.layout = layout
         self.lockstep = rig.lockstep
         self.regmap = layout.regmap
-        self.devices = {d.name: _Device(d, layout.signals_of(d.name)) for d in layout.devices}
-        self.by_unit: dict[tuple[str, int, int], _Device] = {}
+        self.devices = {d.name: ProfileDevice(d, layout.signals_of(d.name)) for d in layout.devices}
+        self.by_unit: dict[tuple[str, int, int], ProfileDevice] = {}
         m = self.regmap
         own_wd: dict[int, float | None] = {}
         for i in BRAKES:
@@ -251,7 +138,7 @@ class ProfileRig:
         self.bank = AmplifierBank(rig.plant.design.limits.brake_current_max_a,
                                   tuple(own_wd[i] for i in BRAKES),
                                   (not self.lockstep) or lockstep_watchdog)
-        rig.amp = self.bank  # the plant's time keeping sees the four amplifiers as one
+        rig.drive_with(self.bank)  # the plant's time keeping sees the four amplifiers as one
         #: values written (commands, config), by signal name
         self.written: dict[str, float] = {s.name: 0 for s in m if s.access is not Access.R}
         for d in layout.devices:
@@ -269,7 +156,7 @@ class ProfileRig:
         self._written_now: set[str] = set()
         self.cycle = 0  #: lockstep cycles ended (with a plant step, or a repeated heartbeat's)
         self._served: dict[tuple, int] = {}
-        self._holds: list[_Hold] = []
+        self._holds: list[Hold] = []
         self.hold_override_s = lockstep_hold_s
         self._counter = 0  # the heartbeat of a device without one: every write is valid
         self._sample: list | None = None
@@ -278,10 +165,7 @@ class ProfileRig:
 
     # -- the plant's readings ------------------------------------------------------------------
     def _readings(self) -> list:
-        rig = self.rig
-        if self._sample is None or (rig._dirty and not rig.freeze_sample):
-            self._sample = rig._input_values()
-            rig._dirty = False
+        self._sample = self.rig.sample(self._sample)
         return self._sample
 
     def value(self, name: str) -> float:
@@ -294,14 +178,15 @@ class ProfileRig:
         if name.startswith("brake") and name.endswith("_status"):
             amp = self.bank.amps[int(name[5]) - 1]
             b = self.bits[name]
-            return ((b.get("fault", 0) if amp._faults else 0)
-                    | (b.get("enabled", 0) if amp.bits & _ENABLE and not amp._faults else 0))
+            f = amp.fault_bits
+            return ((b.get("fault", 0) if f else 0)
+                    | (b.get("enabled", 0) if amp.bits & _ENABLE and not f else 0))
         if name == "status":
             return self.bank.status_int(self.lockstep)
         if name == "faults":
-            return self.bank._faults
+            return self.bank.fault_bits
         if name == "heartbeat_echo":
-            return self.bank.last_heartbeat or 0
+            return self.bank.heartbeat_echo
         if name in self.written:
             return 0 if name.startswith("master_key") else self.written[name]
         return self.static.get(name, 0)
@@ -328,7 +213,7 @@ class ProfileRig:
             return [0] * s.words
 
     @staticmethod
-    def check_read(dev: _Device, table: Table, address: int, count: int) -> None:
+    def check_read(dev: ProfileDevice, table: Table, address: int, count: int) -> None:
         """Exception 02 unless every address lies on the device's signals of ``table`` (or a
         small gap between two of them)."""
         readable = dev.readable[table]
@@ -336,7 +221,7 @@ class ProfileRig:
             raise ModbusError(ILLEGAL_ADDRESS, f"{dev.name}: {table.value} {address}+{count} "
                                                "outside its signals")
 
-    def read_words(self, dev: _Device, table: Table, address: int, count: int) -> list[int]:
+    def read_words(self, dev: ProfileDevice, table: Table, address: int, count: int) -> list[int]:
         self.check_read(dev, table, address, count)
         out = [0] * count
         end = address + count
@@ -353,7 +238,7 @@ class ProfileRig:
                     out[s.address + k - address] = x
         return out
 
-    def write_words(self, dev: _Device, table: Table, address: int, words, now_s: float
+    def write_words(self, dev: ProfileDevice, table: Table, address: int, words, now_s: float
                     ) -> None:
         owner = dev.owner[table]
         n = len(words)
@@ -405,7 +290,7 @@ class ProfileRig:
         if self.lockstep and self._written_now >= self.cycle_names:
             self._advance()
 
-    def _command(self, dev: _Device, now_s: float) -> None:
+    def _command(self, dev: ProfileDevice, now_s: float) -> None:
         w = self.written
         m = self.regmap
         if dev.has_heartbeat:
@@ -433,7 +318,7 @@ class ProfileRig:
         that wait for this cycle are answered."""
         self._written_now.clear()
         if step:
-            self.rig._step_period()
+            self.rig.step_period()
         self.cycle += 1
         if self._holds:
             due = [h for h in self._holds if h.n <= self.cycle]
@@ -441,7 +326,7 @@ class ProfileRig:
             for h in due:
                 self._release(h)
 
-    def _release(self, h: _Hold) -> None:
+    def _release(self, h: Hold) -> None:
         if h.done:
             return
         h.done = True
@@ -453,7 +338,7 @@ class ProfileRig:
         resp = h.finish()  # the reading now; delivered after the request that released it
         asyncio.get_running_loop().call_soon(h.deliver, resp)
 
-    def _expire(self, h: _Hold) -> None:
+    def _expire(self, h: Hold) -> None:
         if h in self._holds:
             self._holds.remove(h)
         self._release(h)
@@ -462,9 +347,9 @@ class ProfileRig:
     def tick(self, now_s: float) -> None:
         self.rig.tick(now_s)
 
-    def handle(self, dev: _Device | None, unit: int, pdu: bytes, now_s: float
-               ) -> bytes | _Hold:
-        """One request PDU to ``dev`` -> the response PDU, or a :class:`_Hold` (lockstep: a
+    def handle(self, dev: ProfileDevice | None, unit: int, pdu: bytes, now_s: float
+               ) -> bytes | Hold:
+        """One request PDU to ``dev`` -> the response PDU, or a :class:`Hold` (lockstep: a
         read waiting for the cycle's commands)."""
         fc = pdu[0]
         self.requests += 1
@@ -482,7 +367,7 @@ class ProfileRig:
             self.exceptions += 1
             return bytes((fc | 0x80, exc.code))
 
-    def _serve(self, dev: _Device, fc: int, pdu: bytes, now_s: float) -> bytes | _Hold:
+    def _serve(self, dev: ProfileDevice, fc: int, pdu: bytes, now_s: float) -> bytes | Hold:
         if fc in (1, 2, 3, 4):
             if len(pdu) != 5:
                 raise ModbusError(ILLEGAL_VALUE, "length")
@@ -544,7 +429,8 @@ class ProfileRig:
             return self._maybe_hold((dev.name, 23, raddr, rcount), dev, finish23)
         raise ModbusError(ILLEGAL_FUNCTION, f"function {fc}")
 
-    def _read_reply(self, dev: _Device, fc: int, table: Table, addr: int, count: int) -> bytes:
+    def _read_reply(self, dev: ProfileDevice, fc: int, table: Table, addr: int, count: int
+                    ) -> bytes:
         words = self.read_words(dev, table, addr, count)
         if table.is_bits:
             out = bytearray((count + 7) // 8)
@@ -554,17 +440,17 @@ class ProfileRig:
             return bytes((fc, len(out))) + bytes(out)
         return struct.pack(f">BB{count}H", fc, 2 * count, *words)
 
-    def _maybe_hold(self, key: tuple, dev: _Device, finish: Callable[[], bytes]
-                    ) -> bytes | _Hold:
+    def _maybe_hold(self, key: tuple, dev: ProfileDevice, finish: Callable[[], bytes]
+                    ) -> bytes | Hold:
         if not self.lockstep:
             return finish()
         n = self._served.get(key, 0) + 1
         if self.cycle >= n:
             self._served[key] = self.cycle
             return finish()
-        return _Hold(key, n, finish)
+        return Hold(key, n, finish)
 
-    def hold(self, h: _Hold, dev: _Device, deliver: Callable[[bytes], None]) -> None:
+    def hold(self, h: Hold, dev: ProfileDevice, deliver: Callable[[bytes], None]) -> None:
         """Keep ``h`` until the cycle's commands are complete (or its time is up)."""
         h.deliver = deliver
         wait = self.hold_override_s
@@ -589,113 +475,6 @@ class ProfileRig:
         self.rig.inject(**kw)
 
 
-class ProfileProtocol(ModbusServerProtocol):
-    """The project's Modbus TCP framing (:class:`ModbusServerProtocol`: connection cap, flow
-    control) for one listener of a profile: units to devices, requests to
-    :meth:`ProfileRig.handle`; no master arbitration (a vendor device has none) and no test
-    unit. A held lockstep read holds that connection's later requests back, as a device that
-    has not answered yet would."""
-
-    def __init__(self, prig: ProfileRig, units: dict[int, _Device], registry: set,
-                 clock: Callable[[], float], on_request: Callable[[], None],
-                 max_connections: int):
-        super().__init__(prig.rig, registry, clock, on_request, None, max_connections)
-        self.prig = prig
-        self.units = units
-        self._held = False
-
-    def _answer(self, tid: int, unit: int, pdu: bytes, now: float) -> bool:
-        """The device's answer (framing and flow control are the base protocol's); a held
-        lockstep read holds this connection's later requests until it is answered."""
-        dev = self.units.get(unit)
-        resp = self.prig.handle(dev, unit, pdu, now)
-        if resp.__class__ is _Hold:
-            self._held = True
-            self.prig.hold(resp, dev, lambda r, tid=tid, unit=unit: self._resume(tid, unit, r))
-            return False
-        self._send(tid, unit, resp)
-        return self.transport is not None
-
-    def _send(self, tid: int, unit: int, resp: bytes) -> None:
-        if self.transport is not None and not self.transport.is_closing():
-            self.transport.write(_MBAP.pack(tid, 0, len(resp) + 1, unit) + resp)
-        if self.on_request is not None:
-            self.on_request()
-
-    def _resume(self, tid: int, unit: int, resp: bytes) -> None:
-        self._held = False
-        self._send(tid, unit, resp)
-        self._continue()
-
-
-@dataclass(frozen=True, slots=True)
-class Listener:
-    """One bound port and the devices (by unit) it serves."""
-
-    host: str
-    port: int
-    devices: tuple[str, ...]
-
-
-class ProfileServer:
-    """A profile's listeners on one asyncio loop: one per distinct host:port of the profile
-    (devices sharing one are told apart by unit id), bound on ``host`` at the profile's ports
-    or at free ports. The one timer is the watchdog's, as in :class:`EmulatorServer`."""
-
-    def __init__(self, prig: ProfileRig, max_connections: int = 64):
-        self.prig = prig
-        self.max_connections = max_connections
-        self.connections: set[ModbusServerProtocol] = set()
-        self.servers: list[asyncio.base_events.Server] = []
-        self.listeners: list[Listener] = []
-        #: device name -> (host, port) it is served on
-        self.addresses: dict[str, tuple[str, int]] = {}
-        self._watchdog: asyncio.TimerHandle | None = None
-
-    async def start(self, host: str = "127.0.0.1", free_ports: bool = False) -> None:
-        loop = asyncio.get_running_loop()
-        groups: dict[tuple[str, int], dict[int, _Device]] = {}
-        for spec in self.prig.layout.devices:
-            groups.setdefault((spec.host, spec.port), {})[spec.unit] = \
-                self.prig.devices[spec.name]
-        for (_, port), units in groups.items():
-            srv = await loop.create_server(
-                lambda units=units: ProfileProtocol(self.prig, units, self.connections,
-                                                    time.monotonic, self._after_request,
-                                                    self.max_connections),
-                host, 0 if free_ports else port, reuse_address=True, backlog=128)
-            self.servers.append(srv)
-            h, p = srv.sockets[0].getsockname()[:2]
-            self.listeners.append(Listener(h, p, tuple(d.name for d in units.values())))
-            for d in units.values():
-                self.addresses[d.name] = (h, p)
-
-    def _after_request(self) -> None:
-        if self._watchdog is None:
-            self._arm_watchdog()
-
-    def _arm_watchdog(self) -> None:
-        due = self.prig.bank.watchdog_due_s()
-        if math.isfinite(due):
-            loop = asyncio.get_running_loop()
-            self._watchdog = loop.call_later(
-                timer_delay_s(loop, due + 1e-4 - time.monotonic()), self._watchdog_fire)
-
-    def _watchdog_fire(self) -> None:
-        self._watchdog = None
-        now = time.monotonic()
-        if now > self.prig.bank.watchdog_due_s():
-            self.prig.tick(now)
-        self._arm_watchdog()
-
-    async def close(self) -> None:
-        if self._watchdog is not None:
-            self._watchdog.cancel()
-        for c in list(self.connections):
-            c.close()
-        for s in self.servers:
-            s.close()
-            await s.wait_closed()
 
 
 def build_profile_rig(profile, lockstep_watchdog: bool = False,
@@ -706,7 +485,7 @@ def build_profile_rig(profile, lockstep_watchdog: bool = False,
     from brakebench.device import registers as R
     from brakebench.device.profile import DeviceProfile, ProfileError, load_profile
 
-    from .server import build_rig
+    from .build import build_rig
 
     if isinstance(profile, RigLayout):
         layout = profile
@@ -720,94 +499,3 @@ def build_profile_rig(profile, lockstep_watchdog: bool = False,
     rig = build_rig(regmap=R.SPLIT_MAP, lockstep_watchdog=lockstep_watchdog, **kw)
     return ProfileRig(rig, layout, lockstep_watchdog, lockstep_hold_s)
 
-
-class ProfileHandle:
-    """A profile served from a daemon thread of this process (tests):
-    ``addresses`` {device: (host, port)}, ``call(fn)`` on the server's thread, ``inject``."""
-
-    def __init__(self, prig: ProfileRig, host: str = "127.0.0.1", free_ports: bool = True,
-                 event_loop: str = "auto", max_connections: int = 64):
-        import threading
-
-        from .server import new_event_loop
-
-        self.prig = prig
-        self._loop = new_event_loop(event_loop)
-        self._server = ProfileServer(prig, max_connections)
-        self._error: BaseException | None = None
-        ready = threading.Event()
-
-        def run() -> None:
-            asyncio.set_event_loop(self._loop)
-            try:
-                self._loop.run_until_complete(self._server.start(host, free_ports))
-            except BaseException as exc:  # reported to the constructor
-                self._error = exc
-                ready.set()
-                return
-            ready.set()
-            self._loop.run_forever()
-            self._loop.run_until_complete(self._server.close())
-            self._loop.close()
-
-        self._thread = threading.Thread(target=run, daemon=True, name="brakebench-profile-emu")
-        self._thread.start()
-        ready.wait(10)
-        if self._error is not None:
-            raise self._error
-        self.addresses = dict(self._server.addresses)
-
-    def call(self, fn: Callable[[ProfileRig], object], timeout_s: float = 10.0):
-        async def _do():
-            return fn(self.prig)
-
-        return asyncio.run_coroutine_threadsafe(_do(), self._loop).result(timeout_s)
-
-    def inject(self, device: str | None = None, **kw) -> None:
-        self.call(lambda p: p.inject(device, **kw))
-
-    def stop(self) -> None:
-        if self._thread.is_alive():
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(10)
-
-    def __enter__(self) -> ProfileHandle:
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.stop()
-
-
-def run_profile_in_thread(profile, host: str = "127.0.0.1", free_ports: bool = True,
-                          event_loop: str = "auto", **kw) -> ProfileHandle:
-    return ProfileHandle(build_profile_rig(profile, **kw), host, free_ports, event_loop)
-
-
-async def serve_profile(prig: ProfileRig, args, sched, loop_name: Callable) -> None:
-    """``brakebench emulator --profile``'s server until SIGINT/SIGTERM: one line per device
-    (:func:`device_line`), then the ``listening on`` line of the first port."""
-    import signal
-
-    srv = ProfileServer(prig, args.max_connections)
-    await srv.start(args.host, args.free_ports)
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    for spec in prig.layout.devices:
-        h, p = srv.addresses[spec.name]
-        print(device_line(spec.name, spec.unit, h, p), flush=True)
-    rig = prig.rig
-    first = srv.listeners[0]
-    print(
-        f"brakebench emulator: listening on {first.host}:{first.port} (mode {rig.options.mode}, "
-        f"profile {prig.layout.name}, {len(prig.devices)} devices on {len(srv.listeners)} "
-        f"ports, fidelity {rig.plant.config.fidelity.level}, plant engine {rig.plant.engine}, "
-        f"event loop {loop_name(loop)}, design {rig.plant.design.name}, test unit off, "
-        f"master key off, priority {sched.priority}"
-        + (f", refused: {sched.refused}" if sched.refused else "") + ")",
-        flush=True,
-    )
-    await stop.wait()
-    sched.release()
-    await srv.close()

@@ -1,25 +1,21 @@
-"""What the rig's sensors report about a plant state.
+"""What the rig's sensors report about a plant state, for callers that hold a
+:class:`~brakebench.emulator.plant.Plant` and a :class:`~brakebench.emulator.plant.PlantState`.
 
-* Encoders on the four brake shafts: theta_B = M Phi (Eqs. 10-11), absolute, quantised to
-  ``Design.limits.encoder_counts_per_rev`` (count 0 = theta_B 0; rounding to the nearest count).
-  Over Modbus the counts are always integers; ``fidelity.encoder_quantisation = false`` only
-  gives plant-level users (the benchmark) the unquantised angles.
-* Force sensor on the handle: the force of the hand on the handle, plus an optional bias,
-  Gaussian noise (``fidelity.sensor_noise``) and quantisation (``PlantConfig``).
-* Brake currents: the coil current behind the torque now (lag included), T_i / k_t,i.
-
-Noise comes from a caller-owned ``random.Random`` so the plant step stays pure and a seed
+The sensor model is the kernel module :mod:`brakebench.emulator.kernels.sensors` (encoders,
+force sensor, coil currents; run here interpreted); this module only reads a plant state into
+it. Noise comes from a caller-owned ``random.Random`` so the plant step stays pure and a seed
 reproduces a run bit for bit.
 """
 
 from __future__ import annotations
 
-import math
 import random
+
+from brakebench.jit import interpreted
 
 from .plant import Plant, PlantState, brake_angles
 
-TWO_PI = 2.0 * math.pi
+_k = interpreted("brakebench.emulator.kernels.sensors")
 
 
 def brake_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, float, float]:
@@ -28,15 +24,8 @@ def brake_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, flo
 
 def encoder_counts(plant: Plant, state: PlantState) -> tuple[int, int, int, int]:
     """Absolute counts (unbounded ints; the register map wraps them to int32)."""
-    return counts_of(plant.design.limits.encoder_counts_per_rev,
-                     *brake_angles_rad(plant, state))
-
-
-def counts_of(cpr: int, b0: float, b1: float, b2: float, b3: float
-              ) -> tuple[int, int, int, int]:
-    """The counts of brake-shaft angles ``b0..b3`` [rad] at ``cpr`` counts per revolution."""
-    return (round(b0 * cpr / TWO_PI), round(b1 * cpr / TWO_PI), round(b2 * cpr / TWO_PI),
-            round(b3 * cpr / TWO_PI))
+    cpr = plant.design.limits.encoder_counts_per_rev
+    return tuple(round(_k.turns(b, cpr)) for b in brake_angles_rad(plant, state))  # type: ignore[return-value]
 
 
 def encoder_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, float, float]:
@@ -44,44 +33,31 @@ def encoder_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, f
     if not plant.config.fidelity.encoder_quantisation:
         return brake_angles_rad(plant, state)
     cpr = plant.design.limits.encoder_counts_per_rev
-    return tuple(c * TWO_PI / cpr for c in encoder_counts(plant, state))  # type: ignore[return-value]
-
-
-def force_reading(
-    plant: Plant, state: PlantState, rng: random.Random | None
-) -> tuple[float, float]:
-    return force_of(plant.config, state.hand_force_n[0], state.hand_force_n[1], rng)
-
-
-def force_of(cfg, hand_fx_n: float, hand_fy_n: float, rng: random.Random | None
-             ) -> tuple[float, float]:
-    """The force sensor's reading of the hand's force on the handle (``cfg``: the plant's
-    :class:`~brakebench.emulator.plant.PlantConfig`)."""
-    return force_with(cfg, hand_fx_n, hand_fy_n, force_noise(cfg, rng))
+    return tuple(_k.angle(c, cpr) for c in encoder_counts(plant, state))  # type: ignore[return-value]
 
 
 def force_noise(cfg, rng: random.Random | None) -> tuple[float, float] | None:
-    """The force sensor's noise for one reading [N] (x drawn first), or None when it has
-    none."""
+    """The force sensor's noise for one reading [N] (x drawn first), or None when it has none
+    (``cfg``: the plant's :class:`~brakebench.emulator.plant.PlantConfig`)."""
     if cfg.fidelity.sensor_noise and rng is not None and cfg.force_noise_n > 0:
         return rng.gauss(0.0, cfg.force_noise_n), rng.gauss(0.0, cfg.force_noise_n)
     return None
 
 
-def force_with(cfg, hand_fx_n: float, hand_fy_n: float, noise: tuple[float, float] | None
-               ) -> tuple[float, float]:
-    """:func:`force_of` with its noise already drawn (:func:`force_noise`)."""
-    fx = hand_fx_n + cfg.force_bias_n[0]
-    fy = hand_fy_n + cfg.force_bias_n[1]
-    if noise is not None:
-        fx += noise[0]
-        fy += noise[1]
-    q = cfg.force_resolution_n
-    if q > 0:
-        fx, fy = round(fx / q) * q, round(fy / q) * q
+def force_reading(plant: Plant, state: PlantState, rng: random.Random | None
+                  ) -> tuple[float, float]:
+    """The force sensor's reading of the hand's force on the handle in ``state``."""
+    cfg = plant.config
+    noise = force_noise(cfg, rng)
+    gx, gy = (0.0, 0.0) if noise is None else noise
+    _, fx, fy = _k.force(state.hand_force_n[0], state.hand_force_n[1], cfg.force_bias_n[0],
+                         cfg.force_bias_n[1], noise is not None, gx, gy,
+                         cfg.force_resolution_n)
     return fx, fy
 
 
 def brake_currents_a(plant: Plant, state: PlantState) -> tuple[float, float, float, float]:
     kt = plant.design.limits.brake_torque_constant_nm_per_a
-    return tuple(t / k if k > 0 else 0.0 for t, k in zip(state.torque_nm, kt, strict=True))  # type: ignore[return-value]
+    t = state.torque_nm
+    return (_k.current(t[0], kt[0]), _k.current(t[1], kt[1]), _k.current(t[2], kt[2]),
+            _k.current(t[3], kt[3]))

@@ -10,8 +10,9 @@ import pytest
 from brakebench.device import registers as R
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.protocol import BrakeCommand
-from brakebench.emulator import server as S
-from brakebench.emulator.modbus_tcp import timer_delay_s
+from brakebench.emulator import eventloop as S
+from brakebench.emulator.eventloop import timer_delay_s
+from brakebench.emulator.server import run_emulator_in_thread
 from pymodbus.client import ModbusTcpClient
 
 LOOPS = ["uvloop", "asyncio"]
@@ -44,7 +45,7 @@ def test_timers_never_fire_early_on_uvloops_millisecond_clock() -> None:
 def test_both_loops_give_the_same_lockstep_frames() -> None:
     frames = {}
     for loop in LOOPS:
-        with S.run_emulator_in_thread(design="after", mode="lockstep", script=DOC,
+        with run_emulator_in_thread(design="after", mode="lockstep", script=DOC,
                                       event_loop=loop) as emu:
             assert S.event_loop_name(emu._loop) == loop
             # the frames are compared, not the timing: a stall of the shared host (the
@@ -61,7 +62,7 @@ def test_both_loops_give_the_same_lockstep_frames() -> None:
 
 @pytest.mark.parametrize("loop", LOOPS)
 def test_reply_delay_is_never_short_and_the_watchdog_trips(loop) -> None:
-    with S.run_emulator_in_thread(mode="realtime", watchdog_timeout_ms=20,
+    with run_emulator_in_thread(mode="realtime", watchdog_timeout_ms=20,
                                   event_loop=loop) as emu:
         c = ModbusTcpClient("127.0.0.1", port=emu.port, timeout=10, retries=0)
         assert c.connect()
@@ -80,7 +81,7 @@ def test_reply_delay_is_never_short_and_the_watchdog_trips(loop) -> None:
                 assert not dev.exchange(BrakeCommand((1.0,) * 4, 1, enable=True)).faults
                 # no further command: the server's own timer trips the watchdog
                 deadline = time.monotonic() + 10
-                while not emu.call(lambda rig: rig.amp._faults) & R.FaultBits.WATCHDOG:
+                while not emu.call(lambda rig: rig.amp.fault_bits) & R.FaultBits.WATCHDOG:
                     assert time.monotonic() < deadline, "the watchdog did not trip"
                     time.sleep(0.01)
             finally:

@@ -25,7 +25,8 @@ import pytest
 from brakebench.device.profile import load_profile
 from brakebench.device.signals import WordOrder
 from brakebench.emulator import sensors
-from brakebench.emulator.profilerig import parse_device_line, run_profile_in_thread
+from brakebench.emulator.profilerig import parse_device_line
+from brakebench.emulator.profileserver import run_profile_in_thread
 from pymodbus.client import ModbusTcpClient
 from support.loop import wait_until
 
@@ -282,7 +283,7 @@ def test_lockstep_sensor_noise_is_drawn_once_per_sample_whatever_the_order():
 
 
 def test_the_emulator_process_prints_one_line_per_device_with_its_port(tmp_path):
-    from brakebench.runtime.emulatorproc import EmulatorProcess
+    from brakebench.runtime.bench.supervision import EmulatorChild as EmulatorProcess
 
     emu = EmulatorProcess.start("after", None, "lockstep", 1000.0, tmp_path,
                                 {"profile": str(VENDOR), "free_ports": True})

@@ -407,9 +407,10 @@ def test_cli_bad_input_is_one_line_and_exit_2(capsys) -> None:
 
 @pytest.mark.parametrize("regmap", [R.DEFAULT_MAP, R.SPLIT_MAP], ids=lambda m: m.name)
 def test_fast_input_packer_matches_the_map(regmap) -> None:
-    from brakebench.emulator.rig import _INPUT_NAMES, _InputImage
+    from brakebench.emulator.image import InputPacker
+    from brakebench.emulator.inputs import INPUT_NAMES
 
-    packer = _InputImage(regmap, _INPUT_NAMES)
+    packer = InputPacker(regmap, INPUT_NAMES)
     assert packer.ok
     vals = [
         0x1F,
@@ -432,7 +433,7 @@ def test_fast_input_packer_matches_the_map(regmap) -> None:
     fast = {u: [0] * 80 for u in regmap.unit_ids}
     slow = {u: [0] * 80 for u in regmap.unit_ids}
     packer.pack_into(fast, vals)
-    regmap.encode_into(slow, dict(zip(_INPUT_NAMES, vals, strict=True)))
+    regmap.encode_into(slow, dict(zip(INPUT_NAMES, vals, strict=True)))
     assert fast == slow
 
 

@@ -154,14 +154,14 @@ def test_log_bits_sees_a_one_ulp_change(tmp_path):
 def _inject_at_step(rig, step: int, **fault) -> None:
     """Inject ``fault`` right after the rig's ``step``-th lockstep period (plant time, so the
     same instant on either transport)."""
-    orig = rig._step_period
+    orig = rig.step_period
 
     def stepped() -> None:
         orig()
         if rig.sample_counter == step:
             rig.inject(**fault)
 
-    rig._step_period = stepped
+    rig.step_period = stepped
 
 
 @pytest.mark.parametrize("fault", [{"amplifier_fault": True}, {"estop": True},

@@ -1,6 +1,6 @@
 """The realtime emulator's request path in fewer calls: the compiled catch-up
-(``Plant.catch_up``, ``jitplant.catch_up``) against the Python catch-up loop it replaces, and the
-cycle's FC23 lane (``EmulatedRig.fc23_cycle``) against ``handle_pdu``.
+(``Plant.catch_up``, ``kernels.plant.catch_up``) against the Python catch-up loop it replaces,
+and the cycle's FC23 lane (``EmulatedRig.fc23_cycle``) against ``handle_pdu``.
 
 Both must be the same computation, not an approximation: replies byte for byte, states field
 for field, counters and faults equal.
@@ -18,7 +18,6 @@ import pytest
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.protocol import BrakeCommand
 from brakebench.device.registers import FaultBits
-from brakebench.emulator import jitplant
 from brakebench.emulator.modbus_tcp import (
     Arbiter,
     ListTransport,
@@ -29,7 +28,9 @@ from brakebench.emulator.server import build_rig
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-pytestmark = pytest.mark.skipif(not jitplant.available(), reason="numba is not installed")
+from brakebench import jit
+
+pytestmark = pytest.mark.skipif(not jit.available(), reason="numba is not installed")
 
 ROOT = Path(__file__).resolve().parents[2]
 WALL_DOC = json.loads((ROOT / "examples" / "wall_following.json").read_text())
@@ -56,7 +57,7 @@ def _same(a, b) -> None:
     assert a.state == b.state
     assert (a.sample_counter, a.late_steps, a.plant_steps) == (
         b.sample_counter, b.late_steps, b.plant_steps)
-    assert a.amp._faults == b.amp._faults
+    assert a.amp.state == b.amp.state
 
 
 #: a request schedule: (gap before it [ms], currents [A], new heartbeat?, fault reset?)
@@ -150,7 +151,7 @@ def test_the_cycle_fc23_lane_answers_as_handle_pdu(mode: str, noise: bool) -> No
     """The server's connection takes the lane for the bench's FC23 and gives the replies that
     ``handle_pdu`` gives, byte for byte; an FC3 read of the image afterwards too. While an
     injection is active the lane is not taken and the replies still agree. In realtime the
-    lane from the command on is the compiled one (``jitreply.exchange``), with the force
+    lane from the command on is the compiled one (``kernels.reply.exchange``), with the force
     sensor's noise on or off."""
     doc = WALL_DOC
     if noise:
@@ -225,8 +226,9 @@ CURRENT = st.one_of(st.floats(0.0, 3.0), st.sampled_from([65.535, 65.5354, 70.0,
                                                           math.nan, math.inf]))
 
 
-AMP_KEYS = ("_faults", "bits", "current_cmd_a", "last_heartbeat", "armed", "last_valid_s",
-            "estop_input", "amplifier_fault_input", "watchdog_enabled", "watchdog_timeout_s")
+def _amp(amp) -> tuple:
+    """The amplifier's state and inputs, with their types."""
+    return (amp.state, amp.inputs, tuple(type(x) for x in amp.state + amp.inputs))
 
 
 @settings(max_examples=400, deadline=None)
@@ -274,10 +276,9 @@ def test_the_compiled_lane_is_the_python_lane(angles, force, currents, t_s, sens
     now = 128.0  # a binary-exact time: 0.0625 s before it is exact too
     amp = rig.amp
     amp.watchdog_timeout_s = timeout_s
-    amp._faults, amp.bits, amp.armed, amp.last_heartbeat = faults, bits, armed, heartbeat
     amp.estop_input, amp.amplifier_fault_input, amp.watchdog_enabled = inputs
-    amp.last_valid_s = now - since_valid_s
-    amp.current_cmd_a = (0.0, 0.1, 0.2, 0.3)
+    amp.load((faults, bits, 0.0, 0.1, 0.2, 0.3, -1 if heartbeat is None else heartbeat, armed,
+              now - since_valid_s))
     rig.late_steps, rig.sample_counter = counters
     word, hb, raw = command
     if repeat and heartbeat is not None:
@@ -288,7 +289,7 @@ def test_the_compiled_lane_is_the_python_lane(angles, force, currents, t_s, sens
     words = cmd_codec.encode([vals[n] for n in cmd_codec.names])
     pdu = bytes(10) + struct.pack(f">{len(words)}H", *words)
     (_, i_cmd, i_hb, pick), pk = rig._cmd_fast[1:], rig._packer.spans[0][4]
-    amp_before = {k: getattr(amp, k) for k in AMP_KEYS}
+    amp_before = amp.state
     rng_before = rig.rng.getstate()
 
     def python_lane():
@@ -304,16 +305,14 @@ def test_the_compiled_lane_is_the_python_lane(angles, force, currents, t_s, sens
             return None, type(exc)
 
     expect = outcome(python_lane)
-    amp_after = {k: getattr(amp, k) for k in AMP_KEYS}
+    amp_after = _amp(amp)
     frozen, drawn = list(rig._frozen_counts), rig.rng.getstate()
-    for k, v in amp_before.items():
-        setattr(amp, k, v)
+    amp.load(amp_before)
     rig.rng.setstate(rng_before)
     rig._frozen_counts = (0, 0, 0, 0)
     got = outcome(lambda: rig._lane_compiled(pdu, now, pk))
     assert got == expect
-    assert {k: getattr(amp, k) for k in AMP_KEYS} == amp_after
-    assert [type(getattr(amp, k)) for k in AMP_KEYS] == [type(v) for v in amp_after.values()]
+    assert _amp(amp) == amp_after
     assert rig.rng.getstate() == drawn
     if expect[1] is None:
         assert list(rig._frozen_counts) == frozen
@@ -339,7 +338,7 @@ LANE_REQUEST = st.tuples(
 @given(scene=st.sampled_from(sorted(SCENES)), noise=st.booleans(),
        schedule=st.lists(LANE_REQUEST, min_size=1, max_size=60))
 def test_the_whole_compiled_lane_answers_as_handle_pdu(scene, noise, schedule) -> None:
-    """The realtime lane in one compiled call (``jitreply.lane``: catch-up, command, amplifier,
+    """The realtime lane in one compiled call (``kernels.reply.lane``: catch-up, command, amplifier,
     reply) against ``handle_pdu`` over any schedule of the bench's FC23: backlogs past the late
     threshold, watchdog trips inside a catch-up and between its last step and the request
     (served in Python from the start), heartbeats that stop, resets, over-current demands, the
@@ -351,7 +350,7 @@ def test_the_whole_compiled_lane_answers_as_handle_pdu(scene, noise, schedule) -
            "fidelity": {**SCENES[scene].get("fidelity", {}), "sensor_noise": noise}}
     lane = build_rig(script=doc, mode="realtime", now_s=0.0)
     ref = build_rig(script=doc, mode="realtime", now_s=0.0)
-    assert lane._lane_jit is not None and lane._lane_jit[4] is not None
+    assert lane._lane_jit is not None and lane._lane_jit.whole is not None
     clock = [0.0]
     proto = ModbusServerProtocol(lane, set(), lambda: clock[0], None, Arbiter(lane))
     proto.connection_made(ListTransport())
@@ -377,8 +376,7 @@ def test_the_whole_compiled_lane_answers_as_handle_pdu(scene, noise, schedule) -
         assert lane.state == ref.state
         assert (lane.sample_counter, lane.late_steps, lane.plant_steps) == (
             ref.sample_counter, ref.late_steps, ref.plant_steps)
-        assert {k: getattr(lane.amp, k) for k in AMP_KEYS} == {
-            k: getattr(ref.amp, k) for k in AMP_KEYS}
+        assert _amp(lane.amp) == _amp(ref.amp)
 
 
 def test_a_lane_request_whose_step_fails_is_served_as_handle_pdu_serves_it() -> None:
@@ -396,7 +394,8 @@ def test_a_lane_request_whose_step_fails_is_served_as_handle_pdu_serves_it() -> 
         _, unit, pdu = _mbap_split(frame)
         if i == 20:
             for rig in (lane, ref):
-                rig.amp.current_cmd_a = (math.nan, 0.0, 0.0, 0.0)
+                s = rig.amp.state
+                rig.amp.load((*s[:2], math.nan, 0.0, 0.0, 0.0, *s[6:]))
         got = []
         for fn, args in ((lane.fc23_cycle, (pdu, t)), (handle_pdu, (ref, unit, pdu, t))):
             try:
