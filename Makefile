@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(PY) -m brakebench.jit
-	$(PY) -m brakebench.control.jitcycle
+	$(PY) -m brakebench.emulator.jitreply
 	touch $(STAMP)
 
 install: $(STAMP)

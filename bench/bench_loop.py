@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from brakebench.control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from brakebench.control.cycle import CycleConfig, compute_cycle
 from brakebench.control.design import load_design
 from brakebench.control.estimator import VelocityEstimator, VelocityFilter
 from brakebench.control.experiment import parse_experiment, parse_wall
@@ -43,8 +43,8 @@ def pct(a, q):
 # ------------------------------------------------------------------------------ compute
 def bench_compute(n: int = 20000) -> None:
     print("\n## Compute per cycle (µs; estimation + FME + controller), one process, shared CPU\n")
-    print("| controller | design | plain-float p50 | p99 | numpy p50 | p99 |")
-    print("|---|---|---:|---:|---:|---:|")
+    print("| controller | design | p50 | p99 |")
+    print("|---|---|---:|---:|")
     rng = random.Random(1)
     wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7})
     for dn in ("after", "before"):
@@ -55,7 +55,7 @@ def bench_compute(n: int = 20000) -> None:
         for ctrl in ("passive", "approximation", "coercive"):
             cfg = CycleConfig(d, ctrl)
             res = {}
-            for name, fn, m in (("fast", compute_cycle, n), ("numpy", compute_cycle_numpy, n // 4)):
+            for name, fn, m in (("fast", compute_cycle, n),):
                 est = VelocityEstimator(VelocityFilter())
                 ts = []
                 pc = time.perf_counter_ns
@@ -67,8 +67,7 @@ def bench_compute(n: int = 20000) -> None:
                     fn(cfg, (wall,), th, om, fh)
                     ts.append((pc() - t0) / 1e3)
                 res[name] = ts
-            print(f"| {ctrl} | {dn} | {pct(res['fast'], 50):.1f} | {pct(res['fast'], 99):.1f} "
-                  f"| {pct(res['numpy'], 50):.1f} | {pct(res['numpy'], 99):.1f} |")
+            print(f"| {ctrl} | {dn} | {pct(res['fast'], 50):.1f} | {pct(res['fast'], 99):.1f} |")
 
 
 def _cold(buf: np.ndarray) -> None:
@@ -78,22 +77,26 @@ def _cold(buf: np.ndarray) -> None:
 
 
 def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
-    """The cycle alone (no estimator), Python against compiled (control/jitcycle.py), warm and
+    """The cycle alone (no estimator), its kernels interpreted against compiled
+    (control/kernels/, ``compute_cycle`` against ``CompiledCycle``), warm and
     with the caches evicted before each cycle: a compute micro-benchmark on one CPU.
 
     Timed by the thread's CPU clock (``time.thread_time_ns``): on a shared host a preemption
     inside a cycle is not the cycle's cost, and the loop thread runs at SCHED_FIFO where none
     happens; the wall-clock p99 is printed beside it."""
-    from brakebench.control import jitcycle
+    from brakebench.control import cycle as cyc
+
+    from brakebench import jit
 
     print("\n## The cycle, Python against compiled (µs per cycle; after design, §8 wall, "
           "in contact)\n")
     print(f"CPUs: {os.cpu_count()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}"
           f"; cpuidle driver: {_cpuidle()}\n")
-    if not jitcycle.available():
+    if not jit.available():
         print("numba not installed: nothing to compare")
         return
-    jitcycle.warm_up()
+    cyc.warm_up()
+    kernels = jit.compiled("brakebench.control.kernels.cycle")
     d = load_design("after")
     walls = (parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e7}),)
     ys = np.linspace(-0.08, 0.12, 64)
@@ -121,11 +124,11 @@ def bench_cycle(n_warm: int = 20000, n_cold: int = 2000) -> None:
         for cond, n, pre in conds:
             if ctrl != "coercive" and pre is not None:
                 continue
-            cc = jitcycle.CompiledCycle()
+            cc = cyc.CompiledCycle()
             cc(cfg, walls, tb[0], oms[0], fhs[0])  # packs cfg and walls once
-            P, (W, S, E) = jitcycle.pack_params(cfg), jitcycle.pack_scene(walls, ())
+            P, (W, S, E) = cyc.pack_config_array(cfg), cyc.pack_scene(walls, (), arrays=True)
 
-            def core_fn(cfg, walls, th, om, fh, P=P, W=W, S=S, E=E, core=jitcycle.cycle):
+            def core_fn(cfg, walls, th, om, fh, P=P, W=W, S=S, E=E, core=kernels.cycle_flat):
                 # the compiled call alone: no CycleResult is made of what it returns
                 core(P, W, S, E, th[0], th[1], th[2], th[3], om[0], om[1], om[2], om[3], fh[0],
                      fh[1])

@@ -445,7 +445,7 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
     not end within ``timeout_s`` (default: 30 s per experiment second, at least 60 s).
     ``compute``: another implementation of the loop's per-cycle math (:class:`ControlLoop`).
     ``emulator_options={"plant_engine": "compiled"}``: the numba plant step;
-    ``cycle_engine="compiled"``: the numba control cycle (:mod:`brakebench.control.jitcycle`;
+    ``cycle_engine="compiled"``: the numba control cycle (``CompiledCycle``;
     default ``python``, whose logs are bit-identical on every machine).
     ``summary["numerics"]["cycle_engine"]`` records which computed the run.
     """

@@ -158,7 +158,7 @@ class ControlLoop(RequestHandling, LinkSupervision, RunLifecycle, Pacing, LoopSt
         if compute is not None:
             self._compute, self.cycle_engine = compute, "plugged-in"
         elif self.cycle_engine == "compiled":
-            from ..jitcycle import cycle_function  # imports numba: only here
+            from ..cycle import cycle_function  # imports numba: only here
 
             self._compute = cycle_function()  # loaded from numba's cache before the first cycle
         #: the sensor check, the velocity estimate and the cycle in one compiled call
@@ -209,7 +209,7 @@ class ControlLoop(RequestHandling, LinkSupervision, RunLifecycle, Pacing, LoopSt
         """The velocity estimator for ``vf``: compiled with the compiled cycle where it can be
         (and :attr:`_step` set to use it), else the Python one."""
         if self.cycle_engine == "compiled":
-            from ..jitcycle import ESTIMATOR_KINDS, CompiledEstimator
+            from ..cycle import ESTIMATOR_KINDS, CompiledEstimator
 
             if vf.kind in ESTIMATOR_KINDS:
                 self._step = self._compute.step

@@ -48,7 +48,7 @@ class RunLifecycle:
         """Which code computes the cycles of the experiment being started (its scene and
         controller at the start): the loop's engine, except that the compiled cycle hands a
         controller with a memory or a scene with a guide to the Python one
-        (:class:`brakebench.control.jitcycle.CompiledCycle`)."""
+        (:class:`brakebench.control.cycle.CompiledCycle`)."""
         covers = getattr(self._compute, "covers", None)
         if self.cycle_engine == "compiled" and covers is not None \
                 and not covers(self.cycle_cfg, self.walls, self.shapes):

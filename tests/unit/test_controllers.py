@@ -1,5 +1,5 @@
-"""The pure per-cycle math: fast path against the vectorised code, Eq. (1), the three
-controllers."""
+"""The pure per-cycle math: the kernels' force map against the vectorised analysis code,
+Eq. (1), the three controllers."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from brakebench.control.approximation import approximate, approximation_control, available_forces
 from brakebench.control.coercive import coercive_choice, coercive_control
-from brakebench.control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from brakebench.control.cycle import CycleConfig, compute_cycle
 from brakebench.control.estimator import VelocityEstimator, VelocityFilter
 from brakebench.control.experiment import parse_wall
 from brakebench.control.fastmath import force_map_f, pose_from_brakes
@@ -24,7 +24,7 @@ from brakebench.control.passive import (
     passive_control,
 )
 from brakebench.control.scene import desired_force
-from hypothesis import assume, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from support.controllers import DESIGNS, omegas, pose_angles, positions, wx_wy_axes
 
@@ -57,31 +57,6 @@ def test_fast_force_map_flags_parallel_singularity():
     # links 3 and 4 collinear: phi3 = phi4 (θ1 + θ3 = θ2 + θ4)
     fm = force_map_f(d, (0.3, 1.2, 0.5, -0.4))
     assert fm.singular and all(math.isnan(w) for w in fm.wx)
-
-
-@settings(max_examples=60, deadline=None)
-@given(p=positions, om=omegas, fh=forces, pen=st.floats(-1e-3, 2e-3),
-       name=st.sampled_from(sorted(DESIGNS)),
-       ctrl=st.sampled_from(["passive", "approximation", "coercive"]))
-def test_fast_cycle_matches_numpy_cycle(p, om, fh, pen, name, ctrl):
-    d = DESIGNS[name]
-    got = pose_angles(d, p)
-    if got is None:
-        return
-    wall = parse_wall({"point_m": [p[0] - pen, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5})
-    cfg = CycleConfig(d, ctrl)
-    a = compute_cycle(cfg, [wall], got[1].tolist(), om, fh)
-    b = compute_cycle_numpy(cfg, [wall], got[1].tolist(), om, fh)
-    assert a.ok and b.ok
-    assert np.allclose(a.p_m, b.p_m, atol=1e-12)
-    # The two round differently, so where F_d·v (a brake can only take power) is zero to within
-    # rounding, e.g. a handle moving exactly along the wall, one may render F_d and the other
-    # refuse it. Such a tie has no right answer; every other case must agree.
-    for r in (a, b):
-        scale = math.hypot(*r.fd_n) * math.hypot(*r.v_m_per_s)
-        assume(abs(r.fd_n[0] * r.v_m_per_s[0] + r.fd_n[1] * r.v_m_per_s[1]) > 1e-12 * scale
-               or scale == 0.0)
-    assert np.allclose(a.decision.tau_nm, b.decision.tau_nm, atol=1e-6)
 
 
 @settings(max_examples=200, deadline=None)

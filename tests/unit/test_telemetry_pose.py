@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from brakebench.control.cycle import CycleConfig, compute_cycle, compute_cycle_numpy
+from brakebench.control.cycle import CycleConfig, compute_cycle
 from brakebench.control.design import load_design
 from brakebench.control.kinematics import brake_angles, inverse_kinematics
 from brakebench.control.loopstate import LOG_COLUMNS, log_row, telemetry_frame
@@ -13,13 +13,12 @@ from brakebench.device.protocol import SensorFrame
 
 
 @pytest.mark.parametrize("name", ["after", "before"])
-@pytest.mark.parametrize("compute", [compute_cycle, compute_cycle_numpy])
-def test_cycle_reports_joint_angles_not_brake_angles(name, compute):
+def test_cycle_reports_joint_angles_not_brake_angles(name):
     design = load_design(name)
     p = np.array([[0.40, 0.05]])
     theta = inverse_kinematics(design, p).theta[0]
     theta_b = tuple(brake_angles(theta[None, :], design.k)[0].tolist())
-    r = compute(CycleConfig(design), (), theta_b, (0.0,) * 4, (0.0, 0.0))
+    r = compute_cycle(CycleConfig(design), (), theta_b, (0.0,) * 4, (0.0, 0.0))
     assert r.ok
     assert np.allclose(r.theta_rad, theta, atol=1e-9)
     assert not np.allclose(r.theta_rad, theta_b)  # k3, k4 != 1: they differ

@@ -1,6 +1,8 @@
-"""The compiled cycle (control/jitcycle.py) against the Python cycle it mirrors.
+"""The cycle's two engines: its kernels (control/kernels/) compiled by numba
+(:class:`~brakebench.control.cycle.CompiledCycle`) against the same kernels interpreted
+(:func:`~brakebench.control.cycle.compute_cycle`).
 
-Agreement: every float to ``REL_TOL`` relative (absolute on the quantity's own scale near
+Agreement: every float to ``REL`` relative (absolute on the quantity's own scale near
 zero), and the same ``ok``, ``reason``, mode, active reference forces, slip, allowed signs and
 pseudo-friction-cone flag. Only ``math.hypot`` differs between the two (CPython's own
 algorithm against the C library's, last bit), so a decision could differ only where a hypot
@@ -17,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from brakebench.control import jitcycle
+from brakebench.control import cycle as cyc
 from brakebench.control.cycle import CycleConfig, compute_cycle, resolve_cycle_engine
 from brakebench.control.design import Design, load_design
 from brakebench.control.experiment import Wall, parse_shapes
@@ -30,9 +32,11 @@ from hypothesis import event, given, settings
 from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
 
-pytestmark = pytest.mark.skipif(not jitcycle.available(), reason="numba not installed")
+from brakebench import jit as bbjit
 
-REL = jitcycle.REL_TOL
+pytestmark = pytest.mark.skipif(not bbjit.available(), reason="numba not installed")
+
+REL = 1e-9  #: hypot's last-bit difference propagated through the force map and controllers
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 CONTROLLERS = ("passive", "approximation", "coercive")
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.json"
@@ -124,7 +128,7 @@ def assert_same(py, jit) -> None:
 
 def _both(cfg, ws, tb, om, fh):
     py = compute_cycle(cfg, ws, tb, om, fh)
-    jit = jitcycle.CompiledCycle()(cfg, ws, tb, om, fh)
+    jit = cyc.CompiledCycle()(cfg, ws, tb, om, fh)
     assert_same(py, jit)
     if currently_in_test_context():  # what the strategies reach: --hypothesis-show-statistics
         event(py.decision.mode if py.ok else py.reason.split(":")[0])
@@ -258,7 +262,7 @@ def test_circles_and_polygons_agree(data, design, ctl, prm, p, om, fh):
     cfg = CycleConfig(design, ctl, prm)
     ws, sh = data.draw(walls(p)), data.draw(shapes(p))
     py = compute_cycle(cfg, ws, tb, om, fh, sh)
-    cc = jitcycle.CompiledCycle()
+    cc = cyc.CompiledCycle()
     jit = cc(cfg, ws, tb, om, fh, sh)
     assert cc.compiled_calls == 1
     assert_same(py, jit)
@@ -269,7 +273,7 @@ def test_circles_and_polygons_agree(data, design, ctl, prm, p, om, fh):
 def test_falls_back_to_python_for_guides_and_stateful_controllers():
     d = DESIGNS["after"]
     tb = _brakes(d, (0.3005, 0.05))
-    cc = jitcycle.CompiledCycle()
+    cc = cyc.CompiledCycle()
     guide = parse_shapes([{"kind": "guide", "band_m": 0.001, "stiffness_n_per_m": 1e4,
                            "path": {"kind": "polyline", "points_m": [[0.28, 0.0], [0.32, 0.1]]}}],
                          0)
@@ -351,29 +355,30 @@ def test_bench_process_and_service_take_the_engine(tmp_path):
 
 
 def test_the_entry_point_is_used_only_for_arrays_of_its_exact_types():
-    """:func:`jitcycle.entry_point` skips the dispatcher's per-call type lookup. The entry
-    point checks no array's type, so it is taken only where the arrays match the compiled
-    overload exactly; otherwise the dispatcher runs (and gives the same result)."""
-    jitcycle.warm_up()
+    """``cycle._entry`` skips the dispatcher's per-call type lookup. The entry point checks
+    no array's type, so it is taken only where the arrays match the compiled overload exactly;
+    otherwise the dispatcher runs (and gives the same result)."""
+    cyc.warm_up()
+    k = bbjit.compiled("brakebench.control.kernels.cycle")
     cfg = CycleConfig(DESIGNS["after"], "coercive")
     wall = Wall(point_m=(0.3, 0.0), normal=(-1.0, 0.0), stiffness_n_per_m=1e4)
-    P = jitcycle.pack_params(cfg)
-    W, S, E = jitcycle.pack_scene((wall,), ())
-    fast = jitcycle.entry_point(P, W, S, E)
-    assert fast is not jitcycle.cycle  # the compiled overload's own entry point
+    P = cyc.pack_config_array(cfg)
+    W, S, E = cyc.pack_scene((wall,), (), arrays=True)
+    args = (1.0, 2.0, 0.5, -0.5, 0.1, -0.2, 0.3, -0.4, 2.0, 0.5)
+    fast = cyc._entry(k.cycle_flat, (P, W, S, E, *args))
+    assert fast is not k.cycle_flat  # the compiled overload's own entry point
     W_strided = np.zeros((1, 12))[:, ::2]  # the same values, not C-contiguous
     W_strided[:] = W
-    slow = jitcycle.entry_point(P, W_strided, S, E)
-    assert slow is jitcycle.cycle  # the dispatcher
-    args = (1.0, 2.0, 0.5, -0.5, 0.1, -0.2, 0.3, -0.4, 2.0, 0.5)
-    assert fast(P, W, S, E, *args) == slow(P, W_strided, S, E, *args) == jitcycle.cycle(
-        P, W, S, E, *args)
+    slow = cyc._entry(k.cycle_flat, (P, W_strided, S, E, *args))
+    assert slow is k.cycle_flat  # the dispatcher
+    assert repr(fast(P, W, S, E, *args)) == repr(slow(P, W_strided, S, E, *args)) == repr(
+        k.cycle_flat(P, W, S, E, *args))  # (repr: NaN placeholders compare unequal)
     # a CompiledCycle takes the entry point and agrees with the Python cycle
-    cc = jitcycle.CompiledCycle()
+    cc = cyc.CompiledCycle()
     pose = inverse_kinematics(cfg.design, [(0.3005, 0.02)])
     tb = tuple(float(x) for x in brake_angles(pose.theta, cfg.design.k)[0])
     r = cc(cfg, (wall,), tb, (0.1, -0.2, 0.3, -0.4), (2.0, 0.5))
-    assert cc._call is not jitcycle.cycle and cc.compiled_calls == 1
+    assert cc._call is not k.cycle_flat and cc.compiled_calls == 1
     ref = compute_cycle(cfg, (wall,), tb, (0.1, -0.2, 0.3, -0.4), (2.0, 0.5))
     assert r.ok and ref.ok and r.decision.mode == ref.decision.mode
     assert r.current_a == pytest.approx(ref.current_a, rel=REL, abs=1e-12)
@@ -391,7 +396,7 @@ angles4 = st.lists(st.floats(-50.0, 50.0), min_size=4, max_size=4)
 
 
 @settings(max_examples=300, deadline=None)
-@given(kind=st.sampled_from(jitcycle.ESTIMATOR_KINDS),
+@given(kind=st.sampled_from(cyc.ESTIMATOR_KINDS),
        cutoff=st.one_of(st.sampled_from((0.1, 150.0, 1e4)), st.floats(0.1, 1e4)),
        t0=st.floats(-1e3, 1e3), samples=st.lists(st.tuples(dts, angles4), max_size=12),
        reset_at=st.integers(0, 12))
@@ -401,7 +406,7 @@ def test_compiled_estimator_is_bit_identical(kind, cutoff, t0, samples, reset_at
     from brakebench.control.estimator import VelocityEstimator, VelocityFilter
 
     vf = VelocityFilter(kind=kind, cutoff_hz=cutoff)
-    py, jit = VelocityEstimator(vf, n=4), jitcycle.CompiledEstimator(vf, n=4)
+    py, jit = VelocityEstimator(vf, n=4), cyc.CompiledEstimator(vf, n=4)
     t = t0
     for j, (dt, a) in enumerate(samples):
         if j == reset_at:
@@ -420,9 +425,9 @@ def test_compiled_estimator_refuses_what_it_does_not_compute():
     from brakebench.control.estimator import VelocityFilter
 
     with pytest.raises(ValueError, match="window"):
-        jitcycle.CompiledEstimator(VelocityFilter(kind="window"))
+        cyc.CompiledEstimator(VelocityFilter(kind="window"))
     with pytest.raises(ValueError, match="four channels"):
-        jitcycle.CompiledEstimator(VelocityFilter(), n=2)
+        cyc.CompiledEstimator(VelocityFilter(), n=2)
 
 
 frame_faults = st.sampled_from((None, None, None, None, "nan-angle", "inf-force", "stale"))
@@ -431,7 +436,7 @@ frame_faults = st.sampled_from((None, None, None, None, "nan-angle", "inf-force"
 @settings(max_examples=200, deadline=None)
 @given(data=st.data(), design=designs(), ctl=st.sampled_from(CONTROLLERS), prm=params(),
        p=st.tuples(st.floats(0.1, 0.45), st.floats(-0.15, 0.3)),
-       kind=st.sampled_from(jitcycle.ESTIMATOR_KINDS),
+       kind=st.sampled_from(cyc.ESTIMATOR_KINDS),
        moves=st.lists(st.tuples(st.floats(-2e-3, 2e-3), st.floats(-2e-3, 2e-3), frame_faults,
                                 st.tuples(force, force)), min_size=1, max_size=6))
 def test_step_agrees_with_the_python_path(data, design, ctl, prm, p, kind, moves):
@@ -446,8 +451,8 @@ def test_step_agrees_with_the_python_path(data, design, ctl, prm, p, kind, moves
     ws = data.draw(walls(p))
     sh = data.draw(shapes(p))
     vf = VelocityFilter(kind=kind)
-    est_py, est_jit = VelocityEstimator(vf), jitcycle.CompiledEstimator(vf)
-    cc = jitcycle.CompiledCycle()
+    est_py, est_jit = VelocityEstimator(vf), cyc.CompiledEstimator(vf)
+    cc = cyc.CompiledCycle()
     t = 0.0
     for j, (dx, dy, fault, fh) in enumerate(moves):
         tb = _brakes(design, (p[0] + dx, p[1] + dy))
@@ -479,8 +484,8 @@ def test_step_falls_back_to_python_for_guides_and_stateful_controllers():
     guide = parse_shapes([{"kind": "guide", "band_m": 0.001, "stiffness_n_per_m": 1e4,
                            "path": {"kind": "polyline", "points_m": [[0.28, 0.0], [0.32, 0.1]]}}],
                          0)
-    cc = jitcycle.CompiledCycle()
-    est = jitcycle.CompiledEstimator(VelocityFilter(kind="diff"))
+    cc = cyc.CompiledCycle()
+    est = cyc.CompiledEstimator(VelocityFilter(kind="diff"))
     cfg = CycleConfig(d, "coercive")
     assert cc.step(cfg, (), guide, est, True, tb, (2.0, 0.0), 0.0) == compute_cycle(
         cfg, (), tb, [0.0] * 4, (2.0, 0.0), guide)
@@ -520,7 +525,7 @@ def test_the_loop_computes_its_cycle_in_one_compiled_call():
     assert window._step is None and type(window._est) is VelocityEstimator  # noqa: SLF001
     py, jit = _armed_loop("python"), _armed_loop("compiled")
     assert py._step is None and jit._step is not None  # noqa: SLF001
-    assert type(jit._est) is jitcycle.CompiledEstimator  # noqa: SLF001
+    assert type(jit._est) is cyc.CompiledEstimator  # noqa: SLF001
     base = _brakes(DESIGNS["after"], (0.3005, 0.02))
     frames, counter = [], 0
     for j in range(40):
@@ -541,7 +546,8 @@ def test_the_loop_computes_its_cycle_in_one_compiled_call():
         assert _bits(py._est.velocity) == _bits(jit._est.velocity)  # noqa: SLF001
     assert jit.state.value == "faulted" and "non-finite" in jit.fault
     assert jit.fault_count == 1
-    assert jit._compute._step is not jitcycle.step  # noqa: SLF001 - the overload's entry point
+    k = bbjit.compiled("brakebench.control.kernels.cycle")
+    assert jit._compute._step is not k.step_flat  # noqa: SLF001 - the overload's entry point
     # a step per frame, and for the NaN frame after the fault the cycle as well (as in Python)
     assert jit._compute.compiled_calls == 41  # noqa: SLF001
     assert jit._compute.python_calls == 0  # noqa: SLF001
