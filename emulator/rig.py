@@ -15,6 +15,13 @@ import random
 from dataclasses import dataclass
 
 from brakebench.control.design import Design
+from brakebench.control.model.enums import EMULATOR_MODES as MODES
+from brakebench.control.model.limits import (  # the ranges: re-exported (profilerig, build)
+    LOCKSTEP_PERIOD_RANGE_US,
+    WATCHDOG_RANGE_MS,
+    default_plant_step_s,
+    plant_step_s,
+)
 from brakebench.device import registers as R
 
 from .amplifier import Amplifier
@@ -36,12 +43,7 @@ from .scene import Scene
 __all__ = ["CATCHUP_STEP_S", "INPUT_NAMES", "EmulatedRig", "ModbusError", "RigOptions",
            "injection_values"]
 
-MODES = ("realtime", "lockstep")
 _CMD_NAMES = tuple(f"brake{i}_current_cmd_a" for i in R.BRAKES)
-LOCKSTEP_PERIOD_RANGE_US = (10, 1_000_000)
-#: the comms watchdog's allowed timeout: longer would let the brakes stay on for that long after
-#: their master stopped (a foreign client could hold them for a minute)
-WATCHDOG_RANGE_MS = (5, 1000)
 
 
 @dataclass(frozen=True, slots=True)
@@ -63,8 +65,7 @@ class RigOptions:
     def __post_init__(self) -> None:
         if self.mode not in MODES:
             raise ValueError(f"mode: must be one of {list(MODES)}, got {self.mode!r}")
-        if self.plant_step_s is not None and not 1e-7 <= self.plant_step_s <= 0.01:
-            raise ValueError(f"plant_step_s: must be in [1e-7, 0.01] s, got {self.plant_step_s!r}")
+        plant_step_s(self.plant_step_s, self.mode)  # in range, or None (the mode's default)
         lo, hi = LOCKSTEP_PERIOD_RANGE_US
         if not lo <= self.lockstep_period_us <= hi:
             raise ValueError(f"lockstep_period_us: must be in [{lo}, {hi}] us")
@@ -74,9 +75,8 @@ class RigOptions:
 
     @property
     def step_s(self) -> float:
-        if self.plant_step_s is not None:
-            return self.plant_step_s
-        return 2.5e-4 if self.mode == "realtime" else 1e-3
+        step = self.plant_step_s
+        return step if step is not None else default_plant_step_s(self.mode)
 
 
 class EmulatedRig(Clock, Inputs, Injection, Fc23Paths):
