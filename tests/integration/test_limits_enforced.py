@@ -55,6 +55,27 @@ def test_cli_run_with_a_design_limit_refuses_the_stiff_wall(tmp_path, capsys):
     assert not list((tmp_path / "data").glob("logs/*/meta.json"))  # nothing ran
 
 
+@pytest.mark.parametrize("transport,scene", [("modbus", "walls"), ("inprocess", "walls"),
+                                             ("inprocess", "shapes")])
+def test_cli_run_with_a_profile_limit_refuses_the_stiff_scene(tmp_path, capsys, transport,
+                                                               scene):
+    # the profile's 1000 N/m under the design's 1e8: the loop of either transport refuses
+    doc = json.loads(EXAMPLE.read_text())
+    if scene == "shapes":
+        doc["walls"], doc["shapes"] = [], [CIRCLE]
+    p = tmp_path / "exp.json"
+    p.write_text(json.dumps(doc))
+    rc = main(["run", str(p), "--profile", str(_profile(tmp_path)), "--transport", transport,
+               "--data-dir", str(tmp_path / "data"), "--summary-json"])
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert rc != 0 and cap.out.strip() == "", cap.out
+    assert len(err) == 1, err
+    assert (f"{scene}[0].stiffness_n_per_m: must be in [0, 1000] N/m (wall_stiffness_max_n_per_m "
+            "of profile 'soft-rig'), got 1e+07") in err[0], err
+    assert not list((tmp_path / "data").glob("logs/*/meta.json"))  # nothing ran
+
+
 def test_bench_client_refuses_above_the_design_limit_on_every_way_in(tmp_path):
     doc = json.loads(EXAMPLE.read_text())
     doc["design"] = str(_design(tmp_path))
