@@ -45,8 +45,9 @@ class LoopConfig:
     current_mismatch_s: float = 0.03
     reconnect_interval_s: float = 0.5
     stats_window: int = 1 << 17  #: cycles kept for timing percentiles
-    #: the cycle's code: python, compiled (numba, :mod:`brakebench.control.jitcycle`) or auto
-    #: (compiled in realtime mode, python in lockstep mode, whose logs stay bit-identical)
+    #: the cycle's code: python, compiled (numba, :class:`brakebench.control.cycle.CompiledCycle`)
+    #: or auto (compiled in realtime mode, python in lockstep mode, whose logs stay
+    #: bit-identical)
     cycle_engine: str = "auto"
     #: the stiffest wall or shape [N/m] the loop takes (set_walls, set_shapes, set_scene,
     #: start); None: the design's ``limits.wall_stiffness_max_n_per_m``, which a lower value
