@@ -125,7 +125,12 @@ def test_service_refuses_above_the_profile_limit_with_422(tmp_path):
                          cfg_kw={"rig": "fake", "emulator_mode": "lockstep",
                                  "profile": str(_profile(tmp_path))}) as (base, _app):
         c = controller(base)
-        assert c.get("/api/info").json()["wall_stiffness_max_n_per_m"] == 1000.0
+        info = c.get("/api/info").json()
+        assert info["wall_stiffness_max_n_per_m"] == 1000.0
+        # the page's copy: every range of control/model/limits.py, with the bench's limit
+        assert info["limits"]["wall_stiffness_max_n_per_m"] == 1000.0
+        assert "profile 'soft-rig'" in info["limits"]["wall_stiffness_source"]
+        assert info["limits"]["duration_max_s"] == 86400.0
         r = c.post("/api/walls", json=STIFF)
         assert r.status_code == 422, r.text
         body = r.json()
