@@ -10,17 +10,21 @@ these kernels to :class:`~brakebench.control.passive.ControlParams` and
 A controller returns a *decision tuple* shaped like ``Decision``: (τ (4), F_disp x, y, γ,
 active bits, slip (4), pfc, mode code (:data:`MODES`), signs (4)).
 
-``math.hypot`` is kept where the Python cycle has always used it: replacing it by
-``sqrt(x² + y²)`` would change the Python cycle's results in their last bits (about one
-call in six on random inputs) and so every lockstep log; numba's ``hypot`` differs from
-CPython's in about one call in 800 (the compiled cycle agrees to ~1e-9 relative).
+Lengths of two components are :data:`brakebench.control.kernels.kin.hypot`: CPython's
+``math.hypot`` interpreted, the same algorithm written out compiled (the C library's
+``hypot``, which numba would call, rounds differently in about one call in 800, and
+``sqrt(x² + y²)`` in one in six, which would change the Python cycle's logs).
 """
 
 from __future__ import annotations
 
 import math
 
+from brakebench import jit
 from brakebench.jit import kernel
+
+#: |(x, y)| rounded as CPython's ``math.hypot`` rounds it, in both engines
+hypot = jit.link("brakebench.control.kernels.kin", globals()).hypot
 
 TWO_PI = 2.0 * math.pi
 #: Decision.mode of each mode code
@@ -92,7 +96,7 @@ def displayed(wx, wy, tau):
 @kernel
 def angle_between(ax, ay, bx, by):
     """The angle between two vectors in [0, π]; NaN if one is zero."""
-    na, nb = math.hypot(ax, ay), math.hypot(bx, by)
+    na, nb = hypot(ax, ay), hypot(bx, by)
     if na == 0.0 or nb == 0.0:
         return math.nan
     ax, ay, bx, by = ax / na, ay / na, bx / nb, by / nb
@@ -120,7 +124,7 @@ def w_angles(wx, wy):
 def pseudo_friction_cone(wx, wy, fdx, fdy, fhx, fhy, eps_f, w_dir):
     """F_h in the region opposite the one holding F_d (§5.2) ⇔ −F_h is in F_d's region;
     ``w_dir``: :func:`w_angles` of W."""
-    if math.hypot(fhx, fhy) < eps_f or (fdx == 0.0 and fdy == 0.0):
+    if hypot(fhx, fhy) < eps_f or (fdx == 0.0 and fdy == 0.0):
         return False
     ad = math.atan2(fdy, fdx)
     pi = math.pi
@@ -149,7 +153,7 @@ def available_forces(wx, wy, signs, w_dir):
     """(angle in [0, 2π), brake, sign, |W_i|) of each reference force Eq. (1) allows, sorted."""
     out = []
     for i in range(4):
-        n = math.hypot(wx[i], wy[i])
+        n = hypot(wx[i], wy[i])
         if not n > 0.0:
             continue
         a = w_dir[i]
@@ -172,7 +176,7 @@ def approximate(fdx, fdy, avail):
     if n == 0:
         return (0.0, 0.0, 0.0, 0.0), APPROX
     ad = math.atan2(fdy, fdx) % TWO_PI
-    fmag = math.hypot(fdx, fdy)
+    fmag = hypot(fdx, fdy)
     # the largest angular gap between consecutive available forces; the cone is its complement
     # (avail is sorted by angle in [0, 2π): only the last gap wraps)
     if n == 1:
@@ -279,13 +283,13 @@ def control(code, wx, wy, omega, fd, fh, v, tau_max, eps_w, eps_t, eps_f, eps_v)
         return (tau, dx, dy, angle_between(fdx, fdy, dx, dy), active_bits(tau), slip, pfc,
                 PASSIVE, signs)
     vx, vy = v
-    if code == 1 and math.hypot(vx, vy) > eps_v and fdx * vx + fdy * vy > 0.0:
+    if code == 1 and hypot(vx, vy) > eps_v and fdx * vx + fdy * vy > 0.0:
         return ZERO4, 0.0, 0.0, math.nan, 0, slip, pfc, ACTIVE, signs
     avail = available_forces(wx, wy, signs, w_dir)
-    if code == 2 and math.hypot(fhx, fhy) >= eps_f:
+    if code == 2 and hypot(fhx, fhy) >= eps_f:
         i, s, g = coercive_choice(fdx, fdy, fhx, fhy, avail)
         if i >= 0:
-            t = s * math.hypot(fdx, fdy) * math.cos(g) / math.hypot(wx[i], wy[i])
+            t = s * hypot(fdx, fdy) * math.cos(g) / hypot(wx[i], wy[i])
             tau = (t if i == 0 else 0.0, t if i == 1 else 0.0, t if i == 2 else 0.0,
                    t if i == 3 else 0.0)
             return _finish(wx, wy, fdx, fdy, tau, COERCIVE, slip, pfc, signs, tau_max)

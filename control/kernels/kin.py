@@ -22,10 +22,88 @@ from __future__ import annotations
 
 import math
 
+from brakebench import jit
 from brakebench.jit import kernel
 
 #: Relative tolerance below which a determinant counts as exactly singular.
 SINGULAR_RTOL = 1e-12
+
+_T27 = 134217729.0  # 2**27 + 1: Veltkamp's split of a double into two halves
+_DBL_MIN = 2.2250738585072014e-308
+
+
+@kernel
+def cpython_hypot(x, y):
+    """``math.hypot(x, y)`` of CPython 3.11 (``vector_norm`` in Modules/mathmodule.c), the
+    same operations in the same order: exact squares and sums in double-double, one square
+    root, one differential correction. The C library's ``hypot``, which numba calls, rounds
+    differently in the last bit."""
+    x = abs(x)
+    y = abs(y)
+    mx = 0.0
+    if x > mx:
+        mx = x
+    if y > mx:
+        mx = y
+    if math.isinf(mx):
+        return mx
+    if math.isnan(x) or math.isnan(y):
+        return math.nan
+    if mx == 0.0:
+        return mx
+    e = math.frexp(mx)[1]
+    csum = 1.0
+    frac1 = 0.0
+    frac2 = 0.0
+    frac3 = 0.0
+    if e < -1023:  # a subnormal largest value: divided by it instead of scaled
+        for v in (x, y):
+            v = v / mx
+            v = v * v
+            old = csum
+            csum += v
+            frac1 += (old - csum) + v
+        return mx * math.sqrt(csum - 1.0 + frac1)
+    scale = math.ldexp(1.0, -e)
+    for v in (x, y):
+        v = v * scale
+        t = v * _T27
+        hi = t - (t - v)
+        lo = v - hi
+        v = hi * hi
+        old = csum
+        csum += v
+        frac1 += (old - csum) + v
+        v = 2.0 * hi * lo
+        old = csum
+        csum += v
+        frac2 += (old - csum) + v
+        frac3 += lo * lo
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
+    t = h * _T27
+    hi = t - (t - h)
+    lo = h - hi
+    v = -hi * hi
+    old = csum
+    csum += v
+    frac1 += (old - csum) + v
+    v = -2.0 * hi * lo
+    old = csum
+    csum += v
+    frac2 += (old - csum) + v
+    v = -lo * lo
+    old = csum
+    csum += v
+    frac3 += (old - csum) + v
+    v = csum - 1.0 + (frac1 + frac2 + frac3)
+    return (h + v / (2.0 * h)) / scale
+
+
+#: |(x, y)| as CPython's ``math.hypot`` rounds it: that function itself where the kernels run
+#: interpreted, :func:`cpython_hypot` where they are compiled (every kernel that needs a
+#: length from two components calls this one, so both engines compute the same floats)
+hypot = math.hypot if jit.is_interpreted(globals()) else cpython_hypot
+
 
 
 @kernel
@@ -124,7 +202,7 @@ def force_map(l_m, k, trig):
     # adj(J̃)ᵀ = [[d, −c], [−b, a]];  N1 = adj(J̃)ᵀ J̃_Gᵀ
     n0x, n1x, n2x, n3x = d * D, -c * D, d * a31 - c * a32, d * a41 - c * a42
     n0y, n1y, n2y, n3y = -b * D, a * D, -b * a31 + a * a32, -b * a41 + a * a42
-    scale = math.hypot(a, c) * math.hypot(b, d)
+    scale = hypot(a, c) * hypot(b, d)
     if (abs(D) <= SINGULAR_RTOL * l_m[2] * l_m[3]
             or abs(det) <= SINGULAR_RTOL * max(scale, 1e-300)):
         nan4 = (math.nan, math.nan, math.nan, math.nan)

@@ -2,12 +2,11 @@
 (:class:`~brakebench.control.cycle.CompiledCycle`) against the same kernels interpreted
 (:func:`~brakebench.control.cycle.compute_cycle`).
 
-Agreement: every float to ``REL`` relative (absolute on the quantity's own scale near
-zero), and the same ``ok``, ``reason``, mode, active reference forces, slip, allowed signs and
-pseudo-friction-cone flag. Only ``math.hypot`` differs between the two (CPython's own
-algorithm against the C library's, last bit), so a decision could differ only where a hypot
-lands within one rounding of a threshold (closure tolerance, singular-pose test, hand-force and
-handle-speed eps); the strategies below do not aim there, and none was found.
+Identity: every float bit for bit, and the same ``ok``, ``reason``, mode, active reference
+forces, slip, allowed signs and pseudo-friction-cone flag. The one function numba and CPython
+round differently, ``math.hypot``, is ``kernels.kin.hypot`` (CPython's algorithm written out
+where compiled); sin, cos, atan2, exp, sqrt and the float ``%`` are the same C functions or the
+same algorithm in both.
 """
 
 from __future__ import annotations
@@ -36,7 +35,6 @@ from brakebench import jit as bbjit
 
 pytestmark = pytest.mark.skipif(not bbjit.available(), reason="numba not installed")
 
-REL = 1e-9  #: hypot's last-bit difference propagated through the force map and controllers
 DESIGNS = {n: load_design(n) for n in ("after", "before")}
 CONTROLLERS = ("passive", "approximation", "coercive")
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.json"
@@ -91,9 +89,10 @@ def params(draw):
 
 
 def _close(a: float, b: float, scale: float) -> bool:
+    """``a`` and ``b`` the same float (NaN too; ``scale`` kept for the callers' reading)."""
     if math.isnan(a) or math.isnan(b):
         return math.isnan(a) and math.isnan(b)
-    return math.isclose(a, b, rel_tol=REL, abs_tol=REL * scale)
+    return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
 
 
 def _vec_close(a, b, scale: float) -> bool:
@@ -381,7 +380,7 @@ def test_the_entry_point_is_used_only_for_arrays_of_its_exact_types():
     assert cc._call is not k.cycle_flat and cc.compiled_calls == 1
     ref = compute_cycle(cfg, (wall,), tb, (0.1, -0.2, 0.3, -0.4), (2.0, 0.5))
     assert r.ok and ref.ok and r.decision.mode == ref.decision.mode
-    assert r.current_a == pytest.approx(ref.current_a, rel=REL, abs=1e-12)
+    assert r.current_a == ref.current_a
     assert type(r) is type(ref) and type(r.decision) is type(ref.decision)
 
 
