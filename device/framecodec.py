@@ -36,7 +36,7 @@ class DeviceCodec:
     ``decode(pdu, offset)`` returns the frame's fields (a tuple in ``SensorFrame`` order)."""
 
     __slots__ = ("_crow", "_cscale", "_body_bytes", "_cmax", "_cvals", "_irow", "_iscale",
-                 "_reply_bytes", "st", "_sign", "_scale", "_off", "_fs", "_ready")
+                 "_reply_bytes", "st", "_sign", "_scale", "_off", "_fs", "_enc", "_dec")
 
     def __init__(self, cmd_codec, in_codec, profile, scale: float):
         self._crow, self._cscale, self._body_bytes = _k.layout(cmd_codec, CMD_CANON)
@@ -49,31 +49,44 @@ class DeviceCodec:
         self._scale = float(scale)
         self._off = np.array([float(o) for o in profile.encoder_offset_rad], dtype=np.float64)
         self._fs = np.array([float(f) for f in profile.force_scale], dtype=np.float64)
-        self._ready = False
+        self._enc = self._dec = None
 
     def prepare(self) -> None:
-        """Compile (or load from numba's cache) both calls now, so that the first cycle does
-        not (a load from the cache takes ~0.7 s)."""
-        if not self._ready:
+        """Compile (or load from numba's cache) both calls and look up their entry points
+        now, so that the first cycle does not (a load from the cache takes ~0.5 s)."""
+        if self._enc is None:
             codec.prepare()
-            _k.encode_command(0, 0, 0.0, 0.0, 0.0, 0.0, self._cmax, self._crow, self._cscale,
-                              self._cvals, np.zeros(self._body_bytes, dtype=np.uint8))
-            _k.decode_frame(np.zeros(self._reply_bytes, dtype=np.uint8), 9, self._irow,
-                            self._iscale, self.st.copy(), self._sign, self._scale, self._off,
-                            self._fs)
-            self._ready = True
+            self._enc = _resolve(_k.encode_command, (
+                0, 0, 0.0, 0.0, 0.0, 0.0, self._cmax, self._crow, self._cscale, self._cvals,
+                np.zeros(self._body_bytes, dtype=np.uint8)), copy=10)
+        if self._dec is None:
+            self._dec = _resolve(_k.decode_frame, (
+                np.zeros(self._reply_bytes, dtype=np.uint8), 9, self._irow, self._iscale,
+                self.st, self._sign, self._scale, self._off, self._fs), copy=4)
 
     def reset(self) -> None:
         """Forget the previous frame (a new connection: the next counts start afresh)."""
         self.st[:] = 0
 
     def encode(self, bits: int, heartbeat: int, c0, c1, c2, c3, body: np.ndarray) -> int:
-        return _k.encode_command(bits, heartbeat, c0, c1, c2, c3, self._cmax, self._crow,
-                                 self._cscale, self._cvals, body)
+        if self._enc is None:
+            self.prepare()
+        return self._enc(bits, heartbeat, c0, c1, c2, c3, self._cmax, self._crow,
+                         self._cscale, self._cvals, body)
 
     def decode(self, pdu: np.ndarray, offset: int) -> tuple:
-        return _k.decode_frame(pdu, offset, self._irow, self._iscale, self.st, self._sign,
-                               self._scale, self._off, self._fs)
+        if self._dec is None:
+            self.prepare()
+        return self._dec(pdu, offset, self._irow, self._iscale, self.st, self._sign,
+                         self._scale, self._off, self._fs)
+
+
+def _resolve(fn, args: tuple, copy: int):
+    """The entry point of the compiled ``fn`` for ``args``' types (:func:`brakebench.jit.
+    entry_point`), compiled or loaded first (on a copy of ``args[copy]``, the array it
+    writes)."""
+    fn(*args[:copy], args[copy].copy(), *args[copy + 1:])
+    return jit.entry_point(fn, args)
 
 
 def compiled_functions() -> list:

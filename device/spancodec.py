@@ -24,6 +24,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from brakebench import jit
+
 from .codec import _encode, _make_codec
 from .kernels import codec as _k
 from .signals import DType, FaultBits, Inputs, RegisterMapError, Span, StatusBits
@@ -34,6 +36,17 @@ if TYPE_CHECKING:
 #: the values the span's tables take as they are (anything else: the per-signal codec)
 _PLAIN = frozenset({float, int, bool})
 _decode_span, _encode_span = _k.decode_span, _k.encode_span
+#: the kernels' entry points (brakebench.jit.entry_point: no type dispatch per call) by the
+#: class of the buffer decoded (bytes, bytearray) and for the encoder; every other argument
+#: has the same types in every span codec
+_EP: dict = {}
+
+
+def _entry(key, fn, args):
+    """``fn`` on ``args`` now (compiled or loaded where it is not), and its entry point."""
+    fn(*args)
+    ep = _EP[key] = jit.entry_point(fn, args)
+    return ep
 
 
 class SpanCodec:
@@ -48,7 +61,7 @@ class SpanCodec:
     """
 
     __slots__ = ("span", "block", "names", "signals", "_codecs", "_words", "_rows",
-                 "_scales", "_offsets", "_ints", "_n")
+                 "_scales", "_offsets", "_pick", "_n")
 
     def __init__(self, regmap: RegisterMap, span: Span, block: str):
         end = span.address + span.count
@@ -58,11 +71,13 @@ class SpanCodec:
         self.signals = tuple(sig)
         self.names = tuple(s.name for s in sig)
         self._codecs = tuple((s.address - span.address, _make_codec(s)) for s in sig)
-        self._rows, self._scales, self._offsets = _k.span_tables(span.address, sig)
+        as_int = [c[6] for _, c in self._codecs]
+        self._rows, self._scales, self._offsets = _k.span_tables(span.address, sig, as_int)
         #: Modbus registers are big-endian 16-bit words: the span's words <-> its bytes
         self._words = struct.Struct(f">{span.count}H")
-        self._ints = tuple(i for i, (_, c) in enumerate(self._codecs) if c[6])
-        self._n = len(sig)
+        self._n = n = len(sig)
+        #: the values from the decoder's two outputs (floats, then integers)
+        self._pick = _picker([n + j if a else j for j, a in enumerate(as_int)])
 
     def index(self, name: str) -> int:
         return self.names.index(name)
@@ -85,12 +100,17 @@ class SpanCodec:
         (big-endian, as in a Modbus PDU), without making the words."""
         if len(buf) < offset + 2 * self.span.count:
             raise self._bad_words(bytes(buf[offset:]))
-        out = np.empty(self._n)  # not shared: the emulator and a device may share a map
-        _decode_span(buf, offset, self._rows, self._scales, self._offsets, out)
-        v = out.tolist()
-        for i in self._ints:
-            v[i] = int(v[i])
-        return tuple(v)
+        n = self._n  # the outputs are not shared: the emulator and a device may share a map
+        out, iout = np.empty(n), np.empty(n, dtype=np.int64)
+        ep = _EP.get(buf.__class__)
+        if ep is not None:
+            ep(buf, offset, self._rows, self._scales, self._offsets, out, iout)
+        elif buf.__class__ is bytes or buf.__class__ is bytearray:
+            _entry(buf.__class__, _decode_span,
+                   (buf, offset, self._rows, self._scales, self._offsets, out, iout))
+        else:
+            _decode_span(buf, offset, self._rows, self._scales, self._offsets, out, iout)
+        return self._pick(out.tolist() + iout.tolist())
 
     def _encode_buf(self, values: Sequence[float | int]):
         """The span's bytes of ``values``, or None where a value is not a plain number the
@@ -102,7 +122,11 @@ class SpanCodec:
         except (OverflowError, ValueError):
             return None
         buf = np.empty(2 * self.span.count, dtype=np.uint8)
-        if _encode_span(vals, self._rows, self._scales, self._offsets, buf):
+        ep = _EP.get("encode")
+        if ep is None:
+            ep = _entry("encode", _encode_span, (vals, self._rows, self._scales, self._offsets,
+                                                 buf.copy()))
+        if ep(vals, self._rows, self._scales, self._offsets, buf):
             return None
         return buf
 
@@ -141,6 +165,9 @@ IN_CANON = ("status", "faults", "heartbeat_echo", "sample_counter", "plant_time_
 
 
 def _picker(idx: Sequence[int]):
+    """``v`` -> the tuple of ``v[i]`` for ``i`` in ``idx``."""
+    if not idx:
+        return lambda v: ()
     if len(idx) == 1:
         (i,) = idx
         return lambda v: (v[i],)

@@ -254,12 +254,16 @@ def encode_span(vals, rows, scales, offsets, buf):
 
 
 @kernel
-def decode_span(buf, offset, rows, scales, offsets, out):
-    """The span's values from its bytes (from byte ``offset`` of ``buf``) into ``out``, row j
-    to ``out[rows[j, 0]]``."""
+def decode_span(buf, offset, rows, scales, offsets, out, iout):
+    """The span's values from its bytes (from byte ``offset`` of ``buf``), row j to
+    ``out[rows[j, 0]]``, or as an integer to ``iout[rows[j, 0]]`` where ``rows[j, 5]``."""
     for j in range(rows.shape[0]):
-        out[rows[j, 0]] = read_value(buf, offset + rows[j, 1], rows[j, 2], scales[j],
-                                     offsets[j], rows[j, 3] != 0, rows[j, 4] != 0)
+        v = read_value(buf, offset + rows[j, 1], rows[j, 2], scales[j], offsets[j],
+                       rows[j, 3] != 0, rows[j, 4] != 0)
+        if rows[j, 5] != 0:
+            iout[rows[j, 0]] = np.int64(v)
+        else:
+            out[rows[j, 0]] = v
 
 
 # ---- the native maps' tables (no offset, big-endian bytes): the emulator's reply lane ----
@@ -376,13 +380,16 @@ def read_layout(codec, names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
             np.array([float(s.scale) for s in sig], dtype=np.float64))
 
 
-def span_tables(base: int, signals) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def span_tables(base: int, signals, as_int=()) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The tables of :func:`encode_span` / :func:`decode_span` for ``signals`` of a span that
-    starts at address ``base``, value j being signal j."""
+    starts at address ``base``, value j being signal j (decoded as an integer where
+    ``as_int[j]``)."""
+    ints = tuple(as_int) or (False,) * len(signals)
     rows = [(j, 2 * (s.address - base), CODES[s.dtype],
              int(s.words > 1 and s.word_order is WordOrder.LOW_FIRST),
-             int(s.byte_order is ByteOrder.SWAPPED)) for j, s in enumerate(signals)]
-    return (np.array(rows, dtype=np.int64).reshape(len(rows), 5),
+             int(s.byte_order is ByteOrder.SWAPPED), int(ints[j]))
+            for j, s in enumerate(signals)]
+    return (np.array(rows, dtype=np.int64).reshape(len(rows), 6),
             np.array([float(s.scale) for s in signals], dtype=np.float64),
             np.array([float(s.offset) for s in signals], dtype=np.float64))
 
@@ -391,13 +398,15 @@ def warm_up() -> None:
     """Every entry point on example arguments of the types the device and the emulator pass."""
     encode_words(1.0, UINT16, 1.0, 0.0, False, False)
     decode_words(1, 2, 3, 4, FLOAT64, 1.0, 0.0, True, True)
-    rows = np.array([[0, 0, UINT16, 0, 0], [1, 2, INT32, 1, 0], [2, 6, FLOAT32, 0, 0]],
+    rows = np.array([[0, 0, UINT16, 0, 0, 1], [1, 2, INT32, 1, 0, 1], [2, 6, FLOAT32, 0, 0, 0]],
                     dtype=np.int64)
     sc, of = np.ones(3), np.zeros(3)
     buf = np.zeros(10, dtype=np.uint8)
     encode_span(np.array([1.0, -2.0, 0.5]), rows, sc, of, buf)
-    decode_span(buf, 0, rows, sc, of, np.zeros(3))
-    decode_span(bytes(buf), 0, rows, sc, of, np.zeros(3))
+    out, iout = np.zeros(3), np.zeros(3, dtype=np.int64)
+    decode_span(buf, 0, rows, sc, of, out, iout)
+    decode_span(bytes(buf), 0, rows, sc, of, out, iout)
+    decode_span(bytearray(buf), 0, rows, sc, of, out, iout)
     r4 = np.ascontiguousarray(rows[:, :4])
     encode_into(np.zeros(3), r4, sc, buf)
     get_raw(buf, 0, UINT16, False)
