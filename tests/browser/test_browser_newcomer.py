@@ -308,6 +308,40 @@ def test_empty_or_zero_stiffness_is_refused_in_the_page(service, watched):
         assert w.errors == [], w.errors
 
 
+def test_the_page_takes_its_stiffness_limit_from_the_api_and_none_before(service, watched):
+    """The limit is /api/info's (control/model/limits.py, lowered by a design or profile); the
+    page has no copy of it: without it the stiffness field and the wall button refuse."""
+    from playwright.sync_api import expect
+
+    base, app = service
+    with _api(base) as api:
+        kmax = api.get("/api/info").json()["limits"]["wall_stiffness_max_n_per_m"]
+        wall = _wall(api)
+        w = watched()
+        page = w.page
+        w.take_control()
+        k = page.locator("#walls input.stiffness")
+        expect(k).to_have_value("10000")
+        expect(k).to_have_attribute("max", f"{kmax:.0f}")
+        n_patch = w.count("PATCH")
+        k.fill(f"{2 * kmax:.0f}")
+        k.press("Tab")
+        expect(page.locator("#toast")).to_contain_text("at most 1e+8 N/m")
+        expect(k).to_have_value("10000")
+        # the limits not (yet) loaded: nothing is taken, and the page says why
+        page.evaluate("bb.info = {...bb.info, limits: undefined}; drawWalls();")
+        k.fill("20000")
+        k.press("Tab")
+        expect(page.locator("#toast")).to_contain_text("still loading")
+        expect(k).to_have_value("10000")
+        page.click("#btn-add-wall")
+        expect(page.locator("#toast")).to_contain_text("still loading")
+        assert page.evaluate("bb.placing") is False
+        assert w.count("PATCH") == n_patch  # nothing sent
+        assert api.get(f"/api/walls/{wall['id']}").json()["stiffness_n_per_m"] == 1e4
+        assert w.errors == [], w.errors
+
+
 def test_space_runs_one_experiment_and_validating_shows(service, watched):
     from playwright.sync_api import expect
 
