@@ -51,6 +51,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.control.kernels.cycle",
     "brakebench.emulator.kernels.friction",
     "brakebench.emulator.kernels.hand",
+    "brakebench.emulator.kernels.plantkin",
     "brakebench.emulator.kernels.plant",
     "brakebench.emulator.kernels.amplifier",
     "brakebench.emulator.kernels.sensors",

@@ -99,8 +99,8 @@ def resolve_engine(plant_engine: str, mode: str, moves: bool = True) -> str:
     """``auto``: the compiled step for a realtime plant that moves (rigid, with a hand) where
     numba is installed, else the Python step.
 
-    Lockstep keeps the Python step: its logs are bit-identical on every machine, and the
-    compiled step agrees with it only to rounding (:mod:`brakebench.emulator.kernels.plant`). A
+    Lockstep keeps the Python step: its logs are bit-identical on every machine without numba
+    (the compiled step computes the same floats, :mod:`brakebench.emulator.kernels.plant`). A
     plant with no hand never leaves rest, where the Python step costs ~1 us (``rest_step``),
     so it does not pay for loading numba (about a second at start-up)."""
     if plant_engine not in PLANT_ENGINES:

@@ -32,20 +32,9 @@ One rigid step (semi-implicit Euler, all stiff parts implicit):
    of inertia with pose does no work (the role of the Coriolis terms, which are not modelled).
    With the hand released every step therefore satisfies T_new <= T_old (tested).
 
-Inertia and damping of the closed chain in the coordinates q = (theta1, theta2): kinetic
-energy T = 1/2 q_dot^T M(q) q_dot with (defaults in ``Design.plant``, see
-:class:`brakebench.control.design.PlantParams`):
-
-* links 1, 2: uniform rods pivoting at O (I = m l^2 / 3);
-* link 3: uniform rod from A of length max(l3, l5) (it carries the handle), link 4: rod from B;
-  each contributes m |v_cm|^2 + I_cm phi_dot^2 with phi3_dot = (1, 0) q_dot + J_G row 3;
-* the handle mass at P: m_h J^T J;
-* the four brake rotors on the brake shafts: sum I_Bi a_i a_i^T, with a_i the rows of
-  A = M J_G -- reflected through the tendon ratios, so a rotor behind k4 = 0.1 weighs 100x;
-* joint viscous friction on the four joints Phi: sum c_j g_j g_j^T (g_j rows of J_G).
-
-Centrifugal/Coriolis terms are not modelled: at the bench's hand speeds (<= 0.2 m/s) they are
-below 0.1 N; step 5 keeps the model passive instead.
+The inertia M(q) and the joint damping (links as uniform rods, the handle mass, the brake
+rotors reflected through the tendon ratios) are described with the step's kernel,
+:mod:`brakebench.emulator.kernels.plant`.
 """
 
 from __future__ import annotations
@@ -67,6 +56,7 @@ from .hand import trajectory
 #: the plant step's kernel module: interpreted here, compiled for ``engine="compiled"``
 KERNELS = "brakebench.emulator.kernels.plant"
 _K = jit.interpreted(KERNELS)
+_PK = jit.interpreted("brakebench.emulator.kernels.plantkin")
 _CK = jit.interpreted("brakebench.control.kernels.kin")
 
 #: ``python``: the step below; ``compiled``: the same rigid step compiled with numba
@@ -84,7 +74,7 @@ _NO_PRESS = (0.0, 0.0)
 
 class Kin(NamedTuple):
     """Kinematic quantities at one pose q = (theta1, theta2); all plain floats
-    (:func:`brakebench.emulator.kernels.plant.kin_at`).
+    (:func:`brakebench.emulator.kernels.plantkin.kin_at`).
 
     ``a`` holds the rows of A = M J_G (4x2): brake-shaft velocity omega_B = A q_dot. ``g3``,
     ``g4`` are rows 3, 4 of J_G (theta3_dot, theta4_dot per q_dot); ``j`` is J (p_dot = J q_dot)
@@ -219,7 +209,7 @@ def start_pose(design: Design, start_m) -> tuple[float, float, float, Kin]:
     th = pose.theta[0]
     assembly = float(K.assembly_sign(design, th[None, :])[0]) or 1.0
     P = params(design)
-    cl = _K.closure(P, float(th[0]), float(th[1]), assembly)
+    cl = _PK.closure(P, float(th[0]), float(th[1]), assembly)
     margin = cl[4]
     if not margin >= CLOSURE_MARGIN:
         raise ValueError(f"{where} is too close to the parallel singularity of design "
@@ -227,7 +217,7 @@ def start_pose(design: Design, start_m) -> tuple[float, float, float, Kin]:
                          f"the plant needs at least {CLOSURE_MARGIN:g} (its stop); move the "
                          "start away from the singularity")
     c13, s13, c24, s24, _ = cl
-    kin = _kin(_K.kin_at(P, float(th[0]), float(th[1]), c13, s13, c24, s24))
+    kin = _kin(_PK.kin_at(P, float(th[0]), float(th[1]), c13, s13, c24, s24))
     sin3, sin4 = abs(math.sin(kin.theta3)), abs(math.sin(kin.theta4))
     if not min(sin3, sin4) >= STOP_SIN:
         raise ValueError(f"{where} is at a mechanical stop of design {design.name!r} (links "
@@ -261,9 +251,6 @@ class Plant:
         self.design = design
         self.config = config or PlantConfig()
         self.hand = trajectory(hand) if hand is not None else None
-        lim = design.limits
-        self._kt = lim.brake_torque_constant_nm_per_a
-        self._tmax = lim.brake_torque_max_nm
         self.kinematic = self.config.fidelity.level == "kinematic"
         self.lag = self.config.fidelity.brake_lag
         #: the constants as the step kernel takes them (:func:`params`)
@@ -303,17 +290,8 @@ class Plant:
         th0, th1, assembly, kin = start_pose(self.design, start_m)
         bend = (math.copysign(1.0, math.sin(kin.theta3)), math.copysign(1.0, math.sin(kin.theta4)))
         th = (th0, th1)
-        return PlantState(
-            0.0,
-            (float(th[0]), float(th[1])),
-            (0.0, 0.0),
-            assembly,
-            kin,
-            (0.0, 0.0, 0.0, 0.0),
-            (0.0, 0.0),
-            (0.0, 0.0, 0.0, 0.0),
-            bend=bend,
-        )
+        return PlantState(0.0, (float(th[0]), float(th[1])), (0.0, 0.0), assembly, kin,
+                          (0.0, 0.0, 0.0, 0.0), (0.0, 0.0), (0.0, 0.0, 0.0, 0.0), bend=bend)
 
     # -- helpers --------------------------------------------------------------------------
     def torque_capacity(self, current_a) -> tuple[float, float, float, float]:
@@ -509,40 +487,18 @@ class Plant:
         torque = self._torques(s, command, dt)
         t1 = s.t_s + dt
         if self.hand is None:
-            return PlantState(
-                t1,
-                s.q,
-                (0.0, 0.0),
-                s.assembly,
-                s.kin,
-                torque,
-                (0.0, 0.0),
-                (0.0, 0.0, 0.0, 0.0),
-                s.limit_hits,
-                s.steps + 1,
-                s.bend,
-            )
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, s.kin, torque, (0.0, 0.0), _ZERO4,
+                              s.limit_hits, s.steps + 1, s.bend)
         tg = self.hand.at(t1)
-        ik = _K.inverse(self._P, float(d.elbow1), tg.x_m, tg.y_m)
+        ik = _PK.inverse(self._P, float(d.elbow1), tg.x_m, tg.y_m)
         if not ik[0]:  # target out of reach: the handle stops at the last reachable pose
-            return PlantState(
-                t1,
-                s.q,
-                (0.0, 0.0),
-                s.assembly,
-                s.kin,
-                torque,
-                tg.press_n,
-                (0.0, 0.0, 0.0, 0.0),
-                s.limit_hits + 1,
-                s.steps + 1,
-                s.bend,
-            )
+            return PlantState(t1, s.q, (0.0, 0.0), s.assembly, s.kin, torque, tg.press_n, _ZERO4,
+                              s.limit_hits + 1, s.steps + 1, s.bend)
         _, th1, th2, c13, s13, c24, s24 = ik
         # keep theta1, theta2 continuous (IK returns them wrapped)
         th1 = s.q[0] + math.remainder(th1 - s.q[0], 2 * math.pi)
         th2 = s.q[1] + math.remainder(th2 - s.q[1], 2 * math.pi)
-        nk = _kin(_K.kin_at(self._P, th1, th2, c13, s13, c24, s24))
+        nk = _kin(_PK.kin_at(self._P, th1, th2, c13, s13, c24, s24))
         nv = ((th1 - s.q[0]) / dt, (th2 - s.q[1]) / dt)
         omega = tuple(ax * nv[0] + ay * nv[1] for ax, ay in nk.a)
         # quasi-static: the hand supplies the press and balances the slipping brakes (Eq. 1a)
@@ -558,19 +514,8 @@ class Plant:
         if det != 0.0:  # F_brake = J^-T tau_q; the hand pushes back with -F_brake
             fx -= (j11 * gx - j10 * gy) / det
             fy -= (-j01 * gx + j00 * gy) / det
-        return PlantState(
-            t1,
-            (th1, th2),
-            nv,
-            s.assembly,
-            nk,
-            torque,
-            (fx, fy),
-            omega,  # type: ignore[arg-type]
-            s.limit_hits,
-            s.steps + 1,
-            s.bend,
-        )
+        return PlantState(t1, (th1, th2), nv, s.assembly, nk, torque, (fx, fy),
+                          omega, s.limit_hits, s.steps + 1, s.bend)  # type: ignore[arg-type]
 
 
 def step(plant: Plant, state: PlantState, command: PlantCommand, dt: float) -> PlantState:

@@ -5,7 +5,7 @@ over Python floats and tuples: one step of the §8 scene costs ~10 us) or compil
 (``engine="compiled"``: the same source; a realtime catch-up or a lockstep period of several
 steps is one call over the float64 arrays below). Both compute the same floats: where numba
 and CPython would round differently (``math.hypot``, which CPython computes with its own
-algorithm), the compiled path runs :func:`_hypot`, CPython's algorithm written out.
+algorithm), the compiled path runs CPython's algorithm written out (:mod:`.plantkin`).
 
 One step (see :mod:`brakebench.emulator.plant` for the model):
 
@@ -15,9 +15,23 @@ One step (see :mod:`brakebench.emulator.plant` for the model):
 4. q <- q + dt v, refused at the closure margin and the mechanical stops (an inelastic stop);
 5. v rescaled so that 1/2 v^T M v is the same under M(q_new) as under M(q_old).
 
-Kinematics at a pose (:func:`kin_at`) is a nested tuple in the field order of
-:class:`brakebench.emulator.plant.Kin`: theta3, theta4, px, py, ax, ay, bx, by, c13, s13, c24,
-s24, D, g3 (2), g4 (2), j (4), a (four 2-tuples).
+Inertia and damping of the closed chain in the coordinates q = (theta1, theta2): kinetic
+energy T = 1/2 q_dot^T M(q) q_dot with (defaults in ``Design.plant``, see
+:class:`brakebench.control.design.PlantParams`):
+
+* links 1, 2: uniform rods pivoting at O (I = m l^2 / 3);
+* link 3: uniform rod from A of length max(l3, l5) (it carries the handle), link 4: rod from B;
+  each contributes m |v_cm|^2 + I_cm phi_dot^2 with phi3_dot = (1, 0) q_dot + J_G row 3;
+* the handle mass at P: m_h J^T J;
+* the four brake rotors on the brake shafts: sum I_Bi a_i a_i^T, with a_i the rows of
+  A = M J_G -- reflected through the tendon ratios, so a rotor behind k4 = 0.1 weighs 100x;
+* joint viscous friction on the four joints Phi: sum c_j g_j g_j^T (g_j rows of J_G).
+
+Centrifugal/Coriolis terms are not modelled: at the bench's hand speeds (<= 0.2 m/s) they are
+below 0.1 N; step 5 keeps the model passive instead.
+
+The kinematics at a pose (``kin``) is :func:`.plantkin.kin_at`'s nested tuple, in the field
+order of :class:`brakebench.emulator.plant.Kin`.
 
 The arrays of the compiled engine (float64), so that one call carries many steps:
 
@@ -44,6 +58,7 @@ from brakebench import jit
 from brakebench.jit import kernel
 
 fr = jit.link("brakebench.emulator.kernels.friction", globals())
+pk = jit.link("brakebench.emulator.kernels.plantkin", globals())
 ckin = jit.link("brakebench.control.kernels.kin", globals())
 hk = jit.link("brakebench.emulator.kernels.hand", globals())
 
@@ -65,173 +80,6 @@ N_SAVE = N_STATE + N_OUT
 CLOSURE_MARGIN = 1e-9
 #: Mechanical stops: |sin theta3|, |sin theta4| never drop below this (about 0.06 degrees).
 STOP_SIN = 1e-3
-
-_T27 = 134217729.0  # 2**27 + 1: Veltkamp's split of a double into two halves
-_DBL_MIN = 2.2250738585072014e-308
-
-
-@kernel
-def _hypot(x, y):
-    """``math.hypot(x, y)`` of CPython 3.11 (``vector_norm`` in Modules/mathmodule.c), the
-    same operations in the same order: exact squares and sums in double-double, one square
-    root, one differential correction. The C library's ``hypot``, which numba calls, rounds
-    differently in the last bit."""
-    x = abs(x)
-    y = abs(y)
-    mx = 0.0
-    if x > mx:
-        mx = x
-    if y > mx:
-        mx = y
-    if math.isinf(mx):
-        return mx
-    if math.isnan(x) or math.isnan(y):
-        return math.nan
-    if mx == 0.0:
-        return mx
-    e = math.frexp(mx)[1]
-    csum = 1.0
-    frac1 = 0.0
-    frac2 = 0.0
-    frac3 = 0.0
-    if e < -1023:  # a subnormal largest value: divided by it instead of scaled
-        for v in (x, y):
-            v = v / mx
-            v = v * v
-            old = csum
-            csum += v
-            frac1 += (old - csum) + v
-        return mx * math.sqrt(csum - 1.0 + frac1)
-    scale = math.ldexp(1.0, -e)
-    for v in (x, y):
-        v = v * scale
-        t = v * _T27
-        hi = t - (t - v)
-        lo = v - hi
-        v = hi * hi
-        old = csum
-        csum += v
-        frac1 += (old - csum) + v
-        v = 2.0 * hi * lo
-        old = csum
-        csum += v
-        frac2 += (old - csum) + v
-        frac3 += lo * lo
-    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
-    t = h * _T27
-    hi = t - (t - h)
-    lo = h - hi
-    v = -hi * hi
-    old = csum
-    csum += v
-    frac1 += (old - csum) + v
-    v = -2.0 * hi * lo
-    old = csum
-    csum += v
-    frac2 += (old - csum) + v
-    v = -lo * lo
-    old = csum
-    csum += v
-    frac3 += (old - csum) + v
-    v = csum - 1.0 + (frac1 + frac2 + frac3)
-    return (h + v / (2.0 * h)) / scale
-
-
-#: |(x, y)|: CPython's own where the kernels run interpreted, :func:`_hypot` where compiled
-hypot = math.hypot if jit.is_interpreted(globals()) else _hypot
-
-
-# -- kinematics --------------------------------------------------------------------------
-
-@kernel
-def closure(P, theta1, theta2, assembly):
-    """Link-3 and link-4 directions from the actuated angles (as
-    ``brakebench.control.kinematics.forward_kinematics``): (c13, s13, c24, s24, cos_margin),
-    cos_margin = 1 - |cos| of the angle at A of the triangle A-B-C (0 at the parallel
-    singularity), -1 (and NaNs) when links 3, 4 cannot close."""
-    l1, l2, l3, l4 = P[0], P[1], P[2], P[3]
-    ax, ay = l1 * math.cos(theta1), l1 * math.sin(theta1)
-    bx, by = l2 * math.cos(theta2), l2 * math.sin(theta2)
-    dx, dy = bx - ax, by - ay
-    dist = hypot(dx, dy)
-    if dist == 0.0:
-        return (math.nan, math.nan, math.nan, math.nan, -1.0)
-    ux, uy = dx / dist, dy / dist
-    ca = (l3 * l3 + dist * dist - l4 * l4) / (2.0 * l3 * dist)
-    if not -1.0 <= ca <= 1.0:
-        return (math.nan, math.nan, math.nan, math.nan, -1.0)
-    sa = assembly * math.sqrt(1.0 - ca * ca)
-    c13, s13 = ux * ca - uy * sa, uy * ca + ux * sa
-    cx, cy = ax + l3 * c13 - bx, ay + l3 * s13 - by
-    n = hypot(cx, cy)
-    return (c13, s13, cx / n, cy / n, 1.0 - abs(ca))
-
-
-@kernel
-def kin_at(P, theta1, theta2, c13, s13, c24, s24):
-    """All Jacobian terms at a closed pose (``_jacobian_terms`` of control.kinematics), in the
-    field order of ``plant.Kin``. ``a`` holds the rows of A = M J_G (omega_B = A q_dot);
-    ``g3``, ``g4`` rows 3, 4 of J_G; ``j`` is J (p_dot = J q_dot) row-major."""
-    l1, l2, l3, l4, l5 = P[0], P[1], P[2], P[3], P[4]
-    k1, k2, k3, k4 = P[5], P[6], P[7], P[8]
-    c1, s1, c2, s2 = math.cos(theta1), math.sin(theta1), math.cos(theta2), math.sin(theta2)
-    D, a31, a32, a41, a42 = ckin.closure_terms((l1, l2, l3, l4, l5), s1, c1, s2, c2, s13, c13,
-                                               s24, c24)
-    e1x, e1y = -l1 * s1, l1 * c1
-    e13x, e13y = -l5 * s13, l5 * c13
-    inv = 1.0 / D if D != 0.0 else math.copysign(math.inf, D)
-    g30, g31 = a31 * inv, a32 * inv
-    g40, g41 = a41 * inv, a42 * inv
-    theta3 = math.atan2(s13 * c1 - c13 * s1, c13 * c1 + s13 * s1)
-    theta4 = math.atan2(s24 * c2 - c24 * s2, c24 * c2 + s24 * s2)
-    ax, ay = l1 * c1, l1 * s1
-    return (theta3, theta4, ax + l5 * c13, ay + l5 * s13, ax, ay, l2 * c2, l2 * s2,
-            c13, s13, c24, s24, D, (g30, g31), (g40, g41),
-            (e1x + e13x + e13x * g30, e13x * g31, e1y + e13y + e13y * g30, e13y * g31),
-            # omega_B = M Phi_dot (Eqs. 10-11): thetaB3 = theta1 + theta3/k3, and so on
-            ((1.0 / k1, 0.0), (0.0, 1.0 / k2), (1.0 + g30 / k3, g31 / k3),
-             (g40 / k4, 1.0 + g41 / k4)))
-
-
-@kernel
-def pose_kin(P, theta1, theta2, assembly):
-    """:func:`kin_at` of the pose (theta1, theta2) on the closure branch ``assembly``."""
-    cl = closure(P, theta1, theta2, assembly)
-    return kin_at(P, theta1, theta2, cl[0], cl[1], cl[2], cl[3])
-
-
-@kernel
-def inverse(P, side, px, py):
-    """Working-mode inverse kinematics of one point (``control.kinematics.pose_trig``) on the
-    elbow side ``side`` (+1 / -1): (True, theta1, theta2, c13, s13, c24, s24), or False and
-    NaNs when the point is out of reach."""
-    l1, l2, l3, l4, l5 = P[0], P[1], P[2], P[3], P[4]
-    r = hypot(px, py)
-    if r == 0.0:
-        return (False, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
-    ux, uy = px / r, py / r
-    ca = (l1 * l1 + r * r - l5 * l5) / (2.0 * l1 * r)
-    if not -1.0 <= ca <= 1.0:
-        return (False, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
-    sa = side * math.sqrt(1.0 - ca * ca)
-    c1, s1 = ux * ca - uy * sa, uy * ca + ux * sa
-    dx, dy = px - l1 * c1, py - l1 * s1
-    n = hypot(dx, dy)
-    c13, s13 = dx / n, dy / n
-    cx, cy = l1 * c1 + l3 * c13, l1 * s1 + l3 * s13
-    rc = hypot(cx, cy)
-    if rc == 0.0:
-        return (False, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
-    vx, vy = cx / rc, cy / rc
-    cb = (l2 * l2 + rc * rc - l4 * l4) / (2.0 * l2 * rc)
-    if not -1.0 <= cb <= 1.0:
-        return (False, math.nan, math.nan, math.nan, math.nan, math.nan, math.nan)
-    sb = -side * math.sqrt(1.0 - cb * cb)
-    c2, s2 = vx * cb - vy * sb, vy * cb + vx * sb
-    ex, ey = cx - l2 * c2, cy - l2 * s2
-    m = hypot(ex, ey)
-    return (True, math.atan2(s1, c1), math.atan2(s2, c2), c13, s13, ex / m, ey / m)
-
 
 # -- dynamics ----------------------------------------------------------------------------
 
@@ -367,9 +215,9 @@ def rigid_step(P, q0, q1, v0, v1, assembly, bend0, bend1, kin, m, torque, dt, tx
     pvx, pvy = j00 * nv0 + j01 * nv1, j10 * nv0 + j11 * nv1
     hfx, hfy = fx - (bh + dt * kh) * pvx, fy - (bh + dt * kh) * pvy
     n0, n1 = q0 + dt * nv0, q1 + dt * nv1
-    cl = closure(P, n0, n1, assembly)
+    cl = pk.closure(P, n0, n1, assembly)
     if cl[4] >= CLOSURE_MARGIN and math.isfinite(n0) and math.isfinite(n1):
-        nk = kin_at(P, n0, n1, cl[0], cl[1], cl[2], cl[3])
+        nk = pk.kin_at(P, n0, n1, cl[0], cl[1], cl[2], cl[3])
         # mechanical stops keep both chains bent to their working-mode side: the handle
         # cannot pass through the reach boundary into the other working mode
         if not (math.sin(nk[0]) * bend0 < STOP_SIN or math.sin(nk[1]) * bend1 < STOP_SIN):
@@ -423,7 +271,7 @@ def array_step(Pt, S, inp, out):
         out[0] = -1.0
         return
     torque = torques(Pt, c0, c1, c2, c3, (S[8], S[9], S[10], S[11]), dt)
-    kin = pose_kin(Pt, S[1], S[2], S[5])
+    kin = pk.pose_kin(Pt, S[1], S[2], S[5])
     m = (S[15], S[16], S[17]) if S[14] != 0.0 else mass(Pt, kin)
     st, q0, q1, v0, v1, nk, nm, hfx, hfy, om = rigid_step(
         Pt, S[1], S[2], S[3], S[4], S[5], S[6], S[7], kin, m, torque, dt, inp[5], inp[6],

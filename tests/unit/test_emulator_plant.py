@@ -13,7 +13,6 @@ from brakebench.control.experiment import Fidelity, parse_hand
 from brakebench.control.workspace import load_workspace
 from brakebench.emulator import sensors
 from brakebench.emulator.plant import (
-    KERNELS,
     Kin,
     Plant,
     PlantCommand,
@@ -28,7 +27,7 @@ from hypothesis import strategies as st
 from brakebench import jit
 
 #: the plant step's kernels, interpreted (the Python engine)
-kn = jit.interpreted(KERNELS)
+kn = jit.interpreted("brakebench.emulator.kernels.plantkin")
 fr = jit.interpreted("brakebench.emulator.kernels.friction")
 implicit_friction = fr.implicit_friction
 implicit_friction_enumerate = fr.implicit_friction_enumerate

@@ -15,7 +15,7 @@ import pytest
 from brakebench.control.design import load_design
 from brakebench.control.experiment import Fidelity, parse_experiment, parse_hand
 from brakebench.device.registers import FaultBits
-from brakebench.emulator.plant import KERNELS, Plant, PlantCommand, PlantConfig, pieces
+from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig, pieces
 from brakebench.emulator.rig import EmulatedRig, RigOptions
 from brakebench.emulator.scene import Scene
 from brakebench.emulator.server import build_rig, resolve_engine
@@ -77,7 +77,8 @@ def test_the_compiled_hypot_is_cpythons(x, y) -> None:
     """The compiled kernels' hypot is CPython's math.hypot, bit for bit (the C library's,
     which numba would call, rounds differently in the last bit)."""
     assert sys.version_info[:2] == (3, 11)  # the algorithm written out is 3.11's
-    cc, py = jit.compiled(KERNELS), jit.interpreted(KERNELS)
+    kin = "brakebench.emulator.kernels.plantkin"
+    cc, py = jit.compiled(kin), jit.interpreted(kin)
     want = math.hypot(x, y)
     for got in (cc._hypot(x, y), py._hypot(x, y)):
         assert repr(got) == repr(want)
