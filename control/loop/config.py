@@ -9,6 +9,8 @@ from typing import Protocol
 
 from ..cycle import resolve_cycle_engine
 from ..estimator import VelocityFilter
+from ..model.enums import EMULATOR_MODES
+from ..model.limits import IDLE_RATE_MIN_HZ, LOOP_RATE_RANGE_HZ
 
 #: the window of the loop figures in :meth:`ControlLoop.status` (polled by the service)
 STATUS_WINDOW_S = 2.0
@@ -60,13 +62,15 @@ class LoopConfig:
     force_max_n: float | None = None
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.rate_hz) and 10.0 <= self.rate_hz <= 10000.0):
-            raise ValueError(f"rate_hz: must be in [10, 10000] Hz, got {self.rate_hz!r}")
-        if self.mode not in ("realtime", "lockstep"):
+        lo, hi = LOOP_RATE_RANGE_HZ
+        if not (math.isfinite(self.rate_hz) and lo <= self.rate_hz <= hi):
+            raise ValueError(f"rate_hz: must be in [{lo:g}, {hi:g}] Hz, got {self.rate_hz!r}")
+        if self.mode not in EMULATOR_MODES:
             raise ValueError(f"mode: must be realtime or lockstep, got {self.mode!r}")
         if self.idle_rate_hz is not None and not (
-                math.isfinite(self.idle_rate_hz) and 50.0 <= self.idle_rate_hz <= self.rate_hz):
-            raise ValueError(f"idle_rate_hz: must be in [50, rate_hz] Hz, got "
+                math.isfinite(self.idle_rate_hz)
+                and IDLE_RATE_MIN_HZ <= self.idle_rate_hz <= self.rate_hz):
+            raise ValueError(f"idle_rate_hz: must be in [{IDLE_RATE_MIN_HZ:g}, rate_hz] Hz, got "
                              f"{self.idle_rate_hz!r}")
         if self.current_tolerance_a is not None and not (
                 math.isfinite(self.current_tolerance_a) and self.current_tolerance_a > 0):

@@ -57,6 +57,9 @@ DURATION_MAX_S = 24 * 3600.0  #: an experiment, a hand script, a recording: at m
 DURATION_RANGE_S = (0.0, DURATION_MAX_S)
 CONTROL_RATE_RANGE_HZ = (50.0, 5000.0)  #: an experiment's and a bench's control rate
 CONTROL_RATE_DEFAULT_HZ = 1000.0
+#: what the control loop itself runs at (a test or benchmark may go beyond a bench's range)
+LOOP_RATE_RANGE_HZ = (10.0, 10000.0)
+IDLE_RATE_MIN_HZ = 50.0  #: the loop's rate while idle or faulted: at least this, at most rate_hz
 #: the emulator's internal plant step; None in a document or option: :func:`default_plant_step_s`
 PLANT_STEP_RANGE_S = (1e-7, 1e-2)
 PLANT_STEP_REALTIME_DEFAULT_S = 2.5e-4
