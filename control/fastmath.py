@@ -1,7 +1,5 @@
-"""Plain-float per-cycle kinematics for one pose: conveniences over :mod:`.kernels.kin`.
-
-The formulas are written once, in the kernel module :mod:`brakebench.control.kernels.kin`
-(interpreted here); this module adapts them to a :class:`Design`:
+"""One pose's kinematics on plain floats, for a :class:`Design`: conveniences over the kernel
+module :mod:`brakebench.control.kernels.kin` (interpreted), where the formulas are written once.
 
 * :func:`pose_from_brakes` — Eqs. (10–11) inverted (Φ = M⁻¹ θB) and the handle P on link 3;
 * :func:`force_map_f` — W = J⁻ᵀ J_Gᵀ Mᵀ (Eq. 15 with τ = Mᵀ τ_B), as two rows of four floats,
@@ -19,11 +17,6 @@ from .design import Design
 
 _kin = jit.interpreted("brakebench.control.kernels.kin")
 
-#: D and D·J_G's rows 3, 4 (:func:`brakebench.control.kernels.kin.closure_terms`)
-closure_terms = _kin.closure_terms
-joint_trig = _kin.joint_trig
-handle_velocity_f = _kin.handle_velocity
-
 
 @dataclass(frozen=True, slots=True)
 class FastPose:
@@ -33,25 +26,8 @@ class FastPose:
 
 def pose_from_brakes(design: Design, theta_b) -> FastPose:
     """Joint angles from brake-shaft angles (Eqs. 10–11 inverted) and the handle position."""
-    theta = joint_angles_f(design, theta_b)
-    return FastPose(theta=theta, p_m=handle_f(design, joint_trig(theta)))
-
-
-def joint_angles_f(design: Design, theta_b) -> tuple[float, float, float, float]:
-    """Φ = M⁻¹ θB (Eqs. 10–11 inverted)."""
-    return _kin.joint_angles(design.k, theta_b)
-
-
-def handle_f(design: Design, trig) -> tuple[float, float]:
-    """The handle P on link 3 from :func:`joint_trig`."""
-    return _kin.handle(design.l_m, trig)
-
-
-def closure_error_m(design: Design, theta, trig=None) -> float:
-    """|C from chain 1 − C from chain 2|: zero for a consistent set of four joint angles.
-
-    ``trig`` — :func:`joint_trig` of ``theta``, if already computed."""
-    return _kin.closure_error(design.l_m, joint_trig(theta) if trig is None else trig)
+    theta = _kin.joint_angles(design.k, theta_b)
+    return FastPose(theta=theta, p_m=_kin.handle(design.l_m, _kin.joint_trig(theta)))
 
 
 @dataclass(frozen=True, slots=True)
@@ -68,17 +44,10 @@ class FastForceMap:
         """v = J θ̇_a = J̃ θ̇_a / D (Eq. 14's Jacobian)."""
         if self.singular:
             return (math.nan, math.nan)
-        return handle_velocity_f(self.jt, self.D, dtheta1, dtheta2)
+        return _kin.handle_velocity(self.jt, self.D, dtheta1, dtheta2)
 
 
 def force_map_f(design: Design, theta) -> FastForceMap:
     """:func:`brakebench.control.kernels.kin.force_map` at joint angles ``theta``."""
-    wx, wy, jt, D, singular = force_map_tuple(design, theta)
+    wx, wy, jt, D, singular = _kin.force_map(design.l_m, design.k, _kin.joint_trig(theta))
     return FastForceMap(wx=wx, wy=wy, jt=jt, D=D, singular=singular)
-
-
-def force_map_tuple(design: Design, theta, trig=None):
-    """:func:`force_map_f` as a plain ``(wx, wy, jt, D, singular)`` tuple.
-
-    ``trig`` — :func:`joint_trig` of ``theta``, if already computed."""
-    return _kin.force_map(design.l_m, design.k, joint_trig(theta) if trig is None else trig)

@@ -1,12 +1,11 @@
 """The compiled control cycle in lockstep runs and sweeps: chosen by ``cycle_engine``, recorded
-in the run's numerics, the same log over both transports, close to the Python cycle."""
+in the run's numerics, the same log over both transports and as the Python cycle's."""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-import numpy as np
 import pyarrow.parquet as pq
 import pytest
 from brakebench.control.cycle import compute_cycle
@@ -27,16 +26,10 @@ def _doc(follow_s: float | None = None) -> dict:
     return doc
 
 
-def test_section8_compiled_cycle_follows_the_python_cycle():
+def test_section8_compiled_cycle_is_the_python_cycle():
     """§8 (design after, coercive, compiled plant, the whole run) with the compiled control
-    cycle against the Python one. Seen (2026-12-16, this repository's numba): the same 4725
-    rows, the same state and handle path bit for bit, ``gamma_rad`` different in 1832 rows by
-    at most 1.1e-16 rad and ``i1_a`` in 4 rows by 2.2e-16 A (``math.hypot``'s last bit,
-    control/jitcycle.py), and the summary's figures equal. Promised here: the same outcome
-    (status, cycles, reference forces used: one decision different at a threshold would change
-    them only if it changed the run), max γ within 1e-6 deg (the summary keeps six decimals),
-    stuck times within one control period (a stick decision at its threshold), penetration
-    within 1e-9 m (1e-7 of the ~0.9 mm seen)."""
+    cycle against the Python one: the same kernels in both engines, so the same log bit for bit
+    and the same summary (the run's numerics aside, which name the engine)."""
     doc = {**_doc(), "design": "after", "controller": "coercive"}
     py = run_experiment(doc, rows=True, emulator_options=COMPILED_PLANT)
     jit = run_experiment(doc, rows=True, emulator_options=COMPILED_PLANT, cycle_engine="compiled")
@@ -45,19 +38,10 @@ def test_section8_compiled_cycle_follows_the_python_cycle():
     assert b["numerics"]["cycle_engine"] == "compiled"
     assert a["numerics"]["plant_engine"] == b["numerics"]["plant_engine"] == "compiled"
     assert a["status"] == b["status"] == "completed"
-    assert a["cycles"] == b["cycles"] and py.table.num_rows == jit.table.num_rows > 4000
-    assert a["reference_forces_used"] == b["reference_forces_used"]
-    assert len(a["reference_forces_used"]) >= 2
-    assert b["max_gamma_deg"] == pytest.approx(a["max_gamma_deg"], abs=1e-6)
-    period_s = 1.0 / doc["control_rate_hz"]
-    assert abs(b["stuck_s"] - a["stuck_s"]) <= period_s + 1e-12
-    assert abs(b["stuck_moving_s"] - a["stuck_moving_s"]) <= period_s + 1e-12
-    assert b["max_penetration_m"] == pytest.approx(a["max_penetration_m"], abs=1e-9)
-    assert a["max_penetration_m"] > 0
-    assert py.table.column("state").to_pylist() == jit.table.column("state").to_pylist()
-    for col in ("x_m", "y_m", "gamma_rad", "i1_a", "i2_a", "i3_a", "i4_a"):
-        x, y = (t.column(col).to_numpy() for t in (py.table, jit.table))
-        assert np.allclose(x, y, rtol=1e-9, atol=1e-12, equal_nan=True), col
+    assert py.table.num_rows == jit.table.num_rows > 4000
+    assert len(a["reference_forces_used"]) >= 2 and a["max_penetration_m"] > 0
+    assert summary_figures(a) == summary_figures(b)
+    assert log_bits(py.table) == log_bits(jit.table)
 
 
 def test_the_default_is_the_python_cycle_and_a_bad_engine_names_the_field():
