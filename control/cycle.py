@@ -35,9 +35,9 @@ from .approximation import approximation_control
 from .coercive import coercive_control
 from .design import Design
 from .estimator import VelocityFilter
-from .experiment import Wall
 from .guide import nearest
 from .model.enums import CONTROLLERS, ENGINES
+from .model.scene import Wall
 from .passive import ZERO4, ControlParams, Decision, passive_control
 from .pathfollow import pathfollow_control
 from .scene import desired_force_tuple
