@@ -57,6 +57,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from brakebench.control.model.enums import RESOLVED_ENGINES
 
 MODES = ("grid", "random")
 MAX_POINTS = 1_000_000
@@ -65,8 +66,7 @@ DESIGN_PARAMS = {"design.l1": ("l_m", 0), "design.l2": ("l_m", 1), "design.l3": 
                  "design.k4": ("k", 3)}
 GRID_KINDS = ("linspace", "logspace")
 RANDOM_KINDS = ("uniform", "loguniform", "choice")
-PLANT_ENGINES = ("python", "compiled")
-CYCLE_ENGINES = ("python", "compiled")
+PLANT_ENGINES = CYCLE_ENGINES = RESOLVED_ENGINES  #: a sweep names the engine that runs
 
 
 class SweepSpecError(ValueError):
