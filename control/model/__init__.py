@@ -11,6 +11,8 @@
 * :mod:`.scene`: the wall and its document form, the fidelity.
 * :mod:`.hand`: the operator: the scripted hand, its segments and the recorded hand.
 
-Nothing here does I/O or imports anything of the bench beyond :mod:`brakebench.control.guide`
-and :mod:`brakebench.control.errors`.
+Nothing here does I/O. It imports, of the rest of the bench, only :mod:`brakebench.control.errors`
+and, for a hand's ``follow_path`` segment, :mod:`brakebench.control.guide` and
+:func:`brakebench.control.shapes.parse_path` (which themselves import only from here); the
+experiment parser (:mod:`brakebench.control.experiment`) builds on it, never the other way.
 """
