@@ -17,9 +17,10 @@ from typing import TYPE_CHECKING, Any
 
 from brakebench.device.protocol import DeviceError
 
-from ..experiment import ExperimentError, check_stiffness
+from ..errors import ExperimentError
 from ..loopstate import LoopRefused, State, next_state
 from ..model.limits import DURATION_RANGE_S
+from ..model.validators import check_stiffness
 from .requests import (
     Arm,
     Disarm,
