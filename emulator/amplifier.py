@@ -15,8 +15,8 @@ from brakebench.device.registers import FaultBits, StatusBits
 from brakebench.jit import interpreted
 
 _k = interpreted("brakebench.emulator.kernels.amplifier")
-_command, _tick, _output, _status, _due = (_k.command, _k.tick, _k.output, _k.status,
-                                           _k.watchdog_due)
+_command, _tick, _output, _status, _report, _due = (
+    _k.command, _k.tick, _k.output, _k.status, _k.report, _k.watchdog_due)
 
 
 class CommandResult(NamedTuple):
@@ -83,9 +83,8 @@ class Amplifier:
 
     # -- the model --------------------------------------------------------------------------------
     def command(self, bits: int, heartbeat: int, current_a, now_s: float) -> CommandResult:
-        c0, c1, c2, c3 = current_a
-        self.state, valid, reset = _command(self.state, self.inputs, bits, heartbeat, c0, c1,
-                                            c2, c3, now_s)
+        self.state, valid, reset = _command(self.state, self.inputs, bits, heartbeat,
+                                            tuple(current_a), now_s)
         return CommandResult(valid, reset)
 
     def tick(self, now_s: float) -> None:
@@ -107,6 +106,10 @@ class Amplifier:
 
     def status_int(self, lockstep: bool) -> int:
         return _status(self.state, self.inputs, lockstep)
+
+    def report(self, lockstep: bool) -> tuple[int, int, int]:
+        """(status word, faults, heartbeat echo): what the input image reports."""
+        return _report(self.state, self.inputs, lockstep)
 
     def status(self, lockstep: bool) -> StatusBits:
         return StatusBits(self.status_int(lockstep))

@@ -51,10 +51,10 @@ class Inputs:
         if noise is _DRAW:
             noise = force_noise(cfg, self.rng)
         gx, gy = (0.0, 0.0) if noise is None else noise
-        amp = self.amp
+        status, faults, echo = self.amp.report(self.lockstep)
         f = self._frozen_counts
         _, vals, self._frozen_counts = _reading(
-            amp.status_int(self.lockstep), amp.fault_bits, amp.heartbeat_echo, self.late_steps,
+            status, faults, echo, self.late_steps,
             self.sample_counter, t_s, hfx, hfy, b0, b1, b2, b3, i0, i1, i2, i3,
             plant.design.limits.encoder_counts_per_rev, cfg.force_bias_n[0],
             cfg.force_bias_n[1], noise is not None, gx, gy, cfg.force_resolution_n,

@@ -33,7 +33,7 @@ def parse_device_line(line: str) -> tuple[str, int, str, int] | None:
 class AmplifierBank:
     """One :class:`Amplifier` per brake, seen by the plant as the native single amplifier:
     the interface :class:`EmulatedRig`'s time keeping uses (``output_a``, ``tick``,
-    ``watchdog_due_s``, ``status_int``, the fault inputs). Amplifier i drives brake i only."""
+    ``watchdog_due_s``, ``report``, the fault inputs). Amplifier i drives brake i only."""
 
     def __init__(self, current_max_a, timeouts_s: tuple[float | None, ...], watchdog: bool):
         self.amps = tuple(
@@ -72,6 +72,9 @@ class AmplifierBank:
     @property
     def armed(self) -> bool:
         return any(a.armed for a in self.amps)
+
+    def report(self, lockstep: bool) -> tuple[int, int, int]:
+        return self.status_int(lockstep), self.fault_bits, self.heartbeat_echo
 
     def status_int(self, lockstep: bool) -> int:
         s = 0

@@ -122,8 +122,8 @@ class EmulatedRig(Clock, Inputs, Injection, Fc23Paths):
     def drive_with(self, amp) -> None:
         """Drive the plant by the amplifier model ``amp`` instead (the interface of
         :class:`~.amplifier.Amplifier` the clock and the inputs use: ``output_a``, ``tick``,
-        ``watchdog_due_s``, ``watchdog_timeout_s``, ``status_int``, ``fault_bits``,
-        ``heartbeat_echo``, ``armed`` and the fault inputs), e.g. one amplifier per brake. On a
+        ``watchdog_due_s``, ``watchdog_timeout_s``, ``report`` (status word, faults,
+        heartbeat echo) and the fault inputs), e.g. one amplifier per brake. On a
         map without the cycle's FC23 lane (the lane runs :class:`~.amplifier.Amplifier`'s
         kernels)."""
         if self.fc23_lane is not None:

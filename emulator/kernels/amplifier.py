@@ -43,40 +43,50 @@ IDLE = (0, 0, 0.0, 0.0, 0.0, 0.0, -1, False, 0.0)
 
 
 @kernel
-def tick(a, c, now):
-    """The state at ``now``: the fault inputs latch, the watchdog trips."""
-    f = a[0]
-    g = f
+def latched(f, armed, last_valid, now, c):
+    """The faults ``f`` at ``now`` with what latches by itself: the fault inputs, and the
+    watchdog's trip (on, armed, no valid command for longer than its timeout)."""
     if c[6]:  # e-stop input
-        g |= F_ESTOP
+        f |= F_ESTOP
     if c[7]:  # amplifier-fault input
-        g |= F_AMP
-    if c[4] and a[7] and now - a[8] > c[5]:  # watchdog on, armed, past its timeout
-        g |= F_WATCHDOG
-    if g == f:
-        return a
-    return (g, a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8])
+        f |= F_AMP
+    if c[4] and armed and now - last_valid > c[5]:
+        f |= F_WATCHDOG
+    return f
 
 
 @kernel
-def command(a, c, bits, heartbeat, c0, c1, c2, c3, now):
-    """A command at ``now``: (the new state, valid (the heartbeat changed: feeds the watchdog,
-    steps a lockstep plant), a fault reset done (its rising edge))."""
-    f, old_bits, _, _, _, _, last_hb, armed, last_valid = a
-    m0, m1, m2, m3, _, _, estop, amp_fault = c
+def tick(a, c, now):
+    """The state at ``now``: the fault inputs latch, the watchdog trips."""
+    f = latched(a[0], a[7], a[8], now, c)
+    if f == a[0]:
+        return a
+    return (f, a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8])
+
+
+@kernel
+def command(a, c, bits, heartbeat, cur, now):
+    """A command at ``now`` (``cur``: the four commanded currents [A]): (the new state, valid
+    (the heartbeat changed: feeds the watchdog, steps a lockstep plant), a fault reset done
+    (its rising edge))."""
+    f = a[0]
+    armed = a[7]
+    last_valid = a[8]
     bits &= ENABLE | RESET
-    rising = (bits & RESET) != 0 and (old_bits & RESET) == 0
-    valid = heartbeat != last_hb
+    rising = (bits & RESET) != 0 and (a[1] & RESET) == 0
+    valid = heartbeat != a[6]
     if valid:
         armed = True
         last_valid = now
     if rising:
-        f &= (F_ESTOP if estop else 0) | (F_AMP if amp_fault else 0)
+        f &= (F_ESTOP if c[6] else 0) | (F_AMP if c[7] else 0)
         last_valid = now
-    if c0 > m0 or c1 > m1 or c2 > m2 or c3 > m3:
+    c0, c1, c2, c3 = cur
+    if c0 > c[0] or c1 > c[1] or c2 > c[2] or c3 > c[3]:
         # a real amplifier trips on an over-current demand; releasing is the safe side
         f |= F_OVER
-    return tick((f, bits, c0, c1, c2, c3, heartbeat, armed, last_valid), c, now), valid, rising
+    f = latched(f, armed, last_valid, now, c)
+    return (f, bits, c0, c1, c2, c3, heartbeat, armed, last_valid), valid, rising
 
 
 @kernel
@@ -106,6 +116,14 @@ def status(a, c, lockstep):
 
 
 @kernel
+def report(a, c, lockstep):
+    """What the input image reports of the amplifier: (status word, faults, heartbeat echo
+    (0 before the first command))."""
+    hb = a[6]
+    return status(a, c, lockstep), a[0], hb if hb > 0 else 0
+
+
+@kernel
 def watchdog_due(a, c):
     """When the watchdog trips unless a valid command comes first [s] (inf when it is off, not
     armed, or already tripped)."""
@@ -117,8 +135,9 @@ def watchdog_due(a, c):
 def warm_up() -> None:
     """Each entry point once, on the types the compiled lane passes."""
     c = (3.0, 3.0, 3.0, 3.0, True, 0.05, False, False)
-    a, _, _ = command(IDLE, c, 1, 1, 0.5, 0.0, 0.0, 0.0, 0.0)
+    a, _, _ = command(IDLE, c, 1, 1, (0.5, 0.0, 0.0, 0.0), 0.0)
     a = tick(a, c, 0.01)
     output(a)
     status(a, c, False)
+    report(a, c, False)
     watchdog_due(a, c)

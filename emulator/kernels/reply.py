@@ -59,13 +59,14 @@ def exchange(pdu, offset, crow, cscale, now, a, c, lockstep, sv, cpr, late, coun
     quantum (0: none)."""
     bits = int(_raw(pdu, offset, crow, cscale, 0))
     hb = int(_raw(pdu, offset, crow, cscale, 1))
-    a, _, _ = amplifier.command(a, c, bits, hb, _raw(pdu, offset, crow, cscale, 2),
-                                _raw(pdu, offset, crow, cscale, 3),
-                                _raw(pdu, offset, crow, cscale, 4),
-                                _raw(pdu, offset, crow, cscale, 5), now)
+    a, _, _ = amplifier.command(a, c, bits, hb, (_raw(pdu, offset, crow, cscale, 2),
+                                                 _raw(pdu, offset, crow, cscale, 3),
+                                                 _raw(pdu, offset, crow, cscale, 4),
+                                                 _raw(pdu, offset, crow, cscale, 5)), now)
     a = amplifier.tick(a, c, now)  # the read's
+    status, faults, echo = amplifier.report(a, c, lockstep)
     ok, v, counts = sensors.reading(
-        amplifier.status(a, c, lockstep), a[0], hb, late, counter, sv[10], sv[4], sv[5],
+        status, faults, echo, late, counter, sv[10], sv[4], sv[5],
         sv[0], sv[1], sv[2], sv[3], sv[6], sv[7], sv[8], sv[9], cpr, bias_x, bias_y, noisy,
         gx, gy, resolution, 0, 0, 0, 0, 0)
     if not ok:
