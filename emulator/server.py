@@ -39,10 +39,10 @@ command line).
 
 from __future__ import annotations
 
-from .build import PLANT_ENGINES, _scene, build_rig, resolve_engine
+from .build import PLANT_ENGINES, build_rig, resolve_engine
 from .cli import add_arguments, main, reserve_descriptors, run_from_args
 from .modbus_tcp import ModbusServerProtocol, is_uvloop, timer_delay_s
-from .process import KEY_ENV, EmulatorProcess, _cli_args, spawn_emulator_process
+from .process import KEY_ENV, EmulatorProcess, spawn_emulator_process
 from .serving import (
     EVENT_LOOPS,
     EmulatorServer,
@@ -56,7 +56,7 @@ from .threaded import EmulatorHandle, ServerThread, run_emulator_in_thread
 
 __all__ = ["EVENT_LOOPS", "KEY_ENV", "PLANT_ENGINES", "Arbiter", "EmulatorHandle",
            "EmulatorProcess", "EmulatorServer", "Fairness", "ModbusServerProtocol",
-           "ServerThread", "_cli_args", "_scene", "add_arguments", "build_rig",
+           "ServerThread", "add_arguments", "build_rig",
            "event_loop_name", "is_uvloop", "key_words", "main", "new_event_loop",
            "reserve_descriptors", "resolve_engine", "resolve_event_loop", "run_emulator_in_thread",
            "run_from_args", "spawn_emulator_process", "start_server", "timer_delay_s"]

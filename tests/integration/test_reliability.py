@@ -99,7 +99,7 @@ def test_current_the_bench_did_not_command_latches_a_fault(tmp_path):
 
 
 def _allow_multiple_masters_is_an_emulator_option():
-    from brakebench.emulator.server import _cli_args
+    from brakebench.emulator.process import _cli_args
 
     assert _cli_args({"single_master": False}) == ["--allow-multiple-masters"]
 

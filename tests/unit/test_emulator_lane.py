@@ -207,8 +207,8 @@ def _rig_with(low_first: bool, **config):
     from dataclasses import replace
 
     from brakebench.device import registers as R
+    from brakebench.emulator.build import _scene
     from brakebench.emulator.rig import EmulatedRig
-    from brakebench.emulator.server import _scene
 
     base = build_rig(script=WALL_DOC, mode="realtime", now_s=0.0,
                      regmap=_low_first_map() if low_first else R.DEFAULT_MAP)
