@@ -93,28 +93,6 @@ class CompiledLane:
             self.whole = entry_point(K.lane, largs)
 
 
-def warm_up() -> None:
-    """Build the compiled lane of a realtime rig with a hand on the default map (what
-    ``python -m brakebench.jit`` and a realtime emulator's start compile)."""
-    from brakebench.control.design import load_design
-    from brakebench.control.experiment import Fidelity, parse_hand
-    from brakebench.device import registers as R
-
-    from .plant import Plant, PlantConfig
-
-    design = load_design("after")
-    plant = Plant(design, parse_hand({"start_m": [0.28, 0.12],
-                                      "segments": [{"kind": "hold", "duration_s": 1.0}]}),
-                  PlantConfig(fidelity=Fidelity(level="rigid"), engine="compiled"))
-    m = R.DEFAULT_MAP
-    (cmd_sp,), (in_sp,) = m.command_spans(), m.input_spans()
-    amp = Amplifier(design.limits.brake_current_max_a)
-    lane = CompiledLane(m.span_codec(in_sp, "input"), m.span_codec(cmd_sp, "command"), plant,
-                        amp, 0.05, 2.5e-4, 10 + 2 * cmd_sp.count)
-    if not lane.ok or lane.whole is None:
-        raise RuntimeError("reply.warm_up: the default map's compiled lane was not built")
-
-
 class Fc23Paths:
     """The FC23 paths of a rig (mixed into :class:`~brakebench.emulator.rig.EmulatedRig`)."""
 

@@ -25,7 +25,16 @@ from __future__ import annotations
 
 import math
 
-from brakebench.emulator.kernels.plant import N_RES, N_STATE
+from brakebench.emulator.kernels.plant import (
+    N_INPUT,
+    N_OUT,
+    N_PARAMS,
+    N_PIECE,
+    N_RES,
+    N_SAVE,
+    N_SENSE,
+    N_STATE,
+)
 
 from brakebench.jit import kernel, link
 
@@ -125,8 +134,20 @@ def lane(P, S, inp, out, pc, save, res, keep, wall, late_after, dt, coarse_s, t0
 
 
 def warm_up() -> None:
-    """Compile (or load from the cache) :func:`exchange` and :func:`lane` for the default map:
-    a realtime rig with a hand builds its lane."""
-    from brakebench.emulator.lane import warm_up as build
+    """Compile (or load from the cache) :func:`exchange` and :func:`lane` on the types the rig
+    passes (a wall of -inf: no plant step; tables of no signal: no words)."""
+    import numpy as np
 
-    build()
+    a = amplifier.IDLE
+    c = (3.0, 3.0, 3.0, 3.0, True, 0.05, False, False)
+    crow, cscale = np.zeros((6, 3), dtype=np.int64), np.ones(6)
+    rows, scales = np.zeros((0, 4), dtype=np.int64), np.zeros(0)
+    vals, buf = np.zeros(N_VALUES), np.zeros(2, dtype=np.uint8)
+    pdu = bytes(22)
+    res = np.zeros(N_RES + N_SENSE)
+    exchange(pdu, 10, crow, cscale, 0.0, a, c, False, res[N_RES:], 20000.0, 0, 0, 0.0, 0.0,
+             False, 0.0, 0.0, 0.0, rows, scales, vals, buf)
+    lane(np.zeros(N_PARAMS), np.zeros(N_STATE), np.zeros(N_INPUT), np.zeros(N_OUT),
+         np.empty((0, N_PIECE)), np.empty(N_SAVE), res, np.empty(N_SAVE), -math.inf, 0.05,
+         2.5e-4, 1e-3, 0.0, False, pdu, 10, crow, cscale, 0.0, a, c, 20000.0, 0, 0, 0.0, 0.0,
+         False, 0.0, 0.0, 0.0, rows, scales, vals, buf)
