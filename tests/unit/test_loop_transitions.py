@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import pickle
 import re
 
 import pytest
-from support.loop import wait_until
-
 from brakebench.control.cycle import CycleConfig
 from brakebench.control.design import load_design
 from brakebench.control.experiment import ExperimentError, parse_experiment, parse_wall
@@ -28,6 +27,7 @@ from brakebench.control.loop import (
     LoopConfig,
     LoopRefused,
     RequestKind,
+    SetController,
     SetScene,
     Start,
     State,
@@ -36,6 +36,7 @@ from brakebench.control.loop import (
 )
 from brakebench.control.shapes import parse_shape
 from brakebench.device.fake import DEFAULT_FRAME, FakeDevice
+from support.loop import wait_until
 
 DESIGN = load_design("after")
 S = State
@@ -207,6 +208,14 @@ def test_every_request_kind_has_a_type_and_a_handler():
     for kind, t in REQUEST_TYPES.items():
         assert t.kind is kind and dataclasses.is_dataclass(t)
         assert t.__dataclass_params__.frozen
+
+
+def test_a_request_crosses_a_process_boundary_as_itself():
+    wall = parse_wall({"point_m": [0.3, 0.0], "normal": [-1, 0], "stiffness_n_per_m": 1e5})
+    for req in (Arm(), SetController("passive"), SetScene((wall,), ()),
+                Start("x", _experiment(), {"plant_step_s": 1e-3})):
+        back = pickle.loads(pickle.dumps(req))
+        assert back == req and type(back).kind is req.kind
 
 
 def test_requests_are_built_by_kind_and_refused_by_name():
