@@ -42,7 +42,7 @@ import time
 from pathlib import Path
 
 import httpx
-from brakebench.runtime.cpustat import process_cpu_s
+from brakebench.realtime.accounting import process_cpu_s
 
 from brakebench.cli.cmd_run import measure_timing
 

@@ -22,7 +22,7 @@ import time
 
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.protocol import BrakeCommand
-from brakebench.runtime.cpustat import process_cpu_s
+from brakebench.realtime.accounting import process_cpu_s
 
 
 def main() -> int:

@@ -15,8 +15,8 @@ is. Beside it runs, at normal priority, one of:
 
 pinned to the sleeper's CPU (``same``) or to another one (``other``); and, with keep-awake
 on, a SCHED_IDLE busy loop on the sleeper's CPU, as ``brakebench timing --keep-awake`` runs one
-(``runtime/keepawake.py``), so that the vCPU never halts. The cases alternate, ``--rounds``
-times. Prints one table: lateness percentiles, the wakes more than 0.5 ms late,
+(``brakebench/realtime/keepawake.py``), so that the vCPU never halts. The cases alternate,
+``--rounds`` times. Prints one table: lateness percentiles, the wakes more than 0.5 ms late,
 and the hypervisor's steal on the sleeper's CPU over the case (``/proc/stat``), which a
 deadline inside it cannot escape. Needs SCHED_FIFO (root or CAP_SYS_NICE) and two CPUs (without
 them it says so and measures nothing); run it alone, nothing else measuring.

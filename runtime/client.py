@@ -31,43 +31,29 @@ from multiprocessing.connection import Client
 from pathlib import Path
 from typing import Any
 
+from brakebench.control.loop.requests import Arm, Disarm, EStop, Reset, SetController, Stop
 from brakebench.control.model.enums import EMULATOR_MODES, PRIORITIES
 from brakebench.control.model.limits import CONTROL_RATE_RANGE_HZ
 
-from .rtcpu import home_cpus, keep_off_rt_cpus
+from brakebench.realtime.cpus import home_cpus, keep_off_rt_cpus
+
+from .bench.config import BenchConfig, TestHooks, check_profile_rig, layout_of, validate_rig
+from .bench.requests import (
+    Close,
+    ExperimentSummary,
+    LogFiles,
+    SetSceneDocs,
+    SetShapeDocs,
+    SetWallDocs,
+    StartExperiment,
+    Status,
+    Telemetry,
+    Timing,
+)
 
 
 class BenchError(RuntimeError):
     """The bench refused a request (state, latched fault) or its process is gone."""
-
-
-RIG_KINDS = ("emulator", "fake", "profile")
-
-
-def _validate_rig(rig: str) -> None:
-    if rig in RIG_KINDS:
-        return
-    from brakebench.device.modbus import parse_rig_url
-
-    parse_rig_url(rig)  # ValueError naming "rig"
-
-
-def _layout_of(profile):
-    """The profile's rig layout (its ``devices``), or None for the built-in maps."""
-    layout = getattr(profile, "layout", None)
-    return layout() if layout is not None else None
-
-
-def check_profile_rig(rig: str, has_devices: bool, profile_name: str) -> None:
-    """A profile with ``devices`` runs with ``--rig profile`` (the devices' own addresses) or
-    ``--rig emulator`` (the emulator serves those devices on free ports); ``--rig profile``
-    needs such a profile. Anything else is refused in one line."""
-    if rig == "profile" and not has_devices:
-        raise ValueError(f"rig: profile needs a profile with devices; {profile_name!r} has "
-                         "none (use --rig emulator or modbus://HOST:PORT)")
-    if has_devices and rig not in ("profile", "emulator"):
-        raise ValueError(f"rig: profile {profile_name!r} names its devices' addresses: use "
-                         f"--rig profile (or emulator), not {rig!r}")
 
 
 class BenchClient:
@@ -97,7 +83,8 @@ class BenchClient:
               keep_awake: bool = False, velocity_filter: str | None = None,
               idle_rate_hz: float | None = None,
               cycle_engine: str = "auto", spin_quantile: float | None = None,
-              keep_off: bool = True, knob_sources: dict | None = None) -> BenchClient:
+              keep_off: bool = True, knob_sources: dict | None = None,
+              test_hooks: TestHooks | None = None) -> BenchClient:
         """Start the bench process (and, for ``rig="emulator"``, its emulator process).
 
         ``controller``, ``realtime`` (ask for SCHED_FIFO/cpu_dma_latency) and
@@ -105,23 +92,23 @@ class BenchClient:
         ``brakebench.emulator.server.spawn_emulator_process``, e.g. ``{"plant_step_s": 0.001}``)
         are additions to the contract with defaults, as is ``emulator_priority`` (a realtime
         emulator's scheduling: ``normal``, ``high`` = nice -10, ``fifo`` = SCHED_FIFO 40 within a
-        CPU budget; see ``brakebench.emulator.priority``). ``rig="fake"`` is a motionless
+        CPU budget; see ``brakebench.realtime.scheduling``). ``rig="fake"`` is a motionless
         stand-in rig. ``scene`` (an experiment document) starts the emulator with that
         experiment's hand script; in lockstep its plant stays frozen while the bench is idle,
         so ``start_experiment`` with the same document needs no emulator restart.
         ``velocity_filter`` (``diff``, ``window:N``, ``lowpass:HZ``) is the loop's velocity
         estimator (default ``lowpass:150``); an experiment's own ``velocity_filter`` wins for
         its run. ``keep_awake`` (realtime only) keeps every CPU from halting with a SCHED_IDLE
-        busy loop per CPU for the bench's lifetime (``brakebench.runtime.keepawake``; off by
+        busy loop per CPU for the bench's lifetime (``brakebench.realtime.keepawake``; off by
         default). ``idle_rate_hz`` is the loop's rate while idle or faulted (None: the loop's
         default, ``LoopConfig.idle_rate_hz``). ``cycle_engine`` (``auto``, ``python``,
         ``compiled``) is the loop's ``LoopConfig.cycle_engine``, ``spin_quantile`` its
         ``LoopConfig.spin_quantile`` (None: the default). ``keep_off``: once the bench is up,
         move every thread of this process off the CPU of its loop and of any other bench's
-        (``brakebench.runtime.rtcpu``); the bench itself may use every CPU this process
-        started with.
+        (``brakebench.realtime.cpus``); the bench itself may use every CPU this process
+        started with. ``test_hooks`` (:class:`TestHooks`) are for tests only: a slow host.
         """
-        _validate_rig(rig)
+        validate_rig(rig)
         if emulator_priority not in PRIORITIES:
             raise ValueError(f"emulator_priority: must be normal, high or fifo, "
                              f"got {emulator_priority!r}")
@@ -147,7 +134,7 @@ class BenchClient:
 
         d = design_from_dict(design) if isinstance(design, dict) else load_design(design)
         prof = load_profile(profile, d.limits)
-        check_profile_rig(rig, _layout_of(prof) is not None, prof.name)
+        check_profile_rig(rig, layout_of(prof) is not None, prof.name)
         if velocity_filter is not None:
             from brakebench.control.estimator import parse_velocity_filter
 
@@ -156,22 +143,20 @@ class BenchClient:
                 or not (math.isfinite(start_timeout_s) and start_timeout_s > 0):
             raise ValueError(f"start_timeout_s: must be a number > 0 s, got {start_timeout_s!r}")
         authkey = secrets.token_bytes(16)
-        cfg = {"rig": rig, "design": design, "profile": profile, "emulator_mode": emulator_mode,
-               "data_dir": str(Path(data_dir).resolve()), "rate_hz": float(rate_hz),
-               "controller": controller, "realtime": bool(realtime), "authkey": authkey.hex(),
-               "emulator_options": dict(emulator_options or {}),
-               "emulator_priority": emulator_priority, "scene": scene,
-               "keep_awake": bool(keep_awake), "velocity_filter": velocity_filter,
-               "idle_rate_hz": idle_rate_hz, "cycle_engine": cycle_engine,
-               "spin_quantile": spin_quantile, "cpus": sorted(home_cpus()),
-               # document keys a caller set itself, recorded with that source (run_numerics)
-               "knob_sources": dict(knob_sources or {}),
-               # the start's wait for the link and fresh samples (benchproc._wait_ready)
-               "ready_timeout_s": float(start_timeout_s)}
+        cfg = BenchConfig(
+            rig=rig, design=design, profile=profile, emulator_mode=emulator_mode,
+            data_dir=str(Path(data_dir).resolve()), rate_hz=float(rate_hz),
+            controller=controller, realtime=bool(realtime), authkey=authkey.hex(),
+            emulator_options=dict(emulator_options or {}),
+            emulator_priority=emulator_priority, scene=scene, keep_awake=bool(keep_awake),
+            velocity_filter=velocity_filter, idle_rate_hz=idle_rate_hz,
+            cycle_engine=cycle_engine, spin_quantile=spin_quantile, cpus=sorted(home_cpus()),
+            knob_sources=dict(knob_sources or {}), ready_timeout_s=float(start_timeout_s),
+            test_hooks=test_hooks or TestHooks())
         proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                                 stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         assert proc.stdin is not None and proc.stdout is not None
-        proc.stdin.write(json.dumps(cfg) + "\n")
+        proc.stdin.write(cfg.to_json() + "\n")
         proc.stdin.flush()
         line, timed_out = _readline_with_timeout(proc, start_timeout_s)
         if not line:
@@ -189,27 +174,28 @@ class BenchClient:
             proc.wait(5)
             raise BenchError(f"the bench process failed to start: {msg['error']}")
         # this process (the service, a CLI command, a notebook) keeps off the loop's CPU, and
-        # off any other bench's (runtime/rtcpu.py: on a kernel without full preemption a
-        # process in a system call there delays the loop's wake-up)
+        # off any other bench's (brakebench/realtime/cpus.py: on a kernel without full
+        # preemption a process in a system call there delays the loop's wake-up)
         if keep_off:
             keep_off_rt_cpus(msg.get("rt_cpu"), all_threads=True)
-        return cls(proc, tuple(msg["address"]), authkey, {"pid": msg["pid"], **cfg,
-                                                          "authkey": None})
+        return cls(proc, tuple(msg["address"]), authkey, {"pid": msg["pid"], **cfg.public()})
 
     # ------------------------------------------------------------------ channel
-    def _call(self, method: str, *args: Any, **kwargs: Any) -> Any:
-        return self._ask(self._conn, self._lock, method, args, kwargs)
+    def _call(self, request: Any) -> Any:
+        """A command (a request of :mod:`brakebench.runtime.bench.requests`) on the owner's
+        channel."""
+        return self._ask(self._conn, self._lock, request)
 
-    def _read(self, method: str, *args: Any) -> Any:
-        """A read (``status``, ``telemetry``, …) on the read channel."""
-        return self._ask(self._rconn, self._rlock, method, args, {})
+    def _read(self, request: Any) -> Any:
+        """A read (:class:`Status`, :class:`Telemetry`, …) on the read channel."""
+        return self._ask(self._rconn, self._rlock, request)
 
-    def _ask(self, conn: Any, lock: Any, method: str, args: tuple, kwargs: dict) -> Any:
+    def _ask(self, conn: Any, lock: Any, request: Any) -> Any:
         with lock:
             if self._closed:
                 raise BenchError("the bench client is closed")
             try:
-                conn.send((method, args, kwargs))
+                conn.send(request)
                 kind, payload = conn.recv()
             except (EOFError, OSError, BrokenPipeError) as exc:
                 raise BenchError(f"the bench process is gone ({type(exc).__name__})") from None
@@ -228,16 +214,16 @@ class BenchClient:
 
     # ------------------------------------------------------------------ the contract
     def status(self) -> dict:
-        return self._read("status")
+        return self._read(Status())
 
     def arm(self) -> None:
-        self._call("arm")
+        self._call(Arm())
 
     def disarm(self) -> None:
-        self._call("disarm")
+        self._call(Disarm())
 
     def reset_fault(self) -> None:
-        self._call("reset_fault")
+        self._call(Reset())
 
     def estop(self) -> None:
         """Release the brakes at once, from any state, even while another call is in progress.
@@ -251,33 +237,33 @@ class BenchClient:
         os.kill(self._proc.pid, signal.SIGUSR1)
         if self._lock.acquire(blocking=False):
             try:
-                self._call("estop")
+                self._call(EStop())
             finally:
                 self._lock.release()
 
     def set_walls(self, walls: list[dict]) -> None:
-        self._call("set_walls", list(walls))
+        self._call(SetWallDocs(list(walls)))
 
     def set_scene(self, walls: list[dict], shapes: list[dict]) -> None:
         """Walls and shapes at once: the scene is replaced whole (at most 16 in all)."""
-        self._call("set_scene", list(walls), list(shapes))
+        self._call(SetSceneDocs(list(walls), list(shapes)))
 
     def set_shapes(self, shapes: list[dict]) -> None:
         """Circles, polygons and guides of the live scene (the experiment document's form)."""
-        self._call("set_shapes", list(shapes))
+        self._call(SetShapeDocs(list(shapes)))
 
     def start_experiment(self, experiment_id: str, doc: dict) -> None:
-        self._call("start_experiment", experiment_id, doc)
+        self._call(StartExperiment(experiment_id, doc))
 
     def stop_experiment(self) -> None:
-        self._call("stop_experiment")
+        self._call(Stop())
 
     def wait_experiment(self, timeout_s: float) -> dict | None:
         """The summary of the most recently started experiment once it has ended (its log
         files written), or None if that does not happen within ``timeout_s``."""
         t_end = time.monotonic() + max(0.0, timeout_s)
         while True:
-            s = self._read("experiment_summary")
+            s = self._read(ExperimentSummary())
             if s is not None or time.monotonic() >= t_end:
                 return s
             time.sleep(0.02)
@@ -295,20 +281,20 @@ class BenchClient:
         return summary
 
     def telemetry(self, since_seq: int) -> list[dict]:
-        return self._read("telemetry", int(since_seq))
+        return self._read(Telemetry(int(since_seq)))
 
     def log_files(self, experiment_id: str) -> dict:
-        return self._read("log_files", experiment_id)
+        return self._read(LogFiles(experiment_id))
 
     # additions (not in the original contract)
     def timing(self, window: int | None = None) -> dict:
         """Timing statistics of the loop over its last ``window`` cycles (all kept cycles by
         default, up to 2**17) — ``brakebench timing``."""
-        return self._read("timing", window)
+        return self._read(Timing(window))
 
     def set_controller(self, name: str) -> None:
         """Controller used while armed (an experiment sets its own)."""
-        self._call("set_controller", name)
+        self._call(SetController(name))
 
     def close(self) -> None:
         """Brakes released, logs closed, child processes gone. Idempotent."""
@@ -316,7 +302,7 @@ class BenchClient:
             if self._closed:
                 return
             try:
-                self._conn.send(("close", (), {}))
+                self._conn.send(Close())
                 self._conn.recv()
             except (EOFError, OSError):
                 pass

@@ -10,7 +10,7 @@ The same code runs as over Modbus TCP, with the socket taken out:
   handler :func:`brakebench.emulator.modbus_tcp.handle_pdu` instead of a TCP connection);
 * the rig is :class:`brakebench.emulator.rig.EmulatedRig`, built by
   :func:`brakebench.emulator.server.build_rig` with the options the bench process gives its
-  emulator child (:func:`brakebench.runtime.benchproc.plant_numerics`).
+  emulator child (:func:`brakebench.runtime.bench.numerics.plant_numerics`).
 
 So a lockstep run gives the rows the Modbus path gives, bit for bit, apart from the three
 columns that time the host (``lateness_us``, ``compute_us``, ``io_us``;
@@ -55,7 +55,7 @@ from brakebench.device.signals import DType
 from brakebench.emulator.modbus_tcp import handle_pdu
 from brakebench.emulator.rig import EmulatedRig, ModbusError
 
-from .benchproc import lockstep_period_us, plant_numerics, run_numerics
+from .bench.numerics import lockstep_period_us, plant_numerics, run_numerics
 from .logwriter import INT_COLUMNS, LogWriter
 
 #: columns that time the host, not the plant: they differ between any two runs

@@ -304,7 +304,7 @@ class Executor:
         process may use that no real-time bench holds (its workers run on those CPUs, the
         ones this process has: more would share them and take as long). Sets :attr:`note`
         when that is fewer than asked for."""
-        from .rtcpu import free_cpus
+        from brakebench.realtime.cpus import free_cpus
 
         cpus, claimed = free_cpus()
         n = min(self.workers, len(cpus))

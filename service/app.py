@@ -64,7 +64,8 @@ def spawn_bench(cfg: ServiceConfig) -> BenchClientLike:
 
     # The emulated rig stands in for hardware, which does not queue behind the host's other
     # processes, yet as a test double it must never starve them: a realtime emulator runs at
-    # SCHED_FIFO 40 on the loop thread's CPU within a CPU budget (emulator/priority.py).
+    # SCHED_FIFO 40 on the loop thread's CPU within a CPU budget
+    # (brakebench/realtime/scheduling.py).
     return BenchClient.spawn(rig=cfg.rig, design=cfg.design, profile=cfg.profile,
                              emulator_mode=cfg.emulator_mode, data_dir=cfg.data_dir,
                              rate_hz=cfg.rate_hz, emulator_priority="fifo",

@@ -14,7 +14,7 @@ import threading
 import time
 from typing import Any, Protocol
 
-from brakebench.runtime.cpustat import CpuMeter
+from brakebench.realtime.accounting import CpuMeter
 
 
 class BenchRefused(RuntimeError):

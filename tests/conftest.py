@@ -3,11 +3,12 @@
 import os
 from pathlib import Path
 
-from brakebench.runtime.rtcpu import keep_off_rt_cpus
 from hypothesis import HealthCheck, settings
 
+from brakebench.realtime.cpus import keep_off_rt_cpus
+
 # The suite runs beside other work, a measured bench included: its benches take no real-time
-# priority (runtime/benchproc.py, NO_REALTIME_ENV). Timing belongs in bench/.
+# priority (brakebench/realtime/process.py, NO_REALTIME_ENV). Timing belongs in bench/.
 os.environ.setdefault("BRAKEBENCH_NO_REALTIME", "1")
 # ... and keeps off the CPU such a bench's loop runs on, with every process it starts
 keep_off_rt_cpus(all_threads=True)

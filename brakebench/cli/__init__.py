@@ -85,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    from brakebench.runtime.rtcpu import keep_off_rt_cpus
+    from brakebench.realtime.cpus import keep_off_rt_cpus
 
     keep_off_rt_cpus(all_threads=True)  # every command keeps off the CPUs benches' loops run on
     try:

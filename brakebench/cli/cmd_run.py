@@ -270,7 +270,7 @@ def measure_timing(rate_hz: float, seconds: float, http_rps: float = 0.0, rig: s
     """Arm the bench (no walls: zero currents; every cycle one FC23 at the full rate), measure
     for ``seconds`` while ``beside`` runs, and return the loop's figures, the faults latched
     meanwhile, the CPU cost of the bench processes and the responsiveness probe."""
-    from brakebench.runtime.cpustat import cpu_steal_s, host_steal_s
+    from brakebench.realtime.accounting import cpu_steal_s, host_steal_s
     from brakebench.runtime.client import BenchClient
 
     with tempfile.TemporaryDirectory(prefix="brakebench-timing-") as tmp:

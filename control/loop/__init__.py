@@ -15,8 +15,8 @@ This is the one package of ``control/`` that touches clocks and threads. Its mod
   check they pass, their handlers by type;
 * :mod:`.lifecycle`: an experiment's start, stop and end, and the hand-off to its log;
 * :mod:`.status`: the status, timing and telemetry other threads read;
-* :mod:`.realtime_policy`: what the loop thread asks of the OS (SCHED_FIFO, CPU, memory lock,
-  ``/dev/cpu_dma_latency``, timer slack);
+* :mod:`brakebench.realtime.loopthread`: what the loop thread asks of the OS (SCHED_FIFO,
+  CPU, memory lock, ``/dev/cpu_dma_latency``, timer slack);
 * :mod:`.config`: :class:`LoopConfig` and :class:`LogSink`.
 
 States (:class:`State`) change only through :data:`TRANSITIONS`
@@ -37,6 +37,8 @@ Other threads talk to the loop only through :meth:`ControlLoop.submit` /
 """
 
 from __future__ import annotations
+
+from brakebench.realtime.loopthread import try_realtime
 
 from ..loopstate import (
     ANY_STATE_EVENTS,
@@ -61,7 +63,6 @@ from ..loopstate import (
 from .config import ESTOP_LATCH_WAIT_S, STATUS_WINDOW_S, LogSink, LoopConfig
 from .core import ControlLoop
 from .pacing import DeadlineWait
-from .realtime_policy import try_realtime
 from .requests import (
     REQUEST_TYPES,
     Arm,

@@ -11,7 +11,7 @@ Each cycle::
 (:mod:`.pacing`), the timing rings (:mod:`.timingstats`), the link and fault supervision
 (:mod:`.supervision`), the requests and their dispatch (:mod:`.requests`, :mod:`.dispatch`),
 the run lifecycle (:mod:`.lifecycle`), the status (:mod:`.status`) and the thread's
-real-time policy (:mod:`.realtime_policy`).
+real-time policy (:mod:`brakebench.realtime.loopthread`).
 """
 
 from __future__ import annotations
@@ -31,6 +31,8 @@ from brakebench.device.protocol import (
     SensorFrame,
 )
 from brakebench.device.registers import FaultBits
+
+from brakebench.realtime import loopthread as realtime_policy
 
 from ..cycle import (
     NO_DECISION,
@@ -55,7 +57,6 @@ from ..loopstate import (
     fault_names,
     log_row,
 )
-from . import realtime_policy
 from .config import LogSink, LoopConfig
 from .dispatch import RequestHandling
 from .lifecycle import RunLifecycle

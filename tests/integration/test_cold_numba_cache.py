@@ -17,7 +17,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from brakebench.runtime.benchproc import LINK_DELAY_ENV
+from support.slowhost import slow_bench
+
+from brakebench.cli import main
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.json"
 
@@ -72,9 +74,16 @@ def test_realtime_start_on_a_cold_cache_does_not_count_the_compile(tmp_path):
         assert f"brakebench {who}: compiled {what} in " in p.stderr, p.stderr
 
 
-def test_start_timeout_reaches_the_wait_for_the_first_link(tmp_path):
+def test_start_timeout_reaches_the_wait_for_the_first_link(tmp_path, capsys, monkeypatch):
     # the loop's first connect takes 12 s (a stand-in for a slow host): longer than the 10 s
     # the start once waited for the link and fresh samples whatever --start-timeout-s said
-    p = _cli(tmp_path, "--start-timeout-s", "60", env={LINK_DELAY_ENV: "12"})
-    assert p.returncode == 0, p.stderr
-    assert json.loads(p.stdout)["status"] == "completed"
+    doc = json.loads(EXAMPLE.read_text())
+    doc["hand"]["segments"][2]["duration_s"] = 0.5
+    exp = tmp_path / "exp.json"
+    exp.write_text(json.dumps(doc))
+    slow_bench(monkeypatch, link_delay_s=12)
+    rc = main(["run", str(exp), "--data-dir", str(tmp_path / "data"), "--summary-json",
+               "--start-timeout-s", "60"])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    assert json.loads(cap.out)["status"] == "completed"

@@ -243,7 +243,7 @@ def test_peer_watch_says_whether_the_peer_is_runnable():
     import subprocess
     import sys
 
-    from brakebench.runtime.cpustat import PeerWatch
+    from brakebench.realtime.accounting import PeerWatch
 
     spin = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])

@@ -210,7 +210,8 @@ def test_a_reply_timeout_says_what_the_emulator_process_was_doing(tmp_path):
     """The bench gives its device a peer describer: a timeout names the emulator's state,
     scheduling, wait channel and its CPU and run-queue wait since the last status poll."""
     from brakebench.emulator.server import spawn_emulator_process
-    from brakebench.runtime.cpustat import PeerWatch
+
+    from brakebench.realtime.accounting import PeerWatch
 
     with spawn_emulator_process(design="after", mode="realtime", test_unit=True) as emu:
         pid = emu.proc.pid

@@ -266,7 +266,7 @@ def test_a_watchdog_trip_while_idle_is_noted_and_cleared_not_latched():
 
 BUDGET = r"""
 import json, os
-from brakebench.emulator.priority import Scheduling
+from brakebench.realtime.scheduling import Scheduling
 s = Scheduling("fifo", budget=0.5, window_s=0.1)
 out = {"refused": s.refused, "start": os.sched_getscheduler(0) == os.SCHED_FIFO}
 s.charge(0.01, 0.0)
@@ -301,7 +301,7 @@ def test_fifo_emulator_drops_to_normal_scheduling_when_its_budget_is_spent(tmp_p
 
 
 def test_scheduling_is_validated():
-    from brakebench.emulator.priority import Scheduling
+    from brakebench.realtime.scheduling import Scheduling
 
     with pytest.raises(ValueError, match="priority"):
         Scheduling("turbo")
@@ -311,7 +311,7 @@ def test_scheduling_is_validated():
 
 CLAIM = r"""
 import sys, time
-from brakebench.runtime.rtcpu import claim_rt_cpu
+from brakebench.realtime.cpus import claim_rt_cpu
 print(claim_rt_cpu(), flush=True)
 sys.stdin.readline()  # hold the claim until told
 """
@@ -345,7 +345,7 @@ def test_cpu_meter_reports_rates_over_its_window():
     import os
     import threading
 
-    from brakebench.runtime.cpustat import CpuMeter, rt_budget
+    from brakebench.realtime.accounting import CpuMeter, rt_budget
 
     m = CpuMeter(min_window_s=0.2)
     pids = {"me": os.getpid()}

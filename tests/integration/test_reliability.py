@@ -192,16 +192,16 @@ def test_pipelining_and_non_reading_clients_neither_starve_others_nor_grow_memor
 # -- Medium 8: an early connection on the bench channel ----------------------------------------
 
 def test_bench_process_survives_wrong_key_and_early_close_connections(tmp_path):
+    from brakebench.runtime.bench.config import BenchConfig
+    from brakebench.runtime.bench.requests import Close, Status
+
     key = os.urandom(16)
-    cfg = {"rig": "fake", "design": "after", "profile": None, "emulator_mode": "realtime",
-           "data_dir": str(tmp_path), "rate_hz": 1000.0, "controller": "coercive",
-           "realtime": False, "authkey": key.hex(), "emulator_options": {},
-           "emulator_priority": "normal", "scene": None, "keep_awake": False}
+    cfg = BenchConfig(rig="fake", data_dir=str(tmp_path), realtime=False, authkey=key.hex())
     proc = subprocess.Popen([sys.executable, "-m", "brakebench.runtime.benchproc"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        proc.stdin.write(json.dumps(cfg) + "\n")
+        proc.stdin.write(cfg.to_json() + "\n")
         proc.stdin.flush()
         addr = tuple(json.loads(proc.stdout.readline())["address"])
         socket.create_connection(addr).close()  # connect and close
@@ -210,10 +210,10 @@ def test_bench_process_survives_wrong_key_and_early_close_connections(tmp_path):
         socket.create_connection(addr).close()
         assert proc.poll() is None, "the bench process exited"
         owner = Client(addr, authkey=key)
-        owner.send(("status", (), {}))
+        owner.send(Status())
         kind, st = owner.recv()
         assert kind == "ok" and st["state"] in ("idle", "faulted")
-        owner.send(("close", (), {}))
+        owner.send(Close())
         owner.recv()
         owner.close()
         proc.wait(20)

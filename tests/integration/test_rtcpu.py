@@ -1,6 +1,6 @@
-"""The loop's CPU kept for the loop (runtime/rtcpu.py): which CPUs benches claimed, where every
-other brakebench process runs, and the kernel's preemption model read from what the machine
-shows."""
+"""The loop's CPU kept for the loop (brakebench/realtime/cpus.py): which CPUs benches claimed,
+where every other brakebench process runs, and the kernel's preemption model read from what the
+machine shows."""
 
 from __future__ import annotations
 
@@ -9,18 +9,19 @@ import subprocess
 import sys
 
 import pytest
-from brakebench.runtime.rtcpu import cpus_besides, preemption_model
+
+from brakebench.realtime.cpus import cpus_besides, preemption_model
 
 CLAIM = r"""
 import sys
-from brakebench.runtime.rtcpu import claim_rt_cpu
+from brakebench.realtime.cpus import claim_rt_cpu
 print(claim_rt_cpu(), flush=True)
 sys.stdin.readline()  # hold the claim until told
 """
 
 PROBE = r"""
 import json, os, threading
-from brakebench.runtime.rtcpu import claimed_cpus, keep_off_rt_cpus
+from brakebench.realtime.cpus import claimed_cpus, keep_off_rt_cpus
 ev = threading.Event()
 t = threading.Thread(target=ev.wait)
 t.start()  # a thread that exists before the move
@@ -39,7 +40,7 @@ ev.set()
 
 FOLLOW = r"""
 import json, os, sys
-from brakebench.runtime.rtcpu import keep_off_rt_cpus
+from brakebench.realtime.cpus import keep_off_rt_cpus
 keep_off_rt_cpus(all_threads=True)
 print(json.dumps(sorted(os.sched_getaffinity(0))), flush=True)
 sys.stdin.readline()  # the claim ends meanwhile
@@ -214,7 +215,7 @@ def test_preemption_model_from_what_the_machine_shows(kw, model, source):
 
 
 def test_this_machines_preemption_model_says_what_it_means():
-    from brakebench.runtime.rtcpu import kernel_preemption
+    from brakebench.realtime.cpus import kernel_preemption
 
     info = kernel_preemption()
     assert info["model"] in ("none", "voluntary", "full", "lazy", "rt", "unknown")
@@ -222,7 +223,7 @@ def test_this_machines_preemption_model_says_what_it_means():
 
 
 def test_steal_of_one_cpu():
-    from brakebench.runtime.cpustat import cpu_steal_s
+    from brakebench.realtime.accounting import cpu_steal_s
 
     cpu = min(os.sched_getaffinity(0))
     s = cpu_steal_s(cpu)
@@ -236,7 +237,7 @@ def test_steal_of_one_cpu():
 
 WIDEN = r"""
 import os, sys
-from brakebench.runtime.rtcpu import claim_rt_cpu, home_cpus, set_home_cpus
+from brakebench.realtime.cpus import claim_rt_cpu, home_cpus, set_home_cpus
 lo = min(os.sched_getaffinity(0))
 os.sched_setaffinity(0, {lo})  # started by a process that kept off the others
 cpus = [int(c) for c in sys.argv[1].split(",")]

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 from brakebench.control.experiment import ACCURACY_PRESETS
-from brakebench.runtime.benchproc import LINK_DELAY_ENV, START_DELAY_ENV
+from support.slowhost import slow_bench
 
 from brakebench.cli import main
 
@@ -172,14 +172,14 @@ def test_bad_knobs_one_line_exit_2(tmp_path, capsys, argv, field):
 def test_start_waits_for_a_slow_first_link(tmp_path, capsys, monkeypatch):
     # the loop's first connect to the fresh-scene emulator takes 1.5 s: without the wait the
     # start is refused with "no link to the rig"
-    monkeypatch.setenv(LINK_DELAY_ENV, "1.5")
+    slow_bench(monkeypatch, link_delay_s=1.5)
     rc, s, err = _run(tmp_path, capsys)
     assert rc == 0, err
     assert s["status"] == "completed"
 
 
 def test_slow_bench_start_is_reported_as_a_timeout(tmp_path, capsys, monkeypatch):
-    monkeypatch.setenv(START_DELAY_ENV, "20")
+    slow_bench(monkeypatch, start_delay_s=20)
     rc, s, err = _run(tmp_path, capsys, "--start-timeout-s", "2")
     assert rc == 1 and s is None
     assert "timed out after 2 s waiting for the bench process" in err

@@ -150,7 +150,7 @@ def test_set_scene_replaces_walls_and_shapes_at_once(client):
     client.set_scene([], [])
 
 
-def test_reads_answer_while_a_start_holds_the_command_channel(tmp_path, monkeypatch):
+def test_reads_answer_while_a_start_holds_the_command_channel(tmp_path):
     """Status, telemetry and timing go on the read channel: a start that starts the
     experiment's emulator and waits for its link (held here for 4 s by the test hook) does not
     hold them. Without it, the page froze for the seconds an experiment start takes."""
@@ -158,14 +158,14 @@ def test_reads_answer_while_a_start_holds_the_command_channel(tmp_path, monkeypa
     import threading
     from pathlib import Path
 
-    from brakebench.runtime.benchproc import LINK_DELAY_ENV
+    from brakebench.control.loop.requests import Arm
+    from brakebench.runtime.bench.config import TestHooks
 
-    monkeypatch.setenv(LINK_DELAY_ENV, "4")
     doc = json.loads((Path(__file__).resolve().parents[2] / "examples" /
                       "wall_following.json").read_text())
     doc["hand"]["segments"][2]["duration_s"] = 0.1
     with BenchClient.spawn(rig="emulator", emulator_mode="lockstep", realtime=False,
-                           data_dir=tmp_path) as c:
+                           data_dir=tmp_path, test_hooks=TestHooks(link_delay_s=4)) as c:
         import time
 
         t_end = time.monotonic() + 60
@@ -186,7 +186,7 @@ def test_reads_answer_while_a_start_holds_the_command_channel(tmp_path, monkeypa
         assert isinstance(c.telemetry(0), list) and "rate_hz" in c.timing()
         assert starter.is_alive()
         with pytest.raises(BenchError, match="read channel serves only"):
-            c._rconn.send(("arm", (), {}))
+            c._rconn.send(Arm())
             kind, payload = c._rconn.recv()
             raise BenchError(payload)
         starter.join(60)

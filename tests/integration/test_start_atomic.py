@@ -21,7 +21,7 @@ from brakebench.control.design import load_design
 from brakebench.control.experiment import parse_experiment
 from brakebench.control.loop import LoopRefused, State
 from brakebench.emulator.server import run_emulator_in_thread
-from brakebench.runtime.benchproc import START_REQUEST_TIMEOUT_ENV
+from brakebench.runtime.bench.config import TestHooks
 from brakebench.runtime.client import BenchClient, BenchError
 from support.loop import modbus_loop, wait_until
 
@@ -75,13 +75,13 @@ def _check(c: BenchClient, data_dir: Path, eid: str, refused: str | None) -> str
     return "refused"
 
 
-def test_largest_recorded_force_start_is_started_or_not_run(tmp_path, monkeypatch):
+def test_largest_recorded_force_start_is_started_or_not_run(tmp_path):
     """The validator's largest recording; the bench waits 0.5 s for the loop to take the start
     (a busy host's 5 s). Before the fix the loop spent seconds copying the recording after the
     wait had given up, then ran it: "refused" and running at once."""
-    monkeypatch.setenv(START_REQUEST_TIMEOUT_ENV, "0.5")
     with BenchClient.spawn(rig="emulator", emulator_mode="lockstep", realtime=False,
-                           data_dir=tmp_path, start_timeout_s=120) as c:
+                           data_dir=tmp_path, start_timeout_s=120,
+                           test_hooks=TestHooks(start_request_timeout_s=0.5)) as c:
         outcome = _check(c, tmp_path, "big-1", _start(c, "big-1", _recorded_force(1_000_000)))
         assert outcome in ("started", "refused")
 

@@ -16,7 +16,7 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "wall_following.jso
 
 CLAIM = r"""
 import sys
-from brakebench.runtime.rtcpu import claim_rt_cpu
+from brakebench.realtime.cpus import claim_rt_cpu
 print(claim_rt_cpu(), flush=True)
 sys.stdin.readline()  # hold the claim until told
 """
@@ -34,7 +34,7 @@ sys.exit(main(["sweep", sys.argv[1], "--out", sys.argv[2], "--workers", "2",
 #: the pool of an Executor(workers=2) started in a process that keeps off the claimed CPUs
 POOL = r"""
 import json, os
-from brakebench.runtime.rtcpu import keep_off_rt_cpus
+from brakebench.realtime.cpus import keep_off_rt_cpus
 from brakebench.runtime.sweep import Executor
 keep_off_rt_cpus(all_threads=True)
 notes = []

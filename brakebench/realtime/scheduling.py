@@ -23,9 +23,11 @@ from __future__ import annotations
 import os
 import time
 
+#: the priorities (the names of :class:`brakebench.control.model.enums.Priority`, which this
+#: package, below every layer that uses it, does not import)
 PRIORITIES = ("normal", "high", "fifo")
-FIFO_PRIORITY = 40
-HIGH_NICE = -10
+FIFO_PRIORITY = 40  #: SCHED_FIFO priority of an emulator at ``fifo``: below the loop's 50
+HIGH_NICE = -10  #: the nice value of an emulator at ``high`` (and of one at ``fifo`` demoted)
 
 
 def _set_nice(nice: int) -> str | None:

@@ -1,21 +1,21 @@
 """The control loop's real-time policy: what its thread asks of the OS, and gives back.
 
 The loop-side half of the bench's real-time policy (the process side, the helper threads'
-priority, ``gc.freeze``, the switch interval, the CPU claims and keep-awake, is the bench
-process's). In realtime mode with :attr:`LoopConfig.realtime`, the loop thread, as it starts,
-pins itself to :attr:`LoopConfig.cpu`, locks the process's memory, takes a 1 ns timer slack,
-SCHED_FIFO at :attr:`LoopConfig.fifo_priority` and holds ``/dev/cpu_dma_latency`` at 0
-(:func:`claim`); as it ends it lets the latency request go (:func:`release`). Its spin before
-each deadline is :class:`brakebench.control.loop.pacing.DeadlineWait`'s.
+priority, ``gc.freeze``, the switch interval, the CPU claims and keep-awake, is in the rest of
+:mod:`brakebench.realtime`). The loop (:mod:`brakebench.control.loop.core`) calls :func:`claim`
+as its thread starts and :func:`release` as it ends. In realtime mode with
+:attr:`LoopConfig.realtime`, the loop thread, as it starts, pins itself to
+:attr:`LoopConfig.cpu`, locks the process's memory, takes a 1 ns timer slack, SCHED_FIFO at
+:attr:`LoopConfig.fifo_priority` and holds ``/dev/cpu_dma_latency`` at 0 (:func:`claim`); as it
+ends it lets the latency request go (:func:`release`). Its spin before each deadline is
+:class:`brakebench.control.loop.pacing.DeadlineWait`'s.
 """
 
 from __future__ import annotations
 
 import os
 import struct
-from typing import Any
-
-from .config import LoopConfig
+from typing import Any, Protocol
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 _PR_SET_TIMERSLACK = 29
@@ -61,7 +61,16 @@ def try_realtime(priority: int, cpu: int | None = None) -> dict[str, Any]:
 
 
 
-def claim(cfg: LoopConfig) -> dict[str, Any]:
+class LoopSettings(Protocol):
+    """What :func:`claim` reads of the loop's :class:`brakebench.control.loop.LoopConfig`."""
+
+    realtime: bool
+    mode: str
+    fifo_priority: int
+    cpu: int | None
+
+
+def claim(cfg: LoopSettings) -> dict[str, Any]:
     """The policy for a loop of ``cfg``, applied to the calling thread (the loop's): what was
     asked and what it got (:attr:`ControlLoop.realtime`; keys starting ``_`` are internal)."""
     if cfg.realtime and cfg.mode == "realtime":

@@ -19,7 +19,7 @@ import os
 import subprocess
 import sys
 
-from .emulatorproc import _die_with_parent
+from .process import ordinary_child
 
 _SPIN = ("import os\n"
          "os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))\n"
@@ -39,7 +39,7 @@ class KeepAwake:
             self.procs.append(subprocess.Popen(
                 [sys.executable, "-c", _SPIN.format(cpu=cpu)], stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                preexec_fn=_die_with_parent))
+                preexec_fn=ordinary_child))
 
     def info(self) -> dict:
         return {"cpus": self.cpus, "pids": [p.pid for p in self.procs],

@@ -1,4 +1,6 @@
-"""The bench process's emulator child: one ``python -m brakebench.emulator`` per scene.
+"""The bench process's emulator child and its supervision.
+
+*The child* (:class:`EmulatorChild`): one ``python -m brakebench.emulator`` per scene.
 
 The emulated hand script is part of the plant, so an experiment that brings its own ``hand``
 gets a fresh emulator started with that document as its script (written under
@@ -6,14 +8,14 @@ gets a fresh emulator started with that document as its script (written under
 (``python -m brakebench.emulator … --port 0``, which prints ``listening on HOST:PORT``; with
 the options ``profile`` and ``free_ports`` it serves that profile's devices and first prints
 one ``device NAME unit U listening on HOST:PORT`` line each, kept in ``devices``) with
-``PR_SET_PDEATHSIG``, so it dies with the bench process even if that is killed outright.
-Fault injection goes through :meth:`brakebench.emulator.server.EmulatorProcess.inject`'s register
-writes (the test unit), reused here by address only.
+``PR_SET_PDEATHSIG``, so it dies with the bench process even if that is killed outright
+(:func:`brakebench.realtime.process.ordinary_child`).
+
+*Supervision* (:func:`supervise`): an emulator process that died is restarted, with bounds.
 """
 
 from __future__ import annotations
 
-import ctypes
 import itertools
 import json
 import os
@@ -21,26 +23,20 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any, Protocol
+
+from brakebench.realtime.process import make_ordinary, ordinary_child
+
+from .numerics import lockstep_period_us
 
 _counter = itertools.count()
 KEY_ENV = "BRAKEBENCH_RIG_KEY"  #: as brakebench.emulator.server.KEY_ENV
-PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
-    try:  # the bench's threads may run at SCHED_FIFO: the emulator starts as an ordinary process
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-    except OSError:
-        pass
-
-
-#: the emulator's stderr lines that :meth:`EmulatorProcess.start` passes on (its compile
+#: the emulator's stderr lines that :meth:`EmulatorChild.start` passes on (its compile
 #: notices: brakebench.jit.compile_notice)
 NOTE_PREFIX = "brakebench emulator: compil"
 
@@ -72,7 +68,9 @@ def _banner(proc: subprocess.Popen, log_path: Path, on_note) -> str:
             return out[0] if out else ""
 
 
-class EmulatorProcess:
+class EmulatorChild:
+    """The bench's emulator process (:meth:`start`); :meth:`stop` ends it."""
+
     def __init__(self, proc: subprocess.Popen, host: str, port: int):
         self.proc = proc
         self.host = host
@@ -86,13 +84,11 @@ class EmulatorProcess:
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
               data_dir: Path, options: dict | None = None,
               master_key: str | None = None, *,
-              on_note: Callable[[str], None] | None = None) -> EmulatorProcess:
+              on_note: Callable[[str], None] | None = None) -> EmulatorChild:
         """``master_key`` (16 hex digits): the emulator takes commands only from connections
         that present it (``brakebench.emulator.modbus_tcp``); it goes to the child in its
         environment, which only its own user can read, not on its command line.
         ``on_note``: called with each compile notice the child prints before it listens."""
-        from .benchproc import lockstep_period_us
-
         d = Path(data_dir) / "emulator"
         d.mkdir(parents=True, exist_ok=True)
         n = next(_counter)
@@ -121,7 +117,7 @@ class EmulatorProcess:
         if master_key is not None:
             env[KEY_ENV] = master_key
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=log, text=True,
-                                preexec_fn=_die_with_parent, start_new_session=True, env=env)
+                                preexec_fn=ordinary_child, start_new_session=True, env=env)
         log.close()
         assert proc.stdout is not None
         line = _banner(proc, d / f"emulator-{n}.log", on_note)
@@ -144,22 +140,13 @@ class EmulatorProcess:
         emu.devices = devices
         return emu
 
-    def inject(self, **faults) -> None:
-        from brakebench.emulator.server import EmulatorProcess as _Emu
-
-        _Emu.inject(self, **faults)  # uses only self.host / self.port
-
     def stop(self) -> None:
         p = self.proc
         if p.poll() is None:
             # Its shutdown (interpreter teardown: tens to hundreds of ms of CPU) must not run
             # at SCHED_FIFO 40 on the loop's CPU, where the emulator that replaces it answers
             # the loop: an ordinary process, on any CPU, from now on.
-            try:
-                os.sched_setscheduler(p.pid, os.SCHED_OTHER, os.sched_param(0))
-                os.sched_setaffinity(p.pid, os.sched_getaffinity(0))
-            except OSError:
-                pass
+            make_ordinary(p.pid)
             p.send_signal(signal.SIGTERM)
             try:
                 p.wait(5)
@@ -168,3 +155,70 @@ class EmulatorProcess:
                 p.wait(5)
         if p.stdout is not None:
             p.stdout.close()
+
+
+#: emulator supervision: poll interval, failed restarts in a row before giving up, first
+#: back-off (doubled per failure)
+SUPERVISE_POLL_S = 0.1
+SUPERVISE_RETRIES = 5
+SUPERVISE_BACKOFF_S = 0.25
+
+
+class Supervised(Protocol):
+    """What :func:`supervise` uses of the bench (:class:`brakebench.runtime.bench.bench.Bench`)."""
+
+    emulator: EmulatorChild | None
+    closing: threading.Event
+    rig_lock: Any
+    scene_doc: dict | None
+    supervisor: dict
+
+    def note(self, text: str) -> None: ...
+    def wait_released(self, timeout_s: float = 5.0) -> None: ...
+    def swap_rig_locked(self, scene_doc: dict | None) -> None: ...
+
+
+def supervise(bench: Supervised) -> None:
+    """Restart an emulator process that died (``kill -9``, a crash); runs in its own thread
+    until the bench closes. The loop has already lost its link (a fault when the brakes could
+    be on; the emulator's currents died with it); a new emulator with the same scene is started
+    and handed to the loop, so a fault reset can clear. Bounded: at most
+    :data:`SUPERVISE_RETRIES` failed restarts in a row, with a doubling back-off; an emulator
+    that stayed up a minute resets the count."""
+    failures = 0
+    up_since = time.monotonic()
+    while not bench.closing.wait(SUPERVISE_POLL_S):
+        emu = bench.emulator
+        if emu is None or emu.proc.poll() is None:
+            if failures and time.monotonic() - up_since > 60.0:
+                failures = 0
+            continue
+        code = emu.proc.returncode
+        if emu is not bench.emulator:  # a retired one (a scene swap stopped it): not a death
+            continue
+        if failures >= SUPERVISE_RETRIES:
+            if not bench.supervisor["gave_up"]:
+                bench.supervisor["gave_up"] = True
+                bench.note(f"emulator process exited (code {code}); gave up after "
+                           f"{failures} failed restarts: restart the bench")
+            continue
+        wait = SUPERVISE_BACKOFF_S * 2 ** failures
+        bench.note(f"emulator process exited (code {code}); restarting in {wait:g} s "
+                   f"(attempt {failures + 1} of {SUPERVISE_RETRIES})")
+        if bench.closing.wait(wait):
+            return
+        try:
+            bench.wait_released()
+            with bench.rig_lock:
+                if bench.emulator is not emu:
+                    continue  # replaced meanwhile (a new scene)
+                bench.swap_rig_locked(bench.scene_doc)
+        except Exception as exc:  # noqa: BLE001 - count it and back off
+            failures += 1
+            bench.note(f"emulator restart failed: {type(exc).__name__}: {exc}")
+            continue
+        failures = 0
+        up_since = time.monotonic()
+        bench.supervisor["emulator_restarts"] += 1
+        bench.note(f"emulator restarted (pid {bench.emulator.pid}); "
+                   "reset the fault to continue")
