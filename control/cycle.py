@@ -252,10 +252,11 @@ def _refused(cfg: CycleConfig, status: int, p_m, theta, err: float) -> CycleResu
     return CycleResult(_NAN2, _NAN2, _ZERO2, 0.0, NO_DECISION, ZERO4, False, _NONFINITE)
 
 
-# one configuration and one scene packed, recognised by identity (the loop replaces its
-# configuration and its walls and shapes tuples, never mutates them; a list is packed anew)
-_last_cfg: tuple = (None, None)
-_last_scene: tuple = (None, None, None)
+# the last configuration and scene and what they pack to, recognised by identity (the loop
+# replaces its configuration and its walls and shapes tuples, never mutates them; a list is
+# packed anew): (cfg, walls, shapes, C, (W, S, E) or None)
+_last: tuple = (None, None, None, None, None)
+_cycle = _K.cycle
 
 
 def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
@@ -267,25 +268,21 @@ def compute_cycle(cfg: CycleConfig, walls: Sequence[Wall], theta_b, omega_b,
     :attr:`CycleResult.memory`) matter only to a controller with a memory. Numpy scalars (an
     array's elements, float32 too) are taken as the floats they hold, at this entry only: the
     plain-number path pays four type checks."""
-    global _last_cfg, _last_scene
+    global _last
     if (type(theta_b[0]) not in _PLAIN or type(omega_b[0]) not in _PLAIN
             or type(force_n[0]) not in _PLAIN or type(t_s) not in _PLAIN):
         theta_b, omega_b, force_n, t_s = _as_floats(theta_b, omega_b, force_n, t_s)
-    last = _last_cfg
-    if last[0] is cfg:
-        C = last[1]
+    last = _last
+    if last[0] is cfg and last[1] is walls and last[2] is shapes:
+        C, packed = last[3], last[4]
     else:
-        C = pack_config(cfg)
-        _last_cfg = (cfg, C)
-    sc = _last_scene
-    if sc[0] is walls and sc[1] is shapes:
-        packed = sc[2]
-    else:
+        C = last[3] if last[0] is cfg else pack_config(cfg)
         packed = pack_scene(walls, shapes)
         if type(walls) is tuple and type(shapes) is tuple:
-            _last_scene = (walls, shapes, packed)
+            _last = (cfg, walls, shapes, C, packed)
     if packed is not None and C[10] >= 0:
-        return result_of(cfg, _K.cycle(C, *packed, theta_b, omega_b, force_n), memory)
+        W, S, E = packed
+        return result_of(cfg, _cycle(C, W, S, E, theta_b, omega_b, force_n), memory)
     if not _K.finite(theta_b, omega_b, force_n):
         return _refused(cfg, _K.NONFINITE, _NAN2, None, math.nan)
     status, p_m, theta, wx, wy, v, err = _K.pose(C[0], C[1], C[2], theta_b, omega_b)
