@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import gc
 import math
 import os
 import signal
@@ -13,6 +12,7 @@ import sys
 from brakebench.control.model.enums import FIDELITY_LEVELS
 from brakebench.device import registers as R
 
+from brakebench.realtime.process import freeze_heap
 from brakebench.realtime.scheduling import PRIORITIES, Scheduling
 
 from .build import PLANT_ENGINES, build_rig
@@ -168,10 +168,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     # room for every connection (served, over the cap, closing) before the first request
     reserve_descriptors(2 * args.max_connections + 64)
     # Everything allocated so far (modules, numpy, the rig) lives as long as the process: out
-    # of the collector's view, a full collection scans only what was allocated since and does
-    # not hold a reply for tens of milliseconds.
-    gc.collect()
-    gc.freeze()
+    # of the collector's view, a full collection does not hold a reply for tens of milliseconds.
+    freeze_heap()
 
     async def _main() -> None:
         if profile is not None:

@@ -15,9 +15,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from brakebench.control.model.enums import EMULATOR_MODES, ENGINES
-
-#: niceness of the service process after it has spawned the bench (env BRAKEBENCH_SERVICE_NICE)
-SERVICE_NICE = 10
+from brakebench.realtime.process import service_nice
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -127,10 +125,7 @@ def run(args: argparse.Namespace) -> int:
     spawner.submit(lambda: None).result()
     # The web service is not time-critical; the bench and the emulator (already spawned, so
     # they keep their own priority) are. On 2 cores under API load this is measurable.
-    try:
-        os.nice(int(os.environ.get("BRAKEBENCH_SERVICE_NICE", SERVICE_NICE)))
-    except (OSError, ValueError):
-        pass
+    service_nice()  # brakebench.realtime.process
     first = [client]
 
     def factory(c: ServiceConfig):

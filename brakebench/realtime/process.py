@@ -10,6 +10,7 @@ priority, the interpreter's switch interval and collector, and its children's st
 * *Children.* :func:`ordinary_child` (a ``preexec_fn``) makes a child die with its parent and
   start as an ordinary process whatever its parent's threads run at; :func:`make_ordinary`
   does that to a running child (an emulator being stopped).
+* *The service* (:func:`service_nice`) runs at nice :data:`SERVICE_NICE` once its bench is up.
 * *Off switch.* :data:`NO_REALTIME_ENV` set (to anything but ``""`` or ``"0"``): no bench of
   this process tree takes real-time priority (the test suite sets it, so it can run beside a
   bench that does): :func:`realtime_refused`.
@@ -35,6 +36,11 @@ NO_REALTIME_ENV = "BRAKEBENCH_NO_REALTIME"
 #: ``spin_min_s``); a stand-in rig spins not at all
 SPIN_S = 200e-6
 SPIN_MIN_S = 30e-6
+
+#: niceness of the service process once it has spawned its bench (env
+#: ``BRAKEBENCH_SERVICE_NICE``): the web service is not time-critical, the bench is
+SERVICE_NICE = 10
+SERVICE_NICE_ENV = "BRAKEBENCH_SERVICE_NICE"
 
 PR_SET_PDEATHSIG = 1
 
@@ -73,6 +79,15 @@ def freeze_heap() -> None:
     allocated since, and does not pause the loop thread for milliseconds."""
     gc.collect()
     gc.freeze()
+
+
+def service_nice() -> None:
+    """The calling process at :data:`SERVICE_NICE` (or ``BRAKEBENCH_SERVICE_NICE``) from now
+    on; its children started earlier keep their own priority."""
+    try:
+        os.nice(int(os.environ.get(SERVICE_NICE_ENV, SERVICE_NICE)))
+    except (OSError, ValueError):
+        pass
 
 
 def ordinary_child() -> None:
