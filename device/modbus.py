@@ -133,6 +133,7 @@ class ModbusDevice:
         if self._bytes_path and self.compiled_codec and framecodec.available():
             self._jit = framecodec.DeviceCodec(self._cmd_codec, self._in_dec.single,
                                                self.profile, self._scale)
+            self._cmd_body = np.zeros(2 * self._cmd_codec.span.count, dtype=np.uint8)
         #: the link whose request buffer the compiled path writes into (_bind)
         self._bound: object = None
         self._req_body = None
@@ -301,6 +302,16 @@ class ModbusDevice:
         codec = self._cmd_codec
         if codec is not None and len(cur) == 4:
             sp = codec.span
+            if self._jit is not None:  # the cycle's compiled encoder, where it takes them
+                c0, c1, c2, c3 = cur
+                body = self._cmd_body
+                try:
+                    code = self._jit.encode((1 if cmd.enable else 0) | (
+                        2 if cmd.fault_reset else 0), cmd.heartbeat, c0, c1, c2, c3, body)
+                except (TypeError, ValueError, OverflowError):  # not numbers numba takes
+                    code = 1
+                if code == 0:
+                    return {sp.unit_id: (sp.address, list(codec._words.unpack(body)))}
             return {sp.unit_id: (sp.address, codec.encode(self._command_vector(cmd)))}
         cur = tuple(float(c) for c in cur)
         _refuse_nonfinite(cur)

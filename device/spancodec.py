@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import operator
 import struct
+import threading
 from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING
 
@@ -61,7 +62,7 @@ class SpanCodec:
     """
 
     __slots__ = ("span", "block", "names", "signals", "_codecs", "_words", "_rows",
-                 "_scales", "_offsets", "_pick", "_n")
+                 "_scales", "_offsets", "_pick", "_n", "_tls")
 
     def __init__(self, regmap: RegisterMap, span: Span, block: str):
         end = span.address + span.count
@@ -78,6 +79,18 @@ class SpanCodec:
         self._n = n = len(sig)
         #: the values from the decoder's two outputs (floats, then integers)
         self._pick = _picker([n + j if a else j for j, a in enumerate(as_int)])
+        #: per thread (the emulator and a device may share a map): the kernels' arrays
+        self._tls = threading.local()
+
+    def _scratch(self) -> tuple:
+        """This thread's (float outputs, integer outputs, values, bytes) arrays."""
+        try:
+            return self._tls.s
+        except AttributeError:
+            n = self._n
+            s = self._tls.s = (np.empty(n), np.empty(n, dtype=np.int64), np.empty(n),
+                               np.empty(2 * self.span.count, dtype=np.uint8))
+            return s
 
     def index(self, name: str) -> int:
         return self.names.index(name)
@@ -100,8 +113,7 @@ class SpanCodec:
         (big-endian, as in a Modbus PDU), without making the words."""
         if len(buf) < offset + 2 * self.span.count:
             raise self._bad_words(bytes(buf[offset:]))
-        n = self._n  # the outputs are not shared: the emulator and a device may share a map
-        out, iout = np.empty(n), np.empty(n, dtype=np.int64)
+        out, iout, _, _ = self._scratch()
         ep = _EP.get(buf.__class__)
         if ep is not None:
             ep(buf, offset, self._rows, self._scales, self._offsets, out, iout)
@@ -117,11 +129,11 @@ class SpanCodec:
         tables take (then the per-signal codec decides)."""
         if len(values) != self._n or not _PLAIN.issuperset(map(type, values)):
             return None
+        _, _, vals, buf = self._scratch()
         try:
-            vals = np.array(values, dtype=np.float64)
+            vals[:] = values
         except (OverflowError, ValueError):
             return None
-        buf = np.empty(2 * self.span.count, dtype=np.uint8)
         ep = _EP.get("encode")
         if ep is None:
             ep = _entry("encode", _encode_span, (vals, self._rows, self._scales, self._offsets,
