@@ -46,6 +46,8 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from brakebench.control.model.limits import FORCE_MAX_RANGE_N, WATCHDOG_RANGE_MS
+
 from .layout import DeviceSpec, ProfileError, RigLayout, build_layout
 from .profiledoc import (  # noqa: F401 - the JSON forms: re-exported
     DEVICE_FIELDS,
@@ -200,8 +202,9 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
             or not 1e-4 <= timeout <= 10):
         raise ProfileError(f"timeout_s: must be in [0.0001, 10] s, got {timeout!r}")
     wd = d.get("watchdog_timeout_ms", base.watchdog_timeout_ms)
-    if isinstance(wd, bool) or not isinstance(wd, int) or not 5 <= wd <= 1000:
-        raise ProfileError(f"watchdog_timeout_ms: must be an integer in [5, 1000], got {wd!r}")
+    lo, hi = WATCHDOG_RANGE_MS
+    if isinstance(wd, bool) or not isinstance(wd, int) or not lo <= wd <= hi:
+        raise ProfileError(f"watchdog_timeout_ms: must be an integer in [{lo}, {hi}], got {wd!r}")
     io_wait = d.get("io_wait", base.io_wait)
     if io_wait not in IO_WAITS:
         raise ProfileError(f"io_wait: must be one of {list(IO_WAITS)}, got {io_wait!r}")
@@ -217,8 +220,9 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
                            f"the design's limits.wall_stiffness_max_n_per_m), got {kmax!r}")
     fmax = d.get("force_max_n")
     if fmax is not None and (isinstance(fmax, bool) or not isinstance(fmax, int | float)
-                             or not 0 < fmax <= 1e5):
-        raise ProfileError(f"force_max_n: must be in (0, 100000] N, got {fmax!r}")
+                             or not FORCE_MAX_RANGE_N[0] < fmax <= FORCE_MAX_RANGE_N[1]):
+        raise ProfileError(f"force_max_n: must be in ({FORCE_MAX_RANGE_N[0]:g}, "
+                           f"{FORCE_MAX_RANGE_N[1]:g}] N, got {fmax!r}")
     devices: tuple[DeviceSpec, ...] = ()
     signals: tuple[Signal, ...] = ()
     name = str(d.get("name", base.name))
