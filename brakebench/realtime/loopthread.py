@@ -60,7 +60,6 @@ def try_realtime(priority: int, cpu: int | None = None) -> dict[str, Any]:
     return info
 
 
-
 class LoopSettings(Protocol):
     """What :func:`claim` reads of the loop's :class:`brakebench.control.loop.LoopConfig`."""
 

@@ -67,41 +67,42 @@ EXPERIMENT_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}$")
 STEAL_NOTE_PCT = 1.0
 
 
-def status(self: Bench, request: Status) -> dict:
-    with self.status_lock:
-        return _status(self)
+def status(bench: Bench, request: Status) -> dict:
+    with bench.status_lock:
+        return _status(bench)
 
 
-def _status(self: Bench) -> dict:
-    st = self.loop.status()
-    st["rig"]["kind_requested"] = self.rig
-    st["rig"]["design"] = self.design.name
-    st["rig"]["emulator_mode"] = self.mode if self.rig in ("emulator", "fake") else None
-    st["realtime"]["helper_threads"] = self.helper_rt
-    st["realtime"]["cpus"] = self.cpus
-    st["realtime"]["kernel_preemption"] = self.kernel_preemption
-    st["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
-    if self.emulator is not None:
-        st["rig"]["emulator_pid"] = self.emulator.pid
-        st["rig"]["emulator_alive"] = self.emulator.proc.poll() is None
+def _status(bench: Bench) -> dict:
+    st = bench.loop.status()
+    st["rig"]["kind_requested"] = bench.rig
+    st["rig"]["design"] = bench.design.name
+    st["rig"]["emulator_mode"] = bench.mode if bench.rig in ("emulator", "fake") else None
+    st["realtime"]["helper_threads"] = bench.helper_rt
+    st["realtime"]["cpus"] = bench.cpus
+    st["realtime"]["kernel_preemption"] = bench.kernel_preemption
+    st["realtime"]["keep_awake"] = bench.keep_awake.info() if bench.keep_awake else None
+    if bench.emulator is not None:
+        st["rig"]["emulator_pid"] = bench.emulator.pid
+        st["rig"]["emulator_alive"] = bench.emulator.proc.poll() is None
     #: why the bench interrupts the link on purpose now (e.g. an emulator restart), or None
-    st["rig"]["planned_interruption"] = self.loop.fault_log.planned
-    st["supervisor"] = {**self.supervisor, "events": list(self.supervisor["events"])}
-    st["cost"], throttle = _cost(self)
+    st["rig"]["planned_interruption"] = bench.loop.fault_log.planned
+    st["supervisor"] = {**bench.supervisor, "events": list(bench.supervisor["events"])}
+    st["cost"], throttle = _cost(bench)
     st["realtime"].update(throttle)
     return st
 
-def _cost(self: Bench) -> tuple[dict, dict]:
+
+def _cost(bench: Bench) -> tuple[dict, dict]:
     """CPU of this process and the emulator's (% of one core), the loop thread's run-queue
     wait and whether it means RT throttling."""
     pids = {"bench": os.getpid()}
-    if self.emulator is not None:
-        pids["emulator"] = self.emulator.pid
-    c = self.cpu.sample(pids, self.loop.native_id, self.rt_cpu)
-    if self.peer is not None:
-        self.peer.mark()  # a reply timeout says what the emulator did since this poll
+    if bench.emulator is not None:
+        pids["emulator"] = bench.emulator.pid
+    c = bench.cpu.sample(pids, bench.loop.native_id, bench.rt_cpu)
+    if bench.peer is not None:
+        bench.peer.mark()  # a reply timeout says what the emulator did since this poll
     wait, per_wake = c["loop_wait_ms_per_s"], c["loop_wait_us_per_wake"]
-    fifo = bool(self.loop.realtime.get("sched_fifo"))
+    fifo = bool(bench.loop.realtime.get("sched_fifo"))
     long_waits = (wait is not None and per_wake is not None
                   and wait > THROTTLE_WAIT_MS_PER_S and per_wake > THROTTLE_WAIT_US_PER_WAKE)
     throttled = fifo and long_waits
@@ -128,145 +129,147 @@ def _cost(self: Bench) -> tuple[dict, dict]:
                   "throttle_note": note, "steal_pct": c["steal_pct"],
                   "loop_cpu_steal_pct": steal, **rt_budget()}
 
-def timing(self: Bench, request: Timing) -> dict:
-    t = self.loop.timing(window=request.window)
-    t["realtime"] = {k: v for k, v in self.loop.realtime.items() if not k.startswith("_")}
-    t["realtime"]["helper_threads"] = self.helper_rt
-    t["realtime"]["cpus"] = self.cpus
-    t["realtime"]["kernel_preemption"] = self.kernel_preemption
-    t["realtime"]["keep_awake"] = self.keep_awake.info() if self.keep_awake else None
-    t["rate_hz"] = self.rate_hz
-    t["device"] = self.loop.device.info()
-    t["emulator_priority"] = self.emulator_priority
+
+def timing(bench: Bench, request: Timing) -> dict:
+    t = bench.loop.timing(window=request.window)
+    t["realtime"] = {k: v for k, v in bench.loop.realtime.items() if not k.startswith("_")}
+    t["realtime"]["helper_threads"] = bench.helper_rt
+    t["realtime"]["cpus"] = bench.cpus
+    t["realtime"]["kernel_preemption"] = bench.kernel_preemption
+    t["realtime"]["keep_awake"] = bench.keep_awake.info() if bench.keep_awake else None
+    t["rate_hz"] = bench.rate_hz
+    t["device"] = bench.loop.device.info()
+    t["emulator_priority"] = bench.emulator_priority
     return t
 
-def forward(self: Bench, request: LoopRequest) -> None:
+
+def forward(bench: Bench, request: LoopRequest) -> None:
     """A loop request that needs nothing of the bench: to the loop as it is."""
-    self.loop_request(request)
+    bench.loop_request(request)
 
 
-def set_walls(self: Bench, request: SetWallDocs) -> None:
+def set_walls(bench: Bench, request: SetWallDocs) -> None:
     walls = request.walls
     if not isinstance(walls, list):
         raise ExperimentError("walls", "need a list of wall objects")
     parsed = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
-    if len(parsed) + len(self.loop.shapes) > MAX_PRIMITIVES:
+    if len(parsed) + len(bench.loop.shapes) > MAX_PRIMITIVES:
         raise ExperimentError("walls", f"at most {MAX_PRIMITIVES} primitives per scene "
-                              f"counting shapes ({len(self.loop.shapes)} shapes set)")
-    if parsed and self.rig == "emulator":
-        check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), parsed)
-    self.loop_request(SetWalls(parsed))
+                              f"counting shapes ({len(bench.loop.shapes)} shapes set)")
+    if parsed and bench.rig == "emulator":
+        check_fidelity(Fidelity(**bench.plant_numerics.get("fidelity", {})), parsed)
+    bench.loop_request(SetWalls(parsed))
 
 
-def set_scene(self: Bench, request: SetSceneDocs) -> None:
+def set_scene(bench: Bench, request: SetSceneDocs) -> None:
     """Walls and shapes at once (the service's scene): no count check against the old."""
     walls, shapes = request.walls, request.shapes
     if not isinstance(walls, list):
         raise ExperimentError("walls", "need a list of wall objects")
     pw = tuple(parse_wall(w, f"walls[{i}].") for i, w in enumerate(walls))
     ps = parse_shapes(shapes, len(pw))
-    if (pw or ps) and self.rig == "emulator":
-        check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), pw + ps)
-    self.loop_request(SetScene(pw, ps))
+    if (pw or ps) and bench.rig == "emulator":
+        check_fidelity(Fidelity(**bench.plant_numerics.get("fidelity", {})), pw + ps)
+    bench.loop_request(SetScene(pw, ps))
 
 
-def set_shapes(self: Bench, request: SetShapeDocs) -> None:
+def set_shapes(bench: Bench, request: SetShapeDocs) -> None:
     """The scene's circles, polygons and guides (the ``shapes`` list of an experiment)."""
-    parsed = parse_shapes(request.shapes, len(self.loop.walls))
-    if parsed and self.rig == "emulator":
-        check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), parsed)
-    self.loop_request(SetShapes(parsed))
+    parsed = parse_shapes(request.shapes, len(bench.loop.walls))
+    if parsed and bench.rig == "emulator":
+        check_fidelity(Fidelity(**bench.plant_numerics.get("fidelity", {})), parsed)
+    bench.loop_request(SetShapes(parsed))
 
 
-def set_controller(self: Bench, request: SetController) -> None:
-    CycleConfig(self.design, request.controller)  # validates
-    self.loop_request(request)
+def set_controller(bench: Bench, request: SetController) -> None:
+    CycleConfig(bench.design, request.controller)  # validates
+    bench.loop_request(request)
 
 
-def start_experiment(self: Bench, request: StartExperiment) -> None:
+def start_experiment(bench: Bench, request: StartExperiment) -> None:
     experiment_id, doc = request.experiment_id, request.doc
     if not isinstance(experiment_id, str) or not EXPERIMENT_ID.match(experiment_id):
         raise ExperimentError("experiment_id", "must be 1-100 characters of A-Z a-z 0-9 _ . - "
                               f"(not starting with a symbol), got {experiment_id!r}")
     exp = parse_experiment(doc)
-    self.loop.check_limits(exp.walls, exp.shapes)  # the loop checks again; before a swap
+    bench.loop.check_limits(exp.walls, exp.shapes)  # the loop checks again; before a swap
     if isinstance(doc, dict) and "design" in doc:
         want = load_design_spec(doc["design"])
-        if (want.l_m, want.k) != (self.design.l_m, self.design.k):
-            raise ExperimentError("design", f"the bench runs design {self.design.name!r}; "
+        if (want.l_m, want.k) != (bench.design.l_m, bench.design.k):
+            raise ExperimentError("design", f"the bench runs design {bench.design.name!r}; "
                                   f"this experiment needs {want.name!r} (restart the bench "
                                   "with that design)")
-    if abs(exp.control_rate_hz - self.rate_hz) > 1e-9:
+    if abs(exp.control_rate_hz - bench.rate_hz) > 1e-9:
         raise ExperimentError("control_rate_hz",
-                              f"the bench loop runs at {self.rate_hz:g} Hz;"
+                              f"the bench loop runs at {bench.rate_hz:g} Hz;"
                               f" got {exp.control_rate_hz:g}"
                               " (restart the bench with that rate)")
-    if (Path(self.data_dir) / "logs" / experiment_id).exists():
+    if (Path(bench.data_dir) / "logs" / experiment_id).exists():
         raise ExperimentError("experiment_id", f"{experiment_id!r} already has a log")
-    st = self.loop.state
+    st = bench.loop.state
     if st not in (State.IDLE, State.ARMED):
-        fault = self.loop.fault if st is State.FAULTED else None
+        fault = bench.loop.fault if st is State.FAULTED else None
         raise Refused(f"start_experiment: not allowed in state {st.value}"
                       + (f" (fault: {fault}; reset it first)" if fault else ""))
-    if self.rig == "emulator" and exp.hand is not None:
-        fresh = self.fresh_scene is not None and self.fresh_scene == doc
-        self.fresh_scene = None
+    if bench.rig == "emulator" and exp.hand is not None:
+        fresh = bench.fresh_scene is not None and bench.fresh_scene == doc
+        bench.fresh_scene = None
         if not fresh or st is State.ARMED:
             if st is State.ARMED:
-                self.loop_request(Disarm())
-            self.swap_rig(doc)
-    elif self.rig == "emulator":
+                bench.loop_request(Disarm())
+            bench.swap_rig(doc)
+    elif bench.rig == "emulator":
         # no hand: the experiment runs on the emulator already up; it must model what the
         # experiment asks for
-        want, _ = self.plant_numerics_for(doc)
+        want, _ = bench.plant_numerics_for(doc)
         for key in ("plant_step_s", "integrator"):
-            if getattr(exp, key) is not None and want[key] != self.plant_numerics.get(key):
+            if getattr(exp, key) is not None and want[key] != bench.plant_numerics.get(key):
                 raise ExperimentError(key, f"the emulator runs {key} = "
-                                      f"{self.plant_numerics.get(key)!r}; this experiment "
+                                      f"{bench.plant_numerics.get(key)!r}; this experiment "
                                       f"needs {want[key]!r} (give it a hand script, or "
                                       "restart the bench with that setting)")
-        check_fidelity(Fidelity(**self.plant_numerics.get("fidelity", {})), exp.scene)
-    if self.rig != "fake":
+        check_fidelity(Fidelity(**bench.plant_numerics.get("fidelity", {})), exp.scene)
+    if bench.rig != "fake":
         # every path waits for the link: a fresh emulator (the scene the bench started
         # with) or a rig that has just reconnected may not have delivered samples yet
-        self.wait_ready("start_experiment")
-    self.last_started = experiment_id
-    numerics = run_numerics(self.plant_numerics if self.rig == "emulator" else {},
-                            self.rig, doc, exp, sources=self.cfg.knob_sources)
-    dinfo = self.loop.device.info()
+        bench.wait_ready("start_experiment")
+    bench.last_started = experiment_id
+    numerics = run_numerics(bench.plant_numerics if bench.rig == "emulator" else {},
+                            bench.rig, doc, exp, sources=bench.cfg.knob_sources)
+    dinfo = bench.loop.device.info()
     if "substitutes" in dinfo:  # a profile's devices: what stands in for what they lack
         numerics["substitutes"] = dinfo["substitutes"]
         numerics["devices"] = [{k: d[k] for k in ("name", "url", "unit", "cycle_functions")}
                                for d in dinfo["devices"]]
     # the log's copy of the document is made here, not in the loop thread
-    self.loop_request(Start(experiment_id, exp, numerics, exp.to_dict()),
-                      timeout_s=self.cfg.test_hooks.start_request_timeout_s or 5.0)
+    bench.loop_request(Start(experiment_id, exp, numerics, exp.to_dict()),
+                      timeout_s=bench.cfg.test_hooks.start_request_timeout_s or 5.0)
 
 
-def experiment_summary(self: Bench, request: ExperimentSummary) -> dict | None:
-    eid = request.experiment_id or self.last_started
+def experiment_summary(bench: Bench, request: ExperimentSummary) -> dict | None:
+    eid = request.experiment_id or bench.last_started
     if eid is None:
         return None
-    s = self.loop.summaries.get(eid)
+    s = bench.loop.summaries.get(eid)
     if s is None:
         return None
-    if not self.log.wait_idle(0.0):
+    if not bench.log.wait_idle(0.0):
         return None  # files are still being written
     return s
 
-def log_files(self: Bench, request: LogFiles) -> dict:
+
+def log_files(bench: Bench, request: LogFiles) -> dict:
     experiment_id = request.experiment_id
     if not isinstance(experiment_id, str) or not EXPERIMENT_ID.match(experiment_id):
         raise ExperimentError("experiment_id", f"invalid id {experiment_id!r}")
-    d = self.data_dir / "logs" / experiment_id
+    d = bench.data_dir / "logs" / experiment_id
     if not d.is_dir():
         raise ExperimentError("experiment_id", f"no log for {experiment_id!r}")
     return _log_files(d)
 
 
-def telemetry(self: Bench, request: Telemetry) -> list:
-    return self.loop.telemetry_since(int(request.since_seq))
-
+def telemetry(bench: Bench, request: Telemetry) -> list:
+    return bench.loop.telemetry_since(int(request.since_seq))
 
 
 #: request type → its handler

@@ -344,7 +344,6 @@ class Bench:
         except LoopRefused as exc:
             raise Refused(str(exc)) from None
 
-
     def close(self) -> None:
         self.closing.set()
         try:

@@ -28,12 +28,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
+from brakebench.emulator.process import KEY_ENV
+
 from brakebench.realtime.process import make_ordinary, ordinary_child
 
 from .numerics import lockstep_period_us
 
 _counter = itertools.count()
-KEY_ENV = "BRAKEBENCH_RIG_KEY"  #: as brakebench.emulator.server.KEY_ENV
 
 
 #: the emulator's stderr lines that :meth:`EmulatorChild.start` passes on (its compile
