@@ -14,6 +14,9 @@ brakes slip).
 * F_d in the active region (F_d · v > 0 while the handle moves): nothing is displayed.
 
 Torques are then scaled by one common factor into the brakes' limits.
+
+The formulas are the kernels of :mod:`brakebench.control.kernels.control`; this module adapts
+them to :class:`~brakebench.control.passive.ControlParams` and ``Decision``.
 """
 
 from __future__ import annotations

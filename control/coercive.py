@@ -24,6 +24,9 @@ chosen brake is applied, as in the paper (§7): locking a second brake as well w
 
 Out of contact, or with no usable hand-force direction, or when no reference force meets the
 rule with γ < 90°, it falls back to :func:`brakebench.control.approximation.approximate`.
+
+The formulas are the kernels of :mod:`brakebench.control.kernels.control`; this module adapts
+them to :class:`~brakebench.control.passive.ControlParams` and ``Decision``.
 """
 
 from __future__ import annotations
