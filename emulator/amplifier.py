@@ -15,8 +15,8 @@ from brakebench.device.registers import FaultBits, StatusBits
 from brakebench.jit import interpreted
 
 _k = interpreted("brakebench.emulator.kernels.amplifier")
-_command, _tick, _output, _status, _report, _due = (
-    _k.command, _k.tick, _k.output, _k.status, _k.report, _k.watchdog_due)
+_command, _tick, _output, _report, _due = (_k.command, _k.tick, _k.output, _k.report,
+                                           _k.watchdog_due)
 
 
 class CommandResult(NamedTuple):
@@ -32,7 +32,7 @@ class Amplifier:
 
     def __init__(self, current_max_a, watchdog_timeout_s: float = 0.05, watchdog: bool = True):
         self.current_max_a = tuple(float(c) + 1e-9 for c in current_max_a)
-        self.state = _k.IDLE
+        self._set(_k.IDLE)
         self._wd_on = watchdog
         self._wd_timeout = watchdog_timeout_s
         self._estop = False
@@ -83,29 +83,32 @@ class Amplifier:
 
     # -- the model --------------------------------------------------------------------------------
     def command(self, bits: int, heartbeat: int, current_a, now_s: float) -> CommandResult:
-        self.state, valid, reset = _command(self.state, self.inputs, bits, heartbeat,
-                                            tuple(current_a), now_s)
+        a, valid, reset = _command(self.state, self.inputs, bits, heartbeat, tuple(current_a),
+                                   now_s)
+        self._set(a)
         return CommandResult(valid, reset)
 
     def tick(self, now_s: float) -> None:
-        self.state = _tick(self.state, self.inputs, now_s)
+        a = _tick(self.state, self.inputs, now_s)
+        if a is not self.state:
+            self._set(a)
 
     def load(self, state: tuple) -> None:
         """The state the compiled lane computed from :attr:`state` and :attr:`inputs`."""
-        self.state = state
+        self._set(state)
+
+    def _set(self, a: tuple) -> None:
+        self.state = a
+        #: the coil currents actually driven [A] (read once or more per plant step)
+        self.output_a = _output(a)
 
     def watchdog_due_s(self) -> float:
         """The time at which the watchdog trips if no valid command arrives first (inf when
         it is off, not armed, or already tripped)."""
         return _due(self.state, self.inputs)
 
-    @property
-    def output_a(self) -> tuple[float, float, float, float]:
-        """Coil currents actually driven."""
-        return _output(self.state)
-
     def status_int(self, lockstep: bool) -> int:
-        return _status(self.state, self.inputs, lockstep)
+        return _report(self.state, self.inputs, lockstep)[0]
 
     def report(self, lockstep: bool) -> tuple[int, int, int]:
         """(status word, faults, heartbeat echo): what the input image reports."""

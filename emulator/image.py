@@ -92,7 +92,9 @@ class RegisterImage:
 
     def check_read(self, unit: int, address: int, count: int) -> list[int]:
         """The words of ``unit`` when ``count`` registers from ``address`` lie in them."""
-        img = self.unit(unit)
+        img = self.words.get(unit)
+        if img is None or unit == self.hidden_unit:
+            raise ModbusError(GATEWAY_TARGET, f"no unit {unit}")
         if address + count > len(img):
             raise ModbusError(ILLEGAL_ADDRESS, f"unit {unit}: {address}+{count} past {len(img)}")
         return img

@@ -26,15 +26,19 @@ class Inputs:
         #: input values handed out (a reply's) and not yet in the image
         self._pending: tuple | bytes | None = None
         self._frozen_counts: tuple[int, ...] = (0, 0, 0, 0)
+        cfg = self.plant.config
+        #: the sensors' constants as the sensor kernel takes them
+        self._sensor = (self.plant.design.limits.encoder_counts_per_rev, cfg.force_bias_n[0],
+                        cfg.force_bias_n[1], cfg.force_resolution_n)
 
     def _input_values(self, noise=_DRAW) -> tuple:
         """The input signals of the present state (:data:`INPUT_NAMES` order), as the image
         holds them before encoding (encoder counts wrapped, currents capped). ``noise``: the
         force sensor's noise, already drawn for this reading (:func:`force_noise`)."""
         plant = self.plant
-        cfg = plant.config
         if self._sense_ok:  # what the compiled catch-up read off its arrays
             b0, b1, b2, b3, hfx, hfy, i0, i1, i2, i3, t_s = plant.sensed()
+            b, cur = (b0, b1, b2, b3), (i0, i1, i2, i3)
             self._sensed_kin = self._sensed_torque = None
         else:
             st = self.state
@@ -42,23 +46,19 @@ class Inputs:
             if st.kin is not self._sensed_kin:  # the encoders only change with the pose
                 self._sensed_kin = st.kin
                 self._sensed_angles = brake_angles_rad(plant, st)
-            b0, b1, b2, b3 = self._sensed_angles
+            b = self._sensed_angles
             hfx, hfy = st.hand_force_n
             if st.torque_nm != self._sensed_torque:
                 self._sensed_torque = st.torque_nm
                 self._sensed_cur = brake_currents_a(plant, st)
-            i0, i1, i2, i3 = self._sensed_cur
+            cur = self._sensed_cur
         if noise is _DRAW:
-            noise = force_noise(cfg, self.rng)
+            noise = force_noise(plant.config, self.rng)
         gx, gy = (0.0, 0.0) if noise is None else noise
         status, faults, echo = self.amp.report(self.lockstep)
-        f = self._frozen_counts
         _, vals, self._frozen_counts = _reading(
-            status, faults, echo, self.late_steps,
-            self.sample_counter, t_s, hfx, hfy, b0, b1, b2, b3, i0, i1, i2, i3,
-            plant.design.limits.encoder_counts_per_rev, cfg.force_bias_n[0],
-            cfg.force_bias_n[1], noise is not None, gx, gy, cfg.force_resolution_n,
-            self.frozen_mask, f[0], f[1], f[2], f[3])
+            status, faults, echo, self.late_steps, self.sample_counter, t_s, hfx, hfy, b, cur,
+            self._sensor, noise is not None, gx, gy, self.frozen_mask, self._frozen_counts)
         return vals
 
     def sample(self, last: tuple | None = None) -> tuple:
@@ -75,7 +75,11 @@ class Inputs:
             iu, start, end, _, _ = self.registers.packer.spans[0]
             self.image[iu][start:end] = self._lane_in_words.unpack_from(vals, 2)
             return
-        self.registers.pack_inputs(INPUT_NAMES, vals)
+        packer = self.registers.packer
+        if packer.ok:
+            packer.pack_into(self.image, vals)
+        else:
+            self.registers.pack_inputs(INPUT_NAMES, vals)
 
     def _refresh_inputs(self) -> None:
         if self.freeze_sample:

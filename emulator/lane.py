@@ -70,13 +70,16 @@ class CompiledLane:
         self.vals = np.zeros(K.N_VALUES)
         self.buf = np.zeros(nbytes, dtype=np.uint8)
         self.sense = plant.sense_array()
-        self.cpr = float(plant.design.limits.encoder_counts_per_rev)
-        self.cfg = plant.config
+        self.cfg = cfg = plant.config
+        #: the sensors' constants as the sensor kernel takes them (compiled: floats)
+        self.sensor = (float(plant.design.limits.encoder_counts_per_rev),
+                       float(cfg.force_bias_n[0]), float(cfg.force_bias_n[1]),
+                       float(cfg.force_resolution_n))
         self.lag = bool(plant.lag)
         pdu = bytes(pdu_len)
         a, c = amp.state, amp.inputs
-        args = (pdu, 10, self.crow, self.cscale, 0.0, a, c, False, self.sense, self.cpr, 0, 0,
-                0.0, 0.0, False, 0.0, 0.0, 0.0, rows, scales, self.vals, self.buf)
+        args = (pdu, 10, self.crow, self.cscale, 0.0, a, c, False, self.sense, self.sensor, 0,
+                0, False, 0.0, 0.0, rows, scales, self.vals, self.buf)
         with compile_notice("the reply", (K.exchange,), 2, stderr_say("emulator")):
             K.exchange(*args)  # compiles (or loads the cache) the overload once, here
         self.exchange = entry_point(K.exchange, args)
@@ -86,8 +89,7 @@ class CompiledLane:
             self.keep = np.empty(S.size + out.size)  # the plant's state and output
             largs = (*self.plant_arrays, self.keep, -math.inf, late_threshold_s, step_s,
                      CATCHUP_STEP_S, 0.0, self.lag, pdu, 10, self.crow, self.cscale, 0.0, a, c,
-                     self.cpr, 0, 0, 0.0, 0.0, False, 0.0, 0.0, 0.0, rows, scales, self.vals,
-                     self.buf)
+                     self.sensor, 0, 0, False, 0.0, 0.0, rows, scales, self.vals, self.buf)
             with compile_notice("the reply lane", (K.lane,), 2, stderr_say("emulator")):
                 K.lane(*largs)  # compiled here too (a wall of -inf: no plant step)
             self.whole = entry_point(K.lane, largs)
@@ -198,8 +200,7 @@ class Fc23Paths:
         gx, gy = (0.0, 0.0) if noise is None else noise
         code, a, counts = lj.exchange(
             pdu, 10, lj.crow, lj.cscale, now_s, amp.state, amp.inputs, self.lockstep, lj.sense,
-            lj.cpr, self.late_steps, self.sample_counter, cfg.force_bias_n[0],
-            cfg.force_bias_n[1], noise is not None, gx, gy, cfg.force_resolution_n, lj.rows,
+            lj.sensor, self.late_steps, self.sample_counter, noise is not None, gx, gy, lj.rows,
             lj.scales, lj.vals, lj.buf)
         return self._lane_done(code, a, counts, noise, pk)
 
@@ -232,9 +233,8 @@ class Fc23Paths:
         code, a, counts = lj.whole(
             P, S, inp, out, pc, save, res, lj.keep, now_s - t0, opts.late_threshold_s,
             opts.step_s, CATCHUP_STEP_S, t0, lj.lag, pdu, 10, lj.crow, lj.cscale, now_s,
-            amp.state, amp.inputs, lj.cpr, self.late_steps, self.sample_counter,
-            cfg.force_bias_n[0], cfg.force_bias_n[1], noise is not None, gx, gy,
-            cfg.force_resolution_n, lj.rows, lj.scales, lj.vals, lj.buf)
+            amp.state, amp.inputs, lj.sensor, self.late_steps, self.sample_counter,
+            noise is not None, gx, gy, lj.rows, lj.scales, lj.vals, lj.buf)
         if code >= 2:
             return self._fc23_python(pdu, now_s, noise)
         k = int(res[0])

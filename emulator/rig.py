@@ -158,16 +158,15 @@ class EmulatedRig(Clock, Inputs, Injection, Fc23Paths):
 
     def write(self, unit: int, address: int, words, now_s: float) -> None:
         regs = self.registers
-        img = regs.unit(unit)
         n = len(words)
         fast = regs.command_span
         if fast is not None and fast[0] == (unit, address, n):
             # the whole command block, nothing else: writable, no config, no injection
-            img[address : address + n] = words
+            self.image[unit][address : address + n] = words
             self._command_block(words, now_s)
             self._dirty = True
             return
-        regs.check_write(unit, address, n)
+        img = regs.check_write(unit, address, n)
         touched = {(unit, a) for a in range(address, address + n)}
         old = img[address : address + n]
         img[address : address + n] = words

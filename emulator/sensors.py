@@ -25,7 +25,7 @@ def brake_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, flo
 def encoder_counts(plant: Plant, state: PlantState) -> tuple[int, int, int, int]:
     """Absolute counts (unbounded ints; the register map wraps them to int32)."""
     cpr = plant.design.limits.encoder_counts_per_rev
-    return tuple(round(_k.turns(b, cpr)) for b in brake_angles_rad(plant, state))  # type: ignore[return-value]
+    return tuple(round(x) for x in _k.turns(*brake_angles_rad(plant, state), cpr))  # type: ignore[return-value]
 
 
 def encoder_angles_rad(plant: Plant, state: PlantState) -> tuple[float, float, float, float]:

@@ -43,25 +43,20 @@ IDLE = (0, 0, 0.0, 0.0, 0.0, 0.0, -1, False, 0.0)
 
 
 @kernel
-def latched(f, armed, last_valid, now, c):
-    """The faults ``f`` at ``now`` with what latches by itself: the fault inputs, and the
-    watchdog's trip (on, armed, no valid command for longer than its timeout)."""
-    if c[6]:  # e-stop input
-        f |= F_ESTOP
-    if c[7]:  # amplifier-fault input
-        f |= F_AMP
-    if c[4] and armed and now - last_valid > c[5]:
-        f |= F_WATCHDOG
-    return f
-
-
-@kernel
 def tick(a, c, now):
-    """The state at ``now``: the fault inputs latch, the watchdog trips."""
-    f = latched(a[0], a[7], a[8], now, c)
-    if f == a[0]:
+    """The state at ``now``: the fault inputs latch, the watchdog trips (on, armed, no valid
+    command for longer than its timeout)."""
+    f = a[0]
+    g = f
+    if c[6]:  # e-stop input
+        g |= F_ESTOP
+    if c[7]:  # amplifier-fault input
+        g |= F_AMP
+    if c[4] and a[7] and now - a[8] > c[5]:
+        g |= F_WATCHDOG
+    if g == f:
         return a
-    return (f, a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8])
+    return (g, a[1], a[2], a[3], a[4], a[5], a[6], a[7], a[8])
 
 
 @kernel
@@ -85,8 +80,7 @@ def command(a, c, bits, heartbeat, cur, now):
     if c0 > c[0] or c1 > c[1] or c2 > c[2] or c3 > c[3]:
         # a real amplifier trips on an over-current demand; releasing is the safe side
         f |= F_OVER
-    f = latched(f, armed, last_valid, now, c)
-    return (f, bits, c0, c1, c2, c3, heartbeat, armed, last_valid), valid, rising
+    return tick((f, bits, c0, c1, c2, c3, heartbeat, armed, last_valid), c, now), valid, rising
 
 
 @kernel
@@ -98,8 +92,10 @@ def output(a):
 
 
 @kernel
-def status(a, c, lockstep):
-    """The status word (:class:`~brakebench.device.signals.StatusBits`)."""
+def report(a, c, lockstep):
+    """What the input image reports of the amplifier: (status word
+    (:class:`~brakebench.device.signals.StatusBits`), faults, heartbeat echo (0 before the
+    first command))."""
     f = a[0]
     s = 0
     if a[1] & ENABLE and not f:
@@ -112,15 +108,8 @@ def status(a, c, lockstep):
         s |= S_LOCKSTEP
     if a[7]:
         s |= S_ARMED
-    return s
-
-
-@kernel
-def report(a, c, lockstep):
-    """What the input image reports of the amplifier: (status word, faults, heartbeat echo
-    (0 before the first command))."""
     hb = a[6]
-    return status(a, c, lockstep), a[0], hb if hb > 0 else 0
+    return s, f, hb if hb > 0 else 0
 
 
 @kernel
@@ -138,6 +127,5 @@ def warm_up() -> None:
     a, _, _ = command(IDLE, c, 1, 1, (0.5, 0.0, 0.0, 0.0), 0.0)
     a = tick(a, c, 0.01)
     output(a)
-    status(a, c, False)
     report(a, c, False)
     watchdog_due(a, c)

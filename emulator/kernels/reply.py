@@ -56,16 +56,16 @@ def _raw(pdu, offset, crow, cscale, j):
 
 
 @kernel
-def exchange(pdu, offset, crow, cscale, now, a, c, lockstep, sv, cpr, late, counter, bias_x,
-             bias_y, noisy, gx, gy, resolution, rows, scales, vals, buf):
+def exchange(pdu, offset, crow, cscale, now, a, c, lockstep, sv, sensor, late, counter, noisy,
+             gx, gy, rows, scales, vals, buf):
     """From the command on: the command decoded from ``pdu`` (its words from byte ``offset``;
     ``crow``, ``cscale``: per value of :data:`CMD_NAMES`, (byte offset, dtype code, low word
     first) and scale), the amplifier's command and tick at ``now`` (state ``a``, inputs
     ``c``), then the input values of the state whose sensor values are ``sv`` (the plant's
     sense: brake-shaft angles, hand force, coil currents, plant time) into ``vals`` and their
-    words into ``buf`` (tables ``rows``, ``scales``). ``late``, ``counter``: the rig's
-    counters; ``noisy``, ``gx``, ``gy``: the force sensor's drawn noise; ``resolution``: its
-    quantum (0: none)."""
+    words into ``buf`` (tables ``rows``, ``scales``). ``sensor``: (counts per revolution, the
+    force sensor's bias x, y and quantum (0: none)); ``late``, ``counter``: the rig's
+    counters; ``noisy``, ``gx``, ``gy``: the force sensor's drawn noise."""
     bits = int(_raw(pdu, offset, crow, cscale, 0))
     hb = int(_raw(pdu, offset, crow, cscale, 1))
     a, _, _ = amplifier.command(a, c, bits, hb, (_raw(pdu, offset, crow, cscale, 2),
@@ -75,9 +75,8 @@ def exchange(pdu, offset, crow, cscale, now, a, c, lockstep, sv, cpr, late, coun
     a = amplifier.tick(a, c, now)  # the read's
     status, faults, echo = amplifier.report(a, c, lockstep)
     ok, v, counts = sensors.reading(
-        status, faults, echo, late, counter, sv[10], sv[4], sv[5],
-        sv[0], sv[1], sv[2], sv[3], sv[6], sv[7], sv[8], sv[9], cpr, bias_x, bias_y, noisy,
-        gx, gy, resolution, 0, 0, 0, 0, 0)
+        status, faults, echo, late, counter, sv[10], sv[4], sv[5], (sv[0], sv[1], sv[2], sv[3]),
+        (sv[6], sv[7], sv[8], sv[9]), sensor, noisy, gx, gy, 0, (0, 0, 0, 0))
     if not ok:
         return 1, a, counts
     (vals[0], vals[1], vals[2], vals[3], vals[4], vals[5], vals[6], vals[7], vals[8], vals[9],
@@ -93,8 +92,8 @@ def _drive(a, inp):
 
 @kernel
 def lane(P, S, inp, out, pc, save, res, keep, wall, late_after, dt, coarse_s, t0, lag, pdu,
-         offset, crow, cscale, now, a, c, cpr, late, counter, bias_x, bias_y, noisy, gx, gy,
-         resolution, rows, scales, vals, buf):
+         offset, crow, cscale, now, a, c, sensor, late, counter, noisy, gx, gy, rows, scales,
+         vals, buf):
     """The whole request: the rig's catch-up to plant time ``wall`` (the plant's compiled
     catch-up on ``P`` .. ``res``, the watchdog ticked where it trips, at ``t0`` + the step's
     start; backlog beyond ``late_after`` in steps of up to ``coarse_s``), its closing tick at
@@ -128,9 +127,8 @@ def lane(P, S, inp, out, pc, save, res, keep, wall, late_after, dt, coarse_s, t0
         return 3, a0, (0, 0, 0, 0)
     res[0] = ran
     res[1] = nlate
-    return exchange(pdu, offset, crow, cscale, now, a, c, False, res[N_RES:], cpr, late + nlate,
-                    counter + ran, bias_x, bias_y, noisy, gx, gy, resolution, rows, scales,
-                    vals, buf)
+    return exchange(pdu, offset, crow, cscale, now, a, c, False, res[N_RES:], sensor,
+                    late + nlate, counter + ran, noisy, gx, gy, rows, scales, vals, buf)
 
 
 def warm_up() -> None:
@@ -145,9 +143,10 @@ def warm_up() -> None:
     vals, buf = np.zeros(N_VALUES), np.zeros(2, dtype=np.uint8)
     pdu = bytes(22)
     res = np.zeros(N_RES + N_SENSE)
-    exchange(pdu, 10, crow, cscale, 0.0, a, c, False, res[N_RES:], 20000.0, 0, 0, 0.0, 0.0,
-             False, 0.0, 0.0, 0.0, rows, scales, vals, buf)
+    sensor = (20000.0, 0.0, 0.0, 0.0)
+    exchange(pdu, 10, crow, cscale, 0.0, a, c, False, res[N_RES:], sensor, 0, 0, False, 0.0,
+             0.0, rows, scales, vals, buf)
     lane(np.zeros(N_PARAMS), np.zeros(N_STATE), np.zeros(N_INPUT), np.zeros(N_OUT),
          np.empty((0, N_PIECE)), np.empty(N_SAVE), res, np.empty(N_SAVE), -math.inf, 0.05,
-         2.5e-4, 1e-3, 0.0, False, pdu, 10, crow, cscale, 0.0, a, c, 20000.0, 0, 0, 0.0, 0.0,
-         False, 0.0, 0.0, 0.0, rows, scales, vals, buf)
+         2.5e-4, 1e-3, 0.0, False, pdu, 10, crow, cscale, 0.0, a, c, sensor, 0, 0, False, 0.0,
+         0.0, rows, scales, vals, buf)

@@ -36,10 +36,10 @@ INPUT_NAMES = ("status", "faults", "heartbeat_echo", "late_steps", "sample_count
 
 
 @kernel
-def turns(b, cpr):
-    """Encoder counts of brake-shaft angle ``b`` [rad] at ``cpr`` counts per revolution,
-    before rounding."""
-    return b * cpr / TWO_PI
+def turns(b0, b1, b2, b3, cpr):
+    """Encoder counts of the brake-shaft angles ``b0..b3`` [rad] at ``cpr`` counts per
+    revolution, before rounding."""
+    return b0 * cpr / TWO_PI, b1 * cpr / TWO_PI, b2 * cpr / TWO_PI, b3 * cpr / TWO_PI
 
 
 @kernel
@@ -73,30 +73,33 @@ def force(hfx, hfy, bias_x, bias_y, noisy, gx, gy, resolution):
 
 
 @kernel
-def reading(status, faults, heartbeat, late, counter, t_s, hfx, hfy, b0, b1, b2, b3,
-            i0, i1, i2, i3, cpr, bias_x, bias_y, noisy, gx, gy, resolution, mask,
-            f0, f1, f2, f3):
+def reading(status, faults, heartbeat, late, counter, t_s, hfx, hfy, b, cur, sensor, noisy,
+            gx, gy, mask, frozen):
     """The input image's values (:data:`INPUT_NAMES` order) before encoding, and the absolute
     encoder counts behind them: (ok, values, counts).
 
     ``status``, ``faults``, ``heartbeat``: the amplifier's; ``late``, ``counter``: the rig's
     late-step and sample counters; ``t_s``: plant time; ``hfx``, ``hfy``: the hand's force;
-    ``b0..b3``: brake-shaft angles [rad]; ``i0..i3``: coil currents [A]; the force sensor's
-    bias, noise and resolution (:func:`force`); ``mask``: frozen encoders (bit i: encoder i+1
-    reports ``f0..f3[i]``, its count when it froze). ``ok`` False (compiled only): a value
-    past int64, nothing else is meaningful."""
+    ``b``: the four brake-shaft angles [rad]; ``cur``: the four coil currents [A]; ``sensor``:
+    (encoder counts per revolution, the force sensor's bias x, y [N] and resolution [N]);
+    ``noisy``, ``gx``, ``gy``: the force sensor's drawn noise (:func:`force`); ``mask``:
+    frozen encoders (bit i: encoder i+1 reports ``frozen[i]``, its count when it froze).
+    ``ok`` False (compiled only): a value past int64, nothing else is meaningful."""
+    cpr, bias_x, bias_y, resolution = sensor
     ok, fx, fy = force(hfx, hfy, bias_x, bias_y, noisy, gx, gy, resolution)
-    x0, x1, x2, x3 = turns(b0, cpr), turns(b1, cpr), turns(b2, cpr), turns(b3, cpr)
+    b0, b1, b2, b3 = b
+    i0, i1, i2, i3 = cur
+    x0, x1, x2, x3 = turns(b0, b1, b2, b3, cpr)
     us = t_s * 1e6
     if BOUNDED and not (ok and abs(x0) < _BIG and abs(x1) < _BIG and abs(x2) < _BIG
                         and abs(x3) < _BIG and abs(us) < _BIG):
         return False, (0, 0, 0, 0, 0, 0, 0.0, 0.0, 0, 0, 0, 0, 0.0, 0.0, 0.0, 0.0), (0, 0, 0, 0)
     k0, k1, k2, k3 = round(x0), round(x1), round(x2), round(x3)
     if mask:
-        k0 = f0 if mask & 1 else k0
-        k1 = f1 if mask & 2 else k1
-        k2 = f2 if mask & 4 else k2
-        k3 = f3 if mask & 8 else k3
+        k0 = frozen[0] if mask & 1 else k0
+        k1 = frozen[1] if mask & 2 else k1
+        k2 = frozen[2] if mask & 4 else k2
+        k3 = frozen[3] if mask & 8 else k3
     cap = CURRENT_CAP_A
     return True, (
         status, faults, heartbeat, late % 4294967296, counter % 4294967296,
@@ -111,7 +114,7 @@ def reading(status, faults, heartbeat, late, counter, t_s, hfx, hfy, b0, b1, b2,
 
 def warm_up() -> None:
     """Each entry point once, on the types the compiled lane passes."""
-    reading(1, 0, 1, 0, 0, 0.5, 1.0, 2.0, 0.1, 0.2, 0.3, 0.4, 0.0, 0.1, 0.2, 0.3, 20000.0,
-            0.0, 0.0, False, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0)
+    reading(1, 0, 1, 0, 0, 0.5, 1.0, 2.0, (0.1, 0.2, 0.3, 0.4), (0.0, 0.1, 0.2, 0.3),
+            (20000.0, 0.0, 0.0, 0.0), False, 0.0, 0.0, 0, (0, 0, 0, 0))
     angle(1, 20000.0)
     current(0.1, 0.2)
