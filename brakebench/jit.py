@@ -21,9 +21,10 @@ of the sources of every kernel module (and of numba's version): ``NUMBA_CACHE_DI
 runs ``python -m brakebench.jit``); :func:`compile_notice` says so when a start has to compile.
 
 Where interpreted and compiled code could differ, a kernel is written so that both compute
-the same thing: ``math.hypot`` is not used (CPython and the C library round it differently;
-write ``math.sqrt(x * x + y * y)``), and no division can meet a zero divisor (numba's numpy
-error model gives inf/nan where Python raises).
+the same thing: ``math.hypot`` is reached through ``control.kernels.kin.hypot``, which is
+CPython's own algorithm written out where numba would call the C library's (the two round
+differently), and no division can meet a zero divisor (numba's numpy error model gives inf/nan
+where Python raises).
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.emulator.kernels.amplifier",
     "brakebench.emulator.kernels.sensors",
     "brakebench.emulator.kernels.reply",
+    "brakebench.runtime.kernels.lockstep",
 )
 
 ENV_JIT = "BRAKEBENCH_JIT"  #: "0": every kernel runs interpreted in this process
