@@ -101,6 +101,32 @@ def run_one(task: dict) -> dict:
     return row
 
 
+def run_batch(tasks: list[dict]) -> list[dict]:
+    """Several points in one call (one task of the pool or of Dask): their rows, in their
+    order (:func:`run_one` each)."""
+    return [run_one(t) for t in tasks]
+
+
+#: at most this many points in one task: a killed sweep loses at most that many finished,
+#: not yet journalled points per worker, and the progress bar moves at least that often
+MAX_CHUNK = 32
+
+
+def chunk_size(points: int, workers: int) -> int:
+    """Points per task for ``points`` on ``workers``: about four tasks per worker (the last
+    tasks balance the workers when points differ in length), one when there are few points,
+    at most :data:`MAX_CHUNK`. A point that runs in milliseconds costs about as much again in
+    the pool's or Dask's dispatch; a task of many points pays that once."""
+    if points <= 0 or workers <= 0:
+        return 1
+    return max(1, min(MAX_CHUNK, points // (4 * workers)))
+
+
+def chunks(tasks: list, size: int) -> list[list]:
+    """``tasks`` in consecutive pieces of ``size`` (the last may be shorter), in order."""
+    return [tasks[i:i + size] for i in range(0, len(tasks), size)]
+
+
 def _task(p: SweepPoint, plant_engine: str = "python", cycle_engine: str = "python") -> dict:
     return {"point_id": p.point_id, "index": p.index, "inputs": p.inputs, "doc": p.doc,
             "plant_engine": plant_engine, "cycle_engine": cycle_engine}
@@ -203,14 +229,15 @@ def _write_table(out_dir: Path, rows: dict[str, dict], names: list[str],
 
 def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
               scheduler: str | None = None, progress: bool = True,
-              max_points: int | None = None,
+              max_points: int | None = None, chunk: int | None = None,
               on_row: Callable[[dict], None] | None = None,
               on_note: Callable[[str], None] | None = None) -> SweepResult:
     """Run the sweep's unfinished points and write the table (see the module docstring).
 
     ``max_points`` stops after that many new points (what an interrupted run leaves);
     ``on_row`` sees each new row as it finishes; ``on_note`` (default: a line on stderr) is
-    told when the pool runs fewer workers than asked for (:meth:`Executor.pool_size`).
+    told when the pool runs fewer workers than asked for (:meth:`Executor.pool_size`);
+    ``chunk``: points per task (default :func:`chunk_size`; the table is the same).
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 256:
         raise ValueError(f"workers: must be an integer in [1, 256], got {workers!r}")
@@ -230,7 +257,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
     if max_points is not None:
         todo = todo[:max_points]
     t0 = time.perf_counter()
-    ex = Executor(workers, scheduler, on_note)
+    ex = Executor(workers, scheduler, on_note, chunk=chunk)
     ran, bar = 0, None
     try:
         used = ex.start() if todo else workers  # before the bar: a smaller pool says so
@@ -272,12 +299,18 @@ class Executor:
     first batch; it starts a worker only when no started one is idle, so a small batch starts
     few) or a Dask client of ``scheduler``. Callers that
     run many small batches (an optimiser's generations) keep the workers' imports and
-    compiled code warm."""
+    compiled code warm. On the pool and on Dask, several points go in one task
+    (:func:`run_batch`): ``chunk`` of them, or :func:`chunk_size` of the batch's points and
+    the workers when ``chunk`` is None."""
 
     def __init__(self, workers: int = 1, scheduler: str | None = None,
-                 on_note: Callable[[str], None] | None = None):
+                 on_note: Callable[[str], None] | None = None, chunk: int | None = None):
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= 256:
             raise ValueError(f"workers: must be an integer in [1, 256], got {workers!r}")
+        if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int)
+                                  or not 1 <= chunk <= 100_000):
+            raise ValueError(f"chunk: must be an integer in [1, 100000], got {chunk!r}")
+        self.chunk = chunk
         self.workers = workers
         self.scheduler = scheduler
         self.on_note = on_note if on_note is not None else _note_to_stderr
@@ -331,7 +364,8 @@ class Executor:
         return self._pool._max_workers
 
     def rows(self, tasks: list[dict]):
-        """The rows of ``tasks`` as they finish (not in task order)."""
+        """The rows of ``tasks`` as they finish (a task of several points gives its rows in
+        their order; the tasks in the order they finish)."""
         if not tasks:
             return
         if self.scheduler is not None:
@@ -340,11 +374,12 @@ class Executor:
             for t in tasks:
                 yield run_one(t)
         else:
-            self.start()
-            futures = [self._pool.submit(run_one, t) for t in tasks]
+            n = self.start()
+            size = self.chunk or chunk_size(len(tasks), n)
+            futures = [self._pool.submit(run_batch, c) for c in chunks(tasks, size)]
             try:
                 for f in as_completed(futures):
-                    yield f.result()
+                    yield from f.result()
             except BaseException:
                 for f in futures:
                     f.cancel()
@@ -365,14 +400,15 @@ class Executor:
                               f"{self.scheduler} ({type(exc).__name__}: {exc})") from None
         # pure=False: each task is its own point (Dask would merge identical-looking calls).
         # Only as_completed holds the pending futures, and it lets go of each one it yields:
-        # a future is released when the caller asks for the next row (it has journalled
-        # this one), so the cluster forgets the result and a lost worker does not recompute
-        # points that are done.
-        pending = dask_completed(self._client.map(run_one, tasks, pure=False))
+        # a future (a task of points) is released when the caller asks for the row after its
+        # last one (it has journalled them), so the cluster forgets the result and a lost
+        # worker does not recompute points that are done.
+        size = self.chunk or chunk_size(len(tasks), max(1, sum(
+            self._client.nthreads().values())))
+        pending = dask_completed(self._client.map(run_batch, chunks(tasks, size), pure=False))
         try:
             for f in pending:
-                row = f.result()
-                yield row
+                yield from f.result()
                 f.release()
                 del f
         except BaseException:

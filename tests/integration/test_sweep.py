@@ -235,3 +235,46 @@ def test_a_small_first_batch_does_not_shrink_the_pool_for_later_ones():
         assert ex._pool._max_workers == 2
         later = list(ex.rows([task(i) for i in range(1, 5)]))
         assert sorted(r["index"] for r in later) == [1, 2, 3, 4]
+
+
+def test_a_batched_sweep_gives_the_unbatched_table():
+    """Several points per pool task (run_batch): the same table as one point per task, its
+    rows in point order; a task's points run in one worker, one after the other."""
+    import tempfile
+
+    from brakebench.runtime.sweep import MAX_CHUNK, chunk_size, chunks
+
+    assert [chunk_size(n, 2) for n in (0, 1, 7, 8, 16, 100, 1000)] == [1, 1, 1, 1, 2, 12,
+                                                                       MAX_CHUNK]
+    assert chunk_size(100, 4) == 6 and chunk_size(3, 0) == 1
+    assert chunks(list(range(7)), 3) == [[0, 1, 2], [3, 4, 5], [6]]
+    spec = parse_sweep(_small(3))  # 6 points
+    tables = {}
+    for chunk in (1, 4):  # 4: a task of four points and one of two
+        with tempfile.TemporaryDirectory() as out:
+            r = run_sweep(spec, out, workers=2, chunk=chunk, progress=False)
+            tables[chunk] = r.table
+            assert r.ran == 6 and pq.read_table(Path(out) / TABLE).equals(r.table)
+    a, b = tables[1], tables[4]
+    assert b.column("index").to_pylist() == list(range(6))
+    assert set(b.column("status").to_pylist()) == {"completed"}
+    assert comparable(a).equals(comparable(b))
+    pids = b.column("host_pid").to_pylist()
+    assert len(set(pids[:4])) == 1 and len(set(pids[4:])) == 1
+
+
+def test_executor_batches_tasks_and_refuses_a_bad_chunk():
+    from brakebench.runtime.sweep import Executor
+
+    def task(i):  # no experiment: an error row at once
+        return {"point_id": f"p{i}", "index": i, "inputs": {}, "doc": {}}
+
+    with Executor(workers=2, chunk=3) as ex:
+        rows = list(ex.rows([task(i) for i in range(7)]))
+    assert sorted(r["index"] for r in rows) == list(range(7))
+    by_task = [[r["index"] for r in rows if r["host_pid"] == pid]
+               for pid in dict.fromkeys(r["host_pid"] for r in rows)]
+    assert all(ix == sorted(ix) for ix in by_task)  # a task's rows in their order
+    for bad in (0, -1, True, 1.5):
+        with pytest.raises(ValueError, match="chunk: must be"):
+            Executor(workers=2, chunk=bad)
