@@ -5,7 +5,8 @@ over Python floats and tuples: one step of the §8 scene costs ~10 us) or compil
 (``engine="compiled"``: the same source; a realtime catch-up or a lockstep period of several
 steps is one call over the float64 arrays below). Both compute the same floats: where numba
 and CPython would round differently (``math.hypot``, which CPython computes with its own
-algorithm), the compiled path runs CPython's algorithm written out (:mod:`.plantkin`).
+algorithm), the compiled path runs CPython's algorithm written out
+(:data:`brakebench.control.kernels.kin.hypot`, through :mod:`.plantkin`).
 
 One step (see :mod:`brakebench.emulator.plant` for the model):
 

@@ -4,9 +4,10 @@ working-mode inverse, for :mod:`.plant` and :class:`brakebench.emulator.plant.Pl
 
 Kinematics at a pose (:func:`kin_at`) is a nested tuple in the field order of
 :class:`brakebench.emulator.plant.Kin`: theta3, theta4, px, py, ax, ay, bx, by, c13, s13, c24,
-s24, D, g3 (2), g4 (2), j (4), a (four 2-tuples). Interpreted, |(x, y)| is CPython's
-``math.hypot``; compiled, :func:`_hypot`, CPython's algorithm written out (numba would call the
-C library's, which rounds differently in the last bit).
+s24, D, g3 (2), g4 (2), j (4), a (four 2-tuples). |(x, y)| is
+:data:`brakebench.control.kernels.kin.hypot`: CPython's ``math.hypot`` interpreted, its
+algorithm written out compiled (numba would call the C library's, which rounds differently in
+the last bit).
 """
 
 import math
@@ -16,78 +17,8 @@ from brakebench.jit import kernel
 
 ckin = jit.link("brakebench.control.kernels.kin", globals())
 
-_T27 = 134217729.0  # 2**27 + 1: Veltkamp's split of a double into two halves
-
-
-@kernel
-def _hypot(x, y):
-    """``math.hypot(x, y)`` of CPython 3.11 (``vector_norm`` in Modules/mathmodule.c), the
-    same operations in the same order: exact squares and sums in double-double, one square
-    root, one differential correction. The C library's ``hypot``, which numba calls, rounds
-    differently in the last bit."""
-    x = abs(x)
-    y = abs(y)
-    mx = 0.0
-    if x > mx:
-        mx = x
-    if y > mx:
-        mx = y
-    if math.isinf(mx):
-        return mx
-    if math.isnan(x) or math.isnan(y):
-        return math.nan
-    if mx == 0.0:
-        return mx
-    e = math.frexp(mx)[1]
-    csum = 1.0
-    frac1 = 0.0
-    frac2 = 0.0
-    frac3 = 0.0
-    if e < -1023:  # a subnormal largest value: divided by it instead of scaled
-        for v in (x, y):
-            v = v / mx
-            v = v * v
-            old = csum
-            csum += v
-            frac1 += (old - csum) + v
-        return mx * math.sqrt(csum - 1.0 + frac1)
-    scale = math.ldexp(1.0, -e)
-    for v in (x, y):
-        v = v * scale
-        t = v * _T27
-        hi = t - (t - v)
-        lo = v - hi
-        v = hi * hi
-        old = csum
-        csum += v
-        frac1 += (old - csum) + v
-        v = 2.0 * hi * lo
-        old = csum
-        csum += v
-        frac2 += (old - csum) + v
-        frac3 += lo * lo
-    h = math.sqrt(csum - 1.0 + (frac1 + frac2 + frac3))
-    t = h * _T27
-    hi = t - (t - h)
-    lo = h - hi
-    v = -hi * hi
-    old = csum
-    csum += v
-    frac1 += (old - csum) + v
-    v = -2.0 * hi * lo
-    old = csum
-    csum += v
-    frac2 += (old - csum) + v
-    v = -lo * lo
-    old = csum
-    csum += v
-    frac3 += (old - csum) + v
-    v = csum - 1.0 + (frac1 + frac2 + frac3)
-    return (h + v / (2.0 * h)) / scale
-
-
-#: |(x, y)|: CPython's own where the kernels run interpreted, :func:`_hypot` where compiled
-hypot = math.hypot if jit.is_interpreted(globals()) else _hypot
+#: |(x, y)| rounded as CPython's ``math.hypot`` rounds it, in both engines
+hypot = ckin.hypot
 
 
 @kernel

@@ -1,14 +1,13 @@
 """The plant step's two engines: one kernel source (emulator/kernels/plant.py), interpreted
 (``engine="python"``) and compiled with numba (``engine="compiled"``), computes the same
 floats, step by step and over batched trajectories, catch-ups and refusals; which engine runs
-where; CPython's hypot written out for the compiled path.
+where.
 """
 
 from __future__ import annotations
 
 import json
 import math
-import sys
 from pathlib import Path
 
 import pytest
@@ -19,7 +18,7 @@ from brakebench.emulator.plant import Plant, PlantCommand, PlantConfig, pieces
 from brakebench.emulator.rig import EmulatedRig, RigOptions
 from brakebench.emulator.scene import Scene
 from brakebench.emulator.server import build_rig, resolve_engine
-from hypothesis import example, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from brakebench import jit
@@ -62,27 +61,6 @@ def _pair(design, hand, lag: bool):
     fid = Fidelity(level="rigid", brake_lag=lag)
     return (Plant(design, hand, PlantConfig(fidelity=fid, engine="python")),
             Plant(design, hand, PlantConfig(fidelity=fid, engine="compiled")))
-
-
-finite = st.floats(allow_nan=False, allow_infinity=False)
-
-
-@settings(max_examples=300, deadline=None)
-@given(x=st.floats(), y=st.floats() | finite.map(lambda v: v * 1e-300))
-@example(3.0, 4.0)
-@example(5e-324, 1e-310)  # subnormal: divided by the largest value, not scaled
-@example(math.inf, math.nan)
-@example(1e308, 1e308)
-def test_the_compiled_hypot_is_cpythons(x, y) -> None:
-    """The compiled kernels' hypot is CPython's math.hypot, bit for bit (the C library's,
-    which numba would call, rounds differently in the last bit)."""
-    assert sys.version_info[:2] == (3, 11)  # the algorithm written out is 3.11's
-    kin = "brakebench.emulator.kernels.plantkin"
-    cc, py = jit.compiled(kin), jit.interpreted(kin)
-    want = math.hypot(x, y)
-    for got in (cc._hypot(x, y), py._hypot(x, y)):
-        assert repr(got) == repr(want)
-    assert py.hypot is math.hypot
 
 
 def test_engine_choice() -> None:

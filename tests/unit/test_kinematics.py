@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -20,8 +21,10 @@ from brakebench.control.kinematics import (
     tendon_matrix,
     wrap_angle,
 )
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
+
+from brakebench import jit
 
 lengths = st.floats(0.1, 0.3)
 ratios = st.floats(0.05, 1.0)
@@ -232,3 +235,27 @@ def test_elbow_minus_one_mirrors_the_pose():
     a = inverse_kinematics(d, [[0.42, 0.1]]).theta
     b = inverse_kinematics(m, [[0.42, -0.1]]).theta
     assert np.allclose(a, -b, atol=1e-12)
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@pytest.mark.skipif(not jit.available(), reason="numba is not installed")
+@settings(max_examples=300, deadline=None)
+@given(x=st.floats(), y=st.floats() | finite.map(lambda v: v * 1e-300))
+@example(3.0, 4.0)
+@example(5e-324, 1e-310)  # subnormal: divided by the largest value, not scaled
+@example(math.inf, math.nan)
+@example(1e308, 1e308)
+def test_the_compiled_hypot_is_cpythons(x, y) -> None:
+    """The kernels' one hypot (control/kernels/kin.py, which the plant's kinematics calls too)
+    is CPython's math.hypot, bit for bit, compiled and interpreted (the C library's, which
+    numba would call, rounds differently in the last bit)."""
+    assert sys.version_info[:2] == (3, 11)  # the algorithm written out is 3.11's
+    kin, plant = "brakebench.control.kernels.kin", "brakebench.emulator.kernels.plantkin"
+    cc, py = jit.compiled(kin), jit.interpreted(kin)
+    want = math.hypot(x, y)
+    for got in (cc.cpython_hypot(x, y), py.cpython_hypot(x, y), cc.hypot(x, y)):
+        assert repr(got) == repr(want)
+    assert py.hypot is math.hypot
+    assert jit.compiled(plant).hypot is cc.hypot and jit.interpreted(plant).hypot is py.hypot
