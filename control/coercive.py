@@ -38,6 +38,10 @@ from .passive import ControlParams, Decision, control_decision
 
 _ctl = jit.interpreted("brakebench.control.kernels.control")
 
+#: τ of a choice (brake i, sign s, γ): ``coercive_torques(wx, wy, fdx, fdy, i, s, g)``, brake i
+#: alone with the torque of F_d's projection on R_i (before saturation)
+coercive_torques = _ctl.coercive_torques
+
 
 def coercive_choice(wx, wy, signs, fd, fh, avail: list | None = None
                     ) -> tuple[int, int, float] | None:

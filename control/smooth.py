@@ -31,7 +31,7 @@ import math
 from typing import NamedTuple
 
 from .approximation import approximate, available_forces
-from .coercive import coercive_choice
+from .coercive import coercive_choice, coercive_torques
 from .passive import (
     TWO_PI,
     ZERO4,
@@ -109,8 +109,7 @@ def smooth_control(wx, wy, omega, fd, fh, v, p: ControlParams, memory, t_s: floa
         key = ("a",)
     else:
         i, s, g = choice
-        tau = [0.0, 0.0, 0.0, 0.0]
-        tau[i] = s * math.hypot(fdx, fdy) * math.cos(g) / math.hypot(wx[i], wy[i])
+        tau = coercive_torques(wx, wy, fdx, fdy, i, s, g)
         mode = "coercive"
         key = ("c", i, s)
     tau = saturate(tau, p)

@@ -244,6 +244,15 @@ def coercive_choice(fdx, fdy, fhx, fhy, avail):
 
 
 @kernel
+def coercive_torques(wx, wy, fdx, fdy, i, s, g):
+    """τ of a coercive choice (brake ``i``, sign ``s``, γ = ``g``): brake i alone with the
+    torque of F_d's projection on its reference force R_i = s W_i (before saturation)."""
+    t = s * hypot(fdx, fdy) * math.cos(g) / hypot(wx[i], wy[i])
+    return (t if i == 0 else 0.0, t if i == 1 else 0.0, t if i == 2 else 0.0,
+            t if i == 3 else 0.0)
+
+
+@kernel
 def _finish(wx, wy, fdx, fdy, tau, mode, slip, pfc, signs, tau_max):
     """The decision tuple of torques ``tau`` before saturation."""
     tau = saturate(tau, tau_max)
@@ -289,9 +298,7 @@ def control(code, wx, wy, omega, fd, fh, v, tau_max, eps_w, eps_t, eps_f, eps_v)
     if code == 2 and hypot(fhx, fhy) >= eps_f:
         i, s, g = coercive_choice(fdx, fdy, fhx, fhy, avail)
         if i >= 0:
-            t = s * hypot(fdx, fdy) * math.cos(g) / hypot(wx[i], wy[i])
-            tau = (t if i == 0 else 0.0, t if i == 1 else 0.0, t if i == 2 else 0.0,
-                   t if i == 3 else 0.0)
+            tau = coercive_torques(wx, wy, fdx, fdy, i, s, g)
             return _finish(wx, wy, fdx, fdy, tau, COERCIVE, slip, pfc, signs, tau_max)
     tau, mode = approximate(fdx, fdy, avail)
     return _finish(wx, wy, fdx, fdy, tau, mode, slip, pfc, signs, tau_max)
