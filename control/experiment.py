@@ -98,11 +98,12 @@ from .model.limits import (
     SPEED_RANGE_M_PER_S,
     STIFFNESS_RANGE_N_PER_M,
 )
+from .model.path import path_doc
 from .model.presets import ACCURACY_PRESETS
 from .model.scene import Fidelity, Wall, check_fidelity, parse_fidelity, parse_wall
 from .model.validators import check_name, check_stiffness, num, only
 from .passive import ControlParams
-from .shapes import parse_shape, path_doc, shape_doc
+from .shapes import parse_shape, shape_doc
 
 #: the names other modules import from here (the parts moved to :mod:`brakebench.control.model`)
 __all__ = ["ACCURACY_PRESETS", "CONTROLLERS", "CONTROL_RATE_RANGE_HZ", "DURATION_RANGE_S",

@@ -44,18 +44,17 @@ from brakebench import jit
 
 from .errors import ExperimentError
 from .guide import TWO_PI, Arc, Polyline, nearest
-from .model.enums import PATH_KINDS, SHAPE_KINDS, SIDES
+from .model.enums import SHAPE_KINDS, SIDES
 from .model.limits import (
-    ANGLE_RANGE_RAD,
     BAND_RANGE_M,
     DAMPING_RANGE_NS_PER_M,
-    MAX_PATH_POINTS,
     MAX_POLYGON_VERTICES,
     POSITION_RANGE_M,
     RADIUS_RANGE_M,
     STIFFNESS_RANGE_N_PER_M,
 )
-from .model.validators import num, only
+from .model.path import parse_path, path_doc
+from .model.validators import num, only, points
 from .model.validators import point as _point
 
 _scene = jit.interpreted("brakebench.control.kernels.scene")
@@ -186,13 +185,6 @@ Shape = Circle | Polygon | Guide
 
 # ---------------------------------------------------------------- the experiment document
 
-def path_doc(p: Polyline | Arc) -> dict[str, Any]:
-    if isinstance(p, Arc):
-        return {"kind": "arc", "center_m": list(p.center_m), "radius_m": p.radius_m,
-                "start_rad": p.start_rad, "end_rad": p.end_rad}
-    return {"kind": "polyline", "points_m": [list(q) for q in p.points_m]}
-
-
 def shape_doc(s: Shape) -> dict[str, Any]:
     """The document form of a primitive (what :func:`parse_shape` reads back)."""
     tail = {"stiffness_n_per_m": s.stiffness_n_per_m, "damping_ns_per_m": s.damping_ns_per_m}
@@ -210,14 +202,6 @@ def _side(d: dict, path: str) -> str:
     if side not in SIDES:
         raise ExperimentError(f"{path}side", f"must be one of {list(SIDES)}, got {side!r}")
     return side
-
-
-def _points(d: dict, key: str, path: str, lo_n: int, hi_n: int) -> tuple[tuple[float, float], ...]:
-    pts = d.get(key)
-    if not isinstance(pts, list) or not lo_n <= len(pts) <= hi_n:
-        raise ExperimentError(f"{path}{key}", f"need a list of {lo_n} to {hi_n} points [x, y] m,"
-                              f" got {pts!r}"[:300])
-    return tuple(_point(p, f"{path}{key}[{i}]", POSITION_RANGE_M) for i, p in enumerate(pts))
 
 
 def _check_convex(vs, field_path: str) -> None:
@@ -242,29 +226,6 @@ def _check_convex(vs, field_path: str) -> None:
                               f"{abs(turning) / TWO_PI:.0f} times)")
 
 
-def parse_path(d: Any, path: str) -> Polyline | Arc:
-    if not isinstance(d, dict) or d.get("kind") not in PATH_KINDS:
-        kind = d.get("kind") if isinstance(d, dict) else d
-        raise ExperimentError(f"{path}kind", f"must be one of {list(PATH_KINDS)}, got {kind!r}")
-    if d["kind"] == "polyline":
-        d = only(d, {"kind", "points_m"}, path)
-        pts = _points(d, "points_m", path, 2, MAX_PATH_POINTS)
-        for i in range(1, len(pts)):
-            if math.dist(pts[i - 1], pts[i]) < 1e-6:
-                raise ExperimentError(f"{path}points_m[{i}]", "repeats the previous point "
-                                      "(consecutive points must be distinct)")
-        return Polyline(pts)
-    d = only(d, {"kind", "center_m", "radius_m", "start_rad", "end_rad"}, path)
-    c = _point(d.get("center_m"), f"{path}center_m", POSITION_RANGE_M)
-    r = num(d, "radius_m", path, *RADIUS_RANGE_M, "m")
-    a = num(d, "start_rad", path, *ANGLE_RANGE_RAD, "rad")
-    b = num(d, "end_rad", path, *ANGLE_RANGE_RAD, "rad")
-    if not 0.0 < abs(b - a) <= TWO_PI + 1e-12:
-        raise ExperimentError(f"{path}end_rad", f"|end_rad − start_rad| must be in (0, 2π] rad,"
-                              f" got {abs(b - a):g}")
-    return Arc(c, r, a, b)
-
-
 def parse_shape(d: Any, path: str = "shape.") -> Shape:
     """One primitive of the ``shapes`` list (see docs/experiment.md); errors name the field."""
     if not isinstance(d, dict):
@@ -282,7 +243,7 @@ def parse_shape(d: Any, path: str = "shape.") -> Shape:
         return Circle(_point(d.get("center_m"), f"{path}center_m", POSITION_RANGE_M),
                       num(d, "radius_m", path, *RADIUS_RANGE_M, "m"), _side(d, path), k, c)
     if kind == "polygon":
-        vs = _points(d, "vertices_m", path, 3, MAX_POLYGON_VERTICES)
+        vs = points(d, "vertices_m", path, 3, MAX_POLYGON_VERTICES)
         _check_convex(vs, f"{path}vertices_m")
         return Polygon(vs, _side(d, path), k, c)
     if "path" not in d:

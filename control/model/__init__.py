@@ -10,9 +10,11 @@
   field and the allowed range.
 * :mod:`.scene`: the wall and its document form, the fidelity.
 * :mod:`.hand`: the operator: the scripted hand, its segments and the recorded hand.
+* :mod:`.path`: a guide's or a ``follow_path`` segment's path (polyline or arc) and its
+  document form.
 
 Nothing here does I/O. It imports, of the rest of the bench, only :mod:`brakebench.control.errors`
-and, for a hand's ``follow_path`` segment, :mod:`brakebench.control.guide` and
-:func:`brakebench.control.shapes.parse_path` (which themselves import only from here); the
-experiment parser (:mod:`brakebench.control.experiment`) builds on it, never the other way.
+and, for a path, :mod:`brakebench.control.guide` (which imports nothing of the bench); the
+experiment parser (:mod:`brakebench.control.experiment`) and the shapes
+(:mod:`brakebench.control.shapes`) build on it, never the other way.
 """

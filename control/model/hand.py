@@ -24,7 +24,6 @@ from typing import Any
 
 from ..errors import ExperimentError
 from ..guide import length_m, point_at
-from ..shapes import parse_path
 from .enums import HAND_KINDS, SEGMENT_KINDS
 from .limits import (
     DIRECTION_RANGE,
@@ -41,6 +40,7 @@ from .limits import (
     SPEED_RANGE_M_PER_S,
     TURNS_RANGE,
 )
+from .path import parse_path
 from .validators import num, only, pairs, vec
 
 

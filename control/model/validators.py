@@ -13,7 +13,7 @@ import unicodedata
 from typing import Any
 
 from ..errors import ExperimentError
-from .limits import NAME_MAX_CHARS
+from .limits import NAME_MAX_CHARS, POSITION_RANGE_M
 
 __all__ = ["ExperimentError", "check_name", "check_stiffness", "is_number", "num", "only",
            "pairs", "point", "vec"]
@@ -70,6 +70,16 @@ def point(p: Any, field: str, rng: tuple[float, float]) -> tuple[float, float]:
         raise ExperimentError(field, f"need [x, y] with finite entries in "
                               f"[{rng[0]:g}, {rng[1]:g}] m, got {p!r}")
     return float(p[0]), float(p[1])
+
+
+def points(d: dict, key: str, path: str, lo_n: int, hi_n: int
+           ) -> tuple[tuple[float, float], ...]:
+    """``d[key]``, a list of ``lo_n`` to ``hi_n`` points [x, y] in POSITION_RANGE_M metres."""
+    pts = d.get(key)
+    if not isinstance(pts, list) or not lo_n <= len(pts) <= hi_n:
+        raise ExperimentError(f"{path}{key}", f"need a list of {lo_n} to {hi_n} points [x, y] m,"
+                              f" got {pts!r}"[:300])
+    return tuple(point(p, f"{path}{key}[{i}]", POSITION_RANGE_M) for i, p in enumerate(pts))
 
 
 def only(d: Any, allowed: set[str], path: str) -> dict:
