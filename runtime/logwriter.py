@@ -1,23 +1,29 @@
-"""Full-rate experiment logs: Arrow IPC stream segments written in batches, then Parquet/CSV.
+"""Full-rate experiment logs: Arrow IPC stream segments while the run goes, Parquet at the end.
 
 Layout of one experiment (``data_dir/logs/<experiment_id>/``)::
 
     meta.json                 experiment document, columns, rate, mode (written at start)
-    telemetry-0000.arrows     Arrow IPC *stream* segments, one record batch per flush (~0.25 s);
-    telemetry-0001.arrows     a new segment every ``segment_rows`` rows
+    telemetry-0000.arrows     while the run goes: Arrow IPC *stream* segments, one record batch
+    telemetry-0001.arrows     per flush (~0.25 s), a new segment every ``segment_rows`` rows
     summary.json              the experiment summary (written at the end)
-    telemetry.parquet, telemetry.csv   produced at the end, or on demand (:func:`finalize`)
+    telemetry.parquet         written at the end (:func:`finalize`); the segments are then removed
+    telemetry.csv             only on request (:func:`write_csv`: ``--csv``); the service
+                              converts a ``.csv`` download on the fly (:func:`csv_chunks`)
 
-The loop thread only copies a row into a preallocated numpy chunk (:meth:`LogWriter.row`); a
-writer thread turns chunks into record batches and flushes them to the OS. If the process is
-killed, every batch flushed so far stays readable: :func:`read_log` reads each segment batch by
-batch and stops at a truncated tail.
+The loop thread only copies a row into a preallocated numpy chunk (:meth:`LogWriter.row`, or
+a block of rows at once: :meth:`LogWriter.rows`); a writer thread turns chunks into record
+batches and flushes them to the OS. If the process is killed, every batch flushed so far stays
+readable: :func:`read_log` reads each segment batch by batch and stops at a truncated tail.
+That is why the segments exist (a Parquet file is unreadable until its footer is written at
+the end); once telemetry.parquet is whole on disk (written to a temporary file, synced,
+renamed) it holds every row and the segments go, so a finished log is stored once.
 """
 
 from __future__ import annotations
 
 import errno
 import json
+import math
 import os
 import struct
 import threading
@@ -36,6 +42,10 @@ from brakebench.control.loopstate import LOG_CODES, LOG_DICTIONARY
 #: Columns stored as integers (everything else is float64).
 INT_COLUMNS = {"cycle", "state", "active", "pfc", "slip_bits", "mode"}
 CHUNK_ROWS = 2048
+PARQUET = "telemetry.parquet"
+CSV = "telemetry.csv"
+#: rows per batch when a finished log is read back in pieces (a CSV or Arrow download)
+READ_BATCH_ROWS = 65_536
 #: errnos that mean "no room": the disk or the quota is full, or the file size limit is hit
 _NO_ROOM = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG}
 
@@ -119,6 +129,22 @@ class LogWriter:
                 self._jobs.append(("chunk", c))
                 self._chunk = np.empty((CHUNK_ROWS, self._ncols))
                 self._n = 0
+
+    def rows(self, block) -> None:
+        """Append a block of rows at once: an ``(n, columns)`` array of float64 in the
+        columns' order of :meth:`begin` (integer columns as whole floats, as :meth:`row`
+        stores them), e.g. a compiled engine's preallocated log arrays. Copied: the caller
+        may reuse ``block``. It follows the rows given before it, and is one record batch."""
+        arr = np.array(block, dtype=np.float64, copy=True, order="C")
+        if arr.ndim != 2 or arr.shape[1] != self._ncols:
+            raise ValueError(f"rows: want an (n, {self._ncols}) array, got shape {arr.shape}")
+        with self._lock:
+            if self._chunk is None or not arr.shape[0]:
+                return
+            if self._n:
+                self._jobs.append(("chunk", self._chunk[: self._n].copy()))
+                self._n = 0
+            self._jobs.append(("chunk", arr))
 
     def end(self, summary: dict) -> None:
         with self._lock:
@@ -299,12 +325,25 @@ def _write_json(path: Path, obj: Any) -> None:
         raise
 
 
+def segments(log_dir: str | Path) -> list[Path]:
+    """The Arrow stream segments of a log, in order (none once it is finalized)."""
+    return sorted(Path(log_dir).glob("telemetry-*.arrows"))
+
+
 def read_log(log_dir: str | Path) -> pa.Table:
-    """Every batch that reached the disk, over all segments (tolerates a truncated last one)."""
+    """The log's rows: telemetry.parquet when it is there (NaN where it has NULL:
+    :func:`null_as_nan`), else every batch of the segments that reached the disk (tolerates
+    a truncated last one). The same table either way, without schema metadata."""
     d = Path(log_dir)
+    if (d / PARQUET).is_file():
+        return null_as_nan(pq.read_table(d / PARQUET)).replace_schema_metadata(None)
+    return _read_segments(d)
+
+
+def _read_segments(d: Path) -> pa.Table:
     batches = []
     schema = None
-    for seg in sorted(d.glob("telemetry-*.arrows")):
+    for seg in segments(d):
         try:
             with pa.OSFile(str(seg), "rb") as f:
                 reader = pa.ipc.open_stream(f)
@@ -333,11 +372,11 @@ def dictionary_metadata() -> dict[str, Any]:
             "codes": LOG_CODES}
 
 
-def without_negative_zero(table: pa.Table) -> pa.Table:
+def without_negative_zero(table: pa.Table | pa.RecordBatch) -> pa.Table | pa.RecordBatch:
     """Float columns with -0.0 turned into 0.0 (x + 0.0; NaN stays NaN): a CSV reader sees a
     sign where there is none otherwise, as in ``-0``. Parquet and Arrow keep the exact bits."""
     cols = [pc.add(c, 0.0) if pa.types.is_floating(c.type) else c for c in table.columns]
-    return pa.Table.from_arrays(cols, schema=table.schema)
+    return type(table).from_arrays(cols, schema=table.schema)
 
 
 #: columns that are NaN where they are undefined (``LOG_DICTIONARY``): NULL in
@@ -359,25 +398,145 @@ def undefined_as_null(table: pa.Table) -> pa.Table:
     return table
 
 
-def finalize(log_dir: str | Path) -> dict[str, str]:
-    """Write telemetry.parquet (with :func:`dictionary_metadata` under the schema key
-    ``brakebench``; NULL where :data:`UNDEFINED_AS_NULL` columns are NaN) and telemetry.csv
-    from the stream segments; return the paths."""
+def null_as_nan(table: pa.Table | pa.RecordBatch) -> pa.Table | pa.RecordBatch:
+    """The inverse of :func:`undefined_as_null`: NaN for NULL in float columns (what the
+    stream segments held; a log's columns have no other NULL)."""
+    if not any(c.null_count for c in table.columns):
+        return table
+    cols = [pc.fill_null(c, math.nan) if c.null_count and pa.types.is_floating(c.type) else c
+            for c in table.columns]
+    return type(table).from_arrays(cols, schema=table.schema)
+
+
+def _replace_file(path: Path, write) -> None:
+    """``write(tmp)`` then rename ``tmp`` over ``path`` after an fsync: the file is whole or
+    not there (a kill or a full disk leaves neither it nor the temporary file)."""
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        write(tmp)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def finalize(log_dir: str | Path, *, csv: bool = False) -> dict[str, Any]:
+    """Write telemetry.parquet from the stream segments (with :func:`dictionary_metadata`
+    under the schema key ``brakebench``; NULL where :data:`UNDEFINED_AS_NULL` columns are
+    NaN), then remove the segments; with ``csv`` also telemetry.csv (:func:`write_csv`).
+    A log already finalized keeps its Parquet. Returns :func:`log_files`."""
     d = Path(log_dir)
-    table = read_log(d)
-    md = {**(table.schema.metadata or {}),
-          b"brakebench": json.dumps(dictionary_metadata()).encode()}
-    pq.write_table(undefined_as_null(table).replace_schema_metadata(md),
-                   d / "telemetry.parquet")
-    pacsv.write_csv(without_negative_zero(table), d / "telemetry.csv")
+    segs = segments(d)
+    if segs or not (d / PARQUET).is_file():
+        table = _read_segments(d)
+        md = {**(table.schema.metadata or {}),
+              b"brakebench": json.dumps(dictionary_metadata()).encode()}
+        _replace_file(d / PARQUET, lambda tmp: pq.write_table(
+            undefined_as_null(table).replace_schema_metadata(md), tmp))
+        for s in segs:  # every row they held is in the Parquet now
+            s.unlink(missing_ok=True)
+    if csv:
+        write_csv(d)
     return log_files(d)
+
+
+def log_batches(log_dir: str | Path) -> tuple[pa.Schema, Any]:
+    """The log's schema and an iterator over its record batches, read piece by piece:
+    telemetry.parquet (NaN for NULL) when it is there, else the segments (up to a torn tail).
+    What :func:`read_log` returns, without holding all of it in memory."""
+    d = Path(log_dir)
+    if (d / PARQUET).is_file():
+        return parquet_batches(d / PARQUET)
+    t = _read_segments(d)
+    return t.schema, iter(t.to_batches())
+
+
+def parquet_batches(path: str | Path) -> tuple[pa.Schema, Any]:
+    """A log Parquet file's schema (without metadata) and an iterator over its record
+    batches of :data:`READ_BATCH_ROWS` rows, NaN for NULL (:func:`null_as_nan`)."""
+    f = pq.ParquetFile(path)
+    schema = f.schema_arrow.remove_metadata()
+
+    def batches():
+        for b in f.iter_batches(batch_size=READ_BATCH_ROWS):
+            yield null_as_nan(b).replace_schema_metadata(None)
+    return schema, batches()
+
+
+class _Chunks:
+    """A file-like sink that keeps what is written until :meth:`take`."""
+
+    closed = False
+
+    def __init__(self) -> None:
+        self.parts: list[bytes] = []
+
+    def write(self, b) -> int:
+        self.parts.append(bytes(b))
+        return len(b)
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self.closed = True
+
+    def take(self) -> bytes:
+        out = b"".join(self.parts)
+        self.parts.clear()
+        return out
+
+
+def arrow_chunks(schema: pa.Schema, batches) -> Any:
+    """``batches`` as one Arrow IPC stream (``schema`` first, its metadata kept), an iterator
+    of byte strings: a download streams it, nothing is written to disk."""
+    sink = _Chunks()
+    w = pa.ipc.new_stream(sink, schema)
+    yield sink.take()
+    for b in batches:
+        w.write_batch(b.replace_schema_metadata(schema.metadata))
+        yield sink.take()
+    w.close()
+    yield sink.take()
+
+
+def csv_chunks(schema: pa.Schema, batches) -> Any:
+    """The CSV text of ``batches`` (a header line, then the rows; no ``-0``:
+    :func:`without_negative_zero`) as an iterator of byte strings, one per batch: a download
+    streams it, nothing is written to disk. The same bytes as the CSV of the whole table."""
+    sink = _Chunks()
+    w = pacsv.CSVWriter(sink, schema)
+    for b in batches:
+        w.write_batch(without_negative_zero(b))
+        if chunk := sink.take():
+            yield chunk
+    w.close()
+    if chunk := sink.take():
+        yield chunk
+
+
+def write_csv(log_dir: str | Path) -> Path:
+    """Write telemetry.csv beside the log's Parquet (or from its segments), piece by piece
+    (``brakebench run --csv``); the path."""
+    d = Path(log_dir)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as f:
+            for chunk in csv_chunks(*log_batches(d)):
+                f.write(chunk)
+    _replace_file(d / CSV, write)
+    return d / CSV
 
 
 def log_files(log_dir: str | Path) -> dict[str, Any]:
     d = Path(log_dir)
-    out: dict[str, Any] = {"dir": str(d),
-                           "arrow": [str(p) for p in sorted(d.glob("telemetry-*.arrows"))]}
-    for key, name in (("parquet", "telemetry.parquet"), ("csv", "telemetry.csv"),
+    out: dict[str, Any] = {"dir": str(d), "arrow": [str(p) for p in segments(d)]}
+    for key, name in (("parquet", PARQUET), ("csv", CSV),
                       ("meta", "meta.json"), ("summary", "summary.json")):
         p = d / name
         out[key] = str(p) if p.exists() else None

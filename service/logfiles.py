@@ -1,9 +1,11 @@
 """Finding and (when needed) converting an experiment's full-rate log for download.
 
-The bench process writes the log as Arrow IPC stream files under ``logs/<id>/`` and produces
-Parquet and CSV at completion (``BenchClient.log_files``). For a run that did not complete
-(interrupted by a ``kill -9``, faulted) the service converts whatever was flushed, marks the
-result ``complete: false`` and never serves it as complete.
+The bench process writes the log as Arrow IPC stream files under ``logs/<id>/`` while the run
+goes and telemetry.parquet at the end, which replaces them (``BenchClient.log_files``). A
+``.csv`` (and a ``.arrow`` from the Parquet or from several segments) is converted on the fly
+and streamed: :func:`source_batches`, nothing is written into the log directory. For a run that
+did not complete (interrupted by a ``kill -9``, faulted) the service converts whatever was
+flushed, marks the result ``complete: false`` and never serves it as complete.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from brakebench.runtime.logwriter import without_negative_zero
+from brakebench.runtime.logwriter import parquet_batches, without_negative_zero
 
 KINDS = ("csv", "parquet", "arrow", "meta")
 _EXT = {"csv": (".csv",), "parquet": (".parquet",), "arrow": (".arrows", ".arrow", ".ipc"),
@@ -73,6 +75,24 @@ def read_stream_tables(paths: list[Path]) -> pa.Table | None:
         return pa.Table.from_batches(batches, schema=schema)
     except pa.ArrowInvalid:
         return pa.Table.from_batches([b for b in batches if b.schema.equals(schema)], schema=schema)
+
+
+def source_batches(files: dict[str, list[Path]]) -> tuple[pa.Schema, Any] | None:
+    """The rows of a log, read piece by piece: its Parquet when there is one (whole: it is
+    written to a temporary file and renamed), else its stream segments; None if neither."""
+    if files["parquet"]:
+        return parquet_batches(files["parquet"][0])
+    table = read_stream_tables(files["arrow"])
+    if table is None:
+        return None
+    return table.schema, iter(table.to_batches())
+
+
+def with_meta(schema: pa.Schema, meta: dict[str, Any]) -> pa.Schema:
+    """``schema`` carrying ``meta`` under the key ``brakebench`` (as :func:`convert` does)."""
+    md = dict(schema.metadata or {})
+    md[b"brakebench"] = json.dumps(meta, default=str).encode()
+    return schema.with_metadata(md)
 
 
 def convert_bytes(table: pa.Table, kind: str, meta: dict[str, Any]) -> bytes:

@@ -10,9 +10,9 @@ from __future__ import annotations
 from typing import Any
 
 import pyarrow.parquet as pq
-from brakebench.runtime.logwriter import dictionary_metadata
+from brakebench.runtime.logwriter import arrow_chunks, csv_chunks, dictionary_metadata
 from fastapi import APIRouter, Depends, HTTPException, Request
-from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
 
 from brakebench import __version__
 
@@ -20,7 +20,7 @@ from .. import deps
 from ..apiroute import CONFLICT, ApiRoute
 from ..auth import require_download_token
 from ..bench import BenchGateway, BenchRefused
-from ..logfiles import convert, convert_bytes, locate, read_stream_tables
+from ..logfiles import convert, convert_bytes, locate, read_stream_tables, source_batches, with_meta
 
 router = APIRouter(route_class=ApiRoute, prefix="/api/experiments", tags=["logs"],
                    dependencies=[Depends(require_download_token)],
@@ -78,18 +78,24 @@ def download(eid: deps.ExperimentId, fmt: str, request: Request, store: deps.Sto
     if fmt == "meta.json":
         return JSONResponse(_meta(request, rec, complete, files), headers=headers)
     if fmt == "arrow":
-        if not files["arrow"]:
-            raise HTTPException(404, f"experiment {eid} has no Arrow log")
-        if len(files["arrow"]) == 1:
+        if len(files["arrow"]) == 1 and not files["parquet"]:  # a run's segment as written
             return FileResponse(files["arrow"][0], media_type=MEDIA["arrow"], headers=headers,
                                 filename=f"{eid}.arrows")
-        table = read_stream_tables(files["arrow"])  # several segments: one stream
-        dest = request.app.state.config.data_dir / "logs" / eid / "download-all.arrows"
-        convert(table, "arrow", dest, _meta(request, rec, complete, files))
-        return FileResponse(dest, media_type=MEDIA["arrow"], headers=headers,
-                            filename=f"{eid}.arrows")
+        src = source_batches(files)  # the Parquet, or several segments: one stream
+        if src is None:
+            raise HTTPException(404, f"experiment {eid} has no Arrow log")
+        schema = with_meta(src[0], _meta(request, rec, complete, files))
+        return _streamed(arrow_chunks(schema, src[1]), "arrow", f"{eid}.arrows", headers)
     name = f"{eid}.{fmt}"
     log_dir = request.app.state.config.data_dir / "logs" / eid
+    if fmt == "csv" and not (complete and files["csv"]):
+        # converted from the Parquet (or what was flushed) as it is sent: no file is written
+        src = source_batches(files)
+        if src is None:
+            raise HTTPException(404, f"experiment {eid} has no log "
+                                     f"({rec['status']}: {rec['reason']})")
+        return _streamed(csv_chunks(*src), "csv", name if complete else f"{eid}.partial.csv",
+                         headers)
     if complete and fmt == "parquet" and files["parquet"]:
         # once per run: a copy with the metadata in the Parquet schema (key b"brakebench")
         dest = log_dir / "download-complete.parquet"
@@ -101,6 +107,8 @@ def download(eid: deps.ExperimentId, fmt: str, request: Request, store: deps.Sto
         return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers, filename=name)
     # not produced by the bench (incomplete run, or produced on demand): convert what was flushed
     table = read_stream_tables(files["arrow"])
+    if table is None and files["parquet"]:  # a run that ended without completing: its Parquet
+        table = pq.read_table(files["parquet"][0])
     if table is None:
         if files[fmt]:
             return FileResponse(files[fmt][0], media_type=MEDIA[fmt], headers=headers,
@@ -118,3 +126,8 @@ def download(eid: deps.ExperimentId, fmt: str, request: Request, store: deps.Sto
         return Response(body, media_type=MEDIA[fmt], headers={
             **headers, "Content-Disposition": f'attachment; filename="{filename}"'})
     return FileResponse(dest, media_type=MEDIA[fmt], headers=headers, filename=filename)
+
+
+def _streamed(chunks, fmt: str, filename: str, headers: dict) -> StreamingResponse:
+    return StreamingResponse(chunks, media_type=MEDIA[fmt], headers={
+        **headers, "Content-Disposition": f'attachment; filename="{filename}"'})

@@ -38,6 +38,25 @@ def test_run_summary_json_and_log(tmp_path, capsys):
     assert table.num_rows >= s["cycles"]
     meta = json.loads((Path(s["log_path"]) / "meta.json").read_text())
     assert meta["experiment"]["design"] == "before"
+    # the log is written once: its Parquet; no segments left, no CSV unless asked for
+    assert sorted(p.name for p in Path(s["log_path"]).iterdir()) == [
+        "meta.json", "summary.json", "telemetry.parquet"]
+
+
+def test_run_csv_writes_telemetry_csv_beside_the_parquet(tmp_path, capsys):
+    import io
+
+    import pyarrow.csv as pacsv
+    from brakebench.runtime.logwriter import read_log, without_negative_zero
+
+    exp = _short(tmp_path)
+    assert main(["run", str(exp), "--transport", "inprocess", "--csv", "--data-dir",
+                 str(tmp_path / "data"), "--summary-json"]) == 0
+    log = Path(json.loads(capsys.readouterr().out)["log_path"])
+    ref = io.BytesIO()
+    pacsv.write_csv(without_negative_zero(read_log(log)), ref)
+    assert (log / "telemetry.csv").read_bytes() == ref.getvalue()
+    assert not list(log.glob("telemetry-*.arrows")) and not list(log.glob("*.tmp"))
 
 
 @pytest.mark.parametrize("argv,field", [

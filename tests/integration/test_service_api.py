@@ -529,3 +529,36 @@ def test_token_check_favicon_and_the_service_cpu(svc):
     assert 0 <= svc_pct < 100 * (os.cpu_count() or 1)
     assert st["cost"]["total_cpu_pct"] == pytest.approx(
         sum(v for v in st["cost"]["cpu_pct"].values() if v is not None))
+
+
+def test_csv_and_arrow_downloads_stream_from_the_parquet_and_write_nothing(svc, tmp_path):
+    """A finished log is its Parquet alone: the ``.csv`` download is the CSV of its rows and the
+    ``.arrow`` download an IPC stream of them with the metadata, both converted as they are
+    sent; the log directory holds the same files before and after."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+    import pyarrow.parquet as pq
+
+    base, app, bench = svc
+    c = controller(base)
+    eid = c.post("/api/experiments", json={**DOC, "duration_s": 2.0}).json()["id"]
+    c.post(f"/api/experiments/{eid}/run")
+    wait_for(lambda: c.get(f"/api/experiments/{eid}").json()["status"] == "completed")
+    log = tmp_path / "logs" / eid
+    before = sorted(p.name for p in log.iterdir())
+    assert "telemetry.csv" not in before and "telemetry.parquet" in before
+    table = pq.read_table(log / "telemetry.parquet")
+    ref = io.BytesIO()
+    pacsv.write_csv(table, ref)
+    r = c.get(f"/api/experiments/{eid}/log.csv")
+    assert r.status_code == 200 and r.headers["x-brakebench-complete"] == "true"
+    assert r.headers["content-type"].startswith("text/csv")
+    assert r.headers["content-disposition"] == f'attachment; filename="{eid}.csv"'
+    assert r.content == ref.getvalue() and table.num_rows > 3
+    r = c.get(f"/api/experiments/{eid}/log.arrow")
+    assert r.status_code == 200 and r.headers["content-disposition"].endswith(f'{eid}.arrows"')
+    back = pa.ipc.open_stream(r.content).read_all()
+    assert back.equals(table) and json.loads(back.schema.metadata[b"brakebench"])["complete"]
+    assert sorted(p.name for p in log.iterdir()) == before

@@ -16,7 +16,6 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 from brakebench.control.design import load_design
 from brakebench.control.kinematics import inverse_kinematics
@@ -186,8 +185,8 @@ class FakeBench:
         if self.state == "faulted":
             return
         table = pa.ipc.open_stream(pa.OSFile(str(d / "telemetry.arrows"))).read_all()
-        pq.write_table(table, d / "telemetry.parquet")
-        pacsv.write_csv(table, d / "telemetry.csv")
+        pq.write_table(table, d / "telemetry.parquet")  # as the bench: the Parquet alone
+        (d / "telemetry.arrows").unlink()
         (d / "meta.json").write_text(json.dumps({"document": exp["doc"]}))
         self._end(status, reason)
         self.state = "armed"

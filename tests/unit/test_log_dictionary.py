@@ -16,7 +16,7 @@ from brakebench.control.loopstate import (
     MODE_CODES,
     STATE_CODES,
 )
-from brakebench.runtime.logwriter import INT_COLUMNS, LogWriter
+from brakebench.runtime.logwriter import INT_COLUMNS, LogWriter, write_csv
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "guide" / "logs.md"
 UNIT_SUFFIX = {"rad": "_rad", "rad/s": "_rad_per_s", "m": "_m", "m/s": "_m_per_s", "N": "_n",
@@ -63,7 +63,8 @@ def test_a_log_carries_its_dictionary_and_writes_no_negative_zero(tmp_path):
     w.end({"status": "completed"})
     assert w.wait_idle(30)
     w.close()
-    csv = (Path(d) / "telemetry.csv").read_text()
+    assert not (Path(d) / "telemetry.csv").exists()  # CSV on request only
+    csv = write_csv(d).read_text()
     assert not re.search(r"(^|,)-0(,|$)", csv, flags=re.M), csv.splitlines()[1]
     assert "-1.5" in csv
     table = pq.read_table(Path(d) / "telemetry.parquet")
