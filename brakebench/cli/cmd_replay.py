@@ -18,6 +18,7 @@ from pathlib import Path
 from brakebench.control.model.enums import CONTROLLERS
 
 from .cmd_report import data_dir, resolve_source
+from .cmd_run import write_csv_if_asked
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -46,6 +47,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         return 1
     summary = rp.clean({**summary, "replay": rec})
     log_path = summary.get("log_path")
+    wrote = write_csv_if_asked(summary, args)
     if log_path:
         rp.annotate(log_path, rec)
         if summary.get("status") == "completed":
@@ -62,7 +64,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             print(f"{'replay.' + k:>24}: {rec[k]}")
         for p in summary.get("compare", []):
             print(f"{'compare':>24}: {p}")
-    return 0 if summary.get("status") == "completed" else 1
+    return 0 if summary.get("status") == "completed" and wrote else 1
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -85,5 +87,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="data directory for the replay's log")
     p.add_argument("--data-dir", help="the service's data directory for ids")
     p.add_argument("--summary-json", action="store_true", help="print the summary as one JSON")
+    p.add_argument("--csv", action="store_true",
+                   help="also write telemetry.csv beside the replay log's telemetry.parquet")
     p.add_argument("--start-timeout-s", type=float, default=60.0)
     p.set_defaults(func=cmd_replay)

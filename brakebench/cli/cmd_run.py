@@ -187,7 +187,25 @@ def _run(args: argparse.Namespace) -> int:
     return _print_summary(summary, args)
 
 
+def write_csv_if_asked(summary: dict, args: argparse.Namespace) -> bool:
+    """``--csv``: telemetry.csv beside the run's telemetry.parquet (the log is written as
+    Parquet only); False (and one line on stderr) when it cannot be written."""
+    log_path = summary.get("log_path")
+    if not getattr(args, "csv", False) or not log_path or not Path(log_path).is_dir():
+        return True
+    from brakebench.runtime.logwriter import write_csv
+
+    try:
+        write_csv(log_path)
+    except OSError as exc:
+        print(f"brakebench: --csv: cannot write {Path(log_path) / 'telemetry.csv'} "
+              f"({type(exc).__name__}: {exc})", file=sys.stderr)
+        return False
+    return True
+
+
 def _print_summary(summary: dict, args: argparse.Namespace) -> int:
+    wrote = write_csv_if_asked(summary, args)
     summary = _clean(summary)
     if args.summary_json:
         print(json.dumps(summary))
@@ -197,7 +215,7 @@ def _print_summary(summary: dict, args: argparse.Namespace) -> int:
             print(f"{k:>24}: {round(v, 6) if isinstance(v, float) else v}")
         for k, v in (summary.get("numerics") or {}).items():
             print(f"{k:>24}: {v}")
-    return 0 if summary.get("status") == "completed" else 1
+    return 0 if summary.get("status") == "completed" and wrote else 1
 
 
 def _start_http_load(rps: float, seconds: float) -> subprocess.Popen:
@@ -524,6 +542,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="emulator in realtime mode, SCHED_FIFO if permitted (default: lockstep)")
     p.add_argument("--data-dir", help="where logs go (default ./data)")
     p.add_argument("--summary-json", action="store_true", help="print the summary as one JSON")
+    p.add_argument("--csv", action="store_true",
+                   help="also write telemetry.csv beside the log's telemetry.parquet")
     p.add_argument("--accuracy", choices=tuple(ACCURACY_PRESETS),
                    help="preset for plant step, integrator and velocity filter (explicit "
                         "options win); says what it picked on stderr")
