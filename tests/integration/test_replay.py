@@ -160,8 +160,10 @@ def test_replay_with_an_inferred_intent_within_tolerance(source):
     (first 0.2 s), the path within 3 mm, max γ within 3°, the stuck time while the hand moves
     within 0.03 s, the distance along the wall within 5 mm."""
     log, tmp = source
-    s = _replay(log, tmp / "inferred", "--mode", "intent", "--intent-from", "log")
+    s = _replay(log, tmp / "inferred", "--mode", "intent", "--intent-from", "log", "--csv")
     assert s["replay"]["operator"] == "inferred"
+    csv_rows = (Path(s["log_path"]) / "telemetry.csv").read_text().count("\n") - 1  # --csv
+    assert csv_rows == pq.read_metadata(Path(s["log_path"]) / "telemetry.parquet").num_rows
     src = json.loads((log / "summary.json").read_text())
     a, b = _table(log), _table(s["log_path"])
     hold = a["t_s"] < 0.2
