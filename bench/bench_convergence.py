@@ -33,7 +33,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_loop import EXAMPLE, figures, run_lockstep  # noqa: E402
+from _loop_lockstep import EXAMPLE, figures, run_lockstep  # noqa: E402
 from brakebench.control.experiment import ACCURACY_PRESETS  # noqa: E402
 
 STEPS_S = (1e-3, 5e-4, 2.5e-4, 1e-4, 5e-5, 2.5e-5, 1e-5, 5e-6, 2.5e-6)
