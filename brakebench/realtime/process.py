@@ -32,10 +32,6 @@ HELPER_FIFO_PRIORITY = 30
 SWITCH_INTERVAL_S = 0.0005
 #: the environment variable that turns real-time priority off for a process tree
 NO_REALTIME_ENV = "BRAKEBENCH_NO_REALTIME"
-#: the loop's spin before each deadline on a real rig (:class:`LoopConfig` ``spin_s`` and
-#: ``spin_min_s``); a stand-in rig spins not at all
-SPIN_S = 200e-6
-SPIN_MIN_S = 30e-6
 
 #: niceness of the service process once it has spawned its bench (env
 #: ``BRAKEBENCH_SERVICE_NICE``): the web service is not time-critical, the bench is

@@ -43,12 +43,7 @@ from brakebench.realtime.cpus import (
     kernel_preemption,
     set_home_cpus,
 )
-from brakebench.realtime.process import (
-    SPIN_MIN_S,
-    SPIN_S,
-    helper_threads_realtime,
-    realtime_refused,
-)
+from brakebench.realtime.process import helper_threads_realtime, realtime_refused
 
 from ..logwriter import LogWriter
 from .config import BenchConfig, check_profile_rig, layout_of
@@ -154,7 +149,7 @@ class Bench:
                 control_cycle.warm_up()
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode, velocity_filter=vf,
                           realtime=cfg.realtime and not fake,
-                          spin_s=0.0 if fake else SPIN_S, spin_min_s=0.0 if fake else SPIN_MIN_S,
+                          **({"spin_s": 0.0, "spin_min_s": 0.0} if fake else {}),  # no spin
                           cpu=self.rt_cpu, cycle_engine=cfg.cycle_engine,
                           wall_stiffness_max_n_per_m=kmax, wall_stiffness_source=ksrc,
                           force_max_n=self.profile.force_max_n,
