@@ -35,7 +35,7 @@ import math
 import os
 import time
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -110,21 +110,25 @@ def run_batch(tasks: list[dict]) -> list[dict]:
 #: at most this many points in one task: a killed sweep loses at most that many finished,
 #: not yet journalled points per worker, and the progress bar moves at least that often
 MAX_CHUNK = 32
+#: a task of several points lasts about this long: the dispatch of a task (about a millisecond
+#: on the process pool, a few on Dask) is then under 1 % of it
+TASK_TARGET_S = 0.25
+#: tasks kept in flight per worker (one running, one waiting: no worker waits for the next)
+IN_FLIGHT_PER_WORKER = 2
 
 
-def chunk_size(points: int, workers: int) -> int:
-    """Points per task for ``points`` on ``workers``: about four tasks per worker (the last
-    tasks balance the workers when points differ in length), one when there are few points,
-    at most :data:`MAX_CHUNK`. A point that runs in milliseconds costs about as much again in
-    the pool's or Dask's dispatch; a task of many points pays that once."""
-    if points <= 0 or workers <= 0:
+def chunk_size(point_s: float | None, remaining: int, workers: int) -> int:
+    """Points for the next task, from the points still to hand out, the workers and the mean
+    wall time of a finished point (``point_s``; None before the first one). One until a
+    point has finished, and for points of :data:`TASK_TARGET_S` or longer (batching them
+    gains nothing and would leave a worker with a long last task); else enough points for a
+    task of about :data:`TASK_TARGET_S` (a point of milliseconds costs as much again in
+    dispatch), at most :data:`MAX_CHUNK` and a quarter of a worker's share of the remaining
+    points (the last tasks stay small, so the workers finish together)."""
+    if point_s is None or remaining <= 0 or workers <= 0:
         return 1
-    return max(1, min(MAX_CHUNK, points // (4 * workers)))
-
-
-def chunks(tasks: list, size: int) -> list[list]:
-    """``tasks`` in consecutive pieces of ``size`` (the last may be shorter), in order."""
-    return [tasks[i:i + size] for i in range(0, len(tasks), size)]
+    want = int(TASK_TARGET_S / max(point_s, 1e-6))
+    return max(1, min(want, MAX_CHUNK, remaining // (4 * workers)))
 
 
 def _task(p: SweepPoint, plant_engine: str = "python", cycle_engine: str = "python") -> dict:
@@ -300,8 +304,9 @@ class Executor:
     few) or a Dask client of ``scheduler``. Callers that
     run many small batches (an optimiser's generations) keep the workers' imports and
     compiled code warm. On the pool and on Dask, several points go in one task
-    (:func:`run_batch`): ``chunk`` of them, or :func:`chunk_size` of the batch's points and
-    the workers when ``chunk`` is None."""
+    (:func:`run_batch`) when points are short: ``chunk`` of them, or, when ``chunk`` is None,
+    :func:`chunk_size` of the points left, the workers and the time the points so far took;
+    :data:`IN_FLIGHT_PER_WORKER` tasks per worker are handed out at a time."""
 
     def __init__(self, workers: int = 1, scheduler: str | None = None,
                  on_note: Callable[[str], None] | None = None, chunk: int | None = None):
@@ -375,13 +380,21 @@ class Executor:
                 yield run_one(t)
         else:
             n = self.start()
-            size = self.chunk or chunk_size(len(tasks), n)
-            futures = [self._pool.submit(run_batch, c) for c in chunks(tasks, size)]
+            pending: set = set()
+            batches = _Batches(tasks, n, self.chunk)
             try:
-                for f in as_completed(futures):
-                    yield from f.result()
+                for batch in batches.take(IN_FLIGHT_PER_WORKER * n):
+                    pending.add(self._pool.submit(run_batch, batch))
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for f in done:
+                        rows = f.result()
+                        batches.finished(rows)
+                        for batch in batches.take(IN_FLIGHT_PER_WORKER * n - len(pending)):
+                            pending.add(self._pool.submit(run_batch, batch))
+                        yield from rows
             except BaseException:
-                for f in futures:
+                for f in pending:
                     f.cancel()
                 raise
 
@@ -403,16 +416,28 @@ class Executor:
         # a future (a task of points) is released when the caller asks for the row after its
         # last one (it has journalled them), so the cluster forgets the result and a lost
         # worker does not recompute points that are done.
-        size = self.chunk or chunk_size(len(tasks), max(1, sum(
-            self._client.nthreads().values())))
-        pending = dask_completed(self._client.map(run_batch, chunks(tasks, size), pure=False))
+        n = max(1, sum(self._client.nthreads().values()))
+        batches = _Batches(tasks, n, self.chunk)
+        pending = dask_completed()
+        in_flight = 0
+
+        def submit(k: int) -> None:
+            nonlocal in_flight
+            for batch in batches.take(k):
+                pending.add(self._client.submit(run_batch, batch, pure=False))
+                in_flight += 1
         try:
             for f in pending:
-                yield from f.result()
+                rows = f.result()
+                in_flight -= 1
+                batches.finished(rows)
+                submit(IN_FLIGHT_PER_WORKER * n - in_flight)
+                yield from rows
                 f.release()
                 del f
         except BaseException:
             self._client.cancel(list(pending.futures))
+            submit(IN_FLIGHT_PER_WORKER * n)
             raise
 
 
@@ -420,6 +445,34 @@ def _note_to_stderr(note: str) -> None:
     import sys
 
     print(f"brakebench: {note}", file=sys.stderr, flush=True)
+
+
+class _Batches:
+    """The tasks of one :meth:`Executor.rows` call handed out in order, a batch at a time, its
+    size from :func:`chunk_size` (or ``chunk``) and the points finished so far."""
+
+    def __init__(self, tasks: list[dict], workers: int, chunk: int | None):
+        self.tasks, self.workers, self.chunk = tasks, workers, chunk
+        self.next = 0
+        self.wall_s, self.points = 0.0, 0
+
+    def take(self, k: int):
+        """Up to ``k`` more batches."""
+        for _ in range(max(0, k)):
+            left = len(self.tasks) - self.next
+            if left <= 0:
+                return
+            size = self.chunk or chunk_size(self.wall_s / self.points if self.points else None,
+                                            left, self.workers)
+            yield self.tasks[self.next:self.next + size]
+            self.next += size
+
+    def finished(self, rows: list[dict]) -> None:
+        for r in rows:
+            w = r.get("host_wall_s")
+            if isinstance(w, int | float) and math.isfinite(w):
+                self.wall_s += w
+                self.points += 1
 
 
 def _cpu_list(cpus: set[int]) -> str:

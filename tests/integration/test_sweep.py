@@ -242,12 +242,6 @@ def test_a_batched_sweep_gives_the_unbatched_table():
     rows in point order; a task's points run in one worker, one after the other."""
     import tempfile
 
-    from brakebench.runtime.sweep import MAX_CHUNK, chunk_size, chunks
-
-    assert [chunk_size(n, 2) for n in (0, 1, 7, 8, 16, 100, 1000)] == [1, 1, 1, 1, 2, 12,
-                                                                       MAX_CHUNK]
-    assert chunk_size(100, 4) == 6 and chunk_size(3, 0) == 1
-    assert chunks(list(range(7)), 3) == [[0, 1, 2], [3, 4, 5], [6]]
     spec = parse_sweep(_small(3))  # 6 points
     tables = {}
     for chunk in (1, 4):  # 4: a task of four points and one of two
@@ -261,6 +255,36 @@ def test_a_batched_sweep_gives_the_unbatched_table():
     assert comparable(a).equals(comparable(b))
     pids = b.column("host_pid").to_pylist()
     assert len(set(pids[:4])) == 1 and len(set(pids[4:])) == 1
+
+
+def test_points_of_milliseconds_go_several_to_a_task_and_long_ones_one():
+    """The batch size follows the points' time: one until a point has finished and for
+    points of TASK_TARGET_S or more; for short ones a task of about TASK_TARGET_S, at most
+    MAX_CHUNK and a quarter of a worker's share of what is left."""
+    from brakebench.runtime.sweep import MAX_CHUNK, TASK_TARGET_S, _Batches, chunk_size
+
+    assert chunk_size(None, 1000, 2) == 1
+    assert chunk_size(TASK_TARGET_S, 1000, 2) == 1 and chunk_size(1.6, 1000, 2) == 1
+    assert chunk_size(0.005, 1000, 2) == MAX_CHUNK
+    assert chunk_size(0.05, 1000, 2) == 5
+    assert chunk_size(0.005, 100, 2) == 12 and chunk_size(0.001, 7, 2) == 1
+    assert chunk_size(0.005, 0, 2) == 1 and chunk_size(0.005, 10, 0) == 1
+    tasks = [{"index": i} for i in range(100)]
+    b = _Batches(tasks, 2, None)
+    first = list(b.take(4))
+    assert [len(x) for x in first] == [1, 1, 1, 1]
+    b.finished([{"host_wall_s": 0.002}, {"host_wall_s": None}])
+    nxt = list(b.take(2))
+    assert [len(x) for x in nxt] == [12, 10]  # 96 // 8, then 84 // 8
+    rest = list(b.take(1000))
+    handed = [t["index"] for x in first + nxt + rest for t in x]
+    assert handed == list(range(100))  # every point once, in order
+    assert len(rest[-1]) == 1  # the last tasks are small: the workers finish together
+    long = _Batches(tasks, 2, None)
+    list(long.take(4))
+    long.finished([{"host_wall_s": 1.6}])
+    assert {len(x) for x in long.take(1000)} == {1}
+    assert [len(x) for x in _Batches(tasks[:7], 2, 3).take(9)] == [3, 3, 1]
 
 
 def test_executor_batches_tasks_and_refuses_a_bad_chunk():
