@@ -265,6 +265,15 @@ class InProcessDevice(ModbusDevice):
             _pdu(self.rig, self.clock, unit,
                  struct.pack(f">BHHB{n}H", 16, start, n, 2 * n, *words), start)
 
+    def release(self, cmd: BrakeCommand) -> str | None:
+        """The loop's release at a latch (:meth:`ModbusDevice.release`), written to the rig
+        in this process: None when written, else why not (never a TCP connection)."""
+        try:
+            self.write(cmd)
+        except (DeviceError, OSError) as exc:
+            return f"release not written: {exc}"
+        return None
+
     def read(self) -> SensorFrame:
         if self._link is None:
             raise DeviceDisconnected("inprocess: not connected")
@@ -382,7 +391,8 @@ def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
               transport: str = "inprocess", timeout_s: float | None = None,
               on_start: Callable[[EmulatedRig], None] | None = None,
               compute: Callable[..., Any] | None = None,
-              knob_sources: dict | None = None) -> InProcessResult:
+              knob_sources: dict | None = None,
+              numerics_extra: dict | None = None) -> InProcessResult:
     """Run ``point`` on ``device`` (default: :class:`InProcessDevice` on its rig) with the
     control loop, until its summary is in. ``compute``: the loop's per-cycle math (default
     :func:`brakebench.control.cycle.compute_cycle`; see :class:`ControlLoop`). See
@@ -403,6 +413,7 @@ def run_point(point: Point, device=None, *, data_dir: str | Path | None = None,
               "the rig gave no fresh samples")
         numerics = run_numerics(point.plant_info, "emulator", point.doc, exp, transport,
                                 sources=knob_sources)
+        numerics = {**numerics, **(numerics_extra or {})}
         loop.request("start", experiment_id, exp, numerics, timeout_s=30.0)
         if on_start is not None:
             on_start(point.rig)
@@ -434,7 +445,8 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
                    on_start: Callable[[EmulatedRig], None] | None = None,
                    compute: Callable[..., Any] | None = None,
                    cycle_engine: str = "python",
-                   knob_sources: dict | None = None) -> InProcessResult:
+                   knob_sources: dict | None = None,
+                   lockstep_engine: str = "loop") -> InProcessResult:
     """Run one experiment document in lockstep, in this process, and return its summary.
 
     ``design`` and ``controller`` override the document's (as ``brakebench run --design``).
@@ -448,13 +460,36 @@ def run_experiment(doc: dict, *, design: str | dict | Design | None = None,
     ``cycle_engine="compiled"``: the numba control cycle (``CompiledCycle``;
     default ``python``, whose logs are bit-identical on every machine).
     ``summary["numerics"]["cycle_engine"]`` records which computed the run.
+    ``lockstep_engine="fused"``: the whole cycle compiled, one call per block of cycles
+    (:mod:`brakebench.runtime.fused`: the compiled plant and cycle, the same log); a scene
+    it cannot run goes to the loop, with ``numerics["lockstep_engine_fallback"]`` saying why
+    (``numerics["lockstep_engine"]`` records the engine that ran: ``loop`` or ``fused``).
     """
+    from .fused import check_lockstep_engine
+
+    extra = None
+    if check_lockstep_engine(lockstep_engine) == "fused" and compute is None \
+            and on_start is None:
+        from .fused import run_fused, unsupported
+
+        point = build_point(doc, design=design, controller=controller, profile=profile,
+                            emulator_options={**(emulator_options or {}),
+                                              "plant_engine": "compiled"},
+                            velocity_filter=velocity_filter, cycle_engine="compiled")
+        why = unsupported(point)
+        if why is None:
+            return run_fused(point, data_dir=data_dir, experiment_id=experiment_id, rows=rows,
+                             knob_sources=knob_sources)
+        extra = {"lockstep_engine_requested": "fused", "lockstep_engine_fallback": why}
+    elif lockstep_engine == "fused":
+        extra = {"lockstep_engine_requested": "fused",
+                 "lockstep_engine_fallback": "a plugged-in compute or on_start hook"}
     point = build_point(doc, design=design, controller=controller, profile=profile,
                         emulator_options=emulator_options, velocity_filter=velocity_filter,
                         cycle_engine=cycle_engine)
     return run_point(point, data_dir=data_dir, experiment_id=experiment_id, rows=rows,
                      timeout_s=timeout_s, on_start=on_start, compute=compute,
-                     knob_sources=knob_sources)
+                     knob_sources=knob_sources, numerics_extra=extra)
 
 
 class _Tee:

@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 from brakebench.control.design import Design
 from brakebench.control.experiment import HandScript, parse_experiment
+from brakebench.control.model.enums import LOCKSTEP_ENGINES
 from brakebench.control.optimize import (
     Bounds,
     Settings,
@@ -188,6 +189,8 @@ class SimSettings:
     l5_m: float = 0.3
     plant_engine: str = "compiled"
     cycle_engine: str = "compiled"
+    #: loop (the control loop's thread, in process) or fused (runtime/fused.py)
+    lockstep_engine: str = "loop"
 
     def __post_init__(self) -> None:
         ws, wg = self.weights
@@ -195,7 +198,8 @@ class SimSettings:
             raise ValueError(f"--sim-weights: need two finite numbers >= 0, not both 0; got "
                              f"{ws},{wg}")
         for name, e, allowed in (("plant_engine", self.plant_engine, PLANT_ENGINES),
-                                 ("cycle_engine", self.cycle_engine, CYCLE_ENGINES)):
+                                 ("cycle_engine", self.cycle_engine, CYCLE_ENGINES),
+                                 ("lockstep_engine", self.lockstep_engine, LOCKSTEP_ENGINES)):
             if e not in allowed:
                 raise ValueError(f"{name}: must be one of {list(allowed)}, got {e!r}")
 
@@ -325,7 +329,8 @@ class SimObjective:
                 doc = dict(sc.doc, design=dd)
                 tasks.append({"point_id": f"{i}.{j}", "index": i * len(self.scripts) + j,
                               "inputs": {"script": sc.name}, "doc": doc,
-                              "plant_engine": s.plant_engine, "cycle_engine": s.cycle_engine})
+                              "plant_engine": s.plant_engine, "cycle_engine": s.cycle_engine,
+                              "lockstep_engine": s.lockstep_engine})
         if tasks:
             batch = list(todo)
             rows: dict[int, dict[int, dict]] = {i: {} for i in todo.values()}

@@ -9,6 +9,7 @@ A sweep is a JSON object::
       "seed": 0,                               # random only: the sample's seed
       "plant_engine": "python",                # python (default) | compiled (numba)
       "cycle_engine": "python",                # python (default) | compiled (numba)
+      "lockstep_engine": "loop",               # loop (default) | fused (runtime/fused.py)
       "parameters": {
         "design": ["before", "after"],                       # a named design
         "design.l3": {"linspace": [0.10, 0.16, 4]},          # l1..l5 [m], k3, k4 of the design
@@ -42,6 +43,10 @@ cheaper); a compiled point has its own id. ``cycle_engine``: the control loop's 
 ``python`` (bit-identical on every machine) or ``compiled`` (numba,
 ``CompiledCycle``: agrees with the Python cycle to ~1e-9 relative, so a
 decision at a threshold may go the other way); a compiled-cycle point has its own id too.
+``lockstep_engine``: ``loop`` (the control loop's thread, in process) or ``fused`` (the whole
+cycle compiled, one call per block of cycles: the compiled plant's and cycle's run, several
+tens of times cheaper; a scene it cannot run goes to the loop, the row's ``lockstep_engine``
+says which ran); a fused point has its own id.
 Errors are :class:`SweepSpecError` (a ``ValueError``) whose message starts with the field.
 """
 
@@ -57,7 +62,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from brakebench.control.model.enums import RESOLVED_ENGINES
+from brakebench.control.model.enums import LOCKSTEP_ENGINES, RESOLVED_ENGINES
 
 MODES = ("grid", "random")
 MAX_POINTS = 1_000_000
@@ -114,6 +119,7 @@ class SweepSpec:
     source: str | None = None  #: the sweep file, if read from one
     plant_engine: str = "python"  #: python | compiled
     cycle_engine: str = "python"  #: python | compiled (the control loop's cycle)
+    lockstep_engine: str = "loop"  #: loop | fused (the whole cycle compiled: runtime/fused.py)
 
     @property
     def names(self) -> list[str]:
@@ -189,11 +195,11 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
     if not isinstance(d, dict):
         raise SweepSpecError("sweep", "must be a JSON object")
     unknown = set(d) - {"experiment", "mode", "samples", "seed", "parameters", "description",
-                        "plant_engine", "cycle_engine"}
+                        "plant_engine", "cycle_engine", "lockstep_engine"}
     if unknown:
         raise SweepSpecError(sorted(unknown)[0], "unknown field; allowed experiment, mode, "
                              "samples, seed, parameters, plant_engine, cycle_engine, "
-                             "description")
+                             "lockstep_engine, description")
     engine = d.get("plant_engine", "python")
     if engine not in PLANT_ENGINES:
         raise SweepSpecError("plant_engine", f"must be one of {list(PLANT_ENGINES)}, "
@@ -202,6 +208,10 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
     if cycle_engine not in CYCLE_ENGINES:
         raise SweepSpecError("cycle_engine", f"must be one of {list(CYCLE_ENGINES)}, "
                              f"got {cycle_engine!r}")
+    lockstep_engine = d.get("lockstep_engine", "loop")
+    if lockstep_engine not in LOCKSTEP_ENGINES:
+        raise SweepSpecError("lockstep_engine", f"must be one of {list(LOCKSTEP_ENGINES)}, "
+                             f"got {lockstep_engine!r}")
     mode = d.get("mode", "grid")
     if mode not in MODES:
         raise SweepSpecError("mode", f"must be one of {list(MODES)}, got {mode!r}")
@@ -245,7 +255,8 @@ def parse_sweep(d: Any, base_dir: str | Path | None = None, source: str | None =
         if n > MAX_POINTS:
             raise SweepSpecError("parameters", f"the grid has {n} points, more than "
                                  f"{MAX_POINTS}")
-    return SweepSpec(exp, mode, parsed, samples, seed, source, engine, cycle_engine)
+    return SweepSpec(exp, mode, parsed, samples, seed, source, engine, cycle_engine,
+                     lockstep_engine)
 
 
 def load_sweep(path: str | Path) -> SweepSpec:
@@ -322,15 +333,19 @@ def apply_inputs(base: dict, inputs: dict) -> dict:
     return doc
 
 
-def point_id(doc: dict, plant_engine: str = "python", cycle_engine: str = "python") -> str:
+def point_id(doc: dict, plant_engine: str = "python", cycle_engine: str = "python",
+             lockstep_engine: str = "loop") -> str:
     """A point's identity: the hash of its experiment document (canonical JSON), and of the
-    plant engine and the cycle engine that are not the Python ones (so the ids of points
-    that run only Python code stay those of their documents)."""
+    plant engine, the cycle engine that are not the Python ones and the lockstep engine that
+    is not the loop (so the ids of points that run only Python code stay those of their
+    documents)."""
     key: dict = doc
-    if plant_engine != "python" or cycle_engine != "python":
+    if plant_engine != "python" or cycle_engine != "python" or lockstep_engine != "loop":
         key = {"doc": doc, "plant_engine": plant_engine}
         if cycle_engine != "python":
             key["cycle_engine"] = cycle_engine
+        if lockstep_engine != "loop":
+            key["lockstep_engine"] = lockstep_engine
     text = json.dumps(key, sort_keys=True, separators=(",", ":"), allow_nan=False)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -366,8 +381,8 @@ def expand(spec: SweepSpec) -> list[SweepPoint]:
             raise SweepSpecError(f"parameters.{first}" if len(inputs) == 1 else "parameters",
                                  f"point {i} ({_show(inputs)}) is not a valid experiment: "
                                  f"{exc}") from None
-        points.append(SweepPoint(i, point_id(doc, spec.plant_engine, spec.cycle_engine),
-                                 inputs, doc))
+        points.append(SweepPoint(i, point_id(doc, spec.plant_engine, spec.cycle_engine,
+                                             spec.lockstep_engine), inputs, doc))
     return points
 
 

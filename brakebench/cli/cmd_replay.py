@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from brakebench.control.model.enums import CONTROLLERS
+from brakebench.control.model.enums import CONTROLLERS, LOCKSTEP_ENGINES
 
 from .cmd_report import data_dir, resolve_source
 from .cmd_run import write_csv_if_asked
@@ -41,7 +41,16 @@ def cmd_replay(args: argparse.Namespace) -> int:
     print(f"brakebench: replay of {rec['of']} ({args.mode}: {rec['operator_text']}) under "
           f"{rec['design']} / {rec['controller']}", file=sys.stderr)
     try:
-        summary = rp.run_lockstep(doc, out, eid, args.start_timeout_s)
+        if args.lockstep_engine == "fused":  # in this process; a recorded hand: the loop
+            from brakebench.runtime.fused import fallback_note
+            from brakebench.runtime.inprocess import run_experiment
+
+            summary = run_experiment(doc, data_dir=out, experiment_id=eid,
+                                     lockstep_engine="fused").summary
+            if fallback_note(summary):
+                print(f"brakebench: {fallback_note(summary)}", file=sys.stderr)
+        else:
+            summary = rp.run_lockstep(doc, out, eid, args.start_timeout_s)
     except BenchError as exc:
         print(f"brakebench: error: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1
@@ -90,4 +99,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--csv", action="store_true",
                    help="also write telemetry.csv beside the replay log's telemetry.parquet")
     p.add_argument("--start-timeout-s", type=float, default=60.0)
+    p.add_argument("--lockstep-engine", choices=LOCKSTEP_ENGINES, default="loop",
+                   help="loop (default: the bench process over Modbus) or fused (the whole "
+                        "cycle compiled, in this process; see brakebench run)")
     p.set_defaults(func=cmd_replay)

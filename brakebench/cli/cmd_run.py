@@ -45,6 +45,7 @@ from brakebench.control.model.enums import (
     ENGINES,
     FIDELITY_LEVELS,
     INTEGRATORS,
+    LOCKSTEP_ENGINES,
     PRIORITIES,
     TRANSPORTS,
 )
@@ -152,6 +153,12 @@ def _run(args: argparse.Namespace) -> int:
     plant_engine = getattr(args, "plant_engine", None)
     engine = {"plant_engine": plant_engine} if plant_engine else None
     cycle_engine = getattr(args, "cycle_engine", None) or "auto"
+    lockstep_engine = getattr(args, "lockstep_engine", None) or "loop"
+    if lockstep_engine == "fused":
+        if args.rig != "emulator" or args.realtime:
+            raise ValueError("--lockstep-engine: fused runs the emulator in lockstep in this "
+                             "process; it needs --rig emulator and no --realtime")
+        transport = "inprocess"  # the fused engine runs in this process
     if transport == "inprocess":
         if args.rig != "emulator" or args.realtime:
             raise ValueError("--transport: inprocess runs the emulator in lockstep in this "
@@ -166,7 +173,13 @@ def _run(args: argparse.Namespace) -> int:
         summary = run_experiment(doc, data_dir=data_dir, experiment_id=exp_id,
                                  profile=args.profile, emulator_options=engine,
                                  cycle_engine=cycle_engine,
-                                 knob_sources=knob_sources).summary
+                                 knob_sources=knob_sources,
+                                 lockstep_engine=lockstep_engine).summary
+        from brakebench.runtime.fused import fallback_note
+
+        note = fallback_note(summary)
+        if note:
+            print(f"brakebench: {note}", file=sys.stderr)
         return _print_summary(summary, args)
     mode = "realtime" if args.realtime else "lockstep"
     client = BenchClient.spawn(rig=args.rig, design=design, profile=args.profile,
@@ -576,6 +589,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the loop's control cycle (both transports): auto (default: python in "
                         "lockstep, bit-identical on every machine; compiled in realtime), "
                         "python, or compiled (numba, agrees with python to ~1e-9 relative)")
+    p.add_argument("--lockstep-engine", choices=LOCKSTEP_ENGINES, default="loop",
+                   help="lockstep: loop (default: the control loop's thread, over --transport) "
+                        "or fused (the whole cycle compiled, one call per block of cycles, in "
+                        "this process: the log of --plant-engine compiled --cycle-engine "
+                        "compiled; a scene it cannot run goes to the loop, said on stderr)")
     p.add_argument("--start-timeout-s", type=float, default=60.0,
                    help="how long to wait for the bench process to start, and for its first "
                         "link and fresh samples (default 60 each; a numba compile on a cold "

@@ -15,6 +15,8 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from brakebench.control.model.enums import LOCKSTEP_ENGINES
+
 from .cmd_sweep import check_executor_flags
 
 if TYPE_CHECKING:  # the heavy modules (scipy, the runtime) are imported when a command runs
@@ -23,7 +25,7 @@ if TYPE_CHECKING:  # the heavy modules (scipy, the runtime) are imported when a 
 
 #: flags of the simulated objective only, and their defaults there
 SIM_ONLY = {"scripts": None, "workers": 1, "scheduler": None, "popsize": 2, "seed": 0,
-            "sim_weights": (1.0, 1.0), "reach": "volume"}
+            "sim_weights": (1.0, 1.0), "reach": "volume", "lockstep_engine": "loop"}
 DEFAULT_MAXITER = 5
 
 
@@ -80,7 +82,8 @@ def cmd_simulated(args: argparse.Namespace) -> int:
     scripts = load_scripts(_opt(args, "scripts"))
     lmin, lmax, kmin, kmax = args.bounds
     bounds = Bounds(l_m=(lmin, lmax), k=(kmin, kmax))
-    settings = SimSettings(weights=tuple(_opt(args, "sim_weights")), bounds=bounds, l5_m=args.l5)
+    settings = SimSettings(weights=tuple(_opt(args, "sim_weights")), bounds=bounds, l5_m=args.l5,
+                           lockstep_engine=_opt(args, "lockstep_engine"))
     ws_name, points = load_workspace(args.workspace)
     t0 = time.perf_counter()
     cpu0 = time.process_time()
@@ -191,6 +194,9 @@ def add_arguments(p: argparse.ArgumentParser, positive_int, float_list) -> None:
     p.add_argument("--popsize", type=positive_int,
                    help="simulated: population = popsize × 6 designs (default 2)")
     p.add_argument("--seed", type=_nonneg_int, help="simulated: random seed (default 0)")
+    p.add_argument("--lockstep-engine", choices=LOCKSTEP_ENGINES,
+                   help="simulated: loop (default) or fused (the whole cycle compiled, one "
+                        "call per block of cycles: the same scores, faster)")
     p.add_argument("--reach", choices=("volume", "path"),
                    help="simulated: a design must reach the --workspace volume and the scripts' "
                         "hand paths (volume, default) or only the paths (path)")

@@ -21,6 +21,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from brakebench.control.model.enums import LOCKSTEP_ENGINES
+
 if TYPE_CHECKING:  # pyarrow is imported where a table is read (brakebench --help does not)
     import pyarrow as pa
 
@@ -65,6 +67,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     check_executor_flags(args.workers, args.scheduler)
     spec = load_sweep(args.spec)
+    if args.lockstep_engine is not None:  # the command line wins over the sweep file
+        from dataclasses import replace
+
+        spec = replace(spec, lockstep_engine=args.lockstep_engine)
     out = Path(args.out) if args.out else default_out(args.spec)
     progress = not args.no_progress and not args.json
     result = run_sweep(spec, out, workers=args.workers, scheduler=args.scheduler,
@@ -112,6 +118,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="run the points on this Dask distributed scheduler instead")
     p.add_argument("--plot", action="append", metavar="SUMMARY:INPUT[,INPUT2]",
                    help="plot a summary column against one or two inputs (repeatable)")
+    p.add_argument("--lockstep-engine", choices=LOCKSTEP_ENGINES, default=None,
+                   help="loop or fused (the whole cycle compiled, one call per block of "
+                        "cycles; default: the sweep file's lockstep_engine, else loop)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
     p.set_defaults(func=cmd_sweep)

@@ -68,6 +68,18 @@ class Transport(StrEnum):
 TRANSPORTS: tuple[str, ...] = tuple(e.value for e in Transport)
 
 
+class LockstepEngine(StrEnum):
+    """What runs a lockstep experiment's cycles: the control loop's thread with the device and
+    the rig (over a transport), or the whole cycle compiled in one call per block of cycles
+    (``brakebench.runtime.fused``)."""
+
+    LOOP = "loop"
+    FUSED = "fused"
+
+
+LOCKSTEP_ENGINES: tuple[str, ...] = tuple(e.value for e in LockstepEngine)
+
+
 class Controller(StrEnum):
     """The control laws: the paper's three, and two for its open problems."""
 

@@ -91,6 +91,8 @@ def run_numerics(plant_info: dict, rig: str, doc: dict, exp, transport: str = "m
     numerics = dict(plant_info)
     numerics["rig"] = rig
     numerics["transport"] = transport
+    # the control loop's thread ran the cycles (runtime/fused.py records "fused" instead)
+    numerics["lockstep_engine"] = "loop"
     numerics["accuracy"] = exp.accuracy
     if exp.accuracy is not None:
         numerics["accuracy_source"] = "experiment"
