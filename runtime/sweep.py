@@ -63,6 +63,7 @@ SUMMARY_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
     ("reference_forces_used", pa.string()),
     ("plant_engine", pa.string()),  #: numerics.plant_engine: the plant step that ran
     ("cycle_engine", pa.string()),  #: numerics.cycle_engine: the control cycle that ran
+    ("lockstep_engine", pa.string()),  #: numerics.lockstep_engine: loop or fused
 )
 HOST_COLUMNS: tuple[tuple[str, pa.DataType], ...] = (
     ("host_cpu_s", pa.float64()),
@@ -86,13 +87,15 @@ def run_one(task: dict) -> dict:
         engine = task.get("plant_engine", "python")
         r = run_experiment(task["doc"], experiment_id=f"point-{task['point_id']}",
                            emulator_options={"plant_engine": engine},
-                           cycle_engine=task.get("cycle_engine", "python"))
+                           cycle_engine=task.get("cycle_engine", "python"),
+                           lockstep_engine=task.get("lockstep_engine", "loop"))
         s = r.summary
         row.update({k: s.get(k) for k, _ in SUMMARY_COLUMNS if k in s})
         row["reference_forces_used"] = ",".join(s.get("reference_forces_used") or [])
         numerics = s.get("numerics") or {}
         row.update(plant_engine=numerics.get("plant_engine"),
-                   cycle_engine=numerics.get("cycle_engine"))
+                   cycle_engine=numerics.get("cycle_engine"),
+                   lockstep_engine=numerics.get("lockstep_engine"))
         row.update(faults=r.loop["faults"], io_errors=r.loop["io_errors"])
     except Exception as exc:  # noqa: BLE001 - one bad point must not end the sweep
         row.update(status="error", reason=f"{type(exc).__name__}: {exc}".splitlines()[0])
@@ -131,9 +134,11 @@ def chunk_size(point_s: float | None, remaining: int, workers: int) -> int:
     return max(1, min(want, MAX_CHUNK, remaining // (4 * workers)))
 
 
-def _task(p: SweepPoint, plant_engine: str = "python", cycle_engine: str = "python") -> dict:
+def _task(p: SweepPoint, plant_engine: str = "python", cycle_engine: str = "python",
+          lockstep_engine: str = "loop") -> dict:
     return {"point_id": p.point_id, "index": p.index, "inputs": p.inputs, "doc": p.doc,
-            "plant_engine": plant_engine, "cycle_engine": cycle_engine}
+            "plant_engine": plant_engine, "cycle_engine": cycle_engine,
+            "lockstep_engine": lockstep_engine}
 
 
 @dataclass
@@ -251,6 +256,7 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
     (out / "sweep.json").write_text(json.dumps(
         {"source": spec.source, "mode": spec.mode, "seed": spec.seed, "samples": spec.samples,
          "plant_engine": spec.plant_engine, "cycle_engine": spec.cycle_engine,
+         "lockstep_engine": spec.lockstep_engine,
          "parameters": spec.names, "points": len(points), "experiment": spec.experiment},
         indent=1))
     finished = read_finished(out)
@@ -267,7 +273,8 @@ def run_sweep(spec: SweepSpec, out_dir: str | Path, *, workers: int = 1,
         used = ex.start() if todo else workers  # before the bar: a smaller pool says so
         bar = _bar(len(todo), skipped, progress)
         with (out / JOURNAL).open("a") as journal:
-            for row in ex.rows([_task(p, spec.plant_engine, spec.cycle_engine)
+            for row in ex.rows([_task(p, spec.plant_engine, spec.cycle_engine,
+                                      spec.lockstep_engine)
                                 for p in todo]):
                 journal.write(json.dumps(row) + "\n")
                 journal.flush()

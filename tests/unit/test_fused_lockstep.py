@@ -81,7 +81,6 @@ def test_the_log_files_are_the_loops(tmp_path):
     loop = _loop(doc, data_dir=tmp_path / "loop")
     fused = _fused(doc, data_dir=tmp_path / "fused")
     import pyarrow.parquet as pq
-
     from brakebench.runtime.logwriter import read_log
 
     ta, tb = (pq.read_table(Path(r.log_dir) / "telemetry.parquet") for r in (loop, fused))
@@ -217,3 +216,25 @@ def test_a_singular_pose_is_refused_at_the_start_with_the_loops_words():
             run(pt)
         errors.append(str(exc.value))
     assert errors[0] == errors[1] == "start: singular pose: the force map is undefined"
+
+
+def test_a_sweep_takes_the_engine_and_records_it(tmp_path):
+    from brakebench.runtime.sweep import run_sweep
+    from brakebench.runtime.sweepspec import parse_sweep
+
+    doc = _example("wall_following")
+    doc["hand"]["segments"] = doc["hand"]["segments"][:2]
+    base = {"experiment": doc, "parameters": {"controller": ["passive", "coercive"]},
+            "plant_engine": "compiled", "cycle_engine": "compiled"}
+    loop = run_sweep(parse_sweep(base), tmp_path / "loop", progress=False).table
+    spec = parse_sweep({**base, "lockstep_engine": "fused"})
+    fused = run_sweep(spec, tmp_path / "fused", progress=False).table
+    assert fused.column("lockstep_engine").to_pylist() == ["fused", "fused"]
+    assert loop.column("lockstep_engine").to_pylist() == ["loop", "loop"]
+    for c in ("status", "max_gamma_deg", "stuck_s", "max_penetration_m",
+              "distance_along_wall_m", "cycles"):
+        assert fused.column(c).to_pylist() == loop.column(c).to_pylist(), c
+    assert set(fused.column("point_id").to_pylist()).isdisjoint(
+        loop.column("point_id").to_pylist())  # a fused point has its own id
+    with pytest.raises(ValueError, match="^lockstep_engine: must be one of"):
+        parse_sweep({**base, "lockstep_engine": "fast"})
