@@ -60,6 +60,11 @@ KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.runtime.kernels.lockstep",
 )
 
+#: The version of the kernels' numerics, recorded in every run's ``numerics``: 1 (no key) the
+#: twin Python and numba sources, whose compiled results differed from the interpreted ones in
+#: the last bits; 2 one source, the compiled engines computing the interpreted ones' floats.
+NUMERICS_VERSION = 2
+
 ENV_JIT = "BRAKEBENCH_JIT"  #: "0": every kernel runs interpreted in this process
 _FLAG = "__brakebench_interpreted__"
 _SUFFIX = ".__interpreted__"

@@ -13,6 +13,8 @@ from brakebench.control.experiment import Fidelity, parse_experiment
 from brakebench.control.model.enums import ENGINES
 from brakebench.control.model.limits import plant_step_s
 
+from brakebench import jit
+
 
 def _knob_source(doc: dict, exp, key: str) -> str:
     """Where an experiment's knob came from: the document itself or its accuracy preset."""
@@ -89,6 +91,7 @@ def run_numerics(plant_info: dict, rig: str, doc: dict, exp, transport: str = "m
     the document keys another layer set (``{"plant_step_s": "command line"}`` for
     ``brakebench run``): where such a knob would read ``experiment``, it reads that instead."""
     numerics = dict(plant_info)
+    numerics["numerics_version"] = jit.NUMERICS_VERSION
     numerics["rig"] = rig
     numerics["transport"] = transport
     # the control loop's thread ran the cycles (runtime/fused.py records "fused" instead)

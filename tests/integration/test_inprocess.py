@@ -200,6 +200,8 @@ def test_run_transport_inprocess_from_the_command_line(tmp_path, capsys):
     assert meta["experiment"]["design"] == "before"
     assert (Path(s["log_path"]) / "telemetry.parquet").exists()
     assert s["numerics"]["plant_engine"] == meta["numerics"]["plant_engine"] == "python"
+    # the one-source kernels' numerics, recorded in the summary and the log's metadata
+    assert s["numerics"]["numerics_version"] == meta["numerics"]["numerics_version"] == 2
     rc = main(["run", str(p), "--transport", "inprocess", "--design", "before",
                "--plant-engine", "compiled", "--data-dir", str(tmp_path / "data"),
                "--summary-json"])
