@@ -238,3 +238,16 @@ def test_a_sweep_takes_the_engine_and_records_it(tmp_path):
         loop.column("point_id").to_pylist())  # a fused point has its own id
     with pytest.raises(ValueError, match="^lockstep_engine: must be one of"):
         parse_sweep({**base, "lockstep_engine": "fast"})
+
+
+def test_python_sees_block_boundaries_progress_and_cancel():
+    doc = _example("wall_following")
+    seen = []
+    pt = build_point(doc, emulator_options=COMPILED, cycle_engine="compiled")
+    r = run_fused(pt, rows=True, block_cycles=500, progress=lambda t, d: seen.append((t, d)),
+                  cancel=lambda: len(seen) >= 2)
+    assert [round(t, 3) for t, _ in seen] == [0.499, 0.999] and seen[0][1] == 4.72
+    assert (r.summary["status"], r.summary["reason"]) == ("stopped", "cancelled")
+    assert r.table.num_rows == 1000
+    full = _loop(doc)
+    assert log_bits(r.table) == log_bits(full.table.slice(0, 1000))
