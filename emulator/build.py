@@ -115,7 +115,7 @@ def resolve_engine(plant_engine: str, mode: str, moves: bool = True) -> str:
         from brakebench.jit import compile_notice, compiled, stderr_say
 
         kp = compiled("brakebench.emulator.kernels.plant")  # imports numba: only here
-        with compile_notice("the plant step", (kp.advance, kp.catch_up), 4,
+        with compile_notice("the plant step", (kp.advance, kp.catch_up), 6,
                             stderr_say("emulator")):
             kp.warm_up()  # compiled (or loaded from numba's cache) before the first request
     return plant_engine

@@ -90,7 +90,7 @@ class CompiledLane:
             largs = (*self.plant_arrays, self.keep, -math.inf, late_threshold_s, step_s,
                      CATCHUP_STEP_S, 0.0, self.lag, pdu, 10, self.crow, self.cscale, 0.0, a, c,
                      self.sensor, 0, 0, False, 0.0, 0.0, rows, scales, self.vals, self.buf)
-            with compile_notice("the reply lane", (K.lane,), 2, stderr_say("emulator")):
+            with compile_notice("the reply lane", (K.lane,), 1, stderr_say("emulator")):
                 K.lane(*largs)  # compiled here too (a wall of -inf: no plant step)
             self.whole = entry_point(K.lane, largs)
 

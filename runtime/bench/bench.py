@@ -69,7 +69,7 @@ def _warm_codec(dev):
     if jit is not None:
         from brakebench.device import framecodec
 
-        with compile_notice("the device codec", framecodec.compiled_functions(), 2,
+        with compile_notice("the device codec", framecodec.compiled_functions(), 4,
                             say_compiling):
             jit.prepare()
     return dev
@@ -144,7 +144,7 @@ class Bench:
             from brakebench.control import cycle as control_cycle
 
             # here, not in the loop's constructor, to say so when numba's cache misses
-            with compile_notice("the control cycle", control_cycle.compiled_functions(), 4,
+            with compile_notice("the control cycle", control_cycle.compiled_functions(), 8,
                                 say_compiling):
                 control_cycle.warm_up()
         lcfg = LoopConfig(rate_hz=self.rate_hz, mode=self.mode, velocity_filter=vf,
