@@ -42,9 +42,9 @@ import time
 from pathlib import Path
 
 import httpx
-from brakebench.realtime.accounting import process_cpu_s
 
-from brakebench.cli.cmd_run import measure_timing
+from brakebench.cli.cmd_timing import measure_timing
+from brakebench.realtime.accounting import process_cpu_s
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "wall_following.json"

@@ -29,7 +29,7 @@ def main() -> int:
     ap.add_argument("--json", action="store_true", help="also print each run's JSON")
     args = ap.parse_args()
 
-    from brakebench.cli import cmd_run
+    from brakebench.cli import cmd_run, cmd_timing
 
     tmp = Path(tempfile.mkdtemp(prefix="brakebench-io-wait-"))
     rows = []
@@ -43,9 +43,9 @@ def main() -> int:
             prof = tmp / f"{mode}.json"
             prof.write_text(json.dumps({"name": f"emulator-{mode}", "io_wait": mode}))
             load = os.getloadavg()[0]
-            r = cmd_run.measure_timing(args.rate, args.seconds,
-                                       emulator_priority=args.emulator_priority,
-                                       profile=str(prof))
+            r = cmd_timing.measure_timing(args.rate, args.seconds,
+                                          emulator_priority=args.emulator_priority,
+                                          profile=str(prof))
             if r.get("device", {}).get("io_wait") not in (None, mode):
                 raise SystemExit(f"profile not applied: {r['device']}")
             rt, cp, la = r["roundtrip_us"], r["compute_us"], r["lateness_us"]

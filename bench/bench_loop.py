@@ -394,7 +394,7 @@ def bench_filters() -> None:
 
 # ------------------------------------------------------------------------------ timing
 def bench_timing(seconds: float, keep_awake: bool = False) -> None:
-    from brakebench.cli.cmd_run import measure_timing
+    from brakebench.cli.cmd_timing import measure_timing
 
     print(f"\n## Loop timing over Modbus TCP against the realtime emulator (bench and emulator "
           f"in their own processes; CPU shared with other work; {seconds:g} s at 1 kHz, "

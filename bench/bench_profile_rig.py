@@ -126,7 +126,7 @@ def bench_exchange(n: int) -> list[dict]:
 
 
 def bench_loop(seconds: float) -> list[dict]:
-    from brakebench.cli.cmd_run import measure_timing
+    from brakebench.cli.cmd_timing import measure_timing
 
     rows = []
     cases = (("vendor split, 6 devices, FC3/FC4/FC16 (pymodbus)", VENDOR),

@@ -18,7 +18,8 @@ from .. import __version__
 COMMAND_MODULES = (
     "brakebench.cli.cmd_analysis",  # fme, analyze, table1, optimize
     "brakebench.cli.cmd_emulator",  # emulator
-    "brakebench.cli.cmd_run",  # run, timing
+    "brakebench.cli.cmd_run",  # run
+    "brakebench.cli.cmd_timing",  # timing
     "brakebench.cli.cmd_serve",  # serve
     "brakebench.cli.cmd_sweep",  # sweep
     "brakebench.cli.cmd_logs",  # logs query

@@ -100,7 +100,7 @@ def test_timing_json_reports_the_contract(capsys):
 
 
 def test_timing_verdict_fails_a_faulted_or_slow_run():
-    from brakebench.cli.cmd_run import timing_verdict
+    from brakebench.cli.cmd_timing import timing_verdict
 
     good = {"rate_hz": 1000.0, "achieved_hz": 999.9, "overrun_pct": 0.1, "faults": 0,
             "state": "idle", "fault": None}
