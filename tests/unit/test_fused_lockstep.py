@@ -251,3 +251,65 @@ def test_python_sees_block_boundaries_progress_and_cancel():
     assert r.table.num_rows == 1000
     full = _loop(doc)
     assert log_bits(r.table) == log_bits(full.table.slice(0, 1000))
+
+
+def _short_file(tmp_path, doc=None) -> Path:
+    doc = doc or _example("wall_following")
+    doc["hand"]["segments"] = doc["hand"]["segments"][:2]
+    p = tmp_path / "short.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def _parquet_bits(out: Path):
+    import pyarrow.parquet as pq
+
+    (log,) = (out / "logs").iterdir()
+    return log, log_bits(pq.read_table(log / "telemetry.parquet"))
+
+
+def test_the_command_lines_take_the_engine(tmp_path, capsys):
+    from brakebench.cli import main
+
+    exp = _short_file(tmp_path)
+    assert main(["run", str(exp), "--lockstep-engine", "fused", "--data-dir",
+                 str(tmp_path / "f"), "--summary-json"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["numerics"]["lockstep_engine"] == "fused"
+    assert main(["run", str(exp), "--transport", "inprocess", "--plant-engine", "compiled",
+                 "--cycle-engine", "compiled", "--data-dir", str(tmp_path / "l"),
+                 "--summary-json"]) == 0
+    assert json.loads(capsys.readouterr().out)["numerics"]["lockstep_engine"] == "loop"
+    log, bits = _parquet_bits(tmp_path / "f")
+    assert bits == _parquet_bits(tmp_path / "l")[1]
+    # replay: the source's script, on the fused engine
+    assert main(["replay", str(log), "--mode", "intent", "--out", str(tmp_path / "r"),
+                 "--lockstep-engine", "fused", "--summary-json"]) == 0
+    assert json.loads(capsys.readouterr().out)["numerics"]["lockstep_engine"] == "fused"
+    # a bad combination: one line, exit 2
+    assert main(["run", str(exp), "--lockstep-engine", "fused", "--realtime"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["brakebench: error: --lockstep-engine: fused runs the emulator in lockstep "
+                   "in this process; it needs --rig emulator and no --realtime"]
+    with pytest.raises(SystemExit) as exc:
+        main(["run", str(exp), "--lockstep-engine", "fast"])
+    assert exc.value.code == 2
+    # what it cannot run: the loop, said in one line
+    doc = _example("wall_following")
+    doc["controller"] = "smooth"
+    assert main(["run", str(_short_file(tmp_path, doc)), "--lockstep-engine", "fused",
+                 "--data-dir", str(tmp_path / "s"), "--summary-json"]) == 0
+    out = capsys.readouterr()
+    assert json.loads(out.out)["numerics"]["lockstep_engine"] == "loop"
+    assert "brakebench: --lockstep-engine fused: ran the loop instead (controller 'smooth' " \
+           "has a memory" in out.err
+    # a sweep
+    spec = tmp_path / "sweep.json"
+    spec.write_text(json.dumps({"experiment": "short.json",
+                                "parameters": {"controller": ["passive", "coercive"]}}))
+    assert main(["sweep", str(spec), "--lockstep-engine", "fused", "--no-progress", "--json",
+                 "--out", str(tmp_path / "sw")]) == 0
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(tmp_path / "sw" / "points.parquet")
+    assert t.column("lockstep_engine").to_pylist() == ["fused", "fused"]
