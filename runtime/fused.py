@@ -55,11 +55,13 @@ from brakebench.control.loopstate import (
     fault_names,
 )
 from brakebench.control.model.enums import LOCKSTEP_ENGINES
+from brakebench.device.modbus import ModbusDevice
 from brakebench.emulator.plant import pieces
 
 from brakebench import jit
 
 from .bench.numerics import run_numerics
+from .exchange import InProcessResult, _direct_scales
 from .logwriter import INT_COLUMNS, LogWriter
 
 _KERNEL = "brakebench.runtime.kernels.lockstep"
@@ -118,16 +120,14 @@ def unsupported(point) -> str | None:
         return "the force sensor has noise (drawn from Python's random)"
     if rig.amp.watchdog_enabled:
         return "the lockstep watchdog is on (it keeps wall-clock time)"
-    from .inprocess import InProcessDevice
-
-    if InProcessDevice(rig, point.profile)._direct is None:
+    if _direct_scales(ModbusDevice("inprocess", 0, point.profile).regmap, rig) is None:
         return "the register map is not the native one the value exchange reproduces"
     return None
 
 
 def _constants(K, point, cfg, dev) -> np.ndarray:
     exp, prof, lc, rig = point.exp, point.profile, point.loop_config, point.rig
-    cmd_sc, in_sc = dev._direct
+    cmd_sc, in_sc = _direct_scales(dev.regmap, rig)
     D = np.zeros(K.N_D)
     D[K.D_CMD_SCALE:K.D_CMD_SCALE + 4] = cmd_sc
     D[K.D_IN_SCALE:K.D_IN_SCALE + 4] = in_sc
@@ -229,8 +229,6 @@ def run_fused(point, *, data_dir: str | Path | None = None, experiment_id: str |
     after every block; ``cancel()`` True ends the run there (status ``stopped``). Raises
     ``ValueError`` with :func:`unsupported`'s reason for a point it cannot run, and
     ``RuntimeError`` where a value falls outside what it computes (run the loop instead)."""
-    from .inprocess import InProcessDevice, InProcessResult
-
     why = unsupported(point)
     if why is not None:
         raise ValueError(f"lockstep_engine: fused cannot run this experiment: {why}")
@@ -238,7 +236,7 @@ def run_fused(point, *, data_dir: str | Path | None = None, experiment_id: str |
     t_cpu, t_wall = time.process_time(), time.perf_counter()
     exp, rig = point.exp, point.rig
     cfg, vf = _run_config(point)
-    dev = InProcessDevice(rig, point.profile)
+    dev = ModbusDevice("inprocess", 0, point.profile)  # the device's constants
     from brakebench.control.loop import ControlLoop
 
     # the loop's one limit check of a start: the stiffness of every wall and shape
