@@ -434,6 +434,7 @@ class Executor:
                 pending.add(self._client.submit(run_batch, batch, pure=False))
                 in_flight += 1
         try:
+            submit(IN_FLIGHT_PER_WORKER * n)
             for f in pending:
                 rows = f.result()
                 in_flight -= 1
@@ -444,14 +445,7 @@ class Executor:
                 del f
         except BaseException:
             self._client.cancel(list(pending.futures))
-            submit(IN_FLIGHT_PER_WORKER * n)
             raise
-
-
-def _note_to_stderr(note: str) -> None:
-    import sys
-
-    print(f"brakebench: {note}", file=sys.stderr, flush=True)
 
 
 class _Batches:
@@ -480,6 +474,12 @@ class _Batches:
             if isinstance(w, int | float) and math.isfinite(w):
                 self.wall_s += w
                 self.points += 1
+
+
+def _note_to_stderr(note: str) -> None:
+    import sys
+
+    print(f"brakebench: {note}", file=sys.stderr, flush=True)
 
 
 def _cpu_list(cpus: set[int]) -> str:
