@@ -109,6 +109,13 @@ def test_a_scene_it_cannot_run_goes_to_the_loop_and_says_why():
         run_experiment(doc, lockstep_engine="fast")
     with pytest.raises(ValueError, match="fused cannot run this experiment: the scene has"):
         run_fused(guide)
+    short = _example("wall_following")
+    for change, why in ((dict(velocity_filter="window:4"), "velocity filter 'window'"),
+                        (dict(integrator="karnopp"), "implicit integrator"),
+                        (dict(fidelity={"level": "rigid", "sensor_noise": True}), "noise")):
+        pt = build_point({**short, **change}, emulator_options=COMPILED,
+                         cycle_engine="compiled")
+        assert why in unsupported(pt)
 
 
 @st.composite
@@ -144,10 +151,17 @@ def scenes(draw):
         "velocity_filter": draw(st.sampled_from(["lowpass:150", "lowpass:40", "diff"])),
         "seed": 0,
     }
-    if draw(st.booleans()):
+    kind = draw(st.sampled_from(["wall", "circle", "polygon"]))
+    if kind == "wall":
         ang = draw(st.floats(-0.4, 0.4))
         doc["walls"] = [{"point_m": [x0 + gap, y0], "normal": [-math.cos(ang), math.sin(ang)],
                          "stiffness_n_per_m": k}]
+    elif kind == "polygon":
+        x, h = x0 + gap, draw(st.floats(0.01, 0.05))
+        doc["walls"] = []
+        doc["shapes"] = [{"kind": "polygon", "side": "outside", "stiffness_n_per_m": k,
+                          "vertices_m": [[x, y0 - h], [x + 0.04, y0 - h], [x + 0.04, y0 + h],
+                                         [x, y0 + h]]}]
     else:
         r = draw(st.floats(0.01, 0.05))
         doc["walls"] = []
@@ -156,16 +170,25 @@ def scenes(draw):
     return doc
 
 
-@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(doc=scenes())
-def test_random_scenes_hands_and_designs_agree(doc):
+#: profiles that fault some runs: a force limit the press passes, an encoder offset whose
+#: loop-closure error grows past the tolerance as the handle moves
+profiles = st.one_of(
+    st.none(),
+    st.builds(lambda f: {"force_max_n": f}, st.floats(1.0, 8.0)),
+    st.builds(lambda j, o: {"encoder_offset_rad": [o if i == j else 0.0 for i in range(4)]},
+              st.integers(0, 3), st.floats(-0.07, 0.07)))
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(doc=scenes(), profile=profiles)
+def test_random_scenes_hands_and_designs_agree(doc, profile):
     try:
-        loop = _loop(copy.deepcopy(doc))
+        loop = _loop(copy.deepcopy(doc), profile=profile)
     except (LoopRefused, ValueError) as exc:  # a start the loop refuses: the same refusal
         with pytest.raises(type(exc), match="^" + re_escape(str(exc)) + "$"):
-            _fused(doc)
+            _fused(doc, profile=profile)
         return
-    _same(loop, _fused(doc))
+    _same(loop, _fused(doc, profile=profile))
 
 
 def re_escape(s: str) -> str:
