@@ -11,7 +11,6 @@ $(STAMP): pyproject.toml Makefile
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	$(PY) -m brakebench.jit
-	$(PY) -m brakebench.emulator.jitreply
 	touch $(STAMP)
 
 install: $(STAMP)
