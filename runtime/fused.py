@@ -303,6 +303,9 @@ def run_fused(point, *, data_dir: str | Path | None = None, experiment_id: str |
                 if U[K.U_DONE] == 2:
                     status, reason = "faulted", _reason(K, U, F, cfg, D)
                 break
+            if writer is not None and writer.error is not None:  # as the loop: the run stops
+                status, reason = "faulted", writer.error
+                break
             if progress is not None:
                 progress(float(F[K.F_T]), exp.duration_s)
             if cancel is not None and cancel():
