@@ -71,6 +71,22 @@ BLOCK_CYCLES = 1000
 IDLE_CYCLES = 3
 
 
+_warm = False
+
+
+def _kernels():
+    """The compiled kernel module, warmed once per process (loaded from numba's cache, or
+    compiled with a notice on stderr)."""
+    global _warm
+    K = jit.compiled(_KERNEL)
+    if not _warm:
+        with jit.compile_notice("the fused lockstep cycle", (K.prelude, K.run_block), 40,
+                                jit.stderr_say("lockstep")):
+            K.warm_up()
+        _warm = True
+    return K
+
+
 def check_lockstep_engine(name: str) -> str:
     """``name`` if it is a lockstep engine, else ``ValueError`` naming the choices."""
     if name not in LOCKSTEP_ENGINES:
@@ -232,7 +248,7 @@ def run_fused(point, *, data_dir: str | Path | None = None, experiment_id: str |
     why = unsupported(point)
     if why is not None:
         raise ValueError(f"lockstep_engine: fused cannot run this experiment: {why}")
-    K = jit.compiled(_KERNEL)
+    K = _kernels()
     t_cpu, t_wall = time.process_time(), time.perf_counter()
     exp, rig = point.exp, point.rig
     cfg, vf = _run_config(point)
