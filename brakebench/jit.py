@@ -50,6 +50,7 @@ KERNEL_MODULES: tuple[str, ...] = (
     "brakebench.control.kernels.control",
     "brakebench.control.kernels.estimator",
     "brakebench.control.kernels.cycle",
+    "brakebench.control.kernels.account",
     "brakebench.emulator.kernels.friction",
     "brakebench.emulator.kernels.hand",
     "brakebench.emulator.kernels.plantkin",

@@ -14,8 +14,14 @@ from dataclasses import dataclass, field
 
 from brakebench.device.registers import FaultBits
 
+from brakebench import jit
+
 from .experiment import Experiment, Wall
 from .fme import LABELS
+
+#: the run's book-keeping, written once: the fused lockstep cycle runs the same kernel compiled
+_acc = jit.interpreted("brakebench.control.kernels.account")
+_account = _acc.account
 
 
 class State(str, enum.Enum):  # noqa: UP042 -- StrEnum would change str()/format() output
@@ -157,93 +163,64 @@ class ExperimentRun:
     t0_s: float | None = None
     t_s: float = 0.0
     started_at: float = field(default_factory=time.time)
-    max_gamma_rad: float = 0.0
-    stuck_s: float = 0.0
-    max_penetration_m: float = 0.0
-    distance_along_wall_m: float = 0.0
-    last_tangent_pos: float | None = None
-    cycles: int = 0
+    #: the figures :func:`account` adds to (control/kernels/account.py: ``N_*``, ``A_*``); read
+    #: them by name (``max_gamma_rad``, ``stuck_s``, ``cycles``, ...)
+    counts: list = field(default_factory=lambda: [0] * _acc.N_N)
+    figures: list = field(default_factory=lambda: [0.0] * _acc.N_A)
     overruns0: int = 0
     cycles0: int = 0
     log_path: str | None = None
     stop_status: str | None = None
     stop_reason: str = ""
-    seen_bits: int = 0  # the reference forces used, as a mask (bit j: LABELS[j])
     numerics: dict = field(default_factory=dict)  # knobs in force (metadata and summary)
-    #: stuck time counted only while the hand script moves its target (see account)
-    stuck_moving_s: float = 0.0
     motion: tuple = ()  # the hand script's motion intervals (HandScript.motion_intervals)
-    #: jams (see account): how many, their time, and their time while the script moves
-    stop_hits: int = 0
-    jammed_s: float = 0.0
-    jammed_moving_s: float = 0.0
-    jam_run_s: float = 0.0  # the jam condition's current stretch, and of it while moving
-    jam_run_moving_s: float = 0.0
 
     def __post_init__(self) -> None:
         if self.experiment.hand is not None:
             self.motion = self.experiment.hand.motion_intervals()
 
+    cycles = property(lambda self: self.counts[_acc.N_CYCLES], doc="running cycles")
+    #: jams (see account): how many, their time, and their time while the script moves
+    stop_hits = property(lambda self: self.counts[_acc.N_STOP_HITS])
+    #: the reference forces used, as a mask (bit j: LABELS[j])
+    seen_bits = property(lambda self: self.counts[_acc.N_SEEN])
+    max_gamma_rad = property(lambda self: self.figures[_acc.A_MAX_GAMMA])
+    stuck_s = property(lambda self: self.figures[_acc.A_STUCK])
+    #: stuck time counted only while the hand script moves its target (see account)
+    stuck_moving_s = property(lambda self: self.figures[_acc.A_STUCK_MOVING])
+    jammed_s = property(lambda self: self.figures[_acc.A_JAMMED])
+    jammed_moving_s = property(lambda self: self.figures[_acc.A_JAMMED_MOVING])
+    #: the jam condition's current stretch, and of it while moving
+    jam_run_s = property(lambda self: self.figures[_acc.A_JAM_RUN])
+    jam_run_moving_s = property(lambda self: self.figures[_acc.A_JAM_RUN_MOVING])
+    max_penetration_m = property(lambda self: self.figures[_acc.A_MAX_PEN])
+    distance_along_wall_m = property(lambda self: self.figures[_acc.A_DIST])
+    last_tangent_pos = property(lambda self: self.figures[_acc.A_LAST_POS]
+                                if self.figures[_acc.A_HAS_LAST] else None)
 
-#: a jam: the handle at rest (below 10 handle_speed_eps) while the hand pushes it at least this
-#: hard [N] and every brake current is commanded zero, so that nothing the controller does
-#: holds it: a mechanical stop (the reach boundary, the parallel singularity) or a jammed
-#: mechanism. Counted once it has lasted JAM_MIN_S [s]: a released brake's torque takes a few
-#: milliseconds to go, and the handle a few to start.
-JAM_FORCE_N = 1.0
-JAM_MIN_S = 0.05
 
-
-def _moving(run: ExperimentRun) -> bool:
-    """The hand script moves its target now (not in a hold)."""
-    t = run.t_s
-    for t0, t1 in run.motion:
-        if t0 < t <= t1:
-            return True
-    return False
+#: a jam (see control/kernels/account.py): the handle at rest while the hand pushes it at
+#: least JAM_FORCE_N [N] with every brake current commanded zero, counted once it has lasted
+#: JAM_MIN_S [s]
+JAM_FORCE_N = _acc.JAM_FORCE_N
+JAM_MIN_S = _acc.JAM_MIN_S
+_NO_WALL = (0.0, 0.0)
 
 
 def account(run: ExperimentRun, r, frame, dt: float, walls, p) -> None:
-    """Add one running cycle to the experiment's summary figures (pure book-keeping)."""
+    """Add one running cycle to the experiment's summary figures (pure book-keeping: the
+    kernel ``account`` of control/kernels/account.py, which the fused lockstep cycle runs
+    compiled)."""
     d = r.decision
-    run.cycles += 1
-    if d.mode not in ("free", "active") and not math.isnan(d.gamma_rad):
-        if d.gamma_rad > run.max_gamma_rad:
-            run.max_gamma_rad = d.gamma_rad
-    if r.max_penetration_m > run.max_penetration_m:
-        run.max_penetration_m = r.max_penetration_m
-    speed = math.hypot(*r.v_m_per_s)
-    push = math.hypot(*frame.force_n)
-    if (d.pfc and speed < 10 * p.handle_speed_eps_m_per_s
-            and push >= p.hand_force_eps_n):
-        run.stuck_s += dt  # held in a pseudo friction cone against the hand's push
-        if _moving(run):  # ... while the hand tries to move it (not in a hold)
-            run.stuck_moving_s += dt
-    c = r.current_a
-    if (speed < 10 * p.handle_speed_eps_m_per_s and push >= JAM_FORCE_N
-            and c[0] == 0.0 and c[1] == 0.0 and c[2] == 0.0 and c[3] == 0.0):
-        moving = dt if _moving(run) else 0.0
-        if run.jam_run_s >= JAM_MIN_S:
-            run.jammed_s += dt
-            run.jammed_moving_s += moving
-        elif run.jam_run_s + dt >= JAM_MIN_S:  # a jam now: its whole stretch counts
-            run.stop_hits += 1
-            run.jammed_s += run.jam_run_s + dt
-            run.jammed_moving_s += run.jam_run_moving_s + moving
-        run.jam_run_s += dt
-        run.jam_run_moving_s += moving
-    elif run.jam_run_s:
-        run.jam_run_s = run.jam_run_moving_s = 0.0
-    run.seen_bits |= d.active
-    if walls:
+    if walls:  # the distance along the first wall
         w = walls[0]
-        pos = (r.p_m[0] - w.point_m[0]) * -w.normal[1] + (r.p_m[1] - w.point_m[1]) * w.normal[0]
-        if r.max_penetration_m > -2e-3:  # on or near the wall surface
-            if run.last_tangent_pos is not None:
-                run.distance_along_wall_m += abs(pos - run.last_tangent_pos)
-            run.last_tangent_pos = pos
-        else:
-            run.last_tangent_pos = None
+        wall, pos, wp, wn = True, r.p_m, w.point_m, w.normal
+    else:
+        wall, pos, wp, wn = False, _NO_WALL, _NO_WALL, _NO_WALL
+    _account(run.counts, run.figures, run.motion, run.t_s, dt, MODE_CODES.get(d.mode, -1),
+             d.gamma_rad, d.pfc, d.active, r.max_penetration_m, r.v_m_per_s, frame.force_n,
+             r.current_a, pos, wall, wp, wn, p.handle_speed_eps_m_per_s,
+             p.hand_force_eps_n)
 
 
 def log_row(cycle: int, frame, state_code: int, omega, r, current_a, timing) -> tuple:

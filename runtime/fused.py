@@ -46,8 +46,6 @@ from brakebench.control.estimator import parse_velocity_filter
 from brakebench.control.fme import LABELS
 from brakebench.control.loop.supervision import LinkSupervision
 from brakebench.control.loopstate import (
-    JAM_FORCE_N,
-    JAM_MIN_S,
     LOG_COLUMNS,
     IllegalTransition,
     LoopRefused,
@@ -173,7 +171,6 @@ def _constants(K, point, cfg, dev) -> np.ndarray:
         D[K.D_WALL_P:K.D_WALL_P + 2] = w.point_m
         D[K.D_WALL_N:K.D_WALL_N + 2] = w.normal
     D[K.D_RELEASE] = lc.release_cycles
-    D[K.D_JAM_FORCE], D[K.D_JAM_MIN] = JAM_FORCE_N, JAM_MIN_S
     return D
 
 

@@ -32,6 +32,7 @@ from brakebench.device.protocol import (
 )
 from brakebench.device.registers import FaultBits
 
+from brakebench import jit
 from brakebench.realtime import loopthread as realtime_policy
 
 from ..cycle import (
@@ -68,6 +69,11 @@ from .timingstats import TimingRings
 
 S = State
 _F_WATCHDOG = int(FaultBits.WATCHDOG)
+#: the per-cycle checks' predicates, written once (the fused lockstep cycle runs them compiled)
+_acc = jit.interpreted("brakebench.control.kernels.account")
+_current_disagrees = _acc.current_disagrees
+_force_over = _acc.force_over
+_command_ok = _acc.command_ok
 #: the zero-current commands the loop sets every idle/stopping/faulted cycle (values are
 #: immutable, so one instance each instead of a new dataclass per cycle)
 _RELEASE_ENABLED = BrakeCommand(RELEASE, 0, enable=True)
@@ -338,9 +344,8 @@ class ControlLoop(RequestHandling, LinkSupervision, RunLifecycle, Pacing, LoopSt
         # Measured against commanded current, in every state: current the bench did not ask
         # for (another Modbus master, a stuck amplifier) or a coil that does not follow. The
         # command compared is the one this reply answers (self._cmd until the next is set).
-        m, c, tol = frame.current_a, self._cmd.current_a, self._cur_tol
-        if (abs(m[0] - c[0]) > tol or abs(m[1] - c[1]) > tol or abs(m[2] - c[2]) > tol
-                or abs(m[3] - c[3]) > tol):
+        m, c = frame.current_a, self._cmd.current_a
+        if _current_disagrees(m, c, self._cur_tol):
             self._cur_bad += 1
             if self.state is not S.FAULTED:
                 over = self._over_limit(m)  # above the profile's limit: nobody asked for it
@@ -366,7 +371,7 @@ class ControlLoop(RequestHandling, LinkSupervision, RunLifecycle, Pacing, LoopSt
         elif self._idle_reset:
             self._idle_reset = False
         f0, f1 = frame.force_n
-        if f0 * f0 + f1 * f1 > self._force_max2 and self.state in FAST_STATES:  # brakes on
+        if _force_over(f0, f1, self._force_max2) and self.state in FAST_STATES:  # brakes on
             self._latch(f"handle force {math.hypot(f0, f1):.1f} N above the profile's "
                         f"force_max_n {self.cfg.force_max_n:g} N")
         step = self._step
@@ -400,14 +405,12 @@ class ControlLoop(RequestHandling, LinkSupervision, RunLifecycle, Pacing, LoopSt
         # the next command
         st = self.state
         if st in (S.ARMED, S.RUNNING):
-            c0, c1, c2, c3 = c = result.current_a
+            c = result.current_a
             m = self.cycle_cfg.current_max_a
-            t0, t1, t2, t3 = tau = result.decision.tau_nm
+            tau = result.decision.tau_nm
             if not result.ok:
                 self._latch(result.reason)
-            elif (0.0 <= c0 <= m[0] and 0.0 <= c1 <= m[1] and 0.0 <= c2 <= m[2]
-                    and 0.0 <= c3 <= m[3]  # NaN, ±inf and any current past the limit fail
-                    and t0 * 0.0 + t1 * 0.0 + t2 * 0.0 + t3 * 0.0 == 0.0):  # finite torques
+            elif _command_ok(c, m, tau):  # within [0, the limit], finite torques
                 self._cmd = BrakeCommand(c, 0, True)
             else:  # never sent: refused, never clamped (a NaN or ±inf torque would clamp to
                 # the full current limit)

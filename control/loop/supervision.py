@@ -20,6 +20,8 @@ from typing import TYPE_CHECKING
 from brakebench.device.protocol import RELEASE, BrakeCommand, DeviceError, DeviceException
 from brakebench.device.registers import FaultBits, StatusBits
 
+from brakebench import jit
+
 from ..loopstate import FAST_STATES, LoopRefused, State
 
 if TYPE_CHECKING:
@@ -32,6 +34,7 @@ if TYPE_CHECKING:
 S = State
 _F_WATCHDOG = int(FaultBits.WATCHDOG)
 _ST_ESTOP_INPUT = int(StatusBits.ESTOP_INPUT)
+_acc = jit.interpreted("brakebench.control.kernels.account")  #: the predicates, written once
 
 
 class LinkSupervision:
@@ -177,12 +180,12 @@ class LinkSupervision:
     def _over_limit(self, m: tuple) -> str | None:
         """The latch reason when a measured current is above the profile's current limit (by
         more than the tolerance) on two cycles in a row, else None."""
-        lim, tol = self.cycle_cfg.current_max_a, self._cur_tol
-        for j in range(4):
-            if m[j] > lim[j] + tol and self._cur_bad >= 2:
-                return (f"current {m[j]:.2f} A on brake {j + 1} above the profile's limit "
-                        f"{lim[j]:.3g} A while commanding {self._cmd.current_a[j]:.3g}")
-        return None
+        lim = self.cycle_cfg.current_max_a
+        j = _acc.current_over(m, lim, self._cur_tol, self._cur_bad) - 1
+        if j < 0:
+            return None
+        return (f"current {m[j]:.2f} A on brake {j + 1} above the profile's limit "
+                f"{lim[j]:.3g} A while commanding {self._cmd.current_a[j]:.3g}")
 
     @staticmethod
     def _command_refused(c: tuple, m: tuple, tau: tuple) -> str:
@@ -201,7 +204,7 @@ class LinkSupervision:
 
     def _current_reason(self, m: tuple, c: tuple) -> str:
         """The latch reason for the brake whose measured current disagrees most."""
-        j = max(range(4), key=lambda k: abs(m[k] - c[k]))
+        j = _acc.current_worst(m, c)
         return (f"current {m[j]:.2f} A on brake {j + 1} while commanding {c[j]:.3g}"
                 f" (for {self._cur_bad} cycles, tolerance {self._cur_tol:g} A)")
 

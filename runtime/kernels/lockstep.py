@@ -15,9 +15,11 @@ written again):
   :func:`codec.time_step`, :func:`codec.angle`);
 * the loop: the measured-current watch, the amplifier's fault bits, the force limit, the
   sensor check, the velocity estimate and the cycle (:func:`cycle.step_flat`), the command
-  check, the latch (brakes released at once: one more valid command), the run's states
-  (running, stopping for ``release_cycles``, faulted for as many) and its summary figures
-  (:func:`account`), and one log row per cycle in :data:`LOG_COLUMNS` order.
+  check (the loop's predicates, :mod:`brakebench.control.kernels.account`), the latch
+  (brakes released at once: one more valid command), the run's states (running, stopping
+  for ``release_cycles``, faulted for as many) and its summary figures (the loop's
+  ``account`` kernel on views of ``U`` and ``F``), and one log row per cycle in
+  :data:`LOG_COLUMNS` order.
 
 The arrays (float64 unless said; the driver is :mod:`brakebench.runtime.fused`):
 
@@ -48,7 +50,7 @@ ctl = link("brakebench.control.kernels.control", globals())
 amplifier = link("brakebench.emulator.kernels.amplifier", globals())
 sensors = link("brakebench.emulator.kernels.sensors", globals())
 plant = link("brakebench.emulator.kernels.plant", globals())
-hypot = ctl.hypot  #: CPython's hypot in both engines (the loop's account uses math.hypot)
+acc = link("brakebench.control.kernels.account", globals())
 
 N_COLUMNS = 43
 # loop states (loopstate.STATE_CODES)
@@ -80,9 +82,7 @@ D_WALL = 39  # 1.0: the experiment has a wall (distance along the first)
 D_WALL_P = 40  # 2: its point
 D_WALL_N = 42  # 2: its normal
 D_RELEASE = 44  # release cycles
-D_JAM_FORCE = 45  # loopstate.JAM_FORCE_N
-D_JAM_MIN = 46  # loopstate.JAM_MIN_S
-N_D = 47
+N_D = 45
 
 # U: int64 state
 U_HB = 0  # the loop's heartbeat
@@ -98,9 +98,10 @@ U_HAVE = 15  # the device has had a frame
 U_CYCLE = 16  # the loop's cycle count
 U_FAULT = 17  # why it latched: FAULT_*
 U_AUX = 18  # a detail of it (a status, the fault bits, a brake)
-U_CYCLES = 19  # the run's cycles (account)
-U_STOP_HITS = 20
-U_SEEN = 21  # the reference forces used (bits)
+U_RUN = 19  # 3: the run's integer figures (the account kernel's N_*)
+U_CYCLES = U_RUN + acc.N_CYCLES  # the run's cycles
+U_STOP_HITS = U_RUN + acc.N_STOP_HITS
+U_SEEN = U_RUN + acc.N_SEEN  # the reference forces used (bits)
 U_ENABLE = 22  # the command's ENABLE
 U_DONE = 23  # 1: the run ended (completed), 2: ended faulted
 U_ERROR = 24  # ERR_*: what the fused cycle cannot compute (the run stops there)
@@ -113,17 +114,14 @@ N_U = 28
 F_CMD = 0  # 4: the command's currents [A]
 F_T0 = 4  # the run's first sample time (NaN: none yet)
 F_T = 5  # the run's time
-F_MAX_GAMMA = 6
-F_STUCK = 7
-F_STUCK_MOVING = 8
-F_JAMMED = 9
-F_JAMMED_MOVING = 10
-F_JAM_RUN = 11
-F_JAM_RUN_MOVING = 12
-F_MAX_PEN = 13
-F_DIST = 14
-F_LAST_POS = 15  # NaN: none
-F_HAS_LAST = 16  # 1.0: F_LAST_POS holds one
+F_RUN = 6  # 11: the run's float figures (the account kernel's A_*)
+F_MAX_GAMMA = F_RUN + acc.A_MAX_GAMMA
+F_STUCK = F_RUN + acc.A_STUCK
+F_STUCK_MOVING = F_RUN + acc.A_STUCK_MOVING
+F_JAMMED = F_RUN + acc.A_JAMMED
+F_JAMMED_MOVING = F_RUN + acc.A_JAMMED_MOVING
+F_MAX_PEN = F_RUN + acc.A_MAX_PEN
+F_DIST = F_RUN + acc.A_DIST
 F_M = 17  # 4: the measured currents of the latch's frame
 F_C = 21  # 4: the command they were compared with
 F_TAU = 25  # 4: the refused torque
@@ -238,62 +236,6 @@ def latch(P, S, inp, out, pc, a, c, D, U, F, code, aux):
 
 
 @kernel
-def _moving(M, t):
-    """The hand script moves its target at run time ``t`` (loopstate._moving)."""
-    for j in range(M.shape[0]):
-        if M[j, 0] < t <= M[j, 1]:
-            return True
-    return False
-
-
-@kernel
-def account(D, U, F, M, dt, p, v, force, pen, dec, cur):
-    """Add one running cycle to the run's figures: :func:`brakebench.control.loopstate.
-    account` on the arrays (the decision tuple ``dec`` of the cycle kernel)."""
-    U[U_CYCLES] += 1
-    mode = dec[7]
-    gamma = dec[3]
-    if mode != ctl.FREE and mode != ctl.ACTIVE and not math.isnan(gamma):
-        if gamma > F[F_MAX_GAMMA]:
-            F[F_MAX_GAMMA] = gamma
-    if pen > F[F_MAX_PEN]:
-        F[F_MAX_PEN] = pen
-    speed = hypot(v[0], v[1])
-    push = hypot(force[0], force[1])
-    t = F[F_T]
-    if dec[6] and speed < 10 * D[D_EPS_V] and push >= D[D_EPS_F]:
-        F[F_STUCK] += dt
-        if _moving(M, t):
-            F[F_STUCK_MOVING] += dt
-    if (speed < 10 * D[D_EPS_V] and push >= D[D_JAM_FORCE] and cur[0] == 0.0
-            and cur[1] == 0.0 and cur[2] == 0.0 and cur[3] == 0.0):
-        moving = dt if _moving(M, t) else 0.0
-        if F[F_JAM_RUN] >= D[D_JAM_MIN]:
-            F[F_JAMMED] += dt
-            F[F_JAMMED_MOVING] += moving
-        elif F[F_JAM_RUN] + dt >= D[D_JAM_MIN]:
-            U[U_STOP_HITS] += 1
-            F[F_JAMMED] += F[F_JAM_RUN] + dt
-            F[F_JAMMED_MOVING] += F[F_JAM_RUN_MOVING] + moving
-        F[F_JAM_RUN] += dt
-        F[F_JAM_RUN_MOVING] += moving
-    elif F[F_JAM_RUN] != 0.0:
-        F[F_JAM_RUN] = 0.0
-        F[F_JAM_RUN_MOVING] = 0.0
-    U[U_SEEN] |= dec[4]
-    if D[D_WALL] != 0.0:
-        pos = ((p[0] - D[D_WALL_P]) * -D[D_WALL_N + 1]
-               + (p[1] - D[D_WALL_P + 1]) * D[D_WALL_N])
-        if pen > -2e-3:
-            if F[F_HAS_LAST] != 0.0:
-                F[F_DIST] += abs(pos - F[F_LAST_POS])
-            F[F_LAST_POS] = pos
-            F[F_HAS_LAST] = 1.0
-        else:
-            F[F_HAS_LAST] = 0.0
-
-
-@kernel
 def _row(L, n, cycle, t_s, state, theta_b, force, omega, r, cmd):
     """One log row (loopstate.log_row) of the cycle tuple ``r``."""
     status, p, v, fd, pen, d, _cur, th, _wx, _wy, _err = r
@@ -338,14 +280,11 @@ def step(P, S, inp, out, pc, sv, a, c, Pc, W, Sh, E, X, D, U, F, M, L, n):
         return a, 0
     # the measured currents against the command
     tol = D[D_TOL]
-    if (abs(m[0] - c0) > tol or abs(m[1] - c1) > tol or abs(m[2] - c2) > tol
-            or abs(m[3] - c3) > tol):
+    lim = (D[D_LIM], D[D_LIM + 1], D[D_LIM + 2], D[D_LIM + 3])
+    if acc.current_disagrees(m, (c0, c1, c2, c3), tol):
         U[U_CUR_BAD] += 1
         if U[U_STATE] != FAULTED:
-            over = 0
-            for j in range(4):
-                if over == 0 and m[j] > D[D_LIM + j] + tol and U[U_CUR_BAD] >= 2:
-                    over = j + 1
+            over = acc.current_over(m, lim, tol, U[U_CUR_BAD])
             if over != 0 or U[U_CUR_BAD] >= D[D_CUR_LIM]:
                 F[F_M], F[F_M + 1], F[F_M + 2], F[F_M + 3] = m
                 F[F_C], F[F_C + 1], F[F_C + 2], F[F_C + 3] = c0, c1, c2, c3
@@ -355,7 +294,7 @@ def step(P, S, inp, out, pc, sv, a, c, Pc, W, Sh, E, X, D, U, F, M, L, n):
     if faults != 0 and U[U_STATE] != FAULTED:
         a = latch(P, S, inp, out, pc, a, c, D, U, F, FAULT_AMP, faults)
     f0, f1 = force
-    if f0 * f0 + f1 * f1 > D[D_FORCE_MAX2] and U[U_STATE] != FAULTED:  # running or stopping
+    if acc.force_over(f0, f1, D[D_FORCE_MAX2]) and U[U_STATE] != FAULTED:  # running/stopping
         F[F_FORCE], F[F_FORCE + 1] = f0, f1
         a = latch(P, S, inp, out, pc, a, c, D, U, F, FAULT_FORCE, 0)
     b0, b1, b2, b3 = theta_b
@@ -369,16 +308,13 @@ def step(P, S, inp, out, pc, sv, a, c, Pc, W, Sh, E, X, D, U, F, M, L, n):
     cur = r[6]
     st = U[U_STATE]
     if st == RUNNING:
-        x0, x1, x2, x3 = cur
         t0, t1, t2, t3 = r[5][0]
         if status != 0:
             F[F_P], F[F_P + 1] = r[1]
             F[F_THETA], F[F_THETA + 1], F[F_THETA + 2], F[F_THETA + 3] = r[7]
             F[F_ERR] = r[10]
             a = latch(P, S, inp, out, pc, a, c, D, U, F, FAULT_CYCLE, status)
-        elif (0.0 <= x0 <= D[D_LIM] and 0.0 <= x1 <= D[D_LIM + 1]
-              and 0.0 <= x2 <= D[D_LIM + 2] and 0.0 <= x3 <= D[D_LIM + 3]
-              and t0 * 0.0 + t1 * 0.0 + t2 * 0.0 + t3 * 0.0 == 0.0):
+        elif acc.command_ok(cur, lim, r[5][0]):
             F[0], F[1], F[2], F[3] = cur
             U[U_ENABLE] = 1
         else:
@@ -405,7 +341,11 @@ def step(P, S, inp, out, pc, sv, a, c, Pc, W, Sh, E, X, D, U, F, M, L, n):
             F[F_T0] = t_s
         dt = t_s - F[F_T0] - F[F_T]
         F[F_T] = t_s - F[F_T0]
-        account(D, U, F, M, dt, r[1], r[2], force, r[4], r[5], cur)
+        d = r[5]
+        acc.account(U[U_RUN:U_RUN + acc.N_N], F[F_RUN:F_RUN + acc.N_A], M, F[F_T], dt, d[7],
+                    d[3], d[6], d[4], r[4], r[2], force, cur, r[1], D[D_WALL] != 0.0,
+                    (D[D_WALL_P], D[D_WALL_P + 1]), (D[D_WALL_N], D[D_WALL_N + 1]),
+                    D[D_EPS_V], D[D_EPS_F])
         if F[F_T] >= D[D_DURATION] and U[U_STATE] == RUNNING:
             U[U_STATE] = STOPPING
             U[U_RELEASE] = int(D[D_RELEASE])
