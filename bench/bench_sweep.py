@@ -14,13 +14,25 @@ random sweep of §8 variants (points/s, the 1 000-point figure extrapolated from
 (summary columns). Lockstep results do not depend on the host; these times do (the CPU
 figures less than the wall ones): the load average is printed at the start and the end of
 each table.
+
+    .venv/bin/python bench/bench_sweep.py --only sweep1000 [--points N]
+
+``sweep1000`` (only when named): ``examples/sweep_wall_following_1000.json`` (1 000 §8
+variants, the fused engine) on a 2-worker process pool and on a Dask cluster this script
+starts by hand as subprocesses (``dask scheduler`` and two ``dask worker --nthreads 1``
+processes on 127.0.0.1, free ports) and stops afterwards: wall time, points/s, the CPU of
+every process, the load average, and whether the two tables are identical. ``--points N``
+runs the first N points of the grid instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import resource
+import socket
 import statistics
 import subprocess
 import sys
@@ -30,7 +42,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "wall_following.json"
-TARGETS = {"inprocess_rtf_per_core": 50.0, "scaling_1_to_2": 1.8, "sweep_1000_points_s": 900.0}
+SWEEP_1000 = ROOT / "examples" / "sweep_wall_following_1000.json"
+TARGETS = {"inprocess_rtf_per_core": 50.0, "scaling_1_to_2": 1.8, "sweep_1000_points_s": 900.0,
+           "sweep_1000_fused_s": 120.0}
 
 
 def load() -> str:
@@ -263,9 +277,171 @@ def compare(points: int, engine: str, cycle: str = "python") -> bool:
     return same
 
 
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _tree_cpu_s(pid: int) -> float:
+    """CPU seconds of a process and its live descendants (a Dask nanny and its worker)."""
+    import psutil
+
+    total = 0.0
+    try:
+        root = psutil.Process(pid)
+        procs = [root, *root.children(recursive=True)]
+    except psutil.NoSuchProcess:
+        return math.nan
+    for q in procs:
+        try:
+            t = q.cpu_times()
+            total += t.user + t.system
+        except psutil.NoSuchProcess:
+            pass
+    return total
+
+
+class HandStartedCluster:
+    """``dask scheduler`` and ``workers`` × ``dask worker ADDR --nthreads 1`` as this script's
+    subprocesses on 127.0.0.1 (free ports, no dashboards), stopped (SIGTERM, then SIGKILL
+    after 20 s) on exit."""
+
+    def __init__(self, workers: int = 2):
+        self.workers = workers
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.address = f"tcp://127.0.0.1:{_free_port()}"
+        self.start_wall_s = math.nan
+
+    def __enter__(self) -> HandStartedCluster:
+        from dask.distributed import Client
+
+        dask = str(Path(sys.executable).with_name("dask"))
+        port = self.address.rsplit(":", 1)[1]
+        t0 = time.perf_counter()
+        try:
+            self.procs["dask scheduler"] = subprocess.Popen(
+                [dask, "scheduler", "--host", "127.0.0.1", "--port", port, "--no-dashboard"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            for i in range(self.workers):
+                self.procs[f"dask worker {i + 1}"] = subprocess.Popen(
+                    [dask, "worker", self.address, "--nthreads", "1", "--host", "127.0.0.1",
+                     "--no-dashboard", "--name", f"bench-worker-{i + 1}"],
+                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            with Client(self.address, timeout="60s") as c:
+                c.wait_for_workers(self.workers, timeout=120)
+        except BaseException:
+            self.__exit__()
+            raise
+        self.start_wall_s = time.perf_counter() - t0
+        return self
+
+    def cpu_s(self) -> dict[str, float]:
+        return {name: _tree_cpu_s(p.pid) for name, p in self.procs.items()}
+
+    def __exit__(self, *exc: object) -> None:
+        for p in reversed(self.procs.values()):
+            if p.poll() is None:
+                p.terminate()
+        for p in reversed(self.procs.values()):
+            try:
+                p.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+
+
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def sweep1000(points: int | None) -> bool:
+    """The 1 000-point §8 sweep (fused) on a 2-worker pool and on a hand-started Dask
+    cluster of 2 workers; the two tables compared."""
+    import psutil
+    from brakebench.runtime.inprocess import run_experiment
+    from brakebench.runtime.sweep import comparable
+    from brakebench.runtime.sweepspec import expand, load_sweep
+
+    spec = load_sweep(SWEEP_1000)
+    n_all = len(expand(spec))
+    n = n_all if points is None else min(points, n_all)
+    print(f"\n## {SWEEP_1000.relative_to(ROOT)}: {n} of its {n_all} points, lockstep engine "
+          f"{spec.lockstep_engine}, 2 workers")
+    # numba's cache filled before anything is timed (a compile here says so on stderr)
+    t0 = time.perf_counter()
+    run_experiment(json.loads(EXAMPLE.read_text()), lockstep_engine="fused")
+    print(f"\nwarm-up in this process (one fused §8 run, imports and numba's cache): "
+          f"{time.perf_counter() - t0:.1f} s")
+    print("\n| executor | wall s | points/s | CPU s per process | CPU s, all processes | "
+          "CPU s in the points | status | load before → after |")
+    print("|---|---:|---:|---|---:|---:|---|---|")
+    tables = {}
+    last_cpu: dict[int, float] = {}
+
+    def seen(row: dict) -> None:  # a pool worker's CPU at its latest row (its whole life)
+        pid = row.get("host_pid")
+        try:
+            t = psutil.Process(pid).cpu_times()
+            last_cpu[pid] = t.user + t.system
+        except (psutil.NoSuchProcess, TypeError, ValueError):
+            pass
+
+    for name in ("process pool, --workers 2", "dask, hand-started: scheduler + 2 workers"):
+        load0 = load()
+        if name.startswith("dask"):
+            with HandStartedCluster(2) as cluster:
+                cpu0 = cluster.cpu_s()
+                me0 = time.process_time()
+                r, wall = _run_n(spec, n, 1, cluster.address)
+                me = time.process_time() - me0
+                cpu = {k: v - cpu0[k] for k, v in cluster.cpu_s().items()}
+            per = {"this process (client, table)": me, **cpu}
+            note = f"cluster started in {cluster.start_wall_s:.1f} s before the sweep"
+        else:
+            ch0, me0 = _children_cpu_s(), time.process_time()
+            r, wall = _run_n(spec, n, 2, None, on_row=seen)
+            me = time.process_time() - me0
+            children = _children_cpu_s() - ch0
+            per = {"this process (collects, writes the table)": me,
+                   **{f"worker pid {pid}": c for pid, c in last_cpu.items()},
+                   "all pool processes (rusage)": children}
+            note = "the pool spawned inside the wall time"
+        t = r.table
+        st = t.column("status").to_pylist()
+        total = sum(v for k, v in per.items() if not k.startswith("worker pid"))
+        in_points = sum(c for c in t.column("host_cpu_s").to_pylist() if c is not None)
+        tables[name] = t
+        print(f"| {name} ({note}) | {wall:.1f} | {n / wall:.1f} | "
+              + ", ".join(f"{k} {v:.1f}" for k, v in per.items())
+              + f" | {total:.1f} | {in_points:.1f} | "
+              f"{', '.join(f'{s} {st.count(s)}' for s in sorted(set(st)))} | "
+              f"{load0} → {load()} |")
+    a, b = tables.values()
+    same = comparable(a).equals(comparable(b))
+    engines = sorted(set(a.column("lockstep_engine").to_pylist()))
+    print(f"\ntables identical (all but host_* and overruns): {same}; {a.num_rows} rows each; "
+          f"lockstep engine of the points: {', '.join(map(str, engines))}; "
+          f"target {n_all} points <= {TARGETS['sweep_1000_fused_s']:g} s on 2 cores")
+    return same
+
+
+def _run_n(spec, n: int, workers: int, scheduler: str | None, on_row=None):
+    """The first ``n`` points of the sweep into a fresh directory: (SweepResult, wall s)."""
+    from brakebench.runtime.sweep import run_sweep
+
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        r = run_sweep(spec, tmp, workers=workers, scheduler=scheduler, progress=False,
+                      max_points=n, on_row=on_row)
+        wall = time.perf_counter() - t0
+    return r, wall
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--only", choices=("single", "scaling", "sweep", "compare"))
+    p.add_argument("--only", choices=("single", "scaling", "sweep", "compare", "sweep1000"))
     p.add_argument("--plant-engine", choices=("python", "compiled"), default="python",
                    help="the plant step of the sweep points (scaling, sweep, compare)")
     p.add_argument("--cycle-engine", choices=("python", "compiled"), default="python",
@@ -273,12 +449,19 @@ def main() -> int:
     p.add_argument("--no-modbus", action="store_true", help="single: skip the Modbus rows")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--scaling-points", type=int, default=8)
-    p.add_argument("--points", type=int, default=100)
+    p.add_argument("--points", type=int, default=None,
+                   help="points of the sweep and compare sections (default 100); sweep1000: "
+                        "the first N of its 1 000")
     a = p.parse_args()
     os.environ.setdefault("BRAKEBENCH_NO_REALTIME", "1")
     print(f"bench_sweep: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, "
           f"{os.cpu_count()} CPUs, load {Path('/proc/loadavg').read_text().strip()}")
     ok = True
+    if a.only == "sweep1000":
+        ok = sweep1000(a.points)
+        sys.stdout.flush()
+        return 0 if ok else 1
+    a.points = 100 if a.points is None else a.points
     if a.only in (None, "single"):
         single(a.repeats, modbus=not a.no_modbus)
     if a.only in (None, "scaling"):
