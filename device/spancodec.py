@@ -21,7 +21,7 @@ import operator
 import struct
 import threading
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
@@ -29,10 +29,20 @@ from brakebench import jit
 
 from .codec import _encode, _make_codec
 from .kernels import codec as _k
-from .signals import DType, FaultBits, Inputs, RegisterMapError, Span, StatusBits
+from .signals import DType, FaultBits, Inputs, RegisterMapError, Signal, Span, StatusBits
 
-if TYPE_CHECKING:
-    from .regmap import RegisterMap
+
+class RegisterMap(Protocol):
+    """What this module reads of a map (:class:`brakebench.device.regmap.RegisterMap` is one):
+    its signals, its spans per block, a span's codec, a signal by name."""
+
+    signals: tuple[Signal, ...]
+
+    def spans(self, block: str) -> tuple[Span, ...]: ...
+
+    def span_codec(self, span: Span, block: str) -> SpanCodec: ...
+
+    def __getitem__(self, name: str) -> Signal: ...
 
 #: the values the span's tables take as they are (anything else: the per-signal codec)
 _PLAIN = frozenset({float, int, bool})
