@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from brakebench.control.model.limits import FORCE_MAX_RANGE_N, WATCHDOG_RANGE_MS
+from brakebench.limits import FORCE_MAX_RANGE_N, WALL_STIFFNESS_MAX_N_PER_M, WATCHDOG_RANGE_MS
 
 from .layout import DeviceSpec, ProfileError, RigLayout, build_layout
 from .profiledoc import (  # noqa: F401 - the JSON forms: re-exported
@@ -209,11 +209,8 @@ def profile_from_dict(d: Any, limits=None) -> DeviceProfile:
     if io_wait not in IO_WAITS:
         raise ProfileError(f"io_wait: must be one of {list(IO_WAITS)}, got {io_wait!r}")
     kmax = d.get("wall_stiffness_max_n_per_m")
-    if limits is None:  # the design's default
-        from brakebench.control.design import Limits
-
-        limits = Limits()
-    ktop = limits.wall_stiffness_max_n_per_m
+    # without a design's limits, the top of every stiffness range (a design's default)
+    ktop = WALL_STIFFNESS_MAX_N_PER_M if limits is None else limits.wall_stiffness_max_n_per_m
     if kmax is not None and (isinstance(kmax, bool) or not isinstance(kmax, int | float)
                              or not 0 < kmax <= ktop):
         raise ProfileError(f"wall_stiffness_max_n_per_m: must be in (0, {ktop:g}] N/m (at most "
