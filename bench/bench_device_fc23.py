@@ -22,6 +22,7 @@ import time
 
 from brakebench.device.modbus import ModbusDevice
 from brakebench.device.protocol import BrakeCommand
+
 from brakebench.realtime.accounting import process_cpu_s
 
 

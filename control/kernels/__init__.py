@@ -1,2 +1,1 @@
-"""Kernels of brakebench.control: the per-cycle formulas written once, in numba-compatible
-Python (:mod:`brakebench.jit`)."""
+"""Kernels of brakebench.control: per-cycle formulas written once (see brakebench.jit)."""

@@ -1,2 +1,1 @@
-"""Kernels of brakebench.device: per-cycle formulas written once, in numba-compatible
-Python (brakebench.jit)."""
+"""Kernels of brakebench.device: per-cycle formulas written once (see brakebench.jit)."""

@@ -1,1 +1,1 @@
-"""Kernels of brakebench.emulator: per-cycle formulas written once, in numba-compatible Python (brakebench.jit)."""
+"""Kernels of brakebench.emulator: per-cycle formulas written once (see brakebench.jit)."""

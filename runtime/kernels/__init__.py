@@ -1,1 +1,1 @@
-"""Kernels of brakebench.runtime: the fused lockstep cycle over the other kernel modules (brakebench.jit)."""
+"""Kernels of brakebench.runtime: the fused lockstep cycle (see brakebench.jit)."""
