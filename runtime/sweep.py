@@ -43,6 +43,8 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from brakebench.realtime.process import die_with_parent
+
 from .sweepspec import SweepPoint, SweepSpec, expand
 
 #: (column, type) of the summary part of a row
@@ -372,7 +374,11 @@ class Executor:
                 self.on_note(self.note)
             # spawn: a fresh interpreter per worker (forking a process with threads is unsafe)
             ctx = multiprocessing.get_context("spawn")
-            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx)
+            # a worker ends with this process, however it ends (a SIGTERM or SIGKILL skips
+            # the pool's shutdown, and the worker would run on, orphaned, at full speed)
+            self._pool = ProcessPoolExecutor(max_workers=n, mp_context=ctx,
+                                             initializer=die_with_parent,
+                                             initargs=(os.getpid(),))
         return self._pool._max_workers
 
     def rows(self, tasks: list[dict]):

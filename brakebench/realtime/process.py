@@ -100,6 +100,19 @@ def ordinary_child() -> None:
         pass
 
 
+def die_with_parent(parent_pid: int) -> None:
+    """A process pool's ``initializer`` (runs in each worker): the worker ends with the
+    process that started it, ``parent_pid``, however that one ends — SIGTERM or SIGKILL
+    included, where the pool's own shutdown never runs (``PR_SET_PDEATHSIG``; a parent already
+    gone before the call is caught by its pid)."""
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+    except OSError:
+        pass
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def make_ordinary(pid: int) -> None:
     """Process ``pid`` at SCHED_OTHER, on any CPU this process may use, from now on (an
     emulator whose shutdown must not run at real-time priority on the loop's CPU)."""

@@ -130,3 +130,61 @@ def test_a_dask_future_is_released_once_its_row_is_taken():
         while held(ex._client) and time.monotonic() < deadline:
             time.sleep(0.05)
         assert held(ex._client) == 0
+
+
+def _children(pid: int) -> set[int]:
+    out: set[int] = set()
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        out |= {int(c) for c in (task / "children").read_text().split()}
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:  # a zombie (reparented, never reaped here) has ended
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+
+
+def _pool_workers(pid: int) -> set[int]:
+    workers = set()
+    for c in _children(pid):
+        try:
+            cmd = Path(f"/proc/{c}/cmdline").read_bytes()
+        except FileNotFoundError:
+            continue
+        if b"multiprocessing" in cmd and b"resource_tracker" not in cmd:
+            workers.add(c)
+    return workers
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").is_dir(), reason="needs Linux /proc")
+def test_the_pool_workers_end_with_a_terminated_optimizer():
+    """SIGTERM (or SIGKILL) ends the optimiser without its pool's shutdown: its workers must
+    not run on, orphaned, at full speed."""
+    import signal
+    import time
+
+    brakebench = Path(sys.executable).with_name("brakebench")
+    proc = subprocess.Popen([str(brakebench), "optimize", "--objective", "simulated",
+                             "--workers", "2", "--popsize", "8", "--maxiter", "700"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 120
+        workers: set[int] = set()
+        while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+            workers = _pool_workers(proc.pid)
+        if len(os.sched_getaffinity(0)) < 2 and len(workers) < 2:
+            pytest.skip("one CPU: the pool runs one worker")
+        assert workers, "the optimiser started no pool workers"
+        time.sleep(1.0)  # the workers are running points
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=30)
+        deadline = time.monotonic() + 30
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not [w for w in workers if _alive(w)], "pool workers outlived the optimiser"
+    finally:
+        proc.kill()
+        proc.wait()
