@@ -226,6 +226,8 @@ class ScriptFigures:
     max_penetration_m: float | None = None
     reason: str | None = None
     host_cpu_s: float = 0.0
+    #: the engine that ran the script (the row's ``lockstep_engine``: loop or fused)
+    lockstep_engine: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__slots__}
@@ -260,7 +262,30 @@ def script_score(row: dict, s: SimSettings) -> ScriptFigures:
     return ScriptFigures(name=name, status=status, score=float(score), duration_s=dur,
                          stuck_s=stuck, max_gamma_deg=gamma,
                          max_penetration_m=row.get("max_penetration_m"),
-                         reason=row.get("reason"), host_cpu_s=float(row.get("host_cpu_s") or 0))
+                         reason=row.get("reason"), host_cpu_s=float(row.get("host_cpu_s") or 0),
+                         lockstep_engine=row.get("lockstep_engine"))
+
+
+def lockstep_fallbacks(scripts: Sequence[Script], s: SimSettings,
+                       evaluations: Sequence[SimEvaluation]) -> dict[str, str]:
+    """Under ``lockstep_engine`` fused, the scripts whose runs went to the loop, each with
+    the reason the fused engine's driver records (``numerics["lockstep_engine_fallback"]``:
+    :func:`brakebench.runtime.fused.unsupported` of the scene); empty otherwise."""
+    if s.lockstep_engine != "fused":
+        return {}
+    fell = {f.name for e in evaluations for f in e.scripts if f.lockstep_engine == "loop"}
+    if not fell:
+        return {}
+    from .fused import unsupported
+    from .inprocess import build_point
+
+    out = {}
+    for sc in scripts:
+        if sc.name in fell:
+            point = build_point(sc.doc, emulator_options={"plant_engine": "compiled"},
+                                cycle_engine="compiled")
+            out[sc.name] = unsupported(point) or "a scene the fused engine did not run"
+    return out
 
 
 @dataclass

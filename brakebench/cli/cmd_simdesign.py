@@ -74,6 +74,7 @@ def cmd_simulated(args: argparse.Namespace) -> int:
         SimObjective,
         SimSettings,
         load_scripts,
+        lockstep_fallbacks,
         optimize_simulated,
     )
     from brakebench.runtime.sweep import Executor
@@ -116,6 +117,7 @@ def cmd_simulated(args: argparse.Namespace) -> int:
         res = optimize_simulated(obj, seeds=seeds, maxiter=maxiter,
                                  popsize=_opt(args, "popsize"), seed=_opt(args, "seed"),
                                  callback=progress)
+    fallbacks = lockstep_fallbacks(scripts, settings, obj.evaluations)
     design = res.design.with_params(name="sim-optimum")
     out = Path(args.out)
     save_design(design, out)
@@ -127,6 +129,8 @@ def cmd_simulated(args: argparse.Namespace) -> int:
         "reach": _opt(args, "reach"),
         "bounds": {"l_m": list(bounds.l_m), "k": list(bounds.k)},
         "l5_m": settings.l5_m,
+        "lockstep_engine": settings.lockstep_engine,
+        "lockstep_engine_fallback": fallbacks or None,
         "x_labels": list(X_LABELS),
         "x": list(res.best.x),
         "l_m": list(design.l_m),
@@ -156,7 +160,10 @@ def cmd_simulated(args: argparse.Namespace) -> int:
         return 0
     print(f"simulated objective over {len(scripts)} scripts ({', '.join(doc['scripts'])}): "
           f"{res.n_eval} designs, {res.n_run} runs, {res.generations} generations in "
-          f"{doc['wall_s']:.1f} s wall, {doc['cpu_s']:.1f} CPU-s")
+          f"{doc['wall_s']:.1f} s wall, {doc['cpu_s']:.1f} CPU-s, "
+          f"lockstep engine {settings.lockstep_engine}")
+    for name, why in fallbacks.items():
+        print(f"  script {name}: --lockstep-engine fused: ran the loop instead ({why})")
     print("l [m] = " + ", ".join(f"{v:.3f}" for v in design.l_m)
           + "   k = " + ", ".join(f"{v:.3f}" for v in design.k))
     print(f"score = {res.best.score:.4f}   GP_a = {a.GP_a:.4f}   GP_f = {a.GP_f:.4f} "

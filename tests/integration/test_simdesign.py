@@ -28,6 +28,7 @@ from brakebench.runtime.simdesign import (
 )
 from brakebench.runtime.sweep import Executor
 
+from brakebench import jit
 from brakebench.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -228,3 +229,26 @@ def test_cli_simulated_writes_the_design_and_its_figures(capsys, tmp_path):
     assert doc["n_eval"] <= 12 and 1 <= doc["n_run"] <= doc["n_eval"] and doc["cpu_s"] > 0
     assert doc["GP_a"] > 0 and doc["GP_f"] > 0 and doc["wall_s"] > 0
     assert doc["reach"] == "volume" and doc["invalid"] == 0  # it serves all of table1
+    assert doc["lockstep_engine"] == "loop" and doc["lockstep_engine_fallback"] is None
+    assert ps["lockstep_engine"] == "loop"
+
+
+@pytest.mark.skipif(not jit.available(), reason="the fused engine needs numba")
+def test_cli_simulated_names_the_lockstep_engine_and_a_script_that_fell_back(capsys, tmp_path):
+    f = tmp_path / "s.json"
+    f.write_text(json.dumps({"scripts": {**SHORT, "smooth": {**SHORT["short"],
+                                                             "controller": "smooth"}}}))
+    argv = ["optimize", "--objective", "simulated", "--scripts", str(f), "--maxiter", "1",
+            "--popsize", "1", "--lockstep-engine", "fused", "--out", str(tmp_path / "o.json"),
+            "--quiet"]
+    assert main([*argv, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["lockstep_engine"] == "fused"
+    assert {p["name"]: p["lockstep_engine"] for p in doc["per_script"]} == {
+        "short": "fused", "smooth": "loop"}
+    (why,) = doc["lockstep_engine_fallback"].values()
+    assert list(doc["lockstep_engine_fallback"]) == ["smooth"] and "'smooth'" in why
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "lockstep engine fused" in out
+    assert "script smooth: --lockstep-engine fused: ran the loop instead (controller" in out
