@@ -18,6 +18,7 @@ from brakebench.realtime.scheduling import PRIORITIES, Scheduling
 from .build import PLANT_ENGINES, build_rig
 from .plant import INTEGRATORS
 from .process import KEY_ENV
+from .ready import EmulatorReady
 from .rig import MODES
 from .serving import EVENT_LOOPS, event_loop_name, new_event_loop, resolve_event_loop, start_server
 from .sharing import key_words
@@ -84,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--free-ports", action="store_true",
                    help="with --profile: bind free ports instead of the profile's (one line "
                         "per device says which)")
+    p.add_argument("--ready-json", action="store_true",
+                   help="for programs: say where it listens and what it runs as one JSON "
+                        "line first (brakebench.emulator.ready), not the human banner")
     p.add_argument("--lockstep-hold-ms", type=float, default=None,
                    help="with --profile in lockstep: how long a read waits for the cycle's "
                         "commands (default 1000; before the plant's first step half the "
@@ -185,17 +189,25 @@ def run_from_args(args: argparse.Namespace) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         fid = rig.plant.config.fidelity
-        print(
-            f"brakebench emulator: listening on {srv.host}:{srv.port} (mode {rig.options.mode}, "
-            f"fidelity {fid.level}, plant engine {rig.plant.engine}, "
-            f"event loop {event_loop_name(loop)}, "
-            f"design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
-            f"test unit {R.TEST_UNIT_ID if args.test_unit else 'off'}, "
-            f"master key {'on' if key else 'off'}, "
-            f"map docs/registers.md, priority {sched.priority}"
-            + (f", refused: {sched.refused}" if sched.refused else "") + ")",
-            flush=True,
-        )
+        if getattr(args, "ready_json", False):
+            print(EmulatorReady(
+                host=srv.host, port=srv.port, mode=rig.options.mode, fidelity=fid.level,
+                plant_engine=rig.plant.engine, event_loop=event_loop_name(loop),
+                design=rig.plant.design.name, priority=sched.priority,
+                refused=sched.refused).to_line(), flush=True)
+        else:
+            print(
+                f"brakebench emulator: listening on {srv.host}:{srv.port} "
+                f"(mode {rig.options.mode}, "
+                f"fidelity {fid.level}, plant engine {rig.plant.engine}, "
+                f"event loop {event_loop_name(loop)}, "
+                f"design {rig.plant.design.name}, unit {R.RIG_UNIT_ID}, "
+                f"test unit {R.TEST_UNIT_ID if args.test_unit else 'off'}, "
+                f"master key {'on' if key else 'off'}, "
+                f"map docs/registers.md, priority {sched.priority}"
+                + (f", refused: {sched.refused}" if sched.refused else "") + ")",
+                flush=True,
+            )
         await stop.wait()
         sched.release()  # shut down as an ordinary process: no real-time CPU for the teardown
         await srv.close()

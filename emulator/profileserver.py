@@ -155,7 +155,8 @@ def run_profile_in_thread(profile, host: str = "127.0.0.1", free_ports: bool = T
 
 async def serve_profile(prig: ProfileRig, args, sched, loop_name: Callable) -> None:
     """``brakebench emulator --profile``'s server until SIGINT/SIGTERM: one line per device
-    (:func:`device_line`), then the ``listening on`` line of the first port."""
+    (:func:`device_line`), then the ``listening on`` line of the first port; with
+    ``--ready-json``, one :class:`brakebench.emulator.ready.EmulatorReady` line instead."""
     import signal
 
     srv = ProfileServer(prig, args.max_connections)
@@ -164,20 +165,32 @@ async def serve_profile(prig: ProfileRig, args, sched, loop_name: Callable) -> N
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
-    for spec in prig.layout.devices:
-        h, p = srv.addresses[spec.name]
-        print(device_line(spec.name, spec.unit, h, p), flush=True)
     rig = prig.rig
     first = srv.listeners[0]
-    print(
-        f"brakebench emulator: listening on {first.host}:{first.port} (mode {rig.options.mode}, "
-        f"profile {prig.layout.name}, {len(prig.devices)} devices on {len(srv.listeners)} "
-        f"ports, fidelity {rig.plant.config.fidelity.level}, plant engine {rig.plant.engine}, "
-        f"event loop {loop_name(loop)}, design {rig.plant.design.name}, test unit off, "
-        f"master key off, priority {sched.priority}"
-        + (f", refused: {sched.refused}" if sched.refused else "") + ")",
-        flush=True,
-    )
+    if getattr(args, "ready_json", False):
+        from .ready import EmulatorReady
+
+        print(EmulatorReady(
+            host=first.host, port=first.port, mode=rig.options.mode,
+            fidelity=rig.plant.config.fidelity.level, plant_engine=rig.plant.engine,
+            event_loop=loop_name(loop), design=rig.plant.design.name,
+            priority=sched.priority, refused=sched.refused, profile=prig.layout.name,
+            devices={s.name: tuple(srv.addresses[s.name]) for s in prig.layout.devices},
+        ).to_line(), flush=True)
+    else:
+        for spec in prig.layout.devices:
+            h, p = srv.addresses[spec.name]
+            print(device_line(spec.name, spec.unit, h, p), flush=True)
+        print(
+            f"brakebench emulator: listening on {first.host}:{first.port} "
+            f"(mode {rig.options.mode}, "
+            f"profile {prig.layout.name}, {len(prig.devices)} devices on {len(srv.listeners)} "
+            f"ports, fidelity {rig.plant.config.fidelity.level}, plant engine {rig.plant.engine}, "
+            f"event loop {loop_name(loop)}, design {rig.plant.design.name}, test unit off, "
+            f"master key off, priority {sched.priority}"
+            + (f", refused: {sched.refused}" if sched.refused else "") + ")",
+            flush=True,
+        )
     await stop.wait()
     sched.release()
     await srv.close()

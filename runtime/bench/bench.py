@@ -47,7 +47,7 @@ from brakebench.realtime.process import helper_threads_realtime, realtime_refuse
 
 from ..logwriter import LogWriter
 from .config import BenchConfig, check_profile_rig, layout_of
-from .numerics import BANNER_ENGINE, lockstep_period_us, plant_numerics
+from .numerics import lockstep_period_us, plant_numerics
 from .requests import Refused
 from .stdout import say_compiling
 from .supervision import EmulatorChild, supervise
@@ -211,10 +211,8 @@ class Bench:
         self.emulator = EmulatorChild.start(self.design_spec, scene_doc, self.mode,
                                               self.rate_hz, self.data_dir, opts, key,
                                               on_note=_emulator_note)
-        said = BANNER_ENGINE.search(self.emulator.banner)
-        if said and said.group(1) != self.plant_numerics.get("plant_engine"):
-            # what the emulator runs (``auto`` resolved there), not what was asked
-            self.plant_numerics["plant_engine"] = said.group(1)
+        # what the emulator runs (``auto`` resolved there), not what was asked
+        self.plant_numerics["plant_engine"] = self.emulator.ready.plant_engine
         self.emulator_priority = {"policy": opts.get("priority", "normal"),
                                   "said": self.emulator.banner}
         self._retired = old  # stopped once the loop has let go of it (see _swap_rig)

@@ -6,7 +6,6 @@ numerics)."""
 from __future__ import annotations
 
 import math
-import re
 from dataclasses import asdict
 
 from brakebench.control.experiment import Fidelity, parse_experiment
@@ -60,10 +59,6 @@ def plant_numerics(emulator_options: dict | None, scene_doc: dict | None, mode: 
         info["fidelity"] = asdict(Fidelity())
         info["fidelity_source"] = "emulator default (no scene)"
     return options, info
-
-
-#: the plant engine in the emulator's "listening on ..." line
-BANNER_ENGINE = re.compile(r"plant engine (\w+)")
 
 
 def lockstep_engine(plant_engine: str | None) -> str:

@@ -5,9 +5,10 @@
 The emulated hand script is part of the plant, so an experiment that brings its own ``hand``
 gets a fresh emulator started with that document as its script (written under
 ``data_dir/emulator/``). The child is started through the emulator's command line
-(``python -m brakebench.emulator … --port 0``, which prints ``listening on HOST:PORT``; with
-the options ``profile`` and ``free_ports`` it serves that profile's devices and first prints
-one ``device NAME unit U listening on HOST:PORT`` line each, kept in ``devices``) with
+(``python -m brakebench.emulator … --port 0 --ready-json``, which first prints one
+:class:`brakebench.emulator.ready.EmulatorReady` line, kept in ``ready``: where it listens, the
+plant engine it runs; with the options ``profile`` and ``free_ports`` it serves that profile's
+devices, and the line says where each listens, kept in ``devices``) with
 ``PR_SET_PDEATHSIG``, so it dies with the bench process even if that is killed outright
 (:func:`brakebench.realtime.process.ordinary_child`).
 
@@ -29,6 +30,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 from brakebench.emulator.process import KEY_ENV
+from brakebench.emulator.ready import EmulatorReady
 
 from brakebench.realtime.process import make_ordinary, ordinary_child
 
@@ -43,7 +45,7 @@ NOTE_PREFIX = "brakebench emulator: compil"
 
 
 def _banner(proc: subprocess.Popen, log_path: Path, on_note) -> str:
-    """The child's first stdout line ("listening on …", or "" if it died). Meanwhile, its
+    """The child's first stdout line (its ready line, or "" if it died). Meanwhile, its
     compile notices (stderr, in its log) go to ``on_note`` as they come: a first start on a
     cold numba cache compiles the plant for seconds before it listens."""
     if on_note is None:
@@ -72,14 +74,15 @@ def _banner(proc: subprocess.Popen, log_path: Path, on_note) -> str:
 class EmulatorChild:
     """The bench's emulator process (:meth:`start`); :meth:`stop` ends it."""
 
-    def __init__(self, proc: subprocess.Popen, host: str, port: int):
+    def __init__(self, proc: subprocess.Popen, ready: EmulatorReady):
         self.proc = proc
-        self.host = host
-        self.port = port
+        self.ready = ready  #: what the emulator said of itself once it listened
+        self.host = ready.host
+        self.port = ready.port
         self.pid = proc.pid
-        self.banner = ""  #: the emulator's "listening on ..." line
+        self.banner = ready.banner()  #: that, in words
         #: serving a profile (option ``profile``): {device name: (host, port)} it bound
-        self.devices: dict[str, tuple[str, int]] = {}
+        self.devices: dict[str, tuple[str, int]] = dict(ready.devices)
 
     @classmethod
     def start(cls, design: str | dict, scene_doc: dict | None, mode: str, rate_hz: float,
@@ -99,7 +102,7 @@ class EmulatorChild:
             design = str(p)
         cmd = [sys.executable, "-m", "brakebench.emulator", "--host", "127.0.0.1", "--port", "0",
                "--design", str(design), "--mode", mode,
-               "--lockstep-period-us", str(lockstep_period_us(rate_hz))]
+               "--lockstep-period-us", str(lockstep_period_us(rate_hz)), "--ready-json"]
         if scene_doc is not None:
             p = d / f"scene-{n}.json"
             p.write_text(json.dumps(scene_doc))
@@ -122,24 +125,15 @@ class EmulatorChild:
         log.close()
         assert proc.stdout is not None
         line = _banner(proc, d / f"emulator-{n}.log", on_note)
-        devices = {}
-        if (options or {}).get("profile"):
-            # serving a profile: one line per device (its port) before the "listening on" one
-            from brakebench.emulator.profilerig import parse_device_line
-
-            while (dev := parse_device_line(line)) is not None:
-                devices[dev[0]] = (dev[2], dev[3])
-                line = proc.stdout.readline()
-        if "listening on" not in line:
+        try:
+            ready = EmulatorReady.from_line(line)
+        except ValueError as exc:
             proc.kill()
             proc.wait(5)
             err = (d / f"emulator-{n}.log").read_text().strip().splitlines()
-            raise OSError(f"emulator did not start: {line.strip() or (err[-1] if err else '?')}")
-        host, port = line.split("listening on", 1)[1].split()[0].rsplit(":", 1)
-        emu = cls(proc, host, int(port))
-        emu.banner = line.strip()
-        emu.devices = devices
-        return emu
+            why = exc if line.strip() else (err[-1] if err else "?")
+            raise OSError(f"emulator did not start: {why}") from None
+        return cls(proc, ready)
 
     def stop(self) -> None:
         p = self.proc
