@@ -140,8 +140,11 @@ def clock_note(mode: str) -> dict[str, str]:
                    "time between two answers: about one control period, but it follows the "
                    "host's scheduling and the plant step, so single steps differ from it",
             "period_us": host}
-MODE_CODES = {"free": 0, "exact": 1, "approx": 2, "active": 3, "coercive": 4, "passive": 5,
-              "singular": 6, "blend": 7, "pathfollow": 8}
+#: the decision's mode code: the control kernel's codes (control/kernels/control.py ``MODES``),
+#: then the modes only the Python cycle decides (a refused cycle, the stateful controllers)
+MODE_CODES = {m: i for i, m in enumerate(
+    (*jit.interpreted("brakebench.control.kernels.control").MODES, "singular", "blend",
+     "pathfollow"))}
 STATE_CODES = {s: i for i, s in enumerate(State)}
 #: What the integer columns hold: code → meaning, or bit → meaning for bit sets. In the docs and
 #: in every downloaded log's metadata (``codes``), so a log file explains itself.

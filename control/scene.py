@@ -13,9 +13,10 @@ F_d = k₁ pen₁ n₁ + k₂ pen₂ n₂, each wall pushing along its own norma
 an obstacle is a vertex of a :class:`~brakebench.control.shapes.Polygon` obstacle. The scene's
 penetration is the deepest of all primitives (≤ 0: free of every one).
 Plain floats. The contact formulas are the kernels of :mod:`brakebench.control.kernels.scene`
-(one source for the Python and the compiled cycle); :func:`desired_force_tuple` adds them up
-for a scene given as objects (the cycle packs a scene without guides into rows once and adds
-them up in :func:`brakebench.control.kernels.scene.scene_force`).
+(one source for the Python and the compiled cycle), and so is their sum,
+:func:`brakebench.control.kernels.scene.scene_sum`: :func:`desired_force_tuple` hands it the
+contacts of a scene given as objects (guides too); the cycle packs a scene without guides into
+rows once and sums them in :func:`~brakebench.control.kernels.scene.scene_force`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from .experiment import Wall
 
 _scene = jit.interpreted("brakebench.control.kernels.scene")
 _wall = _scene.wall_contact
+_sum = _scene.scene_sum
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,28 +75,12 @@ def desired_force_tuple(walls: Iterable[Wall], x_m: float, y_m: float,
     ``walls``: the scene's primitives, walls and shapes in any order, added up in that order
     (the cycle's :func:`brakebench.control.kernels.scene.scene_force` takes the walls, then
     the shapes)."""
-    fx = fy = 0.0
-    deepest = -float("inf")
-    contact = False
+    G = []
     for w in walls:
-        if type(w) is not Wall:
-            sfx, sfy, pen, _nx, _ny = w.contact(x_m, y_m, vx_m_per_s, vy_m_per_s)
-            if pen > deepest:
-                deepest = pen
-            if pen > 0.0:
-                contact = True
-                fx += sfx
-                fy += sfy
-            continue
-        (px, py), (nx, ny) = w.point_m, w.normal
-        wfx, wfy, pen = _wall(px, py, nx, ny, w.stiffness_n_per_m, w.damping_ns_per_m, x_m, y_m,
-                              vx_m_per_s, vy_m_per_s)
-        if pen > deepest:
-            deepest = pen
-        if pen > 0.0:
-            contact = True
-            fx += wfx
-            fy += wfy
-    if deepest == -float("inf"):
-        deepest = 0.0
-    return fx, fy, deepest, contact
+        if type(w) is Wall:
+            (px, py), (nx, ny) = w.point_m, w.normal
+            G.append(_wall(px, py, nx, ny, w.stiffness_n_per_m, w.damping_ns_per_m, x_m, y_m,
+                           vx_m_per_s, vy_m_per_s))
+        else:
+            G.append(w.contact(x_m, y_m, vx_m_per_s, vy_m_per_s))
+    return _sum((), (), (), G, x_m, y_m, vx_m_per_s, vy_m_per_s)

@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
+from brakebench import jit
 from brakebench.jit import kernel
 
 CIRCLE = 1.0
@@ -161,32 +164,44 @@ def shape_contact(row, E, x, y, vx, vy):
 
 
 @kernel
-def scene_force(W, S, E, x, y, vx, vy):
-    """(fx, fy, deepest, in_contact): F_d summed over the walls, then the shapes (each
-    primitive the handle penetrates adds its penalty; touching, pen == 0, adds nothing), and
+def scene_sum(W, S, E, G, x, y, vx, vy):
+    """(fx, fy, deepest, in_contact): F_d summed over the walls, then the shapes, then the
+    contacts ``G`` computed elsewhere (rows ``(fx, fy, penetration)``, in their order): each
+    primitive the handle penetrates adds its penalty (touching, pen == 0, adds nothing), and
     the deepest penetration (0 for an empty scene)."""
     fx = fy = 0.0
     deepest = -math.inf
     contact = False
-    for w in W:
-        wfx, wfy, pen = wall_contact(w[0], w[1], w[2], w[3], w[4], w[5], x, y, vx, vy)
+    nw = len(W)
+    ns = nw + len(S)
+    for i in range(ns + len(G)):
+        if i < nw:
+            w = W[i]
+            cfx, cfy, pen = wall_contact(w[0], w[1], w[2], w[3], w[4], w[5], x, y, vx, vy)
+        elif i < ns:
+            cfx, cfy, pen, _nx, _ny = shape_contact(S[i - nw], E, x, y, vx, vy)
+        else:
+            g = G[i - ns]
+            cfx, cfy, pen = g[0], g[1], g[2]
         if pen > deepest:
             deepest = pen
         if pen > 0.0:
             contact = True
-            fx += wfx
-            fy += wfy
-    for row in S:
-        sfx, sfy, pen, _nx, _ny = shape_contact(row, E, x, y, vx, vy)
-        if pen > deepest:
-            deepest = pen
-        if pen > 0.0:
-            contact = True
-            fx += sfx
-            fy += sfy
+            fx += cfx
+            fy += cfy
     if deepest == -math.inf:
         deepest = 0.0
     return fx, fy, deepest, contact
+
+
+#: no contacts computed elsewhere (the packed scene's ``G``)
+NO_CONTACTS = () if jit.is_interpreted(globals()) else np.empty((0, 3))
+
+
+@kernel
+def scene_force(W, S, E, x, y, vx, vy):
+    """:func:`scene_sum` of a packed scene: the walls, then the shapes, in table order."""
+    return scene_sum(W, S, E, NO_CONTACTS, x, y, vx, vy)
 
 
 def warm_up() -> None:
