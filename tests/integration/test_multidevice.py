@@ -473,7 +473,7 @@ def test_run_the_wall_experiment_against_the_pymodbus_devices(hrig, tmp_path):
     r = _cli("run", str(ROOT / "examples" / "wall_following.json"), "--rig", "profile",
              "--profile", str(hrig.profile_path), "--data-dir", str(tmp_path), "--summary-json",
              "--control-rate-hz", "200", timeout=300)
-    assert r.returncode == 0, r.stderr
+    assert r.returncode == 0, r.stderr + r.stdout[-3000:]  # a fault's reason is in the summary
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["status"] == "completed" and summary["cycles"] > 0
     num = summary["numerics"]
