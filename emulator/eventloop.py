@@ -6,6 +6,7 @@ import asyncio
 import importlib.util
 import math
 import selectors
+import time
 
 #: the asyncio event loop the server runs on: auto (uvloop where installed), uvloop, asyncio
 EVENT_LOOPS = ("auto", "uvloop", "asyncio")
@@ -57,3 +58,39 @@ def timer_delay_s(loop: asyncio.AbstractEventLoop, wait_s: float) -> float:
     if is_uvloop(loop):
         return math.ceil(wait_s * 1e3) * 1e-3
     return wait_s
+
+
+class WatchdogTimer:
+    """The comms watchdog's timer on the event loop: after a request (:meth:`kick`) it fires
+    when the amplifiers' watchdog falls due (``due_s()``, on ``time.monotonic``; inf: none
+    armed), calls ``tick(now)``, which trips it, and arms itself for the next due time."""
+
+    def __init__(self, due_s, tick) -> None:
+        self._due_s = due_s
+        self._tick = tick
+        self._handle: asyncio.TimerHandle | None = None
+
+    def kick(self) -> None:
+        """After a request: arm the timer unless it is armed."""
+        if self._handle is None:
+            self._arm()
+
+    def _arm(self) -> None:
+        due = self._due_s()
+        if math.isfinite(due):
+            loop = asyncio.get_running_loop()
+            self._handle = loop.call_later(
+                timer_delay_s(loop, due + 1e-4 - time.monotonic()), self._fire)
+
+    def _fire(self) -> None:
+        self._handle = None
+        now = time.monotonic()
+        if now > self._due_s():
+            self._tick(now)  # trips it; a realtime plant is integrated up to now
+        self._arm()
+
+    def cancel(self) -> None:
+        if self._handle is not None:
+            self._handle.cancel()
+            self._handle = None
+

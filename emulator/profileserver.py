@@ -5,12 +5,11 @@ handle for tests that serves from a thread of this process, and the command line
 from __future__ import annotations
 
 import asyncio
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from .eventloop import timer_delay_s
+from .eventloop import WatchdogTimer
 from .modbus_tcp import _MBAP, ModbusServerProtocol
 from .profiledevices import ProfileDevice, device_line
 from .profilerig import Hold, ProfileRig, build_profile_rig
@@ -78,7 +77,8 @@ class ProfileServer:
         self.listeners: list[Listener] = []
         #: device name -> (host, port) it is served on
         self.addresses: dict[str, tuple[str, int]] = {}
-        self._watchdog: asyncio.TimerHandle | None = None
+        self._watchdog = WatchdogTimer(lambda: self.prig.bank.watchdog_due_s(),
+                                       lambda now: self.prig.tick(now))
 
     async def start(self, host: str = "127.0.0.1", free_ports: bool = False) -> None:
         loop = asyncio.get_running_loop()
@@ -99,26 +99,10 @@ class ProfileServer:
                 self.addresses[d.name] = (h, p)
 
     def _after_request(self) -> None:
-        if self._watchdog is None:
-            self._arm_watchdog()
-
-    def _arm_watchdog(self) -> None:
-        due = self.prig.bank.watchdog_due_s()
-        if math.isfinite(due):
-            loop = asyncio.get_running_loop()
-            self._watchdog = loop.call_later(
-                timer_delay_s(loop, due + 1e-4 - time.monotonic()), self._watchdog_fire)
-
-    def _watchdog_fire(self) -> None:
-        self._watchdog = None
-        now = time.monotonic()
-        if now > self.prig.bank.watchdog_due_s():
-            self.prig.tick(now)
-        self._arm_watchdog()
+        self._watchdog.kick()
 
     async def close(self) -> None:
-        if self._watchdog is not None:
-            self._watchdog.cancel()
+        self._watchdog.cancel()
         for c in list(self.connections):
             c.close()
         for s in self.servers:

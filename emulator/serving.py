@@ -12,6 +12,7 @@ from brakebench.realtime.scheduling import Scheduling
 
 from .eventloop import (  # noqa: F401 - re-exported
     EVENT_LOOPS,
+    WatchdogTimer,
     event_loop_name,
     new_event_loop,
     resolve_event_loop,
@@ -46,7 +47,9 @@ class EmulatorServer:
         self.sched = sched
         self.connections: set[ModbusServerProtocol] = set()
         self.server: asyncio.base_events.Server | None = None
-        self._watchdog: asyncio.TimerHandle | None = None
+        # the amplifier's watchdog trips on time even when no request comes
+        self._watchdog = WatchdogTimer(lambda: self.rig.amp.watchdog_due_s(),
+                                       lambda now: self.rig.tick(now))
         self._sweep: asyncio.TimerHandle | None = None
         self.idle_closed = 0  #: strangers closed for being idle
         self.host = ""
@@ -68,22 +71,7 @@ class EmulatorServer:
             self.rig.drop_requested = False
             for c in list(self.connections):
                 c.close()
-        if self._watchdog is None:
-            self._arm_watchdog()
-
-    def _arm_watchdog(self) -> None:
-        due = self.rig.amp.watchdog_due_s()  # on time.monotonic
-        if math.isfinite(due):
-            loop = asyncio.get_running_loop()
-            self._watchdog = loop.call_later(
-                timer_delay_s(loop, due + 1e-4 - time.monotonic()), self._watchdog_fire)
-
-    def _watchdog_fire(self) -> None:
-        self._watchdog = None
-        now = time.monotonic()
-        if now > self.rig.amp.watchdog_due_s():
-            self.rig.tick(now)  # trips it; a realtime plant is integrated up to now
-        self._arm_watchdog()
+        self._watchdog.kick()
 
     async def start(self, host: str, port: int) -> None:
         loop = asyncio.get_running_loop()
@@ -104,8 +92,7 @@ class EmulatorServer:
         self._sweep = loop.call_later(min(1.0, self.idle_timeout_s / 4), self._sweep_idle)
 
     async def close(self) -> None:
-        if self._watchdog is not None:
-            self._watchdog.cancel()
+        self._watchdog.cancel()
         if self._sweep is not None:
             self._sweep.cancel()
         self.fair.close()

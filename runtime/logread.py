@@ -46,23 +46,30 @@ def read_log(log_dir: str | Path) -> pa.Table:
     return _read_segments(d)
 
 
-def _read_segments(d: Path) -> pa.Table:
-    batches = []
+def stream_batches(paths) -> tuple[pa.Schema | None, list[pa.RecordBatch]]:
+    """Every complete batch of the Arrow IPC stream files ``paths``, in file order, and the
+    first file's schema (None if no file had one): a batch cut short by a kill, and what
+    follows it in that file, are dropped; a file whose schema never reached the disk is
+    skipped."""
+    batches: list[pa.RecordBatch] = []
     schema = None
-    for seg in segments(d):
+    for p in paths:
         try:
-            with pa.OSFile(str(seg), "rb") as f:
+            with pa.OSFile(str(p), "rb") as f:
                 reader = pa.ipc.open_stream(f)
-                schema = reader.schema
+                schema = schema or reader.schema
                 while True:
                     try:
                         batches.append(reader.read_next_batch())
                     except StopIteration:
                         break
-                    except (pa.ArrowInvalid, OSError):
-                        break  # a batch cut short by a kill: keep what came before
         except (pa.ArrowInvalid, OSError):
-            continue  # the process died before the segment's schema was flushed
+            continue  # torn at the end (killed mid-write): keep what was read before
+    return schema, batches
+
+
+def _read_segments(d: Path) -> pa.Table:
+    schema, batches = stream_batches(segments(d))
     if schema is None:
         meta = d / "meta.json"
         cols = json.loads(meta.read_text())["columns"] if meta.exists() else []

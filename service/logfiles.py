@@ -19,7 +19,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
-from brakebench.runtime.logwriter import parquet_batches, without_negative_zero
+from brakebench.runtime.logread import parquet_batches, stream_batches, without_negative_zero
 
 KINDS = ("csv", "parquet", "arrow", "meta")
 _EXT = {"csv": (".csv",), "parquet": (".parquet",), "arrow": (".arrows", ".arrow", ".ipc"),
@@ -55,20 +55,7 @@ def locate(log_dir: Path, reported: dict[str, Any] | None) -> dict[str, list[Pat
 
 def read_stream_tables(paths: list[Path]) -> pa.Table | None:
     """Every complete batch of the Arrow IPC stream files, in file order; a torn tail is dropped."""
-    batches: list[pa.RecordBatch] = []
-    schema = None
-    for p in paths:
-        try:
-            with pa.OSFile(str(p), "rb") as f:
-                reader = pa.ipc.open_stream(f)
-                schema = schema or reader.schema
-                while True:
-                    try:
-                        batches.append(reader.read_next_batch())
-                    except StopIteration:
-                        break
-        except (pa.ArrowInvalid, OSError):
-            continue  # torn at the end (killed mid-write): keep what was read before
+    schema, batches = stream_batches(paths)
     if schema is None:
         return None
     try:
